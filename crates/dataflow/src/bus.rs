@@ -1,0 +1,216 @@
+//! The zenoh bus: one session per process, publishers with congestion
+//! control `Block` (nothing recorded is ever dropped; a slow consumer slows
+//! its producer), subscribers that deliver [`Envelope`]s into bounded
+//! queues, and presence tokens so participants can wait for each other.
+
+use crate::{BusConfig, BusMode, DataflowError, Envelope, Result};
+use newton_msgs::{topics, Topic};
+use std::collections::BTreeSet;
+use std::sync::mpsc::SyncSender;
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::qos::CongestionControl;
+use zenoh::sample::SampleKind;
+use zenoh::Wait;
+
+fn bus_err(what: &str, e: impl std::fmt::Display) -> DataflowError {
+    DataflowError::Bus(format!("{what}: {e}"))
+}
+
+/// An open zenoh session bound to one run.
+#[derive(Clone)]
+pub struct Bus {
+    session: zenoh::Session,
+    run: String,
+    endpoints: String,
+}
+
+impl Bus {
+    /// Opens a session as `[bus]` says. Without endpoints the session is
+    /// in-process only: multicast scouting off and no listener.
+    pub fn open(cfg: &BusConfig, run: &str) -> Result<Bus> {
+        let mut z = zenoh::Config::default();
+        let set = |z: &mut zenoh::Config, k: &str, v: String| {
+            z.insert_json5(k, &v).map_err(|e| bus_err(&format!("setting {k} = {v}"), e))
+        };
+        let json_list = |v: &[String]| serde_json_list(v);
+        set(&mut z, "mode", format!("\"{}\"", match cfg.mode { BusMode::Peer => "peer", BusMode::Client => "client" }))?;
+        set(&mut z, "scouting/multicast/enabled", "false".into())?;
+        set(&mut z, "connect/endpoints", json_list(&cfg.connect))?;
+        if cfg.mode == BusMode::Peer {
+            set(&mut z, "listen/endpoints", json_list(&cfg.listen))?;
+        }
+        let endpoints = if cfg.connect.is_empty() && cfg.listen.is_empty() {
+            "in-process".to_string()
+        } else {
+            format!("connect {:?} listen {:?}", cfg.connect, cfg.listen)
+        };
+        let session = zenoh::open(z)
+            .wait()
+            .map_err(|e| bus_err(&format!("cannot open a zenoh session ({endpoints}); is the router running?"), e))?;
+        Ok(Bus { session, run: run.to_string(), endpoints })
+    }
+
+    pub fn run(&self) -> &str {
+        &self.run
+    }
+
+    pub fn endpoints(&self) -> &str {
+        &self.endpoints
+    }
+
+    /// A publisher for `topic` with congestion control `Block`.
+    pub fn publisher(&self, topic: Topic) -> Result<Publisher> {
+        let key = topic.key(&self.run);
+        let inner = self
+            .session
+            .declare_publisher(key.clone())
+            .congestion_control(CongestionControl::Block)
+            .wait()
+            .map_err(|e| bus_err(&format!("declaring publisher {key}"), e))?;
+        Ok(Publisher { inner, key })
+    }
+
+    /// Subscribes to `topic`; each message goes to `queue` (blocking when it
+    /// is full, which is the backpressure).
+    pub fn subscribe(&self, topic: Topic, queue: SyncSender<Envelope>) -> Result<Subscription> {
+        self.subscribe_key(&topic.key(&self.run), queue)
+    }
+
+    /// Subscribes to every topic of the run (the recorder).
+    pub fn subscribe_all(&self, queue: SyncSender<Envelope>) -> Result<Subscription> {
+        self.subscribe_key(&topics::run_wildcard(&self.run), queue)
+    }
+
+    fn subscribe_key(&self, key: &str, queue: SyncSender<Envelope>) -> Result<Subscription> {
+        let run = self.run.clone();
+        let inner = self
+            .session
+            .declare_subscriber(key.to_string())
+            .callback(move |sample| {
+                let key = sample.key_expr().as_str();
+                let Some(topic) = topics::by_key(&run, key) else {
+                    log::warn!("ignoring message on unknown topic {key}");
+                    return;
+                };
+                let Some((seq, stamp_ns)) = sample.attachment().and_then(|a| Envelope::parse_attachment(&a.to_bytes())) else {
+                    log::warn!("ignoring message on {key} without a (seq, stamp) attachment");
+                    return;
+                };
+                let payload: Arc<[u8]> = sample.payload().to_bytes().into();
+                // A closed queue means the consumer is gone; nothing to do.
+                let _ = queue.send(Envelope { topic, seq, stamp_ns, payload });
+            })
+            .wait()
+            .map_err(|e| bus_err(&format!("subscribing to {key}"), e))?;
+        Ok(Subscription { _inner: inner })
+    }
+
+    /// Declares this participant present (after its subscribers are up).
+    pub fn announce(&self, participant: &str) -> Result<Presence> {
+        let key = topics::presence_key(&self.run, participant);
+        let token = self
+            .session
+            .liveliness()
+            .declare_token(key.clone())
+            .wait()
+            .map_err(|e| bus_err(&format!("declaring presence {key}"), e))?;
+        Ok(Presence { _token: token })
+    }
+
+    /// Watches which participants of the run are present.
+    pub fn roster(&self) -> Result<Roster> {
+        let state = Arc::new((Mutex::new(BTreeSet::<String>::new()), Condvar::new()));
+        let st = state.clone();
+        let prefix = format!("{}/", topics::presence_wildcard(&self.run).trim_end_matches("/*"));
+        let sub = self
+            .session
+            .liveliness()
+            .declare_subscriber(topics::presence_wildcard(&self.run))
+            .history(true)
+            .callback(move |sample| {
+                let Some(name) = sample.key_expr().as_str().strip_prefix(&prefix).map(str::to_string) else { return };
+                let (lock, cv) = &*st;
+                if let Ok(mut set) = lock.lock() {
+                    match sample.kind() {
+                        SampleKind::Put => set.insert(name),
+                        SampleKind::Delete => set.remove(&name),
+                    };
+                    cv.notify_all();
+                }
+            })
+            .wait()
+            .map_err(|e| bus_err("watching presence", e))?;
+        Ok(Roster { state, _sub: sub })
+    }
+
+    pub fn close(self) {
+        if let Err(e) = self.session.close().wait() {
+            log::warn!("closing the zenoh session: {e}");
+        }
+    }
+}
+
+fn serde_json_list(v: &[String]) -> String {
+    let items: Vec<String> = v.iter().map(|s| format!("\"{}\"", s.replace('"', ""))).collect();
+    format!("[{}]", items.join(","))
+}
+
+pub struct Publisher {
+    inner: zenoh::pubsub::Publisher<'static>,
+    key: String,
+}
+
+impl Publisher {
+    /// Publishes one envelope (blocks while consumers are full).
+    pub fn put(&self, msg: &Envelope) -> Result<()> {
+        self.inner
+            .put(msg.payload.to_vec())
+            .attachment(msg.attachment().to_vec())
+            .wait()
+            .map_err(|e| bus_err(&format!("publishing on {}", self.key), e))
+    }
+}
+
+/// Keeps a subscription alive; dropping it unsubscribes.
+pub struct Subscription {
+    _inner: zenoh::pubsub::Subscriber<()>,
+}
+
+/// Keeps a presence token alive; dropping it says goodbye.
+pub struct Presence {
+    _token: zenoh::liveliness::LivelinessToken,
+}
+
+/// The set of participants currently present.
+pub struct Roster {
+    state: Arc<(Mutex<BTreeSet<String>>, Condvar)>,
+    _sub: zenoh::pubsub::Subscriber<()>,
+}
+
+impl Roster {
+    pub fn present(&self) -> BTreeSet<String> {
+        self.state.0.lock().map(|s| s.clone()).unwrap_or_default()
+    }
+
+    /// Waits until `cond(present set)` holds, up to `timeout`. Returns
+    /// whether it held.
+    pub fn wait_for(&self, timeout: Duration, cond: impl Fn(&BTreeSet<String>) -> bool) -> bool {
+        let deadline = Instant::now() + timeout;
+        let (lock, cv) = &*self.state;
+        let Ok(mut set) = lock.lock() else { return false };
+        loop {
+            if cond(&set) {
+                return true;
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return false;
+            }
+            match cv.wait_timeout(set, deadline - now) {
+                Ok((s, _)) => set = s,
+                Err(_) => return false,
+            }
+        }
+    }
+}

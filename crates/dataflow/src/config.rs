@@ -1,0 +1,295 @@
+//! The parts of `pipeline.toml` the runtime itself reads (`[run]`, `[bus]`,
+//! `[record]`), and the text-level tools every config user shares: `--set`
+//! overrides and finding the line of a key for error messages.
+//!
+//! The stage sections are typed by the stage crates and assembled by the
+//! `newton` binary; this module never knows what a tracker is.
+
+use serde::Deserialize;
+use std::path::PathBuf;
+
+use crate::DataflowError;
+
+/// `lockstep` is deterministic (virtual clock, byte-identical recordings);
+/// `live` paces the input at its stream rate and runs stages as fast as they go.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RunMode {
+    Lockstep,
+    Live,
+}
+
+impl RunMode {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            RunMode::Lockstep => "lockstep",
+            RunMode::Live => "live",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Run name: part of every topic key and the default output folder
+    /// (`runs/<name>`). Letters, digits, `-` and `_` only.
+    #[serde(default = "default_run_name")]
+    pub name: String,
+    pub mode: RunMode,
+    /// Seed of every counter-based random generator in the run.
+    #[serde(default)]
+    pub seed: u64,
+    /// Lockstep only: how many source steps may be in flight before the
+    /// source waits for every stage to catch up (bounds memory).
+    #[serde(default = "default_window")]
+    pub window: usize,
+    /// Live only: replay speed factor of the source against its stamps
+    /// (1.0 = stream rate, 0 = as fast as possible).
+    #[serde(default = "default_speed")]
+    pub live_speed: f64,
+}
+
+fn default_run_name() -> String {
+    "default".into()
+}
+fn default_window() -> usize {
+    8
+}
+fn default_speed() -> f64 {
+    1.0
+}
+
+/// zenoh session settings. With no `connect` and no `listen` endpoints the
+/// session is fully in-process: multicast scouting off, no listener.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BusConfig {
+    #[serde(default)]
+    pub mode: BusMode,
+    /// Endpoints to connect to, such as `tcp/127.0.0.1:7447` (a zenohd router).
+    #[serde(default)]
+    pub connect: Vec<String>,
+    /// Endpoints to listen on (peer mode only).
+    #[serde(default)]
+    pub listen: Vec<String>,
+    /// Capacity of each consumer's receive queue, in messages.
+    #[serde(default = "default_queue")]
+    pub queue: usize,
+    /// Seconds a participant waits for the others to appear on the bus.
+    #[serde(default = "default_join_timeout")]
+    pub join_timeout_s: f64,
+}
+
+fn default_queue() -> usize {
+    256
+}
+fn default_join_timeout() -> f64 {
+    30.0
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BusMode {
+    #[default]
+    Peer,
+    Client,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecordConfig {
+    /// Record every message of the run to `<out>/run.mcap`.
+    #[serde(default = "yes")]
+    pub enabled: bool,
+    /// Target uncompressed chunk size in bytes.
+    #[serde(default = "default_chunk")]
+    pub chunk_size: u64,
+    /// zstd level (1 fast .. 19 small).
+    #[serde(default = "default_zstd")]
+    pub zstd_level: u32,
+}
+
+impl Default for RecordConfig {
+    fn default() -> Self {
+        RecordConfig { enabled: true, chunk_size: default_chunk(), zstd_level: default_zstd() }
+    }
+}
+
+fn yes() -> bool {
+    true
+}
+fn default_chunk() -> u64 {
+    1 << 20
+}
+fn default_zstd() -> u32 {
+    3
+}
+
+impl RunConfig {
+    pub fn validate(&self, text: &str) -> Result<(), DataflowError> {
+        let ok = !self.name.is_empty()
+            && self.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+        if !ok {
+            return Err(invalid(text, "run.name", "use letters, digits, '-' and '_' only"));
+        }
+        if self.window == 0 {
+            return Err(invalid(text, "run.window", "must be at least 1"));
+        }
+        if !(self.live_speed >= 0.0) {
+            return Err(invalid(text, "run.live_speed", "must be 0 (as fast as possible) or positive"));
+        }
+        Ok(())
+    }
+
+    /// Default output folder of the run.
+    pub fn default_out(&self) -> PathBuf {
+        PathBuf::from("runs").join(&self.name)
+    }
+}
+
+/// An invalid value error that names the key and its line in `text`.
+pub fn invalid(text: &str, key: &str, why: &str) -> DataflowError {
+    DataflowError::Config(match line_of_key(text, key) {
+        Some(line) => format!("line {line}: `{key}`: {why}"),
+        None => format!("`{key}`: {why}"),
+    })
+}
+
+/// Applies `--set key=value` overrides to the TOML text, keeping its layout,
+/// and returns the effective text. A value is read as TOML (`3`, `true`,
+/// `"s"`, `[1, 2]`); anything that is not valid TOML is taken as a string.
+pub fn apply_overrides(text: &str, overrides: &[String]) -> Result<String, DataflowError> {
+    let mut doc: toml_edit::DocumentMut = text
+        .parse()
+        .map_err(|e: toml_edit::TomlError| DataflowError::Config(format!("{e}")))?;
+    for o in overrides {
+        let (key, value) = o
+            .split_once('=')
+            .ok_or_else(|| DataflowError::Config(format!("--set {o}: expected key=value")))?;
+        let key = key.trim();
+        let value: toml_edit::Value = value
+            .trim()
+            .parse()
+            .unwrap_or_else(|_| toml_edit::Value::from(value.trim()));
+        let parts: Vec<&str> = key.split('.').collect();
+        if parts.iter().any(|p| p.is_empty()) {
+            return Err(DataflowError::Config(format!("--set {o}: bad key `{key}`")));
+        }
+        let (last, tables) = parts.split_last().ok_or_else(|| DataflowError::Config(format!("--set {o}: empty key")))?;
+        let mut table = doc.as_table_mut();
+        for (i, p) in tables.iter().enumerate() {
+            let entry = table.entry(p).or_insert(toml_edit::table());
+            table = entry.as_table_mut().ok_or_else(|| {
+                DataflowError::Config(format!("--set {o}: `{}` is not a table", parts[..=i].join(".")))
+            })?;
+        }
+        table[*last] = toml_edit::Item::Value(value);
+    }
+    Ok(doc.to_string())
+}
+
+/// 1-based line of the dotted `key` in `text`, if it is written there.
+pub fn line_of_key(text: &str, key: &str) -> Option<usize> {
+    let doc = toml_edit::Document::parse(text).ok()?;
+    let mut item: &toml_edit::Item = doc.as_item();
+    let mut span = None;
+    for part in key.split('.') {
+        let table = item.as_table_like()?;
+        let (k, v) = table.get_key_value(part)?;
+        span = k.span().or_else(|| v.span());
+        item = v;
+    }
+    span.map(|s| line_at(text, s.start))
+}
+
+/// Dotted key whose value contains byte offset `at` in `text`.
+pub fn key_at(text: &str, at: usize) -> Option<String> {
+    let doc = toml_edit::Document::parse(text).ok()?;
+    fn walk(item: &toml_edit::Item, at: usize, path: &mut Vec<String>) -> bool {
+        let Some(table) = item.as_table_like() else { return false };
+        for (k, v) in table.iter() {
+            let key_span = table.key(k).and_then(|key| key.span());
+            let hit_value = v.span().is_some_and(|s| s.contains(&at));
+            let hit_key = key_span.is_some_and(|s| s.contains(&at));
+            if hit_value || hit_key {
+                path.push(k.to_string());
+                walk(v, at, path);
+                return true;
+            }
+            if v.is_table_like() {
+                path.push(k.to_string());
+                if walk(v, at, path) {
+                    return true;
+                }
+                path.pop();
+            }
+        }
+        false
+    }
+    let mut path = Vec::new();
+    walk(doc.as_item(), at, &mut path).then(|| path.join("."))
+}
+
+/// 1-based line number of byte offset `at`.
+pub fn line_at(text: &str, at: usize) -> usize {
+    text.as_bytes()[..at.min(text.len())].iter().filter(|&&b| b == b'\n').count() + 1
+}
+
+/// Deserialises `text` into `T`, turning a serde error into one that names
+/// the file, the line and the key.
+pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, origin: &str) -> Result<T, DataflowError> {
+    toml::from_str(text).map_err(|e| {
+        let mut msg = format!("{origin}: ");
+        if let Some(span) = e.span() {
+            let line = line_at(text, span.start);
+            msg.push_str(&format!("line {line}"));
+            if let Some(key) = key_at(text, span.start) {
+                msg.push_str(&format!(", key `{key}`"));
+            }
+            msg.push_str(": ");
+        }
+        msg.push_str(e.message());
+        DataflowError::Config(msg)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TEXT: &str = "[run]\nmode = \"lockstep\"\n\n[stages.tracker]\nkind = \"groundtruth\"\nkeyframe_translation = 0.1\n";
+
+    #[test]
+    fn overrides_keep_layout_and_create_keys() {
+        let t = apply_overrides(TEXT, &["run.mode=live".into(), "stages.tracker.keyframe_translation=0.5".into(), "run.name=abc".into()]).unwrap();
+        assert!(t.contains("mode = \"live\""), "{t}");
+        assert!(t.contains("keyframe_translation = 0.5"), "{t}");
+        assert!(t.contains("name = \"abc\""), "{t}");
+        assert_eq!(line_of_key(&t, "stages.tracker.keyframe_translation"), Some(6));
+        assert!(apply_overrides(TEXT, &["run.mode.x=1".into()]).is_err());
+        assert!(apply_overrides(TEXT, &["nokey".into()]).is_err());
+    }
+
+    #[test]
+    fn lines_and_keys_are_found() {
+        assert_eq!(line_of_key(TEXT, "run.mode"), Some(2));
+        assert_eq!(line_of_key(TEXT, "stages.tracker.kind"), Some(5));
+        assert_eq!(line_of_key(TEXT, "stages.nope"), None);
+        let at = TEXT.find("0.1").unwrap();
+        assert_eq!(key_at(TEXT, at).as_deref(), Some("stages.tracker.keyframe_translation"));
+    }
+
+    #[test]
+    fn parse_errors_name_line_and_key() {
+        #[derive(Deserialize, Debug)]
+        #[serde(deny_unknown_fields)]
+        #[allow(dead_code)]
+        struct R { run: RunConfig }
+        let e = parse_toml::<R>("[run]\nmode = \"lockstep\"\nwindow = \"x\"\n", "p.toml").unwrap_err().to_string();
+        assert!(e.contains("line 3") && e.contains("run.window"), "{e}");
+        let e = parse_toml::<R>("[run]\nmode = \"lockstep\"\nbogus = 1\n", "p.toml").unwrap_err().to_string();
+        assert!(e.contains("line 3") && e.contains("bogus"), "{e}");
+        let e = parse_toml::<R>("[run]\nmode = \"sideways\"\n", "p.toml").unwrap_err().to_string();
+        assert!(e.contains("line 2") && e.contains("sideways"), "{e}");
+    }
+}

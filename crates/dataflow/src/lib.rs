@@ -1,0 +1,57 @@
+//! The runtime every NEWTON stage runs on: the [`Stage`] trait, the zenoh
+//! [`bus`], the MCAP [`recorder`] and [`mcap_read`]er, the lockstep
+//! [`merge`] of inputs, the [`runtime`] that drives stages over the bus, and
+//! the [`replay`] engine.
+//!
+//! It knows topics and messages only through `newton-msgs`, and stages only
+//! through the [`Stage`] trait: no tracker, field or metric lives here.
+//!
+//! The determinism contract (DESIGN.md section 3) is implemented by
+//! watermarks: after each step a stage publishes `<stage>/watermark`, a
+//! promise that it will publish nothing stamped at or before that time,
+//! carrying the causal cut of what it consumed. In lockstep mode a stage
+//! processes the messages of one stamp at a time, in (stamp, topic order,
+//! seq) order, once every upstream stage's watermark has passed that stamp;
+//! the recorder writes in the same order. Replay re-creates each step from
+//! the recorded cuts, so live runs replay exactly too.
+
+pub mod bus;
+pub mod config;
+pub mod envelope;
+pub mod mcap_read;
+pub mod merge;
+pub mod recorder;
+//M pub mod replay;
+pub mod runtime;
+pub mod stage;
+
+pub use config::{BusConfig, BusMode, RecordConfig, RunConfig, RunMode};
+pub use envelope::Envelope;
+pub use stage::{Outbox, Produced, Stage};
+
+/// Everything that can go wrong in the runtime, each with what to do.
+#[derive(Debug, thiserror::Error)]
+pub enum DataflowError {
+    #[error("configuration: {0}")]
+    Config(String),
+    #[error(transparent)]
+    Decode(#[from] newton_msgs::DecodeError),
+    #[error("bus: {0}")]
+    Bus(String),
+    #[error("recording {path}: {reason}")]
+    Recording { path: String, reason: String },
+    #[error("stage {stage}: {reason}")]
+    Stage { stage: String, reason: String },
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+    #[error("stopped before the end of the input")]
+    Interrupted,
+}
+
+impl DataflowError {
+    pub fn stage(stage: &str, reason: impl std::fmt::Display) -> Self {
+        DataflowError::Stage { stage: stage.to_string(), reason: reason.to_string() }
+    }
+}
+
+pub type Result<T, E = DataflowError> = std::result::Result<T, E>;

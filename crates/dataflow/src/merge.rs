@@ -1,0 +1,259 @@
+//! Input merging: turns messages arriving on several topics, in any
+//! interleaving, into the deterministic sequence of steps a stage processes.
+//!
+//! Each input topic keeps a FIFO (messages of one topic arrive in seq
+//! order; gaps are detected and reported). In lockstep mode a step is every
+//! buffered message with the smallest stamp `s`, released only once every
+//! upstream stage's watermark is *effective* at or past `s` (effective: the
+//! messages the watermark says were published before it have all arrived,
+//! since zenoh does not order messages across keys). In live mode a step is
+//! everything buffered. Either way a step is sorted by (stamp, topic order,
+//! seq), which is also how replay rebuilds a step from its recorded cut.
+
+use crate::{DataflowError, Envelope, Result};
+use newton_msgs::{pb, topics, Topic};
+use std::collections::{BTreeMap, VecDeque};
+
+/// A missing range of sequence numbers on a topic.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Gap {
+    pub topic: String,
+    pub expected: u64,
+    pub got: u64,
+}
+
+#[derive(Default)]
+struct Upstream {
+    /// Watermarks received but not yet effective, in order.
+    pending: VecDeque<(u64, bool, Vec<pb::TopicSeq>)>,
+    through: Option<u64>,
+    finished: bool,
+}
+
+pub struct Merger {
+    buffers: BTreeMap<Topic, VecDeque<Envelope>>,
+    last_seq: BTreeMap<Topic, u64>,
+    upstream: BTreeMap<&'static str, Upstream>,
+    gaps: Vec<Gap>,
+}
+
+impl Merger {
+    /// `inputs`: the data topics consumed; their stages' watermarks are
+    /// consumed as well.
+    pub fn new(inputs: &[Topic]) -> Self {
+        let mut buffers = BTreeMap::new();
+        let mut upstream = BTreeMap::new();
+        for t in inputs {
+            buffers.insert(*t, VecDeque::new());
+            if let Some(w) = topics::watermark_of(t.stage) {
+                buffers.insert(w, VecDeque::new());
+                upstream.insert(w.stage, Upstream::default());
+            }
+        }
+        Merger { buffers, last_seq: BTreeMap::new(), upstream, gaps: Vec::new() }
+    }
+
+    /// Every topic to subscribe to: the inputs and their watermarks.
+    pub fn subscriptions(&self) -> Vec<Topic> {
+        self.buffers.keys().copied().collect()
+    }
+
+    /// Takes the gaps detected since the last call.
+    pub fn take_gaps(&mut self) -> Vec<Gap> {
+        std::mem::take(&mut self.gaps)
+    }
+
+    /// Adds an arrived message. Duplicates are dropped; gaps are recorded.
+    pub fn push(&mut self, msg: Envelope) -> Result<()> {
+        let Some(buf) = self.buffers.get_mut(&msg.topic) else {
+            return Ok(()); // not ours (a wildcard subscription)
+        };
+        let expected = self.last_seq.get(&msg.topic).map_or(0, |s| s + 1);
+        if msg.seq < expected {
+            return Ok(());
+        }
+        if msg.seq > expected {
+            self.gaps.push(Gap { topic: msg.topic.name(), expected, got: msg.seq });
+        }
+        self.last_seq.insert(msg.topic, msg.seq);
+        if msg.topic.is_watermark() {
+            let w: pb::Watermark = newton_msgs::decode(&msg.topic.name(), &msg.payload)?;
+            if let Some(up) = self.upstream.get_mut(msg.topic.stage) {
+                up.pending.push_back((w.through_stamp_ns, w.finished, w.produced));
+            }
+        }
+        buf.push_back(msg);
+        self.settle();
+        Ok(())
+    }
+
+    /// Promotes pending watermarks whose announced messages have arrived.
+    fn settle(&mut self) {
+        for up in self.upstream.values_mut() {
+            while let Some((through, finished, produced)) = up.pending.front() {
+                let arrived = produced.iter().all(|p| match topics::by_name(&p.topic) {
+                    Some(t) if self.buffers.contains_key(&t) => self.last_seq.get(&t).is_some_and(|&s| s >= p.seq),
+                    _ => true, // a topic we do not read
+                });
+                if !arrived {
+                    break;
+                }
+                up.through = Some(up.through.map_or(*through, |t| t.max(*through)));
+                up.finished |= *finished;
+                up.pending.pop_front();
+            }
+        }
+    }
+
+    /// The time every upstream has promised to be done with (None: not yet).
+    fn horizon(&self) -> Option<u64> {
+        self.upstream
+            .values()
+            .map(|u| if u.finished { Some(u64::MAX) } else { u.through })
+            .try_fold(u64::MAX, |acc, t| t.map(|t| acc.min(t)))
+    }
+
+    /// Lockstep: the next complete step, if its stamp is safe to process.
+    pub fn next_lockstep(&mut self) -> Option<Vec<Envelope>> {
+        let stamp = self.buffers.values().filter_map(|b| b.front()).map(|m| m.stamp_ns).min()?;
+        if stamp > self.horizon()? {
+            return None;
+        }
+        let mut step = Vec::new();
+        for buf in self.buffers.values_mut() {
+            while buf.front().is_some_and(|m| m.stamp_ns == stamp) {
+                step.extend(buf.pop_front());
+            }
+        }
+        step.sort_by_key(Envelope::order_key);
+        Some(step)
+    }
+
+    /// Live: everything buffered, as one step.
+    pub fn next_live(&mut self) -> Option<Vec<Envelope>> {
+        let mut step: Vec<Envelope> = self.buffers.values_mut().flat_map(|b| b.drain(..)).collect();
+        if step.is_empty() {
+            return None;
+        }
+        step.sort_by_key(Envelope::order_key);
+        Some(step)
+    }
+
+    /// True once every upstream has finished and nothing is left to process.
+    pub fn done(&self) -> bool {
+        self.upstream.values().all(|u| u.finished) && self.buffers.values().all(|b| b.is_empty())
+    }
+
+    /// Messages buffered, over all topics.
+    pub fn buffered(&self) -> usize {
+        self.buffers.values().map(|b| b.len()).sum()
+    }
+}
+
+/// Replay: the steps a stage took, rebuilt from the causal cuts of its
+/// recorded watermarks. `inputs` holds every recorded message of each input
+/// topic in seq order. Returns (step messages, finished) per watermark.
+pub fn steps_from_cuts(
+    watermarks: &[pb::Watermark],
+    inputs: &BTreeMap<Topic, Vec<Envelope>>,
+) -> Result<Vec<(Vec<Envelope>, bool)>> {
+    let mut done: BTreeMap<Topic, usize> = BTreeMap::new();
+    let mut steps = Vec::with_capacity(watermarks.len());
+    for w in watermarks {
+        let header = w.header.clone().unwrap_or_default();
+        let mut step = Vec::new();
+        for cut in &header.consumed {
+            let topic = topics::by_name(&cut.topic).ok_or_else(|| {
+                DataflowError::Config(format!("watermark seq {} names unknown topic {}", header.seq, cut.topic))
+            })?;
+            let msgs = inputs.get(&topic).map(Vec::as_slice).unwrap_or(&[]);
+            let from = done.get(&topic).copied().unwrap_or(0);
+            let upto = msgs.partition_point(|m| m.seq <= cut.seq);
+            if upto == 0 || msgs[upto - 1].seq != cut.seq {
+                return Err(DataflowError::Config(format!(
+                    "the recording lacks {} seq {} (consumed by watermark seq {}): it is damaged or incomplete",
+                    cut.topic, cut.seq, header.seq
+                )));
+            }
+            if upto > from {
+                step.extend_from_slice(&msgs[from..upto]);
+            }
+            done.insert(topic, upto.max(from));
+        }
+        step.sort_by_key(Envelope::order_key);
+        steps.push((step, w.finished));
+    }
+    Ok(steps)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Outbox;
+    use newton_msgs::topics::*;
+
+    fn wm(stage: &str, seq: u64, through: u64, finished: bool, produced: Vec<(Topic, u64)>) -> Envelope {
+        let topic = watermark_of(stage).unwrap();
+        let w = pb::Watermark {
+            header: Some(pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: stage.into(), seq, stamp_ns: through, consumed: vec![] }),
+            through_stamp_ns: through,
+            finished,
+            produced: produced.into_iter().map(|(t, s)| pb::TopicSeq { topic: t.name(), seq: s }).collect(),
+        };
+        Envelope { topic, seq, stamp_ns: through, payload: newton_msgs::encode(&w).into() }
+    }
+
+    fn data(topic: Topic, seq: u64, stamp: u64) -> Envelope {
+        Envelope { topic, seq, stamp_ns: stamp, payload: vec![seq as u8].into() }
+    }
+
+    #[test]
+    fn lockstep_waits_for_every_upstream_and_orders_steps() {
+        let mut m = Merger::new(&[INGEST_FRAMES, TRACKER_KEYFRAME]);
+        m.push(data(INGEST_FRAMES, 0, 10)).unwrap();
+        m.push(wm("ingest", 0, 10, false, vec![(INGEST_FRAMES, 0)])).unwrap();
+        // The tracker has not promised anything yet.
+        assert!(m.next_lockstep().is_none());
+        // Its watermark arrives before the keyframe it announces.
+        m.push(wm("tracker", 0, 10, false, vec![(TRACKER_KEYFRAME, 0)])).unwrap();
+        assert!(m.next_lockstep().is_none());
+        m.push(data(TRACKER_KEYFRAME, 0, 10)).unwrap();
+        let step = m.next_lockstep().unwrap();
+        let order: Vec<_> = step.iter().map(|e| e.topic).collect();
+        assert_eq!(order, vec![INGEST_FRAMES, INGEST_WATERMARK, TRACKER_KEYFRAME, TRACKER_WATERMARK]);
+        assert!(m.next_lockstep().is_none());
+        assert!(!m.done());
+        m.push(wm("ingest", 1, 10, true, vec![(INGEST_FRAMES, 0)])).unwrap();
+        m.push(wm("tracker", 1, 10, true, vec![(TRACKER_KEYFRAME, 0)])).unwrap();
+        assert_eq!(m.next_lockstep().unwrap().len(), 2);
+        assert!(m.done());
+    }
+
+    #[test]
+    fn gaps_are_reported_and_duplicates_dropped() {
+        let mut m = Merger::new(&[INGEST_FRAMES]);
+        m.push(data(INGEST_FRAMES, 0, 1)).unwrap();
+        m.push(data(INGEST_FRAMES, 0, 1)).unwrap();
+        m.push(data(INGEST_FRAMES, 3, 2)).unwrap();
+        assert_eq!(m.take_gaps(), vec![Gap { topic: "ingest/frames".into(), expected: 1, got: 3 }]);
+        assert_eq!(m.buffered(), 2);
+    }
+
+    #[test]
+    fn cuts_rebuild_the_same_steps() {
+        let mut inputs = BTreeMap::new();
+        inputs.insert(INGEST_FRAMES, vec![data(INGEST_FRAMES, 0, 1), data(INGEST_FRAMES, 1, 2), data(INGEST_FRAMES, 2, 3)]);
+        let mut out = Outbox::new("tracker", vec![]);
+        out.consume(&data(INGEST_FRAMES, 1, 2));
+        let h = pb::Header { consumed: out.cut(), ..Default::default() };
+        let w1 = pb::Watermark { header: Some(h), ..Default::default() };
+        out.consume(&data(INGEST_FRAMES, 2, 3));
+        let h = pb::Header { consumed: out.cut(), ..Default::default() };
+        let w2 = pb::Watermark { header: Some(h), finished: true, ..Default::default() };
+        let steps = steps_from_cuts(&[w1, w2], &inputs).unwrap();
+        assert_eq!(steps.len(), 2);
+        assert_eq!(steps[0].0.iter().map(|e| e.seq).collect::<Vec<_>>(), vec![0, 1]);
+        assert_eq!(steps[1].0.iter().map(|e| e.seq).collect::<Vec<_>>(), vec![2]);
+        assert!(steps[1].1);
+    }
+}

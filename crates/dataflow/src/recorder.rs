@@ -1,0 +1,299 @@
+//! The recorder: every message of a run into one MCAP file, and the run's
+//! `summary.json`.
+//!
+//! One channel per topic, registered up front in topic order (so channel
+//! ids never depend on arrival order), protobuf schemas as one
+//! FileDescriptorSet, zstd chunks written by a single thread, message
+//! indexes and a summary. In lockstep mode messages are written in
+//! (stamp, topic order, seq) order as watermarks release them, and
+//! `log_time` is the stamp, so two runs give the same bytes; in live mode
+//! they are written as they arrive, `log_time` being the arrival time.
+//! Chunks go straight to the file (no user-space buffer), so a killed run
+//! leaves every completed chunk readable.
+
+use crate::merge::{Gap, Merger};
+use crate::{DataflowError, Envelope, RecordConfig, Result, RunMode};
+use newton_msgs::{pb, topics, Topic};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+/// File name of the recording inside a run folder.
+pub const RECORDING_FILE: &str = "run.mcap";
+/// File name of the summary inside a run folder.
+pub const SUMMARY_FILE: &str = "summary.json";
+/// Name of the MCAP metadata record describing the run.
+pub const RUN_METADATA: &str = "newton.run";
+
+/// What the recording's metadata says about the run.
+#[derive(Debug, Clone)]
+pub struct RunInfo {
+    pub run: String,
+    pub mode: RunMode,
+    pub seed: u64,
+    /// The exact effective pipeline.toml (after `--set` overrides).
+    pub pipeline_toml: String,
+    /// Stages of the pipeline, in pipeline order.
+    pub stages: Vec<String>,
+}
+
+impl RunInfo {
+    pub fn metadata(&self) -> BTreeMap<String, String> {
+        BTreeMap::from([
+            ("run".to_string(), self.run.clone()),
+            ("mode".to_string(), self.mode.as_str().to_string()),
+            ("seed".to_string(), self.seed.to_string()),
+            ("pipeline.toml".to_string(), self.pipeline_toml.clone()),
+            ("stages".to_string(), self.stages.join(",")),
+            ("version".to_string(), env!("CARGO_PKG_VERSION").to_string()),
+            ("schema_version".to_string(), newton_msgs::SCHEMA_VERSION.to_string()),
+        ])
+    }
+}
+
+/// Per-topic counts for the summary.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct TopicStats {
+    pub messages: u64,
+    pub bytes: u64,
+    pub first_stamp_ns: Option<u64>,
+    pub last_stamp_ns: Option<u64>,
+}
+
+/// An MCAP file being written.
+pub struct McapSink {
+    writer: mcap::Writer<File>,
+    channels: BTreeMap<Topic, u16>,
+    schemas: BTreeMap<&'static str, u16>,
+    stats: BTreeMap<String, TopicStats>,
+    path: PathBuf,
+    run: String,
+}
+
+fn rec_err(path: &Path, e: impl std::fmt::Display) -> DataflowError {
+    DataflowError::Recording { path: path.display().to_string(), reason: e.to_string() }
+}
+
+impl McapSink {
+    /// Creates `path`, writes the run metadata and registers `topics`.
+    pub fn create(path: &Path, cfg: &RecordConfig, info: &RunInfo, topics: &[Topic]) -> Result<McapSink> {
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| rec_err(path, e))?;
+        }
+        let file = File::create(path).map_err(|e| rec_err(path, format!("cannot create: {e}")))?;
+        let opts = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_level(cfg.zstd_level)
+            .compression_threads(0)
+            .chunk_size(Some(cfg.chunk_size))
+            .library(format!("newton {}", env!("CARGO_PKG_VERSION")));
+        let writer = mcap::Writer::with_options(file, opts).map_err(|e| rec_err(path, e))?;
+        let mut sink = McapSink { writer, channels: BTreeMap::new(), schemas: BTreeMap::new(), stats: BTreeMap::new(), path: path.to_path_buf(), run: info.run.clone() };
+        sink.writer
+            .write_metadata(&mcap::records::Metadata { name: RUN_METADATA.into(), metadata: info.metadata() })
+            .map_err(|e| rec_err(path, e))?;
+        let mut sorted = topics.to_vec();
+        sorted.sort();
+        for t in sorted {
+            sink.channel(t)?;
+        }
+        Ok(sink)
+    }
+
+    fn channel(&mut self, topic: Topic) -> Result<u16> {
+        if let Some(&id) = self.channels.get(&topic) {
+            return Ok(id);
+        }
+        let schema = match self.schemas.get(topic.schema) {
+            Some(&id) => id,
+            None => {
+                let id = self
+                    .writer
+                    .add_schema(topic.schema, "protobuf", newton_msgs::file_descriptor_set())
+                    .map_err(|e| rec_err(&self.path, e))?;
+                self.schemas.insert(topic.schema, id);
+                id
+            }
+        };
+        let key = topic.key(&self.run);
+        let id = self.writer.add_channel(schema, &key, "protobuf", &BTreeMap::new()).map_err(|e| rec_err(&self.path, e))?;
+        self.channels.insert(topic, id);
+        Ok(id)
+    }
+
+    pub fn write(&mut self, msg: &Envelope, log_time: u64) -> Result<()> {
+        let channel_id = self.channel(msg.topic)?;
+        let header = mcap::records::MessageHeader { channel_id, sequence: msg.seq as u32, log_time, publish_time: msg.stamp_ns };
+        self.writer.write_to_known_channel(&header, &msg.payload).map_err(|e| rec_err(&self.path, e))?;
+        let s = self.stats.entry(msg.topic.name()).or_default();
+        s.messages += 1;
+        s.bytes += msg.payload.len() as u64;
+        s.first_stamp_ns.get_or_insert(msg.stamp_ns);
+        s.last_stamp_ns = Some(msg.stamp_ns);
+        Ok(())
+    }
+
+    pub fn stats(&self) -> &BTreeMap<String, TopicStats> {
+        &self.stats
+    }
+
+    /// Writes the summary section and closes the file.
+    pub fn finish(mut self) -> Result<BTreeMap<String, TopicStats>> {
+        self.writer.finish().map_err(|e| rec_err(&self.path, e))?;
+        Ok(self.stats)
+    }
+}
+
+
+/// Orders and writes messages as the run mode requires, and collects what
+/// the summary reports.
+pub struct Recorder {
+    sink: McapSink,
+    merger: Merger,
+    mode: RunMode,
+    gaps: Vec<Gap>,
+    metrics: Option<pb::MetricsSummary>,
+    info: RunInfo,
+}
+
+impl Recorder {
+    /// `topics`: every topic of the pipeline's stages.
+    pub fn new(path: &Path, cfg: &RecordConfig, info: RunInfo, topics: &[Topic]) -> Result<Recorder> {
+        let sink = McapSink::create(path, cfg, &info, topics)?;
+        Ok(Recorder { sink, merger: Merger::new(topics), mode: info.mode, gaps: Vec::new(), metrics: None, info })
+    }
+
+    /// Subscriptions the recorder needs (all topics and their watermarks).
+    pub fn subscriptions(&self) -> Vec<Topic> {
+        self.merger.subscriptions()
+    }
+
+    /// Takes one arrived message; writes whatever is ready.
+    /// `now_ns`: arrival time, used as `log_time` in live mode only.
+    pub fn push(&mut self, msg: Envelope, now_ns: u64) -> Result<()> {
+        self.merger.push(msg)?;
+        self.gaps.extend(self.merger.take_gaps());
+        self.drain(now_ns, false)
+    }
+
+    fn drain(&mut self, now_ns: u64, all: bool) -> Result<()> {
+        loop {
+            let step = match self.mode {
+                RunMode::Lockstep if !all => self.merger.next_lockstep(),
+                _ => self.merger.next_live(),
+            };
+            let Some(step) = step else { return Ok(()) };
+            for m in step {
+                if m.topic == topics::METRICS_SUMMARY {
+                    self.metrics = newton_msgs::decode(&m.topic.name(), &m.payload).ok();
+                }
+                let log_time = match self.mode {
+                    RunMode::Lockstep => m.stamp_ns,
+                    RunMode::Live => now_ns,
+                };
+                self.sink.write(&m, log_time)?;
+            }
+        }
+    }
+
+    /// True once every stage has finished and everything is written.
+    pub fn done(&self) -> bool {
+        self.merger.done()
+    }
+
+    /// Flushes what is buffered, closes the file and writes `summary.json`
+    /// beside it. `complete`: whether every stage finished.
+    pub fn finish(mut self, summary_path: &Path, complete: bool, now_ns: u64) -> Result<RunSummary> {
+        self.drain(now_ns, true)?;
+        let recording = self.sink.path.clone();
+        let topics = self.sink.finish()?;
+        let summary = RunSummary {
+            run: self.info.run.clone(),
+            mode: self.info.mode.as_str().to_string(),
+            seed: self.info.seed,
+            complete,
+            recording: recording.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+            stages: self.info.stages.clone(),
+            topics,
+            seq_gaps: self.gaps.iter().map(|g| format!("{}: expected seq {}, got {}", g.topic, g.expected, g.got)).collect(),
+            metrics: self.metrics.as_ref().map(MetricsJson::from),
+        };
+        summary.write(summary_path)?;
+        Ok(summary)
+    }
+}
+
+/// `summary.json`: what a run produced. Holds nothing that varies between
+/// two lockstep runs (no time, host or absolute path).
+#[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
+pub struct RunSummary {
+    pub run: String,
+    pub mode: String,
+    pub seed: u64,
+    pub complete: bool,
+    pub recording: String,
+    pub stages: Vec<String>,
+    pub topics: BTreeMap<String, TopicStats>,
+    pub seq_gaps: Vec<String>,
+    pub metrics: Option<MetricsJson>,
+}
+
+impl<'de> serde::Deserialize<'de> for TopicStats {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        #[derive(serde::Deserialize)]
+        struct T {
+            messages: u64,
+            bytes: u64,
+            first_stamp_ns: Option<u64>,
+            last_stamp_ns: Option<u64>,
+        }
+        let t = T::deserialize(d)?;
+        Ok(TopicStats { messages: t.messages, bytes: t.bytes, first_stamp_ns: t.first_stamp_ns, last_stamp_ns: t.last_stamp_ns })
+    }
+}
+
+/// The metric sink's summary, as JSON. Absent values are null, never made up.
+#[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
+pub struct MetricsJson {
+    pub frames: u64,
+    pub keyframes: u64,
+    pub test_views: u64,
+    pub models: u64,
+    pub views_evaluated: u64,
+    pub psnr: Option<f64>,
+    pub ssim: Option<f64>,
+    pub l1_depth: Option<f64>,
+    pub lpips: Option<f64>,
+    pub note: String,
+}
+
+impl From<&pb::MetricsSummary> for MetricsJson {
+    fn from(m: &pb::MetricsSummary) -> Self {
+        let evaluated = m.views_evaluated > 0;
+        MetricsJson {
+            frames: m.frames,
+            keyframes: m.keyframes,
+            test_views: m.test_views,
+            models: m.models,
+            views_evaluated: m.views_evaluated,
+            psnr: evaluated.then_some(m.mean_psnr),
+            ssim: evaluated.then_some(m.mean_ssim),
+            l1_depth: (evaluated && m.has_l1_depth).then_some(m.mean_l1_depth),
+            lpips: (evaluated && m.has_lpips).then_some(m.mean_lpips),
+            note: m.note.clone(),
+        }
+    }
+}
+
+impl RunSummary {
+    pub fn write(&self, path: &Path) -> Result<()> {
+        let text = serde_json::to_string_pretty(self).map_err(|e| rec_err(path, e))?;
+        std::fs::write(path, text + "\n").map_err(|e| rec_err(path, e))
+    }
+
+    pub fn read(path: &Path) -> Result<RunSummary> {
+        let text = std::fs::read_to_string(path).map_err(|e| rec_err(path, e))?;
+        serde_json::from_str(&text).map_err(|e| rec_err(path, format!("not a NEWTON summary.json: {e}")))
+    }
+}

@@ -1,0 +1,380 @@
+//! Drives stages and the recorder over the bus, in one process (threads
+//! sharing one zenoh session) or one participant per process.
+//!
+//! Every participant subscribes first, then announces itself, then waits
+//! until every participant of the pipeline is present, so nothing is
+//! published before its consumers listen. A source in lockstep mode keeps
+//! at most `run.window` steps ahead of the slowest stage; in live mode it
+//! paces its steps by their stamps. A stage that finishes waits for the
+//! recorder to close the file before it leaves, so nothing in flight is lost.
+
+use crate::bus::{Bus, Roster};
+use crate::merge::Merger;
+use crate::recorder::{Recorder, RunSummary};
+use crate::{BusConfig, DataflowError, Envelope, Outbox, Produced, Result, RunConfig, RunMode, Stage};
+use newton_msgs::{pb, topics};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, RecvTimeoutError};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+/// Name under which the recorder joins the bus.
+pub const RECORDER: &str = "recorder";
+
+/// What every participant of a run shares.
+#[derive(Clone)]
+pub struct RunContext {
+    pub run: RunConfig,
+    pub bus: BusConfig,
+    /// Everyone who must be on the bus before data flows: the stages and,
+    /// when recording, the recorder.
+    pub participants: Vec<String>,
+    /// Set to stop every participant (Ctrl-C, or a stage that failed).
+    pub stop: Arc<AtomicBool>,
+    /// Source steps published so far (for progress bars).
+    pub progress: Arc<AtomicU64>,
+}
+
+impl RunContext {
+    fn join_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.bus.join_timeout_s.max(0.1))
+    }
+
+    fn stages(&self) -> impl Iterator<Item = &String> {
+        self.participants.iter().filter(|p| p.as_str() != RECORDER)
+    }
+}
+
+/// Runs one step: feeds the messages in order, then closes it with a
+/// watermark. Shared by the runtime and by replay, so both do the same.
+pub fn process_step(stage: &mut dyn Stage, out: &mut Outbox, step: &[Envelope]) -> Result<()> {
+    for msg in step {
+        out.consume(msg);
+        if !msg.topic.is_watermark() {
+            stage.on_message(msg, out)?;
+        }
+    }
+    out.emit_watermark(false)
+}
+
+/// Ends a stage: its final outputs and the finished watermark.
+pub fn finish_stage(stage: &mut dyn Stage, out: &mut Outbox) -> Result<()> {
+    stage.finish(out)?;
+    out.emit_watermark(true)
+}
+
+fn wait_for_everyone(roster: &Roster, ctx: &RunContext, me: &str) -> Result<()> {
+    let ok = roster.wait_for(ctx.join_timeout(), |present| ctx.participants.iter().all(|p| present.contains(p)));
+    if ok {
+        return Ok(());
+    }
+    let present = roster.present();
+    let missing: Vec<&str> = ctx.participants.iter().filter(|p| !present.contains(*p)).map(String::as_str).collect();
+    Err(DataflowError::Bus(format!(
+        "{me}: waited {:.0} s for {} to join run `{}`; start each with `newton stage NAME --pipeline ...` on the same bus",
+        ctx.join_timeout().as_secs_f64(),
+        missing.join(", "),
+        ctx.run.name
+    )))
+}
+
+fn wait_for_recorder_to_close(roster: &Roster, ctx: &RunContext, me: &str) {
+    if !ctx.participants.iter().any(|p| p == RECORDER) {
+        return;
+    }
+    let closed = roster.wait_for(Duration::from_secs(120), |present| !present.contains(RECORDER));
+    if !closed {
+        log::warn!("{me}: the recorder has not closed its file after 120 s; leaving anyway");
+    }
+}
+
+struct Publishers(BTreeMap<newton_msgs::Topic, crate::bus::Publisher>);
+
+impl Publishers {
+    fn new(bus: &Bus, stage: &dyn Stage) -> Result<Publishers> {
+        let mut map = BTreeMap::new();
+        let wm = topics::watermark_of(stage.name()).ok_or_else(|| DataflowError::stage(stage.name(), "is not a known stage name"))?;
+        for t in stage.outputs().into_iter().chain([wm]) {
+            map.insert(t, bus.publisher(t)?);
+        }
+        Ok(Publishers(map))
+    }
+
+    fn publish(&self, msgs: Vec<Envelope>) -> Result<()> {
+        for m in &msgs {
+            let p = self.0.get(&m.topic).ok_or_else(|| DataflowError::Bus(format!("no publisher for {}", m.topic.name())))?;
+            p.put(m)?;
+        }
+        Ok(())
+    }
+}
+
+/// Watermarks of every stage, updated from bus callbacks without blocking.
+#[derive(Default)]
+struct Board {
+    through: Mutex<BTreeMap<String, (u64, bool)>>,
+    changed: Condvar,
+}
+
+/// Runs a stage until its inputs end. Sources (no inputs) produce steps.
+pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Result<()> {
+    let name = stage.name().to_string();
+    let publishers = Publishers::new(bus, stage.as_ref())?;
+    let mut out = Outbox::new(&name, stage.outputs());
+    let roster = bus.roster()?;
+    if stage.inputs().is_empty() {
+        return run_source(bus, stage.as_mut(), &mut out, &publishers, &roster, ctx);
+    }
+    let mut merger = Merger::new(&stage.inputs());
+    let (tx, rx) = sync_channel(ctx.bus.queue.max(1));
+    let _subs = merger.subscriptions().into_iter().map(|t| bus.subscribe(t, tx.clone())).collect::<Result<Vec<_>>>()?;
+    drop(tx);
+    let _presence = bus.announce(&name)?;
+    wait_for_everyone(&roster, ctx, &name)?;
+    log::info!("{name}: running ({})", ctx.run.mode.as_str());
+    loop {
+        if ctx.stop.load(Ordering::Relaxed) {
+            return Err(DataflowError::Interrupted);
+        }
+        match rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(msg) => merger.push(msg)?,
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => return Err(DataflowError::Bus(format!("{name}: the bus closed"))),
+        }
+        // In live mode take what arrived so far as one batch; in lockstep
+        // drain everything so the window, not the queue, bounds memory.
+        let limit = match ctx.run.mode {
+            RunMode::Lockstep => usize::MAX,
+            RunMode::Live => ctx.bus.queue.max(1),
+        };
+        for msg in rx.try_iter().take(limit) {
+            merger.push(msg)?;
+        }
+        for g in merger.take_gaps() {
+            log::warn!("{name}: gap on {}: expected seq {}, got {}", g.topic, g.expected, g.got);
+        }
+        loop {
+            let step = match ctx.run.mode {
+                RunMode::Lockstep => merger.next_lockstep(),
+                RunMode::Live => merger.next_live(),
+            };
+            let Some(step) = step else { break };
+            process_step(stage.as_mut(), &mut out, &step)?;
+            publishers.publish(out.take())?;
+        }
+        if merger.done() {
+            finish_stage(stage.as_mut(), &mut out)?;
+            publishers.publish(out.take())?;
+            break;
+        }
+    }
+    log::info!("{name}: finished");
+    wait_for_recorder_to_close(&roster, ctx, &name);
+    Ok(())
+}
+
+fn run_source(bus: &Bus, stage: &mut dyn Stage, out: &mut Outbox, publishers: &Publishers, roster: &Roster, ctx: &RunContext) -> Result<()> {
+    let name = stage.name().to_string();
+    // Pacing: the latest watermark of every other stage.
+    let board = Arc::new(Board::default());
+    let mut pacing = Vec::new();
+    for other in ctx.stages().filter(|s| **s != name) {
+        let Some(topic) = topics::watermark_of(other) else { continue };
+        let b = board.clone();
+        let (tx, rx) = sync_channel::<Envelope>(ctx.bus.queue.max(1));
+        pacing.push(bus.subscribe(topic, tx)?);
+        let stage_name = other.clone();
+        std::thread::spawn(move || {
+            for msg in rx {
+                if let Ok(w) = newton_msgs::decode::<pb::Watermark>(&msg.topic.name(), &msg.payload) {
+                    if let Ok(mut t) = b.through.lock() {
+                        let e = t.entry(stage_name.clone()).or_insert((0, false));
+                        *e = (e.0.max(w.through_stamp_ns), e.1 || w.finished);
+                    }
+                    b.changed.notify_all();
+                }
+            }
+        });
+    }
+    let _presence = bus.announce(&name)?;
+    wait_for_everyone(roster, ctx, &name)?;
+    log::info!("{name}: producing ({})", ctx.run.mode.as_str());
+    let others: Vec<String> = ctx.stages().filter(|s| **s != name).cloned().collect();
+    let mut stamps: Vec<u64> = Vec::new();
+    let started = Instant::now();
+    let mut first_stamp = None;
+    loop {
+        if ctx.stop.load(Ordering::Relaxed) {
+            return Err(DataflowError::Interrupted);
+        }
+        if ctx.run.mode == RunMode::Lockstep && stamps.len() >= ctx.run.window {
+            let need = stamps[stamps.len() - ctx.run.window];
+            wait_until_caught_up(&board, &others, need, ctx)?;
+        }
+        let produced = stage.produce(out)?;
+        if produced == Produced::Exhausted {
+            finish_stage(stage, out)?;
+            publishers.publish(out.take())?;
+            break;
+        }
+        if !stage.emits_own_watermarks() {
+            out.emit_watermark(false)?;
+        }
+        let stamp = out.clock();
+        if ctx.run.mode == RunMode::Live && ctx.run.live_speed > 0.0 {
+            let t0 = *first_stamp.get_or_insert(stamp);
+            let due = Duration::from_secs_f64((stamp.saturating_sub(t0)) as f64 * 1e-9 / ctx.run.live_speed);
+            if let Some(wait) = due.checked_sub(started.elapsed()) {
+                std::thread::sleep(wait);
+            }
+        }
+        publishers.publish(out.take())?;
+        stamps.push(stamp);
+        ctx.progress.fetch_add(1, Ordering::Relaxed);
+    }
+    log::info!("{name}: input exhausted after {} steps", stamps.len());
+    drop(pacing);
+    wait_for_recorder_to_close(roster, ctx, &name);
+    Ok(())
+}
+
+fn wait_until_caught_up(board: &Board, others: &[String], need: u64, ctx: &RunContext) -> Result<()> {
+    let Ok(mut through) = board.through.lock() else { return Ok(()) };
+    loop {
+        let behind = others.iter().any(|s| through.get(s).is_none_or(|&(t, fin)| !fin && t < need));
+        if !behind {
+            return Ok(());
+        }
+        if ctx.stop.load(Ordering::Relaxed) {
+            return Err(DataflowError::Interrupted);
+        }
+        match board.changed.wait_timeout(through, Duration::from_millis(100)) {
+            Ok((t, _)) => through = t,
+            Err(_) => return Ok(()),
+        }
+    }
+}
+
+fn wall_ns() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
+}
+
+/// Where the recorder writes.
+pub struct RecorderSetup {
+    pub recorder: Recorder,
+    pub summary_path: PathBuf,
+}
+
+/// Records the run until every stage has finished (or a stage vanished, or
+/// the run was stopped), then closes the file and writes the summary.
+pub fn run_recorder(bus: &Bus, setup: RecorderSetup, ctx: &RunContext) -> Result<RunSummary> {
+    let RecorderSetup { mut recorder, summary_path } = setup;
+    let (tx, rx) = sync_channel(ctx.bus.queue.max(1) * 4);
+    let _subs = recorder.subscriptions().into_iter().map(|t| bus.subscribe(t, tx.clone())).collect::<Result<Vec<_>>>()?;
+    drop(tx);
+    let roster = bus.roster()?;
+    let presence = bus.announce(RECORDER)?;
+    wait_for_everyone(&roster, ctx, RECORDER)?;
+    log::info!("recorder: recording run `{}`", ctx.run.name);
+    let mut complete = true;
+    let mut failure = None;
+    while !recorder.done() {
+        if ctx.stop.load(Ordering::Relaxed) {
+            complete = false;
+            break;
+        }
+        match rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(msg) => {
+                if let Err(e) = recorder.push(msg, wall_ns()) {
+                    failure = Some(e);
+                    complete = false;
+                    break;
+                }
+                for msg in rx.try_iter() {
+                    if let Err(e) = recorder.push(msg, wall_ns()) {
+                        failure = Some(e);
+                        break;
+                    }
+                }
+            }
+            Err(RecvTimeoutError::Timeout) => {
+                let present = roster.present();
+                let gone: Vec<&String> = ctx.stages().filter(|s| !present.contains(*s)).collect();
+                if !gone.is_empty() && !recorder.done() {
+                    // Let in-flight messages land, then close what we have.
+                    std::thread::sleep(Duration::from_millis(500));
+                    for msg in rx.try_iter() {
+                        recorder.push(msg, wall_ns())?;
+                    }
+                    if !recorder.done() {
+                        log::error!("recorder: {:?} left the bus before finishing; closing the recording", gone);
+                        complete = false;
+                        break;
+                    }
+                }
+            }
+            Err(RecvTimeoutError::Disconnected) => break,
+        }
+    }
+    let summary = recorder.finish(&summary_path, complete, wall_ns())?;
+    drop(presence);
+    log::info!("recorder: closed ({})", if complete { "complete" } else { "incomplete" });
+    match failure {
+        Some(e) => Err(e),
+        None => Ok(summary),
+    }
+}
+
+/// Runs every stage and the recorder as threads of this process, over one
+/// zenoh session. Returns the summary (when recording).
+pub fn run_embedded(stages: Vec<Box<dyn Stage>>, recorder: Option<RecorderSetup>, ctx: &RunContext) -> Result<Option<RunSummary>> {
+    let bus = Bus::open(&ctx.bus, &ctx.run.name)?;
+    let mut handles = Vec::new();
+    for stage in stages {
+        let (bus, ctx) = (bus.clone(), ctx.clone());
+        let name = stage.name().to_string();
+        handles.push((name.clone(), std::thread::Builder::new().name(name).spawn(move || {
+            let r = run_stage(&bus, stage, &ctx);
+            if r.is_err() {
+                ctx.stop.store(true, Ordering::Relaxed);
+            }
+            r
+        })?));
+    }
+    let rec = recorder.map(|setup| {
+        let (bus, ctx) = (bus.clone(), ctx.clone());
+        std::thread::Builder::new().name(RECORDER.into()).spawn(move || run_recorder(&bus, setup, &ctx))
+    });
+    let mut first_error = None;
+    for (name, h) in handles {
+        match h.join() {
+            Ok(Ok(())) => {}
+            Ok(Err(DataflowError::Interrupted)) => {
+                first_error.get_or_insert(DataflowError::Interrupted);
+            }
+            Ok(Err(e)) => {
+                log::error!("{name}: {e}");
+                if matches!(first_error, None | Some(DataflowError::Interrupted)) {
+                    first_error = Some(e);
+                }
+            }
+            Err(_) => {
+                first_error.get_or_insert(DataflowError::stage(&name, "panicked"));
+            }
+        }
+    }
+    let summary = match rec {
+        Some(h) => match h?.join() {
+            Ok(r) => Some(r?),
+            Err(_) => return Err(DataflowError::stage(RECORDER, "panicked")),
+        },
+        None => None,
+    };
+    bus.close();
+    match first_error {
+        Some(e) => Err(e),
+        None => Ok(summary),
+    }
+}

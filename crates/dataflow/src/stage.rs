@@ -1,0 +1,185 @@
+//! The Stage trait and the Outbox a stage publishes through.
+//!
+//! A stage is constructed from its typed config, then consumes its inputs
+//! one message at a time in the order the runtime gives it (a source
+//! produces instead), then finishes. It never reads the wall clock: the
+//! outbox stamps outputs with the stage clock, the latest input stamp.
+
+use crate::{DataflowError, Envelope, Result};
+use newton_msgs::{pb, Topic};
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+/// What a source did on one call of [`Stage::produce`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Produced {
+    /// Emitted one step (all messages share the outbox clock).
+    Step,
+    /// No more input.
+    Exhausted,
+}
+
+pub trait Stage: Send {
+    /// Stage name, as in `[stages.<name>]` and in topic keys.
+    fn name(&self) -> &str;
+
+    /// Data topics this stage reads, in topic order. Empty for a source.
+    fn inputs(&self) -> Vec<Topic>;
+
+    /// Topics this stage publishes (its watermark is added by the runtime).
+    fn outputs(&self) -> Vec<Topic>;
+
+    /// Handles one input message.
+    fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
+        let _ = (msg, out);
+        Ok(())
+    }
+
+    /// Sources only: emit the next step (set the clock with
+    /// [`Outbox::set_clock`] first).
+    fn produce(&mut self, out: &mut Outbox) -> Result<Produced> {
+        let _ = out;
+        Ok(Produced::Exhausted)
+    }
+
+    /// Called once after the last input; may publish final outputs.
+    fn finish(&mut self, out: &mut Outbox) -> Result<()> {
+        let _ = out;
+        Ok(())
+    }
+
+    /// Stateful stages: serialise the state (restore with [`Stage::restore`]).
+    fn snapshot(&self) -> Option<Vec<u8>> {
+        None
+    }
+
+    fn restore(&mut self, state: &[u8]) -> Result<()> {
+        let _ = state;
+        Err(DataflowError::stage(self.name(), "this stage keeps no state to restore"))
+    }
+
+    /// Replay sources publish recorded watermarks themselves.
+    fn emits_own_watermarks(&self) -> bool {
+        false
+    }
+
+    /// Sources: number of steps they will produce, when known (progress bars).
+    fn expected_steps(&self) -> Option<u64> {
+        None
+    }
+}
+
+/// Collects what a stage publishes during one step, filling each Header.
+pub struct Outbox {
+    stage: String,
+    outputs: Vec<Topic>,
+    clock: u64,
+    consumed: BTreeMap<Topic, u64>,
+    next_seq: BTreeMap<Topic, u64>,
+    pending: Vec<Envelope>,
+}
+
+impl Outbox {
+    pub fn new(stage: &str, outputs: Vec<Topic>) -> Self {
+        Outbox {
+            stage: stage.to_string(),
+            outputs,
+            clock: 0,
+            consumed: BTreeMap::new(),
+            next_seq: BTreeMap::new(),
+            pending: Vec::new(),
+        }
+    }
+
+    pub fn stage(&self) -> &str {
+        &self.stage
+    }
+
+    /// Stamp of the latest input (or, for a source, of the current step).
+    pub fn clock(&self) -> u64 {
+        self.clock
+    }
+
+    /// Sources: the stamp of the step being produced. Never moves back.
+    pub fn set_clock(&mut self, stamp_ns: u64) {
+        self.clock = self.clock.max(stamp_ns);
+    }
+
+    /// Records that `msg` is being consumed (before the stage sees it).
+    pub fn consume(&mut self, msg: &Envelope) {
+        self.consumed.insert(msg.topic, msg.seq);
+        self.clock = self.clock.max(msg.stamp_ns);
+    }
+
+    /// The causal cut so far, in topic order.
+    pub fn cut(&self) -> Vec<pb::TopicSeq> {
+        self.consumed
+            .iter()
+            .map(|(t, &seq)| pb::TopicSeq { topic: t.name(), seq })
+            .collect()
+    }
+
+    /// Last sequence number published per output topic, in topic order.
+    pub fn produced(&self) -> Vec<pb::TopicSeq> {
+        self.next_seq
+            .iter()
+            .filter(|(_, &n)| n > 0)
+            .map(|(t, &n)| pb::TopicSeq { topic: t.name(), seq: n - 1 })
+            .collect()
+    }
+
+    fn allocate(&mut self, topic: Topic) -> Result<u64> {
+        if !topic.is_watermark() && !self.outputs.contains(&topic) {
+            return Err(DataflowError::stage(&self.stage, format!("publishes {} which it does not declare", topic.name())));
+        }
+        let n = self.next_seq.entry(topic).or_insert(0);
+        let seq = *n;
+        *n += 1;
+        Ok(seq)
+    }
+
+    /// Publishes a NEWTON message: `build` gets the filled Header.
+    pub fn emit<M: prost::Message>(&mut self, topic: Topic, build: impl FnOnce(pb::Header) -> M) -> Result<()> {
+        let seq = self.allocate(topic)?;
+        let header = pb::Header {
+            schema_version: newton_msgs::SCHEMA_VERSION,
+            stage: self.stage.clone(),
+            seq,
+            stamp_ns: self.clock,
+            consumed: self.cut(),
+        };
+        let payload = newton_msgs::encode(&build(header));
+        self.pending.push(Envelope { topic, seq, stamp_ns: self.clock, payload: payload.into() });
+        Ok(())
+    }
+
+    /// Publishes a message without a NEWTON header (the Foxglove mirrors).
+    pub fn emit_plain<M: prost::Message>(&mut self, topic: Topic, msg: &M) -> Result<()> {
+        let seq = self.allocate(topic)?;
+        let payload: Arc<[u8]> = newton_msgs::encode(msg).into();
+        self.pending.push(Envelope { topic, seq, stamp_ns: self.clock, payload });
+        Ok(())
+    }
+
+    /// Re-publishes a recorded message as it was (replay sources).
+    pub fn emit_recorded(&mut self, msg: Envelope) {
+        let n = self.next_seq.entry(msg.topic).or_insert(0);
+        *n = (*n).max(msg.seq + 1);
+        self.clock = self.clock.max(msg.stamp_ns);
+        self.pending.push(msg);
+    }
+
+    /// The watermark closing the current step.
+    pub fn emit_watermark(&mut self, finished: bool) -> Result<()> {
+        let topic = newton_msgs::topics::watermark_of(&self.stage)
+            .ok_or_else(|| DataflowError::stage(&self.stage, "is not a known stage name"))?;
+        let produced = self.produced();
+        let through = self.clock;
+        self.emit(topic, |header| pb::Watermark { header: Some(header), through_stamp_ns: through, finished, produced })
+    }
+
+    /// Takes what was published since the last call.
+    pub fn take(&mut self) -> Vec<Envelope> {
+        std::mem::take(&mut self.pending)
+    }
+}

@@ -1,0 +1,224 @@
+//! Strict encoding and decoding of NEWTON messages.
+//!
+//! prost alone accepts unknown fields and silently drops them; here a
+//! message must re-encode to exactly the bytes it came from, carry a
+//! `Header` of the current schema version, and hold image buffers whose
+//! sizes match their dimensions. Every error names the topic and, when the
+//! header could be read, the sequence number.
+
+use crate::pb;
+use std::fmt;
+
+/// A NEWTON message: a prost message that starts with a `Header`.
+pub trait Message: prost::Message + Default {
+    fn header(&self) -> Option<&pb::Header>;
+    /// Checks invariants prost cannot express (buffer sizes and such).
+    fn validate(&self) -> Result<(), String> {
+        Ok(())
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub struct DecodeError {
+    pub topic: String,
+    pub seq: Option<u64>,
+    pub reason: String,
+}
+
+impl fmt::Display for DecodeError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self.seq {
+            Some(seq) => write!(f, "{} seq {}: {}", self.topic, seq, self.reason),
+            None => write!(f, "{}: {}", self.topic, self.reason),
+        }
+    }
+}
+
+/// Encodes a message (prost's canonical encoding).
+pub fn encode<M: prost::Message>(msg: &M) -> Vec<u8> {
+    msg.encode_to_vec()
+}
+
+/// Decodes `bytes` received on `topic` as `M`, strictly.
+pub fn decode<M: Message>(topic: &str, bytes: &[u8]) -> Result<M, DecodeError> {
+    let err = |seq: Option<u64>, reason: String| DecodeError {
+        topic: topic.to_string(),
+        seq,
+        reason,
+    };
+    let msg = M::decode(bytes).map_err(|e| err(None, format!("not a valid protobuf message: {e}")))?;
+    let header = msg
+        .header()
+        .ok_or_else(|| err(None, "message has no header".into()))?;
+    let seq = Some(header.seq);
+    if header.schema_version != crate::SCHEMA_VERSION {
+        return Err(err(
+            seq,
+            format!(
+                "schema version {} (this program reads version {})",
+                header.schema_version,
+                crate::SCHEMA_VERSION
+            ),
+        ));
+    }
+    let len = msg.encoded_len();
+    if len != bytes.len() {
+        return Err(err(
+            seq,
+            format!(
+                "{} bytes, of which only {len} are known fields (unknown fields, duplicates or trailing bytes)",
+                bytes.len()
+            ),
+        ));
+    }
+    msg.validate().map_err(|reason| err(seq, reason))?;
+    Ok(msg)
+}
+
+/// Decodes only the `Header` of any NEWTON message (field 1 of every one).
+pub fn decode_header(topic: &str, bytes: &[u8]) -> Result<pb::Header, DecodeError> {
+    #[derive(Clone, PartialEq, prost::Message)]
+    struct HeaderOnly {
+        #[prost(message, optional, tag = "1")]
+        header: Option<pb::Header>,
+    }
+    let m = <HeaderOnly as prost::Message>::decode(bytes).map_err(|e| DecodeError {
+        topic: topic.to_string(),
+        seq: None,
+        reason: format!("not a valid protobuf message: {e}"),
+    })?;
+    m.header.ok_or_else(|| DecodeError {
+        topic: topic.to_string(),
+        seq: None,
+        reason: "message has no header".into(),
+    })
+}
+
+fn check_image(what: &str, camera: Option<&pb::Camera>, rgb: &[u8], depth: &[u8]) -> Result<(), String> {
+    let cam = camera.ok_or_else(|| format!("{what} has no camera"))?;
+    let pixels = cam.width as usize * cam.height as usize;
+    if pixels == 0 {
+        return Err(format!("{what} has an empty image ({}x{})", cam.width, cam.height));
+    }
+    if rgb.len() != pixels * 3 {
+        return Err(format!(
+            "rgb has {} bytes, expected {} ({}x{}x3)",
+            rgb.len(),
+            pixels * 3,
+            cam.width,
+            cam.height
+        ));
+    }
+    if depth.len() != pixels * 4 {
+        return Err(format!(
+            "depth has {} bytes, expected {} ({}x{} f32)",
+            depth.len(),
+            pixels * 4,
+            cam.width,
+            cam.height
+        ));
+    }
+    Ok(())
+}
+
+macro_rules! with_header {
+    ($($t:ident),*) => {
+        $( impl Message for pb::$t {
+            fn header(&self) -> Option<&pb::Header> { self.header.as_ref() }
+        } )*
+    };
+}
+
+with_header!(
+    IngestStatus,
+    Keyframe,
+    PoseSnapshot,
+    TrackerStatus,
+    ModelCreated,
+    Assignment,
+    TrainerSnapshot,
+    TrainerProgress,
+    ViewMetrics,
+    MetricsSummary,
+    Watermark
+);
+
+impl Message for pb::RgbdFrame {
+    fn header(&self) -> Option<&pb::Header> {
+        self.header.as_ref()
+    }
+    fn validate(&self) -> Result<(), String> {
+        check_image("frame", self.camera.as_ref(), &self.rgb, &self.depth)
+    }
+}
+
+impl Message for pb::RenderedView {
+    fn header(&self) -> Option<&pb::Header> {
+        self.header.as_ref()
+    }
+    fn validate(&self) -> Result<(), String> {
+        check_image("view", self.camera.as_ref(), &self.rgb, &self.depth)
+    }
+}
+
+/// Reads a little-endian f32 depth buffer.
+pub fn depth_from_bytes(bytes: &[u8]) -> Vec<f32> {
+    bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+/// Writes a depth image as little-endian f32 bytes.
+pub fn depth_to_bytes(depth: &[f32]) -> Vec<u8> {
+    depth.iter().flat_map(|d| d.to_le_bytes()).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn header(seq: u64) -> pb::Header {
+        pb::Header {
+            schema_version: crate::SCHEMA_VERSION,
+            stage: "tracker".into(),
+            seq,
+            stamp_ns: 5,
+            consumed: vec![],
+        }
+    }
+
+    #[test]
+    fn strict_decode_rejects_trailing_and_unknown_fields() {
+        let msg = pb::TrackerStatus { header: Some(header(3)), frames_tracked: 9, ..Default::default() };
+        let mut bytes = encode(&msg);
+        assert_eq!(decode::<pb::TrackerStatus>("tracker/status", &bytes), Ok(msg.clone()));
+        // An unknown field 99 (varint 1) appended.
+        bytes.extend_from_slice(&[0x98, 0x06, 0x01]);
+        let e = decode::<pb::TrackerStatus>("tracker/status", &bytes).unwrap_err();
+        assert_eq!(e.seq, Some(3));
+        assert!(e.to_string().starts_with("tracker/status seq 3:"), "{e}");
+        // Garbage that is not protobuf at all.
+        let e = decode::<pb::TrackerStatus>("tracker/status", &[0xff, 0xff, 0xff]).unwrap_err();
+        assert_eq!(e.seq, None);
+    }
+
+    #[test]
+    fn strict_decode_rejects_other_versions_and_bad_sizes() {
+        let mut h = header(1);
+        h.schema_version = 99;
+        let bytes = encode(&pb::Watermark { header: Some(h), ..Default::default() });
+        let e = decode::<pb::Watermark>("x/watermark", &bytes).unwrap_err();
+        assert!(e.reason.contains("schema version 99"), "{e}");
+
+        let frame = pb::RgbdFrame {
+            header: Some(header(7)),
+            camera: Some(pb::Camera { width: 2, height: 2, fx: 1.0, fy: 1.0, cx: 1.0, cy: 1.0 }),
+            rgb: vec![0; 12],
+            depth: vec![0; 15],
+            ..Default::default()
+        };
+        let e = decode::<pb::RgbdFrame>("ingest/frames", &encode(&frame)).unwrap_err();
+        assert!(e.to_string().contains("ingest/frames seq 7: depth has 15 bytes"), "{e}");
+    }
+}

@@ -1,0 +1,37 @@
+//! Every message schema and topic name of the NEWTON dataflow, and nothing else.
+//!
+//! This crate owns the wire: the `.proto` files under `proto/` (compiled at
+//! build time by protox + prost, no system `protoc`), the topic table
+//! ([`topics`]) that is the only place a key like `newton/<run>/ingest/frames`
+//! is spelled, and strict decoding ([`codec`]) that names the topic and
+//! sequence number of any malformed message. It knows nothing about zenoh,
+//! MCAP or the algorithms that fill the messages.
+
+pub mod codec;
+pub mod foxglove_msgs;
+pub mod topics;
+
+/// Generated protobuf types of package `newton`.
+#[allow(clippy::all)]
+pub mod pb {
+    include!(concat!(env!("OUT_DIR"), "/newton.rs"));
+}
+
+/// Generated protobuf types of Foxglove's well-known schemas.
+#[allow(clippy::all)]
+pub mod foxglove {
+    include!(concat!(env!("OUT_DIR"), "/foxglove.rs"));
+}
+
+pub use codec::{decode, encode, DecodeError, Message};
+pub use topics::Topic;
+
+/// Version written in every `Header.schema_version`; decoding rejects others.
+/// Bump it (and the golden bytes in `tests/golden.rs`) on a breaking change.
+pub const SCHEMA_VERSION: u32 = 1;
+
+/// Encoded `google.protobuf.FileDescriptorSet` holding every schema above,
+/// with their imports, as MCAP's `protobuf` schema encoding expects.
+pub fn file_descriptor_set() -> &'static [u8] {
+    include_bytes!(concat!(env!("OUT_DIR"), "/descriptors.bin"))
+}
