@@ -1,1 +1,96 @@
-fn main() {}
+//! `newton`: the command line and launcher of the NEWTON mapping pipeline.
+//!
+//! It reads `pipeline.toml`, builds the stages it names, and runs them in one
+//! process (`newton run`) or one per process (`newton stage`), records every
+//! message to MCAP, and replays, inspects and compares recordings. The stages
+//! and the runtime live in their own crates; this binary only wires them.
+
+mod compare;
+mod inspect;
+mod launch;
+mod pipeline;
+mod replay_cmd;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
+/// NEWTON: view-centric neural mapping for on-the-fly SLAM, as a dataflow
+/// of stages (ingest, tracker, allocator, trainer, renderer, metrics) over
+/// zenoh, every message recorded to MCAP.
+#[derive(Parser)]
+#[command(version, about, long_about = None, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the whole pipeline in this process and record it.
+    ///
+    /// Writes OUT/run.mcap and OUT/summary.json; the last line printed is the
+    /// path of summary.json. Ctrl-C stops the run and still closes the
+    /// recording.
+    Run {
+        /// Pipeline file.
+        #[arg(default_value = "pipeline.toml")]
+        pipeline: PathBuf,
+        /// Override any key, e.g. `--set run.mode=live` or
+        /// `--set stages.ingest.path=../data/x`. Repeatable.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// Output folder (default: runs/<run.name>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Run one stage (or the recorder) in its own process.
+    ///
+    /// Processes find each other through `[bus]` endpoints, typically a
+    /// zenohd router: `--set bus.mode=client --set 'bus.connect=["tcp/127.0.0.1:7447"]'`.
+    /// NAME is a stage of the pipeline or `recorder`.
+    Stage {
+        name: String,
+        #[arg(long, default_value = "pipeline.toml")]
+        pipeline: PathBuf,
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// Trainer workers only: this process is worker i of n (`1/2`).
+        #[arg(long, value_name = "I/N")]
+        worker: Option<String>,
+        /// Recorder only: output folder (default: runs/<run.name>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Replay a recording: check a stage, re-run from a stage, or republish.
+    Replay(replay_cmd::ReplayArgs),
+    /// List a recording's channels, schemas, counts, time range, sequence
+    /// gaps and damaged regions. Works on MCAP files other tools wrote.
+    Inspect {
+        file: PathBuf,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Put two runs' summaries side by side (run folders or summary.json files).
+    Compare { a: PathBuf, b: PathBuf },
+}
+
+fn main() {
+    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info,zenoh=warn,zenoh_transport=warn")).init();
+    let cli = Cli::parse();
+    let result: Result<i32> = match cli.command {
+        Command::Run { pipeline, set, out } => launch::run(&pipeline, &set, out),
+        Command::Stage { name, pipeline, set, worker, out } => launch::stage(&name, &pipeline, &set, worker.as_deref(), out),
+        Command::Replay(args) => replay_cmd::replay(args),
+        Command::Inspect { file, json } => inspect::inspect(&file, json),
+        Command::Compare { a, b } => compare::compare(&a, &b),
+    };
+    match result {
+        Ok(code) => std::process::exit(code),
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::exit(2);
+        }
+    }
+}

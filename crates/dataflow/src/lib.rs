@@ -21,7 +21,7 @@ pub mod envelope;
 pub mod mcap_read;
 pub mod merge;
 pub mod recorder;
-//M pub mod replay;
+pub mod replay;
 pub mod runtime;
 pub mod stage;
 

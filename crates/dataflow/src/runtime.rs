@@ -215,7 +215,11 @@ fn run_source(bus: &Bus, stage: &mut dyn Stage, out: &mut Outbox, publishers: &P
         }
         let produced = stage.produce(out)?;
         if produced == Produced::Exhausted {
-            finish_stage(stage, out)?;
+            if stage.emits_own_watermarks() {
+                stage.finish(out)?;
+            } else {
+                finish_stage(stage, out)?;
+            }
             publishers.publish(out.take())?;
             break;
         }

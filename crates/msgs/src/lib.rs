@@ -35,3 +35,15 @@ pub const SCHEMA_VERSION: u32 = 1;
 pub fn file_descriptor_set() -> &'static [u8] {
     include_bytes!(concat!(env!("OUT_DIR"), "/descriptors.bin"))
 }
+
+impl pb::Pose {
+    /// The pose as `[tx, ty, tz, qx, qy, qz, qw]` (TUM order).
+    pub fn to_array(&self) -> [f64; 7] {
+        [self.tx, self.ty, self.tz, self.qx, self.qy, self.qz, self.qw]
+    }
+
+    /// A pose from `[tx, ty, tz, qx, qy, qz, qw]` (TUM order).
+    pub fn from_array(v: [f64; 7]) -> pb::Pose {
+        pb::Pose { tx: v[0], ty: v[1], tz: v[2], qx: v[3], qy: v[4], qz: v[5], qw: v[6] }
+    }
+}

@@ -1,1 +1,245 @@
-//! newton-allocator
+//! The model allocator: decides which local field each keyframe belongs
+//! to, and when a new field is created (DESIGN.md section 5).
+//!
+//! [`ViewCentricAllocator`] is the paper's policy as a plain struct: a
+//! keyframe joins the newest model among its covisible keyframes' primary
+//! models and also trains the older ones; a new model is anchored at it when
+//! it is farther than `d_th` from every covisible model's anchor (or sees no
+//! model), up to `max_models`. Every `test_every`-th keyframe is a held-out
+//! test view. [`AllocatorStage`] adapts `tracker/*` messages to it. It knows
+//! nothing about how fields are trained.
+
+use glam::DVec3;
+use newton_dataflow::{Envelope, Outbox, Result, Stage};
+use newton_msgs::{pb, topics, Topic};
+use serde::Deserialize;
+use std::collections::{BTreeMap, BTreeSet};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum AllocatorKind {
+    ViewCentric,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AllocatorConfig {
+    pub kind: AllocatorKind,
+    /// Distance (m) from every covisible anchor beyond which a new model starts.
+    #[serde(default = "default_d_th")]
+    pub d_th: f64,
+    /// Cap on the number of models (the paper uses 12).
+    #[serde(default = "default_max_models")]
+    pub max_models: usize,
+    /// Every this-many-th keyframe is a test view (never trained on).
+    #[serde(default = "default_test_every")]
+    pub test_every: u64,
+}
+
+fn default_d_th() -> f64 {
+    0.5
+}
+fn default_max_models() -> usize {
+    12
+}
+fn default_test_every() -> u64 {
+    10
+}
+
+impl AllocatorConfig {
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        let bad = |k: &str, why: &str| Err((format!("stages.allocator.{k}"), why.to_string()));
+        if !(self.d_th > 0.0) {
+            return bad("d_th", "must be a positive distance in metres");
+        }
+        if self.max_models == 0 {
+            return bad("max_models", "must be at least 1");
+        }
+        if self.test_every < 2 {
+            return bad("test_every", "must be at least 2 (or every keyframe would be held out)");
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    Train,
+    Test,
+}
+
+/// The decision for one keyframe.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    pub keyframe: u64,
+    /// A model created for this keyframe: (model id, propagation source).
+    pub created: Option<(u64, Option<u64>)>,
+    pub primary: Option<u64>,
+    pub extra: Vec<u64>,
+    pub role: Role,
+}
+
+struct Model {
+    anchor_keyframe: u64,
+}
+
+pub struct ViewCentricAllocator {
+    cfg: AllocatorConfig,
+    models: Vec<Model>,
+    primary: BTreeMap<u64, u64>,
+    positions: BTreeMap<u64, DVec3>,
+}
+
+impl ViewCentricAllocator {
+    pub fn new(cfg: AllocatorConfig) -> Self {
+        ViewCentricAllocator { cfg, models: Vec::new(), primary: BTreeMap::new(), positions: BTreeMap::new() }
+    }
+
+    pub fn models(&self) -> usize {
+        self.models.len()
+    }
+
+    fn anchor_distance(&self, model: u64, p: DVec3) -> f64 {
+        let a = self.models[model as usize].anchor_keyframe;
+        self.positions.get(&a).map_or(f64::INFINITY, |q| q.distance(p))
+    }
+
+    /// Places a new keyframe at `position` seeing `covisible` keyframes.
+    pub fn on_keyframe(&mut self, keyframe: u64, position: DVec3, covisible: &[u64]) -> Decision {
+        self.positions.insert(keyframe, position);
+        let role = if (keyframe + 1) % self.cfg.test_every == 0 { Role::Test } else { Role::Train };
+        let seen: BTreeSet<u64> = covisible.iter().filter_map(|k| self.primary.get(k).copied()).collect();
+        let newest = seen.iter().next_back().copied();
+        if role == Role::Test {
+            let primary = newest.or_else(|| self.nearest(position));
+            return Decision { keyframe, created: None, primary, extra: vec![], role };
+        }
+        let far = seen.iter().all(|&m| self.anchor_distance(m, position) > self.cfg.d_th);
+        let (created, primary, extra) = if far && self.models.len() < self.cfg.max_models {
+            let id = self.models.len() as u64;
+            self.models.push(Model { anchor_keyframe: keyframe });
+            (Some((id, newest)), Some(id), seen.iter().copied().collect())
+        } else if far && newest.is_none() {
+            // At the cap and nothing covisible: the nearest anchor takes it.
+            (None, self.nearest(position), vec![])
+        } else {
+            let p = newest;
+            (None, p, seen.iter().copied().filter(|&m| Some(m) != p).collect())
+        };
+        if let Some(p) = primary {
+            self.primary.insert(keyframe, p);
+        }
+        Decision { keyframe, created, primary, extra, role }
+    }
+
+    fn nearest(&self, p: DVec3) -> Option<u64> {
+        (0..self.models.len() as u64).min_by(|&a, &b| self.anchor_distance(a, p).total_cmp(&self.anchor_distance(b, p)))
+    }
+
+    /// Takes new keyframe positions after a global pose change.
+    pub fn on_poses(&mut self, poses: impl IntoIterator<Item = (u64, DVec3)>) {
+        self.positions.extend(poses);
+    }
+}
+
+pub struct AllocatorStage {
+    alloc: ViewCentricAllocator,
+}
+
+impl AllocatorStage {
+    pub fn new(cfg: &AllocatorConfig) -> Self {
+        AllocatorStage { alloc: ViewCentricAllocator::new(cfg.clone()) }
+    }
+}
+
+impl Stage for AllocatorStage {
+    fn name(&self) -> &str {
+        "allocator"
+    }
+
+    fn inputs(&self) -> Vec<Topic> {
+        vec![topics::TRACKER_KEYFRAME, topics::TRACKER_POSES]
+    }
+
+    fn outputs(&self) -> Vec<Topic> {
+        vec![topics::ALLOCATOR_MODELS, topics::ALLOCATOR_ASSIGNMENT]
+    }
+
+    fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
+        if msg.topic == topics::TRACKER_POSES {
+            let snap: pb::PoseSnapshot = newton_msgs::decode(&msg.topic.name(), &msg.payload)?;
+            self.alloc.on_poses(snap.poses.iter().filter_map(|p| p.pose.map(|q| (p.keyframe_id, DVec3::new(q.tx, q.ty, q.tz)))));
+            return Ok(());
+        }
+        let kf: pb::Keyframe = newton_msgs::decode(&msg.topic.name(), &msg.payload)?;
+        let pose = kf.pose.unwrap_or_default();
+        let covisible: Vec<u64> = kf.covisible.iter().map(|c| c.keyframe_id).collect();
+        let d = self.alloc.on_keyframe(kf.keyframe_id, DVec3::new(pose.tx, pose.ty, pose.tz), &covisible);
+        if let Some((model_id, source)) = d.created {
+            out.emit(topics::ALLOCATOR_MODELS, |header| pb::ModelCreated {
+                header: Some(header),
+                model_id,
+                anchor_keyframe_id: kf.keyframe_id,
+                anchor_pose: Some(pose),
+                has_propagation_source: source.is_some(),
+                propagation_source: source.unwrap_or(0),
+            })?;
+        }
+        let Some(primary) = d.primary else {
+            log::warn!("allocator: keyframe {} has no model to join (a test view before any model exists)", kf.keyframe_id);
+            return Ok(());
+        };
+        out.emit(topics::ALLOCATOR_ASSIGNMENT, |header| pb::Assignment {
+            header: Some(header),
+            keyframe_id: kf.keyframe_id,
+            primary_model: primary,
+            extra_models: d.extra.clone(),
+            role: match d.role {
+                Role::Train => pb::ViewRole::Train as i32,
+                Role::Test => pb::ViewRole::Test as i32,
+            },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn alloc(d_th: f64, max_models: usize) -> ViewCentricAllocator {
+        ViewCentricAllocator::new(AllocatorConfig { kind: AllocatorKind::ViewCentric, d_th, max_models, test_every: 10 })
+    }
+
+    #[test]
+    fn paper_policy_creates_assigns_and_holds_out() {
+        let mut a = alloc(0.3, 12);
+        let x = |v: f64| DVec3::new(v, 0.0, 0.0);
+        let d0 = a.on_keyframe(0, x(0.0), &[]);
+        assert_eq!((d0.created, d0.primary), (Some((0, None)), Some(0)));
+        // Close to model 0's anchor and covisible: joins it.
+        let d1 = a.on_keyframe(1, x(0.2), &[0]);
+        assert_eq!((d1.created, d1.primary, d1.extra.clone()), (None, Some(0), vec![]));
+        // Covisible with model 0 but 0.4 m from its anchor: model 1, seeded by 0,
+        // and model 0 trains on it too.
+        let d2 = a.on_keyframe(2, x(0.4), &[1, 0]);
+        assert_eq!((d2.created, d2.primary, d2.extra.clone()), (Some((1, Some(0))), Some(1), vec![0]));
+        // Sees keyframes of both models: the newest is primary, the older extra.
+        let d3 = a.on_keyframe(3, x(0.45), &[2, 1]);
+        assert_eq!((d3.created, d3.primary, d3.extra.clone()), (None, Some(1), vec![0]));
+        for k in 4..9 {
+            a.on_keyframe(k, x(0.45), &[3]);
+        }
+        let d9 = a.on_keyframe(9, x(5.0), &[]);
+        assert_eq!((d9.role, d9.created), (Role::Test, None), "the tenth keyframe is a test view and creates nothing");
+        assert_eq!(a.models(), 2);
+    }
+
+    #[test]
+    fn the_cap_bounds_models() {
+        let mut a = alloc(0.1, 2);
+        for k in 0..5 {
+            a.on_keyframe(k, DVec3::new(k as f64, 0.0, 0.0), &[]);
+        }
+        assert_eq!(a.models(), 2);
+    }
+}

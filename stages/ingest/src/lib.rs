@@ -1,1 +1,168 @@
-//! newton-ingest
+//! The ingest stage: the dataflow's only source. It reads an RGB-D data set
+//! from disk ([`folder`] for a plain color/depth/pose folder, [`tum`] for
+//! TUM RGB-D), turns every frame into RGB8 colour, z-depth in metres, pinhole
+//! intrinsics and the optional ground-truth pose, and publishes them on
+//! `ingest/frames` with a running `ingest/status`, plus Foxglove mirrors of
+//! the images, calibration and ground truth for viewers. It owns the file
+//! formats, their validation (every error names the file or config key),
+//! the depth scales, the association of colour, depth and ground truth by
+//! timestamp, and the stamps: data set time, or a virtual clock at
+//! `rate_hz` for data without timestamps. No wall clock, no randomness.
+//!
+//! The readers ([`reader::Reader`]) are plain code with no bus; the
+//! [`IngestStage`] only adapts them to the [`Stage`] trait. It must not know
+//! anything about what consumes frames: no tracker, no field, no metric.
+
+pub mod config;
+pub mod folder;
+pub mod reader;
+pub mod tum;
+
+pub use config::{IngestConfig, IngestKind};
+pub use reader::{Entry, Frame, IngestError, Reader};
+
+use newton_dataflow::{DataflowError, Outbox, Produced, Result, Stage};
+use newton_msgs::{codec::depth_to_bytes, foxglove_msgs, pb, topics, Topic};
+
+const NAME: &str = "ingest";
+
+/// One frame the stage will emit: its entry, and the frames skipped since
+/// the previous one.
+#[derive(Debug, Clone)]
+struct Planned {
+    entry: usize,
+    skipped: Vec<String>,
+}
+
+/// The source stage over a [`Reader`], with stride and max_frames applied.
+pub struct IngestStage {
+    reader: Reader,
+    plan: Vec<Planned>,
+    /// Skips after the last planned frame (logged when the stream ends).
+    trailing: Vec<String>,
+    next: usize,
+    emitted: u64,
+    skipped: u64,
+    foxglove: bool,
+    source: String,
+}
+
+impl IngestStage {
+    /// Opens the data set of `cfg`; any problem is a [`DataflowError::Config`].
+    pub fn new(cfg: &IngestConfig) -> Result<Self> {
+        let reader = Reader::open(cfg).map_err(|e| DataflowError::Config(e.to_string()))?;
+        let mut plan = Vec::new();
+        let mut pending = Vec::new();
+        for (k, entry) in reader.entries().iter().enumerate().step_by(cfg.stride.max(1)) {
+            if cfg.max_frames > 0 && plan.len() >= cfg.max_frames {
+                break;
+            }
+            match &entry.gt_pose {
+                Err(why) => pending.push(format!("{}: {why}; frame {} skipped", entry.source, entry.index)),
+                Ok(_) => plan.push(Planned { entry: k, skipped: std::mem::take(&mut pending) }),
+            }
+        }
+        Ok(IngestStage {
+            reader,
+            plan,
+            trailing: pending,
+            next: 0,
+            emitted: 0,
+            skipped: 0,
+            foxglove: cfg.foxglove,
+            source: format!("{} {}", cfg.kind.as_str(), cfg.path.display()),
+        })
+    }
+
+    /// The reader underneath (entries, intrinsics, depth scale).
+    pub fn reader(&self) -> &Reader {
+        &self.reader
+    }
+}
+
+fn pb_camera(c: &newton_geom::Camera) -> pb::Camera {
+    pb::Camera { width: c.width, height: c.height, fx: c.fx, fy: c.fy, cx: c.cx, cy: c.cy }
+}
+
+fn pb_pose(p: &newton_geom::Pose) -> pb::Pose {
+    let [tx, ty, tz, qx, qy, qz, qw] = p.to_tum();
+    pb::Pose { tx, ty, tz, qx, qy, qz, qw }
+}
+
+impl Stage for IngestStage {
+    fn name(&self) -> &str {
+        NAME
+    }
+
+    fn inputs(&self) -> Vec<Topic> {
+        Vec::new()
+    }
+
+    fn outputs(&self) -> Vec<Topic> {
+        let mut out = vec![topics::INGEST_FRAMES, topics::INGEST_STATUS];
+        if self.foxglove {
+            out.extend([topics::INGEST_IMAGE, topics::INGEST_DEPTH, topics::INGEST_CALIBRATION, topics::INGEST_GT_POSE]);
+        }
+        out
+    }
+
+    fn produce(&mut self, out: &mut Outbox) -> Result<Produced> {
+        let Some(planned) = self.plan.get(self.next).cloned() else {
+            for w in std::mem::take(&mut self.trailing) {
+                log::warn!("{w}");
+                self.skipped += 1;
+            }
+            return Ok(Produced::Exhausted);
+        };
+        self.next += 1;
+        for w in &planned.skipped {
+            log::warn!("{w}");
+        }
+        self.skipped += planned.skipped.len() as u64;
+        let warnings = planned.skipped;
+        let entry = &self.reader.entries()[planned.entry];
+        let frame = self.reader.load(entry).map_err(|e| DataflowError::stage(NAME, e))?;
+        let stamp = frame.stamp_ns;
+        out.set_clock(stamp);
+        self.emitted += 1;
+
+        let camera = pb_camera(&frame.camera);
+        let gt_pose = frame.gt_pose.as_ref().map(pb_pose);
+        let depth = depth_to_bytes(&frame.depth);
+        let (fox_color, fox_depth) = if self.foxglove {
+            (Some(foxglove_msgs::color_image(stamp, &camera, &frame.rgb)), Some(foxglove_msgs::depth_image(stamp, &camera, &depth)))
+        } else {
+            (None, None)
+        };
+        out.emit(topics::INGEST_FRAMES, |header| pb::RgbdFrame {
+            header: Some(header),
+            frame_index: frame.index,
+            camera: Some(camera.clone()),
+            rgb: frame.rgb,
+            depth,
+            gt_pose: gt_pose.clone(),
+            source: frame.source,
+        })?;
+        let (emitted, skipped) = (self.emitted, self.skipped);
+        out.emit(topics::INGEST_STATUS, |header| pb::IngestStatus {
+            header: Some(header),
+            frames_emitted: emitted,
+            frames_skipped: skipped,
+            source: self.source.clone(),
+            warnings,
+        })?;
+        if let (Some(c), Some(d)) = (fox_color, fox_depth) {
+            out.emit_plain(topics::INGEST_IMAGE, &c)?;
+            out.emit_plain(topics::INGEST_DEPTH, &d)?;
+            out.emit_plain(topics::INGEST_CALIBRATION, &foxglove_msgs::calibration(stamp, &camera))?;
+            if let Some(p) = &gt_pose {
+                out.emit_plain(topics::INGEST_GT_POSE, &foxglove_msgs::frame_transform(stamp, foxglove_msgs::CAMERA_FRAME, p))?;
+            }
+        }
+        Ok(Produced::Step)
+    }
+
+    fn expected_steps(&self) -> Option<u64> {
+        Some(self.plan.len() as u64)
+    }
+}

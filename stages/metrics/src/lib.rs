@@ -1,1 +1,681 @@
-//! newton-metrics
+//! newton-metrics: the metric sink stage of the NEWTON dataflow and the
+//! image metrics it computes (DESIGN.md section 7).
+//!
+//! It owns [`MetricsStage`], which reads the ingested frames, the tracker's
+//! keyframes and the allocator's models and train/test assignments, keeps
+//! the ground truth (RGB and depth) of every test view, compares each
+//! rendered test view against it and publishes `metrics/view` per rendered
+//! view and one `metrics/summary` at the end; and [`image_metrics`]: PSNR,
+//! SSIM as scikit-image computes them, and L1 depth over valid ground truth.
+//! It sees the bus only through the [`Stage`] trait and the messages of
+//! `newton-msgs`, and knows nothing about the neural field or how views are
+//! rendered: it only compares images. LPIPS (AlexNet) is never computed
+//! here: it is reported as absent, never as a number.
+
+pub mod image_metrics;
+
+pub use image_metrics::{l1_depth, psnr, ssim};
+
+use newton_dataflow::{DataflowError, Envelope, Outbox, Result, Stage};
+use newton_msgs::{pb, topics, Topic};
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+
+/// Name of the stage, as in `[stages.metrics]` and in topic keys.
+pub const NAME: &str = "metrics";
+
+/// How many of the latest ingested frames (by frame index) are kept, so
+/// that a keyframe assigned as a test view can find its ground truth.
+pub const FRAME_RING: usize = 64;
+
+/// Which implementation of the metric sink runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MetricsKind {
+    /// PSNR, SSIM and L1 depth of every rendered test view.
+    Standard,
+}
+
+/// `[stages.metrics]` of `pipeline.toml`.
+#[derive(Debug, Clone, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MetricsConfig {
+    pub kind: MetricsKind,
+    /// LPIPS (AlexNet, v0.1) weights. LPIPS is not implemented yet: setting
+    /// this is a configuration error rather than a silently missing number.
+    #[serde(default)]
+    pub lpips_weights: Option<PathBuf>,
+}
+
+impl Default for MetricsConfig {
+    fn default() -> Self {
+        MetricsConfig { kind: MetricsKind::Standard, lpips_weights: None }
+    }
+}
+
+/// One frame's ground truth: RGB8 and f32 depth, `width` x `height`.
+#[derive(Debug, Clone)]
+struct GroundTruth {
+    frame_index: u64,
+    width: u32,
+    height: u32,
+    rgb: Vec<u8>,
+    depth: Vec<f32>,
+}
+
+/// The metrics of the latest evaluation of one test view.
+#[derive(Debug, Clone, Copy)]
+struct Evaluation {
+    psnr: f64,
+    ssim: f64,
+    l1_depth: Option<f64>,
+}
+
+/// The metric sink (see the crate documentation).
+///
+/// Inputs: `ingest/frames`, `tracker/keyframe`, `allocator/models`,
+/// `allocator/assignment` and, when built with a renderer, `renderer/view`.
+/// Outputs: `metrics/view` (one per rendered test view) and
+/// `metrics/summary` (one, from [`Stage::finish`]).
+///
+/// The summary counts ingested frames, distinct keyframes, distinct models
+/// and distinct keyframes assigned as test views; its means are taken over
+/// the evaluated test views, each counted once with its latest evaluation
+/// (test views are rendered again as the map improves, and the summary
+/// describes the final map), in keyframe-id order. `has_l1_depth` is set
+/// when at least one of them had valid ground-truth depth, and the mean L1
+/// depth is taken over those only. Outputs depend only on the inputs and
+/// their order: no clock, no randomness.
+pub struct MetricsStage {
+    with_renderer: bool,
+    frames: u64,
+    /// keyframe id -> frame index, from `tracker/keyframe`.
+    keyframe_frames: BTreeMap<u64, u64>,
+    models: BTreeSet<u64>,
+    /// The latest [`FRAME_RING`] frames, by frame index.
+    ring: BTreeMap<u64, GroundTruth>,
+    /// Keyframes assigned as test views.
+    test_assigned: BTreeSet<u64>,
+    /// Ground truth of the test views, by keyframe id.
+    test_views: BTreeMap<u64, GroundTruth>,
+    /// Latest evaluation of each test view, by keyframe id.
+    evaluated: BTreeMap<u64, Evaluation>,
+}
+
+impl MetricsStage {
+    /// Builds the stage. `with_renderer` says whether the pipeline has a
+    /// renderer (whether `renderer/view` is an input).
+    pub fn new(cfg: &MetricsConfig, with_renderer: bool) -> Result<Self, DataflowError> {
+        match cfg.kind {
+            MetricsKind::Standard => {}
+        }
+        if let Some(path) = &cfg.lpips_weights {
+            return Err(DataflowError::Config(format!(
+                "stages.metrics.lpips_weights = {}: LPIPS (AlexNet) is not implemented yet; \
+                 remove the setting (LPIPS is then reported as absent)",
+                path.display()
+            )));
+        }
+        Ok(MetricsStage {
+            with_renderer,
+            frames: 0,
+            keyframe_frames: BTreeMap::new(),
+            models: BTreeSet::new(),
+            ring: BTreeMap::new(),
+            test_assigned: BTreeSet::new(),
+            test_views: BTreeMap::new(),
+            evaluated: BTreeMap::new(),
+        })
+    }
+
+    fn on_frame(&mut self, frame: pb::RgbdFrame) {
+        self.frames += 1;
+        // Strict decoding guarantees a camera and matching buffer sizes.
+        let (width, height) = frame.camera.as_ref().map_or((0, 0), |c| (c.width, c.height));
+        let gt = GroundTruth {
+            frame_index: frame.frame_index,
+            width,
+            height,
+            depth: newton_msgs::codec::depth_from_bytes(&frame.depth),
+            rgb: frame.rgb,
+        };
+        self.ring.insert(frame.frame_index, gt);
+        while self.ring.len() > FRAME_RING {
+            self.ring.pop_first();
+        }
+    }
+
+    fn on_assignment(&mut self, a: &pb::Assignment) {
+        if a.role != pb::ViewRole::Test as i32 {
+            return;
+        }
+        let kf = a.keyframe_id;
+        self.test_assigned.insert(kf);
+        if self.test_views.contains_key(&kf) {
+            return;
+        }
+        let Some(&frame_index) = self.keyframe_frames.get(&kf) else {
+            log::warn!("metrics: test view keyframe {kf} was assigned before the tracker announced it; it will not be evaluated");
+            return;
+        };
+        match self.ring.get(&frame_index) {
+            Some(gt) => {
+                self.test_views.insert(kf, gt.clone());
+            }
+            None => log::warn!(
+                "metrics: the ground truth of test view keyframe {kf} (frame {frame_index}) is no longer held \
+                 (only the latest {FRAME_RING} frames are kept); it will not be evaluated"
+            ),
+        }
+    }
+
+    fn on_view(&mut self, view: &pb::RenderedView, out: &mut Outbox) -> Result<()> {
+        let kf = view.keyframe_id;
+        let Some(gt) = self.test_views.get(&kf) else {
+            if self.test_assigned.contains(&kf) {
+                log::warn!("metrics: rendered view of test keyframe {kf} skipped: its ground truth is not held");
+            } else if self.keyframe_frames.contains_key(&kf) {
+                log::warn!("metrics: rendered view of keyframe {kf} skipped: it is not a test view");
+            } else {
+                log::warn!("metrics: rendered view of unknown keyframe {kf} skipped");
+            }
+            return Ok(());
+        };
+        let (width, height) = view.camera.as_ref().map_or((0, 0), |c| (c.width, c.height));
+        if (width, height) != (gt.width, gt.height) {
+            return Err(DataflowError::stage(
+                NAME,
+                format!(
+                    "rendered view of keyframe {kf} is {width}x{height} but its ground truth (frame {}) is {}x{}",
+                    gt.frame_index, gt.width, gt.height
+                ),
+            ));
+        }
+        let depth = newton_msgs::codec::depth_from_bytes(&view.depth);
+        let eval = Evaluation {
+            psnr: psnr(&gt.rgb, &view.rgb),
+            ssim: ssim(&gt.rgb, &view.rgb, width as usize, height as usize),
+            l1_depth: l1_depth(&gt.depth, &depth),
+        };
+        if eval.ssim.is_nan() {
+            log::warn!(
+                "metrics: keyframe {kf}: SSIM is undefined for a {width}x{height} image (smaller than its 11x11 window)"
+            );
+        }
+        let frame_index = gt.frame_index;
+        self.evaluated.insert(kf, eval);
+        out.emit(topics::METRICS_VIEW, |header| pb::ViewMetrics {
+            header: Some(header),
+            keyframe_id: kf,
+            frame_index,
+            psnr: eval.psnr,
+            ssim: eval.ssim,
+            has_lpips: false,
+            lpips: 0.0,
+            has_l1_depth: eval.l1_depth.is_some(),
+            l1_depth: eval.l1_depth.unwrap_or(0.0),
+        })
+    }
+
+    /// Why nothing was evaluated (empty when something was).
+    fn note(&self) -> String {
+        let note = if !self.evaluated.is_empty() {
+            ""
+        } else if !self.with_renderer {
+            "no renderer in the pipeline: nothing to evaluate yet"
+        } else if self.test_assigned.is_empty() {
+            "no keyframe was assigned as a test view: nothing to evaluate"
+        } else if self.test_views.is_empty() {
+            "the ground-truth frames of the test views were not available: nothing was evaluated"
+        } else {
+            "no test view was rendered"
+        };
+        note.to_string()
+    }
+}
+
+impl Stage for MetricsStage {
+    fn name(&self) -> &str {
+        NAME
+    }
+
+    fn inputs(&self) -> Vec<Topic> {
+        let mut inputs = vec![
+            topics::INGEST_FRAMES,
+            topics::TRACKER_KEYFRAME,
+            topics::ALLOCATOR_MODELS,
+            topics::ALLOCATOR_ASSIGNMENT,
+        ];
+        if self.with_renderer {
+            inputs.push(topics::RENDERER_VIEW);
+        }
+        inputs
+    }
+
+    fn outputs(&self) -> Vec<Topic> {
+        vec![topics::METRICS_VIEW, topics::METRICS_SUMMARY]
+    }
+
+    fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
+        let topic = msg.topic.name();
+        let bytes = &msg.payload[..];
+        if msg.topic == topics::INGEST_FRAMES {
+            let frame = newton_msgs::decode::<pb::RgbdFrame>(&topic, bytes)?;
+            self.on_frame(frame);
+        } else if msg.topic == topics::TRACKER_KEYFRAME {
+            let kf = newton_msgs::decode::<pb::Keyframe>(&topic, bytes)?;
+            self.keyframe_frames.insert(kf.keyframe_id, kf.frame_index);
+        } else if msg.topic == topics::ALLOCATOR_MODELS {
+            let m = newton_msgs::decode::<pb::ModelCreated>(&topic, bytes)?;
+            self.models.insert(m.model_id);
+        } else if msg.topic == topics::ALLOCATOR_ASSIGNMENT {
+            let a = newton_msgs::decode::<pb::Assignment>(&topic, bytes)?;
+            self.on_assignment(&a);
+        } else if msg.topic == topics::RENDERER_VIEW && self.with_renderer {
+            let view = newton_msgs::decode::<pb::RenderedView>(&topic, bytes)?;
+            self.on_view(&view, out)?;
+        } else {
+            return Err(DataflowError::stage(NAME, format!("received {topic}, which it does not read")));
+        }
+        Ok(())
+    }
+
+    fn finish(&mut self, out: &mut Outbox) -> Result<()> {
+        let n = self.evaluated.len();
+        let mean = |f: &dyn Fn(&Evaluation) -> f64| -> f64 {
+            if n == 0 {
+                0.0
+            } else {
+                self.evaluated.values().map(f).sum::<f64>() / n as f64
+            }
+        };
+        let mean_psnr = mean(&|e| e.psnr);
+        let mean_ssim = mean(&|e| e.ssim);
+        let depths: Vec<f64> = self.evaluated.values().filter_map(|e| e.l1_depth).collect();
+        let mean_l1_depth =
+            if depths.is_empty() { 0.0 } else { depths.iter().sum::<f64>() / depths.len() as f64 };
+        let summary = pb::MetricsSummary {
+            header: None,
+            frames: self.frames,
+            keyframes: self.keyframe_frames.len() as u64,
+            test_views: self.test_assigned.len() as u64,
+            models: self.models.len() as u64,
+            views_evaluated: n as u64,
+            mean_psnr,
+            mean_ssim,
+            has_l1_depth: !depths.is_empty(),
+            mean_l1_depth,
+            has_lpips: false,
+            mean_lpips: 0.0,
+            note: self.note(),
+        };
+        out.emit(topics::METRICS_SUMMARY, |header| pb::MetricsSummary { header: Some(header), ..summary })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use newton_msgs::codec::depth_to_bytes;
+
+    const W: u32 = 16;
+    const H: u32 = 12;
+
+    fn header(stage: &str, seq: u64, stamp_ns: u64) -> pb::Header {
+        pb::Header {
+            schema_version: newton_msgs::SCHEMA_VERSION,
+            stage: stage.into(),
+            seq,
+            stamp_ns,
+            consumed: vec![],
+        }
+    }
+
+    fn camera() -> pb::Camera {
+        pb::Camera { width: W, height: H, fx: 20.0, fy: 20.0, cx: 8.0, cy: 6.0 }
+    }
+
+    /// A deterministic test pattern for frame `i`, RGB values in 0..=200.
+    fn rgb(i: u64) -> Vec<u8> {
+        (0..(W * H * 3) as u64).map(|k| ((k * 7 + i * 13 + (k / 5) * (k % 11)) % 201) as u8).collect()
+    }
+
+    /// Depth with a hole in the first pixel.
+    fn depth(i: u64) -> Vec<f32> {
+        (0..(W * H) as u64).map(|k| if k == 0 { 0.0 } else { 1.0 + (k + i) as f32 * 0.01 }).collect()
+    }
+
+    /// Builds envelopes with per-topic sequence numbers, as a bus would.
+    #[derive(Default)]
+    struct Feed {
+        seqs: BTreeMap<Topic, u64>,
+    }
+
+    impl Feed {
+        fn env<M: newton_msgs::Message>(&mut self, topic: Topic, stamp_ns: u64, build: impl FnOnce(pb::Header) -> M) -> Envelope {
+            let seq = self.seqs.entry(topic).or_insert(0);
+            let s = *seq;
+            *seq += 1;
+            let msg = build(header(topic.stage, s, stamp_ns));
+            Envelope { topic, seq: s, stamp_ns, payload: newton_msgs::encode(&msg).into() }
+        }
+
+        fn frame(&mut self, i: u64) -> Envelope {
+            self.env(topics::INGEST_FRAMES, i * 100, |h| pb::RgbdFrame {
+                header: Some(h),
+                frame_index: i,
+                camera: Some(camera()),
+                rgb: rgb(i),
+                depth: depth_to_bytes(&depth(i)),
+                gt_pose: None,
+                source: format!("frame{i}"),
+            })
+        }
+
+        fn keyframe(&mut self, id: u64, frame_index: u64) -> Envelope {
+            self.env(topics::TRACKER_KEYFRAME, frame_index * 100, |h| pb::Keyframe {
+                header: Some(h),
+                keyframe_id: id,
+                frame_index,
+                frame_seq: frame_index,
+                ..Default::default()
+            })
+        }
+
+        fn model(&mut self, id: u64, anchor: u64, stamp: u64) -> Envelope {
+            self.env(topics::ALLOCATOR_MODELS, stamp, |h| pb::ModelCreated {
+                header: Some(h),
+                model_id: id,
+                anchor_keyframe_id: anchor,
+                ..Default::default()
+            })
+        }
+
+        fn assignment(&mut self, kf: u64, role: pb::ViewRole, stamp: u64) -> Envelope {
+            self.env(topics::ALLOCATOR_ASSIGNMENT, stamp, |h| pb::Assignment {
+                header: Some(h),
+                keyframe_id: kf,
+                primary_model: 0,
+                extra_models: vec![],
+                role: role as i32,
+            })
+        }
+
+        fn view(&mut self, kf: u64, frame_index: u64, stamp: u64, rgb: Vec<u8>, depth: &[f32], camera: pb::Camera) -> Envelope {
+            self.env(topics::RENDERER_VIEW, stamp, |h| pb::RenderedView {
+                header: Some(h),
+                keyframe_id: kf,
+                frame_index,
+                camera: Some(camera),
+                rgb,
+                depth: depth_to_bytes(depth),
+                ..Default::default()
+            })
+        }
+    }
+
+    fn stage(with_renderer: bool) -> (MetricsStage, Outbox) {
+        let s = MetricsStage::new(&MetricsConfig::default(), with_renderer).unwrap();
+        let out = Outbox::new(s.name(), s.outputs());
+        (s, out)
+    }
+
+    fn run(s: &mut MetricsStage, out: &mut Outbox, inputs: &[Envelope]) -> Vec<Envelope> {
+        for env in inputs {
+            out.consume(env);
+            s.on_message(env, out).unwrap();
+        }
+        s.finish(out).unwrap();
+        out.take()
+    }
+
+    fn views(outs: &[Envelope]) -> Vec<pb::ViewMetrics> {
+        outs.iter()
+            .filter(|e| e.topic == topics::METRICS_VIEW)
+            .map(|e| newton_msgs::decode::<pb::ViewMetrics>(&e.topic.name(), &e.payload).unwrap())
+            .collect()
+    }
+
+    fn summary(outs: &[Envelope]) -> pb::MetricsSummary {
+        let s: Vec<_> = outs.iter().filter(|e| e.topic == topics::METRICS_SUMMARY).collect();
+        assert_eq!(s.len(), 1);
+        newton_msgs::decode::<pb::MetricsSummary>(&s[0].topic.name(), &s[0].payload).unwrap()
+    }
+
+    /// Frames 0..4, keyframes 0 (frame 0, train) and 1 (frame 2, test), one model.
+    fn upstream(feed: &mut Feed) -> Vec<Envelope> {
+        vec![
+            feed.frame(0),
+            feed.keyframe(0, 0),
+            feed.model(0, 0, 0),
+            feed.assignment(0, pb::ViewRole::Train, 0),
+            feed.frame(1),
+            feed.frame(2),
+            feed.keyframe(1, 2),
+            feed.assignment(1, pb::ViewRole::Test, 200),
+            feed.frame(3),
+        ]
+    }
+
+    #[test]
+    fn config_parses_and_rejects_lpips_and_unknown_fields() {
+        let cfg: MetricsConfig = serde_json::from_str(r#"{"kind": "standard"}"#).unwrap();
+        assert_eq!(cfg.kind, MetricsKind::Standard);
+        assert!(cfg.lpips_weights.is_none());
+        assert!(MetricsStage::new(&cfg, true).is_ok());
+        assert!(serde_json::from_str::<MetricsConfig>(r#"{"kind": "standard", "extra": 1}"#).is_err());
+        assert!(serde_json::from_str::<MetricsConfig>(r#"{"kind": "Standard"}"#).is_err());
+
+        let cfg: MetricsConfig =
+            serde_json::from_str(r#"{"kind": "standard", "lpips_weights": "alex.pth"}"#).unwrap();
+        match MetricsStage::new(&cfg, true) {
+            Err(DataflowError::Config(m)) => assert!(m.contains("LPIPS (AlexNet) is not implemented yet"), "{m}"),
+            Err(e) => panic!("wrong error {e}"),
+            Ok(_) => panic!("LPIPS weights accepted"),
+        }
+    }
+
+    #[test]
+    fn topics_depend_on_the_renderer() {
+        let (s, _) = stage(false);
+        assert_eq!(s.name(), "metrics");
+        assert_eq!(
+            s.inputs(),
+            vec![topics::INGEST_FRAMES, topics::TRACKER_KEYFRAME, topics::ALLOCATOR_MODELS, topics::ALLOCATOR_ASSIGNMENT]
+        );
+        assert_eq!(s.outputs(), vec![topics::METRICS_VIEW, topics::METRICS_SUMMARY]);
+        let (s, _) = stage(true);
+        assert_eq!(s.inputs().last(), Some(&topics::RENDERER_VIEW));
+        let inputs = s.inputs();
+        assert!(inputs.windows(2).all(|w| w[0].order < w[1].order), "inputs in topic order");
+    }
+
+    #[test]
+    fn without_renderer_only_counts() {
+        let (mut s, mut out) = stage(false);
+        let mut feed = Feed::default();
+        let mut inputs = upstream(&mut feed);
+        inputs.push(feed.model(1, 1, 300));
+        let outs = run(&mut s, &mut out, &inputs);
+        assert!(views(&outs).is_empty());
+        let m = summary(&outs);
+        assert_eq!((m.frames, m.keyframes, m.test_views, m.models, m.views_evaluated), (4, 2, 1, 2, 0));
+        assert!(!m.has_lpips && !m.has_l1_depth);
+        assert_eq!(m.note, "no renderer in the pipeline: nothing to evaluate yet");
+        let h = m.header.unwrap();
+        assert_eq!((h.stage.as_str(), h.seq, h.stamp_ns), ("metrics", 0, 300));
+        // A rendered view is not an input of this stage.
+        let env = feed.view(1, 2, 400, rgb(2), &depth(2), camera());
+        assert!(s.on_message(&env, &mut out).is_err());
+    }
+
+    #[test]
+    fn rendered_views_are_compared_with_their_ground_truth() {
+        let (mut s, mut out) = stage(true);
+        let mut feed = Feed::default();
+        let mut inputs = upstream(&mut feed);
+        // Exactly the ground truth.
+        inputs.push(feed.view(1, 2, 400, rgb(2), &depth(2), camera()));
+        // Views of a training keyframe and of an unknown one are skipped.
+        inputs.push(feed.view(0, 0, 400, rgb(0), &depth(0), camera()));
+        inputs.push(feed.view(99, 0, 400, rgb(0), &depth(0), camera()));
+        // Every colour sample 5 brighter, every depth 0.5 m further.
+        let brighter: Vec<u8> = rgb(2).iter().map(|v| v + 5).collect();
+        let further: Vec<f32> = depth(2).iter().map(|d| d + 0.5).collect();
+        inputs.push(feed.view(1, 2, 500, brighter.clone(), &further, camera()));
+        let outs = run(&mut s, &mut out, &inputs);
+
+        let v = views(&outs);
+        assert_eq!(v.len(), 2);
+        assert_eq!((v[0].keyframe_id, v[0].frame_index), (1, 2));
+        assert_eq!(v[0].psnr, f64::INFINITY);
+        assert!((v[0].ssim - 1.0).abs() < 1e-12);
+        assert!(v[0].has_l1_depth && v[0].l1_depth == 0.0);
+        assert!(!v[0].has_lpips);
+        let h = v[0].header.as_ref().unwrap();
+        assert_eq!((h.seq, h.stamp_ns), (0, 400));
+        assert!(h.consumed.iter().any(|c| c.topic == "renderer/view" && c.seq == 0), "{:?}", h.consumed);
+
+        let expected_psnr = 20.0 * (255.0f64 / 5.0).log10();
+        assert!((v[1].psnr - expected_psnr).abs() < 1e-12, "{}", v[1].psnr);
+        let expected_ssim = ssim(&rgb(2), &brighter, W as usize, H as usize);
+        assert!(expected_ssim < 1.0);
+        assert_eq!(v[1].ssim, expected_ssim);
+        assert!((v[1].l1_depth - 0.5).abs() < 1e-6, "{}", v[1].l1_depth);
+        assert_eq!(v[1].header.as_ref().unwrap().seq, 1);
+
+        // The summary describes the latest evaluation of each test view.
+        let m = summary(&outs);
+        assert_eq!((m.frames, m.keyframes, m.test_views, m.models, m.views_evaluated), (4, 2, 1, 1, 1));
+        assert_eq!(m.mean_psnr, v[1].psnr);
+        assert_eq!(m.mean_ssim, v[1].ssim);
+        assert!(m.has_l1_depth && m.mean_l1_depth == v[1].l1_depth);
+        assert!(!m.has_lpips);
+        assert_eq!(m.note, "");
+        assert_eq!(m.header.unwrap().stamp_ns, 500);
+    }
+
+    #[test]
+    fn means_over_several_views_and_missing_depth() {
+        let (mut s, mut out) = stage(true);
+        let mut feed = Feed::default();
+        let mut inputs = upstream(&mut feed);
+        inputs.push(feed.keyframe(2, 3));
+        inputs.push(feed.assignment(2, pb::ViewRole::Test, 300));
+        inputs.push(feed.view(1, 2, 400, rgb(2), &depth(2), camera()));
+        // Keyframe 2 rendered 3 off everywhere.
+        let off: Vec<u8> = rgb(3).iter().map(|v| v + 3).collect();
+        inputs.push(feed.view(2, 3, 400, off, &depth(3), camera()));
+        let outs = run(&mut s, &mut out, &inputs);
+        let m = summary(&outs);
+        assert_eq!((m.test_views, m.views_evaluated), (2, 2));
+        assert_eq!(m.mean_psnr, f64::INFINITY);
+        assert_eq!(m.mean_l1_depth, 0.0);
+
+        // A ground truth without any valid depth: no L1 depth anywhere.
+        let (mut s, mut out) = stage(true);
+        let mut feed = Feed::default();
+        let frame = feed.env(topics::INGEST_FRAMES, 0, |h| pb::RgbdFrame {
+            header: Some(h),
+            frame_index: 0,
+            camera: Some(camera()),
+            rgb: rgb(0),
+            depth: depth_to_bytes(&vec![0.0; (W * H) as usize]),
+            ..Default::default()
+        });
+        let off: Vec<u8> = rgb(0).iter().map(|v| v + 5).collect();
+        let inputs = vec![
+            frame,
+            feed.keyframe(0, 0),
+            feed.assignment(0, pb::ViewRole::Test, 0),
+            feed.view(0, 0, 0, off, &depth(0), camera()),
+        ];
+        let outs = run(&mut s, &mut out, &inputs);
+        let v = views(&outs);
+        assert_eq!(v.len(), 1);
+        assert!(!v[0].has_l1_depth);
+        let m = summary(&outs);
+        assert_eq!(m.views_evaluated, 1);
+        assert!(!m.has_l1_depth);
+        assert!((m.mean_psnr - 20.0 * 51f64.log10()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn size_mismatch_is_an_error_naming_the_keyframe() {
+        let (mut s, mut out) = stage(true);
+        let mut feed = Feed::default();
+        for env in upstream(&mut feed) {
+            out.consume(&env);
+            s.on_message(&env, &mut out).unwrap();
+        }
+        let small = pb::Camera { width: W - 1, ..camera() };
+        let n = ((W - 1) * H) as usize;
+        let env = feed.view(1, 2, 400, vec![0; n * 3], &vec![1.0; n], small);
+        out.consume(&env);
+        let e = s.on_message(&env, &mut out).unwrap_err();
+        let text = e.to_string();
+        assert!(matches!(e, DataflowError::Stage { .. }), "{e:?}");
+        assert!(text.contains("metrics") && text.contains("keyframe 1") && text.contains("15x12"), "{text}");
+    }
+
+    #[test]
+    fn malformed_input_is_a_decode_error() {
+        let (mut s, mut out) = stage(true);
+        let mut feed = Feed::default();
+        let mut env = feed.frame(0);
+        let mut bytes = env.payload.to_vec();
+        bytes.extend_from_slice(&[0x98, 0x06, 0x01]);
+        env.payload = bytes.into();
+        out.consume(&env);
+        match s.on_message(&env, &mut out) {
+            Err(DataflowError::Decode(e)) => assert_eq!((e.topic.as_str(), e.seq), ("ingest/frames", Some(0))),
+            other => panic!("expected a decode error, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn ground_truth_outside_the_ring_is_skipped() {
+        let (mut s, mut out) = stage(true);
+        let mut feed = Feed::default();
+        let mut inputs = vec![feed.frame(0), feed.keyframe(0, 0)];
+        for i in 1..=FRAME_RING as u64 {
+            inputs.push(feed.frame(i));
+        }
+        // Frame 0 has left the ring by now; frame 1 has not.
+        inputs.push(feed.assignment(0, pb::ViewRole::Test, 6400));
+        inputs.push(feed.view(0, 0, 6400, rgb(0), &depth(0), camera()));
+        let outs = run(&mut s, &mut out, &inputs);
+        assert!(views(&outs).is_empty());
+        let m = summary(&outs);
+        assert_eq!((m.frames, m.test_views, m.views_evaluated), (65, 1, 0));
+        assert!(m.note.contains("not available"), "{}", m.note);
+
+        let (mut s, mut out) = stage(true);
+        let mut inputs = upstream(&mut Feed::default());
+        inputs.truncate(inputs.len() - 1);
+        let outs = run(&mut s, &mut out, &inputs);
+        assert_eq!(summary(&outs).note, "no test view was rendered");
+
+        let (mut s, mut out) = stage(true);
+        let mut feed = Feed::default();
+        let outs = run(&mut s, &mut out, &[feed.frame(0), feed.keyframe(0, 0)]);
+        assert!(summary(&outs).note.contains("no keyframe was assigned as a test view"));
+    }
+
+    #[test]
+    fn outputs_depend_only_on_inputs() {
+        let make = || {
+            let mut feed = Feed::default();
+            let mut inputs = upstream(&mut feed);
+            let off: Vec<u8> = rgb(2).iter().map(|v| v / 2).collect();
+            inputs.push(feed.view(1, 2, 400, off, &depth(1), camera()));
+            inputs
+        };
+        let (mut a, mut out_a) = stage(true);
+        let (mut b, mut out_b) = stage(true);
+        let outs_a = run(&mut a, &mut out_a, &make());
+        let outs_b = run(&mut b, &mut out_b, &make());
+        assert_eq!(outs_a.len(), 2);
+        assert_eq!(outs_a, outs_b);
+    }
+}

@@ -1,0 +1,134 @@
+//! `newton inspect`: what an MCAP file holds, ours or anyone's.
+
+use anyhow::{Context, Result};
+use newton_dataflow::mcap_read;
+use newton_msgs::topics;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+#[derive(Serialize, Default)]
+struct ChannelReport {
+    topic: String,
+    schema: String,
+    schema_encoding: String,
+    message_encoding: String,
+    messages: u64,
+    bytes: u64,
+    first_log_time: Option<u64>,
+    last_log_time: Option<u64>,
+    seq_gaps: Vec<String>,
+    #[serde(skip)]
+    last_seq: Option<u64>,
+}
+
+#[derive(Serialize)]
+struct Report {
+    file: String,
+    bytes: u64,
+    library: String,
+    profile: String,
+    complete: bool,
+    chunks: usize,
+    attachments: usize,
+    messages: u64,
+    start_time: Option<u64>,
+    end_time: Option<u64>,
+    metadata: Vec<String>,
+    channels: Vec<ChannelReport>,
+    damage: Vec<mcap_read::Damage>,
+}
+
+pub fn inspect(file: &Path, json: bool) -> Result<i32> {
+    let mut per: BTreeMap<u16, ChannelReport> = BTreeMap::new();
+    let contents = mcap_read::read(file, |c, m| {
+        let ch = per.entry(m.channel_id).or_insert_with(|| {
+            let info = c.channels.get(&m.channel_id);
+            let schema = info.and_then(|i| c.schemas.get(&i.schema_id));
+            ChannelReport {
+                topic: info.map(|i| i.topic.clone()).unwrap_or_default(),
+                schema: schema.map(|s| s.name.clone()).unwrap_or_default(),
+                schema_encoding: schema.map(|s| s.encoding.clone()).unwrap_or_default(),
+                message_encoding: info.map(|i| i.message_encoding.clone()).unwrap_or_default(),
+                ..Default::default()
+            }
+        });
+        // Our messages carry their seq in the header; others may use MCAP's.
+        let ours = topics::ALL.iter().any(|t| t.has_header && ch.topic.ends_with(&format!("/{}", t.name())));
+        let seq = if ours {
+            newton_msgs::codec::decode_header(&ch.topic, &m.data).ok().map(|h| h.seq)
+        } else {
+            (m.sequence != 0).then_some(m.sequence as u64)
+        };
+        if let Some(seq) = seq {
+            if let Some(last) = ch.last_seq {
+                if seq != last + 1 && ch.seq_gaps.len() < 20 {
+                    ch.seq_gaps.push(format!("after {last} came {seq}"));
+                }
+            }
+            ch.last_seq = Some(seq);
+        }
+        ch.messages += 1;
+        ch.bytes += m.data.len() as u64;
+        ch.first_log_time = Some(ch.first_log_time.map_or(m.log_time, |t| t.min(m.log_time)));
+        ch.last_log_time = Some(ch.last_log_time.map_or(m.log_time, |t| t.max(m.log_time)));
+    })
+    .with_context(|| format!("cannot open {}", file.display()))?;
+    // Channels known from the summary but without any intact message.
+    for (id, info) in &contents.channels {
+        per.entry(*id).or_insert_with(|| ChannelReport {
+            topic: info.topic.clone(),
+            schema: contents.schemas.get(&info.schema_id).map(|s| s.name.clone()).unwrap_or_default(),
+            message_encoding: info.message_encoding.clone(),
+            ..Default::default()
+        });
+    }
+    let channels: Vec<ChannelReport> = per.into_values().collect();
+    let report = Report {
+        file: file.display().to_string(),
+        bytes: contents.file_len,
+        library: contents.library.clone(),
+        profile: contents.profile.clone(),
+        complete: contents.summary_ok && contents.damage.is_empty(),
+        chunks: contents.chunks,
+        attachments: contents.attachments,
+        messages: channels.iter().map(|c| c.messages).sum(),
+        start_time: channels.iter().filter_map(|c| c.first_log_time).min(),
+        end_time: channels.iter().filter_map(|c| c.last_log_time).max(),
+        metadata: contents.metadata.iter().map(|(n, m)| format!("{n} ({} keys)", m.len())).collect(),
+        channels,
+        damage: contents.damage.clone(),
+    };
+    if json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print_table(&report);
+    }
+    Ok(if contents.damage.iter().any(|d| d.reason.starts_with("not an MCAP")) { 2 } else { 0 })
+}
+
+fn print_table(r: &Report) {
+    println!("{}: {} bytes, written by `{}`{}", r.file, r.bytes, r.library, if r.profile.is_empty() { String::new() } else { format!(", profile {}", r.profile) });
+    let span = match (r.start_time, r.end_time) {
+        (Some(a), Some(b)) => format!("{:.3} s ({a} .. {b} ns)", (b - a) as f64 * 1e-9),
+        _ => "empty".into(),
+    };
+    println!("{} messages in {} chunks, {} attachments; time range {span}", r.messages, r.chunks, r.attachments);
+    for m in &r.metadata {
+        println!("metadata: {m}");
+    }
+    println!("{:<44} {:>8} {:>12}  {:<28} encoding", "channel", "messages", "bytes", "schema");
+    for c in &r.channels {
+        println!("{:<44} {:>8} {:>12}  {:<28} {}", c.topic, c.messages, c.bytes, c.schema, c.message_encoding);
+        for g in &c.seq_gaps {
+            println!("    seq gap: {g}");
+        }
+    }
+    if r.damage.is_empty() {
+        println!("intact: {}", if r.complete { "yes, with summary" } else { "no summary" });
+    }
+    for d in &r.damage {
+        let topics = if d.topics.is_empty() { String::new() } else { format!(" (topics: {})", d.topics.join(", ")) };
+        println!("DAMAGED at byte {}: {}{topics}", d.offset, d.reason);
+    }
+}

@@ -1,0 +1,146 @@
+//! `newton run` and `newton stage`: build the stages, open the bus, record.
+
+use crate::pipeline::Pipeline;
+use anyhow::{bail, Context, Result};
+use newton_dataflow::bus::Bus;
+use newton_dataflow::recorder::{Recorder, RECORDING_FILE, SUMMARY_FILE};
+use newton_dataflow::runtime::{self, RecorderSetup, RunContext, RECORDER};
+use newton_dataflow::{DataflowError, Stage};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+/// Sets `stop` on Ctrl-C (a tokio signal task on its own thread, since the
+/// stages themselves are blocking threads).
+fn stop_on_ctrl_c() -> Arc<AtomicBool> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    std::thread::spawn(move || {
+        let Ok(rt) = tokio::runtime::Builder::new_current_thread().enable_all().build() else { return };
+        rt.block_on(async {
+            if tokio::signal::ctrl_c().await.is_ok() {
+                eprintln!("\ninterrupted: closing the recording");
+                s.store(true, Ordering::Relaxed);
+            }
+        });
+    });
+    stop
+}
+
+pub fn recorder_setup(p: &Pipeline, stages: &[&dyn Stage], out: &Path) -> Result<RecorderSetup> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create output folder {}", out.display()))?;
+    let recorder = Recorder::new(&out.join(RECORDING_FILE), &p.file.record, p.run_info(), &p.recorded_topics(stages))?;
+    Ok(RecorderSetup { recorder, summary_path: out.join(SUMMARY_FILE) })
+}
+
+/// Runs `stages` embedded with a progress bar; prints the summary path.
+pub fn run_stages(p: &Pipeline, stages: Vec<Box<dyn Stage>>, out: &Path, stop: Arc<AtomicBool>) -> Result<i32> {
+    let ctx = p.context(stop);
+    let refs: Vec<&dyn Stage> = stages.iter().map(|s| s.as_ref()).collect();
+    let setup = if p.file.record.enabled { Some(recorder_setup(p, &refs, out)?) } else { None };
+    let total = stages.iter().filter(|s| s.inputs().is_empty()).filter_map(|s| s.expected_steps()).max();
+    log::info!(
+        "run `{}` ({}): {} -> {}",
+        p.file.run.name,
+        p.file.run.mode.as_str(),
+        p.stage_names().join(" -> "),
+        out.join(RECORDING_FILE).display()
+    );
+    let bar = indicatif::ProgressBar::new(total.unwrap_or(0));
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} {msg} [{bar:30}] {pos}/{len} frames ({per_sec}, eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_message("ingesting");
+    let progress = ctx.progress.clone();
+    let worker = {
+        let ctx = ctx.clone();
+        std::thread::spawn(move || runtime::run_embedded(stages, setup, &ctx))
+    };
+    while !worker.is_finished() {
+        bar.set_position(progress.load(Ordering::Relaxed));
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    bar.finish_and_clear();
+    let result = worker.join().map_err(|_| anyhow::anyhow!("the run panicked"))?;
+    let summary_path = out.join(SUMMARY_FILE);
+    match result {
+        Ok(summary) => {
+            if let Some(s) = summary {
+                let frames = s.topics.get("ingest/frames").map_or(0, |t| t.messages);
+                let kfs = s.topics.get("tracker/keyframe").map_or(0, |t| t.messages);
+                let models = s.topics.get("allocator/models").map_or(0, |t| t.messages);
+                eprintln!("{frames} frames, {kfs} keyframes, {models} models; recording {}", out.join(RECORDING_FILE).display());
+                if !s.seq_gaps.is_empty() {
+                    eprintln!("warning: {} sequence gaps (see summary.json)", s.seq_gaps.len());
+                }
+                println!("{}", summary_path.display());
+            }
+            Ok(0)
+        }
+        Err(DataflowError::Interrupted) => {
+            eprintln!("stopped early; the recording holds everything up to the stop");
+            println!("{}", summary_path.display());
+            Ok(130)
+        }
+        Err(e) => {
+            if summary_path.exists() {
+                eprintln!("the recording up to the failure is in {}", out.display());
+            }
+            Err(e.into())
+        }
+    }
+}
+
+pub fn run(pipeline: &Path, set: &[String], out: Option<PathBuf>) -> Result<i32> {
+    let p = Pipeline::load(pipeline, set)?;
+    let out = out.unwrap_or_else(|| p.file.run.default_out());
+    let stages = p.stage_names().iter().map(|n| p.build(n)).collect::<Result<Vec<_>>>()?;
+    for s in &stages {
+        p.check_edges(s.as_ref())?;
+    }
+    run_stages(&p, stages, &out, stop_on_ctrl_c())
+}
+
+pub fn stage(name: &str, pipeline: &Path, set: &[String], worker: Option<&str>, out: Option<PathBuf>) -> Result<i32> {
+    let p = Pipeline::load(pipeline, set)?;
+    if let Some(w) = worker {
+        let ok = w.split_once('/').and_then(|(i, n)| Some((i.parse::<u32>().ok()?, n.parse::<u32>().ok()?))).is_some_and(|(i, n)| i >= 1 && i <= n);
+        if !ok {
+            bail!("--worker {w}: expected I/N with 1 <= I <= N, such as 1/2");
+        }
+        if name != "trainer" {
+            bail!("--worker applies to the trainer stage only");
+        }
+    }
+    let ctx: RunContext = p.context(stop_on_ctrl_c());
+    let bus = Bus::open(&ctx.bus, &ctx.run.name)?;
+    log::info!("{name}: joining run `{}` on the bus ({})", ctx.run.name, bus.endpoints());
+    if name == RECORDER {
+        if !p.file.record.enabled {
+            bail!("record.enabled is false in this pipeline: there is nothing to record");
+        }
+        let out = out.unwrap_or_else(|| p.file.run.default_out());
+        let stages = p.stage_names().iter().map(|n| p.build(n)).collect::<Result<Vec<_>>>()?;
+        let refs: Vec<&dyn Stage> = stages.iter().map(|s| s.as_ref()).collect();
+        let setup = recorder_setup(&p, &refs, &out)?;
+        drop(stages);
+        runtime::run_recorder(&bus, setup, &ctx)?;
+        bus.close();
+        println!("{}", out.join(SUMMARY_FILE).display());
+        return Ok(0);
+    }
+    if !p.has_stage(name) {
+        bail!("the pipeline has no stage `{name}` (it has: {}, recorder)", p.stage_names().join(", "));
+    }
+    let s = p.build(name)?;
+    p.check_edges(s.as_ref())?;
+    let r = runtime::run_stage(&bus, s, &ctx);
+    bus.close();
+    match r {
+        Ok(()) => Ok(0),
+        Err(DataflowError::Interrupted) => Ok(130),
+        Err(e) => Err(e.into()),
+    }
+}

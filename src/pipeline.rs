@@ -1,0 +1,158 @@
+//! `pipeline.toml`: the typed pipeline (run, bus, record and one section per
+//! stage), validated into stages whose topics resolve. Every error names the
+//! key and its line.
+
+use anyhow::{bail, Context, Result};
+use newton_allocator::{AllocatorConfig, AllocatorStage};
+use newton_dataflow::config::{apply_overrides, invalid, parse_toml};
+use newton_dataflow::recorder::RunInfo;
+use newton_dataflow::runtime::{RunContext, RECORDER};
+use newton_dataflow::{BusConfig, RecordConfig, RunConfig, Stage};
+use newton_ingest::{IngestConfig, IngestStage};
+use newton_metrics::{MetricsConfig, MetricsStage};
+use newton_msgs::{topics, Topic};
+use newton_tracker::{TrackerConfig, TrackerStage};
+use serde::Deserialize;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicU64};
+use std::sync::Arc;
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineFile {
+    pub run: RunConfig,
+    #[serde(default)]
+    pub bus: BusConfig,
+    #[serde(default)]
+    pub record: RecordConfig,
+    pub stages: StagesConfig,
+}
+
+/// One optional section per stage; the trainer and renderer do not exist yet.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StagesConfig {
+    pub ingest: Option<IngestConfig>,
+    pub tracker: Option<TrackerConfig>,
+    pub allocator: Option<AllocatorConfig>,
+    pub metrics: Option<MetricsConfig>,
+}
+
+/// A validated pipeline and the exact text it came from.
+#[derive(Debug, Clone)]
+pub struct Pipeline {
+    pub file: PipelineFile,
+    /// The effective TOML (after `--set` overrides), stored in recordings.
+    pub text: String,
+}
+
+impl Pipeline {
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Pipeline> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {} (pass a pipeline file, or run from the repository root)", path.display()))?;
+        Pipeline::from_text(&text, &path.display().to_string(), overrides)
+    }
+
+    pub fn from_text(original: &str, origin: &str, overrides: &[String]) -> Result<Pipeline> {
+        let text = apply_overrides(original, overrides).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        let origin = if overrides.is_empty() { origin.to_string() } else { format!("{origin} (with --set overrides)") };
+        let file: PipelineFile = parse_toml(&text, &origin)?;
+        file.run.validate(&text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        let check = |r: Result<(), (String, String)>| r.map_err(|(k, why)| anyhow::anyhow!("{origin}: {}", invalid(&text, &k, &why)));
+        if let Some(t) = &file.stages.tracker {
+            check(t.validate())?;
+        }
+        if let Some(a) = &file.stages.allocator {
+            check(a.validate())?;
+        }
+        if let Some(i) = &file.stages.ingest {
+            i.validate().map_err(|why| anyhow::anyhow!("{origin}: {why}"))?;
+        }
+        let p = Pipeline { file, text };
+        if p.stage_names().is_empty() {
+            bail!("{origin}: no [stages.*] section: a pipeline needs at least an ingest stage");
+        }
+        Ok(p)
+    }
+
+    /// Stages present, in pipeline order.
+    pub fn stage_names(&self) -> Vec<String> {
+        let s = &self.file.stages;
+        let present = [("ingest", s.ingest.is_some()), ("tracker", s.tracker.is_some()), ("allocator", s.allocator.is_some()), ("metrics", s.metrics.is_some())];
+        present.iter().filter(|(_, p)| *p).map(|(n, _)| n.to_string()).collect()
+    }
+
+    pub fn has_stage(&self, name: &str) -> bool {
+        self.stage_names().iter().any(|s| s == name)
+    }
+
+    /// Builds the stage `name` from its section.
+    pub fn build(&self, name: &str) -> Result<Box<dyn Stage>> {
+        let s = &self.file.stages;
+        let missing = || anyhow::anyhow!("the pipeline has no [stages.{name}] section");
+        Ok(match name {
+            "ingest" => Box::new(IngestStage::new(s.ingest.as_ref().ok_or_else(missing)?)?),
+            "tracker" => Box::new(TrackerStage::new(s.tracker.as_ref().ok_or_else(missing)?)),
+            "allocator" => Box::new(AllocatorStage::new(s.allocator.as_ref().ok_or_else(missing)?)),
+            "metrics" => Box::new(MetricsStage::new(s.metrics.as_ref().ok_or_else(missing)?, self.has_stage("renderer"))?),
+            "trainer" | "renderer" => bail!("the {name} stage is not implemented yet"),
+            other => bail!("unknown stage `{other}` (stages: {})", topics::STAGES.join(", ")),
+        })
+    }
+
+    /// Checks that every input of `stage` is produced by a stage present.
+    pub fn check_edges(&self, stage: &dyn Stage) -> Result<()> {
+        for t in stage.inputs() {
+            if !self.has_stage(t.stage) {
+                let line = newton_dataflow::config::line_of_key(&self.text, &format!("stages.{}", stage.name()));
+                bail!(
+                    "{}stage `{}` consumes {} but the pipeline has no `{}` stage",
+                    line.map(|l| format!("line {l}: ")).unwrap_or_default(),
+                    stage.name(),
+                    t.name(),
+                    t.stage
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Every topic the recorder registers: all outputs of the stages present.
+    pub fn recorded_topics(&self, stages: &[&dyn Stage]) -> Vec<Topic> {
+        let mut v: Vec<Topic> = stages
+            .iter()
+            .flat_map(|s| s.outputs().into_iter().chain(topics::watermark_of(s.name())))
+            .collect();
+        v.sort();
+        v.dedup();
+        v
+    }
+
+    pub fn participants(&self) -> Vec<String> {
+        let mut p = self.stage_names();
+        if self.file.record.enabled {
+            p.push(RECORDER.to_string());
+        }
+        p
+    }
+
+    pub fn context(&self, stop: Arc<AtomicBool>) -> RunContext {
+        RunContext {
+            run: self.file.run.clone(),
+            bus: self.file.bus.clone(),
+            participants: self.participants(),
+            stop,
+            progress: Arc::new(AtomicU64::new(0)),
+        }
+    }
+
+    pub fn run_info(&self) -> RunInfo {
+        RunInfo {
+            run: self.file.run.name.clone(),
+            mode: self.file.run.mode,
+            seed: self.file.run.seed,
+            pipeline_toml: self.text.clone(),
+            stages: self.stage_names(),
+        }
+    }
+}

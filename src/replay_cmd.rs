@@ -1,0 +1,124 @@
+//! `newton replay`: check a stage against a recording, re-run from a stage
+//! with other settings, or republish a recording on the bus.
+
+use crate::launch;
+use crate::pipeline::Pipeline;
+use anyhow::{bail, Result};
+use newton_dataflow::bus::Bus;
+use newton_dataflow::replay::{self, LoadedRecording, ReplaySource};
+use newton_dataflow::Stage;
+use std::collections::BTreeSet;
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+#[derive(clap::Args)]
+pub struct ReplayArgs {
+    /// A recording written by `newton run` (OUT/run.mcap).
+    recording: PathBuf,
+    /// With --check: the stage to re-run on exactly the inputs it consumed.
+    #[arg(long)]
+    stage: Option<String>,
+    /// Compare the re-run's outputs with the recorded ones, message by
+    /// message; exit 1 at the first difference.
+    #[arg(long, requires = "stage")]
+    check: bool,
+    /// Keep what upstream of this stage recorded; re-run it and everything
+    /// downstream (with --set changes) into a new recording in --out.
+    #[arg(long, conflicts_with_all = ["stage", "publish"], requires = "out")]
+    from: Option<String>,
+    /// Republish every message on the bus, for external consumers.
+    #[arg(long, conflicts_with = "stage")]
+    publish: bool,
+    /// With --publish: speed factor against the recorded stamps (0 = as fast as possible).
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// Override pipeline keys of the recorded pipeline.toml. Repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// With --from: folder of the new recording.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+pub fn replay(a: ReplayArgs) -> Result<i32> {
+    let rec = LoadedRecording::load(&a.recording)?;
+    for d in &rec.damage {
+        log::warn!("{}: damaged at byte {}: {} {:?}", a.recording.display(), d.offset, d.reason, d.topics);
+    }
+    let origin = format!("pipeline.toml recorded in {}", a.recording.display());
+    let p = Pipeline::from_text(&rec.pipeline_toml, &origin, &a.set)?;
+    if let (Some(stage), true) = (&a.stage, a.check) {
+        let mut s = p.build(stage)?;
+        let report = replay::check(&rec, s.as_mut())?;
+        match &report.first_difference {
+            None if report.ok() => {
+                println!("{}/{} identical", report.identical, report.recorded);
+                Ok(0)
+            }
+            diff => {
+                println!("{}/{} identical", report.identical, report.recorded);
+                println!("first difference: {}", diff.as_deref().unwrap_or("counts differ"));
+                Ok(1)
+            }
+        }
+    } else if let Some(from) = &a.from {
+        if !p.has_stage(from) {
+            bail!("the recorded pipeline has no stage `{from}` (it has {})", p.stage_names().join(", "));
+        }
+        let out = a.out.unwrap_or_else(|| p.file.run.default_out());
+        let stages = stages_from(&p, &rec, from)?;
+        launch::run_stages(&p, stages, &out, Arc::new(AtomicBool::new(false)))
+    } else if a.publish {
+        let bus = Bus::open(&p.file.bus, &rec.run)?;
+        std::thread::sleep(std::time::Duration::from_millis(500));
+        let n = replay::publish(&rec, &bus, a.speed, |_| {})?;
+        bus.close();
+        println!("published {n} messages of run `{}`", rec.run);
+        Ok(0)
+    } else {
+        bail!("say what to do: --stage S --check, --from S --out DIR, or --publish")
+    }
+}
+
+/// The stages of a `--from` run: recorded sources for everything upstream
+/// of `from`, fresh instances of `from` and what depends on it.
+fn stages_from(p: &Pipeline, rec: &LoadedRecording, from: &str) -> Result<Vec<Box<dyn Stage>>> {
+    // Stages downstream of `from` (including it): consumers of their outputs.
+    let mut rerun = BTreeSet::from([from.to_string()]);
+    let names = p.stage_names();
+    let mut built: Vec<(String, Option<Box<dyn Stage>>)> = Vec::new();
+    for n in &names {
+        if n == "ingest" && n != from {
+            built.push((n.clone(), None)); // sources are never downstream
+            continue;
+        }
+        built.push((n.clone(), Some(p.build(n)?)));
+    }
+    loop {
+        let before = rerun.len();
+        for (n, s) in &built {
+            if let Some(s) = s {
+                if s.inputs().iter().any(|t| rerun.contains(t.stage)) {
+                    rerun.insert(n.clone());
+                }
+            }
+        }
+        if rerun.len() == before {
+            break;
+        }
+    }
+    let mut stages: Vec<Box<dyn Stage>> = Vec::new();
+    for (n, s) in built {
+        if rerun.contains(&n) {
+            match s {
+                Some(s) => stages.push(s),
+                None => stages.push(p.build(&n)?),
+            }
+        } else {
+            stages.push(Box::new(ReplaySource::new(rec, &n)?));
+        }
+    }
+    log::info!("replay: re-running {:?}, replaying the rest as recorded", rerun);
+    Ok(stages)
+}

@@ -1,0 +1,122 @@
+//! `[stages.ingest]` of `pipeline.toml`.
+
+use serde::Deserialize;
+use std::path::PathBuf;
+
+/// Which reader opens `path`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum IngestKind {
+    /// A plain folder: `color/N.png`, `depth/N.pgm`, `pose.txt` (slambook layout).
+    Folder,
+    /// TUM RGB-D: `rgb.txt`, `depth.txt`, optional `groundtruth.txt`.
+    Tum,
+}
+
+impl IngestKind {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            IngestKind::Folder => "folder",
+            IngestKind::Tum => "tum",
+        }
+    }
+
+    /// Metres per depth unit when the config gives none (None: no default).
+    pub fn default_depth_scale(&self) -> Option<f64> {
+        match self {
+            IngestKind::Folder => Some(0.001),
+            IngestKind::Tum => Some(1.0 / 5000.0),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IngestConfig {
+    pub kind: IngestKind,
+    /// The data set folder.
+    pub path: PathBuf,
+    /// Pinhole intrinsics `[fx, fy, cx, cy]` in pixels (else from the data set).
+    #[serde(default)]
+    pub intrinsics: Option<[f64; 4]>,
+    /// Metres per depth unit (else the format's default).
+    #[serde(default)]
+    pub depth_scale: Option<f64>,
+    /// Virtual clock of data without timestamps: stamp = index * 1e9 / rate_hz.
+    #[serde(default = "default_rate_hz")]
+    pub rate_hz: f64,
+    /// Emit at most this many frames (0 = all).
+    #[serde(default)]
+    pub max_frames: usize,
+    /// Take every `stride`-th frame of the data set.
+    #[serde(default = "default_stride")]
+    pub stride: usize,
+    /// Also publish the Foxglove mirrors (image, depth, calibration, gt pose).
+    #[serde(default = "default_foxglove")]
+    pub foxglove: bool,
+}
+
+fn default_rate_hz() -> f64 {
+    20.0
+}
+fn default_stride() -> usize {
+    1
+}
+fn default_foxglove() -> bool {
+    true
+}
+
+impl IngestConfig {
+    /// A config with every default, for `kind` at `path`.
+    pub fn new(kind: IngestKind, path: impl Into<PathBuf>) -> Self {
+        IngestConfig {
+            kind,
+            path: path.into(),
+            intrinsics: None,
+            depth_scale: None,
+            rate_hz: default_rate_hz(),
+            max_frames: 0,
+            stride: default_stride(),
+            foxglove: default_foxglove(),
+        }
+    }
+
+    /// Checks the values; the message names the offending key.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.path.as_os_str().is_empty() {
+            return Err("stages.ingest.path: must name the data set folder".into());
+        }
+        if let Some([fx, fy, cx, cy]) = self.intrinsics {
+            if !(fx.is_finite() && fx > 0.0 && fy.is_finite() && fy > 0.0) {
+                return Err(format!(
+                    "stages.ingest.intrinsics: fx and fy must be positive (got fx = {fx}, fy = {fy}); the order is [fx, fy, cx, cy]"
+                ));
+            }
+            if !(cx.is_finite() && cy.is_finite()) {
+                return Err(format!("stages.ingest.intrinsics: cx and cy must be finite (got cx = {cx}, cy = {cy})"));
+            }
+        }
+        if let Some(s) = self.depth_scale {
+            if !(s.is_finite() && s > 0.0) {
+                return Err(format!("stages.ingest.depth_scale: must be a positive number of metres per depth unit (got {s})"));
+            }
+        }
+        if !(self.rate_hz.is_finite() && self.rate_hz > 0.0) {
+            return Err(format!("stages.ingest.rate_hz: must be positive (got {})", self.rate_hz));
+        }
+        if self.stride < 1 {
+            return Err("stages.ingest.stride: must be at least 1".into());
+        }
+        Ok(())
+    }
+
+    /// The depth scale in effect: the configured one, else the format's.
+    pub fn effective_depth_scale(&self) -> Result<f64, String> {
+        self.depth_scale.or_else(|| self.kind.default_depth_scale()).ok_or_else(|| {
+            format!(
+                "stages.ingest.depth_scale: no default for kind \"{}\"; set the metres per depth unit (e.g. 0.001 for millimetres)",
+                self.kind.as_str()
+            )
+        })
+    }
+}

@@ -1,0 +1,128 @@
+//! The plain folder layout (slambook's joinMap data): `color/N.png`,
+//! `depth/N.pgm` (16-bit, millimetres by default, 0 = none) and `pose.txt`
+//! with one `tx ty tz qx qy qz qw` line (world_from_camera) per frame,
+//! frames numbered `1..=N` in `pose.txt` order. Without `pose.txt` the
+//! frames are `color/1.*`, `color/2.*`, ... up to the first gap, with no
+//! ground truth. Colour may also be `.jpg`, depth `.png`. Intrinsics come
+//! from the config, else from `camera.json` (`{"fx":..,"fy":..,"cx":..,"cy":..}`).
+//! Stamps come from the virtual clock: `index * 1e9 / rate_hz`.
+
+use crate::reader::{relative, Entry, IngestError, Reader};
+use newton_geom::Pose;
+use std::path::{Path, PathBuf};
+
+const COLOR_EXTS: &[&str] = &["png", "jpg", "jpeg"];
+const DEPTH_EXTS: &[&str] = &["pgm", "png"];
+
+/// Opens a folder data set. `depth_scale` is metres per depth unit.
+pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64, rate_hz: f64) -> Result<Reader, IngestError> {
+    if !dir.is_dir() {
+        return Err(IngestError::file(dir, "data set folder not found (stages.ingest.path)"));
+    }
+    let intrinsics = match intrinsics {
+        Some(k) => k,
+        None => read_camera_json(dir)?,
+    };
+    let pose_file = dir.join("pose.txt");
+    let poses: Vec<Result<Option<Pose>, String>> = if pose_file.exists() {
+        read_poses(&pose_file)?
+    } else {
+        let mut n = 0;
+        while find(dir, "color", n + 1, COLOR_EXTS).is_some() {
+            n += 1;
+        }
+        if n == 0 {
+            return Err(IngestError::file(&dir.join("color/1.png"), "missing: the folder has neither pose.txt nor color/1.png"));
+        }
+        vec![Ok(None); n]
+    };
+    if poses.is_empty() {
+        return Err(IngestError::file(&pose_file, "lists no frame"));
+    }
+    let n = poses.len();
+    let mut entries = Vec::with_capacity(n);
+    for (i, gt_pose) in poses.into_iter().enumerate() {
+        let number = i + 1;
+        let color = find(dir, "color", number, COLOR_EXTS).ok_or_else(|| {
+            IngestError::file(&dir.join(format!("color/{number}.png")), format!("missing (frame {number} of {n})"))
+        })?;
+        let depth = find(dir, "depth", number, DEPTH_EXTS).ok_or_else(|| {
+            IngestError::file(&dir.join(format!("depth/{number}.pgm")), format!("missing (frame {number} of {n})"))
+        })?;
+        let index = i as u64;
+        entries.push(Entry {
+            index,
+            stamp_ns: virtual_stamp(index, rate_hz),
+            source: relative(dir, &color),
+            color,
+            depth,
+            gt_pose,
+        });
+    }
+    Ok(Reader::new(entries, intrinsics, depth_scale))
+}
+
+/// `index * 1e9 / rate_hz` nanoseconds, rounded.
+pub fn virtual_stamp(index: u64, rate_hz: f64) -> u64 {
+    (index as f64 * 1e9 / rate_hz).round() as u64
+}
+
+fn find(dir: &Path, sub: &str, number: usize, exts: &[&str]) -> Option<PathBuf> {
+    exts.iter().map(|e| dir.join(sub).join(format!("{number}.{e}"))).find(|p| p.is_file())
+}
+
+/// One entry per non-comment line: the pose, or why the frame is skipped.
+fn read_poses(path: &Path) -> Result<Vec<Result<Option<Pose>, String>>, IngestError> {
+    let text = std::fs::read_to_string(path).map_err(|e| IngestError::file(path, format!("cannot read: {e}")))?;
+    let mut poses = Vec::new();
+    for (k, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let v = parse_numbers::<7>(line).map_err(|why| IngestError::line(path, k + 1, why))?;
+        poses.push(match Pose::from_tum(v) {
+            Some(p) => Ok(Some(p)),
+            None => Err(format!("pose.txt line {}: non-finite or degenerate pose", k + 1)),
+        });
+    }
+    Ok(poses)
+}
+
+/// Exactly `N` whitespace-separated numbers (`nan` and `inf` parse).
+pub(crate) fn parse_numbers<const N: usize>(line: &str) -> Result<[f64; N], String> {
+    let tokens: Vec<&str> = line.split_whitespace().collect();
+    if tokens.len() != N {
+        return Err(format!("expected {N} numbers, found {} in {line:?}", tokens.len()));
+    }
+    let mut v = [0.0; N];
+    for (x, t) in v.iter_mut().zip(&tokens) {
+        *x = t.parse().map_err(|_| format!("{t:?} is not a number"))?;
+    }
+    Ok(v)
+}
+
+#[derive(serde::Deserialize)]
+struct CameraJson {
+    fx: f64,
+    fy: f64,
+    cx: f64,
+    cy: f64,
+}
+
+fn read_camera_json(dir: &Path) -> Result<[f64; 4], IngestError> {
+    let path = dir.join("camera.json");
+    if !path.exists() {
+        return Err(IngestError::Config(format!(
+            "stages.ingest.intrinsics: {} has no camera.json; set stages.ingest.intrinsics = [fx, fy, cx, cy]",
+            dir.display()
+        )));
+    }
+    let text = std::fs::read_to_string(&path).map_err(|e| IngestError::file(&path, format!("cannot read: {e}")))?;
+    let c: CameraJson = serde_json::from_str(&text)
+        .map_err(|e| IngestError::file(&path, format!("expected {{\"fx\":..,\"fy\":..,\"cx\":..,\"cy\":..}}: {e}")))?;
+    if !(c.fx.is_finite() && c.fx > 0.0 && c.fy.is_finite() && c.fy > 0.0 && c.cx.is_finite() && c.cy.is_finite()) {
+        return Err(IngestError::file(&path, "fx and fy must be positive, cx and cy finite"));
+    }
+    Ok([c.fx, c.fy, c.cx, c.cy])
+}

@@ -1,0 +1,118 @@
+//! Bad input gets a clear message, a non-zero exit where it cannot go on,
+//! and never a panic.
+
+mod common;
+use common::*;
+use std::fs;
+
+fn pipeline_with(replace: &str, with: &str) -> tempfile::NamedTempFile {
+    let text = fs::read_to_string(repo().join("pipeline.toml")).unwrap();
+    assert!(text.contains(replace), "{replace}");
+    let f = tempfile::NamedTempFile::new().unwrap();
+    fs::write(f.path(), text.replacen(replace, with, 1)).unwrap();
+    f
+}
+
+fn line_of(file: &std::path::Path, needle: &str) -> usize {
+    fs::read_to_string(file).unwrap().lines().position(|l| l.contains(needle)).unwrap() + 1
+}
+
+fn expect_config_error(p: &std::path::Path, needles: &[&str]) {
+    let o = newton().args(["run", p.to_str().unwrap(), "--out"]).arg(tempfile::tempdir().unwrap().path()).output().unwrap();
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    for n in needles {
+        assert!(err.contains(n), "`{n}` not in: {err}");
+    }
+}
+
+#[test]
+fn pipeline_errors_name_the_key_and_line() {
+    let f = pipeline_with("keyframe_translation = 0.1", "keyframe_translation = 0.1\nkeyframe_speed = 3");
+    let line = line_of(f.path(), "keyframe_speed");
+    expect_config_error(f.path(), &["keyframe_speed", &format!("line {line}")]);
+
+    let f = pipeline_with("d_th = 0.5", "d_th = \"far\"");
+    let line = line_of(f.path(), "d_th =");
+    expect_config_error(f.path(), &["stages.allocator.d_th", &format!("line {line}")]);
+
+    let f = pipeline_with("kind = \"groundtruth\"", "kind = \"orb-slam9\"");
+    let line = line_of(f.path(), "orb-slam9");
+    expect_config_error(f.path(), &["orb-slam9", "groundtruth", &format!("line {line}")]);
+
+    let f = pipeline_with("d_th = 0.5", "d_th = -1.0");
+    let line = line_of(f.path(), "d_th =");
+    expect_config_error(f.path(), &["stages.allocator.d_th", &format!("line {line}")]);
+
+    let o = newton().args(["run", "--set", "stages.ingest.path=/nonexistent/data"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("/nonexistent/data"), "{}", stderr(&o));
+}
+
+fn inspect_json(path: &std::path::Path) -> serde_json::Value {
+    let o = newton().args(["inspect", "--json"]).arg(path).output().unwrap();
+    assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+    serde_json::from_str(stdout(&o).lines().last().unwrap_or("null")).unwrap()
+}
+
+#[test]
+fn damaged_recordings_are_reported_and_intact_messages_kept() {
+    let tmp = tempfile::tempdir().unwrap();
+    run_default(tmp.path(), &[]);
+    let good = fs::read(tmp.path().join("run.mcap")).unwrap();
+    let full = inspect_json(&tmp.path().join("run.mcap"));
+    let total = full["messages"].as_u64().unwrap();
+    assert_eq!(full["damage"].as_array().unwrap().len(), 0);
+    assert!(full["chunks"].as_u64().unwrap() > 4);
+
+    // Truncated in the middle: every message of the chunks before the cut survives.
+    let cut = tmp.path().join("cut.mcap");
+    fs::write(&cut, &good[..good.len() / 2]).unwrap();
+    let r = inspect_json(&cut);
+    let kept = r["messages"].as_u64().unwrap();
+    assert!(kept > 0 && kept < total, "kept {kept} of {total}");
+    let damage = r["damage"].as_array().unwrap();
+    assert!(damage.iter().any(|d| d["reason"].as_str().unwrap().contains("truncated")), "{damage:?}");
+    assert!(damage.iter().all(|d| d["offset"].as_u64().is_some()));
+
+    // Flipped bytes in the middle: that chunk is reported with its topics, the rest read.
+    let flip = tmp.path().join("flip.mcap");
+    let mut bad = good.clone();
+    let mid = bad.len() / 2;
+    for b in &mut bad[mid..mid + 16] {
+        *b ^= 0x5a;
+    }
+    fs::write(&flip, &bad).unwrap();
+    let r = inspect_json(&flip);
+    let kept = r["messages"].as_u64().unwrap();
+    assert!(kept > total / 2 && kept < total, "kept {kept} of {total}");
+    let damage = r["damage"].as_array().unwrap();
+    assert!(!damage.is_empty());
+    assert!(damage.iter().any(|d| !d["topics"].as_array().unwrap().is_empty()), "damage names topics: {damage:?}");
+
+    // Replay refuses a damaged recording with a message, not a panic.
+    let o = newton().args(["replay"]).arg(&cut).args(["--stage", "metrics", "--check"]).output().unwrap();
+    assert!(!o.status.success());
+    assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+
+    // Not an MCAP at all.
+    let junk = tmp.path().join("junk.mcap");
+    fs::write(&junk, b"hello").unwrap();
+    let o = newton().args(["inspect"]).arg(&junk).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stdout(&o).contains("not an MCAP file"), "{}", stdout(&o));
+}
+
+#[test]
+fn foreign_mcap_is_listed_and_refused_for_replay() {
+    let f = shared_data().join("foreign-mcap/nav2_turtlebot.mcap");
+    let r = inspect_json(&f);
+    assert!(r["messages"].as_u64().unwrap() > 0);
+    let channels = r["channels"].as_array().unwrap();
+    assert!(channels.iter().any(|c| c["message_encoding"] == "cdr"), "{channels:?}");
+    assert_eq!(r["damage"].as_array().unwrap().len(), 0, "{:?}", r["damage"]);
+    let o = newton().args(["replay"]).arg(&f).args(["--stage", "tracker", "--check"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("not a NEWTON recording"), "{}", stderr(&o));
+}

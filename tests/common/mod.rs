@@ -1,0 +1,54 @@
+//! Helpers shared by the end-to-end tests: run the `newton` binary, find the
+//! repository and the shared data.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// `../shared/data`, which tests must find (they fail naming the path otherwise).
+pub fn shared_data() -> PathBuf {
+    let p = repo().join("../shared/data");
+    assert!(p.is_dir(), "the shared test data is missing: expected {}", p.display());
+    p
+}
+
+pub fn newton() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_newton"));
+    c.current_dir(repo()).env("RUST_LOG", "warn");
+    c
+}
+
+pub fn run_ok(args: &[&str]) -> Output {
+    let out = newton().args(args).output().expect("newton runs");
+    assert!(out.status.success(), "newton {:?} failed:\nstdout: {}\nstderr: {}", args, String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Runs the default pipeline into `out` with extra `--set`s; returns the summary path.
+pub fn run_default(out: &Path, sets: &[&str]) -> PathBuf {
+    let mut args = vec!["run".to_string(), "--out".into(), out.display().to_string()];
+    for s in sets {
+        args.push("--set".into());
+        args.push(s.to_string());
+    }
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    let o = run_ok(&refs);
+    let last = stdout(&o).lines().last().unwrap_or_default().to_string();
+    PathBuf::from(last)
+}
+
+pub fn python() -> Command {
+    Command::new(std::env::var("PYTHON").unwrap_or_else(|_| "python3".into()))
+}

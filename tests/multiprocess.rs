@@ -1,0 +1,73 @@
+//! Every stage in its own `newton stage` process, joined through a real
+//! zenohd router on loopback, records the same messages as the embedded run.
+
+mod common;
+use common::*;
+use newton_dataflow::replay::LoadedRecording;
+use std::net::TcpListener;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+struct Killed(Child);
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+#[test]
+fn stages_in_separate_processes_through_zenohd_match_the_embedded_run() {
+    let port = free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let router = Command::new("zenohd")
+        .args(["--listen", &endpoint, "--no-multicast-scouting"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap_or_else(|e| panic!("zenohd is needed on PATH (cargo install zenohd --locked --version 1.10.2): {e}"));
+    let _router = Killed(router);
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(Instant::now() < deadline, "zenohd did not listen on {endpoint}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+
+    let dist = tempfile::tempdir().unwrap();
+    let bus = [
+        "--set".to_string(),
+        "bus.mode=client".to_string(),
+        "--set".to_string(),
+        format!("bus.connect=[\"{endpoint}\"]"),
+    ];
+    let mut procs = Vec::new();
+    for name in ["recorder", "metrics", "allocator", "tracker", "ingest"] {
+        let mut c = newton();
+        c.args(["stage", name]).args(&bus).stdout(Stdio::piped()).stderr(Stdio::piped());
+        if name == "recorder" {
+            c.arg("--out").arg(dist.path());
+        }
+        procs.push((name, c.spawn().unwrap()));
+    }
+    for (name, p) in procs {
+        let out = p.wait_with_output().unwrap();
+        assert!(out.status.success(), "{name} failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+
+    let emb = tempfile::tempdir().unwrap();
+    run_default(emb.path(), &[]);
+    let a = LoadedRecording::load(&emb.path().join("run.mcap")).unwrap();
+    let b = LoadedRecording::load(&dist.path().join("run.mcap")).unwrap();
+    assert!(a.damage.is_empty() && b.damage.is_empty());
+    assert_eq!(a.topics.keys().collect::<Vec<_>>(), b.topics.keys().collect::<Vec<_>>());
+    for (t, msgs) in &a.topics {
+        assert_eq!(msgs.len(), b.topics[t].len(), "{} counts", t.name());
+        assert!(msgs == &b.topics[t], "{} payloads differ", t.name());
+    }
+    // Lockstep: even the files agree, but for the recorded pipeline text.
+    assert_ne!(a.pipeline_toml, b.pipeline_toml);
+}

@@ -1,0 +1,115 @@
+//! End to end: the default job, determinism, replay checks, and what a
+//! recording looks like to the official Python MCAP reader.
+
+mod common;
+use common::*;
+use newton_dataflow::recorder::RunSummary;
+use std::fs;
+
+#[test]
+fn default_run_is_readable_by_the_official_python_reader() {
+    let tmp = tempfile::tempdir().unwrap();
+    let summary_path = run_default(tmp.path(), &[]);
+    assert_eq!(summary_path, tmp.path().join("summary.json"), "last line is the summary path");
+    let summary = RunSummary::read(&summary_path).unwrap();
+    assert!(summary.complete);
+    assert_eq!(summary.topics["ingest/frames"].messages, 5, "the 5 default frames");
+    assert!(summary.topics["tracker/keyframe"].messages >= 2);
+    assert!(summary.topics["allocator/assignment"].messages >= 2);
+    assert_eq!(summary.topics["metrics/summary"].messages, 1);
+    assert!(summary.seq_gaps.is_empty());
+
+    let out = python()
+        .arg(repo().join("tests/python/read_mcap.py"))
+        .arg(tmp.path().join("run.mcap"))
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "the official reader failed (pip install mcap==1.6.0 mcap-protobuf-support==0.6.0):\n{}",
+        stderr(&out)
+    );
+    let py: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let mut total = 0;
+    for (topic, stats) in &summary.topics {
+        let key = format!("newton/default/{topic}");
+        assert_eq!(py["counts"][&key].as_u64(), Some(stats.messages), "{key}");
+        total += stats.messages;
+    }
+    let py_total: u64 = py["counts"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+    assert_eq!(py_total, total, "python decoded every message");
+    assert_eq!(py["schemas"]["newton/default/ingest/image"], "foxglove.RawImage");
+    assert_eq!(py["metadata"][0], "newton.run");
+}
+
+#[test]
+fn lockstep_runs_are_byte_identical_across_output_folders() {
+    let a = tempfile::tempdir().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    run_default(a.path(), &[]);
+    run_default(&b.path().join("elsewhere/deeper"), &[]);
+    let x = fs::read(a.path().join("run.mcap")).unwrap();
+    let y = fs::read(b.path().join("elsewhere/deeper/run.mcap")).unwrap();
+    assert!(x.len() > 1_000_000);
+    assert!(x == y, "two lockstep runs differ ({} vs {} bytes)", x.len(), y.len());
+    assert_eq!(fs::read(a.path().join("summary.json")).unwrap(), fs::read(b.path().join("elsewhere/deeper/summary.json")).unwrap());
+    let host = std::env::var("HOSTNAME").unwrap_or_default();
+    let text = String::from_utf8_lossy(&x);
+    assert!(!text.contains(&a.path().display().to_string()), "the output path leaked into the file");
+    if host.len() > 3 {
+        assert!(!text.contains(&host), "the host name leaked into the file");
+    }
+}
+
+fn check(rec: &std::path::Path, stage: &str, sets: &[&str]) -> (bool, String) {
+    let mut args = vec!["replay".to_string(), rec.display().to_string(), "--stage".into(), stage.into(), "--check".into()];
+    for s in sets {
+        args.push("--set".into());
+        args.push(s.to_string());
+    }
+    let o = newton().args(&args).output().unwrap();
+    (o.status.success(), stdout(&o) + &stderr(&o))
+}
+
+#[test]
+fn replay_check_holds_for_every_stage_in_both_modes_and_catches_changes() {
+    for mode in ["lockstep", "live"] {
+        let tmp = tempfile::tempdir().unwrap();
+        run_default(tmp.path(), &[&format!("run.mode={mode}"), "run.live_speed=0"]);
+        let rec = tmp.path().join("run.mcap");
+        for stage in ["ingest", "tracker", "allocator", "metrics"] {
+            let (ok, text) = check(&rec, stage, &[]);
+            assert!(ok, "{mode} {stage}: {text}");
+            let line = text.lines().next().unwrap();
+            let (n, m) = line.trim_end_matches(" identical").split_once('/').unwrap();
+            assert_eq!(n, m, "{mode} {stage}: {line}");
+            assert!(n.parse::<u32>().unwrap() > 0);
+        }
+        let (ok, text) = check(&rec, "tracker", &["stages.tracker.keyframe_translation=5.0"]);
+        assert!(!ok, "{mode}: a changed threshold must be noticed: {text}");
+        assert!(text.contains("first difference: tracker/"), "{text}");
+    }
+}
+
+#[test]
+fn replay_from_a_stage_keeps_upstream_and_reruns_downstream() {
+    let a = tempfile::tempdir().unwrap();
+    run_default(a.path(), &[]);
+    let b = tempfile::tempdir().unwrap();
+    let rec = a.path().join("run.mcap");
+    let o = run_ok(&["replay", rec.to_str().unwrap(), "--from", "allocator", "--set", "stages.allocator.d_th=0.05", "--out", b.path().to_str().unwrap()]);
+    assert!(stdout(&o).trim_end().ends_with("summary.json"));
+    let sa = RunSummary::read(&a.path().join("summary.json")).unwrap();
+    let sb = RunSummary::read(&b.path().join("summary.json")).unwrap();
+    assert_eq!(sa.topics["ingest/frames"], sb.topics["ingest/frames"]);
+    assert_eq!(sa.topics["tracker/keyframe"], sb.topics["tracker/keyframe"]);
+    let (ma, mb) = (sa.topics["allocator/models"].messages, sb.topics["allocator/models"].messages);
+    assert!(mb > ma, "a smaller d_th makes more models ({ma} -> {mb})");
+    let o = run_ok(&["compare", a.path().to_str().unwrap(), b.path().to_str().unwrap()]);
+    assert!(stdout(&o).contains("allocator/models"));
+    // Upstream payloads are the recorded ones, byte for byte.
+    let ra = newton_dataflow::replay::LoadedRecording::load(&rec).unwrap();
+    let rb = newton_dataflow::replay::LoadedRecording::load(&b.path().join("run.mcap")).unwrap();
+    let t = newton_msgs::topics::TRACKER_KEYFRAME;
+    assert_eq!(ra.topics[&t], rb.topics[&t]);
+}
