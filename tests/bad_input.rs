@@ -91,10 +91,12 @@ fn damaged_recordings_are_reported_and_intact_messages_kept() {
     assert!(!damage.is_empty());
     assert!(damage.iter().any(|d| !d["topics"].as_array().unwrap().is_empty()), "damage names topics: {damage:?}");
 
-    // Replay refuses a damaged recording with a message, not a panic.
-    let o = newton().args(["replay"]).arg(&cut).args(["--stage", "metrics", "--check"]).output().unwrap();
-    assert!(!o.status.success());
-    assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+    // Replay warns about the damage and checks the intact part.
+    let o = newton().args(["replay"]).arg(&cut).args(["--stage", "tracker", "--check"]).output().unwrap();
+    let text = stdout(&o) + &stderr(&o);
+    assert!(!text.contains("panicked"), "{text}");
+    assert!(text.contains("damaged at byte"), "{text}");
+    assert!(o.status.success() && text.contains(" identical"), "{text}");
 
     // Not an MCAP at all.
     let junk = tmp.path().join("junk.mcap");

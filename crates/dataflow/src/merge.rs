@@ -34,6 +34,8 @@ pub struct Merger {
     buffers: BTreeMap<Topic, VecDeque<Envelope>>,
     last_seq: BTreeMap<Topic, u64>,
     upstream: BTreeMap<&'static str, Upstream>,
+    /// Finished watermarks: consumed last, outside the stamp order.
+    finals: Vec<Envelope>,
     gaps: Vec<Gap>,
 }
 
@@ -50,7 +52,7 @@ impl Merger {
                 upstream.insert(w.stage, Upstream::default());
             }
         }
-        Merger { buffers, last_seq: BTreeMap::new(), upstream, gaps: Vec::new() }
+        Merger { buffers, last_seq: BTreeMap::new(), upstream, finals: Vec::new(), gaps: Vec::new() }
     }
 
     /// Every topic to subscribe to: the inputs and their watermarks.
@@ -76,13 +78,21 @@ impl Merger {
             self.gaps.push(Gap { topic: msg.topic.name(), expected, got: msg.seq });
         }
         self.last_seq.insert(msg.topic, msg.seq);
+        let mut finished = false;
         if msg.topic.is_watermark() {
             let w: pb::Watermark = newton_msgs::decode(&msg.topic.name(), &msg.payload)?;
+            finished = w.finished;
             if let Some(up) = self.upstream.get_mut(msg.topic.stage) {
                 up.pending.push_back((w.through_stamp_ns, w.finished, w.produced));
             }
         }
-        buf.push_back(msg);
+        // A finished watermark shares the stamp of its stage's last step, so
+        // it cannot join a step: it is consumed at the very end.
+        if finished {
+            self.finals.push(msg);
+        } else {
+            buf.push_back(msg);
+        }
         self.settle();
         Ok(())
     }
@@ -137,6 +147,14 @@ impl Merger {
         }
         step.sort_by_key(Envelope::order_key);
         Some(step)
+    }
+
+    /// The finished watermarks of the upstream stages, in topic order: the
+    /// last messages a stage consumes, right before it finishes.
+    pub fn take_finals(&mut self) -> Vec<Envelope> {
+        let mut f = std::mem::take(&mut self.finals);
+        f.sort_by_key(|m| (m.topic.order, m.seq));
+        f
     }
 
     /// True once every upstream has finished and nothing is left to process.
@@ -225,8 +243,10 @@ mod tests {
         assert!(!m.done());
         m.push(wm("ingest", 1, 10, true, vec![(INGEST_FRAMES, 0)])).unwrap();
         m.push(wm("tracker", 1, 10, true, vec![(TRACKER_KEYFRAME, 0)])).unwrap();
-        assert_eq!(m.next_lockstep().unwrap().len(), 2);
+        assert!(m.next_lockstep().is_none(), "finished watermarks are not a step");
         assert!(m.done());
+        let finals = m.take_finals();
+        assert_eq!(finals.iter().map(|e| e.topic).collect::<Vec<_>>(), vec![INGEST_WATERMARK, TRACKER_WATERMARK]);
     }
 
     #[test]

@@ -183,7 +183,14 @@ impl Recorder {
                 RunMode::Lockstep if !all => self.merger.next_lockstep(),
                 _ => self.merger.next_live(),
             };
-            let Some(step) = step else { return Ok(()) };
+            let step = match step {
+                Some(s) => s,
+                None if all => self.merger.take_finals(),
+                None => return Ok(()),
+            };
+            if step.is_empty() {
+                return Ok(());
+            }
             for m in step {
                 if m.topic == topics::METRICS_SUMMARY {
                     self.metrics = newton_msgs::decode(&m.topic.name(), &m.payload).ok();

@@ -112,7 +112,7 @@ pub fn check(rec: &LoadedRecording, stage: &mut dyn Stage) -> Result<CheckReport
                     produced.extend(out.take());
                 }
                 Produced::Exhausted => {
-                    finish_stage(stage, &mut out)?;
+                    finish_stage(stage, &mut out, &[])?;
                     produced.extend(out.take());
                     break;
                 }
@@ -136,7 +136,7 @@ pub fn check(rec: &LoadedRecording, stage: &mut dyn Stage) -> Result<CheckReport
         }
         for (step, finished) in steps_from_cuts(&watermarks, &inputs)? {
             if finished {
-                finish_stage(stage, &mut out)?;
+                finish_stage(stage, &mut out, &step)?;
             } else {
                 process_step(stage, &mut out, &step)?;
             }
@@ -158,7 +158,9 @@ pub fn check(rec: &LoadedRecording, stage: &mut dyn Stage) -> Result<CheckReport
             }
         }
     }
-    if first_difference.is_none() {
+    if recorded.is_empty() {
+        first_difference = Some(format!("the recording holds no output of stage {name} (not in this pipeline, or lost to damage)"));
+    } else if first_difference.is_none() {
         if let Some(((t, seq), _)) = mine.into_iter().next() {
             first_difference = Some(format!("{} seq {}: produced by the re-run, but not recorded", t.name(), seq));
         }

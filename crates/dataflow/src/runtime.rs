@@ -59,8 +59,12 @@ pub fn process_step(stage: &mut dyn Stage, out: &mut Outbox, step: &[Envelope]) 
     out.emit_watermark(false)
 }
 
-/// Ends a stage: its final outputs and the finished watermark.
-pub fn finish_stage(stage: &mut dyn Stage, out: &mut Outbox) -> Result<()> {
+/// Ends a stage: consumes the upstream finished watermarks (`finals`), then
+/// its final outputs and its own finished watermark.
+pub fn finish_stage(stage: &mut dyn Stage, out: &mut Outbox, finals: &[Envelope]) -> Result<()> {
+    for m in finals {
+        out.consume(m);
+    }
     stage.finish(out)?;
     out.emit_watermark(true)
 }
@@ -165,7 +169,7 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
             publishers.publish(out.take())?;
         }
         if merger.done() {
-            finish_stage(stage.as_mut(), &mut out)?;
+            finish_stage(stage.as_mut(), &mut out, &merger.take_finals())?;
             publishers.publish(out.take())?;
             break;
         }
@@ -218,7 +222,7 @@ fn run_source(bus: &Bus, stage: &mut dyn Stage, out: &mut Outbox, publishers: &P
             if stage.emits_own_watermarks() {
                 stage.finish(out)?;
             } else {
-                finish_stage(stage, out)?;
+                finish_stage(stage, out, &[])?;
             }
             publishers.publish(out.take())?;
             break;
@@ -227,6 +231,9 @@ fn run_source(bus: &Bus, stage: &mut dyn Stage, out: &mut Outbox, publishers: &P
             out.emit_watermark(false)?;
         }
         let stamp = out.clock();
+        if ctx.run.mode == RunMode::Lockstep && stamps.last().is_some_and(|&last| stamp <= last) && !stage.emits_own_watermarks() {
+            return Err(DataflowError::stage(&name, format!("step stamps must increase in lockstep mode, but {stamp} ns follows {} ns (duplicate or out-of-order timestamps in the input)", stamps.last().copied().unwrap_or(0))));
+        }
         if ctx.run.mode == RunMode::Live && ctx.run.live_speed > 0.0 {
             let t0 = *first_stamp.get_or_insert(stamp);
             let due = Duration::from_secs_f64((stamp.saturating_sub(t0)) as f64 * 1e-9 / ctx.run.live_speed);

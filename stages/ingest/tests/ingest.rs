@@ -2,7 +2,7 @@
 //! data sets written here with known values.
 
 use newton_dataflow::{DataflowError, Envelope, Outbox, Produced, Stage};
-use newton_ingest::{reader, Frame, IngestConfig, IngestKind, IngestStage, Reader};
+use newton_ingest::{Frame, IngestConfig, IngestKind, IngestStage, Reader};
 use newton_msgs::{codec::depth_from_bytes, pb, topics};
 use std::path::{Path, PathBuf};
 
@@ -406,7 +406,7 @@ fn tum_rejects_out_of_order_timestamps_and_missing_files() {
     let cfg = IngestConfig::new(IngestKind::Tum, &dir);
     assert_eq!(read_all(&cfg).len(), 3);
 
-    // Line 4 (after two comment lines) goes back in time.
+    // Line 5 (after two comment lines) goes back in time.
     write_list(
         &dir.join("rgb.txt"),
         "color images",
@@ -415,7 +415,7 @@ fn tum_rejects_out_of_order_timestamps_and_missing_files() {
     let e = open_err(&cfg);
     assert!(e.contains("rgb.txt:5") && e.contains("out of order"), "{e}");
 
-    write_list(&dir.join("rgb.txt"), "color images", &[("1.000000", "rgb/1.000000.png".into()), ("1.1", "rgb/missing.png".into())]);
+    write_list(&dir.join("rgb.txt"), "color images", &[("1.000000", "rgb/1.000000.png".into()), ("1.040000", "rgb/missing.png".into())]);
     let e = open_err(&cfg);
     assert!(e.contains("rgb/missing.png") && e.contains("rgb.txt line 4"), "{e}");
 
@@ -549,5 +549,4 @@ fn stage_stamps_tum_frames_with_their_timestamps() {
     // Two frames have ground truth, so two transforms.
     assert_eq!(out.iter().filter(|e| e.topic == topics::INGEST_GT_POSE).count(), 2);
     assert!(frames[2].gt_pose.is_none());
-    let _ = reader::load_depth_raw; // public for tools that need raw units
 }

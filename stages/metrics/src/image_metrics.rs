@@ -80,11 +80,7 @@ pub fn psnr(gt: &[u8], test: &[u8]) -> f64 {
 /// `NaN`.
 pub fn ssim(gt: &[u8], test: &[u8], width: usize, height: usize) -> f64 {
     let pixels = width.saturating_mul(height);
-    if width < WIN_SIZE
-        || height < WIN_SIZE
-        || gt.len() != pixels.saturating_mul(3)
-        || test.len() != gt.len()
-    {
+    if width < WIN_SIZE || height < WIN_SIZE || gt.len() != pixels.saturating_mul(3) || test.len() != gt.len() {
         return f64::NAN;
     }
     let weights = gaussian_weights();
@@ -220,6 +216,7 @@ fn ssim_plane(x: &[f64], y: &[f64], width: usize, height: usize, w: &[f64; WIN_S
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
 

@@ -292,8 +292,7 @@ impl Stage for MetricsStage {
         let mean_psnr = mean(&|e| e.psnr);
         let mean_ssim = mean(&|e| e.ssim);
         let depths: Vec<f64> = self.evaluated.values().filter_map(|e| e.l1_depth).collect();
-        let mean_l1_depth =
-            if depths.is_empty() { 0.0 } else { depths.iter().sum::<f64>() / depths.len() as f64 };
+        let mean_l1_depth = if depths.is_empty() { 0.0 } else { depths.iter().sum::<f64>() / depths.len() as f64 };
         let summary = pb::MetricsSummary {
             header: None,
             frames: self.frames,
@@ -314,6 +313,7 @@ impl Stage for MetricsStage {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
     use newton_msgs::codec::depth_to_bytes;
@@ -322,13 +322,7 @@ mod tests {
     const H: u32 = 12;
 
     fn header(stage: &str, seq: u64, stamp_ns: u64) -> pb::Header {
-        pb::Header {
-            schema_version: newton_msgs::SCHEMA_VERSION,
-            stage: stage.into(),
-            seq,
-            stamp_ns,
-            consumed: vec![],
-        }
+        pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: stage.into(), seq, stamp_ns, consumed: vec![] }
     }
 
     fn camera() -> pb::Camera {
@@ -352,7 +346,12 @@ mod tests {
     }
 
     impl Feed {
-        fn env<M: newton_msgs::Message>(&mut self, topic: Topic, stamp_ns: u64, build: impl FnOnce(pb::Header) -> M) -> Envelope {
+        fn env<M: newton_msgs::Message>(
+            &mut self,
+            topic: Topic,
+            stamp_ns: u64,
+            build: impl FnOnce(pb::Header) -> M,
+        ) -> Envelope {
             let seq = self.seqs.entry(topic).or_insert(0);
             let s = *seq;
             *seq += 1;
@@ -401,7 +400,15 @@ mod tests {
             })
         }
 
-        fn view(&mut self, kf: u64, frame_index: u64, stamp: u64, rgb: Vec<u8>, depth: &[f32], camera: pb::Camera) -> Envelope {
+        fn view(
+            &mut self,
+            kf: u64,
+            frame_index: u64,
+            stamp: u64,
+            rgb: Vec<u8>,
+            depth: &[f32],
+            camera: pb::Camera,
+        ) -> Envelope {
             self.env(topics::RENDERER_VIEW, stamp, |h| pb::RenderedView {
                 header: Some(h),
                 keyframe_id: kf,
@@ -466,8 +473,7 @@ mod tests {
         assert!(serde_json::from_str::<MetricsConfig>(r#"{"kind": "standard", "extra": 1}"#).is_err());
         assert!(serde_json::from_str::<MetricsConfig>(r#"{"kind": "Standard"}"#).is_err());
 
-        let cfg: MetricsConfig =
-            serde_json::from_str(r#"{"kind": "standard", "lpips_weights": "alex.pth"}"#).unwrap();
+        let cfg: MetricsConfig = serde_json::from_str(r#"{"kind": "standard", "lpips_weights": "alex.pth"}"#).unwrap();
         match MetricsStage::new(&cfg, true) {
             Err(DataflowError::Config(m)) => assert!(m.contains("LPIPS (AlexNet) is not implemented yet"), "{m}"),
             Err(e) => panic!("wrong error {e}"),
@@ -481,7 +487,12 @@ mod tests {
         assert_eq!(s.name(), "metrics");
         assert_eq!(
             s.inputs(),
-            vec![topics::INGEST_FRAMES, topics::TRACKER_KEYFRAME, topics::ALLOCATOR_MODELS, topics::ALLOCATOR_ASSIGNMENT]
+            vec![
+                topics::INGEST_FRAMES,
+                topics::TRACKER_KEYFRAME,
+                topics::ALLOCATOR_MODELS,
+                topics::ALLOCATOR_ASSIGNMENT
+            ]
         );
         assert_eq!(s.outputs(), vec![topics::METRICS_VIEW, topics::METRICS_SUMMARY]);
         let (s, _) = stage(true);

@@ -5,6 +5,8 @@
 //! compares. Needs numpy and scikit-image: without them the test fails
 //! (`pip install scikit-image==0.26.0`), it never passes silently.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use newton_metrics::{psnr, ssim};
 use std::path::Path;
 use std::process::Command;
@@ -82,9 +84,21 @@ fn pairs() -> Vec<Pair> {
     let (w3, h3) = (11, 13);
     let c = noise(w3 * h3 * 3, 5);
     vec![
-        Pair { name: "37x29 noise vs blurred+noisy", width: w1, height: h1, test: degrade(&a, w1, h1, 20, 2), gt: a.clone() },
+        Pair {
+            name: "37x29 noise vs blurred+noisy",
+            width: w1,
+            height: h1,
+            test: degrade(&a, w1, h1, 20, 2),
+            gt: a.clone(),
+        },
         Pair { name: "37x29 independent noise", width: w1, height: h1, gt: a, test: noise(w1 * h1 * 3, 3) },
-        Pair { name: "64x48 pattern vs blurred+noisy", width: w2, height: h2, test: degrade(&p, w2, h2, 12, 4), gt: p.clone() },
+        Pair {
+            name: "64x48 pattern vs blurred+noisy",
+            width: w2,
+            height: h2,
+            test: degrade(&p, w2, h2, 12, 4),
+            gt: p.clone(),
+        },
         Pair { name: "64x48 pattern vs itself", width: w2, height: h2, gt: p.clone(), test: p },
         Pair { name: "11x13 smallest window", width: w3, height: h3, test: degrade(&c, w3, h3, 30, 6), gt: c },
     ]
@@ -109,9 +123,10 @@ fn psnr_and_ssim_match_scikit_image() {
     }
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/skimage_metrics.py");
     let python = std::env::var("PYTHON").unwrap_or_else(|_| "python3".to_string());
-    let output = Command::new(&python).arg(&script).args(&args).output().unwrap_or_else(|e| {
-        panic!("cannot run {python} ({e}): this test needs Python 3 with scikit-image: {INSTALL}")
-    });
+    let output =
+        Command::new(&python).arg(&script).args(&args).output().unwrap_or_else(|e| {
+            panic!("cannot run {python} ({e}): this test needs Python 3 with scikit-image: {INSTALL}")
+        });
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(
         output.status.success(),
