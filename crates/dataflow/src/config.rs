@@ -265,7 +265,8 @@ mod tests {
         assert!(t.contains("mode = \"live\""), "{t}");
         assert!(t.contains("keyframe_translation = 0.5"), "{t}");
         assert!(t.contains("name = \"abc\""), "{t}");
-        assert_eq!(line_of_key(&t, "stages.tracker.keyframe_translation"), Some(6));
+        let line = t.lines().position(|l| l.starts_with("keyframe_translation")).unwrap() + 1;
+        assert_eq!(line_of_key(&t, "stages.tracker.keyframe_translation"), Some(line));
         assert!(apply_overrides(TEXT, &["run.mode.x=1".into()]).is_err());
         assert!(apply_overrides(TEXT, &["nokey".into()]).is_err());
     }
