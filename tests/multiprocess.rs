@@ -71,3 +71,51 @@ fn stages_in_separate_processes_through_zenohd_match_the_embedded_run() {
     // Lockstep: even the files agree, but for the recorded pipeline text.
     assert_ne!(a.pipeline_toml, b.pipeline_toml);
 }
+
+#[test]
+fn replay_publish_reaches_a_python_zenoh_subscriber() {
+    use std::io::{BufRead, BufReader};
+    let rec_dir = tempfile::tempdir().unwrap();
+    run_default(rec_dir.path(), &[]);
+    let rec = LoadedRecording::load(&rec_dir.path().join("run.mcap")).unwrap();
+    let total: usize = rec.topics.values().map(Vec::len).sum();
+
+    let port = free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let _router = Killed(
+        Command::new("zenohd")
+            .args(["--listen", &endpoint, "--no-multicast-scouting"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap_or_else(|e| panic!("zenohd is needed on PATH (cargo install zenohd --locked --version 1.10.2): {e}")),
+    );
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let mut py = python()
+        .arg(repo().join("tests/python/zenoh_count.py"))
+        .args([&endpoint, "newton/default/**", &total.to_string()])
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("python3 runs");
+    let mut lines = BufReader::new(py.stdout.take().unwrap()).lines();
+    let first = lines.next().and_then(|l| l.ok()).unwrap_or_default();
+    assert_eq!(first, "ready", "the python subscriber did not start (pip install eclipse-zenoh==1.10.2)");
+    run_ok(&[
+        "replay",
+        rec_dir.path().join("run.mcap").to_str().unwrap(),
+        "--publish",
+        "--speed",
+        "0",
+        "--set",
+        "bus.mode=client",
+        "--set",
+        &format!("bus.connect=[\"{endpoint}\"]"),
+    ]);
+    let counts: serde_json::Value = serde_json::from_str(&lines.next().unwrap().unwrap()).unwrap();
+    assert!(py.wait().unwrap().success());
+    for (topic, msgs) in &rec.topics {
+        assert_eq!(counts[topic.key("default")].as_u64(), Some(msgs.len() as u64), "{}", topic.name());
+    }
+}
