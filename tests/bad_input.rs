@@ -1,6 +1,7 @@
 //! Bad input gets a clear message, a non-zero exit where it cannot go on,
 //! and never a panic.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 mod common;
 use common::*;
 use std::fs;

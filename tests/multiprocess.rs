@@ -1,6 +1,7 @@
 //! Every stage in its own `newton stage` process, joined through a real
 //! zenohd router on loopback, records the same messages as the embedded run.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 mod common;
 use common::*;
 use newton_dataflow::replay::LoadedRecording;

@@ -1,6 +1,7 @@
 //! End to end: the default job, determinism, replay checks, and what a
 //! recording looks like to the official Python MCAP reader.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 mod common;
 use common::*;
 use newton_dataflow::recorder::RunSummary;

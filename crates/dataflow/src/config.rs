@@ -135,7 +135,7 @@ impl RunConfig {
         if self.window == 0 {
             return Err(invalid(text, "run.window", "must be at least 1"));
         }
-        if !(self.live_speed >= 0.0) {
+        if self.live_speed.is_nan() || self.live_speed < 0.0 {
             return Err(invalid(text, "run.live_speed", "must be 0 (as fast as possible) or positive"));
         }
         Ok(())

@@ -3,6 +3,7 @@
 //! intended, bump `SCHEMA_VERSION` and regenerate with
 //! `GOLDEN_PRINT=1 cargo test --release -p newton-msgs --test golden -- --nocapture`.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 use newton_msgs::{decode, encode, pb, Message};
 
 fn header(stage: &str, seq: u64) -> pb::Header {

@@ -49,7 +49,7 @@ fn default_test_every() -> u64 {
 impl AllocatorConfig {
     pub fn validate(&self) -> Result<(), (String, String)> {
         let bad = |k: &str, why: &str| Err((format!("stages.allocator.{k}"), why.to_string()));
-        if !(self.d_th > 0.0) {
+        if self.d_th.is_nan() || self.d_th <= 0.0 {
             return bad("d_th", "must be a positive distance in metres");
         }
         if self.max_models == 0 {
@@ -107,7 +107,7 @@ impl ViewCentricAllocator {
     /// Places a new keyframe at `position` seeing `covisible` keyframes.
     pub fn on_keyframe(&mut self, keyframe: u64, position: DVec3, covisible: &[u64]) -> Decision {
         self.positions.insert(keyframe, position);
-        let role = if (keyframe + 1) % self.cfg.test_every == 0 { Role::Test } else { Role::Train };
+        let role = if (keyframe + 1).is_multiple_of(self.cfg.test_every) { Role::Test } else { Role::Train };
         let seen: BTreeSet<u64> = covisible.iter().filter_map(|k| self.primary.get(k).copied()).collect();
         let newest = seen.iter().next_back().copied();
         if role == Role::Test {

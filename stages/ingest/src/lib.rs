@@ -137,10 +137,10 @@ impl Stage for IngestStage {
         out.emit(topics::INGEST_FRAMES, |header| pb::RgbdFrame {
             header: Some(header),
             frame_index: frame.index,
-            camera: Some(camera.clone()),
+            camera: Some(camera),
             rgb: frame.rgb,
             depth,
-            gt_pose: gt_pose.clone(),
+            gt_pose,
             source: frame.source,
         })?;
         let (emitted, skipped) = (self.emitted, self.skipped);

@@ -64,10 +64,10 @@ impl TrackerConfig {
     /// Checks values; the error names the key.
     pub fn validate(&self) -> Result<(), (String, String)> {
         let bad = |k: &str, why: &str| Err((format!("stages.tracker.{k}"), why.to_string()));
-        if !(self.keyframe_translation >= 0.0) {
+        if self.keyframe_translation.is_nan() || self.keyframe_translation < 0.0 {
             return bad("keyframe_translation", "must be a distance in metres, 0 or more");
         }
-        if !(self.keyframe_rotation_deg >= 0.0) {
+        if self.keyframe_rotation_deg.is_nan() || self.keyframe_rotation_deg < 0.0 {
             return bad("keyframe_rotation_deg", "must be an angle in degrees, 0 or more");
         }
         if !(0.0..=1.0).contains(&self.covisibility_min) {
@@ -76,7 +76,7 @@ impl TrackerConfig {
         if self.covisibility_stride == 0 {
             return bad("covisibility_stride", "must be at least 1");
         }
-        if !(self.depth_tolerance > 0.0) {
+        if self.depth_tolerance.is_nan() || self.depth_tolerance <= 0.0 {
             return bad("depth_tolerance", "must be positive");
         }
         Ok(())
