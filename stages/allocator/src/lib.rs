@@ -79,45 +79,48 @@ pub struct Decision {
     pub role: Role,
 }
 
-struct Model {
-    anchor_keyframe: u64,
+/// Everything the allocator remembers, as saved by [`Stage::snapshot`].
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, Deserialize)]
+struct State {
+    /// Anchor keyframe of each model, by model id.
+    anchors: Vec<u64>,
+    primary: BTreeMap<u64, u64>,
+    positions: BTreeMap<u64, [f64; 3]>,
 }
 
 pub struct ViewCentricAllocator {
     cfg: AllocatorConfig,
-    models: Vec<Model>,
-    primary: BTreeMap<u64, u64>,
-    positions: BTreeMap<u64, DVec3>,
+    state: State,
 }
 
 impl ViewCentricAllocator {
     pub fn new(cfg: AllocatorConfig) -> Self {
-        ViewCentricAllocator { cfg, models: Vec::new(), primary: BTreeMap::new(), positions: BTreeMap::new() }
+        ViewCentricAllocator { cfg, state: State::default() }
     }
 
     pub fn models(&self) -> usize {
-        self.models.len()
+        self.state.anchors.len()
     }
 
     fn anchor_distance(&self, model: u64, p: DVec3) -> f64 {
-        let a = self.models[model as usize].anchor_keyframe;
-        self.positions.get(&a).map_or(f64::INFINITY, |q| q.distance(p))
+        let a = self.state.anchors[model as usize];
+        self.state.positions.get(&a).map_or(f64::INFINITY, |q| DVec3::from_array(*q).distance(p))
     }
 
     /// Places a new keyframe at `position` seeing `covisible` keyframes.
     pub fn on_keyframe(&mut self, keyframe: u64, position: DVec3, covisible: &[u64]) -> Decision {
-        self.positions.insert(keyframe, position);
+        self.state.positions.insert(keyframe, position.to_array());
         let role = if (keyframe + 1).is_multiple_of(self.cfg.test_every) { Role::Test } else { Role::Train };
-        let seen: BTreeSet<u64> = covisible.iter().filter_map(|k| self.primary.get(k).copied()).collect();
+        let seen: BTreeSet<u64> = covisible.iter().filter_map(|k| self.state.primary.get(k).copied()).collect();
         let newest = seen.iter().next_back().copied();
         if role == Role::Test {
             let primary = newest.or_else(|| self.nearest(position));
             return Decision { keyframe, created: None, primary, extra: vec![], role };
         }
         let far = seen.iter().all(|&m| self.anchor_distance(m, position) > self.cfg.d_th);
-        let (created, primary, extra) = if far && self.models.len() < self.cfg.max_models {
-            let id = self.models.len() as u64;
-            self.models.push(Model { anchor_keyframe: keyframe });
+        let (created, primary, extra) = if far && self.models() < self.cfg.max_models {
+            let id = self.models() as u64;
+            self.state.anchors.push(keyframe);
             (Some((id, newest)), Some(id), seen.iter().copied().collect())
         } else if far && newest.is_none() {
             // At the cap and nothing covisible: the nearest anchor takes it.
@@ -127,18 +130,18 @@ impl ViewCentricAllocator {
             (None, p, seen.iter().copied().filter(|&m| Some(m) != p).collect())
         };
         if let Some(p) = primary {
-            self.primary.insert(keyframe, p);
+            self.state.primary.insert(keyframe, p);
         }
         Decision { keyframe, created, primary, extra, role }
     }
 
     fn nearest(&self, p: DVec3) -> Option<u64> {
-        (0..self.models.len() as u64).min_by(|&a, &b| self.anchor_distance(a, p).total_cmp(&self.anchor_distance(b, p)))
+        (0..self.models() as u64).min_by(|&a, &b| self.anchor_distance(a, p).total_cmp(&self.anchor_distance(b, p)))
     }
 
     /// Takes new keyframe positions after a global pose change.
     pub fn on_poses(&mut self, poses: impl IntoIterator<Item = (u64, DVec3)>) {
-        self.positions.extend(poses);
+        self.state.positions.extend(poses.into_iter().map(|(k, p)| (k, p.to_array())));
     }
 }
 
@@ -200,6 +203,16 @@ impl Stage for AllocatorStage {
             },
         })
     }
+
+    fn snapshot(&self) -> Option<Vec<u8>> {
+        serde_json::to_vec(&self.alloc.state).ok()
+    }
+
+    fn restore(&mut self, state: &[u8]) -> Result<()> {
+        self.alloc.state = serde_json::from_slice(state)
+            .map_err(|e| newton_dataflow::DataflowError::stage("allocator", format!("cannot restore: {e}")))?;
+        Ok(())
+    }
 }
 
 #[cfg(test)]
@@ -232,6 +245,43 @@ mod tests {
         let d9 = a.on_keyframe(9, x(5.0), &[]);
         assert_eq!((d9.role, d9.created), (Role::Test, None), "the tenth keyframe is a test view and creates nothing");
         assert_eq!(a.models(), 2);
+    }
+
+    #[test]
+    fn snapshot_and_restore_continue_identically() {
+        let cfg = AllocatorConfig { kind: AllocatorKind::ViewCentric, d_th: 0.3, max_models: 12, test_every: 10 };
+        let kf = |id: u64, x: f64, cov: &[u64]| {
+            let msg = pb::Keyframe {
+                header: Some(pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, seq: id, ..Default::default() }),
+                keyframe_id: id,
+                pose: Some(pb::Pose { tx: x, qw: 1.0, ..Default::default() }),
+                covisible: cov.iter().map(|&k| pb::Covisibility { keyframe_id: k, weight: 0.5 }).collect(),
+                ..Default::default()
+            };
+            Envelope { topic: topics::TRACKER_KEYFRAME, seq: id, stamp_ns: id, payload: newton_msgs::encode(&msg).into() }
+        };
+        let inputs: Vec<Envelope> = (0..12u64).map(|i| kf(i, i as f64 * 0.2, &(0..i).rev().take(1).collect::<Vec<_>>())).collect();
+        let run = |stage: &mut AllocatorStage, msgs: &[Envelope], out: &mut Outbox| {
+            for m in msgs {
+                out.consume(m);
+                stage.on_message(m, out).unwrap();
+            }
+        };
+        let mut whole = AllocatorStage::new(&cfg);
+        let mut out = Outbox::new("allocator", whole.outputs());
+        run(&mut whole, &inputs, &mut out);
+        let expected: Vec<_> = out.take().into_iter().map(|e| e.payload).collect();
+
+        let mut first = AllocatorStage::new(&cfg);
+        let mut out = Outbox::new("allocator", first.outputs());
+        run(&mut first, &inputs[..5], &mut out);
+        let saved = first.snapshot().unwrap();
+        let mut second = AllocatorStage::new(&cfg);
+        second.restore(&saved).unwrap();
+        run(&mut second, &inputs[5..], &mut out);
+        let got: Vec<_> = out.take().into_iter().map(|e| e.payload).collect();
+        assert_eq!(got, expected);
+        assert!(second.restore(b"not json").is_err());
     }
 
     #[test]

@@ -5,6 +5,7 @@
 use newton_geom::{Camera, Pose};
 
 /// A keyframe's pose and a subsampled copy of its depth.
+#[derive(Debug, Clone, PartialEq)]
 pub struct DepthKeyframe {
     pub id: u64,
     pose: Pose,
@@ -64,5 +65,35 @@ impl DepthKeyframe {
         } else {
             seen as f64 / valid as f64
         }
+    }
+}
+
+/// [`DepthKeyframe`] in a serialisable form (tracker snapshots).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct SavedKeyframe {
+    id: u64,
+    pose: [f64; 7],
+    camera: (u32, u32, f64, f64, f64, f64),
+    stride: u32,
+    samples: Vec<f32>,
+}
+
+impl From<&DepthKeyframe> for SavedKeyframe {
+    fn from(k: &DepthKeyframe) -> Self {
+        let c = k.camera;
+        SavedKeyframe { id: k.id, pose: k.pose.to_tum(), camera: (c.width, c.height, c.fx, c.fy, c.cx, c.cy), stride: k.stride, samples: k.samples.clone() }
+    }
+}
+
+impl SavedKeyframe {
+    pub fn restore(self) -> Option<DepthKeyframe> {
+        let (width, height, fx, fy, cx, cy) = self.camera;
+        let camera = Camera { width, height, fx, fy, cx, cy };
+        let stride = self.stride.max(1);
+        let (cols, rows) = (width.div_ceil(stride), height.div_ceil(stride));
+        if self.samples.len() != (cols * rows) as usize {
+            return None;
+        }
+        Some(DepthKeyframe { id: self.id, pose: Pose::from_tum(self.pose)?, camera, stride, samples: self.samples, cols, rows })
     }
 }

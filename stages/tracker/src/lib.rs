@@ -10,7 +10,7 @@
 
 pub mod covisibility;
 
-use covisibility::DepthKeyframe;
+use covisibility::{DepthKeyframe, SavedKeyframe};
 use newton_dataflow::{DataflowError, Envelope, Outbox, Result, Stage};
 use newton_geom::{Camera, Pose};
 use newton_msgs::{foxglove_msgs, pb, topics, Topic};
@@ -144,6 +144,14 @@ impl TrackerStage {
     }
 }
 
+/// What the tracker stage remembers, as saved by [`Stage::snapshot`].
+#[derive(serde::Serialize, serde::Deserialize)]
+struct SavedTracker {
+    frames: u64,
+    last_pose: Option<[f64; 7]>,
+    keyframes: Vec<SavedKeyframe>,
+}
+
 impl Stage for TrackerStage {
     fn name(&self) -> &str {
         "tracker"
@@ -191,6 +199,26 @@ impl Stage for TrackerStage {
             is_keyframe: kf.is_some(),
         })
     }
+
+    fn snapshot(&self) -> Option<Vec<u8>> {
+        let t = &self.tracker;
+        let saved = SavedTracker {
+            frames: self.frames,
+            last_pose: t.last_pose.map(|p| p.to_tum()),
+            keyframes: t.keyframes.iter().map(SavedKeyframe::from).collect(),
+        };
+        serde_json::to_vec(&saved).ok()
+    }
+
+    fn restore(&mut self, state: &[u8]) -> Result<()> {
+        let bad = |why: String| DataflowError::stage("tracker", format!("cannot restore: {why}"));
+        let saved: SavedTracker = serde_json::from_slice(state).map_err(|e| bad(e.to_string()))?;
+        let keyframes = saved.keyframes.into_iter().map(|k| k.restore()).collect::<Option<Vec<_>>>().ok_or_else(|| bad("a keyframe is malformed".into()))?;
+        self.frames = saved.frames;
+        self.tracker.keyframes = keyframes;
+        self.tracker.last_pose = saved.last_pose.and_then(Pose::from_tum);
+        Ok(())
+    }
 }
 
 #[cfg(test)]
@@ -231,6 +259,42 @@ mod tests {
         assert!(k2.covisible.is_empty(), "5 m away sees nothing in common");
         let turned = Pose::new(DQuat::from_rotation_y(15f64.to_radians()), DVec3::new(5.0, 0.0, 0.0));
         assert!(t.track(turned, &cam, &depth).is_some(), "15 degrees of rotation make a keyframe");
+    }
+
+    #[test]
+    fn snapshot_and_restore_continue_identically() {
+        let cam = pb::Camera { width: 32, height: 24, fx: 25.0, fy: 25.0, cx: 15.5, cy: 11.5 };
+        let frame = |i: u64| {
+            let msg = pb::RgbdFrame {
+                header: Some(pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, seq: i, stamp_ns: i, ..Default::default() }),
+                frame_index: i,
+                camera: Some(cam),
+                rgb: vec![0; 32 * 24 * 3],
+                depth: newton_msgs::codec::depth_to_bytes(&vec![2.0; 32 * 24]),
+                gt_pose: Some(pb::Pose { tx: i as f64 * 0.15, qw: 1.0, ..Default::default() }),
+                source: String::new(),
+            };
+            Envelope { topic: topics::INGEST_FRAMES, seq: i, stamp_ns: i, payload: newton_msgs::encode(&msg).into() }
+        };
+        let inputs: Vec<Envelope> = (0..8).map(frame).collect();
+        let run = |stage: &mut TrackerStage, msgs: &[Envelope], out: &mut Outbox| {
+            for m in msgs {
+                out.consume(m);
+                stage.on_message(m, out).unwrap();
+            }
+        };
+        let mut whole = TrackerStage::new(&cfg());
+        let mut out = Outbox::new("tracker", whole.outputs());
+        run(&mut whole, &inputs, &mut out);
+        let expected: Vec<_> = out.take().into_iter().map(|e| e.payload).collect();
+        let mut first = TrackerStage::new(&cfg());
+        let mut out = Outbox::new("tracker", first.outputs());
+        run(&mut first, &inputs[..3], &mut out);
+        let mut second = TrackerStage::new(&cfg());
+        second.restore(&first.snapshot().unwrap()).unwrap();
+        run(&mut second, &inputs[3..], &mut out);
+        let got: Vec<_> = out.take().into_iter().map(|e| e.payload).collect();
+        assert_eq!(got, expected);
     }
 
     #[test]
