@@ -6,6 +6,7 @@
 //! and the runtime live in their own crates; this binary only wires them.
 
 mod compare;
+mod eval_trajectory;
 mod inspect;
 mod launch;
 mod pipeline;
@@ -74,6 +75,22 @@ enum Command {
     },
     /// Put two runs' summaries side by side (run folders or summary.json files).
     Compare { a: PathBuf, b: PathBuf },
+    /// Trajectory error of EST against ground truth GT (TUM format files):
+    /// ATE RMSE after Horn alignment and RPE, as the TUM benchmark defines them.
+    ///
+    /// With --json the last line is {"ate_rmse": m, "pairs": n, "rpe_trans_rmse": m, "rpe_rot_rmse_deg": deg}.
+    EvalTrajectory {
+        gt: PathBuf,
+        est: PathBuf,
+        #[arg(long)]
+        json: bool,
+        /// Largest timestamp difference (s) for associating poses.
+        #[arg(long, default_value_t = 0.02)]
+        max_dt: f64,
+        /// RPE frame delta.
+        #[arg(long, default_value_t = 1)]
+        delta: usize,
+    },
 }
 
 fn main() {
@@ -85,6 +102,7 @@ fn main() {
         Command::Replay(args) => replay_cmd::replay(args),
         Command::Inspect { file, json } => inspect::inspect(&file, json),
         Command::Compare { a, b } => compare::compare(&a, &b),
+        Command::EvalTrajectory { gt, est, json, max_dt, delta } => eval_trajectory::eval_trajectory(&gt, &est, json, max_dt, delta),
     };
     match result {
         Ok(code) => std::process::exit(code),

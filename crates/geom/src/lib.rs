@@ -1,7 +1,10 @@
 //! Geometry shared by every stage: rigid transforms (SE(3)), pinhole
 //! cameras, and depth conversions. Poses are `world_from_camera`
 //! (p_world = R p_camera + t) and cameras use the OpenCV convention
-//! (x right, y down, z forward). No message, bus or file format lives here.
+//! (x right, y down, z forward), and trajectory evaluation ([`trajectory`]:
+//! TUM files, association, ATE and RPE). No message or bus lives here.
+
+pub mod trajectory;
 
 use glam::{DMat3, DQuat, DVec3};
 
