@@ -11,6 +11,18 @@ pub enum IngestKind {
     Folder,
     /// TUM RGB-D: `rgb.txt`, `depth.txt`, optional `groundtruth.txt`.
     Tum,
+    /// Replica as distributed with NICE-SLAM: `results/frame*.jpg`,
+    /// `results/depth*.png`, `traj.txt`.
+    Replica,
+    /// ScanNet exported frames: `color/N.jpg`, `depth/N.png`, `pose/N.txt`,
+    /// `intrinsic/intrinsic_depth.txt`.
+    Scannet,
+    /// ICL-NUIM as Open3D ships it: `rgbd.match`, `color/`, `depth/`,
+    /// `trajectory.log`, `camera_primesense.json`.
+    IclNuim,
+    /// An MCAP file: a NEWTON recording's `ingest/frames`, else Foxglove
+    /// `RawImage` / `CompressedImage` topics.
+    Mcap,
 }
 
 impl IngestKind {
@@ -18,6 +30,10 @@ impl IngestKind {
         match self {
             IngestKind::Folder => "folder",
             IngestKind::Tum => "tum",
+            IngestKind::Replica => "replica",
+            IngestKind::Scannet => "scannet",
+            IngestKind::IclNuim => "icl-nuim",
+            IngestKind::Mcap => "mcap",
         }
     }
 
@@ -26,6 +42,12 @@ impl IngestKind {
         match self {
             IngestKind::Folder => Some(0.001),
             IngestKind::Tum => Some(1.0 / 5000.0),
+            IngestKind::Replica => Some(1.0 / 6553.5),
+            IngestKind::Scannet => Some(0.001),
+            IngestKind::IclNuim => Some(0.001),
+            // Only used for Foxglove `16UC1` depth (millimetres by convention);
+            // NEWTON frames and `32FC1` images are in metres already.
+            IngestKind::Mcap => Some(0.001),
         }
     }
 }
@@ -34,9 +56,10 @@ impl IngestKind {
 #[serde(deny_unknown_fields)]
 pub struct IngestConfig {
     pub kind: IngestKind,
-    /// The data set folder.
+    /// The data set folder (the `.mcap` file for kind `mcap`).
     pub path: PathBuf,
     /// Pinhole intrinsics `[fx, fy, cx, cy]` in pixels (else from the data set).
+    /// They describe the images as stored (before `crop` and `resize`).
     #[serde(default)]
     pub intrinsics: Option<[f64; 4]>,
     /// Metres per depth unit (else the format's default).
@@ -54,6 +77,20 @@ pub struct IngestConfig {
     /// Also publish the Foxglove mirrors (image, depth, calibration, gt pose).
     #[serde(default = "default_foxglove")]
     pub foxglove: bool,
+    /// Pixels cropped from every edge of colour and depth (before `resize`).
+    #[serde(default)]
+    pub crop: u32,
+    /// `[width, height]` to resize every frame to (after `crop`): colour
+    /// bilinear, depth nearest (0 = no depth stays 0). None keeps the size.
+    #[serde(default)]
+    pub resize: Option<[u32; 2]>,
+    /// Kind `mcap`: the colour topic (Foxglove `RawImage` / `CompressedImage`),
+    /// or the `ingest/frames` topic of a recording that holds several runs.
+    #[serde(default)]
+    pub color_topic: Option<String>,
+    /// Kind `mcap`: the Foxglove `RawImage` depth topic (`16UC1` or `32FC1`).
+    #[serde(default)]
+    pub depth_topic: Option<String>,
 }
 
 fn default_rate_hz() -> f64 {
@@ -65,6 +102,9 @@ fn default_stride() -> usize {
 fn default_foxglove() -> bool {
     true
 }
+
+/// Largest `resize` side accepted.
+pub const MAX_SIDE: u32 = 16384;
 
 impl IngestConfig {
     /// A config with every default, for `kind` at `path`.
@@ -78,13 +118,17 @@ impl IngestConfig {
             max_frames: 0,
             stride: default_stride(),
             foxglove: default_foxglove(),
+            crop: 0,
+            resize: None,
+            color_topic: None,
+            depth_topic: None,
         }
     }
 
     /// Checks the values; the message names the offending key.
     pub fn validate(&self) -> Result<(), String> {
         if self.path.as_os_str().is_empty() {
-            return Err("stages.ingest.path: must name the data set folder".into());
+            return Err("stages.ingest.path: must name the data set folder (the .mcap file for kind \"mcap\")".into());
         }
         if let Some([fx, fy, cx, cy]) = self.intrinsics {
             if !(fx.is_finite() && fx > 0.0 && fy.is_finite() && fy > 0.0) {
@@ -106,6 +150,26 @@ impl IngestConfig {
         }
         if self.stride < 1 {
             return Err("stages.ingest.stride: must be at least 1".into());
+        }
+        if self.crop > MAX_SIDE / 2 {
+            return Err(format!("stages.ingest.crop: {} pixels from every edge is more than any image has", self.crop));
+        }
+        if let Some([w, h]) = self.resize {
+            if w == 0 || h == 0 || w > MAX_SIDE || h > MAX_SIDE {
+                return Err(format!("stages.ingest.resize: [width, height] must both be in 1..={MAX_SIDE} (got [{w}, {h}])"));
+            }
+        }
+        for (key, value) in [("color_topic", &self.color_topic), ("depth_topic", &self.depth_topic)] {
+            match value {
+                Some(t) if self.kind != IngestKind::Mcap => {
+                    return Err(format!(
+                        "stages.ingest.{key}: only kind \"mcap\" reads topics (kind is \"{}\", {key} = {t:?})",
+                        self.kind.as_str()
+                    ));
+                }
+                Some(t) if t.trim().is_empty() => return Err(format!("stages.ingest.{key}: must name a topic (got an empty string)")),
+                _ => {}
+            }
         }
         Ok(())
     }

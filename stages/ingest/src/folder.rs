@@ -50,14 +50,8 @@ pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64, rate_hz:
             IngestError::file(&dir.join(format!("depth/{number}.pgm")), format!("missing (frame {number} of {n})"))
         })?;
         let index = i as u64;
-        entries.push(Entry {
-            index,
-            stamp_ns: virtual_stamp(index, rate_hz),
-            source: relative(dir, &color),
-            color,
-            depth,
-            gt_pose,
-        });
+        let source = relative(dir, &color);
+        entries.push(Entry::files(index, virtual_stamp(index, rate_hz), color, depth, gt_pose, source));
     }
     Ok(Reader::new(entries, intrinsics, depth_scale))
 }

@@ -1,13 +1,17 @@
 //! The ingest stage: the dataflow's only source. It reads an RGB-D data set
 //! from disk ([`folder`] for a plain color/depth/pose folder, [`tum`] for
-//! TUM RGB-D), turns every frame into RGB8 colour, z-depth in metres, pinhole
-//! intrinsics and the optional ground-truth pose, and publishes them on
-//! `ingest/frames` with a running `ingest/status`, plus Foxglove mirrors of
-//! the images, calibration and ground truth for viewers. It owns the file
-//! formats, their validation (every error names the file or config key),
-//! the depth scales, the association of colour, depth and ground truth by
-//! timestamp, and the stamps: data set time, or a virtual clock at
-//! `rate_hz` for data without timestamps. No wall clock, no randomness.
+//! TUM RGB-D, [`replica`] for Replica in NICE-SLAM's layout, [`scannet`]
+//! for ScanNet exported frames, [`icl`] for ICL-NUIM in Open3D's layout,
+//! [`mod@mcap`] for NEWTON recordings and Foxglove image topics), turns every
+//! frame into RGB8 colour, z-depth in metres, pinhole intrinsics and the
+//! optional ground-truth pose, optionally crops and resizes it, and
+//! publishes it on `ingest/frames` with a running `ingest/status`, plus
+//! Foxglove mirrors of the images, calibration and ground truth for viewers.
+//! It owns the file formats, their validation (every error names the file or
+//! config key), the depth scales, the association of colour, depth and
+//! ground truth by timestamp, and the stamps: data set time, or a virtual
+//! clock at `rate_hz` for data without timestamps. No wall clock, no
+//! randomness.
 //!
 //! The readers ([`reader::Reader`]) are plain code with no bus; the
 //! [`IngestStage`] only adapts them to the [`Stage`] trait. It must not know
@@ -15,11 +19,15 @@
 
 pub mod config;
 pub mod folder;
+pub mod icl;
+pub mod mcap;
 pub mod reader;
+pub mod replica;
+pub mod scannet;
 pub mod tum;
 
 pub use config::{IngestConfig, IngestKind};
-pub use reader::{Entry, Frame, IngestError, Reader};
+pub use reader::{Entry, EntryData, Frame, IngestError, Reader};
 
 use newton_dataflow::{DataflowError, Outbox, Produced, Result, Stage};
 use newton_msgs::{codec::depth_to_bytes, foxglove_msgs, pb, topics, Topic};

@@ -7,8 +7,10 @@
 //! one frame at a time by [`Reader::load`].
 
 use crate::config::{IngestConfig, IngestKind};
+use crate::mcap::{McapFrame, McapSource};
 use newton_geom::{Camera, Pose};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// One RGB-D frame as read from disk.
 #[derive(Debug, Clone, PartialEq)]
@@ -50,17 +52,50 @@ impl IngestError {
     }
 }
 
+/// Where the images of an [`Entry`] are.
+#[derive(Debug, Clone, PartialEq)]
+pub enum EntryData {
+    /// A colour and a depth image file.
+    Files { color: PathBuf, depth: PathBuf },
+    /// Messages of the MCAP file the reader opened.
+    Mcap(McapFrame),
+}
+
 /// One frame of a sequence, before its images are read.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Entry {
     pub index: u64,
     pub stamp_ns: u64,
-    pub color: PathBuf,
-    pub depth: PathBuf,
+    pub data: EntryData,
     /// `Err(why)`: the frame must be skipped (non-finite ground truth...).
     pub gt_pose: Result<Option<Pose>, String>,
-    /// The colour file relative to the data set folder.
+    /// The colour file relative to the data set folder (or the message).
     pub source: String,
+}
+
+impl Entry {
+    /// An entry of two image files.
+    pub fn files(index: u64, stamp_ns: u64, color: PathBuf, depth: PathBuf, gt_pose: Result<Option<Pose>, String>, source: String) -> Entry {
+        Entry { index, stamp_ns, data: EntryData::Files { color, depth }, gt_pose, source }
+    }
+
+    /// The colour image file, for entries read from files.
+    pub fn color_path(&self) -> Option<&Path> {
+        match &self.data {
+            EntryData::Files { color, .. } => Some(color),
+            EntryData::Mcap(_) => None,
+        }
+    }
+}
+
+/// Intrinsics known to hold for one image size only (format defaults, or a
+/// calibration file that states its size).
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct ExpectedSize {
+    pub width: u32,
+    pub height: u32,
+    /// Where the intrinsics come from, for the error message.
+    pub origin: String,
 }
 
 /// An opened data set: its frames, intrinsics and depth scale.
@@ -71,6 +106,12 @@ pub struct Reader {
     depth_scale: f64,
     next: usize,
     skipped: u64,
+    /// ScanNet: resize colour to the depth image's size when they differ.
+    color_to_depth: bool,
+    expected_size: Option<ExpectedSize>,
+    crop: u32,
+    resize: Option<[u32; 2]>,
+    mcap: Option<Arc<McapSource>>,
 }
 
 impl Reader {
@@ -78,14 +119,47 @@ impl Reader {
     pub fn open(cfg: &IngestConfig) -> Result<Reader, IngestError> {
         cfg.validate().map_err(IngestError::Config)?;
         let scale = cfg.effective_depth_scale().map_err(IngestError::Config)?;
-        match cfg.kind {
+        let mut reader = match cfg.kind {
             IngestKind::Folder => crate::folder::open(&cfg.path, cfg.intrinsics, scale, cfg.rate_hz),
             IngestKind::Tum => crate::tum::open(&cfg.path, cfg.intrinsics, scale),
-        }
+            IngestKind::Replica => crate::replica::open(&cfg.path, cfg.intrinsics, scale, cfg.rate_hz),
+            IngestKind::Scannet => crate::scannet::open(&cfg.path, cfg.intrinsics, scale, cfg.rate_hz),
+            IngestKind::IclNuim => crate::icl::open(&cfg.path, cfg.intrinsics, scale, cfg.rate_hz),
+            IngestKind::Mcap => crate::mcap::open(cfg, scale),
+        }?;
+        reader.crop = cfg.crop;
+        reader.resize = cfg.resize;
+        Ok(reader)
     }
 
     pub(crate) fn new(entries: Vec<Entry>, intrinsics: [f64; 4], depth_scale: f64) -> Reader {
-        Reader { entries, intrinsics, depth_scale, next: 0, skipped: 0 }
+        Reader {
+            entries,
+            intrinsics,
+            depth_scale,
+            next: 0,
+            skipped: 0,
+            color_to_depth: false,
+            expected_size: None,
+            crop: 0,
+            resize: None,
+            mcap: None,
+        }
+    }
+
+    pub(crate) fn with_color_to_depth(mut self) -> Reader {
+        self.color_to_depth = true;
+        self
+    }
+
+    pub(crate) fn with_expected_size(mut self, size: Option<ExpectedSize>) -> Reader {
+        self.expected_size = size;
+        self
+    }
+
+    pub(crate) fn with_mcap(mut self, source: McapSource) -> Reader {
+        self.mcap = Some(Arc::new(source));
+        self
     }
 
     /// Every frame of the sequence, skipped ones included.
@@ -93,7 +167,8 @@ impl Reader {
         &self.entries
     }
 
-    /// `[fx, fy, cx, cy]` in use.
+    /// `[fx, fy, cx, cy]` of the images as stored (before crop and resize;
+    /// for a NEWTON recording, those of its first frame).
     pub fn intrinsics(&self) -> [f64; 4] {
         self.intrinsics
     }
@@ -108,27 +183,180 @@ impl Reader {
         self.skipped
     }
 
-    /// Reads the images of `entry`. Errors for a frame to skip too.
-    pub fn load(&self, entry: &Entry) -> Result<Frame, IngestError> {
-        let gt_pose = entry.gt_pose.clone().map_err(|why| IngestError::file(&entry.color, why))?;
-        let (w, h, rgb) = load_color(&entry.color)?;
-        let (dw, dh, depth) = load_depth(&entry.depth, self.depth_scale)?;
-        if (w, h) != (dw, dh) {
-            return Err(IngestError::file(
-                &entry.depth,
-                format!("depth is {dw}x{dh} but its colour image {} is {w}x{h}", entry.color.display()),
-            ));
+    /// The file to name in an error about `entry`.
+    pub fn entry_path(&self, entry: &Entry) -> PathBuf {
+        match (&entry.data, &self.mcap) {
+            (EntryData::Files { color, .. }, _) => color.clone(),
+            (EntryData::Mcap(_), Some(m)) => m.path.clone(),
+            (EntryData::Mcap(_), None) => PathBuf::from(&entry.source),
         }
-        let [fx, fy, cx, cy] = self.intrinsics;
+    }
+
+    /// Reads the images of `entry`, then applies `crop` and `resize`.
+    /// Errors for a frame to skip too.
+    pub fn load(&self, entry: &Entry) -> Result<Frame, IngestError> {
+        let gt_pose = entry.gt_pose.clone().map_err(|why| IngestError::file(&self.entry_path(entry), why))?;
+        let raw = match &entry.data {
+            EntryData::Files { color, depth } => self.load_files(color, depth)?,
+            EntryData::Mcap(m) => match &self.mcap {
+                Some(source) => source.load(m, self.depth_scale)?,
+                None => return Err(IngestError::file(&self.entry_path(entry), "an MCAP entry in a reader without an MCAP file")),
+            },
+        };
+        if let Some(e) = &self.expected_size {
+            if (raw.camera.width, raw.camera.height) != (e.width, e.height) {
+                return Err(IngestError::file(
+                    &raw.path,
+                    format!(
+                        "the image is {}x{} but {} are for {}x{}; set stages.ingest.intrinsics = [fx, fy, cx, cy] for this size",
+                        raw.camera.width, raw.camera.height, e.origin, e.width, e.height
+                    ),
+                ));
+            }
+        }
+        let raw = apply_crop(raw, self.crop)?;
+        let raw = match self.resize {
+            Some([w, h]) => apply_resize(raw, w, h),
+            None => raw,
+        };
         Ok(Frame {
             index: entry.index,
             stamp_ns: entry.stamp_ns,
-            camera: Camera { width: w, height: h, fx, fy, cx, cy },
-            rgb,
-            depth,
+            camera: raw.camera,
+            rgb: raw.rgb,
+            depth: raw.depth,
             gt_pose,
             source: entry.source.clone(),
         })
+    }
+
+    fn load_files(&self, color: &Path, depth: &Path) -> Result<RawFrame, IngestError> {
+        let (mut w, mut h, mut rgb) = load_color(color)?;
+        let (dw, dh, depth_m) = load_depth(depth, self.depth_scale)?;
+        if (w, h) != (dw, dh) {
+            if !self.color_to_depth {
+                return Err(IngestError::file(depth, format!("depth is {dw}x{dh} but its colour image {} is {w}x{h}", color.display())));
+            }
+            // ScanNet: colour (1296x968) is brought to the depth size (640x480),
+            // whose intrinsics are the ones in use.
+            rgb = resize_rgb(&rgb, w, h, dw, dh);
+            (w, h) = (dw, dh);
+        }
+        let [fx, fy, cx, cy] = self.intrinsics;
+        Ok(RawFrame { camera: Camera { width: w, height: h, fx, fy, cx, cy }, rgb, depth: depth_m, path: color.to_path_buf() })
+    }
+}
+
+/// Decoded images before crop and resize.
+#[derive(Debug, Clone)]
+pub(crate) struct RawFrame {
+    pub camera: Camera,
+    pub rgb: Vec<u8>,
+    pub depth: Vec<f32>,
+    /// The file to name in errors.
+    pub path: PathBuf,
+}
+
+fn apply_crop(raw: RawFrame, crop: u32) -> Result<RawFrame, IngestError> {
+    if crop == 0 {
+        return Ok(raw);
+    }
+    let c = raw.camera;
+    if 2 * crop >= c.width || 2 * crop >= c.height {
+        return Err(IngestError::Config(format!(
+            "stages.ingest.crop: {crop} pixels from every edge leaves nothing of the {}x{} image {}",
+            c.width,
+            c.height,
+            raw.path.display()
+        )));
+    }
+    let (w, h, k) = (c.width as usize, c.height as usize, crop as usize);
+    let (nw, nh) = (w - 2 * k, h - 2 * k);
+    let mut rgb = Vec::with_capacity(nw * nh * 3);
+    let mut depth = Vec::with_capacity(nw * nh);
+    for y in k..h - k {
+        rgb.extend_from_slice(&raw.rgb[(y * w + k) * 3..(y * w + k + nw) * 3]);
+        depth.extend_from_slice(&raw.depth[y * w + k..y * w + k + nw]);
+    }
+    Ok(RawFrame { camera: c.cropped(crop), rgb, depth, path: raw.path })
+}
+
+fn apply_resize(raw: RawFrame, w: u32, h: u32) -> RawFrame {
+    let c = raw.camera;
+    if (c.width, c.height) == (w, h) {
+        return raw;
+    }
+    RawFrame {
+        camera: c.scaled(w, h),
+        rgb: resize_rgb(&raw.rgb, c.width, c.height, w, h),
+        depth: resize_depth_nearest(&raw.depth, c.width, c.height, w, h),
+        path: raw.path,
+    }
+}
+
+/// Bilinear resize of an RGB8 image (the `image` crate's triangle filter:
+/// pixel centres at half-integers, as [`Camera::scaled`] assumes; when
+/// shrinking, the kernel widens with the scale factor, so every source pixel
+/// contributes, as PIL's BILINEAR does).
+pub fn resize_rgb(rgb: &[u8], w: u32, h: u32, nw: u32, nh: u32) -> Vec<u8> {
+    match image::RgbImage::from_raw(w, h, rgb.to_vec()) {
+        Some(img) => image::imageops::resize(&img, nw, nh, image::imageops::FilterType::Triangle).into_raw(),
+        // Unreachable for buffers this crate decoded; keep the size contract.
+        None => vec![0; nw as usize * nh as usize * 3],
+    }
+}
+
+/// Nearest-neighbour resize of a depth image: every output pixel is one
+/// source pixel (the one under its centre), so no depth is blended across
+/// edges and 0 (no measurement) stays 0.
+pub fn resize_depth_nearest(depth: &[f32], w: u32, h: u32, nw: u32, nh: u32) -> Vec<f32> {
+    let src = |out: u32, n: u32, total: u32| -> usize {
+        let s = ((f64::from(out) + 0.5) * f64::from(total) / f64::from(n)).floor() as u32;
+        s.min(total - 1) as usize
+    };
+    let xs: Vec<usize> = (0..nw).map(|x| src(x, nw, w)).collect();
+    let mut out = Vec::with_capacity(nw as usize * nh as usize);
+    for y in 0..nh {
+        let row = src(y, nh, h) * w as usize;
+        out.extend(xs.iter().map(|&x| depth.get(row + x).copied().unwrap_or(0.0)));
+    }
+    out
+}
+
+/// A row-major 4x4 camera_to_world (= world_from_camera) matrix as a pose,
+/// or why it is not one (non-finite entries, such as ScanNet's `-inf`
+/// frames; a bottom row other than `0 0 0 1`; no rotation).
+pub fn pose_from_matrix(m: &[f64; 16]) -> Result<Pose, String> {
+    if m.iter().any(|x| !x.is_finite()) {
+        return Err("non-finite pose matrix".into());
+    }
+    let bottom = [m[12], m[13], m[14], m[15]];
+    if bottom.iter().zip([0.0, 0.0, 0.0, 1.0]).any(|(a, b)| (a - b).abs() > 1e-6) {
+        return Err(format!("pose matrix bottom row is {bottom:?}, not [0, 0, 0, 1]"));
+    }
+    let rows = [[m[0], m[1], m[2], m[3]], [m[4], m[5], m[6], m[7]], [m[8], m[9], m[10], m[11]]];
+    Pose::from_rows(&rows).ok_or_else(|| "pose matrix has no rotation (not orthonormal, or a reflection)".to_string())
+}
+
+/// Every whitespace-separated number of `text` (`nan` and `inf` parse).
+pub(crate) fn parse_all_numbers(text: &str) -> Result<Vec<f64>, String> {
+    text.split_whitespace().map(|t| t.parse::<f64>().map_err(|_| format!("{t:?} is not a number"))).collect()
+}
+
+/// Reads a text file holding exactly 16 numbers (a 4x4 matrix, row-major).
+pub(crate) fn read_matrix_file(path: &Path) -> Result<[f64; 16], IngestError> {
+    let text = std::fs::read_to_string(path).map_err(|e| IngestError::file(path, format!("cannot read: {e}")))?;
+    let v = parse_all_numbers(&text).map_err(|why| IngestError::file(path, why))?;
+    v.try_into().map_err(|v: Vec<f64>| IngestError::file(path, format!("expected a 4x4 matrix (16 numbers), found {} numbers", v.len())))
+}
+
+/// Checks `[fx, fy, cx, cy]` read from a file.
+pub(crate) fn check_intrinsics(path: &Path, k: [f64; 4]) -> Result<[f64; 4], IngestError> {
+    let [fx, fy, cx, cy] = k;
+    if fx.is_finite() && fx > 0.0 && fy.is_finite() && fy > 0.0 && cx.is_finite() && cy.is_finite() {
+        Ok(k)
+    } else {
+        Err(IngestError::file(path, format!("fx and fy must be positive, cx and cy finite (got fx = {fx}, fy = {fy}, cx = {cx}, cy = {cy})")))
     }
 }
 

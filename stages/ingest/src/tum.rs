@@ -68,14 +68,7 @@ pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64) -> Resul
                 None => Err(format!("groundtruth.txt line {}: non-finite or degenerate pose", g.line)),
             },
         };
-        entries.push(Entry {
-            index: index as u64,
-            stamp_ns: r.stamp,
-            color,
-            depth: depth_path,
-            gt_pose,
-            source: r.file.clone(),
-        });
+        entries.push(Entry::files(index as u64, r.stamp, color, depth_path, gt_pose, r.file.clone()));
     }
     if entries.is_empty() {
         return Err(IngestError::file(&rgb_file, "no colour image has a depth image within 0.02 s in depth.txt"));
@@ -181,7 +174,7 @@ fn read_groundtruth(path: &Path) -> Result<Vec<GroundTruth>, IngestError> {
 /// `associate.py`: every (colour, depth) pair closer than [`MAX_DT_NS`],
 /// closest first (ties by colour then depth position), each image used at
 /// most once; returned in colour order.
-fn associate(rgb: &[u64], depth: &[u64]) -> Vec<(usize, usize)> {
+pub(crate) fn associate(rgb: &[u64], depth: &[u64]) -> Vec<(usize, usize)> {
     let mut candidates = Vec::new();
     for (i, &t) in rgb.iter().enumerate() {
         let lo = depth.partition_point(|&d| d + MAX_DT_NS <= t);

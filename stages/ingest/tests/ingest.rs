@@ -248,7 +248,7 @@ fn config_defaults_validation_and_unknown_keys() {
     assert!(cfg.validate().is_ok());
     let e = serde_json::from_str::<IngestConfig>(r#"{"kind": "folder", "path": "x", "strde": 2}"#).unwrap_err();
     assert!(e.to_string().contains("strde"), "{e}");
-    assert!(serde_json::from_str::<IngestConfig>(r#"{"kind": "replica", "path": "x"}"#).is_err());
+    assert!(serde_json::from_str::<IngestConfig>(r#"{"kind": "kitti", "path": "x"}"#).is_err());
 
     let mut bad = cfg.clone();
     bad.stride = 0;
