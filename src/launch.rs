@@ -3,9 +3,9 @@
 use crate::pipeline::Pipeline;
 use anyhow::{bail, Context, Result};
 use newton_dataflow::bus::Bus;
-use newton_dataflow::recorder::{Recorder, RECORDING_FILE, SUMMARY_FILE};
+use newton_dataflow::recorder::{Recorder, RunInfo, RECORDING_FILE, SUMMARY_FILE};
 use newton_dataflow::runtime::{self, RecorderSetup, RunContext, RECORDER};
-use newton_dataflow::{DataflowError, Stage};
+use newton_dataflow::{DataflowError, RecordConfig, Stage};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -28,25 +28,60 @@ fn stop_on_ctrl_c() -> Arc<AtomicBool> {
     stop
 }
 
-pub fn recorder_setup(p: &Pipeline, stages: &[&dyn Stage], out: &Path) -> Result<RecorderSetup> {
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create output folder {}", out.display()))?;
-    let recorder = Recorder::new(&out.join(RECORDING_FILE), &p.file.record, p.run_info(), &p.recorded_topics(stages))?;
-    Ok(RecorderSetup { recorder, summary_path: out.join(SUMMARY_FILE) })
+/// Where a run writes: the recording and its summary.
+pub struct Outputs {
+    pub recording: PathBuf,
+    pub summary: PathBuf,
 }
 
-/// Runs `stages` embedded with a progress bar; prints the summary path.
+impl Outputs {
+    /// `DIR/run.mcap` and `DIR/summary.json`.
+    pub fn in_dir(dir: &Path) -> Outputs {
+        Outputs { recording: dir.join(RECORDING_FILE), summary: dir.join(SUMMARY_FILE) }
+    }
+}
+
+/// Every topic the recorder registers: all outputs of `stages`.
+pub fn recorded_topics(stages: &[&dyn Stage]) -> Vec<newton_msgs::Topic> {
+    let mut v: Vec<newton_msgs::Topic> = stages
+        .iter()
+        .flat_map(|s| s.outputs().into_iter().chain(newton_msgs::topics::watermark_of(s.name())))
+        .collect();
+    v.sort();
+    v.dedup();
+    v
+}
+
+pub fn recorder_setup(info: RunInfo, record: &RecordConfig, stages: &[&dyn Stage], out: &Outputs) -> Result<RecorderSetup> {
+    if let Some(dir) = out.recording.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create output folder {}", dir.display()))?;
+    }
+    let recorder = Recorder::new(&out.recording, record, info, &recorded_topics(stages))?;
+    Ok(RecorderSetup { recorder, summary_path: out.summary.clone() })
+}
+
+/// Runs the pipeline's `stages` embedded; see [`run_embedded_with_progress`].
 pub fn run_stages(p: &Pipeline, stages: Vec<Box<dyn Stage>>, out: &Path, stop: Arc<AtomicBool>) -> Result<i32> {
-    let ctx = p.context(stop);
+    let record = p.file.record.enabled.then_some(&p.file.record);
+    run_embedded_with_progress(p.run_info(), p.context(stop), record, stages, &Outputs::in_dir(out))
+}
+
+/// Runs `stages` in this process with a progress bar, recording when
+/// `record` is given; prints the summary path last.
+pub fn run_embedded_with_progress(
+    info: RunInfo,
+    ctx: RunContext,
+    record: Option<&RecordConfig>,
+    stages: Vec<Box<dyn Stage>>,
+    out: &Outputs,
+) -> Result<i32> {
     let refs: Vec<&dyn Stage> = stages.iter().map(|s| s.as_ref()).collect();
-    let setup = if p.file.record.enabled { Some(recorder_setup(p, &refs, out)?) } else { None };
+    let setup = match record {
+        Some(r) => Some(recorder_setup(info.clone(), r, &refs, out)?),
+        None => None,
+    };
     let total = stages.iter().filter(|s| s.inputs().is_empty()).filter_map(|s| s.expected_steps()).max();
-    log::info!(
-        "run `{}` ({}): {} -> {}",
-        p.file.run.name,
-        p.file.run.mode.as_str(),
-        p.stage_names().join(" -> "),
-        out.join(RECORDING_FILE).display()
-    );
+    log::info!("run `{}` ({}): {} -> {}", info.run, info.mode.as_str(), info.stages.join(" -> "), out.recording.display());
     let bar = indicatif::ProgressBar::new(total.unwrap_or(0));
     bar.set_style(
         indicatif::ProgressStyle::with_template("{spinner} {msg} [{bar:30}] {pos}/{len} frames ({per_sec}, eta {eta})")
@@ -64,14 +99,14 @@ pub fn run_stages(p: &Pipeline, stages: Vec<Box<dyn Stage>>, out: &Path, stop: A
     }
     bar.finish_and_clear();
     let result = worker.join().map_err(|_| anyhow::anyhow!("the run panicked"))?;
-    let summary_path = out.join(SUMMARY_FILE);
+    let summary_path = &out.summary;
     match result {
         Ok(summary) => {
             if let Some(s) = summary {
                 let frames = s.topics.get("ingest/frames").map_or(0, |t| t.messages);
                 let kfs = s.topics.get("tracker/keyframe").map_or(0, |t| t.messages);
                 let models = s.topics.get("allocator/models").map_or(0, |t| t.messages);
-                eprintln!("{frames} frames, {kfs} keyframes, {models} models; recording {}", out.join(RECORDING_FILE).display());
+                eprintln!("{frames} frames, {kfs} keyframes, {models} models; recording {}", out.recording.display());
                 if !s.seq_gaps.is_empty() {
                     eprintln!("warning: {} sequence gaps (see summary.json)", s.seq_gaps.len());
                 }
@@ -86,7 +121,7 @@ pub fn run_stages(p: &Pipeline, stages: Vec<Box<dyn Stage>>, out: &Path, stop: A
         }
         Err(e) => {
             if summary_path.exists() {
-                eprintln!("the recording up to the failure is in {}", out.display());
+                eprintln!("the recording up to the failure is {}", out.recording.display());
             }
             Err(e.into())
         }
@@ -124,7 +159,7 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], worker: Option<&str>, 
         let out = out.unwrap_or_else(|| p.file.run.default_out());
         let stages = p.stage_names().iter().map(|n| p.build(n)).collect::<Result<Vec<_>>>()?;
         let refs: Vec<&dyn Stage> = stages.iter().map(|s| s.as_ref()).collect();
-        let setup = recorder_setup(&p, &refs, &out)?;
+        let setup = recorder_setup(p.run_info(), &p.file.record, &refs, &Outputs::in_dir(&out))?;
         drop(stages);
         runtime::run_recorder(&bus, setup, &ctx)?;
         bus.close();

@@ -7,6 +7,7 @@
 
 mod compare;
 mod eval_trajectory;
+mod generate;
 mod inspect;
 mod launch;
 mod pipeline;
@@ -75,6 +76,9 @@ enum Command {
     },
     /// Put two runs' summaries side by side (run folders or summary.json files).
     Compare { a: PathBuf, b: PathBuf },
+    /// Render a procedural RGB-D sequence with exact ground truth into a
+    /// recording (and optionally a TUM RGB-D folder). Same seed, same bytes.
+    Generate(generate::GenerateArgs),
     /// Trajectory error of EST against ground truth GT (TUM format files):
     /// ATE RMSE after Horn alignment and RPE, as the TUM benchmark defines them.
     ///
@@ -102,6 +106,7 @@ fn main() {
         Command::Replay(args) => replay_cmd::replay(args),
         Command::Inspect { file, json } => inspect::inspect(&file, json),
         Command::Compare { a, b } => compare::compare(&a, &b),
+        Command::Generate(args) => generate::generate(args),
         Command::EvalTrajectory { gt, est, json, max_dt, delta } => eval_trajectory::eval_trajectory(&gt, &est, json, max_dt, delta),
     };
     match result {

@@ -10,7 +10,7 @@ use newton_dataflow::runtime::{RunContext, RECORDER};
 use newton_dataflow::{BusConfig, RecordConfig, RunConfig, Stage};
 use newton_ingest::{IngestConfig, IngestStage};
 use newton_metrics::{MetricsConfig, MetricsStage};
-use newton_msgs::{topics, Topic};
+use newton_msgs::topics;
 use newton_tracker::{TrackerConfig, TrackerStage};
 use serde::Deserialize;
 use std::path::Path;
@@ -115,17 +115,6 @@ impl Pipeline {
             }
         }
         Ok(())
-    }
-
-    /// Every topic the recorder registers: all outputs of the stages present.
-    pub fn recorded_topics(&self, stages: &[&dyn Stage]) -> Vec<Topic> {
-        let mut v: Vec<Topic> = stages
-            .iter()
-            .flat_map(|s| s.outputs().into_iter().chain(topics::watermark_of(s.name())))
-            .collect();
-        v.sort();
-        v.dedup();
-        v
     }
 
     pub fn participants(&self) -> Vec<String> {

@@ -14,7 +14,7 @@ fn default_run_is_readable_by_the_official_python_reader() {
     assert_eq!(summary_path, tmp.path().join("summary.json"), "last line is the summary path");
     let summary = RunSummary::read(&summary_path).unwrap();
     assert!(summary.complete);
-    assert_eq!(summary.topics["ingest/frames"].messages, 5, "the 5 default frames");
+    assert_eq!(summary.topics["ingest/frames"].messages, 201, "the 201 frames of recordings/room.mcap");
     assert!(summary.topics["tracker/keyframe"].messages >= 2);
     assert!(summary.topics["allocator/assignment"].messages >= 2);
     assert_eq!(summary.topics["metrics/summary"].messages, 1);
@@ -98,14 +98,14 @@ fn replay_from_a_stage_keeps_upstream_and_reruns_downstream() {
     run_default(a.path(), &[]);
     let b = tempfile::tempdir().unwrap();
     let rec = a.path().join("run.mcap");
-    let o = run_ok(&["replay", rec.to_str().unwrap(), "--from", "allocator", "--set", "stages.allocator.d_th=0.05", "--out", b.path().to_str().unwrap()]);
+    let o = run_ok(&["replay", rec.to_str().unwrap(), "--from", "allocator", "--set", "stages.allocator.d_th=3.0", "--out", b.path().to_str().unwrap()]);
     assert!(stdout(&o).trim_end().ends_with("summary.json"));
     let sa = RunSummary::read(&a.path().join("summary.json")).unwrap();
     let sb = RunSummary::read(&b.path().join("summary.json")).unwrap();
     assert_eq!(sa.topics["ingest/frames"], sb.topics["ingest/frames"]);
     assert_eq!(sa.topics["tracker/keyframe"], sb.topics["tracker/keyframe"]);
     let (ma, mb) = (sa.topics["allocator/models"].messages, sb.topics["allocator/models"].messages);
-    assert!(mb > ma, "a smaller d_th makes more models ({ma} -> {mb})");
+    assert!(mb < ma, "a larger d_th makes fewer models ({ma} -> {mb})");
     let o = run_ok(&["compare", a.path().to_str().unwrap(), b.path().to_str().unwrap()]);
     assert!(stdout(&o).contains("allocator/models"));
     // Upstream payloads are the recorded ones, byte for byte.
