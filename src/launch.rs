@@ -110,6 +110,11 @@ pub fn run_embedded_with_progress(
                 if !s.seq_gaps.is_empty() {
                     eprintln!("warning: {} sequence gaps (see summary.json)", s.seq_gaps.len());
                 }
+                if let Some(dir) = out.recording.parent() {
+                    for path in crate::keyframe_trajectory::write(&out.recording, dir)? {
+                        eprintln!("keyframe trajectory: {}", path.display());
+                    }
+                }
                 println!("{}", summary_path.display());
             }
             Ok(0)
@@ -163,6 +168,7 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], worker: Option<&str>, 
         drop(stages);
         runtime::run_recorder(&bus, setup, &ctx)?;
         bus.close();
+        crate::keyframe_trajectory::write(&out.join(RECORDING_FILE), &out)?;
         println!("{}", out.join(SUMMARY_FILE).display());
         return Ok(0);
     }

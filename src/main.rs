@@ -9,6 +9,7 @@ mod compare;
 mod eval_trajectory;
 mod generate;
 mod inspect;
+mod keyframe_trajectory;
 mod launch;
 mod pipeline;
 mod replay_cmd;

@@ -41,6 +41,14 @@ fn default_run_is_readable_by_the_official_python_reader() {
     assert_eq!(py_total, total, "python decoded every message");
     assert_eq!(py["schemas"]["newton/default/ingest/image"], "foxglove.RawImage");
     assert_eq!(py["metadata"][0], "newton.run");
+
+    // The keyframe trajectory and its ground truth, readable by TUM tools.
+    let est = tmp.path().join("keyframes.tum");
+    let gt = tmp.path().join("keyframes_groundtruth.tum");
+    let o = run_ok(&["eval-trajectory", gt.to_str().unwrap(), est.to_str().unwrap(), "--json"]);
+    let v: serde_json::Value = serde_json::from_str(stdout(&o).lines().last().unwrap()).unwrap();
+    assert_eq!(v["pairs"].as_u64(), Some(summary.topics["tracker/keyframe"].messages));
+    assert!(v["ate_rmse"].as_f64().unwrap() < 1e-6, "ground-truth tracking has no error: {v}");
 }
 
 #[test]

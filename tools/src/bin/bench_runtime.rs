@@ -34,7 +34,7 @@ struct Args {
     #[arg(long, default_value_t = 3)]
     repeats: usize,
     /// Folder of real frames (slambook layout).
-    #[arg(long, default_value = "recordings/slambook")]
+    #[arg(long, default_value = "../shared/data/slambook-joinmap")]
     data: PathBuf,
     /// Skip the cross-process measurements (they need zenohd on PATH).
     #[arg(long)]
