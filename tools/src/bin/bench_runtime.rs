@@ -316,10 +316,19 @@ fn main() -> Result<()> {
     let mb = payloads[0].len() as f64 / 1e6;
     let tmp = tempfile::tempdir()?;
     println!("{n} frames of 640x480 RGB-D ({mb:.2} MB each, 5 real frames cycled), median of {} runs", args.repeats);
+    let decode = measure(args.repeats, || {
+        let t0 = Instant::now();
+        let mut k = 0;
+        while k < 20 {
+            k += load_frames(&args.data)?.len();
+        }
+        Ok(t0.elapsed().as_secs_f64() / k as f64)
+    })?;
     let z = measure(args.repeats, || raw_zenoh(&payloads, n, None))?;
     let m = measure(args.repeats, || raw_mcap(&payloads, n, &tmp.path().join("raw.mcap")))?;
     let r = measure(args.repeats, || runtime_embedded(&frames, n, tmp.path()))?;
     let fps = |t: f64| n as f64 / t;
+    println!("reading the folder (PNG + 16-bit PGM decode, ingest's own cost): {:.1} frames/s", 1.0 / decode);
     println!("in one process:");
     println!("  raw zenoh put/subscribe     {:>8.1} frames/s  ({:.0} MB/s)", fps(z), fps(z) * mb);
     println!("  raw mcap writer (zstd 3)    {:>8.1} frames/s  ({:.0} MB/s)", fps(m), fps(m) * mb);
