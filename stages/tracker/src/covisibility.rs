@@ -32,6 +32,16 @@ impl DepthKeyframe {
         DepthKeyframe { id, pose, camera, stride, samples, cols, rows }
     }
 
+    /// The pose covisibility is computed with (the tracker's estimate).
+    pub fn pose(&self) -> Pose {
+        self.pose
+    }
+
+    /// Moves the keyframe (after a pose-graph correction).
+    pub fn set_pose(&mut self, pose: Pose) {
+        self.pose = pose;
+    }
+
     fn depth_near(&self, u: f64, v: f64) -> f32 {
         let c = ((u / self.stride as f64).round() as i64).clamp(0, self.cols as i64 - 1) as u32;
         let r = ((v / self.stride as f64).round() as i64).clamp(0, self.rows as i64 - 1) as u32;
@@ -72,8 +82,10 @@ impl DepthKeyframe {
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct SavedKeyframe {
     id: u64,
-    pose: [f64; 7],
-    camera: (u32, u32, f64, f64, f64, f64),
+    /// The pose's bits (JSON numbers would not round-trip every f64).
+    pose: [u64; 7],
+    /// width, height and the bits of fx, fy, cx, cy.
+    camera: (u32, u32, u64, u64, u64, u64),
     stride: u32,
     samples: Vec<f32>,
 }
@@ -81,19 +93,33 @@ pub struct SavedKeyframe {
 impl From<&DepthKeyframe> for SavedKeyframe {
     fn from(k: &DepthKeyframe) -> Self {
         let c = k.camera;
-        SavedKeyframe { id: k.id, pose: k.pose.to_tum(), camera: (c.width, c.height, c.fx, c.fy, c.cx, c.cy), stride: k.stride, samples: k.samples.clone() }
+        SavedKeyframe { id: k.id, pose: pose_to_bits(&k.pose), camera: (c.width, c.height, c.fx.to_bits(), c.fy.to_bits(), c.cx.to_bits(), c.cy.to_bits()), stride: k.stride, samples: k.samples.clone() }
     }
 }
 
 impl SavedKeyframe {
     pub fn restore(self) -> Option<DepthKeyframe> {
         let (width, height, fx, fy, cx, cy) = self.camera;
-        let camera = Camera { width, height, fx, fy, cx, cy };
+        let camera = Camera { width, height, fx: f64::from_bits(fx), fy: f64::from_bits(fy), cx: f64::from_bits(cx), cy: f64::from_bits(cy) };
         let stride = self.stride.max(1);
         let (cols, rows) = (width.div_ceil(stride), height.div_ceil(stride));
         if self.samples.len() != (cols * rows) as usize {
             return None;
         }
-        Some(DepthKeyframe { id: self.id, pose: Pose::from_tum(self.pose)?, camera, stride, samples: self.samples, cols, rows })
+        Some(DepthKeyframe { id: self.id, pose: pose_from_bits(self.pose)?, camera, stride, samples: self.samples, cols, rows })
     }
+}
+
+/// A pose as the bit patterns of `tx ty tz qx qy qz qw`, for snapshots that
+/// must restore it exactly.
+pub fn pose_to_bits(p: &Pose) -> [u64; 7] {
+    p.to_tum().map(f64::to_bits)
+}
+
+/// The exact pose of [`pose_to_bits`] (not renormalised); None if not finite
+/// or the quaternion is degenerate.
+pub fn pose_from_bits(bits: [u64; 7]) -> Option<Pose> {
+    let v = bits.map(f64::from_bits);
+    Pose::from_tum(v)?;
+    Some(Pose { rotation: glam::DQuat::from_xyzw(v[3], v[4], v[5], v[6]), translation: glam::DVec3::new(v[0], v[1], v[2]) })
 }

@@ -1,26 +1,103 @@
 //! The tracker adapter: turns `ingest/frames` into keyframes with a
-//! covisibility graph (`tracker/keyframe`), per-frame status, and pose
-//! snapshots after global changes (`tracker/poses`).
+//! covisibility graph (`tracker/keyframe`), per-frame status
+//! (`tracker/status`), and pose snapshots after global changes
+//! (`tracker/poses`). Every kind publishes the same messages, so kinds can
+//! be swapped in `pipeline.toml` with nothing else changed. The algorithm
+//! ([`Tracker`]) is a plain struct; [`TrackerStage`] only adapts messages to
+//! it. It knows nothing about models or fields.
 //!
-//! This first kind, `groundtruth`, takes each frame's ground-truth pose,
-//! selects keyframes by translation/rotation thresholds, and weighs
-//! covisibility by depth reprojection overlap ([`covisibility`]). The
-//! algorithm ([`GroundTruthTracker`]) is a plain struct; [`TrackerStage`]
-//! only adapts messages to it. It knows nothing about models or fields.
+//! Kinds (`[stages.tracker] kind`):
+//! - `groundtruth`: each frame's ground-truth pose, optionally with
+//!   simulated drift and loop closure (below).
+//! - `trajectory`: the poses another SLAM system wrote to a TUM file
+//!   (`trajectory_path`), associated to frames by timestamp within `max_dt`
+//!   seconds, nearest stamp ([`trajectory`]). Frames without a pose are not
+//!   tracked (not keyframe candidates, not counted in
+//!   `TrackerStatus.frames_tracked`); the first is logged as a warning and
+//!   the total at the end of the stream. The file's poses are used as they
+//!   are: its system's own loop closures are already in them, so the drift
+//!   and loop-closure keys are ignored (with a warning) for this kind.
+//!
+//! Common to all kinds: a tracked frame becomes a keyframe once its pose
+//! moved `keyframe_translation` metres or turned `keyframe_rotation_deg`
+//! from the last keyframe's; covisibility is weighed by depth reprojection
+//! overlap with every earlier keyframe at the poses the tracker holds then
+//! ([`covisibility`]).
+//!
+//! **Drift** (`groundtruth`, `drift_translation` m and `drift_rotation_deg`
+//! degrees of error std per axis after one metre of travel, both 0 = off):
+//! the estimate is accumulated noisy odometry, `est_i = est_{i-1} *
+//! (gt_{i-1}^-1 gt_i) * noise_i`, starting at the first frame's ground
+//! truth, with `noise_i` a small random rigid motion whose variance is
+//! proportional to the distance moved in that step: a random walk in
+//! distance travelled, so the error's std grows with the square root of
+//! the path length from translation noise and faster from rotation noise
+//! (details in [`drift`]). The random numbers are a counter-based hash of
+//! (`seed`, "tracker", draw counter). Keyframes carry the drifted pose.
+//! With drift off the estimate is the ground truth itself, bit for bit.
+//!
+//! **Loop closure** (`groundtruth`, `loop_closure = true`): after a new
+//! keyframe `k` is published, if its ground-truth position is within
+//! `loop_radius` metres of an earlier keyframe `j` with `j <= k -
+//! loop_min_gap` (the nearest such one), and no loop was closed in the last
+//! `loop_min_gap` keyframes, the camera truly came back: a real system
+//! would find it by place recognition, here it is known. The loop is then
+//! closed by an SE(3) pose graph over the keyframes `j..=k` ([`posegraph`]):
+//! `j` and everything before it stay fixed; odometry edges between
+//! consecutive keyframes keep their current relative poses with variances
+//! from the drift model (`drift^2 * distance travelled between them`,
+//! floored at 1e-8 m^2, 1e-10 rad^2 and 1 mm so the graph stays well posed
+//! without drift or for a turn on the spot); the
+//! loop edge `j -> k` has the true relative pose `gt_j^-1 gt_k` (what
+//! geometric verification would measure) and a variance 1e-4 of the
+//! smallest odometry one. Gauss-Newton on that chain (block-tridiagonal
+//! normal equations, solved exactly) spreads the accumulated error over
+//! the keyframes between `j` and `k`, in proportion to how much each
+//! odometry edge could have drifted. A `tracker/poses` snapshot with cause
+//! `POSE_UPDATE_CAUSE_LOOP_CLOSURE` then carries every keyframe's pose, and
+//! tracking continues from `k`'s corrected pose. The loop keyframe's own
+//! `tracker/keyframe` message (and its covisibility) still has the pose
+//! from before the correction, as a mapper receives it from ORB-SLAM.
+//! Earlier loops inside `j..=k` are kept only through the chain's shape
+//! (their edges are not re-added), which is exact for one loop and a close
+//! approximation when the camera goes round again.
 
 pub mod covisibility;
+pub mod drift;
+pub mod posegraph;
+pub mod rgbd;
+pub mod rgbd_odometry;
+pub mod trajectory;
 
-use covisibility::{DepthKeyframe, SavedKeyframe};
+use covisibility::{pose_from_bits, pose_to_bits, DepthKeyframe, SavedKeyframe};
+use drift::{DriftModel, DRAWS_PER_STEP};
 use newton_dataflow::{DataflowError, Envelope, Outbox, Result, Stage};
 use newton_geom::{Camera, Pose};
 use newton_msgs::{foxglove_msgs, pb, topics, Topic};
+use posegraph::{close_loop, EdgeVariance};
 use serde::Deserialize;
+use std::path::PathBuf;
+use trajectory::PoseFile;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum TrackerKind {
-    /// Poses from the data set's ground truth.
+    /// Poses from the data set's ground truth, optionally drifted.
     Groundtruth,
+    /// Poses from another system's TUM trajectory file.
+    Trajectory,
+    /// The built-in tracker: dense RGB-D odometry with loop closure.
+    Rgbd,
+}
+
+impl TrackerKind {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            TrackerKind::Groundtruth => "groundtruth",
+            TrackerKind::Trajectory => "trajectory",
+            TrackerKind::Rgbd => "rgbd",
+        }
+    }
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -42,6 +119,60 @@ pub struct TrackerConfig {
     /// Relative depth difference under which a reprojected point agrees.
     #[serde(default = "default_depth_tolerance")]
     pub depth_tolerance: f64,
+    /// Seeds the tracker's counter-based random numbers (simulated drift).
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+    /// `groundtruth`: translation drift, m of error std per axis after one
+    /// metre travelled (random walk); 0 = none.
+    #[serde(default)]
+    pub drift_translation: f64,
+    /// `groundtruth`: rotation drift, degrees of error std per axis after
+    /// one metre travelled (random walk); 0 = none.
+    #[serde(default)]
+    pub drift_rotation_deg: f64,
+    /// `groundtruth`: close loops when the camera returns to an old keyframe.
+    #[serde(default)]
+    pub loop_closure: bool,
+    /// Ground-truth distance (m) to an old keyframe that counts as a return.
+    #[serde(default = "default_loop_radius")]
+    pub loop_radius: f64,
+    /// A loop needs the old keyframe at least this many keyframes back, and
+    /// this many keyframes since the last loop closure.
+    #[serde(default = "default_loop_min_gap")]
+    pub loop_min_gap: u64,
+    /// `trajectory`: the TUM file (`timestamp tx ty tz qx qy qz qw`);
+    /// relative paths are relative to the working directory.
+    #[serde(default)]
+    pub trajectory_path: Option<PathBuf>,
+    /// `trajectory`: largest |frame stamp - pose stamp| (s) of an association.
+    #[serde(default = "default_max_dt")]
+    pub max_dt: f64,
+    /// `rgbd`: a frame overlapping its keyframe less than this becomes one.
+    #[serde(default = "default_keyframe_min_inliers")]
+    pub keyframe_min_inliers: f64,
+    /// `rgbd`: geometric verification of a loop, least inlier ratio of the
+    /// direct alignment...
+    #[serde(default = "default_loop_min_inliers")]
+    pub loop_min_inliers: f64,
+    /// ...and largest photometric RMS (grey levels in [0, 1]).
+    #[serde(default = "default_loop_max_photometric")]
+    pub loop_max_photometric: f64,
+    /// `rgbd`: pyramid levels of the odometry (coarse to fine).
+    #[serde(default = "default_pyramid_levels")]
+    pub pyramid_levels: usize,
+}
+
+fn default_keyframe_min_inliers() -> f64 {
+    0.6
+}
+fn default_loop_min_inliers() -> f64 {
+    0.6
+}
+fn default_loop_max_photometric() -> f64 {
+    0.06
+}
+fn default_pyramid_levels() -> usize {
+    3
 }
 
 fn default_translation() -> f64 {
@@ -59,9 +190,63 @@ fn default_stride() -> u32 {
 fn default_depth_tolerance() -> f64 {
     0.1
 }
+fn default_seed() -> u64 {
+    1
+}
+fn default_loop_radius() -> f64 {
+    0.5
+}
+fn default_loop_min_gap() -> u64 {
+    30
+}
+fn default_max_dt() -> f64 {
+    0.02
+}
 
 impl TrackerConfig {
-    /// Checks values; the error names the key.
+    /// The defaults of every optional key, for `kind`.
+    pub fn new(kind: TrackerKind) -> Self {
+        TrackerConfig {
+            kind,
+            keyframe_translation: default_translation(),
+            keyframe_rotation_deg: default_rotation(),
+            covisibility_min: default_min_overlap(),
+            covisibility_stride: default_stride(),
+            depth_tolerance: default_depth_tolerance(),
+            seed: default_seed(),
+            drift_translation: 0.0,
+            drift_rotation_deg: 0.0,
+            loop_closure: false,
+            loop_radius: default_loop_radius(),
+            loop_min_gap: default_loop_min_gap(),
+            trajectory_path: None,
+            max_dt: default_max_dt(),
+            keyframe_min_inliers: default_keyframe_min_inliers(),
+            loop_min_inliers: default_loop_min_inliers(),
+            loop_max_photometric: default_loop_max_photometric(),
+            pyramid_levels: default_pyramid_levels(),
+        }
+    }
+
+    fn rgbd(&self) -> rgbd::RgbdConfig {
+        rgbd::RgbdConfig {
+            keyframe_translation: self.keyframe_translation,
+            keyframe_rotation_deg: self.keyframe_rotation_deg,
+            keyframe_min_inliers: self.keyframe_min_inliers,
+            covisibility_min: self.covisibility_min,
+            covisibility_stride: self.covisibility_stride,
+            depth_tolerance: self.depth_tolerance,
+            loop_closure: self.loop_closure,
+            loop_radius: self.loop_radius,
+            loop_min_gap: self.loop_min_gap as usize,
+            loop_min_inliers: self.loop_min_inliers,
+            loop_max_photometric: self.loop_max_photometric,
+            pyramid_levels: self.pyramid_levels,
+        }
+    }
+
+    /// Checks values (and, for `trajectory`, that the file reads); the
+    /// error names the key.
     pub fn validate(&self) -> Result<(), (String, String)> {
         let bad = |k: &str, why: &str| Err((format!("stages.tracker.{k}"), why.to_string()));
         if self.keyframe_translation.is_nan() || self.keyframe_translation < 0.0 {
@@ -79,7 +264,45 @@ impl TrackerConfig {
         if self.depth_tolerance.is_nan() || self.depth_tolerance <= 0.0 {
             return bad("depth_tolerance", "must be positive");
         }
+        if !self.drift_translation.is_finite() || self.drift_translation < 0.0 {
+            return bad("drift_translation", "must be metres of error per metre travelled, 0 (off) or more");
+        }
+        if !self.drift_rotation_deg.is_finite() || self.drift_rotation_deg < 0.0 {
+            return bad("drift_rotation_deg", "must be degrees of error per metre travelled, 0 (off) or more");
+        }
+        if !self.loop_radius.is_finite() || self.loop_radius <= 0.0 {
+            return bad("loop_radius", "must be a positive distance in metres");
+        }
+        if self.loop_min_gap == 0 {
+            return bad("loop_min_gap", "must be at least 1 keyframe");
+        }
+        for (k, v) in [("keyframe_min_inliers", self.keyframe_min_inliers), ("loop_min_inliers", self.loop_min_inliers)] {
+            if !(0.0..=1.0).contains(&v) {
+                return bad(k, "must be a fraction in [0, 1]");
+            }
+        }
+        if !self.loop_max_photometric.is_finite() || self.loop_max_photometric <= 0.0 {
+            return bad("loop_max_photometric", "must be a positive RMS in grey levels of [0, 1]");
+        }
+        if !(1..=6).contains(&self.pyramid_levels) {
+            return bad("pyramid_levels", "must be 1 to 6");
+        }
+        if !self.max_dt.is_finite() || self.max_dt < 0.0 {
+            return bad("max_dt", "must be a time difference in seconds, 0 or more");
+        }
+        if self.kind == TrackerKind::Trajectory {
+            let Some(path) = &self.trajectory_path else {
+                return bad("trajectory_path", "the trajectory tracker needs a TUM trajectory file (`timestamp tx ty tz qx qy qz qw` per line)");
+            };
+            if let Err(why) = PoseFile::load(path, self.max_dt) {
+                return bad("trajectory_path", &why);
+            }
+        }
         Ok(())
+    }
+
+    fn drift_model(&self) -> DriftModel {
+        DriftModel { translation: self.drift_translation, rotation: self.drift_rotation_deg.to_radians() }
     }
 }
 
@@ -87,69 +310,303 @@ impl TrackerConfig {
 #[derive(Debug, Clone, PartialEq)]
 pub struct NewKeyframe {
     pub id: u64,
+    /// The tracker's (possibly drifted) pose when the keyframe was made.
     pub pose: Pose,
     /// (keyframe id, overlap weight), strongest first.
     pub covisible: Vec<(u64, f64)>,
 }
 
-/// Ground-truth tracking: keyframes by motion thresholds, covisibility by
-/// depth overlap.
-pub struct GroundTruthTracker {
-    cfg: TrackerConfig,
-    keyframes: Vec<DepthKeyframe>,
-    last_pose: Option<Pose>,
+/// A loop closed by the pose graph.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoopClosure {
+    /// The new keyframe that came back...
+    pub keyframe: u64,
+    /// ...to this old one.
+    pub matched: u64,
+    /// Distance between the two (m): ground truth for `groundtruth`, the
+    /// estimate for `rgbd`.
+    pub distance: f64,
+    /// How far the correction moved the new keyframe (m, radians).
+    pub correction: (f64, f64),
+    /// Every keyframe's pose after the correction, by id.
+    pub poses: Vec<(u64, Pose)>,
 }
 
-impl GroundTruthTracker {
+/// What tracking one frame gave.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tracked {
+    /// The frame's estimated pose (before any loop correction).
+    pub pose: Pose,
+    pub keyframe: Option<NewKeyframe>,
+    pub loop_closure: Option<LoopClosure>,
+}
+
+/// A keyframe the tracker keeps: depth and estimated pose, ground truth
+/// (for loop detection), and the path length travelled when it was made.
+#[derive(Debug, Clone, PartialEq)]
+struct KeptKeyframe {
+    depth: DepthKeyframe,
+    gt: Option<Pose>,
+    travelled: f64,
+}
+
+/// The previous tracked frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct LastFrame {
+    gt: Option<Pose>,
+    est: Pose,
+}
+
+/// Keyframing, covisibility, simulated drift and loop closure over a
+/// stream of poses (see the crate doc).
+pub struct Tracker {
+    cfg: TrackerConfig,
+    drift: DriftModel,
+    keyframes: Vec<KeptKeyframe>,
+    last: Option<LastFrame>,
+    /// Path length so far (m).
+    travelled: f64,
+    /// Random draws used so far (the counter of the counter-based RNG).
+    draws: u64,
+    /// Index of the keyframe that closed the latest loop.
+    last_loop: Option<u64>,
+    loops: u64,
+}
+
+impl Tracker {
     pub fn new(cfg: TrackerConfig) -> Self {
-        GroundTruthTracker { cfg, keyframes: Vec::new(), last_pose: None }
+        let drift = cfg.drift_model();
+        Tracker { cfg, drift, keyframes: Vec::new(), last: None, travelled: 0.0, draws: 0, last_loop: None, loops: 0 }
     }
 
     pub fn keyframes(&self) -> usize {
         self.keyframes.len()
     }
 
-    /// Tracks one frame; returns the keyframe it became, if it did.
-    pub fn track(&mut self, pose: Pose, camera: &Camera, depth: &[f32]) -> Option<NewKeyframe> {
-        if let Some(last) = self.last_pose {
-            let (dt, dr) = last.distance_to(&pose);
+    /// Loops closed so far.
+    pub fn loops(&self) -> u64 {
+        self.loops
+    }
+
+    /// Every keyframe's current pose, by id.
+    pub fn keyframe_poses(&self) -> Vec<(u64, Pose)> {
+        self.keyframes.iter().map(|k| (k.depth.id, k.depth.pose())).collect()
+    }
+
+    /// `groundtruth`: tracks a frame from its ground-truth pose (drifted
+    /// when drift is on, see the crate doc).
+    pub fn track_groundtruth(&mut self, gt: Pose, camera: &Camera, depth: &[f32]) -> Tracked {
+        let est = match self.last {
+            None => gt,
+            Some(last) => {
+                let prev_gt = last.gt.unwrap_or(last.est);
+                let step = prev_gt.inverse().compose(&gt);
+                let distance = step.translation.length();
+                self.travelled += distance;
+                if self.drift.is_on() {
+                    let noise = self.drift.perturbation(self.cfg.seed, self.draws, distance);
+                    self.draws += DRAWS_PER_STEP;
+                    last.est.compose(&step).compose(&noise)
+                } else {
+                    gt
+                }
+            }
+        };
+        let closes = self.cfg.loop_closure;
+        self.observe(est, Some(gt), camera, depth, closes)
+    }
+
+    /// `trajectory`: tracks a frame whose pose another system estimated
+    /// (`gt`, if the data set has it, is only kept for reference).
+    pub fn track_pose(&mut self, pose: Pose, gt: Option<Pose>, camera: &Camera, depth: &[f32]) -> Tracked {
+        if let Some(last) = self.last {
+            self.travelled += (pose.translation - last.est.translation).length();
+        }
+        self.observe(pose, gt, camera, depth, false)
+    }
+
+    fn observe(&mut self, est: Pose, gt: Option<Pose>, camera: &Camera, depth: &[f32], closes: bool) -> Tracked {
+        self.last = Some(LastFrame { gt, est });
+        if let Some(last_kf) = self.keyframes.last() {
+            let (dt, dr) = last_kf.depth.pose().distance_to(&est);
             if dt < self.cfg.keyframe_translation && dr.to_degrees() < self.cfg.keyframe_rotation_deg {
-                return None;
+                return Tracked { pose: est, keyframe: None, loop_closure: None };
             }
         }
         let id = self.keyframes.len() as u64;
-        let kf = DepthKeyframe::new(id, pose, *camera, depth, self.cfg.covisibility_stride);
+        let kf = DepthKeyframe::new(id, est, *camera, depth, self.cfg.covisibility_stride);
         let mut covisible: Vec<(u64, f64)> = self
             .keyframes
             .iter()
-            .map(|old| (old.id, kf.overlap_with(old, self.cfg.depth_tolerance)))
+            .map(|old| (old.depth.id, kf.overlap_with(&old.depth, self.cfg.depth_tolerance)))
             .filter(|&(_, w)| w >= self.cfg.covisibility_min && w > 0.0)
             .collect();
         covisible.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-        self.keyframes.push(kf);
-        self.last_pose = Some(pose);
-        Some(NewKeyframe { id, pose, covisible })
+        self.keyframes.push(KeptKeyframe { depth: kf, gt, travelled: self.travelled });
+        let loop_closure = if closes { self.close_loop_at(id as usize) } else { None };
+        Tracked { pose: est, keyframe: Some(NewKeyframe { id, pose: est, covisible }), loop_closure }
+    }
+
+    /// The old keyframe the camera returned to at keyframe `k`, if any:
+    /// (index, ground-truth distance).
+    fn loop_candidate(&self, k: usize) -> Option<(usize, f64)> {
+        let gap = usize::try_from(self.cfg.loop_min_gap).unwrap_or(usize::MAX);
+        if let Some(l) = self.last_loop {
+            if (k as u64) < l.saturating_add(self.cfg.loop_min_gap) {
+                return None;
+            }
+        }
+        let here = self.keyframes.get(k)?.gt?.translation;
+        let newest_old = k.checked_sub(gap)?;
+        let mut best: Option<(usize, f64)> = None;
+        for (j, old) in self.keyframes.iter().enumerate().take(newest_old + 1) {
+            let Some(g) = old.gt else { continue };
+            let d = (g.translation - here).length();
+            if d <= self.cfg.loop_radius && best.is_none_or(|(_, bd)| d < bd) {
+                best = Some((j, d));
+            }
+        }
+        best
+    }
+
+    fn close_loop_at(&mut self, k: usize) -> Option<LoopClosure> {
+        let (j, distance) = self.loop_candidate(k)?;
+        let (gj, gk) = (self.keyframes[j].gt?, self.keyframes[k].gt?);
+        let chain: Vec<Pose> = self.keyframes[j..=k].iter().map(|kf| kf.depth.pose()).collect();
+        let (st2, sr2) = (self.drift.translation.powi(2).max(1e-8), self.drift.rotation.powi(2).max(1e-10));
+        let odo_var: Vec<EdgeVariance> = self.keyframes[j..=k]
+            .windows(2)
+            .map(|w| {
+                let ds = (w[1].travelled - w[0].travelled).max(1e-3);
+                EdgeVariance { translation: st2 * ds, rotation: sr2 * ds }
+            })
+            .collect();
+        let smallest = |f: fn(&EdgeVariance) -> f64| odo_var.iter().map(f).fold(f64::INFINITY, f64::min);
+        let loop_var = EdgeVariance { translation: 1e-4 * smallest(|v| v.translation), rotation: 1e-4 * smallest(|v| v.rotation) };
+        let measured = gj.inverse().compose(&gk);
+        let c = match close_loop(&chain, &odo_var, measured, loop_var) {
+            Ok(c) => c,
+            Err(e) => {
+                log::warn!("tracker: loop between keyframes {k} and {j} not closed: {e}");
+                return None;
+            }
+        };
+        let before = self.keyframes[k].depth.pose();
+        for (kf, pose) in self.keyframes[j..=k].iter_mut().zip(&c.poses).skip(1) {
+            kf.depth.set_pose(*pose);
+        }
+        let after = self.keyframes[k].depth.pose();
+        if let Some(last) = &mut self.last {
+            last.est = after;
+        }
+        self.last_loop = Some(k as u64);
+        self.loops += 1;
+        let correction = before.distance_to(&after);
+        log::info!(
+            "tracker: loop closed between keyframes {k} and {j} ({distance:.3} m apart); {} keyframes corrected, keyframe {k} moved {:.3} m and {:.2} deg ({} Gauss-Newton iterations)",
+            k - j,
+            correction.0,
+            correction.1.to_degrees(),
+            c.iterations
+        );
+        Some(LoopClosure { keyframe: k as u64, matched: j as u64, distance, correction, poses: self.keyframe_poses() })
     }
 }
 
-/// The tracker stage: `ingest/frames` in, keyframes and status out.
+/// Where the stage's poses come from.
+enum Source {
+    GroundTruth,
+    Rgbd(Box<rgbd::RgbdTracker>),
+    Trajectory(PoseFile),
+    /// The trajectory file could not be read (reported on the first frame).
+    Unreadable(String),
+}
+
+/// The tracker stage: `ingest/frames` in, keyframes, pose snapshots and
+/// status out.
 pub struct TrackerStage {
-    tracker: GroundTruthTracker,
+    tracker: Tracker,
+    source: Source,
+    /// Frames tracked (that had a pose).
     frames: u64,
+    /// Frames without a pose (`trajectory`), not tracked.
+    skipped: u64,
 }
 
 impl TrackerStage {
+    /// Builds the stage; for `trajectory` an unreadable file is reported
+    /// when the first frame arrives ([`TrackerStage::try_new`] reports it now).
     pub fn new(cfg: &TrackerConfig) -> Self {
-        TrackerStage { tracker: GroundTruthTracker::new(cfg.clone()), frames: 0 }
+        let source = match cfg.kind {
+            TrackerKind::Groundtruth => Source::GroundTruth,
+            TrackerKind::Rgbd => {
+                if cfg.drift_translation > 0.0 || cfg.drift_rotation_deg > 0.0 {
+                    log::warn!("stages.tracker: simulated drift applies to kind groundtruth only; the rgbd tracker has its own");
+                }
+                Source::Rgbd(Box::new(rgbd::RgbdTracker::new(cfg.rgbd())))
+            }
+            TrackerKind::Trajectory => {
+                if cfg.drift_translation > 0.0 || cfg.drift_rotation_deg > 0.0 || cfg.loop_closure {
+                    log::warn!("stages.tracker: drift and loop closure apply to kind groundtruth only; kind trajectory uses the file's poses as they are");
+                }
+                match &cfg.trajectory_path {
+                    None => Source::Unreadable("stages.tracker.trajectory_path is not set".into()),
+                    Some(path) => match PoseFile::load(path, cfg.max_dt) {
+                        Ok(f) => Source::Trajectory(f),
+                        Err(why) => Source::Unreadable(why),
+                    },
+                }
+            }
+        };
+        TrackerStage { tracker: Tracker::new(cfg.clone()), source, frames: 0, skipped: 0 }
+    }
+
+    /// As [`TrackerStage::new`], failing if the trajectory file cannot be read.
+    pub fn try_new(cfg: &TrackerConfig) -> Result<Self> {
+        let stage = TrackerStage::new(cfg);
+        if let Source::Unreadable(why) = &stage.source {
+            return Err(DataflowError::Config(format!("stages.tracker.trajectory_path: {why}")));
+        }
+        Ok(stage)
+    }
+
+    /// The algorithm underneath.
+    pub fn tracker(&self) -> &Tracker {
+        &self.tracker
+    }
+
+    /// Frames tracked and frames skipped for want of a pose.
+    pub fn counts(&self) -> (u64, u64) {
+        (self.frames, self.skipped)
     }
 }
 
-/// What the tracker stage remembers, as saved by [`Stage::snapshot`].
+/// One kept keyframe, as saved by [`Stage::snapshot`].
+#[derive(serde::Serialize, serde::Deserialize)]
+struct SavedKept {
+    keyframe: SavedKeyframe,
+    gt: Option<[u64; 7]>,
+    travelled: u64,
+}
+
+/// What the tracker stage remembers, as saved by [`Stage::snapshot`]
+/// (floating-point values as bit patterns, so restoring is exact).
 #[derive(serde::Serialize, serde::Deserialize)]
 struct SavedTracker {
     frames: u64,
-    last_pose: Option<[f64; 7]>,
-    keyframes: Vec<SavedKeyframe>,
+    skipped: u64,
+    keyframes: Vec<SavedKept>,
+    /// The previous frame: ground truth and the (drifted) estimate.
+    last_gt: Option<[u64; 7]>,
+    last_est: Option<[u64; 7]>,
+    travelled: u64,
+    draws: u64,
+    last_loop: Option<u64>,
+    loops: u64,
+}
+
+fn pb_pose(p: &Pose) -> pb::Pose {
+    pb::Pose::from_array(p.to_tum())
 }
 
 impl Stage for TrackerStage {
@@ -169,17 +626,51 @@ impl Stage for TrackerStage {
         let frame: pb::RgbdFrame = newton_msgs::decode(&msg.topic.name(), &msg.payload)?;
         let cam = frame.camera.unwrap_or_default();
         let camera = Camera { width: cam.width, height: cam.height, fx: cam.fx, fy: cam.fy, cx: cam.cx, cy: cam.cy };
-        let pose = frame.gt_pose.as_ref().and_then(|p| Pose::from_tum(p.to_array())).ok_or_else(|| {
-            DataflowError::stage(
-                "tracker",
-                format!("frame {} ({}) has no valid ground-truth pose; the groundtruth tracker needs one per frame", frame.frame_index, frame.source),
-            )
-        })?;
-        let depth = newton_msgs::codec::depth_from_bytes(&frame.depth);
-        self.frames += 1;
-        let kf = self.tracker.track(pose, &camera, &depth);
-        if let Some(kf) = &kf {
-            let wire_pose = pb::Pose::from_array(kf.pose.to_tum());
+        let gt = frame.gt_pose.as_ref().and_then(|p| Pose::from_tum(p.to_array()));
+        let tracked = match &mut self.source {
+            Source::GroundTruth => {
+                let gt = gt.ok_or_else(|| {
+                    DataflowError::stage(
+                        "tracker",
+                        format!("frame {} ({}) has no valid ground-truth pose; the groundtruth tracker needs one per frame", frame.frame_index, frame.source),
+                    )
+                })?;
+                let depth = newton_msgs::codec::depth_from_bytes(&frame.depth);
+                Some(self.tracker.track_groundtruth(gt, &camera, &depth))
+            }
+            Source::Trajectory(file) => {
+                let stamp_ns = frame.header.as_ref().map_or(msg.stamp_ns, |h| h.stamp_ns);
+                let t = stamp_ns as f64 / 1e9;
+                match file.lookup(t) {
+                    Some((_, pose)) => {
+                        let depth = newton_msgs::codec::depth_from_bytes(&frame.depth);
+                        Some(self.tracker.track_pose(pose, gt, &camera, &depth))
+                    }
+                    None => {
+                        if self.skipped == 0 {
+                            log::warn!(
+                                "tracker: frame {} (t = {t:.6} s) has no pose in the trajectory file within max_dt; skipped for keyframing (later ones are counted, not logged)",
+                                frame.frame_index
+                            );
+                        }
+                        self.skipped += 1;
+                        None
+                    }
+                }
+            }
+            Source::Rgbd(t) => {
+                let depth = newton_msgs::codec::depth_from_bytes(&frame.depth);
+                Some(t.track(&camera, &frame.rgb, &depth))
+            }
+            Source::Unreadable(why) => return Err(DataflowError::stage("tracker", format!("stages.tracker.trajectory_path: {why}"))),
+        };
+
+        if tracked.is_some() {
+            self.frames += 1;
+        }
+        let kf = tracked.as_ref().and_then(|t| t.keyframe.as_ref());
+        if let Some(kf) = kf {
+            let wire_pose = pb_pose(&kf.pose);
             out.emit(topics::TRACKER_KEYFRAME, |header| pb::Keyframe {
                 header: Some(header),
                 keyframe_id: kf.id,
@@ -190,117 +681,77 @@ impl Stage for TrackerStage {
             })?;
             out.emit_plain(topics::TRACKER_CAMERA, &foxglove_msgs::pose_in_world(out.clock(), &wire_pose))?;
         }
-        let (frames, keyframes) = (self.frames, self.tracker.keyframes() as u64);
-        out.emit(topics::TRACKER_STATUS, |header| pb::TrackerStatus {
-            header: Some(header),
-            frames_tracked: frames,
-            keyframes,
-            frame_index: frame.frame_index,
-            is_keyframe: kf.is_some(),
-        })
+        if let Some(lc) = tracked.as_ref().and_then(|t| t.loop_closure.as_ref()) {
+            out.emit(topics::TRACKER_POSES, |header| pb::PoseSnapshot {
+                header: Some(header),
+                cause: pb::PoseUpdateCause::LoopClosure as i32,
+                poses: lc.poses.iter().map(|(keyframe_id, p)| pb::KeyframePose { keyframe_id: *keyframe_id, pose: Some(pb_pose(p)) }).collect(),
+            })?;
+        }
+        let keyframes = match &self.source {
+            Source::Rgbd(t) => t.keyframes(),
+            _ => self.tracker.keyframes(),
+        } as u64;
+        let (frames, is_keyframe) = (self.frames, kf.is_some());
+        out.emit(topics::TRACKER_STATUS, |header| pb::TrackerStatus { header: Some(header), frames_tracked: frames, keyframes, frame_index: frame.frame_index, is_keyframe })
+    }
+
+    fn finish(&mut self, _out: &mut Outbox) -> Result<()> {
+        if self.skipped > 0 {
+            log::warn!("tracker: {} of {} frames had no pose in the trajectory file and were skipped", self.skipped, self.skipped + self.frames);
+        }
+        Ok(())
     }
 
     fn snapshot(&self) -> Option<Vec<u8>> {
+        if matches!(self.source, Source::Rgbd(_)) {
+            return None; // not yet: the rgbd tracker's keyframe pyramids are not serialised
+        }
         let t = &self.tracker;
         let saved = SavedTracker {
             frames: self.frames,
-            last_pose: t.last_pose.map(|p| p.to_tum()),
-            keyframes: t.keyframes.iter().map(SavedKeyframe::from).collect(),
+            skipped: self.skipped,
+            keyframes: t
+                .keyframes
+                .iter()
+                .map(|k| SavedKept { keyframe: SavedKeyframe::from(&k.depth), gt: k.gt.as_ref().map(pose_to_bits), travelled: k.travelled.to_bits() })
+                .collect(),
+            last_gt: t.last.and_then(|l| l.gt).as_ref().map(pose_to_bits),
+            last_est: t.last.map(|l| pose_to_bits(&l.est)),
+            travelled: t.travelled.to_bits(),
+            draws: t.draws,
+            last_loop: t.last_loop,
+            loops: t.loops,
         };
         serde_json::to_vec(&saved).ok()
     }
 
     fn restore(&mut self, state: &[u8]) -> Result<()> {
-        let bad = |why: String| DataflowError::stage("tracker", format!("cannot restore: {why}"));
-        let saved: SavedTracker = serde_json::from_slice(state).map_err(|e| bad(e.to_string()))?;
-        let keyframes = saved.keyframes.into_iter().map(|k| k.restore()).collect::<Option<Vec<_>>>().ok_or_else(|| bad("a keyframe is malformed".into()))?;
+        let bad = |why: &str| DataflowError::stage("tracker", format!("cannot restore: {why}"));
+        if matches!(self.source, Source::Rgbd(_)) {
+            return Err(bad("the rgbd tracker keeps no snapshot yet"));
+        }
+        let saved: SavedTracker = serde_json::from_slice(state).map_err(|e| bad(&e.to_string()))?;
+        let pose = |b: Option<[u64; 7]>| b.map(|b| pose_from_bits(b).ok_or_else(|| bad("a pose is malformed"))).transpose();
+        let mut keyframes = Vec::with_capacity(saved.keyframes.len());
+        for k in saved.keyframes {
+            let depth = k.keyframe.restore().ok_or_else(|| bad("a keyframe is malformed"))?;
+            keyframes.push(KeptKeyframe { depth, gt: pose(k.gt)?, travelled: f64::from_bits(k.travelled) });
+        }
+        let last_gt = pose(saved.last_gt)?;
+        let last = pose(saved.last_est)?.map(|est| LastFrame { gt: last_gt, est });
+        let t = &mut self.tracker;
+        t.keyframes = keyframes;
+        t.last = last;
+        t.travelled = f64::from_bits(saved.travelled);
+        t.draws = saved.draws;
+        t.last_loop = saved.last_loop;
+        t.loops = saved.loops;
         self.frames = saved.frames;
-        self.tracker.keyframes = keyframes;
-        self.tracker.last_pose = saved.last_pose.and_then(Pose::from_tum);
+        self.skipped = saved.skipped;
         Ok(())
     }
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use glam::{DQuat, DVec3};
-
-    fn cfg() -> TrackerConfig {
-        TrackerConfig {
-            kind: TrackerKind::Groundtruth,
-            keyframe_translation: 0.1,
-            keyframe_rotation_deg: 10.0,
-            covisibility_min: 0.05,
-            covisibility_stride: 4,
-            depth_tolerance: 0.1,
-        }
-    }
-
-    fn wall_depth(cam: &Camera, z: f32) -> Vec<f32> {
-        vec![z; (cam.width * cam.height) as usize]
-    }
-
-    #[test]
-    fn keyframes_follow_motion_thresholds_and_overlap_falls_with_distance() {
-        let cam = Camera { width: 64, height: 48, fx: 50.0, fy: 50.0, cx: 31.5, cy: 23.5 };
-        let depth = wall_depth(&cam, 2.0);
-        let mut t = GroundTruthTracker::new(cfg());
-        let at = |x: f64| Pose::new(DQuat::IDENTITY, DVec3::new(x, 0.0, 0.0));
-        assert_eq!(t.track(at(0.0), &cam, &depth).map(|k| k.id), Some(0));
-        assert!(t.track(at(0.05), &cam, &depth).is_none(), "5 cm is under the threshold");
-        let k1 = t.track(at(0.5), &cam, &depth).unwrap();
-        assert_eq!(k1.covisible.len(), 1);
-        // Camera moved 0.5 m sideways in front of a wall 2 m away with a
-        // 2*2*31.5/50 = 2.52 m wide view: about 80% overlap.
-        let w = k1.covisible[0].1;
-        assert!((w - 0.8).abs() < 0.05, "overlap {w}");
-        let k2 = t.track(at(5.0), &cam, &depth).unwrap();
-        assert!(k2.covisible.is_empty(), "5 m away sees nothing in common");
-        let turned = Pose::new(DQuat::from_rotation_y(15f64.to_radians()), DVec3::new(5.0, 0.0, 0.0));
-        assert!(t.track(turned, &cam, &depth).is_some(), "15 degrees of rotation make a keyframe");
-    }
-
-    #[test]
-    fn snapshot_and_restore_continue_identically() {
-        let cam = pb::Camera { width: 32, height: 24, fx: 25.0, fy: 25.0, cx: 15.5, cy: 11.5 };
-        let frame = |i: u64| {
-            let msg = pb::RgbdFrame {
-                header: Some(pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, seq: i, stamp_ns: i, ..Default::default() }),
-                frame_index: i,
-                camera: Some(cam),
-                rgb: vec![0; 32 * 24 * 3],
-                depth: newton_msgs::codec::depth_to_bytes(&vec![2.0; 32 * 24]),
-                gt_pose: Some(pb::Pose { tx: i as f64 * 0.15, qw: 1.0, ..Default::default() }),
-                source: String::new(),
-            };
-            Envelope { topic: topics::INGEST_FRAMES, seq: i, stamp_ns: i, payload: newton_msgs::encode(&msg).into() }
-        };
-        let inputs: Vec<Envelope> = (0..8).map(frame).collect();
-        let run = |stage: &mut TrackerStage, msgs: &[Envelope], out: &mut Outbox| {
-            for m in msgs {
-                out.consume(m);
-                stage.on_message(m, out).unwrap();
-            }
-        };
-        let mut whole = TrackerStage::new(&cfg());
-        let mut out = Outbox::new("tracker", whole.outputs());
-        run(&mut whole, &inputs, &mut out);
-        let expected: Vec<_> = out.take().into_iter().map(|e| e.payload).collect();
-        let mut first = TrackerStage::new(&cfg());
-        let mut out = Outbox::new("tracker", first.outputs());
-        run(&mut first, &inputs[..3], &mut out);
-        let mut second = TrackerStage::new(&cfg());
-        second.restore(&first.snapshot().unwrap()).unwrap();
-        run(&mut second, &inputs[3..], &mut out);
-        let got: Vec<_> = out.take().into_iter().map(|e| e.payload).collect();
-        assert_eq!(got, expected);
-    }
-
-    #[test]
-    fn config_errors_name_the_key() {
-        let mut c = cfg();
-        c.covisibility_min = 2.0;
-        assert_eq!(c.validate().unwrap_err().0, "stages.tracker.covisibility_min");
-    }
-}
+mod tests;

@@ -1,0 +1,178 @@
+//! The built-in RGB-D tracker: frame-to-keyframe dense odometry
+//! ([`crate::rgbd_odometry`]) with a constant-velocity prediction, keyframes
+//! by motion or by loss of overlap, covisibility by depth reprojection, and
+//! loop closure: when a new keyframe comes back near a much older one (by
+//! its estimated pose, within `loop_radius` and 45 degrees of view
+//! direction), the two are aligned directly (geometric verification: inlier
+//! ratio and photometric residual), and a verified loop is closed by the
+//! pose graph of [`crate::posegraph`] over the keyframes between them.
+//! Poses start at the identity: this tracker never sees ground truth.
+
+use crate::covisibility::DepthKeyframe;
+use crate::posegraph::{close_loop, EdgeVariance};
+use crate::rgbd_odometry::{align, OdometryConfig, Pyramid};
+use crate::{LoopClosure, NewKeyframe, Tracked};
+use newton_geom::{Camera, Pose};
+
+/// Settings of the RGB-D tracker (from `[stages.tracker]`).
+#[derive(Debug, Clone)]
+pub struct RgbdConfig {
+    pub keyframe_translation: f64,
+    pub keyframe_rotation_deg: f64,
+    /// A frame whose overlap with its keyframe falls under this becomes one.
+    pub keyframe_min_inliers: f64,
+    pub covisibility_min: f64,
+    pub covisibility_stride: u32,
+    pub depth_tolerance: f64,
+    pub loop_closure: bool,
+    pub loop_radius: f64,
+    pub loop_min_gap: usize,
+    /// Geometric verification: least inlier ratio of the direct alignment.
+    pub loop_min_inliers: f64,
+    /// ... and largest photometric RMS (grey levels in [0, 1]).
+    pub loop_max_photometric: f64,
+    pub pyramid_levels: usize,
+}
+
+struct Keyframe {
+    pose: Pose,
+    pyramid: Pyramid,
+    depth: DepthKeyframe,
+    /// Distance travelled from the previous keyframe (m).
+    travelled: f64,
+}
+
+pub struct RgbdTracker {
+    cfg: RgbdConfig,
+    odometry: OdometryConfig,
+    keyframes: Vec<Keyframe>,
+    /// current_from_keyframe of the last frame and of the one before.
+    last: Pose,
+    previous: Pose,
+    loops: usize,
+    /// Keyframe of the last loop closure: no other within `loop_min_gap`.
+    last_loop: Option<usize>,
+}
+
+impl RgbdTracker {
+    pub fn new(cfg: RgbdConfig) -> Self {
+        RgbdTracker { cfg, odometry: OdometryConfig::default(), keyframes: Vec::new(), last: Pose::IDENTITY, previous: Pose::IDENTITY, loops: 0, last_loop: None }
+    }
+
+    pub fn keyframes(&self) -> usize {
+        self.keyframes.len()
+    }
+
+    pub fn loops_closed(&self) -> usize {
+        self.loops
+    }
+
+    fn add_keyframe(&mut self, pose: Pose, camera: &Camera, pyramid: Pyramid, depth: &[f32], travelled: f64) -> NewKeyframe {
+        let id = self.keyframes.len() as u64;
+        let dk = DepthKeyframe::new(id, pose, *camera, depth, self.cfg.covisibility_stride);
+        let mut covisible: Vec<(u64, f64)> = self
+            .keyframes
+            .iter()
+            .map(|k| (k.depth.id, dk.overlap_with(&k.depth, self.cfg.depth_tolerance)))
+            .filter(|&(_, w)| w >= self.cfg.covisibility_min && w > 0.0)
+            .collect();
+        covisible.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+        self.keyframes.push(Keyframe { pose, pyramid, depth: dk, travelled });
+        NewKeyframe { id, pose, covisible }
+    }
+
+    /// Tracks one frame (RGB8 colour, z-depth in metres). A new keyframe
+    /// is reported with its pose before any loop correction it triggers.
+    pub fn track(&mut self, camera: &Camera, rgb: &[u8], depth: &[f32]) -> Tracked {
+        let pyramid = Pyramid::new(camera, rgb, depth, self.cfg.pyramid_levels);
+        let Some(kf) = self.keyframes.last() else {
+            let kf = self.add_keyframe(Pose::IDENTITY, camera, pyramid, depth, 0.0);
+            return Tracked { pose: Pose::IDENTITY, keyframe: Some(kf), loop_closure: None };
+        };
+        // Constant velocity in the keyframe's frame.
+        let velocity = self.last.compose(&self.previous.inverse());
+        let predicted = velocity.compose(&self.last);
+        let a = align(&kf.pyramid, &pyramid, predicted, &self.odometry);
+        let current_from_kf = a.current_from_reference;
+        let pose = kf.pose.compose(&current_from_kf.inverse());
+        let (dt, dr) = Pose::IDENTITY.distance_to(&current_from_kf);
+        let new_kf = dt > self.cfg.keyframe_translation || dr.to_degrees() > self.cfg.keyframe_rotation_deg || a.inlier_ratio < self.cfg.keyframe_min_inliers;
+        if !new_kf {
+            self.previous = self.last;
+            self.last = current_from_kf;
+            return Tracked { pose, keyframe: None, loop_closure: None };
+        }
+        let keyframe = self.add_keyframe(pose, camera, pyramid, depth, dt);
+        // The new keyframe is its own reference: the motion so far carries over.
+        self.previous = self.last.compose(&current_from_kf.inverse());
+        self.last = Pose::IDENTITY;
+        let loop_closure = if self.cfg.loop_closure { self.try_close_loop() } else { None };
+        Tracked { pose, keyframe: Some(keyframe), loop_closure }
+    }
+
+    /// Looks for an old keyframe the newest one sees again; verifies it by
+    /// direct alignment and closes the loop.
+    fn try_close_loop(&mut self) -> Option<LoopClosure> {
+        let m = self.keyframes.len() - 1;
+        if self.last_loop.is_some_and(|l| m < l + self.cfg.loop_min_gap) {
+            return None;
+        }
+        let cur = &self.keyframes[m];
+        let axis = |p: &Pose| p.rotation * glam::DVec3::Z;
+        let mut best: Option<(usize, Pose, f64)> = None;
+        for (i, old) in self.keyframes[..m.saturating_sub(self.cfg.loop_min_gap)].iter().enumerate() {
+            if old.pose.translation.distance(cur.pose.translation) > self.cfg.loop_radius || axis(&old.pose).angle_between(axis(&cur.pose)).to_degrees() > 45.0 {
+                continue;
+            }
+            // Two starting points: the estimated relative pose (right when
+            // drift is small) and the identity (right for a true revisit of
+            // the same view, whatever the drift); keep the better fit.
+            let estimated = cur.pose.inverse().compose(&old.pose); // current_from_old
+            let a = [estimated, Pose::IDENTITY]
+                .into_iter()
+                .map(|init| align(&old.pyramid, &cur.pyramid, init, &self.odometry))
+                .max_by(|x, y| x.inlier_ratio.total_cmp(&y.inlier_ratio))?;
+            let verified = a.inlier_ratio >= self.cfg.loop_min_inliers && a.photometric_rms <= self.cfg.loop_max_photometric;
+            log::debug!("tracker: loop candidate {i} for keyframe {m}: inliers {:.2}, photometric rms {:.3}, {}", a.inlier_ratio, a.photometric_rms, if verified { "verified" } else { "rejected" });
+            if verified && best.as_ref().is_none_or(|b| a.inlier_ratio > b.2) {
+                best = Some((i, a.current_from_reference, a.inlier_ratio));
+            }
+        }
+        let (i, current_from_old, _) = best?;
+        let chain: Vec<Pose> = self.keyframes[i..=m].iter().map(|k| k.pose).collect();
+        // Odometry variance grows with the distance travelled (1 cm, 0.5 deg per metre, squared).
+        let var: Vec<EdgeVariance> = self.keyframes[i + 1..=m]
+            .iter()
+            .map(|k| {
+                let d = k.travelled.max(0.01);
+                EdgeVariance { translation: (0.01 * d).powi(2), rotation: (0.5f64.to_radians() * d).powi(2) }
+            })
+            .collect();
+        let measured = current_from_old.inverse(); // old_from_current
+        let loop_var = EdgeVariance { translation: 1e-6, rotation: 1e-6 };
+        let correction = match close_loop(&chain, &var, measured, loop_var) {
+            Ok(c) => c,
+            Err(e) => {
+                log::warn!("tracker: loop closure with keyframe {i} failed: {e}");
+                return None;
+            }
+        };
+        let before = self.keyframes[m].pose;
+        let distance = self.keyframes[i].pose.translation.distance(before.translation);
+        for (k, p) in self.keyframes[i..=m].iter_mut().zip(correction.poses) {
+            k.pose = p;
+            k.depth.set_pose(p);
+        }
+        self.loops += 1;
+        self.last_loop = Some(m);
+        let moved = before.distance_to(&self.keyframes[m].pose);
+        log::info!("tracker: loop verified and closed between keyframes {i} and {m}; keyframe {m} moved {:.3} m, {:.2} deg", moved.0, moved.1.to_degrees());
+        Some(LoopClosure {
+            keyframe: m as u64,
+            matched: i as u64,
+            distance,
+            correction: moved,
+            poses: self.keyframes.iter().enumerate().map(|(k, kf)| (k as u64, kf.pose)).collect(),
+        })
+    }
+}
