@@ -228,7 +228,8 @@ impl TrackerConfig {
         }
     }
 
-    fn rgbd(&self) -> rgbd::RgbdConfig {
+    /// The settings of the `rgbd` kind.
+    pub fn rgbd(&self) -> rgbd::RgbdConfig {
         rgbd::RgbdConfig {
             keyframe_translation: self.keyframe_translation,
             keyframe_rotation_deg: self.keyframe_rotation_deg,

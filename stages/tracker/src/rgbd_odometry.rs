@@ -94,13 +94,16 @@ pub struct Pyramid {
 }
 
 impl Pyramid {
-    /// `rgb`: RGB8; `depth`: z-depth in metres (0 = none).
+    /// `rgb`: RGB8; `depth`: z-depth in metres (0 = none). At least
+    /// `levels` levels, more until the coarsest is at most 64 pixels wide.
     pub fn new(camera: &Camera, rgb: &[u8], depth: &[f32], levels: usize) -> Pyramid {
         let gray = rgb.chunks_exact(3).map(|p| (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32) / 255.0).collect();
         let depth = depth.iter().map(|&d| if d.is_finite() && d > 0.0 { d } else { 0.0 }).collect();
         let mut v = vec![Level { w: camera.width as usize, h: camera.height as usize, cam: *camera, gray, depth }];
-        while v.len() < levels.max(1) {
-            let Some(last) = v.last() else { break };
+        while let Some(last) = v.last() {
+            if v.len() >= levels.max(1) && last.w <= 64 {
+                break;
+            }
             if last.w < 16 || last.h < 12 {
                 break;
             }
@@ -266,7 +269,9 @@ pub fn align(reference: &Pyramid, current: &Pyramid, init: Pose, cfg: &OdometryC
     for lvl in (0..n).rev() {
         let (rl, cl) = (&reference.levels[lvl], &current.levels[lvl]);
         let iters = cfg.iterations.get(n - 1 - lvl).copied().unwrap_or(8);
-        let step = if lvl == 0 { 2 } else { 1 };
+        // About 5000 residual pixels per level at most: fine levels of
+        // large images are subsampled.
+        let step = ((rl.w * rl.h) as f64 / 5000.0).sqrt().round().max(1.0) as usize;
         let (mut h, mut g, mut cost, mut count) = linearize(rl, cl, &t, step, cfg);
         let mut lambda = 1e-4;
         for _ in 0..iters {
@@ -300,8 +305,9 @@ pub fn align(reference: &Pyramid, current: &Pyramid, init: Pose, cfg: &OdometryC
 
 fn quality(rl: &Level, cl: &Level, t: &Pose) -> (f64, f64) {
     let (mut valid, mut ok, mut sq) = (0usize, 0usize, 0.0f64);
-    for y in (0..rl.h).step_by(2) {
-        for x in (0..rl.w).step_by(2) {
+    let step = ((rl.w * rl.h) as f64 / 5000.0).sqrt().round().max(1.0) as usize;
+    for y in (0..rl.h).step_by(step) {
+        for x in (0..rl.w).step_by(step) {
             let z = rl.depth[y * rl.w + x] as f64;
             if z <= 0.0 {
                 continue;
