@@ -61,7 +61,7 @@ impl ContactSheet {
     const TILES: usize = 8;
 
     fn add(&mut self, index: usize, w: u32, h: u32, rgb: &[u8], depth: &[f32]) {
-        if index % self.every != 0 || self.tiles.len() >= Self::TILES {
+        if !index.is_multiple_of(self.every) || self.tiles.len() >= Self::TILES {
             return;
         }
         let Some(color) = image::RgbImage::from_raw(w, h, rgb.to_vec()) else { return };

@@ -2,6 +2,8 @@
 //! trajectories (fr1_xyz ground truth vs RGBD-SLAM), through the geometry
 //! API, the command module, and (once wired) `newton eval-trajectory`.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod common;
 
 #[path = "../src/eval_trajectory.rs"]

@@ -488,7 +488,7 @@ fn box_entry32(min: Vec3A, max: Vec3A, o: Vec3A, dir: Vec3A, inv: Vec3A) -> Opti
     } else {
         (near.z, 2)
     };
-    if !(enter <= exit) || enter < 0.0 || !enter.is_finite() {
+    if enter.partial_cmp(&exit).is_none_or(|o| o == std::cmp::Ordering::Greater) || enter < 0.0 || !enter.is_finite() {
         return None;
     }
     Some((enter, axis * 2 + usize::from(dir[axis] < 0.0)))
@@ -510,7 +510,7 @@ fn box_entry(min: DVec3, max: DVec3, o: DVec3, dir: DVec3, inv: DVec3) -> Option
     } else {
         (near.z, 2)
     };
-    if !(enter <= exit) || enter < 0.0 || !enter.is_finite() {
+    if enter.partial_cmp(&exit).is_none_or(|o| o == std::cmp::Ordering::Greater) || enter < 0.0 || !enter.is_finite() {
         return None;
     }
     // Entering through the -axis face when travelling towards +axis.

@@ -1,5 +1,7 @@
 //! Behaviour of the generator through its public API.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use glam::DVec3;
 use newton_geom::{Camera, Pose};
 use newton_scene::{

@@ -95,7 +95,7 @@ fn read_match(path: &Path) -> Result<Vec<(usize, String, String)>, IngestError> 
 fn read_log(path: &Path) -> Result<BTreeMap<u64, Result<Option<Pose>, String>>, IngestError> {
     let text = std::fs::read_to_string(path).map_err(|e| IngestError::file(path, format!("cannot read: {e}")))?;
     let lines: Vec<(usize, &str)> = text.lines().enumerate().map(|(k, l)| (k + 1, l.trim())).filter(|(_, l)| !l.is_empty()).collect();
-    if lines.len() % 5 != 0 {
+    if !lines.len().is_multiple_of(5) {
         return Err(IngestError::file(
             path,
             format!("{} non-empty lines: expected blocks of 5 (a line `id id next`, then 4 rows of the 4x4 matrix)", lines.len()),

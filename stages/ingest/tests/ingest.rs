@@ -1,6 +1,8 @@
 //! Readers and the stage against real data (`../shared/data`) and small
 //! data sets written here with known values.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use newton_dataflow::{DataflowError, Envelope, Outbox, Produced, Stage};
 use newton_ingest::{Frame, IngestConfig, IngestKind, IngestStage, Reader};
 use newton_msgs::{codec::depth_from_bytes, pb, topics};

@@ -9,6 +9,9 @@
 //! sigma_Z(z). Updates are left perturbations T <- exp(xi) T, xi = (v, w).
 //! Single-threaded sums in a fixed order: the result is deterministic.
 
+// 6x6 normal equations read best with explicit indices.
+#![allow(clippy::needless_range_loop)]
+
 use glam::{DMat3, DQuat, DVec3};
 use newton_geom::{Camera, Pose};
 

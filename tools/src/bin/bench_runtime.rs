@@ -48,8 +48,11 @@ struct Args {
     out: Option<PathBuf>,
 }
 
-/// The real frames, as (camera, rgb, depth bytes).
-fn load_frames(dir: &Path) -> Result<Vec<(pb::Camera, Vec<u8>, Vec<u8>)>> {
+/// A frame as (camera, rgb, depth bytes).
+type RawFrame = (pb::Camera, Vec<u8>, Vec<u8>);
+
+/// The real frames.
+fn load_frames(dir: &Path) -> Result<Vec<RawFrame>> {
     let mut cfg = IngestConfig::new(IngestKind::Folder, dir);
     cfg.intrinsics = Some([518.0, 519.0, 325.5, 253.5]);
     let reader = Reader::open(&cfg).map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -77,7 +80,7 @@ fn frame_msg(cam: &pb::Camera, rgb: &[u8], depth: &[u8], i: u64, header: pb::Hea
 
 /// An in-memory ingest source: what the runtime adds on top of reading data.
 struct MemorySource {
-    frames: Arc<Vec<(pb::Camera, Vec<u8>, Vec<u8>)>>,
+    frames: Arc<Vec<RawFrame>>,
     n: u64,
     i: u64,
     started: Arc<Mutex<Option<Instant>>>,
@@ -132,7 +135,7 @@ fn client(endpoint: &str) -> BusConfig {
 }
 
 /// Runtime, one process: source -> zenoh -> recorder -> MCAP.
-fn runtime_embedded(frames: &Arc<Vec<(pb::Camera, Vec<u8>, Vec<u8>)>>, n: u64, dir: &Path) -> Result<f64> {
+fn runtime_embedded(frames: &Arc<Vec<RawFrame>>, n: u64, dir: &Path) -> Result<f64> {
     let started = Arc::new(Mutex::new(None));
     let src = MemorySource { frames: frames.clone(), n, i: 0, started: started.clone() };
     runtime::run_embedded(vec![Box::new(src)], Some(recorder(&dir.join("rt.mcap"))?), &context(BusConfig::default()))?;
