@@ -119,3 +119,65 @@ fn foreign_mcap_is_listed_and_refused_for_replay() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("not a NEWTON recording"), "{}", stderr(&o));
 }
+
+#[test]
+fn a_stage_that_dies_leaves_a_readable_recording() {
+    // A copy of the real slambook frames whose third depth image is cut short.
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("slambook");
+    let src = shared_data().join("slambook-joinmap");
+    for sub in ["color", "depth"] {
+        fs::create_dir_all(data.join(sub)).unwrap();
+        for e in fs::read_dir(src.join(sub)).unwrap() {
+            let e = e.unwrap();
+            fs::copy(e.path(), data.join(sub).join(e.file_name())).unwrap();
+        }
+    }
+    fs::copy(src.join("pose.txt"), data.join("pose.txt")).unwrap();
+    let bad = data.join("depth/3.pgm");
+    let bytes = fs::read(&bad).unwrap();
+    fs::write(&bad, &bytes[..bytes.len() / 3]).unwrap();
+    let out = tmp.path().join("run");
+    let o = newton()
+        .args(["run", "--out"])
+        .arg(&out)
+        .args(["--set", "stages.ingest.kind=folder", "--set", "stages.ingest.intrinsics=[518.0, 519.0, 325.5, 253.5]", "--set"])
+        .arg(format!("stages.ingest.path={}", data.display()))
+        .output()
+        .unwrap();
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("3.pgm") && !err.contains("panicked"), "{err}");
+    let summary = newton_dataflow::recorder::RunSummary::read(&out.join("summary.json")).unwrap();
+    assert!(!summary.complete);
+    assert_eq!(summary.topics["ingest/frames"].messages, 2, "the two frames before the bad one");
+    let r = inspect_json(&out.join("run.mcap"));
+    assert_eq!(r["damage"].as_array().unwrap().len(), 0, "the file itself is intact: {:?}", r["damage"]);
+    assert!(r["messages"].as_u64().unwrap() > 10);
+}
+
+#[test]
+fn a_killed_run_leaves_every_completed_chunk_readable() {
+    let tmp = tempfile::tempdir().unwrap();
+    // Live at the stream rate: the 201 frames take 20 s, so the kill lands mid-run.
+    let mut child = newton()
+        .args(["run", "--out"])
+        .arg(tmp.path())
+        .args(["--set", "run.mode=live", "--set", "run.live_speed=1.0", "--set", "record.chunk_size=65536"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_secs(4));
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let r = inspect_json(&tmp.path().join("run.mcap"));
+    let kept = r["messages"].as_u64().unwrap();
+    assert!(kept > 20, "only {kept} messages survived");
+    let damage = r["damage"].as_array().unwrap();
+    assert!(damage.iter().any(|d| d["reason"].as_str().unwrap().contains("no footer")), "{damage:?}");
+    // What was read back decodes as NEWTON messages, with the run's metadata.
+    let rec = newton_dataflow::replay::LoadedRecording::load(&tmp.path().join("run.mcap")).unwrap();
+    assert_eq!(rec.run, "default");
+    assert!(rec.topics[&newton_msgs::topics::INGEST_FRAMES].len() > 5);
+}
