@@ -1,0 +1,229 @@
+//! Adam with sparse, lazy updates of the hash table.
+//!
+//! As tiny-cuda-nn's `Adam` (which instant-NGP and nerfstudio's tcnn
+//! fields use for the grid): the update of a parameter with step count `k`
+//! is
+//! `m ← β1 m + (1-β1) g`, `v ← β2 v + (1-β2) g²`,
+//! `p ← p - lr · sqrt(1-β2^k) / (1-β1^k) · m / (sqrt(v) + ε)`.
+//! Hash-table rows that received no gradient this iteration are skipped
+//! entirely (their moments do not decay and they do not move), and each row
+//! keeps its own step count `k` for the bias correction (tiny-cuda-nn keeps
+//! one per value and skips values whose gradient is exactly 0; we skip per
+//! row, by the rows the backward touched). MLP weights are updated densely
+//! every iteration with the global step count.
+//!
+//! The learning rate decays exponentially from `lr` to `lr_final` over
+//! `decay_steps` iterations (nerfstudio's `ExponentialDecayScheduler`
+//! without warm-up), then stays at `lr_final`.
+
+use serde::{Deserialize, Serialize};
+
+use crate::field::{Field, FieldGrads};
+use crate::real::Real;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdamConfig {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    /// Learning rate after `decay_steps` iterations.
+    pub lr_final: f64,
+    /// Iterations of the decay; 0 keeps `lr` constant.
+    pub decay_steps: u64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        AdamConfig { lr: 1e-2, beta1: 0.9, beta2: 0.99, eps: 1e-15, lr_final: 1e-4, decay_steps: 200_000 }
+    }
+}
+
+impl AdamConfig {
+    /// Learning rate of iteration `step` (0-based).
+    pub fn lr_at(&self, step: u64) -> f64 {
+        if self.decay_steps == 0 {
+            return self.lr;
+        }
+        let f = (step as f64 / self.decay_steps as f64).min(1.0);
+        self.lr * (self.lr_final / self.lr).powf(f)
+    }
+}
+
+/// Optimiser state for one [`Field`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Adam<T> {
+    pub config: AdamConfig,
+    /// Iterations taken.
+    pub step: u64,
+    table_m: Vec<T>,
+    table_v: Vec<T>,
+    /// Updates each table row has had.
+    row_steps: Vec<u32>,
+    density_m: Vec<T>,
+    density_v: Vec<T>,
+    color_m: Vec<T>,
+    color_v: Vec<T>,
+    /// `sqrt(1 - β2^k) / (1 - β1^k)` for k = 1, 2, ... (computed once).
+    correction: Vec<f64>,
+}
+
+#[inline(always)]
+fn update<T: Real>(p: &mut T, m: &mut T, v: &mut T, g: T, b1: T, b2: T, lr: T, eps: T) {
+    *m = b1 * *m + (T::ONE - b1) * g;
+    *v = b2 * *v + (T::ONE - b2) * g * g;
+    *p -= lr * *m / (v.sqrt() + eps);
+}
+
+impl<T: Real> Adam<T> {
+    pub fn new(config: AdamConfig, field: &Field<T>) -> Adam<T> {
+        let nt = field.table.len();
+        let nd = field.density.params.len();
+        let nc = field.color.params.len();
+        Adam {
+            config,
+            step: 0,
+            table_m: vec![T::ZERO; nt],
+            table_v: vec![T::ZERO; nt],
+            row_steps: vec![0; field.grid.total_rows],
+            density_m: vec![T::ZERO; nd],
+            density_v: vec![T::ZERO; nd],
+            color_m: vec![T::ZERO; nc],
+            color_v: vec![T::ZERO; nc],
+            correction: Vec::new(),
+        }
+    }
+
+    /// Updates count of table row `row` (global row index).
+    pub fn row_steps(&self, row: usize) -> u32 {
+        self.row_steps.get(row).copied().unwrap_or(0)
+    }
+
+    /// One iteration: applies `grads` to `field`, then clears `grads`.
+    pub fn step(&mut self, field: &mut Field<T>, grads: &mut FieldGrads<T>) {
+        let c = &self.config;
+        let lr = c.lr_at(self.step);
+        self.step += 1;
+        let (b1, b2, eps) = (T::from_f64(c.beta1), T::from_f64(c.beta2), T::from_f64(c.eps));
+        // Row step counts never exceed the global one.
+        while (self.correction.len() as u64) < self.step {
+            let k = (self.correction.len() + 1) as f64;
+            self.correction.push((1.0 - c.beta2.powf(k)).sqrt() / (1.0 - c.beta1.powf(k)));
+        }
+        let correction = &self.correction;
+        let corrected = |k: u64| lr * correction[k as usize - 1];
+        let f = field.grid.config.features;
+        for (level, touched) in field.grid.levels.iter().zip(&grads.touched) {
+            for &r in &touched.rows {
+                let row = level.offset + r as usize;
+                self.row_steps[row] += 1;
+                let lr_row = T::from_f64(corrected(self.row_steps[row] as u64));
+                for j in row * f..(row + 1) * f {
+                    update(&mut field.table[j], &mut self.table_m[j], &mut self.table_v[j], grads.table[j], b1, b2, lr_row, eps);
+                }
+            }
+        }
+        let lr_dense = T::from_f64(corrected(self.step));
+        for (((p, m), v), &g) in field.density.params.iter_mut().zip(&mut self.density_m).zip(&mut self.density_v).zip(&grads.density) {
+            update(p, m, v, g, b1, b2, lr_dense, eps);
+        }
+        for (((p, m), v), &g) in field.color.params.iter_mut().zip(&mut self.color_m).zip(&mut self.color_v).zip(&grads.color) {
+            update(p, m, v, g, b1, b2, lr_dense, eps);
+        }
+        grads.clear();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::encoding::GridConfig;
+    use crate::field::FieldConfig;
+
+    fn field() -> Field<f64> {
+        let cfg = FieldConfig {
+            grid: GridConfig { levels: 2, features: 2, log2_table: 6, base_resolution: 2, top_resolution: 6 },
+            density_width: 8,
+            density_layers: 1,
+            geo_features: 3,
+            color_width: 8,
+            color_layers: 1,
+        };
+        Field::new(cfg, 1).unwrap()
+    }
+
+    /// Reference Adam (tiny-cuda-nn's form) on one scalar.
+    fn reference(p0: f64, grads: &[f64], c: &AdamConfig, lrs: &[f64]) -> f64 {
+        let (mut p, mut m, mut v) = (p0, 0.0, 0.0);
+        for (k, (&g, &lr)) in grads.iter().zip(lrs).enumerate() {
+            let k = (k + 1) as i32;
+            m = c.beta1 * m + (1.0 - c.beta1) * g;
+            v = c.beta2 * v + (1.0 - c.beta2) * g * g;
+            p -= lr * (1.0 - c.beta2.powi(k)).sqrt() / (1.0 - c.beta1.powi(k)) * m / (v.sqrt() + c.eps);
+        }
+        p
+    }
+
+    #[test]
+    fn learning_rate_decays_exponentially() {
+        let c = AdamConfig { decay_steps: 100, ..AdamConfig::default() };
+        assert!((c.lr_at(0) - 1e-2).abs() < 1e-15);
+        assert!((c.lr_at(50) - 1e-3).abs() < 1e-12);
+        assert!((c.lr_at(100) - 1e-4).abs() < 1e-15 && (c.lr_at(1000) - 1e-4).abs() < 1e-15);
+        assert_eq!(AdamConfig { decay_steps: 0, ..c }.lr_at(77), 1e-2);
+    }
+
+    /// Dense parameters follow the reference every step; a table row is
+    /// updated only on the steps it was touched, with its own step count
+    /// for the bias correction, and untouched rows do not move.
+    #[test]
+    fn dense_and_lazy_sparse_updates() {
+        let mut f = field();
+        let c = AdamConfig { decay_steps: 10, ..AdamConfig::default() };
+        let mut adam = Adam::new(c.clone(), &f);
+        let mut grads = FieldGrads::new(&f);
+        let fd = f.grid.config.features;
+        let row_a = 5usize; // level 0, touched on steps 0, 1, 3
+        let row_b = f.grid.levels[1].offset + 2; // level 1, touched on step 2
+        let p0 = f.clone();
+        let ga = [0.3, -0.1, 0.7]; // row a's gradients on steps 0, 1, 3
+        let gb = 0.05;
+        let gd = [0.2, 0.4, -0.3, 0.1];
+        for step in 0..4 {
+            if step != 2 {
+                grads.touched[0].touch(row_a as u32);
+                grads.table[row_a * fd] = ga[if step == 3 { 2 } else { step }];
+            } else {
+                grads.touched[1].touch(2);
+                grads.table[row_b * fd + 1] = gb;
+            }
+            grads.density[3] = gd[step];
+            adam.step(&mut f, &mut grads);
+            assert_eq!(grads.touched_rows(), 0);
+            assert!(grads.table.iter().all(|&v| v == 0.0));
+        }
+        assert_eq!(adam.step, 4);
+        assert_eq!(adam.row_steps(row_a), 3);
+        assert_eq!(adam.row_steps(row_b), 1);
+        assert_eq!(adam.row_steps(0), 0);
+        let lrs: Vec<f64> = (0..4).map(|k| c.lr_at(k)).collect();
+        // Row a: updates at global steps 0, 1, 3 with its local steps 1, 2, 3.
+        let want_a = reference(p0.table[row_a * fd], &ga, &c, &[lrs[0], lrs[1], lrs[3]]);
+        assert!((f.table[row_a * fd] - want_a).abs() < 1e-15, "{} {want_a}", f.table[row_a * fd]);
+        // The other value of row a got gradient 0 three times: moments stay 0, no move.
+        assert_eq!(f.table[row_a * fd + 1], p0.table[row_a * fd + 1]);
+        let want_b = reference(p0.table[row_b * fd + 1], &[gb], &c, &[lrs[2]]);
+        assert!((f.table[row_b * fd + 1] - want_b).abs() < 1e-15);
+        // Untouched rows unchanged.
+        for r in 0..f.grid.total_rows {
+            if r != row_a && r != row_b {
+                assert_eq!(f.table[r * fd..(r + 1) * fd], p0.table[r * fd..(r + 1) * fd]);
+            }
+        }
+        let want_d = reference(p0.density.params[3], &gd, &c, &lrs);
+        assert!((f.density.params[3] - want_d).abs() < 1e-15);
+        // Dense parameters with zero gradient still step (their moments are 0: no move).
+        assert_eq!(f.color.params, p0.color.params);
+    }
+}

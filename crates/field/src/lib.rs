@@ -1,0 +1,49 @@
+//! The local neural field of NEWTON: one radiance field defined in the
+//! camera frame of its anchor keyframe. This crate owns everything inside
+//! one such field: the spherical parameterisation `(θ, φ, u = 1/(1+r))`
+//! ([`sphere`]), the multiresolution hash encoding over it ([`encoding`]),
+//! the density and colour MLPs ([`mlp`], [`field`]), spherical harmonics of
+//! the view direction ([`sh`]), sampling along rays ([`sampler`]), volume
+//! rendering ([`render`]), the losses ([`loss`]), the optimiser ([`adam`]),
+//! a counter-based RNG ([`rng`]) and a trainer that fits one field to posed
+//! RGB-D views and renders it from any pose ([`train`]). Every forward and
+//! backward is written by hand and generic over [`Real`] (`f32` to train,
+//! `f64` for the gradient checks), and training is deterministic: results
+//! do not depend on the number of threads.
+//!
+//! It must not know about messages, the bus, recordings or stages: it takes
+//! poses, cameras and pixels, and returns parameters, losses and images.
+//! Which keyframes a field trains on, when fields are created, and how the
+//! renders of several fields are blended are the mapping stages' business.
+
+pub mod adam;
+pub mod check;
+pub mod encoding;
+pub mod field;
+pub mod loss;
+pub mod mlp;
+pub mod real;
+pub mod render;
+pub mod rng;
+pub mod sampler;
+pub mod sh;
+pub mod sphere;
+pub mod train;
+
+pub use adam::{Adam, AdamConfig};
+pub use encoding::{GridConfig, GridLayout};
+pub use field::{Field, FieldConfig, FieldGrads, LossStats, PassConfig, Rays};
+pub use loss::LossConfig;
+pub use real::Real;
+pub use render::RayOutput;
+pub use sampler::{SamplerConfig, Spacing};
+pub use train::{psnr, render_view, RenderedView, TrainConfig, TrainView, Trainer};
+
+/// Errors of this crate.
+#[derive(Debug, thiserror::Error)]
+pub enum FieldError {
+    #[error("invalid configuration: {0}")]
+    InvalidConfig(String),
+    #[error("invalid input: {0}")]
+    InvalidInput(String),
+}

@@ -1,0 +1,241 @@
+//! Training one field on posed RGB-D views, and rendering it from any pose.
+//!
+//! The field lives in its anchor's camera frame: a view with pose
+//! `world_from_camera` is seen through `anchor_from_camera =
+//! world_from_anchor⁻¹ · world_from_camera`, so moving the anchor (a loop
+//! closure) moves the field rigidly and nothing is retrained.
+//!
+//! Each iteration draws `rays_per_batch` rays: ray `j` of iteration `i`
+//! takes view `below(seed, View, i, j)` and pixel `below(seed, Pixel, i, j)`
+//! (counter RNG), through the pixel centre.
+
+use glam::DVec3;
+use newton_geom::{Camera, Pose};
+use serde::{Deserialize, Serialize};
+
+use crate::adam::{Adam, AdamConfig};
+use crate::encoding::GridConfig;
+use crate::field::{Field, FieldConfig, FieldGrads, LossStats, PassConfig, Rays};
+use crate::loss::LossConfig;
+use crate::rng::{below, Stream};
+use crate::sampler::SamplerConfig;
+use crate::FieldError;
+
+/// Everything a training run is configured by.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub field: FieldConfig,
+    pub pass: PassConfig,
+    pub adam: AdamConfig,
+    pub rays_per_batch: usize,
+    pub seed: u64,
+}
+
+impl TrainConfig {
+    /// nerfstudio instant-NGP sizes: 16 levels, 2 features, 2^19 table,
+    /// resolution 16 to 2048, widths 64, 4096 rays.
+    pub fn paper() -> TrainConfig {
+        TrainConfig {
+            field: FieldConfig {
+                grid: GridConfig { levels: 16, features: 2, log2_table: 19, base_resolution: 16, top_resolution: 2048 },
+                density_width: 64,
+                density_layers: 1,
+                geo_features: 15,
+                color_width: 64,
+                color_layers: 2,
+            },
+            pass: PassConfig { sampler: SamplerConfig::default(), loss: LossConfig::default(), chunk_rays: 16 },
+            adam: AdamConfig::default(),
+            rays_per_batch: 4096,
+            seed: 0,
+        }
+    }
+
+    /// Sized for two CPU cores (DESIGN.md: 16 levels, 2^15 table, width
+    /// 32); provisional until the quality/speed curve is measured.
+    pub fn cpu() -> TrainConfig {
+        let mut c = TrainConfig::paper();
+        c.field.grid = GridConfig { levels: 16, features: 2, log2_table: 15, base_resolution: 16, top_resolution: 1024 };
+        c.field.density_width = 32;
+        c.field.color_width = 32;
+        c.rays_per_batch = 4096;
+        c
+    }
+
+    /// A small profile for tests: 8 levels, 2^14 table, widths 32.
+    pub fn small() -> TrainConfig {
+        let mut c = TrainConfig::cpu();
+        c.field.grid = GridConfig { levels: 8, features: 2, log2_table: 14, base_resolution: 8, top_resolution: 256 };
+        c.rays_per_batch = 512;
+        c
+    }
+
+    pub fn validate(&self) -> Result<(), FieldError> {
+        self.field.validate()?;
+        self.pass.sampler.validate()?;
+        if self.rays_per_batch == 0 || self.pass.chunk_rays == 0 {
+            return Err(FieldError::InvalidConfig("rays_per_batch and chunk_rays must be > 0".into()));
+        }
+        Ok(())
+    }
+}
+
+/// A posed RGB-D training view.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainView {
+    pub camera: Camera,
+    pub world_from_camera: Pose,
+    /// Row-major, 3 values a pixel in [0, 1].
+    pub rgb: Vec<f32>,
+    /// Row-major z-depth (m); 0 or not finite where unmeasured. May be
+    /// empty (no depth).
+    pub depth: Vec<f32>,
+}
+
+impl TrainView {
+    /// From 8-bit RGB.
+    pub fn from_rgb8(camera: Camera, world_from_camera: Pose, rgb: &[u8], depth: &[f32]) -> Result<TrainView, FieldError> {
+        let n = camera.width as usize * camera.height as usize;
+        if rgb.len() != 3 * n || !(depth.is_empty() || depth.len() == n) {
+            return Err(FieldError::InvalidInput(format!(
+                "view {}x{}: got {} rgb bytes and {} depth values",
+                camera.width,
+                camera.height,
+                rgb.len(),
+                depth.len()
+            )));
+        }
+        Ok(TrainView { camera, world_from_camera, rgb: rgb.iter().map(|&v| v as f32 / 255.0).collect(), depth: depth.to_vec() })
+    }
+}
+
+/// The anchor-frame ray through pixel centre `(px, py)` of a camera at
+/// `anchor_from_camera`: origin, unit direction, and the factor from
+/// z-depth to distance along the ray.
+pub fn pixel_ray(camera: &Camera, anchor_from_camera: &Pose, px: f64, py: f64) -> ([f32; 3], [f32; 3], f64) {
+    let d = camera.ray(px, py);
+    let len = d.length();
+    let dir: DVec3 = anchor_from_camera.rotation * (d / len);
+    let o = anchor_from_camera.translation;
+    ([o.x as f32, o.y as f32, o.z as f32], [dir.x as f32, dir.y as f32, dir.z as f32], len)
+}
+
+/// A rendered image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RenderedView {
+    pub width: u32,
+    pub height: u32,
+    /// 3 values a pixel.
+    pub rgb: Vec<f32>,
+    /// z-depth (m).
+    pub depth: Vec<f32>,
+    /// Accumulated opacity.
+    pub acc: Vec<f32>,
+}
+
+/// Trains one field anchored at `world_from_anchor` on a set of views.
+#[derive(Debug, Clone)]
+pub struct Trainer {
+    pub config: TrainConfig,
+    pub field: Field<f32>,
+    pub adam: Adam<f32>,
+    pub world_from_anchor: Pose,
+    views: Vec<TrainView>,
+    anchor_from_views: Vec<Pose>,
+    grads: FieldGrads<f32>,
+    iteration: u64,
+}
+
+impl Trainer {
+    pub fn new(config: TrainConfig, world_from_anchor: Pose, views: Vec<TrainView>) -> Result<Trainer, FieldError> {
+        config.validate()?;
+        if views.is_empty() {
+            return Err(FieldError::InvalidInput("no training views".into()));
+        }
+        let field = Field::new(config.field.clone(), config.seed)?;
+        let adam = Adam::new(config.adam.clone(), &field);
+        let grads = FieldGrads::new(&field);
+        let anchor_inv = world_from_anchor.inverse();
+        let anchor_from_views = views.iter().map(|v| anchor_inv.compose(&v.world_from_camera)).collect();
+        Ok(Trainer { config, field, adam, world_from_anchor, views, anchor_from_views, grads, iteration: 0 })
+    }
+
+    /// Iterations done.
+    pub fn iteration(&self) -> u64 {
+        self.iteration
+    }
+
+    pub fn views(&self) -> &[TrainView] {
+        &self.views
+    }
+
+    /// The rays of iteration `iteration`.
+    pub fn sample_rays(&self, iteration: u64) -> Rays<f32> {
+        let seed = self.config.seed;
+        let b = self.config.rays_per_batch;
+        let mut rays = Rays::default();
+        for j in 0..b as u64 {
+            let v = below(seed, Stream::View, iteration, j, 0, self.views.len() as u64) as usize;
+            let view = &self.views[v];
+            let (w, h) = (view.camera.width as u64, view.camera.height as u64);
+            let p = below(seed, Stream::Pixel, iteration, j, 0, w * h) as usize;
+            let (px, py) = ((p as u64 % w) as f64, (p as u64 / w) as f64);
+            let (o, d, len) = pixel_ray(&view.camera, &self.anchor_from_views[v], px, py);
+            let rgb = [view.rgb[3 * p], view.rgb[3 * p + 1], view.rgb[3 * p + 2]];
+            let z = view.depth.get(p).copied().unwrap_or(0.0);
+            let depth = if z.is_finite() && z > 0.0 { (z as f64 * len) as f32 } else { 0.0 };
+            rays.push(o, d, rgb, depth);
+        }
+        rays
+    }
+
+    /// One iteration (sample, forward, backward, Adam) in the current rayon
+    /// pool; the result does not depend on its size.
+    pub fn step(&mut self) -> Result<LossStats, FieldError> {
+        let rays = self.sample_rays(self.iteration);
+        let stats = self.field.loss_and_grad(&rays, &self.config.pass, Some((self.config.seed, self.iteration)), &mut self.grads)?;
+        self.adam.step(&mut self.field, &mut self.grads);
+        self.iteration += 1;
+        Ok(stats)
+    }
+
+    /// Renders the field from a camera at `world_from_camera`.
+    pub fn render_view(&self, camera: &Camera, world_from_camera: &Pose) -> RenderedView {
+        render_view(&self.field, &self.world_from_anchor, &self.config.pass, camera, world_from_camera)
+    }
+}
+
+/// Renders `field` (anchored at `world_from_anchor`) from a camera at
+/// `world_from_camera`, with evenly spaced samples.
+pub fn render_view(field: &Field<f32>, world_from_anchor: &Pose, pass: &PassConfig, camera: &Camera, world_from_camera: &Pose) -> RenderedView {
+    let anchor_from_camera = world_from_anchor.inverse().compose(world_from_camera);
+    let (w, h) = (camera.width, camera.height);
+    let mut origins = Vec::with_capacity((w * h) as usize);
+    let mut dirs = Vec::with_capacity((w * h) as usize);
+    let mut lens = Vec::with_capacity((w * h) as usize);
+    for py in 0..h {
+        for px in 0..w {
+            let (o, d, len) = pixel_ray(camera, &anchor_from_camera, px as f64, py as f64);
+            origins.push(o);
+            dirs.push(d);
+            lens.push(len);
+        }
+    }
+    let bg = pass.loss.background.map(|v| v as f32);
+    let out = field.render(&origins, &dirs, &pass.sampler, bg, pass.chunk_rays);
+    RenderedView {
+        width: w,
+        height: h,
+        rgb: out.iter().flat_map(|o| o.rgb).collect(),
+        depth: out.iter().zip(&lens).map(|(o, &l)| (o.depth as f64 / l) as f32).collect(),
+        acc: out.iter().map(|o| o.acc).collect(),
+    }
+}
+
+/// PSNR (dB) between two images with values in [0, 1].
+pub fn psnr(a: &[f32], b: &[f32]) -> f64 {
+    let n = a.len().min(b.len()).max(1);
+    let mse: f64 = a.iter().zip(b).map(|(&x, &y)| ((x.clamp(0.0, 1.0) - y) as f64).powi(2)).sum::<f64>() / n as f64;
+    -10.0 * mse.max(1e-20).log10()
+}

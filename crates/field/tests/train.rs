@@ -1,0 +1,111 @@
+//! Training one field on frames of the generated room: it learns, and the
+//! result does not depend on the number of threads.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use newton_field::{psnr, TrainConfig, TrainView, Trainer};
+use newton_scene::{Generator, NoiseConfig, SceneConfig, SceneKind};
+
+const FRAMES: usize = 10;
+const HELD_OUT: usize = 4;
+
+fn generator() -> Generator {
+    Generator::new(SceneConfig {
+        scene: SceneKind::Room,
+        width: 64,
+        height: 48,
+        frames: Some(FRAMES),
+        rate_hz: 10.0,
+        noise: NoiseConfig::off(),
+        ..Default::default()
+    })
+    .unwrap()
+}
+
+fn views(gen: &Generator) -> Vec<TrainView> {
+    let cam = gen.camera();
+    (0..FRAMES)
+        .filter(|&i| i != HELD_OUT)
+        .map(|i| {
+            let f = gen.render(i).unwrap();
+            TrainView::from_rgb8(cam, f.pose, &f.rgb, &f.depth).unwrap()
+        })
+        .collect()
+}
+
+/// The small test profile: 8 levels x 2 features, 2^14 table, resolution
+/// 8..256, widths 32, 512 rays x 48 samples, disparity-spaced from 0.3 m
+/// to 12 m.
+fn config(iters: u64) -> TrainConfig {
+    let mut c = TrainConfig::small();
+    c.pass.sampler.near = 0.3;
+    c.pass.sampler.far = 12.0;
+    c.pass.sampler.samples = 48;
+    c.adam.decay_steps = iters;
+    c.adam.lr_final = 1e-3;
+    c
+}
+
+#[test]
+fn learns_the_room_and_renders_a_held_out_view() {
+    let gen = generator();
+    let iters = 600;
+    let mut trainer = Trainer::new(config(iters), gen.pose(0).unwrap(), views(&gen)).unwrap();
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+    let t0 = std::time::Instant::now();
+    let mut losses = Vec::new();
+    let mut samples = 0;
+    pool.install(|| {
+        for _ in 0..iters {
+            let s = trainer.step().unwrap();
+            samples += s.samples;
+            losses.push(s.total);
+        }
+    });
+    let secs = t0.elapsed().as_secs_f64();
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let first = mean(&losses[..5]);
+    let last = mean(&losses[losses.len() - 10..]);
+    let test = gen.render(HELD_OUT).unwrap();
+    let truth: Vec<f32> = test.rgb.iter().map(|&v| v as f32 / 255.0).collect();
+    let r = pool.install(|| trainer.render_view(&gen.camera(), &test.pose));
+    let p = psnr(&r.rgb, &truth);
+    let valid: Vec<(f32, f32)> = r.depth.iter().zip(&test.depth).filter(|(_, &d)| d > 0.0).map(|(&a, &b)| (a, b)).collect();
+    let depth_l1 = valid.iter().map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / valid.len() as f64;
+    let curve: Vec<String> = (0..losses.len()).step_by(50).map(|i| format!("{i}:{:.4}", losses[i])).collect();
+    eprintln!(
+        "loss curve {} ; first5 {first:.4} last10 {last:.4}; held-out PSNR {p:.2} dB, depth L1 {depth_l1:.3} m; {:.3e} samples/s on 2 threads ({secs:.1}s)",
+        curve.join(" "),
+        samples as f64 / secs
+    );
+    // Measured (x86-64, AVX2+FMA): 0.70 -> 0.034, 26.5 dB, 0.033 m.
+    assert!(last < 0.1 * first, "loss {first} -> {last}");
+    assert!(p > 25.0, "held-out PSNR {p}");
+    assert!(depth_l1 < 0.06, "held-out depth L1 {depth_l1}");
+}
+
+#[test]
+fn parameters_do_not_depend_on_the_thread_count() {
+    let gen = generator();
+    let views = views(&gen);
+    let mut cfg = config(100);
+    cfg.rays_per_batch = 256;
+    cfg.pass.sampler.samples = 32;
+    let run = |threads: usize| {
+        let mut trainer = Trainer::new(cfg.clone(), gen.pose(0).unwrap(), views.clone()).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| {
+            for _ in 0..100 {
+                trainer.step().unwrap();
+            }
+        });
+        let f = &trainer.field;
+        f.table.iter().chain(&f.density.params).chain(&f.color.params).map(|v| v.to_bits()).collect::<Vec<u32>>()
+    };
+    let one = run(1);
+    let two = run(2);
+    assert_eq!(one.len(), two.len());
+    let differing = one.iter().zip(&two).filter(|(a, b)| a != b).count();
+    assert_eq!(differing, 0, "{differing} of {} parameters differ between 1 and 2 threads", one.len());
+    assert_eq!(one, run(3));
+}
