@@ -7,6 +7,7 @@
 
 mod compare;
 mod eval_trajectory;
+mod fit;
 mod generate;
 mod inspect;
 mod keyframe_trajectory;
@@ -80,6 +81,9 @@ enum Command {
     /// Render a procedural RGB-D sequence with exact ground truth into a
     /// recording (and optionally a TUM RGB-D folder). Same seed, same bytes.
     Generate(generate::GenerateArgs),
+    /// Train one local field on the frames of a source and evaluate held-out
+    /// frames (PSNR, SSIM, L1 depth), writing renders beside ground truth.
+    Fit(fit::FitArgs),
     /// Trajectory error of EST against ground truth GT (TUM format files):
     /// ATE RMSE after Horn alignment and RPE, as the TUM benchmark defines them.
     ///
@@ -108,6 +112,7 @@ fn main() {
         Command::Inspect { file, json } => inspect::inspect(&file, json),
         Command::Compare { a, b } => compare::compare(&a, &b),
         Command::Generate(args) => generate::generate(args),
+        Command::Fit(args) => fit::fit(args),
         Command::EvalTrajectory { gt, est, json, max_dt, delta } => eval_trajectory::eval_trajectory(&gt, &est, json, max_dt, delta),
     };
     match result {

@@ -1,0 +1,40 @@
+//! `newton fit`: one field trained on generated frames renders a held-out
+//! view well, and the JSON summary and images are written.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+mod common;
+use common::*;
+
+#[test]
+fn fit_reaches_25_db_on_a_held_out_generated_view() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = tmp.path().join("room.mcap");
+    run_ok(&["generate", "--scene", "room", "--seed", "3", "--width", "64", "--height", "48", "--rate", "10", "--frames", "12", "--no-noise", "--out", rec.to_str().unwrap()]);
+    let out = tmp.path().join("fit");
+    let o = run_ok(&[
+        "fit",
+        "--source",
+        &format!("mcap:{}", rec.display()),
+        "--holdout",
+        "5",
+        "--profile",
+        "small",
+        "--iters",
+        "300",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(stdout(&o).lines().last().unwrap()).unwrap();
+    let psnr = v["psnr"].as_f64().unwrap();
+    eprintln!("held-out PSNR {psnr:.2} dB, SSIM {}, L1 depth {}", v["ssim"], v["l1_depth"]);
+    assert!(psnr > 25.0, "held-out PSNR {psnr}");
+    assert!(v["l1_depth"].as_f64().unwrap() < 0.1);
+    assert!(v["lpips"].is_null(), "LPIPS is absent without weights, never a number");
+    for f in ["0005_render.png", "0005_gt.png", "0005_depth_render.png", "0005_depth_gt.png"] {
+        assert!(out.join(f).exists(), "{f}");
+    }
+    let o = newton().args(["fit", "--source", "nope:x", "--holdout", "1", "--out"]).arg(&out).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("unknown kind"), "{}", stderr(&o));
+}
