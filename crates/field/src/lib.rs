@@ -27,6 +27,7 @@ pub mod render;
 pub mod rng;
 pub mod sampler;
 pub mod sh;
+pub mod snapshot;
 pub mod sphere;
 pub mod train;
 
@@ -46,4 +47,17 @@ pub enum FieldError {
     InvalidConfig(String),
     #[error("invalid input: {0}")]
     InvalidInput(String),
+    #[error("snapshot: {0}")]
+    Snapshot(String),
+}
+
+/// Runs `f` in a fresh rayon pool of `threads` threads (for callers that
+/// do not depend on rayon themselves, e.g. benchmarks). Results of this
+/// crate do not depend on the count; only the speed does.
+pub fn with_threads<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> Result<R, FieldError> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.max(1))
+        .build()
+        .map_err(|e| FieldError::InvalidConfig(format!("thread pool of {threads}: {e}")))?;
+    Ok(pool.install(f))
 }
