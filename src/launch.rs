@@ -41,12 +41,19 @@ impl Outputs {
     }
 }
 
-/// Every topic the recorder registers: all outputs of `stages`.
+/// Every topic the recorder registers: all outputs of `stages`, and the
+/// inputs they take from producers outside the pipeline (an external tracker).
 pub fn recorded_topics(stages: &[&dyn Stage]) -> Vec<newton_msgs::Topic> {
+    let names: Vec<&str> = stages.iter().map(|s| s.name()).collect();
     let mut v: Vec<newton_msgs::Topic> = stages
         .iter()
         .flat_map(|s| s.outputs().into_iter().chain(newton_msgs::topics::watermark_of(s.name())))
         .collect();
+    for s in stages {
+        for t in s.inputs().into_iter().filter(|t| !names.contains(&t.stage)) {
+            v.extend([t].into_iter().chain(newton_msgs::topics::watermark_of(t.stage)));
+        }
+    }
     v.sort();
     v.dedup();
     v
@@ -135,6 +142,9 @@ pub fn run_embedded_with_progress(
 
 pub fn run(pipeline: &Path, set: &[String], out: Option<PathBuf>) -> Result<i32> {
     let p = Pipeline::load(pipeline, set)?;
+    if p.uses_external() && p.file.bus.listen.is_empty() && p.file.bus.connect.is_empty() {
+        bail!("stages.tracker.kind = \"external\" needs the external tracker process on the bus: give it an endpoint (bus.listen or a zenohd router in bus.connect) and start it beside this run");
+    }
     let out = out.unwrap_or_else(|| p.file.run.default_out());
     let stages = p.stage_names().iter().map(|n| p.build(n)).collect::<Result<Vec<_>>>()?;
     for s in &stages {

@@ -84,6 +84,13 @@ enum Command {
     /// Train one local field on the frames of a source and evaluate held-out
     /// frames (PSNR, SSIM, L1 depth), writing renders beside ground truth.
     Fit(fit::FitArgs),
+    /// Write the protobuf FileDescriptorSet of every message (for peers in
+    /// other languages: load it into a descriptor pool to decode and build
+    /// NEWTON messages).
+    Schemas {
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Trajectory error of EST against ground truth GT (TUM format files):
     /// ATE RMSE after Horn alignment and RPE, as the TUM benchmark defines them.
     ///
@@ -113,6 +120,7 @@ fn main() {
         Command::Compare { a, b } => compare::compare(&a, &b),
         Command::Generate(args) => generate::generate(args),
         Command::Fit(args) => fit::fit(args),
+        Command::Schemas { out } => std::fs::write(&out, newton_msgs::file_descriptor_set()).map(|_| 0).map_err(|e| anyhow::anyhow!("{}: {e}", out.display())),
         Command::EvalTrajectory { gt, est, json, max_dt, delta } => eval_trajectory::eval_trajectory(&gt, &est, json, max_dt, delta),
     };
     match result {

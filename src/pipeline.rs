@@ -101,9 +101,14 @@ impl Pipeline {
     }
 
     /// Checks that every input of `stage` is produced by a stage present.
+    /// Whether another process publishes on `external/*` (tracker kind `external`).
+    pub fn uses_external(&self) -> bool {
+        self.file.stages.tracker.as_ref().is_some_and(|t| t.kind == newton_tracker::TrackerKind::External)
+    }
+
     pub fn check_edges(&self, stage: &dyn Stage) -> Result<()> {
         for t in stage.inputs() {
-            if !self.has_stage(t.stage) {
+            if !self.has_stage(t.stage) && !(t.stage == topics::EXTERNAL && self.uses_external()) {
                 let line = newton_dataflow::config::line_of_key(&self.text, &format!("stages.{}", stage.name()));
                 bail!(
                     "{}stage `{}` consumes {} but the pipeline has no `{}` stage",
@@ -119,6 +124,9 @@ impl Pipeline {
 
     pub fn participants(&self) -> Vec<String> {
         let mut p = self.stage_names();
+        if self.uses_external() {
+            p.push(topics::EXTERNAL.to_string());
+        }
         if self.file.record.enabled {
             p.push(RECORDER.to_string());
         }

@@ -120,3 +120,64 @@ fn replay_publish_reaches_a_python_zenoh_subscriber() {
         assert_eq!(counts[topic.key("default")].as_u64(), Some(msgs.len() as u64), "{}", topic.name());
     }
 }
+
+#[test]
+fn an_external_tracker_in_python_drives_the_pipeline() {
+    let port = free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let _router = Killed(
+        Command::new("zenohd")
+            .args(["--listen", &endpoint, "--no-multicast-scouting"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap_or_else(|e| panic!("zenohd is needed on PATH (cargo install zenohd --locked --version 1.10.2): {e}")),
+    );
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let schemas = tmp.path().join("newton.fds");
+    run_ok(&["schemas", "--out", schemas.to_str().unwrap()]);
+    let sets = ["--set".to_string(), "bus.mode=client".into(), "--set".into(), format!("bus.connect=[\"{endpoint}\"]"), "--set".into(), "stages.tracker.kind=external".into()];
+    let out = tmp.path().join("run");
+    let mut procs = Vec::new();
+    for name in ["recorder", "metrics", "allocator", "tracker", "ingest"] {
+        let mut c = newton();
+        c.args(["stage", name]).args(&sets).stdout(Stdio::piped()).stderr(Stdio::piped());
+        if name == "recorder" {
+            c.arg("--out").arg(&out);
+        }
+        procs.push((name, c.spawn().unwrap()));
+    }
+    let peer = python()
+        .arg(repo().join("tests/python/external_tracker.py"))
+        .args([endpoint.as_str(), schemas.to_str().unwrap(), "default", "3"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("python3 runs");
+    procs.push(("external (python)", peer));
+    for (name, p) in procs {
+        let o = p.wait_with_output().unwrap();
+        assert!(o.status.success(), "{name} failed: {}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    }
+    let rec = LoadedRecording::load(&out.join("run.mcap")).unwrap();
+    assert!(rec.damage.is_empty());
+    let kfs = &rec.topics[&newton_msgs::topics::TRACKER_KEYFRAME];
+    assert_eq!(kfs.len(), 67, "every third of the 201 frames");
+    assert_eq!(rec.topics[&newton_msgs::topics::EXTERNAL_KEYFRAME].len(), 67, "the peer's messages are recorded too");
+    // Forwarded keyframes carry the frames' ground-truth poses.
+    let frames = &rec.topics[&newton_msgs::topics::INGEST_FRAMES];
+    for m in kfs {
+        let k: newton_msgs::pb::Keyframe = newton_msgs::decode("tracker/keyframe", &m.payload).unwrap();
+        let f: newton_msgs::pb::RgbdFrame = newton_msgs::decode("ingest/frames", &frames[k.frame_seq as usize].payload).unwrap();
+        assert_eq!(k.pose, f.gt_pose);
+        assert_eq!(k.header.unwrap().stage, "tracker");
+    }
+    assert!(rec.topics[&newton_msgs::topics::ALLOCATOR_ASSIGNMENT].len() >= 60);
+    let o = run_ok(&["replay", out.join("run.mcap").to_str().unwrap(), "--stage", "tracker", "--check"]);
+    let line = stdout(&o);
+    let (n, m) = line.trim().trim_end_matches(" identical").split_once('/').unwrap();
+    assert_eq!(n, m, "{line}");
+}

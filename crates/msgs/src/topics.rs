@@ -68,10 +68,19 @@ topics! {
     METRICS_VIEW = 20, "metrics", "view", "newton.ViewMetrics", true;
     METRICS_SUMMARY = 21, "metrics", "summary", "newton.MetricsSummary", true;
     METRICS_WATERMARK = 22, "metrics", "watermark", "newton.Watermark", true;
+    EXTERNAL_KEYFRAME = 23, "external", "keyframe", "newton.Keyframe", true;
+    EXTERNAL_POSES = 24, "external", "poses", "newton.PoseSnapshot", true;
+    EXTERNAL_WATERMARK = 25, "external", "watermark", "newton.Watermark", true;
 }
 
 /// The stages of the dataflow, in pipeline order.
 pub const STAGES: &[&str] = &["ingest", "tracker", "allocator", "trainer", "renderer", "metrics"];
+
+/// A tracker in another process (any language) publishes on `external/*`
+/// (Keyframe, PoseSnapshot and a Watermark after each ingest step, with the
+/// same headers and (seq, stamp) attachments as our stages); the tracker
+/// stage of kind `external` validates and forwards it.
+pub const EXTERNAL: &str = "external";
 
 /// `newton/<run>`: everything a run publishes lives under it.
 pub fn run_prefix(run: &str) -> String {
@@ -126,7 +135,7 @@ mod tests {
             assert_eq!(by_name(&t.name()), Some(*t));
             assert_eq!(by_key("r1", &t.key("r1")), Some(*t));
         }
-        for s in STAGES {
+        for s in STAGES.iter().chain([&EXTERNAL]) {
             assert!(watermark_of(s).is_some(), "{s} has no watermark");
         }
         assert_eq!(INGEST_FRAMES.key("default"), "newton/default/ingest/frames");

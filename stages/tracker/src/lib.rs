@@ -88,6 +88,9 @@ pub enum TrackerKind {
     Trajectory,
     /// The built-in tracker: dense RGB-D odometry with loop closure.
     Rgbd,
+    /// Another process publishes `external/keyframe` and `external/poses`
+    /// (see `newton_msgs::topics::EXTERNAL`); this stage validates and forwards them.
+    External,
 }
 
 impl TrackerKind {
@@ -96,6 +99,7 @@ impl TrackerKind {
             TrackerKind::Groundtruth => "groundtruth",
             TrackerKind::Trajectory => "trajectory",
             TrackerKind::Rgbd => "rgbd",
+            TrackerKind::External => "external",
         }
     }
 }
@@ -517,6 +521,8 @@ impl Tracker {
 /// Where the stage's poses come from.
 enum Source {
     GroundTruth,
+    /// Keyframes forwarded from another process; the next keyframe id expected.
+    External(u64),
     Rgbd(Box<rgbd::RgbdTracker>),
     Trajectory(PoseFile),
     /// The trajectory file could not be read (reported on the first frame).
@@ -540,6 +546,7 @@ impl TrackerStage {
     pub fn new(cfg: &TrackerConfig) -> Self {
         let source = match cfg.kind {
             TrackerKind::Groundtruth => Source::GroundTruth,
+            TrackerKind::External => Source::External(0),
             TrackerKind::Rgbd => {
                 if cfg.drift_translation > 0.0 || cfg.drift_rotation_deg > 0.0 {
                     log::warn!("stages.tracker: simulated drift applies to kind groundtruth only; the rgbd tracker has its own");
@@ -610,13 +617,65 @@ fn pb_pose(p: &Pose) -> pb::Pose {
     pb::Pose::from_array(p.to_tum())
 }
 
+/// A pose from another process: finite, with a unit quaternion.
+fn valid_pose(p: Option<&pb::Pose>) -> std::result::Result<pb::Pose, String> {
+    let p = p.ok_or("no pose")?;
+    let v = p.to_array();
+    let norm = (v[3] * v[3] + v[4] * v[4] + v[5] * v[5] + v[6] * v[6]).sqrt();
+    if v.iter().any(|x| !x.is_finite()) || (norm - 1.0).abs() > 1e-3 {
+        return Err(format!("pose {v:?} is not finite or its quaternion is not unit length"));
+    }
+    Ok(*p)
+}
+
+/// Kind `external`: checks a keyframe or pose snapshot from another process
+/// (strict decoding, consecutive keyframe ids from 0, covisible keyframes
+/// that exist with weights in [0, 1], valid poses, snapshots of known
+/// keyframes only) and republishes it as this stage's own.
+fn forward_external(msg: &Envelope, next: &mut u64, out: &mut Outbox) -> Result<()> {
+    let name = msg.topic.name();
+    let bad = |why: String| DataflowError::stage("tracker", format!("{name} seq {}: {why}", msg.seq));
+    if msg.topic == topics::EXTERNAL_KEYFRAME {
+        let k: pb::Keyframe = newton_msgs::decode(&name, &msg.payload)?;
+        if k.keyframe_id != *next {
+            return Err(bad(format!("keyframe id {}, expected {} (ids must be consecutive from 0)", k.keyframe_id, next)));
+        }
+        let pose = valid_pose(k.pose.as_ref()).map_err(&bad)?;
+        if let Some(c) = k.covisible.iter().find(|c| c.keyframe_id >= k.keyframe_id || !(0.0..=1.0).contains(&c.weight)) {
+            return Err(bad(format!("covisible keyframe {} with weight {} (must be an older keyframe, weight in [0, 1])", c.keyframe_id, c.weight)));
+        }
+        *next += 1;
+        out.emit(topics::TRACKER_KEYFRAME, |header| pb::Keyframe { header: Some(header), ..k.clone() })?;
+        out.emit_plain(topics::TRACKER_CAMERA, &foxglove_msgs::pose_in_world(out.clock(), &pose))?;
+        let keyframes = *next;
+        return out.emit(topics::TRACKER_STATUS, |header| pb::TrackerStatus {
+            header: Some(header),
+            frames_tracked: keyframes,
+            keyframes,
+            frame_index: k.frame_index,
+            is_keyframe: true,
+        });
+    }
+    let snap: pb::PoseSnapshot = newton_msgs::decode(&name, &msg.payload)?;
+    for kp in &snap.poses {
+        if kp.keyframe_id >= *next {
+            return Err(bad(format!("snapshot names keyframe {}, which was never published", kp.keyframe_id)));
+        }
+        valid_pose(kp.pose.as_ref()).map_err(&bad)?;
+    }
+    out.emit(topics::TRACKER_POSES, |header| pb::PoseSnapshot { header: Some(header), ..snap })
+}
+
 impl Stage for TrackerStage {
     fn name(&self) -> &str {
         "tracker"
     }
 
     fn inputs(&self) -> Vec<Topic> {
-        vec![topics::INGEST_FRAMES]
+        match self.source {
+            Source::External(_) => vec![topics::EXTERNAL_KEYFRAME, topics::EXTERNAL_POSES],
+            _ => vec![topics::INGEST_FRAMES],
+        }
     }
 
     fn outputs(&self) -> Vec<Topic> {
@@ -624,6 +683,9 @@ impl Stage for TrackerStage {
     }
 
     fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
+        if let Source::External(next) = &mut self.source {
+            return forward_external(msg, next, out);
+        }
         let frame: pb::RgbdFrame = newton_msgs::decode(&msg.topic.name(), &msg.payload)?;
         let cam = frame.camera.unwrap_or_default();
         let camera = Camera { width: cam.width, height: cam.height, fx: cam.fx, fy: cam.fy, cx: cam.cx, cy: cam.cy };
@@ -664,6 +726,7 @@ impl Stage for TrackerStage {
                 Some(t.track(&camera, &frame.rgb, &depth))
             }
             Source::Unreadable(why) => return Err(DataflowError::stage("tracker", format!("stages.tracker.trajectory_path: {why}"))),
+            Source::External(_) => return Ok(()), // handled above
         };
 
         if tracked.is_some() {
@@ -705,7 +768,7 @@ impl Stage for TrackerStage {
     }
 
     fn snapshot(&self) -> Option<Vec<u8>> {
-        if matches!(self.source, Source::Rgbd(_)) {
+        if matches!(self.source, Source::Rgbd(_) | Source::External(_)) {
             return None; // not yet: the rgbd tracker's keyframe pyramids are not serialised
         }
         let t = &self.tracker;
@@ -729,8 +792,8 @@ impl Stage for TrackerStage {
 
     fn restore(&mut self, state: &[u8]) -> Result<()> {
         let bad = |why: &str| DataflowError::stage("tracker", format!("cannot restore: {why}"));
-        if matches!(self.source, Source::Rgbd(_)) {
-            return Err(bad("the rgbd tracker keeps no snapshot yet"));
+        if matches!(self.source, Source::Rgbd(_) | Source::External(_)) {
+            return Err(bad("the rgbd and external trackers keep no snapshot yet"));
         }
         let saved: SavedTracker = serde_json::from_slice(state).map_err(|e| bad(&e.to_string()))?;
         let pose = |b: Option<[u64; 7]>| b.map(|b| pose_from_bits(b).ok_or_else(|| bad("a pose is malformed"))).transpose();

@@ -355,3 +355,45 @@ fn trajectory_kind_takes_the_files_poses_by_timestamp() {
     assert_eq!(got, want);
     assert_eq!(second.counts(), (35, 5));
 }
+
+#[test]
+fn external_keyframes_are_validated_and_forwarded() {
+    let mut stage = TrackerStage::new(&TrackerConfig::new(TrackerKind::External));
+    assert_eq!(stage.inputs(), vec![topics::EXTERNAL_KEYFRAME, topics::EXTERNAL_POSES]);
+    let mut out = Outbox::new("tracker", stage.outputs());
+    let header = |seq: u64| Some(pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: "external".into(), seq, stamp_ns: seq, consumed: vec![] });
+    let kf = |seq: u64, id: u64, qw: f64, cov: Vec<(u64, f64)>| {
+        let k = pb::Keyframe {
+            header: header(seq),
+            keyframe_id: id,
+            pose: Some(pb::Pose { tx: 1.0, qw, ..Default::default() }),
+            covisible: cov.into_iter().map(|(keyframe_id, weight)| pb::Covisibility { keyframe_id, weight }).collect(),
+            ..Default::default()
+        };
+        Envelope { topic: topics::EXTERNAL_KEYFRAME, seq, stamp_ns: seq, payload: newton_msgs::encode(&k).into() }
+    };
+    let mut feed = |stage: &mut TrackerStage, m: Envelope| {
+        out.consume(&m);
+        stage.on_message(&m, &mut out)
+    };
+    feed(&mut stage, kf(0, 0, 1.0, vec![])).unwrap();
+    feed(&mut stage, kf(1, 1, 1.0, vec![(0, 0.7)])).unwrap();
+    let e = feed(&mut stage, kf(2, 3, 1.0, vec![])).unwrap_err().to_string();
+    assert!(e.contains("external/keyframe seq 2") && e.contains("expected 2"), "{e}");
+    let e = feed(&mut stage, kf(3, 2, 0.5, vec![])).unwrap_err().to_string();
+    assert!(e.contains("unit length"), "{e}");
+    let e = feed(&mut stage, kf(4, 2, 1.0, vec![(5, 0.5)])).unwrap_err().to_string();
+    assert!(e.contains("covisible keyframe 5"), "{e}");
+    let snap = pb::PoseSnapshot {
+        header: header(0),
+        cause: pb::PoseUpdateCause::LoopClosure as i32,
+        poses: vec![pb::KeyframePose { keyframe_id: 7, pose: Some(pb::Pose { qw: 1.0, ..Default::default() }) }],
+    };
+    let m = Envelope { topic: topics::EXTERNAL_POSES, seq: 0, stamp_ns: 5, payload: newton_msgs::encode(&snap).into() };
+    let e = feed(&mut stage, m).unwrap_err().to_string();
+    assert!(e.contains("never published"), "{e}");
+    let published: Vec<_> = out.take().into_iter().filter(|e| e.topic == topics::TRACKER_KEYFRAME).collect();
+    assert_eq!(published.len(), 2);
+    let k: pb::Keyframe = newton_msgs::decode("tracker/keyframe", &published[1].payload).unwrap();
+    assert_eq!((k.keyframe_id, k.header.unwrap().stage.as_str()), (1, "tracker"));
+}
