@@ -16,8 +16,7 @@ pub const ESTIMATE_FILE: &str = "keyframes.tum";
 pub const GROUND_TRUTH_FILE: &str = "keyframes_groundtruth.tum";
 
 /// Writes the files into `dir`; returns the paths written.
-pub fn write(recording: &Path, dir: &Path) -> Result<Vec<PathBuf>> {
-    let rec = LoadedRecording::load(recording)?;
+pub fn write(rec: &LoadedRecording, dir: &Path) -> Result<Vec<PathBuf>> {
     let Some(kfs) = rec.topics.get(&topics::TRACKER_KEYFRAME) else { return Ok(vec![]) };
     let frames = rec.topics.get(&topics::INGEST_FRAMES);
     let mut est: BTreeMap<u64, (f64, Pose)> = BTreeMap::new();

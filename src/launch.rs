@@ -118,8 +118,13 @@ pub fn run_embedded_with_progress(
                     eprintln!("warning: {} sequence gaps (see summary.json)", s.seq_gaps.len());
                 }
                 if let Some(dir) = out.recording.parent() {
-                    for path in crate::keyframe_trajectory::write(&out.recording, dir)? {
+                    let rec = newton_dataflow::replay::LoadedRecording::load(&out.recording)?;
+                    for path in crate::keyframe_trajectory::write(&rec, dir)? {
                         eprintln!("keyframe trajectory: {}", path.display());
+                    }
+                    match crate::report::write(&rec, &s, dir) {
+                        Ok(path) => eprintln!("report: {}", path.display()),
+                        Err(e) => log::warn!("the report could not be written: {e:#}"),
                     }
                 }
                 println!("{}", summary_path.display());
@@ -176,9 +181,13 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], worker: Option<&str>, 
         let refs: Vec<&dyn Stage> = stages.iter().map(|s| s.as_ref()).collect();
         let setup = recorder_setup(p.run_info(), &p.file.record, &refs, &Outputs::in_dir(&out))?;
         drop(stages);
-        runtime::run_recorder(&bus, setup, &ctx)?;
+        let summary = runtime::run_recorder(&bus, setup, &ctx)?;
         bus.close();
-        crate::keyframe_trajectory::write(&out.join(RECORDING_FILE), &out)?;
+        let rec = newton_dataflow::replay::LoadedRecording::load(&out.join(RECORDING_FILE))?;
+        crate::keyframe_trajectory::write(&rec, &out)?;
+        if let Err(e) = crate::report::write(&rec, &summary, &out) {
+            log::warn!("the report could not be written: {e:#}");
+        }
         println!("{}", out.join(SUMMARY_FILE).display());
         return Ok(0);
     }

@@ -14,6 +14,7 @@ mod keyframe_trajectory;
 mod launch;
 mod pipeline;
 mod replay_cmd;
+mod report;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};

@@ -49,6 +49,13 @@ fn default_run_is_readable_by_the_official_python_reader() {
     let v: serde_json::Value = serde_json::from_str(stdout(&o).lines().last().unwrap()).unwrap();
     assert_eq!(v["pairs"].as_u64(), Some(summary.topics["tracker/keyframe"].messages));
     assert!(v["ate_rmse"].as_f64().unwrap() < 1e-6, "ground-truth tracking has no error: {v}");
+
+    // The report, with its pictures.
+    let html = fs::read_to_string(tmp.path().join("report.html")).unwrap();
+    for png in ["trajectory.png", "frames.png"] {
+        assert!(html.contains(png) && image::open(tmp.path().join(png)).is_ok(), "{png}");
+    }
+    assert!(html.contains("ATE RMSE") && html.contains("absent"), "metrics without a renderer are absent, not numbers");
 }
 
 #[test]

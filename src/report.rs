@@ -1,0 +1,182 @@
+//! The run's report: `report.html` beside the recording, with a top view of
+//! the keyframe trajectory (estimate, ground truth, model anchors, test
+//! views) as a PNG, a strip of keyframe images, the topic counts and the
+//! metrics. What a run did not produce is said to be absent.
+
+use anyhow::{Context, Result};
+use glam::DVec3;
+use image::{Rgb, RgbImage};
+use newton_dataflow::recorder::RunSummary;
+use newton_dataflow::replay::LoadedRecording;
+use newton_geom::trajectory::{ate, read_tum};
+use newton_msgs::{pb, topics};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+pub const REPORT_FILE: &str = "report.html";
+
+/// Projects points onto the plane of their two main directions.
+fn plane_axes(points: &[DVec3]) -> (DVec3, DVec3, DVec3) {
+    let n = points.len().max(1) as f64;
+    let mean = points.iter().copied().sum::<DVec3>() / n;
+    let mut c = nalgebra::Matrix3::<f64>::zeros();
+    for p in points {
+        let d = *p - mean;
+        let v = nalgebra::Vector3::new(d.x, d.y, d.z);
+        c += v * v.transpose();
+    }
+    let eig = nalgebra::SymmetricEigen::new(c);
+    let mut idx = [0usize, 1, 2];
+    idx.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+    let col = |i: usize| DVec3::new(eig.eigenvectors[(0, i)], eig.eigenvectors[(1, i)], eig.eigenvectors[(2, i)]);
+    (mean, col(idx[0]), col(idx[1]))
+}
+
+fn draw_line(img: &mut RgbImage, a: (f64, f64), b: (f64, f64), c: Rgb<u8>) {
+    let steps = ((b.0 - a.0).abs().max((b.1 - a.1).abs()) as usize).max(1);
+    for i in 0..=steps {
+        let t = i as f64 / steps as f64;
+        let (x, y) = (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t);
+        if x >= 0.0 && y >= 0.0 && (x as u32) < img.width() && (y as u32) < img.height() {
+            img.put_pixel(x as u32, y as u32, c);
+        }
+    }
+}
+
+fn draw_dot(img: &mut RgbImage, p: (f64, f64), r: i64, c: Rgb<u8>) {
+    for dy in -r..=r {
+        for dx in -r..=r {
+            let (x, y) = (p.0 as i64 + dx, p.1 as i64 + dy);
+            if dx * dx + dy * dy <= r * r && x >= 0 && y >= 0 && (x as u32) < img.width() && (y as u32) < img.height() {
+                img.put_pixel(x as u32, y as u32, c);
+            }
+        }
+    }
+}
+
+fn poses_of(rec: &LoadedRecording) -> Result<Vec<(u64, DVec3)>> {
+    let mut v = Vec::new();
+    for m in rec.topics.get(&topics::TRACKER_KEYFRAME).map(Vec::as_slice).unwrap_or(&[]) {
+        let k: pb::Keyframe = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+        let p = k.pose.unwrap_or_default();
+        v.push((k.keyframe_id, DVec3::new(p.tx, p.ty, p.tz)));
+    }
+    Ok(v)
+}
+
+/// Writes report.html (and its PNGs) into `dir`; returns its path.
+pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<PathBuf> {
+    let mut html = String::new();
+    let _ = write!(html, "<!doctype html><meta charset=utf-8><title>NEWTON run {0}</title><style>body{{font-family:sans-serif;max-width:1000px;margin:2em auto}}td,th{{padding:2px 10px;text-align:left}}img{{max-width:100%;image-rendering:pixelated}}</style><h1>Run <code>{0}</code></h1>", summary.run);
+    let _ = write!(html, "<p>mode {} · seed {} · stages {} · {}</p>", summary.mode, summary.seed, summary.stages.join(" → "), if summary.complete { "complete" } else { "<b>incomplete</b>" });
+
+    // Trajectory top view.
+    let est = poses_of(rec)?;
+    let est_file = read_tum(&dir.join(crate::keyframe_trajectory::ESTIMATE_FILE)).ok();
+    let gt_file = read_tum(&dir.join(crate::keyframe_trajectory::GROUND_TRUTH_FILE)).ok();
+    let final_est: Vec<DVec3> = est_file.as_ref().map(|t| t.poses().iter().map(|(_, p)| p.translation).collect()).unwrap_or_default();
+    let gt: Vec<DVec3> = gt_file.as_ref().map(|t| t.poses().iter().map(|(_, p)| p.translation).collect()).unwrap_or_default();
+    if !est.is_empty() {
+        let published: Vec<DVec3> = est.iter().map(|(_, p)| *p).collect();
+        let all: Vec<DVec3> = published.iter().chain(&final_est).chain(&gt).copied().collect();
+        let (mean, ax, ay) = plane_axes(&all);
+        let uv: Vec<(f64, f64)> = all.iter().map(|p| ((*p - mean).dot(ax), (*p - mean).dot(ay))).collect();
+        let (mut lo, mut hi) = ((f64::MAX, f64::MAX), (f64::MIN, f64::MIN));
+        for &(u, v) in &uv {
+            lo = (lo.0.min(u), lo.1.min(v));
+            hi = (hi.0.max(u), hi.1.max(v));
+        }
+        let (w, h) = (720u32, 480u32);
+        let scale = ((w as f64 - 40.0) / (hi.0 - lo.0).max(1e-6)).min((h as f64 - 40.0) / (hi.1 - lo.1).max(1e-6));
+        let to_px = |p: &DVec3| (20.0 + ((*p - mean).dot(ax) - lo.0) * scale, h as f64 - 20.0 - ((*p - mean).dot(ay) - lo.1) * scale);
+        let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
+        let mut polyline = |pts: &[DVec3], c: Rgb<u8>| {
+            for pair in pts.windows(2) {
+                draw_line(&mut img, to_px(&pair[0]), to_px(&pair[1]), c);
+            }
+        };
+        polyline(&gt, Rgb([160, 160, 160]));
+        polyline(&published, Rgb([250, 170, 60]));
+        polyline(&final_est, Rgb([30, 90, 220]));
+        let by_id = |id: u64| est.iter().find(|(k, _)| *k == id).map(|(_, p)| *p);
+        let mut anchors = 0;
+        for m in rec.topics.get(&topics::ALLOCATOR_MODELS).map(Vec::as_slice).unwrap_or(&[]) {
+            let mc: pb::ModelCreated = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            if let Some(p) = by_id(mc.anchor_keyframe_id) {
+                draw_dot(&mut img, to_px(&p), 4, Rgb([210, 30, 30]));
+                anchors += 1;
+            }
+        }
+        for m in rec.topics.get(&topics::ALLOCATOR_ASSIGNMENT).map(Vec::as_slice).unwrap_or(&[]) {
+            let a: pb::Assignment = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            if a.role == pb::ViewRole::Test as i32 {
+                if let Some(p) = by_id(a.keyframe_id) {
+                    draw_dot(&mut img, to_px(&p), 3, Rgb([20, 160, 60]));
+                }
+            }
+        }
+        img.save(dir.join("trajectory.png")).context("writing trajectory.png")?;
+        let _ = write!(html, "<h2>Trajectory</h2><img src=trajectory.png><p>Top view on the plane of the trajectory's two main directions, {:.2} m per 100 px. <span style=color:#1e5adc>blue</span>: keyframes as finally corrected; <span style=color:#faaa3c>orange</span>: as first published (differs after loop closures); <span style=color:#a0a0a0>grey</span>: ground truth; <span style=color:#d21e1e>red</span>: the {anchors} model anchors; <span style=color:#14a03c>green</span>: test views.</p>", 100.0 / scale);
+        match (&gt_file, &est_file) {
+            (Some(g), Some(e)) => {
+                if let Ok(a) = ate(g, e, 0.02) {
+                    let _ = write!(html, "<p>ATE RMSE of the keyframes after Horn alignment: {:.4} m over {} keyframes (<code>newton eval-trajectory</code> on keyframes_groundtruth.tum and keyframes.tum).</p>", a.rmse, a.pairs);
+                }
+            }
+            _ => html.push_str("<p>No ground truth in the input: trajectory error absent.</p>"),
+        }
+    } else {
+        html.push_str("<h2>Trajectory</h2><p>No keyframes (no tracker in this pipeline).</p>");
+    }
+
+    // Keyframe image strip (ground truth; renders need the renderer stage).
+    if let Some(frames) = rec.topics.get(&topics::INGEST_FRAMES).filter(|f| !f.is_empty()) {
+        let picks: Vec<usize> = (0..6).map(|i| i * (frames.len() - 1) / 5).collect();
+        let mut tiles = Vec::new();
+        for i in picks {
+            let f: pb::RgbdFrame = newton_msgs::decode(&frames[i].topic.name(), &frames[i].payload)?;
+            let c = f.camera.unwrap_or_default();
+            if let Some(img) = RgbImage::from_raw(c.width, c.height, f.rgb) {
+                let th = 120u32;
+                let tw = (c.width * th / c.height.max(1)).max(1);
+                tiles.push((f.frame_index, image::imageops::resize(&img, tw, th, image::imageops::FilterType::Triangle)));
+            }
+        }
+        let width: u32 = tiles.iter().map(|(_, t)| t.width()).sum();
+        let mut strip = RgbImage::new(width.max(1), 120);
+        let mut x = 0;
+        for (_, t) in &tiles {
+            image::imageops::replace(&mut strip, t, x as i64, 0);
+            x += t.width();
+        }
+        strip.save(dir.join("frames.png")).context("writing frames.png")?;
+        let idx: Vec<String> = tiles.iter().map(|(i, _)| i.to_string()).collect();
+        let _ = write!(html, "<h2>Frames</h2><img src=frames.png><p>Input frames {}. Rendered-vs-truth strips appear here once a renderer stage runs; none does in this pipeline.</p>", idx.join(", "));
+    }
+
+    // Metrics.
+    html.push_str("<h2>Metrics</h2>");
+    match &summary.metrics {
+        Some(m) => {
+            let f = |v: Option<f64>, d: usize| v.map_or("absent".to_string(), |x| format!("{x:.d$}"));
+            let _ = write!(html, "<table><tr><th>frames</th><th>keyframes</th><th>test views</th><th>models</th><th>views evaluated</th><th>PSNR (dB)</th><th>SSIM</th><th>L1 depth (m)</th><th>LPIPS</th></tr><tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr></table>", m.frames, m.keyframes, m.test_views, m.models, m.views_evaluated, f(m.psnr, 2), f(m.ssim, 4), f(m.l1_depth, 4), f(m.lpips, 4));
+            if !m.note.is_empty() {
+                let _ = write!(html, "<p>{}</p>", m.note);
+            }
+        }
+        None => html.push_str("<p>No metrics stage in this pipeline.</p>"),
+    }
+
+    // Topics.
+    html.push_str("<h2>Recording</h2><table><tr><th>topic</th><th>messages</th><th>bytes</th></tr>");
+    for (t, s) in &summary.topics {
+        let _ = write!(html, "<tr><td><code>{t}</code></td><td>{}</td><td>{}</td></tr>", s.messages, s.bytes);
+    }
+    html.push_str("</table>");
+    if !summary.seq_gaps.is_empty() {
+        let _ = write!(html, "<p><b>{} sequence gaps</b>: {}</p>", summary.seq_gaps.len(), summary.seq_gaps.join("; "));
+    }
+    let path = dir.join(REPORT_FILE);
+    std::fs::write(&path, html).with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
+}
