@@ -21,8 +21,8 @@ fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
-#[test]
-fn stages_in_separate_processes_through_zenohd_match_the_embedded_run() {
+/// A zenohd router on a free loopback port, killed on drop; returns it and its endpoint.
+fn start_router() -> (Killed, String) {
     let port = free_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let router = Command::new("zenohd")
@@ -31,12 +31,18 @@ fn stages_in_separate_processes_through_zenohd_match_the_embedded_run() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap_or_else(|e| panic!("zenohd is needed on PATH (cargo install zenohd --locked --version 1.10.2): {e}"));
-    let _router = Killed(router);
+    let router = Killed(router);
     let deadline = Instant::now() + Duration::from_secs(20);
     while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
         assert!(Instant::now() < deadline, "zenohd did not listen on {endpoint}");
         std::thread::sleep(Duration::from_millis(100));
     }
+    (router, endpoint)
+}
+
+#[test]
+fn stages_in_separate_processes_through_zenohd_match_the_embedded_run() {
+    let (_router, endpoint) = start_router();
 
     let dist = tempfile::tempdir().unwrap();
     let bus = [
@@ -81,19 +87,7 @@ fn replay_publish_reaches_a_python_zenoh_subscriber() {
     let rec = LoadedRecording::load(&rec_dir.path().join("run.mcap")).unwrap();
     let total: usize = rec.topics.values().map(Vec::len).sum();
 
-    let port = free_port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let _router = Killed(
-        Command::new("zenohd")
-            .args(["--listen", &endpoint, "--no-multicast-scouting"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap_or_else(|e| panic!("zenohd is needed on PATH (cargo install zenohd --locked --version 1.10.2): {e}")),
-    );
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    let (_router, endpoint) = start_router();
     let mut py = python()
         .arg(repo().join("tests/python/zenoh_count.py"))
         .args([&endpoint, "newton/default/**", &total.to_string()])
@@ -123,19 +117,7 @@ fn replay_publish_reaches_a_python_zenoh_subscriber() {
 
 #[test]
 fn an_external_tracker_in_python_drives_the_pipeline() {
-    let port = free_port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let _router = Killed(
-        Command::new("zenohd")
-            .args(["--listen", &endpoint, "--no-multicast-scouting"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap_or_else(|e| panic!("zenohd is needed on PATH (cargo install zenohd --locked --version 1.10.2): {e}")),
-    );
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    let (_router, endpoint) = start_router();
     let tmp = tempfile::tempdir().unwrap();
     let schemas = tmp.path().join("newton.fds");
     run_ok(&["schemas", "--out", schemas.to_str().unwrap()]);
