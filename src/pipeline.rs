@@ -11,7 +11,9 @@ use newton_dataflow::{BusConfig, RecordConfig, RunConfig, Stage};
 use newton_ingest::{IngestConfig, IngestStage};
 use newton_metrics::{MetricsConfig, MetricsStage};
 use newton_msgs::topics;
+use newton_renderer::{RendererConfig, RendererStage};
 use newton_tracker::{TrackerConfig, TrackerStage};
+use newton_trainer::{TrainerConfig, TrainerStage};
 use serde::Deserialize;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU64};
@@ -28,13 +30,15 @@ pub struct PipelineFile {
     pub stages: StagesConfig,
 }
 
-/// One optional section per stage; the trainer and renderer do not exist yet.
+/// One optional section per stage.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StagesConfig {
     pub ingest: Option<IngestConfig>,
     pub tracker: Option<TrackerConfig>,
     pub allocator: Option<AllocatorConfig>,
+    pub trainer: Option<TrainerConfig>,
+    pub renderer: Option<RendererConfig>,
     pub metrics: Option<MetricsConfig>,
 }
 
@@ -65,6 +69,12 @@ impl Pipeline {
         if let Some(a) = &file.stages.allocator {
             check(a.validate())?;
         }
+        if let Some(t) = &file.stages.trainer {
+            check(t.validate())?;
+        }
+        if let Some(r) = &file.stages.renderer {
+            check(r.validate())?;
+        }
         if let Some(i) = &file.stages.ingest {
             i.validate().map_err(|why| anyhow::anyhow!("{origin}: {why}"))?;
         }
@@ -78,7 +88,14 @@ impl Pipeline {
     /// Stages present, in pipeline order.
     pub fn stage_names(&self) -> Vec<String> {
         let s = &self.file.stages;
-        let present = [("ingest", s.ingest.is_some()), ("tracker", s.tracker.is_some()), ("allocator", s.allocator.is_some()), ("metrics", s.metrics.is_some())];
+        let present = [
+            ("ingest", s.ingest.is_some()),
+            ("tracker", s.tracker.is_some()),
+            ("allocator", s.allocator.is_some()),
+            ("trainer", s.trainer.is_some()),
+            ("renderer", s.renderer.is_some()),
+            ("metrics", s.metrics.is_some()),
+        ];
         present.iter().filter(|(_, p)| *p).map(|(n, _)| n.to_string()).collect()
     }
 
@@ -95,7 +112,12 @@ impl Pipeline {
             "tracker" => Box::new(TrackerStage::new(s.tracker.as_ref().ok_or_else(missing)?)),
             "allocator" => Box::new(AllocatorStage::new(s.allocator.as_ref().ok_or_else(missing)?)),
             "metrics" => Box::new(MetricsStage::new(s.metrics.as_ref().ok_or_else(missing)?, self.has_stage("renderer"))?),
-            "trainer" | "renderer" => bail!("the {name} stage is not implemented yet"),
+            "trainer" => Box::new(TrainerStage::new(s.trainer.as_ref().ok_or_else(missing)?)?),
+            "renderer" => {
+                // The renderer samples rays as the fields were trained.
+                let trainer = s.trainer.as_ref().ok_or_else(|| anyhow::anyhow!("the renderer needs a [stages.trainer] section (it samples rays as the trainer does)"))?;
+                Box::new(RendererStage::new(s.renderer.as_ref().ok_or_else(missing)?, trainer.train_config().pass.sampler))
+            }
             other => bail!("unknown stage `{other}` (stages: {})", topics::STAGES.join(", ")),
         })
     }

@@ -1,7 +1,9 @@
 //! The run's report: `report.html` beside the recording, with a top view of
 //! the keyframe trajectory (estimate, ground truth, model anchors, test
-//! views) as a PNG, a strip of keyframe images, the topic counts and the
-//! metrics. What a run did not produce is said to be absent.
+//! views), a strip of input frames, the evaluation rounds over time with
+//! the loop closures marked, the last round's renders beside the truth,
+//! the metrics and the topic counts, as PNGs and tables. What a run did
+//! not produce is said to be absent.
 
 use anyhow::{Context, Result};
 use glam::DVec3;
@@ -9,6 +11,7 @@ use image::{Rgb, RgbImage};
 use newton_dataflow::recorder::RunSummary;
 use newton_dataflow::replay::LoadedRecording;
 use newton_geom::trajectory::{ate, read_tum};
+use newton_metrics::series::Series;
 use newton_msgs::{pb, topics};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -129,7 +132,7 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
         html.push_str("<h2>Trajectory</h2><p>No keyframes (no tracker in this pipeline).</p>");
     }
 
-    // Keyframe image strip (ground truth; renders need the renderer stage).
+    // Input frames.
     if let Some(frames) = rec.topics.get(&topics::INGEST_FRAMES).filter(|f| !f.is_empty()) {
         let picks: Vec<usize> = (0..6).map(|i| i * (frames.len() - 1) / 5).collect();
         let mut tiles = Vec::new();
@@ -137,21 +140,37 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
             let f: pb::RgbdFrame = newton_msgs::decode(&frames[i].topic.name(), &frames[i].payload)?;
             let c = f.camera.unwrap_or_default();
             if let Some(img) = RgbImage::from_raw(c.width, c.height, f.rgb) {
-                let th = 120u32;
-                let tw = (c.width * th / c.height.max(1)).max(1);
-                tiles.push((f.frame_index, image::imageops::resize(&img, tw, th, image::imageops::FilterType::Triangle)));
+                tiles.push((f.frame_index, thumbnail(&img)));
             }
         }
-        let width: u32 = tiles.iter().map(|(_, t)| t.width()).sum();
-        let mut strip = RgbImage::new(width.max(1), 120);
-        let mut x = 0;
-        for (_, t) in &tiles {
-            image::imageops::replace(&mut strip, t, x as i64, 0);
-            x += t.width();
-        }
-        strip.save(dir.join("frames.png")).context("writing frames.png")?;
+        hstack(&tiles.iter().map(|t| t.1.clone()).collect::<Vec<_>>()).save(dir.join("frames.png")).context("writing frames.png")?;
         let idx: Vec<String> = tiles.iter().map(|(i, _)| i.to_string()).collect();
-        let _ = write!(html, "<h2>Frames</h2><img src=frames.png><p>Input frames {}. Rendered-vs-truth strips appear here once a renderer stage runs; none does in this pipeline.</p>", idx.join(", "));
+        let _ = write!(html, "<h2>Frames</h2><img src=frames.png><p>Input frames {}.</p>", idx.join(", "));
+    }
+
+    // Evaluation over time, and the last round's renders beside the truth.
+    let series = Series::from_recording(rec)?;
+    if series.rounds.is_empty() {
+        html.push_str("<h2>Evaluation over time</h2><p>No rendered test view was evaluated (no renderer, or no test view).</p>");
+    } else {
+        let (lo, hi) = plot_series(&series, &dir.join("psnr.png"))?;
+        let _ = write!(
+            html,
+            "<h2>Evaluation over time</h2><img src=psnr.png><p>Mean PSNR over the test views of each evaluation round (blue dots),              {:.1} to {:.1} dB bottom to top, against time {:.1} to {:.1} s; red lines: loop closures ({}).</p>",
+            lo,
+            hi,
+            secs(series.rounds.first().map_or(0, |r| r.stamp_ns)),
+            secs(series.rounds.last().map_or(0, |r| r.stamp_ns)),
+            series.loop_closures.len()
+        );
+        html.push_str("<table><tr><th>time (s)</th><th>views</th><th>PSNR (dB)</th><th>SSIM</th><th>L1 depth (m)</th></tr>");
+        for r in &series.rounds {
+            let _ = write!(html, "<tr><td>{:.1}</td><td>{}</td><td>{:.2}</td><td>{:.4}</td><td>{}</td></tr>", secs(r.stamp_ns), r.views, r.psnr, r.ssim, r.l1_depth.map_or("absent".into(), |d| format!("{d:.4}")));
+        }
+        html.push_str("</table>");
+        if let Some(n) = render_strip(rec, &dir.join("renders.png"))? {
+            let _ = write!(html, "<h2>Rendered test views</h2><img src=renders.png><p>The last round's {n} test views: ground truth (top), render (middle), rendered depth (bottom, 0 to 6 m, black to white).</p>");
+        }
     }
 
     // Metrics.
@@ -179,4 +198,92 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
     let path = dir.join(REPORT_FILE);
     std::fs::write(&path, html).with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
+}
+
+fn secs(ns: u64) -> f64 {
+    ns as f64 * 1e-9
+}
+
+/// A 120 px high copy of `img`.
+fn thumbnail(img: &RgbImage) -> RgbImage {
+    let th = 120u32;
+    let tw = (img.width() * th / img.height().max(1)).max(1);
+    image::imageops::resize(img, tw, th, image::imageops::FilterType::Triangle)
+}
+
+fn hstack(tiles: &[RgbImage]) -> RgbImage {
+    let width: u32 = tiles.iter().map(|t| t.width()).sum();
+    let height = tiles.iter().map(|t| t.height()).max().unwrap_or(1);
+    let mut strip = RgbImage::new(width.max(1), height);
+    let mut x = 0i64;
+    for t in tiles {
+        image::imageops::replace(&mut strip, t, x, 0);
+        x += t.width() as i64;
+    }
+    strip
+}
+
+/// Plots mean PSNR per round against time; returns the PSNR range drawn.
+fn plot_series(series: &Series, path: &Path) -> Result<(f64, f64)> {
+    let (w, h) = (720u32, 260u32);
+    let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
+    let t0 = series.rounds.first().map_or(0, |r| r.stamp_ns).min(series.loop_closures.first().copied().unwrap_or(u64::MAX));
+    let t1 = series.rounds.last().map_or(1, |r| r.stamp_ns).max(series.loop_closures.last().copied().unwrap_or(0));
+    let psnr: Vec<f64> = series.rounds.iter().map(|r| r.psnr).filter(|p| p.is_finite()).collect();
+    let lo = psnr.iter().copied().fold(f64::INFINITY, f64::min).floor() - 1.0;
+    let hi = psnr.iter().copied().fold(f64::NEG_INFINITY, f64::max).ceil() + 1.0;
+    let x = |t: u64| 20.0 + (t.saturating_sub(t0)) as f64 / (t1.saturating_sub(t0)).max(1) as f64 * (w as f64 - 40.0);
+    let y = |p: f64| h as f64 - 20.0 - (p - lo) / (hi - lo).max(1e-9) * (h as f64 - 40.0);
+    // A grey line every dB.
+    let mut db = lo;
+    while db <= hi {
+        draw_line(&mut img, (20.0, y(db)), (w as f64 - 20.0, y(db)), Rgb([235, 235, 235]));
+        db += 1.0;
+    }
+    for &t in &series.loop_closures {
+        draw_line(&mut img, (x(t), 10.0), (x(t), h as f64 - 10.0), Rgb([210, 30, 30]));
+    }
+    let pts: Vec<(f64, f64)> = series.rounds.iter().filter(|r| r.psnr.is_finite()).map(|r| (x(r.stamp_ns), y(r.psnr))).collect();
+    for pair in pts.windows(2) {
+        draw_line(&mut img, pair[0], pair[1], Rgb([120, 150, 220]));
+    }
+    for p in &pts {
+        draw_dot(&mut img, *p, 3, Rgb([30, 90, 220]));
+    }
+    img.save(path).with_context(|| format!("writing {}", path.display()))?;
+    Ok((lo, hi))
+}
+
+/// Ground truth over render over rendered depth for the last round's
+/// views; returns how many (None when nothing was rendered).
+fn render_strip(rec: &LoadedRecording, path: &Path) -> Result<Option<usize>> {
+    let views = rec.topics.get(&topics::RENDERER_VIEW).map(Vec::as_slice).unwrap_or(&[]);
+    let Some(last) = views.last().map(|v| v.stamp_ns) else { return Ok(None) };
+    let mut frames = std::collections::BTreeMap::new();
+    for m in rec.topics.get(&topics::INGEST_FRAMES).map(Vec::as_slice).unwrap_or(&[]) {
+        let f: pb::RgbdFrame = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+        frames.insert(f.frame_index, f.rgb);
+    }
+    let mut columns = Vec::new();
+    for m in views.iter().filter(|v| v.stamp_ns == last).take(8) {
+        let v: pb::RenderedView = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+        let c = v.camera.unwrap_or_default();
+        let depth = newton_msgs::codec::depth_from_bytes(&v.depth);
+        let depth_rgb: Vec<u8> = depth.iter().flat_map(|&d| [((d / 6.0).clamp(0.0, 1.0) * 255.0) as u8; 3]).collect();
+        let gt = frames.get(&v.frame_index).cloned().unwrap_or_else(|| vec![0; v.rgb.len()]);
+        let tiles: Vec<RgbImage> = [gt, v.rgb, depth_rgb].into_iter().filter_map(|b| RgbImage::from_raw(c.width, c.height, b)).map(|i| thumbnail(&i)).collect();
+        if tiles.len() != 3 {
+            continue;
+        }
+        let mut col = RgbImage::new(tiles[0].width(), 3 * tiles[0].height());
+        for (k, t) in tiles.iter().enumerate() {
+            image::imageops::replace(&mut col, t, 0, (k as u32 * t.height()) as i64);
+        }
+        columns.push(col);
+    }
+    if columns.is_empty() {
+        return Ok(None);
+    }
+    hstack(&columns).save(path).with_context(|| format!("writing {}", path.display()))?;
+    Ok(Some(columns.len()))
 }

@@ -93,7 +93,7 @@ fn replay_check_holds_for_every_stage_in_both_modes_and_catches_changes() {
         let tmp = tempfile::tempdir().unwrap();
         run_default(tmp.path(), &[&format!("run.mode={mode}"), "run.live_speed=0"]);
         let rec = tmp.path().join("run.mcap");
-        for stage in ["ingest", "tracker", "allocator", "metrics"] {
+        for stage in ["ingest", "tracker", "allocator", "trainer", "renderer", "metrics"] {
             let (ok, text) = check(&rec, stage, &[]);
             assert!(ok, "{mode} {stage}: {text}");
             let line = text.lines().next().unwrap();

@@ -37,10 +37,20 @@ pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
-/// Runs the default pipeline into `out` with extra `--set`s; returns the summary path.
+/// Small fields and few iterations: the whole dataflow, mapping included,
+/// in seconds (the default pipeline's mapping takes minutes on 2 cores).
+pub const FAST_MAPPING: &[&str] = &[
+    "stages.trainer.profile=small",
+    "stages.trainer.iterations_per_step=1",
+    "stages.trainer.rays_per_batch=256",
+    "stages.trainer.samples=24",
+];
+
+/// Runs the default pipeline into `out` with [`FAST_MAPPING`] and extra
+/// `--set`s (which win); returns the summary path.
 pub fn run_default(out: &Path, sets: &[&str]) -> PathBuf {
     let mut args = vec!["run".to_string(), "--out".into(), out.display().to_string()];
-    for s in sets {
+    for s in FAST_MAPPING.iter().chain(sets) {
         args.push("--set".into());
         args.push(s.to_string());
     }

@@ -6,7 +6,7 @@ use crate::bus::Bus;
 use crate::mcap_read::{self, Damage};
 use crate::merge::steps_from_cuts;
 use crate::recorder::RUN_METADATA;
-use crate::runtime::{finish_stage, process_step};
+use crate::runtime::{finish_source, finish_stage, process_step};
 use crate::{DataflowError, Envelope, Outbox, Produced, Result, RunMode, Stage};
 use newton_msgs::{pb, topics, Topic};
 use std::collections::BTreeMap;
@@ -112,7 +112,7 @@ pub fn check(rec: &LoadedRecording, stage: &mut dyn Stage) -> Result<CheckReport
                     produced.extend(out.take());
                 }
                 Produced::Exhausted => {
-                    finish_stage(stage, &mut out, &[])?;
+                    finish_source(stage, &mut out)?;
                     produced.extend(out.take());
                     break;
                 }

@@ -56,15 +56,29 @@ pub fn process_step(stage: &mut dyn Stage, out: &mut Outbox, step: &[Envelope]) 
             stage.on_message(msg, out)?;
         }
     }
+    stage.end_step(out)?;
     out.emit_watermark(false)
 }
 
 /// Ends a stage: consumes the upstream finished watermarks (`finals`), then
 /// its final outputs and its own finished watermark.
+///
+/// The final outputs are stamped 1 ns after the stage's last step: its
+/// last watermark promised nothing more at or before that step's stamp, so
+/// a consumer holds them until the finished watermark, and takes them as
+/// one step whatever their arrival timing.
 pub fn finish_stage(stage: &mut dyn Stage, out: &mut Outbox, finals: &[Envelope]) -> Result<()> {
     for m in finals {
         out.consume(m);
     }
+    out.set_clock(out.clock().saturating_add(1));
+    stage.finish(out)?;
+    out.emit_watermark(true)
+}
+
+/// Ends a source: its final outputs, if any, and its finished watermark
+/// (a source has no consumer-side step to protect, so no clock step).
+pub fn finish_source(stage: &mut dyn Stage, out: &mut Outbox) -> Result<()> {
     stage.finish(out)?;
     out.emit_watermark(true)
 }
@@ -222,7 +236,7 @@ fn run_source(bus: &Bus, stage: &mut dyn Stage, out: &mut Outbox, publishers: &P
             if stage.emits_own_watermarks() {
                 stage.finish(out)?;
             } else {
-                finish_stage(stage, out, &[])?;
+                finish_source(stage, out)?;
             }
             publishers.publish(out.take())?;
             break;

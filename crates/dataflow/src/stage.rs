@@ -35,6 +35,15 @@ pub trait Stage: Send {
         Ok(())
     }
 
+    /// Called after the last message of each step (before its watermark):
+    /// stages that act once per step of virtual time (the trainer's
+    /// iterations, the renderer's evaluation rounds) do it here, when
+    /// everything stamped at this step has been seen.
+    fn end_step(&mut self, out: &mut Outbox) -> Result<()> {
+        let _ = out;
+        Ok(())
+    }
+
     /// Sources only: emit the next step (set the clock with
     /// [`Outbox::set_clock`] first).
     fn produce(&mut self, out: &mut Outbox) -> Result<Produced> {

@@ -10,7 +10,9 @@
 //! keeps its own step count `k` for the bias correction (tiny-cuda-nn keeps
 //! one per value and skips values whose gradient is exactly 0; we skip per
 //! row, by the rows the backward touched). MLP weights are updated densely
-//! every iteration with the global step count.
+//! every iteration with the global step count. The proposal network's
+//! table and MLP are updated the same way, with the same learning rate
+//! (nerfacto does so too).
 //!
 //! The learning rate decays exponentially from `lr` to `lr_final` over
 //! `decay_steps` iterations (nerfstudio's `ExponentialDecayScheduler`
@@ -18,6 +20,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::encoding::{GridLayout, Touched};
 use crate::field::{Field, FieldGrads};
 use crate::real::Real;
 
@@ -65,15 +68,54 @@ pub struct Adam<T> {
     density_v: Vec<T>,
     color_m: Vec<T>,
     color_v: Vec<T>,
+    /// The proposal network's (empty without one).
+    proposal_table_m: Vec<T>,
+    proposal_table_v: Vec<T>,
+    proposal_row_steps: Vec<u32>,
+    proposal_mlp_m: Vec<T>,
+    proposal_mlp_v: Vec<T>,
     /// `sqrt(1 - β2^k) / (1 - β1^k)` for k = 1, 2, ... (computed once).
     correction: Vec<f64>,
 }
 
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn update<T: Real>(p: &mut T, m: &mut T, v: &mut T, g: T, b1: T, b2: T, lr: T, eps: T) {
     *m = b1 * *m + (T::ONE - b1) * g;
     *v = b2 * *v + (T::ONE - b2) * g * g;
     *p -= lr * *m / (v.sqrt() + eps);
+}
+
+/// One table's moments and per-row step counts.
+struct TableState<'a, T> {
+    m: &'a mut [T],
+    v: &'a mut [T],
+    row_steps: &'a mut [u32],
+}
+
+/// The lazy update of the touched rows of one table; `corrected(k)` is the
+/// bias-corrected learning rate of a row's `k`-th update.
+#[allow(clippy::too_many_arguments)]
+fn update_table<T: Real>(grid: &GridLayout, table: &mut [T], grad: &[T], touched: &[Touched], state: TableState<T>, b1: T, b2: T, eps: T, corrected: impl Fn(u64) -> f64) {
+    let f = grid.config.features;
+    for (level, touched) in grid.levels.iter().zip(touched) {
+        for &r in &touched.rows {
+            let row = level.offset + r as usize;
+            state.row_steps[row] += 1;
+            let lr_row = T::from_f64(corrected(state.row_steps[row] as u64));
+            for j in row * f..(row + 1) * f {
+                update(&mut table[j], &mut state.m[j], &mut state.v[j], grad[j], b1, b2, lr_row, eps);
+            }
+        }
+    }
+}
+
+/// The dense update of an MLP.
+#[allow(clippy::too_many_arguments)]
+fn update_dense<T: Real>(params: &mut [T], m: &mut [T], v: &mut [T], grad: &[T], b1: T, b2: T, lr: T, eps: T) {
+    for (((p, m), v), &g) in params.iter_mut().zip(m).zip(v).zip(grad) {
+        update(p, m, v, g, b1, b2, lr, eps);
+    }
 }
 
 impl<T: Real> Adam<T> {
@@ -81,6 +123,7 @@ impl<T: Real> Adam<T> {
         let nt = field.table.len();
         let nd = field.density.params.len();
         let nc = field.color.params.len();
+        let (npt, npr, npm) = field.proposal.as_ref().map_or((0, 0, 0), |p| (p.table.len(), p.grid.total_rows, p.mlp.params.len()));
         Adam {
             config,
             step: 0,
@@ -91,6 +134,11 @@ impl<T: Real> Adam<T> {
             density_v: vec![T::ZERO; nd],
             color_m: vec![T::ZERO; nc],
             color_v: vec![T::ZERO; nc],
+            proposal_table_m: vec![T::ZERO; npt],
+            proposal_table_v: vec![T::ZERO; npt],
+            proposal_row_steps: vec![0; npr],
+            proposal_mlp_m: vec![T::ZERO; npm],
+            proposal_mlp_v: vec![T::ZERO; npm],
             correction: Vec::new(),
         }
     }
@@ -98,6 +146,11 @@ impl<T: Real> Adam<T> {
     /// Updates count of table row `row` (global row index).
     pub fn row_steps(&self, row: usize) -> u32 {
         self.row_steps.get(row).copied().unwrap_or(0)
+    }
+
+    /// Updates count of the proposal table's row `row`.
+    pub fn proposal_row_steps(&self, row: usize) -> u32 {
+        self.proposal_row_steps.get(row).copied().unwrap_or(0)
     }
 
     /// One iteration: applies `grads` to `field`, then clears `grads`.
@@ -113,23 +166,15 @@ impl<T: Real> Adam<T> {
         }
         let correction = &self.correction;
         let corrected = |k: u64| lr * correction[k as usize - 1];
-        let f = field.grid.config.features;
-        for (level, touched) in field.grid.levels.iter().zip(&grads.touched) {
-            for &r in &touched.rows {
-                let row = level.offset + r as usize;
-                self.row_steps[row] += 1;
-                let lr_row = T::from_f64(corrected(self.row_steps[row] as u64));
-                for j in row * f..(row + 1) * f {
-                    update(&mut field.table[j], &mut self.table_m[j], &mut self.table_v[j], grads.table[j], b1, b2, lr_row, eps);
-                }
-            }
-        }
+        let state = TableState { m: &mut self.table_m, v: &mut self.table_v, row_steps: &mut self.row_steps };
+        update_table(&field.grid, &mut field.table, &grads.table, &grads.touched, state, b1, b2, eps, corrected);
         let lr_dense = T::from_f64(corrected(self.step));
-        for (((p, m), v), &g) in field.density.params.iter_mut().zip(&mut self.density_m).zip(&mut self.density_v).zip(&grads.density) {
-            update(p, m, v, g, b1, b2, lr_dense, eps);
-        }
-        for (((p, m), v), &g) in field.color.params.iter_mut().zip(&mut self.color_m).zip(&mut self.color_v).zip(&grads.color) {
-            update(p, m, v, g, b1, b2, lr_dense, eps);
+        update_dense(&mut field.density.params, &mut self.density_m, &mut self.density_v, &grads.density, b1, b2, lr_dense, eps);
+        update_dense(&mut field.color.params, &mut self.color_m, &mut self.color_v, &grads.color, b1, b2, lr_dense, eps);
+        if let Some(p) = &mut field.proposal {
+            let state = TableState { m: &mut self.proposal_table_m, v: &mut self.proposal_table_v, row_steps: &mut self.proposal_row_steps };
+            update_table(&p.grid, &mut p.table, &grads.proposal_table, &grads.proposal_touched, state, b1, b2, eps, corrected);
+            update_dense(&mut p.mlp.params, &mut self.proposal_mlp_m, &mut self.proposal_mlp_v, &grads.proposal_mlp, b1, b2, lr_dense, eps);
         }
         grads.clear();
     }
@@ -149,6 +194,7 @@ mod tests {
             geo_features: 3,
             color_width: 8,
             color_layers: 1,
+            proposal: None,
         };
         Field::new(cfg, 1).unwrap()
     }

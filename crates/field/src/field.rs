@@ -25,12 +25,14 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::encoding::{GridConfig, GridLayout, Touched};
-use crate::loss::{abs_error, distortion, squared_error, LossConfig};
+use crate::loss::{abs_error, distortion, interlevel, squared_error, LossConfig};
 use crate::mlp::{Activation, Mlp, MlpActs, MlpLayout};
+use crate::occupancy::{cell_of, OccupancyGrid, CELLS};
+use crate::proposal::{Proposal, ProposalActs, ProposalConfig};
 use crate::real::Real;
-use crate::render::{render_backward, render_forward, RayGrad, RayOutput};
+use crate::render::{render_backward, render_forward, weights_backward, weights_forward, RayGrad, RayOutput};
 use crate::rng::{uniform, Stream};
-use crate::sampler::{midpoints, SamplerConfig};
+use crate::sampler::{midpoints, pdf_edges, SamplerConfig};
 use crate::sh::{sh4, SH_DIM};
 use crate::sphere::to_spherical;
 use crate::FieldError;
@@ -41,6 +43,18 @@ pub const DENSITY_CLAMP: f64 = 15.0;
 pub const DENSITY_SHIFT: f64 = 1.0;
 /// Hash-table initialisation: `U(±TABLE_INIT)` (instant-NGP's 1e-4).
 pub const TABLE_INIT: f64 = 1e-4;
+/// Points per block of [`Field::density_at`].
+pub const DENSITY_BLOCK: usize = 4096;
+
+/// The output of [`Field::render_occupied`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rendered<T> {
+    pub rays: Vec<RayOutput<T>>,
+    /// Samples the networks ran on.
+    pub samples_evaluated: usize,
+    /// Samples along all rays, skipped ones included.
+    pub samples_total: usize,
+}
 
 /// Sizes of a field.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -57,6 +71,10 @@ pub struct FieldConfig {
     pub color_width: usize,
     /// Hidden layers of the colour network (paper: 2).
     pub color_layers: usize,
+    /// The proposal network; `None` samples the field at the sampler's
+    /// evenly spaced bins.
+    #[serde(default)]
+    pub proposal: Option<ProposalConfig>,
 }
 
 impl FieldConfig {
@@ -73,6 +91,9 @@ impl FieldConfig {
         }
         if self.density_layers > 8 || self.color_layers > 8 {
             return bad("at most 8 hidden layers".into());
+        }
+        if let Some(p) = &self.proposal {
+            p.validate()?;
         }
         Ok(())
     }
@@ -96,6 +117,8 @@ pub struct Field<T> {
     pub table: Vec<T>,
     pub density: Mlp<T>,
     pub color: Mlp<T>,
+    /// Present when `config.proposal` is.
+    pub proposal: Option<Proposal<T>>,
 }
 
 /// Gradients of a field's parameters, with the touched table rows, and the
@@ -108,9 +131,21 @@ pub struct FieldGrads<T> {
     pub touched: Vec<Touched>,
     pub density: Vec<T>,
     pub color: Vec<T>,
+    /// The proposal network's table gradient (layout of
+    /// [`Proposal::table`]; empty without one), touched rows, and MLP
+    /// gradient.
+    pub proposal_table: Vec<T>,
+    pub proposal_touched: Vec<Touched>,
+    pub proposal_mlp: Vec<T>,
+    /// Largest volume-rendering weight of the training samples in each
+    /// occupancy cell ([`crate::occupancy`]) since the last clear.
+    pub cell_max: Vec<T>,
     features: usize,
+    proposal_features: usize,
     d_enc: Vec<T>,
     coords: Vec<[T; 3]>,
+    p_d_enc: Vec<T>,
+    p_coords: Vec<[T; 3]>,
     /// One workspace per pool thread, kept between iterations (fresh
     /// buffers every iteration cost page faults). Which one a chunk uses
     /// cannot change its result: every value read is written first.
@@ -125,9 +160,16 @@ impl<T: Real> Clone for FieldGrads<T> {
             touched: self.touched.clone(),
             density: self.density.clone(),
             color: self.color.clone(),
+            proposal_table: self.proposal_table.clone(),
+            proposal_touched: self.proposal_touched.clone(),
+            proposal_mlp: self.proposal_mlp.clone(),
+            cell_max: self.cell_max.clone(),
             features: self.features,
+            proposal_features: self.proposal_features,
             d_enc: Vec::new(),
             coords: Vec::new(),
+            p_d_enc: Vec::new(),
+            p_coords: Vec::new(),
             work: Vec::new(),
         }
     }
@@ -140,33 +182,48 @@ impl<T: Real> FieldGrads<T> {
             touched: field.grid.levels.iter().map(|l| Touched::new(l.rows)).collect(),
             density: vec![T::ZERO; field.density.params.len()],
             color: vec![T::ZERO; field.color.params.len()],
+            proposal_table: field.proposal.as_ref().map_or(Vec::new(), |p| vec![T::ZERO; p.table.len()]),
+            proposal_touched: field.proposal.as_ref().map_or(Vec::new(), |p| p.grid.levels.iter().map(|l| Touched::new(l.rows)).collect()),
+            proposal_mlp: field.proposal.as_ref().map_or(Vec::new(), |p| vec![T::ZERO; p.mlp.params.len()]),
+            cell_max: vec![T::ZERO; CELLS],
             features: field.grid.config.features,
+            proposal_features: field.proposal.as_ref().map_or(0, |p| p.grid.config.features),
             d_enc: Vec::new(),
             coords: Vec::new(),
+            p_d_enc: Vec::new(),
+            p_coords: Vec::new(),
             work: Vec::new(),
         }
     }
 
-    /// Zeroes the gradient (the table only where touched) and forgets the
-    /// touched rows.
+    /// Zeroes the gradient (the table only where touched) and the cell
+    /// maxima, and forgets the touched rows.
     pub fn clear(&mut self) {
-        let f = self.features;
-        let mut offset = 0;
-        for t in &mut self.touched {
-            for &r in &t.rows {
-                let row = offset + r as usize;
-                self.table[row * f..(row + 1) * f].fill(T::ZERO);
-            }
-            offset += t.level_rows();
-            t.clear();
-        }
+        clear_table(&mut self.table, &mut self.touched, self.features);
+        clear_table(&mut self.proposal_table, &mut self.proposal_touched, self.proposal_features);
         self.density.fill(T::ZERO);
         self.color.fill(T::ZERO);
+        self.proposal_mlp.fill(T::ZERO);
+        self.cell_max.fill(T::ZERO);
     }
 
-    /// Number of table rows touched.
+    /// Number of table rows touched (the field's; the proposal's are
+    /// [`FieldGrads::proposal_touched`]).
     pub fn touched_rows(&self) -> usize {
         self.touched.iter().map(|t| t.rows.len()).sum()
+    }
+}
+
+/// Zeroes the touched rows of a table gradient and forgets them.
+fn clear_table<T: Real>(table: &mut [T], touched: &mut [Touched], f: usize) {
+    let mut offset = 0;
+    for t in touched {
+        for &r in &t.rows {
+            let row = offset + r as usize;
+            table[row * f..(row + 1) * f].fill(T::ZERO);
+        }
+        offset += t.level_rows();
+        t.clear();
     }
 }
 
@@ -214,13 +271,16 @@ pub struct PassConfig {
 /// Losses of one batch (means as in [`crate::loss`]).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct LossStats {
-    /// `rgb + λ_depth depth + λ_dist distortion`.
+    /// `rgb + λ_depth depth + λ_dist distortion + λ_prop proposal`.
     pub total: f64,
     pub rgb_mse: f64,
     pub depth_l1: f64,
     pub distortion: f64,
+    /// The proposal loss (0 without a proposal network).
+    pub proposal: f64,
     pub rays: usize,
     pub depth_rays: usize,
+    /// Samples the field ran on (proposal samples not counted).
     pub samples: usize,
 }
 
@@ -244,6 +304,36 @@ struct Work<T> {
     d_w: Vec<T>,
     d_col_in: Vec<T>,
     d_raw: Vec<T>,
+    /// Ray (within the chunk) of each sample.
+    ray_of: Vec<u32>,
+    /// SH of each ray's direction.
+    sh: Vec<[T; SH_DIM]>,
+    /// Occupancy skipping: the kept samples, their coordinates and rays,
+    /// and σ and colour scattered back to every sample.
+    keep: Vec<u32>,
+    sub_coords: Vec<[T; 3]>,
+    sub_ray_of: Vec<u32>,
+    sub_sigma: Vec<T>,
+    sub_rgb: Vec<T>,
+    /// Whether the colours of the last forward are in `sub_rgb` (some
+    /// samples skipped) rather than `col.output()`.
+    scattered: bool,
+    /// Largest weight per occupancy cell in this chunk, and the cells set.
+    cell_max: Vec<T>,
+    cells_hit: Vec<u16>,
+    /// The proposal's bins, coordinates, densities, weights and backward.
+    p_s_edges: Vec<T>,
+    p_t_edges: Vec<T>,
+    p_t_mid: Vec<T>,
+    p_delta: Vec<T>,
+    p_coords: Vec<[T; 3]>,
+    p_sigma: Vec<T>,
+    p_weights: Vec<T>,
+    p_work: ProposalActs<T>,
+    p_d_w: Vec<T>,
+    p_d_sigma: Vec<T>,
+    cdf: Vec<T>,
+    scratch: Vec<T>,
 }
 
 /// What a chunk contributes to the batch.
@@ -253,10 +343,52 @@ struct ChunkOut<T> {
     dist: f64,
     d_density: Vec<T>,
     d_color: Vec<T>,
+    prop: f64,
+    d_proposal: Vec<T>,
+    /// (occupancy cell, largest sample weight in it).
+    cells: Vec<(u16, T)>,
+}
+
+/// A chunk's slices of the batch-wide buffers the table backward reads.
+struct ChunkBufs<'a, T> {
+    d_enc: &'a mut [T],
+    coords: &'a mut [[T; 3]],
+    p_d_enc: &'a mut [T],
+    p_coords: &'a mut [[T; 3]],
+}
+
+/// Spherical coordinates of the points at distances `t` along a ray.
+#[inline]
+fn along_ray<T: Real>(o: [T; 3], d: [T; 3], t: &[T], coords: &mut [[T; 3]]) {
+    for (c, &t) in coords.iter_mut().zip(t) {
+        *c = to_spherical([o[0] + d[0] * t, o[1] + d[1] * t, o[2] + d[2] * t]);
+    }
+}
+
+/// The largest weight per occupancy cell over the chunk's first `s`
+/// samples (`ws.weights`, `ws.coords`), as a sparse list in first-hit order.
+fn chunk_cell_max<T: Real>(ws: &mut Work<T>, s: usize) -> Vec<(u16, T)> {
+    ws.cell_max.resize(CELLS, T::ZERO);
+    ws.cells_hit.clear();
+    for (c, &w) in ws.coords[..s].iter().zip(&ws.weights[..s]) {
+        if w > T::ZERO {
+            let cell = cell_of(*c);
+            let m = &mut ws.cell_max[cell];
+            if *m == T::ZERO {
+                ws.cells_hit.push(cell as u16);
+            }
+            *m = m.max(w);
+        }
+    }
+    let out = ws.cells_hit.iter().map(|&c| (c, ws.cell_max[c as usize])).collect();
+    for &c in &ws.cells_hit {
+        ws.cell_max[c as usize] = T::ZERO;
+    }
+    out
 }
 
 #[inline(always)]
-fn density_from_raw<T: Real>(h: T) -> T {
+pub(crate) fn density_from_raw<T: Real>(h: T) -> T {
     (h - T::from_f64(DENSITY_SHIFT)).min(T::from_f64(DENSITY_CLAMP)).exp()
 }
 
@@ -271,7 +403,11 @@ impl<T: Real> Field<T> {
             .collect();
         let density = Mlp::init(config.density_layout(), seed, 1);
         let color = Mlp::init(config.color_layout(), seed, 2);
-        Ok(Field { config, grid, table, density, color })
+        let proposal = match &config.proposal {
+            Some(p) => Some(Proposal::new(p.clone(), seed)?),
+            None => None,
+        };
+        Ok(Field { config, grid, table, density, color, proposal })
     }
 
     /// The same field in another float type.
@@ -282,11 +418,12 @@ impl<T: Real> Field<T> {
             table: self.table.iter().map(|&v| U::from_f64(v.to_f64())).collect(),
             density: self.density.cast(),
             color: self.color.cast(),
+            proposal: self.proposal.as_ref().map(|p| p.cast()),
         }
     }
 
     pub fn param_count(&self) -> usize {
-        self.table.len() + self.density.params.len() + self.color.params.len()
+        self.table.len() + self.density.params.len() + self.color.params.len() + self.proposal.as_ref().map_or(0, |p| p.param_count())
     }
 
     /// Density and colour at anchor-frame points seen along directions
@@ -294,90 +431,269 @@ impl<T: Real> Field<T> {
     pub fn query(&self, points: &[[T; 3]], dirs: &[[T; 3]]) -> (Vec<T>, Vec<[T; 3]>) {
         let n = points.len().min(dirs.len());
         let coords: Vec<[T; 3]> = points[..n].iter().map(|&p| to_spherical(p)).collect();
+        let ray_of: Vec<u32> = (0..n as u32).collect();
         let mut ws = Work::default();
-        ws.coords = coords;
-        self.network_forward(&mut ws, &dirs[..n], 1);
+        self.network_forward(&coords, &dirs[..n], &ray_of, &mut ws);
         let rgb = ws.col.output().chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
         (ws.sigma, rgb)
     }
 
-    /// Runs encoding and both networks on `ws.coords`; `dirs` holds one
-    /// direction per `per_dir` consecutive samples.
-    fn network_forward(&self, ws: &mut Work<T>, dirs: &[[T; 3]], per_dir: usize) {
-        let s = ws.coords.len();
+    /// Density at spherical coordinates `coords` (encoding and density
+    /// network only), in blocks of [`DENSITY_BLOCK`] points.
+    pub fn density_at(&self, coords: &[[T; 3]]) -> Vec<T> {
+        let e = self.grid.output_dim();
+        let dout = 1 + self.config.geo_features;
+        let mut enc = Vec::new();
+        let mut acts = MlpActs::default();
+        let mut sigma = Vec::with_capacity(coords.len());
+        for block in coords.chunks(DENSITY_BLOCK) {
+            enc.resize(block.len() * e, T::ZERO);
+            self.grid.encode_batch(&self.table, block, &mut enc);
+            self.density.forward(&enc, block.len(), &mut acts);
+            sigma.extend(acts.output().chunks_exact(dout).map(|h| density_from_raw(h[0])));
+        }
+        sigma
+    }
+
+    /// Runs encoding and both networks on `coords`; sample `i` is seen along
+    /// `dirs[ray_of[i]]`.
+    fn network_forward(&self, coords: &[[T; 3]], dirs: &[[T; 3]], ray_of: &[u32], ws: &mut Work<T>) {
+        let s = coords.len();
         let e = self.grid.output_dim();
         let g = self.config.geo_features;
         let dout = 1 + g;
         let cin = g + SH_DIM;
         ws.enc.resize(s * e, T::ZERO);
-        self.grid.encode_batch(&self.table, &ws.coords, &mut ws.enc);
+        self.grid.encode_batch(&self.table, coords, &mut ws.enc);
         self.density.forward(&ws.enc, s, &mut ws.dens);
         let raw = ws.dens.output();
         ws.sigma.clear();
         ws.sigma.extend(raw.chunks_exact(dout).map(|h| density_from_raw(h[0])));
+        ws.sh.resize(dirs.len(), [T::ZERO; SH_DIM]);
+        for (sh, d) in ws.sh.iter_mut().zip(dirs) {
+            sh4(*d, sh);
+        }
         ws.col_in.resize(s * cin, T::ZERO);
-        let mut sh = [T::ZERO; SH_DIM];
-        for (j, d) in dirs.iter().enumerate() {
-            sh4(*d, &mut sh);
-            for i in j * per_dir..((j + 1) * per_dir).min(s) {
-                // Element loops, not copy_from_slice: short copies would be memcpy calls.
-                let (geo, dir) = ws.col_in[i * cin..(i + 1) * cin].split_at_mut(g);
-                for (c, &h) in geo.iter_mut().zip(&raw[i * dout + 1..(i + 1) * dout]) {
-                    *c = h;
-                }
-                for (c, &v) in dir.iter_mut().zip(&sh) {
-                    *c = v;
-                }
+        for (i, &j) in ray_of[..s].iter().enumerate() {
+            // Element loops, not copy_from_slice: short copies would be memcpy calls.
+            let (geo, dir) = ws.col_in[i * cin..(i + 1) * cin].split_at_mut(g);
+            for (c, &h) in geo.iter_mut().zip(&raw[i * dout + 1..(i + 1) * dout]) {
+                *c = h;
+            }
+            for (c, &v) in dir.iter_mut().zip(&ws.sh[j as usize]) {
+                *c = v;
             }
         }
         self.color.forward(&ws.col_in, s, &mut ws.col);
     }
 
-    /// Samples rays `first_ray..` of a chunk and runs the networks.
-    fn forward_chunk(&self, origins: &[[T; 3]], dirs: &[[T; 3]], sampler: &SamplerConfig, jitter: Option<(u64, u64)>, first_ray: usize, ws: &mut Work<T>) {
+    /// Samples rays `first_ray..` of a chunk: the field's bins
+    /// (`ws.s_edges`, `t_edges`, `t_mid`, `delta`), their midpoints'
+    /// spherical coordinates (`ws.coords`) and rays (`ws.ray_of`),
+    /// `sampler.samples` per ray. With a proposal network its bins,
+    /// densities and weights come first (`ws.p_*`; samples in cells
+    /// `occupancy` marks empty get `σ = 0` unevaluated), and the field's
+    /// bins are drawn from them. Returns the proposal samples evaluated.
+    #[allow(clippy::too_many_arguments)]
+    fn sample_chunk(
+        &self,
+        origins: &[[T; 3]],
+        dirs: &[[T; 3]],
+        sampler: &SamplerConfig,
+        jitter: Option<(u64, u64)>,
+        first_ray: usize,
+        occupancy: Option<&OccupancyGrid>,
+        ws: &mut Work<T>,
+    ) -> usize {
         let r = origins.len();
         let n = sampler.samples;
+        let key = |j: usize| jitter.map(|(seed, it)| (seed, it, (first_ray + j) as u64));
         ws.s_edges.resize(r * (n + 1), T::ZERO);
         ws.t_edges.resize(r * (n + 1), T::ZERO);
         ws.t_mid.resize(r * n, T::ZERO);
         ws.delta.resize(r * n, T::ZERO);
         ws.coords.resize(r * n, [T::ZERO; 3]);
-        for j in 0..r {
-            let key = jitter.map(|(seed, it)| (seed, it, (first_ray + j) as u64));
-            let edges = j * (n + 1)..(j + 1) * (n + 1);
-            sampler.bins(key, &mut ws.s_edges[edges.clone()], &mut ws.t_edges[edges.clone()]);
-            midpoints(&ws.t_edges[edges], &mut ws.t_mid[j * n..(j + 1) * n], &mut ws.delta[j * n..(j + 1) * n]);
-            let (o, d) = (origins[j], dirs[j]);
-            for i in 0..n {
-                let t = ws.t_mid[j * n + i];
-                ws.coords[j * n + i] = to_spherical([o[0] + d[0] * t, o[1] + d[1] * t, o[2] + d[2] * t]);
+        let mut evaluated = 0;
+        if let Some(prop) = &self.proposal {
+            let m = sampler.proposal_samples;
+            ws.p_s_edges.resize(r * (m + 1), T::ZERO);
+            ws.p_t_edges.resize(r * (m + 1), T::ZERO);
+            ws.p_t_mid.resize(r * m, T::ZERO);
+            ws.p_delta.resize(r * m, T::ZERO);
+            ws.p_coords.resize(r * m, [T::ZERO; 3]);
+            for j in 0..r {
+                let edges = j * (m + 1)..(j + 1) * (m + 1);
+                sampler.bins_n(m, key(j), &mut ws.p_s_edges[edges.clone()], &mut ws.p_t_edges[edges.clone()]);
+                midpoints(&ws.p_t_edges[edges], &mut ws.p_t_mid[j * m..(j + 1) * m], &mut ws.p_delta[j * m..(j + 1) * m]);
+                along_ray(origins[j], dirs[j], &ws.p_t_mid[j * m..(j + 1) * m], &mut ws.p_coords[j * m..(j + 1) * m]);
+            }
+            evaluated = self.proposal_sigma(prop, occupancy, ws);
+            ws.p_weights.resize(r * m, T::ZERO);
+            let padding = T::from_f64(sampler.histogram_padding);
+            for j in 0..r {
+                let sl = j * m..(j + 1) * m;
+                weights_forward(&ws.p_sigma[sl.clone()], &ws.p_delta[sl.clone()], &mut ws.p_weights[sl.clone()]);
+                let edges = j * (n + 1)..(j + 1) * (n + 1);
+                pdf_edges(&ws.p_s_edges[j * (m + 1)..(j + 1) * (m + 1)], &ws.p_weights[sl], padding, key(j), &mut ws.cdf, &mut ws.s_edges[edges.clone()]);
+                for (t, &s) in ws.t_edges[edges.clone()].iter_mut().zip(&ws.s_edges[edges]) {
+                    *t = T::from_f64(sampler.distance(s.to_f64()));
+                }
+            }
+        } else {
+            for j in 0..r {
+                let edges = j * (n + 1)..(j + 1) * (n + 1);
+                sampler.bins(key(j), &mut ws.s_edges[edges.clone()], &mut ws.t_edges[edges]);
             }
         }
-        self.network_forward(ws, dirs, n);
+        ws.ray_of.clear();
+        for j in 0..r {
+            midpoints(&ws.t_edges[j * (n + 1)..(j + 1) * (n + 1)], &mut ws.t_mid[j * n..(j + 1) * n], &mut ws.delta[j * n..(j + 1) * n]);
+            along_ray(origins[j], dirs[j], &ws.t_mid[j * n..(j + 1) * n], &mut ws.coords[j * n..(j + 1) * n]);
+            ws.ray_of.extend(std::iter::repeat_n(j as u32, n));
+        }
+        evaluated
+    }
+
+    /// The proposal's densities at `ws.p_coords` into `ws.p_sigma`, skipping
+    /// samples in empty cells; returns the samples evaluated.
+    fn proposal_sigma(&self, prop: &Proposal<T>, occupancy: Option<&OccupancyGrid>, ws: &mut Work<T>) -> usize {
+        let grid = match occupancy {
+            Some(g) if !g.is_full() => g,
+            _ => {
+                prop.forward(&ws.p_coords, &mut ws.p_work, &mut ws.p_sigma);
+                return ws.p_coords.len();
+            }
+        };
+        ws.keep.clear();
+        ws.sub_coords.clear();
+        for (i, c) in ws.p_coords.iter().enumerate() {
+            if grid.contains(*c) {
+                ws.keep.push(i as u32);
+                ws.sub_coords.push(*c);
+            }
+        }
+        prop.forward(&ws.sub_coords, &mut ws.p_work, &mut ws.sub_sigma);
+        ws.p_sigma.clear();
+        ws.p_sigma.resize(ws.p_coords.len(), T::ZERO);
+        for (&i, &v) in ws.keep.iter().zip(&ws.sub_sigma) {
+            ws.p_sigma[i as usize] = v;
+        }
+        ws.keep.len()
+    }
+
+    /// Samples a chunk and runs the networks on every sample.
+    fn forward_chunk(&self, origins: &[[T; 3]], dirs: &[[T; 3]], sampler: &SamplerConfig, jitter: Option<(u64, u64)>, first_ray: usize, ws: &mut Work<T>) {
+        self.sample_chunk(origins, dirs, sampler, jitter, first_ray, None, ws);
+        let coords = std::mem::take(&mut ws.coords);
+        let ray_of = std::mem::take(&mut ws.ray_of);
+        self.network_forward(&coords, dirs, &ray_of, ws);
+        ws.coords = coords;
+        ws.ray_of = ray_of;
+    }
+
+    /// Samples a chunk and runs the networks only on samples in occupied
+    /// cells; the others get `σ = 0` (and colour 0, which then has weight
+    /// 0). Returns the number of field samples evaluated. With every sample
+    /// kept the values are those of [`Field::forward_chunk`], bit for bit
+    /// (each sample's network output does not depend on its batch).
+    #[allow(clippy::too_many_arguments)]
+    fn forward_chunk_occupied(
+        &self,
+        origins: &[[T; 3]],
+        dirs: &[[T; 3]],
+        sampler: &SamplerConfig,
+        first_ray: usize,
+        occupancy: Option<&OccupancyGrid>,
+        ws: &mut Work<T>,
+    ) -> usize {
+        let grid = match occupancy {
+            Some(g) if !g.is_full() => g,
+            _ => {
+                self.forward_chunk(origins, dirs, sampler, None, first_ray, ws);
+                return ws.coords.len();
+            }
+        };
+        self.sample_chunk(origins, dirs, sampler, None, first_ray, Some(grid), ws);
+        let total = ws.coords.len();
+        let mut keep = std::mem::take(&mut ws.keep);
+        let mut coords = std::mem::take(&mut ws.sub_coords);
+        let mut ray_of = std::mem::take(&mut ws.sub_ray_of);
+        keep.clear();
+        coords.clear();
+        ray_of.clear();
+        for (i, c) in ws.coords.iter().enumerate() {
+            if grid.contains(*c) {
+                keep.push(i as u32);
+                coords.push(*c);
+                ray_of.push(ws.ray_of[i]);
+            }
+        }
+        self.network_forward(&coords, dirs, &ray_of, ws);
+        // Scatter back to every sample.
+        let mut sigma = std::mem::take(&mut ws.sub_sigma);
+        let mut rgb = std::mem::take(&mut ws.sub_rgb);
+        sigma.clear();
+        sigma.resize(total, T::ZERO);
+        rgb.clear();
+        rgb.resize(3 * total, T::ZERO);
+        let out = ws.col.output();
+        for (k, &i) in keep.iter().enumerate() {
+            let i = i as usize;
+            sigma[i] = ws.sigma[k];
+            for c in 0..3 {
+                rgb[3 * i + c] = out[3 * k + c];
+            }
+        }
+        std::mem::swap(&mut ws.sigma, &mut sigma);
+        ws.sub_sigma = sigma;
+        ws.sub_rgb = rgb;
+        ws.scattered = true;
+        let evaluated = keep.len();
+        ws.keep = keep;
+        ws.sub_coords = coords;
+        ws.sub_ray_of = ray_of;
+        evaluated
     }
 
     /// Renders rays (anchor frame, unit directions) at evenly spaced
     /// samples.
     pub fn render(&self, origins: &[[T; 3]], dirs: &[[T; 3]], sampler: &SamplerConfig, background: [T; 3], chunk_rays: usize) -> Vec<RayOutput<T>> {
+        self.render_occupied(origins, dirs, sampler, background, chunk_rays, None).rays
+    }
+
+    /// [`Field::render`], skipping samples in cells that `occupancy` marks
+    /// empty (`None`: nothing skipped, the same values as `render`).
+    pub fn render_occupied(
+        &self,
+        origins: &[[T; 3]],
+        dirs: &[[T; 3]],
+        sampler: &SamplerConfig,
+        background: [T; 3],
+        chunk_rays: usize,
+        occupancy: Option<&OccupancyGrid>,
+    ) -> Rendered<T> {
         let n = sampler.samples;
         let chunk = chunk_rays.max(1);
-        let per_chunk: Vec<Vec<RayOutput<T>>> = origins
+        let per_chunk: Vec<(Vec<RayOutput<T>>, usize)> = origins
             .par_chunks(chunk)
             .zip(dirs.par_chunks(chunk))
             .enumerate()
             .map_init(Work::default, |ws, (c, (o, d))| {
-                self.forward_chunk(o, d, sampler, None, c * chunk, ws);
+                ws.scattered = false;
+                let evaluated = self.forward_chunk_occupied(o, d, sampler, c * chunk, occupancy, ws);
                 ws.weights.resize(o.len() * n, T::ZERO);
-                let rgb = ws.col.output();
-                (0..o.len())
+                let rgb = if ws.scattered { &ws.sub_rgb[..] } else { ws.col.output() };
+                let rays = (0..o.len())
                     .map(|j| {
                         let s = j * n..(j + 1) * n;
                         render_forward(&ws.sigma[s.clone()], &rgb[j * n * 3..(j + 1) * n * 3], &ws.t_mid[s.clone()], &ws.delta[s.clone()], background, &mut ws.weights[s])
                     })
-                    .collect()
+                    .collect();
+                (rays, evaluated)
             })
             .collect();
-        per_chunk.into_iter().flatten().collect()
+        let samples_evaluated = per_chunk.iter().map(|c| c.1).sum();
+        Rendered { rays: per_chunk.into_iter().flat_map(|c| c.0).collect(), samples_evaluated, samples_total: origins.len().min(dirs.len()) * n }
     }
 
     /// Loss of a training batch and its gradient, added to `grads`.
@@ -395,12 +711,16 @@ impl<T: Real> Field<T> {
                 rays.depth.len()
             )));
         }
-        if grads.table.len() != self.table.len() || grads.density.len() != self.density.params.len() || grads.color.len() != self.color.params.len() {
+        let prop_params = self.proposal.as_ref().map_or((0, 0), |p| (p.table.len(), p.mlp.params.len()));
+        if grads.table.len() != self.table.len()
+            || grads.density.len() != self.density.params.len()
+            || grads.color.len() != self.color.params.len()
+            || (grads.proposal_table.len(), grads.proposal_mlp.len()) != prop_params
+        {
             return Err(FieldError::InvalidInput("gradient buffers do not match the field".into()));
         }
         let n = pass.sampler.samples;
         let e = self.grid.output_dim();
-        let f = self.grid.config.features;
         let chunk = pass.chunk_rays.max(1);
         let valid = |d: T| d.is_finite() && d > T::ZERO;
         let depth_rays = rays.depth.iter().filter(|&&d| valid(d)).count();
@@ -408,24 +728,47 @@ impl<T: Real> Field<T> {
         let rgb_scale = T::from_f64(1.0 / (3.0 * b as f64));
         let depth_scale = T::from_f64(if depth_rays > 0 { loss.depth_weight / depth_rays as f64 } else { 0.0 });
         let dist_scale = T::from_f64(loss.distortion_weight / b as f64);
+        // The proposal loss is a mean over rays and field samples.
+        let prop_scale = T::from_f64(loss.proposal_weight / (b * n) as f64);
         let bg = loss.background.map(T::from_f64);
         let s_total = b * n;
+        // Proposal samples per ray and encoding width (0 without one).
+        let (m, ep) = self.proposal.as_ref().map_or((0, 0), |p| (pass.sampler.proposal_samples, p.grid.output_dim()));
 
         let mut d_enc = std::mem::take(&mut grads.d_enc);
         let mut coords = std::mem::take(&mut grads.coords);
+        let mut p_d_enc = std::mem::take(&mut grads.p_d_enc);
+        let mut p_coords = std::mem::take(&mut grads.p_coords);
         d_enc.resize(s_total * e, T::ZERO);
         coords.resize(s_total, [T::ZERO; 3]);
+        p_d_enc.resize(b * m * ep, T::ZERO);
+        p_coords.resize(b * m, [T::ZERO; 3]);
+        let chunks = b.div_ceil(chunk);
+        let mut bufs: Vec<ChunkBufs<T>> = Vec::with_capacity(chunks);
+        {
+            let mut de = d_enc.chunks_mut(chunk * n * e);
+            let mut co = coords.chunks_mut(chunk * n);
+            let mut pde = p_d_enc.chunks_mut((chunk * m * ep).max(1));
+            let mut pco = p_coords.chunks_mut((chunk * m).max(1));
+            for _ in 0..chunks {
+                bufs.push(ChunkBufs {
+                    d_enc: de.next().unwrap_or_default(),
+                    coords: co.next().unwrap_or_default(),
+                    p_d_enc: pde.next().unwrap_or_default(),
+                    p_coords: pco.next().unwrap_or_default(),
+                });
+            }
+        }
 
         let threads = rayon::current_num_threads().max(1);
         if grads.work.len() < threads {
             grads.work.resize_with(threads, || Mutex::new(Work::default()));
         }
         let work = &grads.work;
-        let outs: Vec<ChunkOut<T>> = d_enc
-            .par_chunks_mut(chunk * n * e)
-            .zip(coords.par_chunks_mut(chunk * n))
+        let outs: Vec<ChunkOut<T>> = bufs
+            .into_par_iter()
             .enumerate()
-            .map(|(c, (d_enc_c, coords_c))| {
+            .map(|(c, buf)| {
                 let slot = rayon::current_thread_index().unwrap_or(0) % work.len();
                 let mut guard = work[slot].lock().unwrap_or_else(|poisoned| poisoned.into_inner());
                 let ws: &mut Work<T> = &mut guard;
@@ -489,52 +832,124 @@ impl<T: Real> Field<T> {
                     }
                 }
                 let mut d_density = vec![T::ZERO; self.density.params.len()];
-                self.density.backward(&ws.enc, s, &mut ws.dens, &ws.d_raw, Some(&mut d_enc_c[..s * e]), &mut d_density);
-                coords_c[..s].copy_from_slice(&ws.coords[..s]);
-                ChunkOut { rgb_sq, depth_abs, dist, d_density, d_color }
+                self.density.backward(&ws.enc, s, &mut ws.dens, &ws.d_raw, Some(&mut buf.d_enc[..s * e]), &mut d_density);
+                buf.coords[..s].copy_from_slice(&ws.coords[..s]);
+                let (prop, d_proposal) = match &self.proposal {
+                    Some(p) => {
+                        let sp = (r1 - r0) * m;
+                        let v = self.proposal_backward(p, r1 - r0, n, m, prop_scale, ws, &mut buf.p_d_enc[..sp * ep]);
+                        buf.p_coords[..sp].copy_from_slice(&ws.p_coords[..sp]);
+                        v
+                    }
+                    None => (0.0, Vec::new()),
+                };
+                let cells = chunk_cell_max(ws, s);
+                ChunkOut { rgb_sq, depth_abs, dist, d_density, d_color, prop, d_proposal, cells }
             })
             .collect();
 
         // Fixed-order reduction of the chunks.
-        let (mut rgb_sq, mut depth_abs, mut dist) = (0.0, 0.0, 0.0);
+        let (mut rgb_sq, mut depth_abs, mut dist, mut prop) = (0.0, 0.0, 0.0, 0.0);
         for o in &outs {
             rgb_sq += o.rgb_sq;
             depth_abs += o.depth_abs;
             dist += o.dist;
+            prop += o.prop;
             for (g, &v) in grads.density.iter_mut().zip(&o.d_density) {
                 *g += v;
             }
             for (g, &v) in grads.color.iter_mut().zip(&o.d_color) {
                 *g += v;
             }
+            for (g, &v) in grads.proposal_mlp.iter_mut().zip(&o.d_proposal) {
+                *g += v;
+            }
+            // max is exact and commutative: any order gives the same bits.
+            for &(c, w) in &o.cells {
+                let m = &mut grads.cell_max[c as usize];
+                *m = m.max(w);
+            }
         }
 
-        // Table gradient: one task per level, samples in batch order.
-        let mut level_grads: Vec<(usize, &mut [T], &mut Touched)> = Vec::with_capacity(self.grid.levels.len());
-        let mut rest: &mut [T] = &mut grads.table;
-        for ((l, level), touched) in self.grid.levels.iter().enumerate().zip(grads.touched.iter_mut()) {
-            let (head, tail) = rest.split_at_mut(level.rows * f);
-            level_grads.push((l, head, touched));
-            rest = tail;
+        // Table gradients: one task per level (of the field's grid and the
+        // proposal's), samples in batch order.
+        type LevelTask<'a, T> = (&'a GridLayout, usize, &'a [[T; 3]], &'a [T], usize, &'a mut [T], &'a mut Touched);
+        let mut tasks: Vec<LevelTask<T>> = Vec::new();
+        split_levels(&self.grid, &coords, &d_enc, &mut grads.table, &mut grads.touched, &mut tasks);
+        if let Some(p) = &self.proposal {
+            split_levels(&p.grid, &p_coords, &p_d_enc, &mut grads.proposal_table, &mut grads.proposal_touched, &mut tasks);
         }
-        let grid = &self.grid;
-        let (d_enc_ref, coords_ref) = (&d_enc, &coords);
-        level_grads.into_par_iter().for_each(|(l, g, touched)| grid.backward_level_batch(l, coords_ref, d_enc_ref, e, g, touched));
+        tasks.into_par_iter().for_each(|(grid, l, xs, d, stride, g, touched)| grid.backward_level_batch(l, xs, d, stride, g, touched));
         grads.d_enc = d_enc;
         grads.coords = coords;
+        grads.p_d_enc = p_d_enc;
+        grads.p_coords = p_coords;
 
         let rgb_mse = rgb_sq / (3.0 * b as f64);
         let depth_l1 = if depth_rays > 0 { depth_abs / depth_rays as f64 } else { 0.0 };
         let distortion = dist / b as f64;
+        let proposal = prop / (b * n) as f64;
         Ok(LossStats {
-            total: rgb_mse + loss.depth_weight * depth_l1 + loss.distortion_weight * distortion,
+            total: rgb_mse + loss.depth_weight * depth_l1 + loss.distortion_weight * distortion + loss.proposal_weight * proposal,
             rgb_mse,
             depth_l1,
             distortion,
+            proposal,
             rays: b,
             depth_rays,
             samples: s_total,
         })
+    }
+
+    /// The proposal loss of a chunk's `r` rays (field bins and weights in
+    /// `ws`, held constant) and its backward into the proposal network:
+    /// writes `∂L/∂encoding` to `d_enc` and returns the loss's (unscaled)
+    /// sum and the MLP gradient.
+    #[allow(clippy::too_many_arguments)]
+    fn proposal_backward(&self, prop: &Proposal<T>, r: usize, n: usize, m: usize, scale: T, ws: &mut Work<T>, d_enc: &mut [T]) -> (f64, Vec<T>) {
+        ws.p_d_w.clear();
+        ws.p_d_w.resize(r * m, T::ZERO);
+        ws.p_d_sigma.resize(r * m, T::ZERO);
+        let mut value = 0.0;
+        for j in 0..r {
+            let sl = j * m..(j + 1) * m;
+            let v = interlevel(
+                &ws.s_edges[j * (n + 1)..(j + 1) * (n + 1)],
+                &ws.weights[j * n..(j + 1) * n],
+                &ws.p_s_edges[j * (m + 1)..(j + 1) * (m + 1)],
+                &ws.p_weights[sl.clone()],
+                scale,
+                &mut ws.scratch,
+                &mut ws.p_d_w[sl.clone()],
+            );
+            value += v.to_f64();
+            weights_backward(&ws.p_sigma[sl.clone()], &ws.p_delta[sl.clone()], &ws.p_weights[sl.clone()], &ws.p_d_w[sl.clone()], &mut ws.p_d_sigma[sl]);
+        }
+        let mut d_mlp = vec![T::ZERO; prop.mlp.params.len()];
+        prop.backward(&mut ws.p_work, &ws.p_sigma[..r * m], &ws.p_d_sigma[..r * m], d_enc, &mut d_mlp);
+        (value, d_mlp)
+    }
+}
+
+/// Appends one backward task per level of `grid`: its slice of the table
+/// gradient `table` and touched rows, with the batch's coordinates and
+/// encoding gradient.
+#[allow(clippy::type_complexity)]
+fn split_levels<'a, T: Real>(
+    grid: &'a GridLayout,
+    coords: &'a [[T; 3]],
+    d_enc: &'a [T],
+    table: &'a mut [T],
+    touched: &'a mut [Touched],
+    tasks: &mut Vec<(&'a GridLayout, usize, &'a [[T; 3]], &'a [T], usize, &'a mut [T], &'a mut Touched)>,
+) {
+    let f = grid.config.features;
+    let e = grid.output_dim();
+    let mut rest: &mut [T] = table;
+    for ((l, level), t) in grid.levels.iter().enumerate().zip(touched.iter_mut()) {
+        let (head, tail) = rest.split_at_mut(level.rows * f);
+        tasks.push((grid, l, coords, d_enc, e, head, t));
+        rest = tail;
     }
 }
 
@@ -552,14 +967,15 @@ mod tests {
             geo_features: 7,
             color_width: 16,
             color_layers: 2,
+            proposal: None,
         }
     }
 
     fn pass(samples: usize, chunk_rays: usize) -> PassConfig {
         PassConfig {
-            sampler: SamplerConfig { near: 0.2, far: 6.0, samples, spacing: Spacing::Disparity },
+            sampler: SamplerConfig { near: 0.2, far: 6.0, samples, spacing: Spacing::Disparity, ..Default::default() },
             // Heavier distortion weight than the paper so its gradient matters here.
-            loss: LossConfig { depth_weight: 0.5, distortion_weight: 0.1, background: [0.2, 0.5, 0.9] },
+            loss: LossConfig { depth_weight: 0.5, distortion_weight: 0.1, proposal_weight: 1.0, background: [0.2, 0.5, 0.9] },
             chunk_rays,
         }
     }
@@ -731,5 +1147,257 @@ mod tests {
         // query() agrees with the networks inside render.
         let (sigma, rgb) = field.query(&[[0.3, -0.1, 1.2]], &[rays.dirs[0]]);
         assert!(sigma[0] > 0.0 && rgb[0].iter().all(|&c| (0.0..=1.0).contains(&c)));
+        // density_at() agrees with query().
+        let d = field.density_at(&[to_spherical([0.3, -0.1, 1.2])]);
+        assert_eq!(d[0], sigma[0]);
+    }
+
+    fn tiny_proposal_config() -> FieldConfig {
+        FieldConfig {
+            proposal: Some(ProposalConfig {
+                grid: GridConfig { levels: 3, features: 2, log2_table: 8, base_resolution: 2, top_resolution: 10 },
+                width: 8,
+                layers: 1,
+            }),
+            ..tiny_config()
+        }
+    }
+
+    /// [`busy_field`] with a busy proposal network.
+    fn busy_proposal_field() -> Field<f64> {
+        let mut f: Field<f64> = Field::new(tiny_proposal_config(), 3).unwrap();
+        let plain = busy_field();
+        f.table = plain.table;
+        f.density = plain.density;
+        f.color = plain.color;
+        let p = f.proposal.as_mut().unwrap();
+        for (i, v) in p.table.iter_mut().enumerate() {
+            *v = (r(4, i as u64) - 0.5) * 2.0;
+        }
+        for (i, v) in p.mlp.params.iter_mut().enumerate() {
+            *v += (r(5, i as u64) - 0.5) * 0.2;
+        }
+        f
+    }
+
+    fn proposal_pass(samples: usize, proposal_samples: usize, chunk_rays: usize) -> PassConfig {
+        let mut p = pass(samples, chunk_rays);
+        p.sampler.proposal_samples = proposal_samples;
+        p
+    }
+
+    /// The field's bins (`s`) and weights of a training forward, all rays
+    /// in one chunk.
+    fn field_bins(field: &Field<f64>, rays: &Rays<f64>, pass: &PassConfig, jitter: Option<(u64, u64)>) -> (Vec<f64>, Vec<f64>) {
+        let mut ws = Work::default();
+        field.forward_chunk(&rays.origins, &rays.dirs, &pass.sampler, jitter, 0, &mut ws);
+        let n = pass.sampler.samples;
+        let mut w = vec![0.0; rays.len() * n];
+        let rgb = ws.col.output();
+        for j in 0..rays.len() {
+            let sl = j * n..(j + 1) * n;
+            render_forward(&ws.sigma[sl.clone()], &rgb[j * n * 3..(j + 1) * n * 3], &ws.t_mid[sl.clone()], &ws.delta[sl.clone()], [0.0; 3], &mut w[sl]);
+        }
+        (ws.s_edges.clone(), w)
+    }
+
+    /// The weighted proposal loss with the field's bins and weights held at
+    /// `fixed` (what its gradient is the gradient of).
+    fn frozen_proposal_loss(field: &Field<f64>, rays: &Rays<f64>, pass: &PassConfig, jitter: Option<(u64, u64)>, fixed: &(Vec<f64>, Vec<f64>)) -> f64 {
+        let mut ws = Work::default();
+        field.sample_chunk(&rays.origins, &rays.dirs, &pass.sampler, jitter, 0, None, &mut ws);
+        let (n, m) = (pass.sampler.samples, pass.sampler.proposal_samples);
+        let mut scratch = Vec::new();
+        let mut d = vec![0.0; m];
+        let mut sum = 0.0;
+        for j in 0..rays.len() {
+            sum += interlevel(
+                &fixed.0[j * (n + 1)..(j + 1) * (n + 1)],
+                &fixed.1[j * n..(j + 1) * n],
+                &ws.p_s_edges[j * (m + 1)..(j + 1) * (m + 1)],
+                &ws.p_weights[j * m..(j + 1) * m],
+                0.0,
+                &mut scratch,
+                &mut d,
+            );
+        }
+        pass.loss.proposal_weight * sum / (rays.len() * n) as f64
+    }
+
+    /// With a proposal network, in f64: the proposal's table and MLP
+    /// against finite differences of the proposal loss with the field's
+    /// samples held fixed (they are constants to its gradient), and the
+    /// field's parameters against finite differences of the other losses
+    /// (the proposal loss holds the field's weights constant, and the
+    /// field's samples do not move when only the field changes).
+    #[test]
+    fn proposal_chain_gradient_matches_finite_differences() {
+        let field = busy_proposal_field();
+        let rays = rays(7);
+        let pass = proposal_pass(10, 14, 3);
+        let jitter = Some((5, 9));
+        let mut grads = FieldGrads::new(&field);
+        let stats = field.loss_and_grad(&rays, &pass, jitter, &mut grads).unwrap();
+        assert!(stats.proposal > 0.0 && stats.rgb_mse > 0.0 && stats.distortion > 0.0);
+        let fixed = field_bins(&field, &rays, &pass, jitter);
+        let prop_loss = frozen_proposal_loss(&field, &rays, &pass, jitter, &fixed);
+        assert!((prop_loss - pass.loss.proposal_weight * stats.proposal).abs() < 1e-14, "{prop_loss} {}", stats.proposal);
+        let mut worst = 0.0f64;
+        let mut checked = 0;
+        let mut check = |num: f64, ana: f64, what: &str| {
+            let e = rel_error(num, ana, FLOOR);
+            if e > 1e-7 {
+                eprintln!("{what}: num {num:e} ana {ana:e} err {e:e}");
+            }
+            worst = worst.max(e);
+            checked += 1;
+        };
+        let p = field.proposal.as_ref().unwrap();
+        let fdim = p.grid.config.features;
+        for (level, touched) in p.grid.levels.iter().zip(&grads.proposal_touched) {
+            assert!(!touched.rows.is_empty());
+            for k in 0..4 {
+                let row = touched.rows[(k * 7919) % touched.rows.len()] as usize;
+                let idx = (level.offset + row) * fdim + k % fdim;
+                let mut f = field.clone();
+                let num = derivative(
+                    |v| {
+                        f.proposal.as_mut().unwrap().table[idx] = v;
+                        frozen_proposal_loss(&f, &rays, &pass, jitter, &fixed)
+                    },
+                    p.table[idx],
+                );
+                check(num, grads.proposal_table[idx], "proposal table");
+            }
+        }
+        for i in (0..p.mlp.params.len()).step_by(5) {
+            let mut f = field.clone();
+            let num = derivative(
+                |v| {
+                    f.proposal.as_mut().unwrap().mlp.params[i] = v;
+                    frozen_proposal_loss(&f, &rays, &pass, jitter, &fixed)
+                },
+                p.mlp.params[i],
+            );
+            check(num, grads.proposal_mlp[i], "proposal mlp");
+        }
+        // The field's parameters: the loss without its proposal term.
+        let mut rest = pass.clone();
+        rest.loss.proposal_weight = 0.0;
+        let loss = |f: &Field<f64>| {
+            let mut g = FieldGrads::new(f);
+            f.loss_and_grad(&rays, &rest, jitter, &mut g).unwrap().total
+        };
+        for (level, touched) in field.grid.levels.iter().zip(&grads.touched) {
+            let row = touched.rows[touched.rows.len() / 2] as usize;
+            let idx = (level.offset + row) * field.grid.config.features;
+            let mut f = field.clone();
+            let num = derivative(
+                |v| {
+                    f.table[idx] = v;
+                    loss(&f)
+                },
+                field.table[idx],
+            );
+            check(num, grads.table[idx], "table");
+        }
+        for i in (0..field.density.params.len()).step_by(37) {
+            let mut f = field.clone();
+            let num = derivative(
+                |v| {
+                    f.density.params[i] = v;
+                    loss(&f)
+                },
+                field.density.params[i],
+            );
+            check(num, grads.density[i], "density");
+        }
+        for i in (0..field.color.params.len()).step_by(41) {
+            let mut f = field.clone();
+            let num = derivative(
+                |v| {
+                    f.color.params[i] = v;
+                    loss(&f)
+                },
+                field.color.params[i],
+            );
+            check(num, grads.color[i], "color");
+        }
+        eprintln!("gradcheck proposal chain ({checked} parameters): worst relative error {worst:e}");
+        assert!(checked > 40);
+        assert!(worst < TOLERANCE, "worst relative error {worst:e}");
+    }
+
+    /// With a proposal network: chunking changes rounding only, the render
+    /// (stratum midpoints, no jitter) reproduces the training forward, and
+    /// the proposal densities skip empty cells too.
+    #[test]
+    fn proposal_render_and_chunking() {
+        let field = busy_proposal_field();
+        let rays = rays(9);
+        let mut a = FieldGrads::new(&field);
+        let mut b = FieldGrads::new(&field);
+        let sa = field.loss_and_grad(&rays, &proposal_pass(10, 14, 1), Some((1, 2)), &mut a).unwrap();
+        let sb = field.loss_and_grad(&rays, &proposal_pass(10, 14, 64), Some((1, 2)), &mut b).unwrap();
+        assert!((sa.total - sb.total).abs() < 1e-13 && sa.proposal > 0.0);
+        for (x, y) in a.proposal_table.iter().zip(&b.proposal_table).chain(a.proposal_mlp.iter().zip(&b.proposal_mlp)).chain(a.table.iter().zip(&b.table)) {
+            assert!((x - y).abs() < 1e-12);
+        }
+        let p = proposal_pass(10, 14, 4);
+        let out = field.render(&rays.origins, &rays.dirs, &p.sampler, p.loss.background, 4);
+        let mut g = FieldGrads::new(&field);
+        let stats = field.loss_and_grad(&rays, &p, None, &mut g).unwrap();
+        let mse: f64 = out.iter().zip(&rays.rgb).map(|(o, c)| (0..3).map(|k| (o.rgb[k] - c[k]).powi(2)).sum::<f64>()).sum::<f64>() / 27.0;
+        assert!((mse - stats.rgb_mse).abs() < 1e-14);
+        // Sampled where the proposal puts weight: not the even bins.
+        let plain = field.render(&rays.origins, &rays.dirs, &pass(10, 4).sampler, p.loss.background, 4);
+        assert_ne!(out, plain);
+        let full = field.render_occupied(&rays.origins, &rays.dirs, &p.sampler, p.loss.background, 4, Some(&OccupancyGrid::full()));
+        assert_eq!(full.rays, out);
+        let empty = field.render_occupied(&rays.origins, &rays.dirs, &p.sampler, p.loss.background, 4, Some(&OccupancyGrid::empty()));
+        assert_eq!(empty.samples_evaluated, 0);
+        assert!(empty.rays.iter().all(|o| o.acc == 0.0));
+    }
+
+    /// No grid and a full grid skip nothing (the same bits as `render`);
+    /// an empty grid renders the background with nothing evaluated; a
+    /// partial one evaluates exactly the samples in occupied cells, and
+    /// rays with none of theirs skipped render as before.
+    #[test]
+    fn occupancy_skips_exactly_the_empty_cells() {
+        let field = busy_field();
+        let rays = rays(12);
+        let p = pass(10, 5);
+        let bg = p.loss.background;
+        let plain = field.render(&rays.origins, &rays.dirs, &p.sampler, bg, 5);
+        let none = field.render_occupied(&rays.origins, &rays.dirs, &p.sampler, bg, 5, None);
+        let full = field.render_occupied(&rays.origins, &rays.dirs, &p.sampler, bg, 5, Some(&OccupancyGrid::full()));
+        assert_eq!(none.rays, plain);
+        assert_eq!(full, none);
+        assert_eq!((none.samples_evaluated, none.samples_total), (120, 120));
+        let empty = field.render_occupied(&rays.origins, &rays.dirs, &p.sampler, bg, 5, Some(&OccupancyGrid::empty()));
+        assert_eq!(empty.samples_evaluated, 0);
+        assert!(empty.rays.iter().all(|o| o.rgb == bg && o.acc == 0.0 && o.depth == 0.0));
+        // Occupied: the cells holding the even samples of every ray.
+        let mut ws = Work::default();
+        field.sample_chunk(&rays.origins, &rays.dirs, &p.sampler, None, 0, None, &mut ws);
+        let mut grid = OccupancyGrid::empty();
+        for c in ws.coords.iter().step_by(2) {
+            grid.set(cell_of(*c), true);
+        }
+        let kept = ws.coords.iter().filter(|c| grid.contains(**c)).count();
+        let part = field.render_occupied(&rays.origins, &rays.dirs, &p.sampler, bg, 5, Some(&grid));
+        assert_eq!(part.samples_evaluated, kept);
+        assert!((60..120).contains(&kept));
+        let mut unchanged = 0;
+        for (j, (a, b)) in part.rays.iter().zip(&plain).enumerate() {
+            if ws.coords[j * 10..(j + 1) * 10].iter().all(|c| grid.contains(*c)) {
+                assert_eq!(a, b);
+                unchanged += 1;
+            } else {
+                assert!(a.acc < b.acc);
+            }
+        }
+        eprintln!("occupancy: {kept}/120 samples kept, {unchanged}/12 rays untouched");
     }
 }

@@ -4,12 +4,14 @@
 //! ([`sphere`]), the multiresolution hash encoding over it ([`encoding`]),
 //! the density and colour MLPs ([`mlp`], [`field`]), spherical harmonics of
 //! the view direction ([`sh`]), sampling along rays ([`sampler`]), volume
-//! rendering ([`render`]), the losses ([`loss`]), the optimiser ([`adam`]),
-//! a counter-based RNG ([`rng`]) and a trainer that fits one field to posed
-//! RGB-D views and renders it from any pose ([`train`]). Every forward and
-//! backward is written by hand and generic over [`Real`] (`f32` to train,
-//! `f64` for the gradient checks), and training is deterministic: results
-//! do not depend on the number of threads.
+//! rendering ([`render`]), the occupancy grid that lets rendering skip
+//! empty space ([`occupancy`]), the losses ([`loss`]), the optimiser
+//! ([`adam`]), a counter-based RNG ([`rng`]), a trainer that fits one field
+//! to posed RGB-D views and renders it from any pose ([`train`]), and the
+//! initialisation of a new field from its predecessor ([`propagate`]).
+//! Every forward and backward is written by hand and generic over [`Real`]
+//! (`f32` to train, `f64` for the gradient checks), and training is
+//! deterministic: results do not depend on the number of threads.
 //!
 //! It must not know about messages, the bus, recordings or stages: it takes
 //! poses, cameras and pixels, and returns parameters, losses and images.
@@ -22,6 +24,9 @@ pub mod encoding;
 pub mod field;
 pub mod loss;
 pub mod mlp;
+pub mod occupancy;
+pub mod propagate;
+pub mod proposal;
 pub mod real;
 pub mod render;
 pub mod rng;
@@ -33,8 +38,11 @@ pub mod train;
 
 pub use adam::{Adam, AdamConfig};
 pub use encoding::{GridConfig, GridLayout};
-pub use field::{Field, FieldConfig, FieldGrads, LossStats, PassConfig, Rays};
+pub use field::{Field, FieldConfig, FieldGrads, LossStats, PassConfig, Rays, Rendered};
 pub use loss::LossConfig;
+pub use occupancy::{OccupancyConfig, OccupancyGrid, OccupancyTracker};
+pub use propagate::propagate;
+pub use proposal::ProposalConfig;
 pub use real::Real;
 pub use render::RayOutput;
 pub use sampler::{SamplerConfig, Spacing};

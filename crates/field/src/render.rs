@@ -54,6 +54,35 @@ pub fn render_forward<T: Real>(sigma: &[T], rgb: &[T], t: &[T], delta: &[T], bac
     RayOutput { rgb: c, depth, acc }
 }
 
+/// Weights only (no colour), as [`render_forward`] computes them: the
+/// proposal network's rendering.
+#[inline]
+pub fn weights_forward<T: Real>(sigma: &[T], delta: &[T], weights: &mut [T]) {
+    let mut cum = T::ZERO;
+    for i in 0..sigma.len() {
+        let tau = sigma[i] * delta[i];
+        weights[i] = (-cum).exp() * -(-tau).exp_m1();
+        cum += tau;
+    }
+}
+
+/// Backward of [`weights_forward`]: `∂L/∂σ` from `d_weights = ∂L/∂w`.
+#[inline]
+pub fn weights_backward<T: Real>(sigma: &[T], delta: &[T], weights: &[T], d_weights: &[T], d_sigma: &mut [T]) {
+    let n = sigma.len();
+    let mut cum = T::ZERO;
+    for i in 0..n {
+        cum += sigma[i] * delta[i];
+        d_sigma[i] = (-cum).exp(); // T_{i+1}
+    }
+    let mut suffix = T::ZERO;
+    for k in (0..n).rev() {
+        let g = d_weights[k];
+        d_sigma[k] = (g * d_sigma[k] - suffix) * delta[k];
+        suffix += g * weights[k];
+    }
+}
+
 /// Upstream gradients of one ray.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RayGrad<T> {
@@ -170,6 +199,45 @@ mod tests {
             worst = worst.max(rel_error(num, dc[i], FLOOR));
         }
         eprintln!("gradcheck volume rendering: worst relative error {worst:e}");
+        assert!(worst < TOLERANCE, "worst relative error {worst:e}");
+    }
+
+    /// The weights-only pair agrees with the full one, and its gradient
+    /// with finite differences.
+    #[test]
+    fn weights_only_forward_and_backward() {
+        let n = 9;
+        let r = |a: u64, b: u64| uniform(12, Stream::Init, a, b, 0);
+        let delta: Vec<f64> = (0..n).map(|i| 0.1 + 0.3 * r(0, i as u64)).collect();
+        let sigma: Vec<f64> = (0..n).map(|i| 4.0 * r(1, i as u64)).collect();
+        let gw: Vec<f64> = (0..n).map(|i| r(2, i as u64) - 0.5).collect();
+        let t: Vec<f64> = (0..n).map(|i| i as f64).collect();
+        let rgb = vec![0.0; 3 * n];
+        let (mut wa, mut wb) = (vec![0.0; n], vec![0.0; n]);
+        weights_forward(&sigma, &delta, &mut wa);
+        render_forward(&sigma, &rgb, &t, &delta, [0.0; 3], &mut wb);
+        assert_eq!(wa, wb);
+        let mut ds = vec![0.0; n];
+        weights_backward(&sigma, &delta, &wa, &gw, &mut ds);
+        let mut ds_full = vec![0.0; n];
+        let mut dc = vec![0.0; 3 * n];
+        render_backward(&sigma, &rgb, &t, &delta, [0.0; 3], &wa, RayGrad { rgb: [0.0; 3], depth: 0.0 }, Some(&gw), &mut ds_full, &mut dc);
+        let mut worst = 0.0f64;
+        for i in 0..n {
+            assert!((ds[i] - ds_full[i]).abs() < 1e-15);
+            let mut s = sigma.clone();
+            let num = derivative(
+                |v| {
+                    s[i] = v;
+                    let mut w = vec![0.0; n];
+                    weights_forward(&s, &delta, &mut w);
+                    w.iter().zip(&gw).map(|(a, b)| a * b).sum::<f64>()
+                },
+                sigma[i],
+            );
+            worst = worst.max(rel_error(num, ds[i], FLOOR));
+        }
+        eprintln!("gradcheck proposal weights: worst relative error {worst:e}");
         assert!(worst < TOLERANCE, "worst relative error {worst:e}");
     }
 }

@@ -15,6 +15,9 @@ pub enum Stream {
     Jitter = 3,
     /// Parameter initialisation.
     Init = 4,
+    /// Stratified jitter of the inverse-CDF draws that place a ray's fine
+    /// samples from its proposal weights.
+    Resample = 5,
 }
 
 /// The SplitMix64 output function (a bijection on u64 with good avalanche).

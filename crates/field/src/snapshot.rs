@@ -1,32 +1,40 @@
 //! Compact, versioned (de)serialisation of a trained [`Field`] (the
 //! payload of `trainer/snapshot` messages).
 //!
-//! Format version 1, all integers and floats little-endian:
+//! Format version 2, all integers and floats little-endian:
 //!
 //! | bytes | content |
 //! |---|---|
 //! | 4 | magic `b"NWTF"` |
 //! | 4 | format version (`u32`, [`FORMAT_VERSION`]) |
 //! | 40 | [`FieldConfig`]: `levels, features, log2_table, base_resolution, top_resolution, density_width, density_layers, geo_features, color_width, color_layers` (10 × `u32`) |
-//! | 24 | parameter counts: hash table, density MLP, colour MLP (3 × `u64`) |
-//! | 4 · n | the parameters as `f32`: table (level by level, row-major, `F` per row), density MLP, colour MLP (each as [`crate::mlp::Mlp::params`]) |
+//! | 32 | [`ProposalConfig`]: `present (0 or 1), levels, features, log2_table, base_resolution, top_resolution, width, layers` (8 × `u32`, all 0 when absent) |
+//! | 40 | parameter counts: hash table, density MLP, colour MLP, proposal table, proposal MLP (5 × `u64`; the last two 0 without a proposal) |
+//! | 4 · n | the parameters as `f32`, in that order: tables level by level, row-major, `F` per row; MLPs as [`crate::mlp::Mlp::params`] |
 //! | 4 | CRC-32 (IEEE) of everything before it |
+//!
+//! Version 1 (written before the proposal network existed) is version 2
+//! without the proposal words and the last two counts; it is still read,
+//! as a field without a proposal network.
 //!
 //! The counts are redundant with the configuration; the reader checks they
 //! agree (a size mismatch is an error, not a reinterpretation). The anchor
 //! pose is not part of the field: the message carries it beside the bytes.
 //! Decoding never panics: every malformed input is a [`FieldError::Snapshot`].
 
-use crate::encoding::GridConfig;
+use crate::encoding::{GridConfig, GridLayout};
 use crate::field::{Field, FieldConfig};
+use crate::proposal::ProposalConfig;
 use crate::FieldError;
 
 /// First four bytes of a snapshot.
 pub const MAGIC: [u8; 4] = *b"NWTF";
-/// The version [`Field::to_bytes`] writes and the only one read.
-pub const FORMAT_VERSION: u32 = 1;
-/// Bytes before the parameters.
-pub const HEADER_BYTES: usize = 4 + 4 + 10 * 4 + 3 * 8;
+/// The version [`Field::to_bytes`] writes.
+pub const FORMAT_VERSION: u32 = 2;
+/// Bytes before the parameters (version 2).
+pub const HEADER_BYTES: usize = 4 + 4 + 10 * 4 + 8 * 4 + 5 * 8;
+/// Bytes before the parameters in version 1.
+pub const HEADER_BYTES_V1: usize = 4 + 4 + 10 * 4 + 3 * 8;
 /// Bytes after the parameters (the CRC).
 pub const TRAILER_BYTES: usize = 4;
 
@@ -42,6 +50,14 @@ fn u32_at(b: &[u8], i: usize) -> u32 {
     }
 }
 
+fn grid_words(g: &GridConfig) -> [u32; 5] {
+    [g.levels as u32, g.features as u32, g.log2_table, g.base_resolution, g.top_resolution]
+}
+
+fn grid_from(w: &[u32]) -> GridConfig {
+    GridConfig { levels: w[0] as usize, features: w[1] as usize, log2_table: w[2], base_resolution: w[3], top_resolution: w[4] }
+}
+
 impl Field<f32> {
     /// Size in bytes of [`Field::to_bytes`]'s output.
     pub fn snapshot_len(&self) -> usize {
@@ -53,27 +69,28 @@ impl Field<f32> {
         let mut out = Vec::with_capacity(self.snapshot_len());
         out.extend_from_slice(&MAGIC);
         let c = &self.config;
-        let g = &c.grid;
-        let words: [u32; 11] = [
-            FORMAT_VERSION,
-            g.levels as u32,
-            g.features as u32,
-            g.log2_table,
-            g.base_resolution,
-            g.top_resolution,
-            c.density_width as u32,
-            c.density_layers as u32,
-            c.geo_features as u32,
-            c.color_width as u32,
-            c.color_layers as u32,
-        ];
+        let mut words = vec![FORMAT_VERSION];
+        words.extend(grid_words(&c.grid));
+        words.extend([c.density_width as u32, c.density_layers as u32, c.geo_features as u32, c.color_width as u32, c.color_layers as u32]);
+        match &c.proposal {
+            Some(p) => {
+                words.push(1);
+                words.extend(grid_words(&p.grid));
+                words.extend([p.width as u32, p.layers as u32]);
+            }
+            None => words.extend([0; 8]),
+        }
         for w in words {
             out.extend_from_slice(&w.to_le_bytes());
         }
-        for n in [self.table.len(), self.density.params.len(), self.color.params.len()] {
+        let (pt, pm): (&[f32], &[f32]) = match &self.proposal {
+            Some(p) => (&p.table, &p.mlp.params),
+            None => (&[], &[]),
+        };
+        for n in [self.table.len(), self.density.params.len(), self.color.params.len(), pt.len(), pm.len()] {
             out.extend_from_slice(&(n as u64).to_le_bytes());
         }
-        for v in self.table.iter().chain(&self.density.params).chain(&self.color.params) {
+        for v in self.table.iter().chain(&self.density.params).chain(&self.color.params).chain(pt).chain(pm) {
             out.extend_from_slice(&v.to_le_bytes());
         }
         let crc = crc32fast::hash(&out);
@@ -81,10 +98,10 @@ impl Field<f32> {
         out
     }
 
-    /// Reads what [`Field::to_bytes`] wrote. Errors (never panics) on a bad
-    /// magic, an unknown version, a truncated or over-long buffer, an
-    /// invalid configuration, parameter counts that do not match it, or a
-    /// checksum mismatch.
+    /// Reads what [`Field::to_bytes`] wrote (version 2) or version 1.
+    /// Errors (never panics) on a bad magic, an unknown version, a
+    /// truncated or over-long buffer, an invalid configuration, parameter
+    /// counts that do not match it, or a checksum mismatch.
     pub fn from_bytes(bytes: &[u8]) -> Result<Field<f32>, FieldError> {
         if bytes.len() < 8 {
             return err(format!("truncated: {} bytes, shorter than the 8-byte magic and version", bytes.len()));
@@ -93,34 +110,54 @@ impl Field<f32> {
             return err(format!("bad magic {:?}, expected {:?} (\"NWTF\")", &bytes[..4], MAGIC));
         }
         let version = u32_at(bytes, 1);
-        if version != FORMAT_VERSION {
-            return err(format!("unknown format version {version}, this build reads version {FORMAT_VERSION}"));
+        let header = match version {
+            1 => HEADER_BYTES_V1,
+            FORMAT_VERSION => HEADER_BYTES,
+            _ => return err(format!("unknown format version {version}, this build reads versions 1 and {FORMAT_VERSION}")),
+        };
+        if bytes.len() < header + TRAILER_BYTES {
+            return err(format!("truncated: {} bytes, shorter than the {}-byte header and checksum", bytes.len(), header + TRAILER_BYTES));
         }
-        if bytes.len() < HEADER_BYTES + TRAILER_BYTES {
-            return err(format!("truncated: {} bytes, shorter than the {}-byte header and checksum", bytes.len(), HEADER_BYTES + TRAILER_BYTES));
-        }
-        let w = |i: usize| u32_at(bytes, 2 + i);
+        let w: Vec<u32> = (2..header / 4).map(|i| u32_at(bytes, i)).collect();
+        let (proposal, count_words) = if version == 1 {
+            (None, &w[10..])
+        } else {
+            let p = &w[10..18];
+            let proposal = match p[0] {
+                0 if p[1..].iter().all(|&v| v == 0) => None,
+                1 => Some(ProposalConfig { grid: grid_from(&p[1..6]), width: p[6] as usize, layers: p[7] as usize }),
+                _ => return err(format!("bad proposal words in header: {p:?}")),
+            };
+            (proposal, &w[18..])
+        };
         let config = FieldConfig {
-            grid: GridConfig { levels: w(0) as usize, features: w(1) as usize, log2_table: w(2), base_resolution: w(3), top_resolution: w(4) },
-            density_width: w(5) as usize,
-            density_layers: w(6) as usize,
-            geo_features: w(7) as usize,
-            color_width: w(8) as usize,
-            color_layers: w(9) as usize,
+            grid: grid_from(&w[0..5]),
+            density_width: w[5] as usize,
+            density_layers: w[6] as usize,
+            geo_features: w[7] as usize,
+            color_width: w[8] as usize,
+            color_layers: w[9] as usize,
+            proposal,
         };
         config.validate().map_err(|e| FieldError::Snapshot(format!("bad configuration in header: {e}")))?;
-        let count = |i: usize| u32_at(bytes, 12 + 2 * i) as u64 | (u32_at(bytes, 13 + 2 * i) as u64) << 32;
-        let counts = [count(0), count(1), count(2)];
+        let counts: Vec<u64> = count_words.chunks_exact(2).map(|c| c[0] as u64 | (c[1] as u64) << 32).collect();
         // Sizes the configuration implies (cheap: no allocation of parameters).
-        let grid = crate::encoding::GridLayout::new(&config.grid).map_err(|e| FieldError::Snapshot(format!("bad grid in header: {e}")))?;
-        let expected = [grid.param_count(), config.density_layout().param_count(), config.color_layout().param_count()];
-        if counts != expected.map(|v| v as u64) {
-            return err(format!(
-                "size mismatch: header says {counts:?} table/density/colour parameters, its configuration implies {expected:?}"
-            ));
+        let grid = GridLayout::new(&config.grid).map_err(|e| FieldError::Snapshot(format!("bad grid in header: {e}")))?;
+        let mut expected = vec![grid.param_count(), config.density_layout().param_count(), config.color_layout().param_count()];
+        if version != 1 {
+            match &config.proposal {
+                Some(p) => {
+                    let pg = GridLayout::new(&p.grid).map_err(|e| FieldError::Snapshot(format!("bad proposal grid in header: {e}")))?;
+                    expected.extend([pg.param_count(), p.layout().param_count()]);
+                }
+                None => expected.extend([0, 0]),
+            }
+        }
+        if counts != expected.iter().map(|&v| v as u64).collect::<Vec<u64>>() {
+            return err(format!("size mismatch: header says {counts:?} parameters (table, density, colour, proposal table, proposal MLP), its configuration implies {expected:?}"));
         }
         let n: usize = expected.iter().sum();
-        let want = HEADER_BYTES + 4 * n + TRAILER_BYTES;
+        let want = header + 4 * n + TRAILER_BYTES;
         if bytes.len() < want {
             return err(format!("truncated: {} bytes, the header implies {want}", bytes.len()));
         }
@@ -134,8 +171,13 @@ impl Field<f32> {
             return err(format!("checksum mismatch: stored CRC-32 {stored:#010x}, computed {crc:#010x} (corrupted data)"));
         }
         let mut field = Field::<f32>::new(config, 0).map_err(|e| FieldError::Snapshot(format!("bad configuration: {e}")))?;
-        let mut vals = body[HEADER_BYTES..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]));
-        for p in field.table.iter_mut().chain(field.density.params.iter_mut()).chain(field.color.params.iter_mut()) {
+        let mut vals = body[header..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]));
+        let Field { table, density, color, proposal, .. } = &mut field;
+        let (pt, pm): (&mut [f32], &mut [f32]) = match proposal {
+            Some(p) => (&mut p.table, &mut p.mlp.params),
+            None => (&mut [], &mut []),
+        };
+        for p in table.iter_mut().chain(density.params.iter_mut()).chain(color.params.iter_mut()).chain(pt.iter_mut()).chain(pm.iter_mut()) {
             match vals.next() {
                 Some(v) => *p = v,
                 None => return err("truncated parameters".into()),
@@ -154,7 +196,7 @@ mod tests {
     use crate::sampler::{SamplerConfig, Spacing};
     use crate::train::TrainConfig;
 
-    fn tiny() -> Field<f32> {
+    fn tiny_with(proposal: bool) -> Field<f32> {
         let cfg = FieldConfig {
             grid: GridConfig { levels: 4, features: 2, log2_table: 9, base_resolution: 3, top_resolution: 24 },
             density_width: 16,
@@ -162,6 +204,11 @@ mod tests {
             geo_features: 7,
             color_width: 16,
             color_layers: 2,
+            proposal: proposal.then(|| ProposalConfig {
+                grid: GridConfig { levels: 3, features: 2, log2_table: 8, base_resolution: 2, top_resolution: 10 },
+                width: 8,
+                layers: 1,
+            }),
         };
         let mut f = Field::<f32>::new(cfg, 3).unwrap();
         // Non-trivial values everywhere (as after training).
@@ -171,7 +218,27 @@ mod tests {
         for (i, v) in f.density.params.iter_mut().chain(f.color.params.iter_mut()).enumerate() {
             *v += ((i % 13) as f32 - 6.0) * 1e-3;
         }
+        if let Some(p) = &mut f.proposal {
+            for (i, v) in p.table.iter_mut().chain(p.mlp.params.iter_mut()).enumerate() {
+                *v += ((i * 29 % 97) as f32 - 48.0) * 0.01;
+            }
+        }
         f
+    }
+
+    fn tiny() -> Field<f32> {
+        tiny_with(true)
+    }
+
+    /// The version-1 bytes of a field without a proposal network.
+    fn v1_bytes(f: &Field<f32>) -> Vec<u8> {
+        assert!(f.proposal.is_none());
+        let v2 = f.to_bytes();
+        let mut b = v2[..8 + 40].to_vec();
+        b[4..8].copy_from_slice(&1u32.to_le_bytes());
+        b.extend_from_slice(&v2[8 + 40 + 32..8 + 40 + 32 + 24]);
+        b.extend_from_slice(&v2[HEADER_BYTES..]);
+        with_crc(b)
     }
 
     fn with_crc(mut b: Vec<u8>) -> Vec<u8> {
@@ -190,14 +257,39 @@ mod tests {
 
     #[test]
     fn round_trip_renders_bit_identically() {
-        let f = tiny();
+        for proposal in [true, false] {
+            round_trip(tiny_with(proposal));
+        }
+    }
+
+    /// Version 1 is read as a field without a proposal network.
+    #[test]
+    fn reads_version_1() {
+        let f = tiny_with(false);
+        let b = v1_bytes(&f);
+        assert_eq!(b.len(), HEADER_BYTES_V1 + 4 * f.param_count() + TRAILER_BYTES);
+        assert_eq!(Field::from_bytes(&b).unwrap(), f);
+        // Its corruptions are caught too.
+        for n in (0..b.len()).step_by(5) {
+            assert!(message(&b[..n]).contains("truncated"));
+        }
+        let mut c = b.clone();
+        c[HEADER_BYTES_V1 + 3] ^= 1;
+        assert!(message(&c).contains("checksum mismatch"));
+    }
+
+    fn round_trip(f: Field<f32>) {
         let bytes = f.to_bytes();
         assert_eq!(bytes.len(), f.snapshot_len());
         assert_eq!(bytes.len(), HEADER_BYTES + 4 * f.param_count() + TRAILER_BYTES);
         let g = Field::from_bytes(&bytes).unwrap();
         assert_eq!(g, f);
         assert_eq!(g.to_bytes(), bytes);
-        let pass = PassConfig { sampler: SamplerConfig { near: 0.2, far: 6.0, samples: 16, spacing: Spacing::Disparity }, loss: LossConfig::default(), chunk_rays: 4 };
+        let pass = PassConfig {
+            sampler: SamplerConfig { near: 0.2, far: 6.0, samples: 16, spacing: Spacing::Disparity, proposal_samples: 24, ..Default::default() },
+            loss: LossConfig::default(),
+            chunk_rays: 4,
+        };
         let origins: Vec<[f32; 3]> = (0..9).map(|i| [0.1 * i as f32, -0.05, 0.02]).collect();
         let dirs: Vec<[f32; 3]> = (0..9)
             .map(|i| {
@@ -234,8 +326,8 @@ mod tests {
         assert!(message(&b).contains("bad magic"));
         // Unknown version.
         let mut b = good.clone();
-        b[4..8].copy_from_slice(&2u32.to_le_bytes());
-        assert!(message(&b).contains("unknown format version 2"));
+        b[4..8].copy_from_slice(&3u32.to_le_bytes());
+        assert!(message(&b).contains("unknown format version 3"));
         // Every single-bit flip after the version is caught (config, counts, parameters, CRC).
         for i in (8..good.len()).step_by(7) {
             for bit in [0, 5] {
@@ -254,9 +346,20 @@ mod tests {
         assert!(message(&with_crc(b)).contains("size mismatch"));
         // Counts disagree with the config.
         let mut b = good.clone();
-        let c = u32_at(&b, 14) + 1; // low word of the density count
-        b[56..60].copy_from_slice(&c.to_le_bytes());
+        let c = u32_at(&b, 22) + 1; // low word of the density count
+        b[88..92].copy_from_slice(&c.to_le_bytes());
         assert!(message(&with_crc(b)).contains("size mismatch"));
+        // The proposal's width changed: size mismatch; its flag not 0/1.
+        let mut b = good.clone();
+        b[8 + 40 + 24..8 + 40 + 28].copy_from_slice(&9u32.to_le_bytes());
+        assert!(message(&with_crc(b)).contains("size mismatch"));
+        let mut b = good.clone();
+        b[48..52].copy_from_slice(&2u32.to_le_bytes());
+        assert!(message(&with_crc(b)).contains("bad proposal words"));
+        // A proposal's invalid config (0 width).
+        let mut b = good.clone();
+        b[8 + 40 + 24..8 + 40 + 28].copy_from_slice(&0u32.to_le_bytes());
+        assert!(message(&with_crc(b)).contains("bad configuration"));
         // An invalid config (0 features).
         let mut b = good.clone();
         b[12..16].copy_from_slice(&0u32.to_le_bytes());
@@ -271,8 +374,9 @@ mod tests {
     #[test]
     fn profile_sizes() {
         for (name, cfg) in [("cpu", TrainConfig::cpu()), ("paper", TrainConfig::paper())] {
-            let grid = crate::encoding::GridLayout::new(&cfg.field.grid).unwrap();
-            let n = grid.param_count() + cfg.field.density_layout().param_count() + cfg.field.color_layout().param_count();
+            let grid = GridLayout::new(&cfg.field.grid).unwrap();
+            let prop = cfg.field.proposal.as_ref().map_or(0, |p| GridLayout::new(&p.grid).unwrap().param_count() + p.layout().param_count());
+            let n = grid.param_count() + cfg.field.density_layout().param_count() + cfg.field.color_layout().param_count() + prop;
             let bytes = HEADER_BYTES + 4 * n + TRAILER_BYTES;
             eprintln!("snapshot {name}: {n} parameters, {bytes} bytes ({:.2} MiB)", bytes as f64 / (1 << 20) as f64);
             assert!(bytes > 4 * n);

@@ -17,6 +17,8 @@ use crate::adam::{Adam, AdamConfig};
 use crate::encoding::GridConfig;
 use crate::field::{Field, FieldConfig, FieldGrads, LossStats, PassConfig, Rays};
 use crate::loss::LossConfig;
+use crate::occupancy::{OccupancyConfig, OccupancyGrid, OccupancyTracker};
+use crate::proposal::ProposalConfig;
 use crate::rng::{below, Stream};
 use crate::sampler::SamplerConfig;
 use crate::FieldError;
@@ -30,11 +32,16 @@ pub struct TrainConfig {
     pub adam: AdamConfig,
     pub rays_per_batch: usize,
     pub seed: u64,
+    /// How training marks the occupancy grid.
+    #[serde(default)]
+    pub occupancy: OccupancyConfig,
 }
 
 impl TrainConfig {
     /// nerfstudio instant-NGP sizes: 16 levels, 2 features, 2^19 table,
-    /// resolution 16 to 2048, widths 64, 4096 rays.
+    /// resolution 16 to 2048, widths 64, 4096 rays; the proposal network of
+    /// [`ProposalConfig::default`] with 64 proposal and 48 field samples
+    /// per ray.
     pub fn paper() -> TrainConfig {
         TrainConfig {
             field: FieldConfig {
@@ -44,11 +51,13 @@ impl TrainConfig {
                 geo_features: 15,
                 color_width: 64,
                 color_layers: 2,
+                proposal: Some(ProposalConfig::default()),
             },
             pass: PassConfig { sampler: SamplerConfig::default(), loss: LossConfig::default(), chunk_rays: 16 },
             adam: AdamConfig::default(),
             rays_per_batch: 4096,
             seed: 0,
+            occupancy: OccupancyConfig::default(),
         }
     }
 
@@ -63,10 +72,12 @@ impl TrainConfig {
         c
     }
 
-    /// A small profile for tests: 8 levels, 2^14 table, widths 32.
+    /// A small profile for tests: 8 levels, 2^14 table, widths 32, no
+    /// proposal network.
     pub fn small() -> TrainConfig {
         let mut c = TrainConfig::cpu();
         c.field.grid = GridConfig { levels: 8, features: 2, log2_table: 14, base_resolution: 8, top_resolution: 256 };
+        c.field.proposal = None;
         c.rays_per_batch = 512;
         c
     }
@@ -132,6 +143,10 @@ pub struct RenderedView {
     pub depth: Vec<f32>,
     /// Accumulated opacity.
     pub acc: Vec<f32>,
+    /// Samples the networks ran on (fewer than `samples_total` where the
+    /// occupancy grid skipped some).
+    pub samples_evaluated: usize,
+    pub samples_total: usize,
 }
 
 /// Trains one field anchored at `world_from_anchor` on a set of views.
@@ -144,6 +159,7 @@ pub struct Trainer {
     views: Vec<TrainView>,
     anchor_from_views: Vec<Pose>,
     grads: FieldGrads<f32>,
+    occupancy: OccupancyTracker,
     iteration: u64,
 }
 
@@ -158,7 +174,8 @@ impl Trainer {
         let grads = FieldGrads::new(&field);
         let anchor_inv = world_from_anchor.inverse();
         let anchor_from_views = views.iter().map(|v| anchor_inv.compose(&v.world_from_camera)).collect();
-        Ok(Trainer { config, field, adam, world_from_anchor, views, anchor_from_views, grads, iteration: 0 })
+        let occupancy = OccupancyTracker::new(config.occupancy.clone());
+        Ok(Trainer { config, field, adam, world_from_anchor, views, anchor_from_views, grads, occupancy, iteration: 0 })
     }
 
     /// Iterations done.
@@ -168,6 +185,12 @@ impl Trainer {
 
     pub fn views(&self) -> &[TrainView] {
         &self.views
+    }
+
+    /// The occupancy grid training has marked so far (every cell occupied
+    /// before the first iteration).
+    pub fn occupancy(&self) -> &OccupancyGrid {
+        self.occupancy.grid()
     }
 
     /// The rays of iteration `iteration`.
@@ -190,25 +213,35 @@ impl Trainer {
         rays
     }
 
-    /// One iteration (sample, forward, backward, Adam) in the current rayon
-    /// pool; the result does not depend on its size.
+    /// One iteration (sample, forward, backward, occupancy update, Adam) in
+    /// the current rayon pool; the result does not depend on its size.
     pub fn step(&mut self) -> Result<LossStats, FieldError> {
         let rays = self.sample_rays(self.iteration);
         let stats = self.field.loss_and_grad(&rays, &self.config.pass, Some((self.config.seed, self.iteration)), &mut self.grads)?;
+        self.occupancy.update(&self.grads.cell_max);
         self.adam.step(&mut self.field, &mut self.grads);
         self.iteration += 1;
         Ok(stats)
     }
 
-    /// Renders the field from a camera at `world_from_camera`.
+    /// Renders the field from a camera at `world_from_camera`, skipping the
+    /// cells its occupancy grid marks empty.
     pub fn render_view(&self, camera: &Camera, world_from_camera: &Pose) -> RenderedView {
-        render_view(&self.field, &self.world_from_anchor, &self.config.pass, camera, world_from_camera)
+        render_view(&self.field, Some(self.occupancy.grid()), &self.world_from_anchor, &self.config.pass, camera, world_from_camera)
     }
 }
 
 /// Renders `field` (anchored at `world_from_anchor`) from a camera at
-/// `world_from_camera`, with evenly spaced samples.
-pub fn render_view(field: &Field<f32>, world_from_anchor: &Pose, pass: &PassConfig, camera: &Camera, world_from_camera: &Pose) -> RenderedView {
+/// `world_from_camera`, with evenly spaced samples, skipping samples in
+/// cells `occupancy` marks empty (`None`: none skipped).
+pub fn render_view(
+    field: &Field<f32>,
+    occupancy: Option<&OccupancyGrid>,
+    world_from_anchor: &Pose,
+    pass: &PassConfig,
+    camera: &Camera,
+    world_from_camera: &Pose,
+) -> RenderedView {
     let anchor_from_camera = world_from_anchor.inverse().compose(world_from_camera);
     let (w, h) = (camera.width, camera.height);
     let mut origins = Vec::with_capacity((w * h) as usize);
@@ -223,13 +256,16 @@ pub fn render_view(field: &Field<f32>, world_from_anchor: &Pose, pass: &PassConf
         }
     }
     let bg = pass.loss.background.map(|v| v as f32);
-    let out = field.render(&origins, &dirs, &pass.sampler, bg, pass.chunk_rays);
+    let r = field.render_occupied(&origins, &dirs, &pass.sampler, bg, pass.chunk_rays, occupancy);
+    let out = &r.rays;
     RenderedView {
         width: w,
         height: h,
         rgb: out.iter().flat_map(|o| o.rgb).collect(),
         depth: out.iter().zip(&lens).map(|(o, &l)| (o.depth as f64 / l) as f32).collect(),
         acc: out.iter().map(|o| o.acc).collect(),
+        samples_evaluated: r.samples_evaluated,
+        samples_total: r.samples_total,
     }
 }
 

@@ -100,7 +100,9 @@ fn parameters_do_not_depend_on_the_thread_count() {
             }
         });
         let f = &trainer.field;
-        f.table.iter().chain(&f.density.params).chain(&f.color.params).map(|v| v.to_bits()).collect::<Vec<u32>>()
+        let mut bits: Vec<u32> = f.table.iter().chain(&f.density.params).chain(&f.color.params).map(|v| v.to_bits()).collect();
+        bits.extend(trainer.occupancy().to_bytes().into_iter().map(u32::from));
+        bits
     };
     let one = run(1);
     let two = run(2);

@@ -1,13 +1,14 @@
 //! The model allocator: decides which local field each keyframe belongs
 //! to, and when a new field is created (DESIGN.md section 5).
 //!
-//! [`ViewCentricAllocator`] is the paper's policy as a plain struct: a
+//! [`Allocator`] is the paper's policy as a plain struct: a
 //! keyframe joins the newest model among its covisible keyframes' primary
 //! models and also trains the older ones; a new model is anchored at it when
 //! it is farther than `d_th` from every covisible model's anchor (or sees no
 //! model), up to `max_models`. Every `test_every`-th keyframe is a held-out
 //! test view. [`AllocatorStage`] adapts `tracker/*` messages to it. It knows
-//! nothing about how fields are trained.
+//! nothing about how fields are trained. [`AllocatorKind::WorldCentric`] is
+//! the baseline the paper compares against: one model for everything.
 
 use glam::DVec3;
 use newton_dataflow::{Envelope, Outbox, Result, Stage};
@@ -18,7 +19,11 @@ use std::collections::{BTreeMap, BTreeSet};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum AllocatorKind {
+    /// The paper's policy: many local models.
     ViewCentric,
+    /// The baseline: one model anchored at the first keyframe, trained on
+    /// every keyframe with its current pose.
+    WorldCentric,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -88,14 +93,14 @@ struct State {
     positions: BTreeMap<u64, [f64; 3]>,
 }
 
-pub struct ViewCentricAllocator {
+pub struct Allocator {
     cfg: AllocatorConfig,
     state: State,
 }
 
-impl ViewCentricAllocator {
+impl Allocator {
     pub fn new(cfg: AllocatorConfig) -> Self {
-        ViewCentricAllocator { cfg, state: State::default() }
+        Allocator { cfg, state: State::default() }
     }
 
     pub fn models(&self) -> usize {
@@ -116,6 +121,14 @@ impl ViewCentricAllocator {
         if role == Role::Test {
             let primary = newest.or_else(|| self.nearest(position));
             return Decision { keyframe, created: None, primary, extra: vec![], role };
+        }
+        if self.cfg.kind == AllocatorKind::WorldCentric {
+            let created = (self.models() == 0).then(|| {
+                self.state.anchors.push(keyframe);
+                (0, None)
+            });
+            self.state.primary.insert(keyframe, 0);
+            return Decision { keyframe, created, primary: Some(0), extra: vec![], role };
         }
         let far = seen.iter().all(|&m| self.anchor_distance(m, position) > self.cfg.d_th);
         let (created, primary, extra) = if far && self.models() < self.cfg.max_models {
@@ -146,12 +159,12 @@ impl ViewCentricAllocator {
 }
 
 pub struct AllocatorStage {
-    alloc: ViewCentricAllocator,
+    alloc: Allocator,
 }
 
 impl AllocatorStage {
     pub fn new(cfg: &AllocatorConfig) -> Self {
-        AllocatorStage { alloc: ViewCentricAllocator::new(cfg.clone()) }
+        AllocatorStage { alloc: Allocator::new(cfg.clone()) }
     }
 }
 
@@ -219,8 +232,8 @@ impl Stage for AllocatorStage {
 mod tests {
     use super::*;
 
-    fn alloc(d_th: f64, max_models: usize) -> ViewCentricAllocator {
-        ViewCentricAllocator::new(AllocatorConfig { kind: AllocatorKind::ViewCentric, d_th, max_models, test_every: 10 })
+    fn alloc(d_th: f64, max_models: usize) -> Allocator {
+        Allocator::new(AllocatorConfig { kind: AllocatorKind::ViewCentric, d_th, max_models, test_every: 10 })
     }
 
     #[test]
@@ -282,6 +295,17 @@ mod tests {
         let got: Vec<_> = out.take().into_iter().map(|e| e.payload).collect();
         assert_eq!(got, expected);
         assert!(second.restore(b"not json").is_err());
+    }
+
+    #[test]
+    fn world_centric_keeps_one_model_for_every_keyframe() {
+        let cfg = AllocatorConfig { kind: AllocatorKind::WorldCentric, d_th: 0.1, max_models: 12, test_every: 10 };
+        let mut a = Allocator::new(cfg);
+        let decisions: Vec<Decision> = (0..25).map(|k| a.on_keyframe(k, DVec3::new(k as f64, 0.0, 0.0), &[])).collect();
+        assert_eq!(decisions[0].created, Some((0, None)));
+        assert!(decisions[1..].iter().all(|d| d.created.is_none() && d.primary == Some(0) && d.extra.is_empty()));
+        assert_eq!(decisions.iter().filter(|d| d.role == Role::Test).count(), 2);
+        assert_eq!(a.models(), 1);
     }
 
     #[test]

@@ -6,13 +6,15 @@
 //! the ground truth (RGB and depth) of every test view, compares each
 //! rendered test view against it and publishes `metrics/view` per rendered
 //! view and one `metrics/summary` at the end; and [`image_metrics`]: PSNR,
-//! SSIM as scikit-image computes them, and L1 depth over valid ground truth.
+//! SSIM as scikit-image computes them, and L1 depth over valid ground truth;
+//! and [`series`]: the evaluation rounds of a recorded run, over time.
 //! It sees the bus only through the [`Stage`] trait and the messages of
 //! `newton-msgs`, and knows nothing about the neural field or how views are
 //! rendered: it only compares images. LPIPS (AlexNet) is never computed
 //! here: it is reported as absent, never as a number.
 
 pub mod image_metrics;
+pub mod series;
 
 pub use image_metrics::{l1_depth, psnr, ssim};
 

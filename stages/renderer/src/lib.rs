@@ -1,0 +1,266 @@
+//! newton-renderer: the renderer stage of the NEWTON dataflow (DESIGN.md
+//! section 5). It holds the latest snapshot of every model, the current
+//! pose of every keyframe and the list of held-out test views, and after
+//! each step that brought snapshots (the trainer sends them every
+//! `snapshot_every_keyframes` keyframes, after a loop closure and at the
+//! end) renders every test view seen so far: the three models nearest to
+//! the view's nearest training keyframe, blended per pixel ([`blend`]).
+//! Each model renders in its anchor's frame at the anchor's current pose.
+//!
+//! Output: `renderer/view`, one per test view per round, with the models
+//! and weights used. A query API for callers outside the dataflow is not
+//! implemented yet.
+
+pub mod blend;
+
+use std::collections::{BTreeMap, VecDeque};
+
+use glam::DVec3;
+use newton_dataflow::{DataflowError, Envelope, Outbox, Result, Stage};
+use newton_field::occupancy::OccupancyGrid;
+use newton_field::{render_view, Field, PassConfig, SamplerConfig, TrainConfig};
+use newton_geom::{Camera, Pose};
+use newton_msgs::{pb, topics, Topic};
+use serde::Deserialize;
+
+use crate::blend::{Candidate, Layer};
+
+/// Name of the stage, as in `[stages.renderer]` and in topic keys.
+pub const NAME: &str = "renderer";
+const FRAME_RING: usize = 8;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RendererKind {
+    /// The paper's nearest-models inverse-distance blend.
+    Blend,
+}
+
+/// `[stages.renderer]` of `pipeline.toml`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RendererConfig {
+    pub kind: RendererKind,
+    /// Models blended per view (paper: 3).
+    #[serde(default = "default_models_per_view")]
+    pub models_per_view: usize,
+    /// Exponent of the inverse-distance weights (paper: 4).
+    #[serde(default = "default_power")]
+    pub power: f64,
+}
+
+fn default_models_per_view() -> usize {
+    3
+}
+fn default_power() -> f64 {
+    4.0
+}
+
+impl RendererConfig {
+    pub fn validate(&self) -> std::result::Result<(), (String, String)> {
+        let bad = |k: &str, why: &str| Err((format!("stages.renderer.{k}"), why.to_string()));
+        if self.models_per_view == 0 {
+            return bad("models_per_view", "must be at least 1");
+        }
+        if !(self.power.is_finite() && self.power >= 0.0) {
+            return bad("power", "must be a finite exponent >= 0");
+        }
+        Ok(())
+    }
+}
+
+/// The latest snapshot of one model.
+struct Snapshot {
+    field: Field<f32>,
+    /// Cells to skip; None when the trainer sent no grid.
+    occupancy: Option<OccupancyGrid>,
+    /// Training keyframes.
+    views: Vec<u64>,
+}
+
+pub struct RendererStage {
+    cfg: RendererConfig,
+    pass: PassConfig,
+    frames: VecDeque<Envelope>,
+    /// Camera and frame index of each keyframe.
+    cameras: BTreeMap<u64, (Camera, u64)>,
+    poses: BTreeMap<u64, Pose>,
+    anchors: BTreeMap<u64, u64>,
+    models: BTreeMap<u64, Snapshot>,
+    test_views: Vec<u64>,
+    round_due: bool,
+    rounds: u64,
+}
+
+fn pose_from_pb(p: Option<&pb::Pose>) -> Pose {
+    p.and_then(|p| Pose::from_tum(p.to_array())).unwrap_or_default()
+}
+
+impl RendererStage {
+    /// `sampler`: the trainer's sampling along rays (the fields were fit
+    /// with it).
+    pub fn new(cfg: &RendererConfig, sampler: SamplerConfig) -> RendererStage {
+        let mut pass = TrainConfig::cpu().pass;
+        pass.sampler = sampler;
+        RendererStage {
+            cfg: cfg.clone(),
+            pass,
+            frames: VecDeque::new(),
+            cameras: BTreeMap::new(),
+            poses: BTreeMap::new(),
+            anchors: BTreeMap::new(),
+            models: BTreeMap::new(),
+            test_views: Vec::new(),
+            round_due: false,
+            rounds: 0,
+        }
+    }
+
+    fn on_keyframe(&mut self, kf: pb::Keyframe) -> Result<()> {
+        self.poses.insert(kf.keyframe_id, pose_from_pb(kf.pose.as_ref()));
+        if let Some(frame) = self.frames.iter().find(|e| e.seq == kf.frame_seq) {
+            let f: pb::RgbdFrame = newton_msgs::decode(&frame.topic.name(), &frame.payload)?;
+            let c = f.camera.unwrap_or_default();
+            let cam = Camera { width: c.width, height: c.height, fx: c.fx, fy: c.fy, cx: c.cx, cy: c.cy };
+            self.cameras.insert(kf.keyframe_id, (cam, f.frame_index));
+        }
+        Ok(())
+    }
+
+    fn on_snapshot(&mut self, s: pb::TrainerSnapshot) -> Result<()> {
+        let field = Field::from_bytes(&s.parameters)
+            .map_err(|e| DataflowError::stage(NAME, format!("trainer/snapshot seq {} (model {}): {e}", s.header.map_or(0, |h| h.seq), s.model_id)))?;
+        let occupancy = if s.occupancy.is_empty() {
+            None
+        } else {
+            Some(OccupancyGrid::from_bytes(&s.occupancy).map_err(|e| DataflowError::stage(NAME, format!("model {} occupancy: {e}", s.model_id)))?)
+        };
+        let views = s.training_views.iter().map(|v| v.keyframe_id).collect();
+        self.models.insert(s.model_id, Snapshot { field, occupancy, views });
+        self.round_due = true;
+        Ok(())
+    }
+
+    fn centre(&self, keyframe: u64) -> Option<DVec3> {
+        self.poses.get(&keyframe).map(|p| p.translation)
+    }
+
+    /// Renders test view `kf` from the current models: image, depth and
+    /// the models used with their weights.
+    fn render(&self, kf: u64) -> Option<(Vec<f32>, Vec<f32>, Vec<(u64, f64)>)> {
+        let (camera, _) = self.cameras.get(&kf)?;
+        let pose = *self.poses.get(&kf)?;
+        let centres: BTreeMap<u64, Vec<DVec3>> =
+            self.models.iter().map(|(&id, s)| (id, s.views.iter().filter_map(|&k| self.centre(k)).collect())).collect();
+        let candidates: Vec<Candidate> = centres
+            .iter()
+            .filter_map(|(&id, v)| Some(Candidate { id, anchor: self.centre(*self.anchors.get(&id)?)?, views: v }))
+            .collect();
+        let chosen = blend::select(&candidates, pose.translation, self.cfg.models_per_view, self.cfg.power);
+        let renders: Vec<_> = chosen
+            .iter()
+            .filter_map(|&(id, w)| {
+                let anchor = self.poses.get(self.anchors.get(&id)?)?;
+                let snap = self.models.get(&id)?;
+                Some((w, render_view(&snap.field, snap.occupancy.as_ref(), anchor, &self.pass, camera, &pose)))
+            })
+            .collect();
+        if renders.is_empty() {
+            return None;
+        }
+        let layers: Vec<Layer> =
+            renders.iter().map(|(w, r)| Layer { weight: *w, rgb: &r.rgb, depth: &r.depth, acc: &r.acc }).collect();
+        let (rgb, depth) = blend::blend(&layers, (camera.width * camera.height) as usize);
+        Some((rgb, depth, chosen))
+    }
+
+    fn render_round(&mut self, out: &mut Outbox) -> Result<()> {
+        self.rounds += 1;
+        let mut rendered = 0;
+        for &kf in &self.test_views {
+            let Some((rgb, depth, models)) = self.render(kf) else { continue };
+            let (camera, frame_index) = self.cameras[&kf];
+            let pose = self.poses[&kf];
+            out.emit(topics::RENDERER_VIEW, |header| pb::RenderedView {
+                header: Some(header),
+                keyframe_id: kf,
+                frame_index,
+                pose: Some(pb::Pose::from_array(pose.to_tum())),
+                camera: Some(pb::Camera {
+                    width: camera.width,
+                    height: camera.height,
+                    fx: camera.fx,
+                    fy: camera.fy,
+                    cx: camera.cx,
+                    cy: camera.cy,
+                }),
+                rgb: rgb.iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect(),
+                depth: newton_msgs::codec::depth_to_bytes(&depth),
+                models: models.iter().map(|&(model_id, weight)| pb::ModelWeight { model_id, weight }).collect(),
+            })?;
+            rendered += 1;
+        }
+        log::info!("renderer: round {}: {rendered} test views from {} models", self.rounds, self.models.len());
+        Ok(())
+    }
+}
+
+impl Stage for RendererStage {
+    fn name(&self) -> &str {
+        NAME
+    }
+
+    fn inputs(&self) -> Vec<Topic> {
+        vec![
+            topics::INGEST_FRAMES,
+            topics::TRACKER_KEYFRAME,
+            topics::TRACKER_POSES,
+            topics::ALLOCATOR_MODELS,
+            topics::ALLOCATOR_ASSIGNMENT,
+            topics::TRAINER_SNAPSHOT,
+        ]
+    }
+
+    fn outputs(&self) -> Vec<Topic> {
+        vec![topics::RENDERER_VIEW]
+    }
+
+    fn on_message(&mut self, msg: &Envelope, _out: &mut Outbox) -> Result<()> {
+        let name = msg.topic.name();
+        match msg.topic {
+            t if t == topics::INGEST_FRAMES => {
+                self.frames.push_back(msg.clone());
+                while self.frames.len() > FRAME_RING {
+                    self.frames.pop_front();
+                }
+            }
+            t if t == topics::TRACKER_KEYFRAME => self.on_keyframe(newton_msgs::decode(&name, &msg.payload)?)?,
+            t if t == topics::TRACKER_POSES => {
+                let snap: pb::PoseSnapshot = newton_msgs::decode(&name, &msg.payload)?;
+                for kp in &snap.poses {
+                    self.poses.insert(kp.keyframe_id, pose_from_pb(kp.pose.as_ref()));
+                }
+            }
+            t if t == topics::ALLOCATOR_MODELS => {
+                let m: pb::ModelCreated = newton_msgs::decode(&name, &msg.payload)?;
+                self.anchors.insert(m.model_id, m.anchor_keyframe_id);
+            }
+            t if t == topics::ALLOCATOR_ASSIGNMENT => {
+                let a: pb::Assignment = newton_msgs::decode(&name, &msg.payload)?;
+                if a.role == pb::ViewRole::Test as i32 && !self.test_views.contains(&a.keyframe_id) {
+                    self.test_views.push(a.keyframe_id);
+                }
+            }
+            t if t == topics::TRAINER_SNAPSHOT => self.on_snapshot(newton_msgs::decode(&name, &msg.payload)?)?,
+            _ => {}
+        }
+        Ok(())
+    }
+
+    fn end_step(&mut self, out: &mut Outbox) -> Result<()> {
+        if std::mem::take(&mut self.round_due) {
+            self.render_round(out)?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,94 @@
+//! One local model as the trainer holds it: the field in its anchor's
+//! frame, its optimiser state, and the keyframes it trains on.
+//!
+//! Poses live outside ([`crate::KeyframeBook`]): a loop closure changes
+//! the anchor's and the views' world poses, and with them only the
+//! anchor-frame rays this model is trained on next; the field is untouched.
+
+use newton_field::occupancy::{OccupancyGrid, OccupancyTracker};
+use newton_field::rng::{below, Stream};
+use newton_field::train::pixel_ray;
+use newton_field::{Adam, Field, FieldGrads, LossStats, Rays, TrainConfig};
+use newton_geom::{Camera, Pose};
+
+use crate::KeyframeBook;
+
+/// A local field being trained.
+pub struct Model {
+    pub id: u64,
+    pub anchor_keyframe: u64,
+    pub field: Field<f32>,
+    adam: Adam<f32>,
+    grads: FieldGrads<f32>,
+    /// Seed of this model's ray and jitter streams.
+    seed: u64,
+    /// Training keyframes, in the order they joined.
+    pub views: Vec<u64>,
+    /// Iterations this model has taken.
+    pub iteration: u64,
+    occupancy: OccupancyTracker,
+}
+
+impl Model {
+    pub fn new(id: u64, anchor_keyframe: u64, config: &TrainConfig, seed: u64) -> Result<Model, newton_field::FieldError> {
+        let seed = newton_field::rng::mix64(seed ^ id.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        let field = Field::new(config.field.clone(), seed)?;
+        let adam = Adam::new(config.adam.clone(), &field);
+        let grads = FieldGrads::new(&field);
+        let occupancy = OccupancyTracker::new(config.occupancy.clone());
+        Ok(Model { id, anchor_keyframe, field, adam, grads, seed, views: Vec::new(), iteration: 0, occupancy })
+    }
+
+    /// Cells training found density in (rendering skips the others).
+    pub fn occupancy(&self) -> &OccupancyGrid {
+        self.occupancy.grid()
+    }
+
+    pub fn add_view(&mut self, keyframe: u64) {
+        if !self.views.contains(&keyframe) {
+            self.views.push(keyframe);
+        }
+    }
+
+    /// The rays of this model's next iteration: ray `j` takes view
+    /// `below(seed, View, iteration, j)` and a pixel of it, through the
+    /// views' current poses seen from the anchor's current pose.
+    fn sample_rays(&self, book: &KeyframeBook, rays_per_batch: usize) -> Rays<f32> {
+        let mut rays = Rays::default();
+        let Some(anchor) = book.pose(self.anchor_keyframe) else { return rays };
+        let anchor_inv = anchor.inverse();
+        let views: Vec<_> = self.views.iter().filter_map(|&k| book.view(k)).collect();
+        if views.is_empty() {
+            return rays;
+        }
+        let anchor_from: Vec<Pose> = views.iter().map(|v| anchor_inv.compose(&v.pose)).collect();
+        for j in 0..rays_per_batch as u64 {
+            let v = below(self.seed, Stream::View, self.iteration, j, 0, views.len() as u64) as usize;
+            let view = views[v];
+            let cam: &Camera = &view.camera;
+            let (w, h) = (cam.width as u64, cam.height as u64);
+            let p = below(self.seed, Stream::Pixel, self.iteration, j, 0, w * h) as usize;
+            let (px, py) = ((p as u64 % w) as f64, (p as u64 / w) as f64);
+            let (o, d, len) = pixel_ray(cam, &anchor_from[v], px, py);
+            let rgb = [view.rgb[3 * p], view.rgb[3 * p + 1], view.rgb[3 * p + 2]].map(|c| c as f32 / 255.0);
+            let z = view.depth.get(p).copied().unwrap_or(0.0);
+            let depth = if z.is_finite() && z > 0.0 { (z as f64 * len) as f32 } else { 0.0 };
+            rays.push(o, d, rgb, depth);
+        }
+        rays
+    }
+
+    /// One iteration (sample, forward, backward, Adam). None when the
+    /// model has no usable view yet.
+    pub fn step(&mut self, book: &KeyframeBook, config: &TrainConfig) -> Result<Option<LossStats>, newton_field::FieldError> {
+        let rays = self.sample_rays(book, config.rays_per_batch);
+        if rays.is_empty() {
+            return Ok(None);
+        }
+        let stats = self.field.loss_and_grad(&rays, &config.pass, Some((self.seed, self.iteration)), &mut self.grads)?;
+        self.occupancy.update(&self.grads.cell_max);
+        self.adam.step(&mut self.field, &mut self.grads);
+        self.iteration += 1;
+        Ok(Some(stats))
+    }
+}
