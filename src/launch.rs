@@ -168,6 +168,7 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], worker: Option<&str>, 
         if name != "trainer" {
             bail!("--worker applies to the trainer stage only");
         }
+        bail!("--worker {w}: splitting the trainer across processes is not implemented yet; run one `newton stage trainer` (it trains every model)");
     }
     let ctx: RunContext = p.context(stop_on_ctrl_c());
     let bus = Bus::open(&ctx.bus, &ctx.run.name)?;

@@ -60,7 +60,8 @@ enum Command {
         pipeline: PathBuf,
         #[arg(long = "set", value_name = "KEY=VALUE")]
         set: Vec<String>,
-        /// Trainer workers only: this process is worker i of n (`1/2`).
+        /// Trainer workers (not implemented yet: refused with a message):
+        /// this process would be worker i of n (`1/2`).
         #[arg(long, value_name = "I/N")]
         worker: Option<String>,
         /// Recorder only: output folder (default: runs/<run.name>).

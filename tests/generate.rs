@@ -75,21 +75,3 @@ fn tum_export_reads_back_with_the_same_frames() {
         assert!(dt < 1e-9 && dr < 1e-9);
     }
 }
-
-#[test]
-fn the_pipeline_runs_on_real_slambook_frames() {
-    let tmp = tempfile::tempdir().unwrap();
-    let path = shared_data().join("slambook-joinmap");
-    let s = run_default(tmp.path(), &[
-        "stages.ingest.kind=folder",
-        &format!("stages.ingest.path={}", path.display()),
-        "stages.ingest.intrinsics=[518.0, 519.0, 325.5, 253.5]",
-    ]);
-    let summary = newton_dataflow::recorder::RunSummary::read(&s).unwrap();
-    assert_eq!(summary.topics["ingest/frames"].messages, 5);
-    assert!(summary.topics["tracker/keyframe"].messages >= 3);
-    // Without intrinsics the folder layout cannot be read, and says so.
-    let o = newton().args(["run", "--out"]).arg(tmp.path().join("x")).args(["--set", "stages.ingest.kind=folder", "--set"]).arg(format!("stages.ingest.path={}", path.display())).output().unwrap();
-    assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("stages.ingest.intrinsics"), "{}", stderr(&o));
-}

@@ -45,14 +45,15 @@ fn stages_in_separate_processes_through_zenohd_match_the_embedded_run() {
     let (_router, endpoint) = start_router();
 
     let dist = tempfile::tempdir().unwrap();
-    let bus = [
+    let mut bus = vec![
         "--set".to_string(),
         "bus.mode=client".to_string(),
         "--set".to_string(),
         format!("bus.connect=[\"{endpoint}\"]"),
     ];
+    bus.extend(fast_mapping_args());
     let mut procs = Vec::new();
-    for name in ["recorder", "metrics", "allocator", "tracker", "ingest"] {
+    for name in ["recorder", "metrics", "renderer", "trainer", "allocator", "tracker", "ingest"] {
         let mut c = newton();
         c.args(["stage", name]).args(&bus).stdout(Stdio::piped()).stderr(Stdio::piped());
         if name == "recorder" {
@@ -121,10 +122,11 @@ fn an_external_tracker_in_python_drives_the_pipeline() {
     let tmp = tempfile::tempdir().unwrap();
     let schemas = tmp.path().join("newton.fds");
     run_ok(&["schemas", "--out", schemas.to_str().unwrap()]);
-    let sets = ["--set".to_string(), "bus.mode=client".into(), "--set".into(), format!("bus.connect=[\"{endpoint}\"]"), "--set".into(), "stages.tracker.kind=external".into()];
+    let mut sets = vec!["--set".to_string(), "bus.mode=client".into(), "--set".into(), format!("bus.connect=[\"{endpoint}\"]"), "--set".into(), "stages.tracker.kind=external".into()];
+    sets.extend(fast_mapping_args());
     let out = tmp.path().join("run");
     let mut procs = Vec::new();
-    for name in ["recorder", "metrics", "allocator", "tracker", "ingest"] {
+    for name in ["recorder", "metrics", "renderer", "trainer", "allocator", "tracker", "ingest"] {
         let mut c = newton();
         c.args(["stage", name]).args(&sets).stdout(Stdio::piped()).stderr(Stdio::piped());
         if name == "recorder" {

@@ -46,6 +46,11 @@ pub const FAST_MAPPING: &[&str] = &[
     "stages.trainer.samples=24",
 ];
 
+/// [`FAST_MAPPING`] as command-line arguments (`--set`, value, ...).
+pub fn fast_mapping_args() -> Vec<String> {
+    FAST_MAPPING.iter().flat_map(|s| ["--set".to_string(), s.to_string()]).collect()
+}
+
 /// Runs the default pipeline into `out` with [`FAST_MAPPING`] and extra
 /// `--set`s (which win); returns the summary path.
 pub fn run_default(out: &Path, sets: &[&str]) -> PathBuf {

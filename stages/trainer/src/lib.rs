@@ -20,6 +20,7 @@ pub mod schedule;
 use std::collections::{BTreeMap, VecDeque};
 
 use newton_dataflow::{DataflowError, Envelope, Outbox, Result, Stage};
+use newton_field::propagate::propagate;
 use newton_field::TrainConfig;
 use newton_geom::{Camera, Pose};
 use newton_msgs::{pb, topics, Topic};
@@ -258,13 +259,13 @@ impl TrainerStage {
         let mut model = Model::new(m.model_id, m.anchor_keyframe_id, &self.train, self.cfg.seed)
             .map_err(|e| DataflowError::stage(NAME, format!("model {}: {e}", m.model_id)))?;
         if m.has_propagation_source {
-            if let (Some(src), Some(src_pose), Some(dst_pose)) = (
-                self.models.get(&m.propagation_source),
-                self.models.get(&m.propagation_source).and_then(|s| self.book.pose(s.anchor_keyframe)),
-                self.book.pose(m.anchor_keyframe_id),
-            ) {
-                newton_field::propagate::propagate(&src.field, &src_pose, &mut model.field, &dst_pose)
-                    .map_err(|e| DataflowError::stage(NAME, format!("propagating model {} into {}: {e}", src.id, m.model_id)))?;
+            // Feature propagation: the new model starts from its covisible
+            // predecessor's coarse levels and MLPs, seen through both anchors.
+            let src = self.models.get(&m.propagation_source);
+            match (src, src.and_then(|s| self.book.pose(s.anchor_keyframe)), self.book.pose(m.anchor_keyframe_id)) {
+                (Some(src), Some(src_pose), Some(dst_pose)) => propagate(&src.field, &src_pose, &mut model.field, &dst_pose)
+                    .map_err(|e| DataflowError::stage(NAME, format!("propagating model {} into {}: {e}", src.id, m.model_id)))?,
+                _ => log::warn!("trainer: model {} starts fresh: its source model {} is unknown here", m.model_id, m.propagation_source),
             }
         }
         log::info!("trainer: model {} anchored at keyframe {}", m.model_id, m.anchor_keyframe_id);
@@ -395,5 +396,103 @@ impl Stage for TrainerStage {
             self.models.values().map(|m| format!("{}: {}", m.id, m.iteration)).collect::<Vec<_>>().join(", ")
         );
         self.emit_snapshots(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const W: u32 = 16;
+    const H: u32 = 12;
+
+    fn header(seq: u64) -> Option<pb::Header> {
+        Some(pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, seq, ..Default::default() })
+    }
+
+    fn env<M: prost::Message>(topic: Topic, seq: u64, stamp_ns: u64, msg: &M) -> Envelope {
+        Envelope { topic, seq, stamp_ns, payload: newton_msgs::encode(msg).into() }
+    }
+
+    fn pose(x: f64) -> pb::Pose {
+        pb::Pose { tx: x, qw: 1.0, ..Default::default() }
+    }
+
+    fn frame(i: u64) -> Envelope {
+        let n = (W * H) as usize;
+        let f = pb::RgbdFrame {
+            header: header(i),
+            frame_index: i,
+            camera: Some(pb::Camera { width: W, height: H, fx: 12.0, fy: 12.0, cx: 8.0, cy: 6.0 }),
+            rgb: (0..3 * n).map(|k| (k * 7 % 251) as u8).collect(),
+            depth: newton_msgs::codec::depth_to_bytes(&vec![2.0; n]),
+            ..Default::default()
+        };
+        env(topics::INGEST_FRAMES, i, i, &f)
+    }
+
+    fn keyframe(id: u64, x: f64) -> Envelope {
+        env(topics::TRACKER_KEYFRAME, id, id, &pb::Keyframe { header: header(id), keyframe_id: id, frame_index: id, frame_seq: id, pose: Some(pose(x)), covisible: vec![] })
+    }
+
+    fn assignment(seq: u64, kf: u64, role: pb::ViewRole) -> Envelope {
+        env(topics::ALLOCATOR_ASSIGNMENT, seq, kf, &pb::Assignment { header: header(seq), keyframe_id: kf, primary_model: 0, extra_models: vec![], role: role as i32 })
+    }
+
+    fn step(t: &mut TrainerStage, out: &mut Outbox, msgs: &[Envelope]) -> Vec<Envelope> {
+        for m in msgs {
+            out.consume(m);
+            t.on_message(m, out).unwrap();
+        }
+        t.end_step(out).unwrap();
+        out.take()
+    }
+
+    fn snapshots(outs: &[Envelope]) -> Vec<pb::TrainerSnapshot> {
+        outs.iter().filter(|e| e.topic == topics::TRAINER_SNAPSHOT).map(|e| newton_msgs::decode(&e.topic.name(), &e.payload).unwrap()).collect()
+    }
+
+    #[test]
+    fn trains_on_training_keyframes_and_a_loop_closure_moves_poses_not_fields() {
+        let cfg: TrainerConfig = toml::from_str(
+            "kind = \"standard\"\nprofile = \"small\"\niterations_per_step = 2\nrays_per_batch = 64\nsamples = 8\nsnapshot_every_keyframes = 100",
+        )
+        .unwrap();
+        let mut t = TrainerStage::new(&cfg).unwrap();
+        let mut out = Outbox::new(NAME, t.outputs());
+        let model = pb::ModelCreated { header: header(0), model_id: 0, anchor_keyframe_id: 0, anchor_pose: Some(pose(0.0)), ..Default::default() };
+        let outs = step(&mut t, &mut out, &[frame(0), keyframe(0, 0.0), env(topics::ALLOCATOR_MODELS, 0, 0, &model), assignment(0, 0, pb::ViewRole::Train)]);
+        let progress: Vec<pb::TrainerProgress> = outs.iter().filter(|e| e.topic == topics::TRAINER_PROGRESS).map(|e| newton_msgs::decode(&e.topic.name(), &e.payload).unwrap()).collect();
+        assert_eq!((progress.len(), progress[0].iteration), (1, 2));
+        assert!(snapshots(&outs).is_empty(), "no snapshot before it is due");
+        step(&mut t, &mut out, &[frame(1), keyframe(1, 0.5), assignment(1, 1, pb::ViewRole::Test)]);
+        assert_eq!(t.models()[&0].views, vec![0], "the test view is not trained on");
+
+        // A loop closure moves keyframe 0; the field is not touched by it.
+        let before = t.models()[&0].field.table.clone();
+        let closure = pb::PoseSnapshot {
+            header: header(0),
+            cause: pb::PoseUpdateCause::LoopClosure as i32,
+            poses: vec![pb::KeyframePose { keyframe_id: 0, pose: Some(pose(0.25)) }],
+        };
+        let msg = env(topics::TRACKER_POSES, 0, 2, &closure);
+        out.consume(&msg);
+        t.on_message(&msg, &mut out).unwrap();
+        assert_eq!(t.models()[&0].field.table, before);
+        assert_eq!(t.book.pose(0).unwrap().translation.x, 0.25);
+        t.end_step(&mut out).unwrap();
+        let snaps = snapshots(&out.take());
+        assert_eq!(snaps.len(), 1, "a loop closure brings a snapshot round");
+        assert_eq!((snaps[0].iteration, snaps[0].training_views.len(), snaps[0].training_views[0].x), (6, 1, 0.25));
+        assert_eq!(snaps[0].occupancy.len(), 512);
+        let field = newton_field::Field::from_bytes(&snaps[0].parameters).unwrap();
+        assert_eq!(field.table, t.models()[&0].field.table);
+    }
+
+    #[test]
+    fn bad_settings_name_their_key() {
+        let cfg: TrainerConfig = toml::from_str("kind = \"standard\"\nfar = 0.1").unwrap();
+        assert_eq!(cfg.validate().unwrap_err().0, "stages.trainer.far");
+        assert!(toml::from_str::<TrainerConfig>("kind = \"standard\"\nworkers = 2").is_err());
     }
 }

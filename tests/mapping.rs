@@ -1,0 +1,67 @@
+//! Mapping end to end: trainer, renderer and metrics on real frames and on
+//! the default recording, with both allocators.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use common::*;
+use newton_dataflow::recorder::RunSummary;
+use newton_dataflow::replay::LoadedRecording;
+use newton_msgs::{pb, topics};
+
+fn decoded<M: newton_msgs::Message + Default>(rec: &LoadedRecording, t: newton_msgs::Topic) -> Vec<M> {
+    rec.topics.get(&t).map(Vec::as_slice).unwrap_or(&[]).iter().map(|m| newton_msgs::decode(&t.name(), &m.payload).unwrap()).collect()
+}
+
+#[test]
+fn real_slambook_frames_are_mapped_and_the_held_out_frame_is_evaluated() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = shared_data().join("slambook-joinmap");
+    let s = run_default(tmp.path(), &[
+        "stages.ingest.kind=folder",
+        &format!("stages.ingest.path={}", path.display()),
+        "stages.ingest.intrinsics=[518.0, 519.0, 325.5, 253.5]",
+        // Every frame a keyframe; the third (frame 3 of the data set) held out.
+        "stages.tracker.keyframe_translation=0.001",
+        "stages.tracker.keyframe_rotation_deg=0.01",
+        "stages.allocator.test_every=3",
+        "stages.trainer.iterations_per_step=40",
+        "stages.trainer.rays_per_batch=1024",
+        "stages.trainer.near=0.3",
+        "stages.trainer.far=8.0",
+    ]);
+    let summary = RunSummary::read(&s).unwrap();
+    let m = summary.metrics.clone().unwrap();
+    assert_eq!((m.frames, m.keyframes, m.test_views, m.views_evaluated), (5, 5, 1, 1), "{m:?}");
+    let rec = LoadedRecording::load(&tmp.path().join("run.mcap")).unwrap();
+    let views: Vec<pb::ViewMetrics> = decoded(&rec, topics::METRICS_VIEW);
+    assert!(views.iter().all(|v| v.keyframe_id == 2 && v.frame_index == 2), "{views:?}");
+    let last = views.last().unwrap();
+    // 200 iterations of a small field on 4 real 640x480 views: far from
+    // converged, but a real render of the held-out view (an untrained field
+    // renders black: about 6 dB here).
+    assert!(last.psnr > 11.0 && last.has_l1_depth && last.l1_depth < 1.0, "{last:?}");
+    let snaps: Vec<pb::TrainerSnapshot> = decoded(&rec, topics::TRAINER_SNAPSHOT);
+    assert!(snaps.iter().all(|s| s.training_views.iter().all(|v| v.keyframe_id != 2)), "the test view is never trained on");
+    // Without intrinsics the folder layout cannot be read, and says so.
+    let o = newton().args(["run", "--out"]).arg(tmp.path().join("x")).args(["--set", "stages.ingest.kind=folder", "--set"]).arg(format!("stages.ingest.path={}", path.display())).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("stages.ingest.intrinsics"), "{}", stderr(&o));
+}
+
+#[test]
+fn world_centric_replay_keeps_the_tracker_output_and_trains_one_model() {
+    let a = tempfile::tempdir().unwrap();
+    run_default(a.path(), &[]);
+    let b = tempfile::tempdir().unwrap();
+    run_ok(&["replay", a.path().join("run.mcap").to_str().unwrap(), "--from", "allocator", "--set", "stages.allocator.kind=world-centric", "--out", b.path().to_str().unwrap()]);
+    let ra = LoadedRecording::load(&a.path().join("run.mcap")).unwrap();
+    let rb = LoadedRecording::load(&b.path().join("run.mcap")).unwrap();
+    assert_eq!(ra.topics[&topics::TRACKER_KEYFRAME], rb.topics[&topics::TRACKER_KEYFRAME]);
+    assert!(decoded::<pb::ModelCreated>(&ra, topics::ALLOCATOR_MODELS).len() > 1);
+    assert_eq!(decoded::<pb::ModelCreated>(&rb, topics::ALLOCATOR_MODELS).len(), 1);
+    let views: Vec<pb::RenderedView> = decoded(&rb, topics::RENDERER_VIEW);
+    assert!(!views.is_empty() && views.iter().all(|v| v.models.len() == 1 && v.models[0].model_id == 0));
+    let sb = RunSummary::read(&b.path().join("summary.json")).unwrap();
+    assert!(sb.metrics.unwrap().views_evaluated > 0);
+}
