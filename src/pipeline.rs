@@ -130,7 +130,8 @@ impl Pipeline {
 
     pub fn check_edges(&self, stage: &dyn Stage) -> Result<()> {
         for t in stage.inputs() {
-            if !self.has_stage(t.stage) && !(t.stage == topics::EXTERNAL && self.uses_external()) {
+            let external = t.stage == topics::EXTERNAL && self.uses_external();
+            if !self.has_stage(t.stage) && !external {
                 let line = newton_dataflow::config::line_of_key(&self.text, &format!("stages.{}", stage.name()));
                 bail!(
                     "{}stage `{}` consumes {} but the pipeline has no `{}` stage",

@@ -66,8 +66,8 @@ pub fn blend(layers: &[Layer<'_>], pixels: usize) -> (Vec<f32>, Vec<f32>) {
         let (mut c, mut z) = ([0.0f64; 3], 0.0f64);
         for l in layers {
             let w = if plain { l.weight } else { l.weight * l.acc[p] as f64 } / norm.max(1e-12);
-            for ch in 0..3 {
-                c[ch] += w * l.rgb[3 * p + ch] as f64;
+            for (ch, v) in c.iter_mut().enumerate() {
+                *v += w * l.rgb[3 * p + ch] as f64;
             }
             z += w * l.depth[p] as f64;
         }

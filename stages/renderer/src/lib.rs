@@ -69,6 +69,13 @@ impl RendererConfig {
     }
 }
 
+/// A blended render: RGB, z-depth, and the models used with their weights.
+struct Blended {
+    rgb: Vec<f32>,
+    depth: Vec<f32>,
+    models: Vec<(u64, f64)>,
+}
+
 /// The latest snapshot of one model.
 struct Snapshot {
     field: Field<f32>,
@@ -145,9 +152,8 @@ impl RendererStage {
         self.poses.get(&keyframe).map(|p| p.translation)
     }
 
-    /// Renders test view `kf` from the current models: image, depth and
-    /// the models used with their weights.
-    fn render(&self, kf: u64) -> Option<(Vec<f32>, Vec<f32>, Vec<(u64, f64)>)> {
+    /// Renders test view `kf` from the current models.
+    fn render(&self, kf: u64) -> Option<Blended> {
         let (camera, _) = self.cameras.get(&kf)?;
         let pose = *self.poses.get(&kf)?;
         let centres: BTreeMap<u64, Vec<DVec3>> =
@@ -171,14 +177,14 @@ impl RendererStage {
         let layers: Vec<Layer> =
             renders.iter().map(|(w, r)| Layer { weight: *w, rgb: &r.rgb, depth: &r.depth, acc: &r.acc }).collect();
         let (rgb, depth) = blend::blend(&layers, (camera.width * camera.height) as usize);
-        Some((rgb, depth, chosen))
+        Some(Blended { rgb, depth, models: chosen })
     }
 
     fn render_round(&mut self, out: &mut Outbox) -> Result<()> {
         self.rounds += 1;
         let mut rendered = 0;
         for &kf in &self.test_views {
-            let Some((rgb, depth, models)) = self.render(kf) else { continue };
+            let Some(Blended { rgb, depth, models }) = self.render(kf) else { continue };
             let (camera, frame_index) = self.cameras[&kf];
             let pose = self.poses[&kf];
             out.emit(topics::RENDERER_VIEW, |header| pb::RenderedView {

@@ -72,8 +72,11 @@ fn sequence_input(newton: &Path, name: &str, out: &Path) -> Result<(PathBuf, Vec
                 std::fs::create_dir_all(out)?;
                 run(Command::new(newton).args(["generate", "--scene", "building", "--seed", "2", "--width", "128", "--height", "96", "--rate", "10", "--out"]).arg(&path))?;
             }
-            // 70 m of corridor: a keyframe every 0.3 m keeps ~240 of them.
-            Ok((path, vec!["stages.tracker.keyframe_translation=0.3".into()]))
+            // 70 m of corridor: a keyframe every 0.3 m keeps ~240 of them,
+            // and a new model every 5 m spreads the paper's 12 over the loop
+            // (its d_th = 0.3 is in units of the scene's bounding box; the
+            // room's 0.5 m default would spend the cap on the first 12 m).
+            Ok((path, vec!["stages.tracker.keyframe_translation=0.3".into(), "stages.allocator.d_th=5.0".into()]))
         }
         other => bail!("unknown sequence `{other}` (room, building)"),
     }
