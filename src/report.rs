@@ -93,6 +93,22 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
         let scale = ((w as f64 - 40.0) / (hi.0 - lo.0).max(1e-6)).min((h as f64 - 40.0) / (hi.1 - lo.1).max(1e-6));
         let to_px = |p: &DVec3| (20.0 + ((*p - mean).dot(ax) - lo.0) * scale, h as f64 - 20.0 - ((*p - mean).dot(ay) - lo.1) * scale);
         let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
+        let by_id = |id: u64| est.iter().find(|(k, _)| *k == id).map(|(_, p)| *p);
+        // Model extents: each model's last snapshot joins its anchor to the
+        // training views it covers.
+        let mut last_views = std::collections::BTreeMap::new();
+        for m in rec.topics.get(&topics::TRAINER_SNAPSHOT).map(Vec::as_slice).unwrap_or(&[]) {
+            let s: pb::TrainerSnapshot = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            last_views.insert(s.model_id, s.training_views);
+        }
+        for m in rec.topics.get(&topics::ALLOCATOR_MODELS).map(Vec::as_slice).unwrap_or(&[]) {
+            let mc: pb::ModelCreated = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            if let (Some(a), Some(views)) = (by_id(mc.anchor_keyframe_id), last_views.get(&mc.model_id)) {
+                for v in views {
+                    draw_line(&mut img, to_px(&a), to_px(&DVec3::new(v.x, v.y, v.z)), Rgb([245, 200, 200]));
+                }
+            }
+        }
         let mut polyline = |pts: &[DVec3], c: Rgb<u8>| {
             for pair in pts.windows(2) {
                 draw_line(&mut img, to_px(&pair[0]), to_px(&pair[1]), c);
@@ -101,7 +117,6 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
         polyline(&gt, Rgb([160, 160, 160]));
         polyline(&published, Rgb([250, 170, 60]));
         polyline(&final_est, Rgb([30, 90, 220]));
-        let by_id = |id: u64| est.iter().find(|(k, _)| *k == id).map(|(_, p)| *p);
         let mut anchors = 0;
         for m in rec.topics.get(&topics::ALLOCATOR_MODELS).map(Vec::as_slice).unwrap_or(&[]) {
             let mc: pb::ModelCreated = newton_msgs::decode(&m.topic.name(), &m.payload)?;
@@ -119,7 +134,7 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
             }
         }
         img.save(dir.join("trajectory.png")).context("writing trajectory.png")?;
-        let _ = write!(html, "<h2>Trajectory</h2><img src=trajectory.png><p>Top view on the plane of the trajectory's two main directions, {:.2} m per 100 px. <span style=color:#1e5adc>blue</span>: keyframes as finally corrected; <span style=color:#faaa3c>orange</span>: as first published (differs after loop closures); <span style=color:#a0a0a0>grey</span>: ground truth; <span style=color:#d21e1e>red</span>: the {anchors} model anchors; <span style=color:#14a03c>green</span>: test views.</p>", 100.0 / scale);
+        let _ = write!(html, "<h2>Trajectory</h2><img src=trajectory.png><p>Top view on the plane of the trajectory's two main directions, {:.2} m per 100 px. <span style=color:#1e5adc>blue</span>: keyframes as finally corrected; <span style=color:#faaa3c>orange</span>: as first published (differs after loop closures); <span style=color:#a0a0a0>grey</span>: ground truth; <span style=color:#d21e1e>red</span>: the {anchors} model anchors, pale red lines to the training views each model covers (its extent); <span style=color:#14a03c>green</span>: test views.</p>", 100.0 / scale);
         match (&gt_file, &est_file) {
             (Some(g), Some(e)) => {
                 if let Ok(a) = ate(g, e, 0.02) {

@@ -1,0 +1,302 @@
+//! The device and the plumbing every kernel uses: opening an adapter
+//! (Vulkan, Metal or DX12; lavapipe where there is no GPU), storage
+//! buffers filled from `f32`/`u32` slices and read back, and [`Kernel`], a
+//! compute pipeline built from one WGSL file whose bindings follow one
+//! convention: binding 0 is a small uniform block of 32-bit parameters
+//! ([`Params`]), bindings 1.. are storage buffers in the order the caller
+//! passes them. Validation errors are captured, never panics: shader
+//! creation runs in an error scope, and errors raised later (bad bindings,
+//! out-of-memory) are collected by a handler and returned by the next
+//! [`Gpu::submit`] or read-back.
+
+use std::sync::{mpsc, Arc, Mutex};
+
+use wgpu::util::DeviceExt;
+
+use crate::GpuError;
+
+/// Workgroup size of the elementwise kernels (the prelude's `WG`).
+pub const WG: u32 = 64;
+/// Workgroups per dimension a dispatch may use (WebGPU's limit).
+const MAX_GROUPS: u64 = 65_535;
+
+/// WGSL shared by every kernel: the linear invocation index over a 2-D
+/// grid of workgroups (one dimension holds at most 65535 of them).
+const PRELUDE: &str = include_str!("shaders/prelude.wgsl");
+
+/// An open device and its queue.
+pub struct Gpu {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    /// Errors raised outside an error scope, oldest first.
+    errors: Arc<Mutex<Vec<String>>>,
+}
+
+impl Gpu {
+    /// Opens the first high-performance adapter of the native backends,
+    /// with the adapter's own limits (the WebGPU defaults cap storage
+    /// buffers at 128 MiB and 8 per stage). `NEWTON_WGPU_ADAPTER`, if set,
+    /// picks the adapter whose name contains it.
+    pub fn new() -> Result<Gpu, GpuError> {
+        pollster::block_on(Self::open())
+    }
+
+    async fn open() -> Result<Gpu, GpuError> {
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+        desc.backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
+        let instance = wgpu::Instance::new(desc);
+        let adapter = match std::env::var("NEWTON_WGPU_ADAPTER") {
+            Ok(want) => {
+                let all = instance.enumerate_adapters(wgpu::Backends::all()).await;
+                let names: Vec<String> = all.iter().map(|a| a.get_info().name).collect();
+                all.into_iter()
+                    .find(|a| a.get_info().name.contains(&want))
+                    .ok_or_else(|| GpuError::NoAdapter(format!("none named like NEWTON_WGPU_ADAPTER={want:?} among {names:?}")))?
+            }
+            Err(_) => instance
+                .request_adapter(&wgpu::RequestAdapterOptions { power_preference: wgpu::PowerPreference::HighPerformance, ..Default::default() })
+                .await
+                .map_err(|e| GpuError::NoAdapter(e.to_string()))?,
+        };
+        let info = adapter.get_info();
+        let limits = adapter.limits();
+        let name = format!("{} ({:?}, {:?})", info.name, info.backend, info.device_type);
+        // The render backward binds 9 storage buffers.
+        if limits.max_storage_buffers_per_shader_stage < 10 {
+            return Err(GpuError::Limit { adapter: name, what: "storage buffers per stage", have: limits.max_storage_buffers_per_shader_stage as u64, need: 10 });
+        }
+        let (device, queue) = adapter
+            .request_device(&wgpu::DeviceDescriptor {
+                label: Some("newton-field-wgpu"),
+                required_features: wgpu::Features::empty(),
+                required_limits: limits.clone(),
+                ..Default::default()
+            })
+            .await
+            .map_err(|e| GpuError::Device { adapter: name.clone(), message: e.to_string() })?;
+        let errors = Arc::new(Mutex::new(Vec::new()));
+        let sink = errors.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            if let Ok(mut v) = sink.lock() {
+                v.push(e.to_string());
+            }
+        }));
+        Ok(Gpu { device, queue, info, limits, errors })
+    }
+
+    /// The adapter in words, e.g. `llvmpipe (LLVM 15.0.6, 256 bits) (Vulkan, Cpu)`.
+    pub fn describe(&self) -> String {
+        format!("{} ({:?}, {:?})", self.info.name, self.info.backend, self.info.device_type)
+    }
+
+    /// Whether this is a CPU implementation (lavapipe, WARP, ...).
+    pub fn is_cpu(&self) -> bool {
+        self.info.device_type == wgpu::DeviceType::Cpu
+    }
+
+    fn usage() -> wgpu::BufferUsages {
+        wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST
+    }
+
+    /// A storage buffer holding `data` (at least one element: empty
+    /// bindings are invalid).
+    pub fn upload_f32(&self, label: &str, data: &[f32]) -> wgpu::Buffer {
+        let bytes: &[u8] = if data.is_empty() { &[0; 4] } else { bytemuck::cast_slice(data) };
+        self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents: bytes, usage: Self::usage() })
+    }
+
+    /// A storage buffer holding `data` (at least one element).
+    pub fn upload_u32(&self, label: &str, data: &[u32]) -> wgpu::Buffer {
+        let bytes: &[u8] = if data.is_empty() { &[0; 4] } else { bytemuck::cast_slice(data) };
+        self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents: bytes, usage: Self::usage() })
+    }
+
+    /// A zeroed storage buffer of `n` 32-bit values (at least one).
+    pub fn zeros(&self, label: &str, n: usize) -> wgpu::Buffer {
+        self.device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size: 4 * n.max(1) as u64, usage: Self::usage(), mapped_at_creation: false })
+    }
+
+    /// Writes `data` at element `offset` of `buffer` (ordered before the
+    /// next submission).
+    pub fn write_f32(&self, buffer: &wgpu::Buffer, offset: usize, data: &[f32]) {
+        if !data.is_empty() {
+            self.queue.write_buffer(buffer, 4 * offset as u64, bytemuck::cast_slice(data));
+        }
+    }
+
+    /// Writes `data` at element `offset` of `buffer`.
+    pub fn write_u32(&self, buffer: &wgpu::Buffer, offset: usize, data: &[u32]) {
+        if !data.is_empty() {
+            self.queue.write_buffer(buffer, 4 * offset as u64, bytemuck::cast_slice(data));
+        }
+    }
+
+    pub fn encoder(&self) -> wgpu::CommandEncoder {
+        self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
+    }
+
+    /// Submits the recorded work; returns any error raised so far.
+    pub fn submit(&self, encoder: wgpu::CommandEncoder) -> Result<(), GpuError> {
+        self.queue.submit([encoder.finish()]);
+        self.take_errors()
+    }
+
+    /// Blocks until all submitted work has finished.
+    pub fn wait(&self) -> Result<(), GpuError> {
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| GpuError::Wgpu(e.to_string()))?;
+        self.take_errors()
+    }
+
+    fn take_errors(&self) -> Result<(), GpuError> {
+        let mut v = self.errors.lock().map_err(|_| GpuError::Wgpu("error list poisoned".into()))?;
+        if v.is_empty() {
+            Ok(())
+        } else {
+            let all = v.join("; ");
+            v.clear();
+            Err(GpuError::Wgpu(all))
+        }
+    }
+
+    /// Reads the first `n` 32-bit values of `buffer` (waits for the queue).
+    fn read_words(&self, buffer: &wgpu::Buffer, n: usize) -> Result<Vec<u32>, GpuError> {
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let size = 4 * n as u64;
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("read-back"),
+            size,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.encoder();
+        enc.copy_buffer_to_buffer(buffer, 0, &staging, 0, size);
+        self.submit(enc)?;
+        let (tx, rx) = mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, .., move |r| {
+            // The receiver only goes away if this function returned early.
+            let _ = tx.send(r);
+        });
+        self.wait()?;
+        rx.recv().map_err(|e| GpuError::Wgpu(format!("read-back: {e}")))?.map_err(|e| GpuError::Wgpu(format!("read-back: {e}")))?;
+        let out = {
+            let view = staging.get_mapped_range(..).map_err(|e| GpuError::Wgpu(format!("read-back: {e}")))?;
+            bytemuck::cast_slice::<u8, u32>(&view).to_vec()
+        };
+        staging.unmap();
+        Ok(out)
+    }
+
+    /// Reads the first `n` values of `buffer` as `f32`.
+    pub fn read_f32(&self, buffer: &wgpu::Buffer, n: usize) -> Result<Vec<f32>, GpuError> {
+        Ok(self.read_words(buffer, n)?.into_iter().map(f32::from_bits).collect())
+    }
+
+    /// Reads the first `n` values of `buffer` as `u32`.
+    pub fn read_u32(&self, buffer: &wgpu::Buffer, n: usize) -> Result<Vec<u32>, GpuError> {
+        self.read_words(buffer, n)
+    }
+}
+
+/// The uniform block of a dispatch: 32-bit words in the order the shader's
+/// `Params` struct declares them.
+#[derive(Debug, Clone, Default)]
+pub struct Params(Vec<u32>);
+
+impl Params {
+    pub fn new() -> Params {
+        Params(Vec::new())
+    }
+
+    pub fn u(mut self, v: u32) -> Params {
+        self.0.push(v);
+        self
+    }
+
+    /// A `usize` that must fit in a `u32`.
+    pub fn n(self, v: usize) -> Result<Params, GpuError> {
+        let v = u32::try_from(v).map_err(|_| GpuError::InvalidInput(format!("{v} does not fit in 32 bits")))?;
+        Ok(self.u(v))
+    }
+
+    pub fn f(mut self, v: f32) -> Params {
+        self.0.push(v.to_bits());
+        self
+    }
+
+    /// The words, padded to 16 bytes.
+    fn bytes(&self) -> Vec<u8> {
+        let mut w = self.0.clone();
+        w.resize(w.len().div_ceil(4).max(1) * 4, 0);
+        bytemuck::cast_slice(&w).to_vec()
+    }
+}
+
+/// One compute pipeline: a WGSL file (after the prelude) and an entry point.
+pub struct Kernel {
+    pub name: &'static str,
+    pipeline: wgpu::ComputePipeline,
+    layout: wgpu::BindGroupLayout,
+    /// Invocations per workgroup (the shader's `@workgroup_size`).
+    pub workgroup: u32,
+}
+
+impl Kernel {
+    /// Compiles `source` (the prelude is prepended) and builds the pipeline
+    /// of `entry`, whose workgroup size must be `workgroup`.
+    pub fn new(gpu: &Gpu, name: &'static str, source: &str, entry: &str, workgroup: u32) -> Result<Kernel, GpuError> {
+        let code = format!("{PRELUDE}\n{source}");
+        let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let module = gpu.device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(name), source: wgpu::ShaderSource::Wgsl(code.into()) });
+        let pipeline = gpu.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(name),
+            layout: None,
+            module: &module,
+            entry_point: Some(entry),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(GpuError::Shader { name, message: e.to_string() });
+        }
+        let layout = pipeline.get_bind_group_layout(0);
+        Ok(Kernel { name, pipeline, layout, workgroup })
+    }
+
+    /// Records a dispatch of at least `threads` invocations (the shader
+    /// returns early past its own count), with `params` at binding 0 and
+    /// `buffers` at bindings 1...
+    pub fn record(&self, gpu: &Gpu, encoder: &mut wgpu::CommandEncoder, params: &Params, buffers: &[&wgpu::Buffer], threads: u64) -> Result<(), GpuError> {
+        let groups = threads.div_ceil(self.workgroup as u64).max(1);
+        self.record_groups(gpu, encoder, params, buffers, groups)
+    }
+
+    /// Records a dispatch of `groups` workgroups (as a 2-D grid when more
+    /// than 65535).
+    pub fn record_groups(&self, gpu: &Gpu, encoder: &mut wgpu::CommandEncoder, params: &Params, buffers: &[&wgpu::Buffer], groups: u64) -> Result<(), GpuError> {
+        let x = groups.min(MAX_GROUPS);
+        let y = groups.div_ceil(x);
+        if y > MAX_GROUPS {
+            return Err(GpuError::InvalidInput(format!("{}: {groups} workgroups is too many for one dispatch", self.name)));
+        }
+        let uniform = gpu.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some(self.name),
+            contents: &params.bytes(),
+            usage: wgpu::BufferUsages::UNIFORM,
+        });
+        let mut entries = Vec::with_capacity(buffers.len() + 1);
+        entries.push(wgpu::BindGroupEntry { binding: 0, resource: uniform.as_entire_binding() });
+        for (i, b) in buffers.iter().enumerate() {
+            entries.push(wgpu::BindGroupEntry { binding: i as u32 + 1, resource: b.as_entire_binding() });
+        }
+        let bind = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(self.name), layout: &self.layout, entries: &entries });
+        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(self.name), timestamp_writes: None });
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, &bind, &[]);
+        pass.dispatch_workgroups(x as u32, y as u32, 1);
+        Ok(())
+    }
+}

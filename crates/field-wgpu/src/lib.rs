@@ -1,0 +1,55 @@
+//! The wgpu backend of NEWTON's neural field: WGSL compute kernels for the
+//! hash encoding, the MLP layers, volume rendering, the losses and Adam,
+//! each in its own `.wgsl` file under `src/shaders/`, and [`WgpuField`],
+//! which chains them into one training iteration. Every kernel mirrors a
+//! function of the CPU reference (`newton-field`) and is tested against it
+//! on fresh random inputs (`tests/`, test names contain `wgpu`); on machines
+//! without a GPU the tests run on Mesa's lavapipe Vulkan driver.
+//!
+//! The path here is the deterministic one: no float atomics anywhere, every
+//! reduction runs in a fixed order (the hash-table gradient by a stable
+//! radix sort of the (row, sample) pairs, see [`encoding`]), so two runs on
+//! the same device give the same bits. It must not know about messages,
+//! stages or the pipeline's configuration; it takes a field's parameters
+//! and batches of rays and returns parameters, gradients and losses.
+//!
+//! Not here yet: the distortion and proposal losses, the proposal network,
+//! sampling and occupancy skipping on the device, rendering without
+//! training, fused kernels (encoding + MLP, the ray marcher) and a fast
+//! non-deterministic path for live mode. The kernels are the plain ones
+//! (one invocation per output value); they are correct first.
+
+pub mod adam;
+pub mod context;
+pub mod encoding;
+pub mod field;
+pub mod loss;
+pub mod mlp;
+pub mod render;
+
+pub use context::{Gpu, Kernel, Params};
+pub use field::{sample_rays, Gradients, SampleBatch, WgpuField};
+
+/// A trivial kernel (`out[i] = a[i] · scale + i`) for testing the plumbing.
+pub const FILL_WGSL: &str = include_str!("shaders/fill.wgsl");
+
+/// Errors of this crate.
+#[derive(Debug, thiserror::Error)]
+pub enum GpuError {
+    #[error(
+        "no wgpu adapter found ({0}); install a Vulkan driver: on Debian/Ubuntu `apt-get install mesa-vulkan-drivers libvulkan1` gives the lavapipe CPU driver, or run on a machine with a GPU and its Vulkan/Metal/DX12 driver"
+    )]
+    NoAdapter(String),
+    #[error("could not open the device on adapter {adapter}: {message}")]
+    Device { adapter: String, message: String },
+    #[error("the adapter {adapter} supports {have} for {what}, need {need}")]
+    Limit { adapter: String, what: &'static str, have: u64, need: u64 },
+    #[error("shader {name}: {message}")]
+    Shader { name: &'static str, message: String },
+    #[error("wgpu: {0}")]
+    Wgpu(String),
+    #[error("invalid input: {0}")]
+    InvalidInput(String),
+    #[error(transparent)]
+    Field(#[from] newton_field::FieldError),
+}

@@ -1,0 +1,179 @@
+//! MLPs on the GPU: a dense layer's forward (matmul, bias, activation) and
+//! backward (to the input, and to the weights and biases), chained over an
+//! `mlp::MlpLayout` exactly as `Mlp::forward` / `Mlp::backward` do. The
+//! parameters stay in one buffer per network in the CPU's layout (per
+//! layer `W` row-major `outputs × inputs`, then the bias).
+//!
+//! These are the straightforward kernels (one invocation per output value,
+//! no tiling or fusion with the encoding yet): right first, fast later.
+//! The parameter gradient is a two-stage fixed-order reduction over chunks
+//! of samples ([`MlpKernels::chunk`]); one chunk reproduces the CPU's
+//! summation order.
+
+use newton_field::mlp::{Activation, Linear, MlpLayout};
+
+use crate::context::{Gpu, Kernel, Params, WG};
+use crate::GpuError;
+
+const FORWARD: &str = include_str!("shaders/linear_forward.wgsl");
+const DX: &str = include_str!("shaders/linear_backward_dx.wgsl");
+const DW: &str = include_str!("shaders/linear_backward_dw.wgsl");
+const REDUCE: &str = include_str!("shaders/reduce_partials.wgsl");
+const ACT_BACK: &str = include_str!("shaders/activation_backward.wgsl");
+
+/// The shaders' code for an activation.
+pub fn act_code(a: Activation) -> u32 {
+    match a {
+        Activation::None => 0,
+        Activation::Relu => 1,
+        Activation::Sigmoid => 2,
+    }
+}
+
+/// The layer kernels.
+pub struct MlpKernels {
+    forward: Kernel,
+    dx: Kernel,
+    dw: Kernel,
+    reduce: Kernel,
+    act_back: Kernel,
+    /// Samples per chunk of the parameter-gradient reduction (0: the
+    /// whole batch in one chunk, the CPU's order).
+    pub chunk: usize,
+}
+
+/// A network's activations on the device (each layer's activated output)
+/// and the backward's scratch, for up to `capacity` samples.
+pub struct MlpBuffers {
+    pub capacity: usize,
+    pub outs: Vec<wgpu::Buffer>,
+    grad: [wgpu::Buffer; 2],
+    partial: wgpu::Buffer,
+    partial_len: usize,
+}
+
+impl MlpBuffers {
+    pub fn new(gpu: &Gpu, layout: &MlpLayout, capacity: usize) -> MlpBuffers {
+        let widest = layout.layers.iter().map(|l| l.inputs.max(l.outputs)).max().unwrap_or(1);
+        MlpBuffers {
+            capacity,
+            outs: layout.layers.iter().map(|l| gpu.zeros("mlp layer out", capacity * l.outputs)).collect(),
+            grad: [gpu.zeros("mlp grad a", capacity * widest), gpu.zeros("mlp grad b", capacity * widest)],
+            partial: gpu.zeros("mlp partial", 1),
+            partial_len: 1,
+        }
+    }
+
+    /// The network's output (`n × outputs`).
+    pub fn output(&self) -> Option<&wgpu::Buffer> {
+        self.outs.last()
+    }
+}
+
+impl MlpKernels {
+    pub fn new(gpu: &Gpu) -> Result<MlpKernels, GpuError> {
+        Ok(MlpKernels {
+            forward: Kernel::new(gpu, "linear_forward", FORWARD, "main", WG)?,
+            dx: Kernel::new(gpu, "linear_backward_dx", DX, "main", WG)?,
+            dw: Kernel::new(gpu, "linear_backward_dw", DW, "main", WG)?,
+            reduce: Kernel::new(gpu, "reduce_partials", REDUCE, "main", WG)?,
+            act_back: Kernel::new(gpu, "activation_backward", ACT_BACK, "main", WG)?,
+            chunk: 256,
+        })
+    }
+
+    /// `y = act(x Wᵀ + b)` for `n` samples; the layer's parameters start at
+    /// `offset` in `params`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_linear_forward(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        layer: Linear,
+        offset: usize,
+        act: Activation,
+        params: &wgpu::Buffer,
+        x: &wgpu::Buffer,
+        y: &wgpu::Buffer,
+        n: usize,
+    ) -> Result<(), GpuError> {
+        let p = Params::new().n(n)?.n(layer.inputs)?.n(layer.outputs)?.u(act_code(act)).n(offset)?;
+        self.forward.record(gpu, enc, &p, &[params, x, y], (n * layer.outputs) as u64)
+    }
+
+    /// `Mlp::forward` over `n` samples of `x`; the output is
+    /// `bufs.output()`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_forward(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, layout: &MlpLayout, params: &wgpu::Buffer, x: &wgpu::Buffer, n: usize, bufs: &MlpBuffers) -> Result<(), GpuError> {
+        check_capacity(bufs, n)?;
+        let last = layout.layers.len().saturating_sub(1);
+        for (k, l) in layout.layers.iter().enumerate() {
+            let input = if k == 0 { x } else { &bufs.outs[k - 1] };
+            let act = if k == last { layout.output } else { layout.hidden };
+            self.record_linear_forward(gpu, enc, *l, layout.offset(k), act, params, input, &bufs.outs[k], n)?;
+        }
+        Ok(())
+    }
+
+    /// `Mlp::backward`: from `d_out` (`∂L/∂output`, after the output
+    /// activation) adds the parameter gradient to `dparams` and, if given,
+    /// writes `∂L/∂x` to `dx`. Needs the activations of the forward in
+    /// `bufs`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_backward(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        layout: &MlpLayout,
+        params: &wgpu::Buffer,
+        x: &wgpu::Buffer,
+        n: usize,
+        bufs: &mut MlpBuffers,
+        d_out: &wgpu::Buffer,
+        dx: Option<&wgpu::Buffer>,
+        dparams: &wgpu::Buffer,
+    ) -> Result<(), GpuError> {
+        check_capacity(bufs, n)?;
+        if layout.layers.is_empty() || n == 0 {
+            return Ok(());
+        }
+        let chunk = if self.chunk == 0 { n } else { self.chunk.min(n) };
+        let chunks = n.div_ceil(chunk);
+        let most = layout.layers.iter().map(|l| l.param_count()).max().unwrap_or(1);
+        if chunks * most > bufs.partial_len {
+            bufs.partial_len = chunks * most;
+            bufs.partial = gpu.zeros("mlp partial", bufs.partial_len);
+        }
+        let last = layout.layers.len() - 1;
+        let out = layout.layers[last].outputs;
+        let p = Params::new().n(n * out)?.u(act_code(layout.output));
+        self.act_back.record(gpu, enc, &p, &[d_out, &bufs.outs[last], &bufs.grad[0]], (n * out) as u64)?;
+        let mut cur = 0;
+        for k in (0..=last).rev() {
+            let l = layout.layers[k];
+            let off = layout.offset(k);
+            let input = if k == 0 { x } else { &bufs.outs[k - 1] };
+            let g = &bufs.grad[cur];
+            let p = Params::new().n(n)?.n(l.inputs)?.n(l.outputs)?.n(chunk)?.n(chunks)?;
+            self.dw.record(gpu, enc, &p, &[g, input, &bufs.partial], (chunks * l.param_count()) as u64)?;
+            let p = Params::new().n(l.param_count())?.n(chunks)?.n(off)?;
+            self.reduce.record(gpu, enc, &p, &[&bufs.partial, dparams], l.param_count() as u64)?;
+            if k > 0 {
+                let p = Params::new().n(n)?.n(l.inputs)?.n(l.outputs)?.n(off)?.u(act_code(layout.hidden));
+                self.dx.record(gpu, enc, &p, &[params, g, input, &bufs.grad[1 - cur]], (n * l.inputs) as u64)?;
+                cur = 1 - cur;
+            } else if let Some(dx) = dx {
+                let p = Params::new().n(n)?.n(l.inputs)?.n(l.outputs)?.n(off)?.u(0);
+                self.dx.record(gpu, enc, &p, &[params, g, x, dx], (n * l.inputs) as u64)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+fn check_capacity(bufs: &MlpBuffers, n: usize) -> Result<(), GpuError> {
+    if n > bufs.capacity {
+        return Err(GpuError::InvalidInput(format!("mlp buffers hold {} samples, got {n}", bufs.capacity)));
+    }
+    Ok(())
+}

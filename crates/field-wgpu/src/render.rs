@@ -1,0 +1,68 @@
+//! Volume rendering on the GPU, forward and backward, one invocation per
+//! ray (`render_forward.wgsl`, `render_backward.wgsl`), the same recurrences
+//! as `newton_field::render`: a ray's samples are walked in order by one
+//! invocation, so there is nothing to reduce across invocations.
+
+use crate::context::{Gpu, Kernel, Params, WG};
+use crate::GpuError;
+
+const FORWARD: &str = include_str!("shaders/render_forward.wgsl");
+const BACKWARD: &str = include_str!("shaders/render_backward.wgsl");
+
+/// Values per ray of the forward's output: r, g, b, depth, accumulation.
+pub const RAY_OUT: usize = 5;
+/// Values per ray of the upstream gradient: ∂L/∂(r, g, b), ∂L/∂depth.
+pub const RAY_GRAD: usize = 4;
+
+/// The samples of a batch of rays (`samples` per ray, ray-major).
+pub struct RaySamples<'a> {
+    pub rays: usize,
+    pub samples: usize,
+    pub sigma: &'a wgpu::Buffer,
+    /// 3 per sample.
+    pub rgb: &'a wgpu::Buffer,
+    /// Distance along the ray.
+    pub t: &'a wgpu::Buffer,
+    /// Bin length.
+    pub delta: &'a wgpu::Buffer,
+}
+
+pub struct Render {
+    forward: Kernel,
+    backward: Kernel,
+}
+
+impl Render {
+    pub fn new(gpu: &Gpu) -> Result<Render, GpuError> {
+        Ok(Render { forward: Kernel::new(gpu, "render_forward", FORWARD, "main", WG)?, backward: Kernel::new(gpu, "render_backward", BACKWARD, "main", WG)? })
+    }
+
+    /// Writes each sample's weight to `weights` and each ray's
+    /// [`RAY_OUT`] values to `out`.
+    pub fn record_forward(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, s: &RaySamples, background: [f32; 3], weights: &wgpu::Buffer, out: &wgpu::Buffer) -> Result<(), GpuError> {
+        let p = Params::new().n(s.rays)?.n(s.samples)?.f(background[0]).f(background[1]).f(background[2]);
+        self.forward.record(gpu, enc, &p, &[s.sigma, s.rgb, s.t, s.delta, weights, out], s.rays as u64)
+    }
+
+    /// Writes `∂L/∂σ` and `∂L/∂c` (3 per sample) from the rays' upstream
+    /// gradients `ray_grad` ([`RAY_GRAD`] per ray) and, if given, a direct
+    /// `∂L/∂w` per sample.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_backward(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        s: &RaySamples,
+        background: [f32; 3],
+        weights: &wgpu::Buffer,
+        ray_grad: &wgpu::Buffer,
+        d_weights: Option<&wgpu::Buffer>,
+        d_sigma: &wgpu::Buffer,
+        d_rgb: &wgpu::Buffer,
+    ) -> Result<(), GpuError> {
+        let p = Params::new().n(s.rays)?.n(s.samples)?.f(background[0]).f(background[1]).f(background[2]).u(d_weights.is_some() as u32);
+        // Without a direct gradient any buffer fills the binding; it is not read.
+        let dw = d_weights.unwrap_or(weights);
+        self.backward.record(gpu, enc, &p, &[s.sigma, s.rgb, s.t, s.delta, weights, ray_grad, dw, d_sigma, d_rgb], s.rays as u64)
+    }
+}
