@@ -3,7 +3,8 @@
 //!
 //! `cargo run --release -p newton-field --example fit_room -- [--iters N]
 //! [--rays B] [--samples S] [--near M] [--far M] [--levels L] [--log2 T]
-//! [--top R] [--width W] [--threads K] [--frames N] [--size WxH] [--profile small|cpu|paper]`
+//! [--top R] [--width W] [--threads K] [--frames N] [--size WxH] [--profile small|cpu|paper]
+//! [--proposal on|off] [--proposal-samples M]`
 
 use std::time::Instant;
 
@@ -30,6 +31,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let w = num("--width", cfg.field.density_width as f64) as usize;
     cfg.field.density_width = w;
     cfg.field.color_width = w;
+    match get("--proposal").as_deref() {
+        Some("on") if cfg.field.proposal.is_none() => cfg.field.proposal = Some(newton_field::ProposalConfig::default()),
+        Some("off") => cfg.field.proposal = None,
+        _ => {}
+    }
+    cfg.pass.sampler.proposal_samples = num("--proposal-samples", cfg.pass.sampler.proposal_samples as f64) as usize;
     cfg.adam.decay_steps = num("--decay", iters as f64) as u64;
     cfg.adam.lr_final = num("--lr-final", 1e-3);
     let threads = num("--threads", 0.0) as usize;
@@ -60,7 +67,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
     let mut trainer = Trainer::new(cfg.clone(), anchor, views)?;
     println!(
-        "profile: L={} F={} T={} res {}..{} width {} rays {} samples {} ({} params, {} threads)",
+        "profile: L={} F={} T={} res {}..{} width {} rays {} samples {} proposal {} ({} params, {} threads)",
         cfg.field.grid.levels,
         cfg.field.grid.features,
         cfg.field.grid.log2_table,
@@ -69,6 +76,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         w,
         cfg.rays_per_batch,
         cfg.pass.sampler.samples,
+        if cfg.field.proposal.is_some() { format!("{} samples", cfg.pass.sampler.proposal_samples) } else { "off".into() },
         trainer.field.param_count(),
         pool.current_num_threads()
     );
@@ -80,11 +88,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             samples += s.samples;
             if it % (iters / 10).max(1) == 0 || it + 1 == iters {
                 println!(
-                    "iter {it:5} loss {:.5} rgb {:.5} depth {:.4} dist {:.4} {:.1}s",
+                    "iter {it:5} loss {:.5} rgb {:.5} depth {:.4} dist {:.4} prop {:.5} {:.1}s",
                     s.total,
                     s.rgb_mse,
                     s.depth_l1,
                     s.distortion,
+                    s.proposal,
                     t0.elapsed().as_secs_f64()
                 );
             }

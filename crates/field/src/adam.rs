@@ -272,4 +272,44 @@ mod tests {
         // Dense parameters with zero gradient still step (their moments are 0: no move).
         assert_eq!(f.color.params, p0.color.params);
     }
+
+    /// The proposal network's table rows are updated lazily (own step
+    /// counts), its MLP densely, as the field's.
+    #[test]
+    fn proposal_parameters_are_updated() {
+        let mut cfg = field().config;
+        cfg.proposal = Some(crate::proposal::ProposalConfig {
+            grid: GridConfig { levels: 2, features: 2, log2_table: 6, base_resolution: 2, top_resolution: 5 },
+            width: 8,
+            layers: 1,
+        });
+        let mut f: Field<f64> = Field::new(cfg, 2).unwrap();
+        let c = AdamConfig { decay_steps: 0, ..AdamConfig::default() };
+        let mut adam = Adam::new(c.clone(), &f);
+        let mut grads = FieldGrads::new(&f);
+        let p0 = f.clone();
+        let row = 3usize;
+        let g = [0.2, -0.4];
+        for (step, &gv) in g.iter().enumerate() {
+            grads.proposal_touched[0].touch(row as u32);
+            grads.proposal_table[row * 2 + 1] = gv;
+            grads.proposal_mlp[4] = if step == 0 { 0.5 } else { 0.0 };
+            adam.step(&mut f, &mut grads);
+            assert!(grads.proposal_table.iter().chain(&grads.proposal_mlp).all(|&v| v == 0.0));
+            assert!(grads.proposal_touched.iter().all(|t| t.rows.is_empty()));
+        }
+        let (p, q) = (f.proposal.as_ref().unwrap(), p0.proposal.as_ref().unwrap());
+        assert_eq!(adam.proposal_row_steps(row), 2);
+        assert_eq!(adam.proposal_row_steps(row + 1), 0);
+        let want = reference(q.table[row * 2 + 1], &g, &c, &[c.lr, c.lr]);
+        assert!((p.table[row * 2 + 1] - want).abs() < 1e-15);
+        for (i, (a, b)) in p.table.iter().zip(&q.table).enumerate() {
+            if i != row * 2 + 1 {
+                assert_eq!(a, b);
+            }
+        }
+        let want = reference(q.mlp.params[4], &[0.5, 0.0], &c, &[c.lr, c.lr]);
+        assert!((p.mlp.params[4] - want).abs() < 1e-15 && p.mlp.params[4] != q.mlp.params[4]);
+        assert_eq!(f.table, p0.table);
+    }
 }

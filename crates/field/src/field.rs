@@ -1,6 +1,8 @@
 //! One local radiance field: the hash grid over the spherical coordinates,
-//! the density MLP and the colour MLP, with the fused training pass
-//! (sample, encode, both MLPs, render, losses, backward) and rendering.
+//! the density MLP and the colour MLP (and, optionally, the proposal
+//! network that places their samples, [`crate::proposal`]), with the fused
+//! training pass (sample, encode, both MLPs, render, losses, backward) and
+//! rendering.
 //!
 //! - Density network: encoding (`L · F`) → ReLU hidden layers → `1 + G`
 //!   outputs (no activation). Density is `σ = exp(min(h_0 - 1, 15))`:
@@ -11,13 +13,20 @@
 //! - Colour network: `[geometry feature, SH_4(view direction)]`
 //!   (`G + 16`) → ReLU hidden layers → 3, sigmoid. The view direction is
 //!   the ray's unit direction in the anchor frame.
+//! - Samples: without a proposal network, the sampler's bins (jittered
+//!   while training); with one, drawn from its weights along each ray.
+//!   Rendering can skip samples in cells an [`OccupancyGrid`] marks empty
+//!   (proposal and field samples alike: `σ = 0`, the networks do not run).
+//!   Training marks, per occupancy cell, the largest weight of its samples
+//!   ([`FieldGrads::cell_max`]), and never skips.
 //!
 //! Determinism: a batch is cut into chunks of `chunk_rays` rays; each chunk
 //! is processed by one thread with its own MLP gradient, and the chunks'
 //! gradients and losses are summed in chunk order. The hash-table gradient
 //! is scattered level by level (one task per level, levels own disjoint
-//! rows) visiting samples in batch order. Nothing depends on the number of
-//! threads; results depend on `chunk_rays`.
+//! rows; the proposal's levels likewise) visiting samples in batch order.
+//! Nothing depends on the number of threads; results depend on
+//! `chunk_rays`.
 
 use std::sync::Mutex;
 
@@ -50,9 +59,10 @@ pub const DENSITY_BLOCK: usize = 4096;
 #[derive(Debug, Clone, PartialEq)]
 pub struct Rendered<T> {
     pub rays: Vec<RayOutput<T>>,
-    /// Samples the networks ran on.
+    /// Field samples the networks ran on (a proposal network's samples are
+    /// not counted).
     pub samples_evaluated: usize,
-    /// Samples along all rays, skipped ones included.
+    /// Field samples along all rays, skipped ones included.
     pub samples_total: usize,
 }
 
@@ -205,6 +215,16 @@ impl<T: Real> FieldGrads<T> {
         self.color.fill(T::ZERO);
         self.proposal_mlp.fill(T::ZERO);
         self.cell_max.fill(T::ZERO);
+    }
+
+    /// Whether these buffers have the shapes of `field`'s parameters.
+    pub fn matches(&self, field: &Field<T>) -> bool {
+        let (pt, pm) = field.proposal.as_ref().map_or((0, 0), |p| (p.table.len(), p.mlp.params.len()));
+        self.table.len() == field.table.len()
+            && self.density.len() == field.density.params.len()
+            && self.color.len() == field.color.params.len()
+            && self.proposal_table.len() == pt
+            && self.proposal_mlp.len() == pm
     }
 
     /// Number of table rows touched (the field's; the proposal's are
@@ -596,7 +616,6 @@ impl<T: Real> Field<T> {
     /// 0). Returns the number of field samples evaluated. With every sample
     /// kept the values are those of [`Field::forward_chunk`], bit for bit
     /// (each sample's network output does not depend on its batch).
-    #[allow(clippy::too_many_arguments)]
     fn forward_chunk_occupied(
         &self,
         origins: &[[T; 3]],
@@ -655,8 +674,9 @@ impl<T: Real> Field<T> {
         evaluated
     }
 
-    /// Renders rays (anchor frame, unit directions) at evenly spaced
-    /// samples.
+    /// Renders rays (anchor frame, unit directions): at evenly spaced
+    /// samples, or, with a proposal network, at the midpoints of the
+    /// strata of its weights' CDF (no jitter).
     pub fn render(&self, origins: &[[T; 3]], dirs: &[[T; 3]], sampler: &SamplerConfig, background: [T; 3], chunk_rays: usize) -> Vec<RayOutput<T>> {
         self.render_occupied(origins, dirs, sampler, background, chunk_rays, None).rays
     }
@@ -711,12 +731,7 @@ impl<T: Real> Field<T> {
                 rays.depth.len()
             )));
         }
-        let prop_params = self.proposal.as_ref().map_or((0, 0), |p| (p.table.len(), p.mlp.params.len()));
-        if grads.table.len() != self.table.len()
-            || grads.density.len() != self.density.params.len()
-            || grads.color.len() != self.color.params.len()
-            || (grads.proposal_table.len(), grads.proposal_mlp.len()) != prop_params
-        {
+        if !grads.matches(self) {
             return Err(FieldError::InvalidInput("gradient buffers do not match the field".into()));
         }
         let n = pass.sampler.samples;
@@ -1234,7 +1249,10 @@ mod tests {
     fn proposal_chain_gradient_matches_finite_differences() {
         let field = busy_proposal_field();
         let rays = rays(7);
-        let pass = proposal_pass(10, 14, 3);
+        let mut pass = proposal_pass(10, 14, 3);
+        // A mean over rays and samples is small: weigh it up so its
+        // gradients clear the check's floor.
+        pass.loss.proposal_weight = 100.0;
         let jitter = Some((5, 9));
         let mut grads = FieldGrads::new(&field);
         let stats = field.loss_and_grad(&rays, &pass, jitter, &mut grads).unwrap();
@@ -1244,6 +1262,7 @@ mod tests {
         assert!((prop_loss - pass.loss.proposal_weight * stats.proposal).abs() < 1e-14, "{prop_loss} {}", stats.proposal);
         let mut worst = 0.0f64;
         let mut checked = 0;
+        let mut large = 0;
         let mut check = |num: f64, ana: f64, what: &str| {
             let e = rel_error(num, ana, FLOOR);
             if e > 1e-7 {
@@ -1251,6 +1270,9 @@ mod tests {
             }
             worst = worst.max(e);
             checked += 1;
+            if what.starts_with("proposal") && ana.abs() > FLOOR {
+                large += 1;
+            }
         };
         let p = field.proposal.as_ref().unwrap();
         let fdim = p.grid.config.features;
@@ -1323,8 +1345,8 @@ mod tests {
             );
             check(num, grads.color[i], "color");
         }
-        eprintln!("gradcheck proposal chain ({checked} parameters): worst relative error {worst:e}");
-        assert!(checked > 40);
+        eprintln!("gradcheck proposal chain ({checked} parameters, {large} proposal gradients above the floor): worst relative error {worst:e}");
+        assert!(checked > 40 && large > 10, "{checked} {large}");
         assert!(worst < TOLERANCE, "worst relative error {worst:e}");
     }
 

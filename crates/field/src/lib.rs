@@ -3,15 +3,18 @@
 //! one such field: the spherical parameterisation `(θ, φ, u = 1/(1+r))`
 //! ([`sphere`]), the multiresolution hash encoding over it ([`encoding`]),
 //! the density and colour MLPs ([`mlp`], [`field`]), spherical harmonics of
-//! the view direction ([`sh`]), sampling along rays ([`sampler`]), volume
+//! the view direction ([`sh`]), sampling along rays ([`sampler`]) and the
+//! proposal network that places the samples ([`proposal`]), volume
 //! rendering ([`render`]), the occupancy grid that lets rendering skip
 //! empty space ([`occupancy`]), the losses ([`loss`]), the optimiser
 //! ([`adam`]), a counter-based RNG ([`rng`]), a trainer that fits one field
-//! to posed RGB-D views and renders it from any pose ([`train`]), and the
-//! initialisation of a new field from its predecessor ([`propagate`]).
-//! Every forward and backward is written by hand and generic over [`Real`]
-//! (`f32` to train, `f64` for the gradient checks), and training is
-//! deterministic: results do not depend on the number of threads.
+//! to posed RGB-D views and renders it from any pose ([`train`]), the
+//! initialisation of a new field from its predecessor ([`mod@propagate`]), and
+//! the compute-backend trait training and rendering go through
+//! ([`backend`]). Every forward and backward is written by hand and generic
+//! over [`Real`] (`f32` to train, `f64` for the gradient checks), and
+//! training is deterministic: results do not depend on the number of
+//! threads.
 //!
 //! It must not know about messages, the bus, recordings or stages: it takes
 //! poses, cameras and pixels, and returns parameters, losses and images.
@@ -19,6 +22,7 @@
 //! renders of several fields are blended are the mapping stages' business.
 
 pub mod adam;
+pub mod backend;
 pub mod check;
 pub mod encoding;
 pub mod field;
@@ -37,6 +41,7 @@ pub mod sphere;
 pub mod train;
 
 pub use adam::{Adam, AdamConfig};
+pub use backend::{Backend, CpuBackend};
 pub use encoding::{GridConfig, GridLayout};
 pub use field::{Field, FieldConfig, FieldGrads, LossStats, PassConfig, Rays, Rendered};
 pub use loss::LossConfig;
@@ -46,7 +51,7 @@ pub use proposal::ProposalConfig;
 pub use real::Real;
 pub use render::RayOutput;
 pub use sampler::{SamplerConfig, Spacing};
-pub use train::{psnr, render_view, RenderedView, TrainConfig, TrainView, Trainer};
+pub use train::{psnr, render_view, render_view_with, RenderedView, TrainConfig, TrainView, Trainer};
 
 /// Errors of this crate.
 #[derive(Debug, thiserror::Error)]

@@ -6,7 +6,8 @@
 //! source's same level is interpolated there (trilinearly, θ wrapping, as
 //! the encoding does). Both MLPs' weights are copied. Hashed levels keep
 //! the target's fresh initialisation: their rows hold no particular place
-//! in space, so there is nothing to carry over.
+//! in space, so there is nothing to carry over. A proposal network is
+//! carried over the same way (dense levels resampled, MLP copied).
 //!
 //! Corners at `u = 0` are points at infinity: only their direction
 //! matters, which the relative rotation carries (translation cannot move
@@ -39,6 +40,10 @@ pub fn propagate(source: &Field<f32>, world_from_source: &Pose, target: &mut Fie
     propagate_grid(&source.grid, &source.table, &source_from_target, &target.grid, &mut target.table);
     target.density.params.clone_from(&source.density.params);
     target.color.params.clone_from(&source.color.params);
+    if let (Some(sp), Some(tp)) = (&source.proposal, &mut target.proposal) {
+        propagate_grid(&sp.grid, &sp.table, &source_from_target, &tp.grid, &mut tp.table);
+        tp.mlp.params.clone_from(&sp.mlp.params);
+    }
     Ok(())
 }
 
@@ -98,6 +103,7 @@ mod tests {
     use super::*;
     use crate::encoding::GridConfig;
     use crate::field::FieldConfig;
+    use crate::proposal::ProposalConfig;
     use crate::rng::{uniform, Stream};
 
     fn config() -> FieldConfig {
@@ -108,7 +114,11 @@ mod tests {
             geo_features: 7,
             color_width: 16,
             color_layers: 2,
-            proposal: None,
+            proposal: Some(ProposalConfig {
+                grid: GridConfig { levels: 3, features: 2, log2_table: 10, base_resolution: 4, top_resolution: 20 },
+                width: 8,
+                layers: 1,
+            }),
         }
     }
 
@@ -116,6 +126,11 @@ mod tests {
         let mut f = Field::<f32>::new(config(), seed).unwrap();
         for (i, v) in f.table.iter_mut().enumerate() {
             *v = (uniform(seed, Stream::Init, 9, i as u64, 0) - 0.5) as f32;
+        }
+        if let Some(p) = &mut f.proposal {
+            for (i, v) in p.table.iter_mut().enumerate() {
+                *v = (uniform(seed, Stream::Init, 10, i as u64, 0) - 0.5) as f32;
+            }
         }
         f
     }
@@ -129,27 +144,31 @@ mod tests {
         propagate(&source, &anchor, &mut target, &anchor).unwrap();
         assert_eq!(target.density, source.density);
         assert_eq!(target.color, source.color);
-        let f = config().grid.features;
-        let mut dense = 0;
-        let mut worst = 0.0f32;
-        for level in &target.grid.levels {
-            let r = level.offset * f..(level.offset + level.rows) * f;
-            if level.dense {
-                dense += 1;
-                let side = level.resolution as usize + 1;
-                for (i, (a, b)) in target.table[r.clone()].iter().zip(&source.table[r]).enumerate() {
-                    // Corners at θ = 1 are never read (θ wraps to corner 0).
-                    if (i / f) % side != side - 1 {
-                        worst = worst.max((a - b).abs());
+        let (sp, tp, fp) = (source.proposal.as_ref().unwrap(), target.proposal.as_ref().unwrap(), fresh.proposal.as_ref().unwrap());
+        assert_eq!(tp.mlp, sp.mlp);
+        for (grid, s, t, fr) in [(&target.grid, &source.table, &target.table, &fresh.table), (&tp.grid, &sp.table, &tp.table, &fp.table)] {
+            let f = grid.config.features;
+            let mut dense = 0;
+            let mut worst = 0.0f32;
+            for level in &grid.levels {
+                let r = level.offset * f..(level.offset + level.rows) * f;
+                if level.dense {
+                    dense += 1;
+                    let side = level.resolution as usize + 1;
+                    for (i, (a, b)) in t[r.clone()].iter().zip(&s[r]).enumerate() {
+                        // Corners at θ = 1 are never read (θ wraps to corner 0).
+                        if (i / f) % side != side - 1 {
+                            worst = worst.max((a - b).abs());
+                        }
                     }
+                } else {
+                    assert_eq!(t[r.clone()], fr[r]);
                 }
-            } else {
-                assert_eq!(target.table[r.clone()], fresh.table[r]);
             }
+            eprintln!("propagation with identical anchors: {dense} dense levels, worst |difference| {worst:e}");
+            assert!(dense >= 1 && dense < grid.levels.len());
+            assert!(worst < 1e-6, "{worst}");
         }
-        eprintln!("propagation with identical anchors: {dense} dense levels, worst |difference| {worst:e}");
-        assert!(dense >= 2 && dense < target.grid.levels.len());
-        assert!(worst < 1e-6, "{worst}");
     }
 
     /// A rotation about the camera's vertical axis by a whole number of θ
@@ -181,7 +200,7 @@ mod tests {
         assert!(worst < 1e-5, "{worst}");
         // Different configurations are refused.
         let mut other = config();
-        other.density_width = 8;
+        other.proposal = None;
         let mut t2 = Field::<f32>::new(other, 0).unwrap();
         assert!(matches!(propagate(&source, &Pose::IDENTITY, &mut t2, &Pose::IDENTITY), Err(FieldError::InvalidConfig(_))));
     }

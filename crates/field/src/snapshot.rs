@@ -204,7 +204,7 @@ mod tests {
             geo_features: 7,
             color_width: 16,
             color_layers: 2,
-            proposal: proposal.then(|| ProposalConfig {
+            proposal: proposal.then_some(ProposalConfig {
                 grid: GridConfig { levels: 3, features: 2, log2_table: 8, base_resolution: 2, top_resolution: 10 },
                 width: 8,
                 layers: 1,

@@ -7,15 +7,18 @@
 //!
 //! Each iteration draws `rays_per_batch` rays: ray `j` of iteration `i`
 //! takes view `below(seed, View, i, j)` and pixel `below(seed, Pixel, i, j)`
-//! (counter RNG), through the pixel centre.
+//! (counter RNG), through the pixel centre. Each iteration also folds the
+//! batch's sample weights into the occupancy grid ([`crate::occupancy`]),
+//! which [`Trainer::render_view`] uses to skip empty space.
 
 use glam::DVec3;
 use newton_geom::{Camera, Pose};
 use serde::{Deserialize, Serialize};
 
 use crate::adam::{Adam, AdamConfig};
+use crate::backend::{Backend, CpuBackend};
 use crate::encoding::GridConfig;
-use crate::field::{Field, FieldConfig, FieldGrads, LossStats, PassConfig, Rays};
+use crate::field::{Field, FieldConfig, LossStats, PassConfig, Rays};
 use crate::loss::LossConfig;
 use crate::occupancy::{OccupancyConfig, OccupancyGrid, OccupancyTracker};
 use crate::proposal::ProposalConfig;
@@ -62,7 +65,10 @@ impl TrainConfig {
     }
 
     /// Sized for two CPU cores (DESIGN.md: 16 levels, 2^15 table, width
-    /// 32); provisional until the quality/speed curve is measured.
+    /// 32, the paper's proposal network). The best held-out PSNR of the
+    /// `profile_curve` example (the room, 60 s on 2 cores): 30.3 dB, ahead
+    /// of tables of 2^13 (29.9) and 2^17 (29.3), widths 16 (28.9) and 64
+    /// (29.6), and the same profile without the proposal network (27.8).
     pub fn cpu() -> TrainConfig {
         let mut c = TrainConfig::paper();
         c.field.grid = GridConfig { levels: 16, features: 2, log2_table: 15, base_resolution: 16, top_resolution: 1024 };
@@ -149,33 +155,44 @@ pub struct RenderedView {
     pub samples_total: usize,
 }
 
-/// Trains one field anchored at `world_from_anchor` on a set of views.
+/// Trains one field anchored at `world_from_anchor` on a set of views, on
+/// backend `B` (the CPU reference unless built with
+/// [`Trainer::with_backend`]).
 #[derive(Debug, Clone)]
-pub struct Trainer {
+pub struct Trainer<B: Backend = CpuBackend> {
     pub config: TrainConfig,
     pub field: Field<f32>,
     pub adam: Adam<f32>,
     pub world_from_anchor: Pose,
     views: Vec<TrainView>,
     anchor_from_views: Vec<Pose>,
-    grads: FieldGrads<f32>,
+    backend: B,
     occupancy: OccupancyTracker,
     iteration: u64,
 }
 
-impl Trainer {
+impl Trainer<CpuBackend> {
     pub fn new(config: TrainConfig, world_from_anchor: Pose, views: Vec<TrainView>) -> Result<Trainer, FieldError> {
+        Trainer::with_backend(config, world_from_anchor, views, CpuBackend::new())
+    }
+}
+
+impl<B: Backend> Trainer<B> {
+    pub fn with_backend(config: TrainConfig, world_from_anchor: Pose, views: Vec<TrainView>, backend: B) -> Result<Trainer<B>, FieldError> {
         config.validate()?;
         if views.is_empty() {
             return Err(FieldError::InvalidInput("no training views".into()));
         }
         let field = Field::new(config.field.clone(), config.seed)?;
         let adam = Adam::new(config.adam.clone(), &field);
-        let grads = FieldGrads::new(&field);
         let anchor_inv = world_from_anchor.inverse();
         let anchor_from_views = views.iter().map(|v| anchor_inv.compose(&v.world_from_camera)).collect();
         let occupancy = OccupancyTracker::new(config.occupancy.clone());
-        Ok(Trainer { config, field, adam, world_from_anchor, views, anchor_from_views, grads, occupancy, iteration: 0 })
+        Ok(Trainer { config, field, adam, world_from_anchor, views, anchor_from_views, backend, occupancy, iteration: 0 })
+    }
+
+    pub fn backend(&self) -> &B {
+        &self.backend
     }
 
     /// Iterations done.
@@ -217,9 +234,8 @@ impl Trainer {
     /// the current rayon pool; the result does not depend on its size.
     pub fn step(&mut self) -> Result<LossStats, FieldError> {
         let rays = self.sample_rays(self.iteration);
-        let stats = self.field.loss_and_grad(&rays, &self.config.pass, Some((self.config.seed, self.iteration)), &mut self.grads)?;
-        self.occupancy.update(&self.grads.cell_max);
-        self.adam.step(&mut self.field, &mut self.grads);
+        let jitter = Some((self.config.seed, self.iteration));
+        let stats = self.backend.train_step(&mut self.field, &mut self.adam, &rays, &self.config.pass, jitter, Some(&mut self.occupancy))?;
         self.iteration += 1;
         Ok(stats)
     }
@@ -227,14 +243,27 @@ impl Trainer {
     /// Renders the field from a camera at `world_from_camera`, skipping the
     /// cells its occupancy grid marks empty.
     pub fn render_view(&self, camera: &Camera, world_from_camera: &Pose) -> RenderedView {
-        render_view(&self.field, Some(self.occupancy.grid()), &self.world_from_anchor, &self.config.pass, camera, world_from_camera)
+        render_view_with(&self.backend, &self.field, Some(self.occupancy.grid()), &self.world_from_anchor, &self.config.pass, camera, world_from_camera)
     }
 }
 
 /// Renders `field` (anchored at `world_from_anchor`) from a camera at
-/// `world_from_camera`, with evenly spaced samples, skipping samples in
+/// `world_from_camera` ([`Field::render`]'s samples), skipping samples in
 /// cells `occupancy` marks empty (`None`: none skipped).
 pub fn render_view(
+    field: &Field<f32>,
+    occupancy: Option<&OccupancyGrid>,
+    world_from_anchor: &Pose,
+    pass: &PassConfig,
+    camera: &Camera,
+    world_from_camera: &Pose,
+) -> RenderedView {
+    render_view_with(&CpuBackend::new(), field, occupancy, world_from_anchor, pass, camera, world_from_camera)
+}
+
+/// [`render_view`] on `backend`.
+pub fn render_view_with<B: Backend>(
+    backend: &B,
     field: &Field<f32>,
     occupancy: Option<&OccupancyGrid>,
     world_from_anchor: &Pose,
@@ -256,7 +285,7 @@ pub fn render_view(
         }
     }
     let bg = pass.loss.background.map(|v| v as f32);
-    let r = field.render_occupied(&origins, &dirs, &pass.sampler, bg, pass.chunk_rays, occupancy);
+    let r = backend.render(field, &origins, &dirs, pass, bg, occupancy);
     let out = &r.rays;
     RenderedView {
         width: w,

@@ -3,7 +3,7 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use newton_field::{psnr, TrainConfig, TrainView, Trainer};
+use newton_field::{psnr, ProposalConfig, TrainConfig, TrainView, Trainer};
 use newton_scene::{Generator, NoiseConfig, SceneConfig, SceneKind};
 
 const FRAMES: usize = 10;
@@ -84,6 +84,41 @@ fn learns_the_room_and_renders_a_held_out_view() {
     assert!(depth_l1 < 0.06, "held-out depth L1 {depth_l1}");
 }
 
+/// Held-out PSNR and depth L1 after `iters` iterations of `cfg`.
+fn fit(gen: &Generator, cfg: TrainConfig, iters: u64) -> (f64, f64, f64) {
+    let mut trainer = Trainer::new(cfg, gen.pose(0).unwrap(), views(gen)).unwrap();
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+    let t0 = std::time::Instant::now();
+    pool.install(|| {
+        for _ in 0..iters {
+            trainer.step().unwrap();
+        }
+    });
+    let secs = t0.elapsed().as_secs_f64();
+    let test = gen.render(HELD_OUT).unwrap();
+    let truth: Vec<f32> = test.rgb.iter().map(|&v| v as f32 / 255.0).collect();
+    let r = pool.install(|| trainer.render_view(&gen.camera(), &test.pose));
+    let valid: Vec<f64> = r.depth.iter().zip(&test.depth).filter(|(_, &d)| d > 0.0).map(|(&a, &b)| (a - b).abs() as f64).collect();
+    (psnr(&r.rgb, &truth), valid.iter().sum::<f64>() / valid.len() as f64, secs)
+}
+
+/// Proposal sampling (64 proposal samples drawing the field's 48) against
+/// the field's 48 evenly spaced samples, the same iterations.
+#[test]
+fn proposal_network_improves_the_fit() {
+    let gen = generator();
+    let iters = 300;
+    let off = config(iters);
+    let mut on = config(iters);
+    on.field.proposal = Some(ProposalConfig::default());
+    let (p_off, d_off, t_off) = fit(&gen, off, iters);
+    let (p_on, d_on, t_on) = fit(&gen, on, iters);
+    eprintln!("{iters} iterations, held-out view: evenly spaced {p_off:.2} dB, depth L1 {d_off:.3} m ({t_off:.1}s); proposal {p_on:.2} dB, {d_on:.3} m ({t_on:.1}s)");
+    // Measured (x86-64, AVX2+FMA): 24.6 dB, 0.066 m; 26.8 dB, 0.022 m.
+    assert!(p_on > p_off + 1.0, "{p_on} vs {p_off}");
+    assert!(d_on < 0.6 * d_off, "{d_on} vs {d_off}");
+}
+
 #[test]
 fn parameters_do_not_depend_on_the_thread_count() {
     let gen = generator();
@@ -91,23 +126,31 @@ fn parameters_do_not_depend_on_the_thread_count() {
     let mut cfg = config(100);
     cfg.rays_per_batch = 256;
     cfg.pass.sampler.samples = 32;
-    let run = |threads: usize| {
-        let mut trainer = Trainer::new(cfg.clone(), gen.pose(0).unwrap(), views.clone()).unwrap();
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-        pool.install(|| {
-            for _ in 0..100 {
-                trainer.step().unwrap();
+    let mut with_proposal = cfg.clone();
+    with_proposal.field.proposal = Some(ProposalConfig::default());
+    with_proposal.pass.sampler.proposal_samples = 24;
+    for (cfg, iters) in [(cfg, 100), (with_proposal, 30)] {
+        let run = |threads: usize| {
+            let mut trainer = Trainer::new(cfg.clone(), gen.pose(0).unwrap(), views.clone()).unwrap();
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                for _ in 0..iters {
+                    trainer.step().unwrap();
+                }
+            });
+            let f = &trainer.field;
+            let mut bits: Vec<u32> = f.table.iter().chain(&f.density.params).chain(&f.color.params).map(|v| v.to_bits()).collect();
+            if let Some(p) = &f.proposal {
+                bits.extend(p.table.iter().chain(&p.mlp.params).map(|v| v.to_bits()));
             }
-        });
-        let f = &trainer.field;
-        let mut bits: Vec<u32> = f.table.iter().chain(&f.density.params).chain(&f.color.params).map(|v| v.to_bits()).collect();
-        bits.extend(trainer.occupancy().to_bytes().into_iter().map(u32::from));
-        bits
-    };
-    let one = run(1);
-    let two = run(2);
-    assert_eq!(one.len(), two.len());
-    let differing = one.iter().zip(&two).filter(|(a, b)| a != b).count();
-    assert_eq!(differing, 0, "{differing} of {} parameters differ between 1 and 2 threads", one.len());
-    assert_eq!(one, run(3));
+            bits.extend(trainer.occupancy().to_bytes().into_iter().map(u32::from));
+            bits
+        };
+        let one = run(1);
+        let two = run(2);
+        assert_eq!(one.len(), two.len());
+        let differing = one.iter().zip(&two).filter(|(a, b)| a != b).count();
+        assert_eq!(differing, 0, "{differing} of {} parameters differ between 1 and 2 threads", one.len());
+        assert_eq!(one, run(3));
+    }
 }

@@ -8,7 +8,8 @@
 use newton_field::occupancy::{OccupancyGrid, OccupancyTracker};
 use newton_field::rng::{below, Stream};
 use newton_field::train::pixel_ray;
-use newton_field::{Adam, Field, FieldGrads, LossStats, Rays, TrainConfig};
+use newton_field::backend::{Backend, CpuBackend};
+use newton_field::{Adam, Field, LossStats, Rays, TrainConfig};
 use newton_geom::{Camera, Pose};
 
 use crate::KeyframeBook;
@@ -19,7 +20,7 @@ pub struct Model {
     pub anchor_keyframe: u64,
     pub field: Field<f32>,
     adam: Adam<f32>,
-    grads: FieldGrads<f32>,
+    backend: CpuBackend,
     /// Seed of this model's ray and jitter streams.
     seed: u64,
     /// Training keyframes, in the order they joined.
@@ -34,9 +35,8 @@ impl Model {
         let seed = newton_field::rng::mix64(seed ^ id.wrapping_mul(0x9e37_79b9_7f4a_7c15));
         let field = Field::new(config.field.clone(), seed)?;
         let adam = Adam::new(config.adam.clone(), &field);
-        let grads = FieldGrads::new(&field);
         let occupancy = OccupancyTracker::new(config.occupancy.clone());
-        Ok(Model { id, anchor_keyframe, field, adam, grads, seed, views: Vec::new(), iteration: 0, occupancy })
+        Ok(Model { id, anchor_keyframe, field, adam, backend: CpuBackend::new(), seed, views: Vec::new(), iteration: 0, occupancy })
     }
 
     /// Cells training found density in (rendering skips the others).
@@ -78,16 +78,15 @@ impl Model {
         rays
     }
 
-    /// One iteration (sample, forward, backward, Adam). None when the
+    /// One iteration (sample, forward, backward, occupancy, Adam). None when the
     /// model has no usable view yet.
     pub fn step(&mut self, book: &KeyframeBook, config: &TrainConfig) -> Result<Option<LossStats>, newton_field::FieldError> {
         let rays = self.sample_rays(book, config.rays_per_batch);
         if rays.is_empty() {
             return Ok(None);
         }
-        let stats = self.field.loss_and_grad(&rays, &config.pass, Some((self.seed, self.iteration)), &mut self.grads)?;
-        self.occupancy.update(&self.grads.cell_max);
-        self.adam.step(&mut self.field, &mut self.grads);
+        let jitter = Some((self.seed, self.iteration));
+        let stats = self.backend.train_step(&mut self.field, &mut self.adam, &rays, &config.pass, jitter, Some(&mut self.occupancy))?;
         self.iteration += 1;
         Ok(Some(stats))
     }
