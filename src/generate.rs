@@ -235,7 +235,7 @@ pub fn generate(a: GenerateArgs) -> Result<i32> {
     };
     let generator = Generator::new(cfg.clone())?;
     let c = generator.camera();
-    let camera = pb::Camera { width: c.width, height: c.height, fx: c.fx, fy: c.fy, cx: c.cx, cy: c.cy };
+    let camera = pb::Camera::from_camera(&c);
     let tum = a.tum.as_deref().map(TumWriter::create).transpose()?;
     // The recording's metadata holds the command that made it.
     let mut command = format!("newton generate --scene {} --seed {} --width {} --height {}", a.scene, a.seed, a.width, a.height);

@@ -9,6 +9,7 @@
 
 pub mod codec;
 pub mod foxglove_msgs;
+pub mod geometry;
 pub mod topics;
 
 /// Generated protobuf types of package `newton`.

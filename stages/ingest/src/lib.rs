@@ -88,15 +88,6 @@ impl IngestStage {
     }
 }
 
-fn pb_camera(c: &newton_geom::Camera) -> pb::Camera {
-    pb::Camera { width: c.width, height: c.height, fx: c.fx, fy: c.fy, cx: c.cx, cy: c.cy }
-}
-
-fn pb_pose(p: &newton_geom::Pose) -> pb::Pose {
-    let [tx, ty, tz, qx, qy, qz, qw] = p.to_tum();
-    pb::Pose { tx, ty, tz, qx, qy, qz, qw }
-}
-
 impl Stage for IngestStage {
     fn name(&self) -> &str {
         NAME
@@ -134,8 +125,8 @@ impl Stage for IngestStage {
         out.set_clock(stamp);
         self.emitted += 1;
 
-        let camera = pb_camera(&frame.camera);
-        let gt_pose = frame.gt_pose.as_ref().map(pb_pose);
+        let camera = pb::Camera::from_camera(&frame.camera);
+        let gt_pose = frame.gt_pose.as_ref().map(pb::Pose::from_pose);
         let depth = depth_to_bytes(&frame.depth);
         let (fox_color, fox_depth) = if self.foxglove {
             (Some(foxglove_msgs::color_image(stamp, &camera, &frame.rgb)), Some(foxglove_msgs::depth_image(stamp, &camera, &depth)))

@@ -100,7 +100,7 @@ pub struct RendererStage {
 }
 
 fn pose_from_pb(p: Option<&pb::Pose>) -> Pose {
-    p.and_then(|p| Pose::from_tum(p.to_array())).unwrap_or_default()
+    p.and_then(pb::Pose::to_pose).unwrap_or_default()
 }
 
 impl RendererStage {
@@ -127,9 +127,7 @@ impl RendererStage {
         self.poses.insert(kf.keyframe_id, pose_from_pb(kf.pose.as_ref()));
         if let Some(frame) = self.frames.iter().find(|e| e.seq == kf.frame_seq) {
             let f: pb::RgbdFrame = newton_msgs::decode(&frame.topic.name(), &frame.payload)?;
-            let c = f.camera.unwrap_or_default();
-            let cam = Camera { width: c.width, height: c.height, fx: c.fx, fy: c.fy, cx: c.cx, cy: c.cy };
-            self.cameras.insert(kf.keyframe_id, (cam, f.frame_index));
+            self.cameras.insert(kf.keyframe_id, (f.camera.unwrap_or_default().to_camera(), f.frame_index));
         }
         Ok(())
     }
@@ -191,15 +189,8 @@ impl RendererStage {
                 header: Some(header),
                 keyframe_id: kf,
                 frame_index,
-                pose: Some(pb::Pose::from_array(pose.to_tum())),
-                camera: Some(pb::Camera {
-                    width: camera.width,
-                    height: camera.height,
-                    fx: camera.fx,
-                    fy: camera.fy,
-                    cx: camera.cx,
-                    cy: camera.cy,
-                }),
+                pose: Some(pb::Pose::from_pose(&pose)),
+                camera: Some(pb::Camera::from_camera(&camera)),
                 rgb: rgb.iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect(),
                 depth: newton_msgs::codec::depth_to_bytes(&depth),
                 models: models.iter().map(|&(model_id, weight)| pb::ModelWeight { model_id, weight }).collect(),

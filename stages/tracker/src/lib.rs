@@ -613,10 +613,6 @@ struct SavedTracker {
     loops: u64,
 }
 
-fn pb_pose(p: &Pose) -> pb::Pose {
-    pb::Pose::from_array(p.to_tum())
-}
-
 /// A pose from another process: finite, with a unit quaternion.
 fn valid_pose(p: Option<&pb::Pose>) -> std::result::Result<pb::Pose, String> {
     let p = p.ok_or("no pose")?;
@@ -734,7 +730,7 @@ impl Stage for TrackerStage {
         }
         let kf = tracked.as_ref().and_then(|t| t.keyframe.as_ref());
         if let Some(kf) = kf {
-            let wire_pose = pb_pose(&kf.pose);
+            let wire_pose = pb::Pose::from_pose(&kf.pose);
             out.emit(topics::TRACKER_KEYFRAME, |header| pb::Keyframe {
                 header: Some(header),
                 keyframe_id: kf.id,
@@ -749,7 +745,7 @@ impl Stage for TrackerStage {
             out.emit(topics::TRACKER_POSES, |header| pb::PoseSnapshot {
                 header: Some(header),
                 cause: pb::PoseUpdateCause::LoopClosure as i32,
-                poses: lc.poses.iter().map(|(keyframe_id, p)| pb::KeyframePose { keyframe_id: *keyframe_id, pose: Some(pb_pose(p)) }).collect(),
+                poses: lc.poses.iter().map(|(keyframe_id, p)| pb::KeyframePose { keyframe_id: *keyframe_id, pose: Some(pb::Pose::from_pose(p)) }).collect(),
             })?;
         }
         let keyframes = match &self.source {

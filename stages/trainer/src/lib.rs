@@ -175,13 +175,9 @@ impl KeyframeBook {
     }
 }
 
-pub fn pose_from_pb(p: Option<&pb::Pose>) -> Pose {
-    p.and_then(|p| Pose::from_tum(p.to_array())).unwrap_or_default()
-}
-
-pub fn camera_from_pb(c: Option<&pb::Camera>) -> Camera {
-    let c = c.cloned().unwrap_or_default();
-    Camera { width: c.width, height: c.height, fx: c.fx, fy: c.fy, cx: c.cx, cy: c.cy }
+/// A message's pose; strict decoding has checked it is there and valid.
+fn pose_from_pb(p: Option<&pb::Pose>) -> Pose {
+    p.and_then(pb::Pose::to_pose).unwrap_or_default()
 }
 
 pub struct TrainerStage {
@@ -233,7 +229,7 @@ impl TrainerStage {
         let f: pb::RgbdFrame = newton_msgs::decode(&frame.topic.name(), &frame.payload)?;
         let view = KeyframeView {
             frame_index: f.frame_index,
-            camera: camera_from_pb(f.camera.as_ref()),
+            camera: f.camera.unwrap_or_default().to_camera(),
             pose,
             depth: newton_msgs::codec::depth_from_bytes(&f.depth),
             rgb: f.rgb,
