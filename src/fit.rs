@@ -1,10 +1,13 @@
 //! `newton fit`: trains one local field on the frames of any ingest source
 //! and evaluates held-out frames (PSNR, SSIM, L1 depth), writing rendered
 //! and ground-truth images side by side. The anchor is the first training
-//! frame; poses are the source's ground truth.
+//! frame; poses are the source's ground truth. `--backend wgpu` trains and
+//! renders on the GPU (`newton_field_wgpu::WgpuBackend`) instead of the
+//! CPU reference.
 
 use anyhow::{bail, Context, Result};
-use newton_field::{TrainConfig, TrainView, Trainer};
+use newton_field::{Backend, TrainConfig, TrainView, Trainer};
+use newton_field_wgpu::WgpuBackend;
 use newton_ingest::{Frame, IngestConfig, IngestKind, Reader};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -44,6 +47,23 @@ pub struct FitArgs {
     /// Print the means as one JSON object, last.
     #[arg(long)]
     json: bool,
+    /// Where training and the held-out renders run: `cpu` (the reference)
+    /// or `wgpu` (any Vulkan/Metal/DX12 GPU; lavapipe without one). The
+    /// wgpu backend has no proposal network: use `--profile small`.
+    #[arg(long, value_enum, default_value_t = FitBackend::Cpu)]
+    backend: FitBackend,
+    /// Rays per training batch (default: the profile's).
+    #[arg(long)]
+    rays_per_batch: Option<usize>,
+    /// Field samples per ray (default: the profile's).
+    #[arg(long)]
+    samples: Option<usize>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum FitBackend {
+    Cpu,
+    Wgpu,
 }
 
 #[derive(Serialize)]
@@ -53,6 +73,9 @@ struct FitSummary {
     l1_depth: Option<f64>,
     lpips: Option<f64>,
     profile: String,
+    backend: String,
+    /// The adapter the wgpu backend ran on (absent on the CPU).
+    device: Option<String>,
     iterations: u64,
     seconds: f64,
     samples_per_s: f64,
@@ -127,72 +150,122 @@ pub fn fit(a: FitArgs) -> Result<i32> {
         config.adam.decay_steps = iters_target;
         config.adam.lr_final = 1e-3;
     }
+    if let Some(b) = a.rays_per_batch {
+        config.rays_per_batch = b;
+    }
+    if let Some(n) = a.samples {
+        config.pass.sampler.samples = n;
+    }
     let views = train.iter().map(|f| Ok(TrainView::from_rgb8(f.camera, pose_of(f)?, &f.rgb, &f.depth)?)).collect::<Result<Vec<_>>>()?;
     let anchor = pose_of(train[0])?;
-    let mut trainer = Trainer::new(config.clone(), anchor, views)?;
-    eprintln!(
-        "fitting one field ({} profile, {} parameters) on {} frames, holding out {:?}; samples {:.2}..{:.1} m",
-        a.profile,
-        trainer.field.param_count(),
-        train.len(),
-        holdout,
-        config.pass.sampler.near,
-        config.pass.sampler.far
-    );
-    let bar = indicatif::ProgressBar::new(if iters_target == u64::MAX { 0 } else { iters_target });
-    let t0 = Instant::now();
-    let mut samples = 0usize;
-    let mut last_loss = f64::NAN;
-    while trainer.iteration() < iters_target && a.seconds.is_none_or(|s| t0.elapsed().as_secs_f64() < s) {
-        let s = trainer.step()?;
-        samples += s.samples;
-        last_loss = s.total;
-        bar.inc(1);
-        if trainer.iteration() % 50 == 0 {
-            bar.set_message(format!("loss {last_loss:.4}"));
+    let run = Run { a: &a, train: &train, test: &test, holdout: &holdout, iters_target, config: &config };
+    match a.backend {
+        FitBackend::Cpu => run.go(Trainer::new(config.clone(), anchor, views)?, None, |_| Ok(())),
+        FitBackend::Wgpu => {
+            if let Some(why) = newton_field_wgpu::unsupported(&config.field) {
+                bail!("--backend wgpu: the {} profile has a proposal network, which the wgpu backend lacks ({why}); use --profile small, or --backend cpu", a.profile);
+            }
+            let backend = WgpuBackend::new().map_err(|e| anyhow::anyhow!("--backend wgpu: {e}"))?;
+            let device = backend.gpu().describe();
+            eprintln!("wgpu adapter: {device}");
+            let check = |b: &WgpuBackend| {
+                let errors = b.take_errors();
+                if errors.is_empty() {
+                    Ok(())
+                } else {
+                    bail!("--backend wgpu: rendering on the device failed: {}", errors.join("; "))
+                }
+            };
+            run.go(Trainer::with_backend(config.clone(), anchor, views, backend)?, Some(device), check)
         }
     }
-    bar.finish_and_clear();
-    let seconds = t0.elapsed().as_secs_f64();
-    eprintln!("{} iterations in {seconds:.1} s ({:.2e} samples/s), final loss {last_loss:.4}", trainer.iteration(), samples as f64 / seconds);
-    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
-    let (mut p, mut s, mut l, mut nl) = (0.0, 0.0, 0.0, 0usize);
-    for f in &test {
-        let r = trainer.render_view(&f.camera, &pose_of(f)?);
-        let rgb = to_u8(&r.rgb);
-        let (w, h) = (f.camera.width, f.camera.height);
-        let psnr = newton_metrics::psnr(&f.rgb, &rgb);
-        let ssim = newton_metrics::ssim(&f.rgb, &rgb, w as usize, h as usize);
-        let l1 = newton_metrics::l1_depth(&f.depth, &r.depth);
-        eprintln!("frame {}: PSNR {psnr:.2} dB, SSIM {ssim:.4}, L1 depth {}", f.index, l1.map_or("absent".into(), |v| format!("{v:.4} m")));
-        let stem = a.out.join(format!("{:04}", f.index));
-        save_rgb(&stem.with_file_name(format!("{:04}_render.png", f.index)), w, h, rgb)?;
-        save_rgb(&stem.with_file_name(format!("{:04}_gt.png", f.index)), w, h, f.rgb.clone())?;
-        save_depth(&stem.with_file_name(format!("{:04}_depth_render.png", f.index)), w, h, &r.depth)?;
-        save_depth(&stem.with_file_name(format!("{:04}_depth_gt.png", f.index)), w, h, &f.depth)?;
-        p += psnr;
-        s += ssim;
-        if let Some(v) = l1 {
-            l += v;
-            nl += 1;
+}
+
+/// What the training and evaluation need besides the trainer.
+struct Run<'a> {
+    a: &'a FitArgs,
+    train: &'a [&'a Frame],
+    test: &'a [&'a Frame],
+    holdout: &'a [u64],
+    iters_target: u64,
+    config: &'a TrainConfig,
+}
+
+impl Run<'_> {
+    /// Trains, renders the held-out frames and reports; `check` is asked
+    /// after the renders whether the backend met an error.
+    fn go<B: Backend>(&self, mut trainer: Trainer<B>, device: Option<String>, check: impl Fn(&B) -> Result<()>) -> Result<i32> {
+        let (a, config) = (self.a, self.config);
+        let pose_of = |f: &Frame| f.gt_pose.with_context(|| format!("frame {} ({}) has no pose: fit needs posed frames", f.index, f.source));
+        let iters_target = self.iters_target;
+        eprintln!(
+            "fitting one field ({} profile, {} parameters, {:?} backend) on {} frames, holding out {:?}; samples {:.2}..{:.1} m",
+            a.profile,
+            trainer.field.param_count(),
+            a.backend,
+            self.train.len(),
+            self.holdout,
+            config.pass.sampler.near,
+            config.pass.sampler.far
+        );
+        let bar = indicatif::ProgressBar::new(if iters_target == u64::MAX { 0 } else { iters_target });
+        let t0 = Instant::now();
+        let mut samples = 0usize;
+        let mut last_loss = f64::NAN;
+        while trainer.iteration() < iters_target && a.seconds.is_none_or(|s| t0.elapsed().as_secs_f64() < s) {
+            let s = trainer.step()?;
+            samples += s.samples;
+            last_loss = s.total;
+            bar.inc(1);
+            if trainer.iteration().is_multiple_of(50) {
+                bar.set_message(format!("loss {last_loss:.4}"));
+            }
         }
+        bar.finish_and_clear();
+        let seconds = t0.elapsed().as_secs_f64();
+        eprintln!("{} iterations in {seconds:.1} s ({:.2e} samples/s), final loss {last_loss:.4}", trainer.iteration(), samples as f64 / seconds);
+        std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+        let (mut p, mut s, mut l, mut nl) = (0.0, 0.0, 0.0, 0usize);
+        for f in self.test {
+            let r = trainer.render_view(&f.camera, &pose_of(f)?);
+            check(trainer.backend())?;
+            let rgb = to_u8(&r.rgb);
+            let (w, h) = (f.camera.width, f.camera.height);
+            let psnr = newton_metrics::psnr(&f.rgb, &rgb);
+            let ssim = newton_metrics::ssim(&f.rgb, &rgb, w as usize, h as usize);
+            let l1 = newton_metrics::l1_depth(&f.depth, &r.depth);
+            eprintln!("frame {}: PSNR {psnr:.2} dB, SSIM {ssim:.4}, L1 depth {}", f.index, l1.map_or("absent".into(), |v| format!("{v:.4} m")));
+            let stem = a.out.join(format!("{:04}", f.index));
+            save_rgb(&stem.with_file_name(format!("{:04}_render.png", f.index)), w, h, rgb)?;
+            save_rgb(&stem.with_file_name(format!("{:04}_gt.png", f.index)), w, h, f.rgb.clone())?;
+            save_depth(&stem.with_file_name(format!("{:04}_depth_render.png", f.index)), w, h, &r.depth)?;
+            save_depth(&stem.with_file_name(format!("{:04}_depth_gt.png", f.index)), w, h, &f.depth)?;
+            p += psnr;
+            s += ssim;
+            if let Some(v) = l1 {
+                l += v;
+                nl += 1;
+            }
+        }
+        let n = self.test.len() as f64;
+        let summary = FitSummary {
+            psnr: p / n,
+            ssim: s / n,
+            l1_depth: (nl > 0).then(|| l / nl as f64),
+            lpips: None,
+            profile: a.profile.clone(),
+            backend: format!("{:?}", a.backend).to_lowercase(),
+            device,
+            iterations: trainer.iteration(),
+            seconds,
+            samples_per_s: samples as f64 / seconds,
+            train_frames: self.train.len(),
+            holdout_frames: self.holdout.to_vec(),
+        };
+        eprintln!("held-out mean: PSNR {:.2} dB, SSIM {:.4}; LPIPS absent (no AlexNet weights)", summary.psnr, summary.ssim);
+        if a.json {
+            println!("{}", serde_json::to_string(&summary)?);
+        }
+        Ok(0)
     }
-    let n = test.len() as f64;
-    let summary = FitSummary {
-        psnr: p / n,
-        ssim: s / n,
-        l1_depth: (nl > 0).then(|| l / nl as f64),
-        lpips: None,
-        profile: a.profile.clone(),
-        iterations: trainer.iteration(),
-        seconds,
-        samples_per_s: samples as f64 / seconds,
-        train_frames: train.len(),
-        holdout_frames: holdout,
-    };
-    eprintln!("held-out mean: PSNR {:.2} dB, SSIM {:.4}; LPIPS absent (no AlexNet weights)", summary.psnr, summary.ssim);
-    if a.json {
-        println!("{}", serde_json::to_string(&summary)?);
-    }
-    Ok(0)
 }

@@ -68,6 +68,27 @@ impl GpuAdam {
         })
     }
 
+    /// Forgets the steps taken (the caller zeroes the moments and row step
+    /// counts).
+    pub fn reset(&mut self, config: AdamConfig) {
+        self.config = config;
+        self.step = 0;
+        self.correction.clear();
+    }
+
+    /// Changes the configuration, keeping the step count; new β's
+    /// recompute the bias corrections of the steps so far.
+    pub fn set_config(&mut self, gpu: &Gpu, config: AdamConfig) {
+        let betas_changed = config.beta1 != self.config.beta1 || config.beta2 != self.config.beta2;
+        self.config = config;
+        if betas_changed && !self.correction.is_empty() {
+            let c = &self.config;
+            self.correction = (1..=self.correction.len()).map(|k| (1.0 - c.beta2.powf(k as f64)).sqrt() / (1.0 - c.beta1.powf(k as f64))).collect();
+            let all: Vec<f32> = self.correction.iter().map(|&v| v as f32).collect();
+            gpu.write_f32(&self.table, 0, &all);
+        }
+    }
+
     /// Starts an iteration: advances the step count and returns its rates
     /// (the schedule of `Adam::step`).
     pub fn begin_step(&mut self, gpu: &Gpu) -> StepRates {

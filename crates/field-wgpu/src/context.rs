@@ -24,7 +24,9 @@ const MAX_GROUPS: u64 = 65_535;
 /// grid of workgroups (one dimension holds at most 65535 of them).
 const PRELUDE: &str = include_str!("shaders/prelude.wgsl");
 
-/// An open device and its queue.
+/// An open device and its queue. Cloning shares the device (wgpu's
+/// handles are reference-counted), so several fields can use one.
+#[derive(Clone)]
 pub struct Gpu {
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
@@ -162,10 +164,18 @@ impl Gpu {
 
     /// Reads the first `n` 32-bit values of `buffer` (waits for the queue).
     fn read_words(&self, buffer: &wgpu::Buffer, n: usize) -> Result<Vec<u32>, GpuError> {
-        if n == 0 {
-            return Ok(Vec::new());
+        let mut all = self.read_many(&[(buffer, n)])?;
+        Ok(all.pop().unwrap_or_default())
+    }
+
+    /// Reads the first `n` 32-bit values of each buffer through one staging
+    /// buffer and one wait (a read-back costs a round trip to the device).
+    pub fn read_many(&self, reads: &[(&wgpu::Buffer, usize)]) -> Result<Vec<Vec<u32>>, GpuError> {
+        let total: usize = reads.iter().map(|r| r.1).sum();
+        if total == 0 {
+            return Ok(reads.iter().map(|_| Vec::new()).collect());
         }
-        let size = 4 * n as u64;
+        let size = 4 * total as u64;
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("read-back"),
             size,
@@ -173,7 +183,13 @@ impl Gpu {
             mapped_at_creation: false,
         });
         let mut enc = self.encoder();
-        enc.copy_buffer_to_buffer(buffer, 0, &staging, 0, size);
+        let mut at = 0u64;
+        for &(buffer, n) in reads {
+            if n > 0 {
+                enc.copy_buffer_to_buffer(buffer, 0, &staging, at, 4 * n as u64);
+                at += 4 * n as u64;
+            }
+        }
         self.submit(enc)?;
         let (tx, rx) = mpsc::channel();
         staging.map_async(wgpu::MapMode::Read, .., move |r| {
@@ -184,7 +200,14 @@ impl Gpu {
         rx.recv().map_err(|e| GpuError::Wgpu(format!("read-back: {e}")))?.map_err(|e| GpuError::Wgpu(format!("read-back: {e}")))?;
         let out = {
             let view = staging.get_mapped_range(..).map_err(|e| GpuError::Wgpu(format!("read-back: {e}")))?;
-            bytemuck::cast_slice::<u8, u32>(&view).to_vec()
+            let words = bytemuck::cast_slice::<u8, u32>(&view);
+            let mut out = Vec::with_capacity(reads.len());
+            let mut at = 0;
+            for &(_, n) in reads {
+                out.push(words[at..at + n].to_vec());
+                at += n;
+            }
+            out
         };
         staging.unmap();
         Ok(out)

@@ -1,15 +1,21 @@
-//! One field trained on the GPU: [`WgpuField`] keeps a field's parameters,
-//! gradients and Adam state on the device and runs the training iteration
-//! of `Field::loss_and_grad` + `Adam::step` for the RGB (MSE) and depth
-//! (L1) losses: hash encoding, density network, σ and the colour input,
-//! colour network, volume rendering, losses, and every backward, then the
-//! optimiser, in one submission.
+//! One field trained and rendered on the GPU: [`WgpuField`] keeps a
+//! field's parameters, gradients and Adam state on the device and runs the
+//! training iteration of `Field::loss_and_grad` + `Adam::step` for the RGB
+//! (MSE), depth (L1) and distortion losses: hash encoding, density
+//! network, σ and the colour input, colour network, volume rendering,
+//! losses, and every backward, then the optimiser, in one submission; it
+//! can also fold the batch's weights into the occupancy statistic
+//! (`FieldGrads::cell_max`), and render rays without training
+//! ([`WgpuField::render`], `Field::render_occupied`'s values).
 //!
-//! What it does not do yet: the distortion and proposal losses, the
-//! proposal network and occupancy skipping (a field with a proposal, or a
-//! non-zero `distortion_weight`, is refused), and sampling on the device:
-//! the samples' positions come from the host ([`sample_rays`], the CPU
-//! sampler's own code, so the GPU trains on exactly the CPU's samples).
+//! What it does not do yet: the proposal network and its loss (a field
+//! with one is refused), and sampling training rays on the device: the
+//! training samples' positions come from the host ([`sample_rays`], the
+//! CPU sampler's own code, so the GPU trains on exactly the CPU's samples).
+//! Rendering samples on the device (every ray shares the same bins); with
+//! an occupancy grid it evaluates every sample and gives those in empty
+//! cells `σ = 0` (the same values as skipping them; no compaction yet, so
+//! no time is saved).
 //!
 //! Summation orders follow the CPU: the MLP gradients are summed per
 //! chunk of `chunk_rays` rays and the chunks in order (as
@@ -17,23 +23,30 @@
 //! (sample, corner) order, the per-ray losses on the host in f64.
 
 use newton_field::loss::LossConfig;
+use newton_field::occupancy::CELLS;
 use newton_field::sampler::{midpoints, SamplerConfig};
 use newton_field::sphere::to_spherical;
-use newton_field::{AdamConfig, Field, LossStats, Rays};
+use newton_field::{AdamConfig, Field, LossStats, OccupancyGrid, Rays, RayOutput, Rendered};
 
 use crate::adam::{GpuAdam, Moments};
 use crate::context::{Gpu, Kernel, Params, WG};
 use crate::encoding::{Encoding, GpuGrid, SortScratch};
-use crate::loss::{valid_depth, Loss, LossScales, RAY_LOSS};
+use crate::fused::{fusable, FusedMlp};
+use crate::loss::{valid_depth, Distortion, Loss, LossScales, RAY_LOSS};
 use crate::mlp::{MlpBuffers, MlpKernels};
-use crate::render::{RaySamples, Render, RAY_GRAD, RAY_OUT};
+use crate::render::{occupancy_words, RaySamples, Render, RenderSamples, SampleBuffers, RAY_GRAD, RAY_OUT, SPHERE_WGSL};
 use crate::GpuError;
 
 const COLOR_INPUT: &str = include_str!("shaders/field_color_input.wgsl");
 const RAW_BACKWARD: &str = include_str!("shaders/field_raw_backward.wgsl");
+const CELL_MAX: &str = include_str!("shaders/cell_max.wgsl");
 
 /// Spherical-harmonic coefficients of the view direction.
 const SH_DIM: usize = newton_field::sh::SH_DIM;
+
+/// Samples per rendering chunk unless the device's buffer limit asks for
+/// fewer ([`WgpuField::render_chunk_samples`]).
+pub const RENDER_CHUNK_SAMPLES: usize = 1 << 18;
 
 /// The samples of a batch of rays: `samples` per ray, ray-major.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -46,6 +59,9 @@ pub struct SampleBatch {
     pub delta: Vec<f32>,
     /// `(θ, φ, u)` of each sample, 3 values per sample.
     pub coords: Vec<f32>,
+    /// The bins' edges in the sampler's normalised coordinate, `samples +
+    /// 1` per ray (the distortion loss's).
+    pub s_edges: Vec<f32>,
 }
 
 /// The samples `Field::loss_and_grad` takes for a field without a proposal
@@ -56,10 +72,18 @@ pub fn sample_rays(rays: &Rays<f32>, sampler: &SamplerConfig, jitter: Option<(u6
     sampler.validate()?;
     let n = sampler.samples;
     let b = rays.len().min(rays.dirs.len());
-    let mut out = SampleBatch { rays: b, samples: n, t: vec![0.0; b * n], delta: vec![0.0; b * n], coords: Vec::with_capacity(3 * b * n) };
-    let (mut s_edges, mut t_edges) = (vec![0.0f32; n + 1], vec![0.0f32; n + 1]);
+    let mut out = SampleBatch {
+        rays: b,
+        samples: n,
+        t: vec![0.0; b * n],
+        delta: vec![0.0; b * n],
+        coords: Vec::with_capacity(3 * b * n),
+        s_edges: vec![0.0; b * (n + 1)],
+    };
+    let mut t_edges = vec![0.0f32; n + 1];
     for j in 0..b {
-        sampler.bins(jitter.map(|(seed, it)| (seed, it, j as u64)), &mut s_edges, &mut t_edges);
+        let s_edges = &mut out.s_edges[j * (n + 1)..(j + 1) * (n + 1)];
+        sampler.bins(jitter.map(|(seed, it)| (seed, it, j as u64)), s_edges, &mut t_edges);
         let (tm, dl) = (&mut out.t[j * n..(j + 1) * n], &mut out.delta[j * n..(j + 1) * n]);
         midpoints(&t_edges, tm, dl);
         let (o, d) = (rays.origins[j], rays.dirs[j]);
@@ -77,6 +101,7 @@ struct Batch {
     coords: wgpu::Buffer,
     t: wgpu::Buffer,
     delta: wgpu::Buffer,
+    s_edges: wgpu::Buffer,
     dirs: wgpu::Buffer,
     target_rgb: wgpu::Buffer,
     target_depth: wgpu::Buffer,
@@ -89,6 +114,8 @@ struct Batch {
     ray_out: wgpu::Buffer,
     ray_grad: wgpu::Buffer,
     ray_loss: wgpu::Buffer,
+    ray_dist: wgpu::Buffer,
+    d_w: wgpu::Buffer,
     d_sigma: wgpu::Buffer,
     d_rgb: wgpu::Buffer,
     d_col_in: wgpu::Buffer,
@@ -106,6 +133,7 @@ impl Batch {
             coords: gpu.zeros("coords", 3 * s),
             t: gpu.zeros("t", s),
             delta: gpu.zeros("delta", s),
+            s_edges: gpu.zeros("s edges", rays * (samples + 1)),
             dirs: gpu.zeros("dirs", 3 * rays),
             target_rgb: gpu.zeros("target rgb", 3 * rays),
             target_depth: gpu.zeros("target depth", rays),
@@ -118,11 +146,69 @@ impl Batch {
             ray_out: gpu.zeros("ray out", rays * RAY_OUT),
             ray_grad: gpu.zeros("ray grad", rays * RAY_GRAD),
             ray_loss: gpu.zeros("ray loss", rays * RAY_LOSS),
+            ray_dist: gpu.zeros("ray distortion", rays),
+            d_w: gpu.zeros("d weights", s),
             d_sigma: gpu.zeros("d sigma", s),
             d_rgb: gpu.zeros("d rgb", 3 * s),
             d_col_in: gpu.zeros("d colour input", s * cin),
             d_raw: gpu.zeros("d raw", s * dout),
             d_enc: gpu.zeros("d encoding", s * e),
+        }
+    }
+}
+
+/// Rendering's device buffers: the whole call's rays and outputs, and one
+/// chunk's samples.
+struct RenderBatch {
+    /// Rays the ray buffers hold.
+    rays: usize,
+    /// Bins the bin buffers hold.
+    bins: usize,
+    /// Samples a chunk may have.
+    samples: usize,
+    origins: wgpu::Buffer,
+    dirs: wgpu::Buffer,
+    out: wgpu::Buffer,
+    t_bins: wgpu::Buffer,
+    delta_bins: wgpu::Buffer,
+    occupancy: wgpu::Buffer,
+    coords: wgpu::Buffer,
+    t: wgpu::Buffer,
+    delta: wgpu::Buffer,
+    keep: wgpu::Buffer,
+    enc: wgpu::Buffer,
+    dens: MlpBuffers,
+    sigma: wgpu::Buffer,
+    col_in: wgpu::Buffer,
+    col: MlpBuffers,
+    weights: wgpu::Buffer,
+    ray_out: wgpu::Buffer,
+}
+
+impl RenderBatch {
+    fn new(gpu: &Gpu, field: &FieldShape, rays: usize, bins: usize, samples: usize) -> RenderBatch {
+        RenderBatch {
+            rays,
+            bins,
+            samples,
+            origins: gpu.zeros("render origins", 3 * rays),
+            dirs: gpu.zeros("render dirs", 3 * rays),
+            out: gpu.zeros("render out", RAY_OUT * rays),
+            t_bins: gpu.zeros("render t bins", bins),
+            delta_bins: gpu.zeros("render delta bins", bins),
+            occupancy: gpu.zeros("occupancy", CELLS / 32),
+            coords: gpu.zeros("render coords", 3 * samples),
+            t: gpu.zeros("render t", samples),
+            delta: gpu.zeros("render delta", samples),
+            keep: gpu.zeros("render keep", samples),
+            enc: gpu.zeros("render encoding", samples * field.enc_dim),
+            dens: MlpBuffers::forward_only(gpu, &field.density, samples),
+            sigma: gpu.zeros("render sigma", samples),
+            col_in: gpu.zeros("render colour input", samples * (field.geo + SH_DIM)),
+            col: MlpBuffers::forward_only(gpu, &field.color, samples),
+            weights: gpu.zeros("render weights", samples),
+            // A chunk has at most one ray per sample.
+            ray_out: gpu.zeros("render ray out", RAY_OUT * samples),
         }
     }
 }
@@ -135,6 +221,14 @@ struct FieldShape {
     color: newton_field::mlp::MlpLayout,
 }
 
+impl FieldShape {
+    /// The most 32-bit values one sample needs in any one buffer.
+    fn widest(&self) -> usize {
+        let widest = |l: &newton_field::mlp::MlpLayout| l.layers.iter().map(|l| l.inputs.max(l.outputs)).max().unwrap_or(1);
+        self.enc_dim.max(self.geo + SH_DIM).max(widest(&self.density)).max(widest(&self.color)).max(3)
+    }
+}
+
 /// The gradient of the last [`WgpuField::loss_and_grad`], read back.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Gradients {
@@ -145,12 +239,36 @@ pub struct Gradients {
     pub color: Vec<f32>,
 }
 
+/// What [`WgpuField::train_step_with`] reads back besides the losses (in
+/// the same round trip).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Readback {
+    /// The batch's largest weight per occupancy cell.
+    pub cell_max: bool,
+    /// The parameters after the step (then [`WgpuField::host`] is
+    /// current).
+    pub params: bool,
+}
+
+/// The result of [`WgpuField::train_step_with`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepOutput {
+    pub stats: LossStats,
+    /// `FieldGrads::cell_max` of the batch (`CELLS` values), if asked for.
+    pub cell_max: Option<Vec<f32>>,
+}
+
 /// A field's parameters, gradients and optimiser state on the device.
 pub struct WgpuField {
     pub gpu: Gpu,
-    /// The host copy's configuration and layout (parameters as last
-    /// uploaded; [`WgpuField::download`] reads the current ones).
+    /// Samples per rendering chunk (bounded by the device's largest
+    /// storage binding).
+    pub render_chunk_samples: usize,
+    /// The host copy: configuration, layout, and the parameters as last
+    /// uploaded or read back ([`WgpuField::host`] says whether they are
+    /// current).
     host: Field<f32>,
+    synced: bool,
     shape: FieldShape,
     grid: GpuGrid,
     table: wgpu::Buffer,
@@ -167,21 +285,38 @@ pub struct WgpuField {
     adam: GpuAdam,
     encoding: Encoding,
     mlp: MlpKernels,
+    /// The networks' generated forward and backward kernels, where their
+    /// shapes allow.
+    fused_density: Option<FusedMlp>,
+    fused_color: Option<FusedMlp>,
     render: Render,
+    render_samples: RenderSamples,
     loss: Loss,
+    distortion: Distortion,
     color_input: Kernel,
     raw_backward: Kernel,
+    cell_max: Kernel,
+    cells: wgpu::Buffer,
+    /// Fills the colour input's mask binding when nothing is masked.
+    no_mask: wgpu::Buffer,
     sort: SortScratch,
     batch: Option<Batch>,
+    render_batch: Option<RenderBatch>,
+}
+
+/// Refuses what the device path lacks.
+fn check_field(field: &Field<f32>) -> Result<(), GpuError> {
+    if field.proposal.is_some() {
+        return Err(GpuError::InvalidInput("the wgpu field has no proposal network yet; use a field without one (FieldConfig::proposal = None)".into()));
+    }
+    Ok(())
 }
 
 impl WgpuField {
     /// Uploads `field` (which must have no proposal network) with fresh
     /// Adam state.
     pub fn new(gpu: Gpu, field: &Field<f32>, adam: AdamConfig) -> Result<WgpuField, GpuError> {
-        if field.proposal.is_some() {
-            return Err(GpuError::InvalidInput("the wgpu field has no proposal network yet; use a field without one".into()));
-        }
+        check_field(field)?;
         let shape = FieldShape {
             enc_dim: field.grid.output_dim(),
             geo: field.config.geo_features,
@@ -191,6 +326,8 @@ impl WgpuField {
         let grid = GpuGrid::new(&gpu, &field.grid)?;
         let rows = field.grid.total_rows;
         let max_rows = field.grid.levels.iter().map(|l| l.rows).max().unwrap_or(1);
+        let binding = gpu.limits.max_storage_buffer_binding_size.min(gpu.limits.max_buffer_size);
+        let render_chunk_samples = ((binding / (4 * shape.widest() as u64)) as usize).clamp(1, RENDER_CHUNK_SAMPLES);
         Ok(WgpuField {
             table: gpu.upload_f32("table", &field.table),
             density: gpu.upload_f32("density params", &field.density.params),
@@ -206,13 +343,23 @@ impl WgpuField {
             adam: GpuAdam::new(&gpu, adam)?,
             encoding: Encoding::new(&gpu)?,
             mlp: MlpKernels::new(&gpu)?,
+            fused_density: if fusable(&shape.density) { Some(FusedMlp::new(&gpu, &shape.density)?) } else { None },
+            fused_color: if fusable(&shape.color) { Some(FusedMlp::new(&gpu, &shape.color)?) } else { None },
             render: Render::new(&gpu)?,
+            render_samples: RenderSamples::new(&gpu)?,
             loss: Loss::new(&gpu)?,
+            distortion: Distortion::new(&gpu)?,
             color_input: Kernel::new(&gpu, "field_color_input", COLOR_INPUT, "main", WG)?,
             raw_backward: Kernel::new(&gpu, "field_raw_backward", RAW_BACKWARD, "main", WG)?,
+            cell_max: Kernel::new(&gpu, "cell_max", &format!("{SPHERE_WGSL}\n{CELL_MAX}"), "main", WG)?,
+            cells: gpu.zeros("cell max", CELLS),
+            no_mask: gpu.zeros("no mask", 1),
             sort: SortScratch::new(&gpu, 1, max_rows),
             batch: None,
+            render_batch: None,
+            render_chunk_samples,
             host: field.clone(),
+            synced: true,
             shape,
             grid,
             gpu,
@@ -224,16 +371,71 @@ impl WgpuField {
         self.adam.step
     }
 
-    /// Adds the gradient of the RGB + depth loss of `rays` at `samples`
-    /// (from [`sample_rays`]) to the device's gradient buffers, and returns
-    /// the losses as `Field::loss_and_grad` does (distortion and proposal
-    /// 0). `chunk_rays` sets the MLP gradients' reduction chunks (the CPU's
+    /// The optimiser's configuration.
+    pub fn adam_config(&self) -> &AdamConfig {
+        &self.adam.config
+    }
+
+    /// The field as on the device, when the host copy is current (after
+    /// [`WgpuField::new`], [`WgpuField::set_params`] or a step that read
+    /// the parameters back); `None` after a step that did not.
+    pub fn host(&self) -> Option<&Field<f32>> {
+        self.synced.then_some(&self.host)
+    }
+
+    /// Whether `field` has this one's configuration (the same buffers fit).
+    pub fn same_shape(&self, field: &Field<f32>) -> bool {
+        field.config == self.host.config && field.grid == self.host.grid && field.density.layout == self.host.density.layout && field.color.layout == self.host.color.layout
+    }
+
+    /// Replaces the parameters by `field`'s (same configuration), keeping
+    /// the optimiser state.
+    pub fn set_params(&mut self, field: &Field<f32>) -> Result<(), GpuError> {
+        check_field(field)?;
+        if !self.same_shape(field) {
+            return Err(GpuError::InvalidInput("set_params: the field's configuration differs from the device's".into()));
+        }
+        self.gpu.write_f32(&self.table, 0, &field.table);
+        self.gpu.write_f32(&self.density, 0, &field.density.params);
+        self.gpu.write_f32(&self.color, 0, &field.color.params);
+        self.host.clone_from(field);
+        self.synced = true;
+        Ok(())
+    }
+
+    /// Fresh optimiser state (zero moments and step counts) with `config`;
+    /// any accumulated gradient is dropped.
+    pub fn reset_optimizer(&mut self, config: AdamConfig) -> Result<(), GpuError> {
+        let mut enc = self.gpu.encoder();
+        for b in [&self.m_table.m, &self.m_table.v, &self.m_density.m, &self.m_density.v, &self.m_color.m, &self.m_color.v] {
+            enc.clear_buffer(b, 0, None);
+        }
+        for b in [&self.g_table, &self.g_density, &self.g_color, &self.touched, &self.row_steps] {
+            enc.clear_buffer(b, 0, None);
+        }
+        self.gpu.submit(enc)?;
+        self.adam.reset(config);
+        Ok(())
+    }
+
+    /// Changes the optimiser's configuration (learning-rate schedule,
+    /// β's, ε), keeping its state.
+    pub fn set_adam_config(&mut self, config: AdamConfig) {
+        if config != self.adam.config {
+            self.adam.set_config(&self.gpu, config);
+        }
+    }
+
+    /// Adds the gradient of the RGB + depth + distortion loss of `rays` at
+    /// `samples` (from [`sample_rays`]) to the device's gradient buffers,
+    /// and returns the losses as `Field::loss_and_grad` does (proposal 0).
+    /// `chunk_rays` sets the MLP gradients' reduction chunks (the CPU's
     /// `PassConfig::chunk_rays`, for the same summation order).
     pub fn loss_and_grad(&mut self, rays: &Rays<f32>, samples: &SampleBatch, loss: &LossConfig, chunk_rays: usize) -> Result<LossStats, GpuError> {
         let mut enc = self.gpu.encoder();
-        let (depth_rays, depth_weight) = self.record_loss_and_grad(&mut enc, rays, samples, loss, chunk_rays)?;
+        let depth_rays = self.record_loss_and_grad(&mut enc, rays, samples, loss, chunk_rays, false)?;
         self.gpu.submit(enc)?;
-        self.stats(samples, depth_rays, depth_weight)
+        Ok(self.read_step(samples, depth_rays, loss, Readback::default())?.stats)
     }
 
     /// Applies the accumulated gradient (Adam, lazy on the table) and
@@ -241,17 +443,25 @@ impl WgpuField {
     pub fn step(&mut self) -> Result<(), GpuError> {
         let mut enc = self.gpu.encoder();
         self.record_step(&mut enc)?;
+        self.synced = false;
         self.gpu.submit(enc)
     }
 
     /// [`WgpuField::loss_and_grad`] then [`WgpuField::step`], in one
     /// submission.
     pub fn train_step(&mut self, rays: &Rays<f32>, samples: &SampleBatch, loss: &LossConfig, chunk_rays: usize) -> Result<LossStats, GpuError> {
+        Ok(self.train_step_with(rays, samples, loss, chunk_rays, Readback::default())?.stats)
+    }
+
+    /// [`WgpuField::train_step`], also reading back what `read` asks for
+    /// (in the losses' round trip).
+    pub fn train_step_with(&mut self, rays: &Rays<f32>, samples: &SampleBatch, loss: &LossConfig, chunk_rays: usize, read: Readback) -> Result<StepOutput, GpuError> {
         let mut enc = self.gpu.encoder();
-        let (depth_rays, depth_weight) = self.record_loss_and_grad(&mut enc, rays, samples, loss, chunk_rays)?;
+        let depth_rays = self.record_loss_and_grad(&mut enc, rays, samples, loss, chunk_rays, read.cell_max)?;
         self.record_step(&mut enc)?;
+        self.synced = false;
         self.gpu.submit(enc)?;
-        self.stats(samples, depth_rays, depth_weight)
+        self.read_step(samples, depth_rays, loss, read)
     }
 
     fn record_step(&mut self, enc: &mut wgpu::CommandEncoder) -> Result<(), GpuError> {
@@ -262,9 +472,9 @@ impl WgpuField {
         self.adam.record_dense(&self.gpu, enc, rates, &self.color, &self.m_color, &self.g_color)
     }
 
-    /// Records the whole forward and backward; returns the count of rays
-    /// with a valid depth and the depth weight, for the statistics.
-    fn record_loss_and_grad(&mut self, enc: &mut wgpu::CommandEncoder, rays: &Rays<f32>, samples: &SampleBatch, loss: &LossConfig, chunk_rays: usize) -> Result<(usize, f64), GpuError> {
+    /// Records the whole forward and backward (and, if `cells`, the
+    /// occupancy statistic); returns the count of rays with a valid depth.
+    fn record_loss_and_grad(&mut self, enc: &mut wgpu::CommandEncoder, rays: &Rays<f32>, samples: &SampleBatch, loss: &LossConfig, chunk_rays: usize, cells: bool) -> Result<usize, GpuError> {
         let b = rays.len();
         let n = samples.samples;
         if b == 0 || rays.dirs.len() != b || rays.rgb.len() != b || rays.depth.len() != b {
@@ -276,11 +486,8 @@ impl WgpuField {
                 rays.depth.len()
             )));
         }
-        if samples.rays != b || n == 0 || samples.t.len() != b * n || samples.delta.len() != b * n || samples.coords.len() != 3 * b * n {
+        if samples.rays != b || n == 0 || samples.t.len() != b * n || samples.delta.len() != b * n || samples.coords.len() != 3 * b * n || samples.s_edges.len() != b * (n + 1) {
             return Err(GpuError::InvalidInput(format!("samples: {} rays × {} samples do not match {b} rays", samples.rays, n)));
-        }
-        if loss.distortion_weight != 0.0 {
-            return Err(GpuError::InvalidInput("the wgpu field has no distortion loss yet; set distortion_weight = 0".into()));
         }
         let s = b * n;
         let gpu = &self.gpu;
@@ -293,58 +500,176 @@ impl WgpuField {
         gpu.write_f32(&bt.coords, 0, &samples.coords);
         gpu.write_f32(&bt.t, 0, &samples.t);
         gpu.write_f32(&bt.delta, 0, &samples.delta);
+        gpu.write_f32(&bt.s_edges, 0, &samples.s_edges);
         gpu.write_f32(&bt.dirs, 0, &rays.dirs.concat());
         gpu.write_f32(&bt.target_rgb, 0, &rays.rgb.concat());
         gpu.write_f32(&bt.target_depth, 0, &rays.depth);
         let depth_rays = rays.depth.iter().filter(|&&d| valid_depth(d)).count();
         let scales = LossScales::for_batch(b, depth_rays, loss.depth_weight);
+        let dist_scale = (loss.distortion_weight / b as f64) as f32;
         let bg = loss.background.map(|v| v as f32);
         let sh = &self.shape;
         // Forward.
         self.encoding.record_forward(gpu, enc, &self.grid, &self.table, &bt.coords, &bt.enc, s)?;
-        self.mlp.record_forward(gpu, enc, &sh.density, &self.density, &bt.enc, s, &bt.dens)?;
+        match &self.fused_density {
+            Some(f) => f.record_forward(gpu, enc, &self.density, &bt.enc, s, &bt.dens)?,
+            None => self.mlp.record_forward(gpu, enc, &sh.density, &self.density, &bt.enc, s, &bt.dens)?,
+        }
         let raw = bt.dens.output().ok_or_else(|| GpuError::InvalidInput("density network without layers".into()))?;
-        let p = Params::new().n(s)?.n(n)?.n(sh.geo)?;
-        self.color_input.record(gpu, enc, &p, &[raw, &bt.dirs, &bt.sigma, &bt.col_in], s as u64)?;
-        self.mlp.record_forward(gpu, enc, &sh.color, &self.color, &bt.col_in, s, &bt.col)?;
+        let p = Params::new().n(s)?.n(n)?.n(sh.geo)?.u(0).u(0);
+        self.color_input.record(gpu, enc, &p, &[raw, &bt.dirs, &bt.sigma, &bt.col_in, &self.no_mask], s as u64)?;
+        match &self.fused_color {
+            Some(f) => f.record_forward(gpu, enc, &self.color, &bt.col_in, s, &bt.col)?,
+            None => self.mlp.record_forward(gpu, enc, &sh.color, &self.color, &bt.col_in, s, &bt.col)?,
+        }
         let rgb = bt.col.output().ok_or_else(|| GpuError::InvalidInput("colour network without layers".into()))?;
         let rs = RaySamples { rays: b, samples: n, sigma: &bt.sigma, rgb, t: &bt.t, delta: &bt.delta };
         self.render.record_forward(gpu, enc, &rs, bg, &bt.weights, &bt.ray_out)?;
         self.loss.record(gpu, enc, b, scales, &bt.ray_out, &bt.target_rgb, &bt.target_depth, &bt.ray_grad, &bt.ray_loss)?;
+        self.distortion.record(gpu, enc, b, n, dist_scale, &bt.weights, &bt.s_edges, &bt.d_w, &bt.ray_dist)?;
+        if cells {
+            enc.clear_buffer(&self.cells, 0, None);
+            self.cell_max.record(gpu, enc, &Params::new().n(s)?, &[&bt.coords, &bt.weights, &self.cells], s as u64)?;
+        }
         // Backward.
-        self.render.record_backward(gpu, enc, &rs, bg, &bt.weights, &bt.ray_grad, None, &bt.d_sigma, &bt.d_rgb)?;
+        self.render.record_backward(gpu, enc, &rs, bg, &bt.weights, &bt.ray_grad, Some(&bt.d_w), &bt.d_sigma, &bt.d_rgb)?;
         self.mlp.chunk = chunk_rays.max(1) * n;
-        self.mlp.record_backward(gpu, enc, &sh.color, &self.color, &bt.col_in, s, &mut bt.col, &bt.d_rgb, Some(&bt.d_col_in), &self.g_color)?;
+        match &self.fused_color {
+            Some(f) => f.record_backward(gpu, enc, &self.mlp, &self.color, &bt.col_in, s, &mut bt.col, &bt.d_rgb, Some(&bt.d_col_in), &self.g_color)?,
+            None => self.mlp.record_backward(gpu, enc, &sh.color, &self.color, &bt.col_in, s, &mut bt.col, &bt.d_rgb, Some(&bt.d_col_in), &self.g_color)?,
+        }
         let p = Params::new().n(s)?.n(sh.geo)?;
         self.raw_backward.record(gpu, enc, &p, &[&bt.d_sigma, &bt.sigma, &bt.d_col_in, &bt.d_raw], s as u64)?;
-        self.mlp.record_backward(gpu, enc, &sh.density, &self.density, &bt.enc, s, &mut bt.dens, &bt.d_raw, Some(&bt.d_enc), &self.g_density)?;
+        match &self.fused_density {
+            Some(f) => f.record_backward(gpu, enc, &self.mlp, &self.density, &bt.enc, s, &mut bt.dens, &bt.d_raw, Some(&bt.d_enc), &self.g_density)?,
+            None => self.mlp.record_backward(gpu, enc, &sh.density, &self.density, &bt.enc, s, &mut bt.dens, &bt.d_raw, Some(&bt.d_enc), &self.g_density)?,
+        }
         self.encoding.record_backward(gpu, enc, &self.grid, &bt.coords, &bt.d_enc, s, &self.g_table, &self.touched, &mut self.sort)?;
-        Ok((depth_rays, loss.depth_weight))
+        Ok(depth_rays)
     }
 
-    fn stats(&self, samples: &SampleBatch, depth_rays: usize, depth_weight: f64) -> Result<LossStats, GpuError> {
+    /// Reads the losses (and what `read` asks for) in one round trip.
+    fn read_step(&mut self, samples: &SampleBatch, depth_rays: usize, loss: &LossConfig, read: Readback) -> Result<StepOutput, GpuError> {
         let b = samples.rays;
         let Some(bt) = self.batch.as_ref() else {
             return Err(GpuError::InvalidInput("no batch has run".into()));
         };
-        let per_ray = self.gpu.read_f32(&bt.ray_loss, b * RAY_LOSS)?;
+        let h = &self.host;
+        let mut reads = vec![(&bt.ray_loss, b * RAY_LOSS), (&bt.ray_dist, b)];
+        if read.cell_max {
+            reads.push((&self.cells, CELLS));
+        }
+        if read.params {
+            reads.extend([(&self.table, h.table.len()), (&self.density, h.density.params.len()), (&self.color, h.color.params.len())]);
+        }
+        let mut words = self.gpu.read_many(&reads)?.into_iter();
+        let mut next_f32 = || words.next().unwrap_or_default().into_iter().map(f32::from_bits).collect::<Vec<f32>>();
+        let per_ray = next_f32();
+        let per_ray_dist = next_f32();
+        let cell_max = read.cell_max.then(&mut next_f32);
+        if read.params {
+            self.host.table = next_f32();
+            self.host.density.params = next_f32();
+            self.host.color.params = next_f32();
+            self.synced = true;
+        }
         let (mut rgb_sq, mut depth_abs) = (0.0f64, 0.0f64);
         for r in per_ray.chunks_exact(RAY_LOSS) {
             rgb_sq += r[0] as f64;
             depth_abs += r[1] as f64;
         }
+        let dist: f64 = per_ray_dist.iter().map(|&v| v as f64).sum();
         let rgb_mse = rgb_sq / (3.0 * b as f64);
         let depth_l1 = if depth_rays > 0 { depth_abs / depth_rays as f64 } else { 0.0 };
-        Ok(LossStats {
-            total: rgb_mse + depth_weight * depth_l1,
+        let distortion = dist / b as f64;
+        let stats = LossStats {
+            total: rgb_mse + loss.depth_weight * depth_l1 + loss.distortion_weight * distortion,
             rgb_mse,
             depth_l1,
-            distortion: 0.0,
+            distortion,
             proposal: 0.0,
             rays: b,
             depth_rays,
             samples: b * samples.samples,
-        })
+        };
+        Ok(StepOutput { stats, cell_max })
+    }
+
+    /// Renders rays (anchor frame, unit directions) as
+    /// `Field::render_occupied` does: `sampler.samples` evenly spaced bins
+    /// per ray (no jitter), samples in cells `occupancy` marks empty taken
+    /// as empty. Every sample is evaluated (the networks run on skipped
+    /// samples too; their σ is then set to 0), so `samples_evaluated` is
+    /// `samples_total`.
+    pub fn render(&mut self, origins: &[[f32; 3]], dirs: &[[f32; 3]], sampler: &SamplerConfig, background: [f32; 3], occupancy: Option<&OccupancyGrid>) -> Result<Rendered<f32>, GpuError> {
+        sampler.validate()?;
+        let n = sampler.samples;
+        let b = origins.len().min(dirs.len());
+        if b == 0 {
+            return Ok(Rendered { rays: Vec::new(), samples_evaluated: 0, samples_total: 0 });
+        }
+        let (mut s_edges, mut t_edges) = (vec![0.0f32; n + 1], vec![0.0f32; n + 1]);
+        sampler.bins(None, &mut s_edges, &mut t_edges);
+        let (mut t_bins, mut delta_bins) = (vec![0.0f32; n], vec![0.0f32; n]);
+        midpoints(&t_edges, &mut t_bins, &mut delta_bins);
+        let masked = occupancy.is_some_and(|g| !g.is_full());
+        let chunk_rays = (self.render_chunk_samples / n).clamp(1, b);
+        let chunk_samples = chunk_rays * n;
+        let gpu = &self.gpu;
+        if self.render_batch.as_ref().is_none_or(|rb| rb.rays < b || rb.bins < n || rb.samples < chunk_samples) {
+            let (r0, n0, s0) = self.render_batch.as_ref().map_or((0, 0, 0), |rb| (rb.rays, rb.bins, rb.samples));
+            self.render_batch = Some(RenderBatch::new(gpu, &self.shape, b.max(r0), n.max(n0), chunk_samples.max(s0)));
+        }
+        let Some(rb) = self.render_batch.as_ref() else {
+            return Err(GpuError::InvalidInput("no render buffers".into()));
+        };
+        gpu.write_f32(&rb.origins, 0, &origins[..b].concat());
+        gpu.write_f32(&rb.dirs, 0, &dirs[..b].concat());
+        gpu.write_f32(&rb.t_bins, 0, &t_bins);
+        gpu.write_f32(&rb.delta_bins, 0, &delta_bins);
+        if let (true, Some(g)) = (masked, occupancy) {
+            gpu.write_u32(&rb.occupancy, 0, &occupancy_words(g));
+        }
+        let sh = &self.shape;
+        let raw = rb.dens.output().ok_or_else(|| GpuError::InvalidInput("density network without layers".into()))?;
+        let rgb = rb.col.output().ok_or_else(|| GpuError::InvalidInput("colour network without layers".into()))?;
+        let bufs = SampleBuffers {
+            origins: &rb.origins,
+            dirs: &rb.dirs,
+            t_bins: &rb.t_bins,
+            delta_bins: &rb.delta_bins,
+            occupancy: &rb.occupancy,
+            coords: &rb.coords,
+            t: &rb.t,
+            delta: &rb.delta,
+            keep: &rb.keep,
+        };
+        let mut enc = gpu.encoder();
+        let mut first = 0;
+        while first < b {
+            let r = chunk_rays.min(b - first);
+            let s = r * n;
+            self.render_samples.record(gpu, &mut enc, r, n, first, masked, &bufs)?;
+            self.encoding.record_forward(gpu, &mut enc, &self.grid, &self.table, &rb.coords, &rb.enc, s)?;
+            match &self.fused_density {
+                Some(f) => f.record_forward(gpu, &mut enc, &self.density, &rb.enc, s, &rb.dens)?,
+                None => self.mlp.record_forward(gpu, &mut enc, &sh.density, &self.density, &rb.enc, s, &rb.dens)?,
+            }
+            let p = Params::new().n(s)?.n(n)?.n(sh.geo)?.n(first)?.u(masked as u32);
+            self.color_input.record(gpu, &mut enc, &p, &[raw, &rb.dirs, &rb.sigma, &rb.col_in, &rb.keep], s as u64)?;
+            match &self.fused_color {
+                Some(f) => f.record_forward(gpu, &mut enc, &self.color, &rb.col_in, s, &rb.col)?,
+                None => self.mlp.record_forward(gpu, &mut enc, &sh.color, &self.color, &rb.col_in, s, &rb.col)?,
+            }
+            let rs = RaySamples { rays: r, samples: n, sigma: &rb.sigma, rgb, t: &rb.t, delta: &rb.delta };
+            self.render.record_forward(gpu, &mut enc, &rs, background, &rb.weights, &rb.ray_out)?;
+            enc.copy_buffer_to_buffer(&rb.ray_out, 0, &rb.out, (4 * RAY_OUT * first) as u64, (4 * RAY_OUT * r) as u64);
+            first += r;
+        }
+        gpu.submit(enc)?;
+        let out = gpu.read_f32(&rb.out, RAY_OUT * b)?;
+        let rays = out.chunks_exact(RAY_OUT).map(|o| RayOutput { rgb: [o[0], o[1], o[2]], depth: o[3], acc: o[4] }).collect();
+        Ok(Rendered { rays, samples_evaluated: b * n, samples_total: b * n })
     }
 
     /// The accumulated gradient (not cleared).
@@ -360,11 +685,27 @@ impl WgpuField {
 
     /// The current parameters as a CPU field.
     pub fn download(&self) -> Result<Field<f32>, GpuError> {
+        if self.synced {
+            return Ok(self.host.clone());
+        }
         let mut f = self.host.clone();
-        f.table = self.gpu.read_f32(&self.table, f.table.len())?;
-        f.density.params = self.gpu.read_f32(&self.density, f.density.params.len())?;
-        f.color.params = self.gpu.read_f32(&self.color, f.color.params.len())?;
+        let h = &self.host;
+        let mut words = self.gpu.read_many(&[(&self.table, h.table.len()), (&self.density, h.density.params.len()), (&self.color, h.color.params.len())])?.into_iter();
+        let mut next = || words.next().unwrap_or_default().into_iter().map(f32::from_bits).collect::<Vec<f32>>();
+        f.table = next();
+        f.density.params = next();
+        f.color.params = next();
         Ok(f)
+    }
+
+    /// Reads the parameters back into the host copy (then
+    /// [`WgpuField::host`] is current).
+    pub fn sync_host(&mut self) -> Result<&Field<f32>, GpuError> {
+        if !self.synced {
+            self.host = self.download()?;
+            self.synced = true;
+        }
+        Ok(&self.host)
     }
 
     /// Each table row's Adam step count.

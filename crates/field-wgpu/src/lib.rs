@@ -1,34 +1,49 @@
 //! The wgpu backend of NEWTON's neural field: WGSL compute kernels for the
-//! hash encoding, the MLP layers, volume rendering, the losses and Adam,
-//! each in its own `.wgsl` file under `src/shaders/`, and [`WgpuField`],
-//! which chains them into one training iteration. Every kernel mirrors a
-//! function of the CPU reference (`newton-field`) and is tested against it
-//! on fresh random inputs (`tests/`, test names contain `wgpu`); on machines
-//! without a GPU the tests run on Mesa's lavapipe Vulkan driver.
+//! hash encoding, the MLP layers, volume rendering, the losses (RGB, depth,
+//! distortion) and Adam, each in its own `.wgsl` file under
+//! `src/shaders/` (the fused MLP forward is generated per network shape,
+//! [`fused`]), [`WgpuField`], which chains them into one training
+//! iteration and renders rays, and [`WgpuBackend`], the
+//! `newton_field::Backend` that `Trainer` and `render_view_with` use. Every
+//! kernel mirrors a function of the CPU reference (`newton-field`) and is
+//! tested against it on fresh random inputs (`tests/`, test names contain
+//! `wgpu`); on machines without a GPU the tests run on Mesa's lavapipe
+//! Vulkan driver.
 //!
 //! The path here is the deterministic one: no float atomics anywhere, every
 //! reduction runs in a fixed order (the hash-table gradient by a stable
-//! radix sort of the (row, sample) pairs, see [`encoding`]), so two runs on
-//! the same device give the same bits. It must not know about messages,
-//! stages or the pipeline's configuration; it takes a field's parameters
-//! and batches of rays and returns parameters, gradients and losses.
+//! radix sort of the (row, sample) pairs, see [`encoding`]; the occupancy
+//! statistic by integer max on the weights' bits, which is exact), so two
+//! runs on the same device give the same bits. It must not know about
+//! messages, stages or the pipeline's configuration; it takes a field's
+//! parameters and batches of rays and returns parameters, gradients,
+//! losses and rendered rays.
 //!
-//! Not here yet: the distortion and proposal losses, the proposal network,
-//! sampling and occupancy skipping on the device, rendering without
-//! training, fused kernels (encoding + MLP, the ray marcher) and a fast
-//! non-deterministic path for live mode. The kernels are the plain ones
-//! (one invocation per output value); they are correct first.
+//! Not here yet: the proposal network and its loss (refused), sampling of
+//! training rays on the device (the host samples, with the CPU's own code),
+//! compaction of the samples an occupancy grid skips (rendering gives them
+//! σ = 0, the same values, but evaluates them), a fused backward and a
+//! fused encoding + MLP or ray-marching kernel, and a fast
+//! non-deterministic path for live mode. Apart from the fused MLP forward
+//! the kernels are the plain ones (one invocation per output value); they
+//! are correct first.
 
 pub mod adam;
+pub mod backend;
 pub mod context;
 pub mod encoding;
 pub mod field;
+pub mod fused;
 pub mod loss;
 pub mod mlp;
 pub mod render;
 
+pub use backend::{unsupported, WgpuBackend};
+/// The wgpu this crate is built on (for callers that record their own
+/// kernels with [`Kernel`]).
+pub use wgpu;
 pub use context::{Gpu, Kernel, Params};
-pub use field::{sample_rays, Gradients, SampleBatch, WgpuField};
+pub use field::{sample_rays, Gradients, Readback, SampleBatch, StepOutput, WgpuField};
 
 /// A trivial kernel (`out[i] = a[i] · scale + i`) for testing the plumbing.
 pub const FILL_WGSL: &str = include_str!("shaders/fill.wgsl");

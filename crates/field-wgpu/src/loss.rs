@@ -10,6 +10,7 @@ use crate::context::{Gpu, Kernel, Params, WG};
 use crate::GpuError;
 
 const LOSS: &str = include_str!("shaders/loss.wgsl");
+const DISTORTION: &str = include_str!("shaders/distortion.wgsl");
 
 /// Values per ray of the loss output: squared colour error, absolute depth
 /// error.
@@ -65,5 +66,36 @@ impl Loss {
     ) -> Result<(), GpuError> {
         let p = Params::new().n(rays)?.f(scales.rgb).f(scales.depth);
         self.kernel.record(gpu, enc, &p, &[out, target_rgb, target_depth, ray_grad, ray_loss], rays as u64)
+    }
+}
+
+/// The distortion loss (`distortion.wgsl`, `newton_field::loss::distortion`).
+pub struct Distortion {
+    kernel: Kernel,
+}
+
+impl Distortion {
+    pub fn new(gpu: &Gpu) -> Result<Distortion, GpuError> {
+        Ok(Distortion { kernel: Kernel::new(gpu, "distortion", DISTORTION, "main", WG)? })
+    }
+
+    /// From the weights (`samples` per ray) and the bins' edges in the
+    /// normalised coordinate (`samples + 1` per ray), writes `scale ·
+    /// ∂/∂w` to `d_weights` and each ray's unscaled value to `value`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        rays: usize,
+        samples: usize,
+        scale: f32,
+        weights: &wgpu::Buffer,
+        s_edges: &wgpu::Buffer,
+        d_weights: &wgpu::Buffer,
+        value: &wgpu::Buffer,
+    ) -> Result<(), GpuError> {
+        let p = Params::new().n(rays)?.n(samples)?.f(scale);
+        self.kernel.record(gpu, enc, &p, &[weights, s_edges, d_weights, value], rays as u64)
     }
 }

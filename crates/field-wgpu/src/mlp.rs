@@ -50,6 +50,11 @@ pub struct MlpBuffers {
     grad: [wgpu::Buffer; 2],
     partial: wgpu::Buffer,
     partial_len: usize,
+    /// Whether the backward's scratch is allocated.
+    backward: bool,
+    /// Per layer: ∂L/∂(pre-activation output), written by the fused
+    /// backward (`fused.rs`) for the weight gradients.
+    pub gs: Vec<wgpu::Buffer>,
 }
 
 impl MlpBuffers {
@@ -61,6 +66,22 @@ impl MlpBuffers {
             grad: [gpu.zeros("mlp grad a", capacity * widest), gpu.zeros("mlp grad b", capacity * widest)],
             partial: gpu.zeros("mlp partial", 1),
             partial_len: 1,
+            backward: true,
+            gs: layout.layers.iter().map(|l| gpu.zeros("mlp layer grad", capacity * l.outputs)).collect(),
+        }
+    }
+
+    /// Activations only, for forward passes (rendering): the backward's
+    /// scratch is left empty.
+    pub fn forward_only(gpu: &Gpu, layout: &MlpLayout, capacity: usize) -> MlpBuffers {
+        MlpBuffers {
+            capacity,
+            outs: layout.layers.iter().map(|l| gpu.zeros("mlp layer out", capacity * l.outputs)).collect(),
+            grad: [gpu.zeros("mlp grad a", 1), gpu.zeros("mlp grad b", 1)],
+            partial: gpu.zeros("mlp partial", 1),
+            partial_len: 1,
+            backward: false,
+            gs: Vec::new(),
         }
     }
 
@@ -134,16 +155,13 @@ impl MlpKernels {
         dparams: &wgpu::Buffer,
     ) -> Result<(), GpuError> {
         check_capacity(bufs, n)?;
+        if !bufs.backward {
+            return Err(GpuError::InvalidInput("mlp buffers made by MlpBuffers::forward_only have no backward scratch".into()));
+        }
         if layout.layers.is_empty() || n == 0 {
             return Ok(());
         }
-        let chunk = if self.chunk == 0 { n } else { self.chunk.min(n) };
-        let chunks = n.div_ceil(chunk);
-        let most = layout.layers.iter().map(|l| l.param_count()).max().unwrap_or(1);
-        if chunks * most > bufs.partial_len {
-            bufs.partial_len = chunks * most;
-            bufs.partial = gpu.zeros("mlp partial", bufs.partial_len);
-        }
+        self.ensure_partial(gpu, layout, n, bufs);
         let last = layout.layers.len() - 1;
         let out = layout.layers[last].outputs;
         let p = Params::new().n(n * out)?.u(act_code(layout.output));
@@ -154,10 +172,7 @@ impl MlpKernels {
             let off = layout.offset(k);
             let input = if k == 0 { x } else { &bufs.outs[k - 1] };
             let g = &bufs.grad[cur];
-            let p = Params::new().n(n)?.n(l.inputs)?.n(l.outputs)?.n(chunk)?.n(chunks)?;
-            self.dw.record(gpu, enc, &p, &[g, input, &bufs.partial], (chunks * l.param_count()) as u64)?;
-            let p = Params::new().n(l.param_count())?.n(chunks)?.n(off)?;
-            self.reduce.record(gpu, enc, &p, &[&bufs.partial, dparams], l.param_count() as u64)?;
+            self.record_param_grad(gpu, enc, l, off, g, input, n, bufs, dparams)?;
             if k > 0 {
                 let p = Params::new().n(n)?.n(l.inputs)?.n(l.outputs)?.n(off)?.u(act_code(layout.hidden));
                 self.dx.record(gpu, enc, &p, &[params, g, input, &bufs.grad[1 - cur]], (n * l.inputs) as u64)?;
@@ -168,6 +183,51 @@ impl MlpKernels {
             }
         }
         Ok(())
+    }
+}
+
+impl MlpKernels {
+    /// Chunks of the parameter-gradient reduction for `n` samples.
+    fn chunks(&self, n: usize) -> (usize, usize) {
+        let chunk = if self.chunk == 0 { n } else { self.chunk.min(n) }.max(1);
+        (chunk, n.div_ceil(chunk))
+    }
+
+    /// Grows the reduction's partial sums for `n` samples of `layout`.
+    pub fn ensure_partial(&self, gpu: &Gpu, layout: &MlpLayout, n: usize, bufs: &mut MlpBuffers) {
+        let (_, chunks) = self.chunks(n);
+        let most = layout.layers.iter().map(|l| l.param_count()).max().unwrap_or(1);
+        if chunks * most > bufs.partial_len {
+            bufs.partial_len = chunks * most;
+            bufs.partial = gpu.zeros("mlp partial", bufs.partial_len);
+        }
+    }
+
+    /// One layer's parameter gradient, added to `dparams` at `offset`: from
+    /// `g` (∂L/∂ its pre-activation output, `n × outputs`) and its `input`
+    /// (`n × inputs`), summed per chunk of [`MlpKernels::chunk`] samples
+    /// and the chunks in order. Needs [`MlpKernels::ensure_partial`] first.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_param_grad(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        l: Linear,
+        offset: usize,
+        g: &wgpu::Buffer,
+        input: &wgpu::Buffer,
+        n: usize,
+        bufs: &MlpBuffers,
+        dparams: &wgpu::Buffer,
+    ) -> Result<(), GpuError> {
+        let (chunk, chunks) = self.chunks(n);
+        if chunks * l.param_count() > bufs.partial_len {
+            return Err(GpuError::InvalidInput("mlp: partial sums too small (ensure_partial first)".into()));
+        }
+        let p = Params::new().n(n)?.n(l.inputs)?.n(l.outputs)?.n(chunk)?.n(chunks)?;
+        self.dw.record(gpu, enc, &p, &[g, input, &bufs.partial], (chunks * l.param_count()) as u64)?;
+        let p = Params::new().n(l.param_count())?.n(chunks)?.n(offset)?;
+        self.reduce.record(gpu, enc, &p, &[&bufs.partial, dparams], l.param_count() as u64)
     }
 }
 

@@ -8,6 +8,10 @@ use crate::GpuError;
 
 const FORWARD: &str = include_str!("shaders/render_forward.wgsl");
 const BACKWARD: &str = include_str!("shaders/render_backward.wgsl");
+const SAMPLES: &str = include_str!("shaders/render_samples.wgsl");
+/// The spherical parameterisation and the occupancy cell in WGSL
+/// (`sphere.wgsl`), prepended to the kernels that need them.
+pub const SPHERE_WGSL: &str = include_str!("shaders/sphere.wgsl");
 
 /// Values per ray of the forward's output: r, g, b, depth, accumulation.
 pub const RAY_OUT: usize = 5;
@@ -65,4 +69,48 @@ impl Render {
         let dw = d_weights.unwrap_or(weights);
         self.backward.record(gpu, enc, &p, &[s.sigma, s.rgb, s.t, s.delta, weights, ray_grad, dw, d_sigma, d_rgb], s.rays as u64)
     }
+}
+
+/// The buffers of [`RenderSamples::record`].
+pub struct SampleBuffers<'a> {
+    /// 3 per ray (the whole call's rays).
+    pub origins: &'a wgpu::Buffer,
+    pub dirs: &'a wgpu::Buffer,
+    /// The shared bins: midpoints and lengths, `samples` each.
+    pub t_bins: &'a wgpu::Buffer,
+    pub delta_bins: &'a wgpu::Buffer,
+    /// The occupancy grid's 4096 bits as 128 words (read only when masked).
+    pub occupancy: &'a wgpu::Buffer,
+    /// Out: 3 per sample, then t, δ and the keep flag per sample.
+    pub coords: &'a wgpu::Buffer,
+    pub t: &'a wgpu::Buffer,
+    pub delta: &'a wgpu::Buffer,
+    pub keep: &'a wgpu::Buffer,
+}
+
+/// The samples of rays to render, on the device (`render_samples.wgsl`):
+/// positions `o + t d` at the shared bins, their spherical coordinates and
+/// occupancy flags.
+pub struct RenderSamples {
+    kernel: Kernel,
+}
+
+impl RenderSamples {
+    pub fn new(gpu: &Gpu) -> Result<RenderSamples, GpuError> {
+        Ok(RenderSamples { kernel: Kernel::new(gpu, "render_samples", &format!("{SPHERE_WGSL}\n{SAMPLES}"), "main", WG)? })
+    }
+
+    /// Samples rays `first_ray..first_ray + rays` (`samples` each) into
+    /// the output buffers, sample `j · samples + i` for ray `first_ray + j`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, rays: usize, samples: usize, first_ray: usize, masked: bool, b: &SampleBuffers) -> Result<(), GpuError> {
+        let p = Params::new().n(rays)?.n(samples)?.n(first_ray)?.u(masked as u32);
+        self.kernel.record(gpu, enc, &p, &[b.origins, b.dirs, b.t_bins, b.delta_bins, b.occupancy, b.coords, b.t, b.delta, b.keep], (rays * samples) as u64)
+    }
+}
+
+/// An occupancy grid as the shaders read it: 128 words, cell `c` at bit
+/// `c % 32` of word `c / 32`.
+pub fn occupancy_words(grid: &newton_field::OccupancyGrid) -> Vec<u32> {
+    grid.to_bytes().chunks_exact(4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
 }

@@ -1,8 +1,10 @@
 //! A whole training iteration of `WgpuField` against the CPU's
-//! `Field::loss_and_grad` + `Adam::step` (RGB + depth losses, no
-//! distortion, no proposal network), on the CPU's own samples.
+//! `Field::loss_and_grad` + `Adam::step` (RGB + depth + distortion losses,
+//! no proposal network), on the CPU's own samples, with the occupancy
+//! statistic (`FieldGrads::cell_max`).
 //!
-//! Tolerances: losses 1e-5 relative; gradients (table, density network,
+//! Tolerances: losses 1e-5 relative; the largest weight per occupancy
+//! cell 1e-4 relative (the same cells non-zero); gradients (table, density network,
 //! colour network) 1e-4 relative with a floor of a tenth of each group's
 //! largest value: the chain (encoding, two MLPs, rendering, and back)
 //! compounds the per-kernel differences; touched rows exactly. After the
@@ -18,7 +20,7 @@ use newton_field::encoding::GridConfig;
 use newton_field::loss::LossConfig;
 use newton_field::sampler::{SamplerConfig, Spacing};
 use newton_field::{Adam, AdamConfig, Field, FieldConfig, FieldGrads, PassConfig, Rays};
-use newton_field_wgpu::{sample_rays, WgpuField};
+use newton_field_wgpu::{sample_rays, Readback, WgpuField};
 
 fn config() -> FieldConfig {
     FieldConfig {
@@ -88,7 +90,7 @@ fn wgpu_field_training_iteration_matches_cpu() {
     }
     let pass = PassConfig {
         sampler: SamplerConfig { near: 0.2, far: 6.0, samples: 24, spacing: Spacing::Disparity, ..Default::default() },
-        loss: LossConfig { depth_weight: 0.5, distortion_weight: 0.0, proposal_weight: 1.0, background: [0.2, 0.5, 0.9] },
+        loss: LossConfig { depth_weight: 0.5, distortion_weight: 0.1, proposal_weight: 1.0, background: [0.2, 0.5, 0.9] },
         chunk_rays: 64,
     };
     let adam_cfg = AdamConfig::default();
@@ -117,6 +119,8 @@ fn wgpu_field_training_iteration_matches_cpu() {
     eprintln!("losses: cpu {cpu_stats:?}\n        gpu {stats:?}");
     assert!(rel(stats.rgb_mse, cpu_stats.rgb_mse) < 1e-5, "rgb loss; seed {seed}");
     assert!(rel(stats.depth_l1, cpu_stats.depth_l1) < 1e-5, "depth loss; seed {seed}");
+    assert!(rel(stats.distortion, cpu_stats.distortion) < 1e-5, "distortion loss; seed {seed}");
+    assert!(cpu_stats.distortion > 0.0);
     assert!(rel(stats.total, cpu_stats.total) < 1e-5, "total loss; seed {seed}");
     assert_eq!((stats.rays, stats.depth_rays, stats.samples), (cpu_stats.rays, cpu_stats.depth_rays, cpu_stats.samples));
 
@@ -141,6 +145,20 @@ fn wgpu_field_training_iteration_matches_cpu() {
     let t0 = std::time::Instant::now();
     twin.train_step(&batch, &samples, &pass.loss, pass.chunk_rays).unwrap();
     eprintln!("wgpu iteration: first {t_first:?}, warm train_step {:?}", t0.elapsed());
+
+    // The occupancy statistic, on a third copy (one step from the start).
+    let mut third = WgpuField::new(common::gpu(), &field, adam_cfg.clone()).unwrap();
+    let out = third.train_step_with(&batch, &samples, &pass.loss, pass.chunk_rays, Readback { cell_max: true, params: true }).unwrap();
+    assert_eq!(out.stats, stats, "train_step_with gives loss_and_grad's losses; seed {seed}");
+    let cells = out.cell_max.unwrap();
+    let hit = cpu_grads.cell_max.iter().filter(|&&v| v > 0.0).count();
+    for (c, (&g, &w)) in cells.iter().zip(&cpu_grads.cell_max).enumerate() {
+        assert_eq!(g > 0.0, w > 0.0, "cell {c}: gpu {g} cpu {w}; seed {seed}");
+    }
+    assert_close("largest weight per occupancy cell", &cells, &cpu_grads.cell_max, 1e-4, 1e-30, seed);
+    eprintln!("{hit} occupancy cells hit");
+    assert!(hit > 10);
+    assert_eq!(third.host().unwrap(), &third.download().unwrap());
 
     wf.step().unwrap();
     let after = wf.download().unwrap();

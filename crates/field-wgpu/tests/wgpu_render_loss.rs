@@ -8,14 +8,15 @@
 //! value (the suffix sums cancel); losses and their gradients 1e-6
 //! relative (a handful of operations, the same ones as the CPU). The
 //! exponentials are the device's `exp` (Vulkan allows a few ulps) and our
-//! own `expm1`.
+//! own `expm1`. Distortion: value and gradient 2e-5 relative with a floor
+//! of 1e-3 of the largest value (prefix sums over 48 bins that cancel).
 
 mod common;
 
 use common::{assert_close, rand, rand_vec, scale};
-use newton_field::loss::{abs_error, squared_error};
+use newton_field::loss::{abs_error, distortion, squared_error};
 use newton_field::render::{render_backward, render_forward, RayGrad};
-use newton_field_wgpu::loss::{valid_depth, Loss, LossScales};
+use newton_field_wgpu::loss::{valid_depth, Distortion, Loss, LossScales};
 use newton_field_wgpu::render::{RaySamples, Render, RAY_GRAD, RAY_OUT};
 
 struct Batch {
@@ -151,4 +152,38 @@ fn wgpu_losses_match_cpu() {
     gpu.submit(enc).unwrap();
     assert_close("loss gradients", &gpu.read_f32(&gb, rays * 4).unwrap(), &grad_cpu, 1e-6, 1e-30, seed);
     assert_close("per-ray losses", &gpu.read_f32(&lb, rays * 2).unwrap(), &loss_cpu, 1e-6, 1e-30, seed);
+}
+
+#[test]
+fn wgpu_distortion_matches_cpu() {
+    let gpu = common::gpu();
+    let seed = common::seed("wgpu_distortion_matches_cpu");
+    let k = Distortion::new(&gpu).unwrap();
+    let (rays, n) = (700, 48);
+    let b = batch(seed, rays, n);
+    let mut w = vec![0.0f32; rays * n];
+    // Weights from a real render, and ascending jittered edges in [0, 1].
+    for r in 0..rays {
+        let s = r * n..(r + 1) * n;
+        render_forward(&b.sigma[s.clone()], &b.rgb[r * n * 3..(r + 1) * n * 3], &b.t[s.clone()], &b.delta[s.clone()], [0.0; 3], &mut w[s]);
+    }
+    let mut edges = vec![0.0f32; rays * (n + 1)];
+    for r in 0..rays {
+        for k in 0..=n {
+            let jit = if k == 0 || k == n { 0.0 } else { rand(seed, 8, (r * (n + 1) + k) as u64, -0.4, 0.4) };
+            edges[r * (n + 1) + k] = ((k as f64 + jit as f64) / n as f64) as f32;
+        }
+    }
+    let scale_v = 0.37f32;
+    let (mut dw_cpu, mut v_cpu) = (vec![0.0f32; rays * n], vec![0.0f32; rays]);
+    for r in 0..rays {
+        v_cpu[r] = distortion(&w[r * n..(r + 1) * n], &edges[r * (n + 1)..(r + 1) * (n + 1)], scale_v, &mut dw_cpu[r * n..(r + 1) * n]);
+    }
+    let (wb, eb) = (gpu.upload_f32("w", &w), gpu.upload_f32("edges", &edges));
+    let (dwb, vb) = (gpu.zeros("dw", rays * n), gpu.zeros("value", rays));
+    let mut enc = gpu.encoder();
+    k.record(&gpu, &mut enc, rays, n, scale_v, &wb, &eb, &dwb, &vb).unwrap();
+    gpu.submit(enc).unwrap();
+    assert_close("distortion value", &gpu.read_f32(&vb, rays).unwrap(), &v_cpu, 2e-5, 1e-3 * scale(&v_cpu), seed);
+    assert_close("distortion gradient", &gpu.read_f32(&dwb, rays * n).unwrap(), &dw_cpu, 2e-5, 1e-3 * scale(&dw_cpu), seed);
 }

@@ -3,7 +3,8 @@
 // σ = exp(min(h_0 - 1, 15)) (nerfstudio's trunc_exp, clamped as the CPU),
 // and the colour network's input [h_1..h_G, SH_4(ray direction)] with
 // tiny-cuda-nn's degree-4 spherical harmonics (`sh::sh4`, same constants
-// and order).
+// and order). When rendering with an occupancy grid, samples in empty cells
+// get σ = 0 (their weight is then exactly 0, as if skipped).
 
 struct Params {
     // Samples.
@@ -12,6 +13,10 @@ struct Params {
     samples: u32,
     // G.
     geo: u32,
+    // Ray of the first sample in `dirs`.
+    ray_offset: u32,
+    // Whether `keep` masks σ.
+    masked: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -21,6 +26,8 @@ struct Params {
 @group(0) @binding(3) var<storage, read_write> sigma: array<f32>;
 // G + 16 per sample.
 @group(0) @binding(4) var<storage, read_write> col_in: array<f32>;
+// 1 where the sample is kept (read only when masked).
+@group(0) @binding(5) var<storage, read> keep: array<u32>;
 
 @compute @workgroup_size(WG)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
@@ -30,11 +37,15 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     }
     let dout = 1u + p.geo;
     let cin = p.geo + 16u;
-    sigma[i] = exp(min(raw[i * dout] - 1.0, 15.0));
+    var sg = exp(min(raw[i * dout] - 1.0, 15.0));
+    if p.masked != 0u && keep[i] == 0u {
+        sg = 0.0;
+    }
+    sigma[i] = sg;
     for (var c = 0u; c < p.geo; c++) {
         col_in[i * cin + c] = raw[i * dout + 1u + c];
     }
-    let r = i / p.samples;
+    let r = p.ray_offset + i / p.samples;
     let x = dirs[3u * r];
     let y = dirs[3u * r + 1u];
     let z = dirs[3u * r + 2u];

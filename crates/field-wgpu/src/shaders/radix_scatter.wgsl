@@ -19,6 +19,9 @@ const RADIX_WG: u32 = 256u;
 @group(0) @binding(5) var<storage, read_write> vals_out: array<u32>;
 
 var<workgroup> digits: array<u32, 256>;
+// Per (digit, sub-block of 16 keys): the count, then the count in the
+// block's earlier sub-blocks.
+var<workgroup> sub: array<u32, 256>;
 
 @compute @workgroup_size(RADIX_WG)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
@@ -34,9 +37,31 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     }
     digits[lid] = d;
     workgroupBarrier();
+    // The rank among the block's earlier keys of the same digit, in two
+    // levels (sub-blocks of 16) rather than by scanning all earlier keys.
+    let dg = lid / 16u;
+    let sb = lid % 16u;
+    var c = 0u;
+    for (var j = 0u; j < 16u; j++) {
+        if digits[sb * 16u + j] == dg {
+            c += 1u;
+        }
+    }
+    sub[dg * 16u + sb] = c;
+    workgroupBarrier();
+    if lid < 16u {
+        var run = 0u;
+        for (var k = 0u; k < 16u; k++) {
+            let v = sub[lid * 16u + k];
+            sub[lid * 16u + k] = run;
+            run += v;
+        }
+    }
+    workgroupBarrier();
     if valid {
-        var rank = 0u;
-        for (var j = 0u; j < lid; j++) {
+        let mine = lid / 16u;
+        var rank = sub[d * 16u + mine];
+        for (var j = mine * 16u; j < lid; j++) {
             if digits[j] == d {
                 rank += 1u;
             }
