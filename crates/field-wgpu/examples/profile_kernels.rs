@@ -2,7 +2,6 @@
 //! (the small profile's shapes; one warm-up, which on lavapipe includes the
 //! shader compilation, then a wait after each repetition):
 //! `cargo run --release -p newton-field-wgpu --example profile_kernels [-- SAMPLES]`.
-#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::time::Instant;
 
@@ -10,44 +9,50 @@ use newton_field::mlp::MlpLayout;
 use newton_field::{Field, TrainConfig};
 use newton_field_wgpu::encoding::{Encoding, GpuGrid, SortScratch};
 use newton_field_wgpu::mlp::{MlpBuffers, MlpKernels};
-use newton_field_wgpu::Gpu;
+use newton_field_wgpu::{Gpu, GpuError};
 
-fn time(gpu: &Gpu, what: &str, reps: usize, mut f: impl FnMut(&mut wgpu::CommandEncoder)) {
+type Result<T = ()> = std::result::Result<T, Box<dyn std::error::Error>>;
+
+fn time(gpu: &Gpu, what: &str, reps: usize, mut f: impl FnMut(&mut wgpu::CommandEncoder) -> std::result::Result<(), GpuError>) -> Result {
     let mut enc = gpu.encoder();
-    f(&mut enc);
-    gpu.submit(enc).unwrap();
-    gpu.wait().unwrap();
+    f(&mut enc)?;
+    gpu.submit(enc)?;
+    gpu.wait()?;
     let t0 = Instant::now();
     for _ in 0..reps {
         let mut enc = gpu.encoder();
-        f(&mut enc);
-        gpu.submit(enc).unwrap();
-        gpu.wait().unwrap();
+        f(&mut enc)?;
+        gpu.submit(enc)?;
+        gpu.wait()?;
     }
     eprintln!("{what}: {:.2} ms", t0.elapsed().as_secs_f64() * 1e3 / reps as f64);
+    Ok(())
 }
 
-fn main() {
-    let gpu = Gpu::new().unwrap();
+fn main() -> Result {
+    let gpu = Gpu::new()?;
     eprintln!("{}", gpu.describe());
     let cfg = TrainConfig::small();
-    let n = std::env::args().nth(1).map_or(512 * 48, |v| v.parse().unwrap());
-    let field: Field<f32> = Field::new(cfg.field.clone(), 1).unwrap();
-    let grid = GpuGrid::new(&gpu, &field.grid).unwrap();
+    let n = match std::env::args().nth(1) {
+        Some(v) => v.parse().map_err(|e| format!("SAMPLES {v}: {e}"))?,
+        None => 512 * 48,
+    };
+    let field: Field<f32> = Field::new(cfg.field.clone(), 1)?;
+    let grid = GpuGrid::new(&gpu, &field.grid)?;
     let t0 = Instant::now();
-    let k = Encoding::new(&gpu).unwrap();
+    let k = Encoding::new(&gpu)?;
     eprintln!("pipelines of the encoding: {:?}", t0.elapsed());
     let coords: Vec<f32> = (0..3 * n).map(|i| ((i as f64 * 0.618034) % 1.0) as f32).collect();
     let c = gpu.upload_f32("c", &coords);
     let t = gpu.upload_f32("t", &field.table);
     let e = field.grid.output_dim();
     let out = gpu.zeros("out", n * e);
-    time(&gpu, "encoding forward", 5, |enc| k.record_forward(&gpu, enc, &grid, &t, &c, &out, n).unwrap());
+    time(&gpu, "encoding forward", 5, |enc| k.record_forward(&gpu, enc, &grid, &t, &c, &out, n))?;
     let g = gpu.zeros("g", field.table.len());
     let touched = gpu.zeros("touched", field.grid.total_rows);
     let mut scratch = SortScratch::new(&gpu, n, 1);
-    time(&gpu, "encoding backward", 3, |enc| k.record_backward(&gpu, enc, &grid, &c, &out, n, &g, &touched, &mut scratch).unwrap());
-    let mut mk = MlpKernels::new(&gpu).unwrap();
+    time(&gpu, "encoding backward", 3, |enc| k.record_backward(&gpu, enc, &grid, &c, &out, n, &g, &touched, &mut scratch))?;
+    let mut mk = MlpKernels::new(&gpu)?;
     mk.chunk = 16 * 48;
     let dl: MlpLayout = field.density.layout.clone();
     let cl: MlpLayout = field.color.layout.clone();
@@ -56,23 +61,24 @@ fn main() {
     let mut db = MlpBuffers::new(&gpu, &dl, n);
     let mut cb = MlpBuffers::new(&gpu, &cl, n);
     let cin = gpu.zeros("cin", n * cl.layers[0].inputs);
-    time(&gpu, "density forward", 5, |enc| mk.record_forward(&gpu, enc, &dl, &dp, &out, n, &db).unwrap());
-    time(&gpu, "colour forward", 5, |enc| mk.record_forward(&gpu, enc, &cl, &cp, &cin, n, &cb).unwrap());
+    time(&gpu, "density forward", 5, |enc| mk.record_forward(&gpu, enc, &dl, &dp, &out, n, &db))?;
+    time(&gpu, "colour forward", 5, |enc| mk.record_forward(&gpu, enc, &cl, &cp, &cin, n, &cb))?;
     let t0 = Instant::now();
-    let fd = newton_field_wgpu::fused::FusedMlp::new(&gpu, &dl).unwrap();
+    let fd = newton_field_wgpu::fused::FusedMlp::new(&gpu, &dl)?;
     eprintln!("pipeline of the fused density forward: {:?}", t0.elapsed());
     let t0 = Instant::now();
-    let fc = newton_field_wgpu::fused::FusedMlp::new(&gpu, &cl).unwrap();
+    let fc = newton_field_wgpu::fused::FusedMlp::new(&gpu, &cl)?;
     eprintln!("pipeline of the fused colour forward: {:?}", t0.elapsed());
-    time(&gpu, "fused density forward", 5, |enc| fd.record_forward(&gpu, enc, &dp, &out, n, &db).unwrap());
-    time(&gpu, "fused colour forward", 5, |enc| fc.record_forward(&gpu, enc, &cp, &cin, n, &cb).unwrap());
+    time(&gpu, "fused density forward", 5, |enc| fd.record_forward(&gpu, enc, &dp, &out, n, &db))?;
+    time(&gpu, "fused colour forward", 5, |enc| fc.record_forward(&gpu, enc, &cp, &cin, n, &cb))?;
     let dout = gpu.zeros("dout", n * 16);
     let dx = gpu.zeros("dx", n * e);
     let gd = gpu.zeros("gd", field.density.params.len());
     let gc = gpu.zeros("gc", field.color.params.len());
     let dcin = gpu.zeros("dcin", n * cl.layers[0].inputs);
-    time(&gpu, "density backward", 3, |enc| mk.record_backward(&gpu, enc, &dl, &dp, &out, n, &mut db, &dout, Some(&dx), &gd).unwrap());
-    time(&gpu, "colour backward", 3, |enc| mk.record_backward(&gpu, enc, &cl, &cp, &cin, n, &mut cb, &dout, Some(&dcin), &gc).unwrap());
-    time(&gpu, "fused density backward", 3, |enc| fd.record_backward(&gpu, enc, &mk, &dp, &out, n, &mut db, &dout, Some(&dx), &gd).unwrap());
-    time(&gpu, "fused colour backward", 3, |enc| fc.record_backward(&gpu, enc, &mk, &cp, &cin, n, &mut cb, &dout, Some(&dcin), &gc).unwrap());
+    time(&gpu, "density backward", 3, |enc| mk.record_backward(&gpu, enc, &dl, &dp, &out, n, &mut db, &dout, Some(&dx), &gd))?;
+    time(&gpu, "colour backward", 3, |enc| mk.record_backward(&gpu, enc, &cl, &cp, &cin, n, &mut cb, &dout, Some(&dcin), &gc))?;
+    time(&gpu, "fused density backward", 3, |enc| fd.record_backward(&gpu, enc, &mk, &dp, &out, n, &mut db, &dout, Some(&dx), &gd))?;
+    time(&gpu, "fused colour backward", 3, |enc| fc.record_backward(&gpu, enc, &mk, &cp, &cin, n, &mut cb, &dout, Some(&dcin), &gc))?;
+    Ok(())
 }
