@@ -4,50 +4,23 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+use common::{config as test_config, room};
+
 use newton_field::occupancy::FIELD_THRESHOLD;
-use newton_field::{psnr, render_view, OccupancyGrid, TrainConfig, TrainView, Trainer};
-use newton_scene::{Generator, NoiseConfig, SceneConfig, SceneKind};
+use newton_field::{psnr, render_view, OccupancyGrid, Trainer};
 
 const FRAMES: usize = 10;
 const HELD_OUT: usize = 4;
 const ITERS: u64 = 1000;
 
-fn generator() -> Generator {
-    Generator::new(SceneConfig {
-        scene: SceneKind::Room,
-        width: 64,
-        height: 48,
-        frames: Some(FRAMES),
-        rate_hz: 10.0,
-        noise: NoiseConfig::off(),
-        ..Default::default()
-    })
-    .unwrap()
-}
-
-fn config() -> TrainConfig {
-    let mut c = TrainConfig::small();
-    c.pass.sampler.near = 0.3;
-    c.pass.sampler.far = 12.0;
-    c.pass.sampler.samples = 48;
-    c.adam.decay_steps = ITERS;
-    c.adam.lr_final = 1e-3;
-    c
-}
-
 #[test]
 fn skipping_empty_cells_keeps_the_image() {
-    let gen = generator();
+    let gen = room(FRAMES);
     let cam = gen.camera();
-    let views: Vec<TrainView> = (0..FRAMES)
-        .filter(|&i| i != HELD_OUT)
-        .map(|i| {
-            let f = gen.render(i).unwrap();
-            TrainView::from_rgb8(cam, f.pose, &f.rgb, &f.depth).unwrap()
-        })
-        .collect();
+    let views = common::views(&gen, FRAMES, Some(HELD_OUT));
     let anchor = gen.pose(0).unwrap();
-    let mut trainer = Trainer::new(config(), anchor, views).unwrap();
+    let mut trainer = Trainer::new(test_config(ITERS), anchor, views).unwrap();
     let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
     pool.install(|| {
         for _ in 0..ITERS {

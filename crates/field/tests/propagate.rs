@@ -4,49 +4,23 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+use common::{config as test_config, room};
+
 use glam::{DQuat, DVec3};
-use newton_field::{propagate, psnr, render_view, Field, TrainConfig, TrainView, Trainer};
+use newton_field::{propagate, psnr, render_view, Field, Trainer};
 use newton_geom::Pose;
-use newton_scene::{Generator, NoiseConfig, SceneConfig, SceneKind};
 
 const FRAMES: usize = 8;
 const ITERS: u64 = 300;
 
-fn generator() -> Generator {
-    Generator::new(SceneConfig {
-        scene: SceneKind::Room,
-        width: 64,
-        height: 48,
-        frames: Some(FRAMES),
-        rate_hz: 10.0,
-        noise: NoiseConfig::off(),
-        ..Default::default()
-    })
-    .unwrap()
-}
-
-fn config() -> TrainConfig {
-    let mut c = TrainConfig::small();
-    c.pass.sampler.near = 0.3;
-    c.pass.sampler.far = 12.0;
-    c.pass.sampler.samples = 48;
-    c.adam.decay_steps = ITERS;
-    c.adam.lr_final = 1e-3;
-    c
-}
-
 #[test]
 fn propagated_field_renders_like_its_source() {
-    let gen = generator();
+    let gen = room(FRAMES);
     let cam = gen.camera();
-    let views: Vec<TrainView> = (0..FRAMES)
-        .map(|i| {
-            let f = gen.render(i).unwrap();
-            TrainView::from_rgb8(cam, f.pose, &f.rgb, &f.depth).unwrap()
-        })
-        .collect();
+    let views = common::views(&gen, FRAMES, None);
     let world_from_source = gen.pose(0).unwrap();
-    let mut trainer = Trainer::new(config(), world_from_source, views).unwrap();
+    let mut trainer = Trainer::new(test_config(ITERS), world_from_source, views).unwrap();
     let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
     pool.install(|| {
         for _ in 0..ITERS {

@@ -3,54 +3,20 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use newton_field::{psnr, ProposalConfig, TrainConfig, TrainView, Trainer};
-use newton_scene::{Generator, NoiseConfig, SceneConfig, SceneKind};
+mod common;
+use common::{config, room};
+
+use newton_field::{psnr, ProposalConfig, TrainConfig, Trainer};
+use newton_scene::Generator;
 
 const FRAMES: usize = 10;
 const HELD_OUT: usize = 4;
 
-fn generator() -> Generator {
-    Generator::new(SceneConfig {
-        scene: SceneKind::Room,
-        width: 64,
-        height: 48,
-        frames: Some(FRAMES),
-        rate_hz: 10.0,
-        noise: NoiseConfig::off(),
-        ..Default::default()
-    })
-    .unwrap()
-}
-
-fn views(gen: &Generator) -> Vec<TrainView> {
-    let cam = gen.camera();
-    (0..FRAMES)
-        .filter(|&i| i != HELD_OUT)
-        .map(|i| {
-            let f = gen.render(i).unwrap();
-            TrainView::from_rgb8(cam, f.pose, &f.rgb, &f.depth).unwrap()
-        })
-        .collect()
-}
-
-/// The small test profile: 8 levels x 2 features, 2^14 table, resolution
-/// 8..256, widths 32, 512 rays x 48 samples, disparity-spaced from 0.3 m
-/// to 12 m.
-fn config(iters: u64) -> TrainConfig {
-    let mut c = TrainConfig::small();
-    c.pass.sampler.near = 0.3;
-    c.pass.sampler.far = 12.0;
-    c.pass.sampler.samples = 48;
-    c.adam.decay_steps = iters;
-    c.adam.lr_final = 1e-3;
-    c
-}
-
 #[test]
 fn learns_the_room_and_renders_a_held_out_view() {
-    let gen = generator();
+    let gen = room(FRAMES);
     let iters = 600;
-    let mut trainer = Trainer::new(config(iters), gen.pose(0).unwrap(), views(&gen)).unwrap();
+    let mut trainer = Trainer::new(config(iters), gen.pose(0).unwrap(), common::views(&gen, FRAMES, Some(HELD_OUT))).unwrap();
     let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
     let t0 = std::time::Instant::now();
     let mut losses = Vec::new();
@@ -86,7 +52,7 @@ fn learns_the_room_and_renders_a_held_out_view() {
 
 /// Held-out PSNR and depth L1 after `iters` iterations of `cfg`.
 fn fit(gen: &Generator, cfg: TrainConfig, iters: u64) -> (f64, f64, f64) {
-    let mut trainer = Trainer::new(cfg, gen.pose(0).unwrap(), views(gen)).unwrap();
+    let mut trainer = Trainer::new(cfg, gen.pose(0).unwrap(), common::views(gen, FRAMES, Some(HELD_OUT))).unwrap();
     let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
     let t0 = std::time::Instant::now();
     pool.install(|| {
@@ -106,7 +72,7 @@ fn fit(gen: &Generator, cfg: TrainConfig, iters: u64) -> (f64, f64, f64) {
 /// the field's 48 evenly spaced samples, the same iterations.
 #[test]
 fn proposal_network_improves_the_fit() {
-    let gen = generator();
+    let gen = room(FRAMES);
     let iters = 300;
     let off = config(iters);
     let mut on = config(iters);
@@ -121,8 +87,8 @@ fn proposal_network_improves_the_fit() {
 
 #[test]
 fn parameters_do_not_depend_on_the_thread_count() {
-    let gen = generator();
-    let views = views(&gen);
+    let gen = room(FRAMES);
+    let views = common::views(&gen, FRAMES, Some(HELD_OUT));
     let mut cfg = config(100);
     cfg.rays_per_batch = 256;
     cfg.pass.sampler.samples = 32;
