@@ -48,8 +48,7 @@ pub struct FitArgs {
     #[arg(long)]
     json: bool,
     /// Where training and the held-out renders run: `cpu` (the reference)
-    /// or `wgpu` (any Vulkan/Metal/DX12 GPU; lavapipe without one). The
-    /// wgpu backend has no proposal network: use `--profile small`.
+    /// or `wgpu` (any Vulkan/Metal/DX12 GPU; lavapipe without one).
     #[arg(long, value_enum, default_value_t = FitBackend::Cpu)]
     backend: FitBackend,
     /// Rays per training batch (default: the profile's).
@@ -162,9 +161,6 @@ pub fn fit(a: FitArgs) -> Result<i32> {
     match a.backend {
         FitBackend::Cpu => run.go(Trainer::new(config.clone(), anchor, views)?, None, |_| Ok(())),
         FitBackend::Wgpu => {
-            if let Some(why) = newton_field_wgpu::unsupported(&config.field) {
-                bail!("--backend wgpu: the {} profile has a proposal network, which the wgpu backend lacks ({why}); use --profile small, or --backend cpu", a.profile);
-            }
             let backend = WgpuBackend::new().map_err(|e| anyhow::anyhow!("--backend wgpu: {e}"))?;
             let device = backend.gpu().describe();
             eprintln!("wgpu adapter: {device}");

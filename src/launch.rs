@@ -6,6 +6,7 @@ use newton_dataflow::bus::Bus;
 use newton_dataflow::recorder::{Recorder, RunInfo, RECORDING_FILE, SUMMARY_FILE};
 use newton_dataflow::runtime::{self, RecorderSetup, RunContext, RECORDER};
 use newton_dataflow::{DataflowError, RecordConfig, Stage};
+use newton_msgs::topics;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -47,11 +48,11 @@ pub fn recorded_topics(stages: &[&dyn Stage]) -> Vec<newton_msgs::Topic> {
     let names: Vec<&str> = stages.iter().map(|s| s.name()).collect();
     let mut v: Vec<newton_msgs::Topic> = stages
         .iter()
-        .flat_map(|s| s.outputs().into_iter().chain(newton_msgs::topics::watermark_of(s.name())))
+        .flat_map(|s| s.outputs().into_iter().chain(topics::watermark_of(s.name())))
         .collect();
     for s in stages {
-        for t in s.inputs().into_iter().filter(|t| !names.contains(&t.stage)) {
-            v.extend([t].into_iter().chain(newton_msgs::topics::watermark_of(t.stage)));
+        for t in s.inputs().into_iter().filter(|t| !names.contains(&t.producer().as_str())) {
+            v.extend([t].into_iter().chain(t.producer_watermark()));
         }
     }
     v.sort();
@@ -158,18 +159,28 @@ pub fn run(pipeline: &Path, set: &[String], out: Option<PathBuf>) -> Result<i32>
     run_stages(&p, stages, &out, stop_on_ctrl_c())
 }
 
+/// `trainer --worker K/N`: the participant `trainer.K`, once N is checked
+/// against the pipeline's `stages.trainer.workers`.
+fn worker_name(stage: &str, worker: &str, workers: u16) -> Result<String> {
+    let Some((k, n)) = worker.split_once('/').and_then(|(k, n)| Some((k.parse::<u16>().ok()?, n.parse::<u16>().ok()?))).filter(|&(k, n)| k >= 1 && k <= n) else {
+        bail!("--worker {worker}: expected K/N with 1 <= K <= N, such as 1/2");
+    };
+    if stage != "trainer" {
+        bail!("--worker applies to the trainer stage only");
+    }
+    if n != workers {
+        bail!("--worker {worker}: the pipeline splits the trainer into {workers} (stages.trainer.workers); every process must agree, so pass --set stages.trainer.workers={n} to all of them");
+    }
+    Ok(if n == 1 { stage.to_string() } else { topics::instance_name(stage, k) })
+}
+
 pub fn stage(name: &str, pipeline: &Path, set: &[String], worker: Option<&str>, out: Option<PathBuf>) -> Result<i32> {
     let p = Pipeline::load(pipeline, set)?;
-    if let Some(w) = worker {
-        let ok = w.split_once('/').and_then(|(i, n)| Some((i.parse::<u32>().ok()?, n.parse::<u32>().ok()?))).is_some_and(|(i, n)| i >= 1 && i <= n);
-        if !ok {
-            bail!("--worker {w}: expected I/N with 1 <= I <= N, such as 1/2");
-        }
-        if name != "trainer" {
-            bail!("--worker applies to the trainer stage only");
-        }
-        bail!("--worker {w}: splitting the trainer across processes is not implemented yet; run one `newton stage trainer` (it trains every model)");
-    }
+    let name = match worker {
+        Some(w) => worker_name(name, w, p.trainer_workers())?,
+        None => name.to_string(),
+    };
+    let name = name.as_str();
     let ctx: RunContext = p.context(stop_on_ctrl_c());
     let bus = Bus::open(&ctx.bus, &ctx.run.name)?;
     log::info!("{name}: joining run `{}` on the bus ({})", ctx.run.name, bus.endpoints());
@@ -192,7 +203,7 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], worker: Option<&str>, 
         println!("{}", out.join(SUMMARY_FILE).display());
         return Ok(0);
     }
-    if !p.has_stage(name) {
+    if !topics::split_instance(name).is_some_and(|(stage, _)| p.has_stage(stage)) {
         bail!("the pipeline has no stage `{name}` (it has: {}, recorder)", p.stage_names().join(", "));
     }
     let s = p.build(name)?;

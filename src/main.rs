@@ -60,9 +60,9 @@ enum Command {
         pipeline: PathBuf,
         #[arg(long = "set", value_name = "KEY=VALUE")]
         set: Vec<String>,
-        /// Trainer workers (not implemented yet: refused with a message):
-        /// this process would be worker i of n (`1/2`).
-        #[arg(long, value_name = "I/N")]
+        /// Trainer only: run worker K of N (`1/2`), training the models
+        /// whose id % N == K - 1; N must equal stages.trainer.workers.
+        #[arg(long, value_name = "K/N")]
         worker: Option<String>,
         /// Recorder only: output folder (default: runs/<run.name>).
         #[arg(long)]

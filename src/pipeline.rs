@@ -85,8 +85,26 @@ impl Pipeline {
         Ok(p)
     }
 
-    /// Stages present, in pipeline order.
+    /// The participants that run stages, in pipeline order: a stage's name,
+    /// or its workers' (`trainer.1`, `trainer.2`) when it is split.
     pub fn stage_names(&self) -> Vec<String> {
+        let workers = self.trainer_workers();
+        self.stages_present()
+            .into_iter()
+            .flat_map(|n| match n.as_str() {
+                "trainer" => topics::instances(workers).map(|k| topics::instance_name("trainer", k)).collect(),
+                _ => vec![n],
+            })
+            .collect()
+    }
+
+    /// How many workers the trainer runs as (1: not split).
+    pub fn trainer_workers(&self) -> u16 {
+        self.file.stages.trainer.as_ref().map_or(1, |t| t.workers)
+    }
+
+    /// Stages present (`[stages.*]` sections), in pipeline order.
+    pub fn stages_present(&self) -> Vec<String> {
         let s = &self.file.stages;
         let present = [
             ("ingest", s.ingest.is_some()),
@@ -99,24 +117,37 @@ impl Pipeline {
         present.iter().filter(|(_, p)| *p).map(|(n, _)| n.to_string()).collect()
     }
 
+    /// Whether the pipeline has the stage `name` (a section).
     pub fn has_stage(&self, name: &str) -> bool {
-        self.stage_names().iter().any(|s| s == name)
+        self.stages_present().iter().any(|s| s == name)
     }
 
-    /// Builds the stage `name` from its section.
+    /// Builds the participant `name` (a stage, or a worker `trainer.2`).
     pub fn build(&self, name: &str) -> Result<Box<dyn Stage>> {
         let s = &self.file.stages;
         let missing = || anyhow::anyhow!("the pipeline has no [stages.{name}] section");
-        Ok(match name {
+        let (stage, instance) = topics::split_instance(name).ok_or_else(|| anyhow::anyhow!("`{name}` is not a stage name (stages: {}; trainer workers are trainer.1, trainer.2, ...)", topics::STAGES.join(", ")))?;
+        if instance > 0 || stage == "trainer" {
+            let trainer = s.trainer.as_ref().ok_or_else(missing)?;
+            if !topics::instances(trainer.workers).contains(&instance) {
+                let line = newton_dataflow::config::line_of_key(&self.text, "stages.trainer.workers").or_else(|| newton_dataflow::config::line_of_key(&self.text, "stages.trainer"));
+                let runs_as = match trainer.workers {
+                    1 => "one unsplit stage, `trainer`".to_string(),
+                    n => format!("{n} workers, `trainer --worker K/{n}` (trainer.1 to trainer.{n})"),
+                };
+                bail!("{}stages.trainer.workers = {}: the trainer runs as {runs_as}, so there is no `{name}`", line.map(|l| format!("line {l}: ")).unwrap_or_default(), trainer.workers);
+            }
+            return Ok(Box::new(TrainerStage::worker(trainer, instance)?));
+        }
+        Ok(match stage {
             "ingest" => Box::new(IngestStage::new(s.ingest.as_ref().ok_or_else(missing)?)?),
             "tracker" => Box::new(TrackerStage::new(s.tracker.as_ref().ok_or_else(missing)?)),
             "allocator" => Box::new(AllocatorStage::new(s.allocator.as_ref().ok_or_else(missing)?)),
             "metrics" => Box::new(MetricsStage::new(s.metrics.as_ref().ok_or_else(missing)?, self.has_stage("renderer"))?),
-            "trainer" => Box::new(TrainerStage::new(s.trainer.as_ref().ok_or_else(missing)?)?),
             "renderer" => {
                 // The renderer samples rays as the fields were trained.
                 let trainer = s.trainer.as_ref().ok_or_else(|| anyhow::anyhow!("the renderer needs a [stages.trainer] section (it samples rays as the trainer does)"))?;
-                Box::new(RendererStage::new(s.renderer.as_ref().ok_or_else(missing)?, trainer.train_config().pass.sampler))
+                Box::new(RendererStage::new(s.renderer.as_ref().ok_or_else(missing)?, trainer.train_config().pass.sampler, trainer.workers)?)
             }
             other => bail!("unknown stage `{other}` (stages: {})", topics::STAGES.join(", ")),
         })

@@ -7,6 +7,7 @@ use anyhow::{bail, Result};
 use newton_dataflow::bus::Bus;
 use newton_dataflow::replay::{self, LoadedRecording, ReplaySource};
 use newton_dataflow::Stage;
+use newton_msgs::topics;
 use std::collections::BTreeSet;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -85,8 +86,9 @@ pub fn replay(a: ReplayArgs) -> Result<i32> {
 /// of `from`, fresh instances of `from` and what depends on it.
 fn stages_from(p: &Pipeline, rec: &LoadedRecording, from: &str) -> Result<Vec<Box<dyn Stage>>> {
     // Stages downstream of `from` (including it): consumers of their outputs.
-    let mut rerun = BTreeSet::from([from.to_string()]);
+    // `--from trainer` re-runs every trainer worker.
     let names = p.stage_names();
+    let mut rerun: BTreeSet<String> = names.iter().filter(|n| topics::split_instance(n).is_some_and(|(s, _)| s == from) || *n == from).cloned().collect();
     let mut built: Vec<(String, Option<Box<dyn Stage>>)> = Vec::new();
     for n in &names {
         if n == "ingest" && n != from {
@@ -99,7 +101,7 @@ fn stages_from(p: &Pipeline, rec: &LoadedRecording, from: &str) -> Result<Vec<Bo
         let before = rerun.len();
         for (n, s) in &built {
             if let Some(s) = s {
-                if s.inputs().iter().any(|t| rerun.contains(t.stage)) {
+                if s.inputs().iter().any(|t| rerun.contains(&t.producer())) {
                     rerun.insert(n.clone());
                 }
             }

@@ -97,7 +97,7 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
         // Model extents: each model's last snapshot joins its anchor to the
         // training views it covers.
         let mut last_views = std::collections::BTreeMap::new();
-        for m in rec.topics.get(&topics::TRAINER_SNAPSHOT).map(Vec::as_slice).unwrap_or(&[]) {
+        for m in rec.messages_of(topics::TRAINER_SNAPSHOT) {
             let s: pb::TrainerSnapshot = newton_msgs::decode(&m.topic.name(), &m.payload)?;
             last_views.insert(s.model_id, s.training_views);
         }

@@ -1,5 +1,6 @@
 //! Every stage in its own `newton stage` process, joined through a real
-//! zenohd router on loopback, records the same messages as the embedded run.
+//! zenohd router on loopback, records the same messages as the embedded run
+//! (the trainer split into two worker processes).
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 mod common;
@@ -40,8 +41,17 @@ fn start_router() -> (Killed, String) {
     (router, endpoint)
 }
 
+/// The metrics stage's summary of a run (the mapping quality it measured).
+fn metrics_of(dir: &std::path::Path) -> serde_json::Value {
+    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("summary.json")).unwrap()).unwrap();
+    s["metrics"].clone()
+}
+
+/// Every stage in its own process, the trainer as two worker processes:
+/// the recording is the embedded two-worker run's, message for message, and
+/// the metrics are those of the embedded run with one unsplit trainer.
 #[test]
-fn stages_in_separate_processes_through_zenohd_match_the_embedded_run() {
+fn stages_and_two_trainer_workers_in_separate_processes_match_the_embedded_runs() {
     let (_router, endpoint) = start_router();
 
     let dist = tempfile::tempdir().unwrap();
@@ -50,12 +60,17 @@ fn stages_in_separate_processes_through_zenohd_match_the_embedded_run() {
         "bus.mode=client".to_string(),
         "--set".to_string(),
         format!("bus.connect=[\"{endpoint}\"]"),
+        "--set".to_string(),
+        "stages.trainer.workers=2".to_string(),
     ];
     bus.extend(fast_mapping_args());
     let mut procs = Vec::new();
-    for name in ["recorder", "metrics", "renderer", "trainer", "allocator", "tracker", "ingest"] {
+    for (name, worker) in [("recorder", None), ("metrics", None), ("renderer", None), ("trainer", Some("1/2")), ("trainer", Some("2/2")), ("allocator", None), ("tracker", None), ("ingest", None)] {
         let mut c = newton();
         c.args(["stage", name]).args(&bus).stdout(Stdio::piped()).stderr(Stdio::piped());
+        if let Some(w) = worker {
+            c.args(["--worker", w]);
+        }
         if name == "recorder" {
             c.arg("--out").arg(dist.path());
         }
@@ -67,17 +82,29 @@ fn stages_in_separate_processes_through_zenohd_match_the_embedded_run() {
     }
 
     let emb = tempfile::tempdir().unwrap();
-    run_default(emb.path(), &[]);
+    run_default(emb.path(), &["stages.trainer.workers=2"]);
     let a = LoadedRecording::load(&emb.path().join("run.mcap")).unwrap();
     let b = LoadedRecording::load(&dist.path().join("run.mcap")).unwrap();
     assert!(a.damage.is_empty() && b.damage.is_empty());
     assert_eq!(a.topics.keys().collect::<Vec<_>>(), b.topics.keys().collect::<Vec<_>>());
+    assert!(a.topics.keys().any(|t| t.name() == "trainer.2/handoff"), "the workers handed models over");
     for (t, msgs) in &a.topics {
         assert_eq!(msgs.len(), b.topics[t].len(), "{} counts", t.name());
         assert!(msgs == &b.topics[t], "{} payloads differ", t.name());
     }
     // Lockstep: even the files agree, but for the recorded pipeline text.
     assert_ne!(a.pipeline_toml, b.pipeline_toml);
+
+    let unsplit = tempfile::tempdir().unwrap();
+    run_default(unsplit.path(), &[]);
+    assert_eq!(metrics_of(unsplit.path()), metrics_of(dist.path()), "two worker processes map differently from one trainer");
+
+    // A worker that disagrees with the pipeline about the split is refused.
+    let o = newton().args(["stage", "trainer", "--worker", "1/3"]).args(&bus).output().unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("stages.trainer.workers"), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = newton().args(["stage", "trainer"]).args(&bus).output().unwrap();
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--worker K/2"), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
 #[test]
@@ -163,5 +190,57 @@ fn an_external_tracker_in_python_drives_the_pipeline() {
     let o = run_ok(&["replay", out.join("run.mcap").to_str().unwrap(), "--stage", "tracker", "--check"]);
     let line = stdout(&o);
     let (n, m) = line.trim().trim_end_matches(" identical").split_once('/').unwrap();
+    assert_eq!(n, m, "{line}");
+}
+
+/// The renderer's query API from Python: a render of any pose while the
+/// run goes on, and a clear refusal of a bad request.
+#[test]
+fn a_python_caller_renders_a_pose_through_the_query_api() {
+    use std::io::{BufRead, BufReader};
+    let (_router, endpoint) = start_router();
+    let tmp = tempfile::tempdir().unwrap();
+    let schemas = tmp.path().join("newton.fds");
+    run_ok(&["schemas", "--out", schemas.to_str().unwrap()]);
+    let mut py = python()
+        .arg(repo().join("tests/python/render_query.py"))
+        .args([endpoint.as_str(), schemas.to_str().unwrap(), "default", "20"])
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("python3 runs");
+    let mut lines = BufReader::new(py.stdout.take().unwrap()).lines();
+    assert_eq!(lines.next().and_then(|l| l.ok()).unwrap_or_default(), "ready", "the python caller did not start (pip install eclipse-zenoh==1.10.2 protobuf)");
+    let mut run = newton();
+    run.args(["run", "--out", tmp.path().join("run").to_str().unwrap()])
+        .args(["--set", "bus.mode=client", "--set", &format!("bus.connect=[\"{endpoint}\"]")])
+        .args(["--set", "run.mode=live", "--set", "run.live_speed=1", "--set", "stages.trainer.snapshot_every_keyframes=5"])
+        .args(fast_mapping_args())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    let run = Killed(run.spawn().unwrap());
+    let answer: serde_json::Value = serde_json::from_str(&lines.next().unwrap().unwrap()).unwrap();
+    assert!(py.wait().unwrap().success(), "{answer}");
+    let (w, h) = (answer["width"].as_u64().unwrap(), answer["height"].as_u64().unwrap());
+    assert_eq!((w, h), (128, 96), "{answer}");
+    assert_eq!(answer["rgb_bytes"].as_u64(), Some(w * h * 3));
+    assert_eq!(answer["depth_bytes"].as_u64(), Some(w * h * 4));
+    assert!(!answer["models"].as_array().unwrap().is_empty(), "{answer}");
+    let mean = answer["mean_rgb"].as_f64().unwrap();
+    assert!(mean > 5.0 && mean < 250.0, "a render, not a blank image: {answer}");
+    assert!(answer["refused"].as_str().unwrap_or_default().contains("0x96"), "{answer}");
+    assert!(!answer["snapshot_models"].as_array().unwrap().is_empty(), "the trainer answers with its snapshots: {answer}");
+    let mut run = run;
+    let status = run.0.wait().unwrap();
+    assert!(status.success(), "the run failed");
+
+    // Live mode trained between inputs too, in recorded steps that replay retraces.
+    let rec_path = tmp.path().join("run/run.mcap");
+    let rec = LoadedRecording::load(&rec_path).unwrap();
+    let steps = |t| rec.topics.get(&t).map_or(0, |m| m.len());
+    let (ingest, trainer) = (steps(newton_msgs::topics::INGEST_WATERMARK), steps(newton_msgs::topics::TRAINER_WATERMARK));
+    assert!(trainer > ingest + 10, "{trainer} trainer steps for {ingest} ingest steps");
+    let o = run_ok(&["replay", rec_path.to_str().unwrap(), "--stage", "trainer", "--check"]);
+    let line = stdout(&o);
+    let (n, m) = line.lines().next().unwrap().trim_end_matches(" identical").split_once('/').unwrap();
     assert_eq!(n, m, "{line}");
 }

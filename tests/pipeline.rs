@@ -5,6 +5,7 @@
 mod common;
 use common::*;
 use newton_dataflow::recorder::RunSummary;
+use newton_dataflow::replay::LoadedRecording;
 use std::fs;
 
 #[test]
@@ -104,6 +105,35 @@ fn replay_check_holds_for_every_stage_in_both_modes_and_catches_changes() {
         let (ok, text) = check(&rec, "tracker", &["stages.tracker.keyframe_translation=5.0"]);
         assert!(!ok, "{mode}: a changed threshold must be noticed: {text}");
         assert!(text.contains("first difference: tracker/"), "{text}");
+    }
+}
+
+/// The metrics stage's summary of a run (the mapping quality it measured).
+fn metrics_of(dir: &std::path::Path) -> serde_json::Value {
+    let s: serde_json::Value = serde_json::from_slice(&fs::read(dir.join("summary.json")).unwrap()).unwrap();
+    s["metrics"].clone()
+}
+
+#[test]
+fn two_trainer_workers_map_exactly_like_one_and_replay_in_both_modes() {
+    let one = tempfile::tempdir().unwrap();
+    run_default(one.path(), &[]);
+    for mode in ["lockstep", "live"] {
+        let two = tempfile::tempdir().unwrap();
+        run_default(two.path(), &["stages.trainer.workers=2", &format!("run.mode={mode}"), "run.live_speed=0"]);
+        let rec = LoadedRecording::load(&two.path().join("run.mcap")).unwrap();
+        let handoffs = rec.messages_of(newton_msgs::topics::TRAINER_HANDOFF).len();
+        if mode == "lockstep" {
+            // Models whose propagation source the other worker trains.
+            assert!(handoffs >= 5, "{handoffs} hand-offs");
+            let (m1, m2) = (metrics_of(one.path()), metrics_of(two.path()));
+            assert!(m1["psnr"].as_f64().unwrap() > 15.0, "{m1}");
+            assert_eq!(m1, m2, "the split trainer maps differently");
+        }
+        for stage in ["trainer.1", "trainer.2", "renderer"] {
+            let (ok, text) = check(&two.path().join("run.mcap"), stage, &[]);
+            assert!(ok, "{mode} {stage}: {text}");
+        }
     }
 }
 

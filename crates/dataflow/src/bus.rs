@@ -106,6 +106,13 @@ impl Bus {
         Ok(Subscription { _inner: inner })
     }
 
+    /// Takes queries for `participant` (see `topics::query_key`).
+    pub fn queryable(&self, participant: &str) -> Result<Queries> {
+        let key = topics::query_key(&self.run, participant);
+        let inner = self.session.declare_queryable(key.clone()).wait().map_err(|e| bus_err(&format!("declaring queryable {key}"), e))?;
+        Ok(Queries { inner })
+    }
+
     /// Declares this participant present (after its subscribers are up).
     pub fn announce(&self, participant: &str) -> Result<Presence> {
         let key = topics::presence_key(&self.run, participant);
@@ -169,6 +176,28 @@ impl Publisher {
             .attachment(msg.attachment().to_vec())
             .wait()
             .map_err(|e| bus_err(&format!("publishing on {}", self.key), e))
+    }
+}
+
+/// Queries waiting for a participant's answer.
+pub struct Queries {
+    inner: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+}
+
+impl Queries {
+    /// Answers every query that has arrived with `answer(payload)`: a
+    /// reply per message it gives, or its error as an error reply.
+    pub fn answer_waiting(&self, mut answer: impl FnMut(&[u8]) -> std::result::Result<Vec<Vec<u8>>, String>) {
+        while let Ok(Some(query)) = self.inner.try_recv() {
+            let payload = query.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
+            let sent = match answer(&payload) {
+                Ok(replies) => replies.into_iter().try_for_each(|bytes| query.reply(query.key_expr().clone(), bytes).wait()),
+                Err(why) => query.reply_err(why).wait(),
+            };
+            if let Err(e) = sent {
+                log::warn!("could not answer a query on {}: {e}", query.key_expr());
+            }
+        }
     }
 }
 

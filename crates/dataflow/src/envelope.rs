@@ -13,9 +13,10 @@ pub struct Envelope {
 }
 
 impl Envelope {
-    /// The determinism contract's total order: stamp, then topic order, then seq.
-    pub fn order_key(&self) -> (u64, u16, u64) {
-        (self.stamp_ns, self.topic.order, self.seq)
+    /// The determinism contract's total order: stamp, then topic order
+    /// (then the worker, for a split stage), then seq.
+    pub fn order_key(&self) -> (u64, u16, u16, u64) {
+        (self.stamp_ns, self.topic.order, self.topic.instance, self.seq)
     }
 
     /// Bus attachment carrying (seq, stamp), so routing needs no decoding.

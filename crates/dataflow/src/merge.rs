@@ -9,10 +9,16 @@
 //! since zenoh does not order messages across keys). In live mode a step is
 //! everything buffered. Either way a step is sorted by (stamp, topic order,
 //! seq), which is also how replay rebuilds a step from its recorded cut.
+//!
+//! Workers of a split stage (`trainer.1`, `trainer.2`) read each other's
+//! hand-offs: a cycle, which would deadlock if each waited for the other's
+//! watermark at the same stamp. So a peer's messages join the consumer's
+//! *next* step: a step at stamp `s` waits for its peers only up to the
+//! consumer's previous step, and takes what they published there.
 
 use crate::{DataflowError, Envelope, Result};
 use newton_msgs::{pb, topics, Topic};
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 
 /// A missing range of sequence numbers on a topic.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -33,7 +39,12 @@ struct Upstream {
 pub struct Merger {
     buffers: BTreeMap<Topic, VecDeque<Envelope>>,
     last_seq: BTreeMap<Topic, u64>,
-    upstream: BTreeMap<&'static str, Upstream>,
+    /// Keyed by producer (`tracker`, `trainer.2`).
+    upstream: BTreeMap<String, Upstream>,
+    /// Producers that are other workers of the consuming stage.
+    peers: BTreeSet<String>,
+    /// Stamp of the latest step taken.
+    last_step: Option<u64>,
     /// Finished watermarks: consumed last, outside the stamp order.
     finals: Vec<Envelope>,
     gaps: Vec<Gap>,
@@ -47,12 +58,30 @@ impl Merger {
         let mut upstream = BTreeMap::new();
         for t in inputs {
             buffers.insert(*t, VecDeque::new());
-            if let Some(w) = topics::watermark_of(t.stage) {
+            if let Some(w) = t.producer_watermark() {
                 buffers.insert(w, VecDeque::new());
-                upstream.insert(w.stage, Upstream::default());
+                upstream.insert(w.producer(), Upstream::default());
             }
         }
-        Merger { buffers, last_seq: BTreeMap::new(), upstream, finals: Vec::new(), gaps: Vec::new() }
+        Merger { buffers, last_seq: BTreeMap::new(), upstream, peers: BTreeSet::new(), last_step: None, finals: Vec::new(), gaps: Vec::new() }
+    }
+
+    /// Marks the inputs that come from other workers of `consumer`'s stage
+    /// (`trainer.2` for `trainer.1`) as peers (see the module notes).
+    pub fn consumed_by(mut self, consumer: &str) -> Self {
+        if let Some((stage, k)) = topics::split_instance(consumer) {
+            self.peers = self.buffers.keys().filter(|t| t.stage == stage && t.instance != k).map(|t| t.producer()).collect();
+        }
+        self
+    }
+
+    fn is_peer(&self, t: &Topic) -> bool {
+        !self.peers.is_empty() && self.peers.contains(&t.producer())
+    }
+
+    /// Whether every peer's watermark is effective through `stamp`.
+    fn peers_through(&self, stamp: u64) -> bool {
+        self.peers.iter().all(|p| self.upstream.get(p).is_none_or(|u| u.finished || u.through.is_some_and(|t| t >= stamp)))
     }
 
     /// Every topic to subscribe to: the inputs and their watermarks.
@@ -67,9 +96,9 @@ impl Merger {
 
     /// Adds an arrived message. Duplicates are dropped; gaps are recorded.
     pub fn push(&mut self, msg: Envelope) -> Result<()> {
-        let Some(buf) = self.buffers.get_mut(&msg.topic) else {
+        if !self.buffers.contains_key(&msg.topic) {
             return Ok(()); // not ours (a wildcard subscription)
-        };
+        }
         let expected = self.last_seq.get(&msg.topic).map_or(0, |s| s + 1);
         if msg.seq < expected {
             return Ok(());
@@ -82,15 +111,20 @@ impl Merger {
         if msg.topic.is_watermark() {
             let w: pb::Watermark = newton_msgs::decode(&msg.topic.name(), &msg.payload)?;
             finished = w.finished;
-            if let Some(up) = self.upstream.get_mut(msg.topic.stage) {
+            if let Some(up) = self.upstream.get_mut(&msg.topic.producer()) {
                 up.pending.push_back((w.through_stamp_ns, w.finished, w.produced));
             }
         }
         // A finished watermark shares the stamp of its stage's last step, so
-        // it cannot join a step: it is consumed at the very end.
+        // it cannot join a step: it is consumed at the very end. A peer's may
+        // come before or after this stage ends, so it is never consumed.
+        if finished && self.is_peer(&msg.topic) {
+            self.settle();
+            return Ok(());
+        }
         if finished {
             self.finals.push(msg);
-        } else {
+        } else if let Some(buf) = self.buffers.get_mut(&msg.topic) {
             buf.push_back(msg);
         }
         self.settle();
@@ -115,26 +149,33 @@ impl Merger {
         }
     }
 
-    /// The time every upstream has promised to be done with (None: not yet).
+    /// The time every upstream but the peers has promised to be done with
+    /// (None: not yet).
     fn horizon(&self) -> Option<u64> {
         self.upstream
-            .values()
-            .map(|u| if u.finished { Some(u64::MAX) } else { u.through })
+            .iter()
+            .filter(|(p, _)| !self.peers.contains(*p))
+            .map(|(_, u)| if u.finished { Some(u64::MAX) } else { u.through })
             .try_fold(u64::MAX, |acc, t| t.map(|t| acc.min(t)))
     }
 
     /// Lockstep: the next complete step, if its stamp is safe to process.
     pub fn next_lockstep(&mut self) -> Option<Vec<Envelope>> {
-        let stamp = self.buffers.values().filter_map(|b| b.front()).map(|m| m.stamp_ns).min()?;
-        if stamp > self.horizon()? {
+        let stamp = self.buffers.iter().filter(|(t, _)| !self.is_peer(t)).filter_map(|(_, b)| b.front()).map(|m| m.stamp_ns).min()?;
+        if stamp > self.horizon()? || self.last_step.is_some_and(|last| !self.peers_through(last)) {
             return None;
         }
+        let peers = std::mem::take(&mut self.peers);
         let mut step = Vec::new();
-        for buf in self.buffers.values_mut() {
-            while buf.front().is_some_and(|m| m.stamp_ns == stamp) {
+        for (t, buf) in self.buffers.iter_mut() {
+            // A peer's messages of earlier steps; the others' of this stamp.
+            let joins = |m: &Envelope| if peers.contains(&t.producer()) { m.stamp_ns < stamp } else { m.stamp_ns == stamp };
+            while buf.front().is_some_and(joins) {
                 step.extend(buf.pop_front());
             }
         }
+        self.peers = peers;
+        self.last_step = Some(stamp);
         step.sort_by_key(Envelope::order_key);
         Some(step)
     }
@@ -146,20 +187,29 @@ impl Merger {
             return None;
         }
         step.sort_by_key(Envelope::order_key);
+        self.last_step = step.iter().map(|m| m.stamp_ns).max().max(self.last_step);
         Some(step)
     }
 
-    /// The finished watermarks of the upstream stages, in topic order: the
-    /// last messages a stage consumes, right before it finishes.
+    /// The last messages a stage consumes, right before it finishes: what
+    /// its peers published in its last step, then the finished watermarks
+    /// of the upstream stages, in topic order.
     pub fn take_finals(&mut self) -> Vec<Envelope> {
-        let mut f = std::mem::take(&mut self.finals);
-        f.sort_by_key(|m| (m.topic.order, m.seq));
+        let mut f: Vec<Envelope> = self.buffers.values_mut().flat_map(|b| b.drain(..)).collect();
+        f.sort_by_key(Envelope::order_key);
+        let mut finished = std::mem::take(&mut self.finals);
+        finished.sort_by_key(|m| (m.topic.order, m.topic.instance, m.seq));
+        f.extend(finished);
         f
     }
 
-    /// True once every upstream has finished and nothing is left to process.
+    /// True once every upstream has finished and nothing is left to process
+    /// (but what the peers published in the last step, see `take_finals`).
     pub fn done(&self) -> bool {
-        self.upstream.values().all(|u| u.finished) && self.buffers.values().all(|b| b.is_empty())
+        let upstream_done = self.upstream.iter().filter(|(p, _)| !self.peers.contains(*p)).all(|(_, u)| u.finished);
+        let peers_done = self.last_step.is_none_or(|last| self.peers_through(last));
+        let drained = self.buffers.iter().filter(|(t, _)| !self.is_peer(t)).all(|(_, b)| b.is_empty());
+        upstream_done && peers_done && drained
     }
 
     /// Messages buffered, over all topics.
@@ -247,6 +297,36 @@ mod tests {
         assert!(m.done());
         let finals = m.take_finals();
         assert_eq!(finals.iter().map(|e| e.topic).collect::<Vec<_>>(), vec![INGEST_WATERMARK, TRACKER_WATERMARK]);
+    }
+
+    #[test]
+    fn a_peer_workers_messages_join_the_next_step() {
+        let handoff2 = TRAINER_HANDOFF.of_instance(2);
+        let mut m = Merger::new(&[INGEST_FRAMES, handoff2]).consumed_by("trainer.1");
+        m.push(data(INGEST_FRAMES, 0, 10)).unwrap();
+        m.push(wm("ingest", 0, 10, false, vec![(INGEST_FRAMES, 0)])).unwrap();
+        // The first step waits for no peer.
+        let step = m.next_lockstep().unwrap();
+        assert_eq!(step.iter().map(|e| e.topic).collect::<Vec<_>>(), vec![INGEST_FRAMES, INGEST_WATERMARK]);
+        m.push(data(INGEST_FRAMES, 1, 20)).unwrap();
+        m.push(wm("ingest", 1, 20, false, vec![(INGEST_FRAMES, 1)])).unwrap();
+        // The next waits for the peer's step at 10, not at 20.
+        assert!(m.next_lockstep().is_none());
+        m.push(wm("trainer.2", 0, 10, false, vec![(handoff2, 0)])).unwrap();
+        assert!(m.next_lockstep().is_none(), "the hand-off announced is not there yet");
+        m.push(data(handoff2, 0, 10)).unwrap();
+        let step = m.next_lockstep().unwrap();
+        let got: Vec<_> = step.iter().map(|e| (e.topic, e.stamp_ns)).collect();
+        assert_eq!(got, vec![(handoff2, 10), (TRAINER_WATERMARK.of_instance(2), 10), (INGEST_FRAMES, 20), (INGEST_WATERMARK, 20)]);
+        // The peer's step at 20 belongs to the step after; at the end it is a final.
+        m.push(data(handoff2, 1, 20)).unwrap();
+        m.push(wm("trainer.2", 1, 20, false, vec![(handoff2, 1)])).unwrap();
+        m.push(wm("ingest", 2, 20, true, vec![(INGEST_FRAMES, 1)])).unwrap();
+        m.push(wm("trainer.2", 2, 21, true, vec![(handoff2, 1)])).unwrap();
+        assert!(m.next_lockstep().is_none());
+        assert!(m.done());
+        let finals: Vec<_> = m.take_finals().iter().map(|e| (e.topic, e.seq)).collect();
+        assert_eq!(finals, vec![(handoff2, 1), (TRAINER_WATERMARK.of_instance(2), 1), (INGEST_WATERMARK, 2)], "the peer's finished watermark is never consumed");
     }
 
     #[test]

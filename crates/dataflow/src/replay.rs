@@ -73,9 +73,18 @@ impl LoadedRecording {
         })
     }
 
-    /// Every recorded message of `stage`, in (stamp, topic order, seq) order.
-    pub fn outputs_of(&self, stage: &str) -> Vec<Envelope> {
-        let mut v: Vec<Envelope> = self.topics.iter().filter(|(t, _)| t.stage == stage).flat_map(|(_, m)| m.iter().cloned()).collect();
+    /// Every recorded message of one output of a stage, over all its
+    /// workers, in (stamp, topic order, worker, seq) order.
+    pub fn messages_of(&self, output: Topic) -> Vec<&Envelope> {
+        let mut v: Vec<&Envelope> = self.topics.iter().filter(|(t, _)| t.stage == output.stage && t.output == output.output).flat_map(|(_, m)| m.iter()).collect();
+        v.sort_by_key(|m| m.order_key());
+        v
+    }
+
+    /// Every recorded message of `participant` (a stage, or a worker such
+    /// as `trainer.2`), in (stamp, topic order, seq) order.
+    pub fn outputs_of(&self, participant: &str) -> Vec<Envelope> {
+        let mut v: Vec<Envelope> = self.topics.iter().filter(|(t, _)| t.producer() == participant).flat_map(|(_, m)| m.iter().cloned()).collect();
         v.sort_by_key(Envelope::order_key);
         v
     }
@@ -130,7 +139,7 @@ pub fn check(rec: &LoadedRecording, stage: &mut dyn Stage) -> Result<CheckReport
         let mut inputs = BTreeMap::new();
         for t in stage.inputs() {
             inputs.insert(t, rec.topics.get(&t).cloned().unwrap_or_default());
-            if let Some(w) = topics::watermark_of(t.stage) {
+            if let Some(w) = t.producer_watermark() {
                 inputs.insert(w, rec.topics.get(&w).cloned().unwrap_or_default());
             }
         }

@@ -5,7 +5,8 @@
 //! until every participant of the pipeline is present, so nothing is
 //! published before its consumers listen. A source in lockstep mode keeps
 //! at most `run.window` steps ahead of the slowest stage; in live mode it
-//! paces its steps by their stamps. A stage that finishes waits for the
+//! paces its steps by their stamps, and a stage that works while idle (the
+//! trainer) takes empty steps whenever no input is waiting. A stage that finishes waits for the
 //! recorder to close the file before it leaves, so nothing in flight is lost.
 
 use crate::bus::{Bus, Roster};
@@ -60,8 +61,9 @@ pub fn process_step(stage: &mut dyn Stage, out: &mut Outbox, step: &[Envelope]) 
     out.emit_watermark(false)
 }
 
-/// Ends a stage: consumes the upstream finished watermarks (`finals`), then
-/// its final outputs and its own finished watermark.
+/// Ends a stage: consumes `finals` (what its peer workers published in its
+/// last step, then the upstream finished watermarks), then publishes its
+/// final outputs and its own finished watermark.
 ///
 /// The final outputs are stamped 1 ns after the stage's last step: its
 /// last watermark promised nothing more at or before that step's stamp, so
@@ -70,6 +72,9 @@ pub fn process_step(stage: &mut dyn Stage, out: &mut Outbox, step: &[Envelope]) 
 pub fn finish_stage(stage: &mut dyn Stage, out: &mut Outbox, finals: &[Envelope]) -> Result<()> {
     for m in finals {
         out.consume(m);
+        if !m.topic.is_watermark() {
+            stage.on_message(m, out)?;
+        }
     }
     out.set_clock(out.clock().saturating_add(1));
     stage.finish(out)?;
@@ -145,10 +150,11 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
     if stage.inputs().is_empty() {
         return run_source(bus, stage.as_mut(), &mut out, &publishers, &roster, ctx);
     }
-    let mut merger = Merger::new(&stage.inputs());
+    let mut merger = Merger::new(&stage.inputs()).consumed_by(&name);
     let (tx, rx) = sync_channel(ctx.bus.queue.max(1));
     let _subs = merger.subscriptions().into_iter().map(|t| bus.subscribe(t, tx.clone())).collect::<Result<Vec<_>>>()?;
     drop(tx);
+    let queries = if stage.answers_queries() { Some(bus.queryable(&name)?) } else { None };
     let _presence = bus.announce(&name)?;
     wait_for_everyone(&roster, ctx, &name)?;
     log::info!("{name}: running ({})", ctx.run.mode.as_str());
@@ -156,7 +162,9 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
         if ctx.stop.load(Ordering::Relaxed) {
             return Err(DataflowError::Interrupted);
         }
-        match rx.recv_timeout(Duration::from_millis(100)) {
+        let idle_work = ctx.run.mode == RunMode::Live && stage.works_while_idle();
+        let wait = Duration::from_millis(if idle_work { 0 } else { 100 });
+        match rx.recv_timeout(wait) {
             Ok(msg) => merger.push(msg)?,
             Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => return Err(DataflowError::Bus(format!("{name}: the bus closed"))),
@@ -173,6 +181,7 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
         for g in merger.take_gaps() {
             log::warn!("{name}: gap on {}: expected seq {}, got {}", g.topic, g.expected, g.got);
         }
+        let mut stepped = false;
         loop {
             let step = match ctx.run.mode {
                 RunMode::Lockstep => merger.next_lockstep(),
@@ -180,6 +189,14 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
             };
             let Some(step) = step else { break };
             process_step(stage.as_mut(), &mut out, &step)?;
+            publishers.publish(out.take())?;
+            stepped = true;
+        }
+        if let Some(q) = &queries {
+            q.answer_waiting(|request| stage.answer(request).map_err(|e| e.to_string()));
+        }
+        if idle_work && !stepped && !merger.done() {
+            process_step(stage.as_mut(), &mut out, &[])?;
             publishers.publish(out.take())?;
         }
         if merger.done() {

@@ -44,6 +44,28 @@ pub trait Stage: Send {
         Ok(())
     }
 
+    /// Live mode: whether the stage has work to do between inputs (the
+    /// trainer keeps training). While it does, the runtime runs an empty
+    /// step (just [`Stage::end_step`] and a watermark) whenever no input is
+    /// waiting; the recorded watermarks let replay take the same steps.
+    fn works_while_idle(&self) -> bool {
+        false
+    }
+
+    /// Whether the stage answers queries from outside the dataflow (zenoh
+    /// `get` on `topics::query_key`), with [`Stage::answer`].
+    fn answers_queries(&self) -> bool {
+        false
+    }
+
+    /// Answers one query (its payload) between steps with one or more
+    /// replies. Read-only, so queries never change what the stage
+    /// publishes; an error becomes an error reply.
+    fn answer(&self, request: &[u8]) -> Result<Vec<Vec<u8>>> {
+        let _ = request;
+        Err(DataflowError::stage(self.name(), "answers no queries"))
+    }
+
     /// Sources only: emit the next step (set the clock with
     /// [`Outbox::set_clock`] first).
     fn produce(&mut self, out: &mut Outbox) -> Result<Produced> {

@@ -20,14 +20,15 @@
 //!   falls back to the CPU's `render_occupied` and is kept for
 //!   [`WgpuBackend::take_errors`] (and logged), so a caller can fail
 //!   loudly instead of silently timing the CPU.
-//!
-//! Refused (an error naming the setting): fields with a proposal network.
+//! - Sampling: `WgpuField::sample`, which for a field with a proposal
+//!   network runs the proposal on the device and draws the field's bins on
+//!   the host (see `crate::proposal`).
 
 use std::cell::RefCell;
 
-use newton_field::{Adam, AdamConfig, Backend, Field, FieldError, LossStats, OccupancyGrid, OccupancyTracker, PassConfig, Rays, Rendered};
+use newton_field::{Adam, AdamConfig, Backend, BackendKind, CpuBackend, Field, FieldError, LossStats, OccupancyGrid, OccupancyTracker, PassConfig, Rays, Rendered};
 
-use crate::field::{sample_rays, Readback, WgpuField};
+use crate::field::{Readback, WgpuField};
 use crate::{Gpu, GpuError};
 
 impl From<GpuError> for FieldError {
@@ -40,10 +41,33 @@ impl From<GpuError> for FieldError {
     }
 }
 
-/// Why a configuration cannot run on this backend, naming what to change;
-/// `None` when it can.
-pub fn unsupported(field: &newton_field::FieldConfig) -> Option<String> {
-    field.proposal.as_ref().map(|_| "the wgpu backend has no proposal network yet: use a field without one (FieldConfig::proposal = None, e.g. the small profile)".to_string())
+/// Backends of one kind for a stage's many fields, sharing one device.
+pub struct Backends {
+    /// None: the CPU.
+    gpu: Option<Gpu>,
+}
+
+impl Backends {
+    /// Opens the device `kind` needs (a clear error where there is no adapter).
+    pub fn open(kind: BackendKind) -> Result<Backends, GpuError> {
+        Ok(Backends { gpu: match kind {
+            BackendKind::Cpu => None,
+            BackendKind::Wgpu => Some(Gpu::new()?),
+        } })
+    }
+
+    /// A backend for one more field (each keeps its own device buffers).
+    pub fn make(&self) -> Box<dyn Backend + Send> {
+        match &self.gpu {
+            None => Box::new(CpuBackend::new()),
+            Some(gpu) => Box::new(WgpuBackend::with_gpu(gpu.clone())),
+        }
+    }
+
+    /// `cpu`, or the adapter in words.
+    pub fn describe(&self) -> String {
+        self.gpu.as_ref().map_or_else(|| "cpu".to_string(), |g| format!("wgpu on {}", g.describe()))
+    }
 }
 
 /// The GPU backend (see the module notes).
@@ -123,9 +147,6 @@ impl WgpuBackend {
         background: [f32; 3],
         occupancy: Option<&OccupancyGrid>,
     ) -> Result<Rendered<f32>, GpuError> {
-        if let Some(why) = unsupported(&field.config) {
-            return Err(GpuError::InvalidInput(why));
-        }
         {
             let mut train = self.train.borrow_mut();
             if let Some(wf) = train.as_mut() {
@@ -164,17 +185,18 @@ impl Backend for WgpuBackend {
         jitter: Option<(u64, u64)>,
         occupancy: Option<&mut OccupancyTracker>,
     ) -> Result<LossStats, FieldError> {
-        if let Some(why) = unsupported(&field.config) {
-            return Err(FieldError::InvalidConfig(why));
-        }
-        let samples = sample_rays(rays, &pass.sampler, jitter)?;
         let wf = self.trained(field, adam)?;
+        let samples = wf.sample(rays, &pass.sampler, jitter)?;
         let read = Readback { cell_max: occupancy.is_some(), params: true };
         let out = wf.train_step_with(rays, &samples, &pass.loss, pass.chunk_rays, read)?;
         let host = wf.host().ok_or_else(|| FieldError::InvalidInput("wgpu backend: parameters not read back".into()))?;
         field.table.copy_from_slice(&host.table);
         field.density.params.copy_from_slice(&host.density.params);
         field.color.params.copy_from_slice(&host.color.params);
+        if let (Some(p), Some(hp)) = (field.proposal.as_mut(), host.proposal.as_ref()) {
+            p.table.copy_from_slice(&hp.table);
+            p.mlp.params.copy_from_slice(&hp.mlp.params);
+        }
         adam.step = wf.step_count();
         if let (Some(o), Some(cells)) = (occupancy, out.cell_max) {
             o.update(&cells);

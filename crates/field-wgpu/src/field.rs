@@ -1,21 +1,25 @@
 //! One field trained and rendered on the GPU: [`WgpuField`] keeps a
-//! field's parameters, gradients and Adam state on the device and runs the
-//! training iteration of `Field::loss_and_grad` + `Adam::step` for the RGB
-//! (MSE), depth (L1) and distortion losses: hash encoding, density
+//! field's parameters, gradients and Adam state on the device (its
+//! proposal network's too, [`crate::proposal`]) and runs the training
+//! iteration of `Field::loss_and_grad` + `Adam::step` for the RGB (MSE),
+//! depth (L1), distortion and proposal losses: hash encoding, density
 //! network, σ and the colour input, colour network, volume rendering,
 //! losses, and every backward, then the optimiser, in one submission; it
 //! can also fold the batch's weights into the occupancy statistic
 //! (`FieldGrads::cell_max`), and render rays without training
 //! ([`WgpuField::render`], `Field::render_occupied`'s values).
 //!
-//! What it does not do yet: the proposal network and its loss (a field
-//! with one is refused), and sampling training rays on the device: the
-//! training samples' positions come from the host ([`sample_rays`], the
-//! CPU sampler's own code, so the GPU trains on exactly the CPU's samples).
-//! Rendering samples on the device (every ray shares the same bins); with
-//! an occupancy grid it evaluates every sample and gives those in empty
-//! cells `σ = 0` (the same values as skipping them; no compaction yet, so
-//! no time is saved).
+//! Sampling is on the host, with the CPU sampler's own code, so the GPU
+//! trains on exactly the CPU's samples: evenly spaced (jittered) bins
+//! ([`sample_rays`]) or, with a proposal network, bins drawn from the
+//! proposal's weights, which the device computes first
+//! ([`WgpuField::sample`], [`resample`]; why there, see
+//! [`crate::proposal`]). Rendering places evenly spaced samples on the
+//! device (every ray shares the same bins); with a proposal network the
+//! host draws each ray's bins from the weights the device read back, and
+//! the device places the samples. With an occupancy grid it evaluates
+//! every sample and gives those in empty cells `σ = 0` (the same values as
+//! skipping them; no compaction yet, so no time is saved).
 //!
 //! Summation orders follow the CPU: the MLP gradients are summed per
 //! chunk of `chunk_rays` rays and the chunks in order (as
@@ -24,16 +28,17 @@
 
 use newton_field::loss::LossConfig;
 use newton_field::occupancy::CELLS;
-use newton_field::sampler::{midpoints, SamplerConfig};
+use newton_field::sampler::{midpoints, pdf_edges, SamplerConfig};
 use newton_field::sphere::to_spherical;
 use newton_field::{AdamConfig, Field, LossStats, OccupancyGrid, Rays, RayOutput, Rendered};
 
 use crate::adam::{GpuAdam, Moments};
 use crate::context::{Gpu, Kernel, Params, WG};
 use crate::encoding::{Encoding, GpuGrid, SortScratch};
-use crate::fused::{fusable, FusedMlp};
+use crate::fused::Network;
 use crate::loss::{valid_depth, Distortion, Loss, LossScales, RAY_LOSS};
 use crate::mlp::{MlpBuffers, MlpKernels};
+use crate::proposal::{GpuProposal, ProposalBatch};
 use crate::render::{occupancy_words, RaySamples, Render, RenderSamples, SampleBuffers, RAY_GRAD, RAY_OUT, SPHERE_WGSL};
 use crate::GpuError;
 
@@ -60,37 +65,109 @@ pub struct SampleBatch {
     /// `(θ, φ, u)` of each sample, 3 values per sample.
     pub coords: Vec<f32>,
     /// The bins' edges in the sampler's normalised coordinate, `samples +
-    /// 1` per ray (the distortion loss's).
+    /// 1` per ray (the distortion and proposal losses').
     pub s_edges: Vec<f32>,
+    /// For a field with a proposal network: the proposal's samples these
+    /// were drawn from, and its weights there.
+    pub proposal: Option<Box<Proposed>>,
+}
+
+/// A proposal network's samples of a batch and its weights at them.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Proposed {
+    pub samples: SampleBatch,
+    /// One per proposal sample.
+    pub weights: Vec<f32>,
+}
+
+impl SampleBatch {
+    fn new(rays: usize, samples: usize) -> SampleBatch {
+        SampleBatch {
+            rays,
+            samples,
+            t: vec![0.0; rays * samples],
+            delta: vec![0.0; rays * samples],
+            coords: vec![0.0; 3 * rays * samples],
+            s_edges: vec![0.0; rays * (samples + 1)],
+            proposal: None,
+        }
+    }
+
+    /// Ray `j`'s samples from its bins' edges in distance (its `s_edges`
+    /// are set): midpoints, lengths and spherical coordinates, with the
+    /// CPU's functions.
+    fn place(&mut self, j: usize, t_edges: &[f32], o: [f32; 3], d: [f32; 3]) {
+        let n = self.samples;
+        let (tm, dl) = (&mut self.t[j * n..(j + 1) * n], &mut self.delta[j * n..(j + 1) * n]);
+        midpoints(t_edges, tm, dl);
+        for (c, &t) in self.coords[3 * j * n..3 * (j + 1) * n].chunks_exact_mut(3).zip(tm.iter()) {
+            c.copy_from_slice(&to_spherical([o[0] + d[0] * t, o[1] + d[1] * t, o[2] + d[2] * t]));
+        }
+    }
+}
+
+/// `n` evenly spaced bins per ray (`sampler.bins_n`, jittered by `(seed,
+/// iteration, ray)` when `jitter` is given) and their samples.
+fn even_bins(rays: &Rays<f32>, sampler: &SamplerConfig, n: usize, jitter: Option<(u64, u64)>) -> SampleBatch {
+    let b = rays.len().min(rays.dirs.len());
+    let mut out = SampleBatch::new(b, n);
+    let mut t_edges = vec![0.0f32; n + 1];
+    for j in 0..b {
+        sampler.bins_n(n, jitter.map(|(seed, it)| (seed, it, j as u64)), &mut out.s_edges[j * (n + 1)..(j + 1) * (n + 1)], &mut t_edges);
+        out.place(j, &t_edges, rays.origins[j], rays.dirs[j]);
+    }
+    out
 }
 
 /// The samples `Field::loss_and_grad` takes for a field without a proposal
 /// network: `sampler.bins` per ray (jittered by `(seed, iteration, ray)`
 /// when `jitter` is given), bin midpoints, and their spherical coordinates,
-/// with the CPU's own functions and arithmetic.
+/// with the CPU's own functions and arithmetic. (With a proposal network:
+/// [`WgpuField::sample`].)
 pub fn sample_rays(rays: &Rays<f32>, sampler: &SamplerConfig, jitter: Option<(u64, u64)>) -> Result<SampleBatch, GpuError> {
     sampler.validate()?;
-    let n = sampler.samples;
-    let b = rays.len().min(rays.dirs.len());
-    let mut out = SampleBatch {
-        rays: b,
-        samples: n,
-        t: vec![0.0; b * n],
-        delta: vec![0.0; b * n],
-        coords: Vec::with_capacity(3 * b * n),
-        s_edges: vec![0.0; b * (n + 1)],
-    };
-    let mut t_edges = vec![0.0f32; n + 1];
-    for j in 0..b {
-        let s_edges = &mut out.s_edges[j * (n + 1)..(j + 1) * (n + 1)];
-        sampler.bins(jitter.map(|(seed, it)| (seed, it, j as u64)), s_edges, &mut t_edges);
-        let (tm, dl) = (&mut out.t[j * n..(j + 1) * n], &mut out.delta[j * n..(j + 1) * n]);
-        midpoints(&t_edges, tm, dl);
-        let (o, d) = (rays.origins[j], rays.dirs[j]);
-        for &t in tm.iter() {
-            out.coords.extend(to_spherical([o[0] + d[0] * t, o[1] + d[1] * t, o[2] + d[2] * t]));
-        }
+    Ok(even_bins(rays, sampler, sampler.samples, jitter))
+}
+
+/// The proposal network's samples of a training batch: `sampler.bins_n`
+/// with `proposal_samples` bins per ray, as `Field::loss_and_grad`.
+pub fn proposal_bins(rays: &Rays<f32>, sampler: &SamplerConfig, jitter: Option<(u64, u64)>) -> Result<SampleBatch, GpuError> {
+    sampler.validate()?;
+    Ok(even_bins(rays, sampler, sampler.proposal_samples, jitter))
+}
+
+/// One ray's field bins drawn from its proposal weights, as the CPU's
+/// sampler: `pdf_edges` with the sampler's padding (`key`: the jitter's
+/// `(seed, iteration, ray)`, `None` for the strata's midpoints), then each
+/// edge's distance in f64.
+fn draw_edges(sampler: &SamplerConfig, p_s_edges: &[f32], weights: &[f32], key: Option<(u64, u64, u64)>, cdf: &mut Vec<f32>, s_edges: &mut [f32], t_edges: &mut [f32]) {
+    pdf_edges(p_s_edges, weights, sampler.histogram_padding as f32, key, cdf, s_edges);
+    for (t, &s) in t_edges.iter_mut().zip(s_edges.iter()) {
+        *t = sampler.distance(s as f64) as f32;
     }
+}
+
+/// The field's samples of a training batch drawn from its proposal
+/// network's `weights` at `proposal` (from [`proposal_bins`]), with the
+/// CPU's own functions: `sampler.samples` bins per ray by inverse CDF
+/// (jittered by `(seed, iteration, ray)` when `jitter` is given), their
+/// midpoints and spherical coordinates. The result carries `proposal` and
+/// `weights` ([`SampleBatch::proposal`]).
+pub fn resample(rays: &Rays<f32>, sampler: &SamplerConfig, proposal: SampleBatch, weights: Vec<f32>, jitter: Option<(u64, u64)>) -> Result<SampleBatch, GpuError> {
+    sampler.validate()?;
+    let (b, m, n) = (proposal.rays, proposal.samples, sampler.samples);
+    if b > rays.len().min(rays.dirs.len()) || weights.len() != b * m || proposal.s_edges.len() != b * (m + 1) {
+        return Err(GpuError::InvalidInput(format!("resample: {} weights and {} edges for {b} rays × {m} proposal samples", weights.len(), proposal.s_edges.len())));
+    }
+    let mut out = SampleBatch::new(b, n);
+    let (mut t_edges, mut cdf) = (vec![0.0f32; n + 1], Vec::new());
+    for j in 0..b {
+        let key = jitter.map(|(seed, it)| (seed, it, j as u64));
+        let p_s = &proposal.s_edges[j * (m + 1)..(j + 1) * (m + 1)];
+        draw_edges(sampler, p_s, &weights[j * m..(j + 1) * m], key, &mut cdf, &mut out.s_edges[j * (n + 1)..(j + 1) * (n + 1)], &mut t_edges);
+        out.place(j, &t_edges, rays.origins[j], rays.dirs[j]);
+    }
+    out.proposal = Some(Box::new(Proposed { samples: proposal, weights }));
     Ok(out)
 }
 
@@ -162,10 +239,13 @@ impl Batch {
 struct RenderBatch {
     /// Rays the ray buffers hold.
     rays: usize,
-    /// Bins the bin buffers hold.
+    /// Rays a chunk may have.
+    chunk_rays: usize,
+    /// Field samples per ray the bin buffers hold (as shared bins, or per
+    /// sample of a chunk with a proposal network).
     bins: usize,
-    /// Samples a chunk may have.
-    samples: usize,
+    /// Proposal samples per ray (0 without a proposal network).
+    proposal_bins: usize,
     origins: wgpu::Buffer,
     dirs: wgpu::Buffer,
     out: wgpu::Buffer,
@@ -183,19 +263,27 @@ struct RenderBatch {
     col: MlpBuffers,
     weights: wgpu::Buffer,
     ray_out: wgpu::Buffer,
+    /// With a proposal network: its chunk buffers and its shared bins.
+    proposal: Option<(ProposalBatch, wgpu::Buffer, wgpu::Buffer)>,
 }
 
 impl RenderBatch {
-    fn new(gpu: &Gpu, field: &FieldShape, rays: usize, bins: usize, samples: usize) -> RenderBatch {
+    /// For `rays` rays in chunks of `chunk_rays`, `bins` field samples per
+    /// ray and, with `proposal`, `proposal_bins` proposal samples.
+    fn new(gpu: &Gpu, field: &FieldShape, rays: usize, chunk_rays: usize, bins: usize, proposal: Option<&GpuProposal>, proposal_bins: usize) -> RenderBatch {
+        let samples = chunk_rays * bins;
+        // Bins drawn per ray come as one value per sample.
+        let bin_values = if proposal.is_some() { samples } else { bins };
         RenderBatch {
             rays,
+            chunk_rays,
             bins,
-            samples,
+            proposal_bins,
             origins: gpu.zeros("render origins", 3 * rays),
             dirs: gpu.zeros("render dirs", 3 * rays),
             out: gpu.zeros("render out", RAY_OUT * rays),
-            t_bins: gpu.zeros("render t bins", bins),
-            delta_bins: gpu.zeros("render delta bins", bins),
+            t_bins: gpu.zeros("render t bins", bin_values),
+            delta_bins: gpu.zeros("render delta bins", bin_values),
             occupancy: gpu.zeros("occupancy", CELLS / 32),
             coords: gpu.zeros("render coords", 3 * samples),
             t: gpu.zeros("render t", samples),
@@ -209,7 +297,18 @@ impl RenderBatch {
             weights: gpu.zeros("render weights", samples),
             // A chunk has at most one ray per sample.
             ray_out: gpu.zeros("render ray out", RAY_OUT * samples),
+            proposal: proposal.map(|p| {
+                let batch = ProposalBatch::new(gpu, p, chunk_rays, proposal_bins, false);
+                (batch, gpu.zeros("render proposal t bins", proposal_bins), gpu.zeros("render proposal delta bins", proposal_bins))
+            }),
         }
+    }
+
+    /// Whether these buffers fit a call of `rays` rays in chunks of
+    /// `chunk_rays`, `bins` and `proposal_bins` samples per ray (the
+    /// proposal's buffers are laid out by their samples per ray).
+    fn fits(&self, rays: usize, chunk_rays: usize, bins: usize, proposal_bins: usize) -> bool {
+        self.rays >= rays && self.chunk_rays >= chunk_rays && self.bins >= bins && self.proposal_bins == proposal_bins
     }
 }
 
@@ -219,13 +318,16 @@ struct FieldShape {
     geo: usize,
     density: newton_field::mlp::MlpLayout,
     color: newton_field::mlp::MlpLayout,
+    /// The proposal network's encoding width and MLP, if there is one.
+    proposal: Option<(usize, newton_field::mlp::MlpLayout)>,
 }
 
 impl FieldShape {
     /// The most 32-bit values one sample needs in any one buffer.
     fn widest(&self) -> usize {
         let widest = |l: &newton_field::mlp::MlpLayout| l.layers.iter().map(|l| l.inputs.max(l.outputs)).max().unwrap_or(1);
-        self.enc_dim.max(self.geo + SH_DIM).max(widest(&self.density)).max(widest(&self.color)).max(3)
+        let proposal = self.proposal.as_ref().map_or(1, |(e, l)| (*e).max(widest(l)));
+        self.enc_dim.max(self.geo + SH_DIM).max(widest(&self.density)).max(widest(&self.color)).max(3).max(proposal)
     }
 }
 
@@ -237,6 +339,11 @@ pub struct Gradients {
     pub touched: Vec<u32>,
     pub density: Vec<f32>,
     pub color: Vec<f32>,
+    /// The proposal network's table gradient, touched rows and MLP
+    /// gradient (empty without one).
+    pub proposal_table: Vec<f32>,
+    pub proposal_touched: Vec<u32>,
+    pub proposal_mlp: Vec<f32>,
 }
 
 /// What [`WgpuField::train_step_with`] reads back besides the losses (in
@@ -285,10 +392,12 @@ pub struct WgpuField {
     adam: GpuAdam,
     encoding: Encoding,
     mlp: MlpKernels,
-    /// The networks' generated forward and backward kernels, where their
-    /// shapes allow.
-    fused_density: Option<FusedMlp>,
-    fused_color: Option<FusedMlp>,
+    density_net: Network,
+    color_net: Network,
+    proposal: Option<GpuProposal>,
+    /// The proposal samples whose forward the proposal's training batch
+    /// holds, while the parameters have not changed since.
+    proposed: Option<SampleBatch>,
     render: Render,
     render_samples: RenderSamples,
     loss: Loss,
@@ -304,24 +413,15 @@ pub struct WgpuField {
     render_batch: Option<RenderBatch>,
 }
 
-/// Refuses what the device path lacks.
-fn check_field(field: &Field<f32>) -> Result<(), GpuError> {
-    if field.proposal.is_some() {
-        return Err(GpuError::InvalidInput("the wgpu field has no proposal network yet; use a field without one (FieldConfig::proposal = None)".into()));
-    }
-    Ok(())
-}
-
 impl WgpuField {
-    /// Uploads `field` (which must have no proposal network) with fresh
-    /// Adam state.
+    /// Uploads `field` with fresh Adam state.
     pub fn new(gpu: Gpu, field: &Field<f32>, adam: AdamConfig) -> Result<WgpuField, GpuError> {
-        check_field(field)?;
         let shape = FieldShape {
             enc_dim: field.grid.output_dim(),
             geo: field.config.geo_features,
             density: field.density.layout.clone(),
             color: field.color.layout.clone(),
+            proposal: field.proposal.as_ref().map(|p| (p.grid.output_dim(), p.mlp.layout.clone())),
         };
         let grid = GpuGrid::new(&gpu, &field.grid)?;
         let rows = field.grid.total_rows;
@@ -343,8 +443,13 @@ impl WgpuField {
             adam: GpuAdam::new(&gpu, adam)?,
             encoding: Encoding::new(&gpu)?,
             mlp: MlpKernels::new(&gpu)?,
-            fused_density: if fusable(&shape.density) { Some(FusedMlp::new(&gpu, &shape.density)?) } else { None },
-            fused_color: if fusable(&shape.color) { Some(FusedMlp::new(&gpu, &shape.color)?) } else { None },
+            density_net: Network::new(&gpu, &shape.density)?,
+            color_net: Network::new(&gpu, &shape.color)?,
+            proposal: match &field.proposal {
+                Some(p) => Some(GpuProposal::new(&gpu, p)?),
+                None => None,
+            },
+            proposed: None,
             render: Render::new(&gpu)?,
             render_samples: RenderSamples::new(&gpu)?,
             loss: Loss::new(&gpu)?,
@@ -385,19 +490,27 @@ impl WgpuField {
 
     /// Whether `field` has this one's configuration (the same buffers fit).
     pub fn same_shape(&self, field: &Field<f32>) -> bool {
-        field.config == self.host.config && field.grid == self.host.grid && field.density.layout == self.host.density.layout && field.color.layout == self.host.color.layout
+        let proposal = |f: &Field<f32>| f.proposal.as_ref().map(|p| (p.grid.clone(), p.mlp.layout.clone(), p.table.len(), p.mlp.params.len()));
+        field.config == self.host.config
+            && field.grid == self.host.grid
+            && field.density.layout == self.host.density.layout
+            && field.color.layout == self.host.color.layout
+            && proposal(field) == proposal(&self.host)
     }
 
     /// Replaces the parameters by `field`'s (same configuration), keeping
     /// the optimiser state.
     pub fn set_params(&mut self, field: &Field<f32>) -> Result<(), GpuError> {
-        check_field(field)?;
         if !self.same_shape(field) {
             return Err(GpuError::InvalidInput("set_params: the field's configuration differs from the device's".into()));
         }
         self.gpu.write_f32(&self.table, 0, &field.table);
         self.gpu.write_f32(&self.density, 0, &field.density.params);
         self.gpu.write_f32(&self.color, 0, &field.color.params);
+        if let (Some(gp), Some(p)) = (&self.proposal, &field.proposal) {
+            gp.upload(&self.gpu, p);
+        }
+        self.proposed = None;
         self.host.clone_from(field);
         self.synced = true;
         Ok(())
@@ -413,6 +526,9 @@ impl WgpuField {
         for b in [&self.g_table, &self.g_density, &self.g_color, &self.touched, &self.row_steps] {
             enc.clear_buffer(b, 0, None);
         }
+        if let Some(p) = &self.proposal {
+            p.record_clear(&mut enc);
+        }
         self.gpu.submit(enc)?;
         self.adam.reset(config);
         Ok(())
@@ -426,9 +542,31 @@ impl WgpuField {
         }
     }
 
-    /// Adds the gradient of the RGB + depth + distortion loss of `rays` at
-    /// `samples` (from [`sample_rays`]) to the device's gradient buffers,
-    /// and returns the losses as `Field::loss_and_grad` does (proposal 0).
+    /// The samples of a training batch: for a field without a proposal
+    /// network [`sample_rays`]; with one, its evenly spaced bins
+    /// ([`proposal_bins`]), its weights there computed on the device and
+    /// read back, and the field's bins drawn from them on the host
+    /// ([`resample`]). The proposal's forward stays on the device for the
+    /// next [`WgpuField::loss_and_grad`] on these samples.
+    pub fn sample(&mut self, rays: &Rays<f32>, sampler: &SamplerConfig, jitter: Option<(u64, u64)>) -> Result<SampleBatch, GpuError> {
+        let Some(prop) = self.proposal.as_mut() else {
+            return sample_rays(rays, sampler, jitter);
+        };
+        let bins = proposal_bins(rays, sampler, jitter)?;
+        let mut enc = self.gpu.encoder();
+        prop.record_train_forward(&self.gpu, &mut enc, &self.encoding, &self.mlp, &bins)?;
+        self.gpu.submit(enc)?;
+        let weights = self.gpu.read_f32(&prop.train_batch()?.weights, bins.rays * bins.samples)?;
+        self.proposed = Some(bins.clone());
+        resample(rays, sampler, bins, weights, jitter)
+    }
+
+    /// Adds the gradient of the RGB + depth + distortion (+ proposal) loss
+    /// of `rays` at `samples` to the device's gradient buffers, and
+    /// returns the losses as `Field::loss_and_grad` does. `samples`: from
+    /// [`sample_rays`] without a proposal network; with one, from
+    /// [`WgpuField::sample`] or [`resample`] (the proposal runs again on
+    /// the device unless its forward of these samples is still there).
     /// `chunk_rays` sets the MLP gradients' reduction chunks (the CPU's
     /// `PassConfig::chunk_rays`, for the same summation order).
     pub fn loss_and_grad(&mut self, rays: &Rays<f32>, samples: &SampleBatch, loss: &LossConfig, chunk_rays: usize) -> Result<LossStats, GpuError> {
@@ -469,7 +607,13 @@ impl WgpuField {
         let (rows, f) = (self.host.grid.total_rows, self.host.grid.config.features);
         self.adam.record_rows(&self.gpu, enc, rates, rows, f, &self.table, &self.m_table, &self.g_table, &self.touched, &self.row_steps)?;
         self.adam.record_dense(&self.gpu, enc, rates, &self.density, &self.m_density, &self.g_density)?;
-        self.adam.record_dense(&self.gpu, enc, rates, &self.color, &self.m_color, &self.g_color)
+        self.adam.record_dense(&self.gpu, enc, rates, &self.color, &self.m_color, &self.g_color)?;
+        if let Some(p) = &self.proposal {
+            p.record_step(&self.gpu, enc, &self.adam, rates)?;
+        }
+        // The proposal's forward was of the old parameters.
+        self.proposed = None;
+        Ok(())
     }
 
     /// Records the whole forward and backward (and, if `cells`, the
@@ -489,8 +633,22 @@ impl WgpuField {
         if samples.rays != b || n == 0 || samples.t.len() != b * n || samples.delta.len() != b * n || samples.coords.len() != 3 * b * n || samples.s_edges.len() != b * (n + 1) {
             return Err(GpuError::InvalidInput(format!("samples: {} rays × {} samples do not match {b} rays", samples.rays, n)));
         }
-        let s = b * n;
         let gpu = &self.gpu;
+        if let Some(prop) = self.proposal.as_mut() {
+            let Some(p) = samples.proposal.as_deref() else {
+                return Err(GpuError::InvalidInput("a field with a proposal network trains on samples drawn from it: take them from WgpuField::sample (or resample)".into()));
+            };
+            let ps = &p.samples;
+            let m = ps.samples;
+            if ps.rays != b || m == 0 || ps.coords.len() != 3 * b * m || ps.delta.len() != b * m || ps.s_edges.len() != b * (m + 1) {
+                return Err(GpuError::InvalidInput(format!("proposal samples: {} rays × {m} samples do not match {b} rays", ps.rays)));
+            }
+            if self.proposed.as_ref() != Some(ps) {
+                prop.record_train_forward(gpu, enc, &self.encoding, &self.mlp, ps)?;
+                self.proposed = Some(ps.clone());
+            }
+        }
+        let s = b * n;
         if self.batch.as_ref().is_none_or(|bt| bt.rays < b || bt.samples != n) {
             self.batch = Some(Batch::new(gpu, &self.shape, b, n));
         }
@@ -507,21 +665,17 @@ impl WgpuField {
         let depth_rays = rays.depth.iter().filter(|&&d| valid_depth(d)).count();
         let scales = LossScales::for_batch(b, depth_rays, loss.depth_weight);
         let dist_scale = (loss.distortion_weight / b as f64) as f32;
+        // The proposal loss is a mean over rays and field samples.
+        let prop_scale = (loss.proposal_weight / s as f64) as f32;
         let bg = loss.background.map(|v| v as f32);
         let sh = &self.shape;
         // Forward.
         self.encoding.record_forward(gpu, enc, &self.grid, &self.table, &bt.coords, &bt.enc, s)?;
-        match &self.fused_density {
-            Some(f) => f.record_forward(gpu, enc, &self.density, &bt.enc, s, &bt.dens)?,
-            None => self.mlp.record_forward(gpu, enc, &sh.density, &self.density, &bt.enc, s, &bt.dens)?,
-        }
+        self.density_net.record_forward(gpu, enc, &self.mlp, &self.density, &bt.enc, s, &bt.dens)?;
         let raw = bt.dens.output().ok_or_else(|| GpuError::InvalidInput("density network without layers".into()))?;
         let p = Params::new().n(s)?.n(n)?.n(sh.geo)?.u(0).u(0);
         self.color_input.record(gpu, enc, &p, &[raw, &bt.dirs, &bt.sigma, &bt.col_in, &self.no_mask], s as u64)?;
-        match &self.fused_color {
-            Some(f) => f.record_forward(gpu, enc, &self.color, &bt.col_in, s, &bt.col)?,
-            None => self.mlp.record_forward(gpu, enc, &sh.color, &self.color, &bt.col_in, s, &bt.col)?,
-        }
+        self.color_net.record_forward(gpu, enc, &self.mlp, &self.color, &bt.col_in, s, &bt.col)?;
         let rgb = bt.col.output().ok_or_else(|| GpuError::InvalidInput("colour network without layers".into()))?;
         let rs = RaySamples { rays: b, samples: n, sigma: &bt.sigma, rgb, t: &bt.t, delta: &bt.delta };
         self.render.record_forward(gpu, enc, &rs, bg, &bt.weights, &bt.ray_out)?;
@@ -534,18 +688,39 @@ impl WgpuField {
         // Backward.
         self.render.record_backward(gpu, enc, &rs, bg, &bt.weights, &bt.ray_grad, Some(&bt.d_w), &bt.d_sigma, &bt.d_rgb)?;
         self.mlp.chunk = chunk_rays.max(1) * n;
-        match &self.fused_color {
-            Some(f) => f.record_backward(gpu, enc, &self.mlp, &self.color, &bt.col_in, s, &mut bt.col, &bt.d_rgb, Some(&bt.d_col_in), &self.g_color)?,
-            None => self.mlp.record_backward(gpu, enc, &sh.color, &self.color, &bt.col_in, s, &mut bt.col, &bt.d_rgb, Some(&bt.d_col_in), &self.g_color)?,
-        }
+        self.color_net.record_backward(gpu, enc, &self.mlp, &self.color, &bt.col_in, s, &mut bt.col, &bt.d_rgb, Some(&bt.d_col_in), &self.g_color)?;
         let p = Params::new().n(s)?.n(sh.geo)?;
         self.raw_backward.record(gpu, enc, &p, &[&bt.d_sigma, &bt.sigma, &bt.d_col_in, &bt.d_raw], s as u64)?;
-        match &self.fused_density {
-            Some(f) => f.record_backward(gpu, enc, &self.mlp, &self.density, &bt.enc, s, &mut bt.dens, &bt.d_raw, Some(&bt.d_enc), &self.g_density)?,
-            None => self.mlp.record_backward(gpu, enc, &sh.density, &self.density, &bt.enc, s, &mut bt.dens, &bt.d_raw, Some(&bt.d_enc), &self.g_density)?,
-        }
+        self.density_net.record_backward(gpu, enc, &self.mlp, &self.density, &bt.enc, s, &mut bt.dens, &bt.d_raw, Some(&bt.d_enc), &self.g_density)?;
         self.encoding.record_backward(gpu, enc, &self.grid, &bt.coords, &bt.d_enc, s, &self.g_table, &self.touched, &mut self.sort)?;
+        if let Some(prop) = self.proposal.as_mut() {
+            prop.record_backward(gpu, enc, &self.encoding, &mut self.mlp, &mut self.sort, &bt.s_edges, &bt.weights, b, n, prop_scale, chunk_rays)?;
+        }
         Ok(depth_rays)
+    }
+
+    /// The parameter buffers and their lengths, in the order
+    /// [`WgpuField::take_params`] reads them.
+    fn param_reads(&self) -> Vec<(&wgpu::Buffer, usize)> {
+        let h = &self.host;
+        let mut reads = vec![(&self.table, h.table.len()), (&self.density, h.density.params.len()), (&self.color, h.color.params.len())];
+        if let Some(p) = &self.proposal {
+            reads.extend(p.param_reads());
+        }
+        reads
+    }
+
+    /// Sets `field`'s parameters from the read-back values of
+    /// [`WgpuField::param_reads`].
+    fn take_params(field: &mut Field<f32>, words: &mut impl Iterator<Item = Vec<u32>>) {
+        let mut next = || words.next().unwrap_or_default().into_iter().map(f32::from_bits).collect::<Vec<f32>>();
+        field.table = next();
+        field.density.params = next();
+        field.color.params = next();
+        if let Some(p) = field.proposal.as_mut() {
+            p.table = next();
+            p.mlp.params = next();
+        }
     }
 
     /// Reads the losses (and what `read` asks for) in one round trip.
@@ -554,23 +729,24 @@ impl WgpuField {
         let Some(bt) = self.batch.as_ref() else {
             return Err(GpuError::InvalidInput("no batch has run".into()));
         };
-        let h = &self.host;
         let mut reads = vec![(&bt.ray_loss, b * RAY_LOSS), (&bt.ray_dist, b)];
+        if let Some(p) = &self.proposal {
+            reads.push((&p.train_batch()?.value, b));
+        }
         if read.cell_max {
             reads.push((&self.cells, CELLS));
         }
         if read.params {
-            reads.extend([(&self.table, h.table.len()), (&self.density, h.density.params.len()), (&self.color, h.color.params.len())]);
+            reads.extend(self.param_reads());
         }
         let mut words = self.gpu.read_many(&reads)?.into_iter();
         let mut next_f32 = || words.next().unwrap_or_default().into_iter().map(f32::from_bits).collect::<Vec<f32>>();
         let per_ray = next_f32();
         let per_ray_dist = next_f32();
+        let per_ray_prop = if self.proposal.is_some() { next_f32() } else { Vec::new() };
         let cell_max = read.cell_max.then(&mut next_f32);
         if read.params {
-            self.host.table = next_f32();
-            self.host.density.params = next_f32();
-            self.host.color.params = next_f32();
+            Self::take_params(&mut self.host, &mut words);
             self.synced = true;
         }
         let (mut rgb_sq, mut depth_abs) = (0.0f64, 0.0f64);
@@ -579,15 +755,17 @@ impl WgpuField {
             depth_abs += r[1] as f64;
         }
         let dist: f64 = per_ray_dist.iter().map(|&v| v as f64).sum();
+        let prop: f64 = per_ray_prop.iter().map(|&v| v as f64).sum();
         let rgb_mse = rgb_sq / (3.0 * b as f64);
         let depth_l1 = if depth_rays > 0 { depth_abs / depth_rays as f64 } else { 0.0 };
         let distortion = dist / b as f64;
+        let proposal = prop / (b * samples.samples) as f64;
         let stats = LossStats {
-            total: rgb_mse + loss.depth_weight * depth_l1 + loss.distortion_weight * distortion,
+            total: rgb_mse + loss.depth_weight * depth_l1 + loss.distortion_weight * distortion + loss.proposal_weight * proposal,
             rgb_mse,
             depth_l1,
             distortion,
-            proposal: 0.0,
+            proposal,
             rays: b,
             depth_rays,
             samples: b * samples.samples,
@@ -597,36 +775,45 @@ impl WgpuField {
 
     /// Renders rays (anchor frame, unit directions) as
     /// `Field::render_occupied` does: `sampler.samples` evenly spaced bins
-    /// per ray (no jitter), samples in cells `occupancy` marks empty taken
-    /// as empty. Every sample is evaluated (the networks run on skipped
-    /// samples too; their σ is then set to 0), so `samples_evaluated` is
-    /// `samples_total`.
+    /// per ray (no jitter), or, with a proposal network, bins at the
+    /// midpoints of the strata of its weights' CDF (the weights computed on
+    /// the device, read back per chunk, the bins drawn on the host);
+    /// samples in cells `occupancy` marks empty taken as empty (the
+    /// proposal's too). Every field sample is evaluated (the networks run
+    /// on skipped samples too; their σ is then set to 0), so
+    /// `samples_evaluated` is `samples_total`.
     pub fn render(&mut self, origins: &[[f32; 3]], dirs: &[[f32; 3]], sampler: &SamplerConfig, background: [f32; 3], occupancy: Option<&OccupancyGrid>) -> Result<Rendered<f32>, GpuError> {
         sampler.validate()?;
         let n = sampler.samples;
+        let m = if self.proposal.is_some() { sampler.proposal_samples } else { 0 };
         let b = origins.len().min(dirs.len());
         if b == 0 {
             return Ok(Rendered { rays: Vec::new(), samples_evaluated: 0, samples_total: 0 });
         }
-        let (mut s_edges, mut t_edges) = (vec![0.0f32; n + 1], vec![0.0f32; n + 1]);
-        sampler.bins(None, &mut s_edges, &mut t_edges);
-        let (mut t_bins, mut delta_bins) = (vec![0.0f32; n], vec![0.0f32; n]);
+        // Evenly spaced bins: the field's, or the proposal's.
+        let shared = if m > 0 { m } else { n };
+        let (mut s_edges, mut t_edges) = (vec![0.0f32; shared + 1], vec![0.0f32; shared + 1]);
+        sampler.bins_n(shared, None, &mut s_edges, &mut t_edges);
+        let (mut t_bins, mut delta_bins) = (vec![0.0f32; shared], vec![0.0f32; shared]);
         midpoints(&t_edges, &mut t_bins, &mut delta_bins);
         let masked = occupancy.is_some_and(|g| !g.is_full());
-        let chunk_rays = (self.render_chunk_samples / n).clamp(1, b);
-        let chunk_samples = chunk_rays * n;
+        let chunk_rays = (self.render_chunk_samples / n.max(m)).clamp(1, b);
         let gpu = &self.gpu;
-        if self.render_batch.as_ref().is_none_or(|rb| rb.rays < b || rb.bins < n || rb.samples < chunk_samples) {
-            let (r0, n0, s0) = self.render_batch.as_ref().map_or((0, 0, 0), |rb| (rb.rays, rb.bins, rb.samples));
-            self.render_batch = Some(RenderBatch::new(gpu, &self.shape, b.max(r0), n.max(n0), chunk_samples.max(s0)));
+        if self.render_batch.as_ref().is_none_or(|rb| !rb.fits(b, chunk_rays, n, m)) {
+            let (r0, c0, n0) = self.render_batch.as_ref().map_or((0, 0, 0), |rb| (rb.rays, rb.chunk_rays, rb.bins));
+            self.render_batch = Some(RenderBatch::new(gpu, &self.shape, b.max(r0), chunk_rays.max(c0), n.max(n0), self.proposal.as_ref(), m));
         }
         let Some(rb) = self.render_batch.as_ref() else {
             return Err(GpuError::InvalidInput("no render buffers".into()));
         };
         gpu.write_f32(&rb.origins, 0, &origins[..b].concat());
         gpu.write_f32(&rb.dirs, 0, &dirs[..b].concat());
-        gpu.write_f32(&rb.t_bins, 0, &t_bins);
-        gpu.write_f32(&rb.delta_bins, 0, &delta_bins);
+        let (bins_t, bins_delta) = match &rb.proposal {
+            Some((_, t, d)) => (t, d),
+            None => (&rb.t_bins, &rb.delta_bins),
+        };
+        gpu.write_f32(bins_t, 0, &t_bins);
+        gpu.write_f32(bins_delta, 0, &delta_bins);
         if let (true, Some(g)) = (masked, occupancy) {
             gpu.write_u32(&rb.occupancy, 0, &occupancy_words(g));
         }
@@ -638,29 +825,40 @@ impl WgpuField {
             dirs: &rb.dirs,
             t_bins: &rb.t_bins,
             delta_bins: &rb.delta_bins,
+            per_sample: m > 0,
             occupancy: &rb.occupancy,
             coords: &rb.coords,
             t: &rb.t,
             delta: &rb.delta,
             keep: &rb.keep,
         };
+        // Per-ray field bins drawn from the proposal's weights.
+        let (mut f_s, mut f_t, mut cdf) = (vec![0.0f32; n + 1], vec![0.0f32; n + 1], Vec::new());
+        let (mut chunk_t, mut chunk_delta) = (vec![0.0f32; chunk_rays * n], vec![0.0f32; chunk_rays * n]);
         let mut enc = gpu.encoder();
         let mut first = 0;
         while first < b {
             let r = chunk_rays.min(b - first);
             let s = r * n;
+            if let (Some(prop), Some((pb, pt, pd))) = (&self.proposal, &rb.proposal) {
+                let pbufs = SampleBuffers { t_bins: pt, delta_bins: pd, per_sample: false, coords: &pb.coords, t: &pb.t, delta: &pb.delta, keep: &pb.keep, ..bufs };
+                self.render_samples.record(gpu, &mut enc, r, m, first, masked, &pbufs)?;
+                prop.record_forward(gpu, &mut enc, &self.encoding, &self.mlp, pb, r, masked)?;
+                gpu.submit(std::mem::replace(&mut enc, gpu.encoder()))?;
+                let w = gpu.read_f32(&pb.weights, r * m)?;
+                for j in 0..r {
+                    draw_edges(sampler, &s_edges, &w[j * m..(j + 1) * m], None, &mut cdf, &mut f_s, &mut f_t);
+                    midpoints(&f_t, &mut chunk_t[j * n..(j + 1) * n], &mut chunk_delta[j * n..(j + 1) * n]);
+                }
+                gpu.write_f32(&rb.t_bins, 0, &chunk_t[..s]);
+                gpu.write_f32(&rb.delta_bins, 0, &chunk_delta[..s]);
+            }
             self.render_samples.record(gpu, &mut enc, r, n, first, masked, &bufs)?;
             self.encoding.record_forward(gpu, &mut enc, &self.grid, &self.table, &rb.coords, &rb.enc, s)?;
-            match &self.fused_density {
-                Some(f) => f.record_forward(gpu, &mut enc, &self.density, &rb.enc, s, &rb.dens)?,
-                None => self.mlp.record_forward(gpu, &mut enc, &sh.density, &self.density, &rb.enc, s, &rb.dens)?,
-            }
+            self.density_net.record_forward(gpu, &mut enc, &self.mlp, &self.density, &rb.enc, s, &rb.dens)?;
             let p = Params::new().n(s)?.n(n)?.n(sh.geo)?.n(first)?.u(masked as u32);
             self.color_input.record(gpu, &mut enc, &p, &[raw, &rb.dirs, &rb.sigma, &rb.col_in, &rb.keep], s as u64)?;
-            match &self.fused_color {
-                Some(f) => f.record_forward(gpu, &mut enc, &self.color, &rb.col_in, s, &rb.col)?,
-                None => self.mlp.record_forward(gpu, &mut enc, &sh.color, &self.color, &rb.col_in, s, &rb.col)?,
-            }
+            self.color_net.record_forward(gpu, &mut enc, &self.mlp, &self.color, &rb.col_in, s, &rb.col)?;
             let rs = RaySamples { rays: r, samples: n, sigma: &rb.sigma, rgb, t: &rb.t, delta: &rb.delta };
             self.render.record_forward(gpu, &mut enc, &rs, background, &rb.weights, &rb.ray_out)?;
             enc.copy_buffer_to_buffer(&rb.ray_out, 0, &rb.out, (4 * RAY_OUT * first) as u64, (4 * RAY_OUT * r) as u64);
@@ -675,26 +873,27 @@ impl WgpuField {
     /// The accumulated gradient (not cleared).
     pub fn gradients(&self) -> Result<Gradients, GpuError> {
         let h = &self.host;
+        let (proposal_table, proposal_touched, proposal_mlp) = match (&self.proposal, &h.proposal) {
+            (Some(gp), Some(p)) => (self.gpu.read_f32(&gp.g_table, p.table.len())?, self.gpu.read_u32(&gp.touched, p.grid.total_rows)?, self.gpu.read_f32(&gp.g_mlp, p.mlp.params.len())?),
+            _ => (Vec::new(), Vec::new(), Vec::new()),
+        };
         Ok(Gradients {
             table: self.gpu.read_f32(&self.g_table, h.table.len())?,
             touched: self.gpu.read_u32(&self.touched, h.grid.total_rows)?,
             density: self.gpu.read_f32(&self.g_density, h.density.params.len())?,
             color: self.gpu.read_f32(&self.g_color, h.color.params.len())?,
+            proposal_table,
+            proposal_touched,
+            proposal_mlp,
         })
     }
 
     /// The current parameters as a CPU field.
     pub fn download(&self) -> Result<Field<f32>, GpuError> {
-        if self.synced {
-            return Ok(self.host.clone());
-        }
         let mut f = self.host.clone();
-        let h = &self.host;
-        let mut words = self.gpu.read_many(&[(&self.table, h.table.len()), (&self.density, h.density.params.len()), (&self.color, h.color.params.len())])?.into_iter();
-        let mut next = || words.next().unwrap_or_default().into_iter().map(f32::from_bits).collect::<Vec<f32>>();
-        f.table = next();
-        f.density.params = next();
-        f.color.params = next();
+        if !self.synced {
+            Self::take_params(&mut f, &mut self.gpu.read_many(&self.param_reads())?.into_iter());
+        }
         Ok(f)
     }
 
@@ -711,5 +910,14 @@ impl WgpuField {
     /// Each table row's Adam step count.
     pub fn row_steps(&self) -> Result<Vec<u32>, GpuError> {
         self.gpu.read_u32(&self.row_steps, self.host.grid.total_rows)
+    }
+
+    /// Each proposal table row's Adam step count (empty without a
+    /// proposal network).
+    pub fn proposal_row_steps(&self) -> Result<Vec<u32>, GpuError> {
+        match (&self.proposal, &self.host.proposal) {
+            (Some(gp), Some(p)) => self.gpu.read_u32(&gp.row_steps, p.grid.total_rows),
+            _ => Ok(Vec::new()),
+        }
     }
 }

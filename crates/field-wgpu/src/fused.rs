@@ -9,7 +9,8 @@
 //! when indexed dynamically); the other loop stays a loop, uniform across
 //! invocations, so the generated code is one multiply-add per weight row
 //! entry and compiles quickly (fully unrolled networks took lavapipe's
-//! LLVM tens of seconds to compile).
+//! LLVM tens of seconds to compile). [`Network`] picks these kernels
+//! where a shape allows and the layer kernels elsewhere.
 //!
 //! The arithmetic is that of `linear_forward.wgsl`,
 //! `activation_backward.wgsl` and `linear_backward_dx.wgsl` (and the
@@ -276,5 +277,49 @@ impl FusedMlp {
             mlp.record_param_grad(gpu, enc, *l, self.layout.offset(k), &bufs.gs[k], input, n, bufs, dparams)?;
         }
         Ok(())
+    }
+}
+
+/// One network on the device: its shape and, where the shape allows
+/// ([`fusable`]), its generated kernels; the layer kernels otherwise.
+pub struct Network {
+    pub layout: MlpLayout,
+    fused: Option<FusedMlp>,
+}
+
+impl Network {
+    pub fn new(gpu: &Gpu, layout: &MlpLayout) -> Result<Network, GpuError> {
+        let fused = if fusable(layout) { Some(FusedMlp::new(gpu, layout)?) } else { None };
+        Ok(Network { layout: layout.clone(), fused })
+    }
+
+    /// `Mlp::forward` over `n` samples of `x` into `bufs`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_forward(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, mlp: &MlpKernels, params: &wgpu::Buffer, x: &wgpu::Buffer, n: usize, bufs: &MlpBuffers) -> Result<(), GpuError> {
+        match &self.fused {
+            Some(f) => f.record_forward(gpu, enc, params, x, n, bufs),
+            None => mlp.record_forward(gpu, enc, &self.layout, params, x, n, bufs),
+        }
+    }
+
+    /// `Mlp::backward` (see [`FusedMlp::record_backward`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_backward(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        mlp: &MlpKernels,
+        params: &wgpu::Buffer,
+        x: &wgpu::Buffer,
+        n: usize,
+        bufs: &mut MlpBuffers,
+        d_out: &wgpu::Buffer,
+        dx: Option<&wgpu::Buffer>,
+        dparams: &wgpu::Buffer,
+    ) -> Result<(), GpuError> {
+        match &self.fused {
+            Some(f) => f.record_backward(gpu, enc, mlp, params, x, n, bufs, d_out, dx, dparams),
+            None => mlp.record_backward(gpu, enc, &self.layout, params, x, n, bufs, d_out, dx, dparams),
+        }
     }
 }

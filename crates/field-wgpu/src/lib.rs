@@ -1,14 +1,14 @@
 //! The wgpu backend of NEWTON's neural field: WGSL compute kernels for the
 //! hash encoding, the MLP layers, volume rendering, the losses (RGB, depth,
-//! distortion) and Adam, each in its own `.wgsl` file under
+//! distortion, proposal) and Adam, each in its own `.wgsl` file under
 //! `src/shaders/` (the fused MLP forward is generated per network shape,
-//! [`fused`]), [`WgpuField`], which chains them into one training
-//! iteration and renders rays, and [`WgpuBackend`], the
-//! `newton_field::Backend` that `Trainer` and `render_view_with` use. Every
-//! kernel mirrors a function of the CPU reference (`newton-field`) and is
-//! tested against it on fresh random inputs (`tests/`, test names contain
-//! `wgpu`); on machines without a GPU the tests run on Mesa's lavapipe
-//! Vulkan driver.
+//! [`fused`]), the proposal network ([`proposal`]), [`WgpuField`], which
+//! chains them into one training iteration and renders rays, and
+//! [`WgpuBackend`], the `newton_field::Backend` that `Trainer` and
+//! `render_view_with` use. Every kernel mirrors a function of the CPU
+//! reference (`newton-field`) and is tested against it on fresh random
+//! inputs (`tests/`, test names contain `wgpu`); on machines without a GPU
+//! the tests run on Mesa's lavapipe Vulkan driver.
 //!
 //! The path here is the deterministic one: no float atomics anywhere, every
 //! reduction runs in a fixed order (the hash-table gradient by a stable
@@ -19,14 +19,14 @@
 //! parameters and batches of rays and returns parameters, gradients,
 //! losses and rendered rays.
 //!
-//! Not here yet: the proposal network and its loss (refused), sampling of
-//! training rays on the device (the host samples, with the CPU's own code),
-//! compaction of the samples an occupancy grid skips (rendering gives them
-//! σ = 0, the same values, but evaluates them), a fused backward and a
-//! fused encoding + MLP or ray-marching kernel, and a fast
-//! non-deterministic path for live mode. Apart from the fused MLP forward
-//! the kernels are the plain ones (one invocation per output value); they
-//! are correct first.
+//! Not here yet: sampling on the device (the host places training samples
+//! and draws the bins from a proposal network's weights, with the CPU's
+//! own code; see [`proposal`] for why), compaction of the samples an
+//! occupancy grid skips (rendering gives them σ = 0, the same values, but
+//! evaluates them), a fused backward and a fused encoding + MLP or
+//! ray-marching kernel, and a fast non-deterministic path for live mode.
+//! Apart from the fused MLP forward the kernels are the plain ones (one
+//! invocation per output value); they are correct first.
 
 pub mod adam;
 pub mod backend;
@@ -36,14 +36,15 @@ pub mod field;
 pub mod fused;
 pub mod loss;
 pub mod mlp;
+pub mod proposal;
 pub mod render;
 
-pub use backend::{unsupported, WgpuBackend};
+pub use backend::{Backends, WgpuBackend};
 /// The wgpu this crate is built on (for callers that record their own
 /// kernels with [`Kernel`]).
 pub use wgpu;
 pub use context::{Gpu, Kernel, Params};
-pub use field::{sample_rays, Gradients, Readback, SampleBatch, StepOutput, WgpuField};
+pub use field::{proposal_bins, resample, sample_rays, Gradients, Proposed, Readback, SampleBatch, StepOutput, WgpuField};
 
 /// A trivial kernel (`out[i] = a[i] · scale + i`) for testing the plumbing.
 pub const FILL_WGSL: &str = include_str!("shaders/fill.wgsl");

@@ -76,9 +76,11 @@ pub struct SampleBuffers<'a> {
     /// 3 per ray (the whole call's rays).
     pub origins: &'a wgpu::Buffer,
     pub dirs: &'a wgpu::Buffer,
-    /// The shared bins: midpoints and lengths, `samples` each.
+    /// The bins' midpoints and lengths: `samples` values every ray shares,
+    /// or, with `per_sample`, one per sample of the chunk.
     pub t_bins: &'a wgpu::Buffer,
     pub delta_bins: &'a wgpu::Buffer,
+    pub per_sample: bool,
     /// The occupancy grid's 4096 bits as 128 words (read only when masked).
     pub occupancy: &'a wgpu::Buffer,
     /// Out: 3 per sample, then t, δ and the keep flag per sample.
@@ -89,8 +91,8 @@ pub struct SampleBuffers<'a> {
 }
 
 /// The samples of rays to render, on the device (`render_samples.wgsl`):
-/// positions `o + t d` at the shared bins, their spherical coordinates and
-/// occupancy flags.
+/// positions `o + t d` at the given bins (shared by every ray, or one per
+/// sample), their spherical coordinates and occupancy flags.
 pub struct RenderSamples {
     kernel: Kernel,
 }
@@ -104,7 +106,7 @@ impl RenderSamples {
     /// the output buffers, sample `j · samples + i` for ray `first_ray + j`.
     #[allow(clippy::too_many_arguments)]
     pub fn record(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, rays: usize, samples: usize, first_ray: usize, masked: bool, b: &SampleBuffers) -> Result<(), GpuError> {
-        let p = Params::new().n(rays)?.n(samples)?.n(first_ray)?.u(masked as u32);
+        let p = Params::new().n(rays)?.n(samples)?.n(first_ray)?.u(masked as u32).u(b.per_sample as u32);
         self.kernel.record(gpu, enc, &p, &[b.origins, b.dirs, b.t_bins, b.delta_bins, b.occupancy, b.coords, b.t, b.delta, b.keep], (rays * samples) as u64)
     }
 }

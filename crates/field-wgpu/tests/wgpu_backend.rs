@@ -2,7 +2,8 @@
 //! `WgpuBackend` as a `newton_field::Backend` against `CpuBackend`: a few
 //! training steps (losses, parameters, Adam's step count, the occupancy
 //! tracker), an edit of the host field between steps, and rendering the
-//! trained field and another one; and what it refuses.
+//! trained field and another one; what it refuses; and a short fit of a
+//! field with a proposal network on both backends.
 //!
 //! Tolerances: per-step losses 1e-4 relative; parameters after 4 steps
 //! 2e-4 absolute (each step's difference, ~1e-7 relative, feeds the next;
@@ -17,7 +18,7 @@ use common::{assert_close, rand, scale};
 use newton_field::encoding::GridConfig;
 use newton_field::loss::LossConfig;
 use newton_field::sampler::{SamplerConfig, Spacing};
-use newton_field::{Adam, AdamConfig, Backend, CpuBackend, Field, FieldConfig, OccupancyConfig, OccupancyTracker, PassConfig, ProposalConfig, Rays};
+use newton_field::{Adam, AdamConfig, Backend, CpuBackend, Field, FieldConfig, OccupancyConfig, OccupancyTracker, PassConfig, Rays};
 use newton_field_wgpu::WgpuBackend;
 
 fn config() -> FieldConfig {
@@ -153,17 +154,6 @@ fn wgpu_backend_refuses_what_it_lacks() {
     let mut backend = WgpuBackend::with_gpu(common::gpu());
     let pass = pass();
     let batch = rays(1, 0, 16);
-    let mut cfg = config();
-    cfg.proposal = Some(ProposalConfig::default());
-    let mut f: Field<f32> = Field::new(cfg, 1).unwrap();
-    let mut adam = Adam::new(AdamConfig::default(), &f);
-    let e = backend.train_step(&mut f, &mut adam, &batch, &pass, None, None).unwrap_err().to_string();
-    assert!(e.contains("proposal"), "{e}");
-    // Rendering a proposal field falls back to the CPU and says so.
-    let r = backend.render(&f, &batch.origins, &batch.dirs, &pass, [0.0; 3], None);
-    assert_eq!(r, f.render_occupied(&batch.origins, &batch.dirs, &pass.sampler, [0.0; 3], pass.chunk_rays, None));
-    let errors = backend.take_errors();
-    assert!(errors.len() == 1 && errors[0].contains("proposal"), "{errors:?}");
     // An optimiser that stepped on the CPU cannot be taken over.
     let mut f: Field<f32> = Field::new(config(), 1).unwrap();
     let mut adam = Adam::new(AdamConfig::default(), &f);
@@ -178,4 +168,74 @@ fn wgpu_backend_refuses_what_it_lacks() {
     let mut adam = Adam::new(AdamConfig::default(), &f);
     backend.train_step(&mut f, &mut adam, &batch, &pass, None, None).unwrap();
     assert_eq!(adam.step, 1);
+}
+
+/// Rays from near the origin into a sphere of radius 2 whose colour varies
+/// with direction: targets (colour, distance to the sphere) for a fit.
+fn sphere_rays(seed: u64, it: u64, b: usize) -> Rays<f32> {
+    let mut rays = Rays::default();
+    for j in 0..b {
+        let r = |k: u64, lo: f64, hi: f64| rand(seed, 5000 + 20 * it + k, j as u64, lo, hi);
+        let d = [r(0, -1.0, 1.0), r(1, -1.0, 1.0), r(2, -1.0, 1.0)];
+        let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-3);
+        let d = d.map(|v| v / len);
+        let o = [r(3, -0.2, 0.2), r(4, -0.2, 0.2), r(5, -0.2, 0.2)];
+        // |o + t d| = 2.
+        let od = o[0] * d[0] + o[1] * d[1] + o[2] * d[2];
+        let oo = o[0] * o[0] + o[1] * o[1] + o[2] * o[2];
+        let t = -od + (od * od - oo + 4.0).sqrt();
+        let p = [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]];
+        let rgb = [0.5 + 0.4 * (2.0 * p[0]).sin(), 0.5 + 0.4 * (3.0 * p[1]).cos(), 0.5 + 0.4 * (1.5 * p[2] + p[0]).sin()];
+        rays.push(o, d, rgb, t);
+    }
+    rays
+}
+
+/// A short fit of a small field with a proposal network: the wgpu backend
+/// reaches the CPU backend's PSNR within 0.5 dB (same seed, rays and
+/// iterations), and both learn (at least 3 dB over the start).
+#[test]
+fn wgpu_backend_fits_a_proposal_field_like_cpu() {
+    let seed = common::seed("wgpu_backend_fits_a_proposal_field_like_cpu");
+    let mut backend = WgpuBackend::with_gpu(common::gpu());
+    let mut cpu = CpuBackend::new();
+    let mut cfg = config();
+    cfg.proposal = Some(newton_field::ProposalConfig {
+        grid: GridConfig { levels: 4, features: 2, log2_table: 12, base_resolution: 4, top_resolution: 64 },
+        width: 16,
+        layers: 1,
+    });
+    let mut pass = pass();
+    pass.sampler.proposal_samples = 32;
+    pass.loss.distortion_weight = 0.002;
+    let field0: Field<f32> = Field::new(cfg, seed).unwrap();
+    let adam_cfg = AdamConfig { decay_steps: 0, ..AdamConfig::default() };
+    let (mut fg, mut fc) = (field0.clone(), field0.clone());
+    let (mut ag, mut ac) = (Adam::new(adam_cfg.clone(), &field0), Adam::new(adam_cfg.clone(), &field0));
+    let held = sphere_rays(seed, 999, 512);
+    let targets: Vec<f32> = held.rgb.concat();
+    let psnr = |backend: &dyn Backend, f: &Field<f32>| {
+        let r = backend.render(f, &held.origins, &held.dirs, &pass, [0.0; 3], None);
+        newton_field::psnr(&r.rays.iter().flat_map(|o| o.rgb).collect::<Vec<f32>>(), &targets)
+    };
+    let start = psnr(&cpu, &field0);
+    let iterations = 60;
+    let t0 = std::time::Instant::now();
+    for it in 0..iterations {
+        let batch = sphere_rays(seed, it, 256);
+        backend.train_step(&mut fg, &mut ag, &batch, &pass, Some((seed, it)), None).unwrap();
+    }
+    let t_gpu = t0.elapsed();
+    let t0 = std::time::Instant::now();
+    for it in 0..iterations {
+        let batch = sphere_rays(seed, it, 256);
+        cpu.train_step(&mut fc, &mut ac, &batch, &pass, Some((seed, it)), None).unwrap();
+    }
+    let t_cpu = t0.elapsed();
+    let (pg, pc) = (psnr(&backend, &fg), psnr(&cpu, &fc));
+    eprintln!("{iterations} iterations of 256 rays: PSNR from {start:.2} dB to wgpu {pg:.2} dB ({t_gpu:?}), cpu {pc:.2} dB ({t_cpu:?})");
+    assert!(backend.take_errors().is_empty());
+    assert!((pg - pc).abs() < 0.5, "wgpu {pg:.2} dB, cpu {pc:.2} dB; seed {seed}");
+    assert!(pc > start + 3.0 && pg > start + 3.0, "no fit: from {start:.2} to wgpu {pg:.2}, cpu {pc:.2}; seed {seed}");
+    assert_ne!(fg.proposal, field0.proposal, "the proposal network trained");
 }

@@ -113,6 +113,7 @@ fn wgpu_spherical_matches_cpu() {
         dirs: &bufs_in.1,
         t_bins: &bufs_in.2,
         delta_bins: &bufs_in.3,
+        per_sample: false,
         occupancy: &bufs_in.4,
         coords: &out.0,
         t: &out.1,

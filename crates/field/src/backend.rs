@@ -15,6 +15,18 @@ use crate::field::{Field, FieldGrads, LossStats, PassConfig, Rays, Rendered};
 use crate::occupancy::{OccupancyGrid, OccupancyTracker};
 use crate::FieldError;
 
+/// Which backend a stage computes on: `backend = "cpu" | "wgpu"` in its
+/// `pipeline.toml` section (`newton_field_wgpu::Backends::open` opens it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BackendKind {
+    /// [`CpuBackend`], the reference.
+    #[default]
+    Cpu,
+    /// The WGSL kernels of `newton-field-wgpu`, on any Vulkan/Metal/DX12 adapter.
+    Wgpu,
+}
+
 /// A compute backend for `f32` fields.
 pub trait Backend {
     /// One iteration: the loss of `rays` and its gradient

@@ -41,7 +41,7 @@ pub mod sphere;
 pub mod train;
 
 pub use adam::{Adam, AdamConfig};
-pub use backend::{Backend, CpuBackend};
+pub use backend::{Backend, BackendKind, CpuBackend};
 pub use encoding::{GridConfig, GridLayout};
 pub use field::{Field, FieldConfig, FieldGrads, LossStats, PassConfig, Rays, Rendered};
 pub use loss::LossConfig;

@@ -262,7 +262,7 @@ pub fn render_view(
 }
 
 /// [`render_view`] on `backend`.
-pub fn render_view_with<B: Backend>(
+pub fn render_view_with<B: Backend + ?Sized>(
     backend: &B,
     field: &Field<f32>,
     occupancy: Option<&OccupancyGrid>,

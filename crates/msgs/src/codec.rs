@@ -138,6 +138,7 @@ with_header!(
     Assignment,
     TrainerSnapshot,
     TrainerProgress,
+    RenderRequest,
     ViewMetrics,
     MetricsSummary,
     Watermark

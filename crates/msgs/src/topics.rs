@@ -3,12 +3,19 @@
 //! A topic is `newton/<run>/<stage>/<output>`. The order of [`ALL`] is the
 //! "topic order" of the determinism contract: messages with equal stamps are
 //! merged, recorded and replayed in this order.
+//!
+//! A stage split into workers (the trainer) runs one instance per worker,
+//! named `<stage>.<k>` (k = 1..=n): each publishes the stage's outputs under
+//! its own name (`trainer.2/snapshot`), with its own sequence numbers and
+//! watermark. Instance 0 is the stage itself, unsplit.
 
 /// One output of one stage, with the protobuf message it carries.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct Topic {
     /// Position in [`ALL`]; the tie-breaker after the stamp.
     pub order: u16,
+    /// Worker of a split stage (1..=n), or 0; the tie-breaker after `order`.
+    pub instance: u16,
     pub stage: &'static str,
     pub output: &'static str,
     /// Fully qualified protobuf message name (the MCAP schema name).
@@ -19,14 +26,34 @@ pub struct Topic {
 }
 
 impl Topic {
+    /// The same output, published by worker `k` of its stage (0: unsplit).
+    pub const fn of_instance(self, k: u16) -> Topic {
+        Topic { instance: k, ..self }
+    }
+
+    /// Whether this is `output`, published by any worker of its stage.
+    pub fn is(&self, output: Topic) -> bool {
+        self.order == output.order
+    }
+
+    /// The participant that publishes it: `trainer`, or `trainer.2`.
+    pub fn producer(&self) -> String {
+        instance_name(self.stage, self.instance)
+    }
+
+    /// The producer's watermark topic.
+    pub fn producer_watermark(&self) -> Option<Topic> {
+        watermark_of(self.stage).map(|w| w.of_instance(self.instance))
+    }
+
     /// The part after `newton/<run>/`, as written in causal cuts.
     pub fn name(&self) -> String {
-        format!("{}/{}", self.stage, self.output)
+        format!("{}/{}", self.producer(), self.output)
     }
 
     /// The full zenoh key / MCAP topic for run `run`.
     pub fn key(&self, run: &str) -> String {
-        format!("{}/{}/{}", run_prefix(run), self.stage, self.output)
+        format!("{}/{}", run_prefix(run), self.name())
     }
 
     pub fn is_watermark(&self) -> bool {
@@ -38,7 +65,7 @@ const WATERMARK_OUTPUT: &str = "watermark";
 
 macro_rules! topics {
     ($( $id:ident = $order:literal, $stage:literal, $output:literal, $schema:literal, $hdr:literal; )*) => {
-        $( pub const $id: Topic = Topic { order: $order, stage: $stage, output: $output, schema: $schema, has_header: $hdr }; )*
+        $( pub const $id: Topic = Topic { order: $order, instance: 0, stage: $stage, output: $output, schema: $schema, has_header: $hdr }; )*
         /// Every topic, in topic order.
         pub const ALL: &[Topic] = &[ $( $id ),* ];
     };
@@ -62,15 +89,54 @@ topics! {
     ALLOCATOR_WATERMARK = 14, "allocator", "watermark", "newton.Watermark", true;
     TRAINER_SNAPSHOT = 15, "trainer", "snapshot", "newton.TrainerSnapshot", true;
     TRAINER_PROGRESS = 16, "trainer", "progress", "newton.TrainerProgress", true;
-    TRAINER_WATERMARK = 17, "trainer", "watermark", "newton.Watermark", true;
-    RENDERER_VIEW = 18, "renderer", "view", "newton.RenderedView", true;
-    RENDERER_WATERMARK = 19, "renderer", "watermark", "newton.Watermark", true;
-    METRICS_VIEW = 20, "metrics", "view", "newton.ViewMetrics", true;
-    METRICS_SUMMARY = 21, "metrics", "summary", "newton.MetricsSummary", true;
-    METRICS_WATERMARK = 22, "metrics", "watermark", "newton.Watermark", true;
-    EXTERNAL_KEYFRAME = 23, "external", "keyframe", "newton.Keyframe", true;
-    EXTERNAL_POSES = 24, "external", "poses", "newton.PoseSnapshot", true;
-    EXTERNAL_WATERMARK = 25, "external", "watermark", "newton.Watermark", true;
+    TRAINER_HANDOFF = 17, "trainer", "handoff", "newton.TrainerSnapshot", true;
+    TRAINER_WATERMARK = 18, "trainer", "watermark", "newton.Watermark", true;
+    RENDERER_VIEW = 19, "renderer", "view", "newton.RenderedView", true;
+    RENDERER_WATERMARK = 20, "renderer", "watermark", "newton.Watermark", true;
+    METRICS_VIEW = 21, "metrics", "view", "newton.ViewMetrics", true;
+    METRICS_SUMMARY = 22, "metrics", "summary", "newton.MetricsSummary", true;
+    METRICS_WATERMARK = 23, "metrics", "watermark", "newton.Watermark", true;
+    EXTERNAL_KEYFRAME = 24, "external", "keyframe", "newton.Keyframe", true;
+    EXTERNAL_POSES = 25, "external", "poses", "newton.PoseSnapshot", true;
+    EXTERNAL_WATERMARK = 26, "external", "watermark", "newton.Watermark", true;
+}
+
+/// Stages that may be split into workers (`<stage>.<k>` instances).
+pub const SPLITTABLE: &[&str] = &["trainer"];
+
+/// At most this many workers per split stage.
+pub const MAX_INSTANCES: u16 = 64;
+
+/// `trainer` for instance 0, `trainer.2` for worker 2.
+pub fn instance_name(stage: &str, instance: u16) -> String {
+    if instance == 0 {
+        stage.to_string()
+    } else {
+        format!("{stage}.{instance}")
+    }
+}
+
+/// The instances of a stage run as `workers` workers: 0 alone when it is
+/// not split (`workers` <= 1), else 1..=workers.
+pub fn instances(workers: u16) -> std::ops::RangeInclusive<u16> {
+    if workers <= 1 {
+        0..=0
+    } else {
+        1..=workers
+    }
+}
+
+/// Splits a participant name into its stage and instance: `trainer.2` is
+/// (`trainer`, 2), `tracker` is (`tracker`, 0). None for a malformed
+/// instance, or one of a stage that is not split.
+pub fn split_instance(name: &str) -> Option<(&str, u16)> {
+    match name.split_once('.') {
+        None => Some((name, 0)),
+        Some((stage, k)) => {
+            let k: u16 = k.parse().ok()?;
+            (SPLITTABLE.contains(&stage) && (1..=MAX_INSTANCES).contains(&k)).then_some((stage, k))
+        }
+    }
 }
 
 /// The stages of the dataflow, in pipeline order.
@@ -97,25 +163,32 @@ pub fn presence_key(run: &str, participant: &str) -> String {
     format!("newton-presence/{run}/{participant}")
 }
 
+/// Where a participant answers queries (zenoh `get`; the renderer renders
+/// any pose). Outside `newton/<run>/**`, so never recorded.
+pub fn query_key(run: &str, participant: &str) -> String {
+    format!("newton-query/{run}/{participant}")
+}
+
 /// Key expression matching every participant's presence token of a run.
 pub fn presence_wildcard(run: &str) -> String {
     format!("newton-presence/{run}/*")
 }
 
-/// Every topic a stage publishes, in topic order.
-pub fn outputs_of(stage: &str) -> impl Iterator<Item = Topic> + '_ {
-    ALL.iter().copied().filter(move |t| t.stage == stage)
+/// Every topic a stage (or a worker, `trainer.2`) publishes, in topic order.
+pub fn outputs_of(participant: &str) -> Vec<Topic> {
+    let Some((stage, k)) = split_instance(participant) else { return Vec::new() };
+    ALL.iter().copied().filter(|t| t.stage == stage).map(|t| t.of_instance(k)).collect()
 }
 
-/// The watermark topic of a stage, if the stage exists.
-pub fn watermark_of(stage: &str) -> Option<Topic> {
-    outputs_of(stage).find(|t| t.is_watermark())
+/// The watermark topic of a stage or worker, if it exists.
+pub fn watermark_of(participant: &str) -> Option<Topic> {
+    outputs_of(participant).into_iter().find(|t| t.is_watermark())
 }
 
-/// Looks a topic up by its short name (`ingest/frames`).
+/// Looks a topic up by its short name (`ingest/frames`, `trainer.2/snapshot`).
 pub fn by_name(name: &str) -> Option<Topic> {
-    let (stage, output) = name.split_once('/')?;
-    ALL.iter().copied().find(|t| t.stage == stage && t.output == output)
+    let (producer, output) = name.split_once('/')?;
+    outputs_of(producer).into_iter().find(|t| t.output == output)
 }
 
 /// Looks a topic up by its full key for run `run`.
@@ -140,5 +213,19 @@ mod tests {
         }
         assert_eq!(INGEST_FRAMES.key("default"), "newton/default/ingest/frames");
         assert_eq!(by_key("other", &INGEST_FRAMES.key("default")), None);
+    }
+
+    #[test]
+    fn workers_publish_under_their_own_names() {
+        let t = TRAINER_SNAPSHOT.of_instance(2);
+        assert_eq!(t.name(), "trainer.2/snapshot");
+        assert_eq!(by_name("trainer.2/snapshot"), Some(t));
+        assert_eq!(by_key("r", &t.key("r")), Some(t));
+        assert_eq!(watermark_of("trainer.2"), Some(TRAINER_WATERMARK.of_instance(2)));
+        assert_eq!(t.producer_watermark(), watermark_of("trainer.2"));
+        assert!(TRAINER_SNAPSHOT < t && t < TRAINER_PROGRESS, "instances sort right after their output");
+        for bad in ["trainer.0", "trainer.x", "tracker.2", "trainer.65"] {
+            assert_eq!(watermark_of(bad), None, "{bad}");
+        }
     }
 }

@@ -765,9 +765,9 @@ struct TestCompressedImage {
     frame_id: String,
 }
 
-const COMPRESSED: Topic = Topic { order: 40, stage: "cam", output: "compressed", schema: "foxglove.CompressedImage", has_header: false };
-const MONO16: Topic = Topic { order: 41, stage: "cam", output: "mono16", schema: "foxglove.RawImage", has_header: false };
-const SMALL_DEPTH: Topic = Topic { order: 42, stage: "cam", output: "small_depth", schema: "foxglove.RawImage", has_header: false };
+const COMPRESSED: Topic = Topic { order: 40, instance: 0, stage: "cam", output: "compressed", schema: "foxglove.CompressedImage", has_header: false };
+const MONO16: Topic = Topic { order: 41, instance: 0, stage: "cam", output: "mono16", schema: "foxglove.RawImage", has_header: false };
+const SMALL_DEPTH: Topic = Topic { order: 42, instance: 0, stage: "cam", output: "small_depth", schema: "foxglove.RawImage", has_header: false };
 
 #[test]
 fn mcap_reads_compressed_images_and_asks_when_topics_are_ambiguous() {

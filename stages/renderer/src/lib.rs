@@ -8,8 +8,13 @@
 //! Each model renders in its anchor's frame at the anchor's current pose.
 //!
 //! Output: `renderer/view`, one per test view per round, with the models
-//! and weights used. A query API for callers outside the dataflow is not
-//! implemented yet.
+//! and weights used.
+//!
+//! Query API: any caller on the bus can ask for a render of any camera and
+//! pose with a zenoh `get` on `newton-query/<run>/renderer` carrying a
+//! `RenderRequest`; the reply is a `RenderedView` from the snapshots held
+//! at that moment (or an error reply saying what was wrong). Queries are
+//! answered between steps, change nothing and are not recorded.
 
 pub mod blend;
 
@@ -18,7 +23,8 @@ use std::collections::{BTreeMap, VecDeque};
 use glam::DVec3;
 use newton_dataflow::{DataflowError, Envelope, Outbox, Result, Stage};
 use newton_field::occupancy::OccupancyGrid;
-use newton_field::{render_view, Field, PassConfig, SamplerConfig, TrainConfig};
+use newton_field::{render_view_with, Backend, BackendKind, Field, PassConfig, SamplerConfig, TrainConfig};
+use newton_field_wgpu::Backends;
 use newton_geom::{Camera, Pose};
 use newton_msgs::{pb, topics, Topic};
 use serde::Deserialize;
@@ -47,6 +53,9 @@ pub struct RendererConfig {
     /// Exponent of the inverse-distance weights (paper: 4).
     #[serde(default = "default_power")]
     pub power: f64,
+    /// Where the fields render: `cpu` (the reference) or `wgpu` (any GPU).
+    #[serde(default)]
+    pub backend: BackendKind,
 }
 
 fn default_models_per_view() -> usize {
@@ -88,6 +97,8 @@ struct Snapshot {
 pub struct RendererStage {
     cfg: RendererConfig,
     pass: PassConfig,
+    backend: Box<dyn Backend + Send>,
+    trainer_workers: u16,
     frames: VecDeque<Envelope>,
     /// Camera and frame index of each keyframe.
     cameras: BTreeMap<u64, (Camera, u64)>,
@@ -99,6 +110,21 @@ pub struct RendererStage {
     rounds: u64,
 }
 
+/// The message of one blended render (RGB quantised to 8 bits).
+#[allow(clippy::too_many_arguments)]
+fn rendered_view(header: pb::Header, keyframe_id: u64, frame_index: u64, pose: &Pose, camera: &Camera, rgb: &[f32], depth: &[f32], models: &[(u64, f64)]) -> pb::RenderedView {
+    pb::RenderedView {
+        header: Some(header),
+        keyframe_id,
+        frame_index,
+        pose: Some(pb::Pose::from_pose(pose)),
+        camera: Some(pb::Camera::from_camera(camera)),
+        rgb: rgb.iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect(),
+        depth: newton_msgs::codec::depth_to_bytes(depth),
+        models: models.iter().map(|&(model_id, weight)| pb::ModelWeight { model_id, weight }).collect(),
+    }
+}
+
 fn pose_from_pb(p: Option<&pb::Pose>) -> Pose {
     p.and_then(pb::Pose::to_pose).unwrap_or_default()
 }
@@ -106,12 +132,18 @@ fn pose_from_pb(p: Option<&pb::Pose>) -> Pose {
 impl RendererStage {
     /// `sampler`: the trainer's sampling along rays (the fields were fit
     /// with it).
-    pub fn new(cfg: &RendererConfig, sampler: SamplerConfig) -> RendererStage {
+    /// `trainer_workers`: how many workers the trainer is split into (1:
+    /// not split); the renderer reads the snapshots of each.
+    pub fn new(cfg: &RendererConfig, sampler: SamplerConfig, trainer_workers: u16) -> Result<RendererStage> {
         let mut pass = TrainConfig::cpu().pass;
         pass.sampler = sampler;
-        RendererStage {
+        let backends = Backends::open(cfg.backend).map_err(|e| DataflowError::Config(format!("stages.renderer.backend = \"wgpu\": {e}; or set backend = \"cpu\"")))?;
+        log::info!("renderer: rendering on {}", backends.describe());
+        Ok(RendererStage {
             cfg: cfg.clone(),
             pass,
+            backend: backends.make(),
+            trainer_workers,
             frames: VecDeque::new(),
             cameras: BTreeMap::new(),
             poses: BTreeMap::new(),
@@ -120,7 +152,7 @@ impl RendererStage {
             test_views: Vec::new(),
             round_due: false,
             rounds: 0,
-        }
+        })
     }
 
     fn on_keyframe(&mut self, kf: pb::Keyframe) -> Result<()> {
@@ -153,7 +185,12 @@ impl RendererStage {
     /// Renders test view `kf` from the current models.
     fn render(&self, kf: u64) -> Option<Blended> {
         let (camera, _) = self.cameras.get(&kf)?;
-        let pose = *self.poses.get(&kf)?;
+        self.render_pose(camera, *self.poses.get(&kf)?)
+    }
+
+    /// Renders `camera` at world_from_camera `pose` from the models nearest
+    /// to it; None while no model has a snapshot.
+    fn render_pose(&self, camera: &Camera, pose: Pose) -> Option<Blended> {
         let centres: BTreeMap<u64, Vec<DVec3>> =
             self.models.iter().map(|(&id, s)| (id, s.views.iter().filter_map(|&k| self.centre(k)).collect())).collect();
         let candidates: Vec<Candidate> = centres
@@ -166,7 +203,7 @@ impl RendererStage {
             .filter_map(|&(id, w)| {
                 let anchor = self.poses.get(self.anchors.get(&id)?)?;
                 let snap = self.models.get(&id)?;
-                Some((w, render_view(&snap.field, snap.occupancy.as_ref(), anchor, &self.pass, camera, &pose)))
+                Some((w, render_view_with(self.backend.as_ref(), &snap.field, snap.occupancy.as_ref(), anchor, &self.pass, camera, &pose)))
             })
             .collect();
         if renders.is_empty() {
@@ -178,6 +215,24 @@ impl RendererStage {
         Some(Blended { rgb, depth, models: chosen })
     }
 
+    /// The query API: a `RenderRequest` rendered into a `RenderedView`.
+    fn answer_request(&self, request: &[u8]) -> Result<Vec<u8>> {
+        let bad = |why: String| DataflowError::stage(NAME, format!("render request: {why}"));
+        let r: pb::RenderRequest = newton_msgs::decode("renderer query", request)?;
+        let camera = r.camera.ok_or_else(|| bad("no camera".into()))?;
+        if camera.width == 0 || camera.height == 0 || camera.width > 4096 || camera.height > 4096 {
+            return Err(bad(format!("the camera is {}x{}; give 1..=4096 pixels a side", camera.width, camera.height)));
+        }
+        if ![camera.fx, camera.fy].iter().all(|f| f.is_finite() && *f > 0.0) || ![camera.cx, camera.cy].iter().all(|c| c.is_finite()) {
+            return Err(bad("the intrinsics must be finite with fx, fy > 0".into()));
+        }
+        let pose = r.pose.as_ref().and_then(pb::Pose::to_pose).ok_or_else(|| bad("no valid pose (a finite translation and a unit quaternion)".into()))?;
+        let camera = camera.to_camera();
+        let Blended { rgb, depth, models } = self.render_pose(&camera, pose).ok_or_else(|| bad("no model has a snapshot yet".into()))?;
+        let header = pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: NAME.into(), ..Default::default() };
+        Ok(newton_msgs::encode(&rendered_view(header, 0, 0, &pose, &camera, &rgb, &depth, &models)))
+    }
+
     fn render_round(&mut self, out: &mut Outbox) -> Result<()> {
         self.rounds += 1;
         let mut rendered = 0;
@@ -185,16 +240,7 @@ impl RendererStage {
             let Some(Blended { rgb, depth, models }) = self.render(kf) else { continue };
             let (camera, frame_index) = self.cameras[&kf];
             let pose = self.poses[&kf];
-            out.emit(topics::RENDERER_VIEW, |header| pb::RenderedView {
-                header: Some(header),
-                keyframe_id: kf,
-                frame_index,
-                pose: Some(pb::Pose::from_pose(&pose)),
-                camera: Some(pb::Camera::from_camera(&camera)),
-                rgb: rgb.iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect(),
-                depth: newton_msgs::codec::depth_to_bytes(&depth),
-                models: models.iter().map(|&(model_id, weight)| pb::ModelWeight { model_id, weight }).collect(),
-            })?;
+            out.emit(topics::RENDERER_VIEW, |header| rendered_view(header, kf, frame_index, &pose, &camera, &rgb, &depth, &models))?;
             rendered += 1;
         }
         log::info!("renderer: round {}: {rendered} test views from {} models", self.rounds, self.models.len());
@@ -214,8 +260,10 @@ impl Stage for RendererStage {
             topics::TRACKER_POSES,
             topics::ALLOCATOR_MODELS,
             topics::ALLOCATOR_ASSIGNMENT,
-            topics::TRAINER_SNAPSHOT,
         ]
+        .into_iter()
+        .chain(topics::instances(self.trainer_workers).map(|k| topics::TRAINER_SNAPSHOT.of_instance(k)))
+        .collect()
     }
 
     fn outputs(&self) -> Vec<Topic> {
@@ -248,10 +296,18 @@ impl Stage for RendererStage {
                     self.test_views.push(a.keyframe_id);
                 }
             }
-            t if t == topics::TRAINER_SNAPSHOT => self.on_snapshot(newton_msgs::decode(&name, &msg.payload)?)?,
+            t if t.is(topics::TRAINER_SNAPSHOT) => self.on_snapshot(newton_msgs::decode(&name, &msg.payload)?)?,
             _ => {}
         }
         Ok(())
+    }
+
+    fn answers_queries(&self) -> bool {
+        true
+    }
+
+    fn answer(&self, request: &[u8]) -> Result<Vec<Vec<u8>>> {
+        Ok(vec![self.answer_request(request)?])
     }
 
     fn end_step(&mut self, out: &mut Outbox) -> Result<()> {

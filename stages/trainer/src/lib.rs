@@ -11,17 +11,31 @@
 //! `snapshot_every_keyframes` keyframes, after a loop closure and at the
 //! end): what the renderer renders from.
 //!
-//! The iteration count per step is fixed in both modes; the live mode's
-//! "train as fast as it can between messages" is not implemented.
+//! Workers (`workers = n`): the stage runs as n instances `trainer.1` ..
+//! `trainer.n`, threads of one process or `newton stage trainer --worker
+//! k/n` processes. Worker k owns the models with `id % n == k - 1`; every
+//! worker reads every input and follows the same global schedule, training
+//! only its own models, so the fields do not depend on n. A model started
+//! by feature propagation from another worker's model gets the source's
+//! parameters on `trainer.k/handoff` (consumed one step late, see
+//! `newton_dataflow::merge`); to keep n = 1 equal to every n, such a model
+//! always starts training one step after it was created.
+//!
+//! Lockstep mode trains a fixed number of iterations per step of virtual
+//! time. Live mode trains as fast as it can: besides those, it takes empty
+//! steps of `iterations_per_step` iterations whenever no input is waiting
+//! ([`Stage::works_while_idle`]); their watermarks are recorded, so replay
+//! takes the same steps and trains exactly as often.
 
 pub mod model;
 pub mod schedule;
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 
 use newton_dataflow::{DataflowError, Envelope, Outbox, Result, Stage};
 use newton_field::propagate::propagate;
-use newton_field::TrainConfig;
+use newton_field::{BackendKind, Field, TrainConfig};
+use newton_field_wgpu::Backends;
 use newton_geom::{Camera, Pose};
 use newton_msgs::{pb, topics, Topic};
 use serde::Deserialize;
@@ -64,6 +78,12 @@ impl Profile {
 #[serde(deny_unknown_fields)]
 pub struct TrainerConfig {
     pub kind: TrainerKind,
+    /// Worker instances (threads, or `--worker k/n` processes); 1: unsplit.
+    #[serde(default = "default_workers")]
+    pub workers: u16,
+    /// Where the fields train: `cpu` (the reference) or `wgpu` (any GPU).
+    #[serde(default)]
+    pub backend: BackendKind,
     #[serde(default = "default_profile")]
     pub profile: Profile,
     /// Training iterations after each ingest step (each trains up to 3 models).
@@ -90,6 +110,9 @@ pub struct TrainerConfig {
     pub seed: u64,
 }
 
+fn default_workers() -> u16 {
+    1
+}
 fn default_profile() -> Profile {
     Profile::Cpu
 }
@@ -115,6 +138,9 @@ fn default_snapshot_every() -> u64 {
 impl TrainerConfig {
     pub fn validate(&self) -> std::result::Result<(), (String, String)> {
         let bad = |k: &str, why: &str| Err((format!("stages.trainer.{k}"), why.to_string()));
+        if self.workers == 0 || self.workers > topics::MAX_INSTANCES {
+            return bad("workers", &format!("must be in 1..={}", topics::MAX_INSTANCES));
+        }
         if self.rays_per_batch == 0 || self.rays_per_batch > 1 << 20 {
             return bad("rays_per_batch", "must be in 1..=1048576");
         }
@@ -182,10 +208,23 @@ fn pose_from_pb(p: Option<&pb::Pose>) -> Pose {
 
 pub struct TrainerStage {
     cfg: TrainerConfig,
+    /// 0 when unsplit, else this worker's number (1..=workers).
+    instance: u16,
+    /// `trainer` or `trainer.<instance>`.
+    name: String,
     train: TrainConfig,
+    backends: Backends,
     frames: VecDeque<Envelope>,
     book: KeyframeBook,
+    /// Every model of the map, whoever trains it (the schedule draws from
+    /// all), with its anchor keyframe.
+    all_models: BTreeMap<u64, u64>,
+    /// The models this worker trains.
     models: BTreeMap<u64, Model>,
+    /// Own models created by propagation this step: they train from the next.
+    created: BTreeSet<u64>,
+    /// Own models waiting for their propagation source's hand-off: (model, source).
+    awaiting: BTreeMap<u64, u64>,
     /// Models of the latest training keyframe (primary first).
     latest: Vec<u64>,
     /// Global iterations so far (keys the schedule's draws).
@@ -195,15 +234,38 @@ pub struct TrainerStage {
 }
 
 impl TrainerStage {
+    /// The unsplit trainer (`workers` must be 1).
     pub fn new(cfg: &TrainerConfig) -> Result<TrainerStage> {
+        TrainerStage::worker(cfg, 0)
+    }
+
+    /// Instance `instance` of the trainer: 0 when `cfg.workers` is 1, else
+    /// worker 1..=workers.
+    pub fn worker(cfg: &TrainerConfig, instance: u16) -> Result<TrainerStage> {
+        if !topics::instances(cfg.workers).contains(&instance) {
+            return Err(DataflowError::Config(format!(
+                "stages.trainer.workers = {}: there is no trainer worker {instance} (workers are {:?})",
+                cfg.workers,
+                topics::instances(cfg.workers)
+            )));
+        }
         let train = cfg.train_config();
         train.validate().map_err(|e| DataflowError::Config(format!("stages.trainer: {e}")))?;
+        let backends = Backends::open(cfg.backend).map_err(|e| DataflowError::Config(format!("stages.trainer.backend = \"wgpu\": {e}; or set backend = \"cpu\"")))?;
+        let name = topics::instance_name(NAME, instance);
+        log::info!("{name}: training on {}", backends.describe());
         Ok(TrainerStage {
             cfg: cfg.clone(),
+            instance,
+            name,
             train,
+            backends,
             frames: VecDeque::new(),
             book: KeyframeBook::default(),
+            all_models: BTreeMap::new(),
             models: BTreeMap::new(),
+            created: BTreeSet::new(),
+            awaiting: BTreeMap::new(),
             latest: Vec::new(),
             iteration: 0,
             keyframes: 0,
@@ -211,8 +273,18 @@ impl TrainerStage {
         })
     }
 
+    /// The models this worker trains.
     pub fn models(&self) -> &BTreeMap<u64, Model> {
         &self.models
+    }
+
+    /// Whether model `id` is this worker's to train.
+    pub fn owns(&self, id: u64) -> bool {
+        self.instance == 0 || id % self.cfg.workers as u64 == (self.instance - 1) as u64
+    }
+
+    fn topic(&self, output: Topic) -> Topic {
+        output.of_instance(self.instance)
     }
 
     fn on_keyframe(&mut self, kf: pb::Keyframe) -> Result<()> {
@@ -251,21 +323,71 @@ impl TrainerStage {
         }
     }
 
-    fn on_model(&mut self, m: pb::ModelCreated) -> Result<()> {
-        let mut model = Model::new(m.model_id, m.anchor_keyframe_id, &self.train, self.cfg.seed)
-            .map_err(|e| DataflowError::stage(NAME, format!("model {}: {e}", m.model_id)))?;
-        if m.has_propagation_source {
-            // Feature propagation: the new model starts from its covisible
-            // predecessor's coarse levels and MLPs, seen through both anchors.
-            let src = self.models.get(&m.propagation_source);
-            match (src, src.and_then(|s| self.book.pose(s.anchor_keyframe)), self.book.pose(m.anchor_keyframe_id)) {
-                (Some(src), Some(src_pose), Some(dst_pose)) => propagate(&src.field, &src_pose, &mut model.field, &dst_pose)
-                    .map_err(|e| DataflowError::stage(NAME, format!("propagating model {} into {}: {e}", src.id, m.model_id)))?,
-                _ => log::warn!("trainer: model {} starts fresh: its source model {} is unknown here", m.model_id, m.propagation_source),
+    fn on_model(&mut self, m: pb::ModelCreated, out: &mut Outbox) -> Result<()> {
+        self.all_models.insert(m.model_id, m.anchor_keyframe_id);
+        let source = (m.has_propagation_source && self.all_models.contains_key(&m.propagation_source)).then_some(m.propagation_source);
+        if m.has_propagation_source && source.is_none() {
+            log::warn!("{}: model {} starts fresh: its source model {} is unknown", self.name, m.model_id, m.propagation_source);
+        }
+        let (mine, source_mine) = (self.owns(m.model_id), source.is_some_and(|s| self.owns(s)));
+        if let (Some(src), true, false) = (source, source_mine, mine) {
+            // The source's parameters as they are now, for the worker that owns the new model.
+            if let Some(snapshot) = self.snapshot_of(src) {
+                out.emit(self.topic(topics::TRAINER_HANDOFF), |header| pb::TrainerSnapshot { header: Some(header), ..snapshot })?;
             }
         }
-        log::info!("trainer: model {} anchored at keyframe {}", m.model_id, m.anchor_keyframe_id);
+        if !mine {
+            return Ok(());
+        }
+        let mut model = Model::new(m.model_id, m.anchor_keyframe_id, &self.train, self.cfg.seed, self.backends.make())
+            .map_err(|e| DataflowError::stage(&self.name, format!("model {}: {e}", m.model_id)))?;
+        log::info!("{}: model {} anchored at keyframe {}", self.name, m.model_id, m.anchor_keyframe_id);
+        match source {
+            Some(src) if source_mine => {
+                let field = self.models.get(&src).map(|s| s.field.clone());
+                if let Some(field) = field {
+                    self.propagate_into(&mut model, src, &field)?;
+                }
+                self.created.insert(m.model_id);
+            }
+            Some(src) => {
+                self.awaiting.insert(m.model_id, src);
+            }
+            None => {}
+        }
         self.models.insert(m.model_id, model);
+        Ok(())
+    }
+
+    /// Feature propagation: `model` starts from its covisible predecessor's
+    /// coarse levels and MLPs, seen through both anchors.
+    fn propagate_into(&self, model: &mut Model, src: u64, src_field: &Field<f32>) -> Result<()> {
+        let src_anchor = self.all_models.get(&src).and_then(|&k| self.book.pose(k));
+        match (src_anchor, self.book.pose(model.anchor_keyframe)) {
+            (Some(src_pose), Some(dst_pose)) => propagate(src_field, &src_pose, &mut model.field, &dst_pose)
+                .map_err(|e| DataflowError::stage(&self.name, format!("propagating model {src} into {}: {e}", model.id))),
+            _ => {
+                log::warn!("{}: model {} starts fresh: the anchor of its source model {src} is unknown", self.name, model.id);
+                Ok(())
+            }
+        }
+    }
+
+    /// Another worker's hand-off of a propagation source.
+    fn on_handoff(&mut self, h: pb::TrainerSnapshot) -> Result<()> {
+        let targets: Vec<u64> = self.awaiting.iter().filter(|(_, &src)| src == h.model_id).map(|(&m, _)| m).collect();
+        if targets.is_empty() {
+            return Ok(());
+        }
+        let field = Field::from_bytes(&h.parameters).map_err(|e| DataflowError::stage(&self.name, format!("hand-off of model {}: {e}", h.model_id)))?;
+        for id in targets {
+            self.awaiting.remove(&id);
+            if let Some(mut model) = self.models.remove(&id) {
+                let r = self.propagate_into(&mut model, h.model_id, &field);
+                self.models.insert(id, model);
+                r?;
+            }
+        }
         Ok(())
     }
 
@@ -288,16 +410,19 @@ impl TrainerStage {
     /// Runs this step's iterations; returns (iterations, loss sum) per model.
     fn train(&mut self) -> Result<BTreeMap<u64, (u64, f64)>> {
         let mut trained: BTreeMap<u64, (u64, f64)> = BTreeMap::new();
-        let all: Vec<u64> = self.models.keys().copied().collect();
+        let all: Vec<u64> = self.all_models.keys().copied().collect();
         if all.is_empty() {
             return Ok(trained);
         }
         for _ in 0..self.cfg.iterations_per_step {
             for id in schedule::models_to_train(&self.latest, &all, self.cfg.seed, self.iteration) {
-                let Some(model) = self.models.get_mut(&id) else { continue };
+                if self.created.contains(&id) || self.awaiting.contains_key(&id) {
+                    continue;
+                }
+                let Some(model) = self.models.get_mut(&id) else { continue }; // another worker's
                 let stats = model
                     .step(&self.book, &self.train)
-                    .map_err(|e| DataflowError::stage(NAME, format!("model {id}, iteration {}: {e}", model.iteration)))?;
+                    .map_err(|e| DataflowError::stage(&self.name, format!("model {id}, iteration {}: {e}", model.iteration)))?;
                 if let Some(s) = stats {
                     let e = trained.entry(id).or_insert((0, 0.0));
                     e.0 += 1;
@@ -309,22 +434,30 @@ impl TrainerStage {
         Ok(trained)
     }
 
+    /// Model `id`'s parameters, occupancy and training views (no header).
+    fn snapshot_of(&self, id: u64) -> Option<pb::TrainerSnapshot> {
+        let model = self.models.get(&id)?;
+        let training_views = model
+            .views
+            .iter()
+            .filter_map(|&k| self.book.pose(k).map(|p| (k, p)))
+            .map(|(k, p)| pb::TrainingView { keyframe_id: k, x: p.translation.x, y: p.translation.y, z: p.translation.z })
+            .collect();
+        Some(pb::TrainerSnapshot {
+            header: None,
+            model_id: model.id,
+            iteration: model.iteration,
+            parameters: model.field.to_bytes(),
+            occupancy: model.occupancy().to_bytes(),
+            training_views,
+        })
+    }
+
     fn emit_snapshots(&self, out: &mut Outbox) -> Result<()> {
-        for model in self.models.values() {
-            let training_views = model
-                .views
-                .iter()
-                .filter_map(|&k| self.book.pose(k).map(|p| (k, p)))
-                .map(|(k, p)| pb::TrainingView { keyframe_id: k, x: p.translation.x, y: p.translation.y, z: p.translation.z })
-                .collect();
-            out.emit(topics::TRAINER_SNAPSHOT, |header| pb::TrainerSnapshot {
-                header: Some(header),
-                model_id: model.id,
-                iteration: model.iteration,
-                parameters: model.field.to_bytes(),
-                occupancy: model.occupancy().to_bytes(),
-                training_views,
-            })?;
+        for &id in self.models.keys() {
+            if let Some(snapshot) = self.snapshot_of(id) {
+                out.emit(self.topic(topics::TRAINER_SNAPSHOT), |header| pb::TrainerSnapshot { header: Some(header), ..snapshot })?;
+            }
         }
         Ok(())
     }
@@ -332,10 +465,11 @@ impl TrainerStage {
 
 impl Stage for TrainerStage {
     fn name(&self) -> &str {
-        NAME
+        &self.name
     }
 
     fn inputs(&self) -> Vec<Topic> {
+        let peers = topics::instances(self.cfg.workers).filter(|&k| k != self.instance && k != 0);
         vec![
             topics::INGEST_FRAMES,
             topics::TRACKER_KEYFRAME,
@@ -343,13 +477,20 @@ impl Stage for TrainerStage {
             topics::ALLOCATOR_MODELS,
             topics::ALLOCATOR_ASSIGNMENT,
         ]
+        .into_iter()
+        .chain(peers.map(|k| topics::TRAINER_HANDOFF.of_instance(k)))
+        .collect()
     }
 
     fn outputs(&self) -> Vec<Topic> {
-        vec![topics::TRAINER_SNAPSHOT, topics::TRAINER_PROGRESS]
+        let mut v = vec![self.topic(topics::TRAINER_SNAPSHOT), self.topic(topics::TRAINER_PROGRESS)];
+        if self.instance != 0 {
+            v.push(self.topic(topics::TRAINER_HANDOFF));
+        }
+        v
     }
 
-    fn on_message(&mut self, msg: &Envelope, _out: &mut Outbox) -> Result<()> {
+    fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
         let name = msg.topic.name();
         match msg.topic {
             t if t == topics::INGEST_FRAMES => {
@@ -360,21 +501,39 @@ impl Stage for TrainerStage {
             }
             t if t == topics::TRACKER_KEYFRAME => self.on_keyframe(newton_msgs::decode(&name, &msg.payload)?)?,
             t if t == topics::TRACKER_POSES => self.on_poses(newton_msgs::decode(&name, &msg.payload)?),
-            t if t == topics::ALLOCATOR_MODELS => self.on_model(newton_msgs::decode(&name, &msg.payload)?)?,
+            t if t == topics::ALLOCATOR_MODELS => self.on_model(newton_msgs::decode(&name, &msg.payload)?, out)?,
             t if t == topics::ALLOCATOR_ASSIGNMENT => self.on_assignment(newton_msgs::decode(&name, &msg.payload)?),
+            t if t.is(topics::TRAINER_HANDOFF) => self.on_handoff(newton_msgs::decode(&name, &msg.payload)?)?,
             _ => {}
         }
         Ok(())
     }
 
+    fn answers_queries(&self) -> bool {
+        true
+    }
+
+    /// Snapshots on request (zenoh `get` on `newton-query/<run>/trainer`,
+    /// or `.../trainer.k` for a worker, any payload): one
+    /// `TrainerSnapshot` reply per model this worker trains, as it is now.
+    fn answer(&self, _request: &[u8]) -> Result<Vec<Vec<u8>>> {
+        let header = pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: self.name.clone(), ..Default::default() };
+        Ok(self.models.keys().filter_map(|&id| self.snapshot_of(id)).map(|s| newton_msgs::encode(&pb::TrainerSnapshot { header: Some(header.clone()), ..s })).collect())
+    }
+
+    fn works_while_idle(&self) -> bool {
+        self.models.iter().any(|(id, m)| !m.views.is_empty() && !self.created.contains(id) && !self.awaiting.contains_key(id))
+    }
+
     fn end_step(&mut self, out: &mut Outbox) -> Result<()> {
         let trained = self.train()?;
+        self.created.clear();
         if std::mem::take(&mut self.snapshot_due) {
             self.emit_snapshots(out)?;
         }
         for (id, (n, loss_sum)) in trained {
             let iteration = self.models.get(&id).map_or(0, |m| m.iteration);
-            out.emit(topics::TRAINER_PROGRESS, |header| pb::TrainerProgress {
+            out.emit(self.topic(topics::TRAINER_PROGRESS), |header| pb::TrainerProgress {
                 header: Some(header),
                 model_id: id,
                 iteration,
@@ -386,7 +545,8 @@ impl Stage for TrainerStage {
 
     fn finish(&mut self, out: &mut Outbox) -> Result<()> {
         log::info!(
-            "trainer: {} models, {} iterations ({})",
+            "{}: {} models, {} iterations ({})",
+            self.name,
             self.models.len(),
             self.iteration,
             self.models.values().map(|m| format!("{}: {}", m.id, m.iteration)).collect::<Vec<_>>().join(", ")
@@ -489,6 +649,13 @@ mod tests {
     fn bad_settings_name_their_key() {
         let cfg: TrainerConfig = toml::from_str("kind = \"standard\"\nfar = 0.1").unwrap();
         assert_eq!(cfg.validate().unwrap_err().0, "stages.trainer.far");
-        assert!(toml::from_str::<TrainerConfig>("kind = \"standard\"\nworkers = 2").is_err());
+        let cfg: TrainerConfig = toml::from_str("kind = \"standard\"\nworkers = 0").unwrap();
+        assert_eq!(cfg.validate().unwrap_err().0, "stages.trainer.workers");
+        let two: TrainerConfig = toml::from_str("kind = \"standard\"\nprofile = \"small\"\nworkers = 2").unwrap();
+        assert!(TrainerStage::worker(&two, 0).is_err() && TrainerStage::worker(&two, 3).is_err());
+        let w2 = TrainerStage::worker(&two, 2).unwrap();
+        assert_eq!((w2.name(), w2.owns(1), w2.owns(2)), ("trainer.2", true, false));
+        assert_eq!(w2.inputs().last().unwrap().name(), "trainer.1/handoff");
+        assert!(toml::from_str::<TrainerConfig>("kind = \"standard\"\nthreads = 2").is_err());
     }
 }

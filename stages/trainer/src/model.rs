@@ -8,7 +8,7 @@
 use newton_field::occupancy::{OccupancyGrid, OccupancyTracker};
 use newton_field::rng::{below, Stream};
 use newton_field::train::pixel_ray;
-use newton_field::backend::{Backend, CpuBackend};
+use newton_field::backend::Backend;
 use newton_field::{Adam, Field, LossStats, Rays, TrainConfig};
 use newton_geom::{Camera, Pose};
 
@@ -20,7 +20,7 @@ pub struct Model {
     pub anchor_keyframe: u64,
     pub field: Field<f32>,
     adam: Adam<f32>,
-    backend: CpuBackend,
+    backend: Box<dyn Backend + Send>,
     /// Seed of this model's ray and jitter streams.
     seed: u64,
     /// Training keyframes, in the order they joined.
@@ -31,12 +31,13 @@ pub struct Model {
 }
 
 impl Model {
-    pub fn new(id: u64, anchor_keyframe: u64, config: &TrainConfig, seed: u64) -> Result<Model, newton_field::FieldError> {
+    /// A fresh field for model `id`, trained on `backend`.
+    pub fn new(id: u64, anchor_keyframe: u64, config: &TrainConfig, seed: u64, backend: Box<dyn Backend + Send>) -> Result<Model, newton_field::FieldError> {
         let seed = newton_field::rng::mix64(seed ^ id.wrapping_mul(0x9e37_79b9_7f4a_7c15));
         let field = Field::new(config.field.clone(), seed)?;
         let adam = Adam::new(config.adam.clone(), &field);
         let occupancy = OccupancyTracker::new(config.occupancy.clone());
-        Ok(Model { id, anchor_keyframe, field, adam, backend: CpuBackend::new(), seed, views: Vec::new(), iteration: 0, occupancy })
+        Ok(Model { id, anchor_keyframe, field, adam, backend, seed, views: Vec::new(), iteration: 0, occupancy })
     }
 
     /// Cells training found density in (rendering skips the others).

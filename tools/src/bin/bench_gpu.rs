@@ -9,10 +9,11 @@
 //!
 //! `NEWTON_WGPU_ADAPTER=<part of a name>` picks the adapter.
 //!
-//! Profiles: `small` as defined; `cpu` and `paper` have a proposal
-//! network, which the GPU path lacks, so they are measured without it
-//! (same grid and MLP sizes, the field's 48 samples per ray at the
-//! sampler's even bins), on both backends, and labelled `-np`.
+//! Profiles: `small` as defined; `cpu` and `paper` are measured without
+//! their proposal network (same grid and MLP sizes, the field's 48 samples
+//! per ray at the sampler's even bins), on both backends, and labelled
+//! `-np`: the figures are the field kernels' own. The GPU path runs the
+//! proposal network too (its resampling on the host); it is not timed here.
 //!
 //! Training is measured three ways: the GPU with parameters kept on the
 //! device (`WgpuField::train_step`: host-side sampling, one upload of the
@@ -49,8 +50,8 @@ struct Args {
     /// warm-up one).
     #[arg(long, default_value_t = 3.0)]
     seconds: f64,
-    /// Profiles (comma-separated: small, cpu, paper; cpu and paper without
-    /// their proposal network).
+    /// Profiles (comma-separated: small, cpu, paper; cpu and paper timed
+    /// without their proposal network).
     #[arg(long, default_value = "small,cpu,paper")]
     profiles: String,
     /// Skip the CPU figures.
@@ -326,6 +327,6 @@ fn main() -> Result<()> {
         );
     }
     println!();
-    println!("cpu-np / paper-np: the cpu / paper profiles without their proposal network (the GPU path has none yet); the CPU figures use the same models.");
+    println!("cpu-np / paper-np: the cpu / paper profiles without their proposal network (the field kernels alone); the CPU figures use the same models.");
     Ok(())
 }

@@ -1,8 +1,9 @@
-// The samples of rays to render (`Field::render`'s, without jitter): every
-// ray shares the same bins, so the host sends one list of midpoints t_i and
-// lengths δ_i; invocation (ray, i) writes the sample's spherical
-// coordinates (`sphere.wgsl`), its t and δ, and whether its occupancy cell
-// is marked (1 when no grid is given).
+// The samples of rays to render (`Field::render`'s, without jitter): the
+// host sends the bins' midpoints t and lengths δ, either one list every ray
+// shares (evenly spaced bins) or one value per sample of the chunk (bins
+// drawn per ray from a proposal network's weights); invocation (ray, i)
+// writes the sample's spherical coordinates (`sphere.wgsl`), its t and δ,
+// and whether its occupancy cell is marked (1 when no grid is given).
 
 struct Params {
     // Rays of this chunk.
@@ -12,6 +13,9 @@ struct Params {
     first_ray: u32,
     // Whether `occupancy` holds a grid (else every sample is kept).
     masked: u32,
+    // Whether t_bins / delta_bins hold one value per sample of the chunk
+    // (else `samples` values every ray shares).
+    per_sample: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -36,17 +40,18 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let i = id % p.samples;
     let o = vec3<f32>(origins[3u * r], origins[3u * r + 1u], origins[3u * r + 2u]);
     let d = vec3<f32>(dirs[3u * r], dirs[3u * r + 1u], dirs[3u * r + 2u]);
-    let ti = t_bins[i];
+    let k = select(i, id, p.per_sample != 0u);
+    let ti = t_bins[k];
     let c = to_spherical(vec3<f32>(o.x + d.x * ti, o.y + d.y * ti, o.z + d.z * ti));
     coords[3u * id] = c.x;
     coords[3u * id + 1u] = c.y;
     coords[3u * id + 2u] = c.z;
     t[id] = ti;
-    delta[id] = delta_bins[i];
-    var k = 1u;
+    delta[id] = delta_bins[k];
+    var kept = 1u;
     if p.masked != 0u {
         let cell = cell_of(c);
-        k = (occupancy[cell / 32u] >> (cell % 32u)) & 1u;
+        kept = (occupancy[cell / 32u] >> (cell % 32u)) & 1u;
     }
-    keep[id] = k;
+    keep[id] = kept;
 }
