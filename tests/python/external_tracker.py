@@ -13,31 +13,18 @@ zenoh binding and protobuf runtime only:
 Every `every`-th frame becomes a keyframe with the frame's ground-truth pose.
 usage: external_tracker.py ENDPOINT SCHEMAS.bin RUN EVERY
 """
-import json
 import queue
 import struct
 import sys
 import time
 
 import zenoh
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-
-
-def classes(path):
-    fds = descriptor_pb2.FileDescriptorSet.FromString(open(path, "rb").read())
-    pool = descriptor_pool.DescriptorPool()
-    for f in fds.file:
-        pool.Add(f)
-    get = lambda n: message_factory.GetMessageClass(pool.FindMessageTypeByName(n))
-    return get("newton.RgbdFrame"), get("newton.Keyframe"), get("newton.Watermark")
+from newton_peer import classes, client_config
 
 
 def main(endpoint, schemas, run, every):
-    RgbdFrame, Keyframe, Watermark = classes(schemas)
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
+    RgbdFrame, Keyframe, Watermark = classes(schemas, "newton.RgbdFrame", "newton.Keyframe", "newton.Watermark")
+    conf = client_config(endpoint)
     events = queue.Queue()
     with zenoh.open(conf) as s:
         base = f"newton/{run}"

@@ -6,6 +6,8 @@ newton/<run>/ingest/frames, then asks newton-query/<run>/renderer for a
 render of that pose (a newton.RenderRequest) until one comes back (the
 renderer has no field before the trainer's first snapshots). It also sends
 a request with a 0x0 camera, which must be refused with an error reply,
+then the first request again with `fresh` set (the renderer asks the
+trainer for its current snapshots first),
 and asks newton-query/<run>/trainer for the current snapshots (one reply
 per model). Prints one JSON line: the render's size, models and mean
 colour, the error text, and the models whose snapshots came back.
@@ -17,16 +19,7 @@ import sys
 import time
 
 import zenoh
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-
-
-def classes(path):
-    fds = descriptor_pb2.FileDescriptorSet.FromString(open(path, "rb").read())
-    pool = descriptor_pool.DescriptorPool()
-    for f in fds.file:
-        pool.Add(f)
-    get = lambda n: message_factory.GetMessageClass(pool.FindMessageTypeByName(n))
-    return get("newton.RgbdFrame"), get("newton.RenderRequest"), get("newton.RenderedView"), get("newton.TrainerSnapshot")
+from newton_peer import classes, client_config
 
 
 def ask(session, key, payload):
@@ -39,11 +32,8 @@ def ask(session, key, payload):
 
 
 def main(endpoint, schemas, run, frame_index):
-    RgbdFrame, RenderRequest, RenderedView, TrainerSnapshot = classes(schemas)
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
+    RgbdFrame, RenderRequest, RenderedView, TrainerSnapshot = classes(schemas, "newton.RgbdFrame", "newton.RenderRequest", "newton.RenderedView", "newton.TrainerSnapshot")
+    conf = client_config(endpoint)
     frames = queue.Queue()
     with zenoh.open(conf) as s:
         sub = s.declare_subscriber(f"newton/{run}/ingest/frames", lambda x: frames.put(x.payload.to_bytes()))
@@ -74,6 +64,9 @@ def main(endpoint, schemas, run, frame_index):
         bad.CopyFrom(request)
         bad.camera.width = 0
         refused = ask(s, key, bad.SerializeToString())
+        request.fresh = True
+        got = ask(s, key, request.SerializeToString())
+        fresh = RenderedView.FromString(got[1]) if got and got[0] == "ok" else None
         snapshots = [TrainerSnapshot.FromString(r.ok.payload.to_bytes()) for r in s.get(f"newton-query/{run}/trainer", timeout=5.0) if r.ok is not None]
         rgb = view.rgb
         print(json.dumps({
@@ -84,6 +77,7 @@ def main(endpoint, schemas, run, frame_index):
             "models": [m.model_id for m in view.models],
             "mean_rgb": sum(rgb) / max(len(rgb), 1),
             "refused": refused[1] if refused and refused[0] == "err" else None,
+            "fresh_models": [m.model_id for m in fresh.models] if fresh else got,
             "snapshot_models": [m.model_id for m in snapshots if len(m.parameters) > 0],
         }), flush=True)
     return 0

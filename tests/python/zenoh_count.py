@@ -11,12 +11,11 @@ import time
 
 import zenoh
 
+from newton_peer import client_config
+
 
 def main(endpoint: str, keyexpr: str, expected: int) -> None:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf = client_config(endpoint)
     counts: dict = {}
     lock = threading.Lock()
 

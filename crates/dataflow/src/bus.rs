@@ -106,6 +106,9 @@ impl Bus {
         Ok(Subscription { _inner: inner })
     }
 
+    /// Waits this long for the replies to a query.
+    const ASK_TIMEOUT: Duration = Duration::from_secs(10);
+
     /// Takes queries for `participant` (see `topics::query_key`).
     pub fn queryable(&self, participant: &str) -> Result<Queries> {
         let key = topics::query_key(&self.run, participant);
@@ -176,6 +179,21 @@ impl Publisher {
             .attachment(msg.attachment().to_vec())
             .wait()
             .map_err(|e| bus_err(&format!("publishing on {}", self.key), e))
+    }
+}
+
+impl crate::Ask for Bus {
+    fn ask(&self, participant: &str, request: &[u8]) -> Result<Vec<Vec<u8>>> {
+        let key = topics::query_key(&self.run, participant);
+        let replies = self.session.get(key.clone()).payload(request.to_vec()).timeout(Bus::ASK_TIMEOUT).wait().map_err(|e| bus_err(&format!("asking {key}"), e))?;
+        let mut out = Vec::new();
+        while let Ok(reply) = replies.recv() {
+            match reply.result() {
+                Ok(sample) => out.push(sample.payload().to_bytes().to_vec()),
+                Err(e) => return Err(DataflowError::Bus(format!("{key} answered with an error: {}", String::from_utf8_lossy(&e.payload().to_bytes())))),
+            }
+        }
+        Ok(out)
     }
 }
 

@@ -27,7 +27,7 @@ pub mod stage;
 
 pub use config::{BusConfig, BusMode, RecordConfig, RunConfig, RunMode};
 pub use envelope::Envelope;
-pub use stage::{Outbox, Produced, Stage};
+pub use stage::{Ask, Outbox, Produced, Stage};
 
 /// Everything that can go wrong in the runtime, each with what to do.
 #[derive(Debug, thiserror::Error)]

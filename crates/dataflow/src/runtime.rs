@@ -193,7 +193,7 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
             stepped = true;
         }
         if let Some(q) = &queries {
-            q.answer_waiting(|request| stage.answer(request).map_err(|e| e.to_string()));
+            q.answer_waiting(|request| stage.answer(request, bus).map_err(|e| e.to_string()));
         }
         if idle_work && !stepped && !merger.done() {
             process_step(stage.as_mut(), &mut out, &[])?;

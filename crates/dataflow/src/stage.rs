@@ -10,6 +10,12 @@ use newton_msgs::{pb, Topic};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
+/// What a stage answering a query may ask of the other participants.
+pub trait Ask {
+    /// Queries `participant` (`topics::query_key`) with `request`; its replies.
+    fn ask(&self, participant: &str, request: &[u8]) -> Result<Vec<Vec<u8>>>;
+}
+
 /// What a source did on one call of [`Stage::produce`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Produced {
@@ -59,10 +65,11 @@ pub trait Stage: Send {
     }
 
     /// Answers one query (its payload) between steps with one or more
-    /// replies. Read-only, so queries never change what the stage
-    /// publishes; an error becomes an error reply.
-    fn answer(&self, request: &[u8]) -> Result<Vec<Vec<u8>>> {
-        let _ = request;
+    /// replies, possibly asking other participants first (`ask`).
+    /// Read-only, so queries never change what the stage publishes; an
+    /// error becomes an error reply.
+    fn answer(&self, request: &[u8], ask: &dyn Ask) -> Result<Vec<Vec<u8>>> {
+        let _ = (request, ask);
         Err(DataflowError::stage(self.name(), "answers no queries"))
     }
 

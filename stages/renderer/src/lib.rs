@@ -13,15 +13,17 @@
 //! Query API: any caller on the bus can ask for a render of any camera and
 //! pose with a zenoh `get` on `newton-query/<run>/renderer` carrying a
 //! `RenderRequest`; the reply is a `RenderedView` from the snapshots held
-//! at that moment (or an error reply saying what was wrong). Queries are
-//! answered between steps, change nothing and are not recorded.
+//! at that moment, or (`fresh`) from the snapshots every trainer worker
+//! sends when asked at once, or an error reply saying what was wrong.
+//! Queries are answered between steps, change nothing and are not
+//! recorded.
 
 pub mod blend;
 
 use std::collections::{BTreeMap, VecDeque};
 
 use glam::DVec3;
-use newton_dataflow::{DataflowError, Envelope, Outbox, Result, Stage};
+use newton_dataflow::{Ask, DataflowError, Envelope, Outbox, Result, Stage};
 use newton_field::occupancy::OccupancyGrid;
 use newton_field::{render_view_with, Backend, BackendKind, Field, PassConfig, SamplerConfig, TrainConfig};
 use newton_field_wgpu::Backends;
@@ -86,12 +88,28 @@ struct Blended {
 }
 
 /// The latest snapshot of one model.
+#[derive(Clone)]
 struct Snapshot {
     field: Field<f32>,
     /// Cells to skip; None when the trainer sent no grid.
     occupancy: Option<OccupancyGrid>,
     /// Training keyframes.
     views: Vec<u64>,
+}
+
+impl Snapshot {
+    /// A model's id and snapshot from a `TrainerSnapshot`.
+    fn from_message(s: pb::TrainerSnapshot) -> Result<(u64, Snapshot)> {
+        let field = Field::from_bytes(&s.parameters)
+            .map_err(|e| DataflowError::stage(NAME, format!("trainer/snapshot seq {} (model {}): {e}", s.header.map_or(0, |h| h.seq), s.model_id)))?;
+        let occupancy = if s.occupancy.is_empty() {
+            None
+        } else {
+            Some(OccupancyGrid::from_bytes(&s.occupancy).map_err(|e| DataflowError::stage(NAME, format!("model {} occupancy: {e}", s.model_id)))?)
+        };
+        let views = s.training_views.iter().map(|v| v.keyframe_id).collect();
+        Ok((s.model_id, Snapshot { field, occupancy, views }))
+    }
 }
 
 pub struct RendererStage {
@@ -165,15 +183,8 @@ impl RendererStage {
     }
 
     fn on_snapshot(&mut self, s: pb::TrainerSnapshot) -> Result<()> {
-        let field = Field::from_bytes(&s.parameters)
-            .map_err(|e| DataflowError::stage(NAME, format!("trainer/snapshot seq {} (model {}): {e}", s.header.map_or(0, |h| h.seq), s.model_id)))?;
-        let occupancy = if s.occupancy.is_empty() {
-            None
-        } else {
-            Some(OccupancyGrid::from_bytes(&s.occupancy).map_err(|e| DataflowError::stage(NAME, format!("model {} occupancy: {e}", s.model_id)))?)
-        };
-        let views = s.training_views.iter().map(|v| v.keyframe_id).collect();
-        self.models.insert(s.model_id, Snapshot { field, occupancy, views });
+        let (id, snapshot) = Snapshot::from_message(s)?;
+        self.models.insert(id, snapshot);
         self.round_due = true;
         Ok(())
     }
@@ -185,14 +196,14 @@ impl RendererStage {
     /// Renders test view `kf` from the current models.
     fn render(&self, kf: u64) -> Option<Blended> {
         let (camera, _) = self.cameras.get(&kf)?;
-        self.render_pose(camera, *self.poses.get(&kf)?)
+        self.render_pose(&self.models, camera, *self.poses.get(&kf)?)
     }
 
-    /// Renders `camera` at world_from_camera `pose` from the models nearest
-    /// to it; None while no model has a snapshot.
-    fn render_pose(&self, camera: &Camera, pose: Pose) -> Option<Blended> {
+    /// Renders `camera` at world_from_camera `pose` from the `models`
+    /// nearest to it; None while none has a snapshot.
+    fn render_pose(&self, models: &BTreeMap<u64, Snapshot>, camera: &Camera, pose: Pose) -> Option<Blended> {
         let centres: BTreeMap<u64, Vec<DVec3>> =
-            self.models.iter().map(|(&id, s)| (id, s.views.iter().filter_map(|&k| self.centre(k)).collect())).collect();
+            models.iter().map(|(&id, s)| (id, s.views.iter().filter_map(|&k| self.centre(k)).collect())).collect();
         let candidates: Vec<Candidate> = centres
             .iter()
             .filter_map(|(&id, v)| Some(Candidate { id, anchor: self.centre(*self.anchors.get(&id)?)?, views: v }))
@@ -202,7 +213,7 @@ impl RendererStage {
             .iter()
             .filter_map(|&(id, w)| {
                 let anchor = self.poses.get(self.anchors.get(&id)?)?;
-                let snap = self.models.get(&id)?;
+                let snap = models.get(&id)?;
                 Some((w, render_view_with(self.backend.as_ref(), &snap.field, snap.occupancy.as_ref(), anchor, &self.pass, camera, &pose)))
             })
             .collect();
@@ -216,7 +227,7 @@ impl RendererStage {
     }
 
     /// The query API: a `RenderRequest` rendered into a `RenderedView`.
-    fn answer_request(&self, request: &[u8]) -> Result<Vec<u8>> {
+    fn answer_request(&self, request: &[u8], ask: &dyn Ask) -> Result<Vec<u8>> {
         let bad = |why: String| DataflowError::stage(NAME, format!("render request: {why}"));
         let r: pb::RenderRequest = newton_msgs::decode("renderer query", request)?;
         let camera = r.camera.ok_or_else(|| bad("no camera".into()))?;
@@ -228,9 +239,29 @@ impl RendererStage {
         }
         let pose = r.pose.as_ref().and_then(pb::Pose::to_pose).ok_or_else(|| bad("no valid pose (a finite translation and a unit quaternion)".into()))?;
         let camera = camera.to_camera();
-        let Blended { rgb, depth, models } = self.render_pose(&camera, pose).ok_or_else(|| bad("no model has a snapshot yet".into()))?;
+        let fresh;
+        let snapshots = if r.fresh {
+            fresh = self.ask_for_snapshots(ask)?;
+            &fresh
+        } else {
+            &self.models
+        };
+        let Blended { rgb, depth, models } = self.render_pose(snapshots, &camera, pose).ok_or_else(|| bad("no model has a snapshot yet".into()))?;
         let header = pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: NAME.into(), ..Default::default() };
         Ok(newton_msgs::encode(&rendered_view(header, 0, 0, &pose, &camera, &rgb, &depth, &models)))
+    }
+
+    /// The snapshots held, updated with what every trainer worker has now.
+    fn ask_for_snapshots(&self, ask: &dyn Ask) -> Result<BTreeMap<u64, Snapshot>> {
+        let mut models = self.models.clone();
+        for k in topics::instances(self.trainer_workers) {
+            let trainer = topics::instance_name("trainer", k);
+            for reply in ask.ask(&trainer, &[])? {
+                let (id, snapshot) = Snapshot::from_message(newton_msgs::decode(&format!("{trainer} query reply"), &reply)?)?;
+                models.insert(id, snapshot);
+            }
+        }
+        Ok(models)
     }
 
     fn render_round(&mut self, out: &mut Outbox) -> Result<()> {
@@ -306,8 +337,8 @@ impl Stage for RendererStage {
         true
     }
 
-    fn answer(&self, request: &[u8]) -> Result<Vec<Vec<u8>>> {
-        Ok(vec![self.answer_request(request)?])
+    fn answer(&self, request: &[u8], ask: &dyn Ask) -> Result<Vec<Vec<u8>>> {
+        Ok(vec![self.answer_request(request, ask)?])
     }
 
     fn end_step(&mut self, out: &mut Outbox) -> Result<()> {

@@ -32,7 +32,7 @@ pub mod schedule;
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 
-use newton_dataflow::{DataflowError, Envelope, Outbox, Result, Stage};
+use newton_dataflow::{Ask, DataflowError, Envelope, Outbox, Result, Stage};
 use newton_field::propagate::propagate;
 use newton_field::{BackendKind, Field, TrainConfig};
 use newton_field_wgpu::Backends;
@@ -516,7 +516,7 @@ impl Stage for TrainerStage {
     /// Snapshots on request (zenoh `get` on `newton-query/<run>/trainer`,
     /// or `.../trainer.k` for a worker, any payload): one
     /// `TrainerSnapshot` reply per model this worker trains, as it is now.
-    fn answer(&self, _request: &[u8]) -> Result<Vec<Vec<u8>>> {
+    fn answer(&self, _request: &[u8], _ask: &dyn Ask) -> Result<Vec<Vec<u8>>> {
         let header = pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: self.name.clone(), ..Default::default() };
         Ok(self.models.keys().filter_map(|&id| self.snapshot_of(id)).map(|s| newton_msgs::encode(&pb::TrainerSnapshot { header: Some(header.clone()), ..s })).collect())
     }
