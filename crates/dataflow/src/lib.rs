@@ -18,6 +18,7 @@
 pub mod bus;
 pub mod config;
 pub mod envelope;
+pub mod frames;
 pub mod mcap_read;
 pub mod merge;
 pub mod recorder;

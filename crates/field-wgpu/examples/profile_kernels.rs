@@ -1,6 +1,8 @@
-//! Times the kernels of a training iteration one by one on the device
-//! (the small profile's shapes; one warm-up, which on lavapipe includes the
-//! shader compilation, then a wait after each repetition):
+//! Times the kernels of a training iteration one by one on the device, the
+//! encoding backward's deterministic and fast paths, and rendering's
+//! encoding + density forward unfused and fused (the small profile's
+//! shapes; one warm-up, which on lavapipe includes the shader compilation,
+//! then a wait after each repetition):
 //! `cargo run --release -p newton-field-wgpu --example profile_kernels [-- SAMPLES]`.
 
 use std::time::Instant;
@@ -8,6 +10,7 @@ use std::time::Instant;
 use newton_field::mlp::MlpLayout;
 use newton_field::{Field, TrainConfig};
 use newton_field_wgpu::encoding::{Encoding, GpuGrid, SortScratch};
+use newton_field_wgpu::fused_encoding::EncodedForward;
 use newton_field_wgpu::mlp::{MlpBuffers, MlpKernels};
 use newton_field_wgpu::{Gpu, GpuError};
 
@@ -40,7 +43,7 @@ fn main() -> Result {
     let field: Field<f32> = Field::new(cfg.field.clone(), 1)?;
     let grid = GpuGrid::new(&gpu, &field.grid)?;
     let t0 = Instant::now();
-    let k = Encoding::new(&gpu)?;
+    let mut k = Encoding::new(&gpu)?;
     eprintln!("pipelines of the encoding: {:?}", t0.elapsed());
     let coords: Vec<f32> = (0..3 * n).map(|i| ((i as f64 * 0.618034) % 1.0) as f32).collect();
     let c = gpu.upload_f32("c", &coords);
@@ -51,7 +54,9 @@ fn main() -> Result {
     let g = gpu.zeros("g", field.table.len());
     let touched = gpu.zeros("touched", field.grid.total_rows);
     let mut scratch = SortScratch::new(&gpu, n, 1);
-    time(&gpu, "encoding backward", 3, |enc| k.record_backward(&gpu, enc, &grid, &c, &out, n, &g, &touched, &mut scratch))?;
+    time(&gpu, "encoding backward (deterministic: sorted)", 3, |enc| k.record_backward(&gpu, enc, &grid, &c, &out, n, &g, &touched, &mut scratch))?;
+    k.deterministic = false;
+    time(&gpu, "encoding backward (fast: atomics)", 3, |enc| k.record_backward(&gpu, enc, &grid, &c, &out, n, &g, &touched, &mut scratch))?;
     let mut mk = MlpKernels::new(&gpu)?;
     mk.chunk = 16 * 48;
     let dl: MlpLayout = field.density.layout.clone();
@@ -71,6 +76,15 @@ fn main() -> Result {
     eprintln!("pipeline of the fused colour forward: {:?}", t0.elapsed());
     time(&gpu, "fused density forward", 5, |enc| fd.record_forward(&gpu, enc, &dp, &out, n, &db))?;
     time(&gpu, "fused colour forward", 5, |enc| fc.record_forward(&gpu, enc, &cp, &cin, n, &cb))?;
+    let t0 = Instant::now();
+    let fe = EncodedForward::new(&gpu, &field.grid, &dl)?.ok_or("the adapter cannot fuse the encoding into the density network")?;
+    eprintln!("pipeline of the fused encoding + density forward: {:?}", t0.elapsed());
+    let render_out = MlpBuffers::forward_only(&gpu, &dl, n);
+    time(&gpu, "encoding + fused density forward", 5, |enc| {
+        k.record_forward(&gpu, enc, &grid, &t, &c, &out, n)?;
+        fd.record_forward(&gpu, enc, &dp, &out, n, &render_out)
+    })?;
+    time(&gpu, "fused encoding + density forward", 5, |enc| fe.record(&gpu, enc, &grid, &t, &dp, &c, n, &render_out))?;
     let dout = gpu.zeros("dout", n * 16);
     let dx = gpu.zeros("dx", n * e);
     let gd = gpu.zeros("gd", field.density.params.len());

@@ -23,6 +23,10 @@
 //! - Sampling: `WgpuField::sample`, which for a field with a proposal
 //!   network runs the proposal on the device and draws the field's bins on
 //!   the host (see `crate::proposal`).
+//! - Determinism: by default two runs give the same bits;
+//!   [`WgpuBackend::set_deterministic`]`(false)` takes the fast table
+//!   gradient with atomics (`WgpuField::set_deterministic`), for live
+//!   mode: the parameters then vary in their last bits from run to run.
 
 use std::cell::RefCell;
 
@@ -79,6 +83,7 @@ pub struct WgpuBackend {
     other: RefCell<Option<WgpuField>>,
     errors: RefCell<Vec<String>>,
     render_chunk: Option<usize>,
+    deterministic: bool,
 }
 
 impl WgpuBackend {
@@ -88,7 +93,7 @@ impl WgpuBackend {
     }
 
     pub fn with_gpu(gpu: Gpu) -> WgpuBackend {
-        WgpuBackend { gpu, train: RefCell::new(None), other: RefCell::new(None), errors: RefCell::new(Vec::new()), render_chunk: None }
+        WgpuBackend { gpu, train: RefCell::new(None), other: RefCell::new(None), errors: RefCell::new(Vec::new()), render_chunk: None, deterministic: true }
     }
 
     pub fn gpu(&self) -> &Gpu {
@@ -105,6 +110,21 @@ impl WgpuBackend {
     /// `None`: each device copy's default, from the adapter's limits.
     pub fn set_render_chunk_samples(&mut self, samples: Option<usize>) {
         self.render_chunk = samples.map(|s| s.max(1));
+    }
+
+    /// Whether training sums the table gradients in a fixed order (the
+    /// default: the same bits every run) or with atomics (`false`:
+    /// faster, for live mode; the parameters then vary in their last bits
+    /// from run to run). See `WgpuField::set_deterministic`.
+    pub fn set_deterministic(&mut self, deterministic: bool) {
+        self.deterministic = deterministic;
+        if let Some(wf) = self.train.get_mut() {
+            wf.set_deterministic(deterministic);
+        }
+    }
+
+    pub fn deterministic(&self) -> bool {
+        self.deterministic
     }
 
     /// The device copy of `field` for training, made or brought up to date.
@@ -132,7 +152,9 @@ impl WgpuBackend {
                 if adam.step != 0 {
                     return Err(refuse(adam.step));
                 }
-                *slot = Some(WgpuField::new(self.gpu.clone(), field, adam.config.clone())?);
+                let mut wf = WgpuField::new(self.gpu.clone(), field, adam.config.clone())?;
+                wf.set_deterministic(self.deterministic);
+                *slot = Some(wf);
             }
         }
         slot.as_mut().ok_or_else(|| GpuError::InvalidInput("no device field".into()))

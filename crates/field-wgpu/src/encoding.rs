@@ -1,12 +1,13 @@
 //! The multiresolution hash encoding on the GPU: forward
 //! (`encoding_forward.wgsl`, one invocation per sample and level) and the
-//! backward into the table gradient, deterministic without float atomics.
+//! backward into the table gradient, deterministic without float atomics
+//! by default, or fast with them ([`Encoding::deterministic`]).
 //!
-//! Backward, per level: every sample's 8 corners become (row, pair) pairs,
-//! pair `8s + k` (`encoding_pairs.wgsl`); a stable LSD radix sort by row,
-//! 4 bits per pass over only the bits the level's rows need
-//! (`radix_histogram`, `scan`, `radix_scatter`), leaves each row's pairs in
-//! (sample, corner) order; `segment_bounds` finds each row's run and
+//! Deterministic backward, per level: every sample's 8 corners become
+//! (row, pair) pairs, pair `8s + k` (`encoding_pairs.wgsl`); a stable LSD
+//! radix sort by row, 4 bits per pass over only the bits the level's rows
+//! need (`radix_histogram`, `scan`, `radix_scatter`), leaves each row's
+//! pairs in (sample, corner) order; `segment_bounds` finds each row's run and
 //! `encoding_reduce` sums it in that order. That is exactly the order in
 //! which `GridLayout::backward_level_batch` adds the contributions, so the
 //! two differ only where one compiler fuses a multiply-add the other does
@@ -16,6 +17,15 @@
 //! not in samples × rows. Its costs: 2-7 sort passes per level, and a row
 //! that many samples hit (coarse levels) is summed serially by one
 //! invocation.
+//!
+//! Fast backward (`deterministic = false`, for live mode):
+//! `encoding_scatter.wgsl`, one invocation per sample and level, adds each
+//! corner's contribution to the table gradient directly, with a
+//! compare-exchange loop on the f32's bits (WGSL has no float atomics); no
+//! sort, one dispatch for all levels. The adds happen in the schedule's
+//! order, so the sums vary in their last bits from run to run (and from
+//! the CPU's by as little: `tests/wgpu_encoding.rs`), and a row many
+//! samples hit (the coarse levels) makes those samples' adds contend.
 //!
 //! The touched rows are one `u32` flag per table row (1 = received
 //! gradient), the GPU form of `encoding::Touched`.
@@ -33,6 +43,7 @@ const SCAN: &str = include_str!("shaders/scan.wgsl");
 const SCATTER: &str = include_str!("shaders/radix_scatter.wgsl");
 const BOUNDS: &str = include_str!("shaders/segment_bounds.wgsl");
 const REDUCE: &str = include_str!("shaders/encoding_reduce.wgsl");
+const SCATTER_ATOMIC: &str = include_str!("shaders/encoding_scatter.wgsl");
 
 /// Keys per radix block (the sort kernels' workgroup size).
 const RADIX_BLOCK: u64 = 256;
@@ -108,6 +119,11 @@ pub struct Encoding {
     scatter: Kernel,
     bounds: Kernel,
     reduce: Kernel,
+    scatter_atomic: Kernel,
+    /// Whether the backward sums each row's contributions in the CPU's
+    /// order (the default: the same bits every run) or adds them with
+    /// atomics (faster; the sums vary in their last bits from run to run).
+    pub deterministic: bool,
 }
 
 impl Encoding {
@@ -120,6 +136,8 @@ impl Encoding {
             scatter: Kernel::new(gpu, "radix_scatter", SCATTER, "main", RADIX_BLOCK as u32)?,
             bounds: Kernel::new(gpu, "segment_bounds", BOUNDS, "main", WG)?,
             reduce: Kernel::new(gpu, "encoding_reduce", REDUCE, "main", WG)?,
+            scatter_atomic: Kernel::new(gpu, "encoding_scatter", &format!("{GRID}\n{SCATTER_ATOMIC}"), "main", WG)?,
+            deterministic: true,
         })
     }
 
@@ -135,7 +153,9 @@ impl Encoding {
     /// Records the backward of [`Encoding::record_forward`]: adds
     /// `∂L/∂table` to `grad` (zero where no sample reached) from `d_enc`
     /// (`L · F` per sample), and sets `touched[row] = 1` for every row a
-    /// sample's corner maps to (with any weight, as the CPU).
+    /// sample's corner maps to (with any weight, as the CPU). Sorted, or
+    /// with atomics (then `scratch` is not used), as
+    /// [`Encoding::deterministic`] says.
     #[allow(clippy::too_many_arguments)]
     pub fn record_backward(
         &self,
@@ -153,6 +173,11 @@ impl Encoding {
             return Ok(());
         }
         let layout = &grid.layout;
+        if !self.deterministic {
+            let c = &layout.config;
+            let p = Params::new().n(n)?.n(c.levels)?.n(c.features)?;
+            return self.scatter_atomic.record(gpu, enc, &p, &[&grid.levels, coords, d_enc, grad, touched], (n * c.levels) as u64);
+        }
         let max_rows = layout.levels.iter().map(|l| l.rows).max().unwrap_or(1);
         scratch.ensure(gpu, n, max_rows);
         let s = &*scratch;

@@ -19,7 +19,15 @@
 //! host draws each ray's bins from the weights the device read back, and
 //! the device places the samples. With an occupancy grid it evaluates
 //! every sample and gives those in empty cells `σ = 0` (the same values as
-//! skipping them; no compaction yet, so no time is saved).
+//! skipping them; no compaction yet, so no time is saved). Rendering runs
+//! the hash encoding fused into the density network (the proposal's too)
+//! where the adapter allows ([`crate::fused_encoding`],
+//! [`WgpuField::set_fused_encoding`]).
+//!
+//! The table gradient is deterministic by default (a sort, see
+//! [`crate::encoding`]); [`WgpuField::set_deterministic`]`(false)` takes
+//! the fast scatter with atomics instead, for live mode, whose sums then
+//! vary in their last bits from run to run.
 //!
 //! Summation orders follow the CPU: the MLP gradients are summed per
 //! chunk of `chunk_rays` rays and the chunks in order (as
@@ -36,6 +44,7 @@ use crate::adam::{GpuAdam, Moments};
 use crate::context::{Gpu, Kernel, Params, WG};
 use crate::encoding::{Encoding, GpuGrid, SortScratch};
 use crate::fused::Network;
+use crate::fused_encoding::{self, Encoded, EncodedForward};
 use crate::loss::{valid_depth, Distortion, Loss, LossScales, RAY_LOSS};
 use crate::mlp::{MlpBuffers, MlpKernels};
 use crate::proposal::{GpuProposal, ProposalBatch};
@@ -246,6 +255,9 @@ struct RenderBatch {
     bins: usize,
     /// Proposal samples per ray (0 without a proposal network).
     proposal_bins: usize,
+    /// Whether the encodings' buffers are allocated (an unfused forward
+    /// runs).
+    unfused: bool,
     origins: wgpu::Buffer,
     dirs: wgpu::Buffer,
     out: wgpu::Buffer,
@@ -269,8 +281,10 @@ struct RenderBatch {
 
 impl RenderBatch {
     /// For `rays` rays in chunks of `chunk_rays`, `bins` field samples per
-    /// ray and, with `proposal`, `proposal_bins` proposal samples.
-    fn new(gpu: &Gpu, field: &FieldShape, rays: usize, chunk_rays: usize, bins: usize, proposal: Option<&GpuProposal>, proposal_bins: usize) -> RenderBatch {
+    /// ray and, with `proposal`, `proposal_bins` proposal samples; the
+    /// encodings' buffers only if `unfused`.
+    #[allow(clippy::too_many_arguments)]
+    fn new(gpu: &Gpu, field: &FieldShape, rays: usize, chunk_rays: usize, bins: usize, proposal: Option<&GpuProposal>, proposal_bins: usize, unfused: bool) -> RenderBatch {
         let samples = chunk_rays * bins;
         // Bins drawn per ray come as one value per sample.
         let bin_values = if proposal.is_some() { samples } else { bins };
@@ -279,6 +293,7 @@ impl RenderBatch {
             chunk_rays,
             bins,
             proposal_bins,
+            unfused,
             origins: gpu.zeros("render origins", 3 * rays),
             dirs: gpu.zeros("render dirs", 3 * rays),
             out: gpu.zeros("render out", RAY_OUT * rays),
@@ -289,7 +304,7 @@ impl RenderBatch {
             t: gpu.zeros("render t", samples),
             delta: gpu.zeros("render delta", samples),
             keep: gpu.zeros("render keep", samples),
-            enc: gpu.zeros("render encoding", samples * field.enc_dim),
+            enc: gpu.zeros("render encoding", if unfused { samples * field.enc_dim } else { 1 }),
             dens: MlpBuffers::forward_only(gpu, &field.density, samples),
             sigma: gpu.zeros("render sigma", samples),
             col_in: gpu.zeros("render colour input", samples * (field.geo + SH_DIM)),
@@ -298,7 +313,7 @@ impl RenderBatch {
             // A chunk has at most one ray per sample.
             ray_out: gpu.zeros("render ray out", RAY_OUT * samples),
             proposal: proposal.map(|p| {
-                let batch = ProposalBatch::new(gpu, p, chunk_rays, proposal_bins, false);
+                let batch = ProposalBatch::new(gpu, p, chunk_rays, proposal_bins, false, unfused);
                 (batch, gpu.zeros("render proposal t bins", proposal_bins), gpu.zeros("render proposal delta bins", proposal_bins))
             }),
         }
@@ -306,9 +321,10 @@ impl RenderBatch {
 
     /// Whether these buffers fit a call of `rays` rays in chunks of
     /// `chunk_rays`, `bins` and `proposal_bins` samples per ray (the
-    /// proposal's buffers are laid out by their samples per ray).
-    fn fits(&self, rays: usize, chunk_rays: usize, bins: usize, proposal_bins: usize) -> bool {
-        self.rays >= rays && self.chunk_rays >= chunk_rays && self.bins >= bins && self.proposal_bins == proposal_bins
+    /// proposal's buffers are laid out by their samples per ray), with an
+    /// unfused forward if `unfused`.
+    fn fits(&self, rays: usize, chunk_rays: usize, bins: usize, proposal_bins: usize, unfused: bool) -> bool {
+        self.rays >= rays && self.chunk_rays >= chunk_rays && self.bins >= bins && self.proposal_bins == proposal_bins && (self.unfused || !unfused)
     }
 }
 
@@ -394,6 +410,11 @@ pub struct WgpuField {
     mlp: MlpKernels,
     density_net: Network,
     color_net: Network,
+    /// The encoding fused into the density network, where the shapes and
+    /// the adapter allow it.
+    fused_density: Option<EncodedForward>,
+    /// Whether rendering takes the fused kernels where there are some.
+    use_fused: bool,
     proposal: Option<GpuProposal>,
     /// The proposal samples whose forward the proposal's training batch
     /// holds, while the parameters have not changed since.
@@ -445,6 +466,8 @@ impl WgpuField {
             mlp: MlpKernels::new(&gpu)?,
             density_net: Network::new(&gpu, &shape.density)?,
             color_net: Network::new(&gpu, &shape.color)?,
+            fused_density: EncodedForward::new(&gpu, &field.grid, &shape.density)?,
+            use_fused: true,
             proposal: match &field.proposal {
                 Some(p) => Some(GpuProposal::new(&gpu, p)?),
                 None => None,
@@ -479,6 +502,33 @@ impl WgpuField {
     /// The optimiser's configuration.
     pub fn adam_config(&self) -> &AdamConfig {
         &self.adam.config
+    }
+
+    /// Whether the table gradients (the field's and the proposal's) are
+    /// summed in a fixed order (the default: the same bits every run) or
+    /// scattered with atomics (`false`: faster, for live mode; the sums,
+    /// and so the parameters, then vary in their last bits from run to
+    /// run). See [`crate::encoding`].
+    pub fn set_deterministic(&mut self, deterministic: bool) {
+        self.encoding.deterministic = deterministic;
+    }
+
+    pub fn deterministic(&self) -> bool {
+        self.encoding.deterministic
+    }
+
+    /// Whether rendering runs the hash encoding fused into the density
+    /// network (and the proposal network) where the adapter allows (the
+    /// default), or the separate kernels (`false`; for comparisons). The
+    /// values are the same.
+    pub fn set_fused_encoding(&mut self, fused: bool) {
+        self.use_fused = fused;
+    }
+
+    /// Whether rendering runs a fused encoding kernel (the switch is on
+    /// and there is one for the density network or the proposal's).
+    pub fn fused_encoding(&self) -> bool {
+        self.use_fused && (self.fused_density.is_some() || self.proposal.as_ref().is_some_and(|p| p.fused.is_some()))
     }
 
     /// The field as on the device, when the host copy is current (after
@@ -781,7 +831,8 @@ impl WgpuField {
     /// samples in cells `occupancy` marks empty taken as empty (the
     /// proposal's too). Every field sample is evaluated (the networks run
     /// on skipped samples too; their σ is then set to 0), so
-    /// `samples_evaluated` is `samples_total`.
+    /// `samples_evaluated` is `samples_total`. The encodings run fused
+    /// into the networks where they can ([`WgpuField::set_fused_encoding`]).
     pub fn render(&mut self, origins: &[[f32; 3]], dirs: &[[f32; 3]], sampler: &SamplerConfig, background: [f32; 3], occupancy: Option<&OccupancyGrid>) -> Result<Rendered<f32>, GpuError> {
         sampler.validate()?;
         let n = sampler.samples;
@@ -799,9 +850,11 @@ impl WgpuField {
         let masked = occupancy.is_some_and(|g| !g.is_full());
         let chunk_rays = (self.render_chunk_samples / n.max(m)).clamp(1, b);
         let gpu = &self.gpu;
-        if self.render_batch.as_ref().is_none_or(|rb| !rb.fits(b, chunk_rays, n, m)) {
+        let fused_density = self.fused_density.as_ref().filter(|_| self.use_fused);
+        let unfused = fused_density.is_none() || self.proposal.as_ref().is_some_and(|p| p.fused.is_none() || !self.use_fused);
+        if self.render_batch.as_ref().is_none_or(|rb| !rb.fits(b, chunk_rays, n, m, unfused)) {
             let (r0, c0, n0) = self.render_batch.as_ref().map_or((0, 0, 0), |rb| (rb.rays, rb.chunk_rays, rb.bins));
-            self.render_batch = Some(RenderBatch::new(gpu, &self.shape, b.max(r0), chunk_rays.max(c0), n.max(n0), self.proposal.as_ref(), m));
+            self.render_batch = Some(RenderBatch::new(gpu, &self.shape, b.max(r0), chunk_rays.max(c0), n.max(n0), self.proposal.as_ref(), m, unfused));
         }
         let Some(rb) = self.render_batch.as_ref() else {
             return Err(GpuError::InvalidInput("no render buffers".into()));
@@ -832,6 +885,7 @@ impl WgpuField {
             delta: &rb.delta,
             keep: &rb.keep,
         };
+        let density = Encoded { grid: &self.grid, table: &self.table, net: &self.density_net, params: &self.density, fused: fused_density };
         // Per-ray field bins drawn from the proposal's weights.
         let (mut f_s, mut f_t, mut cdf) = (vec![0.0f32; n + 1], vec![0.0f32; n + 1], Vec::new());
         let (mut chunk_t, mut chunk_delta) = (vec![0.0f32; chunk_rays * n], vec![0.0f32; chunk_rays * n]);
@@ -843,7 +897,7 @@ impl WgpuField {
             if let (Some(prop), Some((pb, pt, pd))) = (&self.proposal, &rb.proposal) {
                 let pbufs = SampleBuffers { t_bins: pt, delta_bins: pd, per_sample: false, coords: &pb.coords, t: &pb.t, delta: &pb.delta, keep: &pb.keep, ..bufs };
                 self.render_samples.record(gpu, &mut enc, r, m, first, masked, &pbufs)?;
-                prop.record_forward(gpu, &mut enc, &self.encoding, &self.mlp, pb, r, masked)?;
+                prop.record_forward(gpu, &mut enc, &self.encoding, &self.mlp, pb, r, masked, self.use_fused)?;
                 gpu.submit(std::mem::replace(&mut enc, gpu.encoder()))?;
                 let w = gpu.read_f32(&pb.weights, r * m)?;
                 for j in 0..r {
@@ -854,8 +908,7 @@ impl WgpuField {
                 gpu.write_f32(&rb.delta_bins, 0, &chunk_delta[..s]);
             }
             self.render_samples.record(gpu, &mut enc, r, n, first, masked, &bufs)?;
-            self.encoding.record_forward(gpu, &mut enc, &self.grid, &self.table, &rb.coords, &rb.enc, s)?;
-            self.density_net.record_forward(gpu, &mut enc, &self.mlp, &self.density, &rb.enc, s, &rb.dens)?;
+            fused_encoding::record(gpu, &mut enc, &self.encoding, &self.mlp, &density, &rb.coords, &rb.enc, s, &rb.dens)?;
             let p = Params::new().n(s)?.n(n)?.n(sh.geo)?.n(first)?.u(masked as u32);
             self.color_input.record(gpu, &mut enc, &p, &[raw, &rb.dirs, &rb.sigma, &rb.col_in, &rb.keep], s as u64)?;
             self.color_net.record_forward(gpu, &mut enc, &self.mlp, &self.color, &rb.col_in, s, &rb.col)?;

@@ -10,7 +10,9 @@
 //! invocations, so the generated code is one multiply-add per weight row
 //! entry and compiles quickly (fully unrolled networks took lavapipe's
 //! LLVM tens of seconds to compile). [`Network`] picks these kernels
-//! where a shape allows and the layer kernels elsewhere.
+//! where a shape allows and the layer kernels elsewhere. The forward's
+//! layer code ([`forward_layers`]) is shared with the encoding fused into
+//! the network (`fused_encoding.rs`), whose first layer reads registers.
 //!
 //! The arithmetic is that of `linear_forward.wgsl`,
 //! `activation_backward.wgsl` and `linear_backward_dx.wgsl` (and the
@@ -53,28 +55,50 @@ fn act_expr(act: Activation, v: &str) -> String {
 /// the code is one multiply-add per input per layer, so it compiles
 /// quickly (fully unrolled networks took lavapipe's LLVM tens of seconds).
 pub fn forward_source(layout: &MlpLayout) -> String {
-    let last = layout.layers.len() - 1;
     let mut s = String::new();
-    let _ = writeln!(s, "// Generated: fused forward of an MLP {:?}.", layout.layers.iter().map(|l| (l.inputs, l.outputs)).collect::<Vec<_>>());
+    let _ = writeln!(s, "// Generated: fused forward of an MLP {}.", shape(layout));
     let _ = writeln!(s, "struct Params {{ n: u32 }}");
     let _ = writeln!(s, "@group(0) @binding(0) var<uniform> p: Params;");
     let _ = writeln!(s, "@group(0) @binding(1) var<storage, read> w: array<f32>;");
     let _ = writeln!(s, "@group(0) @binding(2) var<storage, read> x: array<f32>;");
-    for k in 0..=last {
-        let _ = writeln!(s, "@group(0) @binding({}) var<storage, read_write> y{k}: array<f32>;", 3 + k);
-    }
+    s.push_str(&output_bindings(layout, 3));
     let _ = writeln!(s, "@compute @workgroup_size(WG)");
     let _ = writeln!(s, "fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {{");
     let _ = writeln!(s, "    let b = linear_index(wid, nwg, lid, WG);");
     let _ = writeln!(s, "    if b >= p.n {{ return; }}");
+    let inputs = layout.layers.first().map_or(0, |l| l.inputs);
+    s.push_str(&forward_layers(layout, &|i| format!("x[b * {inputs}u + {i}u]")));
+    let _ = writeln!(s, "}}");
+    s
+}
+
+/// `[(inputs, outputs), ...]` of the layers, for the generated code's header.
+pub fn shape(layout: &MlpLayout) -> String {
+    format!("{:?}", layout.layers.iter().map(|l| (l.inputs, l.outputs)).collect::<Vec<_>>())
+}
+
+/// The bindings of every layer's output, `y0` at `first`.
+pub fn output_bindings(layout: &MlpLayout, first: usize) -> String {
+    let mut s = String::new();
+    for k in 0..layout.layers.len() {
+        let _ = writeln!(s, "@group(0) @binding({}) var<storage, read_write> y{k}: array<f32>;", first + k);
+    }
+    s
+}
+
+/// The body of a fused forward after sample `b` is known: the parameters
+/// are `w`, layer k writes `y{k}`, and the first layer's input `i` is the
+/// expression `input(i)` (a load, or a register the caller computed).
+pub fn forward_layers(layout: &MlpLayout, input: &dyn Fn(usize) -> String) -> String {
+    let last = layout.layers.len().saturating_sub(1);
+    let mut s = String::new();
     for (k, l) in layout.layers.iter().enumerate() {
         let off = layout.offset(k);
         let act = if k == last { layout.output } else { layout.hidden };
-        let src = if k == 0 { "x".to_string() } else { format!("y{}", k - 1) };
         let _ = writeln!(s, "    {{");
-        let _ = writeln!(s, "        let xb = b * {}u;", l.inputs);
         for i in 0..l.inputs {
-            let _ = writeln!(s, "        let a{i} = {src}[xb + {i}u];");
+            let src = if k == 0 { input(i) } else { format!("y{}[b * {}u + {i}u]", k - 1, l.inputs) };
+            let _ = writeln!(s, "        let a{i} = {src};");
         }
         let _ = writeln!(s, "        let yb = b * {}u;", l.outputs);
         let _ = writeln!(s, "        for (var o = 0u; o < {}u; o++) {{", l.outputs);
@@ -88,7 +112,6 @@ pub fn forward_source(layout: &MlpLayout) -> String {
         let _ = writeln!(s, "        }}");
         let _ = writeln!(s, "    }}");
     }
-    let _ = writeln!(s, "}}");
     s
 }
 
@@ -123,7 +146,7 @@ pub fn backward_source(layout: &MlpLayout, dx: bool) -> String {
     let last = layers - 1;
     let reads = backward_reads(layout);
     let mut s = String::new();
-    let _ = writeln!(s, "// Generated: fused backward of an MLP {:?} (dx: {dx}).", layout.layers.iter().map(|l| (l.inputs, l.outputs)).collect::<Vec<_>>());
+    let _ = writeln!(s, "// Generated: fused backward of an MLP {} (dx: {dx}).", shape(layout));
     let _ = writeln!(s, "struct Params {{ n: u32 }}");
     let _ = writeln!(s, "@group(0) @binding(0) var<uniform> p: Params;");
     let _ = writeln!(s, "@group(0) @binding(1) var<storage, read> w: array<f32>;");

@@ -1,32 +1,43 @@
 //! The wgpu backend of NEWTON's neural field: WGSL compute kernels for the
 //! hash encoding, the MLP layers, volume rendering, the losses (RGB, depth,
 //! distortion, proposal) and Adam, each in its own `.wgsl` file under
-//! `src/shaders/` (the fused MLP forward is generated per network shape,
-//! [`fused`]), the proposal network ([`proposal`]), [`WgpuField`], which
-//! chains them into one training iteration and renders rays, and
+//! `src/shaders/` (the fused MLP forward and backward are generated per
+//! network shape, [`fused`]; the encoding fused into the density network's
+//! forward completes its `.wgsl` template per grid and network shape,
+//! [`fused_encoding`]), the proposal network ([`proposal`]), [`WgpuField`],
+//! which chains them into one training iteration and renders rays, and
 //! [`WgpuBackend`], the `newton_field::Backend` that `Trainer` and
 //! `render_view_with` use. Every kernel mirrors a function of the CPU
 //! reference (`newton-field`) and is tested against it on fresh random
 //! inputs (`tests/`, test names contain `wgpu`); on machines without a GPU
 //! the tests run on Mesa's lavapipe Vulkan driver.
 //!
-//! The path here is the deterministic one: no float atomics anywhere, every
-//! reduction runs in a fixed order (the hash-table gradient by a stable
-//! radix sort of the (row, sample) pairs, see [`encoding`]; the occupancy
-//! statistic by integer max on the weights' bits, which is exact), so two
-//! runs on the same device give the same bits. It must not know about
-//! messages, stages or the pipeline's configuration; it takes a field's
-//! parameters and batches of rays and returns parameters, gradients,
-//! losses and rendered rays.
+//! The default path is the deterministic one: no float atomics anywhere,
+//! every reduction runs in a fixed order (the hash-table gradient by a
+//! stable radix sort of the (row, sample) pairs, see [`encoding`]; the
+//! occupancy statistic by integer max on the weights' bits, which is
+//! exact), so two runs on the same device give the same bits. For live
+//! mode, `set_deterministic(false)` ([`WgpuField::set_deterministic`],
+//! [`WgpuBackend::set_deterministic`]) scatters the table gradients with
+//! atomics instead (a compare-exchange loop on the f32's bits), skipping
+//! the sort: faster, and the results then vary in their last bits from run
+//! to run. Rendering runs the hash encoding fused into the density
+//! network (and the proposal network) where the adapter allows, so the
+//! encoded features never reach memory; the separate kernels are the
+//! fallback. It must not know about messages, stages or the pipeline's
+//! configuration; it takes a field's parameters and batches of rays and
+//! returns parameters, gradients, losses and rendered rays.
 //!
 //! Not here yet: sampling on the device (the host places training samples
 //! and draws the bins from a proposal network's weights, with the CPU's
 //! own code; see [`proposal`] for why), compaction of the samples an
 //! occupancy grid skips (rendering gives them σ = 0, the same values, but
-//! evaluates them), a fused backward and a fused encoding + MLP or
-//! ray-marching kernel, and a fast non-deterministic path for live mode.
-//! Apart from the fused MLP forward the kernels are the plain ones (one
-//! invocation per output value); they are correct first.
+//! evaluates them), the encoding fused into the training forward or
+//! backward (training keeps the encoding in memory for the first layer's
+//! weight gradient), a fused ray-marching kernel, and a non-deterministic
+//! MLP weight gradient (its chunked reduction stays fixed-order on the
+//! fast path too). Apart from the fused kernels the kernels are the plain
+//! ones (one invocation per output value); they are correct first.
 
 pub mod adam;
 pub mod backend;
@@ -34,6 +45,7 @@ pub mod context;
 pub mod encoding;
 pub mod field;
 pub mod fused;
+pub mod fused_encoding;
 pub mod loss;
 pub mod mlp;
 pub mod proposal;

@@ -5,7 +5,9 @@
 //! layer `W` row-major `outputs × inputs`, then the bias).
 //!
 //! These are the straightforward kernels (one invocation per output value,
-//! no tiling or fusion with the encoding yet): right first, fast later.
+//! no tiling): right first, fast later. The generated per-shape kernels
+//! are in `fused.rs` (and, fused with the encoding for rendering,
+//! `fused_encoding.rs`).
 //! The parameter gradient is a two-stage fixed-order reduction over chunks
 //! of samples ([`MlpKernels::chunk`]); one chunk reproduces the CPU's
 //! summation order.

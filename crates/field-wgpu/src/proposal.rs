@@ -5,7 +5,8 @@
 //! (`proposal_backward.wgsl`: mip-NeRF 360's bound loss, the weights' and
 //! the density activation's backward) into the MLP and the table. The
 //! encoding, the MLP, Adam and the table gradient's sort are the field's
-//! own kernels on another shape.
+//! own kernels on another shape; rendering runs the encoding fused into
+//! the MLP where it can ([`crate::fused_encoding`]).
 //!
 //! Where the samples are drawn: the field's samples depend on the
 //! proposal's weights through the inverse CDF (`sampler::pdf_edges`). The
@@ -28,6 +29,7 @@ use crate::context::{Gpu, Kernel, Params, WG};
 use crate::encoding::{Encoding, GpuGrid, SortScratch};
 use crate::field::SampleBatch;
 use crate::fused::Network;
+use crate::fused_encoding::{self, Encoded, EncodedForward};
 use crate::mlp::{MlpBuffers, MlpKernels};
 use crate::GpuError;
 
@@ -60,11 +62,14 @@ pub struct ProposalBatch {
 
 impl ProposalBatch {
     /// Buffers for `rays × samples` proposal samples; `backward`: with the
-    /// loss's and the backward's (training), else forward only.
-    pub fn new(gpu: &Gpu, proposal: &GpuProposal, rays: usize, samples: usize, backward: bool) -> ProposalBatch {
+    /// loss's and the backward's (training), else forward only, and then
+    /// with the encoding's buffer only if `unfused` (the forward will not
+    /// run the fused kernel, [`GpuProposal::record_forward`]).
+    pub fn new(gpu: &Gpu, proposal: &GpuProposal, rays: usize, samples: usize, backward: bool, unfused: bool) -> ProposalBatch {
         let s = rays * samples;
         let e = proposal.grid.output_dim();
         let train = |n: usize| if backward { n } else { 1 };
+        let enc = if backward || unfused { s * e } else { 1 };
         ProposalBatch {
             rays,
             samples,
@@ -73,7 +78,7 @@ impl ProposalBatch {
             delta: gpu.zeros("proposal delta", s),
             keep: gpu.zeros("proposal keep", s),
             s_edges: gpu.zeros("proposal s edges", train(rays * (samples + 1))),
-            enc: gpu.zeros("proposal encoding", s * e),
+            enc: gpu.zeros("proposal encoding", enc),
             mlp: if backward { MlpBuffers::new(gpu, &proposal.net.layout, s) } else { MlpBuffers::forward_only(gpu, &proposal.net.layout, s) },
             sigma: gpu.zeros("proposal sigma", s),
             weights: gpu.zeros("proposal weights", s),
@@ -90,6 +95,9 @@ impl ProposalBatch {
 pub struct GpuProposal {
     pub grid: GpuGrid,
     pub net: Network,
+    /// The encoding fused into the MLP's forward, where the shapes and
+    /// the adapter allow it (rendering).
+    pub fused: Option<EncodedForward>,
     pub table: wgpu::Buffer,
     pub mlp: wgpu::Buffer,
     pub g_table: wgpu::Buffer,
@@ -113,6 +121,7 @@ impl GpuProposal {
         Ok(GpuProposal {
             grid: GpuGrid::new(gpu, &p.grid)?,
             net: Network::new(gpu, &p.mlp.layout)?,
+            fused: EncodedForward::new(gpu, &p.grid, &p.mlp.layout)?,
             table: gpu.upload_f32("proposal table", &p.table),
             mlp: gpu.upload_f32("proposal mlp", &p.mlp.params),
             g_table: gpu.zeros("proposal table grad", p.table.len()),
@@ -147,12 +156,14 @@ impl GpuProposal {
     }
 
     /// Records the densities and weights of `rays` rays of `b`'s samples
-    /// (`b.coords`, `b.delta`); `masked`: σ = 0 where `b.keep` is 0.
+    /// (`b.coords`, `b.delta`); `masked`: σ = 0 where `b.keep` is 0;
+    /// `fused`: the encoding fused into the MLP where there is that kernel
+    /// (no encoding left in `b` for a backward).
     #[allow(clippy::too_many_arguments)]
-    pub fn record_forward(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, encoding: &Encoding, mlp: &MlpKernels, b: &ProposalBatch, rays: usize, masked: bool) -> Result<(), GpuError> {
+    pub fn record_forward(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, encoding: &Encoding, mlp: &MlpKernels, b: &ProposalBatch, rays: usize, masked: bool, fused: bool) -> Result<(), GpuError> {
         let s = rays * b.samples;
-        encoding.record_forward(gpu, enc, &self.grid, &self.table, &b.coords, &b.enc, s)?;
-        self.net.record_forward(gpu, enc, mlp, &self.mlp, &b.enc, s, &b.mlp)?;
+        let e = Encoded { grid: &self.grid, table: &self.table, net: &self.net, params: &self.mlp, fused: self.fused.as_ref().filter(|_| fused) };
+        fused_encoding::record(gpu, enc, encoding, mlp, &e, &b.coords, &b.enc, s, &b.mlp)?;
         let raw = b.mlp.output().ok_or_else(|| GpuError::InvalidInput("proposal network without layers".into()))?;
         let p = Params::new().n(rays)?.n(b.samples)?.u(masked as u32);
         self.weights.record(gpu, enc, &p, &[raw, &b.delta, &b.keep, &b.sigma, &b.weights], rays as u64)
@@ -164,13 +175,13 @@ impl GpuProposal {
     pub fn record_train_forward(&mut self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, encoding: &Encoding, mlp: &MlpKernels, samples: &SampleBatch) -> Result<(), GpuError> {
         let (b, m) = (samples.rays, samples.samples);
         if self.batch.as_ref().is_none_or(|pb| pb.rays < b || pb.samples != m) {
-            self.batch = Some(ProposalBatch::new(gpu, self, b, m, true));
+            self.batch = Some(ProposalBatch::new(gpu, self, b, m, true, true));
         }
         let pb = self.batch.as_ref().ok_or_else(|| GpuError::InvalidInput("no proposal batch".into()))?;
         gpu.write_f32(&pb.coords, 0, &samples.coords);
         gpu.write_f32(&pb.delta, 0, &samples.delta);
         gpu.write_f32(&pb.s_edges, 0, &samples.s_edges);
-        self.record_forward(gpu, enc, encoding, mlp, pb, b, false)
+        self.record_forward(gpu, enc, encoding, mlp, pb, b, false, false)
     }
 
     /// The training batch's buffers (after [`GpuProposal::record_train_forward`]).

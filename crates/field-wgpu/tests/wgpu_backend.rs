@@ -191,13 +191,18 @@ fn sphere_rays(seed: u64, it: u64, b: usize) -> Rays<f32> {
     rays
 }
 
-/// A short fit of a small field with a proposal network: the wgpu backend
-/// reaches the CPU backend's PSNR within 0.5 dB (same seed, rays and
-/// iterations), and both learn (at least 3 dB over the start).
+/// A short fit of a small field with a proposal network: the wgpu backend,
+/// deterministic and fast (`set_deterministic(false)`: the table
+/// gradients with atomics), reaches the CPU backend's PSNR within 0.5 dB
+/// (same seed, rays and iterations), and all learn (at least 3 dB over the
+/// start).
 #[test]
 fn wgpu_backend_fits_a_proposal_field_like_cpu() {
     let seed = common::seed("wgpu_backend_fits_a_proposal_field_like_cpu");
     let mut backend = WgpuBackend::with_gpu(common::gpu());
+    let mut fast = WgpuBackend::with_gpu(backend.gpu().clone());
+    assert!(fast.deterministic());
+    fast.set_deterministic(false);
     let mut cpu = CpuBackend::new();
     let mut cfg = config();
     cfg.proposal = Some(newton_field::ProposalConfig {
@@ -210,8 +215,8 @@ fn wgpu_backend_fits_a_proposal_field_like_cpu() {
     pass.loss.distortion_weight = 0.002;
     let field0: Field<f32> = Field::new(cfg, seed).unwrap();
     let adam_cfg = AdamConfig { decay_steps: 0, ..AdamConfig::default() };
-    let (mut fg, mut fc) = (field0.clone(), field0.clone());
-    let (mut ag, mut ac) = (Adam::new(adam_cfg.clone(), &field0), Adam::new(adam_cfg.clone(), &field0));
+    let (mut fg, mut fc, mut ff) = (field0.clone(), field0.clone(), field0.clone());
+    let (mut ag, mut ac, mut af) = (Adam::new(adam_cfg.clone(), &field0), Adam::new(adam_cfg.clone(), &field0), Adam::new(adam_cfg.clone(), &field0));
     let held = sphere_rays(seed, 999, 512);
     let targets: Vec<f32> = held.rgb.concat();
     let psnr = |backend: &dyn Backend, f: &Field<f32>| {
@@ -229,13 +234,21 @@ fn wgpu_backend_fits_a_proposal_field_like_cpu() {
     let t0 = std::time::Instant::now();
     for it in 0..iterations {
         let batch = sphere_rays(seed, it, 256);
+        fast.train_step(&mut ff, &mut af, &batch, &pass, Some((seed, it)), None).unwrap();
+    }
+    let t_fast = t0.elapsed();
+    let t0 = std::time::Instant::now();
+    for it in 0..iterations {
+        let batch = sphere_rays(seed, it, 256);
         cpu.train_step(&mut fc, &mut ac, &batch, &pass, Some((seed, it)), None).unwrap();
     }
     let t_cpu = t0.elapsed();
-    let (pg, pc) = (psnr(&backend, &fg), psnr(&cpu, &fc));
-    eprintln!("{iterations} iterations of 256 rays: PSNR from {start:.2} dB to wgpu {pg:.2} dB ({t_gpu:?}), cpu {pc:.2} dB ({t_cpu:?})");
-    assert!(backend.take_errors().is_empty());
+    let (pg, pc, pf) = (psnr(&backend, &fg), psnr(&cpu, &fc), psnr(&fast, &ff));
+    eprintln!("{iterations} iterations of 256 rays: PSNR from {start:.2} dB to wgpu {pg:.2} dB ({t_gpu:?}), wgpu fast {pf:.2} dB ({t_fast:?}), cpu {pc:.2} dB ({t_cpu:?})");
+    assert!(backend.take_errors().is_empty() && fast.take_errors().is_empty());
     assert!((pg - pc).abs() < 0.5, "wgpu {pg:.2} dB, cpu {pc:.2} dB; seed {seed}");
+    assert!((pf - pc).abs() < 0.5, "wgpu fast {pf:.2} dB, cpu {pc:.2} dB; seed {seed}");
+    assert!(pf > start + 3.0, "no fit on the fast path: from {start:.2} to {pf:.2}; seed {seed}");
     assert!(pc > start + 3.0 && pg > start + 3.0, "no fit: from {start:.2} to wgpu {pg:.2}, cpu {pc:.2}; seed {seed}");
     assert_ne!(fg.proposal, field0.proposal, "the proposal network trained");
 }

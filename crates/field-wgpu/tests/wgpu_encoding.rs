@@ -4,11 +4,14 @@
 //! 1e-5, backward 1e-4 — the corner indices and the summation order are
 //! the CPU's, so the only differences are fused versus separate
 //! multiply-adds (a few ulps per term). The touched rows must match
-//! exactly, and two GPU runs must give the same bits.
+//! exactly, and two GPU runs must give the same bits. The fast backward
+//! (atomics, any order): 1e-5 relative to the largest gradient value (the
+//! reordered sums' rounding, relative to the largest partial sum), the
+//! touched rows exactly.
 
 mod common;
 
-use common::{assert_close, rand, rand_vec};
+use common::{assert_close, rand, rand_vec, scale};
 use newton_field::encoding::{GridConfig, GridLayout, Touched};
 use newton_field_wgpu::encoding::{Encoding, GpuGrid, SortScratch};
 
@@ -72,6 +75,22 @@ fn wgpu_encoding_forward_matches_cpu() {
     }
 }
 
+/// The CPU's table gradient and touched rows (one flag per row), level by
+/// level into a zeroed gradient.
+fn cpu_backward(layout: &GridLayout, xs: &[[f32; 3]], d_enc: &[f32]) -> (Vec<f32>, Vec<u32>) {
+    let (f, e) = (layout.config.features, layout.output_dim());
+    let mut grad = vec![0.0f32; layout.param_count()];
+    let mut touched = vec![0u32; layout.total_rows];
+    for (l, level) in layout.levels.iter().enumerate() {
+        let mut t = Touched::new(level.rows);
+        layout.backward_level_batch(l, xs, d_enc, e, &mut grad[level.offset * f..(level.offset + level.rows) * f], &mut t);
+        for &r in &t.rows {
+            touched[level.offset + r as usize] = 1;
+        }
+    }
+    (grad, touched)
+}
+
 #[test]
 fn wgpu_encoding_backward_matches_cpu() {
     let gpu = common::gpu();
@@ -85,16 +104,7 @@ fn wgpu_encoding_backward_matches_cpu() {
         let n = 2500 + ci * 911;
         let xs = coords(seed ^ (ci as u64 + 100), n);
         let d_enc = rand_vec(seed, 30 + ci as u64, n * e, -1.0, 1.0);
-        // CPU: level by level into a zeroed gradient.
-        let mut want = vec![0.0f32; layout.param_count()];
-        let mut want_touched = vec![0u32; layout.total_rows];
-        for (l, level) in layout.levels.iter().enumerate() {
-            let mut t = Touched::new(level.rows);
-            layout.backward_level_batch(l, &xs, &d_enc, e, &mut want[level.offset * f..(level.offset + level.rows) * f], &mut t);
-            for &r in &t.rows {
-                want_touched[level.offset + r as usize] = 1;
-            }
-        }
+        let (want, want_touched) = cpu_backward(&layout, &xs, &d_enc);
 
         let grid = GpuGrid::new(&gpu, &layout).unwrap();
         let c = gpu.upload_f32("coords", &xs.concat());
@@ -121,5 +131,48 @@ fn wgpu_encoding_backward_matches_cpu() {
                 assert!(got[r * f..(r + 1) * f].iter().all(|&v| v == 0.0));
             }
         }
+    }
+}
+
+/// The fast backward (`Encoding::deterministic = false`: atomics, no sort)
+/// against the CPU, with both paths' times (on lavapipe, Mesa's CPU
+/// driver, these say little about a GPU).
+#[test]
+fn wgpu_encoding_backward_atomic_matches_cpu() {
+    let gpu = common::gpu();
+    let seed = common::seed("wgpu_encoding_backward_atomic_matches_cpu");
+    let mut kernels = Encoding::new(&gpu).unwrap();
+    let mut scratch = SortScratch::new(&gpu, 1, 1);
+    for (ci, cfg) in configs().into_iter().enumerate() {
+        let layout = GridLayout::new(&cfg).unwrap();
+        let n = 20000 + ci * 911;
+        let xs = coords(seed ^ (ci as u64 + 200), n);
+        let d_enc = rand_vec(seed, 40 + ci as u64, n * layout.output_dim(), -1.0, 1.0);
+        let (want, want_touched) = cpu_backward(&layout, &xs, &d_enc);
+        let grid = GpuGrid::new(&gpu, &layout).unwrap();
+        let c = gpu.upload_f32("coords", &xs.concat());
+        let d = gpu.upload_f32("d_enc", &d_enc);
+        let mut times = [std::time::Duration::ZERO; 2];
+        let mut got = (Vec::new(), Vec::new());
+        for (i, deterministic) in [true, false].into_iter().enumerate() {
+            kernels.deterministic = deterministic;
+            // A warm-up, then the timed run.
+            for _ in 0..2 {
+                let grad = gpu.zeros("grad", layout.param_count());
+                let touched = gpu.zeros("touched", layout.total_rows);
+                gpu.wait().unwrap();
+                let t0 = std::time::Instant::now();
+                let mut enc = gpu.encoder();
+                kernels.record_backward(&gpu, &mut enc, &grid, &c, &d, n, &grad, &touched, &mut scratch).unwrap();
+                gpu.submit(enc).unwrap();
+                gpu.wait().unwrap();
+                times[i] = t0.elapsed();
+                got = (gpu.read_f32(&grad, layout.param_count()).unwrap(), gpu.read_u32(&touched, layout.total_rows).unwrap());
+            }
+        }
+        let (got, got_touched) = got;
+        eprintln!("config {ci}: backward of {n} samples: sorted {:?}, atomic {:?} ({:.2}×; lavapipe, not a GPU)", times[0], times[1], times[0].as_secs_f64() / times[1].as_secs_f64());
+        assert_eq!(got_touched, want_touched, "touched rows differ, config {ci}; seed {seed}");
+        assert_close(&format!("atomic encoding backward, config {ci}"), &got, &want, 1e-5, scale(&want), seed);
     }
 }

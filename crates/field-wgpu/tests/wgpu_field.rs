@@ -1,3 +1,4 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 //! A whole training iteration of `WgpuField` against the CPU's
 //! `Field::loss_and_grad` + `Adam::step` (RGB + depth + distortion losses,
 //! no proposal network), on the CPU's own samples, with the occupancy
@@ -12,6 +13,11 @@
 //! so small (below 1e-4 of its group's largest) that rounding can flip its
 //! sign: Adam's first step moves every parameter by ±lr whatever the
 //! gradient's size, so there the two may differ by 2 lr.
+//!
+//! The fast path (`set_deterministic(false)`: the table gradient scattered
+//! with atomics, in any order): the table gradient 1e-5 relative to its
+//! largest value, the touched rows exactly, the parameters after the step
+//! as above; and the step times of both paths, side by side.
 
 mod common;
 
@@ -19,7 +25,7 @@ use common::{assert_close, rand, scale};
 use newton_field::encoding::GridConfig;
 use newton_field::loss::LossConfig;
 use newton_field::sampler::{SamplerConfig, Spacing};
-use newton_field::{Adam, AdamConfig, Field, FieldConfig, FieldGrads, PassConfig, Rays};
+use newton_field::{Adam, AdamConfig, Field, FieldConfig, FieldGrads, LossStats, PassConfig, Rays};
 use newton_field_wgpu::{sample_rays, Readback, WgpuField};
 
 fn config() -> FieldConfig {
@@ -73,10 +79,9 @@ fn assert_params(what: &str, gpu: &[f32], cpu: &[f32], grad: &[f32], lr: f64, se
     eprintln!("{what} after one Adam step: worst difference {worst:.3e} (tolerance 1e-5), {flipped} of {} with a near-zero gradient of another sign", cpu.len());
 }
 
-#[test]
-fn wgpu_field_training_iteration_matches_cpu() {
-    let gpu = common::gpu();
-    let seed = common::seed("wgpu_field_training_iteration_matches_cpu");
+/// The test's field, far from its near-zero initialisation so every term
+/// matters, its pass and a batch of rays.
+fn setup(seed: u64) -> (Field<f32>, PassConfig, Rays<f32>) {
     let mut field: Field<f32> = Field::new(config(), seed).unwrap();
     // Far from the near-zero initialisation, so every term matters.
     for (i, v) in field.table.iter_mut().enumerate() {
@@ -93,19 +98,42 @@ fn wgpu_field_training_iteration_matches_cpu() {
         loss: LossConfig { depth_weight: 0.5, distortion_weight: 0.1, proposal_weight: 1.0, background: [0.2, 0.5, 0.9] },
         chunk_rays: 64,
     };
-    let adam_cfg = AdamConfig::default();
-    let batch = rays(seed, 300);
-    let jitter = Some((seed, 3u64));
+    (field, pass, rays(seed, 300))
+}
 
-    // CPU.
-    let mut grads = FieldGrads::new(&field);
+/// The CPU's iteration: the losses, the gradient, the field after one Adam
+/// step, the optimiser, and the time of `loss_and_grad`.
+fn cpu_iteration(field: &Field<f32>, pass: &PassConfig, batch: &Rays<f32>, jitter: Option<(u64, u64)>, adam_cfg: &AdamConfig) -> (LossStats, FieldGrads<f32>, Field<f32>, Adam<f32>, std::time::Duration) {
+    let mut grads = FieldGrads::new(field);
     let t0 = std::time::Instant::now();
-    let cpu_stats = field.loss_and_grad(&batch, &pass, jitter, &mut grads).unwrap();
-    let cpu_time = t0.elapsed();
+    let stats = field.loss_and_grad(batch, pass, jitter, &mut grads).unwrap();
+    let time = t0.elapsed();
     let cpu_grads = grads.clone();
     let mut cpu_field = field.clone();
     let mut adam = Adam::new(adam_cfg.clone(), &cpu_field);
     adam.step(&mut cpu_field, &mut grads);
+    (stats, cpu_grads, cpu_field, adam, time)
+}
+
+/// One flag per table row where the CPU's gradient touched it.
+fn touched_rows(field: &Field<f32>, grads: &FieldGrads<f32>) -> Vec<u32> {
+    let mut touched = vec![0u32; field.grid.total_rows];
+    for (level, t) in field.grid.levels.iter().zip(&grads.touched) {
+        for &r in &t.rows {
+            touched[level.offset + r as usize] = 1;
+        }
+    }
+    touched
+}
+
+#[test]
+fn wgpu_field_training_iteration_matches_cpu() {
+    let gpu = common::gpu();
+    let seed = common::seed("wgpu_field_training_iteration_matches_cpu");
+    let (field, pass, batch) = setup(seed);
+    let adam_cfg = AdamConfig::default();
+    let jitter = Some((seed, 3u64));
+    let (cpu_stats, cpu_grads, cpu_field, adam, cpu_time) = cpu_iteration(&field, &pass, &batch, jitter, &adam_cfg);
 
     // GPU, on the CPU's samples.
     let samples = sample_rays(&batch, &pass.sampler, jitter).unwrap();
@@ -124,13 +152,7 @@ fn wgpu_field_training_iteration_matches_cpu() {
     assert!(rel(stats.total, cpu_stats.total) < 1e-5, "total loss; seed {seed}");
     assert_eq!((stats.rays, stats.depth_rays, stats.samples), (cpu_stats.rays, cpu_stats.depth_rays, cpu_stats.samples));
 
-    let mut want_touched = vec![0u32; field.grid.total_rows];
-    for (level, t) in field.grid.levels.iter().zip(&cpu_grads.touched) {
-        for &r in &t.rows {
-            want_touched[level.offset + r as usize] = 1;
-        }
-    }
-    assert_eq!(g.touched, want_touched, "touched rows; seed {seed}");
+    assert_eq!(g.touched, touched_rows(&field, &cpu_grads), "touched rows; seed {seed}");
     assert_close("table gradient", &g.table, &cpu_grads.table, 1e-4, 0.1 * scale(&cpu_grads.table), seed);
     assert_close("density gradient", &g.density, &cpu_grads.density, 1e-4, 0.1 * scale(&cpu_grads.density), seed);
     assert_close("colour gradient", &g.color, &cpu_grads.color, 1e-4, 0.1 * scale(&cpu_grads.color), seed);
@@ -172,4 +194,56 @@ fn wgpu_field_training_iteration_matches_cpu() {
     }
     let g2 = wf.gradients().unwrap();
     assert!(g2.table.iter().chain(&g2.density).chain(&g2.color).all(|&v| v == 0.0) && g2.touched.iter().all(|&t| t == 0), "gradients cleared by the step");
+}
+
+/// The shortest wall time of `reps` warm `train_step`s of each path,
+/// alternating (deterministic, fast); the losses are read back, so the
+/// device has finished. The shortest, since other work shares the CPU
+/// that lavapipe runs on.
+fn step_times(wf: &mut WgpuField, batch: &Rays<f32>, samples: &newton_field_wgpu::SampleBatch, pass: &PassConfig, reps: u32) -> [std::time::Duration; 2] {
+    let mut best = [std::time::Duration::MAX; 2];
+    for _ in 0..reps {
+        for (i, deterministic) in [true, false].into_iter().enumerate() {
+            wf.set_deterministic(deterministic);
+            let t0 = std::time::Instant::now();
+            wf.train_step(batch, samples, &pass.loss, pass.chunk_rays).unwrap();
+            best[i] = best[i].min(t0.elapsed());
+        }
+    }
+    best
+}
+
+#[test]
+fn wgpu_field_fast_training_iteration_matches_cpu() {
+    let gpu = common::gpu();
+    let seed = common::seed("wgpu_field_fast_training_iteration_matches_cpu");
+    let (field, pass, batch) = setup(seed);
+    let adam_cfg = AdamConfig::default();
+    let jitter = Some((seed, 5u64));
+    let (cpu_stats, cpu_grads, cpu_field, _, _) = cpu_iteration(&field, &pass, &batch, jitter, &adam_cfg);
+    let samples = sample_rays(&batch, &pass.sampler, jitter).unwrap();
+    let mut wf = WgpuField::new(gpu, &field, adam_cfg.clone()).unwrap();
+    assert!(wf.deterministic(), "deterministic by default");
+    wf.set_deterministic(false);
+    let stats = wf.loss_and_grad(&batch, &samples, &pass.loss, pass.chunk_rays).unwrap();
+    let rel = |a: f64, b: f64| (a - b).abs() / a.abs().max(b.abs()).max(1e-12);
+    assert!(rel(stats.total, cpu_stats.total) < 1e-5, "total loss; seed {seed}");
+    let g = wf.gradients().unwrap();
+    assert_eq!(g.touched, touched_rows(&field, &cpu_grads), "touched rows; seed {seed}");
+    assert_close("table gradient (atomic)", &g.table, &cpu_grads.table, 1e-5, scale(&cpu_grads.table), seed);
+    wf.step().unwrap();
+    let after = wf.download().unwrap();
+    let lr = adam_cfg.lr;
+    assert_params("table (atomic gradient)", &after.table, &cpu_field.table, &cpu_grads.table, lr, seed);
+    assert_params("density (atomic table gradient)", &after.density.params, &cpu_field.density.params, &cpu_grads.density, lr, seed);
+    assert_params("colour (atomic table gradient)", &after.color.params, &cpu_field.color.params, &cpu_grads.color, lr, seed);
+
+    let [sorted, fast] = step_times(&mut wf, &batch, &samples, &pass, 6);
+    eprintln!(
+        "train_step of {} rays × {} samples on {} (lavapipe is Mesa's CPU driver, not a GPU): deterministic {sorted:?}, fast {fast:?} ({:.2}× faster)",
+        batch.len(),
+        pass.sampler.samples,
+        wf.gpu.describe(),
+        sorted.as_secs_f64() / fast.as_secs_f64()
+    );
 }

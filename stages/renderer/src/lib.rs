@@ -20,9 +20,10 @@
 
 pub mod blend;
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::BTreeMap;
 
 use glam::DVec3;
+use newton_dataflow::frames::PendingFrames;
 use newton_dataflow::{Ask, DataflowError, Envelope, Outbox, Result, Stage};
 use newton_field::occupancy::OccupancyGrid;
 use newton_field::{render_view_with, Backend, BackendKind, Field, PassConfig, SamplerConfig, TrainConfig};
@@ -35,7 +36,8 @@ use crate::blend::{Candidate, Layer};
 
 /// Name of the stage, as in `[stages.renderer]` and in topic keys.
 pub const NAME: &str = "renderer";
-const FRAME_RING: usize = 8;
+/// Ingested frames kept at most until the tracker says whether they are keyframes.
+const PENDING_FRAMES: usize = 256;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -117,7 +119,7 @@ pub struct RendererStage {
     pass: PassConfig,
     backend: Box<dyn Backend + Send>,
     trainer_workers: u16,
-    frames: VecDeque<Envelope>,
+    frames: PendingFrames,
     /// Camera and frame index of each keyframe.
     cameras: BTreeMap<u64, (Camera, u64)>,
     poses: BTreeMap<u64, Pose>,
@@ -162,7 +164,7 @@ impl RendererStage {
             pass,
             backend: backends.make(),
             trainer_workers,
-            frames: VecDeque::new(),
+            frames: PendingFrames::new(PENDING_FRAMES),
             cameras: BTreeMap::new(),
             poses: BTreeMap::new(),
             anchors: BTreeMap::new(),
@@ -175,10 +177,16 @@ impl RendererStage {
 
     fn on_keyframe(&mut self, kf: pb::Keyframe) -> Result<()> {
         self.poses.insert(kf.keyframe_id, pose_from_pb(kf.pose.as_ref()));
-        if let Some(frame) = self.frames.iter().find(|e| e.seq == kf.frame_seq) {
-            let f: pb::RgbdFrame = newton_msgs::decode(&frame.topic.name(), &frame.payload)?;
-            self.cameras.insert(kf.keyframe_id, (f.camera.unwrap_or_default().to_camera(), f.frame_index));
+        match self.frames.claim(kf.frame_seq, kf.keyframe_id) {
+            Some(frame) => self.attach_frame(kf.keyframe_id, &frame),
+            None => Ok(()), // dropped (logged), or handed over when it comes
         }
+    }
+
+    /// Keeps keyframe `keyframe`'s camera and frame index.
+    fn attach_frame(&mut self, keyframe: u64, frame: &Envelope) -> Result<()> {
+        let f: pb::RgbdFrame = newton_msgs::decode(&frame.topic.name(), &frame.payload)?;
+        self.cameras.insert(keyframe, (f.camera.unwrap_or_default().to_camera(), f.frame_index));
         Ok(())
     }
 
@@ -305,9 +313,8 @@ impl Stage for RendererStage {
         let name = msg.topic.name();
         match msg.topic {
             t if t == topics::INGEST_FRAMES => {
-                self.frames.push_back(msg.clone());
-                while self.frames.len() > FRAME_RING {
-                    self.frames.pop_front();
+                if let Some((keyframe, frame)) = self.frames.push(msg) {
+                    self.attach_frame(keyframe, &frame)?;
                 }
             }
             t if t == topics::TRACKER_KEYFRAME => self.on_keyframe(newton_msgs::decode(&name, &msg.payload)?)?,

@@ -30,8 +30,9 @@
 pub mod model;
 pub mod schedule;
 
-use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::collections::{BTreeMap, BTreeSet};
 
+use newton_dataflow::frames::PendingFrames;
 use newton_dataflow::{Ask, DataflowError, Envelope, Outbox, Result, Stage};
 use newton_field::propagate::propagate;
 use newton_field::{BackendKind, Field, TrainConfig};
@@ -44,8 +45,8 @@ pub use model::Model;
 
 /// Name of the stage, as in `[stages.trainer]` and in topic keys.
 pub const NAME: &str = "trainer";
-/// Ingested frames kept until the tracker says whether they are keyframes.
-const FRAME_RING: usize = 8;
+/// Ingested frames kept at most until the tracker says whether they are keyframes.
+const PENDING_FRAMES: usize = 256;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -189,6 +190,8 @@ pub struct KeyframeView {
 pub struct KeyframeBook {
     poses: BTreeMap<u64, Pose>,
     views: BTreeMap<u64, KeyframeView>,
+    /// Held-out keyframes: their data is never kept.
+    test: BTreeSet<u64>,
 }
 
 impl KeyframeBook {
@@ -214,7 +217,7 @@ pub struct TrainerStage {
     name: String,
     train: TrainConfig,
     backends: Backends,
-    frames: VecDeque<Envelope>,
+    frames: PendingFrames,
     book: KeyframeBook,
     /// Every model of the map, whoever trains it (the schedule draws from
     /// all), with its anchor keyframe.
@@ -231,6 +234,8 @@ pub struct TrainerStage {
     iteration: u64,
     keyframes: u64,
     snapshot_due: bool,
+    /// Input messages since the last step ended (0: an idle step).
+    inputs_this_step: usize,
 }
 
 impl TrainerStage {
@@ -260,7 +265,7 @@ impl TrainerStage {
             name,
             train,
             backends,
-            frames: VecDeque::new(),
+            frames: PendingFrames::new(PENDING_FRAMES),
             book: KeyframeBook::default(),
             all_models: BTreeMap::new(),
             models: BTreeMap::new(),
@@ -270,6 +275,7 @@ impl TrainerStage {
             iteration: 0,
             keyframes: 0,
             snapshot_due: false,
+            inputs_this_step: 0,
         })
     }
 
@@ -292,21 +298,27 @@ impl TrainerStage {
         if self.keyframes.is_multiple_of(self.cfg.snapshot_every_keyframes) {
             self.snapshot_due = true;
         }
-        let pose = pose_from_pb(kf.pose.as_ref());
-        self.book.poses.insert(kf.keyframe_id, pose);
-        let Some(frame) = self.frames.iter().find(|e| e.seq == kf.frame_seq) else {
-            log::warn!("trainer: keyframe {} refers to ingest/frames seq {} which is not held", kf.keyframe_id, kf.frame_seq);
+        self.book.poses.insert(kf.keyframe_id, pose_from_pb(kf.pose.as_ref()));
+        match self.frames.claim(kf.frame_seq, kf.keyframe_id) {
+            Some(frame) => self.attach_frame(kf.keyframe_id, &frame),
+            None => Ok(()), // dropped (logged), or handed over when it comes
+        }
+    }
+
+    /// Keeps keyframe `keyframe`'s image and depth to train on (test views excepted).
+    fn attach_frame(&mut self, keyframe: u64, frame: &Envelope) -> Result<()> {
+        if self.book.test.contains(&keyframe) {
             return Ok(());
-        };
+        }
         let f: pb::RgbdFrame = newton_msgs::decode(&frame.topic.name(), &frame.payload)?;
         let view = KeyframeView {
             frame_index: f.frame_index,
             camera: f.camera.unwrap_or_default().to_camera(),
-            pose,
+            pose: self.book.pose(keyframe).unwrap_or_default(),
             depth: newton_msgs::codec::depth_from_bytes(&f.depth),
             rgb: f.rgb,
         };
-        self.book.views.insert(kf.keyframe_id, view);
+        self.book.views.insert(keyframe, view);
         Ok(())
     }
 
@@ -395,6 +407,7 @@ impl TrainerStage {
         if a.role == pb::ViewRole::Test as i32 {
             // Held out: never trained on, so its data is not kept.
             self.book.views.remove(&a.keyframe_id);
+            self.book.test.insert(a.keyframe_id);
             return;
         }
         let mut latest = vec![a.primary_model];
@@ -407,19 +420,37 @@ impl TrainerStage {
         self.latest = latest;
     }
 
+    /// Whether this worker trains model `id` now.
+    fn trainable(&self, id: u64) -> bool {
+        self.models.get(&id).is_some_and(|m| m.views.iter().any(|k| self.book.views.contains_key(k))) && !self.created.contains(&id) && !self.awaiting.contains_key(&id)
+    }
+
     /// Runs this step's iterations; returns (iterations, loss sum) per model.
-    fn train(&mut self) -> Result<BTreeMap<u64, (u64, f64)>> {
+    /// `idle` (a live-mode step without input): iterations that would train
+    /// none of this worker's models are passed over, so a worker does not
+    /// spin through the others' share of the schedule.
+    fn train(&mut self, idle: bool) -> Result<BTreeMap<u64, (u64, f64)>> {
+        /// Draws passed over at most per iteration.
+        const MAX_SKIPPED: u32 = 256;
         let mut trained: BTreeMap<u64, (u64, f64)> = BTreeMap::new();
         let all: Vec<u64> = self.all_models.keys().copied().collect();
         if all.is_empty() {
             return Ok(trained);
         }
         for _ in 0..self.cfg.iterations_per_step {
-            for id in schedule::models_to_train(&self.latest, &all, self.cfg.seed, self.iteration) {
-                if self.created.contains(&id) || self.awaiting.contains_key(&id) {
+            let mut picked = schedule::models_to_train(&self.latest, &all, self.cfg.seed, self.iteration);
+            for _ in 0..if idle { MAX_SKIPPED } else { 0 } {
+                if picked.iter().any(|&id| self.trainable(id)) {
+                    break;
+                }
+                self.iteration += 1;
+                picked = schedule::models_to_train(&self.latest, &all, self.cfg.seed, self.iteration);
+            }
+            for id in picked {
+                if !self.trainable(id) {
                     continue;
                 }
-                let Some(model) = self.models.get_mut(&id) else { continue }; // another worker's
+                let Some(model) = self.models.get_mut(&id) else { continue };
                 let stats = model
                     .step(&self.book, &self.train)
                     .map_err(|e| DataflowError::stage(&self.name, format!("model {id}, iteration {}: {e}", model.iteration)))?;
@@ -491,12 +522,14 @@ impl Stage for TrainerStage {
     }
 
     fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
+        if msg.topic.stage != NAME {
+            self.inputs_this_step += 1; // not a peer's hand-off: every worker sees it
+        }
         let name = msg.topic.name();
         match msg.topic {
             t if t == topics::INGEST_FRAMES => {
-                self.frames.push_back(msg.clone());
-                while self.frames.len() > FRAME_RING {
-                    self.frames.pop_front();
+                if let Some((keyframe, frame)) = self.frames.push(msg) {
+                    self.attach_frame(keyframe, &frame)?;
                 }
             }
             t if t == topics::TRACKER_KEYFRAME => self.on_keyframe(newton_msgs::decode(&name, &msg.payload)?)?,
@@ -522,11 +555,12 @@ impl Stage for TrainerStage {
     }
 
     fn works_while_idle(&self) -> bool {
-        self.models.iter().any(|(id, m)| !m.views.is_empty() && !self.created.contains(id) && !self.awaiting.contains_key(id))
+        self.models.keys().any(|&id| self.trainable(id))
     }
 
     fn end_step(&mut self, out: &mut Outbox) -> Result<()> {
-        let trained = self.train()?;
+        let idle = std::mem::take(&mut self.inputs_this_step) == 0;
+        let trained = self.train(idle)?;
         self.created.clear();
         if std::mem::take(&mut self.snapshot_due) {
             self.emit_snapshots(out)?;
