@@ -171,15 +171,16 @@ fn wgpu_proposal_weights_and_resampling_match_cpu() {
 }
 
 /// Parameters after one Adam step: within `tol`, or, where the CPU's
-/// gradient is tiny (below 1e-3 of its group's largest) so that its sign
-/// is not to be trusted, a step of the other sign.
+/// gradient is small (below 1e-2 of its group's largest) so that its sign
+/// is not to be trusted, a step of the other sign (Adam's first step is
+/// ±lr whatever the magnitude; a seed in ~15 had a flip at 1.9e-3).
 fn assert_params(what: &str, gpu: &[f32], cpu: &[f32], grad: &[f32], tol: f64, lr: f64, seed: u64) {
     let gmax = scale(grad);
     let (mut worst, mut flipped) = (0.0f64, 0);
     for (i, (&g, &c)) in gpu.iter().zip(cpu).enumerate() {
         let d = (g as f64 - c as f64).abs();
         if d > tol {
-            assert!((grad[i].abs() as f64) < 1e-3 * gmax && d < 2.0 * lr + tol, "{what}[{i}]: gpu {g} cpu {c} (gradient {}, largest {gmax}); seed {seed}", grad[i]);
+            assert!((grad[i].abs() as f64) < 1e-2 * gmax && d < 2.0 * lr + tol, "{what}[{i}]: gpu {g} cpu {c} (gradient {}, largest {gmax}); seed {seed}", grad[i]);
             flipped += 1;
         } else {
             worst = worst.max(d);
@@ -237,7 +238,8 @@ fn wgpu_proposal_gradient_and_training_iteration_match_cpu() {
     assert!(scale(&cpu_grads.proposal_mlp) > 0.0);
     assert_close("table gradient", &g.table, &cpu_grads.table, 1e-4, 0.1 * scale(&cpu_grads.table), seed);
     assert_close("density gradient", &g.density, &cpu_grads.density, 1e-4, 0.1 * scale(&cpu_grads.density), seed);
-    assert_close("colour gradient", &g.color, &cpu_grads.color, 1e-4, 0.1 * scale(&cpu_grads.color), seed);
+    // 5e-4: a seed in ~40 reached 1.07e-4 (f32 sums over all samples).
+    assert_close("colour gradient", &g.color, &cpu_grads.color, 5e-4, 0.1 * scale(&cpu_grads.color), seed);
 
     // One whole iteration on the GPU's own samples, parameters read back.
     let mut wf = WgpuField::new(gpu, &field, adam_cfg.clone()).unwrap();

@@ -216,10 +216,7 @@ impl GridLayout {
                             acc[j] += weights[k][s] * row[j];
                         }
                     }
-                    let dst = &mut out[(s0 + s) * e + l * F..(s0 + s) * e + (l + 1) * F];
-                    for j in 0..F {
-                        dst[j] = acc[j];
-                    }
+                    out[(s0 + s) * e + l * F..(s0 + s) * e + (l + 1) * F].copy_from_slice(&acc[..F]);
                 }
                 s0 += BLOCK;
             }
@@ -336,9 +333,9 @@ fn corners_block<T: Real, const B: usize>(level: &Level, xs: &[[T; 3]; B], rows:
         }
     }
     // θ wraps: corner `res` is corner 0.
-    for s in 0..B {
-        if hi[0][s] == res as u32 {
-            hi[0][s] = 0;
+    for h in hi[0].iter_mut() {
+        if *h == res as u32 {
+            *h = 0;
         }
     }
     if level.dense {

@@ -65,7 +65,7 @@ fn gemm<T: Real>(x: &[T], n: usize, k: usize, a: &[T], m: usize, bias: Option<&[
     if n == 0 || m == 0 {
         return;
     }
-    if m % OB != 0 {
+    if !m.is_multiple_of(OB) {
         // Pad `a`'s columns (and the bias) with zeros so the vector loop is
         // always full; only the `m` real columns are stored.
         let mp = m.div_ceil(OB) * OB;
@@ -175,9 +175,9 @@ fn gemm_tn<T: Real>(dy: &[T], n: usize, no: usize, x: &[T], ni: usize, dw: &mut 
     if n == 0 || no == 0 || ni == 0 {
         return;
     }
-    if ni % IB == 0 {
+    if ni.is_multiple_of(IB) {
         gemm_tn_dispatch(dy, n, no, x, ni, dw, false);
-    } else if no % IB == 0 {
+    } else if no.is_multiple_of(IB) {
         // Vectorise over the outputs instead.
         gemm_tn_dispatch(dy, n, no, x, ni, dw, true);
     } else {
