@@ -71,6 +71,10 @@ impl Pipeline {
         }
         if let Some(t) = &file.stages.trainer {
             check(t.validate())?;
+            if t.gpu_path == newton_trainer::GpuPath::Fast && file.run.mode == newton_dataflow::RunMode::Lockstep {
+                let why = "\"fast\" needs run.mode = \"live\": lockstep promises byte-identical recordings";
+                check(Err(("stages.trainer.gpu_path".into(), why.into())))?;
+            }
         }
         if let Some(r) = &file.stages.renderer {
             check(r.validate())?;

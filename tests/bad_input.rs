@@ -46,6 +46,15 @@ fn pipeline_errors_name_the_key_and_line() {
     let line = line_of(f.path(), "d_th =");
     expect_config_error(f.path(), &["stages.allocator.d_th", &format!("line {line}")]);
 
+    let f = pipeline_with("workers = 1 ", "workers = 0 ");
+    let line = line_of(f.path(), "workers = 0");
+    expect_config_error(f.path(), &["stages.trainer.workers", &format!("line {line}")]);
+
+    // The GPU's fast path gives other bits each run: refused in lockstep.
+    let f = pipeline_with("backend = \"cpu\"         # or wgpu: any", "gpu_path = \"fast\"\nbackend = \"wgpu\"  # or wgpu: any");
+    let line = line_of(f.path(), "gpu_path");
+    expect_config_error(f.path(), &["stages.trainer.gpu_path", "live", &format!("line {line}")]);
+
     let o = newton().args(["run", "--set", "stages.ingest.path=/nonexistent/data"]).output().unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("/nonexistent/data"), "{}", stderr(&o));

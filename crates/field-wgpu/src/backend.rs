@@ -49,22 +49,37 @@ impl From<GpuError> for FieldError {
 pub struct Backends {
     /// None: the CPU.
     gpu: Option<Gpu>,
+    /// The GPU's table gradient: sorted (same bits every run) or atomic.
+    deterministic: bool,
 }
 
 impl Backends {
     /// Opens the device `kind` needs (a clear error where there is no adapter).
     pub fn open(kind: BackendKind) -> Result<Backends, GpuError> {
-        Ok(Backends { gpu: match kind {
-            BackendKind::Cpu => None,
-            BackendKind::Wgpu => Some(Gpu::new()?),
-        } })
+        Ok(Backends {
+            gpu: match kind {
+                BackendKind::Cpu => None,
+                BackendKind::Wgpu => Some(Gpu::new()?),
+            },
+            deterministic: true,
+        })
+    }
+
+    /// GPU backends made from now on take the fast, non-deterministic
+    /// path (`false`; see [`WgpuBackend::set_deterministic`]).
+    pub fn set_deterministic(&mut self, deterministic: bool) {
+        self.deterministic = deterministic;
     }
 
     /// A backend for one more field (each keeps its own device buffers).
     pub fn make(&self) -> Box<dyn Backend + Send> {
         match &self.gpu {
             None => Box::new(CpuBackend::new()),
-            Some(gpu) => Box::new(WgpuBackend::with_gpu(gpu.clone())),
+            Some(gpu) => {
+                let mut b = WgpuBackend::with_gpu(gpu.clone());
+                b.set_deterministic(self.deterministic);
+                Box::new(b)
+            }
         }
     }
 

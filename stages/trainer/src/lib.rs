@@ -55,6 +55,15 @@ pub enum TrainerKind {
     Standard,
 }
 
+/// How the GPU sums the hash-table gradient (`gpu_path`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum GpuPath {
+    #[default]
+    Deterministic,
+    Fast,
+}
+
 /// Field sizes (see `newton_field::TrainConfig`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -85,6 +94,11 @@ pub struct TrainerConfig {
     /// Where the fields train: `cpu` (the reference) or `wgpu` (any GPU).
     #[serde(default)]
     pub backend: BackendKind,
+    /// wgpu only: `deterministic` (sorted gradient sums, the same bits every
+    /// run) or `fast` (atomic sums; live mode only, replay then retraces the
+    /// steps but not the last bits).
+    #[serde(default)]
+    pub gpu_path: GpuPath,
     #[serde(default = "default_profile")]
     pub profile: Profile,
     /// Training iterations after each ingest step (each trains up to 3 models).
@@ -139,6 +153,9 @@ fn default_snapshot_every() -> u64 {
 impl TrainerConfig {
     pub fn validate(&self) -> std::result::Result<(), (String, String)> {
         let bad = |k: &str, why: &str| Err((format!("stages.trainer.{k}"), why.to_string()));
+        if self.gpu_path == GpuPath::Fast && self.backend != BackendKind::Wgpu {
+            return bad("gpu_path", "\"fast\" is a path of backend = \"wgpu\"");
+        }
         if self.workers == 0 || self.workers > topics::MAX_INSTANCES {
             return bad("workers", &format!("must be in 1..={}", topics::MAX_INSTANCES));
         }
@@ -256,9 +273,10 @@ impl TrainerStage {
         }
         let train = cfg.train_config();
         train.validate().map_err(|e| DataflowError::Config(format!("stages.trainer: {e}")))?;
-        let backends = Backends::open(cfg.backend).map_err(|e| DataflowError::Config(format!("stages.trainer.backend = \"wgpu\": {e}; or set backend = \"cpu\"")))?;
+        let mut backends = Backends::open(cfg.backend).map_err(|e| DataflowError::Config(format!("stages.trainer.backend = \"wgpu\": {e}; or set backend = \"cpu\"")))?;
+        backends.set_deterministic(cfg.gpu_path == GpuPath::Deterministic);
         let name = topics::instance_name(NAME, instance);
-        log::info!("{name}: training on {}", backends.describe());
+        log::info!("{name}: training on {} ({:?} path)", backends.describe(), cfg.gpu_path);
         Ok(TrainerStage {
             cfg: cfg.clone(),
             instance,
