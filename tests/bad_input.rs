@@ -51,7 +51,7 @@ fn pipeline_errors_name_the_key_and_line() {
     expect_config_error(f.path(), &["stages.trainer.workers", &format!("line {line}")]);
 
     // The GPU's fast path gives other bits each run: refused in lockstep.
-    let f = pipeline_with("backend = \"cpu\"         # or wgpu: any", "gpu_path = \"fast\"\nbackend = \"wgpu\"  # or wgpu: any");
+    let f = pipeline_with("backend = \"cpu\"         # or wgpu: any Vulkan/Metal/DX12 GPU (lavapipe without one)\ngpu_path = \"deterministic\"", "backend = \"wgpu\"\ngpu_path = \"fast\"");
     let line = line_of(f.path(), "gpu_path");
     expect_config_error(f.path(), &["stages.trainer.gpu_path", "live", &format!("line {line}")]);
 
