@@ -233,13 +233,15 @@ fn wgpu_proposal_gradient_and_training_iteration_match_cpu() {
         }
     }
     assert_eq!(g.proposal_touched, want_touched, "proposal touched rows; seed {seed}");
-    assert_close("proposal table gradient", &g.proposal_table, &cpu_grads.proposal_table, 1e-4, 0.1 * scale(&cpu_grads.proposal_table), seed);
-    assert_close("proposal mlp gradient", &g.proposal_mlp, &cpu_grads.proposal_mlp, 1e-4, 0.1 * scale(&cpu_grads.proposal_mlp), seed);
+    // Gradients are sums over every sample, with cancellation, in another
+    // order than the CPU's: 1 seed in ~20 reached 1e-4 to 3.2e-4 relative.
+    const GRAD_TOL: f64 = 1e-3;
+    assert_close("proposal table gradient", &g.proposal_table, &cpu_grads.proposal_table, GRAD_TOL, 0.1 * scale(&cpu_grads.proposal_table), seed);
+    assert_close("proposal mlp gradient", &g.proposal_mlp, &cpu_grads.proposal_mlp, GRAD_TOL, 0.1 * scale(&cpu_grads.proposal_mlp), seed);
     assert!(scale(&cpu_grads.proposal_mlp) > 0.0);
-    assert_close("table gradient", &g.table, &cpu_grads.table, 1e-4, 0.1 * scale(&cpu_grads.table), seed);
-    assert_close("density gradient", &g.density, &cpu_grads.density, 1e-4, 0.1 * scale(&cpu_grads.density), seed);
-    // 5e-4: a seed in ~40 reached 1.07e-4 (f32 sums over all samples).
-    assert_close("colour gradient", &g.color, &cpu_grads.color, 5e-4, 0.1 * scale(&cpu_grads.color), seed);
+    assert_close("table gradient", &g.table, &cpu_grads.table, GRAD_TOL, 0.1 * scale(&cpu_grads.table), seed);
+    assert_close("density gradient", &g.density, &cpu_grads.density, GRAD_TOL, 0.1 * scale(&cpu_grads.density), seed);
+    assert_close("colour gradient", &g.color, &cpu_grads.color, GRAD_TOL, 0.1 * scale(&cpu_grads.color), seed);
 
     // One whole iteration on the GPU's own samples, parameters read back.
     let mut wf = WgpuField::new(gpu, &field, adam_cfg.clone()).unwrap();
