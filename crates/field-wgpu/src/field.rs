@@ -17,9 +17,13 @@
 //! [`crate::proposal`]). Rendering places evenly spaced samples on the
 //! device (every ray shares the same bins); with a proposal network the
 //! host draws each ray's bins from the weights the device read back, and
-//! the device places the samples. With an occupancy grid it evaluates
-//! every sample and gives those in empty cells `σ = 0` (the same values as
-//! skipping them; no compaction yet, so no time is saved). Rendering runs
+//! the device places the samples. Where the shapes and the adapter allow,
+//! one kernel marches each ray through the field's samples
+//! ([`crate::march`], [`WgpuField::set_fused_march`]): it skips samples in
+//! cells the occupancy grid marks empty and stops at an exactly opaque
+//! prefix, with the same values. Otherwise the field's samples go through
+//! the separate kernels, which evaluate every sample and give those in
+//! empty cells `σ = 0` (the same values as skipping them). Rendering runs
 //! the hash encoding fused into the density network (the proposal's too)
 //! where the adapter allows ([`crate::fused_encoding`],
 //! [`WgpuField::set_fused_encoding`]).
@@ -46,12 +50,17 @@ use crate::encoding::{Encoding, GpuGrid, SortScratch};
 use crate::fused::Network;
 use crate::fused_encoding::{self, Encoded, EncodedForward};
 use crate::loss::{valid_depth, Distortion, Loss, LossScales, RAY_LOSS};
+use crate::march::{FusedMarch, MarchBuffers, MARCH_OUT};
 use crate::mlp::{MlpBuffers, MlpKernels};
 use crate::proposal::{GpuProposal, ProposalBatch};
 use crate::render::{occupancy_words, RaySamples, Render, RenderSamples, SampleBuffers, RAY_GRAD, RAY_OUT, SPHERE_WGSL};
 use crate::GpuError;
 
 const COLOR_INPUT: &str = include_str!("shaders/field_color_input.wgsl");
+/// σ from the density network's output and the direction's spherical
+/// harmonics in WGSL (`field_common.wgsl`), shared by the colour input and
+/// the fused march ([`crate::march`]).
+pub const FIELD_COMMON_WGSL: &str = include_str!("shaders/field_common.wgsl");
 const RAW_BACKWARD: &str = include_str!("shaders/field_raw_backward.wgsl");
 const CELL_MAX: &str = include_str!("shaders/cell_max.wgsl");
 
@@ -258,9 +267,14 @@ struct RenderBatch {
     /// Whether the encodings' buffers are allocated (an unfused forward
     /// runs).
     unfused: bool,
+    /// Whether the field's per-sample buffers are allocated (the unfused
+    /// render runs; the fused march needs none).
+    per_sample: bool,
     origins: wgpu::Buffer,
     dirs: wgpu::Buffer,
     out: wgpu::Buffer,
+    /// The fused march's output, [`MARCH_OUT`] per ray.
+    march_out: wgpu::Buffer,
     t_bins: wgpu::Buffer,
     delta_bins: wgpu::Buffer,
     occupancy: wgpu::Buffer,
@@ -282,10 +296,14 @@ struct RenderBatch {
 impl RenderBatch {
     /// For `rays` rays in chunks of `chunk_rays`, `bins` field samples per
     /// ray and, with `proposal`, `proposal_bins` proposal samples; the
-    /// encodings' buffers only if `unfused`.
+    /// encodings' buffers only if `unfused`, the field's per-sample
+    /// buffers only if `per_sample`.
     #[allow(clippy::too_many_arguments)]
-    fn new(gpu: &Gpu, field: &FieldShape, rays: usize, chunk_rays: usize, bins: usize, proposal: Option<&GpuProposal>, proposal_bins: usize, unfused: bool) -> RenderBatch {
+    fn new(gpu: &Gpu, field: &FieldShape, rays: usize, chunk_rays: usize, bins: usize, proposal: Option<&GpuProposal>, proposal_bins: usize, unfused: bool, per_sample: bool) -> RenderBatch {
         let samples = chunk_rays * bins;
+        // The per-sample buffers of the unfused render (one value when the
+        // march runs instead: empty bindings are invalid).
+        let s = if per_sample { samples } else { 1 };
         // Bins drawn per ray come as one value per sample.
         let bin_values = if proposal.is_some() { samples } else { bins };
         RenderBatch {
@@ -294,24 +312,26 @@ impl RenderBatch {
             bins,
             proposal_bins,
             unfused,
+            per_sample,
             origins: gpu.zeros("render origins", 3 * rays),
             dirs: gpu.zeros("render dirs", 3 * rays),
             out: gpu.zeros("render out", RAY_OUT * rays),
+            march_out: gpu.zeros("march out", MARCH_OUT * rays),
             t_bins: gpu.zeros("render t bins", bin_values),
             delta_bins: gpu.zeros("render delta bins", bin_values),
             occupancy: gpu.zeros("occupancy", CELLS / 32),
-            coords: gpu.zeros("render coords", 3 * samples),
-            t: gpu.zeros("render t", samples),
-            delta: gpu.zeros("render delta", samples),
-            keep: gpu.zeros("render keep", samples),
-            enc: gpu.zeros("render encoding", if unfused { samples * field.enc_dim } else { 1 }),
-            dens: MlpBuffers::forward_only(gpu, &field.density, samples),
-            sigma: gpu.zeros("render sigma", samples),
-            col_in: gpu.zeros("render colour input", samples * (field.geo + SH_DIM)),
-            col: MlpBuffers::forward_only(gpu, &field.color, samples),
-            weights: gpu.zeros("render weights", samples),
+            coords: gpu.zeros("render coords", 3 * s),
+            t: gpu.zeros("render t", s),
+            delta: gpu.zeros("render delta", s),
+            keep: gpu.zeros("render keep", s),
+            enc: gpu.zeros("render encoding", if unfused && per_sample { s * field.enc_dim } else { 1 }),
+            dens: MlpBuffers::forward_only(gpu, &field.density, s),
+            sigma: gpu.zeros("render sigma", s),
+            col_in: gpu.zeros("render colour input", s * (field.geo + SH_DIM)),
+            col: MlpBuffers::forward_only(gpu, &field.color, s),
+            weights: gpu.zeros("render weights", s),
             // A chunk has at most one ray per sample.
-            ray_out: gpu.zeros("render ray out", RAY_OUT * samples),
+            ray_out: gpu.zeros("render ray out", RAY_OUT * s),
             proposal: proposal.map(|p| {
                 let batch = ProposalBatch::new(gpu, p, chunk_rays, proposal_bins, false, unfused);
                 (batch, gpu.zeros("render proposal t bins", proposal_bins), gpu.zeros("render proposal delta bins", proposal_bins))
@@ -322,9 +342,9 @@ impl RenderBatch {
     /// Whether these buffers fit a call of `rays` rays in chunks of
     /// `chunk_rays`, `bins` and `proposal_bins` samples per ray (the
     /// proposal's buffers are laid out by their samples per ray), with an
-    /// unfused forward if `unfused`.
-    fn fits(&self, rays: usize, chunk_rays: usize, bins: usize, proposal_bins: usize, unfused: bool) -> bool {
-        self.rays >= rays && self.chunk_rays >= chunk_rays && self.bins >= bins && self.proposal_bins == proposal_bins && (self.unfused || !unfused)
+    /// unfused forward if `unfused` and the unfused render if `per_sample`.
+    fn fits(&self, rays: usize, chunk_rays: usize, bins: usize, proposal_bins: usize, unfused: bool, per_sample: bool) -> bool {
+        self.rays >= rays && self.chunk_rays >= chunk_rays && self.bins >= bins && self.proposal_bins == proposal_bins && (self.unfused || !unfused) && (self.per_sample || !per_sample)
     }
 }
 
@@ -415,6 +435,10 @@ pub struct WgpuField {
     fused_density: Option<EncodedForward>,
     /// Whether rendering takes the fused kernels where there are some.
     use_fused: bool,
+    /// The fused ray march, where the shapes and the adapter allow it.
+    march: Option<FusedMarch>,
+    /// Whether rendering takes the fused march where there is one.
+    use_march: bool,
     proposal: Option<GpuProposal>,
     /// The proposal samples whose forward the proposal's training batch
     /// holds, while the parameters have not changed since.
@@ -468,6 +492,8 @@ impl WgpuField {
             color_net: Network::new(&gpu, &shape.color)?,
             fused_density: EncodedForward::new(&gpu, &field.grid, &shape.density)?,
             use_fused: true,
+            march: FusedMarch::new(&gpu, &field.grid, &shape.density, &shape.color, shape.geo)?,
+            use_march: true,
             proposal: match &field.proposal {
                 Some(p) => Some(GpuProposal::new(&gpu, p)?),
                 None => None,
@@ -477,7 +503,7 @@ impl WgpuField {
             render_samples: RenderSamples::new(&gpu)?,
             loss: Loss::new(&gpu)?,
             distortion: Distortion::new(&gpu)?,
-            color_input: Kernel::new(&gpu, "field_color_input", COLOR_INPUT, "main", WG)?,
+            color_input: Kernel::new(&gpu, "field_color_input", &format!("{FIELD_COMMON_WGSL}\n{COLOR_INPUT}"), "main", WG)?,
             raw_backward: Kernel::new(&gpu, "field_raw_backward", RAW_BACKWARD, "main", WG)?,
             cell_max: Kernel::new(&gpu, "cell_max", &format!("{SPHERE_WGSL}\n{CELL_MAX}"), "main", WG)?,
             cells: gpu.zeros("cell max", CELLS),
@@ -529,6 +555,22 @@ impl WgpuField {
     /// and there is one for the density network or the proposal's).
     pub fn fused_encoding(&self) -> bool {
         self.use_fused && (self.fused_density.is_some() || self.proposal.as_ref().is_some_and(|p| p.fused.is_some()))
+    }
+
+    /// Whether rendering marches each ray in one fused kernel where the
+    /// shapes and the adapter allow ([`crate::march`]; the default), or
+    /// runs the field's samples through the separate kernels (`false`;
+    /// for comparisons). The march includes the fused encoding, so
+    /// [`WgpuField::set_fused_encoding`]`(false)` turns it off too. The
+    /// values are the same.
+    pub fn set_fused_march(&mut self, fused: bool) {
+        self.use_march = fused;
+    }
+
+    /// Whether rendering runs the fused march (both switches are on and
+    /// the shapes and the adapter allow it).
+    pub fn fused_march(&self) -> bool {
+        self.use_march && self.use_fused && self.march.is_some()
     }
 
     /// The field as on the device, when the host copy is current (after
@@ -829,10 +871,14 @@ impl WgpuField {
     /// midpoints of the strata of its weights' CDF (the weights computed on
     /// the device, read back per chunk, the bins drawn on the host);
     /// samples in cells `occupancy` marks empty taken as empty (the
-    /// proposal's too). Every field sample is evaluated (the networks run
-    /// on skipped samples too; their σ is then set to 0), so
-    /// `samples_evaluated` is `samples_total`. The encodings run fused
-    /// into the networks where they can ([`WgpuField::set_fused_encoding`]).
+    /// proposal's too). The fused march ([`WgpuField::set_fused_march`])
+    /// evaluates only the field samples in occupied cells up to an exactly
+    /// opaque prefix and counts them in `samples_evaluated`; the unfused
+    /// kernels evaluate every field sample (the networks run on skipped
+    /// samples too; their σ is then set to 0), so `samples_evaluated` is
+    /// then `samples_total`. The values are the same. The encodings run
+    /// fused into the networks where they can
+    /// ([`WgpuField::set_fused_encoding`]).
     pub fn render(&mut self, origins: &[[f32; 3]], dirs: &[[f32; 3]], sampler: &SamplerConfig, background: [f32; 3], occupancy: Option<&OccupancyGrid>) -> Result<Rendered<f32>, GpuError> {
         sampler.validate()?;
         let n = sampler.samples;
@@ -851,10 +897,15 @@ impl WgpuField {
         let chunk_rays = (self.render_chunk_samples / n.max(m)).clamp(1, b);
         let gpu = &self.gpu;
         let fused_density = self.fused_density.as_ref().filter(|_| self.use_fused);
-        let unfused = fused_density.is_none() || self.proposal.as_ref().is_some_and(|p| p.fused.is_none() || !self.use_fused);
-        if self.render_batch.as_ref().is_none_or(|rb| !rb.fits(b, chunk_rays, n, m, unfused)) {
+        let march = self.march.as_ref().filter(|_| self.use_march && self.use_fused);
+        let per_sample = march.is_none();
+        let unfused = (per_sample && fused_density.is_none()) || self.proposal.as_ref().is_some_and(|p| p.fused.is_none() || !self.use_fused);
+        if self.render_batch.as_ref().is_none_or(|rb| !rb.fits(b, chunk_rays, n, m, unfused, per_sample)) {
             let (r0, c0, n0) = self.render_batch.as_ref().map_or((0, 0, 0), |rb| (rb.rays, rb.chunk_rays, rb.bins));
-            self.render_batch = Some(RenderBatch::new(gpu, &self.shape, b.max(r0), chunk_rays.max(c0), n.max(n0), self.proposal.as_ref(), m, unfused));
+            // Keep what the buffers already hold (switching paths back and
+            // forth reallocates once).
+            let (u0, p0) = self.render_batch.as_ref().map_or((false, false), |rb| (rb.unfused, rb.per_sample));
+            self.render_batch = Some(RenderBatch::new(gpu, &self.shape, b.max(r0), chunk_rays.max(c0), n.max(n0), self.proposal.as_ref(), m, unfused || u0, per_sample || p0));
         }
         let Some(rb) = self.render_batch.as_ref() else {
             return Err(GpuError::InvalidInput("no render buffers".into()));
@@ -886,6 +937,19 @@ impl WgpuField {
             keep: &rb.keep,
         };
         let density = Encoded { grid: &self.grid, table: &self.table, net: &self.density_net, params: &self.density, fused: fused_density };
+        let mbufs = MarchBuffers {
+            grid: &self.grid,
+            table: &self.table,
+            density: &self.density,
+            color: &self.color,
+            origins: &rb.origins,
+            dirs: &rb.dirs,
+            t_bins: &rb.t_bins,
+            delta_bins: &rb.delta_bins,
+            per_sample: m > 0,
+            occupancy: &rb.occupancy,
+            out: &rb.march_out,
+        };
         // Per-ray field bins drawn from the proposal's weights.
         let (mut f_s, mut f_t, mut cdf) = (vec![0.0f32; n + 1], vec![0.0f32; n + 1], Vec::new());
         let (mut chunk_t, mut chunk_delta) = (vec![0.0f32; chunk_rays * n], vec![0.0f32; chunk_rays * n]);
@@ -907,6 +971,11 @@ impl WgpuField {
                 gpu.write_f32(&rb.t_bins, 0, &chunk_t[..s]);
                 gpu.write_f32(&rb.delta_bins, 0, &chunk_delta[..s]);
             }
+            if let Some(march) = march {
+                march.record(gpu, &mut enc, r, n, first, masked, background, &mbufs)?;
+                first += r;
+                continue;
+            }
             self.render_samples.record(gpu, &mut enc, r, n, first, masked, &bufs)?;
             fused_encoding::record(gpu, &mut enc, &self.encoding, &self.mlp, &density, &rb.coords, &rb.enc, s, &rb.dens)?;
             let p = Params::new().n(s)?.n(n)?.n(sh.geo)?.n(first)?.u(masked as u32);
@@ -918,9 +987,13 @@ impl WgpuField {
             first += r;
         }
         gpu.submit(enc)?;
-        let out = gpu.read_f32(&rb.out, RAY_OUT * b)?;
-        let rays = out.chunks_exact(RAY_OUT).map(|o| RayOutput { rgb: [o[0], o[1], o[2]], depth: o[3], acc: o[4] }).collect();
-        Ok(Rendered { rays, samples_evaluated: b * n, samples_total: b * n })
+        let stride = if march.is_some() { MARCH_OUT } else { RAY_OUT };
+        let out = gpu.read_f32(if march.is_some() { &rb.march_out } else { &rb.out }, stride * b)?;
+        let rays = out.chunks_exact(stride).map(|o| RayOutput { rgb: [o[0], o[1], o[2]], depth: o[3], acc: o[4] }).collect();
+        // The march counts the samples it evaluated; the unfused render
+        // evaluates every one.
+        let samples_evaluated = if march.is_some() { out.chunks_exact(MARCH_OUT).map(|o| o[5] as usize).sum() } else { b * n };
+        Ok(Rendered { rays, samples_evaluated, samples_total: b * n })
     }
 
     /// The accumulated gradient (not cleared).

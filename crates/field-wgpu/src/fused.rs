@@ -12,7 +12,9 @@
 //! LLVM tens of seconds to compile). [`Network`] picks these kernels
 //! where a shape allows and the layer kernels elsewhere. The forward's
 //! layer code ([`forward_layers`]) is shared with the encoding fused into
-//! the network (`fused_encoding.rs`), whose first layer reads registers.
+//! the network (`fused_encoding.rs`), whose first layer reads registers,
+//! and with the fused ray march (`march.rs`), whose layers all stay in
+//! registers ([`LayerIo`]).
 //!
 //! The arithmetic is that of `linear_forward.wgsl`,
 //! `activation_backward.wgsl` and `linear_backward_dx.wgsl` (and the
@@ -67,7 +69,7 @@ pub fn forward_source(layout: &MlpLayout) -> String {
     let _ = writeln!(s, "    let b = linear_index(wid, nwg, lid, WG);");
     let _ = writeln!(s, "    if b >= p.n {{ return; }}");
     let inputs = layout.layers.first().map_or(0, |l| l.inputs);
-    s.push_str(&forward_layers(layout, &|i| format!("x[b * {inputs}u + {i}u]")));
+    s.push_str(&forward_layers(layout, &|i| format!("x[b * {inputs}u + {i}u]"), LayerIo::STORAGE));
     let _ = writeln!(s, "}}");
     s
 }
@@ -86,29 +88,61 @@ pub fn output_bindings(layout: &MlpLayout, first: usize) -> String {
     s
 }
 
-/// The body of a fused forward after sample `b` is known: the parameters
-/// are `w`, layer k writes `y{k}`, and the first layer's input `i` is the
-/// expression `input(i)` (a load, or a register the caller computed).
-pub fn forward_layers(layout: &MlpLayout, input: &dyn Fn(usize) -> String) -> String {
+/// Where a generated forward's layers keep their outputs.
+#[derive(Debug, Clone, Copy)]
+pub struct LayerIo<'a> {
+    /// The parameters' buffer.
+    pub weights: &'a str,
+    /// Layer k's output is `{prefix}{k}`.
+    pub prefix: &'a str,
+    /// Each layer's output in a private array the code declares (the
+    /// march, `march.rs`), else in its storage buffer at sample `b`.
+    pub private: bool,
+}
+
+impl LayerIo<'static> {
+    /// The fused forwards' layout: parameters `w`, layer k writes `y{k}`
+    /// (a storage buffer) at sample `b`.
+    pub const STORAGE: LayerIo<'static> = LayerIo { weights: "w", prefix: "y", private: false };
+}
+
+/// The body of a fused forward once sample `b` is known (with
+/// [`LayerIo::STORAGE`]) or a sample's registers are (private outputs):
+/// the first layer's input `i` is the expression `input(i)` (a load, or a
+/// register the caller computed).
+pub fn forward_layers(layout: &MlpLayout, input: &dyn Fn(usize) -> String, io: LayerIo) -> String {
     let last = layout.layers.len().saturating_sub(1);
+    let (w, y) = (io.weights, io.prefix);
     let mut s = String::new();
     for (k, l) in layout.layers.iter().enumerate() {
         let off = layout.offset(k);
         let act = if k == last { layout.output } else { layout.hidden };
+        if io.private {
+            let _ = writeln!(s, "    var {y}{k}: array<f32, {}>;", l.outputs);
+        }
         let _ = writeln!(s, "    {{");
         for i in 0..l.inputs {
-            let src = if k == 0 { input(i) } else { format!("y{}[b * {}u + {i}u]", k - 1, l.inputs) };
+            let src = match (k, io.private) {
+                (0, _) => input(i),
+                (_, true) => format!("{y}{}[{i}u]", k - 1),
+                (_, false) => format!("{y}{}[b * {}u + {i}u]", k - 1, l.inputs),
+            };
             let _ = writeln!(s, "        let a{i} = {src};");
         }
-        let _ = writeln!(s, "        let yb = b * {}u;", l.outputs);
+        let at = if io.private {
+            "o".to_string()
+        } else {
+            let _ = writeln!(s, "        let yb = b * {}u;", l.outputs);
+            "yb + o".to_string()
+        };
         let _ = writeln!(s, "        for (var o = 0u; o < {}u; o++) {{", l.outputs);
         let _ = writeln!(s, "            let r = {off}u + o * {}u;", l.inputs);
         let _ = writeln!(s, "            var acc = 0.0;");
         for i in 0..l.inputs {
-            let _ = writeln!(s, "            acc = fma(w[r + {i}u], a{i}, acc);");
+            let _ = writeln!(s, "            acc = fma({w}[r + {i}u], a{i}, acc);");
         }
-        let v = format!("(acc + w[{}u + o])", off + l.inputs * l.outputs);
-        let _ = writeln!(s, "            y{k}[yb + o] = {};", act_expr(act, &v));
+        let v = format!("(acc + {w}[{}u + o])", off + l.inputs * l.outputs);
+        let _ = writeln!(s, "            {y}{k}[{at}] = {};", act_expr(act, &v));
         let _ = writeln!(s, "        }}");
         let _ = writeln!(s, "    }}");
     }

@@ -5,7 +5,8 @@
 //! features (L·F floats per sample) are neither written to nor read back
 //! from a storage buffer. That saves 8·L·F bytes of memory traffic per
 //! sample (256 at the paper's 16 levels × 2 features) and the encoding
-//! buffer itself.
+//! buffer itself. The encoding part ([`encode_wgsl`], [`encode_calls`])
+//! is shared with the fused ray march (`march.rs`).
 //!
 //! Rendering only: training needs the encoding for the first layer's
 //! weight gradient, so it keeps the separate kernels. [`EncodedForward`]
@@ -28,6 +29,7 @@ use crate::GpuError;
 
 const GRID: &str = include_str!("shaders/grid.wgsl");
 const TEMPLATE: &str = include_str!("shaders/encoding_mlp_forward.wgsl");
+const ENCODE_LEVEL: &str = include_str!("shaders/encode_level.wgsl");
 
 /// Storage buffers the kernel binds besides the layers' outputs (levels,
 /// coordinates, table, parameters).
@@ -43,18 +45,42 @@ pub fn fusable(grid: &GridLayout, layout: &MlpLayout, limits: &wgpu::Limits) -> 
 
 /// The kernel's WGSL for `grid` and `layout` (the template completed).
 pub fn source(grid: &GridLayout, layout: &MlpLayout) -> String {
-    let f = grid.config.features;
-    let mut encode = String::new();
-    for l in 0..grid.levels.len() {
-        let _ = writeln!(encode, "    let v{l} = encode_level({l}u, x);");
-    }
-    let layers = fused::forward_layers(layout, &|i| format!("v{}[{}]", i / f, i % f));
-    let header = format!("// Generated for {} levels × {f} features into an MLP {}.\nconst FEATURES: u32 = {f}u;", grid.levels.len(), fused::shape(layout));
+    let layers = fused::forward_layers(layout, &encoded(grid), fused::LayerIo::STORAGE);
     TEMPLATE
-        .replace("//@features", &header)
+        .replace("//@features", &features(grid, &format!("an MLP {}", fused::shape(layout))))
         .replace("//@outputs", &fused::output_bindings(layout, INPUT_BUFFERS as usize + 1))
-        .replace("//@encode", &encode)
+        .replace("//@encode", &encode_calls(grid))
         .replace("//@layers", &layers)
+}
+
+/// The WGSL a kernel that encodes into registers is built on: the corner
+/// lookup (`grid.wgsl`) and `encode_level` (`encode_level.wgsl`), which
+/// read the kernel's `levels`, `table` and FEATURES ([`features`]).
+pub fn encode_wgsl() -> String {
+    format!("{GRID}\n{ENCODE_LEVEL}")
+}
+
+/// The generated header of a kernel encoding with `grid` into `what`: a
+/// comment and the constant FEATURES.
+pub fn features(grid: &GridLayout, what: &str) -> String {
+    let f = grid.config.features;
+    format!("// Generated for {} levels × {f} features into {what}.\nconst FEATURES: u32 = {f}u;", grid.levels.len())
+}
+
+/// One `let v{l} = encode_level(l, x);` per level of `grid` (the sample's
+/// coordinates in `x`).
+pub fn encode_calls(grid: &GridLayout) -> String {
+    let mut s = String::new();
+    for l in 0..grid.levels.len() {
+        let _ = writeln!(s, "    let v{l} = encode_level({l}u, x);");
+    }
+    s
+}
+
+/// Encoded feature `i` as the registers [`encode_calls`] fills hold it.
+pub fn encoded(grid: &GridLayout) -> impl Fn(usize) -> String {
+    let f = grid.config.features;
+    move |i| format!("v{}[{}]", i / f, i % f)
 }
 
 /// The fused encoding + network forward of one grid and network.
@@ -70,7 +96,7 @@ impl EncodedForward {
         if !fusable(grid, layout, &gpu.limits) {
             return Ok(None);
         }
-        let kernel = Kernel::new(gpu, "encoding_mlp_forward", &format!("{GRID}\n{}", source(grid, layout)), "main", WG)?;
+        let kernel = Kernel::new(gpu, "encoding_mlp_forward", &format!("{}\n{}", encode_wgsl(), source(grid, layout)), "main", WG)?;
         Ok(Some(EncodedForward { layers: layout.layers.len(), kernel }))
     }
 

@@ -4,7 +4,9 @@
 //! `src/shaders/` (the fused MLP forward and backward are generated per
 //! network shape, [`fused`]; the encoding fused into the density network's
 //! forward completes its `.wgsl` template per grid and network shape,
-//! [`fused_encoding`]), the proposal network ([`proposal`]), [`WgpuField`],
+//! [`fused_encoding`]; the fused ray march completes its own per grid and
+//! pair of network shapes, [`march`]), the proposal network
+//! ([`proposal`]), [`WgpuField`],
 //! which chains them into one training iteration and renders rays, and
 //! [`WgpuBackend`], the `newton_field::Backend` that `Trainer` and
 //! `render_view_with` use. Every kernel mirrors a function of the CPU
@@ -21,20 +23,25 @@
 //! [`WgpuBackend::set_deterministic`]) scatters the table gradients with
 //! atomics instead (a compare-exchange loop on the f32's bits), skipping
 //! the sort: faster, and the results then vary in their last bits from run
-//! to run. Rendering runs the hash encoding fused into the density
-//! network (and the proposal network) where the adapter allows, so the
-//! encoded features never reach memory; the separate kernels are the
+//! to run. Rendering marches each ray in one kernel where the shapes and
+//! the adapter allow ([`march`]: encoding, both networks and compositing
+//! in registers, only the ray's outputs written; samples in empty
+//! occupancy cells and behind an opaque prefix skipped), and runs the hash
+//! encoding fused into the proposal network; the separate kernels (with
+//! the encoding fused into the density network where it can be) are the
 //! fallback. It must not know about messages, stages or the pipeline's
 //! configuration; it takes a field's parameters and batches of rays and
 //! returns parameters, gradients, losses and rendered rays.
 //!
 //! Not here yet: sampling on the device (the host places training samples
 //! and draws the bins from a proposal network's weights, with the CPU's
-//! own code; see [`proposal`] for why), compaction of the samples an
-//! occupancy grid skips (rendering gives them σ = 0, the same values, but
-//! evaluates them), the encoding fused into the training forward or
-//! backward (training keeps the encoding in memory for the first layer's
-//! weight gradient), a fused ray-marching kernel, and a non-deterministic
+//! own code; see [`proposal`] for why, so rendering with a proposal
+//! network reads its weights back per chunk), compaction of the samples
+//! an occupancy grid skips (the fused march skips them, but a SIMD group
+//! of rays waits for its longest; the fallback evaluates them and gives
+//! them σ = 0), the proposal network inside the march, the encoding fused
+//! into the training forward or backward (training keeps the encoding in
+//! memory for the first layer's weight gradient), and a non-deterministic
 //! MLP weight gradient (its chunked reduction stays fixed-order on the
 //! fast path too). Apart from the fused kernels the kernels are the plain
 //! ones (one invocation per output value); they are correct first.
@@ -47,6 +54,7 @@ pub mod field;
 pub mod fused;
 pub mod fused_encoding;
 pub mod loss;
+pub mod march;
 pub mod mlp;
 pub mod proposal;
 pub mod render;

@@ -1,7 +1,9 @@
 //! Volume rendering on the GPU, forward and backward, one invocation per
 //! ray (`render_forward.wgsl`, `render_backward.wgsl`), the same recurrences
 //! as `newton_field::render`: a ray's samples are walked in order by one
-//! invocation, so there is nothing to reduce across invocations.
+//! invocation, so there is nothing to reduce across invocations. The
+//! forward's compositing (`composite.wgsl`) is shared with the fused ray
+//! march ([`crate::march`]).
 
 use crate::context::{Gpu, Kernel, Params, WG};
 use crate::GpuError;
@@ -12,6 +14,9 @@ const SAMPLES: &str = include_str!("shaders/render_samples.wgsl");
 /// The spherical parameterisation and the occupancy cell in WGSL
 /// (`sphere.wgsl`), prepended to the kernels that need them.
 pub const SPHERE_WGSL: &str = include_str!("shaders/sphere.wgsl");
+/// Front-to-back compositing in WGSL (`composite.wgsl`), shared by the
+/// render forward and the fused march (`crate::march`).
+pub const COMPOSITE_WGSL: &str = include_str!("shaders/composite.wgsl");
 
 /// Values per ray of the forward's output: r, g, b, depth, accumulation.
 pub const RAY_OUT: usize = 5;
@@ -38,7 +43,7 @@ pub struct Render {
 
 impl Render {
     pub fn new(gpu: &Gpu) -> Result<Render, GpuError> {
-        Ok(Render { forward: Kernel::new(gpu, "render_forward", FORWARD, "main", WG)?, backward: Kernel::new(gpu, "render_backward", BACKWARD, "main", WG)? })
+        Ok(Render { forward: Kernel::new(gpu, "render_forward", &format!("{COMPOSITE_WGSL}\n{FORWARD}"), "main", WG)?, backward: Kernel::new(gpu, "render_backward", BACKWARD, "main", WG)? })
     }
 
     /// Writes each sample's weight to `weights` and each ray's

@@ -4,7 +4,8 @@
 //! the fused MLP) and the CPU (`GridLayout::encode_batch` then
 //! `Mlp::forward`), and `WgpuField::render` with and without it against
 //! each other and the CPU's render, for a field with a proposal network
-//! (both networks fused).
+//! (both networks fused; the fused march, which would take over the
+//! field's samples, switched off).
 //!
 //! Tolerances: fused against unfused 1e-6 relative with a floor of 1e-3
 //! of the largest value (the arithmetic and its order are the same; on
@@ -135,6 +136,9 @@ fn wgpu_fused_render_matches_unfused_and_cpu() {
     let bg = [0.3, 0.6, 0.1];
     let mut wf = WgpuField::new(gpu, &field, AdamConfig::default()).unwrap();
     assert!(wf.fused_encoding(), "the test's shapes fuse on every adapter this crate opens");
+    // The fused encoding's own path (the fused march, which includes it,
+    // is `wgpu_fused_march.rs`'s).
+    wf.set_fused_march(false);
     // Several chunks, the last one short.
     wf.render_chunk_samples = 300 * sampler.proposal_samples + 11;
     let fused = wf.render(&o, &d, &sampler, bg, None).unwrap();

@@ -10,9 +10,10 @@
 // `fused_encoding.rs` completes this file for one grid and network: the
 // lines `//@...` are replaced by generated code (the feature count, one
 // output binding per layer, one `encode_level` call per level, and the
-// layers as in `fused.rs`). The arithmetic is `encoding_forward.wgsl`'s
-// (per feature the 8 corners in order, `acc += w · t`) and the fused MLP
-// forward's, so the values are those of the unfused kernels.
+// layers as in `fused.rs`); `encode_level` is `encode_level.wgsl`'s. The
+// arithmetic is `encoding_forward.wgsl`'s (per feature the 8 corners in
+// order, `acc += w · t`) and the fused MLP forward's, so the values are
+// those of the unfused kernels.
 
 //@features
 
@@ -30,24 +31,6 @@ struct Params {
 @group(0) @binding(4) var<storage, read> w: array<f32>;
 // Each layer's activated output, y0 at binding 5.
 //@outputs
-
-// Level `l`'s FEATURES features at `x`: the trilinear blend of its 8
-// corner rows, summed in corner order. The loops have constant bounds and
-// `acc` a constant size, so compilers unroll them and keep `acc` in
-// registers.
-fn encode_level(l: u32, x: vec3<f32>) -> array<f32, FEATURES> {
-    let lv = levels[l];
-    var c = corners(lv, x);
-    var acc: array<f32, FEATURES>;
-    for (var k = 0u; k < 8u; k++) {
-        let r = (lv.offset + c.rows[k]) * FEATURES;
-        let wk = c.weights[k];
-        for (var j = 0u; j < FEATURES; j++) {
-            acc[j] += wk * table[r + j];
-        }
-    }
-    return acc;
-}
 
 @compute @workgroup_size(WG)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {

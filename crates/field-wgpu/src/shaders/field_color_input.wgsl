@@ -1,10 +1,9 @@
 // Between the field's two networks (`Field::network_forward`): from the
-// density network's raw output h (1 + G per sample) the density
-// σ = exp(min(h_0 - 1, 15)) (nerfstudio's trunc_exp, clamped as the CPU),
-// and the colour network's input [h_1..h_G, SH_4(ray direction)] with
-// tiny-cuda-nn's degree-4 spherical harmonics (`sh::sh4`, same constants
-// and order). When rendering with an occupancy grid, samples in empty cells
-// get σ = 0 (their weight is then exactly 0, as if skipped).
+// density network's raw output h (1 + G per sample) the density σ, and
+// the colour network's input [h_1..h_G, SH_4(ray direction)]
+// (`field_common.wgsl`, prepended). When rendering with an occupancy
+// grid, samples in empty cells get σ = 0 (their weight is then exactly 0,
+// as if skipped).
 
 struct Params {
     // Samples.
@@ -37,7 +36,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     }
     let dout = 1u + p.geo;
     let cin = p.geo + 16u;
-    var sg = exp(min(raw[i * dout] - 1.0, 15.0));
+    var sg = density_sigma(raw[i * dout]);
     if p.masked != 0u && keep[i] == 0u {
         sg = 0.0;
     }
@@ -46,30 +45,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         col_in[i * cin + c] = raw[i * dout + 1u + c];
     }
     let r = p.ray_offset + i / p.samples;
-    let x = dirs[3u * r];
-    let y = dirs[3u * r + 1u];
-    let z = dirs[3u * r + 2u];
-    let xy = x * y;
-    let xz = x * z;
-    let yz = y * z;
-    let x2 = x * x;
-    let y2 = y * y;
-    let z2 = z * z;
+    let sh = sh4(vec3<f32>(dirs[3u * r], dirs[3u * r + 1u], dirs[3u * r + 2u]));
     let o = i * cin + p.geo;
-    col_in[o] = 0.28209479177387814;
-    col_in[o + 1u] = -0.48860251190291987 * y;
-    col_in[o + 2u] = 0.48860251190291987 * z;
-    col_in[o + 3u] = -0.48860251190291987 * x;
-    col_in[o + 4u] = 1.0925484305920792 * xy;
-    col_in[o + 5u] = -1.0925484305920792 * yz;
-    col_in[o + 6u] = 0.94617469575755997 * z2 - 0.31539156525251999;
-    col_in[o + 7u] = -1.0925484305920792 * xz;
-    col_in[o + 8u] = 0.54627421529603959 * (x2 - y2);
-    col_in[o + 9u] = 0.59004358992664352 * y * (-3.0 * x2 + y2);
-    col_in[o + 10u] = 2.8906114426405538 * xy * z;
-    col_in[o + 11u] = 0.45704579946446572 * y * (1.0 - 5.0 * z2);
-    col_in[o + 12u] = 0.3731763325901154 * z * (5.0 * z2 - 3.0);
-    col_in[o + 13u] = 0.45704579946446572 * x * (1.0 - 5.0 * z2);
-    col_in[o + 14u] = 1.4453057213202769 * z * (x2 - y2);
-    col_in[o + 15u] = 0.59004358992664352 * x * (-x2 + 3.0 * y2);
+    for (var k = 0u; k < 16u; k++) {
+        col_in[o + k] = sh[k];
+    }
 }

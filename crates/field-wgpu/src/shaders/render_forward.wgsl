@@ -1,7 +1,7 @@
 // Volume rendering forward (`render::render_forward`), one invocation per
-// ray walking its samples front to back: τ_i = σ_i δ_i, T_i = exp(-Σ_{j<i}
-// τ_j), α_i = -expm1(-τ_i), w_i = T_i α_i; colour Σ w c + (1 - Σ w) bg,
-// depth Σ w t, accumulation Σ w.
+// ray walking its samples front to back (`composite.wgsl`, prepended),
+// writing each sample's weight and the ray's colour, depth and
+// accumulation.
 
 struct Params {
     rays: u32,
@@ -30,25 +30,15 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         return;
     }
     let n = p.samples;
-    var cum = 0.0;
-    var c = vec3<f32>(0.0);
-    var depth = 0.0;
-    var acc = 0.0;
+    var ray = composite_new();
     for (var i = 0u; i < n; i++) {
         let j = r * n + i;
-        let tau = sigma[j] * delta[j];
-        let w = exp(-cum) * -expm1(-tau);
-        weights[j] = w;
-        c += w * vec3<f32>(rgb[3u * j], rgb[3u * j + 1u], rgb[3u * j + 2u]);
-        depth += w * t[j];
-        acc += w;
-        cum += tau;
+        weights[j] = composite_add(&ray, sigma[j], delta[j], t[j], vec3<f32>(rgb[3u * j], rgb[3u * j + 1u], rgb[3u * j + 2u]));
     }
-    let rest = 1.0 - acc;
-    c += rest * vec3<f32>(p.bg_r, p.bg_g, p.bg_b);
+    let c = composite_rgb(ray, vec3<f32>(p.bg_r, p.bg_g, p.bg_b));
     out[5u * r] = c.x;
     out[5u * r + 1u] = c.y;
     out[5u * r + 2u] = c.z;
-    out[5u * r + 3u] = depth;
-    out[5u * r + 4u] = acc;
+    out[5u * r + 3u] = ray.depth;
+    out[5u * r + 4u] = ray.acc;
 }

@@ -42,7 +42,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let d = vec3<f32>(dirs[3u * r], dirs[3u * r + 1u], dirs[3u * r + 2u]);
     let k = select(i, id, p.per_sample != 0u);
     let ti = t_bins[k];
-    let c = to_spherical(vec3<f32>(o.x + d.x * ti, o.y + d.y * ti, o.z + d.z * ti));
+    let c = to_spherical(ray_point(o, d, ti));
     coords[3u * id] = c.x;
     coords[3u * id + 1u] = c.y;
     coords[3u * id + 2u] = c.z;

@@ -61,6 +61,11 @@ fn asin_acc(x: f32) -> f32 {
     return select(r, -r, x < 0.0);
 }
 
+// The point at distance t along the ray (o, d), per component as the CPU.
+fn ray_point(o: vec3<f32>, d: vec3<f32>, t: f32) -> vec3<f32> {
+    return vec3<f32>(o.x + d.x * t, o.y + d.y * t, o.z + d.z * t);
+}
+
 fn to_spherical(p: vec3<f32>) -> vec3<f32> {
     let r2 = p.x * p.x + p.y * p.y + p.z * p.z;
     if r2 <= 0.0 {
