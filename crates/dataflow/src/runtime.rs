@@ -420,3 +420,90 @@ pub fn run_embedded(stages: Vec<Box<dyn Stage>>, recorder: Option<RecorderSetup>
         None => Ok(summary),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use newton_msgs::topics::INGEST_FRAMES;
+    use std::sync::atomic::AtomicUsize;
+
+    /// A source of `left` steps, 20 ms of stamps apart.
+    struct Ticks {
+        left: u64,
+        stamp: u64,
+    }
+
+    impl Stage for Ticks {
+        fn name(&self) -> &str {
+            "ingest"
+        }
+        fn inputs(&self) -> Vec<newton_msgs::Topic> {
+            vec![]
+        }
+        fn outputs(&self) -> Vec<newton_msgs::Topic> {
+            vec![INGEST_FRAMES]
+        }
+        fn produce(&mut self, out: &mut Outbox) -> Result<Produced> {
+            if self.left == 0 {
+                return Ok(Produced::Exhausted);
+            }
+            self.left -= 1;
+            self.stamp += 20_000_000;
+            out.set_clock(self.stamp);
+            out.emit(INGEST_FRAMES, |h| pb::RgbdFrame { header: Some(h), ..Default::default() })?;
+            Ok(Produced::Step)
+        }
+    }
+
+    /// Counts its steps without input.
+    struct Idler {
+        inputs: usize,
+        idle_steps: Arc<AtomicUsize>,
+    }
+
+    impl Stage for Idler {
+        fn name(&self) -> &str {
+            "tracker"
+        }
+        fn inputs(&self) -> Vec<newton_msgs::Topic> {
+            vec![INGEST_FRAMES]
+        }
+        fn outputs(&self) -> Vec<newton_msgs::Topic> {
+            vec![]
+        }
+        fn on_message(&mut self, _msg: &Envelope, _out: &mut Outbox) -> Result<()> {
+            self.inputs += 1;
+            Ok(())
+        }
+        fn end_step(&mut self, _out: &mut Outbox) -> Result<()> {
+            if std::mem::take(&mut self.inputs) == 0 {
+                self.idle_steps.fetch_add(1, Ordering::Relaxed);
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            Ok(())
+        }
+        fn works_while_idle(&self) -> bool {
+            true
+        }
+    }
+
+    fn idle_steps(mode: RunMode) -> usize {
+        let idle = Arc::new(AtomicUsize::new(0));
+        let ctx = RunContext {
+            run: RunConfig { name: format!("idle-{}", mode.as_str()), mode, seed: 0, window: 4, live_speed: 1.0 },
+            bus: BusConfig::default(),
+            participants: vec!["ingest".into(), "tracker".into()],
+            stop: Arc::new(AtomicBool::new(false)),
+            progress: Arc::new(AtomicU64::new(0)),
+        };
+        let stages: Vec<Box<dyn Stage>> = vec![Box::new(Ticks { left: 10, stamp: 0 }), Box::new(Idler { inputs: 0, idle_steps: idle.clone() })];
+        run_embedded(stages, None, &ctx).expect("the run completes");
+        idle.load(Ordering::Relaxed)
+    }
+
+    #[test]
+    fn a_stage_that_works_while_idle_takes_empty_steps_in_live_mode_only() {
+        assert!(idle_steps(RunMode::Live) > 10, "the 200 ms of a paced live stream leave time for idle steps");
+        assert_eq!(idle_steps(RunMode::Lockstep), 0);
+    }
+}

@@ -28,7 +28,6 @@ use newton_field::occupancy::RES;
 use newton_field::sampler::{SamplerConfig, Spacing};
 use newton_field::sphere::to_spherical;
 use newton_field::{AdamConfig, Field, FieldConfig, OccupancyGrid, ProposalConfig, Rendered};
-use newton_field_wgpu::march::traffic_saved_per_sample;
 use newton_field_wgpu::WgpuField;
 
 fn config(proposal: bool) -> FieldConfig {
@@ -201,36 +200,4 @@ fn wgpu_fused_march_opaque_rays_match_unfused_and_cpu() {
     let seed = common::seed("wgpu_fused_march_opaque_rays_match_unfused_and_cpu");
     // σ about e^6 = 400: rays become opaque within a few samples.
     check("opaque", seed, false, 7.0);
-}
-
-/// Render time of both paths, warm, side by side (on lavapipe this times
-/// the CPU driver, not a GPU).
-#[test]
-fn wgpu_fused_march_timing() {
-    let seed = common::seed("wgpu_fused_march_timing");
-    for proposal in [false, true] {
-        let field = field(seed, proposal, 0.0);
-        let sampler = SamplerConfig { near: 0.2, far: 6.0, samples: 32, proposal_samples: 48, spacing: Spacing::Disparity, ..Default::default() };
-        let (o, d) = rays(seed, 4096, false);
-        let mut wf = WgpuField::new(common::gpu(), &field, AdamConfig::default()).unwrap();
-        let device = wf.gpu.describe();
-        let time = |wf: &mut WgpuField, march: bool| {
-            wf.set_fused_march(march);
-            wf.render(&o, &d, &sampler, [0.0; 3], None).unwrap();
-            let t0 = std::time::Instant::now();
-            let reps = 3;
-            for _ in 0..reps {
-                wf.render(&o, &d, &sampler, [0.0; 3], None).unwrap();
-            }
-            t0.elapsed() / reps
-        };
-        let (tu, tm) = (time(&mut wf, false), time(&mut wf, true));
-        eprintln!(
-            "render of {} rays × {} samples (proposal: {proposal}) on {device} (warm, mean of 3): unfused {tu:?}, fused march {tm:?}, unfused / march = {:.2}; storage traffic saved {} bytes per sample",
-            o.len(),
-            sampler.samples,
-            tu.as_secs_f64() / tm.as_secs_f64(),
-            traffic_saved_per_sample(&field.density.layout, &field.color.layout, field.config.geo_features)
-        );
-    }
 }

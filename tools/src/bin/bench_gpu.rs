@@ -196,7 +196,10 @@ struct Row {
     /// the GPU training figures until sampling moves to the device.
     host_sampling: f64,
     cpu_train: Option<f64>,
+    /// The fused ray march (the default).
     gpu_render: f64,
+    /// The unfused kernels (encoding, MLPs and compositing apart), side by side.
+    gpu_render_unfused: f64,
     cpu_render: Option<f64>,
     per: PerSample,
 }
@@ -260,8 +263,11 @@ fn bench(args: &Args, gpu: &Gpu, name: &str, gen: &Generator, views: &[TrainView
     }
     let bg = cfg.pass.loss.background.map(|v| v as f32);
     let gpu_render = rate(secs, || Ok(wf.render(&origins, &dirs, &cfg.pass.sampler, bg, None)?.rays.len()))?;
+    wf.set_fused_march(false);
+    let gpu_render_unfused = rate(secs, || Ok(wf.render(&origins, &dirs, &cfg.pass.sampler, bg, None)?.rays.len()))?;
+    wf.set_fused_march(true);
     let cpu_render = if args.no_cpu { None } else { Some(rate(secs, || Ok(black_box(field.render(&one.origins, &one.dirs, &cfg.pass.sampler, bg, cfg.pass.chunk_rays)).len()))?) };
-    Ok(Row { name: label, samples_per_ray: cfg.pass.sampler.samples, gpu_train, gpu_train_backend, host_sampling, cpu_train, gpu_render, cpu_render, per: per_sample(&cfg) })
+    Ok(Row { name: label, samples_per_ray: cfg.pass.sampler.samples, gpu_train, gpu_train_backend, host_sampling, cpu_train, gpu_render, gpu_render_unfused, cpu_render, per: per_sample(&cfg) })
 }
 
 fn main() -> Result<()> {
@@ -290,11 +296,11 @@ fn main() -> Result<()> {
     }
     let opt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3e}"));
     let ratio = |a: f64, b: Option<f64>| b.map_or("-".to_string(), |b| format!("{:.2}x", a / b));
-    println!("| profile | samples/ray | GPU train samples/s (device-resident) | GPU train samples/s (Backend, host sync) | host sampling alone, samples/s | CPU train samples/s | GPU/CPU train | GPU render rays/s | CPU render rays/s | GPU/CPU render |");
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("| profile | samples/ray | GPU train samples/s (device-resident) | GPU train samples/s (Backend, host sync) | host sampling alone, samples/s | CPU train samples/s | GPU/CPU train | GPU render rays/s | GPU render rays/s, unfused | CPU render rays/s | GPU/CPU render |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     for r in &rows {
         println!(
-            "| {} | {} | {:.3e} | {:.3e} | {:.3e} | {} | {} | {:.3e} | {} | {} |",
+            "| {} | {} | {:.3e} | {:.3e} | {:.3e} | {} | {} | {:.3e} | {:.3e} | {} | {} |",
             r.name,
             r.samples_per_ray,
             r.gpu_train,
@@ -303,6 +309,7 @@ fn main() -> Result<()> {
             opt(r.cpu_train),
             ratio(r.gpu_train, r.cpu_train),
             r.gpu_render,
+            r.gpu_render_unfused,
             opt(r.cpu_render),
             ratio(r.gpu_render, r.cpu_render)
         );
