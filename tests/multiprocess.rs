@@ -229,7 +229,7 @@ fn a_python_caller_renders_a_pose_through_the_query_api() {
     assert!(mean > 5.0 && mean < 250.0, "a render, not a blank image: {answer}");
     assert!(answer["refused"].as_str().unwrap_or_default().contains("0x96"), "{answer}");
     assert!(!answer["snapshot_models"].as_array().unwrap().is_empty(), "the trainer answers with its snapshots: {answer}");
-    assert!(!answer["fresh_models"].as_array().map_or(true, |m| m.is_empty()), "a fresh render: {answer}");
+    assert!(answer["fresh_models"].as_array().is_some_and(|m| !m.is_empty()), "a fresh render: {answer}");
     let mut run = run;
     let status = run.0.wait().unwrap();
     assert!(status.success(), "the run failed");
