@@ -26,6 +26,12 @@
 //! steps of `iterations_per_step` iterations whenever no input is waiting
 //! ([`Stage::works_while_idle`]); their watermarks are recorded, so replay
 //! takes the same steps and trains exactly as often.
+//!
+//! Fields train on `backend = "cpu"` or `"wgpu"` (one device per stage, a
+//! backend per model; `gpu_path = "fast"` takes the GPU's atomic path in
+//! live mode). Between steps the stage answers queries on
+//! `newton-query/<run>/trainer[.k]` with the current snapshot of every
+//! model it trains (the renderer's `fresh` renders ask for them).
 
 pub mod model;
 pub mod schedule;
