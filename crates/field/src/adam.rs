@@ -18,6 +18,7 @@
 //! `decay_steps` iterations (nerfstudio's `ExponentialDecayScheduler`
 //! without warm-up), then stays at `lr_final`.
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::encoding::{GridLayout, Touched};
@@ -94,20 +95,34 @@ struct TableState<'a, T> {
 }
 
 /// The lazy update of the touched rows of one table; `corrected(k)` is the
-/// bias-corrected learning rate of a row's `k`-th update.
+/// bias-corrected learning rate of a row's `k`-th update. Levels own
+/// disjoint rows, so they update in parallel (every value's update is its
+/// own: the bits do not depend on the threads).
 #[allow(clippy::too_many_arguments)]
-fn update_table<T: Real>(grid: &GridLayout, table: &mut [T], grad: &[T], touched: &[Touched], state: TableState<T>, b1: T, b2: T, eps: T, corrected: impl Fn(u64) -> f64) {
+fn update_table<T: Real>(grid: &GridLayout, table: &mut [T], grad: &[T], touched: &[Touched], state: TableState<T>, b1: T, b2: T, eps: T, corrected: impl Fn(u64) -> f64 + Sync) {
     let f = grid.config.features;
+    // One task per level: its slices of the table, moments, steps and gradient.
+    let mut tasks = Vec::with_capacity(grid.levels.len());
+    let (mut table, mut m, mut v, mut steps, mut grad) = (table, state.m, state.v, state.row_steps, grad);
     for (level, touched) in grid.levels.iter().zip(touched) {
+        let (t, t_rest) = std::mem::take(&mut table).split_at_mut(level.rows * f);
+        let (mm, m_rest) = std::mem::take(&mut m).split_at_mut(level.rows * f);
+        let (vv, v_rest) = std::mem::take(&mut v).split_at_mut(level.rows * f);
+        let (st, st_rest) = std::mem::take(&mut steps).split_at_mut(level.rows);
+        let (g, g_rest) = grad.split_at(level.rows * f);
+        tasks.push((t, mm, vv, st, g, touched));
+        (table, m, v, steps, grad) = (t_rest, m_rest, v_rest, st_rest, g_rest);
+    }
+    tasks.into_par_iter().for_each(|(table, m, v, steps, grad, touched)| {
         for &r in &touched.rows {
-            let row = level.offset + r as usize;
-            state.row_steps[row] += 1;
-            let lr_row = T::from_f64(corrected(state.row_steps[row] as u64));
+            let row = r as usize;
+            steps[row] += 1;
+            let lr_row = T::from_f64(corrected(steps[row] as u64));
             for j in row * f..(row + 1) * f {
-                update(&mut table[j], &mut state.m[j], &mut state.v[j], grad[j], b1, b2, lr_row, eps);
+                update(&mut table[j], &mut m[j], &mut v[j], grad[j], b1, b2, lr_row, eps);
             }
         }
-    }
+    });
 }
 
 /// The dense update of an MLP.

@@ -11,7 +11,9 @@
 //! call.
 
 use crate::adam::Adam;
-use crate::field::{Field, FieldGrads, LossStats, PassConfig, Rays, Rendered};
+use std::time::Instant;
+
+use crate::field::{Field, FieldGrads, LossStats, PassConfig, Phase, PhaseTimes, Rays, Rendered};
 use crate::occupancy::{OccupancyGrid, OccupancyTracker};
 use crate::FieldError;
 
@@ -65,6 +67,37 @@ pub struct CpuBackend {
 impl CpuBackend {
     pub fn new() -> CpuBackend {
         CpuBackend::default()
+    }
+}
+
+impl CpuBackend {
+    /// [`Backend::train_step`] with the wall time of each phase added to
+    /// `times` (a profile: the same bits as the untimed step).
+    #[allow(clippy::too_many_arguments)]
+    pub fn train_step_timed(
+        &mut self,
+        field: &mut Field<f32>,
+        adam: &mut Adam<f32>,
+        rays: &Rays<f32>,
+        pass: &PassConfig,
+        jitter: Option<(u64, u64)>,
+        occupancy: Option<&mut OccupancyTracker>,
+        times: &mut PhaseTimes,
+    ) -> Result<LossStats, FieldError> {
+        let grads = match &mut self.grads {
+            Some(g) if g.matches(field) => g,
+            slot => slot.insert(FieldGrads::new(field)),
+        };
+        let stats = field.loss_and_grad_timed(rays, pass, jitter, grads, Some(times))?;
+        let t = Instant::now();
+        if let Some(o) = occupancy {
+            o.update(&grads.cell_max);
+        }
+        times.add(Phase::OccupancyUpdate, t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        adam.step(field, grads);
+        times.add(Phase::Adam, t.elapsed().as_secs_f64());
+        Ok(stats)
     }
 }
 

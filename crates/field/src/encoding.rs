@@ -86,8 +86,8 @@ pub struct Corners<T> {
     pub weights: [T; 8],
 }
 
-const PRIME_Y: u32 = 2_654_435_761;
-const PRIME_Z: u32 = 805_459_861;
+pub(crate) const PRIME_Y: u32 = 2_654_435_761;
+pub(crate) const PRIME_Z: u32 = 805_459_861;
 
 /// The table layout of a [`GridConfig`].
 #[derive(Debug, Clone, PartialEq)]
@@ -162,6 +162,16 @@ impl GridLayout {
     /// level (each level's table stays in cache). Same values as
     /// [`GridLayout::encode`].
     pub fn encode_batch<T: Real>(&self, table: &[T], xs: &[[T; 3]], out: &mut [T]) {
+        #[cfg(target_arch = "x86_64")]
+        if let (true, Some(table), Some(xs), Some(out)) = (self.config.features == 2 && has_avx2_fma(), as_f32(table), as_f32(xs), as_f32_mut(out)) {
+            let e = self.output_dim();
+            for (l, level) in self.levels.iter().enumerate() {
+                let lt = &table[level.offset * 2..(level.offset + level.rows) * 2];
+                // SAFETY: the CPU has AVX2 and FMA (checked above).
+                unsafe { crate::encoding_avx2::encode_level(level, l, lt, xs, out, e) };
+            }
+            return;
+        }
         #[cfg(target_arch = "x86_64")]
         if has_avx2_fma() {
             // SAFETY: the CPU has the features this is compiled for.
@@ -247,6 +257,12 @@ impl GridLayout {
     /// (same values and touch order as calling it point by point).
     pub fn backward_level_batch<T: Real>(&self, l: usize, xs: &[[T; 3]], d_enc: &[T], stride: usize, grad: &mut [T], touched: &mut Touched) {
         #[cfg(target_arch = "x86_64")]
+        if let (true, Some(xs), Some(d_enc), Some(grad)) = (self.config.features == 2 && has_avx2_fma(), as_f32(xs), as_f32(d_enc), as_f32_mut(grad)) {
+            // SAFETY: the CPU has AVX2 and FMA (checked above).
+            unsafe { crate::encoding_avx2::backward_level(&self.levels[l], l, xs, d_enc, stride, grad, touched) };
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
         if has_avx2_fma() {
             // SAFETY: the CPU has the features this is compiled for.
             unsafe { self.backward_level_batch_avx2(l, xs, d_enc, stride, grad, touched) };
@@ -304,6 +320,41 @@ impl GridLayout {
             s0 += BLOCK;
         }
     }
+}
+
+/// `v` seen as `f32` values when `T` is `f32` (for the kernels written for
+/// `f32`), else `None`. `V` is `T` or `[T; 3]`.
+#[inline(always)]
+fn as_f32<T: Real, V: Elem<T>>(v: &[V]) -> Option<&[V::F32]> {
+    if std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() {
+        // SAFETY: `T` is `f32`, so `V` and `V::F32` are the same type.
+        Some(unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<V::F32>(), v.len()) })
+    } else {
+        None
+    }
+}
+
+/// [`as_f32`] for a mutable slice.
+#[inline(always)]
+fn as_f32_mut<T: Real, V: Elem<T>>(v: &mut [V]) -> Option<&mut [V::F32]> {
+    if std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() {
+        // SAFETY: `T` is `f32`, so `V` and `V::F32` are the same type.
+        Some(unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr().cast::<V::F32>(), v.len()) })
+    } else {
+        None
+    }
+}
+
+/// A slice element built from `T`: `T` itself or a point `[T; 3]`, with
+/// its `f32` counterpart.
+trait Elem<T> {
+    type F32;
+}
+impl<T: Real> Elem<T> for T {
+    type F32 = f32;
+}
+impl<T: Real> Elem<T> for [T; 3] {
+    type F32 = [f32; 3];
 }
 
 /// Samples per block of the vectorised corner computation.
@@ -553,5 +604,38 @@ mod tests {
         assert!(checked > 20);
         eprintln!("gradcheck hash encoding: worst relative error {worst:e}");
         assert!(worst < TOLERANCE, "worst relative error {worst:e}");
+    }
+
+    /// The AVX2 kernels (f32, two features) give the portable code's bits,
+    /// forward and backward, with the same touch order: on dense and hashed
+    /// levels, at the edges of the unit cube (θ = 0 and just below 1), with
+    /// NaN and out-of-range points, and with a short last block.
+    #[test]
+    fn avx2_kernels_give_the_portable_bits() {
+        if !has_avx2_fma() {
+            eprintln!("no AVX2+FMA here: nothing to compare");
+            return;
+        }
+        let g = GridLayout::new(&GridConfig { levels: 6, features: 2, log2_table: 11, base_resolution: 3, top_resolution: 90 }).unwrap();
+        assert!(g.levels.iter().any(|l| l.dense) && g.levels.iter().any(|l| !l.dense));
+        let table: Vec<f32> = random_table(g.param_count(), 11).iter().map(|&v| v as f32).collect();
+        let mut points: Vec<[f32; 3]> = (0..203).map(|i| [0, 1, 2].map(|d| uniform(12, Stream::Init, i, d, 0) as f32)).collect();
+        points.extend([[0.0, 0.0, 0.0], [1.0 - f32::EPSILON, 1.0, 1.0], [f32::NAN, 0.5, 0.5], [-0.2, 1.7, 0.5], [0.999_999, 0.5, 1e-9]]);
+        let e = g.output_dim();
+        let mut fast = vec![0f32; points.len() * e];
+        let mut portable = vec![0f32; points.len() * e];
+        g.encode_batch(&table, &points, &mut fast);
+        g.encode_batch_any(&table, &points, &mut portable);
+        assert_eq!(fast.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), portable.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+        let d_enc: Vec<f32> = (0..points.len() * e).map(|i| uniform(13, Stream::Init, i as u64, 0, 0) as f32 - 0.5).collect();
+        for (l, level) in g.levels.iter().enumerate() {
+            let rows = level.offset * 2..(level.offset + level.rows) * 2;
+            let (mut ga, mut gb) = (vec![0f32; rows.len()], vec![0f32; rows.len()]);
+            let (mut ta, mut tb) = (Touched::new(level.rows), Touched::new(level.rows));
+            g.backward_level_batch(l, &points, &d_enc, e, &mut ga, &mut ta);
+            g.backward_level_batch_any(l, &points, &d_enc, e, &mut gb, &mut tb);
+            assert_eq!(ta.rows, tb.rows, "level {l}");
+            assert_eq!(ga.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), gb.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "level {l}");
+        }
     }
 }

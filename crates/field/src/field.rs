@@ -354,6 +354,129 @@ struct Work<T> {
     p_d_sigma: Vec<T>,
     cdf: Vec<T>,
     scratch: Vec<T>,
+    /// Phase timing of a profiled pass (off otherwise).
+    clock: PhaseClock,
+}
+
+/// Where a training iteration spends its time, in the order a pass runs
+/// them ([`Field::loss_and_grad_timed`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Phase {
+    /// Drawing the batch's rays from the training views (the caller's).
+    Rays,
+    /// Bins along the rays: even (jittered) ones, and the field's drawn
+    /// from the proposal's weights.
+    Sampling,
+    /// Points along the rays to `(θ, φ, u)`.
+    Spherical,
+    /// The proposal network's densities and weights.
+    Proposal,
+    /// The field's hash encoding.
+    EncodingForward,
+    /// Density and colour MLPs (and the SH of the view directions).
+    MlpForward,
+    /// Volume rendering, the losses and their backward to σ and colour.
+    Render,
+    /// Colour and density MLPs backward, to the encoding's gradient.
+    MlpBackward,
+    /// The proposal loss and the proposal network's backward.
+    ProposalBackward,
+    /// Per-chunk largest weight per occupancy cell.
+    OccupancyStatistic,
+    /// Summing the chunks' gradients and losses in chunk order.
+    Reduction,
+    /// Scattering the encoding gradient into the table rows (field and
+    /// proposal), level by level.
+    TableBackward,
+    /// Folding the cell maxima into the occupancy grid (the backend's).
+    OccupancyUpdate,
+    /// The optimiser step (the backend's).
+    Adam,
+}
+
+impl Phase {
+    pub const ALL: [Phase; 14] = [
+        Phase::Rays,
+        Phase::Sampling,
+        Phase::Spherical,
+        Phase::Proposal,
+        Phase::EncodingForward,
+        Phase::MlpForward,
+        Phase::Render,
+        Phase::MlpBackward,
+        Phase::ProposalBackward,
+        Phase::OccupancyStatistic,
+        Phase::Reduction,
+        Phase::TableBackward,
+        Phase::OccupancyUpdate,
+        Phase::Adam,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Phase::Rays => "ray generation",
+            Phase::Sampling => "sampling (bins, PDF draws)",
+            Phase::Spherical => "spherical mapping",
+            Phase::Proposal => "proposal forward",
+            Phase::EncodingForward => "encoding forward",
+            Phase::MlpForward => "MLP forward",
+            Phase::Render => "compositing, losses, their backward",
+            Phase::MlpBackward => "MLP backward",
+            Phase::ProposalBackward => "proposal backward",
+            Phase::OccupancyStatistic => "occupancy statistic",
+            Phase::Reduction => "chunk reduction",
+            Phase::TableBackward => "table-gradient accumulation",
+            Phase::OccupancyUpdate => "occupancy update",
+            Phase::Adam => "Adam",
+        }
+    }
+}
+
+/// Wall-clock seconds per [`Phase`] of one or more passes. The phases
+/// inside the parallel chunk loop share its wall time in proportion to
+/// the thread time each took.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PhaseTimes {
+    pub seconds: [f64; Phase::ALL.len()],
+}
+
+impl PhaseTimes {
+    pub fn get(&self, phase: Phase) -> f64 {
+        self.seconds[phase as usize]
+    }
+
+    pub fn total(&self) -> f64 {
+        self.seconds.iter().sum()
+    }
+
+    /// Adds `seconds` to `phase`.
+    pub fn add(&mut self, phase: Phase, seconds: f64) {
+        self.seconds[phase as usize] += seconds;
+    }
+}
+
+/// Thread time per phase within one chunk; a no-op unless started.
+#[derive(Debug, Default)]
+struct PhaseClock {
+    last: Option<std::time::Instant>,
+    seconds: [f64; Phase::ALL.len()],
+}
+
+impl PhaseClock {
+    fn start(&mut self, on: bool) {
+        self.seconds = [0.0; Phase::ALL.len()];
+        self.last = on.then(std::time::Instant::now);
+    }
+
+    /// Charges the time since the last lap to `phase`.
+    #[inline(always)]
+    fn lap(&mut self, phase: Phase) {
+        if let Some(t) = self.last {
+            let now = std::time::Instant::now();
+            self.seconds[phase as usize] += (now - t).as_secs_f64();
+            self.last = Some(now);
+        }
+    }
 }
 
 /// What a chunk contributes to the batch.
@@ -367,6 +490,8 @@ struct ChunkOut<T> {
     d_proposal: Vec<T>,
     /// (occupancy cell, largest sample weight in it).
     cells: Vec<(u16, T)>,
+    /// Thread seconds per phase (zeros unless timed).
+    seconds: [f64; Phase::ALL.len()],
 }
 
 /// A chunk's slices of the batch-wide buffers the table backward reads.
@@ -485,6 +610,7 @@ impl<T: Real> Field<T> {
         let cin = g + SH_DIM;
         ws.enc.resize(s * e, T::ZERO);
         self.grid.encode_batch(&self.table, coords, &mut ws.enc);
+        ws.clock.lap(Phase::EncodingForward);
         self.density.forward(&ws.enc, s, &mut ws.dens);
         let raw = ws.dens.output();
         ws.sigma.clear();
@@ -505,6 +631,7 @@ impl<T: Real> Field<T> {
             }
         }
         self.color.forward(&ws.col_in, s, &mut ws.col);
+        ws.clock.lap(Phase::MlpForward);
     }
 
     /// Samples rays `first_ray..` of a chunk: the field's bins
@@ -545,9 +672,14 @@ impl<T: Real> Field<T> {
                 let edges = j * (m + 1)..(j + 1) * (m + 1);
                 sampler.bins_n(m, key(j), &mut ws.p_s_edges[edges.clone()], &mut ws.p_t_edges[edges.clone()]);
                 midpoints(&ws.p_t_edges[edges], &mut ws.p_t_mid[j * m..(j + 1) * m], &mut ws.p_delta[j * m..(j + 1) * m]);
+            }
+            ws.clock.lap(Phase::Sampling);
+            for j in 0..r {
                 along_ray(origins[j], dirs[j], &ws.p_t_mid[j * m..(j + 1) * m], &mut ws.p_coords[j * m..(j + 1) * m]);
             }
+            ws.clock.lap(Phase::Spherical);
             evaluated = self.proposal_sigma(prop, occupancy, ws);
+            ws.clock.lap(Phase::Proposal);
             ws.p_weights.resize(r * m, T::ZERO);
             let padding = T::from_f64(sampler.histogram_padding);
             for j in 0..r {
@@ -568,9 +700,13 @@ impl<T: Real> Field<T> {
         ws.ray_of.clear();
         for j in 0..r {
             midpoints(&ws.t_edges[j * (n + 1)..(j + 1) * (n + 1)], &mut ws.t_mid[j * n..(j + 1) * n], &mut ws.delta[j * n..(j + 1) * n]);
-            along_ray(origins[j], dirs[j], &ws.t_mid[j * n..(j + 1) * n], &mut ws.coords[j * n..(j + 1) * n]);
             ws.ray_of.extend(std::iter::repeat_n(j as u32, n));
         }
+        ws.clock.lap(Phase::Sampling);
+        for j in 0..r {
+            along_ray(origins[j], dirs[j], &ws.t_mid[j * n..(j + 1) * n], &mut ws.coords[j * n..(j + 1) * n]);
+        }
+        ws.clock.lap(Phase::Spherical);
         evaluated
     }
 
@@ -720,6 +856,21 @@ impl<T: Real> Field<T> {
     /// `jitter`: `Some((seed, iteration))` for stratified samples keyed by
     /// `(seed, iteration, ray index)`, `None` for even ones.
     pub fn loss_and_grad(&self, rays: &Rays<T>, pass: &PassConfig, jitter: Option<(u64, u64)>, grads: &mut FieldGrads<T>) -> Result<LossStats, FieldError> {
+        self.loss_and_grad_timed(rays, pass, jitter, grads, None)
+    }
+
+    /// [`Field::loss_and_grad`], adding the wall time of each [`Phase`] to
+    /// `times` when given (a profile; the results are the same bits).
+    pub fn loss_and_grad_timed(
+        &self,
+        rays: &Rays<T>,
+        pass: &PassConfig,
+        jitter: Option<(u64, u64)>,
+        grads: &mut FieldGrads<T>,
+        mut times: Option<&mut PhaseTimes>,
+    ) -> Result<LossStats, FieldError> {
+        let timed = times.is_some();
+        let wall = std::time::Instant::now();
         pass.sampler.validate()?;
         let b = rays.len();
         if b == 0 || rays.dirs.len() != b || rays.rgb.len() != b || rays.depth.len() != b {
@@ -787,6 +938,7 @@ impl<T: Real> Field<T> {
                 let slot = rayon::current_thread_index().unwrap_or(0) % work.len();
                 let mut guard = work[slot].lock().unwrap_or_else(|poisoned| poisoned.into_inner());
                 let ws: &mut Work<T> = &mut guard;
+                ws.clock.start(timed);
                 let r0 = c * chunk;
                 let r1 = (r0 + chunk).min(b);
                 let s = (r1 - r0) * n;
@@ -832,6 +984,7 @@ impl<T: Real> Field<T> {
                         );
                     }
                 }
+                ws.clock.lap(Phase::Render);
                 let g = self.config.geo_features;
                 let dout = 1 + g;
                 let cin = g + SH_DIM;
@@ -849,6 +1002,7 @@ impl<T: Real> Field<T> {
                 let mut d_density = vec![T::ZERO; self.density.params.len()];
                 self.density.backward(&ws.enc, s, &mut ws.dens, &ws.d_raw, Some(&mut buf.d_enc[..s * e]), &mut d_density);
                 buf.coords[..s].copy_from_slice(&ws.coords[..s]);
+                ws.clock.lap(Phase::MlpBackward);
                 let (prop, d_proposal) = match &self.proposal {
                     Some(p) => {
                         let sp = (r1 - r0) * m;
@@ -858,10 +1012,27 @@ impl<T: Real> Field<T> {
                     }
                     None => (0.0, Vec::new()),
                 };
+                ws.clock.lap(Phase::ProposalBackward);
                 let cells = chunk_cell_max(ws, s);
-                ChunkOut { rgb_sq, depth_abs, dist, d_density, d_color, prop, d_proposal, cells }
+                ws.clock.lap(Phase::OccupancyStatistic);
+                ChunkOut { rgb_sq, depth_abs, dist, d_density, d_color, prop, d_proposal, cells, seconds: ws.clock.seconds }
             })
             .collect();
+        if let Some(t) = times.as_deref_mut() {
+            // The chunk loop's wall time, shared by thread time.
+            let region = wall.elapsed().as_secs_f64();
+            let mut thread = [0.0; Phase::ALL.len()];
+            for o in &outs {
+                for (a, &v) in thread.iter_mut().zip(&o.seconds) {
+                    *a += v;
+                }
+            }
+            let sum: f64 = thread.iter().sum();
+            for (a, &v) in t.seconds.iter_mut().zip(&thread) {
+                *a += if sum > 0.0 { region * v / sum } else { 0.0 };
+            }
+        }
+        let reduction = std::time::Instant::now();
 
         // Fixed-order reduction of the chunks.
         let (mut rgb_sq, mut depth_abs, mut dist, mut prop) = (0.0, 0.0, 0.0, 0.0);
@@ -886,6 +1057,10 @@ impl<T: Real> Field<T> {
             }
         }
 
+        let table_backward = std::time::Instant::now();
+        if let Some(t) = times.as_deref_mut() {
+            t.seconds[Phase::Reduction as usize] += (table_backward - reduction).as_secs_f64();
+        }
         // Table gradients: one task per level (of the field's grid and the
         // proposal's), samples in batch order.
         type LevelTask<'a, T> = (&'a GridLayout, usize, &'a [[T; 3]], &'a [T], usize, &'a mut [T], &'a mut Touched);
@@ -899,6 +1074,9 @@ impl<T: Real> Field<T> {
         grads.coords = coords;
         grads.p_d_enc = p_d_enc;
         grads.p_coords = p_coords;
+        if let Some(t) = times {
+            t.seconds[Phase::TableBackward as usize] += table_backward.elapsed().as_secs_f64();
+        }
 
         let rgb_mse = rgb_sq / (3.0 * b as f64);
         let depth_l1 = if depth_rays > 0 { depth_abs / depth_rays as f64 } else { 0.0 };

@@ -25,6 +25,8 @@ pub mod adam;
 pub mod backend;
 pub mod check;
 pub mod encoding;
+#[cfg(target_arch = "x86_64")]
+mod encoding_avx2;
 pub mod field;
 pub mod loss;
 pub mod mlp;
@@ -43,7 +45,7 @@ pub mod train;
 pub use adam::{Adam, AdamConfig};
 pub use backend::{Backend, BackendKind, CpuBackend};
 pub use encoding::{GridConfig, GridLayout};
-pub use field::{Field, FieldConfig, FieldGrads, LossStats, PassConfig, Rays, Rendered};
+pub use field::{Field, FieldConfig, FieldGrads, LossStats, PassConfig, Phase, PhaseTimes, Rays, Rendered};
 pub use loss::LossConfig;
 pub use occupancy::{OccupancyConfig, OccupancyGrid, OccupancyTracker};
 pub use propagate::propagate;

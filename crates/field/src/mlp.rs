@@ -104,47 +104,39 @@ unsafe fn gemm_avx2<T: Real>(x: &[T], n: usize, k: usize, a: &[T], m: usize, bia
 
 /// Samples per block.
 const SB: usize = 4;
+// `gemm_impl` zips exactly four sample rows.
+const _: () = assert!(SB == 4);
 /// Output columns per block (the vectorised dimension).
 const OB: usize = 16;
 
 /// The kernel: `m` is a multiple of [`OB`] (a's row stride), `ym <= m` the
-/// columns of `y` stored. `a` is first packed into panels of [`OB`]
-/// columns (`k × OB` each, contiguous) and each block of [`SB`] samples
-/// into an interleaved `k × SB` tile, so the inner loop walks two
-/// contiguous arrays with no bounds checks and keeps the `SB × OB`
-/// accumulators in registers. A block past the end of the batch repeats
-/// the last sample and stores nothing for it.
+/// columns of `y` stored. For each block of [`SB`] samples and each panel
+/// of [`OB`] columns, the inner loop walks the panel's rows of `a` and the
+/// samples' rows of `x` together (broadcasting one input of each sample)
+/// and keeps the `SB × OB` accumulators in registers; nothing is copied or
+/// allocated. A block past the end of the batch repeats the last sample
+/// and stores nothing for it.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn gemm_impl<T: Real, const FMA: bool>(x: &[T], n: usize, k: usize, a: &[T], m: usize, bias: Option<&[T]>, y: &mut [T], ym: usize) {
     let panels = m / OB;
-    let mut packed = vec![T::ZERO; panels * k * OB];
-    for (p, panel) in packed.chunks_exact_mut(k * OB).enumerate() {
-        for (i, dst) in panel.chunks_exact_mut(OB).enumerate() {
-            for (j, d) in dst.iter_mut().enumerate() {
-                *d = a[i * m + p * OB + j];
-            }
-        }
-    }
-    let mut tile = vec![T::ZERO; k * SB];
+    let a = &a[..k * m];
     let mut b0 = 0;
     while b0 < n {
         let sb = (n - b0).min(SB);
-        for s in 0..SB {
+        let xr: [&[T]; SB] = std::array::from_fn(|s| {
             let b = (b0 + s).min(n - 1);
-            for (i, &v) in x[b * k..(b + 1) * k].iter().enumerate() {
-                tile[i * SB + s] = v;
-            }
-        }
-        for (p, panel) in packed.chunks_exact(k * OB).enumerate() {
+            &x[b * k..(b + 1) * k]
+        });
+        for p in 0..panels {
             let o0 = p * OB;
             if o0 >= ym {
                 break;
             }
             let mut acc = [[T::ZERO; OB]; SB];
-            for (r, xv) in panel.chunks_exact(OB).zip(tile.chunks_exact(SB)) {
-                let r: [T; OB] = std::array::from_fn(|j| r[j]);
-                let xv: [T; SB] = std::array::from_fn(|s| xv[s]);
+            for ((((row, &x0), &x1), &x2), &x3) in a.chunks_exact(m).zip(xr[0]).zip(xr[1]).zip(xr[2]).zip(xr[3]) {
+                let r: [T; OB] = std::array::from_fn(|j| row[o0 + j]);
+                let xv = [x0, x1, x2, x3];
                 for s in 0..SB {
                     for j in 0..OB {
                         acc[s][j] = madd::<T, FMA>(r[j], xv[s], acc[s][j]);

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use crate::adam::{Adam, AdamConfig};
 use crate::backend::{Backend, CpuBackend};
 use crate::encoding::GridConfig;
-use crate::field::{Field, FieldConfig, LossStats, PassConfig, Rays};
+use crate::field::{Field, FieldConfig, LossStats, PassConfig, Phase, PhaseTimes, Rays};
 use crate::loss::LossConfig;
 use crate::occupancy::{OccupancyConfig, OccupancyGrid, OccupancyTracker};
 use crate::proposal::ProposalConfig;
@@ -174,6 +174,20 @@ pub struct Trainer<B: Backend = CpuBackend> {
 impl Trainer<CpuBackend> {
     pub fn new(config: TrainConfig, world_from_anchor: Pose, views: Vec<TrainView>) -> Result<Trainer, FieldError> {
         Trainer::with_backend(config, world_from_anchor, views, CpuBackend::new())
+    }
+}
+
+impl Trainer<CpuBackend> {
+    /// [`Trainer::step`] with the wall time of each [`Phase`] added to
+    /// `times` (a profile; the same bits as `step`).
+    pub fn step_timed(&mut self, times: &mut PhaseTimes) -> Result<LossStats, FieldError> {
+        let t = std::time::Instant::now();
+        let rays = self.sample_rays(self.iteration);
+        times.add(Phase::Rays, t.elapsed().as_secs_f64());
+        let jitter = Some((self.config.seed, self.iteration));
+        let stats = self.backend.train_step_timed(&mut self.field, &mut self.adam, &rays, &self.config.pass, jitter, Some(&mut self.occupancy), times)?;
+        self.iteration += 1;
+        Ok(stats)
     }
 }
 

@@ -42,6 +42,7 @@ use newton_dataflow::frames::PendingFrames;
 use newton_dataflow::{Ask, DataflowError, Envelope, Outbox, Result, Stage};
 use newton_field::propagate::propagate;
 use newton_field::{BackendKind, Field, TrainConfig};
+use rayon::prelude::*;
 use newton_field_wgpu::Backends;
 use newton_geom::{Camera, Pose};
 use newton_msgs::{pb, topics, Topic};
@@ -470,14 +471,18 @@ impl TrainerStage {
                 self.iteration += 1;
                 picked = schedule::models_to_train(&self.latest, &all, self.cfg.seed, self.iteration);
             }
-            for id in picked {
-                if !self.trainable(id) {
-                    continue;
-                }
-                let Some(model) = self.models.get_mut(&id) else { continue };
-                let stats = model
-                    .step(&self.book, &self.train)
-                    .map_err(|e| DataflowError::stage(&self.name, format!("model {id}, iteration {}: {e}", model.iteration)))?;
+            picked.retain(|&id| self.trainable(id));
+            // The picked models are independent: on the CPU they train at
+            // once (each step is also split into chunks inside), which
+            // keeps both cores busy through the serial parts of a step
+            // (reductions, Adam). Every model's result is its own, so the
+            // bits do not depend on this.
+            let (book, train) = (&self.book, &self.train);
+            let mut batch: Vec<&mut Model> = self.models.iter_mut().filter(|(id, _)| picked.contains(id)).map(|(_, m)| m).collect();
+            let step = |m: &mut &mut Model| (m.id, m.iteration, m.step(book, train));
+            let results: Vec<_> = if self.cfg.backend == BackendKind::Cpu { batch.par_iter_mut().map(step).collect() } else { batch.iter_mut().map(step).collect() };
+            for (id, iteration, stats) in results {
+                let stats = stats.map_err(|e| DataflowError::stage(&self.name, format!("model {id}, iteration {iteration}: {e}")))?;
                 if let Some(s) = stats {
                     let e = trained.entry(id).or_insert((0, 0.0));
                     e.0 += 1;
