@@ -100,10 +100,22 @@ pub(crate) unsafe fn encode_level(level: &Level, l: usize, lt: &[f32], xs: &[[f3
     // Lane pairs: point p's weight for both of its features.
     let lo_pairs = _mm256_setr_epi32(0, 0, 1, 1, 2, 2, 3, 3);
     let hi_pairs = _mm256_setr_epi32(4, 4, 5, 5, 6, 6, 7, 7);
+    // Software-pipelined: the next block's corner rows are prefetched
+    // before this block's are gathered, so the gathers find them in cache
+    // instead of each block waiting on its own misses.
+    let xs = &xs[..n];
+    let mut next = if n > 0 { Some(corners(level, load_block(xs, 0))) } else { None };
     let mut s0 = 0;
     while s0 < n {
         let nb = (n - s0).min(B);
-        let (rows, weights) = corners(level, load_block(&xs[..n], s0));
+        let Some((rows, weights)) = next else { break };
+        next = if s0 + B < n {
+            let c = corners(level, load_block(xs, s0 + B));
+            prefetch(lt.as_ptr(), &c.0);
+            Some(c)
+        } else {
+            None
+        };
         let mut acc_lo = _mm256_setzero_ps();
         let mut acc_hi = _mm256_setzero_ps();
         for k in 0..8 {
@@ -127,9 +139,25 @@ pub(crate) unsafe fn encode_level(level: &Level, l: usize, lt: &[f32], xs: &[[f3
     }
 }
 
+/// Asks the cache for the rows `rows` (two `f32` each) of the table at
+/// `base`: a hint, with no effect on any value.
+#[inline(always)]
+unsafe fn prefetch(base: *const f32, rows: &[__m256i; 8]) {
+    let mut idx = [0u32; 8 * B];
+    for (k, r) in rows.iter().enumerate() {
+        _mm256_storeu_si256(idx.as_mut_ptr().add(k * B) as *mut __m256i, *r);
+    }
+    for &i in &idx {
+        // A prefetch never faults, whatever the address.
+        _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(2 * i as usize) as *const i8);
+    }
+}
+
 /// Backward of level `level`: adds `w_k · d` to the gradient rows of
 /// every corner, point by point in batch order and corners 0 to 7 (the
-/// portable code's order), and records first touches.
+/// portable code's order), and records first touches. (It runs over the
+/// whole batch one level at a time, so the level's rows stay in cache:
+/// prefetching them as the forward does was measured slower here.)
 #[target_feature(enable = "avx2,fma")]
 pub(crate) unsafe fn backward_level(level: &Level, l: usize, xs: &[[f32; 3]], d_enc: &[f32], stride: usize, grad: &mut [f32], touched: &mut Touched) {
     let n = xs.len();

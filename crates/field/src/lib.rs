@@ -30,6 +30,8 @@ mod encoding_avx2;
 pub mod field;
 pub mod loss;
 pub mod mlp;
+#[cfg(target_arch = "x86_64")]
+mod mlp_avx2;
 pub mod occupancy;
 pub mod propagate;
 pub mod proposal;

@@ -14,7 +14,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::real::{has_avx2_fma, madd, Real};
+use crate::real::{as_f32, as_f32_mut, has_avx2_fma, madd, Real};
 use crate::rng::{uniform, Stream};
 
 /// A dense layer's shape: `y = W x + b`.
@@ -65,23 +65,43 @@ fn gemm<T: Real>(x: &[T], n: usize, k: usize, a: &[T], m: usize, bias: Option<&[
     if n == 0 || m == 0 {
         return;
     }
-    if !m.is_multiple_of(OB) {
-        // Pad `a`'s columns (and the bias) with zeros so the vector loop is
-        // always full; only the `m` real columns are stored.
-        let mp = m.div_ceil(OB) * OB;
-        let mut ap = vec![T::ZERO; k * mp];
-        for i in 0..k {
-            ap[i * mp..i * mp + m].copy_from_slice(&a[i * m..(i + 1) * m]);
+    #[cfg(target_arch = "x86_64")]
+    if let (true, Some(x), Some(a), Some(y)) = (has_avx2_fma(), as_f32(x), as_f32(a), as_f32_mut(y)) {
+        let bias = bias.and_then(as_f32);
+        if m.is_multiple_of(8) {
+            // SAFETY: the CPU has AVX2 and FMA; the shapes are checked inside.
+            unsafe { crate::mlp_avx2::gemm(x, n, k, a, m, bias, y, m) };
+        } else {
+            let (ap, bp, mp) = pad_columns(a, k, m, bias, 8);
+            // SAFETY: as above.
+            unsafe { crate::mlp_avx2::gemm(x, n, k, &ap, mp, bp.as_deref(), y, m) };
         }
-        let bp = bias.map(|b| {
-            let mut v = vec![T::ZERO; mp];
-            v[..m].copy_from_slice(&b[..m]);
-            v
-        });
+        return;
+    }
+    if !m.is_multiple_of(OB) {
+        let (ap, bp, mp) = pad_columns(a, k, m, bias, OB);
         gemm_dispatch(x, n, k, &ap, mp, bp.as_deref(), y, m);
     } else {
         gemm_dispatch(x, n, k, a, m, bias, y, m);
     }
+}
+
+/// `a` (`k × m`) and the bias with their columns padded with zeros to a
+/// multiple of `to`, so the vector loop is always full (only the `m` real
+/// columns are stored), and the padded width.
+#[allow(clippy::type_complexity)]
+fn pad_columns<T: Real>(a: &[T], k: usize, m: usize, bias: Option<&[T]>, to: usize) -> (Vec<T>, Option<Vec<T>>, usize) {
+    let mp = m.div_ceil(to) * to;
+    let mut ap = vec![T::ZERO; k * mp];
+    for i in 0..k {
+        ap[i * mp..i * mp + m].copy_from_slice(&a[i * m..(i + 1) * m]);
+    }
+    let bp = bias.map(|b| {
+        let mut v = vec![T::ZERO; mp];
+        v[..m].copy_from_slice(&b[..m]);
+        v
+    });
+    (ap, bp, mp)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -586,6 +606,29 @@ mod tests {
             }
             eprintln!("gradcheck mlp ({act:?} output): worst relative error {worst:e}");
             assert!(worst < TOLERANCE, "{act:?}: worst relative error {worst:e}");
+        }
+    }
+
+    /// The f32 AVX2 kernel gives the portable FMA path's bits, for widths
+    /// that are and are not multiples of 8 and 16 and for short blocks.
+    #[test]
+    fn avx2_f32_kernel_gives_the_portable_fma_bits() {
+        if !has_avx2_fma() {
+            eprintln!("no AVX2+FMA here: nothing to compare");
+            return;
+        }
+        for &(n, k, m) in &[(7usize, 5usize, 3usize), (8, 32, 64), (13, 31, 17), (4, 64, 16), (9, 31, 32), (5, 32, 3), (1, 16, 16), (25, 10, 1), (6, 16, 24)] {
+            let x: Vec<f32> = rand_vec(n * k, 1).iter().map(|&v| v as f32).collect();
+            let a: Vec<f32> = rand_vec(k * m, 2).iter().map(|&v| v as f32).collect();
+            let bias: Vec<f32> = rand_vec(m, 3).iter().map(|&v| v as f32).collect();
+            for b in [Some(&bias[..]), None] {
+                let mut fast = vec![0f32; n * m];
+                gemm(&x, n, k, &a, m, b, &mut fast);
+                let (ap, bp, mp) = pad_columns(&a, k, m, b, OB);
+                let mut portable = vec![0f32; n * m];
+                gemm_impl::<f32, true>(&x, n, k, &ap, mp, bp.as_deref(), &mut portable, m);
+                assert_eq!(fast.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), portable.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "{n}x{k}x{m}");
+            }
         }
     }
 }

@@ -186,3 +186,38 @@ pub fn has_avx2_fma() -> bool {
         false
     }
 }
+
+/// `v` seen as `f32` values when `T` is `f32` (for the kernels written for
+/// `f32`), else `None`. `V` is `T` or `[T; 3]`.
+#[inline(always)]
+pub(crate) fn as_f32<T: Real, V: Elem<T>>(v: &[V]) -> Option<&[V::F32]> {
+    if std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() {
+        // SAFETY: `T` is `f32`, so `V` and `V::F32` are the same type.
+        Some(unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<V::F32>(), v.len()) })
+    } else {
+        None
+    }
+}
+
+/// [`as_f32`] for a mutable slice.
+#[inline(always)]
+pub(crate) fn as_f32_mut<T: Real, V: Elem<T>>(v: &mut [V]) -> Option<&mut [V::F32]> {
+    if std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>() {
+        // SAFETY: `T` is `f32`, so `V` and `V::F32` are the same type.
+        Some(unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr().cast::<V::F32>(), v.len()) })
+    } else {
+        None
+    }
+}
+
+/// A slice element built from `T`: `T` itself or a point `[T; 3]`, with
+/// its `f32` counterpart.
+pub(crate) trait Elem<T> {
+    type F32;
+}
+impl<T: Real> Elem<T> for T {
+    type F32 = f32;
+}
+impl<T: Real> Elem<T> for [T; 3] {
+    type F32 = [f32; 3];
+}
