@@ -187,6 +187,12 @@ fn gemm_tn<T: Real>(dy: &[T], n: usize, no: usize, x: &[T], ni: usize, dw: &mut 
     if n == 0 || no == 0 || ni == 0 {
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if let (true, Some(dy), Some(x), Some(dw)) = (has_avx2_fma(), as_f32(dy), as_f32(x), as_f32_mut(dw)) {
+        // SAFETY: the CPU has AVX2 and FMA; the shapes are checked inside.
+        unsafe { crate::mlp_avx2::gemm_tn(dy, n, no, x, ni, dw) };
+        return;
+    }
     if ni.is_multiple_of(IB) {
         gemm_tn_dispatch(dy, n, no, x, ni, dw, false);
     } else if no.is_multiple_of(IB) {
@@ -629,6 +635,38 @@ mod tests {
                 gemm_impl::<f32, true>(&x, n, k, &ap, mp, bp.as_deref(), &mut portable, m);
                 assert_eq!(fast.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), portable.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "{n}x{k}x{m}");
             }
+        }
+    }
+
+    /// The f32 AVX2 weight-gradient kernel gives the portable FMA path's
+    /// bits, for input widths that are and are not multiples of 8 and 16.
+    #[test]
+    fn avx2_f32_weight_gradient_gives_the_portable_fma_bits() {
+        if !has_avx2_fma() {
+            eprintln!("no AVX2+FMA here: nothing to compare");
+            return;
+        }
+        for &(n, no, ni) in &[(7usize, 3usize, 32usize), (33, 32, 31), (5, 16, 10), (9, 1, 16), (4, 7, 24), (11, 13, 5)] {
+            let dy: Vec<f32> = rand_vec(n * no, 4).iter().map(|&v| v as f32).collect();
+            let x: Vec<f32> = rand_vec(n * ni, 5).iter().map(|&v| v as f32).collect();
+            let start: Vec<f32> = rand_vec(no * ni, 6).iter().map(|&v| v as f32).collect();
+            let mut fast = start.clone();
+            gemm_tn(&dy, n, no, &x, ni, &mut fast);
+            // The portable path, padded to whole vectors as it pads.
+            let np = ni.div_ceil(IB) * IB;
+            let mut xp = vec![0f32; n * np];
+            for b in 0..n {
+                xp[b * np..b * np + ni].copy_from_slice(&x[b * ni..(b + 1) * ni]);
+            }
+            let mut dwp = vec![0f32; no * np];
+            gemm_tn_i::<f32, true>(&dy, n, no, &xp, np, &mut dwp);
+            let mut portable = start.clone();
+            for o in 0..no {
+                for (g, &v) in portable[o * ni..(o + 1) * ni].iter_mut().zip(&dwp[o * np..o * np + ni]) {
+                    *g += v;
+                }
+            }
+            assert_eq!(fast.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), portable.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "{n}x{no}x{ni}");
         }
     }
 }

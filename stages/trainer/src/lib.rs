@@ -145,7 +145,7 @@ fn default_rays() -> usize {
     1024
 }
 fn default_samples() -> usize {
-    48
+    24
 }
 fn default_near() -> f64 {
     0.3
