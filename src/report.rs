@@ -201,6 +201,24 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
         None => html.push_str("<p>No metrics stage in this pipeline.</p>"),
     }
 
+    // Models: how much training each got (its last snapshot's iteration).
+    let mut models: std::collections::BTreeMap<u64, (u64, usize)> = std::collections::BTreeMap::new();
+    for m in rec.messages_of(topics::TRAINER_SNAPSHOT) {
+        let s: pb::TrainerSnapshot = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+        let e = models.entry(s.model_id).or_default();
+        if s.iteration >= e.0 {
+            *e = (s.iteration, s.training_views.len());
+        }
+    }
+    if !models.is_empty() {
+        let total: u64 = models.values().map(|v| v.0).sum();
+        let _ = write!(html, "<h2>Models</h2><p>Training iterations each model had by its last snapshot ({total} in all), and its training views.</p><table><tr><th>model</th><th>iterations</th><th>training views</th></tr>");
+        for (id, (it, views)) in &models {
+            let _ = write!(html, "<tr><td>{id}</td><td>{it}</td><td>{views}</td></tr>");
+        }
+        html.push_str("</table>");
+    }
+
     // Topics.
     html.push_str("<h2>Recording</h2><table><tr><th>topic</th><th>messages</th><th>bytes</th></tr>");
     for (t, s) in &summary.topics {
