@@ -84,21 +84,45 @@ impl CpuBackend {
         occupancy: Option<&mut OccupancyTracker>,
         times: &mut PhaseTimes,
     ) -> Result<LossStats, FieldError> {
+        self.step(field, adam, rays, pass, jitter, occupancy, Some(times))
+    }
+
+    /// One step, timed by phase when `times` is given (the clock is read
+    /// only then); the bits are the same either way.
+    #[allow(clippy::too_many_arguments)]
+    fn step(
+        &mut self,
+        field: &mut Field<f32>,
+        adam: &mut Adam<f32>,
+        rays: &Rays<f32>,
+        pass: &PassConfig,
+        jitter: Option<(u64, u64)>,
+        occupancy: Option<&mut OccupancyTracker>,
+        mut times: Option<&mut PhaseTimes>,
+    ) -> Result<LossStats, FieldError> {
         let grads = match &mut self.grads {
             Some(g) if g.matches(field) => g,
             slot => slot.insert(FieldGrads::new(field)),
         };
-        let stats = field.loss_and_grad_timed(rays, pass, jitter, grads, Some(times))?;
-        let t = Instant::now();
+        let stats = field.loss_and_grad_timed(rays, pass, jitter, grads, times.as_deref_mut())?;
+        let t = times.is_some().then(Instant::now);
         if let Some(o) = occupancy {
             o.update(&grads.cell_max);
         }
-        times.add(Phase::OccupancyUpdate, t.elapsed().as_secs_f64());
-        let t = Instant::now();
+        let t = lap(&mut times, Phase::OccupancyUpdate, t);
         adam.step(field, grads);
-        times.add(Phase::Adam, t.elapsed().as_secs_f64());
+        lap(&mut times, Phase::Adam, t);
         Ok(stats)
     }
+}
+
+/// Adds the time since `since` to `phase` (when timing) and restarts the
+/// clock.
+fn lap(times: &mut Option<&mut PhaseTimes>, phase: Phase, since: Option<Instant>) -> Option<Instant> {
+    let (times, since) = (times.as_deref_mut()?, since?);
+    let now = Instant::now();
+    times.add(phase, (now - since).as_secs_f64());
+    Some(now)
 }
 
 impl Backend for CpuBackend {
@@ -111,16 +135,7 @@ impl Backend for CpuBackend {
         jitter: Option<(u64, u64)>,
         occupancy: Option<&mut OccupancyTracker>,
     ) -> Result<LossStats, FieldError> {
-        let grads = match &mut self.grads {
-            Some(g) if g.matches(field) => g,
-            slot => slot.insert(FieldGrads::new(field)),
-        };
-        let stats = field.loss_and_grad(rays, pass, jitter, grads)?;
-        if let Some(o) = occupancy {
-            o.update(&grads.cell_max);
-        }
-        adam.step(field, grads);
-        Ok(stats)
+        self.step(field, adam, rays, pass, jitter, occupancy, None)
     }
 
     fn render(
