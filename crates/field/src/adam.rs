@@ -23,6 +23,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::encoding::{GridLayout, Touched};
 use crate::field::{Field, FieldGrads};
+#[cfg(target_arch = "x86_64")]
+use crate::real::{as_f32, as_f32_mut, has_avx2_fma};
 use crate::real::Real;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -94,12 +96,13 @@ struct TableState<'a, T> {
     row_steps: &'a mut [u32],
 }
 
-/// The lazy update of the touched rows of one table; `corrected(k)` is the
-/// bias-corrected learning rate of a row's `k`-th update. Levels own
+/// The lazy update of the touched rows of one table; row `r`'s `k`-th
+/// update has the bias-corrected rate `lr · correction[k - 1]`. Levels own
 /// disjoint rows, so they update in parallel (every value's update is its
-/// own: the bits do not depend on the threads).
+/// own: the bits do not depend on the threads). A level most of whose rows
+/// were touched is swept in row order (the AVX2 kernel where it applies).
 #[allow(clippy::too_many_arguments)]
-fn update_table<T: Real>(grid: &GridLayout, table: &mut [T], grad: &[T], touched: &[Touched], state: TableState<T>, b1: T, b2: T, eps: T, corrected: impl Fn(u64) -> f64 + Sync) {
+fn update_table<T: Real>(grid: &GridLayout, table: &mut [T], grad: &[T], touched: &[Touched], state: TableState<T>, b1: T, b2: T, eps: T, lr: f64, correction: &[f64]) {
     let f = grid.config.features;
     // One task per level: its slices of the table, moments, steps and gradient.
     let mut tasks = Vec::with_capacity(grid.levels.len());
@@ -114,14 +117,31 @@ fn update_table<T: Real>(grid: &GridLayout, table: &mut [T], grad: &[T], touched
         (table, m, v, steps, grad) = (t_rest, m_rest, v_rest, st_rest, g_rest);
     }
     tasks.into_par_iter().for_each(|(table, m, v, steps, grad, touched)| {
-        for &r in &touched.rows {
-            let row = r as usize;
+        let row_update = |row: usize, table: &mut [T], m: &mut [T], v: &mut [T], steps: &mut [u32]| {
             steps[row] += 1;
-            let lr_row = T::from_f64(corrected(steps[row] as u64));
+            let lr_row = T::from_f64(lr * correction[steps[row] as usize - 1]);
             for j in row * f..(row + 1) * f {
                 update(&mut table[j], &mut m[j], &mut v[j], grad[j], b1, b2, lr_row, eps);
             }
+        };
+        #[cfg(target_arch = "x86_64")]
+        if let (true, true, Some(p), Some(mf), Some(vf), Some(g)) = (f == 2 && touched.is_dense(), has_avx2_fma(), as_f32_mut(table), as_f32_mut(m), as_f32_mut(v), as_f32(grad)) {
+            let c = crate::adam_avx2::Constants { lr, correction, b1: b1.to_f64() as f32, b2: b2.to_f64() as f32, eps: eps.to_f64() as f32 };
+            let level = crate::adam_avx2::Level { table: p, m: mf, v: vf, steps, grad: g, marks: touched.marks() };
+            // SAFETY: the CPU has AVX2 (checked above); row steps never
+            // exceed the global step, for which `correction` has entries.
+            unsafe {
+                crate::adam_avx2::update_level_f2(level, &c, |row, l| {
+                    l.steps[row] += 1;
+                    let lr_row = (lr * correction[l.steps[row] as usize - 1]) as f32;
+                    for j in 2 * row..2 * row + 2 {
+                        update(&mut l.table[j], &mut l.m[j], &mut l.v[j], l.grad[j], c.b1, c.b2, lr_row, c.eps);
+                    }
+                })
+            };
+            return;
         }
+        touched.for_each_row(|row| row_update(row, table, m, v, steps));
     });
 }
 
@@ -180,15 +200,14 @@ impl<T: Real> Adam<T> {
             self.correction.push((1.0 - c.beta2.powf(k)).sqrt() / (1.0 - c.beta1.powf(k)));
         }
         let correction = &self.correction;
-        let corrected = |k: u64| lr * correction[k as usize - 1];
         let state = TableState { m: &mut self.table_m, v: &mut self.table_v, row_steps: &mut self.row_steps };
-        update_table(&field.grid, &mut field.table, &grads.table, &grads.touched, state, b1, b2, eps, corrected);
-        let lr_dense = T::from_f64(corrected(self.step));
+        update_table(&field.grid, &mut field.table, &grads.table, &grads.touched, state, b1, b2, eps, lr, correction);
+        let lr_dense = T::from_f64(lr * correction[self.step as usize - 1]);
         update_dense(&mut field.density.params, &mut self.density_m, &mut self.density_v, &grads.density, b1, b2, lr_dense, eps);
         update_dense(&mut field.color.params, &mut self.color_m, &mut self.color_v, &grads.color, b1, b2, lr_dense, eps);
         if let Some(p) = &mut field.proposal {
             let state = TableState { m: &mut self.proposal_table_m, v: &mut self.proposal_table_v, row_steps: &mut self.proposal_row_steps };
-            update_table(&p.grid, &mut p.table, &grads.proposal_table, &grads.proposal_touched, state, b1, b2, eps, corrected);
+            update_table(&p.grid, &mut p.table, &grads.proposal_table, &grads.proposal_touched, state, b1, b2, eps, lr, correction);
             update_dense(&mut p.mlp.params, &mut self.proposal_mlp_m, &mut self.proposal_mlp_v, &grads.proposal_mlp, b1, b2, lr_dense, eps);
         }
         grads.clear();
@@ -326,5 +345,53 @@ mod tests {
         let want = reference(q.mlp.params[4], &[0.5, 0.0], &c, &[c.lr, c.lr]);
         assert!((p.mlp.params[4] - want).abs() < 1e-15 && p.mlp.params[4] != q.mlp.params[4]);
         assert_eq!(f.table, p0.table);
+    }
+
+    /// The AVX2 sweep gives the portable update's bits, row steps included,
+    /// on a level with touched and untouched rows and a ragged tail.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx2_table_update_gives_the_portable_bits() {
+        if !has_avx2_fma() {
+            return;
+        }
+        let rows = 1003;
+        let val = |i: usize, k: u64| (crate::rng::mix64(i as u64 * 31 + k) >> 40) as f32 / (1u64 << 24) as f32 - 0.5;
+        let c = AdamConfig::default();
+        let correction: Vec<f64> = (1..=8).map(|k| (1.0 - c.beta2.powf(k as f64)).sqrt() / (1.0 - c.beta1.powf(k as f64))).collect();
+        let (b1, b2, eps) = (c.beta1 as f32, c.beta2 as f32, c.eps as f32);
+        let mut a = [(0..2 * rows).map(|i| val(i, 1)).collect::<Vec<f32>>(), vec![0.0; 2 * rows], vec![0.0; 2 * rows]];
+        let mut b = a.clone();
+        let (mut sa, mut sb) = (vec![0u32; rows], vec![0u32; rows]);
+        for step in 0..8u64 {
+            let grad: Vec<f32> = (0..2 * rows).map(|i| val(i, 100 + step)).collect();
+            let marks: Vec<bool> = (0..rows).map(|r| crate::rng::mix64(r as u64 ^ (step << 32)) % 10 != 0).collect();
+            for r in (0..rows).filter(|&r| marks[r]) {
+                sa[r] += 1;
+                let lr = (c.lr * correction[sa[r] as usize - 1]) as f32;
+                for j in 2 * r..2 * r + 2 {
+                    let [p, m, v] = &mut a;
+                    update(&mut p[j], &mut m[j], &mut v[j], grad[j], b1, b2, lr, eps);
+                }
+            }
+            let [p, m, v] = &mut b;
+            let level = crate::adam_avx2::Level { table: p, m, v, steps: &mut sb, grad: &grad, marks: &marks };
+            let k = crate::adam_avx2::Constants { lr: c.lr, correction: &correction, b1, b2, eps };
+            // SAFETY: AVX2 checked above; steps stay within the 8 corrections.
+            unsafe {
+                crate::adam_avx2::update_level_f2(level, &k, |r, l| {
+                    l.steps[r] += 1;
+                    let lr = (c.lr * correction[l.steps[r] as usize - 1]) as f32;
+                    for j in 2 * r..2 * r + 2 {
+                        update(&mut l.table[j], &mut l.m[j], &mut l.v[j], l.grad[j], b1, b2, lr, eps);
+                    }
+                })
+            };
+        }
+        assert_eq!(sa, sb);
+        for (x, y) in a.iter().zip(&b) {
+            assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()));
+        }
+        assert_ne!(a[0], (0..2 * rows).map(|i| val(i, 1)).collect::<Vec<f32>>(), "the parameters moved");
     }
 }

@@ -206,29 +206,65 @@ impl GridLayout {
     #[inline(always)]
     fn encode_batch_f<T: Real, const F: usize>(&self, table: &[T], xs: &[[T; 3]], out: &mut [T]) {
         let e = self.output_dim();
+        for l in 0..self.levels.len() {
+            self.encode_level_f::<T, F>(table, l, xs, out, e, l * F);
+        }
+    }
+
+    /// Level `l` of every point of `xs` into `out[i · e + col ..][..F]`.
+    #[inline(always)]
+    fn encode_level_f<T: Real, const F: usize>(&self, table: &[T], l: usize, xs: &[[T; 3]], out: &mut [T], e: usize, col: usize) {
         let n = xs.len().min(out.len() / e.max(1));
-        for (l, level) in self.levels.iter().enumerate() {
-            let lt = &table[level.offset * F..(level.offset + level.rows) * F];
-            let mut rows = [[0u32; BLOCK]; 8];
-            let mut weights = [[T::ZERO; BLOCK]; 8];
-            let mut s0 = 0;
-            while s0 < n {
-                let nb = (n - s0).min(BLOCK);
-                // A short last block repeats its last point.
-                let xb: [[T; 3]; BLOCK] = std::array::from_fn(|s| xs[s0 + s.min(nb - 1)]);
-                corners_block(level, &xb, &mut rows, &mut weights);
-                for s in 0..nb {
-                    let mut acc = [T::ZERO; F];
-                    for k in 0..8 {
-                        let r = rows[k][s] as usize * F;
-                        let row = &lt[r..r + F];
-                        for j in 0..F {
-                            acc[j] += weights[k][s] * row[j];
-                        }
+        let level = &self.levels[l];
+        let lt = &table[level.offset * F..(level.offset + level.rows) * F];
+        let mut rows = [[0u32; BLOCK]; 8];
+        let mut weights = [[T::ZERO; BLOCK]; 8];
+        let mut s0 = 0;
+        while s0 < n {
+            let nb = (n - s0).min(BLOCK);
+            // A short last block repeats its last point.
+            let xb: [[T; 3]; BLOCK] = std::array::from_fn(|s| xs[s0 + s.min(nb - 1)]);
+            corners_block(level, &xb, &mut rows, &mut weights);
+            for s in 0..nb {
+                let mut acc = [T::ZERO; F];
+                for k in 0..8 {
+                    let r = rows[k][s] as usize * F;
+                    let row = &lt[r..r + F];
+                    for j in 0..F {
+                        acc[j] += weights[k][s] * row[j];
                     }
-                    out[(s0 + s) * e + l * F..(s0 + s) * e + (l + 1) * F].copy_from_slice(&acc[..F]);
                 }
-                s0 += BLOCK;
+                out[(s0 + s) * e + col..(s0 + s) * e + col + F].copy_from_slice(&acc[..F]);
+            }
+            s0 += BLOCK;
+        }
+    }
+
+    /// Level `l`'s `F` features of every point of `xs` into `out` (point
+    /// `i` at `out[i · F ..]`): the same values as [`GridLayout::encode_batch`]
+    /// gives that level. Encoding a whole batch one level at a time keeps
+    /// the level's table in cache.
+    pub fn encode_level_batch<T: Real>(&self, table: &[T], l: usize, xs: &[[T; 3]], out: &mut [T]) {
+        let f = self.config.features;
+        #[cfg(target_arch = "x86_64")]
+        if let (true, Some(table), Some(xs), Some(out)) = (f == 2 && has_avx2_fma(), as_f32(table), as_f32(xs), as_f32_mut(out)) {
+            let level = &self.levels[l];
+            let lt = &table[level.offset * 2..(level.offset + level.rows) * 2];
+            // SAFETY: the CPU has AVX2 and FMA (checked above).
+            unsafe { crate::encoding_avx2::encode_level(level, 0, lt, xs, out, 2) };
+            return;
+        }
+        match f {
+            1 => self.encode_level_f::<T, 1>(table, l, xs, out, 1, 0),
+            2 => self.encode_level_f::<T, 2>(table, l, xs, out, 2, 0),
+            4 => self.encode_level_f::<T, 4>(table, l, xs, out, 4, 0),
+            8 => self.encode_level_f::<T, 8>(table, l, xs, out, 8, 0),
+            _ => {
+                let mut all = vec![T::ZERO; self.output_dim()];
+                for (x, o) in xs.iter().zip(out.chunks_exact_mut(f)) {
+                    self.encode(table, *x, &mut all);
+                    o.copy_from_slice(&all[l * f..(l + 1) * f]);
+                }
             }
         }
     }
@@ -428,10 +464,43 @@ impl Touched {
         self.mark.get(row as usize).copied().unwrap_or(false)
     }
 
+    /// The per-row marks.
+    pub fn marks(&self) -> &[bool] {
+        &self.mark
+    }
+
+    /// Whether so many rows are touched that a sequential sweep over the
+    /// level beats visiting them in touch order (random addresses: on the
+    /// default job most rows of a level are touched every iteration, and
+    /// the random walk cost Adam a cache miss per array per row).
+    pub fn is_dense(&self) -> bool {
+        self.rows.len() * 8 >= self.mark.len()
+    }
+
+    /// Calls `f` once per touched row: in ascending order when
+    /// [`Touched::is_dense`], else in touch order. For work whose result
+    /// does not depend on the order (each row's own update).
+    #[inline]
+    pub fn for_each_row(&self, mut f: impl FnMut(usize)) {
+        if self.is_dense() {
+            for (r, _) in self.mark.iter().enumerate().filter(|(_, &m)| m) {
+                f(r);
+            }
+        } else {
+            for &r in &self.rows {
+                f(r as usize);
+            }
+        }
+    }
+
     /// Unmarks every touched row.
     pub fn clear(&mut self) {
-        for &r in &self.rows {
-            self.mark[r as usize] = false;
+        if self.is_dense() {
+            self.mark.fill(false);
+        } else {
+            for &r in &self.rows {
+                self.mark[r as usize] = false;
+            }
         }
         self.rows.clear();
     }

@@ -28,7 +28,6 @@
 //! Nothing depends on the number of threads; results depend on
 //! `chunk_rays`.
 
-use std::sync::Mutex;
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -156,10 +155,13 @@ pub struct FieldGrads<T> {
     coords: Vec<[T; 3]>,
     p_d_enc: Vec<T>,
     p_coords: Vec<[T; 3]>,
-    /// One workspace per pool thread, kept between iterations (fresh
-    /// buffers every iteration cost page faults). Which one a chunk uses
-    /// cannot change its result: every value read is written first.
-    work: Vec<Mutex<Work<T>>>,
+    /// One workspace per chunk of a group ([`GROUP_CHUNKS`]), kept between
+    /// iterations (fresh buffers every iteration cost page faults). Which
+    /// one a chunk uses cannot change its result: every value read is
+    /// written first.
+    work: Vec<Work<T>>,
+    /// A group's field encoding, level-major (`[level][sample][F]`).
+    enc_levels: Vec<T>,
 }
 
 impl<T: Real> Clone for FieldGrads<T> {
@@ -181,6 +183,7 @@ impl<T: Real> Clone for FieldGrads<T> {
             p_d_enc: Vec::new(),
             p_coords: Vec::new(),
             work: Vec::new(),
+            enc_levels: Vec::new(),
         }
     }
 }
@@ -203,6 +206,7 @@ impl<T: Real> FieldGrads<T> {
             p_d_enc: Vec::new(),
             p_coords: Vec::new(),
             work: Vec::new(),
+            enc_levels: Vec::new(),
         }
     }
 
@@ -238,9 +242,13 @@ impl<T: Real> FieldGrads<T> {
 fn clear_table<T: Real>(table: &mut [T], touched: &mut [Touched], f: usize) {
     let mut offset = 0;
     for t in touched {
-        for &r in &t.rows {
-            let row = offset + r as usize;
-            table[row * f..(row + 1) * f].fill(T::ZERO);
+        let level = &mut table[offset * f..(offset + t.level_rows()) * f];
+        if t.is_dense() {
+            level.fill(T::ZERO);
+        } else {
+            for &r in &t.rows {
+                level[r as usize * f..(r as usize + 1) * f].fill(T::ZERO);
+            }
         }
         offset += t.level_rows();
         t.clear();
@@ -455,6 +463,11 @@ impl PhaseTimes {
     }
 }
 
+/// Chunks of a batch whose workspaces are held at once: the group the
+/// field's encoding runs over level by level (at 16 rays of 24 samples, 24k
+/// samples, enough to touch every row of a level's table).
+const GROUP_CHUNKS: usize = 64;
+
 /// Thread time per phase within one chunk; a no-op unless started.
 #[derive(Debug, Default)]
 struct PhaseClock {
@@ -465,6 +478,11 @@ struct PhaseClock {
 impl PhaseClock {
     fn start(&mut self, on: bool) {
         self.seconds = [0.0; Phase::ALL.len()];
+        self.last = on.then(std::time::Instant::now);
+    }
+
+    /// Goes on timing after a pause, keeping the seconds so far.
+    fn resume(&mut self, on: bool) {
         self.last = on.then(std::time::Instant::now);
     }
 
@@ -605,12 +623,18 @@ impl<T: Real> Field<T> {
     fn network_forward(&self, coords: &[[T; 3]], dirs: &[[T; 3]], ray_of: &[u32], ws: &mut Work<T>) {
         let s = coords.len();
         let e = self.grid.output_dim();
-        let g = self.config.geo_features;
-        let dout = 1 + g;
-        let cin = g + SH_DIM;
         ws.enc.resize(s * e, T::ZERO);
         self.grid.encode_batch(&self.table, coords, &mut ws.enc);
         ws.clock.lap(Phase::EncodingForward);
+        self.networks_on_encoding(s, dirs, ray_of, ws);
+    }
+
+    /// Both networks on the encoding of `s` samples in `ws.enc`; sample `i`
+    /// is seen along `dirs[ray_of[i]]`.
+    fn networks_on_encoding(&self, s: usize, dirs: &[[T; 3]], ray_of: &[u32], ws: &mut Work<T>) {
+        let g = self.config.geo_features;
+        let dout = 1 + g;
+        let cin = g + SH_DIM;
         self.density.forward(&ws.enc, s, &mut ws.dens);
         let raw = ws.dens.output();
         ws.sigma.clear();
@@ -926,23 +950,74 @@ impl<T: Real> Field<T> {
             }
         }
 
-        let threads = rayon::current_num_threads().max(1);
-        if grads.work.len() < threads {
-            grads.work.resize_with(threads, || Mutex::new(Work::default()));
+        // Chunks go in groups of at most GROUP_CHUNKS, each in three passes:
+        // sampling and the proposal pass per chunk; the field's encoding one
+        // level at a time over the whole group, so each level's table stays
+        // in cache (chunk by chunk every gather went to a cold row of a
+        // multi-megabyte table); then the networks, losses and backward per
+        // chunk. Every sample's values are computed as they would be chunk
+        // by chunk, so the bits do not depend on the grouping.
+        let group = chunks.min(GROUP_CHUNKS);
+        if grads.work.len() < group {
+            grads.work.resize_with(group, Work::default);
         }
-        let work = &grads.work;
-        let outs: Vec<ChunkOut<T>> = bufs
-            .into_par_iter()
-            .enumerate()
-            .map(|(c, buf)| {
-                let slot = rayon::current_thread_index().unwrap_or(0) % work.len();
-                let mut guard = work[slot].lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-                let ws: &mut Work<T> = &mut guard;
+        let f = self.grid.config.features;
+        let levels = self.grid.levels.len();
+        let mut enc_levels = std::mem::take(&mut grads.enc_levels);
+        let works = &mut grads.work[..group];
+        let mut outs: Vec<ChunkOut<T>> = Vec::with_capacity(chunks);
+        let mut bufs = bufs.into_iter();
+        let rays_of = |c: usize| (c * chunk, ((c + 1) * chunk).min(b));
+        for g0 in (0..chunks).step_by(group) {
+            let ids: Vec<usize> = (g0..(g0 + group).min(chunks)).collect();
+            let group_works = &mut works[..ids.len()];
+            group_works.par_iter_mut().zip(&ids).for_each(|(ws, &c)| {
                 ws.clock.start(timed);
-                let r0 = c * chunk;
-                let r1 = (r0 + chunk).min(b);
+                let (r0, r1) = rays_of(c);
+                self.sample_chunk(&rays.origins[r0..r1], &rays.dirs[r0..r1], &pass.sampler, jitter, r0, None, ws);
+            });
+            let encoding = std::time::Instant::now();
+            let starts: Vec<usize> = ids.iter().scan(0, |acc, &c| {
+                let (r0, r1) = rays_of(c);
+                let at = *acc;
+                *acc += (r1 - r0) * n;
+                Some(at)
+            }).collect();
+            let samples = starts.last().map_or(0, |&a| a + (rays_of(ids[ids.len() - 1]).1 - rays_of(ids[ids.len() - 1]).0) * n);
+            enc_levels.resize(levels * samples * f, T::ZERO);
+            {
+                let shared: &[Work<T>] = group_works;
+                enc_levels.par_chunks_mut(samples * f).enumerate().for_each(|(l, out)| {
+                    for (ws, &at) in shared.iter().zip(&starts) {
+                        let k = ws.coords.len();
+                        self.grid.encode_level_batch(&self.table, l, &ws.coords, &mut out[at * f..(at + k) * f]);
+                    }
+                });
+            }
+            let encoding_s = if timed { encoding.elapsed().as_secs_f64() } else { 0.0 };
+            let group_bufs: Vec<ChunkBufs<T>> = bufs.by_ref().take(ids.len()).collect();
+            let enc_levels = &enc_levels;
+            let group_outs: Vec<ChunkOut<T>> = group_works
+                .par_iter_mut()
+                .zip(group_bufs)
+                .zip(ids.par_iter().zip(&starts))
+                .map(|((ws, buf), (&c, &at))| {
+                ws.clock.resume(timed);
+                let (r0, r1) = rays_of(c);
                 let s = (r1 - r0) * n;
-                self.forward_chunk(&rays.origins[r0..r1], &rays.dirs[r0..r1], &pass.sampler, jitter, r0, ws);
+                ws.enc.resize(s * e, T::ZERO);
+                for l in 0..levels {
+                    let src = &enc_levels[(l * samples + at) * f..(l * samples + at + s) * f];
+                    for (row, v) in ws.enc.chunks_exact_mut(e).zip(src.chunks_exact(f)) {
+                        row[l * f..(l + 1) * f].copy_from_slice(v);
+                    }
+                }
+                // The level pass's wall time, shared by the group's chunks (both cores ran it).
+                ws.clock.seconds[Phase::EncodingForward as usize] += encoding_s * rayon::current_num_threads() as f64 / ids.len() as f64;
+                ws.clock.lap(Phase::EncodingForward);
+                let (dirs, ray_of) = (&rays.dirs[r0..r1], std::mem::take(&mut ws.ray_of));
+                self.networks_on_encoding(s, dirs, &ray_of, ws);
+                ws.ray_of = ray_of;
                 ws.weights.resize(s, T::ZERO);
                 ws.d_sigma.resize(s, T::ZERO);
                 ws.d_rgb.resize(s * 3, T::ZERO);
@@ -1018,6 +1093,9 @@ impl<T: Real> Field<T> {
                 ChunkOut { rgb_sq, depth_abs, dist, d_density, d_color, prop, d_proposal, cells, seconds: ws.clock.seconds }
             })
             .collect();
+            outs.extend(group_outs);
+        }
+        grads.enc_levels = enc_levels;
         if let Some(t) = times.as_deref_mut() {
             // The chunk loop's wall time, shared by thread time.
             let region = wall.elapsed().as_secs_f64();

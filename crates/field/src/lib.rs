@@ -22,6 +22,8 @@
 //! renders of several fields are blended are the mapping stages' business.
 
 pub mod adam;
+#[cfg(target_arch = "x86_64")]
+mod adam_avx2;
 pub mod backend;
 pub mod check;
 pub mod encoding;

@@ -117,6 +117,10 @@ pub struct TrainerConfig {
     /// Samples per ray (the renderer uses the trainer's sampling).
     #[serde(default = "default_samples")]
     pub samples: usize,
+    /// Proposal samples per ray (the proposal network's pass, which places
+    /// the `samples`; ignored by profiles without one).
+    #[serde(default = "default_proposal_samples")]
+    pub proposal_samples: usize,
     /// Distance (m) of the first sample along a ray.
     #[serde(default = "default_near")]
     pub near: f64,
@@ -147,6 +151,9 @@ fn default_rays() -> usize {
 fn default_samples() -> usize {
     24
 }
+fn default_proposal_samples() -> usize {
+    64
+}
 fn default_near() -> f64 {
     0.3
 }
@@ -172,6 +179,9 @@ impl TrainerConfig {
         if self.samples == 0 || self.samples > 1024 {
             return bad("samples", "must be in 1..=1024");
         }
+        if self.proposal_samples == 0 || self.proposal_samples > 4096 {
+            return bad("proposal_samples", "must be in 1..=4096");
+        }
         if !(self.near.is_finite() && self.near > 0.0) {
             return bad("near", "must be a positive distance in metres");
         }
@@ -189,6 +199,7 @@ impl TrainerConfig {
         let mut c = self.profile.train_config();
         c.rays_per_batch = self.rays_per_batch;
         c.pass.sampler.samples = self.samples;
+        c.pass.sampler.proposal_samples = self.proposal_samples;
         c.pass.sampler.near = self.near;
         c.pass.sampler.far = self.far;
         c.seed = self.seed;

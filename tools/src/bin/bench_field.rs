@@ -56,6 +56,12 @@ struct Args {
     /// Rays per work chunk in the phase profile (default: the profile's).
     #[arg(long)]
     chunk_rays: Option<usize>,
+    /// Rays per batch in the phase profile (default: the profile's).
+    #[arg(long)]
+    rays: Option<usize>,
+    /// Field samples per ray in the phase profile (default: the profile's).
+    #[arg(long)]
+    samples: Option<usize>,
 }
 
 /// Independent accumulator chains: enough to cover FMA latency (4-5
@@ -435,6 +441,12 @@ fn main() -> Result<()> {
     let mut cfg = TrainConfig::cpu();
     if let Some(c) = args.chunk_rays {
         cfg.pass.chunk_rays = c;
+    }
+    if let Some(r) = args.rays {
+        cfg.rays_per_batch = r;
+    }
+    if let Some(n) = args.samples {
+        cfg.pass.sampler.samples = n;
     }
     let p512 = fma512_peak(2);
     let gather_level = row_rate(256 << 10, 2, false);
