@@ -143,13 +143,13 @@ fn default_profile() -> Profile {
     Profile::Cpu
 }
 fn default_iterations() -> u32 {
-    4
+    6
 }
 fn default_rays() -> usize {
-    1024
+    448
 }
 fn default_samples() -> usize {
-    24
+    16
 }
 fn default_proposal_samples() -> usize {
     64
