@@ -22,12 +22,14 @@
 //!
 //! Determinism: a batch is cut into chunks of `chunk_rays` rays; each chunk
 //! is processed by one thread with its own MLP gradient, and the chunks'
-//! gradients and losses are summed in chunk order. The hash-table gradient
+//! gradients and losses are summed in chunk order. In training the field's
+//! encoding of a group of chunks runs level by level (each level's table
+//! stays in cache), between the chunks' sampling and their networks; each
+//! sample's values are the same either way. The hash-table gradient
 //! is scattered level by level (one task per level, levels own disjoint
 //! rows; the proposal's levels likewise) visiting samples in batch order.
 //! Nothing depends on the number of threads; results depend on
 //! `chunk_rays`.
-
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -464,8 +466,8 @@ impl PhaseTimes {
 }
 
 /// Chunks of a batch whose workspaces are held at once: the group the
-/// field's encoding runs over level by level (at 16 rays of 24 samples, 24k
-/// samples, enough to touch every row of a level's table).
+/// field's encoding runs over level by level. The default job's 448 rays
+/// are 28 chunks, one group of 7k samples; a 4096-ray batch is 4 groups.
 const GROUP_CHUNKS: usize = 64;
 
 /// Thread time per phase within one chunk; a no-op unless started.
@@ -977,13 +979,16 @@ impl<T: Real> Field<T> {
                 self.sample_chunk(&rays.origins[r0..r1], &rays.dirs[r0..r1], &pass.sampler, jitter, r0, None, ws);
             });
             let encoding = std::time::Instant::now();
-            let starts: Vec<usize> = ids.iter().scan(0, |acc, &c| {
-                let (r0, r1) = rays_of(c);
-                let at = *acc;
-                *acc += (r1 - r0) * n;
-                Some(at)
-            }).collect();
-            let samples = starts.last().map_or(0, |&a| a + (rays_of(ids[ids.len() - 1]).1 - rays_of(ids[ids.len() - 1]).0) * n);
+            // Each chunk's first sample within the group, and the group's samples.
+            let sizes: Vec<usize> = ids.iter().map(|&c| (rays_of(c).1 - rays_of(c).0) * n).collect();
+            let starts: Vec<usize> = sizes
+                .iter()
+                .scan(0, |acc, &k| {
+                    *acc += k;
+                    Some(*acc - k)
+                })
+                .collect();
+            let samples: usize = sizes.iter().sum();
             enc_levels.resize(levels * samples * f, T::ZERO);
             {
                 let shared: &[Work<T>] = group_works;
