@@ -330,7 +330,7 @@ mod tests {
             grads.proposal_mlp[4] = if step == 0 { 0.5 } else { 0.0 };
             adam.step(&mut f, &mut grads);
             assert!(grads.proposal_table.iter().chain(&grads.proposal_mlp).all(|&v| v == 0.0));
-            assert!(grads.proposal_touched.iter().all(|t| t.rows.is_empty()));
+            assert!(grads.proposal_touched.iter().all(|t| t.count() == 0));
         }
         let (p, q) = (f.proposal.as_ref().unwrap(), p0.proposal.as_ref().unwrap());
         assert_eq!(adam.proposal_row_steps(row), 2);

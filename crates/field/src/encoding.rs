@@ -272,8 +272,8 @@ impl GridLayout {
     /// Backward of [`GridLayout::encode`] for level `l` only: adds
     /// `∂loss/∂features` (`d_out`, the `F` values of this level) times the
     /// corner weights to the level's gradient rows `grad` (this level's
-    /// slice of the table gradient) and records each row touched for the
-    /// first time in `touched`.
+    /// slice of the table gradient) and marks each corner row in
+    /// `touched`.
     #[inline]
     pub fn backward_level<T: Real>(&self, l: usize, x: [T; 3], d_out: &[T], grad: &mut [T], touched: &mut Touched) {
         let f = self.config.features;
@@ -290,7 +290,7 @@ impl GridLayout {
 
     /// [`GridLayout::backward_level`] for a batch: sample `i` at `xs[i]`
     /// with gradient `d_enc[i · stride + l · F ..][..F]`, in batch order
-    /// (same values and touch order as calling it point by point).
+    /// (same values and marks as calling it point by point).
     pub fn backward_level_batch<T: Real>(&self, l: usize, xs: &[[T; 3]], d_enc: &[T], stride: usize, grad: &mut [T], touched: &mut Touched) {
         #[cfg(target_arch = "x86_64")]
         if let (true, Some(xs), Some(d_enc), Some(grad)) = (self.config.features == 2 && has_avx2_fma(), as_f32(xs), as_f32(d_enc), as_f32_mut(grad)) {
@@ -433,26 +433,41 @@ fn corners_block<T: Real, const B: usize>(level: &Level, xs: &[[T; 3]; B], rows:
     }
 }
 
-/// The rows of one level that received gradient, in first-touch order
-/// (deterministic: the order of the samples), with a mark per row.
+/// The rows of one level that received gradient: a mark per row.
+///
+/// Marking is a plain store with no branch and no list: keeping a
+/// first-touch list cost a compare, a branch and a push per corner, half
+/// the table-gradient accumulation's time on the default job (measured
+/// with `bench-field --profile-only`). The rows are read back by scanning
+/// the marks eight at a time, in ascending order, which every reader
+/// (Adam's per-row update, clearing) may use since each row's work is its
+/// own.
 #[derive(Debug, Clone, Default)]
 pub struct Touched {
-    pub rows: Vec<u32>,
     mark: Vec<bool>,
 }
 
 impl Touched {
     pub fn new(rows: usize) -> Touched {
-        Touched { rows: Vec::new(), mark: vec![false; rows] }
+        Touched { mark: vec![false; rows] }
     }
 
+    /// Marks `row` as touched.
     #[inline(always)]
     pub fn touch(&mut self, row: u32) {
-        let m = &mut self.mark[row as usize];
-        if !*m {
-            *m = true;
-            self.rows.push(row);
-        }
+        self.mark[row as usize] = true;
+    }
+
+    /// [`Touched::touch`] without the bounds check, for kernels whose rows
+    /// are in range by construction (masked by the table size or a dense
+    /// level's corner index).
+    ///
+    /// # Safety
+    /// `row` must be less than [`Touched::level_rows`].
+    #[inline(always)]
+    pub(crate) unsafe fn touch_unchecked(&mut self, row: u32) {
+        debug_assert!((row as usize) < self.mark.len());
+        *self.mark.get_unchecked_mut(row as usize) = true;
     }
 
     /// Rows of the level.
@@ -469,41 +484,58 @@ impl Touched {
         &self.mark
     }
 
-    /// Whether so many rows are touched that a sequential sweep over the
-    /// level beats visiting them in touch order (random addresses: on the
-    /// default job most rows of a level are touched every iteration, and
-    /// the random walk cost Adam a cache miss per array per row).
-    pub fn is_dense(&self) -> bool {
-        self.rows.len() * 8 >= self.mark.len()
+    /// Number of touched rows.
+    pub fn count(&self) -> usize {
+        let words = self.mark.chunks_exact(8);
+        let tail = words.remainder().iter().filter(|&&m| m).count();
+        // A bool is one byte holding 0 or 1: a word's set bits count its marks.
+        words.map(|w| mark_word(w).count_ones() as usize).sum::<usize>() + tail
     }
 
-    /// Calls `f` once per touched row: in ascending order when
-    /// [`Touched::is_dense`], else in touch order. For work whose result
-    /// does not depend on the order (each row's own update).
+    /// Whether so many rows are touched that a sequential sweep over the
+    /// level beats visiting only the touched ones (on the default job most
+    /// rows of a level are touched every iteration).
+    pub fn is_dense(&self) -> bool {
+        self.count() * 8 >= self.mark.len()
+    }
+
+    /// Calls `f` once per touched row, in ascending order: for work whose
+    /// result does not depend on the order (each row's own update).
     #[inline]
     pub fn for_each_row(&self, mut f: impl FnMut(usize)) {
-        if self.is_dense() {
-            for (r, _) in self.mark.iter().enumerate().filter(|(_, &m)| m) {
-                f(r);
+        let mut words = self.mark.chunks_exact(8);
+        for (i, w) in words.by_ref().enumerate() {
+            let mut bits = mark_word(w);
+            while bits != 0 {
+                f(8 * i + (bits.trailing_zeros() / 8) as usize);
+                bits &= bits - 1;
             }
-        } else {
-            for &r in &self.rows {
-                f(r as usize);
+        }
+        let base = self.mark.len() - words.remainder().len();
+        for (j, &m) in words.remainder().iter().enumerate() {
+            if m {
+                f(base + j);
             }
         }
     }
 
-    /// Unmarks every touched row.
-    pub fn clear(&mut self) {
-        if self.is_dense() {
-            self.mark.fill(false);
-        } else {
-            for &r in &self.rows {
-                self.mark[r as usize] = false;
-            }
-        }
-        self.rows.clear();
+    /// The touched rows in ascending order (allocates; for inspection and tests).
+    pub fn rows(&self) -> Vec<u32> {
+        let mut rows = Vec::new();
+        self.for_each_row(|r| rows.push(r as u32));
+        rows
     }
+
+    /// Unmarks every row.
+    pub fn clear(&mut self) {
+        self.mark.fill(false);
+    }
+}
+
+/// Eight marks as one word, mark `j` in byte `j` (bit `8 j`).
+#[inline(always)]
+fn mark_word(w: &[bool]) -> u64 {
+    u64::from_le_bytes(std::array::from_fn(|j| w[j] as u8))
 }
 
 #[cfg(test)]
@@ -596,7 +628,7 @@ mod tests {
         for (l, level) in g.levels.iter().enumerate() {
             let mut t = Touched::new(level.rows);
             g.backward_level_batch(l, &points, &dout, g.output_dim(), &mut grad_b[level.offset * f..(level.offset + level.rows) * f], &mut t);
-            assert_eq!(t.rows, touched[l].rows);
+            assert_eq!(t.marks(), touched[l].marks());
         }
         assert_eq!(grad, grad_b);
         // And the batched forward the same as the per-point one.
@@ -610,8 +642,9 @@ mod tests {
         let mut worst = 0.0f64;
         let mut checked = 0;
         for (l, level) in g.levels.iter().enumerate() {
-            assert!(!touched[l].rows.is_empty());
-            for &r in touched[l].rows.iter().take(5) {
+            let rows = touched[l].rows();
+            assert!(!rows.is_empty());
+            for &r in rows.iter().take(5) {
                 for j in 0..f {
                     let idx = (level.offset + r as usize) * f + j;
                     let mut t = table.clone();
@@ -641,7 +674,7 @@ mod tests {
     }
 
     /// The AVX2 kernels (f32, two features) give the portable code's bits,
-    /// forward and backward, with the same touch order: on dense and hashed
+    /// forward and backward, with the same touched rows: on dense and hashed
     /// levels, at the edges of the unit cube (θ = 0 and just below 1), with
     /// NaN and out-of-range points, and with a short last block.
     #[test]
@@ -668,8 +701,25 @@ mod tests {
             let (mut ta, mut tb) = (Touched::new(level.rows), Touched::new(level.rows));
             g.backward_level_batch(l, &points, &d_enc, e, &mut ga, &mut ta);
             g.backward_level_batch_any(l, &points, &d_enc, e, &mut gb, &mut tb);
-            assert_eq!(ta.rows, tb.rows, "level {l}");
+            assert_eq!(ta.marks(), tb.marks(), "level {l}");
             assert_eq!(ga.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), gb.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "level {l}");
         }
+    }
+
+    /// The word-at-a-time scan finds exactly the marked rows, in ascending
+    /// order, across word boundaries and in a ragged tail.
+    #[test]
+    fn touched_rows_are_the_marked_ones_in_order() {
+        let marked = [0u32, 7, 8, 9, 63, 64, 100, 101, 102];
+        let mut t = Touched::new(103);
+        for &r in marked.iter().rev().chain(&[8, 8]) {
+            t.touch(r);
+        }
+        assert_eq!(t.rows(), marked);
+        assert_eq!(t.count(), marked.len());
+        assert!(t.is_touched(64) && !t.is_touched(65) && !t.is_touched(1000));
+        assert!(!t.is_dense(), "9 of 103 rows is sparse");
+        t.clear();
+        assert_eq!((t.count(), t.rows().len()), (0, 0));
     }
 }

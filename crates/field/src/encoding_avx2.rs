@@ -155,12 +155,13 @@ unsafe fn prefetch(base: *const f32, rows: &[__m256i; 8]) {
 
 /// Backward of level `level`: adds `w_k · d` to the gradient rows of
 /// every corner, point by point in batch order and corners 0 to 7 (the
-/// portable code's order), and records first touches. (It runs over the
+/// portable code's order), and marks their rows touched. (It runs over the
 /// whole batch one level at a time, so the level's rows stay in cache:
 /// prefetching them as the forward does was measured slower here.)
 #[target_feature(enable = "avx2,fma")]
 pub(crate) unsafe fn backward_level(level: &Level, l: usize, xs: &[[f32; 3]], d_enc: &[f32], stride: usize, grad: &mut [f32], touched: &mut Touched) {
     let n = xs.len();
+    assert!(touched.level_rows() == level.rows && grad.len() >= 2 * level.rows, "level {l}: gradient or marks shorter than the level");
     let mut rows = [[0u32; B]; 8];
     let mut weights = [[0f32; B]; 8];
     let mut s0 = 0;
@@ -176,12 +177,14 @@ pub(crate) unsafe fn backward_level(level: &Level, l: usize, xs: &[[f32; 3]], d_
             let d0 = d_enc[i * stride + 2 * l];
             let d1 = d_enc[i * stride + 2 * l + 1];
             for k in 0..8 {
+                // Rows are < level.rows (masked or dense), the length of
+                // `touched` and half that of `grad` (checked on entry).
                 let r = rows[k][s] as usize;
-                touched.touch(r as u32);
+                touched.touch_unchecked(r as u32);
                 let w = weights[k][s];
-                let g = &mut grad[2 * r..2 * r + 2];
-                g[0] += w * d0;
-                g[1] += w * d1;
+                let g = grad.as_mut_ptr().add(2 * r);
+                *g += w * d0;
+                *g.add(1) += w * d1;
             }
         }
         s0 += B;

@@ -236,7 +236,7 @@ impl<T: Real> FieldGrads<T> {
     /// Number of table rows touched (the field's; the proposal's are
     /// [`FieldGrads::proposal_touched`]).
     pub fn touched_rows(&self) -> usize {
-        self.touched.iter().map(|t| t.rows.len()).sum()
+        self.touched.iter().map(Touched::count).sum()
     }
 }
 
@@ -248,9 +248,7 @@ fn clear_table<T: Real>(table: &mut [T], touched: &mut [Touched], f: usize) {
         if t.is_dense() {
             level.fill(T::ZERO);
         } else {
-            for &r in &t.rows {
-                level[r as usize * f..(r as usize + 1) * f].fill(T::ZERO);
-            }
+            t.for_each_row(|r| level[r * f..(r + 1) * f].fill(T::ZERO));
         }
         offset += t.level_rows();
         t.clear();
@@ -1313,9 +1311,10 @@ mod tests {
         // Table: a few touched rows of every level.
         let fdim = field.grid.config.features;
         for (level, touched) in field.grid.levels.iter().zip(&grads.touched) {
-            assert!(!touched.rows.is_empty());
+            let rows = touched.rows();
+            assert!(!rows.is_empty());
             for k in 0..3 {
-                let row = touched.rows[(k * 7919) % touched.rows.len()] as usize;
+                let row = rows[(k * 7919) % rows.len()] as usize;
                 let idx = (level.offset + row) * fdim + k % fdim;
                 let mut f = field.clone();
                 let num = derivative(
@@ -1538,9 +1537,10 @@ mod tests {
         let p = field.proposal.as_ref().unwrap();
         let fdim = p.grid.config.features;
         for (level, touched) in p.grid.levels.iter().zip(&grads.proposal_touched) {
-            assert!(!touched.rows.is_empty());
+            let rows = touched.rows();
+            assert!(!rows.is_empty());
             for k in 0..4 {
-                let row = touched.rows[(k * 7919) % touched.rows.len()] as usize;
+                let row = rows[(k * 7919) % rows.len()] as usize;
                 let idx = (level.offset + row) * fdim + k % fdim;
                 let mut f = field.clone();
                 let num = derivative(
@@ -1572,7 +1572,8 @@ mod tests {
             f.loss_and_grad(&rays, &rest, jitter, &mut g).unwrap().total
         };
         for (level, touched) in field.grid.levels.iter().zip(&grads.touched) {
-            let row = touched.rows[touched.rows.len() / 2] as usize;
+            let rows = touched.rows();
+            let row = rows[rows.len() / 2] as usize;
             let idx = (level.offset + row) * field.grid.config.features;
             let mut f = field.clone();
             let num = derivative(
