@@ -27,8 +27,17 @@ use std::path::PathBuf;
 pub const NAME: &str = "metrics";
 
 /// How many of the latest ingested frames (by frame index) are kept, so
-/// that a keyframe assigned as a test view can find its ground truth.
+/// that a keyframe announced by the tracker can find its ground truth; and
+/// how many announced keyframes at most wait for the allocator's train/test
+/// assignment with their ground truth held.
 pub const FRAME_RING: usize = 64;
+
+/// A keyframe's role, from `allocator/assignment`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Role {
+    Train,
+    Test,
+}
 
 /// Which implementation of the metric sink runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
@@ -93,11 +102,20 @@ pub struct MetricsStage {
     frames: u64,
     /// keyframe id -> frame index, from `tracker/keyframe`.
     keyframe_frames: BTreeMap<u64, u64>,
+    /// frame index -> keyframe id, the same pairs.
+    frame_keyframes: BTreeMap<u64, u64>,
     models: BTreeSet<u64>,
     /// The latest [`FRAME_RING`] frames, by frame index.
     ring: BTreeMap<u64, GroundTruth>,
+    /// Roles of the assigned keyframes.
+    roles: BTreeMap<u64, Role>,
     /// Keyframes assigned as test views.
     test_assigned: BTreeSet<u64>,
+    /// Ground truth of announced keyframes whose role is not known yet, by
+    /// keyframe id. In live mode the allocator's assignment can come many
+    /// frames after the keyframe (its stage lags behind ingest) or before
+    /// the tracker's announcement (topics are not ordered with each other).
+    awaiting: BTreeMap<u64, GroundTruth>,
     /// Ground truth of the test views, by keyframe id.
     test_views: BTreeMap<u64, GroundTruth>,
     /// Latest evaluation of each test view, by keyframe id.
@@ -122,9 +140,12 @@ impl MetricsStage {
             with_renderer,
             frames: 0,
             keyframe_frames: BTreeMap::new(),
+            frame_keyframes: BTreeMap::new(),
             models: BTreeSet::new(),
             ring: BTreeMap::new(),
+            roles: BTreeMap::new(),
             test_assigned: BTreeSet::new(),
+            awaiting: BTreeMap::new(),
             test_views: BTreeMap::new(),
             evaluated: BTreeMap::new(),
         })
@@ -141,33 +162,69 @@ impl MetricsStage {
             depth: newton_msgs::codec::depth_from_bytes(&frame.depth),
             rgb: frame.rgb,
         };
-        self.ring.insert(frame.frame_index, gt);
+        let index = frame.frame_index;
+        self.ring.insert(index, gt);
         while self.ring.len() > FRAME_RING {
             self.ring.pop_first();
         }
+        // The tracker may have announced this frame's keyframe first.
+        if let Some(&kf) = self.frame_keyframes.get(&index) {
+            self.settle(kf);
+        }
+    }
+
+    fn on_keyframe(&mut self, kf: &pb::Keyframe) {
+        self.keyframe_frames.insert(kf.keyframe_id, kf.frame_index);
+        self.frame_keyframes.insert(kf.frame_index, kf.keyframe_id);
+        self.settle(kf.keyframe_id);
     }
 
     fn on_assignment(&mut self, a: &pb::Assignment) {
-        if a.role != pb::ViewRole::Test as i32 {
-            return;
-        }
+        let role = if a.role == pb::ViewRole::Test as i32 { Role::Test } else { Role::Train };
         let kf = a.keyframe_id;
-        self.test_assigned.insert(kf);
+        self.roles.insert(kf, role);
+        if role == Role::Test {
+            self.test_assigned.insert(kf);
+        }
+        self.settle(kf);
+    }
+
+    /// Keeps keyframe `kf`'s ground truth as far as its frame, its
+    /// announcement and its role are known: a test view's for good, an
+    /// unassigned one's until its role arrives, a training view's not at all.
+    fn settle(&mut self, kf: u64) {
         if self.test_views.contains_key(&kf) {
             return;
         }
-        let Some(&frame_index) = self.keyframe_frames.get(&kf) else {
-            log::warn!("metrics: test view keyframe {kf} was assigned before the tracker announced it; it will not be evaluated");
+        let role = self.roles.get(&kf).copied();
+        if role == Some(Role::Train) {
+            self.awaiting.remove(&kf);
             return;
-        };
-        match self.ring.get(&frame_index) {
-            Some(gt) => {
-                self.test_views.insert(kf, gt.clone());
+        }
+        let Some(frame_index) = self.keyframe_frames.get(&kf) else { return };
+        let Some(gt) = self.awaiting.remove(&kf).or_else(|| self.ring.get(frame_index).cloned()) else { return };
+        if role == Some(Role::Test) {
+            self.test_views.insert(kf, gt);
+            return;
+        }
+        self.awaiting.insert(kf, gt);
+        if self.awaiting.len() > FRAME_RING {
+            if let Some((old, _)) = self.awaiting.pop_first() {
+                log::warn!("metrics: keyframe {old} got no train/test assignment while {FRAME_RING} newer keyframes came; its ground truth is dropped");
             }
-            None => log::warn!(
-                "metrics: the ground truth of test view keyframe {kf} (frame {frame_index}) is no longer held \
-                 (only the latest {FRAME_RING} frames are kept); it will not be evaluated"
-            ),
+        }
+    }
+
+    /// Warns about each test view whose ground truth was never held.
+    fn warn_unheld(&self) {
+        for kf in self.test_assigned.iter().filter(|kf| !self.test_views.contains_key(kf)) {
+            match self.keyframe_frames.get(kf) {
+                Some(frame) => log::warn!(
+                    "metrics: test view keyframe {kf} was not evaluated: its frame {frame} had left the latest {FRAME_RING} \
+                     frames before the tracker announced it"
+                ),
+                None => log::warn!("metrics: test view keyframe {kf} was not evaluated: the tracker never announced it"),
+            }
         }
     }
 
@@ -266,7 +323,7 @@ impl Stage for MetricsStage {
             self.on_frame(frame);
         } else if msg.topic == topics::TRACKER_KEYFRAME {
             let kf = newton_msgs::decode::<pb::Keyframe>(&topic, bytes)?;
-            self.keyframe_frames.insert(kf.keyframe_id, kf.frame_index);
+            self.on_keyframe(&kf);
         } else if msg.topic == topics::ALLOCATOR_MODELS {
             let m = newton_msgs::decode::<pb::ModelCreated>(&topic, bytes)?;
             self.models.insert(m.model_id);
@@ -283,6 +340,7 @@ impl Stage for MetricsStage {
     }
 
     fn finish(&mut self, out: &mut Outbox) -> Result<()> {
+        self.warn_unheld();
         let n = self.evaluated.len();
         let mean = |f: &dyn Fn(&Evaluation) -> f64| -> f64 {
             if n == 0 {
@@ -650,11 +708,12 @@ mod tests {
     fn ground_truth_outside_the_ring_is_skipped() {
         let (mut s, mut out) = stage(true);
         let mut feed = Feed::default();
-        let mut inputs = vec![feed.frame(0), feed.keyframe(0, 0)];
+        let mut inputs = vec![feed.frame(0)];
         for i in 1..=FRAME_RING as u64 {
             inputs.push(feed.frame(i));
         }
-        // Frame 0 has left the ring by now; frame 1 has not.
+        // Frame 0 has left the ring by the time the tracker announces it.
+        inputs.push(feed.keyframe(0, 0));
         inputs.push(feed.assignment(0, pb::ViewRole::Test, 6400));
         inputs.push(feed.view(0, 0, 6400, rgb(0), &depth(0), camera()));
         let outs = run(&mut s, &mut out, &inputs);
@@ -673,6 +732,40 @@ mod tests {
         let mut feed = Feed::default();
         let outs = run(&mut s, &mut out, &[feed.frame(0), feed.keyframe(0, 0)]);
         assert!(summary(&outs).note.contains("no keyframe was assigned as a test view"));
+    }
+
+    /// Live mode's orders: the assignment many frames after the keyframe,
+    /// or before the tracker's announcement, or the announcement before
+    /// the frame itself. Every test view is still evaluated, and training
+    /// views' ground truth is not kept.
+    #[test]
+    fn test_views_are_held_whatever_the_order_of_topics() {
+        let mut feed = Feed::default();
+        let mut inputs = vec![feed.frame(0), feed.keyframe(0, 0), feed.frame(1), feed.keyframe(1, 1)];
+        // Keyframe 2 is assigned before the tracker announces it.
+        inputs.push(feed.assignment(2, pb::ViewRole::Test, 200));
+        inputs.push(feed.frame(2));
+        inputs.push(feed.keyframe(2, 2));
+        // Keyframe 3 is announced before its frame arrives.
+        inputs.push(feed.keyframe(3, 3));
+        inputs.push(feed.frame(3));
+        for i in 4..=2 * FRAME_RING as u64 {
+            inputs.push(feed.frame(i));
+        }
+        // Keyframes 0 and 3 are assigned long after their frames left the ring.
+        inputs.push(feed.assignment(0, pb::ViewRole::Test, 9000));
+        inputs.push(feed.assignment(1, pb::ViewRole::Train, 9000));
+        inputs.push(feed.assignment(3, pb::ViewRole::Test, 9000));
+        for (kf, frame) in [(0, 0), (1, 1), (2, 2), (3, 3)] {
+            inputs.push(feed.view(kf, frame, 9100, rgb(frame), &depth(frame), camera()));
+        }
+        let (mut s, mut out) = stage(true);
+        let outs = run(&mut s, &mut out, &inputs);
+        let evaluated: Vec<u64> = views(&outs).iter().map(|v| v.keyframe_id).collect();
+        assert_eq!(evaluated, [0, 2, 3]);
+        assert!(!s.test_views.contains_key(&1) && s.awaiting.is_empty());
+        let m = summary(&outs);
+        assert_eq!((m.test_views, m.views_evaluated), (3, 3));
     }
 
     #[test]
