@@ -27,7 +27,11 @@ pub fn compare(a: &Path, b: &Path) -> Result<i32> {
     row("seed", sa.seed.to_string(), sb.seed.to_string());
     row("complete", sa.complete.to_string(), sb.complete.to_string());
     let (ma, mb) = (sa.metrics.as_ref(), sb.metrics.as_ref());
-    row("views evaluated", ma.map_or("-".into(), |m| m.views_evaluated.to_string()), mb.map_or("-".into(), |m| m.views_evaluated.to_string()));
+    row(
+        "views evaluated",
+        ma.map_or("-".into(), |m| m.views_evaluated.to_string()),
+        mb.map_or("-".into(), |m| m.views_evaluated.to_string()),
+    );
     row("PSNR (dB)", fmt(ma.and_then(|m| m.psnr), 2), fmt(mb.and_then(|m| m.psnr), 2));
     row("SSIM", fmt(ma.and_then(|m| m.ssim), 4), fmt(mb.and_then(|m| m.ssim), 4));
     row("L1 depth (m)", fmt(ma.and_then(|m| m.l1_depth), 4), fmt(mb.and_then(|m| m.l1_depth), 4));

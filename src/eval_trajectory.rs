@@ -33,7 +33,12 @@ pub struct Evaluation {
 
 impl Evaluation {
     pub fn summary(&self) -> EvalSummary {
-        EvalSummary { ate_rmse: self.ate.rmse, pairs: self.ate.pairs, rpe_trans_rmse: self.rpe.map(|r| r.trans_rmse), rpe_rot_rmse_deg: self.rpe.map(|r| r.rot_rmse_deg) }
+        EvalSummary {
+            ate_rmse: self.ate.rmse,
+            pairs: self.ate.pairs,
+            rpe_trans_rmse: self.rpe.map(|r| r.trans_rmse),
+            rpe_rot_rmse_deg: self.rpe.map(|r| r.rot_rmse_deg),
+        }
     }
 }
 
@@ -73,7 +78,10 @@ pub fn table(gt: &Path, est: &Path, max_dt: f64, delta: usize, e: &Evaluation) -
     s += &format!("estimate      {} ({} poses)\n", est.display(), e.est_poses);
     s += &format!("associated    {} pairs (|dt| < {max_dt} s)\n", a.pairs);
     s += "ATE (m, after Horn alignment, no scale)\n";
-    s += &format!("  rmse {:.6}  mean {:.6}  median {:.6}  std {:.6}  min {:.6}  max {:.6}\n", a.rmse, a.mean, a.median, a.std, a.min, a.max);
+    s += &format!(
+        "  rmse {:.6}  mean {:.6}  median {:.6}  std {:.6}  min {:.6}  max {:.6}\n",
+        a.rmse, a.mean, a.median, a.std, a.min, a.max
+    );
     match &e.rpe {
         Some(r) => {
             s += &format!("RPE (delta {delta} frame{}, {} pairs)\n", if delta == 1 { "" } else { "s" }, r.pairs);

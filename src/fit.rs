@@ -110,7 +110,8 @@ fn save_depth(path: &Path, w: u32, h: u32, depth: &[f32]) -> Result<()> {
 }
 
 pub fn fit(a: FitArgs) -> Result<i32> {
-    let (kind, path) = a.source.split_once(':').context("--source must be KIND:PATH, e.g. mcap:recordings/room.mcap")?;
+    let (kind, path) =
+        a.source.split_once(':').context("--source must be KIND:PATH, e.g. mcap:recordings/room.mcap")?;
     let mut cfg = IngestConfig::new(kind_of(kind)?, path);
     if let Some(i) = &a.intrinsics {
         let [fx, fy, cx, cy] = i[..] else { bail!("--intrinsics takes fx,fy,cx,cy") };
@@ -119,7 +120,12 @@ pub fn fit(a: FitArgs) -> Result<i32> {
     if let Some(n) = a.max_frames {
         cfg.max_frames = n;
     }
-    let holdout: Vec<u64> = a.holdout.split(',').map(|s| s.trim().parse::<u64>()).collect::<Result<_, _>>().context("--holdout: comma-separated frame indices")?;
+    let holdout: Vec<u64> = a
+        .holdout
+        .split(',')
+        .map(|s| s.trim().parse::<u64>())
+        .collect::<Result<_, _>>()
+        .context("--holdout: comma-separated frame indices")?;
     let reader = Reader::open(&cfg).map_err(|e| anyhow::anyhow!("{e}"))?;
     let frames: Vec<Frame> = reader.collect::<Result<_, _>>().map_err(|e| anyhow::anyhow!("{e}"))?;
     let (test, train): (Vec<&Frame>, Vec<&Frame>) = frames.iter().partition(|f| holdout.contains(&f.index));
@@ -129,7 +135,9 @@ pub fn fit(a: FitArgs) -> Result<i32> {
     if train.is_empty() {
         bail!("every frame is held out: nothing to train on");
     }
-    let pose_of = |f: &Frame| f.gt_pose.with_context(|| format!("frame {} ({}) has no pose: fit needs posed frames", f.index, f.source));
+    let pose_of = |f: &Frame| {
+        f.gt_pose.with_context(|| format!("frame {} ({}) has no pose: fit needs posed frames", f.index, f.source))
+    };
     let mut config = match a.profile.as_str() {
         "cpu" => TrainConfig::cpu(),
         "paper" => TrainConfig::paper(),
@@ -155,7 +163,10 @@ pub fn fit(a: FitArgs) -> Result<i32> {
     if let Some(n) = a.samples {
         config.pass.sampler.samples = n;
     }
-    let views = train.iter().map(|f| Ok(TrainView::from_rgb8(f.camera, pose_of(f)?, &f.rgb, &f.depth)?)).collect::<Result<Vec<_>>>()?;
+    let views = train
+        .iter()
+        .map(|f| Ok(TrainView::from_rgb8(f.camera, pose_of(f)?, &f.rgb, &f.depth)?))
+        .collect::<Result<Vec<_>>>()?;
     let anchor = pose_of(train[0])?;
     let run = Run { a: &a, train: &train, test: &test, holdout: &holdout, iters_target, config: &config };
     match a.backend {
@@ -190,9 +201,16 @@ struct Run<'a> {
 impl Run<'_> {
     /// Trains, renders the held-out frames and reports; `check` is asked
     /// after the renders whether the backend met an error.
-    fn go<B: Backend>(&self, mut trainer: Trainer<B>, device: Option<String>, check: impl Fn(&B) -> Result<()>) -> Result<i32> {
+    fn go<B: Backend>(
+        &self,
+        mut trainer: Trainer<B>,
+        device: Option<String>,
+        check: impl Fn(&B) -> Result<()>,
+    ) -> Result<i32> {
         let (a, config) = (self.a, self.config);
-        let pose_of = |f: &Frame| f.gt_pose.with_context(|| format!("frame {} ({}) has no pose: fit needs posed frames", f.index, f.source));
+        let pose_of = |f: &Frame| {
+            f.gt_pose.with_context(|| format!("frame {} ({}) has no pose: fit needs posed frames", f.index, f.source))
+        };
         let iters_target = self.iters_target;
         eprintln!(
             "fitting one field ({} profile, {} parameters, {:?} backend) on {} frames, holding out {:?}; samples {:.2}..{:.1} m",
@@ -219,7 +237,11 @@ impl Run<'_> {
         }
         bar.finish_and_clear();
         let seconds = t0.elapsed().as_secs_f64();
-        eprintln!("{} iterations in {seconds:.1} s ({:.2e} samples/s), final loss {last_loss:.4}", trainer.iteration(), samples as f64 / seconds);
+        eprintln!(
+            "{} iterations in {seconds:.1} s ({:.2e} samples/s), final loss {last_loss:.4}",
+            trainer.iteration(),
+            samples as f64 / seconds
+        );
         std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
         let (mut p, mut s, mut l, mut nl) = (0.0, 0.0, 0.0, 0usize);
         for f in self.test {
@@ -230,7 +252,11 @@ impl Run<'_> {
             let psnr = newton_metrics::psnr(&f.rgb, &rgb);
             let ssim = newton_metrics::ssim(&f.rgb, &rgb, w as usize, h as usize);
             let l1 = newton_metrics::l1_depth(&f.depth, &r.depth);
-            eprintln!("frame {}: PSNR {psnr:.2} dB, SSIM {ssim:.4}, L1 depth {}", f.index, l1.map_or("absent".into(), |v| format!("{v:.4} m")));
+            eprintln!(
+                "frame {}: PSNR {psnr:.2} dB, SSIM {ssim:.4}, L1 depth {}",
+                f.index,
+                l1.map_or("absent".into(), |v| format!("{v:.4} m"))
+            );
             let stem = a.out.join(format!("{:04}", f.index));
             save_rgb(&stem.with_file_name(format!("{:04}_render.png", f.index)), w, h, rgb)?;
             save_rgb(&stem.with_file_name(format!("{:04}_gt.png", f.index)), w, h, f.rgb.clone())?;
@@ -258,7 +284,10 @@ impl Run<'_> {
             train_frames: self.train.len(),
             holdout_frames: self.holdout.to_vec(),
         };
-        eprintln!("held-out mean: PSNR {:.2} dB, SSIM {:.4}; LPIPS absent (no AlexNet weights)", summary.psnr, summary.ssim);
+        eprintln!(
+            "held-out mean: PSNR {:.2} dB, SSIM {:.4}; LPIPS absent (no AlexNet weights)",
+            summary.psnr, summary.ssim
+        );
         if a.json {
             println!("{}", serde_json::to_string(&summary)?);
         }

@@ -108,7 +108,13 @@ pub fn inspect(file: &Path, json: bool) -> Result<i32> {
 }
 
 fn print_table(r: &Report) {
-    println!("{}: {} bytes, written by `{}`{}", r.file, r.bytes, r.library, if r.profile.is_empty() { String::new() } else { format!(", profile {}", r.profile) });
+    println!(
+        "{}: {} bytes, written by `{}`{}",
+        r.file,
+        r.bytes,
+        r.library,
+        if r.profile.is_empty() { String::new() } else { format!(", profile {}", r.profile) }
+    );
     let span = match (r.start_time, r.end_time) {
         (Some(a), Some(b)) => format!("{:.3} s ({a} .. {b} ns)", (b - a) as f64 * 1e-9),
         _ => "empty".into(),

@@ -38,7 +38,9 @@ pub fn write(rec: &LoadedRecording, dir: &Path) -> Result<Vec<PathBuf>> {
     if let Some(last) = rec.topics.get(&topics::TRACKER_POSES).and_then(|v| v.last()) {
         let snap: pb::PoseSnapshot = newton_msgs::decode(&last.topic.name(), &last.payload)?;
         for kp in snap.poses {
-            if let (Some(e), Some(p)) = (est.get_mut(&kp.keyframe_id), kp.pose.and_then(|p| Pose::from_tum(p.to_array()))) {
+            if let (Some(e), Some(p)) =
+                (est.get_mut(&kp.keyframe_id), kp.pose.and_then(|p| Pose::from_tum(p.to_array())))
+            {
                 e.1 = p;
             }
         }
@@ -46,7 +48,8 @@ pub fn write(rec: &LoadedRecording, dir: &Path) -> Result<Vec<PathBuf>> {
     let mut written = Vec::new();
     if !est.is_empty() {
         let path = dir.join(ESTIMATE_FILE);
-        write_tum(&path, &Trajectory::new(est.into_values().collect())?).with_context(|| format!("writing {}", path.display()))?;
+        write_tum(&path, &Trajectory::new(est.into_values().collect())?)
+            .with_context(|| format!("writing {}", path.display()))?;
         written.push(path);
     }
     if !gt.is_empty() {

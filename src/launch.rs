@@ -46,10 +46,8 @@ impl Outputs {
 /// inputs they take from producers outside the pipeline (an external tracker).
 pub fn recorded_topics(stages: &[&dyn Stage]) -> Vec<newton_msgs::Topic> {
     let names: Vec<&str> = stages.iter().map(|s| s.name()).collect();
-    let mut v: Vec<newton_msgs::Topic> = stages
-        .iter()
-        .flat_map(|s| s.outputs().into_iter().chain(topics::watermark_of(s.name())))
-        .collect();
+    let mut v: Vec<newton_msgs::Topic> =
+        stages.iter().flat_map(|s| s.outputs().into_iter().chain(topics::watermark_of(s.name()))).collect();
     for s in stages {
         for t in s.inputs().into_iter().filter(|t| !names.contains(&t.producer().as_str())) {
             v.extend([t].into_iter().chain(t.producer_watermark()));
@@ -60,7 +58,12 @@ pub fn recorded_topics(stages: &[&dyn Stage]) -> Vec<newton_msgs::Topic> {
     v
 }
 
-pub fn recorder_setup(info: RunInfo, record: &RecordConfig, stages: &[&dyn Stage], out: &Outputs) -> Result<RecorderSetup> {
+pub fn recorder_setup(
+    info: RunInfo,
+    record: &RecordConfig,
+    stages: &[&dyn Stage],
+    out: &Outputs,
+) -> Result<RecorderSetup> {
     if let Some(dir) = out.recording.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create output folder {}", dir.display()))?;
     }
@@ -89,7 +92,13 @@ pub fn run_embedded_with_progress(
         None => None,
     };
     let total = stages.iter().filter(|s| s.inputs().is_empty()).filter_map(|s| s.expected_steps()).max();
-    log::info!("run `{}` ({}): {} -> {}", info.run, info.mode.as_str(), info.stages.join(" -> "), out.recording.display());
+    log::info!(
+        "run `{}` ({}): {} -> {}",
+        info.run,
+        info.mode.as_str(),
+        info.stages.join(" -> "),
+        out.recording.display()
+    );
     let bar = indicatif::ProgressBar::new(total.unwrap_or(0));
     bar.set_style(
         indicatif::ProgressStyle::with_template("{spinner} {msg} [{bar:30}] {pos}/{len} frames ({per_sec}, eta {eta})")
@@ -162,7 +171,11 @@ pub fn run(pipeline: &Path, set: &[String], out: Option<PathBuf>) -> Result<i32>
 /// `trainer --worker K/N`: the participant `trainer.K`, once N is checked
 /// against the pipeline's `stages.trainer.workers`.
 fn worker_name(stage: &str, worker: &str, workers: u16) -> Result<String> {
-    let Some((k, n)) = worker.split_once('/').and_then(|(k, n)| Some((k.parse::<u16>().ok()?, n.parse::<u16>().ok()?))).filter(|&(k, n)| k >= 1 && k <= n) else {
+    let Some((k, n)) = worker
+        .split_once('/')
+        .and_then(|(k, n)| Some((k.parse::<u16>().ok()?, n.parse::<u16>().ok()?)))
+        .filter(|&(k, n)| k >= 1 && k <= n)
+    else {
         bail!("--worker {worker}: expected K/N with 1 <= K <= N, such as 1/2");
     };
     if stage != "trainer" {

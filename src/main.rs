@@ -112,18 +112,25 @@ enum Command {
 }
 
 fn main() {
-    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info,zenoh=warn,zenoh_transport=warn")).init();
+    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info,zenoh=warn,zenoh_transport=warn"))
+        .init();
     let cli = Cli::parse();
     let result: Result<i32> = match cli.command {
         Command::Run { pipeline, set, out } => launch::run(&pipeline, &set, out),
-        Command::Stage { name, pipeline, set, worker, out } => launch::stage(&name, &pipeline, &set, worker.as_deref(), out),
+        Command::Stage { name, pipeline, set, worker, out } => {
+            launch::stage(&name, &pipeline, &set, worker.as_deref(), out)
+        }
         Command::Replay(args) => replay_cmd::replay(args),
         Command::Inspect { file, json } => inspect::inspect(&file, json),
         Command::Compare { a, b } => compare::compare(&a, &b),
         Command::Generate(args) => generate::generate(args),
         Command::Fit(args) => fit::fit(args),
-        Command::Schemas { out } => std::fs::write(&out, newton_msgs::file_descriptor_set()).map(|_| 0).map_err(|e| anyhow::anyhow!("{}: {e}", out.display())),
-        Command::EvalTrajectory { gt, est, json, max_dt, delta } => eval_trajectory::eval_trajectory(&gt, &est, json, max_dt, delta),
+        Command::Schemas { out } => std::fs::write(&out, newton_msgs::file_descriptor_set())
+            .map(|_| 0)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", out.display())),
+        Command::EvalTrajectory { gt, est, json, max_dt, delta } => {
+            eval_trajectory::eval_trajectory(&gt, &est, json, max_dt, delta)
+        }
     };
     match result {
         Ok(code) => std::process::exit(code),

@@ -52,8 +52,9 @@ pub struct Pipeline {
 
 impl Pipeline {
     pub fn load(path: &Path, overrides: &[String]) -> Result<Pipeline> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("cannot read {} (pass a pipeline file, or run from the repository root)", path.display()))?;
+        let text = std::fs::read_to_string(path).with_context(|| {
+            format!("cannot read {} (pass a pipeline file, or run from the repository root)", path.display())
+        })?;
         Pipeline::from_text(&text, &path.display().to_string(), overrides)
     }
 
@@ -62,7 +63,9 @@ impl Pipeline {
         let origin = if overrides.is_empty() { origin.to_string() } else { format!("{origin} (with --set overrides)") };
         let file: PipelineFile = parse_toml(&text, &origin)?;
         file.run.validate(&text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
-        let check = |r: Result<(), (String, String)>| r.map_err(|(k, why)| anyhow::anyhow!("{origin}: {}", invalid(&text, &k, &why)));
+        let check = |r: Result<(), (String, String)>| {
+            r.map_err(|(k, why)| anyhow::anyhow!("{origin}: {}", invalid(&text, &k, &why)))
+        };
         if let Some(t) = &file.stages.tracker {
             check(t.validate())?;
         }
@@ -130,16 +133,26 @@ impl Pipeline {
     pub fn build(&self, name: &str) -> Result<Box<dyn Stage>> {
         let s = &self.file.stages;
         let missing = || anyhow::anyhow!("the pipeline has no [stages.{name}] section");
-        let (stage, instance) = topics::split_instance(name).ok_or_else(|| anyhow::anyhow!("`{name}` is not a stage name (stages: {}; trainer workers are trainer.1, trainer.2, ...)", topics::STAGES.join(", ")))?;
+        let (stage, instance) = topics::split_instance(name).ok_or_else(|| {
+            anyhow::anyhow!(
+                "`{name}` is not a stage name (stages: {}; trainer workers are trainer.1, trainer.2, ...)",
+                topics::STAGES.join(", ")
+            )
+        })?;
         if instance > 0 || stage == "trainer" {
             let trainer = s.trainer.as_ref().ok_or_else(missing)?;
             if !topics::instances(trainer.workers).contains(&instance) {
-                let line = newton_dataflow::config::line_of_key(&self.text, "stages.trainer.workers").or_else(|| newton_dataflow::config::line_of_key(&self.text, "stages.trainer"));
+                let line = newton_dataflow::config::line_of_key(&self.text, "stages.trainer.workers")
+                    .or_else(|| newton_dataflow::config::line_of_key(&self.text, "stages.trainer"));
                 let runs_as = match trainer.workers {
                     1 => "one unsplit stage, `trainer`".to_string(),
                     n => format!("{n} workers, `trainer --worker K/{n}` (trainer.1 to trainer.{n})"),
                 };
-                bail!("{}stages.trainer.workers = {}: the trainer runs as {runs_as}, so there is no `{name}`", line.map(|l| format!("line {l}: ")).unwrap_or_default(), trainer.workers);
+                bail!(
+                    "{}stages.trainer.workers = {}: the trainer runs as {runs_as}, so there is no `{name}`",
+                    line.map(|l| format!("line {l}: ")).unwrap_or_default(),
+                    trainer.workers
+                );
             }
             return Ok(Box::new(TrainerStage::worker(trainer, instance)?));
         }
@@ -147,11 +160,21 @@ impl Pipeline {
             "ingest" => Box::new(IngestStage::new(s.ingest.as_ref().ok_or_else(missing)?)?),
             "tracker" => Box::new(TrackerStage::new(s.tracker.as_ref().ok_or_else(missing)?)),
             "allocator" => Box::new(AllocatorStage::new(s.allocator.as_ref().ok_or_else(missing)?)),
-            "metrics" => Box::new(MetricsStage::new(s.metrics.as_ref().ok_or_else(missing)?, self.has_stage("renderer"))?),
+            "metrics" => {
+                Box::new(MetricsStage::new(s.metrics.as_ref().ok_or_else(missing)?, self.has_stage("renderer"))?)
+            }
             "renderer" => {
                 // The renderer samples rays as the fields were trained.
-                let trainer = s.trainer.as_ref().ok_or_else(|| anyhow::anyhow!("the renderer needs a [stages.trainer] section (it samples rays as the trainer does)"))?;
-                Box::new(RendererStage::new(s.renderer.as_ref().ok_or_else(missing)?, trainer.train_config().pass.sampler, trainer.workers)?)
+                let trainer = s.trainer.as_ref().ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "the renderer needs a [stages.trainer] section (it samples rays as the trainer does)"
+                    )
+                })?;
+                Box::new(RendererStage::new(
+                    s.renderer.as_ref().ok_or_else(missing)?,
+                    trainer.train_config().pass.sampler,
+                    trainer.workers,
+                )?)
             }
             other => bail!("unknown stage `{other}` (stages: {})", topics::STAGES.join(", ")),
         })

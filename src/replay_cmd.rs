@@ -88,7 +88,11 @@ fn stages_from(p: &Pipeline, rec: &LoadedRecording, from: &str) -> Result<Vec<Bo
     // Stages downstream of `from` (including it): consumers of their outputs.
     // `--from trainer` re-runs every trainer worker.
     let names = p.stage_names();
-    let mut rerun: BTreeSet<String> = names.iter().filter(|n| topics::split_instance(n).is_some_and(|(s, _)| s == from) || *n == from).cloned().collect();
+    let mut rerun: BTreeSet<String> = names
+        .iter()
+        .filter(|n| topics::split_instance(n).is_some_and(|(s, _)| s == from) || *n == from)
+        .cloned()
+        .collect();
     let mut built: Vec<(String, Option<Box<dyn Stage>>)> = Vec::new();
     for n in &names {
         if n == "ingest" && n != from {

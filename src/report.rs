@@ -71,14 +71,23 @@ fn poses_of(rec: &LoadedRecording) -> Result<Vec<(u64, DVec3)>> {
 pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<PathBuf> {
     let mut html = String::new();
     let _ = write!(html, "<!doctype html><meta charset=utf-8><title>NEWTON run {0}</title><style>body{{font-family:sans-serif;max-width:1000px;margin:2em auto}}td,th{{padding:2px 10px;text-align:left}}img{{max-width:100%;image-rendering:pixelated}}</style><h1>Run <code>{0}</code></h1>", summary.run);
-    let _ = write!(html, "<p>mode {} · seed {} · stages {} · {}</p>", summary.mode, summary.seed, summary.stages.join(" → "), if summary.complete { "complete" } else { "<b>incomplete</b>" });
+    let _ = write!(
+        html,
+        "<p>mode {} · seed {} · stages {} · {}</p>",
+        summary.mode,
+        summary.seed,
+        summary.stages.join(" → "),
+        if summary.complete { "complete" } else { "<b>incomplete</b>" }
+    );
 
     // Trajectory top view.
     let est = poses_of(rec)?;
     let est_file = read_tum(&dir.join(crate::keyframe_trajectory::ESTIMATE_FILE)).ok();
     let gt_file = read_tum(&dir.join(crate::keyframe_trajectory::GROUND_TRUTH_FILE)).ok();
-    let final_est: Vec<DVec3> = est_file.as_ref().map(|t| t.poses().iter().map(|(_, p)| p.translation).collect()).unwrap_or_default();
-    let gt: Vec<DVec3> = gt_file.as_ref().map(|t| t.poses().iter().map(|(_, p)| p.translation).collect()).unwrap_or_default();
+    let final_est: Vec<DVec3> =
+        est_file.as_ref().map(|t| t.poses().iter().map(|(_, p)| p.translation).collect()).unwrap_or_default();
+    let gt: Vec<DVec3> =
+        gt_file.as_ref().map(|t| t.poses().iter().map(|(_, p)| p.translation).collect()).unwrap_or_default();
     if !est.is_empty() {
         let published: Vec<DVec3> = est.iter().map(|(_, p)| *p).collect();
         let all: Vec<DVec3> = published.iter().chain(&final_est).chain(&gt).copied().collect();
@@ -91,7 +100,9 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
         }
         let (w, h) = (720u32, 480u32);
         let scale = ((w as f64 - 40.0) / (hi.0 - lo.0).max(1e-6)).min((h as f64 - 40.0) / (hi.1 - lo.1).max(1e-6));
-        let to_px = |p: &DVec3| (20.0 + ((*p - mean).dot(ax) - lo.0) * scale, h as f64 - 20.0 - ((*p - mean).dot(ay) - lo.1) * scale);
+        let to_px = |p: &DVec3| {
+            (20.0 + ((*p - mean).dot(ax) - lo.0) * scale, h as f64 - 20.0 - ((*p - mean).dot(ay) - lo.1) * scale)
+        };
         let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
         let by_id = |id: u64| est.iter().find(|(k, _)| *k == id).map(|(_, p)| *p);
         // Model extents: each model's last snapshot joins its anchor to the
@@ -158,7 +169,9 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
                 tiles.push((f.frame_index, thumbnail(&img)));
             }
         }
-        hstack(&tiles.iter().map(|t| t.1.clone()).collect::<Vec<_>>()).save(dir.join("frames.png")).context("writing frames.png")?;
+        hstack(&tiles.iter().map(|t| t.1.clone()).collect::<Vec<_>>())
+            .save(dir.join("frames.png"))
+            .context("writing frames.png")?;
         let idx: Vec<String> = tiles.iter().map(|(i, _)| i.to_string()).collect();
         let _ = write!(html, "<h2>Frames</h2><img src=frames.png><p>Input frames {}.</p>", idx.join(", "));
     }
@@ -166,7 +179,9 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
     // Evaluation over time, and the last round's renders beside the truth.
     let series = Series::from_recording(rec)?;
     if series.rounds.is_empty() {
-        html.push_str("<h2>Evaluation over time</h2><p>No rendered test view was evaluated (no renderer, or no test view).</p>");
+        html.push_str(
+            "<h2>Evaluation over time</h2><p>No rendered test view was evaluated (no renderer, or no test view).</p>",
+        );
     } else {
         let (lo, hi) = plot_series(&series, &dir.join("psnr.png"))?;
         let _ = write!(
@@ -178,9 +193,19 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
             secs(series.rounds.last().map_or(0, |r| r.stamp_ns)),
             series.loop_closures.len()
         );
-        html.push_str("<table><tr><th>time (s)</th><th>views</th><th>PSNR (dB)</th><th>SSIM</th><th>L1 depth (m)</th></tr>");
+        html.push_str(
+            "<table><tr><th>time (s)</th><th>views</th><th>PSNR (dB)</th><th>SSIM</th><th>L1 depth (m)</th></tr>",
+        );
         for r in &series.rounds {
-            let _ = write!(html, "<tr><td>{:.1}</td><td>{}</td><td>{:.2}</td><td>{:.4}</td><td>{}</td></tr>", secs(r.stamp_ns), r.views, r.psnr, r.ssim, r.l1_depth.map_or("absent".into(), |d| format!("{d:.4}")));
+            let _ = write!(
+                html,
+                "<tr><td>{:.1}</td><td>{}</td><td>{:.2}</td><td>{:.4}</td><td>{}</td></tr>",
+                secs(r.stamp_ns),
+                r.views,
+                r.psnr,
+                r.ssim,
+                r.l1_depth.map_or("absent".into(), |d| format!("{d:.4}"))
+            );
         }
         html.push_str("</table>");
         if let Some(n) = render_strip(rec, &dir.join("renders.png"))? {
@@ -260,7 +285,8 @@ fn hstack(tiles: &[RgbImage]) -> RgbImage {
 fn plot_series(series: &Series, path: &Path) -> Result<(f64, f64)> {
     let (w, h) = (720u32, 260u32);
     let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
-    let t0 = series.rounds.first().map_or(0, |r| r.stamp_ns).min(series.loop_closures.first().copied().unwrap_or(u64::MAX));
+    let t0 =
+        series.rounds.first().map_or(0, |r| r.stamp_ns).min(series.loop_closures.first().copied().unwrap_or(u64::MAX));
     let t1 = series.rounds.last().map_or(1, |r| r.stamp_ns).max(series.loop_closures.last().copied().unwrap_or(0));
     let psnr: Vec<f64> = series.rounds.iter().map(|r| r.psnr).filter(|p| p.is_finite()).collect();
     let lo = psnr.iter().copied().fold(f64::INFINITY, f64::min).floor() - 1.0;
@@ -276,7 +302,8 @@ fn plot_series(series: &Series, path: &Path) -> Result<(f64, f64)> {
     for &t in &series.loop_closures {
         draw_line(&mut img, (x(t), 10.0), (x(t), h as f64 - 10.0), Rgb([210, 30, 30]));
     }
-    let pts: Vec<(f64, f64)> = series.rounds.iter().filter(|r| r.psnr.is_finite()).map(|r| (x(r.stamp_ns), y(r.psnr))).collect();
+    let pts: Vec<(f64, f64)> =
+        series.rounds.iter().filter(|r| r.psnr.is_finite()).map(|r| (x(r.stamp_ns), y(r.psnr))).collect();
     for pair in pts.windows(2) {
         draw_line(&mut img, pair[0], pair[1], Rgb([120, 150, 220]));
     }
@@ -304,7 +331,11 @@ fn render_strip(rec: &LoadedRecording, path: &Path) -> Result<Option<usize>> {
         let depth = newton_msgs::codec::depth_from_bytes(&v.depth);
         let depth_rgb: Vec<u8> = depth.iter().flat_map(|&d| [((d / 6.0).clamp(0.0, 1.0) * 255.0) as u8; 3]).collect();
         let gt = frames.get(&v.frame_index).cloned().unwrap_or_else(|| vec![0; v.rgb.len()]);
-        let tiles: Vec<RgbImage> = [gt, v.rgb, depth_rgb].into_iter().filter_map(|b| RgbImage::from_raw(c.width, c.height, b)).map(|i| thumbnail(&i)).collect();
+        let tiles: Vec<RgbImage> = [gt, v.rgb, depth_rgb]
+            .into_iter()
+            .filter_map(|b| RgbImage::from_raw(c.width, c.height, b))
+            .map(|i| thumbnail(&i))
+            .collect();
         if tiles.len() != 3 {
             continue;
         }

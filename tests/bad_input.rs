@@ -19,7 +19,8 @@ fn line_of(file: &std::path::Path, needle: &str) -> usize {
 }
 
 fn expect_config_error(p: &std::path::Path, needles: &[&str]) {
-    let o = newton().args(["run", p.to_str().unwrap(), "--out"]).arg(tempfile::tempdir().unwrap().path()).output().unwrap();
+    let o =
+        newton().args(["run", p.to_str().unwrap(), "--out"]).arg(tempfile::tempdir().unwrap().path()).output().unwrap();
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(!err.contains("panicked"), "{err}");
@@ -151,7 +152,13 @@ fn a_stage_that_dies_leaves_a_readable_recording() {
         .args(["run", "--out"])
         .arg(&out)
         .args(fast_mapping_args())
-        .args(["--set", "stages.ingest.kind=folder", "--set", "stages.ingest.intrinsics=[518.0, 519.0, 325.5, 253.5]", "--set"])
+        .args([
+            "--set",
+            "stages.ingest.kind=folder",
+            "--set",
+            "stages.ingest.intrinsics=[518.0, 519.0, 325.5, 253.5]",
+            "--set",
+        ])
         .arg(format!("stages.ingest.path={}", data.display()))
         .output()
         .unwrap();

@@ -64,7 +64,12 @@ fn real_slambook_frames_warp_into_each_other() {
         let (pa, pb) = (a.gt_pose.unwrap(), b.gt_pose.unwrap());
         let (err, frac) = warp_error(a, &pa, b, &pb);
         let (bad_err, bad_frac) = warp_error(a, &pa.inverse(), b, &pb.inverse());
-        eprintln!("slambook {k}->{}: {err:.1} grey levels on {:.0}% of pixels (inverted poses: {bad_err:.1} on {:.0}%)", k + 1, frac * 100.0, bad_frac * 100.0);
+        eprintln!(
+            "slambook {k}->{}: {err:.1} grey levels on {:.0}% of pixels (inverted poses: {bad_err:.1} on {:.0}%)",
+            k + 1,
+            frac * 100.0,
+            bad_frac * 100.0
+        );
         // Real frames: auto-exposure and sensor noise leave some error.
         assert!(frac > 0.25, "only {frac} of pixels reproject consistently");
         assert!(err < 15.0, "photometric error {err} after warping");
@@ -138,7 +143,12 @@ fn real_slambook_frames_agree_in_3d_where_they_overlap() {
     let (mut all, mut wrong) = (Vec::new(), Vec::new());
     for k in 0..4 {
         let d = nearest_distances(&frames[k], &frames[k + 1], &truth);
-        eprintln!("slambook {k}->{}: median point-to-nearest {:.1} mm over {} points", k + 1, median(d.clone()) * 1000.0, d.len());
+        eprintln!(
+            "slambook {k}->{}: median point-to-nearest {:.1} mm over {} points",
+            k + 1,
+            median(d.clone()) * 1000.0,
+            d.len()
+        );
         all.extend(d);
         wrong.extend(nearest_distances(&frames[k], &frames[k + 1], &inverted));
     }
@@ -152,7 +162,22 @@ fn real_slambook_frames_agree_in_3d_where_they_overlap() {
 fn generated_frames_warp_into_each_other() {
     let tmp = tempfile::tempdir().unwrap();
     let rec = tmp.path().join("g.mcap");
-    run_ok(&["generate", "--scene", "building", "--seed", "4", "--frames", "40", "--width", "128", "--height", "96", "--no-noise", "--out", rec.to_str().unwrap()]);
+    run_ok(&[
+        "generate",
+        "--scene",
+        "building",
+        "--seed",
+        "4",
+        "--frames",
+        "40",
+        "--width",
+        "128",
+        "--height",
+        "96",
+        "--no-noise",
+        "--out",
+        rec.to_str().unwrap(),
+    ]);
     let frames = read(IngestKind::Mcap, &rec, None);
     assert_eq!(frames.len(), 40);
     // Five frames (0.25 s) apart, so a wrong convention shows.
@@ -161,7 +186,12 @@ fn generated_frames_warp_into_each_other() {
         let (pa, pb) = (a.gt_pose.unwrap(), b.gt_pose.unwrap());
         let (err, frac) = warp_error(a, &pa, b, &pb);
         let (bad_err, bad_frac) = warp_error(a, &pa.inverse(), b, &pb.inverse());
-        eprintln!("generated {k}->{}: {err:.1} grey levels on {:.0}% (inverted poses: {bad_err:.1} on {:.0}%)", k + 5, frac * 100.0, bad_frac * 100.0);
+        eprintln!(
+            "generated {k}->{}: {err:.1} grey levels on {:.0}% (inverted poses: {bad_err:.1} on {:.0}%)",
+            k + 5,
+            frac * 100.0,
+            bad_frac * 100.0
+        );
         assert!(frac > 0.6, "only {frac} of pixels reproject consistently");
         assert!(err < 10.0, "photometric error {err} after warping");
         assert!(bad_frac < frac / 2.0 || bad_err > 2.0 * err, "the wrong convention fits as well");

@@ -63,8 +63,25 @@ fn fit_wgpu_matches_cpu_psnr() {
 fn fit_wgpu_without_an_adapter_says_what_to_install() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("x");
-    let base = ["fit", "--source", "mcap:recordings/room.mcap", "--holdout", "3", "--iters", "1", "--backend", "wgpu", "--out", out.to_str().unwrap()];
-    let o = newton().args(base).args(["--profile", "small"]).env("NEWTON_WGPU_ADAPTER", "no such adapter").output().unwrap();
+    let base = [
+        "fit",
+        "--source",
+        "mcap:recordings/room.mcap",
+        "--holdout",
+        "3",
+        "--iters",
+        "1",
+        "--backend",
+        "wgpu",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let o = newton()
+        .args(base)
+        .args(["--profile", "small"])
+        .env("NEWTON_WGPU_ADAPTER", "no such adapter")
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     let e = stderr(&o);
     assert!(e.contains("no wgpu adapter") && e.contains("mesa-vulkan-drivers"), "{e}");

@@ -27,13 +27,13 @@ fn same_seed_same_bytes_other_seed_other_bytes() {
 #[test]
 fn the_default_recording_regenerates_byte_for_byte() {
     let manifest = fs::read_to_string(repo().join("recordings/README.md")).unwrap();
-    let cmd = manifest.lines().skip_while(|l| !l.starts_with("cargo run --release -- generate")).take(2).collect::<Vec<_>>().join(" ");
-    let args: Vec<String> = cmd
-        .split_whitespace()
-        .skip(4)
-        .filter(|a| *a != "\\")
-        .map(str::to_string)
-        .collect();
+    let cmd = manifest
+        .lines()
+        .skip_while(|l| !l.starts_with("cargo run --release -- generate"))
+        .take(2)
+        .collect::<Vec<_>>()
+        .join(" ");
+    let args: Vec<String> = cmd.split_whitespace().skip(4).filter(|a| *a != "\\").map(str::to_string).collect();
     assert!(args.contains(&"--scene".to_string()), "manifest command not found: {cmd}");
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("room.mcap");
@@ -50,7 +50,10 @@ fn the_default_recording_regenerates_byte_for_byte() {
     argv.extend(["--out".to_string(), out.display().to_string()]);
     let refs: Vec<&str> = argv.iter().map(String::as_str).collect();
     run_ok(&refs);
-    assert!(fs::read(&out).unwrap() == fs::read(repo().join("recordings/room.mcap")).unwrap(), "regenerating gives other bytes than recordings/room.mcap");
+    assert!(
+        fs::read(&out).unwrap() == fs::read(repo().join("recordings/room.mcap")).unwrap(),
+        "regenerating gives other bytes than recordings/room.mcap"
+    );
 }
 
 #[test]
@@ -59,7 +62,8 @@ fn tum_export_reads_back_with_the_same_frames() {
     let rec = tmp.path().join("g.mcap");
     let tum = tmp.path().join("tum");
     generate(&rec, &["--seed", "3", "--frames", "5", "--tum", tum.to_str().unwrap()]);
-    let from_mcap: Vec<_> = Reader::open(&IngestConfig::new(IngestKind::Mcap, &rec)).unwrap().map(|f| f.unwrap()).collect();
+    let from_mcap: Vec<_> =
+        Reader::open(&IngestConfig::new(IngestKind::Mcap, &rec)).unwrap().map(|f| f.unwrap()).collect();
     let c = from_mcap[0].camera;
     let mut cfg = IngestConfig::new(IngestKind::Tum, &tum);
     cfg.intrinsics = Some([c.fx, c.fy, c.cx, c.cy]);

@@ -10,7 +10,13 @@ use newton_dataflow::replay::LoadedRecording;
 use newton_msgs::{pb, topics};
 
 fn decoded<M: newton_msgs::Message + Default>(rec: &LoadedRecording, t: newton_msgs::Topic) -> Vec<M> {
-    rec.topics.get(&t).map(Vec::as_slice).unwrap_or(&[]).iter().map(|m| newton_msgs::decode(&t.name(), &m.payload).unwrap()).collect()
+    rec.topics
+        .get(&t)
+        .map(Vec::as_slice)
+        .unwrap_or(&[])
+        .iter()
+        .map(|m| newton_msgs::decode(&t.name(), &m.payload).unwrap())
+        .collect()
 }
 
 /// Maps the 5 real slambook frames (every frame a keyframe, the third held
@@ -18,18 +24,21 @@ fn decoded<M: newton_msgs::Message + Default>(rec: &LoadedRecording, t: newton_m
 fn map_slambook(iterations: u32) -> tempfile::TempDir {
     let tmp = tempfile::tempdir().unwrap();
     let path = shared_data().join("slambook-joinmap");
-    run_default(tmp.path(), &[
-        "stages.ingest.kind=folder",
-        &format!("stages.ingest.path={}", path.display()),
-        "stages.ingest.intrinsics=[518.0, 519.0, 325.5, 253.5]",
-        "stages.tracker.keyframe_translation=0.001",
-        "stages.tracker.keyframe_rotation_deg=0.01",
-        "stages.allocator.test_every=3",
-        &format!("stages.trainer.iterations_per_step={iterations}"),
-        "stages.trainer.rays_per_batch=1024",
-        "stages.trainer.near=0.3",
-        "stages.trainer.far=8.0",
-    ]);
+    run_default(
+        tmp.path(),
+        &[
+            "stages.ingest.kind=folder",
+            &format!("stages.ingest.path={}", path.display()),
+            "stages.ingest.intrinsics=[518.0, 519.0, 325.5, 253.5]",
+            "stages.tracker.keyframe_translation=0.001",
+            "stages.tracker.keyframe_rotation_deg=0.01",
+            "stages.allocator.test_every=3",
+            &format!("stages.trainer.iterations_per_step={iterations}"),
+            "stages.trainer.rays_per_batch=1024",
+            "stages.trainer.near=0.3",
+            "stages.trainer.far=8.0",
+        ],
+    );
     tmp
 }
 
@@ -43,7 +52,10 @@ fn real_slambook_frames_are_mapped_and_the_held_out_frame_is_evaluated() {
     let views: Vec<pb::ViewMetrics> = decoded(&rec, topics::METRICS_VIEW);
     assert!(views.iter().all(|v| v.keyframe_id == 2 && v.frame_index == 2), "{views:?}");
     let snaps: Vec<pb::TrainerSnapshot> = decoded(&rec, topics::TRAINER_SNAPSHOT);
-    assert!(snaps.iter().all(|s| s.training_views.iter().all(|v| v.keyframe_id != 2)), "the test view is never trained on");
+    assert!(
+        snaps.iter().all(|s| s.training_views.iter().all(|v| v.keyframe_id != 2)),
+        "the test view is never trained on"
+    );
 
     // 200 iterations of a small field on 4 real 640x480 views are far from
     // converged (measured: 10.5 dB, 0.57 m), but the held-out view must be
@@ -56,7 +68,13 @@ fn real_slambook_frames_are_mapped_and_the_held_out_frame_is_evaluated() {
 
     // Without intrinsics the folder layout cannot be read, and says so.
     let path = shared_data().join("slambook-joinmap");
-    let o = newton().args(["run", "--out"]).arg(trained.path().join("x")).args(["--set", "stages.ingest.kind=folder", "--set"]).arg(format!("stages.ingest.path={}", path.display())).output().unwrap();
+    let o = newton()
+        .args(["run", "--out"])
+        .arg(trained.path().join("x"))
+        .args(["--set", "stages.ingest.kind=folder", "--set"])
+        .arg(format!("stages.ingest.path={}", path.display()))
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("stages.ingest.intrinsics"), "{}", stderr(&o));
 }
@@ -66,7 +84,16 @@ fn world_centric_replay_keeps_the_tracker_output_and_trains_one_model() {
     let a = tempfile::tempdir().unwrap();
     run_default(a.path(), &[]);
     let b = tempfile::tempdir().unwrap();
-    run_ok(&["replay", a.path().join("run.mcap").to_str().unwrap(), "--from", "allocator", "--set", "stages.allocator.kind=world-centric", "--out", b.path().to_str().unwrap()]);
+    run_ok(&[
+        "replay",
+        a.path().join("run.mcap").to_str().unwrap(),
+        "--from",
+        "allocator",
+        "--set",
+        "stages.allocator.kind=world-centric",
+        "--out",
+        b.path().to_str().unwrap(),
+    ]);
     let ra = LoadedRecording::load(&a.path().join("run.mcap")).unwrap();
     let rb = LoadedRecording::load(&b.path().join("run.mcap")).unwrap();
     assert_eq!(ra.topics[&topics::TRACKER_KEYFRAME], rb.topics[&topics::TRACKER_KEYFRAME]);

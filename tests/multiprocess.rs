@@ -65,7 +65,16 @@ fn stages_and_two_trainer_workers_in_separate_processes_match_the_embedded_runs(
     ];
     bus.extend(fast_mapping_args());
     let mut procs = Vec::new();
-    for (name, worker) in [("recorder", None), ("metrics", None), ("renderer", None), ("trainer", Some("1/2")), ("trainer", Some("2/2")), ("allocator", None), ("tracker", None), ("ingest", None)] {
+    for (name, worker) in [
+        ("recorder", None),
+        ("metrics", None),
+        ("renderer", None),
+        ("trainer", Some("1/2")),
+        ("trainer", Some("2/2")),
+        ("allocator", None),
+        ("tracker", None),
+        ("ingest", None),
+    ] {
         let mut c = newton();
         c.args(["stage", name]).args(&bus).stdout(Stdio::piped()).stderr(Stdio::piped());
         if let Some(w) = worker {
@@ -97,12 +106,20 @@ fn stages_and_two_trainer_workers_in_separate_processes_match_the_embedded_runs(
 
     let unsplit = tempfile::tempdir().unwrap();
     run_default(unsplit.path(), &[]);
-    assert_eq!(metrics_of(unsplit.path()), metrics_of(dist.path()), "two worker processes map differently from one trainer");
+    assert_eq!(
+        metrics_of(unsplit.path()),
+        metrics_of(dist.path()),
+        "two worker processes map differently from one trainer"
+    );
 
     // A worker that disagrees with the pipeline about the split is refused.
     let o = newton().args(["stage", "trainer", "--worker", "1/3"]).args(&bus).output().unwrap();
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("stages.trainer.workers"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("stages.trainer.workers"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let o = newton().args(["stage", "trainer"]).args(&bus).output().unwrap();
     assert!(String::from_utf8_lossy(&o.stderr).contains("--worker K/2"), "{}", String::from_utf8_lossy(&o.stderr));
 }
@@ -149,7 +166,14 @@ fn an_external_tracker_in_python_drives_the_pipeline() {
     let tmp = tempfile::tempdir().unwrap();
     let schemas = tmp.path().join("newton.fds");
     run_ok(&["schemas", "--out", schemas.to_str().unwrap()]);
-    let mut sets = vec!["--set".to_string(), "bus.mode=client".into(), "--set".into(), format!("bus.connect=[\"{endpoint}\"]"), "--set".into(), "stages.tracker.kind=external".into()];
+    let mut sets = vec![
+        "--set".to_string(),
+        "bus.mode=client".into(),
+        "--set".into(),
+        format!("bus.connect=[\"{endpoint}\"]"),
+        "--set".into(),
+        "stages.tracker.kind=external".into(),
+    ];
     sets.extend(fast_mapping_args());
     let out = tmp.path().join("run");
     let mut procs = Vec::new();
@@ -171,7 +195,12 @@ fn an_external_tracker_in_python_drives_the_pipeline() {
     procs.push(("external (python)", peer));
     for (name, p) in procs {
         let o = p.wait_with_output().unwrap();
-        assert!(o.status.success(), "{name} failed: {}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+        assert!(
+            o.status.success(),
+            "{name} failed: {}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
     }
     let rec = LoadedRecording::load(&out.join("run.mcap")).unwrap();
     assert!(rec.damage.is_empty());
@@ -182,7 +211,8 @@ fn an_external_tracker_in_python_drives_the_pipeline() {
     let frames = &rec.topics[&newton_msgs::topics::INGEST_FRAMES];
     for m in kfs {
         let k: newton_msgs::pb::Keyframe = newton_msgs::decode("tracker/keyframe", &m.payload).unwrap();
-        let f: newton_msgs::pb::RgbdFrame = newton_msgs::decode("ingest/frames", &frames[k.frame_seq as usize].payload).unwrap();
+        let f: newton_msgs::pb::RgbdFrame =
+            newton_msgs::decode("ingest/frames", &frames[k.frame_seq as usize].payload).unwrap();
         assert_eq!(k.pose, f.gt_pose);
         assert_eq!(k.header.unwrap().stage, "tracker");
     }
@@ -209,11 +239,22 @@ fn a_python_caller_renders_a_pose_through_the_query_api() {
         .spawn()
         .expect("python3 runs");
     let mut lines = BufReader::new(py.stdout.take().unwrap()).lines();
-    assert_eq!(lines.next().and_then(|l| l.ok()).unwrap_or_default(), "ready", "the python caller did not start (pip install eclipse-zenoh==1.10.2 protobuf)");
+    assert_eq!(
+        lines.next().and_then(|l| l.ok()).unwrap_or_default(),
+        "ready",
+        "the python caller did not start (pip install eclipse-zenoh==1.10.2 protobuf)"
+    );
     let mut run = newton();
     run.args(["run", "--out", tmp.path().join("run").to_str().unwrap()])
         .args(["--set", "bus.mode=client", "--set", &format!("bus.connect=[\"{endpoint}\"]")])
-        .args(["--set", "run.mode=live", "--set", "run.live_speed=1", "--set", "stages.trainer.snapshot_every_keyframes=5"])
+        .args([
+            "--set",
+            "run.mode=live",
+            "--set",
+            "run.live_speed=1",
+            "--set",
+            "stages.trainer.snapshot_every_keyframes=5",
+        ])
         .args(fast_mapping_args())
         .stdout(Stdio::null())
         .stderr(Stdio::piped());
@@ -228,7 +269,10 @@ fn a_python_caller_renders_a_pose_through_the_query_api() {
     let mean = answer["mean_rgb"].as_f64().unwrap();
     assert!(mean > 5.0 && mean < 250.0, "a render, not a blank image: {answer}");
     assert!(answer["refused"].as_str().unwrap_or_default().contains("0x96"), "{answer}");
-    assert!(!answer["snapshot_models"].as_array().unwrap().is_empty(), "the trainer answers with its snapshots: {answer}");
+    assert!(
+        !answer["snapshot_models"].as_array().unwrap().is_empty(),
+        "the trainer answers with its snapshots: {answer}"
+    );
     assert!(answer["fresh_models"].as_array().is_some_and(|m| !m.is_empty()), "a fresh render: {answer}");
     let mut run = run;
     let status = run.0.wait().unwrap();

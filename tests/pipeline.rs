@@ -69,7 +69,10 @@ fn lockstep_runs_are_byte_identical_across_output_folders() {
     let y = fs::read(b.path().join("elsewhere/deeper/run.mcap")).unwrap();
     assert!(x.len() > 1_000_000);
     assert!(x == y, "two lockstep runs differ ({} vs {} bytes)", x.len(), y.len());
-    assert_eq!(fs::read(a.path().join("summary.json")).unwrap(), fs::read(b.path().join("elsewhere/deeper/summary.json")).unwrap());
+    assert_eq!(
+        fs::read(a.path().join("summary.json")).unwrap(),
+        fs::read(b.path().join("elsewhere/deeper/summary.json")).unwrap()
+    );
     let host = std::env::var("HOSTNAME").unwrap_or_default();
     let text = String::from_utf8_lossy(&x);
     assert!(!text.contains(&a.path().display().to_string()), "the output path leaked into the file");
@@ -79,7 +82,8 @@ fn lockstep_runs_are_byte_identical_across_output_folders() {
 }
 
 fn check(rec: &std::path::Path, stage: &str, sets: &[&str]) -> (bool, String) {
-    let mut args = vec!["replay".to_string(), rec.display().to_string(), "--stage".into(), stage.into(), "--check".into()];
+    let mut args =
+        vec!["replay".to_string(), rec.display().to_string(), "--stage".into(), stage.into(), "--check".into()];
     for s in sets {
         args.push("--set".into());
         args.push(s.to_string());
@@ -143,7 +147,16 @@ fn replay_from_a_stage_keeps_upstream_and_reruns_downstream() {
     run_default(a.path(), &[]);
     let b = tempfile::tempdir().unwrap();
     let rec = a.path().join("run.mcap");
-    let o = run_ok(&["replay", rec.to_str().unwrap(), "--from", "allocator", "--set", "stages.allocator.d_th=3.0", "--out", b.path().to_str().unwrap()]);
+    let o = run_ok(&[
+        "replay",
+        rec.to_str().unwrap(),
+        "--from",
+        "allocator",
+        "--set",
+        "stages.allocator.d_th=3.0",
+        "--out",
+        b.path().to_str().unwrap(),
+    ]);
     assert!(stdout(&o).trim_end().ends_with("summary.json"));
     let sa = RunSummary::read(&a.path().join("summary.json")).unwrap();
     let sb = RunSummary::read(&b.path().join("summary.json")).unwrap();

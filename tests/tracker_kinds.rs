@@ -17,7 +17,8 @@ use std::path::Path;
 fn replay_check_holds(rec: &Path) {
     let o = run_ok(&["replay", rec.to_str().unwrap(), "--stage", "tracker", "--check"]);
     let out = stdout(&o);
-    let line = out.lines().find(|l| l.ends_with(" identical")).unwrap_or_else(|| panic!("no `N/N identical` line in:\n{out}"));
+    let line =
+        out.lines().find(|l| l.ends_with(" identical")).unwrap_or_else(|| panic!("no `N/N identical` line in:\n{out}"));
     let (a, b) = line.trim_end_matches(" identical").split_once('/').unwrap();
     assert_eq!(a, b, "{line}");
     assert!(a.parse::<u64>().unwrap() > 0, "{line}");
@@ -54,7 +55,11 @@ fn groundtruth_with_drift_closes_the_room_loop_and_replays() {
     let tmp = tempfile::tempdir().unwrap();
     run_default(
         tmp.path(),
-        &["stages.tracker.drift_translation=0.02", "stages.tracker.drift_rotation_deg=0.5", "stages.tracker.loop_closure=true"],
+        &[
+            "stages.tracker.drift_translation=0.02",
+            "stages.tracker.drift_rotation_deg=0.5",
+            "stages.tracker.loop_closure=true",
+        ],
     );
     let rec_path = tmp.path().join("run.mcap");
     let rec = LoadedRecording::load(&rec_path).unwrap();
@@ -63,7 +68,11 @@ fn groundtruth_with_drift_closes_the_room_loop_and_replays() {
     let snap: pb::PoseSnapshot = newton_msgs::decode(&snaps[0].topic.name(), &snaps[0].payload).unwrap();
     assert_eq!(snap.cause, pb::PoseUpdateCause::LoopClosure as i32);
     let kfs = keyframes(&rec);
-    assert_eq!(snap.poses.len(), kfs.iter().filter(|k| k.1 <= snaps[0].stamp_ns as f64 / 1e9).count(), "every keyframe so far");
+    assert_eq!(
+        snap.poses.len(),
+        kfs.iter().filter(|k| k.1 <= snaps[0].stamp_ns as f64 / 1e9).count(),
+        "every keyframe so far"
+    );
 
     // ATE of the keyframes the snapshot corrects: as published (drifted)
     // and after the correction.
@@ -89,7 +98,12 @@ fn groundtruth_with_drift_closes_the_room_loop_and_replays() {
     assert!(ate_after < ate_before, "{ate_before} -> {ate_after}");
 
     // keyframes.tum holds the corrected trajectory: eval-trajectory agrees.
-    let o = run_ok(&["eval-trajectory", tmp.path().join("keyframes_groundtruth.tum").to_str().unwrap(), tmp.path().join("keyframes.tum").to_str().unwrap(), "--json"]);
+    let o = run_ok(&[
+        "eval-trajectory",
+        tmp.path().join("keyframes_groundtruth.tum").to_str().unwrap(),
+        tmp.path().join("keyframes.tum").to_str().unwrap(),
+        "--json",
+    ]);
     let v: serde_json::Value = serde_json::from_str(stdout(&o).lines().last().unwrap()).unwrap();
     assert!((v["ate_rmse"].as_f64().unwrap() - ate_final).abs() < 1e-6, "{v} vs {ate_final}");
 
@@ -107,7 +121,8 @@ fn trajectory_kind_reproduces_a_perturbed_file_and_replays() {
     for e in reader.entries() {
         let g = e.gt_pose.clone().unwrap().unwrap();
         let i = e.index as f64;
-        let dq = glam::DQuat::from_rotation_y(0.02 * (0.7 * i).sin()) * glam::DQuat::from_rotation_x(0.01 * (1.3 * i).cos());
+        let dq =
+            glam::DQuat::from_rotation_y(0.02 * (0.7 * i).sin()) * glam::DQuat::from_rotation_x(0.01 * (1.3 * i).cos());
         let dt = glam::DVec3::new(0.03 * (0.5 * i).sin(), 0.02 * (0.9 * i).cos(), -0.015 * (0.3 * i).sin());
         let p = Pose::new(g.rotation * dq, g.translation + dt);
         by_frame.insert(e.index, p);
@@ -118,7 +133,10 @@ fn trajectory_kind_reproduces_a_perturbed_file_and_replays() {
     write_tum(&path, &Trajectory::new(file).unwrap()).unwrap();
 
     let out = tmp.path().join("run");
-    run_default(&out, &["stages.tracker.kind=trajectory", &format!("stages.tracker.trajectory_path={}", path.display())]);
+    run_default(
+        &out,
+        &["stages.tracker.kind=trajectory", &format!("stages.tracker.trajectory_path={}", path.display())],
+    );
     let rec_path = out.join("run.mcap");
     let rec = LoadedRecording::load(&rec_path).unwrap();
     assert!(!rec.topics.contains_key(&topics::TRACKER_POSES), "no loop closure of its own");

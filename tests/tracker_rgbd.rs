@@ -31,7 +31,10 @@ fn rgbd_tracker_closes_the_room_loop_and_lowers_the_error() {
     let gt = read_tum(&tmp.path().join("keyframes_groundtruth.tum")).unwrap();
     let before = ate(&gt, &Trajectory::new(published).unwrap(), 0.02).unwrap();
     let after = ate(&gt, &read_tum(&tmp.path().join("keyframes.tum")).unwrap(), 0.02).unwrap();
-    eprintln!("rgbd tracker on the room loop: ATE {:.4} m before loop closure, {:.4} m after ({} keyframes)", before.rmse, after.rmse, after.pairs);
+    eprintln!(
+        "rgbd tracker on the room loop: ATE {:.4} m before loop closure, {:.4} m after ({} keyframes)",
+        before.rmse, after.rmse, after.pairs
+    );
     assert!(after.rmse < before.rmse, "loop closure did not lower the error: {} -> {}", before.rmse, after.rmse);
     assert!(after.rmse < 0.02, "ATE {} m on the room loop", after.rmse);
 

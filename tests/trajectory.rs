@@ -73,9 +73,18 @@ fn evo(gt: &PathBuf, est: &PathBuf) -> Evo {
         .output()
         .unwrap_or_else(|e| panic!("cannot run python3 ({e}): install Python 3 and `pip install evo==1.38.1`"));
     let text = stdout(&out);
-    assert!(!text.contains("EVO-MISSING"), "evo is not installed for python3: `pip install evo==1.38.1` ({})", text.trim());
-    assert!(out.status.success(), "the evo snippet failed (`pip install evo==1.38.1`?):\nstdout: {text}\nstderr: {}", stderr(&out));
-    let v: serde_json::Value = serde_json::from_str(text.lines().last().unwrap_or_default()).expect("evo snippet prints JSON");
+    assert!(
+        !text.contains("EVO-MISSING"),
+        "evo is not installed for python3: `pip install evo==1.38.1` ({})",
+        text.trim()
+    );
+    assert!(
+        out.status.success(),
+        "the evo snippet failed (`pip install evo==1.38.1`?):\nstdout: {text}\nstderr: {}",
+        stderr(&out)
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(text.lines().last().unwrap_or_default()).expect("evo snippet prints JSON");
     if v["version"].as_str().map(|s| s.trim_start_matches('v')) != Some("1.38.1") {
         eprintln!("warning: evo {} found, these checks were made with evo==1.38.1", v["version"]);
     }
@@ -136,7 +145,8 @@ fn ate_and_rpe_match_evo_on_fr1_xyz_rgbdslam() {
 /// Unaligned position RMSE over the associated pairs.
 fn unaligned_rmse(gt: &Trajectory, est: &Trajectory) -> f64 {
     let pairs = trajectory::associate(gt, est, 0.02, 0.0);
-    let sse: f64 = pairs.iter().map(|&(i, j)| (gt.poses()[i].1.translation - est.poses()[j].1.translation).length_squared()).sum();
+    let sse: f64 =
+        pairs.iter().map(|&(i, j)| (gt.poses()[i].1.translation - est.poses()[j].1.translation).length_squared()).sum();
     (sse / pairs.len() as f64).sqrt()
 }
 
@@ -183,7 +193,8 @@ fn command_module_summary_and_errors() {
     let est = tum_file("freiburg1_xyz-rgbdslam.txt");
     let e = eval_trajectory::evaluate(&gt, &est, 0.02, 1).unwrap();
     let s = e.summary();
-    let direct = trajectory::ate(&trajectory::read_tum(&gt).unwrap(), &trajectory::read_tum(&est).unwrap(), 0.02).unwrap();
+    let direct =
+        trajectory::ate(&trajectory::read_tum(&gt).unwrap(), &trajectory::read_tum(&est).unwrap(), 0.02).unwrap();
     assert_eq!((s.ate_rmse, s.pairs), (direct.rmse, direct.pairs));
     assert!(s.rpe_trans_rmse.is_some() && s.rpe_rot_rmse_deg.is_some());
     let json = serde_json::to_value(&s).unwrap();
@@ -198,10 +209,16 @@ fn command_module_summary_and_errors() {
 
     // The estimate 100 s late: nothing associates; the error says what to check.
     let shifted = dir.path().join("late.txt");
-    let late = Trajectory::new(trajectory::read_tum(&est).unwrap().into_poses().into_iter().map(|(t, p)| (t + 100.0, p)).collect()).unwrap();
+    let late = Trajectory::new(
+        trajectory::read_tum(&est).unwrap().into_poses().into_iter().map(|(t, p)| (t + 100.0, p)).collect(),
+    )
+    .unwrap();
     trajectory::write_tum(&shifted, &late).unwrap();
     let err = format!("{:#}", eval_trajectory::evaluate(&gt, &shifted, 0.02, 1).unwrap_err());
-    assert!(err.contains("no associated pose pairs") && err.contains("timestamps") && err.contains("--max-dt"), "{err}");
+    assert!(
+        err.contains("no associated pose pairs") && err.contains("timestamps") && err.contains("--max-dt"),
+        "{err}"
+    );
 
     // One associated pose: ATE is defined (0), RPE is not, reported as null.
     let one = dir.path().join("one.txt");
@@ -221,7 +238,13 @@ fn cli_json_line_matches_evo() {
     }
     let gt = tum_file("freiburg1_xyz-groundtruth.txt");
     let est = tum_file("freiburg1_xyz-rgbdslam.txt");
-    let out = common::newton().arg("eval-trajectory").arg(&gt).arg(&est).args(["--json", "--max-dt", "0.02", "--delta", "1"]).output().unwrap();
+    let out = common::newton()
+        .arg("eval-trajectory")
+        .arg(&gt)
+        .arg(&est)
+        .args(["--json", "--max-dt", "0.02", "--delta", "1"])
+        .output()
+        .unwrap();
     assert!(out.status.success(), "stdout: {}\nstderr: {}", stdout(&out), stderr(&out));
     let text = stdout(&out);
     let v: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
@@ -231,7 +254,8 @@ fn cli_json_line_matches_evo() {
     assert_close("CLI RPE trans rmse (m)", v["rpe_trans_rmse"].as_f64().unwrap(), e.rpe1_trans, 1e-5);
     assert_close("CLI RPE rot rmse (deg)", v["rpe_rot_rmse_deg"].as_f64().unwrap(), e.rpe1_rot_deg, 1e-5);
 
-    let out = common::newton().arg("eval-trajectory").arg(&gt).arg(repo().join("no-such-trajectory.txt")).output().unwrap();
+    let out =
+        common::newton().arg("eval-trajectory").arg(&gt).arg(repo().join("no-such-trajectory.txt")).output().unwrap();
     assert!(!out.status.success());
     assert!(stderr(&out).contains("no-such-trajectory.txt"), "{}", stderr(&out));
 }

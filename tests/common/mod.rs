@@ -1,7 +1,6 @@
 //! Helpers shared by the end-to-end tests: run the `newton` binary, find the
 //! repository and the shared data.
 #![allow(dead_code)]
-
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -25,7 +24,13 @@ pub fn newton() -> Command {
 
 pub fn run_ok(args: &[&str]) -> Output {
     let out = newton().args(args).output().expect("newton runs");
-    assert!(out.status.success(), "newton {:?} failed:\nstdout: {}\nstderr: {}", args, String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "newton {:?} failed:\nstdout: {}\nstderr: {}",
+        args,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
     out
 }
 

@@ -34,7 +34,17 @@ impl Bus {
             z.insert_json5(k, &v).map_err(|e| bus_err(&format!("setting {k} = {v}"), e))
         };
         let json_list = |v: &[String]| serde_json_list(v);
-        set(&mut z, "mode", format!("\"{}\"", match cfg.mode { BusMode::Peer => "peer", BusMode::Client => "client" }))?;
+        set(
+            &mut z,
+            "mode",
+            format!(
+                "\"{}\"",
+                match cfg.mode {
+                    BusMode::Peer => "peer",
+                    BusMode::Client => "client",
+                }
+            ),
+        )?;
         set(&mut z, "scouting/multicast/enabled", "false".into())?;
         set(&mut z, "connect/endpoints", json_list(&cfg.connect))?;
         if cfg.mode == BusMode::Peer {
@@ -93,7 +103,8 @@ impl Bus {
                     log::warn!("ignoring message on unknown topic {key}");
                     return;
                 };
-                let Some((seq, stamp_ns)) = sample.attachment().and_then(|a| Envelope::parse_attachment(&a.to_bytes())) else {
+                let Some((seq, stamp_ns)) = sample.attachment().and_then(|a| Envelope::parse_attachment(&a.to_bytes()))
+                else {
                     log::warn!("ignoring message on {key} without a (seq, stamp) attachment");
                     return;
                 };
@@ -112,7 +123,11 @@ impl Bus {
     /// Takes queries for `participant` (see `topics::query_key`).
     pub fn queryable(&self, participant: &str) -> Result<Queries> {
         let key = topics::query_key(&self.run, participant);
-        let inner = self.session.declare_queryable(key.clone()).wait().map_err(|e| bus_err(&format!("declaring queryable {key}"), e))?;
+        let inner = self
+            .session
+            .declare_queryable(key.clone())
+            .wait()
+            .map_err(|e| bus_err(&format!("declaring queryable {key}"), e))?;
         Ok(Queries { inner })
     }
 
@@ -185,12 +200,23 @@ impl Publisher {
 impl crate::Ask for Bus {
     fn ask(&self, participant: &str, request: &[u8]) -> Result<Vec<Vec<u8>>> {
         let key = topics::query_key(&self.run, participant);
-        let replies = self.session.get(key.clone()).payload(request.to_vec()).timeout(Bus::ASK_TIMEOUT).wait().map_err(|e| bus_err(&format!("asking {key}"), e))?;
+        let replies = self
+            .session
+            .get(key.clone())
+            .payload(request.to_vec())
+            .timeout(Bus::ASK_TIMEOUT)
+            .wait()
+            .map_err(|e| bus_err(&format!("asking {key}"), e))?;
         let mut out = Vec::new();
         while let Ok(reply) = replies.recv() {
             match reply.result() {
                 Ok(sample) => out.push(sample.payload().to_bytes().to_vec()),
-                Err(e) => return Err(DataflowError::Bus(format!("{key} answered with an error: {}", String::from_utf8_lossy(&e.payload().to_bytes())))),
+                Err(e) => {
+                    return Err(DataflowError::Bus(format!(
+                        "{key} answered with an error: {}",
+                        String::from_utf8_lossy(&e.payload().to_bytes())
+                    )))
+                }
             }
         }
         Ok(out)
@@ -209,7 +235,9 @@ impl Queries {
         while let Ok(Some(query)) = self.inner.try_recv() {
             let payload = query.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
             let sent = match answer(&payload) {
-                Ok(replies) => replies.into_iter().try_for_each(|bytes| query.reply(query.key_expr().clone(), bytes).wait()),
+                Ok(replies) => {
+                    replies.into_iter().try_for_each(|bytes| query.reply(query.key_expr().clone(), bytes).wait())
+                }
                 Err(why) => query.reply_err(why).wait(),
             };
             if let Err(e) = sent {

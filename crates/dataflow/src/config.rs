@@ -127,8 +127,7 @@ fn default_zstd() -> u32 {
 
 impl RunConfig {
     pub fn validate(&self, text: &str) -> Result<(), DataflowError> {
-        let ok = !self.name.is_empty()
-            && self.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+        let ok = !self.name.is_empty() && self.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
         if !ok {
             return Err(invalid(text, "run.name", "use letters, digits, '-' and '_' only"));
         }
@@ -159,23 +158,19 @@ pub fn invalid(text: &str, key: &str, why: &str) -> DataflowError {
 /// and returns the effective text. A value is read as TOML (`3`, `true`,
 /// `"s"`, `[1, 2]`); anything that is not valid TOML is taken as a string.
 pub fn apply_overrides(text: &str, overrides: &[String]) -> Result<String, DataflowError> {
-    let mut doc: toml_edit::DocumentMut = text
-        .parse()
-        .map_err(|e: toml_edit::TomlError| DataflowError::Config(format!("{e}")))?;
+    let mut doc: toml_edit::DocumentMut =
+        text.parse().map_err(|e: toml_edit::TomlError| DataflowError::Config(format!("{e}")))?;
     for o in overrides {
-        let (key, value) = o
-            .split_once('=')
-            .ok_or_else(|| DataflowError::Config(format!("--set {o}: expected key=value")))?;
+        let (key, value) =
+            o.split_once('=').ok_or_else(|| DataflowError::Config(format!("--set {o}: expected key=value")))?;
         let key = key.trim();
-        let value: toml_edit::Value = value
-            .trim()
-            .parse()
-            .unwrap_or_else(|_| toml_edit::Value::from(value.trim()));
+        let value: toml_edit::Value = value.trim().parse().unwrap_or_else(|_| toml_edit::Value::from(value.trim()));
         let parts: Vec<&str> = key.split('.').collect();
         if parts.iter().any(|p| p.is_empty()) {
             return Err(DataflowError::Config(format!("--set {o}: bad key `{key}`")));
         }
-        let (last, tables) = parts.split_last().ok_or_else(|| DataflowError::Config(format!("--set {o}: empty key")))?;
+        let (last, tables) =
+            parts.split_last().ok_or_else(|| DataflowError::Config(format!("--set {o}: empty key")))?;
         let mut table = doc.as_table_mut();
         for (i, p) in tables.iter().enumerate() {
             let entry = table.entry(p).or_insert(toml_edit::table());
@@ -257,11 +252,16 @@ pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, origin: &str) -> R
 mod tests {
     use super::*;
 
-    const TEXT: &str = "[run]\nmode = \"lockstep\"\n\n[stages.tracker]\nkind = \"groundtruth\"\nkeyframe_translation = 0.1\n";
+    const TEXT: &str =
+        "[run]\nmode = \"lockstep\"\n\n[stages.tracker]\nkind = \"groundtruth\"\nkeyframe_translation = 0.1\n";
 
     #[test]
     fn overrides_keep_layout_and_create_keys() {
-        let t = apply_overrides(TEXT, &["run.mode=live".into(), "stages.tracker.keyframe_translation=0.5".into(), "run.name=abc".into()]).unwrap();
+        let t = apply_overrides(
+            TEXT,
+            &["run.mode=live".into(), "stages.tracker.keyframe_translation=0.5".into(), "run.name=abc".into()],
+        )
+        .unwrap();
         assert!(t.contains("mode = \"live\""), "{t}");
         assert!(t.contains("keyframe_translation = 0.5"), "{t}");
         assert!(t.contains("name = \"abc\""), "{t}");
@@ -285,7 +285,9 @@ mod tests {
         #[derive(Deserialize, Debug)]
         #[serde(deny_unknown_fields)]
         #[allow(dead_code)]
-        struct R { run: RunConfig }
+        struct R {
+            run: RunConfig,
+        }
         let e = parse_toml::<R>("[run]\nmode = \"lockstep\"\nwindow = \"x\"\n", "p.toml").unwrap_err().to_string();
         assert!(e.contains("line 3") && e.contains("run.window"), "{e}");
         let e = parse_toml::<R>("[run]\nmode = \"lockstep\"\nbogus = 1\n", "p.toml").unwrap_err().to_string();

@@ -143,7 +143,13 @@ fn parse_schema(body: &[u8]) -> Option<Schema> {
 
 fn parse_channel(body: &[u8]) -> Option<Channel> {
     let mut c = Cur::new(body);
-    Some(Channel { id: c.u16()?, schema_id: c.u16()?, topic: c.string()?, message_encoding: c.string()?, metadata: c.map()? })
+    Some(Channel {
+        id: c.u16()?,
+        schema_id: c.u16()?,
+        topic: c.string()?,
+        message_encoding: c.string()?,
+        metadata: c.map()?,
+    })
 }
 
 fn parse_message(body: &[u8], offset: u64) -> Option<Message> {
@@ -225,7 +231,11 @@ pub fn read_bytes(d: &[u8], mut on_message: impl FnMut(&Contents, Message)) -> C
     let mut pos = 8usize;
     while pos < data_end {
         if pos + 9 > d.len() {
-            c.damage.push(Damage { offset: pos as u64, reason: format!("file ends inside a record header at byte {}", d.len()), topics: vec![] });
+            c.damage.push(Damage {
+                offset: pos as u64,
+                reason: format!("file ends inside a record header at byte {}", d.len()),
+                topics: vec![],
+            });
             break;
         }
         let opcode = d[pos];
@@ -245,12 +255,20 @@ pub fn read_bytes(d: &[u8], mut on_message: impl FnMut(&Contents, Message)) -> C
             };
             match resync(d, pos + 1, data_end) {
                 Some(next) => {
-                    c.damage.push(Damage { offset: pos as u64, reason: format!("{reason}; skipped {} bytes to the next valid chunk", next - pos), topics: vec![] });
+                    c.damage.push(Damage {
+                        offset: pos as u64,
+                        reason: format!("{reason}; skipped {} bytes to the next valid chunk", next - pos),
+                        topics: vec![],
+                    });
                     pos = next;
                     continue;
                 }
                 None => {
-                    c.damage.push(Damage { offset: pos as u64, reason: format!("{reason}; no valid chunk after it"), topics: vec![] });
+                    c.damage.push(Damage {
+                        offset: pos as u64,
+                        reason: format!("{reason}; no valid chunk after it"),
+                        topics: vec![],
+                    });
                     break;
                 }
             }
@@ -277,7 +295,11 @@ pub fn read_bytes(d: &[u8], mut on_message: impl FnMut(&Contents, Message)) -> C
                 let mut cur = Cur::new(body);
                 match (cur.string(), cur.map()) {
                     (Some(name), Some(map)) => c.metadata.push((name, map)),
-                    _ => c.damage.push(Damage { offset: pos as u64, reason: "unreadable metadata record".into(), topics: vec![] }),
+                    _ => c.damage.push(Damage {
+                        offset: pos as u64,
+                        reason: "unreadable metadata record".into(),
+                        topics: vec![],
+                    }),
                 }
             }
             _ => {} // indexes, statistics, private records
@@ -287,7 +309,13 @@ pub fn read_bytes(d: &[u8], mut on_message: impl FnMut(&Contents, Message)) -> C
     c
 }
 
-fn handle_record(opcode: u8, body: &[u8], offset: u64, c: &mut Contents, on_message: &mut impl FnMut(&Contents, Message)) -> Result<(), String> {
+fn handle_record(
+    opcode: u8,
+    body: &[u8],
+    offset: u64,
+    c: &mut Contents,
+    on_message: &mut impl FnMut(&Contents, Message),
+) -> Result<(), String> {
     match opcode {
         op::SCHEMA => {
             let s = parse_schema(body).ok_or("unreadable schema record")?;
@@ -345,9 +373,19 @@ fn walk_records(
     (topics, Ok(()))
 }
 
-fn read_chunk(body: &[u8], pos: usize, indexed: Option<&Vec<String>>, c: &mut Contents, on_message: &mut impl FnMut(&Contents, Message)) {
+fn read_chunk(
+    body: &[u8],
+    pos: usize,
+    indexed: Option<&Vec<String>>,
+    c: &mut Contents,
+    on_message: &mut impl FnMut(&Contents, Message),
+) {
     let Some(head) = parse_chunk_head(body) else {
-        c.damage.push(Damage { offset: pos as u64, reason: "unreadable chunk header".into(), topics: indexed.cloned().unwrap_or_default() });
+        c.damage.push(Damage {
+            offset: pos as u64,
+            reason: "unreadable chunk header".into(),
+            topics: indexed.cloned().unwrap_or_default(),
+        });
         return;
     };
     match decompress(&head) {
@@ -383,11 +421,16 @@ fn recover_truncated_chunk(d: &[u8], pos: usize, c: &mut Contents, on_message: &
         c.damage.push(Damage { offset: pos as u64, reason, topics: vec![] });
         return;
     };
-    let partial = decompress(&ChunkHead { uncompressed_size: size, crc: 0, compression, records }).unwrap_or_else(|(p, _)| p);
+    let partial =
+        decompress(&ChunkHead { uncompressed_size: size, crc: 0, compression, records }).unwrap_or_else(|(p, _)| p);
     // Deliver the whole records at the head of what decompressed.
     let (_, _) = walk_records(&partial, pos as u64, c, on_message, true);
     let (lost, _) = lost_topics_after_cut(&partial, c);
-    c.damage.push(Damage { offset: pos as u64, reason: format!("{reason}; messages before the cut were kept"), topics: lost });
+    c.damage.push(Damage {
+        offset: pos as u64,
+        reason: format!("{reason}; messages before the cut were kept"),
+        topics: lost,
+    });
 }
 
 /// Topics of the record the truncation cut in half (if it can be parsed).
@@ -432,7 +475,11 @@ fn read_summary(d: &[u8], c: &mut Contents) -> (usize, BTreeMap<u64, Vec<String>
     let n = d.len();
     let footer_len = 1 + 8 + 20;
     if n < 8 + footer_len + 8 || &d[n - 8..] != MAGIC {
-        c.damage.push(Damage { offset: n as u64, reason: "no footer: the file was not closed (truncated or still being written)".into(), topics: vec![] });
+        c.damage.push(Damage {
+            offset: n as u64,
+            reason: "no footer: the file was not closed (truncated or still being written)".into(),
+            topics: vec![],
+        });
         return (n, chunk_topics);
     }
     let f = n - 8 - footer_len;
@@ -448,11 +495,19 @@ fn read_summary(d: &[u8], c: &mut Contents) -> (usize, BTreeMap<u64, Vec<String>
     }
     let s = summary_start as usize;
     if s >= f || s < 8 {
-        c.damage.push(Damage { offset: f as u64, reason: format!("footer points to summary at {s}, outside the file"), topics: vec![] });
+        c.damage.push(Damage {
+            offset: f as u64,
+            reason: format!("footer points to summary at {s}, outside the file"),
+            topics: vec![],
+        });
         return (f, chunk_topics);
     }
     if crc != 0 && crc32fast::hash(&d[s..n - 8 - 4]) != crc {
-        c.damage.push(Damage { offset: s as u64, reason: "summary section CRC mismatch: summary ignored".into(), topics: vec![] });
+        c.damage.push(Damage {
+            offset: s as u64,
+            reason: "summary section CRC mismatch: summary ignored".into(),
+            topics: vec![],
+        });
         return (s, chunk_topics);
     }
     let mut at = s;

@@ -63,14 +63,23 @@ impl Merger {
                 upstream.insert(w.producer(), Upstream::default());
             }
         }
-        Merger { buffers, last_seq: BTreeMap::new(), upstream, peers: BTreeSet::new(), last_step: None, finals: Vec::new(), gaps: Vec::new() }
+        Merger {
+            buffers,
+            last_seq: BTreeMap::new(),
+            upstream,
+            peers: BTreeSet::new(),
+            last_step: None,
+            finals: Vec::new(),
+            gaps: Vec::new(),
+        }
     }
 
     /// Marks the inputs that come from other workers of `consumer`'s stage
     /// (`trainer.2` for `trainer.1`) as peers (see the module notes).
     pub fn consumed_by(mut self, consumer: &str) -> Self {
         if let Some((stage, k)) = topics::split_instance(consumer) {
-            self.peers = self.buffers.keys().filter(|t| t.stage == stage && t.instance != k).map(|t| t.producer()).collect();
+            self.peers =
+                self.buffers.keys().filter(|t| t.stage == stage && t.instance != k).map(|t| t.producer()).collect();
         }
         self
     }
@@ -81,7 +90,9 @@ impl Merger {
 
     /// Whether every peer's watermark is effective through `stamp`.
     fn peers_through(&self, stamp: u64) -> bool {
-        self.peers.iter().all(|p| self.upstream.get(p).is_none_or(|u| u.finished || u.through.is_some_and(|t| t >= stamp)))
+        self.peers
+            .iter()
+            .all(|p| self.upstream.get(p).is_none_or(|u| u.finished || u.through.is_some_and(|t| t >= stamp)))
     }
 
     /// Every topic to subscribe to: the inputs and their watermarks.
@@ -161,7 +172,13 @@ impl Merger {
 
     /// Lockstep: the next complete step, if its stamp is safe to process.
     pub fn next_lockstep(&mut self) -> Option<Vec<Envelope>> {
-        let stamp = self.buffers.iter().filter(|(t, _)| !self.is_peer(t)).filter_map(|(_, b)| b.front()).map(|m| m.stamp_ns).min()?;
+        let stamp = self
+            .buffers
+            .iter()
+            .filter(|(t, _)| !self.is_peer(t))
+            .filter_map(|(_, b)| b.front())
+            .map(|m| m.stamp_ns)
+            .min()?;
         if stamp > self.horizon()? || self.last_step.is_some_and(|last| !self.peers_through(last)) {
             return None;
         }
@@ -169,7 +186,8 @@ impl Merger {
         let mut step = Vec::new();
         for (t, buf) in self.buffers.iter_mut() {
             // A peer's messages of earlier steps; the others' of this stamp.
-            let joins = |m: &Envelope| if peers.contains(&t.producer()) { m.stamp_ns < stamp } else { m.stamp_ns == stamp };
+            let joins =
+                |m: &Envelope| if peers.contains(&t.producer()) { m.stamp_ns < stamp } else { m.stamp_ns == stamp };
             while buf.front().is_some_and(joins) {
                 step.extend(buf.pop_front());
             }
@@ -263,7 +281,13 @@ mod tests {
     fn wm(stage: &str, seq: u64, through: u64, finished: bool, produced: Vec<(Topic, u64)>) -> Envelope {
         let topic = watermark_of(stage).unwrap();
         let w = pb::Watermark {
-            header: Some(pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: stage.into(), seq, stamp_ns: through, consumed: vec![] }),
+            header: Some(pb::Header {
+                schema_version: newton_msgs::SCHEMA_VERSION,
+                stage: stage.into(),
+                seq,
+                stamp_ns: through,
+                consumed: vec![],
+            }),
             through_stamp_ns: through,
             finished,
             produced: produced.into_iter().map(|(t, s)| pb::TopicSeq { topic: t.name(), seq: s }).collect(),
@@ -317,7 +341,10 @@ mod tests {
         m.push(data(handoff2, 0, 10)).unwrap();
         let step = m.next_lockstep().unwrap();
         let got: Vec<_> = step.iter().map(|e| (e.topic, e.stamp_ns)).collect();
-        assert_eq!(got, vec![(handoff2, 10), (TRAINER_WATERMARK.of_instance(2), 10), (INGEST_FRAMES, 20), (INGEST_WATERMARK, 20)]);
+        assert_eq!(
+            got,
+            vec![(handoff2, 10), (TRAINER_WATERMARK.of_instance(2), 10), (INGEST_FRAMES, 20), (INGEST_WATERMARK, 20)]
+        );
         // The peer's step at 20 belongs to the step after; at the end it is a final.
         m.push(data(handoff2, 1, 20)).unwrap();
         m.push(wm("trainer.2", 1, 20, false, vec![(handoff2, 1)])).unwrap();
@@ -326,7 +353,11 @@ mod tests {
         assert!(m.next_lockstep().is_none());
         assert!(m.done());
         let finals: Vec<_> = m.take_finals().iter().map(|e| (e.topic, e.seq)).collect();
-        assert_eq!(finals, vec![(handoff2, 1), (TRAINER_WATERMARK.of_instance(2), 1), (INGEST_WATERMARK, 2)], "the peer's finished watermark is never consumed");
+        assert_eq!(
+            finals,
+            vec![(handoff2, 1), (TRAINER_WATERMARK.of_instance(2), 1), (INGEST_WATERMARK, 2)],
+            "the peer's finished watermark is never consumed"
+        );
     }
 
     #[test]
@@ -342,7 +373,10 @@ mod tests {
     #[test]
     fn cuts_rebuild_the_same_steps() {
         let mut inputs = BTreeMap::new();
-        inputs.insert(INGEST_FRAMES, vec![data(INGEST_FRAMES, 0, 1), data(INGEST_FRAMES, 1, 2), data(INGEST_FRAMES, 2, 3)]);
+        inputs.insert(
+            INGEST_FRAMES,
+            vec![data(INGEST_FRAMES, 0, 1), data(INGEST_FRAMES, 1, 2), data(INGEST_FRAMES, 2, 3)],
+        );
         let mut out = Outbox::new("tracker", vec![]);
         out.consume(&data(INGEST_FRAMES, 1, 2));
         let h = pb::Header { consumed: out.cut(), ..Default::default() };

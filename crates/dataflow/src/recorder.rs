@@ -89,7 +89,14 @@ impl McapSink {
             .chunk_size(Some(cfg.chunk_size))
             .library(format!("newton {}", env!("CARGO_PKG_VERSION")));
         let writer = mcap::Writer::with_options(file, opts).map_err(|e| rec_err(path, e))?;
-        let mut sink = McapSink { writer, channels: BTreeMap::new(), schemas: BTreeMap::new(), stats: BTreeMap::new(), path: path.to_path_buf(), run: info.run.clone() };
+        let mut sink = McapSink {
+            writer,
+            channels: BTreeMap::new(),
+            schemas: BTreeMap::new(),
+            stats: BTreeMap::new(),
+            path: path.to_path_buf(),
+            run: info.run.clone(),
+        };
         sink.writer
             .write_metadata(&mcap::records::Metadata { name: RUN_METADATA.into(), metadata: info.metadata() })
             .map_err(|e| rec_err(path, e))?;
@@ -117,14 +124,16 @@ impl McapSink {
             }
         };
         let key = topic.key(&self.run);
-        let id = self.writer.add_channel(schema, &key, "protobuf", &BTreeMap::new()).map_err(|e| rec_err(&self.path, e))?;
+        let id =
+            self.writer.add_channel(schema, &key, "protobuf", &BTreeMap::new()).map_err(|e| rec_err(&self.path, e))?;
         self.channels.insert(topic, id);
         Ok(id)
     }
 
     pub fn write(&mut self, msg: &Envelope, log_time: u64) -> Result<()> {
         let channel_id = self.channel(msg.topic)?;
-        let header = mcap::records::MessageHeader { channel_id, sequence: msg.seq as u32, log_time, publish_time: msg.stamp_ns };
+        let header =
+            mcap::records::MessageHeader { channel_id, sequence: msg.seq as u32, log_time, publish_time: msg.stamp_ns };
         self.writer.write_to_known_channel(&header, &msg.payload).map_err(|e| rec_err(&self.path, e))?;
         let s = self.stats.entry(msg.topic.name()).or_default();
         s.messages += 1;
@@ -144,7 +153,6 @@ impl McapSink {
         Ok(self.stats)
     }
 }
-
 
 /// Orders and writes messages as the run mode requires, and collects what
 /// the summary reports.
@@ -223,7 +231,11 @@ impl Recorder {
             recording: recording.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
             stages: self.info.stages.clone(),
             topics,
-            seq_gaps: self.gaps.iter().map(|g| format!("{}: expected seq {}, got {}", g.topic, g.expected, g.got)).collect(),
+            seq_gaps: self
+                .gaps
+                .iter()
+                .map(|g| format!("{}: expected seq {}, got {}", g.topic, g.expected, g.got))
+                .collect(),
             metrics: self.metrics.as_ref().map(MetricsJson::from),
         };
         summary.write(summary_path)?;
@@ -256,7 +268,12 @@ impl<'de> serde::Deserialize<'de> for TopicStats {
             last_stamp_ns: Option<u64>,
         }
         let t = T::deserialize(d)?;
-        Ok(TopicStats { messages: t.messages, bytes: t.bytes, first_stamp_ns: t.first_stamp_ns, last_stamp_ns: t.last_stamp_ns })
+        Ok(TopicStats {
+            messages: t.messages,
+            bytes: t.bytes,
+            first_stamp_ns: t.first_stamp_ns,
+            last_stamp_ns: t.last_stamp_ns,
+        })
     }
 }
 

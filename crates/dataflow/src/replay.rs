@@ -37,12 +37,12 @@ impl LoadedRecording {
             }
         })
         .map_err(|e| rec_err(path, e))?;
-        let meta = contents
-            .metadata
-            .iter()
-            .find(|(n, _)| n == RUN_METADATA)
-            .map(|(_, m)| m)
-            .ok_or_else(|| rec_err(path, format!("not a NEWTON recording (no `{RUN_METADATA}` metadata); `newton inspect` can still list it")))?;
+        let meta = contents.metadata.iter().find(|(n, _)| n == RUN_METADATA).map(|(_, m)| m).ok_or_else(|| {
+            rec_err(
+                path,
+                format!("not a NEWTON recording (no `{RUN_METADATA}` metadata); `newton inspect` can still list it"),
+            )
+        })?;
         let get = |k: &str| meta.get(k).cloned().unwrap_or_default();
         let run = get("run");
         let mode = match get("mode").as_str() {
@@ -57,7 +57,12 @@ impl LoadedRecording {
             } else {
                 m.sequence as u64
             };
-            by_topic.entry(topic).or_default().push(Envelope { topic, seq, stamp_ns: m.publish_time, payload: m.data.into() });
+            by_topic.entry(topic).or_default().push(Envelope {
+                topic,
+                seq,
+                stamp_ns: m.publish_time,
+                payload: m.data.into(),
+            });
         }
         for msgs in by_topic.values_mut() {
             msgs.sort_by_key(|m| m.seq);
@@ -76,7 +81,12 @@ impl LoadedRecording {
     /// Every recorded message of one output of a stage, over all its
     /// workers, in (stamp, topic order, worker, seq) order.
     pub fn messages_of(&self, output: Topic) -> Vec<&Envelope> {
-        let mut v: Vec<&Envelope> = self.topics.iter().filter(|(t, _)| t.stage == output.stage && t.output == output.output).flat_map(|(_, m)| m.iter()).collect();
+        let mut v: Vec<&Envelope> = self
+            .topics
+            .iter()
+            .filter(|(t, _)| t.stage == output.stage && t.output == output.output)
+            .flat_map(|(_, m)| m.iter())
+            .collect();
         v.sort_by_key(|m| m.order_key());
         v
     }
@@ -84,7 +94,12 @@ impl LoadedRecording {
     /// Every recorded message of `participant` (a stage, or a worker such
     /// as `trainer.2`), in (stamp, topic order, seq) order.
     pub fn outputs_of(&self, participant: &str) -> Vec<Envelope> {
-        let mut v: Vec<Envelope> = self.topics.iter().filter(|(t, _)| t.producer() == participant).flat_map(|(_, m)| m.iter().cloned()).collect();
+        let mut v: Vec<Envelope> = self
+            .topics
+            .iter()
+            .filter(|(t, _)| t.producer() == participant)
+            .flat_map(|(_, m)| m.iter().cloned())
+            .collect();
         v.sort_by_key(Envelope::order_key);
         v
     }
@@ -110,7 +125,8 @@ impl CheckReport {
 /// the recorded steps, and compares every output with the recorded one.
 pub fn check(rec: &LoadedRecording, stage: &mut dyn Stage) -> Result<CheckReport> {
     let name = stage.name().to_string();
-    let wm_topic = topics::watermark_of(&name).ok_or_else(|| DataflowError::stage(&name, "is not a known stage name"))?;
+    let wm_topic =
+        topics::watermark_of(&name).ok_or_else(|| DataflowError::stage(&name, "is not a known stage name"))?;
     let mut out = Outbox::new(&name, stage.outputs());
     let mut produced = Vec::new();
     if stage.inputs().is_empty() {
@@ -163,12 +179,17 @@ pub fn check(rec: &LoadedRecording, stage: &mut dyn Stage) -> Result<CheckReport
                 first_difference.get_or_insert(format!("{} seq {}: payload differs", r.topic.name(), r.seq));
             }
             None => {
-                first_difference.get_or_insert(format!("{} seq {}: recorded, but not produced by the re-run", r.topic.name(), r.seq));
+                first_difference.get_or_insert(format!(
+                    "{} seq {}: recorded, but not produced by the re-run",
+                    r.topic.name(),
+                    r.seq
+                ));
             }
         }
     }
     if recorded.is_empty() {
-        first_difference = Some(format!("the recording holds no output of stage {name} (not in this pipeline, or lost to damage)"));
+        first_difference =
+            Some(format!("the recording holds no output of stage {name} (not in this pipeline, or lost to damage)"));
     } else if first_difference.is_none() {
         if let Some(((t, seq), _)) = mine.into_iter().next() {
             first_difference = Some(format!("{} seq {}: produced by the re-run, but not recorded", t.name(), seq));

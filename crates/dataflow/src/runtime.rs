@@ -118,7 +118,8 @@ struct Publishers(BTreeMap<newton_msgs::Topic, crate::bus::Publisher>);
 impl Publishers {
     fn new(bus: &Bus, stage: &dyn Stage) -> Result<Publishers> {
         let mut map = BTreeMap::new();
-        let wm = topics::watermark_of(stage.name()).ok_or_else(|| DataflowError::stage(stage.name(), "is not a known stage name"))?;
+        let wm = topics::watermark_of(stage.name())
+            .ok_or_else(|| DataflowError::stage(stage.name(), "is not a known stage name"))?;
         for t in stage.outputs().into_iter().chain([wm]) {
             map.insert(t, bus.publisher(t)?);
         }
@@ -127,7 +128,10 @@ impl Publishers {
 
     fn publish(&self, msgs: Vec<Envelope>) -> Result<()> {
         for m in &msgs {
-            let p = self.0.get(&m.topic).ok_or_else(|| DataflowError::Bus(format!("no publisher for {}", m.topic.name())))?;
+            let p = self
+                .0
+                .get(&m.topic)
+                .ok_or_else(|| DataflowError::Bus(format!("no publisher for {}", m.topic.name())))?;
             p.put(m)?;
         }
         Ok(())
@@ -210,7 +214,14 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
     Ok(())
 }
 
-fn run_source(bus: &Bus, stage: &mut dyn Stage, out: &mut Outbox, publishers: &Publishers, roster: &Roster, ctx: &RunContext) -> Result<()> {
+fn run_source(
+    bus: &Bus,
+    stage: &mut dyn Stage,
+    out: &mut Outbox,
+    publishers: &Publishers,
+    roster: &Roster,
+    ctx: &RunContext,
+) -> Result<()> {
     let name = stage.name().to_string();
     // Pacing: the latest watermark of every other stage.
     let board = Arc::new(Board::default());
@@ -262,7 +273,10 @@ fn run_source(bus: &Bus, stage: &mut dyn Stage, out: &mut Outbox, publishers: &P
             out.emit_watermark(false)?;
         }
         let stamp = out.clock();
-        if ctx.run.mode == RunMode::Lockstep && stamps.last().is_some_and(|&last| stamp <= last) && !stage.emits_own_watermarks() {
+        if ctx.run.mode == RunMode::Lockstep
+            && stamps.last().is_some_and(|&last| stamp <= last)
+            && !stage.emits_own_watermarks()
+        {
             return Err(DataflowError::stage(&name, format!("step stamps must increase in lockstep mode, but {stamp} ns follows {} ns (duplicate or out-of-order timestamps in the input)", stamps.last().copied().unwrap_or(0))));
         }
         if ctx.run.mode == RunMode::Live && ctx.run.live_speed > 0.0 {
@@ -314,7 +328,8 @@ pub struct RecorderSetup {
 pub fn run_recorder(bus: &Bus, setup: RecorderSetup, ctx: &RunContext) -> Result<RunSummary> {
     let RecorderSetup { mut recorder, summary_path } = setup;
     let (tx, rx) = sync_channel(ctx.bus.queue.max(1) * 4);
-    let _subs = recorder.subscriptions().into_iter().map(|t| bus.subscribe(t, tx.clone())).collect::<Result<Vec<_>>>()?;
+    let _subs =
+        recorder.subscriptions().into_iter().map(|t| bus.subscribe(t, tx.clone())).collect::<Result<Vec<_>>>()?;
     drop(tx);
     let roster = bus.roster()?;
     let presence = bus.announce(RECORDER)?;
@@ -371,19 +386,26 @@ pub fn run_recorder(bus: &Bus, setup: RecorderSetup, ctx: &RunContext) -> Result
 
 /// Runs every stage and the recorder as threads of this process, over one
 /// zenoh session. Returns the summary (when recording).
-pub fn run_embedded(stages: Vec<Box<dyn Stage>>, recorder: Option<RecorderSetup>, ctx: &RunContext) -> Result<Option<RunSummary>> {
+pub fn run_embedded(
+    stages: Vec<Box<dyn Stage>>,
+    recorder: Option<RecorderSetup>,
+    ctx: &RunContext,
+) -> Result<Option<RunSummary>> {
     let bus = Bus::open(&ctx.bus, &ctx.run.name)?;
     let mut handles = Vec::new();
     for stage in stages {
         let (bus, ctx) = (bus.clone(), ctx.clone());
         let name = stage.name().to_string();
-        handles.push((name.clone(), std::thread::Builder::new().name(name).spawn(move || {
-            let r = run_stage(&bus, stage, &ctx);
-            if r.is_err() {
-                ctx.stop.store(true, Ordering::Relaxed);
-            }
-            r
-        })?));
+        handles.push((
+            name.clone(),
+            std::thread::Builder::new().name(name).spawn(move || {
+                let r = run_stage(&bus, stage, &ctx);
+                if r.is_err() {
+                    ctx.stop.store(true, Ordering::Relaxed);
+                }
+                r
+            })?,
+        ));
     }
     let rec = recorder.map(|setup| {
         let (bus, ctx) = (bus.clone(), ctx.clone());
@@ -496,7 +518,8 @@ mod tests {
             stop: Arc::new(AtomicBool::new(false)),
             progress: Arc::new(AtomicU64::new(0)),
         };
-        let stages: Vec<Box<dyn Stage>> = vec![Box::new(Ticks { left: 10, stamp: 0 }), Box::new(Idler { inputs: 0, idle_steps: idle.clone() })];
+        let stages: Vec<Box<dyn Stage>> =
+            vec![Box::new(Ticks { left: 10, stamp: 0 }), Box::new(Idler { inputs: 0, idle_steps: idle.clone() })];
         run_embedded(stages, None, &ctx).expect("the run completes");
         idle.load(Ordering::Relaxed)
     }

@@ -151,10 +151,7 @@ impl Outbox {
 
     /// The causal cut so far, in topic order.
     pub fn cut(&self) -> Vec<pb::TopicSeq> {
-        self.consumed
-            .iter()
-            .map(|(t, &seq)| pb::TopicSeq { topic: t.name(), seq })
-            .collect()
+        self.consumed.iter().map(|(t, &seq)| pb::TopicSeq { topic: t.name(), seq }).collect()
     }
 
     /// Last sequence number published per output topic, in topic order.
@@ -168,7 +165,10 @@ impl Outbox {
 
     fn allocate(&mut self, topic: Topic) -> Result<u64> {
         if !topic.is_watermark() && !self.outputs.contains(&topic) {
-            return Err(DataflowError::stage(&self.stage, format!("publishes {} which it does not declare", topic.name())));
+            return Err(DataflowError::stage(
+                &self.stage,
+                format!("publishes {} which it does not declare", topic.name()),
+            ));
         }
         let n = self.next_seq.entry(topic).or_insert(0);
         let seq = *n;

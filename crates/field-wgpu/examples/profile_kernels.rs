@@ -16,7 +16,12 @@ use newton_field_wgpu::{Gpu, GpuError};
 
 type Result<T = ()> = std::result::Result<T, Box<dyn std::error::Error>>;
 
-fn time(gpu: &Gpu, what: &str, reps: usize, mut f: impl FnMut(&mut wgpu::CommandEncoder) -> std::result::Result<(), GpuError>) -> Result {
+fn time(
+    gpu: &Gpu,
+    what: &str,
+    reps: usize,
+    mut f: impl FnMut(&mut wgpu::CommandEncoder) -> std::result::Result<(), GpuError>,
+) -> Result {
     let mut enc = gpu.encoder();
     f(&mut enc)?;
     gpu.submit(enc)?;
@@ -54,9 +59,13 @@ fn main() -> Result {
     let g = gpu.zeros("g", field.table.len());
     let touched = gpu.zeros("touched", field.grid.total_rows);
     let mut scratch = SortScratch::new(&gpu, n, 1);
-    time(&gpu, "encoding backward (deterministic: sorted)", 3, |enc| k.record_backward(&gpu, enc, &grid, &c, &out, n, &g, &touched, &mut scratch))?;
+    time(&gpu, "encoding backward (deterministic: sorted)", 3, |enc| {
+        k.record_backward(&gpu, enc, &grid, &c, &out, n, &g, &touched, &mut scratch)
+    })?;
     k.deterministic = false;
-    time(&gpu, "encoding backward (fast: atomics)", 3, |enc| k.record_backward(&gpu, enc, &grid, &c, &out, n, &g, &touched, &mut scratch))?;
+    time(&gpu, "encoding backward (fast: atomics)", 3, |enc| {
+        k.record_backward(&gpu, enc, &grid, &c, &out, n, &g, &touched, &mut scratch)
+    })?;
     let mut mk = MlpKernels::new(&gpu)?;
     mk.chunk = 16 * 48;
     let dl: MlpLayout = field.density.layout.clone();
@@ -77,7 +86,8 @@ fn main() -> Result {
     time(&gpu, "fused density forward", 5, |enc| fd.record_forward(&gpu, enc, &dp, &out, n, &db))?;
     time(&gpu, "fused colour forward", 5, |enc| fc.record_forward(&gpu, enc, &cp, &cin, n, &cb))?;
     let t0 = Instant::now();
-    let fe = EncodedForward::new(&gpu, &field.grid, &dl)?.ok_or("the adapter cannot fuse the encoding into the density network")?;
+    let fe = EncodedForward::new(&gpu, &field.grid, &dl)?
+        .ok_or("the adapter cannot fuse the encoding into the density network")?;
     eprintln!("pipeline of the fused encoding + density forward: {:?}", t0.elapsed());
     let render_out = MlpBuffers::forward_only(&gpu, &dl, n);
     time(&gpu, "encoding + fused density forward", 5, |enc| {
@@ -90,9 +100,17 @@ fn main() -> Result {
     let gd = gpu.zeros("gd", field.density.params.len());
     let gc = gpu.zeros("gc", field.color.params.len());
     let dcin = gpu.zeros("dcin", n * cl.layers[0].inputs);
-    time(&gpu, "density backward", 3, |enc| mk.record_backward(&gpu, enc, &dl, &dp, &out, n, &mut db, &dout, Some(&dx), &gd))?;
-    time(&gpu, "colour backward", 3, |enc| mk.record_backward(&gpu, enc, &cl, &cp, &cin, n, &mut cb, &dout, Some(&dcin), &gc))?;
-    time(&gpu, "fused density backward", 3, |enc| fd.record_backward(&gpu, enc, &mk, &dp, &out, n, &mut db, &dout, Some(&dx), &gd))?;
-    time(&gpu, "fused colour backward", 3, |enc| fc.record_backward(&gpu, enc, &mk, &cp, &cin, n, &mut cb, &dout, Some(&dcin), &gc))?;
+    time(&gpu, "density backward", 3, |enc| {
+        mk.record_backward(&gpu, enc, &dl, &dp, &out, n, &mut db, &dout, Some(&dx), &gd)
+    })?;
+    time(&gpu, "colour backward", 3, |enc| {
+        mk.record_backward(&gpu, enc, &cl, &cp, &cin, n, &mut cb, &dout, Some(&dcin), &gc)
+    })?;
+    time(&gpu, "fused density backward", 3, |enc| {
+        fd.record_backward(&gpu, enc, &mk, &dp, &out, n, &mut db, &dout, Some(&dx), &gd)
+    })?;
+    time(&gpu, "fused colour backward", 3, |enc| {
+        fc.record_backward(&gpu, enc, &mk, &cp, &cin, n, &mut cb, &dout, Some(&dcin), &gc)
+    })?;
     Ok(())
 }

@@ -83,7 +83,9 @@ impl GpuAdam {
         self.config = config;
         if betas_changed && !self.correction.is_empty() {
             let c = &self.config;
-            self.correction = (1..=self.correction.len()).map(|k| (1.0 - c.beta2.powf(k as f64)).sqrt() / (1.0 - c.beta1.powf(k as f64))).collect();
+            self.correction = (1..=self.correction.len())
+                .map(|k| (1.0 - c.beta2.powf(k as f64)).sqrt() / (1.0 - c.beta1.powf(k as f64)))
+                .collect();
             let all: Vec<f32> = self.correction.iter().map(|&v| v as f32).collect();
             gpu.write_f32(&self.table, 0, &all);
         }
@@ -119,7 +121,15 @@ impl GpuAdam {
 
     /// The dense update of `moments.len` values of `params` from `grad`
     /// (cleared).
-    pub fn record_dense(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, rates: StepRates, params: &wgpu::Buffer, moments: &Moments, grad: &wgpu::Buffer) -> Result<(), GpuError> {
+    pub fn record_dense(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        rates: StepRates,
+        params: &wgpu::Buffer,
+        moments: &Moments,
+        grad: &wgpu::Buffer,
+    ) -> Result<(), GpuError> {
         let p = self.params(moments.len, 1, rates.dense)?;
         self.dense.record(gpu, enc, &p, &[params, &moments.m, &moments.v, grad], moments.len as u64)
     }
@@ -145,6 +155,12 @@ impl GpuAdam {
             return Err(GpuError::InvalidInput(format!("adam: {} moments for {rows} rows of {features}", moments.len)));
         }
         let p = self.params(rows, features, rates.base)?;
-        self.rows.record(gpu, enc, &p, &[table, &moments.m, &moments.v, grad, touched, row_steps, &self.table], rows as u64)
+        self.rows.record(
+            gpu,
+            enc,
+            &p,
+            &[table, &moments.m, &moments.v, grad, touched, row_steps, &self.table],
+            rows as u64,
+        )
     }
 }

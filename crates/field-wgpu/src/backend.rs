@@ -30,7 +30,10 @@
 
 use std::cell::RefCell;
 
-use newton_field::{Adam, AdamConfig, Backend, BackendKind, CpuBackend, Field, FieldError, LossStats, OccupancyGrid, OccupancyTracker, PassConfig, Rays, Rendered};
+use newton_field::{
+    Adam, AdamConfig, Backend, BackendKind, CpuBackend, Field, FieldError, LossStats, OccupancyGrid, OccupancyTracker,
+    PassConfig, Rays, Rendered,
+};
 
 use crate::field::{Readback, WgpuField};
 use crate::{Gpu, GpuError};
@@ -108,7 +111,14 @@ impl WgpuBackend {
     }
 
     pub fn with_gpu(gpu: Gpu) -> WgpuBackend {
-        WgpuBackend { gpu, train: RefCell::new(None), other: RefCell::new(None), errors: RefCell::new(Vec::new()), render_chunk: None, deterministic: true }
+        WgpuBackend {
+            gpu,
+            train: RefCell::new(None),
+            other: RefCell::new(None),
+            errors: RefCell::new(Vec::new()),
+            render_chunk: None,
+            deterministic: true,
+        }
     }
 
     pub fn gpu(&self) -> &Gpu {
@@ -226,7 +236,8 @@ impl Backend for WgpuBackend {
         let samples = wf.sample(rays, &pass.sampler, jitter)?;
         let read = Readback { cell_max: occupancy.is_some(), params: true };
         let out = wf.train_step_with(rays, &samples, &pass.loss, pass.chunk_rays, read)?;
-        let host = wf.host().ok_or_else(|| FieldError::InvalidInput("wgpu backend: parameters not read back".into()))?;
+        let host =
+            wf.host().ok_or_else(|| FieldError::InvalidInput("wgpu backend: parameters not read back".into()))?;
         field.table.copy_from_slice(&host.table);
         field.density.params.copy_from_slice(&host.density.params);
         field.color.params.copy_from_slice(&host.color.params);

@@ -53,12 +53,15 @@ impl Gpu {
             Ok(want) => {
                 let all = instance.enumerate_adapters(wgpu::Backends::all()).await;
                 let names: Vec<String> = all.iter().map(|a| a.get_info().name).collect();
-                all.into_iter()
-                    .find(|a| a.get_info().name.contains(&want))
-                    .ok_or_else(|| GpuError::NoAdapter(format!("none named like NEWTON_WGPU_ADAPTER={want:?} among {names:?}")))?
+                all.into_iter().find(|a| a.get_info().name.contains(&want)).ok_or_else(|| {
+                    GpuError::NoAdapter(format!("none named like NEWTON_WGPU_ADAPTER={want:?} among {names:?}"))
+                })?
             }
             Err(_) => instance
-                .request_adapter(&wgpu::RequestAdapterOptions { power_preference: wgpu::PowerPreference::HighPerformance, ..Default::default() })
+                .request_adapter(&wgpu::RequestAdapterOptions {
+                    power_preference: wgpu::PowerPreference::HighPerformance,
+                    ..Default::default()
+                })
                 .await
                 .map_err(|e| GpuError::NoAdapter(e.to_string()))?,
         };
@@ -67,7 +70,12 @@ impl Gpu {
         let name = format!("{} ({:?}, {:?})", info.name, info.backend, info.device_type);
         // The render backward binds 9 storage buffers.
         if limits.max_storage_buffers_per_shader_stage < 10 {
-            return Err(GpuError::Limit { adapter: name, what: "storage buffers per stage", have: limits.max_storage_buffers_per_shader_stage as u64, need: 10 });
+            return Err(GpuError::Limit {
+                adapter: name,
+                what: "storage buffers per stage",
+                have: limits.max_storage_buffers_per_shader_stage as u64,
+                need: 10,
+            });
         }
         let (device, queue) = adapter
             .request_device(&wgpu::DeviceDescriptor {
@@ -106,18 +114,31 @@ impl Gpu {
     /// bindings are invalid).
     pub fn upload_f32(&self, label: &str, data: &[f32]) -> wgpu::Buffer {
         let bytes: &[u8] = if data.is_empty() { &[0; 4] } else { bytemuck::cast_slice(data) };
-        self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents: bytes, usage: Self::usage() })
+        self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some(label),
+            contents: bytes,
+            usage: Self::usage(),
+        })
     }
 
     /// A storage buffer holding `data` (at least one element).
     pub fn upload_u32(&self, label: &str, data: &[u32]) -> wgpu::Buffer {
         let bytes: &[u8] = if data.is_empty() { &[0; 4] } else { bytemuck::cast_slice(data) };
-        self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents: bytes, usage: Self::usage() })
+        self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some(label),
+            contents: bytes,
+            usage: Self::usage(),
+        })
     }
 
     /// A zeroed storage buffer of `n` 32-bit values (at least one).
     pub fn zeros(&self, label: &str, n: usize) -> wgpu::Buffer {
-        self.device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size: 4 * n.max(1) as u64, usage: Self::usage(), mapped_at_creation: false })
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: 4 * n.max(1) as u64,
+            usage: Self::usage(),
+            mapped_at_creation: false,
+        })
     }
 
     /// Writes `data` at element `offset` of `buffer` (ordered before the
@@ -197,7 +218,9 @@ impl Gpu {
             let _ = tx.send(r);
         });
         self.wait()?;
-        rx.recv().map_err(|e| GpuError::Wgpu(format!("read-back: {e}")))?.map_err(|e| GpuError::Wgpu(format!("read-back: {e}")))?;
+        rx.recv()
+            .map_err(|e| GpuError::Wgpu(format!("read-back: {e}")))?
+            .map_err(|e| GpuError::Wgpu(format!("read-back: {e}")))?;
         let out = {
             let view = staging.get_mapped_range(..).map_err(|e| GpuError::Wgpu(format!("read-back: {e}")))?;
             let words = bytemuck::cast_slice::<u8, u32>(&view);
@@ -273,7 +296,10 @@ impl Kernel {
     pub fn new(gpu: &Gpu, name: &'static str, source: &str, entry: &str, workgroup: u32) -> Result<Kernel, GpuError> {
         let code = format!("{PRELUDE}\n{source}");
         let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let module = gpu.device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(name), source: wgpu::ShaderSource::Wgsl(code.into()) });
+        let module = gpu.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(name),
+            source: wgpu::ShaderSource::Wgsl(code.into()),
+        });
         let pipeline = gpu.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some(name),
             layout: None,
@@ -292,18 +318,35 @@ impl Kernel {
     /// Records a dispatch of at least `threads` invocations (the shader
     /// returns early past its own count), with `params` at binding 0 and
     /// `buffers` at bindings 1...
-    pub fn record(&self, gpu: &Gpu, encoder: &mut wgpu::CommandEncoder, params: &Params, buffers: &[&wgpu::Buffer], threads: u64) -> Result<(), GpuError> {
+    pub fn record(
+        &self,
+        gpu: &Gpu,
+        encoder: &mut wgpu::CommandEncoder,
+        params: &Params,
+        buffers: &[&wgpu::Buffer],
+        threads: u64,
+    ) -> Result<(), GpuError> {
         let groups = threads.div_ceil(self.workgroup as u64).max(1);
         self.record_groups(gpu, encoder, params, buffers, groups)
     }
 
     /// Records a dispatch of `groups` workgroups (as a 2-D grid when more
     /// than 65535).
-    pub fn record_groups(&self, gpu: &Gpu, encoder: &mut wgpu::CommandEncoder, params: &Params, buffers: &[&wgpu::Buffer], groups: u64) -> Result<(), GpuError> {
+    pub fn record_groups(
+        &self,
+        gpu: &Gpu,
+        encoder: &mut wgpu::CommandEncoder,
+        params: &Params,
+        buffers: &[&wgpu::Buffer],
+        groups: u64,
+    ) -> Result<(), GpuError> {
         let x = groups.min(MAX_GROUPS);
         let y = groups.div_ceil(x);
         if y > MAX_GROUPS {
-            return Err(GpuError::InvalidInput(format!("{}: {groups} workgroups is too many for one dispatch", self.name)));
+            return Err(GpuError::InvalidInput(format!(
+                "{}: {groups} workgroups is too many for one dispatch",
+                self.name
+            )));
         }
         let uniform = gpu.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some(self.name),
@@ -315,8 +358,13 @@ impl Kernel {
         for (i, b) in buffers.iter().enumerate() {
             entries.push(wgpu::BindGroupEntry { binding: i as u32 + 1, resource: b.as_entire_binding() });
         }
-        let bind = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(self.name), layout: &self.layout, entries: &entries });
-        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(self.name), timestamp_writes: None });
+        let bind = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(self.name),
+            layout: &self.layout,
+            entries: &entries,
+        });
+        let mut pass =
+            encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(self.name), timestamp_writes: None });
         pass.set_pipeline(&self.pipeline);
         pass.set_bind_group(0, &bind, &[]);
         pass.dispatch_workgroups(x as u32, y as u32, 1);

@@ -59,7 +59,9 @@ impl GpuGrid {
     pub fn new(gpu: &Gpu, layout: &GridLayout) -> Result<GpuGrid, GpuError> {
         let mut words = Vec::with_capacity(4 * layout.levels.len());
         for l in &layout.levels {
-            let fit = |v: usize| u32::try_from(v).map_err(|_| GpuError::InvalidInput(format!("grid offset {v} exceeds 32 bits")));
+            let fit = |v: usize| {
+                u32::try_from(v).map_err(|_| GpuError::InvalidInput(format!("grid offset {v} exceeds 32 bits")))
+            };
             words.extend([l.resolution, l.dense as u32, fit(l.offset)?, fit(l.rows)?]);
         }
         // Row indices times F must stay within u32 in the shaders.
@@ -144,7 +146,16 @@ impl Encoding {
     /// Records the encoding of `n` samples (`coords`, 3 per sample) into
     /// `out` (`L · F` per sample, level-major).
     #[allow(clippy::too_many_arguments)]
-    pub fn record_forward(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, grid: &GpuGrid, table: &wgpu::Buffer, coords: &wgpu::Buffer, out: &wgpu::Buffer, n: usize) -> Result<(), GpuError> {
+    pub fn record_forward(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        grid: &GpuGrid,
+        table: &wgpu::Buffer,
+        coords: &wgpu::Buffer,
+        out: &wgpu::Buffer,
+        n: usize,
+    ) -> Result<(), GpuError> {
         let c = &grid.layout.config;
         let p = Params::new().n(n)?.n(c.levels)?.n(c.features)?;
         self.forward.record(gpu, enc, &p, &[&grid.levels, coords, table, out], (n * c.levels) as u64)
@@ -176,7 +187,13 @@ impl Encoding {
         if !self.deterministic {
             let c = &layout.config;
             let p = Params::new().n(n)?.n(c.levels)?.n(c.features)?;
-            return self.scatter_atomic.record(gpu, enc, &p, &[&grid.levels, coords, d_enc, grad, touched], (n * c.levels) as u64);
+            return self.scatter_atomic.record(
+                gpu,
+                enc,
+                &p,
+                &[&grid.levels, coords, d_enc, grad, touched],
+                (n * c.levels) as u64,
+            );
         }
         let max_rows = layout.levels.iter().map(|l| l.rows).max().unwrap_or(1);
         scratch.ensure(gpu, n, max_rows);
@@ -185,7 +202,13 @@ impl Encoding {
         let blocks = (pairs as u64).div_ceil(RADIX_BLOCK);
         let f = layout.config.features;
         for (l, level) in layout.levels.iter().enumerate() {
-            self.pairs.record(gpu, enc, &Params::new().n(n)?.n(l)?, &[&grid.levels, coords, &s.keys[0], &s.vals[0], &s.weights], n as u64)?;
+            self.pairs.record(
+                gpu,
+                enc,
+                &Params::new().n(n)?.n(l)?,
+                &[&grid.levels, coords, &s.keys[0], &s.vals[0], &s.weights],
+                n as u64,
+            )?;
             // Only the bits that row indices of this level use.
             let bits = usize::BITS - (level.rows.max(2) - 1).leading_zeros();
             let passes = bits.div_ceil(4) as usize;
@@ -194,14 +217,26 @@ impl Encoding {
                 let p = Params::new().n(pairs)?.u(4 * pass as u32).u(blocks as u32);
                 self.histogram.record_groups(gpu, enc, &p, &[&s.keys[src], &s.hist], blocks)?;
                 self.scan.record_groups(gpu, enc, &Params::new().n(16 * blocks as usize)?, &[&s.hist], 1)?;
-                self.scatter.record_groups(gpu, enc, &p, &[&s.keys[src], &s.vals[src], &s.hist, &s.keys[dst], &s.vals[dst]], blocks)?;
+                self.scatter.record_groups(
+                    gpu,
+                    enc,
+                    &p,
+                    &[&s.keys[src], &s.vals[src], &s.hist, &s.keys[dst], &s.vals[dst]],
+                    blocks,
+                )?;
             }
             let out = passes % 2;
             enc.clear_buffer(&s.start, 0, Some(4 * level.rows as u64));
             enc.clear_buffer(&s.end, 0, Some(4 * level.rows as u64));
             self.bounds.record(gpu, enc, &Params::new().n(pairs)?, &[&s.keys[out], &s.start, &s.end], pairs as u64)?;
             let p = Params::new().n(level.rows)?.n(f)?.n(level.offset)?.n(l)?.n(layout.output_dim())?;
-            self.reduce.record(gpu, enc, &p, &[&s.start, &s.end, &s.vals[out], &s.weights, d_enc, grad, touched], level.rows as u64)?;
+            self.reduce.record(
+                gpu,
+                enc,
+                &p,
+                &[&s.start, &s.end, &s.vals[out], &s.weights, d_enc, grad, touched],
+                level.rows as u64,
+            )?;
         }
         Ok(())
     }

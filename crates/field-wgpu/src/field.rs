@@ -42,7 +42,7 @@ use newton_field::loss::LossConfig;
 use newton_field::occupancy::CELLS;
 use newton_field::sampler::{midpoints, pdf_edges, SamplerConfig};
 use newton_field::sphere::to_spherical;
-use newton_field::{AdamConfig, Field, LossStats, OccupancyGrid, Rays, RayOutput, Rendered};
+use newton_field::{AdamConfig, Field, LossStats, OccupancyGrid, RayOutput, Rays, Rendered};
 
 use crate::adam::{GpuAdam, Moments};
 use crate::context::{Gpu, Kernel, Params, WG};
@@ -53,7 +53,9 @@ use crate::loss::{valid_depth, Distortion, Loss, LossScales, RAY_LOSS};
 use crate::march::{FusedMarch, MarchBuffers, MARCH_OUT};
 use crate::mlp::{MlpBuffers, MlpKernels};
 use crate::proposal::{GpuProposal, ProposalBatch};
-use crate::render::{occupancy_words, RaySamples, Render, RenderSamples, SampleBuffers, RAY_GRAD, RAY_OUT, SPHERE_WGSL};
+use crate::render::{
+    occupancy_words, RaySamples, Render, RenderSamples, SampleBuffers, RAY_GRAD, RAY_OUT, SPHERE_WGSL,
+};
 use crate::GpuError;
 
 const COLOR_INPUT: &str = include_str!("shaders/field_color_input.wgsl");
@@ -131,7 +133,12 @@ fn even_bins(rays: &Rays<f32>, sampler: &SamplerConfig, n: usize, jitter: Option
     let mut out = SampleBatch::new(b, n);
     let mut t_edges = vec![0.0f32; n + 1];
     for j in 0..b {
-        sampler.bins_n(n, jitter.map(|(seed, it)| (seed, it, j as u64)), &mut out.s_edges[j * (n + 1)..(j + 1) * (n + 1)], &mut t_edges);
+        sampler.bins_n(
+            n,
+            jitter.map(|(seed, it)| (seed, it, j as u64)),
+            &mut out.s_edges[j * (n + 1)..(j + 1) * (n + 1)],
+            &mut t_edges,
+        );
         out.place(j, &t_edges, rays.origins[j], rays.dirs[j]);
     }
     out
@@ -142,14 +149,22 @@ fn even_bins(rays: &Rays<f32>, sampler: &SamplerConfig, n: usize, jitter: Option
 /// when `jitter` is given), bin midpoints, and their spherical coordinates,
 /// with the CPU's own functions and arithmetic. (With a proposal network:
 /// [`WgpuField::sample`].)
-pub fn sample_rays(rays: &Rays<f32>, sampler: &SamplerConfig, jitter: Option<(u64, u64)>) -> Result<SampleBatch, GpuError> {
+pub fn sample_rays(
+    rays: &Rays<f32>,
+    sampler: &SamplerConfig,
+    jitter: Option<(u64, u64)>,
+) -> Result<SampleBatch, GpuError> {
     sampler.validate()?;
     Ok(even_bins(rays, sampler, sampler.samples, jitter))
 }
 
 /// The proposal network's samples of a training batch: `sampler.bins_n`
 /// with `proposal_samples` bins per ray, as `Field::loss_and_grad`.
-pub fn proposal_bins(rays: &Rays<f32>, sampler: &SamplerConfig, jitter: Option<(u64, u64)>) -> Result<SampleBatch, GpuError> {
+pub fn proposal_bins(
+    rays: &Rays<f32>,
+    sampler: &SamplerConfig,
+    jitter: Option<(u64, u64)>,
+) -> Result<SampleBatch, GpuError> {
     sampler.validate()?;
     Ok(even_bins(rays, sampler, sampler.proposal_samples, jitter))
 }
@@ -158,7 +173,15 @@ pub fn proposal_bins(rays: &Rays<f32>, sampler: &SamplerConfig, jitter: Option<(
 /// sampler: `pdf_edges` with the sampler's padding (`key`: the jitter's
 /// `(seed, iteration, ray)`, `None` for the strata's midpoints), then each
 /// edge's distance in f64.
-fn draw_edges(sampler: &SamplerConfig, p_s_edges: &[f32], weights: &[f32], key: Option<(u64, u64, u64)>, cdf: &mut Vec<f32>, s_edges: &mut [f32], t_edges: &mut [f32]) {
+fn draw_edges(
+    sampler: &SamplerConfig,
+    p_s_edges: &[f32],
+    weights: &[f32],
+    key: Option<(u64, u64, u64)>,
+    cdf: &mut Vec<f32>,
+    s_edges: &mut [f32],
+    t_edges: &mut [f32],
+) {
     pdf_edges(p_s_edges, weights, sampler.histogram_padding as f32, key, cdf, s_edges);
     for (t, &s) in t_edges.iter_mut().zip(s_edges.iter()) {
         *t = sampler.distance(s as f64) as f32;
@@ -171,18 +194,36 @@ fn draw_edges(sampler: &SamplerConfig, p_s_edges: &[f32], weights: &[f32], key: 
 /// (jittered by `(seed, iteration, ray)` when `jitter` is given), their
 /// midpoints and spherical coordinates. The result carries `proposal` and
 /// `weights` ([`SampleBatch::proposal`]).
-pub fn resample(rays: &Rays<f32>, sampler: &SamplerConfig, proposal: SampleBatch, weights: Vec<f32>, jitter: Option<(u64, u64)>) -> Result<SampleBatch, GpuError> {
+pub fn resample(
+    rays: &Rays<f32>,
+    sampler: &SamplerConfig,
+    proposal: SampleBatch,
+    weights: Vec<f32>,
+    jitter: Option<(u64, u64)>,
+) -> Result<SampleBatch, GpuError> {
     sampler.validate()?;
     let (b, m, n) = (proposal.rays, proposal.samples, sampler.samples);
     if b > rays.len().min(rays.dirs.len()) || weights.len() != b * m || proposal.s_edges.len() != b * (m + 1) {
-        return Err(GpuError::InvalidInput(format!("resample: {} weights and {} edges for {b} rays × {m} proposal samples", weights.len(), proposal.s_edges.len())));
+        return Err(GpuError::InvalidInput(format!(
+            "resample: {} weights and {} edges for {b} rays × {m} proposal samples",
+            weights.len(),
+            proposal.s_edges.len()
+        )));
     }
     let mut out = SampleBatch::new(b, n);
     let (mut t_edges, mut cdf) = (vec![0.0f32; n + 1], Vec::new());
     for j in 0..b {
         let key = jitter.map(|(seed, it)| (seed, it, j as u64));
         let p_s = &proposal.s_edges[j * (m + 1)..(j + 1) * (m + 1)];
-        draw_edges(sampler, p_s, &weights[j * m..(j + 1) * m], key, &mut cdf, &mut out.s_edges[j * (n + 1)..(j + 1) * (n + 1)], &mut t_edges);
+        draw_edges(
+            sampler,
+            p_s,
+            &weights[j * m..(j + 1) * m],
+            key,
+            &mut cdf,
+            &mut out.s_edges[j * (n + 1)..(j + 1) * (n + 1)],
+            &mut t_edges,
+        );
         out.place(j, &t_edges, rays.origins[j], rays.dirs[j]);
     }
     out.proposal = Some(Box::new(Proposed { samples: proposal, weights }));
@@ -299,7 +340,17 @@ impl RenderBatch {
     /// encodings' buffers only if `unfused`, the field's per-sample
     /// buffers only if `per_sample`.
     #[allow(clippy::too_many_arguments)]
-    fn new(gpu: &Gpu, field: &FieldShape, rays: usize, chunk_rays: usize, bins: usize, proposal: Option<&GpuProposal>, proposal_bins: usize, unfused: bool, per_sample: bool) -> RenderBatch {
+    fn new(
+        gpu: &Gpu,
+        field: &FieldShape,
+        rays: usize,
+        chunk_rays: usize,
+        bins: usize,
+        proposal: Option<&GpuProposal>,
+        proposal_bins: usize,
+        unfused: bool,
+        per_sample: bool,
+    ) -> RenderBatch {
         let samples = chunk_rays * bins;
         // The per-sample buffers of the unfused render (one value when the
         // march runs instead: empty bindings are invalid).
@@ -334,7 +385,11 @@ impl RenderBatch {
             ray_out: gpu.zeros("render ray out", RAY_OUT * s),
             proposal: proposal.map(|p| {
                 let batch = ProposalBatch::new(gpu, p, chunk_rays, proposal_bins, false, unfused);
-                (batch, gpu.zeros("render proposal t bins", proposal_bins), gpu.zeros("render proposal delta bins", proposal_bins))
+                (
+                    batch,
+                    gpu.zeros("render proposal t bins", proposal_bins),
+                    gpu.zeros("render proposal delta bins", proposal_bins),
+                )
             }),
         }
     }
@@ -343,8 +398,21 @@ impl RenderBatch {
     /// `chunk_rays`, `bins` and `proposal_bins` samples per ray (the
     /// proposal's buffers are laid out by their samples per ray), with an
     /// unfused forward if `unfused` and the unfused render if `per_sample`.
-    fn fits(&self, rays: usize, chunk_rays: usize, bins: usize, proposal_bins: usize, unfused: bool, per_sample: bool) -> bool {
-        self.rays >= rays && self.chunk_rays >= chunk_rays && self.bins >= bins && self.proposal_bins == proposal_bins && (self.unfused || !unfused) && (self.per_sample || !per_sample)
+    fn fits(
+        &self,
+        rays: usize,
+        chunk_rays: usize,
+        bins: usize,
+        proposal_bins: usize,
+        unfused: bool,
+        per_sample: bool,
+    ) -> bool {
+        self.rays >= rays
+            && self.chunk_rays >= chunk_rays
+            && self.bins >= bins
+            && self.proposal_bins == proposal_bins
+            && (self.unfused || !unfused)
+            && (self.per_sample || !per_sample)
     }
 }
 
@@ -361,7 +429,8 @@ struct FieldShape {
 impl FieldShape {
     /// The most 32-bit values one sample needs in any one buffer.
     fn widest(&self) -> usize {
-        let widest = |l: &newton_field::mlp::MlpLayout| l.layers.iter().map(|l| l.inputs.max(l.outputs)).max().unwrap_or(1);
+        let widest =
+            |l: &newton_field::mlp::MlpLayout| l.layers.iter().map(|l| l.inputs.max(l.outputs)).max().unwrap_or(1);
         let proposal = self.proposal.as_ref().map_or(1, |(e, l)| (*e).max(widest(l)));
         self.enc_dim.max(self.geo + SH_DIM).max(widest(&self.density)).max(widest(&self.color)).max(3).max(proposal)
     }
@@ -503,7 +572,13 @@ impl WgpuField {
             render_samples: RenderSamples::new(&gpu)?,
             loss: Loss::new(&gpu)?,
             distortion: Distortion::new(&gpu)?,
-            color_input: Kernel::new(&gpu, "field_color_input", &format!("{FIELD_COMMON_WGSL}\n{COLOR_INPUT}"), "main", WG)?,
+            color_input: Kernel::new(
+                &gpu,
+                "field_color_input",
+                &format!("{FIELD_COMMON_WGSL}\n{COLOR_INPUT}"),
+                "main",
+                WG,
+            )?,
             raw_backward: Kernel::new(&gpu, "field_raw_backward", RAW_BACKWARD, "main", WG)?,
             cell_max: Kernel::new(&gpu, "cell_max", &format!("{SPHERE_WGSL}\n{CELL_MAX}"), "main", WG)?,
             cells: gpu.zeros("cell max", CELLS),
@@ -582,7 +657,9 @@ impl WgpuField {
 
     /// Whether `field` has this one's configuration (the same buffers fit).
     pub fn same_shape(&self, field: &Field<f32>) -> bool {
-        let proposal = |f: &Field<f32>| f.proposal.as_ref().map(|p| (p.grid.clone(), p.mlp.layout.clone(), p.table.len(), p.mlp.params.len()));
+        let proposal = |f: &Field<f32>| {
+            f.proposal.as_ref().map(|p| (p.grid.clone(), p.mlp.layout.clone(), p.table.len(), p.mlp.params.len()))
+        };
         field.config == self.host.config
             && field.grid == self.host.grid
             && field.density.layout == self.host.density.layout
@@ -594,7 +671,9 @@ impl WgpuField {
     /// the optimiser state.
     pub fn set_params(&mut self, field: &Field<f32>) -> Result<(), GpuError> {
         if !self.same_shape(field) {
-            return Err(GpuError::InvalidInput("set_params: the field's configuration differs from the device's".into()));
+            return Err(GpuError::InvalidInput(
+                "set_params: the field's configuration differs from the device's".into(),
+            ));
         }
         self.gpu.write_f32(&self.table, 0, &field.table);
         self.gpu.write_f32(&self.density, 0, &field.density.params);
@@ -612,7 +691,9 @@ impl WgpuField {
     /// any accumulated gradient is dropped.
     pub fn reset_optimizer(&mut self, config: AdamConfig) -> Result<(), GpuError> {
         let mut enc = self.gpu.encoder();
-        for b in [&self.m_table.m, &self.m_table.v, &self.m_density.m, &self.m_density.v, &self.m_color.m, &self.m_color.v] {
+        for b in
+            [&self.m_table.m, &self.m_table.v, &self.m_density.m, &self.m_density.v, &self.m_color.m, &self.m_color.v]
+        {
             enc.clear_buffer(b, 0, None);
         }
         for b in [&self.g_table, &self.g_density, &self.g_color, &self.touched, &self.row_steps] {
@@ -640,7 +721,12 @@ impl WgpuField {
     /// read back, and the field's bins drawn from them on the host
     /// ([`resample`]). The proposal's forward stays on the device for the
     /// next [`WgpuField::loss_and_grad`] on these samples.
-    pub fn sample(&mut self, rays: &Rays<f32>, sampler: &SamplerConfig, jitter: Option<(u64, u64)>) -> Result<SampleBatch, GpuError> {
+    pub fn sample(
+        &mut self,
+        rays: &Rays<f32>,
+        sampler: &SamplerConfig,
+        jitter: Option<(u64, u64)>,
+    ) -> Result<SampleBatch, GpuError> {
         let Some(prop) = self.proposal.as_mut() else {
             return sample_rays(rays, sampler, jitter);
         };
@@ -661,7 +747,13 @@ impl WgpuField {
     /// the device unless its forward of these samples is still there).
     /// `chunk_rays` sets the MLP gradients' reduction chunks (the CPU's
     /// `PassConfig::chunk_rays`, for the same summation order).
-    pub fn loss_and_grad(&mut self, rays: &Rays<f32>, samples: &SampleBatch, loss: &LossConfig, chunk_rays: usize) -> Result<LossStats, GpuError> {
+    pub fn loss_and_grad(
+        &mut self,
+        rays: &Rays<f32>,
+        samples: &SampleBatch,
+        loss: &LossConfig,
+        chunk_rays: usize,
+    ) -> Result<LossStats, GpuError> {
         let mut enc = self.gpu.encoder();
         let depth_rays = self.record_loss_and_grad(&mut enc, rays, samples, loss, chunk_rays, false)?;
         self.gpu.submit(enc)?;
@@ -679,13 +771,26 @@ impl WgpuField {
 
     /// [`WgpuField::loss_and_grad`] then [`WgpuField::step`], in one
     /// submission.
-    pub fn train_step(&mut self, rays: &Rays<f32>, samples: &SampleBatch, loss: &LossConfig, chunk_rays: usize) -> Result<LossStats, GpuError> {
+    pub fn train_step(
+        &mut self,
+        rays: &Rays<f32>,
+        samples: &SampleBatch,
+        loss: &LossConfig,
+        chunk_rays: usize,
+    ) -> Result<LossStats, GpuError> {
         Ok(self.train_step_with(rays, samples, loss, chunk_rays, Readback::default())?.stats)
     }
 
     /// [`WgpuField::train_step`], also reading back what `read` asks for
     /// (in the losses' round trip).
-    pub fn train_step_with(&mut self, rays: &Rays<f32>, samples: &SampleBatch, loss: &LossConfig, chunk_rays: usize, read: Readback) -> Result<StepOutput, GpuError> {
+    pub fn train_step_with(
+        &mut self,
+        rays: &Rays<f32>,
+        samples: &SampleBatch,
+        loss: &LossConfig,
+        chunk_rays: usize,
+        read: Readback,
+    ) -> Result<StepOutput, GpuError> {
         let mut enc = self.gpu.encoder();
         let depth_rays = self.record_loss_and_grad(&mut enc, rays, samples, loss, chunk_rays, read.cell_max)?;
         self.record_step(&mut enc)?;
@@ -697,7 +802,18 @@ impl WgpuField {
     fn record_step(&mut self, enc: &mut wgpu::CommandEncoder) -> Result<(), GpuError> {
         let rates = self.adam.begin_step(&self.gpu);
         let (rows, f) = (self.host.grid.total_rows, self.host.grid.config.features);
-        self.adam.record_rows(&self.gpu, enc, rates, rows, f, &self.table, &self.m_table, &self.g_table, &self.touched, &self.row_steps)?;
+        self.adam.record_rows(
+            &self.gpu,
+            enc,
+            rates,
+            rows,
+            f,
+            &self.table,
+            &self.m_table,
+            &self.g_table,
+            &self.touched,
+            &self.row_steps,
+        )?;
         self.adam.record_dense(&self.gpu, enc, rates, &self.density, &self.m_density, &self.g_density)?;
         self.adam.record_dense(&self.gpu, enc, rates, &self.color, &self.m_color, &self.g_color)?;
         if let Some(p) = &self.proposal {
@@ -710,7 +826,15 @@ impl WgpuField {
 
     /// Records the whole forward and backward (and, if `cells`, the
     /// occupancy statistic); returns the count of rays with a valid depth.
-    fn record_loss_and_grad(&mut self, enc: &mut wgpu::CommandEncoder, rays: &Rays<f32>, samples: &SampleBatch, loss: &LossConfig, chunk_rays: usize, cells: bool) -> Result<usize, GpuError> {
+    fn record_loss_and_grad(
+        &mut self,
+        enc: &mut wgpu::CommandEncoder,
+        rays: &Rays<f32>,
+        samples: &SampleBatch,
+        loss: &LossConfig,
+        chunk_rays: usize,
+        cells: bool,
+    ) -> Result<usize, GpuError> {
         let b = rays.len();
         let n = samples.samples;
         if b == 0 || rays.dirs.len() != b || rays.rgb.len() != b || rays.depth.len() != b {
@@ -722,8 +846,17 @@ impl WgpuField {
                 rays.depth.len()
             )));
         }
-        if samples.rays != b || n == 0 || samples.t.len() != b * n || samples.delta.len() != b * n || samples.coords.len() != 3 * b * n || samples.s_edges.len() != b * (n + 1) {
-            return Err(GpuError::InvalidInput(format!("samples: {} rays × {} samples do not match {b} rays", samples.rays, n)));
+        if samples.rays != b
+            || n == 0
+            || samples.t.len() != b * n
+            || samples.delta.len() != b * n
+            || samples.coords.len() != 3 * b * n
+            || samples.s_edges.len() != b * (n + 1)
+        {
+            return Err(GpuError::InvalidInput(format!(
+                "samples: {} rays × {} samples do not match {b} rays",
+                samples.rays, n
+            )));
         }
         let gpu = &self.gpu;
         if let Some(prop) = self.proposal.as_mut() {
@@ -732,8 +865,16 @@ impl WgpuField {
             };
             let ps = &p.samples;
             let m = ps.samples;
-            if ps.rays != b || m == 0 || ps.coords.len() != 3 * b * m || ps.delta.len() != b * m || ps.s_edges.len() != b * (m + 1) {
-                return Err(GpuError::InvalidInput(format!("proposal samples: {} rays × {m} samples do not match {b} rays", ps.rays)));
+            if ps.rays != b
+                || m == 0
+                || ps.coords.len() != 3 * b * m
+                || ps.delta.len() != b * m
+                || ps.s_edges.len() != b * (m + 1)
+            {
+                return Err(GpuError::InvalidInput(format!(
+                    "proposal samples: {} rays × {m} samples do not match {b} rays",
+                    ps.rays
+                )));
             }
             if self.proposed.as_ref() != Some(ps) {
                 prop.record_train_forward(gpu, enc, &self.encoding, &self.mlp, ps)?;
@@ -771,22 +912,86 @@ impl WgpuField {
         let rgb = bt.col.output().ok_or_else(|| GpuError::InvalidInput("colour network without layers".into()))?;
         let rs = RaySamples { rays: b, samples: n, sigma: &bt.sigma, rgb, t: &bt.t, delta: &bt.delta };
         self.render.record_forward(gpu, enc, &rs, bg, &bt.weights, &bt.ray_out)?;
-        self.loss.record(gpu, enc, b, scales, &bt.ray_out, &bt.target_rgb, &bt.target_depth, &bt.ray_grad, &bt.ray_loss)?;
+        self.loss.record(
+            gpu,
+            enc,
+            b,
+            scales,
+            &bt.ray_out,
+            &bt.target_rgb,
+            &bt.target_depth,
+            &bt.ray_grad,
+            &bt.ray_loss,
+        )?;
         self.distortion.record(gpu, enc, b, n, dist_scale, &bt.weights, &bt.s_edges, &bt.d_w, &bt.ray_dist)?;
         if cells {
             enc.clear_buffer(&self.cells, 0, None);
             self.cell_max.record(gpu, enc, &Params::new().n(s)?, &[&bt.coords, &bt.weights, &self.cells], s as u64)?;
         }
         // Backward.
-        self.render.record_backward(gpu, enc, &rs, bg, &bt.weights, &bt.ray_grad, Some(&bt.d_w), &bt.d_sigma, &bt.d_rgb)?;
+        self.render.record_backward(
+            gpu,
+            enc,
+            &rs,
+            bg,
+            &bt.weights,
+            &bt.ray_grad,
+            Some(&bt.d_w),
+            &bt.d_sigma,
+            &bt.d_rgb,
+        )?;
         self.mlp.chunk = chunk_rays.max(1) * n;
-        self.color_net.record_backward(gpu, enc, &self.mlp, &self.color, &bt.col_in, s, &mut bt.col, &bt.d_rgb, Some(&bt.d_col_in), &self.g_color)?;
+        self.color_net.record_backward(
+            gpu,
+            enc,
+            &self.mlp,
+            &self.color,
+            &bt.col_in,
+            s,
+            &mut bt.col,
+            &bt.d_rgb,
+            Some(&bt.d_col_in),
+            &self.g_color,
+        )?;
         let p = Params::new().n(s)?.n(sh.geo)?;
         self.raw_backward.record(gpu, enc, &p, &[&bt.d_sigma, &bt.sigma, &bt.d_col_in, &bt.d_raw], s as u64)?;
-        self.density_net.record_backward(gpu, enc, &self.mlp, &self.density, &bt.enc, s, &mut bt.dens, &bt.d_raw, Some(&bt.d_enc), &self.g_density)?;
-        self.encoding.record_backward(gpu, enc, &self.grid, &bt.coords, &bt.d_enc, s, &self.g_table, &self.touched, &mut self.sort)?;
+        self.density_net.record_backward(
+            gpu,
+            enc,
+            &self.mlp,
+            &self.density,
+            &bt.enc,
+            s,
+            &mut bt.dens,
+            &bt.d_raw,
+            Some(&bt.d_enc),
+            &self.g_density,
+        )?;
+        self.encoding.record_backward(
+            gpu,
+            enc,
+            &self.grid,
+            &bt.coords,
+            &bt.d_enc,
+            s,
+            &self.g_table,
+            &self.touched,
+            &mut self.sort,
+        )?;
         if let Some(prop) = self.proposal.as_mut() {
-            prop.record_backward(gpu, enc, &self.encoding, &mut self.mlp, &mut self.sort, &bt.s_edges, &bt.weights, b, n, prop_scale, chunk_rays)?;
+            prop.record_backward(
+                gpu,
+                enc,
+                &self.encoding,
+                &mut self.mlp,
+                &mut self.sort,
+                &bt.s_edges,
+                &bt.weights,
+                b,
+                n,
+                prop_scale,
+                chunk_rays,
+            )?;
         }
         Ok(depth_rays)
     }
@@ -795,7 +1000,11 @@ impl WgpuField {
     /// [`WgpuField::take_params`] reads them.
     fn param_reads(&self) -> Vec<(&wgpu::Buffer, usize)> {
         let h = &self.host;
-        let mut reads = vec![(&self.table, h.table.len()), (&self.density, h.density.params.len()), (&self.color, h.color.params.len())];
+        let mut reads = vec![
+            (&self.table, h.table.len()),
+            (&self.density, h.density.params.len()),
+            (&self.color, h.color.params.len()),
+        ];
         if let Some(p) = &self.proposal {
             reads.extend(p.param_reads());
         }
@@ -816,7 +1025,13 @@ impl WgpuField {
     }
 
     /// Reads the losses (and what `read` asks for) in one round trip.
-    fn read_step(&mut self, samples: &SampleBatch, depth_rays: usize, loss: &LossConfig, read: Readback) -> Result<StepOutput, GpuError> {
+    fn read_step(
+        &mut self,
+        samples: &SampleBatch,
+        depth_rays: usize,
+        loss: &LossConfig,
+        read: Readback,
+    ) -> Result<StepOutput, GpuError> {
         let b = samples.rays;
         let Some(bt) = self.batch.as_ref() else {
             return Err(GpuError::InvalidInput("no batch has run".into()));
@@ -853,7 +1068,10 @@ impl WgpuField {
         let distortion = dist / b as f64;
         let proposal = prop / (b * samples.samples) as f64;
         let stats = LossStats {
-            total: rgb_mse + loss.depth_weight * depth_l1 + loss.distortion_weight * distortion + loss.proposal_weight * proposal,
+            total: rgb_mse
+                + loss.depth_weight * depth_l1
+                + loss.distortion_weight * distortion
+                + loss.proposal_weight * proposal,
             rgb_mse,
             depth_l1,
             distortion,
@@ -879,7 +1097,14 @@ impl WgpuField {
     /// then `samples_total`. The values are the same. The encodings run
     /// fused into the networks where they can
     /// ([`WgpuField::set_fused_encoding`]).
-    pub fn render(&mut self, origins: &[[f32; 3]], dirs: &[[f32; 3]], sampler: &SamplerConfig, background: [f32; 3], occupancy: Option<&OccupancyGrid>) -> Result<Rendered<f32>, GpuError> {
+    pub fn render(
+        &mut self,
+        origins: &[[f32; 3]],
+        dirs: &[[f32; 3]],
+        sampler: &SamplerConfig,
+        background: [f32; 3],
+        occupancy: Option<&OccupancyGrid>,
+    ) -> Result<Rendered<f32>, GpuError> {
         sampler.validate()?;
         let n = sampler.samples;
         let m = if self.proposal.is_some() { sampler.proposal_samples } else { 0 };
@@ -899,13 +1124,24 @@ impl WgpuField {
         let fused_density = self.fused_density.as_ref().filter(|_| self.use_fused);
         let march = self.march.as_ref().filter(|_| self.use_march && self.use_fused);
         let per_sample = march.is_none();
-        let unfused = (per_sample && fused_density.is_none()) || self.proposal.as_ref().is_some_and(|p| p.fused.is_none() || !self.use_fused);
+        let unfused = (per_sample && fused_density.is_none())
+            || self.proposal.as_ref().is_some_and(|p| p.fused.is_none() || !self.use_fused);
         if self.render_batch.as_ref().is_none_or(|rb| !rb.fits(b, chunk_rays, n, m, unfused, per_sample)) {
             let (r0, c0, n0) = self.render_batch.as_ref().map_or((0, 0, 0), |rb| (rb.rays, rb.chunk_rays, rb.bins));
             // Keep what the buffers already hold (switching paths back and
             // forth reallocates once).
             let (u0, p0) = self.render_batch.as_ref().map_or((false, false), |rb| (rb.unfused, rb.per_sample));
-            self.render_batch = Some(RenderBatch::new(gpu, &self.shape, b.max(r0), chunk_rays.max(c0), n.max(n0), self.proposal.as_ref(), m, unfused || u0, per_sample || p0));
+            self.render_batch = Some(RenderBatch::new(
+                gpu,
+                &self.shape,
+                b.max(r0),
+                chunk_rays.max(c0),
+                n.max(n0),
+                self.proposal.as_ref(),
+                m,
+                unfused || u0,
+                per_sample || p0,
+            ));
         }
         let Some(rb) = self.render_batch.as_ref() else {
             return Err(GpuError::InvalidInput("no render buffers".into()));
@@ -936,7 +1172,13 @@ impl WgpuField {
             delta: &rb.delta,
             keep: &rb.keep,
         };
-        let density = Encoded { grid: &self.grid, table: &self.table, net: &self.density_net, params: &self.density, fused: fused_density };
+        let density = Encoded {
+            grid: &self.grid,
+            table: &self.table,
+            net: &self.density_net,
+            params: &self.density,
+            fused: fused_density,
+        };
         let mbufs = MarchBuffers {
             grid: &self.grid,
             table: &self.table,
@@ -959,7 +1201,16 @@ impl WgpuField {
             let r = chunk_rays.min(b - first);
             let s = r * n;
             if let (Some(prop), Some((pb, pt, pd))) = (&self.proposal, &rb.proposal) {
-                let pbufs = SampleBuffers { t_bins: pt, delta_bins: pd, per_sample: false, coords: &pb.coords, t: &pb.t, delta: &pb.delta, keep: &pb.keep, ..bufs };
+                let pbufs = SampleBuffers {
+                    t_bins: pt,
+                    delta_bins: pd,
+                    per_sample: false,
+                    coords: &pb.coords,
+                    t: &pb.t,
+                    delta: &pb.delta,
+                    keep: &pb.keep,
+                    ..bufs
+                };
                 self.render_samples.record(gpu, &mut enc, r, m, first, masked, &pbufs)?;
                 prop.record_forward(gpu, &mut enc, &self.encoding, &self.mlp, pb, r, masked, self.use_fused)?;
                 gpu.submit(std::mem::replace(&mut enc, gpu.encoder()))?;
@@ -977,7 +1228,17 @@ impl WgpuField {
                 continue;
             }
             self.render_samples.record(gpu, &mut enc, r, n, first, masked, &bufs)?;
-            fused_encoding::record(gpu, &mut enc, &self.encoding, &self.mlp, &density, &rb.coords, &rb.enc, s, &rb.dens)?;
+            fused_encoding::record(
+                gpu,
+                &mut enc,
+                &self.encoding,
+                &self.mlp,
+                &density,
+                &rb.coords,
+                &rb.enc,
+                s,
+                &rb.dens,
+            )?;
             let p = Params::new().n(s)?.n(n)?.n(sh.geo)?.n(first)?.u(masked as u32);
             self.color_input.record(gpu, &mut enc, &p, &[raw, &rb.dirs, &rb.sigma, &rb.col_in, &rb.keep], s as u64)?;
             self.color_net.record_forward(gpu, &mut enc, &self.mlp, &self.color, &rb.col_in, s, &rb.col)?;
@@ -989,10 +1250,12 @@ impl WgpuField {
         gpu.submit(enc)?;
         let stride = if march.is_some() { MARCH_OUT } else { RAY_OUT };
         let out = gpu.read_f32(if march.is_some() { &rb.march_out } else { &rb.out }, stride * b)?;
-        let rays = out.chunks_exact(stride).map(|o| RayOutput { rgb: [o[0], o[1], o[2]], depth: o[3], acc: o[4] }).collect();
+        let rays =
+            out.chunks_exact(stride).map(|o| RayOutput { rgb: [o[0], o[1], o[2]], depth: o[3], acc: o[4] }).collect();
         // The march counts the samples it evaluated; the unfused render
         // evaluates every one.
-        let samples_evaluated = if march.is_some() { out.chunks_exact(MARCH_OUT).map(|o| o[5] as usize).sum() } else { b * n };
+        let samples_evaluated =
+            if march.is_some() { out.chunks_exact(MARCH_OUT).map(|o| o[5] as usize).sum() } else { b * n };
         Ok(Rendered { rays, samples_evaluated, samples_total: b * n })
     }
 
@@ -1000,7 +1263,11 @@ impl WgpuField {
     pub fn gradients(&self) -> Result<Gradients, GpuError> {
         let h = &self.host;
         let (proposal_table, proposal_touched, proposal_mlp) = match (&self.proposal, &h.proposal) {
-            (Some(gp), Some(p)) => (self.gpu.read_f32(&gp.g_table, p.table.len())?, self.gpu.read_u32(&gp.touched, p.grid.total_rows)?, self.gpu.read_f32(&gp.g_mlp, p.mlp.params.len())?),
+            (Some(gp), Some(p)) => (
+                self.gpu.read_f32(&gp.g_table, p.table.len())?,
+                self.gpu.read_u32(&gp.touched, p.grid.total_rows)?,
+                self.gpu.read_f32(&gp.g_mlp, p.mlp.params.len())?,
+            ),
             _ => (Vec::new(), Vec::new(), Vec::new()),
         };
         Ok(Gradients {

@@ -38,7 +38,9 @@ pub const MAX_WIDTH: usize = 256;
 
 /// Whether [`FusedMlp`] handles `layout`.
 pub fn fusable(layout: &MlpLayout) -> bool {
-    !layout.layers.is_empty() && layout.layers.len() <= MAX_LAYERS && layout.layers.iter().all(|l| l.inputs <= MAX_WIDTH && l.outputs <= MAX_WIDTH)
+    !layout.layers.is_empty()
+        && layout.layers.len() <= MAX_LAYERS
+        && layout.layers.iter().all(|l| l.inputs <= MAX_WIDTH && l.outputs <= MAX_WIDTH)
 }
 
 fn act_expr(act: Activation, v: &str) -> String {
@@ -256,7 +258,9 @@ pub struct FusedMlp {
 impl FusedMlp {
     pub fn new(gpu: &Gpu, layout: &MlpLayout) -> Result<FusedMlp, GpuError> {
         if !fusable(layout) {
-            return Err(GpuError::InvalidInput(format!("fused mlp: at most {MAX_LAYERS} layers of at most {MAX_WIDTH} values")));
+            return Err(GpuError::InvalidInput(format!(
+                "fused mlp: at most {MAX_LAYERS} layers of at most {MAX_WIDTH} values"
+            )));
         }
         Ok(FusedMlp {
             layout: layout.clone(),
@@ -275,9 +279,21 @@ impl FusedMlp {
     /// `Mlp::forward` over `n` samples of `x` into `bufs` (every layer's
     /// output; the network's is `bufs.output()`).
     #[allow(clippy::too_many_arguments)]
-    pub fn record_forward(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, params: &wgpu::Buffer, x: &wgpu::Buffer, n: usize, bufs: &MlpBuffers) -> Result<(), GpuError> {
+    pub fn record_forward(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        params: &wgpu::Buffer,
+        x: &wgpu::Buffer,
+        n: usize,
+        bufs: &MlpBuffers,
+    ) -> Result<(), GpuError> {
         if n > bufs.capacity || bufs.outs.len() != self.layout.layers.len() {
-            return Err(GpuError::InvalidInput(format!("fused mlp: buffers for {} samples and {} layers, got {n} samples", bufs.capacity, bufs.outs.len())));
+            return Err(GpuError::InvalidInput(format!(
+                "fused mlp: buffers for {} samples and {} layers, got {n} samples",
+                bufs.capacity,
+                bufs.outs.len()
+            )));
         }
         let mut bind: Vec<&wgpu::Buffer> = vec![params, x];
         bind.extend(bufs.outs.iter());
@@ -311,8 +327,13 @@ impl FusedMlp {
         let Some(kernels) = &self.backward else {
             return mlp.record_backward(gpu, enc, &self.layout, params, x, n, bufs, d_out, dx, dparams);
         };
-        if n > bufs.capacity || bufs.gs.len() != self.layout.layers.len() || bufs.outs.len() != self.layout.layers.len() {
-            return Err(GpuError::InvalidInput(format!("fused mlp backward: buffers for {} samples (backward scratch: {}), got {n}", bufs.capacity, !bufs.gs.is_empty())));
+        if n > bufs.capacity || bufs.gs.len() != self.layout.layers.len() || bufs.outs.len() != self.layout.layers.len()
+        {
+            return Err(GpuError::InvalidInput(format!(
+                "fused mlp backward: buffers for {} samples (backward scratch: {}), got {n}",
+                bufs.capacity,
+                !bufs.gs.is_empty()
+            )));
         }
         if n == 0 {
             return Ok(());
@@ -352,7 +373,16 @@ impl Network {
 
     /// `Mlp::forward` over `n` samples of `x` into `bufs`.
     #[allow(clippy::too_many_arguments)]
-    pub fn record_forward(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, mlp: &MlpKernels, params: &wgpu::Buffer, x: &wgpu::Buffer, n: usize, bufs: &MlpBuffers) -> Result<(), GpuError> {
+    pub fn record_forward(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        mlp: &MlpKernels,
+        params: &wgpu::Buffer,
+        x: &wgpu::Buffer,
+        n: usize,
+        bufs: &MlpBuffers,
+    ) -> Result<(), GpuError> {
         match &self.fused {
             Some(f) => f.record_forward(gpu, enc, params, x, n, bufs),
             None => mlp.record_forward(gpu, enc, &self.layout, params, x, n, bufs),

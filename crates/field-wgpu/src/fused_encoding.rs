@@ -40,7 +40,9 @@ const INPUT_BUFFERS: u32 = 4;
 /// ([`fused::fusable`]) whose input is the whole encoding, and a storage
 /// binding per layer output beyond the inputs.
 pub fn fusable(grid: &GridLayout, layout: &MlpLayout, limits: &wgpu::Limits) -> bool {
-    fused::fusable(layout) && layout.inputs() == grid.output_dim() && INPUT_BUFFERS + layout.layers.len() as u32 <= limits.max_storage_buffers_per_shader_stage
+    fused::fusable(layout)
+        && layout.inputs() == grid.output_dim()
+        && INPUT_BUFFERS + layout.layers.len() as u32 <= limits.max_storage_buffers_per_shader_stage
 }
 
 /// The kernel's WGSL for `grid` and `layout` (the template completed).
@@ -96,7 +98,13 @@ impl EncodedForward {
         if !fusable(grid, layout, &gpu.limits) {
             return Ok(None);
         }
-        let kernel = Kernel::new(gpu, "encoding_mlp_forward", &format!("{}\n{}", encode_wgsl(), source(grid, layout)), "main", WG)?;
+        let kernel = Kernel::new(
+            gpu,
+            "encoding_mlp_forward",
+            &format!("{}\n{}", encode_wgsl(), source(grid, layout)),
+            "main",
+            WG,
+        )?;
         Ok(Some(EncodedForward { layers: layout.layers.len(), kernel }))
     }
 
@@ -104,9 +112,23 @@ impl EncodedForward {
     /// per sample) into `bufs` (every layer's output; the network's is
     /// `bufs.output()`).
     #[allow(clippy::too_many_arguments)]
-    pub fn record(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, grid: &GpuGrid, table: &wgpu::Buffer, params: &wgpu::Buffer, coords: &wgpu::Buffer, n: usize, bufs: &MlpBuffers) -> Result<(), GpuError> {
+    pub fn record(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        grid: &GpuGrid,
+        table: &wgpu::Buffer,
+        params: &wgpu::Buffer,
+        coords: &wgpu::Buffer,
+        n: usize,
+        bufs: &MlpBuffers,
+    ) -> Result<(), GpuError> {
         if n > bufs.capacity || bufs.outs.len() != self.layers {
-            return Err(GpuError::InvalidInput(format!("fused encoding: buffers for {} samples and {} layers, got {n} samples", bufs.capacity, bufs.outs.len())));
+            return Err(GpuError::InvalidInput(format!(
+                "fused encoding: buffers for {} samples and {} layers, got {n} samples",
+                bufs.capacity,
+                bufs.outs.len()
+            )));
         }
         let mut bind: Vec<&wgpu::Buffer> = vec![&grid.levels, coords, table, params];
         bind.extend(bufs.outs.iter());
@@ -128,7 +150,17 @@ pub struct Encoded<'a> {
 /// kernel where there is one, else the encoding into `scratch` (`L · F`
 /// per sample) and the network on it.
 #[allow(clippy::too_many_arguments)]
-pub fn record(gpu: &Gpu, enc: &mut wgpu::CommandEncoder, encoding: &Encoding, mlp: &MlpKernels, e: &Encoded, coords: &wgpu::Buffer, scratch: &wgpu::Buffer, n: usize, bufs: &MlpBuffers) -> Result<(), GpuError> {
+pub fn record(
+    gpu: &Gpu,
+    enc: &mut wgpu::CommandEncoder,
+    encoding: &Encoding,
+    mlp: &MlpKernels,
+    e: &Encoded,
+    coords: &wgpu::Buffer,
+    scratch: &wgpu::Buffer,
+    n: usize,
+    bufs: &MlpBuffers,
+) -> Result<(), GpuError> {
     match e.fused {
         Some(f) => f.record(gpu, enc, e.grid, e.table, e.params, coords, n, bufs),
         None => {

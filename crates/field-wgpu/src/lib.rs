@@ -60,11 +60,13 @@ pub mod proposal;
 pub mod render;
 
 pub use backend::{Backends, WgpuBackend};
+pub use context::{Gpu, Kernel, Params};
+pub use field::{
+    proposal_bins, resample, sample_rays, Gradients, Proposed, Readback, SampleBatch, StepOutput, WgpuField,
+};
 /// The wgpu this crate is built on (for callers that record their own
 /// kernels with [`Kernel`]).
 pub use wgpu;
-pub use context::{Gpu, Kernel, Params};
-pub use field::{proposal_bins, resample, sample_rays, Gradients, Proposed, Readback, SampleBatch, StepOutput, WgpuField};
 
 /// A trivial kernel (`out[i] = a[i] · scale + i`) for testing the plumbing.
 pub const FILL_WGSL: &str = include_str!("shaders/fill.wgsl");

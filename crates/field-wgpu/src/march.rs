@@ -98,8 +98,13 @@ pub fn source(grid: &GridLayout, density: &MlpLayout, color: &MlpLayout, geo: us
     let _ = writeln!(dens, "    let sigma = density_sigma(h{dl}[0u]);");
     let col_in = |i: usize| if i < geo { format!("h{dl}[{}u]", 1 + i) } else { format!("sh[{}u]", i - geo) };
     let mut col = fused::forward_layers(color, &col_in, fused::LayerIo { weights: "wc", prefix: "c", private: true });
-    let _ = writeln!(col, "    composite_add(&ray, sigma, delta_bins[k], ti, vec3<f32>(c{cl}[0u], c{cl}[1u], c{cl}[2u]));");
-    TEMPLATE.replace("//@features", &features(grid, &what)).replace("//@encode", &encode_calls(grid)).replace("//@density", &dens).replace("//@color", &col)
+    let _ =
+        writeln!(col, "    composite_add(&ray, sigma, delta_bins[k], ti, vec3<f32>(c{cl}[0u], c{cl}[1u], c{cl}[2u]));");
+    TEMPLATE
+        .replace("//@features", &features(grid, &what))
+        .replace("//@encode", &encode_calls(grid))
+        .replace("//@density", &dens)
+        .replace("//@color", &col)
 }
 
 /// The buffers of one march ([`FusedMarch::record`]).
@@ -129,11 +134,21 @@ pub struct FusedMarch {
 
 impl FusedMarch {
     /// The kernel for these shapes, or `None` where [`fusable`] says no.
-    pub fn new(gpu: &Gpu, grid: &GridLayout, density: &MlpLayout, color: &MlpLayout, geo: usize) -> Result<Option<FusedMarch>, GpuError> {
+    pub fn new(
+        gpu: &Gpu,
+        grid: &GridLayout,
+        density: &MlpLayout,
+        color: &MlpLayout,
+        geo: usize,
+    ) -> Result<Option<FusedMarch>, GpuError> {
         if !fusable(grid, density, color, geo, &gpu.limits) {
             return Ok(None);
         }
-        let code = format!("{}\n{SPHERE_WGSL}\n{FIELD_COMMON_WGSL}\n{COMPOSITE_WGSL}\n{}", encode_wgsl(), source(grid, density, color, geo));
+        let code = format!(
+            "{}\n{SPHERE_WGSL}\n{FIELD_COMMON_WGSL}\n{COMPOSITE_WGSL}\n{}",
+            encode_wgsl(),
+            source(grid, density, color, geo)
+        );
         Ok(Some(FusedMarch { kernel: Kernel::new(gpu, "march_forward", &code, "main", WG)? }))
     }
 
@@ -142,9 +157,38 @@ impl FusedMarch {
     /// they are per sample) over `background`, writing their outputs at
     /// their places in `b.out`.
     #[allow(clippy::too_many_arguments)]
-    pub fn record(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, rays: usize, samples: usize, first_ray: usize, masked: bool, background: [f32; 3], b: &MarchBuffers) -> Result<(), GpuError> {
-        let p = Params::new().n(rays)?.n(samples)?.n(first_ray)?.u(masked as u32).u(b.per_sample as u32).f(background[0]).f(background[1]).f(background[2]);
-        let bind = [&b.grid.levels, b.table, b.density, b.color, b.origins, b.dirs, b.t_bins, b.delta_bins, b.occupancy, b.out];
+    pub fn record(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        rays: usize,
+        samples: usize,
+        first_ray: usize,
+        masked: bool,
+        background: [f32; 3],
+        b: &MarchBuffers,
+    ) -> Result<(), GpuError> {
+        let p = Params::new()
+            .n(rays)?
+            .n(samples)?
+            .n(first_ray)?
+            .u(masked as u32)
+            .u(b.per_sample as u32)
+            .f(background[0])
+            .f(background[1])
+            .f(background[2]);
+        let bind = [
+            &b.grid.levels,
+            b.table,
+            b.density,
+            b.color,
+            b.origins,
+            b.dirs,
+            b.t_bins,
+            b.delta_bins,
+            b.occupancy,
+            b.out,
+        ];
         self.kernel.record(gpu, enc, &p, &bind, rays as u64)
     }
 }

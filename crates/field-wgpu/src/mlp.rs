@@ -127,7 +127,16 @@ impl MlpKernels {
     /// `Mlp::forward` over `n` samples of `x`; the output is
     /// `bufs.output()`.
     #[allow(clippy::too_many_arguments)]
-    pub fn record_forward(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, layout: &MlpLayout, params: &wgpu::Buffer, x: &wgpu::Buffer, n: usize, bufs: &MlpBuffers) -> Result<(), GpuError> {
+    pub fn record_forward(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        layout: &MlpLayout,
+        params: &wgpu::Buffer,
+        x: &wgpu::Buffer,
+        n: usize,
+        bufs: &MlpBuffers,
+    ) -> Result<(), GpuError> {
         check_capacity(bufs, n)?;
         let last = layout.layers.len().saturating_sub(1);
         for (k, l) in layout.layers.iter().enumerate() {
@@ -158,7 +167,9 @@ impl MlpKernels {
     ) -> Result<(), GpuError> {
         check_capacity(bufs, n)?;
         if !bufs.backward {
-            return Err(GpuError::InvalidInput("mlp buffers made by MlpBuffers::forward_only have no backward scratch".into()));
+            return Err(GpuError::InvalidInput(
+                "mlp buffers made by MlpBuffers::forward_only have no backward scratch".into(),
+            ));
         }
         if layout.layers.is_empty() || n == 0 {
             return Ok(());

@@ -65,7 +65,14 @@ impl ProposalBatch {
     /// loss's and the backward's (training), else forward only, and then
     /// with the encoding's buffer only if `unfused` (the forward will not
     /// run the fused kernel, [`GpuProposal::record_forward`]).
-    pub fn new(gpu: &Gpu, proposal: &GpuProposal, rays: usize, samples: usize, backward: bool, unfused: bool) -> ProposalBatch {
+    pub fn new(
+        gpu: &Gpu,
+        proposal: &GpuProposal,
+        rays: usize,
+        samples: usize,
+        backward: bool,
+        unfused: bool,
+    ) -> ProposalBatch {
         let s = rays * samples;
         let e = proposal.grid.output_dim();
         let train = |n: usize| if backward { n } else { 1 };
@@ -79,7 +86,11 @@ impl ProposalBatch {
             keep: gpu.zeros("proposal keep", s),
             s_edges: gpu.zeros("proposal s edges", train(rays * (samples + 1))),
             enc: gpu.zeros("proposal encoding", enc),
-            mlp: if backward { MlpBuffers::new(gpu, &proposal.net.layout, s) } else { MlpBuffers::forward_only(gpu, &proposal.net.layout, s) },
+            mlp: if backward {
+                MlpBuffers::new(gpu, &proposal.net.layout, s)
+            } else {
+                MlpBuffers::forward_only(gpu, &proposal.net.layout, s)
+            },
             sigma: gpu.zeros("proposal sigma", s),
             weights: gpu.zeros("proposal weights", s),
             d_w: gpu.zeros("proposal d weights", train(s)),
@@ -150,7 +161,16 @@ impl GpuProposal {
     /// Records the clearing of the moments, gradients, touched flags and
     /// row step counts.
     pub fn record_clear(&self, enc: &mut wgpu::CommandEncoder) {
-        for b in [&self.m_table.m, &self.m_table.v, &self.m_mlp.m, &self.m_mlp.v, &self.g_table, &self.g_mlp, &self.touched, &self.row_steps] {
+        for b in [
+            &self.m_table.m,
+            &self.m_table.v,
+            &self.m_mlp.m,
+            &self.m_mlp.v,
+            &self.g_table,
+            &self.g_mlp,
+            &self.touched,
+            &self.row_steps,
+        ] {
             enc.clear_buffer(b, 0, None);
         }
     }
@@ -160,9 +180,25 @@ impl GpuProposal {
     /// `fused`: the encoding fused into the MLP where there is that kernel
     /// (no encoding left in `b` for a backward).
     #[allow(clippy::too_many_arguments)]
-    pub fn record_forward(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, encoding: &Encoding, mlp: &MlpKernels, b: &ProposalBatch, rays: usize, masked: bool, fused: bool) -> Result<(), GpuError> {
+    pub fn record_forward(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        encoding: &Encoding,
+        mlp: &MlpKernels,
+        b: &ProposalBatch,
+        rays: usize,
+        masked: bool,
+        fused: bool,
+    ) -> Result<(), GpuError> {
         let s = rays * b.samples;
-        let e = Encoded { grid: &self.grid, table: &self.table, net: &self.net, params: &self.mlp, fused: self.fused.as_ref().filter(|_| fused) };
+        let e = Encoded {
+            grid: &self.grid,
+            table: &self.table,
+            net: &self.net,
+            params: &self.mlp,
+            fused: self.fused.as_ref().filter(|_| fused),
+        };
         fused_encoding::record(gpu, enc, encoding, mlp, &e, &b.coords, &b.enc, s, &b.mlp)?;
         let raw = b.mlp.output().ok_or_else(|| GpuError::InvalidInput("proposal network without layers".into()))?;
         let p = Params::new().n(rays)?.n(b.samples)?.u(masked as u32);
@@ -172,7 +208,14 @@ impl GpuProposal {
     /// Uploads a training batch's proposal samples (from
     /// [`crate::field::proposal_bins`]) and records their forward; the
     /// weights are then in [`GpuProposal::train_batch`]'s `weights`.
-    pub fn record_train_forward(&mut self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, encoding: &Encoding, mlp: &MlpKernels, samples: &SampleBatch) -> Result<(), GpuError> {
+    pub fn record_train_forward(
+        &mut self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        encoding: &Encoding,
+        mlp: &MlpKernels,
+        samples: &SampleBatch,
+    ) -> Result<(), GpuError> {
         let (b, m) = (samples.rays, samples.samples);
         if self.batch.as_ref().is_none_or(|pb| pb.rays < b || pb.samples != m) {
             self.batch = Some(ProposalBatch::new(gpu, self, b, m, true, true));
@@ -186,7 +229,9 @@ impl GpuProposal {
 
     /// The training batch's buffers (after [`GpuProposal::record_train_forward`]).
     pub fn train_batch(&self) -> Result<&ProposalBatch, GpuError> {
-        self.batch.as_ref().ok_or_else(|| GpuError::InvalidInput("the proposal network has not run on a training batch".into()))
+        self.batch
+            .as_ref()
+            .ok_or_else(|| GpuError::InvalidInput("the proposal network has not run on a training batch".into()))
     }
 
     /// Records the proposal loss of the training batch's first `rays` rays
@@ -216,16 +261,50 @@ impl GpuProposal {
         let m = b.samples;
         let s = rays * m;
         let p = Params::new().n(rays)?.n(n)?.n(m)?.f(scale);
-        self.backward.record(gpu, enc, &p, &[fine_s, fine_w, &b.s_edges, &b.weights, &b.sigma, &b.delta, &b.d_w, &b.d_raw, &b.value], rays as u64)?;
+        self.backward.record(
+            gpu,
+            enc,
+            &p,
+            &[fine_s, fine_w, &b.s_edges, &b.weights, &b.sigma, &b.delta, &b.d_w, &b.d_raw, &b.value],
+            rays as u64,
+        )?;
         mlp.chunk = chunk_rays.max(1) * m;
-        self.net.record_backward(gpu, enc, mlp, &self.mlp, &b.enc, s, &mut b.mlp, &b.d_raw, Some(&b.d_enc), &self.g_mlp)?;
+        self.net.record_backward(
+            gpu,
+            enc,
+            mlp,
+            &self.mlp,
+            &b.enc,
+            s,
+            &mut b.mlp,
+            &b.d_raw,
+            Some(&b.d_enc),
+            &self.g_mlp,
+        )?;
         encoding.record_backward(gpu, enc, &self.grid, &b.coords, &b.d_enc, s, &self.g_table, &self.touched, sort)
     }
 
     /// Records the Adam step of the table (lazy) and the MLP (dense).
-    pub fn record_step(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, adam: &GpuAdam, rates: StepRates) -> Result<(), GpuError> {
+    pub fn record_step(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        adam: &GpuAdam,
+        rates: StepRates,
+    ) -> Result<(), GpuError> {
         let l = &self.grid.layout;
-        adam.record_rows(gpu, enc, rates, l.total_rows, l.config.features, &self.table, &self.m_table, &self.g_table, &self.touched, &self.row_steps)?;
+        adam.record_rows(
+            gpu,
+            enc,
+            rates,
+            l.total_rows,
+            l.config.features,
+            &self.table,
+            &self.m_table,
+            &self.g_table,
+            &self.touched,
+            &self.row_steps,
+        )?;
         adam.record_dense(gpu, enc, rates, &self.mlp, &self.m_mlp, &self.g_mlp)
     }
 }

@@ -43,12 +43,23 @@ pub struct Render {
 
 impl Render {
     pub fn new(gpu: &Gpu) -> Result<Render, GpuError> {
-        Ok(Render { forward: Kernel::new(gpu, "render_forward", &format!("{COMPOSITE_WGSL}\n{FORWARD}"), "main", WG)?, backward: Kernel::new(gpu, "render_backward", BACKWARD, "main", WG)? })
+        Ok(Render {
+            forward: Kernel::new(gpu, "render_forward", &format!("{COMPOSITE_WGSL}\n{FORWARD}"), "main", WG)?,
+            backward: Kernel::new(gpu, "render_backward", BACKWARD, "main", WG)?,
+        })
     }
 
     /// Writes each sample's weight to `weights` and each ray's
     /// [`RAY_OUT`] values to `out`.
-    pub fn record_forward(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, s: &RaySamples, background: [f32; 3], weights: &wgpu::Buffer, out: &wgpu::Buffer) -> Result<(), GpuError> {
+    pub fn record_forward(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        s: &RaySamples,
+        background: [f32; 3],
+        weights: &wgpu::Buffer,
+        out: &wgpu::Buffer,
+    ) -> Result<(), GpuError> {
         let p = Params::new().n(s.rays)?.n(s.samples)?.f(background[0]).f(background[1]).f(background[2]);
         self.forward.record(gpu, enc, &p, &[s.sigma, s.rgb, s.t, s.delta, weights, out], s.rays as u64)
     }
@@ -69,10 +80,22 @@ impl Render {
         d_sigma: &wgpu::Buffer,
         d_rgb: &wgpu::Buffer,
     ) -> Result<(), GpuError> {
-        let p = Params::new().n(s.rays)?.n(s.samples)?.f(background[0]).f(background[1]).f(background[2]).u(d_weights.is_some() as u32);
+        let p = Params::new()
+            .n(s.rays)?
+            .n(s.samples)?
+            .f(background[0])
+            .f(background[1])
+            .f(background[2])
+            .u(d_weights.is_some() as u32);
         // Without a direct gradient any buffer fills the binding; it is not read.
         let dw = d_weights.unwrap_or(weights);
-        self.backward.record(gpu, enc, &p, &[s.sigma, s.rgb, s.t, s.delta, weights, ray_grad, dw, d_sigma, d_rgb], s.rays as u64)
+        self.backward.record(
+            gpu,
+            enc,
+            &p,
+            &[s.sigma, s.rgb, s.t, s.delta, weights, ray_grad, dw, d_sigma, d_rgb],
+            s.rays as u64,
+        )
     }
 }
 
@@ -104,15 +127,32 @@ pub struct RenderSamples {
 
 impl RenderSamples {
     pub fn new(gpu: &Gpu) -> Result<RenderSamples, GpuError> {
-        Ok(RenderSamples { kernel: Kernel::new(gpu, "render_samples", &format!("{SPHERE_WGSL}\n{SAMPLES}"), "main", WG)? })
+        Ok(RenderSamples {
+            kernel: Kernel::new(gpu, "render_samples", &format!("{SPHERE_WGSL}\n{SAMPLES}"), "main", WG)?,
+        })
     }
 
     /// Samples rays `first_ray..first_ray + rays` (`samples` each) into
     /// the output buffers, sample `j · samples + i` for ray `first_ray + j`.
     #[allow(clippy::too_many_arguments)]
-    pub fn record(&self, gpu: &Gpu, enc: &mut wgpu::CommandEncoder, rays: usize, samples: usize, first_ray: usize, masked: bool, b: &SampleBuffers) -> Result<(), GpuError> {
+    pub fn record(
+        &self,
+        gpu: &Gpu,
+        enc: &mut wgpu::CommandEncoder,
+        rays: usize,
+        samples: usize,
+        first_ray: usize,
+        masked: bool,
+        b: &SampleBuffers,
+    ) -> Result<(), GpuError> {
         let p = Params::new().n(rays)?.n(samples)?.n(first_ray)?.u(masked as u32).u(b.per_sample as u32);
-        self.kernel.record(gpu, enc, &p, &[b.origins, b.dirs, b.t_bins, b.delta_bins, b.occupancy, b.coords, b.t, b.delta, b.keep], (rays * samples) as u64)
+        self.kernel.record(
+            gpu,
+            enc,
+            &p,
+            &[b.origins, b.dirs, b.t_bins, b.delta_bins, b.occupancy, b.coords, b.t, b.delta, b.keep],
+            (rays * samples) as u64,
+        )
     }
 }
 

@@ -11,7 +11,7 @@ mod common;
 
 use common::{assert_close, rand, rand_vec};
 use newton_field::encoding::GridConfig;
-use newton_field::{AdamConfig, Adam, Field, FieldConfig, FieldGrads};
+use newton_field::{Adam, AdamConfig, Field, FieldConfig, FieldGrads};
 use newton_field_wgpu::adam::{GpuAdam, Moments};
 
 #[test]
@@ -39,8 +39,16 @@ fn wgpu_adam_steps_match_cpu() {
     let table = gpu.upload_f32("table", &field.table);
     let dens = gpu.upload_f32("density", &field.density.params);
     let col = gpu.upload_f32("color", &field.color.params);
-    let (mt, md, mc) = (Moments::new(&gpu, field.table.len()), Moments::new(&gpu, field.density.params.len()), Moments::new(&gpu, field.color.params.len()));
-    let (gt, gd, gc) = (gpu.zeros("gt", field.table.len()), gpu.zeros("gd", field.density.params.len()), gpu.zeros("gc", field.color.params.len()));
+    let (mt, md, mc) = (
+        Moments::new(&gpu, field.table.len()),
+        Moments::new(&gpu, field.density.params.len()),
+        Moments::new(&gpu, field.color.params.len()),
+    );
+    let (gt, gd, gc) = (
+        gpu.zeros("gt", field.table.len()),
+        gpu.zeros("gd", field.density.params.len()),
+        gpu.zeros("gc", field.color.params.len()),
+    );
     let touched = gpu.zeros("touched", rows);
     let row_steps = gpu.zeros("row steps", rows);
 
@@ -54,7 +62,8 @@ fn wgpu_adam_steps_match_cpu() {
                     grads.touched[l].touch(r as u32);
                     flags[level.offset + r] = 1;
                     for j in 0..f {
-                        tg[(level.offset + r) * f + j] = rand(seed, 200 + step, ((level.offset + r) * f + j) as u64, -1.0, 1.0);
+                        tg[(level.offset + r) * f + j] =
+                            rand(seed, 200 + step, ((level.offset + r) * f + j) as u64, -1.0, 1.0);
                     }
                 }
             }
@@ -77,16 +86,40 @@ fn wgpu_adam_steps_match_cpu() {
         gadam.record_dense(&gpu, &mut enc, rates, &col, &mc, &gc).unwrap();
         gpu.submit(enc).unwrap();
 
-        assert_close(&format!("step {step}: table"), &gpu.read_f32(&table, field.table.len()).unwrap(), &field.table, 1e-6, 1e-2, seed);
-        assert_close(&format!("step {step}: density mlp"), &gpu.read_f32(&dens, field.density.params.len()).unwrap(), &field.density.params, 1e-6, 1e-2, seed);
-        assert_close(&format!("step {step}: colour mlp"), &gpu.read_f32(&col, field.color.params.len()).unwrap(), &field.color.params, 1e-6, 1e-2, seed);
+        assert_close(
+            &format!("step {step}: table"),
+            &gpu.read_f32(&table, field.table.len()).unwrap(),
+            &field.table,
+            1e-6,
+            1e-2,
+            seed,
+        );
+        assert_close(
+            &format!("step {step}: density mlp"),
+            &gpu.read_f32(&dens, field.density.params.len()).unwrap(),
+            &field.density.params,
+            1e-6,
+            1e-2,
+            seed,
+        );
+        assert_close(
+            &format!("step {step}: colour mlp"),
+            &gpu.read_f32(&col, field.color.params.len()).unwrap(),
+            &field.color.params,
+            1e-6,
+            1e-2,
+            seed,
+        );
         let steps = gpu.read_u32(&row_steps, rows).unwrap();
         for (r, &k) in steps.iter().enumerate() {
             assert_eq!(k, adam.row_steps(r), "row {r} step count, step {step}; seed {seed}");
         }
         assert!(gpu.read_u32(&touched, rows).unwrap().iter().all(|&t| t == 0), "touched flags cleared");
         assert!(gpu.read_f32(&gt, field.table.len()).unwrap().iter().all(|&g| g == 0.0), "table gradient cleared");
-        assert!(gpu.read_f32(&gd, field.density.params.len()).unwrap().iter().all(|&g| g == 0.0), "mlp gradient cleared");
+        assert!(
+            gpu.read_f32(&gd, field.density.params.len()).unwrap().iter().all(|&g| g == 0.0),
+            "mlp gradient cleared"
+        );
     }
     assert_eq!(gadam.step, adam.step);
 }

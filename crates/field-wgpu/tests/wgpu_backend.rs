@@ -18,7 +18,9 @@ use common::{assert_close, rand, scale};
 use newton_field::encoding::GridConfig;
 use newton_field::loss::LossConfig;
 use newton_field::sampler::{SamplerConfig, Spacing};
-use newton_field::{Adam, AdamConfig, Backend, CpuBackend, Field, FieldConfig, OccupancyConfig, OccupancyTracker, PassConfig, Rays};
+use newton_field::{
+    Adam, AdamConfig, Backend, CpuBackend, Field, FieldConfig, OccupancyConfig, OccupancyTracker, PassConfig, Rays,
+};
 use newton_field_wgpu::WgpuBackend;
 
 fn config() -> FieldConfig {
@@ -36,7 +38,12 @@ fn config() -> FieldConfig {
 fn pass() -> PassConfig {
     PassConfig {
         sampler: SamplerConfig { near: 0.2, far: 6.0, samples: 24, spacing: Spacing::Disparity, ..Default::default() },
-        loss: LossConfig { depth_weight: 0.5, distortion_weight: 0.01, proposal_weight: 1.0, background: [0.2, 0.5, 0.9] },
+        loss: LossConfig {
+            depth_weight: 0.5,
+            distortion_weight: 0.01,
+            proposal_weight: 1.0,
+            background: [0.2, 0.5, 0.9],
+        },
         chunk_rays: 32,
     }
 }
@@ -48,7 +55,12 @@ fn rays(seed: u64, it: u64, b: usize) -> Rays<f32> {
         let d = [r(0, -1.0, 1.0), r(1, -1.0, 1.0), r(2, -1.0, 1.0)];
         let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-3);
         let depth = if j % 5 == 0 { 0.0 } else { r(3, 0.5, 5.0) };
-        rays.push([r(4, -0.3, 0.3), r(5, -0.3, 0.3), r(6, -0.3, 0.3)], d.map(|v| v / len), [r(7, 0.0, 1.0), r(8, 0.0, 1.0), r(9, 0.0, 1.0)], depth);
+        rays.push(
+            [r(4, -0.3, 0.3), r(5, -0.3, 0.3), r(6, -0.3, 0.3)],
+            d.map(|v| v / len),
+            [r(7, 0.0, 1.0), r(8, 0.0, 1.0), r(9, 0.0, 1.0)],
+            depth,
+        );
     }
     rays
 }
@@ -110,7 +122,12 @@ fn wgpu_backend_matches_cpu_backend() {
         let sg = backend.train_step(&mut fg, &mut ag, &batch, &pass, Some((seed, it)), Some(&mut og)).unwrap();
         let sc = cpu.train_step(&mut fc, &mut ac, &batch, &pass, Some((seed, it)), Some(&mut oc)).unwrap();
         eprintln!("step {it}: wgpu loss {:.6} cpu {:.6}", sg.total, sc.total);
-        for (name, a, b) in [("total", sg.total, sc.total), ("rgb", sg.rgb_mse, sc.rgb_mse), ("depth", sg.depth_l1, sc.depth_l1), ("distortion", sg.distortion, sc.distortion)] {
+        for (name, a, b) in [
+            ("total", sg.total, sc.total),
+            ("rgb", sg.rgb_mse, sc.rgb_mse),
+            ("depth", sg.depth_l1, sc.depth_l1),
+            ("distortion", sg.distortion, sc.distortion),
+        ] {
             assert!(rel(a, b) < 1e-4, "step {it} {name} loss: wgpu {a} cpu {b}; seed {seed}");
         }
         assert_eq!((sg.rays, sg.depth_rays, sg.samples), (sc.rays, sc.depth_rays, sc.samples));
@@ -144,7 +161,14 @@ fn wgpu_backend_matches_cpu_backend() {
             c.extend([b.rgb[0], b.rgb[1], b.rgb[2], b.depth, b.acc]);
         }
         assert!(excluded * 20 < batch.len(), "{excluded} rays near borders");
-        assert_close(&format!("render of the {name} field ({excluded} rays near a cell border left out)"), &g, &c, 2e-4, 1e-3 * scale(&c), seed);
+        assert_close(
+            &format!("render of the {name} field ({excluded} rays near a cell border left out)"),
+            &g,
+            &c,
+            2e-4,
+            1e-3 * scale(&c),
+            seed,
+        );
     }
     assert!(backend.take_errors().is_empty());
 }
@@ -185,7 +209,8 @@ fn sphere_rays(seed: u64, it: u64, b: usize) -> Rays<f32> {
         let oo = o[0] * o[0] + o[1] * o[1] + o[2] * o[2];
         let t = -od + (od * od - oo + 4.0).sqrt();
         let p = [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]];
-        let rgb = [0.5 + 0.4 * (2.0 * p[0]).sin(), 0.5 + 0.4 * (3.0 * p[1]).cos(), 0.5 + 0.4 * (1.5 * p[2] + p[0]).sin()];
+        let rgb =
+            [0.5 + 0.4 * (2.0 * p[0]).sin(), 0.5 + 0.4 * (3.0 * p[1]).cos(), 0.5 + 0.4 * (1.5 * p[2] + p[0]).sin()];
         rays.push(o, d, rgb, t);
     }
     rays
@@ -216,7 +241,11 @@ fn wgpu_backend_fits_a_proposal_field_like_cpu() {
     let field0: Field<f32> = Field::new(cfg, seed).unwrap();
     let adam_cfg = AdamConfig { decay_steps: 0, ..AdamConfig::default() };
     let (mut fg, mut fc, mut ff) = (field0.clone(), field0.clone(), field0.clone());
-    let (mut ag, mut ac, mut af) = (Adam::new(adam_cfg.clone(), &field0), Adam::new(adam_cfg.clone(), &field0), Adam::new(adam_cfg.clone(), &field0));
+    let (mut ag, mut ac, mut af) = (
+        Adam::new(adam_cfg.clone(), &field0),
+        Adam::new(adam_cfg.clone(), &field0),
+        Adam::new(adam_cfg.clone(), &field0),
+    );
     let held = sphere_rays(seed, 999, 512);
     let targets: Vec<f32> = held.rgb.concat();
     let psnr = |backend: &dyn Backend, f: &Field<f32>| {

@@ -33,7 +33,11 @@ fn coords(seed: u64, n: usize) -> Vec<[f32; 3]> {
     (0..n)
         .map(|i| {
             let i = i as u64;
-            let mut c = [rand(seed, 10, 3 * i, 0.0, 1.0), rand(seed, 10, 3 * i + 1, 0.0, 1.0), rand(seed, 10, 3 * i + 2, 0.0, 1.0)];
+            let mut c = [
+                rand(seed, 10, 3 * i, 0.0, 1.0),
+                rand(seed, 10, 3 * i + 1, 0.0, 1.0),
+                rand(seed, 10, 3 * i + 2, 0.0, 1.0),
+            ];
             match i % 13 {
                 0 => c[0] = 0.0,
                 1 => c[0] = 1.0 - f32::EPSILON,
@@ -83,10 +87,15 @@ fn cpu_backward(layout: &GridLayout, xs: &[[f32; 3]], d_enc: &[f32]) -> (Vec<f32
     let mut touched = vec![0u32; layout.total_rows];
     for (l, level) in layout.levels.iter().enumerate() {
         let mut t = Touched::new(level.rows);
-        layout.backward_level_batch(l, xs, d_enc, e, &mut grad[level.offset * f..(level.offset + level.rows) * f], &mut t);
-        for &r in &t.rows {
-            touched[level.offset + r as usize] = 1;
-        }
+        layout.backward_level_batch(
+            l,
+            xs,
+            d_enc,
+            e,
+            &mut grad[level.offset * f..(level.offset + level.rows) * f],
+            &mut t,
+        );
+        t.for_each_row(|r| touched[level.offset + r] = 1);
     }
     (grad, touched)
 }
@@ -124,7 +133,10 @@ fn wgpu_encoding_backward_matches_cpu() {
         let (got, got_touched) = &runs[0];
         assert_eq!(got_touched, &want_touched, "touched rows differ, config {ci}; seed {seed}");
         assert_close(&format!("encoding backward, config {ci}"), got, &want, 1e-4, 1e-3, seed);
-        assert!(runs[0].0.iter().zip(&runs[1].0).all(|(a, b)| a.to_bits() == b.to_bits()), "two runs differ; seed {seed}");
+        assert!(
+            runs[0].0.iter().zip(&runs[1].0).all(|(a, b)| a.to_bits() == b.to_bits()),
+            "two runs differ; seed {seed}"
+        );
         // Untouched rows have exactly zero gradient.
         for (r, &t) in got_touched.iter().enumerate() {
             if t == 0 {
@@ -167,11 +179,19 @@ fn wgpu_encoding_backward_atomic_matches_cpu() {
                 gpu.submit(enc).unwrap();
                 gpu.wait().unwrap();
                 times[i] = t0.elapsed();
-                got = (gpu.read_f32(&grad, layout.param_count()).unwrap(), gpu.read_u32(&touched, layout.total_rows).unwrap());
+                got = (
+                    gpu.read_f32(&grad, layout.param_count()).unwrap(),
+                    gpu.read_u32(&touched, layout.total_rows).unwrap(),
+                );
             }
         }
         let (got, got_touched) = got;
-        eprintln!("config {ci}: backward of {n} samples: sorted {:?}, atomic {:?} ({:.2}×; lavapipe, not a GPU)", times[0], times[1], times[0].as_secs_f64() / times[1].as_secs_f64());
+        eprintln!(
+            "config {ci}: backward of {n} samples: sorted {:?}, atomic {:?} ({:.2}×; lavapipe, not a GPU)",
+            times[0],
+            times[1],
+            times[0].as_secs_f64() / times[1].as_secs_f64()
+        );
         assert_eq!(got_touched, want_touched, "touched rows differ, config {ci}; seed {seed}");
         assert_close(&format!("atomic encoding backward, config {ci}"), &got, &want, 1e-5, scale(&want), seed);
     }

@@ -51,7 +51,12 @@ fn rays(seed: u64, b: usize) -> Rays<f32> {
             1 => f32::NAN,
             _ => r(3, 0.5, 5.0),
         };
-        rays.push([r(4, -0.3, 0.3), r(5, -0.3, 0.3), r(6, -0.3, 0.3)], d.map(|v| v / len), [r(7, 0.0, 1.0), r(8, 0.0, 1.0), r(9, 0.0, 1.0)], depth);
+        rays.push(
+            [r(4, -0.3, 0.3), r(5, -0.3, 0.3), r(6, -0.3, 0.3)],
+            d.map(|v| v / len),
+            [r(7, 0.0, 1.0), r(8, 0.0, 1.0), r(9, 0.0, 1.0)],
+            depth,
+        );
     }
     rays
 }
@@ -95,7 +100,12 @@ fn setup(seed: u64) -> (Field<f32>, PassConfig, Rays<f32>) {
     }
     let pass = PassConfig {
         sampler: SamplerConfig { near: 0.2, far: 6.0, samples: 24, spacing: Spacing::Disparity, ..Default::default() },
-        loss: LossConfig { depth_weight: 0.5, distortion_weight: 0.1, proposal_weight: 1.0, background: [0.2, 0.5, 0.9] },
+        loss: LossConfig {
+            depth_weight: 0.5,
+            distortion_weight: 0.1,
+            proposal_weight: 1.0,
+            background: [0.2, 0.5, 0.9],
+        },
         chunk_rays: 64,
     };
     (field, pass, rays(seed, 300))
@@ -103,7 +113,13 @@ fn setup(seed: u64) -> (Field<f32>, PassConfig, Rays<f32>) {
 
 /// The CPU's iteration: the losses, the gradient, the field after one Adam
 /// step, the optimiser, and the time of `loss_and_grad`.
-fn cpu_iteration(field: &Field<f32>, pass: &PassConfig, batch: &Rays<f32>, jitter: Option<(u64, u64)>, adam_cfg: &AdamConfig) -> (LossStats, FieldGrads<f32>, Field<f32>, Adam<f32>, std::time::Duration) {
+fn cpu_iteration(
+    field: &Field<f32>,
+    pass: &PassConfig,
+    batch: &Rays<f32>,
+    jitter: Option<(u64, u64)>,
+    adam_cfg: &AdamConfig,
+) -> (LossStats, FieldGrads<f32>, Field<f32>, Adam<f32>, std::time::Duration) {
     let mut grads = FieldGrads::new(field);
     let t0 = std::time::Instant::now();
     let stats = field.loss_and_grad(batch, pass, jitter, &mut grads).unwrap();
@@ -119,9 +135,7 @@ fn cpu_iteration(field: &Field<f32>, pass: &PassConfig, batch: &Rays<f32>, jitte
 fn touched_rows(field: &Field<f32>, grads: &FieldGrads<f32>) -> Vec<u32> {
     let mut touched = vec![0u32; field.grid.total_rows];
     for (level, t) in field.grid.levels.iter().zip(&grads.touched) {
-        for &r in &t.rows {
-            touched[level.offset + r as usize] = 1;
-        }
+        t.for_each_row(|r| touched[level.offset + r] = 1);
     }
     touched
 }
@@ -140,7 +154,13 @@ fn wgpu_field_training_iteration_matches_cpu() {
     let mut wf = WgpuField::new(gpu, &field, adam_cfg.clone()).unwrap();
     let t0 = std::time::Instant::now();
     let stats = wf.loss_and_grad(&batch, &samples, &pass.loss, pass.chunk_rays).unwrap();
-    eprintln!("{} rays × {} samples: CPU loss_and_grad {cpu_time:?}, wgpu ({}) {:?}", batch.len(), pass.sampler.samples, wf.gpu.describe(), t0.elapsed());
+    eprintln!(
+        "{} rays × {} samples: CPU loss_and_grad {cpu_time:?}, wgpu ({}) {:?}",
+        batch.len(),
+        pass.sampler.samples,
+        wf.gpu.describe(),
+        t0.elapsed()
+    );
     let g = wf.gradients().unwrap();
 
     let rel = |a: f64, b: f64| (a - b).abs() / a.abs().max(b.abs()).max(1e-12);
@@ -150,7 +170,10 @@ fn wgpu_field_training_iteration_matches_cpu() {
     assert!(rel(stats.distortion, cpu_stats.distortion) < 1e-5, "distortion loss; seed {seed}");
     assert!(cpu_stats.distortion > 0.0);
     assert!(rel(stats.total, cpu_stats.total) < 1e-5, "total loss; seed {seed}");
-    assert_eq!((stats.rays, stats.depth_rays, stats.samples), (cpu_stats.rays, cpu_stats.depth_rays, cpu_stats.samples));
+    assert_eq!(
+        (stats.rays, stats.depth_rays, stats.samples),
+        (cpu_stats.rays, cpu_stats.depth_rays, cpu_stats.samples)
+    );
 
     assert_eq!(g.touched, touched_rows(&field, &cpu_grads), "touched rows; seed {seed}");
     assert_close("table gradient", &g.table, &cpu_grads.table, 1e-4, 0.1 * scale(&cpu_grads.table), seed);
@@ -170,7 +193,9 @@ fn wgpu_field_training_iteration_matches_cpu() {
 
     // The occupancy statistic, on a third copy (one step from the start).
     let mut third = WgpuField::new(common::gpu(), &field, adam_cfg.clone()).unwrap();
-    let out = third.train_step_with(&batch, &samples, &pass.loss, pass.chunk_rays, Readback { cell_max: true, params: true }).unwrap();
+    let out = third
+        .train_step_with(&batch, &samples, &pass.loss, pass.chunk_rays, Readback { cell_max: true, params: true })
+        .unwrap();
     assert_eq!(out.stats, stats, "train_step_with gives loss_and_grad's losses; seed {seed}");
     let cells = out.cell_max.unwrap();
     let hit = cpu_grads.cell_max.iter().filter(|&&v| v > 0.0).count();
@@ -193,14 +218,23 @@ fn wgpu_field_training_iteration_matches_cpu() {
         assert_eq!(k, adam.row_steps(r), "row {r} step count; seed {seed}");
     }
     let g2 = wf.gradients().unwrap();
-    assert!(g2.table.iter().chain(&g2.density).chain(&g2.color).all(|&v| v == 0.0) && g2.touched.iter().all(|&t| t == 0), "gradients cleared by the step");
+    assert!(
+        g2.table.iter().chain(&g2.density).chain(&g2.color).all(|&v| v == 0.0) && g2.touched.iter().all(|&t| t == 0),
+        "gradients cleared by the step"
+    );
 }
 
 /// The shortest wall time of `reps` warm `train_step`s of each path,
 /// alternating (deterministic, fast); the losses are read back, so the
 /// device has finished. The shortest, since other work shares the CPU
 /// that lavapipe runs on.
-fn step_times(wf: &mut WgpuField, batch: &Rays<f32>, samples: &newton_field_wgpu::SampleBatch, pass: &PassConfig, reps: u32) -> [std::time::Duration; 2] {
+fn step_times(
+    wf: &mut WgpuField,
+    batch: &Rays<f32>,
+    samples: &newton_field_wgpu::SampleBatch,
+    pass: &PassConfig,
+    reps: u32,
+) -> [std::time::Duration; 2] {
     let mut best = [std::time::Duration::MAX; 2];
     for _ in 0..reps {
         for (i, deterministic) in [true, false].into_iter().enumerate() {
@@ -235,8 +269,22 @@ fn wgpu_field_fast_training_iteration_matches_cpu() {
     let after = wf.download().unwrap();
     let lr = adam_cfg.lr;
     assert_params("table (atomic gradient)", &after.table, &cpu_field.table, &cpu_grads.table, lr, seed);
-    assert_params("density (atomic table gradient)", &after.density.params, &cpu_field.density.params, &cpu_grads.density, lr, seed);
-    assert_params("colour (atomic table gradient)", &after.color.params, &cpu_field.color.params, &cpu_grads.color, lr, seed);
+    assert_params(
+        "density (atomic table gradient)",
+        &after.density.params,
+        &cpu_field.density.params,
+        &cpu_grads.density,
+        lr,
+        seed,
+    );
+    assert_params(
+        "colour (atomic table gradient)",
+        &after.color.params,
+        &cpu_field.color.params,
+        &cpu_grads.color,
+        lr,
+        seed,
+    );
 
     let [sorted, fast] = step_times(&mut wf, &batch, &samples, &pass, 6);
     eprintln!(

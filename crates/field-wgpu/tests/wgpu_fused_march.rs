@@ -38,7 +38,11 @@ fn config(proposal: bool) -> FieldConfig {
         geo_features: 7,
         color_width: 32,
         color_layers: 2,
-        proposal: proposal.then_some(ProposalConfig { grid: GridConfig { levels: 5, features: 2, log2_table: 12, base_resolution: 4, top_resolution: 64 }, width: 16, layers: 1 }),
+        proposal: proposal.then_some(ProposalConfig {
+            grid: GridConfig { levels: 5, features: 2, log2_table: 12, base_resolution: 4, top_resolution: 64 },
+            width: 16,
+            layers: 1,
+        }),
     }
 }
 
@@ -109,7 +113,14 @@ fn near_angular_border(d: [f32; 3], eps: f64) -> bool {
 }
 
 /// The march, then the unfused render, of the same rays.
-fn both(wf: &mut WgpuField, o: &[[f32; 3]], d: &[[f32; 3]], sampler: &SamplerConfig, bg: [f32; 3], occ: Option<&OccupancyGrid>) -> (Rendered<f32>, Rendered<f32>) {
+fn both(
+    wf: &mut WgpuField,
+    o: &[[f32; 3]],
+    d: &[[f32; 3]],
+    sampler: &SamplerConfig,
+    bg: [f32; 3],
+    occ: Option<&OccupancyGrid>,
+) -> (Rendered<f32>, Rendered<f32>) {
     wf.set_fused_march(true);
     assert!(wf.fused_march());
     let march = wf.render(o, d, sampler, bg, occ).unwrap();
@@ -123,7 +134,14 @@ fn both(wf: &mut WgpuField, o: &[[f32; 3]], d: &[[f32; 3]], sampler: &SamplerCon
 fn check(name: &str, seed: u64, proposal: bool, density_bias: f32) {
     let gpu = common::gpu();
     let field = field(seed, proposal, density_bias);
-    let sampler = SamplerConfig { near: 0.2, far: 6.0, samples: 24, proposal_samples: 32, spacing: Spacing::Disparity, ..Default::default() };
+    let sampler = SamplerConfig {
+        near: 0.2,
+        far: 6.0,
+        samples: 24,
+        proposal_samples: 32,
+        spacing: Spacing::Disparity,
+        ..Default::default()
+    };
     let (n, m) = (sampler.samples, if proposal { sampler.proposal_samples } else { 0 });
     let bg = [0.3, 0.6, 0.1];
     let mut wf = WgpuField::new(gpu, &field, AdamConfig::default()).unwrap();

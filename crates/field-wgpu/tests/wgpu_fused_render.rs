@@ -51,7 +51,15 @@ fn wgpu_fused_encoding_forward_matches_unfused_and_cpu() {
         for (i, p) in mlp.params.iter_mut().enumerate() {
             *p += rand(seed, 20 + t as u64, i as u64, -0.05, 0.05);
         }
-        let xs: Vec<[f32; 3]> = (0..n as u64).map(|i| [rand(seed, 30, 3 * i, 0.0, 1.0), rand(seed, 30, 3 * i + 1, 0.0, 1.0), rand(seed, 30, 3 * i + 2, 0.0, 1.0)]).collect();
+        let xs: Vec<[f32; 3]> = (0..n as u64)
+            .map(|i| {
+                [
+                    rand(seed, 30, 3 * i, 0.0, 1.0),
+                    rand(seed, 30, 3 * i + 1, 0.0, 1.0),
+                    rand(seed, 30, 3 * i + 2, 0.0, 1.0),
+                ]
+            })
+            .collect();
         let mut e = vec![0.0f32; n * grid.output_dim()];
         grid.encode_batch(&table, &xs, &mut e);
         let mut acts = MlpActs::default();
@@ -60,10 +68,20 @@ fn wgpu_fused_encoding_forward_matches_unfused_and_cpu() {
 
         let t0 = std::time::Instant::now();
         let fused = EncodedForward::new(&gpu, &grid, &layout).unwrap().unwrap();
-        eprintln!("shape {t}: {} levels × {} features into {:?}: pipeline {:?}", cfg.levels, cfg.features, (width, layers, outputs), t0.elapsed());
+        eprintln!(
+            "shape {t}: {} levels × {} features into {:?}: pipeline {:?}",
+            cfg.levels,
+            cfg.features,
+            (width, layers, outputs),
+            t0.elapsed()
+        );
         let unfused = FusedMlp::new(&gpu, &layout).unwrap();
         let g = GpuGrid::new(&gpu, &grid).unwrap();
-        let (tb, pb, cb) = (gpu.upload_f32("table", &table), gpu.upload_f32("params", &mlp.params), gpu.upload_f32("coords", &xs.concat()));
+        let (tb, pb, cb) = (
+            gpu.upload_f32("table", &table),
+            gpu.upload_f32("params", &mlp.params),
+            gpu.upload_f32("coords", &xs.concat()),
+        );
         let scratch = gpu.zeros("encoding", n * grid.output_dim());
         let (a, b) = (MlpBuffers::forward_only(&gpu, &layout, n), MlpBuffers::forward_only(&gpu, &layout, n));
         let mut enc = gpu.encoder();
@@ -73,8 +91,16 @@ fn wgpu_fused_encoding_forward_matches_unfused_and_cpu() {
         gpu.submit(enc).unwrap();
         let mut same = true;
         for (k, l) in layout.layers.iter().enumerate() {
-            let (got, base) = (gpu.read_f32(&a.outs[k], n * l.outputs).unwrap(), gpu.read_f32(&b.outs[k], n * l.outputs).unwrap());
-            assert_close(&format!("shape {t} layer {k}: fused against unfused"), &got, &base, 1e-6, 1e-3 * scale(&base), seed);
+            let (got, base) =
+                (gpu.read_f32(&a.outs[k], n * l.outputs).unwrap(), gpu.read_f32(&b.outs[k], n * l.outputs).unwrap());
+            assert_close(
+                &format!("shape {t} layer {k}: fused against unfused"),
+                &got,
+                &base,
+                1e-6,
+                1e-3 * scale(&base),
+                seed,
+            );
             same &= got == base;
         }
         let got = gpu.read_f32(a.output().unwrap(), n * outputs).unwrap();
@@ -92,7 +118,11 @@ fn field(seed: u64) -> Field<f32> {
         geo_features: 7,
         color_width: 32,
         color_layers: 2,
-        proposal: Some(ProposalConfig { grid: GridConfig { levels: 5, features: 2, log2_table: 12, base_resolution: 4, top_resolution: 64 }, width: 16, layers: 1 }),
+        proposal: Some(ProposalConfig {
+            grid: GridConfig { levels: 5, features: 2, log2_table: 12, base_resolution: 4, top_resolution: 64 },
+            width: 16,
+            layers: 1,
+        }),
     };
     let mut f: Field<f32> = Field::new(config, seed).unwrap();
     for (i, v) in f.table.iter_mut().enumerate() {
@@ -132,7 +162,14 @@ fn wgpu_fused_render_matches_unfused_and_cpu() {
     let seed = common::seed("wgpu_fused_render_matches_unfused_and_cpu");
     let field = field(seed);
     let (o, d) = rays(seed, 800);
-    let sampler = SamplerConfig { near: 0.2, far: 6.0, samples: 24, proposal_samples: 32, spacing: Spacing::Disparity, ..Default::default() };
+    let sampler = SamplerConfig {
+        near: 0.2,
+        far: 6.0,
+        samples: 24,
+        proposal_samples: 32,
+        spacing: Spacing::Disparity,
+        ..Default::default()
+    };
     let bg = [0.3, 0.6, 0.1];
     let mut wf = WgpuField::new(gpu, &field, AdamConfig::default()).unwrap();
     assert!(wf.fused_encoding(), "the test's shapes fuse on every adapter this crate opens");
@@ -154,7 +191,14 @@ fn wgpu_fused_render_matches_unfused_and_cpu() {
     let unfused = wf.render(&o, &d, &sampler, bg, None).unwrap();
     let t0 = std::time::Instant::now();
     wf.render(&o, &d, &sampler, bg, None).unwrap();
-    eprintln!("{} rays × ({} + {}) samples on {} (warm): fused {t_fused:?}, unfused {:?}", o.len(), sampler.proposal_samples, sampler.samples, wf.gpu.describe(), t0.elapsed());
+    eprintln!(
+        "{} rays × ({} + {}) samples on {} (warm): fused {t_fused:?}, unfused {:?}",
+        o.len(),
+        sampler.proposal_samples,
+        sampler.samples,
+        wf.gpu.describe(),
+        t0.elapsed()
+    );
     let u = flat(&unfused);
     assert_close("fused render against the unfused one", &g, &u, 1e-6, 1e-3 * scale(&u), seed);
     eprintln!("fused render bit-identical to unfused: {}", g == u);
@@ -168,5 +212,12 @@ fn wgpu_fused_render_matches_unfused_and_cpu() {
     let unfused = flat(&wf.render(&o, &d, &sampler, bg, Some(&grid)).unwrap());
     wf.set_fused_encoding(true);
     let fused = flat(&wf.render(&o, &d, &sampler, bg, Some(&grid)).unwrap());
-    assert_close("fused render with an occupancy grid against the unfused one", &fused, &unfused, 1e-6, 1e-3 * scale(&unfused), seed);
+    assert_close(
+        "fused render with an occupancy grid against the unfused one",
+        &fused,
+        &unfused,
+        1e-6,
+        1e-3 * scale(&unfused),
+        seed,
+    );
 }

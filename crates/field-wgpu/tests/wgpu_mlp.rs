@@ -46,7 +46,11 @@ fn wgpu_mlp_forward_and_backward_match_cpu() {
     let gpu = common::gpu();
     let seed = common::seed("wgpu_mlp_forward_and_backward_match_cpu");
     let mut k = MlpKernels::new(&gpu).unwrap();
-    let layouts = [MlpLayout::new(32, 64, 1, 16, Activation::None), MlpLayout::new(31, 64, 2, 3, Activation::Sigmoid), MlpLayout::new(9, 20, 3, 5, Activation::None)];
+    let layouts = [
+        MlpLayout::new(32, 64, 1, 16, Activation::None),
+        MlpLayout::new(31, 64, 2, 3, Activation::Sigmoid),
+        MlpLayout::new(9, 20, 3, 5, Activation::None),
+    ];
     for (t, layout) in layouts.iter().enumerate() {
         let n = 700 + 131 * t;
         let mut mlp: Mlp<f32> = Mlp::init(layout.clone(), seed, t as u64);
@@ -83,7 +87,14 @@ fn wgpu_mlp_forward_and_backward_match_cpu() {
             let got_dx = gpu.read_f32(&dx, n * layout.inputs()).unwrap();
             assert_close(&format!("mlp {t} dx"), &got_dx, &want_dx, 2e-5, 0.1 * common::scale(&want_dx), seed);
             let got_dp = gpu.read_f32(&dp, mlp.params.len()).unwrap();
-            assert_close(&format!("mlp {t} dparams (chunk {chunk})"), &got_dp, &want_dp, tol_dp, 0.1 * common::scale(&want_dp), seed);
+            assert_close(
+                &format!("mlp {t} dparams (chunk {chunk})"),
+                &got_dp,
+                &want_dp,
+                tol_dp,
+                0.1 * common::scale(&want_dp),
+                seed,
+            );
         }
     }
 }
@@ -99,7 +110,11 @@ fn wgpu_fused_mlp_forward_matches_cpu() {
     let gpu = common::gpu();
     let seed = common::seed("wgpu_fused_mlp_forward_matches_cpu");
     let k = MlpKernels::new(&gpu).unwrap();
-    let layouts = [MlpLayout::new(32, 64, 1, 16, Activation::None), MlpLayout::new(31, 64, 2, 3, Activation::Sigmoid), MlpLayout::new(9, 20, 3, 5, Activation::None)];
+    let layouts = [
+        MlpLayout::new(32, 64, 1, 16, Activation::None),
+        MlpLayout::new(31, 64, 2, 3, Activation::Sigmoid),
+        MlpLayout::new(9, 20, 3, 5, Activation::None),
+    ];
     for (t, layout) in layouts.iter().enumerate() {
         assert!(fusable(layout));
         let n = 300 + 77 * t;
@@ -126,13 +141,27 @@ fn wgpu_fused_mlp_forward_matches_cpu() {
         for (l, lin) in layout.layers.iter().enumerate() {
             let a = gpu.read_f32(&layered.outs[l], n * lin.outputs).unwrap();
             let b = gpu.read_f32(&fused_bufs.outs[l], n * lin.outputs).unwrap();
-            assert_close(&format!("fused mlp {t} layer {l} against the layer kernel"), &b, &a, 1e-5, 0.1 * common::scale(&a), seed);
+            assert_close(
+                &format!("fused mlp {t} layer {l} against the layer kernel"),
+                &b,
+                &a,
+                1e-5,
+                0.1 * common::scale(&a),
+                seed,
+            );
             same &= a == b;
         }
         let got = gpu.read_f32(fused_bufs.output().unwrap(), n * layout.outputs()).unwrap();
         assert_close(&format!("fused mlp {t} forward"), &got, &want_out, 1e-5, 0.1 * common::scale(&want_out), seed);
         let got_last = gpu.read_f32(last_only.output().unwrap(), n * layout.outputs()).unwrap();
-        assert_close(&format!("fused mlp {t} forward (last layer only)"), &got_last, &want_out, 1e-5, 0.1 * common::scale(&want_out), seed);
+        assert_close(
+            &format!("fused mlp {t} forward (last layer only)"),
+            &got_last,
+            &want_out,
+            1e-5,
+            0.1 * common::scale(&want_out),
+            seed,
+        );
         eprintln!("fused mlp {t}: bit-identical to the layer kernels: {same}");
     }
 }
@@ -147,7 +176,11 @@ fn wgpu_fused_mlp_backward_matches_cpu() {
     let gpu = common::gpu();
     let seed = common::seed("wgpu_fused_mlp_backward_matches_cpu");
     let mut k = MlpKernels::new(&gpu).unwrap();
-    let layouts = [MlpLayout::new(32, 64, 1, 16, Activation::None), MlpLayout::new(31, 64, 2, 3, Activation::Sigmoid), MlpLayout::new(9, 20, 3, 5, Activation::None)];
+    let layouts = [
+        MlpLayout::new(32, 64, 1, 16, Activation::None),
+        MlpLayout::new(31, 64, 2, 3, Activation::Sigmoid),
+        MlpLayout::new(9, 20, 3, 5, Activation::None),
+    ];
     for (t, layout) in layouts.iter().enumerate() {
         let n = 500 + 97 * t;
         let mut mlp: Mlp<f32> = Mlp::init(layout.clone(), seed, t as u64);
@@ -164,7 +197,8 @@ fn wgpu_fused_mlp_backward_matches_cpu() {
         mlp.backward(&x, n, &mut acts, &d_out, Some(&mut want_dx), &mut want_dp);
         let f = FusedMlp::new(&gpu, layout).unwrap();
         assert!(f.has_backward(), "lavapipe binds enough storage buffers");
-        let (pb, xb, db) = (gpu.upload_f32("params", &mlp.params), gpu.upload_f32("x", &x), gpu.upload_f32("d_out", &d_out));
+        let (pb, xb, db) =
+            (gpu.upload_f32("params", &mlp.params), gpu.upload_f32("x", &x), gpu.upload_f32("d_out", &d_out));
         for (chunk, tol_dp) in [(0usize, 2e-5), (128, 1e-4)] {
             k.chunk = chunk;
             let (mut fused, mut layered) = (MlpBuffers::new(&gpu, layout, n), MlpBuffers::new(&gpu, layout, n));
@@ -178,11 +212,24 @@ fn wgpu_fused_mlp_backward_matches_cpu() {
             k.record_forward(&gpu, &mut enc, layout, &pb, &xb, n, &layered).unwrap();
             k.record_backward(&gpu, &mut enc, layout, &pb, &xb, n, &mut layered, &db, Some(&dx_l), &dp_l).unwrap();
             gpu.submit(enc).unwrap();
-            let (gdx, gdp) = (gpu.read_f32(&dx_f, n * layout.inputs()).unwrap(), gpu.read_f32(&dp_f, mlp.params.len()).unwrap());
+            let (gdx, gdp) =
+                (gpu.read_f32(&dx_f, n * layout.inputs()).unwrap(), gpu.read_f32(&dp_f, mlp.params.len()).unwrap());
             assert_close(&format!("fused mlp {t} dx"), &gdx, &want_dx, 2e-5, 0.1 * common::scale(&want_dx), seed);
-            assert_close(&format!("fused mlp {t} dparams (chunk {chunk})"), &gdp, &want_dp, tol_dp, 0.1 * common::scale(&want_dp), seed);
-            assert_eq!(gpu.read_f32(&dp_nodx, mlp.params.len()).unwrap(), gdp, "the parameter gradient does not depend on dx being asked for");
-            let same = gdx == gpu.read_f32(&dx_l, n * layout.inputs()).unwrap() && gdp == gpu.read_f32(&dp_l, mlp.params.len()).unwrap();
+            assert_close(
+                &format!("fused mlp {t} dparams (chunk {chunk})"),
+                &gdp,
+                &want_dp,
+                tol_dp,
+                0.1 * common::scale(&want_dp),
+                seed,
+            );
+            assert_eq!(
+                gpu.read_f32(&dp_nodx, mlp.params.len()).unwrap(),
+                gdp,
+                "the parameter gradient does not depend on dx being asked for"
+            );
+            let same = gdx == gpu.read_f32(&dx_l, n * layout.inputs()).unwrap()
+                && gdp == gpu.read_f32(&dp_l, mlp.params.len()).unwrap();
             eprintln!("fused mlp {t} backward (chunk {chunk}): bit-identical to the layer kernels: {same}");
         }
     }

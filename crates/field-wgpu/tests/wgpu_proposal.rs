@@ -49,14 +49,30 @@ fn config() -> FieldConfig {
         geo_features: 7,
         color_width: 32,
         color_layers: 2,
-        proposal: Some(ProposalConfig { grid: GridConfig { levels: 5, features: 2, log2_table: 12, base_resolution: 4, top_resolution: 64 }, width: 16, layers: 1 }),
+        proposal: Some(ProposalConfig {
+            grid: GridConfig { levels: 5, features: 2, log2_table: 12, base_resolution: 4, top_resolution: 64 },
+            width: 16,
+            layers: 1,
+        }),
     }
 }
 
 fn pass() -> PassConfig {
     PassConfig {
-        sampler: SamplerConfig { near: 0.2, far: 6.0, samples: 24, spacing: Spacing::Disparity, proposal_samples: 40, histogram_padding: 0.01 },
-        loss: LossConfig { depth_weight: 0.5, distortion_weight: 0.1, proposal_weight: 1.0, background: [0.2, 0.5, 0.9] },
+        sampler: SamplerConfig {
+            near: 0.2,
+            far: 6.0,
+            samples: 24,
+            spacing: Spacing::Disparity,
+            proposal_samples: 40,
+            histogram_padding: 0.01,
+        },
+        loss: LossConfig {
+            depth_weight: 0.5,
+            distortion_weight: 0.1,
+            proposal_weight: 1.0,
+            background: [0.2, 0.5, 0.9],
+        },
         chunk_rays: 64,
     }
 }
@@ -91,7 +107,12 @@ fn rays(seed: u64, b: usize) -> Rays<f32> {
         let d = [r(0, -1.0, 1.0), r(1, -1.0, 1.0), r(2, -1.0, 1.0)];
         let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-3);
         let depth = if j % 7 == 0 { 0.0 } else { r(3, 0.5, 5.0) };
-        rays.push([r(4, -0.3, 0.3), r(5, -0.3, 0.3), r(6, -0.3, 0.3)], d.map(|v| v / len), [r(7, 0.0, 1.0), r(8, 0.0, 1.0), r(9, 0.0, 1.0)], depth);
+        rays.push(
+            [r(4, -0.3, 0.3), r(5, -0.3, 0.3), r(6, -0.3, 0.3)],
+            d.map(|v| v / len),
+            [r(7, 0.0, 1.0), r(8, 0.0, 1.0), r(9, 0.0, 1.0)],
+            depth,
+        );
     }
     rays
 }
@@ -105,7 +126,8 @@ fn cpu_proposal_weights(field: &Field<f32>, bins: &SampleBatch) -> Vec<f32> {
     p.grid.encode_batch(&p.table, &coords, &mut enc);
     let mut acts = MlpActs::default();
     p.mlp.forward(&enc, coords.len(), &mut acts);
-    let sigma: Vec<f32> = acts.output().iter().map(|&h| (h - DENSITY_SHIFT as f32).min(DENSITY_CLAMP as f32).exp()).collect();
+    let sigma: Vec<f32> =
+        acts.output().iter().map(|&h| (h - DENSITY_SHIFT as f32).min(DENSITY_CLAMP as f32).exp()).collect();
     let m = bins.samples;
     let mut w = vec![0.0; sigma.len()];
     for j in 0..bins.rays {
@@ -116,7 +138,12 @@ fn cpu_proposal_weights(field: &Field<f32>, bins: &SampleBatch) -> Vec<f32> {
 }
 
 /// The field's samples the CPU draws (from its own proposal weights).
-fn cpu_samples(field: &Field<f32>, rays: &Rays<f32>, sampler: &SamplerConfig, jitter: Option<(u64, u64)>) -> SampleBatch {
+fn cpu_samples(
+    field: &Field<f32>,
+    rays: &Rays<f32>,
+    sampler: &SamplerConfig,
+    jitter: Option<(u64, u64)>,
+) -> SampleBatch {
     let bins = proposal_bins(rays, sampler, jitter).unwrap();
     let w = cpu_proposal_weights(field, &bins);
     resample(rays, sampler, bins, w, jitter).unwrap()
@@ -180,7 +207,11 @@ fn assert_params(what: &str, gpu: &[f32], cpu: &[f32], grad: &[f32], tol: f64, l
     for (i, (&g, &c)) in gpu.iter().zip(cpu).enumerate() {
         let d = (g as f64 - c as f64).abs();
         if d > tol {
-            assert!((grad[i].abs() as f64) < 1e-2 * gmax && d < 2.0 * lr + tol, "{what}[{i}]: gpu {g} cpu {c} (gradient {}, largest {gmax}); seed {seed}", grad[i]);
+            assert!(
+                (grad[i].abs() as f64) < 1e-2 * gmax && d < 2.0 * lr + tol,
+                "{what}[{i}]: gpu {g} cpu {c} (gradient {}, largest {gmax}); seed {seed}",
+                grad[i]
+            );
             flipped += 1;
         } else {
             worst = worst.max(d);
@@ -223,21 +254,36 @@ fn wgpu_proposal_gradient_and_training_iteration_match_cpu() {
     ] {
         assert!(rel(a, b) < 1e-5, "{name} loss on the CPU's samples: gpu {a} cpu {b}; seed {seed}");
     }
-    assert_eq!((stats.rays, stats.depth_rays, stats.samples), (cpu_stats.rays, cpu_stats.depth_rays, cpu_stats.samples));
+    assert_eq!(
+        (stats.rays, stats.depth_rays, stats.samples),
+        (cpu_stats.rays, cpu_stats.depth_rays, cpu_stats.samples)
+    );
     let g = wf.gradients().unwrap();
     let p = field.proposal.as_ref().unwrap();
     let mut want_touched = vec![0u32; p.grid.total_rows];
     for (level, t) in p.grid.levels.iter().zip(&cpu_grads.proposal_touched) {
-        for &r in &t.rows {
-            want_touched[level.offset + r as usize] = 1;
-        }
+        t.for_each_row(|r| want_touched[level.offset + r] = 1);
     }
     assert_eq!(g.proposal_touched, want_touched, "proposal touched rows; seed {seed}");
     // Gradients are sums over every sample, with cancellation, in another
     // order than the CPU's: 1 seed in ~20 reached 1e-4 to 3.2e-4 relative.
     const GRAD_TOL: f64 = 1e-3;
-    assert_close("proposal table gradient", &g.proposal_table, &cpu_grads.proposal_table, GRAD_TOL, 0.1 * scale(&cpu_grads.proposal_table), seed);
-    assert_close("proposal mlp gradient", &g.proposal_mlp, &cpu_grads.proposal_mlp, GRAD_TOL, 0.1 * scale(&cpu_grads.proposal_mlp), seed);
+    assert_close(
+        "proposal table gradient",
+        &g.proposal_table,
+        &cpu_grads.proposal_table,
+        GRAD_TOL,
+        0.1 * scale(&cpu_grads.proposal_table),
+        seed,
+    );
+    assert_close(
+        "proposal mlp gradient",
+        &g.proposal_mlp,
+        &cpu_grads.proposal_mlp,
+        GRAD_TOL,
+        0.1 * scale(&cpu_grads.proposal_mlp),
+        seed,
+    );
     assert!(scale(&cpu_grads.proposal_mlp) > 0.0);
     assert_close("table gradient", &g.table, &cpu_grads.table, GRAD_TOL, 0.1 * scale(&cpu_grads.table), seed);
     assert_close("density gradient", &g.density, &cpu_grads.density, GRAD_TOL, 0.1 * scale(&cpu_grads.density), seed);
@@ -246,8 +292,14 @@ fn wgpu_proposal_gradient_and_training_iteration_match_cpu() {
     // One whole iteration on the GPU's own samples, parameters read back.
     let mut wf = WgpuField::new(gpu, &field, adam_cfg.clone()).unwrap();
     let own = wf.sample(&batch, &pass.sampler, jitter).unwrap();
-    let out = wf.train_step_with(&batch, &own, &pass.loss, pass.chunk_rays, Readback { cell_max: false, params: true }).unwrap();
-    for (name, a, b) in [("total", out.stats.total, cpu_stats.total), ("proposal", out.stats.proposal, cpu_stats.proposal), ("rgb", out.stats.rgb_mse, cpu_stats.rgb_mse)] {
+    let out = wf
+        .train_step_with(&batch, &own, &pass.loss, pass.chunk_rays, Readback { cell_max: false, params: true })
+        .unwrap();
+    for (name, a, b) in [
+        ("total", out.stats.total, cpu_stats.total),
+        ("proposal", out.stats.proposal, cpu_stats.proposal),
+        ("rgb", out.stats.rgb_mse, cpu_stats.rgb_mse),
+    ] {
         assert!(rel(a, b) < 1e-4, "{name} loss of a whole iteration: gpu {a} cpu {b}; seed {seed}");
     }
     let after = wf.host().unwrap().clone();
@@ -264,7 +316,11 @@ fn wgpu_proposal_gradient_and_training_iteration_match_cpu() {
         assert_eq!(k, adam.proposal_row_steps(r), "proposal row {r} step count; seed {seed}");
     }
     let g2 = wf.gradients().unwrap();
-    assert!(g2.proposal_table.iter().chain(&g2.proposal_mlp).all(|&v| v == 0.0) && g2.proposal_touched.iter().all(|&t| t == 0), "proposal gradients cleared by the step");
+    assert!(
+        g2.proposal_table.iter().chain(&g2.proposal_mlp).all(|&v| v == 0.0)
+            && g2.proposal_touched.iter().all(|&t| t == 0),
+        "proposal gradients cleared by the step"
+    );
 }
 
 /// Whether a sample lies within 1e-4 (cell units) of an occupancy cell's
@@ -289,7 +345,12 @@ fn wgpu_proposal_render_matches_cpu() {
     // Several chunks, the last one short.
     wf.render_chunk_samples = 150 * sampler.proposal_samples + 7;
     let flat = |r: &newton_field::Rendered<f32>, keep: &dyn Fn(usize) -> bool| -> Vec<f32> {
-        r.rays.iter().enumerate().filter(|(j, _)| keep(*j)).flat_map(|(_, o)| [o.rgb[0], o.rgb[1], o.rgb[2], o.depth, o.acc]).collect()
+        r.rays
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| keep(*j))
+            .flat_map(|(_, o)| [o.rgb[0], o.rgb[1], o.rgb[2], o.depth, o.acc])
+            .collect()
     };
     let got = wf.render(&batch.origins, &batch.dirs, sampler, bg, None).unwrap();
     let want = field.render_occupied(&batch.origins, &batch.dirs, sampler, bg, pass.chunk_rays, None);
@@ -306,13 +367,22 @@ fn wgpu_proposal_render_matches_cpu() {
     let bins = proposal_bins(&batch, sampler, None).unwrap();
     let fine = cpu_samples(&field, &batch, sampler, None);
     let (m, n) = (sampler.proposal_samples, sampler.samples);
-    let clear = |j: usize| !near_border(&bins.coords[3 * j * m..3 * (j + 1) * m]) && !near_border(&fine.coords[3 * j * n..3 * (j + 1) * n]);
+    let clear = |j: usize| {
+        !near_border(&bins.coords[3 * j * m..3 * (j + 1) * m]) && !near_border(&fine.coords[3 * j * n..3 * (j + 1) * n])
+    };
     let excluded = (0..batch.len()).filter(|&j| !clear(j)).count();
     assert!(excluded * 10 < batch.len(), "{excluded} rays near borders");
     let got = wf.render(&batch.origins, &batch.dirs, sampler, bg, Some(&grid)).unwrap();
     let want = field.render_occupied(&batch.origins, &batch.dirs, sampler, bg, pass.chunk_rays, Some(&grid));
     let (g, c) = (flat(&got, &clear), flat(&want, &clear));
-    assert_close(&format!("render with a partial occupancy grid ({excluded} rays near a cell border left out)"), &g, &c, 2e-4, 1e-3 * scale(&c), seed);
+    assert_close(
+        &format!("render with a partial occupancy grid ({excluded} rays near a cell border left out)"),
+        &g,
+        &c,
+        2e-4,
+        1e-3 * scale(&c),
+        seed,
+    );
     let unmasked = flat(&wf.render(&batch.origins, &batch.dirs, sampler, bg, None).unwrap(), &clear);
     assert!(worst_rel(&g, &unmasked, 1e-6).0 > 1e-3, "the grid changed the render");
 

@@ -106,8 +106,15 @@ fn wgpu_spherical_matches_cpu() {
     let (mut t, mut delta) = (vec![0.0f32; n], vec![0.0f32; n]);
     midpoints(&t_e, &mut t, &mut delta);
     let g = grid(seed);
-    let bufs_in = (gpu.upload_f32("o", &o.concat()), gpu.upload_f32("d", &d.concat()), gpu.upload_f32("t", &t), gpu.upload_f32("delta", &delta), gpu.upload_u32("occ", &occupancy_words(&g)));
-    let out = (gpu.zeros("coords", 3 * b * n), gpu.zeros("t", b * n), gpu.zeros("delta", b * n), gpu.zeros("keep", b * n));
+    let bufs_in = (
+        gpu.upload_f32("o", &o.concat()),
+        gpu.upload_f32("d", &d.concat()),
+        gpu.upload_f32("t", &t),
+        gpu.upload_f32("delta", &delta),
+        gpu.upload_u32("occ", &occupancy_words(&g)),
+    );
+    let out =
+        (gpu.zeros("coords", 3 * b * n), gpu.zeros("t", b * n), gpu.zeros("delta", b * n), gpu.zeros("keep", b * n));
     let bufs = SampleBuffers {
         origins: &bufs_in.0,
         dirs: &bufs_in.1,
@@ -155,7 +162,12 @@ fn wgpu_spherical_matches_cpu() {
             }
             let want = g.get(cell_of(c)) as u32;
             if keep[s] != want {
-                assert!(near_border(c, 1e-4), "ray {j} sample {i}: occupancy flag {} for cell {}; seed {seed}", keep[s], cell_of(c));
+                assert!(
+                    near_border(c, 1e-4),
+                    "ray {j} sample {i}: occupancy flag {} for cell {}; seed {seed}",
+                    keep[s],
+                    cell_of(c)
+                );
                 flips += 1;
             }
             near += near_border(c, 1e-4) as usize;
@@ -180,7 +192,13 @@ fn wgpu_render_matches_cpu() {
     wf.render_chunk_samples = 700 * sampler.samples + 5;
     let t0 = std::time::Instant::now();
     let got = wf.render(&o, &d, &sampler, bg, None).unwrap();
-    eprintln!("{} rays × {}: CPU {cpu_time:?}, wgpu ({}) {:?}", o.len(), sampler.samples, wf.gpu.describe(), t0.elapsed());
+    eprintln!(
+        "{} rays × {}: CPU {cpu_time:?}, wgpu ({}) {:?}",
+        o.len(),
+        sampler.samples,
+        wf.gpu.describe(),
+        t0.elapsed()
+    );
     assert_eq!(got.rays.len(), cpu.len());
     assert_eq!((got.samples_total, got.samples_evaluated), (o.len() * sampler.samples, o.len() * sampler.samples));
     let flat = |r: &[newton_field::RayOutput<f32>]| -> (Vec<f32>, Vec<f32>, Vec<f32>) {
@@ -225,7 +243,9 @@ fn wgpu_render_occupied_matches_cpu() {
     let (mut gv, mut cv) = (Vec::new(), Vec::new());
     let mut excluded = 0;
     for j in 0..o.len() {
-        let near = t.iter().any(|&ti| near_border(to_spherical([o[j][0] + d[j][0] * ti, o[j][1] + d[j][1] * ti, o[j][2] + d[j][2] * ti]), 1e-4));
+        let near = t.iter().any(|&ti| {
+            near_border(to_spherical([o[j][0] + d[j][0] * ti, o[j][1] + d[j][1] * ti, o[j][2] + d[j][2] * ti]), 1e-4)
+        });
         if near {
             excluded += 1;
             continue;
@@ -234,7 +254,12 @@ fn wgpu_render_occupied_matches_cpu() {
         gv.extend([a.rgb[0], a.rgb[1], a.rgb[2], a.depth, a.acc]);
         cv.extend([b.rgb[0], b.rgb[1], b.rgb[2], b.depth, b.acc]);
     }
-    eprintln!("{excluded} of {} rays have a sample near a cell border; {} of {} samples in occupied cells", o.len(), cpu.samples_evaluated, cpu.samples_total);
+    eprintln!(
+        "{excluded} of {} rays have a sample near a cell border; {} of {} samples in occupied cells",
+        o.len(),
+        cpu.samples_evaluated,
+        cpu.samples_total
+    );
     assert!(excluded * 20 < o.len(), "too many rays near borders: {excluded}");
     assert_close("occupied render (colour, depth, opacity)", &gv, &cv, 2e-4, 1e-3 * scale(&cv), seed);
     let full = wf.render(&o, &d, &sampler, bg, None).unwrap();

@@ -71,15 +71,50 @@ fn wgpu_render_forward_and_backward_match_cpu() {
     for r in 0..rays {
         let s = r * n..(r + 1) * n;
         let c = r * n * 3..(r + 1) * n * 3;
-        let o = render_forward(&b.sigma[s.clone()], &b.rgb[c.clone()], &b.t[s.clone()], &b.delta[s.clone()], bg, &mut w_cpu[s.clone()]);
+        let o = render_forward(
+            &b.sigma[s.clone()],
+            &b.rgb[c.clone()],
+            &b.t[s.clone()],
+            &b.delta[s.clone()],
+            bg,
+            &mut w_cpu[s.clone()],
+        );
         out_cpu.extend([o.rgb[0], o.rgb[1], o.rgb[2], o.depth, o.acc]);
-        let g = RayGrad { rgb: [ray_grad[4 * r], ray_grad[4 * r + 1], ray_grad[4 * r + 2]], depth: ray_grad[4 * r + 3] };
+        let g =
+            RayGrad { rgb: [ray_grad[4 * r], ray_grad[4 * r + 1], ray_grad[4 * r + 2]], depth: ray_grad[4 * r + 3] };
         let args = (&b.sigma[s.clone()], &b.rgb[c.clone()], &b.t[s.clone()], &b.delta[s.clone()]);
-        render_backward(args.0, args.1, args.2, args.3, bg, &w_cpu[s.clone()], g, Some(&d_w[s.clone()]), &mut ds_cpu[s.clone()], &mut dc_cpu[c.clone()]);
-        render_backward(args.0, args.1, args.2, args.3, bg, &w_cpu[s.clone()], g, None, &mut ds_cpu_nw[s.clone()], &mut dc_cpu_nw[c]);
+        render_backward(
+            args.0,
+            args.1,
+            args.2,
+            args.3,
+            bg,
+            &w_cpu[s.clone()],
+            g,
+            Some(&d_w[s.clone()]),
+            &mut ds_cpu[s.clone()],
+            &mut dc_cpu[c.clone()],
+        );
+        render_backward(
+            args.0,
+            args.1,
+            args.2,
+            args.3,
+            bg,
+            &w_cpu[s.clone()],
+            g,
+            None,
+            &mut ds_cpu_nw[s.clone()],
+            &mut dc_cpu_nw[c],
+        );
     }
     // GPU.
-    let (sigma, rgb, t, delta) = (gpu.upload_f32("sigma", &b.sigma), gpu.upload_f32("rgb", &b.rgb), gpu.upload_f32("t", &b.t), gpu.upload_f32("delta", &b.delta));
+    let (sigma, rgb, t, delta) = (
+        gpu.upload_f32("sigma", &b.sigma),
+        gpu.upload_f32("rgb", &b.rgb),
+        gpu.upload_f32("t", &b.t),
+        gpu.upload_f32("delta", &b.delta),
+    );
     let s = RaySamples { rays: b.rays, samples: b.n, sigma: &sigma, rgb: &rgb, t: &t, delta: &delta };
     let weights = gpu.zeros("weights", rays * n);
     let out = gpu.zeros("out", rays * RAY_OUT);
@@ -97,8 +132,20 @@ fn wgpu_render_forward_and_backward_match_cpu() {
     eprintln!("render forward + 2 backward, {rays} rays x {n}: {:?}", t0.elapsed());
     let w_gpu = gpu.read_f32(&weights, rays * n).unwrap();
     assert_close("render weights", &w_gpu, &w_cpu, 2e-5, 1e-3 * scale(&w_cpu), seed);
-    assert_close("render rgb/depth/acc", &gpu.read_f32(&out, rays * RAY_OUT).unwrap(), &out_cpu, 5e-5, 1e-3 * scale(&out_cpu), seed);
-    for (name, gb, cb) in [("d_sigma", &ds, &ds_cpu), ("d_rgb", &dc, &dc_cpu), ("d_sigma (no dw)", &ds_nw, &ds_cpu_nw), ("d_rgb (no dw)", &dc_nw, &dc_cpu_nw)] {
+    assert_close(
+        "render rgb/depth/acc",
+        &gpu.read_f32(&out, rays * RAY_OUT).unwrap(),
+        &out_cpu,
+        5e-5,
+        1e-3 * scale(&out_cpu),
+        seed,
+    );
+    for (name, gb, cb) in [
+        ("d_sigma", &ds, &ds_cpu),
+        ("d_rgb", &dc, &dc_cpu),
+        ("d_sigma (no dw)", &ds_nw, &ds_cpu_nw),
+        ("d_rgb (no dw)", &dc_nw, &dc_cpu_nw),
+    ] {
         let got = gpu.read_f32(gb, cb.len()).unwrap();
         assert_close(&format!("render backward {name}"), &got, cb, 1e-4, 0.1 * scale(cb), seed);
     }
@@ -165,7 +212,14 @@ fn wgpu_distortion_matches_cpu() {
     // Weights from a real render, and ascending jittered edges in [0, 1].
     for r in 0..rays {
         let s = r * n..(r + 1) * n;
-        render_forward(&b.sigma[s.clone()], &b.rgb[r * n * 3..(r + 1) * n * 3], &b.t[s.clone()], &b.delta[s.clone()], [0.0; 3], &mut w[s]);
+        render_forward(
+            &b.sigma[s.clone()],
+            &b.rgb[r * n * 3..(r + 1) * n * 3],
+            &b.t[s.clone()],
+            &b.delta[s.clone()],
+            [0.0; 3],
+            &mut w[s],
+        );
     }
     let mut edges = vec![0.0f32; rays * (n + 1)];
     for r in 0..rays {
@@ -177,7 +231,12 @@ fn wgpu_distortion_matches_cpu() {
     let scale_v = 0.37f32;
     let (mut dw_cpu, mut v_cpu) = (vec![0.0f32; rays * n], vec![0.0f32; rays]);
     for r in 0..rays {
-        v_cpu[r] = distortion(&w[r * n..(r + 1) * n], &edges[r * (n + 1)..(r + 1) * (n + 1)], scale_v, &mut dw_cpu[r * n..(r + 1) * n]);
+        v_cpu[r] = distortion(
+            &w[r * n..(r + 1) * n],
+            &edges[r * (n + 1)..(r + 1) * (n + 1)],
+            scale_v,
+            &mut dw_cpu[r * n..(r + 1) * n],
+        );
     }
     let (wb, eb) = (gpu.upload_f32("w", &w), gpu.upload_f32("edges", &edges));
     let (dwb, vb) = (gpu.zeros("dw", rays * n), gpu.zeros("value", rays));
@@ -185,5 +244,12 @@ fn wgpu_distortion_matches_cpu() {
     k.record(&gpu, &mut enc, rays, n, scale_v, &wb, &eb, &dwb, &vb).unwrap();
     gpu.submit(enc).unwrap();
     assert_close("distortion value", &gpu.read_f32(&vb, rays).unwrap(), &v_cpu, 2e-5, 1e-3 * scale(&v_cpu), seed);
-    assert_close("distortion gradient", &gpu.read_f32(&dwb, rays * n).unwrap(), &dw_cpu, 2e-5, 1e-3 * scale(&dw_cpu), seed);
+    assert_close(
+        "distortion gradient",
+        &gpu.read_f32(&dwb, rays * n).unwrap(),
+        &dw_cpu,
+        2e-5,
+        1e-3 * scale(&dw_cpu),
+        seed,
+    );
 }

@@ -32,7 +32,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     cfg.field.density_width = w;
     cfg.field.color_width = w;
     match get("--proposal").as_deref() {
-        Some("on") if cfg.field.proposal.is_none() => cfg.field.proposal = Some(newton_field::ProposalConfig::default()),
+        Some("on") if cfg.field.proposal.is_none() => {
+            cfg.field.proposal = Some(newton_field::ProposalConfig::default())
+        }
         Some("off") => cfg.field.proposal = None,
         _ => {}
     }
@@ -76,7 +78,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         w,
         cfg.rays_per_batch,
         cfg.pass.sampler.samples,
-        if cfg.field.proposal.is_some() { format!("{} samples", cfg.pass.sampler.proposal_samples) } else { "off".into() },
+        if cfg.field.proposal.is_some() {
+            format!("{} samples", cfg.pass.sampler.proposal_samples)
+        } else {
+            "off".into()
+        },
         trainer.field.param_count(),
         pool.current_num_threads()
     );

@@ -144,7 +144,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let r = pool.install(|| trainer.render_view(&cam, &test.pose));
             let truth: Vec<f32> = test.rgb.iter().map(|&v| v as f32 / 255.0).collect();
             p += psnr(&r.rgb, &truth);
-            let valid: Vec<f64> = r.depth.iter().zip(&test.depth).filter(|(_, &z)| z > 0.0).map(|(&a, &b)| (a - b).abs() as f64).collect();
+            let valid: Vec<f64> = r
+                .depth
+                .iter()
+                .zip(&test.depth)
+                .filter(|(_, &z)| z > 0.0)
+                .map(|(&a, &b)| (a - b).abs() as f64)
+                .collect();
             d += valid.iter().sum::<f64>() / valid.len().max(1) as f64;
         }
         let render = (tests.len() * (width * height) as usize) as f64 / t1.elapsed().max(1e-3);

@@ -23,9 +23,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::encoding::{GridLayout, Touched};
 use crate::field::{Field, FieldGrads};
+use crate::real::Real;
 #[cfg(target_arch = "x86_64")]
 use crate::real::{as_f32, as_f32_mut, has_avx2_fma};
-use crate::real::Real;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -102,7 +102,18 @@ struct TableState<'a, T> {
 /// own: the bits do not depend on the threads). A level most of whose rows
 /// were touched is swept in row order (the AVX2 kernel where it applies).
 #[allow(clippy::too_many_arguments)]
-fn update_table<T: Real>(grid: &GridLayout, table: &mut [T], grad: &[T], touched: &[Touched], state: TableState<T>, b1: T, b2: T, eps: T, lr: f64, correction: &[f64]) {
+fn update_table<T: Real>(
+    grid: &GridLayout,
+    table: &mut [T],
+    grad: &[T],
+    touched: &[Touched],
+    state: TableState<T>,
+    b1: T,
+    b2: T,
+    eps: T,
+    lr: f64,
+    correction: &[f64],
+) {
     let f = grid.config.features;
     // One task per level: its slices of the table, moments, steps and gradient.
     let mut tasks = Vec::with_capacity(grid.levels.len());
@@ -125,8 +136,21 @@ fn update_table<T: Real>(grid: &GridLayout, table: &mut [T], grad: &[T], touched
             }
         };
         #[cfg(target_arch = "x86_64")]
-        if let (true, true, Some(p), Some(mf), Some(vf), Some(g)) = (f == 2 && touched.is_dense(), has_avx2_fma(), as_f32_mut(table), as_f32_mut(m), as_f32_mut(v), as_f32(grad)) {
-            let c = crate::adam_avx2::Constants { lr, correction, b1: b1.to_f64() as f32, b2: b2.to_f64() as f32, eps: eps.to_f64() as f32 };
+        if let (true, true, Some(p), Some(mf), Some(vf), Some(g)) = (
+            f == 2 && touched.is_dense(),
+            has_avx2_fma(),
+            as_f32_mut(table),
+            as_f32_mut(m),
+            as_f32_mut(v),
+            as_f32(grad),
+        ) {
+            let c = crate::adam_avx2::Constants {
+                lr,
+                correction,
+                b1: b1.to_f64() as f32,
+                b2: b2.to_f64() as f32,
+                eps: eps.to_f64() as f32,
+            };
             let level = crate::adam_avx2::Level { table: p, m: mf, v: vf, steps, grad: g, marks: touched.marks() };
             // SAFETY: the CPU has AVX2 (checked above); row steps never
             // exceed the global step, for which `correction` has entries.
@@ -158,7 +182,8 @@ impl<T: Real> Adam<T> {
         let nt = field.table.len();
         let nd = field.density.params.len();
         let nc = field.color.params.len();
-        let (npt, npr, npm) = field.proposal.as_ref().map_or((0, 0, 0), |p| (p.table.len(), p.grid.total_rows, p.mlp.params.len()));
+        let (npt, npr, npm) =
+            field.proposal.as_ref().map_or((0, 0, 0), |p| (p.table.len(), p.grid.total_rows, p.mlp.params.len()));
         Adam {
             config,
             step: 0,
@@ -203,12 +228,54 @@ impl<T: Real> Adam<T> {
         let state = TableState { m: &mut self.table_m, v: &mut self.table_v, row_steps: &mut self.row_steps };
         update_table(&field.grid, &mut field.table, &grads.table, &grads.touched, state, b1, b2, eps, lr, correction);
         let lr_dense = T::from_f64(lr * correction[self.step as usize - 1]);
-        update_dense(&mut field.density.params, &mut self.density_m, &mut self.density_v, &grads.density, b1, b2, lr_dense, eps);
-        update_dense(&mut field.color.params, &mut self.color_m, &mut self.color_v, &grads.color, b1, b2, lr_dense, eps);
+        update_dense(
+            &mut field.density.params,
+            &mut self.density_m,
+            &mut self.density_v,
+            &grads.density,
+            b1,
+            b2,
+            lr_dense,
+            eps,
+        );
+        update_dense(
+            &mut field.color.params,
+            &mut self.color_m,
+            &mut self.color_v,
+            &grads.color,
+            b1,
+            b2,
+            lr_dense,
+            eps,
+        );
         if let Some(p) = &mut field.proposal {
-            let state = TableState { m: &mut self.proposal_table_m, v: &mut self.proposal_table_v, row_steps: &mut self.proposal_row_steps };
-            update_table(&p.grid, &mut p.table, &grads.proposal_table, &grads.proposal_touched, state, b1, b2, eps, lr, correction);
-            update_dense(&mut p.mlp.params, &mut self.proposal_mlp_m, &mut self.proposal_mlp_v, &grads.proposal_mlp, b1, b2, lr_dense, eps);
+            let state = TableState {
+                m: &mut self.proposal_table_m,
+                v: &mut self.proposal_table_v,
+                row_steps: &mut self.proposal_row_steps,
+            };
+            update_table(
+                &p.grid,
+                &mut p.table,
+                &grads.proposal_table,
+                &grads.proposal_touched,
+                state,
+                b1,
+                b2,
+                eps,
+                lr,
+                correction,
+            );
+            update_dense(
+                &mut p.mlp.params,
+                &mut self.proposal_mlp_m,
+                &mut self.proposal_mlp_v,
+                &grads.proposal_mlp,
+                b1,
+                b2,
+                lr_dense,
+                eps,
+            );
         }
         grads.clear();
     }
@@ -358,14 +425,16 @@ mod tests {
         let rows = 1003;
         let val = |i: usize, k: u64| (crate::rng::mix64(i as u64 * 31 + k) >> 40) as f32 / (1u64 << 24) as f32 - 0.5;
         let c = AdamConfig::default();
-        let correction: Vec<f64> = (1..=8).map(|k| (1.0 - c.beta2.powf(k as f64)).sqrt() / (1.0 - c.beta1.powf(k as f64))).collect();
+        let correction: Vec<f64> =
+            (1..=8).map(|k| (1.0 - c.beta2.powf(k as f64)).sqrt() / (1.0 - c.beta1.powf(k as f64))).collect();
         let (b1, b2, eps) = (c.beta1 as f32, c.beta2 as f32, c.eps as f32);
         let mut a = [(0..2 * rows).map(|i| val(i, 1)).collect::<Vec<f32>>(), vec![0.0; 2 * rows], vec![0.0; 2 * rows]];
         let mut b = a.clone();
         let (mut sa, mut sb) = (vec![0u32; rows], vec![0u32; rows]);
         for step in 0..8u64 {
             let grad: Vec<f32> = (0..2 * rows).map(|i| val(i, 100 + step)).collect();
-            let marks: Vec<bool> = (0..rows).map(|r| crate::rng::mix64(r as u64 ^ (step << 32)) % 10 != 0).collect();
+            let marks: Vec<bool> =
+                (0..rows).map(|r| !crate::rng::mix64(r as u64 ^ (step << 32)).is_multiple_of(10)).collect();
             for r in (0..rows).filter(|&r| marks[r]) {
                 sa[r] += 1;
                 let lr = (c.lr * correction[sa[r] as usize - 1]) as f32;

@@ -47,9 +47,7 @@ pub(crate) unsafe fn update_level_f2(
 ) {
     let mut level = level;
     let rows = level.marks.len();
-    debug_assert!(
-        level.table.len() == 2 * rows && level.m.len() == 2 * rows && level.v.len() == 2 * rows
-    );
+    debug_assert!(level.table.len() == 2 * rows && level.m.len() == 2 * rows && level.v.len() == 2 * rows);
     debug_assert!(level.grad.len() == 2 * rows && level.steps.len() == rows);
     let (b1, b2) = (_mm256_set1_ps(c.b1), _mm256_set1_ps(c.b2));
     let (nb1, nb2) = (_mm256_set1_ps(1.0 - c.b1), _mm256_set1_ps(1.0 - c.b2));
@@ -75,37 +73,18 @@ pub(crate) unsafe fn update_level_f2(
         _mm_storeu_si128(sp, steps);
         // Untouched rows may be at step 0: their (discarded) rate reads entry 0.
         let index = _mm_sub_epi32(_mm_max_epu32(steps, one), one);
-        let rate4 = _mm256_cvtpd_ps(_mm256_mul_pd(
-            lr,
-            _mm256_i32gather_pd::<8>(c.correction.as_ptr(), index),
-        ));
+        let rate4 = _mm256_cvtpd_ps(_mm256_mul_pd(lr, _mm256_i32gather_pd::<8>(c.correction.as_ptr(), index)));
         let rate = _mm256_set_m128(_mm_unpackhi_ps(rate4, rate4), _mm_unpacklo_ps(rate4, rate4));
         let keep4 = _mm_castsi128_ps(_mm_cmpgt_epi32(touched, _mm_setzero_si128()));
         let keep = _mm256_set_m128(_mm_unpackhi_ps(keep4, keep4), _mm_unpacklo_ps(keep4, keep4));
 
-        let (pp, mp, vp) = (
-            level.table.as_mut_ptr().add(2 * r),
-            level.m.as_mut_ptr().add(2 * r),
-            level.v.as_mut_ptr().add(2 * r),
-        );
+        let (pp, mp, vp) =
+            (level.table.as_mut_ptr().add(2 * r), level.m.as_mut_ptr().add(2 * r), level.v.as_mut_ptr().add(2 * r));
         let g = _mm256_loadu_ps(level.grad.as_ptr().add(2 * r));
-        let (p0, m0, v0) = (
-            _mm256_loadu_ps(pp),
-            _mm256_loadu_ps(mp),
-            _mm256_loadu_ps(vp),
-        );
+        let (p0, m0, v0) = (_mm256_loadu_ps(pp), _mm256_loadu_ps(mp), _mm256_loadu_ps(vp));
         let m1 = _mm256_add_ps(_mm256_mul_ps(b1, m0), _mm256_mul_ps(nb1, g));
-        let v1 = _mm256_add_ps(
-            _mm256_mul_ps(b2, v0),
-            _mm256_mul_ps(_mm256_mul_ps(nb2, g), g),
-        );
-        let p1 = _mm256_sub_ps(
-            p0,
-            _mm256_div_ps(
-                _mm256_mul_ps(rate, m1),
-                _mm256_add_ps(_mm256_sqrt_ps(v1), eps),
-            ),
-        );
+        let v1 = _mm256_add_ps(_mm256_mul_ps(b2, v0), _mm256_mul_ps(_mm256_mul_ps(nb2, g), g));
+        let p1 = _mm256_sub_ps(p0, _mm256_div_ps(_mm256_mul_ps(rate, m1), _mm256_add_ps(_mm256_sqrt_ps(v1), eps)));
         _mm256_storeu_ps(pp, _mm256_blendv_ps(p0, p1, keep));
         _mm256_storeu_ps(mp, _mm256_blendv_ps(m0, m1, keep));
         _mm256_storeu_ps(vp, _mm256_blendv_ps(v0, v1, keep));

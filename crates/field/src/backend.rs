@@ -182,7 +182,8 @@ mod tests {
         let field0 = Field::<f32>::new(cfg, 1).unwrap();
         let (mut fa, mut fb) = (field0.clone(), field0.clone());
         let (mut aa, mut ab) = (Adam::new(AdamConfig::default(), &field0), Adam::new(AdamConfig::default(), &field0));
-        let (mut oa, mut ob) = (OccupancyTracker::new(OccupancyConfig::default()), OccupancyTracker::new(OccupancyConfig::default()));
+        let (mut oa, mut ob) =
+            (OccupancyTracker::new(OccupancyConfig::default()), OccupancyTracker::new(OccupancyConfig::default()));
         let mut backend = CpuBackend::new();
         let mut grads = FieldGrads::new(&field0);
         for it in 0..3 {
@@ -197,6 +198,9 @@ mod tests {
         assert_eq!(oa, ob);
         let grid = oa.grid().clone();
         let r = backend.render(&fa, &rays.origins, &rays.dirs, &pass, [0.1; 3], Some(&grid));
-        assert_eq!(r, fa.render_occupied(&rays.origins, &rays.dirs, &pass.sampler, [0.1; 3], pass.chunk_rays, Some(&grid)));
+        assert_eq!(
+            r,
+            fa.render_occupied(&rays.origins, &rays.dirs, &pass.sampler, [0.1; 3], pass.chunk_rays, Some(&grid))
+        );
     }
 }

@@ -163,7 +163,9 @@ impl GridLayout {
     /// [`GridLayout::encode`].
     pub fn encode_batch<T: Real>(&self, table: &[T], xs: &[[T; 3]], out: &mut [T]) {
         #[cfg(target_arch = "x86_64")]
-        if let (true, Some(table), Some(xs), Some(out)) = (self.config.features == 2 && has_avx2_fma(), as_f32(table), as_f32(xs), as_f32_mut(out)) {
+        if let (true, Some(table), Some(xs), Some(out)) =
+            (self.config.features == 2 && has_avx2_fma(), as_f32(table), as_f32(xs), as_f32_mut(out))
+        {
             let e = self.output_dim();
             for (l, level) in self.levels.iter().enumerate() {
                 let lt = &table[level.offset * 2..(level.offset + level.rows) * 2];
@@ -213,7 +215,15 @@ impl GridLayout {
 
     /// Level `l` of every point of `xs` into `out[i · e + col ..][..F]`.
     #[inline(always)]
-    fn encode_level_f<T: Real, const F: usize>(&self, table: &[T], l: usize, xs: &[[T; 3]], out: &mut [T], e: usize, col: usize) {
+    fn encode_level_f<T: Real, const F: usize>(
+        &self,
+        table: &[T],
+        l: usize,
+        xs: &[[T; 3]],
+        out: &mut [T],
+        e: usize,
+        col: usize,
+    ) {
         let n = xs.len().min(out.len() / e.max(1));
         let level = &self.levels[l];
         let lt = &table[level.offset * F..(level.offset + level.rows) * F];
@@ -247,7 +257,9 @@ impl GridLayout {
     pub fn encode_level_batch<T: Real>(&self, table: &[T], l: usize, xs: &[[T; 3]], out: &mut [T]) {
         let f = self.config.features;
         #[cfg(target_arch = "x86_64")]
-        if let (true, Some(table), Some(xs), Some(out)) = (f == 2 && has_avx2_fma(), as_f32(table), as_f32(xs), as_f32_mut(out)) {
+        if let (true, Some(table), Some(xs), Some(out)) =
+            (f == 2 && has_avx2_fma(), as_f32(table), as_f32(xs), as_f32_mut(out))
+        {
             let level = &self.levels[l];
             let lt = &table[level.offset * 2..(level.offset + level.rows) * 2];
             // SAFETY: the CPU has AVX2 and FMA (checked above).
@@ -291,9 +303,19 @@ impl GridLayout {
     /// [`GridLayout::backward_level`] for a batch: sample `i` at `xs[i]`
     /// with gradient `d_enc[i · stride + l · F ..][..F]`, in batch order
     /// (same values and marks as calling it point by point).
-    pub fn backward_level_batch<T: Real>(&self, l: usize, xs: &[[T; 3]], d_enc: &[T], stride: usize, grad: &mut [T], touched: &mut Touched) {
+    pub fn backward_level_batch<T: Real>(
+        &self,
+        l: usize,
+        xs: &[[T; 3]],
+        d_enc: &[T],
+        stride: usize,
+        grad: &mut [T],
+        touched: &mut Touched,
+    ) {
         #[cfg(target_arch = "x86_64")]
-        if let (true, Some(xs), Some(d_enc), Some(grad)) = (self.config.features == 2 && has_avx2_fma(), as_f32(xs), as_f32(d_enc), as_f32_mut(grad)) {
+        if let (true, Some(xs), Some(d_enc), Some(grad)) =
+            (self.config.features == 2 && has_avx2_fma(), as_f32(xs), as_f32(d_enc), as_f32_mut(grad))
+        {
             // SAFETY: the CPU has AVX2 and FMA (checked above).
             unsafe { crate::encoding_avx2::backward_level(&self.levels[l], l, xs, d_enc, stride, grad, touched) };
             return;
@@ -309,12 +331,28 @@ impl GridLayout {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn backward_level_batch_avx2<T: Real>(&self, l: usize, xs: &[[T; 3]], d_enc: &[T], stride: usize, grad: &mut [T], touched: &mut Touched) {
+    unsafe fn backward_level_batch_avx2<T: Real>(
+        &self,
+        l: usize,
+        xs: &[[T; 3]],
+        d_enc: &[T],
+        stride: usize,
+        grad: &mut [T],
+        touched: &mut Touched,
+    ) {
         self.backward_level_batch_any(l, xs, d_enc, stride, grad, touched)
     }
 
     #[inline(always)]
-    fn backward_level_batch_any<T: Real>(&self, l: usize, xs: &[[T; 3]], d_enc: &[T], stride: usize, grad: &mut [T], touched: &mut Touched) {
+    fn backward_level_batch_any<T: Real>(
+        &self,
+        l: usize,
+        xs: &[[T; 3]],
+        d_enc: &[T],
+        stride: usize,
+        grad: &mut [T],
+        touched: &mut Touched,
+    ) {
         match self.config.features {
             1 => self.backward_level_batch_f::<T, 1>(l, xs, d_enc, stride, grad, touched),
             2 => self.backward_level_batch_f::<T, 2>(l, xs, d_enc, stride, grad, touched),
@@ -329,7 +367,15 @@ impl GridLayout {
     }
 
     #[inline(always)]
-    fn backward_level_batch_f<T: Real, const F: usize>(&self, l: usize, xs: &[[T; 3]], d_enc: &[T], stride: usize, grad: &mut [T], touched: &mut Touched) {
+    fn backward_level_batch_f<T: Real, const F: usize>(
+        &self,
+        l: usize,
+        xs: &[[T; 3]],
+        d_enc: &[T],
+        stride: usize,
+        grad: &mut [T],
+        touched: &mut Touched,
+    ) {
         let level = &self.levels[l];
         let n = xs.len();
         let mut rows = [[0u32; BLOCK]; 8];
@@ -366,7 +412,12 @@ const BLOCK: usize = 8;
 /// `floor(clamp(c · res, 0, res - 1))`, which equals
 /// `clamp(floor(c · res), 0, res - 1)`.
 #[inline(always)]
-fn corners_block<T: Real, const B: usize>(level: &Level, xs: &[[T; 3]; B], rows: &mut [[u32; B]; 8], weights: &mut [[T; B]; 8]) {
+fn corners_block<T: Real, const B: usize>(
+    level: &Level,
+    xs: &[[T; 3]; B],
+    rows: &mut [[u32; B]; 8],
+    weights: &mut [[T; B]; 8],
+) {
     let res = level.resolution as i32;
     let rf = T::from_i32(res);
     let top = T::from_i32(res - 1);
@@ -399,7 +450,11 @@ fn corners_block<T: Real, const B: usize>(level: &Level, xs: &[[T; 3]; B], rows:
             hi[2][s] *= side * side;
         }
         for (k, row) in rows.iter_mut().enumerate() {
-            let (a, b, c) = (if k & 1 != 0 { &hi[0] } else { &lo[0] }, if k & 2 != 0 { &hi[1] } else { &lo[1] }, if k & 4 != 0 { &hi[2] } else { &lo[2] });
+            let (a, b, c) = (
+                if k & 1 != 0 { &hi[0] } else { &lo[0] },
+                if k & 2 != 0 { &hi[1] } else { &lo[1] },
+                if k & 4 != 0 { &hi[2] } else { &lo[2] },
+            );
             for s in 0..B {
                 row[s] = a[s] + b[s] + c[s];
             }
@@ -413,7 +468,11 @@ fn corners_block<T: Real, const B: usize>(level: &Level, xs: &[[T; 3]; B], rows:
             hi[2][s] = hi[2][s].wrapping_mul(PRIME_Z);
         }
         for (k, row) in rows.iter_mut().enumerate() {
-            let (a, b, c) = (if k & 1 != 0 { &hi[0] } else { &lo[0] }, if k & 2 != 0 { &hi[1] } else { &lo[1] }, if k & 4 != 0 { &hi[2] } else { &lo[2] });
+            let (a, b, c) = (
+                if k & 1 != 0 { &hi[0] } else { &lo[0] },
+                if k & 2 != 0 { &hi[1] } else { &lo[1] },
+                if k & 4 != 0 { &hi[2] } else { &lo[2] },
+            );
             for s in 0..B {
                 row[s] = (a[s] ^ b[s] ^ c[s]) & mask;
             }
@@ -426,7 +485,11 @@ fn corners_block<T: Real, const B: usize>(level: &Level, xs: &[[T; 3]; B], rows:
         }
     }
     for (k, wk) in weights.iter_mut().enumerate() {
-        let (a, b, c) = (if k & 1 != 0 { &w1[0] } else { &w0[0] }, if k & 2 != 0 { &w1[1] } else { &w0[1] }, if k & 4 != 0 { &w1[2] } else { &w0[2] });
+        let (a, b, c) = (
+            if k & 1 != 0 { &w1[0] } else { &w0[0] },
+            if k & 2 != 0 { &w1[1] } else { &w0[1] },
+            if k & 4 != 0 { &w1[2] } else { &w0[2] },
+        );
         for s in 0..B {
             wk[s] = a[s] * b[s] * c[s];
         }
@@ -564,7 +627,14 @@ mod tests {
         assert_eq!(g.levels[2].offset, 125 + 729);
         assert_eq!(g.total_rows, 125 + 729 + 1024 + 1024);
         // nerfstudio's paper profile: 16 levels from 16 to 2048.
-        let p = GridLayout::new(&GridConfig { levels: 16, features: 2, log2_table: 19, base_resolution: 16, top_resolution: 2048 }).unwrap();
+        let p = GridLayout::new(&GridConfig {
+            levels: 16,
+            features: 2,
+            log2_table: 19,
+            base_resolution: 16,
+            top_resolution: 2048,
+        })
+        .unwrap();
         assert_eq!(p.levels[0].resolution, 16);
         assert_eq!(p.levels[15].resolution, 2048);
         assert!(p.levels[4].dense && !p.levels[5].dense, "{:?}", &p.levels[..6]);
@@ -606,9 +676,17 @@ mod tests {
         let g = GridLayout::new(&small()).unwrap();
         let f = g.config.features;
         let table = random_table(g.param_count(), 5);
-        let points: Vec<[f64; 3]> =
-            (0..19).map(|i| [uniform(1, Stream::Init, i, 0, 0), uniform(1, Stream::Init, i, 1, 0), uniform(1, Stream::Init, i, 2, 0)]).collect();
-        let dout: Vec<f64> = (0..points.len() * g.output_dim()).map(|i| uniform(2, Stream::Init, i as u64, 0, 0) - 0.5).collect();
+        let points: Vec<[f64; 3]> = (0..19)
+            .map(|i| {
+                [
+                    uniform(1, Stream::Init, i, 0, 0),
+                    uniform(1, Stream::Init, i, 1, 0),
+                    uniform(1, Stream::Init, i, 2, 0),
+                ]
+            })
+            .collect();
+        let dout: Vec<f64> =
+            (0..points.len() * g.output_dim()).map(|i| uniform(2, Stream::Init, i as u64, 0, 0) - 0.5).collect();
         let loss = |t: &[f64]| {
             let mut out = vec![0.0; points.len() * g.output_dim()];
             g.encode_batch(t, &points, &mut out);
@@ -627,7 +705,14 @@ mod tests {
         let mut grad_b = vec![0.0; g.param_count()];
         for (l, level) in g.levels.iter().enumerate() {
             let mut t = Touched::new(level.rows);
-            g.backward_level_batch(l, &points, &dout, g.output_dim(), &mut grad_b[level.offset * f..(level.offset + level.rows) * f], &mut t);
+            g.backward_level_batch(
+                l,
+                &points,
+                &dout,
+                g.output_dim(),
+                &mut grad_b[level.offset * f..(level.offset + level.rows) * f],
+                &mut t,
+            );
             assert_eq!(t.marks(), touched[l].marks());
         }
         assert_eq!(grad, grad_b);
@@ -683,18 +768,36 @@ mod tests {
             eprintln!("no AVX2+FMA here: nothing to compare");
             return;
         }
-        let g = GridLayout::new(&GridConfig { levels: 6, features: 2, log2_table: 11, base_resolution: 3, top_resolution: 90 }).unwrap();
+        let g = GridLayout::new(&GridConfig {
+            levels: 6,
+            features: 2,
+            log2_table: 11,
+            base_resolution: 3,
+            top_resolution: 90,
+        })
+        .unwrap();
         assert!(g.levels.iter().any(|l| l.dense) && g.levels.iter().any(|l| !l.dense));
         let table: Vec<f32> = random_table(g.param_count(), 11).iter().map(|&v| v as f32).collect();
-        let mut points: Vec<[f32; 3]> = (0..203).map(|i| [0, 1, 2].map(|d| uniform(12, Stream::Init, i, d, 0) as f32)).collect();
-        points.extend([[0.0, 0.0, 0.0], [1.0 - f32::EPSILON, 1.0, 1.0], [f32::NAN, 0.5, 0.5], [-0.2, 1.7, 0.5], [0.999_999, 0.5, 1e-9]]);
+        let mut points: Vec<[f32; 3]> =
+            (0..203).map(|i| [0, 1, 2].map(|d| uniform(12, Stream::Init, i, d, 0) as f32)).collect();
+        points.extend([
+            [0.0, 0.0, 0.0],
+            [1.0 - f32::EPSILON, 1.0, 1.0],
+            [f32::NAN, 0.5, 0.5],
+            [-0.2, 1.7, 0.5],
+            [0.999_999, 0.5, 1e-9],
+        ]);
         let e = g.output_dim();
         let mut fast = vec![0f32; points.len() * e];
         let mut portable = vec![0f32; points.len() * e];
         g.encode_batch(&table, &points, &mut fast);
         g.encode_batch_any(&table, &points, &mut portable);
-        assert_eq!(fast.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), portable.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
-        let d_enc: Vec<f32> = (0..points.len() * e).map(|i| uniform(13, Stream::Init, i as u64, 0, 0) as f32 - 0.5).collect();
+        assert_eq!(
+            fast.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            portable.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
+        let d_enc: Vec<f32> =
+            (0..points.len() * e).map(|i| uniform(13, Stream::Init, i as u64, 0, 0) as f32 - 0.5).collect();
         for (l, level) in g.levels.iter().enumerate() {
             let rows = level.offset * 2..(level.offset + level.rows) * 2;
             let (mut ga, mut gb) = (vec![0f32; rows.len()], vec![0f32; rows.len()]);
@@ -702,7 +805,11 @@ mod tests {
             g.backward_level_batch(l, &points, &d_enc, e, &mut ga, &mut ta);
             g.backward_level_batch_any(l, &points, &d_enc, e, &mut gb, &mut tb);
             assert_eq!(ta.marks(), tb.marks(), "level {l}");
-            assert_eq!(ga.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), gb.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "level {l}");
+            assert_eq!(
+                ga.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                gb.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                "level {l}"
+            );
         }
     }
 

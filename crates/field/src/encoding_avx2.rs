@@ -78,7 +78,10 @@ unsafe fn corners(level: &Level, x: [__m256; 3]) -> ([__m256i; 8], [__m256; 8]) 
             ax[d] = _mm256_mullo_epi32(ax[d], _mm256_set1_epi32(PRIME_Z as i32));
         }
         for (k, r) in rows.iter_mut().enumerate() {
-            *r = _mm256_and_si256(_mm256_xor_si256(_mm256_xor_si256(ax[pick(k, 0)], ax[pick(k, 1)]), ax[pick(k, 2)]), mask);
+            *r = _mm256_and_si256(
+                _mm256_xor_si256(_mm256_xor_si256(ax[pick(k, 0)], ax[pick(k, 1)]), ax[pick(k, 2)]),
+                mask,
+            );
         }
     }
     let one = _mm256_set1_ps(1.0);
@@ -159,9 +162,20 @@ unsafe fn prefetch(base: *const f32, rows: &[__m256i; 8]) {
 /// whole batch one level at a time, so the level's rows stay in cache:
 /// prefetching them as the forward does was measured slower here.)
 #[target_feature(enable = "avx2,fma")]
-pub(crate) unsafe fn backward_level(level: &Level, l: usize, xs: &[[f32; 3]], d_enc: &[f32], stride: usize, grad: &mut [f32], touched: &mut Touched) {
+pub(crate) unsafe fn backward_level(
+    level: &Level,
+    l: usize,
+    xs: &[[f32; 3]],
+    d_enc: &[f32],
+    stride: usize,
+    grad: &mut [f32],
+    touched: &mut Touched,
+) {
     let n = xs.len();
-    assert!(touched.level_rows() == level.rows && grad.len() >= 2 * level.rows, "level {l}: gradient or marks shorter than the level");
+    assert!(
+        touched.level_rows() == level.rows && grad.len() >= 2 * level.rows,
+        "level {l}: gradient or marks shorter than the level"
+    );
     let mut rows = [[0u32; B]; 8];
     let mut weights = [[0f32; B]; 8];
     let mut s0 = 0;

@@ -198,7 +198,10 @@ impl<T: Real> FieldGrads<T> {
             density: vec![T::ZERO; field.density.params.len()],
             color: vec![T::ZERO; field.color.params.len()],
             proposal_table: field.proposal.as_ref().map_or(Vec::new(), |p| vec![T::ZERO; p.table.len()]),
-            proposal_touched: field.proposal.as_ref().map_or(Vec::new(), |p| p.grid.levels.iter().map(|l| Touched::new(l.rows)).collect()),
+            proposal_touched: field
+                .proposal
+                .as_ref()
+                .map_or(Vec::new(), |p| p.grid.levels.iter().map(|l| Touched::new(l.rows)).collect()),
             proposal_mlp: field.proposal.as_ref().map_or(Vec::new(), |p| vec![T::ZERO; p.mlp.params.len()]),
             cell_max: vec![T::ZERO; CELLS],
             features: field.grid.config.features,
@@ -364,6 +367,13 @@ struct Work<T> {
     scratch: Vec<T>,
     /// Phase timing of a profiled pass (off otherwise).
     clock: PhaseClock,
+}
+
+impl<T> Work<T> {
+    /// Every field sample of the chunk.
+    fn sampled(&self) -> &[[T; 3]] {
+        &self.coords
+    }
 }
 
 /// Where a training iteration spends its time, in the order a pass runs
@@ -586,7 +596,10 @@ impl<T: Real> Field<T> {
     }
 
     pub fn param_count(&self) -> usize {
-        self.table.len() + self.density.params.len() + self.color.params.len() + self.proposal.as_ref().map_or(0, |p| p.param_count())
+        self.table.len()
+            + self.density.params.len()
+            + self.color.params.len()
+            + self.proposal.as_ref().map_or(0, |p| p.param_count())
     }
 
     /// Density and colour at anchor-frame points seen along directions
@@ -620,6 +633,51 @@ impl<T: Real> Field<T> {
 
     /// Runs encoding and both networks on `coords`; sample `i` is seen along
     /// `dirs[ray_of[i]]`.
+    /// The middle pass of a group of chunks: the field's encoding of every
+    /// chunk's samples (`coords(ws)`) one level at a time over the whole
+    /// group, into `enc_levels` (level `l`'s features of the group's sample
+    /// `i` at `(l · samples + i) · F`), the levels in parallel. Returns each
+    /// chunk's first sample within the group and the group's samples.
+    fn encode_group(
+        &self,
+        works: &[Work<T>],
+        coords: impl Fn(&Work<T>) -> &[[T; 3]] + Sync,
+        enc_levels: &mut Vec<T>,
+    ) -> (Vec<usize>, usize) {
+        let f = self.grid.config.features;
+        let starts: Vec<usize> = works
+            .iter()
+            .scan(0, |acc, ws| {
+                *acc += coords(ws).len();
+                Some(*acc - coords(ws).len())
+            })
+            .collect();
+        let samples: usize = works.iter().map(|ws| coords(ws).len()).sum();
+        enc_levels.resize(self.grid.levels.len() * samples * f, T::ZERO);
+        if samples > 0 {
+            enc_levels.par_chunks_mut(samples * f).enumerate().for_each(|(l, out)| {
+                for (ws, &at) in works.iter().zip(&starts) {
+                    let xs = coords(ws);
+                    self.grid.encode_level_batch(&self.table, l, xs, &mut out[at * f..(at + xs.len()) * f]);
+                }
+            });
+        }
+        (starts, samples)
+    }
+
+    /// One chunk's encoding (`s` samples from the group's sample `at`) out
+    /// of [`Field::encode_group`]'s level-major buffer, sample-major into `enc`.
+    fn gather_encoding(&self, enc_levels: &[T], samples: usize, at: usize, s: usize, enc: &mut Vec<T>) {
+        let (f, e) = (self.grid.config.features, self.grid.output_dim());
+        enc.resize(s * e, T::ZERO);
+        for l in 0..self.grid.levels.len() {
+            let src = &enc_levels[(l * samples + at) * f..(l * samples + at + s) * f];
+            for (row, v) in enc.chunks_exact_mut(e).zip(src.chunks_exact(f)) {
+                row[l * f..(l + 1) * f].copy_from_slice(v);
+            }
+        }
+    }
+
     fn network_forward(&self, coords: &[[T; 3]], dirs: &[[T; 3]], ray_of: &[u32], ws: &mut Work<T>) {
         let s = coords.len();
         let e = self.grid.output_dim();
@@ -695,7 +753,11 @@ impl<T: Real> Field<T> {
             for j in 0..r {
                 let edges = j * (m + 1)..(j + 1) * (m + 1);
                 sampler.bins_n(m, key(j), &mut ws.p_s_edges[edges.clone()], &mut ws.p_t_edges[edges.clone()]);
-                midpoints(&ws.p_t_edges[edges], &mut ws.p_t_mid[j * m..(j + 1) * m], &mut ws.p_delta[j * m..(j + 1) * m]);
+                midpoints(
+                    &ws.p_t_edges[edges],
+                    &mut ws.p_t_mid[j * m..(j + 1) * m],
+                    &mut ws.p_delta[j * m..(j + 1) * m],
+                );
             }
             ws.clock.lap(Phase::Sampling);
             for j in 0..r {
@@ -710,7 +772,14 @@ impl<T: Real> Field<T> {
                 let sl = j * m..(j + 1) * m;
                 weights_forward(&ws.p_sigma[sl.clone()], &ws.p_delta[sl.clone()], &mut ws.p_weights[sl.clone()]);
                 let edges = j * (n + 1)..(j + 1) * (n + 1);
-                pdf_edges(&ws.p_s_edges[j * (m + 1)..(j + 1) * (m + 1)], &ws.p_weights[sl], padding, key(j), &mut ws.cdf, &mut ws.s_edges[edges.clone()]);
+                pdf_edges(
+                    &ws.p_s_edges[j * (m + 1)..(j + 1) * (m + 1)],
+                    &ws.p_weights[sl],
+                    padding,
+                    key(j),
+                    &mut ws.cdf,
+                    &mut ws.s_edges[edges.clone()],
+                );
                 for (t, &s) in ws.t_edges[edges.clone()].iter_mut().zip(&ws.s_edges[edges]) {
                     *t = T::from_f64(sampler.distance(s.to_f64()));
                 }
@@ -723,7 +792,11 @@ impl<T: Real> Field<T> {
         }
         ws.ray_of.clear();
         for j in 0..r {
-            midpoints(&ws.t_edges[j * (n + 1)..(j + 1) * (n + 1)], &mut ws.t_mid[j * n..(j + 1) * n], &mut ws.delta[j * n..(j + 1) * n]);
+            midpoints(
+                &ws.t_edges[j * (n + 1)..(j + 1) * (n + 1)],
+                &mut ws.t_mid[j * n..(j + 1) * n],
+                &mut ws.delta[j * n..(j + 1) * n],
+            );
             ws.ray_of.extend(std::iter::repeat_n(j as u32, n));
         }
         ws.clock.lap(Phase::Sampling);
@@ -762,7 +835,15 @@ impl<T: Real> Field<T> {
     }
 
     /// Samples a chunk and runs the networks on every sample.
-    fn forward_chunk(&self, origins: &[[T; 3]], dirs: &[[T; 3]], sampler: &SamplerConfig, jitter: Option<(u64, u64)>, first_ray: usize, ws: &mut Work<T>) {
+    fn forward_chunk(
+        &self,
+        origins: &[[T; 3]],
+        dirs: &[[T; 3]],
+        sampler: &SamplerConfig,
+        jitter: Option<(u64, u64)>,
+        first_ray: usize,
+        ws: &mut Work<T>,
+    ) {
         self.sample_chunk(origins, dirs, sampler, jitter, first_ray, None, ws);
         let coords = std::mem::take(&mut ws.coords);
         let ray_of = std::mem::take(&mut ws.ray_of);
@@ -837,7 +918,14 @@ impl<T: Real> Field<T> {
     /// Renders rays (anchor frame, unit directions): at evenly spaced
     /// samples, or, with a proposal network, at the midpoints of the
     /// strata of its weights' CDF (no jitter).
-    pub fn render(&self, origins: &[[T; 3]], dirs: &[[T; 3]], sampler: &SamplerConfig, background: [T; 3], chunk_rays: usize) -> Vec<RayOutput<T>> {
+    pub fn render(
+        &self,
+        origins: &[[T; 3]],
+        dirs: &[[T; 3]],
+        sampler: &SamplerConfig,
+        background: [T; 3],
+        chunk_rays: usize,
+    ) -> Vec<RayOutput<T>> {
         self.render_occupied(origins, dirs, sampler, background, chunk_rays, None).rays
     }
 
@@ -866,20 +954,37 @@ impl<T: Real> Field<T> {
                 let rays = (0..o.len())
                     .map(|j| {
                         let s = j * n..(j + 1) * n;
-                        render_forward(&ws.sigma[s.clone()], &rgb[j * n * 3..(j + 1) * n * 3], &ws.t_mid[s.clone()], &ws.delta[s.clone()], background, &mut ws.weights[s])
+                        render_forward(
+                            &ws.sigma[s.clone()],
+                            &rgb[j * n * 3..(j + 1) * n * 3],
+                            &ws.t_mid[s.clone()],
+                            &ws.delta[s.clone()],
+                            background,
+                            &mut ws.weights[s],
+                        )
                     })
                     .collect();
                 (rays, evaluated)
             })
             .collect();
         let samples_evaluated = per_chunk.iter().map(|c| c.1).sum();
-        Rendered { rays: per_chunk.into_iter().flat_map(|c| c.0).collect(), samples_evaluated, samples_total: origins.len().min(dirs.len()) * n }
+        Rendered {
+            rays: per_chunk.into_iter().flat_map(|c| c.0).collect(),
+            samples_evaluated,
+            samples_total: origins.len().min(dirs.len()) * n,
+        }
     }
 
     /// Loss of a training batch and its gradient, added to `grads`.
     /// `jitter`: `Some((seed, iteration))` for stratified samples keyed by
     /// `(seed, iteration, ray index)`, `None` for even ones.
-    pub fn loss_and_grad(&self, rays: &Rays<T>, pass: &PassConfig, jitter: Option<(u64, u64)>, grads: &mut FieldGrads<T>) -> Result<LossStats, FieldError> {
+    pub fn loss_and_grad(
+        &self,
+        rays: &Rays<T>,
+        pass: &PassConfig,
+        jitter: Option<(u64, u64)>,
+        grads: &mut FieldGrads<T>,
+    ) -> Result<LossStats, FieldError> {
         self.loss_and_grad_timed(rays, pass, jitter, grads, None)
     }
 
@@ -961,8 +1066,6 @@ impl<T: Real> Field<T> {
         if grads.work.len() < group {
             grads.work.resize_with(group, Work::default);
         }
-        let f = self.grid.config.features;
-        let levels = self.grid.levels.len();
         let mut enc_levels = std::mem::take(&mut grads.enc_levels);
         let works = &mut grads.work[..group];
         let mut outs: Vec<ChunkOut<T>> = Vec::with_capacity(chunks);
@@ -977,26 +1080,7 @@ impl<T: Real> Field<T> {
                 self.sample_chunk(&rays.origins[r0..r1], &rays.dirs[r0..r1], &pass.sampler, jitter, r0, None, ws);
             });
             let encoding = std::time::Instant::now();
-            // Each chunk's first sample within the group, and the group's samples.
-            let sizes: Vec<usize> = ids.iter().map(|&c| (rays_of(c).1 - rays_of(c).0) * n).collect();
-            let starts: Vec<usize> = sizes
-                .iter()
-                .scan(0, |acc, &k| {
-                    *acc += k;
-                    Some(*acc - k)
-                })
-                .collect();
-            let samples: usize = sizes.iter().sum();
-            enc_levels.resize(levels * samples * f, T::ZERO);
-            {
-                let shared: &[Work<T>] = group_works;
-                enc_levels.par_chunks_mut(samples * f).enumerate().for_each(|(l, out)| {
-                    for (ws, &at) in shared.iter().zip(&starts) {
-                        let k = ws.coords.len();
-                        self.grid.encode_level_batch(&self.table, l, &ws.coords, &mut out[at * f..(at + k) * f]);
-                    }
-                });
-            }
+            let (starts, samples) = self.encode_group(group_works, Work::sampled, &mut enc_levels);
             let encoding_s = if timed { encoding.elapsed().as_secs_f64() } else { 0.0 };
             let group_bufs: Vec<ChunkBufs<T>> = bufs.by_ref().take(ids.len()).collect();
             let enc_levels = &enc_levels;
@@ -1005,97 +1089,124 @@ impl<T: Real> Field<T> {
                 .zip(group_bufs)
                 .zip(ids.par_iter().zip(&starts))
                 .map(|((ws, buf), (&c, &at))| {
-                ws.clock.resume(timed);
-                let (r0, r1) = rays_of(c);
-                let s = (r1 - r0) * n;
-                ws.enc.resize(s * e, T::ZERO);
-                for l in 0..levels {
-                    let src = &enc_levels[(l * samples + at) * f..(l * samples + at + s) * f];
-                    for (row, v) in ws.enc.chunks_exact_mut(e).zip(src.chunks_exact(f)) {
-                        row[l * f..(l + 1) * f].copy_from_slice(v);
-                    }
-                }
-                // The level pass's wall time, shared by the group's chunks (both cores ran it).
-                ws.clock.seconds[Phase::EncodingForward as usize] += encoding_s * rayon::current_num_threads() as f64 / ids.len() as f64;
-                ws.clock.lap(Phase::EncodingForward);
-                let (dirs, ray_of) = (&rays.dirs[r0..r1], std::mem::take(&mut ws.ray_of));
-                self.networks_on_encoding(s, dirs, &ray_of, ws);
-                ws.ray_of = ray_of;
-                ws.weights.resize(s, T::ZERO);
-                ws.d_sigma.resize(s, T::ZERO);
-                ws.d_rgb.resize(s * 3, T::ZERO);
-                ws.d_w.resize(n, T::ZERO);
-                let (mut rgb_sq, mut depth_abs, mut dist) = (0.0, 0.0, 0.0);
-                {
-                    let rgb = ws.col.output();
-                    for j in 0..r1 - r0 {
-                        let sl = j * n..(j + 1) * n;
-                        let cl = j * n * 3..(j + 1) * n * 3;
-                        let out = render_forward(&ws.sigma[sl.clone()], &rgb[cl.clone()], &ws.t_mid[sl.clone()], &ws.delta[sl.clone()], bg, &mut ws.weights[sl.clone()]);
-                        let (sq, mut gc) = squared_error(out.rgb, rays.rgb[r0 + j]);
-                        rgb_sq += sq.to_f64();
-                        for v in gc.iter_mut() {
-                            *v *= rgb_scale;
+                    ws.clock.resume(timed);
+                    let (r0, r1) = rays_of(c);
+                    let s = (r1 - r0) * n;
+                    self.gather_encoding(enc_levels, samples, at, s, &mut ws.enc);
+                    // The level pass's wall time, shared by the group's chunks (both cores ran it).
+                    ws.clock.seconds[Phase::EncodingForward as usize] +=
+                        encoding_s * rayon::current_num_threads() as f64 / ids.len() as f64;
+                    ws.clock.lap(Phase::EncodingForward);
+                    let (dirs, ray_of) = (&rays.dirs[r0..r1], std::mem::take(&mut ws.ray_of));
+                    self.networks_on_encoding(s, dirs, &ray_of, ws);
+                    ws.ray_of = ray_of;
+                    ws.weights.resize(s, T::ZERO);
+                    ws.d_sigma.resize(s, T::ZERO);
+                    ws.d_rgb.resize(s * 3, T::ZERO);
+                    ws.d_w.resize(n, T::ZERO);
+                    let (mut rgb_sq, mut depth_abs, mut dist) = (0.0, 0.0, 0.0);
+                    {
+                        let rgb = ws.col.output();
+                        for j in 0..r1 - r0 {
+                            let sl = j * n..(j + 1) * n;
+                            let cl = j * n * 3..(j + 1) * n * 3;
+                            let out = render_forward(
+                                &ws.sigma[sl.clone()],
+                                &rgb[cl.clone()],
+                                &ws.t_mid[sl.clone()],
+                                &ws.delta[sl.clone()],
+                                bg,
+                                &mut ws.weights[sl.clone()],
+                            );
+                            let (sq, mut gc) = squared_error(out.rgb, rays.rgb[r0 + j]);
+                            rgb_sq += sq.to_f64();
+                            for v in gc.iter_mut() {
+                                *v *= rgb_scale;
+                            }
+                            let target = rays.depth[r0 + j];
+                            let gd = if valid(target) {
+                                let (a, g) = abs_error(out.depth, target);
+                                depth_abs += a.to_f64();
+                                g * depth_scale
+                            } else {
+                                T::ZERO
+                            };
+                            ws.d_w.fill(T::ZERO);
+                            let dv = distortion(
+                                &ws.weights[sl.clone()],
+                                &ws.s_edges[j * (n + 1)..(j + 1) * (n + 1)],
+                                dist_scale,
+                                &mut ws.d_w,
+                            );
+                            dist += dv.to_f64();
+                            render_backward(
+                                &ws.sigma[sl.clone()],
+                                &rgb[cl.clone()],
+                                &ws.t_mid[sl.clone()],
+                                &ws.delta[sl.clone()],
+                                bg,
+                                &ws.weights[sl.clone()],
+                                RayGrad { rgb: gc, depth: gd },
+                                Some(&ws.d_w),
+                                &mut ws.d_sigma[sl],
+                                &mut ws.d_rgb[cl],
+                            );
                         }
-                        let target = rays.depth[r0 + j];
-                        let gd = if valid(target) {
-                            let (a, g) = abs_error(out.depth, target);
-                            depth_abs += a.to_f64();
-                            g * depth_scale
-                        } else {
-                            T::ZERO
-                        };
-                        ws.d_w.fill(T::ZERO);
-                        let dv = distortion(&ws.weights[sl.clone()], &ws.s_edges[j * (n + 1)..(j + 1) * (n + 1)], dist_scale, &mut ws.d_w);
-                        dist += dv.to_f64();
-                        render_backward(
-                            &ws.sigma[sl.clone()],
-                            &rgb[cl.clone()],
-                            &ws.t_mid[sl.clone()],
-                            &ws.delta[sl.clone()],
-                            bg,
-                            &ws.weights[sl.clone()],
-                            RayGrad { rgb: gc, depth: gd },
-                            Some(&ws.d_w),
-                            &mut ws.d_sigma[sl],
-                            &mut ws.d_rgb[cl],
-                        );
                     }
-                }
-                ws.clock.lap(Phase::Render);
-                let g = self.config.geo_features;
-                let dout = 1 + g;
-                let cin = g + SH_DIM;
-                let mut d_color = vec![T::ZERO; self.color.params.len()];
-                ws.d_col_in.resize(s * cin, T::ZERO);
-                self.color.backward(&ws.col_in, s, &mut ws.col, &ws.d_rgb, Some(&mut ws.d_col_in), &mut d_color);
-                ws.d_raw.resize(s * dout, T::ZERO);
-                for i in 0..s {
-                    // dσ/dh_0 = exp(min(h_0 - 1, 15)) = σ (trunc_exp's backward).
-                    ws.d_raw[i * dout] = ws.d_sigma[i] * ws.sigma[i];
-                    for (d, &v) in ws.d_raw[i * dout + 1..(i + 1) * dout].iter_mut().zip(&ws.d_col_in[i * cin..i * cin + g]) {
-                        *d = v;
+                    ws.clock.lap(Phase::Render);
+                    let g = self.config.geo_features;
+                    let dout = 1 + g;
+                    let cin = g + SH_DIM;
+                    let mut d_color = vec![T::ZERO; self.color.params.len()];
+                    ws.d_col_in.resize(s * cin, T::ZERO);
+                    self.color.backward(&ws.col_in, s, &mut ws.col, &ws.d_rgb, Some(&mut ws.d_col_in), &mut d_color);
+                    ws.d_raw.resize(s * dout, T::ZERO);
+                    for i in 0..s {
+                        // dσ/dh_0 = exp(min(h_0 - 1, 15)) = σ (trunc_exp's backward).
+                        ws.d_raw[i * dout] = ws.d_sigma[i] * ws.sigma[i];
+                        for (d, &v) in
+                            ws.d_raw[i * dout + 1..(i + 1) * dout].iter_mut().zip(&ws.d_col_in[i * cin..i * cin + g])
+                        {
+                            *d = v;
+                        }
                     }
-                }
-                let mut d_density = vec![T::ZERO; self.density.params.len()];
-                self.density.backward(&ws.enc, s, &mut ws.dens, &ws.d_raw, Some(&mut buf.d_enc[..s * e]), &mut d_density);
-                buf.coords[..s].copy_from_slice(&ws.coords[..s]);
-                ws.clock.lap(Phase::MlpBackward);
-                let (prop, d_proposal) = match &self.proposal {
-                    Some(p) => {
-                        let sp = (r1 - r0) * m;
-                        let v = self.proposal_backward(p, r1 - r0, n, m, prop_scale, ws, &mut buf.p_d_enc[..sp * ep]);
-                        buf.p_coords[..sp].copy_from_slice(&ws.p_coords[..sp]);
-                        v
+                    let mut d_density = vec![T::ZERO; self.density.params.len()];
+                    self.density.backward(
+                        &ws.enc,
+                        s,
+                        &mut ws.dens,
+                        &ws.d_raw,
+                        Some(&mut buf.d_enc[..s * e]),
+                        &mut d_density,
+                    );
+                    buf.coords[..s].copy_from_slice(&ws.coords[..s]);
+                    ws.clock.lap(Phase::MlpBackward);
+                    let (prop, d_proposal) = match &self.proposal {
+                        Some(p) => {
+                            let sp = (r1 - r0) * m;
+                            let v =
+                                self.proposal_backward(p, r1 - r0, n, m, prop_scale, ws, &mut buf.p_d_enc[..sp * ep]);
+                            buf.p_coords[..sp].copy_from_slice(&ws.p_coords[..sp]);
+                            v
+                        }
+                        None => (0.0, Vec::new()),
+                    };
+                    ws.clock.lap(Phase::ProposalBackward);
+                    let cells = chunk_cell_max(ws, s);
+                    ws.clock.lap(Phase::OccupancyStatistic);
+                    ChunkOut {
+                        rgb_sq,
+                        depth_abs,
+                        dist,
+                        d_density,
+                        d_color,
+                        prop,
+                        d_proposal,
+                        cells,
+                        seconds: ws.clock.seconds,
                     }
-                    None => (0.0, Vec::new()),
-                };
-                ws.clock.lap(Phase::ProposalBackward);
-                let cells = chunk_cell_max(ws, s);
-                ws.clock.lap(Phase::OccupancyStatistic);
-                ChunkOut { rgb_sq, depth_abs, dist, d_density, d_color, prop, d_proposal, cells, seconds: ws.clock.seconds }
-            })
-            .collect();
+                })
+                .collect();
             outs.extend(group_outs);
         }
         grads.enc_levels = enc_levels;
@@ -1148,9 +1259,18 @@ impl<T: Real> Field<T> {
         let mut tasks: Vec<LevelTask<T>> = Vec::new();
         split_levels(&self.grid, &coords, &d_enc, &mut grads.table, &mut grads.touched, &mut tasks);
         if let Some(p) = &self.proposal {
-            split_levels(&p.grid, &p_coords, &p_d_enc, &mut grads.proposal_table, &mut grads.proposal_touched, &mut tasks);
+            split_levels(
+                &p.grid,
+                &p_coords,
+                &p_d_enc,
+                &mut grads.proposal_table,
+                &mut grads.proposal_touched,
+                &mut tasks,
+            );
         }
-        tasks.into_par_iter().for_each(|(grid, l, xs, d, stride, g, touched)| grid.backward_level_batch(l, xs, d, stride, g, touched));
+        tasks
+            .into_par_iter()
+            .for_each(|(grid, l, xs, d, stride, g, touched)| grid.backward_level_batch(l, xs, d, stride, g, touched));
         grads.d_enc = d_enc;
         grads.coords = coords;
         grads.p_d_enc = p_d_enc;
@@ -1164,7 +1284,10 @@ impl<T: Real> Field<T> {
         let distortion = dist / b as f64;
         let proposal = prop / (b * n) as f64;
         Ok(LossStats {
-            total: rgb_mse + loss.depth_weight * depth_l1 + loss.distortion_weight * distortion + loss.proposal_weight * proposal,
+            total: rgb_mse
+                + loss.depth_weight * depth_l1
+                + loss.distortion_weight * distortion
+                + loss.proposal_weight * proposal,
             rgb_mse,
             depth_l1,
             distortion,
@@ -1180,7 +1303,16 @@ impl<T: Real> Field<T> {
     /// writes `∂L/∂encoding` to `d_enc` and returns the loss's (unscaled)
     /// sum and the MLP gradient.
     #[allow(clippy::too_many_arguments)]
-    fn proposal_backward(&self, prop: &Proposal<T>, r: usize, n: usize, m: usize, scale: T, ws: &mut Work<T>, d_enc: &mut [T]) -> (f64, Vec<T>) {
+    fn proposal_backward(
+        &self,
+        prop: &Proposal<T>,
+        r: usize,
+        n: usize,
+        m: usize,
+        scale: T,
+        ws: &mut Work<T>,
+        d_enc: &mut [T],
+    ) -> (f64, Vec<T>) {
         ws.p_d_w.clear();
         ws.p_d_w.resize(r * m, T::ZERO);
         ws.p_d_sigma.resize(r * m, T::ZERO);
@@ -1197,7 +1329,13 @@ impl<T: Real> Field<T> {
                 &mut ws.p_d_w[sl.clone()],
             );
             value += v.to_f64();
-            weights_backward(&ws.p_sigma[sl.clone()], &ws.p_delta[sl.clone()], &ws.p_weights[sl.clone()], &ws.p_d_w[sl.clone()], &mut ws.p_d_sigma[sl]);
+            weights_backward(
+                &ws.p_sigma[sl.clone()],
+                &ws.p_delta[sl.clone()],
+                &ws.p_weights[sl.clone()],
+                &ws.p_d_w[sl.clone()],
+                &mut ws.p_d_sigma[sl],
+            );
         }
         let mut d_mlp = vec![T::ZERO; prop.mlp.params.len()];
         prop.backward(&mut ws.p_work, &ws.p_sigma[..r * m], &ws.p_d_sigma[..r * m], d_enc, &mut d_mlp);
@@ -1249,7 +1387,12 @@ mod tests {
         PassConfig {
             sampler: SamplerConfig { near: 0.2, far: 6.0, samples, spacing: Spacing::Disparity, ..Default::default() },
             // Heavier distortion weight than the paper so its gradient matters here.
-            loss: LossConfig { depth_weight: 0.5, distortion_weight: 0.1, proposal_weight: 1.0, background: [0.2, 0.5, 0.9] },
+            loss: LossConfig {
+                depth_weight: 0.5,
+                distortion_weight: 0.1,
+                proposal_weight: 1.0,
+                background: [0.2, 0.5, 0.9],
+            },
             chunk_rays,
         }
     }
@@ -1402,7 +1545,9 @@ mod tests {
         let sa = field.loss_and_grad(&rays, &pass(10, 1), Some((1, 2)), &mut a).unwrap();
         let sb = field.loss_and_grad(&rays, &pass(10, 64), Some((1, 2)), &mut b).unwrap();
         assert!((sa.total - sb.total).abs() < 1e-13);
-        for (x, y) in a.table.iter().zip(&b.table).chain(a.density.iter().zip(&b.density)).chain(a.color.iter().zip(&b.color)) {
+        for (x, y) in
+            a.table.iter().zip(&b.table).chain(a.density.iter().zip(&b.density)).chain(a.color.iter().zip(&b.color))
+        {
             assert!((x - y).abs() < 1e-12);
         }
     }
@@ -1417,7 +1562,9 @@ mod tests {
         // Loss from rendered colours equals the training pass's (no jitter).
         let mut g = FieldGrads::new(&field);
         let stats = field.loss_and_grad(&rays, &p, None, &mut g).unwrap();
-        let mse: f64 = out.iter().zip(&rays.rgb).map(|(o, c)| (0..3).map(|k| (o.rgb[k] - c[k]).powi(2)).sum::<f64>()).sum::<f64>() / 18.0;
+        let mse: f64 =
+            out.iter().zip(&rays.rgb).map(|(o, c)| (0..3).map(|k| (o.rgb[k] - c[k]).powi(2)).sum::<f64>()).sum::<f64>()
+                / 18.0;
         assert!((mse - stats.rgb_mse).abs() < 1e-14);
         // query() agrees with the networks inside render.
         let (sigma, rgb) = field.query(&[[0.3, -0.1, 1.2]], &[rays.dirs[0]]);
@@ -1463,7 +1610,12 @@ mod tests {
 
     /// The field's bins (`s`) and weights of a training forward, all rays
     /// in one chunk.
-    fn field_bins(field: &Field<f64>, rays: &Rays<f64>, pass: &PassConfig, jitter: Option<(u64, u64)>) -> (Vec<f64>, Vec<f64>) {
+    fn field_bins(
+        field: &Field<f64>,
+        rays: &Rays<f64>,
+        pass: &PassConfig,
+        jitter: Option<(u64, u64)>,
+    ) -> (Vec<f64>, Vec<f64>) {
         let mut ws = Work::default();
         field.forward_chunk(&rays.origins, &rays.dirs, &pass.sampler, jitter, 0, &mut ws);
         let n = pass.sampler.samples;
@@ -1471,14 +1623,27 @@ mod tests {
         let rgb = ws.col.output();
         for j in 0..rays.len() {
             let sl = j * n..(j + 1) * n;
-            render_forward(&ws.sigma[sl.clone()], &rgb[j * n * 3..(j + 1) * n * 3], &ws.t_mid[sl.clone()], &ws.delta[sl.clone()], [0.0; 3], &mut w[sl]);
+            render_forward(
+                &ws.sigma[sl.clone()],
+                &rgb[j * n * 3..(j + 1) * n * 3],
+                &ws.t_mid[sl.clone()],
+                &ws.delta[sl.clone()],
+                [0.0; 3],
+                &mut w[sl],
+            );
         }
         (ws.s_edges.clone(), w)
     }
 
     /// The weighted proposal loss with the field's bins and weights held at
     /// `fixed` (what its gradient is the gradient of).
-    fn frozen_proposal_loss(field: &Field<f64>, rays: &Rays<f64>, pass: &PassConfig, jitter: Option<(u64, u64)>, fixed: &(Vec<f64>, Vec<f64>)) -> f64 {
+    fn frozen_proposal_loss(
+        field: &Field<f64>,
+        rays: &Rays<f64>,
+        pass: &PassConfig,
+        jitter: Option<(u64, u64)>,
+        fixed: &(Vec<f64>, Vec<f64>),
+    ) -> f64 {
         let mut ws = Work::default();
         field.sample_chunk(&rays.origins, &rays.dirs, &pass.sampler, jitter, 0, None, &mut ws);
         let (n, m) = (pass.sampler.samples, pass.sampler.proposal_samples);
@@ -1519,7 +1684,11 @@ mod tests {
         assert!(stats.proposal > 0.0 && stats.rgb_mse > 0.0 && stats.distortion > 0.0);
         let fixed = field_bins(&field, &rays, &pass, jitter);
         let prop_loss = frozen_proposal_loss(&field, &rays, &pass, jitter, &fixed);
-        assert!((prop_loss - pass.loss.proposal_weight * stats.proposal).abs() < 1e-14, "{prop_loss} {}", stats.proposal);
+        assert!(
+            (prop_loss - pass.loss.proposal_weight * stats.proposal).abs() < 1e-14,
+            "{prop_loss} {}",
+            stats.proposal
+        );
         let mut worst = 0.0f64;
         let mut checked = 0;
         let mut large = 0;
@@ -1624,21 +1793,43 @@ mod tests {
         let sa = field.loss_and_grad(&rays, &proposal_pass(10, 14, 1), Some((1, 2)), &mut a).unwrap();
         let sb = field.loss_and_grad(&rays, &proposal_pass(10, 14, 64), Some((1, 2)), &mut b).unwrap();
         assert!((sa.total - sb.total).abs() < 1e-13 && sa.proposal > 0.0);
-        for (x, y) in a.proposal_table.iter().zip(&b.proposal_table).chain(a.proposal_mlp.iter().zip(&b.proposal_mlp)).chain(a.table.iter().zip(&b.table)) {
+        for (x, y) in a
+            .proposal_table
+            .iter()
+            .zip(&b.proposal_table)
+            .chain(a.proposal_mlp.iter().zip(&b.proposal_mlp))
+            .chain(a.table.iter().zip(&b.table))
+        {
             assert!((x - y).abs() < 1e-12);
         }
         let p = proposal_pass(10, 14, 4);
         let out = field.render(&rays.origins, &rays.dirs, &p.sampler, p.loss.background, 4);
         let mut g = FieldGrads::new(&field);
         let stats = field.loss_and_grad(&rays, &p, None, &mut g).unwrap();
-        let mse: f64 = out.iter().zip(&rays.rgb).map(|(o, c)| (0..3).map(|k| (o.rgb[k] - c[k]).powi(2)).sum::<f64>()).sum::<f64>() / 27.0;
+        let mse: f64 =
+            out.iter().zip(&rays.rgb).map(|(o, c)| (0..3).map(|k| (o.rgb[k] - c[k]).powi(2)).sum::<f64>()).sum::<f64>()
+                / 27.0;
         assert!((mse - stats.rgb_mse).abs() < 1e-14);
         // Sampled where the proposal puts weight: not the even bins.
         let plain = field.render(&rays.origins, &rays.dirs, &pass(10, 4).sampler, p.loss.background, 4);
         assert_ne!(out, plain);
-        let full = field.render_occupied(&rays.origins, &rays.dirs, &p.sampler, p.loss.background, 4, Some(&OccupancyGrid::full()));
+        let full = field.render_occupied(
+            &rays.origins,
+            &rays.dirs,
+            &p.sampler,
+            p.loss.background,
+            4,
+            Some(&OccupancyGrid::full()),
+        );
         assert_eq!(full.rays, out);
-        let empty = field.render_occupied(&rays.origins, &rays.dirs, &p.sampler, p.loss.background, 4, Some(&OccupancyGrid::empty()));
+        let empty = field.render_occupied(
+            &rays.origins,
+            &rays.dirs,
+            &p.sampler,
+            p.loss.background,
+            4,
+            Some(&OccupancyGrid::empty()),
+        );
         assert_eq!(empty.samples_evaluated, 0);
         assert!(empty.rays.iter().all(|o| o.acc == 0.0));
     }

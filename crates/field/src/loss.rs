@@ -107,7 +107,15 @@ pub const INTERLEVEL_EPS: f64 = 1e-7;
 /// The fine weights must not exceed the proposal's bound on them. Adds
 /// `scale · ∂/∂prop_w` to `d_prop_w` and returns the (unscaled) value;
 /// `scratch` holds `m + 1` values.
-pub fn interlevel<T: Real>(fine_s: &[T], fine_w: &[T], prop_s: &[T], prop_w: &[T], scale: T, scratch: &mut Vec<T>, d_prop_w: &mut [T]) -> T {
+pub fn interlevel<T: Real>(
+    fine_s: &[T],
+    fine_w: &[T],
+    prop_s: &[T],
+    prop_w: &[T],
+    scale: T,
+    scratch: &mut Vec<T>,
+    d_prop_w: &mut [T],
+) -> T {
     let n = fine_w.len();
     let m = prop_w.len();
     if m == 0 {
@@ -173,7 +181,8 @@ mod tests {
     #[test]
     fn distortion_value_and_gradient() {
         let n = 10;
-        let mut s: Vec<f64> = (0..=n).map(|i| i as f64 / n as f64 + 0.03 * uniform(1, Stream::Init, i as u64, 0, 0)).collect();
+        let mut s: Vec<f64> =
+            (0..=n).map(|i| i as f64 / n as f64 + 0.03 * uniform(1, Stream::Init, i as u64, 0, 0)).collect();
         s.sort_by(f64::total_cmp);
         let w: Vec<f64> = (0..n).map(|i| uniform(2, Stream::Init, i as u64, 0, 0) * 0.2).collect();
         let mut g = vec![0.0; n];
@@ -244,7 +253,9 @@ mod tests {
     fn interlevel_value_and_gradient() {
         let r = |a: u64, b: u64| uniform(21, Stream::Init, a, b, 0);
         let m = 12;
-        let mut ps: Vec<f64> = (0..=m).map(|i| i as f64 / m as f64 + if i > 0 && i < m { 0.03 * (r(0, i as u64) - 0.5) } else { 0.0 }).collect();
+        let mut ps: Vec<f64> = (0..=m)
+            .map(|i| i as f64 / m as f64 + if i > 0 && i < m { 0.03 * (r(0, i as u64) - 0.5) } else { 0.0 })
+            .collect();
         ps.sort_by(f64::total_cmp);
         let pw: Vec<f64> = (0..m).map(|i| 0.15 * r(1, i as u64)).collect();
         let n = 9;

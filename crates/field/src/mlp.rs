@@ -39,13 +39,29 @@ impl Linear {
                 wt[i * self.outputs + o] = w[o * self.inputs + i];
             }
         }
-        gemm(&x[..n * self.inputs], n, self.inputs, &wt, self.outputs, Some(&b[..self.outputs]), &mut y[..n * self.outputs]);
+        gemm(
+            &x[..n * self.inputs],
+            n,
+            self.inputs,
+            &wt,
+            self.outputs,
+            Some(&b[..self.outputs]),
+            &mut y[..n * self.outputs],
+        );
     }
 
     /// Backward of [`Linear::forward`]: adds `∂L/∂W = dyᵀ x` and
     /// `∂L/∂b = Σ_b dy` to `dparams` (same layout as the parameters) and, if
     /// asked, writes `dx = dy W`.
-    pub fn backward<T: Real>(&self, params: &[T], x: &[T], dy: &[T], dx: Option<&mut [T]>, dparams: &mut [T], n: usize) {
+    pub fn backward<T: Real>(
+        &self,
+        params: &[T],
+        x: &[T],
+        dy: &[T],
+        dx: Option<&mut [T]>,
+        dparams: &mut [T],
+        n: usize,
+    ) {
         let (ni, no) = (self.inputs, self.outputs);
         let (dw, db) = dparams.split_at_mut(ni * no);
         gemm_tn(&dy[..n * no], n, no, &x[..n * ni], ni, dw);
@@ -118,7 +134,16 @@ fn gemm_dispatch<T: Real>(x: &[T], n: usize, k: usize, a: &[T], m: usize, bias: 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn gemm_avx2<T: Real>(x: &[T], n: usize, k: usize, a: &[T], m: usize, bias: Option<&[T]>, y: &mut [T], ym: usize) {
+unsafe fn gemm_avx2<T: Real>(
+    x: &[T],
+    n: usize,
+    k: usize,
+    a: &[T],
+    m: usize,
+    bias: Option<&[T]>,
+    y: &mut [T],
+    ym: usize,
+) {
     gemm_impl::<T, true>(x, n, k, a, m, bias, y, ym)
 }
 
@@ -138,7 +163,16 @@ const OB: usize = 16;
 /// and stores nothing for it.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn gemm_impl<T: Real, const FMA: bool>(x: &[T], n: usize, k: usize, a: &[T], m: usize, bias: Option<&[T]>, y: &mut [T], ym: usize) {
+fn gemm_impl<T: Real, const FMA: bool>(
+    x: &[T],
+    n: usize,
+    k: usize,
+    a: &[T],
+    m: usize,
+    bias: Option<&[T]>,
+    y: &mut [T],
+    ym: usize,
+) {
     let panels = m / OB;
     let a = &a[..k * m];
     let mut b0 = 0;
@@ -362,7 +396,13 @@ pub struct MlpLayout {
 
 impl MlpLayout {
     /// `hidden_layers` hidden layers of width `hidden_width` (ReLU).
-    pub fn new(inputs: usize, hidden_width: usize, hidden_layers: usize, outputs: usize, output: Activation) -> MlpLayout {
+    pub fn new(
+        inputs: usize,
+        hidden_width: usize,
+        hidden_layers: usize,
+        outputs: usize,
+        output: Activation,
+    ) -> MlpLayout {
         let mut layers = Vec::with_capacity(hidden_layers + 1);
         let mut prev = inputs;
         for _ in 0..hidden_layers {
@@ -476,14 +516,27 @@ impl<T: Real> Mlp<T> {
     /// Backward: `d_out` is `∂L/∂output` (`n × outputs`, after the output
     /// activation). Adds the parameter gradient to `dparams` and, if given,
     /// writes `∂L/∂x` to `dx` (`n × inputs`).
-    pub fn backward(&self, x: &[T], n: usize, acts: &mut MlpActs<T>, d_out: &[T], dx: Option<&mut [T]>, dparams: &mut [T]) {
+    pub fn backward(
+        &self,
+        x: &[T],
+        n: usize,
+        acts: &mut MlpActs<T>,
+        d_out: &[T],
+        dx: Option<&mut [T]>,
+        dparams: &mut [T],
+    ) {
         let layers = &self.layout.layers;
         let last = layers.len() - 1;
         let mut g = std::mem::take(&mut acts.grad_a);
         let mut next = std::mem::take(&mut acts.grad_b);
         g.clear();
         let out_act = self.layout.output;
-        g.extend(d_out[..n * layers[last].outputs].iter().zip(&acts.outs[last]).map(|(&d, &y)| d * out_act.grad_from_output(y)));
+        g.extend(
+            d_out[..n * layers[last].outputs]
+                .iter()
+                .zip(&acts.outs[last])
+                .map(|(&d, &y)| d * out_act.grad_from_output(y)),
+        );
         let mut dx = dx;
         for k in (0..=last).rev() {
             let l = layers[k];
@@ -520,7 +573,9 @@ mod tests {
 
     #[test]
     fn kernel_matches_naive_and_both_paths_agree() {
-        for &(n, k, m) in &[(7usize, 5usize, 3usize), (8, 32, 64), (13, 31, 17), (4, 64, 16), (9, 31, 32), (5, 32, 3), (1, 16, 16)] {
+        for &(n, k, m) in
+            &[(7usize, 5usize, 3usize), (8, 32, 64), (13, 31, 17), (4, 64, 16), (9, 31, 32), (5, 32, 3), (1, 16, 16)]
+        {
             let x = rand_vec(n * k, 1);
             let a = rand_vec(k * m, 2);
             let bias = rand_vec(m, 3);
@@ -623,7 +678,17 @@ mod tests {
             eprintln!("no AVX2+FMA here: nothing to compare");
             return;
         }
-        for &(n, k, m) in &[(7usize, 5usize, 3usize), (8, 32, 64), (13, 31, 17), (4, 64, 16), (9, 31, 32), (5, 32, 3), (1, 16, 16), (25, 10, 1), (6, 16, 24)] {
+        for &(n, k, m) in &[
+            (7usize, 5usize, 3usize),
+            (8, 32, 64),
+            (13, 31, 17),
+            (4, 64, 16),
+            (9, 31, 32),
+            (5, 32, 3),
+            (1, 16, 16),
+            (25, 10, 1),
+            (6, 16, 24),
+        ] {
             let x: Vec<f32> = rand_vec(n * k, 1).iter().map(|&v| v as f32).collect();
             let a: Vec<f32> = rand_vec(k * m, 2).iter().map(|&v| v as f32).collect();
             let bias: Vec<f32> = rand_vec(m, 3).iter().map(|&v| v as f32).collect();
@@ -633,7 +698,11 @@ mod tests {
                 let (ap, bp, mp) = pad_columns(&a, k, m, b, OB);
                 let mut portable = vec![0f32; n * m];
                 gemm_impl::<f32, true>(&x, n, k, &ap, mp, bp.as_deref(), &mut portable, m);
-                assert_eq!(fast.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), portable.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "{n}x{k}x{m}");
+                assert_eq!(
+                    fast.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                    portable.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                    "{n}x{k}x{m}"
+                );
             }
         }
     }
@@ -646,7 +715,8 @@ mod tests {
             eprintln!("no AVX2+FMA here: nothing to compare");
             return;
         }
-        for &(n, no, ni) in &[(7usize, 3usize, 32usize), (33, 32, 31), (5, 16, 10), (9, 1, 16), (4, 7, 24), (11, 13, 5)] {
+        for &(n, no, ni) in &[(7usize, 3usize, 32usize), (33, 32, 31), (5, 16, 10), (9, 1, 16), (4, 7, 24), (11, 13, 5)]
+        {
             let dy: Vec<f32> = rand_vec(n * no, 4).iter().map(|&v| v as f32).collect();
             let x: Vec<f32> = rand_vec(n * ni, 5).iter().map(|&v| v as f32).collect();
             let start: Vec<f32> = rand_vec(no * ni, 6).iter().map(|&v| v as f32).collect();
@@ -666,7 +736,11 @@ mod tests {
                     *g += v;
                 }
             }
-            assert_eq!(fast.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), portable.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "{n}x{no}x{ni}");
+            assert_eq!(
+                fast.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                portable.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                "{n}x{no}x{ni}"
+            );
         }
     }
 }

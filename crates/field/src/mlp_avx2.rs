@@ -16,8 +16,24 @@ const SB: usize = 6;
 /// bias length) is a multiple of 8, `ym <= m` columns are stored.
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn gemm(x: &[f32], n: usize, k: usize, a: &[f32], m: usize, bias: Option<&[f32]>, y: &mut [f32], ym: usize) {
-    assert!(m.is_multiple_of(8) && ym <= m && x.len() >= n * k && a.len() >= k * m && y.len() >= n * ym && bias.is_none_or(|b| b.len() >= m));
+pub(crate) unsafe fn gemm(
+    x: &[f32],
+    n: usize,
+    k: usize,
+    a: &[f32],
+    m: usize,
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    ym: usize,
+) {
+    assert!(
+        m.is_multiple_of(8)
+            && ym <= m
+            && x.len() >= n * k
+            && a.len() >= k * m
+            && y.len() >= n * ym
+            && bias.is_none_or(|b| b.len() >= m)
+    );
     let (xp, ap, yp) = (x.as_ptr(), a.as_ptr(), y.as_mut_ptr());
     let mut b0 = 0;
     while b0 < n {
@@ -48,7 +64,10 @@ pub(crate) unsafe fn gemm(x: &[f32], n: usize, k: usize, a: &[f32], m: usize, bi
             let lanes = if wide { 16 } else { 8 };
             let w = (ym - o0).min(lanes);
             let bv = match bias {
-                Some(b) => [_mm256_loadu_ps(b.as_ptr().add(o0)), if wide { _mm256_loadu_ps(b.as_ptr().add(o0 + 8)) } else { _mm256_setzero_ps() }],
+                Some(b) => [
+                    _mm256_loadu_ps(b.as_ptr().add(o0)),
+                    if wide { _mm256_loadu_ps(b.as_ptr().add(o0 + 8)) } else { _mm256_setzero_ps() },
+                ],
                 None => [_mm256_setzero_ps(); 2],
             };
             for (s, a) in acc.iter().enumerate().take(sb) {
@@ -103,7 +122,11 @@ pub(crate) unsafe fn gemm_tn(dy: &[f32], n: usize, no: usize, x: &[f32], ni: usi
             let mut acc = [[_mm256_setzero_ps(); 2]; OB_TN];
             for b in 0..n {
                 let xr = xp.add(b * ni + i0);
-                let (x0, x1) = if full { (_mm256_loadu_ps(xr), _mm256_loadu_ps(xr.add(8))) } else { (_mm256_maskload_ps(xr, m0), _mm256_maskload_ps(xr.wrapping_add(8), m1)) };
+                let (x0, x1) = if full {
+                    (_mm256_loadu_ps(xr), _mm256_loadu_ps(xr.add(8)))
+                } else {
+                    (_mm256_maskload_ps(xr, m0), _mm256_maskload_ps(xr.wrapping_add(8), m1))
+                };
                 let dr = dyp.add(b * no);
                 for s in 0..OB_TN {
                     let d = _mm256_broadcast_ss(&*dr.add(oi[s]));

@@ -156,13 +156,19 @@ impl OccupancyGrid {
                     for i in 0..RES {
                         for c in 0..per_cell {
                             let (a, b, d) = (c % POINTS[0], (c / POINTS[0]) % POINTS[1], c / (POINTS[0] * POINTS[1]));
-                            let at = |cell: usize, sub: usize, n: usize| ((cell as f64 + (sub as f64 + 0.5) / n as f64) / RES as f64) as f32;
+                            let at = |cell: usize, sub: usize, n: usize| {
+                                ((cell as f64 + (sub as f64 + 0.5) / n as f64) / RES as f64) as f32
+                            };
                             coords.push([at(i, a, POINTS[0]), at(j, b, POINTS[1]), at(k, d, POINTS[2])]);
                         }
                     }
                 }
                 let sigma = field.density_at(&coords);
-                sigma.chunks_exact(per_cell).zip(coords.chunks_exact(per_cell)).map(|(s, c)| s.iter().zip(c).any(|(&v, p)| v >= threshold * p[2] * p[2])).collect()
+                sigma
+                    .chunks_exact(per_cell)
+                    .zip(coords.chunks_exact(per_cell))
+                    .map(|(s, c)| s.iter().zip(c).any(|(&v, p)| v >= threshold * p[2] * p[2]))
+                    .collect()
             })
             .collect();
         let mut g = OccupancyGrid::empty();

@@ -29,7 +29,12 @@ const CENTRE_OFFSET: f64 = 1e-9;
 
 /// Initialises `target`'s dense levels and MLPs from `source` (see the
 /// module notes). The two fields must have the same configuration.
-pub fn propagate(source: &Field<f32>, world_from_source: &Pose, target: &mut Field<f32>, world_from_target: &Pose) -> Result<(), FieldError> {
+pub fn propagate(
+    source: &Field<f32>,
+    world_from_source: &Pose,
+    target: &mut Field<f32>,
+    world_from_target: &Pose,
+) -> Result<(), FieldError> {
     if source.config != target.config {
         return Err(FieldError::InvalidConfig(format!(
             "propagate: source and target configurations differ ({:?} vs {:?})",
@@ -63,7 +68,13 @@ fn carry(source_from_target: &Pose, c: [f64; 3]) -> [f64; 3] {
 
 /// Fills every dense level of `target_table` (layout `target`) from the
 /// same level of `source_table` (layout `source`, the same shape).
-pub(crate) fn propagate_grid(source: &GridLayout, source_table: &[f32], source_from_target: &Pose, target: &GridLayout, target_table: &mut [f32]) {
+pub(crate) fn propagate_grid(
+    source: &GridLayout,
+    source_table: &[f32],
+    source_from_target: &Pose,
+    target: &GridLayout,
+    target_table: &mut [f32],
+) {
     let f = target.config.features;
     for (l, level) in target.levels.iter().enumerate() {
         if !level.dense || l >= source.levels.len() {
@@ -140,13 +151,17 @@ mod tests {
         let source = busy(1);
         let mut target = Field::<f32>::new(config(), 2).unwrap();
         let fresh = target.clone();
-        let anchor = Pose::new(DQuat::from_axis_angle(DVec3::new(0.2, 1.0, 0.1).normalize(), 0.7), DVec3::new(1.0, -2.0, 0.5));
+        let anchor =
+            Pose::new(DQuat::from_axis_angle(DVec3::new(0.2, 1.0, 0.1).normalize(), 0.7), DVec3::new(1.0, -2.0, 0.5));
         propagate(&source, &anchor, &mut target, &anchor).unwrap();
         assert_eq!(target.density, source.density);
         assert_eq!(target.color, source.color);
-        let (sp, tp, fp) = (source.proposal.as_ref().unwrap(), target.proposal.as_ref().unwrap(), fresh.proposal.as_ref().unwrap());
+        let (sp, tp, fp) =
+            (source.proposal.as_ref().unwrap(), target.proposal.as_ref().unwrap(), fresh.proposal.as_ref().unwrap());
         assert_eq!(tp.mlp, sp.mlp);
-        for (grid, s, t, fr) in [(&target.grid, &source.table, &target.table, &fresh.table), (&tp.grid, &sp.table, &tp.table, &fp.table)] {
+        for (grid, s, t, fr) in
+            [(&target.grid, &source.table, &target.table, &fresh.table), (&tp.grid, &sp.table, &tp.table, &fp.table)]
+        {
             let f = grid.config.features;
             let mut dense = 0;
             let mut worst = 0.0f32;
@@ -202,6 +217,9 @@ mod tests {
         let mut other = config();
         other.proposal = None;
         let mut t2 = Field::<f32>::new(other, 0).unwrap();
-        assert!(matches!(propagate(&source, &Pose::IDENTITY, &mut t2, &Pose::IDENTITY), Err(FieldError::InvalidConfig(_))));
+        assert!(matches!(
+            propagate(&source, &Pose::IDENTITY, &mut t2, &Pose::IDENTITY),
+            Err(FieldError::InvalidConfig(_))
+        ));
     }
 }

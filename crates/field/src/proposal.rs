@@ -126,7 +126,14 @@ impl<T: Real> Proposal<T> {
     /// Backward of [`Proposal::forward`] (the last one on `work`): from
     /// `∂L/∂σ`, adds the MLP gradient to `d_mlp` and writes `∂L/∂encoding`
     /// to `d_enc` (`s · L · F`).
-    pub(crate) fn backward(&self, work: &mut ProposalActs<T>, sigma: &[T], d_sigma: &[T], d_enc: &mut [T], d_mlp: &mut [T]) {
+    pub(crate) fn backward(
+        &self,
+        work: &mut ProposalActs<T>,
+        sigma: &[T],
+        d_sigma: &[T],
+        d_enc: &mut [T],
+        d_mlp: &mut [T],
+    ) {
         let s = sigma.len();
         work.d_raw.clear();
         // dσ/dh = exp(min(h - 1, 15)) = σ (trunc_exp's backward).

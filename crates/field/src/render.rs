@@ -28,7 +28,14 @@ pub struct RayOutput<T> {
 /// Forward: fills `weights` (one per sample) and returns colour, depth and
 /// accumulation. `rgb` holds 3 values per sample.
 #[inline]
-pub fn render_forward<T: Real>(sigma: &[T], rgb: &[T], t: &[T], delta: &[T], background: [T; 3], weights: &mut [T]) -> RayOutput<T> {
+pub fn render_forward<T: Real>(
+    sigma: &[T],
+    rgb: &[T],
+    t: &[T],
+    delta: &[T],
+    background: [T; 3],
+    weights: &mut [T],
+) -> RayOutput<T> {
     let n = sigma.len();
     let mut cum = T::ZERO;
     let mut c = [T::ZERO; 3];
@@ -168,7 +175,9 @@ mod tests {
         let loss = |s: &[f64], c: &[f64]| {
             let mut w = vec![0.0; n];
             let o = render_forward(s, c, &t, &delta, bg, &mut w);
-            (0..3).map(|k| grad.rgb[k] * o.rgb[k]).sum::<f64>() + grad.depth * o.depth + w.iter().zip(&gw).map(|(a, b)| a * b).sum::<f64>()
+            (0..3).map(|k| grad.rgb[k] * o.rgb[k]).sum::<f64>()
+                + grad.depth * o.depth
+                + w.iter().zip(&gw).map(|(a, b)| a * b).sum::<f64>()
         };
         let mut w = vec![0.0; n];
         render_forward(&sigma0, &rgb0, &t, &delta, bg, &mut w);
@@ -221,7 +230,18 @@ mod tests {
         weights_backward(&sigma, &delta, &wa, &gw, &mut ds);
         let mut ds_full = vec![0.0; n];
         let mut dc = vec![0.0; 3 * n];
-        render_backward(&sigma, &rgb, &t, &delta, [0.0; 3], &wa, RayGrad { rgb: [0.0; 3], depth: 0.0 }, Some(&gw), &mut ds_full, &mut dc);
+        render_backward(
+            &sigma,
+            &rgb,
+            &t,
+            &delta,
+            [0.0; 3],
+            &wa,
+            RayGrad { rgb: [0.0; 3], depth: 0.0 },
+            Some(&gw),
+            &mut ds_full,
+            &mut dc,
+        );
         let mut worst = 0.0f64;
         for i in 0..n {
             assert!((ds[i] - ds_full[i]).abs() < 1e-15);

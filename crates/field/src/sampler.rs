@@ -68,7 +68,14 @@ pub struct SamplerConfig {
 
 impl Default for SamplerConfig {
     fn default() -> Self {
-        SamplerConfig { near: 0.05, far: 1e3, samples: 48, spacing: Spacing::Disparity, proposal_samples: 64, histogram_padding: 0.01 }
+        SamplerConfig {
+            near: 0.05,
+            far: 1e3,
+            samples: 48,
+            spacing: Spacing::Disparity,
+            proposal_samples: 64,
+            histogram_padding: 0.01,
+        }
     }
 }
 
@@ -139,7 +146,14 @@ impl SamplerConfig {
 /// `s_edges` (`m + 1`, ascending) and weights `weights` (`m`), writes
 /// `out.len()` ascending edges. `jitter`: `Some((seed, iteration, ray))`
 /// for stratified draws, `None` for the midpoints of the strata.
-pub fn pdf_edges<T: Real>(s_edges: &[T], weights: &[T], padding: T, jitter: Option<(u64, u64, u64)>, cdf: &mut Vec<T>, out: &mut [T]) {
+pub fn pdf_edges<T: Real>(
+    s_edges: &[T],
+    weights: &[T],
+    padding: T,
+    jitter: Option<(u64, u64, u64)>,
+    cdf: &mut Vec<T>,
+    out: &mut [T],
+) {
     let m = weights.len();
     let k_out = out.len();
     if m == 0 || k_out == 0 {

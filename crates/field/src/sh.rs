@@ -41,6 +41,7 @@ mod tests {
     /// The 16 functions are orthonormal on the sphere (checked by a
     /// Fibonacci-lattice quadrature).
     #[test]
+    #[allow(clippy::needless_range_loop)] // a Gram matrix reads best by index
     fn orthonormal() {
         let n = 20_000;
         let mut gram = [[0.0f64; SH_DIM]; SH_DIM];

@@ -55,7 +55,13 @@ fn grid_words(g: &GridConfig) -> [u32; 5] {
 }
 
 fn grid_from(w: &[u32]) -> GridConfig {
-    GridConfig { levels: w[0] as usize, features: w[1] as usize, log2_table: w[2], base_resolution: w[3], top_resolution: w[4] }
+    GridConfig {
+        levels: w[0] as usize,
+        features: w[1] as usize,
+        log2_table: w[2],
+        base_resolution: w[3],
+        top_resolution: w[4],
+    }
 }
 
 impl Field<f32> {
@@ -71,7 +77,13 @@ impl Field<f32> {
         let c = &self.config;
         let mut words = vec![FORMAT_VERSION];
         words.extend(grid_words(&c.grid));
-        words.extend([c.density_width as u32, c.density_layers as u32, c.geo_features as u32, c.color_width as u32, c.color_layers as u32]);
+        words.extend([
+            c.density_width as u32,
+            c.density_layers as u32,
+            c.geo_features as u32,
+            c.color_width as u32,
+            c.color_layers as u32,
+        ]);
         match &c.proposal {
             Some(p) => {
                 words.push(1);
@@ -113,10 +125,18 @@ impl Field<f32> {
         let header = match version {
             1 => HEADER_BYTES_V1,
             FORMAT_VERSION => HEADER_BYTES,
-            _ => return err(format!("unknown format version {version}, this build reads versions 1 and {FORMAT_VERSION}")),
+            _ => {
+                return err(format!(
+                    "unknown format version {version}, this build reads versions 1 and {FORMAT_VERSION}"
+                ))
+            }
         };
         if bytes.len() < header + TRAILER_BYTES {
-            return err(format!("truncated: {} bytes, shorter than the {}-byte header and checksum", bytes.len(), header + TRAILER_BYTES));
+            return err(format!(
+                "truncated: {} bytes, shorter than the {}-byte header and checksum",
+                bytes.len(),
+                header + TRAILER_BYTES
+            ));
         }
         let w: Vec<u32> = (2..header / 4).map(|i| u32_at(bytes, i)).collect();
         let (proposal, count_words) = if version == 1 {
@@ -142,12 +162,15 @@ impl Field<f32> {
         config.validate().map_err(|e| FieldError::Snapshot(format!("bad configuration in header: {e}")))?;
         let counts: Vec<u64> = count_words.chunks_exact(2).map(|c| c[0] as u64 | (c[1] as u64) << 32).collect();
         // Sizes the configuration implies (cheap: no allocation of parameters).
-        let grid = GridLayout::new(&config.grid).map_err(|e| FieldError::Snapshot(format!("bad grid in header: {e}")))?;
-        let mut expected = vec![grid.param_count(), config.density_layout().param_count(), config.color_layout().param_count()];
+        let grid =
+            GridLayout::new(&config.grid).map_err(|e| FieldError::Snapshot(format!("bad grid in header: {e}")))?;
+        let mut expected =
+            vec![grid.param_count(), config.density_layout().param_count(), config.color_layout().param_count()];
         if version != 1 {
             match &config.proposal {
                 Some(p) => {
-                    let pg = GridLayout::new(&p.grid).map_err(|e| FieldError::Snapshot(format!("bad proposal grid in header: {e}")))?;
+                    let pg = GridLayout::new(&p.grid)
+                        .map_err(|e| FieldError::Snapshot(format!("bad proposal grid in header: {e}")))?;
                     expected.extend([pg.param_count(), p.layout().param_count()]);
                 }
                 None => expected.extend([0, 0]),
@@ -162,22 +185,35 @@ impl Field<f32> {
             return err(format!("truncated: {} bytes, the header implies {want}", bytes.len()));
         }
         if bytes.len() > want {
-            return err(format!("size mismatch: {} bytes, the header implies {want} ({} trailing)", bytes.len(), bytes.len() - want));
+            return err(format!(
+                "size mismatch: {} bytes, the header implies {want} ({} trailing)",
+                bytes.len(),
+                bytes.len() - want
+            ));
         }
         let body = &bytes[..want - TRAILER_BYTES];
         let stored = u32_at(bytes, (want - TRAILER_BYTES) / 4);
         let crc = crc32fast::hash(body);
         if crc != stored {
-            return err(format!("checksum mismatch: stored CRC-32 {stored:#010x}, computed {crc:#010x} (corrupted data)"));
+            return err(format!(
+                "checksum mismatch: stored CRC-32 {stored:#010x}, computed {crc:#010x} (corrupted data)"
+            ));
         }
-        let mut field = Field::<f32>::new(config, 0).map_err(|e| FieldError::Snapshot(format!("bad configuration: {e}")))?;
+        let mut field =
+            Field::<f32>::new(config, 0).map_err(|e| FieldError::Snapshot(format!("bad configuration: {e}")))?;
         let mut vals = body[header..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]));
         let Field { table, density, color, proposal, .. } = &mut field;
         let (pt, pm): (&mut [f32], &mut [f32]) = match proposal {
             Some(p) => (&mut p.table, &mut p.mlp.params),
             None => (&mut [], &mut []),
         };
-        for p in table.iter_mut().chain(density.params.iter_mut()).chain(color.params.iter_mut()).chain(pt.iter_mut()).chain(pm.iter_mut()) {
+        for p in table
+            .iter_mut()
+            .chain(density.params.iter_mut())
+            .chain(color.params.iter_mut())
+            .chain(pt.iter_mut())
+            .chain(pm.iter_mut())
+        {
             match vals.next() {
                 Some(v) => *p = v,
                 None => return err("truncated parameters".into()),
@@ -286,7 +322,14 @@ mod tests {
         assert_eq!(g, f);
         assert_eq!(g.to_bytes(), bytes);
         let pass = PassConfig {
-            sampler: SamplerConfig { near: 0.2, far: 6.0, samples: 16, spacing: Spacing::Disparity, proposal_samples: 24, ..Default::default() },
+            sampler: SamplerConfig {
+                near: 0.2,
+                far: 6.0,
+                samples: 16,
+                spacing: Spacing::Disparity,
+                proposal_samples: 24,
+                ..Default::default()
+            },
             loss: LossConfig::default(),
             chunk_rays: 4,
         };
@@ -302,7 +345,11 @@ mod tests {
             })
             .collect();
         let bits = |f: &Field<f32>| -> Vec<u32> {
-            f.render(&origins, &dirs, &pass.sampler, [0.0; 3], 4).iter().flat_map(|o| o.rgb.into_iter().chain([o.depth, o.acc])).map(f32::to_bits).collect()
+            f.render(&origins, &dirs, &pass.sampler, [0.0; 3], 4)
+                .iter()
+                .flat_map(|o| o.rgb.into_iter().chain([o.depth, o.acc]))
+                .map(f32::to_bits)
+                .collect()
         };
         assert_eq!(bits(&f), bits(&g));
     }
@@ -375,8 +422,15 @@ mod tests {
     fn profile_sizes() {
         for (name, cfg) in [("cpu", TrainConfig::cpu()), ("paper", TrainConfig::paper())] {
             let grid = GridLayout::new(&cfg.field.grid).unwrap();
-            let prop = cfg.field.proposal.as_ref().map_or(0, |p| GridLayout::new(&p.grid).unwrap().param_count() + p.layout().param_count());
-            let n = grid.param_count() + cfg.field.density_layout().param_count() + cfg.field.color_layout().param_count() + prop;
+            let prop = cfg
+                .field
+                .proposal
+                .as_ref()
+                .map_or(0, |p| GridLayout::new(&p.grid).unwrap().param_count() + p.layout().param_count());
+            let n = grid.param_count()
+                + cfg.field.density_layout().param_count()
+                + cfg.field.color_layout().param_count()
+                + prop;
             let bytes = HEADER_BYTES + 4 * n + TRAILER_BYTES;
             eprintln!("snapshot {name}: {n} parameters, {bytes} bytes ({:.2} MiB)", bytes as f64 / (1 << 20) as f64);
             assert!(bytes > 4 * n);

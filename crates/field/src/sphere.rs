@@ -107,6 +107,7 @@ mod tests {
     }
 
     #[test]
+    #[allow(clippy::needless_range_loop)] // a Jacobian reads best by index
     fn jacobian_matches_finite_differences() {
         let mut worst = 0.0f64;
         for &p in &[[0.3, -0.2, 1.7], [-4.0, 0.5, -0.1], [1.0, 3.0, 2.0], [-0.5, -0.1, -0.3]] {

@@ -71,7 +71,8 @@ impl TrainConfig {
     /// (29.6), and the same profile without the proposal network (27.8).
     pub fn cpu() -> TrainConfig {
         let mut c = TrainConfig::paper();
-        c.field.grid = GridConfig { levels: 16, features: 2, log2_table: 15, base_resolution: 16, top_resolution: 1024 };
+        c.field.grid =
+            GridConfig { levels: 16, features: 2, log2_table: 15, base_resolution: 16, top_resolution: 1024 };
         c.field.density_width = 32;
         c.field.color_width = 32;
         c.rays_per_batch = 4096;
@@ -112,7 +113,12 @@ pub struct TrainView {
 
 impl TrainView {
     /// From 8-bit RGB.
-    pub fn from_rgb8(camera: Camera, world_from_camera: Pose, rgb: &[u8], depth: &[f32]) -> Result<TrainView, FieldError> {
+    pub fn from_rgb8(
+        camera: Camera,
+        world_from_camera: Pose,
+        rgb: &[u8],
+        depth: &[f32],
+    ) -> Result<TrainView, FieldError> {
         let n = camera.width as usize * camera.height as usize;
         if rgb.len() != 3 * n || !(depth.is_empty() || depth.len() == n) {
             return Err(FieldError::InvalidInput(format!(
@@ -123,7 +129,12 @@ impl TrainView {
                 depth.len()
             )));
         }
-        Ok(TrainView { camera, world_from_camera, rgb: rgb.iter().map(|&v| v as f32 / 255.0).collect(), depth: depth.to_vec() })
+        Ok(TrainView {
+            camera,
+            world_from_camera,
+            rgb: rgb.iter().map(|&v| v as f32 / 255.0).collect(),
+            depth: depth.to_vec(),
+        })
     }
 }
 
@@ -185,14 +196,27 @@ impl Trainer<CpuBackend> {
         let rays = self.sample_rays(self.iteration);
         times.add(Phase::Rays, t.elapsed().as_secs_f64());
         let jitter = Some((self.config.seed, self.iteration));
-        let stats = self.backend.train_step_timed(&mut self.field, &mut self.adam, &rays, &self.config.pass, jitter, Some(&mut self.occupancy), times)?;
+        let stats = self.backend.train_step_timed(
+            &mut self.field,
+            &mut self.adam,
+            &rays,
+            &self.config.pass,
+            jitter,
+            Some(&mut self.occupancy),
+            times,
+        )?;
         self.iteration += 1;
         Ok(stats)
     }
 }
 
 impl<B: Backend> Trainer<B> {
-    pub fn with_backend(config: TrainConfig, world_from_anchor: Pose, views: Vec<TrainView>, backend: B) -> Result<Trainer<B>, FieldError> {
+    pub fn with_backend(
+        config: TrainConfig,
+        world_from_anchor: Pose,
+        views: Vec<TrainView>,
+        backend: B,
+    ) -> Result<Trainer<B>, FieldError> {
         config.validate()?;
         if views.is_empty() {
             return Err(FieldError::InvalidInput("no training views".into()));
@@ -202,7 +226,17 @@ impl<B: Backend> Trainer<B> {
         let anchor_inv = world_from_anchor.inverse();
         let anchor_from_views = views.iter().map(|v| anchor_inv.compose(&v.world_from_camera)).collect();
         let occupancy = OccupancyTracker::new(config.occupancy.clone());
-        Ok(Trainer { config, field, adam, world_from_anchor, views, anchor_from_views, backend, occupancy, iteration: 0 })
+        Ok(Trainer {
+            config,
+            field,
+            adam,
+            world_from_anchor,
+            views,
+            anchor_from_views,
+            backend,
+            occupancy,
+            iteration: 0,
+        })
     }
 
     pub fn backend(&self) -> &B {
@@ -249,7 +283,14 @@ impl<B: Backend> Trainer<B> {
     pub fn step(&mut self) -> Result<LossStats, FieldError> {
         let rays = self.sample_rays(self.iteration);
         let jitter = Some((self.config.seed, self.iteration));
-        let stats = self.backend.train_step(&mut self.field, &mut self.adam, &rays, &self.config.pass, jitter, Some(&mut self.occupancy))?;
+        let stats = self.backend.train_step(
+            &mut self.field,
+            &mut self.adam,
+            &rays,
+            &self.config.pass,
+            jitter,
+            Some(&mut self.occupancy),
+        )?;
         self.iteration += 1;
         Ok(stats)
     }
@@ -257,7 +298,15 @@ impl<B: Backend> Trainer<B> {
     /// Renders the field from a camera at `world_from_camera`, skipping the
     /// cells its occupancy grid marks empty.
     pub fn render_view(&self, camera: &Camera, world_from_camera: &Pose) -> RenderedView {
-        render_view_with(&self.backend, &self.field, Some(self.occupancy.grid()), &self.world_from_anchor, &self.config.pass, camera, world_from_camera)
+        render_view_with(
+            &self.backend,
+            &self.field,
+            Some(self.occupancy.grid()),
+            &self.world_from_anchor,
+            &self.config.pass,
+            camera,
+            world_from_camera,
+        )
     }
 }
 

@@ -65,7 +65,10 @@ fn moving_anchor_and_views_together_changes_only_rounding() {
     let gen = generator();
     let identity = Pose::IDENTITY;
     // 30 degrees about a tilted axis, then 2 m.
-    let g = Pose::new(DQuat::from_axis_angle(DVec3::new(0.3, 1.0, -0.2).normalize(), 30f64.to_radians()), DVec3::new(2.0, -0.5, 1.2).normalize() * 2.0);
+    let g = Pose::new(
+        DQuat::from_axis_angle(DVec3::new(0.3, 1.0, -0.2).normalize(), 30f64.to_radians()),
+        DVec3::new(2.0, -0.5, 1.2).normalize() * 2.0,
+    );
     let (rgb_a, depth_a) = train_and_render(&gen, &identity);
     let (rgb_b, depth_b) = train_and_render(&gen, &g);
     let max_rgb = rgb_a.iter().zip(&rgb_b).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);

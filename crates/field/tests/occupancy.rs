@@ -44,7 +44,9 @@ fn skipping_empty_cells_keeps_the_image() {
     let trained = trainer.occupancy().clone();
     let own = pool.install(|| trainer.render_view(&cam, &test.pose));
     let p_own = psnr(&own.rgb, &full.rgb);
-    let ddepth = |r: &newton_field::RenderedView| r.depth.iter().zip(&full.depth).map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / r.depth.len() as f64;
+    let ddepth = |r: &newton_field::RenderedView| {
+        r.depth.iter().zip(&full.depth).map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / r.depth.len() as f64
+    };
     let (d_snap, d_own) = (ddepth(&snap), ddepth(&own));
     let f_own = own.samples_evaluated as f64 / own.samples_total as f64;
     eprintln!(
@@ -67,4 +69,3 @@ fn skipping_empty_cells_keeps_the_image() {
     let again = pool.install(|| render_view(field, Some(&back), &anchor, pass, &cam, &test.pose));
     assert_eq!(again, own);
 }
-

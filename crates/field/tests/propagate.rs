@@ -29,7 +29,10 @@ fn propagated_field_renders_like_its_source() {
     });
     let source = &trainer.field;
     // The new anchor: 0.3 m to the side and a little forward, turned 10°.
-    let offset = Pose::new(DQuat::from_axis_angle(DVec3::new(0.1, 1.0, 0.2).normalize(), 10f64.to_radians()), DVec3::new(0.25, 0.05, 0.15));
+    let offset = Pose::new(
+        DQuat::from_axis_angle(DVec3::new(0.1, 1.0, 0.2).normalize(), 10f64.to_radians()),
+        DVec3::new(0.25, 0.05, 0.15),
+    );
     assert!((offset.translation.length() - 0.3).abs() < 0.01);
     let world_from_target = world_from_source.compose(&offset);
     let fresh = Field::<f32>::new(trainer.config.field.clone(), 17).unwrap();
@@ -47,13 +50,15 @@ fn propagated_field_renders_like_its_source() {
     let pass = &trainer.config.pass;
     let frame = gen.render(FRAMES / 2).unwrap();
     let truth: Vec<f32> = frame.rgb.iter().map(|&v| v as f32 / 255.0).collect();
-    let render = |field: &Field<f32>, anchor: &Pose| pool.install(|| render_view(field, None, anchor, pass, &cam, &frame.pose));
+    let render =
+        |field: &Field<f32>, anchor: &Pose| pool.install(|| render_view(field, None, anchor, pass, &cam, &frame.pose));
     let src = render(source, &world_from_source);
     let coarse_src = render(&coarse, &world_from_source);
     let prop = render(&target, &world_from_target);
     let new = render(&fresh, &world_from_target);
     let depth_l1 = |r: &newton_field::RenderedView| {
-        let v: Vec<f64> = r.depth.iter().zip(&frame.depth).filter(|(_, &d)| d > 0.0).map(|(a, b)| (a - b).abs() as f64).collect();
+        let v: Vec<f64> =
+            r.depth.iter().zip(&frame.depth).filter(|(_, &d)| d > 0.0).map(|(a, b)| (a - b).abs() as f64).collect();
         v.iter().sum::<f64>() / v.len() as f64
     };
     let (p_prop, p_new) = (psnr(&prop.rgb, &src.rgb), psnr(&new.rgb, &src.rgb));

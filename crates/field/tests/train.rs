@@ -16,7 +16,8 @@ const HELD_OUT: usize = 4;
 fn learns_the_room_and_renders_a_held_out_view() {
     let gen = room(FRAMES);
     let iters = 600;
-    let mut trainer = Trainer::new(config(iters), gen.pose(0).unwrap(), common::views(&gen, FRAMES, Some(HELD_OUT))).unwrap();
+    let mut trainer =
+        Trainer::new(config(iters), gen.pose(0).unwrap(), common::views(&gen, FRAMES, Some(HELD_OUT))).unwrap();
     let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
     let t0 = std::time::Instant::now();
     let mut losses = Vec::new();
@@ -36,7 +37,8 @@ fn learns_the_room_and_renders_a_held_out_view() {
     let truth: Vec<f32> = test.rgb.iter().map(|&v| v as f32 / 255.0).collect();
     let r = pool.install(|| trainer.render_view(&gen.camera(), &test.pose));
     let p = psnr(&r.rgb, &truth);
-    let valid: Vec<(f32, f32)> = r.depth.iter().zip(&test.depth).filter(|(_, &d)| d > 0.0).map(|(&a, &b)| (a, b)).collect();
+    let valid: Vec<(f32, f32)> =
+        r.depth.iter().zip(&test.depth).filter(|(_, &d)| d > 0.0).map(|(&a, &b)| (a, b)).collect();
     let depth_l1 = valid.iter().map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / valid.len() as f64;
     let curve: Vec<String> = (0..losses.len()).step_by(50).map(|i| format!("{i}:{:.4}", losses[i])).collect();
     eprintln!(
@@ -64,7 +66,8 @@ fn fit(gen: &Generator, cfg: TrainConfig, iters: u64) -> (f64, f64, f64) {
     let test = gen.render(HELD_OUT).unwrap();
     let truth: Vec<f32> = test.rgb.iter().map(|&v| v as f32 / 255.0).collect();
     let r = pool.install(|| trainer.render_view(&gen.camera(), &test.pose));
-    let valid: Vec<f64> = r.depth.iter().zip(&test.depth).filter(|(_, &d)| d > 0.0).map(|(&a, &b)| (a - b).abs() as f64).collect();
+    let valid: Vec<f64> =
+        r.depth.iter().zip(&test.depth).filter(|(_, &d)| d > 0.0).map(|(&a, &b)| (a - b).abs() as f64).collect();
     (psnr(&r.rgb, &truth), valid.iter().sum::<f64>() / valid.len() as f64, secs)
 }
 
@@ -105,7 +108,8 @@ fn parameters_do_not_depend_on_the_thread_count() {
                 }
             });
             let f = &trainer.field;
-            let mut bits: Vec<u32> = f.table.iter().chain(&f.density.params).chain(&f.color.params).map(|v| v.to_bits()).collect();
+            let mut bits: Vec<u32> =
+                f.table.iter().chain(&f.density.params).chain(&f.color.params).map(|v| v.to_bits()).collect();
             if let Some(p) = &f.proposal {
                 bits.extend(p.table.iter().chain(&p.mlp.params).map(|v| v.to_bits()));
             }

@@ -71,7 +71,10 @@ impl Pose {
 
     /// `self * other`: (a_from_b) * (b_from_c) = a_from_c.
     pub fn compose(&self, other: &Pose) -> Pose {
-        Pose { rotation: (self.rotation * other.rotation).normalize(), translation: self.rotation * other.translation + self.translation }
+        Pose {
+            rotation: (self.rotation * other.rotation).normalize(),
+            translation: self.rotation * other.translation + self.translation,
+        }
     }
 
     pub fn transform_point(&self, p: DVec3) -> DVec3 {
@@ -127,12 +130,26 @@ impl Camera {
     pub fn scaled(&self, width: u32, height: u32) -> Camera {
         let sx = width as f64 / self.width as f64;
         let sy = height as f64 / self.height as f64;
-        Camera { width, height, fx: self.fx * sx, fy: self.fy * sy, cx: (self.cx + 0.5) * sx - 0.5, cy: (self.cy + 0.5) * sy - 0.5 }
+        Camera {
+            width,
+            height,
+            fx: self.fx * sx,
+            fy: self.fy * sy,
+            cx: (self.cx + 0.5) * sx - 0.5,
+            cy: (self.cy + 0.5) * sy - 0.5,
+        }
     }
 
     /// Intrinsics after cropping `px` pixels from every edge.
     pub fn cropped(&self, px: u32) -> Camera {
-        Camera { width: self.width - 2 * px, height: self.height - 2 * px, fx: self.fx, fy: self.fy, cx: self.cx - px as f64, cy: self.cy - px as f64 }
+        Camera {
+            width: self.width - 2 * px,
+            height: self.height - 2 * px,
+            fx: self.fx,
+            fy: self.fy,
+            cx: self.cx - px as f64,
+            cy: self.cy - px as f64,
+        }
     }
 }
 

@@ -111,7 +111,8 @@ impl Trajectory {
 /// timestamp and a file without poses are errors naming the file and line.
 /// Lines out of time order are sorted, as TUM does.
 pub fn read_tum(path: &Path) -> Result<Trajectory, TrajectoryError> {
-    let text = std::fs::read_to_string(path).map_err(|source| TrajectoryError::Read { path: path.to_path_buf(), source })?;
+    let text =
+        std::fs::read_to_string(path).map_err(|source| TrajectoryError::Read { path: path.to_path_buf(), source })?;
     let parse_err = |line: usize, message: String| TrajectoryError::Parse { path: path.to_path_buf(), line, message };
     const FIELDS: [&str; 8] = ["timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw"];
     let mut rows: Vec<(f64, Pose, usize)> = Vec::new();
@@ -123,7 +124,10 @@ pub fn read_tum(path: &Path) -> Result<Trajectory, TrajectoryError> {
         }
         let fields: Vec<&str> = line.split(|c: char| c.is_whitespace() || c == ',').filter(|s| !s.is_empty()).collect();
         if fields.len() != 8 {
-            return Err(parse_err(line_no, format!("expected 8 values `timestamp tx ty tz qx qy qz qw`, found {}", fields.len())));
+            return Err(parse_err(
+                line_no,
+                format!("expected 8 values `timestamp tx ty tz qx qy qz qw`, found {}", fields.len()),
+            ));
         }
         let mut v = [0.0f64; 8];
         for (k, f) in fields.iter().enumerate() {
@@ -133,7 +137,8 @@ pub fn read_tum(path: &Path) -> Result<Trajectory, TrajectoryError> {
             }
             v[k] = x;
         }
-        let pose = Pose::from_tum([v[1], v[2], v[3], v[4], v[5], v[6], v[7]]).ok_or_else(|| parse_err(line_no, "the quaternion is zero or degenerate".into()))?;
+        let pose = Pose::from_tum([v[1], v[2], v[3], v[4], v[5], v[6], v[7]])
+            .ok_or_else(|| parse_err(line_no, "the quaternion is zero or degenerate".into()))?;
         rows.push((v[0], pose, line_no));
     }
     if rows.is_empty() {
@@ -185,7 +190,9 @@ pub fn associate(a: &Trajectory, b: &Trajectory, max_dt: f64, offset: f64) -> Ve
             }
         }
     }
-    candidates.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.total_cmp(&y.1)).then(x.2.total_cmp(&y.2)).then(x.3.cmp(&y.3)).then(x.4.cmp(&y.4)));
+    candidates.sort_by(|x, y| {
+        x.0.total_cmp(&y.0).then(x.1.total_cmp(&y.1)).then(x.2.total_cmp(&y.2)).then(x.3.cmp(&y.3)).then(x.4.cmp(&y.4))
+    });
     let mut used_a = vec![false; a.len()];
     let mut used_b = vec![false; b.len()];
     let mut matches = Vec::new();
@@ -279,7 +286,16 @@ pub fn ate(gt: &Trajectory, est: &Trajectory, max_dt: f64) -> Result<AteResult, 
     let alignment = horn_align(&g, &e)?;
     let errors: Vec<f64> = g.iter().zip(&e).map(|(g, e)| (*g - alignment.transform_point(*e)).length()).collect();
     let s = Stats::of(&errors);
-    Ok(AteResult { rmse: s.rmse, mean: s.mean, median: s.median, std: s.std, min: s.min, max: s.max, pairs: pairs.len(), alignment })
+    Ok(AteResult {
+        rmse: s.rmse,
+        mean: s.mean,
+        median: s.median,
+        std: s.std,
+        min: s.min,
+        max: s.max,
+        pairs: pairs.len(),
+        alignment,
+    })
 }
 
 /// Relative pose error RMSEs.
@@ -418,8 +434,15 @@ mod tests {
 
     #[test]
     fn horn_fixes_reflections_and_recovers_rotation() {
-        let pts = [DVec3::new(1.0, 0.0, 0.0), DVec3::new(0.0, 2.0, 0.0), DVec3::new(0.0, 0.0, 3.0), DVec3::new(1.0, 1.0, 1.0), DVec3::ZERO];
-        let truth = Pose::new(DQuat::from_axis_angle(DVec3::new(1.0, 2.0, -1.0).normalize(), 2.9), DVec3::new(0.5, -1.0, 2.0));
+        let pts = [
+            DVec3::new(1.0, 0.0, 0.0),
+            DVec3::new(0.0, 2.0, 0.0),
+            DVec3::new(0.0, 0.0, 3.0),
+            DVec3::new(1.0, 1.0, 1.0),
+            DVec3::ZERO,
+        ];
+        let truth =
+            Pose::new(DQuat::from_axis_angle(DVec3::new(1.0, 2.0, -1.0).normalize(), 2.9), DVec3::new(0.5, -1.0, 2.0));
         let gt: Vec<DVec3> = pts.iter().map(|p| truth.transform_point(*p)).collect();
         let found = horn_align(&gt, &pts).unwrap();
         assert!(truth.distance_to(&found).0 < 1e-12 && truth.distance_to(&found).1 < 1e-7);
@@ -438,7 +461,11 @@ mod tests {
         let mirrored: Vec<DVec3> = pts.iter().map(|p| DVec3::new(-p.x, p.y, p.z)).collect();
         let (r, t) = horn_matrix(&pts, &mirrored).unwrap();
         assert!((r.determinant() - 1.0).abs() < 1e-12);
-        let residual: f64 = pts.iter().zip(&mirrored).map(|(g, e)| (Vector3::new(g.x, g.y, g.z) - (r * Vector3::new(e.x, e.y, e.z) + t)).norm()).sum();
+        let residual: f64 = pts
+            .iter()
+            .zip(&mirrored)
+            .map(|(g, e)| (Vector3::new(g.x, g.y, g.z) - (r * Vector3::new(e.x, e.y, e.z) + t)).norm())
+            .sum();
         assert!(residual > 0.1);
         assert!(matches!(horn_align(&gt, &pts[..2]), Err(TrajectoryError::BadPointSets { .. })));
         assert!(matches!(horn_align(&[], &[]), Err(TrajectoryError::BadPointSets { .. })));
@@ -480,7 +507,11 @@ mod tests {
         assert!((s.median - 2.25).abs() < 1e-15);
         assert!((s.mean - 2.375).abs() < 1e-15);
         assert!((s.rmse - (28.25f64 / 4.0).sqrt()).abs() < 1e-15);
-        assert!((s.std - (((0.625f64).powi(2) + 1.375f64.powi(2) + 1.625f64.powi(2) + 0.875f64.powi(2)) / 4.0).sqrt()).abs() < 1e-15);
+        assert!(
+            (s.std - (((0.625f64).powi(2) + 1.375f64.powi(2) + 1.625f64.powi(2) + 0.875f64.powi(2)) / 4.0).sqrt())
+                .abs()
+                < 1e-15
+        );
         assert_eq!((s.min, s.max), (1.0, 4.0));
         assert_eq!(Stats::of(&[2.0, 9.0, 1.0]).median, 2.0);
     }
@@ -503,7 +534,10 @@ mod tests {
         assert!(associate(&t(&[1.0]), &t(&[2.0]), 0.5, 0.0).is_empty());
         let err = ate(&t(&[1.0]), &t(&[2.0]), 0.5).unwrap_err();
         assert!(err.to_string().contains("--max-dt"), "{err}");
-        assert!(matches!(rpe(&t(&[1.0, 2.0]), &t(&[1.0, 2.0]), 0.1, 2), Err(TrajectoryError::TooFewPairs { pairs: 2, delta: 2 })));
+        assert!(matches!(
+            rpe(&t(&[1.0, 2.0]), &t(&[1.0, 2.0]), 0.1, 2),
+            Err(TrajectoryError::TooFewPairs { pairs: 2, delta: 2 })
+        ));
         assert!(matches!(rpe(&t(&[1.0, 2.0]), &t(&[1.0, 2.0]), 0.1, 0), Err(TrajectoryError::InvalidDelta)));
     }
 
@@ -512,7 +546,9 @@ mod tests {
         // The estimate overshoots every step by 1 cm along the camera's x
         // and adds 1 degree about z: E_i is exactly that error.
         let n = 50;
-        let gt = Trajectory::new((0..n).map(|k| (k as f64, pose([k as f64 * 0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]))).collect()).unwrap();
+        let gt =
+            Trajectory::new((0..n).map(|k| (k as f64, pose([k as f64 * 0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]))).collect())
+                .unwrap();
         let step_err = Pose::new(DQuat::from_rotation_z(1f64.to_radians()), DVec3::new(0.01, 0.0, 0.0));
         let mut p = Pose::IDENTITY;
         let mut est = vec![(0.0, p)];
@@ -541,7 +577,8 @@ mod tests {
         // The writer is lossless: every number reads back bit for bit
         // (read_tum re-normalises quaternions, which may move a last bit).
         let text = std::fs::read_to_string(&out).unwrap();
-        let rows: Vec<Vec<f64>> = text.lines().skip(1).map(|l| l.split(' ').map(|x| x.parse().unwrap()).collect()).collect();
+        let rows: Vec<Vec<f64>> =
+            text.lines().skip(1).map(|l| l.split(' ').map(|x| x.parse().unwrap()).collect()).collect();
         for (row, (s, p)) in rows.iter().zip(t.poses()) {
             assert_eq!(row[0], *s);
             assert_eq!(row[1..], p.to_tum());

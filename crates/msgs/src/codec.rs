@@ -41,24 +41,14 @@ pub fn encode<M: prost::Message>(msg: &M) -> Vec<u8> {
 
 /// Decodes `bytes` received on `topic` as `M`, strictly.
 pub fn decode<M: Message>(topic: &str, bytes: &[u8]) -> Result<M, DecodeError> {
-    let err = |seq: Option<u64>, reason: String| DecodeError {
-        topic: topic.to_string(),
-        seq,
-        reason,
-    };
+    let err = |seq: Option<u64>, reason: String| DecodeError { topic: topic.to_string(), seq, reason };
     let msg = M::decode(bytes).map_err(|e| err(None, format!("not a valid protobuf message: {e}")))?;
-    let header = msg
-        .header()
-        .ok_or_else(|| err(None, "message has no header".into()))?;
+    let header = msg.header().ok_or_else(|| err(None, "message has no header".into()))?;
     let seq = Some(header.seq);
     if header.schema_version != crate::SCHEMA_VERSION {
         return Err(err(
             seq,
-            format!(
-                "schema version {} (this program reads version {})",
-                header.schema_version,
-                crate::SCHEMA_VERSION
-            ),
+            format!("schema version {} (this program reads version {})", header.schema_version, crate::SCHEMA_VERSION),
         ));
     }
     let len = msg.encoded_len();
@@ -87,11 +77,7 @@ pub fn decode_header(topic: &str, bytes: &[u8]) -> Result<pb::Header, DecodeErro
         seq: None,
         reason: format!("not a valid protobuf message: {e}"),
     })?;
-    m.header.ok_or_else(|| DecodeError {
-        topic: topic.to_string(),
-        seq: None,
-        reason: "message has no header".into(),
-    })
+    m.header.ok_or_else(|| DecodeError { topic: topic.to_string(), seq: None, reason: "message has no header".into() })
 }
 
 fn check_image(what: &str, camera: Option<&pb::Camera>, rgb: &[u8], depth: &[u8]) -> Result<(), String> {
@@ -101,13 +87,7 @@ fn check_image(what: &str, camera: Option<&pb::Camera>, rgb: &[u8], depth: &[u8]
         return Err(format!("{what} has an empty image ({}x{})", cam.width, cam.height));
     }
     if rgb.len() != pixels * 3 {
-        return Err(format!(
-            "rgb has {} bytes, expected {} ({}x{}x3)",
-            rgb.len(),
-            pixels * 3,
-            cam.width,
-            cam.height
-        ));
+        return Err(format!("rgb has {} bytes, expected {} ({}x{}x3)", rgb.len(), pixels * 3, cam.width, cam.height));
     }
     if depth.len() != pixels * 4 {
         return Err(format!(
@@ -164,10 +144,7 @@ impl Message for pb::RenderedView {
 
 /// Reads a little-endian f32 depth buffer.
 pub fn depth_from_bytes(bytes: &[u8]) -> Vec<f32> {
-    bytes
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect()
+    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
 /// Writes a depth image as little-endian f32 bytes.

@@ -11,10 +11,7 @@ pub const WORLD_FRAME: &str = "world";
 pub const CAMERA_FRAME: &str = "camera";
 
 pub fn timestamp(stamp_ns: u64) -> prost_types::Timestamp {
-    prost_types::Timestamp {
-        seconds: (stamp_ns / 1_000_000_000) as i64,
-        nanos: (stamp_ns % 1_000_000_000) as i32,
-    }
+    prost_types::Timestamp { seconds: (stamp_ns / 1_000_000_000) as i64, nanos: (stamp_ns % 1_000_000_000) as i32 }
 }
 
 /// `rgb8` image of a frame.

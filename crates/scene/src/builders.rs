@@ -118,7 +118,8 @@ const FURNITURE_TEXTURES: [TextureId; 7] = [
     TextureId::Rocket,
 ];
 
-const POSTER_TEXTURES: [TextureId; 4] = [TextureId::Astronaut, TextureId::Rocket, TextureId::Chelsea, TextureId::Coffee];
+const POSTER_TEXTURES: [TextureId; 4] =
+    [TextureId::Astronaut, TextureId::Rocket, TextureId::Chelsea, TextureId::Coffee];
 
 fn random_tint(rng: &mut Stream, lo: f64) -> [f32; 3] {
     [rng.uniform(lo, 1.0) as f32, rng.uniform(lo, 1.0) as f32, rng.uniform(lo, 1.0) as f32]

@@ -140,12 +140,9 @@ impl Scene {
     pub fn trace(&self, camera: &Camera, pose: &Pose, opts: &RenderOptions) -> RawView {
         let (w, h) = (camera.width as usize, camera.height as usize);
         let mut px = vec![EMPTY; w * h];
-        let threads = if opts.threads == 0 {
-            std::thread::available_parallelism().map_or(1, |n| n.get())
-        } else {
-            opts.threads
-        }
-        .clamp(1, h.max(1));
+        let threads =
+            if opts.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { opts.threads }
+                .clamp(1, h.max(1));
         let rows_per = h.div_ceil(threads).max(1);
         let render_rows = |row0: usize, out: &mut [Px]| {
             for (i, p) in out.iter_mut().enumerate() {

@@ -183,7 +183,17 @@ impl Scene {
         if !ambient.is_finite() || ambient < 0.0 {
             return Err(SceneError::InvalidScene("ambient must be >= 0".into()));
         }
-        let mut scene = Scene { boxes, planes, lights, ambient, textures, nodes: Vec::new(), order: Vec::new(), fast: Vec::new(), leaf: Vec::new() };
+        let mut scene = Scene {
+            boxes,
+            planes,
+            lights,
+            ambient,
+            textures,
+            nodes: Vec::new(),
+            order: Vec::new(),
+            fast: Vec::new(),
+            leaf: Vec::new(),
+        };
         scene.build_bvh();
         Ok(scene)
     }
@@ -232,9 +242,18 @@ impl Scene {
         self.fast = self
             .nodes
             .iter()
-            .map(|n| FastNode { min: n.min.as_vec3a() - pad, max: n.max.as_vec3a() + pad, first: n.first, count: n.count })
+            .map(|n| FastNode {
+                min: n.min.as_vec3a() - pad,
+                max: n.max.as_vec3a() + pad,
+                first: n.first,
+                count: n.count,
+            })
             .collect();
-        self.leaf = self.order.iter().map(|&i| (self.boxes[i as usize].min.as_vec3a(), self.boxes[i as usize].max.as_vec3a())).collect();
+        self.leaf = self
+            .order
+            .iter()
+            .map(|&i| (self.boxes[i as usize].min.as_vec3a(), self.boxes[i as usize].max.as_vec3a()))
+            .collect();
     }
 
     fn build_node(&mut self, node: usize, start: usize, end: usize) {

@@ -103,9 +103,19 @@ enum Path {
     Static(Pose),
     /// Ellipse around the room centre, looking towards the centre plus a
     /// slowly swinging offset.
-    RoomLoop { radii: (f64, f64), height: f64, phase: Harmonics, look: Harmonics },
+    RoomLoop {
+        radii: (f64, f64),
+        height: f64,
+        phase: Harmonics,
+        look: Harmonics,
+    },
     /// Walking the corridor centre line, looking along it.
-    Corridor { rect: RoundedRect, height: f64, start: f64, speed: Harmonics },
+    Corridor {
+        rect: RoundedRect,
+        height: f64,
+        start: f64,
+        speed: Harmonics,
+    },
 }
 
 /// A camera path; see the module docs.

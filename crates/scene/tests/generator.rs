@@ -37,7 +37,10 @@ fn same_seed_same_bytes_any_order_and_thread_count() {
         for (k, f) in first.iter().enumerate() {
             let g = &second[idx.len() - 1 - k];
             assert_eq!(f.rgb, g.rgb, "{kind:?} frame {}", f.index);
-            assert_eq!(f.depth.iter().map(|d| d.to_bits()).collect::<Vec<_>>(), g.depth.iter().map(|d| d.to_bits()).collect::<Vec<_>>());
+            assert_eq!(
+                f.depth.iter().map(|d| d.to_bits()).collect::<Vec<_>>(),
+                g.depth.iter().map(|d| d.to_bits()).collect::<Vec<_>>()
+            );
             assert_eq!(f, &third[k]);
             assert_eq!(f.pose, g.pose);
             assert_eq!(f.stamp_ns, f.index as u64 * 50_000_000);
@@ -61,7 +64,12 @@ fn same_seed_same_bytes_any_order_and_thread_count() {
 fn frontal_plane_depth_is_exact() {
     for d in [0.7, 2.0, 5.5] {
         // Camera at the origin looking along world +z (identity pose).
-        let plane = Plane::through(DVec3::new(0.0, 0.0, d), DVec3::Z, DVec3::X, Material::textured(TextureId::Brick, 1.0, [1.0; 3]));
+        let plane = Plane::through(
+            DVec3::new(0.0, 0.0, d),
+            DVec3::Z,
+            DVec3::X,
+            Material::textured(TextureId::Brick, 1.0, [1.0; 3]),
+        );
         let g = plane_generator(plane, Pose::IDENTITY, NoiseConfig::off(), 1, 80, 60);
         let f = g.render(0).unwrap();
         for z in &f.depth {
@@ -133,7 +141,12 @@ fn projection_consistency(kind: SceneKind, k: usize) -> Reprojection {
             }
             let (x0, y0) = ((ub.floor() as usize).min(w - 2), (vb.floor() as usize).min(h - 2));
             let (fx, fy) = (ub - x0 as f64, vb - y0 as f64);
-            let corners = [(x0, y0, (1.0 - fx) * (1.0 - fy)), (x0 + 1, y0, fx * (1.0 - fy)), (x0, y0 + 1, (1.0 - fx) * fy), (x0 + 1, y0 + 1, fx * fy)];
+            let corners = [
+                (x0, y0, (1.0 - fx) * (1.0 - fy)),
+                (x0 + 1, y0, fx * (1.0 - fy)),
+                (x0, y0 + 1, (1.0 - fx) * fy),
+                (x0 + 1, y0 + 1, fx * fy),
+            ];
             if corners.iter().any(|&(x, y, _)| b.depth[y * w + x] <= 0.0) {
                 continue;
             }
@@ -151,12 +164,18 @@ fn projection_consistency(kind: SceneKind, k: usize) -> Reprojection {
         }
     }
     errs.sort_by(f64::total_cmp);
-    Reprojection { colour_mad: sum / (3 * n) as f64, matched: n as f64 / tried as f64, median_depth_err: errs[errs.len() / 2] }
+    Reprojection {
+        colour_mad: sum / (3 * n) as f64,
+        matched: n as f64 / tried as f64,
+        median_depth_err: errs[errs.len() / 2],
+    }
 }
 
 #[test]
 fn consecutive_frames_agree_after_reprojection() {
-    for (kind, k) in [(SceneKind::Room, 0), (SceneKind::Room, 150), (SceneKind::Building, 300), (SceneKind::Building, 710)] {
+    for (kind, k) in
+        [(SceneKind::Room, 0), (SceneKind::Room, 150), (SceneKind::Building, 300), (SceneKind::Building, 710)]
+    {
         let r = projection_consistency(kind, k);
         println!(
             "{kind:?} frames {k}->{}: mean abs colour difference {:.2}, {:.0}% of pixels matched, median depth error {:.2e} m",
@@ -175,7 +194,8 @@ fn consecutive_frames_agree_after_reprojection() {
 fn trajectories_close_the_loop_and_stay_in_free_space() {
     for seed in [0u64, 3, 9] {
         for kind in [SceneKind::Room, SceneKind::Building] {
-            let g = Generator::new(SceneConfig { scene: kind, seed, width: 16, height: 12, ..Default::default() }).unwrap();
+            let g =
+                Generator::new(SceneConfig { scene: kind, seed, width: 16, height: 12, ..Default::default() }).unwrap();
             let poses = g.poses();
             let length: f64 = poses.windows(2).map(|w| (w[1].translation - w[0].translation).length()).sum();
             let (dt, dr) = poses[0].distance_to(&poses[poses.len() - 1]);
@@ -248,13 +268,19 @@ fn dropouts_at_range_grazing_angles_and_edges() {
     // A floor seen at increasingly grazing angles and a box in front of a wall.
     let floor = Plane::through(DVec3::new(0.0, 0.0, 0.0), DVec3::Z, DVec3::X, Material::flat([0.5; 3]));
     let wall = Plane::through(DVec3::new(10.0, 0.0, 0.0), DVec3::X, DVec3::Y, Material::flat([0.5; 3]));
-    let obstacle = newton_scene::SceneBox::new(DVec3::new(2.0, -0.3, 0.0), DVec3::new(2.4, 0.3, 1.6), Material::flat([0.8; 3]));
+    let obstacle =
+        newton_scene::SceneBox::new(DVec3::new(2.0, -0.3, 0.0), DVec3::new(2.4, 0.3, 1.6), Material::flat([0.8; 3]));
     let scene = Scene::new(vec![obstacle], vec![floor, wall], vec![], 1.0, tex).unwrap();
     let pose = Pose::new(camera_rotation(0.0, -0.1, 0.0), DVec3::new(0.0, 0.0, 1.5));
     let cfg = |noise| SceneConfig { width: 80, height: 60, frames: Some(1), noise, ..Default::default() };
     let exact = Generator::from_parts(cfg(NoiseConfig::off()), scene.clone(), Trajectory::fixed(pose)).unwrap();
     let raw = exact.render_raw(0).unwrap();
-    let noisy = Generator::from_parts(cfg(NoiseConfig { depth_k: 0.0, color_std: 0.0, ..NoiseConfig::default() }), scene, Trajectory::fixed(pose)).unwrap();
+    let noisy = Generator::from_parts(
+        cfg(NoiseConfig { depth_k: 0.0, color_std: 0.0, ..NoiseConfig::default() }),
+        scene,
+        Trajectory::fixed(pose),
+    )
+    .unwrap();
     let f = noisy.render(0).unwrap();
     let cos75 = 75f64.to_radians().cos() as f32;
     let (mut range, mut grazing, mut edge) = (0, 0, 0);
@@ -282,6 +308,7 @@ fn bad_configs_are_errors() {
     assert!(Generator::new(SceneConfig { frames: Some(0), ..Default::default() }).is_err());
     let noise = NoiseConfig { depth_k: -1.0, ..Default::default() };
     assert!(Generator::new(SceneConfig { noise, ..Default::default() }).is_err());
-    let bad = Plane { normal: DVec3::new(0.0, 0.0, 2.0), offset: 1.0, u_axis: DVec3::X, material: Material::flat([1.0; 3]) };
+    let bad =
+        Plane { normal: DVec3::new(0.0, 0.0, 2.0), offset: 1.0, u_axis: DVec3::X, material: Material::flat([1.0; 3]) };
     assert!(Scene::new(vec![], vec![bad], vec![], 1.0, Textures::embedded().unwrap()).is_err());
 }

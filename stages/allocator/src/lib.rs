@@ -184,7 +184,9 @@ impl Stage for AllocatorStage {
     fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
         if msg.topic == topics::TRACKER_POSES {
             let snap: pb::PoseSnapshot = newton_msgs::decode(&msg.topic.name(), &msg.payload)?;
-            self.alloc.on_poses(snap.poses.iter().filter_map(|p| p.pose.map(|q| (p.keyframe_id, DVec3::new(q.tx, q.ty, q.tz)))));
+            self.alloc.on_poses(
+                snap.poses.iter().filter_map(|p| p.pose.map(|q| (p.keyframe_id, DVec3::new(q.tx, q.ty, q.tz)))),
+            );
             return Ok(());
         }
         let kf: pb::Keyframe = newton_msgs::decode(&msg.topic.name(), &msg.payload)?;
@@ -202,7 +204,10 @@ impl Stage for AllocatorStage {
             })?;
         }
         let Some(primary) = d.primary else {
-            log::warn!("allocator: keyframe {} has no model to join (a test view before any model exists)", kf.keyframe_id);
+            log::warn!(
+                "allocator: keyframe {} has no model to join (a test view before any model exists)",
+                kf.keyframe_id
+            );
             return Ok(());
         };
         out.emit(topics::ALLOCATOR_ASSIGNMENT, |header| pb::Assignment {
@@ -271,9 +276,15 @@ mod tests {
                 covisible: cov.iter().map(|&k| pb::Covisibility { keyframe_id: k, weight: 0.5 }).collect(),
                 ..Default::default()
             };
-            Envelope { topic: topics::TRACKER_KEYFRAME, seq: id, stamp_ns: id, payload: newton_msgs::encode(&msg).into() }
+            Envelope {
+                topic: topics::TRACKER_KEYFRAME,
+                seq: id,
+                stamp_ns: id,
+                payload: newton_msgs::encode(&msg).into(),
+            }
         };
-        let inputs: Vec<Envelope> = (0..12u64).map(|i| kf(i, i as f64 * 0.2, &(0..i).rev().take(1).collect::<Vec<_>>())).collect();
+        let inputs: Vec<Envelope> =
+            (0..12u64).map(|i| kf(i, i as f64 * 0.2, &(0..i).rev().take(1).collect::<Vec<_>>())).collect();
         let run = |stage: &mut AllocatorStage, msgs: &[Envelope], out: &mut Outbox| {
             for m in msgs {
                 out.consume(m);

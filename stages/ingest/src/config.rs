@@ -142,7 +142,9 @@ impl IngestConfig {
         }
         if let Some(s) = self.depth_scale {
             if !(s.is_finite() && s > 0.0) {
-                return Err(format!("stages.ingest.depth_scale: must be a positive number of metres per depth unit (got {s})"));
+                return Err(format!(
+                    "stages.ingest.depth_scale: must be a positive number of metres per depth unit (got {s})"
+                ));
             }
         }
         if !(self.rate_hz.is_finite() && self.rate_hz > 0.0) {
@@ -156,7 +158,9 @@ impl IngestConfig {
         }
         if let Some([w, h]) = self.resize {
             if w == 0 || h == 0 || w > MAX_SIDE || h > MAX_SIDE {
-                return Err(format!("stages.ingest.resize: [width, height] must both be in 1..={MAX_SIDE} (got [{w}, {h}])"));
+                return Err(format!(
+                    "stages.ingest.resize: [width, height] must both be in 1..={MAX_SIDE} (got [{w}, {h}])"
+                ));
             }
         }
         for (key, value) in [("color_topic", &self.color_topic), ("depth_topic", &self.depth_topic)] {
@@ -167,7 +171,9 @@ impl IngestConfig {
                         self.kind.as_str()
                     ));
                 }
-                Some(t) if t.trim().is_empty() => return Err(format!("stages.ingest.{key}: must name a topic (got an empty string)")),
+                Some(t) if t.trim().is_empty() => {
+                    return Err(format!("stages.ingest.{key}: must name a topic (got an empty string)"))
+                }
                 _ => {}
             }
         }

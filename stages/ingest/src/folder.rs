@@ -32,7 +32,10 @@ pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64, rate_hz:
             n += 1;
         }
         if n == 0 {
-            return Err(IngestError::file(&dir.join("color/1.png"), "missing: the folder has neither pose.txt nor color/1.png"));
+            return Err(IngestError::file(
+                &dir.join("color/1.png"),
+                "missing: the folder has neither pose.txt nor color/1.png",
+            ));
         }
         vec![Ok(None); n]
     };

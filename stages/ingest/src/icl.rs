@@ -37,10 +37,18 @@ pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64, rate_hz:
     if !poses.is_empty() {
         let without = (0..pairs.len() as u64).filter(|i| !poses.contains_key(i)).count();
         if without > 0 {
-            log::warn!("{}: {without} of {} frames have no pose block and carry no ground truth", traj_file.display(), pairs.len());
+            log::warn!(
+                "{}: {without} of {} frames have no pose block and carry no ground truth",
+                traj_file.display(),
+                pairs.len()
+            );
         }
         if let Some(id) = poses.keys().find(|&&id| id >= pairs.len() as u64) {
-            log::warn!("{}: pose block for frame {id}, but rgbd.match lists {} frames", traj_file.display(), pairs.len());
+            log::warn!(
+                "{}: pose block for frame {id}, but rgbd.match lists {} frames",
+                traj_file.display(),
+                pairs.len()
+            );
         }
     }
     let mut entries = Vec::with_capacity(pairs.len());
@@ -49,7 +57,10 @@ pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64, rate_hz:
         let depth = dir.join(&depth_name);
         for path in [&color, &depth] {
             if !path.is_file() {
-                return Err(IngestError::file(path, format!("missing (listed in {} line {line})", match_file.display())));
+                return Err(IngestError::file(
+                    path,
+                    format!("missing (listed in {} line {line})", match_file.display()),
+                ));
             }
         }
         let index = i as u64;
@@ -74,14 +85,22 @@ fn read_match(path: &Path) -> Result<Vec<(usize, String, String)>, IngestError> 
         }
         let tokens: Vec<&str> = line.split_whitespace().collect();
         let [depth, color] = tokens[..] else {
-            return Err(IngestError::line(path, k + 1, format!("expected `depth_file color_file`, found {} fields", tokens.len())));
+            return Err(IngestError::line(
+                path,
+                k + 1,
+                format!("expected `depth_file color_file`, found {} fields", tokens.len()),
+            ));
         };
         let is_jpeg = |f: &str| {
             let f = f.to_ascii_lowercase();
             f.ends_with(".jpg") || f.ends_with(".jpeg")
         };
         if is_jpeg(depth) {
-            return Err(IngestError::line(path, k + 1, format!("{depth:?} is a JPEG: the depth file comes first (`depth_file color_file`)")));
+            return Err(IngestError::line(
+                path,
+                k + 1,
+                format!("{depth:?} is a JPEG: the depth file comes first (`depth_file color_file`)"),
+            ));
         }
         out.push((k + 1, depth.to_string(), color.to_string()));
     }
@@ -94,29 +113,40 @@ fn read_match(path: &Path) -> Result<Vec<(usize, String, String)>, IngestError> 
 /// Open3D's trajectory log: frame id -> pose (or why it is skipped).
 fn read_log(path: &Path) -> Result<BTreeMap<u64, Result<Option<Pose>, String>>, IngestError> {
     let text = std::fs::read_to_string(path).map_err(|e| IngestError::file(path, format!("cannot read: {e}")))?;
-    let lines: Vec<(usize, &str)> = text.lines().enumerate().map(|(k, l)| (k + 1, l.trim())).filter(|(_, l)| !l.is_empty()).collect();
+    let lines: Vec<(usize, &str)> =
+        text.lines().enumerate().map(|(k, l)| (k + 1, l.trim())).filter(|(_, l)| !l.is_empty()).collect();
     if !lines.len().is_multiple_of(5) {
         return Err(IngestError::file(
             path,
-            format!("{} non-empty lines: expected blocks of 5 (a line `id id next`, then 4 rows of the 4x4 matrix)", lines.len()),
+            format!(
+                "{} non-empty lines: expected blocks of 5 (a line `id id next`, then 4 rows of the 4x4 matrix)",
+                lines.len()
+            ),
         ));
     }
     let mut poses = BTreeMap::new();
     for block in lines.chunks_exact(5) {
         let (meta_line, meta) = block[0];
-        let ids: Vec<u64> = meta
-            .split_whitespace()
-            .map(|t| t.parse::<u64>())
-            .collect::<Result<_, _>>()
-            .map_err(|_| IngestError::line(path, meta_line, format!("expected three integers `id id next`, found {meta:?}")))?;
+        let ids: Vec<u64> =
+            meta.split_whitespace().map(|t| t.parse::<u64>()).collect::<Result<_, _>>().map_err(|_| {
+                IngestError::line(path, meta_line, format!("expected three integers `id id next`, found {meta:?}"))
+            })?;
         let [id, _, _] = ids[..] else {
-            return Err(IngestError::line(path, meta_line, format!("expected three integers `id id next`, found {meta:?}")));
+            return Err(IngestError::line(
+                path,
+                meta_line,
+                format!("expected three integers `id id next`, found {meta:?}"),
+            ));
         };
         let mut m = [0.0; 16];
         for (r, &(line, row)) in block[1..].iter().enumerate() {
             let v = parse_all_numbers(row).map_err(|why| IngestError::line(path, line, why))?;
             if v.len() != 4 {
-                return Err(IngestError::line(path, line, format!("expected 4 numbers (a matrix row), found {}", v.len())));
+                return Err(IngestError::line(
+                    path,
+                    line,
+                    format!("expected 4 numbers (a matrix row), found {}", v.len()),
+                ));
             }
             m[4 * r..4 * r + 4].copy_from_slice(&v);
         }
@@ -140,20 +170,31 @@ struct PinholeJson {
 fn read_camera(dir: &Path) -> Result<([f64; 4], Option<ExpectedSize>), IngestError> {
     let path = dir.join("camera_primesense.json");
     if !path.exists() {
-        log::info!("{}: no camera_primesense.json; using the ICL-NUIM intrinsics 525, 525, 319.5, 239.5", dir.display());
+        log::info!(
+            "{}: no camera_primesense.json; using the ICL-NUIM intrinsics 525, 525, 319.5, 239.5",
+            dir.display()
+        );
         let origin = "the ICL-NUIM default intrinsics (525, 525, 319.5, 239.5)".to_string();
         return Ok((ICL_INTRINSICS, Some(ExpectedSize { width: 640, height: 480, origin })));
     }
     let text = std::fs::read_to_string(&path).map_err(|e| IngestError::file(&path, format!("cannot read: {e}")))?;
     let c: PinholeJson = serde_json::from_str(&text).map_err(|e| {
-        IngestError::file(&path, format!("expected Open3D's {{\"width\", \"height\", \"intrinsic_matrix\": [9 numbers, column-major]}}: {e}"))
+        IngestError::file(
+            &path,
+            format!(
+                "expected Open3D's {{\"width\", \"height\", \"intrinsic_matrix\": [9 numbers, column-major]}}: {e}"
+            ),
+        )
     })?;
-    let m: [f64; 9] = c
-        .intrinsic_matrix
-        .try_into()
-        .map_err(|v: Vec<f64>| IngestError::file(&path, format!("intrinsic_matrix has {} numbers, expected 9 (3x3, column-major)", v.len())))?;
+    let m: [f64; 9] = c.intrinsic_matrix.try_into().map_err(|v: Vec<f64>| {
+        IngestError::file(&path, format!("intrinsic_matrix has {} numbers, expected 9 (3x3, column-major)", v.len()))
+    })?;
     // Column-major: [fx, 0, 0, 0, fy, 0, cx, cy, 1].
     let k = check_intrinsics(&path, [m[0], m[4], m[6], m[7]])?;
-    let expected = (c.width > 0 && c.height > 0).then(|| ExpectedSize { width: c.width, height: c.height, origin: format!("the intrinsics of {}", path.display()) });
+    let expected = (c.width > 0 && c.height > 0).then(|| ExpectedSize {
+        width: c.width,
+        height: c.height,
+        origin: format!("the intrinsics of {}", path.display()),
+    });
     Ok((k, expected))
 }

@@ -100,7 +100,12 @@ impl Stage for IngestStage {
     fn outputs(&self) -> Vec<Topic> {
         let mut out = vec![topics::INGEST_FRAMES, topics::INGEST_STATUS];
         if self.foxglove {
-            out.extend([topics::INGEST_IMAGE, topics::INGEST_DEPTH, topics::INGEST_CALIBRATION, topics::INGEST_GT_POSE]);
+            out.extend([
+                topics::INGEST_IMAGE,
+                topics::INGEST_DEPTH,
+                topics::INGEST_CALIBRATION,
+                topics::INGEST_GT_POSE,
+            ]);
         }
         out
     }
@@ -129,7 +134,10 @@ impl Stage for IngestStage {
         let gt_pose = frame.gt_pose.as_ref().map(pb::Pose::from_pose);
         let depth = depth_to_bytes(&frame.depth);
         let (fox_color, fox_depth) = if self.foxglove {
-            (Some(foxglove_msgs::color_image(stamp, &camera, &frame.rgb)), Some(foxglove_msgs::depth_image(stamp, &camera, &depth)))
+            (
+                Some(foxglove_msgs::color_image(stamp, &camera, &frame.rgb)),
+                Some(foxglove_msgs::depth_image(stamp, &camera, &depth)),
+            )
         } else {
             (None, None)
         };
@@ -155,7 +163,10 @@ impl Stage for IngestStage {
             out.emit_plain(topics::INGEST_DEPTH, &d)?;
             out.emit_plain(topics::INGEST_CALIBRATION, &foxglove_msgs::calibration(stamp, &camera))?;
             if let Some(p) = &gt_pose {
-                out.emit_plain(topics::INGEST_GT_POSE, &foxglove_msgs::frame_transform(stamp, foxglove_msgs::CAMERA_FRAME, p))?;
+                out.emit_plain(
+                    topics::INGEST_GT_POSE,
+                    &foxglove_msgs::frame_transform(stamp, foxglove_msgs::CAMERA_FRAME, p),
+                )?;
             }
         }
         Ok(Produced::Step)

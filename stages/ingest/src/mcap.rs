@@ -154,11 +154,14 @@ impl Scan {
         if !is_protobuf(ch) || self.errors.contains_key(&m.channel_id) {
             return;
         }
-        let r = McapRef { offset: m.offset, channel_id: m.channel_id, sequence: m.sequence, log_time: m.log_time, ordinal };
+        let r =
+            McapRef { offset: m.offset, channel_id: m.channel_id, sequence: m.sequence, log_time: m.log_time, ordinal };
         let topic = ch.topic.as_str();
-        let at = |what: &str| format!("topic {topic} message {} (log time {}): {what}", m.sequence, fmt_stamp(m.log_time));
+        let at =
+            |what: &str| format!("topic {topic} message {} (log time {}): {what}", m.sequence, fmt_stamp(m.log_time));
         let scanned = match schema_of(c, ch) {
-            RGBD_SCHEMA if topic.ends_with(FRAMES_SUFFIX) => match newton_msgs::decode::<pb::RgbdFrame>(topic, &m.data) {
+            RGBD_SCHEMA if topic.ends_with(FRAMES_SUFFIX) => match newton_msgs::decode::<pb::RgbdFrame>(topic, &m.data)
+            {
                 Err(e) => {
                     self.errors.insert(m.channel_id, e.to_string());
                     return;
@@ -166,10 +169,13 @@ impl Scan {
                 Ok(f) => {
                     let h = f.header.unwrap_or_default();
                     let cam = f.camera.unwrap_or_default();
-                    let camera = Camera { width: cam.width, height: cam.height, fx: cam.fx, fy: cam.fy, cx: cam.cx, cy: cam.cy };
+                    let camera =
+                        Camera { width: cam.width, height: cam.height, fx: cam.fx, fy: cam.fy, cx: cam.cx, cy: cam.cy };
                     let gt_pose = match f.gt_pose {
                         None => Ok(None),
-                        Some(p) => recorded_pose(&p).map(Some).ok_or_else(|| format!("{topic} seq {}: non-finite or degenerate gt_pose", h.seq)),
+                        Some(p) => recorded_pose(&p)
+                            .map(Some)
+                            .ok_or_else(|| format!("{topic} seq {}: non-finite or degenerate gt_pose", h.seq)),
                     };
                     let source = if f.source.is_empty() { format!("{topic} seq {}", h.seq) } else { f.source };
                     Scanned {
@@ -204,13 +210,22 @@ impl Scan {
                         self.errors.insert(m.channel_id, at("no valid timestamp"));
                         return;
                     };
-                    Scanned { r, stamp, encoding: img.format.to_ascii_lowercase(), frame_id: img.frame_id, newton: None }
+                    Scanned {
+                        r,
+                        stamp,
+                        encoding: img.format.to_ascii_lowercase(),
+                        frame_id: img.frame_id,
+                        newton: None,
+                    }
                 }
             },
             CALIBRATION_SCHEMA => {
                 match <CameraCalibration as prost::Message>::decode(&m.data[..]) {
                     Ok(cal) => self.calibrations.entry(m.channel_id).or_default().push(cal),
-                    Err(e) => log::warn!("{}; calibration message ignored", at(&format!("not a foxglove.CameraCalibration: {e}"))),
+                    Err(e) => log::warn!(
+                        "{}; calibration message ignored",
+                        at(&format!("not a foxglove.CameraCalibration: {e}"))
+                    ),
                 }
                 return;
             }
@@ -256,24 +271,31 @@ pub fn open(cfg: &IngestConfig, depth_scale: f64) -> Result<Reader, IngestError>
         return Err(IngestError::file(path, "recording not found (stages.ingest.path must name an .mcap file)"));
     }
     let mut scan = Scan::default();
-    let contents = mcap_read::read(path, |c, m| scan.take(c, m)).map_err(|e| IngestError::file(path, format!("cannot read: {e}")))?;
+    let contents = mcap_read::read(path, |c, m| scan.take(c, m))
+        .map_err(|e| IngestError::file(path, format!("cannot read: {e}")))?;
     if let Some(d) = contents.damage.first().filter(|d| d.offset == 0 && d.reason.starts_with("not an MCAP")) {
         return Err(IngestError::file(path, &d.reason));
     }
     for d in &contents.damage {
-        let lost = if d.topics.is_empty() { String::new() } else { format!(" (messages lost on {})", d.topics.join(", ")) };
+        let lost =
+            if d.topics.is_empty() { String::new() } else { format!(" (messages lost on {})", d.topics.join(", ")) };
         log::warn!("{}: damaged at byte {}: {}{lost}", path.display(), d.offset, d.reason);
     }
     let channels: Vec<&Channel> = contents.channels.values().collect();
     let has_schema = |ch: &Channel, s: &str| schema_of(&contents, ch) == s && is_protobuf(ch);
-    let newton: Vec<&Channel> = channels.iter().copied().filter(|ch| has_schema(ch, RGBD_SCHEMA) && ch.topic.ends_with(FRAMES_SUFFIX)).collect();
+    let newton: Vec<&Channel> = channels
+        .iter()
+        .copied()
+        .filter(|ch| has_schema(ch, RGBD_SCHEMA) && ch.topic.ends_with(FRAMES_SUFFIX))
+        .collect();
     let images: Vec<&Channel> =
         channels.iter().copied().filter(|ch| has_schema(ch, RAW_SCHEMA) || has_schema(ch, COMPRESSED_SCHEMA)).collect();
 
     // Which source: an explicit colour topic decides, else ingest/frames first.
     let chosen_color = match &cfg.color_topic {
         Some(name) => {
-            let hits: Vec<&Channel> = newton.iter().chain(images.iter()).copied().filter(|ch| topic_matches(&ch.topic, name)).collect();
+            let hits: Vec<&Channel> =
+                newton.iter().chain(images.iter()).copied().filter(|ch| topic_matches(&ch.topic, name)).collect();
             match hits[..] {
                 [one] => Some(one),
                 [] => {
@@ -330,7 +352,10 @@ pub fn open(cfg: &IngestConfig, depth_scale: f64) -> Result<Reader, IngestError>
     }
 
     if images.is_empty() {
-        let all: Vec<String> = channels.iter().map(|ch| format!("{} ({} {})", ch.topic, schema_of(&contents, ch), ch.message_encoding)).collect();
+        let all: Vec<String> = channels
+            .iter()
+            .map(|ch| format!("{} ({} {})", ch.topic, schema_of(&contents, ch), ch.message_encoding))
+            .collect();
         return Err(IngestError::file(
             path,
             format!(
@@ -347,18 +372,25 @@ pub fn open(cfg: &IngestConfig, depth_scale: f64) -> Result<Reader, IngestError>
             let candidates: Vec<&Channel> = images
                 .iter()
                 .copied()
-                .filter(|ch| has_schema(ch, COMPRESSED_SCHEMA) || first_encoding(ch).is_some_and(|e| is_color_encoding(&e)))
+                .filter(|ch| {
+                    has_schema(ch, COMPRESSED_SCHEMA) || first_encoding(ch).is_some_and(|e| is_color_encoding(&e))
+                })
                 .collect();
             pick("color_topic", "colour", path, candidates)?
         }
     };
     let depth_ch = match &cfg.depth_topic {
         Some(name) => {
-            let hits: Vec<&Channel> = images.iter().copied().filter(|ch| has_schema(ch, RAW_SCHEMA) && topic_matches(&ch.topic, name)).collect();
+            let hits: Vec<&Channel> = images
+                .iter()
+                .copied()
+                .filter(|ch| has_schema(ch, RAW_SCHEMA) && topic_matches(&ch.topic, name))
+                .collect();
             match hits[..] {
                 [one] => one,
                 _ => {
-                    let raw: Vec<&str> = images.iter().filter(|ch| has_schema(ch, RAW_SCHEMA)).map(|ch| ch.topic.as_str()).collect();
+                    let raw: Vec<&str> =
+                        images.iter().filter(|ch| has_schema(ch, RAW_SCHEMA)).map(|ch| ch.topic.as_str()).collect();
                     return Err(IngestError::Config(format!(
                         "stages.ingest.depth_topic: {name:?} matches {} foxglove.RawImage topics of {} (those are: {})",
                         if hits.is_empty() { "no".to_string() } else { format!("{} (name one in full)", hits.len()) },
@@ -369,8 +401,11 @@ pub fn open(cfg: &IngestConfig, depth_scale: f64) -> Result<Reader, IngestError>
             }
         }
         None => {
-            let candidates: Vec<&Channel> =
-                images.iter().copied().filter(|ch| has_schema(ch, RAW_SCHEMA) && first_encoding(ch).is_some_and(|e| is_depth_encoding(&e))).collect();
+            let candidates: Vec<&Channel> = images
+                .iter()
+                .copied()
+                .filter(|ch| has_schema(ch, RAW_SCHEMA) && first_encoding(ch).is_some_and(|e| is_depth_encoding(&e)))
+                .collect();
             pick("depth_topic", "depth", path, candidates)?
         }
     };
@@ -397,7 +432,10 @@ fn pick<'a>(key: &str, what: &str, path: &Path, candidates: Vec<&'a Channel>) ->
         [one] => Ok(one),
         [] => Err(IngestError::file(
             path,
-            format!("no {what} image topic (foxglove.RawImage with a {what} encoding{}); name one in stages.ingest.{key}", if what == "colour" { " or foxglove.CompressedImage" } else { "" }),
+            format!(
+                "no {what} image topic (foxglove.RawImage with a {what} encoding{}); name one in stages.ingest.{key}",
+                if what == "colour" { " or foxglove.CompressedImage" } else { "" }
+            ),
         )),
         _ => Err(IngestError::Config(format!(
             "stages.ingest.{key}: {} has several {what} topics ({}); set {key} to one of them",
@@ -426,7 +464,13 @@ fn check_order(path: &Path, topic: &str, msgs: &[Scanned]) -> Result<(), IngestE
     Ok(())
 }
 
-fn open_newton(cfg: &IngestConfig, depth_scale: f64, mut source: McapSource, ch: &Channel, msgs: Vec<Scanned>) -> Result<Reader, IngestError> {
+fn open_newton(
+    cfg: &IngestConfig,
+    depth_scale: f64,
+    mut source: McapSource,
+    ch: &Channel,
+    msgs: Vec<Scanned>,
+) -> Result<Reader, IngestError> {
     let path = source.path.clone();
     if msgs.is_empty() {
         return Err(IngestError::file(&path, format!("topic {} holds no intact frame", ch.topic)));
@@ -438,20 +482,38 @@ fn open_newton(cfg: &IngestConfig, depth_scale: f64, mut source: McapSource, ch:
         let Some(info) = s.newton else { continue };
         if let Some(p) = prev_seq {
             if info.seq != p + 1 {
-                log::warn!("{}: topic {}: frames seq {}..{} are missing", path.display(), ch.topic, p + 1, info.seq.saturating_sub(1));
+                log::warn!(
+                    "{}: topic {}: frames seq {}..{} are missing",
+                    path.display(),
+                    ch.topic,
+                    p + 1,
+                    info.seq.saturating_sub(1)
+                );
             }
         }
         prev_seq = Some(info.seq);
         if cfg.intrinsics.is_none() {
             let c = info.camera;
-            if !(c.fx.is_finite() && c.fx > 0.0 && c.fy.is_finite() && c.fy > 0.0 && c.cx.is_finite() && c.cy.is_finite()) {
+            if !(c.fx.is_finite()
+                && c.fx > 0.0
+                && c.fy.is_finite()
+                && c.fy > 0.0
+                && c.cx.is_finite()
+                && c.cy.is_finite())
+            {
                 return Err(IngestError::file(
                     &path,
                     format!("topic {} seq {}: camera fx = {}, fy = {}, cx = {}, cy = {} is not a pinhole camera; set stages.ingest.intrinsics", ch.topic, info.seq, c.fx, c.fy, c.cx, c.cy),
                 ));
             }
         }
-        entries.push(Entry { index: info.frame_index, stamp_ns: s.stamp, data: EntryData::Mcap(McapFrame::Newton(s.r)), gt_pose: info.gt_pose, source: info.source });
+        entries.push(Entry {
+            index: info.frame_index,
+            stamp_ns: s.stamp,
+            data: EntryData::Mcap(McapFrame::Newton(s.r)),
+            gt_pose: info.gt_pose,
+            source: info.source,
+        });
         if entries.len() == 1 {
             let c = info.camera;
             source.intrinsics = Some(cfg.intrinsics.unwrap_or([c.fx, c.fy, c.cx, c.cy]));
@@ -503,7 +565,13 @@ fn open_foxglove(
     if colors.is_empty() || depths.is_empty() {
         return Err(IngestError::file(
             &path,
-            format!("topic {} holds {} intact images and topic {} {}", color_ch.topic, colors.len(), depth_ch.topic, depths.len()),
+            format!(
+                "topic {} holds {} intact images and topic {} {}",
+                color_ch.topic,
+                colors.len(),
+                depth_ch.topic,
+                depths.len()
+            ),
         ));
     }
     check_order(&path, &color_ch.topic, &colors)?;
@@ -514,7 +582,10 @@ fn open_foxglove(
         None => calibration_intrinsics(&path, contents, calibrations, &colors[0].frame_id)?,
     };
     source.intrinsics = Some(k);
-    let pairs = crate::tum::associate(&colors.iter().map(|s| s.stamp).collect::<Vec<_>>(), &depths.iter().map(|s| s.stamp).collect::<Vec<_>>());
+    let pairs = crate::tum::associate(
+        &colors.iter().map(|s| s.stamp).collect::<Vec<_>>(),
+        &depths.iter().map(|s| s.stamp).collect::<Vec<_>>(),
+    );
     if pairs.len() < colors.len() {
         log::warn!(
             "{}: {} of {} images on {} have no depth image on {} within 0.02 s and are left out",
@@ -526,7 +597,10 @@ fn open_foxglove(
         );
     }
     if pairs.is_empty() {
-        return Err(IngestError::file(&path, format!("no image on {} has a depth image on {} within 0.02 s", color_ch.topic, depth_ch.topic)));
+        return Err(IngestError::file(
+            &path,
+            format!("no image on {} has a depth image on {} within 0.02 s", color_ch.topic, depth_ch.topic),
+        ));
     }
     let entries = pairs
         .iter()
@@ -553,8 +627,11 @@ fn calibration_intrinsics(
     calibrations: &BTreeMap<u16, Vec<CameraCalibration>>,
     frame_id: &str,
 ) -> Result<([f64; 4], Option<ExpectedSize>), IngestError> {
-    let mut cals: Vec<(&str, &Vec<CameraCalibration>)> =
-        calibrations.iter().filter(|(_, v)| !v.is_empty()).filter_map(|(id, v)| contents.channels.get(id).map(|ch| (ch.topic.as_str(), v))).collect();
+    let mut cals: Vec<(&str, &Vec<CameraCalibration>)> = calibrations
+        .iter()
+        .filter(|(_, v)| !v.is_empty())
+        .filter_map(|(id, v)| contents.channels.get(id).map(|ch| (ch.topic.as_str(), v)))
+        .collect();
     cals.sort_by_key(|(t, _)| *t);
     if cals.is_empty() {
         return Err(IngestError::Config(format!(
@@ -568,21 +645,41 @@ fn calibration_intrinsics(
     }
     let cal = &msgs[0];
     let k: [f64; 9] = cal.k.clone().try_into().map_err(|k: Vec<f64>| {
-        IngestError::file(path, format!("topic {topic}: K has {} numbers, expected 9 (3x3 row-major); set stages.ingest.intrinsics", k.len()))
+        IngestError::file(
+            path,
+            format!(
+                "topic {topic}: K has {} numbers, expected 9 (3x3 row-major); set stages.ingest.intrinsics",
+                k.len()
+            ),
+        )
     })?;
     let fk = [k[0], k[4], k[2], k[5]];
     let [fx, fy, cx, cy] = fk;
     if !(fx.is_finite() && fx > 0.0 && fy.is_finite() && fy > 0.0 && cx.is_finite() && cy.is_finite()) {
-        return Err(IngestError::file(path, format!("topic {topic}: K gives fx = {fx}, fy = {fy}, cx = {cx}, cy = {cy}; set stages.ingest.intrinsics")));
+        return Err(IngestError::file(
+            path,
+            format!("topic {topic}: K gives fx = {fx}, fy = {fy}, cx = {cx}, cy = {cy}; set stages.ingest.intrinsics"),
+        ));
     }
     if cal.d.iter().any(|&d| d != 0.0) {
-        log::warn!("{}: topic {topic}: distortion {:?} ({}) is ignored: the images are taken as undistorted", path.display(), cal.d, cal.distortion_model);
+        log::warn!(
+            "{}: topic {topic}: distortion {:?} ({}) is ignored: the images are taken as undistorted",
+            path.display(),
+            cal.d,
+            cal.distortion_model
+        );
     }
     if msgs.iter().skip(1).any(|c| c.k != cal.k || (c.width, c.height) != (cal.width, cal.height)) {
-        log::warn!("{}: topic {topic}: the calibration changes during the recording; its first message is used", path.display());
+        log::warn!(
+            "{}: topic {topic}: the calibration changes during the recording; its first message is used",
+            path.display()
+        );
     }
-    let expected =
-        (cal.width > 0 && cal.height > 0).then(|| ExpectedSize { width: cal.width, height: cal.height, origin: format!("the intrinsics of topic {topic}") });
+    let expected = (cal.width > 0 && cal.height > 0).then(|| ExpectedSize {
+        width: cal.width,
+        height: cal.height,
+        origin: format!("the intrinsics of topic {topic}"),
+    });
     Ok((fk, expected))
 }
 
@@ -623,7 +720,8 @@ impl McapSource {
     /// from the file and handed, behind the channel records, to the
     /// forgiving reader.
     fn payload(&self, r: &McapRef) -> Result<Vec<u8>, IngestError> {
-        let mut f = std::fs::File::open(&self.path).map_err(|e| IngestError::file(&self.path, format!("cannot open: {e}")))?;
+        let mut f =
+            std::fs::File::open(&self.path).map_err(|e| IngestError::file(&self.path, format!("cannot open: {e}")))?;
         let mut head = [0u8; 9];
         f.seek(SeekFrom::Start(r.offset))
             .and_then(|_| f.read_exact(&mut head))
@@ -638,7 +736,8 @@ impl McapSource {
         let start = mcap.len();
         mcap.resize(start + (end - r.offset) as usize, 0);
         mcap[start..start + 9].copy_from_slice(&head);
-        f.read_exact(&mut mcap[start + 9..]).map_err(|e| self.err(r, format!("cannot read the record at byte {}: {e}", r.offset)))?;
+        f.read_exact(&mut mcap[start + 9..])
+            .map_err(|e| self.err(r, format!("cannot read the record at byte {}: {e}", r.offset)))?;
         let mut seen = 0;
         let mut found = None;
         mcap_read::read_bytes(&mcap, |_, m| {
@@ -649,14 +748,17 @@ impl McapSource {
                 seen += 1;
             }
         });
-        found.ok_or_else(|| self.err(r, format!("no longer readable at byte {} (the file changed since it was opened?)", r.offset)))
+        found.ok_or_else(|| {
+            self.err(r, format!("no longer readable at byte {} (the file changed since it was opened?)", r.offset))
+        })
     }
 
     pub(crate) fn load(&self, frame: &McapFrame, depth_scale: f64) -> Result<RawFrame, IngestError> {
         match frame {
             McapFrame::Newton(r) => {
                 let bytes = self.payload(r)?;
-                let f = newton_msgs::decode::<pb::RgbdFrame>(self.topic(r), &bytes).map_err(|e| IngestError::file(&self.path, e))?;
+                let f = newton_msgs::decode::<pb::RgbdFrame>(self.topic(r), &bytes)
+                    .map_err(|e| IngestError::file(&self.path, e))?;
                 let c = f.camera.unwrap_or_default();
                 let [fx, fy, cx, cy] = self.intrinsics.unwrap_or([c.fx, c.fy, c.cx, c.cy]);
                 Ok(RawFrame {
@@ -672,11 +774,20 @@ impl McapSource {
                 if (w, h) != (dw, dh) {
                     return Err(self.err(
                         depth,
-                        format!("depth is {dw}x{dh} but its colour image (topic {} message {}) is {w}x{h}", self.topic(color), color.sequence),
+                        format!(
+                            "depth is {dw}x{dh} but its colour image (topic {} message {}) is {w}x{h}",
+                            self.topic(color),
+                            color.sequence
+                        ),
                     ));
                 }
                 let [fx, fy, cx, cy] = self.intrinsics.unwrap_or([0.0; 4]);
-                Ok(RawFrame { camera: Camera { width: w, height: h, fx, fy, cx, cy }, rgb, depth: depth_m, path: self.path.clone() })
+                Ok(RawFrame {
+                    camera: Camera { width: w, height: h, fx, fy, cx, cy },
+                    rgb,
+                    depth: depth_m,
+                    path: self.path.clone(),
+                })
             }
         }
     }
@@ -684,11 +795,16 @@ impl McapSource {
     fn color(&self, r: &McapRef) -> Result<(u32, u32, Vec<u8>), IngestError> {
         let bytes = self.payload(r)?;
         if self.schemas.get(&r.channel_id).map(String::as_str) == Some(RAW_SCHEMA) {
-            let img = <RawImage as prost::Message>::decode(&bytes[..]).map_err(|e| self.err(r, format!("not a foxglove.RawImage: {e}")))?;
+            let img = <RawImage as prost::Message>::decode(&bytes[..])
+                .map_err(|e| self.err(r, format!("not a foxglove.RawImage: {e}")))?;
             let bpp = match img.encoding.as_str() {
                 "rgb8" | "bgr8" => 3,
                 "rgba8" | "bgra8" => 4,
-                other => return Err(self.err(r, format!("colour encoding {other:?} is not supported (rgb8, bgr8, rgba8, bgra8)"))),
+                other => {
+                    return Err(
+                        self.err(r, format!("colour encoding {other:?} is not supported (rgb8, bgr8, rgba8, bgra8)"))
+                    )
+                }
             };
             let bgr = img.encoding.starts_with("bgr");
             // Sizes checked against the data before anything is allocated.
@@ -705,8 +821,11 @@ impl McapSource {
             }
             return Ok((img.width, img.height, rgb));
         }
-        let img = <CompressedImage as prost::Message>::decode(&bytes[..]).map_err(|e| self.err(r, format!("not a colour image: {e}")))?;
-        let rgb = image::load_from_memory(&img.data).map_err(|e| self.err(r, format!("cannot decode the {} image: {e}", img.format)))?.into_rgb8();
+        let img = <CompressedImage as prost::Message>::decode(&bytes[..])
+            .map_err(|e| self.err(r, format!("not a colour image: {e}")))?;
+        let rgb = image::load_from_memory(&img.data)
+            .map_err(|e| self.err(r, format!("cannot decode the {} image: {e}", img.format)))?
+            .into_rgb8();
         let (w, h) = rgb.dimensions();
         if w == 0 || h == 0 {
             return Err(self.err(r, "empty colour image"));
@@ -716,7 +835,8 @@ impl McapSource {
 
     fn depth(&self, r: &McapRef, scale: f64) -> Result<(u32, u32, Vec<f32>), IngestError> {
         let bytes = self.payload(r)?;
-        let img = <RawImage as prost::Message>::decode(&bytes[..]).map_err(|e| self.err(r, format!("not a foxglove.RawImage: {e}")))?;
+        let img = <RawImage as prost::Message>::decode(&bytes[..])
+            .map_err(|e| self.err(r, format!("not a foxglove.RawImage: {e}")))?;
         let depth: Vec<f32> = match img.encoding.as_str() {
             "16UC1" => rows(&img, 2)
                 .map_err(|why| self.err(r, why))?
@@ -728,7 +848,9 @@ impl McapSource {
                 .flat_map(|row| row.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])))
                 .map(|v| if v.is_finite() && v > 0.0 { v } else { 0.0 })
                 .collect(),
-            other => return Err(self.err(r, format!("depth encoding {other:?} has no known depth scale (16UC1 or 32FC1)"))),
+            other => {
+                return Err(self.err(r, format!("depth encoding {other:?} has no known depth scale (16UC1 or 32FC1)")))
+            }
         };
         Ok((img.width, img.height, depth))
     }
@@ -747,7 +869,11 @@ fn rows(img: &RawImage, bpp: usize) -> Result<impl Iterator<Item = &[u8]>, Strin
     }
     let need = step.checked_mul(h - 1).and_then(|n| n.checked_add(row)).unwrap_or(usize::MAX);
     if img.data.len() < need {
-        return Err(format!("{} bytes of data for a {w}x{h} {} image with step {step} ({need} needed)", img.data.len(), img.encoding));
+        return Err(format!(
+            "{} bytes of data for a {w}x{h} {} image with step {step} ({need} needed)",
+            img.data.len(),
+            img.encoding
+        ));
     }
     Ok((0..h).map(move |y| &img.data[y * step..y * step + row]))
 }

@@ -75,7 +75,14 @@ pub struct Entry {
 
 impl Entry {
     /// An entry of two image files.
-    pub fn files(index: u64, stamp_ns: u64, color: PathBuf, depth: PathBuf, gt_pose: Result<Option<Pose>, String>, source: String) -> Entry {
+    pub fn files(
+        index: u64,
+        stamp_ns: u64,
+        color: PathBuf,
+        depth: PathBuf,
+        gt_pose: Result<Option<Pose>, String>,
+        source: String,
+    ) -> Entry {
         Entry { index, stamp_ns, data: EntryData::Files { color, depth }, gt_pose, source }
     }
 
@@ -200,7 +207,12 @@ impl Reader {
             EntryData::Files { color, depth } => self.load_files(color, depth)?,
             EntryData::Mcap(m) => match &self.mcap {
                 Some(source) => source.load(m, self.depth_scale)?,
-                None => return Err(IngestError::file(&self.entry_path(entry), "an MCAP entry in a reader without an MCAP file")),
+                None => {
+                    return Err(IngestError::file(
+                        &self.entry_path(entry),
+                        "an MCAP entry in a reader without an MCAP file",
+                    ))
+                }
             },
         };
         if let Some(e) = &self.expected_size {
@@ -235,7 +247,10 @@ impl Reader {
         let (dw, dh, depth_m) = load_depth(depth, self.depth_scale)?;
         if (w, h) != (dw, dh) {
             if !self.color_to_depth {
-                return Err(IngestError::file(depth, format!("depth is {dw}x{dh} but its colour image {} is {w}x{h}", color.display())));
+                return Err(IngestError::file(
+                    depth,
+                    format!("depth is {dw}x{dh} but its colour image {} is {w}x{h}", color.display()),
+                ));
             }
             // ScanNet: colour (1296x968) is brought to the depth size (640x480),
             // whose intrinsics are the ones in use.
@@ -243,7 +258,12 @@ impl Reader {
             (w, h) = (dw, dh);
         }
         let [fx, fy, cx, cy] = self.intrinsics;
-        Ok(RawFrame { camera: Camera { width: w, height: h, fx, fy, cx, cy }, rgb, depth: depth_m, path: color.to_path_buf() })
+        Ok(RawFrame {
+            camera: Camera { width: w, height: h, fx, fy, cx, cy },
+            rgb,
+            depth: depth_m,
+            path: color.to_path_buf(),
+        })
     }
 }
 
@@ -347,7 +367,9 @@ pub(crate) fn parse_all_numbers(text: &str) -> Result<Vec<f64>, String> {
 pub(crate) fn read_matrix_file(path: &Path) -> Result<[f64; 16], IngestError> {
     let text = std::fs::read_to_string(path).map_err(|e| IngestError::file(path, format!("cannot read: {e}")))?;
     let v = parse_all_numbers(&text).map_err(|why| IngestError::file(path, why))?;
-    v.try_into().map_err(|v: Vec<f64>| IngestError::file(path, format!("expected a 4x4 matrix (16 numbers), found {} numbers", v.len())))
+    v.try_into().map_err(|v: Vec<f64>| {
+        IngestError::file(path, format!("expected a 4x4 matrix (16 numbers), found {} numbers", v.len()))
+    })
 }
 
 /// Checks `[fx, fy, cx, cy]` read from a file.
@@ -356,7 +378,10 @@ pub(crate) fn check_intrinsics(path: &Path, k: [f64; 4]) -> Result<[f64; 4], Ing
     if fx.is_finite() && fx > 0.0 && fy.is_finite() && fy > 0.0 && cx.is_finite() && cy.is_finite() {
         Ok(k)
     } else {
-        Err(IngestError::file(path, format!("fx and fy must be positive, cx and cy finite (got fx = {fx}, fy = {fy}, cx = {cx}, cy = {cy})")))
+        Err(IngestError::file(
+            path,
+            format!("fx and fy must be positive, cx and cy finite (got fx = {fx}, fy = {fy}, cx = {cx}, cy = {cy})"),
+        ))
     }
 }
 
@@ -469,7 +494,9 @@ fn parse_pgm(bytes: &[u8]) -> Result<(u32, u32, Vec<u16>), String> {
     let values: Vec<u16> = if maxval < 256 {
         data.get(..n).map(|d| d.iter().map(|&b| u16::from(b)).collect()).unwrap_or_default()
     } else {
-        data.get(..2 * n).map(|d| d.chunks_exact(2).map(|c| u16::from_be_bytes([c[0], c[1]])).collect()).unwrap_or_default()
+        data.get(..2 * n)
+            .map(|d| d.chunks_exact(2).map(|c| u16::from_be_bytes([c[0], c[1]])).collect())
+            .unwrap_or_default()
     };
     if values.len() != n {
         let per = if maxval < 256 { 1 } else { 2 };

@@ -44,7 +44,10 @@ pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64, rate_hz:
             n += 1;
         }
         if n == 0 {
-            return Err(IngestError::file(&results.join("frame000000.jpg"), "missing: the scene has neither traj.txt nor results/frame000000.jpg"));
+            return Err(IngestError::file(
+                &results.join("frame000000.jpg"),
+                "missing: the scene has neither traj.txt nor results/frame000000.jpg",
+            ));
         }
         log::warn!("{}: no traj.txt, so no ground truth; {n} frames found in results/", dir.display());
         vec![Ok(None); n]
@@ -54,12 +57,18 @@ pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64, rate_hz:
     }
     let n = poses.len();
     if color_file(&results, n).is_some() {
-        log::warn!("{}: results/ holds more frames than the {n} lines of traj.txt; only the first {n} are read", dir.display());
+        log::warn!(
+            "{}: results/ holds more frames than the {n} lines of traj.txt; only the first {n} are read",
+            dir.display()
+        );
     }
     let mut entries = Vec::with_capacity(n);
     for (i, gt_pose) in poses.into_iter().enumerate() {
         let color = color_file(&results, i).ok_or_else(|| {
-            IngestError::file(&results.join(format!("frame{i:06}.jpg")), format!("missing (frame {i} of {n}, traj.txt line {})", i + 1))
+            IngestError::file(
+                &results.join(format!("frame{i:06}.jpg")),
+                format!("missing (frame {i} of {n}, traj.txt line {})", i + 1),
+            )
         })?;
         let depth = results.join(format!("depth{i:06}.png"));
         if !depth.is_file() {
@@ -92,7 +101,8 @@ fn read_traj(path: &Path) -> Result<Vec<Result<Option<Pose>, String>>, IngestErr
         if line.is_empty() || line.starts_with('#') {
             continue;
         }
-        let m = parse_numbers::<16>(line).map_err(|why| IngestError::line(path, k + 1, format!("{why} (a row-major 4x4 matrix per line)")))?;
+        let m = parse_numbers::<16>(line)
+            .map_err(|why| IngestError::line(path, k + 1, format!("{why} (a row-major 4x4 matrix per line)")))?;
         poses.push(pose_from_matrix(&m).map(Some).map_err(|why| format!("traj.txt line {}: {why}", k + 1)));
     }
     Ok(poses)

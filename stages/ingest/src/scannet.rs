@@ -27,7 +27,10 @@ pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64, rate_hz:
     }
     let color_dir = dir.join("color");
     let listing = std::fs::read_dir(&color_dir).map_err(|e| {
-        IngestError::file(&color_dir, format!("cannot list ({e}); a ScanNet export holds color/N.jpg, depth/N.png, pose/N.txt, intrinsic/"))
+        IngestError::file(
+            &color_dir,
+            format!("cannot list ({e}); a ScanNet export holds color/N.jpg, depth/N.png, pose/N.txt, intrinsic/"),
+        )
     })?;
     let mut numbered: Vec<(u64, String)> = Vec::new();
     for item in listing {
@@ -43,7 +46,10 @@ pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64, rate_hz:
     }
     numbered.sort();
     if let Some(w) = numbered.windows(2).find(|w| w[0].0 == w[1].0) {
-        return Err(IngestError::file(&color_dir, format!("frame {} appears twice ({} and {})", w[0].0, w[0].1, w[1].1)));
+        return Err(IngestError::file(
+            &color_dir,
+            format!("frame {} appears twice ({} and {})", w[0].0, w[0].1, w[1].1),
+        ));
     }
     if numbered.is_empty() {
         return Err(IngestError::file(&color_dir, "holds no N.jpg colour image"));

@@ -42,7 +42,8 @@ pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64) -> Resul
     let gt_file = dir.join("groundtruth.txt");
     let gt = if gt_file.exists() { read_groundtruth(&gt_file)? } else { Vec::new() };
 
-    let pairs = associate(&rgb.iter().map(|r| r.stamp).collect::<Vec<_>>(), &depth.iter().map(|d| d.stamp).collect::<Vec<_>>());
+    let pairs =
+        associate(&rgb.iter().map(|r| r.stamp).collect::<Vec<_>>(), &depth.iter().map(|d| d.stamp).collect::<Vec<_>>());
     if pairs.len() < rgb.len() {
         log::warn!(
             "{}: {} of {} colour images have no depth image within 0.02 s and are left out",
@@ -147,7 +148,8 @@ fn read_list(path: &Path, strict: bool) -> Result<Vec<Listed>, IngestError> {
         let (Some(t), Some(file)) = (tokens.next(), tokens.next()) else {
             return Err(IngestError::line(path, line, "expected `timestamp filename`"));
         };
-        let stamp = parse_stamp(t).ok_or_else(|| IngestError::line(path, line, format!("{t:?} is not a timestamp in seconds")))?;
+        let stamp = parse_stamp(t)
+            .ok_or_else(|| IngestError::line(path, line, format!("{t:?} is not a timestamp in seconds")))?;
         check_order(path, line, out.last().map(|l| l.stamp), stamp, strict)?;
         out.push(Listed { stamp, file: file.to_string(), line });
     }
@@ -162,7 +164,8 @@ fn read_groundtruth(path: &Path) -> Result<Vec<GroundTruth>, IngestError> {
     for (line, text) in lines(path)? {
         let v = crate::folder::parse_numbers::<8>(&text).map_err(|why| IngestError::line(path, line, why))?;
         let t = text.split_whitespace().next().unwrap_or("");
-        let stamp = parse_stamp(t).ok_or_else(|| IngestError::line(path, line, format!("{t:?} is not a timestamp in seconds")))?;
+        let stamp = parse_stamp(t)
+            .ok_or_else(|| IngestError::line(path, line, format!("{t:?} is not a timestamp in seconds")))?;
         // Real TUM ground truth repeats a timestamp now and then (fr2/desk).
         check_order(path, line, out.last().map(|g| g.stamp), stamp, false)?;
         let pose = Pose::from_tum([v[1], v[2], v[3], v[4], v[5], v[6], v[7]]);

@@ -87,7 +87,8 @@ fn write_depth_png(path: &Path, w: u32, h: u32, values: &[u16]) {
 }
 
 fn matrix_text(m: &[f64; 16], one_line: bool) -> String {
-    let rows: Vec<String> = m.chunks(4).map(|r| r.iter().map(|v| format!("{v:.17e}")).collect::<Vec<_>>().join(" ")).collect();
+    let rows: Vec<String> =
+        m.chunks(4).map(|r| r.iter().map(|v| format!("{v:.17e}")).collect::<Vec<_>>().join(" ")).collect();
     if one_line {
         rows.join(" ")
     } else {
@@ -104,11 +105,8 @@ fn rz(deg: f64, t: [f64; 3]) -> [f64; 16] {
 fn run_stage(stage: &mut IngestStage) -> Vec<Envelope> {
     let mut out = Outbox::new(stage.name(), stage.outputs());
     let mut all = Vec::new();
-    loop {
-        match stage.produce(&mut out).unwrap() {
-            Produced::Step => all.extend(out.take()),
-            Produced::Exhausted => break,
-        }
+    while let Produced::Step = stage.produce(&mut out).unwrap() {
+        all.extend(out.take());
         assert!(all.len() < 100_000);
     }
     all.extend(out.take());
@@ -116,7 +114,10 @@ fn run_stage(stage: &mut IngestStage) -> Vec<Envelope> {
 }
 
 fn decode_all<M: newton_msgs::Message>(out: &[Envelope], topic: Topic) -> Vec<M> {
-    out.iter().filter(|e| e.topic == topic).map(|e| newton_msgs::decode::<M>(&topic.name(), &e.payload).unwrap()).collect()
+    out.iter()
+        .filter(|e| e.topic == topic)
+        .map(|e| newton_msgs::decode::<M>(&topic.name(), &e.payload).unwrap())
+        .collect()
 }
 
 // ---------------------------------------------------------------- ICL-NUIM
@@ -132,7 +133,8 @@ fn icl_trajectory(dir: &Path) -> Vec<[f64; 16]> {
         .map(|(k, b)| {
             let meta: Vec<u64> = b[0].split_whitespace().map(|t| t.parse().unwrap()).collect();
             assert_eq!(meta[0], k as u64, "block {k}");
-            let v: Vec<f64> = b[1..].iter().flat_map(|l| l.split_whitespace().map(|t| t.parse::<f64>().unwrap())).collect();
+            let v: Vec<f64> =
+                b[1..].iter().flat_map(|l| l.split_whitespace().map(|t| t.parse::<f64>().unwrap())).collect();
             v.try_into().unwrap()
         })
         .collect()
@@ -219,10 +221,18 @@ fn icl_nuim_defaults_config_and_errors() {
     cfg.intrinsics = None;
 
     // A size the intrinsics are not for is an error naming both.
-    std::fs::write(dir.join("camera_primesense.json"), r#"{"width": 320, "height": 240, "intrinsic_matrix": [262.5, 0, 0, 0, 262.5, 0, 159.5, 119.5, 1]}"#).unwrap();
+    std::fs::write(
+        dir.join("camera_primesense.json"),
+        r#"{"width": 320, "height": 240, "intrinsic_matrix": [262.5, 0, 0, 0, 262.5, 0, 159.5, 119.5, 1]}"#,
+    )
+    .unwrap();
     let e = Reader::open(&cfg).unwrap().next().unwrap().unwrap_err().to_string();
     assert!(e.contains("640x480") && e.contains("320x240") && e.contains("camera_primesense.json"), "{e}");
-    std::fs::write(dir.join("camera_primesense.json"), r#"{"width": 640, "height": 480, "intrinsic_matrix": [525.0, 0, 0]}"#).unwrap();
+    std::fs::write(
+        dir.join("camera_primesense.json"),
+        r#"{"width": 640, "height": 480, "intrinsic_matrix": [525.0, 0, 0]}"#,
+    )
+    .unwrap();
     let e = open_err(&cfg);
     assert!(e.contains("camera_primesense.json") && e.contains("9"), "{e}");
     std::fs::remove_file(dir.join("camera_primesense.json")).unwrap();
@@ -243,10 +253,12 @@ fn icl_nuim_defaults_config_and_errors() {
     std::fs::write(dir.join("trajectory.log"), log).unwrap();
 
     // rgbd.match: depth first; a missing file names file and line.
-    std::fs::write(dir.join("rgbd.match"), "depth/00000.png color/00000.jpg\ncolor/00001.jpg depth/00001.png\n").unwrap();
+    std::fs::write(dir.join("rgbd.match"), "depth/00000.png color/00000.jpg\ncolor/00001.jpg depth/00001.png\n")
+        .unwrap();
     let e = open_err(&cfg);
     assert!(e.contains("rgbd.match:2") && e.contains("depth file comes first"), "{e}");
-    std::fs::write(dir.join("rgbd.match"), "depth/00000.png color/00000.jpg\ndepth/00009.png color/00001.jpg\n").unwrap();
+    std::fs::write(dir.join("rgbd.match"), "depth/00000.png color/00000.jpg\ndepth/00009.png color/00001.jpg\n")
+        .unwrap();
     let e = open_err(&cfg);
     assert!(e.contains("depth/00009.png") && e.contains("rgbd.match line 2"), "{e}");
     std::fs::remove_file(dir.join("rgbd.match")).unwrap();
@@ -281,7 +293,13 @@ fn replica_reads_the_nice_slam_layout() {
     let mut cfg = IngestConfig::new(IngestKind::Replica, &dir);
     // The default intrinsics are for 1200x680 renders only.
     let e = Reader::open(&cfg).unwrap().next().unwrap().unwrap_err().to_string();
-    assert!(e.contains("frame000000.jpg") && e.contains("8x6") && e.contains("1200x680") && e.contains("stages.ingest.intrinsics"), "{e}");
+    assert!(
+        e.contains("frame000000.jpg")
+            && e.contains("8x6")
+            && e.contains("1200x680")
+            && e.contains("stages.ingest.intrinsics"),
+        "{e}"
+    );
 
     cfg.intrinsics = Some([6.0, 6.0, 3.5, 2.5]);
     cfg.rate_hz = 10.0;
@@ -298,7 +316,12 @@ fn replica_reads_the_nice_slam_layout() {
         // JPEG of a flat colour: within a few levels.
         let v = 40 * i as i32 + 20;
         for px in f.rgb.chunks(3) {
-            assert!((px[0] as i32 - v).abs() <= 3 && (px[1] as i32 - 100).abs() <= 3 && (px[2] as i32 - (200 - v)).abs() <= 3, "{px:?}");
+            assert!(
+                (px[0] as i32 - v).abs() <= 3
+                    && (px[1] as i32 - 100).abs() <= 3
+                    && (px[2] as i32 - (200 - v)).abs() <= 3,
+                "{px:?}"
+            );
         }
         assert_pose_matrix(f.gt_pose.as_ref().unwrap(), &poses[i], &format!("frame {i}"));
     }
@@ -351,7 +374,8 @@ fn synthetic_scannet(root: &Path) -> (PathBuf, Vec<[f64; 16]>) {
         std::fs::write(dir.join(format!("pose/{n}.txt")), text).unwrap();
     }
     std::fs::create_dir_all(dir.join("intrinsic")).unwrap();
-    std::fs::write(dir.join("intrinsic/intrinsic_depth.txt"), "7.5 0 3.75 0\n0 7.25 2.5 0\n0 0 1 0\n0 0 0 1\n").unwrap();
+    std::fs::write(dir.join("intrinsic/intrinsic_depth.txt"), "7.5 0 3.75 0\n0 7.25 2.5 0\n0 0 1 0\n0 0 0 1\n")
+        .unwrap();
     std::fs::write(dir.join("intrinsic/intrinsic_color.txt"), "15 0 8 0\n0 15 6 0\n0 0 1 0\n0 0 0 1\n").unwrap();
     (dir, poses)
 }
@@ -362,7 +386,10 @@ fn scannet_reads_exported_frames_resizing_colour_and_skipping_inf_poses() {
     let (dir, poses) = synthetic_scannet(tmp.path());
     let cfg = IngestConfig::new(IngestKind::Scannet, &dir);
     let mut reader = Reader::open(&cfg).unwrap();
-    assert_eq!(reader.entries().iter().map(|e| e.source.as_str()).collect::<Vec<_>>(), vec!["color/0.jpg", "color/1.jpg", "color/2.jpg", "color/10.jpg"]);
+    assert_eq!(
+        reader.entries().iter().map(|e| e.source.as_str()).collect::<Vec<_>>(),
+        vec!["color/0.jpg", "color/1.jpg", "color/2.jpg", "color/10.jpg"]
+    );
     let frames: Vec<Frame> = reader.by_ref().collect::<Result<_, _>>().unwrap();
     assert_eq!(reader.skipped(), 1, "the -inf frame is skipped and counted");
     assert_eq!(frames.iter().map(|f| f.index).collect::<Vec<_>>(), vec![0, 1, 3]);
@@ -374,12 +401,17 @@ fn scannet_reads_exported_frames_resizing_colour_and_skipping_inf_poses() {
         assert_eq!(f.rgb.len(), 8 * 6 * 3);
         let v = 50 * k as i32 + 30;
         for px in f.rgb.chunks(3) {
-            assert!((px[0] as i32 - v).abs() <= 3 && (px[1] as i32 - (255 - v)).abs() <= 3 && (px[2] as i32 - 128).abs() <= 3, "{px:?}");
+            assert!(
+                (px[0] as i32 - v).abs() <= 3
+                    && (px[1] as i32 - (255 - v)).abs() <= 3
+                    && (px[2] as i32 - 128).abs() <= 3,
+                "{px:?}"
+            );
         }
         let want = (1000.0 + 250.0 * k as f32) / 1000.0;
         assert_eq!(f.depth[7], 0.0);
         assert!(f.depth.iter().enumerate().all(|(p, &d)| p == 7 || (d - want).abs() < 1e-6), "{:?}", f.depth);
-        assert_pose_matrix(f.gt_pose.as_ref().unwrap(), &poses[k], &format!("{}", f.source));
+        assert_pose_matrix(f.gt_pose.as_ref().unwrap(), &poses[k], &f.source);
         assert_eq!(f.stamp_ns, k as u64 * 50_000_000, "the skipped frame keeps its slot on the clock");
     }
 
@@ -401,7 +433,8 @@ fn scannet_reads_exported_frames_resizing_colour_and_skipping_inf_poses() {
     std::fs::write(dir.join("intrinsic/intrinsic_depth.txt"), "7.5 0 3.75\n").unwrap();
     let e = open_err(&cfg);
     assert!(e.contains("intrinsic_depth.txt") && e.contains("16 numbers"), "{e}");
-    std::fs::write(dir.join("intrinsic/intrinsic_depth.txt"), "7.5 0 3.75 0\n0 7.25 2.5 0\n0 0 1 0\n0 0 0 1\n").unwrap();
+    std::fs::write(dir.join("intrinsic/intrinsic_depth.txt"), "7.5 0 3.75 0\n0 7.25 2.5 0\n0 0 1 0\n0 0 0 1\n")
+        .unwrap();
 
     // A malformed pose file, a missing pose and a missing depth name the file.
     std::fs::write(dir.join("pose/1.txt"), "1 0 0 x\n").unwrap();
@@ -512,11 +545,19 @@ fn crop_then_resize_sizes_intrinsics_and_depth_holes() {
 
 #[test]
 fn new_config_keys_parse_and_validate() {
-    for (name, kind) in [("replica", IngestKind::Replica), ("scannet", IngestKind::Scannet), ("icl-nuim", IngestKind::IclNuim), ("mcap", IngestKind::Mcap)] {
+    for (name, kind) in [
+        ("replica", IngestKind::Replica),
+        ("scannet", IngestKind::Scannet),
+        ("icl-nuim", IngestKind::IclNuim),
+        ("mcap", IngestKind::Mcap),
+    ] {
         let cfg: IngestConfig = serde_json::from_str(&format!(r#"{{"kind": "{name}", "path": "x"}}"#)).unwrap();
         assert_eq!(cfg.kind, kind);
         assert_eq!(cfg.kind.as_str(), name);
-        assert_eq!((cfg.crop, cfg.resize, cfg.color_topic.as_deref(), cfg.depth_topic.as_deref()), (0, None, None, None));
+        assert_eq!(
+            (cfg.crop, cfg.resize, cfg.color_topic.as_deref(), cfg.depth_topic.as_deref()),
+            (0, None, None, None)
+        );
         assert!(cfg.validate().is_ok());
     }
     assert_eq!(IngestConfig::new(IngestKind::Replica, "x").effective_depth_scale(), Ok(1.0 / 6553.5));
@@ -547,7 +588,13 @@ fn new_config_keys_parse_and_validate() {
 // ---------------------------------------------------------------- MCAP
 
 fn run_info(run: &str) -> RunInfo {
-    RunInfo { run: run.into(), mode: RunMode::Lockstep, seed: 1, pipeline_toml: String::new(), stages: vec!["ingest".into()] }
+    RunInfo {
+        run: run.into(),
+        mode: RunMode::Lockstep,
+        seed: 1,
+        pipeline_toml: String::new(),
+        stages: vec!["ingest".into()],
+    }
 }
 
 fn record(path: &Path, run: &str, chunk_size: u64, topics: &[Topic], msgs: &[Envelope]) {
@@ -563,13 +610,16 @@ fn record(path: &Path, run: &str, chunk_size: u64, topics: &[Topic], msgs: &[Env
 fn synthetic_folder(root: &Path) -> IngestConfig {
     let dir = root.join("plain");
     for n in 1..=4u16 {
-        write_rgb(&dir.join(format!("color/{n}.png")), 4, 3, |x, y| [(x * 60) as u8 + n as u8, (y * 80) as u8, 3 * n as u8]);
+        write_rgb(&dir.join(format!("color/{n}.png")), 4, 3, |x, y| {
+            [(x * 60) as u8 + n as u8, (y * 80) as u8, 3 * n as u8]
+        });
         let mut b = b"P5\n4 3\n65535\n".to_vec();
         b.extend((0..12u16).flat_map(|k| (if k == 5 { 0 } else { 1000 * n + k }).to_be_bytes()));
         std::fs::create_dir_all(dir.join("depth")).unwrap();
         std::fs::write(dir.join(format!("depth/{n}.pgm")), b).unwrap();
     }
-    std::fs::write(dir.join("pose.txt"), "0 0 0 0 0 0 1\n1 0 0 0 0.7071 0 0.7071\nnan 0 0 0 0 0 1\n3 2 1 0 0 0 1\n").unwrap();
+    std::fs::write(dir.join("pose.txt"), "0 0 0 0 0 0 1\n1 0 0 0 0.7071 0 0.7071\nnan 0 0 0 0 0 1\n3 2 1 0 0 0 1\n")
+        .unwrap();
     let mut cfg = IngestConfig::new(IngestKind::Folder, &dir);
     cfg.intrinsics = Some([4.0, 4.5, 1.5, 1.0]);
     cfg
@@ -663,7 +713,15 @@ fn envelope(topic: Topic, seq: u64, stamp_ns: u64, payload: Vec<u8>) -> Envelope
 }
 
 fn raw_image(stamp_ns: u64, w: u32, h: u32, encoding: &str, step: u32, data: Vec<u8>) -> Vec<u8> {
-    let img = RawImage { timestamp: Some(foxglove_msgs::timestamp(stamp_ns)), frame_id: "cam".into(), width: w, height: h, encoding: encoding.into(), step, data };
+    let img = RawImage {
+        timestamp: Some(foxglove_msgs::timestamp(stamp_ns)),
+        frame_id: "cam".into(),
+        width: w,
+        height: h,
+        encoding: encoding.into(),
+        step,
+        data,
+    };
     newton_msgs::encode(&img)
 }
 
@@ -715,7 +773,11 @@ fn mcap_reads_foxglove_raw_images_paired_by_timestamp() {
     assert_eq!(frames.iter().map(|f| f.index).collect::<Vec<_>>(), vec![0, 1, 2]);
     assert_eq!(frames[0].source, "newton/fox/ingest/image message 0");
     for (f, (ci, di)) in frames.iter().zip([(0usize, 0u16), (1, 1), (3, 3)]) {
-        assert_eq!(f.camera, Camera { width: 6, height: 4, fx: 5.0, fy: 5.5, cx: 2.5, cy: 1.5 }, "from the calibration topic");
+        assert_eq!(
+            f.camera,
+            Camera { width: 6, height: 4, fx: 5.0, fy: 5.5, cx: 2.5, cy: 1.5 },
+            "from the calibration topic"
+        );
         assert_eq!(f.rgb, colours[ci], "row padding dropped");
         assert_eq!(f.depth[2], 0.0);
         for (p, &d) in f.depth.iter().enumerate().filter(|(p, _)| *p != 2) {
@@ -743,7 +805,10 @@ fn mcap_reads_foxglove_raw_images_paired_by_timestamp() {
     // The stage emits them with the message stamps.
     let out = run_stage(&mut IngestStage::new(&cfg).unwrap());
     let m: Vec<pb::RgbdFrame> = decode_all(&out, topics::INGEST_FRAMES);
-    assert_eq!(m.iter().map(|m| m.header.as_ref().unwrap().stamp_ns).collect::<Vec<_>>(), vec![1000 * MS, 1050 * MS, 1150 * MS]);
+    assert_eq!(
+        m.iter().map(|m| m.header.as_ref().unwrap().stamp_ns).collect::<Vec<_>>(),
+        vec![1000 * MS, 1050 * MS, 1150 * MS]
+    );
 
     // Colour stamps going back in time: an error naming file and topic.
     let back = tmp.path().join("back.mcap");
@@ -765,9 +830,24 @@ struct TestCompressedImage {
     frame_id: String,
 }
 
-const COMPRESSED: Topic = Topic { order: 40, instance: 0, stage: "cam", output: "compressed", schema: "foxglove.CompressedImage", has_header: false };
-const MONO16: Topic = Topic { order: 41, instance: 0, stage: "cam", output: "mono16", schema: "foxglove.RawImage", has_header: false };
-const SMALL_DEPTH: Topic = Topic { order: 42, instance: 0, stage: "cam", output: "small_depth", schema: "foxglove.RawImage", has_header: false };
+const COMPRESSED: Topic = Topic {
+    order: 40,
+    instance: 0,
+    stage: "cam",
+    output: "compressed",
+    schema: "foxglove.CompressedImage",
+    has_header: false,
+};
+const MONO16: Topic =
+    Topic { order: 41, instance: 0, stage: "cam", output: "mono16", schema: "foxglove.RawImage", has_header: false };
+const SMALL_DEPTH: Topic = Topic {
+    order: 42,
+    instance: 0,
+    stage: "cam",
+    output: "small_depth",
+    schema: "foxglove.RawImage",
+    has_header: false,
+};
 
 #[test]
 fn mcap_reads_compressed_images_and_asks_when_topics_are_ambiguous() {
@@ -780,28 +860,56 @@ fn mcap_reads_compressed_images_and_asks_when_topics_are_ambiguous() {
         let t = 2000 * MS + k * 100 * MS;
         let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i as u8).wrapping_mul(11).wrapping_add(k as u8)).collect();
         let mut png = Vec::new();
-        image::RgbImage::from_raw(w, h, rgb.clone()).unwrap().write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
-        let c = TestCompressedImage { timestamp: Some(foxglove_msgs::timestamp(t)), data: png, format: "png".into(), frame_id: "cam".into() };
+        image::RgbImage::from_raw(w, h, rgb.clone())
+            .unwrap()
+            .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+            .unwrap();
+        let c = TestCompressedImage {
+            timestamp: Some(foxglove_msgs::timestamp(t)),
+            data: png,
+            format: "png".into(),
+            frame_id: "cam".into(),
+        };
         msgs.push(envelope(COMPRESSED, k, t, prost::Message::encode_to_vec(&c)));
         pngs.push(rgb);
         // Also an rgb8 RawImage: two colour topics now.
         msgs.push(envelope(topics::INGEST_IMAGE, k, t, raw_image(t, w, h, "bgr8", 0, vec![9; (w * h * 3) as usize])));
         // 32FC1 depth in metres; NaN and negatives mean no depth.
-        let depth: Vec<f32> = (0..w * h).map(|p| match p { 0 => f32::NAN, 1 => -1.0, _ => 1.5 + k as f32 }).collect();
+        let depth: Vec<f32> = (0..w * h)
+            .map(|p| match p {
+                0 => f32::NAN,
+                1 => -1.0,
+                _ => 1.5 + k as f32,
+            })
+            .collect();
         let data: Vec<u8> = depth.iter().flat_map(|d| d.to_le_bytes()).collect();
         msgs.push(envelope(topics::INGEST_DEPTH, k, t + 3 * MS, raw_image(t + 3 * MS, w, h, "32FC1", w * 4, data)));
         msgs.push(envelope(MONO16, k, t, raw_image(t, w, h, "mono16", w * 2, vec![1; (w * h * 2) as usize])));
         msgs.push(envelope(SMALL_DEPTH, k, t, raw_image(t, 4, 3, "16UC1", 8, vec![1; 24])));
     }
     msgs.sort_by_key(|m| (m.stamp_ns, m.topic.order));
-    record(&path, "mixed", 1 << 20, &[COMPRESSED, topics::INGEST_IMAGE, topics::INGEST_DEPTH, MONO16, SMALL_DEPTH], &msgs);
+    record(
+        &path,
+        "mixed",
+        1 << 20,
+        &[COMPRESSED, topics::INGEST_IMAGE, topics::INGEST_DEPTH, MONO16, SMALL_DEPTH],
+        &msgs,
+    );
 
     let mut cfg = IngestConfig::new(IngestKind::Mcap, &path);
     let e = open_err(&cfg);
-    assert!(e.starts_with("stages.ingest.color_topic") && e.contains("newton/mixed/cam/compressed") && e.contains("newton/mixed/ingest/image"), "{e}");
+    assert!(
+        e.starts_with("stages.ingest.color_topic")
+            && e.contains("newton/mixed/cam/compressed")
+            && e.contains("newton/mixed/ingest/image"),
+        "{e}"
+    );
     cfg.color_topic = Some("cam/compressed".into());
     let e = open_err(&cfg);
-    assert!(e.starts_with("stages.ingest.depth_topic") && e.contains("newton/mixed/cam/small_depth"), "two depth topics: {e}");
+    assert!(
+        e.starts_with("stages.ingest.depth_topic") && e.contains("newton/mixed/cam/small_depth"),
+        "two depth topics: {e}"
+    );
     cfg.depth_topic = Some("ingest/depth".into());
     // No calibration topic: the intrinsics must come from the config.
     let e = open_err(&cfg);

@@ -368,7 +368,10 @@ fn tum_associates_depth_and_ground_truth_and_scales_depth() {
     let frames = read_all(&cfg);
     // rgb 2.0 has no depth within 0.02 s: left out.
     assert_eq!(frames.len(), 3);
-    assert_eq!(frames.iter().map(|f| f.stamp_ns).collect::<Vec<_>>(), vec![1_000_000_000, 1_033_300_000, 1_066_700_000]);
+    assert_eq!(
+        frames.iter().map(|f| f.stamp_ns).collect::<Vec<_>>(),
+        vec![1_000_000_000, 1_033_300_000, 1_066_700_000]
+    );
     assert_eq!(frames.iter().map(|f| f.index).collect::<Vec<_>>(), vec![0, 1, 2]);
     // Intrinsics guessed from "freiburg2" in the folder name.
     let c = frames[0].camera;
@@ -394,7 +397,10 @@ fn tum_associates_depth_and_ground_truth_and_scales_depth() {
     assert!((read_all(&cfg2)[0].depth[5] - 5.0).abs() < 1e-6);
 
     // Other folder names: fr1/fr3 guesses, else an error naming the key.
-    assert_eq!(newton_ingest::tum::guess_intrinsics(Path::new("/d/rgbd_dataset_freiburg1_xyz")), Some([517.3, 516.5, 318.6, 255.3]));
+    assert_eq!(
+        newton_ingest::tum::guess_intrinsics(Path::new("/d/rgbd_dataset_freiburg1_xyz")),
+        Some([517.3, 516.5, 318.6, 255.3])
+    );
     assert_eq!(newton_ingest::tum::guess_intrinsics(Path::new("fr3_office")), Some([535.4, 539.2, 320.1, 247.6]));
     let (plain, _) = synthetic_tum(tmp.path(), "my_sequence");
     let e = open_err(&IngestConfig::new(IngestKind::Tum, &plain));
@@ -412,12 +418,20 @@ fn tum_rejects_out_of_order_timestamps_and_missing_files() {
     write_list(
         &dir.join("rgb.txt"),
         "color images",
-        &[("1.000000", "rgb/1.000000.png".into()), ("1.066700", "rgb/1.066700.png".into()), ("1.033300", "rgb/1.033300.png".into())],
+        &[
+            ("1.000000", "rgb/1.000000.png".into()),
+            ("1.066700", "rgb/1.066700.png".into()),
+            ("1.033300", "rgb/1.033300.png".into()),
+        ],
     );
     let e = open_err(&cfg);
     assert!(e.contains("rgb.txt:5") && e.contains("out of order"), "{e}");
 
-    write_list(&dir.join("rgb.txt"), "color images", &[("1.000000", "rgb/1.000000.png".into()), ("1.040000", "rgb/missing.png".into())]);
+    write_list(
+        &dir.join("rgb.txt"),
+        "color images",
+        &[("1.000000", "rgb/1.000000.png".into()), ("1.040000", "rgb/missing.png".into())],
+    );
     let e = open_err(&cfg);
     assert!(e.contains("rgb/missing.png") && e.contains("rgb.txt line 4"), "{e}");
 
@@ -443,11 +457,8 @@ fn run_stage(stage: &mut IngestStage) -> Vec<Envelope> {
     let mut out = Outbox::new(stage.name(), stage.outputs());
     let mut all = Vec::new();
     let mut steps = 0;
-    loop {
-        match stage.produce(&mut out).unwrap() {
-            Produced::Step => steps += 1,
-            Produced::Exhausted => break,
-        }
+    while let Produced::Step = stage.produce(&mut out).unwrap() {
+        steps += 1;
         let step = out.take();
         assert!(!step.is_empty());
         assert!(step.iter().all(|e| e.stamp_ns == step[0].stamp_ns), "one stamp per step");
@@ -530,11 +541,15 @@ fn stage_applies_stride_max_frames_and_foxglove_off() {
     let out = run_stage(&mut stage);
     assert!(out.iter().all(|e| e.topic == topics::INGEST_FRAMES || e.topic == topics::INGEST_STATUS));
     let frames: Vec<pb::RgbdFrame> = decode_all(&out, topics::INGEST_FRAMES);
-    let got: Vec<(u64, u64, u64)> = frames.iter().map(|m| (m.header.as_ref().unwrap().seq, m.frame_index, m.header.as_ref().unwrap().stamp_ns)).collect();
+    let got: Vec<(u64, u64, u64)> = frames
+        .iter()
+        .map(|m| (m.header.as_ref().unwrap().seq, m.frame_index, m.header.as_ref().unwrap().stamp_ns))
+        .collect();
     assert_eq!(got, vec![(0, 0, 0), (1, 2, 100_000_000), (2, 4, 200_000_000)]);
 
     cfg.max_frames = 2;
-    let frames: Vec<pb::RgbdFrame> = decode_all(&run_stage(&mut IngestStage::new(&cfg).unwrap()), topics::INGEST_FRAMES);
+    let frames: Vec<pb::RgbdFrame> =
+        decode_all(&run_stage(&mut IngestStage::new(&cfg).unwrap()), topics::INGEST_FRAMES);
     assert_eq!(frames.iter().map(|m| m.frame_index).collect::<Vec<_>>(), vec![0, 2]);
 }
 

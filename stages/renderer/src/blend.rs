@@ -101,7 +101,10 @@ mod tests {
         assert_eq!(s.iter().map(|x| x.0).collect::<Vec<_>>(), vec![0, 1, 3]);
         // Two models training on the nearest keyframe: the nearer anchor first.
         let shared = [DVec3::new(1.0, 0.0, 0.0)];
-        let tie = [Candidate { id: 0, anchor: at(-3.0), views: &shared }, Candidate { id: 1, anchor: at(1.2), views: &shared }];
+        let tie = [
+            Candidate { id: 0, anchor: at(-3.0), views: &shared },
+            Candidate { id: 1, anchor: at(1.2), views: &shared },
+        ];
         assert_eq!(select(&tie, at(1.0), 1, 4.0), vec![(1, 1.0)]);
         // Distances from the camera: 0.5, 0.5, 2.5 -> weights 1 : 1 : 0.2^4.
         let w3 = 0.2f64.powi(4);

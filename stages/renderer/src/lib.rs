@@ -102,12 +102,19 @@ struct Snapshot {
 impl Snapshot {
     /// A model's id and snapshot from a `TrainerSnapshot`.
     fn from_message(s: pb::TrainerSnapshot) -> Result<(u64, Snapshot)> {
-        let field = Field::from_bytes(&s.parameters)
-            .map_err(|e| DataflowError::stage(NAME, format!("trainer/snapshot seq {} (model {}): {e}", s.header.map_or(0, |h| h.seq), s.model_id)))?;
+        let field = Field::from_bytes(&s.parameters).map_err(|e| {
+            DataflowError::stage(
+                NAME,
+                format!("trainer/snapshot seq {} (model {}): {e}", s.header.map_or(0, |h| h.seq), s.model_id),
+            )
+        })?;
         let occupancy = if s.occupancy.is_empty() {
             None
         } else {
-            Some(OccupancyGrid::from_bytes(&s.occupancy).map_err(|e| DataflowError::stage(NAME, format!("model {} occupancy: {e}", s.model_id)))?)
+            Some(
+                OccupancyGrid::from_bytes(&s.occupancy)
+                    .map_err(|e| DataflowError::stage(NAME, format!("model {} occupancy: {e}", s.model_id)))?,
+            )
         };
         let views = s.training_views.iter().map(|v| v.keyframe_id).collect();
         Ok((s.model_id, Snapshot { field, occupancy, views }))
@@ -132,7 +139,16 @@ pub struct RendererStage {
 
 /// The message of one blended render (RGB quantised to 8 bits).
 #[allow(clippy::too_many_arguments)]
-fn rendered_view(header: pb::Header, keyframe_id: u64, frame_index: u64, pose: &Pose, camera: &Camera, rgb: &[f32], depth: &[f32], models: &[(u64, f64)]) -> pb::RenderedView {
+fn rendered_view(
+    header: pb::Header,
+    keyframe_id: u64,
+    frame_index: u64,
+    pose: &Pose,
+    camera: &Camera,
+    rgb: &[f32],
+    depth: &[f32],
+    models: &[(u64, f64)],
+) -> pb::RenderedView {
     pb::RenderedView {
         header: Some(header),
         keyframe_id,
@@ -157,7 +173,9 @@ impl RendererStage {
     pub fn new(cfg: &RendererConfig, sampler: SamplerConfig, trainer_workers: u16) -> Result<RendererStage> {
         let mut pass = TrainConfig::cpu().pass;
         pass.sampler = sampler;
-        let backends = Backends::open(cfg.backend).map_err(|e| DataflowError::Config(format!("stages.renderer.backend = \"wgpu\": {e}; or set backend = \"cpu\"")))?;
+        let backends = Backends::open(cfg.backend).map_err(|e| {
+            DataflowError::Config(format!("stages.renderer.backend = \"wgpu\": {e}; or set backend = \"cpu\""))
+        })?;
         log::info!("renderer: rendering on {}", backends.describe());
         Ok(RendererStage {
             cfg: cfg.clone(),
@@ -222,7 +240,18 @@ impl RendererStage {
             .filter_map(|&(id, w)| {
                 let anchor = self.poses.get(self.anchors.get(&id)?)?;
                 let snap = models.get(&id)?;
-                Some((w, render_view_with(self.backend.as_ref(), &snap.field, snap.occupancy.as_ref(), anchor, &self.pass, camera, &pose)))
+                Some((
+                    w,
+                    render_view_with(
+                        self.backend.as_ref(),
+                        &snap.field,
+                        snap.occupancy.as_ref(),
+                        anchor,
+                        &self.pass,
+                        camera,
+                        &pose,
+                    ),
+                ))
             })
             .collect();
         if renders.is_empty() {
@@ -242,10 +271,16 @@ impl RendererStage {
         if camera.width == 0 || camera.height == 0 || camera.width > 4096 || camera.height > 4096 {
             return Err(bad(format!("the camera is {}x{}; give 1..=4096 pixels a side", camera.width, camera.height)));
         }
-        if ![camera.fx, camera.fy].iter().all(|f| f.is_finite() && *f > 0.0) || ![camera.cx, camera.cy].iter().all(|c| c.is_finite()) {
+        if ![camera.fx, camera.fy].iter().all(|f| f.is_finite() && *f > 0.0)
+            || ![camera.cx, camera.cy].iter().all(|c| c.is_finite())
+        {
             return Err(bad("the intrinsics must be finite with fx, fy > 0".into()));
         }
-        let pose = r.pose.as_ref().and_then(pb::Pose::to_pose).ok_or_else(|| bad("no valid pose (a finite translation and a unit quaternion)".into()))?;
+        let pose = r
+            .pose
+            .as_ref()
+            .and_then(pb::Pose::to_pose)
+            .ok_or_else(|| bad("no valid pose (a finite translation and a unit quaternion)".into()))?;
         let camera = camera.to_camera();
         let fresh;
         let snapshots = if r.fresh {
@@ -254,8 +289,10 @@ impl RendererStage {
         } else {
             &self.models
         };
-        let Blended { rgb, depth, models } = self.render_pose(snapshots, &camera, pose).ok_or_else(|| bad("no model has a snapshot yet".into()))?;
-        let header = pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: NAME.into(), ..Default::default() };
+        let Blended { rgb, depth, models } =
+            self.render_pose(snapshots, &camera, pose).ok_or_else(|| bad("no model has a snapshot yet".into()))?;
+        let header =
+            pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: NAME.into(), ..Default::default() };
         Ok(newton_msgs::encode(&rendered_view(header, 0, 0, &pose, &camera, &rgb, &depth, &models)))
     }
 
@@ -265,7 +302,8 @@ impl RendererStage {
         for k in topics::instances(self.trainer_workers) {
             let trainer = topics::instance_name("trainer", k);
             for reply in ask.ask(&trainer, &[])? {
-                let (id, snapshot) = Snapshot::from_message(newton_msgs::decode(&format!("{trainer} query reply"), &reply)?)?;
+                let (id, snapshot) =
+                    Snapshot::from_message(newton_msgs::decode(&format!("{trainer} query reply"), &reply)?)?;
                 models.insert(id, snapshot);
             }
         }
@@ -279,7 +317,9 @@ impl RendererStage {
             let Some(Blended { rgb, depth, models }) = self.render(kf) else { continue };
             let (camera, frame_index) = self.cameras[&kf];
             let pose = self.poses[&kf];
-            out.emit(topics::RENDERER_VIEW, |header| rendered_view(header, kf, frame_index, &pose, &camera, &rgb, &depth, &models))?;
+            out.emit(topics::RENDERER_VIEW, |header| {
+                rendered_view(header, kf, frame_index, &pose, &camera, &rgb, &depth, &models)
+            })?;
             rendered += 1;
         }
         log::info!("renderer: round {}: {rendered} test views from {} models", self.rounds, self.models.len());

@@ -93,20 +93,41 @@ pub struct SavedKeyframe {
 impl From<&DepthKeyframe> for SavedKeyframe {
     fn from(k: &DepthKeyframe) -> Self {
         let c = k.camera;
-        SavedKeyframe { id: k.id, pose: pose_to_bits(&k.pose), camera: (c.width, c.height, c.fx.to_bits(), c.fy.to_bits(), c.cx.to_bits(), c.cy.to_bits()), stride: k.stride, samples: k.samples.clone() }
+        SavedKeyframe {
+            id: k.id,
+            pose: pose_to_bits(&k.pose),
+            camera: (c.width, c.height, c.fx.to_bits(), c.fy.to_bits(), c.cx.to_bits(), c.cy.to_bits()),
+            stride: k.stride,
+            samples: k.samples.clone(),
+        }
     }
 }
 
 impl SavedKeyframe {
     pub fn restore(self) -> Option<DepthKeyframe> {
         let (width, height, fx, fy, cx, cy) = self.camera;
-        let camera = Camera { width, height, fx: f64::from_bits(fx), fy: f64::from_bits(fy), cx: f64::from_bits(cx), cy: f64::from_bits(cy) };
+        let camera = Camera {
+            width,
+            height,
+            fx: f64::from_bits(fx),
+            fy: f64::from_bits(fy),
+            cx: f64::from_bits(cx),
+            cy: f64::from_bits(cy),
+        };
         let stride = self.stride.max(1);
         let (cols, rows) = (width.div_ceil(stride), height.div_ceil(stride));
         if self.samples.len() != (cols * rows) as usize {
             return None;
         }
-        Some(DepthKeyframe { id: self.id, pose: pose_from_bits(self.pose)?, camera, stride, samples: self.samples, cols, rows })
+        Some(DepthKeyframe {
+            id: self.id,
+            pose: pose_from_bits(self.pose)?,
+            camera,
+            stride,
+            samples: self.samples,
+            cols,
+            rows,
+        })
     }
 }
 
@@ -121,5 +142,8 @@ pub fn pose_to_bits(p: &Pose) -> [u64; 7] {
 pub fn pose_from_bits(bits: [u64; 7]) -> Option<Pose> {
     let v = bits.map(f64::from_bits);
     Pose::from_tum(v)?;
-    Some(Pose { rotation: glam::DQuat::from_xyzw(v[3], v[4], v[5], v[6]), translation: glam::DVec3::new(v[0], v[1], v[2]) })
+    Some(Pose {
+        rotation: glam::DQuat::from_xyzw(v[3], v[4], v[5], v[6]),
+        translation: glam::DVec3::new(v[0], v[1], v[2]),
+    })
 }

@@ -281,7 +281,8 @@ impl TrackerConfig {
         if self.loop_min_gap == 0 {
             return bad("loop_min_gap", "must be at least 1 keyframe");
         }
-        for (k, v) in [("keyframe_min_inliers", self.keyframe_min_inliers), ("loop_min_inliers", self.loop_min_inliers)] {
+        for (k, v) in [("keyframe_min_inliers", self.keyframe_min_inliers), ("loop_min_inliers", self.loop_min_inliers)]
+        {
             if !(0.0..=1.0).contains(&v) {
                 return bad(k, "must be a fraction in [0, 1]");
             }
@@ -297,7 +298,10 @@ impl TrackerConfig {
         }
         if self.kind == TrackerKind::Trajectory {
             let Some(path) = &self.trajectory_path else {
-                return bad("trajectory_path", "the trajectory tracker needs a TUM trajectory file (`timestamp tx ty tz qx qy qz qw` per line)");
+                return bad(
+                    "trajectory_path",
+                    "the trajectory tracker needs a TUM trajectory file (`timestamp tx ty tz qx qy qz qw` per line)",
+                );
             };
             if let Err(why) = PoseFile::load(path, self.max_dt) {
                 return bad("trajectory_path", &why);
@@ -487,7 +491,8 @@ impl Tracker {
             })
             .collect();
         let smallest = |f: fn(&EdgeVariance) -> f64| odo_var.iter().map(f).fold(f64::INFINITY, f64::min);
-        let loop_var = EdgeVariance { translation: 1e-4 * smallest(|v| v.translation), rotation: 1e-4 * smallest(|v| v.rotation) };
+        let loop_var =
+            EdgeVariance { translation: 1e-4 * smallest(|v| v.translation), rotation: 1e-4 * smallest(|v| v.rotation) };
         let measured = gj.inverse().compose(&gk);
         let c = match close_loop(&chain, &odo_var, measured, loop_var) {
             Ok(c) => c,
@@ -634,11 +639,18 @@ fn forward_external(msg: &Envelope, next: &mut u64, out: &mut Outbox) -> Result<
     if msg.topic == topics::EXTERNAL_KEYFRAME {
         let k: pb::Keyframe = newton_msgs::decode(&name, &msg.payload)?;
         if k.keyframe_id != *next {
-            return Err(bad(format!("keyframe id {}, expected {} (ids must be consecutive from 0)", k.keyframe_id, next)));
+            return Err(bad(format!(
+                "keyframe id {}, expected {} (ids must be consecutive from 0)",
+                k.keyframe_id, next
+            )));
         }
         let pose = valid_pose(k.pose.as_ref()).map_err(&bad)?;
-        if let Some(c) = k.covisible.iter().find(|c| c.keyframe_id >= k.keyframe_id || !(0.0..=1.0).contains(&c.weight)) {
-            return Err(bad(format!("covisible keyframe {} with weight {} (must be an older keyframe, weight in [0, 1])", c.keyframe_id, c.weight)));
+        if let Some(c) = k.covisible.iter().find(|c| c.keyframe_id >= k.keyframe_id || !(0.0..=1.0).contains(&c.weight))
+        {
+            return Err(bad(format!(
+                "covisible keyframe {} with weight {} (must be an older keyframe, weight in [0, 1])",
+                c.keyframe_id, c.weight
+            )));
         }
         *next += 1;
         out.emit(topics::TRACKER_KEYFRAME, |header| pb::Keyframe { header: Some(header), ..k.clone() })?;
@@ -691,7 +703,10 @@ impl Stage for TrackerStage {
                 let gt = gt.ok_or_else(|| {
                     DataflowError::stage(
                         "tracker",
-                        format!("frame {} ({}) has no valid ground-truth pose; the groundtruth tracker needs one per frame", frame.frame_index, frame.source),
+                        format!(
+                            "frame {} ({}) has no valid ground-truth pose; the groundtruth tracker needs one per frame",
+                            frame.frame_index, frame.source
+                        ),
                     )
                 })?;
                 let depth = newton_msgs::codec::depth_from_bytes(&frame.depth);
@@ -721,7 +736,9 @@ impl Stage for TrackerStage {
                 let depth = newton_msgs::codec::depth_from_bytes(&frame.depth);
                 Some(t.track(&camera, &frame.rgb, &depth))
             }
-            Source::Unreadable(why) => return Err(DataflowError::stage("tracker", format!("stages.tracker.trajectory_path: {why}"))),
+            Source::Unreadable(why) => {
+                return Err(DataflowError::stage("tracker", format!("stages.tracker.trajectory_path: {why}")))
+            }
             Source::External(_) => return Ok(()), // handled above
         };
 
@@ -737,7 +754,11 @@ impl Stage for TrackerStage {
                 frame_index: frame.frame_index,
                 frame_seq: msg.seq,
                 pose: Some(wire_pose),
-                covisible: kf.covisible.iter().map(|&(keyframe_id, weight)| pb::Covisibility { keyframe_id, weight }).collect(),
+                covisible: kf
+                    .covisible
+                    .iter()
+                    .map(|&(keyframe_id, weight)| pb::Covisibility { keyframe_id, weight })
+                    .collect(),
             })?;
             out.emit_plain(topics::TRACKER_CAMERA, &foxglove_msgs::pose_in_world(out.clock(), &wire_pose))?;
         }
@@ -745,7 +766,14 @@ impl Stage for TrackerStage {
             out.emit(topics::TRACKER_POSES, |header| pb::PoseSnapshot {
                 header: Some(header),
                 cause: pb::PoseUpdateCause::LoopClosure as i32,
-                poses: lc.poses.iter().map(|(keyframe_id, p)| pb::KeyframePose { keyframe_id: *keyframe_id, pose: Some(pb::Pose::from_pose(p)) }).collect(),
+                poses: lc
+                    .poses
+                    .iter()
+                    .map(|(keyframe_id, p)| pb::KeyframePose {
+                        keyframe_id: *keyframe_id,
+                        pose: Some(pb::Pose::from_pose(p)),
+                    })
+                    .collect(),
             })?;
         }
         let keyframes = match &self.source {
@@ -753,12 +781,22 @@ impl Stage for TrackerStage {
             _ => self.tracker.keyframes(),
         } as u64;
         let (frames, is_keyframe) = (self.frames, kf.is_some());
-        out.emit(topics::TRACKER_STATUS, |header| pb::TrackerStatus { header: Some(header), frames_tracked: frames, keyframes, frame_index: frame.frame_index, is_keyframe })
+        out.emit(topics::TRACKER_STATUS, |header| pb::TrackerStatus {
+            header: Some(header),
+            frames_tracked: frames,
+            keyframes,
+            frame_index: frame.frame_index,
+            is_keyframe,
+        })
     }
 
     fn finish(&mut self, _out: &mut Outbox) -> Result<()> {
         if self.skipped > 0 {
-            log::warn!("tracker: {} of {} frames had no pose in the trajectory file and were skipped", self.skipped, self.skipped + self.frames);
+            log::warn!(
+                "tracker: {} of {} frames had no pose in the trajectory file and were skipped",
+                self.skipped,
+                self.skipped + self.frames
+            );
         }
         Ok(())
     }
@@ -774,7 +812,11 @@ impl Stage for TrackerStage {
             keyframes: t
                 .keyframes
                 .iter()
-                .map(|k| SavedKept { keyframe: SavedKeyframe::from(&k.depth), gt: k.gt.as_ref().map(pose_to_bits), travelled: k.travelled.to_bits() })
+                .map(|k| SavedKept {
+                    keyframe: SavedKeyframe::from(&k.depth),
+                    gt: k.gt.as_ref().map(pose_to_bits),
+                    travelled: k.travelled.to_bits(),
+                })
                 .collect(),
             last_gt: t.last.and_then(|l| l.gt).as_ref().map(pose_to_bits),
             last_est: t.last.map(|l| pose_to_bits(&l.est)),
@@ -792,7 +834,8 @@ impl Stage for TrackerStage {
             return Err(bad("the rgbd and external trackers keep no snapshot yet"));
         }
         let saved: SavedTracker = serde_json::from_slice(state).map_err(|e| bad(&e.to_string()))?;
-        let pose = |b: Option<[u64; 7]>| b.map(|b| pose_from_bits(b).ok_or_else(|| bad("a pose is malformed"))).transpose();
+        let pose =
+            |b: Option<[u64; 7]>| b.map(|b| pose_from_bits(b).ok_or_else(|| bad("a pose is malformed"))).transpose();
         let mut keyframes = Vec::with_capacity(saved.keyframes.len());
         for k in saved.keyframes {
             let depth = k.keyframe.restore().ok_or_else(|| bad("a keyframe is malformed"))?;

@@ -114,7 +114,12 @@ pub struct Correction {
 /// Closes the loop `chain[0] .. chain[m]` with the loop measurement
 /// `chain[0]^-1 chain[m] = loop_measured`; `odo_var[i]` is the variance of
 /// the odometry edge `(i, i + 1)`.
-pub fn close_loop(chain: &[Pose], odo_var: &[EdgeVariance], loop_measured: Pose, loop_var: EdgeVariance) -> Result<Correction, PoseGraphError> {
+pub fn close_loop(
+    chain: &[Pose],
+    odo_var: &[EdgeVariance],
+    loop_measured: Pose,
+    loop_var: EdgeVariance,
+) -> Result<Correction, PoseGraphError> {
     let m = chain.len().saturating_sub(1);
     if m == 0 {
         return Err(PoseGraphError::BadInput("a loop needs at least two keyframes".into()));
@@ -122,7 +127,9 @@ pub fn close_loop(chain: &[Pose], odo_var: &[EdgeVariance], loop_measured: Pose,
     if odo_var.len() != m {
         return Err(PoseGraphError::BadInput(format!("{} odometry variances for {m} edges", odo_var.len())));
     }
-    let positive = |v: &EdgeVariance| v.translation.is_finite() && v.rotation.is_finite() && v.translation > 0.0 && v.rotation > 0.0;
+    let positive = |v: &EdgeVariance| {
+        v.translation.is_finite() && v.rotation.is_finite() && v.translation > 0.0 && v.rotation > 0.0
+    };
     if !odo_var.iter().all(positive) || !positive(&loop_var) {
         return Err(PoseGraphError::BadInput("variances must be positive and finite".into()));
     }
@@ -178,7 +185,11 @@ pub fn close_loop(chain: &[Pose], odo_var: &[EdgeVariance], loop_measured: Pose,
 /// Solves `H delta = -grad` for the free nodes `1..=m` of a
 /// block-tridiagonal `H` (diagonal blocks `diag[i]`, `off[i] = H(i, i+1)`).
 #[allow(clippy::needless_range_loop)] // the recurrences read neighbours by index
-fn solve_block_tridiagonal(diag: &[Matrix6<f64>], off: &[Matrix6<f64>], grad: &[Vector6<f64>]) -> Result<Vec<Vector6<f64>>, PoseGraphError> {
+fn solve_block_tridiagonal(
+    diag: &[Matrix6<f64>],
+    off: &[Matrix6<f64>],
+    grad: &[Vector6<f64>],
+) -> Result<Vec<Vector6<f64>>, PoseGraphError> {
     let m = diag.len().saturating_sub(1);
     let mut pivots = Vec::with_capacity(m + 1);
     let mut y = vec![Vector6::<f64>::zeros(); m + 1];
@@ -186,7 +197,8 @@ fn solve_block_tridiagonal(diag: &[Matrix6<f64>], off: &[Matrix6<f64>], grad: &[
     for i in 1..=m {
         let (mut d, mut rhs) = (diag[i], -grad[i]);
         if i > 1 {
-            let prev: &nalgebra::Cholesky<f64, nalgebra::Const<6>> = pivots[i - 1].as_ref().ok_or(PoseGraphError::Singular)?;
+            let prev: &nalgebra::Cholesky<f64, nalgebra::Const<6>> =
+                pivots[i - 1].as_ref().ok_or(PoseGraphError::Singular)?;
             let s = prev.solve(&off[i - 1]); // D'^-1 U
             d -= off[i - 1].transpose() * s;
             rhs -= s.transpose() * y[i - 1];
@@ -218,7 +230,8 @@ mod tests {
             .collect();
         // Drifted chain: a small extra rotation and stretch per step.
         let mut drifted = vec![truth[0]];
-        let bias = Pose::new(DQuat::from_rotation_z(0.004) * DQuat::from_rotation_x(0.002), DVec3::new(0.003, -0.002, 0.001));
+        let bias =
+            Pose::new(DQuat::from_rotation_z(0.004) * DQuat::from_rotation_x(0.002), DVec3::new(0.003, -0.002, 0.001));
         for i in 1..=n {
             let step = truth[i - 1].inverse().compose(&truth[i]).compose(&bias);
             let next = drifted[i - 1].compose(&step);
@@ -228,23 +241,33 @@ mod tests {
         assert!(end_error_before > 0.05, "{end_error_before}");
         let var = vec![EdgeVariance { translation: 1e-4, rotation: 1e-5 }; n];
         let loop_measured = truth[0].inverse().compose(&truth[n]);
-        let c = close_loop(&drifted, &var, loop_measured, EdgeVariance { translation: 1e-10, rotation: 1e-11 }).unwrap();
+        let c =
+            close_loop(&drifted, &var, loop_measured, EdgeVariance { translation: 1e-10, rotation: 1e-11 }).unwrap();
         assert_eq!(c.poses[0], drifted[0]);
         assert!(c.cost_after < c.cost_before * 1e-3, "{} -> {}", c.cost_before, c.cost_after);
         // The loop closes...
         let (dt, dr) = c.poses[0].inverse().compose(&c.poses[n]).distance_to(&loop_measured);
         assert!(dt < 1e-4 && dr < 1e-4, "{dt} {dr}");
         // ...and every keyframe is closer to the truth than before.
-        let err = |p: &[Pose]| p.iter().zip(&truth).map(|(a, b)| (a.translation - b.translation).length_squared()).sum::<f64>();
+        let err = |p: &[Pose]| {
+            p.iter().zip(&truth).map(|(a, b)| (a.translation - b.translation).length_squared()).sum::<f64>()
+        };
         assert!(err(&c.poses) < 0.2 * err(&drifted), "{} vs {}", err(&c.poses), err(&drifted));
         assert!(c.iterations < 10, "{}", c.iterations);
     }
 
     #[test]
     fn a_consistent_loop_stays_put() {
-        let chain: Vec<Pose> = (0..5).map(|i| Pose::new(DQuat::from_rotation_y(0.1 * i as f64), DVec3::new(i as f64, 0.0, 0.0))).collect();
+        let chain: Vec<Pose> =
+            (0..5).map(|i| Pose::new(DQuat::from_rotation_y(0.1 * i as f64), DVec3::new(i as f64, 0.0, 0.0))).collect();
         let var = vec![EdgeVariance { translation: 1e-4, rotation: 1e-5 }; 4];
-        let c = close_loop(&chain, &var, chain[0].inverse().compose(&chain[4]), EdgeVariance { translation: 1e-10, rotation: 1e-11 }).unwrap();
+        let c = close_loop(
+            &chain,
+            &var,
+            chain[0].inverse().compose(&chain[4]),
+            EdgeVariance { translation: 1e-10, rotation: 1e-11 },
+        )
+        .unwrap();
         for (a, b) in c.poses.iter().zip(&chain) {
             let (dt, dr) = a.distance_to(b);
             assert!(dt < 1e-9 && dr < 1e-9);

@@ -56,7 +56,15 @@ pub struct RgbdTracker {
 
 impl RgbdTracker {
     pub fn new(cfg: RgbdConfig) -> Self {
-        RgbdTracker { cfg, odometry: OdometryConfig::default(), keyframes: Vec::new(), last: Pose::IDENTITY, previous: Pose::IDENTITY, loops: 0, last_loop: None }
+        RgbdTracker {
+            cfg,
+            odometry: OdometryConfig::default(),
+            keyframes: Vec::new(),
+            last: Pose::IDENTITY,
+            previous: Pose::IDENTITY,
+            loops: 0,
+            last_loop: None,
+        }
     }
 
     pub fn keyframes(&self) -> usize {
@@ -67,7 +75,14 @@ impl RgbdTracker {
         self.loops
     }
 
-    fn add_keyframe(&mut self, pose: Pose, camera: &Camera, pyramid: Pyramid, depth: &[f32], travelled: f64) -> NewKeyframe {
+    fn add_keyframe(
+        &mut self,
+        pose: Pose,
+        camera: &Camera,
+        pyramid: Pyramid,
+        depth: &[f32],
+        travelled: f64,
+    ) -> NewKeyframe {
         let id = self.keyframes.len() as u64;
         let dk = DepthKeyframe::new(id, pose, *camera, depth, self.cfg.covisibility_stride);
         let mut covisible: Vec<(u64, f64)> = self
@@ -96,7 +111,9 @@ impl RgbdTracker {
         let current_from_kf = a.current_from_reference;
         let pose = kf.pose.compose(&current_from_kf.inverse());
         let (dt, dr) = Pose::IDENTITY.distance_to(&current_from_kf);
-        let new_kf = dt > self.cfg.keyframe_translation || dr.to_degrees() > self.cfg.keyframe_rotation_deg || a.inlier_ratio < self.cfg.keyframe_min_inliers;
+        let new_kf = dt > self.cfg.keyframe_translation
+            || dr.to_degrees() > self.cfg.keyframe_rotation_deg
+            || a.inlier_ratio < self.cfg.keyframe_min_inliers;
         if !new_kf {
             self.previous = self.last;
             self.last = current_from_kf;
@@ -121,7 +138,9 @@ impl RgbdTracker {
         let axis = |p: &Pose| p.rotation * glam::DVec3::Z;
         let mut best: Option<(usize, Pose, f64)> = None;
         for (i, old) in self.keyframes[..m.saturating_sub(self.cfg.loop_min_gap)].iter().enumerate() {
-            if old.pose.translation.distance(cur.pose.translation) > self.cfg.loop_radius || axis(&old.pose).angle_between(axis(&cur.pose)).to_degrees() > 45.0 {
+            if old.pose.translation.distance(cur.pose.translation) > self.cfg.loop_radius
+                || axis(&old.pose).angle_between(axis(&cur.pose)).to_degrees() > 45.0
+            {
                 continue;
             }
             // Two starting points: the estimated relative pose (right when
@@ -132,8 +151,14 @@ impl RgbdTracker {
                 .into_iter()
                 .map(|init| align(&old.pyramid, &cur.pyramid, init, &self.odometry))
                 .max_by(|x, y| x.inlier_ratio.total_cmp(&y.inlier_ratio))?;
-            let verified = a.inlier_ratio >= self.cfg.loop_min_inliers && a.photometric_rms <= self.cfg.loop_max_photometric;
-            log::debug!("tracker: loop candidate {i} for keyframe {m}: inliers {:.2}, photometric rms {:.3}, {}", a.inlier_ratio, a.photometric_rms, if verified { "verified" } else { "rejected" });
+            let verified =
+                a.inlier_ratio >= self.cfg.loop_min_inliers && a.photometric_rms <= self.cfg.loop_max_photometric;
+            log::debug!(
+                "tracker: loop candidate {i} for keyframe {m}: inliers {:.2}, photometric rms {:.3}, {}",
+                a.inlier_ratio,
+                a.photometric_rms,
+                if verified { "verified" } else { "rejected" }
+            );
             if verified && best.as_ref().is_none_or(|b| a.inlier_ratio > b.2) {
                 best = Some((i, a.current_from_reference, a.inlier_ratio));
             }
@@ -166,7 +191,11 @@ impl RgbdTracker {
         self.loops += 1;
         self.last_loop = Some(m);
         let moved = before.distance_to(&self.keyframes[m].pose);
-        log::info!("tracker: loop verified and closed between keyframes {i} and {m}; keyframe {m} moved {:.3} m, {:.2} deg", moved.0, moved.1.to_degrees());
+        log::info!(
+            "tracker: loop verified and closed between keyframes {i} and {m}; keyframe {m} moved {:.3} m, {:.2} deg",
+            moved.0,
+            moved.1.to_degrees()
+        );
         Some(LoopClosure {
             keyframe: m as u64,
             matched: i as u64,

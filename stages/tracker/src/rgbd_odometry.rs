@@ -43,7 +43,12 @@ impl Level {
         }
         let (x0, y0) = (x.floor() as usize, y.floor() as usize);
         let (x1, y1) = ((x0 + 1).min(self.w - 1), (y0 + 1).min(self.h - 1));
-        let c = [self.depth[y0 * self.w + x0], self.depth[y0 * self.w + x1], self.depth[y1 * self.w + x0], self.depth[y1 * self.w + x1]];
+        let c = [
+            self.depth[y0 * self.w + x0],
+            self.depth[y0 * self.w + x1],
+            self.depth[y1 * self.w + x0],
+            self.depth[y1 * self.w + x1],
+        ];
         if c.iter().any(|&d| d <= 0.0) {
             return None;
         }
@@ -75,7 +80,12 @@ impl Level {
         let mut depth = vec![0.0; w * h];
         for y in 0..h {
             for x in 0..w {
-                let idx = [(2 * y) * self.w + 2 * x, (2 * y) * self.w + 2 * x + 1, (2 * y + 1) * self.w + 2 * x, (2 * y + 1) * self.w + 2 * x + 1];
+                let idx = [
+                    (2 * y) * self.w + 2 * x,
+                    (2 * y) * self.w + 2 * x + 1,
+                    (2 * y + 1) * self.w + 2 * x,
+                    (2 * y + 1) * self.w + 2 * x + 1,
+                ];
                 gray[y * w + x] = idx.iter().map(|&i| self.gray[i]).sum::<f32>() / 4.0;
                 let valid: Vec<f32> = idx.iter().map(|&i| self.depth[i]).filter(|&d| d > 0.0).collect();
                 let ok = valid.len() == 4 && {
@@ -86,7 +96,14 @@ impl Level {
             }
         }
         let c = self.cam;
-        let cam = Camera { width: w as u32, height: h as u32, fx: c.fx / 2.0, fy: c.fy / 2.0, cx: (c.cx + 0.5) / 2.0 - 0.5, cy: (c.cy + 0.5) / 2.0 - 0.5 };
+        let cam = Camera {
+            width: w as u32,
+            height: h as u32,
+            fx: c.fx / 2.0,
+            fy: c.fy / 2.0,
+            cx: (c.cx + 0.5) / 2.0 - 0.5,
+            cy: (c.cy + 0.5) / 2.0 - 0.5,
+        };
         Level { w, h, cam, gray, depth }
     }
 }
@@ -100,7 +117,10 @@ impl Pyramid {
     /// `rgb`: RGB8; `depth`: z-depth in metres (0 = none). At least
     /// `levels` levels, more until the coarsest is at most 64 pixels wide.
     pub fn new(camera: &Camera, rgb: &[u8], depth: &[f32], levels: usize) -> Pyramid {
-        let gray = rgb.chunks_exact(3).map(|p| (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32) / 255.0).collect();
+        let gray = rgb
+            .chunks_exact(3)
+            .map(|p| (0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32) / 255.0)
+            .collect();
         let depth = depth.iter().map(|&d| if d.is_finite() && d > 0.0 { d } else { 0.0 }).collect();
         let mut v = vec![Level { w: camera.width as usize, h: camera.height as usize, cam: *camera, gray, depth }];
         while let Some(last) = v.last() {
@@ -133,7 +153,13 @@ pub struct OdometryConfig {
 
 impl Default for OdometryConfig {
     fn default() -> Self {
-        OdometryConfig { iterations: vec![12, 10, 8], sigma_intensity: 0.03, sigma_depth: 0.01, huber: 1.345, max_depth: 8.0 }
+        OdometryConfig {
+            iterations: vec![12, 10, 8],
+            sigma_intensity: 0.03,
+            sigma_depth: 0.01,
+            huber: 1.345,
+            max_depth: 8.0,
+        }
     }
 }
 
@@ -196,7 +222,13 @@ fn huber_weight(r: f64, k: f64) -> f64 {
 }
 
 /// Normal equations at `t`: (H, g, robust cost, residual count).
-fn linearize(rl: &Level, cl: &Level, t: &Pose, step: usize, cfg: &OdometryConfig) -> ([[f64; 6]; 6], [f64; 6], f64, usize) {
+fn linearize(
+    rl: &Level,
+    cl: &Level,
+    t: &Pose,
+    step: usize,
+    cfg: &OdometryConfig,
+) -> ([[f64; 6]; 6], [f64; 6], f64, usize) {
     let mut h = [[0.0f64; 6]; 6];
     let mut g = [0.0f64; 6];
     let mut cost = 0.0;
@@ -213,7 +245,9 @@ fn linearize(rl: &Level, cl: &Level, t: &Pose, step: usize, cfg: &OdometryConfig
                 continue;
             }
             let (u, v) = (cl.cam.fx * q.x / q.z + cl.cam.cx, cl.cam.fy * q.y / q.z + cl.cam.cy);
-            let (Some(ic), Some(zc), Some((gx, gy)), Some((zx, zy))) = (cl.at(&cl.gray, u, v), cl.depth_at(u, v), cl.grad(u, v), cl.depth_grad(u, v)) else {
+            let (Some(ic), Some(zc), Some((gx, gy)), Some((zx, zy))) =
+                (cl.at(&cl.gray, u, v), cl.depth_at(u, v), cl.grad(u, v), cl.depth_grad(u, v))
+            else {
                 continue;
             };
             // du/dq (2x3) times dq/dxi = [I | -[q]x], as rows of 6.
@@ -336,14 +370,26 @@ mod tests {
 
     #[test]
     fn aligns_generated_frames_with_noise_to_millimetres() {
-        let cfg = SceneConfig { scene: SceneKind::Room, width: 128, height: 96, rate_hz: 10.0, noise: NoiseConfig::default(), ..Default::default() };
+        let cfg = SceneConfig {
+            scene: SceneKind::Room,
+            width: 128,
+            height: 96,
+            rate_hz: 10.0,
+            noise: NoiseConfig::default(),
+            ..Default::default()
+        };
         let g = Generator::new(cfg).unwrap();
         let cam = g.camera();
         let (mut sum, mut worst, mut n) = (0.0, 0.0f64, 0);
         for k in (0..190).step_by(11) {
             let (a, b) = (g.render(k).unwrap(), g.render(k + 2).unwrap());
             let truth = b.pose.inverse().compose(&a.pose);
-            let al = align(&Pyramid::new(&cam, &a.rgb, &a.depth, 3), &Pyramid::new(&cam, &b.rgb, &b.depth, 3), Pose::IDENTITY, &OdometryConfig::default());
+            let al = align(
+                &Pyramid::new(&cam, &a.rgb, &a.depth, 3),
+                &Pyramid::new(&cam, &b.rgb, &b.depth, 3),
+                Pose::IDENTITY,
+                &OdometryConfig::default(),
+            );
             let (dt, dr) = truth.distance_to(&al.current_from_reference);
             assert!(dt < 0.02 && dr.to_degrees() < 0.5, "frames {k}->{}: {dt} m, {} deg", k + 2, dr.to_degrees());
             assert!(al.inlier_ratio > 0.5);

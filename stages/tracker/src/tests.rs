@@ -20,15 +20,29 @@ const CAM: Camera = Camera { width: 32, height: 24, fx: 25.0, fy: 25.0, cx: 15.5
 fn circle_pose(i: usize, n: usize) -> Pose {
     let a = i as f64 / n as f64 * std::f64::consts::TAU;
     // Camera z (forward) along the outward radius, y down.
-    let look = DQuat::from_rotation_z(a) * DQuat::from_rotation_y(std::f64::consts::FRAC_PI_2) * DQuat::from_rotation_z(-std::f64::consts::FRAC_PI_2);
+    let look = DQuat::from_rotation_z(a)
+        * DQuat::from_rotation_y(std::f64::consts::FRAC_PI_2)
+        * DQuat::from_rotation_z(-std::f64::consts::FRAC_PI_2);
     Pose::new(look, DVec3::new(1.5 * a.cos(), 1.5 * a.sin(), 1.2))
 }
 
 fn frame_msg(i: u64, stamp_ns: u64, pose: Option<Pose>, cam: &Camera, depth: &[f32]) -> Envelope {
     let msg = pb::RgbdFrame {
-        header: Some(pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, seq: i, stamp_ns, ..Default::default() }),
+        header: Some(pb::Header {
+            schema_version: newton_msgs::SCHEMA_VERSION,
+            seq: i,
+            stamp_ns,
+            ..Default::default()
+        }),
         frame_index: i,
-        camera: Some(pb::Camera { width: cam.width, height: cam.height, fx: cam.fx, fy: cam.fy, cx: cam.cx, cy: cam.cy }),
+        camera: Some(pb::Camera {
+            width: cam.width,
+            height: cam.height,
+            fx: cam.fx,
+            fy: cam.fy,
+            cx: cam.cx,
+            cy: cam.cy,
+        }),
         rgb: vec![0; (cam.width * cam.height * 3) as usize],
         depth: newton_msgs::codec::depth_to_bytes(depth),
         gt_pose: pose.map(|p| pb::Pose::from_array(p.to_tum())),
@@ -70,7 +84,11 @@ fn keyframes_of(outputs: &[Envelope]) -> Vec<(u64, u64, Pose)> {
 }
 
 fn snapshots_of(outputs: &[Envelope]) -> Vec<pb::PoseSnapshot> {
-    outputs.iter().filter(|e| e.topic == topics::TRACKER_POSES).map(|e| newton_msgs::decode(&e.topic.name(), &e.payload).unwrap()).collect()
+    outputs
+        .iter()
+        .filter(|e| e.topic == topics::TRACKER_POSES)
+        .map(|e| newton_msgs::decode(&e.topic.name(), &e.payload).unwrap())
+        .collect()
 }
 
 /// ATE RMSE of keyframe poses against the ground truth of their frames.
@@ -153,14 +171,27 @@ fn config_errors_name_the_key() {
     assert_eq!(c.validate().unwrap_err().0, "stages.tracker.loop_min_gap");
     let c = TrackerConfig::new(TrackerKind::Trajectory);
     assert_eq!(c.validate().unwrap_err().0, "stages.tracker.trajectory_path");
-    let c = TrackerConfig { trajectory_path: Some("/nonexistent/traj.txt".into()), ..TrackerConfig::new(TrackerKind::Trajectory) };
+    let c = TrackerConfig {
+        trajectory_path: Some("/nonexistent/traj.txt".into()),
+        ..TrackerConfig::new(TrackerKind::Trajectory)
+    };
     let (key, why) = c.validate().unwrap_err();
     assert_eq!(key, "stages.tracker.trajectory_path");
     assert!(why.contains("/nonexistent/traj.txt"), "{why}");
     assert!(TrackerStage::try_new(&c).is_err());
     // Parsing: the new keys have defaults, unknown keys are refused.
     let parsed: TrackerConfig = serde_json::from_str(r#"{"kind": "groundtruth"}"#).unwrap();
-    assert_eq!((parsed.seed, parsed.drift_translation, parsed.loop_closure, parsed.loop_radius, parsed.loop_min_gap, parsed.max_dt), (1, 0.0, false, 0.5, 30, 0.02));
+    assert_eq!(
+        (
+            parsed.seed,
+            parsed.drift_translation,
+            parsed.loop_closure,
+            parsed.loop_radius,
+            parsed.loop_min_gap,
+            parsed.max_dt
+        ),
+        (1, 0.0, false, 0.5, 30, 0.02)
+    );
     assert!(serde_json::from_str::<TrackerConfig>(r#"{"kind": "groundtruth", "drift": 1.0}"#).is_err());
     let parsed: TrackerConfig = serde_json::from_str(r#"{"kind": "trajectory", "trajectory_path": "a.txt"}"#).unwrap();
     assert_eq!(parsed.kind, TrackerKind::Trajectory);
@@ -195,7 +226,11 @@ fn drift_accumulates_with_distance_and_is_zero_when_off() {
     let mut means = Vec::new();
     for frames in [40, 100, 400] {
         let seeds = 1..=12;
-        let mean = seeds.clone().map(|s| ate_over(&TrackerConfig { loop_closure: false, ..drift_cfg(s) }, frames)).sum::<f64>() / seeds.count() as f64;
+        let mean = seeds
+            .clone()
+            .map(|s| ate_over(&TrackerConfig { loop_closure: false, ..drift_cfg(s) }, frames))
+            .sum::<f64>()
+            / seeds.count() as f64;
         means.push(mean);
     }
     println!("mean keyframe ATE RMSE after 2 m, 5 m, 20 m with 0.02 m/m and 0.5 deg/m drift: {means:?}");
@@ -240,8 +275,13 @@ fn circle_loop_closes_once_and_lowers_the_ate() {
         assert_eq!(snap.cause, pb::PoseUpdateCause::LoopClosure as i32);
         let frame_of = |id: u64| kfs[id as usize].1 as usize;
         let before: Vec<(u64, Pose)> = kfs.iter().take(snap.poses.len()).map(|k| (k.0, k.2)).collect();
-        let after: Vec<(u64, Pose)> = snap.poses.iter().map(|p| (p.keyframe_id, Pose::from_tum(p.pose.unwrap().to_array()).unwrap())).collect();
-        assert_eq!(after.iter().map(|p| p.0).collect::<Vec<_>>(), (0..before.len() as u64).collect::<Vec<_>>(), "every keyframe, in id order");
+        let after: Vec<(u64, Pose)> =
+            snap.poses.iter().map(|p| (p.keyframe_id, Pose::from_tum(p.pose.unwrap().to_array()).unwrap())).collect();
+        assert_eq!(
+            after.iter().map(|p| p.0).collect::<Vec<_>>(),
+            (0..before.len() as u64).collect::<Vec<_>>(),
+            "every keyframe, in id order"
+        );
         let gt = |id: u64| circle_pose(frame_of(id), n);
         // The loop edge holds: the closing keyframe sits where it truly is
         // relative to the old one.
@@ -266,10 +306,19 @@ fn circle_loop_closes_once_and_lowers_the_ate() {
 #[test]
 fn room_loop_closes_once_and_lowers_the_ate() {
     use newton_scene::{Generator, SceneConfig, SceneKind};
-    let generator = Generator::new(SceneConfig { scene: SceneKind::Room, width: 64, height: 48, frames: None, rate_hz: 10.0, ..Default::default() }).unwrap();
+    let generator = Generator::new(SceneConfig {
+        scene: SceneKind::Room,
+        width: 64,
+        height: 48,
+        frames: None,
+        rate_hz: 10.0,
+        ..Default::default()
+    })
+    .unwrap();
     let cam = generator.camera();
     let frames: Vec<_> = (0..generator.frame_count()).map(|i| generator.render(i).unwrap()).collect();
-    let inputs: Vec<Envelope> = frames.iter().map(|f| frame_msg(f.index as u64, f.stamp_ns, Some(f.pose), &cam, &f.depth)).collect();
+    let inputs: Vec<Envelope> =
+        frames.iter().map(|f| frame_msg(f.index as u64, f.stamp_ns, Some(f.pose), &cam, &f.depth)).collect();
     let mut stage = TrackerStage::new(&drift_cfg(1));
     let mut out = Outbox::new("tracker", stage.outputs());
     run(&mut stage, &inputs, &mut out);
@@ -280,7 +329,8 @@ fn room_loop_closes_once_and_lowers_the_ate() {
     assert_eq!(stage.tracker().loops(), 1);
     let gt = |id: u64| frames[kfs[id as usize].1 as usize].pose;
     let before: Vec<(u64, Pose)> = kfs.iter().take(snaps[0].poses.len()).map(|k| (k.0, k.2)).collect();
-    let after: Vec<(u64, Pose)> = snaps[0].poses.iter().map(|p| (p.keyframe_id, Pose::from_tum(p.pose.unwrap().to_array()).unwrap())).collect();
+    let after: Vec<(u64, Pose)> =
+        snaps[0].poses.iter().map(|p| (p.keyframe_id, Pose::from_tum(p.pose.unwrap().to_array()).unwrap())).collect();
     let (ate_before, ate_after) = (ate_of(&before, gt), ate_of(&after, gt));
     // Final trajectory: the snapshot's poses, then the keyframes made after it.
     let mut last = after.clone();
@@ -294,7 +344,11 @@ fn room_loop_closes_once_and_lowers_the_ate() {
     );
     assert!(ate_after < ate_before, "{ate_before} -> {ate_after}");
     // Status: one per frame, all tracked.
-    let statuses: Vec<pb::TrackerStatus> = out.iter().filter(|e| e.topic == topics::TRACKER_STATUS).map(|e| newton_msgs::decode(&e.topic.name(), &e.payload).unwrap()).collect();
+    let statuses: Vec<pb::TrackerStatus> = out
+        .iter()
+        .filter(|e| e.topic == topics::TRACKER_STATUS)
+        .map(|e| newton_msgs::decode(&e.topic.name(), &e.payload).unwrap())
+        .collect();
     assert_eq!(statuses.len(), frames.len());
     assert_eq!(statuses.last().unwrap().frames_tracked, frames.len() as u64);
     assert_eq!(statuses.last().unwrap().keyframes, kfs.len() as u64);
@@ -309,7 +363,10 @@ fn trajectory_kind_takes_the_files_poses_by_timestamp() {
     let n = 120;
     let file_pose = |i: usize| {
         let g = circle_pose(i, n);
-        Pose::new(g.rotation * DQuat::from_rotation_x(0.01 * (i as f64).sin()), g.translation + DVec3::new(0.03 * (i as f64).cos(), 0.02, -0.01))
+        Pose::new(
+            g.rotation * DQuat::from_rotation_x(0.01 * (i as f64).sin()),
+            g.translation + DVec3::new(0.03 * (i as f64).cos(), 0.02, -0.01),
+        )
     };
     let listed: Vec<usize> = (0..40).filter(|i| !(10..15).contains(i)).collect();
     let poses: Vec<(f64, Pose)> = listed.iter().map(|&i| (i as f64 * 0.1 + 0.015, file_pose(i))).collect();
@@ -327,12 +384,22 @@ fn trajectory_kind_takes_the_files_poses_by_timestamp() {
     assert!(kfs.len() > 10);
     for (_, frame, pose) in &kfs {
         assert!(!(10..15).contains(frame), "frame {frame} has no pose");
-        let want = newton_geom::trajectory::read_tum(&path).unwrap().poses().iter().find(|(t, _)| ((t - 0.015) * 10.0).round() as u64 == *frame).unwrap().1;
+        let want = newton_geom::trajectory::read_tum(&path)
+            .unwrap()
+            .poses()
+            .iter()
+            .find(|(t, _)| ((t - 0.015) * 10.0).round() as u64 == *frame)
+            .unwrap()
+            .1;
         let (a, b) = (pose.to_tum(), want.to_tum());
         assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-9), "frame {frame}: {a:?} vs {b:?}");
     }
     assert!(snapshots_of(&out).is_empty());
-    let statuses: Vec<pb::TrackerStatus> = out.iter().filter(|e| e.topic == topics::TRACKER_STATUS).map(|e| newton_msgs::decode(&e.topic.name(), &e.payload).unwrap()).collect();
+    let statuses: Vec<pb::TrackerStatus> = out
+        .iter()
+        .filter(|e| e.topic == topics::TRACKER_STATUS)
+        .map(|e| newton_msgs::decode(&e.topic.name(), &e.payload).unwrap())
+        .collect();
     assert_eq!(statuses.len(), 40, "a status for every frame, tracked or not");
     assert_eq!(statuses.last().unwrap().frames_tracked, 35);
     assert!(!statuses[12].is_keyframe);
@@ -361,7 +428,15 @@ fn external_keyframes_are_validated_and_forwarded() {
     let mut stage = TrackerStage::new(&TrackerConfig::new(TrackerKind::External));
     assert_eq!(stage.inputs(), vec![topics::EXTERNAL_KEYFRAME, topics::EXTERNAL_POSES]);
     let mut out = Outbox::new("tracker", stage.outputs());
-    let header = |seq: u64| Some(pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: "external".into(), seq, stamp_ns: seq, consumed: vec![] });
+    let header = |seq: u64| {
+        Some(pb::Header {
+            schema_version: newton_msgs::SCHEMA_VERSION,
+            stage: "external".into(),
+            seq,
+            stamp_ns: seq,
+            consumed: vec![],
+        })
+    };
     let kf = |seq: u64, id: u64, qw: f64, cov: Vec<(u64, f64)>| {
         let k = pb::Keyframe {
             header: header(seq),

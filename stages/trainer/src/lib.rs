@@ -42,10 +42,10 @@ use newton_dataflow::frames::PendingFrames;
 use newton_dataflow::{Ask, DataflowError, Envelope, Outbox, Result, Stage};
 use newton_field::propagate::propagate;
 use newton_field::{BackendKind, Field, TrainConfig};
-use rayon::prelude::*;
 use newton_field_wgpu::Backends;
 use newton_geom::{Camera, Pose};
 use newton_msgs::{pb, topics, Topic};
+use rayon::prelude::*;
 use serde::Deserialize;
 
 pub use model::Model;
@@ -291,7 +291,9 @@ impl TrainerStage {
         }
         let train = cfg.train_config();
         train.validate().map_err(|e| DataflowError::Config(format!("stages.trainer: {e}")))?;
-        let mut backends = Backends::open(cfg.backend).map_err(|e| DataflowError::Config(format!("stages.trainer.backend = \"wgpu\": {e}; or set backend = \"cpu\"")))?;
+        let mut backends = Backends::open(cfg.backend).map_err(|e| {
+            DataflowError::Config(format!("stages.trainer.backend = \"wgpu\": {e}; or set backend = \"cpu\""))
+        })?;
         backends.set_deterministic(cfg.gpu_path == GpuPath::Deterministic);
         let name = topics::instance_name(NAME, instance);
         log::info!("{name}: training on {} ({:?} path)", backends.describe(), cfg.gpu_path);
@@ -373,15 +375,24 @@ impl TrainerStage {
 
     fn on_model(&mut self, m: pb::ModelCreated, out: &mut Outbox) -> Result<()> {
         self.all_models.insert(m.model_id, m.anchor_keyframe_id);
-        let source = (m.has_propagation_source && self.all_models.contains_key(&m.propagation_source)).then_some(m.propagation_source);
+        let source = (m.has_propagation_source && self.all_models.contains_key(&m.propagation_source))
+            .then_some(m.propagation_source);
         if m.has_propagation_source && source.is_none() {
-            log::warn!("{}: model {} starts fresh: its source model {} is unknown", self.name, m.model_id, m.propagation_source);
+            log::warn!(
+                "{}: model {} starts fresh: its source model {} is unknown",
+                self.name,
+                m.model_id,
+                m.propagation_source
+            );
         }
         let (mine, source_mine) = (self.owns(m.model_id), source.is_some_and(|s| self.owns(s)));
         if let (Some(src), true, false) = (source, source_mine, mine) {
             // The source's parameters as they are now, for the worker that owns the new model.
             if let Some(snapshot) = self.snapshot_of(src) {
-                out.emit(self.topic(topics::TRAINER_HANDOFF), |header| pb::TrainerSnapshot { header: Some(header), ..snapshot })?;
+                out.emit(self.topic(topics::TRAINER_HANDOFF), |header| pb::TrainerSnapshot {
+                    header: Some(header),
+                    ..snapshot
+                })?;
             }
         }
         if !mine {
@@ -412,10 +423,17 @@ impl TrainerStage {
     fn propagate_into(&self, model: &mut Model, src: u64, src_field: &Field<f32>) -> Result<()> {
         let src_anchor = self.all_models.get(&src).and_then(|&k| self.book.pose(k));
         match (src_anchor, self.book.pose(model.anchor_keyframe)) {
-            (Some(src_pose), Some(dst_pose)) => propagate(src_field, &src_pose, &mut model.field, &dst_pose)
-                .map_err(|e| DataflowError::stage(&self.name, format!("propagating model {src} into {}: {e}", model.id))),
+            (Some(src_pose), Some(dst_pose)) => {
+                propagate(src_field, &src_pose, &mut model.field, &dst_pose).map_err(|e| {
+                    DataflowError::stage(&self.name, format!("propagating model {src} into {}: {e}", model.id))
+                })
+            }
             _ => {
-                log::warn!("{}: model {} starts fresh: the anchor of its source model {src} is unknown", self.name, model.id);
+                log::warn!(
+                    "{}: model {} starts fresh: the anchor of its source model {src} is unknown",
+                    self.name,
+                    model.id
+                );
                 Ok(())
             }
         }
@@ -427,7 +445,8 @@ impl TrainerStage {
         if targets.is_empty() {
             return Ok(());
         }
-        let field = Field::from_bytes(&h.parameters).map_err(|e| DataflowError::stage(&self.name, format!("hand-off of model {}: {e}", h.model_id)))?;
+        let field = Field::from_bytes(&h.parameters)
+            .map_err(|e| DataflowError::stage(&self.name, format!("hand-off of model {}: {e}", h.model_id)))?;
         for id in targets {
             self.awaiting.remove(&id);
             if let Some(mut model) = self.models.remove(&id) {
@@ -458,7 +477,9 @@ impl TrainerStage {
 
     /// Whether this worker trains model `id` now.
     fn trainable(&self, id: u64) -> bool {
-        self.models.get(&id).is_some_and(|m| m.views.iter().any(|k| self.book.views.contains_key(k))) && !self.created.contains(&id) && !self.awaiting.contains_key(&id)
+        self.models.get(&id).is_some_and(|m| m.views.iter().any(|k| self.book.views.contains_key(k)))
+            && !self.created.contains(&id)
+            && !self.awaiting.contains_key(&id)
     }
 
     /// Runs this step's iterations; returns (iterations, loss sum) per model.
@@ -489,11 +510,17 @@ impl TrainerStage {
             // (reductions, Adam). Every model's result is its own, so the
             // bits do not depend on this.
             let (book, train) = (&self.book, &self.train);
-            let mut batch: Vec<&mut Model> = self.models.iter_mut().filter(|(id, _)| picked.contains(id)).map(|(_, m)| m).collect();
+            let mut batch: Vec<&mut Model> =
+                self.models.iter_mut().filter(|(id, _)| picked.contains(id)).map(|(_, m)| m).collect();
             let step = |m: &mut &mut Model| (m.id, m.iteration, m.step(book, train));
-            let results: Vec<_> = if self.cfg.backend == BackendKind::Cpu { batch.par_iter_mut().map(step).collect() } else { batch.iter_mut().map(step).collect() };
+            let results: Vec<_> = if self.cfg.backend == BackendKind::Cpu {
+                batch.par_iter_mut().map(step).collect()
+            } else {
+                batch.iter_mut().map(step).collect()
+            };
             for (id, iteration, stats) in results {
-                let stats = stats.map_err(|e| DataflowError::stage(&self.name, format!("model {id}, iteration {iteration}: {e}")))?;
+                let stats = stats
+                    .map_err(|e| DataflowError::stage(&self.name, format!("model {id}, iteration {iteration}: {e}")))?;
                 if let Some(s) = stats {
                     let e = trained.entry(id).or_insert((0, 0.0));
                     e.0 += 1;
@@ -512,7 +539,12 @@ impl TrainerStage {
             .views
             .iter()
             .filter_map(|&k| self.book.pose(k).map(|p| (k, p)))
-            .map(|(k, p)| pb::TrainingView { keyframe_id: k, x: p.translation.x, y: p.translation.y, z: p.translation.z })
+            .map(|(k, p)| pb::TrainingView {
+                keyframe_id: k,
+                x: p.translation.x,
+                y: p.translation.y,
+                z: p.translation.z,
+            })
             .collect();
         Some(pb::TrainerSnapshot {
             header: None,
@@ -527,7 +559,10 @@ impl TrainerStage {
     fn emit_snapshots(&self, out: &mut Outbox) -> Result<()> {
         for &id in self.models.keys() {
             if let Some(snapshot) = self.snapshot_of(id) {
-                out.emit(self.topic(topics::TRAINER_SNAPSHOT), |header| pb::TrainerSnapshot { header: Some(header), ..snapshot })?;
+                out.emit(self.topic(topics::TRAINER_SNAPSHOT), |header| pb::TrainerSnapshot {
+                    header: Some(header),
+                    ..snapshot
+                })?;
             }
         }
         Ok(())
@@ -590,8 +625,14 @@ impl Stage for TrainerStage {
     /// or `.../trainer.k` for a worker, any payload): one
     /// `TrainerSnapshot` reply per model this worker trains, as it is now.
     fn answer(&self, _request: &[u8], _ask: &dyn Ask) -> Result<Vec<Vec<u8>>> {
-        let header = pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: self.name.clone(), ..Default::default() };
-        Ok(self.models.keys().filter_map(|&id| self.snapshot_of(id)).map(|s| newton_msgs::encode(&pb::TrainerSnapshot { header: Some(header.clone()), ..s })).collect())
+        let header =
+            pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: self.name.clone(), ..Default::default() };
+        Ok(self
+            .models
+            .keys()
+            .filter_map(|&id| self.snapshot_of(id))
+            .map(|s| newton_msgs::encode(&pb::TrainerSnapshot { header: Some(header.clone()), ..s }))
+            .collect())
     }
 
     fn works_while_idle(&self) -> bool {
@@ -662,11 +703,34 @@ mod tests {
     }
 
     fn keyframe(id: u64, x: f64) -> Envelope {
-        env(topics::TRACKER_KEYFRAME, id, id, &pb::Keyframe { header: header(id), keyframe_id: id, frame_index: id, frame_seq: id, pose: Some(pose(x)), covisible: vec![] })
+        env(
+            topics::TRACKER_KEYFRAME,
+            id,
+            id,
+            &pb::Keyframe {
+                header: header(id),
+                keyframe_id: id,
+                frame_index: id,
+                frame_seq: id,
+                pose: Some(pose(x)),
+                covisible: vec![],
+            },
+        )
     }
 
     fn assignment(seq: u64, kf: u64, role: pb::ViewRole) -> Envelope {
-        env(topics::ALLOCATOR_ASSIGNMENT, seq, kf, &pb::Assignment { header: header(seq), keyframe_id: kf, primary_model: 0, extra_models: vec![], role: role as i32 })
+        env(
+            topics::ALLOCATOR_ASSIGNMENT,
+            seq,
+            kf,
+            &pb::Assignment {
+                header: header(seq),
+                keyframe_id: kf,
+                primary_model: 0,
+                extra_models: vec![],
+                role: role as i32,
+            },
+        )
     }
 
     fn step(t: &mut TrainerStage, out: &mut Outbox, msgs: &[Envelope]) -> Vec<Envelope> {
@@ -679,7 +743,10 @@ mod tests {
     }
 
     fn snapshots(outs: &[Envelope]) -> Vec<pb::TrainerSnapshot> {
-        outs.iter().filter(|e| e.topic == topics::TRAINER_SNAPSHOT).map(|e| newton_msgs::decode(&e.topic.name(), &e.payload).unwrap()).collect()
+        outs.iter()
+            .filter(|e| e.topic == topics::TRAINER_SNAPSHOT)
+            .map(|e| newton_msgs::decode(&e.topic.name(), &e.payload).unwrap())
+            .collect()
     }
 
     #[test]
@@ -690,9 +757,28 @@ mod tests {
         .unwrap();
         let mut t = TrainerStage::new(&cfg).unwrap();
         let mut out = Outbox::new(NAME, t.outputs());
-        let model = pb::ModelCreated { header: header(0), model_id: 0, anchor_keyframe_id: 0, anchor_pose: Some(pose(0.0)), ..Default::default() };
-        let outs = step(&mut t, &mut out, &[frame(0), keyframe(0, 0.0), env(topics::ALLOCATOR_MODELS, 0, 0, &model), assignment(0, 0, pb::ViewRole::Train)]);
-        let progress: Vec<pb::TrainerProgress> = outs.iter().filter(|e| e.topic == topics::TRAINER_PROGRESS).map(|e| newton_msgs::decode(&e.topic.name(), &e.payload).unwrap()).collect();
+        let model = pb::ModelCreated {
+            header: header(0),
+            model_id: 0,
+            anchor_keyframe_id: 0,
+            anchor_pose: Some(pose(0.0)),
+            ..Default::default()
+        };
+        let outs = step(
+            &mut t,
+            &mut out,
+            &[
+                frame(0),
+                keyframe(0, 0.0),
+                env(topics::ALLOCATOR_MODELS, 0, 0, &model),
+                assignment(0, 0, pb::ViewRole::Train),
+            ],
+        );
+        let progress: Vec<pb::TrainerProgress> = outs
+            .iter()
+            .filter(|e| e.topic == topics::TRAINER_PROGRESS)
+            .map(|e| newton_msgs::decode(&e.topic.name(), &e.payload).unwrap())
+            .collect();
         assert_eq!((progress.len(), progress[0].iteration), (1, 2));
         assert!(snapshots(&outs).is_empty(), "no snapshot before it is due");
         step(&mut t, &mut out, &[frame(1), keyframe(1, 0.5), assignment(1, 1, pb::ViewRole::Test)]);

@@ -5,10 +5,10 @@
 //! the anchor's and the views' world poses, and with them only the
 //! anchor-frame rays this model is trained on next; the field is untouched.
 
+use newton_field::backend::Backend;
 use newton_field::occupancy::{OccupancyGrid, OccupancyTracker};
 use newton_field::rng::{below, Stream};
 use newton_field::train::pixel_ray;
-use newton_field::backend::Backend;
 use newton_field::{Adam, Field, LossStats, Rays, TrainConfig};
 use newton_geom::{Camera, Pose};
 
@@ -32,7 +32,13 @@ pub struct Model {
 
 impl Model {
     /// A fresh field for model `id`, trained on `backend`.
-    pub fn new(id: u64, anchor_keyframe: u64, config: &TrainConfig, seed: u64, backend: Box<dyn Backend + Send>) -> Result<Model, newton_field::FieldError> {
+    pub fn new(
+        id: u64,
+        anchor_keyframe: u64,
+        config: &TrainConfig,
+        seed: u64,
+        backend: Box<dyn Backend + Send>,
+    ) -> Result<Model, newton_field::FieldError> {
         let seed = newton_field::rng::mix64(seed ^ id.wrapping_mul(0x9e37_79b9_7f4a_7c15));
         let field = Field::new(config.field.clone(), seed)?;
         let adam = Adam::new(config.adam.clone(), &field);
@@ -81,13 +87,24 @@ impl Model {
 
     /// One iteration (sample, forward, backward, occupancy, Adam). None when the
     /// model has no usable view yet.
-    pub fn step(&mut self, book: &KeyframeBook, config: &TrainConfig) -> Result<Option<LossStats>, newton_field::FieldError> {
+    pub fn step(
+        &mut self,
+        book: &KeyframeBook,
+        config: &TrainConfig,
+    ) -> Result<Option<LossStats>, newton_field::FieldError> {
         let rays = self.sample_rays(book, config.rays_per_batch);
         if rays.is_empty() {
             return Ok(None);
         }
         let jitter = Some((self.seed, self.iteration));
-        let stats = self.backend.train_step(&mut self.field, &mut self.adam, &rays, &config.pass, jitter, Some(&mut self.occupancy))?;
+        let stats = self.backend.train_step(
+            &mut self.field,
+            &mut self.adam,
+            &rays,
+            &config.pass,
+            jitter,
+            Some(&mut self.occupancy),
+        )?;
         self.iteration += 1;
         Ok(Some(stats))
     }

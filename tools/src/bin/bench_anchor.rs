@@ -86,7 +86,16 @@ fn anchor(args: &Args, profile: &str) -> std::result::Result<f64, String> {
     }
     let out = Command::new(&args.python)
         .arg(&args.anchor)
-        .args(["--profile", profile, "--rays", &args.rays.to_string(), "--samples", &args.samples.to_string(), "--steps", &args.steps.max(3).to_string()])
+        .args([
+            "--profile",
+            profile,
+            "--rays",
+            &args.rays.to_string(),
+            "--samples",
+            &args.samples.to_string(),
+            "--steps",
+            &args.steps.max(3).to_string(),
+        ])
         .output()
         .map_err(|e| format!("{} did not start: {e} (--python)", args.python))?;
     let text = String::from_utf8_lossy(&out.stdout);
@@ -97,7 +106,12 @@ fn anchor(args: &Args, profile: &str) -> std::result::Result<f64, String> {
     }
     // "... median step 1290.3 ms, 1.524e+05 samples/s (fwd+bwd+adam)"
     text.split(',')
-        .find_map(|part| part.trim().strip_suffix("(fwd+bwd+adam)").and_then(|p| p.trim().strip_suffix("samples/s")).and_then(|v| v.trim().parse::<f64>().ok()))
+        .find_map(|part| {
+            part.trim()
+                .strip_suffix("(fwd+bwd+adam)")
+                .and_then(|p| p.trim().strip_suffix("samples/s"))
+                .and_then(|v| v.trim().parse::<f64>().ok())
+        })
         .ok_or_else(|| format!("could not read samples/s from the anchor's output: {text:?}"))
 }
 
@@ -134,13 +148,17 @@ fn main() -> Result<()> {
         }
         let full = ours(&cfg, &views, pose, args.steps, args.threads).with_context(|| format!("profile {name}"))?;
         cfg.field.proposal = None;
-        let plain = ours(&cfg, &views, pose, args.steps, args.threads).with_context(|| format!("profile {name} without proposal"))?;
+        let plain = ours(&cfg, &views, pose, args.steps, args.threads)
+            .with_context(|| format!("profile {name} without proposal"))?;
         match anchor(&args, name) {
             Ok(a) => println!("| {name} | {full:.3e} | {plain:.3e} | {a:.3e} | {:.2}x | {:.2}x |", full / a, plain / a),
             Err(why) => println!("| {name} | {full:.3e} | {plain:.3e} | absent: {why} | - | - |"),
         }
     }
     println!();
-    println!("{} rays x {} samples per step, {} threads for ours; median of {} steps each", args.rays, args.samples, args.threads, args.steps);
+    println!(
+        "{} rays x {} samples per step, {} threads for ours; median of {} steps each",
+        args.rays, args.samples, args.threads, args.steps
+    );
     Ok(())
 }

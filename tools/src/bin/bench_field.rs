@@ -160,7 +160,8 @@ fn fma512_peak(threads: usize) -> Option<f64> {
                     s.spawn(run);
                 }
             });
-            best = best.max((threads as u64 * iters * CHAINS as u64 * 16 * 2) as f64 / t0.elapsed().as_secs_f64() / 1e9);
+            best =
+                best.max((threads as u64 * iters * CHAINS as u64 * 16 * 2) as f64 / t0.elapsed().as_secs_f64() / 1e9);
         }
         return Some(best);
     }
@@ -249,7 +250,12 @@ fn bandwidth(threads: usize) -> f64 {
 
 /// Phase times of `iters` iterations of one field (2 threads) and the
 /// field samples and touched table rows they processed.
-fn phase_profile(cfg: &TrainConfig, gen: &Generator, views: &[TrainView], iters: u64) -> Result<(PhaseTimes, usize, usize)> {
+fn phase_profile(
+    cfg: &TrainConfig,
+    gen: &Generator,
+    views: &[TrainView],
+    iters: u64,
+) -> Result<(PhaseTimes, usize, usize)> {
     let mut trainer = Trainer::new(cfg.clone(), gen.pose(0)?, views.to_vec())?;
     let r: Result<(PhaseTimes, usize, usize)> = with_threads(2, || {
         let mut warm = PhaseTimes::default();
@@ -418,7 +424,10 @@ fn main() -> Result<()> {
         let frac = |rate: f64, peak: f64| if peak > 0.0 { 100.0 * rate * train.mlp / 1e9 / peak } else { f64::NAN };
         let (params, moments, snap) = memory(&cfg)?;
         let mb = |b: usize| b as f64 / 1e6;
-        throughput.push(format!("| {name} | {t1:.3e} | {t2:.3e} | {:.2} | {r1:.3e} | {r2:.3e} |", t2 * (train.mlp + train.encoding) / 1e9));
+        throughput.push(format!(
+            "| {name} | {t1:.3e} | {t2:.3e} | {:.2} | {r1:.3e} | {r2:.3e} |",
+            t2 * (train.mlp + train.encoding) / 1e9
+        ));
         flops.push(format!(
             "| {name} | {:.0} ({:.0}) | {:.0} ({:.0}) | {m1:.3e} / {m2:.3e} | {:.1}% / {:.1}% | {:.1}% / {:.1}% |",
             train.mlp,
@@ -453,7 +462,12 @@ fn main() -> Result<()> {
     let gather_table = row_rate(4 << 20, 2, false);
     let scatter_level = row_rate(256 << 10, 2, true);
     let bw = bandwidth(2);
-    println!("ceilings (2 threads): AVX2 FMA {peak2:.1} GFLOP/s; AVX-512 FMA {}; AVX-512-bf16 {}; AMX-bf16 {}", p512.map_or("absent on this CPU".to_string(), |p| format!("{p:.1} GFLOP/s")), has("avx512bf16"), has("amx-bf16"));
+    println!(
+        "ceilings (2 threads): AVX2 FMA {peak2:.1} GFLOP/s; AVX-512 FMA {}; AVX-512-bf16 {}; AMX-bf16 {}",
+        p512.map_or("absent on this CPU".to_string(), |p| format!("{p:.1} GFLOP/s")),
+        has("avx512bf16"),
+        has("amx-bf16")
+    );
     println!(
         "random 8-byte rows: gathers {:.2e}/s over 256 KB, {:.2e}/s over 4 MB; read-modify-writes {:.2e}/s over 256 KB; copy bandwidth {:.1} GB/s",
         gather_level,
@@ -465,7 +479,11 @@ fn main() -> Result<()> {
     let total = times.total();
     let macs = (cfg.field.density_layout().macs() + cfg.field.color_layout().macs()) as f64;
     let levels = cfg.field.grid.levels as f64;
-    let prop_samples = cfg.field.proposal.as_ref().map_or(0.0, |_| cfg.pass.sampler.proposal_samples as f64 / cfg.pass.sampler.samples as f64);
+    let prop_samples = cfg
+        .field
+        .proposal
+        .as_ref()
+        .map_or(0.0, |_| cfg.pass.sampler.proposal_samples as f64 / cfg.pass.sampler.samples as f64);
     let prop_levels = cfg.field.proposal.as_ref().map_or(0.0, |p| p.grid.levels as f64);
     let s = samples as f64;
     println!();
@@ -483,13 +501,30 @@ fn main() -> Result<()> {
             Phase::Adam => (rows as f64 * 2.0 * 28.0 * args.iters as f64 / t / 1e9, bw / 1e9, "GB/s (at most)"),
             _ => (f64::NAN, f64::NAN, ""),
         };
-        let of = if achieved.is_finite() && ceiling > 0.0 { format!("{:.0}%", 100.0 * achieved / ceiling) } else { "-".into() };
+        let of = if achieved.is_finite() && ceiling > 0.0 {
+            format!("{:.0}%", 100.0 * achieved / ceiling)
+        } else {
+            "-".into()
+        };
         let fmt = |v: f64| if v.is_finite() { format!("{v:.3e} {unit}") } else { "-".into() };
-        println!("| {} | {:.2} | {:.1}% | {} | {} | {of} |", phase.name(), 1e3 * t / args.iters as f64, 100.0 * t / total, fmt(achieved), fmt(ceiling));
+        println!(
+            "| {} | {:.2} | {:.1}% | {} | {} | {of} |",
+            phase.name(),
+            1e3 * t / args.iters as f64,
+            100.0 * t / total,
+            fmt(achieved),
+            fmt(ceiling)
+        );
     }
     println!("(Adam's figure counts every table row as touched: an upper bound on its bytes.)");
-    println!("paper (instant-NGP, nerfstudio): ~67 MB per model (16 levels x 2^19 rows x 2 f32, every level a full table);");
+    println!(
+        "paper (instant-NGP, nerfstudio): ~67 MB per model (16 levels x 2^19 rows x 2 f32, every level a full table);"
+    );
     println!("here the coarse levels whose (res+1)^3 corners fit in 2^T rows are stored densely with exactly that many rows, hence fewer parameters");
-    println!("rays: {} per batch, {} samples per ray; render: 160x120 views", TrainConfig::cpu().rays_per_batch, TrainConfig::cpu().pass.sampler.samples);
+    println!(
+        "rays: {} per batch, {} samples per ray; render: 160x120 views",
+        TrainConfig::cpu().rays_per_batch,
+        TrainConfig::cpu().pass.sampler.samples
+    );
     Ok(())
 }

@@ -93,7 +93,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
 
 /// Runs `record` `reps` times in one submission and returns seconds per
 /// repetition (after one warm-up submission).
-fn time_kernel(gpu: &Gpu, reps: usize, record: &dyn Fn(&mut newton_field_wgpu::wgpu::CommandEncoder) -> Result<()>) -> Result<f64> {
+fn time_kernel(
+    gpu: &Gpu,
+    reps: usize,
+    record: &dyn Fn(&mut newton_field_wgpu::wgpu::CommandEncoder) -> Result<()>,
+) -> Result<f64> {
     let mut enc = gpu.encoder();
     record(&mut enc)?;
     gpu.submit(enc)?;
@@ -126,7 +130,9 @@ fn ceilings(gpu: &Gpu) -> Result<(f64, f64)> {
     let (inv, iters) = if gpu.is_cpu() { (1usize << 15, 4096u32) } else { (1usize << 22, 4096u32) };
     let out = gpu.zeros("fma out", inv);
     let p = Params::new().n(inv)?.u(iters).f(0.999_999).f(1e-7);
-    let t = time_kernel(gpu, if gpu.is_cpu() { 2 } else { 10 }, &|enc| Ok(fma.record(gpu, enc, &p, &[&out], inv as u64)?))?;
+    let t = time_kernel(gpu, if gpu.is_cpu() { 2 } else { 10 }, &|enc| {
+        Ok(fma.record(gpu, enc, &p, &[&out], inv as u64)?)
+    })?;
     let flops = 2.0 * 8.0 * iters as f64 * inv as f64 / t / 1e9;
     black_box(gpu.read_f32(&out, 1)?);
     Ok((bw, flops))
@@ -154,7 +160,8 @@ fn per_sample(cfg: &TrainConfig) -> PerSample {
     let outs = |m: &newton_field::mlp::MlpLayout| m.layers.iter().map(|x| x.outputs as f64).sum::<f64>();
     let g = cfg.field.geo_features as f64;
     let cin = g + 16.0;
-    let fwd = 4.0 * (3.0 + 8.0 * l * f + 2.0 * l * f + 2.0 * outs(&dl) + (1.0 + g) + 1.0 + 2.0 * cin + 2.0 * outs(&cl) + 7.0);
+    let fwd =
+        4.0 * (3.0 + 8.0 * l * f + 2.0 * l * f + 2.0 * outs(&dl) + (1.0 + g) + 1.0 + 2.0 * cin + 2.0 * outs(&cl) + 7.0);
     // Backward: about twice the forward's activations, plus per level the
     // sort (key and value read and written per pair per 4-bit pass, pairs
     // generated, runs found, weights and encoding gradient read).
@@ -266,15 +273,35 @@ fn bench(args: &Args, gpu: &Gpu, name: &str, gen: &Generator, views: &[TrainView
     wf.set_fused_march(false);
     let gpu_render_unfused = rate(secs, || Ok(wf.render(&origins, &dirs, &cfg.pass.sampler, bg, None)?.rays.len()))?;
     wf.set_fused_march(true);
-    let cpu_render = if args.no_cpu { None } else { Some(rate(secs, || Ok(black_box(field.render(&one.origins, &one.dirs, &cfg.pass.sampler, bg, cfg.pass.chunk_rays)).len()))?) };
-    Ok(Row { name: label, samples_per_ray: cfg.pass.sampler.samples, gpu_train, gpu_train_backend, host_sampling, cpu_train, gpu_render, gpu_render_unfused, cpu_render, per: per_sample(&cfg) })
+    let cpu_render = if args.no_cpu {
+        None
+    } else {
+        Some(rate(secs, || {
+            Ok(black_box(field.render(&one.origins, &one.dirs, &cfg.pass.sampler, bg, cfg.pass.chunk_rays)).len())
+        })?)
+    };
+    Ok(Row {
+        name: label,
+        samples_per_ray: cfg.pass.sampler.samples,
+        gpu_train,
+        gpu_train_backend,
+        host_sampling,
+        cpu_train,
+        gpu_render,
+        gpu_render_unfused,
+        cpu_render,
+        per: per_sample(&cfg),
+    })
 }
 
 fn main() -> Result<()> {
     let args = Args::parse();
     let gpu = Gpu::new().context("opening the wgpu adapter")?;
     let info = &gpu.info;
-    println!("adapter: {} ({:?}, {:?}); driver {} {}", info.name, info.backend, info.device_type, info.driver, info.driver_info);
+    println!(
+        "adapter: {} ({:?}, {:?}); driver {} {}",
+        info.name, info.backend, info.device_type, info.driver, info.driver_info
+    );
     let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     println!("host: {cpus} logical CPUs (the CPU figures use them all; the GPU figures include host-side sampling)");
     let (bw, flops) = ceilings(&gpu)?;

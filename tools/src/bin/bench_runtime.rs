@@ -75,7 +75,15 @@ fn encoded(frames: &[(pb::Camera, Vec<u8>, Vec<u8>)], i: u64) -> Vec<u8> {
 }
 
 fn frame_msg(cam: &pb::Camera, rgb: &[u8], depth: &[u8], i: u64, header: pb::Header) -> pb::RgbdFrame {
-    pb::RgbdFrame { header: Some(header), frame_index: i, camera: Some(*cam), rgb: rgb.to_vec(), depth: depth.to_vec(), gt_pose: None, source: String::new() }
+    pb::RgbdFrame {
+        header: Some(header),
+        frame_index: i,
+        camera: Some(*cam),
+        rgb: rgb.to_vec(),
+        depth: depth.to_vec(),
+        gt_pose: None,
+        source: String::new(),
+    }
 }
 
 /// An in-memory ingest source: what the runtime adds on top of reading data.
@@ -125,7 +133,13 @@ fn context(bus: BusConfig) -> RunContext {
 }
 
 fn recorder(path: &Path) -> Result<RecorderSetup> {
-    let info = RunInfo { run: "bench".into(), mode: RunMode::Lockstep, seed: 0, pipeline_toml: String::new(), stages: vec!["ingest".into()] };
+    let info = RunInfo {
+        run: "bench".into(),
+        mode: RunMode::Lockstep,
+        seed: 0,
+        pipeline_toml: String::new(),
+        stages: vec!["ingest".into()],
+    };
     let rec = Recorder::new(path, &RecordConfig::default(), info, &[topics::INGEST_FRAMES, topics::INGEST_WATERMARK])?;
     Ok(RecorderSetup { recorder: rec, summary_path: path.with_extension("json") })
 }
@@ -161,17 +175,29 @@ fn raw_zenoh(payloads: &[Vec<u8>], n: u64, endpoint: Option<&str>) -> Result<f64
     }
     let (tx, rx) = mpsc::sync_channel::<usize>(256);
     let _sub = if endpoint.is_none() {
-        Some(s.declare_subscriber(key).callback(move |sample| {
-            let _ = tx.send(sample.payload().to_bytes().len());
-        }).wait().map_err(|e| anyhow::anyhow!("{e}"))?)
+        Some(
+            s.declare_subscriber(key)
+                .callback(move |sample| {
+                    let _ = tx.send(sample.payload().to_bytes().len());
+                })
+                .wait()
+                .map_err(|e| anyhow::anyhow!("{e}"))?,
+        )
     } else {
         None
     };
-    let publ = s.declare_publisher(key).congestion_control(zenoh::qos::CongestionControl::Block).wait().map_err(|e| anyhow::anyhow!("{e}"))?;
+    let publ = s
+        .declare_publisher(key)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
     let consumer = std::thread::spawn(move || rx.iter().take(n as usize).count());
     let t0 = Instant::now();
     for i in 0..n {
-        publ.put(payloads[(i as usize) % payloads.len()].clone()).attachment(vec![0u8; 16]).wait().map_err(|e| anyhow::anyhow!("{e}"))?;
+        publ.put(payloads[(i as usize) % payloads.len()].clone())
+            .attachment(vec![0u8; 16])
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
     }
     if endpoint.is_none() {
         let got = consumer.join().map_err(|_| anyhow::anyhow!("consumer panicked"))?;
@@ -264,9 +290,13 @@ fn run_role(args: &Args, role: &str) -> Result<()> {
             cfg.insert_json5("connect/endpoints", &format!("[\"{ep}\"]")).map_err(|e| anyhow::anyhow!("{e}"))?;
             let s = zenoh::open(cfg).wait().map_err(|e| anyhow::anyhow!("{e}"))?;
             let (tx, rx) = mpsc::sync_channel::<usize>(256);
-            let _sub = s.declare_subscriber("bench/raw").callback(move |sample| {
-                let _ = tx.send(sample.payload().to_bytes().len());
-            }).wait().map_err(|e| anyhow::anyhow!("{e}"))?;
+            let _sub = s
+                .declare_subscriber("bench/raw")
+                .callback(move |sample| {
+                    let _ = tx.send(sample.payload().to_bytes().len());
+                })
+                .wait()
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
             let token = s.liveliness().declare_token("bench/ready").wait().map_err(|e| anyhow::anyhow!("{e}"))?;
             let got = rx.iter().take(args.frames as usize).count();
             drop(token);
@@ -374,7 +404,11 @@ fn main() -> Result<()> {
     println!("across processes through zenohd on loopback:");
     println!("  raw zenoh put/subscribe     {:>8.1} frames/s  ({:.0} MB/s)", fps(zp), fps(zp) * mb);
     println!("  raw zenoh + raw mcap        {:>8.1} frames/s", fps(zp + m));
-    println!("  runtime (source->bus->rec)  {:>8.1} frames/s  = {:.2}x the time of zenoh + mcap", fps(rp), rp / (zp + m));
+    println!(
+        "  runtime (source->bus->rec)  {:>8.1} frames/s  = {:.2}x the time of zenoh + mcap",
+        fps(rp),
+        rp / (zp + m)
+    );
     println!("stream rate to beat: 20 frames/s (paper), aim 60 frames/s");
     Ok(())
 }

@@ -23,7 +23,15 @@ fn main() -> Result<()> {
     let args = Args::parse();
     println!("rgbd tracker, {} consecutive frames of the generated room at 10 Hz, one thread:", args.frames);
     for (w, h) in [(128u32, 96u32), (640, 480)] {
-        let cfg = SceneConfig { scene: SceneKind::Room, width: w, height: h, rate_hz: 10.0, supersample: false, noise: NoiseConfig::default(), ..Default::default() };
+        let cfg = SceneConfig {
+            scene: SceneKind::Room,
+            width: w,
+            height: h,
+            rate_hz: 10.0,
+            supersample: false,
+            noise: NoiseConfig::default(),
+            ..Default::default()
+        };
         let g = Generator::new(cfg)?;
         let cam = g.camera();
         let frames = (0..args.frames.min(g.frame_count())).map(|i| g.render(i)).collect::<Result<Vec<_>, _>>()?;

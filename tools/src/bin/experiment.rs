@@ -70,7 +70,12 @@ fn sequence_input(newton: &Path, name: &str, out: &Path) -> Result<(PathBuf, Vec
             let path = out.join("building.mcap");
             if !path.exists() {
                 std::fs::create_dir_all(out)?;
-                run(Command::new(newton).args(["generate", "--scene", "building", "--seed", "2", "--width", "128", "--height", "96", "--rate", "10", "--out"]).arg(&path))?;
+                run(Command::new(newton)
+                    .args([
+                        "generate", "--scene", "building", "--seed", "2", "--width", "128", "--height", "96", "--rate",
+                        "10", "--out",
+                    ])
+                    .arg(&path))?;
             }
             // 70 m of corridor: a keyframe every 0.3 m keeps ~240 of them,
             // and a new model every 5 m spreads the paper's 12 over the loop
@@ -133,8 +138,14 @@ fn main() -> Result<()> {
         table.push((seq.clone(), [load(&view_dir, "view-centric")?, load(&world_dir, "world-centric")?]));
     }
 
-    println!("\nOn-the-fly mapping: mean ± std over the evaluation rounds (every {} keyframes and at each loop closure)", a.eval_every_keyframes);
-    println!("{:<10} {:<14} {:>6} {:>7} {:>16} {:>18} {:>18}", "sequence", "method", "models", "rounds", "PSNR (dB)", "SSIM", "L1 depth (m)");
+    println!(
+        "\nOn-the-fly mapping: mean ± std over the evaluation rounds (every {} keyframes and at each loop closure)",
+        a.eval_every_keyframes
+    );
+    println!(
+        "{:<10} {:<14} {:>6} {:>7} {:>16} {:>18} {:>18}",
+        "sequence", "method", "models", "rounds", "PSNR (dB)", "SSIM", "L1 depth (m)"
+    );
     for (seq, methods) in &table {
         for m in methods {
             println!(
@@ -159,7 +170,9 @@ fn main() -> Result<()> {
             let cells: Vec<String> = methods
                 .iter()
                 .map(|m| match m.series.around(t) {
-                    (Some(b), Some(a)) => format!("{}: {:.2} -> {:.2} ({:+.2})", m.name, b.psnr, a.psnr, a.psnr - b.psnr),
+                    (Some(b), Some(a)) => {
+                        format!("{}: {:.2} -> {:.2} ({:+.2})", m.name, b.psnr, a.psnr, a.psnr - b.psnr)
+                    }
                     _ => format!("{}: no round on both sides", m.name),
                 })
                 .collect();

@@ -58,7 +58,12 @@ pub fn worst_rel(a: &[f32], b: &[f32], floor: f64) -> (f64, usize) {
 pub fn assert_close(what: &str, gpu: &[f32], cpu: &[f32], tol: f64, floor: f64, seed: u64) {
     let (e, i) = worst_rel(gpu, cpu, floor);
     eprintln!("{what}: worst relative error {e:.3e} (tolerance {tol:e}, floor {floor:e}) over {} values", gpu.len());
-    assert!(e < tol, "{what}: relative error {e:e} at {i} (gpu {} cpu {}), tolerance {tol:e}; seed {seed}", gpu[i], cpu[i]);
+    assert!(
+        e < tol,
+        "{what}: relative error {e:e} at {i} (gpu {} cpu {}), tolerance {tol:e}; seed {seed}",
+        gpu[i],
+        cpu[i]
+    );
 }
 
 /// Largest magnitude in `v`.
