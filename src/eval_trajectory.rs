@@ -49,6 +49,22 @@ fn span(t: &Trajectory) -> String {
     }
 }
 
+/// Reads a TUM file, warning about each repeated timestamp (the last
+/// line's pose is used, as the TUM tools use it).
+fn read_noting_repeats(path: &Path) -> std::result::Result<Trajectory, TrajectoryError> {
+    let (t, repeats) = trajectory::read_tum_with_repeats(path)?;
+    for r in &repeats {
+        eprintln!(
+            "warning: {}:{}: timestamp {} repeats; line {}'s pose is used (as the TUM tools do)",
+            path.display(),
+            r.dropped_line,
+            r.timestamp,
+            r.kept_line
+        );
+    }
+    Ok(t)
+}
+
 /// Reads both files and computes ATE and RPE.
 pub fn evaluate(gt: &Path, est: &Path, max_dt: f64, delta: usize) -> Result<Evaluation> {
     if !(max_dt.is_finite() && max_dt > 0.0) {
@@ -57,8 +73,8 @@ pub fn evaluate(gt: &Path, est: &Path, max_dt: f64, delta: usize) -> Result<Eval
     if delta == 0 {
         anyhow::bail!("--delta must be at least 1 frame");
     }
-    let gt_traj = trajectory::read_tum(gt).context("ground truth")?;
-    let est_traj = trajectory::read_tum(est).context("estimate")?;
+    let gt_traj = read_noting_repeats(gt).context("ground truth")?;
+    let est_traj = read_noting_repeats(est).context("estimate")?;
     let ate = trajectory::ate(&gt_traj, &est_traj, max_dt).with_context(|| {
         format!("cannot associate {} ({}) with {} ({})", gt.display(), span(&gt_traj), est.display(), span(&est_traj))
     })?;

@@ -105,12 +105,27 @@ impl Trajectory {
 /// (separated by spaces, tabs or commas, as TUM's readers accept), lines
 /// starting with `#` and blank lines ignored. Quaternions are normalised.
 ///
-/// Stricter than TUM's `read_file_list` (which keeps malformed lines and
-/// lets a repeated timestamp overwrite the earlier pose): a line without
-/// exactly 8 numbers, a non-finite value, a zero quaternion, a repeated
-/// timestamp and a file without poses are errors naming the file and line.
-/// Lines out of time order are sorted, as TUM does.
+/// Stricter than TUM's `read_file_list` (which keeps malformed lines): a
+/// line without exactly 8 numbers, a non-finite value, a zero quaternion
+/// and a file without poses are errors naming the file and line. Lines out
+/// of time order are sorted, and a repeated timestamp keeps the pose of its
+/// last line, as TUM's tools do (real ground-truth files have repeats);
+/// [`read_tum_with_repeats`] also says which lines were dropped.
 pub fn read_tum(path: &Path) -> Result<Trajectory, TrajectoryError> {
+    read_tum_with_repeats(path).map(|(t, _)| t)
+}
+
+/// A timestamp on more than one line of a TUM file: the pose of
+/// `kept_line` (the last) is used, that of `dropped_line` is not.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RepeatedStamp {
+    pub timestamp: f64,
+    pub kept_line: usize,
+    pub dropped_line: usize,
+}
+
+/// [`read_tum`], with every line a repeated timestamp dropped.
+pub fn read_tum_with_repeats(path: &Path) -> Result<(Trajectory, Vec<RepeatedStamp>), TrajectoryError> {
     let text =
         std::fs::read_to_string(path).map_err(|source| TrajectoryError::Read { path: path.to_path_buf(), source })?;
     let parse_err = |line: usize, message: String| TrajectoryError::Parse { path: path.to_path_buf(), line, message };
@@ -144,14 +159,26 @@ pub fn read_tum(path: &Path) -> Result<Trajectory, TrajectoryError> {
     if rows.is_empty() {
         return Err(TrajectoryError::Empty { path: path.to_path_buf() });
     }
+    // Stable: equal timestamps stay in file order, so the last line of each
+    // run is the one TUM's dictionary keeps.
     rows.sort_by(|a, b| a.0.total_cmp(&b.0));
-    for w in rows.windows(2) {
-        if w[0].0 == w[1].0 {
-            let (first, second) = (w[0].2.min(w[1].2), w[0].2.max(w[1].2));
-            return Err(parse_err(second, format!("timestamp {} repeats line {first}", w[1].0)));
+    let mut repeats = Vec::new();
+    let mut poses: Vec<(f64, Pose)> = Vec::with_capacity(rows.len());
+    let mut last_line = 0;
+    for (t, pose, line) in rows {
+        match poses.last_mut() {
+            Some(prev) if prev.0 == t => {
+                for r in repeats.iter_mut().rev().take_while(|r: &&mut RepeatedStamp| r.timestamp == t) {
+                    r.kept_line = line;
+                }
+                repeats.push(RepeatedStamp { timestamp: t, kept_line: line, dropped_line: last_line });
+                *prev = (t, pose);
+            }
+            _ => poses.push((t, pose)),
         }
+        last_line = line;
     }
-    Ok(Trajectory { poses: rows.into_iter().map(|(t, p, _)| (t, p)).collect() })
+    Ok((Trajectory { poses }, repeats))
 }
 
 /// Writes a TUM trajectory with a `#` header line; every number is written
@@ -564,6 +591,31 @@ mod tests {
     }
 
     #[test]
+    fn repeated_timestamps_keep_the_last_line_as_tum_does() {
+        let dir = std::env::temp_dir().join(format!("newton-tum-repeat-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("gt.txt");
+        std::fs::write(
+            &p,
+            "# t x y z qx qy qz qw\n1 1 0 0 0 0 0 1\n2 2 0 0 0 0 0 1\n1 3 0 0 0 0 0 1\n1 4 0 0 0 0 0 1\n",
+        )
+        .unwrap();
+        let (t, repeats) = read_tum_with_repeats(&p).unwrap();
+        let poses = t.into_poses();
+        assert_eq!(poses.len(), 2);
+        assert_eq!((poses[0].0, poses[0].1.translation.x), (1.0, 4.0), "line 5's pose, the last at t = 1");
+        assert_eq!(
+            repeats,
+            [
+                RepeatedStamp { timestamp: 1.0, kept_line: 5, dropped_line: 2 },
+                RepeatedStamp { timestamp: 1.0, kept_line: 5, dropped_line: 4 }
+            ]
+        );
+        assert_eq!(read_tum(&p).unwrap().len(), 2);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn tum_files_round_trip_and_bad_lines_are_named() {
         let dir = std::env::temp_dir().join(format!("newton-geom-traj-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
@@ -601,7 +653,6 @@ mod tests {
         bad("nan.txt", "1 2 3 4 0 0 0 1\n2 nan 3 4 0 0 0 1\n", ":2: tx `nan` is not finite");
         bad("inf.txt", "inf 2 3 4 0 0 0 1\n", ":1: timestamp `inf` is not finite");
         bad("zeroq.txt", "1 2 3 4 0 0 0 0\n", ":1: the quaternion");
-        bad("dup.txt", "1 0 0 0 0 0 0 1\n2 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 1\n", ":3: timestamp 1 repeats line 1");
         bad("empty.txt", "# nothing\n\n", "no poses");
         let missing = dir.join("missing.txt");
         assert!(matches!(read_tum(&missing), Err(TrajectoryError::Read { .. })));

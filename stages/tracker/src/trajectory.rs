@@ -11,7 +11,7 @@
 //! (KeyFrameTrajectory.txt) leaves most frames without a pose, and every
 //! frame that has one is a keyframe candidate.
 
-use newton_geom::trajectory::{read_tum, Trajectory};
+use newton_geom::trajectory::{read_tum_with_repeats, Trajectory};
 use newton_geom::Pose;
 use std::path::Path;
 
@@ -25,7 +25,16 @@ pub struct PoseFile {
 impl PoseFile {
     /// Reads a TUM file; the error says which file and line is wrong.
     pub fn load(path: &Path, max_dt: f64) -> Result<PoseFile, String> {
-        let t = read_tum(path).map_err(|e| error_chain(&e))?;
+        let (t, repeats) = read_tum_with_repeats(path).map_err(|e| error_chain(&e))?;
+        for r in &repeats {
+            log::warn!(
+                "tracker: {}:{}: timestamp {} repeats; line {}'s pose is used",
+                path.display(),
+                r.dropped_line,
+                r.timestamp,
+                r.kept_line
+            );
+        }
         Ok(PoseFile::new(t, max_dt))
     }
 
