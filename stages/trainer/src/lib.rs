@@ -269,6 +269,8 @@ pub struct TrainerStage {
     iteration: u64,
     keyframes: u64,
     snapshot_due: bool,
+    /// A fingerprint of each model's last published snapshot.
+    published: BTreeMap<u64, u64>,
     /// Input messages since the last step ended (0: an idle step).
     inputs_this_step: usize,
 }
@@ -313,6 +315,7 @@ impl TrainerStage {
             iteration: 0,
             keyframes: 0,
             snapshot_due: false,
+            published: BTreeMap::new(),
             inputs_this_step: 0,
         })
     }
@@ -556,17 +559,35 @@ impl TrainerStage {
         })
     }
 
-    fn emit_snapshots(&self, out: &mut Outbox) -> Result<()> {
-        for &id in self.models.keys() {
-            if let Some(snapshot) = self.snapshot_of(id) {
-                out.emit(self.topic(topics::TRAINER_SNAPSHOT), |header| pb::TrainerSnapshot {
-                    header: Some(header),
-                    ..snapshot
-                })?;
+    /// Publishes every model's snapshot or, with `only_changed`, those that
+    /// differ from the model's last published one (the final snapshots
+    /// after a last step that already published them would make the
+    /// renderer evaluate the same map twice).
+    fn emit_snapshots(&mut self, out: &mut Outbox, only_changed: bool) -> Result<()> {
+        let ids: Vec<u64> = self.models.keys().copied().collect();
+        for id in ids {
+            let Some(snapshot) = self.snapshot_of(id) else { continue };
+            let print = fingerprint(&snapshot);
+            if only_changed && self.published.get(&id) == Some(&print) {
+                continue;
             }
+            self.published.insert(id, print);
+            out.emit(self.topic(topics::TRAINER_SNAPSHOT), |header| pb::TrainerSnapshot {
+                header: Some(header),
+                ..snapshot
+            })?;
         }
         Ok(())
     }
+}
+
+/// A 64-bit fingerprint of a snapshot's content (it has no header yet):
+/// equal snapshots give equal prints, within one run.
+fn fingerprint(snapshot: &pb::TrainerSnapshot) -> u64 {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    newton_msgs::encode(snapshot).hash(&mut h);
+    h.finish()
 }
 
 impl Stage for TrainerStage {
@@ -644,7 +665,7 @@ impl Stage for TrainerStage {
         let trained = self.train(idle)?;
         self.created.clear();
         if std::mem::take(&mut self.snapshot_due) {
-            self.emit_snapshots(out)?;
+            self.emit_snapshots(out, false)?;
         }
         for (id, (n, loss_sum)) in trained {
             let iteration = self.models.get(&id).map_or(0, |m| m.iteration);
@@ -666,7 +687,7 @@ impl Stage for TrainerStage {
             self.iteration,
             self.models.values().map(|m| format!("{}: {}", m.id, m.iteration)).collect::<Vec<_>>().join(", ")
         );
-        self.emit_snapshots(out)
+        self.emit_snapshots(out, true)
     }
 }
 
@@ -803,6 +824,16 @@ mod tests {
         assert_eq!(snaps[0].occupancy.len(), 512);
         let field = newton_field::Field::from_bytes(&snaps[0].parameters).unwrap();
         assert_eq!(field.table, t.models()[&0].field.table);
+
+        // The final snapshots leave out a model unchanged since its last
+        // one (the renderer would evaluate the same map twice), and keep
+        // one that trained since.
+        t.emit_snapshots(&mut out, true).unwrap();
+        assert!(snapshots(&out.take()).is_empty(), "nothing changed since the last round");
+        step(&mut t, &mut out, &[frame(3)]);
+        t.finish(&mut out).unwrap();
+        let last = snapshots(&out.take());
+        assert_eq!((last.len(), last[0].iteration), (1, 8));
     }
 
     #[test]
