@@ -47,6 +47,13 @@ impl Bus {
         )?;
         set(&mut z, "scouting/multicast/enabled", "false".into())?;
         set(&mut z, "connect/endpoints", json_list(&cfg.connect))?;
+        if cfg.mode == BusMode::Client && !cfg.connect.is_empty() {
+            // A client tries its router once by default: one started a moment
+            // before the router, or whose handshake is slow on a loaded
+            // machine, would fail at once. Keep trying for the join timeout.
+            let ms = (cfg.join_timeout_s.max(0.1) * 1000.0) as u64;
+            set(&mut z, "connect/timeout_ms", ms.to_string())?;
+        }
         if cfg.mode == BusMode::Peer {
             set(&mut z, "listen/endpoints", json_list(&cfg.listen))?;
         }

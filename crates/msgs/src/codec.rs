@@ -111,10 +111,7 @@ macro_rules! with_header {
 
 with_header!(
     IngestStatus,
-    Keyframe,
-    PoseSnapshot,
     TrackerStatus,
-    ModelCreated,
     Assignment,
     TrainerSnapshot,
     TrainerProgress,
@@ -124,12 +121,69 @@ with_header!(
     Watermark
 );
 
+/// Farthest position a pose may hold, in metres (beyond the Earth's
+/// circumference: room for any geo-referenced world frame, none for a
+/// forged 1e30).
+pub const MAX_POSITION_M: f64 = 1e8;
+
+/// A pose must be finite, within [`MAX_POSITION_M`] of the origin, with a
+/// rotation quaternion of about unit norm (0.5 to 2 is accepted; readers
+/// normalise it).
+fn check_pose(what: &str, p: &pb::Pose) -> Result<(), String> {
+    let v = [p.tx, p.ty, p.tz, p.qx, p.qy, p.qz, p.qw];
+    if v.iter().any(|x| !x.is_finite()) {
+        return Err(format!("{what} is not finite: {v:?}"));
+    }
+    let distance = (p.tx * p.tx + p.ty * p.ty + p.tz * p.tz).sqrt();
+    if distance > MAX_POSITION_M {
+        return Err(format!("{what} is {distance:e} m from the origin (at most {MAX_POSITION_M:e})"));
+    }
+    let norm = (p.qx * p.qx + p.qy * p.qy + p.qz * p.qz + p.qw * p.qw).sqrt();
+    if !(0.5..=2.0).contains(&norm) {
+        return Err(format!("{what} has a rotation quaternion of norm {norm} (must be about 1)"));
+    }
+    Ok(())
+}
+
+impl Message for pb::Keyframe {
+    fn header(&self) -> Option<&pb::Header> {
+        self.header.as_ref()
+    }
+    fn validate(&self) -> Result<(), String> {
+        self.pose.as_ref().map_or(Ok(()), |p| check_pose(&format!("keyframe {} pose", self.keyframe_id), p))
+    }
+}
+
+impl Message for pb::PoseSnapshot {
+    fn header(&self) -> Option<&pb::Header> {
+        self.header.as_ref()
+    }
+    fn validate(&self) -> Result<(), String> {
+        for kp in &self.poses {
+            if let Some(p) = &kp.pose {
+                check_pose(&format!("keyframe {} pose", kp.keyframe_id), p)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Message for pb::ModelCreated {
+    fn header(&self) -> Option<&pb::Header> {
+        self.header.as_ref()
+    }
+    fn validate(&self) -> Result<(), String> {
+        self.anchor_pose.as_ref().map_or(Ok(()), |p| check_pose(&format!("model {} anchor pose", self.model_id), p))
+    }
+}
+
 impl Message for pb::RgbdFrame {
     fn header(&self) -> Option<&pb::Header> {
         self.header.as_ref()
     }
     fn validate(&self) -> Result<(), String> {
-        check_image("frame", self.camera.as_ref(), &self.rgb, &self.depth)
+        check_image("frame", self.camera.as_ref(), &self.rgb, &self.depth)?;
+        self.gt_pose.as_ref().map_or(Ok(()), |p| check_pose("ground-truth pose", p))
     }
 }
 
@@ -179,6 +233,37 @@ mod tests {
         // Garbage that is not protobuf at all.
         let e = decode::<pb::TrackerStatus>("tracker/status", &[0xff, 0xff, 0xff]).unwrap_err();
         assert_eq!(e.seq, None);
+    }
+
+    /// A forged keyframe, anchor or pose update with a non-finite, absurdly
+    /// far or zero-rotation pose does not decode; a plain one does.
+    #[test]
+    fn poses_must_be_finite_near_and_rotations() {
+        let good = pb::Pose { tx: 1.0, ty: 2.0, tz: 3.0, qw: 1.0, ..Default::default() };
+        let keyframe = |pose: pb::Pose| pb::Keyframe {
+            header: Some(header(4)),
+            keyframe_id: 9,
+            pose: Some(pose),
+            ..Default::default()
+        };
+        assert!(decode::<pb::Keyframe>("tracker/keyframe", &encode(&keyframe(good))).is_ok());
+        for (bad, why) in [
+            (pb::Pose { tx: 1e30, ..good }, "m from the origin"),
+            (pb::Pose { ty: f64::NAN, ..good }, "not finite"),
+            (pb::Pose { qw: 0.0, ..good }, "quaternion of norm 0"),
+        ] {
+            let e = decode::<pb::Keyframe>("tracker/keyframe", &encode(&keyframe(bad))).unwrap_err();
+            assert!(
+                e.to_string().starts_with("tracker/keyframe seq 4: keyframe 9 pose") && e.reason.contains(why),
+                "{e}"
+            );
+            let m =
+                pb::ModelCreated { header: Some(header(1)), model_id: 2, anchor_pose: Some(bad), ..Default::default() };
+            assert!(decode::<pb::ModelCreated>("allocator/models", &encode(&m)).is_err());
+            let kp = pb::KeyframePose { keyframe_id: 3, pose: Some(bad) };
+            let u = pb::PoseSnapshot { header: Some(header(2)), poses: vec![kp], ..Default::default() };
+            assert!(decode::<pb::PoseSnapshot>("tracker/poses", &encode(&u)).is_err());
+        }
     }
 
     #[test]
