@@ -582,11 +582,15 @@ impl TrainerStage {
 }
 
 /// A 64-bit fingerprint of a snapshot's content (it has no header yet):
-/// equal snapshots give equal prints, within one run.
+/// equal snapshots give equal prints, within one run. It hashes the
+/// fields themselves, not an encoding: no copy of the parameters.
 fn fingerprint(snapshot: &pb::TrainerSnapshot) -> u64 {
     use std::hash::{Hash, Hasher};
     let mut h = std::collections::hash_map::DefaultHasher::new();
-    newton_msgs::encode(snapshot).hash(&mut h);
+    (snapshot.model_id, snapshot.iteration, &snapshot.parameters, &snapshot.occupancy).hash(&mut h);
+    for v in &snapshot.training_views {
+        (v.keyframe_id, v.x.to_bits(), v.y.to_bits(), v.z.to_bits()).hash(&mut h);
+    }
     h.finish()
 }
 
