@@ -8,25 +8,7 @@ use common::*;
 #[test]
 fn fit_reaches_25_db_on_a_held_out_generated_view() {
     let tmp = tempfile::tempdir().unwrap();
-    let rec = tmp.path().join("room.mcap");
-    run_ok(&[
-        "generate",
-        "--scene",
-        "room",
-        "--seed",
-        "3",
-        "--width",
-        "64",
-        "--height",
-        "48",
-        "--rate",
-        "10",
-        "--frames",
-        "12",
-        "--no-noise",
-        "--out",
-        rec.to_str().unwrap(),
-    ]);
+    let rec = small_room(tmp.path());
     let out = tmp.path().join("fit");
     let o = run_ok(&[
         "fit",

@@ -73,3 +73,28 @@ pub fn run_default(out: &Path, sets: &[&str]) -> PathBuf {
 pub fn python() -> Command {
     Command::new(std::env::var("PYTHON").unwrap_or_else(|_| "python3".into()))
 }
+
+/// A small generated room: 12 frames at 64x48, 10 Hz, no sensor noise
+/// (what `newton fit` tests train on), written to `dir/room.mcap`.
+pub fn small_room(dir: &Path) -> PathBuf {
+    let rec = dir.join("room.mcap");
+    run_ok(&[
+        "generate",
+        "--scene",
+        "room",
+        "--seed",
+        "3",
+        "--width",
+        "64",
+        "--height",
+        "48",
+        "--rate",
+        "10",
+        "--frames",
+        "12",
+        "--no-noise",
+        "--out",
+        rec.to_str().unwrap(),
+    ]);
+    rec
+}

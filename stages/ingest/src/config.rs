@@ -88,9 +88,30 @@ pub struct IngestConfig {
     /// or the `ingest/frames` topic of a recording that holds several runs.
     #[serde(default)]
     pub color_topic: Option<String>,
-    /// Kind `mcap`: the Foxglove `RawImage` depth topic (`16UC1` or `32FC1`).
+    /// Kind `mcap`: the depth topic (Foxglove `RawImage`, ROS 2 `Image` or
+    /// `compressedDepth`; `16UC1` or `32FC1`).
     #[serde(default)]
     pub depth_topic: Option<String>,
+    /// Kind `mcap`, ROS 2 bags: the `sensor_msgs/msg/CameraInfo` topic of
+    /// the colour camera (when the bag has several).
+    #[serde(default)]
+    pub camera_info_topic: Option<String>,
+    /// Kind `mcap`, ROS 2 bags: the `/tf` frame ground-truth poses are in
+    /// (default: the root of the camera frame's tree).
+    #[serde(default)]
+    pub world_frame: Option<String>,
+    /// Kind `mcap`, ROS 2 bags: the camera's `/tf` frame (default: the
+    /// colour images' `frame_id`).
+    #[serde(default)]
+    pub camera_frame: Option<String>,
+    /// Kind `mcap` (Foxglove and ROS 2 topics): seconds within which a
+    /// colour and a depth image are paired by their stamps.
+    #[serde(default = "default_max_dt")]
+    pub max_dt: f64,
+}
+
+fn default_max_dt() -> f64 {
+    0.02
 }
 
 fn default_rate_hz() -> f64 {
@@ -122,6 +143,10 @@ impl IngestConfig {
             resize: None,
             color_topic: None,
             depth_topic: None,
+            camera_info_topic: None,
+            world_frame: None,
+            camera_frame: None,
+            max_dt: default_max_dt(),
         }
     }
 
@@ -163,19 +188,31 @@ impl IngestConfig {
                 ));
             }
         }
-        for (key, value) in [("color_topic", &self.color_topic), ("depth_topic", &self.depth_topic)] {
+        for (key, value) in [
+            ("color_topic", &self.color_topic),
+            ("depth_topic", &self.depth_topic),
+            ("camera_info_topic", &self.camera_info_topic),
+            ("world_frame", &self.world_frame),
+            ("camera_frame", &self.camera_frame),
+        ] {
             match value {
                 Some(t) if self.kind != IngestKind::Mcap => {
                     return Err(format!(
-                        "stages.ingest.{key}: only kind \"mcap\" reads topics (kind is \"{}\", {key} = {t:?})",
+                        "stages.ingest.{key}: only kind \"mcap\" reads topics and frames (kind is \"{}\", {key} = {t:?})",
                         self.kind.as_str()
                     ));
                 }
                 Some(t) if t.trim().is_empty() => {
-                    return Err(format!("stages.ingest.{key}: must name a topic (got an empty string)"))
+                    return Err(format!("stages.ingest.{key}: must name a topic or frame (got an empty string)"))
                 }
                 _ => {}
             }
+        }
+        if !(self.max_dt.is_finite() && self.max_dt > 0.0 && self.max_dt <= 1.0) {
+            return Err(format!(
+                "stages.ingest.max_dt: must be in (0, 1] seconds (got {}); colour and depth closer than this are paired",
+                self.max_dt
+            ));
         }
         Ok(())
     }

@@ -2,7 +2,8 @@
 //! from disk ([`folder`] for a plain color/depth/pose folder, [`tum`] for
 //! TUM RGB-D, [`replica`] for Replica in NICE-SLAM's layout, [`scannet`]
 //! for ScanNet exported frames, [`icl`] for ICL-NUIM in Open3D's layout,
-//! [`mod@mcap`] for NEWTON recordings and Foxglove image topics), turns every
+//! [`mod@mcap`] for NEWTON recordings and Foxglove image topics, [`ros2`]
+//! for rosbag2 bags with MCAP storage), turns every
 //! frame into RGB8 colour, z-depth in metres, pinhole intrinsics and the
 //! optional ground-truth pose, optionally crops and resizes it, and
 //! publishes it on `ingest/frames` with a running `ingest/status`, plus
@@ -21,8 +22,10 @@ pub mod config;
 pub mod folder;
 pub mod icl;
 pub mod mcap;
+mod raw_image;
 pub mod reader;
 pub mod replica;
+pub mod ros2;
 pub mod scannet;
 pub mod tum;
 

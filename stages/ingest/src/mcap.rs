@@ -28,7 +28,9 @@
 //! memory stays at one chunk whatever the recording's length.
 
 use crate::config::IngestConfig;
+use crate::raw_image::{is_color_encoding, is_depth_encoding, RawImageRef};
 use crate::reader::{Entry, EntryData, ExpectedSize, IngestError, RawFrame, Reader};
+use crate::ros2::{self, BagRef};
 use newton_dataflow::mcap_read::{self, Channel, Contents, Message};
 use newton_geom::{Camera, Pose};
 use newton_msgs::foxglove::{CameraCalibration, RawImage};
@@ -76,6 +78,8 @@ pub enum McapFrame {
     Newton(McapRef),
     /// A Foxglove colour image and depth image.
     Foxglove { color: McapRef, depth: McapRef },
+    /// A ROS 2 colour image and depth image (of any split of the bag).
+    Ros2 { color: BagRef, depth: BagRef },
 }
 
 /// The opened file, as [`Reader::load`] needs it.
@@ -87,8 +91,10 @@ pub struct McapSource {
     schemas: BTreeMap<u16, String>,
     file_len: u64,
     /// NEWTON frames: config intrinsics replacing the frames' own.
-    /// Foxglove: the intrinsics in use.
+    /// Foxglove and ROS 2: the intrinsics in use.
     intrinsics: Option<[f64; 4]>,
+    /// A ROS 2 bag's split files.
+    bag: Option<ros2::Bag>,
 }
 
 fn stamp_of(t: Option<&prost_types::Timestamp>) -> Option<u64> {
@@ -131,6 +137,8 @@ struct Scan {
     errors: BTreeMap<u16, String>,
     last_offset: Option<u64>,
     chunk_keys: Vec<(u16, u32, u64)>,
+    /// The CDR channels' messages (a ROS 2 bag).
+    ros: ros2::Scan,
 }
 
 fn schema_of<'a>(c: &'a Contents, ch: &Channel) -> &'a str {
@@ -151,6 +159,10 @@ impl Scan {
         let ordinal = self.chunk_keys.iter().filter(|k| **k == key).count() as u32;
         self.chunk_keys.push(key);
         let Some(ch) = c.channels.get(&m.channel_id) else { return };
+        if ch.message_encoding == "cdr" {
+            self.ros.take(0, c, &m, ordinal);
+            return;
+        }
         if !is_protobuf(ch) || self.errors.contains_key(&m.channel_id) {
             return;
         }
@@ -246,20 +258,12 @@ fn recorded_pose(p: &pb::Pose) -> Option<Pose> {
     Some(Pose { rotation: q, translation: glam::DVec3::new(p.tx, p.ty, p.tz) })
 }
 
-fn is_color_encoding(e: &str) -> bool {
-    matches!(e, "rgb8" | "bgr8" | "rgba8" | "bgra8")
-}
-
-fn is_depth_encoding(e: &str) -> bool {
-    matches!(e, "16UC1" | "32FC1")
-}
-
 fn is_compressed_format(e: &str) -> bool {
     matches!(e, "jpeg" | "jpg" | "png" | "image/jpeg" | "image/png")
 }
 
 /// Does `topic` answer to the configured `name` (in full, or its end after a `/`)?
-fn topic_matches(topic: &str, name: &str) -> bool {
+pub(crate) fn topic_matches(topic: &str, name: &str) -> bool {
     let name = name.trim_start_matches('/');
     topic == name || topic.trim_start_matches('/') == name || topic.ends_with(&format!("/{name}"))
 }
@@ -267,8 +271,16 @@ fn topic_matches(topic: &str, name: &str) -> bool {
 /// Opens an MCAP file as a frame source.
 pub fn open(cfg: &IngestConfig, depth_scale: f64) -> Result<Reader, IngestError> {
     let path = cfg.path.as_path();
+    if path.is_dir() {
+        let files = ros2::bag_files(path)?;
+        let (scan, files) = ros2::scan_files(&files)?;
+        return open_ros2(cfg, depth_scale, path, scan, files);
+    }
     if !path.is_file() {
-        return Err(IngestError::file(path, "recording not found (stages.ingest.path must name an .mcap file)"));
+        return Err(IngestError::file(
+            path,
+            "recording not found (stages.ingest.path must name an .mcap file or a rosbag2 folder)",
+        ));
     }
     let mut scan = Scan::default();
     let contents = mcap_read::read(path, |c, m| scan.take(c, m))
@@ -327,7 +339,16 @@ pub fn open(cfg: &IngestConfig, depth_scale: f64) -> Result<Reader, IngestError>
         schemas: contents.channels.values().map(|ch| (ch.id, schema_of(&contents, ch).to_string())).collect(),
         file_len: contents.file_len,
         intrinsics: None,
+        bag: None,
     };
+    if newton.is_empty() && images.is_empty() && scan.ros.has_images() {
+        let file = ros2::BagFile {
+            path: path.to_path_buf(),
+            channels: contents.channels.clone(),
+            file_len: contents.file_len,
+        };
+        return open_ros2(cfg, depth_scale, path, scan.ros, vec![file]);
+    }
     if use_newton {
         if let Some(d) = &cfg.depth_topic {
             return Err(IngestError::Config(format!(
@@ -351,6 +372,11 @@ pub fn open(cfg: &IngestConfig, depth_scale: f64) -> Result<Reader, IngestError>
         return open_newton(cfg, depth_scale, source, ch, scan.by_channel.remove(&ch.id).unwrap_or_default());
     }
 
+    if images.is_empty() && scan.ros.is_ros() {
+        let all: Vec<String> =
+            channels.iter().map(|ch| format!("{} ({})", ch.topic, schema_of(&contents, ch))).collect();
+        return Err(IngestError::file(path, format!("{}; channels: {}", scan.ros.without_images(), all.join(", "))));
+    }
     if images.is_empty() {
         let all: Vec<String> = channels
             .iter()
@@ -417,6 +443,28 @@ pub fn open(cfg: &IngestConfig, depth_scale: f64) -> Result<Reader, IngestError>
     let colors = scan.by_channel.remove(&color_ch.id).unwrap_or_default();
     let depths = scan.by_channel.remove(&depth_ch.id).unwrap_or_default();
     open_foxglove(cfg, depth_scale, source, (color_ch, colors), (depth_ch, depths), &contents, &scan.calibrations)
+}
+
+/// A ROS 2 bag (a folder of splits, or one file) as a frame source.
+fn open_ros2(
+    cfg: &IngestConfig,
+    depth_scale: f64,
+    path: &Path,
+    scan: ros2::Scan,
+    files: Vec<ros2::BagFile>,
+) -> Result<Reader, IngestError> {
+    let opened = ros2::open(cfg, path, scan, files)?;
+    let source = McapSource {
+        path: path.to_path_buf(),
+        channels: BTreeMap::new(),
+        schemas: BTreeMap::new(),
+        file_len: 0,
+        intrinsics: Some(opened.intrinsics),
+        bag: Some(opened.bag),
+    };
+    Ok(Reader::new(opened.entries, opened.intrinsics, depth_scale)
+        .with_mcap(source)
+        .with_expected_size(opened.expected))
 }
 
 fn list(items: &[&str]) -> String {
@@ -582,24 +630,29 @@ fn open_foxglove(
         None => calibration_intrinsics(&path, contents, calibrations, &colors[0].frame_id)?,
     };
     source.intrinsics = Some(k);
-    let pairs = crate::tum::associate(
+    let pairs = crate::tum::associate_within(
         &colors.iter().map(|s| s.stamp).collect::<Vec<_>>(),
         &depths.iter().map(|s| s.stamp).collect::<Vec<_>>(),
+        (cfg.max_dt * 1e9).round() as u64,
     );
     if pairs.len() < colors.len() {
         log::warn!(
-            "{}: {} of {} images on {} have no depth image on {} within 0.02 s and are left out",
+            "{}: {} of {} images on {} have no depth image on {} within max_dt = {} s and are left out",
             path.display(),
             colors.len() - pairs.len(),
             colors.len(),
             color_ch.topic,
-            depth_ch.topic
+            depth_ch.topic,
+            cfg.max_dt
         );
     }
     if pairs.is_empty() {
         return Err(IngestError::file(
             &path,
-            format!("no image on {} has a depth image on {} within 0.02 s", color_ch.topic, depth_ch.topic),
+            format!(
+                "no image on {} has a depth image on {} within max_dt = {} s (set stages.ingest.max_dt)",
+                color_ch.topic, depth_ch.topic, cfg.max_dt
+            ),
         ));
     }
     let entries = pairs
@@ -707,6 +760,43 @@ fn channel_record(ch: &Channel) -> Vec<u8> {
     rec
 }
 
+/// The payload of one message: its record (a chunk, usually) is read from
+/// the file and handed, behind the channel records, to the forgiving reader.
+pub(crate) fn read_message(
+    path: &Path,
+    file_len: u64,
+    channels: &BTreeMap<u16, Channel>,
+    r: &McapRef,
+) -> Result<Vec<u8>, String> {
+    let mut f = std::fs::File::open(path).map_err(|e| format!("cannot open {}: {e}", path.display()))?;
+    let mut head = [0u8; 9];
+    f.seek(SeekFrom::Start(r.offset))
+        .and_then(|_| f.read_exact(&mut head))
+        .map_err(|e| format!("cannot read the record at byte {}: {e}", r.offset))?;
+    let len = u64::from_le_bytes([head[1], head[2], head[3], head[4], head[5], head[6], head[7], head[8]]);
+    // Never less than the header (the file may have changed since the scan).
+    let end = r.offset.saturating_add(9).saturating_add(len).min(file_len).max(r.offset + 9);
+    let mut mcap = b"\x89MCAP0\r\n".to_vec();
+    for ch in channels.values() {
+        mcap.extend(channel_record(ch));
+    }
+    let start = mcap.len();
+    mcap.resize(start + (end - r.offset) as usize, 0);
+    mcap[start..start + 9].copy_from_slice(&head);
+    f.read_exact(&mut mcap[start + 9..]).map_err(|e| format!("cannot read the record at byte {}: {e}", r.offset))?;
+    let mut seen = 0;
+    let mut found = None;
+    mcap_read::read_bytes(&mcap, |_, m| {
+        if (m.channel_id, m.sequence, m.log_time) == (r.channel_id, r.sequence, r.log_time) {
+            if seen == r.ordinal && found.is_none() {
+                found = Some(m.data);
+            }
+            seen += 1;
+        }
+    });
+    found.ok_or_else(|| format!("no longer readable at byte {} (the file changed since it was opened?)", r.offset))
+}
+
 impl McapSource {
     fn topic(&self, r: &McapRef) -> &str {
         self.channels.get(&r.channel_id).map_or("?", |c| c.topic.as_str())
@@ -716,41 +806,8 @@ impl McapSource {
         IngestError::file(&self.path, format!("topic {} message {}: {why}", self.topic(r), r.sequence))
     }
 
-    /// The payload of one message: its record (a chunk, usually) is read
-    /// from the file and handed, behind the channel records, to the
-    /// forgiving reader.
     fn payload(&self, r: &McapRef) -> Result<Vec<u8>, IngestError> {
-        let mut f =
-            std::fs::File::open(&self.path).map_err(|e| IngestError::file(&self.path, format!("cannot open: {e}")))?;
-        let mut head = [0u8; 9];
-        f.seek(SeekFrom::Start(r.offset))
-            .and_then(|_| f.read_exact(&mut head))
-            .map_err(|e| self.err(r, format!("cannot read the record at byte {}: {e}", r.offset)))?;
-        let len = u64::from_le_bytes([head[1], head[2], head[3], head[4], head[5], head[6], head[7], head[8]]);
-        // Never less than the header (the file may have changed since the scan).
-        let end = r.offset.saturating_add(9).saturating_add(len).min(self.file_len).max(r.offset + 9);
-        let mut mcap = b"\x89MCAP0\r\n".to_vec();
-        for ch in self.channels.values() {
-            mcap.extend(channel_record(ch));
-        }
-        let start = mcap.len();
-        mcap.resize(start + (end - r.offset) as usize, 0);
-        mcap[start..start + 9].copy_from_slice(&head);
-        f.read_exact(&mut mcap[start + 9..])
-            .map_err(|e| self.err(r, format!("cannot read the record at byte {}: {e}", r.offset)))?;
-        let mut seen = 0;
-        let mut found = None;
-        mcap_read::read_bytes(&mcap, |_, m| {
-            if (m.channel_id, m.sequence, m.log_time) == (r.channel_id, r.sequence, r.log_time) {
-                if seen == r.ordinal && found.is_none() {
-                    found = Some(m.data);
-                }
-                seen += 1;
-            }
-        });
-        found.ok_or_else(|| {
-            self.err(r, format!("no longer readable at byte {} (the file changed since it was opened?)", r.offset))
-        })
+        read_message(&self.path, self.file_len, &self.channels, r).map_err(|why| self.err(r, why))
     }
 
     pub(crate) fn load(&self, frame: &McapFrame, depth_scale: f64) -> Result<RawFrame, IngestError> {
@@ -789,6 +846,10 @@ impl McapSource {
                     path: self.path.clone(),
                 })
             }
+            McapFrame::Ros2 { color, depth } => match &self.bag {
+                Some(bag) => bag.load(color, depth, self.intrinsics.unwrap_or([0.0; 4]), depth_scale),
+                None => Err(IngestError::file(&self.path, "a ROS 2 frame in a file opened as no bag")),
+            },
         }
     }
 
@@ -797,28 +858,7 @@ impl McapSource {
         if self.schemas.get(&r.channel_id).map(String::as_str) == Some(RAW_SCHEMA) {
             let img = <RawImage as prost::Message>::decode(&bytes[..])
                 .map_err(|e| self.err(r, format!("not a foxglove.RawImage: {e}")))?;
-            let bpp = match img.encoding.as_str() {
-                "rgb8" | "bgr8" => 3,
-                "rgba8" | "bgra8" => 4,
-                other => {
-                    return Err(
-                        self.err(r, format!("colour encoding {other:?} is not supported (rgb8, bgr8, rgba8, bgra8)"))
-                    )
-                }
-            };
-            let bgr = img.encoding.starts_with("bgr");
-            // Sizes checked against the data before anything is allocated.
-            let rows = rows(&img, bpp).map_err(|why| self.err(r, why))?;
-            let mut rgb = Vec::with_capacity(img.width as usize * img.height as usize * 3);
-            for row in rows {
-                for px in row.chunks_exact(bpp) {
-                    if bgr {
-                        rgb.extend_from_slice(&[px[2], px[1], px[0]]);
-                    } else {
-                        rgb.extend_from_slice(&px[..3]);
-                    }
-                }
-            }
+            let rgb = raw_ref(&img).to_rgb().map_err(|why| self.err(r, why))?;
             return Ok((img.width, img.height, rgb));
         }
         let img = <CompressedImage as prost::Message>::decode(&bytes[..])
@@ -837,43 +877,19 @@ impl McapSource {
         let bytes = self.payload(r)?;
         let img = <RawImage as prost::Message>::decode(&bytes[..])
             .map_err(|e| self.err(r, format!("not a foxglove.RawImage: {e}")))?;
-        let depth: Vec<f32> = match img.encoding.as_str() {
-            "16UC1" => rows(&img, 2)
-                .map_err(|why| self.err(r, why))?
-                .flat_map(|row| row.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])))
-                .map(|v| if v == 0 { 0.0 } else { (f64::from(v) * scale) as f32 })
-                .collect(),
-            "32FC1" => rows(&img, 4)
-                .map_err(|why| self.err(r, why))?
-                .flat_map(|row| row.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])))
-                .map(|v| if v.is_finite() && v > 0.0 { v } else { 0.0 })
-                .collect(),
-            other => {
-                return Err(self.err(r, format!("depth encoding {other:?} has no known depth scale (16UC1 or 32FC1)")))
-            }
-        };
+        let depth = raw_ref(&img).to_depth(scale).map_err(|why| self.err(r, why))?;
         Ok((img.width, img.height, depth))
     }
 }
 
-/// The `width * bpp` bytes of every row of a raw image (rows are `step` apart).
-fn rows(img: &RawImage, bpp: usize) -> Result<impl Iterator<Item = &[u8]>, String> {
-    let (w, h, step) = (img.width as usize, img.height as usize, img.step as usize);
-    if w == 0 || h == 0 {
-        return Err(format!("empty {} image ({w}x{h})", img.encoding));
+/// A Foxglove `RawImage`'s pixels (always little-endian).
+fn raw_ref(img: &RawImage) -> RawImageRef<'_> {
+    RawImageRef {
+        width: img.width,
+        height: img.height,
+        step: img.step,
+        encoding: &img.encoding,
+        big_endian: false,
+        data: &img.data,
     }
-    let row = w * bpp;
-    let step = if step == 0 { row } else { step };
-    if step < row {
-        return Err(format!("step {step} is shorter than a row of {w} {} pixels ({row} bytes)", img.encoding));
-    }
-    let need = step.checked_mul(h - 1).and_then(|n| n.checked_add(row)).unwrap_or(usize::MAX);
-    if img.data.len() < need {
-        return Err(format!(
-            "{} bytes of data for a {w}x{h} {} image with step {step} ({need} needed)",
-            img.data.len(),
-            img.encoding
-        ));
-    }
-    Ok((0..h).map(move |y| &img.data[y * step..y * step + row]))
 }

@@ -178,11 +178,16 @@ fn read_groundtruth(path: &Path) -> Result<Vec<GroundTruth>, IngestError> {
 /// closest first (ties by colour then depth position), each image used at
 /// most once; returned in colour order.
 pub(crate) fn associate(rgb: &[u64], depth: &[u64]) -> Vec<(usize, usize)> {
+    associate_within(rgb, depth, MAX_DT_NS)
+}
+
+/// [`associate`] with pairs closer than `max_dt_ns`.
+pub(crate) fn associate_within(rgb: &[u64], depth: &[u64], max_dt_ns: u64) -> Vec<(usize, usize)> {
     let mut candidates = Vec::new();
     for (i, &t) in rgb.iter().enumerate() {
-        let lo = depth.partition_point(|&d| d + MAX_DT_NS <= t);
+        let lo = depth.partition_point(|&d| d + max_dt_ns <= t);
         for (j, &d) in depth.iter().enumerate().skip(lo) {
-            if d >= t + MAX_DT_NS {
+            if d >= t + max_dt_ns {
                 break;
             }
             candidates.push((t.abs_diff(d), i, j));

@@ -700,12 +700,16 @@ fn mcap_reads_the_frames_of_a_newton_recording() {
 }
 
 #[test]
-fn mcap_of_another_writer_without_images_is_a_clear_error() {
+fn ros2_mcap_of_another_writer_without_images_is_a_clear_error() {
+    // A real ROS 2 bag (Go writer, CDR): its 5423 /tf and /tf_static
+    // messages decode, and the error says what the bag holds instead.
     let path = data_dir().join("foreign-mcap/nav2_turtlebot.mcap");
     assert!(path.is_file(), "missing {}", path.display());
     let e = open_err(&IngestConfig::new(IngestKind::Mcap, &path));
-    assert!(e.contains("nav2_turtlebot.mcap") && e.contains("no newton.RgbdFrame channel"), "{e}");
-    assert!(e.contains("/odom (nav_msgs/msg/Odometry cdr)"), "{e}");
+    assert!(e.contains("nav2_turtlebot.mcap") && e.contains("a ROS 2 recording with no sensor_msgs/msg/Image"), "{e}");
+    assert!(e.contains("/odom (nav_msgs/msg/Odometry)"), "{e}");
+    assert!(e.contains("between frames") && e.contains("base_footprint") && e.contains("odom"), "{e}");
+    assert!(!e.contains("not a tf2_msgs"), "{e}");
 }
 
 fn envelope(topic: Topic, seq: u64, stamp_ns: u64, payload: Vec<u8>) -> Envelope {
