@@ -7,9 +7,12 @@
 //!
 //! Outputs: `trainer/progress` (per step, one message per model trained,
 //! with its iteration count and mean loss: replay reproduces a run from
-//! these counts) and `trainer/snapshot` (every model's parameters, every
-//! `snapshot_every_keyframes` keyframes, after a loop closure and at the
-//! end): what the renderer renders from.
+//! these counts) and `trainer/snapshot` (the parameters of every model that
+//! changed since its last snapshot, every `snapshot_every_keyframes`
+//! keyframes, after a loop closure and at the end): what the renderer
+//! renders from. An idle model is not published again (in a long run most
+//! models are idle once the camera has moved on); consumers keep the last
+//! snapshot of each model.
 //!
 //! Workers (`workers = n`): the stage runs as n instances `trainer.1` ..
 //! `trainer.n`, threads of one process or `newton stage trainer --worker
@@ -559,16 +562,16 @@ impl TrainerStage {
         })
     }
 
-    /// Publishes every model's snapshot or, with `only_changed`, those that
-    /// differ from the model's last published one (the final snapshots
-    /// after a last step that already published them would make the
-    /// renderer evaluate the same map twice).
-    fn emit_snapshots(&mut self, out: &mut Outbox, only_changed: bool) -> Result<()> {
+    /// Publishes the snapshots that differ from their model's last
+    /// published one: a model idle since (no training, no moved view) is
+    /// left out, which also keeps the final round after a last step that
+    /// already published from repeating it.
+    fn emit_snapshots(&mut self, out: &mut Outbox) -> Result<()> {
         let ids: Vec<u64> = self.models.keys().copied().collect();
         for id in ids {
             let Some(snapshot) = self.snapshot_of(id) else { continue };
             let print = fingerprint(&snapshot);
-            if only_changed && self.published.get(&id) == Some(&print) {
+            if self.published.get(&id) == Some(&print) {
                 continue;
             }
             self.published.insert(id, print);
@@ -669,7 +672,7 @@ impl Stage for TrainerStage {
         let trained = self.train(idle)?;
         self.created.clear();
         if std::mem::take(&mut self.snapshot_due) {
-            self.emit_snapshots(out, false)?;
+            self.emit_snapshots(out)?;
         }
         for (id, (n, loss_sum)) in trained {
             let iteration = self.models.get(&id).map_or(0, |m| m.iteration);
@@ -691,7 +694,7 @@ impl Stage for TrainerStage {
             self.iteration,
             self.models.values().map(|m| format!("{}: {}", m.id, m.iteration)).collect::<Vec<_>>().join(", ")
         );
-        self.emit_snapshots(out, true)
+        self.emit_snapshots(out)
     }
 }
 
@@ -832,7 +835,7 @@ mod tests {
         // The final snapshots leave out a model unchanged since its last
         // one (the renderer would evaluate the same map twice), and keep
         // one that trained since.
-        t.emit_snapshots(&mut out, true).unwrap();
+        t.emit_snapshots(&mut out).unwrap();
         assert!(snapshots(&out.take()).is_empty(), "nothing changed since the last round");
         step(&mut t, &mut out, &[frame(3)]);
         t.finish(&mut out).unwrap();
