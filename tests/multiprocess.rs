@@ -6,40 +6,7 @@
 mod common;
 use common::*;
 use newton_dataflow::replay::LoadedRecording;
-use std::net::TcpListener;
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
-
-struct Killed(Child);
-impl Drop for Killed {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
-/// A zenohd router on a free loopback port, killed on drop; returns it and its endpoint.
-fn start_router() -> (Killed, String) {
-    let port = free_port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let router = Command::new("zenohd")
-        .args(["--listen", &endpoint, "--no-multicast-scouting"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap_or_else(|e| panic!("zenohd is needed on PATH (cargo install zenohd --locked --version 1.10.2): {e}"));
-    let router = Killed(router);
-    let deadline = Instant::now() + Duration::from_secs(20);
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(Instant::now() < deadline, "zenohd did not listen on {endpoint}");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    (router, endpoint)
-}
+use std::process::Stdio;
 
 /// The metrics stage's summary of a run (the mapping quality it measured).
 fn metrics_of(dir: &std::path::Path) -> serde_json::Value {

@@ -2,8 +2,10 @@
 //! repository and the shared data.
 #![allow(dead_code)]
 #![allow(clippy::unwrap_used, clippy::expect_used)]
+use std::net::TcpListener;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
 
 pub fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -97,4 +99,36 @@ pub fn small_room(dir: &Path) -> PathBuf {
         rec.to_str().unwrap(),
     ]);
     rec
+}
+
+/// A child process killed (and waited for) on drop.
+pub struct Killed(pub Child);
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+pub fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// A zenohd router on a free loopback port, killed on drop; returns it and its endpoint.
+pub fn start_router() -> (Killed, String) {
+    let port = free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let router = Command::new("zenohd")
+        .args(["--listen", &endpoint, "--no-multicast-scouting"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap_or_else(|e| panic!("zenohd is needed on PATH (cargo install zenohd --locked --version 1.10.2): {e}"));
+    let router = Killed(router);
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(Instant::now() < deadline, "zenohd did not listen on {endpoint}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    (router, endpoint)
 }

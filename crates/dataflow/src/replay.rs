@@ -141,6 +141,7 @@ pub fn check(rec: &LoadedRecording, stage: &mut dyn Stage) -> Result<CheckReport
                     produced.extend(out.take());
                     break;
                 }
+                Produced::Idle => {}
             }
         }
     } else {

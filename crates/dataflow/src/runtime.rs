@@ -260,6 +260,9 @@ fn run_source(
             wait_until_caught_up(&board, &others, need, ctx)?;
         }
         let produced = stage.produce(out)?;
+        if produced == Produced::Idle {
+            continue;
+        }
         if produced == Produced::Exhausted {
             if stage.emits_own_watermarks() {
                 stage.finish(out)?;

@@ -23,6 +23,9 @@ pub enum Produced {
     Step,
     /// No more input.
     Exhausted,
+    /// Nothing yet (a live source waiting for its next frame): the runtime
+    /// checks whether the run was stopped and asks again.
+    Idle,
 }
 
 pub trait Stage: Send {

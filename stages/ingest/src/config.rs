@@ -21,8 +21,23 @@ pub enum IngestKind {
     /// `trajectory.log`, `camera_primesense.json`.
     IclNuim,
     /// An MCAP file: a NEWTON recording's `ingest/frames`, else Foxglove
-    /// `RawImage` / `CompressedImage` topics.
+    /// `RawImage` / `CompressedImage` topics, else a ROS 2 bag (also as a
+    /// rosbag2 folder).
     Mcap,
+    /// Live ROS 2 camera topics over zenoh (rmw_zenoh or
+    /// zenoh-bridge-ros2dds keys): `newton run` only.
+    Ros2,
+}
+
+/// How ROS 2 topics are spelled as zenoh keys.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Ros2Keys {
+    /// ROS 2's zenoh middleware: `<domain_id>/<topic>/<type>/<hash>`.
+    #[default]
+    RmwZenoh,
+    /// zenoh-bridge-ros2dds: the topic name.
+    Bridge,
 }
 
 impl IngestKind {
@@ -34,6 +49,7 @@ impl IngestKind {
             IngestKind::Scannet => "scannet",
             IngestKind::IclNuim => "icl-nuim",
             IngestKind::Mcap => "mcap",
+            IngestKind::Ros2 => "ros2",
         }
     }
 
@@ -47,7 +63,7 @@ impl IngestKind {
             IngestKind::IclNuim => Some(0.001),
             // Only used for Foxglove `16UC1` depth (millimetres by convention);
             // NEWTON frames and `32FC1` images are in metres already.
-            IngestKind::Mcap => Some(0.001),
+            IngestKind::Mcap | IngestKind::Ros2 => Some(0.001),
         }
     }
 }
@@ -56,7 +72,9 @@ impl IngestKind {
 #[serde(deny_unknown_fields)]
 pub struct IngestConfig {
     pub kind: IngestKind,
-    /// The data set folder (the `.mcap` file for kind `mcap`).
+    /// The data set folder (the `.mcap` file or rosbag2 folder for kind
+    /// `mcap`; not used by kind `ros2`).
+    #[serde(default)]
     pub path: PathBuf,
     /// Pinhole intrinsics `[fx, fy, cx, cy]` in pixels (else from the data set).
     /// They describe the images as stored (before `crop` and `resize`).
@@ -108,6 +126,25 @@ pub struct IngestConfig {
     /// colour and a depth image are paired by their stamps.
     #[serde(default = "default_max_dt")]
     pub max_dt: f64,
+    /// Kind `ros2`: the zenoh router(s) the robot publishes to.
+    #[serde(default = "default_connect")]
+    pub connect: Vec<String>,
+    /// Kind `ros2`: the ROS domain id (rmw_zenoh keys start with it).
+    #[serde(default)]
+    pub domain_id: u32,
+    /// Kind `ros2`: `rmw-zenoh` or `bridge` (zenoh-bridge-ros2dds) keys.
+    #[serde(default)]
+    pub ros2_keys: Ros2Keys,
+    /// Kind `ros2`: the stream ends when nothing arrives for this long.
+    #[serde(default = "default_idle_timeout")]
+    pub idle_timeout_s: f64,
+}
+
+fn default_connect() -> Vec<String> {
+    vec!["tcp/127.0.0.1:7447".into()]
+}
+fn default_idle_timeout() -> f64 {
+    10.0
 }
 
 fn default_max_dt() -> f64 {
@@ -147,12 +184,16 @@ impl IngestConfig {
             world_frame: None,
             camera_frame: None,
             max_dt: default_max_dt(),
+            connect: default_connect(),
+            domain_id: 0,
+            ros2_keys: Ros2Keys::default(),
+            idle_timeout_s: default_idle_timeout(),
         }
     }
 
     /// Checks the values; the message names the offending key.
     pub fn validate(&self) -> Result<(), String> {
-        if self.path.as_os_str().is_empty() {
+        if self.path.as_os_str().is_empty() && self.kind != IngestKind::Ros2 {
             return Err("stages.ingest.path: must name the data set folder (the .mcap file for kind \"mcap\")".into());
         }
         if let Some([fx, fy, cx, cy]) = self.intrinsics {
@@ -196,9 +237,9 @@ impl IngestConfig {
             ("camera_frame", &self.camera_frame),
         ] {
             match value {
-                Some(t) if self.kind != IngestKind::Mcap => {
+                Some(t) if !matches!(self.kind, IngestKind::Mcap | IngestKind::Ros2) => {
                     return Err(format!(
-                        "stages.ingest.{key}: only kind \"mcap\" reads topics and frames (kind is \"{}\", {key} = {t:?})",
+                        "stages.ingest.{key}: only kinds \"mcap\" and \"ros2\" read topics and frames (kind is \"{}\", {key} = {t:?})",
                         self.kind.as_str()
                     ));
                 }
@@ -206,6 +247,17 @@ impl IngestConfig {
                     return Err(format!("stages.ingest.{key}: must name a topic or frame (got an empty string)"))
                 }
                 _ => {}
+            }
+        }
+        if self.kind == IngestKind::Ros2 {
+            if self.connect.is_empty() {
+                return Err("stages.ingest.connect: kind \"ros2\" needs the robot's zenoh router, e.g. [\"tcp/127.0.0.1:7447\"]".into());
+            }
+            if !(self.idle_timeout_s.is_finite() && self.idle_timeout_s > 0.0) {
+                return Err(format!(
+                    "stages.ingest.idle_timeout_s: must be a positive number of seconds (got {})",
+                    self.idle_timeout_s
+                ));
             }
         }
         if !(self.max_dt.is_finite() && self.max_dt > 0.0 && self.max_dt <= 1.0) {

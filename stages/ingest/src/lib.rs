@@ -3,7 +3,8 @@
 //! TUM RGB-D, [`replica`] for Replica in NICE-SLAM's layout, [`scannet`]
 //! for ScanNet exported frames, [`icl`] for ICL-NUIM in Open3D's layout,
 //! [`mod@mcap`] for NEWTON recordings and Foxglove image topics, [`ros2`]
-//! for rosbag2 bags with MCAP storage), turns every
+//! for rosbag2 bags with MCAP storage), or subscribes to a robot's live
+//! ROS 2 camera topics over zenoh ([`ros2_live`], kind `ros2`), turns every
 //! frame into RGB8 colour, z-depth in metres, pinhole intrinsics and the
 //! optional ground-truth pose, optionally crops and resizes it, and
 //! publishes it on `ingest/frames` with a running `ingest/status`, plus
@@ -26,10 +27,11 @@ mod raw_image;
 pub mod reader;
 pub mod replica;
 pub mod ros2;
+pub mod ros2_live;
 pub mod scannet;
 pub mod tum;
 
-pub use config::{IngestConfig, IngestKind};
+pub use config::{IngestConfig, IngestKind, Ros2Keys};
 pub use reader::{Entry, EntryData, Frame, IngestError, Reader};
 
 use newton_dataflow::{DataflowError, Outbox, Produced, Result, Stage};
@@ -45,22 +47,45 @@ struct Planned {
     skipped: Vec<String>,
 }
 
-/// The source stage over a [`Reader`], with stride and max_frames applied.
+/// Where the stage's frames come from.
+enum Source {
+    /// A data set on disk, its frames planned when it opens.
+    Recorded {
+        reader: Box<Reader>,
+        plan: Vec<Planned>,
+        /// Skips after the last planned frame (logged when the stream ends).
+        trailing: Vec<String>,
+        next: usize,
+    },
+    /// A live ROS 2 stream; `max_frames` ends it early (0 = no limit).
+    Live { live: Box<ros2_live::Live>, max_frames: usize },
+}
+
+/// The source stage over a [`Reader`] (stride and max_frames applied) or a
+/// live ROS 2 stream.
 pub struct IngestStage {
-    reader: Reader,
-    plan: Vec<Planned>,
-    /// Skips after the last planned frame (logged when the stream ends).
-    trailing: Vec<String>,
-    next: usize,
+    source: Source,
     emitted: u64,
     skipped: u64,
     foxglove: bool,
-    source: String,
+    describe: String,
 }
 
 impl IngestStage {
     /// Opens the data set of `cfg`; any problem is a [`DataflowError::Config`].
     pub fn new(cfg: &IngestConfig) -> Result<Self> {
+        if cfg.kind == IngestKind::Ros2 {
+            cfg.validate().map_err(DataflowError::Config)?;
+            let scale = cfg.effective_depth_scale().map_err(DataflowError::Config)?;
+            let live = ros2_live::Live::open(cfg, scale).map_err(|e| DataflowError::Config(e.to_string()))?;
+            return Ok(IngestStage {
+                describe: live.describe(),
+                source: Source::Live { live: Box::new(live), max_frames: cfg.max_frames },
+                emitted: 0,
+                skipped: 0,
+                foxglove: cfg.foxglove,
+            });
+        }
         let reader = Reader::open(cfg).map_err(|e| DataflowError::Config(e.to_string()))?;
         let mut plan = Vec::new();
         let mut pending = Vec::new();
@@ -74,21 +99,78 @@ impl IngestStage {
             }
         }
         Ok(IngestStage {
-            reader,
-            plan,
-            trailing: pending,
-            next: 0,
+            source: Source::Recorded { reader: Box::new(reader), plan, trailing: pending, next: 0 },
             emitted: 0,
             skipped: 0,
             foxglove: cfg.foxglove,
-            source: format!("{} {}", cfg.kind.as_str(), cfg.path.display()),
+            describe: format!("{} {}", cfg.kind.as_str(), cfg.path.display()),
         })
     }
 
-    /// The reader underneath (entries, intrinsics, depth scale).
-    pub fn reader(&self) -> &Reader {
-        &self.reader
+    /// The reader underneath (entries, intrinsics, depth scale); none for
+    /// a live stream.
+    pub fn reader(&self) -> Option<&Reader> {
+        match &self.source {
+            Source::Recorded { reader, .. } => Some(reader),
+            Source::Live { .. } => None,
+        }
     }
+
+    /// The next frame (with the skip warnings before it), none yet, or the end.
+    fn next_frame(&mut self) -> Result<Next> {
+        match &mut self.source {
+            Source::Recorded { reader, plan, trailing, next } => {
+                let Some(planned) = plan.get(*next).cloned() else {
+                    for w in std::mem::take(trailing) {
+                        log::warn!("{w}");
+                        self.skipped += 1;
+                    }
+                    return Ok(Next::End);
+                };
+                *next += 1;
+                for w in &planned.skipped {
+                    log::warn!("{w}");
+                }
+                self.skipped += planned.skipped.len() as u64;
+                let entry = &reader.entries()[planned.entry];
+                let frame = reader.load(entry).map_err(|e| DataflowError::stage(NAME, e))?;
+                Ok(Next::Frame(Box::new(frame), planned.skipped))
+            }
+            Source::Live { live, max_frames } => {
+                if *max_frames > 0 && self.emitted >= *max_frames as u64 {
+                    log::info!("ingest: {} frames, as max_frames asks; the stream ends here", self.emitted);
+                    return Ok(Next::End);
+                }
+                match live.next(LIVE_POLL).map_err(|e| DataflowError::stage(NAME, e))? {
+                    Some(frame) => {
+                        self.skipped = live.unpaired();
+                        Ok(Next::Frame(Box::new(frame), Vec::new()))
+                    }
+                    None if live.ended() => {
+                        log::info!(
+                            "ingest: nothing from {} for stages.ingest.idle_timeout_s: the stream ends after {} frames ({} colour images had no depth within max_dt)",
+                            self.describe,
+                            self.emitted,
+                            live.unpaired()
+                        );
+                        Ok(Next::End)
+                    }
+                    None => Ok(Next::Idle),
+                }
+            }
+        }
+    }
+}
+
+/// How long a live source waits before letting the runtime check for a stop.
+const LIVE_POLL: std::time::Duration = std::time::Duration::from_millis(200);
+
+/// What [`IngestStage::next_frame`] found.
+enum Next {
+    Frame(Box<Frame>, Vec<String>),
+    /// A live stream with nothing new yet.
+    Idle,
+    End,
 }
 
 impl Stage for IngestStage {
@@ -114,21 +196,11 @@ impl Stage for IngestStage {
     }
 
     fn produce(&mut self, out: &mut Outbox) -> Result<Produced> {
-        let Some(planned) = self.plan.get(self.next).cloned() else {
-            for w in std::mem::take(&mut self.trailing) {
-                log::warn!("{w}");
-                self.skipped += 1;
-            }
-            return Ok(Produced::Exhausted);
+        let (frame, warnings) = match self.next_frame()? {
+            Next::Frame(frame, warnings) => (*frame, warnings),
+            Next::Idle => return Ok(Produced::Idle),
+            Next::End => return Ok(Produced::Exhausted),
         };
-        self.next += 1;
-        for w in &planned.skipped {
-            log::warn!("{w}");
-        }
-        self.skipped += planned.skipped.len() as u64;
-        let warnings = planned.skipped;
-        let entry = &self.reader.entries()[planned.entry];
-        let frame = self.reader.load(entry).map_err(|e| DataflowError::stage(NAME, e))?;
         let stamp = frame.stamp_ns;
         out.set_clock(stamp);
         self.emitted += 1;
@@ -158,7 +230,7 @@ impl Stage for IngestStage {
             header: Some(header),
             frames_emitted: emitted,
             frames_skipped: skipped,
-            source: self.source.clone(),
+            source: self.describe.clone(),
             warnings,
         })?;
         if let (Some(c), Some(d)) = (fox_color, fox_depth) {
@@ -176,6 +248,9 @@ impl Stage for IngestStage {
     }
 
     fn expected_steps(&self) -> Option<u64> {
-        Some(self.plan.len() as u64)
+        match &self.source {
+            Source::Recorded { plan, .. } => Some(plan.len() as u64),
+            Source::Live { max_frames, .. } => (*max_frames > 0).then_some(*max_frames as u64),
+        }
     }
 }

@@ -133,6 +133,9 @@ impl Reader {
             IngestKind::Scannet => crate::scannet::open(&cfg.path, cfg.intrinsics, scale, cfg.rate_hz),
             IngestKind::IclNuim => crate::icl::open(&cfg.path, cfg.intrinsics, scale, cfg.rate_hz),
             IngestKind::Mcap => crate::mcap::open(cfg, scale),
+            IngestKind::Ros2 => Err(IngestError::Config(
+                "stages.ingest.kind: \"ros2\" is a live stream, read by `newton run` only; record it (`newton run` writes run.mcap) and read that, or a bag, with kind \"mcap\"".into(),
+            )),
         }?;
         reader.crop = cfg.crop;
         reader.resize = cfg.resize;
@@ -277,7 +280,7 @@ pub(crate) struct RawFrame {
     pub path: PathBuf,
 }
 
-fn apply_crop(raw: RawFrame, crop: u32) -> Result<RawFrame, IngestError> {
+pub(crate) fn apply_crop(raw: RawFrame, crop: u32) -> Result<RawFrame, IngestError> {
     if crop == 0 {
         return Ok(raw);
     }
@@ -301,7 +304,7 @@ fn apply_crop(raw: RawFrame, crop: u32) -> Result<RawFrame, IngestError> {
     Ok(RawFrame { camera: c.cropped(crop), rgb, depth, path: raw.path })
 }
 
-fn apply_resize(raw: RawFrame, w: u32, h: u32) -> RawFrame {
+pub(crate) fn apply_resize(raw: RawFrame, w: u32, h: u32) -> RawFrame {
     let c = raw.camera;
     if (c.width, c.height) == (w, h) {
         return raw;

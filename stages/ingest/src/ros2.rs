@@ -151,9 +151,9 @@ impl<'a> Cdr<'a> {
 
 /// `std_msgs/Header`.
 #[derive(Debug, Clone, PartialEq)]
-struct Header {
-    stamp_ns: u64,
-    frame_id: String,
+pub(crate) struct Header {
+    pub stamp_ns: u64,
+    pub frame_id: String,
 }
 
 fn header(c: &mut Cdr) -> Result<Header, String> {
@@ -167,10 +167,10 @@ fn header(c: &mut Cdr) -> Result<Header, String> {
 }
 
 /// `sensor_msgs/msg/Image`.
-struct Image<'a> {
-    header: Header,
-    height: u32,
-    width: u32,
+pub(crate) struct Image<'a> {
+    pub header: Header,
+    pub height: u32,
+    pub width: u32,
     encoding: String,
     big_endian: bool,
     step: u32,
@@ -178,7 +178,7 @@ struct Image<'a> {
 }
 
 impl Image<'_> {
-    fn decode(b: &[u8]) -> Result<Image<'_>, String> {
+    pub fn decode(b: &[u8]) -> Result<Image<'_>, String> {
         let mut c = Cdr::new(b)?;
         let header = header(&mut c)?;
         let height = c.u32("height")?;
@@ -190,7 +190,7 @@ impl Image<'_> {
         Ok(Image { header, height, width, encoding, big_endian, step, data })
     }
 
-    fn pixels(&self) -> RawImageRef<'_> {
+    pub fn pixels(&self) -> RawImageRef<'_> {
         RawImageRef {
             width: self.width,
             height: self.height,
@@ -203,14 +203,14 @@ impl Image<'_> {
 }
 
 /// `sensor_msgs/msg/CompressedImage`.
-struct Compressed<'a> {
-    header: Header,
-    format: String,
-    data: &'a [u8],
+pub(crate) struct Compressed<'a> {
+    pub header: Header,
+    pub format: String,
+    pub data: &'a [u8],
 }
 
 impl Compressed<'_> {
-    fn decode(b: &[u8]) -> Result<Compressed<'_>, String> {
+    pub fn decode(b: &[u8]) -> Result<Compressed<'_>, String> {
         let mut c = Cdr::new(b)?;
         let header = header(&mut c)?;
         let format = c.string("format")?;
@@ -227,17 +227,17 @@ fn is_compressed_depth(format: &str) -> bool {
 
 /// `sensor_msgs/msg/CameraInfo` (what ingest uses of it).
 #[derive(Debug, Clone, PartialEq)]
-struct CameraInfo {
-    header: Header,
-    height: u32,
-    width: u32,
-    distortion_model: String,
-    d: Vec<f64>,
-    k: [f64; 9],
+pub(crate) struct CameraInfo {
+    pub header: Header,
+    pub height: u32,
+    pub width: u32,
+    pub distortion_model: String,
+    pub d: Vec<f64>,
+    pub k: [f64; 9],
 }
 
 impl CameraInfo {
-    fn decode(b: &[u8]) -> Result<CameraInfo, String> {
+    pub fn decode(b: &[u8]) -> Result<CameraInfo, String> {
         let mut c = Cdr::new(b)?;
         let header = header(&mut c)?;
         let height = c.u32("height")?;
@@ -825,21 +825,7 @@ fn camera_info(
     let Some(info) = infos.first() else {
         return Err(IngestError::file(origin, format!("topic {chosen} holds no intact CameraInfo")));
     };
-    let k = info.k;
-    let fk = [k[0], k[4], k[2], k[5]];
-    let [fx, fy, cx, cy] = fk;
-    if !(fx.is_finite() && fx > 0.0 && fy.is_finite() && fy > 0.0 && cx.is_finite() && cy.is_finite()) {
-        return Err(IngestError::file(
-            origin,
-            format!("topic {chosen} message 0: K gives fx = {fx}, fy = {fy}, cx = {cx}, cy = {cy}; set stages.ingest.intrinsics"),
-        ));
-    }
-    if info.d.iter().any(|&d| d != 0.0) {
-        return Err(IngestError::Config(format!(
-            "stages.ingest.intrinsics: topic {chosen}: distortion {} {:?} is not zero, and NEWTON needs rectified images: record the rectified topic (image_proc's image_rect), or set stages.ingest.intrinsics = [fx, fy, cx, cy] to take these images as undistorted",
-            info.distortion_model, info.d
-        )));
-    }
+    let fk = pinhole(info, chosen)?;
     if infos.iter().skip(1).any(|i| i.k != info.k || (i.width, i.height) != (info.width, info.height)) {
         log::warn!(
             "{}: topic {chosen}: the calibration changes during the bag; its first message is used",
@@ -957,6 +943,62 @@ impl TfTree {
 
 // ---------------------------------------------------------------- loading
 
+/// One colour message's RGB8 pixels: `(width, height, rgb)`.
+pub(crate) fn decode_color(compressed: bool, bytes: &[u8]) -> Result<(u32, u32, Vec<u8>), String> {
+    if !compressed {
+        let img = Image::decode(bytes).map_err(|e| format!("not a {IMAGE}: {e}"))?;
+        return Ok((img.width, img.height, img.pixels().to_rgb()?));
+    }
+    let img = Compressed::decode(bytes).map_err(|e| format!("not a {COMPRESSED}: {e}"))?;
+    let rgb = image::load_from_memory(img.data)
+        .map_err(|e| format!("cannot decode the {} image: {e}", img.format))?
+        .into_rgb8();
+    let (w, h) = rgb.dimensions();
+    if w == 0 || h == 0 {
+        return Err(format!("empty colour image ({w}x{h})"));
+    }
+    Ok((w, h, rgb.into_raw()))
+}
+
+/// One depth message in metres: `(width, height, depth)`.
+pub(crate) fn decode_depth(compressed: bool, bytes: &[u8], scale: f64) -> Result<(u32, u32, Vec<f32>), String> {
+    if !compressed {
+        let img = Image::decode(bytes).map_err(|e| format!("not a {IMAGE}: {e}"))?;
+        return Ok((img.width, img.height, img.pixels().to_depth(scale)?));
+    }
+    let img = Compressed::decode(bytes).map_err(|e| format!("not a {COMPRESSED}: {e}"))?;
+    decode_compressed_depth(&img, scale)
+}
+
+/// The header of an image message (raw or compressed).
+pub(crate) fn image_header(compressed: bool, bytes: &[u8]) -> Result<Header, String> {
+    if compressed {
+        Compressed::decode(bytes).map(|i| i.header).map_err(|e| format!("not a {COMPRESSED}: {e}"))
+    } else {
+        Image::decode(bytes).map(|i| i.header).map_err(|e| format!("not a {IMAGE}: {e}"))
+    }
+}
+
+/// `[fx, fy, cx, cy]` of a camera info, refused when not a pinhole camera
+/// or not rectified.
+pub(crate) fn pinhole(info: &CameraInfo, topic: &str) -> Result<[f64; 4], IngestError> {
+    let k = info.k;
+    let fk = [k[0], k[4], k[2], k[5]];
+    let [fx, fy, cx, cy] = fk;
+    if !(fx.is_finite() && fx > 0.0 && fy.is_finite() && fy > 0.0 && cx.is_finite() && cy.is_finite()) {
+        return Err(IngestError::Config(format!(
+            "stages.ingest.intrinsics: topic {topic}: K gives fx = {fx}, fy = {fy}, cx = {cx}, cy = {cy}; set stages.ingest.intrinsics"
+        )));
+    }
+    if info.d.iter().any(|&d| d != 0.0) {
+        return Err(IngestError::Config(format!(
+            "stages.ingest.intrinsics: topic {topic}: distortion {} {:?} is not zero, and NEWTON needs rectified images: record the rectified topic (image_proc's image_rect), or set stages.ingest.intrinsics = [fx, fy, cx, cy] to take these images as undistorted",
+            info.distortion_model, info.d
+        )));
+    }
+    Ok(fk)
+}
+
 impl Bag {
     fn payload(&self, at: &BagRef) -> Result<(Vec<u8>, String, PathBuf), IngestError> {
         let file = self.files.get(at.file).ok_or_else(|| IngestError::Config("a bag entry of no split file".into()))?;
@@ -976,35 +1018,11 @@ impl Bag {
     ) -> Result<RawFrame, IngestError> {
         let (bytes, topic, path) = self.payload(color)?;
         let err = |why: String| IngestError::file(&path, format!("topic {topic} message {}: {why}", color.index));
-        let (w, h, rgb) = match self.color_schema {
-            ImageSchema::Raw => {
-                let img = Image::decode(&bytes).map_err(|e| err(format!("not a {IMAGE}: {e}")))?;
-                (img.width, img.height, img.pixels().to_rgb().map_err(err)?)
-            }
-            ImageSchema::Compressed => {
-                let img = Compressed::decode(&bytes).map_err(|e| err(format!("not a {COMPRESSED}: {e}")))?;
-                let rgb = image::load_from_memory(img.data)
-                    .map_err(|e| err(format!("cannot decode the {} image: {e}", img.format)))?
-                    .into_rgb8();
-                let (w, h) = rgb.dimensions();
-                (w, h, rgb.into_raw())
-            }
-        };
+        let (w, h, rgb) = decode_color(self.color_schema == ImageSchema::Compressed, &bytes).map_err(err)?;
         let (dbytes, dtopic, dpath) = self.payload(depth)?;
         let derr = |why: String| IngestError::file(&dpath, format!("topic {dtopic} message {}: {why}", depth.index));
-        let (dw, dh, depth_m) = match self.depth_schema {
-            ImageSchema::Raw => {
-                let img = Image::decode(&dbytes).map_err(|e| derr(format!("not a {IMAGE}: {e}")))?;
-                (img.width, img.height, img.pixels().to_depth(depth_scale).map_err(derr)?)
-            }
-            ImageSchema::Compressed => {
-                let img = Compressed::decode(&dbytes).map_err(|e| derr(format!("not a {COMPRESSED}: {e}")))?;
-                decode_compressed_depth(&img, depth_scale).map_err(derr)?
-            }
-        };
-        if w == 0 || h == 0 {
-            return Err(err(format!("empty colour image ({w}x{h})")));
-        }
+        let (dw, dh, depth_m) =
+            decode_depth(self.depth_schema == ImageSchema::Compressed, &dbytes, depth_scale).map_err(derr)?;
         if (w, h) != (dw, dh) {
             return Err(derr(format!(
                 "depth is {dw}x{dh} but its colour image (topic {topic} message {}) is {w}x{h}",
@@ -1019,7 +1037,7 @@ impl Bag {
 /// image_transport's `compressedDepth`: a 12-byte header (`int32` format,
 /// two `f32` quantisation parameters), then a PNG: 16-bit depth units for
 /// `16UC1`, quantised inverse depth (`a / (v - b)` metres) for `32FC1`.
-fn decode_compressed_depth(img: &Compressed, scale: f64) -> Result<(u32, u32, Vec<f32>), String> {
+pub(crate) fn decode_compressed_depth(img: &Compressed, scale: f64) -> Result<(u32, u32, Vec<f32>), String> {
     let enc = compressed_depth_encoding(&img.format)
         .ok_or_else(|| format!("compressedDepth format {:?}: expected 16UC1 or 32FC1", img.format))?;
     let (head, png) = img.data.split_at_checked(12).ok_or_else(|| {
