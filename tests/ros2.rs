@@ -152,49 +152,55 @@ fn bad_ros2_messages_name_their_topic_and_index() {
     assert!(stderr(&o).contains("stages.ingest.color_topic"), "{}", stderr(&o));
 }
 
-/// A Python process publishing CDR camera messages on rmw_zenoh keys
-/// through zenohd drives a live `newton run` (ingest kind `ros2`) to a
-/// finished recording holding every frame, pixel for pixel.
+/// A Python process publishing CDR camera messages through zenohd, on
+/// rmw_zenoh keys and on zenoh-bridge-ros2dds keys, drives a live `newton
+/// run` (ingest kind `ros2`) to a finished recording holding every frame,
+/// pixel for pixel.
 #[test]
 fn live_ros2_topics_through_zenohd_drive_a_run() {
     let tmp = tempfile::tempdir().unwrap();
     let rec = small_room(tmp.path());
-    let (_router, endpoint) = start_router();
-    let publisher = python()
-        .arg(repo().join("tests/python/ros2_publisher.py"))
-        .arg(&rec)
-        .arg(&endpoint)
-        .args(["--keys", "rmw-zenoh", "--max-frames", "12"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .expect("python3 runs");
-    let out = tmp.path().join("live");
-    let connect = format!("stages.ingest.connect=[\"{endpoint}\"]");
-    let summary = run_default(
-        &out,
-        &[
-            "run.mode=live",
-            "stages.ingest.kind=ros2",
-            &connect,
-            "stages.ingest.color_topic=/camera/color/image_raw",
-            "stages.ingest.depth_topic=/camera/aligned_depth_to_color/image_raw",
-            "stages.ingest.camera_info_topic=/camera/color/camera_info",
-            "stages.ingest.max_frames=12",
-            "stages.ingest.idle_timeout_s=30",
-            // Live frames carry no ground truth: the built-in tracker poses them.
-            "stages.tracker.kind=rgbd",
-        ],
-    );
-    let o = publisher.wait_with_output().unwrap();
-    assert!(o.status.success(), "publisher: {}", String::from_utf8_lossy(&o.stderr));
-    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(summary).unwrap()).unwrap();
-    assert_eq!(s["complete"], true, "{s}");
-    let recorded = frames(&out.join("run.mcap"));
     let sent = frames(&rec);
-    assert_eq!(recorded.len(), sent.len(), "every frame is recorded");
-    for (r, w) in recorded.iter().zip(&sent) {
-        assert_eq!((r.stamp_ns, r.camera), (w.stamp_ns, w.camera));
-        assert!(r.rgb == w.rgb && r.depth == w.depth, "frame {}: pixels differ", r.index);
+    let (_router, endpoint) = start_router();
+    for layout in ["rmw-zenoh", "bridge"] {
+        let publisher = python()
+            .arg(repo().join("tests/python/ros2_publisher.py"))
+            .arg(&rec)
+            .arg(&endpoint)
+            .args(["--keys", layout, "--domain", "7", "--max-frames", "12"])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("python3 runs");
+        let out = tmp.path().join(layout);
+        let connect = format!("stages.ingest.connect=[\"{endpoint}\"]");
+        let keys = format!("stages.ingest.ros2_keys={layout}");
+        let summary = run_default(
+            &out,
+            &[
+                "run.mode=live",
+                "stages.ingest.kind=ros2",
+                &connect,
+                &keys,
+                "stages.ingest.domain_id=7",
+                "stages.ingest.color_topic=/camera/color/image_raw",
+                "stages.ingest.depth_topic=/camera/aligned_depth_to_color/image_raw",
+                "stages.ingest.camera_info_topic=/camera/color/camera_info",
+                "stages.ingest.max_frames=12",
+                "stages.ingest.idle_timeout_s=30",
+                // Live frames carry no ground truth: the built-in tracker poses them.
+                "stages.tracker.kind=rgbd",
+            ],
+        );
+        let o = publisher.wait_with_output().unwrap();
+        assert!(o.status.success(), "{layout} publisher: {}", String::from_utf8_lossy(&o.stderr));
+        let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(summary).unwrap()).unwrap();
+        assert_eq!(s["complete"], true, "{layout}: {s}");
+        let recorded = frames(&out.join("run.mcap"));
+        assert_eq!(recorded.len(), sent.len(), "{layout}: every frame is recorded");
+        for (r, w) in recorded.iter().zip(&sent) {
+            assert_eq!((r.stamp_ns, r.camera), (w.stamp_ns, w.camera), "{layout}");
+            assert!(r.rgb == w.rgb && r.depth == w.depth, "{layout} frame {}: pixels differ", r.index);
+        }
     }
 }
