@@ -2,9 +2,12 @@
 //! cameras, and depth conversions. Poses are `world_from_camera`
 //! (p_world = R p_camera + t) and cameras use the OpenCV convention
 //! (x right, y down, z forward), and trajectory evaluation ([`trajectory`]:
-//! TUM files, association, ATE and RPE). No message or bus lives here.
+//! TUM files, association, ATE and RPE), and triangle meshes ([`mesh`]:
+//! PLY files, accuracy and completion). No message or bus lives here.
 
+pub mod mesh;
 pub mod trajectory;
+pub mod tsdf;
 
 use glam::{DMat3, DQuat, DVec3};
 
