@@ -48,6 +48,11 @@ pub struct GenerateArgs {
     /// Also write a contact sheet (8 frames over their depth) to this PNG.
     #[arg(long)]
     contact_sheet: Option<PathBuf>,
+    /// Also write the true surface the frames observed (the scene's faces
+    /// in cells of at most 2 cm that some frame saw) as a PLY mesh, for
+    /// `newton eval-mesh`.
+    #[arg(long)]
+    mesh: Option<PathBuf>,
 }
 
 /// Eight evenly spaced frames above their depth maps (near = bright).
@@ -244,6 +249,11 @@ pub fn generate(a: GenerateArgs) -> Result<i32> {
         ..SceneConfig::default()
     };
     let generator = Generator::new(cfg.clone())?;
+    if let Some(path) = &a.mesh {
+        let mesh = newton_scene::truth::observed_surface(&generator, 0.02)?;
+        mesh.write_ply(path)?;
+        eprintln!("true observed surface: {} ({} triangles, {:.1} m2)", path.display(), mesh.faces.len(), mesh.area());
+    }
     let c = generator.camera();
     let camera = pb::Camera::from_camera(&c);
     let tum = a.tum.as_deref().map(TumWriter::create).transpose()?;

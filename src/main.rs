@@ -7,6 +7,7 @@
 
 mod compare;
 mod eval_trajectory;
+mod export;
 mod fit;
 mod generate;
 mod inspect;
@@ -86,6 +87,27 @@ enum Command {
     /// Train one local field on the frames of a source and evaluate held-out
     /// frames (PSNR, SSIM, L1 depth), writing renders beside ground truth.
     Fit(fit::FitArgs),
+    /// Export a run's map: a triangle mesh and a coloured point cloud (PLY),
+    /// fused from its renderer's views of every training keyframe at the
+    /// final poses.
+    Export(export::ExportArgs),
+    /// Accuracy and completion of a mesh (or point cloud) EST against the
+    /// true surface GT (PLY files), as NICE-SLAM defines them: mean
+    /// distances (cm), completion ratio, precision, recall and F-score.
+    ///
+    /// With --json the last line is one JSON object of those figures.
+    EvalMesh {
+        gt: PathBuf,
+        est: PathBuf,
+        #[arg(long)]
+        json: bool,
+        /// Points sampled on each surface (NICE-SLAM: 200000).
+        #[arg(long, default_value_t = 200_000)]
+        samples: usize,
+        /// Distance (m) within which a point counts as right.
+        #[arg(long, default_value_t = 0.05)]
+        threshold: f64,
+    },
     /// Write the protobuf FileDescriptorSet of every message (for peers in
     /// other languages: load it into a descriptor pool to decode and build
     /// NEWTON messages).
@@ -125,6 +147,10 @@ fn main() {
         Command::Compare { a, b } => compare::compare(&a, &b),
         Command::Generate(args) => generate::generate(args),
         Command::Fit(args) => fit::fit(args),
+        Command::Export(args) => export::export(args),
+        Command::EvalMesh { gt, est, json, samples, threshold } => {
+            export::eval_mesh(&gt, &est, json, samples, threshold)
+        }
         Command::Schemas { out } => std::fs::write(&out, newton_msgs::file_descriptor_set())
             .map(|_| 0)
             .map_err(|e| anyhow::anyhow!("{}: {e}", out.display())),

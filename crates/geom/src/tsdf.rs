@@ -93,8 +93,8 @@ impl Tsdf {
             let v = self.voxels.entry(key).or_default();
             let nw = v.weight + 1.0;
             v.sdf = (v.sdf * v.weight + sdf) / nw;
-            for c in 0..3 {
-                v.rgb[c] = (v.rgb[c] * v.weight + color[c]) / nw;
+            for (mean, c) in v.rgb.iter_mut().zip(color) {
+                *mean = (*mean * v.weight + c) / nw;
             }
             v.weight = nw;
             t += step;
@@ -140,8 +140,8 @@ impl Tsdf {
                 let pb = DVec3::from(CORNERS[b].map(f64::from));
                 sum += pa + (pb - pa) * s;
                 n += 1.0;
-                for c in 0..3 {
-                    rgb[c] += va.rgb[c] + (vb.rgb[c] - va.rgb[c]) * s as f32;
+                for ((sum, a), b) in rgb.iter_mut().zip(va.rgb).zip(vb.rgb) {
+                    *sum += a + (b - a) * s as f32;
                 }
             }
             if n == 0.0 {

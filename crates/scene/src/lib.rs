@@ -34,6 +34,7 @@ pub mod scene;
 pub mod sensor;
 pub mod texture;
 pub mod trajectory;
+pub mod truth;
 
 use std::path::PathBuf;
 

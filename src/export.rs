@@ -1,0 +1,195 @@
+//! `newton export`: the map of a run as a triangle mesh and a coloured
+//! point cloud (PLY), in world coordinates after the last loop closure.
+//!
+//! The run's own renderer (built from the recorded pipeline.toml) is given
+//! every message it consumed, so it holds the final snapshots; it then
+//! renders every training keyframe at its final pose, blending the models
+//! as it does for evaluation, and the rendered depth and colour are fused
+//! into a TSDF ([`newton_geom::tsdf`]) whose zero level set is the mesh.
+//! The point cloud is the mesh's vertices (one per surface voxel).
+//!
+//! Why fused rendered depth and not the density field directly: each model
+//! is a density in its own anchor frame, and the renderer's blend is
+//! defined along rays (weights by distance to the view); fusing its depth
+//! extracts exactly the surface the renderer shows, and averages the
+//! views' disagreements.
+
+use crate::pipeline::Pipeline;
+use anyhow::{bail, Context, Result};
+use newton_dataflow::replay::LoadedRecording;
+use newton_dataflow::{Ask, Envelope, Outbox};
+use newton_geom::tsdf::Tsdf;
+use newton_geom::Pose;
+use newton_msgs::{pb, topics};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(clap::Args)]
+pub struct ExportArgs {
+    /// A run's recording (runs/NAME/run.mcap).
+    recording: PathBuf,
+    /// Write the coloured point cloud here (PLY).
+    #[arg(long)]
+    points: Option<PathBuf>,
+    /// Write the triangle mesh here (PLY, vertex colours).
+    #[arg(long)]
+    mesh: Option<PathBuf>,
+    /// Voxel size of the fused surface, in metres.
+    #[arg(long, default_value_t = 0.02)]
+    resolution: f64,
+    /// Render every Nth training keyframe (1: all of them).
+    #[arg(long, default_value_t = 1)]
+    every: usize,
+}
+
+/// The renderer's queries never ask a trainer here (`fresh` is off).
+struct NoTrainer;
+
+impl Ask for NoTrainer {
+    fn ask(&self, participant: &str, _: &[u8]) -> newton_dataflow::Result<Vec<Vec<u8>>> {
+        Err(newton_dataflow::DataflowError::stage("export", format!("{participant} is not running")))
+    }
+}
+
+/// A training keyframe to render: its final pose and its camera.
+struct View {
+    keyframe: u64,
+    pose: Pose,
+    camera: pb::Camera,
+}
+
+fn training_views(rec: &LoadedRecording) -> Result<Vec<View>> {
+    let decode_all = |t| rec.topics.get(&t).map(Vec::as_slice).unwrap_or_default();
+    let mut test = std::collections::BTreeSet::new();
+    for m in decode_all(topics::ALLOCATOR_ASSIGNMENT) {
+        let a: pb::Assignment = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+        if a.role == pb::ViewRole::Test as i32 {
+            test.insert(a.keyframe_id);
+        }
+    }
+    let frames: BTreeMap<u64, &Envelope> = decode_all(topics::INGEST_FRAMES).iter().map(|e| (e.seq, e)).collect();
+    let mut views: BTreeMap<u64, View> = BTreeMap::new();
+    for m in decode_all(topics::TRACKER_KEYFRAME) {
+        let kf: pb::Keyframe = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+        if test.contains(&kf.keyframe_id) {
+            continue;
+        }
+        let (Some(pose), Some(frame)) = (kf.pose.as_ref().and_then(pb::Pose::to_pose), frames.get(&kf.frame_seq))
+        else {
+            continue;
+        };
+        let f: pb::RgbdFrame = newton_msgs::decode(&frame.topic.name(), &frame.payload)?;
+        let Some(camera) = f.camera else { continue };
+        views.insert(kf.keyframe_id, View { keyframe: kf.keyframe_id, pose, camera });
+    }
+    // The latest pose snapshot holds every keyframe's corrected pose.
+    if let Some(last) = decode_all(topics::TRACKER_POSES).last() {
+        let snap: pb::PoseSnapshot = newton_msgs::decode(&last.topic.name(), &last.payload)?;
+        for kp in snap.poses {
+            if let (Some(v), Some(p)) = (views.get_mut(&kp.keyframe_id), kp.pose.as_ref().and_then(pb::Pose::to_pose)) {
+                v.pose = p;
+            }
+        }
+    }
+    Ok(views.into_values().collect())
+}
+
+pub fn export(a: ExportArgs) -> Result<i32> {
+    if a.points.is_none() && a.mesh.is_none() {
+        bail!("nothing to write: give --mesh OUT.ply and/or --points OUT.ply");
+    }
+    if !(a.resolution.is_finite() && a.resolution >= 0.002 && a.resolution <= 1.0) {
+        bail!("--resolution {}: give a voxel size between 0.002 and 1 m", a.resolution);
+    }
+    if a.every == 0 {
+        bail!("--every 0: give 1 to render every training keyframe, or N for every Nth");
+    }
+    let started = Instant::now();
+    let rec = LoadedRecording::load(&a.recording).with_context(|| format!("reading {}", a.recording.display()))?;
+    let origin = format!("pipeline.toml recorded in {}", a.recording.display());
+    let pipeline = Pipeline::from_text(&rec.pipeline_toml, &origin, &[])?;
+    if !pipeline.has_stage("renderer") {
+        bail!("{}: the run had no renderer stage, so nothing here can render its map", a.recording.display());
+    }
+    let mut renderer = pipeline.build("renderer")?;
+    let mut out = Outbox::new(renderer.name(), renderer.outputs());
+    let mut inputs: Vec<&Envelope> = renderer.inputs().into_iter().flat_map(|t| rec.messages_of(t)).collect();
+    inputs.sort_by_key(|m| m.order_key());
+    inputs.dedup_by_key(|m| (m.topic, m.seq));
+    for m in inputs {
+        out.consume(m);
+        renderer.on_message(m, &mut out)?;
+    }
+    let views = training_views(&rec)?;
+    if views.is_empty() {
+        bail!("{}: no training keyframe with a pose and a frame", a.recording.display());
+    }
+    let mut tsdf = Tsdf::new(a.resolution, 3.0 * a.resolution);
+    let chosen: Vec<&View> = views.iter().step_by(a.every).collect();
+    eprintln!("export: rendering {} of {} training keyframes", chosen.len(), views.len());
+    for (k, v) in chosen.iter().enumerate() {
+        let request = pb::RenderRequest {
+            header: Some(pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, ..Default::default() }),
+            camera: Some(v.camera),
+            pose: Some(pb::Pose::from_pose(&v.pose)),
+            fresh: false,
+        };
+        let replies = renderer.answer(&newton_msgs::encode(&request), &NoTrainer)?;
+        let reply = replies.first().context("the renderer gave no reply")?;
+        let view: pb::RenderedView = newton_msgs::decode("renderer reply", reply)?;
+        let depth = newton_msgs::codec::depth_from_bytes(&view.depth);
+        tsdf.integrate(&v.camera.to_camera(), &v.pose, &depth, &view.rgb, 1);
+        if (k + 1) % 10 == 0 || k + 1 == chosen.len() {
+            eprintln!(
+                "export: {} / {} views fused (keyframe {}), {} voxels",
+                k + 1,
+                chosen.len(),
+                v.keyframe,
+                tsdf.len()
+            );
+        }
+    }
+    let mesh = tsdf.mesh();
+    if let Some(path) = &a.mesh {
+        mesh.write_ply(path)?;
+        eprintln!("export: {} ({} vertices, {} triangles)", path.display(), mesh.vertices.len(), mesh.faces.len());
+    }
+    if let Some(path) = &a.points {
+        let cloud = newton_geom::mesh::Mesh { faces: Vec::new(), ..mesh };
+        cloud.write_ply(path)?;
+        eprintln!("export: {} ({} points)", path.display(), cloud.vertices.len());
+    }
+    eprintln!("export: {:.1} s", started.elapsed().as_secs_f64());
+    Ok(0)
+}
+
+/// `newton eval-mesh`: prints the figures (and JSON with `json`).
+pub fn eval_mesh(
+    gt: &std::path::Path,
+    est: &std::path::Path,
+    json: bool,
+    samples: usize,
+    threshold: f64,
+) -> Result<i32> {
+    if samples == 0 || !(threshold.is_finite() && threshold > 0.0) {
+        bail!("--samples must be positive and --threshold a positive distance in metres");
+    }
+    let truth = newton_geom::mesh::Mesh::read_ply(gt)?;
+    let estimate = newton_geom::mesh::Mesh::read_ply(est)?;
+    if truth.faces.is_empty() {
+        bail!("{}: the true surface must be a mesh (it has no faces)", gt.display());
+    }
+    if estimate.vertices.is_empty() {
+        bail!("{}: no vertices", est.display());
+    }
+    let m = newton_geom::mesh::evaluate(&truth, &estimate, samples, threshold, 1);
+    println!(
+        "accuracy {:.2} cm, completion {:.2} cm, completion ratio {:.1}% (< {} cm), precision {:.1}%, recall {:.1}%, F-score {:.1}% ({} samples each)",
+        m.accuracy_cm, m.completion_cm, m.completion_ratio, m.threshold_cm, m.precision, m.recall, m.fscore, m.samples
+    );
+    if json {
+        println!("{}", serde_json::to_string(&m)?);
+    }
+    Ok(0)
+}

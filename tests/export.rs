@@ -1,0 +1,86 @@
+//! `newton export` and `newton eval-mesh`: a run's map comes out as a mesh
+//! and a point cloud that a third-party reader (Python `plyfile`) loads,
+//! and is scored against the true surface `newton generate --mesh` wrote.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+mod common;
+use common::*;
+
+fn eval(gt: &std::path::Path, est: &std::path::Path) -> serde_json::Value {
+    let o = run_ok(&["eval-mesh", gt.to_str().unwrap(), est.to_str().unwrap(), "--samples", "50000", "--json"]);
+    serde_json::from_str(stdout(&o).lines().last().unwrap()).unwrap()
+}
+
+#[test]
+fn a_run_exports_a_mesh_that_scores_against_the_true_surface() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = tmp.path().join("room.mcap");
+    let gt = tmp.path().join("gt.ply");
+    run_ok(&[
+        "generate",
+        "--scene",
+        "room",
+        "--seed",
+        "3",
+        "--width",
+        "64",
+        "--height",
+        "48",
+        "--rate",
+        "10",
+        "--frames",
+        "40",
+        "--no-noise",
+        "--out",
+        rec.to_str().unwrap(),
+        "--mesh",
+        gt.to_str().unwrap(),
+    ]);
+    let run = tmp.path().join("run");
+    let path = format!("stages.ingest.path={}", rec.display());
+    run_default(&run, &[&path]);
+    let (mesh, points) = (tmp.path().join("mesh.ply"), tmp.path().join("points.ply"));
+    run_ok(&[
+        "export",
+        run.join("run.mcap").to_str().unwrap(),
+        "--mesh",
+        mesh.to_str().unwrap(),
+        "--points",
+        points.to_str().unwrap(),
+        "--resolution",
+        "0.03",
+    ]);
+
+    let o = python().arg(repo().join("tests/python/read_ply.py")).args([&gt, &mesh, &points]).output().unwrap();
+    assert!(o.status.success(), "plyfile: {}", stderr(&o));
+    let files: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    let ours = newton_geom::mesh::Mesh::read_ply(&mesh).unwrap();
+    let m = &files[mesh.to_str().unwrap()];
+    assert_eq!(
+        (m["vertices"].as_u64(), m["faces"].as_u64()),
+        (Some(ours.vertices.len() as u64), Some(ours.faces.len() as u64))
+    );
+    assert!(ours.faces.len() > 1000, "{} triangles", ours.faces.len());
+    let p = &files[points.to_str().unwrap()];
+    assert_eq!((p["vertices"].as_u64(), p["faces"].as_u64()), (Some(ours.vertices.len() as u64), Some(0)));
+    for f in [&files[gt.to_str().unwrap()], m, p] {
+        assert_eq!((f["finite"].as_bool(), f["colours"].as_bool()), (Some(true), Some(true)), "{f}");
+    }
+
+    // The truth against itself, then the map: near it, and partly complete
+    // (few training steps; the default job's figures are in the README).
+    let same = eval(&gt, &gt);
+    // (Mean distances include the samples' own spacing: about 3 cm for 50000 on 48 m2.)
+    assert!(same["fscore"].as_f64().unwrap() > 99.5 && same["accuracy_cm"].as_f64().unwrap() < 2.5, "{same}");
+    let map = eval(&gt, &mesh);
+    eprintln!("map against the true surface: {map}");
+    assert!(map["fscore"].as_f64().unwrap() > 5.0, "{map}");
+    assert!(map["accuracy_cm"].as_f64().unwrap() < 60.0, "{map}");
+
+    // Bad requests say what to give.
+    let o = newton().args(["export", run.join("run.mcap").to_str().unwrap()]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--mesh OUT.ply"), "{}", stderr(&o));
+    let o = newton().args(["eval-mesh", points.to_str().unwrap(), mesh.to_str().unwrap()]).output().unwrap();
+    assert!(stderr(&o).contains("must be a mesh"), "{}", stderr(&o));
+}
