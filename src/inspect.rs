@@ -35,8 +35,46 @@ struct Report {
     start_time: Option<u64>,
     end_time: Option<u64>,
     metadata: Vec<String>,
+    /// For a NEWTON recording: how the run ended, from its status record.
+    run_status: Option<RunStatus>,
     channels: Vec<ChannelReport>,
     damage: Vec<mcap_read::Damage>,
+}
+
+/// How a NEWTON run ended, as its recorder wrote it when closing the file.
+#[derive(Serialize)]
+struct RunStatus {
+    /// The recorder closed the file (a status record exists).
+    closed: bool,
+    complete: bool,
+    reason: String,
+    finished: Vec<String>,
+    unfinished: Vec<String>,
+}
+
+fn run_status(contents: &mcap_read::Contents) -> Option<RunStatus> {
+    use newton_dataflow::recorder::{RUN_METADATA, STATUS_METADATA};
+    contents.metadata.iter().find(|(n, _)| n == RUN_METADATA)?;
+    let list = |v: Option<&String>| {
+        v.map_or(Vec::new(), |s| s.split(',').filter(|x| !x.is_empty()).map(String::from).collect())
+    };
+    Some(match contents.metadata.iter().find(|(n, _)| n == STATUS_METADATA) {
+        Some((_, m)) => RunStatus {
+            closed: true,
+            complete: m.get("complete").map(String::as_str) == Some("true"),
+            reason: m.get("reason").cloned().unwrap_or_default(),
+            finished: list(m.get("finished")),
+            unfinished: list(m.get("unfinished")),
+        },
+        None => RunStatus {
+            closed: false,
+            complete: false,
+            reason: "no status record: the recorder did not close this file (the run was killed, or the disk filled)"
+                .into(),
+            finished: Vec::new(),
+            unfinished: Vec::new(),
+        },
+    })
 }
 
 pub fn inspect(file: &Path, json: bool) -> Result<i32> {
@@ -96,6 +134,7 @@ pub fn inspect(file: &Path, json: bool) -> Result<i32> {
         start_time: channels.iter().filter_map(|c| c.first_log_time).min(),
         end_time: channels.iter().filter_map(|c| c.last_log_time).max(),
         metadata: contents.metadata.iter().map(|(n, m)| format!("{n} ({} keys)", m.len())).collect(),
+        run_status: run_status(&contents),
         channels,
         damage: contents.damage.clone(),
     };
@@ -104,7 +143,14 @@ pub fn inspect(file: &Path, json: bool) -> Result<i32> {
     } else {
         print_table(&report);
     }
-    Ok(if contents.damage.iter().any(|d| d.reason.starts_with("not an MCAP")) { 2 } else { 0 })
+    // 2: not an MCAP file; 1: a NEWTON run that did not complete.
+    Ok(if contents.damage.iter().any(|d| d.reason.starts_with("not an MCAP")) {
+        2
+    } else if report.run_status.as_ref().is_some_and(|s| !s.complete) {
+        1
+    } else {
+        0
+    })
 }
 
 fn print_table(r: &Report) {
@@ -136,5 +182,16 @@ fn print_table(r: &Report) {
     for d in &r.damage {
         let topics = if d.topics.is_empty() { String::new() } else { format!(" (topics: {})", d.topics.join(", ")) };
         println!("DAMAGED at byte {}: {}{topics}", d.offset, d.reason);
+    }
+    match &r.run_status {
+        Some(s) if s.complete => println!("run: complete (every stage finished)"),
+        Some(s) if s.closed => println!(
+            "run: INCOMPLETE: {}; finished: {}; unfinished: {}",
+            s.reason,
+            if s.finished.is_empty() { "none".into() } else { s.finished.join(", ") },
+            if s.unfinished.is_empty() { "none".into() } else { s.unfinished.join(", ") }
+        ),
+        Some(s) => println!("run: INCOMPLETE: {}", s.reason),
+        None => {}
     }
 }

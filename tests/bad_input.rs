@@ -75,6 +75,10 @@ fn damaged_recordings_are_reported_and_intact_messages_kept() {
     let full = inspect_json(&tmp.path().join("run.mcap"));
     let total = full["messages"].as_u64().unwrap();
     assert_eq!(full["damage"].as_array().unwrap().len(), 0);
+    assert_eq!(full["run_status"]["complete"].as_bool(), Some(true), "{}", full["run_status"]);
+    let o = newton().args(["inspect"]).arg(tmp.path().join("run.mcap")).output().unwrap();
+    assert_eq!(o.status.code(), Some(0));
+    assert!(stdout(&o).contains("run: complete"), "{}", stdout(&o));
     assert!(full["chunks"].as_u64().unwrap() > 4);
 
     // Truncated in the middle: every message of the chunks before the cut survives.
@@ -86,6 +90,11 @@ fn damaged_recordings_are_reported_and_intact_messages_kept() {
     let damage = r["damage"].as_array().unwrap();
     assert!(damage.iter().any(|d| d["reason"].as_str().unwrap().contains("truncated")), "{damage:?}");
     assert!(damage.iter().all(|d| d["offset"].as_u64().is_some()));
+    // Cut before the status record: not closed by its recorder.
+    assert_eq!(r["run_status"]["closed"].as_bool(), Some(false), "{}", r["run_status"]);
+    let o = newton().args(["inspect"]).arg(&cut).output().unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stdout(&o).contains("did not close this file"), "{}", stdout(&o));
 
     // Flipped bytes in the middle: that chunk is reported with its topics, the rest read.
     let flip = tmp.path().join("flip.mcap");
@@ -171,6 +180,14 @@ fn a_stage_that_dies_leaves_a_readable_recording() {
     let r = inspect_json(&out.join("run.mcap"));
     assert_eq!(r["damage"].as_array().unwrap().len(), 0, "the file itself is intact: {:?}", r["damage"]);
     assert!(r["messages"].as_u64().unwrap() > 10);
+    // The file alone says how the run ended, and inspect exits non-zero.
+    let status = &r["run_status"];
+    assert_eq!((status["closed"].as_bool(), status["complete"].as_bool()), (Some(true), Some(false)), "{status}");
+    assert!(status["reason"].as_str().unwrap().contains("stopped"), "{status}");
+    assert!(status["finished"].as_array().unwrap().is_empty() || !status["unfinished"].as_array().unwrap().is_empty());
+    let o = newton().args(["inspect"]).arg(out.join("run.mcap")).output().unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", stdout(&o));
+    assert!(stdout(&o).contains("run: INCOMPLETE"), "{}", stdout(&o));
 }
 
 #[test]

@@ -230,6 +230,13 @@ impl Merger {
         upstream_done && peers_done && drained
     }
 
+    /// The producers whose final watermark has arrived, and those whose
+    /// has not, in name order.
+    pub fn finished_producers(&self) -> (Vec<String>, Vec<String>) {
+        let (done, open): (Vec<_>, Vec<_>) = self.upstream.iter().partition(|(_, u)| u.finished);
+        (done.into_iter().map(|(p, _)| p.clone()).collect(), open.into_iter().map(|(p, _)| p.clone()).collect())
+    }
+
     /// Messages buffered, over all topics.
     pub fn buffered(&self) -> usize {
         self.buffers.values().map(|b| b.len()).sum()

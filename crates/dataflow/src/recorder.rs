@@ -25,6 +25,12 @@ pub const RECORDING_FILE: &str = "run.mcap";
 pub const SUMMARY_FILE: &str = "summary.json";
 /// Name of the MCAP metadata record describing the run.
 pub const RUN_METADATA: &str = "newton.run";
+/// Name of the MCAP metadata record the recorder writes as it closes the
+/// file: how the run ended (`complete`, `reason`, the stages that
+/// `finished` and those `unfinished`, `messages` written and the
+/// `last_stamp_ns`). A NEWTON recording without it was not closed by its
+/// recorder (killed, or a full disk).
+pub const STATUS_METADATA: &str = "newton.status";
 
 /// What the recording's metadata says about the run.
 #[derive(Debug, Clone)]
@@ -147,6 +153,13 @@ impl McapSink {
         &self.stats
     }
 
+    /// Writes a metadata record (after the messages so far).
+    pub fn write_metadata(&mut self, name: &str, metadata: BTreeMap<String, String>) -> Result<()> {
+        self.writer
+            .write_metadata(&mcap::records::Metadata { name: name.into(), metadata })
+            .map_err(|e| rec_err(&self.path, e))
+    }
+
     /// Writes the summary section and closes the file.
     pub fn finish(mut self) -> Result<BTreeMap<String, TopicStats>> {
         self.writer.finish().map_err(|e| rec_err(&self.path, e))?;
@@ -217,10 +230,25 @@ impl Recorder {
         self.merger.done()
     }
 
-    /// Flushes what is buffered, closes the file and writes `summary.json`
-    /// beside it. `complete`: whether every stage finished.
-    pub fn finish(mut self, summary_path: &Path, complete: bool, now_ns: u64) -> Result<RunSummary> {
+    /// Flushes what is buffered, writes the [`STATUS_METADATA`] record,
+    /// closes the file and writes `summary.json` beside it. `complete`:
+    /// whether every stage finished; `reason`: why not.
+    pub fn finish(mut self, summary_path: &Path, complete: bool, reason: &str, now_ns: u64) -> Result<RunSummary> {
         self.drain(now_ns, true)?;
+        let (finished, unfinished) = self.merger.finished_producers();
+        let stats = self.sink.stats();
+        let status = BTreeMap::from([
+            ("complete".to_string(), complete.to_string()),
+            ("reason".to_string(), if complete { String::new() } else { reason.to_string() }),
+            ("finished".to_string(), finished.join(",")),
+            ("unfinished".to_string(), unfinished.join(",")),
+            ("messages".to_string(), stats.values().map(|s| s.messages).sum::<u64>().to_string()),
+            (
+                "last_stamp_ns".to_string(),
+                stats.values().filter_map(|s| s.last_stamp_ns).max().unwrap_or(0).to_string(),
+            ),
+        ]);
+        self.sink.write_metadata(STATUS_METADATA, status)?;
         let recording = self.sink.path.clone();
         let topics = self.sink.finish()?;
         let summary = RunSummary {

@@ -339,15 +339,18 @@ pub fn run_recorder(bus: &Bus, setup: RecorderSetup, ctx: &RunContext) -> Result
     wait_for_everyone(&roster, ctx, RECORDER)?;
     log::info!("recorder: recording run `{}`", ctx.run.name);
     let mut complete = true;
+    let mut reason = String::new();
     let mut failure = None;
     while !recorder.done() {
         if ctx.stop.load(Ordering::Relaxed) {
             complete = false;
+            reason = "stopped (Ctrl-C, or a stage failed: see its log)".into();
             break;
         }
         match rx.recv_timeout(Duration::from_millis(100)) {
             Ok(msg) => {
                 if let Err(e) = recorder.push(msg, wall_ns()) {
+                    reason = format!("the recorder failed: {e}");
                     failure = Some(e);
                     complete = false;
                     break;
@@ -370,6 +373,10 @@ pub fn run_recorder(bus: &Bus, setup: RecorderSetup, ctx: &RunContext) -> Result
                     }
                     if !recorder.done() {
                         log::error!("recorder: {:?} left the bus before finishing; closing the recording", gone);
+                        reason = format!(
+                            "{} left the bus before finishing",
+                            gone.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")
+                        );
                         complete = false;
                         break;
                     }
@@ -378,7 +385,7 @@ pub fn run_recorder(bus: &Bus, setup: RecorderSetup, ctx: &RunContext) -> Result
             Err(RecvTimeoutError::Disconnected) => break,
         }
     }
-    let summary = recorder.finish(&summary_path, complete, wall_ns())?;
+    let summary = recorder.finish(&summary_path, complete, &reason, wall_ns())?;
     drop(presence);
     log::info!("recorder: closed ({})", if complete { "complete" } else { "incomplete" });
     match failure {
