@@ -83,15 +83,7 @@ fn training_views(rec: &LoadedRecording) -> Result<Vec<View>> {
         let Some(camera) = f.camera else { continue };
         views.insert(kf.keyframe_id, View { keyframe: kf.keyframe_id, pose, camera });
     }
-    // The latest pose snapshot holds every keyframe's corrected pose.
-    if let Some(last) = decode_all(topics::TRACKER_POSES).last() {
-        let snap: pb::PoseSnapshot = newton_msgs::decode(&last.topic.name(), &last.payload)?;
-        for kp in snap.poses {
-            if let (Some(v), Some(p)) = (views.get_mut(&kp.keyframe_id), kp.pose.as_ref().and_then(pb::Pose::to_pose)) {
-                v.pose = p;
-            }
-        }
-    }
+    crate::keyframe_trajectory::apply_last_correction(rec, &mut views, |v| &mut v.pose)?;
     Ok(views.into_values().collect())
 }
 

@@ -34,17 +34,7 @@ pub fn write(rec: &LoadedRecording, dir: &Path) -> Result<Vec<PathBuf>> {
             }
         }
     }
-    // The latest snapshot holds every keyframe's corrected pose.
-    if let Some(last) = rec.topics.get(&topics::TRACKER_POSES).and_then(|v| v.last()) {
-        let snap: pb::PoseSnapshot = newton_msgs::decode(&last.topic.name(), &last.payload)?;
-        for kp in snap.poses {
-            if let (Some(e), Some(p)) =
-                (est.get_mut(&kp.keyframe_id), kp.pose.and_then(|p| Pose::from_tum(p.to_array())))
-            {
-                e.1 = p;
-            }
-        }
-    }
+    apply_last_correction(rec, &mut est, |e| &mut e.1)?;
     let mut written = Vec::new();
     if !est.is_empty() {
         let path = dir.join(ESTIMATE_FILE);
@@ -58,4 +48,24 @@ pub fn write(rec: &LoadedRecording, dir: &Path) -> Result<Vec<PathBuf>> {
         written.push(path);
     }
     Ok(written)
+}
+
+/// Replaces the poses of `keyframes` (by keyframe id) with the latest
+/// `tracker/poses` snapshot's, which holds every keyframe's corrected pose.
+pub fn apply_last_correction<T>(
+    rec: &LoadedRecording,
+    keyframes: &mut BTreeMap<u64, T>,
+    pose_of: impl Fn(&mut T) -> &mut Pose,
+) -> Result<()> {
+    if let Some(last) = rec.topics.get(&topics::TRACKER_POSES).and_then(|v| v.last()) {
+        let snap: pb::PoseSnapshot = newton_msgs::decode(&last.topic.name(), &last.payload)?;
+        for kp in snap.poses {
+            if let (Some(k), Some(p)) =
+                (keyframes.get_mut(&kp.keyframe_id), kp.pose.and_then(|p| Pose::from_tum(p.to_array())))
+            {
+                *pose_of(k) = p;
+            }
+        }
+    }
+    Ok(())
 }

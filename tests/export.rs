@@ -14,28 +14,8 @@ fn eval(gt: &std::path::Path, est: &std::path::Path) -> serde_json::Value {
 #[test]
 fn a_run_exports_a_mesh_that_scores_against_the_true_surface() {
     let tmp = tempfile::tempdir().unwrap();
-    let rec = tmp.path().join("room.mcap");
     let gt = tmp.path().join("gt.ply");
-    run_ok(&[
-        "generate",
-        "--scene",
-        "room",
-        "--seed",
-        "3",
-        "--width",
-        "64",
-        "--height",
-        "48",
-        "--rate",
-        "10",
-        "--frames",
-        "40",
-        "--no-noise",
-        "--out",
-        rec.to_str().unwrap(),
-        "--mesh",
-        gt.to_str().unwrap(),
-    ]);
+    let rec = generated_room(tmp.path(), 40, &["--mesh", gt.to_str().unwrap()]);
     let run = tmp.path().join("run");
     let path = format!("stages.ingest.path={}", rec.display());
     run_default(&run, &[&path]);

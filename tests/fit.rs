@@ -10,21 +10,7 @@ fn fit_reaches_25_db_on_a_held_out_generated_view() {
     let tmp = tempfile::tempdir().unwrap();
     let rec = small_room(tmp.path());
     let out = tmp.path().join("fit");
-    let o = run_ok(&[
-        "fit",
-        "--source",
-        &format!("mcap:{}", rec.display()),
-        "--holdout",
-        "5",
-        "--profile",
-        "small",
-        "--iters",
-        "300",
-        "--out",
-        out.to_str().unwrap(),
-        "--json",
-    ]);
-    let v: serde_json::Value = serde_json::from_str(stdout(&o).lines().last().unwrap()).unwrap();
+    let v = fit_json(&rec, &out);
     let psnr = v["psnr"].as_f64().unwrap();
     eprintln!("held-out PSNR {psnr:.2} dB, SSIM {}, L1 depth {}", v["ssim"], v["l1_depth"]);
     assert!(psnr > 25.0, "held-out PSNR {psnr}");

@@ -41,22 +41,7 @@ fn open_err(cfg: &IngestConfig) -> String {
 }
 
 fn fit_psnr(source: &Path, out: &Path) -> f64 {
-    let o = run_ok(&[
-        "fit",
-        "--source",
-        &format!("mcap:{}", source.display()),
-        "--holdout",
-        "5",
-        "--profile",
-        "small",
-        "--iters",
-        "300",
-        "--out",
-        out.to_str().unwrap(),
-        "--json",
-    ]);
-    let v: serde_json::Value = serde_json::from_str(stdout(&o).lines().last().unwrap()).unwrap();
-    v["psnr"].as_f64().unwrap()
+    fit_json(source, out)["psnr"].as_f64().unwrap()
 }
 
 #[test]

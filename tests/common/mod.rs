@@ -79,26 +79,39 @@ pub fn python() -> Command {
 /// A small generated room: 12 frames at 64x48, 10 Hz, no sensor noise
 /// (what `newton fit` tests train on), written to `dir/room.mcap`.
 pub fn small_room(dir: &Path) -> PathBuf {
+    generated_room(dir, 12, &[])
+}
+
+/// [`small_room`] with `frames` frames and extra `generate` arguments.
+pub fn generated_room(dir: &Path, frames: usize, extra: &[&str]) -> PathBuf {
     let rec = dir.join("room.mcap");
-    run_ok(&[
-        "generate",
-        "--scene",
-        "room",
-        "--seed",
-        "3",
-        "--width",
-        "64",
-        "--height",
-        "48",
-        "--rate",
-        "10",
-        "--frames",
-        "12",
-        "--no-noise",
-        "--out",
-        rec.to_str().unwrap(),
-    ]);
+    let frames = frames.to_string();
+    let mut args = vec!["generate", "--scene", "room", "--seed", "3", "--width", "64", "--height", "48"];
+    args.extend(["--rate", "10", "--frames", &frames, "--no-noise", "--out", rec.to_str().unwrap()]);
+    args.extend(extra);
+    run_ok(&args);
     rec
+}
+
+/// `newton fit` on `source` (small profile, 300 iterations, frame 5 held
+/// out) into `out`; its JSON summary.
+pub fn fit_json(source: &Path, out: &Path) -> serde_json::Value {
+    let source = format!("mcap:{}", source.display());
+    let o = run_ok(&[
+        "fit",
+        "--source",
+        &source,
+        "--holdout",
+        "5",
+        "--profile",
+        "small",
+        "--iters",
+        "300",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    serde_json::from_str(stdout(&o).lines().last().unwrap()).unwrap()
 }
 
 /// A child process killed (and waited for) on drop.

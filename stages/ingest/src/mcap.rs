@@ -467,7 +467,7 @@ fn open_ros2(
         .with_expected_size(opened.expected))
 }
 
-fn list(items: &[&str]) -> String {
+pub(crate) fn list(items: &[&str]) -> String {
     if items.is_empty() {
         "none".into()
     } else {

@@ -28,7 +28,7 @@
 //! (its position on that topic, from 0, across splits).
 
 use crate::config::IngestConfig;
-use crate::mcap::{read_message, topic_matches, McapFrame, McapRef};
+use crate::mcap::{list, read_message, topic_matches, McapFrame, McapRef};
 use crate::raw_image::{depth_from_units, is_color_encoding, is_depth_encoding, RawImageRef};
 use crate::reader::{Entry, EntryData, ExpectedSize, IngestError, RawFrame};
 use newton_dataflow::mcap_read::{self, Channel, Contents, Message};
@@ -520,14 +520,6 @@ pub(crate) struct Opened {
     pub bag: Bag,
 }
 
-fn list(items: &[&str]) -> String {
-    if items.is_empty() {
-        "none".into()
-    } else {
-        items.join(", ")
-    }
-}
-
 /// The topic `key` names, else the one obvious candidate.
 fn choose<'a>(
     key: &str,
@@ -607,42 +599,8 @@ pub(crate) fn open(
     };
     let (color_schema, mut colors) = take(&color_topic)?;
     let (depth_schema, mut depths) = take(&depth_topic)?;
-    for s in &colors {
-        let ok = match color_schema {
-            ImageSchema::Raw => is_color_encoding(&s.encoding),
-            ImageSchema::Compressed => is_compressed_color(&s.encoding),
-        };
-        if !ok {
-            return Err(IngestError::file(
-                origin,
-                format!(
-                    "topic {color_topic} message {}: colour {} {:?} is not supported ({})",
-                    s.at.index,
-                    if color_schema == ImageSchema::Raw { "encoding" } else { "format" },
-                    s.encoding,
-                    if color_schema == ImageSchema::Raw { "rgb8, bgr8, rgba8, bgra8 or mono8" } else { "jpeg or png" }
-                ),
-            ));
-        }
-    }
-    for s in &depths {
-        let ok = match depth_schema {
-            ImageSchema::Raw => is_depth_encoding(&s.encoding),
-            ImageSchema::Compressed => compressed_depth_encoding(&s.encoding).is_some(),
-        };
-        if !ok {
-            return Err(IngestError::file(
-                origin,
-                format!(
-                    "topic {depth_topic} message {}: depth {} {:?} is not supported (16UC1 or 32FC1{})",
-                    s.at.index,
-                    if depth_schema == ImageSchema::Raw { "encoding" } else { "format" },
-                    s.encoding,
-                    if depth_schema == ImageSchema::Raw { "" } else { ", as image_transport's compressedDepth" }
-                ),
-            ));
-        }
-    }
+    check_encodings(origin, &color_topic, color_schema, &colors, false)?;
+    check_encodings(origin, &depth_topic, depth_schema, &depths, true)?;
     if colors.is_empty() || depths.is_empty() {
         return Err(IngestError::file(
             origin,
@@ -749,6 +707,40 @@ pub(crate) fn open(
         );
     }
     Ok(Opened { entries, intrinsics, expected, bag: Bag { files, color_schema, depth_schema } })
+}
+
+/// Every message of an image topic has an encoding ingest reads.
+fn check_encodings(
+    origin: &Path,
+    topic: &str,
+    schema: ImageSchema,
+    msgs: &[Scanned],
+    depth: bool,
+) -> Result<(), IngestError> {
+    let raw = schema == ImageSchema::Raw;
+    let ok = |e: &str| match (depth, raw) {
+        (false, true) => is_color_encoding(e),
+        (false, false) => is_compressed_color(e),
+        (true, true) => is_depth_encoding(e),
+        (true, false) => compressed_depth_encoding(e).is_some(),
+    };
+    let Some(bad) = msgs.iter().find(|s| !ok(&s.encoding)) else { return Ok(()) };
+    let supported = match (depth, raw) {
+        (false, true) => "rgb8, bgr8, rgba8, bgra8 or mono8",
+        (false, false) => "jpeg or png",
+        (true, true) => "16UC1 or 32FC1",
+        (true, false) => "16UC1 or 32FC1, as image_transport's compressedDepth",
+    };
+    Err(IngestError::file(
+        origin,
+        format!(
+            "topic {topic} message {}: {} {} {:?} is not supported ({supported})",
+            bad.at.index,
+            if depth { "depth" } else { "colour" },
+            if raw { "encoding" } else { "format" },
+            bad.encoding
+        ),
+    ))
 }
 
 fn is_compressed_color(format: &str) -> bool {
