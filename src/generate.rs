@@ -12,7 +12,7 @@ use newton_msgs::{pb, topics, Topic};
 use newton_scene::{Generator, NoiseConfig, SceneConfig, SceneKind};
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU64};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 #[derive(clap::Args)]
@@ -282,13 +282,12 @@ pub fn generate(a: GenerateArgs) -> Result<i32> {
         pipeline_toml: format!("# {command}\n"),
         stages: vec!["ingest".into()],
     };
-    let ctx = RunContext {
-        run: RunConfig { name: "generated".into(), mode: RunMode::Lockstep, seed: a.seed, window: 8, live_speed: 0.0 },
-        bus: BusConfig::default(),
-        participants: vec!["ingest".into(), RECORDER.into()],
-        stop: Arc::new(AtomicBool::new(false)),
-        progress: Arc::new(AtomicU64::new(0)),
-    };
+    let ctx = RunContext::new(
+        RunConfig { name: "generated".into(), mode: RunMode::Lockstep, seed: a.seed, window: 8, live_speed: 0.0 },
+        BusConfig::default(),
+        vec!["ingest".into(), RECORDER.into()],
+        Arc::new(AtomicBool::new(false)),
+    );
     let summary = a.out.with_extension("summary.json");
     let record = RecordConfig { zstd_level: 9, ..RecordConfig::default() };
     eprintln!(

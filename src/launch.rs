@@ -214,6 +214,13 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], worker: Option<&str>, 
             log::warn!("the report could not be written: {e:#}");
         }
         println!("{}", out.join(SUMMARY_FILE).display());
+        if !summary.complete {
+            bail!(
+                "the run is incomplete: {}; {} holds every message up to the stop",
+                summary.reason,
+                out.join(RECORDING_FILE).display()
+            );
+        }
         return Ok(0);
     }
     if !topics::split_instance(name).is_some_and(|(stage, _)| p.has_stage(stage)) {

@@ -16,7 +16,7 @@ use newton_tracker::{TrackerConfig, TrackerStage};
 use newton_trainer::{TrainerConfig, TrainerStage};
 use serde::Deserialize;
 use std::path::Path;
-use std::sync::atomic::{AtomicBool, AtomicU64};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 #[derive(Debug, Clone, Deserialize)]
@@ -63,6 +63,7 @@ impl Pipeline {
         let origin = if overrides.is_empty() { origin.to_string() } else { format!("{origin} (with --set overrides)") };
         let file: PipelineFile = parse_toml(&text, &origin)?;
         file.run.validate(&text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        file.bus.validate(&text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
         let check = |r: Result<(), (String, String)>| {
             r.map_err(|(k, why)| anyhow::anyhow!("{origin}: {}", invalid(&text, &k, &why)))
         };
@@ -215,13 +216,7 @@ impl Pipeline {
     }
 
     pub fn context(&self, stop: Arc<AtomicBool>) -> RunContext {
-        RunContext {
-            run: self.file.run.clone(),
-            bus: self.file.bus.clone(),
-            participants: self.participants(),
-            stop,
-            progress: Arc::new(AtomicU64::new(0)),
-        }
+        RunContext::new(self.file.run.clone(), self.file.bus.clone(), self.participants(), stop)
     }
 
     pub fn run_info(&self) -> RunInfo {

@@ -52,6 +52,12 @@ pub fn replay(a: ReplayArgs) -> Result<i32> {
     if let (Some(stage), true) = (&a.stage, a.check) {
         let mut s = p.build(stage)?;
         let report = replay::check(&rec, s.as_mut())?;
+        if report.cut {
+            eprintln!(
+                "the recording ends before {stage} finished: checked its {} messages up to its last complete step ({} after it not checked)",
+                report.recorded, report.unchecked
+            );
+        }
         match &report.first_difference {
             None if report.ok() => {
                 println!("{}/{} identical", report.identical, report.recorded);
@@ -67,6 +73,14 @@ pub fn replay(a: ReplayArgs) -> Result<i32> {
         if !p.has_stage(from) {
             bail!("the recorded pipeline has no stage `{from}` (it has {})", p.stage_names().join(", "));
         }
+        // The re-run is one process: the recorded run's router (a
+        // multi-process run) is not needed, unless `--set bus.*` asks for it.
+        let p = if a.set.iter().any(|s| s.trim_start().starts_with("bus.")) {
+            p
+        } else {
+            let local = ["bus.mode=peer", "bus.connect=[]", "bus.listen=[]"].map(String::from);
+            Pipeline::from_text(&rec.pipeline_toml, &origin, &[local.to_vec(), a.set.clone()].concat())?
+        };
         let out = a.out.unwrap_or_else(|| p.file.run.default_out());
         let stages = stages_from(&p, &rec, from)?;
         launch::run_stages(&p, stages, &out, Arc::new(AtomicBool::new(false)))

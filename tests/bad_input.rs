@@ -51,6 +51,10 @@ fn pipeline_errors_name_the_key_and_line() {
     let line = line_of(f.path(), "workers = 0");
     expect_config_error(f.path(), &["stages.trainer.workers", &format!("line {line}")]);
 
+    let f = pipeline_with("stall_timeout_s = 60.0", "stall_timeout_s = -5.0");
+    let line = line_of(f.path(), "stall_timeout_s");
+    expect_config_error(f.path(), &["bus.stall_timeout_s", "0 (never) or positive", &format!("line {line}")]);
+
     // The GPU's fast path gives other bits each run: refused in lockstep.
     let f = pipeline_with("backend = \"cpu\"         # or wgpu: any Vulkan/Metal/DX12 GPU (lavapipe without one)\ngpu_path = \"deterministic\"", "backend = \"wgpu\"\ngpu_path = \"fast\"");
     let line = line_of(f.path(), "gpu_path");
@@ -95,6 +99,30 @@ fn damaged_recordings_are_reported_and_intact_messages_kept() {
     let o = newton().args(["inspect"]).arg(&cut).output().unwrap();
     assert_eq!(o.status.code(), Some(1));
     assert!(stdout(&o).contains("did not close this file"), "{}", stdout(&o));
+    // Replay from the cut file ends at its last complete steps, and says so (it used to hang).
+    let again = tmp.path().join("again");
+    let mut child = newton()
+        .args(["replay"])
+        .arg(&cut)
+        .args(["--from", "allocator", "--out"])
+        .arg(&again)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(180);
+    while child.try_wait().unwrap().is_none() {
+        if std::time::Instant::now() > deadline {
+            child.kill().unwrap();
+            panic!("replay --from on a cut recording hung");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("ends before it finished"), "{}", stderr(&o));
+    let replayed = inspect_json(&again.join("run.mcap"));
+    assert_eq!(replayed["run_status"]["complete"].as_bool(), Some(true), "{}", replayed["run_status"]);
 
     // Flipped bytes in the middle: that chunk is reported with its topics, the rest read.
     let flip = tmp.path().join("flip.mcap");
@@ -117,6 +145,11 @@ fn damaged_recordings_are_reported_and_intact_messages_kept() {
     assert!(!text.contains("panicked"), "{text}");
     assert!(text.contains("damaged at byte"), "{text}");
     assert!(o.status.success() && text.contains(" identical"), "{text}");
+    // The trainer is checked up to its last complete step before the cut.
+    let o = newton().args(["replay"]).arg(&cut).args(["--stage", "trainer", "--check"]).output().unwrap();
+    let text = stdout(&o) + &stderr(&o);
+    assert!(o.status.success(), "{text}");
+    assert!(text.contains("ends before trainer finished"), "{text}");
 
     // Not an MCAP at all.
     let junk = tmp.path().join("junk.mcap");

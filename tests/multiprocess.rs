@@ -254,3 +254,112 @@ fn a_python_caller_renders_a_pose_through_the_query_api() {
     let (n, m) = line.lines().next().unwrap().trim_end_matches(" identical").split_once('/').unwrap();
     assert_eq!(n, m, "{line}");
 }
+
+/// Waits for `child` up to `deadline`; kills it and fails if it hangs.
+fn wait_within(name: &str, mut child: std::process::Child, deadline: std::time::Instant) -> std::process::Output {
+    while child.try_wait().unwrap().is_none() {
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            let out = child.wait_with_output().unwrap();
+            panic!("{name} hung after the fault: {}", String::from_utf8_lossy(&out.stderr));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    child.wait_with_output().unwrap()
+}
+
+/// One process of a multi-process run killed with SIGKILL in the middle of
+/// the run: every other process stops within seconds with a non-zero exit
+/// and an error naming it, and the recording is readable (`newton inspect`
+/// exits 1: the run is incomplete, or the file was never closed).
+fn kill_one_process(victim: &str) -> tempfile::TempDir {
+    use std::io::BufRead;
+    let (_router, endpoint) = start_router();
+    let dir = tempfile::tempdir().unwrap();
+    let bus = [
+        "--set".to_string(),
+        "bus.mode=client".to_string(),
+        "--set".to_string(),
+        format!("bus.connect=[\"{endpoint}\"]"),
+        "--set".to_string(),
+        "bus.presence_timeout_s=2".to_string(),
+    ];
+    let mut procs = Vec::new();
+    for name in ["recorder", "metrics", "renderer", "trainer", "allocator", "tracker", "ingest"] {
+        let mut c = newton();
+        c.args(["stage", name]).args(&bus).stdout(Stdio::piped()).stderr(Stdio::piped());
+        if name == "recorder" {
+            c.arg("--out").arg(dir.path());
+        }
+        if name == "trainer" {
+            c.env("RUST_LOG", "warn,newton_dataflow=info");
+        }
+        procs.push((name, c.spawn().unwrap()));
+    }
+    // Kill it a few seconds after data starts flowing (the whole run takes about a minute).
+    let trainer = &mut procs.iter_mut().find(|(n, _)| *n == "trainer").unwrap().1;
+    let lines = std::io::BufReader::new(trainer.stderr.take().unwrap()).lines();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let trainer_log = std::thread::spawn(move || {
+        let mut all = String::new();
+        for line in lines.map_while(Result::ok) {
+            if line.contains("trainer: running") {
+                let _ = tx.send(());
+            }
+            all += &line;
+            all.push('\n');
+        }
+        all
+    });
+    rx.recv_timeout(std::time::Duration::from_secs(120)).expect("the trainer never started running");
+    std::thread::sleep(std::time::Duration::from_secs(4));
+    let i = procs.iter().position(|(n, _)| *n == victim).unwrap();
+    let (_, mut killed_child) = procs.remove(i);
+    killed_child.kill().unwrap();
+    killed_child.wait().unwrap();
+    let killed = std::time::Instant::now();
+
+    let deadline = killed + std::time::Duration::from_secs(60);
+    let mut trainer_log = Some(trainer_log);
+    for (name, child) in procs {
+        let out = wait_within(name, child, deadline);
+        let mut err = String::from_utf8_lossy(&out.stderr).into_owned();
+        if name == "trainer" {
+            err += &trainer_log.take().unwrap().join().unwrap();
+        }
+        assert!(!out.status.success(), "{name} exited 0 after {victim} died: {err}");
+        assert!(err.contains(&format!("{victim} left run")) && err.contains("before finishing"), "{name}: {err}");
+    }
+    assert!(killed.elapsed().as_secs_f64() < 30.0, "stopping took {:?}", killed.elapsed());
+
+    let rec = LoadedRecording::load(&dir.path().join("run.mcap")).unwrap();
+    let frames = rec.topics.iter().find(|(t, _)| t.name() == "ingest/frames").map_or(0, |(_, m)| m.len());
+    assert!(frames > 0, "the recording holds the frames before the fault");
+    let o = newton().args(["inspect"]).arg(dir.path().join("run.mcap")).output().unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", stdout(&o));
+    dir
+}
+
+#[test]
+fn a_killed_trainer_stops_every_other_process_with_an_error_naming_it() {
+    let dir = kill_one_process("trainer");
+    let o = newton().args(["inspect"]).arg(dir.path().join("run.mcap")).output().unwrap();
+    assert!(stdout(&o).contains("INCOMPLETE: trainer left run"), "{}", stdout(&o));
+    // The killed run replays from the renderer: up to the trainer's last step, then the end.
+    let o = newton()
+        .args(["replay"])
+        .arg(dir.path().join("run.mcap"))
+        .args(["--from", "renderer", "--out"])
+        .arg(dir.path().join("again"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("trainer: the recording ends before it finished"), "{}", stderr(&o));
+}
+
+#[test]
+fn a_killed_recorder_stops_every_stage_with_an_error_naming_it() {
+    let dir = kill_one_process("recorder");
+    let o = newton().args(["inspect"]).arg(dir.path().join("run.mcap")).output().unwrap();
+    assert!(stdout(&o).contains("did not close this file"), "{}", stdout(&o));
+}

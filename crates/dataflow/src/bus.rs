@@ -100,6 +100,23 @@ impl Bus {
     }
 
     fn subscribe_key(&self, key: &str, queue: SyncSender<Envelope>) -> Result<Subscription> {
+        // A closed queue means the consumer is gone; nothing to do.
+        self.subscribe_with(key, move |msg| {
+            let _ = queue.send(msg);
+        })
+    }
+
+    /// Subscribes to `topic`, handing each message to `deliver` on zenoh's
+    /// thread (which must not block for long).
+    pub fn subscribe_callback(
+        &self,
+        topic: Topic,
+        deliver: impl Fn(Envelope) + Send + Sync + 'static,
+    ) -> Result<Subscription> {
+        self.subscribe_with(&topic.key(&self.run), deliver)
+    }
+
+    fn subscribe_with(&self, key: &str, deliver: impl Fn(Envelope) + Send + Sync + 'static) -> Result<Subscription> {
         let run = self.run.clone();
         let inner = self
             .session
@@ -116,11 +133,39 @@ impl Bus {
                     return;
                 };
                 let payload: Arc<[u8]> = sample.payload().to_bytes().into();
-                // A closed queue means the consumer is gone; nothing to do.
-                let _ = queue.send(Envelope { topic, seq, stamp_ns, payload });
+                deliver(Envelope { topic, seq, stamp_ns, payload });
             })
             .wait()
             .map_err(|e| bus_err(&format!("subscribing to {key}"), e))?;
+        Ok(Subscription { _inner: inner })
+    }
+
+    /// A publisher of `participant`'s heartbeats (see [`crate::watch`]):
+    /// outside the run's topics, so never recorded.
+    pub fn heartbeat(&self, participant: &str) -> Result<Heartbeat> {
+        let key = topics::heartbeat_key(&self.run, participant);
+        let inner = self
+            .session
+            .declare_publisher(key.clone())
+            .wait()
+            .map_err(|e| bus_err(&format!("declaring heartbeat {key}"), e))?;
+        Ok(Heartbeat { inner })
+    }
+
+    /// Calls `beat(participant)` for every heartbeat of the run.
+    pub fn on_heartbeats(&self, beat: impl Fn(&str) + Send + Sync + 'static) -> Result<Subscription> {
+        let wildcard = topics::heartbeat_wildcard(&self.run);
+        let prefix = format!("{}/", wildcard.trim_end_matches("/*"));
+        let inner = self
+            .session
+            .declare_subscriber(wildcard.clone())
+            .callback(move |sample| {
+                if let Some(name) = sample.key_expr().as_str().strip_prefix(&prefix) {
+                    beat(name);
+                }
+            })
+            .wait()
+            .map_err(|e| bus_err(&format!("subscribing to {wildcard}"), e))?;
         Ok(Subscription { _inner: inner })
     }
 
@@ -250,6 +295,19 @@ impl Queries {
             if let Err(e) = sent {
                 log::warn!("could not answer a query on {}: {e}", query.key_expr());
             }
+        }
+    }
+}
+
+/// Says "still working" for one participant (an empty message).
+pub struct Heartbeat {
+    inner: zenoh::pubsub::Publisher<'static>,
+}
+
+impl Heartbeat {
+    pub fn beat(&self) {
+        if let Err(e) = self.inner.put(Vec::<u8>::new()).wait() {
+            log::debug!("heartbeat not sent: {e}");
         }
     }
 }

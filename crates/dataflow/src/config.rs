@@ -61,7 +61,7 @@ fn default_speed() -> f64 {
 
 /// zenoh session settings. With no `connect` and no `listen` endpoints the
 /// session is fully in-process: multicast scouting off, no listener.
-#[derive(Debug, Clone, Default, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BusConfig {
     #[serde(default)]
@@ -78,6 +78,29 @@ pub struct BusConfig {
     /// Seconds a participant waits for the others to appear on the bus.
     #[serde(default = "default_join_timeout")]
     pub join_timeout_s: f64,
+    /// Seconds a participant may be gone from the bus before it finished
+    /// (its process died, or its link to the router broke) before every
+    /// other participant stops with an error naming it.
+    #[serde(default = "default_presence_timeout")]
+    pub presence_timeout_s: f64,
+    /// Seconds in which no stage finishes a step and none is busy before
+    /// the run stops with an error (a lost message, a deadlock); 0 = never.
+    #[serde(default = "default_stall_timeout")]
+    pub stall_timeout_s: f64,
+}
+
+impl Default for BusConfig {
+    fn default() -> Self {
+        BusConfig {
+            mode: BusMode::default(),
+            connect: Vec::new(),
+            listen: Vec::new(),
+            queue: default_queue(),
+            join_timeout_s: default_join_timeout(),
+            presence_timeout_s: default_presence_timeout(),
+            stall_timeout_s: default_stall_timeout(),
+        }
+    }
 }
 
 fn default_queue() -> usize {
@@ -85,6 +108,12 @@ fn default_queue() -> usize {
 }
 fn default_join_timeout() -> f64 {
     30.0
+}
+fn default_presence_timeout() -> f64 {
+    5.0
+}
+fn default_stall_timeout() -> f64 {
+    60.0
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
@@ -123,6 +152,25 @@ fn default_chunk() -> u64 {
 }
 fn default_zstd() -> u32 {
     3
+}
+
+impl BusConfig {
+    pub fn validate(&self, text: &str) -> Result<(), DataflowError> {
+        for (key, v, zero_ok) in [
+            ("bus.join_timeout_s", self.join_timeout_s, false),
+            ("bus.presence_timeout_s", self.presence_timeout_s, false),
+            ("bus.stall_timeout_s", self.stall_timeout_s, true),
+        ] {
+            if !v.is_finite() || v < 0.0 || (v == 0.0 && !zero_ok) {
+                let why = if zero_ok { "seconds, 0 (never) or positive" } else { "seconds, positive" };
+                return Err(invalid(text, key, &format!("must be {why}, got {v}")));
+            }
+        }
+        if self.queue == 0 {
+            return Err(invalid(text, "bus.queue", "must be at least 1"));
+        }
+        Ok(())
+    }
 }
 
 impl RunConfig {

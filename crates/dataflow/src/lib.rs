@@ -25,6 +25,7 @@ pub mod recorder;
 pub mod replay;
 pub mod runtime;
 pub mod stage;
+pub mod watch;
 
 pub use config::{BusConfig, BusMode, RecordConfig, RunConfig, RunMode};
 pub use envelope::Envelope;
@@ -47,6 +48,9 @@ pub enum DataflowError {
     Io(#[from] std::io::Error),
     #[error("stopped before the end of the input")]
     Interrupted,
+    /// Another participant's fault: it left the bus, or the run stalled.
+    #[error("{0}")]
+    Fault(String),
 }
 
 impl DataflowError {

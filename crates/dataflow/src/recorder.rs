@@ -256,6 +256,7 @@ impl Recorder {
             mode: self.info.mode.as_str().to_string(),
             seed: self.info.seed,
             complete,
+            reason: reason.to_string(),
             recording: recording.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
             stages: self.info.stages.clone(),
             topics,
@@ -279,6 +280,9 @@ pub struct RunSummary {
     pub mode: String,
     pub seed: u64,
     pub complete: bool,
+    /// Why the run stopped early (empty when complete).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub reason: String,
     pub recording: String,
     pub stages: Vec<String>,
     pub topics: BTreeMap<String, TopicStats>,

@@ -113,6 +113,11 @@ pub struct CheckReport {
     pub identical: usize,
     /// The first differing (topic, seq) and why.
     pub first_difference: Option<String>,
+    /// The recording ends before the stage finished: checked up to its
+    /// last complete step.
+    pub cut: bool,
+    /// Recorded messages after that step (not checked).
+    pub unchecked: usize,
 }
 
 impl CheckReport {
@@ -169,7 +174,16 @@ pub fn check(rec: &LoadedRecording, stage: &mut dyn Stage) -> Result<CheckReport
             produced.extend(out.take());
         }
     }
-    let recorded = rec.outputs_of(&name);
+    // A recording that ends before the stage finished is checked up to the
+    // stage's last complete step; what the re-run makes after it is not
+    // something the recording can contradict.
+    let mut recorded = rec.outputs_of(&name);
+    let last_wm = recorded.iter().rposition(|m| m.topic.is_watermark());
+    let finished_recorded = last_wm.is_some_and(|i| {
+        newton_msgs::decode::<pb::Watermark>(&recorded[i].topic.name(), &recorded[i].payload).is_ok_and(|w| w.finished)
+    });
+    let unchecked = if finished_recorded { 0 } else { recorded.len() - last_wm.map_or(0, |i| i + 1) };
+    recorded.truncate(recorded.len() - unchecked);
     let mut mine: BTreeMap<(Topic, u64), Envelope> = produced.into_iter().map(|m| ((m.topic, m.seq), m)).collect();
     let mut identical = 0;
     let mut first_difference = None;
@@ -191,21 +205,33 @@ pub fn check(rec: &LoadedRecording, stage: &mut dyn Stage) -> Result<CheckReport
     if recorded.is_empty() {
         first_difference =
             Some(format!("the recording holds no output of stage {name} (not in this pipeline, or lost to damage)"));
-    } else if first_difference.is_none() {
+    } else if first_difference.is_none() && finished_recorded {
         if let Some(((t, seq), _)) = mine.into_iter().next() {
             first_difference = Some(format!("{} seq {}: produced by the re-run, but not recorded", t.name(), seq));
         }
     }
-    Ok(CheckReport { stage: name, recorded: recorded.len(), identical, first_difference })
+    Ok(CheckReport {
+        stage: name,
+        recorded: recorded.len(),
+        identical,
+        first_difference,
+        cut: !finished_recorded,
+        unchecked,
+    })
 }
 
 /// Plays a recorded stage back as a source: each step is its recorded
 /// messages up to and including the next watermark, published as recorded.
+/// A recording that ends before the stage finished (a killed run, a cut
+/// file) plays up to the stage's last complete step and then says it is
+/// finished, so the stages re-run after it end too.
 pub struct ReplaySource {
     name: String,
     outputs: Vec<Topic>,
     steps: std::vec::IntoIter<Vec<Envelope>>,
     count: u64,
+    /// Whether the recording holds the stage's finished watermark.
+    finished_recorded: bool,
 }
 
 impl ReplaySource {
@@ -219,18 +245,33 @@ impl ReplaySource {
         outputs.dedup();
         let mut steps = Vec::new();
         let mut cur = Vec::new();
+        let mut finished_recorded = false;
         for m in msgs {
             let end = m.topic.is_watermark();
+            if end {
+                finished_recorded = newton_msgs::decode::<pb::Watermark>(&m.topic.name(), &m.payload)?.finished;
+            }
             cur.push(m);
             if end {
                 steps.push(std::mem::take(&mut cur));
             }
         }
         if !cur.is_empty() {
-            steps.push(cur);
+            log::warn!(
+                "{stage}: the recording ends inside a step; its last {} messages, after the last watermark, are not replayed",
+                cur.len()
+            );
+        }
+        if !finished_recorded {
+            let last = steps.last().and_then(|s| s.last()).map_or(0, |m| m.stamp_ns);
+            log::warn!(
+                "{stage}: the recording ends before it finished; replaying its {} complete steps, through {:.3} s",
+                steps.len(),
+                last as f64 * 1e-9
+            );
         }
         let count = steps.len() as u64;
-        Ok(ReplaySource { name: stage.to_string(), outputs, steps: steps.into_iter(), count })
+        Ok(ReplaySource { name: stage.to_string(), outputs, steps: steps.into_iter(), count, finished_recorded })
     }
 }
 
@@ -254,6 +295,13 @@ impl Stage for ReplaySource {
             }
             None => Ok(Produced::Exhausted),
         }
+    }
+    /// The finished watermark the recording lacks, if it does.
+    fn finish(&mut self, out: &mut Outbox) -> Result<()> {
+        if self.finished_recorded {
+            return Ok(());
+        }
+        out.emit_watermark(true)
     }
     fn emits_own_watermarks(&self) -> bool {
         true

@@ -8,10 +8,14 @@
 //! paces its steps by their stamps, and a stage that works while idle (the
 //! trainer) takes empty steps whenever no input is waiting. A stage that finishes waits for the
 //! recorder to close the file before it leaves, so nothing in flight is lost.
+//! While it waits, every participant [watches](crate::watch) the others:
+//! one that left before finishing, or a run that stalled, stops it with an
+//! error, so a fault anywhere ends the run everywhere with a non-zero exit.
 
 use crate::bus::{Bus, Roster};
 use crate::merge::Merger;
 use crate::recorder::{Recorder, RunSummary};
+use crate::watch::Watch;
 use crate::{BusConfig, DataflowError, Envelope, Outbox, Produced, Result, RunConfig, RunMode, Stage};
 use newton_msgs::{pb, topics};
 use std::collections::BTreeMap;
@@ -36,9 +40,28 @@ pub struct RunContext {
     pub stop: Arc<AtomicBool>,
     /// Source steps published so far (for progress bars).
     pub progress: Arc<AtomicU64>,
+    /// Why the run stopped, when a participant of this process failed.
+    failure: Arc<Mutex<Option<String>>>,
 }
 
 impl RunContext {
+    pub fn new(run: RunConfig, bus: BusConfig, participants: Vec<String>, stop: Arc<AtomicBool>) -> RunContext {
+        RunContext { run, bus, participants, stop, progress: Arc::default(), failure: Arc::default() }
+    }
+
+    /// Stops every participant of this process, remembering the first
+    /// failure for the recording's status.
+    pub fn fail(&self, who: &str, why: &DataflowError) {
+        if let Ok(mut f) = self.failure.lock() {
+            f.get_or_insert_with(|| format!("{who} failed: {why}"));
+        }
+        self.stop.store(true, Ordering::Relaxed);
+    }
+
+    fn failure(&self) -> Option<String> {
+        self.failure.lock().ok().and_then(|f| f.clone())
+    }
+
     fn join_timeout(&self) -> Duration {
         Duration::from_secs_f64(self.bus.join_timeout_s.max(0.1))
     }
@@ -103,13 +126,30 @@ fn wait_for_everyone(roster: &Roster, ctx: &RunContext, me: &str) -> Result<()> 
     )))
 }
 
-fn wait_for_recorder_to_close(roster: &Roster, ctx: &RunContext, me: &str) {
+/// A finished participant stays until the recorder has closed the file;
+/// then the run was incomplete if a stage is gone without finishing.
+fn wait_for_recorder_to_close(roster: &Roster, watch: &mut Watch, ctx: &RunContext, me: &str) -> Result<()> {
     if !ctx.participants.iter().any(|p| p == RECORDER) {
-        return;
+        return Ok(());
     }
-    let closed = roster.wait_for(Duration::from_secs(120), |present| !present.contains(RECORDER));
-    if !closed {
-        log::warn!("{me}: the recorder has not closed its file after 120 s; leaving anyway");
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !roster.wait_for(Duration::from_millis(100), |present| !present.contains(RECORDER)) {
+        if Instant::now() >= deadline {
+            log::warn!("{me}: the recorder has not closed its file after 120 s; leaving anyway");
+            return Ok(());
+        }
+        watch.check(roster)?;
+    }
+    let present = roster.present();
+    let lost: Vec<&str> =
+        ctx.stages().filter(|s| !present.contains(*s) && !watch.finished(s)).map(String::as_str).collect();
+    if lost.is_empty() {
+        Ok(())
+    } else {
+        Err(DataflowError::Fault(format!(
+            "{me} finished, but the run is incomplete: {} left before finishing (see the recording's status)",
+            lost.join(", ")
+        )))
     }
 }
 
@@ -151,8 +191,9 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
     let publishers = Publishers::new(bus, stage.as_ref())?;
     let mut out = Outbox::new(&name, stage.outputs());
     let roster = bus.roster()?;
+    let mut watch = Watch::new(bus, &ctx.bus, &name, &ctx.participants)?;
     if stage.inputs().is_empty() {
-        return run_source(bus, stage.as_mut(), &mut out, &publishers, &roster, ctx);
+        return run_source(bus, stage.as_mut(), &mut out, &publishers, (&roster, &mut watch), ctx);
     }
     let mut merger = Merger::new(&stage.inputs()).consumed_by(&name);
     let (tx, rx) = sync_channel(ctx.bus.queue.max(1));
@@ -161,6 +202,7 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
     let queries = if stage.answers_queries() { Some(bus.queryable(&name)?) } else { None };
     let _presence = bus.announce(&name)?;
     wait_for_everyone(&roster, ctx, &name)?;
+    watch.start();
     log::info!("{name}: running ({})", ctx.run.mode.as_str());
     loop {
         if ctx.stop.load(Ordering::Relaxed) {
@@ -192,26 +234,32 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
                 RunMode::Live => merger.next_live(),
             };
             let Some(step) = step else { break };
+            watch.set_busy(true);
             process_step(stage.as_mut(), &mut out, &step)?;
+            watch.set_busy(false);
             publishers.publish(out.take())?;
             stepped = true;
         }
         if let Some(q) = &queries {
             q.answer_waiting(|request| stage.answer(request, bus).map_err(|e| e.to_string()));
         }
+        if !stepped {
+            watch.check(&roster)?;
+        }
         if idle_work && !stepped && !merger.done() {
             process_step(stage.as_mut(), &mut out, &[])?;
             publishers.publish(out.take())?;
         }
         if merger.done() {
+            watch.set_busy(true);
             finish_stage(stage.as_mut(), &mut out, &merger.take_finals())?;
+            watch.set_busy(false);
             publishers.publish(out.take())?;
             break;
         }
     }
     log::info!("{name}: finished");
-    wait_for_recorder_to_close(&roster, ctx, &name);
-    Ok(())
+    wait_for_recorder_to_close(&roster, &mut watch, ctx, &name)
 }
 
 fn run_source(
@@ -219,7 +267,7 @@ fn run_source(
     stage: &mut dyn Stage,
     out: &mut Outbox,
     publishers: &Publishers,
-    roster: &Roster,
+    (roster, watch): (&Roster, &mut Watch),
     ctx: &RunContext,
 ) -> Result<()> {
     let name = stage.name().to_string();
@@ -246,6 +294,7 @@ fn run_source(
     }
     let _presence = bus.announce(&name)?;
     wait_for_everyone(roster, ctx, &name)?;
+    watch.start();
     log::info!("{name}: producing ({})", ctx.run.mode.as_str());
     let others: Vec<String> = ctx.stages().filter(|s| **s != name).cloned().collect();
     let mut stamps: Vec<u64> = Vec::new();
@@ -257,10 +306,14 @@ fn run_source(
         }
         if ctx.run.mode == RunMode::Lockstep && stamps.len() >= ctx.run.window {
             let need = stamps[stamps.len() - ctx.run.window];
-            wait_until_caught_up(&board, &others, need, ctx)?;
+            wait_until_caught_up(&board, &others, need, (roster, watch), ctx)?;
         }
-        let produced = stage.produce(out)?;
+        watch.set_busy(true);
+        let produced = stage.produce(out);
+        watch.set_busy(false);
+        let produced = produced?;
         if produced == Produced::Idle {
+            watch.check(roster)?;
             continue;
         }
         if produced == Produced::Exhausted {
@@ -295,11 +348,16 @@ fn run_source(
     }
     log::info!("{name}: input exhausted after {} steps", stamps.len());
     drop(pacing);
-    wait_for_recorder_to_close(roster, ctx, &name);
-    Ok(())
+    wait_for_recorder_to_close(roster, watch, ctx, &name)
 }
 
-fn wait_until_caught_up(board: &Board, others: &[String], need: u64, ctx: &RunContext) -> Result<()> {
+fn wait_until_caught_up(
+    board: &Board,
+    others: &[String],
+    need: u64,
+    (roster, watch): (&Roster, &mut Watch),
+    ctx: &RunContext,
+) -> Result<()> {
     let Ok(mut through) = board.through.lock() else { return Ok(()) };
     loop {
         let behind = others.iter().any(|s| through.get(s).is_none_or(|&(t, fin)| !fin && t < need));
@@ -309,6 +367,7 @@ fn wait_until_caught_up(board: &Board, others: &[String], need: u64, ctx: &RunCo
         if ctx.stop.load(Ordering::Relaxed) {
             return Err(DataflowError::Interrupted);
         }
+        watch.check(roster)?;
         match board.changed.wait_timeout(through, Duration::from_millis(100)) {
             Ok((t, _)) => through = t,
             Err(_) => return Ok(()),
@@ -335,8 +394,10 @@ pub fn run_recorder(bus: &Bus, setup: RecorderSetup, ctx: &RunContext) -> Result
         recorder.subscriptions().into_iter().map(|t| bus.subscribe(t, tx.clone())).collect::<Result<Vec<_>>>()?;
     drop(tx);
     let roster = bus.roster()?;
+    let mut watch = Watch::new(bus, &ctx.bus, RECORDER, &ctx.participants)?;
     let presence = bus.announce(RECORDER)?;
     wait_for_everyone(&roster, ctx, RECORDER)?;
+    watch.start();
     log::info!("recorder: recording run `{}`", ctx.run.name);
     let mut complete = true;
     let mut reason = String::new();
@@ -344,39 +405,29 @@ pub fn run_recorder(bus: &Bus, setup: RecorderSetup, ctx: &RunContext) -> Result
     while !recorder.done() {
         if ctx.stop.load(Ordering::Relaxed) {
             complete = false;
-            reason = "stopped (Ctrl-C, or a stage failed: see its log)".into();
+            reason = ctx.failure().unwrap_or_else(|| "stopped by Ctrl-C".into());
             break;
         }
         match rx.recv_timeout(Duration::from_millis(100)) {
             Ok(msg) => {
-                if let Err(e) = recorder.push(msg, wall_ns()) {
+                if let Err(e) = std::iter::once(msg).chain(rx.try_iter()).try_for_each(|m| recorder.push(m, wall_ns()))
+                {
                     reason = format!("the recorder failed: {e}");
                     failure = Some(e);
                     complete = false;
                     break;
                 }
-                for msg in rx.try_iter() {
-                    if let Err(e) = recorder.push(msg, wall_ns()) {
-                        failure = Some(e);
-                        break;
-                    }
-                }
             }
             Err(RecvTimeoutError::Timeout) => {
-                let present = roster.present();
-                let gone: Vec<&String> = ctx.stages().filter(|s| !present.contains(*s)).collect();
-                if !gone.is_empty() && !recorder.done() {
+                if let Err(fault) = watch.check(&roster) {
                     // Let in-flight messages land, then close what we have.
                     std::thread::sleep(Duration::from_millis(500));
                     for msg in rx.try_iter() {
                         recorder.push(msg, wall_ns())?;
                     }
                     if !recorder.done() {
-                        log::error!("recorder: {:?} left the bus before finishing; closing the recording", gone);
-                        reason = format!(
-                            "{} left the bus before finishing",
-                            gone.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")
-                        );
+                        log::error!("recorder: {fault}; closing the recording");
+                        reason = fault.to_string();
                         complete = false;
                         break;
                     }
@@ -406,12 +457,14 @@ pub fn run_embedded(
     for stage in stages {
         let (bus, ctx) = (bus.clone(), ctx.clone());
         let name = stage.name().to_string();
+        let name_in_thread = name.clone();
         handles.push((
             name.clone(),
             std::thread::Builder::new().name(name).spawn(move || {
                 let r = run_stage(&bus, stage, &ctx);
-                if r.is_err() {
-                    ctx.stop.store(true, Ordering::Relaxed);
+                match &r {
+                    Ok(()) | Err(DataflowError::Interrupted) => {}
+                    Err(e) => ctx.fail(&name_in_thread, e),
                 }
                 r
             })?,
@@ -521,17 +574,50 @@ mod tests {
 
     fn idle_steps(mode: RunMode) -> usize {
         let idle = Arc::new(AtomicUsize::new(0));
-        let ctx = RunContext {
-            run: RunConfig { name: format!("idle-{}", mode.as_str()), mode, seed: 0, window: 4, live_speed: 1.0 },
-            bus: BusConfig::default(),
-            participants: vec!["ingest".into(), "tracker".into()],
-            stop: Arc::new(AtomicBool::new(false)),
-            progress: Arc::new(AtomicU64::new(0)),
-        };
+        let ctx = RunContext::new(
+            RunConfig { name: format!("idle-{}", mode.as_str()), mode, seed: 0, window: 4, live_speed: 1.0 },
+            BusConfig::default(),
+            vec!["ingest".into(), "tracker".into()],
+            Arc::new(AtomicBool::new(false)),
+        );
         let stages: Vec<Box<dyn Stage>> =
             vec![Box::new(Ticks { left: 10, stamp: 0 }), Box::new(Idler { inputs: 0, idle_steps: idle.clone() })];
         run_embedded(stages, None, &ctx).expect("the run completes");
         idle.load(Ordering::Relaxed)
+    }
+
+    /// Consumes the frames and an external tracker's keyframes, whose
+    /// producer never joins this run: the lockstep merge waits for it.
+    struct WaitsForExternal;
+
+    impl Stage for WaitsForExternal {
+        fn name(&self) -> &str {
+            "tracker"
+        }
+        fn inputs(&self) -> Vec<newton_msgs::Topic> {
+            vec![INGEST_FRAMES, newton_msgs::topics::EXTERNAL_KEYFRAME]
+        }
+        fn outputs(&self) -> Vec<newton_msgs::Topic> {
+            vec![]
+        }
+    }
+
+    #[test]
+    fn a_stalled_run_stops_every_stage_with_an_error_that_says_so() {
+        let bus = BusConfig { stall_timeout_s: 0.5, join_timeout_s: 5.0, ..BusConfig::default() };
+        let ctx = RunContext::new(
+            RunConfig { name: "stall".into(), mode: RunMode::Lockstep, seed: 0, window: 2, live_speed: 0.0 },
+            bus,
+            vec!["ingest".into(), "tracker".into()],
+            Arc::new(AtomicBool::new(false)),
+        );
+        let stages: Vec<Box<dyn Stage>> = vec![Box::new(Ticks { left: 10, stamp: 0 }), Box::new(WaitsForExternal)];
+        let started = Instant::now();
+        let err = run_embedded(stages, None, &ctx).expect_err("nothing can progress");
+        assert!(started.elapsed() < Duration::from_secs(10), "took {:?}", started.elapsed());
+        let text = err.to_string();
+        assert!(matches!(err, DataflowError::Fault(_)), "{text}");
+        assert!(text.contains("made no progress for 0.5 s") && text.contains("stall_timeout_s"), "{text}");
     }
 
     #[test]

@@ -163,6 +163,17 @@ pub fn presence_key(run: &str, participant: &str) -> String {
     format!("newton-presence/{run}/{participant}")
 }
 
+/// Where a participant says it is busy inside a long step (outside the
+/// run's topics: never recorded).
+pub fn heartbeat_key(run: &str, participant: &str) -> String {
+    format!("newton-heartbeat/{run}/{participant}")
+}
+
+/// Key expression matching every participant's heartbeat of a run.
+pub fn heartbeat_wildcard(run: &str) -> String {
+    format!("newton-heartbeat/{run}/*")
+}
+
 /// Where a participant answers queries (zenoh `get`; the renderer renders
 /// any pose). Outside `newton/<run>/**`, so never recorded.
 pub fn query_key(run: &str, participant: &str) -> String {

@@ -19,7 +19,7 @@ use newton_ingest::{IngestConfig, IngestKind, Reader};
 use newton_msgs::{pb, topics, Topic};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use std::sync::atomic::{AtomicBool, AtomicU64};
+use std::sync::atomic::AtomicBool;
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -123,13 +123,12 @@ impl Stage for MemorySource {
 }
 
 fn context(bus: BusConfig) -> RunContext {
-    RunContext {
-        run: RunConfig { name: "bench".into(), mode: RunMode::Lockstep, seed: 0, window: 8, live_speed: 0.0 },
+    RunContext::new(
+        RunConfig { name: "bench".into(), mode: RunMode::Lockstep, seed: 0, window: 8, live_speed: 0.0 },
         bus,
-        participants: vec!["ingest".into(), RECORDER.into()],
-        stop: Arc::new(AtomicBool::new(false)),
-        progress: Arc::new(AtomicU64::new(0)),
-    }
+        vec!["ingest".into(), RECORDER.into()],
+        Arc::new(AtomicBool::new(false)),
+    )
 }
 
 fn recorder(path: &Path) -> Result<RecorderSetup> {
