@@ -362,4 +362,6 @@ fn a_killed_recorder_stops_every_stage_with_an_error_naming_it() {
     let dir = kill_one_process("recorder");
     let o = newton().args(["inspect"]).arg(dir.path().join("run.mcap")).output().unwrap();
     assert!(stdout(&o).contains("did not close this file"), "{}", stdout(&o));
+    // The chunk the recorder was writing: what reached the file is read.
+    assert!(stdout(&o).contains("never closed"), "{}", stdout(&o));
 }

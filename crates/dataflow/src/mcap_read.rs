@@ -4,8 +4,8 @@
 //! It walks the data section record by record (it does not trust the
 //! summary for data), decompresses chunks (zstd, lz4 or none) and checks
 //! their CRCs. A chunk that fails is skipped and reported; a truncated last
-//! chunk is decompressed as far as its bytes go, so the messages before the
-//! cut are kept; a record whose framing is broken makes the reader search
+//! chunk, or the chunk a killed writer never closed, is decompressed as far
+//! as its bytes go, so the messages before the cut are kept; a record whose framing is broken makes the reader search
 //! forward for the next chunk that checks out. It never panics on input.
 
 use std::collections::BTreeMap;
@@ -421,16 +421,27 @@ fn recover_truncated_chunk(d: &[u8], pos: usize, c: &mut Contents, on_message: &
         c.damage.push(Damage { offset: pos as u64, reason, topics: vec![] });
         return;
     };
+    // A chunk its writer never closed (the recorder was killed) still has
+    // the all-ones placeholders of its sizes: its size is unknown, and its
+    // records decompress as far as the written bytes go.
+    let unclosed = size == u64::MAX;
+    let size = if unclosed { 0 } else { size };
     let partial =
         decompress(&ChunkHead { uncompressed_size: size, crc: 0, compression, records }).unwrap_or_else(|(p, _)| p);
     // Deliver the whole records at the head of what decompressed.
-    let (_, _) = walk_records(&partial, pos as u64, c, on_message, true);
+    let mut kept = 0usize;
+    let mut count = |c: &Contents, m: Message| {
+        kept += 1;
+        on_message(c, m)
+    };
+    let (_, _) = walk_records(&partial, pos as u64, c, &mut count, true);
     let (lost, _) = lost_topics_after_cut(&partial, c);
-    c.damage.push(Damage {
-        offset: pos as u64,
-        reason: format!("{reason}; messages before the cut were kept"),
-        topics: lost,
-    });
+    let reason = if unclosed {
+        format!("file ends at byte {} inside a chunk its writer never closed (the recorder was stopped); its {kept} messages that decompress were kept", d.len())
+    } else {
+        format!("{reason}; its {kept} messages before the cut were kept")
+    };
+    c.damage.push(Damage { offset: pos as u64, reason, topics: lost });
 }
 
 /// Topics of the record the truncation cut in half (if it can be parsed).
@@ -554,4 +565,70 @@ fn read_summary(d: &[u8], c: &mut Contents) -> (usize, BTreeMap<u64, Vec<String>
     }
     c.summary_ok = true;
     (s, chunk_topics)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::{Cursor, Seek, SeekFrom, Write};
+    use std::sync::{Arc, Mutex};
+
+    /// A file that can be copied while its writer holds it.
+    #[derive(Clone, Default)]
+    struct SharedFile(Arc<Mutex<Cursor<Vec<u8>>>>);
+
+    impl Write for SharedFile {
+        fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+            self.0.lock().unwrap().write(b)
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+    impl Seek for SharedFile {
+        fn seek(&mut self, to: SeekFrom) -> std::io::Result<u64> {
+            self.0.lock().unwrap().seek(to)
+        }
+    }
+
+    /// The bytes of a recorder stopped mid-chunk (SIGKILL): the open
+    /// chunk's records that reached the file are read, and reported.
+    #[test]
+    fn an_unclosed_chunk_gives_up_the_messages_that_reached_the_file() {
+        let file = SharedFile::default();
+        let opts = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_threads(0) // as the recorder: streams each block to the file
+            .chunk_size(Some(64 << 20));
+        let mut w = mcap::Writer::with_options(file.clone(), opts).unwrap();
+        let ch = w.add_channel(0, "t", "raw", &BTreeMap::new()).unwrap();
+        // Incompressible payloads, so the compressor writes its blocks out.
+        let mut x = 1u64;
+        for i in 0..64u32 {
+            let data: Vec<u8> = (0..16 << 10)
+                .map(|_| {
+                    x ^= x << 13;
+                    x ^= x >> 7;
+                    x ^= x << 17;
+                    x as u8
+                })
+                .collect();
+            let h = mcap::records::MessageHeader { channel_id: ch, sequence: i, log_time: i as u64, publish_time: 0 };
+            w.write_to_known_channel(&h, &data).unwrap();
+        }
+        let killed = file.0.lock().unwrap().get_ref().clone();
+        let mut seqs = Vec::new();
+        let c = read_bytes(&killed, |_, m| seqs.push(m.sequence));
+        assert!(
+            seqs.len() > 32 && seqs.len() < 64,
+            "recovered {} of 64 from {} bytes: {:?}",
+            seqs.len(),
+            killed.len(),
+            c.damage
+        );
+        assert_eq!(seqs, (0..seqs.len() as u32).collect::<Vec<_>>(), "in order, none skipped");
+        let why = &c.damage.last().unwrap().reason;
+        assert!(why.contains("never closed") && why.contains(&format!("its {} messages", seqs.len())), "{why}");
+        drop(w);
+    }
 }
