@@ -38,7 +38,63 @@ struct Report {
     /// For a NEWTON recording: how the run ended, from its status record.
     run_status: Option<RunStatus>,
     channels: Vec<ChannelReport>,
+    /// Message bytes (before compression) by what they are for.
+    families: Vec<FamilyReport>,
     damage: Vec<mcap_read::Damage>,
+}
+
+#[derive(Serialize)]
+struct FamilyReport {
+    family: &'static str,
+    messages: u64,
+    bytes: u64,
+    /// Per minute of stream (the span of log times); none for an empty file.
+    bytes_per_minute: Option<f64>,
+}
+
+/// What a channel's messages are for, by topic and schema.
+fn family_of(c: &ChannelReport) -> &'static str {
+    let output = c.topic.rsplit('/').next().unwrap_or_default();
+    if c.schema.starts_with("foxglove.") {
+        "viewer mirrors (foxglove.*)"
+    } else if c.topic.ends_with("/ingest/frames") {
+        "frames"
+    } else if output == "snapshot" || output == "handoff" {
+        "trainer snapshots"
+    } else if output == "watermark" {
+        "watermarks"
+    } else if output == "status" || output == "progress" {
+        "status, progress"
+    } else if c.topic.contains("/renderer/") {
+        "renders"
+    } else if ["/tracker/", "/external/", "/allocator/"].iter().any(|t| c.topic.contains(t)) {
+        "keyframes, poses, models"
+    } else if c.topic.contains("/metrics/") {
+        "metrics"
+    } else {
+        "other"
+    }
+}
+
+fn families(channels: &[ChannelReport], span_ns: Option<u64>) -> Vec<FamilyReport> {
+    let mut by: BTreeMap<&'static str, (u64, u64)> = BTreeMap::new();
+    for c in channels {
+        let e = by.entry(family_of(c)).or_default();
+        e.0 += c.messages;
+        e.1 += c.bytes;
+    }
+    let minutes = span_ns.filter(|&s| s > 0).map(|s| s as f64 * 1e-9 / 60.0);
+    let mut v: Vec<FamilyReport> = by
+        .into_iter()
+        .map(|(family, (messages, bytes))| FamilyReport {
+            family,
+            messages,
+            bytes,
+            bytes_per_minute: minutes.map(|m| bytes as f64 / m),
+        })
+        .collect();
+    v.sort_by(|a, b| b.bytes.cmp(&a.bytes).then(a.family.cmp(b.family)));
+    v
 }
 
 /// How a NEWTON run ended, as its recorder wrote it when closing the file.
@@ -122,6 +178,8 @@ pub fn inspect(file: &Path, json: bool) -> Result<i32> {
         });
     }
     let channels: Vec<ChannelReport> = per.into_values().collect();
+    let start_time = channels.iter().filter_map(|c| c.first_log_time).min();
+    let end_time = channels.iter().filter_map(|c| c.last_log_time).max();
     let report = Report {
         file: file.display().to_string(),
         bytes: contents.file_len,
@@ -131,10 +189,11 @@ pub fn inspect(file: &Path, json: bool) -> Result<i32> {
         chunks: contents.chunks,
         attachments: contents.attachments,
         messages: channels.iter().map(|c| c.messages).sum(),
-        start_time: channels.iter().filter_map(|c| c.first_log_time).min(),
-        end_time: channels.iter().filter_map(|c| c.last_log_time).max(),
+        start_time,
+        end_time,
         metadata: contents.metadata.iter().map(|(n, m)| format!("{n} ({} keys)", m.len())).collect(),
         run_status: run_status(&contents),
+        families: families(&channels, start_time.zip(end_time).map(|(a, b)| b - a)),
         channels,
         damage: contents.damage.clone(),
     };
@@ -175,6 +234,26 @@ fn print_table(r: &Report) {
         for g in &c.seq_gaps {
             println!("    seq gap: {g}");
         }
+    }
+    let total: u64 = r.families.iter().map(|f| f.bytes).sum();
+    println!(
+        "{:<30} {:>8} {:>12} {:>7} {:>14}  (message bytes before compression; the file is {:.0}% of them)",
+        "family",
+        "messages",
+        "bytes",
+        "share",
+        "per minute",
+        100.0 * r.bytes as f64 / total.max(1) as f64
+    );
+    for f in &r.families {
+        println!(
+            "{:<30} {:>8} {:>12} {:>6.1}% {:>14}",
+            f.family,
+            f.messages,
+            f.bytes,
+            100.0 * f.bytes as f64 / total.max(1) as f64,
+            f.bytes_per_minute.map_or("-".into(), |b| format!("{:.1} MB", b / 1e6))
+        );
     }
     if r.damage.is_empty() {
         println!("intact: {}", if r.complete { "yes, with summary" } else { "no summary" });

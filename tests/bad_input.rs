@@ -84,6 +84,17 @@ fn damaged_recordings_are_reported_and_intact_messages_kept() {
     assert_eq!(o.status.code(), Some(0));
     assert!(stdout(&o).contains("run: complete"), "{}", stdout(&o));
     assert!(full["chunks"].as_u64().unwrap() > 4);
+    // Bytes by family: every channel's bytes in one family, at a rate per minute of stream.
+    let fam = full["families"].as_array().unwrap();
+    let by_family: u64 = fam.iter().map(|f| f["bytes"].as_u64().unwrap()).sum();
+    let by_channel: u64 = full["channels"].as_array().unwrap().iter().map(|c| c["bytes"].as_u64().unwrap()).sum();
+    assert_eq!(by_family, by_channel);
+    let span_min = (full["end_time"].as_u64().unwrap() - full["start_time"].as_u64().unwrap()) as f64 * 1e-9 / 60.0;
+    for name in ["frames", "trainer snapshots", "viewer mirrors (foxglove.*)", "watermarks"] {
+        let f = fam.iter().find(|f| f["family"] == name).unwrap_or_else(|| panic!("no {name} in {fam:?}"));
+        let per_min = f["bytes_per_minute"].as_f64().unwrap();
+        assert!((per_min * span_min - f["bytes"].as_f64().unwrap()).abs() < 1.0, "{f}");
+    }
 
     // Truncated in the middle: every message of the chunks before the cut survives.
     let cut = tmp.path().join("cut.mcap");
@@ -216,7 +227,8 @@ fn a_stage_that_dies_leaves_a_readable_recording() {
     // The file alone says how the run ended, and inspect exits non-zero.
     let status = &r["run_status"];
     assert_eq!((status["closed"].as_bool(), status["complete"].as_bool()), (Some(true), Some(false)), "{status}");
-    assert!(status["reason"].as_str().unwrap().contains("stopped"), "{status}");
+    let reason = status["reason"].as_str().unwrap();
+    assert!(reason.contains("ingest failed") && reason.contains("3.pgm"), "the cause, in the file: {status}");
     assert!(status["finished"].as_array().unwrap().is_empty() || !status["unfinished"].as_array().unwrap().is_empty());
     let o = newton().args(["inspect"]).arg(out.join("run.mcap")).output().unwrap();
     assert_eq!(o.status.code(), Some(1), "{}", stdout(&o));

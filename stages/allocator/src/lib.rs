@@ -39,6 +39,15 @@ pub struct AllocatorConfig {
     /// Every this-many-th keyframe is a test view (never trained on).
     #[serde(default = "default_test_every")]
     pub test_every: u64,
+    /// Feature propagation: a new model starts from its covisible
+    /// predecessor's coarse levels and MLPs (off: from its own random
+    /// initialisation; the paper's Table 4 ablation).
+    #[serde(default = "default_propagation")]
+    pub propagation: bool,
+}
+
+fn default_propagation() -> bool {
+    true
 }
 
 fn default_d_th() -> f64 {
@@ -134,7 +143,8 @@ impl Allocator {
         let (created, primary, extra) = if far && self.models() < self.cfg.max_models {
             let id = self.models() as u64;
             self.state.anchors.push(keyframe);
-            (Some((id, newest)), Some(id), seen.iter().copied().collect())
+            let source = newest.filter(|_| self.cfg.propagation);
+            (Some((id, source)), Some(id), seen.iter().copied().collect())
         } else if far && newest.is_none() {
             // At the cap and nothing covisible: the nearest anchor takes it.
             (None, self.nearest(position), vec![])
@@ -238,7 +248,13 @@ mod tests {
     use super::*;
 
     fn alloc(d_th: f64, max_models: usize) -> Allocator {
-        Allocator::new(AllocatorConfig { kind: AllocatorKind::ViewCentric, d_th, max_models, test_every: 10 })
+        Allocator::new(AllocatorConfig {
+            kind: AllocatorKind::ViewCentric,
+            d_th,
+            max_models,
+            test_every: 10,
+            propagation: true,
+        })
     }
 
     #[test]
@@ -263,11 +279,22 @@ mod tests {
         let d9 = a.on_keyframe(9, x(5.0), &[]);
         assert_eq!((d9.role, d9.created), (Role::Test, None), "the tenth keyframe is a test view and creates nothing");
         assert_eq!(a.models(), 2);
+        // Without propagation the same model starts from scratch.
+        let mut b = Allocator::new(AllocatorConfig { propagation: false, ..a.cfg.clone() });
+        b.on_keyframe(0, x(0.0), &[]);
+        b.on_keyframe(1, x(0.2), &[0]);
+        assert_eq!(b.on_keyframe(2, x(0.4), &[1, 0]).created, Some((1, None)));
     }
 
     #[test]
     fn snapshot_and_restore_continue_identically() {
-        let cfg = AllocatorConfig { kind: AllocatorKind::ViewCentric, d_th: 0.3, max_models: 12, test_every: 10 };
+        let cfg = AllocatorConfig {
+            kind: AllocatorKind::ViewCentric,
+            d_th: 0.3,
+            max_models: 12,
+            test_every: 10,
+            propagation: true,
+        };
         let kf = |id: u64, x: f64, cov: &[u64]| {
             let msg = pb::Keyframe {
                 header: Some(pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, seq: id, ..Default::default() }),
@@ -310,7 +337,13 @@ mod tests {
 
     #[test]
     fn world_centric_keeps_one_model_for_every_keyframe() {
-        let cfg = AllocatorConfig { kind: AllocatorKind::WorldCentric, d_th: 0.1, max_models: 12, test_every: 10 };
+        let cfg = AllocatorConfig {
+            kind: AllocatorKind::WorldCentric,
+            d_th: 0.1,
+            max_models: 12,
+            test_every: 10,
+            propagation: true,
+        };
         let mut a = Allocator::new(cfg);
         let decisions: Vec<Decision> = (0..25).map(|k| a.on_keyframe(k, DVec3::new(k as f64, 0.0, 0.0), &[])).collect();
         assert_eq!(decisions[0].created, Some((0, None)));

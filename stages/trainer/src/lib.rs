@@ -137,6 +137,25 @@ pub struct TrainerConfig {
     /// Seed of the fields' initialisation and the ray streams.
     #[serde(default)]
     pub seed: u64,
+    /// λ_depth of the depth loss (paper: 0.5; 0 = RGB only, its Table 3).
+    #[serde(default = "default_depth_weight")]
+    pub depth_weight: f64,
+    /// λ_dist of the distortion loss (paper: 0.002).
+    #[serde(default = "default_distortion_weight")]
+    pub distortion_weight: f64,
+    /// λ_prop of the proposal network's loss (paper: 1.0).
+    #[serde(default = "default_proposal_weight")]
+    pub proposal_weight: f64,
+}
+
+fn default_depth_weight() -> f64 {
+    newton_field::LossConfig::default().depth_weight
+}
+fn default_distortion_weight() -> f64 {
+    newton_field::LossConfig::default().distortion_weight
+}
+fn default_proposal_weight() -> f64 {
+    newton_field::LossConfig::default().proposal_weight
 }
 
 fn default_workers() -> u16 {
@@ -194,6 +213,15 @@ impl TrainerConfig {
         if self.snapshot_every_keyframes == 0 {
             return bad("snapshot_every_keyframes", "must be at least 1");
         }
+        for (key, w) in [
+            ("depth_weight", self.depth_weight),
+            ("distortion_weight", self.distortion_weight),
+            ("proposal_weight", self.proposal_weight),
+        ] {
+            if !(w.is_finite() && (0.0..=1e3).contains(&w)) {
+                return bad(key, "must be a loss weight in 0..=1000 (0 turns the loss off)");
+            }
+        }
         Ok(())
     }
 
@@ -206,6 +234,9 @@ impl TrainerConfig {
         c.pass.sampler.near = self.near;
         c.pass.sampler.far = self.far;
         c.seed = self.seed;
+        c.pass.loss.depth_weight = self.depth_weight;
+        c.pass.loss.distortion_weight = self.distortion_weight;
+        c.pass.loss.proposal_weight = self.proposal_weight;
         c
     }
 }
