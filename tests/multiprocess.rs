@@ -268,12 +268,101 @@ fn wait_within(name: &str, mut child: std::process::Child, deadline: std::time::
     child.wait_with_output().unwrap()
 }
 
+/// Every stage of a run as its own process; the trainer's log (RUST_LOG
+/// info for the runtime) is read by a thread that says when data flows.
+struct Processes {
+    procs: Vec<(&'static str, std::process::Child)>,
+    trainer_log: Option<std::thread::JoinHandle<String>>,
+}
+
+impl Processes {
+    fn start(bus: &[String], out: &std::path::Path) -> Processes {
+        use std::io::BufRead;
+        let mut procs = Vec::new();
+        for name in ["recorder", "metrics", "renderer", "trainer", "allocator", "tracker", "ingest"] {
+            let mut c = newton();
+            c.args(["stage", name]).args(bus).stdout(Stdio::piped()).stderr(Stdio::piped());
+            if name == "recorder" {
+                c.arg("--out").arg(out);
+            }
+            if name == "trainer" {
+                c.env("RUST_LOG", "warn,newton_dataflow=info");
+            }
+            procs.push((name, c.spawn().unwrap()));
+        }
+        let trainer = &mut procs.iter_mut().find(|(n, _)| *n == "trainer").unwrap().1;
+        let lines = std::io::BufReader::new(trainer.stderr.take().unwrap()).lines();
+        let (tx, rx) = std::sync::mpsc::channel();
+        let trainer_log = std::thread::spawn(move || {
+            let mut all = String::new();
+            for line in lines.map_while(Result::ok) {
+                if line.contains("trainer: running") {
+                    let _ = tx.send(());
+                }
+                all += &line;
+                all.push('\n');
+            }
+            all
+        });
+        rx.recv_timeout(std::time::Duration::from_secs(120)).expect("the trainer never started running");
+        Processes { procs, trainer_log: Some(trainer_log) }
+    }
+
+    /// Waits for every process up to `deadline` (failing the test on a
+    /// hang): each one's exit status and stderr.
+    fn wait(mut self, deadline: std::time::Instant) -> Vec<(&'static str, bool, String)> {
+        let mut ends = Vec::new();
+        for (name, child) in std::mem::take(&mut self.procs) {
+            let out = wait_within(name, child, deadline);
+            let mut err = String::from_utf8_lossy(&out.stderr).into_owned();
+            if name == "trainer" {
+                err += &self.trainer_log.take().unwrap().join().unwrap();
+            }
+            ends.push((name, out.status.success(), err));
+        }
+        ends
+    }
+}
+
+/// zenohd killed and started again on its port a second later, mid-run:
+/// the participants reconnect, but what was in flight is lost (recovering it
+/// is not built yet), so the lockstep run stalls; every process must then
+/// end by the stall deadline with an error that says so, never hang. (A run
+/// that loses nothing and finishes passes too.)
+#[test]
+fn a_restarted_router_never_leaves_the_run_hanging() {
+    let port = free_port();
+    let (router, endpoint) = start_router_on(port);
+    let dir = tempfile::tempdir().unwrap();
+    let bus = [
+        "--set".to_string(),
+        "bus.mode=client".to_string(),
+        "--set".to_string(),
+        format!("bus.connect=[\"{endpoint}\"]"),
+        "--set".to_string(),
+        "bus.stall_timeout_s=10".to_string(),
+    ];
+    let procs = Processes::start(&bus, dir.path());
+    std::thread::sleep(std::time::Duration::from_secs(3));
+    drop(router);
+    std::thread::sleep(std::time::Duration::from_secs(1));
+    let (_router, _) = start_router_on(port);
+    let restarted = std::time::Instant::now();
+    let ends = procs.wait(restarted + std::time::Duration::from_secs(90));
+    let all_ok = ends.iter().all(|(_, ok, _)| *ok);
+    for (name, ok, err) in &ends {
+        let named = err.contains("made no progress") || err.contains("before finishing");
+        assert!(all_ok || (!ok && named), "{name} (exit ok: {ok}): {err}");
+    }
+    let o = newton().args(["inspect"]).arg(dir.path().join("run.mcap")).output().unwrap();
+    assert_eq!(o.status.code(), Some(if all_ok { 0 } else { 1 }), "{}", stdout(&o));
+}
+
 /// One process of a multi-process run killed with SIGKILL in the middle of
 /// the run: every other process stops within seconds with a non-zero exit
 /// and an error naming it, and the recording is readable (`newton inspect`
 /// exits 1: the run is incomplete, or the file was never closed).
-fn kill_one_process(victim: &str) -> tempfile::TempDir {
-    use std::io::BufRead;
+fn kill_one_process(victim: &str, mode: &str) -> tempfile::TempDir {
     let (_router, endpoint) = start_router();
     let dir = tempfile::tempdir().unwrap();
     let bus = [
@@ -283,51 +372,20 @@ fn kill_one_process(victim: &str) -> tempfile::TempDir {
         format!("bus.connect=[\"{endpoint}\"]"),
         "--set".to_string(),
         "bus.presence_timeout_s=2".to_string(),
+        "--set".to_string(),
+        format!("run.mode={mode}"),
     ];
-    let mut procs = Vec::new();
-    for name in ["recorder", "metrics", "renderer", "trainer", "allocator", "tracker", "ingest"] {
-        let mut c = newton();
-        c.args(["stage", name]).args(&bus).stdout(Stdio::piped()).stderr(Stdio::piped());
-        if name == "recorder" {
-            c.arg("--out").arg(dir.path());
-        }
-        if name == "trainer" {
-            c.env("RUST_LOG", "warn,newton_dataflow=info");
-        }
-        procs.push((name, c.spawn().unwrap()));
-    }
     // Kill it a few seconds after data starts flowing (the whole run takes about a minute).
-    let trainer = &mut procs.iter_mut().find(|(n, _)| *n == "trainer").unwrap().1;
-    let lines = std::io::BufReader::new(trainer.stderr.take().unwrap()).lines();
-    let (tx, rx) = std::sync::mpsc::channel();
-    let trainer_log = std::thread::spawn(move || {
-        let mut all = String::new();
-        for line in lines.map_while(Result::ok) {
-            if line.contains("trainer: running") {
-                let _ = tx.send(());
-            }
-            all += &line;
-            all.push('\n');
-        }
-        all
-    });
-    rx.recv_timeout(std::time::Duration::from_secs(120)).expect("the trainer never started running");
+    let mut procs = Processes::start(&bus, dir.path());
     std::thread::sleep(std::time::Duration::from_secs(4));
-    let i = procs.iter().position(|(n, _)| *n == victim).unwrap();
-    let (_, mut killed_child) = procs.remove(i);
+    let i = procs.procs.iter().position(|(n, _)| *n == victim).unwrap();
+    let (_, mut killed_child) = procs.procs.remove(i);
     killed_child.kill().unwrap();
     killed_child.wait().unwrap();
     let killed = std::time::Instant::now();
 
-    let deadline = killed + std::time::Duration::from_secs(60);
-    let mut trainer_log = Some(trainer_log);
-    for (name, child) in procs {
-        let out = wait_within(name, child, deadline);
-        let mut err = String::from_utf8_lossy(&out.stderr).into_owned();
-        if name == "trainer" {
-            err += &trainer_log.take().unwrap().join().unwrap();
-        }
-        assert!(!out.status.success(), "{name} exited 0 after {victim} died: {err}");
+    for (name, ok, err) in procs.wait(killed + std::time::Duration::from_secs(60)) {
+        assert!(!ok, "{name} exited 0 after {victim} died: {err}");
         assert!(err.contains(&format!("{victim} left run")) && err.contains("before finishing"), "{name}: {err}");
     }
     assert!(killed.elapsed().as_secs_f64() < 30.0, "stopping took {:?}", killed.elapsed());
@@ -342,7 +400,7 @@ fn kill_one_process(victim: &str) -> tempfile::TempDir {
 
 #[test]
 fn a_killed_trainer_stops_every_other_process_with_an_error_naming_it() {
-    let dir = kill_one_process("trainer");
+    let dir = kill_one_process("trainer", "lockstep");
     let o = newton().args(["inspect"]).arg(dir.path().join("run.mcap")).output().unwrap();
     assert!(stdout(&o).contains("INCOMPLETE: trainer left run"), "{}", stdout(&o));
     // The killed run replays from the renderer: up to the trainer's last step, then the end.
@@ -359,9 +417,16 @@ fn a_killed_trainer_stops_every_other_process_with_an_error_naming_it() {
 
 #[test]
 fn a_killed_recorder_stops_every_stage_with_an_error_naming_it() {
-    let dir = kill_one_process("recorder");
+    let dir = kill_one_process("recorder", "lockstep");
     let o = newton().args(["inspect"]).arg(dir.path().join("run.mcap")).output().unwrap();
     assert!(stdout(&o).contains("did not close this file"), "{}", stdout(&o));
     // The chunk the recorder was writing: what reached the file is read.
     assert!(stdout(&o).contains("never closed"), "{}", stdout(&o));
+}
+
+#[test]
+fn a_killed_trainer_in_live_mode_stops_every_other_process_too() {
+    let dir = kill_one_process("trainer", "live");
+    let o = newton().args(["inspect"]).arg(dir.path().join("run.mcap")).output().unwrap();
+    assert!(stdout(&o).contains("trainer left run"), "{}", stdout(&o));
 }

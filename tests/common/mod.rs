@@ -129,7 +129,11 @@ pub fn free_port() -> u16 {
 
 /// A zenohd router on a free loopback port, killed on drop; returns it and its endpoint.
 pub fn start_router() -> (Killed, String) {
-    let port = free_port();
+    start_router_on(free_port())
+}
+
+/// A zenohd router on `port` (again, after the first was killed).
+pub fn start_router_on(port: u16) -> (Killed, String) {
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let router = Command::new("zenohd")
         .args(["--listen", &endpoint, "--no-multicast-scouting"])

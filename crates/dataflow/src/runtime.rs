@@ -345,6 +345,8 @@ fn run_source(
         publishers.publish(out.take())?;
         stamps.push(stamp);
         ctx.progress.fetch_add(1, Ordering::Relaxed);
+        // A live source never waits for the others: look at them as it goes.
+        watch.check(roster)?;
     }
     log::info!("{name}: input exhausted after {} steps", stamps.len());
     drop(pacing);
@@ -418,22 +420,21 @@ pub fn run_recorder(bus: &Bus, setup: RecorderSetup, ctx: &RunContext) -> Result
                     break;
                 }
             }
-            Err(RecvTimeoutError::Timeout) => {
-                if let Err(fault) = watch.check(&roster) {
-                    // Let in-flight messages land, then close what we have.
-                    std::thread::sleep(Duration::from_millis(500));
-                    for msg in rx.try_iter() {
-                        recorder.push(msg, wall_ns())?;
-                    }
-                    if !recorder.done() {
-                        log::error!("recorder: {fault}; closing the recording");
-                        reason = fault.to_string();
-                        complete = false;
-                        break;
-                    }
-                }
-            }
+            Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => break,
+        }
+        if let Err(fault) = watch.check(&roster) {
+            // Let in-flight messages land, then close what we have.
+            std::thread::sleep(Duration::from_millis(500));
+            for msg in rx.try_iter() {
+                recorder.push(msg, wall_ns())?;
+            }
+            if !recorder.done() {
+                log::error!("recorder: {fault}; closing the recording");
+                reason = fault.to_string();
+                complete = false;
+                break;
+            }
         }
     }
     let summary = recorder.finish(&summary_path, complete, &reason, wall_ns())?;
