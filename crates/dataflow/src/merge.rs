@@ -48,6 +48,36 @@ pub struct Merger {
     /// Finished watermarks: consumed last, outside the stamp order.
     finals: Vec<Envelope>,
     gaps: Vec<Gap>,
+    /// (seq, CRC-32 of the payload) of each topic's latest messages, to
+    /// tell a repeat from a different message with a taken seq.
+    recent: BTreeMap<Topic, VecDeque<(u64, u32)>>,
+}
+
+/// How many of a topic's latest messages a repeat is checked against.
+const RECENT_PER_TOPIC: usize = 256;
+
+/// A message's header must name the topic's producer and carry the seq and
+/// stamp of its attachment.
+fn check_header(msg: &Envelope) -> Result<()> {
+    if !msg.topic.has_header {
+        return Ok(());
+    }
+    let name = msg.topic.name();
+    let h = newton_msgs::codec::decode_header(&name, &msg.payload)?;
+    let producer = msg.topic.producer();
+    let why = if h.stage != producer {
+        format!("its header names stage `{}`", h.stage)
+    } else if h.seq != msg.seq {
+        format!("its header has seq {}, its attachment {}", h.seq, msg.seq)
+    } else if h.stamp_ns != msg.stamp_ns {
+        format!("its header is stamped {} ns, its attachment {} ns", h.stamp_ns, msg.stamp_ns)
+    } else {
+        return Ok(());
+    };
+    Err(DataflowError::Stage {
+        stage: producer,
+        reason: format!("message seq {} on {name} is refused: {why} (a forged or broken publisher)", msg.seq),
+    })
 }
 
 impl Merger {
@@ -71,6 +101,7 @@ impl Merger {
             last_step: None,
             finals: Vec::new(),
             gaps: Vec::new(),
+            recent: BTreeMap::new(),
         }
     }
 
@@ -105,15 +136,44 @@ impl Merger {
         std::mem::take(&mut self.gaps)
     }
 
-    /// Adds an arrived message. Duplicates are dropped; gaps are recorded.
+    /// Adds an arrived message. Repeats of a message are dropped; gaps are
+    /// recorded. A message whose header disagrees with its topic or its
+    /// (seq, stamp) attachment, or a second, different message with a seq
+    /// already taken, is an error naming the topic: a forged or broken
+    /// publisher, never a silent win.
     pub fn push(&mut self, msg: Envelope) -> Result<()> {
         if !self.buffers.contains_key(&msg.topic) {
             return Ok(()); // not ours (a wildcard subscription)
         }
+        check_header(&msg)?;
         let expected = self.last_seq.get(&msg.topic).map_or(0, |s| s + 1);
+        let digest = crc32fast::hash(&msg.payload);
+        let recent = self.recent.entry(msg.topic).or_default();
         if msg.seq < expected {
-            return Ok(());
+            // One publisher's messages on a key arrive in order: an earlier
+            // seq is a repeat, or another publisher on the same topic.
+            let conflict = match recent.iter().find(|(seq, _)| *seq == msg.seq) {
+                Some(&(_, d)) => (d != digest).then_some("two different messages with"),
+                None => {
+                    recent.front().is_some_and(|&(oldest, _)| msg.seq > oldest).then_some("a message after a later")
+                }
+            };
+            return match conflict {
+                Some(what) => Err(DataflowError::Stage {
+                    stage: msg.topic.producer(),
+                    reason: format!(
+                        "{what} seq {} on {}: a second publisher on its topic (forged, or a stage started twice)",
+                        msg.seq,
+                        msg.topic.name()
+                    ),
+                }),
+                None => Ok(()),
+            };
         }
+        if recent.len() == RECENT_PER_TOPIC {
+            recent.pop_front();
+        }
+        recent.push_back((msg.seq, digest));
         if msg.seq > expected {
             self.gaps.push(Gap { topic: msg.topic.name(), expected, got: msg.seq });
         }
@@ -302,8 +362,61 @@ mod tests {
         Envelope { topic, seq, stamp_ns: through, payload: newton_msgs::encode(&w).into() }
     }
 
+    fn header(topic: Topic, seq: u64, stamp: u64) -> pb::Header {
+        pb::Header {
+            schema_version: newton_msgs::SCHEMA_VERSION,
+            stage: topic.producer(),
+            seq,
+            stamp_ns: stamp,
+            consumed: vec![],
+        }
+    }
+
+    /// A message with a header (a keyframe's shape serves every topic here:
+    /// the merger reads only headers and watermarks).
     fn data(topic: Topic, seq: u64, stamp: u64) -> Envelope {
-        Envelope { topic, seq, stamp_ns: stamp, payload: vec![seq as u8].into() }
+        let m = pb::Keyframe { header: Some(header(topic, seq, stamp)), keyframe_id: seq, ..Default::default() };
+        Envelope { topic, seq, stamp_ns: stamp, payload: newton_msgs::encode(&m).into() }
+    }
+
+    #[test]
+    fn forged_and_conflicting_messages_are_errors_naming_the_topic() {
+        let mut m = Merger::new(&[TRACKER_KEYFRAME]);
+        m.push(data(TRACKER_KEYFRAME, 0, 10)).unwrap();
+        // The same message again is a repeat, dropped.
+        m.push(data(TRACKER_KEYFRAME, 0, 10)).unwrap();
+        // Another message with a taken seq is not.
+        let mut other = data(TRACKER_KEYFRAME, 0, 10);
+        let k = pb::Keyframe { header: Some(header(TRACKER_KEYFRAME, 0, 10)), keyframe_id: 99, ..Default::default() };
+        other.payload = newton_msgs::encode(&k).into();
+        let e = m.push(other).unwrap_err().to_string();
+        assert!(e.contains("two different messages with seq 0 on tracker/keyframe"), "{e}");
+        // A forger that jumps ahead: the real message of the skipped seq is refused too.
+        let mut n = Merger::new(&[TRACKER_KEYFRAME]);
+        n.push(data(TRACKER_KEYFRAME, 0, 10)).unwrap();
+        n.push(data(TRACKER_KEYFRAME, 5, 15)).unwrap();
+        let e = n.push(data(TRACKER_KEYFRAME, 1, 11)).unwrap_err().to_string();
+        assert!(e.contains("a message after a later seq 1 on tracker/keyframe"), "{e}");
+        // A header that disagrees with its topic or its attachment.
+        let mut forged = data(TRACKER_KEYFRAME, 1, 20);
+        forged.seq = 2;
+        let e = m.push(forged).unwrap_err().to_string();
+        assert!(e.contains("tracker/keyframe") && e.contains("header has seq 1, its attachment 2"), "{e}");
+        let mut forged = data(TRACKER_KEYFRAME, 1, 20);
+        forged.stamp_ns = 30;
+        assert!(m.push(forged).unwrap_err().to_string().contains("stamped 20 ns, its attachment 30 ns"));
+        let mut k = pb::Keyframe { header: Some(header(TRACKER_KEYFRAME, 1, 20)), ..Default::default() };
+        k.header.as_mut().unwrap().stage = "allocator".into();
+        let forged =
+            Envelope { topic: TRACKER_KEYFRAME, seq: 1, stamp_ns: 20, payload: newton_msgs::encode(&k).into() };
+        assert!(m.push(forged).unwrap_err().to_string().contains("names stage `allocator`"));
+        // A watermark of one stage on another's topic.
+        let mut wm_forged = wm("ingest", 0, 10, true, vec![]);
+        wm_forged.topic = TRACKER_WATERMARK;
+        assert!(m.push(wm_forged).unwrap_err().to_string().contains("names stage `ingest`"));
+        // Garbage bytes.
+        let junk = Envelope { topic: TRACKER_KEYFRAME, seq: 1, stamp_ns: 20, payload: vec![0xff; 7].into() };
+        assert!(m.push(junk).unwrap_err().to_string().contains("tracker/keyframe"));
     }
 
     #[test]
