@@ -77,7 +77,11 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
         summary.mode,
         summary.seed,
         summary.stages.join(" → "),
-        if summary.complete { "complete" } else { "<b>incomplete</b>" }
+        if summary.complete {
+            "complete".to_string()
+        } else {
+            format!("<b>incomplete</b>: {}", html_escape(&summary.reason))
+        }
     );
 
     // Trajectory top view.
@@ -245,7 +249,11 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
     }
 
     // Topics.
-    html.push_str("<h2>Recording</h2><table><tr><th>topic</th><th>messages</th><th>bytes</th></tr>");
+    html.push_str("<h2>Recording</h2>");
+    if let Some(kb) = peak_resident_kb() {
+        let _ = write!(html, "<p>Peak resident memory of the process that wrote this report (a run in one process: every stage; <code>newton stage recorder</code>: the recorder alone; reading the recording back for this report included): {:.0} MB.</p>", kb as f64 / 1024.0);
+    }
+    html.push_str("<table><tr><th>topic</th><th>messages</th><th>bytes</th></tr>");
     for (t, s) in &summary.topics {
         let _ = write!(html, "<tr><td><code>{t}</code></td><td>{}</td><td>{}</td></tr>", s.messages, s.bytes);
     }
@@ -256,6 +264,17 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
     let path = dir.join(REPORT_FILE);
     std::fs::write(&path, html).with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
+}
+
+/// This process's peak resident set (`VmHWM`, Linux); `None` elsewhere.
+fn peak_resident_kb() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+fn html_escape(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
 }
 
 fn secs(ns: u64) -> f64 {

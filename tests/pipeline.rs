@@ -57,6 +57,9 @@ fn default_run_is_readable_by_the_official_python_reader() {
         assert!(html.contains(png) && image::open(tmp.path().join(png)).is_ok(), "{png}");
     }
     assert!(html.contains("ATE RMSE") && html.contains("absent"), "metrics without a renderer are absent, not numbers");
+    if cfg!(target_os = "linux") {
+        assert!(html.contains("Peak resident memory") && html.contains(" MB."), "the report states peak memory");
+    }
 }
 
 #[test]
