@@ -362,7 +362,7 @@ fn a_restarted_router_never_leaves_the_run_hanging() {
 /// the run: every other process stops within seconds with a non-zero exit
 /// and an error naming it, and the recording is readable (`newton inspect`
 /// exits 1: the run is incomplete, or the file was never closed).
-fn kill_one_process(victim: &str, mode: &str) -> tempfile::TempDir {
+fn kill_one_process(victim: &str, mode: &str) -> (tempfile::TempDir, String) {
     let (_router, endpoint) = start_router();
     let dir = tempfile::tempdir().unwrap();
     let bus = [
@@ -395,14 +395,13 @@ fn kill_one_process(victim: &str, mode: &str) -> tempfile::TempDir {
     assert!(frames > 0, "the recording holds the frames before the fault");
     let o = newton().args(["inspect"]).arg(dir.path().join("run.mcap")).output().unwrap();
     assert_eq!(o.status.code(), Some(1), "{}", stdout(&o));
-    dir
+    (dir, stdout(&o))
 }
 
 #[test]
 fn a_killed_trainer_stops_every_other_process_with_an_error_naming_it() {
-    let dir = kill_one_process("trainer", "lockstep");
-    let o = newton().args(["inspect"]).arg(dir.path().join("run.mcap")).output().unwrap();
-    assert!(stdout(&o).contains("INCOMPLETE: trainer left run"), "{}", stdout(&o));
+    let (dir, inspected) = kill_one_process("trainer", "lockstep");
+    assert!(inspected.contains("INCOMPLETE: trainer left run"), "{inspected}");
     // The killed run replays from the renderer: up to the trainer's last step, then the end.
     let o = newton()
         .args(["replay"])
@@ -417,16 +416,14 @@ fn a_killed_trainer_stops_every_other_process_with_an_error_naming_it() {
 
 #[test]
 fn a_killed_recorder_stops_every_stage_with_an_error_naming_it() {
-    let dir = kill_one_process("recorder", "lockstep");
-    let o = newton().args(["inspect"]).arg(dir.path().join("run.mcap")).output().unwrap();
-    assert!(stdout(&o).contains("did not close this file"), "{}", stdout(&o));
+    let (_dir, inspected) = kill_one_process("recorder", "lockstep");
+    assert!(inspected.contains("did not close this file"), "{inspected}");
     // The chunk the recorder was writing: what reached the file is read.
-    assert!(stdout(&o).contains("never closed"), "{}", stdout(&o));
+    assert!(inspected.contains("never closed"), "{inspected}");
 }
 
 #[test]
 fn a_killed_trainer_in_live_mode_stops_every_other_process_too() {
-    let dir = kill_one_process("trainer", "live");
-    let o = newton().args(["inspect"]).arg(dir.path().join("run.mcap")).output().unwrap();
-    assert!(stdout(&o).contains("trainer left run"), "{}", stdout(&o));
+    let (_dir, inspected) = kill_one_process("trainer", "live");
+    assert!(inspected.contains("trainer left run"), "{inspected}");
 }

@@ -152,18 +152,13 @@ impl Bus {
         Ok(Heartbeat { inner })
     }
 
-    /// Calls `beat(participant)` for every heartbeat of the run.
-    pub fn on_heartbeats(&self, beat: impl Fn(&str) + Send + Sync + 'static) -> Result<Subscription> {
+    /// Calls `beat()` for every participant's heartbeat of the run.
+    pub fn on_heartbeats(&self, beat: impl Fn() + Send + Sync + 'static) -> Result<Subscription> {
         let wildcard = topics::heartbeat_wildcard(&self.run);
-        let prefix = format!("{}/", wildcard.trim_end_matches("/*"));
         let inner = self
             .session
             .declare_subscriber(wildcard.clone())
-            .callback(move |sample| {
-                if let Some(name) = sample.key_expr().as_str().strip_prefix(&prefix) {
-                    beat(name);
-                }
-            })
+            .callback(move |_| beat())
             .wait()
             .map_err(|e| bus_err(&format!("subscribing to {wildcard}"), e))?;
         Ok(Subscription { _inner: inner })

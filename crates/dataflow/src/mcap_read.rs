@@ -421,9 +421,9 @@ fn recover_truncated_chunk(d: &[u8], pos: usize, c: &mut Contents, on_message: &
         c.damage.push(Damage { offset: pos as u64, reason, topics: vec![] });
         return;
     };
-    // A chunk its writer never closed (the recorder was killed) still has
-    // the all-ones placeholders of its sizes: its size is unknown, and its
-    // records decompress as far as the written bytes go.
+    // The mcap writer streams a chunk to the file and writes its sizes when
+    // it closes it; a writer that was killed leaves them all ones. Such a
+    // chunk's records decompress as far as the written bytes go.
     let unclosed = size == u64::MAX;
     let size = if unclosed { 0 } else { size };
     let partial =

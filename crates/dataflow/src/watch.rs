@@ -68,7 +68,7 @@ impl Watch {
             })?);
         }
         let h = heard.clone();
-        subs.push(bus.on_heartbeats(move |_| {
+        subs.push(bus.on_heartbeats(move || {
             if let Ok(mut h) = h.lock() {
                 h.last_progress = Instant::now();
             }
