@@ -104,3 +104,65 @@ fn world_centric_replay_keeps_the_tracker_output_and_trains_one_model() {
     let sb = RunSummary::read(&b.path().join("summary.json")).unwrap();
     assert!(sb.metrics.unwrap().views_evaluated > 0);
 }
+
+/// Incremental snapshots (issue 19): a run whose snapshots are deltas and
+/// the same run with every snapshot full publish the same models at the
+/// same iterations; rebuilt in order, as the renderer does, every delta
+/// gives the full snapshot's parameters bit for bit, the renders are the
+/// same bytes, and `replay --from renderer` rebuilds them from the deltas.
+#[test]
+fn incremental_snapshots_rebuild_the_trainers_parameters_bit_for_bit() {
+    use newton_field::{snapshot::delta_base, Field};
+    // The cpu profile (with its proposal network), briefly, snapshotting often.
+    let sets = [
+        "stages.ingest.max_frames=60",
+        "stages.trainer.profile=cpu",
+        "stages.trainer.rays_per_batch=64",
+        "stages.trainer.samples=8",
+        "stages.trainer.proposal_samples=16",
+        "stages.trainer.snapshot_every_keyframes=3",
+    ];
+    let delta = tempfile::tempdir().unwrap();
+    run_default(delta.path(), &sets);
+    let full = tempfile::tempdir().unwrap();
+    run_default(full.path(), &[&sets[..], &["stages.trainer.snapshot_max_deltas=0"]].concat());
+    let rd = LoadedRecording::load(&delta.path().join("run.mcap")).unwrap();
+    let rf = LoadedRecording::load(&full.path().join("run.mcap")).unwrap();
+    let sd: Vec<pb::TrainerSnapshot> = decoded(&rd, topics::TRAINER_SNAPSHOT);
+    let sf: Vec<pb::TrainerSnapshot> = decoded(&rf, topics::TRAINER_SNAPSHOT);
+    let at = |s: &[pb::TrainerSnapshot]| s.iter().map(|s| (s.model_id, s.iteration)).collect::<Vec<_>>();
+    assert_eq!(at(&sd), at(&sf));
+    let mut held: std::collections::BTreeMap<u64, (u64, Field<f32>)> = Default::default();
+    let mut deltas = 0;
+    for (d, f) in sd.iter().zip(&sf) {
+        assert_eq!(delta_base(&f.parameters).unwrap(), None);
+        let base = delta_base(&d.parameters).unwrap();
+        if let Some(it) = base {
+            deltas += 1;
+            assert_eq!(held[&d.model_id].0, it, "a delta builds on its model's previous snapshot");
+        }
+        let rebuilt = Field::from_snapshot(&d.parameters, base.map(|_| &held[&d.model_id].1)).unwrap();
+        assert!(rebuilt == Field::from_bytes(&f.parameters).unwrap(), "model {} iteration {}", d.model_id, d.iteration);
+        held.insert(d.model_id, (d.iteration, rebuilt));
+    }
+    let bytes = |s: &[pb::TrainerSnapshot]| s.iter().map(|s| s.parameters.len()).sum::<usize>();
+    assert!(deltas >= sd.len() / 3, "{deltas} deltas of {} snapshots", sd.len());
+    assert!(bytes(&sd) < bytes(&sf), "{} vs {} bytes", bytes(&sd), bytes(&sf));
+    let views = |r: &LoadedRecording| -> Vec<Vec<u8>> {
+        r.topics[&topics::RENDERER_VIEW].iter().map(|m| m.payload.to_vec()).collect()
+    };
+    assert!(!views(&rd).is_empty());
+    assert_eq!(views(&rd), views(&rf), "the same renders from deltas as from full snapshots");
+
+    let again = tempfile::tempdir().unwrap();
+    run_ok(&[
+        "replay",
+        delta.path().join("run.mcap").to_str().unwrap(),
+        "--from",
+        "renderer",
+        "--out",
+        again.path().to_str().unwrap(),
+    ]);
+    let ra = LoadedRecording::load(&again.path().join("run.mcap")).unwrap();
+    assert_eq!(views(&ra), views(&rd));
+}

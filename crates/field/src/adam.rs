@@ -79,6 +79,43 @@ pub struct Adam<T> {
     proposal_mlp_v: Vec<T>,
     /// `sqrt(1 - β2^k) / (1 - β1^k)` for k = 1, 2, ... (computed once).
     correction: Vec<f64>,
+    /// Table rows this optimiser updated since [`Adam::forget_changed_rows`].
+    changed: ChangedRows,
+    /// `step` at that call, and the steps [`Adam::step`] took since: when
+    /// another backend advances `step` itself, the two stop adding up and
+    /// the rows are no longer known.
+    changed_since: u64,
+    changed_steps: u64,
+}
+
+/// Which hash-table rows (field and proposal, global row indices) the
+/// optimiser has updated over a span of steps: what an incremental
+/// snapshot must carry ([`crate::snapshot::SnapshotBase::Since`]).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ChangedRows {
+    pub(crate) table: Vec<bool>,
+    pub(crate) proposal: Vec<bool>,
+}
+
+impl ChangedRows {
+    /// Rows marked, field and proposal tables together.
+    pub fn count(&self) -> usize {
+        self.table.iter().chain(&self.proposal).filter(|&&c| c).count()
+    }
+
+    fn mark(&mut self, grid: &GridLayout, touched: &[Touched], proposal: Option<(&GridLayout, &[Touched])>) {
+        fn or_into(changed: &mut [bool], grid: &GridLayout, touched: &[Touched]) {
+            for (level, t) in grid.levels.iter().zip(touched) {
+                if let Some(rows) = changed.get_mut(level.offset..level.offset + t.marks().len()) {
+                    rows.iter_mut().zip(t.marks()).for_each(|(c, &m)| *c |= m);
+                }
+            }
+        }
+        or_into(&mut self.table, grid, touched);
+        if let Some((g, t)) = proposal {
+            or_into(&mut self.proposal, g, t);
+        }
+    }
 }
 
 #[inline(always)]
@@ -200,7 +237,25 @@ impl<T: Real> Adam<T> {
             proposal_mlp_m: vec![T::ZERO; npm],
             proposal_mlp_v: vec![T::ZERO; npm],
             correction: Vec::new(),
+            changed: ChangedRows { table: vec![false; field.grid.total_rows], proposal: vec![false; npr] },
+            changed_since: 0,
+            changed_steps: 0,
         }
+    }
+
+    /// The table rows updated since the last [`Adam::forget_changed_rows`]
+    /// (or since creation), when every step since went through
+    /// [`Adam::step`]; `None` when a backend stepped the optimiser itself.
+    pub fn changed_rows(&self) -> Option<&ChangedRows> {
+        (self.changed_since + self.changed_steps == self.step).then_some(&self.changed)
+    }
+
+    /// Starts a new span for [`Adam::changed_rows`].
+    pub fn forget_changed_rows(&mut self) {
+        self.changed.table.fill(false);
+        self.changed.proposal.fill(false);
+        self.changed_since = self.step;
+        self.changed_steps = 0;
     }
 
     /// Updates count of table row `row` (global row index).
@@ -224,6 +279,12 @@ impl<T: Real> Adam<T> {
             let k = (self.correction.len() + 1) as f64;
             self.correction.push((1.0 - c.beta2.powf(k)).sqrt() / (1.0 - c.beta1.powf(k)));
         }
+        self.changed.mark(
+            &field.grid,
+            &grads.touched,
+            field.proposal.as_ref().map(|p| (&p.grid, &grads.proposal_touched[..])),
+        );
+        self.changed_steps += 1;
         let correction = &self.correction;
         let state = TableState { m: &mut self.table_m, v: &mut self.table_v, row_steps: &mut self.row_steps };
         update_table(&field.grid, &mut field.table, &grads.table, &grads.touched, state, b1, b2, eps, lr, correction);
@@ -351,6 +412,15 @@ mod tests {
             assert!(grads.table.iter().all(|&v| v == 0.0));
         }
         assert_eq!(adam.step, 4);
+        // The changed rows are exactly the touched ones, until forgotten.
+        let changed = adam.changed_rows().unwrap();
+        assert_eq!((changed.count(), changed.table[row_a], changed.table[row_b]), (2, true, true));
+        let mut later = adam.clone();
+        later.forget_changed_rows();
+        assert_eq!(later.changed_rows().unwrap().count(), 0);
+        // A backend that steps the optimiser itself leaves the rows unknown.
+        later.step += 1;
+        assert!(later.changed_rows().is_none());
         assert_eq!(adam.row_steps(row_a), 3);
         assert_eq!(adam.row_steps(row_b), 1);
         assert_eq!(adam.row_steps(0), 0);

@@ -46,7 +46,7 @@ pub mod snapshot;
 pub mod sphere;
 pub mod train;
 
-pub use adam::{Adam, AdamConfig};
+pub use adam::{Adam, AdamConfig, ChangedRows};
 pub use backend::{Backend, BackendKind, CpuBackend};
 pub use encoding::{GridConfig, GridLayout};
 pub use field::{Field, FieldConfig, FieldGrads, LossStats, PassConfig, Phase, PhaseTimes, Rays, Rendered};
@@ -57,6 +57,7 @@ pub use proposal::ProposalConfig;
 pub use real::Real;
 pub use render::RayOutput;
 pub use sampler::{SamplerConfig, Spacing};
+pub use snapshot::SnapshotBase;
 pub use train::{psnr, render_view, render_view_with, RenderedView, TrainConfig, TrainView, Trainer};
 
 /// Errors of this crate.

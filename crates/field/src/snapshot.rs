@@ -1,7 +1,7 @@
 //! Compact, versioned (de)serialisation of a trained [`Field`] (the
-//! payload of `trainer/snapshot` messages).
+//! payload of `trainer/snapshot` messages), full or incremental.
 //!
-//! Format version 3, all integers and floats little-endian:
+//! Format version 4, all integers and floats little-endian:
 //!
 //! | bytes | content |
 //! |---|---|
@@ -10,25 +10,32 @@
 //! | 40 | [`FieldConfig`]: `levels, features, log2_table, base_resolution, top_resolution, density_width, density_layers, geo_features, color_width, color_layers` (10 × `u32`) |
 //! | 32 | [`ProposalConfig`]: `present (0 or 1), levels, features, log2_table, base_resolution, top_resolution, width, layers` (8 × `u32`, all 0 when absent) |
 //! | 40 | parameter counts: hash table, density MLP, colour MLP, proposal table, proposal MLP (5 × `u64`; the last two 0 without a proposal) |
-//! | 4 · n | the n parameters as `f32`, in that order (tables level by level, row-major, `F` per row; MLPs as [`crate::mlp::Mlp::params`]), as four byte planes: byte 0 (least significant) of every value, then byte 1, 2 and 3 |
+//! | 4 | kind: 0 full, 1 delta (`u32`) |
+//! | 8 | seed of the field's initial parameters (`u64`) |
+//! | 8 | delta: the iteration of the snapshot it builds on; full: 0 (`u64`) |
+//! | 4 | CRC-32 (IEEE) of the parameters it rebuilds, as consecutive `f32`s |
+//! | ⌈R/8⌉ | which of the hash table's R rows are stored: bit `r % 8` of byte `r / 8` |
+//! | ⌈P/8⌉ | the same for the proposal table's P rows (none without a proposal) |
+//! | 4 · m | the m stored values as four byte planes (byte 0, least significant, of every value, then bytes 1, 2 and 3): the stored table rows (`F` values each, in row order), density MLP, colour MLP, stored proposal rows, proposal MLP |
 //! | 4 | CRC-32 (IEEE) of everything before it |
 //!
-//! The byte planes are for the recorder's compressor: the sign and
-//! exponent bytes of trained parameters repeat, the low mantissa bytes do
-//! not, and zstd finds the repetition only when like bytes are together
-//! (on the default job's 22 snapshots: 87.1 MB compressed as plain floats,
-//! 79.4 MB as planes). Lossless: the reader gets the trainer's bits.
+//! A table row that is not stored keeps its base value: a full snapshot's
+//! base is the field's initial parameters (regenerated from the seed, so
+//! the rows training never reached cost nothing), a delta's is the model's
+//! previous snapshot (only the rows the optimiser updated since travel).
+//! The MLPs are small and always stored. The byte planes are for the
+//! recorder's compressor: like bytes together let zstd find the repeated
+//! sign and exponent bytes. Lossless: the reader gets the trainer's bits,
+//! and the parameters' CRC proves it (a delta applied to the wrong base is
+//! an error, never a silently different field).
 //!
-//! Version 2 is version 3 with the parameters as plain consecutive `f32`s;
-//! version 1 (written before the proposal network existed) is version 2
-//! without the proposal words and the last two counts. Both are still
-//! read, version 1 as a field without a proposal network.
-//!
-//! The counts are redundant with the configuration; the reader checks they
-//! agree (a size mismatch is an error, not a reinterpretation). The anchor
-//! pose is not part of the field: the message carries it beside the bytes.
-//! Decoding never panics: every malformed input is a [`FieldError::Snapshot`].
+//! Version 3 (every parameter, as byte planes, no kind/seed/base/mask
+//! words), version 2 (the same as consecutive `f32`s) and version 1
+//! (version 2 without the proposal words and the last two counts) are
+//! still read. Decoding never panics: every malformed input is a
+//! [`FieldError::Snapshot`].
 
+use crate::adam::ChangedRows;
 use crate::encoding::{GridConfig, GridLayout};
 use crate::field::{Field, FieldConfig};
 use crate::proposal::ProposalConfig;
@@ -36,14 +43,27 @@ use crate::FieldError;
 
 /// First four bytes of a snapshot.
 pub const MAGIC: [u8; 4] = *b"NWTF";
-/// The version [`Field::to_bytes`] writes.
-pub const FORMAT_VERSION: u32 = 3;
-/// Bytes before the parameters (versions 2 and 3).
+/// The version [`Field::snapshot`] writes.
+pub const FORMAT_VERSION: u32 = 4;
+/// Bytes before the parameters in versions 2 and 3 (version 4's fixed
+/// header, before its kind, seed, base and CRC words).
 pub const HEADER_BYTES: usize = 4 + 4 + 10 * 4 + 8 * 4 + 5 * 8;
 /// Bytes before the parameters in version 1.
 pub const HEADER_BYTES_V1: usize = 4 + 4 + 10 * 4 + 3 * 8;
+/// Version 4's words after [`HEADER_BYTES`]: kind, seed, base iteration,
+/// parameter CRC.
+const DELTA_WORDS_BYTES: usize = 4 + 8 + 8 + 4;
 /// Bytes after the parameters (the CRC).
 pub const TRAILER_BYTES: usize = 4;
+
+/// What a snapshot is written against.
+#[derive(Debug, Clone, Copy)]
+pub enum SnapshotBase<'a> {
+    /// Self-contained: the rows still at their initial value are left out.
+    Initial,
+    /// Only `changed` rows, over the model's snapshot at `iteration`.
+    Since { iteration: u64, changed: &'a ChangedRows },
+}
 
 fn err<V>(m: String) -> Result<V, FieldError> {
     Err(FieldError::Snapshot(m))
@@ -53,6 +73,13 @@ fn u32_at(b: &[u8], i: usize) -> u32 {
     // Callers check the length first; a short slice reads as 0 rather than panicking.
     match b.get(4 * i..4 * i + 4) {
         Some(w) => u32::from_le_bytes([w[0], w[1], w[2], w[3]]),
+        None => 0,
+    }
+}
+
+fn u64_at_byte(b: &[u8], at: usize) -> u64 {
+    match b.get(at..at + 8) {
+        Some(w) => u64::from_le_bytes([w[0], w[1], w[2], w[3], w[4], w[5], w[6], w[7]]),
         None => 0,
     }
 }
@@ -71,15 +98,197 @@ fn grid_from(w: &[u32]) -> GridConfig {
     }
 }
 
-impl Field<f32> {
-    /// Size in bytes of [`Field::to_bytes`]'s output.
-    pub fn snapshot_len(&self) -> usize {
-        HEADER_BYTES + 4 * self.param_count() + TRAILER_BYTES
-    }
+/// The five parameter blocks in snapshot order.
+fn blocks(f: &Field<f32>) -> [&[f32]; 5] {
+    let (pt, pm): (&[f32], &[f32]) = match &f.proposal {
+        Some(p) => (&p.table, &p.mlp.params),
+        None => (&[], &[]),
+    };
+    [&f.table, &f.density.params, &f.color.params, pt, pm]
+}
 
-    /// Serialises the configuration and parameters (format above).
-    pub fn to_bytes(&self) -> Vec<u8> {
-        let mut out = Vec::with_capacity(self.snapshot_len());
+fn blocks_mut(f: &mut Field<f32>) -> [&mut [f32]; 5] {
+    let Field { table, density, color, proposal, .. } = f;
+    let (pt, pm): (&mut [f32], &mut [f32]) = match proposal {
+        Some(p) => (&mut p.table, &mut p.mlp.params),
+        None => (&mut [], &mut []),
+    };
+    [table, &mut density.params, &mut color.params, pt, pm]
+}
+
+/// CRC-32 of a field's parameters as consecutive little-endian `f32`s.
+pub fn parameters_crc(f: &Field<f32>) -> u32 {
+    let mut h = crc32fast::Hasher::new();
+    let mut buf = [0u8; 4096];
+    for block in blocks(f) {
+        for chunk in block.chunks(buf.len() / 4) {
+            for (b, v) in buf.chunks_exact_mut(4).zip(chunk) {
+                b.copy_from_slice(&v.to_le_bytes());
+            }
+            h.update(&buf[..4 * chunk.len()]);
+        }
+    }
+    h.finalize()
+}
+
+/// Rows (of `width` values) of `now` that differ bitwise from `base`.
+fn rows_differing(now: &[f32], base: &[f32], width: usize) -> Vec<bool> {
+    now.chunks_exact(width)
+        .zip(base.chunks_exact(width))
+        .map(|(a, b)| a.iter().zip(b).any(|(x, y)| x.to_bits() != y.to_bits()))
+        .collect()
+}
+
+fn push_mask(out: &mut Vec<u8>, rows: &[bool]) {
+    for byte in rows.chunks(8) {
+        out.push(byte.iter().enumerate().fold(0u8, |acc, (i, &m)| acc | (u8::from(m) << i)));
+    }
+}
+
+fn mask_bit(mask: &[u8], row: usize) -> bool {
+    mask.get(row / 8).is_some_and(|b| b >> (row % 8) & 1 == 1)
+}
+
+/// The sizes a snapshot's header declares, checked against its configuration.
+struct Header {
+    version: u32,
+    config: FieldConfig,
+    /// Values of the five blocks.
+    counts: [usize; 5],
+    /// Bytes before the parameters (or, in version 4, before the masks).
+    len: usize,
+}
+
+fn parse_header(bytes: &[u8]) -> Result<Header, FieldError> {
+    if bytes.len() < 8 {
+        return err(format!("truncated: {} bytes, shorter than the 8-byte magic and version", bytes.len()));
+    }
+    if bytes[..4] != MAGIC {
+        return err(format!("bad magic {:?}, expected {:?} (\"NWTF\")", &bytes[..4], MAGIC));
+    }
+    let version = u32_at(bytes, 1);
+    let len = match version {
+        1 => HEADER_BYTES_V1,
+        2 | 3 => HEADER_BYTES,
+        FORMAT_VERSION => HEADER_BYTES + DELTA_WORDS_BYTES,
+        _ => return err(format!("unknown format version {version}, this build reads versions 1 to {FORMAT_VERSION}")),
+    };
+    if bytes.len() < len + TRAILER_BYTES {
+        return err(format!(
+            "truncated: {} bytes, shorter than the {}-byte header and checksum",
+            bytes.len(),
+            len + TRAILER_BYTES
+        ));
+    }
+    let fixed = if version == 1 { HEADER_BYTES_V1 } else { HEADER_BYTES };
+    let w: Vec<u32> = (2..fixed / 4).map(|i| u32_at(bytes, i)).collect();
+    let (proposal, count_words) = if version == 1 {
+        (None, &w[10..])
+    } else {
+        let p = &w[10..18];
+        let proposal = match p[0] {
+            0 if p[1..].iter().all(|&v| v == 0) => None,
+            1 => Some(ProposalConfig { grid: grid_from(&p[1..6]), width: p[6] as usize, layers: p[7] as usize }),
+            _ => return err(format!("bad proposal words in header: {p:?}")),
+        };
+        (proposal, &w[18..])
+    };
+    let config = FieldConfig {
+        grid: grid_from(&w[0..5]),
+        density_width: w[5] as usize,
+        density_layers: w[6] as usize,
+        geo_features: w[7] as usize,
+        color_width: w[8] as usize,
+        color_layers: w[9] as usize,
+        proposal,
+    };
+    config.validate().map_err(|e| FieldError::Snapshot(format!("bad configuration in header: {e}")))?;
+    let counts: Vec<u64> = count_words.chunks_exact(2).map(|c| c[0] as u64 | (c[1] as u64) << 32).collect();
+    // Sizes the configuration implies (cheap: no allocation of parameters).
+    let grid = GridLayout::new(&config.grid).map_err(|e| FieldError::Snapshot(format!("bad grid in header: {e}")))?;
+    let mut expected =
+        [grid.param_count(), config.density_layout().param_count(), config.color_layout().param_count(), 0, 0];
+    if let Some(p) = &config.proposal {
+        let pg =
+            GridLayout::new(&p.grid).map_err(|e| FieldError::Snapshot(format!("bad proposal grid in header: {e}")))?;
+        expected[3] = pg.param_count();
+        expected[4] = p.layout().param_count();
+    }
+    let declared = if version == 1 { &expected[..3] } else { &expected[..] };
+    if counts != declared.iter().map(|&v| v as u64).collect::<Vec<u64>>() {
+        return err(format!("size mismatch: header says {counts:?} parameters (table, density, colour, proposal table, proposal MLP), its configuration implies {declared:?}"));
+    }
+    Ok(Header { version, config, counts: expected, len })
+}
+
+/// Checks `bytes` is exactly `want` long and its trailing CRC holds.
+fn check_length_and_crc(bytes: &[u8], want: usize) -> Result<(), FieldError> {
+    if bytes.len() < want {
+        return err(format!("truncated: {} bytes, the header implies {want}", bytes.len()));
+    }
+    if bytes.len() > want {
+        return err(format!(
+            "size mismatch: {} bytes, the header implies {want} ({} trailing)",
+            bytes.len(),
+            bytes.len() - want
+        ));
+    }
+    let t = &bytes[want - TRAILER_BYTES..want];
+    let stored = u32::from_le_bytes([t[0], t[1], t[2], t[3]]);
+    let crc = crc32fast::hash(&bytes[..want - TRAILER_BYTES]);
+    if crc != stored {
+        return err(format!("checksum mismatch: stored CRC-32 {stored:#010x}, computed {crc:#010x} (corrupted data)"));
+    }
+    Ok(())
+}
+
+/// The iteration a delta snapshot builds on, `None` for a self-contained
+/// one (full, or an older version). Reads only the header.
+pub fn delta_base(bytes: &[u8]) -> Result<Option<u64>, FieldError> {
+    let h = parse_header(bytes)?;
+    if h.version != FORMAT_VERSION {
+        return Ok(None);
+    }
+    match u32_at(bytes, HEADER_BYTES / 4) {
+        0 => Ok(None),
+        1 => Ok(Some(u64_at_byte(bytes, HEADER_BYTES + 12))),
+        k => err(format!("unknown snapshot kind {k} (0 full, 1 delta)")),
+    }
+}
+
+impl Field<f32> {
+    /// Serialises the field (format above): against its initial
+    /// parameters of `seed` (self-contained), or as the rows `changed`
+    /// since the snapshot of the model at an earlier iteration.
+    pub fn snapshot(&self, seed: u64, base: SnapshotBase<'_>) -> Vec<u8> {
+        let features = self.grid.config.features;
+        let p_features = self.proposal.as_ref().map_or(1, |p| p.grid.config.features);
+        let rows = self.table.len() / features;
+        let p_rows = self.proposal.as_ref().map_or(0, |p| p.table.len() / p_features);
+        let delta = match base {
+            SnapshotBase::Since { iteration, changed }
+                if changed.table.len() == rows && changed.proposal.len() == p_rows =>
+            {
+                Some((iteration, changed))
+            }
+            _ => None,
+        };
+        let (kind, base_iteration, table_rows, proposal_rows) = match delta {
+            Some((iteration, changed)) => (1u32, iteration, changed.table.clone(), changed.proposal.clone()),
+            None => match Field::<f32>::new(self.config.clone(), seed) {
+                Ok(init) => {
+                    let p = match (&self.proposal, &init.proposal) {
+                        (Some(a), Some(b)) => rows_differing(&a.table, &b.table, p_features),
+                        _ => Vec::new(),
+                    };
+                    (0, 0, rows_differing(&self.table, &init.table, features), p)
+                }
+                // Unreachable for a field that exists (its configuration is
+                // valid); storing every row keeps the snapshot correct anyway.
+                Err(_) => (0, 0, vec![true; rows], vec![true; p_rows]),
+            },
+        };
+        let mut out = Vec::new();
         out.extend_from_slice(&MAGIC);
         let c = &self.config;
         let mut words = vec![FORMAT_VERSION];
@@ -102,21 +311,29 @@ impl Field<f32> {
         for w in words {
             out.extend_from_slice(&w.to_le_bytes());
         }
-        let (pt, pm): (&[f32], &[f32]) = match &self.proposal {
-            Some(p) => (&p.table, &p.mlp.params),
-            None => (&[], &[]),
-        };
-        for n in [self.table.len(), self.density.params.len(), self.color.params.len(), pt.len(), pm.len()] {
-            out.extend_from_slice(&(n as u64).to_le_bytes());
+        let [table, density, color, pt, pm] = blocks(self);
+        for block in [table, density, color, pt, pm] {
+            out.extend_from_slice(&(block.len() as u64).to_le_bytes());
         }
-        let n = self.param_count();
+        out.extend_from_slice(&kind.to_le_bytes());
+        out.extend_from_slice(&seed.to_le_bytes());
+        out.extend_from_slice(&base_iteration.to_le_bytes());
+        out.extend_from_slice(&parameters_crc(self).to_le_bytes());
+        push_mask(&mut out, &table_rows);
+        push_mask(&mut out, &proposal_rows);
+        let stored_rows = |values: &'_ [f32], width: usize, mask: &'_ [bool]| -> Vec<f32> {
+            values.chunks_exact(width).zip(mask).filter(|(_, &m)| m).flat_map(|(r, _)| r.iter().copied()).collect()
+        };
+        let t = stored_rows(table, features, &table_rows);
+        let p = stored_rows(pt, p_features, &proposal_rows);
+        let values = [&t[..], density, color, &p[..], pm];
+        let m: usize = values.iter().map(|v| v.len()).sum();
         let start = out.len();
-        out.resize(start + 4 * n, 0);
+        out.resize(start + 4 * m, 0);
         let planes = &mut out[start..];
-        let values = self.table.iter().chain(&self.density.params).chain(&self.color.params).chain(pt).chain(pm);
-        for (i, v) in values.enumerate() {
+        for (i, v) in values.iter().flat_map(|v| v.iter()).enumerate() {
             for (k, b) in v.to_le_bytes().into_iter().enumerate() {
-                planes[k * n + i] = b;
+                planes[k * m + i] = b;
             }
         }
         let crc = crc32fast::hash(&out);
@@ -124,126 +341,114 @@ impl Field<f32> {
         out
     }
 
-    /// Reads what [`Field::to_bytes`] wrote (version 3), or versions 1 and 2.
-    /// Errors (never panics) on a bad magic, an unknown version, a
-    /// truncated or over-long buffer, an invalid configuration, parameter
-    /// counts that do not match it, or a checksum mismatch.
+    /// Reads a self-contained snapshot (version 4 full, or versions 1 to 3).
     pub fn from_bytes(bytes: &[u8]) -> Result<Field<f32>, FieldError> {
-        if bytes.len() < 8 {
-            return err(format!("truncated: {} bytes, shorter than the 8-byte magic and version", bytes.len()));
+        Field::from_snapshot(bytes, None)
+    }
+
+    /// Reads what [`Field::snapshot`] wrote, or versions 1 to 3; a delta
+    /// needs `base`, the field its model's previous snapshot rebuilt (see
+    /// [`delta_base`]). Errors (never panics) on a bad magic, an unknown
+    /// version, a truncated or over-long buffer, an invalid configuration,
+    /// parameter counts that do not match it, a checksum mismatch, a delta
+    /// without its base, or parameters whose CRC differs from the writer's.
+    pub fn from_snapshot(bytes: &[u8], base: Option<&Field<f32>>) -> Result<Field<f32>, FieldError> {
+        let h = parse_header(bytes)?;
+        if h.version != FORMAT_VERSION {
+            return read_complete(bytes, h);
         }
-        if bytes[..4] != MAGIC {
-            return err(format!("bad magic {:?}, expected {:?} (\"NWTF\")", &bytes[..4], MAGIC));
+        let kind = u32_at(bytes, HEADER_BYTES / 4);
+        let seed = u64_at_byte(bytes, HEADER_BYTES + 4);
+        let base_iteration = u64_at_byte(bytes, HEADER_BYTES + 12);
+        let params_crc = u32_at(bytes, (HEADER_BYTES + 20) / 4);
+        let features = h.config.grid.features;
+        let p_features = h.config.proposal.as_ref().map_or(1, |p| p.grid.features);
+        let (rows, p_rows) = (h.counts[0] / features, h.counts[3] / p_features);
+        let (mask_len, p_mask_len) = (rows.div_ceil(8), p_rows.div_ceil(8));
+        let masks_end = h.len + mask_len + p_mask_len;
+        if bytes.len() < masks_end + TRAILER_BYTES {
+            return err(format!(
+                "truncated: {} bytes, shorter than the header and row masks ({masks_end})",
+                bytes.len()
+            ));
         }
-        let version = u32_at(bytes, 1);
-        let header = match version {
-            1 => HEADER_BYTES_V1,
-            2 | FORMAT_VERSION => HEADER_BYTES,
-            _ => {
-                return err(format!(
-                    "unknown format version {version}, this build reads versions 1 to {FORMAT_VERSION}"
-                ))
+        let mask = &bytes[h.len..h.len + mask_len];
+        let p_mask = &bytes[h.len + mask_len..masks_end];
+        let ones = |m: &[u8]| m.iter().map(|b| b.count_ones() as usize).sum::<usize>();
+        let (stored, p_stored) = (ones(mask), ones(p_mask));
+        if stored > rows || p_stored > p_rows {
+            return err("row mask marks rows past the table's end".into());
+        }
+        let m = stored * features + h.counts[1] + h.counts[2] + p_stored * p_features + h.counts[4];
+        check_length_and_crc(bytes, masks_end + 4 * m + TRAILER_BYTES)?;
+        let mut field = match (kind, base) {
+            (0, _) => Field::<f32>::new(h.config, seed)
+                .map_err(|e| FieldError::Snapshot(format!("bad configuration: {e}")))?,
+            (1, Some(b)) if b.config == h.config => b.clone(),
+            (1, Some(_)) => {
+                return err(format!("a delta over iteration {base_iteration} of a field with another configuration"))
             }
-        };
-        if bytes.len() < header + TRAILER_BYTES {
-            return err(format!(
-                "truncated: {} bytes, shorter than the {}-byte header and checksum",
-                bytes.len(),
-                header + TRAILER_BYTES
-            ));
-        }
-        let w: Vec<u32> = (2..header / 4).map(|i| u32_at(bytes, i)).collect();
-        let (proposal, count_words) = if version == 1 {
-            (None, &w[10..])
-        } else {
-            let p = &w[10..18];
-            let proposal = match p[0] {
-                0 if p[1..].iter().all(|&v| v == 0) => None,
-                1 => Some(ProposalConfig { grid: grid_from(&p[1..6]), width: p[6] as usize, layers: p[7] as usize }),
-                _ => return err(format!("bad proposal words in header: {p:?}")),
-            };
-            (proposal, &w[18..])
-        };
-        let config = FieldConfig {
-            grid: grid_from(&w[0..5]),
-            density_width: w[5] as usize,
-            density_layers: w[6] as usize,
-            geo_features: w[7] as usize,
-            color_width: w[8] as usize,
-            color_layers: w[9] as usize,
-            proposal,
-        };
-        config.validate().map_err(|e| FieldError::Snapshot(format!("bad configuration in header: {e}")))?;
-        let counts: Vec<u64> = count_words.chunks_exact(2).map(|c| c[0] as u64 | (c[1] as u64) << 32).collect();
-        // Sizes the configuration implies (cheap: no allocation of parameters).
-        let grid =
-            GridLayout::new(&config.grid).map_err(|e| FieldError::Snapshot(format!("bad grid in header: {e}")))?;
-        let mut expected =
-            vec![grid.param_count(), config.density_layout().param_count(), config.color_layout().param_count()];
-        if version != 1 {
-            match &config.proposal {
-                Some(p) => {
-                    let pg = GridLayout::new(&p.grid)
-                        .map_err(|e| FieldError::Snapshot(format!("bad proposal grid in header: {e}")))?;
-                    expected.extend([pg.param_count(), p.layout().param_count()]);
-                }
-                None => expected.extend([0, 0]),
+            (1, None) => {
+                return err(format!("a delta over iteration {base_iteration}, read without that snapshot's field"))
             }
-        }
-        if counts != expected.iter().map(|&v| v as u64).collect::<Vec<u64>>() {
-            return err(format!("size mismatch: header says {counts:?} parameters (table, density, colour, proposal table, proposal MLP), its configuration implies {expected:?}"));
-        }
-        let n: usize = expected.iter().sum();
-        let want = header + 4 * n + TRAILER_BYTES;
-        if bytes.len() < want {
-            return err(format!("truncated: {} bytes, the header implies {want}", bytes.len()));
-        }
-        if bytes.len() > want {
-            return err(format!(
-                "size mismatch: {} bytes, the header implies {want} ({} trailing)",
-                bytes.len(),
-                bytes.len() - want
-            ));
-        }
-        let body = &bytes[..want - TRAILER_BYTES];
-        let stored = u32_at(bytes, (want - TRAILER_BYTES) / 4);
-        let crc = crc32fast::hash(body);
-        if crc != stored {
-            return err(format!(
-                "checksum mismatch: stored CRC-32 {stored:#010x}, computed {crc:#010x} (corrupted data)"
-            ));
-        }
-        let mut field =
-            Field::<f32>::new(config, 0).map_err(|e| FieldError::Snapshot(format!("bad configuration: {e}")))?;
-        let params = &body[header..];
-        let planar = version == FORMAT_VERSION;
-        let mut vals = (0..n).map(|i| {
-            let b = if planar {
-                [params[i], params[n + i], params[2 * n + i], params[3 * n + i]]
+            (k, _) => return err(format!("unknown snapshot kind {k} (0 full, 1 delta)")),
+        };
+        let planes = &bytes[masks_end..masks_end + 4 * m];
+        let mut vals =
+            (0..m).map(|i| f32::from_le_bytes([planes[i], planes[m + i], planes[2 * m + i], planes[3 * m + i]]));
+        let [table, density, color, pt, pm] = blocks_mut(&mut field);
+        fill_rows(table, features, mask, &mut vals);
+        // The MLPs are stored whole.
+        density.iter_mut().chain(color.iter_mut()).zip(vals.by_ref()).for_each(|(p, v)| *p = v);
+        fill_rows(pt, p_features, p_mask, &mut vals);
+        pm.iter_mut().zip(vals.by_ref()).for_each(|(p, v)| *p = v);
+        let crc = parameters_crc(&field);
+        if crc != params_crc {
+            let what = if kind == 1 {
+                format!("the base field is not the snapshot of iteration {base_iteration} this delta was made against")
             } else {
-                [params[4 * i], params[4 * i + 1], params[4 * i + 2], params[4 * i + 3]]
+                "the initial parameters of its seed differ from the writer's".into()
             };
-            f32::from_le_bytes(b)
-        });
-        let Field { table, density, color, proposal, .. } = &mut field;
-        let (pt, pm): (&mut [f32], &mut [f32]) = match proposal {
-            Some(p) => (&mut p.table, &mut p.mlp.params),
-            None => (&mut [], &mut []),
-        };
-        for p in table
-            .iter_mut()
-            .chain(density.params.iter_mut())
-            .chain(color.params.iter_mut())
-            .chain(pt.iter_mut())
-            .chain(pm.iter_mut())
-        {
-            match vals.next() {
-                Some(v) => *p = v,
-                None => return err("truncated parameters".into()),
-            }
+            return err(format!(
+                "rebuilt parameters have CRC-32 {crc:#010x}, the writer's had {params_crc:#010x}: {what}"
+            ));
         }
         Ok(field)
     }
+}
+
+/// Overwrites the rows of `values` (`width` values each) that `mask` marks.
+fn fill_rows(values: &mut [f32], width: usize, mask: &[u8], vals: &mut impl Iterator<Item = f32>) {
+    for (r, row) in values.chunks_exact_mut(width).enumerate() {
+        if mask_bit(mask, r) {
+            row.iter_mut().zip(vals.by_ref()).for_each(|(p, v)| *p = v);
+        }
+    }
+}
+
+/// Versions 1 to 3: every parameter, planar (3) or consecutive (1, 2).
+fn read_complete(bytes: &[u8], h: Header) -> Result<Field<f32>, FieldError> {
+    let n: usize = if h.version == 1 { h.counts[..3].iter().sum() } else { h.counts.iter().sum() };
+    check_length_and_crc(bytes, h.len + 4 * n + TRAILER_BYTES)?;
+    let mut field =
+        Field::<f32>::new(h.config, 0).map_err(|e| FieldError::Snapshot(format!("bad configuration: {e}")))?;
+    let params = &bytes[h.len..h.len + 4 * n];
+    let planar = h.version == 3;
+    let mut vals = (0..n).map(|i| {
+        let b = if planar {
+            [params[i], params[n + i], params[2 * n + i], params[3 * n + i]]
+        } else {
+            [params[4 * i], params[4 * i + 1], params[4 * i + 2], params[4 * i + 3]]
+        };
+        f32::from_le_bytes(b)
+    });
+    for p in blocks_mut(&mut field).into_iter().flat_map(|b| b.iter_mut()) {
+        match vals.next() {
+            Some(v) => *p = v,
+            None => return err("truncated parameters".into()),
+        }
+    }
+    Ok(field)
 }
 
 #[cfg(test)]
@@ -289,10 +494,32 @@ mod tests {
         tiny_with(true)
     }
 
+    /// `tiny_with`'s fields start from seed 3.
+    const SEED: u64 = 3;
+
+    fn full(f: &Field<f32>) -> Vec<u8> {
+        f.snapshot(SEED, SnapshotBase::Initial)
+    }
+
+    /// Version 3: every parameter as byte planes (the writer before deltas).
+    fn v3_bytes(f: &Field<f32>) -> Vec<u8> {
+        let v4 = full(f);
+        let mut b = v4[..HEADER_BYTES].to_vec();
+        b[4..8].copy_from_slice(&3u32.to_le_bytes());
+        let values: Vec<f32> = blocks(f).into_iter().flatten().copied().collect();
+        let n = values.len();
+        for k in 0..4 {
+            b.extend(values.iter().map(|v| v.to_le_bytes()[k]));
+        }
+        assert_eq!(b.len(), HEADER_BYTES + 4 * n);
+        b.extend_from_slice(&[0; TRAILER_BYTES]);
+        with_crc(b)
+    }
+
     /// The version-1 bytes of a field without a proposal network.
     /// Version 2: the parameters as consecutive floats.
     fn v2_bytes(f: &Field<f32>) -> Vec<u8> {
-        let v3 = f.to_bytes();
+        let v3 = v3_bytes(f);
         let n = f.param_count();
         let mut b = v3[..HEADER_BYTES].to_vec();
         b[4..8].copy_from_slice(&2u32.to_le_bytes());
@@ -335,20 +562,86 @@ mod tests {
         }
     }
 
-    /// Version 1 is read as a field without a proposal network.
     #[test]
-    fn reads_version_2_and_writes_byte_planes() {
+    fn reads_versions_2_and_3() {
         let f = tiny_with(true);
-        let b = v2_bytes(&f);
+        for b in [v2_bytes(&f), v3_bytes(&f)] {
+            assert_eq!(Field::from_bytes(&b).unwrap(), f);
+            assert_eq!(delta_base(&b).unwrap(), None);
+            let mut c = b.clone();
+            c[HEADER_BYTES + 2] ^= 1;
+            assert!(message(&c).contains("checksum mismatch"));
+        }
+    }
+
+    /// A full snapshot stores the rows that left their initial value, as
+    /// byte planes: a fresh field stores no table row at all.
+    #[test]
+    fn full_snapshots_leave_out_initial_rows() {
+        let fresh = Field::<f32>::new(tiny().config, SEED).unwrap();
+        let mlps =
+            fresh.density.params.len() + fresh.color.params.len() + fresh.proposal.as_ref().unwrap().mlp.params.len();
+        let rows = fresh.grid.total_rows;
+        let p_rows = fresh.proposal.as_ref().unwrap().grid.total_rows;
+        let masks = rows.div_ceil(8) + p_rows.div_ceil(8);
+        let b = full(&fresh);
+        assert_eq!(b.len(), HEADER_BYTES + DELTA_WORDS_BYTES + masks + 4 * mlps + TRAILER_BYTES);
+        assert_eq!(Field::from_bytes(&b).unwrap(), fresh);
+        // One row moved: it alone is stored, planar (its first value's low byte opens the planes).
+        let mut f = fresh.clone();
+        f.table[2 * 7] = 0.25;
+        let b = full(&f);
+        let m = 2 + mlps;
+        let start = HEADER_BYTES + DELTA_WORDS_BYTES + masks;
+        assert_eq!(b.len(), start + 4 * m + TRAILER_BYTES);
+        assert_eq!(b[HEADER_BYTES + DELTA_WORDS_BYTES], 0x80, "row 7 alone: bit 7 of the first mask byte");
+        let v = 0.25f32.to_le_bytes();
+        assert_eq!((b[start], b[start + 3 * m]), (v[0], v[3]));
         assert_eq!(Field::from_bytes(&b).unwrap(), f);
-        let v3 = f.to_bytes();
-        assert_eq!(v3.len(), b.len());
-        // The first parameter's low byte opens the planes, its high byte the last.
-        let (n, p0) = (f.param_count(), f.table[0].to_le_bytes());
-        assert_eq!((v3[HEADER_BYTES], v3[HEADER_BYTES + 3 * n]), (p0[0], p0[3]));
+        // Read with another seed's initial values, the parameters' CRC fails.
         let mut c = b.clone();
-        c[HEADER_BYTES + 2] ^= 1;
-        assert!(message(&c).contains("checksum mismatch"));
+        c[HEADER_BYTES + 4] ^= 1;
+        let c = with_crc(c);
+        assert!(message(&c).contains("initial parameters"), "{}", message(&c));
+    }
+
+    /// A delta carries the changed rows; read over its base it rebuilds
+    /// the field bit for bit, over anything else it is an error.
+    #[test]
+    fn deltas_rebuild_exactly_over_their_base() {
+        let base = tiny();
+        let mut now = base.clone();
+        let mut changed = ChangedRows {
+            table: vec![false; now.grid.total_rows],
+            proposal: vec![false; now.proposal.as_ref().unwrap().grid.total_rows],
+        };
+        for row in [0usize, 5, 6, 40, now.grid.total_rows - 1] {
+            now.table[2 * row + 1] += 0.5;
+            changed.table[row] = true;
+        }
+        now.proposal.as_mut().unwrap().table[2 * 3] -= 0.125;
+        changed.proposal[3] = true;
+        now.density.params[1] += 1e-3;
+        now.color.params[0] -= 1e-3;
+        let d = now.snapshot(SEED, SnapshotBase::Since { iteration: 17, changed: &changed });
+        assert!(d.len() < full(&now).len() / 4, "{} vs {}", d.len(), full(&now).len());
+        assert_eq!(delta_base(&d).unwrap(), Some(17));
+        assert_eq!(Field::from_snapshot(&d, Some(&base)).unwrap(), now);
+        assert!(message(&d).contains("read without that snapshot's field"));
+        // Over another field: the rebuilt CRC differs.
+        let mut other = base.clone();
+        other.table[2 * 9] += 1.0;
+        let e = Field::from_snapshot(&d, Some(&other)).unwrap_err().to_string();
+        assert!(e.contains("is not the snapshot of iteration 17"), "{e}");
+        // A changed row the delta does not mark is caught the same way.
+        changed.proposal[3] = false;
+        let d = now.snapshot(SEED, SnapshotBase::Since { iteration: 17, changed: &changed });
+        assert!(Field::from_snapshot(&d, Some(&base)).is_err());
+        // Rows of another size: written full.
+        let wrong = ChangedRows { table: vec![true; 3], proposal: Vec::new() };
+        let d = now.snapshot(SEED, SnapshotBase::Since { iteration: 17, changed: &wrong });
+        assert_eq!(delta_base(&d).unwrap(), None);
+        assert_eq!(Field::from_bytes(&d).unwrap(), now);
     }
 
     #[test]
@@ -367,12 +660,10 @@ mod tests {
     }
 
     fn round_trip(f: Field<f32>) {
-        let bytes = f.to_bytes();
-        assert_eq!(bytes.len(), f.snapshot_len());
-        assert_eq!(bytes.len(), HEADER_BYTES + 4 * f.param_count() + TRAILER_BYTES);
+        let bytes = full(&f);
         let g = Field::from_bytes(&bytes).unwrap();
         assert_eq!(g, f);
-        assert_eq!(g.to_bytes(), bytes);
+        assert_eq!(full(&g), bytes);
         let pass = PassConfig {
             sampler: SamplerConfig {
                 near: 0.2,
@@ -409,7 +700,7 @@ mod tests {
     #[test]
     fn every_corruption_is_an_error() {
         let f = tiny();
-        let good = f.to_bytes();
+        let good = full(&f);
         // Every truncation.
         for n in 0..good.len() {
             let m = message(&good[..n]);
@@ -425,8 +716,12 @@ mod tests {
         assert!(message(&b).contains("bad magic"));
         // Unknown version.
         let mut b = good.clone();
-        b[4..8].copy_from_slice(&4u32.to_le_bytes());
-        assert!(message(&b).contains("unknown format version 4"));
+        b[4..8].copy_from_slice(&5u32.to_le_bytes());
+        assert!(message(&b).contains("unknown format version 5"));
+        // Unknown kind.
+        let mut b = good.clone();
+        b[HEADER_BYTES..HEADER_BYTES + 4].copy_from_slice(&2u32.to_le_bytes());
+        assert!(message(&with_crc(b)).contains("unknown snapshot kind 2"));
         // Every single-bit flip after the version is caught (config, counts, parameters, CRC).
         for i in (8..good.len()).step_by(7) {
             for bit in [0, 5] {
@@ -437,7 +732,8 @@ mod tests {
         }
         // A parameter changed: checksum.
         let mut b = good.clone();
-        b[HEADER_BYTES + 10] ^= 0x40;
+        let n = b.len();
+        b[n - 10] ^= 0x40;
         assert!(message(&b).contains("checksum mismatch"));
         // A config size changed with a valid CRC: size mismatch.
         let mut b = good.clone();
@@ -483,7 +779,7 @@ mod tests {
                 + cfg.field.density_layout().param_count()
                 + cfg.field.color_layout().param_count()
                 + prop;
-            let bytes = HEADER_BYTES + 4 * n + TRAILER_BYTES;
+            let bytes = HEADER_BYTES + DELTA_WORDS_BYTES + 4 * n + TRAILER_BYTES;
             eprintln!("snapshot {name}: {n} parameters, {bytes} bytes ({:.2} MiB)", bytes as f64 / (1 << 20) as f64);
             assert!(bytes > 4 * n);
         }

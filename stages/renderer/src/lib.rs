@@ -26,6 +26,7 @@ use glam::DVec3;
 use newton_dataflow::frames::PendingFrames;
 use newton_dataflow::{Ask, DataflowError, Envelope, Outbox, Result, Stage};
 use newton_field::occupancy::OccupancyGrid;
+use newton_field::snapshot::delta_base;
 use newton_field::{render_view_with, Backend, BackendKind, Field, PassConfig, SamplerConfig, TrainConfig};
 use newton_field_wgpu::Backends;
 use newton_geom::{Camera, Pose};
@@ -92,6 +93,8 @@ struct Blended {
 /// The latest snapshot of one model.
 #[derive(Clone)]
 struct Snapshot {
+    /// The model's iteration when it was taken (what a delta builds on).
+    iteration: u64,
     field: Field<f32>,
     /// Cells to skip; None when the trainer sent no grid.
     occupancy: Option<OccupancyGrid>,
@@ -100,14 +103,28 @@ struct Snapshot {
 }
 
 impl Snapshot {
-    /// A model's id and snapshot from a `TrainerSnapshot`.
-    fn from_message(s: pb::TrainerSnapshot) -> Result<(u64, Snapshot)> {
-        let field = Field::from_bytes(&s.parameters).map_err(|e| {
+    /// A model's id and snapshot from a `TrainerSnapshot`; `held` finds
+    /// the snapshot a delta builds on (the model's previous one).
+    fn from_message<'a>(s: pb::TrainerSnapshot, held: impl Fn(u64) -> Option<&'a Snapshot>) -> Result<(u64, Snapshot)> {
+        let fail = |e: &dyn std::fmt::Display| {
             DataflowError::stage(
                 NAME,
-                format!("trainer/snapshot seq {} (model {}): {e}", s.header.map_or(0, |h| h.seq), s.model_id),
+                format!("trainer/snapshot seq {} (model {}): {e}", s.header.as_ref().map_or(0, |h| h.seq), s.model_id),
             )
-        })?;
+        };
+        let base = match delta_base(&s.parameters).map_err(|e| fail(&e))? {
+            None => None,
+            Some(it) => match held(s.model_id) {
+                Some(b) if b.iteration == it => Some(&b.field),
+                other => {
+                    let holds = other.map_or("no snapshot of it".to_string(), |b| format!("iteration {}", b.iteration));
+                    return Err(fail(&format!(
+                        "a delta over iteration {it}, but the renderer holds {holds}: the stream lacks the snapshots it builds on (replay from the start of the recording)"
+                    )));
+                }
+            },
+        };
+        let field = Field::from_snapshot(&s.parameters, base).map_err(|e| fail(&e))?;
         let occupancy = if s.occupancy.is_empty() {
             None
         } else {
@@ -117,7 +134,7 @@ impl Snapshot {
             )
         };
         let views = s.training_views.iter().map(|v| v.keyframe_id).collect();
-        Ok((s.model_id, Snapshot { field, occupancy, views }))
+        Ok((s.model_id, Snapshot { iteration: s.iteration, field, occupancy, views }))
     }
 }
 
@@ -209,7 +226,7 @@ impl RendererStage {
     }
 
     fn on_snapshot(&mut self, s: pb::TrainerSnapshot) -> Result<()> {
-        let (id, snapshot) = Snapshot::from_message(s)?;
+        let (id, snapshot) = Snapshot::from_message(s, |id| self.models.get(&id))?;
         self.models.insert(id, snapshot);
         self.round_due = true;
         Ok(())
@@ -303,7 +320,7 @@ impl RendererStage {
             let trainer = topics::instance_name("trainer", k);
             for reply in ask.ask(&trainer, &[])? {
                 let (id, snapshot) =
-                    Snapshot::from_message(newton_msgs::decode(&format!("{trainer} query reply"), &reply)?)?;
+                    Snapshot::from_message(newton_msgs::decode(&format!("{trainer} query reply"), &reply)?, |_| None)?;
                 models.insert(id, snapshot);
             }
         }

@@ -12,7 +12,12 @@
 //! keyframes, after a loop closure and at the end): what the renderer
 //! renders from. An idle model is not published again (in a long run most
 //! models are idle once the camera has moved on); consumers keep the last
-//! snapshot of each model.
+//! snapshot of each model. A snapshot is a delta (the table rows the
+//! optimiser updated since the model's previous snapshot, and the MLPs)
+//! except the first, any after propagation, and one after every
+//! `snapshot_max_deltas` deltas, which are full (the rows that left their
+//! initial value): a consumer that saw every snapshot rebuilds the exact
+//! parameters ([`newton_field::snapshot`]).
 //!
 //! Workers (`workers = n`): the stage runs as n instances `trainer.1` ..
 //! `trainer.n`, threads of one process or `newton stage trainer --worker
@@ -134,6 +139,11 @@ pub struct TrainerConfig {
     /// Publish every model's snapshot after this many keyframes.
     #[serde(default = "default_snapshot_every")]
     pub snapshot_every_keyframes: u64,
+    /// A model's snapshot carries only the rows changed since its previous
+    /// one, except after this many such deltas (then, and first, it is
+    /// full); 0: every snapshot full.
+    #[serde(default = "default_snapshot_max_deltas")]
+    pub snapshot_max_deltas: u32,
     /// Seed of the fields' initialisation and the ray streams.
     #[serde(default)]
     pub seed: u64,
@@ -185,6 +195,9 @@ fn default_far() -> f64 {
 fn default_snapshot_every() -> u64 {
     50
 }
+fn default_snapshot_max_deltas() -> u32 {
+    8
+}
 
 impl TrainerConfig {
     pub fn validate(&self) -> std::result::Result<(), (String, String)> {
@@ -212,6 +225,12 @@ impl TrainerConfig {
         }
         if self.snapshot_every_keyframes == 0 {
             return bad("snapshot_every_keyframes", "must be at least 1");
+        }
+        if self.snapshot_max_deltas > 1000 {
+            return bad(
+                "snapshot_max_deltas",
+                "must be in 0..=1000 (a reader rebuilds a model from its last full snapshot and the deltas after it)",
+            );
         }
         for (key, w) in [
             ("depth_weight", self.depth_weight),
@@ -425,7 +444,7 @@ impl TrainerStage {
         let (mine, source_mine) = (self.owns(m.model_id), source.is_some_and(|s| self.owns(s)));
         if let (Some(src), true, false) = (source, source_mine, mine) {
             // The source's parameters as they are now, for the worker that owns the new model.
-            if let Some(snapshot) = self.snapshot_of(src) {
+            if let Some(snapshot) = self.models.get(&src).map(|m| self.snapshot_of(m, m.full_parameters())) {
                 out.emit(self.topic(topics::TRAINER_HANDOFF), |header| pb::TrainerSnapshot {
                     header: Some(header),
                     ..snapshot
@@ -463,7 +482,9 @@ impl TrainerStage {
             (Some(src_pose), Some(dst_pose)) => {
                 propagate(src_field, &src_pose, &mut model.field, &dst_pose).map_err(|e| {
                     DataflowError::stage(&self.name, format!("propagating model {src} into {}: {e}", model.id))
-                })
+                })?;
+                model.parameters_edited();
+                Ok(())
             }
             _ => {
                 log::warn!(
@@ -569,9 +590,8 @@ impl TrainerStage {
         Ok(trained)
     }
 
-    /// Model `id`'s parameters, occupancy and training views (no header).
-    fn snapshot_of(&self, id: u64) -> Option<pb::TrainerSnapshot> {
-        let model = self.models.get(&id)?;
+    /// A model's snapshot message with `parameters` (no header).
+    fn snapshot_of(&self, model: &Model, parameters: Vec<u8>) -> pb::TrainerSnapshot {
         let training_views = model
             .views
             .iter()
@@ -583,29 +603,31 @@ impl TrainerStage {
                 z: p.translation.z,
             })
             .collect();
-        Some(pb::TrainerSnapshot {
+        pb::TrainerSnapshot {
             header: None,
             model_id: model.id,
             iteration: model.iteration,
-            parameters: model.field.to_bytes(),
+            parameters,
             occupancy: model.occupancy().to_bytes(),
             training_views,
-        })
+        }
     }
 
-    /// Publishes the snapshots that differ from their model's last
+    /// Publishes the snapshots of the models that changed since their last
     /// published one: a model idle since (no training, no moved view) is
     /// left out, which also keeps the final round after a last step that
     /// already published from repeating it.
     fn emit_snapshots(&mut self, out: &mut Outbox) -> Result<()> {
         let ids: Vec<u64> = self.models.keys().copied().collect();
         for id in ids {
-            let Some(snapshot) = self.snapshot_of(id) else { continue };
-            let print = fingerprint(&snapshot);
+            let Some(print) = self.models.get(&id).map(|m| self.fingerprint(m)) else { continue };
             if self.published.get(&id) == Some(&print) {
                 continue;
             }
             self.published.insert(id, print);
+            let max_deltas = self.cfg.snapshot_max_deltas;
+            let Some(parameters) = self.models.get_mut(&id).map(|m| m.publish_parameters(max_deltas)) else { continue };
+            let Some(snapshot) = self.models.get(&id).map(|m| self.snapshot_of(m, parameters)) else { continue };
             out.emit(self.topic(topics::TRAINER_SNAPSHOT), |header| pb::TrainerSnapshot {
                 header: Some(header),
                 ..snapshot
@@ -613,19 +635,21 @@ impl TrainerStage {
         }
         Ok(())
     }
-}
 
-/// A 64-bit fingerprint of a snapshot's content (it has no header yet):
-/// equal snapshots give equal prints, within one run. It hashes the
-/// fields themselves, not an encoding: no copy of the parameters.
-fn fingerprint(snapshot: &pb::TrainerSnapshot) -> u64 {
-    use std::hash::{Hash, Hasher};
-    let mut h = std::collections::hash_map::DefaultHasher::new();
-    (snapshot.model_id, snapshot.iteration, &snapshot.parameters, &snapshot.occupancy).hash(&mut h);
-    for v in &snapshot.training_views {
-        (v.keyframe_id, v.x.to_bits(), v.y.to_bits(), v.z.to_bits()).hash(&mut h);
+    /// A 64-bit fingerprint of what a model's snapshot would say: equal
+    /// prints, equal snapshots, within one run. The parameters change only
+    /// by training (the iteration count) or by propagation (the edit
+    /// count), so neither they nor an encoding of them are hashed.
+    fn fingerprint(&self, model: &Model) -> u64 {
+        use std::hash::{Hash, Hasher};
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        (model.id, model.iteration, model.edits(), model.occupancy().to_bytes()).hash(&mut h);
+        for &k in &model.views {
+            let p = self.book.pose(k).map(|p| p.translation);
+            (k, p.map(|t| (t.x.to_bits(), t.y.to_bits(), t.z.to_bits()))).hash(&mut h);
+        }
+        h.finish()
     }
-    h.finish()
 }
 
 impl Stage for TrainerStage {
@@ -688,8 +712,8 @@ impl Stage for TrainerStage {
             pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: self.name.clone(), ..Default::default() };
         Ok(self
             .models
-            .keys()
-            .filter_map(|&id| self.snapshot_of(id))
+            .values()
+            .map(|m| self.snapshot_of(m, m.full_parameters()))
             .map(|s| newton_msgs::encode(&pb::TrainerSnapshot { header: Some(header.clone()), ..s }))
             .collect())
     }

@@ -9,7 +9,7 @@ use newton_field::backend::Backend;
 use newton_field::occupancy::{OccupancyGrid, OccupancyTracker};
 use newton_field::rng::{below, Stream};
 use newton_field::train::pixel_ray;
-use newton_field::{Adam, Field, LossStats, Rays, TrainConfig};
+use newton_field::{Adam, Field, LossStats, Rays, SnapshotBase, TrainConfig};
 use newton_geom::{Camera, Pose};
 
 use crate::KeyframeBook;
@@ -28,6 +28,13 @@ pub struct Model {
     /// Iterations this model has taken.
     pub iteration: u64,
     occupancy: OccupancyTracker,
+    /// Iteration of the last snapshot published on `trainer/snapshot`, and
+    /// the deltas published since the last full one.
+    published: Option<u64>,
+    deltas: u32,
+    /// Times the parameters were set outside training (propagation): the
+    /// next snapshot is full, and an untrained model is published again.
+    edits: u64,
 }
 
 impl Model {
@@ -43,7 +50,54 @@ impl Model {
         let field = Field::new(config.field.clone(), seed)?;
         let adam = Adam::new(config.adam.clone(), &field);
         let occupancy = OccupancyTracker::new(config.occupancy.clone());
-        Ok(Model { id, anchor_keyframe, field, adam, backend, seed, views: Vec::new(), iteration: 0, occupancy })
+        Ok(Model {
+            id,
+            anchor_keyframe,
+            field,
+            adam,
+            backend,
+            seed,
+            views: Vec::new(),
+            iteration: 0,
+            occupancy,
+            published: None,
+            deltas: 0,
+            edits: 0,
+        })
+    }
+
+    /// Marks the parameters as set outside the optimiser (feature
+    /// propagation wrote `field`).
+    pub fn parameters_edited(&mut self) {
+        self.edits += 1;
+        self.published = None;
+    }
+
+    /// How often [`Model::parameters_edited`] was called.
+    pub fn edits(&self) -> u64 {
+        self.edits
+    }
+
+    /// The parameters to publish on `trainer/snapshot` now: a delta over the
+    /// last published snapshot (the rows the optimiser updated since) while
+    /// fewer than `max_deltas` followed the last full one, else full.
+    /// Consumers that saw every snapshot rebuild the exact parameters.
+    pub fn publish_parameters(&mut self, max_deltas: u32) -> Vec<u8> {
+        let base = match (self.published, self.adam.changed_rows()) {
+            (Some(iteration), Some(changed)) if self.deltas < max_deltas => SnapshotBase::Since { iteration, changed },
+            _ => SnapshotBase::Initial,
+        };
+        self.deltas = if matches!(base, SnapshotBase::Since { .. }) { self.deltas + 1 } else { 0 };
+        let bytes = self.field.snapshot(self.seed, base);
+        self.published = Some(self.iteration);
+        self.adam.forget_changed_rows();
+        bytes
+    }
+
+    /// A self-contained snapshot of the parameters (query answers,
+    /// hand-offs): changes nothing about what is published next.
+    pub fn full_parameters(&self) -> Vec<u8> {
+        self.field.snapshot(self.seed, SnapshotBase::Initial)
     }
 
     /// Cells training found density in (rendering skips the others).

@@ -376,7 +376,7 @@ fn memory(cfg: &TrainConfig) -> Result<(usize, usize, usize)> {
     let field: Field<f32> = Field::new(cfg.field.clone(), 0)?;
     let params = 4 * field.param_count();
     let moments = 2 * params + 4 * field.grid.total_rows;
-    Ok((params, moments, field.to_bytes().len()))
+    Ok((params, moments, field.snapshot(0, newton_field::SnapshotBase::Initial).len()))
 }
 
 fn main() -> Result<()> {
