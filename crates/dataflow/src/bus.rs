@@ -236,8 +236,10 @@ pub struct Publisher {
 impl Publisher {
     /// Publishes one envelope (blocks while consumers are full).
     pub fn put(&self, msg: &Envelope) -> Result<()> {
+        // The payload is shared with zenoh, not copied: a trainer's
+        // snapshots are megabytes each.
         self.inner
-            .put(msg.payload.to_vec())
+            .put(bytes::Bytes::from_owner(msg.payload.clone()))
             .attachment(msg.attachment().to_vec())
             .wait()
             .map_err(|e| bus_err(&format!("publishing on {}", self.key), e))

@@ -32,7 +32,7 @@ use std::cell::RefCell;
 
 use newton_field::{
     Adam, AdamConfig, Backend, BackendKind, CpuBackend, Field, FieldError, LossStats, OccupancyGrid, OccupancyTracker,
-    PassConfig, Rays, Rendered,
+    PassConfig, Rays, Rendered, ScratchPool,
 };
 
 use crate::field::{Readback, WgpuField};
@@ -54,6 +54,8 @@ pub struct Backends {
     gpu: Option<Gpu>,
     /// The GPU's table gradient: sorted (same bits every run) or atomic.
     deterministic: bool,
+    /// The CPU backends' shared gradient buffers.
+    scratch: ScratchPool,
 }
 
 impl Backends {
@@ -65,6 +67,7 @@ impl Backends {
                 BackendKind::Wgpu => Some(Gpu::new()?),
             },
             deterministic: true,
+            scratch: ScratchPool::default(),
         })
     }
 
@@ -74,10 +77,11 @@ impl Backends {
         self.deterministic = deterministic;
     }
 
-    /// A backend for one more field (each keeps its own device buffers).
+    /// A backend for one more field (on a GPU each keeps its own device
+    /// buffers; on the CPU they share their gradient buffers).
     pub fn make(&self) -> Box<dyn Backend + Send> {
         match &self.gpu {
-            None => Box::new(CpuBackend::new()),
+            None => Box::new(CpuBackend::sharing(&self.scratch)),
             Some(gpu) => {
                 let mut b = WgpuBackend::with_gpu(gpu.clone());
                 b.set_deterministic(self.deterministic);

@@ -58,15 +58,43 @@ pub trait Backend {
 
 /// The CPU reference: rayon over fixed-size chunks of rays, in the current
 /// pool (results do not depend on its size). Keeps the gradient buffers
-/// between steps.
+/// between steps, in a pool that the backends of one stage's fields can
+/// share ([`CpuBackend::sharing`]): a step takes a set and gives it back
+/// cleared, so a trainer holds as many sets as steps run at once, not one
+/// per model (on the default job 3 instead of 12, about 18 MB each).
 #[derive(Debug, Clone, Default)]
 pub struct CpuBackend {
-    grads: Option<FieldGrads<f32>>,
+    scratch: ScratchPool,
+}
+
+/// Gradient buffers between steps, shareable between [`CpuBackend`]s
+/// (cloning shares). Which set a step takes cannot change its result:
+/// a set is returned only after [`Adam::step`] cleared it.
+#[derive(Debug, Clone, Default)]
+pub struct ScratchPool(std::sync::Arc<std::sync::Mutex<Vec<FieldGrads<f32>>>>);
+
+impl ScratchPool {
+    fn take(&self, field: &Field<f32>) -> FieldGrads<f32> {
+        let mut sets = self.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        match sets.iter().position(|g| g.matches(field)) {
+            Some(i) => sets.swap_remove(i),
+            None => FieldGrads::new(field),
+        }
+    }
+
+    fn give(&self, grads: FieldGrads<f32>) {
+        self.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner).push(grads);
+    }
 }
 
 impl CpuBackend {
     pub fn new() -> CpuBackend {
         CpuBackend::default()
+    }
+
+    /// A backend whose gradient buffers come from `pool`.
+    pub fn sharing(pool: &ScratchPool) -> CpuBackend {
+        CpuBackend { scratch: pool.clone() }
     }
 }
 
@@ -100,18 +128,17 @@ impl CpuBackend {
         occupancy: Option<&mut OccupancyTracker>,
         mut times: Option<&mut PhaseTimes>,
     ) -> Result<LossStats, FieldError> {
-        let grads = match &mut self.grads {
-            Some(g) if g.matches(field) => g,
-            slot => slot.insert(FieldGrads::new(field)),
-        };
-        let stats = field.loss_and_grad_timed(rays, pass, jitter, grads, times.as_deref_mut())?;
+        let mut grads = self.scratch.take(field);
+        let stats = field.loss_and_grad_timed(rays, pass, jitter, &mut grads, times.as_deref_mut())?;
         let t = times.is_some().then(Instant::now);
         if let Some(o) = occupancy {
             o.update(&grads.cell_max);
         }
         let t = lap(&mut times, Phase::OccupancyUpdate, t);
-        adam.step(field, grads);
+        adam.step(field, &mut grads);
         lap(&mut times, Phase::Adam, t);
+        // Cleared by the step; a set a failed step left is dropped instead.
+        self.scratch.give(grads);
         Ok(stats)
     }
 }

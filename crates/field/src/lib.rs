@@ -47,7 +47,7 @@ pub mod sphere;
 pub mod train;
 
 pub use adam::{Adam, AdamConfig, ChangedRows};
-pub use backend::{Backend, BackendKind, CpuBackend};
+pub use backend::{Backend, BackendKind, CpuBackend, ScratchPool};
 pub use encoding::{GridConfig, GridLayout};
 pub use field::{Field, FieldConfig, FieldGrads, LossStats, PassConfig, Phase, PhaseTimes, Rays, Rendered};
 pub use loss::LossConfig;
