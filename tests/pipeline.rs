@@ -62,12 +62,21 @@ fn default_run_is_readable_by_the_official_python_reader() {
     }
 }
 
+/// Also across thread counts: the second run has one thread (the models a
+/// step trains then run one after another and share one set of gradient
+/// buffers; with two threads they train at once on two or three).
 #[test]
 fn lockstep_runs_are_byte_identical_across_output_folders() {
     let a = tempfile::tempdir().unwrap();
     let b = tempfile::tempdir().unwrap();
     run_default(a.path(), &[]);
-    run_default(&b.path().join("elsewhere/deeper"), &[]);
+    let mut one_thread = newton();
+    one_thread.env("RAYON_NUM_THREADS", "1").arg("run").arg("--out").arg(b.path().join("elsewhere/deeper"));
+    for s in FAST_MAPPING {
+        one_thread.args(["--set", s]);
+    }
+    let o = one_thread.output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
     let x = fs::read(a.path().join("run.mcap")).unwrap();
     let y = fs::read(b.path().join("elsewhere/deeper/run.mcap")).unwrap();
     assert!(x.len() > 1_000_000);
