@@ -8,6 +8,11 @@
 //! into a TSDF ([`newton_geom::tsdf`]) whose zero level set is the mesh.
 //! The point cloud is the mesh's vertices (one per surface voxel).
 //!
+//! `--foxglove VIEW.mcap` writes a viewer's copy of the recording instead
+//! or as well: every message, plus each frame's colour and depth as
+//! `foxglove.RawImage` on `ingest/image` and `ingest/depth` (a run stores
+//! each frame once, in `ingest/frames`, unless `stages.ingest.foxglove_images`).
+//!
 //! Why fused rendered depth and not the density field directly: each model
 //! is a density in its own anchor frame, and the renderer's blend is
 //! defined along rays (weights by distance to the view); fusing its depth
@@ -41,6 +46,10 @@ pub struct ExportArgs {
     /// Render every Nth training keyframe (1: all of them).
     #[arg(long, default_value_t = 1)]
     every: usize,
+    /// Write a copy of the recording for Foxglove or Rerun here: every
+    /// message plus the frames as foxglove.RawImage (ingest/image, ingest/depth).
+    #[arg(long)]
+    foxglove: Option<PathBuf>,
 }
 
 /// The renderer's queries never ask a trainer here (`fresh` is off).
@@ -88,8 +97,8 @@ fn training_views(rec: &LoadedRecording) -> Result<Vec<View>> {
 }
 
 pub fn export(a: ExportArgs) -> Result<i32> {
-    if a.points.is_none() && a.mesh.is_none() {
-        bail!("nothing to write: give --mesh OUT.ply and/or --points OUT.ply");
+    if a.points.is_none() && a.mesh.is_none() && a.foxglove.is_none() {
+        bail!("nothing to write: give --mesh OUT.ply, --points OUT.ply and/or --foxglove VIEW.mcap");
     }
     if !(a.resolution.is_finite() && a.resolution >= 0.002 && a.resolution <= 1.0) {
         bail!("--resolution {}: give a voxel size between 0.002 and 1 m", a.resolution);
@@ -99,6 +108,13 @@ pub fn export(a: ExportArgs) -> Result<i32> {
     }
     let started = Instant::now();
     let rec = LoadedRecording::load(&a.recording).with_context(|| format!("reading {}", a.recording.display()))?;
+    if let Some(path) = &a.foxglove {
+        let (messages, images) = write_viewer_copy(&rec, path)?;
+        eprintln!("export: {} ({messages} messages, {images} frame images added)", path.display());
+        if a.points.is_none() && a.mesh.is_none() {
+            return Ok(0);
+        }
+    }
     let origin = format!("pipeline.toml recorded in {}", a.recording.display());
     let pipeline = Pipeline::from_text(&rec.pipeline_toml, &origin, &[])?;
     if !pipeline.has_stage("renderer") {
@@ -154,6 +170,44 @@ pub fn export(a: ExportArgs) -> Result<i32> {
     }
     eprintln!("export: {:.1} s", started.elapsed().as_secs_f64());
     Ok(0)
+}
+
+/// Writes `rec` to `path` with each frame's pixel mirrors added (none when
+/// the run recorded its own); returns (messages, images added).
+fn write_viewer_copy(rec: &LoadedRecording, path: &std::path::Path) -> Result<(usize, usize)> {
+    use newton_dataflow::recorder::{McapSink, RunInfo};
+    let info = RunInfo {
+        run: rec.run.clone(),
+        mode: rec.mode,
+        seed: rec.seed,
+        pipeline_toml: rec.pipeline_toml.clone(),
+        stages: rec.stages.clone(),
+    };
+    let has_mirrors = rec.topics.get(&topics::INGEST_IMAGE).is_some_and(|m| !m.is_empty());
+    let mut all: Vec<&Envelope> = rec.topics.values().flatten().collect();
+    all.sort_by_key(|m| m.order_key());
+    let mut channels: Vec<_> = rec.topics.keys().copied().collect();
+    if !has_mirrors {
+        channels.extend([topics::INGEST_IMAGE, topics::INGEST_DEPTH]);
+    }
+    let mut sink = McapSink::create(path, &newton_dataflow::RecordConfig::default(), &info, &channels)?;
+    let mut images = 0;
+    for m in &all {
+        sink.write(m, m.stamp_ns)?;
+        if m.topic == topics::INGEST_FRAMES && !has_mirrors {
+            let f: pb::RgbdFrame = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            let camera = f.camera.unwrap_or_default();
+            let color = newton_msgs::foxglove_msgs::color_image(m.stamp_ns, &camera, &f.rgb);
+            let depth = newton_msgs::foxglove_msgs::depth_image(m.stamp_ns, &camera, &f.depth);
+            for (topic, image) in [(topics::INGEST_IMAGE, color), (topics::INGEST_DEPTH, depth)] {
+                let payload = newton_msgs::encode(&image).into();
+                sink.write(&Envelope { topic, seq: m.seq, stamp_ns: m.stamp_ns, payload }, m.stamp_ns)?;
+            }
+            images += 1;
+        }
+    }
+    sink.finish()?;
+    Ok((all.len() + 2 * images, images))
 }
 
 /// `newton eval-mesh`: prints the figures (and JSON with `json`).

@@ -40,8 +40,21 @@ fn default_run_is_readable_by_the_official_python_reader() {
     }
     let py_total: u64 = py["counts"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
     assert_eq!(py_total, total, "python decoded every message");
-    assert_eq!(py["schemas"]["newton/default/ingest/image"], "foxglove.RawImage");
+    assert_eq!(py["schemas"]["newton/default/ingest/calibration"], "foxglove.CameraCalibration");
     assert_eq!(py["metadata"][0], "newton.run");
+    // Each frame is stored once; a viewer's copy adds the frames as foxglove.RawImage.
+    assert!(py["counts"].get("newton/default/ingest/image").is_none());
+    let view = tmp.path().join("view.mcap");
+    run_ok(&["export", tmp.path().join("run.mcap").to_str().unwrap(), "--foxglove", view.to_str().unwrap()]);
+    let out = python().arg(repo().join("tests/python/read_mcap.py")).arg(&view).output().unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+    let pv: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for family in ["image", "depth"] {
+        let key = format!("newton/default/ingest/{family}");
+        assert_eq!(pv["schemas"][&key], "foxglove.RawImage");
+        assert_eq!(pv["counts"][&key].as_u64(), Some(201), "{key}");
+    }
+    assert_eq!(pv["counts"]["newton/default/ingest/frames"], py["counts"]["newton/default/ingest/frames"]);
 
     // The keyframe trajectory and its ground truth, readable by TUM tools.
     let est = tmp.path().join("keyframes.tum");

@@ -92,9 +92,16 @@ pub struct IngestConfig {
     /// Take every `stride`-th frame of the data set.
     #[serde(default = "default_stride")]
     pub stride: usize,
-    /// Also publish the Foxglove mirrors (image, depth, calibration, gt pose).
+    /// Also publish the Foxglove mirrors (calibration, gt pose; with
+    /// `foxglove_images` also image and depth).
     #[serde(default = "default_foxglove")]
     pub foxglove: bool,
+    /// Also publish every frame's pixels as `foxglove.RawImage` on
+    /// `ingest/image` and `ingest/depth`: the recording then stores every
+    /// frame twice. Off: `newton export RUN.mcap --foxglove VIEW.mcap`
+    /// writes a copy with them, for Foxglove or Rerun.
+    #[serde(default)]
+    pub foxglove_images: bool,
     /// Pixels cropped from every edge of colour and depth (before `resize`).
     #[serde(default)]
     pub crop: u32,
@@ -176,6 +183,7 @@ impl IngestConfig {
             max_frames: 0,
             stride: default_stride(),
             foxglove: default_foxglove(),
+            foxglove_images: false,
             crop: 0,
             resize: None,
             color_topic: None,

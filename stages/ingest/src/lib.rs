@@ -68,6 +68,8 @@ pub struct IngestStage {
     emitted: u64,
     skipped: u64,
     foxglove: bool,
+    /// The pixel mirrors too (`foxglove_images`).
+    foxglove_images: bool,
     describe: String,
 }
 
@@ -84,6 +86,7 @@ impl IngestStage {
                 emitted: 0,
                 skipped: 0,
                 foxglove: cfg.foxglove,
+                foxglove_images: cfg.foxglove && cfg.foxglove_images,
             });
         }
         let reader = Reader::open(cfg).map_err(|e| DataflowError::Config(e.to_string()))?;
@@ -103,6 +106,7 @@ impl IngestStage {
             emitted: 0,
             skipped: 0,
             foxglove: cfg.foxglove,
+            foxglove_images: cfg.foxglove && cfg.foxglove_images,
             describe: format!("{} {}", cfg.kind.as_str(), cfg.path.display()),
         })
     }
@@ -184,13 +188,11 @@ impl Stage for IngestStage {
 
     fn outputs(&self) -> Vec<Topic> {
         let mut out = vec![topics::INGEST_FRAMES, topics::INGEST_STATUS];
+        if self.foxglove_images {
+            out.extend([topics::INGEST_IMAGE, topics::INGEST_DEPTH]);
+        }
         if self.foxglove {
-            out.extend([
-                topics::INGEST_IMAGE,
-                topics::INGEST_DEPTH,
-                topics::INGEST_CALIBRATION,
-                topics::INGEST_GT_POSE,
-            ]);
+            out.extend([topics::INGEST_CALIBRATION, topics::INGEST_GT_POSE]);
         }
         out
     }
@@ -208,7 +210,7 @@ impl Stage for IngestStage {
         let camera = pb::Camera::from_camera(&frame.camera);
         let gt_pose = frame.gt_pose.as_ref().map(pb::Pose::from_pose);
         let depth = depth_to_bytes(&frame.depth);
-        let (fox_color, fox_depth) = if self.foxglove {
+        let (fox_color, fox_depth) = if self.foxglove_images {
             (
                 Some(foxglove_msgs::color_image(stamp, &camera, &frame.rgb)),
                 Some(foxglove_msgs::depth_image(stamp, &camera, &depth)),
@@ -236,6 +238,8 @@ impl Stage for IngestStage {
         if let (Some(c), Some(d)) = (fox_color, fox_depth) {
             out.emit_plain(topics::INGEST_IMAGE, &c)?;
             out.emit_plain(topics::INGEST_DEPTH, &d)?;
+        }
+        if self.foxglove {
             out.emit_plain(topics::INGEST_CALIBRATION, &foxglove_msgs::calibration(stamp, &camera))?;
             if let Some(p) = &gt_pose {
                 out.emit_plain(

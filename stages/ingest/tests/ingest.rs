@@ -479,7 +479,15 @@ fn decode_all<M: newton_msgs::Message>(out: &[Envelope], topic: newton_msgs::Top
 
 #[test]
 fn stage_publishes_the_slambook_frames() {
-    let mut stage = IngestStage::new(&slambook_cfg()).unwrap();
+    // By default each frame is stored once: no pixel mirrors.
+    let plain = IngestStage::new(&slambook_cfg()).unwrap();
+    assert_eq!(
+        plain.outputs(),
+        vec![topics::INGEST_FRAMES, topics::INGEST_STATUS, topics::INGEST_CALIBRATION, topics::INGEST_GT_POSE]
+    );
+    let mut cfg = slambook_cfg();
+    cfg.foxglove_images = true;
+    let mut stage = IngestStage::new(&cfg).unwrap();
     assert_eq!(stage.name(), "ingest");
     assert!(stage.inputs().is_empty());
     assert_eq!(
@@ -527,7 +535,7 @@ fn stage_publishes_the_slambook_frames() {
     assert_eq!(tf.timestamp.unwrap().nanos, 200_000_000);
 
     // Deterministic: a second run publishes the same bytes.
-    let again = run_stage(&mut IngestStage::new(&slambook_cfg()).unwrap());
+    let again = run_stage(&mut IngestStage::new(&cfg).unwrap());
     assert_eq!(out, again);
 }
 
