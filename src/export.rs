@@ -198,7 +198,8 @@ fn write_viewer_copy(rec: &LoadedRecording, path: &std::path::Path) -> Result<(u
             let f: pb::RgbdFrame = newton_msgs::decode(&m.topic.name(), &m.payload)?;
             let camera = f.camera.unwrap_or_default();
             let color = newton_msgs::foxglove_msgs::color_image(m.stamp_ns, &camera, &f.rgb);
-            let depth = newton_msgs::foxglove_msgs::depth_image(m.stamp_ns, &camera, &f.depth);
+            let metres = newton_msgs::codec::depth_to_bytes(&newton_msgs::codec::frame_depth(&f));
+            let depth = newton_msgs::foxglove_msgs::depth_image(m.stamp_ns, &camera, &metres);
             for (topic, image) in [(topics::INGEST_IMAGE, color), (topics::INGEST_DEPTH, depth)] {
                 let payload = newton_msgs::encode(&image).into();
                 sink.write(&Envelope { topic, seq: m.seq, stamp_ns: m.stamp_ns, payload }, m.stamp_ns)?;

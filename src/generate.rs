@@ -136,14 +136,22 @@ impl Stage for GeneratedSource {
         out.set_clock(f.stamp_ns);
         let camera = self.camera;
         let source = format!("{} frame {}", self.source, f.index);
+        // Millimetres as 16 bits, as a depth sensor gives them (f32 metres
+        // only where a value does not read back exactly).
+        let (depth_f32, depth_u16, depth_scale) = match newton_msgs::codec::pack_depth(&depth, 0.001) {
+            Some(units) => (Vec::new(), units, 0.001),
+            None => (newton_msgs::codec::depth_to_bytes(&depth), Vec::new(), 0.0),
+        };
         out.emit(topics::INGEST_FRAMES, |header| pb::RgbdFrame {
             header: Some(header),
             frame_index: f.index as u64,
             camera: Some(camera),
             rgb: f.rgb,
-            depth: newton_msgs::codec::depth_to_bytes(&depth),
+            depth: depth_f32,
             gt_pose: Some(pb::Pose::from_array(f.pose.to_tum())),
             source,
+            depth_u16,
+            depth_scale,
         })?;
         let emitted = self.next as u64;
         out.emit(topics::INGEST_STATUS, |header| pb::IngestStatus {

@@ -17,7 +17,8 @@ import time
 import numpy as np
 import zenoh
 
-from write_rosbag import TS, CameraInfo, Header, Image, RegionOfInterest, frames, stamp
+from write_rosbag import TS, CameraInfo, Header, Image, RegionOfInterest, depth_metres, frames, stamp
+
 
 TOPICS = {
     "color": ("/camera/color/image_raw", "sensor_msgs/msg/Image"),
@@ -66,7 +67,7 @@ def main():
         ns = m.header.stamp_ns
         cam = m.camera
         wd, ht = cam.width, cam.height
-        mm = np.round(np.frombuffer(m.depth, dtype="<f4").astype(np.float64) * 1000.0).astype("<u2")
+        mm = np.round(depth_metres(m).astype(np.float64) * 1000.0).astype("<u2")
         h = Header(stamp=stamp(ns), frame_id="camera_color_optical_frame")
         color = Image(header=h, height=ht, width=wd, encoding="rgb8", is_bigendian=0, step=wd * 3,
                       data=np.frombuffer(m.rgb, dtype=np.uint8))

@@ -31,6 +31,14 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from ruamel.yaml import YAML
 
+
+def depth_metres(m):
+    """A NEWTON RgbdFrame's z-depth in metres (f32), from either depth plane."""
+    if len(m.depth_u16):
+        units = np.frombuffer(m.depth_u16, dtype="<u2").astype(np.float64)
+        return (units * m.depth_scale).astype("<f4")
+    return np.frombuffer(m.depth, dtype="<f4")
+
 TS = get_typestore(Stores.ROS2_HUMBLE)
 Time = TS.types["builtin_interfaces/msg/Time"]
 Header = TS.types["std_msgs/msg/Header"]
@@ -160,7 +168,7 @@ def main():
                 cam = m.camera
                 wd, ht = cam.width, cam.height
                 rgb = np.frombuffer(m.rgb, dtype=np.uint8).reshape(ht, wd, 3)
-                metres = np.frombuffer(m.depth, dtype="<f4").reshape(ht, wd)
+                metres = depth_metres(m).reshape(ht, wd)
                 mm = np.round(metres.astype(np.float64) * 1000.0).astype(np.uint16)
                 h = Header(stamp=stamp(ns), frame_id=CAMERA_FRAME)
                 dh = Header(stamp=stamp(dns), frame_id=CAMERA_FRAME)

@@ -182,7 +182,29 @@ impl Message for pb::RgbdFrame {
         self.header.as_ref()
     }
     fn validate(&self) -> Result<(), String> {
-        check_image("frame", self.camera.as_ref(), &self.rgb, &self.depth)?;
+        if self.depth_u16.is_empty() {
+            check_image("frame", self.camera.as_ref(), &self.rgb, &self.depth)?;
+        } else {
+            if !self.depth.is_empty() {
+                return Err("frame carries both f32 depth and depth_u16: one of them must be empty".into());
+            }
+            if !(self.depth_scale.is_finite() && self.depth_scale > 0.0) {
+                return Err(format!(
+                    "depth_scale {} with depth_u16: must be positive metres per unit",
+                    self.depth_scale
+                ));
+            }
+            // The u16 plane has the size of an f32 one at half the pixels.
+            let pixels = self.camera.as_ref().map_or(0, |c| c.width as usize * c.height as usize);
+            if self.depth_u16.len() != 2 * pixels {
+                return Err(format!(
+                    "depth_u16 has {} bytes, expected {} (2 a pixel)",
+                    self.depth_u16.len(),
+                    2 * pixels
+                ));
+            }
+            check_image("frame", self.camera.as_ref(), &self.rgb, &vec![0; 4 * pixels])?;
+        }
         self.gt_pose.as_ref().map_or(Ok(()), |p| check_pose("ground-truth pose", p))
     }
 }
@@ -201,6 +223,50 @@ pub fn depth_from_bytes(bytes: &[u8]) -> Vec<f32> {
     bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
+/// A frame's z-depth in metres, from whichever plane carries it.
+pub fn frame_depth(frame: &pb::RgbdFrame) -> Vec<f32> {
+    if frame.depth_u16.is_empty() {
+        depth_from_bytes(&frame.depth)
+    } else {
+        let scale = frame.depth_scale;
+        frame.depth_u16.chunks_exact(2).map(|c| depth_of_unit(u16::from_le_bytes([c[0], c[1]]), scale)).collect()
+    }
+}
+
+/// Metres of a 16-bit depth value (0: unmeasured), as every reader of
+/// 16-bit depth computes them.
+#[inline]
+pub fn depth_of_unit(value: u16, scale: f64) -> f32 {
+    if value == 0 {
+        0.0
+    } else {
+        (f64::from(value) * scale) as f32
+    }
+}
+
+/// The 16-bit plane of `depth` (metres) in units of `scale`, when it holds
+/// exactly: every value 0 or [`depth_of_unit`] of some u16, so the frame
+/// reads back bit for bit. `None` otherwise (resized or f32 depth).
+pub fn pack_depth(depth: &[f32], scale: f64) -> Option<Vec<u8>> {
+    if !(scale.is_finite() && scale > 0.0) {
+        return None;
+    }
+    let mut out = Vec::with_capacity(2 * depth.len());
+    for &d in depth {
+        let unit = if d.to_bits() == 0 {
+            0
+        } else {
+            let u = (f64::from(d) / scale).round();
+            if !(1.0..=65535.0).contains(&u) || depth_of_unit(u as u16, scale).to_bits() != d.to_bits() {
+                return None;
+            }
+            u as u16
+        };
+        out.extend_from_slice(&unit.to_le_bytes());
+    }
+    Some(out)
+}
+
 /// Writes a depth image as little-endian f32 bytes.
 pub fn depth_to_bytes(depth: &[f32]) -> Vec<u8> {
     depth.iter().flat_map(|d| d.to_le_bytes()).collect()
@@ -209,6 +275,37 @@ pub fn depth_to_bytes(depth: &[f32]) -> Vec<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn depth_packs_to_16_bits_only_when_it_reads_back_exactly() {
+        let mm: Vec<f32> = [0u16, 1, 999, 3670, 65535].iter().map(|&u| depth_of_unit(u, 0.001)).collect();
+        let packed = pack_depth(&mm, 0.001).unwrap();
+        assert_eq!(packed.len(), 10);
+        let frame = pb::RgbdFrame {
+            camera: Some(pb::Camera { width: 5, height: 1, fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0 }),
+            rgb: vec![0; 15],
+            depth_u16: packed,
+            depth_scale: 0.001,
+            ..Default::default()
+        };
+        assert_eq!(frame.validate(), Ok(()));
+        assert_eq!(
+            frame_depth(&frame).iter().map(|d| d.to_bits()).collect::<Vec<_>>(),
+            mm.iter().map(|d| d.to_bits()).collect::<Vec<_>>()
+        );
+        // Off the grid, out of range, negative zero, NaN: stays f32.
+        for bad in [1.0005f32, 70.0, -0.0, f32::NAN, -1.0] {
+            assert_eq!(pack_depth(&[1.0, bad], 0.001), None, "{bad}");
+        }
+        assert_eq!(pack_depth(&mm, 0.0), None);
+        // Both planes, a bad scale or a short plane are refused.
+        let both = pb::RgbdFrame { depth: vec![0; 20], ..frame.clone() };
+        assert!(both.validate().unwrap_err().contains("both"));
+        let scale = pb::RgbdFrame { depth_scale: 0.0, ..frame.clone() };
+        assert!(scale.validate().unwrap_err().contains("depth_scale"));
+        let short = pb::RgbdFrame { depth_u16: vec![0; 8], ..frame };
+        assert!(short.validate().unwrap_err().contains("depth_u16 has 8 bytes"));
+    }
 
     fn header(seq: u64) -> pb::Header {
         pb::Header {

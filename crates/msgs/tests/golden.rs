@@ -36,6 +36,8 @@ fn samples() -> Vec<(&'static str, Vec<u8>)> {
                 depth: newton_msgs::codec::depth_to_bytes(&[1.25, 0.0]),
                 gt_pose: Some(pose()),
                 source: "color/1.png".into(),
+                depth_u16: Vec::new(),
+                depth_scale: 0.0,
             }),
         ),
         (

@@ -35,7 +35,8 @@ pub use config::{IngestConfig, IngestKind, Ros2Keys};
 pub use reader::{Entry, EntryData, Frame, IngestError, Reader};
 
 use newton_dataflow::{DataflowError, Outbox, Produced, Result, Stage};
-use newton_msgs::{codec::depth_to_bytes, foxglove_msgs, pb, topics, Topic};
+use newton_msgs::codec::{depth_to_bytes, pack_depth};
+use newton_msgs::{foxglove_msgs, pb, topics, Topic};
 
 const NAME: &str = "ingest";
 
@@ -70,6 +71,9 @@ pub struct IngestStage {
     foxglove: bool,
     /// The pixel mirrors too (`foxglove_images`).
     foxglove_images: bool,
+    /// Metres per unit of the source's 16-bit depth: frames whose depth is
+    /// exactly such units travel as 16 bits.
+    depth_scale: f64,
     describe: String,
 }
 
@@ -87,9 +91,11 @@ impl IngestStage {
                 skipped: 0,
                 foxglove: cfg.foxglove,
                 foxglove_images: cfg.foxglove && cfg.foxglove_images,
+                depth_scale: scale,
             });
         }
         let reader = Reader::open(cfg).map_err(|e| DataflowError::Config(e.to_string()))?;
+        let depth_scale = reader.depth_scale();
         let mut plan = Vec::new();
         let mut pending = Vec::new();
         for (k, entry) in reader.entries().iter().enumerate().step_by(cfg.stride.max(1)) {
@@ -107,6 +113,7 @@ impl IngestStage {
             skipped: 0,
             foxglove: cfg.foxglove,
             foxglove_images: cfg.foxglove && cfg.foxglove_images,
+            depth_scale,
             describe: format!("{} {}", cfg.kind.as_str(), cfg.path.display()),
         })
     }
@@ -209,14 +216,19 @@ impl Stage for IngestStage {
 
         let camera = pb::Camera::from_camera(&frame.camera);
         let gt_pose = frame.gt_pose.as_ref().map(pb::Pose::from_pose);
-        let depth = depth_to_bytes(&frame.depth);
         let (fox_color, fox_depth) = if self.foxglove_images {
             (
                 Some(foxglove_msgs::color_image(stamp, &camera, &frame.rgb)),
-                Some(foxglove_msgs::depth_image(stamp, &camera, &depth)),
+                Some(foxglove_msgs::depth_image(stamp, &camera, &depth_to_bytes(&frame.depth))),
             )
         } else {
             (None, None)
+        };
+        // Depth as the sensor gave it when it reads back exactly (16 bits),
+        // else f32 metres (resized, or an f32 source).
+        let (depth, depth_u16, depth_scale) = match pack_depth(&frame.depth, self.depth_scale) {
+            Some(units) => (Vec::new(), units, self.depth_scale),
+            None => (depth_to_bytes(&frame.depth), Vec::new(), 0.0),
         };
         out.emit(topics::INGEST_FRAMES, |header| pb::RgbdFrame {
             header: Some(header),
@@ -226,6 +238,8 @@ impl Stage for IngestStage {
             depth,
             gt_pose,
             source: frame.source,
+            depth_u16,
+            depth_scale,
         })?;
         let (emitted, skipped) = (self.emitted, self.skipped);
         out.emit(topics::INGEST_STATUS, |header| pb::IngestStatus {

@@ -818,10 +818,11 @@ impl McapSource {
                     .map_err(|e| IngestError::file(&self.path, e))?;
                 let c = f.camera.unwrap_or_default();
                 let [fx, fy, cx, cy] = self.intrinsics.unwrap_or([c.fx, c.fy, c.cx, c.cy]);
+                let depth = newton_msgs::codec::frame_depth(&f);
                 Ok(RawFrame {
                     camera: Camera { width: c.width, height: c.height, fx, fy, cx, cy },
                     rgb: f.rgb,
-                    depth: newton_msgs::codec::depth_from_bytes(&f.depth),
+                    depth,
                     path: self.path.clone(),
                 })
             }

@@ -534,7 +534,7 @@ fn crop_then_resize_sizes_intrinsics_and_depth_holes() {
     let m: Vec<pb::RgbdFrame> = decode_all(&out, topics::INGEST_FRAMES);
     let c = m[0].camera.unwrap();
     assert_eq!((c.width, c.height, c.fx), (3, 2, f.camera.fx));
-    assert_eq!(newton_msgs::codec::depth_from_bytes(&m[0].depth), f.depth);
+    assert_eq!(newton_msgs::codec::frame_depth(&m[0]), f.depth);
 
     // A crop that leaves nothing names the key when the frame is read.
     cfg.crop = 3;

@@ -5,7 +5,7 @@
 
 use newton_dataflow::{DataflowError, Envelope, Outbox, Produced, Stage};
 use newton_ingest::{Frame, IngestConfig, IngestKind, IngestStage, Reader};
-use newton_msgs::{codec::depth_from_bytes, pb, topics};
+use newton_msgs::{codec::frame_depth, pb, topics};
 use std::path::{Path, PathBuf};
 
 fn data_dir() -> PathBuf {
@@ -515,7 +515,8 @@ fn stage_publishes_the_slambook_frames() {
         let c = m.camera.as_ref().unwrap();
         assert_eq!((c.width, c.height, c.fx, c.fy, c.cx, c.cy), (640, 480, 518.0, 519.0, 325.5, 253.5));
         assert_eq!(m.rgb, f.rgb);
-        assert_eq!(depth_from_bytes(&m.depth), f.depth);
+        assert_eq!(frame_depth(m), f.depth);
+        assert!(m.depth.is_empty() && m.depth_scale == 0.001, "16-bit millimetres travel as 16 bits");
         let p = m.gt_pose.as_ref().unwrap();
         assert_eq!([p.tx, p.ty, p.tz, p.qx, p.qy, p.qz, p.qw], f.gt_pose.unwrap().to_tum());
     }

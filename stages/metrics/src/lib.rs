@@ -159,7 +159,7 @@ impl MetricsStage {
             frame_index: frame.frame_index,
             width,
             height,
-            depth: newton_msgs::codec::depth_from_bytes(&frame.depth),
+            depth: newton_msgs::codec::frame_depth(&frame),
             rgb: frame.rgb,
         };
         let index = frame.frame_index;
@@ -428,6 +428,7 @@ mod tests {
                 depth: depth_to_bytes(&depth(i)),
                 gt_pose: None,
                 source: format!("frame{i}"),
+                ..Default::default()
             })
         }
 

@@ -709,7 +709,7 @@ impl Stage for TrackerStage {
                         ),
                     )
                 })?;
-                let depth = newton_msgs::codec::depth_from_bytes(&frame.depth);
+                let depth = newton_msgs::codec::frame_depth(&frame);
                 Some(self.tracker.track_groundtruth(gt, &camera, &depth))
             }
             Source::Trajectory(file) => {
@@ -717,7 +717,7 @@ impl Stage for TrackerStage {
                 let t = stamp_ns as f64 / 1e9;
                 match file.lookup(t) {
                     Some((_, pose)) => {
-                        let depth = newton_msgs::codec::depth_from_bytes(&frame.depth);
+                        let depth = newton_msgs::codec::frame_depth(&frame);
                         Some(self.tracker.track_pose(pose, gt, &camera, &depth))
                     }
                     None => {
@@ -733,7 +733,7 @@ impl Stage for TrackerStage {
                 }
             }
             Source::Rgbd(t) => {
-                let depth = newton_msgs::codec::depth_from_bytes(&frame.depth);
+                let depth = newton_msgs::codec::frame_depth(&frame);
                 Some(t.track(&camera, &frame.rgb, &depth))
             }
             Source::Unreadable(why) => {

@@ -46,7 +46,7 @@ fn frame_msg(i: u64, stamp_ns: u64, pose: Option<Pose>, cam: &Camera, depth: &[f
         rgb: vec![0; (cam.width * cam.height * 3) as usize],
         depth: newton_msgs::codec::depth_to_bytes(depth),
         gt_pose: pose.map(|p| pb::Pose::from_array(p.to_tum())),
-        source: String::new(),
+        ..Default::default()
     };
     Envelope { topic: topics::INGEST_FRAMES, seq: i, stamp_ns, payload: newton_msgs::encode(&msg).into() }
 }

@@ -409,7 +409,7 @@ impl TrainerStage {
             frame_index: f.frame_index,
             camera: f.camera.unwrap_or_default().to_camera(),
             pose: self.book.pose(keyframe).unwrap_or_default(),
-            depth: newton_msgs::codec::depth_from_bytes(&f.depth),
+            depth: newton_msgs::codec::frame_depth(&f),
             rgb: f.rgb,
         };
         self.book.views.insert(keyframe, view);

@@ -5,7 +5,7 @@
 //!
 //! `cargo run --release -p newton-tools --bin bench-runtime -- --frames 200`
 //!
-//! Frames are the 5 real slambook frames (640x480 RGB8 + f32 depth, 2.15 MB
+//! Frames are the 5 real slambook frames (640x480 RGB8 + 16-bit depth, 1.54 MB
 //! encoded) cycled; the Foxglove mirrors are off so every configuration
 //! moves the same bytes. Each figure is the median of `--repeats` runs.
 
@@ -48,8 +48,9 @@ struct Args {
     out: Option<PathBuf>,
 }
 
-/// A frame as (camera, rgb, depth bytes).
-type RawFrame = (pb::Camera, Vec<u8>, Vec<u8>);
+/// A frame as (camera, rgb, depth bytes, depth scale): 16-bit units of
+/// the scale as ingest sends a 16-bit source, or f32 metres (scale 0).
+type RawFrame = (pb::Camera, Vec<u8>, Vec<u8>, f64);
 
 /// The real frames.
 fn load_frames(dir: &Path) -> Result<Vec<RawFrame>> {
@@ -57,11 +58,15 @@ fn load_frames(dir: &Path) -> Result<Vec<RawFrame>> {
     cfg.intrinsics = Some([518.0, 519.0, 325.5, 253.5]);
     let reader = Reader::open(&cfg).map_err(|e| anyhow::anyhow!("{e}"))?;
     let mut v = Vec::new();
+    let scale = reader.depth_scale();
     for f in reader {
         let f = f.map_err(|e| anyhow::anyhow!("{e}"))?;
         let c = f.camera;
         let cam = pb::Camera { width: c.width, height: c.height, fx: c.fx, fy: c.fy, cx: c.cx, cy: c.cy };
-        v.push((cam, f.rgb, newton_msgs::codec::depth_to_bytes(&f.depth)));
+        match newton_msgs::codec::pack_depth(&f.depth, scale) {
+            Some(units) => v.push((cam, f.rgb, units, scale)),
+            None => v.push((cam, f.rgb, newton_msgs::codec::depth_to_bytes(&f.depth), 0.0)),
+        }
     }
     if v.is_empty() {
         bail!("no frames in {}", dir.display());
@@ -69,20 +74,22 @@ fn load_frames(dir: &Path) -> Result<Vec<RawFrame>> {
     Ok(v)
 }
 
-fn encoded(frames: &[(pb::Camera, Vec<u8>, Vec<u8>)], i: u64) -> Vec<u8> {
-    let (cam, rgb, depth) = &frames[(i as usize) % frames.len()];
-    newton_msgs::encode(&frame_msg(cam, rgb, depth, i, pb::Header::default()))
+fn encoded(frames: &[RawFrame], i: u64) -> Vec<u8> {
+    newton_msgs::encode(&frame_msg(&frames[(i as usize) % frames.len()], i, pb::Header::default()))
 }
 
-fn frame_msg(cam: &pb::Camera, rgb: &[u8], depth: &[u8], i: u64, header: pb::Header) -> pb::RgbdFrame {
+fn frame_msg((cam, rgb, depth, scale): &RawFrame, i: u64, header: pb::Header) -> pb::RgbdFrame {
+    let (depth, depth_u16) = if *scale > 0.0 { (Vec::new(), depth.to_vec()) } else { (depth.to_vec(), Vec::new()) };
     pb::RgbdFrame {
         header: Some(header),
         frame_index: i,
         camera: Some(*cam),
         rgb: rgb.to_vec(),
-        depth: depth.to_vec(),
+        depth,
         gt_pose: None,
         source: String::new(),
+        depth_u16,
+        depth_scale: *scale,
     }
 }
 
@@ -114,9 +121,9 @@ impl Stage for MemorySource {
             return Ok(Produced::Exhausted);
         }
         out.set_clock(self.i * 50_000_000);
-        let (cam, rgb, depth) = &self.frames[(self.i as usize) % self.frames.len()];
+        let frame = &self.frames[(self.i as usize) % self.frames.len()];
         let i = self.i;
-        out.emit(topics::INGEST_FRAMES, |h| frame_msg(cam, rgb, depth, i, h))?;
+        out.emit(topics::INGEST_FRAMES, |h| frame_msg(frame, i, h))?;
         self.i += 1;
         Ok(Produced::Step)
     }
