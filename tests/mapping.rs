@@ -154,6 +154,26 @@ fn incremental_snapshots_rebuild_the_trainers_parameters_bit_for_bit() {
     assert!(!views(&rd).is_empty());
     assert_eq!(views(&rd), views(&rf), "the same renders from deltas as from full snapshots");
 
+    // f16 snapshots: about half the bytes; every rebuilt value is within
+    // half an f16 step of the trainer's.
+    let half = tempfile::tempdir().unwrap();
+    run_default(half.path(), &[&sets[..], &["stages.trainer.snapshot_precision=f16"]].concat());
+    let rh = LoadedRecording::load(&half.path().join("run.mcap")).unwrap();
+    let sh: Vec<pb::TrainerSnapshot> = decoded(&rh, topics::TRAINER_SNAPSHOT);
+    assert_eq!(at(&sh), at(&sf));
+    assert!(bytes(&sh) * 10 < bytes(&sd) * 6, "{} vs {} bytes", bytes(&sh), bytes(&sd));
+    let mut held: std::collections::BTreeMap<u64, Field<f32>> = Default::default();
+    for (h, f) in sh.iter().zip(&sf) {
+        let rebuilt = Field::from_snapshot(&h.parameters, held.get(&h.model_id)).unwrap();
+        let exact = Field::from_bytes(&f.parameters).unwrap();
+        for (a, b) in
+            rebuilt.table.iter().zip(&exact.table).chain(rebuilt.density.params.iter().zip(&exact.density.params))
+        {
+            assert!((a - b).abs() <= b.abs() / 2048.0 + 6e-8, "{a} vs {b}");
+        }
+        held.insert(h.model_id, rebuilt);
+    }
+
     let again = tempfile::tempdir().unwrap();
     run_ok(&[
         "replay",

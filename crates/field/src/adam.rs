@@ -98,6 +98,14 @@ pub struct ChangedRows {
 }
 
 impl ChangedRows {
+    /// No row of `field`'s tables marked.
+    pub fn none(field: &Field<f32>) -> ChangedRows {
+        ChangedRows {
+            table: vec![false; field.grid.total_rows],
+            proposal: vec![false; field.proposal.as_ref().map_or(0, |p| p.grid.total_rows)],
+        }
+    }
+
     /// Rows marked, field and proposal tables together.
     pub fn count(&self) -> usize {
         self.table.iter().chain(&self.proposal).filter(|&&c| c).count()

@@ -10,13 +10,13 @@
 //! | 40 | [`FieldConfig`]: `levels, features, log2_table, base_resolution, top_resolution, density_width, density_layers, geo_features, color_width, color_layers` (10 × `u32`) |
 //! | 32 | [`ProposalConfig`]: `present (0 or 1), levels, features, log2_table, base_resolution, top_resolution, width, layers` (8 × `u32`, all 0 when absent) |
 //! | 40 | parameter counts: hash table, density MLP, colour MLP, proposal table, proposal MLP (5 × `u64`; the last two 0 without a proposal) |
-//! | 4 | kind: 0 full, 1 delta (`u32`) |
+//! | 4 | kind (`u32`): bits 0-7 0 full, 1 delta; bit 8 set: the values are f16 (lossy, [`Field::snapshot_f16`]) |
 //! | 8 | seed of the field's initial parameters (`u64`) |
 //! | 8 | delta: the iteration of the snapshot it builds on; full: 0 (`u64`) |
 //! | 4 | CRC-32 (IEEE) of the parameters it rebuilds, as consecutive `f32`s |
 //! | ⌈R/8⌉ | which of the hash table's R rows are stored: bit `r % 8` of byte `r / 8` |
 //! | ⌈P/8⌉ | the same for the proposal table's P rows (none without a proposal) |
-//! | 4 · m | the m stored values as four byte planes (byte 0, least significant, of every value, then bytes 1, 2 and 3): the stored table rows (`F` values each, in row order), density MLP, colour MLP, stored proposal rows, proposal MLP |
+//! | 4 · m | the m stored values as four byte planes (byte 0, least significant, of every value, then bytes 1, 2 and 3; f16: 2 · m, two planes): the stored table rows (`F` values each, in row order), density MLP, colour MLP, stored proposal rows, proposal MLP |
 //! | 4 | CRC-32 (IEEE) of everything before it |
 //!
 //! A table row that is not stored keeps its base value: a full snapshot's
@@ -29,6 +29,11 @@
 //! and the parameters' CRC proves it (a delta applied to the wrong base is
 //! an error, never a silently different field).
 //!
+//! The optional f16 values (off by default) halve the bytes at a measured
+//! cost in rendering quality: the consumer holds every row stored since the
+//! model's last full snapshot rounded to f16 (values past ±65504 clamped),
+//! the others at their initial value, and the parameters' CRC is of that.
+//!
 //! Version 3 (every parameter, as byte planes, no kind/seed/base/mask
 //! words), version 2 (the same as consecutive `f32`s) and version 1
 //! (version 2 without the proposal words and the last two counts) are
@@ -40,6 +45,9 @@ use crate::encoding::{GridConfig, GridLayout};
 use crate::field::{Field, FieldConfig};
 use crate::proposal::ProposalConfig;
 use crate::FieldError;
+
+/// Bit of the kind word: the values are f16.
+const F16_VALUES: u32 = 1 << 8;
 
 /// First four bytes of a snapshot.
 pub const MAGIC: [u8; 4] = *b"NWTF";
@@ -249,7 +257,7 @@ pub fn delta_base(bytes: &[u8]) -> Result<Option<u64>, FieldError> {
     if h.version != FORMAT_VERSION {
         return Ok(None);
     }
-    match u32_at(bytes, HEADER_BYTES / 4) {
+    match u32_at(bytes, HEADER_BYTES / 4) & !F16_VALUES {
         0 => Ok(None),
         1 => Ok(Some(u64_at_byte(bytes, HEADER_BYTES + 12))),
         k => err(format!("unknown snapshot kind {k} (0 full, 1 delta)")),
@@ -261,6 +269,18 @@ impl Field<f32> {
     /// parameters of `seed` (self-contained), or as the rows `changed`
     /// since the snapshot of the model at an earlier iteration.
     pub fn snapshot(&self, seed: u64, base: SnapshotBase<'_>) -> Vec<u8> {
+        self.write_snapshot(seed, base, None)
+    }
+
+    /// [`Field::snapshot`] with the values rounded to f16: lossy, about half
+    /// the bytes. `rounded` is the writer's record of the table rows the
+    /// consumer holds rounded (start from [`ChangedRows::none`] and pass the
+    /// same one for every snapshot of the model); it is kept up to date here.
+    pub fn snapshot_f16(&self, seed: u64, base: SnapshotBase<'_>, rounded: &mut ChangedRows) -> Vec<u8> {
+        self.write_snapshot(seed, base, Some(rounded))
+    }
+
+    fn write_snapshot(&self, seed: u64, base: SnapshotBase<'_>, mut rounded: Option<&mut ChangedRows>) -> Vec<u8> {
         let features = self.grid.config.features;
         let p_features = self.proposal.as_ref().map_or(1, |p| p.grid.config.features);
         let rows = self.table.len() / features;
@@ -287,6 +307,19 @@ impl Field<f32> {
                 // valid); storing every row keeps the snapshot correct anyway.
                 Err(_) => (0, 0, vec![true; rows], vec![true; p_rows]),
             },
+        };
+        // f16: which rows the consumer will hold rounded after this snapshot.
+        if let Some(r) = rounded.as_deref_mut() {
+            if kind == 0 || r.table.len() != rows || r.proposal.len() != p_rows {
+                *r = ChangedRows { table: table_rows.clone(), proposal: proposal_rows.clone() };
+            } else {
+                r.table.iter_mut().zip(&table_rows).for_each(|(a, &b)| *a |= b);
+                r.proposal.iter_mut().zip(&proposal_rows).for_each(|(a, &b)| *a |= b);
+            }
+        }
+        let params_crc = match rounded.as_deref() {
+            None => parameters_crc(self),
+            Some(r) => parameters_crc(&self.rounded_as(r)),
         };
         let mut out = Vec::new();
         out.extend_from_slice(&MAGIC);
@@ -315,10 +348,11 @@ impl Field<f32> {
         for block in [table, density, color, pt, pm] {
             out.extend_from_slice(&(block.len() as u64).to_le_bytes());
         }
-        out.extend_from_slice(&kind.to_le_bytes());
+        let kind_word = kind | if rounded.is_some() { F16_VALUES } else { 0 };
+        out.extend_from_slice(&kind_word.to_le_bytes());
         out.extend_from_slice(&seed.to_le_bytes());
         out.extend_from_slice(&base_iteration.to_le_bytes());
-        out.extend_from_slice(&parameters_crc(self).to_le_bytes());
+        out.extend_from_slice(&params_crc.to_le_bytes());
         push_mask(&mut out, &table_rows);
         push_mask(&mut out, &proposal_rows);
         let stored_rows = |values: &'_ [f32], width: usize, mask: &'_ [bool]| -> Vec<f32> {
@@ -329,11 +363,18 @@ impl Field<f32> {
         let values = [&t[..], density, color, &p[..], pm];
         let m: usize = values.iter().map(|v| v.len()).sum();
         let start = out.len();
-        out.resize(start + 4 * m, 0);
+        let width = if rounded.is_some() { 2 } else { 4 };
+        out.resize(start + width * m, 0);
         let planes = &mut out[start..];
-        for (i, v) in values.iter().flat_map(|v| v.iter()).enumerate() {
-            for (k, b) in v.to_le_bytes().into_iter().enumerate() {
-                planes[k * m + i] = b;
+        for (i, &v) in values.iter().flat_map(|v| v.iter()).enumerate() {
+            if width == 2 {
+                for (k, b) in f16_bits(v).to_le_bytes().into_iter().enumerate() {
+                    planes[k * m + i] = b;
+                }
+            } else {
+                for (k, b) in v.to_le_bytes().into_iter().enumerate() {
+                    planes[k * m + i] = b;
+                }
             }
         }
         let crc = crc32fast::hash(&out);
@@ -357,7 +398,9 @@ impl Field<f32> {
         if h.version != FORMAT_VERSION {
             return read_complete(bytes, h);
         }
-        let kind = u32_at(bytes, HEADER_BYTES / 4);
+        let kind_word = u32_at(bytes, HEADER_BYTES / 4);
+        let (kind, f16) = (kind_word & !F16_VALUES, kind_word & F16_VALUES != 0);
+        let width = if f16 { 2 } else { 4 };
         let seed = u64_at_byte(bytes, HEADER_BYTES + 4);
         let base_iteration = u64_at_byte(bytes, HEADER_BYTES + 12);
         let params_crc = u32_at(bytes, (HEADER_BYTES + 20) / 4);
@@ -380,7 +423,7 @@ impl Field<f32> {
             return err("row mask marks rows past the table's end".into());
         }
         let m = stored * features + h.counts[1] + h.counts[2] + p_stored * p_features + h.counts[4];
-        check_length_and_crc(bytes, masks_end + 4 * m + TRAILER_BYTES)?;
+        check_length_and_crc(bytes, masks_end + width * m + TRAILER_BYTES)?;
         let mut field = match (kind, base) {
             (0, _) => Field::<f32>::new(h.config, seed)
                 .map_err(|e| FieldError::Snapshot(format!("bad configuration: {e}")))?,
@@ -393,9 +436,14 @@ impl Field<f32> {
             }
             (k, _) => return err(format!("unknown snapshot kind {k} (0 full, 1 delta)")),
         };
-        let planes = &bytes[masks_end..masks_end + 4 * m];
-        let mut vals =
-            (0..m).map(|i| f32::from_le_bytes([planes[i], planes[m + i], planes[2 * m + i], planes[3 * m + i]]));
+        let planes = &bytes[masks_end..masks_end + width * m];
+        let mut vals = (0..m).map(|i| {
+            if f16 {
+                f32_of_f16(u16::from_le_bytes([planes[i], planes[m + i]]))
+            } else {
+                f32::from_le_bytes([planes[i], planes[m + i], planes[2 * m + i], planes[3 * m + i]])
+            }
+        });
         let [table, density, color, pt, pm] = blocks_mut(&mut field);
         fill_rows(table, features, mask, &mut vals);
         // The MLPs are stored whole.
@@ -415,6 +463,83 @@ impl Field<f32> {
         }
         Ok(field)
     }
+}
+
+impl Field<f32> {
+    /// This field as an f16 consumer holds it: the rows `rounded` marks and
+    /// the MLPs rounded to f16, the other rows as they are.
+    fn rounded_as(&self, rounded: &ChangedRows) -> Field<f32> {
+        let mut g = self.clone();
+        let features = g.grid.config.features;
+        let p_features = g.proposal.as_ref().map_or(1, |p| p.grid.config.features);
+        let round = |v: &mut f32| *v = f32_of_f16(f16_bits(*v));
+        let [table, density, color, pt, pm] = blocks_mut(&mut g);
+        for (row, &r) in table.chunks_exact_mut(features).zip(&rounded.table) {
+            if r {
+                row.iter_mut().for_each(round);
+            }
+        }
+        for (row, &r) in pt.chunks_exact_mut(p_features).zip(&rounded.proposal) {
+            if r {
+                row.iter_mut().for_each(round);
+            }
+        }
+        density.iter_mut().chain(color.iter_mut()).chain(pm.iter_mut()).for_each(round);
+        g
+    }
+}
+
+/// IEEE binary16 bits of `x`, rounded to nearest even; beyond the largest
+/// finite f16 (65504) clamped to it, NaN kept a NaN.
+pub fn f16_bits(x: f32) -> u16 {
+    let b = x.to_bits();
+    let sign = ((b >> 16) & 0x8000) as u16;
+    let exp = ((b >> 23) & 0xff) as i32;
+    let man = b & 0x007f_ffff;
+    if exp == 0xff {
+        return if man != 0 { sign | 0x7e00 } else { sign | 0x7bff };
+    }
+    let e = exp - 127 + 15;
+    let round = |value: u32, rem: u32, halfway: u32| -> u32 {
+        if rem > halfway || (rem == halfway && value & 1 == 1) {
+            value + 1
+        } else {
+            value
+        }
+    };
+    let h = if e >= 0x1f {
+        0x7bff
+    } else if e <= 0 {
+        if e < -10 {
+            0
+        } else {
+            // Subnormal: the value in units of 2^-24.
+            let m = man | 0x0080_0000;
+            let shift = (14 - e) as u32;
+            round(m >> shift, m & ((1 << shift) - 1), 1 << (shift - 1))
+        }
+    } else {
+        round(((e as u32) << 10) | (man >> 13), man & 0x1fff, 0x1000)
+    };
+    sign | h.min(0x7bff) as u16
+}
+
+/// The f32 of IEEE binary16 bits (exact).
+pub fn f32_of_f16(h: u16) -> f32 {
+    let sign = u32::from(h & 0x8000) << 16;
+    let exp = u32::from((h >> 10) & 0x1f);
+    let man = u32::from(h & 0x3ff);
+    let bits = match (exp, man) {
+        (0, 0) => sign,
+        (0, _) => {
+            // Subnormal: normalise.
+            let shift = man.leading_zeros() - 21; // brings the top set bit to bit 10
+            sign | ((127 - 15 + 1 - shift) << 23) | (((man << shift) & 0x3ff) << 13)
+        }
+        (0x1f, _) => sign | 0x7f80_0000 | (man << 13),
+        _ => sign | ((exp + 127 - 15) << 23) | (man << 13),
+    };
+    f32::from_bits(bits)
 }
 
 /// Overwrites the rows of `values` (`width` values each) that `mask` marks.
@@ -603,6 +728,70 @@ mod tests {
         c[HEADER_BYTES + 4] ^= 1;
         let c = with_crc(c);
         assert!(message(&c).contains("initial parameters"), "{}", message(&c));
+    }
+
+    /// The f16 rounding equals numpy's `astype(np.float16)` (values printed by
+    /// numpy 2 and pasted here) and every finite f16 converts both ways.
+    #[test]
+    fn f16_conversion_matches_numpy() {
+        let numpy: [(u32, u16); 16] = [
+            (0x3f800000, 0x3c00),
+            (0x38d1b717, 0x068e),
+            (0xc0490fd0, 0xc248),
+            (0x477fe000, 0x7bff),
+            (0x477fef00, 0x7bff),
+            (0x387fda40, 0x03ff),
+            (0x337ffae5, 0x0001),
+            (0x32fffae5, 0x0000),
+            (0x33006b66, 0x0001),
+            (0x3f802000, 0x3c01),
+            (0x3f801000, 0x3c00),
+            (0x3f801800, 0x3c01),
+            (0x80000000, 0x8000),
+            (0x3eaaaaab, 0x3555),
+            (0x33d6bf95, 0x0002),
+            (0x36eae18b, 0x0075),
+        ];
+        for (x, h) in numpy {
+            assert_eq!(f16_bits(f32::from_bits(x)), h, "{}", f32::from_bits(x));
+        }
+        for h in 0..=u16::MAX {
+            if h & 0x7c00 != 0x7c00 {
+                assert_eq!(f16_bits(f32_of_f16(h)), h, "{h:#06x}");
+            }
+        }
+        assert_eq!(f16_bits(1e9), 0x7bff, "clamped");
+        assert_eq!(f16_bits(f32::NEG_INFINITY), 0xfbff);
+    }
+
+    /// f16 snapshots: the consumer holds the stored rows rounded, the rest
+    /// at their initial value or last rounded value, and the CRC agrees.
+    #[test]
+    fn f16_snapshots_rebuild_the_rounded_field() {
+        let init = Field::<f32>::new(tiny().config, SEED).unwrap();
+        let mut now = init.clone();
+        for row in [1usize, 30] {
+            now.table[2 * row] = 0.123_456_79;
+        }
+        now.density.params[0] = 1.0 / 3.0;
+        let mut rounded = ChangedRows::none(&now);
+        let b = now.snapshot_f16(SEED, SnapshotBase::Initial, &mut rounded);
+        assert!(b.len() < full(&now).len());
+        let got = Field::from_bytes(&b).unwrap();
+        assert_eq!(got.table[2], f32_of_f16(f16_bits(0.123_456_79)));
+        assert_eq!(got.table[0], init.table[0], "an untouched row keeps its exact initial value");
+        assert_eq!(got.density.params[0], f32_of_f16(f16_bits(1.0 / 3.0)));
+        assert_eq!((rounded.table[1], rounded.table[30], rounded.count()), (true, true, 2));
+        // A delta changing row 30 only: row 1 stays as held (rounded).
+        let mut later = now.clone();
+        later.table[2 * 30 + 1] = -2.5e-3;
+        let mut changed = ChangedRows::none(&later);
+        changed.table[30] = true;
+        let d = later.snapshot_f16(SEED, SnapshotBase::Since { iteration: 4, changed: &changed }, &mut rounded);
+        let again = Field::from_snapshot(&d, Some(&got)).unwrap();
+        assert_eq!(again.table[2], got.table[2]);
+        assert_eq!(again.table[61], f32_of_f16(f16_bits(-2.5e-3)));
+        assert_eq!(again, later.rounded_as(&rounded));
     }
 
     /// A delta carries the changed rows; read over its base it rebuilds

@@ -79,6 +79,17 @@ pub enum GpuPath {
     Fast,
 }
 
+/// How snapshot values are stored (`snapshot_precision`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SnapshotPrecision {
+    /// Lossless: the renderer renders the trainer's exact field.
+    #[default]
+    F32,
+    /// Rounded to f16: about half the bytes, at a rendering cost.
+    F16,
+}
+
 /// Field sizes (see `newton_field::TrainConfig`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -144,6 +155,10 @@ pub struct TrainerConfig {
     /// full); 0: every snapshot full.
     #[serde(default = "default_snapshot_max_deltas")]
     pub snapshot_max_deltas: u32,
+    /// `f32` (lossless, the default) or `f16` (the published values rounded
+    /// to half precision: about half the bytes; training stays f32).
+    #[serde(default)]
+    pub snapshot_precision: SnapshotPrecision,
     /// Seed of the fields' initialisation and the ray streams.
     #[serde(default)]
     pub seed: u64,
@@ -625,8 +640,11 @@ impl TrainerStage {
                 continue;
             }
             self.published.insert(id, print);
-            let max_deltas = self.cfg.snapshot_max_deltas;
-            let Some(parameters) = self.models.get_mut(&id).map(|m| m.publish_parameters(max_deltas)) else { continue };
+            let (max_deltas, f16) =
+                (self.cfg.snapshot_max_deltas, self.cfg.snapshot_precision == SnapshotPrecision::F16);
+            let Some(parameters) = self.models.get_mut(&id).map(|m| m.publish_parameters(max_deltas, f16)) else {
+                continue;
+            };
             let Some(snapshot) = self.models.get(&id).map(|m| self.snapshot_of(m, parameters)) else { continue };
             out.emit(self.topic(topics::TRAINER_SNAPSHOT), |header| pb::TrainerSnapshot {
                 header: Some(header),

@@ -9,7 +9,7 @@ use newton_field::backend::Backend;
 use newton_field::occupancy::{OccupancyGrid, OccupancyTracker};
 use newton_field::rng::{below, Stream};
 use newton_field::train::pixel_ray;
-use newton_field::{Adam, Field, LossStats, Rays, SnapshotBase, TrainConfig};
+use newton_field::{Adam, ChangedRows, Field, LossStats, Rays, SnapshotBase, TrainConfig};
 use newton_geom::{Camera, Pose};
 
 use crate::KeyframeBook;
@@ -32,6 +32,8 @@ pub struct Model {
     /// the deltas published since the last full one.
     published: Option<u64>,
     deltas: u32,
+    /// f16 snapshots: the table rows the consumers hold rounded.
+    rounded: Option<ChangedRows>,
     /// Times the parameters were set outside training (propagation): the
     /// next snapshot is full, and an untrained model is published again.
     edits: u64,
@@ -62,6 +64,7 @@ impl Model {
             occupancy,
             published: None,
             deltas: 0,
+            rounded: None,
             edits: 0,
         })
     }
@@ -81,14 +84,20 @@ impl Model {
     /// The parameters to publish on `trainer/snapshot` now: a delta over the
     /// last published snapshot (the rows the optimiser updated since) while
     /// fewer than `max_deltas` followed the last full one, else full.
-    /// Consumers that saw every snapshot rebuild the exact parameters.
-    pub fn publish_parameters(&mut self, max_deltas: u32) -> Vec<u8> {
+    /// Consumers that saw every snapshot rebuild the exact parameters (with
+    /// `f16`, the values rounded to half precision).
+    pub fn publish_parameters(&mut self, max_deltas: u32, f16: bool) -> Vec<u8> {
         let base = match (self.published, self.adam.changed_rows()) {
             (Some(iteration), Some(changed)) if self.deltas < max_deltas => SnapshotBase::Since { iteration, changed },
             _ => SnapshotBase::Initial,
         };
         self.deltas = if matches!(base, SnapshotBase::Since { .. }) { self.deltas + 1 } else { 0 };
-        let bytes = self.field.snapshot(self.seed, base);
+        let bytes = if f16 {
+            let rounded = self.rounded.get_or_insert_with(|| ChangedRows::none(&self.field));
+            self.field.snapshot_f16(self.seed, base, rounded)
+        } else {
+            self.field.snapshot(self.seed, base)
+        };
         self.published = Some(self.iteration);
         self.adam.forget_changed_rows();
         bytes
