@@ -132,7 +132,7 @@ impl Bus {
                     log::warn!("ignoring message on {key} without a (seq, stamp) attachment");
                     return;
                 };
-                let payload: Arc<[u8]> = sample.payload().to_bytes().into();
+                let payload = crate::envelope::Payload::from_zenoh(sample.payload());
                 deliver(Envelope { topic, seq, stamp_ns, payload });
             })
             .wait()

@@ -9,7 +9,79 @@ pub struct Envelope {
     pub topic: Topic,
     pub seq: u64,
     pub stamp_ns: u64,
-    pub payload: Arc<[u8]>,
+    pub payload: Payload,
+}
+
+/// A message's encoded bytes, shared and never copied between a publisher,
+/// zenoh and the subscribers in its process: a round of trainer snapshots
+/// is tens of megabytes, once instead of once per consumer.
+#[derive(Clone)]
+pub struct Payload(Shared);
+
+#[derive(Clone)]
+enum Shared {
+    Bytes(Arc<[u8]>),
+    /// A received sample's buffer, kept only when it is one contiguous slice.
+    Zenoh(zenoh::bytes::ZBytes),
+}
+
+impl Payload {
+    /// A received sample's bytes: its own buffer when contiguous, else one copy.
+    pub fn from_zenoh(bytes: &zenoh::bytes::ZBytes) -> Payload {
+        if bytes.slices().count() == 1 {
+            Payload(Shared::Zenoh(bytes.clone()))
+        } else {
+            Payload(Shared::Bytes(bytes.to_bytes().into()))
+        }
+    }
+}
+
+impl std::ops::Deref for Payload {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        match &self.0 {
+            Shared::Bytes(b) => b,
+            Shared::Zenoh(z) => z.slices().next().unwrap_or(&[]),
+        }
+    }
+}
+
+impl AsRef<[u8]> for Payload {
+    fn as_ref(&self) -> &[u8] {
+        self
+    }
+}
+
+impl From<Vec<u8>> for Payload {
+    fn from(v: Vec<u8>) -> Payload {
+        Payload(Shared::Bytes(v.into()))
+    }
+}
+
+impl From<&[u8]> for Payload {
+    fn from(v: &[u8]) -> Payload {
+        Payload(Shared::Bytes(v.into()))
+    }
+}
+
+impl From<Arc<[u8]>> for Payload {
+    fn from(v: Arc<[u8]>) -> Payload {
+        Payload(Shared::Bytes(v))
+    }
+}
+
+impl PartialEq for Payload {
+    fn eq(&self, other: &Payload) -> bool {
+        **self == **other
+    }
+}
+
+impl Eq for Payload {}
+
+impl std::fmt::Debug for Payload {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        (**self).fmt(f)
+    }
 }
 
 impl Envelope {

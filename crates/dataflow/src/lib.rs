@@ -28,7 +28,7 @@ pub mod stage;
 pub mod watch;
 
 pub use config::{BusConfig, BusMode, RecordConfig, RunConfig, RunMode};
-pub use envelope::Envelope;
+pub use envelope::{Envelope, Payload};
 pub use stage::{Ask, Outbox, Produced, Stage};
 
 /// Everything that can go wrong in the runtime, each with what to do.

@@ -8,7 +8,6 @@
 use crate::{DataflowError, Envelope, Result};
 use newton_msgs::{pb, Topic};
 use std::collections::BTreeMap;
-use std::sync::Arc;
 
 /// What a stage answering a query may ask of the other participants.
 pub trait Ask {
@@ -197,7 +196,7 @@ impl Outbox {
     /// Publishes a message without a NEWTON header (the Foxglove mirrors).
     pub fn emit_plain<M: prost::Message>(&mut self, topic: Topic, msg: &M) -> Result<()> {
         let seq = self.allocate(topic)?;
-        let payload: Arc<[u8]> = newton_msgs::encode(msg).into();
+        let payload: crate::envelope::Payload = newton_msgs::encode(msg).into();
         self.pending.push(Envelope { topic, seq, stamp_ns: self.clock, payload });
         Ok(())
     }

@@ -10,7 +10,6 @@ use newton_ingest::{Frame, IngestConfig, IngestKind, IngestStage, Reader};
 use newton_msgs::foxglove::{CameraCalibration, RawImage};
 use newton_msgs::{foxglove_msgs, pb, topics, Topic};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 fn data_dir() -> PathBuf {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
@@ -685,7 +684,7 @@ fn mcap_reads_the_frames_of_a_newton_recording() {
     let mut bad: Vec<Envelope> = published.iter().filter(|e| e.topic == topics::INGEST_FRAMES).cloned().collect();
     let mut payload = bad[1].payload.to_vec();
     payload.extend_from_slice(&[0x98, 0x06, 0x01]);
-    bad[1].payload = Arc::from(payload);
+    bad[1].payload = payload.into();
     record(&strict, "default", 64, &[topics::INGEST_FRAMES], &bad);
     let e = open_err(&IngestConfig::new(IngestKind::Mcap, &strict));
     assert!(e.contains("strict.mcap") && e.contains("ingest/frames seq 1") && e.contains("unknown fields"), "{e}");
@@ -713,7 +712,7 @@ fn ros2_mcap_of_another_writer_without_images_is_a_clear_error() {
 }
 
 fn envelope(topic: Topic, seq: u64, stamp_ns: u64, payload: Vec<u8>) -> Envelope {
-    Envelope { topic, seq, stamp_ns, payload: Arc::from(payload) }
+    Envelope { topic, seq, stamp_ns, payload: payload.into() }
 }
 
 fn raw_image(stamp_ns: u64, w: u32, h: u32, encoding: &str, step: u32, data: Vec<u8>) -> Vec<u8> {
