@@ -334,14 +334,7 @@ fn a_restarted_router_never_leaves_the_run_hanging() {
     let port = free_port();
     let (router, endpoint) = start_router_on(port);
     let dir = tempfile::tempdir().unwrap();
-    let bus = [
-        "--set".to_string(),
-        "bus.mode=client".to_string(),
-        "--set".to_string(),
-        format!("bus.connect=[\"{endpoint}\"]"),
-        "--set".to_string(),
-        "bus.stall_timeout_s=10".to_string(),
-    ];
+    let bus = client_of(&endpoint, &["bus.stall_timeout_s=10".to_string()]);
     let procs = Processes::start(&bus, dir.path());
     std::thread::sleep(std::time::Duration::from_secs(3));
     drop(router);
@@ -358,6 +351,13 @@ fn a_restarted_router_never_leaves_the_run_hanging() {
     assert_eq!(o.status.code(), Some(if all_ok { 0 } else { 1 }), "{}", stdout(&o));
 }
 
+/// `--set` arguments of a process connecting to the router at `endpoint`,
+/// with `extra` settings.
+fn client_of(endpoint: &str, extra: &[String]) -> Vec<String> {
+    let sets = ["bus.mode=client".to_string(), format!("bus.connect=[\"{endpoint}\"]")];
+    sets.iter().chain(extra).flat_map(|s| ["--set".to_string(), s.clone()]).collect()
+}
+
 /// One process of a multi-process run killed with SIGKILL in the middle of
 /// the run: every other process stops within seconds with a non-zero exit
 /// and an error naming it, and the recording is readable (`newton inspect`
@@ -365,16 +365,7 @@ fn a_restarted_router_never_leaves_the_run_hanging() {
 fn kill_one_process(victim: &str, mode: &str) -> (tempfile::TempDir, String) {
     let (_router, endpoint) = start_router();
     let dir = tempfile::tempdir().unwrap();
-    let bus = [
-        "--set".to_string(),
-        "bus.mode=client".to_string(),
-        "--set".to_string(),
-        format!("bus.connect=[\"{endpoint}\"]"),
-        "--set".to_string(),
-        "bus.presence_timeout_s=2".to_string(),
-        "--set".to_string(),
-        format!("run.mode={mode}"),
-    ];
+    let bus = client_of(&endpoint, &["bus.presence_timeout_s=2".to_string(), format!("run.mode={mode}")]);
     // Kill it a few seconds after data starts flowing (the whole run takes about a minute).
     let mut procs = Processes::start(&bus, dir.path());
     std::thread::sleep(std::time::Duration::from_secs(4));

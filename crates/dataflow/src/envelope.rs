@@ -58,18 +58,6 @@ impl From<Vec<u8>> for Payload {
     }
 }
 
-impl From<&[u8]> for Payload {
-    fn from(v: &[u8]) -> Payload {
-        Payload(Shared::Bytes(v.into()))
-    }
-}
-
-impl From<Arc<[u8]>> for Payload {
-    fn from(v: Arc<[u8]>) -> Payload {
-        Payload(Shared::Bytes(v))
-    }
-}
-
 impl PartialEq for Payload {
     fn eq(&self, other: &Payload) -> bool {
         **self == **other

@@ -367,14 +367,10 @@ impl Field<f32> {
         out.resize(start + width * m, 0);
         let planes = &mut out[start..];
         for (i, &v) in values.iter().flat_map(|v| v.iter()).enumerate() {
-            if width == 2 {
-                for (k, b) in f16_bits(v).to_le_bytes().into_iter().enumerate() {
-                    planes[k * m + i] = b;
-                }
-            } else {
-                for (k, b) in v.to_le_bytes().into_iter().enumerate() {
-                    planes[k * m + i] = b;
-                }
+            // The low `width` bytes: an f32's four, or an f16's two.
+            let bytes = if width == 2 { u32::from(f16_bits(v)) } else { v.to_bits() }.to_le_bytes();
+            for (k, &b) in bytes[..width].iter().enumerate() {
+                planes[k * m + i] = b;
             }
         }
         let crc = crc32fast::hash(&out);
