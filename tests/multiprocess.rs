@@ -369,6 +369,14 @@ fn kill_one_process(victim: &str, mode: &str) -> (tempfile::TempDir, String) {
     // Kill it a few seconds after data starts flowing (the whole run takes about a minute).
     let mut procs = Processes::start(&bus, dir.path());
     std::thread::sleep(std::time::Duration::from_secs(4));
+    // The recorder writes a chunk only once it is full and compressed, so
+    // wait for the first one (the file grows past its header) before a
+    // kill: what it then holds must be readable.
+    let recording = dir.path().join("run.mcap");
+    let wait_from = std::time::Instant::now();
+    while std::fs::metadata(&recording).map_or(0, |m| m.len()) < 64 << 10 && wait_from.elapsed().as_secs() < 60 {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
     let i = procs.procs.iter().position(|(n, _)| *n == victim).unwrap();
     let (_, mut killed_child) = procs.procs.remove(i);
     killed_child.kill().unwrap();
@@ -409,8 +417,11 @@ fn a_killed_trainer_stops_every_other_process_with_an_error_naming_it() {
 fn a_killed_recorder_stops_every_stage_with_an_error_naming_it() {
     let (_dir, inspected) = kill_one_process("recorder", "lockstep");
     assert!(inspected.contains("did not close this file"), "{inspected}");
-    // The chunk the recorder was writing: what reached the file is read.
-    assert!(inspected.contains("never closed"), "{inspected}");
+    assert!(inspected.contains("the file was not closed"), "{inspected}");
+    // The writer writes a chunk only once it is compressed, so every chunk
+    // in the file is whole (the unit tests of mcap_read cover a chunk cut
+    // short, as other writers leave them).
+    assert!(!inspected.contains("never closed"), "{inspected}");
 }
 
 #[test]

@@ -136,11 +136,25 @@ pub struct RecordConfig {
     /// zstd level (1 fast .. 19 small).
     #[serde(default = "default_zstd")]
     pub zstd_level: u32,
+    /// Threads compressing chunks; 0 = one per core, at most 4. The file
+    /// is the same for any count.
+    #[serde(default)]
+    pub threads: usize,
+}
+
+impl RecordConfig {
+    /// The compression threads `threads` asks for.
+    pub fn compression_threads(&self) -> usize {
+        match self.threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()).min(4),
+            n => n,
+        }
+    }
 }
 
 impl Default for RecordConfig {
     fn default() -> Self {
-        RecordConfig { enabled: true, chunk_size: default_chunk(), zstd_level: default_zstd() }
+        RecordConfig { enabled: true, chunk_size: default_chunk(), zstd_level: default_zstd(), threads: 0 }
     }
 }
 

@@ -1,5 +1,5 @@
 //! The runtime every NEWTON stage runs on: the [`Stage`] trait, the zenoh
-//! [`bus`], the MCAP [`recorder`] and [`mcap_read`]er, the lockstep
+//! [`bus`], the MCAP [`recorder`], its [`mcap_write`]r and the [`mcap_read`]er, the lockstep
 //! [`merge`] of inputs, the [`runtime`] that drives stages over the bus, and
 //! the [`replay`] engine.
 //!
@@ -20,6 +20,7 @@ pub mod config;
 pub mod envelope;
 pub mod frames;
 pub mod mcap_read;
+pub mod mcap_write;
 pub mod merge;
 pub mod recorder;
 pub mod replay;

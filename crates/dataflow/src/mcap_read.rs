@@ -12,18 +12,24 @@ use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::Path;
 
-const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
+/// The file's first and last 8 bytes (MCAP spec).
+pub(crate) const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 
-mod op {
+/// Record opcodes (MCAP spec).
+pub(crate) mod op {
     pub const HEADER: u8 = 0x01;
     pub const FOOTER: u8 = 0x02;
     pub const SCHEMA: u8 = 0x03;
     pub const CHANNEL: u8 = 0x04;
     pub const MESSAGE: u8 = 0x05;
     pub const CHUNK: u8 = 0x06;
+    pub const MESSAGE_INDEX: u8 = 0x07;
     pub const CHUNK_INDEX: u8 = 0x08;
     pub const ATTACHMENT: u8 = 0x09;
+    pub const STATISTICS: u8 = 0x0B;
     pub const METADATA: u8 = 0x0C;
+    pub const METADATA_INDEX: u8 = 0x0D;
+    pub const SUMMARY_OFFSET: u8 = 0x0E;
     pub const DATA_END: u8 = 0x0F;
 }
 
@@ -598,7 +604,7 @@ mod tests {
         let file = SharedFile::default();
         let opts = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
-            .compression_threads(0) // as the recorder: streams each block to the file
+            .compression_threads(0) // streams each compressed block to the file as it goes
             .chunk_size(Some(64 << 20));
         let mut w = mcap::Writer::with_options(file.clone(), opts).unwrap();
         let ch = w.add_channel(0, "t", "raw", &BTreeMap::new()).unwrap();

@@ -3,14 +3,16 @@
 //!
 //! One channel per topic, registered up front in topic order (so channel
 //! ids never depend on arrival order), protobuf schemas as one
-//! FileDescriptorSet, zstd chunks written by a single thread, message
-//! indexes and a summary. In lockstep mode messages are written in
+//! FileDescriptorSet, zstd chunks compressed on `record.threads` threads
+//! and written in order ([`crate::mcap_write`]), message indexes and a
+//! summary. In lockstep mode messages are written in
 //! (stamp, topic order, seq) order as watermarks release them, and
 //! `log_time` is the stamp, so two runs give the same bytes; in live mode
 //! they are written as they arrive, `log_time` being the arrival time.
-//! Chunks go straight to the file (no user-space buffer), so a killed run
-//! leaves every completed chunk readable.
+//! Each chunk goes to the file whole as soon as it is compressed, so a
+//! killed run leaves every written chunk readable.
 
+use crate::mcap_write::{McapWriter, WriterOptions};
 use crate::merge::{Gap, Merger};
 use crate::{DataflowError, Envelope, RecordConfig, Result, RunMode};
 use newton_msgs::{pb, topics, Topic};
@@ -69,7 +71,7 @@ pub struct TopicStats {
 
 /// An MCAP file being written.
 pub struct McapSink {
-    writer: mcap::Writer<File>,
+    writer: McapWriter<File>,
     channels: BTreeMap<Topic, u16>,
     schemas: BTreeMap<&'static str, u16>,
     stats: BTreeMap<String, TopicStats>,
@@ -88,13 +90,13 @@ impl McapSink {
             std::fs::create_dir_all(dir).map_err(|e| rec_err(path, e))?;
         }
         let file = File::create(path).map_err(|e| rec_err(path, format!("cannot create: {e}")))?;
-        let opts = mcap::WriteOptions::new()
-            .compression(Some(mcap::Compression::Zstd))
-            .compression_level(cfg.zstd_level)
-            .compression_threads(0)
-            .chunk_size(Some(cfg.chunk_size))
-            .library(format!("newton {}", env!("CARGO_PKG_VERSION")));
-        let writer = mcap::Writer::with_options(file, opts).map_err(|e| rec_err(path, e))?;
+        let options = WriterOptions {
+            chunk_size: cfg.chunk_size,
+            zstd_level: cfg.zstd_level as i32,
+            threads: cfg.compression_threads(),
+            library: format!("newton {}", env!("CARGO_PKG_VERSION")),
+        };
+        let writer = McapWriter::new(file, options).map_err(|e| rec_err(path, e))?;
         let mut sink = McapSink {
             writer,
             channels: BTreeMap::new(),
@@ -103,9 +105,7 @@ impl McapSink {
             path: path.to_path_buf(),
             run: info.run.clone(),
         };
-        sink.writer
-            .write_metadata(&mcap::records::Metadata { name: RUN_METADATA.into(), metadata: info.metadata() })
-            .map_err(|e| rec_err(path, e))?;
+        sink.writer.write_metadata(RUN_METADATA, &info.metadata()).map_err(|e| rec_err(path, e))?;
         let mut sorted = topics.to_vec();
         sorted.sort();
         for t in sorted {
@@ -121,26 +121,21 @@ impl McapSink {
         let schema = match self.schemas.get(topic.schema) {
             Some(&id) => id,
             None => {
-                let id = self
-                    .writer
-                    .add_schema(topic.schema, "protobuf", newton_msgs::file_descriptor_set())
-                    .map_err(|e| rec_err(&self.path, e))?;
+                let id = self.writer.add_schema(topic.schema, "protobuf", newton_msgs::file_descriptor_set());
                 self.schemas.insert(topic.schema, id);
                 id
             }
         };
-        let key = topic.key(&self.run);
-        let id =
-            self.writer.add_channel(schema, &key, "protobuf", &BTreeMap::new()).map_err(|e| rec_err(&self.path, e))?;
+        let id = self.writer.add_channel(schema, &topic.key(&self.run), "protobuf");
         self.channels.insert(topic, id);
         Ok(id)
     }
 
     pub fn write(&mut self, msg: &Envelope, log_time: u64) -> Result<()> {
         let channel_id = self.channel(msg.topic)?;
-        let header =
-            mcap::records::MessageHeader { channel_id, sequence: msg.seq as u32, log_time, publish_time: msg.stamp_ns };
-        self.writer.write_to_known_channel(&header, &msg.payload).map_err(|e| rec_err(&self.path, e))?;
+        self.writer
+            .write_message(channel_id, msg.seq as u32, log_time, msg.stamp_ns, &msg.payload)
+            .map_err(|e| rec_err(&self.path, e))?;
         let s = self.stats.entry(msg.topic.name()).or_default();
         s.messages += 1;
         s.bytes += msg.payload.len() as u64;
@@ -155,13 +150,11 @@ impl McapSink {
 
     /// Writes a metadata record (after the messages so far).
     pub fn write_metadata(&mut self, name: &str, metadata: BTreeMap<String, String>) -> Result<()> {
-        self.writer
-            .write_metadata(&mcap::records::Metadata { name: name.into(), metadata })
-            .map_err(|e| rec_err(&self.path, e))
+        self.writer.write_metadata(name, &metadata).map_err(|e| rec_err(&self.path, e))
     }
 
     /// Writes the summary section and closes the file.
-    pub fn finish(mut self) -> Result<BTreeMap<String, TopicStats>> {
+    pub fn finish(self) -> Result<BTreeMap<String, TopicStats>> {
         self.writer.finish().map_err(|e| rec_err(&self.path, e))?;
         Ok(self.stats)
     }

@@ -1,6 +1,7 @@
 //! Runtime throughput: 640x480 RGB-D frames through ingest, bus and
-//! recorder, beside raw zenoh put/subscribe alone and the raw mcap writer
-//! alone, all measured in the same run, in one process and across processes
+//! recorder, beside raw zenoh put/subscribe alone and the raw MCAP writers
+//! alone (the `mcap` crate's, and ours with 1 and 2 compression threads),
+//! all measured in the same run, in one process and across processes
 //! through a zenohd router.
 //!
 //! `cargo run --release -p newton-tools --bin bench-runtime -- --frames 200`
@@ -12,6 +13,7 @@
 use anyhow::{bail, Context, Result};
 use clap::Parser;
 use newton_dataflow::bus::Bus;
+use newton_dataflow::mcap_write::{McapWriter, WriterOptions};
 use newton_dataflow::recorder::{Recorder, RunInfo};
 use newton_dataflow::runtime::{self, RecorderSetup, RunContext, RECORDER};
 use newton_dataflow::{BusConfig, BusMode, Outbox, Produced, RecordConfig, RunConfig, RunMode, Stage};
@@ -36,6 +38,9 @@ struct Args {
     /// Folder of real frames (slambook layout).
     #[arg(long, default_value = "../shared/data/slambook-joinmap")]
     data: PathBuf,
+    /// zstd level of every writer measured.
+    #[arg(long, default_value_t = 3)]
+    zstd_level: u32,
     /// Skip the cross-process measurements (they need zenohd on PATH).
     #[arg(long)]
     no_processes: bool,
@@ -138,7 +143,7 @@ fn context(bus: BusConfig) -> RunContext {
     )
 }
 
-fn recorder(path: &Path) -> Result<RecorderSetup> {
+fn recorder(path: &Path, cfg: &RecordConfig) -> Result<RecorderSetup> {
     let info = RunInfo {
         run: "bench".into(),
         mode: RunMode::Lockstep,
@@ -146,7 +151,7 @@ fn recorder(path: &Path) -> Result<RecorderSetup> {
         pipeline_toml: String::new(),
         stages: vec!["ingest".into()],
     };
-    let rec = Recorder::new(path, &RecordConfig::default(), info, &[topics::INGEST_FRAMES, topics::INGEST_WATERMARK])?;
+    let rec = Recorder::new(path, cfg, info, &[topics::INGEST_FRAMES, topics::INGEST_WATERMARK])?;
     Ok(RecorderSetup { recorder: rec, summary_path: path.with_extension("json") })
 }
 
@@ -155,10 +160,10 @@ fn client(endpoint: &str) -> BusConfig {
 }
 
 /// Runtime, one process: source -> zenoh -> recorder -> MCAP.
-fn runtime_embedded(frames: &Arc<Vec<RawFrame>>, n: u64, dir: &Path) -> Result<f64> {
+fn runtime_embedded(frames: &Arc<Vec<RawFrame>>, n: u64, path: &Path, cfg: &RecordConfig) -> Result<f64> {
     let started = Arc::new(Mutex::new(None));
     let src = MemorySource { frames: frames.clone(), n, i: 0, started: started.clone() };
-    runtime::run_embedded(vec![Box::new(src)], Some(recorder(&dir.join("rt.mcap"))?), &context(BusConfig::default()))?;
+    runtime::run_embedded(vec![Box::new(src)], Some(recorder(path, cfg)?), &context(BusConfig::default()))?;
     let t0 = started.lock().ok().and_then(|s| *s).context("source never started")?;
     Ok(t0.elapsed().as_secs_f64())
 }
@@ -247,9 +252,9 @@ fn wait_token_gone(s: &zenoh::Session, key: &str) -> Result<()> {
     }
 }
 
-/// Raw mcap: write pre-encoded frames with the recorder's settings.
-fn raw_mcap(payloads: &[Vec<u8>], n: u64, path: &Path) -> Result<f64> {
-    let cfg = RecordConfig::default();
+/// The `mcap` crate's writer: pre-encoded frames with the recorder's chunk
+/// size and level (one compression thread).
+fn raw_mcap(payloads: &[Vec<u8>], n: u64, path: &Path, cfg: &RecordConfig) -> Result<f64> {
     let file = std::fs::File::create(path)?;
     let opts = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
@@ -268,6 +273,25 @@ fn raw_mcap(payloads: &[Vec<u8>], n: u64, path: &Path) -> Result<f64> {
     Ok(t0.elapsed().as_secs_f64())
 }
 
+/// The recorder's writer alone, with `cfg.threads` compression threads.
+fn raw_newton_writer(payloads: &[Vec<u8>], n: u64, path: &Path, cfg: &RecordConfig) -> Result<f64> {
+    let options = WriterOptions {
+        chunk_size: cfg.chunk_size,
+        zstd_level: cfg.zstd_level as i32,
+        threads: cfg.compression_threads(),
+        library: "bench".into(),
+    };
+    let mut w = McapWriter::new(std::fs::File::create(path)?, options)?;
+    let schema = w.add_schema("newton.RgbdFrame", "protobuf", newton_msgs::file_descriptor_set());
+    let ch = w.add_channel(schema, "bench/raw", "protobuf");
+    let t0 = Instant::now();
+    for i in 0..n {
+        w.write_message(ch, i as u32, i, i, &payloads[(i as usize) % payloads.len()])?;
+    }
+    w.finish()?;
+    Ok(t0.elapsed().as_secs_f64())
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -280,7 +304,8 @@ fn measure(repeats: usize, mut f: impl FnMut() -> Result<f64>) -> Result<f64> {
 
 fn spawn_role(role: &str, args: &Args, endpoint: &str, out: Option<&Path>) -> Result<std::process::Child> {
     let mut c = Command::new(std::env::current_exe()?);
-    c.args(["--role", role, "--connect", endpoint, "--frames", &args.frames.to_string(), "--data"]).arg(&args.data);
+    c.args(["--role", role, "--connect", endpoint, "--frames", &args.frames.to_string()]);
+    c.args(["--zstd-level", &args.zstd_level.to_string(), "--data"]).arg(&args.data);
     if let Some(o) = out {
         c.arg("--out").arg(o);
     }
@@ -318,7 +343,8 @@ fn run_role(args: &Args, role: &str) -> Result<()> {
         "recorder" => {
             let out = args.out.as_deref().context("--out")?;
             let bus = Bus::open(&client(ep), "bench")?;
-            runtime::run_recorder(&bus, recorder(out)?, &context(client(ep)))?;
+            let cfg = RecordConfig { threads: 2, zstd_level: args.zstd_level, ..RecordConfig::default() };
+            runtime::run_recorder(&bus, recorder(out, &cfg)?, &context(client(ep)))?;
             bus.close();
         }
         "source" => {
@@ -364,15 +390,32 @@ fn main() -> Result<()> {
         Ok(t0.elapsed().as_secs_f64() / k as f64)
     })?;
     let z = measure(args.repeats, || raw_zenoh(&payloads, n, None))?;
-    let m = measure(args.repeats, || raw_mcap(&payloads, n, &tmp.path().join("raw.mcap")))?;
-    let r = measure(args.repeats, || runtime_embedded(&frames, n, tmp.path()))?;
+    let threads = |t: usize| RecordConfig { threads: t, zstd_level: args.zstd_level, ..RecordConfig::default() };
+    let (one, two) = (threads(1), threads(2));
+    let m = measure(args.repeats, || raw_mcap(&payloads, n, &tmp.path().join("raw.mcap"), &one))?;
+    let w1 = measure(args.repeats, || raw_newton_writer(&payloads, n, &tmp.path().join("w1.mcap"), &one))?;
+    let w2 = measure(args.repeats, || raw_newton_writer(&payloads, n, &tmp.path().join("w2.mcap"), &two))?;
+    let (rt1, rt2) = (tmp.path().join("rt1.mcap"), tmp.path().join("rt2.mcap"));
+    let r1 = measure(args.repeats, || runtime_embedded(&frames, n, &rt1, &one))?;
+    let r2 = measure(args.repeats, || runtime_embedded(&frames, n, &rt2, &two))?;
+    let same = std::fs::read(&rt1)? == std::fs::read(&rt2)?;
     let fps = |t: f64| n as f64 / t;
+    let level = args.zstd_level;
     println!("reading the folder (PNG + 16-bit PGM decode, ingest's own cost): {:.1} frames/s", 1.0 / decode);
-    println!("in one process:");
-    println!("  raw zenoh put/subscribe     {:>8.1} frames/s  ({:.0} MB/s)", fps(z), fps(z) * mb);
-    println!("  raw mcap writer (zstd 3)    {:>8.1} frames/s  ({:.0} MB/s)", fps(m), fps(m) * mb);
-    println!("  raw zenoh + raw mcap        {:>8.1} frames/s  (sum of both times)", fps(z + m));
-    println!("  runtime (source->bus->rec)  {:>8.1} frames/s  = {:.2}x the time of zenoh + mcap", fps(r), r / (z + m));
+    println!("in one process (zstd level {level}):");
+    println!("  raw zenoh put/subscribe        {:>8.1} frames/s  ({:.0} MB/s)", fps(z), fps(z) * mb);
+    println!("  mcap crate's writer, 1 thread  {:>8.1} frames/s  ({:.0} MB/s)", fps(m), fps(m) * mb);
+    println!("  recorder's writer, 1 thread    {:>8.1} frames/s  ({:.0} MB/s)", fps(w1), fps(w1) * mb);
+    println!("  recorder's writer, 2 threads   {:>8.1} frames/s  ({:.0} MB/s)", fps(w2), fps(w2) * mb);
+    println!("  raw zenoh + writer (2 threads) {:>8.1} frames/s  (sum of both times)", fps(z + w2));
+    println!("  runtime, record.threads=1      {:>8.1} frames/s", fps(r1));
+    println!(
+        "  runtime, record.threads=2      {:>8.1} frames/s  = {:.2}x the time of zenoh + writer",
+        fps(r2),
+        r2 / (z + w2)
+    );
+    println!("  the two runtime recordings are {}", if same { "byte-identical" } else { "DIFFERENT" });
+    let m = w2; // the writer of the cross-process recorder
     if args.no_processes {
         return Ok(());
     }
@@ -408,10 +451,10 @@ fn main() -> Result<()> {
     let _ = router.wait();
     let (zp, rp) = result?;
     println!("across processes through zenohd on loopback:");
-    println!("  raw zenoh put/subscribe     {:>8.1} frames/s  ({:.0} MB/s)", fps(zp), fps(zp) * mb);
-    println!("  raw zenoh + raw mcap        {:>8.1} frames/s", fps(zp + m));
+    println!("  raw zenoh put/subscribe        {:>8.1} frames/s  ({:.0} MB/s)", fps(zp), fps(zp) * mb);
+    println!("  raw zenoh + writer (2 threads) {:>8.1} frames/s", fps(zp + m));
     println!(
-        "  runtime (source->bus->rec)  {:>8.1} frames/s  = {:.2}x the time of zenoh + mcap",
+        "  runtime, record.threads=2      {:>8.1} frames/s  = {:.2}x the time of zenoh + writer",
         fps(rp),
         rp / (zp + m)
     );
