@@ -4,7 +4,7 @@
 //! definitions and where evo differs).
 
 use anyhow::{Context, Result};
-use newton_geom::trajectory::{self, AteResult, RpeResult, Trajectory, TrajectoryError};
+use newton_geom::trajectory::{self, Association, AteResult, RpeResult, Trajectory, TrajectoryError};
 use serde::Serialize;
 use std::path::Path;
 
@@ -65,8 +65,8 @@ fn read_noting_repeats(path: &Path) -> std::result::Result<Trajectory, Trajector
     Ok(t)
 }
 
-/// Reads both files and computes ATE and RPE.
-pub fn evaluate(gt: &Path, est: &Path, max_dt: f64, delta: usize) -> Result<Evaluation> {
+/// Reads both files and computes ATE and RPE on the pairs of `association`.
+pub fn evaluate(gt: &Path, est: &Path, max_dt: f64, delta: usize, association: Association) -> Result<Evaluation> {
     if !(max_dt.is_finite() && max_dt > 0.0) {
         anyhow::bail!("--max-dt must be a positive number of seconds, got {max_dt}");
     }
@@ -75,10 +75,10 @@ pub fn evaluate(gt: &Path, est: &Path, max_dt: f64, delta: usize) -> Result<Eval
     }
     let gt_traj = read_noting_repeats(gt).context("ground truth")?;
     let est_traj = read_noting_repeats(est).context("estimate")?;
-    let ate = trajectory::ate(&gt_traj, &est_traj, max_dt).with_context(|| {
+    let ate = trajectory::ate_with(&gt_traj, &est_traj, max_dt, association).with_context(|| {
         format!("cannot associate {} ({}) with {} ({})", gt.display(), span(&gt_traj), est.display(), span(&est_traj))
     })?;
-    let rpe = match trajectory::rpe(&gt_traj, &est_traj, max_dt, delta) {
+    let rpe = match trajectory::rpe_with(&gt_traj, &est_traj, max_dt, delta, association) {
         Ok(r) => Some(r),
         Err(TrajectoryError::TooFewPairs { .. }) => None,
         Err(e) => return Err(e).context("RPE"),
@@ -87,12 +87,15 @@ pub fn evaluate(gt: &Path, est: &Path, max_dt: f64, delta: usize) -> Result<Eval
 }
 
 /// The short human table.
-pub fn table(gt: &Path, est: &Path, max_dt: f64, delta: usize, e: &Evaluation) -> String {
+pub fn table(gt: &Path, est: &Path, max_dt: f64, delta: usize, association: Association, e: &Evaluation) -> String {
     let a = &e.ate;
     let mut s = String::new();
     s += &format!("ground truth  {} ({} poses)\n", gt.display(), e.gt_poses);
     s += &format!("estimate      {} ({} poses)\n", est.display(), e.est_poses);
-    s += &format!("associated    {} pairs (|dt| < {max_dt} s)\n", a.pairs);
+    s += &match association {
+        Association::Tum => format!("associated    {} pairs (|dt| < {max_dt} s, as TUM's associate.py)\n", a.pairs),
+        Association::Evo => format!("associated    {} pairs (nearest |dt| <= {max_dt} s, as evo)\n", a.pairs),
+    };
     s += "ATE (m, after Horn alignment, no scale)\n";
     s += &format!(
         "  rmse {:.6}  mean {:.6}  median {:.6}  std {:.6}  min {:.6}  max {:.6}\n",
@@ -108,11 +111,19 @@ pub fn table(gt: &Path, est: &Path, max_dt: f64, delta: usize, e: &Evaluation) -
     s
 }
 
-/// `newton eval-trajectory GT EST [--json] [--max-dt S] [--delta N]`: prints
-/// the table, then with `json` the [`EvalSummary`] as the last line.
-pub fn eval_trajectory(gt: &Path, est: &Path, json: bool, max_dt: f64, delta: usize) -> Result<i32> {
-    let e = evaluate(gt, est, max_dt, delta)?;
-    print!("{}", table(gt, est, max_dt, delta, &e));
+/// `newton eval-trajectory GT EST [--json] [--max-dt S] [--delta N]
+/// [--association tum|evo]`: prints the table, then with `json` the
+/// [`EvalSummary`] as the last line.
+pub fn eval_trajectory(
+    gt: &Path,
+    est: &Path,
+    json: bool,
+    max_dt: f64,
+    delta: usize,
+    association: Association,
+) -> Result<i32> {
+    let e = evaluate(gt, est, max_dt, delta, association)?;
+    print!("{}", table(gt, est, max_dt, delta, association, &e));
     if json {
         println!("{}", serde_json::to_string(&e.summary())?);
     }

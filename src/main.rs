@@ -130,7 +130,18 @@ enum Command {
         /// RPE frame delta.
         #[arg(long, default_value_t = 1)]
         delta: usize,
+        /// How poses are paired: `tum` (TUM's associate.py: greedy, each
+        /// pose once, |dt| < max-dt) or `evo` (evo's nearest time: each pose
+        /// of the shorter trajectory takes its nearest, |dt| <= max-dt).
+        #[arg(long, value_enum, default_value = "tum")]
+        association: AssociationArg,
     },
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum AssociationArg {
+    Tum,
+    Evo,
 }
 
 fn main() {
@@ -154,8 +165,12 @@ fn main() {
         Command::Schemas { out } => std::fs::write(&out, newton_msgs::file_descriptor_set())
             .map(|_| 0)
             .map_err(|e| anyhow::anyhow!("{}: {e}", out.display())),
-        Command::EvalTrajectory { gt, est, json, max_dt, delta } => {
-            eval_trajectory::eval_trajectory(&gt, &est, json, max_dt, delta)
+        Command::EvalTrajectory { gt, est, json, max_dt, delta, association } => {
+            let association = match association {
+                AssociationArg::Tum => newton_geom::trajectory::Association::Tum,
+                AssociationArg::Evo => newton_geom::trajectory::Association::Evo,
+            };
+            eval_trajectory::eval_trajectory(&gt, &est, json, max_dt, delta, association)
         }
     };
     match result {

@@ -11,7 +11,7 @@ mod common;
 mod eval_trajectory;
 
 use common::{python, repo, stderr, stdout};
-use newton_geom::trajectory::{self, Trajectory};
+use newton_geom::trajectory::{self, Association, Trajectory};
 use newton_geom::Pose;
 use std::path::PathBuf;
 
@@ -191,7 +191,7 @@ fn drift_file_is_a_world_frame_change_that_alignment_removes() {
 fn command_module_summary_and_errors() {
     let gt = tum_file("freiburg1_xyz-groundtruth.txt");
     let est = tum_file("freiburg1_xyz-rgbdslam.txt");
-    let e = eval_trajectory::evaluate(&gt, &est, 0.02, 1).unwrap();
+    let e = eval_trajectory::evaluate(&gt, &est, 0.02, 1, Association::Tum).unwrap();
     let s = e.summary();
     let direct =
         trajectory::ate(&trajectory::read_tum(&gt).unwrap(), &trajectory::read_tum(&est).unwrap(), 0.02).unwrap();
@@ -199,12 +199,12 @@ fn command_module_summary_and_errors() {
     assert!(s.rpe_trans_rmse.is_some() && s.rpe_rot_rmse_deg.is_some());
     let json = serde_json::to_value(&s).unwrap();
     assert_eq!(json.as_object().unwrap().keys().count(), 4);
-    let table = eval_trajectory::table(&gt, &est, 0.02, 1, &e);
+    let table = eval_trajectory::table(&gt, &est, 0.02, 1, Association::Tum, &e);
     assert!(table.contains("786 pairs") && table.contains("rmse 0.0134"), "{table}");
 
     let dir = tempfile::tempdir().unwrap();
     let missing = dir.path().join("nope.txt");
-    let err = format!("{:#}", eval_trajectory::evaluate(&missing, &est, 0.02, 1).unwrap_err());
+    let err = format!("{:#}", eval_trajectory::evaluate(&missing, &est, 0.02, 1, Association::Tum).unwrap_err());
     assert!(err.contains("nope.txt") && err.contains("ground truth"), "{err}");
 
     // The estimate 100 s late: nothing associates; the error says what to check.
@@ -214,7 +214,7 @@ fn command_module_summary_and_errors() {
     )
     .unwrap();
     trajectory::write_tum(&shifted, &late).unwrap();
-    let err = format!("{:#}", eval_trajectory::evaluate(&gt, &shifted, 0.02, 1).unwrap_err());
+    let err = format!("{:#}", eval_trajectory::evaluate(&gt, &shifted, 0.02, 1, Association::Tum).unwrap_err());
     assert!(
         err.contains("no associated pose pairs") && err.contains("timestamps") && err.contains("--max-dt"),
         "{err}"
@@ -223,10 +223,10 @@ fn command_module_summary_and_errors() {
     // One associated pose: ATE is defined (0), RPE is not, reported as null.
     let one = dir.path().join("one.txt");
     trajectory::write_tum(&one, &Trajectory::new(vec![(1305031102.160407, Pose::IDENTITY)]).unwrap()).unwrap();
-    let s = eval_trajectory::evaluate(&gt, &one, 0.02, 1).unwrap().summary();
+    let s = eval_trajectory::evaluate(&gt, &one, 0.02, 1, Association::Tum).unwrap().summary();
     assert_eq!((s.pairs, s.rpe_trans_rmse), (1, None));
-    assert!(eval_trajectory::evaluate(&gt, &est, 0.0, 1).is_err());
-    assert!(eval_trajectory::evaluate(&gt, &est, 0.02, 0).is_err());
+    assert!(eval_trajectory::evaluate(&gt, &est, 0.0, 1, Association::Tum).is_err());
+    assert!(eval_trajectory::evaluate(&gt, &est, 0.02, 0, Association::Tum).is_err());
 }
 
 #[test]
@@ -258,4 +258,35 @@ fn cli_json_line_matches_evo() {
         common::newton().arg("eval-trajectory").arg(&gt).arg(repo().join("no-such-trajectory.txt")).output().unwrap();
     assert!(!out.status.success());
     assert!(stderr(&out).contains("no-such-trajectory.txt"), "{}", stderr(&out));
+}
+
+/// A real ground truth with a repeated timestamp (fr2_desk): read as the TUM
+/// tools and evo read it (the last line's pose), with a warning naming the
+/// line; with `--association evo` the pairs, ATE and RPE are evo's.
+#[test]
+fn a_real_ground_truth_with_a_repeated_timestamp_gives_evos_ate_and_pairs() {
+    let (gt, est) = (tum_file("fr2_desk_groundtruth.txt"), tum_file("fr2_desk_ORB.txt"));
+    let e = evo(&gt, &est);
+    let out = common::newton()
+        .arg("eval-trajectory")
+        .arg(&gt)
+        .arg(&est)
+        .args(["--json", "--association", "evo"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "stdout: {}\nstderr: {}", stdout(&out), stderr(&out));
+    assert!(stderr(&out).contains("fr2_desk_groundtruth.txt:") && stderr(&out).contains("repeats"), "{}", stderr(&out));
+    let v: serde_json::Value = serde_json::from_str(stdout(&out).lines().last().unwrap()).unwrap();
+    assert_eq!(v["pairs"].as_u64().unwrap() as usize, e.pairs, "pair count");
+    assert_close("fr2_desk ATE rmse (m), evo association", v["ate_rmse"].as_f64().unwrap(), e.ate_rmse, 1e-6);
+    assert_close("fr2_desk RPE trans rmse (m)", v["rpe_trans_rmse"].as_f64().unwrap(), e.rpe1_trans, 1e-6);
+    assert_close("fr2_desk RPE rot rmse (deg)", v["rpe_rot_rmse_deg"].as_f64().unwrap(), e.rpe1_rot_deg, 1e-6);
+    let (g, s) = (trajectory::read_tum(&gt).unwrap(), trajectory::read_tum(&est).unwrap());
+    let ours: Vec<f64> = trajectory::associate_nearest(&g, &s, 0.02).iter().map(|&(_, j)| s.poses()[j].0).collect();
+    assert_eq!(ours, e.est_stamps, "associated estimate stamps differ from evo's");
+
+    // TUM's association pairs every pose at most once, so fewer pairs here.
+    let tum = eval_trajectory::evaluate(&gt, &est, 0.02, 1, Association::Tum).unwrap();
+    assert!(tum.ate.pairs < e.pairs, "{} TUM pairs vs evo's {}", tum.ate.pairs, e.pairs);
+    assert_close("fr2_desk ATE rmse (m), TUM association", tum.ate.rmse, e.ate_rmse, 1e-5);
 }

@@ -6,15 +6,16 @@
 //!
 //! Poses are `world_from_camera`; the ground truth is `Q`, the estimate `P`.
 //!
-//! Where TUM and evo disagree, this module follows TUM and says so:
-//! - association: TUM's `associate.py` (greedy on the smallest time
-//!   difference, every stamp used at most once, strict `< max_dt`). evo's
-//!   `sync.associate_trajectories` instead takes, for every stamp of the
-//!   shorter trajectory, the nearest stamp of the longer one with
-//!   `<= max_diff`, and may use a stamp of the longer one twice. Both give
-//!   the same pairs whenever the denser trajectory's nearest neighbours are
-//!   unique, which holds on the TUM sequences (786 identical pairs on
-//!   fr1_xyz rgbdslam).
+//! Where TUM and evo disagree, this module follows TUM by default and says so:
+//! - association ([`Association`]): TUM's `associate.py` (greedy on the
+//!   smallest time difference, every stamp used at most once, strict
+//!   `< max_dt`). evo's `sync.associate_trajectories` instead takes, for
+//!   every stamp of the shorter trajectory, the nearest stamp of the longer
+//!   one with `<= max_diff`, and may use a stamp of the longer one twice.
+//!   Both give the same pairs whenever the denser trajectory's nearest
+//!   neighbours are unique (786 identical pairs on fr1_xyz rgbdslam); on
+//!   fr2_desk ORB evo pairs two ground-truth poses twice (2225 pairs
+//!   against TUM's 2223). [`Association::Evo`] reproduces evo's.
 //! - RPE over a frame delta `d > 1`: the paper's m = n - d errors for every
 //!   i (evo `all_pairs=True`); evo's default `all_pairs=False` only takes
 //!   i = 0, d, 2d, ... . For `d = 1` the two are the same.
@@ -234,6 +235,60 @@ pub fn associate(a: &Trajectory, b: &Trajectory, max_dt: f64, offset: f64) -> Ve
     matches
 }
 
+/// How the poses of two trajectories are paired by timestamp.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Association {
+    /// TUM's `associate.py`: [`associate`].
+    #[default]
+    Tum,
+    /// evo 1.38.1's `sync.associate_trajectories` (nearest time):
+    /// [`associate_nearest`].
+    Evo,
+}
+
+impl Association {
+    /// The `(gt, est)` index pairs, in time order.
+    pub fn pairs(self, gt: &Trajectory, est: &Trajectory, max_dt: f64) -> Vec<(usize, usize)> {
+        match self {
+            Association::Tum => associate(gt, est, max_dt, 0.0),
+            Association::Evo => associate_nearest(gt, est, max_dt),
+        }
+    }
+}
+
+/// Associates as evo's `sync.associate_trajectories(gt, est, max_diff)`
+/// with `matching_time_indices`: for every stamp of the trajectory with
+/// fewer poses (the estimate when both have as many), the nearest stamp of
+/// the other within `<= max_dt` (the later one on a tie), skipping stamps
+/// outside the other's span widened by `max_dt`. A pose of the longer
+/// trajectory may be paired twice. Returns `(gt, est)` index pairs in the
+/// shorter trajectory's order.
+pub fn associate_nearest(gt: &Trajectory, est: &Trajectory, max_dt: f64) -> Vec<(usize, usize)> {
+    let est_longer = est.len() > gt.len();
+    let (short, long) = if est_longer { (gt, est) } else { (est, gt) };
+    let ts: Vec<f64> = long.timestamps().collect();
+    let (Some(&first), Some(&last)) = (ts.first(), ts.last()) else { return Vec::new() };
+    let mut pairs = Vec::new();
+    for (i, s) in short.timestamps().enumerate() {
+        if s < first - max_dt || s > last + max_dt {
+            continue;
+        }
+        // numpy's searchsorted(side="right"), clamped to the last index.
+        let up = ts.partition_point(|&t| t <= s).min(ts.len() - 1);
+        let diff_up = ts[up] - s;
+        let diff_low = if up > 0 { s - ts[up - 1] } else { f64::INFINITY };
+        let j = if diff_up <= max_dt && diff_up < diff_low {
+            up
+        } else if diff_low <= max_dt && diff_low <= diff_up {
+            up - 1
+        } else {
+            continue;
+        };
+        pairs.push(if est_longer { (i, j) } else { (j, i) });
+    }
+    pairs
+}
+
 /// Horn's closed-form absolute orientation without scale, as TUM's
 /// `evaluate_ate.py` `align(model, data)` computes it: the rigid transform
 /// `gt_from_est` minimising `sum |gt_k - (R est_k + t)|^2`. With centred
@@ -304,7 +359,17 @@ pub struct AteResult {
 /// `|gt_k - (R est_k + t)|`. The median is numpy's (mean of the middle two
 /// for an even count).
 pub fn ate(gt: &Trajectory, est: &Trajectory, max_dt: f64) -> Result<AteResult, TrajectoryError> {
-    let pairs = associate(gt, est, max_dt, 0.0);
+    ate_with(gt, est, max_dt, Association::Tum)
+}
+
+/// [`ate`] on the pairs of `association`.
+pub fn ate_with(
+    gt: &Trajectory,
+    est: &Trajectory,
+    max_dt: f64,
+    association: Association,
+) -> Result<AteResult, TrajectoryError> {
+    let pairs = association.pairs(gt, est, max_dt);
     if pairs.is_empty() {
         return Err(TrajectoryError::NoPairs { max_dt });
     }
@@ -353,10 +418,21 @@ pub struct RpeResult {
 /// composes the error as `(P_i^-1 P_{i+d}) (Q_i^-1 Q_{i+d})^-1` (same
 /// angle, translation differing at second order in the rotation error).
 pub fn rpe(gt: &Trajectory, est: &Trajectory, max_dt: f64, delta: usize) -> Result<RpeResult, TrajectoryError> {
+    rpe_with(gt, est, max_dt, delta, Association::Tum)
+}
+
+/// [`rpe`] on the pairs of `association`.
+pub fn rpe_with(
+    gt: &Trajectory,
+    est: &Trajectory,
+    max_dt: f64,
+    delta: usize,
+    association: Association,
+) -> Result<RpeResult, TrajectoryError> {
     if delta == 0 {
         return Err(TrajectoryError::InvalidDelta);
     }
-    let pairs = associate(gt, est, max_dt, 0.0);
+    let pairs = association.pairs(gt, est, max_dt);
     if pairs.is_empty() {
         return Err(TrajectoryError::NoPairs { max_dt });
     }
@@ -541,6 +617,24 @@ mod tests {
         );
         assert_eq!((s.min, s.max), (1.0, 4.0));
         assert_eq!(Stats::of(&[2.0, 9.0, 1.0]).median, 2.0);
+    }
+
+    #[test]
+    fn nearest_association_follows_evo() {
+        let t = |stamps: &[f64]| Trajectory::new(stamps.iter().map(|&s| (s, Pose::IDENTITY)).collect()).unwrap();
+        // The estimate is shorter: each of its stamps takes its nearest
+        // ground truth, 1.0 and 1.015 both 1.01 (TUM would pair 1.0 with
+        // 0.985); 5.0 has none within max_dt.
+        let gt = t(&[0.985, 1.01, 3.0, 6.0, 8.0]);
+        let est = t(&[1.0, 1.015, 3.015, 5.0]);
+        let m = associate_nearest(&gt, &est, 0.02);
+        let stamps: Vec<(f64, f64)> = m.iter().map(|&(i, j)| (gt.poses()[i].0, est.poses()[j].0)).collect();
+        assert_eq!(stamps, vec![(1.01, 1.0), (1.01, 1.015), (3.0, 3.015)]);
+        // An exact tie takes the earlier stamp, and `<=` holds at max_dt.
+        assert_eq!(associate_nearest(&t(&[1.75, 2.25, 5.0]), &t(&[2.0]), 0.25), vec![(0, 0)]);
+        // The ground truth shorter: pairs come in its order.
+        assert_eq!(associate_nearest(&t(&[1.0, 2.0]), &t(&[0.995, 1.5, 2.004, 9.0]), 0.01), vec![(0, 0), (1, 2)]);
+        assert!(associate_nearest(&t(&[1.0]), &t(&[2.0]), 0.5).is_empty());
     }
 
     #[test]
