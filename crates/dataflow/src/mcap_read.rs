@@ -195,14 +195,20 @@ fn decompress(head: &ChunkHead) -> Result<Vec<u8>, (Vec<u8>, String)> {
     if head.uncompressed_size > 1 << 34 {
         return Err((Vec::new(), format!("implausible uncompressed size {}", head.uncompressed_size)));
     }
-    let mut out = Vec::with_capacity((head.uncompressed_size as usize).min(1 << 28));
+    // The size is untrusted: reserve what the compressed bytes plausibly
+    // expand to, let real output grow the buffer, and stop one byte past
+    // the size (a mismatch either way is reported below).
+    let mut out = Vec::with_capacity((head.uncompressed_size as usize).min(16 * head.records.len() + (64 << 10)));
+    let limit = head.uncompressed_size + 1;
     let result = match head.compression.as_str() {
         "" => {
             out.extend_from_slice(head.records);
             Ok(())
         }
-        "zstd" => zstd::stream::read::Decoder::new(head.records).and_then(|mut d| d.read_to_end(&mut out)).map(|_| ()),
-        "lz4" => lz4_flex::frame::FrameDecoder::new(head.records).read_to_end(&mut out).map(|_| ()),
+        "zstd" => {
+            zstd::stream::read::Decoder::new(head.records).and_then(|d| d.take(limit).read_to_end(&mut out)).map(|_| ())
+        }
+        "lz4" => lz4_flex::frame::FrameDecoder::new(head.records).take(limit).read_to_end(&mut out).map(|_| ()),
         other => return Err((Vec::new(), format!("unsupported chunk compression `{other}`"))),
     };
     match result {

@@ -80,7 +80,9 @@ pub fn decode_header(topic: &str, bytes: &[u8]) -> Result<pb::Header, DecodeErro
     m.header.ok_or_else(|| DecodeError { topic: topic.to_string(), seq: None, reason: "message has no header".into() })
 }
 
-fn check_image(what: &str, camera: Option<&pb::Camera>, rgb: &[u8], depth: &[u8]) -> Result<(), String> {
+/// The camera is present and not empty, and `rgb` (and `depth`, f32 a
+/// pixel, when given) has its size.
+fn check_image(what: &str, camera: Option<&pb::Camera>, rgb: &[u8], depth: Option<&[u8]>) -> Result<(), String> {
     let cam = camera.ok_or_else(|| format!("{what} has no camera"))?;
     let pixels = cam.width as usize * cam.height as usize;
     if pixels == 0 {
@@ -89,6 +91,7 @@ fn check_image(what: &str, camera: Option<&pb::Camera>, rgb: &[u8], depth: &[u8]
     if rgb.len() != pixels * 3 {
         return Err(format!("rgb has {} bytes, expected {} ({}x{}x3)", rgb.len(), pixels * 3, cam.width, cam.height));
     }
+    let Some(depth) = depth else { return Ok(()) };
     if depth.len() != pixels * 4 {
         return Err(format!(
             "depth has {} bytes, expected {} ({}x{} f32)",
@@ -183,7 +186,7 @@ impl Message for pb::RgbdFrame {
     }
     fn validate(&self) -> Result<(), String> {
         if self.depth_u16.is_empty() {
-            check_image("frame", self.camera.as_ref(), &self.rgb, &self.depth)?;
+            check_image("frame", self.camera.as_ref(), &self.rgb, Some(&self.depth))?;
         } else {
             if !self.depth.is_empty() {
                 return Err("frame carries both f32 depth and depth_u16: one of them must be empty".into());
@@ -203,7 +206,7 @@ impl Message for pb::RgbdFrame {
                     2 * pixels
                 ));
             }
-            check_image("frame", self.camera.as_ref(), &self.rgb, &vec![0; 4 * pixels])?;
+            check_image("frame", self.camera.as_ref(), &self.rgb, None)?;
         }
         self.gt_pose.as_ref().map_or(Ok(()), |p| check_pose("ground-truth pose", p))
     }
@@ -214,7 +217,7 @@ impl Message for pb::RenderedView {
         self.header.as_ref()
     }
     fn validate(&self) -> Result<(), String> {
-        check_image("view", self.camera.as_ref(), &self.rgb, &self.depth)
+        check_image("view", self.camera.as_ref(), &self.rgb, Some(&self.depth))
     }
 }
 

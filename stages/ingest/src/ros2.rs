@@ -971,6 +971,23 @@ pub(crate) fn image_header(compressed: bool, bytes: &[u8]) -> Result<Header, Str
     }
 }
 
+/// Every decoding ingest applies to a CDR message from a bag or a live
+/// topic, all on `bytes`: colour and depth, raw and compressed, camera
+/// info with its pinhole check, and `/tf`. Returns how many succeeded; for
+/// the fuzzer, which checks that none panics on any input.
+pub fn decode_every_way(bytes: &[u8]) -> usize {
+    let results = [
+        decode_color(false, bytes).is_ok(),
+        decode_color(true, bytes).is_ok(),
+        decode_depth(false, bytes, 0.001).is_ok(),
+        decode_depth(true, bytes, 0.001).is_ok(),
+        image_header(false, bytes).is_ok(),
+        CameraInfo::decode(bytes).is_ok_and(|info| pinhole(&info, "fuzz").is_ok()),
+        tf_message(bytes).is_ok(),
+    ];
+    results.iter().filter(|&&ok| ok).count()
+}
+
 /// `[fx, fy, cx, cy]` of a camera info, refused when not a pinhole camera
 /// or not rectified.
 pub(crate) fn pinhole(info: &CameraInfo, topic: &str) -> Result<[f64; 4], IngestError> {
