@@ -16,15 +16,22 @@ fn read(path: &Path) -> Result<Vec<u8>, String> {
         .map_err(|e| format!("{}: {e} (the fuzz corpus reads the repository and ../shared/data)", path.display()))
 }
 
-/// A scratch file for decoders that read paths, one per target.
+/// Scratch files made so far by this process.
+static SCRATCH: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+/// A new scratch file for a decoder that reads paths (one per target made,
+/// so targets made twice in one process never share one).
 fn scratch(name: &str) -> PathBuf {
-    std::env::temp_dir().join(format!("newton-fuzz-{}-{name}", std::process::id()))
+    let mut made = SCRATCH.lock().unwrap_or_else(|e| e.into_inner());
+    let path = std::env::temp_dir().join(format!("newton-fuzz-{}-{}-{name}", std::process::id(), made.len()));
+    made.push(path.clone());
+    path
 }
 
 /// Removes this process's scratch files.
 pub fn remove_scratch_files() {
-    for name in ["trajectory.txt", "depth", "color"] {
-        let _ = std::fs::remove_file(scratch(name));
+    for path in SCRATCH.lock().unwrap_or_else(|e| e.into_inner()).drain(..) {
+        let _ = std::fs::remove_file(path);
     }
 }
 

@@ -69,3 +69,23 @@ fn every_ros2_corpus_message_decodes() {
         assert!(newton_ingest::ros2::decode_every_way(m) > 0, "corpus message {i} decodes no way");
     }
 }
+
+/// Cases that longer runs found, kept as regressions: (target, seed, case).
+const FOUND: &[(&str, u64, u64)] = &[
+    ("mcap-reader", 1, 1088),  // a 117-byte file whose chunk claims 256 MiB, reserved up front
+    ("depth-image", 4, 41662), // a 29-byte PNG whose header claims 118 MB of pixels
+];
+
+#[test]
+fn cases_found_by_longer_runs_stay_fixed() {
+    let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let targets: Vec<_> = newton_tools::fuzz_targets::targets(&repo).unwrap().into_iter().map(Arc::new).collect();
+    for &(name, seed, case) in FOUND {
+        let i = targets.iter().position(|t| t.name == name).unwrap();
+        let o = fuzz::run(Arc::clone(&targets[i]), seed, case, 1, Duration::from_secs(60));
+        assert_eq!(o.cases, 1);
+        assert!(o.failure.is_none(), "{name} seed {seed} case {case}: {:?}", o.failure);
+    }
+    drop(targets);
+    newton_tools::fuzz_targets::remove_scratch_files();
+}

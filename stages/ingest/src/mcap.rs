@@ -864,7 +864,7 @@ impl McapSource {
         }
         let img = <CompressedImage as prost::Message>::decode(&bytes[..])
             .map_err(|e| self.err(r, format!("not a colour image: {e}")))?;
-        let rgb = image::load_from_memory(&img.data)
+        let rgb = crate::reader::decode_image(&img.data, None)
             .map_err(|e| self.err(r, format!("cannot decode the {} image: {e}", img.format)))?
             .into_rgb8();
         let (w, h) = rgb.dimensions();

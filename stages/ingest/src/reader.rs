@@ -412,14 +412,33 @@ pub(crate) fn relative(dir: &Path, path: &Path) -> String {
     rel.components().map(|c| c.as_os_str().to_string_lossy()).collect::<Vec<_>>().join("/")
 }
 
+/// Most memory one image may decode to: a 4K RGB frame needs 25 MB, its
+/// 16-bit depth 17 MB. An image header is outside input, and claims sizes
+/// before any pixel arrives; above this the image is refused instead.
+pub const MAX_IMAGE_BYTES: u64 = 64 << 20;
+
+/// Decodes an image of any format the `image` crate reads (`format`: the
+/// one it must be, else guessed from the bytes), within [`MAX_IMAGE_BYTES`].
+pub(crate) fn decode_image(bytes: &[u8], format: Option<image::ImageFormat>) -> Result<image::DynamicImage, String> {
+    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes));
+    match format {
+        Some(f) => reader.set_format(f),
+        None => reader = reader.with_guessed_format().map_err(|e| e.to_string())?,
+    }
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some(MAX_IMAGE_BYTES);
+    reader.limits(limits);
+    reader.decode().map_err(|e| match e {
+        image::ImageError::Limits(_) => format!("larger than {} MiB decoded ({e})", MAX_IMAGE_BYTES >> 20),
+        e => e.to_string(),
+    })
+}
+
 /// Decodes a colour image as RGB8 (any format the `image` crate reads).
 pub fn load_color(path: &Path) -> Result<(u32, u32, Vec<u8>), IngestError> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| IngestError::file(path, format!("cannot open colour image: {e}")))?
-        .with_guessed_format()
-        .map_err(|e| IngestError::file(path, format!("cannot read colour image: {e}")))?
-        .decode()
-        .map_err(|e| IngestError::file(path, format!("cannot decode colour image: {e}")))?;
+    let bytes = std::fs::read(path).map_err(|e| IngestError::file(path, format!("cannot open colour image: {e}")))?;
+    let img =
+        decode_image(&bytes, None).map_err(|e| IngestError::file(path, format!("cannot decode colour image: {e}")))?;
     let rgb = img.into_rgb8();
     let (w, h) = rgb.dimensions();
     if w == 0 || h == 0 {
@@ -445,8 +464,8 @@ pub fn load_depth_raw(path: &Path) -> Result<(u32, u32, Vec<u16>), IngestError> 
     if bytes.starts_with(b"P5") {
         return parse_pgm(&bytes).map_err(|why| IngestError::file(path, why));
     }
-    let img = image::load_from_memory(&bytes)
-        .map_err(|e| IngestError::file(path, format!("cannot decode depth image: {e}")))?;
+    let img =
+        decode_image(&bytes, None).map_err(|e| IngestError::file(path, format!("cannot decode depth image: {e}")))?;
     match img {
         image::DynamicImage::ImageLuma16(buf) => {
             let (w, h) = buf.dimensions();

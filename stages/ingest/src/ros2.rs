@@ -942,7 +942,7 @@ pub(crate) fn decode_color(compressed: bool, bytes: &[u8]) -> Result<(u32, u32, 
         return Ok((img.width, img.height, img.pixels().to_rgb()?));
     }
     let img = Compressed::decode(bytes).map_err(|e| format!("not a {COMPRESSED}: {e}"))?;
-    let rgb = image::load_from_memory(img.data)
+    let rgb = crate::reader::decode_image(img.data, None)
         .map_err(|e| format!("cannot decode the {} image: {e}", img.format))?
         .into_rgb8();
     let (w, h) = rgb.dimensions();
@@ -1054,7 +1054,7 @@ pub(crate) fn decode_compressed_depth(img: &Compressed, scale: f64) -> Result<(u
     })?;
     let qa = f32::from_le_bytes([head[4], head[5], head[6], head[7]]);
     let qb = f32::from_le_bytes([head[8], head[9], head[10], head[11]]);
-    let decoded = image::load_from_memory_with_format(png, image::ImageFormat::Png)
+    let decoded = crate::reader::decode_image(png, Some(image::ImageFormat::Png))
         .map_err(|e| format!("cannot decode the compressedDepth PNG: {e}"))?;
     let (w, h) = (decoded.width(), decoded.height());
     let units = decoded.into_luma16().into_raw();
