@@ -172,8 +172,11 @@ pub fn export(a: ExportArgs) -> Result<i32> {
     Ok(0)
 }
 
-/// Writes `rec` to `path` with each frame's pixel mirrors added (none when
-/// the run recorded its own); returns (messages, images added).
+/// Writes `rec` to `path` with what viewers need added: each frame's pixel
+/// mirrors (none when the run recorded its own), each render as
+/// `foxglove.RawImage` (colour and depth) and every keyframe's pose, when
+/// it is made and after each pose update, as `foxglove.FrameTransform`;
+/// returns (messages, frame images added).
 fn write_viewer_copy(rec: &LoadedRecording, path: &std::path::Path) -> Result<(usize, usize)> {
     use newton_dataflow::recorder::{McapSink, RunInfo};
     let info = RunInfo {
@@ -190,10 +193,48 @@ fn write_viewer_copy(rec: &LoadedRecording, path: &std::path::Path) -> Result<(u
     if !has_mirrors {
         channels.extend([topics::INGEST_IMAGE, topics::INGEST_DEPTH]);
     }
+    channels.extend([topics::VIEW_RENDER_IMAGE, topics::VIEW_RENDER_DEPTH, topics::VIEW_KEYFRAMES]);
     let mut sink = McapSink::create(path, &newton_dataflow::RecordConfig::default(), &info, &channels)?;
     let mut images = 0;
+    let mut added = 0;
+    let mut seqs = std::collections::BTreeMap::new();
+    let mut add = |sink: &mut McapSink, topic: newton_msgs::Topic, stamp_ns: u64, payload: Vec<u8>| {
+        let seq = seqs.entry(topic).or_insert(0u64);
+        let env = Envelope { topic, seq: *seq, stamp_ns, payload: payload.into() };
+        *seq += 1;
+        added += 1;
+        sink.write(&env, stamp_ns)
+    };
     for m in &all {
         sink.write(m, m.stamp_ns)?;
+        if m.topic == topics::RENDERER_VIEW {
+            let v: pb::RenderedView = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            let camera = v.camera.unwrap_or_default();
+            let color = newton_msgs::foxglove_msgs::color_image(m.stamp_ns, &camera, &v.rgb);
+            let depth = newton_msgs::foxglove_msgs::depth_image(m.stamp_ns, &camera, &v.depth);
+            add(&mut sink, topics::VIEW_RENDER_IMAGE, m.stamp_ns, newton_msgs::encode(&color))?;
+            add(&mut sink, topics::VIEW_RENDER_DEPTH, m.stamp_ns, newton_msgs::encode(&depth))?;
+        }
+        if m.topic == topics::TRACKER_KEYFRAME || m.topic == topics::EXTERNAL_KEYFRAME {
+            let k: pb::Keyframe = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            if let Some(pose) = &k.pose {
+                let t = newton_msgs::foxglove_msgs::frame_transform(
+                    m.stamp_ns,
+                    &format!("keyframe_{}", k.keyframe_id),
+                    pose,
+                );
+                add(&mut sink, topics::VIEW_KEYFRAMES, m.stamp_ns, newton_msgs::encode(&t))?;
+            }
+        }
+        if m.topic == topics::TRACKER_POSES || m.topic == topics::EXTERNAL_POSES {
+            let snapshot: pb::PoseSnapshot = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            for kp in &snapshot.poses {
+                let Some(pose) = &kp.pose else { continue };
+                let child = format!("keyframe_{}", kp.keyframe_id);
+                let t = newton_msgs::foxglove_msgs::frame_transform(m.stamp_ns, &child, pose);
+                add(&mut sink, topics::VIEW_KEYFRAMES, m.stamp_ns, newton_msgs::encode(&t))?;
+            }
+        }
         if m.topic == topics::INGEST_FRAMES && !has_mirrors {
             let f: pb::RgbdFrame = newton_msgs::decode(&m.topic.name(), &m.payload)?;
             let camera = f.camera.unwrap_or_default();
@@ -208,7 +249,7 @@ fn write_viewer_copy(rec: &LoadedRecording, path: &std::path::Path) -> Result<(u
         }
     }
     sink.finish()?;
-    Ok((all.len() + 2 * images, images))
+    Ok((all.len() + 2 * images + added, images))
 }
 
 /// `newton eval-mesh`: prints the figures (and JSON with `json`).

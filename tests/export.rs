@@ -57,10 +57,45 @@ fn a_run_exports_a_mesh_that_scores_against_the_true_surface() {
     assert!(map["fscore"].as_f64().unwrap() > 5.0, "{map}");
     assert!(map["accuracy_cm"].as_f64().unwrap() < 60.0, "{map}");
 
+    viewer_copy_opens_in_rerun(&run.join("run.mcap"), tmp.path());
+
     // Bad requests say what to give.
     let o = newton().args(["export", run.join("run.mcap").to_str().unwrap()]).output().unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("--mesh OUT.ply"), "{}", stderr(&o));
     let o = newton().args(["eval-mesh", points.to_str().unwrap(), mesh.to_str().unwrap()]).output().unwrap();
     assert!(stderr(&o).contains("must be a mesh"), "{}", stderr(&o));
+}
+
+/// The run's viewer copy through the Rerun CLI (PyPI `rerun-sdk`, which
+/// `tools/test.sh` installs): `rerun mcap convert` then `rerun rrd verify`
+/// succeed, and the converted recording has Image entities for the camera
+/// and the renders, the camera's Pinhole, and Transform3D for the keyframes.
+fn viewer_copy_opens_in_rerun(run: &std::path::Path, dir: &std::path::Path) {
+    let (view, rrd) = (dir.join("view.mcap"), dir.join("view.rrd"));
+    run_ok(&["export", run.to_str().unwrap(), "--foxglove", view.to_str().unwrap()]);
+    let rerun = |args: &[&std::ffi::OsStr]| {
+        let o = std::process::Command::new("rerun").args(args).output().unwrap_or_else(|e| {
+            panic!("cannot run `rerun` ({e}): pip install rerun-sdk==0.46.1 (bash tools/test.sh does)")
+        });
+        assert!(o.status.success(), "rerun {args:?}: {}", stderr(&o));
+        stdout(&o)
+    };
+    rerun(&["mcap".as_ref(), "convert".as_ref(), view.as_os_str(), "-o".as_ref(), rrd.as_os_str()]);
+    rerun(&["rrd".as_ref(), "verify".as_ref(), rrd.as_os_str()]);
+    // `rrd print` lists each chunk as `... - <entity> - data columns: [..]`.
+    let printed = rerun(&["rrd".as_ref(), "print".as_ref(), rrd.as_os_str()]);
+    let has = |entity: &str, column: &str| {
+        printed.lines().any(|l| l.contains(&format!(" - /newton/default/{entity} - ")) && l.contains(column))
+    };
+    for (entity, column) in [
+        ("ingest/image", "Image:buffer"),
+        ("ingest/depth", "Image:buffer"),
+        ("renderer/image", "Image:buffer"),
+        ("renderer/depth", "Image:buffer"),
+        ("ingest/calibration", "Pinhole:image_from_camera"),
+        ("tracker/keyframes", "Transform3D:translation"),
+    ] {
+        assert!(has(entity, column), "no {column} on /newton/default/{entity} in the converted recording");
+    }
 }

@@ -101,6 +101,30 @@ topics! {
     EXTERNAL_WATERMARK = 26, "external", "watermark", "newton.Watermark", true;
 }
 
+/// Topics only a viewer's copy carries (`newton export RUN.mcap --foxglove
+/// VIEW.mcap`): the renders and the keyframe poses in Foxglove schemas, so
+/// Foxglove and Rerun show them. No stage publishes them, so they are not
+/// in [`ALL`]; their order follows it.
+pub const VIEW_RENDER_IMAGE: Topic = Topic {
+    order: ALL.len() as u16,
+    instance: 0,
+    stage: "renderer",
+    output: "image",
+    schema: "foxglove.RawImage",
+    has_header: false,
+};
+/// See [`VIEW_RENDER_IMAGE`]: the render's depth.
+pub const VIEW_RENDER_DEPTH: Topic = Topic { order: ALL.len() as u16 + 1, output: "depth", ..VIEW_RENDER_IMAGE };
+/// See [`VIEW_RENDER_IMAGE`]: every keyframe's pose (`world` to
+/// `keyframe_<id>`) when it is made and after each pose update.
+pub const VIEW_KEYFRAMES: Topic = Topic {
+    order: ALL.len() as u16 + 2,
+    stage: "tracker",
+    output: "keyframes",
+    schema: "foxglove.FrameTransform",
+    ..VIEW_RENDER_IMAGE
+};
+
 /// Stages that may be split into workers (`<stage>.<k>` instances).
 pub const SPLITTABLE: &[&str] = &["trainer"];
 
