@@ -4,6 +4,7 @@
 use crate::fuzz::Target;
 use newton_dataflow::mcap_read;
 use newton_dataflow::mcap_write::{McapWriter, WriterOptions};
+use newton_ingest::{IngestConfig, IngestKind, Reader};
 use newton_msgs::{encode, foxglove, pb};
 use std::path::{Path, PathBuf};
 
@@ -28,10 +29,10 @@ fn scratch(name: &str) -> PathBuf {
     path
 }
 
-/// Removes this process's scratch files.
+/// Removes this process's scratch files and folders.
 pub fn remove_scratch_files() {
     for path in SCRATCH.lock().unwrap_or_else(|e| e.into_inner()).drain(..) {
-        let _ = std::fs::remove_file(path);
+        let _ = if path.is_dir() { std::fs::remove_dir_all(path) } else { std::fs::remove_file(path) };
     }
 }
 
@@ -204,6 +205,63 @@ fn ros2_corpus() -> Result<Vec<Vec<u8>>, String> {
     ])
 }
 
+/// A data set folder whose text files are mutated, one per case, and read
+/// as ingest reads it (its first `frames` frames): `files` are the text
+/// files of `template`, which is copied once into a scratch folder. An
+/// input is one byte naming the file, then its new contents.
+fn folder_target(
+    name: &'static str,
+    kind: IngestKind,
+    template: &Path,
+    files: &'static [&'static str],
+    frames: usize,
+) -> Result<Target, String> {
+    let dir = scratch(name);
+    copy_dir(template, &dir).map_err(|e| format!("copying {} to {}: {e}", template.display(), dir.display()))?;
+    let originals: Vec<Vec<u8>> = files.iter().map(|f| read(&template.join(f))).collect::<Result<_, _>>()?;
+    let corpus = originals.iter().enumerate().map(|(i, b)| [&[i as u8][..], b].concat()).collect();
+    let mut cfg = IngestConfig::new(kind, &dir);
+    cfg.max_frames = frames;
+    Ok(Target {
+        name,
+        corpus,
+        decode: Box::new(move |b| {
+            let Some((&which, contents)) = b.split_first() else { return };
+            let which = usize::from(which) % files.len();
+            for (i, f) in files.iter().enumerate() {
+                let bytes = if i == which { contents } else { &originals[i][..] };
+                if std::fs::write(dir.join(f), bytes).is_err() {
+                    return;
+                }
+            }
+            if let Ok(reader) = Reader::open(&cfg) {
+                for frame in reader.take(frames) {
+                    let _ = frame;
+                }
+            }
+        }),
+    })
+}
+
+fn copy_dir(from: &Path, to: &Path) -> std::io::Result<()> {
+    std::fs::create_dir_all(to)?;
+    for entry in std::fs::read_dir(from)? {
+        let entry = entry?;
+        let target = to.join(entry.file_name());
+        if entry.file_type()?.is_dir() {
+            copy_dir(&entry.path(), &target)?;
+        } else {
+            std::fs::copy(entry.path(), &target)?;
+            // Shared data is read-only; the copy must be writable.
+            let mut perms = std::fs::metadata(&target)?.permissions();
+            #[allow(clippy::permissions_set_readonly_false)]
+            perms.set_readonly(false);
+            std::fs::set_permissions(&target, perms)?;
+        }
+    }
+    Ok(())
+}
+
 /// Every target, with its corpus read from `repo` (the repository root,
 /// beside `../shared/data`).
 pub fn targets(repo: &Path) -> Result<Vec<Target>, String> {
@@ -276,6 +334,14 @@ pub fn targets(repo: &Path) -> Result<Vec<Target>, String> {
             }
         }),
     });
+    out.push(folder_target(
+        "icl-nuim-folder",
+        IngestKind::IclNuim,
+        &data.join("rgbd-frames/icl-nuim-5"),
+        &["rgbd.match", "trajectory.log", "camera_primesense.json"],
+        1,
+    )?);
+    out.push(folder_target("slambook-folder", IngestKind::Folder, &data.join("slambook-joinmap"), &["pose.txt"], 1)?);
     out.push(Target {
         name: "ros2-cdr",
         corpus: ros2_corpus()?,

@@ -19,7 +19,8 @@ fn budget(target: &str) -> (u64, Duration) {
         "pipeline-toml" => 20_000,
         "tum-trajectory" | "mcap-reader" => 5_000,
         "depth-image" => 3_000,
-        _ => 1_000, // colour images: whole JPEG and PNG files
+        "icl-nuim-folder" | "slambook-folder" => 3_000, // a parsed folder decodes a frame
+        _ => 1_000,                                     // colour images: whole JPEG and PNG files
     };
     (cases, Duration::from_secs(8))
 }
@@ -28,7 +29,7 @@ fn budget(target: &str) -> (u64, Duration) {
 fn no_decoder_of_outside_input_panics_hangs_or_over_allocates() {
     let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let targets = newton_tools::fuzz_targets::targets(&repo).unwrap();
-    assert!(targets.len() >= 8, "{} targets", targets.len());
+    assert!(targets.len() >= 10, "{} targets", targets.len());
     // The allocator is installed: a real allocation is seen.
     fuzz::largest_allocation_since_reset();
     let probe = vec![0u8; 1 << 20];

@@ -1,7 +1,7 @@
 //! Long fuzz runs of every decoder that reads outside input (the MCAP
 //! reader, strict protobuf decoding of every message type, the attachment,
 //! pipeline.toml, TUM trajectories, depth and colour images, ROS 2 CDR
-//! messages), with seeded
+//! messages, the text files of ICL-NUIM and slambook folders), with seeded
 //! mutations: a failure prints its target, seed and case, and
 //! `--seed S --case N --write FILE` writes that input for a debugger.
 //!
@@ -43,7 +43,12 @@ struct Args {
 }
 
 fn main() -> Result<()> {
-    let args = Args::parse();
+    let result = fuzz_command(Args::parse());
+    newton_tools::fuzz_targets::remove_scratch_files();
+    result
+}
+
+fn fuzz_command(args: Args) -> Result<()> {
     let all = newton_tools::fuzz_targets::targets(&args.repo).map_err(anyhow::Error::msg)?;
     if args.list {
         for t in &all {
@@ -95,7 +100,6 @@ fn main() -> Result<()> {
 }
 
 fn report(outcomes: &[fuzz::Outcome], seed: u64) -> Result<()> {
-    newton_tools::fuzz_targets::remove_scratch_files();
     for o in outcomes {
         if let Some((case, why)) = &o.failure {
             bail!(
