@@ -189,10 +189,13 @@ fn parse_chunk_head(body: &[u8]) -> Option<ChunkHead<'_>> {
     Some(ChunkHead { uncompressed_size, crc, compression, records })
 }
 
+/// The largest uncompressed chunk this reader accepts.
+const MAX_CHUNK_BYTES: u64 = 1 << 34;
+
 /// Decompresses a chunk's records; `Err` holds what could be recovered.
 fn decompress(head: &ChunkHead) -> Result<Vec<u8>, (Vec<u8>, String)> {
     // Refuse absurd sizes before allocating (a flipped bit in the size).
-    if head.uncompressed_size > 1 << 34 {
+    if head.uncompressed_size > MAX_CHUNK_BYTES {
         return Err((Vec::new(), format!("implausible uncompressed size {}", head.uncompressed_size)));
     }
     // The size is untrusted: reserve what the compressed bytes plausibly
@@ -436,8 +439,9 @@ fn recover_truncated_chunk(d: &[u8], pos: usize, c: &mut Contents, on_message: &
     // The mcap writer streams a chunk to the file and writes its sizes when
     // it closes it; a writer that was killed leaves them all ones. Such a
     // chunk's records decompress as far as the written bytes go.
+    // Its size is then unknown: decompress what is there, up to the limit.
     let unclosed = size == u64::MAX;
-    let size = if unclosed { 0 } else { size };
+    let size = if unclosed { MAX_CHUNK_BYTES } else { size };
     let partial =
         decompress(&ChunkHead { uncompressed_size: size, crc: 0, compression, records }).unwrap_or_else(|(p, _)| p);
     // Deliver the whole records at the head of what decompressed.
