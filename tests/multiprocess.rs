@@ -103,6 +103,7 @@ fn replay_publish_reaches_a_python_zenoh_subscriber() {
     let mut py = python()
         .arg(repo().join("tests/python/zenoh_count.py"))
         .args([&endpoint, "newton/default/**", &total.to_string()])
+        .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .spawn()
         .expect("python3 runs");
@@ -120,6 +121,8 @@ fn replay_publish_reaches_a_python_zenoh_subscriber() {
         "--set",
         &format!("bus.connect=[\"{endpoint}\"]"),
     ]);
+    // The publisher is done: the subscriber stops once nothing more comes.
+    drop(py.stdin.take().map(|mut i| std::io::Write::write_all(&mut i, b"done\n")));
     let counts: serde_json::Value = serde_json::from_str(&lines.next().unwrap().unwrap()).unwrap();
     assert!(py.wait().unwrap().success());
     for (topic, msgs) in &rec.topics {

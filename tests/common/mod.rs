@@ -136,7 +136,9 @@ pub fn start_router() -> (Killed, String) {
 pub fn start_router_on(port: u16) -> (Killed, String) {
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let router = Command::new("zenohd")
-        .args(["--listen", &endpoint, "--no-multicast-scouting"])
+        .arg("-c")
+        .arg(repo().join("tools/zenohd.json5"))
+        .args(["--listen", &endpoint])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()

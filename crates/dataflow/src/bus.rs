@@ -13,6 +13,11 @@ use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
+/// zenoh's limit, in microseconds, on how long a `Block` message may wait
+/// for queue space before the link is closed. `tools/zenohd.json5` sets
+/// it for the router too.
+const BLOCK_WAIT_KEY: &str = "transport/link/tx/queue/congestion_control/block/wait_before_close";
+
 fn bus_err(what: &str, e: impl std::fmt::Display) -> DataflowError {
     DataflowError::Bus(format!("{what}: {e}"))
 }
@@ -57,6 +62,13 @@ impl Bus {
         if cfg.mode == BusMode::Peer {
             set(&mut z, "listen/endpoints", json_list(&cfg.listen))?;
         }
+        // zenoh closes a link on which a `Block` message waited 5 s for
+        // queue space, losing what was queued (then reconnects). Here a
+        // consumer busy that long (a long step, a loaded machine, a slow
+        // viewer) is backpressure, not a fault: wait as long as the stall
+        // watch would before giving up.
+        let wait_s = if cfg.stall_timeout_s > 0.0 { cfg.stall_timeout_s.max(5.0) } else { 86_400.0 };
+        set(&mut z, BLOCK_WAIT_KEY, ((wait_s * 1e6) as u64).to_string())?;
         let endpoints = if cfg.connect.is_empty() && cfg.listen.is_empty() {
             "in-process".to_string()
         } else {

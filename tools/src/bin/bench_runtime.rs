@@ -422,7 +422,7 @@ fn main() -> Result<()> {
     let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
     let ep = format!("tcp/127.0.0.1:{port}");
     let mut router = Command::new("zenohd")
-        .args(["--listen", &ep, "--no-multicast-scouting"])
+        .args(["-c", concat!(env!("CARGO_MANIFEST_DIR"), "/zenohd.json5"), "--listen", &ep])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
