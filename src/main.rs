@@ -69,6 +69,20 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Print a zenohd configuration (JSON, which zenohd reads as JSON5) for
+    /// the pipeline's `[bus]`: its TLS certificate and key, known users and
+    /// access rules for this run, scouting off, and the bus's patience with
+    /// slow consumers. `zenohd -c FILE` then serves the run securely.
+    RouterConfig {
+        #[arg(long, default_value = "pipeline.toml")]
+        pipeline: PathBuf,
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// Endpoint the router listens on (repeatable), such as
+        /// `tls/127.0.0.1:7447` (default: `bus.listen`, or tcp/127.0.0.1:7447).
+        #[arg(long)]
+        listen: Vec<String>,
+    },
     /// Replay a recording: check a stage, re-run from a stage, or republish.
     Replay(replay_cmd::ReplayArgs),
     /// List a recording's channels, schemas, counts, time range, sequence
@@ -144,6 +158,17 @@ enum AssociationArg {
     Evo,
 }
 
+fn router_config(pipeline: &std::path::Path, set: &[String], mut listen: Vec<String>) -> Result<i32> {
+    let p = pipeline::Pipeline::load(pipeline, set)?;
+    let bus = &p.file.bus;
+    if listen.is_empty() {
+        listen = if bus.listen.is_empty() { vec!["tcp/127.0.0.1:7447".into()] } else { bus.listen.clone() };
+    }
+    let config = newton_dataflow::security::router_config(bus, &p.file.run.name, &listen)?;
+    println!("{}", serde_json::to_string_pretty(&config)?);
+    Ok(0)
+}
+
 fn main() {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info,zenoh=warn,zenoh_transport=warn"))
         .init();
@@ -153,6 +178,7 @@ fn main() {
         Command::Stage { name, pipeline, set, worker, out } => {
             launch::stage(&name, &pipeline, &set, worker.as_deref(), out)
         }
+        Command::RouterConfig { pipeline, set, listen } => router_config(&pipeline, &set, listen),
         Command::Replay(args) => replay_cmd::replay(args),
         Command::Inspect { file, json } => inspect::inspect(&file, json),
         Command::Compare { a, b } => compare::compare(&a, &b),

@@ -31,31 +31,7 @@ fn stages_and_two_trainer_workers_in_separate_processes_match_the_embedded_runs(
         "stages.trainer.workers=2".to_string(),
     ];
     bus.extend(fast_mapping_args());
-    let mut procs = Vec::new();
-    for (name, worker) in [
-        ("recorder", None),
-        ("metrics", None),
-        ("renderer", None),
-        ("trainer", Some("1/2")),
-        ("trainer", Some("2/2")),
-        ("allocator", None),
-        ("tracker", None),
-        ("ingest", None),
-    ] {
-        let mut c = newton();
-        c.args(["stage", name]).args(&bus).stdout(Stdio::piped()).stderr(Stdio::piped());
-        if let Some(w) = worker {
-            c.args(["--worker", w]);
-        }
-        if name == "recorder" {
-            c.arg("--out").arg(dist.path());
-        }
-        procs.push((name, c.spawn().unwrap()));
-    }
-    for (name, p) in procs {
-        let out = p.wait_with_output().unwrap();
-        assert!(out.status.success(), "{name} failed: {}", String::from_utf8_lossy(&out.stderr));
-    }
+    wait_all_ok(spawn_two_worker_stages(&bus, dist.path()));
 
     let emb = tempfile::tempdir().unwrap();
     run_default(emb.path(), &["stages.trainer.workers=2"]);
@@ -163,15 +139,7 @@ fn an_external_tracker_in_python_drives_the_pipeline() {
         .spawn()
         .expect("python3 runs");
     procs.push(("external (python)", peer));
-    for (name, p) in procs {
-        let o = p.wait_with_output().unwrap();
-        assert!(
-            o.status.success(),
-            "{name} failed: {}{}",
-            String::from_utf8_lossy(&o.stdout),
-            String::from_utf8_lossy(&o.stderr)
-        );
-    }
+    wait_all_ok(procs);
     let rec = LoadedRecording::load(&out.join("run.mcap")).unwrap();
     assert!(rec.damage.is_empty());
     let kfs = &rec.topics[&newton_msgs::topics::TRACKER_KEYFRAME];

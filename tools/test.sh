@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Installs what the tests need, then runs them: the README's test command.
-#   lavapipe (Mesa's CPU Vulkan driver) for the wgpu tests, the Python peers
+#   lavapipe (Mesa's CPU Vulkan driver) for the wgpu tests, openssl, the Python peers
 #   the tests compare against (the official MCAP reader, the zenoh binding,
 #   scikit-image, evo), and the zenohd router (built once, kept in ~/.cargo/bin).
 # Each install is skipped when already there; extra arguments go to `cargo test`.
@@ -8,11 +8,11 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 export PATH="$HOME/.cargo/bin:$PATH"
 
-echo "== lavapipe (Mesa's CPU Vulkan driver) for the wgpu tests"
-if ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1; then
+echo "== lavapipe (Mesa's CPU Vulkan driver) for the wgpu tests, openssl for tools/secure-bus.sh"
+if ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1 || ! command -v openssl >/dev/null 2>&1; then
   if command -v sudo >/dev/null 2>&1 && [ "$(id -u)" != 0 ]; then SUDO=sudo; else SUDO=; fi
   $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq mesa-vulkan-drivers libvulkan1
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq mesa-vulkan-drivers libvulkan1 openssl
 fi
 
 echo "== python peers (official MCAP reader, zenoh binding, scikit-image, evo, rosbags, plyfile, the Rerun CLI)"

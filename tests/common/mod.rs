@@ -151,3 +151,44 @@ pub fn start_router_on(port: u16) -> (Killed, String) {
     }
     (router, endpoint)
 }
+
+/// Every stage of the default pipeline as its own `newton stage` process
+/// with `sets`, the trainer as two workers (pass
+/// `stages.trainer.workers=2` in `sets`), the recorder writing into `out`.
+pub fn spawn_two_worker_stages(sets: &[String], out: &Path) -> Vec<(&'static str, Child)> {
+    let mut procs = Vec::new();
+    for (name, worker) in [
+        ("recorder", None),
+        ("metrics", None),
+        ("renderer", None),
+        ("trainer", Some("1/2")),
+        ("trainer", Some("2/2")),
+        ("allocator", None),
+        ("tracker", None),
+        ("ingest", None),
+    ] {
+        let mut c = newton();
+        c.args(["stage", name]).args(sets).stdout(Stdio::piped()).stderr(Stdio::piped());
+        if let Some(w) = worker {
+            c.args(["--worker", w]);
+        }
+        if name == "recorder" {
+            c.arg("--out").arg(out);
+        }
+        procs.push((name, c.spawn().unwrap()));
+    }
+    procs
+}
+
+/// Waits for every process, failing with the output of one that failed.
+pub fn wait_all_ok(procs: Vec<(&'static str, Child)>) {
+    for (name, p) in procs {
+        let o = p.wait_with_output().unwrap();
+        assert!(
+            o.status.success(),
+            "{name} failed: {}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+}

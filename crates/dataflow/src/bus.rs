@@ -16,7 +16,14 @@ use zenoh::Wait;
 /// zenoh's limit, in microseconds, on how long a `Block` message may wait
 /// for queue space before the link is closed. `tools/zenohd.json5` sets
 /// it for the router too.
-const BLOCK_WAIT_KEY: &str = "transport/link/tx/queue/congestion_control/block/wait_before_close";
+pub(crate) const BLOCK_WAIT_KEY: &str = "transport/link/tx/queue/congestion_control/block/wait_before_close";
+
+/// How long a `Block` message may wait for queue space: as long as the
+/// stall watch would wait, at least zenoh's default 5 s.
+pub(crate) fn block_wait_us(cfg: &BusConfig) -> u64 {
+    let wait_s = if cfg.stall_timeout_s > 0.0 { cfg.stall_timeout_s.max(5.0) } else { 86_400.0 };
+    (wait_s * 1e6) as u64
+}
 
 fn bus_err(what: &str, e: impl std::fmt::Display) -> DataflowError {
     DataflowError::Bus(format!("{what}: {e}"))
@@ -34,9 +41,14 @@ impl Bus {
     /// Opens a session as `[bus]` says. Without endpoints the session is
     /// in-process only: multicast scouting off and no listener.
     pub fn open(cfg: &BusConfig, run: &str) -> Result<Bus> {
-        let mut z = zenoh::Config::default();
+        let mut z = match &cfg.zenoh_config {
+            Some(f) => zenoh::Config::from_file(f)
+                .map_err(|e| bus_err(&format!("`bus.zenoh_config`: reading {}", f.display()), e))?,
+            None => zenoh::Config::default(),
+        };
         let set = |z: &mut zenoh::Config, k: &str, v: String| {
-            z.insert_json5(k, &v).map_err(|e| bus_err(&format!("setting {k} = {v}"), e))
+            // The value is left out of the error: it can be a password.
+            z.insert_json5(k, &v).map_err(|e| bus_err(&format!("setting zenoh's {k}"), e))
         };
         let json_list = |v: &[String]| serde_json_list(v);
         set(
@@ -50,8 +62,15 @@ impl Bus {
                 }
             ),
         )?;
-        set(&mut z, "scouting/multicast/enabled", "false".into())?;
-        set(&mut z, "connect/endpoints", json_list(&cfg.connect))?;
+        // With a zenoh file, its scouting and endpoints stand unless `[bus]`
+        // names endpoints of its own.
+        let own = cfg.zenoh_config.is_none();
+        if own {
+            set(&mut z, "scouting/multicast/enabled", "false".into())?;
+        }
+        if own || !cfg.connect.is_empty() {
+            set(&mut z, "connect/endpoints", json_list(&cfg.connect))?;
+        }
         if cfg.mode == BusMode::Client && !cfg.connect.is_empty() {
             // A client tries its router once by default: one started a moment
             // before the router, or whose handshake is slow on a loaded
@@ -59,7 +78,7 @@ impl Bus {
             let ms = (cfg.join_timeout_s.max(0.1) * 1000.0) as u64;
             set(&mut z, "connect/timeout_ms", ms.to_string())?;
         }
-        if cfg.mode == BusMode::Peer {
+        if cfg.mode == BusMode::Peer && (own || !cfg.listen.is_empty()) {
             set(&mut z, "listen/endpoints", json_list(&cfg.listen))?;
         }
         // zenoh closes a link on which a `Block` message waited 5 s for
@@ -67,8 +86,13 @@ impl Bus {
         // consumer busy that long (a long step, a loaded machine, a slow
         // viewer) is backpressure, not a fault: wait as long as the stall
         // watch would before giving up.
-        let wait_s = if cfg.stall_timeout_s > 0.0 { cfg.stall_timeout_s.max(5.0) } else { 86_400.0 };
-        set(&mut z, BLOCK_WAIT_KEY, ((wait_s * 1e6) as u64).to_string())?;
+        set(&mut z, BLOCK_WAIT_KEY, block_wait_us(cfg).to_string())?;
+        for (k, v) in crate::security::zenoh_entries(cfg.tls.as_ref(), cfg.auth.as_ref(), cfg.listens())? {
+            set(&mut z, &k, v)?;
+        }
+        if cfg.listens() && !cfg.access.is_empty() {
+            set(&mut z, "access_control", crate::security::access_control(run, &cfg.access).to_string())?;
+        }
         let endpoints = if cfg.connect.is_empty() && cfg.listen.is_empty() {
             "in-process".to_string()
         } else {

@@ -8,6 +8,7 @@
 use serde::Deserialize;
 use std::path::PathBuf;
 
+use crate::security::{AccessRule, AuthConfig, TlsConfig};
 use crate::DataflowError;
 
 /// `lockstep` is deterministic (virtual clock, byte-identical recordings);
@@ -87,6 +88,20 @@ pub struct BusConfig {
     /// the run stops with an error (a lost message, a deadlock); 0 = never.
     #[serde(default = "default_stall_timeout")]
     pub stall_timeout_s: f64,
+    /// A zenoh JSON5 configuration file read first, for everything `[bus]`
+    /// has no key for (its own keys win).
+    #[serde(default)]
+    pub zenoh_config: Option<PathBuf>,
+    /// TLS for `tls/HOST:PORT` endpoints.
+    #[serde(default)]
+    pub tls: Option<TlsConfig>,
+    /// User/password authentication.
+    #[serde(default)]
+    pub auth: Option<AuthConfig>,
+    /// Access rules (default deny) that a listening session enforces and
+    /// `newton router-config` writes for a router; a client ignores them.
+    #[serde(default)]
+    pub access: Vec<AccessRule>,
 }
 
 impl Default for BusConfig {
@@ -99,6 +114,10 @@ impl Default for BusConfig {
             join_timeout_s: default_join_timeout(),
             presence_timeout_s: default_presence_timeout(),
             stall_timeout_s: default_stall_timeout(),
+            zenoh_config: None,
+            tls: None,
+            auth: None,
+            access: Vec::new(),
         }
     }
 }
@@ -183,7 +202,12 @@ impl BusConfig {
         if self.queue == 0 {
             return Err(invalid(text, "bus.queue", "must be at least 1"));
         }
-        Ok(())
+        crate::security::validate(text, self.tls.as_ref(), self.auth.as_ref(), &self.access)
+    }
+
+    /// Whether this session serves endpoints (a listening peer).
+    pub fn listens(&self) -> bool {
+        self.mode == BusMode::Peer && !self.listen.is_empty()
     }
 }
 

@@ -25,6 +25,7 @@ pub mod merge;
 pub mod recorder;
 pub mod replay;
 pub mod runtime;
+pub mod security;
 pub mod stage;
 pub mod watch;
 

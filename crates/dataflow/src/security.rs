@@ -1,0 +1,317 @@
+//! The bus's security keys (`[bus.tls]`, `[bus.auth]`, `[[bus.access]]`)
+//! and their mapping onto zenoh's own configuration: TLS with optional
+//! mutual authentication, user/password authentication, and an
+//! access-control policy scoped to one run's keys. All of it is off by
+//! default (plain TCP, or an in-process bus). One `[bus]` describes a whole
+//! secured bus: each participant adds who it is (`bus.auth.user`), a
+//! session that listens enforces the policy, and [`router_config`] writes
+//! the same policy, certificates and users for a zenohd router
+//! (`newton router-config`); a client ignores what only a listener uses.
+
+use crate::config::invalid;
+use crate::DataflowError;
+use newton_msgs::topics;
+use serde::Deserialize;
+use serde_json::{json, Value};
+use std::path::{Path, PathBuf};
+
+/// `[bus.tls]`: the certificates of `tls/HOST:PORT` endpoints.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TlsConfig {
+    /// The certificate authority that signed the other side's certificate.
+    pub root_ca: PathBuf,
+    /// This participant's certificate (PEM): needed to listen, and to
+    /// connect when `mutual` is on.
+    pub certificate: Option<PathBuf>,
+    /// The private key of `certificate` (PEM).
+    pub private_key: Option<PathBuf>,
+    /// Mutual TLS: a listener refuses a participant without a certificate
+    /// its CA signed, and access rules can name certificate common names.
+    #[serde(default)]
+    pub mutual: bool,
+}
+
+/// `[bus.auth]`: user/password authentication.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AuthConfig {
+    /// The user this participant connects as.
+    pub user: Option<String>,
+    /// A file whose first line is `user`'s password (kept out of
+    /// pipeline.toml, which every recording carries).
+    pub password_file: Option<PathBuf>,
+    /// A listener's known users: a file of `user:password` lines.
+    pub users_file: Option<PathBuf>,
+}
+
+/// One `[[bus.access]]` rule: what the named users (or certificate common
+/// names) may do with this run's keys. Everything not allowed is denied,
+/// to everyone, once a rule exists.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AccessRule {
+    #[serde(default)]
+    pub users: Vec<String>,
+    #[serde(default)]
+    pub cert_common_names: Vec<String>,
+    /// Receive the run's messages and see who is present (a viewer).
+    #[serde(default)]
+    pub subscribe: bool,
+    /// Publish the run's messages, announce presence, serve queries (a stage).
+    #[serde(default)]
+    pub publish: bool,
+    /// Ask the participants' query API (`newton-query/<run>/*`).
+    #[serde(default)]
+    pub query: bool,
+}
+
+/// The security part of `[bus]`, checked once when the pipeline is read.
+pub(crate) fn validate(
+    text: &str,
+    tls: Option<&TlsConfig>,
+    auth: Option<&AuthConfig>,
+    access: &[AccessRule],
+) -> Result<(), DataflowError> {
+    if let Some(t) = tls {
+        if t.certificate.is_some() != t.private_key.is_some() {
+            return Err(invalid(text, "bus.tls.certificate", "give both `certificate` and `private_key`, or neither"));
+        }
+        if t.mutual && t.certificate.is_none() {
+            return Err(invalid(
+                text,
+                "bus.tls.mutual",
+                "mutual TLS needs this participant's `certificate` and `private_key`",
+            ));
+        }
+    }
+    if let Some(a) = auth {
+        if a.user.is_some() != a.password_file.is_some() {
+            return Err(invalid(text, "bus.auth.user", "give both `user` and `password_file`, or neither"));
+        }
+        if let Some(u) = &a.user {
+            if u.is_empty() || u.contains(':') {
+                return Err(invalid(text, "bus.auth.user", "a user name is non-empty and has no ':'"));
+            }
+        }
+    }
+    for (i, r) in access.iter().enumerate() {
+        if r.users.is_empty() && r.cert_common_names.is_empty() {
+            return Err(invalid(
+                text,
+                "bus.access",
+                &format!("rule {} names no `users` and no `cert_common_names`", i + 1),
+            ));
+        }
+        if !(r.subscribe || r.publish || r.query) {
+            return Err(invalid(
+                text,
+                "bus.access",
+                &format!("rule {} allows nothing: set subscribe, publish or query", i + 1),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn path_str(key: &str, p: &Path) -> Result<String, DataflowError> {
+    if !p.is_file() {
+        return Err(DataflowError::Config(format!("`{key}`: no file {}", p.display())));
+    }
+    Ok(p.display().to_string())
+}
+
+/// zenoh configuration entries (key path, JSON5 value) for the TLS and
+/// authentication keys; `listens` says whether this side serves endpoints.
+pub(crate) fn zenoh_entries(
+    tls: Option<&TlsConfig>,
+    auth: Option<&AuthConfig>,
+    listens: bool,
+) -> Result<Vec<(String, String)>, DataflowError> {
+    let mut out = Vec::new();
+    let mut put = |k: &str, v: Value| out.push((k.to_string(), v.to_string()));
+    if let Some(t) = tls {
+        put("transport/link/tls/root_ca_certificate", json!(path_str("bus.tls.root_ca", &t.root_ca)?));
+        put("transport/link/tls/enable_mtls", json!(t.mutual));
+        if let (Some(c), Some(k)) = (&t.certificate, &t.private_key) {
+            let (c, k) = (path_str("bus.tls.certificate", c)?, path_str("bus.tls.private_key", k)?);
+            if listens {
+                put("transport/link/tls/listen_certificate", json!(c));
+                put("transport/link/tls/listen_private_key", json!(k));
+            }
+            if t.mutual {
+                put("transport/link/tls/connect_certificate", json!(c));
+                put("transport/link/tls/connect_private_key", json!(k));
+            }
+        } else if listens {
+            return Err(DataflowError::Config(
+                "`bus.tls`: listening on TLS needs this participant's `certificate` and `private_key`".into(),
+            ));
+        }
+    }
+    if let Some(a) = auth {
+        if let (Some(user), Some(pf)) = (&a.user, &a.password_file) {
+            let text = std::fs::read_to_string(pf)
+                .map_err(|e| DataflowError::Config(format!("`bus.auth.password_file`: {}: {e}", pf.display())))?;
+            let password = text.lines().next().unwrap_or_default().trim().to_string();
+            if password.is_empty() {
+                return Err(DataflowError::Config(format!(
+                    "`bus.auth.password_file`: {} has no password on its first line",
+                    pf.display()
+                )));
+            }
+            put("transport/auth/usrpwd/user", json!(user));
+            put("transport/auth/usrpwd/password", json!(password));
+        }
+        if let Some(f) = &a.users_file {
+            if listens {
+                put("transport/auth/usrpwd/dictionary_file", json!(path_str("bus.auth.users_file", f)?));
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// A zenohd configuration serving `listen` with `cfg`'s TLS listener,
+/// known users and access rules for run `run`, and the bus's patience with
+/// slow consumers (JSON, which JSON5 reads).
+pub fn router_config(cfg: &crate::BusConfig, run: &str, listen: &[String]) -> Result<Value, DataflowError> {
+    let mut root = json!({
+        "mode": "router",
+        "listen": { "endpoints": listen },
+        "scouting": { "multicast": { "enabled": false } },
+    });
+    let mut entries = zenoh_entries(cfg.tls.as_ref(), cfg.auth.as_ref(), true)?;
+    // The router is nobody: it has no user of its own to connect as.
+    entries.retain(|(k, _)| {
+        !k.starts_with("transport/auth/usrpwd/user") && !k.starts_with("transport/auth/usrpwd/password")
+    });
+    entries.push((crate::bus::BLOCK_WAIT_KEY.to_string(), crate::bus::block_wait_us(cfg).to_string()));
+    for (path, value) in entries {
+        let value: Value = serde_json::from_str(&value).map_err(|e| DataflowError::Config(format!("{path}: {e}")))?;
+        let mut node = &mut root;
+        let parts: Vec<&str> = path.split('/').collect();
+        for p in &parts[..parts.len() - 1] {
+            node = node
+                .as_object_mut()
+                .map(|o| o.entry(p.to_string()).or_insert_with(|| json!({})))
+                .ok_or_else(|| DataflowError::Config(format!("{path}: not a table")))?;
+        }
+        node[parts[parts.len() - 1]] = value;
+    }
+    if !cfg.access.is_empty() {
+        root["access_control"] = access_control(run, &cfg.access);
+    }
+    Ok(root)
+}
+
+/// zenoh's `access_control` section for `rules` on run `run`: default
+/// deny, and for each rule the messages its permissions need, both ways
+/// through the enforcing node, on the run's keys only.
+pub fn access_control(run: &str, rules: &[AccessRule]) -> Value {
+    let data = vec![topics::run_wildcard(run)];
+    let presence = vec![format!("newton-presence/{run}/*"), format!("newton-heartbeat/{run}/*")];
+    let query = vec![format!("newton-query/{run}/*")];
+    // (id, messages, flows, keys) of each permission's zenoh rules. Flows are
+    // seen from the enforcing node: ingress comes from the subject.
+    let grants = |r: &AccessRule| {
+        let mut g: Vec<(&str, Vec<&str>, &str, Vec<String>)> = Vec::new();
+        if r.subscribe {
+            g.push(("subscribe-in", vec!["declare_subscriber"], "ingress", data.clone()));
+            g.push(("subscribe-out", vec!["put", "delete"], "egress", data.clone()));
+            g.push((
+                "presence-watch-in",
+                vec!["declare_liveliness_subscriber", "liveliness_query"],
+                "ingress",
+                presence.clone(),
+            ));
+            g.push(("presence-watch-out", vec!["liveliness_token", "reply"], "egress", presence.clone()));
+        }
+        if r.publish {
+            g.push(("publish-in", vec!["put", "delete"], "ingress", data.clone()));
+            // A client sends only where it knows of a subscriber.
+            g.push(("publish-out", vec!["declare_subscriber"], "egress", data.clone()));
+            g.push(("presence-in", vec!["liveliness_token"], "ingress", presence.clone()));
+            g.push(("serve-in", vec!["declare_queryable", "reply"], "ingress", query.clone()));
+            g.push(("serve-out", vec!["query"], "egress", query.clone()));
+        }
+        if r.query {
+            g.push(("query-in", vec!["query"], "ingress", query.clone()));
+            g.push(("query-find", vec!["declare_queryable"], "egress", query.clone()));
+            g.push(("query-out", vec!["reply"], "egress", query.clone()));
+        }
+        g
+    };
+    let (mut zrules, mut subjects, mut policies) = (Vec::new(), Vec::new(), Vec::new());
+    for (i, r) in rules.iter().enumerate() {
+        let subject = format!("subject{}", i + 1);
+        let mut s = json!({ "id": subject });
+        if !r.users.is_empty() {
+            s["usernames"] = json!(r.users);
+        }
+        if !r.cert_common_names.is_empty() {
+            s["cert_common_names"] = json!(r.cert_common_names);
+        }
+        subjects.push(s);
+        let mut ids = Vec::new();
+        for (name, messages, flow, keys) in grants(r) {
+            let id = format!("rule{}-{name}", i + 1);
+            zrules.push(json!({
+                "id": id, "messages": messages, "flows": [flow], "permission": "allow", "key_exprs": keys,
+            }));
+            ids.push(id);
+        }
+        policies.push(json!({ "rules": ids, "subjects": [subject] }));
+    }
+    json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": zrules,
+        "subjects": subjects,
+        "policies": policies,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn subscriber(user: &str) -> AccessRule {
+        AccessRule {
+            users: vec![user.into()],
+            cert_common_names: vec![],
+            subscribe: true,
+            publish: false,
+            query: false,
+        }
+    }
+
+    #[test]
+    fn a_viewer_may_receive_but_not_publish() {
+        let acl = access_control("r", &[subscriber("viewer")]);
+        let text = acl.to_string();
+        assert!(text.contains("\"declare_subscriber\"") && text.contains("newton/r/**"));
+        for rule in acl["rules"].as_array().unwrap() {
+            let ingress = rule["flows"][0] == "ingress";
+            let put = rule["messages"].as_array().unwrap().iter().any(|m| m == "put");
+            assert!(!(ingress && put), "a viewer may not publish: {rule}");
+        }
+        // The config zenoh reads accepts it.
+        let mut z = zenoh::Config::default();
+        z.insert_json5("access_control", &text).unwrap();
+    }
+
+    #[test]
+    fn half_a_pair_is_refused_with_its_key() {
+        let tls =
+            TlsConfig { root_ca: "ca.pem".into(), certificate: Some("c.pem".into()), private_key: None, mutual: false };
+        let e = validate("[bus.tls]\nroot_ca = \"ca.pem\"\ncertificate = \"c.pem\"\n", Some(&tls), None, &[])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("bus.tls.certificate") && e.contains("line 3"), "{e}");
+        let rule = AccessRule { subscribe: false, ..subscriber("u") };
+        let e = validate("", None, None, &[rule]).unwrap_err().to_string();
+        assert!(e.contains("allows nothing"), "{e}");
+    }
+}
