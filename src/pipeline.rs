@@ -64,6 +64,7 @@ impl Pipeline {
         let file: PipelineFile = parse_toml(&text, &origin)?;
         file.run.validate(&text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
         file.bus.validate(&text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        file.record.validate(&text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
         let check = |r: Result<(), (String, String)>| {
             r.map_err(|(k, why)| anyhow::anyhow!("{origin}: {}", invalid(&text, &k, &why)))
         };

@@ -162,6 +162,27 @@ pub struct RecordConfig {
 }
 
 impl RecordConfig {
+    pub fn validate(&self, text: &str) -> Result<(), DataflowError> {
+        if !(1..=22).contains(&self.zstd_level) {
+            return Err(invalid(
+                text,
+                "record.zstd_level",
+                &format!("zstd levels are 1 to 22, got {}", self.zstd_level),
+            ));
+        }
+        if self.chunk_size < 1024 {
+            return Err(invalid(text, "record.chunk_size", &format!("at least 1024 bytes, got {}", self.chunk_size)));
+        }
+        if self.threads > MAX_COMPRESSION_THREADS {
+            return Err(invalid(
+                text,
+                "record.threads",
+                &format!("0 (one per core, at most 4) to {MAX_COMPRESSION_THREADS}, got {}", self.threads),
+            ));
+        }
+        Ok(())
+    }
+
     /// The compression threads `threads` asks for.
     pub fn compression_threads(&self) -> usize {
         match self.threads {
@@ -176,6 +197,9 @@ impl Default for RecordConfig {
         RecordConfig { enabled: true, chunk_size: default_chunk(), zstd_level: default_zstd(), threads: 0 }
     }
 }
+
+/// More compression threads than this is a typo, not a machine.
+const MAX_COMPRESSION_THREADS: usize = 64;
 
 fn yes() -> bool {
     true
@@ -380,5 +404,16 @@ mod tests {
         assert!(e.contains("line 3") && e.contains("bogus"), "{e}");
         let e = parse_toml::<R>("[run]\nmode = \"sideways\"\n", "p.toml").unwrap_err().to_string();
         assert!(e.contains("line 2") && e.contains("sideways"), "{e}");
+    }
+
+    #[test]
+    fn record_values_out_of_range_name_key_and_line() {
+        let text = "[record]\nzstd_level = 3\nthreads = 400\n";
+        let r = RecordConfig { threads: 400, ..RecordConfig::default() };
+        let e = r.validate(text).unwrap_err().to_string();
+        assert!(e.contains("line 3") && e.contains("record.threads"), "{e}");
+        let r = RecordConfig { zstd_level: 0, ..RecordConfig::default() };
+        assert!(r.validate("").unwrap_err().to_string().contains("record.zstd_level"));
+        assert!(RecordConfig::default().validate("").is_ok());
     }
 }
