@@ -88,7 +88,7 @@ impl Bus {
         // watch would before giving up.
         set(&mut z, BLOCK_WAIT_KEY, block_wait_us(cfg).to_string())?;
         for (k, v) in crate::security::zenoh_entries(cfg.tls.as_ref(), cfg.auth.as_ref(), cfg.listens())? {
-            set(&mut z, &k, v)?;
+            set(&mut z, &k, v.to_string())?;
         }
         if cfg.listens() && !cfg.access.is_empty() {
             set(&mut z, "access_control", crate::security::access_control(run, &cfg.access).to_string())?;

@@ -121,15 +121,15 @@ fn path_str(key: &str, p: &Path) -> Result<String, DataflowError> {
     Ok(p.display().to_string())
 }
 
-/// zenoh configuration entries (key path, JSON5 value) for the TLS and
+/// zenoh configuration entries (key path, value) for the TLS and
 /// authentication keys; `listens` says whether this side serves endpoints.
 pub(crate) fn zenoh_entries(
     tls: Option<&TlsConfig>,
     auth: Option<&AuthConfig>,
     listens: bool,
-) -> Result<Vec<(String, String)>, DataflowError> {
+) -> Result<Vec<(String, Value)>, DataflowError> {
     let mut out = Vec::new();
-    let mut put = |k: &str, v: Value| out.push((k.to_string(), v.to_string()));
+    let mut put = |k: &str, v: Value| out.push((k.to_string(), v));
     if let Some(t) = tls {
         put("transport/link/tls/root_ca_certificate", json!(path_str("bus.tls.root_ca", &t.root_ca)?));
         put("transport/link/tls/enable_mtls", json!(t.mutual));
@@ -181,23 +181,19 @@ pub fn router_config(cfg: &crate::BusConfig, run: &str, listen: &[String]) -> Re
         "listen": { "endpoints": listen },
         "scouting": { "multicast": { "enabled": false } },
     });
-    let mut entries = zenoh_entries(cfg.tls.as_ref(), cfg.auth.as_ref(), true)?;
-    // The router is nobody: it has no user of its own to connect as.
-    entries.retain(|(k, _)| {
-        !k.starts_with("transport/auth/usrpwd/user") && !k.starts_with("transport/auth/usrpwd/password")
-    });
-    entries.push((crate::bus::BLOCK_WAIT_KEY.to_string(), crate::bus::block_wait_us(cfg).to_string()));
+    // The router is nobody: it connects as no user, so it needs no password.
+    let users_only = cfg.auth.as_ref().map(|a| AuthConfig { user: None, password_file: None, ..a.clone() });
+    let mut entries = zenoh_entries(cfg.tls.as_ref(), users_only.as_ref(), true)?;
+    entries.push((crate::bus::BLOCK_WAIT_KEY.to_string(), json!(crate::bus::block_wait_us(cfg))));
     for (path, value) in entries {
-        let value: Value = serde_json::from_str(&value).map_err(|e| DataflowError::Config(format!("{path}: {e}")))?;
-        let mut node = &mut root;
-        let parts: Vec<&str> = path.split('/').collect();
-        for p in &parts[..parts.len() - 1] {
-            node = node
+        let mut table = &mut root;
+        for part in path.split('/') {
+            table = table
                 .as_object_mut()
-                .map(|o| o.entry(p.to_string()).or_insert_with(|| json!({})))
+                .map(|o| o.entry(part.to_string()).or_insert_with(|| json!({})))
                 .ok_or_else(|| DataflowError::Config(format!("{path}: not a table")))?;
         }
-        node[parts[parts.len() - 1]] = value;
+        *table = value;
     }
     if !cfg.access.is_empty() {
         root["access_control"] = access_control(run, &cfg.access);
