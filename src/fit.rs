@@ -170,20 +170,12 @@ pub fn fit(a: FitArgs) -> Result<i32> {
     let anchor = pose_of(train[0])?;
     let run = Run { a: &a, train: &train, test: &test, holdout: &holdout, iters_target, config: &config };
     match a.backend {
-        FitBackend::Cpu => run.go(Trainer::new(config.clone(), anchor, views)?, None, |_| Ok(())),
+        FitBackend::Cpu => run.go(Trainer::new(config.clone(), anchor, views)?, None),
         FitBackend::Wgpu => {
             let backend = WgpuBackend::new().map_err(|e| anyhow::anyhow!("--backend wgpu: {e}"))?;
             let device = backend.gpu().describe();
             eprintln!("wgpu adapter: {device}");
-            let check = |b: &WgpuBackend| {
-                let errors = b.take_errors();
-                if errors.is_empty() {
-                    Ok(())
-                } else {
-                    bail!("--backend wgpu: rendering on the device failed: {}", errors.join("; "))
-                }
-            };
-            run.go(Trainer::with_backend(config.clone(), anchor, views, backend)?, Some(device), check)
+            run.go(Trainer::with_backend(config.clone(), anchor, views, backend)?, Some(device))
         }
     }
 }
@@ -199,14 +191,8 @@ struct Run<'a> {
 }
 
 impl Run<'_> {
-    /// Trains, renders the held-out frames and reports; `check` is asked
-    /// after the renders whether the backend met an error.
-    fn go<B: Backend>(
-        &self,
-        mut trainer: Trainer<B>,
-        device: Option<String>,
-        check: impl Fn(&B) -> Result<()>,
-    ) -> Result<i32> {
+    /// Trains, renders the held-out frames and reports.
+    fn go<B: Backend>(&self, mut trainer: Trainer<B>, device: Option<String>) -> Result<i32> {
         let (a, config) = (self.a, self.config);
         let pose_of = |f: &Frame| {
             f.gt_pose.with_context(|| format!("frame {} ({}) has no pose: fit needs posed frames", f.index, f.source))
@@ -215,7 +201,7 @@ impl Run<'_> {
         eprintln!(
             "fitting one field ({} profile, {} parameters, {:?} backend) on {} frames, holding out {:?}; samples {:.2}..{:.1} m",
             a.profile,
-            trainer.field.param_count(),
+            trainer.field()?.param_count(),
             a.backend,
             self.train.len(),
             self.holdout,
@@ -245,8 +231,7 @@ impl Run<'_> {
         std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
         let (mut p, mut s, mut l, mut nl) = (0.0, 0.0, 0.0, 0usize);
         for f in self.test {
-            let r = trainer.render_view(&f.camera, &pose_of(f)?);
-            check(trainer.backend())?;
+            let r = trainer.render_view(&f.camera, &pose_of(f)?).context("rendering a held-out frame")?;
             let rgb = to_u8(&r.rgb);
             let (w, h) = (f.camera.width, f.camera.height);
             let psnr = newton_metrics::psnr(&f.rgb, &rgb);

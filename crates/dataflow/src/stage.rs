@@ -67,10 +67,10 @@ pub trait Stage: Send {
     }
 
     /// Answers one query (its payload) between steps with one or more
-    /// replies, possibly asking other participants first (`ask`).
-    /// Read-only, so queries never change what the stage publishes; an
-    /// error becomes an error reply.
-    fn answer(&self, request: &[u8], ask: &dyn Ask) -> Result<Vec<Vec<u8>>> {
+    /// replies, possibly asking other participants first (`ask`). It may
+    /// fill caches (a device's copy of a field) but must never change what
+    /// the stage publishes; an error becomes an error reply.
+    fn answer(&mut self, request: &[u8], ask: &dyn Ask) -> Result<Vec<Vec<u8>>> {
         let _ = (request, ask);
         Err(DataflowError::stage(self.name(), "answers no queries"))
     }

@@ -76,6 +76,22 @@ impl GpuAdam {
         self.correction.clear();
     }
 
+    /// Takes over an optimiser that has taken `step` steps with `config`
+    /// (the caller writes its moments and row step counts).
+    pub fn restore(&mut self, gpu: &Gpu, config: AdamConfig, step: u64) {
+        let c = &config;
+        self.correction =
+            (1..=step).map(|k| (1.0 - c.beta2.powf(k as f64)).sqrt() / (1.0 - c.beta1.powf(k as f64))).collect();
+        self.config = config;
+        self.step = step;
+        if self.correction.len() > self.table_len {
+            self.table_len = self.correction.len().next_power_of_two();
+            self.table = gpu.zeros("adam corrections", self.table_len);
+        }
+        let all: Vec<f32> = self.correction.iter().map(|&v| v as f32).collect();
+        gpu.write_f32(&self.table, 0, &all);
+    }
+
     /// Changes the configuration, keeping the step count; new β's
     /// recompute the bias corrections of the steps so far.
     pub fn set_config(&mut self, gpu: &Gpu, config: AdamConfig) {

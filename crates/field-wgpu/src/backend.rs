@@ -1,25 +1,18 @@
-//! `newton_field::Backend` on the GPU: [`WgpuBackend`] trains a field with
-//! [`WgpuField`] and renders with it, so `newton_field::Trainer` and
-//! `render_view_with` run on any wgpu adapter.
+//! `newton_field::Backend` on the GPU: [`WgpuBackend`] holds one field on
+//! the device ([`WgpuField`]) and trains and renders it, so
+//! `newton_field::Trainer`, the trainer and the renderer run on any wgpu
+//! adapter. It passes `newton_field::conformance` (tests/wgpu_conformance.rs).
 //!
-//! The trait keeps parameters and optimiser state on the host (`Field`,
-//! `Adam`) and asks a device backend to leave them current after each
-//! call. Here:
-//! - Parameters: every step reads them back with its losses (one round
-//!   trip) into the caller's `Field`, and the device copy is re-uploaded
-//!   whenever the caller's field differs from what the device last held
-//!   (compared in full, so edits between steps are honoured).
-//! - Optimiser: the device keeps the moments and per-row step counts;
-//!   `Adam::step` (public) is kept equal to the device's count, but
-//!   `newton_field::Adam`'s moments are private, so the host `Adam`'s
-//!   moments are *not* current: continuing with that `Adam` on another
-//!   backend restarts its moments from zero. For the same reason this
-//!   backend can only start from a fresh `Adam` (step 0); an `Adam` that
-//!   has stepped elsewhere is refused.
-//! - Rendering (`Backend::render` returns no `Result`): a device error
-//!   falls back to the CPU's `render_occupied` and is kept for
-//!   [`WgpuBackend::take_errors`] (and logged), so a caller can fail
-//!   loudly instead of silently timing the CPU.
+//! - Parameters: every training step reads them back with its losses (one
+//!   round trip), so [`Backend::field`] is always current; an edit
+//!   ([`Backend::edit`]) is uploaded before the next step or render.
+//! - Optimiser: moments and row step counts live on the device;
+//!   [`Backend::download`] reads them back and [`Backend::load`] writes
+//!   them, so training goes on across backends either way. Which table
+//!   rows changed is not tracked here ([`Backend::changed_rows`] is
+//!   `None`), so snapshots of a GPU-trained model are full.
+//! - Errors: every device failure is returned; nothing falls back to the
+//!   CPU.
 //! - Sampling: `WgpuField::sample`, which for a field with a proposal
 //!   network runs the proposal on the device and draws the field's bins on
 //!   the host (see `crate::proposal`).
@@ -28,11 +21,10 @@
 //!   gradient with atomics (`WgpuField::set_deterministic`), for live
 //!   mode: the parameters then vary in their last bits from run to run.
 
-use std::cell::RefCell;
-
+use newton_field::backend::{check_load, check_render_rays};
 use newton_field::{
-    Adam, AdamConfig, Backend, BackendKind, CpuBackend, Field, FieldError, LossStats, OccupancyGrid, OccupancyTracker,
-    PassConfig, Rays, Rendered, ScratchPool,
+    Adam, AdamConfig, Backend, BackendKind, ChangedRows, CpuBackend, Field, FieldError, LossStats, OccupancyGrid,
+    OccupancyTracker, PassConfig, Rays, Rendered, ScratchPool,
 };
 
 use crate::field::{Readback, WgpuField};
@@ -99,11 +91,10 @@ impl Backends {
 /// The GPU backend (see the module notes).
 pub struct WgpuBackend {
     gpu: Gpu,
-    /// The trained field on the device.
-    train: RefCell<Option<WgpuField>>,
-    /// A device copy of the last other field rendered.
-    other: RefCell<Option<WgpuField>>,
-    errors: RefCell<Vec<String>>,
+    /// The loaded field.
+    device: Option<WgpuField>,
+    /// Whether it was loaded with an optimiser (else it only renders).
+    trains: bool,
     render_chunk: Option<usize>,
     deterministic: bool,
 }
@@ -115,28 +106,15 @@ impl WgpuBackend {
     }
 
     pub fn with_gpu(gpu: Gpu) -> WgpuBackend {
-        WgpuBackend {
-            gpu,
-            train: RefCell::new(None),
-            other: RefCell::new(None),
-            errors: RefCell::new(Vec::new()),
-            render_chunk: None,
-            deterministic: true,
-        }
+        WgpuBackend { gpu, device: None, trains: false, render_chunk: None, deterministic: true }
     }
 
     pub fn gpu(&self) -> &Gpu {
         &self.gpu
     }
 
-    /// Errors that made [`Backend::render`] fall back to the CPU, oldest
-    /// first; cleared.
-    pub fn take_errors(&self) -> Vec<String> {
-        std::mem::take(&mut *self.errors.borrow_mut())
-    }
-
     /// Samples per rendering chunk (`WgpuField::render_chunk_samples`);
-    /// `None`: each device copy's default, from the adapter's limits.
+    /// `None`: the device copy's default, from the adapter's limits.
     pub fn set_render_chunk_samples(&mut self, samples: Option<usize>) {
         self.render_chunk = samples.map(|s| s.max(1));
     }
@@ -147,7 +125,7 @@ impl WgpuBackend {
     /// from run to run). See `WgpuField::set_deterministic`.
     pub fn set_deterministic(&mut self, deterministic: bool) {
         self.deterministic = deterministic;
-        if let Some(wf) = self.train.get_mut() {
+        if let Some(wf) = &mut self.device {
             wf.set_deterministic(deterministic);
         }
     }
@@ -156,100 +134,74 @@ impl WgpuBackend {
         self.deterministic
     }
 
-    /// The device copy of `field` for training, made or brought up to date.
-    fn trained(&mut self, field: &Field<f32>, adam: &Adam<f32>) -> Result<&mut WgpuField, GpuError> {
-        let refuse = |step: u64| {
-            GpuError::InvalidInput(format!(
-                "the wgpu backend cannot take over an optimiser that has taken {step} steps elsewhere (newton_field::Adam's moments are private); start from a fresh Adam"
-            ))
-        };
-        let slot = self.train.get_mut();
-        match slot {
-            Some(wf) if wf.same_shape(field) => {
-                if adam.step != wf.step_count() {
-                    if adam.step != 0 {
-                        return Err(refuse(adam.step));
-                    }
-                    wf.reset_optimizer(adam.config.clone())?;
-                }
-                wf.set_adam_config(adam.config.clone());
-                if wf.host() != Some(field) {
-                    wf.set_params(field)?;
-                }
-            }
-            _ => {
-                if adam.step != 0 {
-                    return Err(refuse(adam.step));
-                }
-                let mut wf = WgpuField::new(self.gpu.clone(), field, adam.config.clone())?;
-                wf.set_deterministic(self.deterministic);
-                *slot = Some(wf);
-            }
-        }
-        slot.as_mut().ok_or_else(|| GpuError::InvalidInput("no device field".into()))
-    }
-
-    fn render_on_device(
-        &self,
-        field: &Field<f32>,
-        origins: &[[f32; 3]],
-        dirs: &[[f32; 3]],
-        pass: &PassConfig,
-        background: [f32; 3],
-        occupancy: Option<&OccupancyGrid>,
-    ) -> Result<Rendered<f32>, GpuError> {
-        {
-            let mut train = self.train.borrow_mut();
-            if let Some(wf) = train.as_mut() {
-                if wf.host() == Some(field) {
-                    if let Some(c) = self.render_chunk {
-                        wf.render_chunk_samples = c;
-                    }
-                    return wf.render(origins, dirs, &pass.sampler, background, occupancy);
-                }
-            }
-        }
-        let mut other = self.other.borrow_mut();
-        match other.as_mut() {
-            Some(wf) if wf.same_shape(field) => {
-                if wf.host() != Some(field) {
-                    wf.set_params(field)?;
-                }
-            }
-            _ => *other = Some(WgpuField::new(self.gpu.clone(), field, AdamConfig::default())?),
-        }
-        let wf = other.as_mut().ok_or_else(|| GpuError::InvalidInput("no device field".into()))?;
-        if let Some(c) = self.render_chunk {
-            wf.render_chunk_samples = c;
-        }
-        wf.render(origins, dirs, &pass.sampler, background, occupancy)
+    fn loaded(&mut self) -> Result<&mut WgpuField, FieldError> {
+        self.device
+            .as_mut()
+            .ok_or_else(|| FieldError::InvalidInput("the backend holds no field: load one first".into()))
     }
 }
 
 impl Backend for WgpuBackend {
+    fn load(&mut self, field: Field<f32>, optimizer: Option<Adam<f32>>) -> Result<(), FieldError> {
+        check_load(&field, optimizer.as_ref())?;
+        let config = optimizer.as_ref().map_or_else(AdamConfig::default, |a| a.config.clone());
+        match self.device.as_mut() {
+            // Same shape: the buffers and kernels are reused.
+            Some(wf) if wf.same_shape(&field) => wf.set_params(&field)?,
+            _ => {
+                self.device = None;
+                let mut wf = WgpuField::new(self.gpu.clone(), &field, config.clone())?;
+                wf.set_deterministic(self.deterministic);
+                self.device = Some(wf);
+            }
+        }
+        let wf = self.loaded()?;
+        match &optimizer {
+            Some(adam) => wf.set_optimizer(adam)?,
+            None => wf.reset_optimizer(config)?,
+        }
+        self.trains = optimizer.is_some();
+        Ok(())
+    }
+
+    fn field(&self) -> Result<&Field<f32>, FieldError> {
+        let wf = self
+            .device
+            .as_ref()
+            .ok_or_else(|| FieldError::InvalidInput("the backend holds no field: load one first".into()))?;
+        wf.host().ok_or_else(|| FieldError::InvalidInput("wgpu backend: parameters not read back".into()))
+    }
+
+    fn edit(&mut self) -> Result<&mut Field<f32>, FieldError> {
+        Ok(self.loaded()?.host_mut()?)
+    }
+
+    fn download(&self) -> Result<(Field<f32>, Option<Adam<f32>>), FieldError> {
+        let wf = self
+            .device
+            .as_ref()
+            .ok_or_else(|| FieldError::InvalidInput("the backend holds no field: load one first".into()))?;
+        let optimizer = if self.trains { Some(wf.optimizer()?) } else { None };
+        Ok((wf.download()?, optimizer))
+    }
+
     fn train_step(
         &mut self,
-        field: &mut Field<f32>,
-        adam: &mut Adam<f32>,
         rays: &Rays<f32>,
         pass: &PassConfig,
         jitter: Option<(u64, u64)>,
         occupancy: Option<&mut OccupancyTracker>,
     ) -> Result<LossStats, FieldError> {
-        let wf = self.trained(field, adam)?;
+        let trains = self.trains;
+        let wf = self.loaded()?;
+        if !trains {
+            return Err(FieldError::InvalidInput(
+                "the backend's field was loaded without an optimiser (render only): load one to train".into(),
+            ));
+        }
         let samples = wf.sample(rays, &pass.sampler, jitter)?;
         let read = Readback { cell_max: occupancy.is_some(), params: true };
         let out = wf.train_step_with(rays, &samples, &pass.loss, pass.chunk_rays, read)?;
-        let host =
-            wf.host().ok_or_else(|| FieldError::InvalidInput("wgpu backend: parameters not read back".into()))?;
-        field.table.copy_from_slice(&host.table);
-        field.density.params.copy_from_slice(&host.density.params);
-        field.color.params.copy_from_slice(&host.color.params);
-        if let (Some(p), Some(hp)) = (field.proposal.as_mut(), host.proposal.as_ref()) {
-            p.table.copy_from_slice(&hp.table);
-            p.mlp.params.copy_from_slice(&hp.mlp.params);
-        }
-        adam.step = wf.step_count();
         if let (Some(o), Some(cells)) = (occupancy, out.cell_max) {
             o.update(&cells);
         }
@@ -257,21 +209,25 @@ impl Backend for WgpuBackend {
     }
 
     fn render(
-        &self,
-        field: &Field<f32>,
+        &mut self,
         origins: &[[f32; 3]],
         dirs: &[[f32; 3]],
         pass: &PassConfig,
         background: [f32; 3],
         occupancy: Option<&OccupancyGrid>,
-    ) -> Rendered<f32> {
-        match self.render_on_device(field, origins, dirs, pass, background, occupancy) {
-            Ok(r) => r,
-            Err(e) => {
-                log::warn!("wgpu render failed, rendering on the CPU instead: {e}");
-                self.errors.borrow_mut().push(e.to_string());
-                field.render_occupied(origins, dirs, &pass.sampler, background, pass.chunk_rays, occupancy)
-            }
+    ) -> Result<Rendered<f32>, FieldError> {
+        check_render_rays(origins, dirs)?;
+        let chunk = self.render_chunk;
+        let wf = self.loaded()?;
+        if let Some(c) = chunk {
+            wf.render_chunk_samples = c;
         }
+        Ok(wf.render(origins, dirs, &pass.sampler, background, occupancy)?)
     }
+
+    fn changed_rows(&self) -> Option<&ChangedRows> {
+        None
+    }
+
+    fn forget_changed_rows(&mut self) {}
 }

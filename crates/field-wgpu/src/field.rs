@@ -42,7 +42,7 @@ use newton_field::loss::LossConfig;
 use newton_field::occupancy::CELLS;
 use newton_field::sampler::{midpoints, pdf_edges, SamplerConfig};
 use newton_field::sphere::to_spherical;
-use newton_field::{AdamConfig, Field, LossStats, OccupancyGrid, RayOutput, Rays, Rendered};
+use newton_field::{Adam, AdamConfig, Field, LossStats, OccupancyGrid, RayOutput, Rays, Rendered};
 
 use crate::adam::{GpuAdam, Moments};
 use crate::context::{Gpu, Kernel, Params, WG};
@@ -481,6 +481,9 @@ pub struct WgpuField {
     /// current).
     host: Field<f32>,
     synced: bool,
+    /// The host copy was changed through [`WgpuField::host_mut`] and not
+    /// uploaded yet.
+    edited: bool,
     shape: FieldShape,
     grid: GpuGrid,
     table: wgpu::Buffer,
@@ -589,6 +592,7 @@ impl WgpuField {
             render_chunk_samples,
             host: field.clone(),
             synced: true,
+            edited: false,
             shape,
             grid,
             gpu,
@@ -684,7 +688,97 @@ impl WgpuField {
         self.proposed = None;
         self.host.clone_from(field);
         self.synced = true;
+        self.edited = false;
         Ok(())
+    }
+
+    /// The host copy of the parameters, to change; they are uploaded by
+    /// [`WgpuField::upload_edits`] (read back first if a step left them
+    /// on the device only).
+    pub fn host_mut(&mut self) -> Result<&mut Field<f32>, GpuError> {
+        self.sync_host()?;
+        self.edited = true;
+        Ok(&mut self.host)
+    }
+
+    /// Uploads the parameters changed through [`WgpuField::host_mut`], if
+    /// any (the optimiser state stays).
+    pub fn upload_edits(&mut self) {
+        if std::mem::take(&mut self.edited) {
+            self.gpu.write_f32(&self.table, 0, &self.host.table);
+            self.gpu.write_f32(&self.density, 0, &self.host.density.params);
+            self.gpu.write_f32(&self.color, 0, &self.host.color.params);
+            if let (Some(gp), Some(p)) = (&self.proposal, &self.host.proposal) {
+                gp.upload(&self.gpu, p);
+            }
+            self.proposed = None;
+        }
+    }
+
+    /// Takes over `adam`'s state (moments, row step counts, step count and
+    /// configuration) for the field's parameters; accumulated gradients
+    /// are dropped.
+    pub fn set_optimizer(&mut self, adam: &Adam<f32>) -> Result<(), GpuError> {
+        if !adam.fits(&self.host) {
+            return Err(GpuError::InvalidInput("the optimiser's state does not fit the field".into()));
+        }
+        self.reset_optimizer(adam.config.clone())?;
+        let s = adam.state();
+        for (moments, m, v) in [
+            (&self.m_table, s.table_m, s.table_v),
+            (&self.m_density, s.density_m, s.density_v),
+            (&self.m_color, s.color_m, s.color_v),
+        ] {
+            self.gpu.write_f32(&moments.m, 0, m);
+            self.gpu.write_f32(&moments.v, 0, v);
+        }
+        self.gpu.write_u32(&self.row_steps, 0, s.row_steps);
+        if let Some(gp) = &self.proposal {
+            gp.write_optimizer(
+                &self.gpu,
+                (s.proposal_table_m, s.proposal_table_v),
+                (s.proposal_mlp_m, s.proposal_mlp_v),
+                s.proposal_row_steps,
+            );
+        }
+        self.adam.restore(&self.gpu, adam.config.clone(), adam.step);
+        Ok(())
+    }
+
+    /// The optimiser's state read back: moments, row step counts, step
+    /// count and configuration.
+    pub fn optimizer(&self) -> Result<Adam<f32>, GpuError> {
+        let mut adam = Adam::new(self.adam.config.clone(), &self.host);
+        adam.step = self.adam.step;
+        let rows = self.host.grid.total_rows;
+        let mut reads = vec![
+            (&self.m_table.m, self.m_table.len),
+            (&self.m_table.v, self.m_table.len),
+            (&self.m_density.m, self.m_density.len),
+            (&self.m_density.v, self.m_density.len),
+            (&self.m_color.m, self.m_color.len),
+            (&self.m_color.v, self.m_color.len),
+            (&self.row_steps, rows),
+        ];
+        if let (Some(gp), Some(p)) = (&self.proposal, &self.host.proposal) {
+            reads.extend(gp.optimizer_reads(p.grid.total_rows));
+        }
+        let mut words = self.gpu.read_many(&reads)?.into_iter();
+        let mut next = || words.next().unwrap_or_default();
+        let s = adam.state_mut();
+        let floats = |dst: &mut [f32], src: Vec<u32>| dst.iter_mut().zip(src).for_each(|(d, w)| *d = f32::from_bits(w));
+        for dst in [s.table_m, s.table_v, s.density_m, s.density_v, s.color_m, s.color_v] {
+            floats(dst, next());
+        }
+        s.row_steps.iter_mut().zip(next()).for_each(|(d, w)| *d = w);
+        if self.proposal.is_some() {
+            floats(s.proposal_table_m, next());
+            floats(s.proposal_table_v, next());
+            floats(s.proposal_mlp_m, next());
+            floats(s.proposal_mlp_v, next());
+            s.proposal_row_steps.iter_mut().zip(next()).for_each(|(d, w)| *d = w);
+        }
+        Ok(adam)
     }
 
     /// Fresh optimiser state (zero moments and step counts) with `config`;
@@ -727,6 +821,7 @@ impl WgpuField {
         sampler: &SamplerConfig,
         jitter: Option<(u64, u64)>,
     ) -> Result<SampleBatch, GpuError> {
+        self.upload_edits();
         let Some(prop) = self.proposal.as_mut() else {
             return sample_rays(rays, sampler, jitter);
         };
@@ -754,6 +849,7 @@ impl WgpuField {
         loss: &LossConfig,
         chunk_rays: usize,
     ) -> Result<LossStats, GpuError> {
+        self.upload_edits();
         let mut enc = self.gpu.encoder();
         let depth_rays = self.record_loss_and_grad(&mut enc, rays, samples, loss, chunk_rays, false)?;
         self.gpu.submit(enc)?;
@@ -791,6 +887,7 @@ impl WgpuField {
         chunk_rays: usize,
         read: Readback,
     ) -> Result<StepOutput, GpuError> {
+        self.upload_edits();
         let mut enc = self.gpu.encoder();
         let depth_rays = self.record_loss_and_grad(&mut enc, rays, samples, loss, chunk_rays, read.cell_max)?;
         self.record_step(&mut enc)?;
@@ -1105,6 +1202,7 @@ impl WgpuField {
         background: [f32; 3],
         occupancy: Option<&OccupancyGrid>,
     ) -> Result<Rendered<f32>, GpuError> {
+        self.upload_edits();
         sampler.validate()?;
         let n = sampler.samples;
         let m = if self.proposal.is_some() { sampler.proposal_samples } else { 0 };

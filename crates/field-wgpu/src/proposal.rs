@@ -158,6 +158,22 @@ impl GpuProposal {
         [(&self.table, self.m_table.len), (&self.mlp, self.m_mlp.len)]
     }
 
+    /// The moment buffers and their lengths (table m, v, MLP m, v) and the
+    /// row step counts, for reading back.
+    pub fn optimizer_reads(&self, rows: usize) -> [(&wgpu::Buffer, usize); 5] {
+        let (t, m) = (&self.m_table, &self.m_mlp);
+        [(&t.m, t.len), (&t.v, t.len), (&m.m, m.len), (&m.v, m.len), (&self.row_steps, rows)]
+    }
+
+    /// Overwrites the moments and row step counts.
+    pub fn write_optimizer(&self, gpu: &Gpu, table: (&[f32], &[f32]), mlp: (&[f32], &[f32]), row_steps: &[u32]) {
+        gpu.write_f32(&self.m_table.m, 0, table.0);
+        gpu.write_f32(&self.m_table.v, 0, table.1);
+        gpu.write_f32(&self.m_mlp.m, 0, mlp.0);
+        gpu.write_f32(&self.m_mlp.v, 0, mlp.1);
+        gpu.write_u32(&self.row_steps, 0, row_steps);
+    }
+
     /// Records the clearing of the moments, gradients, touched flags and
     /// row step counts.
     pub fn record_clear(&self, enc: &mut wgpu::CommandEncoder) {

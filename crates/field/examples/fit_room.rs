@@ -83,7 +83,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         } else {
             "off".into()
         },
-        trainer.field.param_count(),
+        trainer.field()?.param_count(),
         pool.current_num_threads()
     );
     let t0 = Instant::now();
@@ -109,7 +109,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let dt = t0.elapsed().as_secs_f64();
     println!("train: {iters} iters in {dt:.2}s, {:.3e} samples/s", samples as f64 / dt);
     let t1 = Instant::now();
-    let r = pool.install(|| trainer.render_view(&cam, &test.pose));
+    let r = pool.install(|| trainer.render_view(&cam, &test.pose))?;
     let dr = t1.elapsed().as_secs_f64();
     let depth_err: f64 = r
         .depth

@@ -127,7 +127,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             loop {
                 if iters == WARMUP {
                     let per = t0.elapsed() / WARMUP as f64;
-                    trainer.adam.config.decay_steps = ((seconds / per.max(1e-9)) as u64).max(WARMUP + 1);
+                    trainer.backend_mut().optimizer_mut()?.config.decay_steps =
+                        ((seconds / per.max(1e-9)) as u64).max(WARMUP + 1);
                 }
                 n_samples += trainer.step()?.samples;
                 iters += 1;
@@ -141,7 +142,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let t1 = Clock::start(nthreads);
         let (mut p, mut d) = (0.0, 0.0);
         for test in &tests {
-            let r = pool.install(|| trainer.render_view(&cam, &test.pose));
+            let r = pool.install(|| trainer.render_view(&cam, &test.pose))?;
             let truth: Vec<f32> = test.rgb.iter().map(|&v| v as f32 / 255.0).collect();
             p += psnr(&r.rgb, &truth);
             let valid: Vec<f64> = r
@@ -160,7 +161,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             cfg.field.grid.log2_table,
             w,
             if cfg.field.proposal.is_some() { "on" } else { "off" },
-            trainer.field.param_count(),
+            trainer.field()?.param_count(),
             iters,
             n_samples as f64 / dt,
             p / k,

@@ -88,6 +88,26 @@ pub struct Adam<T> {
     changed_steps: u64,
 }
 
+/// An [`Adam`]'s per-parameter state, group by group: first and second
+/// moments (`S`, slices of values) and each table row's update count
+/// (`U`), for a backend that keeps them elsewhere and hands them back.
+/// The proposal's groups are empty without a proposal network.
+#[derive(Debug)]
+pub struct AdamState<S, U> {
+    pub table_m: S,
+    pub table_v: S,
+    pub row_steps: U,
+    pub density_m: S,
+    pub density_v: S,
+    pub color_m: S,
+    pub color_v: S,
+    pub proposal_table_m: S,
+    pub proposal_table_v: S,
+    pub proposal_row_steps: U,
+    pub proposal_mlp_m: S,
+    pub proposal_mlp_v: S,
+}
+
 /// Which hash-table rows (field and proposal, global row indices) the
 /// optimiser has updated over a span of steps: what an incremental
 /// snapshot must carry ([`crate::snapshot::SnapshotBase::Since`]).
@@ -248,6 +268,57 @@ impl<T: Real> Adam<T> {
             changed: ChangedRows { table: vec![false; field.grid.total_rows], proposal: vec![false; npr] },
             changed_since: 0,
             changed_steps: 0,
+        }
+    }
+
+    /// Whether this optimiser's state has `field`'s shape (a backend
+    /// refuses to load one that does not).
+    pub fn fits(&self, field: &Field<T>) -> bool {
+        let (npt, npr, npm) =
+            field.proposal.as_ref().map_or((0, 0, 0), |p| (p.table.len(), p.grid.total_rows, p.mlp.params.len()));
+        self.table_m.len() == field.table.len()
+            && self.row_steps.len() == field.grid.total_rows
+            && self.density_m.len() == field.density.params.len()
+            && self.color_m.len() == field.color.params.len()
+            && self.proposal_table_m.len() == npt
+            && self.proposal_row_steps.len() == npr
+            && self.proposal_mlp_m.len() == npm
+    }
+
+    /// The moments and row step counts, group by group.
+    pub fn state(&self) -> AdamState<&[T], &[u32]> {
+        AdamState {
+            table_m: &self.table_m,
+            table_v: &self.table_v,
+            row_steps: &self.row_steps,
+            density_m: &self.density_m,
+            density_v: &self.density_v,
+            color_m: &self.color_m,
+            color_v: &self.color_v,
+            proposal_table_m: &self.proposal_table_m,
+            proposal_table_v: &self.proposal_table_v,
+            proposal_row_steps: &self.proposal_row_steps,
+            proposal_mlp_m: &self.proposal_mlp_m,
+            proposal_mlp_v: &self.proposal_mlp_v,
+        }
+    }
+
+    /// The moments and row step counts to overwrite (a device backend
+    /// handing its optimiser back; set [`Adam::step`] with them).
+    pub fn state_mut(&mut self) -> AdamState<&mut [T], &mut [u32]> {
+        AdamState {
+            table_m: &mut self.table_m,
+            table_v: &mut self.table_v,
+            row_steps: &mut self.row_steps,
+            density_m: &mut self.density_m,
+            density_v: &mut self.density_v,
+            color_m: &mut self.color_m,
+            color_v: &mut self.color_v,
+            proposal_table_m: &mut self.proposal_table_m,
+            proposal_table_v: &mut self.proposal_table_v,
+            proposal_row_steps: &mut self.proposal_row_steps,
+            proposal_mlp_m: &mut self.proposal_mlp_m,
+            proposal_mlp_v: &mut self.proposal_mlp_v,
         }
     }
 

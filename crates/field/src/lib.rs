@@ -11,7 +11,8 @@
 //! to posed RGB-D views and renders it from any pose ([`train`]), the
 //! initialisation of a new field from its predecessor ([`mod@propagate`]), and
 //! the compute-backend trait training and rendering go through
-//! ([`backend`]). Every forward and backward is written by hand and generic
+//! ([`backend`]) with the test suite every backend passes (`conformance`,
+//! with the `conformance` feature). Every forward and backward is written by hand and generic
 //! over [`Real`] (`f32` to train, `f64` for the gradient checks), and
 //! training is deterministic: results do not depend on the number of
 //! threads.
@@ -26,6 +27,8 @@ pub mod adam;
 mod adam_avx2;
 pub mod backend;
 pub mod check;
+#[cfg(any(test, feature = "conformance"))]
+pub mod conformance;
 pub mod encoding;
 #[cfg(target_arch = "x86_64")]
 mod encoding_avx2;
@@ -46,7 +49,7 @@ pub mod snapshot;
 pub mod sphere;
 pub mod train;
 
-pub use adam::{Adam, AdamConfig, ChangedRows};
+pub use adam::{Adam, AdamConfig, AdamState, ChangedRows};
 pub use backend::{Backend, BackendKind, CpuBackend, ScratchPool};
 pub use encoding::{GridConfig, GridLayout};
 pub use field::{Field, FieldConfig, FieldGrads, LossStats, PassConfig, Phase, PhaseTimes, Rays, Rendered};

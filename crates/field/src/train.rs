@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use crate::adam::{Adam, AdamConfig};
 use crate::backend::{Backend, CpuBackend};
 use crate::encoding::GridConfig;
-use crate::field::{Field, FieldConfig, LossStats, PassConfig, Phase, PhaseTimes, Rays};
+use crate::field::{Field, FieldConfig, LossStats, PassConfig, Phase, PhaseTimes, Rays, Rendered};
 use crate::loss::LossConfig;
 use crate::occupancy::{OccupancyConfig, OccupancyGrid, OccupancyTracker};
 use crate::proposal::ProposalConfig;
@@ -172,8 +172,6 @@ pub struct RenderedView {
 #[derive(Debug, Clone)]
 pub struct Trainer<B: Backend = CpuBackend> {
     pub config: TrainConfig,
-    pub field: Field<f32>,
-    pub adam: Adam<f32>,
     pub world_from_anchor: Pose,
     views: Vec<TrainView>,
     anchor_from_views: Vec<Pose>,
@@ -196,15 +194,8 @@ impl Trainer<CpuBackend> {
         let rays = self.sample_rays(self.iteration);
         times.add(Phase::Rays, t.elapsed().as_secs_f64());
         let jitter = Some((self.config.seed, self.iteration));
-        let stats = self.backend.train_step_timed(
-            &mut self.field,
-            &mut self.adam,
-            &rays,
-            &self.config.pass,
-            jitter,
-            Some(&mut self.occupancy),
-            times,
-        )?;
+        let stats =
+            self.backend.train_step_timed(&rays, &self.config.pass, jitter, Some(&mut self.occupancy), times)?;
         self.iteration += 1;
         Ok(stats)
     }
@@ -215,7 +206,7 @@ impl<B: Backend> Trainer<B> {
         config: TrainConfig,
         world_from_anchor: Pose,
         views: Vec<TrainView>,
-        backend: B,
+        mut backend: B,
     ) -> Result<Trainer<B>, FieldError> {
         config.validate()?;
         if views.is_empty() {
@@ -223,24 +214,24 @@ impl<B: Backend> Trainer<B> {
         }
         let field = Field::new(config.field.clone(), config.seed)?;
         let adam = Adam::new(config.adam.clone(), &field);
+        backend.load(field, Some(adam))?;
         let anchor_inv = world_from_anchor.inverse();
         let anchor_from_views = views.iter().map(|v| anchor_inv.compose(&v.world_from_camera)).collect();
         let occupancy = OccupancyTracker::new(config.occupancy.clone());
-        Ok(Trainer {
-            config,
-            field,
-            adam,
-            world_from_anchor,
-            views,
-            anchor_from_views,
-            backend,
-            occupancy,
-            iteration: 0,
-        })
+        Ok(Trainer { config, world_from_anchor, views, anchor_from_views, backend, occupancy, iteration: 0 })
     }
 
     pub fn backend(&self) -> &B {
         &self.backend
+    }
+
+    pub fn backend_mut(&mut self) -> &mut B {
+        &mut self.backend
+    }
+
+    /// The field's parameters as they stand.
+    pub fn field(&self) -> Result<&Field<f32>, FieldError> {
+        self.backend.field()
     }
 
     /// Iterations done.
@@ -283,24 +274,16 @@ impl<B: Backend> Trainer<B> {
     pub fn step(&mut self) -> Result<LossStats, FieldError> {
         let rays = self.sample_rays(self.iteration);
         let jitter = Some((self.config.seed, self.iteration));
-        let stats = self.backend.train_step(
-            &mut self.field,
-            &mut self.adam,
-            &rays,
-            &self.config.pass,
-            jitter,
-            Some(&mut self.occupancy),
-        )?;
+        let stats = self.backend.train_step(&rays, &self.config.pass, jitter, Some(&mut self.occupancy))?;
         self.iteration += 1;
         Ok(stats)
     }
 
     /// Renders the field from a camera at `world_from_camera`, skipping the
     /// cells its occupancy grid marks empty.
-    pub fn render_view(&self, camera: &Camera, world_from_camera: &Pose) -> RenderedView {
+    pub fn render_view(&mut self, camera: &Camera, world_from_camera: &Pose) -> Result<RenderedView, FieldError> {
         render_view_with(
-            &self.backend,
-            &self.field,
+            &mut self.backend,
             Some(self.occupancy.grid()),
             &self.world_from_anchor,
             &self.config.pass,
@@ -311,8 +294,8 @@ impl<B: Backend> Trainer<B> {
 }
 
 /// Renders `field` (anchored at `world_from_anchor`) from a camera at
-/// `world_from_camera` ([`Field::render`]'s samples), skipping samples in
-/// cells `occupancy` marks empty (`None`: none skipped).
+/// `world_from_camera` ([`Field::render`]'s samples) on the CPU, skipping
+/// samples in cells `occupancy` marks empty (`None`: none skipped).
 pub fn render_view(
     field: &Field<f32>,
     occupancy: Option<&OccupancyGrid>,
@@ -321,43 +304,64 @@ pub fn render_view(
     camera: &Camera,
     world_from_camera: &Pose,
 ) -> RenderedView {
-    render_view_with(&CpuBackend::new(), field, occupancy, world_from_anchor, pass, camera, world_from_camera)
+    let rays = ViewRays::new(world_from_anchor, camera, world_from_camera);
+    let bg = pass.loss.background.map(|v| v as f32);
+    let r = field.render_occupied(&rays.origins, &rays.dirs, &pass.sampler, bg, pass.chunk_rays, occupancy);
+    rays.assemble(camera, &r)
 }
 
-/// [`render_view`] on `backend`.
+/// [`render_view`] of the field `backend` holds.
 pub fn render_view_with<B: Backend + ?Sized>(
-    backend: &B,
-    field: &Field<f32>,
+    backend: &mut B,
     occupancy: Option<&OccupancyGrid>,
     world_from_anchor: &Pose,
     pass: &PassConfig,
     camera: &Camera,
     world_from_camera: &Pose,
-) -> RenderedView {
-    let anchor_from_camera = world_from_anchor.inverse().compose(world_from_camera);
-    let (w, h) = (camera.width, camera.height);
-    let mut origins = Vec::with_capacity((w * h) as usize);
-    let mut dirs = Vec::with_capacity((w * h) as usize);
-    let mut lens = Vec::with_capacity((w * h) as usize);
-    for py in 0..h {
-        for px in 0..w {
-            let (o, d, len) = pixel_ray(camera, &anchor_from_camera, px as f64, py as f64);
-            origins.push(o);
-            dirs.push(d);
-            lens.push(len);
-        }
-    }
+) -> Result<RenderedView, FieldError> {
+    let rays = ViewRays::new(world_from_anchor, camera, world_from_camera);
     let bg = pass.loss.background.map(|v| v as f32);
-    let r = backend.render(field, &origins, &dirs, pass, bg, occupancy);
-    let out = &r.rays;
-    RenderedView {
-        width: w,
-        height: h,
-        rgb: out.iter().flat_map(|o| o.rgb).collect(),
-        depth: out.iter().zip(&lens).map(|(o, &l)| (o.depth as f64 / l) as f32).collect(),
-        acc: out.iter().map(|o| o.acc).collect(),
-        samples_evaluated: r.samples_evaluated,
-        samples_total: r.samples_total,
+    let r = backend.render(&rays.origins, &rays.dirs, pass, bg, occupancy)?;
+    Ok(rays.assemble(camera, &r))
+}
+
+/// The rays of every pixel of a view, in the anchor's frame, with each
+/// ray's length per unit of z-depth.
+struct ViewRays {
+    origins: Vec<[f32; 3]>,
+    dirs: Vec<[f32; 3]>,
+    lens: Vec<f64>,
+}
+
+impl ViewRays {
+    fn new(world_from_anchor: &Pose, camera: &Camera, world_from_camera: &Pose) -> ViewRays {
+        let anchor_from_camera = world_from_anchor.inverse().compose(world_from_camera);
+        let n = (camera.width * camera.height) as usize;
+        let mut rays =
+            ViewRays { origins: Vec::with_capacity(n), dirs: Vec::with_capacity(n), lens: Vec::with_capacity(n) };
+        for py in 0..camera.height {
+            for px in 0..camera.width {
+                let (o, d, len) = pixel_ray(camera, &anchor_from_camera, px as f64, py as f64);
+                rays.origins.push(o);
+                rays.dirs.push(d);
+                rays.lens.push(len);
+            }
+        }
+        rays
+    }
+
+    /// The image of the rendered rays (depth along the ray turned into z).
+    fn assemble(&self, camera: &Camera, r: &Rendered<f32>) -> RenderedView {
+        let out = &r.rays;
+        RenderedView {
+            width: camera.width,
+            height: camera.height,
+            rgb: out.iter().flat_map(|o| o.rgb).collect(),
+            depth: out.iter().zip(&self.lens).map(|(o, &l)| (o.depth as f64 / l) as f32).collect(),
+            acc: out.iter().map(|o| o.acc).collect(),
+            samples_evaluated: r.samples_evaluated,
+            samples_total: r.samples_total,
+        }
     }
 }
 

@@ -56,7 +56,7 @@ fn train_and_render(gen: &Generator, g: &Pose) -> (Vec<f32>, Vec<f32>) {
         }
     });
     let held = g.compose(&gen.pose(HELD_OUT).unwrap());
-    let r = pool.install(|| trainer.render_view(&cam, &held));
+    let r = pool.install(|| trainer.render_view(&cam, &held).unwrap());
     (r.rgb, r.depth)
 }
 
@@ -92,7 +92,7 @@ fn moving_anchor_and_views_together_changes_only_rounding() {
             wrong.step().unwrap();
         }
     });
-    let rgb_c = pool.install(|| wrong.render_view(&cam, &gen.pose(HELD_OUT).unwrap())).rgb;
+    let rgb_c = pool.install(|| wrong.render_view(&cam, &gen.pose(HELD_OUT).unwrap()).unwrap()).rgb;
     let mean_wrong = rgb_a.iter().zip(&rgb_c).map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / rgb_a.len() as f64;
     eprintln!(
         "anchor A vs G·A after {ITERS} iterations: max |Δrgb| {max_rgb:e}, mean |Δrgb| {mean_rgb:e}, max |Δdepth| {max_depth:e} m, {same}/{} values bit-identical; inconsistent control: mean |Δrgb| {mean_wrong:e}",

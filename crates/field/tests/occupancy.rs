@@ -29,8 +29,8 @@ fn skipping_empty_cells_keeps_the_image() {
     });
     let test = gen.render(HELD_OUT).unwrap();
     let truth: Vec<f32> = test.rgb.iter().map(|&v| v as f32 / 255.0).collect();
-    let pass = &trainer.config.pass;
-    let field = &trainer.field;
+    let pass = &trainer.config.pass.clone();
+    let field = &trainer.field().unwrap().clone();
     let full = pool.install(|| render_view(field, None, &anchor, pass, &cam, &test.pose));
     assert_eq!(full.samples_evaluated, full.samples_total);
     let p_full = psnr(&full.rgb, &truth);
@@ -42,7 +42,7 @@ fn skipping_empty_cells_keeps_the_image() {
     let f_snap = snap.samples_evaluated as f64 / snap.samples_total as f64;
     // The grid training marked.
     let trained = trainer.occupancy().clone();
-    let own = pool.install(|| trainer.render_view(&cam, &test.pose));
+    let own = pool.install(|| trainer.render_view(&cam, &test.pose).unwrap());
     let p_own = psnr(&own.rgb, &full.rgb);
     let ddepth = |r: &newton_field::RenderedView| {
         r.depth.iter().zip(&full.depth).map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / r.depth.len() as f64

@@ -27,7 +27,7 @@ fn propagated_field_renders_like_its_source() {
             trainer.step().unwrap();
         }
     });
-    let source = &trainer.field;
+    let source = trainer.field().unwrap();
     // The new anchor: 0.3 m to the side and a little forward, turned 10°.
     let offset = Pose::new(
         DQuat::from_axis_angle(DVec3::new(0.1, 1.0, 0.2).normalize(), 10f64.to_radians()),

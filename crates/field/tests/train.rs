@@ -35,7 +35,7 @@ fn learns_the_room_and_renders_a_held_out_view() {
     let last = mean(&losses[losses.len() - 10..]);
     let test = gen.render(HELD_OUT).unwrap();
     let truth: Vec<f32> = test.rgb.iter().map(|&v| v as f32 / 255.0).collect();
-    let r = pool.install(|| trainer.render_view(&gen.camera(), &test.pose));
+    let r = pool.install(|| trainer.render_view(&gen.camera(), &test.pose).unwrap());
     let p = psnr(&r.rgb, &truth);
     let valid: Vec<(f32, f32)> =
         r.depth.iter().zip(&test.depth).filter(|(_, &d)| d > 0.0).map(|(&a, &b)| (a, b)).collect();
@@ -65,7 +65,7 @@ fn fit(gen: &Generator, cfg: TrainConfig, iters: u64) -> (f64, f64, f64) {
     let secs = t0.elapsed().as_secs_f64();
     let test = gen.render(HELD_OUT).unwrap();
     let truth: Vec<f32> = test.rgb.iter().map(|&v| v as f32 / 255.0).collect();
-    let r = pool.install(|| trainer.render_view(&gen.camera(), &test.pose));
+    let r = pool.install(|| trainer.render_view(&gen.camera(), &test.pose).unwrap());
     let valid: Vec<f64> =
         r.depth.iter().zip(&test.depth).filter(|(_, &d)| d > 0.0).map(|(&a, &b)| (a - b).abs() as f64).collect();
     (psnr(&r.rgb, &truth), valid.iter().sum::<f64>() / valid.len() as f64, secs)
@@ -107,7 +107,7 @@ fn parameters_do_not_depend_on_the_thread_count() {
                     trainer.step().unwrap();
                 }
             });
-            let f = &trainer.field;
+            let f = trainer.field().unwrap();
             let mut bits: Vec<u32> =
                 f.table.iter().chain(&f.density.params).chain(&f.color.params).map(|v| v.to_bits()).collect();
             if let Some(p) = &f.proposal {

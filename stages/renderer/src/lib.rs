@@ -15,8 +15,8 @@
 //! `RenderRequest`; the reply is a `RenderedView` from the snapshots held
 //! at that moment, or (`fresh`) from the snapshots every trainer worker
 //! sends when asked at once, or an error reply saying what was wrong.
-//! Queries are answered between steps, change nothing and are not
-//! recorded.
+//! Queries are answered between steps, change nothing the stage publishes
+//! and are not recorded.
 
 pub mod blend;
 
@@ -91,11 +91,11 @@ struct Blended {
 }
 
 /// The latest snapshot of one model.
-#[derive(Clone)]
 struct Snapshot {
     /// The model's iteration when it was taken (what a delta builds on).
     iteration: u64,
-    field: Field<f32>,
+    /// Holds the model's field (loaded to render only).
+    model: Box<dyn Backend + Send>,
     /// Cells to skip; None when the trainer sent no grid.
     occupancy: Option<OccupancyGrid>,
     /// Training keyframes.
@@ -103,28 +103,29 @@ struct Snapshot {
 }
 
 impl Snapshot {
-    /// A model's id and snapshot from a `TrainerSnapshot`; `held` finds
-    /// the snapshot a delta builds on (the model's previous one).
-    fn from_message<'a>(s: pb::TrainerSnapshot, held: impl Fn(u64) -> Option<&'a Snapshot>) -> Result<(u64, Snapshot)> {
+    /// Takes in a `TrainerSnapshot`: rebuilds the field (over `held`, the
+    /// model's previous snapshot, for a delta) into `held`'s backend, or
+    /// into a new one from `backends`; returns the model's id and snapshot.
+    fn from_message(s: pb::TrainerSnapshot, held: Option<Snapshot>, backends: &Backends) -> Result<(u64, Snapshot)> {
         let fail = |e: &dyn std::fmt::Display| {
             DataflowError::stage(
                 NAME,
                 format!("trainer/snapshot seq {} (model {}): {e}", s.header.as_ref().map_or(0, |h| h.seq), s.model_id),
             )
         };
-        let base = match delta_base(&s.parameters).map_err(|e| fail(&e))? {
-            None => None,
-            Some(it) => match held(s.model_id) {
-                Some(b) if b.iteration == it => Some(&b.field),
+        let field = match delta_base(&s.parameters).map_err(|e| fail(&e))? {
+            None => Field::from_snapshot(&s.parameters, None),
+            Some(it) => match &held {
+                Some(b) if b.iteration == it => Field::from_snapshot(&s.parameters, Some(b.model.field().map_err(|e| fail(&e))?)),
                 other => {
-                    let holds = other.map_or("no snapshot of it".to_string(), |b| format!("iteration {}", b.iteration));
+                    let holds = other.as_ref().map_or("no snapshot of it".to_string(), |b| format!("iteration {}", b.iteration));
                     return Err(fail(&format!(
                         "a delta over iteration {it}, but the renderer holds {holds}: the stream lacks the snapshots it builds on (replay from the start of the recording)"
                     )));
                 }
             },
-        };
-        let field = Field::from_snapshot(&s.parameters, base).map_err(|e| fail(&e))?;
+        }
+        .map_err(|e| fail(&e))?;
         let occupancy = if s.occupancy.is_empty() {
             None
         } else {
@@ -133,15 +134,18 @@ impl Snapshot {
                     .map_err(|e| DataflowError::stage(NAME, format!("model {} occupancy: {e}", s.model_id)))?,
             )
         };
+        let mut model = held.map_or_else(|| backends.make(), |h| h.model);
+        model.load(field, None).map_err(|e| fail(&e))?;
         let views = s.training_views.iter().map(|v| v.keyframe_id).collect();
-        Ok((s.model_id, Snapshot { iteration: s.iteration, field, occupancy, views }))
+        Ok((s.model_id, Snapshot { iteration: s.iteration, model, occupancy, views }))
     }
 }
 
 pub struct RendererStage {
     cfg: RendererConfig,
     pass: PassConfig,
-    backend: Box<dyn Backend + Send>,
+    /// Makes the backend each model renders on.
+    backends: Backends,
     trainer_workers: u16,
     frames: PendingFrames,
     /// Camera and frame index of each keyframe.
@@ -197,7 +201,7 @@ impl RendererStage {
         Ok(RendererStage {
             cfg: cfg.clone(),
             pass,
-            backend: backends.make(),
+            backends,
             trainer_workers,
             frames: PendingFrames::new(PENDING_FRAMES),
             cameras: BTreeMap::new(),
@@ -226,62 +230,71 @@ impl RendererStage {
     }
 
     fn on_snapshot(&mut self, s: pb::TrainerSnapshot) -> Result<()> {
-        let (id, snapshot) = Snapshot::from_message(s, |id| self.models.get(&id))?;
+        let held = self.models.remove(&s.model_id);
+        let (id, snapshot) = Snapshot::from_message(s, held, &self.backends)?;
         self.models.insert(id, snapshot);
         self.round_due = true;
         Ok(())
     }
 
-    fn centre(&self, keyframe: u64) -> Option<DVec3> {
-        self.poses.get(&keyframe).map(|p| p.translation)
-    }
-
     /// Renders test view `kf` from the current models.
-    fn render(&self, kf: u64) -> Option<Blended> {
-        let (camera, _) = self.cameras.get(&kf)?;
-        self.render_pose(&self.models, camera, *self.poses.get(&kf)?)
+    fn render(&mut self, kf: u64) -> Result<Option<Blended>> {
+        let Some(((camera, _), pose)) = self.cameras.get(&kf).zip(self.poses.get(&kf)) else { return Ok(None) };
+        let (camera, pose) = (*camera, *pose);
+        self.render_pose(&mut BTreeMap::new(), &camera, pose)
     }
 
-    /// Renders `camera` at world_from_camera `pose` from the `models`
-    /// nearest to it; None while none has a snapshot.
-    fn render_pose(&self, models: &BTreeMap<u64, Snapshot>, camera: &Camera, pose: Pose) -> Option<Blended> {
-        let centres: BTreeMap<u64, Vec<DVec3>> =
-            models.iter().map(|(&id, s)| (id, s.views.iter().filter_map(|&k| self.centre(k)).collect())).collect();
-        let candidates: Vec<Candidate> = centres
-            .iter()
-            .filter_map(|(&id, v)| Some(Candidate { id, anchor: self.centre(*self.anchors.get(&id)?)?, views: v }))
+    /// Renders `camera` at world_from_camera `pose` from the models
+    /// nearest to it (each from `fresh` where it has the model, else from
+    /// the snapshots held); None while none has a snapshot.
+    fn render_pose(
+        &mut self,
+        fresh: &mut BTreeMap<u64, Snapshot>,
+        camera: &Camera,
+        pose: Pose,
+    ) -> Result<Option<Blended>> {
+        let centre = |k: &u64| self.poses.get(k).map(|p| p.translation);
+        let ids: Vec<u64> = self
+            .models
+            .keys()
+            .chain(fresh.keys())
+            .copied()
+            .collect::<std::collections::BTreeSet<_>>()
+            .into_iter()
             .collect();
-        let chosen = blend::select(&candidates, pose.translation, self.cfg.models_per_view, self.cfg.power);
-        let renders: Vec<_> = chosen
+        let centres: BTreeMap<u64, Vec<DVec3>> = ids
             .iter()
-            .filter_map(|&(id, w)| {
-                let anchor = self.poses.get(self.anchors.get(&id)?)?;
-                let snap = models.get(&id)?;
-                Some((
-                    w,
-                    render_view_with(
-                        self.backend.as_ref(),
-                        &snap.field,
-                        snap.occupancy.as_ref(),
-                        anchor,
-                        &self.pass,
-                        camera,
-                        &pose,
-                    ),
-                ))
+            .filter_map(|id| {
+                fresh
+                    .get(id)
+                    .or_else(|| self.models.get(id))
+                    .map(|s| (*id, s.views.iter().filter_map(centre).collect()))
             })
             .collect();
+        let candidates: Vec<Candidate> = centres
+            .iter()
+            .filter_map(|(&id, v)| Some(Candidate { id, anchor: centre(self.anchors.get(&id)?)?, views: v }))
+            .collect();
+        let chosen = blend::select(&candidates, pose.translation, self.cfg.models_per_view, self.cfg.power);
+        let mut renders = Vec::new();
+        for &(id, w) in &chosen {
+            let Some(anchor) = self.anchors.get(&id).and_then(|k| self.poses.get(k)) else { continue };
+            let Some(snap) = fresh.get_mut(&id).or_else(|| self.models.get_mut(&id)) else { continue };
+            let r = render_view_with(snap.model.as_mut(), snap.occupancy.as_ref(), anchor, &self.pass, camera, &pose)
+                .map_err(|e| DataflowError::stage(NAME, format!("rendering model {id}: {e}")))?;
+            renders.push((w, r));
+        }
         if renders.is_empty() {
-            return None;
+            return Ok(None);
         }
         let layers: Vec<Layer> =
             renders.iter().map(|(w, r)| Layer { weight: *w, rgb: &r.rgb, depth: &r.depth, acc: &r.acc }).collect();
         let (rgb, depth) = blend::blend(&layers, (camera.width * camera.height) as usize);
-        Some(Blended { rgb, depth, models: chosen })
+        Ok(Some(Blended { rgb, depth, models: chosen }))
     }
 
     /// The query API: a `RenderRequest` rendered into a `RenderedView`.
-    fn answer_request(&self, request: &[u8], ask: &dyn Ask) -> Result<Vec<u8>> {
+    fn answer_request(&mut self, request: &[u8], ask: &dyn Ask) -> Result<Vec<u8>> {
         let bad = |why: String| DataflowError::stage(NAME, format!("render request: {why}"));
         let r: pb::RenderRequest = newton_msgs::decode("renderer query", request)?;
         let camera = r.camera.ok_or_else(|| bad("no camera".into()))?;
@@ -299,28 +312,22 @@ impl RendererStage {
             .and_then(pb::Pose::to_pose)
             .ok_or_else(|| bad("no valid pose (a finite translation and a unit quaternion)".into()))?;
         let camera = camera.to_camera();
-        let fresh;
-        let snapshots = if r.fresh {
-            fresh = self.ask_for_snapshots(ask)?;
-            &fresh
-        } else {
-            &self.models
-        };
+        let mut fresh = if r.fresh { self.ask_for_snapshots(ask)? } else { BTreeMap::new() };
         let Blended { rgb, depth, models } =
-            self.render_pose(snapshots, &camera, pose).ok_or_else(|| bad("no model has a snapshot yet".into()))?;
+            self.render_pose(&mut fresh, &camera, pose)?.ok_or_else(|| bad("no model has a snapshot yet".into()))?;
         let header =
             pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: NAME.into(), ..Default::default() };
         Ok(newton_msgs::encode(&rendered_view(header, 0, 0, &pose, &camera, &rgb, &depth, &models)))
     }
 
-    /// The snapshots held, updated with what every trainer worker has now.
+    /// What every trainer worker has now (full snapshots).
     fn ask_for_snapshots(&self, ask: &dyn Ask) -> Result<BTreeMap<u64, Snapshot>> {
-        let mut models = self.models.clone();
+        let mut models = BTreeMap::new();
         for k in topics::instances(self.trainer_workers) {
             let trainer = topics::instance_name("trainer", k);
             for reply in ask.ask(&trainer, &[])? {
-                let (id, snapshot) =
-                    Snapshot::from_message(newton_msgs::decode(&format!("{trainer} query reply"), &reply)?, |_| None)?;
+                let s = newton_msgs::decode(&format!("{trainer} query reply"), &reply)?;
+                let (id, snapshot) = Snapshot::from_message(s, None, &self.backends)?;
                 models.insert(id, snapshot);
             }
         }
@@ -330,8 +337,8 @@ impl RendererStage {
     fn render_round(&mut self, out: &mut Outbox) -> Result<()> {
         self.rounds += 1;
         let mut rendered = 0;
-        for &kf in &self.test_views {
-            let Some(Blended { rgb, depth, models }) = self.render(kf) else { continue };
+        for kf in self.test_views.clone() {
+            let Some(Blended { rgb, depth, models }) = self.render(kf)? else { continue };
             let (camera, frame_index) = self.cameras[&kf];
             let pose = self.poses[&kf];
             out.emit(topics::RENDERER_VIEW, |header| {
@@ -401,7 +408,7 @@ impl Stage for RendererStage {
         true
     }
 
-    fn answer(&self, request: &[u8], ask: &dyn Ask) -> Result<Vec<Vec<u8>>> {
+    fn answer(&mut self, request: &[u8], ask: &dyn Ask) -> Result<Vec<Vec<u8>>> {
         Ok(vec![self.answer_request(request, ask)?])
     }
 

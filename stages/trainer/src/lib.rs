@@ -459,7 +459,9 @@ impl TrainerStage {
         let (mine, source_mine) = (self.owns(m.model_id), source.is_some_and(|s| self.owns(s)));
         if let (Some(src), true, false) = (source, source_mine, mine) {
             // The source's parameters as they are now, for the worker that owns the new model.
-            if let Some(snapshot) = self.models.get(&src).map(|m| self.snapshot_of(m, m.full_parameters())) {
+            if let Some(m) = self.models.get(&src) {
+                let parameters = m.full_parameters().map_err(|e| self.model_error(src, &e))?;
+                let snapshot = self.snapshot_of(m, parameters);
                 out.emit(self.topic(topics::TRAINER_HANDOFF), |header| pb::TrainerSnapshot {
                     header: Some(header),
                     ..snapshot
@@ -474,8 +476,8 @@ impl TrainerStage {
         log::info!("{}: model {} anchored at keyframe {}", self.name, m.model_id, m.anchor_keyframe_id);
         match source {
             Some(src) if source_mine => {
-                let field = self.models.get(&src).map(|s| s.field.clone());
-                if let Some(field) = field {
+                let field = self.models.get(&src).map(|s| s.field().cloned()).transpose();
+                if let Some(field) = field.map_err(|e| self.model_error(src, &e))? {
                     self.propagate_into(&mut model, src, &field)?;
                 }
                 self.created.insert(m.model_id);
@@ -495,10 +497,10 @@ impl TrainerStage {
         let src_anchor = self.all_models.get(&src).and_then(|&k| self.book.pose(k));
         match (src_anchor, self.book.pose(model.anchor_keyframe)) {
             (Some(src_pose), Some(dst_pose)) => {
-                propagate(src_field, &src_pose, &mut model.field, &dst_pose).map_err(|e| {
-                    DataflowError::stage(&self.name, format!("propagating model {src} into {}: {e}", model.id))
-                })?;
-                model.parameters_edited();
+                let id = model.id;
+                let field = model.edit_parameters().map_err(|e| self.model_error(id, &e))?;
+                propagate(src_field, &src_pose, field, &dst_pose)
+                    .map_err(|e| DataflowError::stage(&self.name, format!("propagating model {src} into {id}: {e}")))?;
                 Ok(())
             }
             _ => {
@@ -605,6 +607,11 @@ impl TrainerStage {
         Ok(trained)
     }
 
+    /// An error of model `id`'s backend, as this stage's.
+    fn model_error(&self, id: u64, e: &dyn std::fmt::Display) -> DataflowError {
+        DataflowError::stage(&self.name, format!("model {id}: {e}"))
+    }
+
     /// A model's snapshot message with `parameters` (no header).
     fn snapshot_of(&self, model: &Model, parameters: Vec<u8>) -> pb::TrainerSnapshot {
         let training_views = model
@@ -645,6 +652,7 @@ impl TrainerStage {
             let Some(parameters) = self.models.get_mut(&id).map(|m| m.publish_parameters(max_deltas, f16)) else {
                 continue;
             };
+            let parameters = parameters.map_err(|e| self.model_error(id, &e))?;
             let Some(snapshot) = self.models.get(&id).map(|m| self.snapshot_of(m, parameters)) else { continue };
             out.emit(self.topic(topics::TRAINER_SNAPSHOT), |header| pb::TrainerSnapshot {
                 header: Some(header),
@@ -725,15 +733,16 @@ impl Stage for TrainerStage {
     /// Snapshots on request (zenoh `get` on `newton-query/<run>/trainer`,
     /// or `.../trainer.k` for a worker, any payload): one
     /// `TrainerSnapshot` reply per model this worker trains, as it is now.
-    fn answer(&self, _request: &[u8], _ask: &dyn Ask) -> Result<Vec<Vec<u8>>> {
+    fn answer(&mut self, _request: &[u8], _ask: &dyn Ask) -> Result<Vec<Vec<u8>>> {
         let header =
             pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: self.name.clone(), ..Default::default() };
-        Ok(self
-            .models
+        self.models
             .values()
-            .map(|m| self.snapshot_of(m, m.full_parameters()))
-            .map(|s| newton_msgs::encode(&pb::TrainerSnapshot { header: Some(header.clone()), ..s }))
-            .collect())
+            .map(|m| {
+                let s = self.snapshot_of(m, m.full_parameters().map_err(|e| self.model_error(m.id, &e))?);
+                Ok(newton_msgs::encode(&pb::TrainerSnapshot { header: Some(header.clone()), ..s }))
+            })
+            .collect()
     }
 
     fn works_while_idle(&self) -> bool {
@@ -886,7 +895,7 @@ mod tests {
         assert_eq!(t.models()[&0].views, vec![0], "the test view is not trained on");
 
         // A loop closure moves keyframe 0; the field is not touched by it.
-        let before = t.models()[&0].field.table.clone();
+        let before = t.models()[&0].field().unwrap().table.clone();
         let closure = pb::PoseSnapshot {
             header: header(0),
             cause: pb::PoseUpdateCause::LoopClosure as i32,
@@ -895,7 +904,7 @@ mod tests {
         let msg = env(topics::TRACKER_POSES, 0, 2, &closure);
         out.consume(&msg);
         t.on_message(&msg, &mut out).unwrap();
-        assert_eq!(t.models()[&0].field.table, before);
+        assert_eq!(t.models()[&0].field().unwrap().table, before);
         assert_eq!(t.book.pose(0).unwrap().translation.x, 0.25);
         t.end_step(&mut out).unwrap();
         let snaps = snapshots(&out.take());
@@ -903,7 +912,7 @@ mod tests {
         assert_eq!((snaps[0].iteration, snaps[0].training_views.len(), snaps[0].training_views[0].x), (6, 1, 0.25));
         assert_eq!(snaps[0].occupancy.len(), 512);
         let field = newton_field::Field::from_bytes(&snaps[0].parameters).unwrap();
-        assert_eq!(field.table, t.models()[&0].field.table);
+        assert_eq!(field.table, t.models()[&0].field().unwrap().table);
 
         // The final snapshots leave out a model unchanged since its last
         // one (the renderer would evaluate the same map twice), and keep

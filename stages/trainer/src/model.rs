@@ -9,7 +9,7 @@ use newton_field::backend::Backend;
 use newton_field::occupancy::{OccupancyGrid, OccupancyTracker};
 use newton_field::rng::{below, Stream};
 use newton_field::train::pixel_ray;
-use newton_field::{Adam, ChangedRows, Field, LossStats, Rays, SnapshotBase, TrainConfig};
+use newton_field::{Adam, ChangedRows, Field, FieldError, LossStats, Rays, SnapshotBase, TrainConfig};
 use newton_geom::{Camera, Pose};
 
 use crate::KeyframeBook;
@@ -18,8 +18,7 @@ use crate::KeyframeBook;
 pub struct Model {
     pub id: u64,
     pub anchor_keyframe: u64,
-    pub field: Field<f32>,
-    adam: Adam<f32>,
+    /// Holds the field and its optimiser.
     backend: Box<dyn Backend + Send>,
     /// Seed of this model's ray and jitter streams.
     seed: u64,
@@ -46,17 +45,16 @@ impl Model {
         anchor_keyframe: u64,
         config: &TrainConfig,
         seed: u64,
-        backend: Box<dyn Backend + Send>,
-    ) -> Result<Model, newton_field::FieldError> {
+        mut backend: Box<dyn Backend + Send>,
+    ) -> Result<Model, FieldError> {
         let seed = newton_field::rng::mix64(seed ^ id.wrapping_mul(0x9e37_79b9_7f4a_7c15));
         let field = Field::new(config.field.clone(), seed)?;
         let adam = Adam::new(config.adam.clone(), &field);
+        backend.load(field, Some(adam))?;
         let occupancy = OccupancyTracker::new(config.occupancy.clone());
         Ok(Model {
             id,
             anchor_keyframe,
-            field,
-            adam,
             backend,
             seed,
             views: Vec::new(),
@@ -69,14 +67,20 @@ impl Model {
         })
     }
 
-    /// Marks the parameters as set outside the optimiser (feature
-    /// propagation wrote `field`).
-    pub fn parameters_edited(&mut self) {
-        self.edits += 1;
-        self.published = None;
+    /// The field's parameters as they stand.
+    pub fn field(&self) -> Result<&Field<f32>, FieldError> {
+        self.backend.field()
     }
 
-    /// How often [`Model::parameters_edited`] was called.
+    /// The parameters, to set outside the optimiser (feature propagation):
+    /// the next snapshot is full.
+    pub fn edit_parameters(&mut self) -> Result<&mut Field<f32>, FieldError> {
+        self.edits += 1;
+        self.published = None;
+        self.backend.edit()
+    }
+
+    /// How often [`Model::edit_parameters`] was called.
     pub fn edits(&self) -> u64 {
         self.edits
     }
@@ -86,27 +90,28 @@ impl Model {
     /// fewer than `max_deltas` followed the last full one, else full.
     /// Consumers that saw every snapshot rebuild the exact parameters (with
     /// `f16`, the values rounded to half precision).
-    pub fn publish_parameters(&mut self, max_deltas: u32, f16: bool) -> Vec<u8> {
-        let base = match (self.published, self.adam.changed_rows()) {
+    pub fn publish_parameters(&mut self, max_deltas: u32, f16: bool) -> Result<Vec<u8>, FieldError> {
+        let field = self.backend.field()?;
+        let base = match (self.published, self.backend.changed_rows()) {
             (Some(iteration), Some(changed)) if self.deltas < max_deltas => SnapshotBase::Since { iteration, changed },
             _ => SnapshotBase::Initial,
         };
         self.deltas = if matches!(base, SnapshotBase::Since { .. }) { self.deltas + 1 } else { 0 };
         let bytes = if f16 {
-            let rounded = self.rounded.get_or_insert_with(|| ChangedRows::none(&self.field));
-            self.field.snapshot_f16(self.seed, base, rounded)
+            let rounded = self.rounded.get_or_insert_with(|| ChangedRows::none(field));
+            field.snapshot_f16(self.seed, base, rounded)
         } else {
-            self.field.snapshot(self.seed, base)
+            field.snapshot(self.seed, base)
         };
         self.published = Some(self.iteration);
-        self.adam.forget_changed_rows();
-        bytes
+        self.backend.forget_changed_rows();
+        Ok(bytes)
     }
 
     /// A self-contained snapshot of the parameters (query answers,
     /// hand-offs): changes nothing about what is published next.
-    pub fn full_parameters(&self) -> Vec<u8> {
-        self.field.snapshot(self.seed, SnapshotBase::Initial)
+    pub fn full_parameters(&self) -> Result<Vec<u8>, FieldError> {
+        Ok(self.backend.field()?.snapshot(self.seed, SnapshotBase::Initial))
     }
 
     /// Cells training found density in (rendering skips the others).
@@ -150,24 +155,13 @@ impl Model {
 
     /// One iteration (sample, forward, backward, occupancy, Adam). None when the
     /// model has no usable view yet.
-    pub fn step(
-        &mut self,
-        book: &KeyframeBook,
-        config: &TrainConfig,
-    ) -> Result<Option<LossStats>, newton_field::FieldError> {
+    pub fn step(&mut self, book: &KeyframeBook, config: &TrainConfig) -> Result<Option<LossStats>, FieldError> {
         let rays = self.sample_rays(book, config.rays_per_batch);
         if rays.is_empty() {
             return Ok(None);
         }
         let jitter = Some((self.seed, self.iteration));
-        let stats = self.backend.train_step(
-            &mut self.field,
-            &mut self.adam,
-            &rays,
-            &config.pass,
-            jitter,
-            Some(&mut self.occupancy),
-        )?;
+        let stats = self.backend.train_step(&rays, &config.pass, jitter, Some(&mut self.occupancy))?;
         self.iteration += 1;
         Ok(Some(stats))
     }

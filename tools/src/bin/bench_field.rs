@@ -267,7 +267,7 @@ fn phase_profile(
         for _ in 0..iters {
             samples += trainer.step_timed(&mut times)?.samples;
         }
-        let f = &trainer.field;
+        let f = trainer.field()?;
         let rows = f.grid.total_rows + f.proposal.as_ref().map_or(0, |p| p.grid.total_rows);
         Ok((times, samples, rows))
     })?;
@@ -317,19 +317,18 @@ fn train_rate(cfg: &TrainConfig, gen: &Generator, views: &[TrainView], threads: 
 
 /// Rays/s of rendering a whole view with `threads` threads.
 fn render_rate(cfg: &TrainConfig, gen: &Generator, views: &[TrainView], threads: usize) -> Result<f64> {
-    let trainer = Trainer::new(cfg.clone(), gen.pose(0)?, views.to_vec())?;
+    let mut trainer = Trainer::new(cfg.clone(), gen.pose(0)?, views.to_vec())?;
     let cam = gen.camera();
     let pose = gen.pose(1)?;
     with_threads(threads, || {
-        black_box(trainer.render_view(&cam, &pose));
+        black_box(trainer.render_view(&cam, &pose)?);
         let t0 = Instant::now();
         let reps = 2;
         for _ in 0..reps {
-            black_box(trainer.render_view(&cam, &pose));
+            black_box(trainer.render_view(&cam, &pose)?);
         }
-        (reps * cam.width as usize * cam.height as usize) as f64 / t0.elapsed().as_secs_f64()
-    })
-    .map_err(Into::into)
+        Ok((reps * cam.width as usize * cam.height as usize) as f64 / t0.elapsed().as_secs_f64())
+    })?
 }
 
 /// Samples/s of the two MLPs alone (forward, backward with input

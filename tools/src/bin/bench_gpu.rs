@@ -228,7 +228,7 @@ fn bench(args: &Args, gpu: &Gpu, name: &str, gen: &Generator, views: &[TrainView
     let secs = args.seconds;
     // The GPU, parameters on the device.
     let trainer = Trainer::new(cfg.clone(), gen.pose(0)?, views.to_vec())?;
-    let mut wf = WgpuField::new(gpu.clone(), &trainer.field, cfg.adam.clone())?;
+    let mut wf = WgpuField::new(gpu.clone(), trainer.field()?, cfg.adam.clone())?;
     let mut it = 0u64;
     let gpu_train = rate(secs, || {
         let rays = trainer.sample_rays(it);
