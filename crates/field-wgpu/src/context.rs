@@ -9,6 +9,7 @@
 //! out-of-memory) are collected by a handler and returned by the next
 //! [`Gpu::submit`] or read-back.
 
+use std::collections::HashMap;
 use std::sync::{mpsc, Arc, Mutex};
 
 use wgpu::util::DeviceExt;
@@ -25,7 +26,8 @@ const MAX_GROUPS: u64 = 65_535;
 const PRELUDE: &str = include_str!("shaders/prelude.wgsl");
 
 /// An open device and its queue. Cloning shares the device (wgpu's
-/// handles are reference-counted), so several fields can use one.
+/// handles are reference-counted) and its compiled pipelines, so several
+/// fields can use one.
 #[derive(Clone)]
 pub struct Gpu {
     pub device: wgpu::Device,
@@ -34,6 +36,24 @@ pub struct Gpu {
     pub limits: wgpu::Limits,
     /// Errors raised outside an error scope, oldest first.
     errors: Arc<Mutex<Vec<String>>>,
+    pipelines: Arc<Mutex<PipelineCache>>,
+}
+
+/// The compute pipelines compiled on one device, by WGSL source and entry
+/// point: every field on the device shares them (a model's kernels differ
+/// only in the buffers they are given), so a stage with many models
+/// compiles each kernel once.
+#[derive(Default)]
+struct PipelineCache {
+    built: HashMap<(String, String), (wgpu::ComputePipeline, wgpu::BindGroupLayout)>,
+    reused: usize,
+}
+
+/// How many pipelines a device compiled, and how often one was reused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PipelineStats {
+    pub compiled: usize,
+    pub reused: usize,
 }
 
 impl Gpu {
@@ -93,12 +113,18 @@ impl Gpu {
                 v.push(e.to_string());
             }
         }));
-        Ok(Gpu { device, queue, info, limits, errors })
+        Ok(Gpu { device, queue, info, limits, errors, pipelines: Arc::default() })
     }
 
     /// The adapter in words, e.g. `llvmpipe (LLVM 15.0.6, 256 bits) (Vulkan, Cpu)`.
     pub fn describe(&self) -> String {
         format!("{} ({:?}, {:?})", self.info.name, self.info.backend, self.info.device_type)
+    }
+
+    /// Pipelines compiled on this device so far, and reuses of one.
+    pub fn pipeline_stats(&self) -> PipelineStats {
+        let cache = self.pipelines.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        PipelineStats { compiled: cache.built.len(), reused: cache.reused }
     }
 
     /// Whether this is a CPU implementation (lavapipe, WARP, ...).
@@ -293,8 +319,18 @@ pub struct Kernel {
 impl Kernel {
     /// Compiles `source` (the prelude is prepended) and builds the pipeline
     /// of `entry`, whose workgroup size must be `workgroup`.
+    /// The device compiles it once; later kernels of the same source and
+    /// entry share the pipeline ([`Gpu::pipeline_stats`]).
     pub fn new(gpu: &Gpu, name: &'static str, source: &str, entry: &str, workgroup: u32) -> Result<Kernel, GpuError> {
         let code = format!("{PRELUDE}\n{source}");
+        let mut cache = gpu.pipelines.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let key = (code, entry.to_string());
+        if let Some((pipeline, layout)) = cache.built.get(&key) {
+            let (pipeline, layout) = (pipeline.clone(), layout.clone());
+            cache.reused += 1;
+            return Ok(Kernel { name, pipeline, layout, workgroup });
+        }
+        let code = key.0.clone();
         let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let module = gpu.device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some(name),
@@ -312,6 +348,7 @@ impl Kernel {
             return Err(GpuError::Shader { name, message: e.to_string() });
         }
         let layout = pipeline.get_bind_group_layout(0);
+        cache.built.insert(key, (pipeline.clone(), layout.clone()));
         Ok(Kernel { name, pipeline, layout, workgroup })
     }
 
