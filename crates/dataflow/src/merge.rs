@@ -339,13 +339,13 @@ pub fn steps_from_cuts(
     Ok(steps)
 }
 
+/// Messages for tests: watermarks and data messages with headers.
 #[cfg(test)]
-mod tests {
+pub(crate) mod test_messages {
     use super::*;
-    use crate::Outbox;
     use newton_msgs::topics::*;
 
-    fn wm(stage: &str, seq: u64, through: u64, finished: bool, produced: Vec<(Topic, u64)>) -> Envelope {
+    pub(crate) fn wm(stage: &str, seq: u64, through: u64, finished: bool, produced: Vec<(Topic, u64)>) -> Envelope {
         let topic = watermark_of(stage).unwrap();
         let w = pb::Watermark {
             header: Some(pb::Header {
@@ -362,7 +362,7 @@ mod tests {
         Envelope { topic, seq, stamp_ns: through, payload: newton_msgs::encode(&w).into() }
     }
 
-    fn header(topic: Topic, seq: u64, stamp: u64) -> pb::Header {
+    pub(crate) fn header(topic: Topic, seq: u64, stamp: u64) -> pb::Header {
         pb::Header {
             schema_version: newton_msgs::SCHEMA_VERSION,
             stage: topic.producer(),
@@ -374,10 +374,18 @@ mod tests {
 
     /// A message with a header (a keyframe's shape serves every topic here:
     /// the merger reads only headers and watermarks).
-    fn data(topic: Topic, seq: u64, stamp: u64) -> Envelope {
+    pub(crate) fn data(topic: Topic, seq: u64, stamp: u64) -> Envelope {
         let m = pb::Keyframe { header: Some(header(topic, seq, stamp)), keyframe_id: seq, ..Default::default() };
         Envelope { topic, seq, stamp_ns: stamp, payload: newton_msgs::encode(&m).into() }
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::test_messages::*;
+    use super::*;
+    use crate::Outbox;
+    use newton_msgs::topics::*;
 
     #[test]
     fn forged_and_conflicting_messages_are_errors_naming_the_topic() {

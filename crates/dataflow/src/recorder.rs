@@ -226,8 +226,25 @@ impl Recorder {
     /// Flushes what is buffered, writes the [`STATUS_METADATA`] record,
     /// closes the file and writes `summary.json` beside it. `complete`:
     /// whether every stage finished; `reason`: why not.
+    /// Messages lost on the bus (a sequence gap on any recorded topic)
+    /// make the run incomplete too: the recording lacks them.
     pub fn finish(mut self, summary_path: &Path, complete: bool, reason: &str, now_ns: u64) -> Result<RunSummary> {
         self.drain(now_ns, true)?;
+        let lost;
+        let (complete, reason) = match self.gaps.first() {
+            Some(g) if complete => {
+                let missing: u64 = self.gaps.iter().map(|g| g.got.saturating_sub(g.expected)).sum();
+                lost = format!(
+                    "{missing} messages were lost on the bus and are not in the recording ({} sequence gaps, the first on {}: expected seq {}, got {})",
+                    self.gaps.len(),
+                    g.topic,
+                    g.expected,
+                    g.got
+                );
+                (false, lost.as_str())
+            }
+            _ => (complete, reason),
+        };
         let (finished, unfinished) = self.merger.finished_producers();
         let stats = self.sink.stats();
         let status = BTreeMap::from([
@@ -344,5 +361,44 @@ impl RunSummary {
     pub fn read(path: &Path) -> Result<RunSummary> {
         let text = std::fs::read_to_string(path).map_err(|e| rec_err(path, e))?;
         serde_json::from_str(&text).map_err(|e| rec_err(path, format!("not a NEWTON summary.json: {e}")))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+    use crate::merge::test_messages::{data, wm};
+    use newton_msgs::topics::{TRACKER_KEYFRAME, TRACKER_WATERMARK};
+
+    /// A run whose stages all finished but whose recorder missed a message
+    /// (a sequence gap) is incomplete, and says how many were lost.
+    #[test]
+    fn a_sequence_gap_makes_the_run_incomplete() {
+        let dir = tempfile::tempdir().unwrap();
+        let info = RunInfo {
+            run: "gap".into(),
+            mode: RunMode::Lockstep,
+            seed: 1,
+            pipeline_toml: String::new(),
+            stages: vec!["tracker".into()],
+        };
+        let topics = [TRACKER_KEYFRAME, TRACKER_WATERMARK];
+        let run = |seqs: &[u64]| {
+            let path = dir.path().join(format!("{seqs:?}.mcap"));
+            let mut r = Recorder::new(&path, &RecordConfig::default(), info.clone(), &topics).unwrap();
+            for &s in seqs {
+                r.push(data(TRACKER_KEYFRAME, s, 10 + s), 0).unwrap();
+            }
+            let last = *seqs.last().unwrap();
+            r.push(wm("tracker", 0, 100, true, vec![(TRACKER_KEYFRAME, last)]), 0).unwrap();
+            r.finish(&dir.path().join("summary.json"), true, "", 0).unwrap()
+        };
+        let whole = run(&[0, 1, 2, 3]);
+        assert!(whole.complete && whole.seq_gaps.is_empty(), "{whole:?}");
+        let cut = run(&[0, 3]);
+        assert!(!cut.complete, "{cut:?}");
+        assert!(cut.reason.starts_with("2 messages were lost on the bus"), "{}", cut.reason);
+        assert!(cut.reason.contains("tracker/keyframe: expected seq 1, got 3"), "{}", cut.reason);
     }
 }
