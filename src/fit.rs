@@ -7,7 +7,6 @@
 
 use anyhow::{bail, Context, Result};
 use newton_field::{Backend, TrainConfig, TrainView, Trainer};
-use newton_field_wgpu::WgpuBackend;
 use newton_ingest::{Frame, IngestConfig, IngestKind, Reader};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -171,13 +170,21 @@ pub fn fit(a: FitArgs) -> Result<i32> {
     let run = Run { a: &a, train: &train, test: &test, holdout: &holdout, iters_target, config: &config };
     match a.backend {
         FitBackend::Cpu => run.go(Trainer::new(config.clone(), anchor, views)?, None),
-        FitBackend::Wgpu => {
-            let backend = WgpuBackend::new().map_err(|e| anyhow::anyhow!("--backend wgpu: {e}"))?;
-            let device = backend.gpu().describe();
-            eprintln!("wgpu adapter: {device}");
-            run.go(Trainer::with_backend(config.clone(), anchor, views, backend)?, Some(device))
-        }
+        FitBackend::Wgpu => fit_on_wgpu(&run, &config, anchor, views),
     }
+}
+
+#[cfg(feature = "wgpu")]
+fn fit_on_wgpu(run: &Run, config: &TrainConfig, anchor: newton_geom::Pose, views: Vec<TrainView>) -> Result<i32> {
+    let backend = newton_field_wgpu::WgpuBackend::new().map_err(|e| anyhow::anyhow!("--backend wgpu: {e}"))?;
+    let device = backend.gpu().describe();
+    eprintln!("wgpu adapter: {device}");
+    run.go(Trainer::with_backend(config.clone(), anchor, views, backend)?, Some(device))
+}
+
+#[cfg(not(feature = "wgpu"))]
+fn fit_on_wgpu(_: &Run, _: &TrainConfig, _: newton_geom::Pose, _: Vec<TrainView>) -> Result<i32> {
+    bail!("--backend wgpu: this newton was built without its wgpu feature (cargo build --features wgpu)")
 }
 
 /// What the training and evaluation need besides the trainer.

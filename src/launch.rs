@@ -5,7 +5,7 @@ use anyhow::{bail, Context, Result};
 use newton_dataflow::bus::Bus;
 use newton_dataflow::recorder::{Recorder, RunInfo, RECORDING_FILE, SUMMARY_FILE};
 use newton_dataflow::runtime::{self, RecorderSetup, RunContext, RECORDER};
-use newton_dataflow::{DataflowError, RecordConfig, Stage};
+use newton_dataflow::{DataflowError, Ports, RecordConfig, Stage};
 use newton_msgs::topics;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -42,15 +42,16 @@ impl Outputs {
     }
 }
 
-/// Every topic the recorder registers: all outputs of `stages`, and the
-/// inputs they take from producers outside the pipeline (an external tracker).
-pub fn recorded_topics(stages: &[&dyn Stage]) -> Vec<newton_msgs::Topic> {
-    let names: Vec<&str> = stages.iter().map(|s| s.name()).collect();
+/// Every topic the recorder registers: all outputs of the participants
+/// (name and ports), and the inputs they take from producers outside the
+/// pipeline (an external tracker).
+pub fn recorded_topics(participants: &[(String, Ports)]) -> Vec<newton_msgs::Topic> {
+    let names: Vec<&str> = participants.iter().map(|(n, _)| n.as_str()).collect();
     let mut v: Vec<newton_msgs::Topic> =
-        stages.iter().flat_map(|s| s.outputs().into_iter().chain(topics::watermark_of(s.name()))).collect();
-    for s in stages {
-        for t in s.inputs().into_iter().filter(|t| !names.contains(&t.producer().as_str())) {
-            v.extend([t].into_iter().chain(t.producer_watermark()));
+        participants.iter().flat_map(|(n, p)| p.outputs.iter().copied().chain(topics::watermark_of(n))).collect();
+    for (_, p) in participants {
+        for t in p.inputs.iter().filter(|t| !names.contains(&t.producer().as_str())) {
+            v.extend([*t].into_iter().chain(t.producer_watermark()));
         }
     }
     v.sort();
@@ -58,16 +59,21 @@ pub fn recorded_topics(stages: &[&dyn Stage]) -> Vec<newton_msgs::Topic> {
     v
 }
 
+/// The name and ports of each stage (built already).
+pub fn ports_of(stages: &[Box<dyn Stage>]) -> Vec<(String, Ports)> {
+    stages.iter().map(|s| (s.name().to_string(), Ports { inputs: s.inputs(), outputs: s.outputs() })).collect()
+}
+
 pub fn recorder_setup(
     info: RunInfo,
     record: &RecordConfig,
-    stages: &[&dyn Stage],
+    participants: &[(String, Ports)],
     out: &Outputs,
 ) -> Result<RecorderSetup> {
     if let Some(dir) = out.recording.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create output folder {}", dir.display()))?;
     }
-    let recorder = Recorder::new(&out.recording, record, info, &recorded_topics(stages))?;
+    let recorder = Recorder::new(&out.recording, record, info, &recorded_topics(participants))?;
     Ok(RecorderSetup { recorder, summary_path: out.summary.clone() })
 }
 
@@ -86,9 +92,8 @@ pub fn run_embedded_with_progress(
     stages: Vec<Box<dyn Stage>>,
     out: &Outputs,
 ) -> Result<i32> {
-    let refs: Vec<&dyn Stage> = stages.iter().map(|s| s.as_ref()).collect();
     let setup = match record {
-        Some(r) => Some(recorder_setup(info.clone(), r, &refs, out)?),
+        Some(r) => Some(recorder_setup(info.clone(), r, &ports_of(&stages), out)?),
         None => None,
     };
     let total = stages.iter().filter(|s| s.inputs().is_empty()).filter_map(|s| s.expected_steps()).max();
@@ -162,8 +167,8 @@ pub fn run(pipeline: &Path, set: &[String], out: Option<PathBuf>) -> Result<i32>
     }
     let out = out.unwrap_or_else(|| p.file.run.default_out());
     let stages = p.stage_names().iter().map(|n| p.build(n)).collect::<Result<Vec<_>>>()?;
-    for s in &stages {
-        p.check_edges(s.as_ref())?;
+    for (name, ports) in ports_of(&stages) {
+        p.check_edges(&name, &ports)?;
     }
     run_stages(&p, stages, &out, stop_on_ctrl_c())
 }
@@ -202,10 +207,10 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], worker: Option<&str>, 
             bail!("record.enabled is false in this pipeline: there is nothing to record");
         }
         let out = out.unwrap_or_else(|| p.file.run.default_out());
-        let stages = p.stage_names().iter().map(|n| p.build(n)).collect::<Result<Vec<_>>>()?;
-        let refs: Vec<&dyn Stage> = stages.iter().map(|s| s.as_ref()).collect();
-        let setup = recorder_setup(p.run_info(), &p.file.record, &refs, &Outputs::in_dir(&out))?;
-        drop(stages);
+        // The topics come from the configuration: no stage is built, so no
+        // data set or device is opened here.
+        let participants = p.stage_names().iter().map(|n| Ok((n.clone(), p.ports(n)?))).collect::<Result<Vec<_>>>()?;
+        let setup = recorder_setup(p.run_info(), &p.file.record, &participants, &Outputs::in_dir(&out))?;
         let summary = runtime::run_recorder(&bus, setup, &ctx)?;
         bus.close();
         let rec = newton_dataflow::replay::LoadedRecording::load(&out.join(RECORDING_FILE))?;
@@ -226,8 +231,8 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], worker: Option<&str>, 
     if !topics::split_instance(name).is_some_and(|(stage, _)| p.has_stage(stage)) {
         bail!("the pipeline has no stage `{name}` (it has: {}, recorder)", p.stage_names().join(", "));
     }
+    p.check_edges(name, &p.ports(name)?)?;
     let s = p.build(name)?;
-    p.check_edges(s.as_ref())?;
     let r = runtime::run_stage(&bus, s, &ctx);
     bus.close();
     match r {

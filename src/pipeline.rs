@@ -7,13 +7,14 @@ use newton_allocator::{AllocatorConfig, AllocatorStage};
 use newton_dataflow::config::{apply_overrides, invalid, parse_toml};
 use newton_dataflow::recorder::RunInfo;
 use newton_dataflow::runtime::{RunContext, RECORDER};
-use newton_dataflow::{BusConfig, RecordConfig, RunConfig, Stage};
+use newton_dataflow::{BusConfig, Ports, RecordConfig, RunConfig, Stage};
+use newton_field::{BackendFactory, BackendKind, CpuBackends};
 use newton_ingest::{IngestConfig, IngestStage};
 use newton_metrics::{MetricsConfig, MetricsStage};
 use newton_msgs::topics;
 use newton_renderer::{RendererConfig, RendererStage};
 use newton_tracker::{TrackerConfig, TrackerStage};
-use newton_trainer::{TrainerConfig, TrainerStage};
+use newton_trainer::{GpuPath, TrainerConfig, TrainerStage};
 use serde::Deserialize;
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
@@ -114,16 +115,7 @@ impl Pipeline {
 
     /// Stages present (`[stages.*]` sections), in pipeline order.
     pub fn stages_present(&self) -> Vec<String> {
-        let s = &self.file.stages;
-        let present = [
-            ("ingest", s.ingest.is_some()),
-            ("tracker", s.tracker.is_some()),
-            ("allocator", s.allocator.is_some()),
-            ("trainer", s.trainer.is_some()),
-            ("renderer", s.renderer.is_some()),
-            ("metrics", s.metrics.is_some()),
-        ];
-        present.iter().filter(|(_, p)| *p).map(|(n, _)| n.to_string()).collect()
+        STAGE_KINDS.iter().filter(|k| (k.present)(&self.file.stages)).map(|k| k.name.to_string()).collect()
     }
 
     /// Whether the pipeline has the stage `name` (a section).
@@ -131,72 +123,83 @@ impl Pipeline {
         self.stages_present().iter().any(|s| s == name)
     }
 
-    /// Builds the participant `name` (a stage, or a worker `trainer.2`).
-    pub fn build(&self, name: &str) -> Result<Box<dyn Stage>> {
-        let s = &self.file.stages;
-        let missing = || anyhow::anyhow!("the pipeline has no [stages.{name}] section");
+    /// The kind and worker of participant `name` (a stage, or a worker
+    /// `trainer.2`), checked against the pipeline.
+    fn participant(&self, name: &str) -> Result<(&'static StageKind, u16)> {
         let (stage, instance) = topics::split_instance(name).ok_or_else(|| {
             anyhow::anyhow!(
                 "`{name}` is not a stage name (stages: {}; trainer workers are trainer.1, trainer.2, ...)",
-                topics::STAGES.join(", ")
+                stage_kind_names()
             )
         })?;
-        if instance > 0 || stage == "trainer" {
-            let trainer = s.trainer.as_ref().ok_or_else(missing)?;
-            if !topics::instances(trainer.workers).contains(&instance) {
-                let line = newton_dataflow::config::line_of_key(&self.text, "stages.trainer.workers")
-                    .or_else(|| newton_dataflow::config::line_of_key(&self.text, "stages.trainer"));
-                let runs_as = match trainer.workers {
-                    1 => "one unsplit stage, `trainer`".to_string(),
-                    n => format!("{n} workers, `trainer --worker K/{n}` (trainer.1 to trainer.{n})"),
-                };
-                bail!(
-                    "{}stages.trainer.workers = {}: the trainer runs as {runs_as}, so there is no `{name}`",
-                    line.map(|l| format!("line {l}: ")).unwrap_or_default(),
-                    trainer.workers
-                );
-            }
-            return Ok(Box::new(TrainerStage::worker(trainer, instance)?));
+        let kind = STAGE_KINDS
+            .iter()
+            .find(|k| k.name == stage)
+            .ok_or_else(|| anyhow::anyhow!("unknown stage `{stage}` (stages: {})", stage_kind_names()))?;
+        if !(kind.present)(&self.file.stages) {
+            bail!("the pipeline has no [stages.{stage}] section");
         }
-        Ok(match stage {
-            "ingest" => Box::new(IngestStage::new(s.ingest.as_ref().ok_or_else(missing)?)?),
-            "tracker" => Box::new(TrackerStage::new(s.tracker.as_ref().ok_or_else(missing)?)),
-            "allocator" => Box::new(AllocatorStage::new(s.allocator.as_ref().ok_or_else(missing)?)),
-            "metrics" => {
-                Box::new(MetricsStage::new(s.metrics.as_ref().ok_or_else(missing)?, self.has_stage("renderer"))?)
-            }
-            "renderer" => {
-                // The renderer samples rays as the fields were trained.
-                let trainer = s.trainer.as_ref().ok_or_else(|| {
-                    anyhow::anyhow!(
-                        "the renderer needs a [stages.trainer] section (it samples rays as the trainer does)"
-                    )
-                })?;
-                Box::new(RendererStage::new(
-                    s.renderer.as_ref().ok_or_else(missing)?,
-                    trainer.train_config().pass.sampler,
-                    trainer.workers,
-                )?)
-            }
-            other => bail!("unknown stage `{other}` (stages: {})", topics::STAGES.join(", ")),
+        if stage != "trainer" && instance != 0 {
+            bail!("`{name}`: only the trainer is split into workers; the {stage} runs as one stage, `{stage}`");
+        }
+        let workers = if stage == "trainer" { self.trainer_workers() } else { 1 };
+        if !topics::instances(workers).contains(&instance) {
+            let line = newton_dataflow::config::line_of_key(&self.text, "stages.trainer.workers")
+                .or_else(|| newton_dataflow::config::line_of_key(&self.text, "stages.trainer"));
+            let runs_as = match workers {
+                1 => "one unsplit stage, `trainer`".to_string(),
+                n => format!("{n} workers, `trainer --worker K/{n}` (trainer.1 to trainer.{n})"),
+            };
+            bail!(
+                "{}stages.trainer.workers = {workers}: the trainer runs as {runs_as}, so there is no `{name}`",
+                line.map(|l| format!("line {l}: ")).unwrap_or_default(),
+            );
+        }
+        Ok((kind, instance))
+    }
+
+    /// What participant `name` consumes and publishes, from the
+    /// configuration alone: nothing is built, opened or connected.
+    pub fn ports(&self, name: &str) -> Result<Ports> {
+        let (kind, instance) = self.participant(name)?;
+        (kind.ports)(self, instance)
+    }
+
+    /// Builds the participant `name` (a stage, or a worker `trainer.2`).
+    pub fn build(&self, name: &str) -> Result<Box<dyn Stage>> {
+        let (kind, instance) = self.participant(name)?;
+        (kind.build)(self, instance)
+    }
+
+    /// The `[stages.NAME]` section `get` picks.
+    fn section<'a, T>(&'a self, name: &str, get: fn(&StagesConfig) -> Option<&T>) -> Result<&'a T> {
+        get(&self.file.stages).ok_or_else(|| anyhow::anyhow!("the pipeline has no [stages.{name}] section"))
+    }
+
+    /// The trainer's section, which the renderer needs too (it samples rays
+    /// as the fields were trained).
+    fn trainer_section(&self, who: &str) -> Result<&TrainerConfig> {
+        self.file.stages.trainer.as_ref().ok_or_else(|| {
+            anyhow::anyhow!("the {who} needs a [stages.trainer] section (it samples rays as the trainer does)")
         })
     }
 
-    /// Checks that every input of `stage` is produced by a stage present.
     /// Whether another process publishes on `external/*` (tracker kind `external`).
     pub fn uses_external(&self) -> bool {
         self.file.stages.tracker.as_ref().is_some_and(|t| t.kind == newton_tracker::TrackerKind::External)
     }
 
-    pub fn check_edges(&self, stage: &dyn Stage) -> Result<()> {
-        for t in stage.inputs() {
+    /// Checks that every input of participant `name` is produced by a stage
+    /// present.
+    pub fn check_edges(&self, name: &str, ports: &Ports) -> Result<()> {
+        for t in &ports.inputs {
             let external = t.stage == topics::EXTERNAL && self.uses_external();
             if !self.has_stage(t.stage) && !external {
-                let line = newton_dataflow::config::line_of_key(&self.text, &format!("stages.{}", stage.name()));
+                let stage = topics::split_instance(name).map_or(name, |(s, _)| s);
+                let line = newton_dataflow::config::line_of_key(&self.text, &format!("stages.{stage}"));
                 bail!(
-                    "{}stage `{}` consumes {} but the pipeline has no `{}` stage",
+                    "{}stage `{name}` consumes {} but the pipeline has no `{}` stage",
                     line.map(|l| format!("line {l}: ")).unwrap_or_default(),
-                    stage.name(),
                     t.name(),
                     t.stage
                 );
@@ -227,6 +230,130 @@ impl Pipeline {
             seed: self.file.run.seed,
             pipeline_toml: self.text.clone(),
             stages: self.stage_names(),
+        }
+    }
+}
+
+/// One stage kind: whether the pipeline has its section, what a
+/// participant of it consumes and publishes (from the configuration alone),
+/// and how it is built. Adding a stage kind is one entry here, its section
+/// in [`StagesConfig`], and its own crate (with a `ports` function).
+pub struct StageKind {
+    pub name: &'static str,
+    present: fn(&StagesConfig) -> bool,
+    ports: fn(&Pipeline, u16) -> Result<Ports>,
+    build: fn(&Pipeline, u16) -> Result<Box<dyn Stage>>,
+}
+
+/// Every stage kind, in pipeline order.
+pub static STAGE_KINDS: &[StageKind] = &[
+    StageKind {
+        name: "ingest",
+        present: |s| s.ingest.is_some(),
+        ports: |p, _| Ok(newton_ingest::ports(p.section("ingest", |s| s.ingest.as_ref())?)),
+        build: |p, _| Ok(Box::new(IngestStage::new(p.section("ingest", |s| s.ingest.as_ref())?)?)),
+    },
+    StageKind {
+        name: "tracker",
+        present: |s| s.tracker.is_some(),
+        ports: |p, _| Ok(newton_tracker::ports(p.section("tracker", |s| s.tracker.as_ref())?.kind)),
+        build: |p, _| Ok(Box::new(TrackerStage::new(p.section("tracker", |s| s.tracker.as_ref())?))),
+    },
+    StageKind {
+        name: "allocator",
+        present: |s| s.allocator.is_some(),
+        ports: |_, _| Ok(newton_allocator::ports()),
+        build: |p, _| Ok(Box::new(AllocatorStage::new(p.section("allocator", |s| s.allocator.as_ref())?))),
+    },
+    StageKind {
+        name: "trainer",
+        present: |s| s.trainer.is_some(),
+        ports: |p, k| Ok(newton_trainer::ports(p.trainer_workers(), k)),
+        build: |p, k| {
+            let cfg = p.section("trainer", |s| s.trainer.as_ref())?;
+            let backends = open_backends("trainer", cfg.backend, cfg.gpu_path == GpuPath::Deterministic)?;
+            Ok(Box::new(TrainerStage::worker(cfg, k, backends)?))
+        },
+    },
+    StageKind {
+        name: "renderer",
+        present: |s| s.renderer.is_some(),
+        ports: |p, _| Ok(newton_renderer::ports(p.trainer_section("renderer")?.workers)),
+        build: |p, _| {
+            let trainer = p.trainer_section("renderer")?;
+            let cfg = p.section("renderer", |s| s.renderer.as_ref())?;
+            let backends = open_backends("renderer", cfg.backend, true)?;
+            Ok(Box::new(RendererStage::new(cfg, trainer.train_config().pass.sampler, trainer.workers, backends)?))
+        },
+    },
+    StageKind {
+        name: "metrics",
+        present: |s| s.metrics.is_some(),
+        ports: |p, _| Ok(newton_metrics::ports(p.has_stage("renderer"))),
+        build: |p, _| {
+            Ok(Box::new(MetricsStage::new(p.section("metrics", |s| s.metrics.as_ref())?, p.has_stage("renderer"))?))
+        },
+    },
+];
+
+/// The stage kinds' names, for messages.
+fn stage_kind_names() -> String {
+    STAGE_KINDS.iter().map(|k| k.name).collect::<Vec<_>>().join(", ")
+}
+
+/// The backends of stage `who`'s `kind` (`deterministic`: the GPU sums
+/// its table gradients in a fixed order), on a device opened here: the
+/// stage crates hold no device code.
+fn open_backends(who: &str, kind: BackendKind, deterministic: bool) -> Result<Box<dyn BackendFactory>> {
+    match kind {
+        BackendKind::Cpu => Ok(Box::new(CpuBackends::default())),
+        BackendKind::Wgpu => open_wgpu(who, deterministic),
+    }
+}
+
+#[cfg(feature = "wgpu")]
+fn open_wgpu(who: &str, deterministic: bool) -> Result<Box<dyn BackendFactory>> {
+    let mut b = newton_field_wgpu::WgpuBackends::open()
+        .map_err(|e| anyhow::anyhow!("stages.{who}.backend = \"wgpu\": {e}; or set backend = \"cpu\""))?;
+    b.set_deterministic(deterministic);
+    Ok(Box::new(b))
+}
+
+#[cfg(not(feature = "wgpu"))]
+fn open_wgpu(who: &str, _deterministic: bool) -> Result<Box<dyn BackendFactory>> {
+    bail!("stages.{who}.backend = \"wgpu\": this newton was built without its wgpu feature (cargo build --features wgpu); or set backend = \"cpu\"")
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+
+    /// The registry has the topic table's stages, in its order.
+    #[test]
+    fn the_registry_has_every_stage_of_the_topic_table() {
+        let names: Vec<&str> = STAGE_KINDS.iter().map(|k| k.name).collect();
+        assert_eq!(names, topics::STAGES);
+    }
+
+    /// What a participant's ports say is what the built stage consumes
+    /// and publishes: the default pipeline, and two trainer workers.
+    #[test]
+    fn ports_are_what_the_built_stages_consume_and_publish() {
+        // The repository root (this file is compiled into tools/ too).
+        let manifest = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let root = manifest.ancestors().find(|d| d.join("pipeline.toml").exists()).unwrap();
+        let path = root.join("pipeline.toml").display().to_string();
+        let data = format!("stages.ingest.path={}", root.join("recordings/room.mcap").display());
+        for extra in [vec![], vec!["stages.trainer.workers=2".to_string(), "stages.ingest.foxglove_images=true".into()]]
+        {
+            let sets: Vec<String> = [data.clone()].into_iter().chain(extra).collect();
+            let p = Pipeline::load(Path::new(&path), &sets).unwrap();
+            for name in p.stage_names() {
+                let s = p.build(&name).unwrap();
+                let ports = p.ports(&name).unwrap();
+                assert_eq!((ports.inputs, ports.outputs), (s.inputs(), s.outputs()), "{name} with {sets:?}");
+            }
         }
     }
 }

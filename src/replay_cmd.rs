@@ -6,7 +6,7 @@ use crate::pipeline::Pipeline;
 use anyhow::{bail, Result};
 use newton_dataflow::bus::Bus;
 use newton_dataflow::replay::{self, LoadedRecording, ReplaySource};
-use newton_dataflow::Stage;
+use newton_dataflow::{Ports, Stage};
 use newton_msgs::topics;
 use std::collections::BTreeSet;
 use std::path::PathBuf;
@@ -107,21 +107,14 @@ fn stages_from(p: &Pipeline, rec: &LoadedRecording, from: &str) -> Result<Vec<Bo
         .filter(|n| topics::split_instance(n).is_some_and(|(s, _)| s == from) || *n == from)
         .cloned()
         .collect();
-    let mut built: Vec<(String, Option<Box<dyn Stage>>)> = Vec::new();
-    for n in &names {
-        if n == "ingest" && n != from {
-            built.push((n.clone(), None)); // sources are never downstream
-            continue;
-        }
-        built.push((n.clone(), Some(p.build(n)?)));
-    }
+    // Which stages re-run follows from their ports: only those are built.
+    let ports: Vec<(String, Ports)> = names.iter().map(|n| Ok((n.clone(), p.ports(n)?))).collect::<Result<_>>()?;
     loop {
         let before = rerun.len();
-        for (n, s) in &built {
-            if let Some(s) = s {
-                if s.inputs().iter().any(|t| rerun.contains(&t.producer())) {
-                    rerun.insert(n.clone());
-                }
+        for (n, ports) in &ports {
+            let source = n == "ingest" && n != from; // sources are never downstream
+            if !source && ports.inputs.iter().any(|t| rerun.contains(&t.producer())) {
+                rerun.insert(n.clone());
             }
         }
         if rerun.len() == before {
@@ -129,14 +122,11 @@ fn stages_from(p: &Pipeline, rec: &LoadedRecording, from: &str) -> Result<Vec<Bo
         }
     }
     let mut stages: Vec<Box<dyn Stage>> = Vec::new();
-    for (n, s) in built {
-        if rerun.contains(&n) {
-            match s {
-                Some(s) => stages.push(s),
-                None => stages.push(p.build(&n)?),
-            }
+    for n in &names {
+        if rerun.contains(n) {
+            stages.push(p.build(n)?);
         } else {
-            stages.push(Box::new(ReplaySource::new(rec, &n)?));
+            stages.push(Box::new(ReplaySource::new(rec, n)?));
         }
     }
     log::info!("replay: re-running {:?}, replaying the rest as recorded", rerun);

@@ -400,3 +400,24 @@ fn a_killed_trainer_in_live_mode_stops_every_other_process_too() {
     let (_dir, inspected) = kill_one_process("trainer", "live");
     assert!(inspected.contains("trainer left run"), "{inspected}");
 }
+
+/// `newton stage recorder` learns the topics from the pipeline alone: it
+/// starts, and waits for the stages, even where building them would fail
+/// (a data set that does not exist, a GPU backend with no adapter).
+#[test]
+fn the_recorder_starts_without_opening_any_data_set_or_device() {
+    let (_router, endpoint) = start_router();
+    let tmp = tempfile::tempdir().unwrap();
+    let o = newton()
+        .args(["stage", "recorder", "--out", tmp.path().join("run").to_str().unwrap()])
+        .args(["--set", "bus.mode=client", "--set", &format!("bus.connect=[\"{endpoint}\"]")])
+        .args(["--set", "bus.join_timeout_s=2", "--set", "stages.ingest.path=/nonexistent/room.mcap"])
+        .args(["--set", "stages.trainer.backend=wgpu", "--set", "stages.renderer.backend=wgpu"])
+        .env("NEWTON_WGPU_ADAPTER", "no-such-adapter")
+        .output()
+        .unwrap();
+    let err = stderr(&o);
+    assert!(!o.status.success(), "nobody joined, so the recorder fails: {err}");
+    assert!(err.contains("recorder: waited 2 s for ingest, tracker"), "it waited for the stages: {err}");
+    assert!(!err.contains("nonexistent") && !err.contains("adapter"), "it opened nothing: {err}");
+}

@@ -31,7 +31,7 @@ pub mod watch;
 
 pub use config::{BusConfig, BusMode, RecordConfig, RunConfig, RunMode};
 pub use envelope::{Envelope, Payload};
-pub use stage::{Ask, Outbox, Produced, Stage};
+pub use stage::{Ask, Outbox, Ports, Produced, Stage};
 
 /// Everything that can go wrong in the runtime, each with what to do.
 #[derive(Debug, thiserror::Error)]

@@ -27,6 +27,16 @@ pub enum Produced {
     Idle,
 }
 
+/// What a stage consumes and publishes, known from its configuration
+/// alone: each stage crate's `ports` function says it without building
+/// the stage (no data set or device is opened), and the stage's
+/// [`Stage::inputs`] and [`Stage::outputs`] return the same.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct Ports {
+    pub inputs: Vec<Topic>,
+    pub outputs: Vec<Topic>,
+}
+
 pub trait Stage: Send {
     /// Stage name, as in `[stages.<name>]` and in topic keys.
     fn name(&self) -> &str;

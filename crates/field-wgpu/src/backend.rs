@@ -23,8 +23,8 @@
 
 use newton_field::backend::{check_load, check_render_rays};
 use newton_field::{
-    Adam, AdamConfig, Backend, BackendKind, ChangedRows, CpuBackend, Field, FieldError, LossStats, OccupancyGrid,
-    OccupancyTracker, PassConfig, Rays, Rendered, ScratchPool,
+    Adam, AdamConfig, Backend, BackendFactory, ChangedRows, Field, FieldError, LossStats, OccupancyGrid,
+    OccupancyTracker, PassConfig, Rays, Rendered,
 };
 
 use crate::field::{Readback, WgpuField};
@@ -40,51 +40,36 @@ impl From<GpuError> for FieldError {
     }
 }
 
-/// Backends of one kind for a stage's many fields, sharing one device.
-pub struct Backends {
-    /// None: the CPU.
-    gpu: Option<Gpu>,
-    /// The GPU's table gradient: sorted (same bits every run) or atomic.
+/// [`WgpuBackend`]s for a stage's many fields, sharing one device (and
+/// its pipelines).
+pub struct WgpuBackends {
+    gpu: Gpu,
+    /// The table gradient: sorted (same bits every run) or atomic.
     deterministic: bool,
-    /// The CPU backends' shared gradient buffers.
-    scratch: ScratchPool,
 }
 
-impl Backends {
-    /// Opens the device `kind` needs (a clear error where there is no adapter).
-    pub fn open(kind: BackendKind) -> Result<Backends, GpuError> {
-        Ok(Backends {
-            gpu: match kind {
-                BackendKind::Cpu => None,
-                BackendKind::Wgpu => Some(Gpu::new()?),
-            },
-            deterministic: true,
-            scratch: ScratchPool::default(),
-        })
+impl WgpuBackends {
+    /// Opens the device (a clear error where there is no adapter).
+    pub fn open() -> Result<WgpuBackends, GpuError> {
+        Ok(WgpuBackends { gpu: Gpu::new()?, deterministic: true })
     }
 
-    /// GPU backends made from now on take the fast, non-deterministic
-    /// path (`false`; see [`WgpuBackend::set_deterministic`]).
+    /// Backends made from now on take the fast, non-deterministic path
+    /// (`false`; see [`WgpuBackend::set_deterministic`]).
     pub fn set_deterministic(&mut self, deterministic: bool) {
         self.deterministic = deterministic;
     }
+}
 
-    /// A backend for one more field (on a GPU each keeps its own device
-    /// buffers; on the CPU they share their gradient buffers).
-    pub fn make(&self) -> Box<dyn Backend + Send> {
-        match &self.gpu {
-            None => Box::new(CpuBackend::sharing(&self.scratch)),
-            Some(gpu) => {
-                let mut b = WgpuBackend::with_gpu(gpu.clone());
-                b.set_deterministic(self.deterministic);
-                Box::new(b)
-            }
-        }
+impl BackendFactory for WgpuBackends {
+    fn make(&self) -> Box<dyn Backend + Send> {
+        let mut b = WgpuBackend::with_gpu(self.gpu.clone());
+        b.set_deterministic(self.deterministic);
+        Box::new(b)
     }
 
-    /// `cpu`, or the adapter in words.
-    pub fn describe(&self) -> String {
-        self.gpu.as_ref().map_or_else(|| "cpu".to_string(), |g| format!("wgpu on {}", g.describe()))
+    fn describe(&self) -> String {
+        format!("wgpu on {}", self.gpu.describe())
     }
 }
 

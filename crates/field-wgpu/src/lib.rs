@@ -59,7 +59,7 @@ pub mod mlp;
 pub mod proposal;
 pub mod render;
 
-pub use backend::{Backends, WgpuBackend};
+pub use backend::{WgpuBackend, WgpuBackends};
 pub use context::{Gpu, Kernel, Params, PipelineStats};
 pub use field::{
     proposal_bins, resample, sample_rays, Gradients, Proposed, Readback, SampleBatch, StepOutput, WgpuField,

@@ -112,6 +112,32 @@ pub fn check_render_rays(origins: &[[f32; 3]], dirs: &[[f32; 3]]) -> Result<(), 
     Ok(())
 }
 
+/// Where a stage gets the backend of each of its fields: every backend one
+/// factory makes computes on the same device. The stage crates see only
+/// this trait; which device it is, is the command's choice.
+pub trait BackendFactory: Send {
+    /// A backend for one more field (holding nothing yet).
+    fn make(&self) -> Box<dyn Backend + Send>;
+    /// `cpu`, or the device in words.
+    fn describe(&self) -> String;
+}
+
+/// [`CpuBackend`]s sharing their gradient buffers ([`ScratchPool`]).
+#[derive(Debug, Clone, Default)]
+pub struct CpuBackends {
+    scratch: ScratchPool,
+}
+
+impl BackendFactory for CpuBackends {
+    fn make(&self) -> Box<dyn Backend + Send> {
+        Box::new(CpuBackend::sharing(&self.scratch))
+    }
+
+    fn describe(&self) -> String {
+        "cpu".into()
+    }
+}
+
 /// The CPU reference: rayon over fixed-size chunks of rays, in the current
 /// pool (results do not depend on its size). Keeps the gradient buffers
 /// between steps, in a pool that the backends of one stage's fields can

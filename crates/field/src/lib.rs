@@ -50,7 +50,7 @@ pub mod sphere;
 pub mod train;
 
 pub use adam::{Adam, AdamConfig, AdamState, ChangedRows};
-pub use backend::{Backend, BackendKind, CpuBackend, ScratchPool};
+pub use backend::{Backend, BackendFactory, BackendKind, CpuBackend, CpuBackends, ScratchPool};
 pub use encoding::{GridConfig, GridLayout};
 pub use field::{Field, FieldConfig, FieldGrads, LossStats, PassConfig, Phase, PhaseTimes, Rays, Rendered};
 pub use loss::LossConfig;

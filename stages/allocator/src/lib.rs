@@ -11,7 +11,7 @@
 //! the baseline the paper compares against: one model for everything.
 
 use glam::DVec3;
-use newton_dataflow::{Envelope, Outbox, Result, Stage};
+use newton_dataflow::{Envelope, Outbox, Ports, Result, Stage};
 use newton_msgs::{pb, topics, Topic};
 use serde::Deserialize;
 use std::collections::{BTreeMap, BTreeSet};
@@ -178,17 +178,25 @@ impl AllocatorStage {
     }
 }
 
+/// What the allocator consumes and publishes.
+pub fn ports() -> Ports {
+    Ports {
+        inputs: vec![topics::TRACKER_KEYFRAME, topics::TRACKER_POSES],
+        outputs: vec![topics::ALLOCATOR_MODELS, topics::ALLOCATOR_ASSIGNMENT],
+    }
+}
+
 impl Stage for AllocatorStage {
     fn name(&self) -> &str {
         "allocator"
     }
 
     fn inputs(&self) -> Vec<Topic> {
-        vec![topics::TRACKER_KEYFRAME, topics::TRACKER_POSES]
+        ports().inputs
     }
 
     fn outputs(&self) -> Vec<Topic> {
-        vec![topics::ALLOCATOR_MODELS, topics::ALLOCATOR_ASSIGNMENT]
+        ports().outputs
     }
 
     fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {

@@ -34,7 +34,7 @@ pub mod tum;
 pub use config::{IngestConfig, IngestKind, Ros2Keys};
 pub use reader::{Entry, EntryData, Frame, IngestError, Reader};
 
-use newton_dataflow::{DataflowError, Outbox, Produced, Result, Stage};
+use newton_dataflow::{DataflowError, Outbox, Ports, Produced, Result, Stage};
 use newton_msgs::codec::{depth_to_bytes, pack_depth};
 use newton_msgs::{foxglove_msgs, pb, topics, Topic};
 
@@ -71,6 +71,7 @@ pub struct IngestStage {
     foxglove: bool,
     /// The pixel mirrors too (`foxglove_images`).
     foxglove_images: bool,
+    ports: Ports,
     /// Metres per unit of the source's 16-bit depth: frames whose depth is
     /// exactly such units travel as 16 bits.
     depth_scale: f64,
@@ -92,6 +93,7 @@ impl IngestStage {
                 foxglove: cfg.foxglove,
                 foxglove_images: cfg.foxglove && cfg.foxglove_images,
                 depth_scale: scale,
+                ports: ports(cfg),
             });
         }
         let reader = Reader::open(cfg).map_err(|e| DataflowError::Config(e.to_string()))?;
@@ -114,6 +116,7 @@ impl IngestStage {
             foxglove: cfg.foxglove,
             foxglove_images: cfg.foxglove && cfg.foxglove_images,
             depth_scale,
+            ports: ports(cfg),
             describe: format!("{} {}", cfg.kind.as_str(), cfg.path.display()),
         })
     }
@@ -184,24 +187,29 @@ enum Next {
     End,
 }
 
+/// What ingest of `cfg` publishes (it consumes nothing).
+pub fn ports(cfg: &IngestConfig) -> Ports {
+    let mut outputs = vec![topics::INGEST_FRAMES, topics::INGEST_STATUS];
+    if cfg.foxglove && cfg.foxglove_images {
+        outputs.extend([topics::INGEST_IMAGE, topics::INGEST_DEPTH]);
+    }
+    if cfg.foxglove {
+        outputs.extend([topics::INGEST_CALIBRATION, topics::INGEST_GT_POSE]);
+    }
+    Ports { inputs: Vec::new(), outputs }
+}
+
 impl Stage for IngestStage {
     fn name(&self) -> &str {
         NAME
     }
 
     fn inputs(&self) -> Vec<Topic> {
-        Vec::new()
+        self.ports.inputs.clone()
     }
 
     fn outputs(&self) -> Vec<Topic> {
-        let mut out = vec![topics::INGEST_FRAMES, topics::INGEST_STATUS];
-        if self.foxglove_images {
-            out.extend([topics::INGEST_IMAGE, topics::INGEST_DEPTH]);
-        }
-        if self.foxglove {
-            out.extend([topics::INGEST_CALIBRATION, topics::INGEST_GT_POSE]);
-        }
-        out
+        self.ports.outputs.clone()
     }
 
     fn produce(&mut self, out: &mut Outbox) -> Result<Produced> {

@@ -18,7 +18,7 @@ pub mod series;
 
 pub use image_metrics::{l1_depth, psnr, ssim};
 
-use newton_dataflow::{DataflowError, Envelope, Outbox, Result, Stage};
+use newton_dataflow::{DataflowError, Envelope, Outbox, Ports, Result, Stage};
 use newton_msgs::{pb, topics, Topic};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
@@ -293,26 +293,28 @@ impl MetricsStage {
     }
 }
 
+/// What the metrics stage consumes (the renders only when the pipeline
+/// has a renderer) and publishes.
+pub fn ports(with_renderer: bool) -> Ports {
+    let mut inputs =
+        vec![topics::INGEST_FRAMES, topics::TRACKER_KEYFRAME, topics::ALLOCATOR_MODELS, topics::ALLOCATOR_ASSIGNMENT];
+    if with_renderer {
+        inputs.push(topics::RENDERER_VIEW);
+    }
+    Ports { inputs, outputs: vec![topics::METRICS_VIEW, topics::METRICS_SUMMARY] }
+}
+
 impl Stage for MetricsStage {
     fn name(&self) -> &str {
         NAME
     }
 
     fn inputs(&self) -> Vec<Topic> {
-        let mut inputs = vec![
-            topics::INGEST_FRAMES,
-            topics::TRACKER_KEYFRAME,
-            topics::ALLOCATOR_MODELS,
-            topics::ALLOCATOR_ASSIGNMENT,
-        ];
-        if self.with_renderer {
-            inputs.push(topics::RENDERER_VIEW);
-        }
-        inputs
+        ports(self.with_renderer).inputs
     }
 
     fn outputs(&self) -> Vec<Topic> {
-        vec![topics::METRICS_VIEW, topics::METRICS_SUMMARY]
+        ports(self.with_renderer).outputs
     }
 
     fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {

@@ -24,11 +24,12 @@ use std::collections::BTreeMap;
 
 use glam::DVec3;
 use newton_dataflow::frames::PendingFrames;
-use newton_dataflow::{Ask, DataflowError, Envelope, Outbox, Result, Stage};
+use newton_dataflow::{Ask, DataflowError, Envelope, Outbox, Ports, Result, Stage};
 use newton_field::occupancy::OccupancyGrid;
 use newton_field::snapshot::delta_base;
-use newton_field::{render_view_with, Backend, BackendKind, Field, PassConfig, SamplerConfig, TrainConfig};
-use newton_field_wgpu::Backends;
+use newton_field::{
+    render_view_with, Backend, BackendFactory, BackendKind, Field, PassConfig, SamplerConfig, TrainConfig,
+};
 use newton_geom::{Camera, Pose};
 use newton_msgs::{pb, topics, Topic};
 use serde::Deserialize;
@@ -106,7 +107,11 @@ impl Snapshot {
     /// Takes in a `TrainerSnapshot`: rebuilds the field (over `held`, the
     /// model's previous snapshot, for a delta) into `held`'s backend, or
     /// into a new one from `backends`; returns the model's id and snapshot.
-    fn from_message(s: pb::TrainerSnapshot, held: Option<Snapshot>, backends: &Backends) -> Result<(u64, Snapshot)> {
+    fn from_message(
+        s: pb::TrainerSnapshot,
+        held: Option<Snapshot>,
+        backends: &dyn BackendFactory,
+    ) -> Result<(u64, Snapshot)> {
         let fail = |e: &dyn std::fmt::Display| {
             DataflowError::stage(
                 NAME,
@@ -145,7 +150,7 @@ pub struct RendererStage {
     cfg: RendererConfig,
     pass: PassConfig,
     /// Makes the backend each model renders on.
-    backends: Backends,
+    backends: Box<dyn BackendFactory>,
     trainer_workers: u16,
     frames: PendingFrames,
     /// Camera and frame index of each keyframe.
@@ -191,12 +196,15 @@ impl RendererStage {
     /// with it).
     /// `trainer_workers`: how many workers the trainer is split into (1:
     /// not split); the renderer reads the snapshots of each.
-    pub fn new(cfg: &RendererConfig, sampler: SamplerConfig, trainer_workers: u16) -> Result<RendererStage> {
+    /// `backends`: of `cfg.backend`'s kind, one per model.
+    pub fn new(
+        cfg: &RendererConfig,
+        sampler: SamplerConfig,
+        trainer_workers: u16,
+        backends: Box<dyn BackendFactory>,
+    ) -> Result<RendererStage> {
         let mut pass = TrainConfig::cpu().pass;
         pass.sampler = sampler;
-        let backends = Backends::open(cfg.backend).map_err(|e| {
-            DataflowError::Config(format!("stages.renderer.backend = \"wgpu\": {e}; or set backend = \"cpu\""))
-        })?;
         log::info!("renderer: rendering on {}", backends.describe());
         Ok(RendererStage {
             cfg: cfg.clone(),
@@ -231,7 +239,7 @@ impl RendererStage {
 
     fn on_snapshot(&mut self, s: pb::TrainerSnapshot) -> Result<()> {
         let held = self.models.remove(&s.model_id);
-        let (id, snapshot) = Snapshot::from_message(s, held, &self.backends)?;
+        let (id, snapshot) = Snapshot::from_message(s, held, self.backends.as_ref())?;
         self.models.insert(id, snapshot);
         self.round_due = true;
         Ok(())
@@ -327,7 +335,7 @@ impl RendererStage {
             let trainer = topics::instance_name("trainer", k);
             for reply in ask.ask(&trainer, &[])? {
                 let s = newton_msgs::decode(&format!("{trainer} query reply"), &reply)?;
-                let (id, snapshot) = Snapshot::from_message(s, None, &self.backends)?;
+                let (id, snapshot) = Snapshot::from_message(s, None, self.backends.as_ref())?;
                 models.insert(id, snapshot);
             }
         }
@@ -351,26 +359,33 @@ impl RendererStage {
     }
 }
 
+/// What the renderer consumes (the snapshots of each of `trainer_workers`
+/// workers) and publishes.
+pub fn ports(trainer_workers: u16) -> Ports {
+    let inputs = vec![
+        topics::INGEST_FRAMES,
+        topics::TRACKER_KEYFRAME,
+        topics::TRACKER_POSES,
+        topics::ALLOCATOR_MODELS,
+        topics::ALLOCATOR_ASSIGNMENT,
+    ]
+    .into_iter()
+    .chain(topics::instances(trainer_workers).map(|k| topics::TRAINER_SNAPSHOT.of_instance(k)))
+    .collect();
+    Ports { inputs, outputs: vec![topics::RENDERER_VIEW] }
+}
+
 impl Stage for RendererStage {
     fn name(&self) -> &str {
         NAME
     }
 
     fn inputs(&self) -> Vec<Topic> {
-        vec![
-            topics::INGEST_FRAMES,
-            topics::TRACKER_KEYFRAME,
-            topics::TRACKER_POSES,
-            topics::ALLOCATOR_MODELS,
-            topics::ALLOCATOR_ASSIGNMENT,
-        ]
-        .into_iter()
-        .chain(topics::instances(self.trainer_workers).map(|k| topics::TRAINER_SNAPSHOT.of_instance(k)))
-        .collect()
+        ports(self.trainer_workers).inputs
     }
 
     fn outputs(&self) -> Vec<Topic> {
-        vec![topics::RENDERER_VIEW]
+        ports(self.trainer_workers).outputs
     }
 
     fn on_message(&mut self, msg: &Envelope, _out: &mut Outbox) -> Result<()> {

@@ -71,7 +71,7 @@ pub mod trajectory;
 
 use covisibility::{pose_from_bits, pose_to_bits, DepthKeyframe, SavedKeyframe};
 use drift::{DriftModel, DRAWS_PER_STEP};
-use newton_dataflow::{DataflowError, Envelope, Outbox, Result, Stage};
+use newton_dataflow::{DataflowError, Envelope, Outbox, Ports, Result, Stage};
 use newton_geom::{Camera, Pose};
 use newton_msgs::{foxglove_msgs, pb, topics, Topic};
 use posegraph::{close_loop, EdgeVariance};
@@ -538,6 +538,7 @@ enum Source {
 /// status out.
 pub struct TrackerStage {
     tracker: Tracker,
+    kind: TrackerKind,
     source: Source,
     /// Frames tracked (that had a pose).
     frames: u64,
@@ -571,7 +572,7 @@ impl TrackerStage {
                 }
             }
         };
-        TrackerStage { tracker: Tracker::new(cfg.clone()), source, frames: 0, skipped: 0 }
+        TrackerStage { tracker: Tracker::new(cfg.clone()), kind: cfg.kind, source, frames: 0, skipped: 0 }
     }
 
     /// As [`TrackerStage::new`], failing if the trajectory file cannot be read.
@@ -674,20 +675,30 @@ fn forward_external(msg: &Envelope, next: &mut u64, out: &mut Outbox) -> Result<
     out.emit(topics::TRACKER_POSES, |header| pb::PoseSnapshot { header: Some(header), ..snap })
 }
 
+/// What a tracker of `kind` consumes (an external tracker's keyframes and
+/// poses, or ingest's frames) and publishes.
+pub fn ports(kind: TrackerKind) -> Ports {
+    let inputs = match kind {
+        TrackerKind::External => vec![topics::EXTERNAL_KEYFRAME, topics::EXTERNAL_POSES],
+        _ => vec![topics::INGEST_FRAMES],
+    };
+    Ports {
+        inputs,
+        outputs: vec![topics::TRACKER_KEYFRAME, topics::TRACKER_POSES, topics::TRACKER_STATUS, topics::TRACKER_CAMERA],
+    }
+}
+
 impl Stage for TrackerStage {
     fn name(&self) -> &str {
         "tracker"
     }
 
     fn inputs(&self) -> Vec<Topic> {
-        match self.source {
-            Source::External(_) => vec![topics::EXTERNAL_KEYFRAME, topics::EXTERNAL_POSES],
-            _ => vec![topics::INGEST_FRAMES],
-        }
+        ports(self.kind).inputs
     }
 
     fn outputs(&self) -> Vec<Topic> {
-        vec![topics::TRACKER_KEYFRAME, topics::TRACKER_POSES, topics::TRACKER_STATUS, topics::TRACKER_CAMERA]
+        ports(self.kind).outputs
     }
 
     fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {

@@ -47,10 +47,9 @@ pub mod schedule;
 use std::collections::{BTreeMap, BTreeSet};
 
 use newton_dataflow::frames::PendingFrames;
-use newton_dataflow::{Ask, DataflowError, Envelope, Outbox, Result, Stage};
+use newton_dataflow::{Ask, DataflowError, Envelope, Outbox, Ports, Result, Stage};
 use newton_field::propagate::propagate;
-use newton_field::{BackendKind, Field, TrainConfig};
-use newton_field_wgpu::Backends;
+use newton_field::{BackendFactory, BackendKind, Field, TrainConfig};
 use newton_geom::{Camera, Pose};
 use newton_msgs::{pb, topics, Topic};
 use rayon::prelude::*;
@@ -319,7 +318,7 @@ pub struct TrainerStage {
     /// `trainer` or `trainer.<instance>`.
     name: String,
     train: TrainConfig,
-    backends: Backends,
+    backends: Box<dyn BackendFactory>,
     frames: PendingFrames,
     book: KeyframeBook,
     /// Every model of the map, whoever trains it (the schedule draws from
@@ -344,14 +343,14 @@ pub struct TrainerStage {
 }
 
 impl TrainerStage {
-    /// The unsplit trainer (`workers` must be 1).
-    pub fn new(cfg: &TrainerConfig) -> Result<TrainerStage> {
-        TrainerStage::worker(cfg, 0)
+    /// The unsplit trainer (`workers` must be 1), training on `backends`.
+    pub fn new(cfg: &TrainerConfig, backends: Box<dyn BackendFactory>) -> Result<TrainerStage> {
+        TrainerStage::worker(cfg, 0, backends)
     }
 
     /// Instance `instance` of the trainer: 0 when `cfg.workers` is 1, else
-    /// worker 1..=workers.
-    pub fn worker(cfg: &TrainerConfig, instance: u16) -> Result<TrainerStage> {
+    /// worker 1..=workers. `backends` must be of `cfg.backend`'s kind.
+    pub fn worker(cfg: &TrainerConfig, instance: u16, backends: Box<dyn BackendFactory>) -> Result<TrainerStage> {
         if !topics::instances(cfg.workers).contains(&instance) {
             return Err(DataflowError::Config(format!(
                 "stages.trainer.workers = {}: there is no trainer worker {instance} (workers are {:?})",
@@ -361,10 +360,6 @@ impl TrainerStage {
         }
         let train = cfg.train_config();
         train.validate().map_err(|e| DataflowError::Config(format!("stages.trainer: {e}")))?;
-        let mut backends = Backends::open(cfg.backend).map_err(|e| {
-            DataflowError::Config(format!("stages.trainer.backend = \"wgpu\": {e}; or set backend = \"cpu\""))
-        })?;
-        backends.set_deterministic(cfg.gpu_path == GpuPath::Deterministic);
         let name = topics::instance_name(NAME, instance);
         log::info!("{name}: training on {} ({:?} path)", backends.describe(), cfg.gpu_path);
         Ok(TrainerStage {
@@ -678,31 +673,39 @@ impl TrainerStage {
     }
 }
 
+/// What trainer worker `instance` (0: the unsplit trainer) of `workers`
+/// consumes (the other workers' hand-offs among them) and publishes.
+pub fn ports(workers: u16, instance: u16) -> Ports {
+    let peers = topics::instances(workers).filter(|&k| k != instance && k != 0);
+    let inputs = vec![
+        topics::INGEST_FRAMES,
+        topics::TRACKER_KEYFRAME,
+        topics::TRACKER_POSES,
+        topics::ALLOCATOR_MODELS,
+        topics::ALLOCATOR_ASSIGNMENT,
+    ]
+    .into_iter()
+    .chain(peers.map(|k| topics::TRAINER_HANDOFF.of_instance(k)))
+    .collect();
+    let mut outputs =
+        vec![topics::TRAINER_SNAPSHOT.of_instance(instance), topics::TRAINER_PROGRESS.of_instance(instance)];
+    if instance != 0 {
+        outputs.push(topics::TRAINER_HANDOFF.of_instance(instance));
+    }
+    Ports { inputs, outputs }
+}
+
 impl Stage for TrainerStage {
     fn name(&self) -> &str {
         &self.name
     }
 
     fn inputs(&self) -> Vec<Topic> {
-        let peers = topics::instances(self.cfg.workers).filter(|&k| k != self.instance && k != 0);
-        vec![
-            topics::INGEST_FRAMES,
-            topics::TRACKER_KEYFRAME,
-            topics::TRACKER_POSES,
-            topics::ALLOCATOR_MODELS,
-            topics::ALLOCATOR_ASSIGNMENT,
-        ]
-        .into_iter()
-        .chain(peers.map(|k| topics::TRAINER_HANDOFF.of_instance(k)))
-        .collect()
+        ports(self.cfg.workers, self.instance).inputs
     }
 
     fn outputs(&self) -> Vec<Topic> {
-        let mut v = vec![self.topic(topics::TRAINER_SNAPSHOT), self.topic(topics::TRAINER_PROGRESS)];
-        if self.instance != 0 {
-            v.push(self.topic(topics::TRAINER_HANDOFF));
-        }
-        v
+        ports(self.cfg.workers, self.instance).outputs
     }
 
     fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
@@ -783,6 +786,10 @@ impl Stage for TrainerStage {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn cpu() -> Box<dyn BackendFactory> {
+        Box::new(newton_field::CpuBackends::default())
+    }
 
     const W: u32 = 16;
     const H: u32 = 12;
@@ -865,7 +872,7 @@ mod tests {
             "kind = \"standard\"\nprofile = \"small\"\niterations_per_step = 2\nrays_per_batch = 64\nsamples = 8\nsnapshot_every_keyframes = 100",
         )
         .unwrap();
-        let mut t = TrainerStage::new(&cfg).unwrap();
+        let mut t = TrainerStage::new(&cfg, cpu()).unwrap();
         let mut out = Outbox::new(NAME, t.outputs());
         let model = pb::ModelCreated {
             header: header(0),
@@ -932,8 +939,8 @@ mod tests {
         let cfg: TrainerConfig = toml::from_str("kind = \"standard\"\nworkers = 0").unwrap();
         assert_eq!(cfg.validate().unwrap_err().0, "stages.trainer.workers");
         let two: TrainerConfig = toml::from_str("kind = \"standard\"\nprofile = \"small\"\nworkers = 2").unwrap();
-        assert!(TrainerStage::worker(&two, 0).is_err() && TrainerStage::worker(&two, 3).is_err());
-        let w2 = TrainerStage::worker(&two, 2).unwrap();
+        assert!(TrainerStage::worker(&two, 0, cpu()).is_err() && TrainerStage::worker(&two, 3, cpu()).is_err());
+        let w2 = TrainerStage::worker(&two, 2, cpu()).unwrap();
         assert_eq!((w2.name(), w2.owns(1), w2.owns(2)), ("trainer.2", true, false));
         assert_eq!(w2.inputs().last().unwrap().name(), "trainer.1/handoff");
         assert!(toml::from_str::<TrainerConfig>("kind = \"standard\"\nthreads = 2").is_err());
