@@ -51,12 +51,45 @@ pub struct Pipeline {
     pub text: String,
 }
 
+/// The pipeline file's default name. Where the current folder has none,
+/// the pipeline built into `newton` (this repository's `pipeline.toml`) is
+/// used, with its recording found beside the build.
+pub const DEFAULT_FILE: &str = "pipeline.toml";
+const BUILT_IN: &str = include_str!("../pipeline.toml");
+/// The built-in pipeline's recording, relative to the repository root.
+const BUILT_IN_RECORDING: &str = "recordings/room.mcap";
+
 impl Pipeline {
     pub fn load(path: &Path, overrides: &[String]) -> Result<Pipeline> {
+        if path == Path::new(DEFAULT_FILE) && !path.exists() {
+            return Pipeline::built_in(overrides);
+        }
         let text = std::fs::read_to_string(path).with_context(|| {
             format!("cannot read {} (pass a pipeline file, or run from the repository root)", path.display())
         })?;
         Pipeline::from_text(&text, &path.display().to_string(), overrides)
+    }
+
+    /// The built-in default pipeline (no `pipeline.toml` in the current
+    /// folder): its recording is looked for here, then in the repository
+    /// `newton` was built from and above the executable; `overrides` win.
+    fn built_in(overrides: &[String]) -> Result<Pipeline> {
+        let here = Path::new(BUILT_IN_RECORDING);
+        let mut sets = Vec::new();
+        if !here.exists() {
+            let exe = std::env::current_exe().ok();
+            let roots = Path::new(env!("CARGO_MANIFEST_DIR")).ancestors().chain(exe.iter().flat_map(|e| e.ancestors()));
+            let found = roots.map(|r| r.join(BUILT_IN_RECORDING)).find(|p| p.exists());
+            match found {
+                Some(path) => sets.push(format!("stages.ingest.path={}", path.display())),
+                None => log::warn!(
+                    "the built-in pipeline's recording {BUILT_IN_RECORDING} is neither here nor beside the build; set stages.ingest.path"
+                ),
+            }
+        }
+        log::info!("no {DEFAULT_FILE} in this folder: running the default pipeline built into newton");
+        sets.extend_from_slice(overrides);
+        Pipeline::from_text(BUILT_IN, "the default pipeline built into newton (no pipeline.toml in this folder)", &sets)
     }
 
     pub fn from_text(original: &str, origin: &str, overrides: &[String]) -> Result<Pipeline> {

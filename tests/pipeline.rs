@@ -197,3 +197,22 @@ fn replay_from_a_stage_keeps_upstream_and_reruns_downstream() {
     let t = newton_msgs::topics::TRACKER_KEYFRAME;
     assert_eq!(ra.topics[&t], rb.topics[&t]);
 }
+
+/// Outside the repository, with no pipeline.toml in the folder, `newton run`
+/// runs the default pipeline built into it, on the recording beside the
+/// build, and writes runs/ in the current folder.
+#[test]
+fn newton_run_works_outside_the_repository() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut args = vec!["run".to_string()];
+    args.extend(fast_mapping_args());
+    args.extend(["--set".into(), "stages.ingest.max_frames=12".into()]);
+    let o = newton().current_dir(tmp.path()).args(&args).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let summary = tmp.path().join("runs/default/summary.json");
+    let last = stdout(&o).lines().last().unwrap_or_default().to_string();
+    assert!(last.ends_with("runs/default/summary.json"), "the summary's path is printed last: {last}");
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    assert_eq!(s["complete"], true);
+    assert_eq!(s["topics"]["ingest/frames"]["messages"], 12);
+}
