@@ -10,6 +10,7 @@
 //! [`Gpu::submit`] or read-back.
 
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
 
 use wgpu::util::DeviceExt;
@@ -37,6 +38,19 @@ pub struct Gpu {
     /// Errors raised outside an error scope, oldest first.
     errors: Arc<Mutex<Vec<String>>>,
     pipelines: Arc<Mutex<PipelineCache>>,
+    counters: Arc<Counters>,
+    /// The read-back buffer, kept between reads (grown as needed).
+    staging: Arc<Mutex<Option<wgpu::Buffer>>>,
+}
+
+/// What a device created, and its submissions so far.
+#[derive(Default)]
+struct Counters {
+    buffers: AtomicUsize,
+    bind_groups: AtomicUsize,
+    /// Submissions: a kernel's parameter slots are reused from one to the
+    /// next ([`Kernel::record_groups`]).
+    submits: AtomicU64,
 }
 
 /// The compute pipelines compiled on one device, by WGSL source and entry
@@ -49,11 +63,15 @@ struct PipelineCache {
     reused: usize,
 }
 
-/// How many pipelines a device compiled, and how often one was reused.
+/// What a device has created so far: pipelines compiled (and reuses of
+/// one), buffers and bind groups. Once warm, a training step or render of
+/// the same shapes creates none.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct PipelineStats {
-    pub compiled: usize,
-    pub reused: usize,
+pub struct DeviceStats {
+    pub pipelines_compiled: usize,
+    pub pipelines_reused: usize,
+    pub buffers_created: usize,
+    pub bind_groups_created: usize,
 }
 
 impl Gpu {
@@ -113,7 +131,16 @@ impl Gpu {
                 v.push(e.to_string());
             }
         }));
-        Ok(Gpu { device, queue, info, limits, errors, pipelines: Arc::default() })
+        Ok(Gpu {
+            device,
+            queue,
+            info,
+            limits,
+            errors,
+            pipelines: Arc::default(),
+            counters: Arc::default(),
+            staging: Arc::default(),
+        })
     }
 
     /// The adapter in words, e.g. `llvmpipe (LLVM 15.0.6, 256 bits) (Vulkan, Cpu)`.
@@ -121,10 +148,19 @@ impl Gpu {
         format!("{} ({:?}, {:?})", self.info.name, self.info.backend, self.info.device_type)
     }
 
-    /// Pipelines compiled on this device so far, and reuses of one.
-    pub fn pipeline_stats(&self) -> PipelineStats {
+    /// What this device has created so far.
+    pub fn stats(&self) -> DeviceStats {
         let cache = self.pipelines.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-        PipelineStats { compiled: cache.built.len(), reused: cache.reused }
+        DeviceStats {
+            pipelines_compiled: cache.built.len(),
+            pipelines_reused: cache.reused,
+            buffers_created: self.counters.buffers.load(Ordering::Relaxed),
+            bind_groups_created: self.counters.bind_groups.load(Ordering::Relaxed),
+        }
+    }
+
+    fn created_buffer(&self) {
+        self.counters.buffers.fetch_add(1, Ordering::Relaxed);
     }
 
     /// Whether this is a CPU implementation (lavapipe, WARP, ...).
@@ -139,6 +175,7 @@ impl Gpu {
     /// A storage buffer holding `data` (at least one element: empty
     /// bindings are invalid).
     pub fn upload_f32(&self, label: &str, data: &[f32]) -> wgpu::Buffer {
+        self.created_buffer();
         let bytes: &[u8] = if data.is_empty() { &[0; 4] } else { bytemuck::cast_slice(data) };
         self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some(label),
@@ -149,6 +186,7 @@ impl Gpu {
 
     /// A storage buffer holding `data` (at least one element).
     pub fn upload_u32(&self, label: &str, data: &[u32]) -> wgpu::Buffer {
+        self.created_buffer();
         let bytes: &[u8] = if data.is_empty() { &[0; 4] } else { bytemuck::cast_slice(data) };
         self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some(label),
@@ -159,6 +197,7 @@ impl Gpu {
 
     /// A zeroed storage buffer of `n` 32-bit values (at least one).
     pub fn zeros(&self, label: &str, n: usize) -> wgpu::Buffer {
+        self.created_buffer();
         self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
             size: 4 * n.max(1) as u64,
@@ -189,6 +228,7 @@ impl Gpu {
     /// Submits the recorded work; returns any error raised so far.
     pub fn submit(&self, encoder: wgpu::CommandEncoder) -> Result<(), GpuError> {
         self.queue.submit([encoder.finish()]);
+        self.counters.submits.fetch_add(1, Ordering::Relaxed);
         self.take_errors()
     }
 
@@ -223,23 +263,28 @@ impl Gpu {
             return Ok(reads.iter().map(|_| Vec::new()).collect());
         }
         let size = 4 * total as u64;
-        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("read-back"),
-            size,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
+        let mut kept = self.staging.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        if kept.as_ref().is_none_or(|b| b.size() < size) {
+            self.created_buffer();
+            *kept = Some(self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("read-back"),
+                size: size.next_power_of_two(),
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            }));
+        }
+        let staging = kept.as_ref().ok_or_else(|| GpuError::Wgpu("read-back: no staging buffer".into()))?;
         let mut enc = self.encoder();
         let mut at = 0u64;
         for &(buffer, n) in reads {
             if n > 0 {
-                enc.copy_buffer_to_buffer(buffer, 0, &staging, at, 4 * n as u64);
+                enc.copy_buffer_to_buffer(buffer, 0, staging, at, 4 * n as u64);
                 at += 4 * n as u64;
             }
         }
         self.submit(enc)?;
         let (tx, rx) = mpsc::channel();
-        staging.map_async(wgpu::MapMode::Read, .., move |r| {
+        staging.map_async(wgpu::MapMode::Read, ..size, move |r| {
             // The receiver only goes away if this function returned early.
             let _ = tx.send(r);
         });
@@ -248,7 +293,7 @@ impl Gpu {
             .map_err(|e| GpuError::Wgpu(format!("read-back: {e}")))?
             .map_err(|e| GpuError::Wgpu(format!("read-back: {e}")))?;
         let out = {
-            let view = staging.get_mapped_range(..).map_err(|e| GpuError::Wgpu(format!("read-back: {e}")))?;
+            let view = staging.get_mapped_range(..size).map_err(|e| GpuError::Wgpu(format!("read-back: {e}")))?;
             let words = bytemuck::cast_slice::<u8, u32>(&view);
             let mut out = Vec::with_capacity(reads.len());
             let mut at = 0;
@@ -314,13 +359,38 @@ pub struct Kernel {
     layout: wgpu::BindGroupLayout,
     /// Invocations per workgroup (the shader's `@workgroup_size`).
     pub workgroup: u32,
+    slots: Mutex<Slots>,
 }
+
+/// A kernel's dispatches between two submissions of its device: the n-th
+/// dispatch takes slot n, whose parameter buffer is rewritten (the write
+/// lands before the submission that runs it) and whose bind groups for
+/// the last few sets of buffers bound there are kept (a kernel that
+/// training and rendering both dispatch sees two). So a warm step creates
+/// neither.
+#[derive(Default)]
+struct Slots {
+    /// The device's submission count when `next` was last reset.
+    submits: u64,
+    next: usize,
+    slots: Vec<Slot>,
+}
+
+struct Slot {
+    params: wgpu::Buffer,
+    /// Bind groups by the storage buffers they bind (bindings 1..), the
+    /// latest used last; at most [`BINDS_PER_SLOT`].
+    binds: Vec<(Vec<wgpu::Buffer>, wgpu::BindGroup)>,
+}
+
+/// Bind groups kept per slot (each keeps its buffers alive, so few).
+const BINDS_PER_SLOT: usize = 4;
 
 impl Kernel {
     /// Compiles `source` (the prelude is prepended) and builds the pipeline
     /// of `entry`, whose workgroup size must be `workgroup`.
     /// The device compiles it once; later kernels of the same source and
-    /// entry share the pipeline ([`Gpu::pipeline_stats`]).
+    /// entry share the pipeline ([`Gpu::stats`]).
     pub fn new(gpu: &Gpu, name: &'static str, source: &str, entry: &str, workgroup: u32) -> Result<Kernel, GpuError> {
         let code = format!("{PRELUDE}\n{source}");
         let mut cache = gpu.pipelines.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
@@ -328,7 +398,7 @@ impl Kernel {
         if let Some((pipeline, layout)) = cache.built.get(&key) {
             let (pipeline, layout) = (pipeline.clone(), layout.clone());
             cache.reused += 1;
-            return Ok(Kernel { name, pipeline, layout, workgroup });
+            return Ok(Kernel { name, pipeline, layout, workgroup, slots: Mutex::default() });
         }
         let code = key.0.clone();
         let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
@@ -349,7 +419,7 @@ impl Kernel {
         }
         let layout = pipeline.get_bind_group_layout(0);
         cache.built.insert(key, (pipeline.clone(), layout.clone()));
-        Ok(Kernel { name, pipeline, layout, workgroup })
+        Ok(Kernel { name, pipeline, layout, workgroup, slots: Mutex::default() })
     }
 
     /// Records a dispatch of at least `threads` invocations (the shader
@@ -385,25 +455,64 @@ impl Kernel {
                 self.name
             )));
         }
-        let uniform = gpu.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some(self.name),
-            contents: &params.bytes(),
-            usage: wgpu::BufferUsages::UNIFORM,
-        });
-        let mut entries = Vec::with_capacity(buffers.len() + 1);
-        entries.push(wgpu::BindGroupEntry { binding: 0, resource: uniform.as_entire_binding() });
-        for (i, b) in buffers.iter().enumerate() {
-            entries.push(wgpu::BindGroupEntry { binding: i as u32 + 1, resource: b.as_entire_binding() });
+        let bytes = params.bytes();
+        let mut slots = self.slots.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let submits = gpu.counters.submits.load(Ordering::Relaxed);
+        if slots.submits != submits {
+            slots.submits = submits;
+            slots.next = 0;
         }
-        let bind = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some(self.name),
-            layout: &self.layout,
-            entries: &entries,
-        });
+        let k = slots.next;
+        slots.next += 1;
+        if k == slots.slots.len() || slots.slots[k].params.size() < bytes.len() as u64 {
+            gpu.created_buffer();
+            let params = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(self.name),
+                size: bytes.len() as u64,
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            let slot = Slot { params, binds: Vec::new() };
+            if k == slots.slots.len() {
+                slots.slots.push(slot);
+            } else {
+                slots.slots[k] = slot;
+            }
+        }
+        let slot = &mut slots.slots[k];
+        gpu.queue.write_buffer(&slot.params, 0, &bytes);
+        let hit = slot
+            .binds
+            .iter()
+            .position(|(bound, _)| bound.len() == buffers.len() && bound.iter().zip(buffers).all(|(a, b)| a == *b));
+        match hit {
+            Some(i) => {
+                let b = slot.binds.remove(i);
+                slot.binds.push(b);
+            }
+            None => {
+                let mut entries = Vec::with_capacity(buffers.len() + 1);
+                entries.push(wgpu::BindGroupEntry { binding: 0, resource: slot.params.as_entire_binding() });
+                for (i, b) in buffers.iter().enumerate() {
+                    entries.push(wgpu::BindGroupEntry { binding: i as u32 + 1, resource: b.as_entire_binding() });
+                }
+                gpu.counters.bind_groups.fetch_add(1, Ordering::Relaxed);
+                let bind = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some(self.name),
+                    layout: &self.layout,
+                    entries: &entries,
+                });
+                if slot.binds.len() == BINDS_PER_SLOT {
+                    slot.binds.remove(0);
+                }
+                slot.binds.push((buffers.iter().map(|b| (*b).clone()).collect(), bind));
+            }
+        }
+        let bind = &slot.binds.last().ok_or_else(|| GpuError::Wgpu(format!("{}: no bind group", self.name)))?.1;
         let mut pass =
             encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(self.name), timestamp_writes: None });
         pass.set_pipeline(&self.pipeline);
-        pass.set_bind_group(0, &bind, &[]);
+        pass.set_bind_group(0, bind, &[]);
         pass.dispatch_workgroups(x as u32, y as u32, 1);
         Ok(())
     }

@@ -60,7 +60,7 @@ pub mod proposal;
 pub mod render;
 
 pub use backend::{WgpuBackend, WgpuBackends};
-pub use context::{Gpu, Kernel, Params, PipelineStats};
+pub use context::{DeviceStats, Gpu, Kernel, Params};
 pub use field::{
     proposal_bins, resample, sample_rays, Gradients, Proposed, Readback, SampleBatch, StepOutput, WgpuField,
 };
