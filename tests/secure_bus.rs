@@ -183,6 +183,69 @@ fn strangers_and_viewers_can_neither_change_nor_query_a_secured_run() {
     }
 }
 
+/// Each stage authenticates as itself (`tools/secure-bus.sh` gives every
+/// participant a user whose rule lets it publish only as that participant):
+/// the run maps as with the shared user, and a session holding the
+/// tracker's credentials cannot publish the allocator's messages: what it
+/// puts on `allocator/assignment` reaches no one (a viewer counts exactly
+/// the allocator's), and the recording equals the plain run's.
+#[test]
+fn each_stage_publishes_only_as_itself() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, port, _router) = secured_router(tmp.path(), "tcp");
+    let viewer = outsider(&dir, "tcp", port, false, Some(("viewer", &dir.join("viewer.password"))))
+        .expect("the viewer connects");
+    let (viewer_saw, _vs) = count(&viewer, topics::ALLOCATOR_ASSIGNMENT);
+    let forger = outsider(&dir, "tcp", port, false, Some(("tracker", &dir.join("tracker.password"))))
+        .expect("the tracker's credentials connect");
+
+    let out = tmp.path().join("run");
+    let sets_of = |participant: &str| {
+        let mut sets = args_of(&dir, participant);
+        sets.extend(fast_mapping_args());
+        sets.extend(["--set".to_string(), "stages.trainer.workers=2".to_string()]);
+        sets
+    };
+    let procs = spawn_two_worker_stages_with(sets_of, &out);
+    // As the tracker, the allocator's topic, seqs a real assignment could have.
+    let running = Arc::new(AtomicBool::new(true));
+    let forging = {
+        let running = running.clone();
+        std::thread::spawn(move || {
+            let p = forger.publisher(topics::ALLOCATOR_ASSIGNMENT).unwrap();
+            let mut seq = 0;
+            while running.load(Ordering::SeqCst) {
+                let forged = Envelope {
+                    topic: topics::ALLOCATOR_ASSIGNMENT,
+                    seq,
+                    stamp_ns: seq,
+                    payload: vec![0xff; 64].into(),
+                };
+                let _ = p.put(&forged);
+                seq += 1;
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            seq
+        })
+    };
+    wait_all_ok(procs);
+    running.store(false, Ordering::SeqCst);
+    let forged = forging.join().unwrap();
+    assert!(forged > 20, "the forger kept trying through the run ({forged} puts)");
+
+    let secured = LoadedRecording::load(&out.join("run.mcap")).unwrap();
+    assert!(secured.damage.is_empty());
+    let assignments = secured.topics[&topics::ALLOCATOR_ASSIGNMENT].len() as u64;
+    assert_eq!(viewer_saw.load(Ordering::SeqCst), assignments, "the viewer saw the allocator's assignments only");
+    let emb = tempfile::tempdir().unwrap();
+    run_default(emb.path(), &["stages.trainer.workers=2"]);
+    let plain = LoadedRecording::load(&emb.path().join("run.mcap")).unwrap();
+    assert_eq!(plain.topics.keys().collect::<Vec<_>>(), secured.topics.keys().collect::<Vec<_>>());
+    for (t, msgs) in &plain.topics {
+        assert!(msgs == &secured.topics[t], "{} differs from the plain run", t.name());
+    }
+}
+
 /// Over TLS: the router's certificate is checked against the CA (a session
 /// that does not trust it is refused), so are passwords, and the rules hold:
 /// what the stages' user publishes reaches the viewer, what the viewer

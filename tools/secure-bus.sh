@@ -4,13 +4,16 @@
 #   router.pem, router-key.pem  the router's TLS certificate for localhost / 127.0.0.1
 #   mapper.pem, viewer.pem (+ -key.pem)  client certificates, for mutual TLS
 #   users.txt                   the router's known users (user:password lines)
-#   mapper.password, viewer.password
+#   mapper.password, viewer.password, and P.password for each participant P
+#                               of PARTICIPANTS
 #   router.json5                zenohd's configuration: TRANSPORT/127.0.0.1:PORT,
 #                               user/password authentication, and access rules:
 #                               `mapper` (the stages) may do everything with run
-#                               RUN's keys, `viewer` may only subscribe, nobody
+#                               RUN's keys, `viewer` may only subscribe, each
+#                               participant's own user may publish only as that
+#                               participant (subscribe and query as any), nobody
 #                               else may do anything
-#   mapper.args, viewer.args    the `--set` flags a participant passes
+#   mapper.args, viewer.args, P.args   the `--set` flags a participant passes
 #
 # usage: [TRANSPORT=tcp|tls|quic] tools/secure-bus.sh [DIR] [PORT] [RUN]
 #   TRANSPORT (default tcp): tcp authenticates and enforces the rules but does
@@ -21,6 +24,8 @@
 #   matters more than that, or a VPN/ssh tunnel under tcp.
 #   NEWTON=path/to/newton (default: newton on PATH, else target/release/newton)
 #   PIPELINE=pipeline.toml whose [bus] the router config starts from (default: the repo's)
+#   PARTICIPANTS="ingest tracker ..." who gets a user of their own (default: the
+#   stages, trainer workers 1 and 2, and the recorder)
 # then:
 #   zenohd -c DIR/router.json5 &
 #   newton stage recorder $(cat DIR/mapper.args) --out runs/secure & ...
@@ -29,6 +34,7 @@ set -euo pipefail
 DIR=${1:-secure}
 PORT=${2:-7447}
 RUN=${3:-default}
+PARTICIPANTS=${PARTICIPANTS:-ingest tracker allocator trainer trainer.1 trainer.2 renderer metrics recorder}
 TRANSPORT=${TRANSPORT:-tcp}
 case "$TRANSPORT" in tcp|tls|quic) ;; *) echo "secure-bus.sh: TRANSPORT is tcp, tls or quic, not $TRANSPORT" >&2; exit 2 ;; esac
 REPO=$(cd "$(dirname "$0")/.." && pwd)
@@ -57,13 +63,17 @@ sign mapper "DNS:mapper"
 sign viewer "DNS:viewer"
 
 : > users.txt
-for u in mapper viewer; do
+for u in mapper viewer $PARTICIPANTS; do
   openssl rand -hex 16 > "$u.password"
   echo "$u:$(cat "$u.password")" >> users.txt
 done
 chmod 600 ./*-key.pem ./*.password users.txt
 
-ACCESS='[{users=["mapper"],publish=true,subscribe=true,query=true},{users=["viewer"],subscribe=true}]'
+ACCESS='[{users=["mapper"],publish=true,subscribe=true,query=true},{users=["viewer"],subscribe=true}'
+for p in $PARTICIPANTS; do
+  ACCESS="$ACCESS,{users=[\"$p\"],participants=[\"$p\"],publish=true,subscribe=true,query=true}"
+done
+ACCESS="$ACCESS]"
 TLS=()
 HOST=127.0.0.1   # a TLS certificate names localhost, so tls and quic connect by name
 [ "$TRANSPORT" = tcp ] || HOST=localhost
@@ -79,7 +89,7 @@ fi
   --set "bus.auth.users_file=\"$DIR/users.txt\"" \
   --set "bus.access=$ACCESS" > router.json5
 
-for u in mapper viewer; do
+for u in mapper viewer $PARTICIPANTS; do
   printf '%s\n' \
     "--set" "bus.mode=client" \
     "--set" "bus.connect=[\"$TRANSPORT/$HOST:$PORT\"]" \

@@ -156,6 +156,12 @@ pub fn start_router_on(port: u16) -> (Killed, String) {
 /// with `sets`, the trainer as two workers (pass
 /// `stages.trainer.workers=2` in `sets`), the recorder writing into `out`.
 pub fn spawn_two_worker_stages(sets: &[String], out: &Path) -> Vec<(&'static str, Child)> {
+    spawn_two_worker_stages_with(|_| sets.to_vec(), out)
+}
+
+/// [`spawn_two_worker_stages`] with each participant's own flags
+/// (`sets_of("trainer.2")`, `sets_of("recorder")`, ...).
+pub fn spawn_two_worker_stages_with(sets_of: impl Fn(&str) -> Vec<String>, out: &Path) -> Vec<(&'static str, Child)> {
     let mut procs = Vec::new();
     for (name, worker) in [
         ("recorder", None),
@@ -167,8 +173,12 @@ pub fn spawn_two_worker_stages(sets: &[String], out: &Path) -> Vec<(&'static str
         ("tracker", None),
         ("ingest", None),
     ] {
+        let participant = match worker {
+            Some(w) => format!("{name}.{}", &w[..1]),
+            None => name.to_string(),
+        };
         let mut c = newton();
-        c.args(["stage", name]).args(sets).stdout(Stdio::piped()).stderr(Stdio::piped());
+        c.args(["stage", name]).args(sets_of(&participant)).stdout(Stdio::piped()).stderr(Stdio::piped());
         if let Some(w) = worker {
             c.args(["--worker", w]);
         }

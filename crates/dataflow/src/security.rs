@@ -61,6 +61,12 @@ pub struct AccessRule {
     /// Publish the run's messages, announce presence, serve queries (a stage).
     #[serde(default)]
     pub publish: bool,
+    /// With `publish`: only as these participants (`tracker`, `trainer.2`):
+    /// their topics `newton/<run>/<participant>/**`, presence, heartbeat
+    /// and query API. A stage that authenticates as itself then cannot
+    /// publish another stage's messages. Empty: as anyone in the run.
+    #[serde(default)]
+    pub participants: Vec<String>,
     /// Ask the participants' query API (`newton-query/<run>/*`).
     #[serde(default)]
     pub query: bool,
@@ -101,6 +107,28 @@ pub(crate) fn validate(
                 text,
                 "bus.access",
                 &format!("rule {} names no `users` and no `cert_common_names`", i + 1),
+            ));
+        }
+        if !r.participants.is_empty() && !r.publish {
+            return Err(invalid(
+                text,
+                "bus.access",
+                &format!("rule {}: `participants` limits `publish`, which it does not allow", i + 1),
+            ));
+        }
+        let name_ok = |p: &str| {
+            !p.is_empty()
+                && p.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-' || c == '.')
+                && topics::split_instance(p).is_some()
+        };
+        if let Some(bad) = r.participants.iter().find(|p| !name_ok(p)) {
+            return Err(invalid(
+                text,
+                "bus.access",
+                &format!(
+                    "rule {}: `{bad}` is not a participant name (a stage, `trainer.2`, `recorder` or `external`)",
+                    i + 1
+                ),
             ));
         }
         if !(r.subscribe || r.publish || r.query) {
@@ -224,12 +252,26 @@ pub fn access_control(run: &str, rules: &[AccessRule]) -> Value {
             g.push(("presence-watch-out", vec!["liveliness_token", "reply"], "egress", presence.clone()));
         }
         if r.publish {
-            g.push(("publish-in", vec!["put", "delete"], "ingress", data.clone()));
+            // As anyone in the run, or only as the rule's participants.
+            let (own_data, own_presence, own_query) = if r.participants.is_empty() {
+                (data.clone(), presence.clone(), query.clone())
+            } else {
+                let each = |f: &dyn Fn(&str) -> String| r.participants.iter().map(|p| f(p)).collect::<Vec<_>>();
+                (
+                    each(&|p| format!("{}/{p}/**", topics::run_prefix(run))),
+                    each(&|p| topics::presence_key(run, p))
+                        .into_iter()
+                        .chain(each(&|p| topics::heartbeat_key(run, p)))
+                        .collect(),
+                    each(&|p| topics::query_key(run, p)),
+                )
+            };
+            g.push(("publish-in", vec!["put", "delete"], "ingress", own_data.clone()));
             // A client sends only where it knows of a subscriber.
-            g.push(("publish-out", vec!["declare_subscriber"], "egress", data.clone()));
-            g.push(("presence-in", vec!["liveliness_token"], "ingress", presence.clone()));
-            g.push(("serve-in", vec!["declare_queryable", "reply"], "ingress", query.clone()));
-            g.push(("serve-out", vec!["query"], "egress", query.clone()));
+            g.push(("publish-out", vec!["declare_subscriber"], "egress", own_data));
+            g.push(("presence-in", vec!["liveliness_token"], "ingress", own_presence));
+            g.push(("serve-in", vec!["declare_queryable", "reply"], "ingress", own_query.clone()));
+            g.push(("serve-out", vec!["query"], "egress", own_query));
         }
         if r.query {
             g.push(("query-in", vec!["query"], "ingress", query.clone()));
@@ -279,6 +321,7 @@ mod tests {
             cert_common_names: vec![],
             subscribe: true,
             publish: false,
+            participants: vec![],
             query: false,
         }
     }
@@ -296,6 +339,33 @@ mod tests {
         // The config zenoh reads accepts it.
         let mut z = zenoh::Config::default();
         z.insert_json5("access_control", &text).unwrap();
+    }
+
+    /// A rule with `participants` lets its user publish, announce itself
+    /// and serve queries only as them; subscribing stays run-wide.
+    #[test]
+    fn a_stage_publishes_only_as_itself() {
+        let rule = AccessRule { publish: true, participants: vec!["trainer.2".into()], ..subscriber("trainer.2") };
+        let acl = access_control("r", &[rule]);
+        let keys = |id: &str| {
+            let rule = acl["rules"].as_array().unwrap().iter().find(|r| r["id"] == format!("rule1-{id}")).unwrap();
+            rule["key_exprs"].as_array().unwrap().iter().map(|k| k.as_str().unwrap().to_string()).collect::<Vec<_>>()
+        };
+        assert_eq!(keys("publish-in"), ["newton/r/trainer.2/**"]);
+        assert_eq!(keys("publish-out"), ["newton/r/trainer.2/**"]);
+        assert_eq!(keys("presence-in"), ["newton-presence/r/trainer.2", "newton-heartbeat/r/trainer.2"]);
+        assert_eq!(keys("serve-in"), ["newton-query/r/trainer.2"]);
+        assert_eq!(keys("subscribe-in"), ["newton/r/**"]);
+        let mut z = zenoh::Config::default();
+        z.insert_json5("access_control", &acl.to_string()).unwrap();
+        // Refused: participants without publish, and a name that is a pattern.
+        let e = validate("", None, None, &[AccessRule { participants: vec!["tracker".into()], ..subscriber("u") }]);
+        assert!(e.unwrap_err().to_string().contains("limits `publish`"));
+        let rule = AccessRule { publish: true, participants: vec!["tracker/**".into()], ..subscriber("u") };
+        assert!(validate("", None, None, &[rule])
+            .unwrap_err()
+            .to_string()
+            .contains("`tracker/**` is not a participant"));
     }
 
     #[test]
