@@ -421,3 +421,87 @@ fn the_recorder_starts_without_opening_any_data_set_or_device() {
     assert!(err.contains("recorder: waited 2 s for ingest, tracker"), "it waited for the stages: {err}");
     assert!(!err.contains("nonexistent") && !err.contains("adapter"), "it opened nothing: {err}");
 }
+
+/// A stranger on an open bus injects messages into a multi-process run
+/// (issue 16): from the moment the trainer runs, every 50 ms, with each
+/// sequence number in turn so that one of them is the next the consumers
+/// expect. The run stops with an error naming the topic and seq, and the
+/// recording says it is incomplete: it never ends complete with a map the
+/// stranger changed.
+fn injected_into_a_run(topic: newton_msgs::Topic, forge: fn(u64) -> Vec<u8>) {
+    use newton_dataflow::{BusConfig, BusMode, Envelope};
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let (_router, endpoint) = start_router();
+    let dir = tempfile::tempdir().unwrap();
+    let mut extra = vec!["bus.presence_timeout_s=2".to_string()];
+    extra.extend(FAST_MAPPING.iter().map(|s| s.to_string()));
+    let procs = Processes::start(&client_of(&endpoint, &extra), dir.path());
+    let cfg = BusConfig { mode: BusMode::Client, connect: vec![endpoint.clone()], ..BusConfig::default() };
+    let stranger = newton_dataflow::bus::Bus::open(&cfg, "default").unwrap();
+    let running = std::sync::Arc::new(AtomicBool::new(true));
+    let forging = {
+        let running = running.clone();
+        std::thread::spawn(move || {
+            let p = stranger.publisher(topic).unwrap();
+            let mut seq = 0;
+            while running.load(Ordering::SeqCst) {
+                let _ = p.put(&Envelope { topic, seq, stamp_ns: seq * 100_000_000, payload: forge(seq).into() });
+                seq += 1;
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            }
+        })
+    };
+    let ends = procs.wait(std::time::Instant::now() + std::time::Duration::from_secs(90));
+    running.store(false, Ordering::SeqCst);
+    forging.join().unwrap();
+    let names_it = |err: &str| err.lines().any(|l| l.contains(&topic.name()) && l.contains(" seq "));
+    let named: Vec<_> = ends.iter().filter(|(_, ok, err)| !ok && names_it(err)).collect();
+    assert!(!named.is_empty(), "no process stopped naming {} and a seq: {ends:?}", topic.name());
+    for (name, _, err) in &named {
+        eprintln!("{name}: {}", err.lines().rev().find(|l| l.contains(&topic.name())).unwrap_or_default());
+    }
+    let o = newton().args(["inspect"]).arg(dir.path().join("run.mcap")).output().unwrap();
+    assert_eq!(o.status.code(), Some(1), "the recording says the run is incomplete: {}", stdout(&o));
+}
+
+fn forged_header(stage: &str, seq: u64) -> Option<newton_msgs::pb::Header> {
+    let stamp_ns = seq * 100_000_000;
+    Some(newton_msgs::pb::Header {
+        schema_version: newton_msgs::SCHEMA_VERSION,
+        stage: stage.into(),
+        seq,
+        stamp_ns,
+        consumed: vec![],
+    })
+}
+
+#[test]
+fn an_injected_keyframe_with_a_nan_pose_stops_the_run_naming_its_topic() {
+    injected_into_a_run(newton_msgs::topics::TRACKER_KEYFRAME, |seq| {
+        let pose = newton_msgs::pb::Pose { tx: 1e30, ty: f64::NAN, qw: 1.0, ..Default::default() };
+        newton_msgs::encode(&newton_msgs::pb::Keyframe {
+            header: forged_header("tracker", seq),
+            keyframe_id: seq,
+            frame_seq: seq,
+            pose: Some(pose),
+            ..Default::default()
+        })
+    });
+}
+
+#[test]
+fn an_injected_finished_watermark_stops_the_run_naming_its_topic() {
+    injected_into_a_run(newton_msgs::topics::INGEST_WATERMARK, |seq| {
+        newton_msgs::encode(&newton_msgs::pb::Watermark {
+            header: forged_header("ingest", seq),
+            through_stamp_ns: seq * 100_000_000,
+            finished: true,
+            produced: vec![],
+        })
+    });
+}
+
+#[test]
+fn injected_garbage_stops_the_run_naming_its_topic() {
+    injected_into_a_run(newton_msgs::topics::ALLOCATOR_ASSIGNMENT, |_| vec![0xff; 64]);
+}

@@ -63,7 +63,9 @@ fn check_header(msg: &Envelope) -> Result<()> {
         return Ok(());
     }
     let name = msg.topic.name();
-    let h = newton_msgs::codec::decode_header(&name, &msg.payload)?;
+    // Undecodable bytes carry no seq of their own: name the attachment's.
+    let h = newton_msgs::codec::decode_header(&name, &msg.payload)
+        .map_err(|e| newton_msgs::codec::DecodeError { seq: e.seq.or(Some(msg.seq)), ..e })?;
     let producer = msg.topic.producer();
     let why = if h.stage != producer {
         format!("its header names stage `{}`", h.stage)
