@@ -9,9 +9,9 @@
 //! The point cloud is the mesh's vertices (one per surface voxel).
 //!
 //! `--foxglove VIEW.mcap` writes a viewer's copy of the recording instead
-//! or as well: every message, plus each frame's colour and depth as
-//! `foxglove.RawImage` on `ingest/image` and `ingest/depth` (a run stores
-//! each frame once, in `ingest/frames`, unless `stages.ingest.foxglove_images`).
+//! or as well: every message, plus what [`crate::viewer`] derives for
+//! viewers (a run stores each frame once, in `ingest/frames`, unless
+//! `stages.ingest.foxglove_images`; the copy adds the images).
 //!
 //! Why fused rendered depth and not the density field directly: each model
 //! is a density in its own anchor frame, and the renderer's blend is
@@ -47,7 +47,10 @@ pub struct ExportArgs {
     #[arg(long, default_value_t = 1)]
     every: usize,
     /// Write a copy of the recording for Foxglove or Rerun here: every
-    /// message plus the frames as foxglove.RawImage (ingest/image, ingest/depth).
+    /// message plus, in Foxglove schemas, the frames (ingest/image, ingest/depth),
+    /// the renders beside their held-out frames (renderer/image, renderer/depth,
+    /// renderer/truth), the camera and the keyframe poses (tracker/camera_frame,
+    /// tracker/keyframes).
     #[arg(long)]
     foxglove: Option<PathBuf>,
 }
@@ -172,11 +175,10 @@ pub fn export(a: ExportArgs) -> Result<i32> {
     Ok(0)
 }
 
-/// Writes `rec` to `path` with what viewers need added: each frame's pixel
-/// mirrors (none when the run recorded its own), each render as
-/// `foxglove.RawImage` (colour and depth) and every keyframe's pose, when
-/// it is made and after each pose update, as `foxglove.FrameTransform`;
-/// returns (messages, frame images added).
+/// Writes `rec` to `path` with what viewers need added
+/// ([`crate::viewer::ViewerMessages`]: frame mirrors when the run recorded
+/// none, renders with their held-out frames, camera and keyframe
+/// transforms); returns (messages, frame images added).
 fn write_viewer_copy(rec: &LoadedRecording, path: &std::path::Path) -> Result<(usize, usize)> {
     use newton_dataflow::recorder::{McapSink, RunInfo};
     let info = RunInfo {
@@ -193,63 +195,21 @@ fn write_viewer_copy(rec: &LoadedRecording, path: &std::path::Path) -> Result<(u
     if !has_mirrors {
         channels.extend([topics::INGEST_IMAGE, topics::INGEST_DEPTH]);
     }
-    channels.extend([topics::VIEW_RENDER_IMAGE, topics::VIEW_RENDER_DEPTH, topics::VIEW_KEYFRAMES]);
+    channels.extend(topics::VIEW_TOPICS);
     let mut sink = McapSink::create(path, &newton_dataflow::RecordConfig::default(), &info, &channels)?;
-    let mut images = 0;
-    let mut added = 0;
-    let mut seqs = std::collections::BTreeMap::new();
-    let mut add = |sink: &mut McapSink, topic: newton_msgs::Topic, stamp_ns: u64, payload: Vec<u8>| {
-        let seq = seqs.entry(topic).or_insert(0u64);
-        let env = Envelope { topic, seq: *seq, stamp_ns, payload: payload.into() };
-        *seq += 1;
-        added += 1;
-        sink.write(&env, stamp_ns)
-    };
+    let mut viewer = crate::viewer::ViewerMessages::new(!has_mirrors);
+    let (mut images, mut added) = (0, 0);
     for m in &all {
         sink.write(m, m.stamp_ns)?;
-        if m.topic == topics::RENDERER_VIEW {
-            let v: pb::RenderedView = newton_msgs::decode(&m.topic.name(), &m.payload)?;
-            let camera = v.camera.unwrap_or_default();
-            let color = newton_msgs::foxglove_msgs::color_image(m.stamp_ns, &camera, &v.rgb);
-            let depth = newton_msgs::foxglove_msgs::depth_image(m.stamp_ns, &camera, &v.depth);
-            add(&mut sink, topics::VIEW_RENDER_IMAGE, m.stamp_ns, newton_msgs::encode(&color))?;
-            add(&mut sink, topics::VIEW_RENDER_DEPTH, m.stamp_ns, newton_msgs::encode(&depth))?;
-        }
-        if m.topic == topics::TRACKER_KEYFRAME || m.topic == topics::EXTERNAL_KEYFRAME {
-            let k: pb::Keyframe = newton_msgs::decode(&m.topic.name(), &m.payload)?;
-            if let Some(pose) = &k.pose {
-                let t = newton_msgs::foxglove_msgs::frame_transform(
-                    m.stamp_ns,
-                    &format!("keyframe_{}", k.keyframe_id),
-                    pose,
-                );
-                add(&mut sink, topics::VIEW_KEYFRAMES, m.stamp_ns, newton_msgs::encode(&t))?;
-            }
-        }
-        if m.topic == topics::TRACKER_POSES || m.topic == topics::EXTERNAL_POSES {
-            let snapshot: pb::PoseSnapshot = newton_msgs::decode(&m.topic.name(), &m.payload)?;
-            for kp in &snapshot.poses {
-                let Some(pose) = &kp.pose else { continue };
-                let child = format!("keyframe_{}", kp.keyframe_id);
-                let t = newton_msgs::foxglove_msgs::frame_transform(m.stamp_ns, &child, pose);
-                add(&mut sink, topics::VIEW_KEYFRAMES, m.stamp_ns, newton_msgs::encode(&t))?;
-            }
-        }
-        if m.topic == topics::INGEST_FRAMES && !has_mirrors {
-            let f: pb::RgbdFrame = newton_msgs::decode(&m.topic.name(), &m.payload)?;
-            let camera = f.camera.unwrap_or_default();
-            let color = newton_msgs::foxglove_msgs::color_image(m.stamp_ns, &camera, &f.rgb);
-            let metres = newton_msgs::codec::depth_to_bytes(&newton_msgs::codec::frame_depth(&f));
-            let depth = newton_msgs::foxglove_msgs::depth_image(m.stamp_ns, &camera, &metres);
-            for (topic, image) in [(topics::INGEST_IMAGE, color), (topics::INGEST_DEPTH, depth)] {
-                let payload = newton_msgs::encode(&image).into();
-                sink.write(&Envelope { topic, seq: m.seq, stamp_ns: m.stamp_ns, payload }, m.stamp_ns)?;
-            }
-            images += 1;
+        for d in viewer.derive(m)? {
+            images += usize::from(d.topic == topics::INGEST_IMAGE);
+            added += 1;
+            let env = Envelope { topic: d.topic, seq: d.seq, stamp_ns: d.stamp_ns, payload: d.payload.into() };
+            sink.write(&env, d.stamp_ns)?;
         }
     }
     sink.finish()?;
-    Ok((all.len() + 2 * images + added, images))
+    Ok((all.len() + added, images))
 }
 
 /// `newton eval-mesh`: prints the figures (and JSON with `json`).

@@ -306,5 +306,12 @@ pub fn generate(a: GenerateArgs) -> Result<i32> {
         a.height,
         a.seed
     );
-    run_embedded_with_progress(info, ctx, Some(&record), vec![Box::new(source)], &Outputs { recording: a.out, summary })
+    run_embedded_with_progress(
+        info,
+        ctx,
+        Some(&record),
+        vec![Box::new(source)],
+        &Outputs { recording: a.out, summary },
+        None,
+    )
 }

@@ -1,5 +1,6 @@
 //! `newton run` and `newton stage`: build the stages, open the bus, record.
 
+use crate::live_view::{LiveView, ViewConfig};
 use crate::pipeline::Pipeline;
 use anyhow::{bail, Context, Result};
 use newton_dataflow::bus::Bus;
@@ -77,20 +78,38 @@ pub fn recorder_setup(
     Ok(RecorderSetup { recorder, summary_path: out.summary.clone() })
 }
 
-/// Runs the pipeline's `stages` embedded; see [`run_embedded_with_progress`].
-pub fn run_stages(p: &Pipeline, stages: Vec<Box<dyn Stage>>, out: &Path, stop: Arc<AtomicBool>) -> Result<i32> {
+/// Runs the pipeline's `stages` embedded, with a live view on `view`
+/// (ADDR:PORT) when given; see [`run_embedded_with_progress`].
+pub fn run_stages(
+    p: &Pipeline,
+    stages: Vec<Box<dyn Stage>>,
+    out: &Path,
+    stop: Arc<AtomicBool>,
+    view: Option<&str>,
+) -> Result<i32> {
     let record = p.file.record.enabled.then_some(&p.file.record);
-    run_embedded_with_progress(p.run_info(), p.context(stop), record, stages, &Outputs::in_dir(out))
+    let view = view.map(|addr| LiveView::serve(addr, &p.file.run.name, view_config(p))).transpose()?;
+    run_embedded_with_progress(p.run_info(), p.context(stop), record, stages, &Outputs::in_dir(out), view)
+}
+
+/// What the live view needs of the pipeline.
+pub fn view_config(p: &Pipeline) -> ViewConfig {
+    ViewConfig {
+        frame_images: !p.file.stages.ingest.as_ref().is_some_and(|i| i.foxglove && i.foxglove_images),
+        model_radius_m: p.file.stages.allocator.as_ref().map_or(0.5, |a| a.d_th),
+    }
 }
 
 /// Runs `stages` in this process with a progress bar, recording when
-/// `record` is given; prints the summary path last.
+/// `record` is given and serving a live view when `view` is; prints the
+/// summary path last.
 pub fn run_embedded_with_progress(
     info: RunInfo,
     ctx: RunContext,
     record: Option<&RecordConfig>,
     stages: Vec<Box<dyn Stage>>,
     out: &Outputs,
+    view: Option<LiveView>,
 ) -> Result<i32> {
     let setup = match record {
         Some(r) => Some(recorder_setup(info.clone(), r, &ports_of(&stages), out)?),
@@ -113,7 +132,15 @@ pub fn run_embedded_with_progress(
     let progress = ctx.progress.clone();
     let worker = {
         let ctx = ctx.clone();
-        std::thread::spawn(move || runtime::run_embedded(stages, setup, &ctx))
+        std::thread::spawn(move || {
+            runtime::run_embedded_with(stages, setup, &ctx, |bus| {
+                let mut view = view;
+                if let Some(v) = view.as_mut() {
+                    v.watch(bus).map_err(|e| DataflowError::stage("view", format!("{e:#}")))?;
+                }
+                Ok(view)
+            })
+        })
     };
     while !worker.is_finished() {
         bar.set_position(progress.load(Ordering::Relaxed));
@@ -160,7 +187,7 @@ pub fn run_embedded_with_progress(
     }
 }
 
-pub fn run(pipeline: &Path, set: &[String], out: Option<PathBuf>) -> Result<i32> {
+pub fn run(pipeline: &Path, set: &[String], out: Option<PathBuf>, view: Option<&str>) -> Result<i32> {
     let p = Pipeline::load(pipeline, set)?;
     if p.uses_external() && p.file.bus.listen.is_empty() && p.file.bus.connect.is_empty() {
         bail!("stages.tracker.kind = \"external\" needs the external tracker process on the bus: give it an endpoint (bus.listen or a zenohd router in bus.connect) and start it beside this run");
@@ -170,7 +197,7 @@ pub fn run(pipeline: &Path, set: &[String], out: Option<PathBuf>) -> Result<i32>
     for (name, ports) in ports_of(&stages) {
         p.check_edges(&name, &ports)?;
     }
-    run_stages(&p, stages, &out, stop_on_ctrl_c())
+    run_stages(&p, stages, &out, stop_on_ctrl_c(), view)
 }
 
 /// `trainer --worker K/N`: the participant `trainer.K`, once N is checked
@@ -192,7 +219,15 @@ fn worker_name(stage: &str, worker: &str, workers: u16) -> Result<String> {
     Ok(if n == 1 { stage.to_string() } else { topics::instance_name(stage, k) })
 }
 
-pub fn stage(name: &str, pipeline: &Path, set: &[String], worker: Option<&str>, out: Option<PathBuf>) -> Result<i32> {
+/// How `newton stage` runs one participant.
+pub struct StageArgs<'a> {
+    pub worker: Option<&'a str>,
+    pub out: Option<PathBuf>,
+    pub view: Option<&'a str>,
+}
+
+pub fn stage(name: &str, pipeline: &Path, set: &[String], args: StageArgs) -> Result<i32> {
+    let StageArgs { worker, out, view } = args;
     let p = Pipeline::load(pipeline, set)?;
     let name = match worker {
         Some(w) => worker_name(name, w, p.trainer_workers())?,
@@ -202,6 +237,10 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], worker: Option<&str>, 
     let ctx: RunContext = p.context(stop_on_ctrl_c());
     let bus = Bus::open(&ctx.bus, &ctx.run.name)?;
     log::info!("{name}: joining run `{}` on the bus ({})", ctx.run.name, bus.endpoints());
+    let mut live_view = view.map(|addr| LiveView::serve(addr, &ctx.run.name, view_config(&p))).transpose()?;
+    if let Some(v) = live_view.as_mut() {
+        v.watch(&bus)?;
+    }
     if name == RECORDER {
         if !p.file.record.enabled {
             bail!("record.enabled is false in this pipeline: there is nothing to record");
@@ -212,6 +251,7 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], worker: Option<&str>, 
         let participants = p.stage_names().iter().map(|n| Ok((n.clone(), p.ports(n)?))).collect::<Result<Vec<_>>>()?;
         let setup = recorder_setup(p.run_info(), &p.file.record, &participants, &Outputs::in_dir(&out))?;
         let summary = runtime::run_recorder(&bus, setup, &ctx)?;
+        drop(live_view);
         bus.close();
         let rec = newton_dataflow::replay::LoadedRecording::load(&out.join(RECORDING_FILE))?;
         crate::keyframe_trajectory::write(&rec, &out)?;
@@ -234,6 +274,7 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], worker: Option<&str>, 
     p.check_edges(name, &p.ports(name)?)?;
     let s = p.build(name)?;
     let r = runtime::run_stage(&bus, s, &ctx);
+    drop(live_view);
     bus.close();
     match r {
         Ok(()) => Ok(0),

@@ -13,9 +13,11 @@ mod generate;
 mod inspect;
 mod keyframe_trajectory;
 mod launch;
+mod live_view;
 mod pipeline;
 mod replay_cmd;
 mod report;
+mod viewer;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -49,6 +51,11 @@ enum Command {
         /// Output folder (default: runs/<run.name>).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Serve a live Foxglove view of the run (Foxglove WebSocket
+        /// protocol) on ADDR:PORT, default 127.0.0.1:8765; open it in
+        /// Foxglove with "Open connection" and tools/foxglove-layout.json.
+        #[arg(long, value_name = "ADDR:PORT", num_args = 0..=1, default_missing_value = live_view::DEFAULT_ADDR)]
+        view: Option<String>,
     },
     /// Run one stage (or the recorder) in its own process.
     ///
@@ -68,6 +75,11 @@ enum Command {
         /// Recorder only: output folder (default: runs/<run.name>).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Serve a live Foxglove view of the run as this participant sees the bus (Foxglove WebSocket
+        /// protocol) on ADDR:PORT, default 127.0.0.1:8765; open it in
+        /// Foxglove with "Open connection" and tools/foxglove-layout.json.
+        #[arg(long, value_name = "ADDR:PORT", num_args = 0..=1, default_missing_value = live_view::DEFAULT_ADDR)]
+        view: Option<String>,
     },
     /// Print a zenohd configuration (JSON, which zenohd reads as JSON5) for
     /// the pipeline's `[bus]`: its TLS certificate and key, known users and
@@ -174,9 +186,10 @@ fn main() {
         .init();
     let cli = Cli::parse();
     let result: Result<i32> = match cli.command {
-        Command::Run { pipeline, set, out } => launch::run(&pipeline, &set, out),
-        Command::Stage { name, pipeline, set, worker, out } => {
-            launch::stage(&name, &pipeline, &set, worker.as_deref(), out)
+        Command::Run { pipeline, set, out, view } => launch::run(&pipeline, &set, out, view.as_deref()),
+        Command::Stage { name, pipeline, set, worker, out, view } => {
+            let args = launch::StageArgs { worker: worker.as_deref(), out, view: view.as_deref() };
+            launch::stage(&name, &pipeline, &set, args)
         }
         Command::RouterConfig { pipeline, set, listen } => router_config(&pipeline, &set, listen),
         Command::Replay(args) => replay_cmd::replay(args),

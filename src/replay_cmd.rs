@@ -2,6 +2,7 @@
 //! with other settings, or republish a recording on the bus.
 
 use crate::launch;
+use crate::live_view::LiveView;
 use crate::pipeline::Pipeline;
 use anyhow::{bail, Result};
 use newton_dataflow::bus::Bus;
@@ -34,6 +35,10 @@ pub struct ReplayArgs {
     /// With --publish: speed factor against the recorded stamps (0 = as fast as possible).
     #[arg(long, default_value_t = 1.0)]
     speed: f64,
+    /// With --publish: serve a live Foxglove view of what is republished on
+    /// ADDR:PORT (default 127.0.0.1:8765), as `newton run --view` does.
+    #[arg(long, value_name = "ADDR:PORT", num_args = 0..=1, default_missing_value = crate::live_view::DEFAULT_ADDR, requires = "publish")]
+    view: Option<String>,
     /// Override pipeline keys of the recorded pipeline.toml. Repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     set: Vec<String>,
@@ -83,11 +88,17 @@ pub fn replay(a: ReplayArgs) -> Result<i32> {
         };
         let out = a.out.unwrap_or_else(|| p.file.run.default_out());
         let stages = stages_from(&p, &rec, from)?;
-        launch::run_stages(&p, stages, &out, Arc::new(AtomicBool::new(false)))
+        launch::run_stages(&p, stages, &out, Arc::new(AtomicBool::new(false)), None)
     } else if a.publish {
         let bus = Bus::open(&p.file.bus, &rec.run)?;
+        let mut view =
+            a.view.as_deref().map(|addr| LiveView::serve(addr, &rec.run, launch::view_config(&p))).transpose()?;
+        if let Some(v) = view.as_mut() {
+            v.watch(&bus)?;
+        }
         std::thread::sleep(std::time::Duration::from_millis(500));
         let n = replay::publish(&rec, &bus, a.speed, |_| {})?;
+        drop(view);
         bus.close();
         println!("published {n} messages of run `{}`", rec.run);
         Ok(0)

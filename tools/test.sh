@@ -15,10 +15,10 @@ if ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1 || ! command -v op
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq mesa-vulkan-drivers libvulkan1 openssl
 fi
 
-echo "== python peers (official MCAP reader, zenoh binding, scikit-image, evo, rosbags, plyfile, the Rerun CLI)"
+echo "== python peers (official MCAP reader, zenoh binding, scikit-image, evo, rosbags, plyfile, the Rerun CLI, websockets for the Foxglove client; protobuf comes with mcap-protobuf-support)"
 python3 -m pip install --quiet --disable-pip-version-check \
   mcap==1.6.0 mcap-protobuf-support==0.6.0 scikit-image==0.26.0 eclipse-zenoh==1.10.2 evo==1.38.1 rosbags==0.11.9 plyfile==1.1.5 \
-  rerun-sdk==0.46.1
+  rerun-sdk==0.46.1 websockets==15.0.1
 
 echo "== zenohd router (cached in ~/.cargo/bin once built)"
 if ! zenohd --version 2>/dev/null | grep -q "1.10.2"; then

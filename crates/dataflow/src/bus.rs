@@ -152,6 +152,12 @@ impl Bus {
         self.subscribe_with(&topic.key(&self.run), deliver)
     }
 
+    /// Subscribes to every topic of the run, handing each message to
+    /// `deliver` on zenoh's thread (a viewer, which must not block).
+    pub fn subscribe_all_callback(&self, deliver: impl Fn(Envelope) + Send + Sync + 'static) -> Result<Subscription> {
+        self.subscribe_with(&topics::run_wildcard(&self.run), deliver)
+    }
+
     fn subscribe_with(&self, key: &str, deliver: impl Fn(Envelope) + Send + Sync + 'static) -> Result<Subscription> {
         let run = self.run.clone();
         let inner = self

@@ -453,7 +453,20 @@ pub fn run_embedded(
     recorder: Option<RecorderSetup>,
     ctx: &RunContext,
 ) -> Result<Option<RunSummary>> {
+    run_embedded_with(stages, recorder, ctx, |_| Ok(()))
+}
+
+/// [`run_embedded`], with `attach` given the run's bus before any stage
+/// starts (a live view subscribing to it); what it returns is dropped when
+/// every stage and the recorder have ended.
+pub fn run_embedded_with<T>(
+    stages: Vec<Box<dyn Stage>>,
+    recorder: Option<RecorderSetup>,
+    ctx: &RunContext,
+    attach: impl FnOnce(&Bus) -> Result<T>,
+) -> Result<Option<RunSummary>> {
     let bus = Bus::open(&ctx.bus, &ctx.run.name)?;
+    let attached = attach(&bus)?;
     let mut handles = Vec::new();
     for stage in stages {
         let (bus, ctx) = (bus.clone(), ctx.clone());
@@ -500,6 +513,7 @@ pub fn run_embedded(
         },
         None => None,
     };
+    drop(attached);
     bus.close();
     match first_error {
         Some(e) => Err(e),

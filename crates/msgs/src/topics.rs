@@ -124,6 +124,15 @@ pub const VIEW_KEYFRAMES: Topic = Topic {
     schema: "foxglove.FrameTransform",
     ..VIEW_RENDER_IMAGE
 };
+/// See [`VIEW_RENDER_IMAGE`]: the tracked camera (`world` to `camera`, the
+/// frame of the ingested images), at every frame.
+pub const VIEW_CAMERA: Topic = Topic { order: ALL.len() as u16 + 3, output: "camera_frame", ..VIEW_KEYFRAMES };
+/// See [`VIEW_RENDER_IMAGE`]: the held-out frame a render is compared with,
+/// published beside each render with the same stamp.
+pub const VIEW_RENDER_TRUTH: Topic = Topic { order: ALL.len() as u16 + 4, output: "truth", ..VIEW_RENDER_IMAGE };
+/// Every topic a viewer's copy adds, in topic order.
+pub const VIEW_TOPICS: &[Topic] =
+    &[VIEW_RENDER_IMAGE, VIEW_RENDER_DEPTH, VIEW_KEYFRAMES, VIEW_CAMERA, VIEW_RENDER_TRUTH];
 
 /// Stages that may be split into workers (`<stage>.<k>` instances).
 pub const SPLITTABLE: &[&str] = &["trainer"];

@@ -1,0 +1,265 @@
+//! What a viewer sees of a run: Foxglove messages derived from ours.
+//!
+//! Our messages are protobuf that Foxglove and Rerun can list but not draw.
+//! [`ViewerMessages`] turns them, one at a time and in the order they were
+//! published, into well-known schemas: each frame's colour and depth as
+//! `foxglove.RawImage` (when the run did not publish those mirrors itself),
+//! each render with the held-out frame it is compared with, the tracked
+//! camera and every keyframe pose (when made and after each pose update) as
+//! `foxglove.FrameTransform` (child `camera`, the images' frame, or
+//! `tracked_camera` beside it when ingest places `camera` by ground truth).
+//! The viewer's copy of a recording (`newton
+//! export --foxglove`) and the live view (`--view`) both use it, so a file
+//! and a live run look the same.
+
+use anyhow::{Context, Result};
+use newton_dataflow::Envelope;
+use newton_msgs::foxglove_msgs as fgm;
+use newton_msgs::{pb, topics, Topic};
+use std::collections::{BTreeMap, VecDeque};
+
+/// Frames kept until the tracker says which are keyframes (the tracker is a
+/// few frames behind ingest at most in lockstep; in live mode a frame it
+/// skips is never a keyframe).
+const RECENT_FRAMES: usize = 64;
+/// Held-out frames kept to show beside their renders; the oldest go first
+/// (their renders are then shown alone).
+const MAX_TRUTH_BYTES: usize = 256 << 20;
+
+/// The tracked camera's frame when ingest places `camera` by ground truth.
+pub const TRACKED_CAMERA_FRAME: &str = "tracked_camera";
+
+/// One derived message.
+pub struct Derived {
+    pub topic: Topic,
+    pub seq: u64,
+    pub stamp_ns: u64,
+    pub payload: Vec<u8>,
+}
+
+/// A frame's colour, kept for the renders of its view.
+struct Colour {
+    camera: pb::Camera,
+    rgb: Vec<u8>,
+}
+
+/// The converter; see the module documentation.
+pub struct ViewerMessages {
+    frame_images: bool,
+    recent: VecDeque<(u64, Colour)>,
+    /// Keyframes' colour, from the keyframe until its assignment says it is
+    /// held out (kept) or trained on (dropped).
+    truth: BTreeMap<u64, Colour>,
+    truth_bytes: usize,
+    /// Whether ingest publishes ground-truth poses (on the `camera` frame).
+    ground_truth: bool,
+    seqs: BTreeMap<Topic, u64>,
+}
+
+impl ViewerMessages {
+    /// `frame_images`: derive `ingest/image` and `ingest/depth` from each
+    /// frame (off when the run publishes them, `stages.ingest.foxglove_images`).
+    pub fn new(frame_images: bool) -> ViewerMessages {
+        ViewerMessages {
+            frame_images,
+            recent: VecDeque::new(),
+            truth: BTreeMap::new(),
+            truth_bytes: 0,
+            ground_truth: false,
+            seqs: BTreeMap::new(),
+        }
+    }
+
+    /// The messages derived from `m` (often none).
+    pub fn derive(&mut self, m: &Envelope) -> Result<Vec<Derived>> {
+        let mut out = Vec::new();
+        let t = m.topic;
+        if t.is(topics::INGEST_FRAMES) {
+            let f: pb::RgbdFrame = newton_msgs::decode(&t.name(), &m.payload)?;
+            let camera = f.camera.unwrap_or_default();
+            if self.frame_images {
+                let colour = fgm::color_image(m.stamp_ns, &camera, &f.rgb);
+                let metres = newton_msgs::codec::depth_to_bytes(&newton_msgs::codec::frame_depth(&f));
+                let depth = fgm::depth_image(m.stamp_ns, &camera, &metres);
+                for (topic, image) in [(topics::INGEST_IMAGE, colour), (topics::INGEST_DEPTH, depth)] {
+                    out.push(Derived { topic, seq: m.seq, stamp_ns: m.stamp_ns, payload: newton_msgs::encode(&image) });
+                }
+            }
+            if self.recent.len() == RECENT_FRAMES {
+                self.recent.pop_front();
+            }
+            self.recent.push_back((m.seq, Colour { camera, rgb: f.rgb }));
+        } else if t.is(topics::TRACKER_KEYFRAME) || t.is(topics::EXTERNAL_KEYFRAME) {
+            let k: pb::Keyframe = newton_msgs::decode(&t.name(), &m.payload)?;
+            if let Some(pose) = &k.pose {
+                let transform = fgm::frame_transform(m.stamp_ns, &keyframe_frame(k.keyframe_id), pose);
+                out.push(self.next(topics::VIEW_KEYFRAMES, m.stamp_ns, newton_msgs::encode(&transform)));
+            }
+            if let Some(i) = self.recent.iter().position(|(seq, _)| *seq == k.frame_seq) {
+                if let Some((_, colour)) = self.recent.remove(i) {
+                    self.keep_truth(k.keyframe_id, colour);
+                }
+            }
+        } else if t.is(topics::ALLOCATOR_ASSIGNMENT) {
+            let a: pb::Assignment = newton_msgs::decode(&t.name(), &m.payload)?;
+            if a.role != pb::ViewRole::Test as i32 {
+                if let Some(c) = self.truth.remove(&a.keyframe_id) {
+                    self.truth_bytes -= c.rgb.len();
+                }
+            }
+        } else if t.is(topics::TRACKER_POSES) || t.is(topics::EXTERNAL_POSES) {
+            let snapshot: pb::PoseSnapshot = newton_msgs::decode(&t.name(), &m.payload)?;
+            for kp in &snapshot.poses {
+                let Some(pose) = &kp.pose else { continue };
+                let transform = fgm::frame_transform(m.stamp_ns, &keyframe_frame(kp.keyframe_id), pose);
+                out.push(self.next(topics::VIEW_KEYFRAMES, m.stamp_ns, newton_msgs::encode(&transform)));
+            }
+        } else if t.is(topics::TRACKER_CAMERA) {
+            let p = <newton_msgs::foxglove::PoseInFrame as prost::Message>::decode(&m.payload[..])
+                .with_context(|| format!("{} seq {}: not a foxglove.PoseInFrame", t.name(), m.seq))?;
+            if let Some(pose) = p.pose {
+                let (position, rotation) = (pose.position.unwrap_or_default(), pose.orientation.unwrap_or_default());
+                let pose = pb::Pose {
+                    tx: position.x,
+                    ty: position.y,
+                    tz: position.z,
+                    qx: rotation.x,
+                    qy: rotation.y,
+                    qz: rotation.z,
+                    qw: rotation.w,
+                };
+                // The images' frame `camera` is placed by the ground truth
+                // where the data set has one; the estimate is drawn beside it.
+                let child = if self.ground_truth { TRACKED_CAMERA_FRAME } else { fgm::CAMERA_FRAME };
+                let transform = fgm::frame_transform(m.stamp_ns, child, &pose);
+                out.push(self.next(topics::VIEW_CAMERA, m.stamp_ns, newton_msgs::encode(&transform)));
+            }
+        } else if t.is(topics::INGEST_GT_POSE) {
+            self.ground_truth = true;
+        } else if t.is(topics::RENDERER_VIEW) {
+            let v: pb::RenderedView = newton_msgs::decode(&t.name(), &m.payload)?;
+            let camera = v.camera.unwrap_or_default();
+            let colour = fgm::color_image(m.stamp_ns, &camera, &v.rgb);
+            let depth = fgm::depth_image(m.stamp_ns, &camera, &v.depth);
+            out.push(self.next(topics::VIEW_RENDER_IMAGE, m.stamp_ns, newton_msgs::encode(&colour)));
+            out.push(self.next(topics::VIEW_RENDER_DEPTH, m.stamp_ns, newton_msgs::encode(&depth)));
+            if let Some(truth) = self.truth.get(&v.keyframe_id) {
+                let image = fgm::color_image(m.stamp_ns, &truth.camera, &truth.rgb);
+                out.push(self.next(topics::VIEW_RENDER_TRUTH, m.stamp_ns, newton_msgs::encode(&image)));
+            }
+        }
+        Ok(out)
+    }
+
+    fn keep_truth(&mut self, keyframe: u64, colour: Colour) {
+        self.truth_bytes += colour.rgb.len();
+        if let Some(old) = self.truth.insert(keyframe, colour) {
+            self.truth_bytes -= old.rgb.len();
+        }
+        while self.truth_bytes > MAX_TRUTH_BYTES {
+            let Some((_, c)) = self.truth.pop_first() else { break };
+            self.truth_bytes -= c.rgb.len();
+        }
+    }
+
+    fn next(&mut self, topic: Topic, stamp_ns: u64, payload: Vec<u8>) -> Derived {
+        let seq = self.seqs.entry(topic).or_insert(0);
+        *seq += 1;
+        Derived { topic, seq: *seq - 1, stamp_ns, payload }
+    }
+}
+
+/// The transform frame of a keyframe (`keyframe_<id>`).
+pub fn keyframe_frame(keyframe: u64) -> String {
+    format!("keyframe_{keyframe}")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn env(topic: Topic, seq: u64, msg: &impl prost::Message) -> Envelope {
+        Envelope { topic, seq, stamp_ns: 1_000 + seq, payload: newton_msgs::encode(msg).into() }
+    }
+
+    fn frame(seq: u64, shade: u8) -> Envelope {
+        let camera = pb::Camera { width: 2, height: 1, fx: 1.0, fy: 1.0, cx: 1.0, cy: 0.5 };
+        let f = pb::RgbdFrame {
+            header: header(),
+            camera: Some(camera),
+            rgb: vec![shade; 6],
+            depth: vec![0; 8],
+            ..Default::default()
+        };
+        env(topics::INGEST_FRAMES, seq, &f)
+    }
+
+    fn decode_image(d: &Derived) -> newton_msgs::foxglove::RawImage {
+        prost::Message::decode(&d.payload[..]).unwrap()
+    }
+
+    fn header() -> Option<pb::Header> {
+        Some(pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, ..Default::default() })
+    }
+
+    #[test]
+    fn a_render_of_a_held_out_view_comes_with_its_frame_and_a_trained_one_alone() {
+        let mut v = ViewerMessages::new(false);
+        for (seq, shade) in [(0, 10), (1, 20), (2, 30)] {
+            assert!(v.derive(&frame(seq, shade)).unwrap().is_empty(), "no mirrors when the run has its own");
+        }
+        let pose = pb::Pose { qw: 1.0, ..Default::default() };
+        for (kf, frame_seq) in [(0, 0), (1, 2)] {
+            let k =
+                pb::Keyframe { header: header(), keyframe_id: kf, frame_seq, pose: Some(pose), ..Default::default() };
+            let d = v.derive(&env(topics::TRACKER_KEYFRAME, kf, &k)).unwrap();
+            assert_eq!(d.len(), 1);
+            assert_eq!(d[0].topic, topics::VIEW_KEYFRAMES);
+        }
+        let test =
+            pb::Assignment { header: header(), keyframe_id: 1, role: pb::ViewRole::Test as i32, ..Default::default() };
+        let train =
+            pb::Assignment { header: header(), keyframe_id: 0, role: pb::ViewRole::Train as i32, ..Default::default() };
+        v.derive(&env(topics::ALLOCATOR_ASSIGNMENT, 0, &train)).unwrap();
+        v.derive(&env(topics::ALLOCATOR_ASSIGNMENT, 1, &test)).unwrap();
+        let render = |kf| pb::RenderedView {
+            header: header(),
+            keyframe_id: kf,
+            camera: Some(pb::Camera { width: 2, height: 1, ..Default::default() }),
+            rgb: vec![99; 6],
+            depth: vec![0; 8],
+            ..Default::default()
+        };
+        let d = v.derive(&env(topics::RENDERER_VIEW, 0, &render(1))).unwrap();
+        let names: Vec<Topic> = d.iter().map(|d| d.topic).collect();
+        assert_eq!(names, [topics::VIEW_RENDER_IMAGE, topics::VIEW_RENDER_DEPTH, topics::VIEW_RENDER_TRUTH]);
+        assert_eq!(decode_image(&d[0]).data, vec![99; 6]);
+        assert_eq!(decode_image(&d[2]).data, vec![30; 6], "the truth is keyframe 1's frame (seq 2)");
+        assert_eq!(d[2].stamp_ns, d[0].stamp_ns);
+        let d = v.derive(&env(topics::RENDERER_VIEW, 1, &render(0))).unwrap();
+        assert_eq!(d.len(), 2, "a trained view has no held-out frame to show");
+        assert_eq!((d[0].seq, d[1].seq), (1, 1));
+    }
+
+    #[test]
+    fn frames_become_mirrors_and_the_camera_a_transform() {
+        let mut v = ViewerMessages::new(true);
+        let d = v.derive(&frame(7, 5)).unwrap();
+        assert_eq!(
+            d.iter().map(|d| (d.topic, d.seq)).collect::<Vec<_>>(),
+            [(topics::INGEST_IMAGE, 7), (topics::INGEST_DEPTH, 7)]
+        );
+        assert_eq!(decode_image(&d[0]).encoding, "rgb8");
+        let pose = pb::Pose { tx: 1.0, ty: 2.0, tz: 3.0, qw: 1.0, ..Default::default() };
+        let camera = fgm::pose_in_world(5, &pose);
+        let d = v.derive(&env(topics::TRACKER_CAMERA, 0, &camera)).unwrap();
+        let t: newton_msgs::foxglove::FrameTransform = prost::Message::decode(&d[0].payload[..]).unwrap();
+        assert_eq!((d[0].topic, t.child_frame_id.as_str()), (topics::VIEW_CAMERA, fgm::CAMERA_FRAME));
+        assert_eq!(t.translation.map(|v| (v.x, v.y, v.z)), Some((1.0, 2.0, 3.0)));
+        let truth = fgm::frame_transform(5, fgm::CAMERA_FRAME, &pose);
+        assert!(v.derive(&env(topics::INGEST_GT_POSE, 1, &truth)).unwrap().is_empty());
+        let d = v.derive(&env(topics::TRACKER_CAMERA, 1, &camera)).unwrap();
+        let t: newton_msgs::foxglove::FrameTransform = prost::Message::decode(&d[0].payload[..]).unwrap();
+        assert_eq!(t.child_frame_id, TRACKED_CAMERA_FRAME, "beside the ground truth's camera, not in its place");
+    }
+}
