@@ -50,7 +50,7 @@ pub struct ExportArgs {
     /// message plus, in Foxglove schemas, the frames (ingest/image, ingest/depth),
     /// the renders beside their held-out frames (renderer/image, renderer/depth,
     /// renderer/truth), the camera and the keyframe poses (tracker/camera_frame,
-    /// tracker/keyframes).
+    /// tracker/keyframes) and the models (allocator/scene).
     #[arg(long)]
     foxglove: Option<PathBuf>,
 }
@@ -111,15 +111,16 @@ pub fn export(a: ExportArgs) -> Result<i32> {
     }
     let started = Instant::now();
     let rec = LoadedRecording::load(&a.recording).with_context(|| format!("reading {}", a.recording.display()))?;
+    let origin = format!("pipeline.toml recorded in {}", a.recording.display());
+    let pipeline = Pipeline::from_text(&rec.pipeline_toml, &origin, &[])?;
     if let Some(path) = &a.foxglove {
-        let (messages, images) = write_viewer_copy(&rec, path)?;
+        let model_radius = crate::launch::view_config(&pipeline).model_radius_m;
+        let (messages, images) = write_viewer_copy(&rec, path, model_radius)?;
         eprintln!("export: {} ({messages} messages, {images} frame images added)", path.display());
         if a.points.is_none() && a.mesh.is_none() {
             return Ok(0);
         }
     }
-    let origin = format!("pipeline.toml recorded in {}", a.recording.display());
-    let pipeline = Pipeline::from_text(&rec.pipeline_toml, &origin, &[])?;
     if !pipeline.has_stage("renderer") {
         bail!("{}: the run had no renderer stage, so nothing here can render its map", a.recording.display());
     }
@@ -179,7 +180,7 @@ pub fn export(a: ExportArgs) -> Result<i32> {
 /// ([`crate::viewer::ViewerMessages`]: frame mirrors when the run recorded
 /// none, renders with their held-out frames, camera and keyframe
 /// transforms); returns (messages, frame images added).
-fn write_viewer_copy(rec: &LoadedRecording, path: &std::path::Path) -> Result<(usize, usize)> {
+fn write_viewer_copy(rec: &LoadedRecording, path: &std::path::Path, model_radius: f64) -> Result<(usize, usize)> {
     use newton_dataflow::recorder::{McapSink, RunInfo};
     let info = RunInfo {
         run: rec.run.clone(),
@@ -196,8 +197,9 @@ fn write_viewer_copy(rec: &LoadedRecording, path: &std::path::Path) -> Result<(u
         channels.extend([topics::INGEST_IMAGE, topics::INGEST_DEPTH]);
     }
     channels.extend(topics::VIEW_TOPICS);
-    let mut sink = McapSink::create(path, &newton_dataflow::RecordConfig::default(), &info, &channels)?;
-    let mut viewer = crate::viewer::ViewerMessages::new(!has_mirrors);
+    let config = newton_dataflow::RecordConfig::default();
+    let mut sink = McapSink::create_with_schemas(path, &config, &info, &channels, crate::viewer::foreign_schemas())?;
+    let mut viewer = crate::viewer::ViewerMessages::new(!has_mirrors, model_radius);
     let (mut images, mut added) = (0, 0);
     for m in &all {
         sink.write(m, m.stamp_ns)?;

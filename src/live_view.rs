@@ -11,18 +11,14 @@
 //! snapshots and hand-offs (megabytes that no panel can draw) and the
 //! watermarks. Beside them: what [`crate::viewer`] derives in Foxglove
 //! schemas (images, renders beside their held-out frames, camera and
-//! keyframe transforms), and `allocator/scene`, every model as a
-//! `foxglove.SceneUpdate` entity: a sphere of the allocator's creation
-//! distance around its anchor keyframe, locked to that keyframe's frame so
-//! that a loop closure moves it with its keyframe.
+//! keyframe transforms, the models as a scene).
 
-use crate::viewer::{keyframe_frame, ViewerMessages};
+use crate::viewer::ViewerMessages;
 use anyhow::{bail, Context as _, Result};
-use foxglove::schemas::{Color, KeyValuePair, SceneEntity, SceneUpdate, SpherePrimitive, TextPrimitive, Timestamp};
-use foxglove::{ChannelBuilder, Context, Encode, PartialMetadata, RawChannel, Schema, WebSocketServer};
+use foxglove::{ChannelBuilder, Context, PartialMetadata, RawChannel, Schema, WebSocketServer};
 use newton_dataflow::bus::{Bus, Subscription};
 use newton_dataflow::Envelope;
-use newton_msgs::{pb, topics};
+use newton_msgs::topics;
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError};
@@ -32,8 +28,6 @@ use std::time::Duration;
 
 /// Where `--view` serves when given no address.
 pub const DEFAULT_ADDR: &str = "127.0.0.1:8765";
-/// The topic of the models' scene entities.
-pub const SCENE_TOPIC: &str = "allocator/scene";
 /// Messages waiting for the view before it drops them (a frame, its
 /// mirrors and a render each; at 640x480 about 1 MB apiece).
 const QUEUE: usize = 256;
@@ -134,9 +128,7 @@ fn serve(rx: Receiver<Envelope>, context: &Arc<Context>, config: ViewConfig, clo
     let mut show = Show {
         context: context.clone(),
         channels: BTreeMap::new(),
-        viewer: ViewerMessages::new(config.frame_images),
-        models: Vec::new(),
-        config,
+        viewer: ViewerMessages::new(config.frame_images, config.model_radius_m),
         failed: false,
     };
     let mut shown = 0;
@@ -157,10 +149,6 @@ struct Show {
     context: Arc<Context>,
     channels: BTreeMap<String, Arc<RawChannel>>,
     viewer: ViewerMessages,
-    /// Every model's entity so far: each update carries them all, so a
-    /// viewer that connects late still sees the whole map.
-    models: Vec<SceneEntity>,
-    config: ViewConfig,
     /// Whether a failure was logged already (one warning, not one per message).
     failed: bool,
 }
@@ -186,15 +174,8 @@ impl Show {
             self.log(&t.name(), schema, m.stamp_ns, &m.payload)?;
         }
         for d in self.viewer.derive(m)? {
-            let schema = Schema::new(d.topic.schema, "protobuf", newton_msgs::file_descriptor_set());
+            let schema = Schema::new(d.topic.schema, "protobuf", crate::viewer::schema_data(d.topic));
             self.log(&d.topic.name(), schema, d.stamp_ns, &d.payload)?;
-        }
-        if t.is(topics::ALLOCATOR_MODELS) {
-            let created: pb::ModelCreated = newton_msgs::decode(&t.name(), &m.payload)?;
-            self.models.push(model_entity(&created, m.stamp_ns, self.config.model_radius_m));
-            let update = SceneUpdate { deletions: Vec::new(), entities: self.models.clone() };
-            let schema = SceneUpdate::get_schema().context("the foxglove crate has no SceneUpdate schema")?;
-            self.log(SCENE_TOPIC, schema, m.stamp_ns, &prost::Message::encode_to_vec(&update))?;
         }
         Ok(())
     }
@@ -218,46 +199,6 @@ impl Show {
     }
 }
 
-/// A model as a scene entity: a translucent sphere of `radius` around its
-/// anchor keyframe and its id as a label, in the anchor's frame.
-fn model_entity(m: &pb::ModelCreated, stamp_ns: u64, radius: f64) -> SceneEntity {
-    let timestamp = Timestamp::new_checked((stamp_ns / 1_000_000_000) as u32, (stamp_ns % 1_000_000_000) as u32);
-    let identity = || foxglove::schemas::Pose {
-        position: Some(foxglove::schemas::Vector3 { x: 0.0, y: 0.0, z: 0.0 }),
-        orientation: Some(foxglove::schemas::Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }),
-    };
-    // Models cycle through six hues so neighbours differ.
-    let hue = (m.model_id % 6) as f64 / 6.0;
-    let channel = |offset: f64| (0.5 + 0.5 * (std::f64::consts::TAU * (hue + offset)).cos()).clamp(0.0, 1.0);
-    let color = Color { r: channel(0.0), g: channel(1.0 / 3.0), b: channel(2.0 / 3.0), a: 0.25 };
-    let mut metadata = vec![KeyValuePair { key: "anchor_keyframe".into(), value: m.anchor_keyframe_id.to_string() }];
-    if m.has_propagation_source {
-        metadata.push(KeyValuePair { key: "propagated_from".into(), value: format!("model {}", m.propagation_source) });
-    }
-    SceneEntity {
-        timestamp,
-        frame_id: keyframe_frame(m.anchor_keyframe_id),
-        id: format!("model_{}", m.model_id),
-        lifetime: None,
-        frame_locked: true,
-        metadata,
-        spheres: vec![SpherePrimitive {
-            pose: Some(identity()),
-            size: Some(foxglove::schemas::Vector3 { x: 2.0 * radius, y: 2.0 * radius, z: 2.0 * radius }),
-            color: Some(color),
-        }],
-        texts: vec![TextPrimitive {
-            pose: Some(identity()),
-            billboard: true,
-            font_size: 14.0,
-            scale_invariant: true,
-            color: Some(Color { a: 1.0, ..color }),
-            text: format!("model {}", m.model_id),
-        }],
-        ..Default::default()
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -269,15 +210,5 @@ mod tests {
         assert!(parse_addr("8765").unwrap_err().to_string().contains("ADDR:PORT"));
         assert!(parse_addr("localhost:http").unwrap_err().to_string().contains("port must be a number"));
         assert!(parse_addr(":8765").unwrap_err().to_string().contains("address to listen on"));
-    }
-
-    #[test]
-    fn a_model_is_a_sphere_locked_to_its_anchor_keyframe() {
-        let m = pb::ModelCreated { model_id: 3, anchor_keyframe_id: 17, ..Default::default() };
-        let e = model_entity(&m, 2_500_000_000, 0.4);
-        assert_eq!((e.id.as_str(), e.frame_id.as_str(), e.frame_locked), ("model_3", "keyframe_17", true));
-        assert_eq!(e.spheres[0].size.map(|s| s.x), Some(0.8));
-        assert_eq!(e.timestamp.map(|t| (t.sec(), t.nsec())), Some((2, 500_000_000)));
-        assert_eq!(e.texts[0].text, "model 3");
     }
 }

@@ -8,14 +8,20 @@
 //! camera and every keyframe pose (when made and after each pose update) as
 //! `foxglove.FrameTransform` (child `camera`, the images' frame, or
 //! `tracked_camera` beside it when ingest places `camera` by ground truth).
-//! The viewer's copy of a recording (`newton
+//! Every model, at each model's creation, as a `foxglove.SceneUpdate` of all
+//! models so far (`allocator/scene`): a sphere of the allocator's creation
+//! distance around its anchor keyframe, locked to that keyframe's frame so
+//! that a loop closure moves it with its keyframe. The viewer's copy of a recording (`newton
 //! export --foxglove`) and the live view (`--view`) both use it, so a file
 //! and a live run look the same.
 
 use anyhow::{Context, Result};
+use foxglove::schemas::{Color, KeyValuePair, SceneEntity, SceneUpdate, SpherePrimitive, TextPrimitive, Timestamp};
+use foxglove::Encode;
 use newton_dataflow::Envelope;
 use newton_msgs::foxglove_msgs as fgm;
 use newton_msgs::{pb, topics, Topic};
+use std::borrow::Cow;
 use std::collections::{BTreeMap, VecDeque};
 
 /// Frames kept until the tracker says which are keyframes (the tracker is a
@@ -53,19 +59,27 @@ pub struct ViewerMessages {
     truth_bytes: usize,
     /// Whether ingest publishes ground-truth poses (on the `camera` frame).
     ground_truth: bool,
+    /// The allocator's `d_th`: the radius of a model's sphere.
+    model_radius_m: f64,
+    /// Every model's entity so far: each update carries them all, so a
+    /// viewer that connects late still sees the whole map.
+    models: Vec<SceneEntity>,
     seqs: BTreeMap<Topic, u64>,
 }
 
 impl ViewerMessages {
     /// `frame_images`: derive `ingest/image` and `ingest/depth` from each
     /// frame (off when the run publishes them, `stages.ingest.foxglove_images`).
-    pub fn new(frame_images: bool) -> ViewerMessages {
+    /// `model_radius_m`: the allocator's `d_th`, drawn as each model's sphere.
+    pub fn new(frame_images: bool, model_radius_m: f64) -> ViewerMessages {
         ViewerMessages {
             frame_images,
             recent: VecDeque::new(),
             truth: BTreeMap::new(),
             truth_bytes: 0,
             ground_truth: false,
+            model_radius_m,
+            models: Vec::new(),
             seqs: BTreeMap::new(),
         }
     }
@@ -134,6 +148,11 @@ impl ViewerMessages {
                 let transform = fgm::frame_transform(m.stamp_ns, child, &pose);
                 out.push(self.next(topics::VIEW_CAMERA, m.stamp_ns, newton_msgs::encode(&transform)));
             }
+        } else if t.is(topics::ALLOCATOR_MODELS) {
+            let created: pb::ModelCreated = newton_msgs::decode(&t.name(), &m.payload)?;
+            self.models.push(model_entity(&created, m.stamp_ns, self.model_radius_m));
+            let update = SceneUpdate { deletions: Vec::new(), entities: self.models.clone() };
+            out.push(self.next(topics::VIEW_SCENE, m.stamp_ns, prost::Message::encode_to_vec(&update)));
         } else if t.is(topics::INGEST_GT_POSE) {
             self.ground_truth = true;
         } else if t.is(topics::RENDERER_VIEW) {
@@ -169,9 +188,64 @@ impl ViewerMessages {
     }
 }
 
+/// The descriptor (FileDescriptorSet) of a derived topic's schema: ours, or
+/// Foxglove's for `foxglove.SceneUpdate`, which we encode with its types.
+pub fn schema_data(topic: Topic) -> Cow<'static, [u8]> {
+    match SceneUpdate::get_schema() {
+        Some(s) if s.name == topic.schema => s.data,
+        _ => Cow::Borrowed(newton_msgs::file_descriptor_set()),
+    }
+}
+
+/// The schemas of [`schema_data`] that are not ours, by name (for an MCAP writer).
+pub fn foreign_schemas() -> BTreeMap<&'static str, Vec<u8>> {
+    let scene = topics::VIEW_SCENE;
+    BTreeMap::from([(scene.schema, schema_data(scene).into_owned())])
+}
+
 /// The transform frame of a keyframe (`keyframe_<id>`).
 pub fn keyframe_frame(keyframe: u64) -> String {
     format!("keyframe_{keyframe}")
+}
+
+/// A model as a scene entity: a translucent sphere of `radius` around its
+/// anchor keyframe and its id as a label, in the anchor's frame.
+fn model_entity(m: &pb::ModelCreated, stamp_ns: u64, radius: f64) -> SceneEntity {
+    let timestamp = Timestamp::new_checked((stamp_ns / 1_000_000_000) as u32, (stamp_ns % 1_000_000_000) as u32);
+    let identity = || foxglove::schemas::Pose {
+        position: Some(foxglove::schemas::Vector3 { x: 0.0, y: 0.0, z: 0.0 }),
+        orientation: Some(foxglove::schemas::Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }),
+    };
+    // Models cycle through six hues so neighbours differ.
+    let hue = (m.model_id % 6) as f64 / 6.0;
+    let channel = |offset: f64| (0.5 + 0.5 * (std::f64::consts::TAU * (hue + offset)).cos()).clamp(0.0, 1.0);
+    let color = Color { r: channel(0.0), g: channel(1.0 / 3.0), b: channel(2.0 / 3.0), a: 0.25 };
+    let mut metadata = vec![KeyValuePair { key: "anchor_keyframe".into(), value: m.anchor_keyframe_id.to_string() }];
+    if m.has_propagation_source {
+        metadata.push(KeyValuePair { key: "propagated_from".into(), value: format!("model {}", m.propagation_source) });
+    }
+    SceneEntity {
+        timestamp,
+        frame_id: keyframe_frame(m.anchor_keyframe_id),
+        id: format!("model_{}", m.model_id),
+        lifetime: None,
+        frame_locked: true,
+        metadata,
+        spheres: vec![SpherePrimitive {
+            pose: Some(identity()),
+            size: Some(foxglove::schemas::Vector3 { x: 2.0 * radius, y: 2.0 * radius, z: 2.0 * radius }),
+            color: Some(color),
+        }],
+        texts: vec![TextPrimitive {
+            pose: Some(identity()),
+            billboard: true,
+            font_size: 14.0,
+            scale_invariant: true,
+            color: Some(Color { a: 1.0, ..color }),
+            text: format!("model {}", m.model_id),
+        }],
+        ..Default::default()
+    }
 }
 
 #[cfg(test)]
@@ -204,7 +278,7 @@ mod tests {
 
     #[test]
     fn a_render_of_a_held_out_view_comes_with_its_frame_and_a_trained_one_alone() {
-        let mut v = ViewerMessages::new(false);
+        let mut v = ViewerMessages::new(false, 0.5);
         for (seq, shade) in [(0, 10), (1, 20), (2, 30)] {
             assert!(v.derive(&frame(seq, shade)).unwrap().is_empty(), "no mirrors when the run has its own");
         }
@@ -243,7 +317,7 @@ mod tests {
 
     #[test]
     fn frames_become_mirrors_and_the_camera_a_transform() {
-        let mut v = ViewerMessages::new(true);
+        let mut v = ViewerMessages::new(true, 0.5);
         let d = v.derive(&frame(7, 5)).unwrap();
         assert_eq!(
             d.iter().map(|d| (d.topic, d.seq)).collect::<Vec<_>>(),
@@ -261,5 +335,15 @@ mod tests {
         let d = v.derive(&env(topics::TRACKER_CAMERA, 1, &camera)).unwrap();
         let t: newton_msgs::foxglove::FrameTransform = prost::Message::decode(&d[0].payload[..]).unwrap();
         assert_eq!(t.child_frame_id, TRACKED_CAMERA_FRAME, "beside the ground truth's camera, not in its place");
+    }
+
+    #[test]
+    fn a_model_is_a_sphere_locked_to_its_anchor_keyframe() {
+        let m = pb::ModelCreated { model_id: 3, anchor_keyframe_id: 17, ..Default::default() };
+        let e = model_entity(&m, 2_500_000_000, 0.4);
+        assert_eq!((e.id.as_str(), e.frame_id.as_str(), e.frame_locked), ("model_3", "keyframe_17", true));
+        assert_eq!(e.spheres[0].size.map(|s| s.x), Some(0.8));
+        assert_eq!(e.timestamp.map(|t| (t.sec(), t.nsec())), Some((2, 500_000_000)));
+        assert_eq!(e.texts[0].text, "model 3");
     }
 }

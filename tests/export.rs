@@ -74,6 +74,17 @@ fn a_run_exports_a_mesh_that_scores_against_the_true_surface() {
 fn viewer_copy_opens_in_rerun(run: &std::path::Path, dir: &std::path::Path) {
     let (view, rrd) = (dir.join("view.mcap"), dir.join("view.rrd"));
     run_ok(&["export", run.to_str().unwrap(), "--foxglove", view.to_str().unwrap()]);
+    // The official Python reader decodes every message, Foxglove's
+    // SceneUpdate (with its own descriptor) included: one per model.
+    let o = python().arg(repo().join("tests/python/read_mcap.py")).arg(&view).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let read: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let key = |t: &str| format!("newton/default/{t}");
+    assert_eq!(read["schemas"][key("allocator/scene")], "foxglove.SceneUpdate");
+    assert_eq!(read["counts"][key("allocator/scene")], read["counts"][key("allocator/models")]);
+    for t in ["renderer/truth", "tracker/camera_frame"] {
+        assert!(read["counts"][key(t)].as_u64().unwrap_or(0) > 0, "nothing on {t}: {read}");
+    }
     let rerun = |args: &[&std::ffi::OsStr]| {
         let o = std::process::Command::new("rerun").args(args).output().unwrap_or_else(|e| {
             panic!("cannot run `rerun` ({e}): pip install rerun-sdk==0.46.1 (bash tools/test.sh does)")

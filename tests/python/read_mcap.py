@@ -23,6 +23,10 @@ def main(path: str) -> None:
             # Touch a field so a schema/data mismatch cannot go unnoticed.
             if schema.name == "newton.RgbdFrame":
                 assert len(decoded.rgb) == decoded.camera.width * decoded.camera.height * 3
+            if schema.name == "foxglove.SceneUpdate":
+                frames = {e.frame_id.split("_")[0] for e in decoded.entities}
+                if frames != {"keyframe"} or any(not e.spheres for e in decoded.entities):
+                    raise SystemExit(f"{channel.topic}: entities not spheres on keyframe frames: {frames}")
             if schema.name.startswith("newton.") and decoded.header.seq != message.sequence:
                 raise SystemExit(f"{channel.topic}: header seq {decoded.header.seq} != mcap sequence {message.sequence}")
     print(json.dumps({"counts": counts, "schemas": schemas, "metadata": sorted(metadata)}))

@@ -74,6 +74,8 @@ pub struct McapSink {
     writer: McapWriter<File>,
     channels: BTreeMap<Topic, u16>,
     schemas: BTreeMap<&'static str, u16>,
+    /// Descriptors of schemas that are not ours, by name.
+    foreign_schemas: BTreeMap<&'static str, Vec<u8>>,
     stats: BTreeMap<String, TopicStats>,
     path: PathBuf,
     run: String,
@@ -86,6 +88,18 @@ fn rec_err(path: &Path, e: impl std::fmt::Display) -> DataflowError {
 impl McapSink {
     /// Creates `path`, writes the run metadata and registers `topics`.
     pub fn create(path: &Path, cfg: &RecordConfig, info: &RunInfo, topics: &[Topic]) -> Result<McapSink> {
+        McapSink::create_with_schemas(path, cfg, info, topics, BTreeMap::new())
+    }
+
+    /// [`McapSink::create`], with the descriptors of schemas that are not
+    /// ours (`foxglove.SceneUpdate` in a viewer's copy) by name.
+    pub fn create_with_schemas(
+        path: &Path,
+        cfg: &RecordConfig,
+        info: &RunInfo,
+        topics: &[Topic],
+        foreign_schemas: BTreeMap<&'static str, Vec<u8>>,
+    ) -> Result<McapSink> {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).map_err(|e| rec_err(path, e))?;
         }
@@ -101,6 +115,7 @@ impl McapSink {
             writer,
             channels: BTreeMap::new(),
             schemas: BTreeMap::new(),
+            foreign_schemas,
             stats: BTreeMap::new(),
             path: path.to_path_buf(),
             run: info.run.clone(),
@@ -121,7 +136,9 @@ impl McapSink {
         let schema = match self.schemas.get(topic.schema) {
             Some(&id) => id,
             None => {
-                let id = self.writer.add_schema(topic.schema, "protobuf", newton_msgs::file_descriptor_set());
+                let data =
+                    self.foreign_schemas.get(topic.schema).map_or(newton_msgs::file_descriptor_set(), Vec::as_slice);
+                let id = self.writer.add_schema(topic.schema, "protobuf", data);
                 self.schemas.insert(topic.schema, id);
                 id
             }

@@ -130,9 +130,19 @@ pub const VIEW_CAMERA: Topic = Topic { order: ALL.len() as u16 + 3, output: "cam
 /// See [`VIEW_RENDER_IMAGE`]: the held-out frame a render is compared with,
 /// published beside each render with the same stamp.
 pub const VIEW_RENDER_TRUTH: Topic = Topic { order: ALL.len() as u16 + 4, output: "truth", ..VIEW_RENDER_IMAGE };
+/// See [`VIEW_RENDER_IMAGE`]: every model so far as a scene entity, at
+/// each model's creation. Its schema's descriptor is Foxglove's own, not
+/// in [`crate::file_descriptor_set`].
+pub const VIEW_SCENE: Topic = Topic {
+    order: ALL.len() as u16 + 5,
+    stage: "allocator",
+    output: "scene",
+    schema: "foxglove.SceneUpdate",
+    ..VIEW_RENDER_IMAGE
+};
 /// Every topic a viewer's copy adds, in topic order.
 pub const VIEW_TOPICS: &[Topic] =
-    &[VIEW_RENDER_IMAGE, VIEW_RENDER_DEPTH, VIEW_KEYFRAMES, VIEW_CAMERA, VIEW_RENDER_TRUTH];
+    &[VIEW_RENDER_IMAGE, VIEW_RENDER_DEPTH, VIEW_KEYFRAMES, VIEW_CAMERA, VIEW_RENDER_TRUTH, VIEW_SCENE];
 
 /// Stages that may be split into workers (`<stage>.<k>` instances).
 pub const SPLITTABLE: &[&str] = &["trainer"];
