@@ -43,6 +43,11 @@ pub struct ExportArgs {
     /// Voxel size of the fused surface, in metres.
     #[arg(long, default_value_t = 0.02)]
     resolution: f64,
+    /// With --mesh: score the mesh against this true surface (PLY, such as
+    /// `newton generate --mesh` writes) as `newton eval-mesh` does, and put
+    /// the figures and a plan view into the run's report (map.json, map.png).
+    #[arg(long, requires = "mesh")]
+    truth: Option<PathBuf>,
     /// Render every Nth training keyframe (1: all of them).
     #[arg(long, default_value_t = 1)]
     every: usize,
@@ -166,6 +171,10 @@ pub fn export(a: ExportArgs) -> Result<i32> {
     if let Some(path) = &a.mesh {
         mesh.write_ply(path)?;
         eprintln!("export: {} ({} vertices, {} triangles)", path.display(), mesh.vertices.len(), mesh.faces.len());
+        if a.truth.is_some() {
+            let up = chosen.iter().map(|v| v.pose.rotation * glam::DVec3::NEG_Y).sum::<glam::DVec3>();
+            evaluate_into_report(&a, &rec, &mesh, up, chosen.len())?;
+        }
     }
     if let Some(path) = &a.points {
         let cloud = newton_geom::mesh::Mesh { faces: Vec::new(), ..mesh };
@@ -212,6 +221,53 @@ fn write_viewer_copy(rec: &LoadedRecording, path: &std::path::Path, model_radius
     }
     sink.finish()?;
     Ok((all.len() + added, images))
+}
+
+/// Scores `mesh` (written at `--mesh`) against `--truth`, prints the
+/// figures, writes map.json and map.png beside the recording and, when the
+/// run's summary.json is there, its report again with them. `up` is the
+/// views' mean up direction (their image's -y), for the plan view.
+fn evaluate_into_report(
+    a: &ExportArgs,
+    rec: &LoadedRecording,
+    mesh: &newton_geom::mesh::Mesh,
+    up: glam::DVec3,
+    views: usize,
+) -> Result<()> {
+    use crate::report::{MapEvaluation, MAP_FIGURE, MAP_FILE};
+    let (Some(mesh_path), Some(truth)) = (&a.mesh, &a.truth) else { return Ok(()) };
+    let recording = &a.recording;
+    let true_surface = newton_geom::mesh::Mesh::read_ply(truth)?;
+    if true_surface.faces.is_empty() {
+        bail!("{}: the true surface must be a mesh (it has no faces)", truth.display());
+    }
+    let m = newton_geom::mesh::evaluate(&true_surface, mesh, 200_000, 0.05, 1);
+    println!(
+        "accuracy {:.2} cm, completion {:.2} cm, completion ratio {:.1}% (< {} cm), precision {:.1}%, recall {:.1}%, F-score {:.1}% ({} samples each)",
+        m.accuracy_cm, m.completion_cm, m.completion_ratio, m.threshold_cm, m.precision, m.recall, m.fscore, m.samples
+    );
+    let dir = recording.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
+    let evaluation = MapEvaluation {
+        truth: truth.display().to_string(),
+        mesh: mesh_path.display().to_string(),
+        resolution_m: a.resolution,
+        views,
+        metrics: m,
+    };
+    std::fs::write(dir.join(MAP_FILE), serde_json::to_string_pretty(&evaluation)?)
+        .with_context(|| format!("writing {}", dir.join(MAP_FILE).display()))?;
+    let per_100px = crate::report::map_figure(mesh, &true_surface, up, &dir.join(MAP_FIGURE))?;
+    eprintln!(
+        "export: {} and {} ({per_100px:.2} m per 100 px)",
+        dir.join(MAP_FILE).display(),
+        dir.join(MAP_FIGURE).display()
+    );
+    let summary_path = dir.join(newton_dataflow::recorder::SUMMARY_FILE);
+    if summary_path.exists() {
+        let summary = newton_dataflow::recorder::RunSummary::read(&summary_path)?;
+        eprintln!("export: report {}", crate::report::write(rec, &summary, dir)?.display());
+    }
+    Ok(())
 }
 
 /// `newton eval-mesh`: prints the figures (and JSON with `json`).

@@ -164,6 +164,9 @@ pub fn run_embedded_with_progress(
                     for path in crate::keyframe_trajectory::write(&rec, dir)? {
                         eprintln!("keyframe trajectory: {}", path.display());
                     }
+                    if let Err(e) = crate::report::record_resources(dir) {
+                        log::warn!("{e:#}");
+                    }
                     match crate::report::write(&rec, &s, dir) {
                         Ok(path) => eprintln!("report: {}", path.display()),
                         Err(e) => log::warn!("the report could not be written: {e:#}"),
@@ -255,6 +258,9 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], args: StageArgs) -> Re
         bus.close();
         let rec = newton_dataflow::replay::LoadedRecording::load(&out.join(RECORDING_FILE))?;
         crate::keyframe_trajectory::write(&rec, &out)?;
+        if let Err(e) = crate::report::record_resources(&out) {
+            log::warn!("{e:#}");
+        }
         if let Err(e) = crate::report::write(&rec, &summary, &out) {
             log::warn!("the report could not be written: {e:#}");
         }

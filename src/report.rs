@@ -10,6 +10,7 @@ use glam::DVec3;
 use image::{Rgb, RgbImage};
 use newton_dataflow::recorder::RunSummary;
 use newton_dataflow::replay::LoadedRecording;
+use newton_geom::mesh::Mesh;
 use newton_geom::trajectory::{ate, read_tum};
 use newton_metrics::series::Series;
 use newton_msgs::{pb, topics};
@@ -17,6 +18,117 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 pub const REPORT_FILE: &str = "report.html";
+/// What `newton export --mesh M --truth GT` measured, kept beside the run.
+pub const MAP_FILE: &str = "map.json";
+/// Its plan view of the mesh.
+pub const MAP_FIGURE: &str = "map.png";
+
+/// What the run cost on this machine, beside it: not part of the
+/// deterministic record (summary.json), which is the same for every run.
+pub const RESOURCES_FILE: &str = "resources.json";
+
+/// The contents of [`RESOURCES_FILE`].
+#[derive(serde::Serialize, serde::Deserialize)]
+pub struct Resources {
+    pub peak_resident_mb: f64,
+}
+
+/// Writes [`RESOURCES_FILE`] into `dir` with this process's peak resident
+/// memory (`VmHWM`, Linux); writes nothing where the system does not say.
+pub fn record_resources(dir: &Path) -> Result<()> {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let kb =
+        status.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok());
+    if let Some(kb) = kb {
+        let path = dir.join(RESOURCES_FILE);
+        let text = serde_json::to_string_pretty(&Resources { peak_resident_mb: kb / 1024.0 })?;
+        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// The contents of [`MAP_FILE`].
+#[derive(serde::Serialize, serde::Deserialize)]
+pub struct MapEvaluation {
+    /// The true surface and the exported mesh (paths as given).
+    pub truth: String,
+    pub mesh: String,
+    pub resolution_m: f64,
+    /// Training views fused into the mesh.
+    pub views: usize,
+    pub metrics: newton_geom::mesh::MeshMetrics,
+}
+
+/// A plan view of `estimate` over `truth` (grey, so what the map misses
+/// shows), seen from `up` with the top quarter of the height range cut
+/// away so that a ceiling does not hide the room; each pixel takes the
+/// colour of the highest triangle left. Returns metres per 100 px.
+pub fn map_figure(estimate: &Mesh, truth: &Mesh, up: DVec3, path: &Path) -> Result<f64> {
+    let up = up.try_normalize().unwrap_or(DVec3::Z);
+    let points: Vec<DVec3> = truth
+        .vertices
+        .iter()
+        .chain(&estimate.vertices)
+        .map(|v| DVec3::new(v[0].into(), v[1].into(), v[2].into()))
+        .collect();
+    let flat: Vec<DVec3> = points.iter().map(|p| *p - up * p.dot(up)).collect();
+    let (mean, ax, ay) = plane_axes(&flat);
+    let mut heights: Vec<f64> = points.iter().map(|p| p.dot(up)).collect();
+    heights.sort_by(f64::total_cmp);
+    let pick = |q: f64| heights.get(((heights.len().max(1) - 1) as f64 * q) as usize).copied().unwrap_or(0.0);
+    let (lo, hi) = (pick(0.02), pick(0.98));
+    let cut = lo + 0.75 * (hi - lo);
+    let uv: Vec<(f64, f64)> = flat.iter().map(|p| ((*p - mean).dot(ax), (*p - mean).dot(ay))).collect();
+    let (mut min, mut max) = ((f64::MAX, f64::MAX), (f64::MIN, f64::MIN));
+    for &(u, v) in &uv {
+        min = (min.0.min(u), min.1.min(v));
+        max = (max.0.max(u), max.1.max(v));
+    }
+    let (w, h) = (720u32, 480u32);
+    let scale = ((w as f64 - 20.0) / (max.0 - min.0).max(1e-6)).min((h as f64 - 20.0) / (max.1 - min.1).max(1e-6));
+    let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
+    let mut depth = vec![f64::MIN; (w * h) as usize];
+    let mut paint = |mesh: &Mesh, offset: usize, colour: &dyn Fn(usize) -> Rgb<u8>, depth: &mut Vec<f64>| {
+        for f in &mesh.faces {
+            let idx = f.map(|i| offset + i as usize);
+            let z = idx.map(|i| points[i].dot(up));
+            if z.iter().any(|&z| z > cut) {
+                continue;
+            }
+            let px = idx.map(|i| (10.0 + (uv[i].0 - min.0) * scale, h as f64 - 10.0 - (uv[i].1 - min.1) * scale));
+            let (x0, x1) =
+                (px.iter().map(|p| p.0).fold(f64::MAX, f64::min), px.iter().map(|p| p.0).fold(f64::MIN, f64::max));
+            let (y0, y1) =
+                (px.iter().map(|p| p.1).fold(f64::MAX, f64::min), px.iter().map(|p| p.1).fold(f64::MIN, f64::max));
+            let area = (px[1].0 - px[0].0) * (px[2].1 - px[0].1) - (px[2].0 - px[0].0) * (px[1].1 - px[0].1);
+            let c = colour(f[0] as usize);
+            for y in (y0.floor().max(0.0) as u32)..=(y1.ceil().min(h as f64 - 1.0) as u32) {
+                for x in (x0.floor().max(0.0) as u32)..=(x1.ceil().min(w as f64 - 1.0) as u32) {
+                    let (fx, fy) = (x as f64 + 0.5, y as f64 + 0.5);
+                    let edge =
+                        |a: (f64, f64), b: (f64, f64)| ((b.0 - a.0) * (fy - a.1) - (fx - a.0) * (b.1 - a.1)) / area;
+                    let (l0, l1) = (edge(px[1], px[2]), edge(px[2], px[0]));
+                    let l2 = 1.0 - l0 - l1;
+                    // A triangle seen edge-on still marks the pixels it covers.
+                    let inside = area.abs() < 1e-9 || (l0 >= -1e-6 && l1 >= -1e-6 && l2 >= -1e-6);
+                    let zi = if area.abs() < 1e-9 { z[0] } else { l0 * z[0] + l1 * z[1] + l2 * z[2] };
+                    let k = (y * w + x) as usize;
+                    if inside && zi > depth[k] {
+                        depth[k] = zi;
+                        img.put_pixel(x, y, c);
+                    }
+                }
+            }
+        }
+    };
+    paint(truth, 0, &|_| Rgb([200, 200, 200]), &mut depth);
+    // The map over the truth: a fresh depth buffer, so the truth never hides it.
+    let mut depth = vec![f64::MIN; (w * h) as usize];
+    let colours = &estimate.colors;
+    paint(estimate, truth.vertices.len(), &|i| colours.get(i).map_or(Rgb([30, 90, 220]), |c| Rgb(*c)), &mut depth);
+    img.save(path).with_context(|| format!("writing {}", path.display()))?;
+    Ok(100.0 / scale)
+}
 
 /// Projects points onto the plane of their two main directions.
 fn plane_axes(points: &[DVec3]) -> (DVec3, DVec3, DVec3) {
@@ -217,6 +329,16 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
         }
     }
 
+    // The exported map against the true surface.
+    match std::fs::read_to_string(dir.join(MAP_FILE)).ok().and_then(|t| serde_json::from_str::<MapEvaluation>(&t).ok()) {
+        Some(e) => {
+            let m = &e.metrics;
+            let _ = write!(html, "<h2>Map</h2><img src={MAP_FIGURE}><p>Plan view of the exported mesh <code>{}</code> ({} training views fused, {} m voxels) in its colours over the true surface <code>{}</code> (grey: what the map misses), the top quarter of the height cut away.</p>", html_escape(&e.mesh), e.views, e.resolution_m, html_escape(&e.truth));
+            let _ = write!(html, "<table><tr><th>accuracy (cm)</th><th>completion (cm)</th><th>completion ratio (&lt; {0} cm)</th><th>precision</th><th>recall</th><th>F-score</th></tr><tr><td>{1:.2}</td><td>{2:.2}</td><td>{3:.1}%</td><td>{4:.1}%</td><td>{5:.1}%</td><td>{6:.1}%</td></tr></table><p>As NICE-SLAM defines them, {7} points sampled by area on each surface (<code>newton eval-mesh</code>).</p>", m.threshold_cm, m.accuracy_cm, m.completion_cm, m.completion_ratio, m.precision, m.recall, m.fscore, m.samples);
+        }
+        None => html.push_str("<h2>Map</h2><p>No map evaluated yet: <code>newton export run.mcap --mesh map.ply --truth GT.ply</code> (the true surface from <code>newton generate --mesh</code>) adds its accuracy, completion and F-score here.</p>"),
+    }
+
     // Metrics.
     html.push_str("<h2>Metrics</h2>");
     match &summary.metrics {
@@ -250,8 +372,9 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
 
     // Topics.
     html.push_str("<h2>Recording</h2>");
-    if let Some(kb) = peak_resident_kb() {
-        let _ = write!(html, "<p>Peak resident memory of the process that wrote this report (a run in one process: every stage; <code>newton stage recorder</code>: the recorder alone; reading the recording back for this report included): {:.0} MB.</p>", kb as f64 / 1024.0);
+    let resources = std::fs::read_to_string(dir.join(RESOURCES_FILE)).ok();
+    if let Some(r) = resources.and_then(|t| serde_json::from_str::<Resources>(&t).ok()) {
+        let _ = write!(html, "<p>Peak resident memory of the process that recorded the run (a run in one process: every stage; <code>newton stage recorder</code>: the recorder alone; reading the recording back for this report included): {:.0} MB.</p>", r.peak_resident_mb);
     }
     html.push_str("<table><tr><th>topic</th><th>messages</th><th>bytes</th></tr>");
     for (t, s) in &summary.topics {
@@ -264,13 +387,6 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
     let path = dir.join(REPORT_FILE);
     std::fs::write(&path, html).with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
-}
-
-/// This process's peak resident set (`VmHWM`, Linux); `None` elsewhere.
-fn peak_resident_kb() -> Option<u64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    line.split_whitespace().nth(1)?.parse().ok()
 }
 
 fn html_escape(s: &str) -> String {

@@ -29,6 +29,8 @@ fn a_run_exports_a_mesh_that_scores_against_the_true_surface() {
         points.to_str().unwrap(),
         "--resolution",
         "0.03",
+        "--truth",
+        gt.to_str().unwrap(),
     ]);
 
     let o = python().arg(repo().join("tests/python/read_ply.py")).args([&gt, &mesh, &points]).output().unwrap();
@@ -56,6 +58,22 @@ fn a_run_exports_a_mesh_that_scores_against_the_true_surface() {
     eprintln!("map against the true surface: {map}");
     assert!(map["fscore"].as_f64().unwrap() > 5.0, "{map}");
     assert!(map["accuracy_cm"].as_f64().unwrap() < 60.0, "{map}");
+
+    // --truth put the same scoring (200000 samples) into the run's report.
+    let map_json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("map.json")).unwrap()).unwrap();
+    let full = {
+        let o = run_ok(&["eval-mesh", gt.to_str().unwrap(), mesh.to_str().unwrap(), "--json"]);
+        serde_json::from_str::<serde_json::Value>(stdout(&o).lines().last().unwrap()).unwrap()
+    };
+    assert_eq!(map_json["metrics"], full, "map.json holds what eval-mesh says");
+    let plan = image::open(run.join("map.png")).unwrap().to_rgb8();
+    let painted = plan.pixels().filter(|p| p.0 != [255, 255, 255] && p.0 != [200, 200, 200]).count();
+    assert!(painted > 5_000, "the plan view shows the map: {painted} pixels");
+    let html = std::fs::read_to_string(run.join("report.html")).unwrap();
+    assert!(html.contains("<h2>Map</h2><img src=map.png>"), "the report shows the map");
+    assert!(html.contains(&format!("{:.1}%", full["fscore"].as_f64().unwrap())), "the report shows the F-score");
+    assert!(html.contains("Peak resident memory"), "the run's memory stays in the rewritten report");
 
     viewer_copy_opens_in_rerun(&run.join("run.mcap"), tmp.path());
 

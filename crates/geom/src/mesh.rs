@@ -245,58 +245,26 @@ fn unit(seed: u64, i: u64, j: u64) -> f64 {
     (z >> 11) as f64 / (1u64 << 53) as f64
 }
 
-/// Points bucketed on a grid for nearest-neighbour queries.
-struct Grid {
-    cell: f64,
-    cells: std::collections::HashMap<[i64; 3], Vec<[f64; 3]>>,
+/// The samples of one surface, for nearest-point distances.
+struct Nearest {
+    tree: rstar::RTree<[f64; 3]>,
 }
 
-impl Grid {
-    fn new(points: &[[f64; 3]], cell: f64) -> Grid {
-        let mut cells: std::collections::HashMap<[i64; 3], Vec<[f64; 3]>> = std::collections::HashMap::new();
-        for p in points {
-            cells.entry(Self::key(p, cell)).or_default().push(*p);
-        }
-        Grid { cell, cells }
+impl Nearest {
+    fn new(points: &[[f64; 3]]) -> Nearest {
+        Nearest { tree: rstar::RTree::bulk_load(points.to_vec()) }
     }
 
-    fn key(p: &[f64; 3], cell: f64) -> [i64; 3] {
-        p.map(|x| (x / cell).floor() as i64)
-    }
-
-    /// Distance to the nearest point, searched out to `max` (returns `max`
-    /// when none is closer).
-    fn nearest(&self, p: &[f64; 3], max: f64) -> f64 {
-        let c = Self::key(p, self.cell);
-        let mut best = max * max;
-        let rings = (max / self.cell).ceil() as i64;
-        for r in 0..=rings {
-            // Every point in ring r is at least (r - 1) cells away.
-            let floor = ((r - 1).max(0) as f64 * self.cell).powi(2);
-            if floor > best {
-                break;
-            }
-            for dx in -r..=r {
-                for dy in -r..=r {
-                    for dz in -r..=r {
-                        if dx.abs().max(dy.abs()).max(dz.abs()) != r {
-                            continue;
-                        }
-                        let Some(v) = self.cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) else { continue };
-                        for q in v {
-                            let d = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
-                            best = best.min(d);
-                        }
-                    }
-                }
-            }
-        }
-        best.sqrt()
+    /// Distance to the nearest point, at most `max`.
+    fn distance(&self, p: &[f64; 3], max: f64) -> f64 {
+        self.tree
+            .nearest_neighbor(*p)
+            .map_or(max, |q| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt().min(max))
     }
 }
 
 /// Accuracy and completion of an estimated surface against the truth.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct MeshMetrics {
     /// Mean distance, estimated samples to the truth (cm).
     pub accuracy_cm: f64,
@@ -320,10 +288,9 @@ const MAX_DISTANCE: f64 = 1.0;
 pub fn evaluate(truth: &Mesh, est: &Mesh, samples: usize, threshold: f64, seed: u64) -> MeshMetrics {
     let gt = truth.sample(samples, seed);
     let es = est.sample(samples, seed.wrapping_add(1));
-    let cell = threshold.max(1e-3);
-    let (gt_grid, es_grid) = (Grid::new(&gt, cell), Grid::new(&es, cell));
-    let to_truth: Vec<f64> = es.iter().map(|p| gt_grid.nearest(p, MAX_DISTANCE)).collect();
-    let to_est: Vec<f64> = gt.iter().map(|p| es_grid.nearest(p, MAX_DISTANCE)).collect();
+    let (gt_tree, es_tree) = (Nearest::new(&gt), Nearest::new(&es));
+    let to_truth: Vec<f64> = es.iter().map(|p| gt_tree.distance(p, MAX_DISTANCE)).collect();
+    let to_est: Vec<f64> = gt.iter().map(|p| es_tree.distance(p, MAX_DISTANCE)).collect();
     let mean = |v: &[f64]| if v.is_empty() { MAX_DISTANCE } else { v.iter().sum::<f64>() / v.len() as f64 };
     let within = |v: &[f64]| {
         if v.is_empty() {
