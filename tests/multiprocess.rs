@@ -423,9 +423,10 @@ fn the_recorder_starts_without_opening_any_data_set_or_device() {
 }
 
 /// A stranger on an open bus injects messages into a multi-process run
-/// (issue 16): from the moment the trainer runs, every 50 ms, with each
-/// sequence number in turn so that one of them is the next the consumers
-/// expect. The run stops with an error naming the topic and seq, and the
+/// (issue 16): every 50 ms, with the sequence number after the last one it
+/// saw on the topic, so that each forgery races the real message that the
+/// consumers expect next (whichever arrives second conflicts with the
+/// first). The run stops with an error naming the topic and seq, and the
 /// recording says it is incomplete: it never ends complete with a map the
 /// stranger changed.
 fn injected_into_a_run(topic: newton_msgs::Topic, forge: fn(u64) -> Vec<u8>) {
@@ -438,15 +439,26 @@ fn injected_into_a_run(topic: newton_msgs::Topic, forge: fn(u64) -> Vec<u8>) {
     let procs = Processes::start(&client_of(&endpoint, &extra), dir.path());
     let cfg = BusConfig { mode: BusMode::Client, connect: vec![endpoint.clone()], ..BusConfig::default() };
     let stranger = newton_dataflow::bus::Bus::open(&cfg, "default").unwrap();
+    // The next seq on the topic: one after the last real message seen (the
+    // stranger's session also delivers its own forgeries to itself).
+    let next = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let _watching = {
+        let next = next.clone();
+        stranger.subscribe_callback(topic, move |m| {
+            if m.payload[..] != forge(m.seq)[..] {
+                next.fetch_max(m.seq + 1, Ordering::SeqCst);
+            }
+        })
+    }
+    .unwrap();
     let running = std::sync::Arc::new(AtomicBool::new(true));
     let forging = {
-        let running = running.clone();
+        let (running, stranger) = (running.clone(), stranger.clone());
         std::thread::spawn(move || {
             let p = stranger.publisher(topic).unwrap();
-            let mut seq = 0;
             while running.load(Ordering::SeqCst) {
+                let seq = next.load(Ordering::SeqCst);
                 let _ = p.put(&Envelope { topic, seq, stamp_ns: seq * 100_000_000, payload: forge(seq).into() });
-                seq += 1;
                 std::thread::sleep(std::time::Duration::from_millis(50));
             }
         })
