@@ -87,7 +87,10 @@ def main():
                         subscribed[next_sub] = c["id"]
                         subs.append({"id": next_sub, "channelId": c["id"]})
                         next_sub += 1
-                    ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    try:
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    except ConnectionClosed:
+                        break  # the run ended as it advertised its last channels
                 continue
             if frame[0] != 1:  # only message data is of interest
                 continue
