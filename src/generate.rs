@@ -152,6 +152,9 @@ impl Stage for GeneratedSource {
             source,
             depth_u16,
             depth_scale,
+            // Plain pixels: a generated recording is a source other tools
+            // may read (ingest filters them when it sends them on).
+            pixel_filter: pb::PixelFilter::None as i32,
         })?;
         let emitted = self.next as u64;
         out.emit(topics::INGEST_STATUS, |header| pb::IngestStatus {
@@ -311,7 +314,8 @@ pub fn generate(a: GenerateArgs) -> Result<i32> {
         ctx,
         Some(&record),
         vec![Box::new(source)],
-        &Outputs { recording: a.out, summary },
+        // A data set, not a mapping run: no report in the data's folder.
+        &Outputs { recording: a.out, summary, report: false },
         None,
     )
 }

@@ -30,16 +30,18 @@ fn stop_on_ctrl_c() -> Arc<AtomicBool> {
     stop
 }
 
-/// Where a run writes: the recording and its summary.
+/// Where a run writes: the recording and its summary, and whether the
+/// keyframe trajectories and the report go beside them.
 pub struct Outputs {
     pub recording: PathBuf,
     pub summary: PathBuf,
+    pub report: bool,
 }
 
 impl Outputs {
-    /// `DIR/run.mcap` and `DIR/summary.json`.
+    /// `DIR/run.mcap`, `DIR/summary.json` and the report in `DIR`.
     pub fn in_dir(dir: &Path) -> Outputs {
-        Outputs { recording: dir.join(RECORDING_FILE), summary: dir.join(SUMMARY_FILE) }
+        Outputs { recording: dir.join(RECORDING_FILE), summary: dir.join(SUMMARY_FILE), report: true }
     }
 }
 
@@ -159,7 +161,7 @@ pub fn run_embedded_with_progress(
                 if !s.seq_gaps.is_empty() {
                     eprintln!("warning: {} sequence gaps (see summary.json)", s.seq_gaps.len());
                 }
-                if let Some(dir) = out.recording.parent() {
+                if let Some(dir) = out.recording.parent().filter(|_| out.report) {
                     let rec = newton_dataflow::replay::LoadedRecording::load(&out.recording)?;
                     for path in crate::keyframe_trajectory::write(&rec, dir)? {
                         eprintln!("keyframe trajectory: {}", path.display());

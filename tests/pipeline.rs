@@ -42,6 +42,16 @@ fn default_run_is_readable_by_the_official_python_reader() {
     assert_eq!(py_total, total, "python decoded every message");
     assert_eq!(py["schemas"]["newton/default/ingest/calibration"], "foxglove.CameraCalibration");
     assert_eq!(py["metadata"][0], "newton.run");
+    // Ingest sends the frames Up-filtered; undone by numpy from the
+    // proto's description, they are the source recording's pixels.
+    let source = python()
+        .arg(repo().join("tests/python/read_mcap.py"))
+        .arg(repo().join("recordings/room.mcap"))
+        .output()
+        .unwrap();
+    assert!(source.status.success(), "{}", stderr(&source));
+    let source: serde_json::Value = serde_json::from_slice(&source.stdout).unwrap();
+    assert_eq!(py["frames_sha256"], source["frames_sha256"], "the run's frames hold the source's pixels");
     // Each frame is stored once; a viewer's copy adds the frames as foxglove.RawImage.
     assert!(py["counts"].get("newton/default/ingest/image").is_none());
     let view = tmp.path().join("view.mcap");

@@ -207,8 +207,11 @@ fn yes() -> bool {
 fn default_chunk() -> u64 {
     1 << 20
 }
+// Level 1: on real 640x480 frames (Up-filtered, as ingest sends them)
+// within 2% of level 3's size at about twice its speed, and snapshots'
+// float planes compress the same at any level (bench-runtime, README).
 fn default_zstd() -> u32 {
-    3
+    1
 }
 
 impl BusConfig {

@@ -38,6 +38,7 @@ fn samples() -> Vec<(&'static str, Vec<u8>)> {
                 source: "color/1.png".into(),
                 depth_u16: Vec::new(),
                 depth_scale: 0.0,
+                pixel_filter: pb::PixelFilter::None as i32,
             }),
         ),
         (

@@ -29,6 +29,19 @@ pub enum IngestKind {
     Ros2,
 }
 
+/// How a frame's pixels travel (`RgbdFrame.pixel_filter`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum PixelFilter {
+    /// PNG's Up filter: each row as its difference from the row above,
+    /// lossless; the recording compresses better and faster.
+    #[default]
+    Up,
+    /// The pixels as they are, for tools that read `ingest/frames`
+    /// without NEWTON's decoder.
+    None,
+}
+
 /// How ROS 2 topics are spelled as zenoh keys.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -102,6 +115,9 @@ pub struct IngestConfig {
     /// writes a copy with them, for Foxglove or Rerun.
     #[serde(default)]
     pub foxglove_images: bool,
+    /// How the frames' pixels are laid out for the recorder's compressor.
+    #[serde(default)]
+    pub pixel_filter: PixelFilter,
     /// Pixels cropped from every edge of colour and depth (before `resize`).
     #[serde(default)]
     pub crop: u32,
@@ -184,6 +200,7 @@ impl IngestConfig {
             stride: default_stride(),
             foxglove: default_foxglove(),
             foxglove_images: false,
+            pixel_filter: PixelFilter::Up,
             crop: 0,
             resize: None,
             color_topic: None,

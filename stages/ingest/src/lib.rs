@@ -31,11 +31,11 @@ pub mod ros2_live;
 pub mod scannet;
 pub mod tum;
 
-pub use config::{IngestConfig, IngestKind, Ros2Keys};
+pub use config::{IngestConfig, IngestKind, PixelFilter, Ros2Keys};
 pub use reader::{Entry, EntryData, Frame, IngestError, Reader};
 
 use newton_dataflow::{DataflowError, Outbox, Ports, Produced, Result, Stage};
-use newton_msgs::codec::{depth_to_bytes, pack_depth};
+use newton_msgs::codec::{self, depth_to_bytes, pack_depth};
 use newton_msgs::{foxglove_msgs, pb, topics, Topic};
 
 const NAME: &str = "ingest";
@@ -71,6 +71,7 @@ pub struct IngestStage {
     foxglove: bool,
     /// The pixel mirrors too (`foxglove_images`).
     foxglove_images: bool,
+    pixel_filter: PixelFilter,
     ports: Ports,
     /// Metres per unit of the source's 16-bit depth: frames whose depth is
     /// exactly such units travel as 16 bits.
@@ -92,6 +93,7 @@ impl IngestStage {
                 skipped: 0,
                 foxglove: cfg.foxglove,
                 foxglove_images: cfg.foxglove && cfg.foxglove_images,
+                pixel_filter: cfg.pixel_filter,
                 depth_scale: scale,
                 ports: ports(cfg),
             });
@@ -115,6 +117,7 @@ impl IngestStage {
             skipped: 0,
             foxglove: cfg.foxglove,
             foxglove_images: cfg.foxglove && cfg.foxglove_images,
+            pixel_filter: cfg.pixel_filter,
             depth_scale,
             ports: ports(cfg),
             describe: format!("{} {}", cfg.kind.as_str(), cfg.path.display()),
@@ -238,8 +241,8 @@ impl Stage for IngestStage {
             Some(units) => (Vec::new(), units, self.depth_scale),
             None => (depth_to_bytes(&frame.depth), Vec::new(), 0.0),
         };
-        out.emit(topics::INGEST_FRAMES, |header| pb::RgbdFrame {
-            header: Some(header),
+        let mut message = pb::RgbdFrame {
+            header: None,
             frame_index: frame.index,
             camera: Some(camera),
             rgb: frame.rgb,
@@ -248,7 +251,12 @@ impl Stage for IngestStage {
             source: frame.source,
             depth_u16,
             depth_scale,
-        })?;
+            pixel_filter: pb::PixelFilter::None as i32,
+        };
+        if self.pixel_filter == PixelFilter::Up {
+            codec::filter_frame_up(&mut message);
+        }
+        out.emit(topics::INGEST_FRAMES, |header| pb::RgbdFrame { header: Some(header), ..message })?;
         let (emitted, skipped) = (self.emitted, self.skipped);
         out.emit(topics::INGEST_STATUS, |header| pb::IngestStatus {
             header: Some(header),

@@ -38,9 +38,13 @@ struct Args {
     /// Folder of real frames (slambook layout).
     #[arg(long, default_value = "../shared/data/slambook-joinmap")]
     data: PathBuf,
-    /// zstd level of every writer measured.
-    #[arg(long, default_value_t = 3)]
+    /// zstd level of every writer measured (default: the recorder's).
+    #[arg(long, default_value_t = RecordConfig::default().zstd_level)]
     zstd_level: u32,
+    /// Send the pixels as they are, without ingest's default Up filter
+    /// (`stages.ingest.pixel_filter = "none"`).
+    #[arg(long)]
+    no_pixel_filter: bool,
     /// Skip the cross-process measurements (they need zenohd on PATH).
     #[arg(long)]
     no_processes: bool,
@@ -79,13 +83,14 @@ fn load_frames(dir: &Path) -> Result<Vec<RawFrame>> {
     Ok(v)
 }
 
-fn encoded(frames: &[RawFrame], i: u64) -> Vec<u8> {
-    newton_msgs::encode(&frame_msg(&frames[(i as usize) % frames.len()], i, pb::Header::default()))
+fn encoded(frames: &[RawFrame], i: u64, filter: bool) -> Vec<u8> {
+    newton_msgs::encode(&frame_msg(&frames[(i as usize) % frames.len()], i, pb::Header::default(), filter))
 }
 
-fn frame_msg((cam, rgb, depth, scale): &RawFrame, i: u64, header: pb::Header) -> pb::RgbdFrame {
+/// The message ingest sends for a frame, filtered as ingest does by default.
+fn frame_msg((cam, rgb, depth, scale): &RawFrame, i: u64, header: pb::Header, filter: bool) -> pb::RgbdFrame {
     let (depth, depth_u16) = if *scale > 0.0 { (Vec::new(), depth.to_vec()) } else { (depth.to_vec(), Vec::new()) };
-    pb::RgbdFrame {
+    let mut frame = pb::RgbdFrame {
         header: Some(header),
         frame_index: i,
         camera: Some(*cam),
@@ -95,11 +100,17 @@ fn frame_msg((cam, rgb, depth, scale): &RawFrame, i: u64, header: pb::Header) ->
         source: String::new(),
         depth_u16,
         depth_scale: *scale,
+        pixel_filter: pb::PixelFilter::None as i32,
+    };
+    if filter {
+        newton_msgs::codec::filter_frame_up(&mut frame);
     }
+    frame
 }
 
 /// An in-memory ingest source: what the runtime adds on top of reading data.
 struct MemorySource {
+    filter: bool,
     frames: Arc<Vec<RawFrame>>,
     n: u64,
     i: u64,
@@ -128,7 +139,7 @@ impl Stage for MemorySource {
         out.set_clock(self.i * 50_000_000);
         let frame = &self.frames[(self.i as usize) % self.frames.len()];
         let i = self.i;
-        out.emit(topics::INGEST_FRAMES, |h| frame_msg(frame, i, h))?;
+        out.emit(topics::INGEST_FRAMES, |h| frame_msg(frame, i, h, self.filter))?;
         self.i += 1;
         Ok(Produced::Step)
     }
@@ -160,9 +171,9 @@ fn client(endpoint: &str) -> BusConfig {
 }
 
 /// Runtime, one process: source -> zenoh -> recorder -> MCAP.
-fn runtime_embedded(frames: &Arc<Vec<RawFrame>>, n: u64, path: &Path, cfg: &RecordConfig) -> Result<f64> {
+fn runtime_embedded(frames: &Arc<Vec<RawFrame>>, n: u64, path: &Path, cfg: &RecordConfig, filter: bool) -> Result<f64> {
     let started = Arc::new(Mutex::new(None));
-    let src = MemorySource { frames: frames.clone(), n, i: 0, started: started.clone() };
+    let src = MemorySource { frames: frames.clone(), n, i: 0, started: started.clone(), filter };
     runtime::run_embedded(vec![Box::new(src)], Some(recorder(path, cfg)?), &context(BusConfig::default()))?;
     let t0 = started.lock().ok().and_then(|s| *s).context("source never started")?;
     Ok(t0.elapsed().as_secs_f64())
@@ -306,6 +317,9 @@ fn spawn_role(role: &str, args: &Args, endpoint: &str, out: Option<&Path>) -> Re
     let mut c = Command::new(std::env::current_exe()?);
     c.args(["--role", role, "--connect", endpoint, "--frames", &args.frames.to_string()]);
     c.args(["--zstd-level", &args.zstd_level.to_string(), "--data"]).arg(&args.data);
+    if args.no_pixel_filter {
+        c.arg("--no-pixel-filter");
+    }
     if let Some(o) = out {
         c.arg("--out").arg(o);
     }
@@ -337,7 +351,8 @@ fn run_role(args: &Args, role: &str) -> Result<()> {
         }
         "zenoh-pub" => {
             let frames = load_frames(&args.data)?;
-            let payloads: Vec<Vec<u8>> = (0..frames.len() as u64).map(|i| encoded(&frames, i)).collect();
+            let payloads: Vec<Vec<u8>> =
+                (0..frames.len() as u64).map(|i| encoded(&frames, i, !args.no_pixel_filter)).collect();
             println!("{}", raw_zenoh(&payloads, args.frames, Some(ep))?);
         }
         "recorder" => {
@@ -350,7 +365,8 @@ fn run_role(args: &Args, role: &str) -> Result<()> {
         "source" => {
             let frames = Arc::new(load_frames(&args.data)?);
             let started = Arc::new(Mutex::new(None));
-            let src = MemorySource { frames, n: args.frames, i: 0, started: started.clone() };
+            let src =
+                MemorySource { frames, n: args.frames, i: 0, started: started.clone(), filter: !args.no_pixel_filter };
             let bus = Bus::open(&client(ep), "bench")?;
             runtime::run_stage(&bus, Box::new(src), &context(client(ep)))?;
             let t0 = started.lock().ok().and_then(|s| *s).context("source never started")?;
@@ -376,11 +392,15 @@ fn main() -> Result<()> {
         return run_role(&args, &role);
     }
     let frames = Arc::new(load_frames(&args.data)?);
-    let payloads: Vec<Vec<u8>> = (0..frames.len() as u64).map(|i| encoded(&frames, i)).collect();
+    let payloads: Vec<Vec<u8>> = (0..frames.len() as u64).map(|i| encoded(&frames, i, !args.no_pixel_filter)).collect();
     let n = args.frames;
     let mb = payloads[0].len() as f64 / 1e6;
     let tmp = tempfile::tempdir()?;
-    println!("{n} frames of 640x480 RGB-D ({mb:.2} MB each, 5 real frames cycled), median of {} runs", args.repeats);
+    let filter = if args.no_pixel_filter { "pixels as they are" } else { "Up-filtered as ingest sends them" };
+    println!(
+        "{n} frames of 640x480 RGB-D ({mb:.2} MB each, {filter}, 5 real frames cycled), median of {} runs",
+        args.repeats
+    );
     let decode = measure(args.repeats, || {
         let t0 = Instant::now();
         let mut k = 0;
@@ -396,8 +416,8 @@ fn main() -> Result<()> {
     let w1 = measure(args.repeats, || raw_newton_writer(&payloads, n, &tmp.path().join("w1.mcap"), &one))?;
     let w2 = measure(args.repeats, || raw_newton_writer(&payloads, n, &tmp.path().join("w2.mcap"), &two))?;
     let (rt1, rt2) = (tmp.path().join("rt1.mcap"), tmp.path().join("rt2.mcap"));
-    let r1 = measure(args.repeats, || runtime_embedded(&frames, n, &rt1, &one))?;
-    let r2 = measure(args.repeats, || runtime_embedded(&frames, n, &rt2, &two))?;
+    let r1 = measure(args.repeats, || runtime_embedded(&frames, n, &rt1, &one, !args.no_pixel_filter))?;
+    let r2 = measure(args.repeats, || runtime_embedded(&frames, n, &rt2, &two, !args.no_pixel_filter))?;
     let same = std::fs::read(&rt1)? == std::fs::read(&rt2)?;
     let fps = |t: f64| n as f64 / t;
     let level = args.zstd_level;
@@ -415,6 +435,12 @@ fn main() -> Result<()> {
         r2 / (z + w2)
     );
     println!("  the two runtime recordings are {}", if same { "byte-identical" } else { "DIFFERENT" });
+    let size = std::fs::metadata(&rt2)?.len() as f64;
+    println!(
+        "  recorded: {:.3} MB a frame, {:.1}% of the message bytes",
+        size / n as f64 / 1e6,
+        100.0 * size / (n as f64 * mb * 1e6)
+    );
     let m = w2; // the writer of the cross-process recorder
     if args.no_processes {
         return Ok(());
