@@ -186,3 +186,37 @@ fn incremental_snapshots_rebuild_the_trainers_parameters_bit_for_bit() {
     let ra = LoadedRecording::load(&again.path().join("run.mcap")).unwrap();
     assert_eq!(views(&ra), views(&rd));
 }
+
+#[test]
+fn a_keyframe_cache_of_nothing_maps_exactly_like_one_that_holds_everything() {
+    // 0 MB: every keyframe an iteration does not use goes to the temporary
+    // file, and comes back for the next iteration that does.
+    let (small, large) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let mut args = vec!["run".to_string(), "--out".into(), small.path().display().to_string()];
+    args.extend(fast_mapping_args());
+    args.extend(["--set".into(), "stages.trainer.keyframe_cache_mb=0".into()]);
+    let o = newton().env("RUST_LOG", "newton_trainer=info").args(&args).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let log = stderr(&o);
+    let line = log.lines().find(|l| l.contains("keyframe cache:")).expect("the trainer logs its keyframe cache");
+    let written: u64 =
+        line.split(" keyframes written out").next().unwrap().rsplit(' ').next().unwrap().parse().unwrap();
+    assert!(written > 0, "the cache wrote keyframes out: {line}");
+    run_default(large.path(), &[]);
+    let small = LoadedRecording::load(&small.path().join("run.mcap")).unwrap();
+    let large = LoadedRecording::load(&large.path().join("run.mcap")).unwrap();
+    assert!(small.topics[&topics::TRAINER_SNAPSHOT].len() >= 2, "the run published snapshots");
+    assert_eq!(small.topics.keys().collect::<Vec<_>>(), large.topics.keys().collect::<Vec<_>>());
+    for (topic, msgs) in &large.topics {
+        let other = &small.topics[topic];
+        assert_eq!(other.len(), msgs.len(), "{}", topic.name());
+        for (a, b) in msgs.iter().zip(other) {
+            assert!(
+                a.seq == b.seq && a.stamp_ns == b.stamp_ns && a.payload[..] == b.payload[..],
+                "{} seq {}",
+                topic.name(),
+                a.seq
+            );
+        }
+    }
+}

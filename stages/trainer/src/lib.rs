@@ -41,8 +41,12 @@
 //! `newton-query/<run>/trainer[.k]` with the current snapshot of every
 //! model it trains (the renderer's `fresh` renders ask for them).
 
+pub mod keyframes;
 pub mod model;
 pub mod schedule;
+
+pub use keyframes::KeyframeView;
+use keyframes::ViewStore;
 
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -50,7 +54,7 @@ use newton_dataflow::frames::PendingFrames;
 use newton_dataflow::{Ask, DataflowError, Envelope, Outbox, Ports, Result, Stage};
 use newton_field::propagate::propagate;
 use newton_field::{BackendFactory, BackendKind, Field, TrainConfig};
-use newton_geom::{Camera, Pose};
+use newton_geom::Pose;
 use newton_msgs::{pb, topics, Topic};
 use rayon::prelude::*;
 use serde::Deserialize;
@@ -161,6 +165,11 @@ pub struct TrainerConfig {
     /// Seed of the fields' initialisation and the ray streams.
     #[serde(default)]
     pub seed: u64,
+    /// Megabytes of training keyframes' pixels kept in memory; the least
+    /// recently trained on beyond it wait in a temporary file (results do
+    /// not depend on it). 0 keeps only what the current iteration uses.
+    #[serde(default = "default_keyframe_cache_mb")]
+    pub keyframe_cache_mb: f64,
     /// λ_depth of the depth loss (paper: 0.5; 0 = RGB only, its Table 3).
     #[serde(default = "default_depth_weight")]
     pub depth_weight: f64,
@@ -212,6 +221,9 @@ fn default_snapshot_every() -> u64 {
 fn default_snapshot_max_deltas() -> u32 {
     8
 }
+fn default_keyframe_cache_mb() -> f64 {
+    1024.0
+}
 
 impl TrainerConfig {
     pub fn validate(&self) -> std::result::Result<(), (String, String)> {
@@ -236,6 +248,9 @@ impl TrainerConfig {
         }
         if self.far.is_nan() || self.far <= self.near {
             return bad("far", "must be farther than near");
+        }
+        if !(self.keyframe_cache_mb.is_finite() && (0.0..=1e9).contains(&self.keyframe_cache_mb)) {
+            return bad("keyframe_cache_mb", "must be megabytes from 0 (only what an iteration uses) to 1e9");
         }
         if self.snapshot_every_keyframes == 0 {
             return bad("snapshot_every_keyframes", "must be at least 1");
@@ -274,35 +289,28 @@ impl TrainerConfig {
     }
 }
 
-/// One keyframe's data, as trained on.
-#[derive(Debug, Clone)]
-pub struct KeyframeView {
-    pub frame_index: u64,
-    pub camera: Camera,
-    /// Current world_from_camera.
-    pub pose: Pose,
-    /// RGB8, row-major.
-    pub rgb: Vec<u8>,
-    /// z-depth (m), 0 where unmeasured.
-    pub depth: Vec<f32>,
-}
-
 /// Every keyframe's current pose, and the data of the training keyframes.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct KeyframeBook {
     poses: BTreeMap<u64, Pose>,
-    views: BTreeMap<u64, KeyframeView>,
+    views: ViewStore,
     /// Held-out keyframes: their data is never kept.
     test: BTreeSet<u64>,
 }
 
 impl KeyframeBook {
+    /// A book keeping up to `cache_bytes` of keyframe pixels in memory.
+    pub fn new(cache_bytes: usize) -> KeyframeBook {
+        KeyframeBook { poses: BTreeMap::new(), views: ViewStore::new(cache_bytes), test: BTreeSet::new() }
+    }
+
     pub fn pose(&self, keyframe: u64) -> Option<Pose> {
         self.poses.get(&keyframe).copied()
     }
 
+    /// A training keyframe whose pixels are in memory.
     pub fn view(&self, keyframe: u64) -> Option<&KeyframeView> {
-        self.views.get(&keyframe)
+        self.views.view(keyframe)
     }
 }
 
@@ -369,7 +377,7 @@ impl TrainerStage {
             train,
             backends,
             frames: PendingFrames::new(PENDING_FRAMES),
-            book: KeyframeBook::default(),
+            book: KeyframeBook::new((cfg.keyframe_cache_mb * 1e6) as usize),
             all_models: BTreeMap::new(),
             models: BTreeMap::new(),
             created: BTreeSet::new(),
@@ -423,16 +431,15 @@ impl TrainerStage {
             rgb: f.rgb,
         };
         self.book.views.insert(keyframe, view);
-        Ok(())
+        // A new view is the one most likely trained on next: make room beside it now.
+        self.book.views.make_resident(&[keyframe]).map_err(|e| self.cache_error(&e))
     }
 
     fn on_poses(&mut self, snap: pb::PoseSnapshot) {
         for kp in &snap.poses {
             let pose = pose_from_pb(kp.pose.as_ref());
             self.book.poses.insert(kp.keyframe_id, pose);
-            if let Some(v) = self.book.views.get_mut(&kp.keyframe_id) {
-                v.pose = pose;
-            }
+            self.book.views.set_pose(kp.keyframe_id, pose);
         }
         if snap.cause == pb::PoseUpdateCause::LoopClosure as i32 {
             self.snapshot_due = true;
@@ -531,7 +538,7 @@ impl TrainerStage {
     fn on_assignment(&mut self, a: pb::Assignment) {
         if a.role == pb::ViewRole::Test as i32 {
             // Held out: never trained on, so its data is not kept.
-            self.book.views.remove(&a.keyframe_id);
+            self.book.views.remove(a.keyframe_id);
             self.book.test.insert(a.keyframe_id);
             return;
         }
@@ -547,7 +554,7 @@ impl TrainerStage {
 
     /// Whether this worker trains model `id` now.
     fn trainable(&self, id: u64) -> bool {
-        self.models.get(&id).is_some_and(|m| m.views.iter().any(|k| self.book.views.contains_key(k)))
+        self.models.get(&id).is_some_and(|m| m.views.iter().any(|&k| self.book.views.contains(k)))
             && !self.created.contains(&id)
             && !self.awaiting.contains_key(&id)
     }
@@ -574,6 +581,9 @@ impl TrainerStage {
                 picked = schedule::models_to_train(&self.latest, &all, self.cfg.seed, self.iteration);
             }
             picked.retain(|&id| self.trainable(id));
+            let needed: Vec<u64> =
+                self.models.iter().filter(|(id, _)| picked.contains(id)).flat_map(|(_, m)| m.views.clone()).collect();
+            self.book.views.make_resident(&needed).map_err(|e| self.cache_error(&e))?;
             // The picked models are independent: on the CPU they train at
             // once (each step is also split into chunks inside), which
             // keeps both cores busy through the serial parts of a step
@@ -600,6 +610,15 @@ impl TrainerStage {
             self.iteration += 1;
         }
         Ok(trained)
+    }
+
+    fn cache_error(&self, e: &std::io::Error) -> DataflowError {
+        DataflowError::stage(
+            &self.name,
+            format!(
+                "keyframe cache: the temporary file of keyframes beyond stages.trainer.keyframe_cache_mb failed: {e}"
+            ),
+        )
     }
 
     /// An error of model `id`'s backend, as this stage's.
@@ -778,6 +797,14 @@ impl Stage for TrainerStage {
             self.models.len(),
             self.iteration,
             self.models.values().map(|m| format!("{}: {}", m.id, m.iteration)).collect::<Vec<_>>().join(", ")
+        );
+        let cache = self.book.views.stats();
+        log::info!(
+            "{}: keyframe cache: at most {:.1} MB of pixels in memory, {} keyframes written out, {} read back",
+            self.name,
+            cache.peak_resident_bytes as f64 / 1e6,
+            cache.written,
+            cache.read_back
         );
         self.emit_snapshots(out)
     }
