@@ -502,8 +502,10 @@ fn an_injected_keyframe_with_a_nan_pose_stops_the_run_naming_its_topic() {
 }
 
 #[test]
-#[ignore = "flaky in CI (twice on 2026-12-18): with twelve tests at once on 2 cores the run ended complete, no forged watermark having been taken; run it alone with --ignored"]
 fn an_injected_finished_watermark_stops_the_run_naming_its_topic() {
+    // Forged without counting the stream: taken before the real watermarks
+    // (the stranger forges from the start), it used to end every consumer's
+    // input at once, and the run "completed" with no frame mapped.
     injected_into_a_run(newton_msgs::topics::INGEST_WATERMARK, |seq| {
         newton_msgs::encode(&newton_msgs::pb::Watermark {
             header: forged_header("ingest", seq),

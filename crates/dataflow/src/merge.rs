@@ -34,6 +34,9 @@ struct Upstream {
     pending: VecDeque<(u64, bool, Vec<pb::TopicSeq>)>,
     through: Option<u64>,
     finished: bool,
+    /// Its finished watermark's count of every topic's messages, once
+    /// taken: nothing past them can come from the producer.
+    ended: Option<(u64, Vec<pb::TopicSeq>)>,
 }
 
 pub struct Merger {
@@ -172,6 +175,22 @@ impl Merger {
                 None => Ok(()),
             };
         }
+        // Messages published before the finished watermark may still come
+        // (zenoh orders one key, not several): none past what it counted.
+        let producer = msg.topic.producer();
+        let name = msg.topic.name();
+        if let Some((wm_seq, counted)) = self.upstream.get(&producer).and_then(|u| u.ended.as_ref()) {
+            if !counted.iter().any(|c| c.topic == name && c.seq >= msg.seq) || msg.topic.is_watermark() {
+                let wm_topic = topics::watermark_of(&producer).map_or(String::new(), |t| t.name());
+                return Err(DataflowError::Stage {
+                    stage: producer,
+                    reason: format!(
+                        "seq {} on {name} is past the finished watermark seq {wm_seq} on {wm_topic}: a second publisher on its topics (one of the two is forged, or a stage started twice)",
+                        msg.seq
+                    ),
+                });
+            }
+        }
         if recent.len() == RECENT_PER_TOPIC {
             recent.pop_front();
         }
@@ -184,7 +203,13 @@ impl Merger {
         if msg.topic.is_watermark() {
             let w: pb::Watermark = newton_msgs::decode(&msg.topic.name(), &msg.payload)?;
             finished = w.finished;
+            if finished {
+                self.check_finished(&msg, &w.produced)?;
+            }
             if let Some(up) = self.upstream.get_mut(&msg.topic.producer()) {
+                if finished {
+                    up.ended = Some((msg.seq, w.produced.clone()));
+                }
                 up.pending.push_back((w.through_stamp_ns, w.finished, w.produced));
             }
         }
@@ -201,6 +226,44 @@ impl Merger {
             buf.push_back(msg);
         }
         self.settle();
+        Ok(())
+    }
+
+    /// A finished watermark is its stage's last message, so it counts every
+    /// message of its stage taken here: one that leaves some out (a forger
+    /// that knows the topics but not the stream, or a broken stage) would
+    /// end this stage's input early, and is refused.
+    fn check_finished(&self, wm: &Envelope, produced: &[pb::TopicSeq]) -> Result<()> {
+        let producer = wm.topic.producer();
+        // A stage's finished watermark is never its first (the runtime
+        // closes a step before it when there was none), so it counts the
+        // watermark before it.
+        let wm_name = wm.topic.name();
+        let before = produced.iter().find(|p| p.topic == wm_name).map(|p| p.seq);
+        if wm.seq == 0 || before != Some(wm.seq - 1) {
+            return Err(DataflowError::Stage {
+                stage: producer,
+                reason: format!(
+                    "finished watermark seq {} on {wm_name} does not count its stage's watermark before it (forged, or a broken publisher)",
+                    wm.seq
+                ),
+            });
+        }
+        for (topic, &taken) in self.last_seq.iter().filter(|(t, _)| t.producer() == producer && **t != wm.topic) {
+            let name = topic.name();
+            let counted = produced.iter().find(|p| p.topic == name).map(|p| p.seq);
+            if counted.is_none_or(|c| c < taken) {
+                let said = counted.map_or("nothing".to_string(), |c| format!("seq {c}"));
+                return Err(DataflowError::Stage {
+                    stage: producer,
+                    reason: format!(
+                        "finished watermark seq {} on {} says {name} ended at {said}, but seq {taken} arrived (forged, or a broken publisher)",
+                        wm.seq,
+                        wm.topic.name()
+                    ),
+                });
+            }
+        }
         Ok(())
     }
 
@@ -361,6 +424,11 @@ pub(crate) mod test_messages {
             finished,
             produced: produced.into_iter().map(|(t, s)| pb::TopicSeq { topic: t.name(), seq: s }).collect(),
         };
+        // A real finished watermark counts the one before it.
+        let mut w = w;
+        if finished && seq > 0 && !w.produced.iter().any(|p| p.topic == topic.name()) {
+            w.produced.push(pb::TopicSeq { topic: topic.name(), seq: seq - 1 });
+        }
         Envelope { topic, seq, stamp_ns: through, payload: newton_msgs::encode(&w).into() }
     }
 
@@ -427,6 +495,47 @@ mod tests {
         // Garbage bytes.
         let junk = Envelope { topic: TRACKER_KEYFRAME, seq: 1, stamp_ns: 20, payload: vec![0xff; 7].into() };
         assert!(m.push(junk).unwrap_err().to_string().contains("tracker/keyframe"));
+    }
+
+    #[test]
+    fn a_finished_watermark_must_count_what_arrived_and_nothing_comes_after_it() {
+        // A forged "finished" that leaves out the keyframes taken would end the input early.
+        let mut m = Merger::new(&[TRACKER_KEYFRAME]);
+        m.push(data(TRACKER_KEYFRAME, 0, 10)).unwrap();
+        m.push(data(TRACKER_KEYFRAME, 1, 20)).unwrap();
+        let e = m.push(wm("tracker", 0, 20, true, vec![])).unwrap_err().to_string();
+        assert!(
+            e.contains("finished watermark seq 0 on tracker/watermark does not count its stage's watermark before it"),
+            "{e}"
+        );
+        let mut m = Merger::new(&[TRACKER_KEYFRAME]);
+        m.push(data(TRACKER_KEYFRAME, 0, 10)).unwrap();
+        m.push(data(TRACKER_KEYFRAME, 1, 20)).unwrap();
+        let e = m.push(wm("tracker", 1, 20, true, vec![(TRACKER_WATERMARK, 0)])).unwrap_err().to_string();
+        assert!(e.contains("finished watermark seq 1 on tracker/watermark says tracker/keyframe ended at nothing, but seq 1 arrived"), "{e}");
+        let mut m = Merger::new(&[TRACKER_KEYFRAME]);
+        m.push(data(TRACKER_KEYFRAME, 0, 10)).unwrap();
+        m.push(data(TRACKER_KEYFRAME, 1, 20)).unwrap();
+        let e = m
+            .push(wm("tracker", 1, 20, true, vec![(TRACKER_KEYFRAME, 0), (TRACKER_WATERMARK, 0)]))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("ended at seq 0, but seq 1 arrived"), "{e}");
+        // The real one may arrive before the last keyframe (another key), which still counts.
+        let mut r = Merger::new(&[TRACKER_KEYFRAME]);
+        r.push(data(TRACKER_KEYFRAME, 0, 10)).unwrap();
+        r.push(wm("tracker", 0, 10, false, vec![(TRACKER_KEYFRAME, 0)])).unwrap();
+        r.push(wm("tracker", 1, 20, true, vec![(TRACKER_KEYFRAME, 1), (TRACKER_WATERMARK, 0)])).unwrap();
+        r.push(data(TRACKER_KEYFRAME, 1, 20)).unwrap();
+        assert!(!r.done(), "keyframe 1 is still to be consumed");
+        // Past the count, or another watermark: a second publisher.
+        let e = r.push(data(TRACKER_KEYFRAME, 2, 30)).unwrap_err().to_string();
+        assert!(
+            e.contains("seq 2 on tracker/keyframe is past the finished watermark seq 1 on tracker/watermark"),
+            "{e}"
+        );
+        let e = r.push(wm("tracker", 2, 30, false, vec![(TRACKER_KEYFRAME, 1)])).unwrap_err().to_string();
+        assert!(e.contains("seq 2 on tracker/watermark is past the finished watermark seq 1"), "{e}");
     }
 
     #[test]

@@ -408,7 +408,8 @@ mod tests {
                 r.push(data(TRACKER_KEYFRAME, s, 10 + s), 0).unwrap();
             }
             let last = *seqs.last().unwrap();
-            r.push(wm("tracker", 0, 100, true, vec![(TRACKER_KEYFRAME, last)]), 0).unwrap();
+            r.push(wm("tracker", 0, 99, false, vec![(TRACKER_KEYFRAME, last)]), 0).unwrap();
+            r.push(wm("tracker", 1, 100, true, vec![(TRACKER_KEYFRAME, last)]), 0).unwrap();
             r.finish(&dir.path().join("summary.json"), true, "", 0).unwrap()
         };
         let whole = run(&[0, 1, 2, 3]);

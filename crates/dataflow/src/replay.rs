@@ -301,7 +301,7 @@ impl Stage for ReplaySource {
         if self.finished_recorded {
             return Ok(());
         }
-        out.emit_watermark(true)
+        crate::runtime::finish_watermarks(out)
     }
     fn emits_own_watermarks(&self) -> bool {
         true

@@ -101,6 +101,17 @@ pub fn finish_stage(stage: &mut dyn Stage, out: &mut Outbox, finals: &[Envelope]
     }
     out.set_clock(out.clock().saturating_add(1));
     stage.finish(out)?;
+    finish_watermarks(out)
+}
+
+/// The finished watermark, after a plain one if the stage closed no step:
+/// consumers refuse a finished watermark that counts none before it (what
+/// a forger who does not know the stream would send).
+pub(crate) fn finish_watermarks(out: &mut Outbox) -> Result<()> {
+    let own = newton_msgs::topics::watermark_of(out.stage()).map(|t| t.name());
+    if !out.produced().iter().any(|p| Some(&p.topic) == own.as_ref()) {
+        out.emit_watermark(false)?;
+    }
     out.emit_watermark(true)
 }
 
@@ -108,7 +119,7 @@ pub fn finish_stage(stage: &mut dyn Stage, out: &mut Outbox, finals: &[Envelope]
 /// (a source has no consumer-side step to protect, so no clock step).
 pub fn finish_source(stage: &mut dyn Stage, out: &mut Outbox) -> Result<()> {
     stage.finish(out)?;
-    out.emit_watermark(true)
+    finish_watermarks(out)
 }
 
 fn wait_for_everyone(roster: &Roster, ctx: &RunContext, me: &str) -> Result<()> {
