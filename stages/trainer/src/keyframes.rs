@@ -4,10 +4,11 @@
 //! their pixels cannot all stay in memory. [`ViewStore`] keeps the most
 //! recently trained on up to `budget` bytes and writes the others, once
 //! each (pixels never change; poses stay in memory), to an unnamed
-//! temporary file, from which an iteration that needs one reads it back
-//! first. An iteration's own views always stay, so memory is bounded by
-//! the budget or by one iteration's views, whichever is larger. The data
-//! read back is the data written: results do not depend on the budget.
+//! temporary file. An iteration brings the views it trains on back into
+//! memory while they fit the budget, and reads the pixels of the rest from
+//! the file ray by ray (the OS's page cache, not this process, holds them),
+//! so memory stays within the budget however long the stream. The data read
+//! back is the data written: results do not depend on the budget.
 
 use newton_geom::{Camera, Pose};
 use std::collections::BTreeMap;
@@ -109,37 +110,74 @@ impl ViewStore {
         }
     }
 
-    /// The keyframe, when its pixels are in memory (after [`ViewStore::make_resident`]).
+    /// The keyframe: camera and pose always, pixels only while in memory
+    /// (else empty: read them with [`ViewStore::pixel`]).
     pub fn view(&self, keyframe: u64) -> Option<&KeyframeView> {
-        self.entries.get(&keyframe).filter(|e| e.resident).map(|e| &e.view)
+        self.entries.get(&keyframe).map(|e| &e.view)
     }
 
-    /// Brings `keyframes` into memory, then writes out the least recently
-    /// used others while the pixels in memory exceed the budget.
+    /// Pixel `p` of `keyframe` (colour, depth in metres), from memory or
+    /// from the file.
+    pub fn pixel(&self, keyframe: u64, p: usize) -> io::Result<([u8; 3], f32)> {
+        let e = self.entries.get(&keyframe).ok_or_else(|| io::Error::other(format!("no keyframe {keyframe}")))?;
+        if e.resident {
+            let v = &e.view;
+            let rgb = v.rgb.get(3 * p..3 * p + 3).ok_or_else(|| io::Error::other("pixel out of the image"))?;
+            return Ok(([rgb[0], rgb[1], rgb[2]], v.depth.get(p).copied().unwrap_or(0.0)));
+        }
+        let (file, offset) = match (&self.file, e.offset) {
+            (Some(f), Some(o)) => (f, o),
+            _ => return Err(io::Error::other(format!("keyframe {keyframe} is neither in memory nor written"))),
+        };
+        if 3 * p + 3 > e.rgb_len || p >= e.depth_len {
+            return Err(io::Error::other("pixel out of the image"));
+        }
+        let (mut rgb, mut depth) = ([0u8; 3], [0u8; 4]);
+        read_exact_at(file, &mut rgb, offset + 3 * p as u64)?;
+        read_exact_at(file, &mut depth, offset + (e.rgb_len + 4 * p) as u64)?;
+        Ok((rgb, f32::from_le_bytes(depth)))
+    }
+
+    /// Brings `keyframes` (an iteration's views, most wanted first) into
+    /// memory while they fit the budget, making room by writing out the
+    /// least recently used others; the rest stay in the file.
     pub fn make_resident(&mut self, keyframes: &[u64]) -> io::Result<()> {
         self.tick += 1;
         for &k in keyframes {
-            let Some(e) = self.entries.get_mut(&k) else { continue };
-            e.last_use = self.tick;
-            if !e.resident {
-                let file = self.file.as_mut().ok_or_else(|| io::Error::other("the keyframe file is gone"))?;
+            if let Some(e) = self.entries.get_mut(&k) {
+                e.last_use = self.tick;
+            }
+        }
+        for &k in keyframes {
+            let Some(bytes) = self.entries.get(&k).filter(|e| !e.resident).map(|e| e.rgb_len + 4 * e.depth_len) else {
+                continue;
+            };
+            while self.resident_bytes + bytes > self.budget {
+                let Some(old) = self.least_recently_used() else { break };
+                self.write_out(old)?;
+            }
+            if self.resident_bytes + bytes <= self.budget {
+                let (Some(file), Some(e)) = (self.file.as_ref(), self.entries.get_mut(&k)) else { continue };
                 read_back(file, e)?;
-                self.resident_bytes += e.view.pixel_bytes();
+                self.resident_bytes += bytes;
                 self.stats.read_back += 1;
             }
         }
-        self.stats.peak_resident_bytes = self.stats.peak_resident_bytes.max(self.resident_bytes);
         while self.resident_bytes > self.budget {
-            let oldest = self
-                .entries
-                .iter()
-                .filter(|(_, e)| e.resident && e.last_use < self.tick)
-                .min_by_key(|(&k, e)| (e.last_use, k))
-                .map(|(&k, _)| k);
-            let Some(k) = oldest else { break };
-            self.write_out(k)?;
+            let Some(old) = self.least_recently_used() else { break };
+            self.write_out(old)?;
         }
+        self.stats.peak_resident_bytes = self.stats.peak_resident_bytes.max(self.resident_bytes);
         Ok(())
+    }
+
+    /// The resident view used longest ago, not by the current iteration.
+    fn least_recently_used(&self) -> Option<u64> {
+        self.entries
+            .iter()
+            .filter(|(_, e)| e.resident && e.last_use < self.tick)
+            .min_by_key(|(&k, e)| (e.last_use, k))
+            .map(|(&k, _)| k)
     }
 
     fn write_out(&mut self, keyframe: u64) -> io::Result<()> {
@@ -169,14 +207,33 @@ impl ViewStore {
     }
 }
 
-fn read_back(file: &mut File, e: &mut Entry) -> io::Result<()> {
-    use std::io::Read;
+/// Reads `buf.len()` bytes at `offset` without moving a shared cursor, so
+/// iterations on several threads read at once.
+fn read_exact_at(file: &File, buf: &mut [u8], offset: u64) -> io::Result<()> {
+    #[cfg(unix)]
+    {
+        std::os::unix::fs::FileExt::read_exact_at(file, buf, offset)
+    }
+    #[cfg(windows)]
+    {
+        let mut done = 0;
+        while done < buf.len() {
+            let n = std::os::windows::fs::FileExt::seek_read(file, &mut buf[done..], offset + done as u64)?;
+            if n == 0 {
+                return Err(io::ErrorKind::UnexpectedEof.into());
+            }
+            done += n;
+        }
+        Ok(())
+    }
+}
+
+fn read_back(file: &File, e: &mut Entry) -> io::Result<()> {
     let offset = e.offset.ok_or_else(|| io::Error::other("a keyframe neither in memory nor written"))?;
-    file.seek(SeekFrom::Start(offset))?;
     let mut rgb = vec![0u8; e.rgb_len];
-    file.read_exact(&mut rgb)?;
+    read_exact_at(file, &mut rgb, offset)?;
     let mut depth = vec![0u8; 4 * e.depth_len];
-    file.read_exact(&mut depth)?;
+    read_exact_at(file, &mut depth, offset + e.rgb_len as u64)?;
     e.view.rgb = rgb;
     e.view.depth = depth.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
     e.resident = true;
@@ -208,23 +265,29 @@ mod tests {
             store.make_resident(&[k]).unwrap();
             assert!(store.resident_bytes <= 2 * per_view);
         }
-        assert!(store.view(0).is_none(), "the oldest went to the file");
-        store.set_pose(0, Pose::new(glam::DQuat::IDENTITY, glam::DVec3::new(1.0, 2.0, 3.0)));
-        // An iteration needing more than the budget keeps all of its views.
+        assert!(store.view(0).unwrap().rgb.is_empty(), "the oldest went to the file");
+        let moved = Pose::new(glam::DQuat::IDENTITY, glam::DVec3::new(1.0, 2.0, 3.0));
+        store.set_pose(0, moved);
+        // An iteration needing more than the budget: the first two come
+        // back, the third is read pixel by pixel from the file.
         store.make_resident(&[0, 1, 2]).unwrap();
-        assert_eq!(store.resident_bytes, 3 * per_view);
-        for k in 0..3 {
-            let mut want = view(k);
-            if k == 0 {
-                want.pose = Pose::new(glam::DQuat::IDENTITY, glam::DVec3::new(1.0, 2.0, 3.0));
+        assert_eq!(store.resident_bytes, 2 * per_view);
+        assert!(store.view(2).unwrap().rgb.is_empty());
+        for k in 0..5 {
+            let want = view(k);
+            for p in 0..8 {
+                let rgb = [want.rgb[3 * p], want.rgb[3 * p + 1], want.rgb[3 * p + 2]];
+                assert_eq!(store.pixel(k, p).unwrap(), (rgb, want.depth[p]), "keyframe {k} pixel {p}");
             }
-            assert_eq!(store.view(k), Some(&want), "keyframe {k}");
         }
+        assert_eq!(store.view(0).unwrap().pose, moved);
+        assert_eq!(store.view(1).unwrap(), &view(1));
+        assert!(store.pixel(1, 8).is_err() && store.pixel(2, 8).is_err(), "past the image");
         store.make_resident(&[4]).unwrap();
         assert!(store.resident_bytes <= 2 * per_view);
         let s = store.stats();
-        assert_eq!((s.written, s.read_back), (5, 4), "each view is written once, then only read back");
-        assert_eq!(s.peak_resident_bytes, 5 * per_view, "0, 1, 2 read back before 3 and 4 went out");
+        assert_eq!((s.written, s.read_back), (5, 3), "each view is written once, then only read back");
+        assert!(s.peak_resident_bytes <= 3 * per_view, "{s:?}");
         store.remove(4);
         assert!(!store.contains(4));
     }

@@ -165,9 +165,9 @@ pub struct TrainerConfig {
     /// Seed of the fields' initialisation and the ray streams.
     #[serde(default)]
     pub seed: u64,
-    /// Megabytes of training keyframes' pixels kept in memory; the least
-    /// recently trained on beyond it wait in a temporary file (results do
-    /// not depend on it). 0 keeps only what the current iteration uses.
+    /// Megabytes of training keyframes' pixels kept in memory; the others
+    /// wait in a temporary file, read pixel by pixel when trained on
+    /// (results do not depend on it; 0: every keyframe in the file).
     #[serde(default = "default_keyframe_cache_mb")]
     pub keyframe_cache_mb: f64,
     /// λ_depth of the depth loss (paper: 0.5; 0 = RGB only, its Table 3).
@@ -250,7 +250,7 @@ impl TrainerConfig {
             return bad("far", "must be farther than near");
         }
         if !(self.keyframe_cache_mb.is_finite() && (0.0..=1e9).contains(&self.keyframe_cache_mb)) {
-            return bad("keyframe_cache_mb", "must be megabytes from 0 (only what an iteration uses) to 1e9");
+            return bad("keyframe_cache_mb", "must be megabytes from 0 (every keyframe in a temporary file) to 1e9");
         }
         if self.snapshot_every_keyframes == 0 {
             return bad("snapshot_every_keyframes", "must be at least 1");
@@ -308,9 +308,14 @@ impl KeyframeBook {
         self.poses.get(&keyframe).copied()
     }
 
-    /// A training keyframe whose pixels are in memory.
+    /// A training keyframe: camera and pose (its pixels through [`KeyframeBook::pixel`]).
     pub fn view(&self, keyframe: u64) -> Option<&KeyframeView> {
         self.views.view(keyframe)
+    }
+
+    /// Pixel `p` of a training keyframe, from memory or the cache's file.
+    pub fn pixel(&self, keyframe: u64, p: usize) -> std::io::Result<([u8; 3], f32)> {
+        self.views.pixel(keyframe, p)
     }
 }
 

@@ -128,35 +128,37 @@ impl Model {
     /// The rays of this model's next iteration: ray `j` takes view
     /// `below(seed, View, iteration, j)` and a pixel of it, through the
     /// views' current poses seen from the anchor's current pose.
-    fn sample_rays(&self, book: &KeyframeBook, rays_per_batch: usize) -> Rays<f32> {
+    fn sample_rays(&self, book: &KeyframeBook, rays_per_batch: usize) -> Result<Rays<f32>, FieldError> {
         let mut rays = Rays::default();
-        let Some(anchor) = book.pose(self.anchor_keyframe) else { return rays };
+        let Some(anchor) = book.pose(self.anchor_keyframe) else { return Ok(rays) };
         let anchor_inv = anchor.inverse();
-        let views: Vec<_> = self.views.iter().filter_map(|&k| book.view(k)).collect();
+        let views: Vec<_> = self.views.iter().filter_map(|&k| book.view(k).map(|v| (k, v))).collect();
         if views.is_empty() {
-            return rays;
+            return Ok(rays);
         }
-        let anchor_from: Vec<Pose> = views.iter().map(|v| anchor_inv.compose(&v.pose)).collect();
+        let anchor_from: Vec<Pose> = views.iter().map(|(_, v)| anchor_inv.compose(&v.pose)).collect();
         for j in 0..rays_per_batch as u64 {
             let v = below(self.seed, Stream::View, self.iteration, j, 0, views.len() as u64) as usize;
-            let view = views[v];
+            let (keyframe, view) = views[v];
             let cam: &Camera = &view.camera;
             let (w, h) = (cam.width as u64, cam.height as u64);
             let p = below(self.seed, Stream::Pixel, self.iteration, j, 0, w * h) as usize;
             let (px, py) = ((p as u64 % w) as f64, (p as u64 / w) as f64);
             let (o, d, len) = pixel_ray(cam, &anchor_from[v], px, py);
-            let rgb = [view.rgb[3 * p], view.rgb[3 * p + 1], view.rgb[3 * p + 2]].map(|c| c as f32 / 255.0);
-            let z = view.depth.get(p).copied().unwrap_or(0.0);
+            let (rgb, z) = book
+                .pixel(keyframe, p)
+                .map_err(|e| FieldError::InvalidInput(format!("keyframe {keyframe} pixel {p}: {e}")))?;
+            let rgb = rgb.map(|c| c as f32 / 255.0);
             let depth = if z.is_finite() && z > 0.0 { (z as f64 * len) as f32 } else { 0.0 };
             rays.push(o, d, rgb, depth);
         }
-        rays
+        Ok(rays)
     }
 
     /// One iteration (sample, forward, backward, occupancy, Adam). None when the
     /// model has no usable view yet.
     pub fn step(&mut self, book: &KeyframeBook, config: &TrainConfig) -> Result<Option<LossStats>, FieldError> {
-        let rays = self.sample_rays(book, config.rays_per_batch);
+        let rays = self.sample_rays(book, config.rays_per_batch)?;
         if rays.is_empty() {
             return Ok(None);
         }
