@@ -178,8 +178,8 @@ impl Merger {
         // Messages published before the finished watermark may still come
         // (zenoh orders one key, not several): none past what it counted.
         let producer = msg.topic.producer();
-        let name = msg.topic.name();
         if let Some((wm_seq, counted)) = self.upstream.get(&producer).and_then(|u| u.ended.as_ref()) {
+            let name = msg.topic.name();
             if !counted.iter().any(|c| c.topic == name && c.seq >= msg.seq) || msg.topic.is_watermark() {
                 let wm_topic = topics::watermark_of(&producer).map_or(String::new(), |t| t.name());
                 return Err(DataflowError::Stage {

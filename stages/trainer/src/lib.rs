@@ -586,8 +586,12 @@ impl TrainerStage {
                 picked = schedule::models_to_train(&self.latest, &all, self.cfg.seed, self.iteration);
             }
             picked.retain(|&id| self.trainable(id));
-            let needed: Vec<u64> =
-                self.models.iter().filter(|(id, _)| picked.contains(id)).flat_map(|(_, m)| m.views.clone()).collect();
+            let needed: Vec<u64> = self
+                .models
+                .iter()
+                .filter(|(id, _)| picked.contains(id))
+                .flat_map(|(_, m)| m.views.iter().copied())
+                .collect();
             self.book.views.make_resident(&needed).map_err(|e| self.cache_error(&e))?;
             // The picked models are independent: on the CPU they train at
             // once (each step is also split into chunks inside), which
