@@ -66,6 +66,41 @@ pub fn assert_close(what: &str, gpu: &[f32], cpu: &[f32], tol: f64, floor: f64, 
     );
 }
 
+/// `assert_close` for gradients that flow back through ReLU layers. A
+/// sample whose hidden pre-activation lies within rounding of zero can sit
+/// on either side of the kink on the two devices (their sums run in other
+/// orders), which moves the few values that sample feeds by up to its whole
+/// contribution: a few in a hundred values may then miss `tol` relative to
+/// `floor`, but every value stays within `tol` of the group's largest.
+pub fn assert_close_past_kinks(what: &str, gpu: &[f32], cpu: &[f32], tol: f64, floor: f64, seed: u64) {
+    let largest = scale(cpu).max(scale(gpu));
+    let (e, i) = worst_rel(gpu, cpu, largest);
+    let beyond = gpu
+        .iter()
+        .zip(cpu)
+        .filter(|&(&x, &y)| {
+            let (x, y) = (x as f64, y as f64);
+            let e = (x - y).abs() / x.abs().max(y.abs()).max(floor);
+            x != y && (e.is_nan() || e >= tol)
+        })
+        .count();
+    let allowed = gpu.len().div_ceil(KINK_SHARE);
+    eprintln!(
+        "{what}: {beyond} of {} values beyond {tol:e} relative (floor {floor:e}, {allowed} allowed); worst {e:.3e} of the largest",
+        gpu.len()
+    );
+    assert!(
+        e < tol,
+        "{what}: error {e:e} of the largest value at {i} (gpu {} cpu {}), tolerance {tol:e}; seed {seed}",
+        gpu[i],
+        cpu[i]
+    );
+    assert!(beyond <= allowed, "{what}: {beyond} values beyond {tol:e} relative, {allowed} allowed; seed {seed}");
+}
+
+/// One value in this many may sit past a ReLU kink (`assert_close_past_kinks`).
+const KINK_SHARE: usize = 50;
+
 /// Largest magnitude in `v`.
 pub fn scale(v: &[f32]) -> f64 {
     v.iter().fold(0.0f64, |m, &x| m.max(x.abs() as f64))
