@@ -14,6 +14,7 @@ mod inspect;
 mod keyframe_trajectory;
 mod launch;
 mod live_view;
+mod memory;
 mod pipeline;
 mod replay_cmd;
 mod report;
@@ -182,6 +183,7 @@ fn router_config(pipeline: &std::path::Path, set: &[String], mut listen: Vec<Str
 }
 
 fn main() {
+    memory::return_large_buffers_to_the_system();
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info,zenoh=warn,zenoh_transport=warn"))
         .init();
     let cli = Cli::parse();

@@ -270,6 +270,9 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
         }
     }
     log::info!("{name}: finished");
+    // What the stage holds (a trainer's models, a renderer's copies) is
+    // not needed while the others finish and the recorder closes.
+    drop(stage);
     wait_for_recorder_to_close(&roster, &mut watch, ctx, &name)
 }
 

@@ -324,6 +324,15 @@ fn pose_from_pb(p: Option<&pb::Pose>) -> Pose {
     p.and_then(pb::Pose::to_pose).unwrap_or_default()
 }
 
+/// Which snapshot round [`TrainerStage::emit_snapshots`] publishes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Round {
+    /// On the snapshot cadence: the models go on training.
+    Periodic,
+    /// At the end of the run: each model is dropped once published.
+    Final,
+}
+
 pub struct TrainerStage {
     cfg: TrainerConfig,
     /// 0 when unsplit, else this worker's number (1..=workers).
@@ -661,12 +670,18 @@ impl TrainerStage {
     /// Publishes the snapshots of the models that changed since their last
     /// published one: a model idle since (no training, no moved view) is
     /// left out, which also keeps the final round after a last step that
-    /// already published from repeating it.
-    fn emit_snapshots(&mut self, out: &mut Outbox) -> Result<()> {
+    /// already published from repeating it. `Round::Final` lets each model
+    /// go once its last snapshot is encoded, so the final round never holds
+    /// every model's optimiser and every encoded snapshot at once (the
+    /// run's peak memory otherwise).
+    fn emit_snapshots(&mut self, out: &mut Outbox, round: Round) -> Result<()> {
         let ids: Vec<u64> = self.models.keys().copied().collect();
         for id in ids {
             let Some(print) = self.models.get(&id).map(|m| self.fingerprint(m)) else { continue };
             if self.published.get(&id) == Some(&print) {
+                if round == Round::Final {
+                    self.models.remove(&id);
+                }
                 continue;
             }
             self.published.insert(id, print);
@@ -677,6 +692,9 @@ impl TrainerStage {
             };
             let parameters = parameters.map_err(|e| self.model_error(id, &e))?;
             let Some(snapshot) = self.models.get(&id).map(|m| self.snapshot_of(m, parameters)) else { continue };
+            if round == Round::Final {
+                self.models.remove(&id);
+            }
             out.emit(self.topic(topics::TRAINER_SNAPSHOT), |header| pb::TrainerSnapshot {
                 header: Some(header),
                 ..snapshot
@@ -785,7 +803,7 @@ impl Stage for TrainerStage {
         let trained = self.train(idle)?;
         self.created.clear();
         if std::mem::take(&mut self.snapshot_due) {
-            self.emit_snapshots(out)?;
+            self.emit_snapshots(out, Round::Periodic)?;
         }
         for (id, (n, loss_sum)) in trained {
             let iteration = self.models.get(&id).map_or(0, |m| m.iteration);
@@ -815,7 +833,7 @@ impl Stage for TrainerStage {
             cache.written,
             cache.read_back
         );
-        self.emit_snapshots(out)
+        self.emit_snapshots(out, Round::Final)
     }
 }
 
@@ -960,12 +978,13 @@ mod tests {
         // The final snapshots leave out a model unchanged since its last
         // one (the renderer would evaluate the same map twice), and keep
         // one that trained since.
-        t.emit_snapshots(&mut out).unwrap();
+        t.emit_snapshots(&mut out, Round::Periodic).unwrap();
         assert!(snapshots(&out.take()).is_empty(), "nothing changed since the last round");
         step(&mut t, &mut out, &[frame(3)]);
         t.finish(&mut out).unwrap();
         let last = snapshots(&out.take());
         assert_eq!((last.len(), last[0].iteration), (1, 8));
+        assert!(t.models().is_empty(), "the final round lets every model go");
     }
 
     #[test]
