@@ -296,16 +296,49 @@ impl Processes {
 }
 
 /// zenohd killed and started again on its port a second later, mid-run:
-/// the participants reconnect, but what was in flight is lost (recovering it
-/// is not built yet), so the lockstep run stalls; every process must then
-/// end by the stall deadline with an error that says so, never hang. (A run
-/// that loses nothing and finishes passes too.)
+/// the participants reconnect, each subscriber asks the publishers' resend
+/// caches (`bus.resend_depth`) for what was lost in flight, and the
+/// lockstep recording is the embedded run's, message for message.
 #[test]
-fn a_restarted_router_never_leaves_the_run_hanging() {
+fn a_restarted_router_loses_nothing() {
     let port = free_port();
     let (router, endpoint) = start_router_on(port);
     let dir = tempfile::tempdir().unwrap();
-    let bus = client_of(&endpoint, &["bus.stall_timeout_s=10".to_string()]);
+    let mut bus = client_of(&endpoint, &["bus.stall_timeout_s=20".to_string()]);
+    bus.extend(fast_mapping_args());
+    let procs = Processes::start(&bus, dir.path());
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    drop(router);
+    std::thread::sleep(std::time::Duration::from_secs(1));
+    let (_router, _) = start_router_on(port);
+    let restarted = std::time::Instant::now();
+    let ends = procs.wait(restarted + std::time::Duration::from_secs(120));
+    for (name, ok, err) in &ends {
+        assert!(*ok, "{name} failed after the router restarted: {err}");
+    }
+
+    let emb = tempfile::tempdir().unwrap();
+    run_default(emb.path(), &[]);
+    let a = LoadedRecording::load(&emb.path().join("run.mcap")).unwrap();
+    let b = LoadedRecording::load(&dir.path().join("run.mcap")).unwrap();
+    assert!(a.damage.is_empty() && b.damage.is_empty());
+    assert_eq!(a.topics.keys().collect::<Vec<_>>(), b.topics.keys().collect::<Vec<_>>());
+    for (t, msgs) in &a.topics {
+        assert_eq!(msgs.len(), b.topics[t].len(), "{} counts", t.name());
+        assert!(msgs == &b.topics[t], "{} payloads differ", t.name());
+    }
+}
+
+/// Without resend caches (`bus.resend_depth = 0`) a restarted router loses
+/// what was in flight and the lockstep run stalls: every process must then
+/// end by the stall deadline with an error that says so, never hang (a run
+/// that happens to lose nothing and finishes passes too).
+#[test]
+fn a_restarted_router_without_resend_caches_never_leaves_the_run_hanging() {
+    let port = free_port();
+    let (router, endpoint) = start_router_on(port);
+    let dir = tempfile::tempdir().unwrap();
+    let bus = client_of(&endpoint, &["bus.stall_timeout_s=10".to_string(), "bus.resend_depth=0".to_string()]);
     let procs = Processes::start(&bus, dir.path());
     std::thread::sleep(std::time::Duration::from_secs(3));
     drop(router);

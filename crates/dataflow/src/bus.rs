@@ -35,7 +35,14 @@ pub struct Bus {
     session: zenoh::Session,
     run: String,
     endpoints: String,
+    /// `bus.resend_depth`, or 0 in-process (see [`Bus::publisher`]).
+    resend_depth: usize,
 }
+
+/// How often a resending publisher says its last sequence number (only
+/// when it changed), so a subscriber that missed the last messages of a
+/// burst asks for them too.
+const RESEND_HEARTBEAT: Duration = Duration::from_millis(500);
 
 impl Bus {
     /// Opens a session as `[bus]` says. Without endpoints the session is
@@ -101,7 +108,8 @@ impl Bus {
         let session = zenoh::open(z)
             .wait()
             .map_err(|e| bus_err(&format!("cannot open a zenoh session ({endpoints}); is the router running?"), e))?;
-        Ok(Bus { session, run: run.to_string(), endpoints })
+        let resend_depth = if cfg.connect.is_empty() && cfg.listen.is_empty() { 0 } else { cfg.resend_depth };
+        Ok(Bus { session, run: run.to_string(), endpoints, resend_depth })
     }
 
     pub fn run(&self) -> &str {
@@ -112,15 +120,25 @@ impl Bus {
         &self.endpoints
     }
 
-    /// A publisher for `topic` with congestion control `Block`.
+    /// A publisher for `topic` with congestion control `Block`. Over the
+    /// network it keeps its last `bus.resend_depth` messages and sends
+    /// them again to a subscriber that missed them: a router restarted
+    /// mid-run, or a link that broke and came back, loses what was in
+    /// flight, and the subscriber (which sees the gap in zenoh's own
+    /// per-publisher numbering, or in the heartbeat after a burst) asks
+    /// this publisher's cache for it and delivers everything in order.
     pub fn publisher(&self, topic: Topic) -> Result<Publisher> {
+        use zenoh_ext::AdvancedPublisherBuilderExt;
         let key = topic.key(&self.run);
-        let inner = self
-            .session
-            .declare_publisher(key.clone())
-            .congestion_control(CongestionControl::Block)
-            .wait()
-            .map_err(|e| bus_err(&format!("declaring publisher {key}"), e))?;
+        let declare = self.session.declare_publisher(key.clone()).congestion_control(CongestionControl::Block);
+        let err = |e| bus_err(&format!("declaring publisher {key}"), e);
+        let inner = if self.resend_depth > 0 {
+            let cache = zenoh_ext::CacheConfig::default().max_samples(self.resend_depth);
+            let detection = zenoh_ext::MissDetectionConfig::default().heartbeat(RESEND_HEARTBEAT);
+            PublisherKind::Resending(declare.cache(cache).sample_miss_detection(detection).wait().map_err(err)?)
+        } else {
+            PublisherKind::Plain(declare.wait().map_err(err)?)
+        };
         Ok(Publisher { inner, key })
     }
 
@@ -159,26 +177,30 @@ impl Bus {
     }
 
     fn subscribe_with(&self, key: &str, deliver: impl Fn(Envelope) + Send + Sync + 'static) -> Result<Subscription> {
+        use zenoh_ext::AdvancedSubscriberBuilderExt;
         let run = self.run.clone();
-        let inner = self
-            .session
-            .declare_subscriber(key.to_string())
-            .callback(move |sample| {
-                let key = sample.key_expr().as_str();
-                let Some(topic) = topics::by_key(&run, key) else {
-                    log::warn!("ignoring message on unknown topic {key}");
-                    return;
-                };
-                let Some((seq, stamp_ns)) = sample.attachment().and_then(|a| Envelope::parse_attachment(&a.to_bytes()))
-                else {
-                    log::warn!("ignoring message on {key} without a (seq, stamp) attachment");
-                    return;
-                };
-                let payload = crate::envelope::Payload::from_zenoh(sample.payload());
-                deliver(Envelope { topic, seq, stamp_ns, payload });
-            })
-            .wait()
-            .map_err(|e| bus_err(&format!("subscribing to {key}"), e))?;
+        let callback = move |sample: zenoh::sample::Sample| {
+            let key = sample.key_expr().as_str();
+            let Some(topic) = topics::by_key(&run, key) else {
+                log::warn!("ignoring message on unknown topic {key}");
+                return;
+            };
+            let Some((seq, stamp_ns)) = sample.attachment().and_then(|a| Envelope::parse_attachment(&a.to_bytes()))
+            else {
+                log::warn!("ignoring message on {key} without a (seq, stamp) attachment");
+                return;
+            };
+            let payload = crate::envelope::Payload::from_zenoh(sample.payload());
+            deliver(Envelope { topic, seq, stamp_ns, payload });
+        };
+        let declare = self.session.declare_subscriber(key.to_string());
+        let err = |e| bus_err(&format!("subscribing to {key}"), e);
+        let inner = if self.resend_depth > 0 {
+            let recovery = zenoh_ext::RecoveryConfig::default().heartbeat();
+            SubscriberKind::Resent { _held: declare.recovery(recovery).callback(callback).wait().map_err(err)? }
+        } else {
+            SubscriberKind::Plain { _held: declare.callback(callback).wait().map_err(err)? }
+        };
         Ok(Subscription { _inner: inner })
     }
 
@@ -203,7 +225,7 @@ impl Bus {
             .callback(move |_| beat())
             .wait()
             .map_err(|e| bus_err(&format!("subscribing to {wildcard}"), e))?;
-        Ok(Subscription { _inner: inner })
+        Ok(Subscription { _inner: SubscriberKind::Plain { _held: inner } })
     }
 
     /// Waits this long for the replies to a query.
@@ -271,8 +293,14 @@ fn serde_json_list(v: &[String]) -> String {
 }
 
 pub struct Publisher {
-    inner: zenoh::pubsub::Publisher<'static>,
+    inner: PublisherKind,
     key: String,
+}
+
+enum PublisherKind {
+    Plain(zenoh::pubsub::Publisher<'static>),
+    /// Keeps its last messages for subscribers that missed them.
+    Resending(zenoh_ext::AdvancedPublisher<'static>),
 }
 
 impl Publisher {
@@ -280,11 +308,13 @@ impl Publisher {
     pub fn put(&self, msg: &Envelope) -> Result<()> {
         // The payload is shared with zenoh, not copied: a trainer's
         // snapshots are megabytes each.
-        self.inner
-            .put(bytes::Bytes::from_owner(msg.payload.clone()))
-            .attachment(msg.attachment().to_vec())
-            .wait()
-            .map_err(|e| bus_err(&format!("publishing on {}", self.key), e))
+        let payload = bytes::Bytes::from_owner(msg.payload.clone());
+        let attachment = msg.attachment().to_vec();
+        match &self.inner {
+            PublisherKind::Plain(p) => p.put(payload).attachment(attachment).wait(),
+            PublisherKind::Resending(p) => p.put(payload).attachment(attachment).wait(),
+        }
+        .map_err(|e| bus_err(&format!("publishing on {}", self.key), e))
     }
 }
 
@@ -353,7 +383,18 @@ impl Heartbeat {
 
 /// Keeps a subscription alive; dropping it unsubscribes.
 pub struct Subscription {
-    _inner: zenoh::pubsub::Subscriber<()>,
+    _inner: SubscriberKind,
+}
+
+/// Held, never read: dropping it unsubscribes.
+enum SubscriberKind {
+    Plain {
+        _held: zenoh::pubsub::Subscriber<()>,
+    },
+    /// Asks the publishers' caches for what it missed.
+    Resent {
+        _held: zenoh_ext::AdvancedSubscriber<()>,
+    },
 }
 
 /// Keeps a presence token alive; dropping it says goodbye.

@@ -88,6 +88,12 @@ pub struct BusConfig {
     /// the run stops with an error (a lost message, a deadlock); 0 = never.
     #[serde(default = "default_stall_timeout")]
     pub stall_timeout_s: f64,
+    /// Messages each publisher keeps per topic to send again to a
+    /// subscriber that missed them (a restarted router, a broken link);
+    /// 0 = none. Only a session with endpoints uses it: in-process messages
+    /// are not lost.
+    #[serde(default = "default_resend_depth")]
+    pub resend_depth: usize,
     /// A zenoh JSON5 configuration file read first, for everything `[bus]`
     /// has no key for (its own keys win).
     #[serde(default)]
@@ -114,6 +120,7 @@ impl Default for BusConfig {
             join_timeout_s: default_join_timeout(),
             presence_timeout_s: default_presence_timeout(),
             stall_timeout_s: default_stall_timeout(),
+            resend_depth: default_resend_depth(),
             zenoh_config: None,
             tls: None,
             auth: None,
@@ -134,6 +141,12 @@ fn default_presence_timeout() -> f64 {
 fn default_stall_timeout() -> f64 {
     60.0
 }
+fn default_resend_depth() -> usize {
+    32
+}
+
+/// The most messages per topic `bus.resend_depth` may keep.
+const MAX_RESEND_DEPTH: usize = 100_000;
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -228,6 +241,10 @@ impl BusConfig {
         }
         if self.queue == 0 {
             return Err(invalid(text, "bus.queue", "must be at least 1"));
+        }
+        if self.resend_depth > MAX_RESEND_DEPTH {
+            let why = format!("messages per topic, 0 (none) to {MAX_RESEND_DEPTH}, got {}", self.resend_depth);
+            return Err(invalid(text, "bus.resend_depth", &why));
         }
         crate::security::validate(text, self.tls.as_ref(), self.auth.as_ref(), &self.access)
     }
