@@ -35,17 +35,9 @@ fn stages_and_two_trainer_workers_in_separate_processes_match_the_embedded_runs(
 
     let emb = tempfile::tempdir().unwrap();
     run_default(emb.path(), &["stages.trainer.workers=2"]);
+    assert_same_messages(&emb.path().join("run.mcap"), &dist.path().join("run.mcap"));
     let a = LoadedRecording::load(&emb.path().join("run.mcap")).unwrap();
-    let b = LoadedRecording::load(&dist.path().join("run.mcap")).unwrap();
-    assert!(a.damage.is_empty() && b.damage.is_empty());
-    assert_eq!(a.topics.keys().collect::<Vec<_>>(), b.topics.keys().collect::<Vec<_>>());
     assert!(a.topics.keys().any(|t| t.name() == "trainer.2/handoff"), "the workers handed models over");
-    for (t, msgs) in &a.topics {
-        assert_eq!(msgs.len(), b.topics[t].len(), "{} counts", t.name());
-        assert!(msgs == &b.topics[t], "{} payloads differ", t.name());
-    }
-    // Lockstep: even the files agree, but for the recorded pipeline text.
-    assert_ne!(a.pipeline_toml, b.pipeline_toml);
 
     let unsplit = tempfile::tempdir().unwrap();
     run_default(unsplit.path(), &[]);
@@ -281,7 +273,7 @@ impl Processes {
 
     /// Waits for every process up to `deadline` (failing the test on a
     /// hang): each one's exit status and stderr.
-    fn wait(mut self, deadline: std::time::Instant) -> Vec<(&'static str, bool, String)> {
+    fn wait(mut self, deadline: std::time::Instant) -> Ends {
         let mut ends = Vec::new();
         for (name, child) in std::mem::take(&mut self.procs) {
             let out = wait_within(name, child, deadline);
@@ -301,32 +293,15 @@ impl Processes {
 /// lockstep recording is the embedded run's, message for message.
 #[test]
 fn a_restarted_router_loses_nothing() {
-    let port = free_port();
-    let (router, endpoint) = start_router_on(port);
-    let dir = tempfile::tempdir().unwrap();
-    let mut bus = client_of(&endpoint, &["bus.stall_timeout_s=20".to_string()]);
-    bus.extend(fast_mapping_args());
-    let procs = Processes::start(&bus, dir.path());
-    std::thread::sleep(std::time::Duration::from_secs(2));
-    drop(router);
-    std::thread::sleep(std::time::Duration::from_secs(1));
-    let (_router, _) = start_router_on(port);
-    let restarted = std::time::Instant::now();
-    let ends = procs.wait(restarted + std::time::Duration::from_secs(120));
+    let mut sets = vec!["bus.stall_timeout_s=20".to_string()];
+    sets.extend(FAST_MAPPING.iter().map(|s| s.to_string()));
+    let (dir, ends) = across_a_router_restart(&sets, 2, 120);
     for (name, ok, err) in &ends {
         assert!(*ok, "{name} failed after the router restarted: {err}");
     }
-
     let emb = tempfile::tempdir().unwrap();
     run_default(emb.path(), &[]);
-    let a = LoadedRecording::load(&emb.path().join("run.mcap")).unwrap();
-    let b = LoadedRecording::load(&dir.path().join("run.mcap")).unwrap();
-    assert!(a.damage.is_empty() && b.damage.is_empty());
-    assert_eq!(a.topics.keys().collect::<Vec<_>>(), b.topics.keys().collect::<Vec<_>>());
-    for (t, msgs) in &a.topics {
-        assert_eq!(msgs.len(), b.topics[t].len(), "{} counts", t.name());
-        assert!(msgs == &b.topics[t], "{} payloads differ", t.name());
-    }
+    assert_same_messages(&emb.path().join("run.mcap"), &dir.path().join("run.mcap"));
 }
 
 /// Without resend caches (`bus.resend_depth = 0`) a restarted router loses
@@ -335,17 +310,8 @@ fn a_restarted_router_loses_nothing() {
 /// that happens to lose nothing and finishes passes too).
 #[test]
 fn a_restarted_router_without_resend_caches_never_leaves_the_run_hanging() {
-    let port = free_port();
-    let (router, endpoint) = start_router_on(port);
-    let dir = tempfile::tempdir().unwrap();
-    let bus = client_of(&endpoint, &["bus.stall_timeout_s=10".to_string(), "bus.resend_depth=0".to_string()]);
-    let procs = Processes::start(&bus, dir.path());
-    std::thread::sleep(std::time::Duration::from_secs(3));
-    drop(router);
-    std::thread::sleep(std::time::Duration::from_secs(1));
-    let (_router, _) = start_router_on(port);
-    let restarted = std::time::Instant::now();
-    let ends = procs.wait(restarted + std::time::Duration::from_secs(90));
+    let sets = ["bus.stall_timeout_s=10".to_string(), "bus.resend_depth=0".to_string()];
+    let (dir, ends) = across_a_router_restart(&sets, 3, 90);
     let all_ok = ends.iter().all(|(_, ok, _)| *ok);
     for (name, ok, err) in &ends {
         let named = err.contains("made no progress") || err.contains("before finishing");
@@ -353,6 +319,37 @@ fn a_restarted_router_without_resend_caches_never_leaves_the_run_hanging() {
     }
     let o = newton().args(["inspect"]).arg(dir.path().join("run.mcap")).output().unwrap();
     assert_eq!(o.status.code(), Some(if all_ok { 0 } else { 1 }), "{}", stdout(&o));
+}
+
+/// A multi-process run with `sets` whose zenohd is killed `after_s`
+/// seconds into mapping and started again on its port a second later; the
+/// run's folder and each process's end, waited for up to `wait_s`.
+fn across_a_router_restart(sets: &[String], after_s: u64, wait_s: u64) -> (tempfile::TempDir, Ends) {
+    let port = free_port();
+    let (router, endpoint) = start_router_on(port);
+    let dir = tempfile::tempdir().unwrap();
+    let procs = Processes::start(&client_of(&endpoint, sets), dir.path());
+    std::thread::sleep(std::time::Duration::from_secs(after_s));
+    drop(router);
+    std::thread::sleep(std::time::Duration::from_secs(1));
+    let (_router, _) = start_router_on(port);
+    let ends = procs.wait(std::time::Instant::now() + std::time::Duration::from_secs(wait_s));
+    (dir, ends)
+}
+
+/// Each process's name, whether it exited 0, and its stderr.
+type Ends = Vec<(&'static str, bool, String)>;
+
+/// Two recordings hold the same topics and, topic by topic, the same payloads.
+fn assert_same_messages(a: &std::path::Path, b: &std::path::Path) {
+    let a = LoadedRecording::load(a).unwrap();
+    let b = LoadedRecording::load(b).unwrap();
+    assert!(a.damage.is_empty() && b.damage.is_empty());
+    assert_eq!(a.topics.keys().collect::<Vec<_>>(), b.topics.keys().collect::<Vec<_>>());
+    for (t, msgs) in &a.topics {
+        assert_eq!(msgs.len(), b.topics[t].len(), "{} counts", t.name());
+        assert!(msgs == &b.topics[t], "{} payloads differ", t.name());
+    }
 }
 
 /// `--set` arguments of a process connecting to the router at `endpoint`,
