@@ -5,12 +5,24 @@ use newton_dataflow::recorder::{RunSummary, SUMMARY_FILE};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
-fn summary_path(p: &Path) -> PathBuf {
+/// The summary a path names: a run folder's, a recording's neighbour
+/// (`runs/x/run.mcap` means `runs/x/summary.json`), or the file itself.
+fn summary_path(p: &Path) -> Result<PathBuf> {
     if p.is_dir() {
-        p.join(SUMMARY_FILE)
-    } else {
-        p.to_path_buf()
+        return Ok(p.join(SUMMARY_FILE));
     }
+    if p.extension().is_some_and(|e| e.eq_ignore_ascii_case("mcap")) {
+        let beside = p.with_file_name(SUMMARY_FILE);
+        if beside.is_file() {
+            return Ok(beside);
+        }
+        anyhow::bail!(
+            "{} is a recording; compare reads run folders or their summary.json, and none is beside it \
+             (`newton inspect` reads a recording)",
+            p.display()
+        );
+    }
+    Ok(p.to_path_buf())
 }
 
 fn fmt(v: Option<f64>, digits: usize) -> String {
@@ -18,7 +30,7 @@ fn fmt(v: Option<f64>, digits: usize) -> String {
 }
 
 pub fn compare(a: &Path, b: &Path) -> Result<i32> {
-    let (pa, pb) = (summary_path(a), summary_path(b));
+    let (pa, pb) = (summary_path(a)?, summary_path(b)?);
     let (sa, sb) = (RunSummary::read(&pa)?, RunSummary::read(&pb)?);
     println!("{:<28} {:>20} {:>20}", "", pa.display(), pb.display());
     let row = |k: &str, x: String, y: String| println!("{k:<28} {x:>20} {y:>20}");

@@ -181,6 +181,10 @@ fn foreign_mcap_is_listed_and_refused_for_replay() {
     let o = newton().args(["replay"]).arg(&f).args(["--stage", "tracker", "--check"]).output().unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("not a NEWTON recording"), "{}", stderr(&o));
+    // `compare` reads summaries: a lone recording is named, with what to use.
+    let o = newton().args(["compare"]).arg(&f).arg(&f).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("is a recording; compare reads run folders"), "{}", stderr(&o));
 }
 
 #[test]
