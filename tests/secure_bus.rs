@@ -77,6 +77,12 @@ fn secured_router(tmp: &Path, transport: &str) -> (PathBuf, u16, Killed) {
     std::fs::write(dir.join("guest.password"), "guest-password\n").unwrap();
     let users = std::fs::read_to_string(dir.join("users.txt")).unwrap();
     std::fs::write(dir.join("users.txt"), format!("{users}guest:guest-password\n")).unwrap();
+    let router = serve_secured(&dir, port);
+    (dir, port, router)
+}
+
+/// zenohd with the secured configuration in `dir`, listening on `port`.
+fn serve_secured(dir: &Path, port: u16) -> Killed {
     let router = Command::new("zenohd")
         .arg("-c")
         .arg(dir.join("router.json5"))
@@ -90,7 +96,42 @@ fn secured_router(tmp: &Path, transport: &str) -> (PathBuf, u16, Killed) {
         assert!(Instant::now() < deadline, "zenohd did not listen on {port}");
         std::thread::sleep(Duration::from_millis(100));
     }
-    (dir, port, router)
+    router
+}
+
+/// The secured router restarted mid-run: its access rules let each
+/// publisher's resend cache answer, so nothing is lost and the recording
+/// equals the plain embedded run's.
+#[test]
+fn a_restarted_secured_router_loses_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, port, router) = secured_router(tmp.path(), "tcp");
+    let out = tmp.path().join("run");
+    let mut sets = args_of(&dir, "mapper");
+    sets.extend(fast_mapping_args());
+    sets.extend(["--set".to_string(), "bus.stall_timeout_s=20".to_string()]);
+    sets.extend(["--set".to_string(), "stages.trainer.workers=2".to_string()]);
+    let procs = spawn_two_worker_stages(&sets, &out);
+    // Mid-run: a few seconds after the recorder opened its file.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !out.join("run.mcap").exists() {
+        assert!(Instant::now() < deadline, "the recorder never opened its file");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_secs(3));
+    drop(router);
+    std::thread::sleep(Duration::from_secs(1));
+    let _router = serve_secured(&dir, port);
+    wait_all_ok(procs);
+    let emb = tempfile::tempdir().unwrap();
+    run_default(emb.path(), &["stages.trainer.workers=2"]);
+    let plain = LoadedRecording::load(&emb.path().join("run.mcap")).unwrap();
+    let secured = LoadedRecording::load(&out.join("run.mcap")).unwrap();
+    assert!(secured.damage.is_empty());
+    assert_eq!(plain.topics.keys().collect::<Vec<_>>(), secured.topics.keys().collect::<Vec<_>>());
+    for (t, msgs) in &plain.topics {
+        assert!(msgs == &secured.topics[t], "{} differs from the plain run", t.name());
+    }
 }
 
 #[test]

@@ -236,13 +236,18 @@ pub fn access_control(run: &str, rules: &[AccessRule]) -> Value {
     let data = vec![topics::run_wildcard(run)];
     let presence = vec![format!("newton-presence/{run}/*"), format!("newton-heartbeat/{run}/*")];
     let query = vec![format!("newton-query/{run}/*")];
+    // The resend caches (`bus.resend_depth`) of every topic: heartbeats
+    // published and cache queries served under `<topic>/@adv/...`, which
+    // the run's `**` does not match (zenoh's wildcards skip `@` chunks).
+    let resend = |data: &[String]| data.iter().map(|k| format!("{k}/@adv/**")).collect::<Vec<_>>();
     // (id, messages, flows, keys) of each permission's zenoh rules. Flows are
     // seen from the enforcing node: ingress comes from the subject.
     let grants = |r: &AccessRule| {
         let mut g: Vec<(&str, Vec<&str>, &str, Vec<String>)> = Vec::new();
         if r.subscribe {
             g.push(("subscribe-in", vec!["declare_subscriber"], "ingress", data.clone()));
-            g.push(("subscribe-out", vec!["put", "delete"], "egress", data.clone()));
+            // Replies: what a resend cache sends again (on the topic's key).
+            g.push(("subscribe-out", vec!["put", "delete", "reply"], "egress", data.clone()));
             g.push((
                 "presence-watch-in",
                 vec!["declare_liveliness_subscriber", "liveliness_query"],
@@ -250,6 +255,8 @@ pub fn access_control(run: &str, rules: &[AccessRule]) -> Value {
                 presence.clone(),
             ));
             g.push(("presence-watch-out", vec!["liveliness_token", "reply"], "egress", presence.clone()));
+            g.push(("resend-ask-in", vec!["declare_subscriber", "query"], "ingress", resend(&data)));
+            g.push(("resend-ask-out", vec!["put", "declare_queryable"], "egress", resend(&data)));
         }
         if r.publish {
             // As anyone in the run, or only as the rule's participants.
@@ -266,12 +273,15 @@ pub fn access_control(run: &str, rules: &[AccessRule]) -> Value {
                     each(&|p| topics::query_key(run, p)),
                 )
             };
-            g.push(("publish-in", vec!["put", "delete"], "ingress", own_data.clone()));
+            let own_resend = resend(&own_data);
+            g.push(("publish-in", vec!["put", "delete", "reply"], "ingress", own_data.clone()));
             // A client sends only where it knows of a subscriber.
             g.push(("publish-out", vec!["declare_subscriber"], "egress", own_data));
             g.push(("presence-in", vec!["liveliness_token"], "ingress", own_presence));
             g.push(("serve-in", vec!["declare_queryable", "reply"], "ingress", own_query.clone()));
             g.push(("serve-out", vec!["query"], "egress", own_query));
+            g.push(("resend-serve-in", vec!["put", "declare_queryable"], "ingress", own_resend.clone()));
+            g.push(("resend-serve-out", vec!["query", "declare_subscriber"], "egress", own_resend));
         }
         if r.query {
             g.push(("query-in", vec!["query"], "ingress", query.clone()));
@@ -356,6 +366,8 @@ mod tests {
         assert_eq!(keys("presence-in"), ["newton-presence/r/trainer.2", "newton-heartbeat/r/trainer.2"]);
         assert_eq!(keys("serve-in"), ["newton-query/r/trainer.2"]);
         assert_eq!(keys("subscribe-in"), ["newton/r/**"]);
+        assert_eq!(keys("resend-serve-in"), ["newton/r/trainer.2/**/@adv/**"]);
+        assert_eq!(keys("resend-ask-in"), ["newton/r/**/@adv/**"]);
         let mut z = zenoh::Config::default();
         z.insert_json5("access_control", &acl.to_string()).unwrap();
         // Refused: participants without publish, and a name that is a pattern.
