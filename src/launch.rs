@@ -162,7 +162,7 @@ pub fn run_embedded_with_progress(
                     eprintln!("warning: {} sequence gaps (see summary.json)", s.seq_gaps.len());
                 }
                 if let Some(dir) = out.recording.parent().filter(|_| out.report) {
-                    let rec = newton_dataflow::replay::LoadedRecording::load(&out.recording)?;
+                    let rec = crate::report::load_recording(&out.recording)?;
                     for path in crate::keyframe_trajectory::write(&rec, dir)? {
                         eprintln!("keyframe trajectory: {}", path.display());
                     }
@@ -258,7 +258,7 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], args: StageArgs) -> Re
         let summary = runtime::run_recorder(&bus, setup, &ctx)?;
         drop(live_view);
         bus.close();
-        let rec = newton_dataflow::replay::LoadedRecording::load(&out.join(RECORDING_FILE))?;
+        let rec = crate::report::load_recording(&out.join(RECORDING_FILE))?;
         crate::keyframe_trajectory::write(&rec, &out)?;
         if let Err(e) = crate::report::record_resources(&out) {
             log::warn!("{e:#}");

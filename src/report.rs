@@ -169,6 +169,30 @@ fn draw_dot(img: &mut RgbImage, p: (f64, f64), r: i64, c: Rgb<u8>) {
     }
 }
 
+/// A run's recording as the report and the keyframe trajectory read it:
+/// every message, but a trainer snapshot keeps only its header, model,
+/// iteration and training views. Its parameters and occupancy (most of a
+/// recording: 84% of the default job's) are dropped while reading, so the
+/// end of a long run does not need the maps' bytes in memory.
+pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
+    use prost::Message as _;
+    let snapshots = [topics::TRAINER_SNAPSHOT.output, topics::TRAINER_HANDOFF.output];
+    Ok(LoadedRecording::load_with(path, |topic, data| {
+        if !snapshots.iter().any(|o| topic.rsplit('/').next() == Some(o)) {
+            return Some(data);
+        }
+        // One that does not decode is kept whole: the report says so.
+        match pb::TrainerSnapshot::decode(data.as_slice()) {
+            Ok(mut s) => {
+                s.parameters = Vec::new();
+                s.occupancy = Vec::new();
+                Some(s.encode_to_vec())
+            }
+            Err(_) => Some(data),
+        }
+    })?)
+}
+
 fn poses_of(rec: &LoadedRecording) -> Result<Vec<(u64, DVec3)>> {
     let mut v = Vec::new();
     for m in rec.topics.get(&topics::TRACKER_KEYFRAME).map(Vec::as_slice).unwrap_or(&[]) {

@@ -80,6 +80,17 @@ fn default_run_is_readable_by_the_official_python_reader() {
         assert!(html.contains(png) && image::open(tmp.path().join(png)).is_ok(), "{png}");
     }
     assert!(html.contains("ATE RMSE") && html.contains("absent"), "metrics without a renderer are absent, not numbers");
+    // The report reads the snapshots without their parameters
+    // (`LoadedRecording::load_with`): each model's training is still there.
+    let rec = LoadedRecording::load(&tmp.path().join("run.mcap")).unwrap();
+    let last = rec.topics[&newton_msgs::topics::TRAINER_SNAPSHOT].last().unwrap();
+    let s: newton_msgs::pb::TrainerSnapshot = newton_msgs::decode("trainer/snapshot", &last.payload).unwrap();
+    let row = format!("<tr><td>{}</td><td>{}</td><td>{}</td></tr>", s.model_id, s.iteration, s.training_views.len());
+    assert!(html.contains("<h2>Models</h2>") && html.contains(&row), "{row}");
+    let some = LoadedRecording::load_with(&tmp.path().join("run.mcap"), |t, d| t.ends_with("/keyframe").then_some(d));
+    let some = some.unwrap();
+    assert_eq!(some.topics.keys().map(|t| t.name()).collect::<Vec<_>>(), ["tracker/keyframe"]);
+    assert!(some.topics[&newton_msgs::topics::TRACKER_KEYFRAME] == rec.topics[&newton_msgs::topics::TRACKER_KEYFRAME]);
     if cfg!(target_os = "linux") {
         assert!(html.contains("Peak resident memory") && html.contains(" MB."), "the report states peak memory");
     }

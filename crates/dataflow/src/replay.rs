@@ -30,10 +30,21 @@ fn rec_err(path: &Path, reason: impl std::fmt::Display) -> DataflowError {
 
 impl LoadedRecording {
     pub fn load(path: &Path) -> Result<LoadedRecording> {
+        LoadedRecording::load_with(path, |_, data| Some(data))
+    }
+
+    /// [`LoadedRecording::load`], keeping each message's payload as
+    /// `keep(channel topic, payload)` returns it (`None` leaves the message
+    /// out), so a reader that needs part of a long recording (the report)
+    /// never holds all of it.
+    pub fn load_with(path: &Path, mut keep: impl FnMut(&str, Vec<u8>) -> Option<Vec<u8>>) -> Result<LoadedRecording> {
         let mut raw = Vec::new();
-        let contents = mcap_read::read(path, |c, m| {
+        let contents = mcap_read::read(path, |c, mut m| {
             if let Some(t) = c.topic_of(m.channel_id) {
-                raw.push((t.to_string(), m));
+                if let Some(data) = keep(t, std::mem::take(&mut m.data)) {
+                    m.data = data;
+                    raw.push((t.to_string(), m));
+                }
             }
         })
         .map_err(|e| rec_err(path, e))?;
