@@ -293,7 +293,9 @@ impl Processes {
 /// lockstep recording is the embedded run's, message for message.
 #[test]
 fn a_restarted_router_loses_nothing() {
-    let mut sets = vec!["bus.stall_timeout_s=20".to_string()];
+    // Generous deadlines: on a loaded machine (CI runs these tests at once
+    // on 2 cores) a client took over 5 s to reconnect and announce itself.
+    let mut sets = vec!["bus.stall_timeout_s=30".to_string(), "bus.presence_timeout_s=30".to_string()];
     sets.extend(FAST_MAPPING.iter().map(|s| s.to_string()));
     let (dir, ends) = across_a_router_restart(&sets, 2, 120);
     for (name, ok, err) in &ends {

@@ -109,7 +109,10 @@ fn a_restarted_secured_router_loses_nothing() {
     let out = tmp.path().join("run");
     let mut sets = args_of(&dir, "mapper");
     sets.extend(fast_mapping_args());
-    sets.extend(["--set".to_string(), "bus.stall_timeout_s=20".to_string()]);
+    // Generous deadlines: a loaded machine can take seconds to reconnect.
+    for s in ["bus.stall_timeout_s=30", "bus.presence_timeout_s=30"] {
+        sets.extend(["--set".to_string(), s.to_string()]);
+    }
     sets.extend(["--set".to_string(), "stages.trainer.workers=2".to_string()]);
     let procs = spawn_two_worker_stages(&sets, &out);
     // Mid-run: a few seconds after the recorder opened its file.
