@@ -39,9 +39,11 @@ pub struct Bus {
     resend_depth: usize,
 }
 
-/// How often a resending publisher says its last sequence number (only
-/// when it changed), so a subscriber that missed the last messages of a
-/// burst asks for them too.
+/// How often a resending publisher says its last sequence number, so a
+/// subscriber that missed the last messages of a burst asks for them too.
+/// Always, not only when it changed: in lockstep a publisher whose last
+/// messages were lost waits without publishing, and a heartbeat sent while
+/// the router was down would be the only one.
 const RESEND_HEARTBEAT: Duration = Duration::from_millis(500);
 
 impl Bus {
