@@ -149,12 +149,13 @@ impl Table {
     }
 
     /// Markdown: a row per method (mean ± std across seeds, the PSNR of
-    /// each seed, rounds and models of the runs), then a row per difference.
+    /// each seed, the runs' rounds, loop closures and models), then a row
+    /// per difference.
     pub fn markdown(&self) -> String {
         let mut s = format!("**{}** (seeds {})\n\n", self.title, join(&self.seeds, ", "));
         let names: Vec<&str> = METRICS.iter().map(|m| m.0).collect();
-        let _ = writeln!(s, "| method | {} | PSNR per seed | rounds | models |", names.join(" | "));
-        let _ = writeln!(s, "|---|{}---|---|---|", "---|".repeat(METRICS.len()));
+        let _ = writeln!(s, "| method | {} | PSNR per seed | rounds | closures | models |", names.join(" | "));
+        let _ = writeln!(s, "|---|{}---|---|---|---|", "---|".repeat(METRICS.len()));
         for row in &self.rows {
             let cells: Vec<String> = METRICS
                 .iter()
@@ -166,11 +167,12 @@ impl Table {
                 row.runs.iter().map(|r| r.psnr.map_or("absent".into(), |p| format!("{p:.2}"))).collect();
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} |",
                 row.label,
                 cells.join(" | "),
                 per_seed.join(" / "),
                 join(&row.runs.iter().map(|r| r.rounds).collect::<Vec<_>>(), "/"),
+                join(&row.runs.iter().map(|r| r.closures).collect::<Vec<_>>(), "/"),
                 join(&row.runs.iter().map(|r| r.models).collect::<Vec<_>>(), "/"),
             );
         }
@@ -185,7 +187,8 @@ impl Table {
                     }
                 })
                 .collect();
-            let _ = writeln!(s, "| *{} − {}* | {} | | | |", self.rows[a].label, self.rows[b].label, cells.join(" | "));
+            let _ =
+                writeln!(s, "| *{} − {}* | {} | | | | |", self.rows[a].label, self.rows[b].label, cells.join(" | "));
         }
         s
     }
@@ -249,7 +252,7 @@ mod tests {
             differences: vec![(0, 1)],
         };
         let md = t.markdown();
-        assert!(md.contains("| A | 26.00 ± 5.05 | 0.5000 ± 0.0000 | absent | +0.26 ± 0.05 | 21.00 / 31.10 / 25.90 | 3/3/3 | 2/2/2 |"), "{md}");
+        assert!(md.contains("| A | 26.00 ± 5.05 | 0.5000 ± 0.0000 | absent | +0.26 ± 0.05 | 21.00 / 31.10 / 25.90 | 3/3/3 | 1/1/1 | 2/2/2 |"), "{md}");
         assert!(md.contains("| *A − B* | +1.00 ± 0.10 **beyond spread** |"), "{md}");
     }
 }

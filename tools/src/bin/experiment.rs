@@ -157,7 +157,9 @@ fn newton_binary() -> Result<PathBuf> {
 
 fn run(cmd: &mut Command) -> Result<()> {
     eprintln!("$ {cmd:?}");
-    let status = cmd.status().with_context(|| format!("starting {cmd:?}"))?;
+    // Their output (a run prints its summary's path) goes with the log, so
+    // standard output is the tables alone.
+    let status = cmd.stdout(std::io::stderr()).status().with_context(|| format!("starting {cmd:?}"))?;
     if !status.success() {
         bail!("{cmd:?} failed with {status}");
     }
@@ -389,8 +391,11 @@ fn verdict(t: &Table, a: usize, b: usize) -> String {
                 Some(sd) => format!("within the spread of the per-seed differences ({sd:.2} dB)"),
             };
             format!(
-                "{} − {}: {:+.2} dB over {} seeds, the paper's direction {direction}, {spread}",
-                t.rows[a].label, t.rows[b].label, s.mean, s.n
+                "{} − {}: {:+.2} dB over {}, the paper's direction {direction}, {spread}",
+                t.rows[a].label,
+                t.rows[b].label,
+                s.mean,
+                seeds(s.n)
             )
         }
     }
@@ -411,7 +416,7 @@ fn markdown(a: &Args, finished: &[Finished], base_wall: &[(String, f64)]) -> Str
     let _ = writeln!(s, "## Wall time\n\n| runs | wall time (s) |\n|---|---|");
     let _ = writeln!(
         s,
-        "| the {} view-centric runs every table starts from | {:.0} |",
+        "| the view-centric runs every table starts from ({}) | {:.0} |",
         base_wall.len(),
         base_wall.iter().map(|w| w.1).sum::<f64>()
     );
@@ -419,15 +424,23 @@ fn markdown(a: &Args, finished: &[Finished], base_wall: &[(String, f64)]) -> Str
         for (t, wall) in &f.blocks {
             let _ = writeln!(
                 s,
-                "| {}, {}: the other methods over {} seeds | {:.0} |",
+                "| {}, {}: the other methods over {} | {:.0} |",
                 title(f.kind),
                 t.title,
-                a.seeds.len(),
+                seeds(a.seeds.len()),
                 wall
             );
         }
     }
     s
+}
+
+fn seeds(n: usize) -> String {
+    if n == 1 {
+        "1 seed".into()
+    } else {
+        format!("{n} seeds")
+    }
 }
 
 fn machine() -> String {
