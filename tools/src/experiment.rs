@@ -36,6 +36,10 @@ pub struct RunResult {
     /// Training iterations summed over the models (each trains
     /// `rays_per_batch` rays): the run's training compute.
     pub model_iterations: u64,
+    /// ATE RMSE (m) of the final keyframe poses after Horn alignment, when
+    /// the input had ground truth (the same for every method of a table:
+    /// they share the tracker's output).
+    pub ate: Option<f64>,
 }
 
 impl RunResult {
@@ -69,6 +73,7 @@ impl RunResult {
             closures: series.loop_closures.len(),
             models: rec.topics.get(&topics::ALLOCATOR_MODELS).map_or(0, |m| m.len() as u64),
             model_iterations: last_iteration.values().sum(),
+            ate: None,
         })
     }
 }
@@ -152,7 +157,14 @@ impl Table {
     /// each seed, the runs' rounds, loop closures and models), then a row
     /// per difference.
     pub fn markdown(&self) -> String {
-        let mut s = format!("**{}** (seeds {})\n\n", self.title, join(&self.seeds, ", "));
+        let ate: Vec<f64> = self.rows.first().map_or(vec![], |r| r.runs.iter().filter_map(|r| r.ate).collect());
+        let ate = spread(&ate).map_or(String::new(), |a| {
+            format!(
+                "; keyframe ATE after Horn alignment {} mm",
+                cell(Some(Spread { mean: a.mean * 1e3, sd: a.sd.map(|s| s * 1e3), n: a.n }), 1, false)
+            )
+        });
+        let mut s = format!("**{}** (seeds {}{ate})\n\n", self.title, join(&self.seeds, ", "));
         let names: Vec<&str> = METRICS.iter().map(|m| m.0).collect();
         let _ = writeln!(s, "| method | {} | PSNR per seed | rounds | closures | models |", names.join(" | "));
         let _ = writeln!(s, "|---|{}---|---|---|---|", "---|".repeat(METRICS.len()));
@@ -212,6 +224,7 @@ mod tests {
             closures: 1,
             models: 2,
             model_iterations: 10,
+            ate: Some(psnr / 1000.0),
         }
     }
 
@@ -252,6 +265,7 @@ mod tests {
             differences: vec![(0, 1)],
         };
         let md = t.markdown();
+        assert!(md.starts_with("**room** (seeds 1, 2, 3; keyframe ATE after Horn alignment 26.0 ± 5.1 mm)"), "{md}");
         assert!(md.contains("| A | 26.00 ± 5.05 | 0.5000 ± 0.0000 | absent | +0.26 ± 0.05 | 21.00 / 31.10 / 25.90 | 3/3/3 | 1/1/1 | 2/2/2 |"), "{md}");
         assert!(md.contains("| *A − B* | +1.00 ± 0.10 **beyond spread** |"), "{md}");
     }

@@ -51,6 +51,7 @@ fn the_experiment_tabulates_its_runs_and_re_derives_them_from_the_recordings() {
     assert!(row(&tables, "view-centric")[8].parse::<u64>().unwrap() > 1, "{tables}");
     assert_eq!(row(&tables, "world-centric")[8], "1", "{tables}");
     assert!(tables.contains("one seed, so no spread"), "{tables}");
+    assert!(tables.contains("(seeds 1; keyframe ATE after Horn alignment "), "{tables}");
     assert!(!tables.contains("beyond spread"), "one seed is never significant: {tables}");
 
     // The equal-compute baseline trains its one model on more rays: the

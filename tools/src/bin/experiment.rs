@@ -17,6 +17,7 @@
 use anyhow::{bail, Context, Result};
 use clap::{Parser, ValueEnum};
 use newton_dataflow::replay::LoadedRecording;
+use newton_geom::trajectory::{ate, read_tum};
 use newton_msgs::topics;
 use newton_tools::experiment::{Row, RunResult, Table, METRICS};
 use newton_trainer::TrainerConfig;
@@ -210,11 +211,17 @@ fn wanted(key: &str) -> bool {
         .any(|t| t.stage == stage && t.output == output)
 }
 
-fn load(dir: &Path) -> Result<(RunResult, LoadedRecording)> {
+fn load(dir: &Path) -> Result<RunResult> {
     let path = dir.join("run.mcap");
     let rec = LoadedRecording::load_with(&path, |t, d| wanted(t).then_some(d))
         .with_context(|| format!("reading {}", path.display()))?;
-    Ok((RunResult::from_recording(&rec)?, rec))
+    let mut result = RunResult::from_recording(&rec)?;
+    let truth = read_tum(&dir.join("keyframes_groundtruth.tum"));
+    let estimate = read_tum(&dir.join("keyframes.tum"));
+    if let (Ok(truth), Ok(estimate)) = (truth, estimate) {
+        result.ate = ate(&truth, &estimate, 0.02).ok().map(|a| a.rmse);
+    }
+    Ok(result)
 }
 
 /// Runs `newton ARGS --out DIR`, or reuses DIR when it holds a run made
@@ -225,7 +232,7 @@ fn execute(newton: &Path, args: Vec<String>, dir: &Path, fresh: bool, label: &st
         std::fs::read_to_string(&record_path).ok().and_then(|t| serde_json::from_str(&t).ok());
     if let Some(r) = recorded.filter(|r| !fresh && r.args == args && dir.join("run.mcap").exists()) {
         eprintln!("{label}: reusing {} (made in {:.0} s)", dir.display(), r.wall_s);
-        return Ok(Done { result: load(dir)?.0, wall_s: r.wall_s });
+        return Ok(Done { result: load(dir)?, wall_s: r.wall_s });
     }
     let start = Instant::now();
     run(Command::new(newton).args(&args).arg("--out").arg(dir))?;
@@ -233,7 +240,7 @@ fn execute(newton: &Path, args: Vec<String>, dir: &Path, fresh: bool, label: &st
     std::fs::write(&record_path, serde_json::to_string_pretty(&RunRecord { args, wall_s })?)
         .with_context(|| format!("writing {}", record_path.display()))?;
     eprintln!("{label}: {:.0} s", wall_s);
-    Ok(Done { result: load(dir)?.0, wall_s })
+    Ok(Done { result: load(dir)?, wall_s })
 }
 
 fn replay_args(base: &Path, from: &str, sets: &[String]) -> Vec<String> {
