@@ -506,22 +506,32 @@ fn write_docs(a: &Args, dir: &Path, tables: String) -> Result<()> {
     );
     s.push_str(&tables);
     let mut figures = String::new();
+    let first_seed = a.seeds.first().copied().unwrap_or(1);
     for seq in &a.sequences {
-        let Some(seed) = a.seeds.first() else { break };
-        for method in ["view-centric", "world-centric"] {
-            let run = a.out.join(seq.name()).join(format!("seed{seed}")).join("drift").join(method);
-            for fig in ["psnr.png", "renders.png", "trajectory.png"] {
+        // The trajectory is the tracker's, the same for both methods.
+        for (method, figs) in [
+            ("view-centric", &["psnr.png", "renders.png", "trajectory.png"][..]),
+            ("world-centric", &["psnr.png", "renders.png"][..]),
+        ] {
+            let run = a.out.join(seq.name()).join(format!("seed{first_seed}")).join("drift").join(method);
+            for fig in figs {
                 let from = run.join(fig);
-                if from.exists() {
-                    let name = format!("{}_{}_{}", seq.name(), method.replace('-', "_"), fig);
-                    std::fs::copy(&from, dir.join(&name)).with_context(|| format!("copying {}", from.display()))?;
-                    let _ = writeln!(figures, "- `{name}`: {} seed {seed}, {method}, the report's {fig}", seq.name());
+                if !from.exists() {
+                    continue;
                 }
+                let name = format!("{}_{}_{}", seq.name(), method.replace('-', "_"), fig);
+                std::fs::copy(&from, dir.join(&name)).with_context(|| format!("copying {}", from.display()))?;
+                let what = match *fig {
+                    "psnr.png" => "mean PSNR of each evaluation round over time, loop closures in red",
+                    "renders.png" => "the last round's test views: ground truth, render, rendered depth (0-6 m)",
+                    _ => "top view: keyframes corrected (blue) and as first published (orange), ground truth (grey), model anchors (red), test views (green)",
+                };
+                let _ = writeln!(figures, "{} seed {first_seed}, {method}: {what}\n\n![]({name})\n", seq.name());
             }
         }
     }
     if !figures.is_empty() {
-        let _ = writeln!(s, "\n## Figures (tracker drift, first seed)\n\n{figures}");
+        let _ = writeln!(s, "\n## Figures (tracker drift, seed {first_seed})\n\n{figures}");
     }
     std::fs::write(dir.join("README.md"), s).with_context(|| format!("writing {}", dir.join("README.md").display()))?;
     eprintln!("wrote {}", dir.join("README.md").display());
