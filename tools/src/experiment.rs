@@ -40,6 +40,9 @@ pub struct RunResult {
     /// the input had ground truth (the same for every method of a table:
     /// they share the tracker's output).
     pub ate: Option<f64>,
+    /// The same for the keyframe poses as first published, before any loop
+    /// closure moved them.
+    pub ate_published: Option<f64>,
 }
 
 impl RunResult {
@@ -74,6 +77,7 @@ impl RunResult {
             models: rec.topics.get(&topics::ALLOCATOR_MODELS).map_or(0, |m| m.len() as u64),
             model_iterations: last_iteration.values().sum(),
             ate: None,
+            ate_published: None,
         })
     }
 }
@@ -157,13 +161,16 @@ impl Table {
     /// each seed, the runs' rounds, loop closures and models), then a row
     /// per difference.
     pub fn markdown(&self) -> String {
-        let ate: Vec<f64> = self.rows.first().map_or(vec![], |r| r.runs.iter().filter_map(|r| r.ate).collect());
-        let ate = spread(&ate).map_or(String::new(), |a| {
-            format!(
-                "; keyframe ATE after Horn alignment {} mm",
-                cell(Some(Spread { mean: a.mean * 1e3, sd: a.sd.map(|s| s * 1e3), n: a.n }), 1, false)
-            )
-        });
+        let mm = |f: fn(&RunResult) -> Option<f64>| {
+            let v: Vec<f64> =
+                self.rows.first().map_or(vec![], |r| r.runs.iter().filter_map(f).map(|x| x * 1e3).collect());
+            spread(&v).map(|a| cell(Some(a), 1, false))
+        };
+        let ate = match (mm(|r| r.ate), mm(|r| r.ate_published)) {
+            (Some(a), Some(p)) => format!("; keyframe ATE after Horn alignment {a} mm, as first published {p} mm"),
+            (Some(a), None) => format!("; keyframe ATE after Horn alignment {a} mm"),
+            _ => String::new(),
+        };
         let mut s = format!("**{}** (seeds {}{ate})\n\n", self.title, join(&self.seeds, ", "));
         let names: Vec<&str> = METRICS.iter().map(|m| m.0).collect();
         let _ = writeln!(s, "| method | {} | PSNR per seed | rounds | closures | models |", names.join(" | "));
@@ -225,6 +232,7 @@ mod tests {
             models: 2,
             model_iterations: 10,
             ate: Some(psnr / 1000.0),
+            ate_published: Some(0.05),
         }
     }
 
@@ -265,7 +273,7 @@ mod tests {
             differences: vec![(0, 1)],
         };
         let md = t.markdown();
-        assert!(md.starts_with("**room** (seeds 1, 2, 3; keyframe ATE after Horn alignment 26.0 ± 5.1 mm)"), "{md}");
+        assert!(md.starts_with("**room** (seeds 1, 2, 3; keyframe ATE after Horn alignment 26.0 ± 5.1 mm, as first published 50.0 ± 0.0 mm)"), "{md}");
         assert!(md.contains("| A | 26.00 ± 5.05 | 0.5000 ± 0.0000 | absent | +0.26 ± 0.05 | 21.00 / 31.10 / 25.90 | 3/3/3 | 1/1/1 | 2/2/2 |"), "{md}");
         assert!(md.contains("| *A − B* | +1.00 ± 0.10 **beyond spread** |"), "{md}");
     }

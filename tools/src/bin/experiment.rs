@@ -17,8 +17,9 @@
 use anyhow::{bail, Context, Result};
 use clap::{Parser, ValueEnum};
 use newton_dataflow::replay::LoadedRecording;
-use newton_geom::trajectory::{ate, read_tum};
-use newton_msgs::topics;
+use newton_geom::trajectory::{ate, read_tum, Trajectory};
+use newton_geom::Pose;
+use newton_msgs::{pb, topics};
 use newton_tools::experiment::{Row, RunResult, Table, METRICS};
 use newton_trainer::TrainerConfig;
 use serde::{Deserialize, Serialize};
@@ -206,9 +207,26 @@ fn wanted(key: &str) -> bool {
     let mut parts = key.rsplit('/');
     let (Some(output), Some(producer)) = (parts.next(), parts.next()) else { return false };
     let stage = producer.split('.').next().unwrap_or(producer);
-    [topics::METRICS_VIEW, topics::TRACKER_POSES, topics::ALLOCATOR_MODELS, topics::TRAINER_PROGRESS]
-        .iter()
-        .any(|t| t.stage == stage && t.output == output)
+    let read = [
+        topics::METRICS_VIEW,
+        topics::TRACKER_POSES,
+        topics::TRACKER_KEYFRAME,
+        topics::ALLOCATOR_MODELS,
+        topics::TRAINER_PROGRESS,
+    ];
+    read.iter().any(|t| t.stage == stage && t.output == output)
+}
+
+/// Each keyframe's pose as the tracker first published it.
+fn published_keyframes(rec: &LoadedRecording) -> Result<Vec<(f64, Pose)>> {
+    let mut poses = Vec::new();
+    for m in rec.topics.get(&topics::TRACKER_KEYFRAME).map(Vec::as_slice).unwrap_or(&[]) {
+        let k: pb::Keyframe = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+        if let Some(p) = k.pose.and_then(|p| Pose::from_tum(p.to_array())) {
+            poses.push((m.stamp_ns as f64 * 1e-9, p));
+        }
+    }
+    Ok(poses)
 }
 
 fn load(dir: &Path) -> Result<RunResult> {
@@ -220,6 +238,8 @@ fn load(dir: &Path) -> Result<RunResult> {
     let estimate = read_tum(&dir.join("keyframes.tum"));
     if let (Ok(truth), Ok(estimate)) = (truth, estimate) {
         result.ate = ate(&truth, &estimate, 0.02).ok().map(|a| a.rmse);
+        let published = published_keyframes(&rec)?;
+        result.ate_published = Trajectory::new(published).ok().and_then(|p| ate(&truth, &p, 0.02).ok()).map(|a| a.rmse);
     }
     Ok(result)
 }
