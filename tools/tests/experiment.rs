@@ -11,7 +11,7 @@ use std::process::{Command, Output};
 fn experiment(out: &Path) -> Output {
     let repo = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_experiment"));
-    cmd.current_dir(repo).arg("--out").arg(out).arg("--docs").arg(out.join("docs"));
+    cmd.current_dir(repo).arg("--out").arg(out).arg("--docs").arg(out.join("docs/room.md"));
     cmd.args(["--sequences", "room", "--seeds", "1", "--tables", "onthefly,propagation", "--trackers", "drift"]);
     for s in [
         "stages.trainer.profile=small",
@@ -70,7 +70,7 @@ fn the_experiment_tabulates_its_runs_and_re_derives_them_from_the_recordings() {
         .unwrap();
     assert!(rays > 128 && rays <= 3 * 128, "{rays}");
 
-    let docs = std::fs::read_to_string(dir.path().join("docs/README.md")).unwrap();
+    let docs = std::fs::read_to_string(dir.path().join("docs/room.md")).unwrap();
     let view_row = tables.lines().find(|l| l.starts_with("| view-centric |")).unwrap();
     assert!(docs.contains(view_row), "{docs}");
     assert!(dir.path().join("docs/room_view_centric_psnr.png").exists());

@@ -9,7 +9,8 @@
 //! `newton replay --from`, so every method of a table sees byte-identical
 //! upstream messages. A run whose recording and arguments are already in
 //! `--out` is reused, so the same command re-derives the tables (and, with
-//! `--docs`, docs/experiment/) from the recordings without training again.
+//! `--docs`, its page in docs/experiment/) from the recordings without
+//! training again.
 //! The statistics are in `newton_tools::experiment`.
 //!
 //! `cargo build --release && cargo run --release -p newton-tools --bin experiment -- --out runs/experiment`
@@ -69,9 +70,10 @@ struct Args {
     /// Extra `--set KEY=VALUE` for every run (e.g. stages.trainer.workers=2).
     #[arg(long = "set")]
     sets: Vec<String>,
-    /// Also write DIR/README.md: the tables, the commands, seeds and wall
-    /// times, with the first seed's figures beside it.
-    #[arg(long, value_name = "DIR")]
+    /// Also write this Markdown page: the tables, the command, seeds and
+    /// wall times, with the first seed's figures beside it (e.g.
+    /// docs/experiment/README.md).
+    #[arg(long, value_name = "FILE")]
     docs: Option<PathBuf>,
     /// Run everything again, even runs already in --out.
     #[arg(long)]
@@ -397,8 +399,8 @@ fn main() -> Result<()> {
     }
     let md = markdown(&a, &finished, &base_wall);
     println!("\n{md}");
-    if let Some(dir) = &a.docs {
-        write_docs(&a, dir, md)?;
+    if let Some(page) = &a.docs {
+        write_docs(&a, page, md)?;
     }
     Ok(())
 }
@@ -483,8 +485,9 @@ fn machine() -> String {
     format!("{cpu}, {cores} cores")
 }
 
-/// docs/experiment/README.md and the first seed's figures.
-fn write_docs(a: &Args, dir: &Path, tables: String) -> Result<()> {
+/// The page `page` and, beside it, the first seed's figures.
+fn write_docs(a: &Args, page: &Path, tables: String) -> Result<()> {
+    let dir = page.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir)?;
     let command: Vec<String> = std::env::args().skip(1).collect();
     let mut s = String::new();
@@ -553,7 +556,7 @@ fn write_docs(a: &Args, dir: &Path, tables: String) -> Result<()> {
     if !figures.is_empty() {
         let _ = writeln!(s, "\n## Figures (tracker drift, seed {first_seed})\n\n{figures}");
     }
-    std::fs::write(dir.join("README.md"), s).with_context(|| format!("writing {}", dir.join("README.md").display()))?;
-    eprintln!("wrote {}", dir.join("README.md").display());
+    std::fs::write(page, s).with_context(|| format!("writing {}", page.display()))?;
+    eprintln!("wrote {}", page.display());
     Ok(())
 }
