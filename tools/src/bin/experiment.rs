@@ -491,7 +491,8 @@ fn write_docs(a: &Args, page: &Path, tables: String) -> Result<()> {
     std::fs::create_dir_all(dir)?;
     let command: Vec<String> = std::env::args().skip(1).collect();
     let mut s = String::new();
-    let _ = writeln!(s, "# The paper's tables, re-derived\n");
+    let names: Vec<&str> = a.sequences.iter().map(|q| q.name()).collect();
+    let _ = writeln!(s, "# The paper's tables, re-derived: {}\n", names.join(", "));
     let _ = writeln!(
         s,
         "Written by\n\n    cargo build --release && cargo run --release -p newton-tools --bin experiment -- {}\n",
