@@ -38,7 +38,8 @@ fn the_experiment_tabulates_its_runs_and_re_derives_them_from_the_recordings() {
     let first = experiment(dir.path());
     let tables = String::from_utf8(first.stdout).unwrap();
     let stderr = String::from_utf8_lossy(&first.stderr);
-    assert_eq!(stderr.matches("reusing").count(), 1, "only the shared view-centric run: {stderr}");
+    assert!(!stderr.contains("reusing"), "{stderr}");
+    assert!(stderr.contains("[4/4] room seed 1 drift no-propagation: running"), "{stderr}");
 
     // Each method is a row with measured values (one seed: no spread) and
     // at least one evaluation round; the view-centric map has its models.
@@ -78,7 +79,7 @@ fn the_experiment_tabulates_its_runs_and_re_derives_them_from_the_recordings() {
     // Again: every run is reused and the tables are the same.
     let second = experiment(dir.path());
     let stderr = String::from_utf8_lossy(&second.stderr);
-    assert_eq!(stderr.matches("reusing").count(), 5, "{stderr}");
+    assert_eq!(stderr.matches("reusing").count(), 4, "{stderr}");
     assert!(!stderr.contains("$ "), "nothing runs again: {stderr}");
     assert_eq!(String::from_utf8(second.stdout).unwrap(), tables);
 }

@@ -24,6 +24,7 @@ use newton_msgs::{pb, topics};
 use newton_tools::experiment::{Row, RunResult, Table, METRICS};
 use newton_trainer::TrainerConfig;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -197,6 +198,7 @@ struct RunRecord {
     wall_s: f64,
 }
 
+#[derive(Clone)]
 struct Done {
     result: RunResult,
     wall_s: f64,
@@ -246,23 +248,75 @@ fn load(dir: &Path) -> Result<RunResult> {
     Ok(result)
 }
 
-/// Runs `newton ARGS --out DIR`, or reuses DIR when it holds a run made
-/// with the same arguments.
-fn execute(newton: &Path, args: Vec<String>, dir: &Path, fresh: bool, label: &str) -> Result<Done> {
-    let record_path = dir.join("experiment.json");
-    let recorded: Option<RunRecord> =
-        std::fs::read_to_string(&record_path).ok().and_then(|t| serde_json::from_str(&t).ok());
-    if let Some(r) = recorded.filter(|r| !fresh && r.args == args && dir.join("run.mcap").exists()) {
-        eprintln!("{label}: reusing {} (made in {:.0} s)", dir.display(), r.wall_s);
-        return Ok(Done { result: load(dir)?, wall_s: r.wall_s });
+/// Makes each run once per invocation (the view-centric runs serve every
+/// table), or reuses it from an earlier invocation, and counts them.
+struct Runner {
+    newton: PathBuf,
+    fresh: bool,
+    done: BTreeMap<PathBuf, Done>,
+    total: usize,
+}
+
+impl Runner {
+    /// Runs `newton ARGS --out DIR`, or reuses DIR when it holds a run
+    /// made with the same arguments.
+    fn execute(&mut self, args: Vec<String>, dir: &Path, label: &str) -> Result<Done> {
+        if let Some(done) = self.done.get(dir) {
+            return Ok(done.clone());
+        }
+        let label = format!("[{}/{}] {label}", self.done.len() + 1, self.total);
+        let record_path = dir.join("experiment.json");
+        let recorded: Option<RunRecord> =
+            std::fs::read_to_string(&record_path).ok().and_then(|t| serde_json::from_str(&t).ok());
+        let done = match recorded.filter(|r| !self.fresh && r.args == args && dir.join("run.mcap").exists()) {
+            Some(r) => {
+                eprintln!("{label}: reusing {} (made in {:.0} s)", dir.display(), r.wall_s);
+                Done { result: load(dir)?, wall_s: r.wall_s }
+            }
+            None => {
+                eprintln!("{label}: running");
+                let start = Instant::now();
+                run(Command::new(&self.newton).args(&args).arg("--out").arg(dir))?;
+                let wall_s = start.elapsed().as_secs_f64();
+                std::fs::write(&record_path, serde_json::to_string_pretty(&RunRecord { args, wall_s })?)
+                    .with_context(|| format!("writing {}", record_path.display()))?;
+                eprintln!("{label}: {wall_s:.0} s");
+                Done { result: load(dir)?, wall_s }
+            }
+        };
+        self.done.insert(dir.to_path_buf(), done.clone());
+        Ok(done)
     }
-    let start = Instant::now();
-    run(Command::new(newton).args(&args).arg("--out").arg(dir))?;
-    let wall_s = start.elapsed().as_secs_f64();
-    std::fs::write(&record_path, serde_json::to_string_pretty(&RunRecord { args, wall_s })?)
-        .with_context(|| format!("writing {}", record_path.display()))?;
-    eprintln!("{label}: {:.0} s", wall_s);
-    Ok(Done { result: load(dir)?, wall_s })
+}
+
+/// The folder of a run: OUT/<sequence>/seed<S>/<tracker>/<method>.
+fn run_dir(a: &Args, seq: Sequence, seed: u64, tracker: Tracker, method: &str) -> PathBuf {
+    a.out.join(seq.name()).join(format!("seed{seed}")).join(tracker.name()).join(method)
+}
+
+fn trackers_of(a: &Args, kind: TableKind) -> Vec<Tracker> {
+    if kind == TableKind::Onthefly {
+        a.trackers.clone()
+    } else {
+        vec![Tracker::Drift]
+    }
+}
+
+/// How many distinct runs the invocation needs.
+fn planned_runs(a: &Args) -> usize {
+    let mut dirs = std::collections::BTreeSet::new();
+    for &kind in &a.tables {
+        for tracker in trackers_of(a, kind) {
+            for &seq in &a.sequences {
+                for &seed in &a.seeds {
+                    for m in variants(kind) {
+                        dirs.insert(run_dir(a, seq, seed, tracker, m.1));
+                    }
+                }
+            }
+        }
+    }
+    dirs.len()
 }
 
 fn replay_args(base: &Path, from: &str, sets: &[String]) -> Vec<String> {
@@ -328,20 +382,19 @@ struct Finished {
 fn main() -> Result<()> {
     let a = Args::parse();
     let newton = newton_binary()?;
+    let mut runner = Runner { newton: newton.clone(), fresh: a.fresh, done: BTreeMap::new(), total: planned_runs(&a) };
     let mut finished: Vec<Finished> = Vec::new();
     let mut base_wall: Vec<(String, f64)> = Vec::new();
     for &kind in &a.tables {
-        let trackers = if kind == TableKind::Onthefly { a.trackers.clone() } else { vec![Tracker::Drift] };
         let mut blocks = Vec::new();
-        for &tracker in &trackers {
+        for tracker in trackers_of(&a, kind) {
             for &seq in &a.sequences {
                 let methods = variants(kind);
                 let mut rows: Vec<Row> =
                     methods.iter().map(|m| Row { label: m.0.to_string(), runs: Vec::new() }).collect();
                 let mut wall = 0.0;
                 for &seed in &a.seeds {
-                    let dir = a.out.join(seq.name()).join(format!("seed{seed}")).join(tracker.name());
-                    let base = dir.join("view-centric");
+                    let base = run_dir(&a, seq, seed, tracker, "view-centric");
                     let label = format!("{} seed {seed} {}", seq.name(), tracker.name());
                     let input = sequence_input(&newton, seq, seed, &a.out)?;
                     let mut sets = vec![
@@ -361,7 +414,7 @@ fn main() -> Result<()> {
                     for s in &sets {
                         args.extend(["--set".into(), s.clone()]);
                     }
-                    let view = execute(&newton, args, &base, a.fresh, &format!("{label} view-centric"))?;
+                    let view = runner.execute(args, &base, &format!("{label} view-centric"))?;
                     if !base_wall.iter().any(|(d, _)| *d == base.display().to_string()) {
                         base_wall.push((base.display().to_string(), view.wall_s));
                     }
@@ -376,11 +429,9 @@ fn main() -> Result<()> {
                                 format!("stages.trainer.rays_per_batch={rays}"),
                             ];
                         }
-                        let done = execute(
-                            &newton,
+                        let done = runner.execute(
                             replay_args(&base, from, &extra),
-                            &dir.join(name),
-                            a.fresh,
+                            &run_dir(&a, seq, seed, tracker, name),
                             &format!("{label} {name}"),
                         )?;
                         wall += done.wall_s;
