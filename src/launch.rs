@@ -169,6 +169,13 @@ pub fn run_embedded_with_progress(
                     if let Err(e) = crate::report::record_resources(dir) {
                         log::warn!("{e:#}");
                     }
+                    match newton_metrics::series::Series::from_recording(&rec)
+                        .map_err(anyhow::Error::from)
+                        .and_then(|series| crate::report::closure_effects(&rec, &series))
+                    {
+                        Ok(effects) => effects.iter().for_each(|e| eprintln!("{}", e.line())),
+                        Err(e) => log::warn!("the loop closures could not be read back: {e:#}"),
+                    }
                     match crate::report::write(&rec, &s, dir) {
                         Ok(path) => eprintln!("report: {}", path.display()),
                         Err(e) => log::warn!("the report could not be written: {e:#}"),

@@ -1,7 +1,8 @@
 //! The run's report: `report.html` beside the recording, with a top view of
 //! the keyframe trajectory (estimate, ground truth, model anchors, test
 //! views), a strip of input frames, the evaluation rounds over time with
-//! the loop closures marked, the last round's renders beside the truth,
+//! the loop closures marked, each loop closure's effect on the trajectory
+//! error and the PSNR, the last round's renders beside the truth,
 //! the metrics and the topic counts, as PNGs and tables. What a run did
 //! not produce is said to be absent.
 
@@ -353,6 +354,8 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
         }
     }
 
+    loop_closure_section(rec, &series, &mut html)?;
+
     // The exported map against the true surface.
     match std::fs::read_to_string(dir.join(MAP_FILE)).ok().and_then(|t| serde_json::from_str::<MapEvaluation>(&t).ok()) {
         Some(e) => {
@@ -411,6 +414,92 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
     let path = dir.join(REPORT_FILE);
     std::fs::write(&path, html).with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
+}
+
+/// One loop closure of the tracker, as the report and the run's log tell it.
+pub struct ClosureEffect {
+    pub stamp_ns: u64,
+    pub keyframes: usize,
+    /// The largest change of a keyframe's position (m) and orientation (deg).
+    pub moved_m: f64,
+    pub turned_deg: f64,
+    /// Keyframe ATE RMSE (m) just before and after, where the input has
+    /// ground truth.
+    pub ate_m: Option<(f64, f64)>,
+    /// Mean PSNR (dB) and time (s) of the last evaluation round before it
+    /// and of the first at or after it.
+    pub psnr_before: Option<(f64, f64)>,
+    pub psnr_after: Option<(f64, f64)>,
+}
+
+impl ClosureEffect {
+    /// What the log prints after a run.
+    pub fn line(&self) -> String {
+        let ate = self
+            .ate_m
+            .map_or("no ground truth".into(), |(b, a)| format!("keyframe ATE {:.1} -> {:.1} mm", b * 1e3, a * 1e3));
+        let db = |v: Option<(f64, f64)>| v.map_or("none".into(), |(db, t)| format!("{db:.2} dB ({t:.1} s)"));
+        format!(
+            "loop closure at {:.1} s: {} keyframes moved up to {:.3} m and {:.2} deg; {ate}; PSNR {} -> {}",
+            secs(self.stamp_ns),
+            self.keyframes,
+            self.moved_m,
+            self.turned_deg,
+            db(self.psnr_before),
+            db(self.psnr_after)
+        )
+    }
+}
+
+/// Every loop closure in the recording with its effect.
+pub fn closure_effects(rec: &LoadedRecording, series: &Series) -> Result<Vec<ClosureEffect>> {
+    Ok(crate::keyframe_trajectory::loop_closures(rec)?
+        .iter()
+        .map(|c| {
+            let (moved_m, turned_deg) = c.largest_change();
+            let (before, after) = series.around(c.stamp_ns);
+            ClosureEffect {
+                stamp_ns: c.stamp_ns,
+                keyframes: c.keyframes.len(),
+                moved_m,
+                turned_deg,
+                ate_m: c.ate().map(|(b, a)| (b.rmse, a.rmse)),
+                psnr_before: before.map(|r| (r.psnr, secs(r.stamp_ns))),
+                psnr_after: after.map(|r| (r.psnr, secs(r.stamp_ns))),
+            }
+        })
+        .collect())
+}
+
+fn loop_closure_section(rec: &LoadedRecording, series: &Series, html: &mut String) -> Result<()> {
+    if !rec.topics.contains_key(&topics::TRACKER_KEYFRAME) {
+        return Ok(());
+    }
+    html.push_str("<h2>Loop closures</h2>");
+    let effects = closure_effects(rec, series)?;
+    if effects.is_empty() {
+        html.push_str("<p>No loop closure in this run (<code>stages.tracker.loop_closure</code> turns them on).</p>");
+        return Ok(());
+    }
+    html.push_str("<p>Each verified loop the tracker closed (<code>tracker/poses</code>, cause loop closure): how far its pose graph moved the keyframes published by then, their ATE just before and just after it (Horn alignment, over those keyframes), and the mean PSNR of the evaluation rounds on either side, with their times (the round at the closure renders the models at their moved anchors; training between the two rounds changes the PSNR too).</p><table><tr><th>time (s)</th><th>keyframes</th><th>largest move (m)</th><th>largest turn (deg)</th><th>ATE before (mm)</th><th>ATE after (mm)</th><th>PSNR before (dB)</th><th>PSNR after (dB)</th></tr>");
+    let mm = |v: Option<f64>| v.map_or("absent".to_string(), |x| format!("{:.1}", x * 1e3));
+    let db = |v: Option<(f64, f64)>| v.map_or("absent".to_string(), |(db, t)| format!("{db:.2} ({t:.1} s)"));
+    for e in &effects {
+        let _ = write!(
+            html,
+            "<tr><td>{:.1}</td><td>{}</td><td>{:.3}</td><td>{:.2}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+            secs(e.stamp_ns),
+            e.keyframes,
+            e.moved_m,
+            e.turned_deg,
+            mm(e.ate_m.map(|a| a.0)),
+            mm(e.ate_m.map(|a| a.1)),
+            db(e.psnr_before),
+            db(e.psnr_after)
+        );
+    }
+    html.push_str("</table>");
+    Ok(())
 }
 
 fn html_escape(s: &str) -> String {
