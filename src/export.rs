@@ -46,6 +46,9 @@ pub struct ExportArgs {
     /// With --mesh: score the mesh against this true surface (PLY, such as
     /// `newton generate --mesh` writes) as `newton eval-mesh` does, and put
     /// the figures and a plan view into the run's report (map.json, map.png).
+    /// The mesh and points are then written in the truth's frame: moved by
+    /// the Horn alignment of the keyframes' final poses onto their ground
+    /// truth (the tracker's world is its own), as ATE aligns them.
     #[arg(long, requires = "mesh")]
     truth: Option<PathBuf>,
     /// Render every Nth training keyframe (1: all of them).
@@ -167,12 +170,32 @@ pub fn export(a: ExportArgs) -> Result<i32> {
             );
         }
     }
-    let mesh = tsdf.mesh();
+    let mut mesh = tsdf.mesh();
+    let mut up = chosen.iter().map(|v| v.pose.rotation * glam::DVec3::NEG_Y).sum::<glam::DVec3>();
+    if a.truth.is_some() {
+        // The tracker's world is its own (the rgbd tracker starts at the
+        // identity): scored against the truth, the map is moved into the
+        // truth's frame as trajectory evaluation aligns it.
+        match crate::keyframe_trajectory::against_truth(&rec)? {
+            Some(fit) => {
+                for v in &mut mesh.vertices {
+                    let p = fit.alignment.transform_point(glam::DVec3::new(v[0] as f64, v[1] as f64, v[2] as f64));
+                    *v = [p.x as f32, p.y as f32, p.z as f32];
+                }
+                up = fit.alignment.rotation * up;
+                eprintln!(
+                    "export: the map moved into the ground truth's frame by the Horn alignment of its {} keyframes (ATE {:.1} mm)",
+                    fit.pairs,
+                    fit.rmse * 1e3
+                );
+            }
+            None => log::warn!("the recording has no ground-truth poses: the map is scored in its own frame"),
+        }
+    }
     if let Some(path) = &a.mesh {
         mesh.write_ply(path)?;
         eprintln!("export: {} ({} vertices, {} triangles)", path.display(), mesh.vertices.len(), mesh.faces.len());
         if a.truth.is_some() {
-            let up = chosen.iter().map(|v| v.pose.rotation * glam::DVec3::NEG_Y).sum::<glam::DVec3>();
             evaluate_into_report(&a, &rec, &mesh, up, chosen.len())?;
         }
     }
