@@ -39,7 +39,7 @@ fn pipeline_errors_name_the_key_and_line() {
     let line = line_of(f.path(), "d_th =");
     expect_config_error(f.path(), &["stages.allocator.d_th", &format!("line {line}")]);
 
-    let f = pipeline_with("kind = \"groundtruth\"", "kind = \"orb-slam9\"");
+    let f = pipeline_with("kind = \"rgbd\"", "kind = \"orb-slam9\"");
     let line = line_of(f.path(), "orb-slam9");
     expect_config_error(f.path(), &["orb-slam9", "groundtruth", &format!("line {line}")]);
 

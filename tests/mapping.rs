@@ -20,7 +20,9 @@ fn decoded<M: newton_msgs::Message + Default>(rec: &LoadedRecording, t: newton_m
 }
 
 /// Maps the 5 real slambook frames (every frame a keyframe, the third held
-/// out) with `iterations` per step; returns the run folder.
+/// out) with `iterations` per step, at the data set's own poses: its views
+/// are 0.3 to 0.7 m and up to 25 degrees apart, beyond what
+/// frame-to-keyframe odometry bridges, so the tracker is `groundtruth`. Returns the run folder.
 fn map_slambook(iterations: u32) -> tempfile::TempDir {
     let tmp = tempfile::tempdir().unwrap();
     let path = shared_data().join("slambook-joinmap");
@@ -30,6 +32,7 @@ fn map_slambook(iterations: u32) -> tempfile::TempDir {
             "stages.ingest.kind=folder",
             &format!("stages.ingest.path={}", path.display()),
             "stages.ingest.intrinsics=[518.0, 519.0, 325.5, 253.5]",
+            "stages.tracker.kind=groundtruth",
             "stages.tracker.keyframe_translation=0.001",
             "stages.tracker.keyframe_rotation_deg=0.01",
             "stages.allocator.test_every=3",

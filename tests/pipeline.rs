@@ -72,7 +72,7 @@ fn default_run_is_readable_by_the_official_python_reader() {
     let o = run_ok(&["eval-trajectory", gt.to_str().unwrap(), est.to_str().unwrap(), "--json"]);
     let v: serde_json::Value = serde_json::from_str(stdout(&o).lines().last().unwrap()).unwrap();
     assert_eq!(v["pairs"].as_u64(), Some(summary.topics["tracker/keyframe"].messages));
-    assert!(v["ate_rmse"].as_f64().unwrap() < 1e-6, "ground-truth tracking has no error: {v}");
+    assert!(v["ate_rmse"].as_f64().unwrap() < 0.02, "the default rgbd tracker follows the room within 2 cm: {v}");
 
     // The report, with its pictures.
     let html = fs::read_to_string(tmp.path().join("report.html")).unwrap();

@@ -1,5 +1,5 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
-//! The tracker kinds end to end on the default pipeline: `groundtruth` with
+//! The other tracker kinds end to end on the default pipeline: `groundtruth` with
 //! simulated drift and loop closure, and `trajectory` fed another system's
 //! TUM file. Both are selected with `--set` alone, and both replay exactly.
 
@@ -56,6 +56,7 @@ fn groundtruth_with_drift_closes_the_room_loop_and_replays() {
     run_default(
         tmp.path(),
         &[
+            "stages.tracker.kind=groundtruth",
             "stages.tracker.drift_translation=0.02",
             "stages.tracker.drift_rotation_deg=0.5",
             "stages.tracker.loop_closure=true",

@@ -134,9 +134,11 @@ pub struct TrackerConfig {
     /// one metre travelled (random walk); 0 = none.
     #[serde(default)]
     pub drift_rotation_deg: f64,
-    /// `groundtruth`: close loops when the camera returns to an old keyframe.
+    /// Close loops when the camera returns to an old keyframe: `rgbd` finds
+    /// and verifies them (on unless set false), `groundtruth` simulates them
+    /// (off unless set true). Read it with [`TrackerConfig::closes_loops`].
     #[serde(default)]
-    pub loop_closure: bool,
+    pub loop_closure: Option<bool>,
     /// Ground-truth distance (m) to an old keyframe that counts as a return.
     #[serde(default = "default_loop_radius")]
     pub loop_radius: f64,
@@ -220,7 +222,7 @@ impl TrackerConfig {
             seed: default_seed(),
             drift_translation: 0.0,
             drift_rotation_deg: 0.0,
-            loop_closure: false,
+            loop_closure: None,
             loop_radius: default_loop_radius(),
             loop_min_gap: default_loop_min_gap(),
             trajectory_path: None,
@@ -232,6 +234,13 @@ impl TrackerConfig {
         }
     }
 
+    /// Whether the tracker closes loops: `loop_closure` where set, else on
+    /// for `rgbd` (a real tracker closes the loops it verifies) and off for
+    /// the others.
+    pub fn closes_loops(&self) -> bool {
+        self.loop_closure.unwrap_or(self.kind == TrackerKind::Rgbd)
+    }
+
     /// The settings of the `rgbd` kind.
     pub fn rgbd(&self) -> rgbd::RgbdConfig {
         rgbd::RgbdConfig {
@@ -241,7 +250,7 @@ impl TrackerConfig {
             covisibility_min: self.covisibility_min,
             covisibility_stride: self.covisibility_stride,
             depth_tolerance: self.depth_tolerance,
-            loop_closure: self.loop_closure,
+            loop_closure: self.closes_loops(),
             loop_radius: self.loop_radius,
             loop_min_gap: self.loop_min_gap as usize,
             loop_min_inliers: self.loop_min_inliers,
@@ -421,7 +430,7 @@ impl Tracker {
                 }
             }
         };
-        let closes = self.cfg.loop_closure;
+        let closes = self.cfg.closes_loops();
         self.observe(est, Some(gt), camera, depth, closes)
     }
 
@@ -560,7 +569,7 @@ impl TrackerStage {
                 Source::Rgbd(Box::new(rgbd::RgbdTracker::new(cfg.rgbd())))
             }
             TrackerKind::Trajectory => {
-                if cfg.drift_translation > 0.0 || cfg.drift_rotation_deg > 0.0 || cfg.loop_closure {
+                if cfg.drift_translation > 0.0 || cfg.drift_rotation_deg > 0.0 || cfg.loop_closure == Some(true) {
                     log::warn!("stages.tracker: drift and loop closure apply to kind groundtruth only; kind trajectory uses the file's poses as they are");
                 }
                 match &cfg.trajectory_path {

@@ -7,7 +7,7 @@ fn cfg() -> TrackerConfig {
 }
 
 fn drift_cfg(seed: u64) -> TrackerConfig {
-    TrackerConfig { seed, drift_translation: 0.02, drift_rotation_deg: 0.5, loop_closure: true, ..cfg() }
+    TrackerConfig { seed, drift_translation: 0.02, drift_rotation_deg: 0.5, loop_closure: Some(true), ..cfg() }
 }
 
 fn wall_depth(cam: &Camera, z: f32) -> Vec<f32> {
@@ -185,7 +185,7 @@ fn config_errors_name_the_key() {
         (
             parsed.seed,
             parsed.drift_translation,
-            parsed.loop_closure,
+            parsed.closes_loops(),
             parsed.loop_radius,
             parsed.loop_min_gap,
             parsed.max_dt
@@ -221,14 +221,14 @@ fn drift_accumulates_with_distance_and_is_zero_when_off() {
         }
         ate_of(&kfs, |id| gts[id as usize])
     };
-    let off = TrackerConfig { loop_closure: false, ..cfg() };
+    let off = TrackerConfig { loop_closure: Some(false), ..cfg() };
     assert!(ate_over(&off, n) < 1e-12, "no drift, no error");
     let mut means = Vec::new();
     for frames in [40, 100, 400] {
         let seeds = 1..=12;
         let mean = seeds
             .clone()
-            .map(|s| ate_over(&TrackerConfig { loop_closure: false, ..drift_cfg(s) }, frames))
+            .map(|s| ate_over(&TrackerConfig { loop_closure: Some(false), ..drift_cfg(s) }, frames))
             .sum::<f64>()
             / seeds.count() as f64;
         means.push(mean);

@@ -36,7 +36,7 @@ fn main() -> Result<()> {
         let cam = g.camera();
         let frames = (0..args.frames.min(g.frame_count())).map(|i| g.render(i)).collect::<Result<Vec<_>, _>>()?;
         let mut tcfg = TrackerConfig::new(TrackerKind::Rgbd);
-        tcfg.loop_closure = true;
+        tcfg.loop_closure = Some(true);
         let mut tracker = RgbdTracker::new(tcfg.rgbd());
         let t0 = Instant::now();
         for f in &frames {
