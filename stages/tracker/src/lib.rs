@@ -139,9 +139,14 @@ pub struct TrackerConfig {
     /// (off unless set true). Read it with [`TrackerConfig::closes_loops`].
     #[serde(default)]
     pub loop_closure: Option<bool>,
-    /// Ground-truth distance (m) to an old keyframe that counts as a return.
+    /// Distance (m) to an old keyframe that counts as a return: by ground
+    /// truth for `groundtruth`, by the estimated poses for `rgbd`.
     #[serde(default = "default_loop_radius")]
     pub loop_radius: f64,
+    /// `rgbd`: the search radius grows by this much (m) per metre travelled
+    /// since the old keyframe, so odometry drift does not hide a return.
+    #[serde(default = "default_loop_radius_per_metre")]
+    pub loop_radius_per_metre: f64,
     /// A loop needs the old keyframe at least this many keyframes back, and
     /// this many keyframes since the last loop closure.
     #[serde(default = "default_loop_min_gap")]
@@ -166,6 +171,9 @@ pub struct TrackerConfig {
     /// `rgbd`: pyramid levels of the odometry (coarse to fine).
     #[serde(default = "default_pyramid_levels")]
     pub pyramid_levels: usize,
+    /// `rgbd`: the odometry ignores depth beyond this (m), as Open3D's does.
+    #[serde(default = "default_odometry_max_depth")]
+    pub odometry_max_depth: f64,
 }
 
 fn default_keyframe_min_inliers() -> f64 {
@@ -202,6 +210,12 @@ fn default_seed() -> u64 {
 fn default_loop_radius() -> f64 {
     0.5
 }
+fn default_loop_radius_per_metre() -> f64 {
+    0.02
+}
+fn default_odometry_max_depth() -> f64 {
+    4.0
+}
 fn default_loop_min_gap() -> u64 {
     30
 }
@@ -224,6 +238,7 @@ impl TrackerConfig {
             drift_rotation_deg: 0.0,
             loop_closure: None,
             loop_radius: default_loop_radius(),
+            loop_radius_per_metre: default_loop_radius_per_metre(),
             loop_min_gap: default_loop_min_gap(),
             trajectory_path: None,
             max_dt: default_max_dt(),
@@ -231,6 +246,7 @@ impl TrackerConfig {
             loop_min_inliers: default_loop_min_inliers(),
             loop_max_photometric: default_loop_max_photometric(),
             pyramid_levels: default_pyramid_levels(),
+            odometry_max_depth: default_odometry_max_depth(),
         }
     }
 
@@ -252,10 +268,12 @@ impl TrackerConfig {
             depth_tolerance: self.depth_tolerance,
             loop_closure: self.closes_loops(),
             loop_radius: self.loop_radius,
+            loop_radius_per_metre: self.loop_radius_per_metre,
             loop_min_gap: self.loop_min_gap as usize,
             loop_min_inliers: self.loop_min_inliers,
             loop_max_photometric: self.loop_max_photometric,
             pyramid_levels: self.pyramid_levels,
+            odometry_max_depth: self.odometry_max_depth,
         }
     }
 
@@ -286,6 +304,15 @@ impl TrackerConfig {
         }
         if !self.loop_radius.is_finite() || self.loop_radius <= 0.0 {
             return bad("loop_radius", "must be a positive distance in metres");
+        }
+        if !self.loop_radius_per_metre.is_finite() || self.loop_radius_per_metre < 0.0 {
+            return bad(
+                "loop_radius_per_metre",
+                "must be metres of radius per metre travelled, 0 (fixed radius) or more",
+            );
+        }
+        if !self.odometry_max_depth.is_finite() || self.odometry_max_depth <= 0.0 {
+            return bad("odometry_max_depth", "must be a positive depth in metres");
         }
         if self.loop_min_gap == 0 {
             return bad("loop_min_gap", "must be at least 1 keyframe");

@@ -2,8 +2,9 @@
 //! ([`crate::rgbd_odometry`]) with a constant-velocity prediction, keyframes
 //! by motion or by loss of overlap, covisibility by depth reprojection, and
 //! loop closure: when a new keyframe comes back near a much older one (by
-//! its estimated pose, within `loop_radius` and 45 degrees of view
-//! direction), the two are aligned directly (geometric verification: inlier
+//! its estimated pose, within `loop_radius` plus `loop_radius_per_metre`
+//! for every metre travelled since, and 45 degrees of view direction), the
+//! two are aligned directly (geometric verification: inlier
 //! ratio and photometric residual), and a verified loop is closed by the
 //! pose graph of [`crate::posegraph`] over the keyframes between them.
 //! Poses start at the identity: this tracker never sees ground truth.
@@ -26,12 +27,16 @@ pub struct RgbdConfig {
     pub depth_tolerance: f64,
     pub loop_closure: bool,
     pub loop_radius: f64,
+    /// The radius grows by this per metre travelled since the old keyframe.
+    pub loop_radius_per_metre: f64,
     pub loop_min_gap: usize,
     /// Geometric verification: least inlier ratio of the direct alignment.
     pub loop_min_inliers: f64,
     /// ... and largest photometric RMS (grey levels in [0, 1]).
     pub loop_max_photometric: f64,
     pub pyramid_levels: usize,
+    /// The odometry ignores depth beyond this (m).
+    pub odometry_max_depth: f64,
 }
 
 struct Keyframe {
@@ -40,6 +45,8 @@ struct Keyframe {
     depth: DepthKeyframe,
     /// Distance travelled from the previous keyframe (m).
     travelled: f64,
+    /// ... and from the first keyframe (m), by odometry.
+    odometer: f64,
 }
 
 pub struct RgbdTracker {
@@ -57,8 +64,8 @@ pub struct RgbdTracker {
 impl RgbdTracker {
     pub fn new(cfg: RgbdConfig) -> Self {
         RgbdTracker {
+            odometry: OdometryConfig { max_depth: cfg.odometry_max_depth, ..OdometryConfig::default() },
             cfg,
-            odometry: OdometryConfig::default(),
             keyframes: Vec::new(),
             last: Pose::IDENTITY,
             previous: Pose::IDENTITY,
@@ -92,7 +99,8 @@ impl RgbdTracker {
             .filter(|&(_, w)| w >= self.cfg.covisibility_min && w > 0.0)
             .collect();
         covisible.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-        self.keyframes.push(Keyframe { pose, pyramid, depth: dk, travelled });
+        let odometer = self.keyframes.last().map_or(0.0, |k| k.odometer) + travelled;
+        self.keyframes.push(Keyframe { pose, pyramid, depth: dk, travelled, odometer });
         NewKeyframe { id, pose, covisible }
     }
 
@@ -138,7 +146,8 @@ impl RgbdTracker {
         let axis = |p: &Pose| p.rotation * glam::DVec3::Z;
         let mut best: Option<(usize, Pose, f64)> = None;
         for (i, old) in self.keyframes[..m.saturating_sub(self.cfg.loop_min_gap)].iter().enumerate() {
-            if old.pose.translation.distance(cur.pose.translation) > self.cfg.loop_radius
+            let radius = self.cfg.loop_radius + self.cfg.loop_radius_per_metre * (cur.odometer - old.odometer);
+            if old.pose.translation.distance(cur.pose.translation) > radius
                 || axis(&old.pose).angle_between(axis(&cur.pose)).to_degrees() > 45.0
             {
                 continue;

@@ -169,6 +169,10 @@ fn config_errors_name_the_key() {
     assert_eq!(c.validate().unwrap_err().0, "stages.tracker.drift_translation");
     let c = TrackerConfig { loop_min_gap: 0, ..cfg() };
     assert_eq!(c.validate().unwrap_err().0, "stages.tracker.loop_min_gap");
+    let c = TrackerConfig { loop_radius_per_metre: -0.1, ..cfg() };
+    assert_eq!(c.validate().unwrap_err().0, "stages.tracker.loop_radius_per_metre");
+    let c = TrackerConfig { odometry_max_depth: f64::NAN, ..cfg() };
+    assert_eq!(c.validate().unwrap_err().0, "stages.tracker.odometry_max_depth");
     let c = TrackerConfig::new(TrackerKind::Trajectory);
     assert_eq!(c.validate().unwrap_err().0, "stages.tracker.trajectory_path");
     let c = TrackerConfig {
@@ -188,9 +192,11 @@ fn config_errors_name_the_key() {
             parsed.closes_loops(),
             parsed.loop_radius,
             parsed.loop_min_gap,
-            parsed.max_dt
+            parsed.max_dt,
+            parsed.loop_radius_per_metre,
+            parsed.odometry_max_depth
         ),
-        (1, 0.0, false, 0.5, 30, 0.02)
+        (1, 0.0, false, 0.5, 30, 0.02, 0.02, 4.0)
     );
     assert!(serde_json::from_str::<TrackerConfig>(r#"{"kind": "groundtruth", "drift": 1.0}"#).is_err());
     let parsed: TrackerConfig = serde_json::from_str(r#"{"kind": "trajectory", "trajectory_path": "a.txt"}"#).unwrap();
