@@ -45,13 +45,21 @@ fn secs(ns: u64) -> f64 {
     ns as f64 * 1e-9
 }
 
+/// Each keyframe's (time, pose) after the last `tracker/poses` correction.
+fn final_poses(
+    rec: &LoadedRecording,
+    published: &BTreeMap<u64, PublishedKeyframe>,
+) -> Result<BTreeMap<u64, (f64, Pose)>> {
+    let mut est = published.iter().map(|(&id, k)| (id, (secs(k.stamp_ns), k.pose))).collect();
+    apply_last_correction(rec, &mut est, |e| &mut e.1)?;
+    Ok(est)
+}
+
 /// Writes the files into `dir`; returns the paths written.
 pub fn write(rec: &LoadedRecording, dir: &Path) -> Result<Vec<PathBuf>> {
     let published = published_keyframes(rec)?;
     let gt: Vec<(f64, Pose)> = published.values().filter_map(|k| Some((secs(k.stamp_ns), k.truth?))).collect();
-    let mut est: BTreeMap<u64, (f64, Pose)> =
-        published.iter().map(|(&id, k)| (id, (secs(k.stamp_ns), k.pose))).collect();
-    apply_last_correction(rec, &mut est, |e| &mut e.1)?;
+    let est = final_poses(rec, &published)?;
     let mut written = Vec::new();
     if !est.is_empty() {
         let path = dir.join(ESTIMATE_FILE);
@@ -72,9 +80,7 @@ pub fn write(rec: &LoadedRecording, dir: &Path) -> Result<Vec<PathBuf>> {
 /// when the input had no ground truth.
 pub fn against_truth(rec: &LoadedRecording) -> Result<Option<AteResult>> {
     let published = published_keyframes(rec)?;
-    let mut est: BTreeMap<u64, (f64, Pose)> =
-        published.iter().map(|(&id, k)| (id, (secs(k.stamp_ns), k.pose))).collect();
-    apply_last_correction(rec, &mut est, |e| &mut e.1)?;
+    let est = final_poses(rec, &published)?;
     let pairs: Vec<((f64, Pose), (f64, Pose))> =
         est.iter().filter_map(|(id, e)| Some(((e.0, published.get(id)?.truth?), *e))).collect();
     if pairs.is_empty() {
