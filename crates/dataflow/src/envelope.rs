@@ -20,7 +20,9 @@ pub struct Payload(Shared);
 
 #[derive(Clone)]
 enum Shared {
-    Bytes(Arc<[u8]>),
+    /// A Vec behind the Arc (not an `Arc<[u8]>`): taking an encoded
+    /// message moves it instead of copying it.
+    Bytes(Arc<Vec<u8>>),
     /// A received sample's buffer, kept only when it is one contiguous slice.
     Zenoh(zenoh::bytes::ZBytes),
 }
@@ -31,7 +33,7 @@ impl Payload {
         if bytes.slices().count() == 1 {
             Payload(Shared::Zenoh(bytes.clone()))
         } else {
-            Payload(Shared::Bytes(bytes.to_bytes().into()))
+            Payload(Shared::Bytes(Arc::new(bytes.to_bytes().into_owned())))
         }
     }
 }
@@ -54,7 +56,7 @@ impl AsRef<[u8]> for Payload {
 
 impl From<Vec<u8>> for Payload {
     fn from(v: Vec<u8>) -> Payload {
-        Payload(Shared::Bytes(v.into()))
+        Payload(Shared::Bytes(Arc::new(v)))
     }
 }
 

@@ -82,6 +82,9 @@ impl Body {
     }
 }
 
+/// Bytes from which a message's room in its chunk is reserved exactly.
+const LARGE_MESSAGE: usize = 64 * 1024;
+
 /// A chunk's records before compression, with what its index needs.
 #[derive(Default)]
 struct OpenChunk {
@@ -92,17 +95,21 @@ struct OpenChunk {
     index: BTreeMap<u16, Vec<(u64, u64)>>,
 }
 
-/// A chunk ready for the file.
+/// A chunk ready for the file: its records are freed once compressed, so
+/// a chunk waiting for its turn holds only its compressed bytes.
 struct Compressed {
     chunk: OpenChunk,
+    uncompressed_size: u64,
     crc: u32,
     data: Vec<u8>,
 }
 
-fn compress(compressor: &mut zstd::bulk::Compressor<'_>, chunk: OpenChunk) -> io::Result<Compressed> {
+fn compress(compressor: &mut zstd::bulk::Compressor<'_>, mut chunk: OpenChunk) -> io::Result<Compressed> {
     let crc = crc32fast::hash(&chunk.records);
     let data = compressor.compress(&chunk.records)?;
-    Ok(Compressed { chunk, crc, data })
+    let uncompressed_size = chunk.records.len() as u64;
+    chunk.records = Vec::new();
+    Ok(Compressed { chunk, uncompressed_size, crc, data })
 }
 
 type Job = (OpenChunk, mpsc::Sender<io::Result<Compressed>>);
@@ -260,6 +267,12 @@ impl<W: Write> McapWriter<W> {
         }
         let records = &mut self.open.records;
         let offset = records.len() as u64;
+        let size = 1 + 8 + 2 + 4 + 8 + 8 + data.len();
+        // A large message (a trainer snapshot) gets exactly its room instead
+        // of doubling the chunk's buffer; small ones grow it as usual.
+        if size >= LARGE_MESSAGE {
+            records.reserve_exact(size);
+        }
         records.push(op::MESSAGE);
         records.extend_from_slice(&((2 + 4 + 8 + 8 + data.len()) as u64).to_le_bytes());
         records.extend_from_slice(&channel_id.to_le_bytes());
@@ -336,7 +349,7 @@ impl<W: Write> McapWriter<W> {
     /// Writes a chunk record and its message indexes.
     fn write_chunk(&mut self, c: Compressed) -> io::Result<()> {
         let bounds = c.chunk.bounds.unwrap_or((0, 0));
-        let uncompressed_size = c.chunk.records.len() as u64;
+        let uncompressed_size = c.uncompressed_size;
         let mut b = Body::default();
         b.u64(bounds.0).u64(bounds.1).u64(uncompressed_size).u32(c.crc).string("zstd").u64(c.data.len() as u64);
         let start = self.position;

@@ -470,6 +470,17 @@ pub struct StepOutput {
     pub cell_max: Option<Vec<f32>>,
 }
 
+/// Row step counts as the kernels keep them (32-bit words).
+fn widened(steps: &[u16]) -> Vec<u32> {
+    steps.iter().map(|&k| u32::from(k)).collect()
+}
+
+/// A device row step count as [`Adam`] keeps it: stopped at
+/// [`newton_field::STEP_CAP`], from which the bias correction is 1.0.
+fn narrowed(k: u32) -> u16 {
+    u16::try_from(k).unwrap_or(newton_field::STEP_CAP)
+}
+
 /// A field's parameters, gradients and optimiser state on the device.
 pub struct WgpuField {
     pub gpu: Gpu,
@@ -732,13 +743,13 @@ impl WgpuField {
             self.gpu.write_f32(&moments.m, 0, m);
             self.gpu.write_f32(&moments.v, 0, v);
         }
-        self.gpu.write_u32(&self.row_steps, 0, s.row_steps);
+        self.gpu.write_u32(&self.row_steps, 0, &widened(s.row_steps));
         if let Some(gp) = &self.proposal {
             gp.write_optimizer(
                 &self.gpu,
                 (s.proposal_table_m, s.proposal_table_v),
                 (s.proposal_mlp_m, s.proposal_mlp_v),
-                s.proposal_row_steps,
+                &widened(s.proposal_row_steps),
             );
         }
         self.adam.restore(&self.gpu, adam.config.clone(), adam.step);
@@ -770,13 +781,13 @@ impl WgpuField {
         for dst in [s.table_m, s.table_v, s.density_m, s.density_v, s.color_m, s.color_v] {
             floats(dst, next());
         }
-        s.row_steps.iter_mut().zip(next()).for_each(|(d, w)| *d = w);
+        s.row_steps.iter_mut().zip(next()).for_each(|(d, w)| *d = narrowed(w));
         if self.proposal.is_some() {
             floats(s.proposal_table_m, next());
             floats(s.proposal_table_v, next());
             floats(s.proposal_mlp_m, next());
             floats(s.proposal_mlp_v, next());
-            s.proposal_row_steps.iter_mut().zip(next()).for_each(|(d, w)| *d = w);
+            s.proposal_row_steps.iter_mut().zip(next()).for_each(|(d, w)| *d = narrowed(w));
         }
         Ok(adam)
     }

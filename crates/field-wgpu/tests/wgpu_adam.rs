@@ -112,7 +112,7 @@ fn wgpu_adam_steps_match_cpu() {
         );
         let steps = gpu.read_u32(&row_steps, rows).unwrap();
         for (r, &k) in steps.iter().enumerate() {
-            assert_eq!(k, adam.row_steps(r), "row {r} step count, step {step}; seed {seed}");
+            assert_eq!(k, u32::from(adam.row_steps(r)), "row {r} step count, step {step}; seed {seed}");
         }
         assert!(gpu.read_u32(&touched, rows).unwrap().iter().all(|&t| t == 0), "touched flags cleared");
         assert!(gpu.read_f32(&gt, field.table.len()).unwrap().iter().all(|&g| g == 0.0), "table gradient cleared");

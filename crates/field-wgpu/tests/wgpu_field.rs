@@ -224,7 +224,7 @@ fn wgpu_field_training_iteration_matches_cpu() {
     assert_params("colour", &after.color.params, &cpu_field.color.params, &cpu_grads.color, lr, seed);
     let steps = wf.row_steps().unwrap();
     for (r, &k) in steps.iter().enumerate() {
-        assert_eq!(k, adam.row_steps(r), "row {r} step count; seed {seed}");
+        assert_eq!(k, u32::from(adam.row_steps(r)), "row {r} step count; seed {seed}");
     }
     let g2 = wf.gradients().unwrap();
     assert!(

@@ -315,7 +315,7 @@ fn wgpu_proposal_gradient_and_training_iteration_match_cpu() {
     assert_params("colour", &after.color.params, &cpu_field.color.params, &cpu_grads.color, 1e-4, lr, seed);
     let steps = wf.proposal_row_steps().unwrap();
     for (r, &k) in steps.iter().enumerate() {
-        assert_eq!(k, adam.proposal_row_steps(r), "proposal row {r} step count; seed {seed}");
+        assert_eq!(k, u32::from(adam.proposal_row_steps(r)), "proposal row {r} step count; seed {seed}");
     }
     let g2 = wf.gradients().unwrap();
     assert!(

@@ -9,7 +9,13 @@
 //! entirely (their moments do not decay and they do not move), and each row
 //! keeps its own step count `k` for the bias correction (tiny-cuda-nn keeps
 //! one per value and skips values whose gradient is exactly 0; we skip per
-//! row, by the rows the backward touched). MLP weights are updated densely
+//! row, by the rows the backward touched). A row's count is 16 bits and
+//! stops at [`STEP_CAP`]: the correction is exactly 1.0 in f64 long before
+//! (from about 3,700 updates at β2 = 0.99, 37,000 at 0.999), so stopping
+//! changes no bit for β2 up to about 0.9994; above that, a row updated more
+//! than 65,535 times keeps the correction of its 65,535th update (within
+//! 0.1% of 1.0 at β2 = 0.9999). It halves what the counts cost (two bytes
+//! of a table row's 18). MLP weights are updated densely
 //! every iteration with the global step count. The proposal network's
 //! table and MLP are updated the same way, with the same learning rate
 //! (nerfacto does so too).
@@ -26,6 +32,7 @@ use crate::field::{Field, FieldGrads};
 use crate::real::Real;
 #[cfg(target_arch = "x86_64")]
 use crate::real::{as_f32, as_f32_mut, has_avx2_fma};
+use crate::rows::RowSet;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -65,8 +72,8 @@ pub struct Adam<T> {
     pub step: u64,
     table_m: Vec<T>,
     table_v: Vec<T>,
-    /// Updates each table row has had.
-    row_steps: Vec<u32>,
+    /// Updates each table row has had, up to [`STEP_CAP`].
+    row_steps: Vec<u16>,
     density_m: Vec<T>,
     density_v: Vec<T>,
     color_m: Vec<T>,
@@ -74,10 +81,11 @@ pub struct Adam<T> {
     /// The proposal network's (empty without one).
     proposal_table_m: Vec<T>,
     proposal_table_v: Vec<T>,
-    proposal_row_steps: Vec<u32>,
+    proposal_row_steps: Vec<u16>,
     proposal_mlp_m: Vec<T>,
     proposal_mlp_v: Vec<T>,
-    /// `sqrt(1 - β2^k) / (1 - β1^k)` for k = 1, 2, ... (computed once).
+    /// `sqrt(1 - β2^k) / (1 - β1^k)` for k = 1, 2, ... up to the global
+    /// step or [`STEP_CAP`] (computed once).
     correction: Vec<f64>,
     /// Table rows this optimiser updated since [`Adam::forget_changed_rows`].
     changed: ChangedRows,
@@ -113,36 +121,43 @@ pub struct AdamState<S, U> {
 /// snapshot must carry ([`crate::snapshot::SnapshotBase::Since`]).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct ChangedRows {
-    pub(crate) table: Vec<bool>,
-    pub(crate) proposal: Vec<bool>,
+    pub(crate) table: RowSet,
+    pub(crate) proposal: RowSet,
 }
 
 impl ChangedRows {
     /// No row of `field`'s tables marked.
     pub fn none(field: &Field<f32>) -> ChangedRows {
         ChangedRows {
-            table: vec![false; field.grid.total_rows],
-            proposal: vec![false; field.proposal.as_ref().map_or(0, |p| p.grid.total_rows)],
+            table: RowSet::new(field.grid.total_rows),
+            proposal: RowSet::new(field.proposal.as_ref().map_or(0, |p| p.grid.total_rows)),
         }
     }
 
     /// Rows marked, field and proposal tables together.
     pub fn count(&self) -> usize {
-        self.table.iter().chain(&self.proposal).filter(|&&c| c).count()
+        self.table.count() + self.proposal.count()
     }
 
     fn mark(&mut self, grid: &GridLayout, touched: &[Touched], proposal: Option<(&GridLayout, &[Touched])>) {
-        fn or_into(changed: &mut [bool], grid: &GridLayout, touched: &[Touched]) {
+        fn or_into(changed: &mut RowSet, grid: &GridLayout, touched: &[Touched]) {
             for (level, t) in grid.levels.iter().zip(touched) {
-                if let Some(rows) = changed.get_mut(level.offset..level.offset + t.marks().len()) {
-                    rows.iter_mut().zip(t.marks()).for_each(|(c, &m)| *c |= m);
-                }
+                changed.insert_marked(level.offset, t.marks());
             }
         }
         or_into(&mut self.table, grid, touched);
         if let Some((g, t)) = proposal {
             or_into(&mut self.proposal, g, t);
         }
+    }
+}
+
+/// The bias correction of the global step `step` (the MLPs' updates):
+/// from the table while it has the entry, computed past the cap.
+fn dense_correction(c: &AdamConfig, step: u64, table: &[f64]) -> f64 {
+    match table.get(step as usize - 1) {
+        Some(&k) => k,
+        None => (1.0 - c.beta2.powf(step as f64)).sqrt() / (1.0 - c.beta1.powf(step as f64)),
     }
 }
 
@@ -158,8 +173,12 @@ fn update<T: Real>(p: &mut T, m: &mut T, v: &mut T, g: T, b1: T, b2: T, lr: T, e
 struct TableState<'a, T> {
     m: &'a mut [T],
     v: &'a mut [T],
-    row_steps: &'a mut [u32],
+    row_steps: &'a mut [u16],
 }
+
+/// The most updates a table row counts ([`Adam`]'s row step counts are
+/// 16-bit and stop here).
+pub const STEP_CAP: u16 = u16::MAX;
 
 /// The lazy update of the touched rows of one table; row `r`'s `k`-th
 /// update has the bias-corrected rate `lr · correction[k - 1]`. Levels own
@@ -193,8 +212,8 @@ fn update_table<T: Real>(
         (table, m, v, steps, grad) = (t_rest, m_rest, v_rest, st_rest, g_rest);
     }
     tasks.into_par_iter().for_each(|(table, m, v, steps, grad, touched)| {
-        let row_update = |row: usize, table: &mut [T], m: &mut [T], v: &mut [T], steps: &mut [u32]| {
-            steps[row] += 1;
+        let row_update = |row: usize, table: &mut [T], m: &mut [T], v: &mut [T], steps: &mut [u16]| {
+            steps[row] = steps[row].saturating_add(1);
             let lr_row = T::from_f64(lr * correction[steps[row] as usize - 1]);
             for j in row * f..(row + 1) * f {
                 update(&mut table[j], &mut m[j], &mut v[j], grad[j], b1, b2, lr_row, eps);
@@ -218,10 +237,11 @@ fn update_table<T: Real>(
             };
             let level = crate::adam_avx2::Level { table: p, m: mf, v: vf, steps, grad: g, marks: touched.marks() };
             // SAFETY: the CPU has AVX2 (checked above); row steps never
-            // exceed the global step, for which `correction` has entries.
+            // exceed the global step or the cap, for which `correction` has
+            // entries.
             unsafe {
                 crate::adam_avx2::update_level_f2(level, &c, |row, l| {
-                    l.steps[row] += 1;
+                    l.steps[row] = l.steps[row].saturating_add(1);
                     let lr_row = (lr * correction[l.steps[row] as usize - 1]) as f32;
                     for j in 2 * row..2 * row + 2 {
                         update(&mut l.table[j], &mut l.m[j], &mut l.v[j], l.grad[j], c.b1, c.b2, lr_row, c.eps);
@@ -265,7 +285,7 @@ impl<T: Real> Adam<T> {
             proposal_mlp_m: vec![T::ZERO; npm],
             proposal_mlp_v: vec![T::ZERO; npm],
             correction: Vec::new(),
-            changed: ChangedRows { table: vec![false; field.grid.total_rows], proposal: vec![false; npr] },
+            changed: ChangedRows { table: RowSet::new(field.grid.total_rows), proposal: RowSet::new(npr) },
             changed_since: 0,
             changed_steps: 0,
         }
@@ -286,7 +306,7 @@ impl<T: Real> Adam<T> {
     }
 
     /// The moments and row step counts, group by group.
-    pub fn state(&self) -> AdamState<&[T], &[u32]> {
+    pub fn state(&self) -> AdamState<&[T], &[u16]> {
         AdamState {
             table_m: &self.table_m,
             table_v: &self.table_v,
@@ -305,7 +325,7 @@ impl<T: Real> Adam<T> {
 
     /// The moments and row step counts to overwrite (a device backend
     /// handing its optimiser back; set [`Adam::step`] with them).
-    pub fn state_mut(&mut self) -> AdamState<&mut [T], &mut [u32]> {
+    pub fn state_mut(&mut self) -> AdamState<&mut [T], &mut [u16]> {
         AdamState {
             table_m: &mut self.table_m,
             table_v: &mut self.table_v,
@@ -331,19 +351,19 @@ impl<T: Real> Adam<T> {
 
     /// Starts a new span for [`Adam::changed_rows`].
     pub fn forget_changed_rows(&mut self) {
-        self.changed.table.fill(false);
-        self.changed.proposal.fill(false);
+        self.changed.table.clear();
+        self.changed.proposal.clear();
         self.changed_since = self.step;
         self.changed_steps = 0;
     }
 
     /// Updates count of table row `row` (global row index).
-    pub fn row_steps(&self, row: usize) -> u32 {
+    pub fn row_steps(&self, row: usize) -> u16 {
         self.row_steps.get(row).copied().unwrap_or(0)
     }
 
     /// Updates count of the proposal table's row `row`.
-    pub fn proposal_row_steps(&self, row: usize) -> u32 {
+    pub fn proposal_row_steps(&self, row: usize) -> u16 {
         self.proposal_row_steps.get(row).copied().unwrap_or(0)
     }
 
@@ -353,8 +373,8 @@ impl<T: Real> Adam<T> {
         let lr = c.lr_at(self.step);
         self.step += 1;
         let (b1, b2, eps) = (T::from_f64(c.beta1), T::from_f64(c.beta2), T::from_f64(c.eps));
-        // Row step counts never exceed the global one.
-        while (self.correction.len() as u64) < self.step {
+        // Row step counts never exceed the global one or the cap.
+        while (self.correction.len() as u64) < self.step.min(u64::from(STEP_CAP)) {
             let k = (self.correction.len() + 1) as f64;
             self.correction.push((1.0 - c.beta2.powf(k)).sqrt() / (1.0 - c.beta1.powf(k)));
         }
@@ -367,7 +387,7 @@ impl<T: Real> Adam<T> {
         let correction = &self.correction;
         let state = TableState { m: &mut self.table_m, v: &mut self.table_v, row_steps: &mut self.row_steps };
         update_table(&field.grid, &mut field.table, &grads.table, &grads.touched, state, b1, b2, eps, lr, correction);
-        let lr_dense = T::from_f64(lr * correction[self.step as usize - 1]);
+        let lr_dense = T::from_f64(lr * dense_correction(c, self.step, correction));
         update_dense(
             &mut field.density.params,
             &mut self.density_m,
@@ -493,7 +513,7 @@ mod tests {
         assert_eq!(adam.step, 4);
         // The changed rows are exactly the touched ones, until forgotten.
         let changed = adam.changed_rows().unwrap();
-        assert_eq!((changed.count(), changed.table[row_a], changed.table[row_b]), (2, true, true));
+        assert_eq!((changed.count(), changed.table.contains(row_a), changed.table.contains(row_b)), (2, true, true));
         let mut later = adam.clone();
         later.forget_changed_rows();
         assert_eq!(later.changed_rows().unwrap().count(), 0);
@@ -563,6 +583,23 @@ mod tests {
         assert_eq!(f.table, p0.table);
     }
 
+    /// Row counts stop at the cap without changing a rate: the correction
+    /// is exactly 1.0 there and beyond for β2 up to 0.9994 (the doc's
+    /// claim), and not at 0.9995.
+    #[test]
+    fn the_step_cap_changes_no_rate_up_to_beta2_0_9994() {
+        let correction =
+            |c: &AdamConfig, k: u64| (1.0 - c.beta2.powf(k as f64)).sqrt() / (1.0 - c.beta1.powf(k as f64));
+        for beta2 in [0.99, 0.999, 0.9994] {
+            let c = AdamConfig { beta2, ..AdamConfig::default() };
+            for k in [u64::from(STEP_CAP), u64::from(STEP_CAP) + 1, 1 << 20, 1 << 40] {
+                assert_eq!(correction(&c, k), 1.0, "beta2 {beta2}, update {k}");
+            }
+        }
+        let c = AdamConfig { beta2: 0.9995, ..AdamConfig::default() };
+        assert!(correction(&c, u64::from(STEP_CAP)) < 1.0);
+    }
+
     /// The AVX2 sweep gives the portable update's bits, row steps included,
     /// on a level with touched and untouched rows and a ragged tail.
     #[cfg(target_arch = "x86_64")]
@@ -574,18 +611,21 @@ mod tests {
         let rows = 1003;
         let val = |i: usize, k: u64| (crate::rng::mix64(i as u64 * 31 + k) >> 40) as f32 / (1u64 << 24) as f32 - 0.5;
         let c = AdamConfig::default();
-        let correction: Vec<f64> =
-            (1..=8).map(|k| (1.0 - c.beta2.powf(k as f64)).sqrt() / (1.0 - c.beta1.powf(k as f64))).collect();
+        let correction: Vec<f64> = (1..=u64::from(STEP_CAP))
+            .map(|k| (1.0 - c.beta2.powf(k as f64)).sqrt() / (1.0 - c.beta1.powf(k as f64)))
+            .collect();
         let (b1, b2, eps) = (c.beta1 as f32, c.beta2 as f32, c.eps as f32);
         let mut a = [(0..2 * rows).map(|i| val(i, 1)).collect::<Vec<f32>>(), vec![0.0; 2 * rows], vec![0.0; 2 * rows]];
         let mut b = a.clone();
-        let (mut sa, mut sb) = (vec![0u32; rows], vec![0u32; rows]);
+        // Some rows start just below the cap, to be held there.
+        let start = |r: usize| if r.is_multiple_of(7) { STEP_CAP - 3 } else { 0 };
+        let (mut sa, mut sb): (Vec<u16>, Vec<u16>) = ((0..rows).map(start).collect(), (0..rows).map(start).collect());
         for step in 0..8u64 {
             let grad: Vec<f32> = (0..2 * rows).map(|i| val(i, 100 + step)).collect();
             let marks: Vec<bool> =
                 (0..rows).map(|r| !crate::rng::mix64(r as u64 ^ (step << 32)).is_multiple_of(10)).collect();
             for r in (0..rows).filter(|&r| marks[r]) {
-                sa[r] += 1;
+                sa[r] = sa[r].saturating_add(1);
                 let lr = (c.lr * correction[sa[r] as usize - 1]) as f32;
                 for j in 2 * r..2 * r + 2 {
                     let [p, m, v] = &mut a;
@@ -595,10 +635,10 @@ mod tests {
             let [p, m, v] = &mut b;
             let level = crate::adam_avx2::Level { table: p, m, v, steps: &mut sb, grad: &grad, marks: &marks };
             let k = crate::adam_avx2::Constants { lr: c.lr, correction: &correction, b1, b2, eps };
-            // SAFETY: AVX2 checked above; steps stay within the 8 corrections.
+            // SAFETY: AVX2 checked above; there is a correction for every count.
             unsafe {
                 crate::adam_avx2::update_level_f2(level, &k, |r, l| {
-                    l.steps[r] += 1;
+                    l.steps[r] = l.steps[r].saturating_add(1);
                     let lr = (c.lr * correction[l.steps[r] as usize - 1]) as f32;
                     for j in 2 * r..2 * r + 2 {
                         update(&mut l.table[j], &mut l.m[j], &mut l.v[j], l.grad[j], b1, b2, lr, eps);
@@ -607,6 +647,7 @@ mod tests {
             };
         }
         assert_eq!(sa, sb);
+        assert_eq!(sa[0], STEP_CAP, "a row at the cap stays there");
         for (x, y) in a.iter().zip(&b) {
             assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()));
         }

@@ -18,7 +18,7 @@ pub(crate) struct Level<'a> {
     pub table: &'a mut [f32],
     pub m: &'a mut [f32],
     pub v: &'a mut [f32],
-    pub steps: &'a mut [u32],
+    pub steps: &'a mut [u16],
     pub grad: &'a [f32],
     pub marks: &'a [bool],
 }
@@ -37,8 +37,8 @@ pub(crate) struct Constants<'a> {
 /// portable way (the tail of fewer than four rows).
 ///
 /// # Safety
-/// The CPU must have AVX2. Every row's step count after this update must
-/// be at most `c.correction.len()`.
+/// The CPU must have AVX2. Every row's step count after this update (which
+/// stops at `u16::MAX`) must be at most `c.correction.len()`.
 #[target_feature(enable = "avx2")]
 pub(crate) unsafe fn update_level_f2(
     level: Level<'_>,
@@ -54,6 +54,7 @@ pub(crate) unsafe fn update_level_f2(
     let eps = _mm256_set1_ps(c.eps);
     let lr = _mm256_set1_pd(c.lr);
     let one = _mm_set1_epi32(1);
+    let touched_lanes = _mm_set1_epi16(1);
     let blocks = rows / 4;
     for blk in 0..blocks {
         let r = 4 * blk;
@@ -68,9 +69,13 @@ pub(crate) unsafe fn update_level_f2(
             continue;
         }
         let touched = _mm_cvtepu8_epi32(_mm_cvtsi32_si128(marks as i32));
+        // Four 16-bit counts: add 1 where touched, saturating as the
+        // portable `saturating_add` does.
         let sp = level.steps.as_mut_ptr().add(r).cast::<__m128i>();
-        let steps = _mm_add_epi32(_mm_loadu_si128(sp), touched);
-        _mm_storeu_si128(sp, steps);
+        let add = _mm_and_si128(_mm_cvtepu8_epi16(_mm_cvtsi32_si128(marks as i32)), touched_lanes);
+        let steps16 = _mm_adds_epu16(_mm_loadl_epi64(sp), add);
+        _mm_storel_epi64(sp, steps16);
+        let steps = _mm_cvtepu16_epi32(steps16);
         // Untouched rows may be at step 0: their (discarded) rate reads entry 0.
         let index = _mm_sub_epi32(_mm_max_epu32(steps, one), one);
         let rate4 = _mm256_cvtpd_ps(_mm256_mul_pd(lr, _mm256_i32gather_pd::<8>(c.correction.as_ptr(), index)));

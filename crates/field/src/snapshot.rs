@@ -44,6 +44,7 @@ use crate::adam::ChangedRows;
 use crate::encoding::{GridConfig, GridLayout};
 use crate::field::{Field, FieldConfig};
 use crate::proposal::ProposalConfig;
+use crate::rows::RowSet;
 use crate::FieldError;
 
 /// Bit of the kind word: the values are f16.
@@ -140,17 +141,11 @@ pub fn parameters_crc(f: &Field<f32>) -> u32 {
 }
 
 /// Rows (of `width` values) of `now` that differ bitwise from `base`.
-fn rows_differing(now: &[f32], base: &[f32], width: usize) -> Vec<bool> {
-    now.chunks_exact(width)
-        .zip(base.chunks_exact(width))
-        .map(|(a, b)| a.iter().zip(b).any(|(x, y)| x.to_bits() != y.to_bits()))
-        .collect()
-}
-
-fn push_mask(out: &mut Vec<u8>, rows: &[bool]) {
-    for byte in rows.chunks(8) {
-        out.push(byte.iter().enumerate().fold(0u8, |acc, (i, &m)| acc | (u8::from(m) << i)));
+fn rows_differing(now: &[f32], base: &[f32], width: usize) -> RowSet {
+    fn row(v: &[f32], r: usize, width: usize) -> impl Iterator<Item = u32> + '_ {
+        v.get(r * width..(r + 1) * width).unwrap_or(&[]).iter().map(|x| x.to_bits())
     }
+    RowSet::from_fn(now.len().min(base.len()) / width, |r| row(now, r, width).ne(row(base, r, width)))
 }
 
 fn mask_bit(mask: &[u8], row: usize) -> bool {
@@ -299,13 +294,13 @@ impl Field<f32> {
                 Ok(init) => {
                     let p = match (&self.proposal, &init.proposal) {
                         (Some(a), Some(b)) => rows_differing(&a.table, &b.table, p_features),
-                        _ => Vec::new(),
+                        _ => RowSet::new(0),
                     };
                     (0, 0, rows_differing(&self.table, &init.table, features), p)
                 }
                 // Unreachable for a field that exists (its configuration is
                 // valid); storing every row keeps the snapshot correct anyway.
-                Err(_) => (0, 0, vec![true; rows], vec![true; p_rows]),
+                Err(_) => (0, 0, RowSet::all(rows), RowSet::all(p_rows)),
             },
         };
         // f16: which rows the consumer will hold rounded after this snapshot.
@@ -313,8 +308,8 @@ impl Field<f32> {
             if kind == 0 || r.table.len() != rows || r.proposal.len() != p_rows {
                 *r = ChangedRows { table: table_rows.clone(), proposal: proposal_rows.clone() };
             } else {
-                r.table.iter_mut().zip(&table_rows).for_each(|(a, &b)| *a |= b);
-                r.proposal.iter_mut().zip(&proposal_rows).for_each(|(a, &b)| *a |= b);
+                r.table.union_with(&table_rows);
+                r.proposal.union_with(&proposal_rows);
             }
         }
         let params_crc = match rounded.as_deref() {
@@ -353,10 +348,11 @@ impl Field<f32> {
         out.extend_from_slice(&seed.to_le_bytes());
         out.extend_from_slice(&base_iteration.to_le_bytes());
         out.extend_from_slice(&params_crc.to_le_bytes());
-        push_mask(&mut out, &table_rows);
-        push_mask(&mut out, &proposal_rows);
-        let stored_rows = |values: &'_ [f32], width: usize, mask: &'_ [bool]| -> Vec<f32> {
-            values.chunks_exact(width).zip(mask).filter(|(_, &m)| m).flat_map(|(r, _)| r.iter().copied()).collect()
+        table_rows.push_mask(&mut out);
+        proposal_rows.push_mask(&mut out);
+        let stored_rows = |values: &'_ [f32], width: usize, rows: &RowSet| -> Vec<f32> {
+            let kept = values.chunks_exact(width).enumerate().filter(|&(r, _)| rows.contains(r));
+            kept.flat_map(|(_, row)| row.iter().copied()).collect()
         };
         let t = stored_rows(table, features, &table_rows);
         let p = stored_rows(pt, p_features, &proposal_rows);
@@ -470,15 +466,11 @@ impl Field<f32> {
         let p_features = g.proposal.as_ref().map_or(1, |p| p.grid.config.features);
         let round = |v: &mut f32| *v = f32_of_f16(f16_bits(*v));
         let [table, density, color, pt, pm] = blocks_mut(&mut g);
-        for (row, &r) in table.chunks_exact_mut(features).zip(&rounded.table) {
-            if r {
-                row.iter_mut().for_each(round);
-            }
+        for (_, row) in table.chunks_exact_mut(features).enumerate().filter(|&(r, _)| rounded.table.contains(r)) {
+            row.iter_mut().for_each(round);
         }
-        for (row, &r) in pt.chunks_exact_mut(p_features).zip(&rounded.proposal) {
-            if r {
-                row.iter_mut().for_each(round);
-            }
+        for (_, row) in pt.chunks_exact_mut(p_features).enumerate().filter(|&(r, _)| rounded.proposal.contains(r)) {
+            row.iter_mut().for_each(round);
         }
         density.iter_mut().chain(color.iter_mut()).chain(pm.iter_mut()).for_each(round);
         g
@@ -777,12 +769,12 @@ mod tests {
         assert_eq!(got.table[2], f32_of_f16(f16_bits(0.123_456_79)));
         assert_eq!(got.table[0], init.table[0], "an untouched row keeps its exact initial value");
         assert_eq!(got.density.params[0], f32_of_f16(f16_bits(1.0 / 3.0)));
-        assert_eq!((rounded.table[1], rounded.table[30], rounded.count()), (true, true, 2));
+        assert_eq!((rounded.table.contains(1), rounded.table.contains(30), rounded.count()), (true, true, 2));
         // A delta changing row 30 only: row 1 stays as held (rounded).
         let mut later = now.clone();
         later.table[2 * 30 + 1] = -2.5e-3;
         let mut changed = ChangedRows::none(&later);
-        changed.table[30] = true;
+        changed.table.insert(30);
         let d = later.snapshot_f16(SEED, SnapshotBase::Since { iteration: 4, changed: &changed }, &mut rounded);
         let again = Field::from_snapshot(&d, Some(&got)).unwrap();
         assert_eq!(again.table[2], got.table[2]);
@@ -796,16 +788,13 @@ mod tests {
     fn deltas_rebuild_exactly_over_their_base() {
         let base = tiny();
         let mut now = base.clone();
-        let mut changed = ChangedRows {
-            table: vec![false; now.grid.total_rows],
-            proposal: vec![false; now.proposal.as_ref().unwrap().grid.total_rows],
-        };
+        let mut changed = ChangedRows::none(&now);
         for row in [0usize, 5, 6, 40, now.grid.total_rows - 1] {
             now.table[2 * row + 1] += 0.5;
-            changed.table[row] = true;
+            changed.table.insert(row);
         }
         now.proposal.as_mut().unwrap().table[2 * 3] -= 0.125;
-        changed.proposal[3] = true;
+        changed.proposal.insert(3);
         now.density.params[1] += 1e-3;
         now.color.params[0] -= 1e-3;
         let d = now.snapshot(SEED, SnapshotBase::Since { iteration: 17, changed: &changed });
@@ -819,11 +808,11 @@ mod tests {
         let e = Field::from_snapshot(&d, Some(&other)).unwrap_err().to_string();
         assert!(e.contains("is not the snapshot of iteration 17"), "{e}");
         // A changed row the delta does not mark is caught the same way.
-        changed.proposal[3] = false;
+        changed.proposal.clear();
         let d = now.snapshot(SEED, SnapshotBase::Since { iteration: 17, changed: &changed });
         assert!(Field::from_snapshot(&d, Some(&base)).is_err());
         // Rows of another size: written full.
-        let wrong = ChangedRows { table: vec![true; 3], proposal: Vec::new() };
+        let wrong = ChangedRows { table: RowSet::all(3), proposal: RowSet::new(0) };
         let d = now.snapshot(SEED, SnapshotBase::Since { iteration: 17, changed: &wrong });
         assert_eq!(delta_base(&d).unwrap(), None);
         assert_eq!(Field::from_bytes(&d).unwrap(), now);
