@@ -50,7 +50,7 @@
 //! without drift or for a turn on the spot); the
 //! loop edge `j -> k` has the true relative pose `gt_j^-1 gt_k` (what
 //! geometric verification would measure) and a variance 1e-4 of the
-//! smallest odometry one. Gauss-Newton on that chain (block-tridiagonal
+//! smallest odometry one. Gauss-Newton on that chain (banded
 //! normal equations, solved exactly) spreads the accumulated error over
 //! the keyframes between `j` and `k`, in proportion to how much each
 //! odometry edge could have drifted. A `tracker/poses` snapshot with cause
@@ -174,6 +174,15 @@ pub struct TrackerConfig {
     /// `rgbd`: the odometry ignores depth beyond this (m), as Open3D's does.
     #[serde(default = "default_odometry_max_depth")]
     pub odometry_max_depth: f64,
+    /// `rgbd`: each new keyframe is aligned directly to up to this many of
+    /// its most covisible recent keyframes; the verified alignments are
+    /// the loop pose graph's covisibility edges (0: the chain alone).
+    #[serde(default = "default_pose_graph_edges")]
+    pub pose_graph_edges: usize,
+}
+
+fn default_pose_graph_edges() -> usize {
+    3
 }
 
 fn default_keyframe_min_inliers() -> f64 {
@@ -247,6 +256,7 @@ impl TrackerConfig {
             loop_max_photometric: default_loop_max_photometric(),
             pyramid_levels: default_pyramid_levels(),
             odometry_max_depth: default_odometry_max_depth(),
+            pose_graph_edges: default_pose_graph_edges(),
         }
     }
 
@@ -274,6 +284,7 @@ impl TrackerConfig {
             loop_max_photometric: self.loop_max_photometric,
             pyramid_levels: self.pyramid_levels,
             odometry_max_depth: self.odometry_max_depth,
+            pose_graph_edges: self.pose_graph_edges,
         }
     }
 
@@ -316,6 +327,9 @@ impl TrackerConfig {
         }
         if self.loop_min_gap == 0 {
             return bad("loop_min_gap", "must be at least 1 keyframe");
+        }
+        if self.pose_graph_edges > 16 {
+            return bad("pose_graph_edges", "must be 0 (the odometry chain alone) to 16 edges a keyframe");
         }
         for (k, v) in [("keyframe_min_inliers", self.keyframe_min_inliers), ("loop_min_inliers", self.loop_min_inliers)]
         {

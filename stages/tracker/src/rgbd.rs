@@ -6,11 +6,16 @@
 //! for every metre travelled since, and 45 degrees of view direction), the
 //! two are aligned directly (geometric verification: inlier
 //! ratio and photometric residual), and a verified loop is closed by the
-//! pose graph of [`crate::posegraph`] over the keyframes between them.
+//! pose graph of [`crate::posegraph`] over the keyframes between them. The
+//! graph has the odometry chain, the loop, and covisibility edges: each new
+//! keyframe is also aligned directly to up to `pose_graph_edges` of its most
+//! covisible recent keyframes (within `loop_min_gap`), so a bad odometry
+//! step is outvoted by the edges that span it instead of keeping its error
+//! in the corrected shape.
 //! Poses start at the identity: this tracker never sees ground truth.
 
 use crate::covisibility::DepthKeyframe;
-use crate::posegraph::{close_loop, EdgeVariance};
+use crate::posegraph::{chain_edges, optimize, Edge, EdgeVariance};
 use crate::rgbd_odometry::{align, OdometryConfig, Pyramid};
 use crate::{LoopClosure, NewKeyframe, Tracked};
 use newton_geom::{Camera, Pose};
@@ -37,6 +42,40 @@ pub struct RgbdConfig {
     pub pyramid_levels: usize,
     /// The odometry ignores depth beyond this (m).
     pub odometry_max_depth: f64,
+    /// Covisibility edges a new keyframe gets in the pose graph, at most.
+    pub pose_graph_edges: usize,
+}
+
+/// A direct alignment between two keyframes that are not neighbours in the
+/// chain: a covisibility edge of the pose graph.
+struct CovisibilityEdge {
+    older: usize,
+    newer: usize,
+    /// older_from_newer.
+    measured: Pose,
+    /// Odometry distance between the two (m).
+    baseline: f64,
+}
+
+/// Whether a direct alignment `measured` between two keyframes `baseline`
+/// metres apart agrees with the odometry's `estimated` relative pose within
+/// 1 cm and 0.25 degrees plus five standard deviations of
+/// [`variance_over`]. Over the few keyframes a covisibility edge spans the
+/// odometry drifts little, so a larger disagreement is an alignment that
+/// converged to a wrong pose: on the generated building, the kept edges
+/// that were off by 4 to 25 cm (measured against ground truth) disagreed
+/// by 4 cm or more, the good ones by at most 1.1 cm.
+fn agrees_with_odometry(measured: &Pose, estimated: &Pose, baseline: f64) -> bool {
+    let var = variance_over(baseline);
+    let (dt, dr) = measured.distance_to(estimated);
+    dt <= 0.01 + 5.0 * var.translation.sqrt() && dr <= 0.25f64.to_radians() + 5.0 * var.rotation.sqrt()
+}
+
+/// The variance of a measurement between keyframes `d` metres apart by
+/// odometry: 1 cm and 0.5 degrees per metre, squared (the odometry's drift).
+fn variance_over(d: f64) -> EdgeVariance {
+    let d = d.max(0.01);
+    EdgeVariance { translation: (0.01 * d).powi(2), rotation: (0.5f64.to_radians() * d).powi(2) }
 }
 
 struct Keyframe {
@@ -53,6 +92,7 @@ pub struct RgbdTracker {
     cfg: RgbdConfig,
     odometry: OdometryConfig,
     keyframes: Vec<Keyframe>,
+    edges: Vec<CovisibilityEdge>,
     /// current_from_keyframe of the last frame and of the one before.
     last: Pose,
     previous: Pose,
@@ -67,6 +107,7 @@ impl RgbdTracker {
             odometry: OdometryConfig { max_depth: cfg.odometry_max_depth, ..OdometryConfig::default() },
             cfg,
             keyframes: Vec::new(),
+            edges: Vec::new(),
             last: Pose::IDENTITY,
             previous: Pose::IDENTITY,
             loops: 0,
@@ -100,8 +141,54 @@ impl RgbdTracker {
             .collect();
         covisible.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
         let odometer = self.keyframes.last().map_or(0.0, |k| k.odometer) + travelled;
+        self.align_covisible(id as usize, pose, &pyramid, odometer, &covisible);
         self.keyframes.push(Keyframe { pose, pyramid, depth: dk, travelled, odometer });
         NewKeyframe { id, pose, covisible }
+    }
+
+    /// Adds the covisibility edges of new keyframe `newer`: direct
+    /// alignments to its most covisible recent keyframes (not its chain
+    /// predecessor), those that verify as a loop's would.
+    fn align_covisible(
+        &mut self,
+        newer: usize,
+        pose: Pose,
+        pyramid: &Pyramid,
+        odometer: f64,
+        covisible: &[(u64, f64)],
+    ) {
+        let recent = |&&(k, _): &&(u64, f64)| {
+            let k = k as usize;
+            k + 1 < newer && newer - k <= self.cfg.loop_min_gap
+        };
+        let mut added = Vec::new();
+        for &(k, _) in covisible.iter().filter(recent).take(self.cfg.pose_graph_edges) {
+            let old = &self.keyframes[k as usize];
+            let estimated = pose.inverse().compose(&old.pose); // newer_from_older
+            let a = align(&old.pyramid, pyramid, estimated, &self.odometry);
+            let baseline = odometer - old.odometer;
+            let verified = a.inlier_ratio >= self.cfg.loop_min_inliers
+                && a.photometric_rms <= self.cfg.loop_max_photometric
+                && agrees_with_odometry(&a.current_from_reference, &estimated, baseline);
+            let m = a.current_from_reference.inverse();
+            log::debug!(
+                "tracker: covisibility edge {k} -> {newer}: inliers {:.2}, photometric rms {:.3}, {}; older_from_newer t {:?} r {:?}",
+                a.inlier_ratio,
+                a.photometric_rms,
+                if verified { "kept" } else { "rejected" },
+                m.translation.to_array(),
+                m.rotation.to_scaled_axis().to_array()
+            );
+            if verified {
+                added.push(CovisibilityEdge {
+                    older: k as usize,
+                    newer,
+                    measured: a.current_from_reference.inverse(),
+                    baseline,
+                });
+            }
+        }
+        self.edges.extend(added);
     }
 
     /// Tracks one frame (RGB8 colour, z-depth in metres). A new keyframe
@@ -174,17 +261,26 @@ impl RgbdTracker {
         }
         let (i, current_from_old, _) = best?;
         let chain: Vec<Pose> = self.keyframes[i..=m].iter().map(|k| k.pose).collect();
-        // Odometry variance grows with the distance travelled (1 cm, 0.5 deg per metre, squared).
-        let var: Vec<EdgeVariance> = self.keyframes[i + 1..=m]
-            .iter()
-            .map(|k| {
-                let d = k.travelled.max(0.01);
-                EdgeVariance { translation: (0.01 * d).powi(2), rotation: (0.5f64.to_radians() * d).powi(2) }
-            })
-            .collect();
+        let var: Vec<EdgeVariance> = self.keyframes[i + 1..=m].iter().map(|k| variance_over(k.travelled)).collect();
         let measured = current_from_old.inverse(); // old_from_current
         let loop_var = EdgeVariance { translation: 1e-6, rotation: 1e-6 };
-        let correction = match close_loop(&chain, &var, measured, loop_var) {
+        let covisibility = self.edges.iter().filter(|e| e.older >= i).map(|e| Edge {
+            a: e.older - i,
+            b: e.newer - i,
+            measured: e.measured,
+            var: variance_over(e.baseline),
+        });
+        let graph = chain_edges(&chain, &var).map(|mut edges| {
+            edges.extend(covisibility);
+            edges.push(Edge { a: 0, b: m - i, measured, var: loop_var });
+            edges
+        });
+        log::debug!(
+            "tracker: pose graph of {} keyframes, {} edges",
+            chain.len(),
+            graph.as_ref().map_or(0, |g| g.len())
+        );
+        let correction = match graph.and_then(|edges| optimize(&chain, &edges)) {
             Ok(c) => c,
             Err(e) => {
                 log::warn!("tracker: loop closure with keyframe {i} failed: {e}");

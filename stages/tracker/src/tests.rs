@@ -173,6 +173,8 @@ fn config_errors_name_the_key() {
     assert_eq!(c.validate().unwrap_err().0, "stages.tracker.loop_radius_per_metre");
     let c = TrackerConfig { odometry_max_depth: f64::NAN, ..cfg() };
     assert_eq!(c.validate().unwrap_err().0, "stages.tracker.odometry_max_depth");
+    let c = TrackerConfig { pose_graph_edges: 17, ..cfg() };
+    assert_eq!(c.validate().unwrap_err().0, "stages.tracker.pose_graph_edges");
     let c = TrackerConfig::new(TrackerKind::Trajectory);
     assert_eq!(c.validate().unwrap_err().0, "stages.tracker.trajectory_path");
     let c = TrackerConfig {
@@ -194,9 +196,10 @@ fn config_errors_name_the_key() {
             parsed.loop_min_gap,
             parsed.max_dt,
             parsed.loop_radius_per_metre,
-            parsed.odometry_max_depth
+            parsed.odometry_max_depth,
+            parsed.pose_graph_edges
         ),
-        (1, 0.0, false, 0.5, 30, 0.02, 0.02, 4.0)
+        (1, 0.0, false, 0.5, 30, 0.02, 0.02, 4.0, 3)
     );
     assert!(serde_json::from_str::<TrackerConfig>(r#"{"kind": "groundtruth", "drift": 1.0}"#).is_err());
     let parsed: TrackerConfig = serde_json::from_str(r#"{"kind": "trajectory", "trajectory_path": "a.txt"}"#).unwrap();
