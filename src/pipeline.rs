@@ -4,10 +4,10 @@
 
 use anyhow::{bail, Context, Result};
 use newton_allocator::{AllocatorConfig, AllocatorStage};
-use newton_dataflow::config::{apply_overrides, invalid, parse_toml};
+use newton_dataflow::config::{apply_overrides, parse_toml};
 use newton_dataflow::recorder::RunInfo;
 use newton_dataflow::runtime::{RunContext, RECORDER};
-use newton_dataflow::{BusConfig, Ports, RecordConfig, RunConfig, Stage};
+use newton_dataflow::{BusConfig, InvalidKey, Ports, RecordConfig, RunConfig, Stage};
 use newton_field::{BackendFactory, BackendKind, CpuBackends};
 use newton_ingest::{IngestConfig, IngestStage};
 use newton_metrics::{MetricsConfig, MetricsStage};
@@ -96,12 +96,11 @@ impl Pipeline {
         let text = apply_overrides(original, overrides).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
         let origin = if overrides.is_empty() { origin.to_string() } else { format!("{origin} (with --set overrides)") };
         let file: PipelineFile = parse_toml(&text, &origin)?;
-        file.run.validate(&text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
-        file.bus.validate(&text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
-        file.record.validate(&text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
-        let check = |r: Result<(), (String, String)>| {
-            r.map_err(|(k, why)| anyhow::anyhow!("{origin}: {}", invalid(&text, &k, &why)))
-        };
+        // Every section refuses a value the same way: the key, its line, why.
+        let check = |r: Result<(), InvalidKey>| r.map_err(|e| anyhow::anyhow!("{origin}: {}", e.locate(&text)));
+        check(file.run.validate())?;
+        check(file.bus.validate())?;
+        check(file.record.validate())?;
         if let Some(t) = &file.stages.tracker {
             check(t.validate())?;
         }
@@ -112,14 +111,14 @@ impl Pipeline {
             check(t.validate())?;
             if t.gpu_path == newton_trainer::GpuPath::Fast && file.run.mode == newton_dataflow::RunMode::Lockstep {
                 let why = "\"fast\" needs run.mode = \"live\": lockstep promises byte-identical recordings";
-                check(Err(("stages.trainer.gpu_path".into(), why.into())))?;
+                check(Err(InvalidKey::new("stages.trainer.gpu_path", why)))?;
             }
         }
         if let Some(r) = &file.stages.renderer {
             check(r.validate())?;
         }
         if let Some(i) = &file.stages.ingest {
-            i.validate().map_err(|why| anyhow::anyhow!("{origin}: {why}"))?;
+            check(i.validate())?;
         }
         let p = Pipeline { file, text };
         if p.stage_names().is_empty() {

@@ -55,6 +55,11 @@ fn pipeline_errors_name_the_key_and_line() {
     let line = line_of(f.path(), "stall_timeout_s");
     expect_config_error(f.path(), &["bus.stall_timeout_s", "0 (never) or positive", &format!("line {line}")]);
 
+    // Ingest's keys are located like every other section's.
+    let f = pipeline_with("stride = 1\n", "stride = 0\n");
+    let line = line_of(f.path(), "stride = 0");
+    expect_config_error(f.path(), &["stages.ingest.stride", "at least 1", &format!("line {line}")]);
+
     // The GPU's fast path gives other bits each run: refused in lockstep.
     let f = pipeline_with("backend = \"cpu\"         # or wgpu: any Vulkan/Metal/DX12 GPU (lavapipe without one)\ngpu_path = \"deterministic\"", "backend = \"wgpu\"\ngpu_path = \"fast\"");
     let line = line_of(f.path(), "gpu_path");

@@ -175,22 +175,20 @@ pub struct RecordConfig {
 }
 
 impl RecordConfig {
-    pub fn validate(&self, text: &str) -> Result<(), DataflowError> {
+    pub fn validate(&self) -> Result<(), InvalidKey> {
         if !(1..=22).contains(&self.zstd_level) {
-            return Err(invalid(
-                text,
+            return Err(InvalidKey::new(
                 "record.zstd_level",
-                &format!("zstd levels are 1 to 22, got {}", self.zstd_level),
+                format!("zstd levels are 1 to 22, got {}", self.zstd_level),
             ));
         }
         if self.chunk_size < 1024 {
-            return Err(invalid(text, "record.chunk_size", &format!("at least 1024 bytes, got {}", self.chunk_size)));
+            return Err(InvalidKey::new("record.chunk_size", format!("at least 1024 bytes, got {}", self.chunk_size)));
         }
         if self.threads > MAX_COMPRESSION_THREADS {
-            return Err(invalid(
-                text,
+            return Err(InvalidKey::new(
                 "record.threads",
-                &format!("0 (one per core, at most 4) to {MAX_COMPRESSION_THREADS}, got {}", self.threads),
+                format!("0 (one per core, at most 4) to {MAX_COMPRESSION_THREADS}, got {}", self.threads),
             ));
         }
         Ok(())
@@ -228,7 +226,7 @@ fn default_zstd() -> u32 {
 }
 
 impl BusConfig {
-    pub fn validate(&self, text: &str) -> Result<(), DataflowError> {
+    pub fn validate(&self) -> Result<(), InvalidKey> {
         for (key, v, zero_ok) in [
             ("bus.join_timeout_s", self.join_timeout_s, false),
             ("bus.presence_timeout_s", self.presence_timeout_s, false),
@@ -236,17 +234,17 @@ impl BusConfig {
         ] {
             if !v.is_finite() || v < 0.0 || (v == 0.0 && !zero_ok) {
                 let why = if zero_ok { "seconds, 0 (never) or positive" } else { "seconds, positive" };
-                return Err(invalid(text, key, &format!("must be {why}, got {v}")));
+                return Err(InvalidKey::new(key, format!("must be {why}, got {v}")));
             }
         }
         if self.queue == 0 {
-            return Err(invalid(text, "bus.queue", "must be at least 1"));
+            return Err(InvalidKey::new("bus.queue", "must be at least 1"));
         }
         if self.resend_depth > MAX_RESEND_DEPTH {
             let why = format!("messages per topic, 0 (none) to {MAX_RESEND_DEPTH}, got {}", self.resend_depth);
-            return Err(invalid(text, "bus.resend_depth", &why));
+            return Err(InvalidKey::new("bus.resend_depth", why));
         }
-        crate::security::validate(text, self.tls.as_ref(), self.auth.as_ref(), &self.access)
+        crate::security::validate(self.tls.as_ref(), self.auth.as_ref(), &self.access)
     }
 
     /// Whether this session serves endpoints (a listening peer).
@@ -256,16 +254,16 @@ impl BusConfig {
 }
 
 impl RunConfig {
-    pub fn validate(&self, text: &str) -> Result<(), DataflowError> {
+    pub fn validate(&self) -> Result<(), InvalidKey> {
         let ok = !self.name.is_empty() && self.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
         if !ok {
-            return Err(invalid(text, "run.name", "use letters, digits, '-' and '_' only"));
+            return Err(InvalidKey::new("run.name", "use letters, digits, '-' and '_' only"));
         }
         if self.window == 0 {
-            return Err(invalid(text, "run.window", "must be at least 1"));
+            return Err(InvalidKey::new("run.window", "must be at least 1"));
         }
         if self.live_speed.is_nan() || self.live_speed < 0.0 {
-            return Err(invalid(text, "run.live_speed", "must be 0 (as fast as possible) or positive"));
+            return Err(InvalidKey::new("run.live_speed", "must be 0 (as fast as possible) or positive"));
         }
         Ok(())
     }
@@ -275,6 +273,35 @@ impl RunConfig {
         PathBuf::from("runs").join(&self.name)
     }
 }
+
+/// A refused configuration value: its dotted key, as pipeline.toml spells
+/// it (`stages.tracker.loop_radius`), and why. Every section's `validate`
+/// returns one; [`InvalidKey::locate`] adds the key's line in the file.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct InvalidKey {
+    pub key: String,
+    pub reason: String,
+}
+
+impl InvalidKey {
+    pub fn new(key: impl Into<String>, reason: impl Into<String>) -> InvalidKey {
+        InvalidKey { key: key.into(), reason: reason.into() }
+    }
+
+    /// The error naming the key and its line in `text` (the pipeline's
+    /// effective text, overrides applied).
+    pub fn locate(&self, text: &str) -> DataflowError {
+        invalid(text, &self.key, &self.reason)
+    }
+}
+
+impl std::fmt::Display for InvalidKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "`{}`: {}", self.key, self.reason)
+    }
+}
+
+impl std::error::Error for InvalidKey {}
 
 /// An invalid value error that names the key and its line in `text`.
 pub fn invalid(text: &str, key: &str, why: &str) -> DataflowError {
@@ -430,10 +457,10 @@ mod tests {
     fn record_values_out_of_range_name_key_and_line() {
         let text = "[record]\nzstd_level = 3\nthreads = 400\n";
         let r = RecordConfig { threads: 400, ..RecordConfig::default() };
-        let e = r.validate(text).unwrap_err().to_string();
+        let e = r.validate().unwrap_err().locate(text).to_string();
         assert!(e.contains("line 3") && e.contains("record.threads"), "{e}");
         let r = RecordConfig { zstd_level: 0, ..RecordConfig::default() };
-        assert!(r.validate("").unwrap_err().to_string().contains("record.zstd_level"));
-        assert!(RecordConfig::default().validate("").is_ok());
+        assert_eq!(r.validate().unwrap_err().key, "record.zstd_level");
+        assert!(RecordConfig::default().validate().is_ok());
     }
 }

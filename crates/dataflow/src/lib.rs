@@ -29,7 +29,7 @@ pub mod security;
 pub mod stage;
 pub mod watch;
 
-pub use config::{BusConfig, BusMode, RecordConfig, RunConfig, RunMode};
+pub use config::{BusConfig, BusMode, InvalidKey, RecordConfig, RunConfig, RunMode};
 pub use envelope::{Envelope, Payload};
 pub use stage::{Ask, Outbox, Ports, Produced, Stage};
 

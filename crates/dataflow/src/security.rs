@@ -8,7 +8,7 @@
 //! the same policy, certificates and users for a zenohd router
 //! (`newton router-config`); a client ignores what only a listener uses.
 
-use crate::config::invalid;
+use crate::config::InvalidKey;
 use crate::DataflowError;
 use newton_msgs::topics;
 use serde::Deserialize;
@@ -74,18 +74,19 @@ pub struct AccessRule {
 
 /// The security part of `[bus]`, checked once when the pipeline is read.
 pub(crate) fn validate(
-    text: &str,
     tls: Option<&TlsConfig>,
     auth: Option<&AuthConfig>,
     access: &[AccessRule],
-) -> Result<(), DataflowError> {
+) -> Result<(), InvalidKey> {
     if let Some(t) = tls {
         if t.certificate.is_some() != t.private_key.is_some() {
-            return Err(invalid(text, "bus.tls.certificate", "give both `certificate` and `private_key`, or neither"));
+            return Err(InvalidKey::new(
+                "bus.tls.certificate",
+                "give both `certificate` and `private_key`, or neither",
+            ));
         }
         if t.mutual && t.certificate.is_none() {
-            return Err(invalid(
-                text,
+            return Err(InvalidKey::new(
                 "bus.tls.mutual",
                 "mutual TLS needs this participant's `certificate` and `private_key`",
             ));
@@ -93,27 +94,25 @@ pub(crate) fn validate(
     }
     if let Some(a) = auth {
         if a.user.is_some() != a.password_file.is_some() {
-            return Err(invalid(text, "bus.auth.user", "give both `user` and `password_file`, or neither"));
+            return Err(InvalidKey::new("bus.auth.user", "give both `user` and `password_file`, or neither"));
         }
         if let Some(u) = &a.user {
             if u.is_empty() || u.contains(':') {
-                return Err(invalid(text, "bus.auth.user", "a user name is non-empty and has no ':'"));
+                return Err(InvalidKey::new("bus.auth.user", "a user name is non-empty and has no ':'"));
             }
         }
     }
     for (i, r) in access.iter().enumerate() {
         if r.users.is_empty() && r.cert_common_names.is_empty() {
-            return Err(invalid(
-                text,
+            return Err(InvalidKey::new(
                 "bus.access",
-                &format!("rule {} names no `users` and no `cert_common_names`", i + 1),
+                format!("rule {} names no `users` and no `cert_common_names`", i + 1),
             ));
         }
         if !r.participants.is_empty() && !r.publish {
-            return Err(invalid(
-                text,
+            return Err(InvalidKey::new(
                 "bus.access",
-                &format!("rule {}: `participants` limits `publish`, which it does not allow", i + 1),
+                format!("rule {}: `participants` limits `publish`, which it does not allow", i + 1),
             ));
         }
         let name_ok = |p: &str| {
@@ -122,20 +121,18 @@ pub(crate) fn validate(
                 && topics::split_instance(p).is_some()
         };
         if let Some(bad) = r.participants.iter().find(|p| !name_ok(p)) {
-            return Err(invalid(
-                text,
+            return Err(InvalidKey::new(
                 "bus.access",
-                &format!(
+                format!(
                     "rule {}: `{bad}` is not a participant name (a stage, `trainer.2`, `recorder` or `external`)",
                     i + 1
                 ),
             ));
         }
         if !(r.subscribe || r.publish || r.query) {
-            return Err(invalid(
-                text,
+            return Err(InvalidKey::new(
                 "bus.access",
-                &format!("rule {} allows nothing: set subscribe, publish or query", i + 1),
+                format!("rule {} allows nothing: set subscribe, publish or query", i + 1),
             ));
         }
     }
@@ -371,25 +368,23 @@ mod tests {
         let mut z = zenoh::Config::default();
         z.insert_json5("access_control", &acl.to_string()).unwrap();
         // Refused: participants without publish, and a name that is a pattern.
-        let e = validate("", None, None, &[AccessRule { participants: vec!["tracker".into()], ..subscriber("u") }]);
+        let e = validate(None, None, &[AccessRule { participants: vec!["tracker".into()], ..subscriber("u") }]);
         assert!(e.unwrap_err().to_string().contains("limits `publish`"));
         let rule = AccessRule { publish: true, participants: vec!["tracker/**".into()], ..subscriber("u") };
-        assert!(validate("", None, None, &[rule])
-            .unwrap_err()
-            .to_string()
-            .contains("`tracker/**` is not a participant"));
+        assert!(validate(None, None, &[rule]).unwrap_err().to_string().contains("`tracker/**` is not a participant"));
     }
 
     #[test]
     fn half_a_pair_is_refused_with_its_key() {
         let tls =
             TlsConfig { root_ca: "ca.pem".into(), certificate: Some("c.pem".into()), private_key: None, mutual: false };
-        let e = validate("[bus.tls]\nroot_ca = \"ca.pem\"\ncertificate = \"c.pem\"\n", Some(&tls), None, &[])
+        let e = validate(Some(&tls), None, &[])
             .unwrap_err()
+            .locate("[bus.tls]\nroot_ca = \"ca.pem\"\ncertificate = \"c.pem\"\n")
             .to_string();
         assert!(e.contains("bus.tls.certificate") && e.contains("line 3"), "{e}");
         let rule = AccessRule { subscribe: false, ..subscriber("u") };
-        let e = validate("", None, None, &[rule]).unwrap_err().to_string();
+        let e = validate(None, None, &[rule]).unwrap_err().to_string();
         assert!(e.contains("allows nothing"), "{e}");
     }
 }

@@ -11,7 +11,7 @@
 //! the baseline the paper compares against: one model for everything.
 
 use glam::DVec3;
-use newton_dataflow::{Envelope, Outbox, Ports, Result, Stage};
+use newton_dataflow::{Envelope, InvalidKey, Outbox, Ports, Result, Stage};
 use newton_msgs::{pb, topics, Topic};
 use serde::Deserialize;
 use std::collections::{BTreeMap, BTreeSet};
@@ -61,8 +61,8 @@ fn default_test_every() -> u64 {
 }
 
 impl AllocatorConfig {
-    pub fn validate(&self) -> Result<(), (String, String)> {
-        let bad = |k: &str, why: &str| Err((format!("stages.allocator.{k}"), why.to_string()));
+    pub fn validate(&self) -> std::result::Result<(), InvalidKey> {
+        let bad = |k: &str, why: &str| Err(InvalidKey::new(format!("stages.allocator.{k}"), why));
         if self.d_th.is_nan() || self.d_th <= 0.0 {
             return bad("d_th", "must be a positive distance in metres");
         }

@@ -1,5 +1,6 @@
 //! `[stages.ingest]` of `pipeline.toml`.
 
+use newton_dataflow::InvalidKey;
 use serde::Deserialize;
 use std::path::PathBuf;
 
@@ -216,41 +217,53 @@ impl IngestConfig {
         }
     }
 
-    /// Checks the values; the message names the offending key.
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks the values; the error names the offending key.
+    pub fn validate(&self) -> Result<(), InvalidKey> {
         if self.path.as_os_str().is_empty() && self.kind != IngestKind::Ros2 {
-            return Err("stages.ingest.path: must name the data set folder (the .mcap file for kind \"mcap\")".into());
+            return Err(InvalidKey::new(
+                "stages.ingest.path",
+                "must name the data set folder (the .mcap file for kind \"mcap\")",
+            ));
         }
         if let Some([fx, fy, cx, cy]) = self.intrinsics {
             if !(fx.is_finite() && fx > 0.0 && fy.is_finite() && fy > 0.0) {
-                return Err(format!(
-                    "stages.ingest.intrinsics: fx and fy must be positive (got fx = {fx}, fy = {fy}); the order is [fx, fy, cx, cy]"
+                return Err(InvalidKey::new(
+                    "stages.ingest.intrinsics",
+                    format!("fx and fy must be positive (got fx = {fx}, fy = {fy}); the order is [fx, fy, cx, cy]"),
                 ));
             }
             if !(cx.is_finite() && cy.is_finite()) {
-                return Err(format!("stages.ingest.intrinsics: cx and cy must be finite (got cx = {cx}, cy = {cy})"));
+                return Err(InvalidKey::new(
+                    "stages.ingest.intrinsics",
+                    format!("cx and cy must be finite (got cx = {cx}, cy = {cy})"),
+                ));
             }
         }
         if let Some(s) = self.depth_scale {
             if !(s.is_finite() && s > 0.0) {
-                return Err(format!(
-                    "stages.ingest.depth_scale: must be a positive number of metres per depth unit (got {s})"
+                return Err(InvalidKey::new(
+                    "stages.ingest.depth_scale",
+                    format!("must be a positive number of metres per depth unit (got {s})"),
                 ));
             }
         }
         if !(self.rate_hz.is_finite() && self.rate_hz > 0.0) {
-            return Err(format!("stages.ingest.rate_hz: must be positive (got {})", self.rate_hz));
+            return Err(InvalidKey::new("stages.ingest.rate_hz", format!("must be positive (got {})", self.rate_hz)));
         }
         if self.stride < 1 {
-            return Err("stages.ingest.stride: must be at least 1".into());
+            return Err(InvalidKey::new("stages.ingest.stride", "must be at least 1"));
         }
         if self.crop > MAX_SIDE / 2 {
-            return Err(format!("stages.ingest.crop: {} pixels from every edge is more than any image has", self.crop));
+            return Err(InvalidKey::new(
+                "stages.ingest.crop",
+                format!("{} pixels from every edge is more than any image has", self.crop),
+            ));
         }
         if let Some([w, h]) = self.resize {
             if w == 0 || h == 0 || w > MAX_SIDE || h > MAX_SIDE {
-                return Err(format!(
-                    "stages.ingest.resize: [width, height] must both be in 1..={MAX_SIDE} (got [{w}, {h}])"
+                return Err(InvalidKey::new(
+                    "stages.ingest.resize",
+                    format!("[width, height] must both be in 1..={MAX_SIDE} (got [{w}, {h}])"),
                 ));
             }
         }
@@ -263,32 +276,44 @@ impl IngestConfig {
         ] {
             match value {
                 Some(t) if !matches!(self.kind, IngestKind::Mcap | IngestKind::Ros2) => {
-                    return Err(format!(
-                        "stages.ingest.{key}: only kinds \"mcap\" and \"ros2\" read topics and frames (kind is \"{}\", {key} = {t:?})",
-                        self.kind.as_str()
+                    return Err(InvalidKey::new(
+                        format!("stages.ingest.{key}"),
+                        format!(
+                            "only kinds \"mcap\" and \"ros2\" read topics and frames (kind is \"{}\", {key} = {t:?})",
+                            self.kind.as_str()
+                        ),
                     ));
                 }
                 Some(t) if t.trim().is_empty() => {
-                    return Err(format!("stages.ingest.{key}: must name a topic or frame (got an empty string)"))
+                    return Err(InvalidKey::new(
+                        format!("stages.ingest.{key}"),
+                        "must name a topic or frame (got an empty string)",
+                    ))
                 }
                 _ => {}
             }
         }
         if self.kind == IngestKind::Ros2 {
             if self.connect.is_empty() {
-                return Err("stages.ingest.connect: kind \"ros2\" needs the robot's zenoh router, e.g. [\"tcp/127.0.0.1:7447\"]".into());
+                return Err(InvalidKey::new(
+                    "stages.ingest.connect",
+                    "kind \"ros2\" needs the robot's zenoh router, e.g. [\"tcp/127.0.0.1:7447\"]",
+                ));
             }
             if !(self.idle_timeout_s.is_finite() && self.idle_timeout_s > 0.0) {
-                return Err(format!(
-                    "stages.ingest.idle_timeout_s: must be a positive number of seconds (got {})",
-                    self.idle_timeout_s
+                return Err(InvalidKey::new(
+                    "stages.ingest.idle_timeout_s",
+                    format!("must be a positive number of seconds (got {})", self.idle_timeout_s),
                 ));
             }
         }
         if !(self.max_dt.is_finite() && self.max_dt > 0.0 && self.max_dt <= 1.0) {
-            return Err(format!(
-                "stages.ingest.max_dt: must be in (0, 1] seconds (got {}); colour and depth closer than this are paired",
-                self.max_dt
+            return Err(InvalidKey::new(
+                "stages.ingest.max_dt",
+                format!(
+                    "must be in (0, 1] seconds (got {}); colour and depth closer than this are paired",
+                    self.max_dt
+                ),
             ));
         }
         Ok(())

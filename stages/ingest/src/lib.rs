@@ -83,7 +83,7 @@ impl IngestStage {
     /// Opens the data set of `cfg`; any problem is a [`DataflowError::Config`].
     pub fn new(cfg: &IngestConfig) -> Result<Self> {
         if cfg.kind == IngestKind::Ros2 {
-            cfg.validate().map_err(DataflowError::Config)?;
+            cfg.validate().map_err(|e| DataflowError::Config(e.to_string()))?;
             let scale = cfg.effective_depth_scale().map_err(DataflowError::Config)?;
             let live = ros2_live::Live::open(cfg, scale).map_err(|e| DataflowError::Config(e.to_string()))?;
             return Ok(IngestStage {

@@ -124,7 +124,7 @@ pub struct Reader {
 impl Reader {
     /// Opens `cfg.path` with the reader of `cfg.kind` (after validating `cfg`).
     pub fn open(cfg: &IngestConfig) -> Result<Reader, IngestError> {
-        cfg.validate().map_err(IngestError::Config)?;
+        cfg.validate().map_err(|e| IngestError::Config(e.to_string()))?;
         let scale = cfg.effective_depth_scale().map_err(IngestError::Config)?;
         let mut reader = match cfg.kind {
             IngestKind::Folder => crate::folder::open(&cfg.path, cfg.intrinsics, scale, cfg.rate_hz),

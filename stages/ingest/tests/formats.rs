@@ -571,17 +571,17 @@ fn new_config_keys_parse_and_validate() {
 
     let mut bad = cfg.clone();
     bad.resize = Some([0, 240]);
-    assert!(bad.validate().unwrap_err().starts_with("stages.ingest.resize"));
+    assert_eq!(bad.validate().unwrap_err().key, "stages.ingest.resize");
     let mut bad = cfg.clone();
     bad.crop = 100_000;
-    assert!(bad.validate().unwrap_err().starts_with("stages.ingest.crop"));
+    assert_eq!(bad.validate().unwrap_err().key, "stages.ingest.crop");
     let mut bad = cfg.clone();
     bad.depth_topic = Some(" ".into());
-    assert!(bad.validate().unwrap_err().starts_with("stages.ingest.depth_topic"));
+    assert_eq!(bad.validate().unwrap_err().key, "stages.ingest.depth_topic");
     let mut bad = IngestConfig::new(IngestKind::Tum, "x");
     bad.color_topic = Some("cam".into());
     let e = bad.validate().unwrap_err();
-    assert!(e.starts_with("stages.ingest.color_topic") && e.contains("mcap"), "{e}");
+    assert!(e.key == "stages.ingest.color_topic" && e.reason.contains("mcap"), "{e}");
 }
 
 // ---------------------------------------------------------------- MCAP

@@ -254,19 +254,19 @@ fn config_defaults_validation_and_unknown_keys() {
 
     let mut bad = cfg.clone();
     bad.stride = 0;
-    assert_eq!(bad.validate(), Err("stages.ingest.stride: must be at least 1".to_string()));
+    assert_eq!(bad.validate(), Err(newton_dataflow::InvalidKey::new("stages.ingest.stride", "must be at least 1")));
     let mut bad = cfg.clone();
     bad.rate_hz = 0.0;
-    assert!(bad.validate().unwrap_err().starts_with("stages.ingest.rate_hz"));
+    assert_eq!(bad.validate().unwrap_err().key, "stages.ingest.rate_hz");
     let mut bad = cfg.clone();
     bad.depth_scale = Some(-1.0);
-    assert!(bad.validate().unwrap_err().starts_with("stages.ingest.depth_scale"));
+    assert_eq!(bad.validate().unwrap_err().key, "stages.ingest.depth_scale");
     let mut bad = cfg.clone();
     bad.intrinsics = Some([0.0, 1.0, 1.0, 1.0]);
-    assert!(bad.validate().unwrap_err().starts_with("stages.ingest.intrinsics"));
+    assert_eq!(bad.validate().unwrap_err().key, "stages.ingest.intrinsics");
     // Opening validates first.
     bad.path = data_dir().join("slambook-joinmap");
-    assert!(open_err(&bad).starts_with("stages.ingest.intrinsics"));
+    assert!(open_err(&bad).starts_with("`stages.ingest.intrinsics`"), "{}", open_err(&bad));
 }
 
 // ---------------------------------------------------------------- TUM

@@ -24,7 +24,7 @@ use std::collections::BTreeMap;
 
 use glam::DVec3;
 use newton_dataflow::frames::PendingFrames;
-use newton_dataflow::{Ask, DataflowError, Envelope, Outbox, Ports, Result, Stage};
+use newton_dataflow::{Ask, DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage};
 use newton_field::occupancy::OccupancyGrid;
 use newton_field::snapshot::delta_base;
 use newton_field::{
@@ -72,8 +72,8 @@ fn default_power() -> f64 {
 }
 
 impl RendererConfig {
-    pub fn validate(&self) -> std::result::Result<(), (String, String)> {
-        let bad = |k: &str, why: &str| Err((format!("stages.renderer.{k}"), why.to_string()));
+    pub fn validate(&self) -> std::result::Result<(), InvalidKey> {
+        let bad = |k: &str, why: &str| Err(InvalidKey::new(format!("stages.renderer.{k}"), why));
         if self.models_per_view == 0 {
             return bad("models_per_view", "must be at least 1");
         }

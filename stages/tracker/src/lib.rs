@@ -71,7 +71,7 @@ pub mod trajectory;
 
 use covisibility::{pose_from_bits, pose_to_bits, DepthKeyframe, SavedKeyframe};
 use drift::{DriftModel, DRAWS_PER_STEP};
-use newton_dataflow::{DataflowError, Envelope, Outbox, Ports, Result, Stage};
+use newton_dataflow::{DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage};
 use newton_geom::{Camera, Pose};
 use newton_msgs::{foxglove_msgs, pb, topics, Topic};
 use posegraph::{close_loop, EdgeVariance};
@@ -290,8 +290,8 @@ impl TrackerConfig {
 
     /// Checks values (and, for `trajectory`, that the file reads); the
     /// error names the key.
-    pub fn validate(&self) -> Result<(), (String, String)> {
-        let bad = |k: &str, why: &str| Err((format!("stages.tracker.{k}"), why.to_string()));
+    pub fn validate(&self) -> std::result::Result<(), InvalidKey> {
+        let bad = |k: &str, why: &str| Err(InvalidKey::new(format!("stages.tracker.{k}"), why));
         if self.keyframe_translation.is_nan() || self.keyframe_translation < 0.0 {
             return bad("keyframe_translation", "must be a distance in metres, 0 or more");
         }

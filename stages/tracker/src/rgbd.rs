@@ -9,9 +9,10 @@
 //! pose graph of [`crate::posegraph`] over the keyframes between them. The
 //! graph has the odometry chain, the loop, and covisibility edges: each new
 //! keyframe is also aligned directly to up to `pose_graph_edges` of its most
-//! covisible recent keyframes (within `loop_min_gap`), so a bad odometry
-//! step is outvoted by the edges that span it instead of keeping its error
-//! in the corrected shape.
+//! covisible recent keyframes (within `loop_min_gap`). They measure the
+//! shape a second time, so the closure is spread by what the alignments
+//! agree on rather than evenly along the chain, and an odometry step that
+//! went wrong is outvoted by the edges that span it.
 //! Poses start at the identity: this tracker never sees ground truth.
 
 use crate::covisibility::DepthKeyframe;
@@ -170,22 +171,17 @@ impl RgbdTracker {
             let verified = a.inlier_ratio >= self.cfg.loop_min_inliers
                 && a.photometric_rms <= self.cfg.loop_max_photometric
                 && agrees_with_odometry(&a.current_from_reference, &estimated, baseline);
-            let m = a.current_from_reference.inverse();
+            let older_from_newer = a.current_from_reference.inverse();
             log::debug!(
                 "tracker: covisibility edge {k} -> {newer}: inliers {:.2}, photometric rms {:.3}, {}; older_from_newer t {:?} r {:?}",
                 a.inlier_ratio,
                 a.photometric_rms,
                 if verified { "kept" } else { "rejected" },
-                m.translation.to_array(),
-                m.rotation.to_scaled_axis().to_array()
+                older_from_newer.translation.to_array(),
+                older_from_newer.rotation.to_scaled_axis().to_array()
             );
             if verified {
-                added.push(CovisibilityEdge {
-                    older: k as usize,
-                    newer,
-                    measured: a.current_from_reference.inverse(),
-                    baseline,
-                });
+                added.push(CovisibilityEdge { older: k as usize, newer, measured: older_from_newer, baseline });
             }
         }
         self.edges.extend(added);

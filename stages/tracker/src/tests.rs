@@ -164,24 +164,24 @@ fn snapshot_and_restore_with_drift_and_loop_closure() {
 fn config_errors_name_the_key() {
     let mut c = cfg();
     c.covisibility_min = 2.0;
-    assert_eq!(c.validate().unwrap_err().0, "stages.tracker.covisibility_min");
+    assert_eq!(c.validate().unwrap_err().key, "stages.tracker.covisibility_min");
     let c = TrackerConfig { drift_translation: -1.0, ..cfg() };
-    assert_eq!(c.validate().unwrap_err().0, "stages.tracker.drift_translation");
+    assert_eq!(c.validate().unwrap_err().key, "stages.tracker.drift_translation");
     let c = TrackerConfig { loop_min_gap: 0, ..cfg() };
-    assert_eq!(c.validate().unwrap_err().0, "stages.tracker.loop_min_gap");
+    assert_eq!(c.validate().unwrap_err().key, "stages.tracker.loop_min_gap");
     let c = TrackerConfig { loop_radius_per_metre: -0.1, ..cfg() };
-    assert_eq!(c.validate().unwrap_err().0, "stages.tracker.loop_radius_per_metre");
+    assert_eq!(c.validate().unwrap_err().key, "stages.tracker.loop_radius_per_metre");
     let c = TrackerConfig { odometry_max_depth: f64::NAN, ..cfg() };
-    assert_eq!(c.validate().unwrap_err().0, "stages.tracker.odometry_max_depth");
+    assert_eq!(c.validate().unwrap_err().key, "stages.tracker.odometry_max_depth");
     let c = TrackerConfig { pose_graph_edges: 17, ..cfg() };
-    assert_eq!(c.validate().unwrap_err().0, "stages.tracker.pose_graph_edges");
+    assert_eq!(c.validate().unwrap_err().key, "stages.tracker.pose_graph_edges");
     let c = TrackerConfig::new(TrackerKind::Trajectory);
-    assert_eq!(c.validate().unwrap_err().0, "stages.tracker.trajectory_path");
+    assert_eq!(c.validate().unwrap_err().key, "stages.tracker.trajectory_path");
     let c = TrackerConfig {
         trajectory_path: Some("/nonexistent/traj.txt".into()),
         ..TrackerConfig::new(TrackerKind::Trajectory)
     };
-    let (key, why) = c.validate().unwrap_err();
+    let newton_dataflow::InvalidKey { key, reason: why } = c.validate().unwrap_err();
     assert_eq!(key, "stages.tracker.trajectory_path");
     assert!(why.contains("/nonexistent/traj.txt"), "{why}");
     assert!(TrackerStage::try_new(&c).is_err());

@@ -51,7 +51,7 @@ use keyframes::ViewStore;
 use std::collections::{BTreeMap, BTreeSet};
 
 use newton_dataflow::frames::PendingFrames;
-use newton_dataflow::{Ask, DataflowError, Envelope, Outbox, Ports, Result, Stage};
+use newton_dataflow::{Ask, DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage};
 use newton_field::propagate::propagate;
 use newton_field::{BackendFactory, BackendKind, Field, TrainConfig};
 use newton_geom::Pose;
@@ -226,8 +226,8 @@ fn default_keyframe_cache_mb() -> f64 {
 }
 
 impl TrainerConfig {
-    pub fn validate(&self) -> std::result::Result<(), (String, String)> {
-        let bad = |k: &str, why: &str| Err((format!("stages.trainer.{k}"), why.to_string()));
+    pub fn validate(&self) -> std::result::Result<(), InvalidKey> {
+        let bad = |k: &str, why: &str| Err(InvalidKey::new(format!("stages.trainer.{k}"), why));
         if self.gpu_path == GpuPath::Fast && self.backend != BackendKind::Wgpu {
             return bad("gpu_path", "\"fast\" is a path of backend = \"wgpu\"");
         }
@@ -990,9 +990,9 @@ mod tests {
     #[test]
     fn bad_settings_name_their_key() {
         let cfg: TrainerConfig = toml::from_str("kind = \"standard\"\nfar = 0.1").unwrap();
-        assert_eq!(cfg.validate().unwrap_err().0, "stages.trainer.far");
+        assert_eq!(cfg.validate().unwrap_err().key, "stages.trainer.far");
         let cfg: TrainerConfig = toml::from_str("kind = \"standard\"\nworkers = 0").unwrap();
-        assert_eq!(cfg.validate().unwrap_err().0, "stages.trainer.workers");
+        assert_eq!(cfg.validate().unwrap_err().key, "stages.trainer.workers");
         let two: TrainerConfig = toml::from_str("kind = \"standard\"\nprofile = \"small\"\nworkers = 2").unwrap();
         assert!(TrainerStage::worker(&two, 0, cpu()).is_err() && TrainerStage::worker(&two, 3, cpu()).is_err());
         let w2 = TrainerStage::worker(&two, 2, cpu()).unwrap();
