@@ -943,17 +943,8 @@ impl WgpuField {
         chunk_rays: usize,
         cells: bool,
     ) -> Result<usize, GpuError> {
-        let b = rays.len();
+        let b = rays.checked_len().map_err(GpuError::InvalidInput)?;
         let n = samples.samples;
-        if b == 0 || rays.dirs.len() != b || rays.rgb.len() != b || rays.depth.len() != b {
-            return Err(GpuError::InvalidInput(format!(
-                "rays: need equal, non-zero counts of origins, dirs, rgb and depth, got {} {} {} {}",
-                b,
-                rays.dirs.len(),
-                rays.rgb.len(),
-                rays.depth.len()
-            )));
-        }
         if samples.rays != b
             || n == 0
             || samples.t.len() != b * n

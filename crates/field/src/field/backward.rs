@@ -33,6 +33,145 @@ pub(super) struct ChunkBufs<'a, T> {
     p_coords: &'a mut [[T; 3]],
 }
 
+/// Whether a ray has a depth to supervise (0, NaN or infinite: none).
+fn has_depth<T: Real>(d: T) -> bool {
+    d.is_finite() && d > T::ZERO
+}
+
+/// What each loss term's gradient is scaled by: the losses are means over
+/// the batch's rays (colour over channels too, depth over the rays with
+/// depth, the proposal loss over rays and field samples), with the
+/// configured weights.
+struct LossScales<T> {
+    rgb: T,
+    depth: T,
+    distortion: T,
+    proposal: T,
+    background: [T; 3],
+}
+
+impl<T: Real> LossScales<T> {
+    fn new(loss: &LossConfig, rays: usize, depth_rays: usize, samples: usize) -> LossScales<T> {
+        LossScales {
+            rgb: T::from_f64(1.0 / (3.0 * rays as f64)),
+            depth: T::from_f64(if depth_rays > 0 { loss.depth_weight / depth_rays as f64 } else { 0.0 }),
+            distortion: T::from_f64(loss.distortion_weight / rays as f64),
+            proposal: T::from_f64(loss.proposal_weight / (rays * samples) as f64),
+            background: loss.background.map(T::from_f64),
+        }
+    }
+}
+
+/// Volume rendering of rays `r0..r1` (a chunk, `n` samples each, networks
+/// already run into `ws`), their colour, depth and distortion losses, and
+/// the backward of all three into `ws.d_sigma` and `ws.d_rgb`; the losses'
+/// unscaled sums (squared colour error, absolute depth error, distortion).
+fn render_losses_backward<T: Real>(
+    ws: &mut Work<T>,
+    rays: &Rays<T>,
+    r0: usize,
+    r1: usize,
+    n: usize,
+    scales: &LossScales<T>,
+) -> (f64, f64, f64) {
+    let s = (r1 - r0) * n;
+    ws.weights.resize(s, T::ZERO);
+    ws.d_sigma.resize(s, T::ZERO);
+    ws.d_rgb.resize(s * 3, T::ZERO);
+    ws.d_w.resize(n, T::ZERO);
+    let (mut rgb_sq, mut depth_abs, mut dist) = (0.0, 0.0, 0.0);
+    let rgb = ws.col.output();
+    for j in 0..r1 - r0 {
+        let sl = j * n..(j + 1) * n;
+        let cl = j * n * 3..(j + 1) * n * 3;
+        let out = render_forward(
+            &ws.sigma[sl.clone()],
+            &rgb[cl.clone()],
+            &ws.t_mid[sl.clone()],
+            &ws.delta[sl.clone()],
+            scales.background,
+            &mut ws.weights[sl.clone()],
+        );
+        let (sq, mut gc) = squared_error(out.rgb, rays.rgb[r0 + j]);
+        rgb_sq += sq.to_f64();
+        for v in gc.iter_mut() {
+            *v *= scales.rgb;
+        }
+        let target = rays.depth[r0 + j];
+        let gd = if has_depth(target) {
+            let (a, g) = abs_error(out.depth, target);
+            depth_abs += a.to_f64();
+            g * scales.depth
+        } else {
+            T::ZERO
+        };
+        ws.d_w.fill(T::ZERO);
+        let dv = distortion(
+            &ws.weights[sl.clone()],
+            &ws.s_edges[j * (n + 1)..(j + 1) * (n + 1)],
+            scales.distortion,
+            &mut ws.d_w,
+        );
+        dist += dv.to_f64();
+        render_backward(
+            &ws.sigma[sl.clone()],
+            &rgb[cl.clone()],
+            &ws.t_mid[sl.clone()],
+            &ws.delta[sl.clone()],
+            scales.background,
+            &ws.weights[sl.clone()],
+            RayGrad { rgb: gc, depth: gd },
+            Some(&ws.d_w),
+            &mut ws.d_sigma[sl],
+            &mut ws.d_rgb[cl],
+        );
+    }
+    (rgb_sq, depth_abs, dist)
+}
+
+/// Adds the chunk loop's wall time `region` to `times`, shared between the
+/// phases by the thread time the chunks spent in each.
+fn share_wall_time<T>(times: &mut PhaseTimes, outs: &[ChunkOut<T>], region: f64) {
+    let mut thread = [0.0; Phase::ALL.len()];
+    for o in outs {
+        for (a, &v) in thread.iter_mut().zip(&o.seconds) {
+            *a += v;
+        }
+    }
+    let sum: f64 = thread.iter().sum();
+    for (a, &v) in times.seconds.iter_mut().zip(&thread) {
+        *a += if sum > 0.0 { region * v / sum } else { 0.0 };
+    }
+}
+
+/// Adds the chunks' network gradients and occupancy statistic into
+/// `grads` in chunk order (fixed, so the bits do not depend on the
+/// threads); the batch's loss sums (colour, depth, distortion, proposal).
+fn reduce_chunks<T: Real>(outs: &[ChunkOut<T>], grads: &mut FieldGrads<T>) -> [f64; 4] {
+    let (mut rgb_sq, mut depth_abs, mut dist, mut prop) = (0.0, 0.0, 0.0, 0.0);
+    for o in outs {
+        rgb_sq += o.rgb_sq;
+        depth_abs += o.depth_abs;
+        dist += o.dist;
+        prop += o.prop;
+        for (g, &v) in grads.density.iter_mut().zip(&o.d_density) {
+            *g += v;
+        }
+        for (g, &v) in grads.color.iter_mut().zip(&o.d_color) {
+            *g += v;
+        }
+        for (g, &v) in grads.proposal_mlp.iter_mut().zip(&o.d_proposal) {
+            *g += v;
+        }
+        // max is exact and commutative: any order gives the same bits.
+        for &(c, w) in &o.cells {
+            let m = &mut grads.cell_max[c as usize];
+            *m = m.max(w);
+        }
+    }
+    [rgb_sq, depth_abs, dist, prop]
+}
+
 /// The largest weight per occupancy cell over the chunk's first `s`
 /// samples (`ws.weights`, `ws.coords`), as a sparse list in first-hit order.
 pub(super) fn chunk_cell_max<T: Real>(ws: &mut Work<T>, s: usize) -> Vec<(u16, T)> {
@@ -81,32 +220,13 @@ impl<T: Real> Field<T> {
     ) -> Result<LossStats, FieldError> {
         let timed = times.is_some();
         let wall = std::time::Instant::now();
-        pass.sampler.validate()?;
-        let b = rays.len();
-        if b == 0 || rays.dirs.len() != b || rays.rgb.len() != b || rays.depth.len() != b {
-            return Err(FieldError::InvalidInput(format!(
-                "rays: need equal, non-zero counts of origins, dirs, rgb and depth, got {} {} {} {}",
-                b,
-                rays.dirs.len(),
-                rays.rgb.len(),
-                rays.depth.len()
-            )));
-        }
-        if !grads.matches(self) {
-            return Err(FieldError::InvalidInput("gradient buffers do not match the field".into()));
-        }
+        let b = self.check_batch(rays, pass, grads)?;
         let n = pass.sampler.samples;
         let e = self.grid.output_dim();
         let chunk = pass.chunk_rays.max(1);
-        let valid = |d: T| d.is_finite() && d > T::ZERO;
-        let depth_rays = rays.depth.iter().filter(|&&d| valid(d)).count();
+        let depth_rays = rays.depth.iter().filter(|&&d| has_depth(d)).count();
         let loss = &pass.loss;
-        let rgb_scale = T::from_f64(1.0 / (3.0 * b as f64));
-        let depth_scale = T::from_f64(if depth_rays > 0 { loss.depth_weight / depth_rays as f64 } else { 0.0 });
-        let dist_scale = T::from_f64(loss.distortion_weight / b as f64);
-        // The proposal loss is a mean over rays and field samples.
-        let prop_scale = T::from_f64(loss.proposal_weight / (b * n) as f64);
-        let bg = loss.background.map(T::from_f64);
+        let scales = LossScales::new(loss, b, depth_rays, n);
         let s_total = b * n;
         // Proposal samples per ray and encoding width (0 without one).
         let (m, ep) = self.proposal.as_ref().map_or((0, 0), |p| (pass.sampler.proposal_samples, p.grid.output_dim()));
@@ -181,92 +301,23 @@ impl<T: Real> Field<T> {
                     let (dirs, ray_of) = (&rays.dirs[r0..r1], std::mem::take(&mut ws.ray_of));
                     self.networks_on_encoding(s, dirs, &ray_of, ws);
                     ws.ray_of = ray_of;
-                    ws.weights.resize(s, T::ZERO);
-                    ws.d_sigma.resize(s, T::ZERO);
-                    ws.d_rgb.resize(s * 3, T::ZERO);
-                    ws.d_w.resize(n, T::ZERO);
-                    let (mut rgb_sq, mut depth_abs, mut dist) = (0.0, 0.0, 0.0);
-                    {
-                        let rgb = ws.col.output();
-                        for j in 0..r1 - r0 {
-                            let sl = j * n..(j + 1) * n;
-                            let cl = j * n * 3..(j + 1) * n * 3;
-                            let out = render_forward(
-                                &ws.sigma[sl.clone()],
-                                &rgb[cl.clone()],
-                                &ws.t_mid[sl.clone()],
-                                &ws.delta[sl.clone()],
-                                bg,
-                                &mut ws.weights[sl.clone()],
-                            );
-                            let (sq, mut gc) = squared_error(out.rgb, rays.rgb[r0 + j]);
-                            rgb_sq += sq.to_f64();
-                            for v in gc.iter_mut() {
-                                *v *= rgb_scale;
-                            }
-                            let target = rays.depth[r0 + j];
-                            let gd = if valid(target) {
-                                let (a, g) = abs_error(out.depth, target);
-                                depth_abs += a.to_f64();
-                                g * depth_scale
-                            } else {
-                                T::ZERO
-                            };
-                            ws.d_w.fill(T::ZERO);
-                            let dv = distortion(
-                                &ws.weights[sl.clone()],
-                                &ws.s_edges[j * (n + 1)..(j + 1) * (n + 1)],
-                                dist_scale,
-                                &mut ws.d_w,
-                            );
-                            dist += dv.to_f64();
-                            render_backward(
-                                &ws.sigma[sl.clone()],
-                                &rgb[cl.clone()],
-                                &ws.t_mid[sl.clone()],
-                                &ws.delta[sl.clone()],
-                                bg,
-                                &ws.weights[sl.clone()],
-                                RayGrad { rgb: gc, depth: gd },
-                                Some(&ws.d_w),
-                                &mut ws.d_sigma[sl],
-                                &mut ws.d_rgb[cl],
-                            );
-                        }
-                    }
+                    let (rgb_sq, depth_abs, dist) = render_losses_backward(ws, rays, r0, r1, n, &scales);
                     ws.clock.lap(Phase::Render);
-                    let g = self.config.geo_features;
-                    let dout = 1 + g;
-                    let cin = g + SH_DIM;
-                    let mut d_color = vec![T::ZERO; self.color.params.len()];
-                    ws.d_col_in.resize(s * cin, T::ZERO);
-                    self.color.backward(&ws.col_in, s, &mut ws.col, &ws.d_rgb, Some(&mut ws.d_col_in), &mut d_color);
-                    ws.d_raw.resize(s * dout, T::ZERO);
-                    for i in 0..s {
-                        // dσ/dh_0 = exp(min(h_0 - 1, 15)) = σ (trunc_exp's backward).
-                        ws.d_raw[i * dout] = ws.d_sigma[i] * ws.sigma[i];
-                        for (d, &v) in
-                            ws.d_raw[i * dout + 1..(i + 1) * dout].iter_mut().zip(&ws.d_col_in[i * cin..i * cin + g])
-                        {
-                            *d = v;
-                        }
-                    }
-                    let mut d_density = vec![T::ZERO; self.density.params.len()];
-                    self.density.backward(
-                        &ws.enc,
-                        s,
-                        &mut ws.dens,
-                        &ws.d_raw,
-                        Some(&mut buf.d_enc[..s * e]),
-                        &mut d_density,
-                    );
+                    let (d_density, d_color) = self.networks_backward(ws, s, &mut buf.d_enc[..s * e]);
                     buf.coords[..s].copy_from_slice(&ws.coords[..s]);
                     ws.clock.lap(Phase::MlpBackward);
                     let (prop, d_proposal) = match &self.proposal {
                         Some(p) => {
                             let sp = (r1 - r0) * m;
-                            let v =
-                                self.proposal_backward(p, r1 - r0, n, m, prop_scale, ws, &mut buf.p_d_enc[..sp * ep]);
+                            let v = self.proposal_backward(
+                                p,
+                                r1 - r0,
+                                n,
+                                m,
+                                scales.proposal,
+                                ws,
+                                &mut buf.p_d_enc[..sp * ep],
+                            );
                             buf.p_coords[..sp].copy_from_slice(&ws.p_coords[..sp]);
                             v
                         }
@@ -292,66 +343,15 @@ impl<T: Real> Field<T> {
         }
         grads.enc_levels = enc_levels;
         if let Some(t) = times.as_deref_mut() {
-            // The chunk loop's wall time, shared by thread time.
-            let region = wall.elapsed().as_secs_f64();
-            let mut thread = [0.0; Phase::ALL.len()];
-            for o in &outs {
-                for (a, &v) in thread.iter_mut().zip(&o.seconds) {
-                    *a += v;
-                }
-            }
-            let sum: f64 = thread.iter().sum();
-            for (a, &v) in t.seconds.iter_mut().zip(&thread) {
-                *a += if sum > 0.0 { region * v / sum } else { 0.0 };
-            }
+            share_wall_time(t, &outs, wall.elapsed().as_secs_f64());
         }
         let reduction = std::time::Instant::now();
-
-        // Fixed-order reduction of the chunks.
-        let (mut rgb_sq, mut depth_abs, mut dist, mut prop) = (0.0, 0.0, 0.0, 0.0);
-        for o in &outs {
-            rgb_sq += o.rgb_sq;
-            depth_abs += o.depth_abs;
-            dist += o.dist;
-            prop += o.prop;
-            for (g, &v) in grads.density.iter_mut().zip(&o.d_density) {
-                *g += v;
-            }
-            for (g, &v) in grads.color.iter_mut().zip(&o.d_color) {
-                *g += v;
-            }
-            for (g, &v) in grads.proposal_mlp.iter_mut().zip(&o.d_proposal) {
-                *g += v;
-            }
-            // max is exact and commutative: any order gives the same bits.
-            for &(c, w) in &o.cells {
-                let m = &mut grads.cell_max[c as usize];
-                *m = m.max(w);
-            }
-        }
-
+        let [rgb_sq, depth_abs, dist, prop] = reduce_chunks(&outs, grads);
         let table_backward = std::time::Instant::now();
         if let Some(t) = times.as_deref_mut() {
             t.seconds[Phase::Reduction as usize] += (table_backward - reduction).as_secs_f64();
         }
-        // Table gradients: one task per level (of the field's grid and the
-        // proposal's), samples in batch order.
-        type LevelTask<'a, T> = (&'a GridLayout, usize, &'a [[T; 3]], &'a [T], usize, &'a mut [T], &'a mut Touched);
-        let mut tasks: Vec<LevelTask<T>> = Vec::new();
-        split_levels(&self.grid, &coords, &d_enc, &mut grads.table, &mut grads.touched, &mut tasks);
-        if let Some(p) = &self.proposal {
-            split_levels(
-                &p.grid,
-                &p_coords,
-                &p_d_enc,
-                &mut grads.proposal_table,
-                &mut grads.proposal_touched,
-                &mut tasks,
-            );
-        }
-        tasks
-            .into_par_iter()
-            .for_each(|(grid, l, xs, d, stride, g, touched)| grid.backward_level_batch(l, xs, d, stride, g, touched));
+        self.table_backward(grads, &coords, &d_enc, &p_coords, &p_d_enc);
         grads.d_enc = d_enc;
         grads.coords = coords;
         grads.p_d_enc = p_d_enc;
@@ -377,6 +377,68 @@ impl<T: Real> Field<T> {
             depth_rays,
             samples: s_total,
         })
+    }
+
+    /// Checks a training batch and the gradient buffers; the batch's ray count.
+    fn check_batch(&self, rays: &Rays<T>, pass: &PassConfig, grads: &FieldGrads<T>) -> Result<usize, FieldError> {
+        pass.sampler.validate()?;
+        let b = rays.checked_len().map_err(FieldError::InvalidInput)?;
+        if !grads.matches(self) {
+            return Err(FieldError::InvalidInput("gradient buffers do not match the field".into()));
+        }
+        Ok(b)
+    }
+
+    /// The backward of a chunk's `s` samples through the colour and density
+    /// networks, from `ws.d_sigma` and `ws.d_rgb`: writes `∂L/∂encoding` to
+    /// `d_enc` and returns the density and colour networks' gradients.
+    fn networks_backward(&self, ws: &mut Work<T>, s: usize, d_enc: &mut [T]) -> (Vec<T>, Vec<T>) {
+        let g = self.config.geo_features;
+        let dout = 1 + g;
+        let cin = g + SH_DIM;
+        let mut d_color = vec![T::ZERO; self.color.params.len()];
+        ws.d_col_in.resize(s * cin, T::ZERO);
+        self.color.backward(&ws.col_in, s, &mut ws.col, &ws.d_rgb, Some(&mut ws.d_col_in), &mut d_color);
+        ws.d_raw.resize(s * dout, T::ZERO);
+        for i in 0..s {
+            // dσ/dh_0 = exp(min(h_0 - 1, 15)) = σ (trunc_exp's backward).
+            ws.d_raw[i * dout] = ws.d_sigma[i] * ws.sigma[i];
+            for (d, &v) in ws.d_raw[i * dout + 1..(i + 1) * dout].iter_mut().zip(&ws.d_col_in[i * cin..i * cin + g]) {
+                *d = v;
+            }
+        }
+        let mut d_density = vec![T::ZERO; self.density.params.len()];
+        self.density.backward(&ws.enc, s, &mut ws.dens, &ws.d_raw, Some(d_enc), &mut d_density);
+        (d_density, d_color)
+    }
+
+    /// Scatters the batch's encoding gradients into the hash tables: one
+    /// task per level (of the field's grid and the proposal's), samples in
+    /// batch order.
+    fn table_backward(
+        &self,
+        grads: &mut FieldGrads<T>,
+        coords: &[[T; 3]],
+        d_enc: &[T],
+        p_coords: &[[T; 3]],
+        p_d_enc: &[T],
+    ) {
+        type LevelTask<'a, T> = (&'a GridLayout, usize, &'a [[T; 3]], &'a [T], usize, &'a mut [T], &'a mut Touched);
+        let mut tasks: Vec<LevelTask<T>> = Vec::new();
+        split_levels(&self.grid, coords, d_enc, &mut grads.table, &mut grads.touched, &mut tasks);
+        if let Some(p) = &self.proposal {
+            split_levels(
+                &p.grid,
+                p_coords,
+                p_d_enc,
+                &mut grads.proposal_table,
+                &mut grads.proposal_touched,
+                &mut tasks,
+            );
+        }
+        tasks
+            .into_par_iter()
+            .for_each(|(grid, l, xs, d, stride, g, touched)| grid.backward_level_batch(l, xs, d, stride, g, touched));
     }
 
     /// The proposal loss of a chunk's `r` rays (field bins and weights in

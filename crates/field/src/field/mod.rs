@@ -292,6 +292,22 @@ impl<T: Real> Rays<T> {
         self.origins.is_empty()
     }
 
+    /// The ray count of a batch to train on: non-zero, and the same in
+    /// every field; otherwise what is wrong, for the caller's error.
+    pub fn checked_len(&self) -> Result<usize, String> {
+        let b = self.len();
+        if b == 0 || self.dirs.len() != b || self.rgb.len() != b || self.depth.len() != b {
+            return Err(format!(
+                "rays: need equal, non-zero counts of origins, dirs, rgb and depth, got {} {} {} {}",
+                b,
+                self.dirs.len(),
+                self.rgb.len(),
+                self.depth.len()
+            ));
+        }
+        Ok(b)
+    }
+
     pub fn push(&mut self, origin: [T; 3], dir: [T; 3], rgb: [T; 3], depth: T) {
         self.origins.push(origin);
         self.dirs.push(dir);
