@@ -179,10 +179,18 @@ pub struct TrackerConfig {
     /// the loop pose graph's covisibility edges (0: the chain alone).
     #[serde(default = "default_pose_graph_edges")]
     pub pose_graph_edges: usize,
+    /// `rgbd`: a covisibility edge's alignment must agree on at least this
+    /// fraction of pixels (it must agree with the odometry as well, which a
+    /// loop candidate cannot, so this is lower than `loop_min_inliers`).
+    #[serde(default = "default_pose_graph_min_inliers")]
+    pub pose_graph_min_inliers: f64,
 }
 
 fn default_pose_graph_edges() -> usize {
     3
+}
+fn default_pose_graph_min_inliers() -> f64 {
+    0.4
 }
 
 fn default_keyframe_min_inliers() -> f64 {
@@ -257,6 +265,7 @@ impl TrackerConfig {
             pyramid_levels: default_pyramid_levels(),
             odometry_max_depth: default_odometry_max_depth(),
             pose_graph_edges: default_pose_graph_edges(),
+            pose_graph_min_inliers: default_pose_graph_min_inliers(),
         }
     }
 
@@ -285,6 +294,7 @@ impl TrackerConfig {
             pyramid_levels: self.pyramid_levels,
             odometry_max_depth: self.odometry_max_depth,
             pose_graph_edges: self.pose_graph_edges,
+            pose_graph_min_inliers: self.pose_graph_min_inliers,
         }
     }
 
@@ -331,8 +341,11 @@ impl TrackerConfig {
         if self.pose_graph_edges > 16 {
             return bad("pose_graph_edges", "must be 0 (the odometry chain alone) to 16 edges a keyframe");
         }
-        for (k, v) in [("keyframe_min_inliers", self.keyframe_min_inliers), ("loop_min_inliers", self.loop_min_inliers)]
-        {
+        for (k, v) in [
+            ("keyframe_min_inliers", self.keyframe_min_inliers),
+            ("loop_min_inliers", self.loop_min_inliers),
+            ("pose_graph_min_inliers", self.pose_graph_min_inliers),
+        ] {
             if !(0.0..=1.0).contains(&v) {
                 return bad(k, "must be a fraction in [0, 1]");
             }

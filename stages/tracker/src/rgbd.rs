@@ -45,6 +45,8 @@ pub struct RgbdConfig {
     pub odometry_max_depth: f64,
     /// Covisibility edges a new keyframe gets in the pose graph, at most.
     pub pose_graph_edges: usize,
+    /// ... each an alignment agreeing on at least this fraction of pixels.
+    pub pose_graph_min_inliers: f64,
 }
 
 /// A direct alignment between two keyframes that are not neighbours in the
@@ -63,9 +65,10 @@ struct CovisibilityEdge {
 /// 1 cm and 0.25 degrees plus five standard deviations of
 /// [`variance_over`]. Over the few keyframes a covisibility edge spans the
 /// odometry drifts little, so a larger disagreement is an alignment that
-/// converged to a wrong pose: on the generated building, the kept edges
-/// that were off by 4 to 25 cm (measured against ground truth) disagreed
-/// by 4 cm or more, the good ones by at most 1.1 cm.
+/// converged to a wrong pose: on the generated building, the edges kept
+/// without this check that were off by 4 to 25 cm (measured against
+/// ground truth) disagreed by 4 cm or more, the good ones by at most 1.1
+/// cm (README, "The default job").
 fn agrees_with_odometry(measured: &Pose, estimated: &Pose, baseline: f64) -> bool {
     let var = variance_over(baseline);
     let (dt, dr) = measured.distance_to(estimated);
@@ -149,7 +152,8 @@ impl RgbdTracker {
 
     /// Adds the covisibility edges of new keyframe `newer`: direct
     /// alignments to its most covisible recent keyframes (not its chain
-    /// predecessor), those that verify as a loop's would.
+    /// predecessor) that agree on `pose_graph_min_inliers` of their pixels,
+    /// within a loop's photometric error, and with the odometry.
     fn align_covisible(
         &mut self,
         newer: usize,
@@ -168,7 +172,7 @@ impl RgbdTracker {
             let estimated = pose.inverse().compose(&old.pose); // newer_from_older
             let a = align(&old.pyramid, pyramid, estimated, &self.odometry);
             let baseline = odometer - old.odometer;
-            let verified = a.inlier_ratio >= self.cfg.loop_min_inliers
+            let verified = a.inlier_ratio >= self.cfg.pose_graph_min_inliers
                 && a.photometric_rms <= self.cfg.loop_max_photometric
                 && agrees_with_odometry(&a.current_from_reference, &estimated, baseline);
             let older_from_newer = a.current_from_reference.inverse();

@@ -175,6 +175,8 @@ fn config_errors_name_the_key() {
     assert_eq!(c.validate().unwrap_err().key, "stages.tracker.odometry_max_depth");
     let c = TrackerConfig { pose_graph_edges: 17, ..cfg() };
     assert_eq!(c.validate().unwrap_err().key, "stages.tracker.pose_graph_edges");
+    let c = TrackerConfig { pose_graph_min_inliers: 1.5, ..cfg() };
+    assert_eq!(c.validate().unwrap_err().key, "stages.tracker.pose_graph_min_inliers");
     let c = TrackerConfig::new(TrackerKind::Trajectory);
     assert_eq!(c.validate().unwrap_err().key, "stages.tracker.trajectory_path");
     let c = TrackerConfig {
@@ -197,9 +199,10 @@ fn config_errors_name_the_key() {
             parsed.max_dt,
             parsed.loop_radius_per_metre,
             parsed.odometry_max_depth,
-            parsed.pose_graph_edges
+            parsed.pose_graph_edges,
+            parsed.pose_graph_min_inliers
         ),
-        (1, 0.0, false, 0.5, 30, 0.02, 0.02, 4.0, 3)
+        (1, 0.0, false, 0.5, 30, 0.02, 0.02, 4.0, 3, 0.4)
     );
     assert!(serde_json::from_str::<TrackerConfig>(r#"{"kind": "groundtruth", "drift": 1.0}"#).is_err());
     let parsed: TrackerConfig = serde_json::from_str(r#"{"kind": "trajectory", "trajectory_path": "a.txt"}"#).unwrap();
