@@ -310,3 +310,27 @@ impl RgbdTracker {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::{DQuat, DVec3};
+
+    /// The gate takes what the odometry's own error allows over the
+    /// baseline (1 cm + 5 sigma at 1% of it, 0.25 deg + 5 sigma at 0.5 deg
+    /// per metre) and refuses more.
+    #[test]
+    fn an_alignment_must_agree_with_the_odometry() {
+        let estimated = Pose::new(DQuat::from_rotation_y(0.1), DVec3::new(0.0, 0.0, 0.25));
+        let off = |t: f64, deg: f64| {
+            estimated.compose(&Pose::new(DQuat::from_rotation_x(deg.to_radians()), DVec3::new(t, 0.0, 0.0)))
+        };
+        // At 0.25 m: 1 cm + 1.25 cm, 0.25 deg + 0.625 deg.
+        assert!(agrees_with_odometry(&off(0.02, 0.0), &estimated, 0.25));
+        assert!(!agrees_with_odometry(&off(0.025, 0.0), &estimated, 0.25));
+        assert!(agrees_with_odometry(&off(0.0, 0.8), &estimated, 0.25));
+        assert!(!agrees_with_odometry(&off(0.0, 1.0), &estimated, 0.25));
+        // A longer baseline allows more.
+        assert!(agrees_with_odometry(&off(0.025, 0.0), &estimated, 1.0));
+    }
+}
