@@ -80,8 +80,7 @@ impl GpuAdam {
     /// (the caller writes its moments and row step counts).
     pub fn restore(&mut self, gpu: &Gpu, config: AdamConfig, step: u64) {
         let c = &config;
-        self.correction =
-            (1..=step).map(|k| (1.0 - c.beta2.powf(k as f64)).sqrt() / (1.0 - c.beta1.powf(k as f64))).collect();
+        self.correction = (1..=step).map(|k| c.bias_correction(k)).collect();
         self.config = config;
         self.step = step;
         if self.correction.len() > self.table_len {
@@ -99,9 +98,7 @@ impl GpuAdam {
         self.config = config;
         if betas_changed && !self.correction.is_empty() {
             let c = &self.config;
-            self.correction = (1..=self.correction.len())
-                .map(|k| (1.0 - c.beta2.powf(k as f64)).sqrt() / (1.0 - c.beta1.powf(k as f64)))
-                .collect();
+            self.correction = (1..=self.correction.len()).map(|k| c.bias_correction(k as u64)).collect();
             let all: Vec<f32> = self.correction.iter().map(|&v| v as f32).collect();
             gpu.write_f32(&self.table, 0, &all);
         }
@@ -114,8 +111,8 @@ impl GpuAdam {
         let lr = c.lr_at(self.step);
         self.step += 1;
         while (self.correction.len() as u64) < self.step {
-            let k = (self.correction.len() + 1) as f64;
-            self.correction.push((1.0 - c.beta2.powf(k)).sqrt() / (1.0 - c.beta1.powf(k)));
+            let k = self.correction.len() as u64 + 1;
+            self.correction.push(c.bias_correction(k));
         }
         let n = self.correction.len();
         if n > self.table_len {

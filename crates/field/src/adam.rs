@@ -152,13 +152,18 @@ impl ChangedRows {
     }
 }
 
+impl AdamConfig {
+    /// `sqrt(1 - β2^k) / (1 - β1^k)`: the bias correction of a value's
+    /// `k`-th update.
+    pub fn bias_correction(&self, k: u64) -> f64 {
+        (1.0 - self.beta2.powf(k as f64)).sqrt() / (1.0 - self.beta1.powf(k as f64))
+    }
+}
+
 /// The bias correction of the global step `step` (the MLPs' updates):
 /// from the table while it has the entry, computed past the cap.
 fn dense_correction(c: &AdamConfig, step: u64, table: &[f64]) -> f64 {
-    match table.get(step as usize - 1) {
-        Some(&k) => k,
-        None => (1.0 - c.beta2.powf(step as f64)).sqrt() / (1.0 - c.beta1.powf(step as f64)),
-    }
+    table.get(step as usize - 1).copied().unwrap_or_else(|| c.bias_correction(step))
 }
 
 #[inline(always)]
@@ -375,8 +380,8 @@ impl<T: Real> Adam<T> {
         let (b1, b2, eps) = (T::from_f64(c.beta1), T::from_f64(c.beta2), T::from_f64(c.eps));
         // Row step counts never exceed the global one or the cap.
         while (self.correction.len() as u64) < self.step.min(u64::from(STEP_CAP)) {
-            let k = (self.correction.len() + 1) as f64;
-            self.correction.push((1.0 - c.beta2.powf(k)).sqrt() / (1.0 - c.beta1.powf(k)));
+            let k = self.correction.len() as u64 + 1;
+            self.correction.push(c.bias_correction(k));
         }
         self.changed.mark(
             &field.grid,
@@ -588,8 +593,7 @@ mod tests {
     /// claim), and not at 0.9995.
     #[test]
     fn the_step_cap_changes_no_rate_up_to_beta2_0_9994() {
-        let correction =
-            |c: &AdamConfig, k: u64| (1.0 - c.beta2.powf(k as f64)).sqrt() / (1.0 - c.beta1.powf(k as f64));
+        let correction = |c: &AdamConfig, k: u64| c.bias_correction(k);
         for beta2 in [0.99, 0.999, 0.9994] {
             let c = AdamConfig { beta2, ..AdamConfig::default() };
             for k in [u64::from(STEP_CAP), u64::from(STEP_CAP) + 1, 1 << 20, 1 << 40] {
@@ -611,9 +615,7 @@ mod tests {
         let rows = 1003;
         let val = |i: usize, k: u64| (crate::rng::mix64(i as u64 * 31 + k) >> 40) as f32 / (1u64 << 24) as f32 - 0.5;
         let c = AdamConfig::default();
-        let correction: Vec<f64> = (1..=u64::from(STEP_CAP))
-            .map(|k| (1.0 - c.beta2.powf(k as f64)).sqrt() / (1.0 - c.beta1.powf(k as f64)))
-            .collect();
+        let correction: Vec<f64> = (1..=u64::from(STEP_CAP)).map(|k| c.bias_correction(k)).collect();
         let (b1, b2, eps) = (c.beta1 as f32, c.beta2 as f32, c.eps as f32);
         let mut a = [(0..2 * rows).map(|i| val(i, 1)).collect::<Vec<f32>>(), vec![0.0; 2 * rows], vec![0.0; 2 * rows]];
         let mut b = a.clone();

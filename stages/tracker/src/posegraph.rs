@@ -301,16 +301,21 @@ impl Band {
 mod tests {
     use super::*;
 
-    /// A square loop of 40 keyframes with a drift that grows along it.
-    #[test]
-    fn closes_a_drifted_loop_and_spreads_the_error() {
-        let n = 40;
-        let truth: Vec<Pose> = (0..=n)
+    /// A loop of `n` steps around a 2 m circle, facing along it.
+    fn circle(n: usize) -> Vec<Pose> {
+        (0..=n)
             .map(|i| {
                 let a = i as f64 / n as f64 * std::f64::consts::TAU;
                 Pose::new(DQuat::from_rotation_z(a), DVec3::new(2.0 * a.cos(), 2.0 * a.sin(), 0.0))
             })
-            .collect();
+            .collect()
+    }
+
+    /// A square loop of 40 keyframes with a drift that grows along it.
+    #[test]
+    fn closes_a_drifted_loop_and_spreads_the_error() {
+        let n = 40;
+        let truth = circle(n);
         // Drifted chain: a small extra rotation and stretch per step.
         let mut drifted = vec![truth[0]];
         let bias =
@@ -346,12 +351,7 @@ mod tests {
     #[test]
     fn covisibility_edges_correct_the_shape_where_the_chain_only_closes_the_gap() {
         let n = 40;
-        let truth: Vec<Pose> = (0..=n)
-            .map(|i| {
-                let a = i as f64 / n as f64 * std::f64::consts::TAU;
-                Pose::new(DQuat::from_rotation_z(a), DVec3::new(2.0 * a.cos(), 2.0 * a.sin(), 0.0))
-            })
-            .collect();
+        let truth = circle(n);
         let jump = Pose::new(DQuat::IDENTITY, DVec3::new(0.0, 0.0, 0.3));
         let mut chain = vec![truth[0]];
         for i in 1..=n {
