@@ -232,7 +232,16 @@ fn a_stage_that_dies_leaves_a_readable_recording() {
     assert_eq!(summary.topics["ingest/frames"].messages, 2, "the two frames before the bad one");
     let r = inspect_json(&out.join("run.mcap"));
     assert_eq!(r["damage"].as_array().unwrap().len(), 0, "the file itself is intact: {:?}", r["damage"]);
-    assert!(r["messages"].as_u64().unwrap() > 10);
+    // Everything ingest published before it died is in the file (2 frames
+    // with their calibration, ground truth, status and watermark); how far
+    // the stages downstream got before the run stopped depends on timing
+    // (on a loaded machine, nowhere: 10 messages in all).
+    for topic in ["ingest/calibration", "ingest/gt_pose", "ingest/status", "ingest/watermark"] {
+        assert_eq!(summary.topics[topic].messages, 2, "{topic}");
+    }
+    let counted: u64 = summary.topics.values().map(|t| t.messages).sum();
+    assert_eq!(r["messages"].as_u64().unwrap(), counted, "the file holds every message the recorder counted");
+    assert!(counted >= 10);
     // The file alone says how the run ended, and inspect exits non-zero.
     let status = &r["run_status"];
     assert_eq!((status["closed"].as_bool(), status["complete"].as_bool()), (Some(true), Some(false)), "{status}");
