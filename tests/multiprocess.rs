@@ -323,6 +323,97 @@ fn a_restarted_router_without_resend_caches_never_leaves_the_run_hanging() {
     assert_eq!(o.status.code(), Some(if all_ok { 0 } else { 1 }), "{}", stdout(&o));
 }
 
+/// The router in its own network namespace behind a faulty link (5% of
+/// packets lost each way, 20 ms delay each way, and a 5 s outage mid-run,
+/// `tests/python/link_emulator.py`; the stages stay in this namespace): the
+/// lockstep recording is the embedded run's, message for message. The
+/// outage leaves TCP backing off, so links stay silent for several seconds
+/// more: with zenoh's default 10 s lease at both ends (`bus.lease_s`, and
+/// `lease` in `tools/zenohd.json5`) 3 of 8 runs lost a link and failed. Needs root (CAP_NET_ADMIN) for `ip netns` and
+/// TUN devices, as CI has.
+#[test]
+fn a_lossy_slow_link_with_an_outage_changes_nothing_in_the_recording() {
+    use std::io::{BufRead, Write};
+    let namespace = format!("newton-faults-{}", std::process::id());
+    // Addresses of this test process's own (another test run may hold others).
+    let subnet = format!("10.77.{}", std::process::id() % 250);
+    let (here, there) = (format!("{subnet}.2"), format!("{subnet}.1"));
+    let mut link = python()
+        .arg(repo().join("tests/python/link_emulator.py"))
+        .args([&namespace, &here, &there, "0.05", "20", "1"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut said = std::io::BufReader::new(link.stdout.take().unwrap()).lines();
+    let first = said.next().and_then(Result::ok).unwrap_or_default();
+    if first != "ready" {
+        let o = link.wait_with_output().unwrap();
+        panic!("the link emulator did not start (it needs root for ip netns and /dev/net/tun): {}", stderr(&o));
+    }
+    let mut link = Link { commands: link.stdin.take(), child: link };
+
+    let port = free_port();
+    let endpoint = format!("tcp/{there}:{port}");
+    let router = std::process::Command::new("ip")
+        .args(["netns", "exec", &namespace, "zenohd", "-c"])
+        .arg(repo().join("tools/zenohd.json5"))
+        .args(["--listen", &endpoint])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let router = Killed(router);
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    while std::net::TcpStream::connect((there.as_str(), port)).is_err() {
+        assert!(std::time::Instant::now() < deadline, "zenohd did not listen on {endpoint} in {namespace}");
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+
+    let mut sets = vec!["bus.stall_timeout_s=60".to_string(), "bus.presence_timeout_s=30".to_string()];
+    sets.extend(FAST_MAPPING.iter().map(|s| s.to_string()));
+    let dir = tempfile::tempdir().unwrap();
+    let procs = Processes::start(&client_of(&endpoint, &sets), dir.path());
+    std::thread::sleep(std::time::Duration::from_secs(3));
+    writeln!(link.commands.as_mut().unwrap(), "outage 5").unwrap();
+    assert_eq!(said.next().and_then(Result::ok).as_deref(), Some("outage over"));
+    let ends = procs.wait(std::time::Instant::now() + std::time::Duration::from_secs(400));
+    drop(router);
+    drop(link.commands.take()); // EOF: the emulator prints its counts
+    let counts: serde_json::Value =
+        serde_json::from_str(&said.next().and_then(Result::ok).unwrap_or_default()).unwrap_or_default();
+    drop(link);
+    eprintln!("link: {counts}");
+    let failed: Vec<String> = ends.iter().filter(|e| !e.1).map(|(name, _, err)| format!("{name}: {err}")).collect();
+    assert!(failed.is_empty(), "failed across the faulty link:\n{}", failed.join("\n"));
+    // The faults happened: packets were lost, and dropped during the outage.
+    assert!(counts["lost"].as_u64().unwrap_or(0) > 0, "{counts}");
+    assert!(counts["outage_dropped"].as_u64().unwrap_or(0) > 0, "{counts}");
+    let emb = tempfile::tempdir().unwrap();
+    run_default(emb.path(), &[]);
+    assert_same_messages(&emb.path().join("run.mcap"), &dir.path().join("run.mcap"));
+}
+
+/// The link emulator: closing its stdin ends it, and it then deletes its
+/// namespace (a kill would leave the namespace behind).
+struct Link {
+    child: std::process::Child,
+    commands: Option<std::process::ChildStdin>,
+}
+
+impl Drop for Link {
+    fn drop(&mut self) {
+        drop(self.commands.take());
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+        while matches!(self.child.try_wait(), Ok(None)) && std::time::Instant::now() < deadline {
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
 /// A multi-process run with `sets` whose zenohd is killed `after_s`
 /// seconds into mapping and started again on its port a second later; the
 /// run's folder and each process's end, waited for up to `wait_s`.

@@ -8,11 +8,11 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 export PATH="$HOME/.cargo/bin:$PATH"
 
-echo "== lavapipe (Mesa's CPU Vulkan driver) for the wgpu tests, openssl for tools/secure-bus.sh"
-if ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1 || ! command -v openssl >/dev/null 2>&1; then
+echo "== lavapipe (Mesa's CPU Vulkan driver) for the wgpu tests, openssl for tools/secure-bus.sh, iproute2 for the network-fault test"
+if ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1 || ! command -v openssl >/dev/null 2>&1 || ! command -v ip >/dev/null 2>&1; then
   if command -v sudo >/dev/null 2>&1 && [ "$(id -u)" != 0 ]; then SUDO=sudo; else SUDO=; fi
   $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq mesa-vulkan-drivers libvulkan1 openssl
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq mesa-vulkan-drivers libvulkan1 openssl iproute2
 fi
 
 echo "== python peers (official MCAP reader, zenoh binding, scikit-image, evo, rosbags, plyfile, the Rerun CLI, websockets for the Foxglove client; protobuf comes with mcap-protobuf-support)"

@@ -25,6 +25,13 @@ pub(crate) fn block_wait_us(cfg: &BusConfig) -> u64 {
     (wait_s * 1e6) as u64
 }
 
+/// zenoh's lease in milliseconds: a link silent this long is closed.
+pub(crate) const LEASE_KEY: &str = "transport/link/tx/lease";
+
+pub(crate) fn lease_ms(cfg: &BusConfig) -> u64 {
+    (cfg.lease_s * 1000.0).max(1.0) as u64
+}
+
 fn bus_err(what: &str, e: impl std::fmt::Display) -> DataflowError {
     DataflowError::Bus(format!("{what}: {e}"))
 }
@@ -96,6 +103,7 @@ impl Bus {
         // viewer) is backpressure, not a fault: wait as long as the stall
         // watch would before giving up.
         set(&mut z, BLOCK_WAIT_KEY, block_wait_us(cfg).to_string())?;
+        set(&mut z, LEASE_KEY, lease_ms(cfg).to_string())?;
         for (k, v) in crate::security::zenoh_entries(cfg.tls.as_ref(), cfg.auth.as_ref(), cfg.listens())? {
             set(&mut z, &k, v.to_string())?;
         }

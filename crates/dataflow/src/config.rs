@@ -94,6 +94,13 @@ pub struct BusConfig {
     /// are not lost.
     #[serde(default = "default_resend_depth")]
     pub resend_depth: usize,
+    /// Seconds a zenoh link may stay silent before the other end closes it
+    /// (zenoh's lease, 10 s by default). TCP backs off exponentially while
+    /// a link is down, so a link back after an outage of a few seconds may
+    /// carry nothing for twice as long again; a closed link loses what it
+    /// queued. `tools/zenohd.json5` gives the router the same lease.
+    #[serde(default = "default_lease")]
+    pub lease_s: f64,
     /// A zenoh JSON5 configuration file read first, for everything `[bus]`
     /// has no key for (its own keys win).
     #[serde(default)]
@@ -121,6 +128,7 @@ impl Default for BusConfig {
             presence_timeout_s: default_presence_timeout(),
             stall_timeout_s: default_stall_timeout(),
             resend_depth: default_resend_depth(),
+            lease_s: default_lease(),
             zenoh_config: None,
             tls: None,
             auth: None,
@@ -129,6 +137,9 @@ impl Default for BusConfig {
     }
 }
 
+fn default_lease() -> f64 {
+    30.0
+}
 fn default_queue() -> usize {
     256
 }
@@ -231,6 +242,7 @@ impl BusConfig {
             ("bus.join_timeout_s", self.join_timeout_s, false),
             ("bus.presence_timeout_s", self.presence_timeout_s, false),
             ("bus.stall_timeout_s", self.stall_timeout_s, true),
+            ("bus.lease_s", self.lease_s, false),
         ] {
             if !v.is_finite() || v < 0.0 || (v == 0.0 && !zero_ok) {
                 let why = if zero_ok { "seconds, 0 (never) or positive" } else { "seconds, positive" };

@@ -210,6 +210,7 @@ pub fn router_config(cfg: &crate::BusConfig, run: &str, listen: &[String]) -> Re
     let users_only = cfg.auth.as_ref().map(|a| AuthConfig { user: None, password_file: None, ..a.clone() });
     let mut entries = zenoh_entries(cfg.tls.as_ref(), users_only.as_ref(), true)?;
     entries.push((crate::bus::BLOCK_WAIT_KEY.to_string(), json!(crate::bus::block_wait_us(cfg))));
+    entries.push((crate::bus::LEASE_KEY.to_string(), json!(crate::bus::lease_ms(cfg))));
     for (path, value) in entries {
         let mut table = &mut root;
         for part in path.split('/') {
