@@ -13,6 +13,7 @@ mod generate;
 mod inspect;
 mod keyframe_trajectory;
 mod launch;
+mod live_priority;
 mod live_view;
 mod memory;
 mod pipeline;

@@ -304,7 +304,8 @@ pub static STAGE_KINDS: &[StageKind] = &[
         build: |p, k| {
             let cfg = p.section("trainer", |s| s.trainer.as_ref())?;
             let backends = open_backends("trainer", cfg.backend, cfg.gpu_path == GpuPath::Deterministic)?;
-            Ok(Box::new(TrainerStage::worker(cfg, k, backends)?))
+            let live = p.file.run.mode == newton_dataflow::RunMode::Live;
+            Ok(Box::new(TrainerStage::worker(cfg, k, backends)?.train_only_when_idle(live)))
         },
     },
     StageKind {
@@ -315,7 +316,9 @@ pub static STAGE_KINDS: &[StageKind] = &[
             let trainer = p.trainer_section("renderer")?;
             let cfg = p.section("renderer", |s| s.renderer.as_ref())?;
             let backends = open_backends("renderer", cfg.backend, true)?;
-            Ok(Box::new(RendererStage::new(cfg, trainer.train_config().pass.sampler, trainer.workers, backends)?))
+            let live = p.file.run.mode == newton_dataflow::RunMode::Live;
+            let stage = RendererStage::new(cfg, trainer.train_config().pass.sampler, trainer.workers, backends)?;
+            Ok(Box::new(stage.rounds_in_gaps(live)))
         },
     },
     StageKind {

@@ -5,10 +5,15 @@ library, on rmw_zenoh keys (`<domain>/<topic>/<type>/<hash>`) or
 zenoh-bridge-ros2dds keys (the topic name). Used by tests/ros2.rs.
 
     ros2_publisher.py RECORDING.mcap ENDPOINT [--keys rmw-zenoh|bridge] [--domain N]
-                      [--max-frames N] [--rate HZ]
+                      [--max-frames N] [--rate HZ] [--seconds S]
 
 Waits (up to 60 s) until every topic has a subscriber, then publishes at
---rate and exits. Prints one JSON line: the frames published.
+--rate and exits. With --seconds it publishes for that long instead, going
+round the recording's frames again and again, stamped by its own clock (a
+camera at --rate), for load tests. Sends are on a fixed schedule; a
+consumer that holds them back (congestion control Block) makes them late.
+Prints one JSON line: the frames published, the seconds it took, and the
+latest any frame was sent after its time.
 """
 import argparse
 import json
@@ -43,6 +48,7 @@ def main():
     ap.add_argument("--domain", type=int, default=0)
     ap.add_argument("--max-frames", type=int, default=0)
     ap.add_argument("--rate", type=float, default=10.0)
+    ap.add_argument("--seconds", type=float, default=0.0)
     a = ap.parse_args()
 
     conf = zenoh.Config()
@@ -62,9 +68,25 @@ def main():
             raise SystemExit("no subscriber for the camera topics within 60 s")
         time.sleep(0.05)
 
+    def schedule():
+        """(frame, stamp) in publishing order."""
+        recorded = list(frames(a.recording, a.max_frames))
+        if a.seconds <= 0:
+            yield from ((m, m.header.stamp_ns) for m in recorded)
+            return
+        first = recorded[0].header.stamp_ns
+        for i in range(int(a.seconds * a.rate)):
+            yield recorded[i % len(recorded)], first + round(i * 1e9 / a.rate)
+
     n = 0
-    for m in frames(a.recording, a.max_frames):
-        ns = m.header.stamp_ns
+    lag = 0.0
+    start = time.monotonic()
+    for m, ns in schedule():
+        due = start + n / a.rate
+        now = time.monotonic()
+        if now < due:
+            time.sleep(due - now)
+        lag = max(lag, time.monotonic() - due)
         cam = m.camera
         wd, ht = cam.width, cam.height
         mm = np.round(depth_metres(m).astype(np.float64) * 1000.0).astype("<u2")
@@ -84,10 +106,10 @@ def main():
         pubs["color"].put(bytes(TS.serialize_cdr(color, "sensor_msgs/msg/Image")))
         pubs["depth"].put(bytes(TS.serialize_cdr(depth, "sensor_msgs/msg/Image")))
         n += 1
-        time.sleep(1.0 / a.rate)
+    took = time.monotonic() - start
     time.sleep(0.5)
     session.close()
-    print(json.dumps({"frames": n}))
+    print(json.dumps({"frames": n, "seconds": round(took, 3), "max_lag_s": round(lag, 4)}))
 
 
 if __name__ == "__main__":

@@ -162,6 +162,17 @@ pub struct IngestConfig {
     /// Kind `ros2`: the stream ends when nothing arrives for this long.
     #[serde(default = "default_idle_timeout")]
     pub idle_timeout_s: f64,
+    /// Kind `ros2`: megabytes of camera messages held while the pipeline
+    /// is behind the camera. A camera cannot be held back (zenoh closes a
+    /// link whose sender waited 5 s, and what it queued is lost), so ingest
+    /// takes every message at once and keeps up to this much; past it the
+    /// oldest are dropped, counted and logged.
+    #[serde(default = "default_live_buffer_mb")]
+    pub live_buffer_mb: f64,
+}
+
+fn default_live_buffer_mb() -> f64 {
+    512.0
 }
 
 fn default_connect() -> Vec<String> {
@@ -214,6 +225,7 @@ impl IngestConfig {
             domain_id: 0,
             ros2_keys: Ros2Keys::default(),
             idle_timeout_s: default_idle_timeout(),
+            live_buffer_mb: default_live_buffer_mb(),
         }
     }
 
@@ -304,6 +316,12 @@ impl IngestConfig {
                 return Err(InvalidKey::new(
                     "stages.ingest.idle_timeout_s",
                     format!("must be a positive number of seconds (got {})", self.idle_timeout_s),
+                ));
+            }
+            if !(self.live_buffer_mb.is_finite() && self.live_buffer_mb >= 1.0) {
+                return Err(InvalidKey::new(
+                    "stages.ingest.live_buffer_mb",
+                    format!("must be at least 1 megabyte (got {})", self.live_buffer_mb),
                 ));
             }
         }

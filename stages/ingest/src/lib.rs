@@ -165,10 +165,11 @@ impl IngestStage {
                     }
                     None if live.ended() => {
                         log::info!(
-                            "ingest: nothing from {} for stages.ingest.idle_timeout_s: the stream ends after {} frames ({} colour images had no depth within max_dt)",
+                            "ingest: nothing from {} for stages.ingest.idle_timeout_s: the stream ends after {} frames ({} colour images had no depth within max_dt; {} messages dropped while mapping was behind the camera by more than live_buffer_mb)",
                             self.describe,
                             self.emitted,
-                            live.unpaired()
+                            live.unpaired(),
+                            live.dropped()
                         );
                         Ok(Next::End)
                     }

@@ -25,7 +25,7 @@ use crate::ros2::{self, CameraInfo};
 use newton_geom::Camera;
 use std::collections::VecDeque;
 use std::path::PathBuf;
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
@@ -45,6 +45,77 @@ struct Arrival {
     bytes: Vec<u8>,
 }
 
+/// Camera messages taken from zenoh at once and held, up to a byte budget,
+/// until ingest reads them. zenoh's callback must not wait: a subscriber
+/// that holds its link back makes the router hold the camera back, and a
+/// camera's zenoh closes a link that waited 5 s and loses what it queued,
+/// silently. So the callback never blocks; past the budget the oldest
+/// messages are dropped, and counted.
+struct Inbox {
+    state: Mutex<Held>,
+    arrived: Condvar,
+}
+
+struct Held {
+    queue: VecDeque<Arrival>,
+    bytes: usize,
+    budget: usize,
+    dropped: u64,
+    last_arrival: Instant,
+}
+
+impl Inbox {
+    fn new(budget: usize) -> Inbox {
+        let held = Held { queue: VecDeque::new(), bytes: 0, budget, dropped: 0, last_arrival: Instant::now() };
+        Inbox { state: Mutex::new(held), arrived: Condvar::new() }
+    }
+
+    fn push(&self, a: Arrival) {
+        let Ok(mut held) = self.state.lock() else { return };
+        held.bytes += a.bytes.len();
+        held.queue.push_back(a);
+        held.last_arrival = Instant::now();
+        while held.bytes > held.budget && held.queue.len() > 1 {
+            if let Some(old) = held.queue.pop_front() {
+                held.bytes -= old.bytes.len();
+                held.dropped += 1;
+                if held.dropped == 1 {
+                    log::warn!(
+                        "ingest: mapping is behind the camera by more than stages.ingest.live_buffer_mb of messages; dropping the oldest (counted in the stream's end)"
+                    );
+                }
+            }
+        }
+        self.arrived.notify_one();
+    }
+
+    /// The oldest message held, waiting up to `wait` for one.
+    fn pop(&self, wait: Duration) -> Option<Arrival> {
+        let deadline = Instant::now() + wait;
+        let mut held = self.state.lock().ok()?;
+        loop {
+            if let Some(a) = held.queue.pop_front() {
+                held.bytes -= a.bytes.len();
+                return Some(a);
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return None;
+            }
+            held = self.arrived.wait_timeout(held, left).ok()?.0;
+        }
+    }
+
+    fn dropped(&self) -> u64 {
+        self.state.lock().map_or(0, |h| h.dropped)
+    }
+
+    /// Whether nothing is held and nothing has arrived for `idle`.
+    fn idle_for(&self, idle: Duration) -> bool {
+        self.state.lock().map_or(true, |h| h.queue.is_empty() && h.last_arrival.elapsed() >= idle)
+    }
+}
+
 struct Pending {
     stamp: u64,
     /// Position on its topic, from 0.
@@ -57,7 +128,7 @@ struct Pending {
 pub struct Live {
     _session: zenoh::Session,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
-    rx: Receiver<Arrival>,
+    inbox: Arc<Inbox>,
     colors: VecDeque<Pending>,
     depths: VecDeque<Pending>,
     counts: [u64; 3],
@@ -71,7 +142,6 @@ pub struct Live {
     crop: u32,
     resize: Option<[u32; 2]>,
     idle: Duration,
-    last_arrival: Instant,
     last_notice: Instant,
     unpaired: u64,
     next_index: u64,
@@ -126,21 +196,20 @@ impl Live {
                 cfg.connect
             ))
         })?;
-        let (tx, rx) = mpsc::sync_channel(4 * QUEUE);
+        let inbox = Arc::new(Inbox::new((cfg.live_buffer_mb * 1e6) as usize));
         let mut subscribers = Vec::new();
         let mut keys = Vec::new();
         let streams = [(Stream::Color, &color_topic), (Stream::Depth, &depth_topic)];
         let info = info_topic.as_ref().map(|t| (Stream::Info, t));
         for (stream, topic) in streams.into_iter().chain(info) {
             let key = key_of(cfg.ros2_keys, cfg.domain_id, topic);
-            let tx = tx.clone();
+            let inbox = inbox.clone();
             let layout = cfg.ros2_keys;
             let sub = session
                 .declare_subscriber(key.clone())
                 .callback(move |sample| {
                     let compressed = stream != Stream::Info && is_compressed(layout, sample.key_expr().as_str());
-                    // A closed channel means the stage is gone; nothing to do.
-                    let _ = tx.send(Arrival { stream, compressed, bytes: sample.payload().to_bytes().into_owned() });
+                    inbox.push(Arrival { stream, compressed, bytes: sample.payload().to_bytes().into_owned() });
                 })
                 .wait()
                 .map_err(|e| {
@@ -153,7 +222,7 @@ impl Live {
         Ok(Live {
             _session: session,
             _subscribers: subscribers,
-            rx,
+            inbox,
             colors: VecDeque::new(),
             depths: VecDeque::new(),
             counts: [0; 3],
@@ -167,7 +236,6 @@ impl Live {
             crop: cfg.crop,
             resize: cfg.resize,
             idle: Duration::from_secs_f64(cfg.idle_timeout_s),
-            last_arrival: Instant::now(),
             last_notice: Instant::now(),
             unpaired: 0,
             next_index: 0,
@@ -280,12 +348,9 @@ impl Live {
                 return self.frame(c, d).map(Some);
             }
             let left = deadline.saturating_duration_since(Instant::now());
-            match self.rx.recv_timeout(left) {
-                Ok(a) => {
-                    self.last_arrival = Instant::now();
-                    self.take(a)?;
-                }
-                Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => {
+            match self.inbox.pop(left) {
+                Some(a) => self.take(a)?,
+                None => {
                     if self.counts == [0; 3] && self.last_notice.elapsed() > Duration::from_secs(5) {
                         self.last_notice = Instant::now();
                         log::info!("ingest: waiting for ROS 2 messages on {}", self.keys.join(", "));
@@ -296,14 +361,21 @@ impl Live {
         }
     }
 
-    /// Whether nothing has arrived for `idle_timeout_s`.
+    /// Whether nothing is held and nothing has arrived for `idle_timeout_s`
+    /// (time ingest spent behind the camera does not count).
     pub fn ended(&self) -> bool {
-        self.last_arrival.elapsed() >= self.idle
+        self.inbox.idle_for(self.idle)
     }
 
     /// Colour images left out: no depth within `max_dt`, or queues full.
     pub fn unpaired(&self) -> u64 {
         self.unpaired
+    }
+
+    /// Messages (colour, depth, camera info) dropped because mapping was
+    /// behind the camera by more than `live_buffer_mb`.
+    pub fn dropped(&self) -> u64 {
+        self.inbox.dropped()
     }
 
     /// What the stage's status says it reads.
@@ -315,6 +387,27 @@ impl Live {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn arrival(bytes: usize) -> Arrival {
+        Arrival { stream: Stream::Color, compressed: false, bytes: vec![0; bytes] }
+    }
+
+    #[test]
+    fn the_inbox_never_waits_and_drops_the_oldest_past_its_budget() {
+        let inbox = Inbox::new(250);
+        for n in [100, 101, 102] {
+            inbox.push(arrival(n));
+        }
+        assert_eq!(inbox.dropped(), 1, "303 bytes past a 250-byte budget: the oldest goes");
+        assert_eq!(inbox.pop(Duration::ZERO).map(|a| a.bytes.len()), Some(101));
+        assert_eq!(inbox.pop(Duration::ZERO).map(|a| a.bytes.len()), Some(102));
+        assert!(inbox.pop(Duration::from_millis(10)).is_none());
+        assert!(!inbox.idle_for(Duration::from_secs(60)), "something arrived just now");
+        assert!(inbox.idle_for(Duration::ZERO));
+        inbox.push(arrival(1000));
+        assert_eq!(inbox.dropped(), 1, "one message over the budget is kept");
+        assert!(!inbox.idle_for(Duration::ZERO), "a message held is not idle");
+    }
 
     #[test]
     fn key_layouts() {

@@ -161,6 +161,9 @@ pub struct RendererStage {
     test_views: Vec<u64>,
     round_due: bool,
     rounds: u64,
+    /// Live mode: a due round waits for a step without input.
+    rounds_in_gaps: bool,
+    inputs_this_step: usize,
 }
 
 /// The message of one blended render (RGB quantised to 8 bits).
@@ -219,7 +222,18 @@ impl RendererStage {
             test_views: Vec::new(),
             round_due: false,
             rounds: 0,
+            rounds_in_gaps: false,
+            inputs_this_step: 0,
         })
+    }
+
+    /// Live mode: render a due round in the next step without input, so a
+    /// round (every test view seen so far) never holds up the frames
+    /// behind it; which steps had input is recorded, so replay renders the
+    /// same rounds.
+    pub fn rounds_in_gaps(mut self, yes: bool) -> RendererStage {
+        self.rounds_in_gaps = yes;
+        self
     }
 
     fn on_keyframe(&mut self, kf: pb::Keyframe) -> Result<()> {
@@ -390,6 +404,7 @@ impl Stage for RendererStage {
 
     fn on_message(&mut self, msg: &Envelope, _out: &mut Outbox) -> Result<()> {
         let name = msg.topic.name();
+        self.inputs_this_step += 1;
         match msg.topic {
             t if t == topics::INGEST_FRAMES => {
                 if let Some((keyframe, frame)) = self.frames.push(msg) {
@@ -427,8 +442,14 @@ impl Stage for RendererStage {
         Ok(vec![self.answer_request(request, ask)?])
     }
 
+    fn works_while_idle(&self) -> bool {
+        self.rounds_in_gaps && self.round_due
+    }
+
     fn end_step(&mut self, out: &mut Outbox) -> Result<()> {
-        if std::mem::take(&mut self.round_due) {
+        let idle = std::mem::take(&mut self.inputs_this_step) == 0;
+        if self.round_due && (idle || !self.rounds_in_gaps) {
+            self.round_due = false;
             self.render_round(out)?;
         }
         Ok(())

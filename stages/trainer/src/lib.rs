@@ -30,10 +30,14 @@
 //! always starts training one step after it was created.
 //!
 //! Lockstep mode trains a fixed number of iterations per step of virtual
-//! time. Live mode trains as fast as it can: besides those, it takes empty
-//! steps of `iterations_per_step` iterations whenever no input is waiting
-//! ([`Stage::works_while_idle`]); their watermarks are recorded, so replay
-//! takes the same steps and trains exactly as often.
+//! time. Live mode trains as fast as it can, in empty steps of
+//! `iterations_per_step` iterations whenever no input is waiting
+//! ([`Stage::works_while_idle`]), and only there
+//! ([`TrainerStage::train_only_when_idle`]): a step with input (every
+//! frame is one) only takes it in, so the trainer keeps up with a camera
+//! however long an iteration takes, and trains in the gaps between frames.
+//! Which steps had input is in the recorded watermarks, so replay takes the
+//! same steps and trains exactly as often.
 //!
 //! Fields train on `backend = "cpu"` or `"wgpu"` (one device per stage, a
 //! backend per model; `gpu_path = "fast"` takes the GPU's atomic path in
@@ -362,6 +366,8 @@ pub struct TrainerStage {
     published: BTreeMap<u64, u64>,
     /// Input messages since the last step ended (0: an idle step).
     inputs_this_step: usize,
+    /// Live mode: steps with input only take it in (see the crate docs).
+    train_only_when_idle: bool,
 }
 
 impl TrainerStage {
@@ -402,7 +408,14 @@ impl TrainerStage {
             snapshot_due: false,
             published: BTreeMap::new(),
             inputs_this_step: 0,
+            train_only_when_idle: false,
         })
+    }
+
+    /// Live mode: train only in steps without input (see the crate docs).
+    pub fn train_only_when_idle(mut self, yes: bool) -> TrainerStage {
+        self.train_only_when_idle = yes;
+        self
     }
 
     /// The models this worker trains.
@@ -795,12 +808,12 @@ impl Stage for TrainerStage {
     }
 
     fn works_while_idle(&self) -> bool {
-        self.models.keys().any(|&id| self.trainable(id))
+        self.cfg.iterations_per_step > 0 && self.models.keys().any(|&id| self.trainable(id))
     }
 
     fn end_step(&mut self, out: &mut Outbox) -> Result<()> {
         let idle = std::mem::take(&mut self.inputs_this_step) == 0;
-        let trained = self.train(idle)?;
+        let trained = if idle || !self.train_only_when_idle { self.train(idle)? } else { BTreeMap::new() };
         self.created.clear();
         if std::mem::take(&mut self.snapshot_due) {
             self.emit_snapshots(out, Round::Periodic)?;
@@ -985,6 +998,37 @@ mod tests {
         let last = snapshots(&out.take());
         assert_eq!((last.len(), last[0].iteration), (1, 8));
         assert!(t.models().is_empty(), "the final round lets every model go");
+    }
+
+    /// Live mode: a step with input only takes it in; the steps without
+    /// input train, and a trainer with nothing to iterate asks for none.
+    #[test]
+    fn in_live_mode_only_steps_without_input_train() {
+        let cfg: TrainerConfig = toml::from_str(
+            "kind = \"standard\"\nprofile = \"small\"\niterations_per_step = 2\nrays_per_batch = 64\nsamples = 8",
+        )
+        .unwrap();
+        let mut t = TrainerStage::new(&cfg, cpu()).unwrap().train_only_when_idle(true);
+        let mut out = Outbox::new(NAME, t.outputs());
+        let model = pb::ModelCreated { header: header(0), anchor_pose: Some(pose(0.0)), ..Default::default() };
+        let inputs = [
+            frame(0),
+            keyframe(0, 0.0),
+            env(topics::ALLOCATOR_MODELS, 0, 0, &model),
+            assignment(0, 0, pb::ViewRole::Train),
+        ];
+        let trained = |outs: &[Envelope]| outs.iter().filter(|e| e.topic == topics::TRAINER_PROGRESS).count();
+        assert_eq!(trained(&step(&mut t, &mut out, &inputs)), 0, "a step with input only takes it in");
+        assert!(t.works_while_idle());
+        assert_eq!(trained(&step(&mut t, &mut out, &[])), 1, "a step without input trains");
+        assert_eq!(t.models()[&0].iteration, 2);
+
+        let idle: TrainerConfig =
+            toml::from_str("kind = \"standard\"\nprofile = \"small\"\niterations_per_step = 0").unwrap();
+        let mut t = TrainerStage::new(&idle, cpu()).unwrap().train_only_when_idle(true);
+        let mut out = Outbox::new(NAME, t.outputs());
+        step(&mut t, &mut out, &inputs);
+        assert!(!t.works_while_idle(), "with no iterations per step there is nothing to do between inputs");
     }
 
     #[test]
