@@ -208,14 +208,6 @@ impl Pipeline {
         get(&self.file.stages).ok_or_else(|| anyhow::anyhow!("the pipeline has no [stages.{name}] section"))
     }
 
-    /// The trainer's section, which the renderer needs too (it samples rays
-    /// as the fields were trained).
-    fn trainer_section(&self, who: &str) -> Result<&TrainerConfig> {
-        self.file.stages.trainer.as_ref().ok_or_else(|| {
-            anyhow::anyhow!("the {who} needs a [stages.trainer] section (it samples rays as the trainer does)")
-        })
-    }
-
     /// Whether another process publishes on `external/*` (tracker kind `external`).
     pub fn uses_external(&self) -> bool {
         self.file.stages.tracker.as_ref().is_some_and(|t| t.kind == newton_tracker::TrackerKind::External)
@@ -311,13 +303,14 @@ pub static STAGE_KINDS: &[StageKind] = &[
     StageKind {
         name: "renderer",
         present: |s| s.renderer.is_some(),
-        ports: |p, _| Ok(newton_renderer::ports(p.trainer_section("renderer")?.workers)),
+        // The renderer reads each trainer worker's snapshots, which say how
+        // their fields sample rays.
+        ports: |p, _| Ok(newton_renderer::ports(p.trainer_workers())),
         build: |p, _| {
-            let trainer = p.trainer_section("renderer")?;
             let cfg = p.section("renderer", |s| s.renderer.as_ref())?;
             let backends = open_backends("renderer", cfg.backend, true)?;
             let live = p.file.run.mode == newton_dataflow::RunMode::Live;
-            let stage = RendererStage::new(cfg, trainer.train_config().pass.sampler, trainer.workers, backends)?;
+            let stage = RendererStage::new(cfg, p.trainer_workers(), backends)?;
             Ok(Box::new(stage.rounds_in_gaps(live)))
         },
     },

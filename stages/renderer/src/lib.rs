@@ -5,7 +5,9 @@
 //! `snapshot_every_keyframes` keyframes, after a loop closure and at the
 //! end) renders every test view seen so far: the three models nearest to
 //! the view's nearest training keyframe, blended per pixel ([`blend`]).
-//! Each model renders in its anchor's frame at the anchor's current pose.
+//! Each model renders in its anchor's frame at the anchor's current pose,
+//! sampling rays as its snapshot says the field was trained (so the
+//! renderer needs nothing of the trainer's configuration).
 //!
 //! Output: `renderer/view`, one per test view per round, with the models
 //! and weights used.
@@ -28,7 +30,7 @@ use newton_dataflow::{Ask, DataflowError, Envelope, InvalidKey, Outbox, Ports, R
 use newton_field::occupancy::OccupancyGrid;
 use newton_field::snapshot::delta_base;
 use newton_field::{
-    render_view_with, Backend, BackendFactory, BackendKind, Field, PassConfig, SamplerConfig, TrainConfig,
+    render_view_with, Backend, BackendFactory, BackendKind, Field, PassConfig, SamplerConfig, Spacing, TrainConfig,
 };
 use newton_geom::{Camera, Pose};
 use newton_msgs::{pb, topics, Topic};
@@ -101,6 +103,30 @@ struct Snapshot {
     occupancy: Option<OccupancyGrid>,
     /// Training keyframes.
     views: Vec<u64>,
+    /// The sampling along rays the field was trained with.
+    sampler: SamplerConfig,
+}
+
+/// The sampling a snapshot says its field was trained with.
+fn sampler_of(s: Option<&pb::Sampler>) -> std::result::Result<SamplerConfig, String> {
+    let s = s.ok_or(
+        "it says nothing of the sampling it was trained with (written by a newton before snapshots carried it): replay from the trainer, `--from trainer`",
+    )?;
+    let spacing = match pb::Spacing::try_from(s.spacing) {
+        Ok(pb::Spacing::Disparity) => Spacing::Disparity,
+        Ok(pb::Spacing::Linear) => Spacing::Linear,
+        Err(_) => return Err(format!("unknown ray spacing {}", s.spacing)),
+    };
+    let sampler = SamplerConfig {
+        near: s.near,
+        far: s.far,
+        samples: s.samples as usize,
+        spacing,
+        proposal_samples: s.proposal_samples as usize,
+        histogram_padding: s.histogram_padding,
+    };
+    sampler.validate().map_err(|e| format!("its sampling is unusable: {e}"))?;
+    Ok(sampler)
 }
 
 impl Snapshot {
@@ -118,6 +144,7 @@ impl Snapshot {
                 format!("trainer/snapshot seq {} (model {}): {e}", s.header.as_ref().map_or(0, |h| h.seq), s.model_id),
             )
         };
+        let sampler = sampler_of(s.sampler.as_ref()).map_err(|e| fail(&e))?;
         let field = match delta_base(&s.parameters).map_err(|e| fail(&e))? {
             None => Field::from_snapshot(&s.parameters, None),
             Some(it) => match &held {
@@ -142,7 +169,7 @@ impl Snapshot {
         let mut model = held.map_or_else(|| backends.make(), |h| h.model);
         model.load(field, None).map_err(|e| fail(&e))?;
         let views = s.training_views.iter().map(|v| v.keyframe_id).collect();
-        Ok((s.model_id, Snapshot { iteration: s.iteration, model, occupancy, views }))
+        Ok((s.model_id, Snapshot { iteration: s.iteration, model, occupancy, views, sampler }))
     }
 }
 
@@ -195,19 +222,11 @@ fn pose_from_pb(p: Option<&pb::Pose>) -> Pose {
 }
 
 impl RendererStage {
-    /// `sampler`: the trainer's sampling along rays (the fields were fit
-    /// with it).
     /// `trainer_workers`: how many workers the trainer is split into (1:
     /// not split); the renderer reads the snapshots of each.
     /// `backends`: of `cfg.backend`'s kind, one per model.
-    pub fn new(
-        cfg: &RendererConfig,
-        sampler: SamplerConfig,
-        trainer_workers: u16,
-        backends: Box<dyn BackendFactory>,
-    ) -> Result<RendererStage> {
-        let mut pass = TrainConfig::cpu().pass;
-        pass.sampler = sampler;
+    pub fn new(cfg: &RendererConfig, trainer_workers: u16, backends: Box<dyn BackendFactory>) -> Result<RendererStage> {
+        let pass = TrainConfig::cpu().pass;
         log::info!("renderer: rendering on {}", backends.describe());
         Ok(RendererStage {
             cfg: cfg.clone(),
@@ -302,7 +321,8 @@ impl RendererStage {
         for &(id, w) in &chosen {
             let Some(anchor) = self.anchors.get(&id).and_then(|k| self.poses.get(k)) else { continue };
             let Some(snap) = fresh.get_mut(&id).or_else(|| self.models.get_mut(&id)) else { continue };
-            let r = render_view_with(snap.model.as_mut(), snap.occupancy.as_ref(), anchor, &self.pass, camera, &pose)
+            let pass = PassConfig { sampler: snap.sampler.clone(), ..self.pass.clone() };
+            let r = render_view_with(snap.model.as_mut(), snap.occupancy.as_ref(), anchor, &pass, camera, &pose)
                 .map_err(|e| DataflowError::stage(NAME, format!("rendering model {id}: {e}")))?;
             renders.push((w, r));
         }
@@ -453,5 +473,27 @@ impl Stage for RendererStage {
             self.render_round(out)?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_snapshot_says_how_its_field_samples_rays() {
+        let pb = pb::Sampler {
+            near: 0.1,
+            far: 8.0,
+            samples: 24,
+            spacing: pb::Spacing::Linear as i32,
+            proposal_samples: 32,
+            histogram_padding: 0.01,
+        };
+        let s = sampler_of(Some(&pb)).unwrap();
+        assert_eq!((s.near, s.far, s.samples, s.spacing, s.proposal_samples), (0.1, 8.0, 24, Spacing::Linear, 32));
+        assert!(sampler_of(None).unwrap_err().contains("--from trainer"), "an old recording says what to do");
+        assert!(sampler_of(Some(&pb::Sampler { spacing: 7, ..pb })).unwrap_err().contains("spacing 7"));
+        assert!(sampler_of(Some(&pb::Sampler { samples: 0, ..pb })).is_err(), "no samples per ray is refused");
     }
 }

@@ -670,6 +670,7 @@ impl TrainerStage {
                 z: p.translation.z,
             })
             .collect();
+        let sampler = &self.train.pass.sampler;
         pb::TrainerSnapshot {
             header: None,
             model_id: model.id,
@@ -677,6 +678,17 @@ impl TrainerStage {
             parameters,
             occupancy: model.occupancy().to_bytes(),
             training_views,
+            sampler: Some(pb::Sampler {
+                near: sampler.near,
+                far: sampler.far,
+                samples: sampler.samples as u32,
+                spacing: match sampler.spacing {
+                    newton_field::Spacing::Disparity => pb::Spacing::Disparity,
+                    newton_field::Spacing::Linear => pb::Spacing::Linear,
+                } as i32,
+                proposal_samples: sampler.proposal_samples as u32,
+                histogram_padding: sampler.histogram_padding,
+            }),
         }
     }
 
