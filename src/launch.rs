@@ -6,7 +6,7 @@ use anyhow::{bail, Context, Result};
 use newton_dataflow::bus::Bus;
 use newton_dataflow::recorder::{Recorder, RunInfo, RECORDING_FILE, SUMMARY_FILE};
 use newton_dataflow::runtime::{self, RecorderSetup, RunContext, RECORDER};
-use newton_dataflow::{DataflowError, Ports, RecordConfig, RunMode, Stage};
+use newton_dataflow::{DataflowError, Ports, RecordConfig, Stage};
 use newton_msgs::topics;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -205,7 +205,7 @@ pub fn run(pipeline: &Path, set: &[String], out: Option<PathBuf>, view: Option<&
         bail!("stages.tracker.kind = \"external\" needs the external tracker process on the bus: give it an endpoint (bus.listen or a zenohd router in bus.connect) and start it beside this run");
     }
     let out = out.unwrap_or_else(|| p.file.run.default_out());
-    if p.file.run.mode == RunMode::Live {
+    if p.is_live() {
         crate::live_priority::field_threads_below_the_stream();
     }
     let stages = p.stage_names().iter().map(|n| p.build(n)).collect::<Result<Vec<_>>>()?;
@@ -290,7 +290,7 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], args: StageArgs) -> Re
         bail!("the pipeline has no stage `{name}` (it has: {}, recorder)", p.stage_names().join(", "));
     }
     p.check_edges(name, &p.ports(name)?)?;
-    if p.file.run.mode == RunMode::Live {
+    if p.is_live() {
         crate::live_priority::field_threads_below_the_stream();
     }
     let s = p.build(name)?;

@@ -140,6 +140,12 @@ impl Pipeline {
             .collect()
     }
 
+    /// Whether the run is live (stream-rate; the trainer and renderer work
+    /// in the gaps between inputs).
+    pub fn is_live(&self) -> bool {
+        self.file.run.mode == newton_dataflow::RunMode::Live
+    }
+
     /// How many workers the trainer runs as (1: not split).
     pub fn trainer_workers(&self) -> u16 {
         self.file.stages.trainer.as_ref().map_or(1, |t| t.workers)
@@ -296,8 +302,7 @@ pub static STAGE_KINDS: &[StageKind] = &[
         build: |p, k| {
             let cfg = p.section("trainer", |s| s.trainer.as_ref())?;
             let backends = open_backends("trainer", cfg.backend, cfg.gpu_path == GpuPath::Deterministic)?;
-            let live = p.file.run.mode == newton_dataflow::RunMode::Live;
-            Ok(Box::new(TrainerStage::worker(cfg, k, backends)?.train_only_when_idle(live)))
+            Ok(Box::new(TrainerStage::worker(cfg, k, backends)?.train_only_when_idle(p.is_live())))
         },
     },
     StageKind {
@@ -309,9 +314,8 @@ pub static STAGE_KINDS: &[StageKind] = &[
         build: |p, _| {
             let cfg = p.section("renderer", |s| s.renderer.as_ref())?;
             let backends = open_backends("renderer", cfg.backend, true)?;
-            let live = p.file.run.mode == newton_dataflow::RunMode::Live;
             let stage = RendererStage::new(cfg, p.trainer_workers(), backends)?;
-            Ok(Box::new(stage.rounds_in_gaps(live)))
+            Ok(Box::new(stage.rounds_in_gaps(p.is_live())))
         },
     },
     StageKind {
