@@ -31,18 +31,6 @@ pub struct PipelineFile {
     pub stages: StagesConfig,
 }
 
-/// One optional section per stage.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct StagesConfig {
-    pub ingest: Option<IngestConfig>,
-    pub tracker: Option<TrackerConfig>,
-    pub allocator: Option<AllocatorConfig>,
-    pub trainer: Option<TrainerConfig>,
-    pub renderer: Option<RendererConfig>,
-    pub metrics: Option<MetricsConfig>,
-}
-
 /// A validated pipeline and the exact text it came from.
 #[derive(Debug, Clone)]
 pub struct Pipeline {
@@ -101,24 +89,15 @@ impl Pipeline {
         check(file.run.validate())?;
         check(file.bus.validate())?;
         check(file.record.validate())?;
-        if let Some(t) = &file.stages.tracker {
-            check(t.validate())?;
+        for kind in STAGE_KINDS {
+            check((kind.validate)(&file.stages))?;
         }
-        if let Some(a) = &file.stages.allocator {
-            check(a.validate())?;
-        }
+        // The one rule across sections.
         if let Some(t) = &file.stages.trainer {
-            check(t.validate())?;
-            if t.gpu_path == newton_trainer::GpuPath::Fast && file.run.mode == newton_dataflow::RunMode::Lockstep {
+            if t.gpu_path == GpuPath::Fast && file.run.mode == newton_dataflow::RunMode::Lockstep {
                 let why = "\"fast\" needs run.mode = \"live\": lockstep promises byte-identical recordings";
                 check(Err(InvalidKey::new("stages.trainer.gpu_path", why)))?;
             }
-        }
-        if let Some(r) = &file.stages.renderer {
-            check(r.validate())?;
-        }
-        if let Some(i) = &file.stages.ingest {
-            check(i.validate())?;
         }
         let p = Pipeline { file, text };
         if p.stage_names().is_empty() {
@@ -209,11 +188,6 @@ impl Pipeline {
         (kind.build)(self, instance)
     }
 
-    /// The `[stages.NAME]` section `get` picks.
-    fn section<'a, T>(&'a self, name: &str, get: fn(&StagesConfig) -> Option<&T>) -> Result<&'a T> {
-        get(&self.file.stages).ok_or_else(|| anyhow::anyhow!("the pipeline has no [stages.{name}] section"))
-    }
-
     /// Whether another process publishes on `external/*` (tracker kind `external`).
     pub fn uses_external(&self) -> bool {
         self.file.stages.tracker.as_ref().is_some_and(|t| t.kind == newton_tracker::TrackerKind::External)
@@ -264,69 +238,105 @@ impl Pipeline {
     }
 }
 
-/// One stage kind: whether the pipeline has its section, what a
-/// participant of it consumes and publishes (from the configuration alone),
-/// and how it is built. Adding a stage kind is one entry here, its section
-/// in [`StagesConfig`], and its own crate (with a `ports` function).
+/// One stage kind: whether the pipeline has its section, the checks of its
+/// values, what a participant of it consumes and publishes (from the
+/// configuration alone), and how it is built. [`stage_kinds!`] makes them.
 pub struct StageKind {
     pub name: &'static str,
     present: fn(&StagesConfig) -> bool,
+    validate: fn(&StagesConfig) -> Result<(), InvalidKey>,
     ports: fn(&Pipeline, u16) -> Result<Ports>,
     build: fn(&Pipeline, u16) -> Result<Box<dyn Stage>>,
 }
 
-/// Every stage kind, in pipeline order.
-pub static STAGE_KINDS: &[StageKind] = &[
-    StageKind {
-        name: "ingest",
-        present: |s| s.ingest.is_some(),
-        ports: |p, _| Ok(newton_ingest::ports(p.section("ingest", |s| s.ingest.as_ref())?)),
-        build: |p, _| Ok(Box::new(IngestStage::new(p.section("ingest", |s| s.ingest.as_ref())?)?)),
+/// Makes [`StagesConfig`] (one optional `[stages.NAME]` section per kind,
+/// of the kind's config type) and [`STAGE_KINDS`] from one list. Each
+/// entry's `validate`, `ports` and `build` get the kind's typed section;
+/// `ports` and `build` also the pipeline and the worker number (0 when
+/// the stage is not split).
+macro_rules! stage_kinds {
+    ($( $name:ident: $config:ty {
+        validate: $validate:expr,
+        ports: $ports:expr,
+        build: $build:expr $(,)?
+    } ),* $(,)?) => {
+        /// One optional section per stage kind.
+        #[derive(Debug, Clone, Deserialize)]
+        #[serde(deny_unknown_fields)]
+        pub struct StagesConfig {
+            $( pub $name: Option<$config>, )*
+        }
+
+        /// Every stage kind, in pipeline order.
+        pub static STAGE_KINDS: &[StageKind] = &[ $(
+            StageKind {
+                name: stringify!($name),
+                present: |s| s.$name.is_some(),
+                validate: |s| {
+                    let validate: fn(&$config) -> Result<(), InvalidKey> = $validate;
+                    s.$name.as_ref().map_or(Ok(()), validate)
+                },
+                ports: |p, k| {
+                    let ports: fn(&Pipeline, &$config, u16) -> Result<Ports> = $ports;
+                    ports(p, p.file.stages.$name.as_ref().ok_or_else(|| no_section(stringify!($name)))?, k)
+                },
+                build: |p, k| {
+                    let build: fn(&Pipeline, &$config, u16) -> Result<Box<dyn Stage>> = $build;
+                    build(p, p.file.stages.$name.as_ref().ok_or_else(|| no_section(stringify!($name)))?, k)
+                },
+            },
+        )* ];
+    };
+}
+
+// Adding a stage kind is one entry here and its own crate (plus, if it
+// publishes new topics, their lines in the wire table
+// `crates/msgs/src/topics.rs`, beside their schemas).
+stage_kinds! {
+    ingest: IngestConfig {
+        validate: IngestConfig::validate,
+        ports: |_, cfg, _| Ok(newton_ingest::ports(cfg)),
+        build: |_, cfg, _| Ok(Box::new(IngestStage::new(cfg)?)),
     },
-    StageKind {
-        name: "tracker",
-        present: |s| s.tracker.is_some(),
-        ports: |p, _| Ok(newton_tracker::ports(p.section("tracker", |s| s.tracker.as_ref())?.kind)),
-        build: |p, _| Ok(Box::new(TrackerStage::new(p.section("tracker", |s| s.tracker.as_ref())?))),
+    tracker: TrackerConfig {
+        validate: TrackerConfig::validate,
+        ports: |_, cfg, _| Ok(newton_tracker::ports(cfg.kind)),
+        build: |_, cfg, _| Ok(Box::new(TrackerStage::new(cfg))),
     },
-    StageKind {
-        name: "allocator",
-        present: |s| s.allocator.is_some(),
-        ports: |_, _| Ok(newton_allocator::ports()),
-        build: |p, _| Ok(Box::new(AllocatorStage::new(p.section("allocator", |s| s.allocator.as_ref())?))),
+    allocator: AllocatorConfig {
+        validate: AllocatorConfig::validate,
+        ports: |_, _, _| Ok(newton_allocator::ports()),
+        build: |_, cfg, _| Ok(Box::new(AllocatorStage::new(cfg))),
     },
-    StageKind {
-        name: "trainer",
-        present: |s| s.trainer.is_some(),
-        ports: |p, k| Ok(newton_trainer::ports(p.trainer_workers(), k)),
-        build: |p, k| {
-            let cfg = p.section("trainer", |s| s.trainer.as_ref())?;
+    trainer: TrainerConfig {
+        validate: TrainerConfig::validate,
+        ports: |p, _, k| Ok(newton_trainer::ports(p.trainer_workers(), k)),
+        build: |p, cfg, k| {
             let backends = open_backends("trainer", cfg.backend, cfg.gpu_path == GpuPath::Deterministic)?;
             Ok(Box::new(TrainerStage::worker(cfg, k, backends)?.train_only_when_idle(p.is_live())))
         },
     },
-    StageKind {
-        name: "renderer",
-        present: |s| s.renderer.is_some(),
+    renderer: RendererConfig {
+        validate: RendererConfig::validate,
         // The renderer reads each trainer worker's snapshots, which say how
         // their fields sample rays.
-        ports: |p, _| Ok(newton_renderer::ports(p.trainer_workers())),
-        build: |p, _| {
-            let cfg = p.section("renderer", |s| s.renderer.as_ref())?;
+        ports: |p, _, _| Ok(newton_renderer::ports(p.trainer_workers())),
+        build: |p, cfg, _| {
             let backends = open_backends("renderer", cfg.backend, true)?;
             let stage = RendererStage::new(cfg, p.trainer_workers(), backends)?;
             Ok(Box::new(stage.rounds_in_gaps(p.is_live())))
         },
     },
-    StageKind {
-        name: "metrics",
-        present: |s| s.metrics.is_some(),
-        ports: |p, _| Ok(newton_metrics::ports(p.has_stage("renderer"))),
-        build: |p, _| {
-            Ok(Box::new(MetricsStage::new(p.section("metrics", |s| s.metrics.as_ref())?, p.has_stage("renderer"))?))
-        },
+    metrics: MetricsConfig {
+        validate: |_| Ok(()), // every value is checked by its type
+        ports: |p, _, _| Ok(newton_metrics::ports(p.has_stage("renderer"))),
+        build: |p, cfg, _| Ok(Box::new(MetricsStage::new(cfg, p.has_stage("renderer"))?)),
     },
-];
+}
+
+fn no_section(name: &str) -> anyhow::Error {
+    anyhow::anyhow!("the pipeline has no [stages.{name}] section")
+}
 
 /// The stage kinds' names, for messages.
 fn stage_kind_names() -> String {
@@ -361,11 +371,14 @@ mod tests {
     #![allow(clippy::unwrap_used, clippy::expect_used)]
     use super::*;
 
-    /// The registry has the topic table's stages, in its order.
+    /// The registry has the topic table's stages (but the external
+    /// tracker's, another process), in its order.
     #[test]
     fn the_registry_has_every_stage_of_the_topic_table() {
         let names: Vec<&str> = STAGE_KINDS.iter().map(|k| k.name).collect();
-        assert_eq!(names, topics::STAGES);
+        let mut in_table: Vec<&str> = topics::ALL.iter().map(|t| t.stage).filter(|&s| s != topics::EXTERNAL).collect();
+        in_table.dedup();
+        assert_eq!(names, in_table);
     }
 
     /// What a participant's ports say is what the built stage consumes

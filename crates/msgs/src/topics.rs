@@ -63,42 +63,51 @@ impl Topic {
 
 const WATERMARK_OUTPUT: &str = "watermark";
 
+/// Makes one constant per line and [`ALL`], in the order written: a
+/// topic's `order` is its line's position, so the table is never numbered
+/// by hand.
 macro_rules! topics {
-    ($( $id:ident = $order:literal, $stage:literal, $output:literal, $schema:literal, $hdr:literal; )*) => {
-        $( pub const $id: Topic = Topic { order: $order, instance: 0, stage: $stage, output: $output, schema: $schema, has_header: $hdr }; )*
+    ($( $id:ident = $stage:literal, $output:literal, $schema:literal, $hdr:literal; )*) => {
+        /// Positions in the table.
+        #[allow(non_camel_case_types, clippy::upper_case_acronyms)]
+        #[repr(u16)]
+        enum Position { $( $id ),* }
+        $( pub const $id: Topic = Topic { order: Position::$id as u16, instance: 0, stage: $stage, output: $output, schema: $schema, has_header: $hdr }; )*
         /// Every topic, in topic order.
         pub const ALL: &[Topic] = &[ $( $id ),* ];
     };
 }
 
+// The wire table: each stage's outputs, its watermark last. A new topic
+// goes with its stage's lines; its position is its place in the order.
 topics! {
-    INGEST_FRAMES = 0, "ingest", "frames", "newton.RgbdFrame", true;
-    INGEST_STATUS = 1, "ingest", "status", "newton.IngestStatus", true;
-    INGEST_IMAGE = 2, "ingest", "image", "foxglove.RawImage", false;
-    INGEST_DEPTH = 3, "ingest", "depth", "foxglove.RawImage", false;
-    INGEST_CALIBRATION = 4, "ingest", "calibration", "foxglove.CameraCalibration", false;
-    INGEST_GT_POSE = 5, "ingest", "gt_pose", "foxglove.FrameTransform", false;
-    INGEST_WATERMARK = 6, "ingest", "watermark", "newton.Watermark", true;
-    TRACKER_KEYFRAME = 7, "tracker", "keyframe", "newton.Keyframe", true;
-    TRACKER_POSES = 8, "tracker", "poses", "newton.PoseSnapshot", true;
-    TRACKER_STATUS = 9, "tracker", "status", "newton.TrackerStatus", true;
-    TRACKER_CAMERA = 10, "tracker", "camera", "foxglove.PoseInFrame", false;
-    TRACKER_WATERMARK = 11, "tracker", "watermark", "newton.Watermark", true;
-    ALLOCATOR_MODELS = 12, "allocator", "models", "newton.ModelCreated", true;
-    ALLOCATOR_ASSIGNMENT = 13, "allocator", "assignment", "newton.Assignment", true;
-    ALLOCATOR_WATERMARK = 14, "allocator", "watermark", "newton.Watermark", true;
-    TRAINER_SNAPSHOT = 15, "trainer", "snapshot", "newton.TrainerSnapshot", true;
-    TRAINER_PROGRESS = 16, "trainer", "progress", "newton.TrainerProgress", true;
-    TRAINER_HANDOFF = 17, "trainer", "handoff", "newton.TrainerSnapshot", true;
-    TRAINER_WATERMARK = 18, "trainer", "watermark", "newton.Watermark", true;
-    RENDERER_VIEW = 19, "renderer", "view", "newton.RenderedView", true;
-    RENDERER_WATERMARK = 20, "renderer", "watermark", "newton.Watermark", true;
-    METRICS_VIEW = 21, "metrics", "view", "newton.ViewMetrics", true;
-    METRICS_SUMMARY = 22, "metrics", "summary", "newton.MetricsSummary", true;
-    METRICS_WATERMARK = 23, "metrics", "watermark", "newton.Watermark", true;
-    EXTERNAL_KEYFRAME = 24, "external", "keyframe", "newton.Keyframe", true;
-    EXTERNAL_POSES = 25, "external", "poses", "newton.PoseSnapshot", true;
-    EXTERNAL_WATERMARK = 26, "external", "watermark", "newton.Watermark", true;
+    INGEST_FRAMES = "ingest", "frames", "newton.RgbdFrame", true;
+    INGEST_STATUS = "ingest", "status", "newton.IngestStatus", true;
+    INGEST_IMAGE = "ingest", "image", "foxglove.RawImage", false;
+    INGEST_DEPTH = "ingest", "depth", "foxglove.RawImage", false;
+    INGEST_CALIBRATION = "ingest", "calibration", "foxglove.CameraCalibration", false;
+    INGEST_GT_POSE = "ingest", "gt_pose", "foxglove.FrameTransform", false;
+    INGEST_WATERMARK = "ingest", "watermark", "newton.Watermark", true;
+    TRACKER_KEYFRAME = "tracker", "keyframe", "newton.Keyframe", true;
+    TRACKER_POSES = "tracker", "poses", "newton.PoseSnapshot", true;
+    TRACKER_STATUS = "tracker", "status", "newton.TrackerStatus", true;
+    TRACKER_CAMERA = "tracker", "camera", "foxglove.PoseInFrame", false;
+    TRACKER_WATERMARK = "tracker", "watermark", "newton.Watermark", true;
+    ALLOCATOR_MODELS = "allocator", "models", "newton.ModelCreated", true;
+    ALLOCATOR_ASSIGNMENT = "allocator", "assignment", "newton.Assignment", true;
+    ALLOCATOR_WATERMARK = "allocator", "watermark", "newton.Watermark", true;
+    TRAINER_SNAPSHOT = "trainer", "snapshot", "newton.TrainerSnapshot", true;
+    TRAINER_PROGRESS = "trainer", "progress", "newton.TrainerProgress", true;
+    TRAINER_HANDOFF = "trainer", "handoff", "newton.TrainerSnapshot", true;
+    TRAINER_WATERMARK = "trainer", "watermark", "newton.Watermark", true;
+    RENDERER_VIEW = "renderer", "view", "newton.RenderedView", true;
+    RENDERER_WATERMARK = "renderer", "watermark", "newton.Watermark", true;
+    METRICS_VIEW = "metrics", "view", "newton.ViewMetrics", true;
+    METRICS_SUMMARY = "metrics", "summary", "newton.MetricsSummary", true;
+    METRICS_WATERMARK = "metrics", "watermark", "newton.Watermark", true;
+    EXTERNAL_KEYFRAME = "external", "keyframe", "newton.Keyframe", true;
+    EXTERNAL_POSES = "external", "poses", "newton.PoseSnapshot", true;
+    EXTERNAL_WATERMARK = "external", "watermark", "newton.Watermark", true;
 }
 
 /// Topics only a viewer's copy carries (`newton export RUN.mcap --foxglove
@@ -182,9 +191,6 @@ pub fn split_instance(name: &str) -> Option<(&str, u16)> {
     }
 }
 
-/// The stages of the dataflow, in pipeline order.
-pub const STAGES: &[&str] = &["ingest", "tracker", "allocator", "trainer", "renderer", "metrics"];
-
 /// A tracker in another process (any language) publishes on `external/*`
 /// (Keyframe, PoseSnapshot and a Watermark after each ingest step, with the
 /// same headers and (seq, stamp) attachments as our stages); the tracker
@@ -262,8 +268,8 @@ mod tests {
             assert_eq!(by_name(&t.name()), Some(*t));
             assert_eq!(by_key("r1", &t.key("r1")), Some(*t));
         }
-        for s in STAGES.iter().chain([&EXTERNAL]) {
-            assert!(watermark_of(s).is_some(), "{s} has no watermark");
+        for t in ALL {
+            assert!(watermark_of(t.stage).is_some(), "{} has no watermark", t.stage);
         }
         assert_eq!(INGEST_FRAMES.key("default"), "newton/default/ingest/frames");
         assert_eq!(by_key("other", &INGEST_FRAMES.key("default")), None);
