@@ -8,7 +8,17 @@
 //! and the frame is handed over when it comes.
 
 use crate::Envelope;
+use newton_msgs::topics::INGEST_FRAMES;
 use std::collections::{BTreeMap, VecDeque};
+
+/// A [`PendingFrames`] as data (a stage's checkpoint): each frame's seq,
+/// stamp and payload (all `ingest/frames`), the claims and the drop count.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SavedFrames {
+    frames: Vec<(u64, u64, Vec<u8>)>,
+    claims: BTreeMap<u64, u64>,
+    dropped: u64,
+}
 
 /// Frames waiting for the tracker's verdict, oldest first.
 #[derive(Debug)]
@@ -43,6 +53,25 @@ impl PendingFrames {
         None
     }
 
+    /// What it holds, to [`PendingFrames::restore`] later.
+    pub fn save(&self) -> SavedFrames {
+        SavedFrames {
+            frames: self.frames.iter().map(|f| (f.seq, f.stamp_ns, f.payload.to_vec())).collect(),
+            claims: self.claims.clone(),
+            dropped: self.dropped,
+        }
+    }
+
+    /// The frames [`PendingFrames::save`] saved, held up to `limit`.
+    pub fn restore(limit: usize, saved: SavedFrames) -> PendingFrames {
+        let frames = saved
+            .frames
+            .into_iter()
+            .map(|(seq, stamp_ns, payload)| Envelope { topic: INGEST_FRAMES, seq, stamp_ns, payload: payload.into() })
+            .collect();
+        PendingFrames { frames, claims: saved.claims, limit: limit.max(1), dropped: saved.dropped }
+    }
+
     /// The frame of keyframe `keyframe` (ingest seq `seq`), if it is here:
     /// every older frame is dropped with it. If it has not come yet, a later
     /// [`PendingFrames::push`] hands it over.
@@ -66,7 +95,6 @@ impl PendingFrames {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use newton_msgs::topics::INGEST_FRAMES;
 
     fn frame(seq: u64) -> Envelope {
         Envelope { topic: INGEST_FRAMES, seq, stamp_ns: seq, payload: vec![seq as u8].into() }

@@ -98,9 +98,10 @@ pub trait Stage: Send {
         Ok(())
     }
 
-    /// Stateful stages: serialise the state (restore with [`Stage::restore`]).
-    fn snapshot(&self) -> Option<Vec<u8>> {
-        None
+    /// Stateful stages: the state between two steps, serialised (restore
+    /// with [`Stage::restore`]); `Ok(None)` for a stage that keeps none.
+    fn snapshot(&self) -> Result<Option<Vec<u8>>> {
+        Ok(None)
     }
 
     fn restore(&mut self, state: &[u8]) -> Result<()> {

@@ -64,8 +64,10 @@ impl AdamConfig {
     }
 }
 
-/// Optimiser state for one [`Field`].
-#[derive(Debug, Clone, PartialEq)]
+/// Optimiser state for one [`Field`]. Serialisable whole (a stage's
+/// checkpoint): a backend refuses one that does not fit its field.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(bound(serialize = "T: Serialize", deserialize = "T: Deserialize<'de>"))]
 pub struct Adam<T> {
     pub config: AdamConfig,
     /// Iterations taken.
@@ -119,7 +121,7 @@ pub struct AdamState<S, U> {
 /// Which hash-table rows (field and proposal, global row indices) the
 /// optimiser has updated over a span of steps: what an incremental
 /// snapshot must carry ([`crate::snapshot::SnapshotBase::Since`]).
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct ChangedRows {
     pub(crate) table: RowSet,
     pub(crate) proposal: RowSet,

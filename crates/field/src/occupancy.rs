@@ -217,6 +217,24 @@ impl OccupancyTracker {
         &self.grid
     }
 
+    /// Each cell's decayed largest weight: with the config and the grid,
+    /// the whole state ([`OccupancyTracker::restore`]).
+    pub fn values(&self) -> &[f32] {
+        &self.values
+    }
+
+    /// The tracker whose [`OccupancyTracker::values`] and grid were these.
+    pub fn restore(
+        config: OccupancyConfig,
+        values: Vec<f32>,
+        grid: OccupancyGrid,
+    ) -> Result<OccupancyTracker, FieldError> {
+        if values.len() != CELLS {
+            return Err(FieldError::InvalidInput(format!("occupancy: {} cells, expected {CELLS}", values.len())));
+        }
+        Ok(OccupancyTracker { config, values, grid })
+    }
+
     /// One iteration: `batch_max[c]` is the largest weight of the batch's
     /// samples in cell `c` (0 where none).
     pub fn update<T: Real>(&mut self, batch_max: &[T]) {

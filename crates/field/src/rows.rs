@@ -7,7 +7,7 @@
 //! bit `r % 8` of byte `r / 8`) straight from the words.
 
 /// Rows `0..len`, each in the set or not. Bits past `len` stay zero.
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub struct RowSet {
     words: Vec<u64>,
     len: usize,

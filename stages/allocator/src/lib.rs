@@ -240,8 +240,10 @@ impl Stage for AllocatorStage {
         })
     }
 
-    fn snapshot(&self) -> Option<Vec<u8>> {
-        serde_json::to_vec(&self.alloc.state).ok()
+    fn snapshot(&self) -> Result<Option<Vec<u8>>> {
+        let state = serde_json::to_vec(&self.alloc.state)
+            .map_err(|e| newton_dataflow::DataflowError::stage("allocator", format!("cannot save its state: {e}")))?;
+        Ok(Some(state))
     }
 
     fn restore(&mut self, state: &[u8]) -> Result<()> {
@@ -334,7 +336,7 @@ mod tests {
         let mut first = AllocatorStage::new(&cfg);
         let mut out = Outbox::new("allocator", first.outputs());
         run(&mut first, &inputs[..5], &mut out);
-        let saved = first.snapshot().unwrap();
+        let saved = first.snapshot().unwrap().unwrap();
         let mut second = AllocatorStage::new(&cfg);
         second.restore(&saved).unwrap();
         run(&mut second, &inputs[5..], &mut out);

@@ -875,9 +875,9 @@ impl Stage for TrackerStage {
         Ok(())
     }
 
-    fn snapshot(&self) -> Option<Vec<u8>> {
+    fn snapshot(&self) -> Result<Option<Vec<u8>>> {
         if matches!(self.source, Source::Rgbd(_) | Source::External(_)) {
-            return None; // not yet: the rgbd tracker's keyframe pyramids are not serialised
+            return Ok(None); // not yet: the rgbd tracker's keyframe pyramids are not serialised
         }
         let t = &self.tracker;
         let saved = SavedTracker {
@@ -899,7 +899,9 @@ impl Stage for TrackerStage {
             last_loop: t.last_loop,
             loops: t.loops,
         };
-        serde_json::to_vec(&saved).ok()
+        let state = serde_json::to_vec(&saved)
+            .map_err(|e| DataflowError::stage("tracker", format!("cannot save its state: {e}")))?;
+        Ok(Some(state))
     }
 
     fn restore(&mut self, state: &[u8]) -> Result<()> {

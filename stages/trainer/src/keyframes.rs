@@ -34,7 +34,7 @@ impl KeyframeView {
     }
 }
 
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 struct Entry {
     /// Pixels empty while written out.
     view: KeyframeView,
@@ -114,6 +114,21 @@ impl ViewStore {
     /// (else empty: read them with [`ViewStore::pixel`]).
     pub fn view(&self, keyframe: u64) -> Option<&KeyframeView> {
         self.entries.get(&keyframe).map(|e| &e.view)
+    }
+
+    /// Every keyframe with its pixels (read back where written out), in
+    /// id order: a checkpoint's copy, the same whatever the budget.
+    pub fn save(&self) -> io::Result<Vec<(u64, KeyframeView)>> {
+        let mut views = Vec::with_capacity(self.entries.len());
+        for (&k, e) in &self.entries {
+            let mut e = Entry { view: e.view.clone(), ..*e };
+            if !e.resident {
+                let file = self.file.as_ref().ok_or_else(|| io::Error::other("the keyframe file is gone"))?;
+                read_back(file, &mut e)?;
+            }
+            views.push((k, e.view));
+        }
+        Ok(views)
     }
 
     /// Pixel `p` of `keyframe` (colour, depth in metres), from memory or

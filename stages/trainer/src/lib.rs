@@ -45,6 +45,7 @@
 //! `newton-query/<run>/trainer[.k]` with the current snapshot of every
 //! model it trains (the renderer's `fresh` renders ask for them).
 
+mod checkpoint;
 pub mod keyframes;
 pub mod model;
 pub mod schedule;
@@ -860,6 +861,14 @@ impl Stage for TrainerStage {
         );
         self.emit_snapshots(out, Round::Final)
     }
+
+    fn snapshot(&self) -> Result<Option<Vec<u8>>> {
+        self.save_state().map(Some)
+    }
+
+    fn restore(&mut self, state: &[u8]) -> Result<()> {
+        self.restore_state(state)
+    }
 }
 
 #[cfg(test)]
@@ -1041,6 +1050,117 @@ mod tests {
         let mut out = Outbox::new(NAME, t.outputs());
         step(&mut t, &mut out, &inputs);
         assert!(!t.works_while_idle(), "with no iterations per step there is nothing to do between inputs");
+    }
+
+    /// A stream of ten steps: two models (the second propagated from the
+    /// first), training and test views, snapshot rounds with deltas, and a
+    /// loop closure.
+    fn checkpoint_stream() -> Vec<Vec<Envelope>> {
+        let created = |id: u64, anchor: u64, source: Option<u64>| {
+            let m = pb::ModelCreated {
+                header: header(id),
+                model_id: id,
+                anchor_keyframe_id: anchor,
+                anchor_pose: Some(pose(anchor as f64 * 0.1)),
+                has_propagation_source: source.is_some(),
+                propagation_source: source.unwrap_or(0),
+            };
+            env(topics::ALLOCATOR_MODELS, id, anchor, &m)
+        };
+        let assign = |seq: u64, kf: u64, model: u64, role: pb::ViewRole| {
+            let a = pb::Assignment {
+                header: header(seq),
+                keyframe_id: kf,
+                primary_model: model,
+                extra_models: vec![],
+                role: role as i32,
+            };
+            env(topics::ALLOCATOR_ASSIGNMENT, seq, kf, &a)
+        };
+        // Each keyframe comes a step after its frame, so frames wait
+        // between steps too.
+        (0..11u64)
+            .map(|i| {
+                let mut step = vec![frame(i)];
+                let Some(k) = i.checked_sub(1) else { return step };
+                step.push(keyframe(k, k as f64 * 0.1));
+                match k {
+                    0 => step.push(created(0, 0, None)),
+                    5 => step.push(created(1, 5, Some(0))),
+                    _ => {}
+                }
+                let role = if k % 4 == 3 { pb::ViewRole::Test } else { pb::ViewRole::Train };
+                step.push(assign(k, k, u64::from(k >= 5), role));
+                if k == 7 {
+                    let closure = pb::PoseSnapshot {
+                        header: header(0),
+                        cause: pb::PoseUpdateCause::LoopClosure as i32,
+                        poses: vec![pb::KeyframePose { keyframe_id: 2, pose: Some(pose(0.25)) }],
+                    };
+                    step.push(env(topics::TRACKER_POSES, 0, i, &closure));
+                }
+                step
+            })
+            .collect()
+    }
+
+    /// A trainer saved after any step and restored into a fresh one (with
+    /// another keyframe cache) publishes exactly what the saved one would
+    /// have: progress, delta and full snapshots, hand-offs, the final round.
+    #[test]
+    fn a_restored_trainer_continues_exactly() {
+        let config = |cache_mb: f64| -> TrainerConfig {
+            toml::from_str(&format!(
+                r#"kind = "standard"
+                profile = "small"
+                iterations_per_step = 2
+                rays_per_batch = 32
+                samples = 8
+                snapshot_every_keyframes = 2
+                snapshot_max_deltas = 2
+                keyframe_cache_mb = {cache_mb}"#
+            ))
+            .unwrap()
+        };
+        let stream = checkpoint_stream();
+        let run = |t: &mut TrainerStage, out: &mut Outbox, steps: &[Vec<Envelope>]| -> Vec<Envelope> {
+            steps.iter().flat_map(|s| step(t, out, s)).collect()
+        };
+        let mut whole = TrainerStage::new(&config(1024.0), cpu()).unwrap();
+        let mut out = Outbox::new(NAME, whole.outputs());
+        let mut want = run(&mut whole, &mut out, &stream);
+        whole.finish(&mut out).unwrap();
+        want.extend(out.take());
+        // The first difference, by position and topic (the payloads are long).
+        let first_difference = |got: &[Envelope], want: &[Envelope]| {
+            let n = got.len().max(want.len());
+            (0..n)
+                .find(|&i| {
+                    got.get(i).map(|m| (m.topic, &m.payload[..])) != want.get(i).map(|m| (m.topic, &m.payload[..]))
+                })
+                .map(|i| (i, got.get(i).map(|m| m.topic.name()), want.get(i).map(|m| m.topic.name())))
+        };
+        assert!(snapshots(&want).len() >= 4, "the stream has snapshot rounds");
+
+        for cut in [1, 6, 9] {
+            // Saved from a trainer whose views are all written out.
+            let mut first = TrainerStage::new(&config(0.0), cpu()).unwrap();
+            let mut out = Outbox::new(NAME, first.outputs());
+            let mut got = run(&mut first, &mut out, &stream[..cut]);
+            let saved = first.snapshot().unwrap().unwrap();
+            drop(first);
+            let mut second = TrainerStage::new(&config(1024.0), cpu()).unwrap();
+            second.restore(&saved).unwrap();
+            got.extend(run(&mut second, &mut out, &stream[cut..]));
+            second.finish(&mut out).unwrap();
+            got.extend(out.take());
+            assert_eq!(first_difference(&got, &want), None, "restored after step {cut}");
+        }
+
+        let mut t = TrainerStage::new(&config(1024.0), cpu()).unwrap();
+        let err = t.restore(b"NTTRAIN\0garbage").unwrap_err().to_string();
+        assert!(err.contains("damaged"), "{err}");
+        assert!(t.restore(b"{}").unwrap_err().to_string().contains("not a saved trainer state"));
     }
 
     #[test]

@@ -38,7 +38,69 @@ pub struct Model {
     edits: u64,
 }
 
+/// A [`Model`] as data, for the trainer's checkpoint: everything it holds,
+/// the field as a full snapshot (lossless) and the optimiser whole.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+pub struct SavedModel {
+    id: u64,
+    anchor_keyframe: u64,
+    seed: u64,
+    views: Vec<u64>,
+    iteration: u64,
+    occupancy_config: newton_field::OccupancyConfig,
+    occupancy_values: Vec<f32>,
+    occupancy_grid: Vec<u8>,
+    published: Option<u64>,
+    deltas: u32,
+    rounded: Option<ChangedRows>,
+    edits: u64,
+    field: Vec<u8>,
+    adam: Option<Adam<f32>>,
+}
+
 impl Model {
+    /// Everything this model holds ([`Model::restore`] continues it exactly).
+    pub fn save(&self) -> Result<SavedModel, FieldError> {
+        let (field, adam) = self.backend.download()?;
+        Ok(SavedModel {
+            id: self.id,
+            anchor_keyframe: self.anchor_keyframe,
+            seed: self.seed,
+            views: self.views.clone(),
+            iteration: self.iteration,
+            occupancy_config: self.occupancy.config.clone(),
+            occupancy_values: self.occupancy.values().to_vec(),
+            occupancy_grid: self.occupancy.grid().to_bytes(),
+            published: self.published,
+            deltas: self.deltas,
+            rounded: self.rounded.clone(),
+            edits: self.edits,
+            field: field.snapshot(self.seed, SnapshotBase::Initial),
+            adam,
+        })
+    }
+
+    /// The model [`Model::save`] saved, trained on `backend`.
+    pub fn restore(saved: SavedModel, mut backend: Box<dyn Backend + Send>) -> Result<Model, FieldError> {
+        let field = Field::from_bytes(&saved.field)?;
+        backend.load(field, saved.adam)?;
+        let grid = OccupancyGrid::from_bytes(&saved.occupancy_grid)?;
+        let occupancy = OccupancyTracker::restore(saved.occupancy_config, saved.occupancy_values, grid)?;
+        Ok(Model {
+            id: saved.id,
+            anchor_keyframe: saved.anchor_keyframe,
+            backend,
+            seed: saved.seed,
+            views: saved.views,
+            iteration: saved.iteration,
+            occupancy,
+            published: saved.published,
+            deltas: saved.deltas,
+            rounded: saved.rounded,
+            edits: saved.edits,
+        })
+    }
+
     /// A fresh field for model `id`, trained on `backend`.
     pub fn new(
         id: u64,

@@ -1,0 +1,179 @@
+//! The trainer's state as bytes ([`Stage::snapshot`] and
+//! [`Stage::restore`]): what a run resumed after a crash, or a trainer
+//! process started again, continues from. Everything that decides what the
+//! trainer publishes next is saved: each model's field (a full snapshot,
+//! lossless), its optimiser whole (moments, row counts, the rows changed
+//! since its last published snapshot), its occupancy and counters; the
+//! keyframes' poses and pixels (read back from the cache's file where
+//! written out); the frames waiting for the tracker; the schedule's
+//! counters. A restored trainer publishes, step for step, what the saved
+//! one would have.
+//!
+//! The encoding is bincode of [`SavedTrainer`], behind a magic word and a
+//! format number, so a stale or foreign file is refused, not misread.
+//!
+//! [`Stage::snapshot`]: newton_dataflow::Stage::snapshot
+//! [`Stage::restore`]: newton_dataflow::Stage::restore
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use glam::{DQuat, DVec3};
+use newton_dataflow::frames::{PendingFrames, SavedFrames};
+use newton_dataflow::{DataflowError, Result};
+use newton_geom::{Camera, Pose};
+use serde::{Deserialize, Serialize};
+
+use crate::keyframes::ViewStore;
+use crate::model::SavedModel;
+use crate::{KeyframeBook, KeyframeView, Model, TrainerStage, PENDING_FRAMES};
+
+/// The first bytes of a saved trainer.
+const MAGIC: &[u8; 8] = b"NTTRAIN\0";
+/// Bumped whenever [`SavedTrainer`] changes.
+const FORMAT: u32 = 1;
+
+#[derive(Serialize, Deserialize)]
+struct SavedTrainer {
+    format: u32,
+    /// The worker that saved it (0: unsplit).
+    instance: u16,
+    frames: SavedFrames,
+    poses: BTreeMap<u64, SavedPose>,
+    views: Vec<(u64, SavedView)>,
+    test: BTreeSet<u64>,
+    all_models: BTreeMap<u64, u64>,
+    models: Vec<SavedModel>,
+    created: BTreeSet<u64>,
+    awaiting: BTreeMap<u64, u64>,
+    latest: Vec<u64>,
+    iteration: u64,
+    keyframes: u64,
+    snapshot_due: bool,
+    published: BTreeMap<u64, u64>,
+    inputs_this_step: usize,
+}
+
+/// Rotation quaternion (x, y, z, w), then translation.
+type SavedPose = [f64; 7];
+
+fn save_pose(p: &Pose) -> SavedPose {
+    let (q, t) = (p.rotation, p.translation);
+    [q.x, q.y, q.z, q.w, t.x, t.y, t.z]
+}
+
+fn load_pose(p: &SavedPose) -> Pose {
+    Pose { rotation: DQuat::from_xyzw(p[0], p[1], p[2], p[3]), translation: DVec3::new(p[4], p[5], p[6]) }
+}
+
+#[derive(Serialize, Deserialize)]
+struct SavedView {
+    frame_index: u64,
+    size: [u32; 2],
+    intrinsics: [f64; 4],
+    pose: SavedPose,
+    rgb: Vec<u8>,
+    depth: Vec<f32>,
+}
+
+impl SavedView {
+    fn of(v: KeyframeView) -> SavedView {
+        let c = v.camera;
+        SavedView {
+            frame_index: v.frame_index,
+            size: [c.width, c.height],
+            intrinsics: [c.fx, c.fy, c.cx, c.cy],
+            pose: save_pose(&v.pose),
+            rgb: v.rgb,
+            depth: v.depth,
+        }
+    }
+
+    fn view(self) -> KeyframeView {
+        let [fx, fy, cx, cy] = self.intrinsics;
+        KeyframeView {
+            frame_index: self.frame_index,
+            camera: Camera { width: self.size[0], height: self.size[1], fx, fy, cx, cy },
+            pose: load_pose(&self.pose),
+            rgb: self.rgb,
+            depth: self.depth,
+        }
+    }
+}
+
+impl TrainerStage {
+    /// The state between two steps, as bytes (see the module docs).
+    pub(crate) fn save_state(&self) -> Result<Vec<u8>> {
+        let models = self
+            .models
+            .values()
+            .map(|m| m.save().map_err(|e| self.model_error(m.id, &e)))
+            .collect::<Result<Vec<_>>>()?;
+        let views = self.book.views.save().map_err(|e| self.cache_error(&e))?;
+        let saved = SavedTrainer {
+            format: FORMAT,
+            instance: self.instance,
+            frames: self.frames.save(),
+            poses: self.book.poses.iter().map(|(&k, p)| (k, save_pose(p))).collect(),
+            views: views.into_iter().map(|(k, v)| (k, SavedView::of(v))).collect(),
+            test: self.book.test.clone(),
+            all_models: self.all_models.clone(),
+            models,
+            created: self.created.clone(),
+            awaiting: self.awaiting.clone(),
+            latest: self.latest.clone(),
+            iteration: self.iteration,
+            keyframes: self.keyframes,
+            snapshot_due: self.snapshot_due,
+            published: self.published.clone(),
+            inputs_this_step: self.inputs_this_step,
+        };
+        let mut bytes = MAGIC.to_vec();
+        bincode::serialize_into(&mut bytes, &saved)
+            .map_err(|e| DataflowError::stage(&self.name, format!("cannot save its state: {e}")))?;
+        Ok(bytes)
+    }
+
+    /// Replaces this trainer's state with what [`TrainerStage::save_state`]
+    /// saved (its configuration and backends stay this stage's own).
+    pub(crate) fn restore_state(&mut self, bytes: &[u8]) -> Result<()> {
+        let bad = |why: String| DataflowError::stage(&self.name, format!("cannot restore: {why}"));
+        let body =
+            bytes.strip_prefix(MAGIC.as_slice()).ok_or_else(|| bad("this is not a saved trainer state".to_string()))?;
+        let saved: SavedTrainer =
+            bincode::deserialize(body).map_err(|e| bad(format!("the saved state is damaged ({e})")))?;
+        if saved.format != FORMAT {
+            return Err(bad(format!("saved in format {}, this newton reads format {FORMAT}", saved.format)));
+        }
+        if saved.instance != self.instance {
+            return Err(bad(format!("saved by trainer worker {}, not this one ({})", saved.instance, self.instance)));
+        }
+        let mut models = BTreeMap::new();
+        for m in saved.models {
+            let model = Model::restore(m, self.backends.make()).map_err(|e| bad(e.to_string()))?;
+            models.insert(model.id, model);
+        }
+        let mut views = ViewStore::new((self.cfg.keyframe_cache_mb * 1e6) as usize);
+        for (k, v) in saved.views {
+            views.insert(k, v.view());
+        }
+        // Within the budget before the next iteration needs it.
+        views.make_resident(&[]).map_err(|e| self.cache_error(&e))?;
+        self.book = KeyframeBook {
+            poses: saved.poses.iter().map(|(&k, p)| (k, load_pose(p))).collect(),
+            views,
+            test: saved.test,
+        };
+        self.frames = PendingFrames::restore(PENDING_FRAMES, saved.frames);
+        self.all_models = saved.all_models;
+        self.models = models;
+        self.created = saved.created;
+        self.awaiting = saved.awaiting;
+        self.latest = saved.latest;
+        self.iteration = saved.iteration;
+        self.keyframes = saved.keyframes;
+        self.snapshot_due = saved.snapshot_due;
+        self.published = saved.published;
+        self.inputs_this_step = saved.inputs_this_step;
+        Ok(())
+    }
+}
