@@ -680,6 +680,12 @@ struct SavedTracker {
     draws: u64,
     last_loop: Option<u64>,
     loops: u64,
+    /// Kind `rgbd`: everything that tracker holds.
+    #[serde(default)]
+    rgbd: Option<rgbd::SavedRgbd>,
+    /// Kind `external`: the next keyframe id it accepts.
+    #[serde(default)]
+    external_next: Option<u64>,
 }
 
 /// A pose from another process: finite, with a unit quaternion.
@@ -876,9 +882,6 @@ impl Stage for TrackerStage {
     }
 
     fn snapshot(&self) -> Result<Option<Vec<u8>>> {
-        if matches!(self.source, Source::Rgbd(_) | Source::External(_)) {
-            return Ok(None); // not yet: the rgbd tracker's keyframe pyramids are not serialised
-        }
         let t = &self.tracker;
         let saved = SavedTracker {
             frames: self.frames,
@@ -898,6 +901,14 @@ impl Stage for TrackerStage {
             draws: t.draws,
             last_loop: t.last_loop,
             loops: t.loops,
+            rgbd: match &self.source {
+                Source::Rgbd(r) => Some(r.save()),
+                _ => None,
+            },
+            external_next: match self.source {
+                Source::External(next) => Some(next),
+                _ => None,
+            },
         };
         let state = serde_json::to_vec(&saved)
             .map_err(|e| DataflowError::stage("tracker", format!("cannot save its state: {e}")))?;
@@ -906,9 +917,6 @@ impl Stage for TrackerStage {
 
     fn restore(&mut self, state: &[u8]) -> Result<()> {
         let bad = |why: &str| DataflowError::stage("tracker", format!("cannot restore: {why}"));
-        if matches!(self.source, Source::Rgbd(_) | Source::External(_)) {
-            return Err(bad("the rgbd and external trackers keep no snapshot yet"));
-        }
         let saved: SavedTracker = serde_json::from_slice(state).map_err(|e| bad(&e.to_string()))?;
         let pose =
             |b: Option<[u64; 7]>| b.map(|b| pose_from_bits(b).ok_or_else(|| bad("a pose is malformed"))).transpose();
@@ -919,6 +927,15 @@ impl Stage for TrackerStage {
         }
         let last_gt = pose(saved.last_gt)?;
         let last = pose(saved.last_est)?.map(|est| LastFrame { gt: last_gt, est });
+        // The kind's own part last: it is restored whole or not at all.
+        match (&mut self.source, saved.rgbd, saved.external_next) {
+            (Source::Rgbd(r), Some(s), None) => r.restore(s).map_err(|why| bad(&why))?,
+            (Source::External(next), None, Some(n)) => *next = n,
+            (Source::Rgbd(_) | Source::External(_), _, _) | (_, Some(_), _) | (_, _, Some(_)) => {
+                return Err(bad(&format!("it was saved by a tracker of another kind than `{}`", self.kind.as_str())))
+            }
+            _ => {}
+        }
         let t = &mut self.tracker;
         t.keyframes = keyframes;
         t.last = last;

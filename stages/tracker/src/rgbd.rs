@@ -15,9 +15,9 @@
 //! went wrong is outvoted by the edges that span it.
 //! Poses start at the identity: this tracker never sees ground truth.
 
-use crate::covisibility::DepthKeyframe;
+use crate::covisibility::{pose_from_bits, pose_to_bits, DepthKeyframe, SavedKeyframe};
 use crate::posegraph::{chain_edges, optimize, Edge, EdgeVariance};
-use crate::rgbd_odometry::{align, OdometryConfig, Pyramid};
+use crate::rgbd_odometry::{align, OdometryConfig, Pyramid, SavedPyramid};
 use crate::{LoopClosure, NewKeyframe, Tracked};
 use newton_geom::{Camera, Pose};
 
@@ -105,7 +105,93 @@ pub struct RgbdTracker {
     last_loop: Option<usize>,
 }
 
+/// What an [`RgbdTracker`] holds, as data (tracker snapshots; floats as
+/// bits, so restoring is exact).
+#[derive(serde::Serialize, serde::Deserialize)]
+pub struct SavedRgbd {
+    keyframes: Vec<SavedRgbdKeyframe>,
+    /// (older, newer, older_from_newer, baseline) of each covisibility edge.
+    edges: Vec<(usize, usize, [u64; 7], u64)>,
+    last: [u64; 7],
+    previous: [u64; 7],
+    loops: usize,
+    last_loop: Option<usize>,
+}
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct SavedRgbdKeyframe {
+    pose: [u64; 7],
+    pyramid: SavedPyramid,
+    depth: SavedKeyframe,
+    travelled: u64,
+    odometer: u64,
+}
+
 impl RgbdTracker {
+    /// Everything it holds but its configuration ([`RgbdTracker::restore`]).
+    pub fn save(&self) -> SavedRgbd {
+        SavedRgbd {
+            keyframes: self
+                .keyframes
+                .iter()
+                .map(|k| SavedRgbdKeyframe {
+                    pose: pose_to_bits(&k.pose),
+                    pyramid: k.pyramid.save(),
+                    depth: SavedKeyframe::from(&k.depth),
+                    travelled: k.travelled.to_bits(),
+                    odometer: k.odometer.to_bits(),
+                })
+                .collect(),
+            edges: self
+                .edges
+                .iter()
+                .map(|e| (e.older, e.newer, pose_to_bits(&e.measured), e.baseline.to_bits()))
+                .collect(),
+            last: pose_to_bits(&self.last),
+            previous: pose_to_bits(&self.previous),
+            loops: self.loops,
+            last_loop: self.last_loop,
+        }
+    }
+
+    /// Takes the state [`RgbdTracker::save`] saved; an error says what in
+    /// it is malformed.
+    pub fn restore(&mut self, saved: SavedRgbd) -> Result<(), String> {
+        let pose = |b: [u64; 7]| pose_from_bits(b).ok_or("a pose is malformed");
+        let mut keyframes = Vec::with_capacity(saved.keyframes.len());
+        for k in saved.keyframes {
+            keyframes.push(Keyframe {
+                pose: pose(k.pose)?,
+                pyramid: k.pyramid.restore().ok_or("a keyframe's image pyramid is malformed")?,
+                depth: k.depth.restore().ok_or("a keyframe's depth samples are malformed")?,
+                travelled: f64::from_bits(k.travelled),
+                odometer: f64::from_bits(k.odometer),
+            });
+        }
+        let mut edges = Vec::with_capacity(saved.edges.len());
+        for (older, newer, measured, baseline) in saved.edges {
+            if older >= newer || newer >= keyframes.len() {
+                return Err(format!("an edge {older} -> {newer} between keyframes that do not exist"));
+            }
+            edges.push(CovisibilityEdge {
+                older,
+                newer,
+                measured: pose(measured)?,
+                baseline: f64::from_bits(baseline),
+            });
+        }
+        if saved.last_loop.is_some_and(|l| l >= keyframes.len()) {
+            return Err("the last loop names a keyframe that does not exist".into());
+        }
+        self.keyframes = keyframes;
+        self.edges = edges;
+        self.last = pose(saved.last)?;
+        self.previous = pose(saved.previous)?;
+        self.loops = saved.loops;
+        self.last_loop = saved.last_loop;
+        Ok(())
+    }
+
     pub fn new(cfg: RgbdConfig) -> Self {
         RgbdTracker {
             odometry: OdometryConfig { max_depth: cfg.odometry_max_depth, ..OdometryConfig::default() },

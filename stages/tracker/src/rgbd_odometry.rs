@@ -108,12 +108,67 @@ impl Level {
     }
 }
 
+/// A [`Pyramid`] as data (tracker snapshots): each level's size, camera
+/// (as bits) and pixels (as `f32` bits), so restoring is exact.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct SavedPyramid {
+    levels: Vec<SavedLevel>,
+}
+
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+struct SavedLevel {
+    /// width, height and the bits of fx, fy, cx, cy.
+    camera: (u32, u32, u64, u64, u64, u64),
+    gray: Vec<u32>,
+    depth: Vec<u32>,
+}
+
+impl SavedPyramid {
+    /// The pyramid saved; None if a level's pixels do not fill its size.
+    pub fn restore(self) -> Option<Pyramid> {
+        let mut levels = Vec::with_capacity(self.levels.len());
+        for l in self.levels {
+            let (width, height, fx, fy, cx, cy) = l.camera;
+            let (w, h) = (width as usize, height as usize);
+            if l.gray.len() != w * h || l.depth.len() != w * h {
+                return None;
+            }
+            let [fx, fy, cx, cy] = [fx, fy, cx, cy].map(f64::from_bits);
+            levels.push(Level {
+                w,
+                h,
+                cam: Camera { width, height, fx, fy, cx, cy },
+                gray: l.gray.into_iter().map(f32::from_bits).collect(),
+                depth: l.depth.into_iter().map(f32::from_bits).collect(),
+            });
+        }
+        (!levels.is_empty()).then_some(Pyramid { levels })
+    }
+}
+
 /// An RGB-D frame prepared for alignment.
 pub struct Pyramid {
     levels: Vec<Level>,
 }
 
 impl Pyramid {
+    /// Everything it holds, exactly ([`SavedPyramid::restore`]).
+    pub fn save(&self) -> SavedPyramid {
+        let levels = self
+            .levels
+            .iter()
+            .map(|l| {
+                let c = l.cam;
+                SavedLevel {
+                    camera: (c.width, c.height, c.fx.to_bits(), c.fy.to_bits(), c.cx.to_bits(), c.cy.to_bits()),
+                    gray: l.gray.iter().map(|v| v.to_bits()).collect(),
+                    depth: l.depth.iter().map(|v| v.to_bits()).collect(),
+                }
+            })
+            .collect();
+        SavedPyramid { levels }
+    }
+
     /// `rgb`: RGB8; `depth`: z-depth in metres (0 = none). At least
     /// `levels` levels, more until the coarsest is at most 64 pixels wide.
     pub fn new(camera: &Camera, rgb: &[u8], depth: &[f32], levels: usize) -> Pyramid {

@@ -484,3 +484,55 @@ fn external_keyframes_are_validated_and_forwarded() {
     let k: pb::Keyframe = newton_msgs::decode("tracker/keyframe", &published[1].payload).unwrap();
     assert_eq!((k.keyframe_id, k.header.unwrap().stage.as_str()), (1, "tracker"));
 }
+
+/// The rgbd tracker saved after any frame of the room loop and restored
+/// into a fresh stage publishes exactly what the saved one would have:
+/// keyframes, covisibility, status and the loop closure's pose graph.
+#[test]
+fn the_rgbd_tracker_restored_continues_exactly() {
+    use newton_scene::{Generator, SceneConfig, SceneKind};
+    let generator = Generator::new(SceneConfig {
+        scene: SceneKind::Room,
+        width: 64,
+        height: 48,
+        frames: None,
+        rate_hz: 10.0,
+        ..Default::default()
+    })
+    .unwrap();
+    let cam = generator.camera();
+    let inputs: Vec<Envelope> = (0..generator.frame_count())
+        .map(|i| {
+            let f = generator.render(i).unwrap();
+            let mut msg = frame_msg(f.index as u64, f.stamp_ns, Some(f.pose), &cam, &f.depth);
+            let mut frame: pb::RgbdFrame = newton_msgs::decode("ingest/frames", &msg.payload).unwrap();
+            frame.rgb = f.rgb;
+            msg.payload = newton_msgs::encode(&frame).into();
+            msg
+        })
+        .collect();
+    let c = TrackerConfig::new(TrackerKind::Rgbd);
+    let want = run_all(&c, &inputs);
+    let closed_at = want.iter().find(|e| e.topic == topics::TRACKER_POSES).map(|e| e.stamp_ns);
+    let closed_at = closed_at.expect("the rgbd tracker closes the room loop at 64x48");
+    let cut_after = inputs.iter().position(|m| m.stamp_ns >= closed_at).unwrap();
+    for cut in [1, inputs.len() / 3, cut_after + 1] {
+        let mut first = TrackerStage::new(&c);
+        let mut out = Outbox::new("tracker", first.outputs());
+        run(&mut first, &inputs[..cut], &mut out);
+        let saved = first.snapshot().unwrap().unwrap();
+        let mut second = TrackerStage::new(&c);
+        second.restore(&saved).unwrap();
+        run(&mut second, &inputs[cut..], &mut out);
+        let got = out.take();
+        assert_eq!(got.len(), want.len(), "restored after frame {cut}");
+        let differs = got.iter().zip(&want).position(|(g, w)| (g.topic, &g.payload[..]) != (w.topic, &w.payload[..]));
+        assert_eq!(differs, None, "restored after frame {cut}");
+    }
+    // A state saved by another kind is refused.
+    let mut gt = TrackerStage::new(&cfg());
+    let mut out = Outbox::new("tracker", gt.outputs());
+    run(&mut gt, &inputs[..3], &mut out);
+    let err = TrackerStage::new(&c).restore(&gt.snapshot().unwrap().unwrap()).unwrap_err().to_string();
+    assert!(err.contains("another kind"), "{err}");
+}
