@@ -3,7 +3,7 @@
 //! optionally into a TUM RGB-D folder. Deterministic from the seed: the same
 //! command writes the same bytes.
 
-use crate::launch::{run_embedded_with_progress, Outputs};
+use crate::launch::{ports_of, recorder_setup, run_embedded_with_progress, Outputs};
 use anyhow::{Context, Result};
 use newton_dataflow::recorder::RunInfo;
 use newton_dataflow::runtime::{RunContext, RECORDER};
@@ -309,13 +309,9 @@ pub fn generate(a: GenerateArgs) -> Result<i32> {
         a.height,
         a.seed
     );
-    run_embedded_with_progress(
-        info,
-        ctx,
-        Some(&record),
-        vec![Box::new(source)],
-        // A data set, not a mapping run: no report in the data's folder.
-        &Outputs { recording: a.out, summary, report: false },
-        None,
-    )
+    let stages: Vec<Box<dyn newton_dataflow::Stage>> = vec![Box::new(source)];
+    // A data set, not a mapping run: no report in the data's folder.
+    let outputs = Outputs { recording: a.out, summary, report: false };
+    let setup = recorder_setup(info.clone(), &record, &ports_of(&stages), &outputs)?;
+    run_embedded_with_progress(info, ctx, Some(setup), stages, &outputs, None)
 }

@@ -4,7 +4,8 @@ use crate::live_view::{LiveView, ViewConfig};
 use crate::pipeline::Pipeline;
 use anyhow::{bail, Context, Result};
 use newton_dataflow::bus::Bus;
-use newton_dataflow::recorder::{Recorder, RunInfo, RECORDING_FILE, SUMMARY_FILE};
+use newton_dataflow::checkpoint::{self, Resume};
+use newton_dataflow::recorder::{Held, Recorder, RunInfo, RECORDING_FILE, RUN_METADATA, STATUS_METADATA, SUMMARY_FILE};
 use newton_dataflow::runtime::{self, RecorderSetup, RunContext, RECORDER};
 use newton_dataflow::{DataflowError, Ports, RecordConfig, Stage};
 use newton_msgs::topics;
@@ -89,9 +90,112 @@ pub fn run_stages(
     stop: Arc<AtomicBool>,
     view: Option<&str>,
 ) -> Result<i32> {
-    let record = p.file.record.enabled.then_some(&p.file.record);
+    let outputs = Outputs::in_dir(out);
+    let mut ctx = p.context(stop);
+    let setup = if p.file.record.enabled {
+        // Checkpoints of an earlier run into this folder are not this run's.
+        remove_checkpoints(out)?;
+        ctx = ctx.with_checkpoints(out, p.file.record.checkpoint_every_s);
+        Some(recorder_setup(p.run_info(), &p.file.record, &ports_of(&stages), &outputs)?)
+    } else {
+        None
+    };
     let view = view.map(|addr| LiveView::serve(addr, &p.file.run.name, view_config(p))).transpose()?;
-    run_embedded_with_progress(p.run_info(), p.context(stop), record, stages, &Outputs::in_dir(out), view)
+    run_embedded_with_progress(p.run_info(), ctx, setup, stages, &outputs, view)
+}
+
+fn remove_checkpoints(run_dir: &Path) -> Result<()> {
+    let dir = run_dir.join(checkpoint::DIR);
+    match std::fs::remove_dir_all(&dir) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            Err(e).with_context(|| format!("cannot remove the old checkpoints {}", dir.display()))
+        }
+        _ => Ok(()),
+    }
+}
+
+/// `newton run --resume DIR`: goes on with the killed lockstep run in DIR
+/// from its newest checkpoint that every stage wrote and the recording
+/// covers, with the pipeline the recording holds. The killed run's
+/// recording is kept beside as `run.interrupted.mcap`; the new `run.mcap`
+/// starts with its messages up to the checkpoint.
+pub fn resume(dir: &Path, view: Option<&str>) -> Result<i32> {
+    let recording = dir.join(RECORDING_FILE);
+    let contents = newton_dataflow::mcap_read::read(&recording, |_, _| {})
+        .with_context(|| format!("cannot read {} (is {} a run folder?)", recording.display(), dir.display()))?;
+    let meta = |name: &str| contents.metadata.iter().find(|(n, _)| n == name).map(|(_, m)| m);
+    if meta(STATUS_METADATA).is_some_and(|m| m.get("complete").is_some_and(|c| c == "true")) {
+        eprintln!("{} is complete: nothing to resume", recording.display());
+        return Ok(0);
+    }
+    let toml = meta(RUN_METADATA).and_then(|m| m.get("pipeline.toml")).with_context(|| {
+        format!("{} has no `{RUN_METADATA}` record: not a recording of `newton run`", recording.display())
+    })?;
+    let p = Pipeline::from_text(toml, &format!("the pipeline recorded in {}", recording.display()), &[])?;
+    if p.is_live() {
+        bail!(
+            "{}: a live run cannot be resumed (its steps follow the clock, not the stream); run it again",
+            dir.display()
+        );
+    }
+    if p.uses_external() {
+        bail!("{}: the run's tracker is another process (kind external), which keeps no checkpoint", dir.display());
+    }
+    if p.trainer_workers() > 1 {
+        bail!("{}: resuming a trainer split into workers is not supported yet (their hand-offs cross the checkpoint); run it again", dir.display());
+    }
+    let names = p.stage_names();
+    let candidates = Resume::candidates(dir, &names)?;
+    if candidates.is_empty() {
+        bail!(
+            "{}: no checkpoint that every stage wrote (one every record.checkpoint_every_s = {} s of stream); run it again from the start",
+            dir.display(),
+            p.file.record.checkpoint_every_s
+        );
+    }
+    let held = Held::scan(&recording, &p.file.run.name)?;
+    let mut why_not = Vec::new();
+    let mut chosen = None;
+    for c in candidates {
+        match held.lacks(&c.cut()?) {
+            None => {
+                chosen = Some(c);
+                break;
+            }
+            Some(why) => {
+                why_not.push(format!("after {:.3} s: the recording lacks messages ({why})", c.stamp_ns as f64 * 1e-9))
+            }
+        }
+    }
+    let Some(resume) = chosen else {
+        bail!(
+            "{}: no checkpoint the recording covers ({}); run it again from the start",
+            dir.display(),
+            why_not.join("; ")
+        );
+    };
+    let interrupted = (1..)
+        .map(|k| {
+            dir.join(if k == 1 { "run.interrupted.mcap".to_string() } else { format!("run.interrupted-{k}.mcap") })
+        })
+        .find(|path| !path.exists())
+        .context("no free name for the interrupted recording")?;
+    std::fs::rename(&recording, &interrupted)
+        .with_context(|| format!("cannot move {} to {}", recording.display(), interrupted.display()))?;
+    eprintln!(
+        "resuming run `{}` after the step at {:.3} s of stream (the interrupted recording is kept as {})",
+        p.file.run.name,
+        resume.stamp_ns as f64 * 1e-9,
+        interrupted.display()
+    );
+    let stages = names.iter().map(|n| p.build(n)).collect::<Result<Vec<_>>>()?;
+    let outputs = Outputs::in_dir(dir);
+    let topics = recorded_topics(&ports_of(&stages));
+    let recorder = Recorder::resume(&outputs.recording, &p.file.record, p.run_info(), &topics, &interrupted, &resume)?;
+    let setup = RecorderSetup { recorder, summary_path: outputs.summary.clone() };
+    let ctx = p.context(stop_on_ctrl_c()).with_checkpoints(dir, p.file.record.checkpoint_every_s).resuming(resume);
+    let view = view.map(|addr| LiveView::serve(addr, &p.file.run.name, view_config(&p))).transpose()?;
+    run_embedded_with_progress(p.run_info(), ctx, Some(setup), stages, &outputs, view)
 }
 
 /// What the live view needs of the pipeline.
@@ -108,15 +212,11 @@ pub fn view_config(p: &Pipeline) -> ViewConfig {
 pub fn run_embedded_with_progress(
     info: RunInfo,
     ctx: RunContext,
-    record: Option<&RecordConfig>,
+    setup: Option<RecorderSetup>,
     stages: Vec<Box<dyn Stage>>,
     out: &Outputs,
     view: Option<LiveView>,
 ) -> Result<i32> {
-    let setup = match record {
-        Some(r) => Some(recorder_setup(info.clone(), r, &ports_of(&stages), out)?),
-        None => None,
-    };
     let total = stages.iter().filter(|s| s.inputs().is_empty()).filter_map(|s| s.expected_steps()).max();
     log::info!(
         "run `{}` ({}): {} -> {}",

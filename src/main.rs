@@ -58,6 +58,12 @@ enum Command {
         /// Foxglove with "Open connection" and tools/foxglove-layout.json.
         #[arg(long, value_name = "ADDR:PORT", num_args = 0..=1, default_missing_value = live_view::DEFAULT_ADDR)]
         view: Option<String>,
+        /// Go on with the killed lockstep run in RUN_DIR from its last
+        /// checkpoint (`record.checkpoint_every_s`), with the pipeline its
+        /// recording holds: the finished recording is the one an
+        /// uninterrupted run makes. Takes no pipeline, --set or --out.
+        #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["set", "out"])]
+        resume: Option<PathBuf>,
     },
     /// Run one stage (or the recorder) in its own process.
     ///
@@ -189,7 +195,8 @@ fn main() {
         .init();
     let cli = Cli::parse();
     let result: Result<i32> = match cli.command {
-        Command::Run { pipeline, set, out, view } => launch::run(&pipeline, &set, out, view.as_deref()),
+        Command::Run { resume: Some(dir), view, .. } => launch::resume(&dir, view.as_deref()),
+        Command::Run { pipeline, set, out, view, resume: None } => launch::run(&pipeline, &set, out, view.as_deref()),
         Command::Stage { name, pipeline, set, worker, out, view } => {
             let args = launch::StageArgs { worker: worker.as_deref(), out, view: view.as_deref() };
             launch::stage(&name, &pipeline, &set, args)

@@ -59,6 +59,10 @@ fn pipeline_errors_name_the_key_and_line() {
     let line = line_of(f.path(), "lease_s");
     expect_config_error(f.path(), &["bus.lease_s", "seconds, positive", &format!("line {line}")]);
 
+    let f = pipeline_with("checkpoint_every_s = 60.0", "checkpoint_every_s = -1.0");
+    let line = line_of(f.path(), "checkpoint_every_s");
+    expect_config_error(f.path(), &["record.checkpoint_every_s", "0 (never) or positive", &format!("line {line}")]);
+
     // Ingest's keys are located like every other section's.
     let f = pipeline_with("stride = 1\n", "stride = 0\n");
     let line = line_of(f.path(), "stride = 0");

@@ -183,6 +183,15 @@ pub struct RecordConfig {
     /// is the same for any count.
     #[serde(default)]
     pub threads: usize,
+    /// Lockstep runs: every this many seconds of stream, each stage saves
+    /// its state beside the recording (`checkpoints/`), so a killed run
+    /// goes on with `newton run --resume`; 0 = never.
+    #[serde(default = "default_checkpoint_every")]
+    pub checkpoint_every_s: f64,
+}
+
+fn default_checkpoint_every() -> f64 {
+    60.0
 }
 
 impl RecordConfig {
@@ -195,6 +204,12 @@ impl RecordConfig {
         }
         if self.chunk_size < 1024 {
             return Err(InvalidKey::new("record.chunk_size", format!("at least 1024 bytes, got {}", self.chunk_size)));
+        }
+        if !self.checkpoint_every_s.is_finite() || self.checkpoint_every_s < 0.0 {
+            return Err(InvalidKey::new(
+                "record.checkpoint_every_s",
+                format!("seconds of stream, 0 (never) or positive, got {}", self.checkpoint_every_s),
+            ));
         }
         if self.threads > MAX_COMPRESSION_THREADS {
             return Err(InvalidKey::new(
@@ -216,7 +231,13 @@ impl RecordConfig {
 
 impl Default for RecordConfig {
     fn default() -> Self {
-        RecordConfig { enabled: true, chunk_size: default_chunk(), zstd_level: default_zstd(), threads: 0 }
+        RecordConfig {
+            enabled: true,
+            chunk_size: default_chunk(),
+            zstd_level: default_zstd(),
+            threads: 0,
+            checkpoint_every_s: default_checkpoint_every(),
+        }
     }
 }
 

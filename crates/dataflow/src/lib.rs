@@ -16,6 +16,7 @@
 //! the recorded cuts, so live runs replay exactly too.
 
 pub mod bus;
+pub mod checkpoint;
 pub mod config;
 pub mod envelope;
 pub mod frames;
@@ -31,7 +32,7 @@ pub mod watch;
 
 pub use config::{BusConfig, BusMode, InvalidKey, RecordConfig, RunConfig, RunMode};
 pub use envelope::{Envelope, Payload};
-pub use stage::{Ask, Outbox, Ports, Produced, Stage};
+pub use stage::{Ask, Outbox, Ports, Position, Produced, Stage};
 
 /// Everything that can go wrong in the runtime, each with what to do.
 #[derive(Debug, thiserror::Error)]

@@ -110,6 +110,22 @@ impl Merger {
         }
     }
 
+    /// Goes on after a step at `stamp` in which `consumed` (topic, last
+    /// seq) had been taken (a resumed run): each topic's next seq follows
+    /// its last one, and every upstream is through `stamp`.
+    pub fn resume_after(mut self, consumed: &BTreeMap<Topic, u64>, stamp: u64) -> Self {
+        for (t, &seq) in consumed {
+            if self.buffers.contains_key(t) {
+                self.last_seq.insert(*t, seq);
+            }
+        }
+        for up in self.upstream.values_mut() {
+            up.through = Some(stamp);
+        }
+        self.last_step = Some(stamp);
+        self
+    }
+
     /// Marks the inputs that come from other workers of `consumer`'s stage
     /// (`trainer.2` for `trainer.1`) as peers (see the module notes).
     pub fn consumed_by(mut self, consumer: &str) -> Self {

@@ -12,6 +12,7 @@
 //! Each chunk goes to the file whole as soon as it is compressed, so a
 //! killed run leaves every written chunk readable.
 
+use crate::checkpoint::Resume;
 use crate::mcap_write::{McapWriter, WriterOptions};
 use crate::merge::{Gap, Merger};
 use crate::{DataflowError, Envelope, RecordConfig, Result, RunMode};
@@ -195,6 +196,43 @@ impl Recorder {
         Ok(Recorder { sink, merger: Merger::new(topics), mode: info.mode, gaps: Vec::new(), metrics: None, info })
     }
 
+    /// A recorder that goes on after `resume`'s step: the new file at
+    /// `path` starts with every message of `interrupted` (the killed run's
+    /// recording) published by then, in its order, and the merger expects
+    /// what follows. In lockstep the result is the uninterrupted run's.
+    pub fn resume(
+        path: &Path,
+        cfg: &RecordConfig,
+        info: RunInfo,
+        topics: &[Topic],
+        interrupted: &Path,
+        resume: &Resume,
+    ) -> Result<Recorder> {
+        let cut = resume.cut()?;
+        let mut sink = McapSink::create(path, cfg, &info, topics)?;
+        let mut failed = None;
+        let mut copied = 0u64;
+        let run = info.run.clone();
+        crate::mcap_read::read(interrupted, |contents, m| {
+            let topic = contents.topic_of(m.channel_id).and_then(|key| topics::by_key(&run, key));
+            let Some(topic) = topic.filter(|t| cut.get(t).is_some_and(|&last| u64::from(m.sequence) <= last)) else {
+                return;
+            };
+            if failed.is_none() {
+                let msg = Envelope { topic, seq: m.sequence.into(), stamp_ns: m.publish_time, payload: m.data.into() };
+                failed = sink.write(&msg, m.log_time).err();
+                copied += 1;
+            }
+        })
+        .map_err(|e| rec_err(interrupted, e))?;
+        if let Some(e) = failed {
+            return Err(e);
+        }
+        log::info!("recorder: {copied} messages up to the checkpoint copied from {}", interrupted.display());
+        let merger = Merger::new(topics).resume_after(&cut, resume.stamp_ns);
+        Ok(Recorder { sink, merger, mode: info.mode, gaps: Vec::new(), metrics: None, info })
+    }
+
     /// Subscriptions the recorder needs (all topics and their watermarks).
     pub fn subscriptions(&self) -> Vec<Topic> {
         self.merger.subscriptions()
@@ -296,6 +334,34 @@ impl Recorder {
         };
         summary.write(summary_path)?;
         Ok(summary)
+    }
+}
+
+/// The seqs a recording holds, per topic: whether a killed run's file
+/// still has everything a checkpoint needs.
+pub struct Held {
+    seqs: BTreeMap<Topic, std::collections::BTreeSet<u64>>,
+}
+
+impl Held {
+    /// Reads every intact message of `path` (a recording of run `run`).
+    pub fn scan(path: &Path, run: &str) -> Result<Held> {
+        let mut seqs: BTreeMap<Topic, std::collections::BTreeSet<u64>> = BTreeMap::new();
+        crate::mcap_read::read(path, |contents, m| {
+            if let Some(t) = contents.topic_of(m.channel_id).and_then(|key| topics::by_key(run, key)) {
+                seqs.entry(t).or_default().insert(m.sequence.into());
+            }
+        })
+        .map_err(|e| rec_err(path, e))?;
+        Ok(Held { seqs })
+    }
+
+    /// What it lacks of `cut` (every seq up to the last one per topic).
+    pub fn lacks(&self, cut: &BTreeMap<Topic, u64>) -> Option<String> {
+        cut.iter().find_map(|(t, &last)| {
+            let held = self.seqs.get(t).map_or(0, |s| s.range(..=last).count() as u64);
+            (held < last + 1).then(|| format!("{} has {held} of its first {} messages", t.name(), last + 1))
+        })
     }
 }
 

@@ -13,6 +13,7 @@
 //! error, so a fault anywhere ends the run everywhere with a non-zero exit.
 
 use crate::bus::{Bus, Roster};
+use crate::checkpoint::{Resume, Schedule};
 use crate::merge::Merger;
 use crate::recorder::{Recorder, RunSummary};
 use crate::watch::Watch;
@@ -42,11 +43,46 @@ pub struct RunContext {
     pub progress: Arc<AtomicU64>,
     /// Why the run stopped, when a participant of this process failed.
     failure: Arc<Mutex<Option<String>>>,
+    /// Lockstep runs: the run folder checkpoints go into, and every how
+    /// many seconds of stream ([`crate::checkpoint`]).
+    checkpoints: Option<(PathBuf, f64)>,
+    /// A resumed run: where each participant goes on from.
+    resume: Option<Arc<Resume>>,
 }
 
 impl RunContext {
     pub fn new(run: RunConfig, bus: BusConfig, participants: Vec<String>, stop: Arc<AtomicBool>) -> RunContext {
-        RunContext { run, bus, participants, stop, progress: Arc::default(), failure: Arc::default() }
+        RunContext {
+            run,
+            bus,
+            participants,
+            stop,
+            progress: Arc::default(),
+            failure: Arc::default(),
+            checkpoints: None,
+            resume: None,
+        }
+    }
+
+    /// Each stage saves a checkpoint into `run_dir` every `every_s`
+    /// seconds of stream (lockstep only; 0 = never).
+    pub fn with_checkpoints(mut self, run_dir: &std::path::Path, every_s: f64) -> RunContext {
+        if self.run.mode == RunMode::Lockstep && every_s > 0.0 {
+            self.checkpoints = Some((run_dir.to_path_buf(), every_s));
+        }
+        self
+    }
+
+    /// Every participant goes on from its checkpoint in `resume`.
+    pub fn resuming(mut self, resume: Resume) -> RunContext {
+        self.resume = Some(Arc::new(resume));
+        self
+    }
+
+    /// `participant`'s checkpoint schedule, if the run keeps them.
+    fn schedule(&self) -> Option<Schedule> {
+        let (dir, every_s) = self.checkpoints.as_ref()?;
+        Schedule::new(dir, *every_s, self.resume.as_ref().map(|r| r.stamp_ns))
     }
 
     /// Stops every participant of this process, remembering the first
@@ -203,10 +239,16 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
     let mut out = Outbox::new(&name, stage.outputs());
     let roster = bus.roster()?;
     let mut watch = Watch::new(bus, &ctx.bus, &name, &ctx.participants)?;
-    if stage.inputs().is_empty() {
-        return run_source(bus, stage.as_mut(), &mut out, &publishers, (&roster, &mut watch), ctx);
-    }
     let mut merger = Merger::new(&stage.inputs()).consumed_by(&name);
+    if let Some(resume) = &ctx.resume {
+        let consumed = resume.restore(&name, stage.as_mut(), &mut out)?;
+        merger = merger.resume_after(&consumed, resume.stamp_ns);
+        log::info!("{name}: resumed after the step at {:.3} s", resume.stamp_ns as f64 * 1e-9);
+    }
+    let mut schedule = ctx.schedule();
+    if stage.inputs().is_empty() {
+        return run_source(bus, stage.as_mut(), &mut out, &publishers, (&roster, &mut watch, &mut schedule), ctx);
+    }
     let (tx, rx) = sync_channel(ctx.bus.queue.max(1));
     let _subs = merger.subscriptions().into_iter().map(|t| bus.subscribe(t, tx.clone())).collect::<Result<Vec<_>>>()?;
     drop(tx);
@@ -247,8 +289,11 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
             let Some(step) = step else { break };
             watch.set_busy(true);
             process_step(stage.as_mut(), &mut out, &step)?;
-            watch.set_busy(false);
             publishers.publish(out.take())?;
+            if let Some(s) = schedule.as_mut() {
+                s.after_step(&name, &out, stage.as_ref())?;
+            }
+            watch.set_busy(false);
             stepped = true;
         }
         if let Some(q) = &queries {
@@ -281,7 +326,7 @@ fn run_source(
     stage: &mut dyn Stage,
     out: &mut Outbox,
     publishers: &Publishers,
-    (roster, watch): (&Roster, &mut Watch),
+    (roster, watch, schedule): (&Roster, &mut Watch, &mut Option<Schedule>),
     ctx: &RunContext,
 ) -> Result<()> {
     let name = stage.name().to_string();
@@ -357,6 +402,9 @@ fn run_source(
             }
         }
         publishers.publish(out.take())?;
+        if let Some(s) = schedule.as_mut() {
+            s.after_step(&name, out, stage)?;
+        }
         stamps.push(stamp);
         ctx.progress.fetch_add(1, Ordering::Relaxed);
         // A live source never waits for the others: look at them as it goes.

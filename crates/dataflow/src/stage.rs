@@ -98,10 +98,18 @@ pub trait Stage: Send {
         Ok(())
     }
 
-    /// Stateful stages: the state between two steps, serialised (restore
-    /// with [`Stage::restore`]); `Ok(None)` for a stage that keeps none.
-    fn snapshot(&self) -> Result<Option<Vec<u8>>> {
-        Ok(None)
+    /// Stateful stages: writes the state between two steps into `into`
+    /// (restore with [`Stage::restore`]), streaming, so a large state (the
+    /// trainer's) is never held twice; false for a stage that keeps none.
+    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
+        let _ = into;
+        Ok(false)
+    }
+
+    /// [`Stage::snapshot`] into memory.
+    fn snapshot_bytes(&self) -> Result<Option<Vec<u8>>> {
+        let mut bytes = Vec::new();
+        Ok(self.snapshot(&mut bytes)?.then_some(bytes))
     }
 
     fn restore(&mut self, state: &[u8]) -> Result<()> {
@@ -233,4 +241,42 @@ impl Outbox {
     pub fn take(&mut self) -> Vec<Envelope> {
         std::mem::take(&mut self.pending)
     }
+
+    /// Where the stage stands between steps (a checkpoint): its clock, the
+    /// last seq it consumed per input topic and the next seq per output.
+    pub fn position(&self) -> Position {
+        let names = |m: &BTreeMap<Topic, u64>| m.iter().map(|(t, &s)| (t.name(), s)).collect();
+        Position { clock: self.clock, consumed: names(&self.consumed), next_seq: names(&self.next_seq) }
+    }
+
+    /// Goes on from `position` (a resumed run): what it publishes next is
+    /// numbered after what was published before it.
+    pub fn resume_at(&mut self, position: &Position) -> Result<()> {
+        let topics = |list: &[(String, u64)]| -> Result<BTreeMap<Topic, u64>> {
+            list.iter()
+                .map(|(name, seq)| {
+                    newton_msgs::topics::by_name(name).map(|t| (t, *seq)).ok_or_else(|| {
+                        DataflowError::stage(
+                            &self.stage,
+                            format!("a checkpoint names topic {name}, which no stage publishes"),
+                        )
+                    })
+                })
+                .collect()
+        };
+        self.consumed = topics(&position.consumed)?;
+        self.next_seq = topics(&position.next_seq)?;
+        self.clock = position.clock;
+        Ok(())
+    }
+}
+
+/// An [`Outbox`]'s numbering between steps ([`Outbox::position`]).
+#[derive(Debug, Clone, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub struct Position {
+    pub clock: u64,
+    /// (topic name, last seq consumed), in topic order.
+    pub consumed: Vec<(String, u64)>,
+    /// (topic name, next seq to publish), in topic order.
+    pub next_seq: Vec<(String, u64)>,
 }

@@ -44,6 +44,12 @@ impl Pose {
         Some(Pose::new(q, DVec3::new(v[0], v[1], v[2])))
     }
 
+    /// Exactly the pose whose [`Pose::to_tum`] is `v`, not renormalised
+    /// (restoring a saved state bit for bit); `v` must come from `to_tum`.
+    pub fn from_tum_exact(v: [f64; 7]) -> Pose {
+        Pose { rotation: DQuat::from_xyzw(v[3], v[4], v[5], v[6]), translation: DVec3::new(v[0], v[1], v[2]) }
+    }
+
     /// To TUM order `tx ty tz qx qy qz qw`.
     pub fn to_tum(&self) -> [f64; 7] {
         let (t, q) = (self.translation, self.rotation);

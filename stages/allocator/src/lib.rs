@@ -240,10 +240,10 @@ impl Stage for AllocatorStage {
         })
     }
 
-    fn snapshot(&self) -> Result<Option<Vec<u8>>> {
-        let state = serde_json::to_vec(&self.alloc.state)
+    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
+        serde_json::to_writer(into, &self.alloc.state)
             .map_err(|e| newton_dataflow::DataflowError::stage("allocator", format!("cannot save its state: {e}")))?;
-        Ok(Some(state))
+        Ok(true)
     }
 
     fn restore(&mut self, state: &[u8]) -> Result<()> {
@@ -336,7 +336,7 @@ mod tests {
         let mut first = AllocatorStage::new(&cfg);
         let mut out = Outbox::new("allocator", first.outputs());
         run(&mut first, &inputs[..5], &mut out);
-        let saved = first.snapshot().unwrap().unwrap();
+        let saved = first.snapshot_bytes().unwrap().unwrap();
         let mut second = AllocatorStage::new(&cfg);
         second.restore(&saved).unwrap();
         run(&mut second, &inputs[5..], &mut out);

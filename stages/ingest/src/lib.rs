@@ -288,4 +288,38 @@ impl Stage for IngestStage {
             Source::Live { max_frames, .. } => (*max_frames > 0).then_some(*max_frames as u64),
         }
     }
+
+    /// Where a data set on disk is: the next planned frame and the counts
+    /// (`next emitted skipped`, as text). A live stream cannot be rewound,
+    /// so it keeps no state to resume from.
+    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
+        match &self.source {
+            Source::Recorded { next, .. } => {
+                write!(into, "{next} {} {}", self.emitted, self.skipped)?;
+                Ok(true)
+            }
+            Source::Live { .. } => Ok(false),
+        }
+    }
+
+    fn restore(&mut self, state: &[u8]) -> Result<()> {
+        let bad = |why: &str| DataflowError::stage(NAME, format!("cannot restore: {why}"));
+        let Source::Recorded { plan, next, .. } = &mut self.source else {
+            return Err(bad("a live stream cannot be resumed"));
+        };
+        let text = std::str::from_utf8(state).map_err(|_| bad("the saved position is not text"))?;
+        let numbers: Vec<u64> = text
+            .split(' ')
+            .map(str::parse)
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|_| bad("the saved position is malformed"))?;
+        let [at, emitted, skipped] = numbers[..] else { return Err(bad("the saved position is malformed")) };
+        if at as usize > plan.len() {
+            return Err(bad(&format!("the saved position is frame {at} of {}: not this data set", plan.len())));
+        }
+        *next = at as usize;
+        self.emitted = emitted;
+        self.skipped = skipped;
+        Ok(())
+    }
 }

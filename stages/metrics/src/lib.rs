@@ -33,7 +33,7 @@ pub const NAME: &str = "metrics";
 pub const FRAME_RING: usize = 64;
 
 /// A keyframe's role, from `allocator/assignment`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 enum Role {
     Train,
     Test,
@@ -65,7 +65,7 @@ impl Default for MetricsConfig {
 }
 
 /// One frame's ground truth: RGB8 and f32 depth, `width` x `height`.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 struct GroundTruth {
     frame_index: u64,
     width: u32,
@@ -75,11 +75,27 @@ struct GroundTruth {
 }
 
 /// The metrics of the latest evaluation of one test view.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
 struct Evaluation {
     psnr: f64,
     ssim: f64,
     l1_depth: Option<f64>,
+}
+
+/// What [`MetricsStage`] holds between steps ([`Stage::snapshot`]):
+/// everything but its configuration, as bincode.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct SavedMetrics {
+    frames: u64,
+    keyframe_frames: BTreeMap<u64, u64>,
+    frame_keyframes: BTreeMap<u64, u64>,
+    models: BTreeSet<u64>,
+    ring: BTreeMap<u64, GroundTruth>,
+    roles: BTreeMap<u64, Role>,
+    test_assigned: BTreeSet<u64>,
+    awaiting: BTreeMap<u64, GroundTruth>,
+    test_views: BTreeMap<u64, GroundTruth>,
+    evaluated: BTreeMap<u64, Evaluation>,
 }
 
 /// The metric sink (see the crate documentation).
@@ -371,6 +387,41 @@ impl Stage for MetricsStage {
             note: self.note(),
         };
         out.emit(topics::METRICS_SUMMARY, |header| pb::MetricsSummary { header: Some(header), ..summary })
+    }
+
+    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
+        let saved = SavedMetrics {
+            frames: self.frames,
+            keyframe_frames: self.keyframe_frames.clone(),
+            frame_keyframes: self.frame_keyframes.clone(),
+            models: self.models.clone(),
+            ring: self.ring.clone(),
+            roles: self.roles.clone(),
+            test_assigned: self.test_assigned.clone(),
+            awaiting: self.awaiting.clone(),
+            test_views: self.test_views.clone(),
+            evaluated: self.evaluated.clone(),
+        };
+        bincode::serialize_into(into, &saved)
+            .map_err(|e| DataflowError::stage("metrics", format!("cannot save its state: {e}")))?;
+        Ok(true)
+    }
+
+    fn restore(&mut self, state: &[u8]) -> Result<()> {
+        let s: SavedMetrics = bincode::deserialize(state).map_err(|e| {
+            DataflowError::stage("metrics", format!("cannot restore: the saved state is damaged ({e})"))
+        })?;
+        self.frames = s.frames;
+        self.keyframe_frames = s.keyframe_frames;
+        self.frame_keyframes = s.frame_keyframes;
+        self.models = s.models;
+        self.ring = s.ring;
+        self.roles = s.roles;
+        self.test_assigned = s.test_assigned;
+        self.awaiting = s.awaiting;
+        self.test_views = s.test_views;
+        self.evaluated = s.evaluated;
+        Ok(())
     }
 }
 

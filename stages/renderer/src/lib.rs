@@ -21,6 +21,7 @@
 //! and are not recorded.
 
 pub mod blend;
+mod checkpoint;
 
 use std::collections::BTreeMap;
 
@@ -473,6 +474,14 @@ impl Stage for RendererStage {
             self.render_round(out)?;
         }
         Ok(())
+    }
+
+    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
+        self.save_state(into).map(|()| true)
+    }
+
+    fn restore(&mut self, state: &[u8]) -> Result<()> {
+        self.restore_state(state)
     }
 }
 

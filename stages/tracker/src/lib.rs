@@ -881,7 +881,7 @@ impl Stage for TrackerStage {
         Ok(())
     }
 
-    fn snapshot(&self) -> Result<Option<Vec<u8>>> {
+    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
         let t = &self.tracker;
         let saved = SavedTracker {
             frames: self.frames,
@@ -910,9 +910,9 @@ impl Stage for TrackerStage {
                 _ => None,
             },
         };
-        let state = serde_json::to_vec(&saved)
+        serde_json::to_writer(into, &saved)
             .map_err(|e| DataflowError::stage("tracker", format!("cannot save its state: {e}")))?;
-        Ok(Some(state))
+        Ok(true)
     }
 
     fn restore(&mut self, state: &[u8]) -> Result<()> {

@@ -131,7 +131,7 @@ fn snapshot_and_restore_continue_identically() {
     let mut out = Outbox::new("tracker", first.outputs());
     run(&mut first, &inputs[..3], &mut out);
     let mut second = TrackerStage::new(&cfg());
-    second.restore(&first.snapshot().unwrap().unwrap()).unwrap();
+    second.restore(&first.snapshot_bytes().unwrap().unwrap()).unwrap();
     run(&mut second, &inputs[3..], &mut out);
     let got: Vec<_> = out.take().into_iter().map(|e| e.payload).collect();
     assert_eq!(got, expected);
@@ -153,7 +153,7 @@ fn snapshot_and_restore_with_drift_and_loop_closure() {
         let mut out = Outbox::new("tracker", first.outputs());
         run(&mut first, &inputs[..split], &mut out);
         let mut second = TrackerStage::new(&c);
-        second.restore(&first.snapshot().unwrap().unwrap()).unwrap();
+        second.restore(&first.snapshot_bytes().unwrap().unwrap()).unwrap();
         run(&mut second, &inputs[split..], &mut out);
         let got: Vec<_> = out.take().into_iter().map(|e| (e.topic, e.seq, e.payload)).collect();
         assert!(got == expected, "restored at frame {split}: outputs differ");
@@ -427,7 +427,7 @@ fn trajectory_kind_takes_the_files_poses_by_timestamp() {
     let mut out = Outbox::new("tracker", first.outputs());
     run(&mut first, &inputs[..12], &mut out);
     let mut second = TrackerStage::try_new(&c).unwrap();
-    second.restore(&first.snapshot().unwrap().unwrap()).unwrap();
+    second.restore(&first.snapshot_bytes().unwrap().unwrap()).unwrap();
     run(&mut second, &inputs[12..], &mut out);
     let got: Vec<_> = out.take().into_iter().map(|e| e.payload).collect();
     let want: Vec<_> = run_all(&c, &inputs).into_iter().map(|e| e.payload).collect();
@@ -520,7 +520,7 @@ fn the_rgbd_tracker_restored_continues_exactly() {
         let mut first = TrackerStage::new(&c);
         let mut out = Outbox::new("tracker", first.outputs());
         run(&mut first, &inputs[..cut], &mut out);
-        let saved = first.snapshot().unwrap().unwrap();
+        let saved = first.snapshot_bytes().unwrap().unwrap();
         let mut second = TrackerStage::new(&c);
         second.restore(&saved).unwrap();
         run(&mut second, &inputs[cut..], &mut out);
@@ -533,6 +533,6 @@ fn the_rgbd_tracker_restored_continues_exactly() {
     let mut gt = TrackerStage::new(&cfg());
     let mut out = Outbox::new("tracker", gt.outputs());
     run(&mut gt, &inputs[..3], &mut out);
-    let err = TrackerStage::new(&c).restore(&gt.snapshot().unwrap().unwrap()).unwrap_err().to_string();
+    let err = TrackerStage::new(&c).restore(&gt.snapshot_bytes().unwrap().unwrap()).unwrap_err().to_string();
     assert!(err.contains("another kind"), "{err}");
 }

@@ -9,15 +9,18 @@
 //! counters. A restored trainer publishes, step for step, what the saved
 //! one would have.
 //!
-//! The encoding is bincode of [`SavedTrainer`], behind a magic word and a
-//! format number, so a stale or foreign file is refused, not misread.
+//! The encoding is a magic word, then bincode of [`SavedTrainer`] (with a
+//! format number, so a stale or foreign file is refused, not misread),
+//! then each model and each keyframe view in turn: written as they are
+//! read from the backends and the cache, so a trainer of many models never
+//! holds a second copy of them all.
 //!
 //! [`Stage::snapshot`]: newton_dataflow::Stage::snapshot
 //! [`Stage::restore`]: newton_dataflow::Stage::restore
 
 use std::collections::{BTreeMap, BTreeSet};
+use std::io::Write;
 
-use glam::{DQuat, DVec3};
 use newton_dataflow::frames::{PendingFrames, SavedFrames};
 use newton_dataflow::{DataflowError, Result};
 use newton_geom::{Camera, Pose};
@@ -39,10 +42,8 @@ struct SavedTrainer {
     instance: u16,
     frames: SavedFrames,
     poses: BTreeMap<u64, SavedPose>,
-    views: Vec<(u64, SavedView)>,
     test: BTreeSet<u64>,
     all_models: BTreeMap<u64, u64>,
-    models: Vec<SavedModel>,
     created: BTreeSet<u64>,
     awaiting: BTreeMap<u64, u64>,
     latest: Vec<u64>,
@@ -51,19 +52,13 @@ struct SavedTrainer {
     snapshot_due: bool,
     published: BTreeMap<u64, u64>,
     inputs_this_step: usize,
+    /// [`SavedModel`]s that follow, then `(keyframe, SavedView)`s.
+    models: u64,
+    views: u64,
 }
 
-/// Rotation quaternion (x, y, z, w), then translation.
+/// A pose in TUM order (`Pose::to_tum`).
 type SavedPose = [f64; 7];
-
-fn save_pose(p: &Pose) -> SavedPose {
-    let (q, t) = (p.rotation, p.translation);
-    [q.x, q.y, q.z, q.w, t.x, t.y, t.z]
-}
-
-fn load_pose(p: &SavedPose) -> Pose {
-    Pose { rotation: DQuat::from_xyzw(p[0], p[1], p[2], p[3]), translation: DVec3::new(p[4], p[5], p[6]) }
-}
 
 #[derive(Serialize, Deserialize)]
 struct SavedView {
@@ -76,15 +71,15 @@ struct SavedView {
 }
 
 impl SavedView {
-    fn of(v: KeyframeView) -> SavedView {
+    fn of(v: &KeyframeView) -> SavedView {
         let c = v.camera;
         SavedView {
             frame_index: v.frame_index,
             size: [c.width, c.height],
             intrinsics: [c.fx, c.fy, c.cx, c.cy],
-            pose: save_pose(&v.pose),
-            rgb: v.rgb,
-            depth: v.depth,
+            pose: v.pose.to_tum(),
+            rgb: v.rgb.clone(),
+            depth: v.depth.clone(),
         }
     }
 
@@ -93,7 +88,7 @@ impl SavedView {
         KeyframeView {
             frame_index: self.frame_index,
             camera: Camera { width: self.size[0], height: self.size[1], fx, fy, cx, cy },
-            pose: load_pose(&self.pose),
+            pose: Pose::from_tum_exact(self.pose),
             rgb: self.rgb,
             depth: self.depth,
         }
@@ -101,23 +96,16 @@ impl SavedView {
 }
 
 impl TrainerStage {
-    /// The state between two steps, as bytes (see the module docs).
-    pub(crate) fn save_state(&self) -> Result<Vec<u8>> {
-        let models = self
-            .models
-            .values()
-            .map(|m| m.save().map_err(|e| self.model_error(m.id, &e)))
-            .collect::<Result<Vec<_>>>()?;
-        let views = self.book.views.save().map_err(|e| self.cache_error(&e))?;
-        let saved = SavedTrainer {
+    /// Writes the state between two steps into `into` (see the module docs).
+    pub(crate) fn save_state(&self, into: &mut dyn Write) -> Result<()> {
+        let fail = |e: &dyn std::fmt::Display| DataflowError::stage(&self.name, format!("cannot save its state: {e}"));
+        let head = SavedTrainer {
             format: FORMAT,
             instance: self.instance,
             frames: self.frames.save(),
-            poses: self.book.poses.iter().map(|(&k, p)| (k, save_pose(p))).collect(),
-            views: views.into_iter().map(|(k, v)| (k, SavedView::of(v))).collect(),
+            poses: self.book.poses.iter().map(|(&k, p)| (k, p.to_tum())).collect(),
             test: self.book.test.clone(),
             all_models: self.all_models.clone(),
-            models,
             created: self.created.clone(),
             awaiting: self.awaiting.clone(),
             latest: self.latest.clone(),
@@ -126,21 +114,31 @@ impl TrainerStage {
             snapshot_due: self.snapshot_due,
             published: self.published.clone(),
             inputs_this_step: self.inputs_this_step,
+            models: self.models.len() as u64,
+            views: self.book.views.len() as u64,
         };
-        let mut bytes = MAGIC.to_vec();
-        bincode::serialize_into(&mut bytes, &saved)
-            .map_err(|e| DataflowError::stage(&self.name, format!("cannot save its state: {e}")))?;
-        Ok(bytes)
+        into.write_all(MAGIC).map_err(|e| fail(&e))?;
+        bincode::serialize_into(&mut *into, &head).map_err(|e| fail(&e))?;
+        for m in self.models.values() {
+            let saved = m.save().map_err(|e| self.model_error(m.id, &e))?;
+            bincode::serialize_into(&mut *into, &saved).map_err(|e| fail(&e))?;
+        }
+        self.book
+            .views
+            .each_view(|k, v| {
+                bincode::serialize_into(&mut *into, &(k, SavedView::of(v))).map_err(std::io::Error::other)
+            })
+            .map_err(|e| self.cache_error(&e))
     }
 
     /// Replaces this trainer's state with what [`TrainerStage::save_state`]
     /// saved (its configuration and backends stay this stage's own).
     pub(crate) fn restore_state(&mut self, bytes: &[u8]) -> Result<()> {
         let bad = |why: String| DataflowError::stage(&self.name, format!("cannot restore: {why}"));
-        let body =
+        let mut body =
             bytes.strip_prefix(MAGIC.as_slice()).ok_or_else(|| bad("this is not a saved trainer state".to_string()))?;
-        let saved: SavedTrainer =
-            bincode::deserialize(body).map_err(|e| bad(format!("the saved state is damaged ({e})")))?;
+        let damaged = |e: bincode::Error| bad(format!("the saved state is damaged ({e})"));
+        let saved: SavedTrainer = bincode::deserialize_from(&mut body).map_err(damaged)?;
         if saved.format != FORMAT {
             return Err(bad(format!("saved in format {}, this newton reads format {FORMAT}", saved.format)));
         }
@@ -148,18 +146,23 @@ impl TrainerStage {
             return Err(bad(format!("saved by trainer worker {}, not this one ({})", saved.instance, self.instance)));
         }
         let mut models = BTreeMap::new();
-        for m in saved.models {
+        for _ in 0..saved.models {
+            let m: SavedModel = bincode::deserialize_from(&mut body).map_err(damaged)?;
             let model = Model::restore(m, self.backends.make()).map_err(|e| bad(e.to_string()))?;
             models.insert(model.id, model);
         }
         let mut views = ViewStore::new((self.cfg.keyframe_cache_mb * 1e6) as usize);
-        for (k, v) in saved.views {
+        for _ in 0..saved.views {
+            let (k, v): (u64, SavedView) = bincode::deserialize_from(&mut body).map_err(damaged)?;
             views.insert(k, v.view());
+            // Within the budget as they come.
+            views.make_resident(&[]).map_err(|e| self.cache_error(&e))?;
         }
-        // Within the budget before the next iteration needs it.
-        views.make_resident(&[]).map_err(|e| self.cache_error(&e))?;
+        if !body.is_empty() {
+            return Err(bad(format!("{} bytes follow the saved state", body.len())));
+        }
         self.book = KeyframeBook {
-            poses: saved.poses.iter().map(|(&k, p)| (k, load_pose(p))).collect(),
+            poses: saved.poses.iter().map(|(&k, p)| (k, Pose::from_tum_exact(*p))).collect(),
             views,
             test: saved.test,
         };

@@ -116,19 +116,29 @@ impl ViewStore {
         self.entries.get(&keyframe).map(|e| &e.view)
     }
 
-    /// Every keyframe with its pixels (read back where written out), in
-    /// id order: a checkpoint's copy, the same whatever the budget.
-    pub fn save(&self) -> io::Result<Vec<(u64, KeyframeView)>> {
-        let mut views = Vec::with_capacity(self.entries.len());
+    /// Calls `f` with every keyframe and its pixels (read back one at a
+    /// time where written out), in id order: a checkpoint's copy, the same
+    /// whatever the budget.
+    pub fn each_view(&self, mut f: impl FnMut(u64, &KeyframeView) -> io::Result<()>) -> io::Result<()> {
         for (&k, e) in &self.entries {
-            let mut e = Entry { view: e.view.clone(), ..*e };
-            if !e.resident {
+            if e.resident {
+                f(k, &e.view)?;
+            } else {
+                let mut e = Entry { view: e.view.clone(), ..*e };
                 let file = self.file.as_ref().ok_or_else(|| io::Error::other("the keyframe file is gone"))?;
                 read_back(file, &mut e)?;
+                f(k, &e.view)?;
             }
-            views.push((k, e.view));
         }
-        Ok(views)
+        Ok(())
+    }
+
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
     }
 
     /// Pixel `p` of `keyframe` (colour, depth in metres), from memory or

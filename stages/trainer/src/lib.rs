@@ -862,8 +862,8 @@ impl Stage for TrainerStage {
         self.emit_snapshots(out, Round::Final)
     }
 
-    fn snapshot(&self) -> Result<Option<Vec<u8>>> {
-        self.save_state().map(Some)
+    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
+        self.save_state(into).map(|()| true)
     }
 
     fn restore(&mut self, state: &[u8]) -> Result<()> {
@@ -1147,7 +1147,7 @@ mod tests {
             let mut first = TrainerStage::new(&config(0.0), cpu()).unwrap();
             let mut out = Outbox::new(NAME, first.outputs());
             let mut got = run(&mut first, &mut out, &stream[..cut]);
-            let saved = first.snapshot().unwrap().unwrap();
+            let saved = first.snapshot_bytes().unwrap().unwrap();
             drop(first);
             let mut second = TrainerStage::new(&config(1024.0), cpu()).unwrap();
             second.restore(&saved).unwrap();
