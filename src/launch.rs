@@ -82,20 +82,24 @@ pub fn recorder_setup(
 }
 
 /// Runs the pipeline's `stages` embedded, with a live view on `view`
-/// (ADDR:PORT) when given; see [`run_embedded_with_progress`].
+/// (ADDR:PORT) when given, saving checkpoints when `checkpoints` and the
+/// pipeline can be resumed; see [`run_embedded_with_progress`].
 pub fn run_stages(
     p: &Pipeline,
     stages: Vec<Box<dyn Stage>>,
     out: &Path,
     stop: Arc<AtomicBool>,
     view: Option<&str>,
+    checkpoints: bool,
 ) -> Result<i32> {
     let outputs = Outputs::in_dir(out);
     let mut ctx = p.context(stop);
     let setup = if p.file.record.enabled {
         // Checkpoints of an earlier run into this folder are not this run's.
-        remove_checkpoints(out)?;
-        ctx = ctx.with_checkpoints(out, p.file.record.checkpoint_every_s);
+        remove_checkpoints(out, None)?;
+        if checkpoints && p.resumable().is_ok() {
+            ctx = ctx.with_checkpoints(out, p.file.record.checkpoint_every_s, &p.text);
+        }
         Some(recorder_setup(p.run_info(), &p.file.record, &ports_of(&stages), &outputs)?)
     } else {
         None
@@ -104,14 +108,23 @@ pub fn run_stages(
     run_embedded_with_progress(p.run_info(), ctx, setup, stages, &outputs, view)
 }
 
-fn remove_checkpoints(run_dir: &Path) -> Result<()> {
+/// Removes the checkpoints in `run_dir`, but those after the step at
+/// `keep` (the ones a resumed run goes on from).
+fn remove_checkpoints(run_dir: &Path, keep: Option<u64>) -> Result<()> {
     let dir = run_dir.join(checkpoint::DIR);
-    match std::fs::remove_dir_all(&dir) {
-        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
-            Err(e).with_context(|| format!("cannot remove the old checkpoints {}", dir.display()))
+    let entries = match std::fs::read_dir(&dir) {
+        Ok(entries) => entries,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(e).with_context(|| format!("cannot read {}", dir.display())),
+    };
+    for entry in entries.flatten() {
+        if keep.is_some_and(|k| entry.file_name().to_str() == Some(k.to_string().as_str())) {
+            continue;
         }
-        _ => Ok(()),
+        std::fs::remove_dir_all(entry.path())
+            .with_context(|| format!("cannot remove the old checkpoint {}", entry.path().display()))?;
     }
+    Ok(())
 }
 
 /// `newton run --resume DIR`: goes on with the killed lockstep run in DIR
@@ -132,20 +145,9 @@ pub fn resume(dir: &Path, view: Option<&str>) -> Result<i32> {
         format!("{} has no `{RUN_METADATA}` record: not a recording of `newton run`", recording.display())
     })?;
     let p = Pipeline::from_text(toml, &format!("the pipeline recorded in {}", recording.display()), &[])?;
-    if p.is_live() {
-        bail!(
-            "{}: a live run cannot be resumed (its steps follow the clock, not the stream); run it again",
-            dir.display()
-        );
-    }
-    if p.uses_external() {
-        bail!("{}: the run's tracker is another process (kind external), which keeps no checkpoint", dir.display());
-    }
-    if p.trainer_workers() > 1 {
-        bail!("{}: resuming a trainer split into workers is not supported yet (their hand-offs cross the checkpoint); run it again", dir.display());
-    }
+    p.resumable().map_err(|why| anyhow::anyhow!("{}: {why}; run it again", dir.display()))?;
     let names = p.stage_names();
-    let candidates = Resume::candidates(dir, &names)?;
+    let candidates = Resume::candidates(dir, &names, checkpoint::pipeline_fingerprint(&p.text))?;
     if candidates.is_empty() {
         bail!(
             "{}: no checkpoint that every stage wrote (one every record.checkpoint_every_s = {} s of stream); run it again from the start",
@@ -162,9 +164,7 @@ pub fn resume(dir: &Path, view: Option<&str>) -> Result<i32> {
                 chosen = Some(c);
                 break;
             }
-            Some(why) => {
-                why_not.push(format!("after {:.3} s: the recording lacks messages ({why})", c.stamp_ns as f64 * 1e-9))
-            }
+            Some(why) => why_not.push(format!("after {:.3} s: the recording lacks messages ({why})", c.stream_s())),
         }
     }
     let Some(resume) = chosen else {
@@ -174,6 +174,10 @@ pub fn resume(dir: &Path, view: Option<&str>) -> Result<i32> {
             why_not.join("; ")
         );
     };
+    // Everything that can fail before the recording is moved aside.
+    let stages = names.iter().map(|n| p.build(n)).collect::<Result<Vec<_>>>()?;
+    let outputs = Outputs::in_dir(dir);
+    let topics = recorded_topics(&ports_of(&stages));
     let interrupted = (1..)
         .map(|k| {
             dir.join(if k == 1 { "run.interrupted.mcap".to_string() } else { format!("run.interrupted-{k}.mcap") })
@@ -182,18 +186,28 @@ pub fn resume(dir: &Path, view: Option<&str>) -> Result<i32> {
         .context("no free name for the interrupted recording")?;
     std::fs::rename(&recording, &interrupted)
         .with_context(|| format!("cannot move {} to {}", recording.display(), interrupted.display()))?;
+    let recorder =
+        match Recorder::resume(&outputs.recording, &p.file.record, p.run_info(), &topics, &interrupted, &resume) {
+            Ok(r) => r,
+            Err(e) => {
+                // Put the killed recording back where the next try looks.
+                let _ = std::fs::remove_file(&recording);
+                let _ = std::fs::rename(&interrupted, &recording);
+                return Err(e.into());
+            }
+        };
     eprintln!(
         "resuming run `{}` after the step at {:.3} s of stream (the interrupted recording is kept as {})",
         p.file.run.name,
-        resume.stamp_ns as f64 * 1e-9,
+        resume.stream_s(),
         interrupted.display()
     );
-    let stages = names.iter().map(|n| p.build(n)).collect::<Result<Vec<_>>>()?;
-    let outputs = Outputs::in_dir(dir);
-    let topics = recorded_topics(&ports_of(&stages));
-    let recorder = Recorder::resume(&outputs.recording, &p.file.record, p.run_info(), &topics, &interrupted, &resume)?;
+    // The other checkpoints are older, or newer ones the recording did not
+    // cover: the resumed run writes those again.
+    remove_checkpoints(dir, Some(resume.stamp_ns))?;
     let setup = RecorderSetup { recorder, summary_path: outputs.summary.clone() };
-    let ctx = p.context(stop_on_ctrl_c()).with_checkpoints(dir, p.file.record.checkpoint_every_s).resuming(resume);
+    let ctx =
+        p.context(stop_on_ctrl_c()).with_checkpoints(dir, p.file.record.checkpoint_every_s, &p.text).resuming(resume);
     let view = view.map(|addr| LiveView::serve(addr, &p.file.run.name, view_config(&p))).transpose()?;
     run_embedded_with_progress(p.run_info(), ctx, Some(setup), stages, &outputs, view)
 }
@@ -312,7 +326,7 @@ pub fn run(pipeline: &Path, set: &[String], out: Option<PathBuf>, view: Option<&
     for (name, ports) in ports_of(&stages) {
         p.check_edges(&name, &ports)?;
     }
-    run_stages(&p, stages, &out, stop_on_ctrl_c(), view)
+    run_stages(&p, stages, &out, stop_on_ctrl_c(), view, true)
 }
 
 /// `trainer --worker K/N`: the participant `trainer.K`, once N is checked
@@ -361,6 +375,9 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], args: StageArgs) -> Re
             bail!("record.enabled is false in this pipeline: there is nothing to record");
         }
         let out = out.unwrap_or_else(|| p.file.run.default_out());
+        // A multi-process run keeps no checkpoints; those of an earlier
+        // run in this folder would not be this recording's.
+        remove_checkpoints(&out, None)?;
         // The topics come from the configuration: no stage is built, so no
         // data set or device is opened here.
         let participants = p.stage_names().iter().map(|n| Ok((n.clone(), p.ports(n)?))).collect::<Result<Vec<_>>>()?;

@@ -62,7 +62,7 @@ enum Command {
         /// checkpoint (`record.checkpoint_every_s`), with the pipeline its
         /// recording holds: the finished recording is the one an
         /// uninterrupted run makes. Takes no pipeline, --set or --out.
-        #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["set", "out"])]
+        #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["pipeline", "set", "out"])]
         resume: Option<PathBuf>,
     },
     /// Run one stage (or the recorder) in its own process.

@@ -125,6 +125,27 @@ impl Pipeline {
         self.file.run.mode == newton_dataflow::RunMode::Live
     }
 
+    /// Whether a killed run of this pipeline can go on from checkpoints
+    /// (`newton run --resume`); why not, if not.
+    pub fn resumable(&self) -> std::result::Result<(), String> {
+        if self.is_live() {
+            return Err("a live run's steps follow the clock, not the stream, so it cannot be resumed".into());
+        }
+        if self.uses_external() {
+            return Err("the tracker is another process (kind external), which keeps no checkpoint".into());
+        }
+        if self.trainer_workers() > 1 {
+            return Err(
+                "resuming a trainer split into workers is not supported yet (their hand-offs cross the checkpoint)"
+                    .into(),
+            );
+        }
+        if self.file.stages.ingest.as_ref().is_some_and(|i| i.kind == newton_ingest::IngestKind::Ros2) {
+            return Err("a live ROS 2 camera cannot be rewound".into());
+        }
+        Ok(())
+    }
+
     /// How many workers the trainer runs as (1: not split).
     pub fn trainer_workers(&self) -> u16 {
         self.file.stages.trainer.as_ref().map_or(1, |t| t.workers)

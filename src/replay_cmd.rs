@@ -88,7 +88,8 @@ pub fn replay(a: ReplayArgs) -> Result<i32> {
         };
         let out = a.out.unwrap_or_else(|| p.file.run.default_out());
         let stages = stages_from(&p, &rec, from)?;
-        launch::run_stages(&p, stages, &out, Arc::new(AtomicBool::new(false)), None)
+        // A replay's upstream stages are its recording: nothing to resume.
+        launch::run_stages(&p, stages, &out, Arc::new(AtomicBool::new(false)), None, false)
     } else if a.publish {
         let bus = Bus::open(&p.file.bus, &rec.run)?;
         let mut view =

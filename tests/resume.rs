@@ -88,4 +88,14 @@ fn a_run_without_checkpoints_cannot_be_resumed_and_says_why() {
     assert!(recording.exists(), "a refused resume leaves the recording where it was");
     let o = newton().args(["run", "--resume", tmp.path().to_str().unwrap()]).output().unwrap();
     assert!(!o.status.success() && stderr(&o).contains("a run folder?"), "{}", stderr(&o));
+
+    // A live run cannot be resumed, and says so.
+    let live = tmp.path().join("live");
+    run_default(&live, &["run.mode=live", "run.live_speed=0", "stages.ingest.max_frames=10"]);
+    let recording = live.join("run.mcap");
+    let len = std::fs::metadata(&recording).unwrap().len();
+    std::fs::OpenOptions::new().write(true).open(&recording).unwrap().set_len(len / 2).unwrap();
+    let o = newton().args(["run", "--resume", live.to_str().unwrap()]).output().unwrap();
+    assert!(!o.status.success() && stderr(&o).contains("live run"), "{}", stderr(&o));
+    assert!(!live.join("checkpoints").exists(), "a live run writes no checkpoints");
 }

@@ -2,20 +2,24 @@
 //! one step, in files beside the recording, so a killed run goes on from
 //! the last one (`newton run --resume`) instead of from the start.
 //!
-//! Every `record.checkpoint_every_s` seconds of stream, each stage writes
+//! Every `record.checkpoint_every_s` seconds of stream (counted from the
+//! first step's stamp), each stage writes
 //! `<run>/checkpoints/<stamp_ns>/<participant>.state` after its first step
 //! stamped at or past the next multiple: in lockstep every participant
 //! takes a step at every source stamp, so all of them pick the same step
-//! without talking to each other. A file holds the stage's own state
-//! ([`Stage::snapshot`]) and its outbox's numbering ([`Position`]); it is
+//! without talking to each other. A file holds a head (the run's pipeline
+//! fingerprint, the stage's outbox numbering) and the stage's own state
+//! ([`Stage::snapshot`], streamed; nothing for a stage without one); it is
 //! written whole and renamed into place, so a kill leaves the previous
-//! checkpoints intact. Each participant keeps its last [`KEEP`].
+//! checkpoints intact. Each participant keeps its last [`KEEP`]. A
+//! checkpoint that cannot be written (a full disk) is warned about and
+//! skipped: it never ends the run.
 //!
-//! A checkpoint is usable when every participant wrote it and the
-//! recording holds every message they had published by then
-//! ([`Resume::cut`]): resuming restores each stage, copies those messages
-//! into a new recording and goes on from the next source step. What
-//! follows is, by determinism, what the uninterrupted run would have
+//! A checkpoint is usable when every participant wrote it for the same
+//! pipeline and the recording holds every message they had published by
+//! then ([`Resume::cut`]): resuming restores each stage, copies those
+//! messages into a new recording and goes on from the next source step.
+//! What follows is, by determinism, what the uninterrupted run would have
 //! produced.
 
 use crate::stage::Position;
@@ -23,144 +27,195 @@ use crate::{DataflowError, Outbox, Result, Stage};
 use newton_msgs::{topics, Topic};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::io::Write;
+use std::io::{BufRead, Read, Write};
 use std::path::{Path, PathBuf};
 
 /// The folder of a run's checkpoints, beside its recording.
 pub const DIR: &str = "checkpoints";
-/// Checkpoints each participant keeps (older ones are deleted).
-pub const KEEP: usize = 2;
+/// Checkpoints each participant keeps (older ones are deleted): one more
+/// than the last, for a recorder that had not written that far.
+pub const KEEP: usize = 3;
 const EXTENSION: &str = "state";
 const MAGIC: &[u8; 8] = b"NTCHKPT\0";
-/// Bumped whenever [`Checkpoint`] changes.
-const FORMAT: u32 = 1;
+/// Bumped whenever [`Head`] changes.
+const FORMAT: u32 = 2;
 
-/// One participant's checkpoint. On disk: a magic word, bincode of this
-/// without the state, then the state's bytes (streamed there by
-/// [`Stage::snapshot`]).
-#[derive(Debug, Clone)]
-pub struct Checkpoint {
+/// The fingerprint of a pipeline's effective text: a checkpoint of one
+/// run is never taken for another's.
+pub fn pipeline_fingerprint(pipeline_toml: &str) -> u32 {
+    crc32fast::hash(pipeline_toml.as_bytes())
+}
+
+/// What a checkpoint file holds before the stage's state.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Head {
+    format: u32,
     pub participant: String,
     /// The step it was taken after.
     pub stamp_ns: u64,
+    /// The first step's stamp: checkpoints fall at multiples after it.
+    pub origin_ns: u64,
+    /// [`pipeline_fingerprint`] of the run.
+    pub pipeline: u32,
     pub position: Position,
-    /// [`Stage::snapshot`]'s bytes (None for a stage that keeps no state).
-    pub state: Option<Vec<u8>>,
 }
 
-/// What precedes the state in a checkpoint file.
-#[derive(Serialize, Deserialize)]
-struct Head {
-    format: u32,
-    participant: String,
-    stamp_ns: u64,
-    position: Position,
+fn path(run_dir: &Path, stamp_ns: u64, participant: &str) -> PathBuf {
+    run_dir.join(DIR).join(stamp_ns.to_string()).join(format!("{participant}.{EXTENSION}"))
 }
 
-impl Checkpoint {
-    fn path(run_dir: &Path, stamp_ns: u64, participant: &str) -> PathBuf {
-        run_dir.join(DIR).join(stamp_ns.to_string()).join(format!("{participant}.{EXTENSION}"))
+/// Opens `participant`'s checkpoint after `stamp_ns` and reads its head;
+/// the state follows in the reader.
+fn open(run_dir: &Path, stamp_ns: u64, participant: &str) -> Result<(Head, impl BufRead)> {
+    let path = path(run_dir, stamp_ns, participant);
+    let bad = |why: String| DataflowError::Config(format!("checkpoint {}: {why}", path.display()));
+    let file = std::fs::File::open(&path).map_err(|e| bad(format!("cannot read it: {e}")))?;
+    let mut r = std::io::BufReader::new(file);
+    let mut magic = [0u8; 8];
+    r.read_exact(&mut magic).map_err(|_| bad("not a NEWTON checkpoint".into()))?;
+    if &magic != MAGIC {
+        return Err(bad("not a NEWTON checkpoint".into()));
     }
-
-    /// Reads `participant`'s checkpoint after the step at `stamp_ns`.
-    pub fn load(run_dir: &Path, stamp_ns: u64, participant: &str) -> Result<Checkpoint> {
-        let path = Checkpoint::path(run_dir, stamp_ns, participant);
-        let bad = |why: String| DataflowError::Config(format!("checkpoint {}: {why}", path.display()));
-        let bytes = std::fs::read(&path).map_err(|e| bad(format!("cannot read it: {e}")))?;
-        let mut body = bytes.strip_prefix(MAGIC.as_slice()).ok_or_else(|| bad("not a NEWTON checkpoint".into()))?;
-        let head: Head = bincode::deserialize_from(&mut body).map_err(|e| bad(format!("damaged ({e})")))?;
-        if head.format != FORMAT {
-            return Err(bad(format!("format {}, this newton reads format {FORMAT}", head.format)));
-        }
-        if head.participant != participant || head.stamp_ns != stamp_ns {
-            return Err(bad(format!("it is {}'s after {} ns", head.participant, head.stamp_ns)));
-        }
-        Ok(Checkpoint {
-            participant: head.participant,
-            stamp_ns,
-            position: head.position,
-            // A stage that keeps a state writes some bytes of it.
-            state: (!body.is_empty()).then(|| body.to_vec()),
-        })
+    let head: Head = bincode::deserialize_from(&mut r).map_err(|e| bad(format!("damaged ({e})")))?;
+    if head.format != FORMAT {
+        return Err(bad(format!("format {}, this newton reads format {FORMAT}", head.format)));
     }
-
-    /// The last seq published per topic by then.
-    pub fn produced(&self) -> impl Iterator<Item = (&str, u64)> {
-        self.position.next_seq.iter().filter(|(_, n)| *n > 0).map(|(t, n)| (t.as_str(), n - 1))
+    if head.participant != participant || head.stamp_ns != stamp_ns {
+        return Err(bad(format!("it is {}'s after {} ns", head.participant, head.stamp_ns)));
     }
+    Ok((head, r))
 }
 
 /// When a participant saves, and where.
 pub struct Schedule {
     run_dir: PathBuf,
     every_ns: u64,
+    pipeline: u32,
+    /// The first step's stamp, once seen.
+    origin_ns: Option<u64>,
     next_due: u64,
     written: Vec<u64>,
 }
 
 impl Schedule {
     /// Checkpoints every `every_s` seconds of stream under `run_dir`
-    /// (None when `every_s` is 0), the first after `after_ns` (the step a
-    /// resumed run went on from).
-    pub fn new(run_dir: &Path, every_s: f64, after_ns: Option<u64>) -> Option<Schedule> {
+    /// (None when `every_s` is 0) for the pipeline of fingerprint
+    /// `pipeline`; a resumed run's schedule goes on after `resumed`'s step.
+    pub fn new(run_dir: &Path, every_s: f64, pipeline: u32, resumed: Option<&Head>) -> Option<Schedule> {
         let every_ns = (every_s * 1e9).round() as u64;
-        (every_ns > 0).then(|| Schedule {
-            run_dir: run_dir.to_path_buf(),
-            every_ns,
-            next_due: after_ns.map_or(every_ns, |s| (s / every_ns + 1) * every_ns),
-            written: after_ns.into_iter().collect(),
+        (every_ns > 0).then(|| {
+            let mut s = Schedule {
+                run_dir: run_dir.to_path_buf(),
+                every_ns,
+                pipeline,
+                origin_ns: None,
+                next_due: 0,
+                written: Vec::new(),
+            };
+            if let Some(h) = resumed {
+                s.start(h.origin_ns);
+                s.advance(h.stamp_ns);
+                s.written.push(h.stamp_ns);
+            }
+            s
         })
     }
 
+    fn start(&mut self, origin_ns: u64) {
+        self.origin_ns = Some(origin_ns);
+        self.next_due = origin_ns.saturating_add(self.every_ns);
+    }
+
+    /// The next multiple after `stamp_ns`.
+    fn advance(&mut self, stamp_ns: u64) {
+        let origin = self.origin_ns.unwrap_or(0);
+        let k = stamp_ns.saturating_sub(origin) / self.every_ns + 1;
+        self.next_due = origin.saturating_add(k.saturating_mul(self.every_ns));
+    }
+
     /// After each step: saves `stage` and `out` when a checkpoint is due.
-    pub fn after_step(&mut self, participant: &str, out: &Outbox, stage: &dyn Stage) -> Result<()> {
+    /// A checkpoint that cannot be written is warned about and skipped.
+    pub fn after_step(&mut self, participant: &str, out: &Outbox, stage: &dyn Stage) {
         let stamp_ns = out.clock();
-        if stamp_ns < self.next_due {
-            return Ok(());
+        if self.origin_ns.is_none() {
+            self.start(stamp_ns);
         }
-        self.next_due = (stamp_ns / self.every_ns + 1) * self.every_ns;
-        let path = Checkpoint::path(&self.run_dir, stamp_ns, participant);
-        let fail = |e: &dyn std::fmt::Display| {
-            DataflowError::stage(participant, format!("cannot write its checkpoint {}: {e}", path.display()))
-        };
+        if stamp_ns < self.next_due {
+            return;
+        }
+        self.advance(stamp_ns);
+        let path = path(&self.run_dir, stamp_ns, participant);
+        let partial = path.with_extension("partial");
+        match self.write(participant, stamp_ns, out, stage, &path, &partial) {
+            Ok(bytes) => {
+                log::debug!("{participant}: checkpoint after {:.3} s ({bytes} bytes)", stamp_ns as f64 * 1e-9);
+                self.written.push(stamp_ns);
+            }
+            Err(e) => {
+                let _ = std::fs::remove_file(&partial);
+                log::warn!(
+                    "{participant}: no checkpoint after {:.3} s ({e}); the run goes on (record.checkpoint_every_s = 0 turns them off)",
+                    stamp_ns as f64 * 1e-9
+                );
+            }
+        }
+        while self.written.len() > KEEP {
+            let old = self.written.remove(0);
+            let _ = std::fs::remove_file(self::path(&self.run_dir, old, participant));
+            // The last participant out removes the folder.
+            let _ = std::fs::remove_dir(self.run_dir.join(DIR).join(old.to_string()));
+        }
+    }
+
+    fn write(
+        &self,
+        participant: &str,
+        stamp_ns: u64,
+        out: &Outbox,
+        stage: &dyn Stage,
+        path: &Path,
+        partial: &Path,
+    ) -> Result<u64> {
+        let fail = |e: &dyn std::fmt::Display| DataflowError::stage(participant, format!("{}: {e}", path.display()));
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).map_err(|e| fail(&e))?;
         }
-        // Streamed: a large state (the trainer's) is never held in memory.
-        let partial = path.with_extension("partial");
-        let head = Head { format: FORMAT, participant: participant.to_string(), stamp_ns, position: out.position() };
-        let mut file = std::io::BufWriter::new(std::fs::File::create(&partial).map_err(|e| fail(&e))?);
+        let head = Head {
+            format: FORMAT,
+            participant: participant.to_string(),
+            stamp_ns,
+            origin_ns: self.origin_ns.unwrap_or(0),
+            pipeline: self.pipeline,
+            position: out.position(),
+        };
+        let mut file = std::io::BufWriter::new(std::fs::File::create(partial).map_err(|e| fail(&e))?);
         file.write_all(MAGIC).map_err(|e| fail(&e))?;
         bincode::serialize_into(&mut file, &head).map_err(|e| fail(&e))?;
+        // Streamed: a large state (the trainer's) is never held in memory.
         stage.snapshot(&mut file)?;
         let file = file.into_inner().map_err(|e| fail(&e.error()))?;
         file.sync_all().map_err(|e| fail(&e))?;
         let bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
-        std::fs::rename(&partial, &path).map_err(|e| fail(&e))?;
-        log::debug!("{participant}: checkpoint after {:.3} s ({bytes} bytes)", stamp_ns as f64 * 1e-9);
-        self.written.push(stamp_ns);
-        while self.written.len() > KEEP {
-            let old = self.written.remove(0);
-            let _ = std::fs::remove_file(Checkpoint::path(&self.run_dir, old, participant));
-            // The last participant out removes the folder.
-            let _ = std::fs::remove_dir(self.run_dir.join(DIR).join(old.to_string()));
-        }
-        Ok(())
+        std::fs::rename(partial, path).map_err(|e| fail(&e))?;
+        Ok(bytes)
     }
 }
 
-/// Where a killed run goes on from: every participant's checkpoint after
-/// the same step.
+/// Where a killed run goes on from: every participant's checkpoint head
+/// after the same step (the states are read when each stage restores).
 #[derive(Debug, Clone)]
 pub struct Resume {
+    run_dir: PathBuf,
     pub stamp_ns: u64,
-    pub checkpoints: BTreeMap<String, Checkpoint>,
+    pub heads: BTreeMap<String, Head>,
 }
 
 impl Resume {
-    /// The newest checkpoints under `run_dir` that every one of
-    /// `participants` wrote, newest first (each loaded and checked).
-    pub fn candidates(run_dir: &Path, participants: &[String]) -> Result<Vec<Resume>> {
+    /// The checkpoints under `run_dir` that every one of `participants`
+    /// wrote for the pipeline of fingerprint `pipeline`, newest first
+    /// (only their heads are read). A damaged one is warned about and
+    /// passed over.
+    pub fn candidates(run_dir: &Path, participants: &[String], pipeline: u32) -> Result<Vec<Resume>> {
         let dir = run_dir.join(DIR);
         let mut stamps: Vec<u64> = match std::fs::read_dir(&dir) {
             Ok(entries) => entries.flatten().filter_map(|e| e.file_name().to_str()?.parse().ok()).collect(),
@@ -169,16 +224,27 @@ impl Resume {
         };
         stamps.sort_unstable_by(|a, b| b.cmp(a));
         let mut found = Vec::new();
-        for stamp_ns in stamps {
-            let all = participants.iter().all(|p| Checkpoint::path(run_dir, stamp_ns, p).exists());
-            if !all {
-                continue;
+        'stamps: for stamp_ns in stamps {
+            let mut heads = BTreeMap::new();
+            for p in participants {
+                if !path(run_dir, stamp_ns, p).exists() {
+                    continue 'stamps;
+                }
+                match open(run_dir, stamp_ns, p) {
+                    Ok((head, _)) if head.pipeline == pipeline => {
+                        heads.insert(p.clone(), head);
+                    }
+                    Ok(_) => {
+                        log::warn!("the checkpoint of {p} after {stamp_ns} ns is another run's (another pipeline); passed over");
+                        continue 'stamps;
+                    }
+                    Err(e) => {
+                        log::warn!("{e}; passed over");
+                        continue 'stamps;
+                    }
+                }
             }
-            let checkpoints = participants
-                .iter()
-                .map(|p| Checkpoint::load(run_dir, stamp_ns, p).map(|c| (p.clone(), c)))
-                .collect::<Result<BTreeMap<_, _>>>()?;
-            found.push(Resume { stamp_ns, checkpoints });
+            found.push(Resume { run_dir: run_dir.to_path_buf(), stamp_ns, heads });
         }
         Ok(found)
     }
@@ -187,46 +253,65 @@ impl Resume {
     /// recording must hold, and what a resumed recorder copies.
     pub fn cut(&self) -> Result<BTreeMap<Topic, u64>> {
         let mut cut = BTreeMap::new();
-        for c in self.checkpoints.values() {
-            for (name, seq) in c.produced() {
+        for h in self.heads.values() {
+            for (name, next) in h.position.next_seq.iter().filter(|(_, n)| *n > 0) {
                 let topic = topics::by_name(name).ok_or_else(|| {
                     DataflowError::Config(format!(
                         "{}'s checkpoint names topic {name}, which no stage publishes",
-                        c.participant
+                        h.participant
                     ))
                 })?;
-                cut.insert(topic, seq);
+                cut.insert(topic, next - 1);
             }
         }
         Ok(cut)
     }
 
-    /// `participant`'s checkpoint.
-    pub fn of(&self, participant: &str) -> Option<&Checkpoint> {
-        self.checkpoints.get(participant)
+    /// How far into the stream its step is (seconds after the first step).
+    pub fn stream_s(&self) -> f64 {
+        self.heads.values().next().map_or(0.0, |h| h.stamp_ns.saturating_sub(h.origin_ns) as f64 * 1e-9)
     }
 
-    /// Restores `stage` and `out` from `participant`'s checkpoint; returns
-    /// the last seq it had consumed per input topic.
+    /// `participant`'s checkpoint head.
+    pub fn head(&self, participant: &str) -> Option<&Head> {
+        self.heads.get(participant)
+    }
+
+    /// Restores `stage` and `out` from `participant`'s checkpoint (its
+    /// state read now, and let go once restored); returns the last seq it
+    /// had consumed per input topic. A stage that keeps a state and a
+    /// checkpoint without one (or the reverse) are refused: another kind
+    /// of stage wrote it.
     pub fn restore(&self, participant: &str, stage: &mut dyn Stage, out: &mut Outbox) -> Result<BTreeMap<Topic, u64>> {
-        let c = self
-            .of(participant)
-            .ok_or_else(|| DataflowError::stage(participant, "has no checkpoint to resume from"))?;
-        if let Some(state) = &c.state {
-            stage.restore(state)?;
-        }
-        out.resume_at(&c.position)?;
-        c.position
+        let refuse = |why: &str| DataflowError::stage(participant, format!("cannot resume: {why}"));
+        let head = self.head(participant).ok_or_else(|| refuse("it has no checkpoint"))?;
+        let consumed = head
+            .position
             .consumed
             .iter()
             .map(|(name, seq)| {
-                topics::by_name(name).map(|t| (t, *seq)).ok_or_else(|| {
-                    DataflowError::stage(
-                        participant,
-                        format!("its checkpoint names topic {name}, which no stage publishes"),
-                    )
-                })
+                topics::by_name(name)
+                    .map(|t| (t, *seq))
+                    .ok_or_else(|| refuse(&format!("its checkpoint names topic {name}, which no stage publishes")))
             })
-            .collect()
+            .collect::<Result<BTreeMap<_, _>>>()?;
+        // A stage that keeps a state writes some bytes of it. Whether this
+        // one does is asked of it fresh (cheap: it holds nothing yet).
+        let (_, mut r) = open(&self.run_dir, self.stamp_ns, participant)?;
+        let has_state = !r.fill_buf()?.is_empty();
+        let keeps_state = stage.snapshot(&mut std::io::sink())?;
+        if keeps_state != has_state {
+            let (stage_says, file_says) = if keeps_state { ("keeps", "none") } else { ("keeps none", "one") };
+            return Err(refuse(&format!(
+                "this stage {stage_says} state but its checkpoint holds {file_says} (written by another kind of stage, or by a replay)"
+            )));
+        }
+        if has_state {
+            let mut state = Vec::new();
+            r.read_to_end(&mut state)?;
+            stage.restore(&state)?;
+        }
+        out.resume_at(&head.position)?;
+        Ok(consumed)
     }
 }

@@ -13,7 +13,7 @@
 //! error, so a fault anywhere ends the run everywhere with a non-zero exit.
 
 use crate::bus::{Bus, Roster};
-use crate::checkpoint::{Resume, Schedule};
+use crate::checkpoint::{pipeline_fingerprint, Resume, Schedule};
 use crate::merge::Merger;
 use crate::recorder::{Recorder, RunSummary};
 use crate::watch::Watch;
@@ -43,9 +43,9 @@ pub struct RunContext {
     pub progress: Arc<AtomicU64>,
     /// Why the run stopped, when a participant of this process failed.
     failure: Arc<Mutex<Option<String>>>,
-    /// Lockstep runs: the run folder checkpoints go into, and every how
-    /// many seconds of stream ([`crate::checkpoint`]).
-    checkpoints: Option<(PathBuf, f64)>,
+    /// Lockstep runs: the run folder checkpoints go into, every how many
+    /// seconds of stream, and the pipeline's fingerprint ([`crate::checkpoint`]).
+    checkpoints: Option<(PathBuf, f64, u32)>,
     /// A resumed run: where each participant goes on from.
     resume: Option<Arc<Resume>>,
 }
@@ -65,10 +65,11 @@ impl RunContext {
     }
 
     /// Each stage saves a checkpoint into `run_dir` every `every_s`
-    /// seconds of stream (lockstep only; 0 = never).
-    pub fn with_checkpoints(mut self, run_dir: &std::path::Path, every_s: f64) -> RunContext {
+    /// seconds of stream (lockstep only; 0 = never), marked as the run of
+    /// the effective pipeline text `pipeline_toml`.
+    pub fn with_checkpoints(mut self, run_dir: &std::path::Path, every_s: f64, pipeline_toml: &str) -> RunContext {
         if self.run.mode == RunMode::Lockstep && every_s > 0.0 {
-            self.checkpoints = Some((run_dir.to_path_buf(), every_s));
+            self.checkpoints = Some((run_dir.to_path_buf(), every_s, pipeline_fingerprint(pipeline_toml)));
         }
         self
     }
@@ -80,9 +81,9 @@ impl RunContext {
     }
 
     /// `participant`'s checkpoint schedule, if the run keeps them.
-    fn schedule(&self) -> Option<Schedule> {
-        let (dir, every_s) = self.checkpoints.as_ref()?;
-        Schedule::new(dir, *every_s, self.resume.as_ref().map(|r| r.stamp_ns))
+    fn schedule(&self, participant: &str) -> Option<Schedule> {
+        let (dir, every_s, pipeline) = self.checkpoints.as_ref()?;
+        Schedule::new(dir, *every_s, *pipeline, self.resume.as_ref().and_then(|r| r.head(participant)))
     }
 
     /// Stops every participant of this process, remembering the first
@@ -245,7 +246,7 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
         merger = merger.resume_after(&consumed, resume.stamp_ns);
         log::info!("{name}: resumed after the step at {:.3} s", resume.stamp_ns as f64 * 1e-9);
     }
-    let mut schedule = ctx.schedule();
+    let mut schedule = ctx.schedule(&name);
     if stage.inputs().is_empty() {
         return run_source(bus, stage.as_mut(), &mut out, &publishers, (&roster, &mut watch, &mut schedule), ctx);
     }
@@ -291,7 +292,7 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
             process_step(stage.as_mut(), &mut out, &step)?;
             publishers.publish(out.take())?;
             if let Some(s) = schedule.as_mut() {
-                s.after_step(&name, &out, stage.as_ref())?;
+                s.after_step(&name, &out, stage.as_ref());
             }
             watch.set_busy(false);
             stepped = true;
@@ -403,7 +404,7 @@ fn run_source(
         }
         publishers.publish(out.take())?;
         if let Some(s) = schedule.as_mut() {
-            s.after_step(&name, out, stage)?;
+            s.after_step(&name, out, stage);
         }
         stamps.push(stamp);
         ctx.progress.fetch_add(1, Ordering::Relaxed);

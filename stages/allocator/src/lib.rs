@@ -241,13 +241,13 @@ impl Stage for AllocatorStage {
     }
 
     fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
-        serde_json::to_writer(into, &self.alloc.state)
+        bincode::serialize_into(into, &self.alloc.state)
             .map_err(|e| newton_dataflow::DataflowError::stage("allocator", format!("cannot save its state: {e}")))?;
         Ok(true)
     }
 
     fn restore(&mut self, state: &[u8]) -> Result<()> {
-        self.alloc.state = serde_json::from_slice(state)
+        self.alloc.state = bincode::deserialize(state)
             .map_err(|e| newton_dataflow::DataflowError::stage("allocator", format!("cannot restore: {e}")))?;
         Ok(())
     }
@@ -342,7 +342,7 @@ mod tests {
         run(&mut second, &inputs[5..], &mut out);
         let got: Vec<_> = out.take().into_iter().map(|e| e.payload).collect();
         assert_eq!(got, expected);
-        assert!(second.restore(b"not json").is_err());
+        assert!(second.restore(b"not a state").is_err());
     }
 
     #[test]

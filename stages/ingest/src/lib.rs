@@ -289,13 +289,13 @@ impl Stage for IngestStage {
         }
     }
 
-    /// Where a data set on disk is: the next planned frame and the counts
-    /// (`next emitted skipped`, as text). A live stream cannot be rewound,
+    /// Where a data set on disk is: the next planned frame, the counts and
+    /// how many frames it plans (`next emitted skipped planned`, as text). A live stream cannot be rewound,
     /// so it keeps no state to resume from.
     fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
         match &self.source {
-            Source::Recorded { next, .. } => {
-                write!(into, "{next} {} {}", self.emitted, self.skipped)?;
+            Source::Recorded { next, plan, .. } => {
+                write!(into, "{next} {} {} {}", self.emitted, self.skipped, plan.len())?;
                 Ok(true)
             }
             Source::Live { .. } => Ok(false),
@@ -313,9 +313,14 @@ impl Stage for IngestStage {
             .map(str::parse)
             .collect::<std::result::Result<_, _>>()
             .map_err(|_| bad("the saved position is malformed"))?;
-        let [at, emitted, skipped] = numbers[..] else { return Err(bad("the saved position is malformed")) };
-        if at as usize > plan.len() {
-            return Err(bad(&format!("the saved position is frame {at} of {}: not this data set", plan.len())));
+        let [at, emitted, skipped, planned] = numbers[..] else {
+            return Err(bad("the saved position is malformed"));
+        };
+        if planned != plan.len() as u64 || at > planned {
+            return Err(bad(&format!(
+                "it was at frame {at} of {planned}, but this data set has {} frames: not the same data (a relative stages.ingest.path resumed from another folder?)",
+                plan.len()
+            )));
         }
         *next = at as usize;
         self.emitted = emitted;

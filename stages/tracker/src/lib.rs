@@ -667,7 +667,7 @@ struct SavedKept {
 }
 
 /// What the tracker stage remembers, as saved by [`Stage::snapshot`]
-/// (floating-point values as bit patterns, so restoring is exact).
+/// (bincode; floating-point values as bit patterns).
 #[derive(serde::Serialize, serde::Deserialize)]
 struct SavedTracker {
     frames: u64,
@@ -681,10 +681,8 @@ struct SavedTracker {
     last_loop: Option<u64>,
     loops: u64,
     /// Kind `rgbd`: everything that tracker holds.
-    #[serde(default)]
     rgbd: Option<rgbd::SavedRgbd>,
     /// Kind `external`: the next keyframe id it accepts.
-    #[serde(default)]
     external_next: Option<u64>,
 }
 
@@ -910,14 +908,14 @@ impl Stage for TrackerStage {
                 _ => None,
             },
         };
-        serde_json::to_writer(into, &saved)
+        bincode::serialize_into(into, &saved)
             .map_err(|e| DataflowError::stage("tracker", format!("cannot save its state: {e}")))?;
         Ok(true)
     }
 
     fn restore(&mut self, state: &[u8]) -> Result<()> {
         let bad = |why: &str| DataflowError::stage("tracker", format!("cannot restore: {why}"));
-        let saved: SavedTracker = serde_json::from_slice(state).map_err(|e| bad(&e.to_string()))?;
+        let saved: SavedTracker = bincode::deserialize(state).map_err(|e| bad(&e.to_string()))?;
         let pose =
             |b: Option<[u64; 7]>| b.map(|b| pose_from_bits(b).ok_or_else(|| bad("a pose is malformed"))).transpose();
         let mut keyframes = Vec::with_capacity(saved.keyframes.len());

@@ -183,10 +183,11 @@ impl RgbdTracker {
         if saved.last_loop.is_some_and(|l| l >= keyframes.len()) {
             return Err("the last loop names a keyframe that does not exist".into());
         }
+        let (last, previous) = (pose(saved.last)?, pose(saved.previous)?);
         self.keyframes = keyframes;
         self.edges = edges;
-        self.last = pose(saved.last)?;
-        self.previous = pose(saved.previous)?;
+        self.last = last;
+        self.previous = previous;
         self.loops = saved.loops;
         self.last_loop = saved.last_loop;
         Ok(())
