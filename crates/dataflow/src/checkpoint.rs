@@ -307,9 +307,7 @@ impl Resume {
             )));
         }
         if has_state {
-            let mut state = Vec::new();
-            r.read_to_end(&mut state)?;
-            stage.restore(&state)?;
+            stage.restore_from(&mut r)?;
         }
         out.resume_at(&head.position)?;
         Ok(consumed)

@@ -99,8 +99,12 @@ impl RunContext {
         self.failure.lock().ok().and_then(|f| f.clone())
     }
 
+    /// How long a participant waits for the others. A resumed run's stages
+    /// restore their checkpoints before they join (a long run's trainer
+    /// state is gigabytes), so they get at least ten minutes.
     fn join_timeout(&self) -> Duration {
-        Duration::from_secs_f64(self.bus.join_timeout_s.max(0.1))
+        let least = if self.resume.is_some() { 600.0 } else { 0.1 };
+        Duration::from_secs_f64(self.bus.join_timeout_s.max(least))
     }
 
     fn stages(&self) -> impl Iterator<Item = &String> {

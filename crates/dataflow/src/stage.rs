@@ -112,9 +112,16 @@ pub trait Stage: Send {
         Ok(self.snapshot(&mut bytes)?.then_some(bytes))
     }
 
-    fn restore(&mut self, state: &[u8]) -> Result<()> {
-        let _ = state;
+    /// Takes the state [`Stage::snapshot`] wrote, read from `from` as it
+    /// goes (a large state is never held whole beside what it rebuilds).
+    fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {
+        let _ = from;
         Err(DataflowError::stage(self.name(), "this stage keeps no state to restore"))
+    }
+
+    /// [`Stage::restore_from`] a state in memory.
+    fn restore(&mut self, state: &[u8]) -> Result<()> {
+        self.restore_from(&mut &state[..])
     }
 
     /// Replay sources publish recorded watermarks themselves.

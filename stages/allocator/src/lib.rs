@@ -246,8 +246,8 @@ impl Stage for AllocatorStage {
         Ok(true)
     }
 
-    fn restore(&mut self, state: &[u8]) -> Result<()> {
-        self.alloc.state = bincode::deserialize(state)
+    fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {
+        self.alloc.state = bincode::deserialize_from(from)
             .map_err(|e| newton_dataflow::DataflowError::stage("allocator", format!("cannot restore: {e}")))?;
         Ok(())
     }

@@ -302,12 +302,13 @@ impl Stage for IngestStage {
         }
     }
 
-    fn restore(&mut self, state: &[u8]) -> Result<()> {
+    fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {
         let bad = |why: &str| DataflowError::stage(NAME, format!("cannot restore: {why}"));
         let Source::Recorded { plan, next, .. } = &mut self.source else {
             return Err(bad("a live stream cannot be resumed"));
         };
-        let text = std::str::from_utf8(state).map_err(|_| bad("the saved position is not text"))?;
+        let mut text = String::new();
+        from.read_to_string(&mut text).map_err(|_| bad("the saved position is not text"))?;
         let numbers: Vec<u64> = text
             .split(' ')
             .map(str::parse)

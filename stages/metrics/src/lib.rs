@@ -407,8 +407,8 @@ impl Stage for MetricsStage {
         Ok(true)
     }
 
-    fn restore(&mut self, state: &[u8]) -> Result<()> {
-        let s: SavedMetrics = bincode::deserialize(state).map_err(|e| {
+    fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {
+        let s: SavedMetrics = bincode::deserialize_from(from).map_err(|e| {
             DataflowError::stage("metrics", format!("cannot restore: the saved state is damaged ({e})"))
         })?;
         self.frames = s.frames;

@@ -10,7 +10,7 @@
 //! [`Stage::restore`]: newton_dataflow::Stage::restore
 
 use std::collections::BTreeMap;
-use std::io::Write;
+use std::io::{Read, Write};
 
 use newton_dataflow::frames::{PendingFrames, SavedFrames};
 use newton_dataflow::{DataflowError, Result};
@@ -91,12 +91,13 @@ impl RendererStage {
         Ok(())
     }
 
-    pub(crate) fn restore_state(&mut self, bytes: &[u8]) -> Result<()> {
+    pub(crate) fn restore_state(&mut self, from: &mut dyn Read) -> Result<()> {
         let bad = |why: String| DataflowError::stage(NAME, format!("cannot restore: {why}"));
-        let body = bytes
-            .strip_prefix(MAGIC.as_slice())
-            .ok_or_else(|| bad("this is not a saved renderer state".to_string()))?;
-        let mut body = body;
+        let mut magic = [0u8; 8];
+        if from.read_exact(&mut magic).is_err() || &magic != MAGIC {
+            return Err(bad("this is not a saved renderer state".to_string()));
+        }
+        let mut body = from;
         let damaged = |e: bincode::Error| bad(format!("the saved state is damaged ({e})"));
         let saved: SavedRenderer = bincode::deserialize_from(&mut body).map_err(damaged)?;
         if saved.format != FORMAT {
@@ -116,8 +117,8 @@ impl RendererStage {
             models
                 .insert(id, Snapshot { iteration: s.iteration, model, occupancy, views: s.views, sampler: s.sampler });
         }
-        if !body.is_empty() {
-            return Err(bad(format!("{} bytes follow the saved state", body.len())));
+        if body.read(&mut [0u8; 1]).map_err(|e| bad(e.to_string()))? > 0 {
+            return Err(bad("more bytes follow the saved state".to_string()));
         }
         self.frames = PendingFrames::restore(PENDING_FRAMES, saved.frames);
         self.cameras = saved

@@ -913,9 +913,9 @@ impl Stage for TrackerStage {
         Ok(true)
     }
 
-    fn restore(&mut self, state: &[u8]) -> Result<()> {
+    fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {
         let bad = |why: &str| DataflowError::stage("tracker", format!("cannot restore: {why}"));
-        let saved: SavedTracker = bincode::deserialize(state).map_err(|e| bad(&e.to_string()))?;
+        let saved: SavedTracker = bincode::deserialize_from(from).map_err(|e| bad(&e.to_string()))?;
         let pose =
             |b: Option<[u64; 7]>| b.map(|b| pose_from_bits(b).ok_or_else(|| bad("a pose is malformed"))).transpose();
         let mut keyframes = Vec::with_capacity(saved.keyframes.len());

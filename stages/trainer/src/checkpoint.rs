@@ -19,7 +19,7 @@
 //! [`Stage::restore`]: newton_dataflow::Stage::restore
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::io::Write;
+use std::io::{Read, Write};
 
 use newton_dataflow::frames::{PendingFrames, SavedFrames};
 use newton_dataflow::{DataflowError, Result};
@@ -133,10 +133,13 @@ impl TrainerStage {
 
     /// Replaces this trainer's state with what [`TrainerStage::save_state`]
     /// saved (its configuration and backends stay this stage's own).
-    pub(crate) fn restore_state(&mut self, bytes: &[u8]) -> Result<()> {
+    pub(crate) fn restore_state(&mut self, from: &mut dyn Read) -> Result<()> {
         let bad = |why: String| DataflowError::stage(&self.name, format!("cannot restore: {why}"));
-        let mut body =
-            bytes.strip_prefix(MAGIC.as_slice()).ok_or_else(|| bad("this is not a saved trainer state".to_string()))?;
+        let mut magic = [0u8; 8];
+        if from.read_exact(&mut magic).is_err() || &magic != MAGIC {
+            return Err(bad("this is not a saved trainer state".to_string()));
+        }
+        let mut body = from;
         let damaged = |e: bincode::Error| bad(format!("the saved state is damaged ({e})"));
         let saved: SavedTrainer = bincode::deserialize_from(&mut body).map_err(damaged)?;
         if saved.format != FORMAT {
@@ -158,8 +161,8 @@ impl TrainerStage {
             // Within the budget as they come.
             views.make_resident(&[]).map_err(|e| self.cache_error(&e))?;
         }
-        if !body.is_empty() {
-            return Err(bad(format!("{} bytes follow the saved state", body.len())));
+        if body.read(&mut [0u8; 1]).map_err(|e| bad(e.to_string()))? > 0 {
+            return Err(bad("more bytes follow the saved state".to_string()));
         }
         self.book = KeyframeBook {
             poses: saved.poses.iter().map(|(&k, p)| (k, Pose::from_tum_exact(*p))).collect(),

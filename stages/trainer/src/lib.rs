@@ -866,8 +866,8 @@ impl Stage for TrainerStage {
         self.save_state(into).map(|()| true)
     }
 
-    fn restore(&mut self, state: &[u8]) -> Result<()> {
-        self.restore_state(state)
+    fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {
+        self.restore_state(from)
     }
 }
 
