@@ -118,7 +118,9 @@ fn remove_checkpoints(run_dir: &Path, keep: Option<u64>) -> Result<()> {
         Err(e) => return Err(e).with_context(|| format!("cannot read {}", dir.display())),
     };
     for entry in entries.flatten() {
-        if keep.is_some_and(|k| entry.file_name().to_str() == Some(k.to_string().as_str())) {
+        // A resumed run keeps its checkpoint, and what checkpoints share.
+        let name = entry.file_name();
+        if keep.is_some_and(|k| name.to_str() == Some(k.to_string().as_str()) || name == checkpoint::BLOBS) {
             continue;
         }
         std::fs::remove_dir_all(entry.path())

@@ -11,7 +11,9 @@
 //! fingerprint, the stage's outbox numbering) and the stage's own state
 //! ([`Stage::snapshot`], streamed; nothing for a stage without one); it is
 //! written whole and renamed into place, so a kill leaves the previous
-//! checkpoints intact. Each participant keeps its last [`KEEP`]. A
+//! checkpoints intact. What never changes once saved (a keyframe's pixels)
+//! a stage may store once, in `checkpoints/blobs/` ([`Blobs`]), and refer
+//! to from every later checkpoint. Each participant keeps its last [`KEEP`]. A
 //! checkpoint that cannot be written (a full disk) is warned about and
 //! skipped: it never ends the run.
 //!
@@ -23,7 +25,7 @@
 //! produced.
 
 use crate::stage::Position;
-use crate::{DataflowError, Outbox, Result, Stage};
+use crate::{Blobs, DataflowError, Outbox, Result, Stage};
 use newton_msgs::{topics, Topic};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -84,6 +86,49 @@ fn open(run_dir: &Path, stamp_ns: u64, participant: &str) -> Result<(Head, impl 
         return Err(bad(format!("it is {}'s after {} ns", head.participant, head.stamp_ns)));
     }
     Ok((head, r))
+}
+
+/// The folder, under [`DIR`], of what checkpoints share ([`Blobs`]).
+pub const BLOBS: &str = "blobs";
+
+/// A participant's [`Blobs`]: files under `checkpoints/blobs/<participant>/`,
+/// each written once (to a temporary name, then renamed).
+struct FileBlobs {
+    dir: PathBuf,
+}
+
+impl FileBlobs {
+    fn of(run_dir: &Path, participant: &str) -> FileBlobs {
+        FileBlobs { dir: run_dir.join(DIR).join(BLOBS).join(participant) }
+    }
+
+    fn path(&self, name: &str) -> std::io::Result<PathBuf> {
+        if name.is_empty() || !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+            return Err(std::io::Error::other(format!("`{name}` is not a blob name")));
+        }
+        Ok(self.dir.join(name))
+    }
+}
+
+impl Blobs for FileBlobs {
+    fn has(&self, name: &str) -> bool {
+        self.path(name).is_ok_and(|p| p.exists())
+    }
+
+    fn put(&self, name: &str, bytes: &[u8]) -> std::io::Result<()> {
+        let path = self.path(name)?;
+        if path.exists() {
+            return Ok(());
+        }
+        std::fs::create_dir_all(&self.dir)?;
+        let partial = path.with_extension("partial");
+        std::fs::write(&partial, bytes)?;
+        std::fs::rename(&partial, &path)
+    }
+
+    fn get(&self, name: &str) -> std::io::Result<Vec<u8>> {
+        std::fs::read(self.path(name)?)
+    }
 }
 
 /// When a participant saves, and where.
@@ -192,7 +237,7 @@ impl Schedule {
         file.write_all(MAGIC).map_err(|e| fail(&e))?;
         bincode::serialize_into(&mut file, &head).map_err(|e| fail(&e))?;
         // Streamed: a large state (the trainer's) is never held in memory.
-        stage.snapshot(&mut file)?;
+        stage.snapshot_with(&mut file, &FileBlobs::of(&self.run_dir, participant))?;
         let file = file.into_inner().map_err(|e| fail(&e.error()))?;
         file.sync_all().map_err(|e| fail(&e))?;
         let bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
@@ -307,7 +352,7 @@ impl Resume {
             )));
         }
         if has_state {
-            stage.restore_from(&mut r)?;
+            stage.restore_with(&mut r, &FileBlobs::of(&self.run_dir, participant))?;
         }
         out.resume_at(&head.position)?;
         Ok(consumed)

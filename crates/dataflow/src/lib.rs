@@ -32,7 +32,7 @@ pub mod watch;
 
 pub use config::{BusConfig, BusMode, InvalidKey, RecordConfig, RunConfig, RunMode};
 pub use envelope::{Envelope, Payload};
-pub use stage::{Ask, Outbox, Ports, Position, Produced, Stage};
+pub use stage::{Ask, Blobs, Outbox, Ports, Position, Produced, Stage};
 
 /// Everything that can go wrong in the runtime, each with what to do.
 #[derive(Debug, thiserror::Error)]

@@ -15,6 +15,18 @@ pub trait Ask {
     fn ask(&self, participant: &str, request: &[u8]) -> Result<Vec<Vec<u8>>>;
 }
 
+/// Immutable named byte strings beside a stage's checkpoints
+/// ([`Stage::snapshot_with`]): a name, once stored, always holds the same
+/// bytes, so checkpoints share them.
+pub trait Blobs {
+    /// Whether `name` is stored.
+    fn has(&self, name: &str) -> bool;
+    /// Stores `bytes` as `name` (names are letters, digits, `-` and `_`).
+    fn put(&self, name: &str, bytes: &[u8]) -> std::io::Result<()>;
+    /// The bytes stored as `name`.
+    fn get(&self, name: &str) -> std::io::Result<Vec<u8>>;
+}
+
 /// What a source did on one call of [`Stage::produce`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Produced {
@@ -104,6 +116,20 @@ pub trait Stage: Send {
     fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
         let _ = into;
         Ok(false)
+    }
+
+    /// [`Stage::snapshot`], with `blobs` to keep what never changes once
+    /// written (a keyframe's pixels) out of each checkpoint: stored once,
+    /// referred to after. By default the same as `snapshot`.
+    fn snapshot_with(&self, into: &mut dyn std::io::Write, blobs: &dyn Blobs) -> Result<bool> {
+        let _ = blobs;
+        self.snapshot(into)
+    }
+
+    /// [`Stage::restore_from`] a state [`Stage::snapshot_with`] wrote.
+    fn restore_with(&mut self, from: &mut dyn std::io::Read, blobs: &dyn Blobs) -> Result<()> {
+        let _ = blobs;
+        self.restore_from(from)
     }
 
     /// [`Stage::snapshot`] into memory.

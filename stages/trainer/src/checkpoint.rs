@@ -13,7 +13,12 @@
 //! format number, so a stale or foreign file is refused, not misread),
 //! then each model and each keyframe view in turn: written as they are
 //! read from the backends and the cache, so a trainer of many models never
-//! holds a second copy of them all.
+//! holds a second copy of them all. A keyframe's pixels never change: in
+//! a run's checkpoints ([`Stage::snapshot_with`]) they are stored once
+//! beside them and named, so a checkpoint grows with the models, not with
+//! the stream.
+//!
+//! [`Stage::snapshot_with`]: newton_dataflow::Stage::snapshot_with
 //!
 //! [`Stage::snapshot`]: newton_dataflow::Stage::snapshot
 //! [`Stage::restore`]: newton_dataflow::Stage::restore
@@ -22,7 +27,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::io::{Read, Write};
 
 use newton_dataflow::frames::{PendingFrames, SavedFrames};
-use newton_dataflow::{DataflowError, Result};
+use newton_dataflow::{Blobs, DataflowError, Result};
 use newton_geom::{Camera, Pose};
 use serde::{Deserialize, Serialize};
 
@@ -66,38 +71,53 @@ struct SavedView {
     size: [u32; 2],
     intrinsics: [f64; 4],
     pose: SavedPose,
-    rgb: Vec<u8>,
-    depth: Vec<f32>,
+    pixels: SavedPixels,
+}
+
+/// A keyframe's pixels, in the checkpoint or, since they never change,
+/// stored once beside the checkpoints and named.
+#[derive(Serialize, Deserialize)]
+enum SavedPixels {
+    Here { rgb: Vec<u8>, depth: Vec<f32> },
+    Blob(String),
 }
 
 impl SavedView {
-    fn of(v: &KeyframeView) -> SavedView {
+    fn of(v: &KeyframeView, pixels: SavedPixels) -> SavedView {
         let c = v.camera;
         SavedView {
             frame_index: v.frame_index,
             size: [c.width, c.height],
             intrinsics: [c.fx, c.fy, c.cx, c.cy],
             pose: v.pose.to_tum(),
-            rgb: v.rgb.clone(),
-            depth: v.depth.clone(),
+            pixels,
         }
     }
 
-    fn view(self) -> KeyframeView {
+    fn view(self, blobs: Option<&dyn Blobs>) -> std::io::Result<KeyframeView> {
         let [fx, fy, cx, cy] = self.intrinsics;
-        KeyframeView {
+        let (rgb, depth) = match self.pixels {
+            SavedPixels::Here { rgb, depth } => (rgb, depth),
+            SavedPixels::Blob(name) => {
+                let blobs =
+                    blobs.ok_or_else(|| std::io::Error::other("its pixels are stored beside the checkpoint"))?;
+                bincode::deserialize(&blobs.get(&name)?).map_err(std::io::Error::other)?
+            }
+        };
+        Ok(KeyframeView {
             frame_index: self.frame_index,
             camera: Camera { width: self.size[0], height: self.size[1], fx, fy, cx, cy },
             pose: Pose::from_tum_exact(self.pose),
-            rgb: self.rgb,
-            depth: self.depth,
-        }
+            rgb,
+            depth,
+        })
     }
 }
 
 impl TrainerStage {
-    /// Writes the state between two steps into `into` (see the module docs).
-    pub(crate) fn save_state(&self, into: &mut dyn Write) -> Result<()> {
+    /// Writes the state between two steps into `into` (see the module
+    /// docs); the keyframes' pixels into `blobs`, when given, once each.
+    pub(crate) fn save_state(&self, into: &mut dyn Write, blobs: Option<&dyn Blobs>) -> Result<()> {
         let fail = |e: &dyn std::fmt::Display| DataflowError::stage(&self.name, format!("cannot save its state: {e}"));
         let head = SavedTrainer {
             format: FORMAT,
@@ -123,17 +143,30 @@ impl TrainerStage {
             let saved = m.save().map_err(|e| self.model_error(m.id, &e))?;
             bincode::serialize_into(&mut *into, &saved).map_err(|e| fail(&e))?;
         }
-        self.book
-            .views
-            .each_view(|k, v| {
-                bincode::serialize_into(&mut *into, &(k, SavedView::of(v))).map_err(std::io::Error::other)
-            })
-            .map_err(|e| self.cache_error(&e))
+        let views = &self.book.views;
+        for k in views.keyframes() {
+            let Some(view) = views.view(k) else { continue };
+            let name = format!("keyframe-{k}-frame-{}", view.frame_index);
+            let pixels = match blobs {
+                Some(b) if b.has(&name) => SavedPixels::Blob(name),
+                Some(b) => {
+                    let pixels = views.pixels(k).map_err(|e| self.cache_error(&e))?;
+                    b.put(&name, &bincode::serialize(&pixels).map_err(|e| fail(&e))?).map_err(|e| fail(&e))?;
+                    SavedPixels::Blob(name)
+                }
+                None => {
+                    let (rgb, depth) = views.pixels(k).map_err(|e| self.cache_error(&e))?;
+                    SavedPixels::Here { rgb, depth }
+                }
+            };
+            bincode::serialize_into(&mut *into, &(k, SavedView::of(view, pixels))).map_err(|e| fail(&e))?;
+        }
+        Ok(())
     }
 
     /// Replaces this trainer's state with what [`TrainerStage::save_state`]
     /// saved (its configuration and backends stay this stage's own).
-    pub(crate) fn restore_state(&mut self, from: &mut dyn Read) -> Result<()> {
+    pub(crate) fn restore_state(&mut self, from: &mut dyn Read, blobs: Option<&dyn Blobs>) -> Result<()> {
         let bad = |why: String| DataflowError::stage(&self.name, format!("cannot restore: {why}"));
         let mut magic = [0u8; 8];
         if from.read_exact(&mut magic).is_err() || &magic != MAGIC {
@@ -157,7 +190,7 @@ impl TrainerStage {
         let mut views = ViewStore::new((self.cfg.keyframe_cache_mb * 1e6) as usize);
         for _ in 0..saved.views {
             let (k, v): (u64, SavedView) = bincode::deserialize_from(&mut body).map_err(damaged)?;
-            views.insert(k, v.view());
+            views.insert(k, v.view(blobs).map_err(|e| bad(format!("keyframe {k}: {e}")))?);
             // Within the budget as they come.
             views.make_resident(&[]).map_err(|e| self.cache_error(&e))?;
         }

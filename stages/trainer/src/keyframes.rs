@@ -116,21 +116,22 @@ impl ViewStore {
         self.entries.get(&keyframe).map(|e| &e.view)
     }
 
-    /// Calls `f` with every keyframe and its pixels (read back one at a
-    /// time where written out), in id order: a checkpoint's copy, the same
-    /// whatever the budget.
-    pub fn each_view(&self, mut f: impl FnMut(u64, &KeyframeView) -> io::Result<()>) -> io::Result<()> {
-        for (&k, e) in &self.entries {
-            if e.resident {
-                f(k, &e.view)?;
-            } else {
-                let mut e = Entry { view: e.view.clone(), ..*e };
-                let file = self.file.as_ref().ok_or_else(|| io::Error::other("the keyframe file is gone"))?;
-                read_back(file, &mut e)?;
-                f(k, &e.view)?;
-            }
+    /// The training keyframes, in id order.
+    pub fn keyframes(&self) -> impl Iterator<Item = u64> + '_ {
+        self.entries.keys().copied()
+    }
+
+    /// A copy of `keyframe`'s pixels (colour, depth), from memory or read
+    /// back from the file: a checkpoint's, the same whatever the budget.
+    pub fn pixels(&self, keyframe: u64) -> io::Result<(Vec<u8>, Vec<f32>)> {
+        let e = self.entries.get(&keyframe).ok_or_else(|| io::Error::other(format!("no keyframe {keyframe}")))?;
+        if e.resident {
+            return Ok((e.view.rgb.clone(), e.view.depth.clone()));
         }
-        Ok(())
+        let mut e = Entry { view: e.view.clone(), ..*e };
+        let file = self.file.as_ref().ok_or_else(|| io::Error::other("the keyframe file is gone"))?;
+        read_back(file, &mut e)?;
+        Ok((e.view.rgb, e.view.depth))
     }
 
     pub fn len(&self) -> usize {

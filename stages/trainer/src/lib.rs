@@ -863,11 +863,19 @@ impl Stage for TrainerStage {
     }
 
     fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
-        self.save_state(into).map(|()| true)
+        self.save_state(into, None).map(|()| true)
+    }
+
+    fn snapshot_with(&self, into: &mut dyn std::io::Write, blobs: &dyn newton_dataflow::Blobs) -> Result<bool> {
+        self.save_state(into, Some(blobs)).map(|()| true)
     }
 
     fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {
-        self.restore_state(from)
+        self.restore_state(from, None)
+    }
+
+    fn restore_with(&mut self, from: &mut dyn std::io::Read, blobs: &dyn newton_dataflow::Blobs) -> Result<()> {
+        self.restore_state(from, Some(blobs))
     }
 }
 
@@ -1156,6 +1164,43 @@ mod tests {
             got.extend(out.take());
             assert_eq!(first_difference(&got, &want), None, "restored after step {cut}");
         }
+
+        // Through blobs, as checkpoints save: each keyframe's pixels are
+        // stored once, and a later checkpoint refers to them.
+        struct Memory(std::cell::RefCell<BTreeMap<String, Vec<u8>>>);
+        impl newton_dataflow::Blobs for Memory {
+            fn has(&self, name: &str) -> bool {
+                self.0.borrow().contains_key(name)
+            }
+            fn put(&self, name: &str, bytes: &[u8]) -> std::io::Result<()> {
+                self.0.borrow_mut().entry(name.to_string()).or_insert_with(|| bytes.to_vec());
+                Ok(())
+            }
+            fn get(&self, name: &str) -> std::io::Result<Vec<u8>> {
+                self.0.borrow().get(name).cloned().ok_or_else(|| std::io::Error::other(name.to_string()))
+            }
+        }
+        let blobs = Memory(Default::default());
+        let mut first = TrainerStage::new(&config(0.0), cpu()).unwrap();
+        let mut out = Outbox::new(NAME, first.outputs());
+        let mut got = run(&mut first, &mut out, &stream[..6]);
+        let (mut early, mut saved) = (Vec::new(), Vec::new());
+        first.snapshot_with(&mut early, &blobs).unwrap();
+        let stored = blobs.0.borrow().len();
+        first.snapshot_with(&mut saved, &blobs).unwrap();
+        assert_eq!((stored, blobs.0.borrow().len()), (4, 4), "each training keyframe's pixels, once");
+        let inline = first.snapshot_bytes().unwrap().unwrap();
+        let pixels: usize = blobs.0.borrow().values().map(Vec::len).sum();
+        let left = inline.len() - saved.len();
+        assert!(left <= pixels && left + 4 * 64 >= pixels, "the pixels ({pixels} bytes) left it ({left} bytes fewer)");
+        let mut second = TrainerStage::new(&config(1024.0), cpu()).unwrap();
+        second.restore_with(&mut saved.as_slice(), &blobs).unwrap();
+        got.extend(run(&mut second, &mut out, &stream[6..]));
+        second.finish(&mut out).unwrap();
+        got.extend(out.take());
+        assert_eq!(first_difference(&got, &want), None, "restored through blobs");
+        let err = TrainerStage::new(&config(1024.0), cpu()).unwrap().restore(&saved).unwrap_err().to_string();
+        assert!(err.contains("stored beside the checkpoint"), "{err}");
 
         let mut t = TrainerStage::new(&config(1024.0), cpu()).unwrap();
         let err = t.restore(b"NTTRAIN\0garbage").unwrap_err().to_string();
