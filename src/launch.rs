@@ -96,7 +96,7 @@ pub fn run_stages(
     let mut ctx = p.context(stop);
     let setup = if p.file.record.enabled {
         // Checkpoints of an earlier run into this folder are not this run's.
-        remove_checkpoints(out, None)?;
+        remove_checkpoints(out)?;
         if checkpoints && p.resumable().is_ok() {
             ctx = ctx.with_checkpoints(out, p.file.record.checkpoint_every_s, &p.text);
         }
@@ -108,45 +108,48 @@ pub fn run_stages(
     run_embedded_with_progress(p.run_info(), ctx, setup, stages, &outputs, view)
 }
 
-/// Removes the checkpoints in `run_dir`, but those after the step at
-/// `keep` (the ones a resumed run goes on from).
-fn remove_checkpoints(run_dir: &Path, keep: Option<u64>) -> Result<()> {
+/// Removes the checkpoints in `run_dir`: an earlier run's, never this one's.
+fn remove_checkpoints(run_dir: &Path) -> Result<()> {
     let dir = run_dir.join(checkpoint::DIR);
-    let entries = match std::fs::read_dir(&dir) {
-        Ok(entries) => entries,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
-        Err(e) => return Err(e).with_context(|| format!("cannot read {}", dir.display())),
-    };
-    for entry in entries.flatten() {
-        // A resumed run keeps its checkpoint, and what checkpoints share.
-        let name = entry.file_name();
-        if keep.is_some_and(|k| name.to_str() == Some(k.to_string().as_str()) || name == checkpoint::BLOBS) {
-            continue;
+    match std::fs::remove_dir_all(&dir) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            Err(e).with_context(|| format!("cannot remove the old checkpoints {}", dir.display()))
         }
-        std::fs::remove_dir_all(entry.path())
-            .with_context(|| format!("cannot remove the old checkpoint {}", entry.path().display()))?;
+        _ => Ok(()),
     }
-    Ok(())
 }
 
 /// `newton run --resume DIR`: goes on with the killed lockstep run in DIR
-/// from its newest checkpoint that every stage wrote and the recording
-/// covers, with the pipeline the recording holds. The killed run's
-/// recording is kept beside as `run.interrupted.mcap`; the new `run.mcap`
-/// starts with its messages up to the checkpoint.
+/// from its newest checkpoint that every stage wrote and a recording of the
+/// run covers, with the pipeline the recording holds. The killed recording
+/// is kept beside as `run.interrupted.mcap` (`-2`, `-3` ... after further
+/// tries); the new `run.mcap` starts with its messages up to the
+/// checkpoint. A try that fails or is killed leaves every checkpoint and
+/// recording in place, so the next one finds them.
 pub fn resume(dir: &Path, view: Option<&str>) -> Result<i32> {
     let recording = dir.join(RECORDING_FILE);
-    let contents = newton_dataflow::mcap_read::read(&recording, |_, _| {})
-        .with_context(|| format!("cannot read {} (is {} a run folder?)", recording.display(), dir.display()))?;
+    let interrupted_name = |k: u32| {
+        dir.join(if k == 1 { "run.interrupted.mcap".to_string() } else { format!("run.interrupted-{k}.mcap") })
+    };
+    // The recordings that may hold the run up to a checkpoint: this one,
+    // then those of earlier tries, newest first.
+    let earlier: Vec<PathBuf> = (1..).map(interrupted_name).take_while(|p| p.exists()).collect();
+    let sources: Vec<PathBuf> =
+        recording.exists().then(|| recording.clone()).into_iter().chain(earlier.iter().rev().cloned()).collect();
+    let first = sources
+        .first()
+        .with_context(|| format!("{} has no run.mcap (is {} a run folder?)", dir.display(), dir.display()))?;
+    let contents = newton_dataflow::mcap_read::read(first, |_, _| {})
+        .with_context(|| format!("cannot read {} (is {} a run folder?)", first.display(), dir.display()))?;
     let meta = |name: &str| contents.metadata.iter().find(|(n, _)| n == name).map(|(_, m)| m);
     if meta(STATUS_METADATA).is_some_and(|m| m.get("complete").is_some_and(|c| c == "true")) {
-        eprintln!("{} is complete: nothing to resume", recording.display());
+        eprintln!("{} is complete: nothing to resume", first.display());
         return Ok(0);
     }
     let toml = meta(RUN_METADATA).and_then(|m| m.get("pipeline.toml")).with_context(|| {
-        format!("{} has no `{RUN_METADATA}` record: not a recording of `newton run`", recording.display())
+        format!("{} has no `{RUN_METADATA}` record: not a recording of `newton run`", first.display())
     })?;
-    let p = Pipeline::from_text(toml, &format!("the pipeline recorded in {}", recording.display()), &[])?;
+    let p = Pipeline::from_text(toml, &format!("the pipeline recorded in {}", first.display()), &[])?;
     p.resumable().map_err(|why| anyhow::anyhow!("{}: {why}; run it again", dir.display()))?;
     let names = p.stage_names();
     let candidates = Resume::candidates(dir, &names, checkpoint::pipeline_fingerprint(&p.text))?;
@@ -157,60 +160,67 @@ pub fn resume(dir: &Path, view: Option<&str>) -> Result<i32> {
             p.file.record.checkpoint_every_s
         );
     }
-    let held = Held::scan(&recording, &p.file.run.name)?;
+    let held = sources.iter().map(|s| Held::scan(s, &p.file.run.name)).collect::<Result<Vec<_>, _>>()?;
     let mut why_not = Vec::new();
     let mut chosen = None;
-    for c in candidates {
-        match held.lacks(&c.cut()?) {
-            None => {
-                chosen = Some(c);
-                break;
+    'candidates: for c in candidates {
+        let cut = c.cut()?;
+        for (source, held) in sources.iter().zip(&held) {
+            match held.lacks(&cut) {
+                None => {
+                    chosen = Some((c, source.clone()));
+                    break 'candidates;
+                }
+                Some(why) => {
+                    why_not.push(format!("after {:.3} s: {} lacks messages ({why})", c.stream_s(), source.display()))
+                }
             }
-            Some(why) => why_not.push(format!("after {:.3} s: the recording lacks messages ({why})", c.stream_s())),
         }
     }
-    let Some(resume) = chosen else {
+    let Some((resume, source)) = chosen else {
         bail!(
-            "{}: no checkpoint the recording covers ({}); run it again from the start",
+            "{}: no checkpoint a recording covers ({}); run it again from the start",
             dir.display(),
             why_not.join("; ")
         );
     };
-    // Everything that can fail before the recording is moved aside.
+    // Everything that can fail before a file is moved.
     let stages = names.iter().map(|n| p.build(n)).collect::<Result<Vec<_>>>()?;
     let outputs = Outputs::in_dir(dir);
     let topics = recorded_topics(&ports_of(&stages));
-    let interrupted = (1..)
-        .map(|k| {
-            dir.join(if k == 1 { "run.interrupted.mcap".to_string() } else { format!("run.interrupted-{k}.mcap") })
-        })
-        .find(|path| !path.exists())
-        .context("no free name for the interrupted recording")?;
-    std::fs::rename(&recording, &interrupted)
-        .with_context(|| format!("cannot move {} to {}", recording.display(), interrupted.display()))?;
-    let recorder =
-        match Recorder::resume(&outputs.recording, &p.file.record, p.run_info(), &topics, &interrupted, &resume) {
-            Ok(r) => r,
-            Err(e) => {
-                // Put the killed recording back where the next try looks.
-                let _ = std::fs::remove_file(&recording);
-                let _ = std::fs::rename(&interrupted, &recording);
-                return Err(e.into());
+    let view = view.map(|addr| LiveView::serve(addr, &p.file.run.name, view_config(&p))).transpose()?;
+    let moved = if recording.exists() {
+        let aside = (1..)
+            .map(interrupted_name)
+            .find(|path| !path.exists())
+            .context("no free name for the interrupted recording")?;
+        std::fs::rename(&recording, &aside)
+            .with_context(|| format!("cannot move {} to {}", recording.display(), aside.display()))?;
+        Some(aside)
+    } else {
+        None
+    };
+    let source = if source == recording { moved.clone().unwrap_or(source) } else { source };
+    let recorder = match Recorder::resume(&outputs.recording, &p.file.record, p.run_info(), &topics, &source, &resume) {
+        Ok(r) => r,
+        Err(e) => {
+            // Put the killed recording back where the next try looks.
+            let _ = std::fs::remove_file(&recording);
+            if let Some(aside) = &moved {
+                let _ = std::fs::rename(aside, &recording);
             }
-        };
+            return Err(e.into());
+        }
+    };
     eprintln!(
-        "resuming run `{}` after the step at {:.3} s of stream (the interrupted recording is kept as {})",
+        "resuming run `{}` after the step at {:.3} s of stream, from {} (kept beside)",
         p.file.run.name,
         resume.stream_s(),
-        interrupted.display()
+        source.display()
     );
-    // The other checkpoints are older, or newer ones the recording did not
-    // cover: the resumed run writes those again.
-    remove_checkpoints(dir, Some(resume.stamp_ns))?;
     let setup = RecorderSetup { recorder, summary_path: outputs.summary.clone() };
     let ctx =
         p.context(stop_on_ctrl_c()).with_checkpoints(dir, p.file.record.checkpoint_every_s, &p.text).resuming(resume);
-    let view = view.map(|addr| LiveView::serve(addr, &p.file.run.name, view_config(&p))).transpose()?;
     run_embedded_with_progress(p.run_info(), ctx, Some(setup), stages, &outputs, view)
 }
 
@@ -379,7 +389,7 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], args: StageArgs) -> Re
         let out = out.unwrap_or_else(|| p.file.run.default_out());
         // A multi-process run keeps no checkpoints; those of an earlier
         // run in this folder would not be this recording's.
-        remove_checkpoints(&out, None)?;
+        remove_checkpoints(&out)?;
         // The topics come from the configuration: no stage is built, so no
         // data set or device is opened here.
         let participants = p.stage_names().iter().map(|n| Ok((n.clone(), p.ports(n)?))).collect::<Result<Vec<_>>>()?;

@@ -1,6 +1,7 @@
 //! `newton run --resume`: a lockstep run killed with SIGKILL half way
-//! goes on from its last checkpoint, and its finished recording is the
-//! uninterrupted run's, byte for byte.
+//! goes on from its last checkpoint (even after a first try at resuming
+//! was killed too), and its finished recording is the uninterrupted run's,
+//! byte for byte.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 mod common;
@@ -44,6 +45,23 @@ fn a_killed_run_resumed_records_what_an_uninterrupted_run_records() {
     let status = child.wait().unwrap();
     assert!(!status.success(), "the run was killed, not finished");
     assert!(!killed.join("summary.json").exists(), "a killed run writes no summary");
+
+    // The first try at resuming is killed too, once it has moved the
+    // recording aside and started the new one.
+    let mut first_try = newton()
+        .args(["run", "--resume", killed.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    while !(killed.join("run.interrupted.mcap").exists() && killed.join("run.mcap").exists()) {
+        assert!(first_try.try_wait().unwrap().is_none(), "the first try ended before it could be killed");
+        assert!(Instant::now() < deadline, "the first try did not start within 300 s");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    first_try.kill().unwrap();
+    first_try.wait().unwrap();
 
     let o = run_ok(&["run", "--resume", killed.to_str().unwrap()]);
     let said = stderr(&o);

@@ -26,6 +26,7 @@
 
 use crate::stage::Position;
 use crate::{Blobs, DataflowError, Outbox, Result, Stage};
+use bincode::Options;
 use newton_msgs::{topics, Topic};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -41,6 +42,8 @@ const EXTENSION: &str = "state";
 const MAGIC: &[u8; 8] = b"NTCHKPT\0";
 /// Bumped whenever [`Head`] changes.
 const FORMAT: u32 = 2;
+/// A head is the outbox's numbering: kilobytes. More is a damaged file.
+const HEAD_LIMIT: u64 = 1 << 24;
 
 /// The fingerprint of a pipeline's effective text: a checkpoint of one
 /// run is never taken for another's.
@@ -48,10 +51,10 @@ pub fn pipeline_fingerprint(pipeline_toml: &str) -> u32 {
     crc32fast::hash(pipeline_toml.as_bytes())
 }
 
-/// What a checkpoint file holds before the stage's state.
+/// What a checkpoint file holds before the stage's state (after the magic
+/// word and the format number).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Head {
-    format: u32,
     pub participant: String,
     /// The step it was taken after.
     pub stamp_ns: u64,
@@ -73,15 +76,22 @@ fn open(run_dir: &Path, stamp_ns: u64, participant: &str) -> Result<(Head, impl 
     let bad = |why: String| DataflowError::Config(format!("checkpoint {}: {why}", path.display()));
     let file = std::fs::File::open(&path).map_err(|e| bad(format!("cannot read it: {e}")))?;
     let mut r = std::io::BufReader::new(file);
-    let mut magic = [0u8; 8];
+    let mut magic = [0u8; 12];
     r.read_exact(&mut magic).map_err(|_| bad("not a NEWTON checkpoint".into()))?;
-    if &magic != MAGIC {
+    if &magic[..8] != MAGIC {
         return Err(bad("not a NEWTON checkpoint".into()));
     }
-    let head: Head = bincode::deserialize_from(&mut r).map_err(|e| bad(format!("damaged ({e})")))?;
-    if head.format != FORMAT {
-        return Err(bad(format!("format {}, this newton reads format {FORMAT}", head.format)));
+    let format = u32::from_le_bytes([magic[8], magic[9], magic[10], magic[11]]);
+    if format != FORMAT {
+        return Err(bad(format!("format {format}, this newton reads format {FORMAT}")));
     }
+    // A damaged length in the head must not ask for gigabytes.
+    let head: Head = bincode::DefaultOptions::new()
+        .with_fixint_encoding()
+        .allow_trailing_bytes()
+        .with_limit(HEAD_LIMIT)
+        .deserialize_from(&mut r)
+        .map_err(|e| bad(format!("damaged ({e})")))?;
     if head.participant != participant || head.stamp_ns != stamp_ns {
         return Err(bad(format!("it is {}'s after {} ns", head.participant, head.stamp_ns)));
     }
@@ -89,7 +99,7 @@ fn open(run_dir: &Path, stamp_ns: u64, participant: &str) -> Result<(Head, impl 
 }
 
 /// The folder, under [`DIR`], of what checkpoints share ([`Blobs`]).
-pub const BLOBS: &str = "blobs";
+const BLOBS: &str = "blobs";
 
 /// A participant's [`Blobs`]: files under `checkpoints/blobs/<participant>/`,
 /// each written once (to a temporary name, then renamed).
@@ -121,9 +131,18 @@ impl Blobs for FileBlobs {
             return Ok(());
         }
         std::fs::create_dir_all(&self.dir)?;
+        // On disk for good before it has its name: every later checkpoint
+        // refers to it without writing it again.
         let partial = path.with_extension("partial");
-        std::fs::write(&partial, bytes)?;
-        std::fs::rename(&partial, &path)
+        let written = std::fs::File::create(&partial).and_then(|mut f| {
+            f.write_all(bytes)?;
+            f.sync_all()
+        });
+        if let Err(e) = written.and_then(|()| std::fs::rename(&partial, &path)) {
+            let _ = std::fs::remove_file(&partial);
+            return Err(e);
+        }
+        Ok(())
     }
 
     fn get(&self, name: &str) -> std::io::Result<Vec<u8>> {
@@ -226,7 +245,6 @@ impl Schedule {
             std::fs::create_dir_all(dir).map_err(|e| fail(&e))?;
         }
         let head = Head {
-            format: FORMAT,
             participant: participant.to_string(),
             stamp_ns,
             origin_ns: self.origin_ns.unwrap_or(0),
@@ -234,7 +252,7 @@ impl Schedule {
             position: out.position(),
         };
         let mut file = std::io::BufWriter::new(std::fs::File::create(partial).map_err(|e| fail(&e))?);
-        file.write_all(MAGIC).map_err(|e| fail(&e))?;
+        file.write_all(MAGIC).and_then(|()| file.write_all(&FORMAT.to_le_bytes())).map_err(|e| fail(&e))?;
         bincode::serialize_into(&mut file, &head).map_err(|e| fail(&e))?;
         // Streamed: a large state (the trainer's) is never held in memory.
         stage.snapshot_with(&mut file, &FileBlobs::of(&self.run_dir, participant))?;

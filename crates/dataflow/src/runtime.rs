@@ -164,18 +164,30 @@ pub fn finish_source(stage: &mut dyn Stage, out: &mut Outbox) -> Result<()> {
 }
 
 fn wait_for_everyone(roster: &Roster, ctx: &RunContext, me: &str) -> Result<()> {
-    let ok = roster.wait_for(ctx.join_timeout(), |present| ctx.participants.iter().all(|p| present.contains(p)));
-    if ok {
-        return Ok(());
+    let deadline = Instant::now() + ctx.join_timeout();
+    let everyone = |present: &std::collections::BTreeSet<String>| ctx.participants.iter().all(|p| present.contains(p));
+    // In slices, so a stop (Ctrl-C, a participant of this process that
+    // failed to start) is noticed while waiting.
+    while !roster.wait_for(Duration::from_millis(200), everyone) {
+        if ctx.stop.load(Ordering::Relaxed) {
+            return Err(DataflowError::Interrupted);
+        }
+        if Instant::now() >= deadline {
+            return Err(missing(roster, ctx, me));
+        }
     }
+    Ok(())
+}
+
+fn missing(roster: &Roster, ctx: &RunContext, me: &str) -> DataflowError {
     let present = roster.present();
     let missing: Vec<&str> = ctx.participants.iter().filter(|p| !present.contains(*p)).map(String::as_str).collect();
-    Err(DataflowError::Bus(format!(
+    DataflowError::Bus(format!(
         "{me}: waited {:.0} s for {} to join run `{}`; start each with `newton stage NAME --pipeline ...` on the same bus",
         ctx.join_timeout().as_secs_f64(),
         missing.join(", "),
         ctx.run.name
-    )))
+    ))
 }
 
 /// A finished participant stays until the recorder has closed the file;
@@ -465,7 +477,12 @@ pub fn run_recorder(bus: &Bus, setup: RecorderSetup, ctx: &RunContext) -> Result
     let roster = bus.roster()?;
     let mut watch = Watch::new(bus, &ctx.bus, RECORDER, &ctx.participants)?;
     let presence = bus.announce(RECORDER)?;
-    wait_for_everyone(&roster, ctx, RECORDER)?;
+    if let Err(e) = wait_for_everyone(&roster, ctx, RECORDER) {
+        // Close what it holds (a resumed run's copy up to its checkpoint).
+        let reason = ctx.failure().unwrap_or_else(|| e.to_string());
+        recorder.finish(&summary_path, false, &reason, wall_ns())?;
+        return Err(e);
+    }
     watch.start();
     log::info!("recorder: recording run `{}`", ctx.run.name);
     let mut complete = true;
@@ -575,6 +592,9 @@ pub fn run_embedded_with<T>(
     }
     let summary = match rec {
         Some(h) => match h?.join() {
+            // A stage's own failure says more than what it made the recorder
+            // see (a stage that never joined).
+            Ok(Err(_)) if first_error.as_ref().is_some_and(|e| !matches!(e, DataflowError::Interrupted)) => None,
             Ok(r) => Some(r?),
             Err(_) => return Err(DataflowError::stage(RECORDER, "panicked")),
         },
