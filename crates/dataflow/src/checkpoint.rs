@@ -150,6 +150,33 @@ impl Blobs for FileBlobs {
     }
 }
 
+/// [`Blobs`] in memory (tests; a stage's saved state without files).
+#[derive(Debug, Default)]
+pub struct MemoryBlobs(std::cell::RefCell<BTreeMap<String, Vec<u8>>>);
+
+impl MemoryBlobs {
+    /// How many are stored, and their bytes in all.
+    pub fn sizes(&self) -> (usize, usize) {
+        let m = self.0.borrow();
+        (m.len(), m.values().map(Vec::len).sum())
+    }
+}
+
+impl Blobs for MemoryBlobs {
+    fn has(&self, name: &str) -> bool {
+        self.0.borrow().contains_key(name)
+    }
+
+    fn put(&self, name: &str, bytes: &[u8]) -> std::io::Result<()> {
+        self.0.borrow_mut().entry(name.to_string()).or_insert_with(|| bytes.to_vec());
+        Ok(())
+    }
+
+    fn get(&self, name: &str) -> std::io::Result<Vec<u8>> {
+        self.0.borrow().get(name).cloned().ok_or_else(|| std::io::Error::other(format!("no blob {name}")))
+    }
+}
+
 /// When a participant saves, and where.
 pub struct Schedule {
     run_dir: PathBuf,

@@ -71,7 +71,7 @@ pub mod trajectory;
 
 use covisibility::{pose_from_bits, pose_to_bits, DepthKeyframe, SavedKeyframe};
 use drift::{DriftModel, DRAWS_PER_STEP};
-use newton_dataflow::{DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage};
+use newton_dataflow::{Blobs, DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage};
 use newton_geom::{Camera, Pose};
 use newton_msgs::{foxglove_msgs, pb, topics, Topic};
 use posegraph::{close_loop, EdgeVariance};
@@ -880,6 +880,26 @@ impl Stage for TrackerStage {
     }
 
     fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
+        self.save_state(into, None)
+    }
+
+    fn snapshot_with(&self, into: &mut dyn std::io::Write, blobs: &dyn Blobs) -> Result<bool> {
+        self.save_state(into, Some(blobs))
+    }
+
+    fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {
+        self.restore_state(from, None)
+    }
+
+    fn restore_with(&mut self, from: &mut dyn std::io::Read, blobs: &dyn Blobs) -> Result<()> {
+        self.restore_state(from, Some(blobs))
+    }
+}
+
+impl TrackerStage {
+    /// Its state (see [`Stage::snapshot_with`]): the rgbd kind's image
+    /// pyramids into `blobs`, when given, once each.
+    fn save_state(&self, into: &mut dyn std::io::Write, blobs: Option<&dyn Blobs>) -> Result<bool> {
         let t = &self.tracker;
         let saved = SavedTracker {
             frames: self.frames,
@@ -900,7 +920,7 @@ impl Stage for TrackerStage {
             last_loop: t.last_loop,
             loops: t.loops,
             rgbd: match &self.source {
-                Source::Rgbd(r) => Some(r.save()),
+                Source::Rgbd(r) => Some(r.save(blobs)?),
                 _ => None,
             },
             external_next: match self.source {
@@ -913,7 +933,7 @@ impl Stage for TrackerStage {
         Ok(true)
     }
 
-    fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {
+    fn restore_state(&mut self, from: &mut dyn std::io::Read, blobs: Option<&dyn Blobs>) -> Result<()> {
         let bad = |why: &str| DataflowError::stage("tracker", format!("cannot restore: {why}"));
         let saved: SavedTracker = bincode::deserialize_from(from).map_err(|e| bad(&e.to_string()))?;
         let pose =
@@ -927,7 +947,7 @@ impl Stage for TrackerStage {
         let last = pose(saved.last_est)?.map(|est| LastFrame { gt: last_gt, est });
         // The kind's own part last: it is restored whole or not at all.
         match (&mut self.source, saved.rgbd, saved.external_next) {
-            (Source::Rgbd(r), Some(s), None) => r.restore(s).map_err(|why| bad(&why))?,
+            (Source::Rgbd(r), Some(s), None) => r.restore(s, blobs).map_err(|why| bad(&why))?,
             (Source::External(next), None, Some(n)) => *next = n,
             (Source::Rgbd(_) | Source::External(_), _, _) | (_, Some(_), _) | (_, _, Some(_)) => {
                 return Err(bad(&format!("it was saved by a tracker of another kind than `{}`", self.kind.as_str())))

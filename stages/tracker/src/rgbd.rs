@@ -19,6 +19,7 @@ use crate::covisibility::{pose_from_bits, pose_to_bits, DepthKeyframe, SavedKeyf
 use crate::posegraph::{chain_edges, optimize, Edge, EdgeVariance};
 use crate::rgbd_odometry::{align, OdometryConfig, Pyramid, SavedPyramid};
 use crate::{LoopClosure, NewKeyframe, Tracked};
+use newton_dataflow::Blobs;
 use newton_geom::{Camera, Pose};
 
 /// Settings of the RGB-D tracker (from `[stages.tracker]`).
@@ -121,27 +122,46 @@ pub struct SavedRgbd {
 #[derive(serde::Serialize, serde::Deserialize)]
 struct SavedRgbdKeyframe {
     pose: [u64; 7],
-    pyramid: SavedPyramid,
+    pyramid: Stored<SavedPyramid>,
     depth: SavedKeyframe,
     travelled: u64,
     odometer: u64,
 }
 
+/// What never changes once made (a keyframe's image pyramid): in the saved
+/// state, or stored once beside the checkpoints and named ([`Blobs`]).
+#[derive(serde::Serialize, serde::Deserialize)]
+enum Stored<T> {
+    Here(T),
+    Blob(String),
+}
+
 impl RgbdTracker {
-    /// Everything it holds but its configuration ([`RgbdTracker::restore`]).
-    pub fn save(&self) -> SavedRgbd {
-        SavedRgbd {
-            keyframes: self
-                .keyframes
-                .iter()
-                .map(|k| SavedRgbdKeyframe {
-                    pose: pose_to_bits(&k.pose),
-                    pyramid: k.pyramid.save(),
-                    depth: SavedKeyframe::from(&k.depth),
-                    travelled: k.travelled.to_bits(),
-                    odometer: k.odometer.to_bits(),
-                })
-                .collect(),
+    /// Everything it holds but its configuration ([`RgbdTracker::restore`]);
+    /// with `blobs`, each keyframe's pyramid stored there once.
+    pub fn save(&self, blobs: Option<&dyn Blobs>) -> std::io::Result<SavedRgbd> {
+        let mut keyframes = Vec::with_capacity(self.keyframes.len());
+        for (i, k) in self.keyframes.iter().enumerate() {
+            let pyramid = match blobs {
+                None => Stored::Here(k.pyramid.save()),
+                Some(b) => {
+                    let name = format!("pyramid-{i}");
+                    if !b.has(&name) {
+                        b.put(&name, &bincode::serialize(&k.pyramid.save()).map_err(std::io::Error::other)?)?;
+                    }
+                    Stored::Blob(name)
+                }
+            };
+            keyframes.push(SavedRgbdKeyframe {
+                pose: pose_to_bits(&k.pose),
+                pyramid,
+                depth: SavedKeyframe::from(&k.depth),
+                travelled: k.travelled.to_bits(),
+                odometer: k.odometer.to_bits(),
+            });
+        }
+        Ok(SavedRgbd {
+            keyframes,
             edges: self
                 .edges
                 .iter()
@@ -151,18 +171,26 @@ impl RgbdTracker {
             previous: pose_to_bits(&self.previous),
             loops: self.loops,
             last_loop: self.last_loop,
-        }
+        })
     }
 
     /// Takes the state [`RgbdTracker::save`] saved; an error says what in
     /// it is malformed.
-    pub fn restore(&mut self, saved: SavedRgbd) -> Result<(), String> {
+    pub fn restore(&mut self, saved: SavedRgbd, blobs: Option<&dyn Blobs>) -> Result<(), String> {
         let pose = |b: [u64; 7]| pose_from_bits(b).ok_or("a pose is malformed");
         let mut keyframes = Vec::with_capacity(saved.keyframes.len());
         for k in saved.keyframes {
+            let pyramid = match k.pyramid {
+                Stored::Here(p) => p,
+                Stored::Blob(name) => {
+                    let b = blobs.ok_or("its image pyramids are stored beside the checkpoint")?;
+                    let bytes = b.get(&name).map_err(|e| format!("image pyramid {name}: {e}"))?;
+                    bincode::deserialize(&bytes).map_err(|e| format!("image pyramid {name}: {e}"))?
+                }
+            };
             keyframes.push(Keyframe {
                 pose: pose(k.pose)?,
-                pyramid: k.pyramid.restore().ok_or("a keyframe's image pyramid is malformed")?,
+                pyramid: pyramid.restore().ok_or("a keyframe's image pyramid is malformed")?,
                 depth: k.depth.restore().ok_or("a keyframe's depth samples are malformed")?,
                 travelled: f64::from_bits(k.travelled),
                 odometer: f64::from_bits(k.odometer),

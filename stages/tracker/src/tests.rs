@@ -529,10 +529,44 @@ fn the_rgbd_tracker_restored_continues_exactly() {
         let differs = got.iter().zip(&want).position(|(g, w)| (g.topic, &g.payload[..]) != (w.topic, &w.payload[..]));
         assert_eq!(differs, None, "restored after frame {cut}");
     }
+    // Through blobs, as checkpoints save: each pyramid is stored once.
+    let blobs = newton_dataflow::checkpoint::MemoryBlobs::default();
+    let mut first = TrackerStage::new(&c);
+    let mut out = Outbox::new("tracker", first.outputs());
+    let cut = inputs.len() / 2;
+    run(&mut first, &inputs[..cut], &mut out);
+    let (mut early, mut saved) = (Vec::new(), Vec::new());
+    first.snapshot_with(&mut early, &blobs).unwrap();
+    first.snapshot_with(&mut saved, &blobs).unwrap();
+    let (pyramids, bytes) = blobs.sizes();
+    assert_eq!(pyramids, first_kind_keyframes(&first), "one blob per keyframe");
+    let inline = first.snapshot_bytes().unwrap().unwrap();
+    assert!(
+        saved.len() + bytes / 2 < inline.len(),
+        "the pyramids left the state: {} + {bytes} vs {}",
+        saved.len(),
+        inline.len()
+    );
+    let mut second = TrackerStage::new(&c);
+    second.restore_with(&mut saved.as_slice(), &blobs).unwrap();
+    run(&mut second, &inputs[cut..], &mut out);
+    let got = out.take();
+    let differs = got.iter().zip(&want).position(|(g, w)| (g.topic, &g.payload[..]) != (w.topic, &w.payload[..]));
+    assert_eq!((got.len(), differs), (want.len(), None), "restored through blobs");
+    assert!(TrackerStage::new(&c).restore(&saved).is_err(), "without its blobs");
+
     // A state saved by another kind is refused.
     let mut gt = TrackerStage::new(&cfg());
     let mut out = Outbox::new("tracker", gt.outputs());
     run(&mut gt, &inputs[..3], &mut out);
     let err = TrackerStage::new(&c).restore(&gt.snapshot_bytes().unwrap().unwrap()).unwrap_err().to_string();
     assert!(err.contains("another kind"), "{err}");
+}
+
+/// Keyframes an rgbd tracker stage holds.
+fn first_kind_keyframes(stage: &TrackerStage) -> usize {
+    match &stage.source {
+        Source::Rgbd(r) => r.keyframes(),
+        _ => 0,
+    }
 }

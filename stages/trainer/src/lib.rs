@@ -1167,30 +1167,17 @@ mod tests {
 
         // Through blobs, as checkpoints save: each keyframe's pixels are
         // stored once, and a later checkpoint refers to them.
-        struct Memory(std::cell::RefCell<BTreeMap<String, Vec<u8>>>);
-        impl newton_dataflow::Blobs for Memory {
-            fn has(&self, name: &str) -> bool {
-                self.0.borrow().contains_key(name)
-            }
-            fn put(&self, name: &str, bytes: &[u8]) -> std::io::Result<()> {
-                self.0.borrow_mut().entry(name.to_string()).or_insert_with(|| bytes.to_vec());
-                Ok(())
-            }
-            fn get(&self, name: &str) -> std::io::Result<Vec<u8>> {
-                self.0.borrow().get(name).cloned().ok_or_else(|| std::io::Error::other(name.to_string()))
-            }
-        }
-        let blobs = Memory(Default::default());
+        let blobs = newton_dataflow::checkpoint::MemoryBlobs::default();
         let mut first = TrainerStage::new(&config(0.0), cpu()).unwrap();
         let mut out = Outbox::new(NAME, first.outputs());
         let mut got = run(&mut first, &mut out, &stream[..6]);
         let (mut early, mut saved) = (Vec::new(), Vec::new());
         first.snapshot_with(&mut early, &blobs).unwrap();
-        let stored = blobs.0.borrow().len();
+        let stored = blobs.sizes().0;
         first.snapshot_with(&mut saved, &blobs).unwrap();
-        assert_eq!((stored, blobs.0.borrow().len()), (4, 4), "each training keyframe's pixels, once");
+        let (count, pixels) = blobs.sizes();
+        assert_eq!((stored, count), (4, 4), "each training keyframe's pixels, once");
         let inline = first.snapshot_bytes().unwrap().unwrap();
-        let pixels: usize = blobs.0.borrow().values().map(Vec::len).sum();
         let left = inline.len() - saved.len();
         assert!(left <= pixels && left + 4 * 64 >= pixels, "the pixels ({pixels} bytes) left it ({left} bytes fewer)");
         let mut second = TrainerStage::new(&config(1024.0), cpu()).unwrap();
