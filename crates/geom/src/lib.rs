@@ -104,7 +104,7 @@ impl Pose {
 }
 
 /// Pinhole intrinsics of an undistorted image.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Camera {
     pub width: u32,
     pub height: u32,

@@ -82,22 +82,6 @@ struct Evaluation {
     l1_depth: Option<f64>,
 }
 
-/// What [`MetricsStage`] holds between steps ([`Stage::snapshot`]):
-/// everything but its configuration, as bincode.
-#[derive(serde::Serialize, serde::Deserialize)]
-struct SavedMetrics {
-    frames: u64,
-    keyframe_frames: BTreeMap<u64, u64>,
-    frame_keyframes: BTreeMap<u64, u64>,
-    models: BTreeSet<u64>,
-    ring: BTreeMap<u64, GroundTruth>,
-    roles: BTreeMap<u64, Role>,
-    test_assigned: BTreeSet<u64>,
-    awaiting: BTreeMap<u64, GroundTruth>,
-    test_views: BTreeMap<u64, GroundTruth>,
-    evaluated: BTreeMap<u64, Evaluation>,
-}
-
 /// The metric sink (see the crate documentation).
 ///
 /// Inputs: `ingest/frames`, `tracker/keyframe`, `allocator/models`,
@@ -115,6 +99,13 @@ struct SavedMetrics {
 /// their order: no clock, no randomness.
 pub struct MetricsStage {
     with_renderer: bool,
+    held: Held,
+}
+
+/// What the stage has seen so far: its whole state between steps, as
+/// [`Stage::snapshot`] saves it (bincode).
+#[derive(Default, serde::Serialize, serde::Deserialize)]
+struct Held {
     frames: u64,
     /// keyframe id -> frame index, from `tracker/keyframe`.
     keyframe_frames: BTreeMap<u64, u64>,
@@ -152,23 +143,11 @@ impl MetricsStage {
                 path.display()
             )));
         }
-        Ok(MetricsStage {
-            with_renderer,
-            frames: 0,
-            keyframe_frames: BTreeMap::new(),
-            frame_keyframes: BTreeMap::new(),
-            models: BTreeSet::new(),
-            ring: BTreeMap::new(),
-            roles: BTreeMap::new(),
-            test_assigned: BTreeSet::new(),
-            awaiting: BTreeMap::new(),
-            test_views: BTreeMap::new(),
-            evaluated: BTreeMap::new(),
-        })
+        Ok(MetricsStage { with_renderer, held: Held::default() })
     }
 
     fn on_frame(&mut self, frame: pb::RgbdFrame) {
-        self.frames += 1;
+        self.held.frames += 1;
         // Strict decoding guarantees a camera and matching buffer sizes.
         let (width, height) = frame.camera.as_ref().map_or((0, 0), |c| (c.width, c.height));
         let gt = GroundTruth {
@@ -179,28 +158,28 @@ impl MetricsStage {
             rgb: frame.rgb,
         };
         let index = frame.frame_index;
-        self.ring.insert(index, gt);
-        while self.ring.len() > FRAME_RING {
-            self.ring.pop_first();
+        self.held.ring.insert(index, gt);
+        while self.held.ring.len() > FRAME_RING {
+            self.held.ring.pop_first();
         }
         // The tracker may have announced this frame's keyframe first.
-        if let Some(&kf) = self.frame_keyframes.get(&index) {
+        if let Some(&kf) = self.held.frame_keyframes.get(&index) {
             self.settle(kf);
         }
     }
 
     fn on_keyframe(&mut self, kf: &pb::Keyframe) {
-        self.keyframe_frames.insert(kf.keyframe_id, kf.frame_index);
-        self.frame_keyframes.insert(kf.frame_index, kf.keyframe_id);
+        self.held.keyframe_frames.insert(kf.keyframe_id, kf.frame_index);
+        self.held.frame_keyframes.insert(kf.frame_index, kf.keyframe_id);
         self.settle(kf.keyframe_id);
     }
 
     fn on_assignment(&mut self, a: &pb::Assignment) {
         let role = if a.role == pb::ViewRole::Test as i32 { Role::Test } else { Role::Train };
         let kf = a.keyframe_id;
-        self.roles.insert(kf, role);
+        self.held.roles.insert(kf, role);
         if role == Role::Test {
-            self.test_assigned.insert(kf);
+            self.held.test_assigned.insert(kf);
         }
         self.settle(kf);
     }
@@ -209,23 +188,25 @@ impl MetricsStage {
     /// announcement and its role are known: a test view's for good, an
     /// unassigned one's until its role arrives, a training view's not at all.
     fn settle(&mut self, kf: u64) {
-        if self.test_views.contains_key(&kf) {
+        if self.held.test_views.contains_key(&kf) {
             return;
         }
-        let role = self.roles.get(&kf).copied();
+        let role = self.held.roles.get(&kf).copied();
         if role == Some(Role::Train) {
-            self.awaiting.remove(&kf);
+            self.held.awaiting.remove(&kf);
             return;
         }
-        let Some(frame_index) = self.keyframe_frames.get(&kf) else { return };
-        let Some(gt) = self.awaiting.remove(&kf).or_else(|| self.ring.get(frame_index).cloned()) else { return };
+        let Some(frame_index) = self.held.keyframe_frames.get(&kf) else { return };
+        let Some(gt) = self.held.awaiting.remove(&kf).or_else(|| self.held.ring.get(frame_index).cloned()) else {
+            return;
+        };
         if role == Some(Role::Test) {
-            self.test_views.insert(kf, gt);
+            self.held.test_views.insert(kf, gt);
             return;
         }
-        self.awaiting.insert(kf, gt);
-        if self.awaiting.len() > FRAME_RING {
-            if let Some((old, _)) = self.awaiting.pop_first() {
+        self.held.awaiting.insert(kf, gt);
+        if self.held.awaiting.len() > FRAME_RING {
+            if let Some((old, _)) = self.held.awaiting.pop_first() {
                 log::warn!("metrics: keyframe {old} got no train/test assignment while {FRAME_RING} newer keyframes came; its ground truth is dropped");
             }
         }
@@ -233,8 +214,8 @@ impl MetricsStage {
 
     /// Warns about each test view whose ground truth was never held.
     fn warn_unheld(&self) {
-        for kf in self.test_assigned.iter().filter(|kf| !self.test_views.contains_key(kf)) {
-            match self.keyframe_frames.get(kf) {
+        for kf in self.held.test_assigned.iter().filter(|kf| !self.held.test_views.contains_key(kf)) {
+            match self.held.keyframe_frames.get(kf) {
                 Some(frame) => log::warn!(
                     "metrics: test view keyframe {kf} was not evaluated: its frame {frame} had left the latest {FRAME_RING} \
                      frames before the tracker announced it"
@@ -246,10 +227,10 @@ impl MetricsStage {
 
     fn on_view(&mut self, view: &pb::RenderedView, out: &mut Outbox) -> Result<()> {
         let kf = view.keyframe_id;
-        let Some(gt) = self.test_views.get(&kf) else {
-            if self.test_assigned.contains(&kf) {
+        let Some(gt) = self.held.test_views.get(&kf) else {
+            if self.held.test_assigned.contains(&kf) {
                 log::warn!("metrics: rendered view of test keyframe {kf} skipped: its ground truth is not held");
-            } else if self.keyframe_frames.contains_key(&kf) {
+            } else if self.held.keyframe_frames.contains_key(&kf) {
                 log::warn!("metrics: rendered view of keyframe {kf} skipped: it is not a test view");
             } else {
                 log::warn!("metrics: rendered view of unknown keyframe {kf} skipped");
@@ -278,7 +259,7 @@ impl MetricsStage {
             );
         }
         let frame_index = gt.frame_index;
-        self.evaluated.insert(kf, eval);
+        self.held.evaluated.insert(kf, eval);
         out.emit(topics::METRICS_VIEW, |header| pb::ViewMetrics {
             header: Some(header),
             keyframe_id: kf,
@@ -294,13 +275,13 @@ impl MetricsStage {
 
     /// Why nothing was evaluated (empty when something was).
     fn note(&self) -> String {
-        let note = if !self.evaluated.is_empty() {
+        let note = if !self.held.evaluated.is_empty() {
             ""
         } else if !self.with_renderer {
             "no renderer in the pipeline: nothing to evaluate yet"
-        } else if self.test_assigned.is_empty() {
+        } else if self.held.test_assigned.is_empty() {
             "no keyframe was assigned as a test view: nothing to evaluate"
-        } else if self.test_views.is_empty() {
+        } else if self.held.test_views.is_empty() {
             "the ground-truth frames of the test views were not available: nothing was evaluated"
         } else {
             "no test view was rendered"
@@ -344,7 +325,7 @@ impl Stage for MetricsStage {
             self.on_keyframe(&kf);
         } else if msg.topic == topics::ALLOCATOR_MODELS {
             let m = newton_msgs::decode::<pb::ModelCreated>(&topic, bytes)?;
-            self.models.insert(m.model_id);
+            self.held.models.insert(m.model_id);
         } else if msg.topic == topics::ALLOCATOR_ASSIGNMENT {
             let a = newton_msgs::decode::<pb::Assignment>(&topic, bytes)?;
             self.on_assignment(&a);
@@ -359,24 +340,24 @@ impl Stage for MetricsStage {
 
     fn finish(&mut self, out: &mut Outbox) -> Result<()> {
         self.warn_unheld();
-        let n = self.evaluated.len();
+        let n = self.held.evaluated.len();
         let mean = |f: &dyn Fn(&Evaluation) -> f64| -> f64 {
             if n == 0 {
                 0.0
             } else {
-                self.evaluated.values().map(f).sum::<f64>() / n as f64
+                self.held.evaluated.values().map(f).sum::<f64>() / n as f64
             }
         };
         let mean_psnr = mean(&|e| e.psnr);
         let mean_ssim = mean(&|e| e.ssim);
-        let depths: Vec<f64> = self.evaluated.values().filter_map(|e| e.l1_depth).collect();
+        let depths: Vec<f64> = self.held.evaluated.values().filter_map(|e| e.l1_depth).collect();
         let mean_l1_depth = if depths.is_empty() { 0.0 } else { depths.iter().sum::<f64>() / depths.len() as f64 };
         let summary = pb::MetricsSummary {
             header: None,
-            frames: self.frames,
-            keyframes: self.keyframe_frames.len() as u64,
-            test_views: self.test_assigned.len() as u64,
-            models: self.models.len() as u64,
+            frames: self.held.frames,
+            keyframes: self.held.keyframe_frames.len() as u64,
+            test_views: self.held.test_assigned.len() as u64,
+            models: self.held.models.len() as u64,
             views_evaluated: n as u64,
             mean_psnr,
             mean_ssim,
@@ -390,37 +371,15 @@ impl Stage for MetricsStage {
     }
 
     fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
-        let saved = SavedMetrics {
-            frames: self.frames,
-            keyframe_frames: self.keyframe_frames.clone(),
-            frame_keyframes: self.frame_keyframes.clone(),
-            models: self.models.clone(),
-            ring: self.ring.clone(),
-            roles: self.roles.clone(),
-            test_assigned: self.test_assigned.clone(),
-            awaiting: self.awaiting.clone(),
-            test_views: self.test_views.clone(),
-            evaluated: self.evaluated.clone(),
-        };
-        bincode::serialize_into(into, &saved)
+        bincode::serialize_into(into, &self.held)
             .map_err(|e| DataflowError::stage("metrics", format!("cannot save its state: {e}")))?;
         Ok(true)
     }
 
     fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {
-        let s: SavedMetrics = bincode::deserialize_from(from).map_err(|e| {
+        self.held = bincode::deserialize_from(from).map_err(|e| {
             DataflowError::stage("metrics", format!("cannot restore: the saved state is damaged ({e})"))
         })?;
-        self.frames = s.frames;
-        self.keyframe_frames = s.keyframe_frames;
-        self.frame_keyframes = s.frame_keyframes;
-        self.models = s.models;
-        self.ring = s.ring;
-        self.roles = s.roles;
-        self.test_assigned = s.test_assigned;
-        self.awaiting = s.awaiting;
-        self.test_views = s.test_views;
-        self.evaluated = s.evaluated;
         Ok(())
     }
 }
@@ -817,7 +776,7 @@ mod tests {
         let outs = run(&mut s, &mut out, &inputs);
         let evaluated: Vec<u64> = views(&outs).iter().map(|v| v.keyframe_id).collect();
         assert_eq!(evaluated, [0, 2, 3]);
-        assert!(!s.test_views.contains_key(&1) && s.awaiting.is_empty());
+        assert!(!s.held.test_views.contains_key(&1) && s.held.awaiting.is_empty());
         let m = summary(&outs);
         assert_eq!((m.test_views, m.views_evaluated), (3, 3));
     }

@@ -30,7 +30,7 @@ struct SavedRenderer {
     format: u32,
     frames: SavedFrames,
     /// Keyframe -> its camera and frame index.
-    cameras: BTreeMap<u64, (SavedCamera, u64)>,
+    cameras: BTreeMap<u64, (Camera, u64)>,
     /// In TUM order (`Pose::to_tum`).
     poses: BTreeMap<u64, [f64; 7]>,
     anchors: BTreeMap<u64, u64>,
@@ -51,20 +51,13 @@ struct SavedSnapshot {
     sampler: SamplerConfig,
 }
 
-/// Width, height, then fx, fy, cx, cy.
-type SavedCamera = (u32, u32, [f64; 4]);
-
 impl RendererStage {
     pub(crate) fn save_state(&self, into: &mut dyn Write) -> Result<()> {
         let fail = |e: &dyn std::fmt::Display| DataflowError::stage(NAME, format!("cannot save its state: {e}"));
         let head = SavedRenderer {
             format: FORMAT,
             frames: self.frames.save(),
-            cameras: self
-                .cameras
-                .iter()
-                .map(|(&k, (c, frame))| (k, ((c.width, c.height, [c.fx, c.fy, c.cx, c.cy]), *frame)))
-                .collect(),
+            cameras: self.cameras.clone(),
             poses: self.poses.iter().map(|(&k, p)| (k, p.to_tum())).collect(),
             anchors: self.anchors.clone(),
             models: self.models.len() as u64,
@@ -121,13 +114,7 @@ impl RendererStage {
             return Err(bad("more bytes follow the saved state".to_string()));
         }
         self.frames = PendingFrames::restore(PENDING_FRAMES, saved.frames);
-        self.cameras = saved
-            .cameras
-            .into_iter()
-            .map(|(k, ((width, height, [fx, fy, cx, cy]), frame))| {
-                (k, (Camera { width, height, fx, fy, cx, cy }, frame))
-            })
-            .collect();
+        self.cameras = saved.cameras;
         self.poses = saved.poses.iter().map(|(&k, p)| (k, Pose::from_tum_exact(*p))).collect();
         self.anchors = saved.anchors;
         self.models = models;

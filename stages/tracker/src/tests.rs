@@ -317,16 +317,7 @@ fn circle_loop_closes_once_and_lowers_the_ate() {
 /// corrected pose.
 #[test]
 fn room_loop_closes_once_and_lowers_the_ate() {
-    use newton_scene::{Generator, SceneConfig, SceneKind};
-    let generator = Generator::new(SceneConfig {
-        scene: SceneKind::Room,
-        width: 64,
-        height: 48,
-        frames: None,
-        rate_hz: 10.0,
-        ..Default::default()
-    })
-    .unwrap();
+    let generator = room_64x48();
     let cam = generator.camera();
     let frames: Vec<_> = (0..generator.frame_count()).map(|i| generator.render(i).unwrap()).collect();
     let inputs: Vec<Envelope> =
@@ -490,16 +481,7 @@ fn external_keyframes_are_validated_and_forwarded() {
 /// keyframes, covisibility, status and the loop closure's pose graph.
 #[test]
 fn the_rgbd_tracker_restored_continues_exactly() {
-    use newton_scene::{Generator, SceneConfig, SceneKind};
-    let generator = Generator::new(SceneConfig {
-        scene: SceneKind::Room,
-        width: 64,
-        height: 48,
-        frames: None,
-        rate_hz: 10.0,
-        ..Default::default()
-    })
-    .unwrap();
+    let generator = room_64x48();
     let cam = generator.camera();
     let inputs: Vec<Envelope> = (0..generator.frame_count())
         .map(|i| {
@@ -569,4 +551,18 @@ fn first_kind_keyframes(stage: &TrackerStage) -> usize {
         Source::Rgbd(r) => r.keyframes(),
         _ => 0,
     }
+}
+
+/// `newton_scene`'s room (the default recording's scene) at 64x48, 10 Hz.
+fn room_64x48() -> newton_scene::Generator {
+    use newton_scene::{Generator, SceneConfig, SceneKind};
+    let cfg = SceneConfig {
+        scene: SceneKind::Room,
+        width: 64,
+        height: 48,
+        frames: None,
+        rate_hz: 10.0,
+        ..Default::default()
+    };
+    Generator::new(cfg).unwrap()
 }

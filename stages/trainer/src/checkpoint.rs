@@ -68,8 +68,7 @@ type SavedPose = [f64; 7];
 #[derive(Serialize, Deserialize)]
 struct SavedView {
     frame_index: u64,
-    size: [u32; 2],
-    intrinsics: [f64; 4],
+    camera: Camera,
     pose: SavedPose,
     pixels: SavedPixels,
 }
@@ -84,18 +83,10 @@ enum SavedPixels {
 
 impl SavedView {
     fn of(v: &KeyframeView, pixels: SavedPixels) -> SavedView {
-        let c = v.camera;
-        SavedView {
-            frame_index: v.frame_index,
-            size: [c.width, c.height],
-            intrinsics: [c.fx, c.fy, c.cx, c.cy],
-            pose: v.pose.to_tum(),
-            pixels,
-        }
+        SavedView { frame_index: v.frame_index, camera: v.camera, pose: v.pose.to_tum(), pixels }
     }
 
     fn view(self, blobs: Option<&dyn Blobs>) -> std::io::Result<KeyframeView> {
-        let [fx, fy, cx, cy] = self.intrinsics;
         let (rgb, depth) = match self.pixels {
             SavedPixels::Here { rgb, depth } => (rgb, depth),
             SavedPixels::Blob(name) => {
@@ -106,7 +97,7 @@ impl SavedView {
         };
         Ok(KeyframeView {
             frame_index: self.frame_index,
-            camera: Camera { width: self.size[0], height: self.size[1], fx, fy, cx, cy },
+            camera: self.camera,
             pose: Pose::from_tum_exact(self.pose),
             rgb,
             depth,
