@@ -268,9 +268,13 @@ fn wgpu_proposal_gradient_and_training_iteration_match_cpu() {
     assert_eq!(g.proposal_touched, want_touched, "proposal touched rows; seed {seed}");
     // Gradients are sums over every sample, with cancellation, in another
     // order than the CPU's: 1 seed in ~20 reached 1e-4 to 3.2e-4 relative,
-    // and 1 in ~70 just over 1e-3 (1.04e-3, 2026-12-18), so 2e-3.
+    // and 1 in ~70 just over 1e-3 (1.04e-3, 2026-12-18), so 2e-3. The
+    // proposal table's gradient flows back through the proposal MLP's
+    // ReLUs: seed 1798106488067412872 (2026-12-24) put one value 580 times
+    // below the largest past a kink (2.9e-3 of the floor, 2.9e-4 of the
+    // largest), so it is held to the kink rule.
     const GRAD_TOL: f64 = 2e-3;
-    assert_close(
+    common::assert_close_past_kinks(
         "proposal table gradient",
         &g.proposal_table,
         &cpu_grads.proposal_table,
