@@ -375,7 +375,18 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], args: StageArgs) -> Re
         None => name.to_string(),
     };
     let name = name.as_str();
-    let ctx: RunContext = p.context(stop_on_ctrl_c());
+    let mut ctx: RunContext = p.context(stop_on_ctrl_c());
+    if name != RECORDER {
+        // A stage keeps checkpoints in its own folder (on its machine), so
+        // that started again after its process died it rejoins the run.
+        ctx = match p.resumable() {
+            Ok(()) => {
+                let dir = out.clone().unwrap_or_else(|| p.file.run.default_out());
+                ctx.with_checkpoints(&dir, p.file.record.checkpoint_every_s, &p.text).rejoining(Ok(()))
+            }
+            Err(why) => ctx.rejoining(Err(why)),
+        };
+    }
     let bus = Bus::open(&ctx.bus, &ctx.run.name)?;
     log::info!("{name}: joining run `{}` on the bus ({})", ctx.run.name, bus.endpoints());
     let mut live_view = view.map(|addr| LiveView::serve(addr, &ctx.run.name, view_config(&p))).transpose()?;
@@ -387,8 +398,8 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], args: StageArgs) -> Re
             bail!("record.enabled is false in this pipeline: there is nothing to record");
         }
         let out = out.unwrap_or_else(|| p.file.run.default_out());
-        // A multi-process run keeps no checkpoints; those of an earlier
-        // run in this folder would not be this recording's.
+        // Checkpoints of an earlier run in this folder are stale: nothing
+        // flows before the recorder joins, so none is this run's yet.
         remove_checkpoints(&out)?;
         // The topics come from the configuration: no stage is built, so no
         // data set or device is opened here.

@@ -70,6 +70,11 @@ enum Command {
     /// Processes find each other through `[bus]` endpoints, typically a
     /// zenohd router: `--set bus.mode=client --set 'bus.connect=["tcp/127.0.0.1:7447"]'`.
     /// NAME is a stage of the pipeline or `recorder`.
+    ///
+    /// A stage started again after its process died (lockstep) rejoins the
+    /// run: it restores its last checkpoint from its --out folder, fetches
+    /// the inputs it missed from the recorder and catches up, while the
+    /// others wait up to bus.presence_timeout_s. The recorder cannot rejoin.
     Stage {
         name: String,
         #[arg(long, default_value = "pipeline.toml")]
@@ -80,7 +85,9 @@ enum Command {
         /// whose id % N == K - 1; N must equal stages.trainer.workers.
         #[arg(long, value_name = "K/N")]
         worker: Option<String>,
-        /// Recorder only: output folder (default: runs/<run.name>).
+        /// Output folder (default: runs/<run.name>): the recording, for the
+        /// recorder; a stage's checkpoints (every record.checkpoint_every_s
+        /// seconds of stream), which let it rejoin after a crash.
         #[arg(long)]
         out: Option<PathBuf>,
         /// Serve a live Foxglove view of the run as this participant sees the bus (Foxglove WebSocket

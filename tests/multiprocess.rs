@@ -244,10 +244,8 @@ impl Processes {
         let mut procs = Vec::new();
         for name in ["recorder", "metrics", "renderer", "trainer", "allocator", "tracker", "ingest"] {
             let mut c = newton();
-            c.args(["stage", name]).args(bus).stdout(Stdio::piped()).stderr(Stdio::piped());
-            if name == "recorder" {
-                c.arg("--out").arg(out);
-            }
+            // The recorder's recording, the stages' checkpoints.
+            c.args(["stage", name]).args(bus).arg("--out").arg(out).stdout(Stdio::piped()).stderr(Stdio::piped());
             if name == "trainer" {
                 c.env("RUST_LOG", "warn,newton_dataflow=info");
             }
@@ -489,6 +487,60 @@ fn kill_one_process(victim: &str, mode: &str) -> (tempfile::TempDir, String) {
     let o = newton().args(["inspect"]).arg(dir.path().join("run.mcap")).output().unwrap();
     assert_eq!(o.status.code(), Some(1), "{}", stdout(&o));
     (dir, stdout(&o))
+}
+
+/// The trainer's process killed with SIGKILL part way (after its second
+/// checkpoint) and started again with the same command: it restores its
+/// checkpoint, fetches what it missed from the recorder and catches up
+/// while the others wait, and the recording holds, topic by topic, the
+/// embedded run's messages.
+#[test]
+fn a_killed_trainer_started_again_rejoins_and_the_recording_is_the_embedded_runs() {
+    let (_router, endpoint) = start_router();
+    let mut sets: Vec<String> =
+        // No resend caches: what the trainer missed comes from the recorder.
+        ["bus.presence_timeout_s=60", "bus.stall_timeout_s=60", "record.checkpoint_every_s=4", "bus.resend_depth=0"]
+            .map(String::from)
+            .into();
+    sets.extend(FAST_MAPPING.iter().map(|s| s.to_string()));
+    let bus = client_of(&endpoint, &sets);
+    let dir = tempfile::tempdir().unwrap();
+    let mut procs = Processes::start(&bus, dir.path());
+    let checkpoints = || {
+        std::fs::read_dir(dir.path().join("checkpoints"))
+            .map(|d| d.flatten().filter(|e| e.path().join("trainer.state").exists()).count())
+            .unwrap_or(0)
+    };
+    let waited = std::time::Instant::now();
+    while checkpoints() < 2 {
+        assert!(waited.elapsed().as_secs() < 120, "the trainer wrote no second checkpoint in 120 s");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let i = procs.procs.iter().position(|(n, _)| *n == "trainer").unwrap();
+    let (_, mut killed) = procs.procs.remove(i);
+    killed.kill().unwrap();
+    killed.wait().unwrap();
+    std::thread::sleep(std::time::Duration::from_secs(1));
+    let again = newton()
+        .args(["stage", "trainer"])
+        .args(&bus)
+        .arg("--out")
+        .arg(dir.path())
+        .env("RUST_LOG", "warn,newton_dataflow=info")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    procs.procs.push(("trainer", again));
+    let ends = procs.wait(std::time::Instant::now() + std::time::Duration::from_secs(300));
+    let failed: Vec<String> = ends.iter().filter(|e| !e.1).map(|(name, _, err)| format!("{name}: {err}")).collect();
+    assert!(failed.is_empty(), "failed after the trainer's restart:\n{}", failed.join("\n"));
+    let trainer = &ends.iter().find(|e| e.0 == "trainer").unwrap().2;
+    assert!(trainer.contains("rejoining after the step at") && trainer.contains("caught up with"), "{trainer}");
+    let emb = tempfile::tempdir().unwrap();
+    run_default(emb.path(), &[]);
+    assert_same_messages(&emb.path().join("run.mcap"), &dir.path().join("run.mcap"));
 }
 
 #[test]

@@ -330,12 +330,22 @@ impl Publisher {
 
 impl crate::Ask for Bus {
     fn ask(&self, participant: &str, request: &[u8]) -> Result<Vec<Vec<u8>>> {
+        self.ask_within(participant, request, Bus::ASK_TIMEOUT)
+    }
+}
+
+impl Bus {
+    /// [`crate::Ask::ask`], waiting at most `timeout` for the replies.
+    pub fn ask_within(&self, participant: &str, request: &[u8], timeout: Duration) -> Result<Vec<Vec<u8>>> {
         let key = topics::query_key(&self.run, participant);
         let replies = self
             .session
             .get(key.clone())
             .payload(request.to_vec())
-            .timeout(Bus::ASK_TIMEOUT)
+            // Every reply of an answer comes on the query's key: zenoh's
+            // default consolidation would keep only the last.
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(timeout)
             .wait()
             .map_err(|e| bus_err(&format!("asking {key}"), e))?;
         let mut out = Vec::new();

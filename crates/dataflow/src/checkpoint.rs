@@ -98,6 +98,34 @@ fn open(run_dir: &Path, stamp_ns: u64, participant: &str) -> Result<(Head, impl 
     Ok((head, r))
 }
 
+/// Removes `participant`'s checkpoints and blobs under `run_dir`: an
+/// earlier run's, when it starts afresh beside other participants' files.
+pub fn forget(run_dir: &Path, participant: &str) -> Result<()> {
+    let dir = run_dir.join(DIR);
+    let entries = match std::fs::read_dir(&dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(DataflowError::Config(format!("cannot read {}: {e}", dir.display()))),
+    };
+    for e in entries.flatten() {
+        let file = e.path().join(format!("{participant}.{EXTENSION}"));
+        match std::fs::remove_file(&file) {
+            Ok(()) => {
+                // The folder goes with its last file.
+                let _ = std::fs::remove_dir(e.path());
+            }
+            Err(err) if err.kind() == std::io::ErrorKind::NotFound => {}
+            Err(err) => return Err(DataflowError::Config(format!("cannot remove {}: {err}", file.display()))),
+        }
+    }
+    match std::fs::remove_dir_all(dir.join(BLOBS).join(participant)) {
+        Err(err) if err.kind() != std::io::ErrorKind::NotFound => {
+            Err(DataflowError::Config(format!("cannot remove the old checkpoint blobs of {participant}: {err}")))
+        }
+        _ => Ok(()),
+    }
+}
+
 /// The folder, under [`DIR`], of what checkpoints share ([`Blobs`]).
 const BLOBS: &str = "blobs";
 

@@ -24,6 +24,7 @@ pub mod mcap_read;
 pub mod mcap_write;
 pub mod merge;
 pub mod recorder;
+pub mod rejoin;
 pub mod replay;
 pub mod runtime;
 pub mod security;

@@ -290,6 +290,14 @@ impl<W: Write> McapWriter<W> {
         Ok(())
     }
 
+    /// Writes everything added so far to the file (the open chunk sealed
+    /// early), so a reader of the file sees every message.
+    pub fn flush(&mut self) -> io::Result<()> {
+        self.seal()?;
+        self.drain()?;
+        self.file.flush()
+    }
+
     /// Writes a metadata record after everything added so far.
     pub fn write_metadata(&mut self, name: &str, metadata: &BTreeMap<String, String>) -> io::Result<()> {
         self.seal()?;

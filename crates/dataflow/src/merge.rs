@@ -147,6 +147,16 @@ impl Merger {
             .all(|p| self.upstream.get(p).is_none_or(|u| u.finished || u.through.is_some_and(|t| t >= stamp)))
     }
 
+    /// The last seq received on `topic` (None: nothing yet).
+    pub fn last_seq(&self, topic: &Topic) -> Option<u64> {
+        self.last_seq.get(topic).copied()
+    }
+
+    /// The messages received but not yet taken, finished watermarks included.
+    pub fn held(&self) -> impl Iterator<Item = &Envelope> {
+        self.buffers.values().flatten().chain(&self.finals)
+    }
+
     /// Every topic to subscribe to: the inputs and their watermarks.
     pub fn subscriptions(&self) -> Vec<Topic> {
         self.buffers.keys().copied().collect()

@@ -162,6 +162,15 @@ impl McapSink {
         Ok(())
     }
 
+    /// Writes every message so far to the file (the open chunk sealed early).
+    pub fn flush(&mut self) -> Result<()> {
+        self.writer.flush().map_err(|e| rec_err(&self.path, e))
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
     pub fn stats(&self) -> &BTreeMap<String, TopicStats> {
         &self.stats
     }
@@ -271,6 +280,39 @@ impl Recorder {
                 self.sink.write(&m, log_time)?;
             }
         }
+    }
+
+    /// The last seq received on `topic`, written or still held.
+    pub fn last_seq(&self, topic: &Topic) -> Option<u64> {
+        self.merger.last_seq(topic)
+    }
+
+    /// Every message received on the topics of `after` with a seq past the
+    /// one given (all of them for None), in seq order per topic: those in
+    /// the file (read back once the open chunk is written out) and those
+    /// still waiting for their step. What a restarted stage missed.
+    pub fn since(&mut self, after: &BTreeMap<Topic, Option<u64>>) -> Result<Vec<Envelope>> {
+        let wanted = |t: &Topic, seq: u64| after.get(t).is_some_and(|a| a.is_none_or(|a| seq > a));
+        self.sink.flush()?;
+        let mut found = Vec::new();
+        let run = self.info.run.clone();
+        let path = self.sink.path().to_path_buf();
+        crate::mcap_read::read(&path, |contents, m| {
+            let Some(topic) = contents.topic_of(m.channel_id).and_then(|key| topics::by_key(&run, key)) else { return };
+            if wanted(&topic, m.sequence.into()) {
+                found.push(Envelope {
+                    topic,
+                    seq: m.sequence.into(),
+                    stamp_ns: m.publish_time,
+                    payload: m.data.into(),
+                });
+            }
+        })
+        .map_err(|e| rec_err(&path, e))?;
+        found.extend(self.merger.held().filter(|m| wanted(&m.topic, m.seq)).cloned());
+        found.sort_by_key(|m| (m.topic, m.seq));
+        found.dedup_by_key(|m| (m.topic, m.seq));
+        Ok(found)
     }
 
     /// True once every stage has finished and everything is written.

@@ -18,7 +18,7 @@ use crate::merge::Merger;
 use crate::recorder::{Recorder, RunSummary};
 use crate::watch::Watch;
 use crate::{BusConfig, DataflowError, Envelope, Outbox, Produced, Result, RunConfig, RunMode, Stage};
-use newton_msgs::{pb, topics};
+use newton_msgs::{pb, topics, Topic};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -48,6 +48,9 @@ pub struct RunContext {
     checkpoints: Option<(PathBuf, f64, u32)>,
     /// A resumed run: where each participant goes on from.
     resume: Option<Arc<Resume>>,
+    /// One participant of a multi-process run: whether it may rejoin the
+    /// run if it finds it under way (a restart, [`crate::rejoin`]), or why not.
+    rejoin: Option<std::result::Result<(), String>>,
 }
 
 impl RunContext {
@@ -61,7 +64,16 @@ impl RunContext {
             failure: Arc::default(),
             checkpoints: None,
             resume: None,
+            rejoin: None,
         }
+    }
+
+    /// A participant started on its own (`newton stage`): if it finds the
+    /// run under way, it is a restart and rejoins, or, when `may` says why
+    /// it cannot, stops with that reason.
+    pub fn rejoining(mut self, may: std::result::Result<(), String>) -> RunContext {
+        self.rejoin = Some(may);
+        self
     }
 
     /// Each stage saves a checkpoint into `run_dir` every `every_s`
@@ -164,11 +176,17 @@ pub fn finish_source(stage: &mut dyn Stage, out: &mut Outbox) -> Result<()> {
 }
 
 fn wait_for_everyone(roster: &Roster, ctx: &RunContext, me: &str) -> Result<()> {
+    wait_for_everyone_while(roster, ctx, me, || {})
+}
+
+/// [`wait_for_everyone`], doing `meanwhile` every slice of the wait.
+fn wait_for_everyone_while(roster: &Roster, ctx: &RunContext, me: &str, mut meanwhile: impl FnMut()) -> Result<()> {
     let deadline = Instant::now() + ctx.join_timeout();
     let everyone = |present: &std::collections::BTreeSet<String>| ctx.participants.iter().all(|p| present.contains(p));
     // In slices, so a stop (Ctrl-C, a participant of this process that
     // failed to start) is noticed while waiting.
     while !roster.wait_for(Duration::from_millis(200), everyone) {
+        meanwhile();
         if ctx.stop.load(Ordering::Relaxed) {
             return Err(DataflowError::Interrupted);
         }
@@ -257,22 +275,60 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
     let roster = bus.roster()?;
     let mut watch = Watch::new(bus, &ctx.bus, &name, &ctx.participants)?;
     let mut merger = Merger::new(&stage.inputs()).consumed_by(&name);
+    let mut schedule = ctx.schedule(&name);
+    // A restarted participant's missed inputs: every message after these.
+    let mut missed = None;
+    let mut presence = None;
     if let Some(resume) = &ctx.resume {
         let consumed = resume.restore(&name, stage.as_mut(), &mut out)?;
         merger = merger.resume_after(&consumed, resume.stamp_ns);
         log::info!("{name}: resumed after the step at {:.3} s", resume.stamp_ns as f64 * 1e-9);
+    } else if let Some(may) = &ctx.rejoin {
+        let own: Vec<_> = merger.subscriptions().into_iter().chain(stage.outputs()).collect();
+        if crate::rejoin::under_way(bus, &own)? {
+            if let Err(why) = may {
+                return Err(DataflowError::stage(
+                    &name,
+                    format!(
+                        "run `{}` is under way, and this stage cannot rejoin it: {why}; start the whole run again",
+                        ctx.run.name
+                    ),
+                ));
+            }
+            // Present at once, and busy while restoring: the others wait
+            // for a participant that is back, however long its state takes.
+            presence = Some(bus.announce(&name)?);
+            watch.set_busy(true);
+            let rejoined = restore_own_checkpoint(ctx, &name, stage.as_mut(), &mut out, merger)?;
+            watch.set_busy(false);
+            (merger, schedule, missed) = (rejoined.merger, rejoined.schedule, Some(rejoined.missed_after));
+        } else if let Some((dir, _, _)) = &ctx.checkpoints {
+            crate::checkpoint::forget(dir, &name)?;
+        }
     }
-    let mut schedule = ctx.schedule(&name);
     if stage.inputs().is_empty() {
-        return run_source(bus, stage.as_mut(), &mut out, &publishers, (&roster, &mut watch, &mut schedule), ctx);
+        return run_source(
+            bus,
+            stage.as_mut(),
+            &mut out,
+            &publishers,
+            (&roster, &mut watch, &mut schedule),
+            ctx,
+            presence,
+        );
     }
     let (tx, rx) = sync_channel(ctx.bus.queue.max(1));
     let _subs = merger.subscriptions().into_iter().map(|t| bus.subscribe(t, tx.clone())).collect::<Result<Vec<_>>>()?;
     drop(tx);
     let queries = if stage.answers_queries() { Some(bus.queryable(&name)?) } else { None };
-    let _presence = bus.announce(&name)?;
+    let _presence = presence.map_or_else(|| bus.announce(&name), Ok)?;
     wait_for_everyone(&roster, ctx, &name)?;
     watch.start();
+    if let Some(after) = &missed {
+        watch.set_busy(true);
+        catch_up(bus, &rx, &mut merger, after, &name)?;
+        watch.set_busy(false);
+    }
     log::info!("{name}: running ({})", ctx.run.mode.as_str());
     loop {
         if ctx.stop.load(Ordering::Relaxed) {
@@ -338,6 +394,110 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
     wait_for_recorder_to_close(&roster, &mut watch, ctx, &name)
 }
 
+/// A restarted participant, restored: what it goes on from.
+struct Rejoined {
+    /// Per input, the last seq its checkpoint had consumed (None: all missed).
+    missed_after: BTreeMap<Topic, Option<u64>>,
+    merger: Merger,
+    schedule: Option<Schedule>,
+}
+
+/// Restores a restarted participant from its newest checkpoint of this
+/// run into `stage`, `out` and `merger` (from nothing when it died before
+/// its first).
+fn restore_own_checkpoint(
+    ctx: &RunContext,
+    name: &str,
+    stage: &mut dyn Stage,
+    out: &mut Outbox,
+    merger: Merger,
+) -> Result<Rejoined> {
+    let found = match &ctx.checkpoints {
+        Some((dir, _, pipeline)) => Resume::candidates(dir, &[name.to_string()], *pipeline)?.into_iter().next(),
+        None => None,
+    };
+    let inputs = merger.subscriptions();
+    let Some(resume) = found else {
+        log::info!(
+            "{name}: run `{}` is under way: rejoining from its start (no checkpoint of this stage)",
+            ctx.run.name
+        );
+        let missed_after = inputs.into_iter().map(|t| (t, None)).collect();
+        return Ok(Rejoined { missed_after, merger, schedule: ctx.schedule(name) });
+    };
+    let consumed = resume.restore(name, stage, out)?;
+    log::info!(
+        "{name}: run `{}` is under way: rejoining after the step at {:.3} s (its checkpoint)",
+        ctx.run.name,
+        resume.stamp_ns as f64 * 1e-9
+    );
+    let schedule = ctx
+        .checkpoints
+        .as_ref()
+        .and_then(|(dir, every_s, pipeline)| Schedule::new(dir, *every_s, *pipeline, resume.head(name)));
+    Ok(Rejoined {
+        missed_after: inputs.into_iter().map(|t| (t, consumed.get(&t).copied())).collect(),
+        merger: merger.resume_after(&consumed, resume.stamp_ns),
+        schedule,
+    })
+}
+
+/// Feeds a restarted stage what it missed: asks the recorder for every
+/// message after `after` while taking what arrives on the bus meanwhile
+/// (zenoh's callbacks must never wait on a full queue), until the two
+/// meet, then pushes both in order (the merger drops the overlap).
+fn catch_up(
+    bus: &Bus,
+    rx: &std::sync::mpsc::Receiver<Envelope>,
+    merger: &mut Merger,
+    after: &BTreeMap<Topic, Option<u64>>,
+    name: &str,
+) -> Result<()> {
+    const TRIES: usize = 40;
+    let mut live = Vec::new();
+    for attempt in 1..=TRIES {
+        let asked = std::thread::scope(|s| {
+            let h = s.spawn(|| crate::rejoin::since(bus, after));
+            while !h.is_finished() {
+                live.extend(rx.recv_timeout(Duration::from_millis(20)).ok());
+            }
+            h.join()
+        });
+        let history = asked.map_err(|_| DataflowError::stage(name, "asking the recorder failed"))??;
+        live.extend(rx.try_iter());
+        match crate::rejoin::hole(after, &history, &live) {
+            None => {
+                log::info!("{name}: caught up with {} recorded messages", history.len());
+                for m in history.into_iter().chain(live) {
+                    merger.push(m)?;
+                }
+                return Ok(());
+            }
+            // A message still on its way to the recorder.
+            Some(_) if attempt < TRIES => std::thread::sleep(Duration::from_millis(250)),
+            Some((topic, seq)) => {
+                let range = |ms: &[Envelope]| {
+                    let seqs = ms.iter().filter(|m| m.topic == topic).map(|m| m.seq);
+                    match (seqs.clone().min(), seqs.max()) {
+                        (Some(a), Some(b)) => format!("{a}..={b}"),
+                        _ => "none".into(),
+                    }
+                };
+                return Err(DataflowError::stage(
+                    name,
+                    format!(
+                        "cannot rejoin: neither the recorder nor the bus has seq {seq} of {} (the recorder sent seqs {}, the bus {})",
+                        topic.name(),
+                        range(&history),
+                        range(&live)
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 fn run_source(
     bus: &Bus,
     stage: &mut dyn Stage,
@@ -345,6 +505,7 @@ fn run_source(
     publishers: &Publishers,
     (roster, watch, schedule): (&Roster, &mut Watch, &mut Option<Schedule>),
     ctx: &RunContext,
+    presence: Option<crate::bus::Presence>,
 ) -> Result<()> {
     let name = stage.name().to_string();
     // Pacing: the latest watermark of every other stage.
@@ -368,7 +529,7 @@ fn run_source(
             }
         });
     }
-    let _presence = bus.announce(&name)?;
+    let _presence = presence.map_or_else(|| bus.announce(&name), Ok)?;
     wait_for_everyone(roster, ctx, &name)?;
     watch.start();
     log::info!("{name}: producing ({})", ctx.run.mode.as_str());
@@ -476,8 +637,13 @@ pub fn run_recorder(bus: &Bus, setup: RecorderSetup, ctx: &RunContext) -> Result
     drop(tx);
     let roster = bus.roster()?;
     let mut watch = Watch::new(bus, &ctx.bus, RECORDER, &ctx.participants)?;
+    let questions = bus.queryable(RECORDER)?;
     let presence = bus.announce(RECORDER)?;
-    if let Err(e) = wait_for_everyone(&roster, ctx, RECORDER) {
+    // A stage starting asks whether the run is under way (it is not yet).
+    let joined = wait_for_everyone_while(&roster, ctx, RECORDER, || {
+        questions.answer_waiting(|request| crate::rejoin::answer(&mut recorder, request));
+    });
+    if let Err(e) = joined {
         // Close what it holds (a resumed run's copy up to its checkpoint).
         let reason = ctx.failure().unwrap_or_else(|| e.to_string());
         recorder.finish(&summary_path, false, &reason, wall_ns())?;
@@ -507,6 +673,7 @@ pub fn run_recorder(bus: &Bus, setup: RecorderSetup, ctx: &RunContext) -> Result
             Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => break,
         }
+        questions.answer_waiting(|request| crate::rejoin::answer(&mut recorder, request));
         if let Err(fault) = watch.check(&roster) {
             // Let in-flight messages land, then close what we have.
             std::thread::sleep(Duration::from_millis(500));

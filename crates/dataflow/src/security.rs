@@ -280,6 +280,12 @@ pub fn access_control(run: &str, rules: &[AccessRule]) -> Value {
             g.push(("serve-out", vec!["query"], "egress", own_query));
             g.push(("resend-serve-in", vec!["put", "declare_queryable"], "ingress", own_resend.clone()));
             g.push(("resend-serve-out", vec!["query", "declare_subscriber"], "egress", own_resend));
+            // A stage that starts asks the recorder whether the run is
+            // under way, and a restarted one what it missed (`rejoin`).
+            let recorder = vec![topics::query_key(run, crate::runtime::RECORDER)];
+            g.push(("rejoin-ask-in", vec!["query"], "ingress", recorder.clone()));
+            g.push(("rejoin-ask-find", vec!["declare_queryable"], "egress", recorder.clone()));
+            g.push(("rejoin-ask-out", vec!["reply"], "egress", recorder));
         }
         if r.query {
             g.push(("query-in", vec!["query"], "ingress", query.clone()));
@@ -366,6 +372,7 @@ mod tests {
         assert_eq!(keys("subscribe-in"), ["newton/r/**"]);
         assert_eq!(keys("resend-serve-in"), ["newton/r/trainer.2/**/@adv/**"]);
         assert_eq!(keys("resend-ask-in"), ["newton/r/**/@adv/**"]);
+        assert_eq!(keys("rejoin-ask-in"), ["newton-query/r/recorder"]);
         let mut z = zenoh::Config::default();
         z.insert_json5("access_control", &acl.to_string()).unwrap();
         // Refused: participants without publish, and a name that is a pattern.
