@@ -378,8 +378,10 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], args: StageArgs) -> Re
     let mut ctx: RunContext = p.context(stop_on_ctrl_c());
     if name != RECORDER {
         // A stage keeps checkpoints in its own folder (on its machine), so
-        // that started again after its process died it rejoins the run.
+        // that started again after its process died it rejoins the run
+        // (from the recorder's messages: none without one).
         ctx = match p.resumable() {
+            Ok(()) if !p.file.record.enabled => ctx,
             Ok(()) => {
                 let dir = out.clone().unwrap_or_else(|| p.file.run.default_out());
                 ctx.with_checkpoints(&dir, p.file.record.checkpoint_every_s, &p.text).rejoining(Ok(()))
@@ -398,9 +400,8 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], args: StageArgs) -> Re
             bail!("record.enabled is false in this pipeline: there is nothing to record");
         }
         let out = out.unwrap_or_else(|| p.file.run.default_out());
-        // Checkpoints of an earlier run in this folder are stale: nothing
-        // flows before the recorder joins, so none is this run's yet.
-        remove_checkpoints(&out)?;
+        // The stages' checkpoints beside it are theirs: each clears its
+        // own stale ones as it starts afresh.
         // The topics come from the configuration: no stage is built, so no
         // data set or device is opened here.
         let participants = p.stage_names().iter().map(|n| Ok((n.clone(), p.ports(n)?))).collect::<Result<Vec<_>>>()?;

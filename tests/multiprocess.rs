@@ -489,16 +489,16 @@ fn kill_one_process(victim: &str, mode: &str) -> (tempfile::TempDir, String) {
     (dir, stdout(&o))
 }
 
-/// The trainer's process killed with SIGKILL part way (after its second
-/// checkpoint) and started again with the same command: it restores its
-/// checkpoint, fetches what it missed from the recorder and catches up
-/// while the others wait, and the recording holds, topic by topic, the
-/// embedded run's messages.
-#[test]
-fn a_killed_trainer_started_again_rejoins_and_the_recording_is_the_embedded_runs() {
+/// `victim`'s process killed with SIGKILL part way (after its second
+/// checkpoint, at 8 s of the 20 s stream) and started again a second later
+/// with the same command: it restores its checkpoint, fetches what it
+/// missed from the recorder and catches up while the others wait, and the
+/// recording holds, topic by topic, the embedded run's messages. No resend
+/// caches, so what it missed can only come from the recorder. Returns the
+/// restarted process's log.
+fn kill_and_start_again(victim: &'static str) -> String {
     let (_router, endpoint) = start_router();
     let mut sets: Vec<String> =
-        // No resend caches: what the trainer missed comes from the recorder.
         ["bus.presence_timeout_s=60", "bus.stall_timeout_s=60", "record.checkpoint_every_s=4", "bus.resend_depth=0"]
             .map(String::from)
             .into();
@@ -508,22 +508,22 @@ fn a_killed_trainer_started_again_rejoins_and_the_recording_is_the_embedded_runs
     let mut procs = Processes::start(&bus, dir.path());
     let checkpoints = || {
         std::fs::read_dir(dir.path().join("checkpoints"))
-            .map(|d| d.flatten().filter(|e| e.path().join("trainer.state").exists()).count())
+            .map(|d| d.flatten().filter(|e| e.path().join(format!("{victim}.state")).exists()).count())
             .unwrap_or(0)
     };
     let waited = std::time::Instant::now();
     while checkpoints() < 2 {
-        assert!(waited.elapsed().as_secs() < 120, "the trainer wrote no second checkpoint in 120 s");
+        assert!(waited.elapsed().as_secs() < 120, "{victim} wrote no second checkpoint in 120 s");
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
     std::thread::sleep(std::time::Duration::from_millis(500));
-    let i = procs.procs.iter().position(|(n, _)| *n == "trainer").unwrap();
+    let i = procs.procs.iter().position(|(n, _)| *n == victim).unwrap();
     let (_, mut killed) = procs.procs.remove(i);
     killed.kill().unwrap();
     killed.wait().unwrap();
     std::thread::sleep(std::time::Duration::from_secs(1));
     let again = newton()
-        .args(["stage", "trainer"])
+        .args(["stage", victim])
         .args(&bus)
         .arg("--out")
         .arg(dir.path())
@@ -532,15 +532,30 @@ fn a_killed_trainer_started_again_rejoins_and_the_recording_is_the_embedded_runs
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    procs.procs.push(("trainer", again));
-    let ends = procs.wait(std::time::Instant::now() + std::time::Duration::from_secs(300));
+    let again = wait_within(victim, again, std::time::Instant::now() + std::time::Duration::from_secs(300));
+    let log = stderr(&again);
+    assert!(again.status.success(), "{victim} started again: {log}");
+    let ends = procs.wait(std::time::Instant::now() + std::time::Duration::from_secs(60));
     let failed: Vec<String> = ends.iter().filter(|e| !e.1).map(|(name, _, err)| format!("{name}: {err}")).collect();
-    assert!(failed.is_empty(), "failed after the trainer's restart:\n{}", failed.join("\n"));
-    let trainer = &ends.iter().find(|e| e.0 == "trainer").unwrap().2;
-    assert!(trainer.contains("rejoining after the step at") && trainer.contains("caught up with"), "{trainer}");
+    assert!(failed.is_empty(), "failed after {victim}'s restart:\n{}", failed.join("\n"));
+    assert!(log.contains("rejoining after the step at 8.000 s"), "{log}");
     let emb = tempfile::tempdir().unwrap();
     run_default(emb.path(), &[]);
     assert_same_messages(&emb.path().join("run.mcap"), &dir.path().join("run.mcap"));
+    log
+}
+
+#[test]
+fn a_killed_trainer_started_again_rejoins_and_the_recording_is_the_embedded_runs() {
+    let log = kill_and_start_again("trainer");
+    assert!(log.contains("caught up with"), "{log}");
+}
+
+/// The source, restarted, takes the steps after its checkpoint again
+/// without waiting on its consumers for them (they took them once).
+#[test]
+fn a_killed_ingest_started_again_rejoins_and_the_recording_is_the_embedded_runs() {
+    kill_and_start_again("ingest");
 }
 
 #[test]

@@ -18,7 +18,7 @@
 //! refuse a different message under a taken seq ([`crate::merge`]). So the
 //! recording holds, topic by topic, the messages of an uninterrupted run.
 
-use crate::bus::Bus;
+use crate::bus::{Bus, Roster};
 use crate::recorder::Recorder;
 use crate::runtime::RECORDER;
 use crate::{DataflowError, Envelope, Result};
@@ -87,20 +87,34 @@ pub fn answer(recorder: &mut Recorder, request: &[u8]) -> std::result::Result<Ve
     }
 }
 
-/// Whether the recorder of the run on `bus` holds a message on any of
-/// `topics`: the run is under way, and a stage starting now is a restart.
-/// No answer (no recorder yet, a run without one) is a fresh start.
-pub fn under_way(bus: &Bus, topics: &[Topic]) -> Result<bool> {
+/// What the recorder of the run on `bus` holds of `topics`: the last seq
+/// of each it has a message on, or None when it holds none (a fresh start:
+/// the run is not under way). A run without a recorder on the bus yet (it
+/// may start after this participant) is a fresh start too.
+pub fn under_way(bus: &Bus, roster: &Roster, topics: &[Topic]) -> Result<Option<BTreeMap<Topic, u64>>> {
+    // Presence arrives shortly after the session opens: give it a moment.
+    if !roster.wait_for(Duration::from_secs(1), |p| p.contains(RECORDER)) {
+        return Ok(None);
+    }
     let question = Question::Held(topics.iter().map(Topic::name).collect());
     let request = encode(&question).map_err(DataflowError::Bus)?;
-    let replies = bus.ask_within(RECORDER, &request, Duration::from_secs(5))?;
-    let mut held = false;
-    for r in replies {
-        let seqs: Vec<(String, u64)> =
-            bincode::deserialize(&r).map_err(|e| DataflowError::Bus(format!("the recorder's answer: {e}")))?;
-        held |= !seqs.is_empty();
+    // A new session may not know the recorder's query key yet: the
+    // recorder is present, so it must answer.
+    for _ in 0..20 {
+        if let Some(r) = bus.ask_within(RECORDER, &request, Duration::from_secs(5))?.first() {
+            let seqs: Vec<(String, u64)> =
+                bincode::deserialize(r).map_err(|e| DataflowError::Bus(format!("the recorder's answer: {e}")))?;
+            let held: BTreeMap<Topic, u64> =
+                seqs.iter().filter_map(|(name, seq)| Some((topics::by_name(name)?, *seq))).collect();
+            return Ok((!held.is_empty()).then_some(held));
+        }
+        std::thread::sleep(Duration::from_millis(250));
     }
-    Ok(held)
+    Err(DataflowError::Bus(format!(
+        "the recorder of run `{}` is on the bus but does not answer on {}",
+        bus.run(),
+        topics::query_key(bus.run(), RECORDER)
+    )))
 }
 
 /// Every message the recorder holds on the topics of `after` past the seq

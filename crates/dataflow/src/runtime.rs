@@ -278,14 +278,15 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
     let mut schedule = ctx.schedule(&name);
     // A restarted participant's missed inputs: every message after these.
     let mut missed = None;
-    let mut presence = None;
+    let (mut presence, mut repeat_steps) = (None, 0);
     if let Some(resume) = &ctx.resume {
         let consumed = resume.restore(&name, stage.as_mut(), &mut out)?;
         merger = merger.resume_after(&consumed, resume.stamp_ns);
         log::info!("{name}: resumed after the step at {:.3} s", resume.stamp_ns as f64 * 1e-9);
     } else if let Some(may) = &ctx.rejoin {
-        let own: Vec<_> = merger.subscriptions().into_iter().chain(stage.outputs()).collect();
-        if crate::rejoin::under_way(bus, &own)? {
+        let own_watermark = topics::watermark_of(&name);
+        let own: Vec<_> = merger.subscriptions().into_iter().chain(stage.outputs()).chain(own_watermark).collect();
+        if let Some(held) = crate::rejoin::under_way(bus, &roster, &own)? {
             if let Err(why) = may {
                 return Err(DataflowError::stage(
                     &name,
@@ -295,6 +296,7 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
                     ),
                 ));
             }
+            wait_for_the_old_one_to_leave(&roster, ctx, &name)?;
             // Present at once, and busy while restoring: the others wait
             // for a participant that is back, however long its state takes.
             presence = Some(bus.announce(&name)?);
@@ -302,6 +304,9 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
             let rejoined = restore_own_checkpoint(ctx, &name, stage.as_mut(), &mut out, merger)?;
             watch.set_busy(false);
             (merger, schedule, missed) = (rejoined.merger, rejoined.schedule, Some(rejoined.missed_after));
+            // The steps it takes again until it is where it died.
+            let next = |t: Topic| out.position().next_seq.iter().find(|(n, _)| *n == t.name()).map_or(0, |(_, s)| *s);
+            repeat_steps = own_watermark.and_then(|w| Some((held.get(&w)? + 1).saturating_sub(next(w)))).unwrap_or(0);
         } else if let Some((dir, _, _)) = &ctx.checkpoints {
             crate::checkpoint::forget(dir, &name)?;
         }
@@ -314,7 +319,7 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
             &publishers,
             (&roster, &mut watch, &mut schedule),
             ctx,
-            presence,
+            Rejoining { presence, repeat_steps },
         );
     }
     let (tx, rx) = sync_channel(ctx.bus.queue.max(1));
@@ -336,8 +341,12 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
         }
         let idle_work = ctx.run.mode == RunMode::Live && stage.works_while_idle();
         let wait = Duration::from_millis(if idle_work { 0 } else { 100 });
+        let push = |merger: &mut Merger, msg: Envelope| match missed {
+            Some(_) => push_filling_gaps(bus, merger, msg),
+            None => merger.push(msg),
+        };
         match rx.recv_timeout(wait) {
-            Ok(msg) => merger.push(msg)?,
+            Ok(msg) => push(&mut merger, msg)?,
             Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => return Err(DataflowError::Bus(format!("{name}: the bus closed"))),
         }
@@ -348,7 +357,7 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
             RunMode::Live => ctx.bus.queue.max(1),
         };
         for msg in rx.try_iter().take(limit) {
-            merger.push(msg)?;
+            push(&mut merger, msg)?;
         }
         for g in merger.take_gaps() {
             log::warn!("{name}: gap on {}: expected seq {}, got {}", g.topic, g.expected, g.got);
@@ -455,47 +464,105 @@ fn catch_up(
 ) -> Result<()> {
     const TRIES: usize = 40;
     let mut live = Vec::new();
-    for attempt in 1..=TRIES {
+    // Takes what arrives until `done`.
+    let take_live = |live: &mut Vec<Envelope>, done: &dyn Fn() -> bool| {
+        while !done() {
+            match rx.recv_timeout(Duration::from_millis(20)) {
+                Ok(m) => live.push(m),
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => std::thread::sleep(Duration::from_millis(20)),
+            }
+        }
+    };
+    let mut attempt = 0;
+    loop {
+        attempt += 1;
         let asked = std::thread::scope(|s| {
             let h = s.spawn(|| crate::rejoin::since(bus, after));
-            while !h.is_finished() {
-                live.extend(rx.recv_timeout(Duration::from_millis(20)).ok());
-            }
+            take_live(&mut live, &|| h.is_finished());
             h.join()
         });
         let history = asked.map_err(|_| DataflowError::stage(name, "asking the recorder failed"))??;
         live.extend(rx.try_iter());
-        match crate::rejoin::hole(after, &history, &live) {
-            None => {
-                log::info!("{name}: caught up with {} recorded messages", history.len());
-                for m in history.into_iter().chain(live) {
+        let Some((topic, seq)) = crate::rejoin::hole(after, &history, &live) else {
+            log::info!("{name}: caught up with {} recorded messages", history.len());
+            for m in history.into_iter().chain(live) {
+                merger.push(m)?;
+            }
+            return Ok(());
+        };
+        if attempt == TRIES {
+            let range = |ms: &[Envelope]| {
+                let seqs = ms.iter().filter(|m| m.topic == topic).map(|m| m.seq);
+                match (seqs.clone().min(), seqs.max()) {
+                    (Some(a), Some(b)) => format!("{a}..={b}"),
+                    _ => "none".into(),
+                }
+            };
+            return Err(DataflowError::stage(
+                name,
+                format!(
+                    "cannot rejoin: neither the recorder nor the bus has seq {seq} of {} (the recorder sent seqs {}, the bus {})",
+                    topic.name(),
+                    range(&history),
+                    range(&live)
+                ),
+            ));
+        }
+        // A message still on its way to the recorder: wait, taking the bus's.
+        let until = Instant::now() + Duration::from_millis(250);
+        take_live(&mut live, &|| Instant::now() >= until);
+    }
+}
+
+/// A rejoined stage's input: a message past a hole in its topic's seqs
+/// (sent before the stage subscribed, and not yet with the recorder when it
+/// caught up) waits until the recorder has the missing ones, which go first.
+fn push_filling_gaps(bus: &Bus, merger: &mut Merger, msg: Envelope) -> Result<()> {
+    let expected = merger.last_seq(&msg.topic).map_or(0, |s| s + 1);
+    if msg.seq > expected {
+        let after = BTreeMap::from([(msg.topic, expected.checked_sub(1))]);
+        for _ in 0..40 {
+            let found: Vec<Envelope> =
+                crate::rejoin::since(bus, &after)?.into_iter().filter(|m| m.seq < msg.seq).collect();
+            if found.len() as u64 == msg.seq - expected {
+                log::info!("{}: {} missed messages fetched from the recorder", msg.topic.name(), found.len());
+                for m in found {
                     merger.push(m)?;
                 }
-                return Ok(());
+                break;
             }
-            // A message still on its way to the recorder.
-            Some(_) if attempt < TRIES => std::thread::sleep(Duration::from_millis(250)),
-            Some((topic, seq)) => {
-                let range = |ms: &[Envelope]| {
-                    let seqs = ms.iter().filter(|m| m.topic == topic).map(|m| m.seq);
-                    match (seqs.clone().min(), seqs.max()) {
-                        (Some(a), Some(b)) => format!("{a}..={b}"),
-                        _ => "none".into(),
-                    }
-                };
-                return Err(DataflowError::stage(
-                    name,
-                    format!(
-                        "cannot rejoin: neither the recorder nor the bus has seq {seq} of {} (the recorder sent seqs {}, the bus {})",
-                        topic.name(),
-                        range(&history),
-                        range(&live)
-                    ),
-                ));
-            }
+            std::thread::sleep(Duration::from_millis(250));
         }
     }
-    Ok(())
+    // Still a hole: the merger reports it as a gap.
+    merger.push(msg)
+}
+
+/// A restarted participant waits for its dead process to be gone from the
+/// bus (a machine that lost power is noticed only when its lease ends); a
+/// second live one is refused.
+fn wait_for_the_old_one_to_leave(roster: &Roster, ctx: &RunContext, name: &str) -> Result<()> {
+    let patience = Duration::from_secs_f64(ctx.bus.lease_s + ctx.bus.presence_timeout_s);
+    if roster.present().contains(name) {
+        log::info!("{name}: waiting up to {:.0} s for its earlier process to leave the bus", patience.as_secs_f64());
+    }
+    if roster.wait_for(patience, |p| !p.contains(name)) {
+        Ok(())
+    } else {
+        Err(DataflowError::stage(
+            name,
+            format!("another `{name}` is in run `{}`: a stage cannot run twice", ctx.run.name),
+        ))
+    }
+}
+
+/// A restarted source: its presence, announced early, and how many steps it
+/// takes again before it is where it died (its consumers took them once, so
+/// the window does not wait on them).
+struct Rejoining {
+    presence: Option<crate::bus::Presence>,
+    repeat_steps: u64,
 }
 
 fn run_source(
@@ -505,7 +572,7 @@ fn run_source(
     publishers: &Publishers,
     (roster, watch, schedule): (&Roster, &mut Watch, &mut Option<Schedule>),
     ctx: &RunContext,
-    presence: Option<crate::bus::Presence>,
+    Rejoining { presence, mut repeat_steps }: Rejoining,
 ) -> Result<()> {
     let name = stage.name().to_string();
     // Pacing: the latest watermark of every other stage.
@@ -541,7 +608,8 @@ fn run_source(
         if ctx.stop.load(Ordering::Relaxed) {
             return Err(DataflowError::Interrupted);
         }
-        if ctx.run.mode == RunMode::Lockstep && stamps.len() >= ctx.run.window {
+        let repeat = repeat_steps > 0;
+        if ctx.run.mode == RunMode::Lockstep && stamps.len() >= ctx.run.window && !repeat {
             let need = stamps[stamps.len() - ctx.run.window];
             wait_until_caught_up(&board, &others, need, (roster, watch), ctx)?;
         }
@@ -583,7 +651,12 @@ fn run_source(
         if let Some(s) = schedule.as_mut() {
             s.after_step(&name, out, stage);
         }
-        stamps.push(stamp);
+        if repeat {
+            // Taken again: its consumers' watermarks for it came long ago.
+            repeat_steps -= 1;
+        } else {
+            stamps.push(stamp);
+        }
         ctx.progress.fetch_add(1, Ordering::Relaxed);
         // A live source never waits for the others: look at them as it goes.
         watch.check(roster)?;

@@ -281,11 +281,14 @@ pub fn access_control(run: &str, rules: &[AccessRule]) -> Value {
             g.push(("resend-serve-in", vec!["put", "declare_queryable"], "ingress", own_resend.clone()));
             g.push(("resend-serve-out", vec!["query", "declare_subscriber"], "egress", own_resend));
             // A stage that starts asks the recorder whether the run is
-            // under way, and a restarted one what it missed (`rejoin`).
-            let recorder = vec![topics::query_key(run, crate::runtime::RECORDER)];
-            g.push(("rejoin-ask-in", vec!["query"], "ingress", recorder.clone()));
-            g.push(("rejoin-ask-find", vec!["declare_queryable"], "egress", recorder.clone()));
-            g.push(("rejoin-ask-out", vec!["reply"], "egress", recorder));
+            // under way, and a restarted one what it missed (`rejoin`):
+            // recorded messages, so only a subject that may receive them.
+            if r.subscribe {
+                let recorder = vec![topics::query_key(run, crate::runtime::RECORDER)];
+                g.push(("rejoin-ask-in", vec!["query"], "ingress", recorder.clone()));
+                g.push(("rejoin-ask-find", vec!["declare_queryable"], "egress", recorder.clone()));
+                g.push(("rejoin-ask-out", vec!["reply"], "egress", recorder));
+            }
         }
         if r.query {
             g.push(("query-in", vec!["query"], "ingress", query.clone()));
