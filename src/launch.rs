@@ -126,11 +126,27 @@ fn remove_checkpoints(run_dir: &Path) -> Result<()> {
 /// tries); the new `run.mcap` starts with its messages up to the
 /// checkpoint. A try that fails or is killed leaves every checkpoint and
 /// recording in place, so the next one finds them.
+/// `run.interrupted.mcap`, then `run.interrupted-2.mcap` ... in `dir`: where
+/// a killed recording goes aside when its run goes on.
+fn interrupted_name(dir: &Path, k: u32) -> PathBuf {
+    dir.join(if k == 1 { "run.interrupted.mcap".to_string() } else { format!("run.interrupted-{k}.mcap") })
+}
+
+/// Moves `dir`'s run.mcap aside to the next free [`interrupted_name`].
+fn move_aside(dir: &Path) -> Result<PathBuf> {
+    let recording = dir.join(RECORDING_FILE);
+    let aside = (1..)
+        .map(|k| interrupted_name(dir, k))
+        .find(|path| !path.exists())
+        .context("no free name for the interrupted recording")?;
+    std::fs::rename(&recording, &aside)
+        .with_context(|| format!("cannot move {} to {}", recording.display(), aside.display()))?;
+    Ok(aside)
+}
+
 pub fn resume(dir: &Path, view: Option<&str>) -> Result<i32> {
     let recording = dir.join(RECORDING_FILE);
-    let interrupted_name = |k: u32| {
-        dir.join(if k == 1 { "run.interrupted.mcap".to_string() } else { format!("run.interrupted-{k}.mcap") })
-    };
+    let interrupted_name = |k: u32| interrupted_name(dir, k);
     // The recordings that may hold the run up to a checkpoint: this one,
     // then those of earlier tries, newest first.
     let earlier: Vec<PathBuf> = (1..).map(interrupted_name).take_while(|p| p.exists()).collect();
@@ -189,17 +205,7 @@ pub fn resume(dir: &Path, view: Option<&str>) -> Result<i32> {
     let outputs = Outputs::in_dir(dir);
     let topics = recorded_topics(&ports_of(&stages));
     let view = view.map(|addr| LiveView::serve(addr, &p.file.run.name, view_config(&p))).transpose()?;
-    let moved = if recording.exists() {
-        let aside = (1..)
-            .map(interrupted_name)
-            .find(|path| !path.exists())
-            .context("no free name for the interrupted recording")?;
-        std::fs::rename(&recording, &aside)
-            .with_context(|| format!("cannot move {} to {}", recording.display(), aside.display()))?;
-        Some(aside)
-    } else {
-        None
-    };
+    let moved = if recording.exists() { Some(move_aside(dir)?) } else { None };
     let source = if source == recording { moved.clone().unwrap_or(source) } else { source };
     let recorder = match Recorder::resume(&outputs.recording, &p.file.record, p.run_info(), &topics, &source, &resume) {
         Ok(r) => r,
@@ -365,10 +371,58 @@ pub struct StageArgs<'a> {
     pub worker: Option<&'a str>,
     pub out: Option<PathBuf>,
     pub view: Option<&'a str>,
+    /// The recorder goes on with the run's interrupted recording.
+    pub resume: bool,
+}
+
+/// A multi-process run's recorder after its own kill (or everyone's):
+/// `out`'s run.mcap goes aside as `run.interrupted[-N].mcap` and the new
+/// one starts with its messages before their last step
+/// ([`Recorder::continue_interrupted`]); the stages, started again as
+/// usual, find the run under way and rejoin.
+fn continue_recording(p: &Pipeline, participants: &[(String, Ports)], out: &Outputs) -> Result<RecorderSetup> {
+    let dir = out.recording.parent().unwrap_or(Path::new("."));
+    p.resumable().map_err(|why| anyhow::anyhow!("the recorder cannot go on with this run: {why}"))?;
+    let contents = newton_dataflow::mcap_read::read(&out.recording, |_, _| {})
+        .with_context(|| format!("--resume: cannot read {} (the recording to go on with)", out.recording.display()))?;
+    let meta = |name: &str| contents.metadata.iter().find(|(n, _)| n == name).map(|(_, m)| m);
+    if meta(STATUS_METADATA).is_some_and(|m| m.get("complete").is_some_and(|c| c == "true")) {
+        bail!("{} is complete: there is nothing to go on with", out.recording.display());
+    }
+    if meta(RUN_METADATA).and_then(|m| m.get("pipeline.toml")) != Some(&p.text) {
+        bail!(
+            "{} was recorded with another pipeline (or other --set values): give the recorder the run's own",
+            out.recording.display()
+        );
+    }
+    let aside = move_aside(dir)?;
+    let topics = recorded_topics(participants);
+    let (recorder, after) =
+        match Recorder::continue_interrupted(&out.recording, &p.file.record, p.run_info(), &topics, &aside) {
+            Ok(r) => r,
+            Err(e) => {
+                let _ = std::fs::remove_file(&out.recording);
+                let _ = std::fs::rename(&aside, &out.recording);
+                return Err(e.into());
+            }
+        };
+    match after {
+        Some(stamp) => eprintln!(
+            "recorder: going on with run `{}` after the step stamped {:.3} s, from {} (kept beside)",
+            p.file.run.name,
+            stamp as f64 * 1e-9,
+            aside.display()
+        ),
+        None => eprintln!("recorder: {} held no complete step; recording afresh", aside.display()),
+    }
+    Ok(RecorderSetup { recorder, summary_path: out.summary.clone() })
 }
 
 pub fn stage(name: &str, pipeline: &Path, set: &[String], args: StageArgs) -> Result<i32> {
-    let StageArgs { worker, out, view } = args;
+    let StageArgs { worker, out, view, resume } = args;
+    if resume && name != RECORDER {
+        bail!("--resume applies to the recorder: a stage started again rejoins its run by itself");
+    }
     let p = Pipeline::load(pipeline, set)?;
     let name = match worker {
         Some(w) => worker_name(name, w, p.trainer_workers())?,
@@ -405,7 +459,11 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], args: StageArgs) -> Re
         // The topics come from the configuration: no stage is built, so no
         // data set or device is opened here.
         let participants = p.stage_names().iter().map(|n| Ok((n.clone(), p.ports(n)?))).collect::<Result<Vec<_>>>()?;
-        let setup = recorder_setup(p.run_info(), &p.file.record, &participants, &Outputs::in_dir(&out))?;
+        let setup = if resume {
+            continue_recording(&p, &participants, &Outputs::in_dir(&out))?
+        } else {
+            recorder_setup(p.run_info(), &p.file.record, &participants, &Outputs::in_dir(&out))?
+        };
         let summary = runtime::run_recorder(&bus, setup, &ctx)?;
         drop(live_view);
         bus.close();

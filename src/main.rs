@@ -95,6 +95,11 @@ enum Command {
         /// Foxglove with "Open connection" and tools/foxglove-layout.json.
         #[arg(long, value_name = "ADDR:PORT", num_args = 0..=1, default_missing_value = live_view::DEFAULT_ADDR)]
         view: Option<String>,
+        /// Recorder only: go on with the killed run recorded in --out (its
+        /// run.mcap goes aside as run.interrupted.mcap); start the stages
+        /// again as usual and each rejoins from its own checkpoint.
+        #[arg(long)]
+        resume: bool,
     },
     /// Print a zenohd configuration (JSON, which zenohd reads as JSON5) for
     /// the pipeline's `[bus]`: its TLS certificate and key, known users and
@@ -204,8 +209,8 @@ fn main() {
     let result: Result<i32> = match cli.command {
         Command::Run { resume: Some(dir), view, .. } => launch::resume(&dir, view.as_deref()),
         Command::Run { pipeline, set, out, view, resume: None } => launch::run(&pipeline, &set, out, view.as_deref()),
-        Command::Stage { name, pipeline, set, worker, out, view } => {
-            let args = launch::StageArgs { worker: worker.as_deref(), out, view: view.as_deref() };
+        Command::Stage { name, pipeline, set, worker, out, view, resume } => {
+            let args = launch::StageArgs { worker: worker.as_deref(), out, view: view.as_deref(), resume };
             launch::stage(&name, &pipeline, &set, args)
         }
         Command::RouterConfig { pipeline, set, listen } => router_config(&pipeline, &set, listen),

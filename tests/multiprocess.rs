@@ -498,25 +498,10 @@ fn kill_one_process(victim: &str, mode: &str) -> (tempfile::TempDir, String) {
 /// restarted process's log.
 fn kill_and_start_again(victim: &'static str) -> String {
     let (_router, endpoint) = start_router();
-    let mut sets: Vec<String> =
-        ["bus.presence_timeout_s=60", "bus.stall_timeout_s=60", "record.checkpoint_every_s=4", "bus.resend_depth=0"]
-            .map(String::from)
-            .into();
-    sets.extend(FAST_MAPPING.iter().map(|s| s.to_string()));
-    let bus = client_of(&endpoint, &sets);
+    let bus = client_of(&endpoint, &rejoin_sets());
     let dir = tempfile::tempdir().unwrap();
     let mut procs = Processes::start(&bus, dir.path());
-    let checkpoints = || {
-        std::fs::read_dir(dir.path().join("checkpoints"))
-            .map(|d| d.flatten().filter(|e| e.path().join(format!("{victim}.state")).exists()).count())
-            .unwrap_or(0)
-    };
-    let waited = std::time::Instant::now();
-    while checkpoints() < 2 {
-        assert!(waited.elapsed().as_secs() < 120, "{victim} wrote no second checkpoint in 120 s");
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
-    std::thread::sleep(std::time::Duration::from_millis(500));
+    wait_for_checkpoints(dir.path(), victim, 2);
     let i = procs.procs.iter().position(|(n, _)| *n == victim).unwrap();
     let (_, mut killed) = procs.procs.remove(i);
     killed.kill().unwrap();
@@ -543,6 +528,75 @@ fn kill_and_start_again(victim: &'static str) -> String {
     run_default(emb.path(), &[]);
     assert_same_messages(&emb.path().join("run.mcap"), &dir.path().join("run.mcap"));
     log
+}
+
+/// Every process of a multi-process run killed with SIGKILL after the
+/// trainer's second checkpoint (a power cut), then all started again, the
+/// recorder with `--resume`: it keeps the killed recording's steps, every
+/// stage rejoins from its newest checkpoint that recording covers, and the
+/// recording equals the embedded run's, topic by topic.
+#[test]
+fn a_killed_multiprocess_run_goes_on_with_the_recorder_resumed() {
+    let (_router, endpoint) = start_router();
+    let bus = client_of(&endpoint, &rejoin_sets());
+    let dir = tempfile::tempdir().unwrap();
+    let procs = Processes::start(&bus, dir.path());
+    wait_for_checkpoints(dir.path(), "trainer", 2);
+    for (_, mut p) in procs.procs {
+        p.kill().unwrap();
+        p.wait().unwrap();
+    }
+    std::thread::sleep(std::time::Duration::from_secs(1));
+    let mut again = Vec::new();
+    for name in ["recorder", "metrics", "renderer", "trainer", "allocator", "tracker", "ingest"] {
+        let mut c = newton();
+        c.args(["stage", name]).args(&bus).arg("--out").arg(dir.path());
+        if name == "recorder" {
+            c.arg("--resume");
+        }
+        c.env("RUST_LOG", "warn,newton_dataflow=info").stdout(Stdio::piped()).stderr(Stdio::piped());
+        again.push((name, c.spawn().unwrap()));
+    }
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
+    for (name, child) in again {
+        let o = wait_within(name, child, deadline);
+        let log = stderr(&o);
+        assert!(o.status.success(), "{name} started again: {log}");
+        let said =
+            if name == "recorder" { "going on with run `default` after the step" } else { "rejoining after the step" };
+        assert!(log.contains(said), "{name}: {log}");
+    }
+    assert!(dir.path().join("run.interrupted.mcap").exists());
+    let emb = tempfile::tempdir().unwrap();
+    run_default(emb.path(), &[]);
+    assert_same_messages(&emb.path().join("run.mcap"), &dir.path().join("run.mcap"));
+}
+
+/// Settings of the restart tests: time to restart, a checkpoint every 4 s
+/// of stream, and no resend caches, so what a restarted stage missed can
+/// only come from the recorder.
+fn rejoin_sets() -> Vec<String> {
+    let mut sets: Vec<String> =
+        ["bus.presence_timeout_s=60", "bus.stall_timeout_s=60", "record.checkpoint_every_s=4", "bus.resend_depth=0"]
+            .map(String::from)
+            .into();
+    sets.extend(FAST_MAPPING.iter().map(|s| s.to_string()));
+    sets
+}
+
+/// Waits until `stage` has written `n` checkpoints into the run folder `dir`.
+fn wait_for_checkpoints(dir: &std::path::Path, stage: &str, n: usize) {
+    let count = || {
+        std::fs::read_dir(dir.join("checkpoints"))
+            .map(|d| d.flatten().filter(|e| e.path().join(format!("{stage}.state")).exists()).count())
+            .unwrap_or(0)
+    };
+    let waited = std::time::Instant::now();
+    while count() < n {
+        assert!(waited.elapsed().as_secs() < 120, "{stage} wrote no {n} checkpoints in 120 s");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(500));
 }
 
 #[test]

@@ -242,6 +242,54 @@ impl Recorder {
         Ok(Recorder { sink, merger, mode: info.mode, gaps: Vec::new(), metrics: None, info })
     }
 
+    /// A recorder that goes on with a multi-process run whose recorder was
+    /// killed: the new file at `path` starts with every message of
+    /// `interrupted` stamped before its last step (which the file may hold
+    /// only in part), and the merger expects what follows. Each stage, found
+    /// killed too or still waiting, rejoins from its own checkpoint
+    /// ([`crate::rejoin`]) and publishes the rest again. Returns the recorder
+    /// and the stamp of the step it goes on after (None: nothing was kept).
+    pub fn continue_interrupted(
+        path: &Path,
+        cfg: &RecordConfig,
+        info: RunInfo,
+        topics: &[Topic],
+        interrupted: &Path,
+    ) -> Result<(Recorder, Option<u64>)> {
+        let run = info.run.clone();
+        let topic_of = |contents: &crate::mcap_read::Contents, channel| {
+            contents.topic_of(channel).and_then(|key| topics::by_key(&run, key))
+        };
+        let mut last = None;
+        crate::mcap_read::read(interrupted, |c, m| {
+            if topic_of(c, m.channel_id).is_some() {
+                last = last.max(Some(m.publish_time));
+            }
+        })
+        .map_err(|e| rec_err(interrupted, e))?;
+        let mut sink = McapSink::create(path, cfg, &info, topics)?;
+        let (mut cut, mut after, mut failed) = (BTreeMap::new(), None, None);
+        crate::mcap_read::read(interrupted, |c, m| {
+            let Some(topic) = topic_of(c, m.channel_id) else { return };
+            if Some(m.publish_time) >= last || failed.is_some() {
+                return;
+            }
+            let msg = Envelope { topic, seq: m.sequence.into(), stamp_ns: m.publish_time, payload: m.data.into() };
+            failed = sink.write(&msg, m.log_time).err();
+            cut.insert(topic, msg.seq);
+            after = after.max(Some(msg.stamp_ns));
+        })
+        .map_err(|e| rec_err(interrupted, e))?;
+        if let Some(e) = failed {
+            return Err(e);
+        }
+        let merger = match after {
+            Some(stamp) => Merger::new(topics).resume_after(&cut, stamp),
+            None => Merger::new(topics),
+        };
+        Ok((Recorder { sink, merger, mode: info.mode, gaps: Vec::new(), metrics: None, info }, after))
+    }
+
     /// Subscriptions the recorder needs (all topics and their watermarks).
     pub fn subscriptions(&self) -> Vec<Topic> {
         self.merger.subscriptions()

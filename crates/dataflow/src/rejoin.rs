@@ -89,11 +89,16 @@ pub fn answer(recorder: &mut Recorder, request: &[u8]) -> std::result::Result<Ve
 
 /// What the recorder of the run on `bus` holds of `topics`: the last seq
 /// of each it has a message on, or None when it holds none (a fresh start:
-/// the run is not under way). A run without a recorder on the bus yet (it
-/// may start after this participant) is a fresh start too.
-pub fn under_way(bus: &Bus, roster: &Roster, topics: &[Topic]) -> Result<Option<BTreeMap<Topic, u64>>> {
-    // Presence arrives shortly after the session opens: give it a moment.
-    if !roster.wait_for(Duration::from_secs(1), |p| p.contains(RECORDER)) {
+/// the run is not under way). Waits up to `patience` for the recorder to be
+/// on the bus (processes start in any order); without one it is a fresh start.
+pub fn under_way(
+    bus: &Bus,
+    roster: &Roster,
+    topics: &[Topic],
+    patience: Duration,
+) -> Result<Option<BTreeMap<Topic, u64>>> {
+    // Only the recorder can tell, and the run waits for it anyway.
+    if !roster.wait_for(patience, |p| p.contains(RECORDER)) {
         return Ok(None);
     }
     let question = Question::Held(topics.iter().map(Topic::name).collect());

@@ -286,7 +286,7 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
     } else if let Some(may) = &ctx.rejoin {
         let own_watermark = topics::watermark_of(&name);
         let own: Vec<_> = merger.subscriptions().into_iter().chain(stage.outputs()).chain(own_watermark).collect();
-        if let Some(held) = crate::rejoin::under_way(bus, &roster, &own)? {
+        if let Some(held) = crate::rejoin::under_way(bus, &roster, &own, ctx.join_timeout())? {
             if let Err(why) = may {
                 return Err(DataflowError::stage(
                     &name,
@@ -301,7 +301,7 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
             // for a participant that is back, however long its state takes.
             presence = Some(bus.announce(&name)?);
             watch.set_busy(true);
-            let rejoined = restore_own_checkpoint(ctx, &name, stage.as_mut(), &mut out, merger)?;
+            let rejoined = restore_own_checkpoint(ctx, &name, stage.as_mut(), &mut out, merger, &held)?;
             watch.set_busy(false);
             (merger, schedule, missed) = (rejoined.merger, rejoined.schedule, Some(rejoined.missed_after));
             // The steps it takes again until it is where it died.
@@ -411,18 +411,30 @@ struct Rejoined {
     schedule: Option<Schedule>,
 }
 
-/// Restores a restarted participant from its newest checkpoint of this
-/// run into `stage`, `out` and `merger` (from nothing when it died before
-/// its first).
+/// Restores a restarted participant into `stage`, `out` and `merger` from
+/// its newest checkpoint of this run after which the recorder, holding
+/// `held` (the last seq per topic), lacks none of its outputs: it publishes
+/// again only from there on, so nothing can be missing (a killed recorder
+/// loses the chunk it was filling). From nothing when none qualifies.
 fn restore_own_checkpoint(
     ctx: &RunContext,
     name: &str,
     stage: &mut dyn Stage,
     out: &mut Outbox,
     merger: Merger,
+    held: &BTreeMap<Topic, u64>,
 ) -> Result<Rejoined> {
+    let covered = |r: &Resume| {
+        r.head(name).is_some_and(|h| {
+            h.position.next_seq.iter().all(|(topic, next)| {
+                *next == 0 || topics::by_name(topic).and_then(|t| held.get(&t)).is_some_and(|&last| *next <= last + 1)
+            })
+        })
+    };
     let found = match &ctx.checkpoints {
-        Some((dir, _, pipeline)) => Resume::candidates(dir, &[name.to_string()], *pipeline)?.into_iter().next(),
+        Some((dir, _, pipeline)) => {
+            Resume::candidates(dir, &[name.to_string()], *pipeline)?.into_iter().find(|r| covered(r))
+        }
         None => None,
     };
     let inputs = merger.subscriptions();
