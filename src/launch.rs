@@ -5,7 +5,9 @@ use crate::pipeline::Pipeline;
 use anyhow::{bail, Context, Result};
 use newton_dataflow::bus::Bus;
 use newton_dataflow::checkpoint::{self, Resume};
-use newton_dataflow::recorder::{Held, Recorder, RunInfo, RECORDING_FILE, RUN_METADATA, STATUS_METADATA, SUMMARY_FILE};
+use newton_dataflow::recorder::{
+    Held, Interrupted, Recorder, RunInfo, RECORDING_FILE, RUN_METADATA, STATUS_METADATA, SUMMARY_FILE,
+};
 use newton_dataflow::runtime::{self, RecorderSetup, RunContext, RECORDER};
 use newton_dataflow::{DataflowError, Ports, RecordConfig, Stage};
 use newton_msgs::topics;
@@ -119,13 +121,6 @@ fn remove_checkpoints(run_dir: &Path) -> Result<()> {
     }
 }
 
-/// `newton run --resume DIR`: goes on with the killed lockstep run in DIR
-/// from its newest checkpoint that every stage wrote and a recording of the
-/// run covers, with the pipeline the recording holds. The killed recording
-/// is kept beside as `run.interrupted.mcap` (`-2`, `-3` ... after further
-/// tries); the new `run.mcap` starts with its messages up to the
-/// checkpoint. A try that fails or is killed leaves every checkpoint and
-/// recording in place, so the next one finds them.
 /// `run.interrupted.mcap`, then `run.interrupted-2.mcap` ... in `dir`: where
 /// a killed recording goes aside when its run goes on.
 fn interrupted_name(dir: &Path, k: u32) -> PathBuf {
@@ -144,6 +139,13 @@ fn move_aside(dir: &Path) -> Result<PathBuf> {
     Ok(aside)
 }
 
+/// `newton run --resume DIR`: goes on with the killed lockstep run in DIR
+/// from its newest checkpoint that every stage wrote and a recording of the
+/// run covers, with the pipeline the recording holds. The killed recording
+/// is kept beside as `run.interrupted.mcap` (`-2`, `-3` ... after further
+/// tries); the new `run.mcap` starts with its messages up to the
+/// checkpoint. A try that fails or is killed leaves every checkpoint and
+/// recording in place, so the next one finds them.
 pub fn resume(dir: &Path, view: Option<&str>) -> Result<i32> {
     let recording = dir.join(RECORDING_FILE);
     let interrupted_name = |k: u32| interrupted_name(dir, k);
@@ -375,47 +377,98 @@ pub struct StageArgs<'a> {
     pub resume: bool,
 }
 
-/// A multi-process run's recorder after its own kill (or everyone's):
-/// `out`'s run.mcap goes aside as `run.interrupted[-N].mcap` and the new
-/// one starts with its messages before their last step
-/// ([`Recorder::continue_interrupted`]); the stages, started again as
+/// A multi-process run's recorder after everyone's kill (a power cut), or
+/// its own once the stages are stopped too: the recording it goes on from
+/// is the one of `out`'s run.mcap and run.interrupted*.mcap (from earlier
+/// tries) that holds the most whole steps; run.mcap goes aside as the next
+/// `run.interrupted[-N].mcap`, and the new one starts with those steps
+/// ([`Recorder::continue_interrupted`]). The stages, started again as
 /// usual, find the run under way and rejoin.
-fn continue_recording(p: &Pipeline, participants: &[(String, Ports)], out: &Outputs) -> Result<RecorderSetup> {
+fn continue_recording(
+    p: &Pipeline,
+    participants: &[(String, Ports)],
+    out: &Outputs,
+    roster: &newton_dataflow::bus::Roster,
+) -> Result<RecorderSetup> {
     let dir = out.recording.parent().unwrap_or(Path::new("."));
     p.resumable().map_err(|why| anyhow::anyhow!("the recorder cannot go on with this run: {why}"))?;
-    let contents = newton_dataflow::mcap_read::read(&out.recording, |_, _| {})
-        .with_context(|| format!("--resume: cannot read {} (the recording to go on with)", out.recording.display()))?;
-    let meta = |name: &str| contents.metadata.iter().find(|(n, _)| n == name).map(|(_, m)| m);
-    if meta(STATUS_METADATA).is_some_and(|m| m.get("complete").is_some_and(|c| c == "true")) {
-        bail!("{} is complete: there is nothing to go on with", out.recording.display());
-    }
-    if meta(RUN_METADATA).and_then(|m| m.get("pipeline.toml")) != Some(&p.text) {
+    // A stage still running would not publish again what this recorder
+    // lost: it rejoins only when started again.
+    let running = |present: &std::collections::BTreeSet<String>| present.iter().any(|n| n != RECORDER);
+    if roster.wait_for(std::time::Duration::from_secs(1), running) {
+        let present: Vec<String> = roster.present().into_iter().filter(|n| n != RECORDER).collect();
         bail!(
-            "{} was recorded with another pipeline (or other --set values): give the recorder the run's own",
-            out.recording.display()
+            "{} of run `{}` still running: stop every stage, then start the recorder with --resume and the stages again (each rejoins from its checkpoint)",
+            present.join(", "),
+            p.file.run.name
         );
     }
-    let aside = move_aside(dir)?;
     let topics = recorded_topics(participants);
-    let (recorder, after) =
-        match Recorder::continue_interrupted(&out.recording, &p.file.record, p.run_info(), &topics, &aside) {
-            Ok(r) => r,
-            Err(e) => {
-                let _ = std::fs::remove_file(&out.recording);
-                let _ = std::fs::rename(&aside, &out.recording);
-                return Err(e.into());
+    let sources: Vec<PathBuf> = std::iter::once(out.recording.clone())
+        .chain((1..).map(|k| interrupted_name(dir, k)).take_while(|path| path.exists()))
+        .filter(|path| path.exists())
+        .collect();
+    let mut best: Option<Interrupted> = None;
+    for source in &sources {
+        let scanned = Interrupted::scan(source, &p.file.run.name, &topics)?;
+        if scanned.pipeline_toml.as_deref() != Some(p.text.as_str()) {
+            eprintln!("recorder: {} is of another pipeline (or other --set values): passed over", source.display());
+            continue;
+        }
+        if scanned.complete {
+            bail!("{} is complete: there is nothing to go on with", source.display());
+        }
+        if best.as_ref().is_none_or(|b| scanned.kept > b.kept) {
+            best = Some(scanned);
+        }
+    }
+    let Some(mut from) = best else {
+        bail!("--resume: {} holds no recording of this pipeline to go on with", dir.display());
+    };
+    let moved = if out.recording.exists() { Some(move_aside(dir)?) } else { None };
+    if from.path == out.recording {
+        from.path = moved.clone().unwrap_or(from.path);
+    }
+    let recorder = match Recorder::continue_interrupted(&out.recording, &p.file.record, p.run_info(), &topics, &from) {
+        Ok(r) => r,
+        Err(e) => {
+            // Put the killed recording back where the next try looks.
+            let _ = std::fs::remove_file(&out.recording);
+            if let Some(aside) = &moved {
+                let _ = std::fs::rename(aside, &out.recording);
             }
-        };
-    match after {
+            return Err(e.into());
+        }
+    };
+    match from.horizon {
         Some(stamp) => eprintln!(
-            "recorder: going on with run `{}` after the step stamped {:.3} s, from {} (kept beside)",
+            "recorder: going on with run `{}` after the step stamped {:.3} s ({} messages), from {} (kept beside)",
             p.file.run.name,
             stamp as f64 * 1e-9,
-            aside.display()
+            from.kept,
+            from.path.display()
         ),
-        None => eprintln!("recorder: {} held no complete step; recording afresh", aside.display()),
+        None => eprintln!("recorder: {} holds no whole step; recording afresh", from.path.display()),
     }
     Ok(RecorderSetup { recorder, summary_path: out.summary.clone() })
+}
+
+/// A fresh recorder refuses to overwrite a recording its recorder never
+/// closed (killed): the stages' checkpoints beside it are for going on with
+/// it (`--resume`).
+fn refuse_an_unclosed_recording(recording: &Path) -> Result<()> {
+    if !recording.exists() {
+        return Ok(());
+    }
+    let contents = newton_dataflow::mcap_read::read(recording, |_, _| {})
+        .with_context(|| format!("cannot read {}", recording.display()))?;
+    if contents.metadata.iter().any(|(n, _)| n == STATUS_METADATA) {
+        return Ok(());
+    }
+    bail!(
+        "{} is the recording of a run whose recorder was killed: `newton stage recorder --resume` goes on with it (start the stages again too); to start afresh, move it away first",
+        recording.display()
+    )
 }
 
 pub fn stage(name: &str, pipeline: &Path, set: &[String], args: StageArgs) -> Result<i32> {
@@ -460,8 +513,9 @@ pub fn stage(name: &str, pipeline: &Path, set: &[String], args: StageArgs) -> Re
         // data set or device is opened here.
         let participants = p.stage_names().iter().map(|n| Ok((n.clone(), p.ports(n)?))).collect::<Result<Vec<_>>>()?;
         let setup = if resume {
-            continue_recording(&p, &participants, &Outputs::in_dir(&out))?
+            continue_recording(&p, &participants, &Outputs::in_dir(&out), &bus.roster()?)?
         } else {
+            refuse_an_unclosed_recording(&out.join(RECORDING_FILE))?;
             recorder_setup(p.run_info(), &p.file.record, &participants, &Outputs::in_dir(&out))?
         };
         let summary = runtime::run_recorder(&bus, setup, &ctx)?;

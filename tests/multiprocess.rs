@@ -477,7 +477,11 @@ fn kill_one_process(victim: &str, mode: &str) -> (tempfile::TempDir, String) {
 
     for (name, ok, err) in procs.wait(killed + std::time::Duration::from_secs(60)) {
         assert!(!ok, "{name} exited 0 after {victim} died: {err}");
-        assert!(err.contains(&format!("{victim} left run")) && err.contains("before finishing"), "{name}: {err}");
+        // Who left, as this process saw it: the victim, and on a loaded
+        // machine maybe others that stopped before this one looked.
+        let left = err.lines().find_map(|l| l.split_once(" left run ")).map_or("", |(who, _)| who);
+        let named = left.rsplit(": ").next().unwrap_or("").split(", ").any(|n| n == victim);
+        assert!(named && err.contains("before finishing"), "{name}: {err}");
     }
     assert!(killed.elapsed().as_secs_f64() < 30.0, "stopping took {:?}", killed.elapsed());
 
@@ -547,6 +551,9 @@ fn a_killed_multiprocess_run_goes_on_with_the_recorder_resumed() {
         p.wait().unwrap();
     }
     std::thread::sleep(std::time::Duration::from_secs(1));
+    // A fresh recorder would overwrite what the checkpoints go on from.
+    let o = newton().args(["stage", "recorder"]).args(&bus).arg("--out").arg(dir.path()).output().unwrap();
+    assert!(!o.status.success() && stderr(&o).contains("--resume"), "{}", stderr(&o));
     let mut again = Vec::new();
     for name in ["recorder", "metrics", "renderer", "trainer", "allocator", "tracker", "ingest"] {
         let mut c = newton();

@@ -187,6 +187,67 @@ impl McapSink {
     }
 }
 
+/// What a killed multi-process run's recording holds that its recorder can
+/// go on from ([`Recorder::continue_interrupted`]).
+#[derive(Debug, Clone)]
+pub struct Interrupted {
+    pub path: PathBuf,
+    /// The last step it holds whole: every stage's watermark through it is
+    /// in the file, and no topic lacks a message stamped at or before it (a
+    /// damaged chunk). A recorder that closed the file itself (a stall,
+    /// Ctrl-C) wrote what it held past this as it came. None: no step.
+    pub horizon: Option<u64>,
+    /// Messages up to the horizon.
+    pub kept: u64,
+    /// The `pipeline.toml` of its run metadata, and whether its status says complete.
+    pub pipeline_toml: Option<String>,
+    pub complete: bool,
+}
+
+impl Interrupted {
+    /// Reads `path` (a recording of run `run` with `topics`).
+    pub fn scan(path: &Path, run: &str, topics: &[Topic]) -> Result<Interrupted> {
+        // (seq, stamp) of every message per topic; each stage's latest
+        // watermark through a step, and whether it finished.
+        let mut seen: BTreeMap<Topic, Vec<(u64, u64)>> = BTreeMap::new();
+        let mut through: BTreeMap<String, u64> = BTreeMap::new();
+        let contents = crate::mcap_read::read(path, |c, m| {
+            let Some(topic) = c.topic_of(m.channel_id).and_then(|key| topics::by_key(run, key)) else { return };
+            if topic.is_watermark() {
+                match newton_msgs::decode::<pb::Watermark>(&topic.name(), &m.data) {
+                    Ok(w) if w.finished => return,
+                    Ok(w) => {
+                        let t = through.entry(topic.producer()).or_default();
+                        *t = (*t).max(w.through_stamp_ns);
+                    }
+                    Err(_) => return,
+                }
+            }
+            seen.entry(topic).or_default().push((m.sequence.into(), m.publish_time));
+        })
+        .map_err(|e| rec_err(path, e))?;
+        let producers: Vec<String> = topics.iter().filter(|t| t.is_watermark()).map(Topic::producer).collect();
+        let mut horizon = producers.iter().map(|p| through.get(p).copied()).min().flatten();
+        // A hole in a topic's seqs (a damaged chunk): nothing from the first
+        // message after it on is whole.
+        for msgs in seen.values_mut() {
+            msgs.sort_unstable();
+            if let Some(i) = msgs.iter().enumerate().position(|(i, &(seq, _))| seq != i as u64) {
+                horizon = horizon.min(Some(msgs[i].1.saturating_sub(1)));
+            }
+        }
+        let kept = seen.values().flatten().filter(|&&(_, stamp)| horizon.is_some_and(|h| stamp <= h)).count() as u64;
+        let meta = |name: &str| contents.metadata.iter().find(|(n, _)| n == name).map(|(_, m)| m);
+        Ok(Interrupted {
+            path: path.to_path_buf(),
+            horizon,
+            kept,
+            pipeline_toml: meta(RUN_METADATA).and_then(|m| m.get("pipeline.toml")).cloned(),
+            complete: meta(STATUS_METADATA).is_some_and(|m| m.get("complete").is_some_and(|c| c == "true")),
+        })
+    }
+}
+
 /// Orders and writes messages as the run mode requires, and collects what
 /// the summary reports.
 pub struct Recorder {
@@ -243,51 +304,44 @@ impl Recorder {
     }
 
     /// A recorder that goes on with a multi-process run whose recorder was
-    /// killed: the new file at `path` starts with every message of
-    /// `interrupted` stamped before its last step (which the file may hold
-    /// only in part), and the merger expects what follows. Each stage, found
-    /// killed too or still waiting, rejoins from its own checkpoint
-    /// ([`crate::rejoin`]) and publishes the rest again. Returns the recorder
-    /// and the stamp of the step it goes on after (None: nothing was kept).
+    /// killed: the new file at `path` starts with the messages of
+    /// `interrupted` up to its [`Interrupted::horizon`], and the merger
+    /// expects what follows. Each stage, killed too and started again,
+    /// rejoins from its own checkpoint ([`crate::rejoin`]) and publishes the
+    /// rest again.
     pub fn continue_interrupted(
         path: &Path,
         cfg: &RecordConfig,
         info: RunInfo,
         topics: &[Topic],
-        interrupted: &Path,
-    ) -> Result<(Recorder, Option<u64>)> {
+        interrupted: &Interrupted,
+    ) -> Result<Recorder> {
         let run = info.run.clone();
-        let topic_of = |contents: &crate::mcap_read::Contents, channel| {
-            contents.topic_of(channel).and_then(|key| topics::by_key(&run, key))
-        };
-        let mut last = None;
-        crate::mcap_read::read(interrupted, |c, m| {
-            if topic_of(c, m.channel_id).is_some() {
-                last = last.max(Some(m.publish_time));
-            }
-        })
-        .map_err(|e| rec_err(interrupted, e))?;
         let mut sink = McapSink::create(path, cfg, &info, topics)?;
-        let (mut cut, mut after, mut failed) = (BTreeMap::new(), None, None);
-        crate::mcap_read::read(interrupted, |c, m| {
-            let Some(topic) = topic_of(c, m.channel_id) else { return };
-            if Some(m.publish_time) >= last || failed.is_some() {
+        let (mut cut, mut failed) = (BTreeMap::new(), None);
+        let keep = |topic: &Topic, stamp: u64, data: &[u8]| {
+            interrupted.horizon.is_some_and(|h| stamp <= h)
+                && !(topic.is_watermark()
+                    && newton_msgs::decode::<pb::Watermark>(&topic.name(), data).is_ok_and(|w| w.finished))
+        };
+        crate::mcap_read::read(&interrupted.path, |c, m| {
+            let Some(topic) = c.topic_of(m.channel_id).and_then(|key| topics::by_key(&run, key)) else { return };
+            if failed.is_some() || !keep(&topic, m.publish_time, &m.data) {
                 return;
             }
             let msg = Envelope { topic, seq: m.sequence.into(), stamp_ns: m.publish_time, payload: m.data.into() };
             failed = sink.write(&msg, m.log_time).err();
             cut.insert(topic, msg.seq);
-            after = after.max(Some(msg.stamp_ns));
         })
-        .map_err(|e| rec_err(interrupted, e))?;
+        .map_err(|e| rec_err(&interrupted.path, e))?;
         if let Some(e) = failed {
             return Err(e);
         }
-        let merger = match after {
+        let merger = match interrupted.horizon {
             Some(stamp) => Merger::new(topics).resume_after(&cut, stamp),
             None => Merger::new(topics),
         };
-        Ok((Recorder { sink, merger, mode: info.mode, gaps: Vec::new(), metrics: None, info }, after))
+        Ok(Recorder { sink, merger, mode: info.mode, gaps: Vec::new(), metrics: None, info })
     }
 
     /// Subscriptions the recorder needs (all topics and their watermarks).

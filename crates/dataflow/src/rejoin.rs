@@ -90,16 +90,22 @@ pub fn answer(recorder: &mut Recorder, request: &[u8]) -> std::result::Result<Ve
 /// What the recorder of the run on `bus` holds of `topics`: the last seq
 /// of each it has a message on, or None when it holds none (a fresh start:
 /// the run is not under way). Waits up to `patience` for the recorder to be
-/// on the bus (processes start in any order); without one it is a fresh start.
+/// on the bus (processes start in any order).
 pub fn under_way(
     bus: &Bus,
     roster: &Roster,
     topics: &[Topic],
     patience: Duration,
 ) -> Result<Option<BTreeMap<Topic, u64>>> {
-    // Only the recorder can tell, and the run waits for it anyway.
+    // Only the recorder can tell, and the run cannot start without it: a
+    // stage that took its absence for a fresh start would throw away its
+    // checkpoints while a resumed recorder is still copying its file.
     if !roster.wait_for(patience, |p| p.contains(RECORDER)) {
-        return Ok(None);
+        return Err(DataflowError::Bus(format!(
+            "waited {:.0} s for the recorder to join run `{}` (bus.join_timeout_s); start it with `newton stage recorder`",
+            patience.as_secs_f64(),
+            bus.run()
+        )));
     }
     let question = Question::Held(topics.iter().map(Topic::name).collect());
     let request = encode(&question).map_err(DataflowError::Bus)?;
