@@ -57,7 +57,7 @@ pub struct Merger {
 }
 
 /// How many of a topic's latest messages a repeat is checked against.
-const RECENT_PER_TOPIC: usize = 256;
+pub(crate) const RECENT_PER_TOPIC: usize = 256;
 
 /// A message's header must name the topic's producer and carry the seq and
 /// stamp of its attachment.
@@ -124,6 +124,17 @@ impl Merger {
         }
         self.last_step = Some(stamp);
         self
+    }
+
+    /// Remembers seq `seq` of `topic`, whose payload has CRC-32 `digest`, as
+    /// taken (a resumed recorder's copy of what it had written, in each
+    /// topic's seq order), so a repeat of it later is checked against it.
+    pub fn remember(&mut self, topic: Topic, seq: u64, digest: u32) {
+        let recent = self.recent.entry(topic).or_default();
+        if recent.len() == RECENT_PER_TOPIC {
+            recent.pop_front();
+        }
+        recent.push_back((seq, digest));
     }
 
     /// Marks the inputs that come from other workers of `consumer`'s stage

@@ -318,7 +318,7 @@ impl Recorder {
     ) -> Result<Recorder> {
         let run = info.run.clone();
         let mut sink = McapSink::create(path, cfg, &info, topics)?;
-        let (mut cut, mut failed) = (BTreeMap::new(), None);
+        let (mut cut, mut failed, mut copied) = (BTreeMap::new(), None, BTreeMap::new());
         let keep = |topic: &Topic, stamp: u64, data: &[u8]| {
             interrupted.horizon.is_some_and(|h| stamp <= h)
                 && !(topic.is_watermark()
@@ -332,15 +332,25 @@ impl Recorder {
             let msg = Envelope { topic, seq: m.sequence.into(), stamp_ns: m.publish_time, payload: m.data.into() };
             failed = sink.write(&msg, m.log_time).err();
             cut.insert(topic, msg.seq);
+            // What the merger checks repeats against: the last of each topic.
+            let last: &mut std::collections::VecDeque<(u64, u32)> = copied.entry(topic).or_default();
+            last.push_back((msg.seq, crc32fast::hash(&msg.payload)));
+            if last.len() > crate::merge::RECENT_PER_TOPIC {
+                last.pop_front();
+            }
         })
         .map_err(|e| rec_err(&interrupted.path, e))?;
         if let Some(e) = failed {
             return Err(e);
         }
-        let merger = match interrupted.horizon {
+        let mut merger = match interrupted.horizon {
             Some(stamp) => Merger::new(topics).resume_after(&cut, stamp),
             None => Merger::new(topics),
         };
+        // The stages publish these again: a repeat that differs is refused.
+        for (topic, last) in copied {
+            last.into_iter().for_each(|(seq, digest)| merger.remember(topic, seq, digest));
+        }
         Ok(Recorder { sink, merger, mode: info.mode, gaps: Vec::new(), metrics: None, info })
     }
 
