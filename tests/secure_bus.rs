@@ -335,3 +335,69 @@ fn over_tls_certificates_passwords_and_rules_are_checked() {
     assert_eq!(viewer_saw.load(Ordering::SeqCst), 20, "the viewer receives over TLS");
     assert_eq!(mapper_saw.load(Ordering::SeqCst), 0, "the viewer published into the run");
 }
+
+/// On the secured bus, a trainer process killed after its checkpoint at 8 s
+/// of stream and started again rejoins: its access rule lets it ask the
+/// recorder what it missed (no resend caches, so only the recorder has it),
+/// and the recording equals the plain embedded run's.
+#[test]
+fn a_killed_trainer_started_again_rejoins_a_secured_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, _port, _router) = secured_router(tmp.path(), "tcp");
+    let out = tmp.path().join("run");
+    let mut sets = args_of(&dir, "mapper");
+    sets.extend(fast_mapping_args());
+    for s in
+        ["bus.presence_timeout_s=60", "bus.stall_timeout_s=60", "record.checkpoint_every_s=4", "bus.resend_depth=0"]
+    {
+        sets.extend(["--set".to_string(), s.to_string()]);
+    }
+    let start = |name: &str| {
+        newton()
+            .args(["stage", name])
+            .args(&sets)
+            .arg("--out")
+            .arg(&out)
+            .env("RUST_LOG", "warn,newton_dataflow=info")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let names = ["recorder", "metrics", "renderer", "trainer", "allocator", "tracker", "ingest"];
+    let mut procs: Vec<(&str, std::process::Child)> = names.iter().map(|&n| (n, start(n))).collect();
+    let trainer_checkpoints = || {
+        std::fs::read_dir(out.join("checkpoints"))
+            .map(|d| d.flatten().filter(|e| e.path().join("trainer.state").exists()).count())
+            .unwrap_or(0)
+    };
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while trainer_checkpoints() < 2 {
+        assert!(Instant::now() < deadline, "the trainer wrote no second checkpoint");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let i = procs.iter().position(|(n, _)| *n == "trainer").unwrap();
+    let (_, mut killed) = procs.remove(i);
+    killed.kill().unwrap();
+    killed.wait().unwrap();
+    std::thread::sleep(Duration::from_secs(1));
+    procs.push(("trainer", start("trainer")));
+    let mut trainer_log = String::new();
+    for (name, p) in procs {
+        let o = p.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr).into_owned();
+        assert!(o.status.success(), "{name} failed: {err}");
+        if name == "trainer" {
+            trainer_log = err;
+        }
+    }
+    assert!(trainer_log.contains("rejoining after the step at 8.000 s"), "{trainer_log}");
+    let emb = tempfile::tempdir().unwrap();
+    run_default(emb.path(), &[]);
+    let plain = LoadedRecording::load(&emb.path().join("run.mcap")).unwrap();
+    let secured = LoadedRecording::load(&out.join("run.mcap")).unwrap();
+    assert_eq!(plain.topics.keys().collect::<Vec<_>>(), secured.topics.keys().collect::<Vec<_>>());
+    for (t, msgs) in &plain.topics {
+        assert!(msgs == &secured.topics[t], "{} differs from the plain run", t.name());
+    }
+}
