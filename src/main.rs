@@ -74,7 +74,8 @@ enum Command {
     /// A stage started again after its process died (lockstep) rejoins the
     /// run: it restores its last checkpoint from its --out folder, fetches
     /// the inputs it missed from the recorder and catches up, while the
-    /// others wait up to bus.presence_timeout_s. The recorder cannot rejoin.
+    /// others wait up to bus.presence_timeout_s. A killed recorder goes on
+    /// with `--resume` once every stage has stopped; start them again too.
     Stage {
         name: String,
         #[arg(long, default_value = "pipeline.toml")]
