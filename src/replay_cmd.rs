@@ -99,6 +99,10 @@ pub fn replay(a: ReplayArgs) -> Result<i32> {
         }
         std::thread::sleep(std::time::Duration::from_millis(500));
         let n = replay::publish(&rec, &bus, a.speed, |_| {})?;
+        // A put returns once zenoh has queued the message: closing at once
+        // lost the last ones (a CI run's subscriber missed the final two
+        // watermarks). Give the queue a moment to reach the router.
+        std::thread::sleep(std::time::Duration::from_secs(1));
         drop(view);
         bus.close();
         println!("published {n} messages of run `{}`", rec.run);
