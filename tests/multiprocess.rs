@@ -591,21 +591,6 @@ fn rejoin_sets() -> Vec<String> {
     sets
 }
 
-/// Waits until `stage` has written `n` checkpoints into the run folder `dir`.
-fn wait_for_checkpoints(dir: &std::path::Path, stage: &str, n: usize) {
-    let count = || {
-        std::fs::read_dir(dir.join("checkpoints"))
-            .map(|d| d.flatten().filter(|e| e.path().join(format!("{stage}.state")).exists()).count())
-            .unwrap_or(0)
-    };
-    let waited = std::time::Instant::now();
-    while count() < n {
-        assert!(waited.elapsed().as_secs() < 120, "{stage} wrote no {n} checkpoints in 120 s");
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
-    std::thread::sleep(std::time::Duration::from_millis(500));
-}
-
 #[test]
 fn a_killed_trainer_started_again_rejoins_and_the_recording_is_the_embedded_runs() {
     let log = kill_and_start_again("trainer");

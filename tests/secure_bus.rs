@@ -366,16 +366,7 @@ fn a_killed_trainer_started_again_rejoins_a_secured_run() {
     };
     let names = ["recorder", "metrics", "renderer", "trainer", "allocator", "tracker", "ingest"];
     let mut procs: Vec<(&str, std::process::Child)> = names.iter().map(|&n| (n, start(n))).collect();
-    let trainer_checkpoints = || {
-        std::fs::read_dir(out.join("checkpoints"))
-            .map(|d| d.flatten().filter(|e| e.path().join("trainer.state").exists()).count())
-            .unwrap_or(0)
-    };
-    let deadline = Instant::now() + Duration::from_secs(120);
-    while trainer_checkpoints() < 2 {
-        assert!(Instant::now() < deadline, "the trainer wrote no second checkpoint");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_for_checkpoints(&out, "trainer", 2);
     let i = procs.iter().position(|(n, _)| *n == "trainer").unwrap();
     let (_, mut killed) = procs.remove(i);
     killed.kill().unwrap();

@@ -202,3 +202,18 @@ pub fn wait_all_ok(procs: Vec<(&'static str, Child)>) {
         );
     }
 }
+
+/// Waits until `stage` has written `n` checkpoints into the run folder `dir`.
+pub fn wait_for_checkpoints(dir: &std::path::Path, stage: &str, n: usize) {
+    let count = || {
+        std::fs::read_dir(dir.join("checkpoints"))
+            .map(|d| d.flatten().filter(|e| e.path().join(format!("{stage}.state")).exists()).count())
+            .unwrap_or(0)
+    };
+    let waited = std::time::Instant::now();
+    while count() < n {
+        assert!(waited.elapsed().as_secs() < 120, "{stage} wrote no {n} checkpoints in 120 s");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(500));
+}
