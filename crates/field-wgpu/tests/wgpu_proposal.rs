@@ -118,16 +118,24 @@ fn rays(seed: u64, b: usize) -> Rays<f32> {
 }
 
 /// The CPU's proposal weights at `bins` (`Proposal::forward`'s encoding,
-/// MLP and density activation, then `weights_forward` per ray).
-fn cpu_proposal_weights(field: &Field<f32>, bins: &SampleBatch) -> Vec<f32> {
+/// MLP and density activation, then `weights_forward` per ray); with a
+/// grid, samples in its empty cells get `σ = 0`, as the render skips them.
+fn cpu_proposal_weights(field: &Field<f32>, bins: &SampleBatch, grid: Option<&OccupancyGrid>) -> Vec<f32> {
     let p = field.proposal.as_ref().unwrap();
     let coords: Vec<[f32; 3]> = bins.coords.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
     let mut enc = vec![0.0; coords.len() * p.grid.output_dim()];
     p.grid.encode_batch(&p.table, &coords, &mut enc);
     let mut acts = MlpActs::default();
     p.mlp.forward(&enc, coords.len(), &mut acts);
-    let sigma: Vec<f32> =
-        acts.output().iter().map(|&h| (h - DENSITY_SHIFT as f32).min(DENSITY_CLAMP as f32).exp()).collect();
+    let sigma: Vec<f32> = acts
+        .output()
+        .iter()
+        .zip(&coords)
+        .map(|(&h, &c)| match grid {
+            Some(g) if !g.contains(c) => 0.0,
+            _ => (h - DENSITY_SHIFT as f32).min(DENSITY_CLAMP as f32).exp(),
+        })
+        .collect();
     let m = bins.samples;
     let mut w = vec![0.0; sigma.len()];
     for j in 0..bins.rays {
@@ -137,15 +145,17 @@ fn cpu_proposal_weights(field: &Field<f32>, bins: &SampleBatch) -> Vec<f32> {
     w
 }
 
-/// The field's samples the CPU draws (from its own proposal weights).
+/// The field's samples the CPU draws (from its own proposal weights, those
+/// a render with `grid` uses).
 fn cpu_samples(
     field: &Field<f32>,
     rays: &Rays<f32>,
     sampler: &SamplerConfig,
     jitter: Option<(u64, u64)>,
+    grid: Option<&OccupancyGrid>,
 ) -> SampleBatch {
     let bins = proposal_bins(rays, sampler, jitter).unwrap();
-    let w = cpu_proposal_weights(field, &bins);
+    let w = cpu_proposal_weights(field, &bins, grid);
     resample(rays, sampler, bins, w, jitter).unwrap()
 }
 
@@ -178,7 +188,7 @@ fn wgpu_proposal_weights_and_resampling_match_cpu() {
     let proposed = got.proposal.as_deref().unwrap();
     let bins = proposal_bins(&batch, &pass.sampler, jitter).unwrap();
     assert_eq!(proposed.samples, bins, "the proposal samples are the host's");
-    let cw = cpu_proposal_weights(&field, &bins);
+    let cw = cpu_proposal_weights(&field, &bins, None);
     assert!(scale(&cw) > 0.1, "the proposal puts weight somewhere");
     assert_close("proposal weights", &proposed.weights, &cw, 1e-4, 1e-3 * scale(&cw), seed);
 
@@ -241,7 +251,7 @@ fn wgpu_proposal_gradient_and_training_iteration_match_cpu() {
     assert!(cpu_stats.proposal > 0.0 && cpu_stats.distortion > 0.0);
 
     // GPU on the CPU's samples: the gradients.
-    let samples = cpu_samples(&field, &batch, &pass.sampler, jitter);
+    let samples = cpu_samples(&field, &batch, &pass.sampler, jitter, None);
     let mut wf = WgpuField::new(gpu.clone(), &field, adam_cfg.clone()).unwrap();
     let stats = wf.loss_and_grad(&batch, &samples, &pass.loss, pass.chunk_rays).unwrap();
     eprintln!("losses: cpu {cpu_stats:?}\n        gpu {stats:?}");
@@ -365,13 +375,16 @@ fn wgpu_proposal_render_matches_cpu() {
     assert_close("render", &g, &c, 2e-4, 1e-3 * scale(&c), seed);
 
     // A partial occupancy grid: rays with a sample (proposal or field) near
-    // a cell border may put it in different cells on the two sides.
+    // a cell border may put it in different cells on the two sides. The
+    // field's samples checked are those drawn from the masked proposal
+    // weights, as the render draws them (checking the unmasked render's
+    // samples instead failed a CI run, seed 1798121727383959574).
     let mut grid = OccupancyGrid::empty();
     for c in 0..4096 {
         grid.set(c, rand(seed, 50, c as u64, 0.0, 1.0) < 0.7);
     }
     let bins = proposal_bins(&batch, sampler, None).unwrap();
-    let fine = cpu_samples(&field, &batch, sampler, None);
+    let fine = cpu_samples(&field, &batch, sampler, None, Some(&grid));
     let (m, n) = (sampler.proposal_samples, sampler.samples);
     let clear = |j: usize| {
         !near_border(&bins.coords[3 * j * m..3 * (j + 1) * m]) && !near_border(&fine.coords[3 * j * n..3 * (j + 1) * n])
