@@ -184,6 +184,15 @@ pub struct TrackerConfig {
     /// loop candidate cannot, so this is lower than `loop_min_inliers`).
     #[serde(default = "default_pose_graph_min_inliers")]
     pub pose_graph_min_inliers: f64,
+    /// `rgbd`: back in a place mapped before the last closed loop, track
+    /// against the old keyframe there instead of adding a new one, so going
+    /// round a mapped place adds no keyframes (and no work or memory).
+    #[serde(default = "default_reuse_keyframes")]
+    pub reuse_keyframes: bool,
+}
+
+fn default_reuse_keyframes() -> bool {
+    true
 }
 
 fn default_pose_graph_edges() -> usize {
@@ -266,6 +275,7 @@ impl TrackerConfig {
             odometry_max_depth: default_odometry_max_depth(),
             pose_graph_edges: default_pose_graph_edges(),
             pose_graph_min_inliers: default_pose_graph_min_inliers(),
+            reuse_keyframes: default_reuse_keyframes(),
         }
     }
 
@@ -295,6 +305,7 @@ impl TrackerConfig {
             odometry_max_depth: self.odometry_max_depth,
             pose_graph_edges: self.pose_graph_edges,
             pose_graph_min_inliers: self.pose_graph_min_inliers,
+            reuse_keyframes: self.reuse_keyframes,
         }
     }
 
@@ -869,6 +880,15 @@ impl Stage for TrackerStage {
     }
 
     fn finish(&mut self, _out: &mut Outbox) -> Result<()> {
+        if let Source::Rgbd(t) = &self.source {
+            log::info!(
+                "tracker: {} frames, {} keyframes, {} loops closed, {} times back on an old keyframe instead of a new one",
+                self.frames,
+                t.keyframes(),
+                t.loops_closed(),
+                t.keyframes_reused()
+            );
+        }
         if self.skipped > 0 {
             log::warn!(
                 "tracker: {} of {} frames had no pose in the trajectory file and were skipped",

@@ -13,6 +13,11 @@
 //! shape a second time, so the closure is spread by what the alignments
 //! agree on rather than evenly along the chain, and an odometry step that
 //! went wrong is outvoted by the edges that span it.
+//! Once a loop is closed, a frame that comes back to a keyframe made before
+//! it is tracked against that keyframe instead of becoming a new one, so
+//! going round a mapped place adds no keyframes (`reuse_keyframes`); a new
+//! keyframe made from such an old reference gets the odometry step from
+//! it as an edge of the graph.
 //! Poses start at the identity: this tracker never sees ground truth.
 
 use crate::covisibility::{pose_from_bits, pose_to_bits, DepthKeyframe, SavedKeyframe};
@@ -48,6 +53,10 @@ pub struct RgbdConfig {
     pub pose_graph_edges: usize,
     /// ... each an alignment agreeing on at least this fraction of pixels.
     pub pose_graph_min_inliers: f64,
+    /// Back where the map is already consistent (keyframes up to the last
+    /// closed loop, and just after it), track against the old keyframe
+    /// there instead of adding a new one ([`RgbdTracker::revisit`]).
+    pub reuse_keyframes: bool,
 }
 
 /// A direct alignment between two keyframes that are not neighbours in the
@@ -98,10 +107,15 @@ pub struct RgbdTracker {
     odometry: OdometryConfig,
     keyframes: Vec<Keyframe>,
     edges: Vec<CovisibilityEdge>,
-    /// current_from_keyframe of the last frame and of the one before.
+    /// The keyframe tracked against: the newest, or an old one a revisit
+    /// went back to ([`RgbdTracker::revisit`]).
+    reference: usize,
+    /// current_from_reference of the last frame and of the one before.
     last: Pose,
     previous: Pose,
     loops: usize,
+    /// Times tracking went back to an old keyframe instead of adding one.
+    reused: usize,
     /// Keyframe of the last loop closure: no other within `loop_min_gap`.
     last_loop: Option<usize>,
 }
@@ -117,6 +131,11 @@ pub struct SavedRgbd {
     previous: [u64; 7],
     loops: usize,
     last_loop: Option<usize>,
+    /// None: the newest keyframe (states saved before revisits existed).
+    #[serde(default)]
+    reference: Option<usize>,
+    #[serde(default)]
+    reused: usize,
 }
 
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -171,6 +190,8 @@ impl RgbdTracker {
             previous: pose_to_bits(&self.previous),
             loops: self.loops,
             last_loop: self.last_loop,
+            reference: Some(self.reference),
+            reused: self.reused,
         })
     }
 
@@ -211,6 +232,10 @@ impl RgbdTracker {
         if saved.last_loop.is_some_and(|l| l >= keyframes.len()) {
             return Err("the last loop names a keyframe that does not exist".into());
         }
+        let reference = saved.reference.unwrap_or(keyframes.len().saturating_sub(1));
+        if !keyframes.is_empty() && reference >= keyframes.len() {
+            return Err("the keyframe tracked against does not exist".into());
+        }
         let (last, previous) = (pose(saved.last)?, pose(saved.previous)?);
         self.keyframes = keyframes;
         self.edges = edges;
@@ -218,6 +243,8 @@ impl RgbdTracker {
         self.previous = previous;
         self.loops = saved.loops;
         self.last_loop = saved.last_loop;
+        self.reference = reference;
+        self.reused = saved.reused;
         Ok(())
     }
 
@@ -227,9 +254,11 @@ impl RgbdTracker {
             cfg,
             keyframes: Vec::new(),
             edges: Vec::new(),
+            reference: 0,
             last: Pose::IDENTITY,
             previous: Pose::IDENTITY,
             loops: 0,
+            reused: 0,
             last_loop: None,
         }
     }
@@ -240,6 +269,11 @@ impl RgbdTracker {
 
     pub fn loops_closed(&self) -> usize {
         self.loops
+    }
+
+    /// Times tracking went back to an old keyframe instead of adding one.
+    pub fn keyframes_reused(&self) -> usize {
+        self.reused
     }
 
     fn add_keyframe(
@@ -262,6 +296,7 @@ impl RgbdTracker {
         let odometer = self.keyframes.last().map_or(0.0, |k| k.odometer) + travelled;
         self.align_covisible(id as usize, pose, &pyramid, odometer, &covisible);
         self.keyframes.push(Keyframe { pose, pyramid, depth: dk, travelled, odometer });
+        self.reference = id as usize;
         NewKeyframe { id, pose, covisible }
     }
 
@@ -310,7 +345,7 @@ impl RgbdTracker {
     /// is reported with its pose before any loop correction it triggers.
     pub fn track(&mut self, camera: &Camera, rgb: &[u8], depth: &[f32]) -> Tracked {
         let pyramid = Pyramid::new(camera, rgb, depth, self.cfg.pyramid_levels);
-        let Some(kf) = self.keyframes.last() else {
+        let Some(kf) = self.keyframes.get(self.reference) else {
             let kf = self.add_keyframe(Pose::IDENTITY, camera, pyramid, depth, 0.0);
             return Tracked { pose: Pose::IDENTITY, keyframe: Some(kf), loop_closure: None };
         };
@@ -329,12 +364,82 @@ impl RgbdTracker {
             self.last = current_from_kf;
             return Tracked { pose, keyframe: None, loop_closure: None };
         }
-        let keyframe = self.add_keyframe(pose, camera, pyramid, depth, dt);
-        // The new keyframe is its own reference: the motion so far carries over.
-        self.previous = self.last.compose(&current_from_kf.inverse());
+        // The motion so far carries over to the new reference.
+        let previous_from_current = self.last.compose(&current_from_kf.inverse());
+        if let Some((k, current_from_old)) = self.revisit(&pose, &pyramid, dt) {
+            let pose = self.keyframes[k].pose.compose(&current_from_old.inverse());
+            self.reference = k;
+            self.reused += 1;
+            self.previous = previous_from_current.compose(&current_from_old);
+            self.last = current_from_old;
+            return Tracked { pose, keyframe: None, loop_closure: None };
+        }
+        // Back from a revisit, the chain's last step is from the newest
+        // keyframe to here: as far as the old reference is from it, and on.
+        let reference = self.reference;
+        let newest = self.keyframes.len() - 1;
+        let detour = self.keyframes[newest].pose.translation.distance(self.keyframes[reference].pose.translation);
+        let keyframe = self.add_keyframe(pose, camera, pyramid, depth, dt + detour);
+        if reference != newest {
+            // What the odometry measured is the step from the old reference.
+            self.edges.push(CovisibilityEdge {
+                older: reference,
+                newer: newest + 1,
+                measured: current_from_kf.inverse(),
+                baseline: dt,
+            });
+        }
+        self.previous = previous_from_current;
         self.last = Pose::IDENTITY;
         let loop_closure = if self.cfg.loop_closure { self.try_close_loop() } else { None };
         Tracked { pose, keyframe: Some(keyframe), loop_closure }
+    }
+
+    /// An old keyframe that can take over as the reference of a frame at
+    /// `pose` that would otherwise become a keyframe: one up to the last
+    /// closed loop or made within `loop_radius` of travel after it (so its
+    /// pose and the frame's agree, drift corrected; before the first loop
+    /// the return must close it instead), within the keyframe thresholds
+    /// of the frame, whose direct alignment
+    /// overlaps as a reference must (`keyframe_min_inliers`), is within a
+    /// loop's photometric error, and is itself within the thresholds. The
+    /// alignment must agree with the estimate as over the odometry from
+    /// the reference (`travelled` m) and on to the old keyframe: the
+    /// estimate composes the two. The nearest two are tried. Returns the
+    /// keyframe and current_from_old.
+    fn revisit(&self, pose: &Pose, pyramid: &Pyramid, travelled: f64) -> Option<(usize, Pose)> {
+        let closed = self.last_loop.filter(|_| self.cfg.reuse_keyframes)?;
+        let settled_up_to = self.keyframes[closed].odometer + self.cfg.loop_radius;
+        let near = |p: &Pose| {
+            let (dt, dr) = p.distance_to(pose);
+            (dt < self.cfg.keyframe_translation && dr.to_degrees() < self.cfg.keyframe_rotation_deg).then_some(dt)
+        };
+        let mut candidates: Vec<(usize, f64)> = self
+            .keyframes
+            .iter()
+            .enumerate()
+            .filter(|&(k, kf)| k != self.reference && (k <= closed || kf.odometer <= settled_up_to))
+            .filter_map(|(k, kf)| near(&kf.pose).map(|d| (k, d)))
+            .collect();
+        candidates.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+        candidates.into_iter().take(2).find_map(|(k, d)| {
+            let old = &self.keyframes[k];
+            let estimated = pose.inverse().compose(&old.pose); // current_from_old
+            let a = align(&old.pyramid, pyramid, estimated, &self.odometry);
+            let (dt, dr) = Pose::IDENTITY.distance_to(&a.current_from_reference);
+            let taken = a.inlier_ratio >= self.cfg.keyframe_min_inliers
+                && a.photometric_rms <= self.cfg.loop_max_photometric
+                && agrees_with_odometry(&a.current_from_reference, &estimated, travelled + d)
+                && dt <= self.cfg.keyframe_translation
+                && dr.to_degrees() <= self.cfg.keyframe_rotation_deg;
+            log::debug!(
+                "tracker: revisit of keyframe {k}: inliers {:.2}, photometric rms {:.3}, {}",
+                a.inlier_ratio,
+                a.photometric_rms,
+                if taken { "tracking against it" } else { "rejected" }
+            );
+            taken.then_some((k, a.current_from_reference))
+        })
     }
 
     /// Looks for an old keyframe the newest one sees again; verifies it by

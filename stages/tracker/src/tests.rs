@@ -566,3 +566,44 @@ fn room_64x48() -> newton_scene::Generator {
     };
     Generator::new(cfg).unwrap()
 }
+
+/// Round the room loop three times: the first lap closes the loop; on the
+/// next two the rgbd tracker goes back to the keyframes it made, so the
+/// map stops growing, and the camera's poses on the last lap are as good
+/// as without reuse. With `reuse_keyframes = false` every lap adds
+/// keyframes.
+#[test]
+fn going_round_a_closed_loop_again_adds_no_keyframes() {
+    let generator = room_64x48();
+    let cam = generator.camera();
+    let frames: Vec<_> = (0..generator.frame_count()).map(|i| generator.render(i).unwrap()).collect();
+    let laps = 3;
+    let go_round = |reuse: bool| {
+        let mut c = TrackerConfig::new(TrackerKind::Rgbd);
+        c.reuse_keyframes = reuse;
+        let mut t = rgbd::RgbdTracker::new(c.rgbd());
+        let (mut per_lap, mut last_lap) = (Vec::new(), Vec::new());
+        for lap in 0..laps {
+            for (i, f) in frames.iter().enumerate() {
+                let tracked = t.track(&cam, &f.rgb, &f.depth);
+                if lap == laps - 1 {
+                    last_lap.push((i as u64, tracked.pose));
+                }
+            }
+            per_lap.push(t.keyframes());
+        }
+        (per_lap, t.loops_closed(), t.keyframes_reused(), last_lap)
+    };
+    let (reusing, loops, reused, poses) = go_round(true);
+    let (adding, _, _, poses_adding) = go_round(false);
+    let gt = |i: u64| frames[i as usize].pose;
+    let (ate, ate_adding) = (ate_of(&poses, gt), ate_of(&poses_adding, gt));
+    println!(
+        "keyframes after each lap: {reusing:?} reusing ({reused} times back on an old one), {adding:?} without; \
+         last lap's camera ATE {ate:.4} m reusing, {ate_adding:.4} m without"
+    );
+    assert_eq!(loops, 1, "one loop closed, on the first lap");
+    assert_eq!(reusing[2], reusing[0], "laps 2 and 3 add no keyframe");
+    assert!(adding[2] - adding[1] > 20, "without reuse every lap adds keyframes: {adding:?}");
+    assert!(ate < 0.02 && ate < 1.5 * ate_adding, "last lap's ATE {ate} reusing, {ate_adding} without");
+}
