@@ -170,15 +170,38 @@ fn draw_dot(img: &mut RgbImage, p: (f64, f64), r: i64, c: Rgb<u8>) {
     }
 }
 
-/// A run's recording as the report and the keyframe trajectory read it:
-/// every message, but a trainer snapshot keeps only its header, model,
-/// iteration and training views. Its parameters and occupancy (most of a
-/// recording: 84% of the default job's) are dropped while reading, so the
-/// end of a long run does not need the maps' bytes in memory.
+/// A run's recording as the report and the keyframe trajectory read it,
+/// in memory that does not grow with the stream: every message, but a
+/// trainer snapshot keeps only its header, model, iteration and training
+/// views (its parameters and occupancy are 84% of the default job's
+/// recording), and of the input frames only those the report and the
+/// trajectory use: the strip's ([`strip_picks`]), each keyframe's (for
+/// its ground truth) and those of the last round's renders. The file is
+/// read twice: once to learn which frames those are, once for them.
 pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
     use prost::Message as _;
     let snapshots = [topics::TRAINER_SNAPSHOT.output, topics::TRAINER_HANDOFF.output];
-    Ok(LoadedRecording::load_with(path, |topic, data| {
+    let frames_key = topics::INGEST_FRAMES.name();
+    let is_frames = |topic: &str| topic.ends_with(&format!("/{frames_key}"));
+    // Each frame's seq and index; a frame that does not decode is kept
+    // whole (by seq, or every such one when even its header does not), so
+    // the report says what is wrong with it.
+    let (mut seqs, mut index_seqs, mut broken, mut headless) = (Vec::new(), Vec::new(), Vec::new(), false);
+    let mut rec = LoadedRecording::load_with(path, |topic, data| {
+        if is_frames(topic) {
+            match pb::RgbdFrame::decode(data.as_slice()) {
+                Ok(f) => {
+                    let seq = f.header.map_or(0, |h| h.seq);
+                    seqs.push(seq);
+                    index_seqs.push((f.frame_index, seq));
+                }
+                Err(_) => match newton_msgs::codec::decode_header(&frames_key, &data) {
+                    Ok(h) => broken.push(h.seq),
+                    Err(_) => headless = true,
+                },
+            }
+            return None;
+        }
         if !snapshots.iter().any(|o| topic.rsplit('/').next() == Some(o)) {
             return Some(data);
         }
@@ -191,7 +214,50 @@ pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
             }
             Err(_) => Some(data),
         }
-    })?)
+    })?;
+    seqs.sort_unstable();
+    let mut wanted: std::collections::BTreeSet<u64> = strip_picks(&seqs).into_iter().chain(broken).collect();
+    for m in rec.topics.get(&topics::TRACKER_KEYFRAME).map(Vec::as_slice).unwrap_or(&[]) {
+        if let Ok(k) = newton_msgs::decode::<pb::Keyframe>(&m.topic.name(), &m.payload) {
+            wanted.insert(k.frame_seq);
+        }
+    }
+    let views = rec.topics.get(&topics::RENDERER_VIEW).map(Vec::as_slice).unwrap_or(&[]);
+    let last_round = views.last().map(|v| v.stamp_ns);
+    let rendered: std::collections::BTreeSet<u64> = views
+        .iter()
+        .filter(|v| Some(v.stamp_ns) == last_round)
+        .filter_map(|m| newton_msgs::decode::<pb::RenderedView>(&m.topic.name(), &m.payload).ok())
+        .map(|v| v.frame_index)
+        .collect();
+    wanted.extend(index_seqs.iter().filter(|(i, _)| rendered.contains(i)).map(|&(_, seq)| seq));
+    let kept = LoadedRecording::load_with(path, |topic, data| {
+        let keep = is_frames(topic)
+            && newton_msgs::codec::decode_header(&frames_key, &data).map_or(headless, |h| wanted.contains(&h.seq));
+        keep.then_some(data)
+    })?;
+    if let Some(frames) = kept.topics.into_iter().find(|(t, _)| *t == topics::INGEST_FRAMES).map(|(_, f)| f) {
+        rec.topics.insert(topics::INGEST_FRAMES, frames);
+    }
+    Ok(rec)
+}
+
+/// The seqs of the input frames the report's strip shows: of `seqs`
+/// (sorted), the first nearest each of six evenly spaced from 0 to the
+/// last. The same whether the frames between are in memory or not.
+pub fn strip_picks(seqs: &[u64]) -> Vec<u64> {
+    let Some(&last) = seqs.last() else { return Vec::new() };
+    (0..6u64)
+        .filter_map(|i| {
+            let target = i * last / 5;
+            let at = seqs.partition_point(|&s| s < target);
+            [at.checked_sub(1), Some(at)]
+                .into_iter()
+                .flatten()
+                .filter_map(|k| seqs.get(k).copied())
+                .min_by_key(|&s| (s.abs_diff(target), s))
+        })
+        .collect()
 }
 
 fn poses_of(rec: &LoadedRecording) -> Result<Vec<(u64, DVec3)>> {
@@ -301,10 +367,11 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
 
     // Input frames.
     if let Some(frames) = rec.topics.get(&topics::INGEST_FRAMES).filter(|f| !f.is_empty()) {
-        let picks: Vec<usize> = (0..6).map(|i| i * (frames.len() - 1) / 5).collect();
+        let seqs: Vec<u64> = frames.iter().map(|f| f.seq).collect();
         let mut tiles = Vec::new();
-        for i in picks {
-            let f: pb::RgbdFrame = newton_msgs::decode(&frames[i].topic.name(), &frames[i].payload)?;
+        for seq in strip_picks(&seqs) {
+            let Some(m) = frames.iter().find(|f| f.seq == seq) else { continue };
+            let f: pb::RgbdFrame = newton_msgs::decode(&m.topic.name(), &m.payload)?;
             let c = f.camera.unwrap_or_default();
             if let Some(img) = RgbImage::from_raw(c.width, c.height, f.rgb) {
                 tiles.push((f.frame_index, thumbnail(&img)));
@@ -598,4 +665,21 @@ fn render_strip(rec: &LoadedRecording, path: &Path) -> Result<Option<usize>> {
     }
     hstack(&columns).save(path).with_context(|| format!("writing {}", path.display()))?;
     Ok(Some(columns.len()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::strip_picks;
+
+    #[test]
+    fn the_strip_picks_the_same_frames_from_all_of_them_or_from_those_kept() {
+        let all: Vec<u64> = (0..=200).collect();
+        assert_eq!(strip_picks(&all), [0, 40, 80, 120, 160, 200]);
+        // Only the picks and some others kept: the same picks.
+        assert_eq!(strip_picks(&[0, 7, 40, 80, 99, 120, 160, 200]), [0, 40, 80, 120, 160, 200]);
+        // A hole where a pick would be: the nearest, the lower on a tie.
+        assert_eq!(strip_picks(&[0, 1, 2, 3, 6, 7, 8, 10]), [0, 2, 3, 6, 8, 10]);
+        assert_eq!(strip_picks(&[5]), [5; 6]);
+        assert!(strip_picks(&[]).is_empty());
+    }
 }
