@@ -14,7 +14,8 @@ use newton_dataflow::replay::LoadedRecording;
 use newton_geom::mesh::Mesh;
 use newton_geom::trajectory::{ate, read_tum};
 use newton_metrics::series::Series;
-use newton_msgs::{pb, topics};
+use newton_msgs::pb;
+use newton_msgs::topics::{self, Topic};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -170,19 +171,41 @@ fn draw_dot(img: &mut RgbImage, p: (f64, f64), r: i64, c: Rgb<u8>) {
     }
 }
 
+/// The topics the report and the keyframe trajectory read, besides the
+/// input frames (watermarks, status, progress and mirrors grow with the
+/// stream and are not needed).
+const REPORTED: [Topic; 9] = [
+    topics::TRACKER_KEYFRAME,
+    topics::TRACKER_POSES,
+    topics::ALLOCATOR_MODELS,
+    topics::ALLOCATOR_ASSIGNMENT,
+    topics::TRAINER_SNAPSHOT,
+    topics::TRAINER_HANDOFF,
+    topics::RENDERER_VIEW,
+    topics::METRICS_VIEW,
+    topics::METRICS_SUMMARY,
+];
+
+/// Whether recorded key `newton/<run>/<stage>[.<worker>]/<output>` is `topic`'s.
+fn is_key_of(key: &str, topic: &Topic) -> bool {
+    let mut parts = key.rsplit('/');
+    let (Some(output), Some(stage)) = (parts.next(), parts.next()) else { return false };
+    output == topic.output && stage.split('.').next() == Some(topic.stage)
+}
+
 /// A run's recording as the report and the keyframe trajectory read it,
-/// in memory that does not grow with the stream: every message, but a
-/// trainer snapshot keeps only its header, model, iteration and training
-/// views (its parameters and occupancy are 84% of the default job's
-/// recording), and of the input frames only those the report and the
-/// trajectory use: the strip's ([`strip_picks`]), each keyframe's (for
-/// its ground truth) and those of the last round's renders. The file is
-/// read twice: once to learn which frames those are, once for them.
+/// in memory that does not grow with the stream: only the topics they read
+/// ([`REPORTED`]); a trainer snapshot keeps only its header, model,
+/// iteration and training views (its parameters and occupancy are 84% of
+/// the default job's recording); and of the input frames only those the
+/// report and the trajectory use: the strip's ([`strip_picks`]), each
+/// keyframe's (for its ground truth) and those of the last round's
+/// renders. The file is read twice: once to learn which frames those are,
+/// once for them.
 pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
     use prost::Message as _;
-    let snapshots = [topics::TRAINER_SNAPSHOT.output, topics::TRAINER_HANDOFF.output];
     let frames_key = topics::INGEST_FRAMES.name();
-    let is_frames = |topic: &str| topic.ends_with(&format!("/{frames_key}"));
+    let is_frames = |key: &str| is_key_of(key, &topics::INGEST_FRAMES);
     // Each frame's seq and index; a frame that does not decode is kept
     // whole (by seq, or every such one when even its header does not), so
     // the report says what is wrong with it.
@@ -202,7 +225,10 @@ pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
             }
             return None;
         }
-        if !snapshots.iter().any(|o| topic.rsplit('/').next() == Some(o)) {
+        if !REPORTED.iter().any(|t| is_key_of(topic, t)) {
+            return None;
+        }
+        if !is_key_of(topic, &topics::TRAINER_SNAPSHOT) && !is_key_of(topic, &topics::TRAINER_HANDOFF) {
             return Some(data);
         }
         // One that does not decode is kept whole: the report says so.
