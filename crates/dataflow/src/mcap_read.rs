@@ -232,11 +232,35 @@ pub fn read(path: &Path, on_message: impl FnMut(&Contents, Message)) -> std::io:
     // SAFETY: the map is read-only and private; if another process truncates
     // the file while we read, reads past the end fault, as for any mmap reader.
     let map = unsafe { memmap2::Mmap::map(&file)? };
-    Ok(read_bytes(&map, on_message))
+    let mut released = 0;
+    Ok(read_bytes_releasing(&map, on_message, |done| {
+        // The pages read so far leave this process as it goes, so reading a
+        // recording of any length keeps about RELEASE_EVERY of it resident.
+        if done >= released + RELEASE_EVERY {
+            #[cfg(unix)]
+            // SAFETY: a read-only file mapping never written to: a dropped
+            // page touched again is read again from the file.
+            let _ = unsafe { map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, 0, done) };
+            released = done;
+        }
+    }))
 }
 
+/// How many bytes [`read`] reads between releasing what it read.
+const RELEASE_EVERY: usize = 16 << 20;
+
 /// Reads an MCAP held in memory (see [`read`]).
-pub fn read_bytes(d: &[u8], mut on_message: impl FnMut(&Contents, Message)) -> Contents {
+pub fn read_bytes(d: &[u8], on_message: impl FnMut(&Contents, Message)) -> Contents {
+    read_bytes_releasing(d, on_message, |_| {})
+}
+
+/// [`read_bytes`], calling `read_up_to` with the offset below which the
+/// data section has been read.
+fn read_bytes_releasing(
+    d: &[u8],
+    mut on_message: impl FnMut(&Contents, Message),
+    mut read_up_to: impl FnMut(usize),
+) -> Contents {
     let mut c = Contents { file_len: d.len() as u64, ..Default::default() };
     if d.len() < 8 || &d[..8] != MAGIC {
         c.damage.push(Damage { offset: 0, reason: "not an MCAP file (bad leading magic)".into(), topics: vec![] });
@@ -320,6 +344,7 @@ pub fn read_bytes(d: &[u8], mut on_message: impl FnMut(&Contents, Message)) -> C
             _ => {} // indexes, statistics, private records
         }
         pos = end;
+        read_up_to(pos);
     }
     c
 }
