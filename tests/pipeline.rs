@@ -6,6 +6,7 @@ mod common;
 use common::*;
 use newton_dataflow::recorder::RunSummary;
 use newton_dataflow::replay::LoadedRecording;
+use newton_msgs::topics;
 use std::fs;
 
 #[test]
@@ -144,6 +145,13 @@ fn replay_check_holds_for_every_stage_in_both_modes_and_catches_changes() {
         let tmp = tempfile::tempdir().unwrap();
         run_default(tmp.path(), &[&format!("run.mode={mode}"), "run.live_speed=0"]);
         let rec = tmp.path().join("run.mcap");
+        // The last evaluation is of the final map: a round renders the
+        // trainer's last snapshots (in live mode too, where a due round
+        // waits for a gap in the stream).
+        let loaded = LoadedRecording::load(&rec).unwrap();
+        let last = |t| loaded.messages_of(t).iter().map(|m| m.stamp_ns).max().unwrap();
+        let (rendered, snapshot) = (last(topics::RENDERER_VIEW), last(topics::TRAINER_SNAPSHOT));
+        assert!(rendered >= snapshot, "{mode}: last render at {rendered} ns, last snapshot at {snapshot} ns");
         for stage in ["ingest", "tracker", "allocator", "trainer", "renderer", "metrics"] {
             let (ok, text) = check(&rec, stage, &[]);
             assert!(ok, "{mode} {stage}: {text}");

@@ -189,3 +189,46 @@ fn live_ros2_topics_through_zenohd_drive_a_run() {
         }
     }
 }
+
+/// A live run's last evaluation is of its final map: the round the
+/// trainer's final snapshots make due is rendered although the camera
+/// stopped before the renderer saw a gap in the stream (it waited for one,
+/// and the run ended with its first rounds' views only).
+#[test]
+fn a_live_runs_last_evaluation_renders_the_final_map() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = generated_room(tmp.path(), 40, &[]);
+    let (_router, endpoint) = start_router();
+    let publisher = python()
+        .arg(repo().join("tests/python/ros2_publisher.py"))
+        .arg(&rec)
+        .arg(&endpoint)
+        .args(["--rate", "30", "--max-frames", "40"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("python3 runs");
+    let out = tmp.path().join("live");
+    let connect = format!("stages.ingest.connect=[\"{endpoint}\"]");
+    run_default(
+        &out,
+        &[
+            "run.mode=live",
+            "stages.ingest.kind=ros2",
+            &connect,
+            "stages.ingest.color_topic=/camera/color/image_raw",
+            "stages.ingest.depth_topic=/camera/aligned_depth_to_color/image_raw",
+            "stages.ingest.camera_info_topic=/camera/color/camera_info",
+            "stages.ingest.max_frames=40",
+            "stages.ingest.idle_timeout_s=30",
+            "stages.tracker.kind=rgbd",
+            "stages.allocator.test_every=2",
+        ],
+    );
+    let o = publisher.wait_with_output().unwrap();
+    assert!(o.status.success(), "publisher: {}", String::from_utf8_lossy(&o.stderr));
+    let loaded = newton_dataflow::replay::LoadedRecording::load(&out.join("run.mcap")).unwrap();
+    let last = |t| loaded.messages_of(t).iter().map(|m| m.stamp_ns).max();
+    let (rendered, snapshot) = (last(newton_msgs::topics::RENDERER_VIEW), last(newton_msgs::topics::TRAINER_SNAPSHOT));
+    assert!(snapshot.is_some() && rendered >= snapshot, "last render {rendered:?}, last snapshot {snapshot:?}");
+}

@@ -476,6 +476,16 @@ impl Stage for RendererStage {
         Ok(())
     }
 
+    /// Live mode: a round still waiting for a gap when the stream ends (the
+    /// trainer's final snapshots) is rendered now, so the run's last
+    /// evaluation is of the final map. In lockstep nothing is due by then.
+    fn finish(&mut self, out: &mut Outbox) -> Result<()> {
+        if std::mem::take(&mut self.round_due) {
+            self.render_round(out)?;
+        }
+        Ok(())
+    }
+
     fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
         self.save_state(into).map(|()| true)
     }
