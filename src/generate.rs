@@ -261,7 +261,7 @@ pub fn generate(a: GenerateArgs) -> Result<i32> {
     };
     let generator = Generator::new(cfg.clone())?;
     if let Some(path) = &a.mesh {
-        let mesh = newton_scene::truth::observed_surface(&generator, 0.02)?;
+        let mesh = newton_scene::observed_surface(&generator, 0.02)?;
         mesh.write_ply(path)?;
         eprintln!("true observed surface: {} ({} triangles, {:.1} m2)", path.display(), mesh.faces.len(), mesh.area());
     }

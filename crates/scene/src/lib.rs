@@ -28,13 +28,13 @@
 //! ```
 
 pub mod builders;
-pub mod render;
-pub mod rng;
-pub mod scene;
-pub mod sensor;
-pub mod texture;
-pub mod trajectory;
-pub mod truth;
+mod render;
+mod rng;
+mod scene;
+mod sensor;
+mod texture;
+mod trajectory;
+mod truth;
 
 use std::path::PathBuf;
 
@@ -46,6 +46,7 @@ pub use scene::{Hit, Light, Material, Plane, Scene, SceneBox};
 pub use sensor::NoiseConfig;
 pub use texture::{TextureId, Textures, DEFAULT_TEXTURE_DIR};
 pub use trajectory::{camera_rotation, Trajectory};
+pub use truth::observed_surface;
 
 /// Errors of this crate.
 #[derive(Debug, thiserror::Error)]

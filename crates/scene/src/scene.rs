@@ -31,9 +31,6 @@ impl Material {
     }
 }
 
-/// Face order of [`SceneBox::faces`]: -x, +x, -y, +y, -z, +z.
-pub const FACE_NAMES: [&str; 6] = ["-x", "+x", "-y", "+y", "-z", "+z"];
-
 /// A solid axis-aligned box. Its texture coordinates start at the box's own
 /// corner, so a poster whose `scale` equals its width shows one whole image,
 /// upright and unmirrored when seen from outside.

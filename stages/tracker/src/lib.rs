@@ -62,12 +62,14 @@
 //! (their edges are not re-added), which is exact for one loop and a close
 //! approximation when the camera goes round again.
 
-pub mod covisibility;
-pub mod drift;
-pub mod posegraph;
-pub mod rgbd;
-pub mod rgbd_odometry;
-pub mod trajectory;
+mod covisibility;
+mod drift;
+mod posegraph;
+mod rgbd;
+mod rgbd_odometry;
+mod trajectory;
+
+pub use rgbd::{RgbdConfig, RgbdTracker};
 
 use covisibility::{pose_from_bits, pose_to_bits, DepthKeyframe, SavedKeyframe};
 use drift::{DriftModel, DRAWS_PER_STEP};

@@ -42,14 +42,6 @@ impl PoseFile {
         PoseFile { poses: trajectory.into_poses(), max_dt }
     }
 
-    pub fn len(&self) -> usize {
-        self.poses.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.poses.is_empty()
-    }
-
     /// The pose associated with a frame at `t` seconds, with its timestamp.
     pub fn lookup(&self, t: f64) -> Option<(f64, Pose)> {
         let i = self.poses.partition_point(|(s, _)| *s < t);

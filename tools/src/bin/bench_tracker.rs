@@ -7,8 +7,7 @@
 use anyhow::Result;
 use clap::Parser;
 use newton_scene::{Generator, NoiseConfig, SceneConfig, SceneKind};
-use newton_tracker::rgbd::RgbdTracker;
-use newton_tracker::{TrackerConfig, TrackerKind};
+use newton_tracker::{RgbdTracker, TrackerConfig, TrackerKind};
 use std::time::Instant;
 
 #[derive(Parser)]
