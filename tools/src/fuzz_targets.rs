@@ -320,7 +320,7 @@ pub fn targets(repo: &Path) -> Result<Vec<Target>, String> {
         corpus: vec![small_pgm, read(&frames.join("TUM_depth.png"))?, read(&frames.join("SUN_depth.png"))?],
         decode: Box::new(move |b| {
             if std::fs::write(&depth_file, b).is_ok() {
-                let _ = newton_ingest::reader::load_depth(&depth_file, 0.001);
+                let _ = newton_ingest::fuzzed::load_depth(&depth_file, 0.001);
             }
         }),
     });
@@ -330,7 +330,7 @@ pub fn targets(repo: &Path) -> Result<Vec<Target>, String> {
         corpus: vec![read(&frames.join("SUN_color.jpg"))?, read(&frames.join("TUM_color.png"))?],
         decode: Box::new(move |b| {
             if std::fs::write(&color_file, b).is_ok() {
-                let _ = newton_ingest::reader::load_color(&color_file);
+                let _ = newton_ingest::fuzzed::load_color(&color_file);
             }
         }),
     });
@@ -346,7 +346,7 @@ pub fn targets(repo: &Path) -> Result<Vec<Target>, String> {
         name: "ros2-cdr",
         corpus: ros2_corpus()?,
         decode: Box::new(|b| {
-            newton_ingest::ros2::decode_every_way(b);
+            newton_ingest::fuzzed::decode_every_way(b);
         }),
     });
     Ok(out)

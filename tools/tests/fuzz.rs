@@ -67,7 +67,7 @@ fn every_ros2_corpus_message_decodes() {
     let targets = newton_tools::fuzz_targets::targets(&repo).unwrap();
     let ros2 = targets.iter().find(|t| t.name == "ros2-cdr").unwrap();
     for (i, m) in ros2.corpus.iter().enumerate() {
-        assert!(newton_ingest::ros2::decode_every_way(m) > 0, "corpus message {i} decodes no way");
+        assert!(newton_ingest::fuzzed::decode_every_way(m) > 0, "corpus message {i} decodes no way");
     }
 }
 

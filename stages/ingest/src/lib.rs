@@ -19,20 +19,28 @@
 //! [`IngestStage`] only adapts them to the [`Stage`] trait. It must not know
 //! anything about what consumes frames: no tracker, no field, no metric.
 
-pub mod config;
-pub mod folder;
-pub mod icl;
-pub mod mcap;
+mod config;
+mod folder;
+mod icl;
+mod mcap;
 mod raw_image;
-pub mod reader;
-pub mod replica;
-pub mod ros2;
-pub mod ros2_live;
-pub mod scannet;
-pub mod tum;
+mod reader;
+mod replica;
+mod ros2;
+mod ros2_live;
+mod scannet;
+mod tum;
 
 pub use config::{IngestConfig, IngestKind, PixelFilter, Ros2Keys};
 pub use reader::{Entry, EntryData, Frame, IngestError, Reader};
+
+/// What the fuzz targets (`tools/src/fuzz_targets.rs`) drive: decoders of
+/// untrusted files and messages, each of which must return an error, never
+/// panic.
+pub mod fuzzed {
+    pub use crate::reader::{load_color, load_depth};
+    pub use crate::ros2::decode_every_way;
+}
 
 use newton_dataflow::{DataflowError, Outbox, Ports, Produced, Result, Stage};
 use newton_msgs::codec::{self, depth_to_bytes, pack_depth};

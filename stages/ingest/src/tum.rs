@@ -225,6 +225,12 @@ mod tests {
     use super::*;
 
     #[test]
+    fn intrinsics_are_guessed_from_fr1_and_fr3_folder_names() {
+        assert_eq!(guess_intrinsics(Path::new("/d/rgbd_dataset_freiburg1_xyz")), Some([517.3, 516.5, 318.6, 255.3]));
+        assert_eq!(guess_intrinsics(Path::new("fr3_office")), Some([535.4, 539.2, 320.1, 247.6]));
+    }
+
+    #[test]
     fn stamps_parse_exactly() {
         assert_eq!(parse_stamp("1305031102.175304"), Some(1_305_031_102_175_304_000));
         assert_eq!(parse_stamp("12"), Some(12_000_000_000));

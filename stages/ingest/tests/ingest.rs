@@ -396,12 +396,7 @@ fn tum_associates_depth_and_ground_truth_and_scales_depth() {
     cfg2.depth_scale = Some(0.001);
     assert!((read_all(&cfg2)[0].depth[5] - 5.0).abs() < 1e-6);
 
-    // Other folder names: fr1/fr3 guesses, else an error naming the key.
-    assert_eq!(
-        newton_ingest::tum::guess_intrinsics(Path::new("/d/rgbd_dataset_freiburg1_xyz")),
-        Some([517.3, 516.5, 318.6, 255.3])
-    );
-    assert_eq!(newton_ingest::tum::guess_intrinsics(Path::new("fr3_office")), Some([535.4, 539.2, 320.1, 247.6]));
+    // Other folder names (fr1/fr3 guesses: `tum.rs`'s tests), else an error naming the key.
     let (plain, _) = synthetic_tum(tmp.path(), "my_sequence");
     let e = open_err(&IngestConfig::new(IngestKind::Tum, &plain));
     assert!(e.contains("stages.ingest.intrinsics") && e.contains("my_sequence"), "{e}");
