@@ -303,7 +303,7 @@ pub fn run_embedded_with_progress(
                     if let Err(e) = crate::report::record_resources(dir) {
                         log::warn!("{e:#}");
                     }
-                    match newton_metrics::series::Series::from_recording(&rec)
+                    match newton_metrics::Series::from_recording(&rec)
                         .map_err(anyhow::Error::from)
                         .and_then(|series| crate::report::closure_effects(&rec, &series))
                     {

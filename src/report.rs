@@ -13,7 +13,7 @@ use newton_dataflow::recorder::RunSummary;
 use newton_dataflow::replay::LoadedRecording;
 use newton_geom::mesh::Mesh;
 use newton_geom::trajectory::{ate, read_tum};
-use newton_metrics::series::Series;
+use newton_metrics::Series;
 use newton_msgs::pb;
 use newton_msgs::topics::{self, Topic};
 use std::fmt::Write as _;

@@ -15,7 +15,7 @@
 
 use anyhow::Result;
 use newton_dataflow::replay::LoadedRecording;
-use newton_metrics::series::Series;
+use newton_metrics::Series;
 use newton_msgs::{pb, topics};
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -71,7 +71,7 @@ impl RunResult {
             psnr: series.stat(|r| Some(r.psnr)).map(|s| s.0),
             ssim: series.stat(|r| Some(r.ssim)).map(|s| s.0),
             l1_depth: series.stat(|r| r.l1_depth).map(|s| s.0),
-            closure_change: newton_metrics::series::mean_std(&changes).map(|s| s.0),
+            closure_change: newton_metrics::mean_std(&changes).map(|s| s.0),
             rounds: series.rounds.len(),
             closures: series.loop_closures.len(),
             models: rec.topics.get(&topics::ALLOCATOR_MODELS).map_or(0, |m| m.len() as u64),

@@ -13,10 +13,11 @@
 //! rendered: it only compares images. LPIPS (AlexNet) is never computed
 //! here: it is reported as absent, never as a number.
 
-pub mod image_metrics;
-pub mod series;
+mod image_metrics;
+mod series;
 
 pub use image_metrics::{l1_depth, psnr, ssim};
+pub use series::{mean_std, Series};
 
 use newton_dataflow::{DataflowError, Envelope, Outbox, Ports, Result, Stage};
 use newton_msgs::{pb, topics, Topic};

@@ -20,7 +20,7 @@
 //! Queries are answered between steps, change nothing the stage publishes
 //! and are not recorded.
 
-pub mod blend;
+mod blend;
 mod checkpoint;
 
 use std::collections::BTreeMap;

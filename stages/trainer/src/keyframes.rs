@@ -138,10 +138,6 @@ impl ViewStore {
         self.entries.len()
     }
 
-    pub fn is_empty(&self) -> bool {
-        self.entries.is_empty()
-    }
-
     /// Pixel `p` of `keyframe` (colour, depth in metres), from memory or
     /// from the file.
     pub fn pixel(&self, keyframe: u64, p: usize) -> io::Result<([u8; 3], f32)> {

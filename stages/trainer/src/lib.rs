@@ -46,9 +46,9 @@
 //! model it trains (the renderer's `fresh` renders ask for them).
 
 mod checkpoint;
-pub mod keyframes;
-pub mod model;
-pub mod schedule;
+mod keyframes;
+mod model;
+mod schedule;
 
 pub use keyframes::KeyframeView;
 use keyframes::ViewStore;
