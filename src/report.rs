@@ -212,16 +212,15 @@ pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
     let (mut seqs, mut index_seqs, mut broken, mut headless) = (Vec::new(), Vec::new(), Vec::new(), false);
     let mut rec = LoadedRecording::load_with(path, |topic, data| {
         if is_frames(topic) {
-            match pb::RgbdFrame::decode(data.as_slice()) {
-                Ok(f) => {
-                    let seq = f.header.map_or(0, |h| h.seq);
-                    seqs.push(seq);
-                    index_seqs.push((f.frame_index, seq));
+            match newton_msgs::codec::decode_header(&frames_key, &data) {
+                Ok(h) => {
+                    seqs.push(h.seq);
+                    match pb::RgbdFrame::decode(data.as_slice()) {
+                        Ok(f) => index_seqs.push((f.frame_index, h.seq)),
+                        Err(_) => broken.push(h.seq),
+                    }
                 }
-                Err(_) => match newton_msgs::codec::decode_header(&frames_key, &data) {
-                    Ok(h) => broken.push(h.seq),
-                    Err(_) => headless = true,
-                },
+                Err(_) => headless = true,
             }
             return None;
         }
@@ -269,13 +268,13 @@ pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
 }
 
 /// The seqs of the input frames the report's strip shows: of `seqs`
-/// (sorted), the first nearest each of six evenly spaced from 0 to the
-/// last. The same whether the frames between are in memory or not.
+/// (sorted), the first nearest each of six evenly spaced from the first to
+/// the last. The same whether the frames between are in memory or not.
 pub fn strip_picks(seqs: &[u64]) -> Vec<u64> {
-    let Some(&last) = seqs.last() else { return Vec::new() };
+    let (Some(&first), Some(&last)) = (seqs.first(), seqs.last()) else { return Vec::new() };
     (0..6u64)
         .filter_map(|i| {
-            let target = i * last / 5;
+            let target = first + i * (last - first) / 5;
             let at = seqs.partition_point(|&s| s < target);
             [at.checked_sub(1), Some(at)]
                 .into_iter()
@@ -706,6 +705,8 @@ mod tests {
         // A hole where a pick would be: the nearest, the lower on a tie.
         assert_eq!(strip_picks(&[0, 1, 2, 3, 6, 7, 8, 10]), [0, 2, 3, 6, 8, 10]);
         assert_eq!(strip_picks(&[5]), [5; 6]);
+        // Seqs that start late (earlier chunks lost): spread from the first.
+        assert_eq!(strip_picks(&[100, 101, 120, 140, 160, 180, 200]), [100, 120, 140, 160, 180, 200]);
         assert!(strip_picks(&[]).is_empty());
     }
 }

@@ -229,8 +229,8 @@ fn decompress(head: &ChunkHead) -> Result<Vec<u8>, (Vec<u8>, String)> {
 /// in file order.
 pub fn read(path: &Path, on_message: impl FnMut(&Contents, Message)) -> std::io::Result<Contents> {
     let file = std::fs::File::open(path)?;
-    // SAFETY: the map is read-only and private; if another process truncates
-    // the file while we read, reads past the end fault, as for any mmap reader.
+    // SAFETY: the map is read-only; if another process truncates the file
+    // while we read, reads past the end fault, as for any mmap reader.
     let map = unsafe { memmap2::Mmap::map(&file)? };
     let mut released = 0;
     Ok(read_bytes_releasing(&map, on_message, |done| {
@@ -240,7 +240,8 @@ pub fn read(path: &Path, on_message: impl FnMut(&Contents, Message)) -> std::io:
             #[cfg(unix)]
             // SAFETY: a read-only file mapping never written to: a dropped
             // page touched again is read again from the file.
-            let _ = unsafe { map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, 0, done) };
+            let _ =
+                unsafe { map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, released, done - released) };
             released = done;
         }
     }))

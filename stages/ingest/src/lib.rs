@@ -32,7 +32,7 @@ mod scannet;
 mod tum;
 
 pub use config::{IngestConfig, IngestKind, PixelFilter, Ros2Keys};
-pub use reader::{Entry, EntryData, Frame, IngestError, Reader};
+pub use reader::{Entry, EntryData, Frame, IngestError, Reader, MAX_IMAGE_BYTES};
 
 /// What the fuzz targets (`tools/src/fuzz_targets.rs`) drive: decoders of
 /// untrusted files and messages, each of which must return an error, never

@@ -11,7 +11,7 @@
 //!   simulated drift and loop closure (below).
 //! - `trajectory`: the poses another SLAM system wrote to a TUM file
 //!   (`trajectory_path`), associated to frames by timestamp within `max_dt`
-//!   seconds, nearest stamp ([`trajectory`]). Frames without a pose are not
+//!   seconds, nearest stamp (`trajectory.rs`). Frames without a pose are not
 //!   tracked (not keyframe candidates, not counted in
 //!   `TrackerStatus.frames_tracked`); the first is logged as a warning and
 //!   the total at the end of the stream. The file's poses are used as they
@@ -22,7 +22,7 @@
 //! moved `keyframe_translation` metres or turned `keyframe_rotation_deg`
 //! from the last keyframe's; covisibility is weighed by depth reprojection
 //! overlap with every earlier keyframe at the poses the tracker holds then
-//! ([`covisibility`]).
+//! (`covisibility.rs`).
 //!
 //! **Drift** (`groundtruth`, `drift_translation` m and `drift_rotation_deg`
 //! degrees of error std per axis after one metre of travel, both 0 = off):
@@ -32,7 +32,7 @@
 //! proportional to the distance moved in that step: a random walk in
 //! distance travelled, so the error's std grows with the square root of
 //! the path length from translation noise and faster from rotation noise
-//! (details in [`drift`]). The random numbers are a counter-based hash of
+//! (details in `drift.rs`). The random numbers are a counter-based hash of
 //! (`seed`, "tracker", draw counter). Keyframes carry the drifted pose.
 //! With drift off the estimate is the ground truth itself, bit for bit.
 //!
@@ -42,7 +42,7 @@
 //! loop_min_gap` (the nearest such one), and no loop was closed in the last
 //! `loop_min_gap` keyframes, the camera truly came back: a real system
 //! would find it by place recognition, here it is known. The loop is then
-//! closed by an SE(3) pose graph over the keyframes `j..=k` ([`posegraph`]):
+//! closed by an SE(3) pose graph over the keyframes `j..=k` (`posegraph.rs`):
 //! `j` and everything before it stay fixed; odometry edges between
 //! consecutive keyframes keep their current relative poses with variances
 //! from the drift model (`drift^2 * distance travelled between them`,

@@ -1,12 +1,12 @@
 //! The built-in RGB-D tracker: frame-to-keyframe dense odometry
-//! ([`crate::rgbd_odometry`]) with a constant-velocity prediction, keyframes
+//! (`rgbd_odometry.rs`) with a constant-velocity prediction, keyframes
 //! by motion or by loss of overlap, covisibility by depth reprojection, and
 //! loop closure: when a new keyframe comes back near a much older one (by
 //! its estimated pose, within `loop_radius` plus `loop_radius_per_metre`
 //! for every metre travelled since, and 45 degrees of view direction), the
 //! two are aligned directly (geometric verification: inlier
 //! ratio and photometric residual), and a verified loop is closed by the
-//! pose graph of [`crate::posegraph`] over the keyframes between them. The
+//! pose graph of `posegraph.rs` over the keyframes between them. The
 //! graph has the odometry chain, the loop, and covisibility edges: each new
 //! keyframe is also aligned directly to up to `pose_graph_edges` of its most
 //! covisible recent keyframes (within `loop_min_gap`). They measure the
@@ -131,10 +131,9 @@ pub struct SavedRgbd {
     previous: [u64; 7],
     loops: usize,
     last_loop: Option<usize>,
-    /// None: the newest keyframe (states saved before revisits existed).
-    #[serde(default)]
-    reference: Option<usize>,
-    #[serde(default)]
+    /// The keyframe tracked against. (bincode has no optional fields: a
+    /// state saved before keyframe reuse does not restore.)
+    reference: usize,
     reused: usize,
 }
 
@@ -190,7 +189,7 @@ impl RgbdTracker {
             previous: pose_to_bits(&self.previous),
             loops: self.loops,
             last_loop: self.last_loop,
-            reference: Some(self.reference),
+            reference: self.reference,
             reused: self.reused,
         })
     }
@@ -232,7 +231,7 @@ impl RgbdTracker {
         if saved.last_loop.is_some_and(|l| l >= keyframes.len()) {
             return Err("the last loop names a keyframe that does not exist".into());
         }
-        let reference = saved.reference.unwrap_or(keyframes.len().saturating_sub(1));
+        let reference = saved.reference;
         if !keyframes.is_empty() && reference >= keyframes.len() {
             return Err("the keyframe tracked against does not exist".into());
         }
@@ -380,8 +379,10 @@ impl RgbdTracker {
         let newest = self.keyframes.len() - 1;
         let detour = self.keyframes[newest].pose.translation.distance(self.keyframes[reference].pose.translation);
         let keyframe = self.add_keyframe(pose, camera, pyramid, depth, dt + detour);
-        if reference != newest {
-            // What the odometry measured is the step from the old reference.
+        let aligned = self.edges.iter().any(|e| (e.older, e.newer) == (reference, newest + 1));
+        if reference != newest && !aligned {
+            // What the odometry measured is the step from the old reference
+            // (unless the covisibility alignments already measured it).
             self.edges.push(CovisibilityEdge {
                 older: reference,
                 newer: newest + 1,
