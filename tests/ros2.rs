@@ -137,6 +137,37 @@ fn bad_ros2_messages_name_their_topic_and_index() {
     assert!(stderr(&o).contains("stages.ingest.color_topic"), "{}", stderr(&o));
 }
 
+/// The Python ROS 2 camera (`tests/python/ros2_publisher.py`) sending
+/// `rec`'s frames to `endpoint`, with `args`.
+fn camera(rec: &Path, endpoint: &str, args: &[&str]) -> std::process::Child {
+    python()
+        .arg(repo().join("tests/python/ros2_publisher.py"))
+        .arg(rec)
+        .arg(endpoint)
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("python3 runs")
+}
+
+/// A live run whose ingest takes `max_frames` of that camera's topics
+/// through `endpoint`.
+fn live_camera_sets(endpoint: &str, max_frames: usize) -> Vec<String> {
+    vec![
+        "run.mode=live".into(),
+        "stages.ingest.kind=ros2".into(),
+        format!("stages.ingest.connect=[\"{endpoint}\"]"),
+        "stages.ingest.color_topic=/camera/color/image_raw".into(),
+        "stages.ingest.depth_topic=/camera/aligned_depth_to_color/image_raw".into(),
+        "stages.ingest.camera_info_topic=/camera/color/camera_info".into(),
+        format!("stages.ingest.max_frames={max_frames}"),
+        "stages.ingest.idle_timeout_s=30".into(),
+        // Live frames carry no ground truth: the built-in tracker poses them.
+        "stages.tracker.kind=rgbd".into(),
+    ]
+}
+
 /// A Python process publishing CDR camera messages through zenohd, on
 /// rmw_zenoh keys and on zenoh-bridge-ros2dds keys, drives a live `newton
 /// run` (ingest kind `ros2`) to a finished recording holding every frame,
@@ -148,35 +179,11 @@ fn live_ros2_topics_through_zenohd_drive_a_run() {
     let sent = frames(&rec);
     let (_router, endpoint) = start_router();
     for layout in ["rmw-zenoh", "bridge"] {
-        let publisher = python()
-            .arg(repo().join("tests/python/ros2_publisher.py"))
-            .arg(&rec)
-            .arg(&endpoint)
-            .args(["--keys", layout, "--domain", "7", "--max-frames", "12"])
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .expect("python3 runs");
+        let publisher = camera(&rec, &endpoint, &["--keys", layout, "--domain", "7", "--max-frames", "12"]);
         let out = tmp.path().join(layout);
-        let connect = format!("stages.ingest.connect=[\"{endpoint}\"]");
-        let keys = format!("stages.ingest.ros2_keys={layout}");
-        let summary = run_default(
-            &out,
-            &[
-                "run.mode=live",
-                "stages.ingest.kind=ros2",
-                &connect,
-                &keys,
-                "stages.ingest.domain_id=7",
-                "stages.ingest.color_topic=/camera/color/image_raw",
-                "stages.ingest.depth_topic=/camera/aligned_depth_to_color/image_raw",
-                "stages.ingest.camera_info_topic=/camera/color/camera_info",
-                "stages.ingest.max_frames=12",
-                "stages.ingest.idle_timeout_s=30",
-                // Live frames carry no ground truth: the built-in tracker poses them.
-                "stages.tracker.kind=rgbd",
-            ],
-        );
+        let mut sets = live_camera_sets(&endpoint, 12);
+        sets.extend([format!("stages.ingest.ros2_keys={layout}"), "stages.ingest.domain_id=7".into()]);
+        let summary = run_default(&out, &sets.iter().map(String::as_str).collect::<Vec<_>>());
         let o = publisher.wait_with_output().unwrap();
         assert!(o.status.success(), "{layout} publisher: {}", String::from_utf8_lossy(&o.stderr));
         let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(summary).unwrap()).unwrap();
@@ -199,32 +206,11 @@ fn a_live_runs_last_evaluation_renders_the_final_map() {
     let tmp = tempfile::tempdir().unwrap();
     let rec = generated_room(tmp.path(), 40, &[]);
     let (_router, endpoint) = start_router();
-    let publisher = python()
-        .arg(repo().join("tests/python/ros2_publisher.py"))
-        .arg(&rec)
-        .arg(&endpoint)
-        .args(["--rate", "30", "--max-frames", "40"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .expect("python3 runs");
+    let publisher = camera(&rec, &endpoint, &["--rate", "30", "--max-frames", "40"]);
     let out = tmp.path().join("live");
-    let connect = format!("stages.ingest.connect=[\"{endpoint}\"]");
-    run_default(
-        &out,
-        &[
-            "run.mode=live",
-            "stages.ingest.kind=ros2",
-            &connect,
-            "stages.ingest.color_topic=/camera/color/image_raw",
-            "stages.ingest.depth_topic=/camera/aligned_depth_to_color/image_raw",
-            "stages.ingest.camera_info_topic=/camera/color/camera_info",
-            "stages.ingest.max_frames=40",
-            "stages.ingest.idle_timeout_s=30",
-            "stages.tracker.kind=rgbd",
-            "stages.allocator.test_every=2",
-        ],
-    );
+    let mut sets = live_camera_sets(&endpoint, 40);
+    sets.push("stages.allocator.test_every=2".into());
+    run_default(&out, &sets.iter().map(String::as_str).collect::<Vec<_>>());
     let o = publisher.wait_with_output().unwrap();
     assert!(o.status.success(), "publisher: {}", String::from_utf8_lossy(&o.stderr));
     let loaded = newton_dataflow::replay::LoadedRecording::load(&out.join("run.mcap")).unwrap();
