@@ -519,9 +519,11 @@ pub struct ClosureEffect {
     /// ground truth.
     pub ate_m: Option<(f64, f64)>,
     /// Mean PSNR (dB) and time (s) of the last evaluation round before it
-    /// and of the first at or after it.
+    /// and of the first at or after it, over the test views both rendered.
     pub psnr_before: Option<(f64, f64)>,
     pub psnr_after: Option<(f64, f64)>,
+    /// How many views that is.
+    pub psnr_views: usize,
 }
 
 impl ClosureEffect {
@@ -532,13 +534,14 @@ impl ClosureEffect {
             .map_or("no ground truth".into(), |(b, a)| format!("keyframe ATE {:.1} -> {:.1} mm", b * 1e3, a * 1e3));
         let db = |v: Option<(f64, f64)>| v.map_or("none".into(), |(db, t)| format!("{db:.2} dB ({t:.1} s)"));
         format!(
-            "loop closure at {:.1} s: {} keyframes moved up to {:.3} m and {:.2} deg; {ate}; PSNR {} -> {}",
+            "loop closure at {:.1} s: {} keyframes moved up to {:.3} m and {:.2} deg; {ate}; PSNR {} -> {} over the {} test views of both rounds",
             secs(self.stamp_ns),
             self.keyframes,
             self.moved_m,
             self.turned_deg,
             db(self.psnr_before),
-            db(self.psnr_after)
+            db(self.psnr_after),
+            self.psnr_views
         )
     }
 }
@@ -549,15 +552,17 @@ pub fn closure_effects(rec: &LoadedRecording, series: &Series) -> Result<Vec<Clo
         .iter()
         .map(|c| {
             let (moved_m, turned_deg) = c.largest_change();
-            let (before, after) = series.around(c.stamp_ns);
+            let around = series.around(c.stamp_ns);
+            let db = |(stamp, psnr): (u64, f64)| (psnr, secs(stamp));
             ClosureEffect {
                 stamp_ns: c.stamp_ns,
                 keyframes: c.keyframes.len(),
                 moved_m,
                 turned_deg,
                 ate_m: c.ate().map(|(b, a)| (b.rmse, a.rmse)),
-                psnr_before: before.map(|r| (r.psnr, secs(r.stamp_ns))),
-                psnr_after: after.map(|r| (r.psnr, secs(r.stamp_ns))),
+                psnr_before: around.map(|a| db(a.before)),
+                psnr_after: around.map(|a| db(a.after)),
+                psnr_views: around.map_or(0, |a| a.views),
             }
         })
         .collect())
@@ -573,7 +578,7 @@ fn loop_closure_section(rec: &LoadedRecording, series: &Series, html: &mut Strin
         html.push_str("<p>No loop closure in this run (<code>stages.tracker.loop_closure</code> turns them on).</p>");
         return Ok(());
     }
-    html.push_str("<p>Each verified loop the tracker closed (<code>tracker/poses</code>, cause loop closure): how far its pose graph moved the keyframes published by then, their ATE just before and just after it (Horn alignment, over those keyframes), and the mean PSNR of the evaluation rounds on either side, with their times (the round at the closure renders the models at their moved anchors; training between the two rounds changes the PSNR too).</p><table><tr><th>time (s)</th><th>keyframes</th><th>largest move (m)</th><th>largest turn (deg)</th><th>ATE before (mm)</th><th>ATE after (mm)</th><th>PSNR before (dB)</th><th>PSNR after (dB)</th></tr>");
+    html.push_str("<p>Each verified loop the tracker closed (<code>tracker/poses</code>, cause loop closure): how far its pose graph moved the keyframes published by then, their ATE just before and just after it (Horn alignment, over those keyframes), and the mean PSNR of the evaluation rounds on either side, with their times, over the test views both rendered (views first seen after the earlier round are left out). The renderer evaluates the map at each closure: the same fields it held, at the moved anchors, so the difference is what the closure alone did to the map.</p><table><tr><th>time (s)</th><th>keyframes</th><th>largest move (m)</th><th>largest turn (deg)</th><th>ATE before (mm)</th><th>ATE after (mm)</th><th>PSNR before (dB)</th><th>PSNR after (dB)</th></tr>");
     let mm = |v: Option<f64>| v.map_or("absent".to_string(), |x| format!("{:.1}", x * 1e3));
     let db = |v: Option<(f64, f64)>| v.map_or("absent".to_string(), |(db, t)| format!("{db:.2} ({t:.1} s)"));
     for e in &effects {

@@ -63,8 +63,12 @@ fn the_default_rgbd_tracker_closes_the_room_loop_and_lowers_the_error() {
         "{row} {at_closure:?}"
     );
     assert!(mm(5) < mm(4), "the report shows the error falling: {row}");
-    let db = |i: usize| cells[i].split_once(" (").and_then(|(db, _)| db.parse::<f64>().ok());
-    assert!(db(6).is_some() && db(7).is_some(), "PSNR on both sides: {row}");
+    let db = |i: usize| cells[i].split_once(" (").and_then(|(db, _)| db.parse::<f64>().ok()).unwrap();
+    // The round at the closure renders the fields of the round before at
+    // the moved anchors: the map is not broken by the closure.
+    let closed_at = format!("({:.1} s)", rec.topics[&topics::TRACKER_POSES][0].stamp_ns as f64 * 1e-9);
+    assert!(cells[7].ends_with(&closed_at), "the renderer evaluates at the closure: {row}");
+    assert!((db(7) - db(6)).abs() < 0.2, "the closure changed the same views' PSNR by more than 0.2 dB: {row}");
 
     let o = run_ok(&["replay", tmp.path().join("run.mcap").to_str().unwrap(), "--stage", "tracker", "--check"]);
     let line = stdout(&o);

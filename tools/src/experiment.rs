@@ -28,7 +28,8 @@ pub struct RunResult {
     pub ssim: Option<f64>,
     pub l1_depth: Option<f64>,
     /// PSNR of the first round at or after a loop closure minus the last
-    /// round before it, averaged over the closures that have both.
+    /// round before it (over the test views both rendered), averaged over
+    /// the closures that have both.
     pub closure_change: Option<f64>,
     pub rounds: usize,
     pub closures: usize,
@@ -48,14 +49,8 @@ pub struct RunResult {
 impl RunResult {
     pub fn from_recording(rec: &LoadedRecording) -> Result<RunResult> {
         let series = Series::from_recording(rec)?;
-        let changes: Vec<f64> = series
-            .loop_closures
-            .iter()
-            .filter_map(|&t| match series.around(t) {
-                (Some(b), Some(a)) => Some(a.psnr - b.psnr),
-                _ => None,
-            })
-            .collect();
+        let changes: Vec<f64> =
+            series.loop_closures.iter().filter_map(|&t| series.around(t).map(|a| a.after.1 - a.before.1)).collect();
         let mut last_iteration: BTreeMap<u64, u64> = BTreeMap::new();
         for (topic, messages) in &rec.topics {
             if !topic.is(topics::TRAINER_PROGRESS) {

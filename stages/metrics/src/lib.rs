@@ -17,7 +17,7 @@ mod image_metrics;
 mod series;
 
 pub use image_metrics::{l1_depth, psnr, ssim};
-pub use series::{mean_std, Series};
+pub use series::{mean_std, AroundClosure, Series};
 
 use newton_dataflow::{DataflowError, Envelope, Outbox, Ports, Result, Stage};
 use newton_msgs::{pb, topics, Topic};

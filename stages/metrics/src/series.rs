@@ -1,7 +1,7 @@
 //! The evaluation time series of a recorded run: one round per stamp at
 //! which `metrics/view` messages were published (the renderer renders
-//! every test view seen so far each time the trainer sends snapshots), and
-//! the stamps of the tracker's loop closures. The report plots it; the
+//! every test view seen so far each time the trainer sends snapshots and
+//! at each loop closure), and the stamps of the tracker's loop closures. The report plots it; the
 //! on-the-fly experiment (`tools/src/bin/experiment.rs`) tabulates it.
 
 use newton_dataflow::replay::LoadedRecording;
@@ -18,6 +18,21 @@ pub struct Round {
     pub ssim: f64,
     /// None when no view of the round had valid depth.
     pub l1_depth: Option<f64>,
+    /// Each test view's PSNR, by keyframe id.
+    pub psnr_of_view: BTreeMap<u64, f64>,
+}
+
+/// The PSNR of the test views rendered both in the last round before a
+/// loop closure and in the first at or after it: the closure's effect on
+/// the map without the views first rendered after it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AroundClosure {
+    /// Stamp and mean PSNR of those views in the round before.
+    pub before: (u64, f64),
+    /// The same in the round after.
+    pub after: (u64, f64),
+    /// How many views both rounds rendered.
+    pub views: usize,
 }
 
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -57,6 +72,7 @@ impl Series {
                     psnr: mean_std(&psnr).map_or(f64::NAN, |m| m.0),
                     ssim: mean_std(&ssim).map_or(f64::NAN, |m| m.0),
                     l1_depth: mean_std(&depth).map(|m| m.0),
+                    psnr_of_view: views.iter().map(|v| (v.keyframe_id, v.psnr)).collect(),
                 }
             })
             .collect();
@@ -70,11 +86,18 @@ impl Series {
         Ok(Series { rounds, loop_closures })
     }
 
-    /// The last round before `stamp_ns` and the first at or after it.
-    pub fn around(&self, stamp_ns: u64) -> (Option<&Round>, Option<&Round>) {
-        let before = self.rounds.iter().rev().find(|r| r.stamp_ns < stamp_ns);
-        let after = self.rounds.iter().find(|r| r.stamp_ns >= stamp_ns);
-        (before, after)
+    /// The views of the last round before `stamp_ns` and of the first at
+    /// or after it that both rendered; None without such rounds or views.
+    pub fn around(&self, stamp_ns: u64) -> Option<AroundClosure> {
+        let before = self.rounds.iter().rev().find(|r| r.stamp_ns < stamp_ns)?;
+        let after = self.rounds.iter().find(|r| r.stamp_ns >= stamp_ns)?;
+        let (b, a): (Vec<f64>, Vec<f64>) =
+            before.psnr_of_view.iter().filter_map(|(view, &psnr)| Some((psnr, *after.psnr_of_view.get(view)?))).unzip();
+        Some(AroundClosure {
+            before: (before.stamp_ns, mean_std(&b)?.0),
+            after: (after.stamp_ns, mean_std(&a)?.0),
+            views: b.len(),
+        })
     }
 
     /// Mean and std over the rounds of `f` (rounds where it is defined).
@@ -88,20 +111,31 @@ impl Series {
 mod tests {
     use super::*;
 
-    fn round(stamp_ns: u64, psnr: f64) -> Round {
-        Round { stamp_ns, views: 1, psnr, ssim: 0.5, l1_depth: None }
+    /// A round of views with these PSNRs, by keyframe id.
+    fn round(stamp_ns: u64, views: &[(u64, f64)]) -> Round {
+        let psnr: Vec<f64> = views.iter().map(|v| v.1).collect();
+        Round {
+            stamp_ns,
+            views: views.len(),
+            psnr: mean_std(&psnr).unwrap().0,
+            ssim: 0.5,
+            l1_depth: None,
+            psnr_of_view: views.iter().copied().collect(),
+        }
     }
 
     #[test]
     fn statistics_and_rounds_around_a_closure() {
         assert_eq!(mean_std(&[1.0, 3.0]), Some((2.0, 1.0)));
         assert_eq!(mean_std(&[]), None);
-        let s = Series { rounds: vec![round(10, 20.0), round(20, 22.0), round(30, 21.0)], loop_closures: vec![20] };
-        let (b, a) = s.around(20);
-        assert_eq!((b.map(|r| r.stamp_ns), a.map(|r| r.stamp_ns)), (Some(10), Some(20)));
-        assert_eq!(s.around(5).0, None);
+        let rounds = vec![round(10, &[(9, 20.0)]), round(20, &[(9, 22.0), (19, 10.0)]), round(30, &[(9, 21.0)])];
+        let s = Series { rounds, loop_closures: vec![20] };
+        // View 19, first rendered after the closure, is left out of its effect.
+        assert_eq!(s.around(20), Some(AroundClosure { before: (10, 20.0), after: (20, 22.0), views: 1 }));
+        assert_eq!(s.around(5), None, "no round before");
+        assert_eq!(s.around(31), None, "no round after");
         let (m, sd) = s.stat(|r| Some(r.psnr)).unwrap();
-        assert!((m - 21.0).abs() < 1e-12 && (sd - (2.0f64 / 3.0).sqrt()).abs() < 1e-12);
+        assert!((m - 19.0).abs() < 1e-12 && (sd - (14.0f64 / 3.0).sqrt()).abs() < 1e-12, "{m} {sd}");
         assert_eq!(s.stat(|r| r.l1_depth), None);
     }
 }

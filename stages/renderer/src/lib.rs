@@ -2,9 +2,11 @@
 //! section 5). It holds the latest snapshot of every model, the current
 //! pose of every keyframe and the list of held-out test views, and after
 //! each step that brought snapshots (the trainer sends them every
-//! `snapshot_every_keyframes` keyframes, after a loop closure and at the
-//! end) renders every test view seen so far: the three models nearest to
-//! the view's nearest training keyframe, blended per pixel ([`blend`]).
+//! `snapshot_every_keyframes` keyframes and at the end) or a loop closure
+//! renders every test view seen so far: the three models nearest to the
+//! view's nearest training keyframe, blended per pixel ([`blend`]). A
+//! closure's round renders the fields it holds at the anchors' corrected
+//! poses, so it shows what the closure alone did to the map.
 //! Each model renders in its anchor's frame at the anchor's current pose,
 //! sampling rays as its snapshot says the field was trained (so the
 //! renderer needs nothing of the trainer's configuration).
@@ -437,6 +439,10 @@ impl Stage for RendererStage {
                 let snap: pb::PoseSnapshot = newton_msgs::decode(&name, &msg.payload)?;
                 for kp in &snap.poses {
                     self.poses.insert(kp.keyframe_id, pose_from_pb(kp.pose.as_ref()));
+                }
+                // The same fields at the moved anchors: what the closure did to the map.
+                if snap.cause == pb::PoseUpdateCause::LoopClosure as i32 && !self.models.is_empty() {
+                    self.round_due = true;
                 }
             }
             t if t == topics::ALLOCATOR_MODELS => {

@@ -9,8 +9,9 @@
 //! with its iteration count and mean loss: replay reproduces a run from
 //! these counts) and `trainer/snapshot` (the parameters of every model that
 //! changed since its last snapshot, every `snapshot_every_keyframes`
-//! keyframes, after a loop closure and at the end): what the renderer
-//! renders from. An idle model is not published again (in a long run most
+//! keyframes and at the end): what the renderer renders from. A loop
+//! closure brings none: it moves anchors, not fields, and the renderer
+//! moves them too. An idle model is not published again (in a long run most
 //! models are idle once the camera has moved on); consumers keep the last
 //! snapshot of each model. A snapshot is a delta (the table rows the
 //! optimiser updated since the model's previous snapshot, and the MLPs)
@@ -468,9 +469,6 @@ impl TrainerStage {
             let pose = pose_from_pb(kp.pose.as_ref());
             self.book.poses.insert(kp.keyframe_id, pose);
             self.book.views.set_pose(kp.keyframe_id, pose);
-        }
-        if snap.cause == pb::PoseUpdateCause::LoopClosure as i32 {
-            self.snapshot_due = true;
         }
     }
 
@@ -1010,8 +1008,10 @@ mod tests {
         assert_eq!(t.models()[&0].field().unwrap().table, before);
         assert_eq!(t.book.pose(0).unwrap().translation.x, 0.25);
         t.end_step(&mut out).unwrap();
+        assert!(snapshots(&out.take()).is_empty(), "a loop closure brings no snapshot: the fields did not change");
+        t.emit_snapshots(&mut out, Round::Periodic).unwrap();
         let snaps = snapshots(&out.take());
-        assert_eq!(snaps.len(), 1, "a loop closure brings a snapshot round");
+        assert_eq!(snaps.len(), 1, "the next round carries the moved view");
         assert_eq!((snaps[0].iteration, snaps[0].training_views.len(), snaps[0].training_views[0].x), (6, 1, 0.25));
         assert_eq!(snaps[0].occupancy.len(), 512);
         let field = newton_field::Field::from_bytes(&snaps[0].parameters).unwrap();

@@ -565,7 +565,8 @@ fn write_docs(a: &Args, page: &Path, tables: String) -> Result<()> {
          built-in RGB-D odometry and loop closure at its defaults), then `newton replay --from allocator` \
          (world-centric, no propagation) or `--from trainer` (RGB only), so the methods of a table see \
          byte-identical upstream messages. Evaluation rounds every {} keyframes, at each loop closure \
-         and at the end; each renders every test view seen so far. *World-centric, equal compute* gives \
+         (the fields of the round before, at the corrected poses: the PSNR change at a closure is over \
+         the views both rounds rendered) and at the end; each renders every test view seen so far. *World-centric, equal compute* gives \
          the single model as many rays per batch as make its training iterations times rays equal the \
          view-centric map's (which trains up to three models an iteration).\n",
         a.drift_translation,
