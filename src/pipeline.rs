@@ -211,7 +211,7 @@ impl Pipeline {
 
     /// Whether another process publishes on `external/*` (tracker kind `external`).
     pub fn uses_external(&self) -> bool {
-        self.file.stages.tracker.as_ref().is_some_and(|t| t.kind == newton_tracker::TrackerKind::External)
+        self.file.stages.tracker.as_ref().is_some_and(|t| t.kind() == newton_tracker::TrackerKind::External)
     }
 
     /// Checks that every input of participant `name` is produced by a stage
@@ -320,8 +320,8 @@ stage_kinds! {
         build: |_, cfg, _| Ok(Box::new(IngestStage::new(cfg)?)),
     },
     tracker: TrackerConfig {
-        validate: TrackerConfig::validate,
-        ports: |_, cfg, _| Ok(newton_tracker::ports(cfg.kind)),
+        validate: |_| Ok(()), // parsed into its kind's settings, every value checked
+        ports: |_, cfg, _| Ok(newton_tracker::ports(cfg.kind())),
         build: |_, cfg, _| Ok(Box::new(TrackerStage::new(cfg))),
     },
     allocator: AllocatorConfig {

@@ -31,9 +31,21 @@ fn expect_config_error(p: &std::path::Path, needles: &[&str]) {
 
 #[test]
 fn pipeline_errors_name_the_key_and_line() {
-    let f = pipeline_with("keyframe_translation = 0.1", "keyframe_translation = 0.1\nkeyframe_speed = 3");
+    let f = pipeline_with("kind = \"rgbd\"", "kind = \"rgbd\"\nkeyframe_speed = 3");
     let line = line_of(f.path(), "keyframe_speed");
     expect_config_error(f.path(), &["keyframe_speed", &format!("line {line}")]);
+
+    // A key that only another tracker kind reads, and a tracker value out
+    // of range, each at its own line.
+    let f = pipeline_with("# drift_translation = 0.0", "drift_translation = 0.02");
+    let line = line_of(f.path(), "drift_translation = 0.02");
+    expect_config_error(
+        f.path(),
+        &["stages.tracker.drift_translation", "kind rgbd does not read", "groundtruth", &format!("line {line}")],
+    );
+    let f = pipeline_with("# loop_radius = 0.5", "loop_radius = -1.0");
+    let line = line_of(f.path(), "loop_radius = -1.0");
+    expect_config_error(f.path(), &["stages.tracker.loop_radius", "positive", &format!("line {line}")]);
 
     let f = pipeline_with("d_th = 0.5", "d_th = \"far\"");
     let line = line_of(f.path(), "d_th =");

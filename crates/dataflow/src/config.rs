@@ -424,14 +424,21 @@ pub fn line_at(text: &str, at: usize) -> usize {
 /// the file, the line and the key.
 pub fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, origin: &str) -> Result<T, DataflowError> {
     toml::from_str(text).map_err(|e| {
+        // A section parsed into its kind (`serde(try_from)`) fails as an
+        // [`InvalidKey`] that names its own key: point at that key's line,
+        // not at the section's.
+        let named = e.message().strip_prefix('`').and_then(|m| m.split_once("`: ")).map(|(key, _)| key);
         let mut msg = format!("{origin}: ");
-        if let Some(span) = e.span() {
-            let line = line_at(text, span.start);
-            msg.push_str(&format!("line {line}"));
-            if let Some(key) = key_at(text, span.start) {
-                msg.push_str(&format!(", key `{key}`"));
+        match (named.and_then(|key| line_of_key(text, key)), e.span()) {
+            (Some(line), _) => msg.push_str(&format!("line {line}: ")),
+            (None, Some(span)) => {
+                msg.push_str(&format!("line {}", line_at(text, span.start)));
+                match key_at(text, span.start) {
+                    Some(key) if named.is_none() => msg.push_str(&format!(", key `{key}`: ")),
+                    _ => msg.push_str(": "),
+                }
             }
-            msg.push_str(": ");
+            (None, None) => {}
         }
         msg.push_str(e.message());
         DataflowError::Config(msg)
@@ -484,6 +491,33 @@ mod tests {
         assert!(e.contains("line 3") && e.contains("bogus"), "{e}");
         let e = parse_toml::<R>("[run]\nmode = \"sideways\"\n", "p.toml").unwrap_err().to_string();
         assert!(e.contains("line 2") && e.contains("sideways"), "{e}");
+        // A section whose conversion refuses a key points at that key.
+        #[derive(Deserialize, Debug)]
+        #[serde(try_from = "Raw")]
+        #[allow(dead_code)]
+        struct Checked(u32);
+        #[derive(Deserialize)]
+        struct Raw {
+            #[allow(dead_code)]
+            other: Option<u32>,
+            wheels: u32,
+        }
+        impl TryFrom<Raw> for Checked {
+            type Error = InvalidKey;
+            fn try_from(r: Raw) -> Result<Checked, InvalidKey> {
+                match r.wheels {
+                    0 => Err(InvalidKey::new("car.wheels", "must be at least 1")),
+                    _ => Ok(Checked(r.wheels)),
+                }
+            }
+        }
+        #[derive(Deserialize, Debug)]
+        #[allow(dead_code)]
+        struct C {
+            car: Checked,
+        }
+        let e = parse_toml::<C>("[car]\nother = 1\nwheels = 0\n", "p.toml").unwrap_err().to_string();
+        assert!(e.ends_with("p.toml: line 3: `car.wheels`: must be at least 1"), "{e}");
     }
 
     #[test]

@@ -16,7 +16,10 @@
 //!   `TrackerStatus.frames_tracked`); the first is logged as a warning and
 //!   the total at the end of the stream. The file's poses are used as they
 //!   are: its system's own loop closures are already in them, so the drift
-//!   and loop-closure keys are ignored (with a warning) for this kind.
+//!   and loop-closure keys are refused for this kind.
+//!
+//! Each kind reads its own keys (`config.rs`): a key only another kind
+//! reads is an error that names it, its line and the kinds that read it.
 //!
 //! Common to all kinds: a tracked frame becomes a keyframe once its pose
 //! moved `keyframe_translation` metres or turned `keyframe_rotation_deg`
@@ -62,6 +65,7 @@
 //! (their edges are not re-added), which is exact for one loop and a close
 //! approximation when the camera goes round again.
 
+mod config;
 mod covisibility;
 mod drift;
 mod posegraph;
@@ -69,327 +73,16 @@ mod rgbd;
 mod rgbd_odometry;
 mod trajectory;
 
+pub use config::{GroundtruthConfig, Keyframing, LoopSearch, TrackerConfig, TrackerKind, TrajectoryConfig};
 pub use rgbd::{RgbdConfig, RgbdTracker};
 
 use covisibility::{pose_from_bits, pose_to_bits, DepthKeyframe, SavedKeyframe};
 use drift::{DriftModel, DRAWS_PER_STEP};
-use newton_dataflow::{Blobs, DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage};
+use newton_dataflow::{Blobs, DataflowError, Envelope, Outbox, Ports, Result, Stage};
 use newton_geom::{Camera, Pose};
 use newton_msgs::{foxglove_msgs, pb, topics, Topic};
 use posegraph::{close_loop, EdgeVariance};
-use serde::Deserialize;
-use std::path::PathBuf;
 use trajectory::PoseFile;
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum TrackerKind {
-    /// Poses from the data set's ground truth, optionally drifted.
-    Groundtruth,
-    /// Poses from another system's TUM trajectory file.
-    Trajectory,
-    /// The built-in tracker: dense RGB-D odometry with loop closure.
-    Rgbd,
-    /// Another process publishes `external/keyframe` and `external/poses`
-    /// (see `newton_msgs::topics::EXTERNAL`); this stage validates and forwards them.
-    External,
-}
-
-impl TrackerKind {
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            TrackerKind::Groundtruth => "groundtruth",
-            TrackerKind::Trajectory => "trajectory",
-            TrackerKind::Rgbd => "rgbd",
-            TrackerKind::External => "external",
-        }
-    }
-}
-
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct TrackerConfig {
-    pub kind: TrackerKind,
-    /// A frame becomes a keyframe once it moved this far (m) from the last one...
-    #[serde(default = "default_translation")]
-    pub keyframe_translation: f64,
-    /// ...or turned this much (degrees).
-    #[serde(default = "default_rotation")]
-    pub keyframe_rotation_deg: f64,
-    /// Keyframes overlapping less than this fraction are not covisible.
-    #[serde(default = "default_min_overlap")]
-    pub covisibility_min: f64,
-    /// Pixel step of the depth samples used for covisibility.
-    #[serde(default = "default_stride")]
-    pub covisibility_stride: u32,
-    /// Relative depth difference under which a reprojected point agrees.
-    #[serde(default = "default_depth_tolerance")]
-    pub depth_tolerance: f64,
-    /// Seeds the tracker's counter-based random numbers (simulated drift).
-    #[serde(default = "default_seed")]
-    pub seed: u64,
-    /// `groundtruth`: translation drift, m of error std per axis after one
-    /// metre travelled (random walk); 0 = none.
-    #[serde(default)]
-    pub drift_translation: f64,
-    /// `groundtruth`: rotation drift, degrees of error std per axis after
-    /// one metre travelled (random walk); 0 = none.
-    #[serde(default)]
-    pub drift_rotation_deg: f64,
-    /// Close loops when the camera returns to an old keyframe: `rgbd` finds
-    /// and verifies them (on unless set false), `groundtruth` simulates them
-    /// (off unless set true). Read it with [`TrackerConfig::closes_loops`].
-    #[serde(default)]
-    pub loop_closure: Option<bool>,
-    /// Distance (m) to an old keyframe that counts as a return: by ground
-    /// truth for `groundtruth`, by the estimated poses for `rgbd`.
-    #[serde(default = "default_loop_radius")]
-    pub loop_radius: f64,
-    /// `rgbd`: the search radius grows by this much (m) per metre travelled
-    /// since the old keyframe, so odometry drift does not hide a return.
-    #[serde(default = "default_loop_radius_per_metre")]
-    pub loop_radius_per_metre: f64,
-    /// A loop needs the old keyframe at least this many keyframes back, and
-    /// this many keyframes since the last loop closure.
-    #[serde(default = "default_loop_min_gap")]
-    pub loop_min_gap: u64,
-    /// `trajectory`: the TUM file (`timestamp tx ty tz qx qy qz qw`);
-    /// relative paths are relative to the working directory.
-    #[serde(default)]
-    pub trajectory_path: Option<PathBuf>,
-    /// `trajectory`: largest |frame stamp - pose stamp| (s) of an association.
-    #[serde(default = "default_max_dt")]
-    pub max_dt: f64,
-    /// `rgbd`: a frame overlapping its keyframe less than this becomes one.
-    #[serde(default = "default_keyframe_min_inliers")]
-    pub keyframe_min_inliers: f64,
-    /// `rgbd`: geometric verification of a loop, least inlier ratio of the
-    /// direct alignment...
-    #[serde(default = "default_loop_min_inliers")]
-    pub loop_min_inliers: f64,
-    /// ...and largest photometric RMS (grey levels in [0, 1]).
-    #[serde(default = "default_loop_max_photometric")]
-    pub loop_max_photometric: f64,
-    /// `rgbd`: pyramid levels of the odometry (coarse to fine).
-    #[serde(default = "default_pyramid_levels")]
-    pub pyramid_levels: usize,
-    /// `rgbd`: the odometry ignores depth beyond this (m), as Open3D's does.
-    #[serde(default = "default_odometry_max_depth")]
-    pub odometry_max_depth: f64,
-    /// `rgbd`: each new keyframe is aligned directly to up to this many of
-    /// its most covisible recent keyframes; the verified alignments are
-    /// the loop pose graph's covisibility edges (0: the chain alone).
-    #[serde(default = "default_pose_graph_edges")]
-    pub pose_graph_edges: usize,
-    /// `rgbd`: a covisibility edge's alignment must agree on at least this
-    /// fraction of pixels (it must agree with the odometry as well, which a
-    /// loop candidate cannot, so this is lower than `loop_min_inliers`).
-    #[serde(default = "default_pose_graph_min_inliers")]
-    pub pose_graph_min_inliers: f64,
-    /// `rgbd`: back in a place mapped before the last closed loop, track
-    /// against the old keyframe there instead of adding a new one, so going
-    /// round a mapped place adds no keyframes (and no work or memory).
-    #[serde(default = "default_reuse_keyframes")]
-    pub reuse_keyframes: bool,
-}
-
-fn default_reuse_keyframes() -> bool {
-    true
-}
-
-fn default_pose_graph_edges() -> usize {
-    3
-}
-fn default_pose_graph_min_inliers() -> f64 {
-    0.4
-}
-
-fn default_keyframe_min_inliers() -> f64 {
-    0.6
-}
-fn default_loop_min_inliers() -> f64 {
-    0.6
-}
-fn default_loop_max_photometric() -> f64 {
-    0.06
-}
-fn default_pyramid_levels() -> usize {
-    3
-}
-
-fn default_translation() -> f64 {
-    0.1
-}
-fn default_rotation() -> f64 {
-    10.0
-}
-fn default_min_overlap() -> f64 {
-    0.05
-}
-fn default_stride() -> u32 {
-    8
-}
-fn default_depth_tolerance() -> f64 {
-    0.1
-}
-fn default_seed() -> u64 {
-    1
-}
-fn default_loop_radius() -> f64 {
-    0.5
-}
-fn default_loop_radius_per_metre() -> f64 {
-    0.02
-}
-fn default_odometry_max_depth() -> f64 {
-    4.0
-}
-fn default_loop_min_gap() -> u64 {
-    30
-}
-fn default_max_dt() -> f64 {
-    0.02
-}
-
-impl TrackerConfig {
-    /// The defaults of every optional key, for `kind`.
-    pub fn new(kind: TrackerKind) -> Self {
-        TrackerConfig {
-            kind,
-            keyframe_translation: default_translation(),
-            keyframe_rotation_deg: default_rotation(),
-            covisibility_min: default_min_overlap(),
-            covisibility_stride: default_stride(),
-            depth_tolerance: default_depth_tolerance(),
-            seed: default_seed(),
-            drift_translation: 0.0,
-            drift_rotation_deg: 0.0,
-            loop_closure: None,
-            loop_radius: default_loop_radius(),
-            loop_radius_per_metre: default_loop_radius_per_metre(),
-            loop_min_gap: default_loop_min_gap(),
-            trajectory_path: None,
-            max_dt: default_max_dt(),
-            keyframe_min_inliers: default_keyframe_min_inliers(),
-            loop_min_inliers: default_loop_min_inliers(),
-            loop_max_photometric: default_loop_max_photometric(),
-            pyramid_levels: default_pyramid_levels(),
-            odometry_max_depth: default_odometry_max_depth(),
-            pose_graph_edges: default_pose_graph_edges(),
-            pose_graph_min_inliers: default_pose_graph_min_inliers(),
-            reuse_keyframes: default_reuse_keyframes(),
-        }
-    }
-
-    /// Whether the tracker closes loops: `loop_closure` where set, else on
-    /// for `rgbd` (a real tracker closes the loops it verifies) and off for
-    /// the others.
-    pub fn closes_loops(&self) -> bool {
-        self.loop_closure.unwrap_or(self.kind == TrackerKind::Rgbd)
-    }
-
-    /// The settings of the `rgbd` kind.
-    pub fn rgbd(&self) -> rgbd::RgbdConfig {
-        rgbd::RgbdConfig {
-            keyframe_translation: self.keyframe_translation,
-            keyframe_rotation_deg: self.keyframe_rotation_deg,
-            keyframe_min_inliers: self.keyframe_min_inliers,
-            covisibility_min: self.covisibility_min,
-            covisibility_stride: self.covisibility_stride,
-            depth_tolerance: self.depth_tolerance,
-            loop_closure: self.closes_loops(),
-            loop_radius: self.loop_radius,
-            loop_radius_per_metre: self.loop_radius_per_metre,
-            loop_min_gap: self.loop_min_gap as usize,
-            loop_min_inliers: self.loop_min_inliers,
-            loop_max_photometric: self.loop_max_photometric,
-            pyramid_levels: self.pyramid_levels,
-            odometry_max_depth: self.odometry_max_depth,
-            pose_graph_edges: self.pose_graph_edges,
-            pose_graph_min_inliers: self.pose_graph_min_inliers,
-            reuse_keyframes: self.reuse_keyframes,
-        }
-    }
-
-    /// Checks values (and, for `trajectory`, that the file reads); the
-    /// error names the key.
-    pub fn validate(&self) -> std::result::Result<(), InvalidKey> {
-        let bad = |k: &str, why: &str| Err(InvalidKey::new(format!("stages.tracker.{k}"), why));
-        if self.keyframe_translation.is_nan() || self.keyframe_translation < 0.0 {
-            return bad("keyframe_translation", "must be a distance in metres, 0 or more");
-        }
-        if self.keyframe_rotation_deg.is_nan() || self.keyframe_rotation_deg < 0.0 {
-            return bad("keyframe_rotation_deg", "must be an angle in degrees, 0 or more");
-        }
-        if !(0.0..=1.0).contains(&self.covisibility_min) {
-            return bad("covisibility_min", "must be a fraction in [0, 1]");
-        }
-        if self.covisibility_stride == 0 {
-            return bad("covisibility_stride", "must be at least 1");
-        }
-        if self.depth_tolerance.is_nan() || self.depth_tolerance <= 0.0 {
-            return bad("depth_tolerance", "must be positive");
-        }
-        if !self.drift_translation.is_finite() || self.drift_translation < 0.0 {
-            return bad("drift_translation", "must be metres of error per metre travelled, 0 (off) or more");
-        }
-        if !self.drift_rotation_deg.is_finite() || self.drift_rotation_deg < 0.0 {
-            return bad("drift_rotation_deg", "must be degrees of error per metre travelled, 0 (off) or more");
-        }
-        if !self.loop_radius.is_finite() || self.loop_radius <= 0.0 {
-            return bad("loop_radius", "must be a positive distance in metres");
-        }
-        if !self.loop_radius_per_metre.is_finite() || self.loop_radius_per_metre < 0.0 {
-            return bad(
-                "loop_radius_per_metre",
-                "must be metres of radius per metre travelled, 0 (fixed radius) or more",
-            );
-        }
-        if !self.odometry_max_depth.is_finite() || self.odometry_max_depth <= 0.0 {
-            return bad("odometry_max_depth", "must be a positive depth in metres");
-        }
-        if self.loop_min_gap == 0 {
-            return bad("loop_min_gap", "must be at least 1 keyframe");
-        }
-        if self.pose_graph_edges > 16 {
-            return bad("pose_graph_edges", "must be 0 (the odometry chain alone) to 16 edges a keyframe");
-        }
-        for (k, v) in [
-            ("keyframe_min_inliers", self.keyframe_min_inliers),
-            ("loop_min_inliers", self.loop_min_inliers),
-            ("pose_graph_min_inliers", self.pose_graph_min_inliers),
-        ] {
-            if !(0.0..=1.0).contains(&v) {
-                return bad(k, "must be a fraction in [0, 1]");
-            }
-        }
-        if !self.loop_max_photometric.is_finite() || self.loop_max_photometric <= 0.0 {
-            return bad("loop_max_photometric", "must be a positive RMS in grey levels of [0, 1]");
-        }
-        if !(1..=6).contains(&self.pyramid_levels) {
-            return bad("pyramid_levels", "must be 1 to 6");
-        }
-        if !self.max_dt.is_finite() || self.max_dt < 0.0 {
-            return bad("max_dt", "must be a time difference in seconds, 0 or more");
-        }
-        if self.kind == TrackerKind::Trajectory {
-            let Some(path) = &self.trajectory_path else {
-                return bad(
-                    "trajectory_path",
-                    "the trajectory tracker needs a TUM trajectory file (`timestamp tx ty tz qx qy qz qw` per line)",
-                );
-            };
-            if let Err(why) = PoseFile::load(path, self.max_dt) {
-                return bad("trajectory_path", &why);
-            }
-        }
-        Ok(())
-    }
-
-    fn drift_model(&self) -> DriftModel {
-        DriftModel { translation: self.drift_translation, rotation: self.drift_rotation_deg.to_radians() }
-    }
-}
 
 /// A keyframe decision for one frame.
 #[derive(Debug, Clone, PartialEq)]
@@ -445,8 +138,12 @@ struct LastFrame {
 /// Keyframing, covisibility, simulated drift and loop closure over a
 /// stream of poses (see the crate doc).
 pub struct Tracker {
-    cfg: TrackerConfig,
+    keyframing: Keyframing,
+    /// Kind `groundtruth`: the simulated drift and its seed...
     drift: DriftModel,
+    seed: u64,
+    /// ...and the simulated loop closure, when on.
+    loop_search: Option<LoopSearch>,
     keyframes: Vec<KeptKeyframe>,
     last: Option<LastFrame>,
     /// Path length so far (m).
@@ -459,9 +156,31 @@ pub struct Tracker {
 }
 
 impl Tracker {
-    pub fn new(cfg: TrackerConfig) -> Self {
-        let drift = cfg.drift_model();
-        Tracker { cfg, drift, keyframes: Vec::new(), last: None, travelled: 0.0, draws: 0, last_loop: None, loops: 0 }
+    /// Kind `groundtruth`: ground-truth poses, drifted and with simulated
+    /// loop closure as `cfg` says.
+    pub fn groundtruth(cfg: &GroundtruthConfig) -> Self {
+        Tracker {
+            drift: cfg.drift(),
+            seed: cfg.seed,
+            loop_search: cfg.loops,
+            ..Tracker::following(cfg.keyframing.clone())
+        }
+    }
+
+    /// Poses another system estimated (kind `trajectory`), used as they are.
+    pub fn following(keyframing: Keyframing) -> Self {
+        Tracker {
+            keyframing,
+            drift: DriftModel { translation: 0.0, rotation: 0.0 },
+            seed: 0,
+            loop_search: None,
+            keyframes: Vec::new(),
+            last: None,
+            travelled: 0.0,
+            draws: 0,
+            last_loop: None,
+            loops: 0,
+        }
     }
 
     pub fn keyframes(&self) -> usize {
@@ -489,7 +208,7 @@ impl Tracker {
                 let distance = step.translation.length();
                 self.travelled += distance;
                 if self.drift.is_on() {
-                    let noise = self.drift.perturbation(self.cfg.seed, self.draws, distance);
+                    let noise = self.drift.perturbation(self.seed, self.draws, distance);
                     self.draws += DRAWS_PER_STEP;
                     last.est.compose(&step).compose(&noise)
                 } else {
@@ -497,7 +216,7 @@ impl Tracker {
                 }
             }
         };
-        let closes = self.cfg.closes_loops();
+        let closes = self.loop_search.is_some();
         self.observe(est, Some(gt), camera, depth, closes)
     }
 
@@ -514,17 +233,17 @@ impl Tracker {
         self.last = Some(LastFrame { gt, est });
         if let Some(last_kf) = self.keyframes.last() {
             let (dt, dr) = last_kf.depth.pose().distance_to(&est);
-            if dt < self.cfg.keyframe_translation && dr.to_degrees() < self.cfg.keyframe_rotation_deg {
+            if dt < self.keyframing.translation && dr.to_degrees() < self.keyframing.rotation_deg {
                 return Tracked { pose: est, keyframe: None, loop_closure: None };
             }
         }
         let id = self.keyframes.len() as u64;
-        let kf = DepthKeyframe::new(id, est, *camera, depth, self.cfg.covisibility_stride);
+        let kf = DepthKeyframe::new(id, est, *camera, depth, self.keyframing.covisibility_stride);
         let mut covisible: Vec<(u64, f64)> = self
             .keyframes
             .iter()
-            .map(|old| (old.depth.id, kf.overlap_with(&old.depth, self.cfg.depth_tolerance)))
-            .filter(|&(_, w)| w >= self.cfg.covisibility_min && w > 0.0)
+            .map(|old| (old.depth.id, kf.overlap_with(&old.depth, self.keyframing.depth_tolerance)))
+            .filter(|&(_, w)| w >= self.keyframing.covisibility_min && w > 0.0)
             .collect();
         covisible.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
         self.keyframes.push(KeptKeyframe { depth: kf, gt, travelled: self.travelled });
@@ -535,9 +254,10 @@ impl Tracker {
     /// The old keyframe the camera returned to at keyframe `k`, if any:
     /// (index, ground-truth distance).
     fn loop_candidate(&self, k: usize) -> Option<(usize, f64)> {
-        let gap = usize::try_from(self.cfg.loop_min_gap).unwrap_or(usize::MAX);
+        let search = self.loop_search?;
+        let gap = usize::try_from(search.min_gap).unwrap_or(usize::MAX);
         if let Some(l) = self.last_loop {
-            if (k as u64) < l.saturating_add(self.cfg.loop_min_gap) {
+            if (k as u64) < l.saturating_add(search.min_gap) {
                 return None;
             }
         }
@@ -547,7 +267,7 @@ impl Tracker {
         for (j, old) in self.keyframes.iter().enumerate().take(newest_old + 1) {
             let Some(g) = old.gt else { continue };
             let d = (g.translation - here).length();
-            if d <= self.cfg.loop_radius && best.is_none_or(|(_, bd)| d < bd) {
+            if d <= search.radius && best.is_none_or(|(_, bd)| d < bd) {
                 best = Some((j, d));
             }
         }
@@ -606,8 +326,6 @@ enum Source {
     External(u64),
     Rgbd(Box<rgbd::RgbdTracker>),
     Trajectory(PoseFile),
-    /// The trajectory file could not be read (reported on the first frame).
-    Unreadable(String),
 }
 
 /// The tracker stage: `ingest/frames` in, keyframes, pose snapshots and
@@ -623,41 +341,18 @@ pub struct TrackerStage {
 }
 
 impl TrackerStage {
-    /// Builds the stage; for `trajectory` an unreadable file is reported
-    /// when the first frame arrives ([`TrackerStage::try_new`] reports it now).
     pub fn new(cfg: &TrackerConfig) -> Self {
-        let source = match cfg.kind {
-            TrackerKind::Groundtruth => Source::GroundTruth,
-            TrackerKind::External => Source::External(0),
-            TrackerKind::Rgbd => {
-                if cfg.drift_translation > 0.0 || cfg.drift_rotation_deg > 0.0 {
-                    log::warn!("stages.tracker: simulated drift applies to kind groundtruth only; the rgbd tracker has its own");
-                }
-                Source::Rgbd(Box::new(rgbd::RgbdTracker::new(cfg.rgbd())))
+        let (source, tracker) = match cfg {
+            TrackerConfig::Groundtruth(g) => (Source::GroundTruth, Tracker::groundtruth(g)),
+            TrackerConfig::Trajectory(t) => {
+                (Source::Trajectory(t.poses.clone()), Tracker::following(t.keyframing.clone()))
             }
-            TrackerKind::Trajectory => {
-                if cfg.drift_translation > 0.0 || cfg.drift_rotation_deg > 0.0 || cfg.loop_closure == Some(true) {
-                    log::warn!("stages.tracker: drift and loop closure apply to kind groundtruth only; kind trajectory uses the file's poses as they are");
-                }
-                match &cfg.trajectory_path {
-                    None => Source::Unreadable("stages.tracker.trajectory_path is not set".into()),
-                    Some(path) => match PoseFile::load(path, cfg.max_dt) {
-                        Ok(f) => Source::Trajectory(f),
-                        Err(why) => Source::Unreadable(why),
-                    },
-                }
+            TrackerConfig::Rgbd(r) => {
+                (Source::Rgbd(Box::new(rgbd::RgbdTracker::new(r.clone()))), Tracker::following(Keyframing::default()))
             }
+            TrackerConfig::External => (Source::External(0), Tracker::following(Keyframing::default())),
         };
-        TrackerStage { tracker: Tracker::new(cfg.clone()), kind: cfg.kind, source, frames: 0, skipped: 0 }
-    }
-
-    /// As [`TrackerStage::new`], failing if the trajectory file cannot be read.
-    pub fn try_new(cfg: &TrackerConfig) -> Result<Self> {
-        let stage = TrackerStage::new(cfg);
-        if let Source::Unreadable(why) = &stage.source {
-            return Err(DataflowError::Config(format!("stages.tracker.trajectory_path: {why}")));
-        }
-        Ok(stage)
+        TrackerStage { tracker, kind: cfg.kind(), source, frames: 0, skipped: 0 }
     }
 
     /// The algorithm underneath.
@@ -826,9 +521,6 @@ impl Stage for TrackerStage {
             Source::Rgbd(t) => {
                 let depth = newton_msgs::codec::frame_depth(&frame);
                 Some(t.track(&camera, &frame.rgb, &depth))
-            }
-            Source::Unreadable(why) => {
-                return Err(DataflowError::stage("tracker", format!("stages.tracker.trajectory_path: {why}")))
             }
             Source::External(_) => return Ok(()), // handled above
         };

@@ -2,12 +2,34 @@ use super::*;
 use glam::{DQuat, DVec3};
 use newton_geom::trajectory::{ate, write_tum, Trajectory};
 
+fn gt_cfg() -> GroundtruthConfig {
+    GroundtruthConfig {
+        keyframing: Keyframing { covisibility_stride: 4, ..Keyframing::default() },
+        ..Default::default()
+    }
+}
+
 fn cfg() -> TrackerConfig {
-    TrackerConfig { covisibility_stride: 4, ..TrackerConfig::new(TrackerKind::Groundtruth) }
+    TrackerConfig::Groundtruth(gt_cfg())
+}
+
+fn drifting(seed: u64) -> GroundtruthConfig {
+    GroundtruthConfig {
+        seed,
+        drift_translation: 0.02,
+        drift_rotation_deg: 0.5,
+        loops: Some(LoopSearch::default()),
+        ..gt_cfg()
+    }
 }
 
 fn drift_cfg(seed: u64) -> TrackerConfig {
-    TrackerConfig { seed, drift_translation: 0.02, drift_rotation_deg: 0.5, loop_closure: Some(true), ..cfg() }
+    TrackerConfig::Groundtruth(drifting(seed))
+}
+
+/// `[stages.tracker]` written as JSON (the pipeline reads TOML the same way).
+fn parse(json: &str) -> std::result::Result<TrackerConfig, String> {
+    serde_json::from_str(json).map_err(|e| e.to_string())
 }
 
 fn wall_depth(cam: &Camera, z: f32) -> Vec<f32> {
@@ -102,7 +124,7 @@ fn ate_of(poses: &[(u64, Pose)], gt_of: impl Fn(u64) -> Pose) -> f64 {
 fn keyframes_follow_motion_thresholds_and_overlap_falls_with_distance() {
     let cam = Camera { width: 64, height: 48, fx: 50.0, fy: 50.0, cx: 31.5, cy: 23.5 };
     let depth = wall_depth(&cam, 2.0);
-    let mut t = Tracker::new(cfg());
+    let mut t = Tracker::groundtruth(&gt_cfg());
     let at = |x: f64| Pose::new(DQuat::IDENTITY, DVec3::new(x, 0.0, 0.0));
     let mut track = |p: Pose| t.track_groundtruth(p, &cam, &depth).keyframe;
     assert_eq!(track(at(0.0)).map(|k| k.id), Some(0));
@@ -162,51 +184,51 @@ fn snapshot_and_restore_with_drift_and_loop_closure() {
 
 #[test]
 fn config_errors_name_the_key() {
-    let mut c = cfg();
-    c.covisibility_min = 2.0;
-    assert_eq!(c.validate().unwrap_err().key, "stages.tracker.covisibility_min");
-    let c = TrackerConfig { drift_translation: -1.0, ..cfg() };
-    assert_eq!(c.validate().unwrap_err().key, "stages.tracker.drift_translation");
-    let c = TrackerConfig { loop_min_gap: 0, ..cfg() };
-    assert_eq!(c.validate().unwrap_err().key, "stages.tracker.loop_min_gap");
-    let c = TrackerConfig { loop_radius_per_metre: -0.1, ..cfg() };
-    assert_eq!(c.validate().unwrap_err().key, "stages.tracker.loop_radius_per_metre");
-    let c = TrackerConfig { odometry_max_depth: f64::NAN, ..cfg() };
-    assert_eq!(c.validate().unwrap_err().key, "stages.tracker.odometry_max_depth");
-    let c = TrackerConfig { pose_graph_edges: 17, ..cfg() };
-    assert_eq!(c.validate().unwrap_err().key, "stages.tracker.pose_graph_edges");
-    let c = TrackerConfig { pose_graph_min_inliers: 1.5, ..cfg() };
-    assert_eq!(c.validate().unwrap_err().key, "stages.tracker.pose_graph_min_inliers");
-    let c = TrackerConfig::new(TrackerKind::Trajectory);
-    assert_eq!(c.validate().unwrap_err().key, "stages.tracker.trajectory_path");
-    let c = TrackerConfig {
-        trajectory_path: Some("/nonexistent/traj.txt".into()),
-        ..TrackerConfig::new(TrackerKind::Trajectory)
+    let key_of = |json: &str| {
+        let e = parse(json).unwrap_err();
+        e.split('`').nth(1).unwrap_or_default().to_string()
     };
-    let newton_dataflow::InvalidKey { key, reason: why } = c.validate().unwrap_err();
-    assert_eq!(key, "stages.tracker.trajectory_path");
-    assert!(why.contains("/nonexistent/traj.txt"), "{why}");
-    assert!(TrackerStage::try_new(&c).is_err());
-    // Parsing: the new keys have defaults, unknown keys are refused.
-    let parsed: TrackerConfig = serde_json::from_str(r#"{"kind": "groundtruth"}"#).unwrap();
+    for (json, key) in [
+        (r#"{"kind": "groundtruth", "covisibility_min": 2.0}"#, "covisibility_min"),
+        (r#"{"kind": "groundtruth", "drift_translation": -1.0}"#, "drift_translation"),
+        (r#"{"kind": "groundtruth", "loop_closure": true, "loop_min_gap": 0}"#, "loop_min_gap"),
+        (r#"{"kind": "rgbd", "loop_radius_per_metre": -0.1}"#, "loop_radius_per_metre"),
+        (r#"{"kind": "rgbd", "pose_graph_edges": 17}"#, "pose_graph_edges"),
+        (r#"{"kind": "rgbd", "pose_graph_min_inliers": 1.5}"#, "pose_graph_min_inliers"),
+        (r#"{"kind": "rgbd", "pyramid_levels": 0}"#, "pyramid_levels"),
+        (r#"{"kind": "trajectory"}"#, "trajectory_path"),
+        (r#"{"kind": "trajectory", "trajectory_path": "/nonexistent/traj.txt"}"#, "trajectory_path"),
+    ] {
+        assert_eq!(key_of(json), format!("stages.tracker.{key}"), "{json}");
+    }
+    let e = parse(r#"{"kind": "trajectory", "trajectory_path": "/nonexistent/traj.txt"}"#).unwrap_err();
+    assert!(e.contains("/nonexistent/traj.txt"), "{e}");
+    // A key another kind reads is refused, naming the kinds that read it.
+    let e = parse(r#"{"kind": "rgbd", "drift_translation": 0.02}"#).unwrap_err();
+    assert!(e.contains("stages.tracker.drift_translation") && e.contains("kind groundtruth does"), "{e}");
+    let e = parse(r#"{"kind": "trajectory", "trajectory_path": "a.txt", "loop_closure": true}"#).unwrap_err();
+    assert!(e.contains("stages.tracker.loop_closure") && e.contains("groundtruth and rgbd"), "{e}");
+    assert!(parse(r#"{"kind": "external", "keyframe_translation": 0.2}"#).is_err());
+    // A key no kind reads, and a missing kind.
+    assert!(parse(r#"{"kind": "groundtruth", "drift": 1.0}"#).unwrap_err().contains("unknown field `drift`"));
+    assert!(parse(r#"{"keyframe_translation": 0.2}"#).unwrap_err().contains("kind"));
+    // Defaults.
+    let TrackerConfig::Groundtruth(g) = parse(r#"{"kind": "groundtruth"}"#).unwrap() else { panic!() };
+    assert_eq!(g, GroundtruthConfig::default());
+    assert_eq!((g.seed, g.drift_translation, g.loops), (1, 0.0, None));
+    let TrackerConfig::Groundtruth(g) = parse(r#"{"kind": "groundtruth", "loop_closure": true}"#).unwrap() else {
+        panic!()
+    };
+    assert_eq!(g.loops, Some(LoopSearch { radius: 0.5, min_gap: 30 }));
+    let rgbd = parse(r#"{"kind": "rgbd"}"#).unwrap();
+    assert!(rgbd.closes_loops());
+    let TrackerConfig::Rgbd(r) = rgbd else { panic!() };
     assert_eq!(
-        (
-            parsed.seed,
-            parsed.drift_translation,
-            parsed.closes_loops(),
-            parsed.loop_radius,
-            parsed.loop_min_gap,
-            parsed.max_dt,
-            parsed.loop_radius_per_metre,
-            parsed.odometry_max_depth,
-            parsed.pose_graph_edges,
-            parsed.pose_graph_min_inliers
-        ),
-        (1, 0.0, false, 0.5, 30, 0.02, 0.02, 4.0, 3, 0.4)
+        (r.loop_radius_per_metre, r.odometry_max_depth, r.pose_graph_edges, r.pose_graph_min_inliers),
+        (0.02, 4.0, 3, 0.4)
     );
-    assert!(serde_json::from_str::<TrackerConfig>(r#"{"kind": "groundtruth", "drift": 1.0}"#).is_err());
-    let parsed: TrackerConfig = serde_json::from_str(r#"{"kind": "trajectory", "trajectory_path": "a.txt"}"#).unwrap();
-    assert_eq!(parsed.kind, TrackerKind::Trajectory);
+    assert!(!parse(r#"{"kind": "rgbd", "loop_closure": false}"#).unwrap().closes_loops());
+    assert_eq!(parse(r#"{"kind": "external"}"#).unwrap().kind(), TrackerKind::External);
 }
 
 /// A straight line, a meandering path and a circle: with drift the ATE of
@@ -220,8 +242,8 @@ fn drift_accumulates_with_distance_and_is_zero_when_off() {
         Pose::new(DQuat::from_rotation_z(0.3 * (s / 3.0).sin()), DVec3::new(s, 0.5 * (s / 4.0).sin(), 0.0))
     };
     let depth = wall_depth(&CAM, 2.0);
-    let ate_over = |c: &TrackerConfig, frames: usize| {
-        let mut t = Tracker::new(c.clone());
+    let ate_over = |c: &GroundtruthConfig, frames: usize| {
+        let mut t = Tracker::groundtruth(c);
         let mut kfs = Vec::new();
         let mut gts = Vec::new();
         for i in 0..frames {
@@ -233,16 +255,14 @@ fn drift_accumulates_with_distance_and_is_zero_when_off() {
         }
         ate_of(&kfs, |id| gts[id as usize])
     };
-    let off = TrackerConfig { loop_closure: Some(false), ..cfg() };
+    let off = gt_cfg();
     assert!(ate_over(&off, n) < 1e-12, "no drift, no error");
     let mut means = Vec::new();
     for frames in [40, 100, 400] {
         let seeds = 1..=12;
-        let mean = seeds
-            .clone()
-            .map(|s| ate_over(&TrackerConfig { loop_closure: Some(false), ..drift_cfg(s) }, frames))
-            .sum::<f64>()
-            / seeds.count() as f64;
+        let mean =
+            seeds.clone().map(|s| ate_over(&GroundtruthConfig { loops: None, ..drifting(s) }, frames)).sum::<f64>()
+                / seeds.count() as f64;
         means.push(mean);
     }
     println!("mean keyframe ATE RMSE after 2 m, 5 m, 20 m with 0.02 m/m and 0.5 deg/m drift: {means:?}");
@@ -374,10 +394,12 @@ fn trajectory_kind_takes_the_files_poses_by_timestamp() {
     let listed: Vec<usize> = (0..40).filter(|i| !(10..15).contains(i)).collect();
     let poses: Vec<(f64, Pose)> = listed.iter().map(|&i| (i as f64 * 0.1 + 0.015, file_pose(i))).collect();
     write_tum(&path, &Trajectory::new(poses).unwrap()).unwrap();
-    let c = TrackerConfig { trajectory_path: Some(path.clone()), ..TrackerConfig::new(TrackerKind::Trajectory) };
-    c.validate().unwrap();
+    let following = |max_dt: f64| {
+        TrackerConfig::Trajectory(TrajectoryConfig::load(Keyframing::default(), path.clone(), max_dt).unwrap())
+    };
+    let c = following(0.02);
     let inputs = circle_frames(40, n);
-    let mut stage = TrackerStage::try_new(&c).unwrap();
+    let mut stage = TrackerStage::new(&c);
     let mut out = Outbox::new("tracker", stage.outputs());
     run(&mut stage, &inputs, &mut out);
     stage.finish(&mut out).unwrap();
@@ -407,17 +429,16 @@ fn trajectory_kind_takes_the_files_poses_by_timestamp() {
     assert_eq!(statuses.last().unwrap().frames_tracked, 35);
     assert!(!statuses[12].is_keyframe);
     // A tolerance under the 15 ms offset leaves every frame without a pose.
-    let tight = TrackerConfig { max_dt: 0.01, ..c.clone() };
-    let mut stage = TrackerStage::try_new(&tight).unwrap();
+    let mut stage = TrackerStage::new(&following(0.01));
     let mut out = Outbox::new("tracker", stage.outputs());
     run(&mut stage, &inputs, &mut out);
     assert_eq!(stage.counts(), (0, 40));
     assert!(keyframes_of(&out.take()).is_empty());
     // Snapshot and restore hold the skipped count too.
-    let mut first = TrackerStage::try_new(&c).unwrap();
+    let mut first = TrackerStage::new(&c);
     let mut out = Outbox::new("tracker", first.outputs());
     run(&mut first, &inputs[..12], &mut out);
-    let mut second = TrackerStage::try_new(&c).unwrap();
+    let mut second = TrackerStage::new(&c);
     second.restore(&first.snapshot_bytes().unwrap().unwrap()).unwrap();
     run(&mut second, &inputs[12..], &mut out);
     let got: Vec<_> = out.take().into_iter().map(|e| e.payload).collect();
@@ -428,7 +449,7 @@ fn trajectory_kind_takes_the_files_poses_by_timestamp() {
 
 #[test]
 fn external_keyframes_are_validated_and_forwarded() {
-    let mut stage = TrackerStage::new(&TrackerConfig::new(TrackerKind::External));
+    let mut stage = TrackerStage::new(&TrackerConfig::External);
     assert_eq!(stage.inputs(), vec![topics::EXTERNAL_KEYFRAME, topics::EXTERNAL_POSES]);
     let mut out = Outbox::new("tracker", stage.outputs());
     let header = |seq: u64| {
@@ -493,7 +514,7 @@ fn the_rgbd_tracker_restored_continues_exactly() {
             msg
         })
         .collect();
-    let c = TrackerConfig::new(TrackerKind::Rgbd);
+    let c = TrackerConfig::Rgbd(RgbdConfig::default());
     let want = run_all(&c, &inputs);
     let closed_at = want.iter().find(|e| e.topic == topics::TRACKER_POSES).map(|e| e.stamp_ns);
     let closed_at = closed_at.expect("the rgbd tracker closes the room loop at 64x48");
@@ -579,9 +600,7 @@ fn going_round_a_closed_loop_again_adds_no_keyframes() {
     let frames: Vec<_> = (0..generator.frame_count()).map(|i| generator.render(i).unwrap()).collect();
     let laps = 3;
     let go_round = |reuse: bool| {
-        let mut c = TrackerConfig::new(TrackerKind::Rgbd);
-        c.reuse_keyframes = reuse;
-        let mut t = rgbd::RgbdTracker::new(c.rgbd());
+        let mut t = rgbd::RgbdTracker::new(RgbdConfig { reuse_keyframes: reuse, ..RgbdConfig::default() });
         let (mut per_lap, mut last_lap) = (Vec::new(), Vec::new());
         for lap in 0..laps {
             for (i, f) in frames.iter().enumerate() {

@@ -7,7 +7,7 @@
 use anyhow::Result;
 use clap::Parser;
 use newton_scene::{Generator, NoiseConfig, SceneConfig, SceneKind};
-use newton_tracker::{RgbdTracker, TrackerConfig, TrackerKind};
+use newton_tracker::{RgbdConfig, RgbdTracker};
 use std::time::Instant;
 
 #[derive(Parser)]
@@ -34,9 +34,7 @@ fn main() -> Result<()> {
         let g = Generator::new(cfg)?;
         let cam = g.camera();
         let frames = (0..args.frames.min(g.frame_count())).map(|i| g.render(i)).collect::<Result<Vec<_>, _>>()?;
-        let mut tcfg = TrackerConfig::new(TrackerKind::Rgbd);
-        tcfg.loop_closure = Some(true);
-        let mut tracker = RgbdTracker::new(tcfg.rgbd());
+        let mut tracker = RgbdTracker::new(RgbdConfig::default()); // loop closure on
         let t0 = Instant::now();
         for f in &frames {
             std::hint::black_box(tracker.track(&cam, &f.rgb, &f.depth));
