@@ -210,14 +210,23 @@ fn missing(roster: &Roster, ctx: &RunContext, me: &str) -> DataflowError {
 
 /// A finished participant stays until the recorder has closed the file;
 /// then the run was incomplete if a stage is gone without finishing.
+/// The recorder closes once every stage has finished, so its 120 s count
+/// from then: a stage still at work (a long last render round) is watched
+/// for death and stalls instead.
 fn wait_for_recorder_to_close(roster: &Roster, watch: &mut Watch, ctx: &RunContext, me: &str) -> Result<()> {
     if !ctx.participants.iter().any(|p| p == RECORDER) {
         return Ok(());
     }
-    let deadline = Instant::now() + Duration::from_secs(120);
+    let grace = Duration::from_secs(120);
+    let mut deadline = Instant::now() + grace;
     while !roster.wait_for(Duration::from_millis(100), |present| !present.contains(RECORDER)) {
-        if Instant::now() >= deadline {
-            log::warn!("{me}: the recorder has not closed its file after 120 s; leaving anyway");
+        let present = roster.present();
+        if ctx.stages().any(|s| s != me && present.contains(s) && !watch.finished(s)) {
+            deadline = Instant::now() + grace;
+        } else if Instant::now() >= deadline {
+            log::warn!(
+                "{me}: every stage finished 120 s ago, but the recorder has not closed its file; leaving anyway"
+            );
             return Ok(());
         }
         watch.check(roster)?;
