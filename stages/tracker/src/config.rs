@@ -448,3 +448,33 @@ fn check(ok: bool, key: &str, why: &str) -> Result<(), InvalidKey> {
 fn fraction(v: f64) -> bool {
     (0.0..=1.0).contains(&v)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The section's fields (named in `set_keys`) and the kinds' key
+    /// groups are two lists: they must name the same keys, each read by
+    /// some kind.
+    #[test]
+    fn every_key_of_the_section_is_read_by_some_kind() {
+        let all: TrackerSection = serde_json::from_str(
+            r#"{"kind": "rgbd", "keyframe_translation": 0.1, "keyframe_rotation_deg": 10.0,
+                "covisibility_min": 0.05, "covisibility_stride": 8, "depth_tolerance": 0.1, "seed": 1,
+                "drift_translation": 0.0, "drift_rotation_deg": 0.0, "loop_closure": true, "loop_radius": 0.5,
+                "loop_radius_per_metre": 0.02, "loop_min_gap": 30, "trajectory_path": "t.txt", "max_dt": 0.02,
+                "keyframe_min_inliers": 0.6, "loop_min_inliers": 0.6, "loop_max_photometric": 0.06,
+                "pyramid_levels": 3, "odometry_max_depth": 4.0, "pose_graph_edges": 3,
+                "pose_graph_min_inliers": 0.4, "reuse_keyframes": true}"#,
+        )
+        .unwrap();
+        let mut set = all.set_keys();
+        let mut grouped = [KEYFRAMING_KEYS, LOOP_KEYS, DRIFT_KEYS, TRAJECTORY_KEYS, RGBD_KEYS].concat();
+        set.sort_unstable();
+        grouped.sort_unstable();
+        assert_eq!(set, grouped);
+        for key in set {
+            assert!(KINDS.iter().any(|k| k.reads(key)), "{key}");
+        }
+    }
+}
