@@ -349,7 +349,7 @@ stage_kinds! {
         },
     },
     metrics: MetricsConfig {
-        validate: |_| Ok(()), // every value is checked by its type
+        validate: MetricsConfig::validate,
         ports: |p, _, _| Ok(newton_metrics::ports(p.has_stage("renderer"))),
         build: |p, cfg, _| Ok(Box::new(MetricsStage::new(cfg, p.has_stage("renderer"))?)),
     },

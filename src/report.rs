@@ -11,6 +11,7 @@ use glam::DVec3;
 use image::{Rgb, RgbImage};
 use newton_dataflow::recorder::RunSummary;
 use newton_dataflow::replay::LoadedRecording;
+use newton_dataflow::Envelope;
 use newton_geom::mesh::Mesh;
 use newton_geom::trajectory::{ate, read_tum};
 use newton_metrics::Series;
@@ -197,11 +198,12 @@ fn is_key_of(key: &str, topic: &Topic) -> bool {
 /// in memory that does not grow with the stream: only the topics they read
 /// ([`REPORTED`]); a trainer snapshot keeps only its header, model,
 /// iteration and training views (its parameters and occupancy are 84% of
-/// the default job's recording); and of the input frames only those the
-/// report and the trajectory use: the strip's ([`strip_picks`]), each
-/// keyframe's (for its ground truth) and those of the last round's
-/// renders. The file is read twice: once to learn which frames those are,
-/// once for them.
+/// the default job's recording); a rendered view keeps its pixels only in
+/// the last round (the strip of renders shows those); and of the input
+/// frames only those the report and the trajectory use: the strip's
+/// ([`strip_picks`]), each keyframe's (for its ground truth) and those of
+/// the last round's renders. The file is read twice: once to learn which
+/// frames and renders those are, once for them.
 pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
     use prost::Message as _;
     let frames_key = topics::INGEST_FRAMES.name();
@@ -227,6 +229,17 @@ pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
         if !REPORTED.iter().any(|t| is_key_of(topic, t)) {
             return None;
         }
+        if is_key_of(topic, &topics::RENDERER_VIEW) {
+            // One that does not decode is kept whole: the report says so.
+            return match pb::RenderedView::decode(data.as_slice()) {
+                Ok(mut v) => {
+                    v.rgb = Vec::new();
+                    v.depth = Vec::new();
+                    Some(v.encode_to_vec())
+                }
+                Err(_) => Some(data),
+            };
+        }
         if !is_key_of(topic, &topics::TRAINER_SNAPSHOT) && !is_key_of(topic, &topics::TRAINER_HANDOFF) {
             return Some(data);
         }
@@ -249,20 +262,37 @@ pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
     }
     let views = rec.topics.get(&topics::RENDERER_VIEW).map(Vec::as_slice).unwrap_or(&[]);
     let last_round = views.last().map(|v| v.stamp_ns);
-    let rendered: std::collections::BTreeSet<u64> = views
+    let last_views: Vec<&Envelope> = views.iter().filter(|v| Some(v.stamp_ns) == last_round).collect();
+    let rendered: std::collections::BTreeSet<u64> = last_views
         .iter()
-        .filter(|v| Some(v.stamp_ns) == last_round)
         .filter_map(|m| newton_msgs::decode::<pb::RenderedView>(&m.topic.name(), &m.payload).ok())
         .map(|v| v.frame_index)
         .collect();
+    let last_seqs: std::collections::BTreeSet<u64> = last_views.iter().map(|v| v.seq).collect();
     wanted.extend(index_seqs.iter().filter(|(i, _)| rendered.contains(i)).map(|&(_, seq)| seq));
+    let views_key = topics::RENDERER_VIEW.name();
     let kept = LoadedRecording::load_with(path, |topic, data| {
-        let keep = is_frames(topic)
-            && newton_msgs::codec::decode_header(&frames_key, &data).map_or(headless, |h| wanted.contains(&h.seq));
+        let keep = if is_frames(topic) {
+            newton_msgs::codec::decode_header(&frames_key, &data).map_or(headless, |h| wanted.contains(&h.seq))
+        } else {
+            is_key_of(topic, &topics::RENDERER_VIEW)
+                && newton_msgs::codec::decode_header(&views_key, &data).is_ok_and(|h| last_seqs.contains(&h.seq))
+        };
         keep.then_some(data)
     })?;
-    if let Some(frames) = kept.topics.into_iter().find(|(t, _)| *t == topics::INGEST_FRAMES).map(|(_, f)| f) {
-        rec.topics.insert(topics::INGEST_FRAMES, frames);
+    for (topic, messages) in kept.topics {
+        if topic == topics::INGEST_FRAMES {
+            rec.topics.insert(topic, messages);
+        } else if let Some(views) = rec.topics.get_mut(&topic) {
+            // The last round's views, whole, in place of their stripped copies.
+            let mut whole: std::collections::BTreeMap<u64, Envelope> =
+                messages.into_iter().map(|m| (m.seq, m)).collect();
+            for v in views.iter_mut() {
+                if let Some(w) = whole.remove(&v.seq) {
+                    *v = w;
+                }
+            }
+        }
     }
     Ok(rec)
 }

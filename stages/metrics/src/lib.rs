@@ -3,7 +3,8 @@
 //!
 //! It owns [`MetricsStage`], which reads the ingested frames, the tracker's
 //! keyframes and the allocator's models and train/test assignments, keeps
-//! the ground truth (RGB and depth) of every test view, compares each
+//! the ground truth (RGB and depth) of every test view (within a memory
+//! budget, the rest in a temporary file: [`newton_viewstore`]), compares each
 //! rendered test view against it and publishes `metrics/view` per rendered
 //! view and one `metrics/summary` at the end; and [`image_metrics`]: PSNR,
 //! SSIM as scikit-image computes them, and L1 depth over valid ground truth;
@@ -19,8 +20,9 @@ mod series;
 pub use image_metrics::{l1_depth, psnr, ssim};
 pub use series::{mean_std, AroundClosure, Series};
 
-use newton_dataflow::{DataflowError, Envelope, Outbox, Ports, Result, Stage};
+use newton_dataflow::{DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage};
 use newton_msgs::{pb, topics, Topic};
+use newton_viewstore::{Pixels, ViewStore};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 
@@ -57,11 +59,45 @@ pub struct MetricsConfig {
     /// this is a configuration error rather than a silently missing number.
     #[serde(default)]
     pub lpips_weights: Option<PathBuf>,
+    /// Megabytes of test views' ground truth kept in memory (2.15 MB each
+    /// at 640x480); the others wait in a temporary file until rendered.
+    /// The metrics do not depend on it.
+    #[serde(default = "default_test_view_cache_mb")]
+    pub test_view_cache_mb: f64,
+}
+
+fn default_test_view_cache_mb() -> f64 {
+    256.0
 }
 
 impl Default for MetricsConfig {
     fn default() -> Self {
-        MetricsConfig { kind: MetricsKind::Standard, lpips_weights: None }
+        MetricsConfig {
+            kind: MetricsKind::Standard,
+            lpips_weights: None,
+            test_view_cache_mb: default_test_view_cache_mb(),
+        }
+    }
+}
+
+impl MetricsConfig {
+    pub fn validate(&self) -> std::result::Result<(), InvalidKey> {
+        if let Some(path) = &self.lpips_weights {
+            return Err(InvalidKey::new(
+                "stages.metrics.lpips_weights",
+                format!(
+                    "{}: LPIPS (AlexNet) is not implemented yet; remove the setting (LPIPS is then reported as absent)",
+                    path.display()
+                ),
+            ));
+        }
+        if !(self.test_view_cache_mb.is_finite() && (0.0..=1e9).contains(&self.test_view_cache_mb)) {
+            return Err(InvalidKey::new(
+                "stages.metrics.test_view_cache_mb",
+                "must be megabytes from 0 (every test view in a temporary file) to 1e9",
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -73,6 +109,21 @@ struct GroundTruth {
     height: u32,
     rgb: Vec<u8>,
     depth: Vec<f32>,
+}
+
+/// A held test view's frame and size; its pixels are in the store.
+#[derive(Debug, Clone, Copy)]
+struct TestView {
+    frame_index: u64,
+    width: u32,
+    height: u32,
+}
+
+impl GroundTruth {
+    fn split(self) -> (TestView, Pixels) {
+        let view = TestView { frame_index: self.frame_index, width: self.width, height: self.height };
+        (view, Pixels { rgb: self.rgb, depth: self.depth })
+    }
 }
 
 /// The metrics of the latest evaluation of one test view.
@@ -101,10 +152,17 @@ struct Evaluation {
 pub struct MetricsStage {
     with_renderer: bool,
     held: Held,
+    /// Ground truth of the test views, by keyframe id.
+    test_views: ViewStore<TestView>,
+    test_view_cache_bytes: usize,
 }
 
-/// What the stage has seen so far: its whole state between steps, as
-/// [`Stage::snapshot`] saves it (bincode).
+/// First bytes of a saved state; the last is its format.
+const STATE_MAGIC: &[u8; 8] = b"NWTMETR\x02";
+
+/// What the stage has seen so far: its whole state between steps but the
+/// test views, as [`Stage::snapshot`] saves it (bincode, followed by the
+/// test views).
 #[derive(Default, serde::Serialize, serde::Deserialize)]
 struct Held {
     frames: u64,
@@ -124,8 +182,6 @@ struct Held {
     /// frames after the keyframe (its stage lags behind ingest) or before
     /// the tracker's announcement (topics are not ordered with each other).
     awaiting: BTreeMap<u64, GroundTruth>,
-    /// Ground truth of the test views, by keyframe id.
-    test_views: BTreeMap<u64, GroundTruth>,
     /// Latest evaluation of each test view, by keyframe id.
     evaluated: BTreeMap<u64, Evaluation>,
 }
@@ -137,17 +193,17 @@ impl MetricsStage {
         match cfg.kind {
             MetricsKind::Standard => {}
         }
-        if let Some(path) = &cfg.lpips_weights {
-            return Err(DataflowError::Config(format!(
-                "stages.metrics.lpips_weights = {}: LPIPS (AlexNet) is not implemented yet; \
-                 remove the setting (LPIPS is then reported as absent)",
-                path.display()
-            )));
-        }
-        Ok(MetricsStage { with_renderer, held: Held::default() })
+        cfg.validate().map_err(|e| DataflowError::Config(e.to_string()))?;
+        let test_view_cache_bytes = (cfg.test_view_cache_mb * 1e6) as usize;
+        Ok(MetricsStage {
+            with_renderer,
+            held: Held::default(),
+            test_views: ViewStore::new(test_view_cache_bytes),
+            test_view_cache_bytes,
+        })
     }
 
-    fn on_frame(&mut self, frame: pb::RgbdFrame) {
+    fn on_frame(&mut self, frame: pb::RgbdFrame) -> Result<()> {
         self.held.frames += 1;
         // Strict decoding guarantees a camera and matching buffer sizes.
         let (width, height) = frame.camera.as_ref().map_or((0, 0), |c| (c.width, c.height));
@@ -164,46 +220,49 @@ impl MetricsStage {
             self.held.ring.pop_first();
         }
         // The tracker may have announced this frame's keyframe first.
-        if let Some(&kf) = self.held.frame_keyframes.get(&index) {
-            self.settle(kf);
+        match self.held.frame_keyframes.get(&index) {
+            Some(&kf) => self.settle(kf),
+            None => Ok(()),
         }
     }
 
-    fn on_keyframe(&mut self, kf: &pb::Keyframe) {
+    fn on_keyframe(&mut self, kf: &pb::Keyframe) -> Result<()> {
         self.held.keyframe_frames.insert(kf.keyframe_id, kf.frame_index);
         self.held.frame_keyframes.insert(kf.frame_index, kf.keyframe_id);
-        self.settle(kf.keyframe_id);
+        self.settle(kf.keyframe_id)
     }
 
-    fn on_assignment(&mut self, a: &pb::Assignment) {
+    fn on_assignment(&mut self, a: &pb::Assignment) -> Result<()> {
         let role = if a.role == pb::ViewRole::Test as i32 { Role::Test } else { Role::Train };
         let kf = a.keyframe_id;
         self.held.roles.insert(kf, role);
         if role == Role::Test {
             self.held.test_assigned.insert(kf);
         }
-        self.settle(kf);
+        self.settle(kf)
     }
 
     /// Keeps keyframe `kf`'s ground truth as far as its frame, its
     /// announcement and its role are known: a test view's for good, an
     /// unassigned one's until its role arrives, a training view's not at all.
-    fn settle(&mut self, kf: u64) {
-        if self.held.test_views.contains_key(&kf) {
-            return;
+    fn settle(&mut self, kf: u64) -> Result<()> {
+        if self.test_views.contains(kf) {
+            return Ok(());
         }
         let role = self.held.roles.get(&kf).copied();
         if role == Some(Role::Train) {
             self.held.awaiting.remove(&kf);
-            return;
+            return Ok(());
         }
-        let Some(frame_index) = self.held.keyframe_frames.get(&kf) else { return };
+        let Some(frame_index) = self.held.keyframe_frames.get(&kf) else { return Ok(()) };
         let Some(gt) = self.held.awaiting.remove(&kf).or_else(|| self.held.ring.get(frame_index).cloned()) else {
-            return;
+            return Ok(());
         };
         if role == Some(Role::Test) {
-            self.held.test_views.insert(kf, gt);
-            return;
+            let (view, pixels) = gt.split();
+            self.test_views.insert(kf, view, pixels);
+            // Within the budget: the newest stays in memory, the oldest go to the file.
+            return self.test_views.make_resident(&[kf]).map_err(|e| self.store_error(&e));
         }
         self.held.awaiting.insert(kf, gt);
         if self.held.awaiting.len() > FRAME_RING {
@@ -211,11 +270,19 @@ impl MetricsStage {
                 log::warn!("metrics: keyframe {old} got no train/test assignment while {FRAME_RING} newer keyframes came; its ground truth is dropped");
             }
         }
+        Ok(())
+    }
+
+    fn store_error(&self, e: &std::io::Error) -> DataflowError {
+        DataflowError::stage(
+            NAME,
+            format!("the temporary file of test views beyond stages.metrics.test_view_cache_mb failed: {e}"),
+        )
     }
 
     /// Warns about each test view whose ground truth was never held.
     fn warn_unheld(&self) {
-        for kf in self.held.test_assigned.iter().filter(|kf| !self.held.test_views.contains_key(kf)) {
+        for kf in self.held.test_assigned.iter().filter(|&&kf| !self.test_views.contains(kf)) {
             match self.held.keyframe_frames.get(kf) {
                 Some(frame) => log::warn!(
                     "metrics: test view keyframe {kf} was not evaluated: its frame {frame} had left the latest {FRAME_RING} \
@@ -228,7 +295,7 @@ impl MetricsStage {
 
     fn on_view(&mut self, view: &pb::RenderedView, out: &mut Outbox) -> Result<()> {
         let kf = view.keyframe_id;
-        let Some(gt) = self.held.test_views.get(&kf) else {
+        let Some(&gt) = self.test_views.meta(kf) else {
             if self.held.test_assigned.contains(&kf) {
                 log::warn!("metrics: rendered view of test keyframe {kf} skipped: its ground truth is not held");
             } else if self.held.keyframe_frames.contains_key(&kf) {
@@ -249,10 +316,12 @@ impl MetricsStage {
             ));
         }
         let depth = newton_msgs::codec::depth_from_bytes(&view.depth);
+        self.test_views.make_resident(&[kf]).map_err(|e| self.store_error(&e))?;
+        let truth = self.test_views.pixels(kf).map_err(|e| self.store_error(&e))?;
         let eval = Evaluation {
-            psnr: psnr(&gt.rgb, &view.rgb),
-            ssim: ssim(&gt.rgb, &view.rgb, width as usize, height as usize),
-            l1_depth: l1_depth(&gt.depth, &depth),
+            psnr: psnr(&truth.rgb, &view.rgb),
+            ssim: ssim(&truth.rgb, &view.rgb, width as usize, height as usize),
+            l1_depth: l1_depth(&truth.depth, &depth),
         };
         if eval.ssim.is_nan() {
             log::warn!(
@@ -282,7 +351,7 @@ impl MetricsStage {
             "no renderer in the pipeline: nothing to evaluate yet"
         } else if self.held.test_assigned.is_empty() {
             "no keyframe was assigned as a test view: nothing to evaluate"
-        } else if self.held.test_views.is_empty() {
+        } else if self.test_views.is_empty() {
             "the ground-truth frames of the test views were not available: nothing was evaluated"
         } else {
             "no test view was rendered"
@@ -320,16 +389,16 @@ impl Stage for MetricsStage {
         let bytes = &msg.payload[..];
         if msg.topic == topics::INGEST_FRAMES {
             let frame = newton_msgs::decode::<pb::RgbdFrame>(&topic, bytes)?;
-            self.on_frame(frame);
+            self.on_frame(frame)?;
         } else if msg.topic == topics::TRACKER_KEYFRAME {
             let kf = newton_msgs::decode::<pb::Keyframe>(&topic, bytes)?;
-            self.on_keyframe(&kf);
+            self.on_keyframe(&kf)?;
         } else if msg.topic == topics::ALLOCATOR_MODELS {
             let m = newton_msgs::decode::<pb::ModelCreated>(&topic, bytes)?;
             self.held.models.insert(m.model_id);
         } else if msg.topic == topics::ALLOCATOR_ASSIGNMENT {
             let a = newton_msgs::decode::<pb::Assignment>(&topic, bytes)?;
-            self.on_assignment(&a);
+            self.on_assignment(&a)?;
         } else if msg.topic == topics::RENDERER_VIEW && self.with_renderer {
             let view = newton_msgs::decode::<pb::RenderedView>(&topic, bytes)?;
             self.on_view(&view, out)?;
@@ -372,15 +441,46 @@ impl Stage for MetricsStage {
     }
 
     fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
-        bincode::serialize_into(into, &self.held)
-            .map_err(|e| DataflowError::stage("metrics", format!("cannot save its state: {e}")))?;
+        let fail = |e: bincode::Error| DataflowError::stage(NAME, format!("cannot save its state: {e}"));
+        into.write_all(STATE_MAGIC).map_err(|e| fail(e.into()))?;
+        bincode::serialize_into(&mut *into, &self.held).map_err(fail)?;
+        bincode::serialize_into(&mut *into, &(self.test_views.len() as u64)).map_err(fail)?;
+        for kf in self.test_views.ids() {
+            let (Some(view), pixels) = (self.test_views.meta(kf), self.test_views.pixels(kf)) else { continue };
+            let pixels = pixels.map_err(|e| self.store_error(&e))?;
+            let gt = GroundTruth {
+                frame_index: view.frame_index,
+                width: view.width,
+                height: view.height,
+                rgb: pixels.rgb.clone(),
+                depth: pixels.depth.clone(),
+            };
+            bincode::serialize_into(&mut *into, &(kf, gt)).map_err(fail)?;
+        }
         Ok(true)
     }
 
     fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {
-        self.held = bincode::deserialize_from(from).map_err(|e| {
-            DataflowError::stage("metrics", format!("cannot restore: the saved state is damaged ({e})"))
-        })?;
+        let damaged =
+            |e: bincode::Error| DataflowError::stage(NAME, format!("cannot restore: the saved state is damaged ({e})"));
+        let mut magic = [0u8; 8];
+        if from.read_exact(&mut magic).is_err() || &magic != STATE_MAGIC {
+            return Err(DataflowError::stage(
+                NAME,
+                "cannot restore: this is not a saved metric sink state of this newton's format (an older newton's?)",
+            ));
+        }
+        let held: Held = bincode::deserialize_from(&mut *from).map_err(damaged)?;
+        let n: u64 = bincode::deserialize_from(&mut *from).map_err(damaged)?;
+        let mut test_views = ViewStore::new(self.test_view_cache_bytes);
+        for _ in 0..n {
+            let (kf, gt): (u64, GroundTruth) = bincode::deserialize_from(&mut *from).map_err(damaged)?;
+            let (view, pixels) = gt.split();
+            test_views.insert(kf, view, pixels);
+            // Within the budget as they come.
+            test_views.make_resident(&[]).map_err(|e| self.store_error(&e))?;
+        }
+        (self.held, self.test_views) = (held, test_views);
         Ok(())
     }
 }
@@ -777,9 +877,65 @@ mod tests {
         let outs = run(&mut s, &mut out, &inputs);
         let evaluated: Vec<u64> = views(&outs).iter().map(|v| v.keyframe_id).collect();
         assert_eq!(evaluated, [0, 2, 3]);
-        assert!(!s.held.test_views.contains_key(&1) && s.held.awaiting.is_empty());
+        assert!(!s.test_views.contains(1) && s.held.awaiting.is_empty());
         let m = summary(&outs);
         assert_eq!((m.test_views, m.views_evaluated), (3, 3));
+    }
+
+    /// Three test views, each rendered twice (exactly, then darker).
+    fn three_test_views(feed: &mut Feed) -> Vec<Envelope> {
+        let mut inputs = vec![];
+        for i in 0..6 {
+            inputs.push(feed.frame(i));
+            inputs.push(feed.keyframe(i, i));
+            let role = if i % 2 == 0 { pb::ViewRole::Test } else { pb::ViewRole::Train };
+            inputs.push(feed.assignment(i, role, i * 100));
+        }
+        for (round, stamp) in [(0, 700), (1, 800)] {
+            for i in [0, 2, 4] {
+                let rgb: Vec<u8> = rgb(i).iter().map(|v| v / (1 + round)).collect();
+                inputs.push(feed.view(i, i, stamp, rgb, &depth(i), camera()));
+            }
+        }
+        inputs
+    }
+
+    #[test]
+    fn the_metrics_do_not_depend_on_the_test_view_cache_nor_on_a_restore_between() {
+        let inputs = three_test_views(&mut Feed::default());
+        let (mut all_in_memory, mut out) = stage(true);
+        let want = run(&mut all_in_memory, &mut out, &inputs);
+        assert_eq!(views(&want).len(), 6);
+        assert_eq!(all_in_memory.test_views.stats().written, 0);
+
+        let in_file = MetricsConfig { test_view_cache_mb: 0.0, ..MetricsConfig::default() };
+        let mut s = MetricsStage::new(&in_file, true).unwrap();
+        let mut out = Outbox::new(s.name(), s.outputs());
+        assert_eq!(run(&mut s, &mut out, &inputs), want);
+        let stats = s.test_views.stats();
+        assert_eq!((stats.written, stats.read_back), (3, 0), "every test view waited in the file: {stats:?}");
+
+        // Saved after the first round, with the test views in the file,
+        // and restored into a new stage: the same outputs.
+        let half = inputs.len() - 3;
+        let mut s = MetricsStage::new(&in_file, true).unwrap();
+        let mut out = Outbox::new(s.name(), s.outputs());
+        for env in &inputs[..half] {
+            out.consume(env);
+            s.on_message(env, &mut out).unwrap();
+        }
+        let mut saved = Vec::new();
+        assert!(s.snapshot(&mut saved).unwrap());
+        let mut restored = MetricsStage::new(&in_file, true).unwrap();
+        restored.restore_from(&mut saved.as_slice()).unwrap();
+        let mut outs = out.take();
+        outs.extend(run(&mut restored, &mut out, &inputs[half..]));
+        assert_eq!(outs, want);
+
+        assert!(restored.restore_from(&mut &saved[1..]).is_err(), "a damaged state is refused");
+        let bad = MetricsConfig { test_view_cache_mb: -1.0, ..MetricsConfig::default() };
+        let err = bad.validate().unwrap_err().to_string();
+        assert!(err.contains("stages.metrics.test_view_cache_mb"), "{err}");
     }
 
     #[test]

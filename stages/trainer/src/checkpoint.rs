@@ -31,9 +31,9 @@ use newton_dataflow::{Blobs, DataflowError, Result};
 use newton_geom::{Camera, Pose};
 use serde::{Deserialize, Serialize};
 
-use crate::keyframes::ViewStore;
 use crate::model::SavedModel;
 use crate::{KeyframeBook, KeyframeView, Model, TrainerStage, PENDING_FRAMES};
+use newton_viewstore::{Pixels, ViewStore};
 
 /// The first bytes of a saved trainer.
 const MAGIC: &[u8; 8] = b"NTTRAIN\0";
@@ -86,7 +86,7 @@ impl SavedView {
         SavedView { frame_index: v.frame_index, camera: v.camera, pose: v.pose.to_tum(), pixels }
     }
 
-    fn view(self, blobs: Option<&dyn Blobs>) -> std::io::Result<KeyframeView> {
+    fn view(self, blobs: Option<&dyn Blobs>) -> std::io::Result<(KeyframeView, Pixels)> {
         let (rgb, depth) = match self.pixels {
             SavedPixels::Here { rgb, depth } => (rgb, depth),
             SavedPixels::Blob(name) => {
@@ -95,13 +95,9 @@ impl SavedView {
                 bincode::deserialize(&blobs.get(&name)?).map_err(std::io::Error::other)?
             }
         };
-        Ok(KeyframeView {
-            frame_index: self.frame_index,
-            camera: self.camera,
-            pose: Pose::from_tum_exact(self.pose),
-            rgb,
-            depth,
-        })
+        let view =
+            KeyframeView { frame_index: self.frame_index, camera: self.camera, pose: Pose::from_tum_exact(self.pose) };
+        Ok((view, Pixels { rgb, depth }))
     }
 }
 
@@ -135,18 +131,19 @@ impl TrainerStage {
             bincode::serialize_into(&mut *into, &saved).map_err(|e| fail(&e))?;
         }
         let views = &self.book.views;
-        for k in views.keyframes() {
-            let Some(view) = views.view(k) else { continue };
+        for k in views.ids() {
+            let Some(view) = views.meta(k) else { continue };
             let name = format!("keyframe-{k}-frame-{}", view.frame_index);
             let pixels = match blobs {
                 Some(b) if b.has(&name) => SavedPixels::Blob(name),
                 Some(b) => {
                     let pixels = views.pixels(k).map_err(|e| self.cache_error(&e))?;
+                    let pixels = (&pixels.rgb, &pixels.depth);
                     b.put(&name, &bincode::serialize(&pixels).map_err(|e| fail(&e))?).map_err(|e| fail(&e))?;
                     SavedPixels::Blob(name)
                 }
                 None => {
-                    let (rgb, depth) = views.pixels(k).map_err(|e| self.cache_error(&e))?;
+                    let Pixels { rgb, depth } = views.pixels(k).map_err(|e| self.cache_error(&e))?.into_owned();
                     SavedPixels::Here { rgb, depth }
                 }
             };
@@ -181,7 +178,8 @@ impl TrainerStage {
         let mut views = ViewStore::new((self.cfg.keyframe_cache_mb * 1e6) as usize);
         for _ in 0..saved.views {
             let (k, v): (u64, SavedView) = bincode::deserialize_from(&mut body).map_err(damaged)?;
-            views.insert(k, v.view(blobs).map_err(|e| bad(format!("keyframe {k}: {e}")))?);
+            let (view, pixels) = v.view(blobs).map_err(|e| bad(format!("keyframe {k}: {e}")))?;
+            views.insert(k, view, pixels);
             // Within the budget as they come.
             views.make_resident(&[]).map_err(|e| self.cache_error(&e))?;
         }

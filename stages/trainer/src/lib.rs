@@ -47,12 +47,10 @@
 //! model it trains (the renderer's `fresh` renders ask for them).
 
 mod checkpoint;
-mod keyframes;
 mod model;
 mod schedule;
 
-pub use keyframes::KeyframeView;
-use keyframes::ViewStore;
+use newton_viewstore::{Pixels, ViewStore};
 
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -60,7 +58,7 @@ use newton_dataflow::frames::PendingFrames;
 use newton_dataflow::{Ask, DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage};
 use newton_field::propagate::propagate;
 use newton_field::{BackendFactory, BackendKind, Field, TrainConfig};
-use newton_geom::Pose;
+use newton_geom::{Camera, Pose};
 use newton_msgs::{pb, topics, Topic};
 use rayon::prelude::*;
 use serde::Deserialize;
@@ -295,11 +293,24 @@ impl TrainerConfig {
     }
 }
 
+/// A training keyframe's camera and current pose; its pixels are in the
+/// [`KeyframeBook`]'s store.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KeyframeView {
+    pub frame_index: u64,
+    pub camera: Camera,
+    /// Current world_from_camera.
+    pub pose: Pose,
+}
+
 /// Every keyframe's current pose, and the data of the training keyframes.
 #[derive(Debug)]
 pub struct KeyframeBook {
     poses: BTreeMap<u64, Pose>,
-    views: ViewStore,
+    /// Training keyframes' pixels within `keyframe_cache_mb`: the rest in
+    /// a temporary file, read back ray by ray, so memory does not grow
+    /// with the stream and results do not depend on the budget.
+    views: ViewStore<KeyframeView>,
     /// Held-out keyframes: their data is never kept.
     test: BTreeSet<u64>,
 }
@@ -316,7 +327,7 @@ impl KeyframeBook {
 
     /// A training keyframe: camera and pose (its pixels through [`KeyframeBook::pixel`]).
     pub fn view(&self, keyframe: u64) -> Option<&KeyframeView> {
-        self.views.view(keyframe)
+        self.views.meta(keyframe)
     }
 
     /// Pixel `p` of a training keyframe, from memory or the cache's file.
@@ -456,10 +467,9 @@ impl TrainerStage {
             frame_index: f.frame_index,
             camera: f.camera.unwrap_or_default().to_camera(),
             pose: self.book.pose(keyframe).unwrap_or_default(),
-            depth: newton_msgs::codec::frame_depth(&f),
-            rgb: f.rgb,
         };
-        self.book.views.insert(keyframe, view);
+        let pixels = Pixels { depth: newton_msgs::codec::frame_depth(&f), rgb: f.rgb };
+        self.book.views.insert(keyframe, view, pixels);
         // A new view is the one most likely trained on next: make room beside it now.
         self.book.views.make_resident(&[keyframe]).map_err(|e| self.cache_error(&e))
     }
@@ -468,7 +478,9 @@ impl TrainerStage {
         for kp in &snap.poses {
             let pose = pose_from_pb(kp.pose.as_ref());
             self.book.poses.insert(kp.keyframe_id, pose);
-            self.book.views.set_pose(kp.keyframe_id, pose);
+            if let Some(view) = self.book.views.meta_mut(kp.keyframe_id) {
+                view.pose = pose;
+            }
         }
     }
 
