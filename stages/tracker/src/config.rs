@@ -101,7 +101,7 @@ impl TrackerConfig {
 }
 
 /// Keyframe selection and covisibility, read alike by every kind that
-/// tracks frames (`rgbd` keeps its own copy in [`RgbdConfig`]).
+/// tracks frames (`rgbd` holds one in [`RgbdConfig`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Keyframing {
     /// A frame becomes a keyframe once it moved this far (m) from the last
@@ -203,12 +203,8 @@ impl Default for RgbdConfig {
         let k = Keyframing::default();
         let l = LoopSearch::default();
         RgbdConfig {
-            keyframe_translation: k.translation,
-            keyframe_rotation_deg: k.rotation_deg,
+            keyframing: k,
             keyframe_min_inliers: 0.6,
-            covisibility_min: k.covisibility_min,
-            covisibility_stride: k.covisibility_stride,
-            depth_tolerance: k.depth_tolerance,
             loop_closure: true,
             loop_radius: l.radius,
             loop_radius_per_metre: 0.02,
@@ -368,12 +364,8 @@ impl TrackerSection {
     fn rgbd(&self) -> Result<RgbdConfig, InvalidKey> {
         let (k, l, d) = (self.keyframing()?, self.loop_search()?, RgbdConfig::default());
         let r = RgbdConfig {
-            keyframe_translation: k.translation,
-            keyframe_rotation_deg: k.rotation_deg,
+            keyframing: k,
             keyframe_min_inliers: self.keyframe_min_inliers.unwrap_or(d.keyframe_min_inliers),
-            covisibility_min: k.covisibility_min,
-            covisibility_stride: k.covisibility_stride,
-            depth_tolerance: k.depth_tolerance,
             loop_closure: self.loop_closure.unwrap_or(d.loop_closure),
             loop_radius: l.radius,
             loop_radius_per_metre: self.loop_radius_per_metre.unwrap_or(d.loop_radius_per_metre),

@@ -23,20 +23,19 @@
 use crate::covisibility::{pose_from_bits, pose_to_bits, DepthKeyframe, SavedKeyframe};
 use crate::posegraph::{chain_edges, optimize, Edge, EdgeVariance};
 use crate::rgbd_odometry::{align, OdometryConfig, Pyramid, SavedPyramid};
-use crate::{LoopClosure, NewKeyframe, Tracked};
+use crate::{Keyframing, LoopClosure, NewKeyframe, Tracked};
 use newton_dataflow::Blobs;
 use newton_geom::{Camera, Pose};
 
 /// Settings of the RGB-D tracker (from `[stages.tracker]`).
 #[derive(Debug, Clone)]
 pub struct RgbdConfig {
-    pub keyframe_translation: f64,
-    pub keyframe_rotation_deg: f64,
-    /// A frame whose overlap with its keyframe falls under this becomes one.
+    /// When a frame becomes a keyframe and which keyframes are covisible,
+    /// as for the other kinds...
+    pub keyframing: Keyframing,
+    /// ...and a frame whose overlap with its keyframe falls under this
+    /// becomes one too.
     pub keyframe_min_inliers: f64,
-    pub covisibility_min: f64,
-    pub covisibility_stride: u32,
-    pub depth_tolerance: f64,
     pub loop_closure: bool,
     pub loop_radius: f64,
     /// The radius grows by this per metre travelled since the old keyframe.
@@ -284,12 +283,12 @@ impl RgbdTracker {
         travelled: f64,
     ) -> NewKeyframe {
         let id = self.keyframes.len() as u64;
-        let dk = DepthKeyframe::new(id, pose, *camera, depth, self.cfg.covisibility_stride);
+        let dk = DepthKeyframe::new(id, pose, *camera, depth, self.cfg.keyframing.covisibility_stride);
         let mut covisible: Vec<(u64, f64)> = self
             .keyframes
             .iter()
-            .map(|k| (k.depth.id, dk.overlap_with(&k.depth, self.cfg.depth_tolerance)))
-            .filter(|&(_, w)| w >= self.cfg.covisibility_min && w > 0.0)
+            .map(|k| (k.depth.id, dk.overlap_with(&k.depth, self.cfg.keyframing.depth_tolerance)))
+            .filter(|&(_, w)| w >= self.cfg.keyframing.covisibility_min && w > 0.0)
             .collect();
         covisible.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
         let odometer = self.keyframes.last().map_or(0.0, |k| k.odometer) + travelled;
@@ -355,8 +354,8 @@ impl RgbdTracker {
         let current_from_kf = a.current_from_reference;
         let pose = kf.pose.compose(&current_from_kf.inverse());
         let (dt, dr) = Pose::IDENTITY.distance_to(&current_from_kf);
-        let new_kf = dt > self.cfg.keyframe_translation
-            || dr.to_degrees() > self.cfg.keyframe_rotation_deg
+        let new_kf = dt > self.cfg.keyframing.translation
+            || dr.to_degrees() > self.cfg.keyframing.rotation_deg
             || a.inlier_ratio < self.cfg.keyframe_min_inliers;
         if !new_kf {
             self.previous = self.last;
@@ -413,7 +412,7 @@ impl RgbdTracker {
         let settled_up_to = self.keyframes[closed].odometer + self.cfg.loop_radius;
         let near = |p: &Pose| {
             let (dt, dr) = p.distance_to(pose);
-            (dt < self.cfg.keyframe_translation && dr.to_degrees() < self.cfg.keyframe_rotation_deg).then_some(dt)
+            (dt < self.cfg.keyframing.translation && dr.to_degrees() < self.cfg.keyframing.rotation_deg).then_some(dt)
         };
         let mut candidates: Vec<(usize, f64)> = self
             .keyframes
@@ -431,8 +430,8 @@ impl RgbdTracker {
             let taken = a.inlier_ratio >= self.cfg.keyframe_min_inliers
                 && a.photometric_rms <= self.cfg.loop_max_photometric
                 && agrees_with_odometry(&a.current_from_reference, &estimated, travelled + d)
-                && dt <= self.cfg.keyframe_translation
-                && dr.to_degrees() <= self.cfg.keyframe_rotation_deg;
+                && dt <= self.cfg.keyframing.translation
+                && dr.to_degrees() <= self.cfg.keyframing.rotation_deg;
             log::debug!(
                 "tracker: revisit of keyframe {k}: inliers {:.2}, photometric rms {:.3}, {}",
                 a.inlier_ratio,
