@@ -101,14 +101,47 @@ impl MetricsConfig {
     }
 }
 
-/// One frame's ground truth: RGB8 and f32 depth, `width` x `height`.
+/// One frame's ground truth: RGB8 and depth, `width` x `height`.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 struct GroundTruth {
     frame_index: u64,
     width: u32,
     height: u32,
     rgb: Vec<u8>,
-    depth: Vec<f32>,
+    depth: Depth,
+}
+
+/// Depth as the frame carried it, until it is compared: 16-bit units are
+/// half the bytes of metres, and most frames held never become test views.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+enum Depth {
+    /// Little-endian u16 units of `scale` metres (0: unmeasured).
+    Units {
+        plane: Vec<u8>,
+        scale: f64,
+    },
+    Metres(Vec<f32>),
+}
+
+impl Depth {
+    fn of(frame: &mut pb::RgbdFrame) -> Depth {
+        if frame.depth_u16.is_empty() {
+            Depth::Metres(newton_msgs::codec::frame_depth(frame))
+        } else {
+            Depth::Units { plane: std::mem::take(&mut frame.depth_u16), scale: frame.depth_scale }
+        }
+    }
+
+    /// Metres, as `newton_msgs::codec::frame_depth` reads them.
+    fn metres(self) -> Vec<f32> {
+        match self {
+            Depth::Metres(m) => m,
+            Depth::Units { plane, scale } => plane
+                .chunks_exact(2)
+                .map(|c| newton_msgs::codec::depth_of_unit(u16::from_le_bytes([c[0], c[1]]), scale))
+                .collect(),
+        }
+    }
 }
 
 /// A held test view's frame and size; its pixels are in the store.
@@ -122,7 +155,7 @@ struct TestView {
 impl GroundTruth {
     fn split(self) -> (TestView, Pixels) {
         let view = TestView { frame_index: self.frame_index, width: self.width, height: self.height };
-        (view, Pixels { rgb: self.rgb, depth: self.depth })
+        (view, Pixels { rgb: self.rgb, depth: self.depth.metres() })
     }
 }
 
@@ -203,17 +236,12 @@ impl MetricsStage {
         })
     }
 
-    fn on_frame(&mut self, frame: pb::RgbdFrame) -> Result<()> {
+    fn on_frame(&mut self, mut frame: pb::RgbdFrame) -> Result<()> {
         self.held.frames += 1;
         // Strict decoding guarantees a camera and matching buffer sizes.
         let (width, height) = frame.camera.as_ref().map_or((0, 0), |c| (c.width, c.height));
-        let gt = GroundTruth {
-            frame_index: frame.frame_index,
-            width,
-            height,
-            depth: newton_msgs::codec::frame_depth(&frame),
-            rgb: frame.rgb,
-        };
+        let gt =
+            GroundTruth { frame_index: frame.frame_index, width, height, depth: Depth::of(&mut frame), rgb: frame.rgb };
         let index = frame.frame_index;
         self.held.ring.insert(index, gt);
         while self.held.ring.len() > FRAME_RING {
@@ -453,7 +481,7 @@ impl Stage for MetricsStage {
                 width: view.width,
                 height: view.height,
                 rgb: pixels.rgb.clone(),
-                depth: pixels.depth.clone(),
+                depth: Depth::Metres(pixels.depth.clone()),
             };
             bincode::serialize_into(&mut *into, &(kf, gt)).map_err(fail)?;
         }
@@ -541,6 +569,20 @@ mod tests {
                 depth: depth_to_bytes(&depth(i)),
                 gt_pose: None,
                 source: format!("frame{i}"),
+                ..Default::default()
+            })
+        }
+
+        /// Frame `i` with 16-bit depth (millimetres) instead of f32 metres.
+        fn frame_u16(&mut self, i: u64) -> Envelope {
+            let units: Vec<u8> = (0..(W * H) as u64).flat_map(|k| ((k * 7 + i) as u16).to_le_bytes()).collect();
+            self.env(topics::INGEST_FRAMES, i * 100, |h| pb::RgbdFrame {
+                header: Some(h),
+                frame_index: i,
+                camera: Some(camera()),
+                rgb: rgb(i),
+                depth_u16: units,
+                depth_scale: 0.001,
                 ..Default::default()
             })
         }
@@ -936,6 +978,27 @@ mod tests {
         let bad = MetricsConfig { test_view_cache_mb: -1.0, ..MetricsConfig::default() };
         let err = bad.validate().unwrap_err().to_string();
         assert!(err.contains("stages.metrics.test_view_cache_mb"), "{err}");
+    }
+
+    #[test]
+    fn sixteen_bit_depth_is_compared_in_metres() {
+        let mut feed = Feed::default();
+        let truth: Vec<f32> =
+            (0..(W * H) as u64).map(|k| newton_msgs::codec::depth_of_unit((k * 7 + 1) as u16, 0.001)).collect();
+        let further: Vec<f32> = truth.iter().map(|&d| if d > 0.0 { d + 0.25 } else { 0.5 }).collect();
+        let inputs = vec![
+            feed.frame_u16(1),
+            feed.keyframe(0, 1),
+            feed.assignment(0, pb::ViewRole::Test, 100),
+            feed.view(0, 1, 200, rgb(1), &truth, camera()),
+            feed.view(0, 1, 300, rgb(1), &further, camera()),
+        ];
+        let (mut s, mut out) = stage(true);
+        let v = views(&run(&mut s, &mut out, &inputs));
+        assert_eq!(v.len(), 2);
+        assert!(v[0].has_l1_depth && v[0].l1_depth == 0.0, "{}", v[0].l1_depth);
+        // Pixel 0 (unit 1 = 1 mm) is measured too; only 0 units are not.
+        assert!((v[1].l1_depth - 0.25).abs() < 1e-6, "{}", v[1].l1_depth);
     }
 
     #[test]
