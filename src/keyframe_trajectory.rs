@@ -33,7 +33,9 @@ fn published_keyframes(rec: &LoadedRecording) -> Result<BTreeMap<u64, PublishedK
         let Some(pose) = kf.pose.and_then(|p| Pose::from_tum(p.to_array())) else { continue };
         let mut truth = None;
         if let Some(f) = frames.and_then(|f| f.iter().find(|e| e.seq == kf.frame_seq)) {
-            let f: pb::RgbdFrame = newton_msgs::decode(&f.topic.name(), &f.payload)?;
+            // The report keeps a keyframe's frame without its pixels.
+            let f = crate::report::frame_of(f)
+                .with_context(|| format!("ingest/frames seq {}: not a frame message", kf.frame_seq))?;
             truth = f.gt_pose.and_then(|p| Pose::from_tum(p.to_array()));
         }
         out.insert(kf.keyframe_id, PublishedKeyframe { stamp_ns: m.stamp_ns, pose, truth });

@@ -201,8 +201,9 @@ fn is_key_of(key: &str, topic: &Topic) -> bool {
 /// the default job's recording); a rendered view keeps its pixels only in
 /// the last round (the strip of renders shows those); and of the input
 /// frames only those the report and the trajectory use: the strip's
-/// ([`strip_picks`]), each keyframe's (for its ground truth) and those of
-/// the last round's renders. The file is read twice: once to learn which
+/// ([`strip_picks`]) and those of the last round's renders whole, and each
+/// keyframe's without its pixels (for its ground-truth pose: read such a
+/// frame with [`frame_of`], not the strict decoder, which checks pixels). The file is read twice: once to learn which
 /// frames and renders those are, once for them.
 pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
     use prost::Message as _;
@@ -254,10 +255,14 @@ pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
         }
     })?;
     seqs.sort_unstable();
+    // Frames kept whole (the strip's, broken ones, the last round's
+    // ground truth), and frames kept for their ground-truth pose only
+    // (every keyframe's: thousands in a long run, so without pixels).
     let mut wanted: std::collections::BTreeSet<u64> = strip_picks(&seqs).into_iter().chain(broken).collect();
+    let mut pose_only = std::collections::BTreeSet::new();
     for m in rec.topics.get(&topics::TRACKER_KEYFRAME).map(Vec::as_slice).unwrap_or(&[]) {
         if let Ok(k) = newton_msgs::decode::<pb::Keyframe>(&m.topic.name(), &m.payload) {
-            wanted.insert(k.frame_seq);
+            pose_only.insert(k.frame_seq);
         }
     }
     let views = rec.topics.get(&topics::RENDERER_VIEW).map(Vec::as_slice).unwrap_or(&[]);
@@ -272,13 +277,19 @@ pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
     wanted.extend(index_seqs.iter().filter(|(i, _)| rendered.contains(i)).map(|&(_, seq)| seq));
     let views_key = topics::RENDERER_VIEW.name();
     let kept = LoadedRecording::load_with(path, |topic, data| {
-        let keep = if is_frames(topic) {
-            newton_msgs::codec::decode_header(&frames_key, &data).map_or(headless, |h| wanted.contains(&h.seq))
-        } else {
-            is_key_of(topic, &topics::RENDERER_VIEW)
-                && newton_msgs::codec::decode_header(&views_key, &data).is_ok_and(|h| last_seqs.contains(&h.seq))
-        };
-        keep.then_some(data)
+        if !is_frames(topic) {
+            let keep = is_key_of(topic, &topics::RENDERER_VIEW)
+                && newton_msgs::codec::decode_header(&views_key, &data).is_ok_and(|h| last_seqs.contains(&h.seq));
+            return keep.then_some(data);
+        }
+        match newton_msgs::codec::decode_header(&frames_key, &data) {
+            Ok(h) if wanted.contains(&h.seq) => Some(data),
+            Ok(h) if pose_only.contains(&h.seq) => pb::RgbdFrame::decode(data.as_slice()).ok().map(|f| {
+                pb::RgbdFrame { rgb: Vec::new(), depth: Vec::new(), depth_u16: Vec::new(), ..f }.encode_to_vec()
+            }),
+            Ok(_) => None,
+            Err(_) => headless.then_some(data),
+        }
     })?;
     for (topic, messages) in kept.topics {
         if topic == topics::INGEST_FRAMES {
@@ -295,6 +306,14 @@ pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
         }
     }
     Ok(rec)
+}
+
+/// A frame of [`load_recording`]'s, whole or kept for its pose only,
+/// without the strict decoder's checks of its pixels (None when it does
+/// not decode at all).
+pub fn frame_of(m: &Envelope) -> Option<pb::RgbdFrame> {
+    use prost::Message as _;
+    pb::RgbdFrame::decode(&m.payload[..]).ok()
 }
 
 /// The seqs of the input frames the report's strip shows: of `seqs`
@@ -696,8 +715,11 @@ fn render_strip(rec: &LoadedRecording, path: &Path) -> Result<Option<usize>> {
     let Some(last) = views.last().map(|v| v.stamp_ns) else { return Ok(None) };
     let mut frames = std::collections::BTreeMap::new();
     for m in rec.topics.get(&topics::INGEST_FRAMES).map(Vec::as_slice).unwrap_or(&[]) {
-        let f: pb::RgbdFrame = newton_msgs::decode(&m.topic.name(), &m.payload)?;
-        frames.insert(f.frame_index, f.rgb);
+        // A keyframe's frame kept for its pose only has no pixels to show.
+        if frame_of(m).is_some_and(|f| !f.rgb.is_empty()) {
+            let f: pb::RgbdFrame = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            frames.insert(f.frame_index, f.rgb);
+        }
     }
     let mut columns = Vec::new();
     for m in views.iter().filter(|v| v.stamp_ns == last).take(8) {
