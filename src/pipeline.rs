@@ -140,7 +140,7 @@ impl Pipeline {
                     .into(),
             );
         }
-        if self.file.stages.ingest.as_ref().is_some_and(|i| i.kind == newton_ingest::IngestKind::Ros2) {
+        if self.file.stages.ingest.as_ref().is_some_and(|i| i.kind() == newton_ingest::IngestKind::Ros2) {
             return Err("a live ROS 2 camera cannot be rewound".into());
         }
         Ok(())
@@ -315,7 +315,7 @@ macro_rules! stage_kinds {
 // `crates/msgs/src/topics.rs`, beside their schemas).
 stage_kinds! {
     ingest: IngestConfig {
-        validate: IngestConfig::validate,
+        validate: |_| Ok(()), // parsed: every value checked, keys of other kinds refused
         ports: |_, cfg, _| Ok(newton_ingest::ports(cfg)),
         build: |_, cfg, _| Ok(Box::new(IngestStage::new(cfg)?)),
     },

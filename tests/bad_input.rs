@@ -76,9 +76,16 @@ fn pipeline_errors_name_the_key_and_line() {
     expect_config_error(f.path(), &["record.checkpoint_every_s", "0 (never) or positive", &format!("line {line}")]);
 
     // Ingest's keys are located like every other section's.
-    let f = pipeline_with("stride = 1\n", "stride = 0\n");
+    let f = pipeline_with("stride = 1 ", "stride = 0 ");
     let line = line_of(f.path(), "stride = 0");
     expect_config_error(f.path(), &["stages.ingest.stride", "at least 1", &format!("line {line}")]);
+    // A key only other ingest kinds read (the default reads an MCAP file, whose frames carry stamps).
+    let f = pipeline_with("# rate_hz = 20.0", "rate_hz = 20.0");
+    let line = line_of(f.path(), "rate_hz = 20.0");
+    expect_config_error(
+        f.path(),
+        &["stages.ingest.rate_hz", "kind \"mcap\" does not read", "folder", &format!("line {line}")],
+    );
 
     // The GPU's fast path gives other bits each run: refused in lockstep.
     let f = pipeline_with("backend = \"cpu\"         # or wgpu: any Vulkan/Metal/DX12 GPU (lavapipe without one)\ngpu_path = \"deterministic\"", "backend = \"wgpu\"\ngpu_path = \"fast\"");

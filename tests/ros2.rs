@@ -33,7 +33,7 @@ fn frames(path: &Path) -> Vec<Frame> {
 fn open_err(cfg: &IngestConfig) -> String {
     match Reader::open(cfg) {
         Ok(r) => match r.collect::<Result<Vec<_>, _>>() {
-            Ok(_) => panic!("{} read without an error", cfg.path.display()),
+            Ok(_) => panic!("{:?} read without an error", cfg.path()),
             Err(e) => e.to_string(),
         },
         Err(e) => e.to_string(),
@@ -124,7 +124,7 @@ fn bad_ros2_messages_name_their_topic_and_index() {
     assert_eq!(Reader::open(&cfg).unwrap().count(), 6);
     // A world frame that is not above the camera.
     let mut cfg = IngestConfig::new(IngestKind::Mcap, tmp.path().join("no-info"));
-    cfg.world_frame = Some("earth".into());
+    cfg.mcap_mut().unwrap().world_frame = Some("earth".into());
     cfg.intrinsics = Some([50.0, 50.0, 32.0, 24.0]);
     let e = open_err(&cfg);
     assert!(e.contains("stages.ingest.world_frame") && e.contains("root is map"), "{e}");

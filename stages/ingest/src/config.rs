@@ -1,8 +1,12 @@
-//! `[stages.ingest]` of `pipeline.toml`.
+//! `[stages.ingest]` of `pipeline.toml`, parsed: the section as written
+//! ([`IngestSection`], every key optional but `kind`) becomes an
+//! [`IngestConfig`] whose [`Input`] holds only what its kind reads, every
+//! value checked. A key only another kind reads is an error naming it, its
+//! line and the kinds that read it, never a silently ignored setting.
 
 use newton_dataflow::InvalidKey;
 use serde::Deserialize;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Which reader opens `path`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -67,283 +71,608 @@ impl IngestKind {
         }
     }
 
-    /// Metres per depth unit when the config gives none (None: no default).
-    pub fn default_depth_scale(&self) -> Option<f64> {
+    /// Metres per depth unit when the config gives none.
+    pub fn default_depth_scale(&self) -> f64 {
         match self {
-            IngestKind::Folder => Some(0.001),
-            IngestKind::Tum => Some(1.0 / 5000.0),
-            IngestKind::Replica => Some(1.0 / 6553.5),
-            IngestKind::Scannet => Some(0.001),
-            IngestKind::IclNuim => Some(0.001),
+            IngestKind::Folder => 0.001,
+            IngestKind::Tum => 1.0 / 5000.0,
+            IngestKind::Replica => 1.0 / 6553.5,
+            IngestKind::Scannet => 0.001,
+            IngestKind::IclNuim => 0.001,
             // Only used for Foxglove `16UC1` depth (millimetres by convention);
             // NEWTON frames and `32FC1` images are in metres already.
-            IngestKind::Mcap | IngestKind::Ros2 => Some(0.001),
+            IngestKind::Mcap | IngestKind::Ros2 => 0.001,
         }
+    }
+
+    /// Whether this kind reads `key` of `[stages.ingest]`.
+    fn reads(self, key: &str) -> bool {
+        let groups: &[&[&str]] = match self {
+            IngestKind::Tum => &[FRAME_KEYS, FILE_KEYS],
+            IngestKind::Folder | IngestKind::Replica | IngestKind::Scannet | IngestKind::IclNuim => {
+                &[FRAME_KEYS, FILE_KEYS, CLOCK_KEYS]
+            }
+            IngestKind::Mcap => &[FRAME_KEYS, FILE_KEYS, TOPIC_KEYS, TF_KEYS],
+            // The file keys are let be (and logged as unread) so that the
+            // default pipeline, which names its recording, switches to a
+            // live camera with one --set.
+            IngestKind::Ros2 => &[FRAME_KEYS, FILE_KEYS, TOPIC_KEYS, LIVE_KEYS],
+        };
+        groups.iter().any(|g| g.contains(&key))
     }
 }
 
+const KINDS: [IngestKind; 7] = [
+    IngestKind::Folder,
+    IngestKind::Tum,
+    IngestKind::Replica,
+    IngestKind::Scannet,
+    IngestKind::IclNuim,
+    IngestKind::Mcap,
+    IngestKind::Ros2,
+];
+
+/// Keys every kind reads: what is done to each frame.
+const FRAME_KEYS: &[&str] =
+    &["intrinsics", "depth_scale", "max_frames", "foxglove", "foxglove_images", "pixel_filter", "crop", "resize"];
+/// Keys of the recorded sources (a file or folder, read in order; kind
+/// `ros2` lets them be, unread).
+const FILE_KEYS: &[&str] = &["path", "stride"];
+/// The virtual clock of formats whose frames carry no stamps.
+const CLOCK_KEYS: &[&str] = &["rate_hz"];
+/// Image topics, and how colour and depth are paired (MCAP and live ROS 2).
+const TOPIC_KEYS: &[&str] = &["color_topic", "depth_topic", "camera_info_topic", "max_dt"];
+/// Ground truth from a bag's `/tf`.
+const TF_KEYS: &[&str] = &["world_frame", "camera_frame"];
+/// The live ROS 2 stream.
+const LIVE_KEYS: &[&str] = &["connect", "domain_id", "ros2_keys", "idle_timeout_s", "live_buffer_mb"];
+
+/// The ingest stage's settings: where frames come from ([`Input`], one
+/// variant per source, holding only what it reads) and what is done to
+/// every frame. Every value is checked when parsed.
 #[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(try_from = "IngestSection")]
 pub struct IngestConfig {
-    pub kind: IngestKind,
-    /// The data set folder (the `.mcap` file or rosbag2 folder for kind
-    /// `mcap`; not used by kind `ros2`).
-    #[serde(default)]
-    pub path: PathBuf,
+    pub input: Input,
     /// Pinhole intrinsics `[fx, fy, cx, cy]` in pixels (else from the data set).
     /// They describe the images as stored (before `crop` and `resize`).
-    #[serde(default)]
     pub intrinsics: Option<[f64; 4]>,
-    /// Metres per depth unit (else the format's default).
-    #[serde(default)]
-    pub depth_scale: Option<f64>,
-    /// Virtual clock of data without timestamps: stamp = index * 1e9 / rate_hz.
-    #[serde(default = "default_rate_hz")]
-    pub rate_hz: f64,
+    /// Metres per depth unit (the configured one, else the kind's).
+    pub depth_scale: f64,
     /// Emit at most this many frames (0 = all).
-    #[serde(default)]
     pub max_frames: usize,
-    /// Take every `stride`-th frame of the data set.
-    #[serde(default = "default_stride")]
-    pub stride: usize,
     /// Also publish the Foxglove mirrors (calibration, gt pose; with
     /// `foxglove_images` also image and depth).
-    #[serde(default = "default_foxglove")]
     pub foxglove: bool,
     /// Also publish every frame's pixels as `foxglove.RawImage` on
     /// `ingest/image` and `ingest/depth`: the recording then stores every
     /// frame twice. Off: `newton export RUN.mcap --foxglove VIEW.mcap`
     /// writes a copy with them, for Foxglove or Rerun.
-    #[serde(default)]
     pub foxglove_images: bool,
     /// How the frames' pixels are laid out for the recorder's compressor.
-    #[serde(default)]
     pub pixel_filter: PixelFilter,
     /// Pixels cropped from every edge of colour and depth (before `resize`).
-    #[serde(default)]
     pub crop: u32,
     /// `[width, height]` to resize every frame to (after `crop`): colour
     /// bilinear, depth nearest (0 = no depth stays 0). None keeps the size.
-    #[serde(default)]
     pub resize: Option<[u32; 2]>,
-    /// Kind `mcap`: the colour topic (Foxglove `RawImage` / `CompressedImage`),
-    /// or the `ingest/frames` topic of a recording that holds several runs.
-    #[serde(default)]
+}
+
+/// Where the frames come from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Input {
+    /// A data set folder of kind folder, tum, replica, scannet or icl-nuim.
+    Files(FilesInput),
+    /// An MCAP file or rosbag2 folder.
+    Mcap(McapInput),
+    /// Live ROS 2 camera topics over zenoh: `newton run` only.
+    Ros2(Ros2Input),
+}
+
+/// A data set folder.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FilesInput {
+    pub kind: IngestKind,
+    pub path: PathBuf,
+    /// Take every `stride`-th frame.
+    pub stride: usize,
+    /// Virtual clock of formats without timestamps (all but tum):
+    /// stamp = index * 1e9 / rate_hz.
+    pub rate_hz: f64,
+}
+
+/// An MCAP file: a NEWTON recording's `ingest/frames`, else Foxglove
+/// `RawImage` / `CompressedImage` topics, else a ROS 2 bag (also as a
+/// rosbag2 folder).
+#[derive(Debug, Clone, PartialEq)]
+pub struct McapInput {
+    pub path: PathBuf,
+    /// Take every `stride`-th frame.
+    pub stride: usize,
+    /// The colour topic (Foxglove `RawImage` / `CompressedImage`, ROS 2
+    /// `Image` / `CompressedImage`), or the `ingest/frames` topic of a
+    /// recording that holds several runs.
     pub color_topic: Option<String>,
-    /// Kind `mcap`: the depth topic (Foxglove `RawImage`, ROS 2 `Image` or
+    /// The depth topic (Foxglove `RawImage`, ROS 2 `Image` or
     /// `compressedDepth`; `16UC1` or `32FC1`).
-    #[serde(default)]
     pub depth_topic: Option<String>,
-    /// Kind `mcap`, ROS 2 bags: the `sensor_msgs/msg/CameraInfo` topic of
-    /// the colour camera (when the bag has several).
-    #[serde(default)]
+    /// ROS 2 bags: the `sensor_msgs/msg/CameraInfo` topic of the colour
+    /// camera (when the bag has several).
     pub camera_info_topic: Option<String>,
-    /// Kind `mcap`, ROS 2 bags: the `/tf` frame ground-truth poses are in
-    /// (default: the root of the camera frame's tree).
-    #[serde(default)]
+    /// ROS 2 bags: the `/tf` frame ground-truth poses are in (default: the
+    /// root of the camera frame's tree).
     pub world_frame: Option<String>,
-    /// Kind `mcap`, ROS 2 bags: the camera's `/tf` frame (default: the
-    /// colour images' `frame_id`).
-    #[serde(default)]
+    /// ROS 2 bags: the camera's `/tf` frame (default: the colour images'
+    /// `frame_id`).
     pub camera_frame: Option<String>,
-    /// Kind `mcap` (Foxglove and ROS 2 topics): seconds within which a
-    /// colour and a depth image are paired by their stamps.
-    #[serde(default = "default_max_dt")]
+    /// Seconds within which a colour and a depth image are paired by their
+    /// stamps (Foxglove and ROS 2 topics).
     pub max_dt: f64,
-    /// Kind `ros2`: the zenoh router(s) the robot publishes to.
-    #[serde(default = "default_connect")]
+}
+
+/// Live ROS 2 camera topics (rmw_zenoh or zenoh-bridge-ros2dds keys).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ros2Input {
+    pub color_topic: String,
+    pub depth_topic: String,
+    /// Where the intrinsics come from, unless `intrinsics` gives them.
+    pub camera_info_topic: Option<String>,
+    /// Seconds within which a colour and a depth image are paired.
+    pub max_dt: f64,
+    /// The zenoh router(s) the robot publishes to.
     pub connect: Vec<String>,
-    /// Kind `ros2`: the ROS domain id (rmw_zenoh keys start with it).
-    #[serde(default)]
+    /// The ROS domain id (rmw_zenoh keys start with it).
     pub domain_id: u32,
-    /// Kind `ros2`: `rmw-zenoh` or `bridge` (zenoh-bridge-ros2dds) keys.
-    #[serde(default)]
-    pub ros2_keys: Ros2Keys,
-    /// Kind `ros2`: the stream ends when nothing arrives for this long.
-    #[serde(default = "default_idle_timeout")]
+    /// `rmw-zenoh` or `bridge` (zenoh-bridge-ros2dds) keys.
+    pub keys: Ros2Keys,
+    /// The stream ends when nothing arrives for this long.
     pub idle_timeout_s: f64,
-    /// Kind `ros2`: megabytes of camera messages held while the pipeline
-    /// is behind the camera. A camera cannot be held back (zenoh closes a
-    /// link whose sender waited 5 s, and what it queued is lost), so ingest
-    /// takes every message at once and keeps up to this much; past it the
-    /// oldest are dropped, counted and logged.
-    #[serde(default = "default_live_buffer_mb")]
+    /// Megabytes of camera messages held while the pipeline is behind the
+    /// camera. A camera cannot be held back (zenoh closes a link whose
+    /// sender waited 5 s, and what it queued is lost), so ingest takes
+    /// every message at once and keeps up to this much; past it the oldest
+    /// are dropped, counted and logged.
     pub live_buffer_mb: f64,
 }
 
-fn default_live_buffer_mb() -> f64 {
-    512.0
-}
-
-fn default_connect() -> Vec<String> {
-    vec!["tcp/127.0.0.1:7447".into()]
-}
-fn default_idle_timeout() -> f64 {
-    10.0
-}
-
-fn default_max_dt() -> f64 {
-    0.02
-}
-
-fn default_rate_hz() -> f64 {
-    20.0
-}
-fn default_stride() -> usize {
-    1
-}
-fn default_foxglove() -> bool {
-    true
+/// `[stages.ingest]` as written: `kind` and whichever keys are set.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct IngestSection {
+    kind: Option<IngestKind>,
+    path: Option<PathBuf>,
+    intrinsics: Option<[f64; 4]>,
+    depth_scale: Option<f64>,
+    rate_hz: Option<f64>,
+    max_frames: Option<usize>,
+    stride: Option<usize>,
+    foxglove: Option<bool>,
+    foxglove_images: Option<bool>,
+    pixel_filter: Option<PixelFilter>,
+    crop: Option<u32>,
+    resize: Option<[u32; 2]>,
+    color_topic: Option<String>,
+    depth_topic: Option<String>,
+    camera_info_topic: Option<String>,
+    world_frame: Option<String>,
+    camera_frame: Option<String>,
+    max_dt: Option<f64>,
+    connect: Option<Vec<String>>,
+    domain_id: Option<u32>,
+    ros2_keys: Option<Ros2Keys>,
+    idle_timeout_s: Option<f64>,
+    live_buffer_mb: Option<f64>,
 }
 
 /// Largest `resize` side accepted.
 pub const MAX_SIDE: u32 = 16384;
 
+impl IngestSection {
+    /// The keys that are set.
+    fn set_keys(&self) -> Vec<&'static str> {
+        let s = self;
+        [
+            ("path", s.path.is_some()),
+            ("intrinsics", s.intrinsics.is_some()),
+            ("depth_scale", s.depth_scale.is_some()),
+            ("rate_hz", s.rate_hz.is_some()),
+            ("max_frames", s.max_frames.is_some()),
+            ("stride", s.stride.is_some()),
+            ("foxglove", s.foxglove.is_some()),
+            ("foxglove_images", s.foxglove_images.is_some()),
+            ("pixel_filter", s.pixel_filter.is_some()),
+            ("crop", s.crop.is_some()),
+            ("resize", s.resize.is_some()),
+            ("color_topic", s.color_topic.is_some()),
+            ("depth_topic", s.depth_topic.is_some()),
+            ("camera_info_topic", s.camera_info_topic.is_some()),
+            ("world_frame", s.world_frame.is_some()),
+            ("camera_frame", s.camera_frame.is_some()),
+            ("max_dt", s.max_dt.is_some()),
+            ("connect", s.connect.is_some()),
+            ("domain_id", s.domain_id.is_some()),
+            ("ros2_keys", s.ros2_keys.is_some()),
+            ("idle_timeout_s", s.idle_timeout_s.is_some()),
+            ("live_buffer_mb", s.live_buffer_mb.is_some()),
+        ]
+        .into_iter()
+        .filter_map(|(k, set)| set.then_some(k))
+        .collect()
+    }
+
+    /// Refuses a key this section's kind does not read, saying which kinds do.
+    fn only_keys_of(&self, kind: IngestKind) -> Result<(), InvalidKey> {
+        let Some(key) = self.set_keys().into_iter().find(|k| !kind.reads(k)) else { return Ok(()) };
+        let readers: Vec<&str> = KINDS.iter().filter(|k| k.reads(key)).map(|k| k.as_str()).collect();
+        let who = match readers.split_last() {
+            Some((only, [])) => format!("kind {only} does"),
+            Some((last, rest)) => format!("kinds {} and {last} do", rest.join(", ")),
+            None => "no kind does".to_string(),
+        };
+        Err(key_error(
+            key,
+            format!("kind \"{}\" does not read this key ({who}): remove it, or change kind", kind.as_str()),
+        ))
+    }
+
+    fn path(&self, kind: IngestKind) -> Result<PathBuf, InvalidKey> {
+        match &self.path {
+            Some(p) if !p.as_os_str().is_empty() => Ok(p.clone()),
+            _ => Err(key_error(
+                "path",
+                format!(
+                    "kind \"{}\" reads {}: set path",
+                    kind.as_str(),
+                    if kind == IngestKind::Mcap { "an .mcap file or a rosbag2 folder" } else { "a data set folder" }
+                ),
+            )),
+        }
+    }
+
+    fn stride(&self) -> Result<usize, InvalidKey> {
+        let stride = self.stride.unwrap_or(1);
+        check(stride >= 1, "stride", "must be at least 1")?;
+        Ok(stride)
+    }
+
+    fn max_dt(&self) -> Result<f64, InvalidKey> {
+        let max_dt = self.max_dt.unwrap_or(0.02);
+        check(
+            max_dt.is_finite() && max_dt > 0.0 && max_dt <= 1.0,
+            "max_dt",
+            &format!("must be in (0, 1] seconds (got {max_dt}); colour and depth closer than this are paired"),
+        )?;
+        Ok(max_dt)
+    }
+
+    /// A topic or frame name, when set: not blank.
+    fn name(key: &str, value: &Option<String>) -> Result<Option<String>, InvalidKey> {
+        match value {
+            Some(t) if t.trim().is_empty() => Err(key_error(key, "must name a topic or frame (got an empty string)")),
+            v => Ok(v.clone()),
+        }
+    }
+
+    fn files(&self, kind: IngestKind) -> Result<FilesInput, InvalidKey> {
+        let rate_hz = self.rate_hz.unwrap_or(20.0);
+        check(rate_hz.is_finite() && rate_hz > 0.0, "rate_hz", &format!("must be positive (got {rate_hz})"))?;
+        Ok(FilesInput { kind, path: self.path(kind)?, stride: self.stride()?, rate_hz })
+    }
+
+    fn mcap(&self) -> Result<McapInput, InvalidKey> {
+        Ok(McapInput {
+            path: self.path(IngestKind::Mcap)?,
+            stride: self.stride()?,
+            color_topic: Self::name("color_topic", &self.color_topic)?,
+            depth_topic: Self::name("depth_topic", &self.depth_topic)?,
+            camera_info_topic: Self::name("camera_info_topic", &self.camera_info_topic)?,
+            world_frame: Self::name("world_frame", &self.world_frame)?,
+            camera_frame: Self::name("camera_frame", &self.camera_frame)?,
+            max_dt: self.max_dt()?,
+        })
+    }
+
+    fn ros2(&self) -> Result<Ros2Input, InvalidKey> {
+        let need = |key: &str, v: &Option<String>| {
+            Self::name(key, v)?.ok_or_else(|| {
+                key_error(key, "kind \"ros2\" subscribes to named topics: set it (e.g. \"/camera/color/image_raw\")")
+            })
+        };
+        let r = Ros2Input {
+            color_topic: need("color_topic", &self.color_topic)?,
+            depth_topic: need("depth_topic", &self.depth_topic)?,
+            camera_info_topic: Self::name("camera_info_topic", &self.camera_info_topic)?,
+            max_dt: self.max_dt()?,
+            connect: self.connect.clone().unwrap_or_else(|| vec!["tcp/127.0.0.1:7447".into()]),
+            domain_id: self.domain_id.unwrap_or(0),
+            keys: self.ros2_keys.unwrap_or_default(),
+            idle_timeout_s: self.idle_timeout_s.unwrap_or(10.0),
+            live_buffer_mb: self.live_buffer_mb.unwrap_or(512.0),
+        };
+        if self.intrinsics.is_none() && r.camera_info_topic.is_none() {
+            return Err(key_error(
+                "camera_info_topic",
+                "kind \"ros2\" needs intrinsics: set camera_info_topic (e.g. \"/camera/color/camera_info\") or intrinsics = [fx, fy, cx, cy]",
+            ));
+        }
+        check(
+            !r.connect.is_empty(),
+            "connect",
+            "kind \"ros2\" needs the robot's zenoh router, e.g. [\"tcp/127.0.0.1:7447\"]",
+        )?;
+        check(
+            r.idle_timeout_s.is_finite() && r.idle_timeout_s > 0.0,
+            "idle_timeout_s",
+            &format!("must be a positive number of seconds (got {})", r.idle_timeout_s),
+        )?;
+        check(
+            r.live_buffer_mb.is_finite() && r.live_buffer_mb >= 1.0,
+            "live_buffer_mb",
+            &format!("must be at least 1 megabyte (got {})", r.live_buffer_mb),
+        )?;
+        Ok(r)
+    }
+}
+
+impl TryFrom<IngestSection> for IngestConfig {
+    type Error = InvalidKey;
+
+    fn try_from(s: IngestSection) -> Result<Self, InvalidKey> {
+        let kind = s.kind.ok_or_else(|| {
+            key_error(
+                "kind",
+                "missing: say where frames come from (mcap, folder, tum, replica, scannet, icl-nuim or ros2)",
+            )
+        })?;
+        s.only_keys_of(kind)?;
+        let input = match kind {
+            IngestKind::Mcap => Input::Mcap(s.mcap()?),
+            IngestKind::Ros2 => {
+                for key in FILE_KEYS.iter().filter(|k| s.set_keys().contains(k)) {
+                    log::info!("stages.ingest.{key} is not read: kind \"ros2\" is a live stream");
+                }
+                Input::Ros2(s.ros2()?)
+            }
+            _ => Input::Files(s.files(kind)?),
+        };
+        if let Some([fx, fy, cx, cy]) = s.intrinsics {
+            check(
+                fx.is_finite() && fx > 0.0 && fy.is_finite() && fy > 0.0,
+                "intrinsics",
+                &format!("fx and fy must be positive (got fx = {fx}, fy = {fy}); the order is [fx, fy, cx, cy]"),
+            )?;
+            check(
+                cx.is_finite() && cy.is_finite(),
+                "intrinsics",
+                &format!("cx and cy must be finite (got cx = {cx}, cy = {cy})"),
+            )?;
+        }
+        let depth_scale = s.depth_scale.unwrap_or(kind.default_depth_scale());
+        check(
+            depth_scale.is_finite() && depth_scale > 0.0,
+            "depth_scale",
+            &format!("must be a positive number of metres per depth unit (got {depth_scale})"),
+        )?;
+        let crop = s.crop.unwrap_or(0);
+        check(crop <= MAX_SIDE / 2, "crop", &format!("{crop} pixels from every edge is more than any image has"))?;
+        if let Some([w, h]) = s.resize {
+            check(
+                w > 0 && h > 0 && w <= MAX_SIDE && h <= MAX_SIDE,
+                "resize",
+                &format!("[width, height] must both be in 1..={MAX_SIDE} (got [{w}, {h}])"),
+            )?;
+        }
+        Ok(IngestConfig {
+            input,
+            intrinsics: s.intrinsics,
+            depth_scale,
+            max_frames: s.max_frames.unwrap_or(0),
+            foxglove: s.foxglove.unwrap_or(true),
+            foxglove_images: s.foxglove_images.unwrap_or(false),
+            pixel_filter: s.pixel_filter.unwrap_or_default(),
+            crop,
+            resize: s.resize,
+        })
+    }
+}
+
 impl IngestConfig {
-    /// A config with every default, for `kind` at `path`.
+    /// Every default, for the data set of `kind` at `path` (for `ros2`, the
+    /// path is not read and the topics are left to set).
     pub fn new(kind: IngestKind, path: impl Into<PathBuf>) -> Self {
+        let path = path.into();
+        let input = match kind {
+            IngestKind::Ros2 => Input::Ros2(Ros2Input {
+                // Named in pipeline.toml; an empty one is refused when subscribing.
+                color_topic: String::new(),
+                depth_topic: String::new(),
+                camera_info_topic: None,
+                max_dt: 0.02,
+                connect: vec!["tcp/127.0.0.1:7447".into()],
+                domain_id: 0,
+                keys: Ros2Keys::default(),
+                idle_timeout_s: 10.0,
+                live_buffer_mb: 512.0,
+            }),
+            IngestKind::Mcap => Input::Mcap(McapInput {
+                path,
+                stride: 1,
+                color_topic: None,
+                depth_topic: None,
+                camera_info_topic: None,
+                world_frame: None,
+                camera_frame: None,
+                max_dt: 0.02,
+            }),
+            _ => Input::Files(FilesInput { kind, path, stride: 1, rate_hz: 20.0 }),
+        };
         IngestConfig {
-            kind,
-            path: path.into(),
+            input,
             intrinsics: None,
-            depth_scale: None,
-            rate_hz: default_rate_hz(),
+            depth_scale: kind.default_depth_scale(),
             max_frames: 0,
-            stride: default_stride(),
-            foxglove: default_foxglove(),
+            foxglove: true,
             foxglove_images: false,
             pixel_filter: PixelFilter::Up,
             crop: 0,
             resize: None,
-            color_topic: None,
-            depth_topic: None,
-            camera_info_topic: None,
-            world_frame: None,
-            camera_frame: None,
-            max_dt: default_max_dt(),
-            connect: default_connect(),
-            domain_id: 0,
-            ros2_keys: Ros2Keys::default(),
-            idle_timeout_s: default_idle_timeout(),
-            live_buffer_mb: default_live_buffer_mb(),
         }
     }
 
-    /// Checks the values; the error names the offending key.
-    pub fn validate(&self) -> Result<(), InvalidKey> {
-        if self.path.as_os_str().is_empty() && self.kind != IngestKind::Ros2 {
-            return Err(InvalidKey::new(
-                "stages.ingest.path",
-                "must name the data set folder (the .mcap file for kind \"mcap\")",
-            ));
+    pub fn kind(&self) -> IngestKind {
+        match &self.input {
+            Input::Files(f) => f.kind,
+            Input::Mcap(_) => IngestKind::Mcap,
+            Input::Ros2(_) => IngestKind::Ros2,
         }
-        if let Some([fx, fy, cx, cy]) = self.intrinsics {
-            if !(fx.is_finite() && fx > 0.0 && fy.is_finite() && fy > 0.0) {
-                return Err(InvalidKey::new(
-                    "stages.ingest.intrinsics",
-                    format!("fx and fy must be positive (got fx = {fx}, fy = {fy}); the order is [fx, fy, cx, cy]"),
-                ));
-            }
-            if !(cx.is_finite() && cy.is_finite()) {
-                return Err(InvalidKey::new(
-                    "stages.ingest.intrinsics",
-                    format!("cx and cy must be finite (got cx = {cx}, cy = {cy})"),
-                ));
-            }
+    }
+
+    /// The file or folder read (none for a live stream).
+    pub fn path(&self) -> Option<&Path> {
+        match &self.input {
+            Input::Files(f) => Some(&f.path),
+            Input::Mcap(m) => Some(&m.path),
+            Input::Ros2(_) => None,
         }
-        if let Some(s) = self.depth_scale {
-            if !(s.is_finite() && s > 0.0) {
-                return Err(InvalidKey::new(
-                    "stages.ingest.depth_scale",
-                    format!("must be a positive number of metres per depth unit (got {s})"),
-                ));
-            }
+    }
+
+    /// Every `stride`-th recorded frame is read (1 for a live stream).
+    pub fn stride(&self) -> usize {
+        match &self.input {
+            Input::Files(f) => f.stride,
+            Input::Mcap(m) => m.stride,
+            Input::Ros2(_) => 1,
         }
-        if !(self.rate_hz.is_finite() && self.rate_hz > 0.0) {
-            return Err(InvalidKey::new("stages.ingest.rate_hz", format!("must be positive (got {})", self.rate_hz)));
+    }
+
+    /// The data set folder's settings, to change them.
+    pub fn files_mut(&mut self) -> Option<&mut FilesInput> {
+        match &mut self.input {
+            Input::Files(f) => Some(f),
+            _ => None,
         }
-        if self.stride < 1 {
-            return Err(InvalidKey::new("stages.ingest.stride", "must be at least 1"));
+    }
+
+    /// The MCAP input's settings, to change them.
+    pub fn mcap_mut(&mut self) -> Option<&mut McapInput> {
+        match &mut self.input {
+            Input::Mcap(m) => Some(m),
+            _ => None,
         }
-        if self.crop > MAX_SIDE / 2 {
-            return Err(InvalidKey::new(
-                "stages.ingest.crop",
-                format!("{} pixels from every edge is more than any image has", self.crop),
-            ));
-        }
-        if let Some([w, h]) = self.resize {
-            if w == 0 || h == 0 || w > MAX_SIDE || h > MAX_SIDE {
-                return Err(InvalidKey::new(
-                    "stages.ingest.resize",
-                    format!("[width, height] must both be in 1..={MAX_SIDE} (got [{w}, {h}])"),
-                ));
-            }
-        }
-        for (key, value) in [
-            ("color_topic", &self.color_topic),
-            ("depth_topic", &self.depth_topic),
-            ("camera_info_topic", &self.camera_info_topic),
-            ("world_frame", &self.world_frame),
-            ("camera_frame", &self.camera_frame),
-        ] {
-            match value {
-                Some(t) if !matches!(self.kind, IngestKind::Mcap | IngestKind::Ros2) => {
-                    return Err(InvalidKey::new(
-                        format!("stages.ingest.{key}"),
-                        format!(
-                            "only kinds \"mcap\" and \"ros2\" read topics and frames (kind is \"{}\", {key} = {t:?})",
-                            self.kind.as_str()
-                        ),
-                    ));
-                }
-                Some(t) if t.trim().is_empty() => {
-                    return Err(InvalidKey::new(
-                        format!("stages.ingest.{key}"),
-                        "must name a topic or frame (got an empty string)",
-                    ))
-                }
-                _ => {}
-            }
-        }
-        if self.kind == IngestKind::Ros2 {
-            if self.connect.is_empty() {
-                return Err(InvalidKey::new(
-                    "stages.ingest.connect",
-                    "kind \"ros2\" needs the robot's zenoh router, e.g. [\"tcp/127.0.0.1:7447\"]",
-                ));
-            }
-            if !(self.idle_timeout_s.is_finite() && self.idle_timeout_s > 0.0) {
-                return Err(InvalidKey::new(
-                    "stages.ingest.idle_timeout_s",
-                    format!("must be a positive number of seconds (got {})", self.idle_timeout_s),
-                ));
-            }
-            if !(self.live_buffer_mb.is_finite() && self.live_buffer_mb >= 1.0) {
-                return Err(InvalidKey::new(
-                    "stages.ingest.live_buffer_mb",
-                    format!("must be at least 1 megabyte (got {})", self.live_buffer_mb),
-                ));
-            }
-        }
-        if !(self.max_dt.is_finite() && self.max_dt > 0.0 && self.max_dt <= 1.0) {
-            return Err(InvalidKey::new(
-                "stages.ingest.max_dt",
-                format!(
-                    "must be in (0, 1] seconds (got {}); colour and depth closer than this are paired",
-                    self.max_dt
-                ),
-            ));
-        }
+    }
+}
+
+fn key_error(key: &str, why: impl Into<String>) -> InvalidKey {
+    InvalidKey::new(format!("stages.ingest.{key}"), why)
+}
+
+/// `Ok` when `ok` (false for NaN comparisons too), else the key's error.
+fn check(ok: bool, key: &str, why: &str) -> Result<(), InvalidKey> {
+    if ok {
         Ok(())
+    } else {
+        Err(key_error(key, why))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn parse(toml_text: &str) -> Result<IngestConfig, String> {
+        toml::from_str::<IngestConfig>(toml_text).map_err(|e| e.to_string())
     }
 
-    /// The depth scale in effect: the configured one, else the format's.
-    pub fn effective_depth_scale(&self) -> Result<f64, String> {
-        self.depth_scale.or_else(|| self.kind.default_depth_scale()).ok_or_else(|| {
-            format!(
-                "stages.ingest.depth_scale: no default for kind \"{}\"; set the metres per depth unit (e.g. 0.001 for millimetres)",
-                self.kind.as_str()
-            )
-        })
+    #[test]
+    fn each_kind_gets_only_what_it_reads() {
+        let c = parse("kind = \"mcap\"\npath = \"a.mcap\"\ncolor_topic = \"/cam\"\nstride = 2").unwrap();
+        assert_eq!((c.kind(), c.stride(), c.path()), (IngestKind::Mcap, 2, Some(Path::new("a.mcap"))));
+        let Input::Mcap(m) = &c.input else { panic!("{c:?}") };
+        assert_eq!((m.color_topic.as_deref(), m.max_dt), (Some("/cam"), 0.02));
+        assert_eq!(c.depth_scale, 0.001);
+
+        let c = parse("kind = \"tum\"\npath = \"d\"").unwrap();
+        assert_eq!((c.kind(), c.depth_scale), (IngestKind::Tum, 1.0 / 5000.0));
+        let c = parse("kind = \"replica\"\npath = \"d\"\nrate_hz = 10.0\ndepth_scale = 0.5").unwrap();
+        assert_eq!(
+            c.input,
+            Input::Files(FilesInput { kind: IngestKind::Replica, path: "d".into(), stride: 1, rate_hz: 10.0 })
+        );
+        assert_eq!(c.depth_scale, 0.5);
+
+        let c = parse("kind = \"ros2\"\ncolor_topic = \"/c\"\ndepth_topic = \"/d\"\nintrinsics = [1.0, 1.0, 0.5, 0.5]")
+            .unwrap();
+        let Input::Ros2(r) = &c.input else { panic!("{c:?}") };
+        assert_eq!((r.connect.len(), r.keys, c.path()), (1, Ros2Keys::RmwZenoh, None));
+    }
+
+    #[test]
+    fn errors_name_the_key_and_why() {
+        for (text, key, why) in [
+            (
+                "kind = \"tum\"\npath = \"d\"\nrate_hz = 30.0",
+                "rate_hz",
+                "kind \"tum\" does not read this key (kinds folder, replica, scannet and icl-nuim do)",
+            ),
+            ("kind = \"mcap\"\npath = \"d\"\nconnect = []", "connect", "(kind ros2 does)"),
+            ("kind = \"folder\"\npath = \"d\"\ncolor_topic = \"/c\"", "color_topic", "kinds mcap and ros2 do"),
+            ("kind = \"ros2\"\nrate_hz = 1.0", "rate_hz", "does not read this key"),
+            ("kind = \"ros2\"\ncolor_topic = \"/c\"\nintrinsics = [1.0, 1.0, 0.5, 0.5]", "depth_topic", "named topics"),
+            ("kind = \"ros2\"\ncolor_topic = \"/c\"\ndepth_topic = \"/d\"", "camera_info_topic", "needs intrinsics"),
+            ("kind = \"mcap\"", "path", "set path"),
+            ("path = \"d\"", "kind", "missing"),
+            ("kind = \"mcap\"\npath = \"d\"\ndepth_topic = \" \"", "depth_topic", "empty string"),
+            ("kind = \"mcap\"\npath = \"d\"\nmax_dt = 2.0", "max_dt", "(0, 1]"),
+            ("kind = \"folder\"\npath = \"d\"\nrate_hz = 0.0", "rate_hz", "positive"),
+            ("kind = \"folder\"\npath = \"d\"\nstride = 0", "stride", "at least 1"),
+            ("kind = \"folder\"\npath = \"d\"\nintrinsics = [0.0, 1.0, 0.0, 0.0]", "intrinsics", "positive"),
+            ("kind = \"folder\"\npath = \"d\"\ndepth_scale = -1.0", "depth_scale", "positive"),
+            ("kind = \"folder\"\npath = \"d\"\nresize = [0, 4]", "resize", "1..=16384"),
+            ("kind = \"folder\"\npath = \"d\"\ncrop = 9000", "crop", "more than any image"),
+        ] {
+            let e = parse(text).unwrap_err();
+            assert!(e.contains(&format!("stages.ingest.{key}")) && e.contains(why), "{text:?}: {e}");
+        }
+        assert!(parse("kind = \"folder\"\npath = \"d\"\nnope = 1").unwrap_err().contains("nope"));
+    }
+
+    /// The key groups and the section's fields name the same keys, each
+    /// read by some kind.
+    #[test]
+    fn every_key_is_read_by_some_kind() {
+        let mut grouped = [FRAME_KEYS, FILE_KEYS, CLOCK_KEYS, TOPIC_KEYS, TF_KEYS, LIVE_KEYS].concat();
+        grouped.sort_unstable();
+        let all = IngestSection {
+            path: Some("p".into()),
+            intrinsics: Some([1.0; 4]),
+            depth_scale: Some(1.0),
+            rate_hz: Some(1.0),
+            max_frames: Some(1),
+            stride: Some(1),
+            foxglove: Some(true),
+            foxglove_images: Some(true),
+            pixel_filter: Some(PixelFilter::Up),
+            crop: Some(0),
+            resize: Some([1, 1]),
+            color_topic: Some("c".into()),
+            depth_topic: Some("d".into()),
+            camera_info_topic: Some("i".into()),
+            world_frame: Some("w".into()),
+            camera_frame: Some("f".into()),
+            max_dt: Some(0.1),
+            connect: Some(vec![]),
+            domain_id: Some(0),
+            ros2_keys: Some(Ros2Keys::Bridge),
+            idle_timeout_s: Some(1.0),
+            live_buffer_mb: Some(1.0),
+            kind: None,
+        };
+        let mut set = all.set_keys();
+        set.sort_unstable();
+        assert_eq!(set, grouped);
+        for key in set {
+            assert!(KINDS.iter().any(|k| k.reads(key)), "{key}");
+        }
     }
 }

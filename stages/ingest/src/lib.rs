@@ -31,7 +31,7 @@ mod ros2_live;
 mod scannet;
 mod tum;
 
-pub use config::{IngestConfig, IngestKind, PixelFilter, Ros2Keys};
+pub use config::{FilesInput, IngestConfig, IngestKind, Input, McapInput, PixelFilter, Ros2Input, Ros2Keys};
 pub use reader::{Entry, EntryData, Frame, IngestError, Reader, MAX_IMAGE_BYTES};
 
 /// What the fuzz targets (`tools/src/fuzz_targets.rs`) drive: decoders of
@@ -90,10 +90,9 @@ pub struct IngestStage {
 impl IngestStage {
     /// Opens the data set of `cfg`; any problem is a [`DataflowError::Config`].
     pub fn new(cfg: &IngestConfig) -> Result<Self> {
-        if cfg.kind == IngestKind::Ros2 {
-            cfg.validate().map_err(|e| DataflowError::Config(e.to_string()))?;
-            let scale = cfg.effective_depth_scale().map_err(DataflowError::Config)?;
-            let live = ros2_live::Live::open(cfg, scale).map_err(|e| DataflowError::Config(e.to_string()))?;
+        if let Input::Ros2(input) = &cfg.input {
+            let scale = cfg.depth_scale;
+            let live = ros2_live::Live::open(cfg, input).map_err(|e| DataflowError::Config(e.to_string()))?;
             return Ok(IngestStage {
                 describe: live.describe(),
                 source: Source::Live { live: Box::new(live), max_frames: cfg.max_frames },
@@ -110,7 +109,7 @@ impl IngestStage {
         let depth_scale = reader.depth_scale();
         let mut plan = Vec::new();
         let mut pending = Vec::new();
-        for (k, entry) in reader.entries().iter().enumerate().step_by(cfg.stride.max(1)) {
+        for (k, entry) in reader.entries().iter().enumerate().step_by(cfg.stride().max(1)) {
             if cfg.max_frames > 0 && plan.len() >= cfg.max_frames {
                 break;
             }
@@ -128,7 +127,7 @@ impl IngestStage {
             pixel_filter: cfg.pixel_filter,
             depth_scale,
             ports: ports(cfg),
-            describe: format!("{} {}", cfg.kind.as_str(), cfg.path.display()),
+            describe: format!("{} {}", cfg.kind().as_str(), cfg.path().unwrap_or(std::path::Path::new("")).display()),
         })
     }
 

@@ -27,7 +27,7 @@
 //! that one record back (re-framed as a tiny MCAP for the same reader), so
 //! memory stays at one chunk whatever the recording's length.
 
-use crate::config::IngestConfig;
+use crate::config::McapInput;
 use crate::raw_image::{is_color_encoding, is_depth_encoding, RawImageRef};
 use crate::reader::{Entry, EntryData, ExpectedSize, IngestError, RawFrame, Reader};
 use crate::ros2::{self, BagRef};
@@ -269,12 +269,12 @@ pub(crate) fn topic_matches(topic: &str, name: &str) -> bool {
 }
 
 /// Opens an MCAP file as a frame source.
-pub fn open(cfg: &IngestConfig, depth_scale: f64) -> Result<Reader, IngestError> {
+pub fn open(cfg: &McapInput, intrinsics: Option<[f64; 4]>, depth_scale: f64) -> Result<Reader, IngestError> {
     let path = cfg.path.as_path();
     if path.is_dir() {
         let files = ros2::bag_files(path)?;
         let (scan, files) = ros2::scan_files(&files)?;
-        return open_ros2(cfg, depth_scale, path, scan, files);
+        return open_ros2(cfg, intrinsics, depth_scale, path, scan, files);
     }
     if !path.is_file() {
         return Err(IngestError::file(
@@ -347,7 +347,7 @@ pub fn open(cfg: &IngestConfig, depth_scale: f64) -> Result<Reader, IngestError>
             channels: contents.channels.clone(),
             file_len: contents.file_len,
         };
-        return open_ros2(cfg, depth_scale, path, scan.ros, vec![file]);
+        return open_ros2(cfg, intrinsics, depth_scale, path, scan.ros, vec![file]);
     }
     if use_newton {
         if let Some(d) = &cfg.depth_topic {
@@ -369,7 +369,7 @@ pub fn open(cfg: &IngestConfig, depth_scale: f64) -> Result<Reader, IngestError>
         if let Some(e) = scan.errors.remove(&ch.id) {
             return Err(IngestError::file(path, e));
         }
-        return open_newton(cfg, depth_scale, source, ch, scan.by_channel.remove(&ch.id).unwrap_or_default());
+        return open_newton(intrinsics, depth_scale, source, ch, scan.by_channel.remove(&ch.id).unwrap_or_default());
     }
 
     if images.is_empty() && scan.ros.is_ros() {
@@ -442,18 +442,27 @@ pub fn open(cfg: &IngestConfig, depth_scale: f64) -> Result<Reader, IngestError>
     }
     let colors = scan.by_channel.remove(&color_ch.id).unwrap_or_default();
     let depths = scan.by_channel.remove(&depth_ch.id).unwrap_or_default();
-    open_foxglove(cfg, depth_scale, source, (color_ch, colors), (depth_ch, depths), &contents, &scan.calibrations)
+    open_foxglove(
+        cfg,
+        (intrinsics, depth_scale),
+        source,
+        (color_ch, colors),
+        (depth_ch, depths),
+        &contents,
+        &scan.calibrations,
+    )
 }
 
 /// A ROS 2 bag (a folder of splits, or one file) as a frame source.
 fn open_ros2(
-    cfg: &IngestConfig,
+    cfg: &McapInput,
+    intrinsics: Option<[f64; 4]>,
     depth_scale: f64,
     path: &Path,
     scan: ros2::Scan,
     files: Vec<ros2::BagFile>,
 ) -> Result<Reader, IngestError> {
-    let opened = ros2::open(cfg, path, scan, files)?;
+    let opened = ros2::open(cfg, intrinsics, path, scan, files)?;
     let source = McapSource {
         path: path.to_path_buf(),
         channels: BTreeMap::new(),
@@ -513,7 +522,7 @@ fn check_order(path: &Path, topic: &str, msgs: &[Scanned]) -> Result<(), IngestE
 }
 
 fn open_newton(
-    cfg: &IngestConfig,
+    intrinsics: Option<[f64; 4]>,
     depth_scale: f64,
     mut source: McapSource,
     ch: &Channel,
@@ -540,7 +549,7 @@ fn open_newton(
             }
         }
         prev_seq = Some(info.seq);
-        if cfg.intrinsics.is_none() {
+        if intrinsics.is_none() {
             let c = info.camera;
             if !(c.fx.is_finite()
                 && c.fx > 0.0
@@ -564,17 +573,17 @@ fn open_newton(
         });
         if entries.len() == 1 {
             let c = info.camera;
-            source.intrinsics = Some(cfg.intrinsics.unwrap_or([c.fx, c.fy, c.cx, c.cy]));
+            source.intrinsics = Some(intrinsics.unwrap_or([c.fx, c.fy, c.cx, c.cy]));
         }
     }
     let k = source.intrinsics.unwrap_or([0.0; 4]);
-    source.intrinsics = cfg.intrinsics;
+    source.intrinsics = intrinsics;
     Ok(Reader::new(entries, k, depth_scale).with_mcap(source))
 }
 
 fn open_foxglove(
-    cfg: &IngestConfig,
-    depth_scale: f64,
+    cfg: &McapInput,
+    (intrinsics, depth_scale): (Option<[f64; 4]>, f64),
     mut source: McapSource,
     (color_ch, colors): (&Channel, Vec<Scanned>),
     (depth_ch, depths): (&Channel, Vec<Scanned>),
@@ -625,7 +634,7 @@ fn open_foxglove(
     check_order(&path, &color_ch.topic, &colors)?;
     check_order(&path, &depth_ch.topic, &depths)?;
 
-    let (k, expected) = match cfg.intrinsics {
+    let (k, expected) = match intrinsics {
         Some(k) => (k, None),
         None => calibration_intrinsics(&path, contents, calibrations, &colors[0].frame_id)?,
     };

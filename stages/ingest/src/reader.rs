@@ -6,7 +6,7 @@
 //! the first frame, and the number of frames is known. Images are decoded
 //! one frame at a time by [`Reader::load`].
 
-use crate::config::{IngestConfig, IngestKind};
+use crate::config::{IngestConfig, IngestKind, Input};
 use crate::mcap::{McapFrame, McapSource};
 use newton_geom::{Camera, Pose};
 use std::path::{Path, PathBuf};
@@ -122,18 +122,22 @@ pub struct Reader {
 }
 
 impl Reader {
-    /// Opens `cfg.path` with the reader of `cfg.kind` (after validating `cfg`).
+    /// Opens the file or folder of `cfg` with the reader of its kind.
     pub fn open(cfg: &IngestConfig) -> Result<Reader, IngestError> {
-        cfg.validate().map_err(|e| IngestError::Config(e.to_string()))?;
-        let scale = cfg.effective_depth_scale().map_err(IngestError::Config)?;
-        let mut reader = match cfg.kind {
-            IngestKind::Folder => crate::folder::open(&cfg.path, cfg.intrinsics, scale, cfg.rate_hz),
-            IngestKind::Tum => crate::tum::open(&cfg.path, cfg.intrinsics, scale),
-            IngestKind::Replica => crate::replica::open(&cfg.path, cfg.intrinsics, scale, cfg.rate_hz),
-            IngestKind::Scannet => crate::scannet::open(&cfg.path, cfg.intrinsics, scale, cfg.rate_hz),
-            IngestKind::IclNuim => crate::icl::open(&cfg.path, cfg.intrinsics, scale, cfg.rate_hz),
-            IngestKind::Mcap => crate::mcap::open(cfg, scale),
-            IngestKind::Ros2 => Err(IngestError::Config(
+        let (scale, k) = (cfg.depth_scale, cfg.intrinsics);
+        let mut reader = match &cfg.input {
+            Input::Files(f) => match f.kind {
+                IngestKind::Tum => crate::tum::open(&f.path, k, scale),
+                IngestKind::Replica => crate::replica::open(&f.path, k, scale, f.rate_hz),
+                IngestKind::Scannet => crate::scannet::open(&f.path, k, scale, f.rate_hz),
+                IngestKind::IclNuim => crate::icl::open(&f.path, k, scale, f.rate_hz),
+                IngestKind::Folder => crate::folder::open(&f.path, k, scale, f.rate_hz),
+                IngestKind::Mcap | IngestKind::Ros2 => {
+                    Err(IngestError::Config(format!("kind {} is not a data set folder", f.kind.as_str())))
+                }
+            },
+            Input::Mcap(m) => crate::mcap::open(m, k, scale),
+            Input::Ros2(_) => Err(IngestError::Config(
                 "stages.ingest.kind: \"ros2\" is a live stream, read by `newton run` only; record it (`newton run` writes run.mcap) and read that, or a bag, with kind \"mcap\"".into(),
             )),
         }?;

@@ -27,7 +27,7 @@
 //! Every malformed message is an error naming its topic and message index
 //! (its position on that topic, from 0, across splits).
 
-use crate::config::IngestConfig;
+use crate::config::McapInput;
 use crate::mcap::{list, read_message, topic_matches, McapFrame, McapRef};
 use crate::raw_image::{depth_from_units, is_color_encoding, is_depth_encoding, RawImageRef};
 use crate::reader::{Entry, EntryData, ExpectedSize, IngestError, RawFrame};
@@ -561,7 +561,8 @@ fn choose<'a>(
 
 /// Opens the bag whose messages `scan` holds.
 pub(crate) fn open(
-    cfg: &IngestConfig,
+    cfg: &McapInput,
+    intrinsics: Option<[f64; 4]>,
     origin: &Path,
     mut scan: Scan,
     files: Vec<BagFile>,
@@ -622,7 +623,7 @@ pub(crate) fn open(
             depths[0].frame_id
         );
     }
-    let (intrinsics, expected) = match cfg.intrinsics {
+    let (intrinsics, expected) = match intrinsics {
         Some(k) => (k, None),
         None => camera_info(cfg, origin, &scan, &color_topic, &frame_id)?,
     };
@@ -762,7 +763,7 @@ fn compressed_depth_encoding(format: &str) -> Option<&'static str> {
 /// in the colour images' frame, else the colour topic's sibling, else the
 /// only one.
 fn camera_info(
-    cfg: &IngestConfig,
+    cfg: &McapInput,
     origin: &Path,
     scan: &Scan,
     color_topic: &str,

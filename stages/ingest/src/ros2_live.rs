@@ -19,7 +19,7 @@
 //! `max_frames` frames, or when nothing has arrived for `idle_timeout_s`.
 //! Live frames carry no ground truth (no /tf is read here).
 
-use crate::config::{IngestConfig, Ros2Keys};
+use crate::config::{IngestConfig, Ros2Input, Ros2Keys};
 use crate::reader::{apply_crop, apply_resize, Frame, IngestError, RawFrame};
 use crate::ros2::{self, CameraInfo};
 use newton_geom::Camera;
@@ -166,45 +166,44 @@ fn is_compressed(keys: Ros2Keys, key: &str) -> bool {
 
 impl Live {
     /// Connects and subscribes; frames are read by [`Live::next`].
-    pub fn open(cfg: &IngestConfig, depth_scale: f64) -> Result<Live, IngestError> {
-        let need = |key: &str, v: &Option<String>| {
-            v.clone().ok_or_else(|| {
-                IngestError::Config(format!(
+    pub fn open(cfg: &IngestConfig, input: &Ros2Input) -> Result<Live, IngestError> {
+        for (key, topic) in [("color_topic", &input.color_topic), ("depth_topic", &input.depth_topic)] {
+            if topic.trim().is_empty() {
+                return Err(IngestError::Config(format!(
                     "stages.ingest.{key}: kind \"ros2\" subscribes to named topics; set {key} (e.g. \"/camera/color/image_raw\")"
-                ))
-            })
-        };
-        let color_topic = need("color_topic", &cfg.color_topic)?;
-        let depth_topic = need("depth_topic", &cfg.depth_topic)?;
-        if cfg.intrinsics.is_none() && cfg.camera_info_topic.is_none() {
+                )));
+            }
+        }
+        let (color_topic, depth_topic) = (input.color_topic.clone(), input.depth_topic.clone());
+        if cfg.intrinsics.is_none() && input.camera_info_topic.is_none() {
             return Err(IngestError::Config(
                 "stages.ingest.camera_info_topic: kind \"ros2\" needs intrinsics: set camera_info_topic (e.g. \"/camera/color/camera_info\") or intrinsics = [fx, fy, cx, cy]".into(),
             ));
         }
-        let info_topic = if cfg.intrinsics.is_none() { cfg.camera_info_topic.clone() } else { None };
+        let info_topic = if cfg.intrinsics.is_none() { input.camera_info_topic.clone() } else { None };
         let mut z = zenoh::Config::default();
         let set = |z: &mut zenoh::Config, k: &str, v: String| {
             z.insert_json5(k, &v).map_err(|e| IngestError::Config(format!("stages.ingest.connect: {k} = {v}: {e}")))
         };
         set(&mut z, "mode", "\"client\"".into())?;
         set(&mut z, "scouting/multicast/enabled", "false".into())?;
-        set(&mut z, "connect/endpoints", serde_json::to_string(&cfg.connect).unwrap_or_else(|_| "[]".into()))?;
-        set(&mut z, "connect/timeout_ms", ((cfg.idle_timeout_s * 1000.0) as u64).to_string())?;
+        set(&mut z, "connect/endpoints", serde_json::to_string(&input.connect).unwrap_or_else(|_| "[]".into()))?;
+        set(&mut z, "connect/timeout_ms", ((input.idle_timeout_s * 1000.0) as u64).to_string())?;
         let session = zenoh::open(z).wait().map_err(|e| {
             IngestError::Config(format!(
                 "stages.ingest.connect: cannot reach the ROS 2 zenoh router at {:?} ({e}); is it running (`zenohd`, or rmw_zenoh's `ros2 run rmw_zenoh_cpp rmw_zenohd`)?",
-                cfg.connect
+                input.connect
             ))
         })?;
-        let inbox = Arc::new(Inbox::new((cfg.live_buffer_mb * 1e6) as usize));
+        let inbox = Arc::new(Inbox::new((input.live_buffer_mb * 1e6) as usize));
         let mut subscribers = Vec::new();
         let mut keys = Vec::new();
         let streams = [(Stream::Color, &color_topic), (Stream::Depth, &depth_topic)];
         let info = info_topic.as_ref().map(|t| (Stream::Info, t));
         for (stream, topic) in streams.into_iter().chain(info) {
-            let key = key_of(cfg.ros2_keys, cfg.domain_id, topic);
+            let key = key_of(input.keys, input.domain_id, topic);
             let inbox = inbox.clone();
-            let layout = cfg.ros2_keys;
+            let layout = input.keys;
             let sub = session
                 .declare_subscriber(key.clone())
                 .callback(move |sample| {
@@ -218,7 +217,7 @@ impl Live {
             subscribers.push(sub);
             keys.push(key);
         }
-        log::info!("ingest: subscribed to {} on {:?}", keys.join(", "), cfg.connect);
+        log::info!("ingest: subscribed to {} on {:?}", keys.join(", "), input.connect);
         Ok(Live {
             _session: session,
             _subscribers: subscribers,
@@ -231,11 +230,11 @@ impl Live {
             depth_topic,
             info_topic,
             keys,
-            max_dt_ns: (cfg.max_dt * 1e9).round() as u64,
-            depth_scale,
+            max_dt_ns: (input.max_dt * 1e9).round() as u64,
+            depth_scale: cfg.depth_scale,
             crop: cfg.crop,
             resize: cfg.resize,
-            idle: Duration::from_secs_f64(cfg.idle_timeout_s),
+            idle: Duration::from_secs_f64(input.idle_timeout_s),
             last_notice: Instant::now(),
             unpaired: 0,
             next_index: 0,

@@ -6,7 +6,7 @@
 use newton_dataflow::recorder::{McapSink, RunInfo};
 use newton_dataflow::{Envelope, Outbox, Produced, RecordConfig, RunMode, Stage};
 use newton_geom::{Camera, Pose};
-use newton_ingest::{Frame, IngestConfig, IngestKind, IngestStage, Reader};
+use newton_ingest::{Frame, IngestConfig, IngestKind, IngestStage, Input, Reader};
 use newton_msgs::foxglove::{CameraCalibration, RawImage};
 use newton_msgs::{foxglove_msgs, pb, topics, Topic};
 use std::path::{Path, PathBuf};
@@ -34,7 +34,7 @@ fn read_all(cfg: &IngestConfig) -> Vec<Frame> {
 
 fn open_err(cfg: &IngestConfig) -> String {
     match Reader::open(cfg) {
-        Ok(_) => panic!("{} opened", cfg.path.display()),
+        Ok(_) => panic!("{:?} opened", cfg.path()),
         Err(e) => e.to_string(),
     }
 }
@@ -301,7 +301,7 @@ fn replica_reads_the_nice_slam_layout() {
     );
 
     cfg.intrinsics = Some([6.0, 6.0, 3.5, 2.5]);
-    cfg.rate_hz = 10.0;
+    cfg.files_mut().unwrap().rate_hz = 10.0;
     let frames = read_all(&cfg);
     assert_eq!(frames.len(), 3);
     for (i, f) in frames.iter().enumerate() {
@@ -325,9 +325,9 @@ fn replica_reads_the_nice_slam_layout() {
         assert_pose_matrix(f.gt_pose.as_ref().unwrap(), &poses[i], &format!("frame {i}"));
     }
     // depth_scale overrides 1/6553.5.
-    cfg.depth_scale = Some(0.001);
+    cfg.depth_scale = 0.001;
     assert!((read_all(&cfg)[0].depth[1] - 13.107).abs() < 1e-4);
-    cfg.depth_scale = None;
+    cfg.depth_scale = cfg.kind().default_depth_scale();
 
     // A bad traj.txt line names file and line; a missing depth names the file.
     let good = std::fs::read_to_string(dir.join("traj.txt")).unwrap();
@@ -543,45 +543,31 @@ fn crop_then_resize_sizes_intrinsics_and_depth_holes() {
 }
 
 #[test]
-fn new_config_keys_parse_and_validate() {
-    for (name, kind) in [
-        ("replica", IngestKind::Replica),
-        ("scannet", IngestKind::Scannet),
-        ("icl-nuim", IngestKind::IclNuim),
-        ("mcap", IngestKind::Mcap),
+fn new_config_keys_parse_and_are_checked() {
+    for (name, kind, scale) in [
+        ("replica", IngestKind::Replica, 1.0 / 6553.5),
+        ("scannet", IngestKind::Scannet, 0.001),
+        ("icl-nuim", IngestKind::IclNuim, 0.001),
+        ("mcap", IngestKind::Mcap, 0.001),
     ] {
         let cfg: IngestConfig = serde_json::from_str(&format!(r#"{{"kind": "{name}", "path": "x"}}"#)).unwrap();
-        assert_eq!(cfg.kind, kind);
-        assert_eq!(cfg.kind.as_str(), name);
-        assert_eq!(
-            (cfg.crop, cfg.resize, cfg.color_topic.as_deref(), cfg.depth_topic.as_deref()),
-            (0, None, None, None)
-        );
-        assert!(cfg.validate().is_ok());
+        assert_eq!((cfg.kind(), cfg.kind().as_str(), cfg.depth_scale), (kind, name, scale));
+        assert_eq!((cfg.crop, cfg.resize), (0, None));
+        assert_eq!(IngestConfig::new(kind, "x").depth_scale, scale);
     }
-    assert_eq!(IngestConfig::new(IngestKind::Replica, "x").effective_depth_scale(), Ok(1.0 / 6553.5));
-    assert_eq!(IngestConfig::new(IngestKind::Scannet, "x").effective_depth_scale(), Ok(0.001));
-    assert_eq!(IngestConfig::new(IngestKind::IclNuim, "x").effective_depth_scale(), Ok(0.001));
     let cfg: IngestConfig =
         serde_json::from_str(r#"{"kind": "mcap", "path": "r.mcap", "crop": 8, "resize": [320, 240], "color_topic": "cam/color", "depth_topic": "cam/depth"}"#).unwrap();
     assert_eq!((cfg.crop, cfg.resize), (8, Some([320, 240])));
-    assert_eq!(cfg.color_topic.as_deref(), Some("cam/color"));
-    assert!(cfg.validate().is_ok());
+    let Input::Mcap(m) = &cfg.input else { panic!("{cfg:?}") };
+    assert_eq!((m.color_topic.as_deref(), m.depth_topic.as_deref()), (Some("cam/color"), Some("cam/depth")));
     assert!(serde_json::from_str::<IngestConfig>(r#"{"kind": "icl_nuim", "path": "x"}"#).is_err());
 
-    let mut bad = cfg.clone();
-    bad.resize = Some([0, 240]);
-    assert_eq!(bad.validate().unwrap_err().key, "stages.ingest.resize");
-    let mut bad = cfg.clone();
-    bad.crop = 100_000;
-    assert_eq!(bad.validate().unwrap_err().key, "stages.ingest.crop");
-    let mut bad = cfg.clone();
-    bad.depth_topic = Some(" ".into());
-    assert_eq!(bad.validate().unwrap_err().key, "stages.ingest.depth_topic");
-    let mut bad = IngestConfig::new(IngestKind::Tum, "x");
-    bad.color_topic = Some("cam".into());
-    let e = bad.validate().unwrap_err();
-    assert!(e.key == "stages.ingest.color_topic" && e.reason.contains("mcap"), "{e}");
+    let error = |json: &str| serde_json::from_str::<IngestConfig>(json).unwrap_err().to_string();
+    assert!(error(r#"{"kind": "mcap", "path": "r", "resize": [0, 240]}"#).contains("stages.ingest.resize"));
+    assert!(error(r#"{"kind": "mcap", "path": "r", "crop": 100000}"#).contains("stages.ingest.crop"));
+    assert!(error(r#"{"kind": "mcap", "path": "r", "depth_topic": " "}"#).contains("stages.ingest.depth_topic"));
+    let e = error(r#"{"kind": "tum", "path": "x", "color_topic": "cam"}"#);
+    assert!(e.contains("stages.ingest.color_topic") && e.contains("kinds mcap and ros2 do"), "{e}");
 }
 
 // ---------------------------------------------------------------- MCAP
@@ -656,8 +642,8 @@ fn mcap_reads_the_frames_of_a_newton_recording() {
     let f = &read_all(&cfg2)[0];
     assert_eq!(f.camera, Camera { width: 4, height: 3, fx: 8.0, fy: 9.0, cx: 2.0, cy: 1.5 }.scaled(2, 3));
     // depth_topic makes no sense for NEWTON frames.
-    cfg2.depth_topic = Some("ingest/depth".into());
-    cfg2.color_topic = Some("ingest/frames".into());
+    cfg2.mcap_mut().unwrap().depth_topic = Some("ingest/depth".into());
+    cfg2.mcap_mut().unwrap().color_topic = Some("ingest/frames".into());
     assert!(open_err(&cfg2).starts_with("stages.ingest.depth_topic"), "{}", open_err(&cfg2));
 
     // A recording cut short inside the chunk of its last frame: the frames
@@ -791,17 +777,17 @@ fn mcap_reads_foxglove_raw_images_paired_by_timestamp() {
     }
     // depth_scale applies to 16UC1; config intrinsics win over the calibration.
     let mut cfg2 = cfg.clone();
-    cfg2.depth_scale = Some(0.0001);
+    cfg2.depth_scale = 0.0001;
     cfg2.intrinsics = Some([1.0, 1.0, 1.0, 1.0]);
     let f = &read_all(&cfg2)[0];
     assert!((f.depth[0] - 0.05).abs() < 1e-7 && f.camera.fx == 1.0, "{} {}", f.depth[0], f.camera.fx);
 
     // Topics named explicitly (in full or by their end) give the same frames.
     let mut cfg3 = cfg.clone();
-    cfg3.color_topic = Some("newton/fox/ingest/image".into());
-    cfg3.depth_topic = Some("ingest/depth".into());
+    cfg3.mcap_mut().unwrap().color_topic = Some("newton/fox/ingest/image".into());
+    cfg3.mcap_mut().unwrap().depth_topic = Some("ingest/depth".into());
     assert_eq!(read_all(&cfg3), frames);
-    cfg3.depth_topic = Some("ingest/nothing".into());
+    cfg3.mcap_mut().unwrap().depth_topic = Some("ingest/nothing".into());
     let e = open_err(&cfg3);
     assert!(e.starts_with("stages.ingest.depth_topic") && e.contains("newton/fox/ingest/depth"), "{e}");
 
@@ -907,13 +893,13 @@ fn mcap_reads_compressed_images_and_asks_when_topics_are_ambiguous() {
             && e.contains("newton/mixed/ingest/image"),
         "{e}"
     );
-    cfg.color_topic = Some("cam/compressed".into());
+    cfg.mcap_mut().unwrap().color_topic = Some("cam/compressed".into());
     let e = open_err(&cfg);
     assert!(
         e.starts_with("stages.ingest.depth_topic") && e.contains("newton/mixed/cam/small_depth"),
         "two depth topics: {e}"
     );
-    cfg.depth_topic = Some("ingest/depth".into());
+    cfg.mcap_mut().unwrap().depth_topic = Some("ingest/depth".into());
     // No calibration topic: the intrinsics must come from the config.
     let e = open_err(&cfg);
     assert!(e.starts_with("stages.ingest.intrinsics") && e.contains("CameraCalibration"), "{e}");
@@ -928,14 +914,14 @@ fn mcap_reads_compressed_images_and_asks_when_topics_are_ambiguous() {
         assert_eq!(f.stamp_ns, 2000 * MS + k as u64 * 100 * MS);
     }
     // bgr8 is swapped to rgb.
-    cfg.color_topic = Some("ingest/image".into());
+    cfg.mcap_mut().unwrap().color_topic = Some("ingest/image".into());
     assert!(read_all(&cfg)[0].rgb.iter().all(|&b| b == 9));
     // Colour and depth of different sizes: an error when the frame is read.
-    cfg.depth_topic = Some("cam/small_depth".into());
+    cfg.mcap_mut().unwrap().depth_topic = Some("cam/small_depth".into());
     let e = Reader::open(&cfg).unwrap().next().unwrap().unwrap_err().to_string();
     assert!(e.contains("mixed.mcap") && e.contains("small_depth") && e.contains("4x3") && e.contains("5x3"), "{e}");
     // A depth encoding whose scale is unknown is refused, naming it.
-    cfg.depth_topic = Some("cam/mono16".into());
+    cfg.mcap_mut().unwrap().depth_topic = Some("cam/mono16".into());
     let e = open_err(&cfg);
     assert!(e.contains("mono16") && e.contains("no known depth scale") && e.contains("mixed.mcap"), "{e}");
 }

@@ -4,7 +4,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use newton_dataflow::{DataflowError, Envelope, Outbox, Produced, Stage};
-use newton_ingest::{Frame, IngestConfig, IngestKind, IngestStage, Reader};
+use newton_ingest::{Frame, IngestConfig, IngestKind, IngestStage, Input, Reader};
 use newton_msgs::{codec::frame_depth, pb, topics};
 use std::path::{Path, PathBuf};
 
@@ -33,7 +33,7 @@ fn read_all(cfg: &IngestConfig) -> Vec<Frame> {
 
 fn open_err(cfg: &IngestConfig) -> String {
     match Reader::open(cfg) {
-        Ok(_) => panic!("{} opened", cfg.path.display()),
+        Ok(_) => panic!("{:?} opened", cfg.path()),
         Err(e) => e.to_string(),
     }
 }
@@ -154,7 +154,7 @@ fn folder_intrinsics_from_camera_json_or_a_clear_error() {
     }
     // The config wins over camera.json; rate_hz sets the virtual clock.
     cfg.intrinsics = Some([1.0, 2.0, 3.0, 4.0]);
-    cfg.rate_hz = 30.0;
+    cfg.files_mut().unwrap().rate_hz = 30.0;
     let frames = read_all(&cfg);
     assert_eq!(frames[0].camera.fx, 1.0);
     assert_eq!(frames.iter().map(|f| f.stamp_ns).collect::<Vec<_>>(), vec![0, 33_333_333, 66_666_667]);
@@ -205,7 +205,7 @@ fn folder_errors_name_the_file() {
 
     // A frame listed in pose.txt without its depth file.
     let dir = synthetic_folder(tmp.path(), &format!("{THREE_POSES}3 0 0 0 0 0 1\n"));
-    cfg.path = dir.clone();
+    cfg.files_mut().unwrap().path = dir.clone();
     write_rgb_png(&dir.join("color/4.png"), 4, 3, 0);
     let e = open_err(&cfg);
     assert!(e.contains("depth/4.pgm") && e.contains("missing"), "{e}");
@@ -240,33 +240,28 @@ fn folder_errors_name_the_file() {
 }
 
 #[test]
-fn config_defaults_validation_and_unknown_keys() {
+fn config_defaults_checks_and_unknown_keys() {
     let cfg: IngestConfig = serde_json::from_str(r#"{"kind": "tum", "path": "data/x"}"#).unwrap();
-    assert_eq!(cfg.kind, IngestKind::Tum);
-    assert_eq!((cfg.rate_hz, cfg.max_frames, cfg.stride, cfg.foxglove), (20.0, 0, 1, true));
-    assert_eq!((cfg.intrinsics, cfg.depth_scale), (None, None));
-    assert_eq!(cfg.effective_depth_scale(), Ok(1.0 / 5000.0));
-    assert_eq!(IngestConfig::new(IngestKind::Folder, "x").effective_depth_scale(), Ok(0.001));
-    assert!(cfg.validate().is_ok());
+    assert_eq!((cfg.kind(), cfg.max_frames, cfg.stride(), cfg.foxglove), (IngestKind::Tum, 0, 1, true));
+    assert_eq!((cfg.intrinsics, cfg.depth_scale), (None, 1.0 / 5000.0));
+    assert_eq!(IngestConfig::new(IngestKind::Folder, "x").depth_scale, 0.001);
+    let cfg: IngestConfig = serde_json::from_str(r#"{"kind": "folder", "path": "data/x"}"#).unwrap();
+    let Input::Files(f) = &cfg.input else { panic!("{cfg:?}") };
+    assert_eq!(f.rate_hz, 20.0);
     let e = serde_json::from_str::<IngestConfig>(r#"{"kind": "folder", "path": "x", "strde": 2}"#).unwrap_err();
     assert!(e.to_string().contains("strde"), "{e}");
     assert!(serde_json::from_str::<IngestConfig>(r#"{"kind": "kitti", "path": "x"}"#).is_err());
 
-    let mut bad = cfg.clone();
-    bad.stride = 0;
-    assert_eq!(bad.validate(), Err(newton_dataflow::InvalidKey::new("stages.ingest.stride", "must be at least 1")));
-    let mut bad = cfg.clone();
-    bad.rate_hz = 0.0;
-    assert_eq!(bad.validate().unwrap_err().key, "stages.ingest.rate_hz");
-    let mut bad = cfg.clone();
-    bad.depth_scale = Some(-1.0);
-    assert_eq!(bad.validate().unwrap_err().key, "stages.ingest.depth_scale");
-    let mut bad = cfg.clone();
-    bad.intrinsics = Some([0.0, 1.0, 1.0, 1.0]);
-    assert_eq!(bad.validate().unwrap_err().key, "stages.ingest.intrinsics");
-    // Opening validates first.
-    bad.path = data_dir().join("slambook-joinmap");
-    assert!(open_err(&bad).starts_with("`stages.ingest.intrinsics`"), "{}", open_err(&bad));
+    let error = |json: &str| serde_json::from_str::<IngestConfig>(json).unwrap_err().to_string();
+    let e = error(r#"{"kind": "folder", "path": "x", "stride": 0}"#);
+    assert!(e.contains("stages.ingest.stride") && e.contains("must be at least 1"), "{e}");
+    assert!(error(r#"{"kind": "folder", "path": "x", "rate_hz": 0.0}"#).contains("stages.ingest.rate_hz"));
+    assert!(error(r#"{"kind": "folder", "path": "x", "depth_scale": -1.0}"#).contains("stages.ingest.depth_scale"));
+    let e = error(r#"{"kind": "folder", "path": "x", "intrinsics": [0.0, 1.0, 1.0, 1.0]}"#);
+    assert!(e.contains("stages.ingest.intrinsics"), "{e}");
+    // A key of another kind is refused, naming who reads it.
+    let e = error(r#"{"kind": "tum", "path": "x", "rate_hz": 30.0}"#);
+    assert!(e.contains("stages.ingest.rate_hz") && e.contains("kinds folder, replica, scannet and icl-nuim do"), "{e}");
 }
 
 // ---------------------------------------------------------------- TUM
@@ -393,7 +388,7 @@ fn tum_associates_depth_and_ground_truth_and_scales_depth() {
 
     // depth_scale overrides the TUM default.
     let mut cfg2 = cfg.clone();
-    cfg2.depth_scale = Some(0.001);
+    cfg2.depth_scale = 0.001;
     assert!((read_all(&cfg2)[0].depth[5] - 5.0).abs() < 1e-6);
 
     // Other folder names (fr1/fr3 guesses: `tum.rs`'s tests), else an error naming the key.
@@ -538,7 +533,7 @@ fn stage_publishes_the_slambook_frames() {
 #[test]
 fn stage_applies_stride_max_frames_and_foxglove_off() {
     let mut cfg = slambook_cfg();
-    cfg.stride = 2;
+    cfg.files_mut().unwrap().stride = 2;
     cfg.foxglove = false;
     let mut stage = IngestStage::new(&cfg).unwrap();
     assert_eq!(stage.outputs(), vec![topics::INGEST_FRAMES, topics::INGEST_STATUS]);
