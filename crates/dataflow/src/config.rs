@@ -321,6 +321,18 @@ impl InvalidKey {
         InvalidKey { key: key.into(), reason: reason.into() }
     }
 
+    /// `key` of a section whose `kind` (as that section spells kinds in
+    /// its messages) does not read it, naming the kinds that do, so a
+    /// setting meant for another kind is refused rather than ignored.
+    pub fn not_read_by(key: impl Into<String>, kind: &str, readers: &[&str]) -> InvalidKey {
+        let who = match readers.split_last() {
+            Some((only, [])) => format!("kind {only} does"),
+            Some((last, rest)) => format!("kinds {} and {last} do", rest.join(", ")),
+            None => "no kind does".to_string(),
+        };
+        InvalidKey::new(key, format!("kind {kind} does not read this key ({who}): remove it, or change kind"))
+    }
+
     /// The error naming the key and its line in `text` (the pipeline's
     /// effective text, overrides applied).
     pub fn locate(&self, text: &str) -> DataflowError {

@@ -304,15 +304,7 @@ impl IngestSection {
     fn only_keys_of(&self, kind: IngestKind) -> Result<(), InvalidKey> {
         let Some(key) = self.set_keys().into_iter().find(|k| !kind.reads(k)) else { return Ok(()) };
         let readers: Vec<&str> = KINDS.iter().filter(|k| k.reads(key)).map(|k| k.as_str()).collect();
-        let who = match readers.split_last() {
-            Some((only, [])) => format!("kind {only} does"),
-            Some((last, rest)) => format!("kinds {} and {last} do", rest.join(", ")),
-            None => "no kind does".to_string(),
-        };
-        Err(key_error(
-            key,
-            format!("kind \"{}\" does not read this key ({who}): remove it, or change kind", kind.as_str()),
-        ))
+        Err(InvalidKey::not_read_by(format!("stages.ingest.{key}"), &format!("\"{}\"", kind.as_str()), &readers))
     }
 
     fn path(&self, kind: IngestKind) -> Result<PathBuf, InvalidKey> {

@@ -287,14 +287,7 @@ impl TrackerSection {
         let kind = self.kind;
         let Some(key) = self.set_keys().into_iter().find(|k| !kind.reads(k)) else { return Ok(()) };
         let readers: Vec<&str> = KINDS.iter().filter(|k| k.reads(key)).map(|k| k.as_str()).collect();
-        Err(key_error(
-            key,
-            format!(
-                "kind {} does not read this key (kind {} does): remove it, or change kind",
-                kind.as_str(),
-                readers.join(" and ")
-            ),
-        ))
+        Err(InvalidKey::not_read_by(format!("stages.tracker.{key}"), kind.as_str(), &readers))
     }
 
     fn keyframing(&self) -> Result<Keyframing, InvalidKey> {
