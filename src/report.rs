@@ -266,8 +266,7 @@ pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
         }
     }
     let views = rec.topics.get(&topics::RENDERER_VIEW).map(Vec::as_slice).unwrap_or(&[]);
-    let last_round = views.last().map(|v| v.stamp_ns);
-    let last_views: Vec<&Envelope> = views.iter().filter(|v| Some(v.stamp_ns) == last_round).collect();
+    let last_views = last_round(views);
     let rendered: std::collections::BTreeSet<u64> = last_views
         .iter()
         .filter_map(|m| newton_msgs::decode::<pb::RenderedView>(&m.topic.name(), &m.payload).ok())
@@ -708,11 +707,30 @@ fn plot_series(series: &Series, path: &Path) -> Result<(f64, f64)> {
     Ok((lo, hi))
 }
 
+/// The views of the renderer's last round: those of its highest round
+/// number, or, in a recording made before rounds were numbered, of the
+/// last views' stamp.
+fn last_round(views: &[Envelope]) -> Vec<&Envelope> {
+    let round_of = |m: &Envelope| {
+        let round = newton_msgs::decode::<pb::RenderedView>(&m.topic.name(), &m.payload).map_or(0, |v| v.round);
+        if round > 0 {
+            (round, 0)
+        } else {
+            (0, m.stamp_ns)
+        }
+    };
+    let Some(last) = views.last().map(round_of) else { return Vec::new() };
+    views.iter().filter(|m| round_of(m) == last).collect()
+}
+
 /// Ground truth over render over rendered depth for the last round's
 /// views; returns how many (None when nothing was rendered).
 fn render_strip(rec: &LoadedRecording, path: &Path) -> Result<Option<usize>> {
     let views = rec.topics.get(&topics::RENDERER_VIEW).map(Vec::as_slice).unwrap_or(&[]);
-    let Some(last) = views.last().map(|v| v.stamp_ns) else { return Ok(None) };
+    let last = last_round(views);
+    if last.is_empty() {
+        return Ok(None);
+    }
     let mut frames = std::collections::BTreeMap::new();
     for m in rec.topics.get(&topics::INGEST_FRAMES).map(Vec::as_slice).unwrap_or(&[]) {
         // A keyframe's frame kept for its pose only has no pixels to show.
@@ -722,7 +740,7 @@ fn render_strip(rec: &LoadedRecording, path: &Path) -> Result<Option<usize>> {
         }
     }
     let mut columns = Vec::new();
-    for m in views.iter().filter(|v| v.stamp_ns == last).take(8) {
+    for m in last.into_iter().take(8) {
         let v: pb::RenderedView = newton_msgs::decode(&m.topic.name(), &m.payload)?;
         let c = v.camera.unwrap_or_default();
         let depth = newton_msgs::codec::depth_from_bytes(&v.depth);

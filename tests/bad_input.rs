@@ -67,6 +67,10 @@ fn pipeline_errors_name_the_key_and_line() {
     let line = line_of(f.path(), "stall_timeout_s");
     expect_config_error(f.path(), &["bus.stall_timeout_s", "0 (never) or positive", &format!("line {line}")]);
 
+    let f = pipeline_with("queue_mb = 256.0", "queue_mb = 0.0");
+    let line = line_of(f.path(), "queue_mb");
+    expect_config_error(f.path(), &["bus.queue_mb", "positive size in megabytes", &format!("line {line}")]);
+
     let f = pipeline_with("lease_s = 30.0", "lease_s = 0.0");
     let line = line_of(f.path(), "lease_s");
     expect_config_error(f.path(), &["bus.lease_s", "seconds, positive", &format!("line {line}")]);

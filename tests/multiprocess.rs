@@ -748,6 +748,7 @@ fn an_injected_finished_watermark_stops_the_run_naming_its_topic() {
             through_stamp_ns: seq * 100_000_000,
             finished: true,
             produced: vec![],
+            partial: false,
         })
     });
 }

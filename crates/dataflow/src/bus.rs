@@ -6,7 +6,6 @@
 use crate::{BusConfig, BusMode, DataflowError, Envelope, Result};
 use newton_msgs::{topics, Topic};
 use std::collections::BTreeSet;
-use std::sync::mpsc::SyncSender;
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::qos::CongestionControl;
@@ -154,16 +153,16 @@ impl Bus {
 
     /// Subscribes to `topic`; each message goes to `queue` (blocking when it
     /// is full, which is the backpressure).
-    pub fn subscribe(&self, topic: Topic, queue: SyncSender<Envelope>) -> Result<Subscription> {
+    pub fn subscribe(&self, topic: Topic, queue: crate::queue::Sender) -> Result<Subscription> {
         self.subscribe_key(&topic.key(&self.run), queue)
     }
 
     /// Subscribes to every topic of the run (the recorder).
-    pub fn subscribe_all(&self, queue: SyncSender<Envelope>) -> Result<Subscription> {
+    pub fn subscribe_all(&self, queue: crate::queue::Sender) -> Result<Subscription> {
         self.subscribe_key(&topics::run_wildcard(&self.run), queue)
     }
 
-    fn subscribe_key(&self, key: &str, queue: SyncSender<Envelope>) -> Result<Subscription> {
+    fn subscribe_key(&self, key: &str, queue: crate::queue::Sender) -> Result<Subscription> {
         // A closed queue means the consumer is gone; nothing to do.
         self.subscribe_with(key, move |msg| {
             let _ = queue.send(msg);

@@ -76,6 +76,10 @@ pub struct BusConfig {
     /// Capacity of each consumer's receive queue, in messages.
     #[serde(default = "default_queue")]
     pub queue: usize,
+    /// ... and in megabytes of payload (a 640x480 frame is about 1.5 MB);
+    /// a larger message still passes alone.
+    #[serde(default = "default_queue_mb")]
+    pub queue_mb: f64,
     /// Seconds a participant waits for the others to appear on the bus.
     #[serde(default = "default_join_timeout")]
     pub join_timeout_s: f64,
@@ -117,6 +121,15 @@ pub struct BusConfig {
     pub access: Vec<AccessRule>,
 }
 
+impl BusConfig {
+    /// A consumer's receive queue, `scale` times the configured bounds
+    /// (the recorder, which takes every topic, has 4).
+    pub fn receive_queue(&self, scale: usize) -> (crate::queue::Sender, crate::queue::Receiver) {
+        let bytes = (self.queue_mb * 1e6) as usize;
+        crate::queue::bounded(self.queue.max(1) * scale, bytes.saturating_mul(scale))
+    }
+}
+
 impl Default for BusConfig {
     fn default() -> Self {
         BusConfig {
@@ -124,6 +137,7 @@ impl Default for BusConfig {
             connect: Vec::new(),
             listen: Vec::new(),
             queue: default_queue(),
+            queue_mb: default_queue_mb(),
             join_timeout_s: default_join_timeout(),
             presence_timeout_s: default_presence_timeout(),
             stall_timeout_s: default_stall_timeout(),
@@ -142,6 +156,9 @@ fn default_lease() -> f64 {
 }
 fn default_queue() -> usize {
     256
+}
+fn default_queue_mb() -> f64 {
+    256.0
 }
 fn default_join_timeout() -> f64 {
     30.0
@@ -272,6 +289,12 @@ impl BusConfig {
         }
         if self.queue == 0 {
             return Err(InvalidKey::new("bus.queue", "must be at least 1"));
+        }
+        if !(self.queue_mb.is_finite() && self.queue_mb > 0.0) {
+            return Err(InvalidKey::new(
+                "bus.queue_mb",
+                format!("must be a positive size in megabytes, got {}", self.queue_mb),
+            ));
         }
         if self.resend_depth > MAX_RESEND_DEPTH {
             let why = format!("messages per topic, 0 (none) to {MAX_RESEND_DEPTH}, got {}", self.resend_depth);

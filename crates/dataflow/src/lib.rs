@@ -23,6 +23,7 @@ pub mod frames;
 pub mod mcap_read;
 pub mod mcap_write;
 pub mod merge;
+pub mod queue;
 pub mod recorder;
 pub mod rejoin;
 pub mod replay;
@@ -33,7 +34,7 @@ pub mod watch;
 
 pub use config::{BusConfig, BusMode, InvalidKey, RecordConfig, RunConfig, RunMode};
 pub use envelope::{Envelope, Payload};
-pub use stage::{Ask, Blobs, Outbox, Ports, Position, Produced, Stage};
+pub use stage::{Ask, Blobs, Outbox, Ports, Position, Produced, Publish, Stage};
 
 /// Everything that can go wrong in the runtime, each with what to do.
 #[derive(Debug, thiserror::Error)]

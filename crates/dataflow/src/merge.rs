@@ -407,14 +407,15 @@ impl Merger {
 
 /// Replay: the steps a stage took, rebuilt from the causal cuts of its
 /// recorded watermarks. `inputs` holds every recorded message of each input
-/// topic in seq order. Returns (step messages, finished) per watermark.
+/// topic in seq order. Returns (step messages, finished) per watermark that
+/// ends a step (not the partial ones inside a step).
 pub fn steps_from_cuts(
     watermarks: &[pb::Watermark],
     inputs: &BTreeMap<Topic, Vec<Envelope>>,
 ) -> Result<Vec<(Vec<Envelope>, bool)>> {
     let mut done: BTreeMap<Topic, usize> = BTreeMap::new();
     let mut steps = Vec::with_capacity(watermarks.len());
-    for w in watermarks {
+    for w in watermarks.iter().filter(|w| !w.partial) {
         let header = w.header.clone().unwrap_or_default();
         let mut step = Vec::new();
         for cut in &header.consumed {
@@ -460,6 +461,7 @@ pub(crate) mod test_messages {
             through_stamp_ns: through,
             finished,
             produced: produced.into_iter().map(|(t, s)| pb::TopicSeq { topic: t.name(), seq: s }).collect(),
+            partial: false,
         };
         // A real finished watermark counts the one before it.
         let mut w = w;
@@ -659,8 +661,10 @@ mod tests {
         let w1 = pb::Watermark { header: Some(h), ..Default::default() };
         out.consume(&data(INGEST_FRAMES, 2, 3));
         let h = pb::Header { consumed: out.cut(), ..Default::default() };
-        let w2 = pb::Watermark { header: Some(h), finished: true, ..Default::default() };
-        let steps = steps_from_cuts(&[w1, w2], &inputs).unwrap();
+        let w2 = pb::Watermark { header: Some(h.clone()), finished: true, ..Default::default() };
+        // A partial watermark inside the second step does not end it.
+        let part = pb::Watermark { header: Some(h), partial: true, ..Default::default() };
+        let steps = steps_from_cuts(&[w1, part, w2], &inputs).unwrap();
         assert_eq!(steps.len(), 2);
         assert_eq!(steps[0].0.iter().map(|e| e.seq).collect::<Vec<_>>(), vec![0, 1]);
         assert_eq!(steps[1].0.iter().map(|e| e.seq).collect::<Vec<_>>(), vec![2]);

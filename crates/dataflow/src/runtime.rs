@@ -22,7 +22,7 @@ use newton_msgs::{pb, topics, Topic};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{sync_channel, RecvTimeoutError};
+use std::sync::mpsc::RecvTimeoutError;
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -279,8 +279,9 @@ struct Board {
 /// Runs a stage until its inputs end. Sources (no inputs) produce steps.
 pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Result<()> {
     let name = stage.name().to_string();
-    let publishers = Publishers::new(bus, stage.as_ref())?;
-    let mut out = Outbox::new(&name, stage.outputs());
+    let publishers = std::sync::Arc::new(Publishers::new(bus, stage.as_ref())?);
+    let early = std::sync::Arc::clone(&publishers);
+    let mut out = Outbox::new(&name, stage.outputs()).publishing_with(Box::new(move |msgs| early.publish(msgs)));
     let roster = bus.roster()?;
     let mut watch = Watch::new(bus, &ctx.bus, &name, &ctx.participants)?;
     let mut merger = Merger::new(&stage.inputs()).consumed_by(&name);
@@ -331,7 +332,7 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
             Rejoining { presence, repeat_steps },
         );
     }
-    let (tx, rx) = sync_channel(ctx.bus.queue.max(1));
+    let (tx, rx) = ctx.bus.receive_queue(1);
     let _subs = merger.subscriptions().into_iter().map(|t| bus.subscribe(t, tx.clone())).collect::<Result<Vec<_>>>()?;
     drop(tx);
     let queries = if stage.answers_queries() { Some(bus.queryable(&name)?) } else { None };
@@ -478,7 +479,7 @@ fn restore_own_checkpoint(
 /// meet, then pushes both in order (the merger drops the overlap).
 fn catch_up(
     bus: &Bus,
-    rx: &std::sync::mpsc::Receiver<Envelope>,
+    rx: &crate::queue::Receiver,
     merger: &mut Merger,
     after: &BTreeMap<Topic, Option<u64>>,
     name: &str,
@@ -602,11 +603,11 @@ fn run_source(
     for other in ctx.stages().filter(|s| **s != name) {
         let Some(topic) = topics::watermark_of(other) else { continue };
         let b = board.clone();
-        let (tx, rx) = sync_channel::<Envelope>(ctx.bus.queue.max(1));
+        let (tx, rx) = ctx.bus.receive_queue(1);
         pacing.push(bus.subscribe(topic, tx)?);
         let stage_name = other.clone();
         std::thread::spawn(move || {
-            for msg in rx {
+            while let Ok(msg) = rx.recv() {
                 if let Ok(w) = newton_msgs::decode::<pb::Watermark>(&msg.topic.name(), &msg.payload) {
                     if let Ok(mut t) = b.through.lock() {
                         let e = t.entry(stage_name.clone()).or_insert((0, false));
@@ -725,7 +726,7 @@ pub struct RecorderSetup {
 /// the run was stopped), then closes the file and writes the summary.
 pub fn run_recorder(bus: &Bus, setup: RecorderSetup, ctx: &RunContext) -> Result<RunSummary> {
     let RecorderSetup { mut recorder, summary_path } = setup;
-    let (tx, rx) = sync_channel(ctx.bus.queue.max(1) * 4);
+    let (tx, rx) = ctx.bus.receive_queue(4);
     let _subs =
         recorder.subscriptions().into_iter().map(|t| bus.subscribe(t, tx.clone())).collect::<Result<Vec<_>>>()?;
     drop(tx);

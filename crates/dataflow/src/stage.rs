@@ -161,6 +161,9 @@ pub trait Stage: Send {
     }
 }
 
+/// Publishes messages on the bus, in the order given (the runtime's).
+pub type Publish = Box<dyn FnMut(Vec<Envelope>) -> Result<()> + Send>;
+
 /// Collects what a stage publishes during one step, filling each Header.
 pub struct Outbox {
     stage: String,
@@ -169,6 +172,8 @@ pub struct Outbox {
     consumed: BTreeMap<Topic, u64>,
     next_seq: BTreeMap<Topic, u64>,
     pending: Vec<Envelope>,
+    /// Where [`Outbox::close_part`] hands messages (None: they wait to be taken).
+    publish: Option<Publish>,
 }
 
 impl Outbox {
@@ -180,7 +185,29 @@ impl Outbox {
             consumed: BTreeMap::new(),
             next_seq: BTreeMap::new(),
             pending: Vec::new(),
+            publish: None,
         }
+    }
+
+    /// An outbox whose [`Outbox::close_part`] publishes with `publish`
+    /// (the runtime's; replay and tests take every message at the step's end).
+    pub fn publishing_with(mut self, publish: Publish) -> Self {
+        self.publish = Some(publish);
+        self
+    }
+
+    /// Ends a part of a long step: a partial watermark through the clock,
+    /// so consumers can take what was published so far, and, where the
+    /// runtime runs the stage, everything published at once, so a long
+    /// step's messages need not all wait in memory for its end (replay and
+    /// tests take them at the step's end). What follows must be stamped
+    /// later ([`Outbox::set_clock`]).
+    pub fn close_part(&mut self) -> Result<()> {
+        self.emit_watermark_of(false, true)?;
+        if let Some(publish) = self.publish.as_mut() {
+            publish(std::mem::take(&mut self.pending))?;
+        }
+        Ok(())
     }
 
     pub fn stage(&self) -> &str {
@@ -192,7 +219,9 @@ impl Outbox {
         self.clock
     }
 
-    /// Sources: the stamp of the step being produced. Never moves back.
+    /// The stamp of what is published next: for a source, the step being
+    /// produced; for a stage, a stamp past its input's (a step published in
+    /// parts, see the renderer). Never moves back.
     pub fn set_clock(&mut self, stamp_ns: u64) {
         self.clock = self.clock.max(stamp_ns);
     }
@@ -263,11 +292,21 @@ impl Outbox {
 
     /// The watermark closing the current step.
     pub fn emit_watermark(&mut self, finished: bool) -> Result<()> {
+        self.emit_watermark_of(finished, false)
+    }
+
+    fn emit_watermark_of(&mut self, finished: bool, partial: bool) -> Result<()> {
         let topic = newton_msgs::topics::watermark_of(&self.stage)
             .ok_or_else(|| DataflowError::stage(&self.stage, "is not a known stage name"))?;
         let produced = self.produced();
         let through = self.clock;
-        self.emit(topic, |header| pb::Watermark { header: Some(header), through_stamp_ns: through, finished, produced })
+        self.emit(topic, |header| pb::Watermark {
+            header: Some(header),
+            through_stamp_ns: through,
+            finished,
+            produced,
+            partial,
+        })
     }
 
     /// Takes what was published since the last call.
@@ -312,4 +351,50 @@ pub struct Position {
     pub consumed: Vec<(String, u64)>,
     /// (topic name, next seq to publish), in topic order.
     pub next_seq: Vec<(String, u64)>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use newton_msgs::topics::{RENDERER_VIEW, RENDERER_WATERMARK};
+    use std::sync::{Arc, Mutex};
+
+    fn watermark(e: &Envelope) -> pb::Watermark {
+        newton_msgs::decode(&e.topic.name(), &e.payload).unwrap()
+    }
+
+    #[test]
+    fn a_closed_part_is_published_at_once_with_a_partial_watermark() {
+        let published = Arc::new(Mutex::new(Vec::new()));
+        let sink = Arc::clone(&published);
+        let mut out = Outbox::new("renderer", vec![RENDERER_VIEW]).publishing_with(Box::new(move |msgs| {
+            sink.lock().unwrap().extend(msgs);
+            Ok(())
+        }));
+        out.set_clock(100);
+        out.emit(RENDERER_VIEW, |header| pb::RenderedView { header: Some(header), ..Default::default() }).unwrap();
+        out.close_part().unwrap();
+        {
+            let first = published.lock().unwrap();
+            assert_eq!(
+                first.iter().map(|m| (m.topic, m.seq)).collect::<Vec<_>>(),
+                [(RENDERER_VIEW, 0), (RENDERER_WATERMARK, 0)]
+            );
+            let w = watermark(&first[1]);
+            assert!(w.partial && !w.finished && w.through_stamp_ns == 100, "{w:?}");
+        }
+        out.set_clock(101);
+        out.emit(RENDERER_VIEW, |header| pb::RenderedView { header: Some(header), ..Default::default() }).unwrap();
+        assert_eq!(
+            out.take().iter().map(|m| (m.topic, m.seq, m.stamp_ns)).collect::<Vec<_>>(),
+            [(RENDERER_VIEW, 1, 101)]
+        );
+        assert_eq!(published.lock().unwrap().len(), 2, "the rest waits for the step's end");
+
+        // Without the runtime's publisher (replay), everything waits to be taken.
+        let mut out = Outbox::new("renderer", vec![RENDERER_VIEW]);
+        out.emit(RENDERER_VIEW, |header| pb::RenderedView { header: Some(header), ..Default::default() }).unwrap();
+        out.close_part().unwrap();
+        assert_eq!(out.take().len(), 2);
+    }
 }

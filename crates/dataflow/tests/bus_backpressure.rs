@@ -51,3 +51,36 @@ fn a_consumer_stalled_for_seven_seconds_loses_no_message() {
     assert_eq!(received.load(Ordering::SeqCst), sent, "messages lost after a stall (publishing took {blocked:?})");
     assert!(blocked > Duration::from_secs(5), "the producer was not slowed down ({blocked:?})");
 }
+
+#[test]
+fn a_receive_queue_holds_at_most_its_megabytes_and_loses_nothing() {
+    let cfg = BusConfig { queue: 256, queue_mb: 1.0, ..BusConfig::default() };
+    let bus = Arc::new(Bus::open(&cfg, "queue-bytes").unwrap());
+    let (tx, rx) = cfg.receive_queue(1);
+    let _sub = bus.subscribe(topics::TRAINER_SNAPSHOT, tx).unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+    let sent = 12;
+    let b = Arc::clone(&bus);
+    let producer = std::thread::spawn(move || {
+        let publisher = b.publisher(topics::TRAINER_SNAPSHOT).unwrap();
+        for seq in 0..sent {
+            let payload = vec![seq as u8; 400 * 1024];
+            publisher
+                .put(&Envelope { topic: topics::TRAINER_SNAPSHOT, seq, stamp_ns: seq, payload: payload.into() })
+                .unwrap();
+        }
+    });
+    // A slow consumer: the 4.9 MB sent never sit in its queue at once.
+    let (mut got, mut most) = (Vec::new(), 0);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while got.len() < sent as usize && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(50));
+        most = most.max(rx.bytes());
+        if let Ok(m) = rx.recv_timeout(Duration::from_millis(50)) {
+            got.push(m.seq);
+        }
+    }
+    producer.join().unwrap();
+    assert_eq!(got, (0..sent).collect::<Vec<_>>(), "every message, in order");
+    assert!(most > 0 && most <= 1_000_000, "the queue held {most} bytes (bound: 1 MB)");
+}

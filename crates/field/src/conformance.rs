@@ -253,6 +253,14 @@ pub fn rendering<B: Backend>(make: &dyn Fn() -> B, tol: &Tolerance) {
         let want = r.render(&batch.origins, &batch.dirs, &pass(), bg, grid).unwrap();
         compare_renders(what, &batch, &got, &want, tol);
     }
+    // Each ray renders alone, so a view rendered in tiles (the renderer
+    // stage's bounded working memory) is the whole view bit for bit.
+    let whole = b.render(&batch.origins, &batch.dirs, &pass(), bg, Some(ob.grid())).unwrap();
+    let mut parts = Vec::new();
+    for (o, d) in batch.origins.chunks(150).zip(batch.dirs.chunks(150)) {
+        parts.extend(b.render(o, d, &pass(), bg, Some(ob.grid())).unwrap().rays);
+    }
+    assert_eq!(parts, whole.rays, "rays rendered in parts are the batch rendered whole");
     let (field, _) = fresh();
     let mut only = make();
     only.load(field.clone(), None).unwrap();

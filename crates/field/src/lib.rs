@@ -63,7 +63,7 @@ pub use render::RayOutput;
 pub use rows::RowSet;
 pub use sampler::{SamplerConfig, Spacing};
 pub use snapshot::SnapshotBase;
-pub use train::{psnr, render_view, render_view_with, RenderedView, TrainConfig, TrainView, Trainer};
+pub use train::{psnr, render_rows_with, render_view, render_view_with, RenderedView, TrainConfig, TrainView, Trainer};
 
 /// Errors of this crate.
 #[derive(Debug, thiserror::Error)]

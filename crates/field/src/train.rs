@@ -11,6 +11,8 @@
 //! batch's sample weights into the occupancy grid ([`crate::occupancy`]),
 //! which [`Trainer::render_view`] uses to skip empty space.
 
+use std::ops::Range;
+
 use glam::DVec3;
 use newton_geom::{Camera, Pose};
 use serde::{Deserialize, Serialize};
@@ -304,10 +306,10 @@ pub fn render_view(
     camera: &Camera,
     world_from_camera: &Pose,
 ) -> RenderedView {
-    let rays = ViewRays::new(world_from_anchor, camera, world_from_camera);
+    let rays = ViewRays::new(world_from_anchor, camera, world_from_camera, 0..camera.height);
     let bg = pass.loss.background.map(|v| v as f32);
     let r = field.render_occupied(&rays.origins, &rays.dirs, &pass.sampler, bg, pass.chunk_rays, occupancy);
-    rays.assemble(camera, &r)
+    rays.assemble(camera.width, camera.height, &r)
 }
 
 /// [`render_view`] of the field `backend` holds.
@@ -319,14 +321,29 @@ pub fn render_view_with<B: Backend + ?Sized>(
     camera: &Camera,
     world_from_camera: &Pose,
 ) -> Result<RenderedView, FieldError> {
-    let rays = ViewRays::new(world_from_anchor, camera, world_from_camera);
-    let bg = pass.loss.background.map(|v| v as f32);
-    let r = backend.render(&rays.origins, &rays.dirs, pass, bg, occupancy)?;
-    Ok(rays.assemble(camera, &r))
+    render_rows_with(backend, occupancy, world_from_anchor, pass, camera, world_from_camera, 0..camera.height)
 }
 
-/// The rays of every pixel of a view, in the anchor's frame, with each
-/// ray's length per unit of z-depth.
+/// Rows `rows` of [`render_view_with`]'s image, as an image `rows.len()`
+/// rows high. Each ray renders alone, so the tiles of a view put together
+/// are the whole view bit for bit, in a fraction of its working memory.
+pub fn render_rows_with<B: Backend + ?Sized>(
+    backend: &mut B,
+    occupancy: Option<&OccupancyGrid>,
+    world_from_anchor: &Pose,
+    pass: &PassConfig,
+    camera: &Camera,
+    world_from_camera: &Pose,
+    rows: Range<u32>,
+) -> Result<RenderedView, FieldError> {
+    let rays = ViewRays::new(world_from_anchor, camera, world_from_camera, rows.clone());
+    let bg = pass.loss.background.map(|v| v as f32);
+    let r = backend.render(&rays.origins, &rays.dirs, pass, bg, occupancy)?;
+    Ok(rays.assemble(camera.width, rows.len() as u32, &r))
+}
+
+/// The rays of every pixel of rows of a view, in the anchor's frame, with
+/// each ray's length per unit of z-depth.
 struct ViewRays {
     origins: Vec<[f32; 3]>,
     dirs: Vec<[f32; 3]>,
@@ -334,12 +351,12 @@ struct ViewRays {
 }
 
 impl ViewRays {
-    fn new(world_from_anchor: &Pose, camera: &Camera, world_from_camera: &Pose) -> ViewRays {
+    fn new(world_from_anchor: &Pose, camera: &Camera, world_from_camera: &Pose, rows: Range<u32>) -> ViewRays {
         let anchor_from_camera = world_from_anchor.inverse().compose(world_from_camera);
-        let n = (camera.width * camera.height) as usize;
+        let n = (camera.width as usize) * rows.len();
         let mut rays =
             ViewRays { origins: Vec::with_capacity(n), dirs: Vec::with_capacity(n), lens: Vec::with_capacity(n) };
-        for py in 0..camera.height {
+        for py in rows {
             for px in 0..camera.width {
                 let (o, d, len) = pixel_ray(camera, &anchor_from_camera, px as f64, py as f64);
                 rays.origins.push(o);
@@ -351,11 +368,11 @@ impl ViewRays {
     }
 
     /// The image of the rendered rays (depth along the ray turned into z).
-    fn assemble(&self, camera: &Camera, r: &Rendered<f32>) -> RenderedView {
+    fn assemble(&self, width: u32, height: u32, r: &Rendered<f32>) -> RenderedView {
         let out = &r.rays;
         RenderedView {
-            width: camera.width,
-            height: camera.height,
+            width,
+            height,
             rgb: out.iter().flat_map(|o| o.rgb).collect(),
             depth: out.iter().zip(&self.lens).map(|(o, &l)| (o.depth as f64 / l) as f32).collect(),
             acc: out.iter().map(|o| o.acc).collect(),

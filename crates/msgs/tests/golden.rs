@@ -77,6 +77,7 @@ fn samples() -> Vec<(&'static str, Vec<u8>)> {
                 through_stamp_ns: 1_500_000_000,
                 finished: true,
                 produced: vec![pb::TopicSeq { topic: "metrics/summary".into(), seq: 0 }],
+                partial: false,
             }),
         ),
     ]

@@ -137,73 +137,55 @@ fn reflect(i: isize, n: usize) -> usize {
     (if m >= n { period - 1 - m } else { m }) as usize
 }
 
-/// Correlates one line (`len` samples at `input[start + k * stride]`) with
-/// the symmetric window, writing `output[start + k * stride]`. Follows
-/// scipy's symmetric-kernel loop: `w[c] * x[i] + sum_j w[c + j] * (x[i + j]
-/// + x[i - j])`.
-fn correlate_line(
-    input: &[f64],
-    output: &mut [f64],
-    start: usize,
-    stride: usize,
-    len: usize,
-    w: &[f64; WIN_SIZE],
-    line: &mut Vec<f64>,
-) {
-    // The line extended by RADIUS reflected samples on each side.
-    line.clear();
-    for k in 0..len + 2 * RADIUS {
-        let src = reflect(k as isize - RADIUS as isize, len);
-        line.push(input[start + src * stride]);
+/// The symmetric window correlated at sample `k` of a line of `len`
+/// samples, `at(i)` being sample `i`. Follows scipy's symmetric-kernel
+/// loop: `w[c] * x[k] + sum_j w[c + j] * (x[k + j] + x[k - j])`, with
+/// samples outside the line reflected.
+#[inline]
+fn correlate_at(at: impl Fn(usize) -> f64, k: usize, len: usize, w: &[f64; WIN_SIZE]) -> f64 {
+    let mut acc = at(k) * w[RADIUS];
+    for j in 1..=RADIUS {
+        let (after, before) = (reflect(k as isize + j as isize, len), reflect(k as isize - j as isize, len));
+        acc += (at(after) + at(before)) * w[RADIUS + j];
     }
-    for k in 0..len {
-        let c = k + RADIUS;
-        let mut acc = line[c] * w[RADIUS];
-        for j in 1..=RADIUS {
-            acc += (line[c + j] + line[c - j]) * w[RADIUS + j];
-        }
-        output[start + k * stride] = acc;
-    }
+    acc
 }
 
-/// Gaussian filter of a `width` x `height` row-major plane: axis 0
-/// (vertical) first, then axis 1 (horizontal), as scipy's
-/// `gaussian_filter` iterates the axes.
-fn gaussian_filter(plane: &[f64], width: usize, height: usize, w: &[f64; WIN_SIZE]) -> Vec<f64> {
-    let mut tmp = vec![0.0; plane.len()];
-    let mut out = vec![0.0; plane.len()];
-    let mut line = Vec::with_capacity(width.max(height) + 2 * RADIUS);
-    for col in 0..width {
-        correlate_line(plane, &mut tmp, col, width, height, w, &mut line);
-    }
-    for row in 0..height {
-        correlate_line(&tmp, &mut out, row * width, 1, width, w, &mut line);
-    }
-    out
-}
-
-/// Mean SSIM of one channel (cropped by the window radius).
+/// Mean SSIM of one channel (cropped by the window radius). The Gaussian
+/// filter is separable (axis 0, vertical, first, then axis 1, as scipy's
+/// `gaussian_filter` iterates the axes), and the SSIM map is only needed
+/// inside the crop, so the five filtered planes are made one row at a time:
+/// the same sums in the same order as filtering whole planes, in a few
+/// rows of memory instead of eight planes (20 MB at 640x480).
 fn ssim_plane(x: &[f64], y: &[f64], width: usize, height: usize, w: &[f64; WIN_SIZE]) -> f64 {
-    let xx: Vec<f64> = x.iter().map(|v| v * v).collect();
-    let yy: Vec<f64> = y.iter().map(|v| v * v).collect();
-    let xy: Vec<f64> = x.iter().zip(y).map(|(a, b)| a * b).collect();
-    let ux = gaussian_filter(x, width, height, w);
-    let uy = gaussian_filter(y, width, height, w);
-    let uxx = gaussian_filter(&xx, width, height, w);
-    let uyy = gaussian_filter(&yy, width, height, w);
-    let uxy = gaussian_filter(&xy, width, height, w);
     let c1 = (K1 * DATA_RANGE).powi(2);
     let c2 = (K2 * DATA_RANGE).powi(2);
-    // The SSIM map is only needed inside the crop.
     let pad = (WIN_SIZE - 1) / 2;
+    // x, y, x^2, y^2, xy at pixel i.
+    let product = |p: usize, i: usize| match p {
+        0 => x[i],
+        1 => y[i],
+        2 => x[i] * x[i],
+        3 => y[i] * y[i],
+        _ => x[i] * y[i],
+    };
+    // One row of the products filtered vertically, then both ways.
+    let mut vertical = vec![[0.0; 5]; width];
+    let mut filtered = vec![[0.0; 5]; width];
     let mut sum = 0.0;
-    for row in pad..height - pad {
-        for col in pad..width - pad {
-            let i = row * width + col;
-            let (mx, my) = (ux[i], uy[i]);
-            let vx = uxx[i] - mx * mx;
-            let vy = uyy[i] - my * my;
-            let vxy = uxy[i] - mx * my;
+    for row in pad..height.saturating_sub(pad) {
+        for p in 0..5 {
+            for (col, v) in vertical.iter_mut().enumerate() {
+                v[p] = correlate_at(|r| product(p, r * width + col), row, height, w);
+            }
+            for (col, f) in filtered.iter_mut().enumerate() {
+                f[p] = correlate_at(|c| vertical[c][p], col, width, w);
+            }
+        }
+        for &[mx, my, sxx, syy, sxy] in &filtered[pad..width - pad] {
+            let vx = sxx - mx * mx;
+            let vy = syy - my * my;
+            let vxy = sxy - mx * my;
             let a1 = 2.0 * mx * my + c1;
             let a2 = 2.0 * vxy + c2;
             let b1 = mx * mx + my * my + c1;
@@ -230,6 +212,55 @@ mod tests {
                 (state.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 56) as u8
             })
             .collect()
+    }
+
+    /// Gaussian filter of a whole `width` x `height` plane, axis 0 then
+    /// axis 1 (the reference the row-by-row SSIM must equal).
+    fn gaussian_filter(plane: &[f64], width: usize, height: usize, w: &[f64; WIN_SIZE]) -> Vec<f64> {
+        let mut tmp = vec![0.0; plane.len()];
+        for col in 0..width {
+            for row in 0..height {
+                tmp[row * width + col] = correlate_at(|r| plane[r * width + col], row, height, w);
+            }
+        }
+        let mut out = vec![0.0; plane.len()];
+        for row in 0..height {
+            for col in 0..width {
+                out[row * width + col] = correlate_at(|c| tmp[row * width + c], col, width, w);
+            }
+        }
+        out
+    }
+
+    /// SSIM of one channel from whole filtered planes.
+    fn ssim_plane_whole(x: &[f64], y: &[f64], width: usize, height: usize, w: &[f64; WIN_SIZE]) -> f64 {
+        let sq = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(p, q)| p * q).collect::<Vec<f64>>();
+        let f = |p: &[f64]| gaussian_filter(p, width, height, w);
+        let (ux, uy, uxx, uyy, uxy) = (f(x), f(y), f(&sq(x, x)), f(&sq(y, y)), f(&sq(x, y)));
+        let (c1, c2) = ((K1 * DATA_RANGE).powi(2), (K2 * DATA_RANGE).powi(2));
+        let pad = (WIN_SIZE - 1) / 2;
+        let mut sum = 0.0;
+        for row in pad..height - pad {
+            for col in pad..width - pad {
+                let i = row * width + col;
+                let (mx, my) = (ux[i], uy[i]);
+                let (vx, vy, vxy) = (uxx[i] - mx * mx, uyy[i] - my * my, uxy[i] - mx * my);
+                sum += ((2.0 * mx * my + c1) * (2.0 * vxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2));
+            }
+        }
+        sum / ((height - 2 * pad) * (width - 2 * pad)) as f64
+    }
+
+    #[test]
+    fn row_by_row_ssim_is_the_whole_plane_filter_bit_for_bit() {
+        let w = gaussian_weights();
+        for (width, height) in [(11, 11), (37, 23), (64, 48)] {
+            let to_f = |b: Vec<u8>| b.into_iter().map(|v| f64::from(v) / 255.0).collect::<Vec<f64>>();
+            let x = to_f(noise(width * height, 7));
+            let y = to_f(noise(width * height, 9));
+            let (rows, whole) = (ssim_plane(&x, &y, width, height, &w), ssim_plane_whole(&x, &y, width, height, &w));
+            assert_eq!(rows.to_bits(), whole.to_bits(), "{width}x{height}: {rows} vs {whole}");
+        }
     }
 
     #[test]

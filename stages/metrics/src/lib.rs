@@ -368,6 +368,7 @@ impl MetricsStage {
             lpips: 0.0,
             has_l1_depth: eval.l1_depth.is_some(),
             l1_depth: eval.l1_depth.unwrap_or(0.0),
+            round: view.round,
         })
     }
 

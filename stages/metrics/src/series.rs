@@ -1,7 +1,8 @@
-//! The evaluation time series of a recorded run: one round per stamp at
-//! which `metrics/view` messages were published (the renderer renders
-//! every test view seen so far each time the trainer sends snapshots and
-//! at each loop closure), and the stamps of the tracker's loop closures. The report plots it; the
+//! The evaluation time series of a recorded run: one round per renderer
+//! round whose views `metrics/view` evaluated (the renderer renders every
+//! test view seen so far each time the trainer sends snapshots and at each
+//! loop closure), stamped with its first view's stamp, and the stamps of
+//! the tracker's loop closures. The report plots it; the
 //! on-the-fly experiment (`tools/src/bin/experiment.rs`) tabulates it.
 
 use newton_dataflow::replay::LoadedRecording;
@@ -55,13 +56,18 @@ pub fn mean_std(values: &[f64]) -> Option<(f64, f64)> {
 
 impl Series {
     pub fn from_recording(rec: &LoadedRecording) -> Result<Series> {
-        let mut by_stamp: BTreeMap<u64, Vec<pb::ViewMetrics>> = BTreeMap::new();
+        // A round's views: those of one renderer round (numbered), or, in
+        // recordings made before rounds were numbered, of one stamp.
+        let mut by_round: BTreeMap<(u64, u64), (u64, Vec<pb::ViewMetrics>)> = BTreeMap::new();
         for m in rec.topics.get(&topics::METRICS_VIEW).map(Vec::as_slice).unwrap_or(&[]) {
             let v: pb::ViewMetrics = newton_msgs::decode(&m.topic.name(), &m.payload)?;
-            by_stamp.entry(m.stamp_ns).or_default().push(v);
+            let key = if v.round > 0 { (v.round, 0) } else { (0, m.stamp_ns) };
+            let round = by_round.entry(key).or_insert((m.stamp_ns, Vec::new()));
+            round.0 = round.0.min(m.stamp_ns);
+            round.1.push(v);
         }
-        let rounds = by_stamp
-            .into_iter()
+        let mut rounds: Vec<Round> = by_round
+            .into_values()
             .map(|(stamp_ns, views)| {
                 let psnr: Vec<f64> = views.iter().map(|v| v.psnr).collect();
                 let ssim: Vec<f64> = views.iter().map(|v| v.ssim).filter(|s| s.is_finite()).collect();
@@ -76,6 +82,7 @@ impl Series {
                 }
             })
             .collect();
+        rounds.sort_by_key(|r| r.stamp_ns);
         let mut loop_closures = Vec::new();
         for m in rec.topics.get(&topics::TRACKER_POSES).map(Vec::as_slice).unwrap_or(&[]) {
             let s: pb::PoseSnapshot = newton_msgs::decode(&m.topic.name(), &m.payload)?;
@@ -137,5 +144,46 @@ mod tests {
         let (m, sd) = s.stat(|r| Some(r.psnr)).unwrap();
         assert!((m - 19.0).abs() < 1e-12 && (sd - (14.0f64 / 3.0).sqrt()).abs() < 1e-12, "{m} {sd}");
         assert_eq!(s.stat(|r| r.l1_depth), None);
+    }
+
+    /// `metrics/view` messages of (stamp, round, keyframe, PSNR).
+    fn recording(views: &[(u64, u64, u64, f64)]) -> LoadedRecording {
+        let msgs = views
+            .iter()
+            .enumerate()
+            .map(|(seq, &(stamp_ns, round, keyframe_id, psnr))| {
+                let header =
+                    Some(pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stamp_ns, ..Default::default() });
+                let v = pb::ViewMetrics { header, keyframe_id, psnr, round, ..Default::default() };
+                newton_dataflow::Envelope {
+                    topic: topics::METRICS_VIEW,
+                    seq: seq as u64,
+                    stamp_ns,
+                    payload: newton_msgs::encode(&v).into(),
+                }
+            })
+            .collect();
+        LoadedRecording {
+            run: "test".into(),
+            mode: newton_dataflow::RunMode::Lockstep,
+            seed: 0,
+            pipeline_toml: String::new(),
+            stages: vec!["metrics".into()],
+            topics: [(topics::METRICS_VIEW, msgs)].into(),
+            damage: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn a_round_is_its_numbered_views_or_in_older_recordings_one_stamp() {
+        // Published view by view, 1 ns apart: one round each, at its first view's stamp.
+        let s =
+            Series::from_recording(&recording(&[(100, 1, 9, 20.0), (101, 1, 19, 22.0), (200, 2, 9, 24.0)])).unwrap();
+        assert_eq!(s.rounds.iter().map(|r| (r.stamp_ns, r.views)).collect::<Vec<_>>(), [(100, 2), (200, 1)]);
+        assert_eq!(s.rounds[0].psnr, 21.0);
+        // Unnumbered (round 0): a round per stamp.
+        let s =
+            Series::from_recording(&recording(&[(100, 0, 9, 20.0), (100, 0, 19, 22.0), (200, 0, 9, 24.0)])).unwrap();
+        assert_eq!(s.rounds.iter().map(|r| (r.stamp_ns, r.views)).collect::<Vec<_>>(), [(100, 2), (200, 1)]);
     }
 }

@@ -12,7 +12,10 @@
 //! renderer needs nothing of the trainer's configuration).
 //!
 //! Output: `renderer/view`, one per test view per round, with the models
-//! and weights used.
+//! and weights used and the round's number. A round is published view by
+//! view (`render_round`) and each view renders a tile
+//! of rows at a time, so its memory does not grow with the test views or
+//! the image size.
 //!
 //! Query API: any caller on the bus can ask for a render of any camera and
 //! pose with a zenoh `get` on `newton-query/<run>/renderer` carrying a
@@ -33,7 +36,7 @@ use newton_dataflow::{Ask, DataflowError, Envelope, InvalidKey, Outbox, Ports, R
 use newton_field::occupancy::OccupancyGrid;
 use newton_field::snapshot::delta_base;
 use newton_field::{
-    render_view_with, Backend, BackendFactory, BackendKind, Field, PassConfig, SamplerConfig, Spacing, TrainConfig,
+    render_rows_with, Backend, BackendFactory, BackendKind, Field, PassConfig, SamplerConfig, Spacing, TrainConfig,
 };
 use newton_geom::{Camera, Pose};
 use newton_msgs::{pb, topics, Topic};
@@ -45,6 +48,10 @@ use crate::blend::{Candidate, Layer};
 pub const NAME: &str = "renderer";
 /// Ingested frames kept at most until the tracker says whether they are keyframes.
 const PENDING_FRAMES: usize = 256;
+/// Pixels a view renders at once (whole rows): each model's rays and
+/// renders of one tile, not of the whole view, are held while blending
+/// (about 1 MB a model where a 640x480 view took 17).
+const TILE_PIXELS: u32 = 1 << 15;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -217,6 +224,7 @@ fn rendered_view(
         rgb: rgb.iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect(),
         depth: newton_msgs::codec::depth_to_bytes(depth),
         models: models.iter().map(|&(model_id, weight)| pb::ModelWeight { model_id, weight }).collect(),
+        round: 0,
     }
 }
 
@@ -320,22 +328,38 @@ impl RendererStage {
             .filter_map(|(&id, v)| Some(Candidate { id, anchor: centre(self.anchors.get(&id)?)?, views: v }))
             .collect();
         let chosen = blend::select(&candidates, pose.translation, self.cfg.models_per_view, self.cfg.power);
-        let mut renders = Vec::new();
+        let mut models = Vec::new();
         for &(id, w) in &chosen {
-            let Some(anchor) = self.anchors.get(&id).and_then(|k| self.poses.get(k)) else { continue };
-            let Some(snap) = fresh.get_mut(&id).or_else(|| self.models.get_mut(&id)) else { continue };
-            let pass = PassConfig { sampler: snap.sampler.clone(), ..self.pass.clone() };
-            let r = render_view_with(snap.model.as_mut(), snap.occupancy.as_ref(), anchor, &pass, camera, &pose)
-                .map_err(|e| DataflowError::stage(NAME, format!("rendering model {id}: {e}")))?;
-            renders.push((w, r));
+            let Some(&anchor) = self.anchors.get(&id).and_then(|k| self.poses.get(k)) else { continue };
+            if fresh.contains_key(&id) || self.models.contains_key(&id) {
+                models.push((id, w, anchor));
+            }
         }
-        if renders.is_empty() {
+        if models.is_empty() {
             return Ok(None);
         }
-        let layers: Vec<Layer> =
-            renders.iter().map(|(w, r)| Layer { weight: *w, rgb: &r.rgb, depth: &r.depth, acc: &r.acc }).collect();
-        let (rgb, depth) = blend::blend(&layers, (camera.width * camera.height) as usize);
-        Ok(Some(Blended { rgb, depth, models: chosen }))
+        let pixels = (camera.width * camera.height) as usize;
+        let (mut rgb, mut depth) = (Vec::with_capacity(3 * pixels), Vec::with_capacity(pixels));
+        let tile_rows = (TILE_PIXELS / camera.width.max(1)).max(1);
+        for top in (0..camera.height).step_by(tile_rows as usize) {
+            let rows = top..(top + tile_rows).min(camera.height);
+            let mut renders = Vec::with_capacity(models.len());
+            for (id, w, anchor) in &models {
+                let Some(snap) = fresh.get_mut(id).or_else(|| self.models.get_mut(id)) else { continue };
+                let pass = PassConfig { sampler: snap.sampler.clone(), ..self.pass.clone() };
+                let occupancy = snap.occupancy.as_ref();
+                let r = render_rows_with(snap.model.as_mut(), occupancy, anchor, &pass, camera, &pose, rows.clone())
+                    .map_err(|e| DataflowError::stage(NAME, format!("rendering model {id}: {e}")))?;
+                renders.push((*w, r));
+            }
+            let layers: Vec<Layer> =
+                renders.iter().map(|(w, r)| Layer { weight: *w, rgb: &r.rgb, depth: &r.depth, acc: &r.acc }).collect();
+            let (tile_rgb, tile_depth) = blend::blend(&layers, (camera.width * rows.len() as u32) as usize);
+            rgb.extend_from_slice(&tile_rgb);
+            depth.extend_from_slice(&tile_depth);
+        }
+        let used = models.iter().map(|&(id, w, _)| (id, w)).collect();
+        Ok(Some(Blended { rgb, depth, models: used }))
     }
 
     /// The query API: a `RenderRequest` rendered into a `RenderedView`.
@@ -379,19 +403,31 @@ impl RendererStage {
         Ok(models)
     }
 
+    /// Renders every test view seen so far. Each view is a part of the
+    /// step of its own, 1 ns after the one before, closed by a partial
+    /// watermark and published at once: a round's views (megabytes each at
+    /// 640x480, as many as the test views so far) never wait in memory,
+    /// here or in their consumers, for the round's end.
     fn render_round(&mut self, out: &mut Outbox) -> Result<()> {
         self.rounds += 1;
+        let (round, start) = (self.rounds, out.clock());
         let mut rendered = 0;
-        for kf in self.test_views.clone() {
+        let test_views = self.test_views.clone();
+        for (k, &kf) in test_views.iter().enumerate() {
             let Some(Blended { rgb, depth, models }) = self.render(kf)? else { continue };
             let (camera, frame_index) = self.cameras[&kf];
             let pose = self.poses[&kf];
-            out.emit(topics::RENDERER_VIEW, |header| {
-                rendered_view(header, kf, frame_index, &pose, &camera, &rgb, &depth, &models)
+            out.emit(topics::RENDERER_VIEW, |header| pb::RenderedView {
+                round,
+                ..rendered_view(header, kf, frame_index, &pose, &camera, &rgb, &depth, &models)
             })?;
             rendered += 1;
+            if k + 1 < test_views.len() {
+                out.close_part()?;
+                out.set_clock(start + rendered);
+            }
         }
-        log::info!("renderer: round {}: {rendered} test views from {} models", self.rounds, self.models.len());
+        log::info!("renderer: round {round}: {rendered} test views from {} models", self.models.len());
         Ok(())
     }
 }
