@@ -73,32 +73,12 @@ impl IngestKind {
 
     /// Metres per depth unit when the config gives none.
     pub fn default_depth_scale(&self) -> f64 {
-        match self {
-            IngestKind::Folder => 0.001,
-            IngestKind::Tum => 1.0 / 5000.0,
-            IngestKind::Replica => 1.0 / 6553.5,
-            IngestKind::Scannet => 0.001,
-            IngestKind::IclNuim => 0.001,
-            // Only used for Foxglove `16UC1` depth (millimetres by convention);
-            // NEWTON frames and `32FC1` images are in metres already.
-            IngestKind::Mcap | IngestKind::Ros2 => 0.001,
-        }
+        crate::formats::of(*self).default_depth_scale()
     }
 
     /// Whether this kind reads `key` of `[stages.ingest]`.
     fn reads(self, key: &str) -> bool {
-        let groups: &[&[&str]] = match self {
-            IngestKind::Tum => &[FRAME_KEYS, FILE_KEYS],
-            IngestKind::Folder | IngestKind::Replica | IngestKind::Scannet | IngestKind::IclNuim => {
-                &[FRAME_KEYS, FILE_KEYS, CLOCK_KEYS]
-            }
-            IngestKind::Mcap => &[FRAME_KEYS, FILE_KEYS, TOPIC_KEYS, TF_KEYS],
-            // The file keys are let be (and logged as unread) so that the
-            // default pipeline, which names its recording, switches to a
-            // live camera with one --set.
-            IngestKind::Ros2 => &[FRAME_KEYS, FILE_KEYS, TOPIC_KEYS, LIVE_KEYS],
-        };
-        groups.iter().any(|g| g.contains(&key))
+        crate::formats::of(self).keys().iter().any(|g| g.contains(&key))
     }
 }
 
@@ -113,19 +93,19 @@ const KINDS: [IngestKind; 7] = [
 ];
 
 /// Keys every kind reads: what is done to each frame.
-const FRAME_KEYS: &[&str] =
+pub(crate) const FRAME_KEYS: &[&str] =
     &["intrinsics", "depth_scale", "max_frames", "foxglove", "foxglove_images", "pixel_filter", "crop", "resize"];
 /// Keys of the recorded sources (a file or folder, read in order; kind
 /// `ros2` lets them be, unread).
-const FILE_KEYS: &[&str] = &["path", "stride"];
+pub(crate) const FILE_KEYS: &[&str] = &["path", "stride"];
 /// The virtual clock of formats whose frames carry no stamps.
-const CLOCK_KEYS: &[&str] = &["rate_hz"];
+pub(crate) const CLOCK_KEYS: &[&str] = &["rate_hz"];
 /// Image topics, and how colour and depth are paired (MCAP and live ROS 2).
-const TOPIC_KEYS: &[&str] = &["color_topic", "depth_topic", "camera_info_topic", "max_dt"];
+pub(crate) const TOPIC_KEYS: &[&str] = &["color_topic", "depth_topic", "camera_info_topic", "max_dt"];
 /// Ground truth from a bag's `/tf`.
-const TF_KEYS: &[&str] = &["world_frame", "camera_frame"];
+pub(crate) const TF_KEYS: &[&str] = &["world_frame", "camera_frame"];
 /// The live ROS 2 stream.
-const LIVE_KEYS: &[&str] = &["connect", "domain_id", "ros2_keys", "idle_timeout_s", "live_buffer_mb"];
+pub(crate) const LIVE_KEYS: &[&str] = &["connect", "domain_id", "ros2_keys", "idle_timeout_s", "live_buffer_mb"];
 
 /// The ingest stage's settings: where frames come from ([`Input`], one
 /// variant per source, holding only what it reads) and what is done to

@@ -1,45 +1,39 @@
 //! The ingest stage: the dataflow's only source. It reads an RGB-D data set
-//! from disk ([`folder`] for a plain color/depth/pose folder, [`tum`] for
-//! TUM RGB-D, [`replica`] for Replica in NICE-SLAM's layout, [`scannet`]
-//! for ScanNet exported frames, [`icl`] for ICL-NUIM in Open3D's layout,
-//! [`mod@mcap`] for NEWTON recordings and Foxglove image topics, [`ros2`]
-//! for rosbag2 bags with MCAP storage), or subscribes to a robot's live
-//! ROS 2 camera topics over zenoh ([`ros2_live`], kind `ros2`), turns every
-//! frame into RGB8 colour, z-depth in metres, pinhole intrinsics and the
-//! optional ground-truth pose, optionally crops and resizes it, and
-//! publishes it on `ingest/frames` with a running `ingest/status`, plus
-//! Foxglove mirrors of the images, calibration and ground truth for viewers.
-//! It owns the file formats, their validation (every error names the file or
-//! config key), the depth scales, the association of colour, depth and
-//! ground truth by timestamp, and the stamps: data set time, or a virtual
-//! clock at `rate_hz` for data without timestamps. No wall clock, no
-//! randomness.
+//! from disk (a plain color/depth/pose folder, TUM RGB-D, Replica in
+//! NICE-SLAM's layout, ScanNet exported frames, ICL-NUIM in Open3D's
+//! layout, NEWTON recordings and Foxglove image topics in MCAP, rosbag2
+//! bags with MCAP storage), or subscribes to a robot's live ROS 2 camera
+//! topics over zenoh (kind `ros2`), turns every frame into RGB8 colour,
+//! z-depth in metres, pinhole intrinsics and the optional ground-truth
+//! pose, optionally crops and resizes it, and publishes it on
+//! `ingest/frames` with a running `ingest/status`, plus Foxglove mirrors of
+//! the images, calibration and ground truth for viewers.
+//! It owns the file formats (`formats/`, one module per kind behind one
+//! trait, their shared text parsing in `formats/parse.rs`), their
+//! validation (every error names the file or config key), the depth
+//! scales, the association of colour, depth and ground truth by timestamp,
+//! and the stamps: data set time, or a virtual clock at `rate_hz` for data
+//! without timestamps. No wall clock, no randomness.
 //!
 //! The readers ([`reader::Reader`]) are plain code with no bus; the
 //! [`IngestStage`] only adapts them to the [`Stage`] trait. It must not know
 //! anything about what consumes frames: no tracker, no field, no metric.
 
 mod config;
-mod folder;
-mod icl;
-mod mcap;
+mod formats;
 mod raw_image;
 mod reader;
-mod replica;
-mod ros2;
-mod ros2_live;
-mod scannet;
-mod tum;
 
 pub use config::{FilesInput, IngestConfig, IngestKind, Input, McapInput, PixelFilter, Ros2Input, Ros2Keys};
+use formats::ros2_live;
 pub use reader::{Entry, EntryData, Frame, IngestError, Reader, MAX_IMAGE_BYTES};
 
 /// What the fuzz targets (`tools/src/fuzz_targets.rs`) drive: decoders of
 /// untrusted files and messages, each of which must return an error, never
 /// panic.
 pub mod fuzzed {
+    pub use crate::formats::ros2::decode_every_way;
     pub use crate::reader::{load_color, load_depth};
-    pub use crate::ros2::decode_every_way;
 }
 
 use newton_dataflow::{DataflowError, Outbox, Ports, Produced, Result, Stage};

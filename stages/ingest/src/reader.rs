@@ -6,8 +6,8 @@
 //! the first frame, and the number of frames is known. Images are decoded
 //! one frame at a time by [`Reader::load`].
 
-use crate::config::{IngestConfig, IngestKind, Input};
-use crate::mcap::{McapFrame, McapSource};
+use crate::config::IngestConfig;
+use crate::formats::mcap::{McapFrame, McapSource};
 use newton_geom::{Camera, Pose};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -124,23 +124,7 @@ pub struct Reader {
 impl Reader {
     /// Opens the file or folder of `cfg` with the reader of its kind.
     pub fn open(cfg: &IngestConfig) -> Result<Reader, IngestError> {
-        let (scale, k) = (cfg.depth_scale, cfg.intrinsics);
-        let mut reader = match &cfg.input {
-            Input::Files(f) => match f.kind {
-                IngestKind::Tum => crate::tum::open(&f.path, k, scale),
-                IngestKind::Replica => crate::replica::open(&f.path, k, scale, f.rate_hz),
-                IngestKind::Scannet => crate::scannet::open(&f.path, k, scale, f.rate_hz),
-                IngestKind::IclNuim => crate::icl::open(&f.path, k, scale, f.rate_hz),
-                IngestKind::Folder => crate::folder::open(&f.path, k, scale, f.rate_hz),
-                IngestKind::Mcap | IngestKind::Ros2 => {
-                    Err(IngestError::Config(format!("kind {} is not a data set folder", f.kind.as_str())))
-                }
-            },
-            Input::Mcap(m) => crate::mcap::open(m, k, scale),
-            Input::Ros2(_) => Err(IngestError::Config(
-                "stages.ingest.kind: \"ros2\" is a live stream, read by `newton run` only; record it (`newton run` writes run.mcap) and read that, or a bag, with kind \"mcap\"".into(),
-            )),
-        }?;
+        let mut reader = crate::formats::of(cfg.kind()).open(cfg)?;
         reader.crop = cfg.crop;
         reader.resize = cfg.resize;
         Ok(reader)
@@ -350,48 +334,6 @@ pub fn resize_depth_nearest(depth: &[f32], w: u32, h: u32, nw: u32, nh: u32) -> 
     out
 }
 
-/// A row-major 4x4 camera_to_world (= world_from_camera) matrix as a pose,
-/// or why it is not one (non-finite entries, such as ScanNet's `-inf`
-/// frames; a bottom row other than `0 0 0 1`; no rotation).
-pub fn pose_from_matrix(m: &[f64; 16]) -> Result<Pose, String> {
-    if m.iter().any(|x| !x.is_finite()) {
-        return Err("non-finite pose matrix".into());
-    }
-    let bottom = [m[12], m[13], m[14], m[15]];
-    if bottom.iter().zip([0.0, 0.0, 0.0, 1.0]).any(|(a, b)| (a - b).abs() > 1e-6) {
-        return Err(format!("pose matrix bottom row is {bottom:?}, not [0, 0, 0, 1]"));
-    }
-    let rows = [[m[0], m[1], m[2], m[3]], [m[4], m[5], m[6], m[7]], [m[8], m[9], m[10], m[11]]];
-    Pose::from_rows(&rows).ok_or_else(|| "pose matrix has no rotation (not orthonormal, or a reflection)".to_string())
-}
-
-/// Every whitespace-separated number of `text` (`nan` and `inf` parse).
-pub(crate) fn parse_all_numbers(text: &str) -> Result<Vec<f64>, String> {
-    text.split_whitespace().map(|t| t.parse::<f64>().map_err(|_| format!("{t:?} is not a number"))).collect()
-}
-
-/// Reads a text file holding exactly 16 numbers (a 4x4 matrix, row-major).
-pub(crate) fn read_matrix_file(path: &Path) -> Result<[f64; 16], IngestError> {
-    let text = std::fs::read_to_string(path).map_err(|e| IngestError::file(path, format!("cannot read: {e}")))?;
-    let v = parse_all_numbers(&text).map_err(|why| IngestError::file(path, why))?;
-    v.try_into().map_err(|v: Vec<f64>| {
-        IngestError::file(path, format!("expected a 4x4 matrix (16 numbers), found {} numbers", v.len()))
-    })
-}
-
-/// Checks `[fx, fy, cx, cy]` read from a file.
-pub(crate) fn check_intrinsics(path: &Path, k: [f64; 4]) -> Result<[f64; 4], IngestError> {
-    let [fx, fy, cx, cy] = k;
-    if fx.is_finite() && fx > 0.0 && fy.is_finite() && fy > 0.0 && cx.is_finite() && cy.is_finite() {
-        Ok(k)
-    } else {
-        Err(IngestError::file(
-            path,
-            format!("fx and fy must be positive, cx and cy finite (got fx = {fx}, fy = {fy}, cx = {cx}, cy = {cy})"),
-        ))
-    }
-}
-
 /// Frames one by one; frames to skip are logged, counted and left out.
 impl Iterator for Reader {
     type Item = Result<Frame, IngestError>;
@@ -408,12 +350,6 @@ impl Iterator for Reader {
             return Some(self.load(entry));
         }
     }
-}
-
-/// `dir/name` relative to `dir` as a `/`-separated string.
-pub(crate) fn relative(dir: &Path, path: &Path) -> String {
-    let rel = path.strip_prefix(dir).unwrap_or(path);
-    rel.components().map(|c| c.as_os_str().to_string_lossy()).collect::<Vec<_>>().join("/")
 }
 
 /// Most memory one image may decode to: a 4K RGB frame needs 25 MB, its

@@ -27,10 +27,12 @@
 //! that one record back (re-framed as a tiny MCAP for the same reader), so
 //! memory stays at one chunk whatever the recording's length.
 
-use crate::config::McapInput;
+use super::parse::{associate_within, fmt_stamp};
+use super::ros2::{self, BagRef};
+use super::{mcap_input, Format, KeyGroups};
+use crate::config::{IngestConfig, McapInput, FILE_KEYS, FRAME_KEYS, TF_KEYS, TOPIC_KEYS};
 use crate::raw_image::{is_color_encoding, is_depth_encoding, RawImageRef};
 use crate::reader::{Entry, EntryData, ExpectedSize, IngestError, RawFrame, Reader};
-use crate::ros2::{self, BagRef};
 use newton_dataflow::mcap_read::{self, Channel, Contents, Message};
 use newton_geom::{Camera, Pose};
 use newton_msgs::foxglove::{CameraCalibration, RawImage};
@@ -102,10 +104,6 @@ fn stamp_of(t: Option<&prost_types::Timestamp>) -> Option<u64> {
     let s = u64::try_from(t.seconds).ok()?;
     let n = u64::try_from(t.nanos).ok().filter(|&n| n < 1_000_000_000)?;
     s.checked_mul(1_000_000_000)?.checked_add(n)
-}
-
-fn fmt_stamp(ns: u64) -> String {
-    format!("{}.{:09}", ns / 1_000_000_000, ns % 1_000_000_000)
 }
 
 /// What the scan keeps of one message (no image buffers).
@@ -266,6 +264,25 @@ fn is_compressed_format(e: &str) -> bool {
 pub(crate) fn topic_matches(topic: &str, name: &str) -> bool {
     let name = name.trim_start_matches('/');
     topic == name || topic.trim_start_matches('/') == name || topic.ends_with(&format!("/{name}"))
+}
+
+/// An MCAP file or a rosbag2 folder. Its depth scale is only used for
+/// Foxglove and ROS `16UC1` depth (millimetres by convention); NEWTON frames
+/// and `32FC1` images are in metres already.
+pub(crate) struct Mcap;
+
+impl Format for Mcap {
+    fn default_depth_scale(&self) -> f64 {
+        0.001
+    }
+
+    fn keys(&self) -> KeyGroups {
+        &[FRAME_KEYS, FILE_KEYS, TOPIC_KEYS, TF_KEYS]
+    }
+
+    fn open(&self, cfg: &IngestConfig) -> Result<Reader, IngestError> {
+        open(mcap_input(cfg)?, cfg.intrinsics, cfg.depth_scale)
+    }
 }
 
 /// Opens an MCAP file as a frame source.
@@ -639,7 +656,7 @@ fn open_foxglove(
         None => calibration_intrinsics(&path, contents, calibrations, &colors[0].frame_id)?,
     };
     source.intrinsics = Some(k);
-    let pairs = crate::tum::associate_within(
+    let pairs = associate_within(
         &colors.iter().map(|s| s.stamp).collect::<Vec<_>>(),
         &depths.iter().map(|s| s.stamp).collect::<Vec<_>>(),
         (cfg.max_dt * 1e9).round() as u64,

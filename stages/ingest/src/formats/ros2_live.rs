@@ -1,5 +1,5 @@
 //! Live ROS 2 camera topics over zenoh (ingest kind `ros2`): the same CDR
-//! messages as a bag ([`crate::ros2`]), subscribed to on a zenoh router
+//! messages as a bag ([`super::ros2`]), subscribed to on a zenoh router
 //! that a robot publishes to.
 //!
 //! Two key layouts, `ros2_keys`:
@@ -19,9 +19,12 @@
 //! `max_frames` frames, or when nothing has arrived for `idle_timeout_s`.
 //! Live frames carry no ground truth (no /tf is read here).
 
+use super::ros2::{self, CameraInfo};
+use super::{Format, KeyGroups};
 use crate::config::{IngestConfig, Ros2Input, Ros2Keys};
+use crate::config::{FILE_KEYS, FRAME_KEYS, LIVE_KEYS, TOPIC_KEYS};
+use crate::reader::Reader;
 use crate::reader::{apply_crop, apply_resize, Frame, IngestError, RawFrame};
-use crate::ros2::{self, CameraInfo};
 use newton_geom::Camera;
 use std::collections::VecDeque;
 use std::path::PathBuf;
@@ -145,6 +148,30 @@ pub struct Live {
     last_notice: Instant,
     unpaired: u64,
     next_index: u64,
+}
+
+/// Live ROS 2 camera topics: a stream the stage subscribes to ([`Live`]),
+/// not a sequence a [`Reader`] lists.
+pub(crate) struct Ros2Live;
+
+impl Format for Ros2Live {
+    /// Only used for `16UC1` depth, millimetres by ROS convention.
+    fn default_depth_scale(&self) -> f64 {
+        0.001
+    }
+
+    /// The file keys are let be (and logged as unread) so that the default
+    /// pipeline, which names its recording, switches to a live camera with
+    /// one `--set`.
+    fn keys(&self) -> KeyGroups {
+        &[FRAME_KEYS, FILE_KEYS, TOPIC_KEYS, LIVE_KEYS]
+    }
+
+    fn open(&self, _cfg: &IngestConfig) -> Result<Reader, IngestError> {
+        Err(IngestError::Config(
+            "stages.ingest.kind: \"ros2\" is a live stream, read by `newton run` only; record it (`newton run` writes run.mcap) and read that, or a bag, with kind \"mcap\"".into(),
+        ))
+    }
 }
 
 /// The key expression of `topic` in layout `keys`.

@@ -14,11 +14,15 @@
 //! a `pose/` folder there is no ground truth. Stamps come from the virtual
 //! clock (`rate_hz`; ScanNet's sensor runs at 30 Hz).
 
-use crate::folder::virtual_stamp;
-use crate::reader::{check_intrinsics, pose_from_matrix, read_matrix_file, relative, Entry, IngestError, Reader};
+use super::parse::{check_intrinsics, pose_from_matrix, read_matrix_file, relative, virtual_stamp};
+use super::FolderFormat;
+use crate::reader::{Entry, IngestError, Reader};
 use std::path::Path;
 
 const COLOR_EXTS: &[&str] = &["jpg", "jpeg", "png"];
+
+/// ScanNet's exported frames.
+pub(crate) const FORMAT: FolderFormat = FolderFormat { depth_scale: 0.001, open };
 
 /// Opens a ScanNet scene export (`.../scene0000_00`).
 pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64, rate_hz: f64) -> Result<Reader, IngestError> {

@@ -7,8 +7,9 @@
 //! renders' 1200x680, fx = fy = 600, cx = 599.5, cy = 339.5 (an image of
 //! another size is then an error). Stamps come from the virtual clock.
 
-use crate::folder::{parse_numbers, virtual_stamp};
-use crate::reader::{pose_from_matrix, relative, Entry, ExpectedSize, IngestError, Reader};
+use super::parse::{lines, parse_numbers, pose_from_matrix, relative, virtual_stamp};
+use super::FolderFormat;
+use crate::reader::{Entry, ExpectedSize, IngestError, Reader};
 use newton_geom::Pose;
 use std::path::{Path, PathBuf};
 
@@ -22,6 +23,9 @@ const COLOR_EXTS: &[&str] = &["jpg", "jpeg", "png"];
 fn color_file(results: &Path, i: usize) -> Option<PathBuf> {
     COLOR_EXTS.iter().map(|e| results.join(format!("frame{i:06}.{e}"))).find(|p| p.is_file())
 }
+
+/// Replica in NICE-SLAM's layout.
+pub(crate) const FORMAT: FolderFormat = FolderFormat { depth_scale: 1.0 / 6553.5, open };
 
 /// Opens a NICE-SLAM Replica scene folder (`.../Replica/room0`).
 pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64, rate_hz: f64) -> Result<Reader, IngestError> {
@@ -94,16 +98,12 @@ pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64, rate_hz:
 
 /// One pose per non-empty line: 16 numbers, or why the frame is skipped.
 fn read_traj(path: &Path) -> Result<Vec<Result<Option<Pose>, String>>, IngestError> {
-    let text = std::fs::read_to_string(path).map_err(|e| IngestError::file(path, format!("cannot read: {e}")))?;
     let mut poses = Vec::new();
-    for (k, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
+    for (line_no, line) in lines(path)? {
+        let line = line.as_str();
         let m = parse_numbers::<16>(line)
-            .map_err(|why| IngestError::line(path, k + 1, format!("{why} (a row-major 4x4 matrix per line)")))?;
-        poses.push(pose_from_matrix(&m).map(Some).map_err(|why| format!("traj.txt line {}: {why}", k + 1)));
+            .map_err(|why| IngestError::line(path, line_no, format!("{why} (a row-major 4x4 matrix per line)")))?;
+        poses.push(pose_from_matrix(&m).map(Some).map_err(|why| format!("traj.txt line {}: {why}", line_no)));
     }
     Ok(poses)
 }

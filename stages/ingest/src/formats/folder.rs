@@ -7,12 +7,17 @@
 //! from the config, else from `camera.json` (`{"fx":..,"fy":..,"cx":..,"cy":..}`).
 //! Stamps come from the virtual clock: `index * 1e9 / rate_hz`.
 
-use crate::reader::{relative, Entry, IngestError, Reader};
+use super::parse::{lines, parse_numbers, relative, virtual_stamp};
+use super::FolderFormat;
+use crate::reader::{Entry, IngestError, Reader};
 use newton_geom::Pose;
 use std::path::{Path, PathBuf};
 
 const COLOR_EXTS: &[&str] = &["png", "jpg", "jpeg"];
 const DEPTH_EXTS: &[&str] = &["pgm", "png"];
+
+/// A plain colour/depth/pose folder.
+pub(crate) const FORMAT: FolderFormat = FolderFormat { depth_scale: 0.001, open };
 
 /// Opens a folder data set. `depth_scale` is metres per depth unit.
 pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64, rate_hz: f64) -> Result<Reader, IngestError> {
@@ -59,44 +64,22 @@ pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64, rate_hz:
     Ok(Reader::new(entries, intrinsics, depth_scale))
 }
 
-/// `index * 1e9 / rate_hz` nanoseconds, rounded.
-pub fn virtual_stamp(index: u64, rate_hz: f64) -> u64 {
-    (index as f64 * 1e9 / rate_hz).round() as u64
-}
-
 fn find(dir: &Path, sub: &str, number: usize, exts: &[&str]) -> Option<PathBuf> {
     exts.iter().map(|e| dir.join(sub).join(format!("{number}.{e}"))).find(|p| p.is_file())
 }
 
 /// One entry per non-comment line: the pose, or why the frame is skipped.
 fn read_poses(path: &Path) -> Result<Vec<Result<Option<Pose>, String>>, IngestError> {
-    let text = std::fs::read_to_string(path).map_err(|e| IngestError::file(path, format!("cannot read: {e}")))?;
     let mut poses = Vec::new();
-    for (k, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let v = parse_numbers::<7>(line).map_err(|why| IngestError::line(path, k + 1, why))?;
+    for (line_no, line) in lines(path)? {
+        let line = line.as_str();
+        let v = parse_numbers::<7>(line).map_err(|why| IngestError::line(path, line_no, why))?;
         poses.push(match Pose::from_tum(v) {
             Some(p) => Ok(Some(p)),
-            None => Err(format!("pose.txt line {}: non-finite or degenerate pose", k + 1)),
+            None => Err(format!("pose.txt line {}: non-finite or degenerate pose", line_no)),
         });
     }
     Ok(poses)
-}
-
-/// Exactly `N` whitespace-separated numbers (`nan` and `inf` parse).
-pub(crate) fn parse_numbers<const N: usize>(line: &str) -> Result<[f64; N], String> {
-    let tokens: Vec<&str> = line.split_whitespace().collect();
-    if tokens.len() != N {
-        return Err(format!("expected {N} numbers, found {} in {line:?}", tokens.len()));
-    }
-    let mut v = [0.0; N];
-    for (x, t) in v.iter_mut().zip(&tokens) {
-        *x = t.parse().map_err(|_| format!("{t:?} is not a number"))?;
-    }
-    Ok(v)
 }
 
 #[derive(serde::Deserialize)]

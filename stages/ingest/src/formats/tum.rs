@@ -7,6 +7,9 @@
 //! Stamps are the colour timestamps in nanoseconds, parsed exactly from
 //! their decimal text. Depth PNGs are 16-bit, 1/5000 m per unit by default.
 
+use super::parse::{associate_within, fmt_stamp, lines, parse_numbers, parse_stamp};
+use super::{files, Format, KeyGroups};
+use crate::config::{IngestConfig, FILE_KEYS, FRAME_KEYS};
 use crate::reader::{Entry, IngestError, Reader};
 use newton_geom::Pose;
 use std::path::Path;
@@ -20,6 +23,23 @@ pub const TUM_INTRINSICS: &[(&[&str], [f64; 4])] = &[
     (&["freiburg2", "fr2"], [520.9, 521.0, 325.1, 249.7]),
     (&["freiburg3", "fr3"], [535.4, 539.2, 320.1, 247.6]),
 ];
+
+/// TUM RGB-D: its frames carry stamps, so it reads no clock.
+pub(crate) struct Tum;
+
+impl Format for Tum {
+    fn default_depth_scale(&self) -> f64 {
+        1.0 / 5000.0
+    }
+
+    fn keys(&self) -> KeyGroups {
+        &[FRAME_KEYS, FILE_KEYS]
+    }
+
+    fn open(&self, cfg: &IngestConfig) -> Result<Reader, IngestError> {
+        open(&files(cfg)?.path, cfg.intrinsics, cfg.depth_scale)
+    }
+}
 
 /// Opens a TUM RGB-D sequence folder. `depth_scale` is metres per depth unit.
 pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64) -> Result<Reader, IngestError> {
@@ -83,24 +103,6 @@ pub fn guess_intrinsics(dir: &Path) -> Option<[f64; 4]> {
     TUM_INTRINSICS.iter().find(|(keys, _)| keys.iter().any(|k| name.contains(k))).map(|(_, k)| *k)
 }
 
-/// A timestamp in seconds (`1305031102.175304`) as nanoseconds, exactly
-/// (digits past the ninth decimal are dropped).
-pub fn parse_stamp(s: &str) -> Option<u64> {
-    let (int, frac) = s.split_once('.').unwrap_or((s, ""));
-    if int.is_empty() && frac.is_empty() {
-        return None;
-    }
-    if !int.bytes().chain(frac.bytes()).all(|b| b.is_ascii_digit()) {
-        return None;
-    }
-    let secs: u64 = if int.is_empty() { 0 } else { int.parse().ok()? };
-    let mut ns = 0u64;
-    for k in 0..9 {
-        ns = ns * 10 + frac.as_bytes().get(k).map_or(0, |b| u64::from(b - b'0'));
-    }
-    secs.checked_mul(1_000_000_000)?.checked_add(ns)
-}
-
 #[derive(Debug)]
 struct Listed {
     stamp: u64,
@@ -115,16 +117,6 @@ struct GroundTruth {
     line: usize,
 }
 
-fn lines(path: &Path) -> Result<Vec<(usize, String)>, IngestError> {
-    let text = std::fs::read_to_string(path).map_err(|e| IngestError::file(path, format!("cannot read: {e}")))?;
-    Ok(text
-        .lines()
-        .enumerate()
-        .map(|(k, l)| (k + 1, l.trim().to_string()))
-        .filter(|(_, l)| !l.is_empty() && !l.starts_with('#'))
-        .collect())
-}
-
 /// Stamps must increase (`strict`) or at least not decrease.
 fn check_order(path: &Path, line: usize, prev: Option<u64>, stamp: u64, strict: bool) -> Result<(), IngestError> {
     match prev {
@@ -135,10 +127,6 @@ fn check_order(path: &Path, line: usize, prev: Option<u64>, stamp: u64, strict: 
         )),
         _ => Ok(()),
     }
-}
-
-fn fmt_stamp(ns: u64) -> String {
-    format!("{}.{:09}", ns / 1_000_000_000, ns % 1_000_000_000)
 }
 
 fn read_list(path: &Path, strict: bool) -> Result<Vec<Listed>, IngestError> {
@@ -162,7 +150,7 @@ fn read_list(path: &Path, strict: bool) -> Result<Vec<Listed>, IngestError> {
 fn read_groundtruth(path: &Path) -> Result<Vec<GroundTruth>, IngestError> {
     let mut out: Vec<GroundTruth> = Vec::new();
     for (line, text) in lines(path)? {
-        let v = crate::folder::parse_numbers::<8>(&text).map_err(|why| IngestError::line(path, line, why))?;
+        let v = parse_numbers::<8>(&text).map_err(|why| IngestError::line(path, line, why))?;
         let t = text.split_whitespace().next().unwrap_or("");
         let stamp = parse_stamp(t)
             .ok_or_else(|| IngestError::line(path, line, format!("{t:?} is not a timestamp in seconds")))?;
@@ -174,37 +162,9 @@ fn read_groundtruth(path: &Path) -> Result<Vec<GroundTruth>, IngestError> {
     Ok(out)
 }
 
-/// `associate.py`: every (colour, depth) pair closer than [`MAX_DT_NS`],
-/// closest first (ties by colour then depth position), each image used at
-/// most once; returned in colour order.
+/// [`associate_within`] TUM's tolerance, [`MAX_DT_NS`].
 pub(crate) fn associate(rgb: &[u64], depth: &[u64]) -> Vec<(usize, usize)> {
     associate_within(rgb, depth, MAX_DT_NS)
-}
-
-/// [`associate`] with pairs closer than `max_dt_ns`.
-pub(crate) fn associate_within(rgb: &[u64], depth: &[u64], max_dt_ns: u64) -> Vec<(usize, usize)> {
-    let mut candidates = Vec::new();
-    for (i, &t) in rgb.iter().enumerate() {
-        let lo = depth.partition_point(|&d| d + max_dt_ns <= t);
-        for (j, &d) in depth.iter().enumerate().skip(lo) {
-            if d >= t + max_dt_ns {
-                break;
-            }
-            candidates.push((t.abs_diff(d), i, j));
-        }
-    }
-    candidates.sort_unstable();
-    let (mut rgb_used, mut depth_used) = (vec![false; rgb.len()], vec![false; depth.len()]);
-    let mut pairs = Vec::new();
-    for (_, i, j) in candidates {
-        if !rgb_used[i] && !depth_used[j] {
-            rgb_used[i] = true;
-            depth_used[j] = true;
-            pairs.push((i, j));
-        }
-    }
-    pairs.sort_unstable();
-    pairs
 }
 
 /// The ground-truth line nearest to `t`, if closer than [`MAX_DT_NS`]
@@ -228,17 +188,6 @@ mod tests {
     fn intrinsics_are_guessed_from_fr1_and_fr3_folder_names() {
         assert_eq!(guess_intrinsics(Path::new("/d/rgbd_dataset_freiburg1_xyz")), Some([517.3, 516.5, 318.6, 255.3]));
         assert_eq!(guess_intrinsics(Path::new("fr3_office")), Some([535.4, 539.2, 320.1, 247.6]));
-    }
-
-    #[test]
-    fn stamps_parse_exactly() {
-        assert_eq!(parse_stamp("1305031102.175304"), Some(1_305_031_102_175_304_000));
-        assert_eq!(parse_stamp("12"), Some(12_000_000_000));
-        assert_eq!(parse_stamp(".5"), Some(500_000_000));
-        assert_eq!(parse_stamp("1.1234567891"), Some(1_123_456_789));
-        assert_eq!(parse_stamp("1e9"), None);
-        assert_eq!(parse_stamp("-1.0"), None);
-        assert_eq!(parse_stamp(""), None);
     }
 
     #[test]

@@ -27,8 +27,8 @@
 //! Every malformed message is an error naming its topic and message index
 //! (its position on that topic, from 0, across splits).
 
+use super::mcap::{list, read_message, topic_matches, McapFrame, McapRef};
 use crate::config::McapInput;
-use crate::mcap::{list, read_message, topic_matches, McapFrame, McapRef};
 use crate::raw_image::{depth_from_units, is_color_encoding, is_depth_encoding, RawImageRef};
 use crate::reader::{Entry, EntryData, ExpectedSize, IngestError, RawFrame};
 use newton_dataflow::mcap_read::{self, Channel, Contents, Message};
@@ -419,7 +419,7 @@ pub(crate) struct BagFile {
     pub file_len: u64,
 }
 
-/// The opened bag, as [`crate::mcap::McapSource::load`] needs it.
+/// The opened bag, as [`super::mcap::McapSource::load`] needs it.
 #[derive(Debug, Clone)]
 pub(crate) struct Bag {
     files: Vec<BagFile>,
@@ -512,7 +512,7 @@ pub(crate) fn scan_files(paths: &[PathBuf]) -> Result<(Scan, Vec<BagFile>), Inge
     Ok((scan, files))
 }
 
-/// What [`open`] gives [`crate::mcap`] to build its reader from.
+/// What [`open`] gives [`super::mcap`] to build its reader from.
 pub(crate) struct Opened {
     pub entries: Vec<Entry>,
     pub intrinsics: [f64; 4],
@@ -628,7 +628,7 @@ pub(crate) fn open(
         None => camera_info(cfg, origin, &scan, &color_topic, &frame_id)?,
     };
     let max_dt_ns = (cfg.max_dt * 1e9).round() as u64;
-    let pairs = crate::tum::associate_within(
+    let pairs = super::parse::associate_within(
         &colors.iter().map(|s| s.stamp).collect::<Vec<_>>(),
         &depths.iter().map(|s| s.stamp).collect::<Vec<_>>(),
         max_dt_ns,

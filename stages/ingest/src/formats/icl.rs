@@ -11,14 +11,18 @@
 //! estimate, not ground truth, and is not read. Stamps come from the
 //! virtual clock.
 
-use crate::folder::virtual_stamp;
-use crate::reader::{check_intrinsics, parse_all_numbers, pose_from_matrix, Entry, ExpectedSize, IngestError, Reader};
+use super::parse::{check_intrinsics, lines, parse_all_numbers, pose_from_matrix, virtual_stamp};
+use super::FolderFormat;
+use crate::reader::{Entry, ExpectedSize, IngestError, Reader};
 use newton_geom::Pose;
 use std::collections::BTreeMap;
 use std::path::Path;
 
 /// The ICL-NUIM camera: `[fx, fy, cx, cy]` at 640x480.
 pub const ICL_INTRINSICS: [f64; 4] = [525.0, 525.0, 319.5, 239.5];
+
+/// ICL-NUIM in Open3D's layout.
+pub(crate) const FORMAT: FolderFormat = FolderFormat { depth_scale: 0.001, open };
 
 /// Opens an ICL-NUIM sequence folder in Open3D's layout.
 pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64, rate_hz: f64) -> Result<Reader, IngestError> {
@@ -76,18 +80,14 @@ pub fn open(dir: &Path, intrinsics: Option<[f64; 4]>, depth_scale: f64, rate_hz:
 
 /// `(line, depth file, colour file)` for every non-comment line.
 fn read_match(path: &Path) -> Result<Vec<(usize, String, String)>, IngestError> {
-    let text = std::fs::read_to_string(path).map_err(|e| IngestError::file(path, format!("cannot read: {e}")))?;
     let mut out = Vec::new();
-    for (k, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
+    for (line_no, line) in lines(path)? {
+        let line = line.as_str();
         let tokens: Vec<&str> = line.split_whitespace().collect();
         let [depth, color] = tokens[..] else {
             return Err(IngestError::line(
                 path,
-                k + 1,
+                line_no,
                 format!("expected `depth_file color_file`, found {} fields", tokens.len()),
             ));
         };
@@ -98,11 +98,11 @@ fn read_match(path: &Path) -> Result<Vec<(usize, String, String)>, IngestError> 
         if is_jpeg(depth) {
             return Err(IngestError::line(
                 path,
-                k + 1,
+                line_no,
                 format!("{depth:?} is a JPEG: the depth file comes first (`depth_file color_file`)"),
             ));
         }
-        out.push((k + 1, depth.to_string(), color.to_string()));
+        out.push((line_no, depth.to_string(), color.to_string()));
     }
     if out.is_empty() {
         return Err(IngestError::file(path, "lists no frame"));
