@@ -5,8 +5,8 @@
 //! the trajectory file is read here, once.
 
 use crate::drift::DriftModel;
-use crate::rgbd::RgbdConfig;
-use crate::trajectory::PoseFile;
+use crate::kinds::rgbd::RgbdConfig;
+use crate::kinds::trajectory::PoseFile;
 use newton_dataflow::InvalidKey;
 use serde::Deserialize;
 use std::path::PathBuf;

@@ -349,7 +349,7 @@ fn room_loop_closes_once_and_lowers_the_ate() {
     let kfs = keyframes_of(&out);
     let snaps = snapshots_of(&out);
     assert_eq!(snaps.len(), 1, "one loop");
-    assert_eq!(stage.tracker().loops(), 1);
+    assert_eq!(stage.loops(), 1);
     let gt = |id: u64| frames[kfs[id as usize].1 as usize].pose;
     let before: Vec<(u64, Pose)> = kfs.iter().take(snaps[0].poses.len()).map(|k| (k.0, k.2)).collect();
     let after: Vec<(u64, Pose)> =
@@ -569,8 +569,8 @@ fn the_rgbd_tracker_restored_continues_exactly() {
 /// Keyframes an rgbd tracker stage holds.
 fn first_kind_keyframes(stage: &TrackerStage) -> usize {
     match &stage.source {
-        Source::Rgbd(r) => r.keyframes(),
-        _ => 0,
+        Source::Frames(k) => k.keyframes(),
+        Source::External(_) => 0,
     }
 }
 
@@ -600,7 +600,7 @@ fn going_round_a_closed_loop_again_adds_no_keyframes() {
     let frames: Vec<_> = (0..generator.frame_count()).map(|i| generator.render(i).unwrap()).collect();
     let laps = 3;
     let go_round = |reuse: bool| {
-        let mut t = rgbd::RgbdTracker::new(RgbdConfig { reuse_keyframes: reuse, ..RgbdConfig::default() });
+        let mut t = RgbdTracker::new(RgbdConfig { reuse_keyframes: reuse, ..RgbdConfig::default() });
         let (mut per_lap, mut last_lap) = (Vec::new(), Vec::new());
         for lap in 0..laps {
             for (i, f) in frames.iter().enumerate() {

@@ -6,7 +6,7 @@
 //! for every metre travelled since, and 45 degrees of view direction), the
 //! two are aligned directly (geometric verification: inlier
 //! ratio and photometric residual), and a verified loop is closed by the
-//! pose graph of `posegraph.rs` over the keyframes between them. The
+//! pose graph of `../posegraph.rs` over the keyframes between them. The
 //! graph has the odometry chain, the loop, and covisibility edges: each new
 //! keyframe is also aligned directly to up to `pose_graph_edges` of its most
 //! covisible recent keyframes (within `loop_min_gap`). They measure the
@@ -20,10 +20,11 @@
 //! it as an edge of the graph.
 //! Poses start at the identity: this tracker never sees ground truth.
 
+use super::rgbd_odometry::{align, OdometryConfig, Pyramid, SavedPyramid};
+use super::{FrameIn, FrameKind};
 use crate::covisibility::{pose_from_bits, pose_to_bits, DepthKeyframe, SavedKeyframe};
 use crate::posegraph::{chain_edges, optimize, Edge, EdgeVariance};
-use crate::rgbd_odometry::{align, OdometryConfig, Pyramid, SavedPyramid};
-use crate::{Keyframing, LoopClosure, NewKeyframe, Tracked};
+use crate::{Keyframing, LoopClosure, NewKeyframe, SavedTracker, Tracked};
 use newton_dataflow::Blobs;
 use newton_geom::{Camera, Pose};
 
@@ -528,6 +529,39 @@ impl RgbdTracker {
             correction: moved,
             poses: self.keyframes.iter().enumerate().map(|(k, kf)| (k as u64, kf.pose)).collect(),
         })
+    }
+}
+
+impl FrameKind for RgbdTracker {
+    fn track(&mut self, frame: &FrameIn) -> newton_dataflow::Result<Option<Tracked>> {
+        Ok(Some(RgbdTracker::track(self, &frame.camera, &frame.frame.rgb, &frame.depth())))
+    }
+
+    fn keyframes(&self) -> usize {
+        RgbdTracker::keyframes(self)
+    }
+
+    fn loops(&self) -> u64 {
+        self.loops as u64
+    }
+
+    fn finish(&self, frames: u64) {
+        log::info!(
+            "tracker: {frames} frames, {} keyframes, {} loops closed, {} times back on an old keyframe instead of a new one",
+            RgbdTracker::keyframes(self),
+            self.loops_closed(),
+            self.keyframes_reused()
+        );
+    }
+
+    fn save(&self, saved: &mut SavedTracker, blobs: Option<&dyn Blobs>) -> newton_dataflow::Result<()> {
+        saved.rgbd = Some(RgbdTracker::save(self, blobs)?);
+        Ok(())
+    }
+
+    fn restore(&mut self, saved: SavedTracker, blobs: Option<&dyn Blobs>) -> Result<(), String> {
+        let part = saved.rgbd.ok_or("it holds no rgbd tracker state")?;
+        RgbdTracker::restore(self, part, blobs)
     }
 }
 

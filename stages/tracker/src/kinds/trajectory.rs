@@ -11,6 +11,9 @@
 //! (KeyFrameTrajectory.txt) leaves most frames without a pose, and every
 //! frame that has one is a keyframe candidate.
 
+use super::{FrameIn, FrameKind, Tracker};
+use crate::{SavedTracker, Tracked, TrajectoryConfig};
+use newton_dataflow::{Blobs, Result};
 use newton_geom::trajectory::{read_tum_with_repeats, Trajectory};
 use newton_geom::Pose;
 use std::path::Path;
@@ -72,6 +75,73 @@ fn error_chain(e: &dyn std::error::Error) -> String {
         cur = c.source();
     }
     s
+}
+
+/// Kind `trajectory`: the file's poses through the same keyframer as the
+/// ground truth's, with drift and loop search off.
+pub(crate) struct FollowTrajectory {
+    file: PoseFile,
+    tracker: Tracker,
+    /// Frames without a pose in the file.
+    skipped: u64,
+}
+
+impl FollowTrajectory {
+    pub(crate) fn new(cfg: &TrajectoryConfig) -> Self {
+        FollowTrajectory { file: cfg.poses.clone(), tracker: Tracker::following(cfg.keyframing.clone()), skipped: 0 }
+    }
+}
+
+impl FrameKind for FollowTrajectory {
+    fn track(&mut self, frame: &FrameIn) -> Result<Option<Tracked>> {
+        let t = frame.stamp_ns as f64 / 1e9;
+        let Some((_, pose)) = self.file.lookup(t) else {
+            if self.skipped == 0 {
+                log::warn!(
+                    "tracker: frame {} (t = {t:.6} s) has no pose in the trajectory file within max_dt; skipped for keyframing (later ones are counted, not logged)",
+                    frame.frame.frame_index
+                );
+            }
+            self.skipped += 1;
+            return Ok(None);
+        };
+        Ok(Some(self.tracker.track_pose(pose, frame.gt, &frame.camera, &frame.depth())))
+    }
+
+    fn keyframes(&self) -> usize {
+        self.tracker.keyframes()
+    }
+
+    fn loops(&self) -> u64 {
+        self.tracker.loops()
+    }
+
+    fn untracked(&self) -> u64 {
+        self.skipped
+    }
+
+    fn finish(&self, frames: u64) {
+        if self.skipped > 0 {
+            log::warn!(
+                "tracker: {} of {} frames had no pose in the trajectory file and were skipped",
+                self.skipped,
+                self.skipped + frames
+            );
+        }
+    }
+
+    fn save(&self, saved: &mut SavedTracker, _blobs: Option<&dyn Blobs>) -> Result<()> {
+        self.tracker.save(saved);
+        saved.skipped = self.skipped;
+        Ok(())
+    }
+
+    fn restore(&mut self, saved: SavedTracker, _blobs: Option<&dyn Blobs>) -> std::result::Result<(), String> {
+        let skipped = saved.skipped;
+        self.tracker.restore(saved)?;
+        self.skipped = skipped;
+        Ok(())
+    }
 }
 
 #[cfg(test)]
