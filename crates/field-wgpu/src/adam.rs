@@ -15,9 +15,8 @@
 use newton_field::AdamConfig;
 
 use crate::context::{Gpu, Kernel, Params, WG};
+use crate::shaders::compose;
 use crate::GpuError;
-
-const ADAM: &str = include_str!("shaders/adam.wgsl");
 
 /// One parameter group's moments on the device.
 pub struct Moments {
@@ -60,8 +59,8 @@ impl GpuAdam {
         Ok(GpuAdam {
             config,
             step: 0,
-            dense: Kernel::new(gpu, "adam_dense", ADAM, "adam_dense", WG)?,
-            rows: Kernel::new(gpu, "adam_rows", ADAM, "adam_rows", WG)?,
+            dense: Kernel::new(gpu, "adam_dense", &compose("adam")?, "adam_dense", WG)?,
+            rows: Kernel::new(gpu, "adam_rows", &compose("adam")?, "adam_rows", WG)?,
             correction: Vec::new(),
             table: gpu.zeros("adam corrections", 1024),
             table_len: 1024,

@@ -22,10 +22,6 @@ pub const WG: u32 = 64;
 /// Workgroups per dimension a dispatch may use (WebGPU's limit).
 const MAX_GROUPS: u64 = 65_535;
 
-/// WGSL shared by every kernel: the linear invocation index over a 2-D
-/// grid of workgroups (one dimension holds at most 65535 of them).
-const PRELUDE: &str = include_str!("shaders/prelude.wgsl");
-
 /// An open device and its queue. Cloning shares the device (wgpu's
 /// handles are reference-counted) and its compiled pipelines, so several
 /// fields can use one.
@@ -392,7 +388,7 @@ impl Kernel {
     /// The device compiles it once; later kernels of the same source and
     /// entry share the pipeline ([`Gpu::stats`]).
     pub fn new(gpu: &Gpu, name: &'static str, source: &str, entry: &str, workgroup: u32) -> Result<Kernel, GpuError> {
-        let code = format!("{PRELUDE}\n{source}");
+        let code = format!("{}\n{source}", crate::shaders::PRELUDE);
         let mut cache = gpu.pipelines.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         let key = (code, entry.to_string());
         if let Some((pipeline, layout)) = cache.built.get(&key) {

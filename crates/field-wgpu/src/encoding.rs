@@ -33,17 +33,8 @@
 use newton_field::GridLayout;
 
 use crate::context::{Gpu, Kernel, Params, WG};
+use crate::shaders::compose;
 use crate::GpuError;
-
-const GRID: &str = include_str!("shaders/grid.wgsl");
-const FORWARD: &str = include_str!("shaders/encoding_forward.wgsl");
-const PAIRS: &str = include_str!("shaders/encoding_pairs.wgsl");
-const HISTOGRAM: &str = include_str!("shaders/radix_histogram.wgsl");
-const SCAN: &str = include_str!("shaders/scan.wgsl");
-const SCATTER: &str = include_str!("shaders/radix_scatter.wgsl");
-const BOUNDS: &str = include_str!("shaders/segment_bounds.wgsl");
-const REDUCE: &str = include_str!("shaders/encoding_reduce.wgsl");
-const SCATTER_ATOMIC: &str = include_str!("shaders/encoding_scatter.wgsl");
 
 /// Keys per radix block (the sort kernels' workgroup size).
 const RADIX_BLOCK: u64 = 256;
@@ -131,14 +122,14 @@ pub struct Encoding {
 impl Encoding {
     pub fn new(gpu: &Gpu) -> Result<Encoding, GpuError> {
         Ok(Encoding {
-            forward: Kernel::new(gpu, "encoding_forward", &format!("{GRID}\n{FORWARD}"), "main", WG)?,
-            pairs: Kernel::new(gpu, "encoding_pairs", &format!("{GRID}\n{PAIRS}"), "main", WG)?,
-            histogram: Kernel::new(gpu, "radix_histogram", HISTOGRAM, "main", RADIX_BLOCK as u32)?,
-            scan: Kernel::new(gpu, "scan", SCAN, "main", 256)?,
-            scatter: Kernel::new(gpu, "radix_scatter", SCATTER, "main", RADIX_BLOCK as u32)?,
-            bounds: Kernel::new(gpu, "segment_bounds", BOUNDS, "main", WG)?,
-            reduce: Kernel::new(gpu, "encoding_reduce", REDUCE, "main", WG)?,
-            scatter_atomic: Kernel::new(gpu, "encoding_scatter", &format!("{GRID}\n{SCATTER_ATOMIC}"), "main", WG)?,
+            forward: Kernel::new(gpu, "encoding_forward", &compose("encoding_forward")?, "main", WG)?,
+            pairs: Kernel::new(gpu, "encoding_pairs", &compose("encoding_pairs")?, "main", WG)?,
+            histogram: Kernel::new(gpu, "radix_histogram", &compose("radix_histogram")?, "main", RADIX_BLOCK as u32)?,
+            scan: Kernel::new(gpu, "scan", &compose("scan")?, "main", 256)?,
+            scatter: Kernel::new(gpu, "radix_scatter", &compose("radix_scatter")?, "main", RADIX_BLOCK as u32)?,
+            bounds: Kernel::new(gpu, "segment_bounds", &compose("segment_bounds")?, "main", WG)?,
+            reduce: Kernel::new(gpu, "encoding_reduce", &compose("encoding_reduce")?, "main", WG)?,
+            scatter_atomic: Kernel::new(gpu, "encoding_scatter", &compose("encoding_scatter")?, "main", WG)?,
             deterministic: true,
         })
     }

@@ -53,18 +53,9 @@ use crate::loss::{valid_depth, Distortion, Loss, LossScales, RAY_LOSS};
 use crate::march::{FusedMarch, MarchBuffers, MARCH_OUT};
 use crate::mlp::{MlpBuffers, MlpKernels};
 use crate::proposal::{GpuProposal, ProposalBatch};
-use crate::render::{
-    occupancy_words, RaySamples, Render, RenderSamples, SampleBuffers, RAY_GRAD, RAY_OUT, SPHERE_WGSL,
-};
+use crate::render::{occupancy_words, RaySamples, Render, RenderSamples, SampleBuffers, RAY_GRAD, RAY_OUT};
+use crate::shaders::compose;
 use crate::GpuError;
-
-const COLOR_INPUT: &str = include_str!("shaders/field_color_input.wgsl");
-/// σ from the density network's output and the direction's spherical
-/// harmonics in WGSL (`field_common.wgsl`), shared by the colour input and
-/// the fused march ([`crate::march`]).
-pub const FIELD_COMMON_WGSL: &str = include_str!("shaders/field_common.wgsl");
-const RAW_BACKWARD: &str = include_str!("shaders/field_raw_backward.wgsl");
-const CELL_MAX: &str = include_str!("shaders/cell_max.wgsl");
 
 /// Spherical-harmonic coefficients of the view direction.
 const SH_DIM: usize = newton_field::sh::SH_DIM;
@@ -586,15 +577,9 @@ impl WgpuField {
             render_samples: RenderSamples::new(&gpu)?,
             loss: Loss::new(&gpu)?,
             distortion: Distortion::new(&gpu)?,
-            color_input: Kernel::new(
-                &gpu,
-                "field_color_input",
-                &format!("{FIELD_COMMON_WGSL}\n{COLOR_INPUT}"),
-                "main",
-                WG,
-            )?,
-            raw_backward: Kernel::new(&gpu, "field_raw_backward", RAW_BACKWARD, "main", WG)?,
-            cell_max: Kernel::new(&gpu, "cell_max", &format!("{SPHERE_WGSL}\n{CELL_MAX}"), "main", WG)?,
+            color_input: Kernel::new(&gpu, "field_color_input", &compose("field_color_input")?, "main", WG)?,
+            raw_backward: Kernel::new(&gpu, "field_raw_backward", &compose("field_raw_backward")?, "main", WG)?,
+            cell_max: Kernel::new(&gpu, "cell_max", &compose("cell_max")?, "main", WG)?,
             cells: gpu.zeros("cell max", CELLS),
             no_mask: gpu.zeros("no mask", 1),
             sort: SortScratch::new(&gpu, 1, max_rows),

@@ -25,11 +25,8 @@ use crate::context::{Gpu, Kernel, Params, WG};
 use crate::encoding::{Encoding, GpuGrid};
 use crate::fused::{self, Network};
 use crate::mlp::{MlpBuffers, MlpKernels};
+use crate::shaders::compose_with;
 use crate::GpuError;
-
-const GRID: &str = include_str!("shaders/grid.wgsl");
-const TEMPLATE: &str = include_str!("shaders/encoding_mlp_forward.wgsl");
-const ENCODE_LEVEL: &str = include_str!("shaders/encode_level.wgsl");
 
 /// Storage buffers the kernel binds besides the layers' outputs (levels,
 /// coordinates, table, parameters).
@@ -45,21 +42,21 @@ pub fn fusable(grid: &GridLayout, layout: &MlpLayout, limits: &wgpu::Limits) -> 
         && INPUT_BUFFERS + layout.layers.len() as u32 <= limits.max_storage_buffers_per_shader_stage
 }
 
-/// The kernel's WGSL for `grid` and `layout` (the template completed).
-pub fn source(grid: &GridLayout, layout: &MlpLayout) -> String {
+/// The kernel's WGSL for `grid` and `layout`: the template completed,
+/// after the pieces it imports (the corner lookup of `grid.wgsl` and
+/// `encode_level.wgsl`, which read the kernel's `levels`, `table` and
+/// FEATURES, [`features`]).
+pub fn source(grid: &GridLayout, layout: &MlpLayout) -> Result<String, GpuError> {
     let layers = fused::forward_layers(layout, &encoded(grid), fused::LayerIo::STORAGE);
-    TEMPLATE
-        .replace("//@features", &features(grid, &format!("an MLP {}", fused::shape(layout))))
-        .replace("//@outputs", &fused::output_bindings(layout, INPUT_BUFFERS as usize + 1))
-        .replace("//@encode", &encode_calls(grid))
-        .replace("//@layers", &layers)
-}
-
-/// The WGSL a kernel that encodes into registers is built on: the corner
-/// lookup (`grid.wgsl`) and `encode_level` (`encode_level.wgsl`), which
-/// read the kernel's `levels`, `table` and FEATURES ([`features`]).
-pub fn encode_wgsl() -> String {
-    format!("{GRID}\n{ENCODE_LEVEL}")
+    compose_with(
+        "encoding_mlp_forward",
+        &[
+            ("features", &features(grid, &format!("an MLP {}", fused::shape(layout)))),
+            ("outputs", &fused::output_bindings(layout, INPUT_BUFFERS as usize + 1)),
+            ("encode", &encode_calls(grid)),
+            ("layers", &layers),
+        ],
+    )
 }
 
 /// The generated header of a kernel encoding with `grid` into `what`: a
@@ -98,13 +95,7 @@ impl EncodedForward {
         if !fusable(grid, layout, &gpu.limits) {
             return Ok(None);
         }
-        let kernel = Kernel::new(
-            gpu,
-            "encoding_mlp_forward",
-            &format!("{}\n{}", encode_wgsl(), source(grid, layout)),
-            "main",
-            WG,
-        )?;
+        let kernel = Kernel::new(gpu, "encoding_mlp_forward", &source(grid, layout)?, "main", WG)?;
         Ok(Some(EncodedForward { layers: layout.layers.len(), kernel }))
     }
 

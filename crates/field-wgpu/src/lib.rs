@@ -1,7 +1,9 @@
 //! The wgpu backend of NEWTON's neural field: WGSL compute kernels for the
 //! hash encoding, the MLP layers, volume rendering, the losses (RGB, depth,
 //! distortion, proposal) and Adam, each in its own `.wgsl` file under
-//! `src/shaders/` (the fused MLP forward and backward are generated per
+//! `src/shaders/`, built into a kernel's code by one small composer
+//! (`shaders.rs`: `#import` of shared pieces, `//@` placeholders that
+//! generated code fills, each checked) (the fused MLP forward and backward are generated per
 //! network shape, [`fused`]; the encoding fused into the density network's
 //! forward completes its `.wgsl` template per grid and network shape,
 //! [`fused_encoding`]; the fused ray march completes its own per grid and
@@ -58,6 +60,7 @@ pub mod march;
 pub mod mlp;
 pub mod proposal;
 pub mod render;
+mod shaders;
 
 pub use backend::{WgpuBackend, WgpuBackends};
 pub use context::{DeviceStats, Gpu, Kernel, Params};

@@ -7,10 +7,8 @@
 //! back to be summed in f64 on the host.
 
 use crate::context::{Gpu, Kernel, Params, WG};
+use crate::shaders::compose;
 use crate::GpuError;
-
-const LOSS: &str = include_str!("shaders/loss.wgsl");
-const DISTORTION: &str = include_str!("shaders/distortion.wgsl");
 
 /// Values per ray of the loss output: squared colour error, absolute depth
 /// error.
@@ -45,7 +43,7 @@ pub fn valid_depth(d: f32) -> bool {
 
 impl Loss {
     pub fn new(gpu: &Gpu) -> Result<Loss, GpuError> {
-        Ok(Loss { kernel: Kernel::new(gpu, "loss", LOSS, "main", WG)? })
+        Ok(Loss { kernel: Kernel::new(gpu, "loss", &compose("loss")?, "main", WG)? })
     }
 
     /// From the rendered rays `out` (5 per ray) and the targets, writes the
@@ -76,7 +74,7 @@ pub struct Distortion {
 
 impl Distortion {
     pub fn new(gpu: &Gpu) -> Result<Distortion, GpuError> {
-        Ok(Distortion { kernel: Kernel::new(gpu, "distortion", DISTORTION, "main", WG)? })
+        Ok(Distortion { kernel: Kernel::new(gpu, "distortion", &compose("distortion")?, "main", WG)? })
     }
 
     /// From the weights (`samples` per ray) and the bins' edges in the

@@ -34,13 +34,10 @@ use newton_field::GridLayout;
 
 use crate::context::{Gpu, Kernel, Params, WG};
 use crate::encoding::GpuGrid;
-use crate::field::FIELD_COMMON_WGSL;
 use crate::fused;
-use crate::fused_encoding::{encode_calls, encode_wgsl, encoded, features};
-use crate::render::{COMPOSITE_WGSL, SPHERE_WGSL};
+use crate::fused_encoding::{encode_calls, encoded, features};
+use crate::shaders::compose_with;
 use crate::GpuError;
-
-const TEMPLATE: &str = include_str!("shaders/march_forward.wgsl");
 
 /// Values per ray the march writes: r, g, b, depth, accumulation, and the
 /// count of samples evaluated (as an f32, exact below 2^24).
@@ -83,9 +80,10 @@ pub fn traffic_saved_per_sample(density: &MlpLayout, color: &MlpLayout, geo: usi
     fixed + 8 * (outputs(density) + geo + SH_DIM + outputs(color))
 }
 
-/// The kernel's WGSL (the template completed) for a field with `grid`,
-/// `density` and `color` networks and `geo` geometric features.
-pub fn source(grid: &GridLayout, density: &MlpLayout, color: &MlpLayout, geo: usize) -> String {
+/// The kernel's WGSL (the template completed, after the pieces it
+/// imports) for a field with `grid`, `density` and `color` networks and
+/// `geo` geometric features.
+pub fn source(grid: &GridLayout, density: &MlpLayout, color: &MlpLayout, geo: usize) -> Result<String, GpuError> {
     let (dl, cl) = (density.layers.len().saturating_sub(1), color.layers.len().saturating_sub(1));
     let what = format!(
         "a density MLP {} and a colour MLP {} (saves {} bytes of storage traffic per sample)",
@@ -100,11 +98,10 @@ pub fn source(grid: &GridLayout, density: &MlpLayout, color: &MlpLayout, geo: us
     let mut col = fused::forward_layers(color, &col_in, fused::LayerIo { weights: "wc", prefix: "c", private: true });
     let _ =
         writeln!(col, "    composite_add(&ray, sigma, delta_bins[k], ti, vec3<f32>(c{cl}[0u], c{cl}[1u], c{cl}[2u]));");
-    TEMPLATE
-        .replace("//@features", &features(grid, &what))
-        .replace("//@encode", &encode_calls(grid))
-        .replace("//@density", &dens)
-        .replace("//@color", &col)
+    compose_with(
+        "march_forward",
+        &[("features", &features(grid, &what)), ("encode", &encode_calls(grid)), ("density", &dens), ("color", &col)],
+    )
 }
 
 /// The buffers of one march ([`FusedMarch::record`]).
@@ -144,11 +141,7 @@ impl FusedMarch {
         if !fusable(grid, density, color, geo, &gpu.limits) {
             return Ok(None);
         }
-        let code = format!(
-            "{}\n{SPHERE_WGSL}\n{FIELD_COMMON_WGSL}\n{COMPOSITE_WGSL}\n{}",
-            encode_wgsl(),
-            source(grid, density, color, geo)
-        );
+        let code = source(grid, density, color, geo)?;
         Ok(Some(FusedMarch { kernel: Kernel::new(gpu, "march_forward", &code, "main", WG)? }))
     }
 

@@ -15,13 +15,8 @@
 use newton_field::mlp::{Activation, Linear, MlpLayout};
 
 use crate::context::{Gpu, Kernel, Params, WG};
+use crate::shaders::compose;
 use crate::GpuError;
-
-const FORWARD: &str = include_str!("shaders/linear_forward.wgsl");
-const DX: &str = include_str!("shaders/linear_backward_dx.wgsl");
-const DW: &str = include_str!("shaders/linear_backward_dw.wgsl");
-const REDUCE: &str = include_str!("shaders/reduce_partials.wgsl");
-const ACT_BACK: &str = include_str!("shaders/activation_backward.wgsl");
 
 /// The shaders' code for an activation.
 pub fn act_code(a: Activation) -> u32 {
@@ -96,11 +91,11 @@ impl MlpBuffers {
 impl MlpKernels {
     pub fn new(gpu: &Gpu) -> Result<MlpKernels, GpuError> {
         Ok(MlpKernels {
-            forward: Kernel::new(gpu, "linear_forward", FORWARD, "main", WG)?,
-            dx: Kernel::new(gpu, "linear_backward_dx", DX, "main", WG)?,
-            dw: Kernel::new(gpu, "linear_backward_dw", DW, "main", WG)?,
-            reduce: Kernel::new(gpu, "reduce_partials", REDUCE, "main", WG)?,
-            act_back: Kernel::new(gpu, "activation_backward", ACT_BACK, "main", WG)?,
+            forward: Kernel::new(gpu, "linear_forward", &compose("linear_forward")?, "main", WG)?,
+            dx: Kernel::new(gpu, "linear_backward_dx", &compose("linear_backward_dx")?, "main", WG)?,
+            dw: Kernel::new(gpu, "linear_backward_dw", &compose("linear_backward_dw")?, "main", WG)?,
+            reduce: Kernel::new(gpu, "reduce_partials", &compose("reduce_partials")?, "main", WG)?,
+            act_back: Kernel::new(gpu, "activation_backward", &compose("activation_backward")?, "main", WG)?,
             chunk: 256,
         })
     }

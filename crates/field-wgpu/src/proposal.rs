@@ -31,10 +31,8 @@ use crate::field::SampleBatch;
 use crate::fused::Network;
 use crate::fused_encoding::{self, Encoded, EncodedForward};
 use crate::mlp::{MlpBuffers, MlpKernels};
+use crate::shaders::compose;
 use crate::GpuError;
-
-const WEIGHTS: &str = include_str!("shaders/proposal_weights.wgsl");
-const BACKWARD: &str = include_str!("shaders/proposal_backward.wgsl");
 
 /// The device buffers of one batch of proposal samples (`samples` per ray).
 pub struct ProposalBatch {
@@ -141,8 +139,8 @@ impl GpuProposal {
             row_steps: gpu.zeros("proposal row steps", rows),
             m_table: Moments::new(gpu, p.table.len()),
             m_mlp: Moments::new(gpu, p.mlp.params.len()),
-            weights: Kernel::new(gpu, "proposal_weights", WEIGHTS, "main", WG)?,
-            backward: Kernel::new(gpu, "proposal_backward", BACKWARD, "main", WG)?,
+            weights: Kernel::new(gpu, "proposal_weights", &compose("proposal_weights")?, "main", WG)?,
+            backward: Kernel::new(gpu, "proposal_backward", &compose("proposal_backward")?, "main", WG)?,
             batch: None,
         })
     }

@@ -6,17 +6,8 @@
 //! march ([`crate::march`]).
 
 use crate::context::{Gpu, Kernel, Params, WG};
+use crate::shaders::compose;
 use crate::GpuError;
-
-const FORWARD: &str = include_str!("shaders/render_forward.wgsl");
-const BACKWARD: &str = include_str!("shaders/render_backward.wgsl");
-const SAMPLES: &str = include_str!("shaders/render_samples.wgsl");
-/// The spherical parameterisation and the occupancy cell in WGSL
-/// (`sphere.wgsl`), prepended to the kernels that need them.
-pub const SPHERE_WGSL: &str = include_str!("shaders/sphere.wgsl");
-/// Front-to-back compositing in WGSL (`composite.wgsl`), shared by the
-/// render forward and the fused march (`crate::march`).
-pub const COMPOSITE_WGSL: &str = include_str!("shaders/composite.wgsl");
 
 /// Values per ray of the forward's output: r, g, b, depth, accumulation.
 pub const RAY_OUT: usize = 5;
@@ -44,8 +35,8 @@ pub struct Render {
 impl Render {
     pub fn new(gpu: &Gpu) -> Result<Render, GpuError> {
         Ok(Render {
-            forward: Kernel::new(gpu, "render_forward", &format!("{COMPOSITE_WGSL}\n{FORWARD}"), "main", WG)?,
-            backward: Kernel::new(gpu, "render_backward", BACKWARD, "main", WG)?,
+            forward: Kernel::new(gpu, "render_forward", &compose("render_forward")?, "main", WG)?,
+            backward: Kernel::new(gpu, "render_backward", &compose("render_backward")?, "main", WG)?,
         })
     }
 
@@ -127,9 +118,7 @@ pub struct RenderSamples {
 
 impl RenderSamples {
     pub fn new(gpu: &Gpu) -> Result<RenderSamples, GpuError> {
-        Ok(RenderSamples {
-            kernel: Kernel::new(gpu, "render_samples", &format!("{SPHERE_WGSL}\n{SAMPLES}"), "main", WG)?,
-        })
+        Ok(RenderSamples { kernel: Kernel::new(gpu, "render_samples", &compose("render_samples")?, "main", WG)? })
     }
 
     /// Samples rays `first_ray..first_ray + rays` (`samples` each) into

@@ -1,3 +1,4 @@
+#import sphere
 // Training's occupancy statistic (`FieldGrads::cell_max`): per occupancy
 // cell the largest volume-rendering weight of the batch's samples whose
 // midpoint falls in it (samples of weight 0 are ignored, as the CPU's). The

@@ -1,3 +1,4 @@
+#import grid
 // One level of the hash encoding into registers, shared by the kernels
 // that fuse the encoding into a network (`encoding_mlp_forward.wgsl`,
 // `march_forward.wgsl`; appended after `grid.wgsl`). The including kernel

@@ -1,3 +1,4 @@
+#import grid
 // Hash encoding forward (`GridLayout::encode_batch`): one invocation per
 // (sample, level) writes that level's F features of the sample, the
 // trilinear blend of its 8 corner rows (summed in corner order).

@@ -1,3 +1,4 @@
+#import encode_level
 // The hash encoding fused into a network's forward, for rendering
 // (`GridLayout::encode_batch` then `Mlp::forward`): one invocation per
 // sample encodes it level by level into registers and feeds them straight

@@ -1,3 +1,4 @@
+#import grid
 // Encoding backward, step 1 of 4: the (row, contribution) pairs of one
 // level. Sample s's corner k is pair i = 8s + k: key = its row (relative to
 // the level), value = i, and its trilinear weight at weights[i]. Sorting

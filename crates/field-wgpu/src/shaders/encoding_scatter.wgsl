@@ -1,3 +1,4 @@
+#import grid
 // Encoding backward, fast path (live mode; `Encoding::deterministic` off):
 // one invocation per (sample, level) adds its 8 corners' contributions,
 // trilinear weight times the sample's encoding gradient, straight into the

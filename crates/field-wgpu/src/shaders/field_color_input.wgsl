@@ -1,3 +1,4 @@
+#import field_common
 // Between the field's two networks (`Field::network_forward`): from the
 // density network's raw output h (1 + G per sample) the density σ, and
 // the colour network's input [h_1..h_G, SH_4(ray direction)]

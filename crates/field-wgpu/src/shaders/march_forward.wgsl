@@ -1,3 +1,8 @@
+#import grid
+#import encode_level
+#import sphere
+#import field_common
+#import composite
 // Fused ray marching for rendering (`Field::render_occupied`'s forward):
 // one invocation marches one ray. For each of its samples it places the
 // point at the bin's midpoint (`sphere.wgsl`), skips it when the

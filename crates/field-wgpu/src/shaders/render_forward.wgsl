@@ -1,3 +1,4 @@
+#import composite
 // Volume rendering forward (`render::render_forward`), one invocation per
 // ray walking its samples front to back (`composite.wgsl`, prepended),
 // writing each sample's weight and the ray's colour, depth and

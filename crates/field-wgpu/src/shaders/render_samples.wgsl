@@ -1,3 +1,4 @@
+#import sphere
 // The samples of rays to render (`Field::render`'s, without jitter): the
 // host sends the bins' midpoints t and lengths δ, either one list every ray
 // shares (evenly spaced bins) or one value per sample of the chunk (bins
