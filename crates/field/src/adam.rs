@@ -615,7 +615,8 @@ mod tests {
             return;
         }
         let rows = 1003;
-        let val = |i: usize, k: u64| (crate::rng::mix64(i as u64 * 31 + k) >> 40) as f32 / (1u64 << 24) as f32 - 0.5;
+        let val =
+            |i: usize, k: u64| (newton_rng::splitmix64(i as u64 * 31 + k) >> 40) as f32 / (1u64 << 24) as f32 - 0.5;
         let c = AdamConfig::default();
         let correction: Vec<f64> = (1..=u64::from(STEP_CAP)).map(|k| c.bias_correction(k)).collect();
         let (b1, b2, eps) = (c.beta1 as f32, c.beta2 as f32, c.eps as f32);
@@ -627,7 +628,7 @@ mod tests {
         for step in 0..8u64 {
             let grad: Vec<f32> = (0..2 * rows).map(|i| val(i, 100 + step)).collect();
             let marks: Vec<bool> =
-                (0..rows).map(|r| !crate::rng::mix64(r as u64 ^ (step << 32)).is_multiple_of(10)).collect();
+                (0..rows).map(|r| !newton_rng::splitmix64(r as u64 ^ (step << 32)).is_multiple_of(10)).collect();
             for r in (0..rows).filter(|&r| marks[r]) {
                 sa[r] = sa[r].saturating_add(1);
                 let lr = (c.lr * correction[sa[r] as usize - 1]) as f32;

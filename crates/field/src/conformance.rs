@@ -23,9 +23,9 @@ use crate::encoding::GridConfig;
 use crate::field::{Field, FieldConfig, PassConfig, Rays, Rendered};
 use crate::loss::LossConfig;
 use crate::occupancy::{OccupancyConfig, OccupancyTracker, RES};
-use crate::rng::{uniform, Stream};
 use crate::sampler::{midpoints, SamplerConfig, Spacing};
 use crate::snapshot::SnapshotBase;
+use newton_rng::{uniform, Purpose};
 
 /// How far a backend may be from the CPU reference.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -99,7 +99,7 @@ fn rays(it: u64, b: usize) -> Rays<f32> {
     let mut rays = Rays::default();
     for j in 0..b {
         let r = |k: u64, lo: f64, hi: f64| {
-            (lo + (hi - lo) * uniform(SEED, Stream::Init, 1000 + 20 * it + k, j as u64, 7)) as f32
+            (lo + (hi - lo) * uniform(SEED, Purpose::Init, [1000 + 20 * it + k, j as u64, 7])) as f32
         };
         let d = [r(0, -1.0, 1.0), r(1, -1.0, 1.0), r(2, -1.0, 1.0)];
         let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-3);

@@ -605,14 +605,14 @@ fn mark_word(w: &[bool]) -> u64 {
 mod tests {
     use super::*;
     use crate::check::{derivative, rel_error, FLOOR, TOLERANCE};
-    use crate::rng::{uniform, Stream};
+    use newton_rng::{uniform, Purpose};
 
     fn small() -> GridConfig {
         GridConfig { levels: 4, features: 2, log2_table: 10, base_resolution: 4, top_resolution: 32 }
     }
 
     fn random_table(n: usize, seed: u64) -> Vec<f64> {
-        (0..n).map(|i| uniform(seed, Stream::Init, i as u64, 0, 0) * 2.0 - 1.0).collect()
+        (0..n).map(|i| uniform(seed, Purpose::Init, [i as u64, 0, 0]) * 2.0 - 1.0).collect()
     }
 
     #[test]
@@ -679,14 +679,14 @@ mod tests {
         let points: Vec<[f64; 3]> = (0..19)
             .map(|i| {
                 [
-                    uniform(1, Stream::Init, i, 0, 0),
-                    uniform(1, Stream::Init, i, 1, 0),
-                    uniform(1, Stream::Init, i, 2, 0),
+                    uniform(1, Purpose::Init, [i, 0, 0]),
+                    uniform(1, Purpose::Init, [i, 1, 0]),
+                    uniform(1, Purpose::Init, [i, 2, 0]),
                 ]
             })
             .collect();
         let dout: Vec<f64> =
-            (0..points.len() * g.output_dim()).map(|i| uniform(2, Stream::Init, i as u64, 0, 0) - 0.5).collect();
+            (0..points.len() * g.output_dim()).map(|i| uniform(2, Purpose::Init, [i as u64, 0, 0]) - 0.5).collect();
         let loss = |t: &[f64]| {
             let mut out = vec![0.0; points.len() * g.output_dim()];
             g.encode_batch(t, &points, &mut out);
@@ -779,7 +779,7 @@ mod tests {
         assert!(g.levels.iter().any(|l| l.dense) && g.levels.iter().any(|l| !l.dense));
         let table: Vec<f32> = random_table(g.param_count(), 11).iter().map(|&v| v as f32).collect();
         let mut points: Vec<[f32; 3]> =
-            (0..203).map(|i| [0, 1, 2].map(|d| uniform(12, Stream::Init, i, d, 0) as f32)).collect();
+            (0..203).map(|i| [0, 1, 2].map(|d| uniform(12, Purpose::Init, [i, d, 0]) as f32)).collect();
         points.extend([
             [0.0, 0.0, 0.0],
             [1.0 - f32::EPSILON, 1.0, 1.0],
@@ -797,7 +797,7 @@ mod tests {
             portable.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
         );
         let d_enc: Vec<f32> =
-            (0..points.len() * e).map(|i| uniform(13, Stream::Init, i as u64, 0, 0) as f32 - 0.5).collect();
+            (0..points.len() * e).map(|i| uniform(13, Purpose::Init, [i as u64, 0, 0]) as f32 - 0.5).collect();
         for (l, level) in g.levels.iter().enumerate() {
             let rows = level.offset * 2..(level.offset + level.rows) * 2;
             let (mut ga, mut gb) = (vec![0f32; rows.len()], vec![0f32; rows.len()]);

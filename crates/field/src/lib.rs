@@ -7,7 +7,7 @@
 //! proposal network that places the samples ([`proposal`]), volume
 //! rendering ([`render`]), the occupancy grid that lets rendering skip
 //! empty space ([`occupancy`]), the losses ([`loss`]), the optimiser
-//! ([`adam`]), a counter-based RNG ([`rng`]), a trainer that fits one field
+//! ([`adam`]; every random draw is `newton-rng`'s), a trainer that fits one field
 //! to posed RGB-D views and renders it from any pose ([`train`]), the
 //! initialisation of a new field from its predecessor ([`mod@propagate`]), and
 //! the compute-backend trait training and rendering go through
@@ -42,7 +42,6 @@ pub mod propagate;
 pub mod proposal;
 pub mod real;
 pub mod render;
-pub mod rng;
 pub mod rows;
 pub mod sampler;
 pub mod sh;

@@ -164,7 +164,7 @@ pub fn interlevel<T: Real>(
 mod tests {
     use super::*;
     use crate::check::{derivative, rel_error, FLOOR, TOLERANCE};
-    use crate::rng::{uniform, Stream};
+    use newton_rng::{uniform, Purpose};
 
     fn brute(w: &[f64], s: &[f64]) -> f64 {
         let n = w.len();
@@ -182,9 +182,9 @@ mod tests {
     fn distortion_value_and_gradient() {
         let n = 10;
         let mut s: Vec<f64> =
-            (0..=n).map(|i| i as f64 / n as f64 + 0.03 * uniform(1, Stream::Init, i as u64, 0, 0)).collect();
+            (0..=n).map(|i| i as f64 / n as f64 + 0.03 * uniform(1, Purpose::Init, [i as u64, 0, 0])).collect();
         s.sort_by(f64::total_cmp);
-        let w: Vec<f64> = (0..n).map(|i| uniform(2, Stream::Init, i as u64, 0, 0) * 0.2).collect();
+        let w: Vec<f64> = (0..n).map(|i| uniform(2, Purpose::Init, [i as u64, 0, 0]) * 0.2).collect();
         let mut g = vec![0.0; n];
         let v = distortion(&w, &s, 1.0, &mut g);
         assert!((v - brute(&w, &s)).abs() < 1e-12);
@@ -251,7 +251,7 @@ mod tests {
     /// `outer` (searchsorted on starts and ends) and finite differences.
     #[test]
     fn interlevel_value_and_gradient() {
-        let r = |a: u64, b: u64| uniform(21, Stream::Init, a, b, 0);
+        let r = |a: u64, b: u64| uniform(21, Purpose::Init, [a, b, 0]);
         let m = 12;
         let mut ps: Vec<f64> = (0..=m)
             .map(|i| i as f64 / m as f64 + if i > 0 && i < m { 0.03 * (r(0, i as u64) - 0.5) } else { 0.0 })

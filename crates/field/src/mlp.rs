@@ -15,7 +15,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::real::{as_f32, as_f32_mut, has_avx2_fma, madd, Real};
-use crate::rng::{uniform, Stream};
+use newton_rng::{uniform, Purpose};
 
 /// A dense layer's shape: `y = W x + b`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -477,7 +477,7 @@ impl<T: Real> Mlp<T> {
         for (k, l) in layout.layers.iter().enumerate() {
             let s = (6.0 / (l.inputs + l.outputs) as f64).sqrt();
             for (j, p) in params[off..off + l.inputs * l.outputs].iter_mut().enumerate() {
-                *p = T::from_f64((uniform(seed, Stream::Init, tag, k as u64, j as u64) * 2.0 - 1.0) * s);
+                *p = T::from_f64((uniform(seed, Purpose::Init, [tag, k as u64, j as u64]) * 2.0 - 1.0) * s);
             }
             off += l.param_count();
         }
@@ -568,7 +568,7 @@ mod tests {
     use crate::check::{derivative, rel_error, FLOOR, TOLERANCE};
 
     fn rand_vec(n: usize, seed: u64) -> Vec<f64> {
-        (0..n).map(|i| uniform(seed, Stream::Init, 99, i as u64, 0) * 2.0 - 1.0).collect()
+        (0..n).map(|i| uniform(seed, Purpose::Init, [99, i as u64, 0]) * 2.0 - 1.0).collect()
     }
 
     #[test]
@@ -627,7 +627,7 @@ mod tests {
             // Non-zero biases so they matter.
             let nb = mlp.params.len();
             for (i, p) in mlp.params.iter_mut().enumerate() {
-                *p += 0.05 * (uniform(3, Stream::Init, i as u64, 0, 0) - 0.5);
+                *p += 0.05 * (uniform(3, Purpose::Init, [i as u64, 0, 0]) - 0.5);
             }
             let n = 11;
             let x = rand_vec(n * 9, 5);

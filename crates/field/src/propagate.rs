@@ -115,7 +115,7 @@ mod tests {
     use crate::encoding::GridConfig;
     use crate::field::FieldConfig;
     use crate::proposal::ProposalConfig;
-    use crate::rng::{uniform, Stream};
+    use newton_rng::{uniform, Purpose};
 
     fn config() -> FieldConfig {
         FieldConfig {
@@ -136,11 +136,11 @@ mod tests {
     fn busy(seed: u64) -> Field<f32> {
         let mut f = Field::<f32>::new(config(), seed).unwrap();
         for (i, v) in f.table.iter_mut().enumerate() {
-            *v = (uniform(seed, Stream::Init, 9, i as u64, 0) - 0.5) as f32;
+            *v = (uniform(seed, Purpose::Init, [9, i as u64, 0]) - 0.5) as f32;
         }
         if let Some(p) = &mut f.proposal {
             for (i, v) in p.table.iter_mut().enumerate() {
-                *v = (uniform(seed, Stream::Init, 10, i as u64, 0) - 0.5) as f32;
+                *v = (uniform(seed, Purpose::Init, [10, i as u64, 0]) - 0.5) as f32;
             }
         }
         f

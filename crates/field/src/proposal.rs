@@ -21,8 +21,8 @@ use crate::encoding::{GridConfig, GridLayout};
 use crate::field::{density_from_raw, TABLE_INIT};
 use crate::mlp::{Activation, Mlp, MlpActs, MlpLayout};
 use crate::real::Real;
-use crate::rng::{uniform, Stream};
 use crate::FieldError;
+use newton_rng::{uniform, Purpose};
 
 /// Counter-RNG tags of the proposal's initialisation (the field uses 0-2).
 const TABLE_TAG: u64 = 5;
@@ -93,7 +93,7 @@ impl<T: Real> Proposal<T> {
         config.validate()?;
         let grid = GridLayout::new(&config.grid)?;
         let table = (0..grid.param_count())
-            .map(|i| T::from_f64((uniform(seed, Stream::Init, TABLE_TAG, i as u64, 0) * 2.0 - 1.0) * TABLE_INIT))
+            .map(|i| T::from_f64((uniform(seed, Purpose::Init, [TABLE_TAG, i as u64, 0]) * 2.0 - 1.0) * TABLE_INIT))
             .collect();
         let mlp = Mlp::init(config.layout(), seed, MLP_TAG);
         Ok(Proposal { config, grid, table, mlp })

@@ -141,7 +141,7 @@ pub fn render_backward<T: Real>(
 mod tests {
     use super::*;
     use crate::check::{derivative, rel_error, FLOOR, TOLERANCE};
-    use crate::rng::{uniform, Stream};
+    use newton_rng::{uniform, Purpose};
 
     #[test]
     fn opaque_surface_and_empty_space() {
@@ -164,7 +164,7 @@ mod tests {
     #[test]
     fn gradient_matches_finite_differences() {
         let n = 12;
-        let r = |a: u64, b: u64| uniform(11, Stream::Init, a, b, 0);
+        let r = |a: u64, b: u64| uniform(11, Purpose::Init, [a, b, 0]);
         let t: Vec<f64> = (0..n).map(|i| 0.5 + 0.3 * i as f64).collect();
         let delta = vec![0.3; n];
         let sigma0: Vec<f64> = (0..n).map(|i| 3.0 * r(0, i as u64)).collect();
@@ -216,7 +216,7 @@ mod tests {
     #[test]
     fn weights_only_forward_and_backward() {
         let n = 9;
-        let r = |a: u64, b: u64| uniform(12, Stream::Init, a, b, 0);
+        let r = |a: u64, b: u64| uniform(12, Purpose::Init, [a, b, 0]);
         let delta: Vec<f64> = (0..n).map(|i| 0.1 + 0.3 * r(0, i as u64)).collect();
         let sigma: Vec<f64> = (0..n).map(|i| 4.0 * r(1, i as u64)).collect();
         let gw: Vec<f64> = (0..n).map(|i| r(2, i as u64) - 0.5).collect();

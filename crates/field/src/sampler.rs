@@ -30,8 +30,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::real::Real;
-use crate::rng::{uniform, Stream};
 use crate::FieldError;
+use newton_rng::{uniform, Purpose};
 
 /// Where an infinite far plane is clamped to (m).
 pub const MAX_DISTANCE: f64 = 1e4;
@@ -133,7 +133,7 @@ impl SamplerConfig {
             if let Some((seed, iteration, ray)) = jitter {
                 let lo = if k == 0 { 0.0 } else { (k as f64 - 0.5) / n as f64 };
                 let hi = if k == n { 1.0 } else { (k as f64 + 0.5) / n as f64 };
-                let xi = uniform(seed, Stream::Jitter, iteration, ray, k as u64);
+                let xi = uniform(seed, Purpose::Jitter, [iteration, ray, k as u64]);
                 s = lo + (hi - lo) * xi;
             }
             s_edges[k] = T::from_f64(s);
@@ -179,7 +179,7 @@ pub fn pdf_edges<T: Real>(
     let mut j = 0;
     for (k, o) in out.iter_mut().enumerate() {
         let xi = match jitter {
-            Some((seed, iteration, ray)) => uniform(seed, Stream::Resample, iteration, ray, k as u64),
+            Some((seed, iteration, ray)) => uniform(seed, Purpose::Resample, [iteration, ray, k as u64]),
             None => 0.5,
         };
         let u = (T::from_usize(k) + T::from_f64(xi)) / bins;

@@ -6,7 +6,7 @@
 //! closure) moves the field rigidly and nothing is retrained.
 //!
 //! Each iteration draws `rays_per_batch` rays: ray `j` of iteration `i`
-//! takes view `below(seed, View, i, j)` and pixel `below(seed, Pixel, i, j)`
+//! takes view `below(seed, TrainView, [i, j, 0])` and pixel `below(seed, TrainPixel, [i, j, 0])`
 //! (counter RNG), through the pixel centre. Each iteration also folds the
 //! batch's sample weights into the occupancy grid ([`crate::occupancy`]),
 //! which [`Trainer::render_view`] uses to skip empty space.
@@ -24,9 +24,9 @@ use crate::field::{Field, FieldConfig, LossStats, PassConfig, Phase, PhaseTimes,
 use crate::loss::LossConfig;
 use crate::occupancy::{OccupancyConfig, OccupancyGrid, OccupancyTracker};
 use crate::proposal::ProposalConfig;
-use crate::rng::{below, Stream};
 use crate::sampler::SamplerConfig;
 use crate::FieldError;
+use newton_rng::{below, Purpose};
 
 /// Everything a training run is configured by.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -257,10 +257,10 @@ impl<B: Backend> Trainer<B> {
         let b = self.config.rays_per_batch;
         let mut rays = Rays::default();
         for j in 0..b as u64 {
-            let v = below(seed, Stream::View, iteration, j, 0, self.views.len() as u64) as usize;
+            let v = below(seed, Purpose::TrainView, [iteration, j, 0], self.views.len() as u64) as usize;
             let view = &self.views[v];
             let (w, h) = (view.camera.width as u64, view.camera.height as u64);
-            let p = below(seed, Stream::Pixel, iteration, j, 0, w * h) as usize;
+            let p = below(seed, Purpose::TrainPixel, [iteration, j, 0], w * h) as usize;
             let (px, py) = ((p as u64 % w) as f64, (p as u64 / w) as f64);
             let (o, d, len) = pixel_ray(&view.camera, &self.anchor_from_views[v], px, py);
             let rgb = [view.rgb[3 * p], view.rgb[3 * p + 1], view.rgb[3 * p + 2]];

@@ -18,10 +18,10 @@
 
 use glam::DVec3;
 
-use crate::rng::{Purpose, Stream};
 use crate::scene::{Light, Material, Scene, SceneBox};
 use crate::texture::{TextureId, Textures};
 use crate::SceneError;
+use newton_rng::{Purpose, Stream};
 
 /// Wall thickness (m).
 pub const WALL: f64 = 0.15;

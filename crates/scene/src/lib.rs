@@ -6,7 +6,7 @@
 //! RGB-D sensor model (depth noise `k z^2`, dropouts at grazing angles,
 //! occlusion edges and long range, colour noise, exposure drift) and smooth
 //! hand-held loop trajectories. Everything is deterministic from a seed via
-//! a counter-based hash RNG keyed by (seed, purpose, index), independent of
+//! `newton-rng`'s counter-based draws keyed by (seed, purpose, index), independent of
 //! thread count and call order. It must not know about messages, the bus,
 //! MCAP or files other than its textures: tools turn [`GeneratedFrame`]s
 //! into recordings.
@@ -29,7 +29,6 @@
 
 pub mod builders;
 mod render;
-mod rng;
 mod scene;
 mod sensor;
 mod texture;

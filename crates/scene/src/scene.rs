@@ -571,7 +571,7 @@ mod tests {
     #[test]
     fn bvh_matches_brute_force() {
         let scene = crate::builders::building(3, Textures::embedded().unwrap()).unwrap();
-        let mut s = crate::rng::Stream::new(1, crate::rng::Purpose::Layout, 99);
+        let mut s = newton_rng::Stream::new(1, newton_rng::Purpose::Layout, 99);
         for _ in 0..2000 {
             let o = DVec3::new(s.uniform(0.3, 1.7), s.uniform(0.3, 15.7), s.uniform(0.2, 2.4));
             let d = DVec3::new(s.uniform(-1.0, 1.0), s.uniform(-1.0, 1.0), s.uniform(-1.0, 1.0));

@@ -17,7 +17,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::render::RawView;
-use crate::rng::{gaussian, hash4, unit_f64, Purpose};
+use newton_rng::{bits, gaussian, unit, Purpose};
 
 /// Sensor imperfections; each can be switched off (0 or `None`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -102,8 +102,8 @@ impl NoiseConfig {
         if self.exposure_amplitude == 0.0 {
             return 1.0;
         }
-        let p1 = std::f64::consts::TAU * unit_f64(hash4(seed, Purpose::Exposure, 0, 0));
-        let p2 = std::f64::consts::TAU * unit_f64(hash4(seed, Purpose::Exposure, 0, 1));
+        let p1 = std::f64::consts::TAU * unit(bits(seed, Purpose::Exposure, [0, 0]));
+        let p2 = std::f64::consts::TAU * unit(bits(seed, Purpose::Exposure, [0, 1]));
         let w = std::f64::consts::TAU / self.exposure_period_s;
         1.0 + self.exposure_amplitude * (0.7 * (w * t + p1).sin() + 0.3 * (w * t / 0.37 + p2).sin())
     }
@@ -150,7 +150,7 @@ impl NoiseConfig {
                 0.0
             } else if self.depth_k > 0.0 {
                 let zf = z as f64;
-                let g = gaussian(seed, Purpose::DepthNoise, frame, i as u64);
+                let g = gaussian(seed, Purpose::DepthNoise, [frame, i as u64]);
                 (zf + self.depth_k * zf * zf * g).max(1e-3) as f32
             } else {
                 z
@@ -163,7 +163,7 @@ impl NoiseConfig {
             for (k, &v) in c.iter().enumerate() {
                 let mut x = v * gain * 255.0;
                 if self.color_std > 0.0 {
-                    x += (self.color_std * gaussian(seed, Purpose::ColorNoise, frame, (3 * i + k) as u64)) as f32;
+                    x += (self.color_std * gaussian(seed, Purpose::ColorNoise, [frame, (3 * i + k) as u64])) as f32;
                 }
                 rgb.push(x.round().clamp(0.0, 255.0) as u8);
             }

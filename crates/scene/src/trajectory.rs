@@ -14,7 +14,7 @@ use glam::{DMat3, DQuat, DVec3};
 use newton_geom::Pose;
 
 use crate::builders::{BUILDING_SIZE, CORRIDOR_WIDTH};
-use crate::rng::{unit_f64, Purpose, Stream};
+use newton_rng::{unit, Purpose, Stream};
 
 /// World-from-camera rotation for a camera at `yaw`, `pitch`, `roll`
 /// (radians) in a z-up world.
@@ -41,7 +41,7 @@ impl Harmonics {
             .iter()
             .map(|&(f, a)| {
                 let k = (f * period).round().max(1.0);
-                (TAU * k / period, a, TAU * unit_f64(rng.next_u64()))
+                (TAU * k / period, a, TAU * unit(rng.next_u64()))
             })
             .collect();
         Harmonics { terms }

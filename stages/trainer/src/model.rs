@@ -7,10 +7,10 @@
 
 use newton_field::backend::Backend;
 use newton_field::occupancy::{OccupancyGrid, OccupancyTracker};
-use newton_field::rng::{below, Stream};
 use newton_field::train::pixel_ray;
 use newton_field::{Adam, ChangedRows, Field, FieldError, LossStats, Rays, SnapshotBase, TrainConfig};
 use newton_geom::{Camera, Pose};
+use newton_rng::{below, Purpose};
 
 use crate::KeyframeBook;
 
@@ -109,7 +109,7 @@ impl Model {
         seed: u64,
         mut backend: Box<dyn Backend + Send>,
     ) -> Result<Model, FieldError> {
-        let seed = newton_field::rng::mix64(seed ^ id.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        let seed = newton_rng::bits(seed, newton_rng::Purpose::ModelSeed, [id]);
         let field = Field::new(config.field.clone(), seed)?;
         let adam = Adam::new(config.adam.clone(), &field);
         backend.load(field, Some(adam))?;
@@ -188,7 +188,7 @@ impl Model {
     }
 
     /// The rays of this model's next iteration: ray `j` takes view
-    /// `below(seed, View, iteration, j)` and a pixel of it, through the
+    /// `below(seed, TrainView, [iteration, j, 0])` and a pixel of it, through the
     /// views' current poses seen from the anchor's current pose.
     fn sample_rays(&self, book: &KeyframeBook, rays_per_batch: usize) -> Result<Rays<f32>, FieldError> {
         let mut rays = Rays::default();
@@ -200,11 +200,11 @@ impl Model {
         }
         let anchor_from: Vec<Pose> = views.iter().map(|(_, v)| anchor_inv.compose(&v.pose)).collect();
         for j in 0..rays_per_batch as u64 {
-            let v = below(self.seed, Stream::View, self.iteration, j, 0, views.len() as u64) as usize;
+            let v = below(self.seed, Purpose::TrainView, [self.iteration, j, 0], views.len() as u64) as usize;
             let (keyframe, view) = views[v];
             let cam: &Camera = &view.camera;
             let (w, h) = (cam.width as u64, cam.height as u64);
-            let p = below(self.seed, Stream::Pixel, self.iteration, j, 0, w * h) as usize;
+            let p = below(self.seed, Purpose::TrainPixel, [self.iteration, j, 0], w * h) as usize;
             let (px, py) = ((p as u64 % w) as f64, (p as u64 / w) as f64);
             let (o, d, len) = pixel_ray(cam, &anchor_from[v], px, py);
             let (rgb, z) = book

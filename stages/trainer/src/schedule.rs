@@ -5,7 +5,7 @@
 //! one other model chosen at random, so older parts of the map keep being
 //! refined. The random pick is a pure function of `(seed, iteration)`.
 
-use newton_field::rng::{below, Stream};
+use newton_rng::{below, Purpose};
 
 /// Marks the schedule's draws apart from the models' ray streams.
 const SCHEDULE_TAG: u64 = u64::MAX;
@@ -19,7 +19,7 @@ pub fn models_to_train(latest: &[u64], all: &[u64], seed: u64, iteration: u64) -
     newest.truncate(2);
     let rest: Vec<u64> = all.iter().copied().filter(|m| !newest.contains(m)).collect();
     if !rest.is_empty() {
-        let pick = below(seed, Stream::View, iteration, SCHEDULE_TAG, 0, rest.len() as u64) as usize;
+        let pick = below(seed, Purpose::TrainView, [iteration, SCHEDULE_TAG, 0], rest.len() as u64) as usize;
         newest.push(rest[pick]);
     }
     newest.sort_unstable();

@@ -5,8 +5,8 @@
 
 use std::time::{SystemTime, UNIX_EPOCH};
 
-use newton_field::rng::{uniform, Stream};
 use newton_field_wgpu::Gpu;
+use newton_rng::{uniform, Purpose};
 
 /// Opens the device or fails the test with the reason and what to install.
 pub fn gpu() -> Gpu {
@@ -32,7 +32,7 @@ pub fn seed(test: &str) -> u64 {
 
 /// Uniform in [lo, hi), keyed by (seed, a, b).
 pub fn rand(seed: u64, a: u64, b: u64, lo: f64, hi: f64) -> f32 {
-    (lo + (hi - lo) * uniform(seed, Stream::Init, a, b, 0x5eed)) as f32
+    (lo + (hi - lo) * uniform(seed, Purpose::Init, [a, b, 0x5eed])) as f32
 }
 
 pub fn rand_vec(seed: u64, a: u64, n: usize, lo: f64, hi: f64) -> Vec<f32> {

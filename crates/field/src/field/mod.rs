@@ -46,11 +46,11 @@ use crate::occupancy::{cell_of, OccupancyGrid, CELLS};
 use crate::proposal::{Proposal, ProposalActs, ProposalConfig};
 use crate::real::Real;
 use crate::render::{render_backward, render_forward, weights_backward, weights_forward, RayGrad, RayOutput};
-use crate::rng::{uniform, Stream};
 use crate::sampler::{midpoints, pdf_edges, SamplerConfig};
 use crate::sh::{sh4, SH_DIM};
 use crate::sphere::to_spherical;
 use crate::FieldError;
+use newton_rng::{uniform, Purpose};
 
 mod backward;
 mod forward;
@@ -416,7 +416,7 @@ impl<T: Real> Field<T> {
         config.validate()?;
         let grid = GridLayout::new(&config.grid)?;
         let table = (0..grid.param_count())
-            .map(|i| T::from_f64((uniform(seed, Stream::Init, 0, i as u64, 0) * 2.0 - 1.0) * TABLE_INIT))
+            .map(|i| T::from_f64((uniform(seed, Purpose::Init, [0, i as u64, 0]) * 2.0 - 1.0) * TABLE_INIT))
             .collect();
         let density = Mlp::init(config.density_layout(), seed, 1);
         let color = Mlp::init(config.color_layout(), seed, 2);
@@ -509,7 +509,7 @@ mod tests {
     }
 
     fn r(a: u64, b: u64) -> f64 {
-        uniform(77, Stream::Init, a, b, 0)
+        uniform(77, Purpose::Init, [a, b, 0])
     }
 
     /// A field whose table and biases are far from their (near-zero)
