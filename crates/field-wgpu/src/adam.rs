@@ -14,7 +14,8 @@
 
 use newton_field::AdamConfig;
 
-use crate::context::{Gpu, Kernel, Params, WG};
+use crate::context::{Gpu, Kernel, WG};
+use crate::params::{count, Adam};
 use crate::shaders::compose;
 use crate::GpuError;
 
@@ -126,9 +127,16 @@ impl GpuAdam {
         StepRates { dense: (lr * self.correction[n - 1]) as f32, base: lr as f32 }
     }
 
-    fn params(&self, count: usize, features: usize, lr: f32) -> Result<Params, GpuError> {
+    fn params(&self, rows: usize, features: usize, lr: f32) -> Result<Adam, GpuError> {
         let c = &self.config;
-        Ok(Params::new().n(count)?.n(features)?.f(c.beta1 as f32).f(c.beta2 as f32).f(c.eps as f32).f(lr))
+        Ok(Adam {
+            count: count(rows)?,
+            features: count(features)?,
+            beta1: c.beta1 as f32,
+            beta2: c.beta2 as f32,
+            eps: c.eps as f32,
+            lr,
+        })
     }
 
     /// The dense update of `moments.len` values of `params` from `grad`

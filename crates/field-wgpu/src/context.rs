@@ -3,7 +3,7 @@
 //! buffers filled from `f32`/`u32` slices and read back, and [`Kernel`], a
 //! compute pipeline built from one WGSL file whose bindings follow one
 //! convention: binding 0 is a small uniform block of 32-bit parameters
-//! ([`Params`]), bindings 1.. are storage buffers in the order the caller
+//! (a [`KernelParams`] struct, `params.rs`), bindings 1.. are storage buffers in the order the caller
 //! passes them. Validation errors are captured, never panics: shader
 //! creation runs in an error scope, and errors raised later (bad bindings,
 //! out-of-memory) are collected by a handler and returned by the next
@@ -15,6 +15,7 @@ use std::sync::{mpsc, Arc, Mutex};
 
 use wgpu::util::DeviceExt;
 
+use crate::params::KernelParams;
 use crate::GpuError;
 
 /// Workgroup size of the elementwise kernels (the prelude's `WG`).
@@ -314,38 +315,23 @@ impl Gpu {
     }
 }
 
-/// The uniform block of a dispatch: 32-bit words in the order the shader's
-/// `Params` struct declares them.
-#[derive(Debug, Clone, Default)]
-pub struct Params(Vec<u32>);
+/// Bytes a dispatch's uniform block may take (16-byte padded).
+const MAX_PARAMS_BYTES: usize = 256;
 
-impl Params {
-    pub fn new() -> Params {
-        Params(Vec::new())
+/// `params` as the uniform block's bytes, padded to 16 (on the stack: a
+/// dispatch allocates nothing).
+fn params_bytes<P: KernelParams>(params: &P, name: &str) -> Result<([u8; MAX_PARAMS_BYTES], usize), GpuError> {
+    let raw = bytemuck::bytes_of(params);
+    let len = raw.len().div_ceil(16).max(1) * 16;
+    if len > MAX_PARAMS_BYTES {
+        return Err(GpuError::InvalidInput(format!(
+            "{name}: {} bytes of parameters, at most {MAX_PARAMS_BYTES}",
+            raw.len()
+        )));
     }
-
-    pub fn u(mut self, v: u32) -> Params {
-        self.0.push(v);
-        self
-    }
-
-    /// A `usize` that must fit in a `u32`.
-    pub fn n(self, v: usize) -> Result<Params, GpuError> {
-        let v = u32::try_from(v).map_err(|_| GpuError::InvalidInput(format!("{v} does not fit in 32 bits")))?;
-        Ok(self.u(v))
-    }
-
-    pub fn f(mut self, v: f32) -> Params {
-        self.0.push(v.to_bits());
-        self
-    }
-
-    /// The words, padded to 16 bytes.
-    fn bytes(&self) -> Vec<u8> {
-        let mut w = self.0.clone();
-        w.resize(w.len().div_ceil(4).max(1) * 4, 0);
-        bytemuck::cast_slice(&w).to_vec()
-    }
+    let mut out = [0u8; MAX_PARAMS_BYTES];
+    out[..raw.len()].copy_from_slice(raw);
+    Ok((out, len))
 }
 
 /// One compute pipeline: a WGSL file (after the prelude) and an entry point.
@@ -421,11 +407,11 @@ impl Kernel {
     /// Records a dispatch of at least `threads` invocations (the shader
     /// returns early past its own count), with `params` at binding 0 and
     /// `buffers` at bindings 1...
-    pub fn record(
+    pub fn record<P: KernelParams>(
         &self,
         gpu: &Gpu,
         encoder: &mut wgpu::CommandEncoder,
-        params: &Params,
+        params: &P,
         buffers: &[&wgpu::Buffer],
         threads: u64,
     ) -> Result<(), GpuError> {
@@ -435,11 +421,11 @@ impl Kernel {
 
     /// Records a dispatch of `groups` workgroups (as a 2-D grid when more
     /// than 65535).
-    pub fn record_groups(
+    pub fn record_groups<P: KernelParams>(
         &self,
         gpu: &Gpu,
         encoder: &mut wgpu::CommandEncoder,
-        params: &Params,
+        params: &P,
         buffers: &[&wgpu::Buffer],
         groups: u64,
     ) -> Result<(), GpuError> {
@@ -451,7 +437,8 @@ impl Kernel {
                 self.name
             )));
         }
-        let bytes = params.bytes();
+        let (block, len) = params_bytes(params, self.name)?;
+        let bytes = &block[..len];
         let mut slots = self.slots.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         let submits = gpu.counters.submits.load(Ordering::Relaxed);
         if slots.submits != submits {
@@ -476,7 +463,7 @@ impl Kernel {
             }
         }
         let slot = &mut slots.slots[k];
-        gpu.queue.write_buffer(&slot.params, 0, &bytes);
+        gpu.queue.write_buffer(&slot.params, 0, bytes);
         let hit = slot
             .binds
             .iter()

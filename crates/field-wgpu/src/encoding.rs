@@ -32,7 +32,8 @@
 
 use newton_field::GridLayout;
 
-use crate::context::{Gpu, Kernel, Params, WG};
+use crate::context::{Gpu, Kernel, WG};
+use crate::params::{count, Count, EncodingBatch, EncodingPairs, EncodingReduce, Radix};
 use crate::shaders::compose;
 use crate::GpuError;
 
@@ -148,7 +149,7 @@ impl Encoding {
         n: usize,
     ) -> Result<(), GpuError> {
         let c = &grid.layout.config;
-        let p = Params::new().n(n)?.n(c.levels)?.n(c.features)?;
+        let p = EncodingBatch { n: count(n)?, levels: count(c.levels)?, features: count(c.features)? };
         self.forward.record(gpu, enc, &p, &[&grid.levels, coords, table, out], (n * c.levels) as u64)
     }
 
@@ -177,7 +178,7 @@ impl Encoding {
         let layout = &grid.layout;
         if !self.deterministic {
             let c = &layout.config;
-            let p = Params::new().n(n)?.n(c.levels)?.n(c.features)?;
+            let p = EncodingBatch { n: count(n)?, levels: count(c.levels)?, features: count(c.features)? };
             return self.scatter_atomic.record(
                 gpu,
                 enc,
@@ -196,7 +197,7 @@ impl Encoding {
             self.pairs.record(
                 gpu,
                 enc,
-                &Params::new().n(n)?.n(l)?,
+                &EncodingPairs { n: count(n)?, level: count(l)? },
                 &[&grid.levels, coords, &s.keys[0], &s.vals[0], &s.weights],
                 n as u64,
             )?;
@@ -205,9 +206,9 @@ impl Encoding {
             let passes = bits.div_ceil(4) as usize;
             for pass in 0..passes {
                 let (src, dst) = (pass % 2, 1 - pass % 2);
-                let p = Params::new().n(pairs)?.u(4 * pass as u32).u(blocks as u32);
+                let p = Radix { n: count(pairs)?, shift: 4 * pass as u32, blocks: blocks as u32 };
                 self.histogram.record_groups(gpu, enc, &p, &[&s.keys[src], &s.hist], blocks)?;
-                self.scan.record_groups(gpu, enc, &Params::new().n(16 * blocks as usize)?, &[&s.hist], 1)?;
+                self.scan.record_groups(gpu, enc, &Count { n: count(16 * blocks as usize)? }, &[&s.hist], 1)?;
                 self.scatter.record_groups(
                     gpu,
                     enc,
@@ -219,8 +220,20 @@ impl Encoding {
             let out = passes % 2;
             enc.clear_buffer(&s.start, 0, Some(4 * level.rows as u64));
             enc.clear_buffer(&s.end, 0, Some(4 * level.rows as u64));
-            self.bounds.record(gpu, enc, &Params::new().n(pairs)?, &[&s.keys[out], &s.start, &s.end], pairs as u64)?;
-            let p = Params::new().n(level.rows)?.n(f)?.n(level.offset)?.n(l)?.n(layout.output_dim())?;
+            self.bounds.record(
+                gpu,
+                enc,
+                &Count { n: count(pairs)? },
+                &[&s.keys[out], &s.start, &s.end],
+                pairs as u64,
+            )?;
+            let p = EncodingReduce {
+                rows: count(level.rows)?,
+                features: count(f)?,
+                offset: count(level.offset)?,
+                level: count(l)?,
+                stride: count(layout.output_dim())?,
+            };
             self.reduce.record(
                 gpu,
                 enc,

@@ -45,13 +45,14 @@ use newton_field::sphere::to_spherical;
 use newton_field::{Adam, AdamConfig, Field, LossStats, OccupancyGrid, RayOutput, Rays, Rendered};
 
 use crate::adam::{GpuAdam, Moments};
-use crate::context::{Gpu, Kernel, Params, WG};
+use crate::context::{Gpu, Kernel, WG};
 use crate::encoding::{Encoding, GpuGrid, SortScratch};
 use crate::fused::Network;
 use crate::fused_encoding::{self, Encoded, EncodedForward};
 use crate::loss::{valid_depth, Distortion, Loss, LossScales, RAY_LOSS};
 use crate::march::{FusedMarch, MarchBuffers, MARCH_OUT};
 use crate::mlp::{MlpBuffers, MlpKernels};
+use crate::params::{count, ColorInput, Count, RawBackward};
 use crate::proposal::{GpuProposal, ProposalBatch};
 use crate::render::{occupancy_words, RaySamples, Render, RenderSamples, SampleBuffers, RAY_GRAD, RAY_OUT};
 use crate::shaders::compose;
@@ -990,7 +991,7 @@ impl WgpuField {
         self.encoding.record_forward(gpu, enc, &self.grid, &self.table, &bt.coords, &bt.enc, s)?;
         self.density_net.record_forward(gpu, enc, &self.mlp, &self.density, &bt.enc, s, &bt.dens)?;
         let raw = bt.dens.output().ok_or_else(|| GpuError::InvalidInput("density network without layers".into()))?;
-        let p = Params::new().n(s)?.n(n)?.n(sh.geo)?.u(0).u(0);
+        let p = ColorInput { n: count(s)?, samples: count(n)?, geo: count(sh.geo)?, ray_offset: 0, masked: 0 };
         self.color_input.record(gpu, enc, &p, &[raw, &bt.dirs, &bt.sigma, &bt.col_in, &self.no_mask], s as u64)?;
         self.color_net.record_forward(gpu, enc, &self.mlp, &self.color, &bt.col_in, s, &bt.col)?;
         let rgb = bt.col.output().ok_or_else(|| GpuError::InvalidInput("colour network without layers".into()))?;
@@ -1010,7 +1011,13 @@ impl WgpuField {
         self.distortion.record(gpu, enc, b, n, dist_scale, &bt.weights, &bt.s_edges, &bt.d_w, &bt.ray_dist)?;
         if cells {
             enc.clear_buffer(&self.cells, 0, None);
-            self.cell_max.record(gpu, enc, &Params::new().n(s)?, &[&bt.coords, &bt.weights, &self.cells], s as u64)?;
+            self.cell_max.record(
+                gpu,
+                enc,
+                &Count { n: count(s)? },
+                &[&bt.coords, &bt.weights, &self.cells],
+                s as u64,
+            )?;
         }
         // Backward.
         self.render.record_backward(
@@ -1037,7 +1044,7 @@ impl WgpuField {
             Some(&bt.d_col_in),
             &self.g_color,
         )?;
-        let p = Params::new().n(s)?.n(sh.geo)?;
+        let p = RawBackward { n: count(s)?, geo: count(sh.geo)? };
         self.raw_backward.record(gpu, enc, &p, &[&bt.d_sigma, &bt.sigma, &bt.d_col_in, &bt.d_raw], s as u64)?;
         self.density_net.record_backward(
             gpu,
@@ -1324,7 +1331,13 @@ impl WgpuField {
                 s,
                 &rb.dens,
             )?;
-            let p = Params::new().n(s)?.n(n)?.n(sh.geo)?.n(first)?.u(masked as u32);
+            let p = ColorInput {
+                n: count(s)?,
+                samples: count(n)?,
+                geo: count(sh.geo)?,
+                ray_offset: count(first)?,
+                masked: masked as u32,
+            };
             self.color_input.record(gpu, &mut enc, &p, &[raw, &rb.dirs, &rb.sigma, &rb.col_in, &rb.keep], s as u64)?;
             self.color_net.record_forward(gpu, &mut enc, &self.mlp, &self.color, &rb.col_in, s, &rb.col)?;
             let rs = RaySamples { rays: r, samples: n, sigma: &rb.sigma, rgb, t: &rb.t, delta: &rb.delta };

@@ -27,8 +27,9 @@ use std::fmt::Write;
 
 use newton_field::mlp::{Activation, MlpLayout};
 
-use crate::context::{Gpu, Kernel, Params, WG};
+use crate::context::{Gpu, Kernel, WG};
 use crate::mlp::{act_code, MlpBuffers, MlpKernels};
+use crate::params::{count, Count};
 use crate::GpuError;
 
 /// Layers a generated kernel takes (each layer's output is one binding).
@@ -297,7 +298,7 @@ impl FusedMlp {
         }
         let mut bind: Vec<&wgpu::Buffer> = vec![params, x];
         bind.extend(bufs.outs.iter());
-        self.kernel.record(gpu, enc, &Params::new().n(n)?, &bind, n as u64)
+        self.kernel.record(gpu, enc, &Count { n: count(n)? }, &bind, n as u64)
     }
 
     /// Whether the fused backward runs on this adapter (else
@@ -348,7 +349,7 @@ impl FusedMlp {
             }
             None => &kernels[0],
         };
-        kernel.record(gpu, enc, &Params::new().n(n)?, &bind, n as u64)?;
+        kernel.record(gpu, enc, &Count { n: count(n)? }, &bind, n as u64)?;
         mlp.ensure_partial(gpu, &self.layout, n, bufs);
         for (k, l) in self.layout.layers.iter().enumerate().rev() {
             let input = if k == 0 { x } else { &bufs.outs[k - 1] };

@@ -21,10 +21,11 @@ use std::fmt::Write;
 use newton_field::mlp::MlpLayout;
 use newton_field::GridLayout;
 
-use crate::context::{Gpu, Kernel, Params, WG};
+use crate::context::{Gpu, Kernel, WG};
 use crate::encoding::{Encoding, GpuGrid};
 use crate::fused::{self, Network};
 use crate::mlp::{MlpBuffers, MlpKernels};
+use crate::params::{count, Count};
 use crate::shaders::compose_with;
 use crate::GpuError;
 
@@ -123,7 +124,7 @@ impl EncodedForward {
         }
         let mut bind: Vec<&wgpu::Buffer> = vec![&grid.levels, coords, table, params];
         bind.extend(bufs.outs.iter());
-        self.kernel.record(gpu, enc, &Params::new().n(n)?, &bind, n as u64)
+        self.kernel.record(gpu, enc, &Count { n: count(n)? }, &bind, n as u64)
     }
 }
 

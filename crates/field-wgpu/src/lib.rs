@@ -3,7 +3,9 @@
 //! distortion, proposal) and Adam, each in its own `.wgsl` file under
 //! `src/shaders/`, built into a kernel's code by one small composer
 //! (`shaders.rs`: `#import` of shared pieces, `//@` placeholders that
-//! generated code fills, each checked) (the fused MLP forward and backward are generated per
+//! generated code fills, each checked), each taking its uniform block as a
+//! `#[repr(C)]` struct that mirrors its WGSL `Params` (`params.rs`, checked
+//! field by field against the WGSL) (the fused MLP forward and backward are generated per
 //! network shape, [`fused`]; the encoding fused into the density network's
 //! forward completes its `.wgsl` template per grid and network shape,
 //! [`fused_encoding`]; the fused ray march completes its own per grid and
@@ -58,15 +60,20 @@ pub mod fused_encoding;
 pub mod loss;
 pub mod march;
 pub mod mlp;
+pub mod params;
 pub mod proposal;
 pub mod render;
 mod shaders;
 
 pub use backend::{WgpuBackend, WgpuBackends};
-pub use context::{DeviceStats, Gpu, Kernel, Params};
+/// For [`kernel_params!`].
+#[doc(hidden)]
+pub use bytemuck;
+pub use context::{DeviceStats, Gpu, Kernel};
 pub use field::{
     proposal_bins, resample, sample_rays, Gradients, Proposed, Readback, SampleBatch, StepOutput, WgpuField,
 };
+pub use params::KernelParams;
 /// The wgpu this crate is built on (for callers that record their own
 /// kernels with [`Kernel`]).
 pub use wgpu;

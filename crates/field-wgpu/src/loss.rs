@@ -6,7 +6,8 @@
 //! `λ_depth / rays with valid depth` for depth); the per-ray values come
 //! back to be summed in f64 on the host.
 
-use crate::context::{Gpu, Kernel, Params, WG};
+use crate::context::{Gpu, Kernel, WG};
+use crate::params::{count, Distortion as DistortionParams, Loss as LossParams};
 use crate::shaders::compose;
 use crate::GpuError;
 
@@ -62,7 +63,7 @@ impl Loss {
         ray_grad: &wgpu::Buffer,
         ray_loss: &wgpu::Buffer,
     ) -> Result<(), GpuError> {
-        let p = Params::new().n(rays)?.f(scales.rgb).f(scales.depth);
+        let p = LossParams { rays: count(rays)?, rgb_scale: scales.rgb, depth_scale: scales.depth };
         self.kernel.record(gpu, enc, &p, &[out, target_rgb, target_depth, ray_grad, ray_loss], rays as u64)
     }
 }
@@ -93,7 +94,7 @@ impl Distortion {
         d_weights: &wgpu::Buffer,
         value: &wgpu::Buffer,
     ) -> Result<(), GpuError> {
-        let p = Params::new().n(rays)?.n(samples)?.f(scale);
+        let p = DistortionParams { rays: count(rays)?, samples: count(samples)?, scale };
         self.kernel.record(gpu, enc, &p, &[weights, s_edges, d_weights, value], rays as u64)
     }
 }

@@ -32,10 +32,11 @@ use std::fmt::Write;
 use newton_field::mlp::MlpLayout;
 use newton_field::GridLayout;
 
-use crate::context::{Gpu, Kernel, Params, WG};
+use crate::context::{Gpu, Kernel, WG};
 use crate::encoding::GpuGrid;
 use crate::fused;
 use crate::fused_encoding::{encode_calls, encoded, features};
+use crate::params::{count, March};
 use crate::shaders::compose_with;
 use crate::GpuError;
 
@@ -161,15 +162,16 @@ impl FusedMarch {
         background: [f32; 3],
         b: &MarchBuffers,
     ) -> Result<(), GpuError> {
-        let p = Params::new()
-            .n(rays)?
-            .n(samples)?
-            .n(first_ray)?
-            .u(masked as u32)
-            .u(b.per_sample as u32)
-            .f(background[0])
-            .f(background[1])
-            .f(background[2]);
+        let p = March {
+            rays: count(rays)?,
+            samples: count(samples)?,
+            first_ray: count(first_ray)?,
+            masked: masked as u32,
+            per_sample: b.per_sample as u32,
+            bg_r: background[0],
+            bg_g: background[1],
+            bg_b: background[2],
+        };
         let bind = [
             &b.grid.levels,
             b.table,

@@ -14,7 +14,8 @@
 
 use newton_field::mlp::{Activation, Linear, MlpLayout};
 
-use crate::context::{Gpu, Kernel, Params, WG};
+use crate::context::{Gpu, Kernel, WG};
+use crate::params::{count, ActivationBackward, LinearBackwardDw, LinearBackwardDx, LinearForward, ReducePartials};
 use crate::shaders::compose;
 use crate::GpuError;
 
@@ -25,6 +26,18 @@ pub fn act_code(a: Activation) -> u32 {
         Activation::Relu => 1,
         Activation::Sigmoid => 2,
     }
+}
+
+/// `linear_backward_dx.wgsl`'s parameters for `n` rows through layer `l`
+/// (its weights at `offset`), the input's activation `act`.
+fn dx_params(n: usize, l: Linear, offset: usize, act: u32) -> Result<LinearBackwardDx, GpuError> {
+    Ok(LinearBackwardDx {
+        n: count(n)?,
+        inputs: count(l.inputs)?,
+        outputs: count(l.outputs)?,
+        offset: count(offset)?,
+        act,
+    })
 }
 
 /// The layer kernels.
@@ -115,7 +128,13 @@ impl MlpKernels {
         y: &wgpu::Buffer,
         n: usize,
     ) -> Result<(), GpuError> {
-        let p = Params::new().n(n)?.n(layer.inputs)?.n(layer.outputs)?.u(act_code(act)).n(offset)?;
+        let p = LinearForward {
+            n: count(n)?,
+            inputs: count(layer.inputs)?,
+            outputs: count(layer.outputs)?,
+            act: act_code(act),
+            offset: count(offset)?,
+        };
         self.forward.record(gpu, enc, &p, &[params, x, y], (n * layer.outputs) as u64)
     }
 
@@ -172,7 +191,7 @@ impl MlpKernels {
         self.ensure_partial(gpu, layout, n, bufs);
         let last = layout.layers.len() - 1;
         let out = layout.layers[last].outputs;
-        let p = Params::new().n(n * out)?.u(act_code(layout.output));
+        let p = ActivationBackward { n: count(n * out)?, act: act_code(layout.output) };
         self.act_back.record(gpu, enc, &p, &[d_out, &bufs.outs[last], &bufs.grad[0]], (n * out) as u64)?;
         let mut cur = 0;
         for k in (0..=last).rev() {
@@ -182,11 +201,11 @@ impl MlpKernels {
             let g = &bufs.grad[cur];
             self.record_param_grad(gpu, enc, l, off, g, input, n, bufs, dparams)?;
             if k > 0 {
-                let p = Params::new().n(n)?.n(l.inputs)?.n(l.outputs)?.n(off)?.u(act_code(layout.hidden));
+                let p = dx_params(n, l, off, act_code(layout.hidden))?;
                 self.dx.record(gpu, enc, &p, &[params, g, input, &bufs.grad[1 - cur]], (n * l.inputs) as u64)?;
                 cur = 1 - cur;
             } else if let Some(dx) = dx {
-                let p = Params::new().n(n)?.n(l.inputs)?.n(l.outputs)?.n(off)?.u(0);
+                let p = dx_params(n, l, off, 0)?;
                 self.dx.record(gpu, enc, &p, &[params, g, x, dx], (n * l.inputs) as u64)?;
             }
         }
@@ -232,9 +251,15 @@ impl MlpKernels {
         if chunks * l.param_count() > bufs.partial_len {
             return Err(GpuError::InvalidInput("mlp: partial sums too small (ensure_partial first)".into()));
         }
-        let p = Params::new().n(n)?.n(l.inputs)?.n(l.outputs)?.n(chunk)?.n(chunks)?;
+        let p = LinearBackwardDw {
+            n: count(n)?,
+            inputs: count(l.inputs)?,
+            outputs: count(l.outputs)?,
+            chunk: count(chunk)?,
+            chunks: count(chunks)?,
+        };
         self.dw.record(gpu, enc, &p, &[g, input, &bufs.partial], (chunks * l.param_count()) as u64)?;
-        let p = Params::new().n(l.param_count())?.n(chunks)?.n(offset)?;
+        let p = ReducePartials { count: count(l.param_count())?, chunks: count(chunks)?, offset: count(offset)? };
         self.reduce.record(gpu, enc, &p, &[&bufs.partial, dparams], l.param_count() as u64)
     }
 }

@@ -25,12 +25,13 @@
 use newton_field::proposal::Proposal;
 
 use crate::adam::{GpuAdam, Moments, StepRates};
-use crate::context::{Gpu, Kernel, Params, WG};
+use crate::context::{Gpu, Kernel, WG};
 use crate::encoding::{Encoding, GpuGrid, SortScratch};
 use crate::field::SampleBatch;
 use crate::fused::Network;
 use crate::fused_encoding::{self, Encoded, EncodedForward};
 use crate::mlp::{MlpBuffers, MlpKernels};
+use crate::params::{count, ProposalBackward, ProposalWeights};
 use crate::shaders::compose;
 use crate::GpuError;
 
@@ -215,7 +216,7 @@ impl GpuProposal {
         };
         fused_encoding::record(gpu, enc, encoding, mlp, &e, &b.coords, &b.enc, s, &b.mlp)?;
         let raw = b.mlp.output().ok_or_else(|| GpuError::InvalidInput("proposal network without layers".into()))?;
-        let p = Params::new().n(rays)?.n(b.samples)?.u(masked as u32);
+        let p = ProposalWeights { rays: count(rays)?, samples: count(b.samples)?, masked: masked as u32 };
         self.weights.record(gpu, enc, &p, &[raw, &b.delta, &b.keep, &b.sigma, &b.weights], rays as u64)
     }
 
@@ -274,7 +275,7 @@ impl GpuProposal {
         };
         let m = b.samples;
         let s = rays * m;
-        let p = Params::new().n(rays)?.n(n)?.n(m)?.f(scale);
+        let p = ProposalBackward { rays: count(rays)?, samples: count(n)?, prop: count(m)?, scale };
         self.backward.record(
             gpu,
             enc,

@@ -5,7 +5,8 @@
 //! forward's compositing (`composite.wgsl`) is shared with the fused ray
 //! march ([`crate::march`]).
 
-use crate::context::{Gpu, Kernel, Params, WG};
+use crate::context::{Gpu, Kernel, WG};
+use crate::params::{count, RenderBackward, RenderForward, RenderSamples as RenderSamplesParams};
 use crate::shaders::compose;
 use crate::GpuError;
 
@@ -51,7 +52,13 @@ impl Render {
         weights: &wgpu::Buffer,
         out: &wgpu::Buffer,
     ) -> Result<(), GpuError> {
-        let p = Params::new().n(s.rays)?.n(s.samples)?.f(background[0]).f(background[1]).f(background[2]);
+        let p = RenderForward {
+            rays: count(s.rays)?,
+            samples: count(s.samples)?,
+            bg_r: background[0],
+            bg_g: background[1],
+            bg_b: background[2],
+        };
         self.forward.record(gpu, enc, &p, &[s.sigma, s.rgb, s.t, s.delta, weights, out], s.rays as u64)
     }
 
@@ -71,13 +78,14 @@ impl Render {
         d_sigma: &wgpu::Buffer,
         d_rgb: &wgpu::Buffer,
     ) -> Result<(), GpuError> {
-        let p = Params::new()
-            .n(s.rays)?
-            .n(s.samples)?
-            .f(background[0])
-            .f(background[1])
-            .f(background[2])
-            .u(d_weights.is_some() as u32);
+        let p = RenderBackward {
+            rays: count(s.rays)?,
+            samples: count(s.samples)?,
+            bg_r: background[0],
+            bg_g: background[1],
+            bg_b: background[2],
+            has_dw: d_weights.is_some() as u32,
+        };
         // Without a direct gradient any buffer fills the binding; it is not read.
         let dw = d_weights.unwrap_or(weights);
         self.backward.record(
@@ -134,7 +142,13 @@ impl RenderSamples {
         masked: bool,
         b: &SampleBuffers,
     ) -> Result<(), GpuError> {
-        let p = Params::new().n(rays)?.n(samples)?.n(first_ray)?.u(masked as u32).u(b.per_sample as u32);
+        let p = RenderSamplesParams {
+            rays: count(rays)?,
+            samples: count(samples)?,
+            first_ray: count(first_ray)?,
+            masked: masked as u32,
+            per_sample: b.per_sample as u32,
+        };
         self.kernel.record(
             gpu,
             enc,

@@ -2,7 +2,8 @@
 
 mod common;
 
-use newton_field_wgpu::{Kernel, Params, FILL_WGSL};
+use newton_field_wgpu::params::Fill;
+use newton_field_wgpu::{Kernel, FILL_WGSL};
 
 #[test]
 fn wgpu_context_round_trips_buffers() {
@@ -15,7 +16,7 @@ fn wgpu_context_round_trips_buffers() {
     let out = gpu.zeros("out", n);
     let k = Kernel::new(&gpu, "fill", FILL_WGSL, "main", 64).unwrap();
     let mut enc = gpu.encoder();
-    k.record(&gpu, &mut enc, &Params::new().n(n).unwrap().f(3.0), &[&buf, &out], n as u64).unwrap();
+    k.record(&gpu, &mut enc, &Fill { n: n as u32, scale: 3.0 }, &[&buf, &out], n as u64).unwrap();
     gpu.submit(enc).unwrap();
     let got = gpu.read_f32(&out, n).unwrap();
     for i in 0..n {

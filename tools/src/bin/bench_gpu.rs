@@ -38,7 +38,8 @@
 use anyhow::{Context, Result};
 use clap::Parser;
 use newton_field::{Field, Rays, TrainConfig, TrainView, Trainer};
-use newton_field_wgpu::{sample_rays, Gpu, Kernel, Params, WgpuBackend, WgpuField};
+use newton_field_wgpu::params::{count, Count};
+use newton_field_wgpu::{kernel_params, sample_rays, Gpu, Kernel, WgpuBackend, WgpuField};
 use newton_scene::{Generator, NoiseConfig, SceneConfig, SceneKind};
 use std::hint::black_box;
 use std::time::Instant;
@@ -70,6 +71,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     if i < p.n { dst[i] = src[i]; }
 }
 ";
+
+kernel_params! {
+    /// `FMA_WGSL`'s parameters.
+    struct Fma { n: u32, iters: u32, a: f32, b: f32 }
+}
 
 /// 8 independent chains per invocation (latency hiding), `iters` rounds.
 const FMA_WGSL: &str = "
@@ -122,14 +128,14 @@ fn ceilings(gpu: &Gpu) -> Result<(f64, f64)> {
     let copy = Kernel::new(gpu, "copy", COPY_WGSL, "main", 256)?;
     let src = gpu.zeros("copy src", 4 * n);
     let dst = gpu.zeros("copy dst", 4 * n);
-    let p = Params::new().n(n)?;
+    let p = Count { n: count(n)? };
     let reps = if gpu.is_cpu() { 4 } else { 20 };
     let t = time_kernel(gpu, reps, &|enc| Ok(copy.record(gpu, enc, &p, &[&src, &dst], n as u64)?))?;
     let bw = 2.0 * bytes as f64 / t / 1e9;
     let fma = Kernel::new(gpu, "fma", FMA_WGSL, "main", 256)?;
     let (inv, iters) = if gpu.is_cpu() { (1usize << 15, 4096u32) } else { (1usize << 22, 4096u32) };
     let out = gpu.zeros("fma out", inv);
-    let p = Params::new().n(inv)?.u(iters).f(0.999_999).f(1e-7);
+    let p = Fma { n: count(inv)?, iters, a: 0.999_999, b: 1e-7 };
     let t = time_kernel(gpu, if gpu.is_cpu() { 2 } else { 10 }, &|enc| {
         Ok(fma.record(gpu, enc, &p, &[&out], inv as u64)?)
     })?;
