@@ -279,8 +279,8 @@ struct Board {
 /// Runs a stage until its inputs end. Sources (no inputs) produce steps.
 pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Result<()> {
     let name = stage.name().to_string();
-    let publishers = std::sync::Arc::new(Publishers::new(bus, stage.as_ref())?);
-    let early = std::sync::Arc::clone(&publishers);
+    let publishers = Arc::new(Publishers::new(bus, stage.as_ref())?);
+    let early = Arc::clone(&publishers);
     let mut out = Outbox::new(&name, stage.outputs()).publishing_with(Box::new(move |msgs| early.publish(msgs)));
     let roster = bus.roster()?;
     let mut watch = Watch::new(bus, &ctx.bus, &name, &ctx.participants)?;

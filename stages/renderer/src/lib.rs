@@ -328,11 +328,13 @@ impl RendererStage {
             .filter_map(|(&id, v)| Some(Candidate { id, anchor: centre(self.anchors.get(&id)?)?, views: v }))
             .collect();
         let chosen = blend::select(&candidates, pose.translation, self.cfg.models_per_view, self.cfg.power);
+        // Each chosen model with its weight, anchor and render settings,
+        // looked up once for all the tiles.
         let mut models = Vec::new();
         for &(id, w) in &chosen {
             let Some(&anchor) = self.anchors.get(&id).and_then(|k| self.poses.get(k)) else { continue };
-            if fresh.contains_key(&id) || self.models.contains_key(&id) {
-                models.push((id, w, anchor));
+            if let Some(snap) = fresh.get(&id).or_else(|| self.models.get(&id)) {
+                models.push((id, w, anchor, PassConfig { sampler: snap.sampler.clone(), ..self.pass.clone() }));
             }
         }
         if models.is_empty() {
@@ -344,11 +346,10 @@ impl RendererStage {
         for top in (0..camera.height).step_by(tile_rows as usize) {
             let rows = top..(top + tile_rows).min(camera.height);
             let mut renders = Vec::with_capacity(models.len());
-            for (id, w, anchor) in &models {
+            for (id, w, anchor, pass) in &models {
                 let Some(snap) = fresh.get_mut(id).or_else(|| self.models.get_mut(id)) else { continue };
-                let pass = PassConfig { sampler: snap.sampler.clone(), ..self.pass.clone() };
                 let occupancy = snap.occupancy.as_ref();
-                let r = render_rows_with(snap.model.as_mut(), occupancy, anchor, &pass, camera, &pose, rows.clone())
+                let r = render_rows_with(snap.model.as_mut(), occupancy, anchor, pass, camera, &pose, rows.clone())
                     .map_err(|e| DataflowError::stage(NAME, format!("rendering model {id}: {e}")))?;
                 renders.push((*w, r));
             }
@@ -358,7 +359,7 @@ impl RendererStage {
             rgb.extend_from_slice(&tile_rgb);
             depth.extend_from_slice(&tile_depth);
         }
-        let used = models.iter().map(|&(id, w, _)| (id, w)).collect();
+        let used = models.iter().map(|(id, w, _, _)| (*id, *w)).collect();
         Ok(Some(Blended { rgb, depth, models: used }))
     }
 
