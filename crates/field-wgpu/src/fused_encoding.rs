@@ -5,7 +5,7 @@
 //! features (L·F floats per sample) are neither written to nor read back
 //! from a storage buffer. That saves 8·L·F bytes of memory traffic per
 //! sample (256 at the paper's 16 levels × 2 features) and the encoding
-//! buffer itself. The encoding part ([`encode_wgsl`], [`encode_calls`])
+//! buffer itself. The encoding part (`#import encode_level`, [`encode_calls`])
 //! is shared with the fused ray march (`march.rs`).
 //!
 //! Rendering only: training needs the encoding for the first layer's

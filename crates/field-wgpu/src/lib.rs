@@ -79,7 +79,7 @@ pub use params::KernelParams;
 pub use wgpu;
 
 /// A trivial kernel (`out[i] = a[i] · scale + i`) for testing the plumbing.
-pub const FILL_WGSL: &str = include_str!("shaders/fill.wgsl");
+pub const FILL_WGSL: &str = shaders::FILL;
 
 /// Errors of this crate.
 #[derive(Debug, thiserror::Error)]

@@ -12,8 +12,30 @@ pub trait KernelParams: bytemuck::Pod {
     const FIELDS: &'static [(&'static str, &'static str)];
 }
 
+/// What a parameter struct's fields may be: 4 bytes, every bit pattern a
+/// value, so a `repr(C)` struct of them has no padding and is `Pod`.
+/// Sealed: only `u32` and `f32`.
+pub trait Word: sealed::Sealed {}
+impl Word for u32 {}
+impl Word for f32 {}
+
+mod sealed {
+    pub trait Sealed {}
+    impl Sealed for u32 {}
+    impl Sealed for f32 {}
+}
+
 /// Declares a parameter struct: `#[repr(C)]`, `Pod`, and its
-/// [`KernelParams::FIELDS`]. Fields are `u32` or `f32`.
+/// [`KernelParams::FIELDS`]. Every field must be a [`Word`] (`u32` or
+/// `f32`); any other type does not compile:
+///
+/// ```compile_fail
+/// newton_field_wgpu::kernel_params! { struct Bad { n: u32, flag: bool } }
+/// ```
+///
+/// ```
+/// newton_field_wgpu::kernel_params! { struct Good { n: u32, scale: f32 } }
+/// ```
 #[macro_export]
 macro_rules! kernel_params {
     ($(#[$meta:meta])* $vis:vis struct $name:ident { $($field:ident: $ty:ident),* $(,)? }) => {
@@ -23,8 +45,13 @@ macro_rules! kernel_params {
         $vis struct $name {
             $(pub $field: $ty),*
         }
-        // SAFETY: every field is a u32 or an f32 (4 bytes, any bit pattern
-        // valid), and `repr(C)` of such fields has no padding.
+        // Every field a Word, checked at compile time...
+        const _: () = {
+            const fn word<T: $crate::params::Word>() {}
+            $(word::<$ty>();)*
+        };
+        // SAFETY: ...so every field is a u32 or an f32 (4 bytes, any bit
+        // pattern valid), and `repr(C)` of such fields has no padding.
         unsafe impl $crate::bytemuck::Zeroable for $name {}
         unsafe impl $crate::bytemuck::Pod for $name {}
         impl $crate::params::KernelParams for $name {

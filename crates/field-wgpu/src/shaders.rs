@@ -29,7 +29,7 @@ const SOURCES: &[(&str, &str)] = &[
     ("field_color_input", include_str!("shaders/field_color_input.wgsl")),
     ("field_common", include_str!("shaders/field_common.wgsl")),
     ("field_raw_backward", include_str!("shaders/field_raw_backward.wgsl")),
-    ("fill", include_str!("shaders/fill.wgsl")),
+    ("fill", FILL),
     ("grid", include_str!("shaders/grid.wgsl")),
     ("linear_backward_dw", include_str!("shaders/linear_backward_dw.wgsl")),
     ("linear_backward_dx", include_str!("shaders/linear_backward_dx.wgsl")),
@@ -54,6 +54,9 @@ const SOURCES: &[(&str, &str)] = &[
 /// invocation index over a 2-D grid of workgroups (one dimension holds at
 /// most 65535 of them).
 pub const PRELUDE: &str = include_str!("shaders/prelude.wgsl");
+
+/// The plumbing test's kernel (`crate::FILL_WGSL`).
+pub const FILL: &str = include_str!("shaders/fill.wgsl");
 
 const IMPORT: &str = "#import ";
 const PLACEHOLDER: &str = "//@";

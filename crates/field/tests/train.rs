@@ -73,9 +73,10 @@ fn fit(gen: &Generator, cfg: TrainConfig, iters: u64) -> (f64, f64, f64) {
 
 /// Proposal sampling (64 proposal samples drawing the field's 48) against
 /// the field's 48 evenly spaced samples, the same iterations, over three
-/// seeds: at this budget the colour gain is within one seed's noise (from
-/// -0.1 to +1.5 dB), so the mean is what is asserted; the depth gain holds
-/// for every seed.
+/// seeds. The depth gain is large for every seed (L1 falls by 45 to 65%);
+/// the colour gain at this budget is not, per seed (-0.1 to +1.5 dB), so
+/// only its mean over the seeds is asserted (measured 0.5 dB; the single
+/// seed this test used before gave 2.2 dB with the earlier draws).
 #[test]
 fn proposal_network_improves_the_fit() {
     let gen = room(FRAMES);
@@ -88,7 +89,7 @@ fn proposal_network_improves_the_fit() {
         let (p_off, d_off, t_off) = fit(&gen, off, iters);
         let (p_on, d_on, t_on) = fit(&gen, on, iters);
         eprintln!("seed {seed}, {iters} iterations, held-out view: evenly spaced {p_off:.2} dB, depth L1 {d_off:.3} m ({t_off:.1}s); proposal {p_on:.2} dB, {d_on:.3} m ({t_on:.1}s)");
-        assert!(d_on < 0.7 * d_off, "seed {seed}: {d_on} vs {d_off}");
+        assert!(d_on < 0.6 * d_off, "seed {seed}: {d_on} vs {d_off}");
         gains.push(p_on - p_off);
     }
     // Measured (x86-64, AVX2+FMA): gains of 0.1, -0.1 and 1.5 dB; depth

@@ -37,6 +37,8 @@ pub enum Purpose {
     ModelSeed = 11,
     /// The tracker's simulated odometry drift.
     Drift = 12,
+    /// The trainer's pick of an older model to train beside the newest.
+    Schedule = 13,
 }
 
 /// Mixed into the seed first: the word the generator always used

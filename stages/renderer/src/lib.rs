@@ -328,8 +328,8 @@ impl RendererStage {
             .filter_map(|(&id, v)| Some(Candidate { id, anchor: centre(self.anchors.get(&id)?)?, views: v }))
             .collect();
         let chosen = blend::select(&candidates, pose.translation, self.cfg.models_per_view, self.cfg.power);
-        // Each chosen model with its weight, anchor and render settings,
-        // looked up once for all the tiles.
+        // Each chosen model with its weight, anchor and render settings
+        // (made once for all the tiles).
         let mut models = Vec::new();
         for &(id, w) in &chosen {
             let Some(&anchor) = self.anchors.get(&id).and_then(|k| self.poses.get(k)) else { continue };
@@ -347,7 +347,9 @@ impl RendererStage {
             let rows = top..(top + tile_rows).min(camera.height);
             let mut renders = Vec::with_capacity(models.len());
             for (id, w, anchor, pass) in &models {
-                let Some(snap) = fresh.get_mut(id).or_else(|| self.models.get_mut(id)) else { continue };
+                let snap = fresh.get_mut(id).or_else(|| self.models.get_mut(id)).ok_or_else(|| {
+                    DataflowError::stage(NAME, format!("model {id} went away while rendering a view"))
+                })?;
                 let occupancy = snap.occupancy.as_ref();
                 let r = render_rows_with(snap.model.as_mut(), occupancy, anchor, pass, camera, &pose, rows.clone())
                     .map_err(|e| DataflowError::stage(NAME, format!("rendering model {id}: {e}")))?;

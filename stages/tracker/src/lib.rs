@@ -37,8 +37,9 @@
 //! proportional to the distance moved in that step: a random walk in
 //! distance travelled, so the error's std grows with the square root of
 //! the path length from translation noise and faster from rotation noise
-//! (details in `drift.rs`). The random numbers are a counter-based hash of
-//! (`seed`, "tracker", draw counter). Keyframes carry the drifted pose.
+//! (details in `drift.rs`). The random numbers are
+//! `newton_rng::gaussian(seed, Purpose::Drift, [draw counter])`. Keyframes
+//! carry the drifted pose.
 //! With drift off the estimate is the ground truth itself, bit for bit.
 //!
 //! **Loop closure** (`groundtruth`, `loop_closure = true`): after a new

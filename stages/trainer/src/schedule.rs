@@ -7,9 +7,6 @@
 
 use newton_rng::{below, Purpose};
 
-/// Marks the schedule's draws apart from the models' ray streams.
-const SCHEDULE_TAG: u64 = u64::MAX;
-
 /// Models trained by global iteration `iteration`, ascending. `latest`: the
 /// models of the latest training keyframe; `all`: every model, ascending.
 pub fn models_to_train(latest: &[u64], all: &[u64], seed: u64, iteration: u64) -> Vec<u64> {
@@ -19,7 +16,7 @@ pub fn models_to_train(latest: &[u64], all: &[u64], seed: u64, iteration: u64) -
     newest.truncate(2);
     let rest: Vec<u64> = all.iter().copied().filter(|m| !newest.contains(m)).collect();
     if !rest.is_empty() {
-        let pick = below(seed, Purpose::TrainView, [iteration, SCHEDULE_TAG, 0], rest.len() as u64) as usize;
+        let pick = below(seed, Purpose::Schedule, [iteration], rest.len() as u64) as usize;
         newest.push(rest[pick]);
     }
     newest.sort_unstable();

@@ -1,5 +1,5 @@
 // Front-to-back compositing of one ray (`render::render_forward`), shared
-// by `render_forward.wgsl` and `march_forward.wgsl` (prepended): τ_i =
+// by `render_forward.wgsl` and `march_forward.wgsl` (imported): τ_i =
 // σ_i δ_i, T_i = exp(-Σ_{j<i} τ_j), α_i = -expm1(-τ_i), w_i = T_i α_i;
 // colour Σ w c + (1 - Σ w) bg, depth Σ w t, accumulation Σ w. A sample
 // with σ = 0, or behind a transmittance that is exactly 0, has weight

@@ -1,7 +1,7 @@
 #import grid
 // One level of the hash encoding into registers, shared by the kernels
 // that fuse the encoding into a network (`encoding_mlp_forward.wgsl`,
-// `march_forward.wgsl`; appended after `grid.wgsl`). The including kernel
+// `march_forward.wgsl`; it imports `grid.wgsl`). The including kernel
 // declares `levels`, `table` and the constant FEATURES. The arithmetic is
 // `encoding_forward.wgsl`'s.
 

@@ -2,7 +2,7 @@
 // Between the field's two networks (`Field::network_forward`): from the
 // density network's raw output h (1 + G per sample) the density σ, and
 // the colour network's input [h_1..h_G, SH_4(ray direction)]
-// (`field_common.wgsl`, prepended). When rendering with an occupancy
+// (`field_common.wgsl`, imported). When rendering with an occupancy
 // grid, samples in empty cells get σ = 0 (their weight is then exactly 0,
 // as if skipped).
 

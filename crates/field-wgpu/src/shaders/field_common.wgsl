@@ -1,5 +1,5 @@
 // The field's activation and direction encoding (`Field::network_forward`),
-// shared by `field_color_input.wgsl` and `march_forward.wgsl` (prepended):
+// shared by `field_color_input.wgsl` and `march_forward.wgsl` (imported):
 // the density σ = exp(min(h_0 - 1, 15)) from the density network's first
 // raw output (nerfstudio's trunc_exp, clamped as the CPU), and the degree-4
 // spherical harmonics of a unit direction with tiny-cuda-nn's constants

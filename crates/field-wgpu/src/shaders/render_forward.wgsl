@@ -1,6 +1,6 @@
 #import composite
 // Volume rendering forward (`render::render_forward`), one invocation per
-// ray walking its samples front to back (`composite.wgsl`, prepended),
+// ray walking its samples front to back (`composite.wgsl`, imported),
 // writing each sample's weight and the ray's colour, depth and
 // accumulation.
 

@@ -75,7 +75,10 @@ impl Format for FolderFormat {
 fn files(cfg: &IngestConfig) -> Result<&FilesInput, IngestError> {
     match &cfg.input {
         Input::Files(f) => Ok(f),
-        _ => Err(IngestError::Config(format!("kind {} is not a data set folder", cfg.kind().as_str()))),
+        _ => Err(IngestError::Config(format!(
+            "kind {} reads a data set folder, but its settings are those of another input",
+            cfg.kind().as_str()
+        ))),
     }
 }
 
@@ -83,6 +86,9 @@ fn files(cfg: &IngestConfig) -> Result<&FilesInput, IngestError> {
 fn mcap_input(cfg: &IngestConfig) -> Result<&McapInput, IngestError> {
     match &cfg.input {
         Input::Mcap(m) => Ok(m),
-        _ => Err(IngestError::Config(format!("kind {} is not an MCAP file", cfg.kind().as_str()))),
+        _ => Err(IngestError::Config(format!(
+            "kind {} reads an MCAP file or a bag, but its settings are those of another input",
+            cfg.kind().as_str()
+        ))),
     }
 }

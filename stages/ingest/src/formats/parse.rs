@@ -1,7 +1,8 @@
 //! The text parsing the formats share: numbers, 4x4 matrices and poses,
 //! intrinsics read from files, decimal timestamps, the association of
 //! colour and depth by stamp, and the virtual clock of formats without
-//! stamps. Every error names the file and line it is about.
+//! stamps. The file readers' errors name the file and line; the string
+//! parsers' say what is wrong, and their callers add where.
 
 use crate::reader::IngestError;
 use newton_geom::Pose;

@@ -21,10 +21,8 @@
 
 use super::ros2::{self, CameraInfo};
 use super::{Format, KeyGroups};
-use crate::config::{IngestConfig, Ros2Input, Ros2Keys};
-use crate::config::{FILE_KEYS, FRAME_KEYS, LIVE_KEYS, TOPIC_KEYS};
-use crate::reader::Reader;
-use crate::reader::{apply_crop, apply_resize, Frame, IngestError, RawFrame};
+use crate::config::{IngestConfig, Ros2Input, Ros2Keys, FILE_KEYS, FRAME_KEYS, LIVE_KEYS, TOPIC_KEYS};
+use crate::reader::{apply_crop, apply_resize, Frame, IngestError, RawFrame, Reader};
 use newton_geom::Camera;
 use std::collections::VecDeque;
 use std::path::PathBuf;
