@@ -18,7 +18,7 @@ use anyhow::{bail, Context as _, Result};
 use foxglove::{ChannelBuilder, Context, PartialMetadata, RawChannel, Schema, WebSocketServer};
 use newton_dataflow::bus::{Bus, Subscription};
 use newton_dataflow::Envelope;
-use newton_msgs::topics;
+use newton_msgs::{topics, Topic};
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError};
@@ -131,6 +131,15 @@ fn serve(rx: Receiver<Envelope>, context: &Arc<Context>, config: ViewConfig, clo
         viewer: ViewerMessages::new(config.frame_images, config.model_radius_m),
         failed: false,
     };
+    // Every channel the run can carry is advertised before any message:
+    // a channel made at its first message raced a client's subscription
+    // (a Foxglove client then missed a whole topic now and then).
+    for t in topics::ALL.iter().filter(|t| !is_opaque(t)) {
+        let schema = Schema::new(t.schema, "protobuf", crate::viewer::schema_data(*t));
+        if let Err(e) = show.channel(&t.name(), schema) {
+            log::warn!("view: {e:#}");
+        }
+    }
     let mut shown = 0;
     loop {
         match rx.recv_timeout(Duration::from_millis(100)) {
@@ -143,6 +152,12 @@ fn serve(rx: Receiver<Envelope>, context: &Arc<Context>, config: ViewConfig, clo
         }
     }
     shown
+}
+
+/// Topics the view does not show: watermarks, and the trainer's parameter
+/// snapshots and hand-offs.
+fn is_opaque(t: &Topic) -> bool {
+    t.is_watermark() || t.is(topics::TRAINER_SNAPSHOT) || t.is(topics::TRAINER_HANDOFF)
 }
 
 struct Show {
@@ -168,8 +183,7 @@ impl Show {
 
     fn try_message(&mut self, m: &Envelope) -> Result<()> {
         let t = m.topic;
-        let opaque = t.is_watermark() || t.is(topics::TRAINER_SNAPSHOT) || t.is(topics::TRAINER_HANDOFF);
-        if !opaque {
+        if !is_opaque(&t) {
             let schema = Schema::new(t.schema, "protobuf", newton_msgs::file_descriptor_set());
             self.log(&t.name(), schema, m.stamp_ns, &m.payload)?;
         }
@@ -181,6 +195,13 @@ impl Show {
     }
 
     fn log(&mut self, topic: &str, schema: Schema, stamp_ns: u64, payload: &[u8]) -> Result<()> {
+        let channel = self.channel(topic, schema)?;
+        channel.log_with_meta(payload, PartialMetadata::with_log_time(stamp_ns));
+        Ok(())
+    }
+
+    /// The channel of `topic`, made (and advertised) the first time.
+    fn channel(&mut self, topic: &str, schema: Schema) -> Result<Arc<RawChannel>> {
         let channel = match self.channels.get(topic) {
             Some(c) => c.clone(),
             None => {
@@ -194,8 +215,7 @@ impl Show {
                 c
             }
         };
-        channel.log_with_meta(payload, PartialMetadata::with_log_time(stamp_ns));
-        Ok(())
+        Ok(channel)
     }
 }
 
