@@ -82,15 +82,16 @@ struct View {
 fn training_views(rec: &LoadedRecording) -> Result<Vec<View>> {
     let decode_all = |t| rec.topics.get(&t).map(Vec::as_slice).unwrap_or_default();
     let mut test = std::collections::BTreeSet::new();
-    for m in decode_all(topics::ALLOCATOR_ASSIGNMENT) {
+    for m in decode_all(topics::ALLOCATOR_ASSIGNMENT.topic()) {
         let a: pb::Assignment = newton_msgs::decode(&m.topic.name(), &m.payload)?;
         if a.role == pb::ViewRole::Test as i32 {
             test.insert(a.keyframe_id);
         }
     }
-    let frames: BTreeMap<u64, &Envelope> = decode_all(topics::INGEST_FRAMES).iter().map(|e| (e.seq, e)).collect();
+    let frames: BTreeMap<u64, &Envelope> =
+        decode_all(topics::INGEST_FRAMES.topic()).iter().map(|e| (e.seq, e)).collect();
     let mut views: BTreeMap<u64, View> = BTreeMap::new();
-    for m in decode_all(topics::TRACKER_KEYFRAME) {
+    for m in decode_all(topics::TRACKER_KEYFRAME.topic()) {
         let kf: pb::Keyframe = newton_msgs::decode(&m.topic.name(), &m.payload)?;
         if test.contains(&kf.keyframe_id) {
             continue;
@@ -226,7 +227,7 @@ fn write_viewer_copy(rec: &LoadedRecording, path: &std::path::Path, model_radius
     all.sort_by_key(|m| m.order_key());
     let mut channels: Vec<_> = rec.topics.keys().copied().collect();
     if !has_mirrors {
-        channels.extend([topics::INGEST_IMAGE, topics::INGEST_DEPTH]);
+        channels.extend([topics::INGEST_IMAGE.topic(), topics::INGEST_DEPTH.topic()]);
     }
     channels.extend(topics::VIEW_TOPICS);
     let config = newton_dataflow::RecordConfig::default();

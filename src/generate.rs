@@ -117,7 +117,7 @@ impl Stage for GeneratedSource {
         vec![]
     }
     fn outputs(&self) -> Vec<Topic> {
-        vec![topics::INGEST_FRAMES, topics::INGEST_STATUS]
+        vec![topics::INGEST_FRAMES.topic(), topics::INGEST_STATUS.topic()]
     }
     fn produce(&mut self, out: &mut Outbox) -> newton_dataflow::Result<Produced> {
         if self.next >= self.generator.frame_count() {

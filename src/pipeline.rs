@@ -422,4 +422,38 @@ mod tests {
             }
         }
     }
+
+    /// Every participant refuses a message on a topic it does not read,
+    /// naming the topic, before decoding it (sources refuse everything),
+    /// and takes each topic it declares.
+    #[test]
+    fn every_stage_refuses_a_topic_it_does_not_read() {
+        let manifest = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let root = manifest.ancestors().find(|d| d.join("pipeline.toml").exists()).unwrap();
+        let data = format!("stages.ingest.path={}", root.join("recordings/room.mcap").display());
+        let sets = [data, "stages.trainer.workers=2".to_string()];
+        let p = Pipeline::load(&root.join("pipeline.toml"), &sets).unwrap();
+        let mut refused = 0;
+        for name in p.stage_names() {
+            let mut stage = p.build(&name).unwrap();
+            let inputs = stage.inputs();
+            let mut out = newton_dataflow::Outbox::new(&name, stage.outputs());
+            let others = topics::ALL.iter().flat_map(|t| [t.of_instance(0), t.of_instance(1), t.of_instance(2)]);
+            for topic in others.filter(|t| !inputs.contains(t) && topics::by_name(&t.name()).is_some()) {
+                let msg = newton_dataflow::Envelope { topic, seq: 4, stamp_ns: 0, payload: Vec::new().into() };
+                let e = stage.on_message(&msg, &mut out).expect_err(&format!("{name} took {}", topic.name()));
+                let want = format!("received {} seq 4, which is not one of its inputs", topic.name());
+                assert!(e.to_string().contains(&want), "{name}: {e}");
+                refused += 1;
+            }
+            // What it declares it reads (here empty, so a decode error at most).
+            for &topic in &inputs {
+                let msg = newton_dataflow::Envelope { topic, seq: 4, stamp_ns: 0, payload: Vec::new().into() };
+                if let Err(e) = stage.on_message(&msg, &mut out) {
+                    assert!(!e.to_string().contains("not one of its inputs"), "{name}: {e}");
+                }
+            }
+        }
+        assert!(refused > 100, "{refused}");
+    }
 }

@@ -176,15 +176,15 @@ fn draw_dot(img: &mut RgbImage, p: (f64, f64), r: i64, c: Rgb<u8>) {
 /// input frames (watermarks, status, progress and mirrors grow with the
 /// stream and are not needed).
 const REPORTED: [Topic; 9] = [
-    topics::TRACKER_KEYFRAME,
-    topics::TRACKER_POSES,
-    topics::ALLOCATOR_MODELS,
-    topics::ALLOCATOR_ASSIGNMENT,
-    topics::TRAINER_SNAPSHOT,
-    topics::TRAINER_HANDOFF,
-    topics::RENDERER_VIEW,
-    topics::METRICS_VIEW,
-    topics::METRICS_SUMMARY,
+    topics::TRACKER_KEYFRAME.topic(),
+    topics::TRACKER_POSES.topic(),
+    topics::ALLOCATOR_MODELS.topic(),
+    topics::ALLOCATOR_ASSIGNMENT.topic(),
+    topics::TRAINER_SNAPSHOT.topic(),
+    topics::TRAINER_HANDOFF.topic(),
+    topics::RENDERER_VIEW.topic(),
+    topics::METRICS_VIEW.topic(),
+    topics::METRICS_SUMMARY.topic(),
 ];
 
 /// Whether recorded key `newton/<run>/<stage>[.<worker>]/<output>` is `topic`'s.
@@ -388,7 +388,7 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
         // Model extents: each model's last snapshot joins its anchor to the
         // training views it covers.
         let mut last_views = std::collections::BTreeMap::new();
-        for m in rec.messages_of(topics::TRAINER_SNAPSHOT) {
+        for m in rec.messages_of(topics::TRAINER_SNAPSHOT.topic()) {
             let s: pb::TrainerSnapshot = newton_msgs::decode(&m.topic.name(), &m.payload)?;
             last_views.insert(s.model_id, s.training_views);
         }
@@ -521,7 +521,7 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
 
     // Models: how much training each got (its last snapshot's iteration).
     let mut models: std::collections::BTreeMap<u64, (u64, usize)> = std::collections::BTreeMap::new();
-    for m in rec.messages_of(topics::TRAINER_SNAPSHOT) {
+    for m in rec.messages_of(topics::TRAINER_SNAPSHOT.topic()) {
         let s: pb::TrainerSnapshot = newton_msgs::decode(&m.topic.name(), &m.payload)?;
         let e = models.entry(s.model_id).or_default();
         if s.iteration >= e.0 {

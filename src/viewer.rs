@@ -96,7 +96,12 @@ impl ViewerMessages {
                 let metres = newton_msgs::codec::depth_to_bytes(&newton_msgs::codec::frame_depth(&f));
                 let depth = fgm::depth_image(m.stamp_ns, &camera, &metres);
                 for (topic, image) in [(topics::INGEST_IMAGE, colour), (topics::INGEST_DEPTH, depth)] {
-                    out.push(Derived { topic, seq: m.seq, stamp_ns: m.stamp_ns, payload: newton_msgs::encode(&image) });
+                    out.push(Derived {
+                        topic: topic.topic(),
+                        seq: m.seq,
+                        stamp_ns: m.stamp_ns,
+                        payload: newton_msgs::encode(&image),
+                    });
                 }
             }
             if self.recent.len() == RECENT_FRAMES {
@@ -265,7 +270,7 @@ mod tests {
             depth: vec![0; 8],
             ..Default::default()
         };
-        env(topics::INGEST_FRAMES, seq, &f)
+        env(topics::INGEST_FRAMES.topic(), seq, &f)
     }
 
     fn decode_image(d: &Derived) -> newton_msgs::foxglove::RawImage {
@@ -286,7 +291,7 @@ mod tests {
         for (kf, frame_seq) in [(0, 0), (1, 2)] {
             let k =
                 pb::Keyframe { header: header(), keyframe_id: kf, frame_seq, pose: Some(pose), ..Default::default() };
-            let d = v.derive(&env(topics::TRACKER_KEYFRAME, kf, &k)).unwrap();
+            let d = v.derive(&env(topics::TRACKER_KEYFRAME.topic(), kf, &k)).unwrap();
             assert_eq!(d.len(), 1);
             assert_eq!(d[0].topic, topics::VIEW_KEYFRAMES);
         }
@@ -294,8 +299,8 @@ mod tests {
             pb::Assignment { header: header(), keyframe_id: 1, role: pb::ViewRole::Test as i32, ..Default::default() };
         let train =
             pb::Assignment { header: header(), keyframe_id: 0, role: pb::ViewRole::Train as i32, ..Default::default() };
-        v.derive(&env(topics::ALLOCATOR_ASSIGNMENT, 0, &train)).unwrap();
-        v.derive(&env(topics::ALLOCATOR_ASSIGNMENT, 1, &test)).unwrap();
+        v.derive(&env(topics::ALLOCATOR_ASSIGNMENT.topic(), 0, &train)).unwrap();
+        v.derive(&env(topics::ALLOCATOR_ASSIGNMENT.topic(), 1, &test)).unwrap();
         let render = |kf| pb::RenderedView {
             header: header(),
             keyframe_id: kf,
@@ -304,13 +309,13 @@ mod tests {
             depth: vec![0; 8],
             ..Default::default()
         };
-        let d = v.derive(&env(topics::RENDERER_VIEW, 0, &render(1))).unwrap();
+        let d = v.derive(&env(topics::RENDERER_VIEW.topic(), 0, &render(1))).unwrap();
         let names: Vec<Topic> = d.iter().map(|d| d.topic).collect();
         assert_eq!(names, [topics::VIEW_RENDER_IMAGE, topics::VIEW_RENDER_DEPTH, topics::VIEW_RENDER_TRUTH]);
         assert_eq!(decode_image(&d[0]).data, vec![99; 6]);
         assert_eq!(decode_image(&d[2]).data, vec![30; 6], "the truth is keyframe 1's frame (seq 2)");
         assert_eq!(d[2].stamp_ns, d[0].stamp_ns);
-        let d = v.derive(&env(topics::RENDERER_VIEW, 1, &render(0))).unwrap();
+        let d = v.derive(&env(topics::RENDERER_VIEW.topic(), 1, &render(0))).unwrap();
         assert_eq!(d.len(), 2, "a trained view has no held-out frame to show");
         assert_eq!((d[0].seq, d[1].seq), (1, 1));
     }
@@ -321,18 +326,18 @@ mod tests {
         let d = v.derive(&frame(7, 5)).unwrap();
         assert_eq!(
             d.iter().map(|d| (d.topic, d.seq)).collect::<Vec<_>>(),
-            [(topics::INGEST_IMAGE, 7), (topics::INGEST_DEPTH, 7)]
+            [(topics::INGEST_IMAGE.topic(), 7), (topics::INGEST_DEPTH.topic(), 7)]
         );
         assert_eq!(decode_image(&d[0]).encoding, "rgb8");
         let pose = pb::Pose { tx: 1.0, ty: 2.0, tz: 3.0, qw: 1.0, ..Default::default() };
         let camera = fgm::pose_in_world(5, &pose);
-        let d = v.derive(&env(topics::TRACKER_CAMERA, 0, &camera)).unwrap();
+        let d = v.derive(&env(topics::TRACKER_CAMERA.topic(), 0, &camera)).unwrap();
         let t: newton_msgs::foxglove::FrameTransform = prost::Message::decode(&d[0].payload[..]).unwrap();
         assert_eq!((d[0].topic, t.child_frame_id.as_str()), (topics::VIEW_CAMERA, fgm::CAMERA_FRAME));
         assert_eq!(t.translation.map(|v| (v.x, v.y, v.z)), Some((1.0, 2.0, 3.0)));
         let truth = fgm::frame_transform(5, fgm::CAMERA_FRAME, &pose);
-        assert!(v.derive(&env(topics::INGEST_GT_POSE, 1, &truth)).unwrap().is_empty());
-        let d = v.derive(&env(topics::TRACKER_CAMERA, 1, &camera)).unwrap();
+        assert!(v.derive(&env(topics::INGEST_GT_POSE.topic(), 1, &truth)).unwrap().is_empty());
+        let d = v.derive(&env(topics::TRACKER_CAMERA.topic(), 1, &camera)).unwrap();
         let t: newton_msgs::foxglove::FrameTransform = prost::Message::decode(&d[0].payload[..]).unwrap();
         assert_eq!(t.child_frame_id, TRACKED_CAMERA_FRAME, "beside the ground truth's camera, not in its place");
     }

@@ -52,9 +52,9 @@ fn real_slambook_frames_are_mapped_and_the_held_out_frame_is_evaluated() {
     let m = summary.metrics.clone().unwrap();
     assert_eq!((m.frames, m.keyframes, m.test_views, m.views_evaluated), (5, 5, 1, 1), "{m:?}");
     let rec = LoadedRecording::load(&trained.path().join("run.mcap")).unwrap();
-    let views: Vec<pb::ViewMetrics> = decoded(&rec, topics::METRICS_VIEW);
+    let views: Vec<pb::ViewMetrics> = decoded(&rec, topics::METRICS_VIEW.topic());
     assert!(views.iter().all(|v| v.keyframe_id == 2 && v.frame_index == 2), "{views:?}");
-    let snaps: Vec<pb::TrainerSnapshot> = decoded(&rec, topics::TRAINER_SNAPSHOT);
+    let snaps: Vec<pb::TrainerSnapshot> = decoded(&rec, topics::TRAINER_SNAPSHOT.topic());
     assert!(
         snaps.iter().all(|s| s.training_views.iter().all(|v| v.keyframe_id != 2)),
         "the test view is never trained on"
@@ -100,9 +100,9 @@ fn world_centric_replay_keeps_the_tracker_output_and_trains_one_model() {
     let ra = LoadedRecording::load(&a.path().join("run.mcap")).unwrap();
     let rb = LoadedRecording::load(&b.path().join("run.mcap")).unwrap();
     assert_eq!(ra.topics[&topics::TRACKER_KEYFRAME], rb.topics[&topics::TRACKER_KEYFRAME]);
-    assert!(decoded::<pb::ModelCreated>(&ra, topics::ALLOCATOR_MODELS).len() > 1);
-    assert_eq!(decoded::<pb::ModelCreated>(&rb, topics::ALLOCATOR_MODELS).len(), 1);
-    let views: Vec<pb::RenderedView> = decoded(&rb, topics::RENDERER_VIEW);
+    assert!(decoded::<pb::ModelCreated>(&ra, topics::ALLOCATOR_MODELS.topic()).len() > 1);
+    assert_eq!(decoded::<pb::ModelCreated>(&rb, topics::ALLOCATOR_MODELS.topic()).len(), 1);
+    let views: Vec<pb::RenderedView> = decoded(&rb, topics::RENDERER_VIEW.topic());
     assert!(!views.is_empty() && views.iter().all(|v| v.models.len() == 1 && v.models[0].model_id == 0));
     let sb = RunSummary::read(&b.path().join("summary.json")).unwrap();
     assert!(sb.metrics.unwrap().views_evaluated > 0);
@@ -131,8 +131,8 @@ fn incremental_snapshots_rebuild_the_trainers_parameters_bit_for_bit() {
     run_default(full.path(), &[&sets[..], &["stages.trainer.snapshot_max_deltas=0"]].concat());
     let rd = LoadedRecording::load(&delta.path().join("run.mcap")).unwrap();
     let rf = LoadedRecording::load(&full.path().join("run.mcap")).unwrap();
-    let sd: Vec<pb::TrainerSnapshot> = decoded(&rd, topics::TRAINER_SNAPSHOT);
-    let sf: Vec<pb::TrainerSnapshot> = decoded(&rf, topics::TRAINER_SNAPSHOT);
+    let sd: Vec<pb::TrainerSnapshot> = decoded(&rd, topics::TRAINER_SNAPSHOT.topic());
+    let sf: Vec<pb::TrainerSnapshot> = decoded(&rf, topics::TRAINER_SNAPSHOT.topic());
     let at = |s: &[pb::TrainerSnapshot]| s.iter().map(|s| (s.model_id, s.iteration)).collect::<Vec<_>>();
     assert_eq!(at(&sd), at(&sf));
     let mut held: std::collections::BTreeMap<u64, (u64, Field<f32>)> = Default::default();
@@ -162,7 +162,7 @@ fn incremental_snapshots_rebuild_the_trainers_parameters_bit_for_bit() {
     let half = tempfile::tempdir().unwrap();
     run_default(half.path(), &[&sets[..], &["stages.trainer.snapshot_precision=f16"]].concat());
     let rh = LoadedRecording::load(&half.path().join("run.mcap")).unwrap();
-    let sh: Vec<pb::TrainerSnapshot> = decoded(&rh, topics::TRAINER_SNAPSHOT);
+    let sh: Vec<pb::TrainerSnapshot> = decoded(&rh, topics::TRAINER_SNAPSHOT.topic());
     assert_eq!(at(&sh), at(&sf));
     assert!(bytes(&sh) * 10 < bytes(&sd) * 6, "{} vs {} bytes", bytes(&sh), bytes(&sd));
     let mut held: std::collections::BTreeMap<u64, Field<f32>> = Default::default();

@@ -725,7 +725,7 @@ fn forged_header(stage: &str, seq: u64) -> Option<newton_msgs::pb::Header> {
 
 #[test]
 fn an_injected_keyframe_with_a_nan_pose_stops_the_run_naming_its_topic() {
-    injected_into_a_run(newton_msgs::topics::TRACKER_KEYFRAME, |seq| {
+    injected_into_a_run(newton_msgs::topics::TRACKER_KEYFRAME.topic(), |seq| {
         let pose = newton_msgs::pb::Pose { tx: 1e30, ty: f64::NAN, qw: 1.0, ..Default::default() };
         newton_msgs::encode(&newton_msgs::pb::Keyframe {
             header: forged_header("tracker", seq),
@@ -742,7 +742,7 @@ fn an_injected_finished_watermark_stops_the_run_naming_its_topic() {
     // Forged without counting the stream: taken before the real watermarks
     // (the stranger forges from the start), it used to end every consumer's
     // input at once, and the run "completed" with no frame mapped.
-    injected_into_a_run(newton_msgs::topics::INGEST_WATERMARK, |seq| {
+    injected_into_a_run(newton_msgs::topics::INGEST_WATERMARK.topic(), |seq| {
         newton_msgs::encode(&newton_msgs::pb::Watermark {
             header: forged_header("ingest", seq),
             through_stamp_ns: seq * 100_000_000,
@@ -755,5 +755,5 @@ fn an_injected_finished_watermark_stops_the_run_naming_its_topic() {
 
 #[test]
 fn injected_garbage_stops_the_run_naming_its_topic() {
-    injected_into_a_run(newton_msgs::topics::ALLOCATOR_ASSIGNMENT, |_| vec![0xff; 64]);
+    injected_into_a_run(newton_msgs::topics::ALLOCATOR_ASSIGNMENT.topic(), |_| vec![0xff; 64]);
 }

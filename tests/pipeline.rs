@@ -150,7 +150,7 @@ fn replay_check_holds_for_every_stage_in_both_modes_and_catches_changes() {
         // waits for a gap in the stream).
         let loaded = LoadedRecording::load(&rec).unwrap();
         let last = |t| loaded.messages_of(t).iter().map(|m| m.stamp_ns).max().unwrap();
-        let (rendered, snapshot) = (last(topics::RENDERER_VIEW), last(topics::TRAINER_SNAPSHOT));
+        let (rendered, snapshot) = (last(topics::RENDERER_VIEW.topic()), last(topics::TRAINER_SNAPSHOT.topic()));
         assert!(rendered >= snapshot, "{mode}: last render at {rendered} ns, last snapshot at {snapshot} ns");
         for stage in ["ingest", "tracker", "allocator", "trainer", "renderer", "metrics"] {
             let (ok, text) = check(&rec, stage, &[]);
@@ -180,7 +180,7 @@ fn two_trainer_workers_map_exactly_like_one_and_replay_in_both_modes() {
         let two = tempfile::tempdir().unwrap();
         run_default(two.path(), &["stages.trainer.workers=2", &format!("run.mode={mode}"), "run.live_speed=0"]);
         let rec = LoadedRecording::load(&two.path().join("run.mcap")).unwrap();
-        let handoffs = rec.messages_of(newton_msgs::topics::TRAINER_HANDOFF).len();
+        let handoffs = rec.messages_of(newton_msgs::topics::TRAINER_HANDOFF.topic()).len();
         if mode == "lockstep" {
             // Models whose propagation source the other worker trains.
             assert!(handoffs >= 5, "{handoffs} hand-offs");

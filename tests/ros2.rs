@@ -215,6 +215,7 @@ fn a_live_runs_last_evaluation_renders_the_final_map() {
     assert!(o.status.success(), "publisher: {}", String::from_utf8_lossy(&o.stderr));
     let loaded = newton_dataflow::replay::LoadedRecording::load(&out.join("run.mcap")).unwrap();
     let last = |t| loaded.messages_of(t).iter().map(|m| m.stamp_ns).max();
-    let (rendered, snapshot) = (last(newton_msgs::topics::RENDERER_VIEW), last(newton_msgs::topics::TRAINER_SNAPSHOT));
+    let (rendered, snapshot) =
+        (last(newton_msgs::topics::RENDERER_VIEW.topic()), last(newton_msgs::topics::TRAINER_SNAPSHOT.topic()));
     assert!(snapshot.is_some() && rendered >= snapshot, "last render {rendered:?}, last snapshot {snapshot:?}");
 }

@@ -149,8 +149,8 @@ fn strangers_and_viewers_can_neither_change_nor_query_a_secured_run() {
     assert!(stranger.is_some(), "a known user connects");
     let viewer = outsider(&dir, "tcp", port, false, Some(("viewer", &dir.join("viewer.password"))))
         .expect("the viewer connects");
-    let (viewer_saw, _vs) = count(&viewer, topics::INGEST_FRAMES);
-    let stranger_sub = stranger.as_ref().map(|b| count(b, topics::INGEST_FRAMES));
+    let (viewer_saw, _vs) = count(&viewer, topics::INGEST_FRAMES.topic());
+    let stranger_sub = stranger.as_ref().map(|b| count(b, topics::INGEST_FRAMES.topic()));
 
     let out = tmp.path().join("run");
     // Two trainer workers, as in tests/multiprocess.rs: a lockstep run of
@@ -169,11 +169,11 @@ fn strangers_and_viewers_can_neither_change_nor_query_a_secured_run() {
         .map(|bus| {
             let running = running.clone();
             std::thread::spawn(move || {
-                let p = bus.publisher(topics::ALLOCATOR_ASSIGNMENT).unwrap();
+                let p = bus.publisher(topics::ALLOCATOR_ASSIGNMENT.topic()).unwrap();
                 let mut seq = 0;
                 while running.load(Ordering::SeqCst) {
                     let forged = Envelope {
-                        topic: topics::ALLOCATOR_ASSIGNMENT,
+                        topic: topics::ALLOCATOR_ASSIGNMENT.topic(),
                         seq,
                         stamp_ns: seq,
                         payload: vec![0xff; 64].into(),
@@ -239,7 +239,7 @@ fn each_stage_publishes_only_as_itself() {
     let (dir, port, _router) = secured_router(tmp.path(), "tcp");
     let viewer = outsider(&dir, "tcp", port, false, Some(("viewer", &dir.join("viewer.password"))))
         .expect("the viewer connects");
-    let (viewer_saw, _vs) = count(&viewer, topics::ALLOCATOR_ASSIGNMENT);
+    let (viewer_saw, _vs) = count(&viewer, topics::ALLOCATOR_ASSIGNMENT.topic());
     let forger = outsider(&dir, "tcp", port, false, Some(("tracker", &dir.join("tracker.password"))))
         .expect("the tracker's credentials connect");
 
@@ -256,11 +256,11 @@ fn each_stage_publishes_only_as_itself() {
     let forging = {
         let running = running.clone();
         std::thread::spawn(move || {
-            let p = forger.publisher(topics::ALLOCATOR_ASSIGNMENT).unwrap();
+            let p = forger.publisher(topics::ALLOCATOR_ASSIGNMENT.topic()).unwrap();
             let mut seq = 0;
             while running.load(Ordering::SeqCst) {
                 let forged = Envelope {
-                    topic: topics::ALLOCATOR_ASSIGNMENT,
+                    topic: topics::ALLOCATOR_ASSIGNMENT.topic(),
                     seq,
                     stamp_ns: seq,
                     payload: vec![0xff; 64].into(),
@@ -316,15 +316,15 @@ fn over_tls_certificates_passwords_and_rules_are_checked() {
     let viewer =
         outsider(&dir, "tls", port, true, Some(("viewer", &dir.join("viewer.password")))).expect("the viewer connects");
 
-    let (viewer_saw, _vs) = count(&viewer, topics::INGEST_WATERMARK);
-    let (mapper_saw, _ms) = count(&mapper, topics::ALLOCATOR_ASSIGNMENT);
+    let (viewer_saw, _vs) = count(&viewer, topics::INGEST_WATERMARK.topic());
+    let (mapper_saw, _ms) = count(&mapper, topics::ALLOCATOR_ASSIGNMENT.topic());
     std::thread::sleep(Duration::from_millis(1000));
-    let from_mapper = mapper.publisher(topics::INGEST_WATERMARK).unwrap();
-    let from_viewer = viewer.publisher(topics::ALLOCATOR_ASSIGNMENT).unwrap();
+    let from_mapper = mapper.publisher(topics::INGEST_WATERMARK.topic()).unwrap();
+    let from_viewer = viewer.publisher(topics::ALLOCATOR_ASSIGNMENT.topic()).unwrap();
     for seq in 0..20 {
         let m = |topic| Envelope { topic, seq, stamp_ns: seq, payload: vec![1; 32].into() };
-        from_mapper.put(&m(topics::INGEST_WATERMARK)).unwrap();
-        let _ = from_viewer.put(&m(topics::ALLOCATOR_ASSIGNMENT));
+        from_mapper.put(&m(topics::INGEST_WATERMARK.topic())).unwrap();
+        let _ = from_viewer.put(&m(topics::ALLOCATOR_ASSIGNMENT.topic()));
         std::thread::sleep(Duration::from_millis(20));
     }
     let deadline = Instant::now() + Duration::from_secs(10);

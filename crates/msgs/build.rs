@@ -15,6 +15,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let descriptors = protox::compile(files, ["proto"])?;
     let out = PathBuf::from(std::env::var("OUT_DIR")?);
     std::fs::write(out.join("descriptors.bin"), prost::Message::encode_to_vec(&descriptors))?;
-    prost_build::Config::new().compile_fds(descriptors)?;
+    // Type names (`prost::Name`) let the topic table check each topic's schema.
+    prost_build::Config::new().enable_type_names().compile_fds(descriptors)?;
     Ok(())
 }

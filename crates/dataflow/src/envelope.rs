@@ -1,7 +1,8 @@
 //! A message in transit: its topic, its per-topic sequence number and stamp
 //! (also inside the payload's Header), and the encoded payload.
 
-use newton_msgs::Topic;
+use newton_msgs::topics::Typed;
+use newton_msgs::{Message, Topic};
 use std::sync::Arc;
 
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -75,6 +76,25 @@ impl std::fmt::Debug for Payload {
 }
 
 impl Envelope {
+    /// The message, when this envelope is on `topic` (from any worker of
+    /// its stage), decoded strictly; `None` when it is on another topic.
+    /// A stage reads its inputs with one `read` per input and ends with
+    /// [`Envelope::not_an_input`].
+    pub fn read<M: Message>(&self, topic: Typed<M>) -> crate::Result<Option<M>> {
+        if !self.topic.is(topic) {
+            return Ok(None);
+        }
+        Ok(Some(topic.decode(self.topic, &self.payload)?))
+    }
+
+    /// The error for a message `stage` received but does not read.
+    pub fn not_an_input(&self, stage: &str) -> crate::DataflowError {
+        crate::DataflowError::stage(
+            stage,
+            format!("received {} seq {}, which is not one of its inputs", self.topic.name(), self.seq),
+        )
+    }
+
     /// The determinism contract's total order: stamp, then topic order
     /// (then the worker, for a split stage), then seq.
     pub fn order_key(&self) -> (u64, u16, u16, u64) {

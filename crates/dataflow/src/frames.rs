@@ -67,7 +67,12 @@ impl PendingFrames {
         let frames = saved
             .frames
             .into_iter()
-            .map(|(seq, stamp_ns, payload)| Envelope { topic: INGEST_FRAMES, seq, stamp_ns, payload: payload.into() })
+            .map(|(seq, stamp_ns, payload)| Envelope {
+                topic: INGEST_FRAMES.topic(),
+                seq,
+                stamp_ns,
+                payload: payload.into(),
+            })
             .collect();
         PendingFrames { frames, claims: saved.claims, limit: limit.max(1), dropped: saved.dropped }
     }
@@ -97,7 +102,7 @@ mod tests {
     use super::*;
 
     fn frame(seq: u64) -> Envelope {
-        Envelope { topic: INGEST_FRAMES, seq, stamp_ns: seq, payload: vec![seq as u8].into() }
+        Envelope { topic: INGEST_FRAMES.topic(), seq, stamp_ns: seq, payload: vec![seq as u8].into() }
     }
 
     #[test]

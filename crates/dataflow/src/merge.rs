@@ -498,103 +498,111 @@ mod tests {
 
     #[test]
     fn forged_and_conflicting_messages_are_errors_naming_the_topic() {
-        let mut m = Merger::new(&[TRACKER_KEYFRAME]);
-        m.push(data(TRACKER_KEYFRAME, 0, 10)).unwrap();
+        let mut m = Merger::new(&[TRACKER_KEYFRAME.topic()]);
+        m.push(data(TRACKER_KEYFRAME.topic(), 0, 10)).unwrap();
         // The same message again is a repeat, dropped.
-        m.push(data(TRACKER_KEYFRAME, 0, 10)).unwrap();
+        m.push(data(TRACKER_KEYFRAME.topic(), 0, 10)).unwrap();
         // Another message with a taken seq is not.
-        let mut other = data(TRACKER_KEYFRAME, 0, 10);
-        let k = pb::Keyframe { header: Some(header(TRACKER_KEYFRAME, 0, 10)), keyframe_id: 99, ..Default::default() };
+        let mut other = data(TRACKER_KEYFRAME.topic(), 0, 10);
+        let k = pb::Keyframe {
+            header: Some(header(TRACKER_KEYFRAME.topic(), 0, 10)),
+            keyframe_id: 99,
+            ..Default::default()
+        };
         other.payload = newton_msgs::encode(&k).into();
         let e = m.push(other).unwrap_err().to_string();
         assert!(e.contains("two different messages with seq 0 on tracker/keyframe"), "{e}");
         // A forger that jumps ahead: the real message of the skipped seq is refused too.
-        let mut n = Merger::new(&[TRACKER_KEYFRAME]);
-        n.push(data(TRACKER_KEYFRAME, 0, 10)).unwrap();
-        n.push(data(TRACKER_KEYFRAME, 5, 15)).unwrap();
-        let e = n.push(data(TRACKER_KEYFRAME, 1, 11)).unwrap_err().to_string();
+        let mut n = Merger::new(&[TRACKER_KEYFRAME.topic()]);
+        n.push(data(TRACKER_KEYFRAME.topic(), 0, 10)).unwrap();
+        n.push(data(TRACKER_KEYFRAME.topic(), 5, 15)).unwrap();
+        let e = n.push(data(TRACKER_KEYFRAME.topic(), 1, 11)).unwrap_err().to_string();
         assert!(e.contains("a message after a later seq 1 on tracker/keyframe"), "{e}");
         // A header that disagrees with its topic or its attachment.
-        let mut forged = data(TRACKER_KEYFRAME, 1, 20);
+        let mut forged = data(TRACKER_KEYFRAME.topic(), 1, 20);
         forged.seq = 2;
         let e = m.push(forged).unwrap_err().to_string();
         assert!(e.contains("tracker/keyframe") && e.contains("header has seq 1, its attachment 2"), "{e}");
-        let mut forged = data(TRACKER_KEYFRAME, 1, 20);
+        let mut forged = data(TRACKER_KEYFRAME.topic(), 1, 20);
         forged.stamp_ns = 30;
         assert!(m.push(forged).unwrap_err().to_string().contains("stamped 20 ns, its attachment 30 ns"));
-        let mut k = pb::Keyframe { header: Some(header(TRACKER_KEYFRAME, 1, 20)), ..Default::default() };
+        let mut k = pb::Keyframe { header: Some(header(TRACKER_KEYFRAME.topic(), 1, 20)), ..Default::default() };
         k.header.as_mut().unwrap().stage = "allocator".into();
         let forged =
-            Envelope { topic: TRACKER_KEYFRAME, seq: 1, stamp_ns: 20, payload: newton_msgs::encode(&k).into() };
+            Envelope { topic: TRACKER_KEYFRAME.topic(), seq: 1, stamp_ns: 20, payload: newton_msgs::encode(&k).into() };
         assert!(m.push(forged).unwrap_err().to_string().contains("names stage `allocator`"));
         // A watermark of one stage on another's topic.
         let mut wm_forged = wm("ingest", 0, 10, true, vec![]);
-        wm_forged.topic = TRACKER_WATERMARK;
+        wm_forged.topic = TRACKER_WATERMARK.topic();
         assert!(m.push(wm_forged).unwrap_err().to_string().contains("names stage `ingest`"));
         // Garbage bytes.
-        let junk = Envelope { topic: TRACKER_KEYFRAME, seq: 1, stamp_ns: 20, payload: vec![0xff; 7].into() };
+        let junk = Envelope { topic: TRACKER_KEYFRAME.topic(), seq: 1, stamp_ns: 20, payload: vec![0xff; 7].into() };
         assert!(m.push(junk).unwrap_err().to_string().contains("tracker/keyframe"));
     }
 
     #[test]
     fn a_finished_watermark_must_count_what_arrived_and_nothing_comes_after_it() {
         // A forged "finished" that leaves out the keyframes taken would end the input early.
-        let mut m = Merger::new(&[TRACKER_KEYFRAME]);
-        m.push(data(TRACKER_KEYFRAME, 0, 10)).unwrap();
-        m.push(data(TRACKER_KEYFRAME, 1, 20)).unwrap();
+        let mut m = Merger::new(&[TRACKER_KEYFRAME.topic()]);
+        m.push(data(TRACKER_KEYFRAME.topic(), 0, 10)).unwrap();
+        m.push(data(TRACKER_KEYFRAME.topic(), 1, 20)).unwrap();
         let e = m.push(wm("tracker", 0, 20, true, vec![])).unwrap_err().to_string();
         assert!(
             e.contains("finished watermark seq 0 on tracker/watermark does not count its stage's watermark before it"),
             "{e}"
         );
-        let mut m = Merger::new(&[TRACKER_KEYFRAME]);
-        m.push(data(TRACKER_KEYFRAME, 0, 10)).unwrap();
-        m.push(data(TRACKER_KEYFRAME, 1, 20)).unwrap();
-        let e = m.push(wm("tracker", 1, 20, true, vec![(TRACKER_WATERMARK, 0)])).unwrap_err().to_string();
+        let mut m = Merger::new(&[TRACKER_KEYFRAME.topic()]);
+        m.push(data(TRACKER_KEYFRAME.topic(), 0, 10)).unwrap();
+        m.push(data(TRACKER_KEYFRAME.topic(), 1, 20)).unwrap();
+        let e = m.push(wm("tracker", 1, 20, true, vec![(TRACKER_WATERMARK.topic(), 0)])).unwrap_err().to_string();
         assert!(e.contains("finished watermark seq 1 on tracker/watermark says tracker/keyframe ended at nothing, but seq 1 arrived"), "{e}");
-        let mut m = Merger::new(&[TRACKER_KEYFRAME]);
-        m.push(data(TRACKER_KEYFRAME, 0, 10)).unwrap();
-        m.push(data(TRACKER_KEYFRAME, 1, 20)).unwrap();
+        let mut m = Merger::new(&[TRACKER_KEYFRAME.topic()]);
+        m.push(data(TRACKER_KEYFRAME.topic(), 0, 10)).unwrap();
+        m.push(data(TRACKER_KEYFRAME.topic(), 1, 20)).unwrap();
         let e = m
-            .push(wm("tracker", 1, 20, true, vec![(TRACKER_KEYFRAME, 0), (TRACKER_WATERMARK, 0)]))
+            .push(wm("tracker", 1, 20, true, vec![(TRACKER_KEYFRAME.topic(), 0), (TRACKER_WATERMARK.topic(), 0)]))
             .unwrap_err()
             .to_string();
         assert!(e.contains("ended at seq 0, but seq 1 arrived"), "{e}");
         // The real one may arrive before the last keyframe (another key), which still counts.
-        let mut r = Merger::new(&[TRACKER_KEYFRAME]);
-        r.push(data(TRACKER_KEYFRAME, 0, 10)).unwrap();
-        r.push(wm("tracker", 0, 10, false, vec![(TRACKER_KEYFRAME, 0)])).unwrap();
-        r.push(wm("tracker", 1, 20, true, vec![(TRACKER_KEYFRAME, 1), (TRACKER_WATERMARK, 0)])).unwrap();
-        r.push(data(TRACKER_KEYFRAME, 1, 20)).unwrap();
+        let mut r = Merger::new(&[TRACKER_KEYFRAME.topic()]);
+        r.push(data(TRACKER_KEYFRAME.topic(), 0, 10)).unwrap();
+        r.push(wm("tracker", 0, 10, false, vec![(TRACKER_KEYFRAME.topic(), 0)])).unwrap();
+        r.push(wm("tracker", 1, 20, true, vec![(TRACKER_KEYFRAME.topic(), 1), (TRACKER_WATERMARK.topic(), 0)]))
+            .unwrap();
+        r.push(data(TRACKER_KEYFRAME.topic(), 1, 20)).unwrap();
         assert!(!r.done(), "keyframe 1 is still to be consumed");
         // Past the count, or another watermark: a second publisher.
-        let e = r.push(data(TRACKER_KEYFRAME, 2, 30)).unwrap_err().to_string();
+        let e = r.push(data(TRACKER_KEYFRAME.topic(), 2, 30)).unwrap_err().to_string();
         assert!(
             e.contains("seq 2 on tracker/keyframe is past the finished watermark seq 1 on tracker/watermark"),
             "{e}"
         );
-        let e = r.push(wm("tracker", 2, 30, false, vec![(TRACKER_KEYFRAME, 1)])).unwrap_err().to_string();
+        let e = r.push(wm("tracker", 2, 30, false, vec![(TRACKER_KEYFRAME.topic(), 1)])).unwrap_err().to_string();
         assert!(e.contains("seq 2 on tracker/watermark is past the finished watermark seq 1"), "{e}");
     }
 
     #[test]
     fn lockstep_waits_for_every_upstream_and_orders_steps() {
-        let mut m = Merger::new(&[INGEST_FRAMES, TRACKER_KEYFRAME]);
-        m.push(data(INGEST_FRAMES, 0, 10)).unwrap();
-        m.push(wm("ingest", 0, 10, false, vec![(INGEST_FRAMES, 0)])).unwrap();
+        let mut m = Merger::new(&[INGEST_FRAMES.topic(), TRACKER_KEYFRAME.topic()]);
+        m.push(data(INGEST_FRAMES.topic(), 0, 10)).unwrap();
+        m.push(wm("ingest", 0, 10, false, vec![(INGEST_FRAMES.topic(), 0)])).unwrap();
         // The tracker has not promised anything yet.
         assert!(m.next_lockstep().is_none());
         // Its watermark arrives before the keyframe it announces.
-        m.push(wm("tracker", 0, 10, false, vec![(TRACKER_KEYFRAME, 0)])).unwrap();
+        m.push(wm("tracker", 0, 10, false, vec![(TRACKER_KEYFRAME.topic(), 0)])).unwrap();
         assert!(m.next_lockstep().is_none());
-        m.push(data(TRACKER_KEYFRAME, 0, 10)).unwrap();
+        m.push(data(TRACKER_KEYFRAME.topic(), 0, 10)).unwrap();
         let step = m.next_lockstep().unwrap();
         let order: Vec<_> = step.iter().map(|e| e.topic).collect();
-        assert_eq!(order, vec![INGEST_FRAMES, INGEST_WATERMARK, TRACKER_KEYFRAME, TRACKER_WATERMARK]);
+        assert_eq!(
+            order,
+            vec![INGEST_FRAMES.topic(), INGEST_WATERMARK.topic(), TRACKER_KEYFRAME.topic(), TRACKER_WATERMARK.topic()]
+        );
         assert!(m.next_lockstep().is_none());
         assert!(!m.done());
-        m.push(wm("ingest", 1, 10, true, vec![(INGEST_FRAMES, 0)])).unwrap();
-        m.push(wm("tracker", 1, 10, true, vec![(TRACKER_KEYFRAME, 0)])).unwrap();
+        m.push(wm("ingest", 1, 10, true, vec![(INGEST_FRAMES.topic(), 0)])).unwrap();
+        m.push(wm("tracker", 1, 10, true, vec![(TRACKER_KEYFRAME.topic(), 0)])).unwrap();
         assert!(m.next_lockstep().is_none(), "finished watermarks are not a step");
         assert!(m.done());
         let finals = m.take_finals();
@@ -603,15 +611,18 @@ mod tests {
 
     #[test]
     fn a_peer_workers_messages_join_the_next_step() {
-        let handoff2 = TRAINER_HANDOFF.of_instance(2);
-        let mut m = Merger::new(&[INGEST_FRAMES, handoff2]).consumed_by("trainer.1");
-        m.push(data(INGEST_FRAMES, 0, 10)).unwrap();
-        m.push(wm("ingest", 0, 10, false, vec![(INGEST_FRAMES, 0)])).unwrap();
+        let handoff2 = TRAINER_HANDOFF.of_instance(2).topic();
+        let mut m = Merger::new(&[INGEST_FRAMES.topic(), handoff2]).consumed_by("trainer.1");
+        m.push(data(INGEST_FRAMES.topic(), 0, 10)).unwrap();
+        m.push(wm("ingest", 0, 10, false, vec![(INGEST_FRAMES.topic(), 0)])).unwrap();
         // The first step waits for no peer.
         let step = m.next_lockstep().unwrap();
-        assert_eq!(step.iter().map(|e| e.topic).collect::<Vec<_>>(), vec![INGEST_FRAMES, INGEST_WATERMARK]);
-        m.push(data(INGEST_FRAMES, 1, 20)).unwrap();
-        m.push(wm("ingest", 1, 20, false, vec![(INGEST_FRAMES, 1)])).unwrap();
+        assert_eq!(
+            step.iter().map(|e| e.topic).collect::<Vec<_>>(),
+            vec![INGEST_FRAMES.topic(), INGEST_WATERMARK.topic()]
+        );
+        m.push(data(INGEST_FRAMES.topic(), 1, 20)).unwrap();
+        m.push(wm("ingest", 1, 20, false, vec![(INGEST_FRAMES.topic(), 1)])).unwrap();
         // The next waits for the peer's step at 10, not at 20.
         assert!(m.next_lockstep().is_none());
         m.push(wm("trainer.2", 0, 10, false, vec![(handoff2, 0)])).unwrap();
@@ -621,29 +632,34 @@ mod tests {
         let got: Vec<_> = step.iter().map(|e| (e.topic, e.stamp_ns)).collect();
         assert_eq!(
             got,
-            vec![(handoff2, 10), (TRAINER_WATERMARK.of_instance(2), 10), (INGEST_FRAMES, 20), (INGEST_WATERMARK, 20)]
+            vec![
+                (handoff2, 10),
+                (TRAINER_WATERMARK.of_instance(2).topic(), 10),
+                (INGEST_FRAMES.topic(), 20),
+                (INGEST_WATERMARK.topic(), 20)
+            ]
         );
         // The peer's step at 20 belongs to the step after; at the end it is a final.
         m.push(data(handoff2, 1, 20)).unwrap();
         m.push(wm("trainer.2", 1, 20, false, vec![(handoff2, 1)])).unwrap();
-        m.push(wm("ingest", 2, 20, true, vec![(INGEST_FRAMES, 1)])).unwrap();
+        m.push(wm("ingest", 2, 20, true, vec![(INGEST_FRAMES.topic(), 1)])).unwrap();
         m.push(wm("trainer.2", 2, 21, true, vec![(handoff2, 1)])).unwrap();
         assert!(m.next_lockstep().is_none());
         assert!(m.done());
         let finals: Vec<_> = m.take_finals().iter().map(|e| (e.topic, e.seq)).collect();
         assert_eq!(
             finals,
-            vec![(handoff2, 1), (TRAINER_WATERMARK.of_instance(2), 1), (INGEST_WATERMARK, 2)],
+            vec![(handoff2, 1), (TRAINER_WATERMARK.of_instance(2).topic(), 1), (INGEST_WATERMARK.topic(), 2)],
             "the peer's finished watermark is never consumed"
         );
     }
 
     #[test]
     fn gaps_are_reported_and_duplicates_dropped() {
-        let mut m = Merger::new(&[INGEST_FRAMES]);
-        m.push(data(INGEST_FRAMES, 0, 1)).unwrap();
-        m.push(data(INGEST_FRAMES, 0, 1)).unwrap();
-        m.push(data(INGEST_FRAMES, 3, 2)).unwrap();
+        let mut m = Merger::new(&[INGEST_FRAMES.topic()]);
+        m.push(data(INGEST_FRAMES.topic(), 0, 1)).unwrap();
+        m.push(data(INGEST_FRAMES.topic(), 0, 1)).unwrap();
+        m.push(data(INGEST_FRAMES.topic(), 3, 2)).unwrap();
         assert_eq!(m.take_gaps(), vec![Gap { topic: "ingest/frames".into(), expected: 1, got: 3 }]);
         assert_eq!(m.buffered(), 2);
     }
@@ -652,14 +668,18 @@ mod tests {
     fn cuts_rebuild_the_same_steps() {
         let mut inputs = BTreeMap::new();
         inputs.insert(
-            INGEST_FRAMES,
-            vec![data(INGEST_FRAMES, 0, 1), data(INGEST_FRAMES, 1, 2), data(INGEST_FRAMES, 2, 3)],
+            INGEST_FRAMES.topic(),
+            vec![
+                data(INGEST_FRAMES.topic(), 0, 1),
+                data(INGEST_FRAMES.topic(), 1, 2),
+                data(INGEST_FRAMES.topic(), 2, 3),
+            ],
         );
         let mut out = Outbox::new("tracker", vec![]);
-        out.consume(&data(INGEST_FRAMES, 1, 2));
+        out.consume(&data(INGEST_FRAMES.topic(), 1, 2));
         let h = pb::Header { consumed: out.cut(), ..Default::default() };
         let w1 = pb::Watermark { header: Some(h), ..Default::default() };
-        out.consume(&data(INGEST_FRAMES, 2, 3));
+        out.consume(&data(INGEST_FRAMES.topic(), 2, 3));
         let h = pb::Header { consumed: out.cut(), ..Default::default() };
         let w2 = pb::Watermark { header: Some(h.clone()), finished: true, ..Default::default() };
         // A partial watermark inside the second step does not end it.

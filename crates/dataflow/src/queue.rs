@@ -123,7 +123,7 @@ mod tests {
     use std::sync::atomic::{AtomicUsize, Ordering};
 
     fn msg(seq: u64, bytes: usize) -> Envelope {
-        Envelope { topic: INGEST_FRAMES, seq, stamp_ns: seq, payload: vec![0u8; bytes].into() }
+        Envelope { topic: INGEST_FRAMES.topic(), seq, stamp_ns: seq, payload: vec![0u8; bytes].into() }
     }
 
     #[test]

@@ -620,16 +620,16 @@ mod tests {
             pipeline_toml: String::new(),
             stages: vec!["tracker".into()],
         };
-        let topics = [TRACKER_KEYFRAME, TRACKER_WATERMARK];
+        let topics = [TRACKER_KEYFRAME.topic(), TRACKER_WATERMARK.topic()];
         let run = |seqs: &[u64]| {
             let path = dir.path().join(format!("{seqs:?}.mcap"));
             let mut r = Recorder::new(&path, &RecordConfig::default(), info.clone(), &topics).unwrap();
             for &s in seqs {
-                r.push(data(TRACKER_KEYFRAME, s, 10 + s), 0).unwrap();
+                r.push(data(TRACKER_KEYFRAME.topic(), s, 10 + s), 0).unwrap();
             }
             let last = *seqs.last().unwrap();
-            r.push(wm("tracker", 0, 99, false, vec![(TRACKER_KEYFRAME, last)]), 0).unwrap();
-            r.push(wm("tracker", 1, 100, true, vec![(TRACKER_KEYFRAME, last)]), 0).unwrap();
+            r.push(wm("tracker", 0, 99, false, vec![(TRACKER_KEYFRAME.topic(), last)]), 0).unwrap();
+            r.push(wm("tracker", 1, 100, true, vec![(TRACKER_KEYFRAME.topic(), last)]), 0).unwrap();
             r.finish(&dir.path().join("summary.json"), true, "", 0).unwrap()
         };
         let whole = run(&[0, 1, 2, 3]);

@@ -179,12 +179,17 @@ mod tests {
 
     #[test]
     fn a_hole_between_the_recorded_and_the_live_messages_is_found() {
-        let after = BTreeMap::from([(INGEST_FRAMES, Some(4)), (TRACKER_KEYFRAME, None)]);
-        let history = vec![msg(INGEST_FRAMES, 5), msg(INGEST_FRAMES, 6), msg(TRACKER_KEYFRAME, 0)];
-        assert_eq!(hole(&after, &history, &[msg(INGEST_FRAMES, 7)]), None);
-        assert_eq!(hole(&after, &history, &[msg(INGEST_FRAMES, 6), msg(INGEST_FRAMES, 7)]), None, "overlap");
-        assert_eq!(hole(&after, &history, &[msg(INGEST_FRAMES, 8)]), Some((INGEST_FRAMES, 7)));
-        assert_eq!(hole(&after, &history[1..], &[]), Some((INGEST_FRAMES, 5)), "the recorder lacks one");
-        assert_eq!(hole(&after, &[], &[msg(TRACKER_KEYFRAME, 1)]), Some((TRACKER_KEYFRAME, 0)));
+        let after = BTreeMap::from([(INGEST_FRAMES.topic(), Some(4)), (TRACKER_KEYFRAME.topic(), None)]);
+        let history =
+            vec![msg(INGEST_FRAMES.topic(), 5), msg(INGEST_FRAMES.topic(), 6), msg(TRACKER_KEYFRAME.topic(), 0)];
+        assert_eq!(hole(&after, &history, &[msg(INGEST_FRAMES.topic(), 7)]), None);
+        assert_eq!(
+            hole(&after, &history, &[msg(INGEST_FRAMES.topic(), 6), msg(INGEST_FRAMES.topic(), 7)]),
+            None,
+            "overlap"
+        );
+        assert_eq!(hole(&after, &history, &[msg(INGEST_FRAMES.topic(), 8)]), Some((INGEST_FRAMES.topic(), 7)));
+        assert_eq!(hole(&after, &history[1..], &[]), Some((INGEST_FRAMES.topic(), 5)), "the recorder lacks one");
+        assert_eq!(hole(&after, &[], &[msg(TRACKER_KEYFRAME.topic(), 1)]), Some((TRACKER_KEYFRAME.topic(), 0)));
     }
 }

@@ -890,7 +890,7 @@ mod tests {
             vec![]
         }
         fn outputs(&self) -> Vec<newton_msgs::Topic> {
-            vec![INGEST_FRAMES]
+            vec![INGEST_FRAMES.topic()]
         }
         fn produce(&mut self, out: &mut Outbox) -> Result<Produced> {
             if self.left == 0 {
@@ -915,7 +915,7 @@ mod tests {
             "tracker"
         }
         fn inputs(&self) -> Vec<newton_msgs::Topic> {
-            vec![INGEST_FRAMES]
+            vec![INGEST_FRAMES.topic()]
         }
         fn outputs(&self) -> Vec<newton_msgs::Topic> {
             vec![]
@@ -959,7 +959,7 @@ mod tests {
             "tracker"
         }
         fn inputs(&self) -> Vec<newton_msgs::Topic> {
-            vec![INGEST_FRAMES, newton_msgs::topics::EXTERNAL_KEYFRAME]
+            vec![INGEST_FRAMES.topic(), newton_msgs::topics::EXTERNAL_KEYFRAME.topic()]
         }
         fn outputs(&self) -> Vec<newton_msgs::Topic> {
             vec![]

@@ -6,6 +6,7 @@
 //! outbox stamps outputs with the stage clock, the latest input stamp.
 
 use crate::{DataflowError, Envelope, Result};
+use newton_msgs::topics::Typed;
 use newton_msgs::{pb, Topic};
 use std::collections::BTreeMap;
 
@@ -59,10 +60,12 @@ pub trait Stage: Send {
     /// Topics this stage publishes (its watermark is added by the runtime).
     fn outputs(&self) -> Vec<Topic>;
 
-    /// Handles one input message.
+    /// Handles one input message: reads it with one [`Envelope::read`] per
+    /// input and refuses anything else ([`Envelope::not_an_input`]). By
+    /// default (a source) every message is refused.
     fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
-        let _ = (msg, out);
-        Ok(())
+        let _ = out;
+        Err(msg.not_an_input(self.name()))
     }
 
     /// Called after the last message of each step (before its watermark):
@@ -259,8 +262,14 @@ impl Outbox {
         Ok(seq)
     }
 
-    /// Publishes a NEWTON message: `build` gets the filled Header.
-    pub fn emit<M: prost::Message>(&mut self, topic: Topic, build: impl FnOnce(pb::Header) -> M) -> Result<()> {
+    /// Publishes a NEWTON message, of the topic's type: `build` gets the
+    /// filled Header.
+    pub fn emit<M: prost::Message>(&mut self, topic: Typed<M>, build: impl FnOnce(pb::Header) -> M) -> Result<()> {
+        self.emit_on(topic.topic(), build)
+    }
+
+    /// [`Outbox::emit`] on a topic looked up at run time (the watermarks).
+    fn emit_on<M: prost::Message>(&mut self, topic: Topic, build: impl FnOnce(pb::Header) -> M) -> Result<()> {
         let seq = self.allocate(topic)?;
         let header = pb::Header {
             schema_version: newton_msgs::SCHEMA_VERSION,
@@ -275,7 +284,8 @@ impl Outbox {
     }
 
     /// Publishes a message without a NEWTON header (the Foxglove mirrors).
-    pub fn emit_plain<M: prost::Message>(&mut self, topic: Topic, msg: &M) -> Result<()> {
+    pub fn emit_plain<M: prost::Message>(&mut self, topic: Typed<M>, msg: &M) -> Result<()> {
+        let topic = topic.topic();
         let seq = self.allocate(topic)?;
         let payload: crate::envelope::Payload = newton_msgs::encode(msg).into();
         self.pending.push(Envelope { topic, seq, stamp_ns: self.clock, payload });
@@ -300,7 +310,7 @@ impl Outbox {
             .ok_or_else(|| DataflowError::stage(&self.stage, "is not a known stage name"))?;
         let produced = self.produced();
         let through = self.clock;
-        self.emit(topic, |header| pb::Watermark {
+        self.emit_on(topic, |header| pb::Watermark {
             header: Some(header),
             through_stamp_ns: through,
             finished,
@@ -367,7 +377,7 @@ mod tests {
     fn a_closed_part_is_published_at_once_with_a_partial_watermark() {
         let published = Arc::new(Mutex::new(Vec::new()));
         let sink = Arc::clone(&published);
-        let mut out = Outbox::new("renderer", vec![RENDERER_VIEW]).publishing_with(Box::new(move |msgs| {
+        let mut out = Outbox::new("renderer", vec![RENDERER_VIEW.topic()]).publishing_with(Box::new(move |msgs| {
             sink.lock().unwrap().extend(msgs);
             Ok(())
         }));
@@ -378,7 +388,7 @@ mod tests {
             let first = published.lock().unwrap();
             assert_eq!(
                 first.iter().map(|m| (m.topic, m.seq)).collect::<Vec<_>>(),
-                [(RENDERER_VIEW, 0), (RENDERER_WATERMARK, 0)]
+                [(RENDERER_VIEW.topic(), 0), (RENDERER_WATERMARK.topic(), 0)]
             );
             let w = watermark(&first[1]);
             assert!(w.partial && !w.finished && w.through_stamp_ns == 100, "{w:?}");
@@ -387,12 +397,12 @@ mod tests {
         out.emit(RENDERER_VIEW, |header| pb::RenderedView { header: Some(header), ..Default::default() }).unwrap();
         assert_eq!(
             out.take().iter().map(|m| (m.topic, m.seq, m.stamp_ns)).collect::<Vec<_>>(),
-            [(RENDERER_VIEW, 1, 101)]
+            [(RENDERER_VIEW.topic(), 1, 101)]
         );
         assert_eq!(published.lock().unwrap().len(), 2, "the rest waits for the step's end");
 
         // Without the runtime's publisher (replay), everything waits to be taken.
-        let mut out = Outbox::new("renderer", vec![RENDERER_VIEW]);
+        let mut out = Outbox::new("renderer", vec![RENDERER_VIEW.topic()]);
         out.emit(RENDERER_VIEW, |header| pb::RenderedView { header: Some(header), ..Default::default() }).unwrap();
         out.close_part().unwrap();
         assert_eq!(out.take().len(), 2);

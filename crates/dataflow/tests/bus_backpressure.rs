@@ -22,14 +22,14 @@ fn a_consumer_stalled_for_seven_seconds_loses_no_message() {
     let received = Arc::new(AtomicU64::new(0));
     let r = received.clone();
     let _sub = consumer
-        .subscribe_callback(topics::TRAINER_SNAPSHOT, move |_| {
+        .subscribe_callback(topics::TRAINER_SNAPSHOT.topic(), move |_| {
             // The first message stalls the consumer, as a long step would.
             if r.fetch_add(1, Ordering::SeqCst) == 0 {
                 std::thread::sleep(Duration::from_secs(7));
             }
         })
         .unwrap();
-    let publisher = producer.publisher(topics::TRAINER_SNAPSHOT).unwrap();
+    let publisher = producer.publisher(topics::TRAINER_SNAPSHOT.topic()).unwrap();
     // Let the subscription reach the producer before anything is sent.
     std::thread::sleep(Duration::from_millis(1500));
 
@@ -40,7 +40,7 @@ fn a_consumer_stalled_for_seven_seconds_loses_no_message() {
     for seq in 0..sent {
         let payload = vec![seq as u8; 512 * 1024];
         publisher
-            .put(&Envelope { topic: topics::TRAINER_SNAPSHOT, seq, stamp_ns: seq, payload: payload.into() })
+            .put(&Envelope { topic: topics::TRAINER_SNAPSHOT.topic(), seq, stamp_ns: seq, payload: payload.into() })
             .unwrap();
     }
     let blocked = started.elapsed();
@@ -57,16 +57,16 @@ fn a_receive_queue_holds_at_most_its_megabytes_and_loses_nothing() {
     let cfg = BusConfig { queue: 256, queue_mb: 1.0, ..BusConfig::default() };
     let bus = Arc::new(Bus::open(&cfg, "queue-bytes").unwrap());
     let (tx, rx) = cfg.receive_queue(1);
-    let _sub = bus.subscribe(topics::TRAINER_SNAPSHOT, tx).unwrap();
+    let _sub = bus.subscribe(topics::TRAINER_SNAPSHOT.topic(), tx).unwrap();
     std::thread::sleep(Duration::from_millis(200));
     let sent = 12;
     let b = Arc::clone(&bus);
     let producer = std::thread::spawn(move || {
-        let publisher = b.publisher(topics::TRAINER_SNAPSHOT).unwrap();
+        let publisher = b.publisher(topics::TRAINER_SNAPSHOT.topic()).unwrap();
         for seq in 0..sent {
             let payload = vec![seq as u8; 400 * 1024];
             publisher
-                .put(&Envelope { topic: topics::TRAINER_SNAPSHOT, seq, stamp_ns: seq, payload: payload.into() })
+                .put(&Envelope { topic: topics::TRAINER_SNAPSHOT.topic(), seq, stamp_ns: seq, payload: payload.into() })
                 .unwrap();
         }
     });

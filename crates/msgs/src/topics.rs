@@ -4,10 +4,21 @@
 //! "topic order" of the determinism contract: messages with equal stamps are
 //! merged, recorded and replayed in this order.
 //!
+//! Each table entry is a [`Typed`] topic: it knows the Rust type of its
+//! message, so a stage publishes only that type on it
+//! (`Outbox::emit(topics::TRACKER_KEYFRAME, ..)` takes a `pb::Keyframe`)
+//! and reads it back with [`Typed::decode`] (or the dataflow's
+//! `Envelope::read`) without naming the type again. [`ALL`] and every
+//! lookup hold the untyped [`Topic`] the wire and the recorder need.
+//!
 //! A stage split into workers (the trainer) runs one instance per worker,
 //! named `<stage>.<k>` (k = 1..=n): each publishes the stage's outputs under
 //! its own name (`trainer.2/snapshot`), with its own sequence numbers and
 //! watermark. Instance 0 is the stage itself, unsplit.
+
+use crate::codec::{DecodeError, Message};
+use crate::{foxglove as fg, pb};
+use std::marker::PhantomData;
 
 /// One output of one stage, with the protobuf message it carries.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -32,8 +43,8 @@ impl Topic {
     }
 
     /// Whether this is `output`, published by any worker of its stage.
-    pub fn is(&self, output: Topic) -> bool {
-        self.order == output.order
+    pub fn is(&self, output: impl Into<Topic>) -> bool {
+        self.order == output.into().order
     }
 
     /// The participant that publishes it: `trainer`, or `trainer.2`.
@@ -63,51 +74,134 @@ impl Topic {
 
 const WATERMARK_OUTPUT: &str = "watermark";
 
-/// Makes one constant per line and [`ALL`], in the order written: a
-/// topic's `order` is its line's position, so the table is never numbered
-/// by hand.
+/// A [`Topic`] and the message it carries: the constants of the table. It
+/// dereferences to its [`Topic`] and compares equal to it.
+pub struct Typed<M> {
+    topic: Topic,
+    message: PhantomData<fn() -> M>,
+}
+
+impl<M> Typed<M> {
+    const fn new(topic: Topic) -> Self {
+        Typed { topic, message: PhantomData }
+    }
+
+    /// The untyped topic (what envelopes, lookups and [`ALL`] hold).
+    pub const fn topic(self) -> Topic {
+        self.topic
+    }
+
+    /// The same output, published by worker `k` of its stage (0: unsplit).
+    pub const fn of_instance(self, k: u16) -> Self {
+        Typed::new(self.topic.of_instance(k))
+    }
+}
+
+impl<M: Message> Typed<M> {
+    /// Decodes `payload`, received on `topic`, as this topic's message
+    /// (strictly, [`crate::decode`]); an error if `topic` is another output
+    /// (any worker of this one's stage is this output).
+    pub fn decode(self, topic: Topic, payload: &[u8]) -> Result<M, DecodeError> {
+        if !topic.is(self) {
+            return Err(DecodeError {
+                topic: topic.name(),
+                seq: None,
+                reason: format!("read as {} ({}), which it is not", self.name(), self.schema),
+            });
+        }
+        crate::decode(&topic.name(), payload)
+    }
+}
+
+// By hand: derives would ask `M` for the same traits, and M is only a marker.
+impl<M> Clone for Typed<M> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<M> Copy for Typed<M> {}
+
+impl<M> std::fmt::Debug for Typed<M> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.topic.fmt(f)
+    }
+}
+
+impl<M> std::ops::Deref for Typed<M> {
+    type Target = Topic;
+    fn deref(&self) -> &Topic {
+        &self.topic
+    }
+}
+
+impl<M> From<Typed<M>> for Topic {
+    fn from(t: Typed<M>) -> Topic {
+        t.topic
+    }
+}
+
+impl<M> PartialEq<Typed<M>> for Topic {
+    fn eq(&self, other: &Typed<M>) -> bool {
+        *self == other.topic
+    }
+}
+
+impl<M> PartialEq<Topic> for Typed<M> {
+    fn eq(&self, other: &Topic) -> bool {
+        self.topic == *other
+    }
+}
+
+/// Makes one [`Typed`] constant per line and [`ALL`], in the order
+/// written: a topic's `order` is its line's position, so the table is never
+/// numbered by hand. `schema_names` (tests) pairs each topic with its
+/// type's protobuf name, which must be the schema the line spells.
 macro_rules! topics {
-    ($( $id:ident = $stage:literal, $output:literal, $schema:literal, $hdr:literal; )*) => {
+    ($( $id:ident = $stage:literal, $output:literal, $msg:ty, $schema:literal, $hdr:literal; )*) => {
         /// Positions in the table.
         #[allow(non_camel_case_types, clippy::upper_case_acronyms)]
         #[repr(u16)]
         enum Position { $( $id ),* }
-        $( pub const $id: Topic = Topic { order: Position::$id as u16, instance: 0, stage: $stage, output: $output, schema: $schema, has_header: $hdr }; )*
+        $( pub const $id: Typed<$msg> = Typed::new(Topic { order: Position::$id as u16, instance: 0, stage: $stage, output: $output, schema: $schema, has_header: $hdr }); )*
         /// Every topic, in topic order.
-        pub const ALL: &[Topic] = &[ $( $id ),* ];
+        pub const ALL: &[Topic] = &[ $( $id.topic() ),* ];
+        #[cfg(test)]
+        fn schema_names() -> Vec<(Topic, String)> {
+            vec![ $( ($id.topic(), <$msg as prost::Name>::full_name()) ),* ]
+        }
     };
 }
 
 // The wire table: each stage's outputs, its watermark last. A new topic
 // goes with its stage's lines; its position is its place in the order.
 topics! {
-    INGEST_FRAMES = "ingest", "frames", "newton.RgbdFrame", true;
-    INGEST_STATUS = "ingest", "status", "newton.IngestStatus", true;
-    INGEST_IMAGE = "ingest", "image", "foxglove.RawImage", false;
-    INGEST_DEPTH = "ingest", "depth", "foxglove.RawImage", false;
-    INGEST_CALIBRATION = "ingest", "calibration", "foxglove.CameraCalibration", false;
-    INGEST_GT_POSE = "ingest", "gt_pose", "foxglove.FrameTransform", false;
-    INGEST_WATERMARK = "ingest", "watermark", "newton.Watermark", true;
-    TRACKER_KEYFRAME = "tracker", "keyframe", "newton.Keyframe", true;
-    TRACKER_POSES = "tracker", "poses", "newton.PoseSnapshot", true;
-    TRACKER_STATUS = "tracker", "status", "newton.TrackerStatus", true;
-    TRACKER_CAMERA = "tracker", "camera", "foxglove.PoseInFrame", false;
-    TRACKER_WATERMARK = "tracker", "watermark", "newton.Watermark", true;
-    ALLOCATOR_MODELS = "allocator", "models", "newton.ModelCreated", true;
-    ALLOCATOR_ASSIGNMENT = "allocator", "assignment", "newton.Assignment", true;
-    ALLOCATOR_WATERMARK = "allocator", "watermark", "newton.Watermark", true;
-    TRAINER_SNAPSHOT = "trainer", "snapshot", "newton.TrainerSnapshot", true;
-    TRAINER_PROGRESS = "trainer", "progress", "newton.TrainerProgress", true;
-    TRAINER_HANDOFF = "trainer", "handoff", "newton.TrainerSnapshot", true;
-    TRAINER_WATERMARK = "trainer", "watermark", "newton.Watermark", true;
-    RENDERER_VIEW = "renderer", "view", "newton.RenderedView", true;
-    RENDERER_WATERMARK = "renderer", "watermark", "newton.Watermark", true;
-    METRICS_VIEW = "metrics", "view", "newton.ViewMetrics", true;
-    METRICS_SUMMARY = "metrics", "summary", "newton.MetricsSummary", true;
-    METRICS_WATERMARK = "metrics", "watermark", "newton.Watermark", true;
-    EXTERNAL_KEYFRAME = "external", "keyframe", "newton.Keyframe", true;
-    EXTERNAL_POSES = "external", "poses", "newton.PoseSnapshot", true;
-    EXTERNAL_WATERMARK = "external", "watermark", "newton.Watermark", true;
+    INGEST_FRAMES = "ingest", "frames", pb::RgbdFrame, "newton.RgbdFrame", true;
+    INGEST_STATUS = "ingest", "status", pb::IngestStatus, "newton.IngestStatus", true;
+    INGEST_IMAGE = "ingest", "image", fg::RawImage, "foxglove.RawImage", false;
+    INGEST_DEPTH = "ingest", "depth", fg::RawImage, "foxglove.RawImage", false;
+    INGEST_CALIBRATION = "ingest", "calibration", fg::CameraCalibration, "foxglove.CameraCalibration", false;
+    INGEST_GT_POSE = "ingest", "gt_pose", fg::FrameTransform, "foxglove.FrameTransform", false;
+    INGEST_WATERMARK = "ingest", "watermark", pb::Watermark, "newton.Watermark", true;
+    TRACKER_KEYFRAME = "tracker", "keyframe", pb::Keyframe, "newton.Keyframe", true;
+    TRACKER_POSES = "tracker", "poses", pb::PoseSnapshot, "newton.PoseSnapshot", true;
+    TRACKER_STATUS = "tracker", "status", pb::TrackerStatus, "newton.TrackerStatus", true;
+    TRACKER_CAMERA = "tracker", "camera", fg::PoseInFrame, "foxglove.PoseInFrame", false;
+    TRACKER_WATERMARK = "tracker", "watermark", pb::Watermark, "newton.Watermark", true;
+    ALLOCATOR_MODELS = "allocator", "models", pb::ModelCreated, "newton.ModelCreated", true;
+    ALLOCATOR_ASSIGNMENT = "allocator", "assignment", pb::Assignment, "newton.Assignment", true;
+    ALLOCATOR_WATERMARK = "allocator", "watermark", pb::Watermark, "newton.Watermark", true;
+    TRAINER_SNAPSHOT = "trainer", "snapshot", pb::TrainerSnapshot, "newton.TrainerSnapshot", true;
+    TRAINER_PROGRESS = "trainer", "progress", pb::TrainerProgress, "newton.TrainerProgress", true;
+    TRAINER_HANDOFF = "trainer", "handoff", pb::TrainerSnapshot, "newton.TrainerSnapshot", true;
+    TRAINER_WATERMARK = "trainer", "watermark", pb::Watermark, "newton.Watermark", true;
+    RENDERER_VIEW = "renderer", "view", pb::RenderedView, "newton.RenderedView", true;
+    RENDERER_WATERMARK = "renderer", "watermark", pb::Watermark, "newton.Watermark", true;
+    METRICS_VIEW = "metrics", "view", pb::ViewMetrics, "newton.ViewMetrics", true;
+    METRICS_SUMMARY = "metrics", "summary", pb::MetricsSummary, "newton.MetricsSummary", true;
+    METRICS_WATERMARK = "metrics", "watermark", pb::Watermark, "newton.Watermark", true;
+    EXTERNAL_KEYFRAME = "external", "keyframe", pb::Keyframe, "newton.Keyframe", true;
+    EXTERNAL_POSES = "external", "poses", pb::PoseSnapshot, "newton.PoseSnapshot", true;
+    EXTERNAL_WATERMARK = "external", "watermark", pb::Watermark, "newton.Watermark", true;
 }
 
 /// Topics only a viewer's copy carries (`newton export RUN.mcap --foxglove
@@ -277,15 +371,42 @@ mod tests {
 
     #[test]
     fn workers_publish_under_their_own_names() {
-        let t = TRAINER_SNAPSHOT.of_instance(2);
+        let t = TRAINER_SNAPSHOT.of_instance(2).topic();
         assert_eq!(t.name(), "trainer.2/snapshot");
         assert_eq!(by_name("trainer.2/snapshot"), Some(t));
         assert_eq!(by_key("r", &t.key("r")), Some(t));
-        assert_eq!(watermark_of("trainer.2"), Some(TRAINER_WATERMARK.of_instance(2)));
+        assert_eq!(watermark_of("trainer.2"), Some(TRAINER_WATERMARK.of_instance(2).topic()));
         assert_eq!(t.producer_watermark(), watermark_of("trainer.2"));
-        assert!(TRAINER_SNAPSHOT < t && t < TRAINER_PROGRESS, "instances sort right after their output");
+        assert!(
+            TRAINER_SNAPSHOT.topic() < t && t < TRAINER_PROGRESS.topic(),
+            "instances sort right after their output"
+        );
         for bad in ["trainer.0", "trainer.x", "tracker.2", "trainer.65"] {
             assert_eq!(watermark_of(bad), None, "{bad}");
         }
+    }
+
+    #[test]
+    fn each_topics_schema_is_its_message_types_protobuf_name() {
+        let names = schema_names();
+        assert_eq!(names.len(), ALL.len());
+        for (topic, name) in names {
+            assert_eq!(topic.schema, name, "{}", topic.name());
+        }
+    }
+
+    #[test]
+    fn a_typed_topic_decodes_its_own_message_and_refuses_another_topics() {
+        let header = pb::Header { schema_version: crate::SCHEMA_VERSION, seq: 3, ..Default::default() };
+        let kf = pb::Keyframe { header: Some(header), keyframe_id: 7, ..Default::default() };
+        let bytes = crate::encode(&kf);
+        assert_eq!(TRACKER_KEYFRAME.decode(TRACKER_KEYFRAME.topic(), &bytes), Ok(kf.clone()));
+        // The same bytes are a valid Keyframe, but not what ALLOCATOR_MODELS carries.
+        let e = ALLOCATOR_MODELS.decode(TRACKER_KEYFRAME.topic(), &bytes).unwrap_err();
+        assert!(e.to_string().contains("read as allocator/models"), "{e}");
+        // Any worker's copy of an output is that output.
+        let snap = pb::TrainerSnapshot { header: kf.header, ..Default::default() };
+        let got = TRAINER_SNAPSHOT.decode(TRAINER_SNAPSHOT.of_instance(2).topic(), &crate::encode(&snap));
+        assert_eq!(got, Ok(snap));
     }
 }

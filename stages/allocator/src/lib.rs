@@ -176,38 +176,10 @@ impl AllocatorStage {
     pub fn new(cfg: &AllocatorConfig) -> Self {
         AllocatorStage { alloc: Allocator::new(cfg.clone()) }
     }
-}
 
-/// What the allocator consumes and publishes.
-pub fn ports() -> Ports {
-    Ports {
-        inputs: vec![topics::TRACKER_KEYFRAME, topics::TRACKER_POSES],
-        outputs: vec![topics::ALLOCATOR_MODELS, topics::ALLOCATOR_ASSIGNMENT],
-    }
-}
-
-impl Stage for AllocatorStage {
-    fn name(&self) -> &str {
-        "allocator"
-    }
-
-    fn inputs(&self) -> Vec<Topic> {
-        ports().inputs
-    }
-
-    fn outputs(&self) -> Vec<Topic> {
-        ports().outputs
-    }
-
-    fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
-        if msg.topic == topics::TRACKER_POSES {
-            let snap: pb::PoseSnapshot = newton_msgs::decode(&msg.topic.name(), &msg.payload)?;
-            self.alloc.on_poses(
-                snap.poses.iter().filter_map(|p| p.pose.map(|q| (p.keyframe_id, DVec3::new(q.tx, q.ty, q.tz)))),
-            );
-            return Ok(());
-        }
-        let kf: pb::Keyframe = newton_msgs::decode(&msg.topic.name(), &msg.payload)?;
+    /// Places a keyframe: a new model when no model covers it, and its
+    /// assignment to one.
+    fn on_keyframe(&mut self, kf: &pb::Keyframe, out: &mut Outbox) -> Result<()> {
         let pose = kf.pose.unwrap_or_default();
         let covisible: Vec<u64> = kf.covisible.iter().map(|c| c.keyframe_id).collect();
         let d = self.alloc.on_keyframe(kf.keyframe_id, DVec3::new(pose.tx, pose.ty, pose.tz), &covisible);
@@ -238,6 +210,41 @@ impl Stage for AllocatorStage {
                 Role::Test => pb::ViewRole::Test as i32,
             },
         })
+    }
+}
+
+/// What the allocator consumes and publishes.
+pub fn ports() -> Ports {
+    Ports {
+        inputs: vec![topics::TRACKER_KEYFRAME.topic(), topics::TRACKER_POSES.topic()],
+        outputs: vec![topics::ALLOCATOR_MODELS.topic(), topics::ALLOCATOR_ASSIGNMENT.topic()],
+    }
+}
+
+impl Stage for AllocatorStage {
+    fn name(&self) -> &str {
+        "allocator"
+    }
+
+    fn inputs(&self) -> Vec<Topic> {
+        ports().inputs
+    }
+
+    fn outputs(&self) -> Vec<Topic> {
+        ports().outputs
+    }
+
+    fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
+        if let Some(snap) = msg.read(topics::TRACKER_POSES)? {
+            self.alloc.on_poses(
+                snap.poses.iter().filter_map(|p| p.pose.map(|q| (p.keyframe_id, DVec3::new(q.tx, q.ty, q.tz)))),
+            );
+            return Ok(());
+        }
+        if let Some(kf) = msg.read(topics::TRACKER_KEYFRAME)? {
+            return self.on_keyframe(&kf, out);
+        }
+        Err(msg.not_an_input("allocator"))
     }
 
     fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
@@ -314,7 +321,7 @@ mod tests {
                 ..Default::default()
             };
             Envelope {
-                topic: topics::TRACKER_KEYFRAME,
+                topic: topics::TRACKER_KEYFRAME.topic(),
                 seq: id,
                 stamp_ns: id,
                 payload: newton_msgs::encode(&msg).into(),

@@ -194,12 +194,12 @@ enum Next {
 
 /// What ingest of `cfg` publishes (it consumes nothing).
 pub fn ports(cfg: &IngestConfig) -> Ports {
-    let mut outputs = vec![topics::INGEST_FRAMES, topics::INGEST_STATUS];
+    let mut outputs = vec![topics::INGEST_FRAMES.topic(), topics::INGEST_STATUS.topic()];
     if cfg.foxglove && cfg.foxglove_images {
-        outputs.extend([topics::INGEST_IMAGE, topics::INGEST_DEPTH]);
+        outputs.extend([topics::INGEST_IMAGE.topic(), topics::INGEST_DEPTH.topic()]);
     }
     if cfg.foxglove {
-        outputs.extend([topics::INGEST_CALIBRATION, topics::INGEST_GT_POSE]);
+        outputs.extend([topics::INGEST_CALIBRATION.topic(), topics::INGEST_GT_POSE.topic()]);
     }
     Ports { inputs: Vec::new(), outputs }
 }

@@ -176,7 +176,7 @@ fn icl_nuim_reads_the_real_frames() {
 
     // The stage publishes them, with their ground truth.
     let out = run_stage(&mut IngestStage::new(&cfg).unwrap());
-    let msgs: Vec<pb::RgbdFrame> = decode_all(&out, topics::INGEST_FRAMES);
+    let msgs: Vec<pb::RgbdFrame> = decode_all(&out, topics::INGEST_FRAMES.topic());
     assert_eq!(msgs.len(), 5);
     assert!(msgs.iter().all(|m| m.gt_pose.is_some() && m.camera.unwrap().fx == 525.0));
 }
@@ -416,7 +416,7 @@ fn scannet_reads_exported_frames_resizing_colour_and_skipping_inf_poses() {
 
     // The stage counts the skip and says why.
     let out = run_stage(&mut IngestStage::new(&cfg).unwrap());
-    let status: Vec<pb::IngestStatus> = decode_all(&out, topics::INGEST_STATUS);
+    let status: Vec<pb::IngestStatus> = decode_all(&out, topics::INGEST_STATUS.topic());
     assert_eq!(status.last().map(|s| (s.frames_emitted, s.frames_skipped)), Some((3, 1)));
     let warnings: Vec<&String> = status.iter().flat_map(|s| &s.warnings).collect();
     assert_eq!(warnings.len(), 1);
@@ -530,7 +530,7 @@ fn crop_then_resize_sizes_intrinsics_and_depth_holes() {
 
     // The stage publishes the processed frame and its camera.
     let out = run_stage(&mut IngestStage::new(&cfg).unwrap());
-    let m: Vec<pb::RgbdFrame> = decode_all(&out, topics::INGEST_FRAMES);
+    let m: Vec<pb::RgbdFrame> = decode_all(&out, topics::INGEST_FRAMES.topic());
     let c = m[0].camera.unwrap();
     assert_eq!((c.width, c.height, c.fx), (3, 2, f.camera.fx));
     assert_eq!(newton_msgs::codec::frame_depth(&m[0]), f.depth);
@@ -671,7 +671,7 @@ fn mcap_reads_the_frames_of_a_newton_recording() {
     let mut payload = bad[1].payload.to_vec();
     payload.extend_from_slice(&[0x98, 0x06, 0x01]);
     bad[1].payload = payload.into();
-    record(&strict, "default", 64, &[topics::INGEST_FRAMES], &bad);
+    record(&strict, "default", 64, &[topics::INGEST_FRAMES.topic()], &bad);
     let e = open_err(&IngestConfig::new(IngestKind::Mcap, &strict));
     assert!(e.contains("strict.mcap") && e.contains("ingest/frames seq 1") && e.contains("unknown fields"), "{e}");
 
@@ -735,18 +735,24 @@ fn foxglove_recording(path: &Path, color_stamps: &[u64]) -> Vec<Vec<u8>> {
             data.extend_from_slice(&[0xEE, 0xEE]);
         }
         colours.push(rgb);
-        msgs.push(envelope(topics::INGEST_IMAGE, k as u64, t, raw_image(t, w, h, "rgb8", w * 3 + 2, data)));
+        msgs.push(envelope(topics::INGEST_IMAGE.topic(), k as u64, t, raw_image(t, w, h, "rgb8", w * 3 + 2, data)));
     }
     for (k, t) in [1004 * MS, 1049 * MS, 1130 * MS, 1151 * MS].into_iter().enumerate() {
         let values: Vec<u16> = (0..w * h).map(|p| if p == 2 { 0 } else { 500 * (k as u16 + 1) + p as u16 }).collect();
         let data: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
-        msgs.push(envelope(topics::INGEST_DEPTH, k as u64, t, raw_image(t, w, h, "16UC1", w * 2, data)));
+        msgs.push(envelope(topics::INGEST_DEPTH.topic(), k as u64, t, raw_image(t, w, h, "16UC1", w * 2, data)));
     }
     let cam = pb::Camera { width: w, height: h, fx: 5.0, fy: 5.5, cx: 2.5, cy: 1.5 };
     let cal: CameraCalibration = foxglove_msgs::calibration(1000 * MS, &cam);
-    msgs.push(envelope(topics::INGEST_CALIBRATION, 0, 1000 * MS, newton_msgs::encode(&cal)));
+    msgs.push(envelope(topics::INGEST_CALIBRATION.topic(), 0, 1000 * MS, newton_msgs::encode(&cal)));
     // Written topic by topic, each in its own order (not sorted by stamp).
-    record(path, "fox", 1 << 20, &[topics::INGEST_IMAGE, topics::INGEST_DEPTH, topics::INGEST_CALIBRATION], &msgs);
+    record(
+        path,
+        "fox",
+        1 << 20,
+        &[topics::INGEST_IMAGE.topic(), topics::INGEST_DEPTH.topic(), topics::INGEST_CALIBRATION.topic()],
+        &msgs,
+    );
     colours
 }
 
@@ -793,7 +799,7 @@ fn mcap_reads_foxglove_raw_images_paired_by_timestamp() {
 
     // The stage emits them with the message stamps.
     let out = run_stage(&mut IngestStage::new(&cfg).unwrap());
-    let m: Vec<pb::RgbdFrame> = decode_all(&out, topics::INGEST_FRAMES);
+    let m: Vec<pb::RgbdFrame> = decode_all(&out, topics::INGEST_FRAMES.topic());
     assert_eq!(
         m.iter().map(|m| m.header.as_ref().unwrap().stamp_ns).collect::<Vec<_>>(),
         vec![1000 * MS, 1050 * MS, 1150 * MS]
@@ -862,7 +868,12 @@ fn mcap_reads_compressed_images_and_asks_when_topics_are_ambiguous() {
         msgs.push(envelope(COMPRESSED, k, t, prost::Message::encode_to_vec(&c)));
         pngs.push(rgb);
         // Also an rgb8 RawImage: two colour topics now.
-        msgs.push(envelope(topics::INGEST_IMAGE, k, t, raw_image(t, w, h, "bgr8", 0, vec![9; (w * h * 3) as usize])));
+        msgs.push(envelope(
+            topics::INGEST_IMAGE.topic(),
+            k,
+            t,
+            raw_image(t, w, h, "bgr8", 0, vec![9; (w * h * 3) as usize]),
+        ));
         // 32FC1 depth in metres; NaN and negatives mean no depth.
         let depth: Vec<f32> = (0..w * h)
             .map(|p| match p {
@@ -872,7 +883,12 @@ fn mcap_reads_compressed_images_and_asks_when_topics_are_ambiguous() {
             })
             .collect();
         let data: Vec<u8> = depth.iter().flat_map(|d| d.to_le_bytes()).collect();
-        msgs.push(envelope(topics::INGEST_DEPTH, k, t + 3 * MS, raw_image(t + 3 * MS, w, h, "32FC1", w * 4, data)));
+        msgs.push(envelope(
+            topics::INGEST_DEPTH.topic(),
+            k,
+            t + 3 * MS,
+            raw_image(t + 3 * MS, w, h, "32FC1", w * 4, data),
+        ));
         msgs.push(envelope(MONO16, k, t, raw_image(t, w, h, "mono16", w * 2, vec![1; (w * h * 2) as usize])));
         msgs.push(envelope(SMALL_DEPTH, k, t, raw_image(t, 4, 3, "16UC1", 8, vec![1; 24])));
     }
@@ -881,7 +897,7 @@ fn mcap_reads_compressed_images_and_asks_when_topics_are_ambiguous() {
         &path,
         "mixed",
         1 << 20,
-        &[COMPRESSED, topics::INGEST_IMAGE, topics::INGEST_DEPTH, MONO16, SMALL_DEPTH],
+        &[COMPRESSED, topics::INGEST_IMAGE.topic(), topics::INGEST_DEPTH.topic(), MONO16, SMALL_DEPTH],
         &msgs,
     );
 

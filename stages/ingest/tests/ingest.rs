@@ -181,7 +181,7 @@ fn folder_skips_a_non_finite_pose_and_counts_it() {
     let mut stage = IngestStage::new(&cfg).unwrap();
     assert_eq!(stage.expected_steps(), Some(2));
     let out = run_stage(&mut stage);
-    let status: Vec<pb::IngestStatus> = decode_all(&out, topics::INGEST_STATUS);
+    let status: Vec<pb::IngestStatus> = decode_all(&out, topics::INGEST_STATUS.topic());
     assert_eq!(status.iter().map(|s| (s.frames_emitted, s.frames_skipped)).collect::<Vec<_>>(), vec![(1, 0), (2, 1)]);
     assert!(status[0].warnings.is_empty());
     assert_eq!(status[1].warnings.len(), 1);
@@ -473,7 +473,12 @@ fn stage_publishes_the_slambook_frames() {
     let plain = IngestStage::new(&slambook_cfg()).unwrap();
     assert_eq!(
         plain.outputs(),
-        vec![topics::INGEST_FRAMES, topics::INGEST_STATUS, topics::INGEST_CALIBRATION, topics::INGEST_GT_POSE]
+        vec![
+            topics::INGEST_FRAMES.topic(),
+            topics::INGEST_STATUS.topic(),
+            topics::INGEST_CALIBRATION.topic(),
+            topics::INGEST_GT_POSE.topic()
+        ]
     );
     let mut cfg = slambook_cfg();
     cfg.foxglove_images = true;
@@ -483,17 +488,17 @@ fn stage_publishes_the_slambook_frames() {
     assert_eq!(
         stage.outputs(),
         vec![
-            topics::INGEST_FRAMES,
-            topics::INGEST_STATUS,
-            topics::INGEST_IMAGE,
-            topics::INGEST_DEPTH,
-            topics::INGEST_CALIBRATION,
-            topics::INGEST_GT_POSE
+            topics::INGEST_FRAMES.topic(),
+            topics::INGEST_STATUS.topic(),
+            topics::INGEST_IMAGE.topic(),
+            topics::INGEST_DEPTH.topic(),
+            topics::INGEST_CALIBRATION.topic(),
+            topics::INGEST_GT_POSE.topic()
         ]
     );
     assert_eq!(stage.expected_steps(), Some(5));
     let out = run_stage(&mut stage);
-    let frames: Vec<pb::RgbdFrame> = decode_all(&out, topics::INGEST_FRAMES);
+    let frames: Vec<pb::RgbdFrame> = decode_all(&out, topics::INGEST_FRAMES.topic());
     let reference = read_all(&slambook_cfg());
     assert_eq!(frames.len(), 5);
     for (i, (m, f)) in frames.iter().zip(&reference).enumerate() {
@@ -510,10 +515,15 @@ fn stage_publishes_the_slambook_frames() {
         let p = m.gt_pose.as_ref().unwrap();
         assert_eq!([p.tx, p.ty, p.tz, p.qx, p.qy, p.qz, p.qw], f.gt_pose.unwrap().to_tum());
     }
-    let status: Vec<pb::IngestStatus> = decode_all(&out, topics::INGEST_STATUS);
+    let status: Vec<pb::IngestStatus> = decode_all(&out, topics::INGEST_STATUS.topic());
     assert_eq!(status.iter().map(|s| s.frames_emitted).collect::<Vec<_>>(), vec![1, 2, 3, 4, 5]);
     assert!(status.iter().all(|s| s.frames_skipped == 0 && s.source.contains("slambook-joinmap")));
-    for t in [topics::INGEST_IMAGE, topics::INGEST_DEPTH, topics::INGEST_CALIBRATION, topics::INGEST_GT_POSE] {
+    for t in [
+        topics::INGEST_IMAGE.topic(),
+        topics::INGEST_DEPTH.topic(),
+        topics::INGEST_CALIBRATION.topic(),
+        topics::INGEST_GT_POSE.topic(),
+    ] {
         let seqs: Vec<u64> = out.iter().filter(|e| e.topic == t).map(|e| e.seq).collect();
         assert_eq!(seqs, vec![0, 1, 2, 3, 4], "{}", t.name());
     }
@@ -536,10 +546,10 @@ fn stage_applies_stride_max_frames_and_foxglove_off() {
     cfg.files_mut().unwrap().stride = 2;
     cfg.foxglove = false;
     let mut stage = IngestStage::new(&cfg).unwrap();
-    assert_eq!(stage.outputs(), vec![topics::INGEST_FRAMES, topics::INGEST_STATUS]);
+    assert_eq!(stage.outputs(), vec![topics::INGEST_FRAMES.topic(), topics::INGEST_STATUS.topic()]);
     let out = run_stage(&mut stage);
     assert!(out.iter().all(|e| e.topic == topics::INGEST_FRAMES || e.topic == topics::INGEST_STATUS));
-    let frames: Vec<pb::RgbdFrame> = decode_all(&out, topics::INGEST_FRAMES);
+    let frames: Vec<pb::RgbdFrame> = decode_all(&out, topics::INGEST_FRAMES.topic());
     let got: Vec<(u64, u64, u64)> = frames
         .iter()
         .map(|m| (m.header.as_ref().unwrap().seq, m.frame_index, m.header.as_ref().unwrap().stamp_ns))
@@ -548,7 +558,7 @@ fn stage_applies_stride_max_frames_and_foxglove_off() {
 
     cfg.max_frames = 2;
     let frames: Vec<pb::RgbdFrame> =
-        decode_all(&run_stage(&mut IngestStage::new(&cfg).unwrap()), topics::INGEST_FRAMES);
+        decode_all(&run_stage(&mut IngestStage::new(&cfg).unwrap()), topics::INGEST_FRAMES.topic());
     assert_eq!(frames.iter().map(|m| m.frame_index).collect::<Vec<_>>(), vec![0, 2]);
 }
 
@@ -558,7 +568,7 @@ fn stage_stamps_tum_frames_with_their_timestamps() {
     let (dir, _) = synthetic_tum(tmp.path(), "rgbd_dataset_freiburg3_synthetic");
     let mut stage = IngestStage::new(&IngestConfig::new(IngestKind::Tum, &dir)).unwrap();
     let out = run_stage(&mut stage);
-    let frames: Vec<pb::RgbdFrame> = decode_all(&out, topics::INGEST_FRAMES);
+    let frames: Vec<pb::RgbdFrame> = decode_all(&out, topics::INGEST_FRAMES.topic());
     let stamps: Vec<u64> = frames.iter().map(|m| m.header.as_ref().unwrap().stamp_ns).collect();
     assert_eq!(stamps, vec![1_000_000_000, 1_033_300_000, 1_066_700_000]);
     assert_eq!(frames[1].source, "rgb/1.033300.png");

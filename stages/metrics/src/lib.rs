@@ -392,12 +392,16 @@ impl MetricsStage {
 /// What the metrics stage consumes (the renders only when the pipeline
 /// has a renderer) and publishes.
 pub fn ports(with_renderer: bool) -> Ports {
-    let mut inputs =
-        vec![topics::INGEST_FRAMES, topics::TRACKER_KEYFRAME, topics::ALLOCATOR_MODELS, topics::ALLOCATOR_ASSIGNMENT];
+    let mut inputs = vec![
+        topics::INGEST_FRAMES.topic(),
+        topics::TRACKER_KEYFRAME.topic(),
+        topics::ALLOCATOR_MODELS.topic(),
+        topics::ALLOCATOR_ASSIGNMENT.topic(),
+    ];
     if with_renderer {
-        inputs.push(topics::RENDERER_VIEW);
+        inputs.push(topics::RENDERER_VIEW.topic());
     }
-    Ports { inputs, outputs: vec![topics::METRICS_VIEW, topics::METRICS_SUMMARY] }
+    Ports { inputs, outputs: vec![topics::METRICS_VIEW.topic(), topics::METRICS_SUMMARY.topic()] }
 }
 
 impl Stage for MetricsStage {
@@ -414,27 +418,25 @@ impl Stage for MetricsStage {
     }
 
     fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
-        let topic = msg.topic.name();
-        let bytes = &msg.payload[..];
-        if msg.topic == topics::INGEST_FRAMES {
-            let frame = newton_msgs::decode::<pb::RgbdFrame>(&topic, bytes)?;
-            self.on_frame(frame)?;
-        } else if msg.topic == topics::TRACKER_KEYFRAME {
-            let kf = newton_msgs::decode::<pb::Keyframe>(&topic, bytes)?;
-            self.on_keyframe(&kf)?;
-        } else if msg.topic == topics::ALLOCATOR_MODELS {
-            let m = newton_msgs::decode::<pb::ModelCreated>(&topic, bytes)?;
-            self.held.models.insert(m.model_id);
-        } else if msg.topic == topics::ALLOCATOR_ASSIGNMENT {
-            let a = newton_msgs::decode::<pb::Assignment>(&topic, bytes)?;
-            self.on_assignment(&a)?;
-        } else if msg.topic == topics::RENDERER_VIEW && self.with_renderer {
-            let view = newton_msgs::decode::<pb::RenderedView>(&topic, bytes)?;
-            self.on_view(&view, out)?;
-        } else {
-            return Err(DataflowError::stage(NAME, format!("received {topic}, which it does not read")));
+        if let Some(frame) = msg.read(topics::INGEST_FRAMES)? {
+            return self.on_frame(frame);
         }
-        Ok(())
+        if let Some(kf) = msg.read(topics::TRACKER_KEYFRAME)? {
+            return self.on_keyframe(&kf);
+        }
+        if let Some(m) = msg.read(topics::ALLOCATOR_MODELS)? {
+            self.held.models.insert(m.model_id);
+            return Ok(());
+        }
+        if let Some(a) = msg.read(topics::ALLOCATOR_ASSIGNMENT)? {
+            return self.on_assignment(&a);
+        }
+        if self.with_renderer {
+            if let Some(view) = msg.read(topics::RENDERER_VIEW)? {
+                return self.on_view(&view, out);
+            }
+        }
+        Err(msg.not_an_input(NAME))
     }
 
     fn finish(&mut self, out: &mut Outbox) -> Result<()> {
@@ -562,7 +564,7 @@ mod tests {
         }
 
         fn frame(&mut self, i: u64) -> Envelope {
-            self.env(topics::INGEST_FRAMES, i * 100, |h| pb::RgbdFrame {
+            self.env(topics::INGEST_FRAMES.topic(), i * 100, |h| pb::RgbdFrame {
                 header: Some(h),
                 frame_index: i,
                 camera: Some(camera()),
@@ -577,7 +579,7 @@ mod tests {
         /// Frame `i` with 16-bit depth (millimetres) instead of f32 metres.
         fn frame_u16(&mut self, i: u64) -> Envelope {
             let units: Vec<u8> = (0..(W * H) as u64).flat_map(|k| ((k * 7 + i) as u16).to_le_bytes()).collect();
-            self.env(topics::INGEST_FRAMES, i * 100, |h| pb::RgbdFrame {
+            self.env(topics::INGEST_FRAMES.topic(), i * 100, |h| pb::RgbdFrame {
                 header: Some(h),
                 frame_index: i,
                 camera: Some(camera()),
@@ -589,7 +591,7 @@ mod tests {
         }
 
         fn keyframe(&mut self, id: u64, frame_index: u64) -> Envelope {
-            self.env(topics::TRACKER_KEYFRAME, frame_index * 100, |h| pb::Keyframe {
+            self.env(topics::TRACKER_KEYFRAME.topic(), frame_index * 100, |h| pb::Keyframe {
                 header: Some(h),
                 keyframe_id: id,
                 frame_index,
@@ -599,7 +601,7 @@ mod tests {
         }
 
         fn model(&mut self, id: u64, anchor: u64, stamp: u64) -> Envelope {
-            self.env(topics::ALLOCATOR_MODELS, stamp, |h| pb::ModelCreated {
+            self.env(topics::ALLOCATOR_MODELS.topic(), stamp, |h| pb::ModelCreated {
                 header: Some(h),
                 model_id: id,
                 anchor_keyframe_id: anchor,
@@ -608,7 +610,7 @@ mod tests {
         }
 
         fn assignment(&mut self, kf: u64, role: pb::ViewRole, stamp: u64) -> Envelope {
-            self.env(topics::ALLOCATOR_ASSIGNMENT, stamp, |h| pb::Assignment {
+            self.env(topics::ALLOCATOR_ASSIGNMENT.topic(), stamp, |h| pb::Assignment {
                 header: Some(h),
                 keyframe_id: kf,
                 primary_model: 0,
@@ -626,7 +628,7 @@ mod tests {
             depth: &[f32],
             camera: pb::Camera,
         ) -> Envelope {
-            self.env(topics::RENDERER_VIEW, stamp, |h| pb::RenderedView {
+            self.env(topics::RENDERER_VIEW.topic(), stamp, |h| pb::RenderedView {
                 header: Some(h),
                 keyframe_id: kf,
                 frame_index,
@@ -705,15 +707,15 @@ mod tests {
         assert_eq!(
             s.inputs(),
             vec![
-                topics::INGEST_FRAMES,
-                topics::TRACKER_KEYFRAME,
-                topics::ALLOCATOR_MODELS,
-                topics::ALLOCATOR_ASSIGNMENT
+                topics::INGEST_FRAMES.topic(),
+                topics::TRACKER_KEYFRAME.topic(),
+                topics::ALLOCATOR_MODELS.topic(),
+                topics::ALLOCATOR_ASSIGNMENT.topic()
             ]
         );
-        assert_eq!(s.outputs(), vec![topics::METRICS_VIEW, topics::METRICS_SUMMARY]);
+        assert_eq!(s.outputs(), vec![topics::METRICS_VIEW.topic(), topics::METRICS_SUMMARY.topic()]);
         let (s, _) = stage(true);
-        assert_eq!(s.inputs().last(), Some(&topics::RENDERER_VIEW));
+        assert_eq!(s.inputs().last(), Some(&topics::RENDERER_VIEW.topic()));
         let inputs = s.inputs();
         assert!(inputs.windows(2).all(|w| w[0].order < w[1].order), "inputs in topic order");
     }
@@ -803,7 +805,7 @@ mod tests {
         // A ground truth without any valid depth: no L1 depth anywhere.
         let (mut s, mut out) = stage(true);
         let mut feed = Feed::default();
-        let frame = feed.env(topics::INGEST_FRAMES, 0, |h| pb::RgbdFrame {
+        let frame = feed.env(topics::INGEST_FRAMES.topic(), 0, |h| pb::RgbdFrame {
             header: Some(h),
             frame_index: 0,
             camera: Some(camera()),

@@ -60,7 +60,7 @@ impl Series {
         // recordings made before rounds were numbered, of one stamp.
         let mut by_round: BTreeMap<(u64, u64), (u64, Vec<pb::ViewMetrics>)> = BTreeMap::new();
         for m in rec.topics.get(&topics::METRICS_VIEW).map(Vec::as_slice).unwrap_or(&[]) {
-            let v: pb::ViewMetrics = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            let v = topics::METRICS_VIEW.decode(m.topic, &m.payload)?;
             let key = if v.round > 0 { (v.round, 0) } else { (0, m.stamp_ns) };
             let round = by_round.entry(key).or_insert((m.stamp_ns, Vec::new()));
             round.0 = round.0.min(m.stamp_ns);
@@ -85,7 +85,7 @@ impl Series {
         rounds.sort_by_key(|r| r.stamp_ns);
         let mut loop_closures = Vec::new();
         for m in rec.topics.get(&topics::TRACKER_POSES).map(Vec::as_slice).unwrap_or(&[]) {
-            let s: pb::PoseSnapshot = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            let s = topics::TRACKER_POSES.decode(m.topic, &m.payload)?;
             if s.cause == pb::PoseUpdateCause::LoopClosure as i32 {
                 loop_closures.push(m.stamp_ns);
             }
@@ -156,7 +156,7 @@ mod tests {
                     Some(pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stamp_ns, ..Default::default() });
                 let v = pb::ViewMetrics { header, keyframe_id, psnr, round, ..Default::default() };
                 newton_dataflow::Envelope {
-                    topic: topics::METRICS_VIEW,
+                    topic: topics::METRICS_VIEW.topic(),
                     seq: seq as u64,
                     stamp_ns,
                     payload: newton_msgs::encode(&v).into(),
@@ -169,7 +169,7 @@ mod tests {
             seed: 0,
             pipeline_toml: String::new(),
             stages: vec!["metrics".into()],
-            topics: [(topics::METRICS_VIEW, msgs)].into(),
+            topics: [(topics::METRICS_VIEW.topic(), msgs)].into(),
             damage: Vec::new(),
         }
     }

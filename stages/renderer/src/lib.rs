@@ -276,7 +276,7 @@ impl RendererStage {
 
     /// Keeps keyframe `keyframe`'s camera and frame index.
     fn attach_frame(&mut self, keyframe: u64, frame: &Envelope) -> Result<()> {
-        let f: pb::RgbdFrame = newton_msgs::decode(&frame.topic.name(), &frame.payload)?;
+        let f = topics::INGEST_FRAMES.decode(frame.topic, &frame.payload)?;
         self.cameras.insert(keyframe, (f.camera.unwrap_or_default().to_camera(), f.frame_index));
         Ok(())
     }
@@ -438,17 +438,17 @@ impl RendererStage {
 /// What the renderer consumes (the snapshots of each of `trainer_workers`
 /// workers) and publishes.
 pub fn ports(trainer_workers: u16) -> Ports {
-    let inputs = vec![
-        topics::INGEST_FRAMES,
-        topics::TRACKER_KEYFRAME,
-        topics::TRACKER_POSES,
-        topics::ALLOCATOR_MODELS,
-        topics::ALLOCATOR_ASSIGNMENT,
+    let inputs = [
+        topics::INGEST_FRAMES.topic(),
+        topics::TRACKER_KEYFRAME.topic(),
+        topics::TRACKER_POSES.topic(),
+        topics::ALLOCATOR_MODELS.topic(),
+        topics::ALLOCATOR_ASSIGNMENT.topic(),
     ]
     .into_iter()
-    .chain(topics::instances(trainer_workers).map(|k| topics::TRAINER_SNAPSHOT.of_instance(k)))
+    .chain(topics::instances(trainer_workers).map(|k| topics::TRAINER_SNAPSHOT.of_instance(k).topic()))
     .collect();
-    Ports { inputs, outputs: vec![topics::RENDERER_VIEW] }
+    Ports { inputs, outputs: vec![topics::RENDERER_VIEW.topic()] }
 }
 
 impl Stage for RendererStage {
@@ -465,39 +465,44 @@ impl Stage for RendererStage {
     }
 
     fn on_message(&mut self, msg: &Envelope, _out: &mut Outbox) -> Result<()> {
-        let name = msg.topic.name();
         self.inputs_this_step += 1;
-        match msg.topic {
-            t if t == topics::INGEST_FRAMES => {
-                if let Some((keyframe, frame)) = self.frames.push(msg) {
-                    self.attach_frame(keyframe, &frame)?;
-                }
+        // A frame waits encoded until its keyframe claims it.
+        if msg.topic == topics::INGEST_FRAMES {
+            if let Some((keyframe, frame)) = self.frames.push(msg) {
+                self.attach_frame(keyframe, &frame)?;
             }
-            t if t == topics::TRACKER_KEYFRAME => self.on_keyframe(newton_msgs::decode(&name, &msg.payload)?)?,
-            t if t == topics::TRACKER_POSES => {
-                let snap: pb::PoseSnapshot = newton_msgs::decode(&name, &msg.payload)?;
-                for kp in &snap.poses {
-                    self.poses.insert(kp.keyframe_id, pose_from_pb(kp.pose.as_ref()));
-                }
-                // The same fields at the moved anchors: what the closure did to the map.
-                if snap.cause == pb::PoseUpdateCause::LoopClosure as i32 && !self.models.is_empty() {
-                    self.round_due = true;
-                }
-            }
-            t if t == topics::ALLOCATOR_MODELS => {
-                let m: pb::ModelCreated = newton_msgs::decode(&name, &msg.payload)?;
-                self.anchors.insert(m.model_id, m.anchor_keyframe_id);
-            }
-            t if t == topics::ALLOCATOR_ASSIGNMENT => {
-                let a: pb::Assignment = newton_msgs::decode(&name, &msg.payload)?;
-                if a.role == pb::ViewRole::Test as i32 && !self.test_views.contains(&a.keyframe_id) {
-                    self.test_views.push(a.keyframe_id);
-                }
-            }
-            t if t.is(topics::TRAINER_SNAPSHOT) => self.on_snapshot(newton_msgs::decode(&name, &msg.payload)?)?,
-            _ => {}
+            return Ok(());
         }
-        Ok(())
+        if let Some(kf) = msg.read(topics::TRACKER_KEYFRAME)? {
+            return self.on_keyframe(kf);
+        }
+        if let Some(snap) = msg.read(topics::TRACKER_POSES)? {
+            for kp in &snap.poses {
+                self.poses.insert(kp.keyframe_id, pose_from_pb(kp.pose.as_ref()));
+            }
+            // The same fields at the moved anchors: what the closure did to the map.
+            if snap.cause == pb::PoseUpdateCause::LoopClosure as i32 && !self.models.is_empty() {
+                self.round_due = true;
+            }
+            return Ok(());
+        }
+        if let Some(m) = msg.read(topics::ALLOCATOR_MODELS)? {
+            self.anchors.insert(m.model_id, m.anchor_keyframe_id);
+            return Ok(());
+        }
+        if let Some(a) = msg.read(topics::ALLOCATOR_ASSIGNMENT)? {
+            if a.role == pb::ViewRole::Test as i32 && !self.test_views.contains(&a.keyframe_id) {
+                self.test_views.push(a.keyframe_id);
+            }
+            return Ok(());
+        }
+        // Snapshots of the configured trainer workers only.
+        if topics::instances(self.trainer_workers).contains(&msg.topic.instance) {
+            if let Some(snapshot) = msg.read(topics::TRAINER_SNAPSHOT)? {
+                return self.on_snapshot(snapshot);
+            }
+        }
+        Err(msg.not_an_input(NAME))
     }
 
     fn answers_queries(&self) -> bool {

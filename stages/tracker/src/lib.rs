@@ -196,12 +196,17 @@ pub(crate) struct SavedTracker {
 /// poses, or ingest's frames) and publishes.
 pub fn ports(kind: TrackerKind) -> Ports {
     let inputs = match kind {
-        TrackerKind::External => vec![topics::EXTERNAL_KEYFRAME, topics::EXTERNAL_POSES],
-        _ => vec![topics::INGEST_FRAMES],
+        TrackerKind::External => vec![topics::EXTERNAL_KEYFRAME.topic(), topics::EXTERNAL_POSES.topic()],
+        _ => vec![topics::INGEST_FRAMES.topic()],
     };
     Ports {
         inputs,
-        outputs: vec![topics::TRACKER_KEYFRAME, topics::TRACKER_POSES, topics::TRACKER_STATUS, topics::TRACKER_CAMERA],
+        outputs: vec![
+            topics::TRACKER_KEYFRAME.topic(),
+            topics::TRACKER_POSES.topic(),
+            topics::TRACKER_STATUS.topic(),
+            topics::TRACKER_CAMERA.topic(),
+        ],
     }
 }
 
@@ -223,7 +228,7 @@ impl Stage for TrackerStage {
             Source::External(e) => return e.forward(msg, out),
             Source::Frames(kind) => kind,
         };
-        let frame: pb::RgbdFrame = newton_msgs::decode(&msg.topic.name(), &msg.payload)?;
+        let Some(frame) = msg.read(topics::INGEST_FRAMES)? else { return Err(msg.not_an_input("tracker")) };
         let cam = frame.camera.unwrap_or_default();
         let input = FrameIn {
             frame: &frame,

@@ -70,7 +70,7 @@ fn frame_msg(i: u64, stamp_ns: u64, pose: Option<Pose>, cam: &Camera, depth: &[f
         gt_pose: pose.map(|p| pb::Pose::from_array(p.to_tum())),
         ..Default::default()
     };
-    Envelope { topic: topics::INGEST_FRAMES, seq: i, stamp_ns, payload: newton_msgs::encode(&msg).into() }
+    Envelope { topic: topics::INGEST_FRAMES.topic(), seq: i, stamp_ns, payload: newton_msgs::encode(&msg).into() }
 }
 
 /// `frames` frames round the circle (more than `n` go round again), 10 Hz.
@@ -450,7 +450,7 @@ fn trajectory_kind_takes_the_files_poses_by_timestamp() {
 #[test]
 fn external_keyframes_are_validated_and_forwarded() {
     let mut stage = TrackerStage::new(&TrackerConfig::External);
-    assert_eq!(stage.inputs(), vec![topics::EXTERNAL_KEYFRAME, topics::EXTERNAL_POSES]);
+    assert_eq!(stage.inputs(), vec![topics::EXTERNAL_KEYFRAME.topic(), topics::EXTERNAL_POSES.topic()]);
     let mut out = Outbox::new("tracker", stage.outputs());
     let header = |seq: u64| {
         Some(pb::Header {
@@ -469,7 +469,12 @@ fn external_keyframes_are_validated_and_forwarded() {
             covisible: cov.into_iter().map(|(keyframe_id, weight)| pb::Covisibility { keyframe_id, weight }).collect(),
             ..Default::default()
         };
-        Envelope { topic: topics::EXTERNAL_KEYFRAME, seq, stamp_ns: seq, payload: newton_msgs::encode(&k).into() }
+        Envelope {
+            topic: topics::EXTERNAL_KEYFRAME.topic(),
+            seq,
+            stamp_ns: seq,
+            payload: newton_msgs::encode(&k).into(),
+        }
     };
     let mut feed = |stage: &mut TrackerStage, m: Envelope| {
         out.consume(&m);
@@ -488,7 +493,12 @@ fn external_keyframes_are_validated_and_forwarded() {
         cause: pb::PoseUpdateCause::LoopClosure as i32,
         poses: vec![pb::KeyframePose { keyframe_id: 7, pose: Some(pb::Pose { qw: 1.0, ..Default::default() }) }],
     };
-    let m = Envelope { topic: topics::EXTERNAL_POSES, seq: 0, stamp_ns: 5, payload: newton_msgs::encode(&snap).into() };
+    let m = Envelope {
+        topic: topics::EXTERNAL_POSES.topic(),
+        seq: 0,
+        stamp_ns: 5,
+        payload: newton_msgs::encode(&snap).into(),
+    };
     let e = feed(&mut stage, m).unwrap_err().to_string();
     assert!(e.contains("never published"), "{e}");
     let published: Vec<_> = out.take().into_iter().filter(|e| e.topic == topics::TRACKER_KEYFRAME).collect();

@@ -59,6 +59,7 @@ use newton_dataflow::{Ask, DataflowError, Envelope, InvalidKey, Outbox, Ports, R
 use newton_field::propagate::propagate;
 use newton_field::{BackendFactory, BackendKind, Field, TrainConfig};
 use newton_geom::{Camera, Pose};
+use newton_msgs::topics::Typed;
 use newton_msgs::{pb, topics, Topic};
 use rayon::prelude::*;
 use serde::Deserialize;
@@ -441,7 +442,7 @@ impl TrainerStage {
         self.instance == 0 || id % self.cfg.workers as u64 == (self.instance - 1) as u64
     }
 
-    fn topic(&self, output: Topic) -> Topic {
+    fn topic<M>(&self, output: Typed<M>) -> Typed<M> {
         output.of_instance(self.instance)
     }
 
@@ -462,7 +463,7 @@ impl TrainerStage {
         if self.book.test.contains(&keyframe) {
             return Ok(());
         }
-        let f: pb::RgbdFrame = newton_msgs::decode(&frame.topic.name(), &frame.payload)?;
+        let f = topics::INGEST_FRAMES.decode(frame.topic, &frame.payload)?;
         let view = KeyframeView {
             frame_index: f.frame_index,
             camera: f.camera.unwrap_or_default().to_camera(),
@@ -755,24 +756,32 @@ impl TrainerStage {
     }
 }
 
+/// Whether worker `k` is another worker of `workers` than `instance`: the
+/// workers whose hand-offs `instance` reads.
+fn is_peer(workers: u16, instance: u16, k: u16) -> bool {
+    k != instance && k != 0 && k <= workers
+}
+
 /// What trainer worker `instance` (0: the unsplit trainer) of `workers`
 /// consumes (the other workers' hand-offs among them) and publishes.
 pub fn ports(workers: u16, instance: u16) -> Ports {
-    let peers = topics::instances(workers).filter(|&k| k != instance && k != 0);
-    let inputs = vec![
-        topics::INGEST_FRAMES,
-        topics::TRACKER_KEYFRAME,
-        topics::TRACKER_POSES,
-        topics::ALLOCATOR_MODELS,
-        topics::ALLOCATOR_ASSIGNMENT,
+    let peers = topics::instances(workers).filter(|&k| is_peer(workers, instance, k));
+    let inputs = [
+        topics::INGEST_FRAMES.topic(),
+        topics::TRACKER_KEYFRAME.topic(),
+        topics::TRACKER_POSES.topic(),
+        topics::ALLOCATOR_MODELS.topic(),
+        topics::ALLOCATOR_ASSIGNMENT.topic(),
     ]
     .into_iter()
-    .chain(peers.map(|k| topics::TRAINER_HANDOFF.of_instance(k)))
+    .chain(peers.map(|k| topics::TRAINER_HANDOFF.of_instance(k).topic()))
     .collect();
-    let mut outputs =
-        vec![topics::TRAINER_SNAPSHOT.of_instance(instance), topics::TRAINER_PROGRESS.of_instance(instance)];
+    let mut outputs = vec![
+        topics::TRAINER_SNAPSHOT.of_instance(instance).topic(),
+        topics::TRAINER_PROGRESS.of_instance(instance).topic(),
+    ];
     if instance != 0 {
-        outputs.push(topics::TRAINER_HANDOFF.of_instance(instance));
+        outputs.push(topics::TRAINER_HANDOFF.of_instance(instance).topic());
     }
     Ports { inputs, outputs }
 }
@@ -794,21 +803,33 @@ impl Stage for TrainerStage {
         if msg.topic.stage != NAME {
             self.inputs_this_step += 1; // not a peer's hand-off: every worker sees it
         }
-        let name = msg.topic.name();
-        match msg.topic {
-            t if t == topics::INGEST_FRAMES => {
-                if let Some((keyframe, frame)) = self.frames.push(msg) {
-                    self.attach_frame(keyframe, &frame)?;
-                }
+        // A frame waits encoded until its keyframe claims it.
+        if msg.topic == topics::INGEST_FRAMES {
+            if let Some((keyframe, frame)) = self.frames.push(msg) {
+                self.attach_frame(keyframe, &frame)?;
             }
-            t if t == topics::TRACKER_KEYFRAME => self.on_keyframe(newton_msgs::decode(&name, &msg.payload)?)?,
-            t if t == topics::TRACKER_POSES => self.on_poses(newton_msgs::decode(&name, &msg.payload)?),
-            t if t == topics::ALLOCATOR_MODELS => self.on_model(newton_msgs::decode(&name, &msg.payload)?, out)?,
-            t if t == topics::ALLOCATOR_ASSIGNMENT => self.on_assignment(newton_msgs::decode(&name, &msg.payload)?),
-            t if t.is(topics::TRAINER_HANDOFF) => self.on_handoff(newton_msgs::decode(&name, &msg.payload)?)?,
-            _ => {}
+            return Ok(());
         }
-        Ok(())
+        if let Some(kf) = msg.read(topics::TRACKER_KEYFRAME)? {
+            return self.on_keyframe(kf);
+        }
+        if let Some(snap) = msg.read(topics::TRACKER_POSES)? {
+            self.on_poses(snap);
+            return Ok(());
+        }
+        if let Some(m) = msg.read(topics::ALLOCATOR_MODELS)? {
+            return self.on_model(m, out);
+        }
+        if let Some(a) = msg.read(topics::ALLOCATOR_ASSIGNMENT)? {
+            self.on_assignment(a);
+            return Ok(());
+        }
+        if is_peer(self.cfg.workers, self.instance, msg.topic.instance) {
+            if let Some(handoff) = msg.read(topics::TRAINER_HANDOFF)? {
+                return self.on_handoff(handoff);
+            }
+        }
+        Err(msg.not_an_input(&self.name))
     }
 
     fn answers_queries(&self) -> bool {
@@ -922,12 +943,12 @@ mod tests {
             depth: newton_msgs::codec::depth_to_bytes(&vec![2.0; n]),
             ..Default::default()
         };
-        env(topics::INGEST_FRAMES, i, i, &f)
+        env(topics::INGEST_FRAMES.topic(), i, i, &f)
     }
 
     fn keyframe(id: u64, x: f64) -> Envelope {
         env(
-            topics::TRACKER_KEYFRAME,
+            topics::TRACKER_KEYFRAME.topic(),
             id,
             id,
             &pb::Keyframe {
@@ -943,7 +964,7 @@ mod tests {
 
     fn assignment(seq: u64, kf: u64, role: pb::ViewRole) -> Envelope {
         env(
-            topics::ALLOCATOR_ASSIGNMENT,
+            topics::ALLOCATOR_ASSIGNMENT.topic(),
             seq,
             kf,
             &pb::Assignment {
@@ -993,7 +1014,7 @@ mod tests {
             &[
                 frame(0),
                 keyframe(0, 0.0),
-                env(topics::ALLOCATOR_MODELS, 0, 0, &model),
+                env(topics::ALLOCATOR_MODELS.topic(), 0, 0, &model),
                 assignment(0, 0, pb::ViewRole::Train),
             ],
         );
@@ -1014,7 +1035,7 @@ mod tests {
             cause: pb::PoseUpdateCause::LoopClosure as i32,
             poses: vec![pb::KeyframePose { keyframe_id: 0, pose: Some(pose(0.25)) }],
         };
-        let msg = env(topics::TRACKER_POSES, 0, 2, &closure);
+        let msg = env(topics::TRACKER_POSES.topic(), 0, 2, &closure);
         out.consume(&msg);
         t.on_message(&msg, &mut out).unwrap();
         assert_eq!(t.models()[&0].field().unwrap().table, before);
@@ -1055,7 +1076,7 @@ mod tests {
         let inputs = [
             frame(0),
             keyframe(0, 0.0),
-            env(topics::ALLOCATOR_MODELS, 0, 0, &model),
+            env(topics::ALLOCATOR_MODELS.topic(), 0, 0, &model),
             assignment(0, 0, pb::ViewRole::Train),
         ];
         let trained = |outs: &[Envelope]| outs.iter().filter(|e| e.topic == topics::TRAINER_PROGRESS).count();
@@ -1085,7 +1106,7 @@ mod tests {
                 has_propagation_source: source.is_some(),
                 propagation_source: source.unwrap_or(0),
             };
-            env(topics::ALLOCATOR_MODELS, id, anchor, &m)
+            env(topics::ALLOCATOR_MODELS.topic(), id, anchor, &m)
         };
         let assign = |seq: u64, kf: u64, model: u64, role: pb::ViewRole| {
             let a = pb::Assignment {
@@ -1095,7 +1116,7 @@ mod tests {
                 extra_models: vec![],
                 role: role as i32,
             };
-            env(topics::ALLOCATOR_ASSIGNMENT, seq, kf, &a)
+            env(topics::ALLOCATOR_ASSIGNMENT.topic(), seq, kf, &a)
         };
         // Each keyframe comes a step after its frame, so frames wait
         // between steps too.
@@ -1117,7 +1138,7 @@ mod tests {
                         cause: pb::PoseUpdateCause::LoopClosure as i32,
                         poses: vec![pb::KeyframePose { keyframe_id: 2, pose: Some(pose(0.25)) }],
                     };
-                    step.push(env(topics::TRACKER_POSES, 0, i, &closure));
+                    step.push(env(topics::TRACKER_POSES.topic(), 0, i, &closure));
                 }
                 step
             })

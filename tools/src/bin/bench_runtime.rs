@@ -125,7 +125,7 @@ impl Stage for MemorySource {
         vec![]
     }
     fn outputs(&self) -> Vec<Topic> {
-        vec![topics::INGEST_FRAMES]
+        vec![topics::INGEST_FRAMES.topic()]
     }
     fn produce(&mut self, out: &mut Outbox) -> newton_dataflow::Result<Produced> {
         if self.i == 0 {
@@ -162,7 +162,7 @@ fn recorder(path: &Path, cfg: &RecordConfig) -> Result<RecorderSetup> {
         pipeline_toml: String::new(),
         stages: vec!["ingest".into()],
     };
-    let rec = Recorder::new(path, cfg, info, &[topics::INGEST_FRAMES, topics::INGEST_WATERMARK])?;
+    let rec = Recorder::new(path, cfg, info, &[topics::INGEST_FRAMES.topic(), topics::INGEST_WATERMARK.topic()])?;
     Ok(RecorderSetup { recorder: rec, summary_path: path.with_extension("json") })
 }
 

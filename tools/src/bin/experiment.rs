@@ -212,11 +212,11 @@ fn wanted(key: &str) -> bool {
     let (Some(output), Some(producer)) = (parts.next(), parts.next()) else { return false };
     let stage = producer.split('.').next().unwrap_or(producer);
     let read = [
-        topics::METRICS_VIEW,
-        topics::TRACKER_POSES,
-        topics::TRACKER_KEYFRAME,
-        topics::ALLOCATOR_MODELS,
-        topics::TRAINER_PROGRESS,
+        topics::METRICS_VIEW.topic(),
+        topics::TRACKER_POSES.topic(),
+        topics::TRACKER_KEYFRAME.topic(),
+        topics::ALLOCATOR_MODELS.topic(),
+        topics::TRAINER_PROGRESS.topic(),
     ];
     read.iter().any(|t| t.stage == stage && t.output == output)
 }

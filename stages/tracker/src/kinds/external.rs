@@ -36,8 +36,7 @@ fn valid_pose(p: Option<&pb::Pose>) -> std::result::Result<pb::Pose, String> {
 fn forward_external(msg: &Envelope, next: &mut u64, out: &mut Outbox) -> Result<()> {
     let name = msg.topic.name();
     let bad = |why: String| DataflowError::stage("tracker", format!("{name} seq {}: {why}", msg.seq));
-    if msg.topic == topics::EXTERNAL_KEYFRAME {
-        let k: pb::Keyframe = newton_msgs::decode(&name, &msg.payload)?;
+    if let Some(k) = msg.read(topics::EXTERNAL_KEYFRAME)? {
         if k.keyframe_id != *next {
             return Err(bad(format!(
                 "keyframe id {}, expected {} (ids must be consecutive from 0)",
@@ -64,7 +63,7 @@ fn forward_external(msg: &Envelope, next: &mut u64, out: &mut Outbox) -> Result<
             is_keyframe: true,
         });
     }
-    let snap: pb::PoseSnapshot = newton_msgs::decode(&name, &msg.payload)?;
+    let Some(snap) = msg.read(topics::EXTERNAL_POSES)? else { return Err(msg.not_an_input("tracker")) };
     for kp in &snap.poses {
         if kp.keyframe_id >= *next {
             return Err(bad(format!("snapshot names keyframe {}, which was never published", kp.keyframe_id)));
