@@ -1,7 +1,7 @@
 //! `newton compare A B`: two runs' summaries side by side.
 
 use anyhow::Result;
-use newton_dataflow::recorder::{RunSummary, SUMMARY_FILE};
+use newton_dataflow::{RunSummary, SUMMARY_FILE};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 

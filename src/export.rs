@@ -214,7 +214,7 @@ pub fn export(a: ExportArgs) -> Result<i32> {
 /// none, renders with their held-out frames, camera and keyframe
 /// transforms); returns (messages, frame images added).
 fn write_viewer_copy(rec: &LoadedRecording, path: &std::path::Path, model_radius: f64) -> Result<(usize, usize)> {
-    use newton_dataflow::recorder::{McapSink, RunInfo};
+    use newton_dataflow::{McapSink, RunInfo};
     let info = RunInfo {
         run: rec.run.clone(),
         mode: rec.mode,
@@ -286,9 +286,9 @@ fn evaluate_into_report(
         dir.join(MAP_FILE).display(),
         dir.join(MAP_FIGURE).display()
     );
-    let summary_path = dir.join(newton_dataflow::recorder::SUMMARY_FILE);
+    let summary_path = dir.join(newton_dataflow::SUMMARY_FILE);
     if summary_path.exists() {
-        let summary = newton_dataflow::recorder::RunSummary::read(&summary_path)?;
+        let summary = newton_dataflow::RunSummary::read(&summary_path)?;
         eprintln!("export: report {}", crate::report::write(rec, &summary, dir)?.display());
     }
     Ok(())

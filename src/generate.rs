@@ -5,8 +5,8 @@
 
 use crate::launch::{ports_of, recorder_setup, run_embedded_with_progress, Outputs};
 use anyhow::{Context, Result};
-use newton_dataflow::recorder::RunInfo;
 use newton_dataflow::runtime::{RunContext, RECORDER};
+use newton_dataflow::RunInfo;
 use newton_dataflow::{BusConfig, DataflowError, Outbox, Produced, RecordConfig, RunConfig, RunMode, Stage};
 use newton_msgs::{pb, topics, Topic};
 use newton_scene::{Generator, NoiseConfig, SceneConfig, SceneKind};

@@ -109,7 +109,7 @@ struct RunStatus {
 }
 
 fn run_status(contents: &mcap_read::Contents) -> Option<RunStatus> {
-    use newton_dataflow::recorder::{RUN_METADATA, STATUS_METADATA};
+    use newton_dataflow::{RUN_METADATA, STATUS_METADATA};
     contents.metadata.iter().find(|(n, _)| n == RUN_METADATA)?;
     let list = |v: Option<&String>| {
         v.map_or(Vec::new(), |s| s.split(',').filter(|x| !x.is_empty()).map(String::from).collect())

@@ -3,13 +3,13 @@
 use crate::live_view::{LiveView, ViewConfig};
 use crate::pipeline::Pipeline;
 use anyhow::{bail, Context, Result};
-use newton_dataflow::bus::Bus;
 use newton_dataflow::checkpoint::{self, Resume};
-use newton_dataflow::recorder::{
+use newton_dataflow::runtime::{self, RecorderSetup, RunContext, RECORDER};
+use newton_dataflow::Bus;
+use newton_dataflow::{DataflowError, Ports, RecordConfig, Stage};
+use newton_dataflow::{
     Held, Interrupted, Recorder, RunInfo, RECORDING_FILE, RUN_METADATA, STATUS_METADATA, SUMMARY_FILE,
 };
-use newton_dataflow::runtime::{self, RecorderSetup, RunContext, RECORDER};
-use newton_dataflow::{DataflowError, Ports, RecordConfig, Stage};
 use newton_msgs::topics;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -388,7 +388,7 @@ fn continue_recording(
     p: &Pipeline,
     participants: &[(String, Ports)],
     out: &Outputs,
-    roster: &newton_dataflow::bus::Roster,
+    roster: &newton_dataflow::Roster,
 ) -> Result<RecorderSetup> {
     let dir = out.recording.parent().unwrap_or(Path::new("."));
     p.resumable().map_err(|why| anyhow::anyhow!("the recorder cannot go on with this run: {why}"))?;

@@ -16,8 +16,8 @@
 use crate::viewer::ViewerMessages;
 use anyhow::{bail, Context as _, Result};
 use foxglove::{ChannelBuilder, Context, PartialMetadata, RawChannel, Schema, WebSocketServer};
-use newton_dataflow::bus::{Bus, Subscription};
 use newton_dataflow::Envelope;
+use newton_dataflow::{Bus, Subscription};
 use newton_msgs::{topics, Topic};
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};

@@ -197,7 +197,7 @@ fn router_config(pipeline: &std::path::Path, set: &[String], mut listen: Vec<Str
     if listen.is_empty() {
         listen = if bus.listen.is_empty() { vec!["tcp/127.0.0.1:7447".into()] } else { bus.listen.clone() };
     }
-    let config = newton_dataflow::security::router_config(bus, &p.file.run.name, &listen)?;
+    let config = newton_dataflow::router_config(bus, &p.file.run.name, &listen)?;
     println!("{}", serde_json::to_string_pretty(&config)?);
     Ok(0)
 }

@@ -4,9 +4,9 @@
 
 use anyhow::{bail, Context, Result};
 use newton_allocator::{AllocatorConfig, AllocatorStage};
-use newton_dataflow::config::{apply_overrides, parse_toml};
-use newton_dataflow::recorder::RunInfo;
 use newton_dataflow::runtime::{RunContext, RECORDER};
+use newton_dataflow::RunInfo;
+use newton_dataflow::{apply_overrides, parse_toml};
 use newton_dataflow::{BusConfig, InvalidKey, Ports, RecordConfig, RunConfig, Stage};
 use newton_field::{BackendFactory, BackendKind, CpuBackends};
 use newton_ingest::{IngestConfig, IngestStage};
@@ -182,8 +182,8 @@ impl Pipeline {
         }
         let workers = if stage == "trainer" { self.trainer_workers() } else { 1 };
         if !topics::instances(workers).contains(&instance) {
-            let line = newton_dataflow::config::line_of_key(&self.text, "stages.trainer.workers")
-                .or_else(|| newton_dataflow::config::line_of_key(&self.text, "stages.trainer"));
+            let line = newton_dataflow::line_of_key(&self.text, "stages.trainer.workers")
+                .or_else(|| newton_dataflow::line_of_key(&self.text, "stages.trainer"));
             let runs_as = match workers {
                 1 => "one unsplit stage, `trainer`".to_string(),
                 n => format!("{n} workers, `trainer --worker K/{n}` (trainer.1 to trainer.{n})"),
@@ -221,7 +221,7 @@ impl Pipeline {
             let external = t.stage == topics::EXTERNAL && self.uses_external();
             if !self.has_stage(t.stage) && !external {
                 let stage = topics::split_instance(name).map_or(name, |(s, _)| s);
-                let line = newton_dataflow::config::line_of_key(&self.text, &format!("stages.{stage}"));
+                let line = newton_dataflow::line_of_key(&self.text, &format!("stages.{stage}"));
                 bail!(
                     "{}stage `{name}` consumes {} but the pipeline has no `{}` stage",
                     line.map(|l| format!("line {l}: ")).unwrap_or_default(),

@@ -9,9 +9,9 @@
 use anyhow::{Context, Result};
 use glam::DVec3;
 use image::{Rgb, RgbImage};
-use newton_dataflow::recorder::RunSummary;
 use newton_dataflow::replay::LoadedRecording;
 use newton_dataflow::Envelope;
+use newton_dataflow::RunSummary;
 use newton_geom::mesh::Mesh;
 use newton_geom::trajectory::{ate, read_tum};
 use newton_metrics::Series;

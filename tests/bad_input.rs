@@ -258,7 +258,7 @@ fn a_stage_that_dies_leaves_a_readable_recording() {
     let err = stderr(&o);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("3.pgm") && !err.contains("panicked"), "{err}");
-    let summary = newton_dataflow::recorder::RunSummary::read(&out.join("summary.json")).unwrap();
+    let summary = newton_dataflow::RunSummary::read(&out.join("summary.json")).unwrap();
     assert!(!summary.complete);
     assert_eq!(summary.topics["ingest/frames"].messages, 2, "the two frames before the bad one");
     let r = inspect_json(&out.join("run.mcap"));

@@ -5,8 +5,8 @@
 mod common;
 
 use common::*;
-use newton_dataflow::recorder::RunSummary;
 use newton_dataflow::replay::LoadedRecording;
+use newton_dataflow::RunSummary;
 use newton_msgs::{pb, topics};
 
 fn decoded<M: newton_msgs::Message + Default>(rec: &LoadedRecording, t: newton_msgs::Topic) -> Vec<M> {

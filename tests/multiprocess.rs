@@ -674,7 +674,7 @@ fn injected_into_a_run(topic: newton_msgs::Topic, forge: fn(u64) -> Vec<u8>) {
     extra.extend(FAST_MAPPING.iter().map(|s| s.to_string()));
     let procs = Processes::start(&client_of(&endpoint, &extra), dir.path());
     let cfg = BusConfig { mode: BusMode::Client, connect: vec![endpoint.clone()], ..BusConfig::default() };
-    let stranger = newton_dataflow::bus::Bus::open(&cfg, "default").unwrap();
+    let stranger = newton_dataflow::Bus::open(&cfg, "default").unwrap();
     // The next seq on the topic: one after the last real message seen (the
     // stranger's session also delivers its own forgeries to itself).
     let next = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));

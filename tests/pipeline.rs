@@ -4,8 +4,8 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 mod common;
 use common::*;
-use newton_dataflow::recorder::RunSummary;
 use newton_dataflow::replay::LoadedRecording;
+use newton_dataflow::RunSummary;
 use newton_msgs::topics;
 use std::fs;
 

@@ -67,7 +67,7 @@ fn a_killed_run_resumed_records_what_an_uninterrupted_run_records() {
     let said = stderr(&o);
     assert!(said.contains("resuming run `default` after the step at"), "{said}");
     let interrupted = newton_dataflow::mcap_read::read(&killed.join("run.interrupted.mcap"), |_, _| {}).unwrap();
-    let closed = interrupted.metadata.iter().any(|(name, _)| name == newton_dataflow::recorder::STATUS_METADATA);
+    let closed = interrupted.metadata.iter().any(|(name, _)| name == newton_dataflow::STATUS_METADATA);
     assert!(!closed, "the interrupted recording stays beside, as the kill left it");
 
     // Topic by topic, the same messages; and the same bytes.

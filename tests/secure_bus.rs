@@ -11,10 +11,10 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 mod common;
 use common::*;
-use newton_dataflow::bus::Bus;
 use newton_dataflow::replay::LoadedRecording;
-use newton_dataflow::security::{AuthConfig, TlsConfig};
+use newton_dataflow::Bus;
 use newton_dataflow::{Ask, BusConfig, BusMode, Envelope};
+use newton_dataflow::{AuthConfig, TlsConfig};
 use newton_msgs::topics;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -49,7 +49,7 @@ fn outsider(dir: &Path, transport: &str, port: u16, ca: bool, user: Option<(&str
 }
 
 /// Counts what a session receives on `topic`.
-fn count(bus: &Bus, topic: newton_msgs::Topic) -> (Arc<AtomicU64>, newton_dataflow::bus::Subscription) {
+fn count(bus: &Bus, topic: newton_msgs::Topic) -> (Arc<AtomicU64>, newton_dataflow::Subscription) {
     let n = Arc::new(AtomicU64::new(0));
     let m = n.clone();
     let sub = bus

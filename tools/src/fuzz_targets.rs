@@ -3,7 +3,7 @@
 
 use crate::fuzz::Target;
 use newton_dataflow::mcap_read;
-use newton_dataflow::mcap_write::{McapWriter, WriterOptions};
+use newton_dataflow::{McapWriter, WriterOptions};
 use newton_ingest::{IngestConfig, IngestKind, Reader};
 use newton_msgs::{encode, foxglove, pb};
 use std::path::{Path, PathBuf};

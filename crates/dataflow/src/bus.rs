@@ -213,7 +213,7 @@ impl Bus {
         Ok(Subscription { _inner: inner })
     }
 
-    /// A publisher of `participant`'s heartbeats (see [`crate::watch`]):
+    /// A publisher of `participant`'s heartbeats (see `watch.rs`):
     /// outside the run's topics, so never recorded.
     pub fn heartbeat(&self, participant: &str) -> Result<Heartbeat> {
         let key = topics::heartbeat_key(&self.run, participant);

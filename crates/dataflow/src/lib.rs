@@ -1,7 +1,8 @@
-//! The runtime every NEWTON stage runs on: the [`Stage`] trait, the zenoh
-//! [`bus`], the MCAP [`recorder`], its [`mcap_write`]r and the [`mcap_read`]er, the lockstep
-//! [`merge`] of inputs, the [`runtime`] that drives stages over the bus, and
-//! the [`replay`] engine.
+//! The runtime every NEWTON stage runs on: the [`Stage`] trait and the
+//! [`Outbox`] it publishes through, the zenoh [`Bus`], the MCAP
+//! [`Recorder`] with its [`McapWriter`] and reader ([`mcap_read`]), the
+//! lockstep merge of inputs, the [`runtime`] that drives stages over the
+//! bus, checkpoints ([`checkpoint`]) and the [`replay`] engine.
 //!
 //! It knows topics and messages only through `newton-msgs`, and stages only
 //! through the [`Stage`] trait: no tracker, field or metric lives here.
@@ -14,26 +15,42 @@
 //! seq) order, once every upstream stage's watermark has passed that stamp;
 //! the recorder writes in the same order. Replay re-creates each step from
 //! the recorded cuts, so live runs replay exactly too.
+//!
+//! The modules are private; what other crates use is re-exported here.
+//! Four stay public as namespaces of functions named by what they do
+//! there (`replay::check`, `runtime::run_stage`, `mcap_read::read`,
+//! `checkpoint::pipeline_fingerprint`).
 
-pub mod bus;
+mod bus;
 pub mod checkpoint;
-pub mod config;
-pub mod envelope;
-pub mod frames;
+mod config;
+mod envelope;
+mod frames;
 pub mod mcap_read;
-pub mod mcap_write;
-pub mod merge;
-pub mod queue;
-pub mod recorder;
-pub mod rejoin;
+mod mcap_write;
+mod merge;
+mod queue;
+mod recorder;
+mod rejoin;
 pub mod replay;
 pub mod runtime;
-pub mod security;
-pub mod stage;
-pub mod watch;
+mod security;
+mod stage;
+mod watch;
 
-pub use config::{BusConfig, BusMode, InvalidKey, RecordConfig, RunConfig, RunMode};
+pub use bus::{Bus, Heartbeat, Presence, Publisher, Queries, Roster, Subscription};
+pub use config::{
+    apply_overrides, invalid, key_at, line_at, line_of_key, parse_toml, BusConfig, BusMode, InvalidKey, RecordConfig,
+    RunConfig, RunMode,
+};
 pub use envelope::{Envelope, Payload};
+pub use frames::{PendingFrames, SavedFrames};
+pub use mcap_write::{McapWriter, WriterOptions};
+pub use recorder::{
+    Held, Interrupted, McapSink, MetricsJson, Recorder, RunInfo, RunSummary, TopicStats, RECORDING_FILE, RUN_METADATA,
+    STATUS_METADATA, SUMMARY_FILE,
+};
+pub use security::{router_config, AccessRule, AuthConfig, TlsConfig};
 pub use stage::{Ask, Blobs, Outbox, Ports, Position, Produced, Publish, Stage};
 
 /// Everything that can go wrong in the runtime, each with what to do.

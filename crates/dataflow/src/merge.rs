@@ -400,7 +400,8 @@ impl Merger {
     }
 
     /// Messages buffered, over all topics.
-    pub fn buffered(&self) -> usize {
+    #[cfg(test)]
+    fn buffered(&self) -> usize {
         self.buffers.values().map(|b| b.len()).sum()
     }
 }

@@ -307,7 +307,7 @@ impl Recorder {
     /// killed: the new file at `path` starts with the messages of
     /// `interrupted` up to its [`Interrupted::horizon`], and the merger
     /// expects what follows. Each stage, killed too and started again,
-    /// rejoins from its own checkpoint ([`crate::rejoin`]) and publishes the
+    /// rejoins from its own checkpoint (`rejoin.rs`) and publishes the
     /// rest again.
     pub fn continue_interrupted(
         path: &Path,

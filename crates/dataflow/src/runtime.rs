@@ -8,7 +8,7 @@
 //! paces its steps by their stamps, and a stage that works while idle (the
 //! trainer) takes empty steps whenever no input is waiting. A stage that finishes waits for the
 //! recorder to close the file before it leaves, so nothing in flight is lost.
-//! While it waits, every participant [watches](crate::watch) the others:
+//! While it waits, every participant watches (`watch.rs`) the others:
 //! one that left before finishing, or a run that stalled, stops it with an
 //! error, so a fault anywhere ends the run everywhere with a non-zero exit.
 
@@ -49,7 +49,7 @@ pub struct RunContext {
     /// A resumed run: where each participant goes on from.
     resume: Option<Arc<Resume>>,
     /// One participant of a multi-process run: whether it may rejoin the
-    /// run if it finds it under way (a restart, [`crate::rejoin`]), or why not.
+    /// run if it finds it under way (a restart, `rejoin.rs`), or why not.
     rejoin: Option<std::result::Result<(), String>>,
 }
 

@@ -3,7 +3,7 @@
 //! stall watch would (`bus.stall_timeout_s`) instead of closing the link.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
-use newton_dataflow::bus::Bus;
+use newton_dataflow::Bus;
 use newton_dataflow::{BusConfig, BusMode, Envelope};
 use newton_msgs::topics;
 use std::sync::atomic::{AtomicU64, Ordering};

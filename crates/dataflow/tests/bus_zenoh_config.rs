@@ -2,7 +2,7 @@
 //! for everything they do not cover.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
-use newton_dataflow::bus::Bus;
+use newton_dataflow::Bus;
 use newton_dataflow::BusConfig;
 
 #[test]

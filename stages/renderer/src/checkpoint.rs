@@ -12,8 +12,8 @@
 use std::collections::BTreeMap;
 use std::io::{Read, Write};
 
-use newton_dataflow::frames::{PendingFrames, SavedFrames};
 use newton_dataflow::{DataflowError, Result};
+use newton_dataflow::{PendingFrames, SavedFrames};
 use newton_field::occupancy::OccupancyGrid;
 use newton_field::{Field, SamplerConfig, SnapshotBase};
 use newton_geom::{Camera, Pose};

@@ -31,7 +31,7 @@ mod checkpoint;
 use std::collections::BTreeMap;
 
 use glam::DVec3;
-use newton_dataflow::frames::PendingFrames;
+use newton_dataflow::PendingFrames;
 use newton_dataflow::{Ask, DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage};
 use newton_field::occupancy::OccupancyGrid;
 use newton_field::snapshot::delta_base;

@@ -26,8 +26,8 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::{Read, Write};
 
-use newton_dataflow::frames::{PendingFrames, SavedFrames};
 use newton_dataflow::{Blobs, DataflowError, Result};
+use newton_dataflow::{PendingFrames, SavedFrames};
 use newton_geom::{Camera, Pose};
 use serde::{Deserialize, Serialize};
 

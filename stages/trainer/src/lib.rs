@@ -54,7 +54,7 @@ use newton_viewstore::{Pixels, ViewStore};
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use newton_dataflow::frames::PendingFrames;
+use newton_dataflow::PendingFrames;
 use newton_dataflow::{Ask, DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage};
 use newton_field::propagate::propagate;
 use newton_field::{BackendFactory, BackendKind, Field, TrainConfig};

@@ -12,11 +12,11 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
-use newton_dataflow::bus::Bus;
-use newton_dataflow::mcap_write::{McapWriter, WriterOptions};
-use newton_dataflow::recorder::{Recorder, RunInfo};
 use newton_dataflow::runtime::{self, RecorderSetup, RunContext, RECORDER};
+use newton_dataflow::Bus;
 use newton_dataflow::{BusConfig, BusMode, Outbox, Produced, RecordConfig, RunConfig, RunMode, Stage};
+use newton_dataflow::{McapWriter, WriterOptions};
+use newton_dataflow::{Recorder, RunInfo};
 use newton_ingest::{IngestConfig, IngestKind, Reader};
 use newton_msgs::{pb, topics, Topic};
 use std::path::{Path, PathBuf};
