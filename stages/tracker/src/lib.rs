@@ -3,7 +3,7 @@
 //! (`tracker/status`), and pose snapshots after global changes
 //! (`tracker/poses`). Every kind publishes the same messages, so kinds can
 //! be swapped in `pipeline.toml` with nothing else changed. The algorithms
-//! (each kind's, and [`Tracker`] over given poses) are plain structs;
+//! (each kind's, and [`PoseKeyframer`] over given poses) are plain structs;
 //! [`TrackerStage`] only adapts messages to them. It knows nothing about
 //! models or fields.
 //!
@@ -76,7 +76,7 @@ mod posegraph;
 
 pub use config::{GroundtruthConfig, Keyframing, LoopSearch, TrackerConfig, TrackerKind, TrajectoryConfig};
 pub use kinds::rgbd::{RgbdConfig, RgbdTracker};
-pub use kinds::Tracker;
+pub use kinds::PoseKeyframer;
 
 use covisibility::SavedKeyframe;
 use kinds::{External, FrameIn, FrameKind};

@@ -124,7 +124,7 @@ fn ate_of(poses: &[(u64, Pose)], gt_of: impl Fn(u64) -> Pose) -> f64 {
 fn keyframes_follow_motion_thresholds_and_overlap_falls_with_distance() {
     let cam = Camera { width: 64, height: 48, fx: 50.0, fy: 50.0, cx: 31.5, cy: 23.5 };
     let depth = wall_depth(&cam, 2.0);
-    let mut t = Tracker::groundtruth(&gt_cfg());
+    let mut t = PoseKeyframer::groundtruth(&gt_cfg());
     let at = |x: f64| Pose::new(DQuat::IDENTITY, DVec3::new(x, 0.0, 0.0));
     let mut track = |p: Pose| t.track_groundtruth(p, &cam, &depth).keyframe;
     assert_eq!(track(at(0.0)).map(|k| k.id), Some(0));
@@ -243,7 +243,7 @@ fn drift_accumulates_with_distance_and_is_zero_when_off() {
     };
     let depth = wall_depth(&CAM, 2.0);
     let ate_over = |c: &GroundtruthConfig, frames: usize| {
-        let mut t = Tracker::groundtruth(c);
+        let mut t = PoseKeyframer::groundtruth(c);
         let mut kfs = Vec::new();
         let mut gts = Vec::new();
         for i in 0..frames {
@@ -614,7 +614,7 @@ fn going_round_a_closed_loop_again_adds_no_keyframes() {
         let (mut per_lap, mut last_lap) = (Vec::new(), Vec::new());
         for lap in 0..laps {
             for (i, f) in frames.iter().enumerate() {
-                let tracked = t.track(&cam, &f.rgb, &f.depth);
+                let tracked = t.track_rgbd(&cam, &f.rgb, &f.depth);
                 if lap == laps - 1 {
                     last_lap.push((i as u64, tracked.pose));
                 }

@@ -37,7 +37,7 @@ fn main() -> Result<()> {
         let mut tracker = RgbdTracker::new(RgbdConfig::default()); // loop closure on
         let t0 = Instant::now();
         for f in &frames {
-            std::hint::black_box(tracker.track(&cam, &f.rgb, &f.depth));
+            std::hint::black_box(tracker.track_rgbd(&cam, &f.rgb, &f.depth));
         }
         let fps = frames.len() as f64 / t0.elapsed().as_secs_f64();
         println!("  {w}x{h}: {fps:.1} frames/s ({} keyframes); stream rate to beat: 20 frames/s", tracker.keyframes());

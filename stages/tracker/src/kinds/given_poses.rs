@@ -28,7 +28,7 @@ struct LastFrame {
 
 /// Keyframing, covisibility, simulated drift and loop closure over a
 /// stream of poses (see the crate doc).
-pub struct Tracker {
+pub struct PoseKeyframer {
     keyframing: Keyframing,
     /// Kind `groundtruth`: the simulated drift and its seed...
     drift: DriftModel,
@@ -46,21 +46,21 @@ pub struct Tracker {
     loops: u64,
 }
 
-impl Tracker {
+impl PoseKeyframer {
     /// Kind `groundtruth`: ground-truth poses, drifted and with simulated
     /// loop closure as `cfg` says.
     pub fn groundtruth(cfg: &GroundtruthConfig) -> Self {
-        Tracker {
+        PoseKeyframer {
             drift: cfg.drift(),
             seed: cfg.seed,
             loop_search: cfg.loops,
-            ..Tracker::following(cfg.keyframing.clone())
+            ..PoseKeyframer::following(cfg.keyframing.clone())
         }
     }
 
     /// Poses another system estimated (kind `trajectory`), used as they are.
     pub fn following(keyframing: Keyframing) -> Self {
-        Tracker {
+        PoseKeyframer {
             keyframing,
             drift: DriftModel { translation: 0.0, rotation: 0.0 },
             seed: 0,
@@ -210,9 +210,9 @@ impl Tracker {
     }
 }
 
-impl Tracker {
+impl PoseKeyframer {
     /// Writes its part of the stage's saved state.
-    pub(crate) fn save(&self, saved: &mut SavedTracker) {
+    pub(crate) fn save_state(&self, saved: &mut SavedTracker) {
         saved.keyframes = self
             .keyframes
             .iter()
@@ -231,7 +231,7 @@ impl Tracker {
     }
 
     /// Takes its part of a saved state, whole or not at all.
-    pub(crate) fn restore(&mut self, saved: SavedTracker) -> Result<(), String> {
+    pub(crate) fn restore_state(&mut self, saved: SavedTracker) -> Result<(), String> {
         let pose = |b: Option<[u64; 7]>| b.map(|b| pose_from_bits(b).ok_or("a pose is malformed")).transpose();
         let mut keyframes = Vec::with_capacity(saved.keyframes.len());
         for k in saved.keyframes {

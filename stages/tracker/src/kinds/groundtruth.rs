@@ -2,14 +2,14 @@
 //! simulated loop closure as configured (the crate doc says how).
 
 use super::{FrameIn, FrameKind};
-use crate::{GroundtruthConfig, SavedTracker, Tracked, Tracker};
+use crate::{GroundtruthConfig, PoseKeyframer, SavedTracker, Tracked};
 use newton_dataflow::{Blobs, DataflowError, Result};
 
-pub(crate) struct GroundTruth(pub Tracker);
+pub(crate) struct GroundTruth(pub PoseKeyframer);
 
 impl GroundTruth {
     pub(crate) fn new(cfg: &GroundtruthConfig) -> Self {
-        GroundTruth(Tracker::groundtruth(cfg))
+        GroundTruth(PoseKeyframer::groundtruth(cfg))
     }
 }
 
@@ -36,11 +36,11 @@ impl FrameKind for GroundTruth {
     }
 
     fn save(&self, saved: &mut SavedTracker, _blobs: Option<&dyn Blobs>) -> Result<()> {
-        self.0.save(saved);
+        self.0.save_state(saved);
         Ok(())
     }
 
     fn restore(&mut self, saved: SavedTracker, _blobs: Option<&dyn Blobs>) -> std::result::Result<(), String> {
-        self.0.restore(saved)
+        self.0.restore_state(saved)
     }
 }

@@ -14,7 +14,7 @@ pub(crate) mod rgbd_odometry;
 pub(crate) mod trajectory;
 
 pub(crate) use external::External;
-pub use given_poses::Tracker;
+pub use given_poses::PoseKeyframer;
 
 use crate::{SavedTracker, Tracked, TrackerConfig};
 use newton_dataflow::{Blobs, Result};

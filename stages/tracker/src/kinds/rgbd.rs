@@ -155,9 +155,9 @@ enum Stored<T> {
 }
 
 impl RgbdTracker {
-    /// Everything it holds but its configuration ([`RgbdTracker::restore`]);
+    /// Everything it holds but its configuration ([`RgbdTracker::restore_state`]);
     /// with `blobs`, each keyframe's pyramid stored there once.
-    pub fn save(&self, blobs: Option<&dyn Blobs>) -> std::io::Result<SavedRgbd> {
+    pub fn save_state(&self, blobs: Option<&dyn Blobs>) -> std::io::Result<SavedRgbd> {
         let mut keyframes = Vec::with_capacity(self.keyframes.len());
         for (i, k) in self.keyframes.iter().enumerate() {
             let pyramid = match blobs {
@@ -194,9 +194,9 @@ impl RgbdTracker {
         })
     }
 
-    /// Takes the state [`RgbdTracker::save`] saved; an error says what in
+    /// Takes the state [`RgbdTracker::save_state`] saved; an error says what in
     /// it is malformed.
-    pub fn restore(&mut self, saved: SavedRgbd, blobs: Option<&dyn Blobs>) -> Result<(), String> {
+    pub fn restore_state(&mut self, saved: SavedRgbd, blobs: Option<&dyn Blobs>) -> Result<(), String> {
         let pose = |b: [u64; 7]| pose_from_bits(b).ok_or("a pose is malformed");
         let mut keyframes = Vec::with_capacity(saved.keyframes.len());
         for k in saved.keyframes {
@@ -342,7 +342,7 @@ impl RgbdTracker {
 
     /// Tracks one frame (RGB8 colour, z-depth in metres). A new keyframe
     /// is reported with its pose before any loop correction it triggers.
-    pub fn track(&mut self, camera: &Camera, rgb: &[u8], depth: &[f32]) -> Tracked {
+    pub fn track_rgbd(&mut self, camera: &Camera, rgb: &[u8], depth: &[f32]) -> Tracked {
         let pyramid = Pyramid::new(camera, rgb, depth, self.cfg.pyramid_levels);
         let Some(kf) = self.keyframes.get(self.reference) else {
             let kf = self.add_keyframe(Pose::IDENTITY, camera, pyramid, depth, 0.0);
@@ -534,7 +534,7 @@ impl RgbdTracker {
 
 impl FrameKind for RgbdTracker {
     fn track(&mut self, frame: &FrameIn) -> newton_dataflow::Result<Option<Tracked>> {
-        Ok(Some(RgbdTracker::track(self, &frame.camera, &frame.frame.rgb, &frame.depth())))
+        Ok(Some(self.track_rgbd(&frame.camera, &frame.frame.rgb, &frame.depth())))
     }
 
     fn keyframes(&self) -> usize {
@@ -555,13 +555,13 @@ impl FrameKind for RgbdTracker {
     }
 
     fn save(&self, saved: &mut SavedTracker, blobs: Option<&dyn Blobs>) -> newton_dataflow::Result<()> {
-        saved.rgbd = Some(RgbdTracker::save(self, blobs)?);
+        saved.rgbd = Some(self.save_state(blobs)?);
         Ok(())
     }
 
     fn restore(&mut self, saved: SavedTracker, blobs: Option<&dyn Blobs>) -> Result<(), String> {
         let part = saved.rgbd.ok_or("it holds no rgbd tracker state")?;
-        RgbdTracker::restore(self, part, blobs)
+        self.restore_state(part, blobs)
     }
 }
 

@@ -11,7 +11,7 @@
 //! (KeyFrameTrajectory.txt) leaves most frames without a pose, and every
 //! frame that has one is a keyframe candidate.
 
-use super::{FrameIn, FrameKind, Tracker};
+use super::{FrameIn, FrameKind, PoseKeyframer};
 use crate::{SavedTracker, Tracked, TrajectoryConfig};
 use newton_dataflow::{Blobs, Result};
 use newton_geom::trajectory::{read_tum_with_repeats, Trajectory};
@@ -81,14 +81,18 @@ fn error_chain(e: &dyn std::error::Error) -> String {
 /// ground truth's, with drift and loop search off.
 pub(crate) struct FollowTrajectory {
     file: PoseFile,
-    tracker: Tracker,
+    tracker: PoseKeyframer,
     /// Frames without a pose in the file.
     skipped: u64,
 }
 
 impl FollowTrajectory {
     pub(crate) fn new(cfg: &TrajectoryConfig) -> Self {
-        FollowTrajectory { file: cfg.poses.clone(), tracker: Tracker::following(cfg.keyframing.clone()), skipped: 0 }
+        FollowTrajectory {
+            file: cfg.poses.clone(),
+            tracker: PoseKeyframer::following(cfg.keyframing.clone()),
+            skipped: 0,
+        }
     }
 }
 
@@ -131,14 +135,14 @@ impl FrameKind for FollowTrajectory {
     }
 
     fn save(&self, saved: &mut SavedTracker, _blobs: Option<&dyn Blobs>) -> Result<()> {
-        self.tracker.save(saved);
+        self.tracker.save_state(saved);
         saved.skipped = self.skipped;
         Ok(())
     }
 
     fn restore(&mut self, saved: SavedTracker, _blobs: Option<&dyn Blobs>) -> std::result::Result<(), String> {
         let skipped = saved.skipped;
-        self.tracker.restore(saved)?;
+        self.tracker.restore_state(saved)?;
         self.skipped = skipped;
         Ok(())
     }
