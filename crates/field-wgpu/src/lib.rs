@@ -1,22 +1,25 @@
-//! The wgpu backend of NEWTON's neural field: WGSL compute kernels for the
-//! hash encoding, the MLP layers, volume rendering, the losses (RGB, depth,
-//! distortion, proposal) and Adam, each in its own `.wgsl` file under
-//! `src/shaders/`, built into a kernel's code by one small composer
-//! (`shaders.rs`: `#import` of shared pieces, `//@` placeholders that
-//! generated code fills, each checked), each taking its uniform block as a
-//! `#[repr(C)]` struct that mirrors its WGSL `Params` (`params.rs`, checked
-//! field by field against the WGSL) (the fused MLP forward and backward are generated per
-//! network shape, [`fused`]; the encoding fused into the density network's
-//! forward completes its `.wgsl` template per grid and network shape,
-//! [`fused_encoding`]; the fused ray march completes its own per grid and
-//! pair of network shapes, [`march`]), the proposal network
-//! ([`proposal`]), [`WgpuField`],
-//! which chains them into one training iteration and renders rays, and
-//! [`WgpuBackend`], the `newton_field::Backend` that `Trainer` and
-//! `render_view_with` use. Every kernel mirrors a function of the CPU
-//! reference (`newton-field`) and is tested against it on fresh random
-//! inputs (`tests/`, test names contain `wgpu`); on machines without a GPU
-//! the tests run on Mesa's lavapipe Vulkan driver.
+//! The wgpu backend of NEWTON's neural field. It holds WGSL compute
+//! kernels for the hash encoding, the MLP layers, volume rendering, the
+//! losses (RGB, depth, distortion, proposal), Adam and the proposal
+//! network ([`proposal`]); [`WgpuField`], which chains them into one
+//! training iteration and renders rays; and [`WgpuBackend`], the
+//! `newton_field::Backend` that `Trainer` and `render_view_with` use.
+//!
+//! Each kernel's source is a `.wgsl` file under `src/shaders/`, built into
+//! the kernel's code by one small composer (`shaders.rs`: `#import` of
+//! shared pieces, `//@` placeholders that generated code fills, each
+//! checked), and takes its uniform block as a `#[repr(C)]` struct that
+//! mirrors its WGSL `Params` (`params.rs`, checked field by field against
+//! the WGSL). Some code is generated per shape: the fused MLP forward and
+//! backward per network shape ([`fused`]), the encoding fused into the
+//! density network's forward per grid and network shape
+//! ([`fused_encoding`]), and the fused ray march per grid and pair of
+//! network shapes ([`march`]).
+//!
+//! Every kernel mirrors a function of the CPU reference (`newton-field`)
+//! and is tested against it on fresh random inputs (`tests/`, test names
+//! contain `wgpu`); on machines without a GPU the tests run on Mesa's
+//! lavapipe Vulkan driver.
 //!
 //! The default path is the deterministic one: no float atomics anywhere,
 //! every reduction runs in a fixed order (the hash-table gradient by a
