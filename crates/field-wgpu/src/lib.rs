@@ -69,7 +69,7 @@ pub mod render;
 mod shaders;
 
 pub use backend::{WgpuBackend, WgpuBackends};
-/// For [`kernel_params!`].
+/// For [`kernel_params!`](crate::kernel_params).
 #[doc(hidden)]
 pub use bytemuck;
 pub use context::{DeviceStats, Gpu, Kernel};

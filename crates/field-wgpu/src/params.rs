@@ -1,5 +1,5 @@
 //! Every kernel's uniform parameters as a `#[repr(C)]` struct that mirrors
-//! its WGSL `struct Params` field by field ([`kernel_params!`]), so a
+//! its WGSL `struct Params` field by field ([`kernel_params!`](crate::kernel_params)), so a
 //! dispatch names what it passes and the test below checks each struct
 //! against the composed WGSL: same names, same order, same types.
 
