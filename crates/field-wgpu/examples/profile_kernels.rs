@@ -9,9 +9,9 @@ use std::time::Instant;
 
 use newton_field::mlp::MlpLayout;
 use newton_field::{Field, TrainConfig};
-use newton_field_wgpu::encoding::{Encoding, GpuGrid, SortScratch};
-use newton_field_wgpu::fused_encoding::EncodedForward;
-use newton_field_wgpu::mlp::{MlpBuffers, MlpKernels};
+use newton_field_wgpu::kernels::EncodedForward;
+use newton_field_wgpu::kernels::{Encoding, GpuGrid, SortScratch};
+use newton_field_wgpu::kernels::{MlpBuffers, MlpKernels};
 use newton_field_wgpu::{Gpu, GpuError};
 
 type Result<T = ()> = std::result::Result<T, Box<dyn std::error::Error>>;
@@ -78,10 +78,10 @@ fn main() -> Result {
     time(&gpu, "density forward", 5, |enc| mk.record_forward(&gpu, enc, &dl, &dp, &out, n, &db))?;
     time(&gpu, "colour forward", 5, |enc| mk.record_forward(&gpu, enc, &cl, &cp, &cin, n, &cb))?;
     let t0 = Instant::now();
-    let fd = newton_field_wgpu::fused::FusedMlp::new(&gpu, &dl)?;
+    let fd = newton_field_wgpu::kernels::FusedMlp::new(&gpu, &dl)?;
     eprintln!("pipeline of the fused density forward: {:?}", t0.elapsed());
     let t0 = Instant::now();
-    let fc = newton_field_wgpu::fused::FusedMlp::new(&gpu, &cl)?;
+    let fc = newton_field_wgpu::kernels::FusedMlp::new(&gpu, &cl)?;
     eprintln!("pipeline of the fused colour forward: {:?}", t0.elapsed());
     time(&gpu, "fused density forward", 5, |enc| fd.record_forward(&gpu, enc, &dp, &out, n, &db))?;
     time(&gpu, "fused colour forward", 5, |enc| fc.record_forward(&gpu, enc, &cp, &cin, n, &cb))?;

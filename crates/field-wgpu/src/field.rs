@@ -610,7 +610,7 @@ impl WgpuField {
     /// summed in a fixed order (the default: the same bits every run) or
     /// scattered with atomics (`false`: faster, for live mode; the sums,
     /// and so the parameters, then vary in their last bits from run to
-    /// run). See [`crate::encoding`].
+    /// run). See `encoding.rs`.
     pub fn set_deterministic(&mut self, deterministic: bool) {
         self.encoding.deterministic = deterministic;
     }
@@ -634,7 +634,7 @@ impl WgpuField {
     }
 
     /// Whether rendering marches each ray in one fused kernel where the
-    /// shapes and the adapter allow ([`crate::march`]; the default), or
+    /// shapes and the adapter allow (`march.rs`; the default), or
     /// runs the field's samples through the separate kernels (`false`;
     /// for comparisons). The march includes the fused encoding, so
     /// [`WgpuField::set_fused_encoding`]`(false)` turns it off too. The

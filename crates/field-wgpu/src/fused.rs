@@ -38,7 +38,7 @@ pub const MAX_LAYERS: usize = 6;
 pub const MAX_WIDTH: usize = 256;
 
 /// Whether [`FusedMlp`] handles `layout`.
-pub fn fusable(layout: &MlpLayout) -> bool {
+pub fn mlp_fusable(layout: &MlpLayout) -> bool {
     !layout.layers.is_empty()
         && layout.layers.len() <= MAX_LAYERS
         && layout.layers.iter().all(|l| l.inputs <= MAX_WIDTH && l.outputs <= MAX_WIDTH)
@@ -258,7 +258,7 @@ pub struct FusedMlp {
 
 impl FusedMlp {
     pub fn new(gpu: &Gpu, layout: &MlpLayout) -> Result<FusedMlp, GpuError> {
-        if !fusable(layout) {
+        if !mlp_fusable(layout) {
             return Err(GpuError::InvalidInput(format!(
                 "fused mlp: at most {MAX_LAYERS} layers of at most {MAX_WIDTH} values"
             )));
@@ -360,7 +360,7 @@ impl FusedMlp {
 }
 
 /// One network on the device: its shape and, where the shape allows
-/// ([`fusable`]), its generated kernels; the layer kernels otherwise.
+/// ([`mlp_fusable`]), its generated kernels; the layer kernels otherwise.
 pub struct Network {
     pub layout: MlpLayout,
     fused: Option<FusedMlp>,
@@ -368,7 +368,7 @@ pub struct Network {
 
 impl Network {
     pub fn new(gpu: &Gpu, layout: &MlpLayout) -> Result<Network, GpuError> {
-        let fused = if fusable(layout) { Some(FusedMlp::new(gpu, layout)?) } else { None };
+        let fused = if mlp_fusable(layout) { Some(FusedMlp::new(gpu, layout)?) } else { None };
         Ok(Network { layout: layout.clone(), fused })
     }
 

@@ -10,7 +10,7 @@
 //!
 //! Rendering only: training needs the encoding for the first layer's
 //! weight gradient, so it keeps the separate kernels. [`EncodedForward`]
-//! is built where the shape and the adapter allow it ([`fusable`]); the
+//! is built where the shape and the adapter allow it ([`encoding_fusable`]); the
 //! callers fall back to [`Encoding::record_forward`] then
 //! [`Network::record_forward`] elsewhere ([`record`]). The values equal
 //! the unfused kernels' (the same arithmetic in the same order; bit for
@@ -35,10 +35,10 @@ const INPUT_BUFFERS: u32 = 4;
 
 /// Whether [`EncodedForward`] handles `grid` feeding `layout` on an adapter
 /// with `limits`: a network the fused MLP forward takes
-/// ([`fused::fusable`]) whose input is the whole encoding, and a storage
+/// ([`fused::mlp_fusable`]) whose input is the whole encoding, and a storage
 /// binding per layer output beyond the inputs.
-pub fn fusable(grid: &GridLayout, layout: &MlpLayout, limits: &wgpu::Limits) -> bool {
-    fused::fusable(layout)
+pub fn encoding_fusable(grid: &GridLayout, layout: &MlpLayout, limits: &wgpu::Limits) -> bool {
+    fused::mlp_fusable(layout)
         && layout.inputs() == grid.output_dim()
         && INPUT_BUFFERS + layout.layers.len() as u32 <= limits.max_storage_buffers_per_shader_stage
 }
@@ -90,10 +90,10 @@ pub struct EncodedForward {
 }
 
 impl EncodedForward {
-    /// The kernel for `grid` into `layout`, or `None` where [`fusable`]
+    /// The kernel for `grid` into `layout`, or `None` where [`encoding_fusable`]
     /// says no.
     pub fn new(gpu: &Gpu, grid: &GridLayout, layout: &MlpLayout) -> Result<Option<EncodedForward>, GpuError> {
-        if !fusable(grid, layout, &gpu.limits) {
+        if !encoding_fusable(grid, layout, &gpu.limits) {
             return Ok(None);
         }
         let kernel = Kernel::new(gpu, "encoding_mlp_forward", &source(grid, layout)?, "main", WG)?;

@@ -54,13 +54,13 @@ const SH_DIM: usize = newton_field::sh::SH_DIM;
 /// Whether [`FusedMarch`] handles a field with `grid`, `density` and
 /// `color` networks and `geo` geometric features on an adapter with
 /// `limits`: both networks shapes the fused forward takes
-/// ([`fused::fusable`]), the density network on the whole encoding with
+/// ([`fused::mlp_fusable`]), the density network on the whole encoding with
 /// 1 + G outputs, the colour network on G + 16 inputs with 3 outputs, and
 /// the adapter binding its 10 storage buffers.
 pub fn fusable(grid: &GridLayout, density: &MlpLayout, color: &MlpLayout, geo: usize, limits: &wgpu::Limits) -> bool {
     let outputs = |l: &MlpLayout| l.layers.last().map_or(0, |l| l.outputs);
-    fused::fusable(density)
-        && fused::fusable(color)
+    fused::mlp_fusable(density)
+        && fused::mlp_fusable(color)
         && density.inputs() == grid.output_dim()
         && outputs(density) == 1 + geo
         && color.inputs() == geo + SH_DIM

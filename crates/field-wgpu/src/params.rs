@@ -47,14 +47,14 @@ macro_rules! kernel_params {
         }
         // Every field a Word, checked at compile time...
         const _: () = {
-            const fn word<T: $crate::params::Word>() {}
+            const fn word<T: $crate::Word>() {}
             $(word::<$ty>();)*
         };
         // SAFETY: ...so every field is a u32 or an f32 (4 bytes, any bit
         // pattern valid), and `repr(C)` of such fields has no padding.
         unsafe impl $crate::bytemuck::Zeroable for $name {}
         unsafe impl $crate::bytemuck::Pod for $name {}
-        impl $crate::params::KernelParams for $name {
+        impl $crate::KernelParams for $name {
             const FIELDS: &'static [(&'static str, &'static str)] = &[$((stringify!($field), stringify!($ty))),*];
         }
     };

@@ -2,7 +2,7 @@
 
 mod common;
 
-use newton_field_wgpu::params::Fill;
+use newton_field_wgpu::kernels::Fill;
 use newton_field_wgpu::{Kernel, FILL_WGSL};
 
 #[test]

@@ -13,7 +13,7 @@ mod common;
 
 use common::{assert_close, rand, rand_vec, scale};
 use newton_field::encoding::{GridConfig, GridLayout, Touched};
-use newton_field_wgpu::encoding::{Encoding, GpuGrid, SortScratch};
+use newton_field_wgpu::kernels::{Encoding, GpuGrid, SortScratch};
 
 fn configs() -> Vec<GridConfig> {
     vec![

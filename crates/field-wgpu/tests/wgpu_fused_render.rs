@@ -23,10 +23,10 @@ use newton_field::encoding::{GridConfig, GridLayout};
 use newton_field::mlp::{Activation, Mlp, MlpActs, MlpLayout};
 use newton_field::sampler::{SamplerConfig, Spacing};
 use newton_field::{AdamConfig, Field, FieldConfig, OccupancyGrid, ProposalConfig};
-use newton_field_wgpu::encoding::{Encoding, GpuGrid};
-use newton_field_wgpu::fused::FusedMlp;
-use newton_field_wgpu::fused_encoding::{fusable, EncodedForward};
-use newton_field_wgpu::mlp::MlpBuffers;
+use newton_field_wgpu::kernels::FusedMlp;
+use newton_field_wgpu::kernels::MlpBuffers;
+use newton_field_wgpu::kernels::{encoding_fusable, EncodedForward};
+use newton_field_wgpu::kernels::{Encoding, GpuGrid};
 use newton_field_wgpu::WgpuField;
 
 #[test]
@@ -44,7 +44,7 @@ fn wgpu_fused_encoding_forward_matches_unfused_and_cpu() {
     for (t, (cfg, width, layers, outputs)) in shapes.into_iter().enumerate() {
         let grid = GridLayout::new(&cfg).unwrap();
         let layout = MlpLayout::new(grid.output_dim(), width, layers, outputs, Activation::None);
-        assert!(fusable(&grid, &layout, &gpu.limits));
+        assert!(encoding_fusable(&grid, &layout, &gpu.limits));
         let n = 2000 + 333 * t;
         let table = rand_vec(seed, 10 + t as u64, grid.param_count(), -1.0, 1.0);
         let mut mlp: Mlp<f32> = Mlp::init(layout.clone(), seed, t as u64);

@@ -14,7 +14,7 @@ mod common;
 
 use common::{assert_close, rand_vec};
 use newton_field::mlp::{Activation, Linear, Mlp, MlpActs, MlpLayout};
-use newton_field_wgpu::mlp::{MlpBuffers, MlpKernels};
+use newton_field_wgpu::kernels::{MlpBuffers, MlpKernels};
 
 #[test]
 fn wgpu_linear_forward_matches_cpu() {
@@ -106,7 +106,7 @@ fn wgpu_mlp_forward_and_backward_match_cpu() {
 /// compiles both alike (reported, not required).
 #[test]
 fn wgpu_fused_mlp_forward_matches_cpu() {
-    use newton_field_wgpu::fused::{fusable, FusedMlp};
+    use newton_field_wgpu::kernels::{mlp_fusable, FusedMlp};
     let gpu = common::gpu();
     let seed = common::seed("wgpu_fused_mlp_forward_matches_cpu");
     let k = MlpKernels::new(&gpu).unwrap();
@@ -116,7 +116,7 @@ fn wgpu_fused_mlp_forward_matches_cpu() {
         MlpLayout::new(9, 20, 3, 5, Activation::None),
     ];
     for (t, layout) in layouts.iter().enumerate() {
-        assert!(fusable(layout));
+        assert!(mlp_fusable(layout));
         let n = 300 + 77 * t;
         let mut mlp: Mlp<f32> = Mlp::init(layout.clone(), seed, t as u64);
         let jitter = rand_vec(seed, 40 + t as u64, mlp.params.len(), -0.05, 0.05);
@@ -172,7 +172,7 @@ fn wgpu_fused_mlp_forward_matches_cpu() {
 /// path (bit-identity reported).
 #[test]
 fn wgpu_fused_mlp_backward_matches_cpu() {
-    use newton_field_wgpu::fused::FusedMlp;
+    use newton_field_wgpu::kernels::FusedMlp;
     let gpu = common::gpu();
     let seed = common::seed("wgpu_fused_mlp_backward_matches_cpu");
     let mut k = MlpKernels::new(&gpu).unwrap();

@@ -23,7 +23,7 @@ use newton_field::occupancy::{cell_of, RES};
 use newton_field::sampler::{midpoints, SamplerConfig, Spacing};
 use newton_field::sphere::to_spherical;
 use newton_field::{AdamConfig, Field, FieldConfig, OccupancyGrid};
-use newton_field_wgpu::render::{occupancy_words, RenderSamples, SampleBuffers};
+use newton_field_wgpu::kernels::{occupancy_words, RenderSamples, SampleBuffers};
 use newton_field_wgpu::WgpuField;
 
 fn config() -> FieldConfig {

@@ -16,8 +16,8 @@ mod common;
 use common::{assert_close, rand, rand_vec, scale};
 use newton_field::loss::{abs_error, distortion, squared_error};
 use newton_field::render::{render_backward, render_forward, RayGrad};
-use newton_field_wgpu::loss::{valid_depth, Distortion, Loss, LossScales};
-use newton_field_wgpu::render::{RaySamples, Render, RAY_GRAD, RAY_OUT};
+use newton_field_wgpu::kernels::{valid_depth, Distortion, Loss, LossScales};
+use newton_field_wgpu::kernels::{RaySamples, Render, RAY_GRAD, RAY_OUT};
 
 struct Batch {
     rays: usize,

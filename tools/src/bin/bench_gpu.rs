@@ -38,7 +38,7 @@
 use anyhow::{Context, Result};
 use clap::Parser;
 use newton_field::{Field, Rays, TrainConfig, TrainView, Trainer};
-use newton_field_wgpu::params::{count, Count};
+use newton_field_wgpu::kernels::{count, Count};
 use newton_field_wgpu::{kernel_params, sample_rays, Gpu, Kernel, WgpuBackend, WgpuField};
 use newton_scene::{Generator, NoiseConfig, SceneConfig, SceneKind};
 use std::hint::black_box;
