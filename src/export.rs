@@ -138,14 +138,16 @@ pub fn export(a: ExportArgs) -> Result<i32> {
     let mut inputs: Vec<&Envelope> = renderer.inputs().into_iter().flat_map(|t| rec.messages_of(t)).collect();
     inputs.sort_by_key(|m| m.order_key());
     inputs.dedup_by_key(|m| (m.topic, m.seq));
+    let consumer = renderer.consumer()?;
     for m in inputs {
         out.consume(m);
-        renderer.on_message(m, &mut out)?;
+        consumer.on_message(m, &mut out)?;
     }
     let views = training_views(&rec)?;
     if views.is_empty() {
         bail!("{}: no training keyframe with a pose and a frame", a.recording.display());
     }
+    let answers = renderer.queries().context("the renderer answers no queries")?;
     let mut tsdf = Tsdf::new(a.resolution, 3.0 * a.resolution);
     let chosen: Vec<&View> = views.iter().step_by(a.every).collect();
     eprintln!("export: rendering {} of {} training keyframes", chosen.len(), views.len());
@@ -156,7 +158,7 @@ pub fn export(a: ExportArgs) -> Result<i32> {
             pose: Some(pb::Pose::from_pose(&v.pose)),
             fresh: false,
         };
-        let replies = renderer.answer(&newton_msgs::encode(&request), &NoTrainer)?;
+        let replies = answers.answer(&newton_msgs::encode(&request), &NoTrainer)?;
         let reply = replies.first().context("the renderer gave no reply")?;
         let view: pb::RenderedView = newton_msgs::decode("renderer reply", reply)?;
         let depth = newton_msgs::codec::depth_from_bytes(&view.depth);

@@ -7,7 +7,9 @@ use crate::launch::{ports_of, recorder_setup, run_embedded_with_progress, Output
 use anyhow::{Context, Result};
 use newton_dataflow::runtime::{RunContext, RECORDER};
 use newton_dataflow::RunInfo;
-use newton_dataflow::{BusConfig, DataflowError, Outbox, Produced, RecordConfig, RunConfig, RunMode, Stage};
+use newton_dataflow::{
+    BusConfig, DataflowError, Outbox, Produced, RecordConfig, RunConfig, RunMode, Source, Stage, StageRole,
+};
 use newton_msgs::{pb, topics, Topic};
 use newton_scene::{Generator, NoiseConfig, SceneConfig, SceneKind};
 use std::io::Write;
@@ -113,12 +115,21 @@ impl Stage for GeneratedSource {
     fn name(&self) -> &str {
         "ingest"
     }
+
     fn inputs(&self) -> Vec<Topic> {
         vec![]
     }
+
     fn outputs(&self) -> Vec<Topic> {
         vec![topics::INGEST_FRAMES.topic(), topics::INGEST_STATUS.topic()]
     }
+
+    fn role(&mut self) -> StageRole<'_> {
+        StageRole::Source(self)
+    }
+}
+
+impl Source for GeneratedSource {
     fn produce(&mut self, out: &mut Outbox) -> newton_dataflow::Result<Produced> {
         if self.next >= self.generator.frame_count() {
             return Ok(Produced::Exhausted);
@@ -166,6 +177,7 @@ impl Stage for GeneratedSource {
         })?;
         Ok(Produced::Step)
     }
+
     fn finish(&mut self, _out: &mut Outbox) -> newton_dataflow::Result<()> {
         if let Some(t) = self.tum.take() {
             t.close().map_err(|e| DataflowError::stage("ingest", e))?;
@@ -175,6 +187,7 @@ impl Stage for GeneratedSource {
         }
         Ok(())
     }
+
     fn expected_steps(&self) -> Option<u64> {
         Some(self.generator.frame_count() as u64)
     }

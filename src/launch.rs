@@ -247,11 +247,11 @@ pub fn run_embedded_with_progress(
     info: RunInfo,
     ctx: RunContext,
     setup: Option<RecorderSetup>,
-    stages: Vec<Box<dyn Stage>>,
+    mut stages: Vec<Box<dyn Stage>>,
     out: &Outputs,
     view: Option<LiveView>,
 ) -> Result<i32> {
-    let total = stages.iter().filter(|s| s.inputs().is_empty()).filter_map(|s| s.expected_steps()).max();
+    let total = stages.iter_mut().filter_map(|s| s.source().ok()?.expected_steps()).max();
     log::info!(
         "run `{}` ({}): {} -> {}",
         info.run,

@@ -423,9 +423,9 @@ mod tests {
         }
     }
 
-    /// Every participant refuses a message on a topic it does not read,
-    /// naming the topic, before decoding it (sources refuse everything),
-    /// and takes each topic it declares.
+    /// Every consumer refuses a message on a topic it does not read, naming
+    /// the topic, before decoding it, and takes each topic it declares; a
+    /// source has no inputs and no way to be given a message.
     #[test]
     fn every_stage_refuses_a_topic_it_does_not_read() {
         let manifest = Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -438,6 +438,11 @@ mod tests {
             let mut stage = p.build(&name).unwrap();
             let inputs = stage.inputs();
             let mut out = newton_dataflow::Outbox::new(&name, stage.outputs());
+            if stage.is_source() {
+                assert!(inputs.is_empty() && stage.consumer().is_err(), "{name}");
+                continue;
+            }
+            let stage = stage.consumer().unwrap();
             let others = topics::ALL.iter().flat_map(|t| [t.of_instance(0), t.of_instance(1), t.of_instance(2)]);
             for topic in others.filter(|t| !inputs.contains(t) && topics::by_name(&t.name()).is_some()) {
                 let msg = newton_dataflow::Envelope { topic, seq: 4, stamp_ns: 0, payload: Vec::new().into() };

@@ -9,7 +9,7 @@
 //! takes a step at every source stamp, so all of them pick the same step
 //! without talking to each other. A file holds a head (the run's pipeline
 //! fingerprint, the stage's outbox numbering) and the stage's own state
-//! ([`Stage::snapshot`], streamed; nothing for a stage without one); it is
+//! ([`Stateful::snapshot`](crate::Stateful::snapshot), streamed; nothing for a stage without one); it is
 //! written whole and renamed into place, so a kill leaves the previous
 //! checkpoints intact. What never changes once saved (a keyframe's pixels)
 //! a stage may store once, in `checkpoints/blobs/` ([`Blobs`]), and refer
@@ -254,7 +254,7 @@ impl Schedule {
 
     /// After each step: saves `stage` and `out` when a checkpoint is due.
     /// A checkpoint that cannot be written is warned about and skipped.
-    pub fn after_step(&mut self, participant: &str, out: &Outbox, stage: &dyn Stage) {
+    pub fn after_step(&mut self, participant: &str, out: &Outbox, stage: &mut dyn Stage) {
         let stamp_ns = out.clock();
         if self.origin_ns.is_none() {
             self.start(stamp_ns);
@@ -291,7 +291,7 @@ impl Schedule {
         participant: &str,
         stamp_ns: u64,
         out: &Outbox,
-        stage: &dyn Stage,
+        stage: &mut dyn Stage,
         path: &Path,
         partial: &Path,
     ) -> Result<u64> {
@@ -310,7 +310,9 @@ impl Schedule {
         file.write_all(MAGIC).and_then(|()| file.write_all(&FORMAT.to_le_bytes())).map_err(|e| fail(&e))?;
         bincode::serialize_into(&mut file, &head).map_err(|e| fail(&e))?;
         // Streamed: a large state (the trainer's) is never held in memory.
-        stage.snapshot_with(&mut file, &FileBlobs::of(&self.run_dir, participant))?;
+        if let Some(state) = stage.state() {
+            state.snapshot_with(&mut file, &FileBlobs::of(&self.run_dir, participant))?;
+        }
         let file = file.into_inner().map_err(|e| fail(&e.error()))?;
         file.sync_all().map_err(|e| fail(&e))?;
         let bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
@@ -413,19 +415,19 @@ impl Resume {
                     .ok_or_else(|| refuse(&format!("its checkpoint names topic {name}, which no stage publishes")))
             })
             .collect::<Result<BTreeMap<_, _>>>()?;
-        // A stage that keeps a state writes some bytes of it. Whether this
-        // one does is asked of it fresh (cheap: it holds nothing yet).
+        // A stage that keeps a state writes some bytes of it.
         let (_, mut r) = open(&self.run_dir, self.stamp_ns, participant)?;
         let has_state = !r.fill_buf()?.is_empty();
-        let keeps_state = stage.snapshot(&mut std::io::sink())?;
+        let state = stage.state();
+        let keeps_state = state.is_some();
         if keeps_state != has_state {
             let (stage_says, file_says) = if keeps_state { ("keeps", "none") } else { ("keeps none", "one") };
             return Err(refuse(&format!(
                 "this stage {stage_says} state but its checkpoint holds {file_says} (written by another kind of stage, or by a replay)"
             )));
         }
-        if has_state {
-            stage.restore_with(&mut r, &FileBlobs::of(&self.run_dir, participant))?;
+        if let Some(state) = state {
+            state.restore_with(&mut r, &FileBlobs::of(&self.run_dir, participant))?;
         }
         out.resume_at(&head.position)?;
         Ok(consumed)

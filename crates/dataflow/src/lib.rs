@@ -51,7 +51,9 @@ pub use recorder::{
     STATUS_METADATA, SUMMARY_FILE,
 };
 pub use security::{router_config, AccessRule, AuthConfig, TlsConfig};
-pub use stage::{Ask, Blobs, Outbox, Ports, Position, Produced, Publish, Stage};
+pub use stage::{
+    Answers, Ask, Blobs, Consumer, Outbox, Ports, Position, Produced, Publish, Source, Stage, StageRole, Stateful,
+};
 
 /// Everything that can go wrong in the runtime, each with what to do.
 #[derive(Debug, thiserror::Error)]

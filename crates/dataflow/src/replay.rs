@@ -7,7 +7,7 @@ use crate::mcap_read::{self, Damage};
 use crate::merge::steps_from_cuts;
 use crate::recorder::RUN_METADATA;
 use crate::runtime::{finish_source, finish_stage, process_step};
-use crate::{DataflowError, Envelope, Outbox, Produced, Result, RunMode, Stage};
+use crate::{DataflowError, Envelope, Outbox, Produced, Result, RunMode, Source, Stage, StageRole};
 use newton_msgs::{pb, topics, Topic};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -145,15 +145,16 @@ pub fn check(rec: &LoadedRecording, stage: &mut dyn Stage) -> Result<CheckReport
         topics::watermark_of(&name).ok_or_else(|| DataflowError::stage(&name, "is not a known stage name"))?;
     let mut out = Outbox::new(&name, stage.outputs());
     let mut produced = Vec::new();
-    if stage.inputs().is_empty() {
+    if stage.is_source() {
+        let source = stage.source()?;
         loop {
-            match stage.produce(&mut out)? {
+            match source.produce(&mut out)? {
                 Produced::Step => {
                     out.emit_watermark(false)?;
                     produced.extend(out.take());
                 }
                 Produced::Exhausted => {
-                    finish_source(stage, &mut out)?;
+                    finish_source(source, &mut out)?;
                     produced.extend(out.take());
                     break;
                 }
@@ -176,11 +177,12 @@ pub fn check(rec: &LoadedRecording, stage: &mut dyn Stage) -> Result<CheckReport
                 inputs.insert(w, rec.topics.get(&w).cloned().unwrap_or_default());
             }
         }
+        let consumer = stage.consumer()?;
         for (step, finished) in steps_from_cuts(&watermarks, &inputs)? {
             if finished {
-                finish_stage(stage, &mut out, &step)?;
+                finish_stage(consumer, &mut out, &step)?;
             } else {
-                process_step(stage, &mut out, &step)?;
+                process_step(consumer, &mut out, &step)?;
             }
             produced.extend(out.take());
         }
@@ -296,6 +298,12 @@ impl Stage for ReplaySource {
     fn outputs(&self) -> Vec<Topic> {
         self.outputs.clone()
     }
+    fn role(&mut self) -> StageRole<'_> {
+        StageRole::Source(self)
+    }
+}
+
+impl Source for ReplaySource {
     fn produce(&mut self, out: &mut Outbox) -> Result<Produced> {
         match self.steps.next() {
             Some(step) => {

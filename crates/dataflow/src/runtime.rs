@@ -17,7 +17,9 @@ use crate::checkpoint::{pipeline_fingerprint, Resume, Schedule};
 use crate::merge::Merger;
 use crate::recorder::{Recorder, RunSummary};
 use crate::watch::Watch;
-use crate::{BusConfig, DataflowError, Envelope, Outbox, Produced, Result, RunConfig, RunMode, Stage};
+use crate::{
+    BusConfig, Consumer, DataflowError, Envelope, Outbox, Produced, Result, RunConfig, RunMode, Source, Stage,
+};
 use newton_msgs::{pb, topics, Topic};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -126,7 +128,7 @@ impl RunContext {
 
 /// Runs one step: feeds the messages in order, then closes it with a
 /// watermark. Shared by the runtime and by replay, so both do the same.
-pub fn process_step(stage: &mut dyn Stage, out: &mut Outbox, step: &[Envelope]) -> Result<()> {
+pub fn process_step(stage: &mut dyn Consumer, out: &mut Outbox, step: &[Envelope]) -> Result<()> {
     for msg in step {
         out.consume(msg);
         if !msg.topic.is_watermark() {
@@ -145,7 +147,7 @@ pub fn process_step(stage: &mut dyn Stage, out: &mut Outbox, step: &[Envelope]) 
 /// last watermark promised nothing more at or before that step's stamp, so
 /// a consumer holds them until the finished watermark, and takes them as
 /// one step whatever their arrival timing.
-pub fn finish_stage(stage: &mut dyn Stage, out: &mut Outbox, finals: &[Envelope]) -> Result<()> {
+pub fn finish_stage(stage: &mut dyn Consumer, out: &mut Outbox, finals: &[Envelope]) -> Result<()> {
     for m in finals {
         out.consume(m);
         if !m.topic.is_watermark() {
@@ -170,7 +172,7 @@ pub(crate) fn finish_watermarks(out: &mut Outbox) -> Result<()> {
 
 /// Ends a source: its final outputs, if any, and its finished watermark
 /// (a source has no consumer-side step to protect, so no clock step).
-pub fn finish_source(stage: &mut dyn Stage, out: &mut Outbox) -> Result<()> {
+pub fn finish_source(stage: &mut dyn Source, out: &mut Outbox) -> Result<()> {
     stage.finish(out)?;
     finish_watermarks(out)
 }
@@ -321,7 +323,7 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
             crate::checkpoint::forget(dir, &name)?;
         }
     }
-    if stage.inputs().is_empty() {
+    if stage.is_source() {
         return run_source(
             bus,
             stage.as_mut(),
@@ -335,7 +337,7 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
     let (tx, rx) = ctx.bus.receive_queue(1);
     let _subs = merger.subscriptions().into_iter().map(|t| bus.subscribe(t, tx.clone())).collect::<Result<Vec<_>>>()?;
     drop(tx);
-    let queries = if stage.answers_queries() { Some(bus.queryable(&name)?) } else { None };
+    let queries = if stage.queries().is_some() { Some(bus.queryable(&name)?) } else { None };
     let _presence = presence.map_or_else(|| bus.announce(&name), Ok)?;
     wait_for_everyone(&roster, ctx, &name)?;
     watch.start();
@@ -349,7 +351,7 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
         if ctx.stop.load(Ordering::Relaxed) {
             return Err(DataflowError::Interrupted);
         }
-        let idle_work = ctx.run.mode == RunMode::Live && stage.works_while_idle();
+        let idle_work = ctx.run.mode == RunMode::Live && stage.consumer()?.works_while_idle();
         let wait = Duration::from_millis(if idle_work { 0 } else { 100 });
         let push = |merger: &mut Merger, msg: Envelope| match missed {
             Some(_) => push_filling_gaps(bus, merger, msg),
@@ -380,27 +382,27 @@ pub fn run_stage(bus: &Bus, mut stage: Box<dyn Stage>, ctx: &RunContext) -> Resu
             };
             let Some(step) = step else { break };
             watch.set_busy(true);
-            process_step(stage.as_mut(), &mut out, &step)?;
+            process_step(stage.consumer()?, &mut out, &step)?;
             publishers.publish(out.take())?;
             if let Some(s) = schedule.as_mut() {
-                s.after_step(&name, &out, stage.as_ref());
+                s.after_step(&name, &out, stage.as_mut());
             }
             watch.set_busy(false);
             stepped = true;
         }
-        if let Some(q) = &queries {
-            q.answer_waiting(|request| stage.answer(request, bus).map_err(|e| e.to_string()));
+        if let (Some(q), Some(answers)) = (&queries, stage.queries()) {
+            q.answer_waiting(|request| answers.answer(request, bus).map_err(|e| e.to_string()));
         }
         if !stepped {
             watch.check(&roster)?;
         }
         if idle_work && !stepped && !merger.done() {
-            process_step(stage.as_mut(), &mut out, &[])?;
+            process_step(stage.consumer()?, &mut out, &[])?;
             publishers.publish(out.take())?;
         }
         if merger.done() {
             watch.set_busy(true);
-            finish_stage(stage.as_mut(), &mut out, &merger.take_finals())?;
+            finish_stage(stage.consumer()?, &mut out, &merger.take_finals())?;
             watch.set_busy(false);
             publishers.publish(out.take())?;
             break;
@@ -636,7 +638,9 @@ fn run_source(
             wait_until_caught_up(&board, &others, need, (roster, watch), ctx)?;
         }
         watch.set_busy(true);
-        let produced = stage.produce(out);
+        let source = stage.source()?;
+        let own_watermarks = source.emits_own_watermarks();
+        let produced = source.produce(out);
         watch.set_busy(false);
         let produced = produced?;
         if produced == Produced::Idle {
@@ -644,22 +648,19 @@ fn run_source(
             continue;
         }
         if produced == Produced::Exhausted {
-            if stage.emits_own_watermarks() {
-                stage.finish(out)?;
+            if own_watermarks {
+                stage.source()?.finish(out)?;
             } else {
-                finish_source(stage, out)?;
+                finish_source(stage.source()?, out)?;
             }
             publishers.publish(out.take())?;
             break;
         }
-        if !stage.emits_own_watermarks() {
+        if !own_watermarks {
             out.emit_watermark(false)?;
         }
         let stamp = out.clock();
-        if ctx.run.mode == RunMode::Lockstep
-            && stamps.last().is_some_and(|&last| stamp <= last)
-            && !stage.emits_own_watermarks()
-        {
+        if ctx.run.mode == RunMode::Lockstep && stamps.last().is_some_and(|&last| stamp <= last) && !own_watermarks {
             return Err(DataflowError::stage(&name, format!("step stamps must increase in lockstep mode, but {stamp} ns follows {} ns (duplicate or out-of-order timestamps in the input)", stamps.last().copied().unwrap_or(0))));
         }
         if ctx.run.mode == RunMode::Live && ctx.run.live_speed > 0.0 {
@@ -873,6 +874,7 @@ pub fn run_embedded_with<T>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::StageRole;
     use newton_msgs::topics::INGEST_FRAMES;
     use std::sync::atomic::AtomicUsize;
 
@@ -892,6 +894,12 @@ mod tests {
         fn outputs(&self) -> Vec<newton_msgs::Topic> {
             vec![INGEST_FRAMES.topic()]
         }
+        fn role(&mut self) -> StageRole<'_> {
+            StageRole::Source(self)
+        }
+    }
+
+    impl Source for Ticks {
         fn produce(&mut self, out: &mut Outbox) -> Result<Produced> {
             if self.left == 0 {
                 return Ok(Produced::Exhausted);
@@ -920,6 +928,12 @@ mod tests {
         fn outputs(&self) -> Vec<newton_msgs::Topic> {
             vec![]
         }
+        fn role(&mut self) -> StageRole<'_> {
+            StageRole::Consumer(self)
+        }
+    }
+
+    impl Consumer for Idler {
         fn on_message(&mut self, _msg: &Envelope, _out: &mut Outbox) -> Result<()> {
             self.inputs += 1;
             Ok(())
@@ -963,6 +977,15 @@ mod tests {
         }
         fn outputs(&self) -> Vec<newton_msgs::Topic> {
             vec![]
+        }
+        fn role(&mut self) -> StageRole<'_> {
+            StageRole::Consumer(self)
+        }
+    }
+
+    impl Consumer for WaitsForExternal {
+        fn on_message(&mut self, msg: &Envelope, _out: &mut Outbox) -> Result<()> {
+            Err(msg.not_an_input("tracker"))
         }
     }
 

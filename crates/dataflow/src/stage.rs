@@ -1,9 +1,12 @@
-//! The Stage trait and the Outbox a stage publishes through.
+//! The Stage trait, its roles, and the Outbox a stage publishes through.
 //!
-//! A stage is constructed from its typed config, then consumes its inputs
-//! one message at a time in the order the runtime gives it (a source
-//! produces instead), then finishes. It never reads the wall clock: the
-//! outbox stamps outputs with the stage clock, the latest input stamp.
+//! A stage is constructed from its typed config; by its role it then
+//! produces steps ([`Source`]) or consumes its inputs one message at a time
+//! in the order the runtime gives it ([`Consumer`]), then finishes. Apart
+//! from that it may keep a state for checkpoints ([`Stateful`]) and answer
+//! queries ([`Answers`]): each role is its own trait, so a stage implements
+//! what it does and nothing it does not. It never reads the wall clock:
+//! the outbox stamps outputs with the stage clock, the latest input stamp.
 
 use crate::{DataflowError, Envelope, Result};
 use newton_msgs::topics::Typed;
@@ -17,7 +20,7 @@ pub trait Ask {
 }
 
 /// Immutable named byte strings beside a stage's checkpoints
-/// ([`Stage::snapshot_with`]): a name, once stored, always holds the same
+/// ([`Stateful::snapshot_with`]): a name, once stored, always holds the same
 /// bytes, so checkpoints share them.
 pub trait Blobs {
     /// Whether `name` is stored.
@@ -28,7 +31,7 @@ pub trait Blobs {
     fn get(&self, name: &str) -> std::io::Result<Vec<u8>>;
 }
 
-/// What a source did on one call of [`Stage::produce`].
+/// What a source did on one call of [`Source::produce`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Produced {
     /// Emitted one step (all messages share the outbox clock).
@@ -50,6 +53,12 @@ pub struct Ports {
     pub outputs: Vec<Topic>,
 }
 
+/// A participant of the dataflow: its name and ports, and what it does
+/// by role. Every stage is a [`Source`] (produces steps from outside the
+/// dataflow) or a [`Consumer`] (takes its inputs step by step), given by
+/// [`Stage::role`]; it may also keep a state between steps for
+/// checkpoints ([`Stateful`], from [`Stage::state`]) and answer queries
+/// from outside the dataflow ([`Answers`], from [`Stage::queries`]).
 pub trait Stage: Send {
     /// Stage name, as in `[stages.<name>]` and in topic keys.
     fn name(&self) -> &str;
@@ -60,13 +69,86 @@ pub trait Stage: Send {
     /// Topics this stage publishes (its watermark is added by the runtime).
     fn outputs(&self) -> Vec<Topic>;
 
-    /// Handles one input message: reads it with one [`Envelope::read`] per
-    /// input and refuses anything else ([`Envelope::not_an_input`]). By
-    /// default (a source) every message is refused.
-    fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
-        let _ = out;
-        Err(msg.not_an_input(self.name()))
+    /// What it does with the run's steps: `StageRole::Source(self)` or
+    /// `StageRole::Consumer(self)`.
+    fn role(&mut self) -> StageRole<'_>;
+
+    /// The state it keeps between steps, which checkpoints save and a
+    /// resumed run restores; `None` (the default) for a stage that keeps
+    /// none.
+    fn state(&mut self) -> Option<&mut dyn Stateful> {
+        None
     }
+
+    /// Its answers to queries from outside the dataflow (zenoh `get` on
+    /// `topics::query_key`); `None` (the default) for a stage that answers
+    /// none.
+    fn queries(&mut self) -> Option<&mut dyn Answers> {
+        None
+    }
+}
+
+/// A stage's part in the run's steps ([`Stage::role`]).
+pub enum StageRole<'a> {
+    Source(&'a mut dyn Source),
+    Consumer(&'a mut dyn Consumer),
+}
+
+impl dyn Stage + '_ {
+    /// Its [`Consumer`] role, or an error saying it is a source.
+    pub fn consumer(&mut self) -> Result<&mut dyn Consumer> {
+        let name = self.name().to_string();
+        match self.role() {
+            StageRole::Consumer(c) => Ok(c),
+            StageRole::Source(_) => Err(DataflowError::stage(&name, "is a source: it consumes no messages")),
+        }
+    }
+
+    /// Its [`Source`] role, or an error saying it consumes its inputs.
+    pub fn source(&mut self) -> Result<&mut dyn Source> {
+        let name = self.name().to_string();
+        match self.role() {
+            StageRole::Source(s) => Ok(s),
+            StageRole::Consumer(_) => Err(DataflowError::stage(&name, "consumes its inputs: it is not a source")),
+        }
+    }
+
+    /// Whether it is a [`Source`].
+    pub fn is_source(&mut self) -> bool {
+        matches!(self.role(), StageRole::Source(_))
+    }
+}
+
+/// A stage that brings data into the dataflow (ingest, a replayed stage):
+/// it produces one step per call, stamping it with [`Outbox::set_clock`].
+pub trait Source {
+    /// Emits the next step (set the clock with [`Outbox::set_clock`] first).
+    fn produce(&mut self, out: &mut Outbox) -> Result<Produced>;
+
+    /// Called once after the last step; may publish final outputs.
+    fn finish(&mut self, out: &mut Outbox) -> Result<()> {
+        let _ = out;
+        Ok(())
+    }
+
+    /// Number of steps it will produce, when known (progress bars).
+    fn expected_steps(&self) -> Option<u64> {
+        None
+    }
+
+    /// Whether it publishes its watermarks itself (a replayed stage, whose
+    /// recorded watermarks are part of what it plays back).
+    fn emits_own_watermarks(&self) -> bool {
+        false
+    }
+}
+
+/// A stage that consumes its inputs, in the order the runtime gives them,
+/// one step of virtual time at a time.
+pub trait Consumer {
+    /// Handles one input message: reads it with one [`Envelope::read`] per
+    /// input and refuses anything else ([`Envelope::not_an_input`]).
+    fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()>;
 
     /// Called after the last message of each step (before its watermark):
     /// stages that act once per step of virtual time (the trainer's
@@ -77,91 +159,66 @@ pub trait Stage: Send {
         Ok(())
     }
 
-    /// Live mode: whether the stage has work to do between inputs (the
-    /// trainer keeps training). While it does, the runtime runs an empty
-    /// step (just [`Stage::end_step`] and a watermark) whenever no input is
-    /// waiting; the recorded watermarks let replay take the same steps.
-    fn works_while_idle(&self) -> bool {
-        false
-    }
-
-    /// Whether the stage answers queries from outside the dataflow (zenoh
-    /// `get` on `topics::query_key`), with [`Stage::answer`].
-    fn answers_queries(&self) -> bool {
-        false
-    }
-
-    /// Answers one query (its payload) between steps with one or more
-    /// replies, possibly asking other participants first (`ask`). It may
-    /// fill caches (a device's copy of a field) but must never change what
-    /// the stage publishes; an error becomes an error reply.
-    fn answer(&mut self, request: &[u8], ask: &dyn Ask) -> Result<Vec<Vec<u8>>> {
-        let _ = (request, ask);
-        Err(DataflowError::stage(self.name(), "answers no queries"))
-    }
-
-    /// Sources only: emit the next step (set the clock with
-    /// [`Outbox::set_clock`] first).
-    fn produce(&mut self, out: &mut Outbox) -> Result<Produced> {
-        let _ = out;
-        Ok(Produced::Exhausted)
-    }
-
     /// Called once after the last input; may publish final outputs.
     fn finish(&mut self, out: &mut Outbox) -> Result<()> {
         let _ = out;
         Ok(())
     }
 
-    /// Stateful stages: writes the state between two steps into `into`
-    /// (restore with [`Stage::restore`]), streaming, so a large state (the
-    /// trainer's) is never held twice; false for a stage that keeps none.
-    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
-        let _ = into;
-        Ok(false)
+    /// Live mode: whether the stage has work to do between inputs (the
+    /// trainer keeps training). While it does, the runtime runs an empty
+    /// step (just [`Consumer::end_step`] and a watermark) whenever no input
+    /// is waiting; the recorded watermarks let replay take the same steps.
+    fn works_while_idle(&self) -> bool {
+        false
     }
+}
 
-    /// [`Stage::snapshot`], with `blobs` to keep what never changes once
+/// A stage's state between two steps, for checkpoints: written streaming,
+/// so a large state (the trainer's) is never held twice.
+pub trait Stateful {
+    /// Writes the state into `into` (restore with [`Stateful::restore_from`]).
+    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<()>;
+
+    /// Takes the state [`Stateful::snapshot`] wrote, read from `from` as it
+    /// goes (a large state is never held whole beside what it rebuilds).
+    fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()>;
+
+    /// [`Stateful::snapshot`], with `blobs` to keep what never changes once
     /// written (a keyframe's pixels) out of each checkpoint: stored once,
     /// referred to after. By default the same as `snapshot`.
-    fn snapshot_with(&self, into: &mut dyn std::io::Write, blobs: &dyn Blobs) -> Result<bool> {
+    fn snapshot_with(&self, into: &mut dyn std::io::Write, blobs: &dyn Blobs) -> Result<()> {
         let _ = blobs;
         self.snapshot(into)
     }
 
-    /// [`Stage::restore_from`] a state [`Stage::snapshot_with`] wrote.
+    /// [`Stateful::restore_from`] a state [`Stateful::snapshot_with`] wrote.
     fn restore_with(&mut self, from: &mut dyn std::io::Read, blobs: &dyn Blobs) -> Result<()> {
         let _ = blobs;
         self.restore_from(from)
     }
 
-    /// [`Stage::snapshot`] into memory.
-    fn snapshot_bytes(&self) -> Result<Option<Vec<u8>>> {
+    /// [`Stateful::snapshot`] into memory.
+    fn snapshot_bytes(&self) -> Result<Vec<u8>> {
         let mut bytes = Vec::new();
-        Ok(self.snapshot(&mut bytes)?.then_some(bytes))
+        self.snapshot(&mut bytes)?;
+        Ok(bytes)
     }
 
-    /// Takes the state [`Stage::snapshot`] wrote, read from `from` as it
-    /// goes (a large state is never held whole beside what it rebuilds).
-    fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {
-        let _ = from;
-        Err(DataflowError::stage(self.name(), "this stage keeps no state to restore"))
-    }
-
-    /// [`Stage::restore_from`] a state in memory.
+    /// [`Stateful::restore_from`] a state in memory.
     fn restore(&mut self, state: &[u8]) -> Result<()> {
         self.restore_from(&mut &state[..])
     }
+}
 
-    /// Replay sources publish recorded watermarks themselves.
-    fn emits_own_watermarks(&self) -> bool {
-        false
-    }
-
-    /// Sources: number of steps they will produce, when known (progress bars).
-    fn expected_steps(&self) -> Option<u64> {
-        None
-    }
+/// A stage that answers queries from outside the dataflow (a render of a
+/// pose, a model's parameters), between steps.
+pub trait Answers {
+    /// Answers one query (its payload) with one or more replies, possibly
+    /// asking other participants first (`ask`). It may fill caches (a
+    /// device's copy of a field) but must never change what the stage
+    /// publishes; an error becomes an error reply.
+    fn answer(&mut self, request: &[u8], ask: &dyn Ask) -> Result<Vec<Vec<u8>>>;
 }
 
 /// Publishes messages on the bus, in the order given (the runtime's).

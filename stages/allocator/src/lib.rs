@@ -11,7 +11,7 @@
 //! the baseline the paper compares against: one model for everything.
 
 use glam::DVec3;
-use newton_dataflow::{Envelope, InvalidKey, Outbox, Ports, Result, Stage};
+use newton_dataflow::{Consumer, Envelope, InvalidKey, Outbox, Ports, Result, Stage, StageRole, Stateful};
 use newton_msgs::{pb, topics, Topic};
 use serde::Deserialize;
 use std::collections::{BTreeMap, BTreeSet};
@@ -93,7 +93,7 @@ pub struct Decision {
     pub role: Role,
 }
 
-/// Everything the allocator remembers, as saved by [`Stage::snapshot`].
+/// Everything the allocator remembers, as saved by [`Stateful::snapshot`].
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize, Deserialize)]
 struct State {
     /// Anchor keyframe of each model, by model id.
@@ -234,6 +234,16 @@ impl Stage for AllocatorStage {
         ports().outputs
     }
 
+    fn role(&mut self) -> StageRole<'_> {
+        StageRole::Consumer(self)
+    }
+
+    fn state(&mut self) -> Option<&mut dyn Stateful> {
+        Some(self)
+    }
+}
+
+impl Consumer for AllocatorStage {
     fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
         if let Some(snap) = msg.read(topics::TRACKER_POSES)? {
             self.alloc.on_poses(
@@ -246,11 +256,13 @@ impl Stage for AllocatorStage {
         }
         Err(msg.not_an_input("allocator"))
     }
+}
 
-    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
+impl Stateful for AllocatorStage {
+    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<()> {
         bincode::serialize_into(into, &self.alloc.state)
             .map_err(|e| newton_dataflow::DataflowError::stage("allocator", format!("cannot save its state: {e}")))?;
-        Ok(true)
+        Ok(())
     }
 
     fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {
@@ -343,7 +355,7 @@ mod tests {
         let mut first = AllocatorStage::new(&cfg);
         let mut out = Outbox::new("allocator", first.outputs());
         run(&mut first, &inputs[..5], &mut out);
-        let saved = first.snapshot_bytes().unwrap().unwrap();
+        let saved = first.snapshot_bytes().unwrap();
         let mut second = AllocatorStage::new(&cfg);
         second.restore(&saved).unwrap();
         run(&mut second, &inputs[5..], &mut out);

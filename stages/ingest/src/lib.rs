@@ -36,7 +36,7 @@ pub mod fuzzed {
     pub use crate::reader::{load_color, load_depth};
 }
 
-use newton_dataflow::{DataflowError, Outbox, Ports, Produced, Result, Stage};
+use newton_dataflow::{DataflowError, Outbox, Ports, Produced, Result, Stage, StageRole, Stateful};
 use newton_msgs::codec::{self, depth_to_bytes, pack_depth};
 use newton_msgs::{foxglove_msgs, pb, topics, Topic};
 
@@ -217,6 +217,21 @@ impl Stage for IngestStage {
         self.ports.outputs.clone()
     }
 
+    fn role(&mut self) -> StageRole<'_> {
+        StageRole::Source(self)
+    }
+
+    /// A data set on disk: where it is. A live stream cannot be rewound,
+    /// so it keeps no state to resume from.
+    fn state(&mut self) -> Option<&mut dyn Stateful> {
+        match self.source {
+            Source::Recorded { .. } => Some(self),
+            Source::Live { .. } => None,
+        }
+    }
+}
+
+impl newton_dataflow::Source for IngestStage {
     fn produce(&mut self, out: &mut Outbox) -> Result<Produced> {
         let (frame, warnings) = match self.next_frame()? {
             Next::Frame(frame, warnings) => (*frame, warnings),
@@ -289,18 +304,17 @@ impl Stage for IngestStage {
             Source::Live { max_frames, .. } => (*max_frames > 0).then_some(*max_frames as u64),
         }
     }
+}
 
+impl Stateful for IngestStage {
     /// Where a data set on disk is: the next planned frame, the counts and
-    /// how many frames it plans (`next emitted skipped planned`, as text). A live stream cannot be rewound,
-    /// so it keeps no state to resume from.
-    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
-        match &self.source {
-            Source::Recorded { next, plan, .. } => {
-                write!(into, "{next} {} {} {}", self.emitted, self.skipped, plan.len())?;
-                Ok(true)
-            }
-            Source::Live { .. } => Ok(false),
-        }
+    /// how many frames it plans (`next emitted skipped planned`, as text).
+    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<()> {
+        let Source::Recorded { next, plan, .. } = &self.source else {
+            return Err(DataflowError::stage(NAME, "a live stream keeps no state to save"));
+        };
+        write!(into, "{next} {} {} {}", self.emitted, self.skipped, plan.len())?;
+        Ok(())
     }
 
     fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {

@@ -3,7 +3,7 @@
 //! options: against the real ICL-NUIM frames in `../shared/data` and data
 //! sets written here in the exact layouts, with known values.
 
-use newton_dataflow::{Envelope, Outbox, Produced, RecordConfig, RunMode, Stage};
+use newton_dataflow::{Envelope, Outbox, Produced, RecordConfig, RunMode, Source, Stage};
 use newton_dataflow::{McapSink, RunInfo};
 use newton_geom::{Camera, Pose};
 use newton_ingest::{Frame, IngestConfig, IngestKind, IngestStage, Input, Reader};

@@ -3,7 +3,7 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use newton_dataflow::{DataflowError, Envelope, Outbox, Produced, Stage};
+use newton_dataflow::{DataflowError, Envelope, Outbox, Produced, Source, Stage};
 use newton_ingest::{Frame, IngestConfig, IngestKind, IngestStage, Input, Reader};
 use newton_msgs::{codec::frame_depth, pb, topics};
 use std::path::{Path, PathBuf};

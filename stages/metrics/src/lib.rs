@@ -20,7 +20,9 @@ mod series;
 pub use image_metrics::{l1_depth, psnr, ssim};
 pub use series::{mean_std, AroundClosure, Series};
 
-use newton_dataflow::{DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage};
+use newton_dataflow::{
+    Consumer, DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage, StageRole, Stateful,
+};
 use newton_msgs::{pb, topics, Topic};
 use newton_viewstore::{Pixels, ViewStore};
 use std::collections::{BTreeMap, BTreeSet};
@@ -172,7 +174,7 @@ struct Evaluation {
 /// Inputs: `ingest/frames`, `tracker/keyframe`, `allocator/models`,
 /// `allocator/assignment` and, when built with a renderer, `renderer/view`.
 /// Outputs: `metrics/view` (one per rendered test view) and
-/// `metrics/summary` (one, from [`Stage::finish`]).
+/// `metrics/summary` (one, from [`Consumer::finish`]).
 ///
 /// The summary counts ingested frames, distinct keyframes, distinct models
 /// and distinct keyframes assigned as test views; its means are taken over
@@ -194,7 +196,7 @@ pub struct MetricsStage {
 const STATE_MAGIC: &[u8; 8] = b"NWTMETR\x02";
 
 /// What the stage has seen so far: its whole state between steps but the
-/// test views, as [`Stage::snapshot`] saves it (bincode, followed by the
+/// test views, as [`Stateful::snapshot`] saves it (bincode, followed by the
 /// test views).
 #[derive(Default, serde::Serialize, serde::Deserialize)]
 struct Held {
@@ -417,6 +419,16 @@ impl Stage for MetricsStage {
         ports(self.with_renderer).outputs
     }
 
+    fn role(&mut self) -> StageRole<'_> {
+        StageRole::Consumer(self)
+    }
+
+    fn state(&mut self) -> Option<&mut dyn Stateful> {
+        Some(self)
+    }
+}
+
+impl Consumer for MetricsStage {
     fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
         if let Some(frame) = msg.read(topics::INGEST_FRAMES)? {
             return self.on_frame(frame);
@@ -470,8 +482,10 @@ impl Stage for MetricsStage {
         };
         out.emit(topics::METRICS_SUMMARY, |header| pb::MetricsSummary { header: Some(header), ..summary })
     }
+}
 
-    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
+impl Stateful for MetricsStage {
+    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<()> {
         let fail = |e: bincode::Error| DataflowError::stage(NAME, format!("cannot save its state: {e}"));
         into.write_all(STATE_MAGIC).map_err(|e| fail(e.into()))?;
         bincode::serialize_into(&mut *into, &self.held).map_err(fail)?;
@@ -488,7 +502,7 @@ impl Stage for MetricsStage {
             };
             bincode::serialize_into(&mut *into, &(kf, gt)).map_err(fail)?;
         }
-        Ok(true)
+        Ok(())
     }
 
     fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {
@@ -970,7 +984,7 @@ mod tests {
             s.on_message(env, &mut out).unwrap();
         }
         let mut saved = Vec::new();
-        assert!(s.snapshot(&mut saved).unwrap());
+        s.snapshot(&mut saved).unwrap();
         let mut restored = MetricsStage::new(&in_file, true).unwrap();
         restored.restore_from(&mut saved.as_slice()).unwrap();
         let mut outs = out.take();

@@ -1,13 +1,13 @@
-//! The renderer's state as bytes ([`Stage::snapshot`] and
-//! [`Stage::restore`]): the frames waiting for the tracker, every
+//! The renderer's state as bytes ([`Stateful::snapshot`] and
+//! [`Stateful::restore`]): the frames waiting for the tracker, every
 //! keyframe's camera and pose, the models' anchors and their latest
 //! fields (each as a full field snapshot: lossless, so a delta the trainer
 //! sends after a resume applies to it), the test views and the round
 //! bookkeeping. A magic word, then bincode of [`SavedRenderer`] and of each
 //! model in turn (written as they are encoded, never all at once).
 //!
-//! [`Stage::snapshot`]: newton_dataflow::Stage::snapshot
-//! [`Stage::restore`]: newton_dataflow::Stage::restore
+//! [`Stateful::snapshot`]: newton_dataflow::Stateful::snapshot
+//! [`Stateful::restore`]: newton_dataflow::Stateful::restore
 
 use std::collections::BTreeMap;
 use std::io::{Read, Write};

@@ -32,7 +32,9 @@ use std::collections::BTreeMap;
 
 use glam::DVec3;
 use newton_dataflow::PendingFrames;
-use newton_dataflow::{Ask, DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage};
+use newton_dataflow::{
+    Answers, Ask, Consumer, DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage, StageRole, Stateful,
+};
 use newton_field::occupancy::OccupancyGrid;
 use newton_field::snapshot::delta_base;
 use newton_field::{
@@ -464,6 +466,20 @@ impl Stage for RendererStage {
         ports(self.trainer_workers).outputs
     }
 
+    fn role(&mut self) -> StageRole<'_> {
+        StageRole::Consumer(self)
+    }
+
+    fn state(&mut self) -> Option<&mut dyn Stateful> {
+        Some(self)
+    }
+
+    fn queries(&mut self) -> Option<&mut dyn Answers> {
+        Some(self)
+    }
+}
+
+impl Consumer for RendererStage {
     fn on_message(&mut self, msg: &Envelope, _out: &mut Outbox) -> Result<()> {
         self.inputs_this_step += 1;
         // A frame waits encoded until its keyframe claims it.
@@ -505,14 +521,6 @@ impl Stage for RendererStage {
         Err(msg.not_an_input(NAME))
     }
 
-    fn answers_queries(&self) -> bool {
-        true
-    }
-
-    fn answer(&mut self, request: &[u8], ask: &dyn Ask) -> Result<Vec<Vec<u8>>> {
-        Ok(vec![self.answer_request(request, ask)?])
-    }
-
     fn works_while_idle(&self) -> bool {
         self.rounds_in_gaps && self.round_due
     }
@@ -535,13 +543,21 @@ impl Stage for RendererStage {
         }
         Ok(())
     }
+}
 
-    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
-        self.save_state(into).map(|()| true)
+impl Stateful for RendererStage {
+    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<()> {
+        self.save_state(into)
     }
 
     fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {
         self.restore_state(from)
+    }
+}
+
+impl Answers for RendererStage {
+    fn answer(&mut self, request: &[u8], ask: &dyn Ask) -> Result<Vec<Vec<u8>>> {
+        Ok(vec![self.answer_request(request, ask)?])
     }
 }
 

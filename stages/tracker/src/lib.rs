@@ -80,7 +80,7 @@ pub use kinds::PoseKeyframer;
 
 use covisibility::SavedKeyframe;
 use kinds::{External, FrameIn, FrameKind};
-use newton_dataflow::{Blobs, DataflowError, Envelope, Outbox, Ports, Result, Stage};
+use newton_dataflow::{Blobs, Consumer, DataflowError, Envelope, Outbox, Ports, Result, Stage, StageRole, Stateful};
 use newton_geom::{Camera, Pose};
 use newton_msgs::{foxglove_msgs, pb, topics, Topic};
 
@@ -162,7 +162,7 @@ impl TrackerStage {
     }
 }
 
-/// One kept keyframe, as saved by [`Stage::snapshot`].
+/// One kept keyframe, as saved by [`Stateful::snapshot`].
 #[derive(serde::Serialize, serde::Deserialize)]
 pub(crate) struct SavedKept {
     pub(crate) keyframe: SavedKeyframe,
@@ -170,7 +170,7 @@ pub(crate) struct SavedKept {
     pub(crate) travelled: u64,
 }
 
-/// What the tracker stage remembers, as saved by [`Stage::snapshot`]
+/// What the tracker stage remembers, as saved by [`Stateful::snapshot`]
 /// (bincode; floating-point values as bit patterns). Every kind writes
 /// its own part ([`FrameKind::save`]); the rest stays at its default, so
 /// the layout is the same for every kind.
@@ -223,6 +223,16 @@ impl Stage for TrackerStage {
         ports(self.kind).outputs
     }
 
+    fn role(&mut self) -> StageRole<'_> {
+        StageRole::Consumer(self)
+    }
+
+    fn state(&mut self) -> Option<&mut dyn Stateful> {
+        Some(self)
+    }
+}
+
+impl Consumer for TrackerStage {
     fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
         let kind = match &mut self.source {
             Source::External(e) => return e.forward(msg, out),
@@ -288,12 +298,14 @@ impl Stage for TrackerStage {
         }
         Ok(())
     }
+}
 
-    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
+impl Stateful for TrackerStage {
+    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<()> {
         self.save_state(into, None)
     }
 
-    fn snapshot_with(&self, into: &mut dyn std::io::Write, blobs: &dyn Blobs) -> Result<bool> {
+    fn snapshot_with(&self, into: &mut dyn std::io::Write, blobs: &dyn Blobs) -> Result<()> {
         self.save_state(into, Some(blobs))
     }
 
@@ -307,17 +319,16 @@ impl Stage for TrackerStage {
 }
 
 impl TrackerStage {
-    /// Its state (see [`Stage::snapshot_with`]): the rgbd kind's image
+    /// Its state (see [`Stateful::snapshot_with`]): the rgbd kind's image
     /// pyramids into `blobs`, when given, once each.
-    fn save_state(&self, into: &mut dyn std::io::Write, blobs: Option<&dyn Blobs>) -> Result<bool> {
+    fn save_state(&self, into: &mut dyn std::io::Write, blobs: Option<&dyn Blobs>) -> Result<()> {
         let mut saved = SavedTracker { frames: self.frames, ..SavedTracker::default() };
         match &self.source {
             Source::Frames(kind) => kind.save(&mut saved, blobs)?,
             Source::External(e) => saved.external_next = Some(e.next),
         }
         bincode::serialize_into(into, &saved)
-            .map_err(|e| DataflowError::stage("tracker", format!("cannot save its state: {e}")))?;
-        Ok(true)
+            .map_err(|e| DataflowError::stage("tracker", format!("cannot save its state: {e}")))
     }
 
     fn restore_state(&mut self, from: &mut dyn std::io::Read, blobs: Option<&dyn Blobs>) -> Result<()> {

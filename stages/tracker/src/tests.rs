@@ -153,7 +153,7 @@ fn snapshot_and_restore_continue_identically() {
     let mut out = Outbox::new("tracker", first.outputs());
     run(&mut first, &inputs[..3], &mut out);
     let mut second = TrackerStage::new(&cfg());
-    second.restore(&first.snapshot_bytes().unwrap().unwrap()).unwrap();
+    second.restore(&first.snapshot_bytes().unwrap()).unwrap();
     run(&mut second, &inputs[3..], &mut out);
     let got: Vec<_> = out.take().into_iter().map(|e| e.payload).collect();
     assert_eq!(got, expected);
@@ -175,7 +175,7 @@ fn snapshot_and_restore_with_drift_and_loop_closure() {
         let mut out = Outbox::new("tracker", first.outputs());
         run(&mut first, &inputs[..split], &mut out);
         let mut second = TrackerStage::new(&c);
-        second.restore(&first.snapshot_bytes().unwrap().unwrap()).unwrap();
+        second.restore(&first.snapshot_bytes().unwrap()).unwrap();
         run(&mut second, &inputs[split..], &mut out);
         let got: Vec<_> = out.take().into_iter().map(|e| (e.topic, e.seq, e.payload)).collect();
         assert!(got == expected, "restored at frame {split}: outputs differ");
@@ -439,7 +439,7 @@ fn trajectory_kind_takes_the_files_poses_by_timestamp() {
     let mut out = Outbox::new("tracker", first.outputs());
     run(&mut first, &inputs[..12], &mut out);
     let mut second = TrackerStage::new(&c);
-    second.restore(&first.snapshot_bytes().unwrap().unwrap()).unwrap();
+    second.restore(&first.snapshot_bytes().unwrap()).unwrap();
     run(&mut second, &inputs[12..], &mut out);
     let got: Vec<_> = out.take().into_iter().map(|e| e.payload).collect();
     let want: Vec<_> = run_all(&c, &inputs).into_iter().map(|e| e.payload).collect();
@@ -533,7 +533,7 @@ fn the_rgbd_tracker_restored_continues_exactly() {
         let mut first = TrackerStage::new(&c);
         let mut out = Outbox::new("tracker", first.outputs());
         run(&mut first, &inputs[..cut], &mut out);
-        let saved = first.snapshot_bytes().unwrap().unwrap();
+        let saved = first.snapshot_bytes().unwrap();
         let mut second = TrackerStage::new(&c);
         second.restore(&saved).unwrap();
         run(&mut second, &inputs[cut..], &mut out);
@@ -553,7 +553,7 @@ fn the_rgbd_tracker_restored_continues_exactly() {
     first.snapshot_with(&mut saved, &blobs).unwrap();
     let (pyramids, bytes) = blobs.sizes();
     assert_eq!(pyramids, first_kind_keyframes(&first), "one blob per keyframe");
-    let inline = first.snapshot_bytes().unwrap().unwrap();
+    let inline = first.snapshot_bytes().unwrap();
     assert!(
         saved.len() + bytes / 2 < inline.len(),
         "the pyramids left the state: {} + {bytes} vs {}",
@@ -572,7 +572,7 @@ fn the_rgbd_tracker_restored_continues_exactly() {
     let mut gt = TrackerStage::new(&cfg());
     let mut out = Outbox::new("tracker", gt.outputs());
     run(&mut gt, &inputs[..3], &mut out);
-    let err = TrackerStage::new(&c).restore(&gt.snapshot_bytes().unwrap().unwrap()).unwrap_err().to_string();
+    let err = TrackerStage::new(&c).restore(&gt.snapshot_bytes().unwrap()).unwrap_err().to_string();
     assert!(err.contains("another kind"), "{err}");
 }
 

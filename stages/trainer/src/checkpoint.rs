@@ -1,5 +1,5 @@
-//! The trainer's state as bytes ([`Stage::snapshot`] and
-//! [`Stage::restore`]): what a run resumed after a crash, or a trainer
+//! The trainer's state as bytes ([`Stateful::snapshot`] and
+//! [`Stateful::restore`]): what a run resumed after a crash, or a trainer
 //! process started again, continues from. Everything that decides what the
 //! trainer publishes next is saved: each model's field (a full snapshot,
 //! lossless), its optimiser whole (moments, row counts, the rows changed
@@ -14,14 +14,14 @@
 //! then each model and each keyframe view in turn: written as they are
 //! read from the backends and the cache, so a trainer of many models never
 //! holds a second copy of them all. A keyframe's pixels never change: in
-//! a run's checkpoints ([`Stage::snapshot_with`]) they are stored once
+//! a run's checkpoints ([`Stateful::snapshot_with`]) they are stored once
 //! beside them and named, so a checkpoint grows with the models, not with
 //! the stream.
 //!
-//! [`Stage::snapshot_with`]: newton_dataflow::Stage::snapshot_with
+//! [`Stateful::snapshot_with`]: newton_dataflow::Stateful::snapshot_with
 //!
-//! [`Stage::snapshot`]: newton_dataflow::Stage::snapshot
-//! [`Stage::restore`]: newton_dataflow::Stage::restore
+//! [`Stateful::snapshot`]: newton_dataflow::Stateful::snapshot
+//! [`Stateful::restore`]: newton_dataflow::Stateful::restore
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::{Read, Write};

@@ -33,7 +33,7 @@
 //! Lockstep mode trains a fixed number of iterations per step of virtual
 //! time. Live mode trains as fast as it can, in empty steps of
 //! `iterations_per_step` iterations whenever no input is waiting
-//! ([`Stage::works_while_idle`]), and only there
+//! ([`Consumer::works_while_idle`]), and only there
 //! ([`TrainerStage::train_only_when_idle`]): a step with input (every
 //! frame is one) only takes it in, so the trainer keeps up with a camera
 //! however long an iteration takes, and trains in the gaps between frames.
@@ -55,7 +55,9 @@ use newton_viewstore::{Pixels, ViewStore};
 use std::collections::{BTreeMap, BTreeSet};
 
 use newton_dataflow::PendingFrames;
-use newton_dataflow::{Ask, DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage};
+use newton_dataflow::{
+    Answers, Ask, Consumer, DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage, StageRole, Stateful,
+};
 use newton_field::propagate::propagate;
 use newton_field::{BackendFactory, BackendKind, Field, TrainConfig};
 use newton_geom::{Camera, Pose};
@@ -799,6 +801,20 @@ impl Stage for TrainerStage {
         ports(self.cfg.workers, self.instance).outputs
     }
 
+    fn role(&mut self) -> StageRole<'_> {
+        StageRole::Consumer(self)
+    }
+
+    fn state(&mut self) -> Option<&mut dyn Stateful> {
+        Some(self)
+    }
+
+    fn queries(&mut self) -> Option<&mut dyn Answers> {
+        Some(self)
+    }
+}
+
+impl Consumer for TrainerStage {
     fn on_message(&mut self, msg: &Envelope, out: &mut Outbox) -> Result<()> {
         if msg.topic.stage != NAME {
             self.inputs_this_step += 1; // not a peer's hand-off: every worker sees it
@@ -830,25 +846,6 @@ impl Stage for TrainerStage {
             }
         }
         Err(msg.not_an_input(&self.name))
-    }
-
-    fn answers_queries(&self) -> bool {
-        true
-    }
-
-    /// Snapshots on request (zenoh `get` on `newton-query/<run>/trainer`,
-    /// or `.../trainer.k` for a worker, any payload): one
-    /// `TrainerSnapshot` reply per model this worker trains, as it is now.
-    fn answer(&mut self, _request: &[u8], _ask: &dyn Ask) -> Result<Vec<Vec<u8>>> {
-        let header =
-            pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: self.name.clone(), ..Default::default() };
-        self.models
-            .values()
-            .map(|m| {
-                let s = self.snapshot_of(m, m.full_parameters().map_err(|e| self.model_error(m.id, &e))?);
-                Ok(newton_msgs::encode(&pb::TrainerSnapshot { header: Some(header.clone()), ..s }))
-            })
-            .collect()
     }
 
     fn works_while_idle(&self) -> bool {
@@ -892,13 +889,15 @@ impl Stage for TrainerStage {
         );
         self.emit_snapshots(out, Round::Final)
     }
+}
 
-    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<bool> {
-        self.save_state(into, None).map(|()| true)
+impl Stateful for TrainerStage {
+    fn snapshot(&self, into: &mut dyn std::io::Write) -> Result<()> {
+        self.save_state(into, None)
     }
 
-    fn snapshot_with(&self, into: &mut dyn std::io::Write, blobs: &dyn newton_dataflow::Blobs) -> Result<bool> {
-        self.save_state(into, Some(blobs)).map(|()| true)
+    fn snapshot_with(&self, into: &mut dyn std::io::Write, blobs: &dyn newton_dataflow::Blobs) -> Result<()> {
+        self.save_state(into, Some(blobs))
     }
 
     fn restore_from(&mut self, from: &mut dyn std::io::Read) -> Result<()> {
@@ -907,6 +906,23 @@ impl Stage for TrainerStage {
 
     fn restore_with(&mut self, from: &mut dyn std::io::Read, blobs: &dyn newton_dataflow::Blobs) -> Result<()> {
         self.restore_state(from, Some(blobs))
+    }
+}
+
+impl Answers for TrainerStage {
+    /// Snapshots on request (zenoh `get` on `newton-query/<run>/trainer`,
+    /// or `.../trainer.k` for a worker, any payload): one
+    /// `TrainerSnapshot` reply per model this worker trains, as it is now.
+    fn answer(&mut self, _request: &[u8], _ask: &dyn Ask) -> Result<Vec<Vec<u8>>> {
+        let header =
+            pb::Header { schema_version: newton_msgs::SCHEMA_VERSION, stage: self.name.clone(), ..Default::default() };
+        self.models
+            .values()
+            .map(|m| {
+                let s = self.snapshot_of(m, m.full_parameters().map_err(|e| self.model_error(m.id, &e))?);
+                Ok(newton_msgs::encode(&pb::TrainerSnapshot { header: Some(header.clone()), ..s }))
+            })
+            .collect()
     }
 }
 
@@ -1188,7 +1204,7 @@ mod tests {
             let mut first = TrainerStage::new(&config(0.0), cpu()).unwrap();
             let mut out = Outbox::new(NAME, first.outputs());
             let mut got = run(&mut first, &mut out, &stream[..cut]);
-            let saved = first.snapshot_bytes().unwrap().unwrap();
+            let saved = first.snapshot_bytes().unwrap();
             drop(first);
             let mut second = TrainerStage::new(&config(1024.0), cpu()).unwrap();
             second.restore(&saved).unwrap();
@@ -1210,7 +1226,7 @@ mod tests {
         first.snapshot_with(&mut saved, &blobs).unwrap();
         let (count, pixels) = blobs.sizes();
         assert_eq!((stored, count), (4, 4), "each training keyframe's pixels, once");
-        let inline = first.snapshot_bytes().unwrap().unwrap();
+        let inline = first.snapshot_bytes().unwrap();
         let left = inline.len() - saved.len();
         assert!(left <= pixels && left + 4 * 64 >= pixels, "the pixels ({pixels} bytes) left it ({left} bytes fewer)");
         let mut second = TrainerStage::new(&config(1024.0), cpu()).unwrap();

@@ -14,7 +14,9 @@ use anyhow::{bail, Context, Result};
 use clap::Parser;
 use newton_dataflow::runtime::{self, RecorderSetup, RunContext, RECORDER};
 use newton_dataflow::Bus;
-use newton_dataflow::{BusConfig, BusMode, Outbox, Produced, RecordConfig, RunConfig, RunMode, Stage};
+use newton_dataflow::{
+    BusConfig, BusMode, Outbox, Produced, RecordConfig, RunConfig, RunMode, Source, Stage, StageRole,
+};
 use newton_dataflow::{McapWriter, WriterOptions};
 use newton_dataflow::{Recorder, RunInfo};
 use newton_ingest::{IngestConfig, IngestKind, Reader};
@@ -121,12 +123,21 @@ impl Stage for MemorySource {
     fn name(&self) -> &str {
         "ingest"
     }
+
     fn inputs(&self) -> Vec<Topic> {
         vec![]
     }
+
     fn outputs(&self) -> Vec<Topic> {
         vec![topics::INGEST_FRAMES.topic()]
     }
+
+    fn role(&mut self) -> StageRole<'_> {
+        StageRole::Source(self)
+    }
+}
+
+impl Source for MemorySource {
     fn produce(&mut self, out: &mut Outbox) -> newton_dataflow::Result<Produced> {
         if self.i == 0 {
             if let Ok(mut s) = self.started.lock() {
