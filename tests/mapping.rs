@@ -115,7 +115,7 @@ fn world_centric_replay_keeps_the_tracker_output_and_trains_one_model() {
 /// same bytes, and `replay --from renderer` rebuilds them from the deltas.
 #[test]
 fn incremental_snapshots_rebuild_the_trainers_parameters_bit_for_bit() {
-    use newton_field::{snapshot::delta_base, Field};
+    use newton_field::{delta_base, Field};
     // The cpu profile (with its proposal network), briefly, snapshotting often.
     let sets = [
         "stages.ingest.max_frames=60",

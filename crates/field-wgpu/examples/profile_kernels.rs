@@ -7,7 +7,7 @@
 
 use std::time::Instant;
 
-use newton_field::mlp::MlpLayout;
+use newton_field::reference::MlpLayout;
 use newton_field::{Field, TrainConfig};
 use newton_field_wgpu::kernels::EncodedForward;
 use newton_field_wgpu::kernels::{Encoding, GpuGrid, SortScratch};

@@ -1,4 +1,4 @@
-//! Adam on the GPU (`adam.wgsl`), with `newton_field::adam`'s semantics:
+//! Adam on the GPU (`adam.wgsl`), with `crates/field/src/adam.rs`'s semantics:
 //! the learning-rate schedule (`AdamConfig::lr_at`), bias correction, MLP
 //! weights updated densely with the global step count, hash-table rows
 //! updated lazily (only rows the backward touched; each row keeps its own

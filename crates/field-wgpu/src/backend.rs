@@ -21,7 +21,7 @@
 //!   gradient with atomics (`WgpuField::set_deterministic`), for live
 //!   mode: the parameters then vary in their last bits from run to run.
 
-use newton_field::backend::{check_load, check_render_rays};
+use newton_field::{reference::check_load, reference::check_render_rays};
 use newton_field::{
     Adam, AdamConfig, Backend, BackendFactory, ChangedRows, Field, FieldError, LossStats, OccupancyGrid,
     OccupancyTracker, PassConfig, Rays, Rendered,

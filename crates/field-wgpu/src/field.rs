@@ -38,10 +38,10 @@
 //! `Field::loss_and_grad`'s chunks), the table gradient per row in
 //! (sample, corner) order, the per-ray losses on the host in f64.
 
-use newton_field::loss::LossConfig;
-use newton_field::occupancy::CELLS;
-use newton_field::sampler::{midpoints, pdf_edges, SamplerConfig};
-use newton_field::sphere::to_spherical;
+use newton_field::reference::to_spherical;
+use newton_field::reference::CELLS;
+use newton_field::LossConfig;
+use newton_field::{reference::midpoints, reference::pdf_edges, SamplerConfig};
 use newton_field::{Adam, AdamConfig, Field, LossStats, OccupancyGrid, RayOutput, Rays, Rendered};
 
 use crate::adam::{GpuAdam, Moments};
@@ -59,7 +59,7 @@ use crate::shaders::compose;
 use crate::GpuError;
 
 /// Spherical-harmonic coefficients of the view direction.
-const SH_DIM: usize = newton_field::sh::SH_DIM;
+const SH_DIM: usize = newton_field::reference::SH_DIM;
 
 /// Samples per rendering chunk unless the device's buffer limit asks for
 /// fewer ([`WgpuField::render_chunk_samples`]).
@@ -412,17 +412,18 @@ impl RenderBatch {
 struct FieldShape {
     enc_dim: usize,
     geo: usize,
-    density: newton_field::mlp::MlpLayout,
-    color: newton_field::mlp::MlpLayout,
+    density: newton_field::reference::MlpLayout,
+    color: newton_field::reference::MlpLayout,
     /// The proposal network's encoding width and MLP, if there is one.
-    proposal: Option<(usize, newton_field::mlp::MlpLayout)>,
+    proposal: Option<(usize, newton_field::reference::MlpLayout)>,
 }
 
 impl FieldShape {
     /// The most 32-bit values one sample needs in any one buffer.
     fn widest(&self) -> usize {
-        let widest =
-            |l: &newton_field::mlp::MlpLayout| l.layers.iter().map(|l| l.inputs.max(l.outputs)).max().unwrap_or(1);
+        let widest = |l: &newton_field::reference::MlpLayout| {
+            l.layers.iter().map(|l| l.inputs.max(l.outputs)).max().unwrap_or(1)
+        };
         let proposal = self.proposal.as_ref().map_or(1, |(e, l)| (*e).max(widest(l)));
         self.enc_dim.max(self.geo + SH_DIM).max(widest(&self.density)).max(widest(&self.color)).max(3).max(proposal)
     }

@@ -25,7 +25,7 @@
 
 use std::fmt::Write;
 
-use newton_field::mlp::{Activation, MlpLayout};
+use newton_field::{reference::Activation, reference::MlpLayout};
 
 use crate::context::{Gpu, Kernel, WG};
 use crate::mlp::{act_code, MlpBuffers, MlpKernels};

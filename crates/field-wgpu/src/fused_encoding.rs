@@ -18,7 +18,7 @@
 
 use std::fmt::Write;
 
-use newton_field::mlp::MlpLayout;
+use newton_field::reference::MlpLayout;
 use newton_field::GridLayout;
 
 use crate::context::{Gpu, Kernel, WG};

@@ -68,7 +68,7 @@ impl Loss {
     }
 }
 
-/// The distortion loss (`distortion.wgsl`, `newton_field::loss::distortion`).
+/// The distortion loss (`distortion.wgsl`, `newton_field::reference::distortion`).
 pub struct Distortion {
     kernel: Kernel,
 }

@@ -29,7 +29,7 @@
 
 use std::fmt::Write;
 
-use newton_field::mlp::MlpLayout;
+use newton_field::reference::MlpLayout;
 use newton_field::GridLayout;
 
 use crate::context::{Gpu, Kernel, WG};
@@ -49,7 +49,7 @@ pub const MARCH_OUT: usize = 6;
 const BUFFERS: u32 = 10;
 
 /// Spherical-harmonic coefficients of the view direction.
-const SH_DIM: usize = newton_field::sh::SH_DIM;
+const SH_DIM: usize = newton_field::reference::SH_DIM;
 
 /// Whether [`FusedMarch`] handles a field with `grid`, `density` and
 /// `color` networks and `geo` geometric features on an adapter with

@@ -12,7 +12,7 @@
 //! of samples ([`MlpKernels::chunk`]); one chunk reproduces the CPU's
 //! summation order.
 
-use newton_field::mlp::{Activation, Linear, MlpLayout};
+use newton_field::{reference::Activation, reference::Linear, reference::MlpLayout};
 
 use crate::context::{Gpu, Kernel, WG};
 use crate::params::{count, ActivationBackward, LinearBackwardDw, LinearBackwardDx, LinearForward, ReducePartials};

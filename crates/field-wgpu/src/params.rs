@@ -234,7 +234,7 @@ mod tests {
             assert_eq!(wgsl_params(&code).as_ref(), Some(want), "{kernel}");
         }
         // The fused MLPs' generated code.
-        let layout = newton_field::mlp::MlpLayout::new(4, 8, 1, 2, newton_field::mlp::Activation::None);
+        let layout = newton_field::reference::MlpLayout::new(4, 8, 1, 2, newton_field::reference::Activation::None);
         for code in [crate::fused::forward_source(&layout), crate::fused::backward_source(&layout, true)] {
             assert_eq!(wgsl_params(&code), Some(fields::<Count>()));
         }

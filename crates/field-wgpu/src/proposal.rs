@@ -1,4 +1,4 @@
-//! The proposal network on the GPU (`newton_field::proposal`): its hash
+//! The proposal network on the GPU (`crates/field/src/proposal.rs`): its hash
 //! grid and MLP with their gradients and Adam state, the forward from
 //! proposal samples to their densities and weights
 //! (`proposal_weights.wgsl`), and the backward of the proposal loss
@@ -22,7 +22,7 @@
 //! kernels (weights and loss) walk a ray's samples in order in one
 //! invocation: no atomics, the CPU's summation order.
 
-use newton_field::proposal::Proposal;
+use newton_field::reference::Proposal;
 
 use crate::adam::{GpuAdam, Moments, StepRates};
 use crate::context::{Gpu, Kernel, WG};

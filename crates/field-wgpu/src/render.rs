@@ -1,6 +1,6 @@
 //! Volume rendering on the GPU, forward and backward, one invocation per
 //! ray (`render_forward.wgsl`, `render_backward.wgsl`), the same recurrences
-//! as `newton_field::render`: a ray's samples are walked in order by one
+//! as `crates/field/src/render.rs`: a ray's samples are walked in order by one
 //! invocation, so there is nothing to reduce across invocations. The
 //! forward's compositing (`composite.wgsl`) is shared with the fused ray
 //! march ([`crate::march`]).

@@ -10,7 +10,7 @@
 mod common;
 
 use common::{assert_close, rand, rand_vec};
-use newton_field::encoding::GridConfig;
+use newton_field::GridConfig;
 use newton_field::{Adam, AdamConfig, Field, FieldConfig, FieldGrads};
 use newton_field_wgpu::kernels::{GpuAdam, Moments};
 

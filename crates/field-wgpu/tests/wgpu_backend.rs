@@ -7,7 +7,7 @@ mod common;
 
 use common::rand;
 use newton_field::conformance;
-use newton_field::encoding::GridConfig;
+use newton_field::GridConfig;
 use newton_field::{Adam, AdamConfig, Backend, CpuBackend, Field, Rays};
 use newton_field_wgpu::WgpuBackend;
 

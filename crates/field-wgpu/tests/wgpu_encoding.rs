@@ -1,4 +1,4 @@
-//! The hash encoding kernels against `newton_field::encoding`.
+//! The hash encoding kernels against `crates/field/src/encoding.rs`.
 //!
 //! Tolerances (relative, floor 1e-3, i.e. absolute below 1e-3): forward
 //! 1e-5, backward 1e-4 — the corner indices and the summation order are
@@ -12,7 +12,7 @@
 mod common;
 
 use common::{assert_close, rand, rand_vec, scale};
-use newton_field::encoding::{GridConfig, GridLayout, Touched};
+use newton_field::{reference::Touched, GridConfig, GridLayout};
 use newton_field_wgpu::kernels::{Encoding, GpuGrid, SortScratch};
 
 fn configs() -> Vec<GridConfig> {

@@ -24,10 +24,10 @@
 mod common;
 
 use common::{assert_close, assert_close_past_kinks, rand, scale};
-use newton_field::encoding::GridConfig;
-use newton_field::loss::LossConfig;
-use newton_field::sampler::{SamplerConfig, Spacing};
+use newton_field::GridConfig;
+use newton_field::LossConfig;
 use newton_field::{Adam, AdamConfig, Field, FieldConfig, FieldGrads, LossStats, PassConfig, Rays};
+use newton_field::{SamplerConfig, Spacing};
 use newton_field_wgpu::{sample_rays, Readback, WgpuField};
 
 fn config() -> FieldConfig {

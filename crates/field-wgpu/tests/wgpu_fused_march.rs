@@ -23,11 +23,11 @@
 mod common;
 
 use common::{assert_close, rand, scale};
-use newton_field::encoding::GridConfig;
-use newton_field::occupancy::RES;
-use newton_field::sampler::{SamplerConfig, Spacing};
-use newton_field::sphere::to_spherical;
+use newton_field::reference::to_spherical;
+use newton_field::reference::RES;
+use newton_field::GridConfig;
 use newton_field::{AdamConfig, Field, FieldConfig, OccupancyGrid, ProposalConfig, Rendered};
+use newton_field::{SamplerConfig, Spacing};
 use newton_field_wgpu::WgpuField;
 
 fn config(proposal: bool) -> FieldConfig {

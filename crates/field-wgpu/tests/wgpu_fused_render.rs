@@ -19,10 +19,10 @@
 mod common;
 
 use common::{assert_close, rand, rand_vec, scale};
-use newton_field::encoding::{GridConfig, GridLayout};
-use newton_field::mlp::{Activation, Mlp, MlpActs, MlpLayout};
-use newton_field::sampler::{SamplerConfig, Spacing};
+use newton_field::{reference::Activation, reference::Mlp, reference::MlpActs, reference::MlpLayout};
 use newton_field::{AdamConfig, Field, FieldConfig, OccupancyGrid, ProposalConfig};
+use newton_field::{GridConfig, GridLayout};
+use newton_field::{SamplerConfig, Spacing};
 use newton_field_wgpu::kernels::FusedMlp;
 use newton_field_wgpu::kernels::MlpBuffers;
 use newton_field_wgpu::kernels::{encoding_fusable, EncodedForward};

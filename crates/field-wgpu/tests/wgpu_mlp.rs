@@ -1,4 +1,4 @@
-//! The MLP kernels against `newton_field::mlp`, on the shapes of the
+//! The MLP kernels against `crates/field/src/mlp.rs`, on the shapes of the
 //! field's density (encoding → 64 → 1 + G, no output activation) and colour
 //! (G + 16 → 64 → 64 → 3, sigmoid) networks and an odd-sized one.
 //!
@@ -13,7 +13,9 @@
 mod common;
 
 use common::{assert_close, rand_vec};
-use newton_field::mlp::{Activation, Linear, Mlp, MlpActs, MlpLayout};
+use newton_field::{
+    reference::Activation, reference::Linear, reference::Mlp, reference::MlpActs, reference::MlpLayout,
+};
 use newton_field_wgpu::kernels::{MlpBuffers, MlpKernels};
 
 #[test]

@@ -7,7 +7,7 @@
 mod common;
 
 use newton_field::conformance;
-use newton_field::encoding::GridConfig;
+use newton_field::GridConfig;
 use newton_field::{Adam, AdamConfig, Backend, Field, FieldConfig, ProposalConfig, Rays};
 use newton_field_wgpu::WgpuBackend;
 

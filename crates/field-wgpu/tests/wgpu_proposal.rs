@@ -32,13 +32,13 @@
 mod common;
 
 use common::{assert_close, rand, scale, worst_rel};
-use newton_field::encoding::GridConfig;
-use newton_field::field::{DENSITY_CLAMP, DENSITY_SHIFT};
-use newton_field::loss::LossConfig;
-use newton_field::mlp::MlpActs;
-use newton_field::render::weights_forward;
-use newton_field::sampler::{SamplerConfig, Spacing};
+use newton_field::reference::weights_forward;
+use newton_field::reference::MlpActs;
+use newton_field::GridConfig;
+use newton_field::LossConfig;
+use newton_field::{reference::DENSITY_CLAMP, reference::DENSITY_SHIFT};
 use newton_field::{Adam, AdamConfig, Field, FieldConfig, FieldGrads, OccupancyGrid, PassConfig, ProposalConfig, Rays};
+use newton_field::{SamplerConfig, Spacing};
 use newton_field_wgpu::{proposal_bins, resample, Readback, SampleBatch, WgpuField};
 
 fn config() -> FieldConfig {

@@ -18,10 +18,10 @@
 mod common;
 
 use common::{assert_close, rand, scale};
-use newton_field::encoding::GridConfig;
-use newton_field::occupancy::{cell_of, RES};
-use newton_field::sampler::{midpoints, SamplerConfig, Spacing};
-use newton_field::sphere::to_spherical;
+use newton_field::reference::to_spherical;
+use newton_field::GridConfig;
+use newton_field::{reference::cell_of, reference::RES};
+use newton_field::{reference::midpoints, SamplerConfig, Spacing};
 use newton_field::{AdamConfig, Field, FieldConfig, OccupancyGrid};
 use newton_field_wgpu::kernels::{occupancy_words, RenderSamples, SampleBuffers};
 use newton_field_wgpu::WgpuField;

@@ -1,5 +1,5 @@
-//! Volume rendering and the losses against `newton_field::render` and
-//! `newton_field::loss`.
+//! Volume rendering and the losses against `crates/field/src/render.rs` and
+//! `crates/field/src/loss.rs`.
 //!
 //! Tolerances: render forward 2e-5 (weights) and 5e-5 (colour, depth,
 //! accumulation: sums over 48 samples) relative with a floor of 1e-3 of the
@@ -14,8 +14,8 @@
 mod common;
 
 use common::{assert_close, rand, rand_vec, scale};
-use newton_field::loss::{abs_error, distortion, squared_error};
-use newton_field::render::{render_backward, render_forward, RayGrad};
+use newton_field::{reference::abs_error, reference::distortion, reference::squared_error};
+use newton_field::{reference::render_backward, reference::render_forward, reference::RayGrad};
 use newton_field_wgpu::kernels::{valid_depth, Distortion, Loss, LossScales};
 use newton_field_wgpu::kernels::{RaySamples, Render, RAY_GRAD, RAY_OUT};
 

@@ -142,7 +142,7 @@ impl OccupancyGrid {
     }
 
     /// Marks the cells where `σ / u²` of `field` reaches `threshold` at any
-    /// of the [`POINTS`] lattice points of the cell (sub-cell centres).
+    /// of the `POINTS` (4 x 4 x 8) lattice points of the cell (sub-cell centres).
     /// Deterministic; cells are independent, so the thread count cannot
     /// matter.
     pub fn from_field(field: &Field<f32>, threshold: f32) -> OccupancyGrid {

@@ -48,7 +48,7 @@ pub trait Real:
     fn max(self, o: Self) -> Self;
     fn min(self, o: Self) -> Self;
     /// Fused `self * a + b` (one rounding). Only fast where the CPU has FMA
-    /// and the caller was compiled for it; kernels use [`madd`].
+    /// and the caller was compiled for it; kernels use `madd`.
     fn mul_add(self, a: Self, b: Self) -> Self;
     fn is_finite(self) -> bool;
     /// `floor(self)` as an integer, saturating.

@@ -52,33 +52,9 @@ pub fn from_spherical<T: Real>(s: [T; 3]) -> [T; 3] {
     [r * cos_el * cos_az, r * sin_el, r * cos_el * sin_az]
 }
 
-/// Jacobian `∂(θ, φ, u) / ∂(x, y, z)` at `p` (rows θ, φ, u). Singular on the
-/// y axis (where θ is undefined) and at the origin; returns zeros there.
-/// Training needs no gradient w.r.t. positions; this is for callers that do
-/// (pose refinement, normals).
-pub fn jacobian<T: Real>(p: [T; 3]) -> [[T; 3]; 3] {
-    let [x, y, z] = p;
-    let rho2 = x * x + z * z;
-    let r2 = rho2 + y * y;
-    let zero = [[T::ZERO; 3]; 3];
-    if rho2 <= T::ZERO || r2 <= T::ZERO {
-        return zero;
-    }
-    let rho = rho2.sqrt();
-    let r = r2.sqrt();
-    let two_pi = T::TWO * T::PI;
-    let dtheta = [-z / (two_pi * rho2), T::ZERO, x / (two_pi * rho2)];
-    let k = T::ONE / (T::PI * r2 * rho);
-    let dphi = [-x * y * k, rho2 * k, -z * y * k];
-    let q = -T::ONE / (r * (T::ONE + r) * (T::ONE + r));
-    let du = [x * q, y * q, z * q];
-    [dtheta, dphi, du]
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::check::{derivative, rel_error, FLOOR, TOLERANCE};
 
     #[test]
     fn axes_map_where_documented() {
@@ -104,29 +80,5 @@ mod tests {
                 assert!((p[k] - q[k]).abs() < 1e-9 * (1.0 + p[k].abs()), "{p:?} {q:?}");
             }
         }
-    }
-
-    #[test]
-    #[allow(clippy::needless_range_loop)] // a Jacobian reads best by index
-    fn jacobian_matches_finite_differences() {
-        let mut worst = 0.0f64;
-        for &p in &[[0.3, -0.2, 1.7], [-4.0, 0.5, -0.1], [1.0, 3.0, 2.0], [-0.5, -0.1, -0.3]] {
-            let j = jacobian(p);
-            for c in 0..3 {
-                for row in 0..3 {
-                    let mut q = p;
-                    let num = derivative(
-                        |v| {
-                            q[c] = v;
-                            to_spherical(q)[row]
-                        },
-                        p[c],
-                    );
-                    worst = worst.max(rel_error(num, j[row][c], FLOOR));
-                }
-            }
-        }
-        eprintln!("gradcheck spherical jacobian: worst relative error {worst:e}");
-        assert!(worst < TOLERANCE, "worst relative error {worst:e}");
     }
 }

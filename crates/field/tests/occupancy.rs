@@ -7,7 +7,7 @@
 mod common;
 use common::{config as test_config, room};
 
-use newton_field::occupancy::FIELD_THRESHOLD;
+use newton_field::reference::FIELD_THRESHOLD;
 use newton_field::{psnr, render_view, OccupancyGrid, Trainer};
 
 const FRAMES: usize = 10;

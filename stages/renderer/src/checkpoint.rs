@@ -14,7 +14,7 @@ use std::io::{Read, Write};
 
 use newton_dataflow::{DataflowError, Result};
 use newton_dataflow::{PendingFrames, SavedFrames};
-use newton_field::occupancy::OccupancyGrid;
+use newton_field::OccupancyGrid;
 use newton_field::{Field, SamplerConfig, SnapshotBase};
 use newton_geom::{Camera, Pose};
 use serde::{Deserialize, Serialize};

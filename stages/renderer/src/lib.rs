@@ -35,8 +35,8 @@ use newton_dataflow::PendingFrames;
 use newton_dataflow::{
     Answers, Ask, Consumer, DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage, StageRole, Stateful,
 };
-use newton_field::occupancy::OccupancyGrid;
-use newton_field::snapshot::delta_base;
+use newton_field::delta_base;
+use newton_field::OccupancyGrid;
 use newton_field::{
     render_rows_with, Backend, BackendFactory, BackendKind, Field, PassConfig, SamplerConfig, Spacing, TrainConfig,
 };

@@ -18,7 +18,7 @@
 //! except the first, any after propagation, and one after every
 //! `snapshot_max_deltas` deltas, which are full (the rows that left their
 //! initial value): a consumer that saw every snapshot rebuilds the exact
-//! parameters ([`newton_field::snapshot`]).
+//! parameters (`crates/field/src/snapshot.rs`).
 //!
 //! Workers (`workers = n`): the stage runs as n instances `trainer.1` ..
 //! `trainer.n`, threads of one process or `newton stage trainer --worker
@@ -58,7 +58,7 @@ use newton_dataflow::PendingFrames;
 use newton_dataflow::{
     Answers, Ask, Consumer, DataflowError, Envelope, InvalidKey, Outbox, Ports, Result, Stage, StageRole, Stateful,
 };
-use newton_field::propagate::propagate;
+use newton_field::propagate;
 use newton_field::{BackendFactory, BackendKind, Field, TrainConfig};
 use newton_geom::{Camera, Pose};
 use newton_msgs::topics::Typed;

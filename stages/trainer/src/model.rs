@@ -5,10 +5,10 @@
 //! the anchor's and the views' world poses, and with them only the
 //! anchor-frame rays this model is trained on next; the field is untouched.
 
-use newton_field::backend::Backend;
-use newton_field::occupancy::{OccupancyGrid, OccupancyTracker};
-use newton_field::train::pixel_ray;
+use newton_field::pixel_ray;
+use newton_field::Backend;
 use newton_field::{Adam, ChangedRows, Field, FieldError, LossStats, Rays, SnapshotBase, TrainConfig};
+use newton_field::{OccupancyGrid, OccupancyTracker};
 use newton_geom::{Camera, Pose};
 use newton_rng::{below, Purpose};
 

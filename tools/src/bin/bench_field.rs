@@ -35,7 +35,7 @@
 
 use anyhow::Result;
 use clap::Parser;
-use newton_field::mlp::{Mlp, MlpActs};
+use newton_field::{reference::Mlp, reference::MlpActs};
 use newton_field::{with_threads, Field, Phase, PhaseTimes, TrainConfig, TrainView, Trainer};
 use newton_scene::{Generator, NoiseConfig, SceneConfig, SceneKind};
 use std::hint::black_box;

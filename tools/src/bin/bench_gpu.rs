@@ -163,7 +163,7 @@ fn per_sample(cfg: &TrainConfig) -> PerSample {
     // Forward: coordinates, 8 corners per level, the encoding written and
     // read, each layer's output written and read, σ and the colour input,
     // the renderer's σ, colour, t, δ and weight.
-    let outs = |m: &newton_field::mlp::MlpLayout| m.layers.iter().map(|x| x.outputs as f64).sum::<f64>();
+    let outs = |m: &newton_field::reference::MlpLayout| m.layers.iter().map(|x| x.outputs as f64).sum::<f64>();
     let g = cfg.field.geo_features as f64;
     let cin = g + 16.0;
     let fwd =
@@ -264,7 +264,7 @@ fn bench(args: &Args, gpu: &Gpu, name: &str, gen: &Generator, views: &[TrainView
     let mut one = Rays::default();
     for py in 0..cam.height {
         for px in 0..cam.width {
-            let (o, d, _) = newton_field::train::pixel_ray(&cam, &anchor_from_camera, px as f64, py as f64);
+            let (o, d, _) = newton_field::pixel_ray(&cam, &anchor_from_camera, px as f64, py as f64);
             one.push(o, d, [0.0; 3], 0.0);
         }
     }

@@ -161,7 +161,7 @@ pub struct FieldGrads<T> {
     pub proposal_touched: Vec<Touched>,
     pub proposal_mlp: Vec<T>,
     /// Largest volume-rendering weight of the training samples in each
-    /// occupancy cell ([`crate::occupancy`]) since the last clear.
+    /// occupancy cell (`occupancy.rs`) since the last clear.
     pub cell_max: Vec<T>,
     features: usize,
     proposal_features: usize,
@@ -327,7 +327,7 @@ pub struct PassConfig {
     pub chunk_rays: usize,
 }
 
-/// Losses of one batch (means as in [`crate::loss`]).
+/// Losses of one batch (means as in `loss.rs`).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct LossStats {
     /// `rgb + λ_depth depth + λ_dist distortion + λ_prop proposal`.
@@ -459,7 +459,7 @@ impl<T: Real> Field<T> {
     }
 
     /// Density at spherical coordinates `coords` (encoding and density
-    /// network only), in blocks of [`DENSITY_BLOCK`] points.
+    /// network only), in blocks of `DENSITY_BLOCK` (4096) points.
     pub fn density_at(&self, coords: &[[T; 3]]) -> Vec<T> {
         let e = self.grid.output_dim();
         let dout = 1 + self.config.geo_features;
