@@ -83,7 +83,7 @@ fn training_views(rec: &LoadedRecording) -> Result<Vec<View>> {
     let decode_all = |t| rec.topics.get(&t).map(Vec::as_slice).unwrap_or_default();
     let mut test = std::collections::BTreeSet::new();
     for m in decode_all(topics::ALLOCATOR_ASSIGNMENT.topic()) {
-        let a: pb::Assignment = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+        let a: pb::Assignment = topics::ALLOCATOR_ASSIGNMENT.decode(m.topic, &m.payload)?;
         if a.role == pb::ViewRole::Test as i32 {
             test.insert(a.keyframe_id);
         }
@@ -92,7 +92,7 @@ fn training_views(rec: &LoadedRecording) -> Result<Vec<View>> {
         decode_all(topics::INGEST_FRAMES.topic()).iter().map(|e| (e.seq, e)).collect();
     let mut views: BTreeMap<u64, View> = BTreeMap::new();
     for m in decode_all(topics::TRACKER_KEYFRAME.topic()) {
-        let kf: pb::Keyframe = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+        let kf: pb::Keyframe = topics::TRACKER_KEYFRAME.decode(m.topic, &m.payload)?;
         if test.contains(&kf.keyframe_id) {
             continue;
         }
@@ -100,7 +100,7 @@ fn training_views(rec: &LoadedRecording) -> Result<Vec<View>> {
         else {
             continue;
         };
-        let f: pb::RgbdFrame = newton_msgs::decode(&frame.topic.name(), &frame.payload)?;
+        let f: pb::RgbdFrame = topics::INGEST_FRAMES.decode(frame.topic, &frame.payload)?;
         let Some(camera) = f.camera else { continue };
         views.insert(kf.keyframe_id, View { keyframe: kf.keyframe_id, pose, camera });
     }

@@ -29,7 +29,7 @@ fn published_keyframes(rec: &LoadedRecording) -> Result<BTreeMap<u64, PublishedK
     let Some(kfs) = rec.topics.get(&topics::TRACKER_KEYFRAME) else { return Ok(out) };
     let frames = rec.topics.get(&topics::INGEST_FRAMES);
     for m in kfs {
-        let kf: pb::Keyframe = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+        let kf: pb::Keyframe = topics::TRACKER_KEYFRAME.decode(m.topic, &m.payload)?;
         let Some(pose) = kf.pose.and_then(|p| Pose::from_tum(p.to_array())) else { continue };
         let mut truth = None;
         if let Some(f) = frames.and_then(|f| f.iter().find(|e| e.seq == kf.frame_seq)) {
@@ -149,7 +149,7 @@ pub fn loop_closures(rec: &LoadedRecording) -> Result<Vec<LoopClosure>> {
                 current.insert(id, k.pose);
             }
         }
-        let snap: pb::PoseSnapshot = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+        let snap: pb::PoseSnapshot = topics::TRACKER_POSES.decode(m.topic, &m.payload)?;
         let mut keyframes = Vec::new();
         for kp in &snap.poses {
             let (Some(k), Some(before), Some(after)) = (
@@ -177,7 +177,7 @@ pub fn apply_last_correction<T>(
     pose_of: impl Fn(&mut T) -> &mut Pose,
 ) -> Result<()> {
     if let Some(last) = rec.topics.get(&topics::TRACKER_POSES).and_then(|v| v.last()) {
-        let snap: pb::PoseSnapshot = newton_msgs::decode(&last.topic.name(), &last.payload)?;
+        let snap: pb::PoseSnapshot = topics::TRACKER_POSES.decode(last.topic, &last.payload)?;
         for kp in snap.poses {
             if let (Some(k), Some(p)) =
                 (keyframes.get_mut(&kp.keyframe_id), kp.pose.and_then(|p| Pose::from_tum(p.to_array())))

@@ -261,7 +261,7 @@ pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
     let mut wanted: std::collections::BTreeSet<u64> = strip_picks(&seqs).into_iter().chain(broken).collect();
     let mut pose_only = std::collections::BTreeSet::new();
     for m in rec.topics.get(&topics::TRACKER_KEYFRAME).map(Vec::as_slice).unwrap_or(&[]) {
-        if let Ok(k) = newton_msgs::decode::<pb::Keyframe>(&m.topic.name(), &m.payload) {
+        if let Ok(k) = topics::TRACKER_KEYFRAME.decode(m.topic, &m.payload) {
             pose_only.insert(k.frame_seq);
         }
     }
@@ -269,7 +269,7 @@ pub fn load_recording(path: &Path) -> Result<LoadedRecording> {
     let last_views = last_round(views);
     let rendered: std::collections::BTreeSet<u64> = last_views
         .iter()
-        .filter_map(|m| newton_msgs::decode::<pb::RenderedView>(&m.topic.name(), &m.payload).ok())
+        .filter_map(|m| topics::RENDERER_VIEW.decode(m.topic, &m.payload).ok())
         .map(|v| v.frame_index)
         .collect();
     let last_seqs: std::collections::BTreeSet<u64> = last_views.iter().map(|v| v.seq).collect();
@@ -336,7 +336,7 @@ pub fn strip_picks(seqs: &[u64]) -> Vec<u64> {
 fn poses_of(rec: &LoadedRecording) -> Result<Vec<(u64, DVec3)>> {
     let mut v = Vec::new();
     for m in rec.topics.get(&topics::TRACKER_KEYFRAME).map(Vec::as_slice).unwrap_or(&[]) {
-        let k: pb::Keyframe = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+        let k: pb::Keyframe = topics::TRACKER_KEYFRAME.decode(m.topic, &m.payload)?;
         let p = k.pose.unwrap_or_default();
         v.push((k.keyframe_id, DVec3::new(p.tx, p.ty, p.tz)));
     }
@@ -389,11 +389,11 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
         // training views it covers.
         let mut last_views = std::collections::BTreeMap::new();
         for m in rec.messages_of(topics::TRAINER_SNAPSHOT.topic()) {
-            let s: pb::TrainerSnapshot = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            let s: pb::TrainerSnapshot = topics::TRAINER_SNAPSHOT.decode(m.topic, &m.payload)?;
             last_views.insert(s.model_id, s.training_views);
         }
         for m in rec.topics.get(&topics::ALLOCATOR_MODELS).map(Vec::as_slice).unwrap_or(&[]) {
-            let mc: pb::ModelCreated = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            let mc: pb::ModelCreated = topics::ALLOCATOR_MODELS.decode(m.topic, &m.payload)?;
             if let (Some(a), Some(views)) = (by_id(mc.anchor_keyframe_id), last_views.get(&mc.model_id)) {
                 for v in views {
                     draw_line(&mut img, to_px(&a), to_px(&DVec3::new(v.x, v.y, v.z)), Rgb([245, 200, 200]));
@@ -410,14 +410,14 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
         polyline(&final_est, Rgb([30, 90, 220]));
         let mut anchors = 0;
         for m in rec.topics.get(&topics::ALLOCATOR_MODELS).map(Vec::as_slice).unwrap_or(&[]) {
-            let mc: pb::ModelCreated = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            let mc: pb::ModelCreated = topics::ALLOCATOR_MODELS.decode(m.topic, &m.payload)?;
             if let Some(p) = by_id(mc.anchor_keyframe_id) {
                 draw_dot(&mut img, to_px(&p), 4, Rgb([210, 30, 30]));
                 anchors += 1;
             }
         }
         for m in rec.topics.get(&topics::ALLOCATOR_ASSIGNMENT).map(Vec::as_slice).unwrap_or(&[]) {
-            let a: pb::Assignment = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            let a: pb::Assignment = topics::ALLOCATOR_ASSIGNMENT.decode(m.topic, &m.payload)?;
             if a.role == pb::ViewRole::Test as i32 {
                 if let Some(p) = by_id(a.keyframe_id) {
                     draw_dot(&mut img, to_px(&p), 3, Rgb([20, 160, 60]));
@@ -444,7 +444,7 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
         let mut tiles = Vec::new();
         for seq in strip_picks(&seqs) {
             let Some(m) = frames.iter().find(|f| f.seq == seq) else { continue };
-            let f: pb::RgbdFrame = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            let f: pb::RgbdFrame = topics::INGEST_FRAMES.decode(m.topic, &m.payload)?;
             let c = f.camera.unwrap_or_default();
             if let Some(img) = RgbImage::from_raw(c.width, c.height, f.rgb) {
                 tiles.push((f.frame_index, thumbnail(&img)));
@@ -522,7 +522,7 @@ pub fn write(rec: &LoadedRecording, summary: &RunSummary, dir: &Path) -> Result<
     // Models: how much training each got (its last snapshot's iteration).
     let mut models: std::collections::BTreeMap<u64, (u64, usize)> = std::collections::BTreeMap::new();
     for m in rec.messages_of(topics::TRAINER_SNAPSHOT.topic()) {
-        let s: pb::TrainerSnapshot = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+        let s: pb::TrainerSnapshot = topics::TRAINER_SNAPSHOT.decode(m.topic, &m.payload)?;
         let e = models.entry(s.model_id).or_default();
         if s.iteration >= e.0 {
             *e = (s.iteration, s.training_views.len());
@@ -712,7 +712,7 @@ fn plot_series(series: &Series, path: &Path) -> Result<(f64, f64)> {
 /// last views' stamp.
 fn last_round(views: &[Envelope]) -> Vec<&Envelope> {
     let round_of = |m: &Envelope| {
-        let round = newton_msgs::decode::<pb::RenderedView>(&m.topic.name(), &m.payload).map_or(0, |v| v.round);
+        let round = topics::RENDERER_VIEW.decode(m.topic, &m.payload).map_or(0, |v| v.round);
         if round > 0 {
             (round, 0)
         } else {
@@ -735,13 +735,13 @@ fn render_strip(rec: &LoadedRecording, path: &Path) -> Result<Option<usize>> {
     for m in rec.topics.get(&topics::INGEST_FRAMES).map(Vec::as_slice).unwrap_or(&[]) {
         // A keyframe's frame kept for its pose only has no pixels to show.
         if frame_of(m).is_some_and(|f| !f.rgb.is_empty()) {
-            let f: pb::RgbdFrame = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+            let f: pb::RgbdFrame = topics::INGEST_FRAMES.decode(m.topic, &m.payload)?;
             frames.insert(f.frame_index, f.rgb);
         }
     }
     let mut columns = Vec::new();
     for m in last.into_iter().take(8) {
-        let v: pb::RenderedView = newton_msgs::decode(&m.topic.name(), &m.payload)?;
+        let v: pb::RenderedView = topics::RENDERER_VIEW.decode(m.topic, &m.payload)?;
         let c = v.camera.unwrap_or_default();
         let depth = newton_msgs::codec::depth_from_bytes(&v.depth);
         let depth_rgb: Vec<u8> = depth.iter().flat_map(|&d| [((d / 6.0).clamp(0.0, 1.0) * 255.0) as u8; 3]).collect();

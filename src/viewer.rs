@@ -87,9 +87,7 @@ impl ViewerMessages {
     /// The messages derived from `m` (often none).
     pub fn derive(&mut self, m: &Envelope) -> Result<Vec<Derived>> {
         let mut out = Vec::new();
-        let t = m.topic;
-        if t.is(topics::INGEST_FRAMES) {
-            let f: pb::RgbdFrame = newton_msgs::decode(&t.name(), &m.payload)?;
+        if let Some(f) = m.read(topics::INGEST_FRAMES)? {
             let camera = f.camera.unwrap_or_default();
             if self.frame_images {
                 let colour = fgm::color_image(m.stamp_ns, &camera, &f.rgb);
@@ -108,8 +106,7 @@ impl ViewerMessages {
                 self.recent.pop_front();
             }
             self.recent.push_back((m.seq, Colour { camera, rgb: f.rgb }));
-        } else if t.is(topics::TRACKER_KEYFRAME) || t.is(topics::EXTERNAL_KEYFRAME) {
-            let k: pb::Keyframe = newton_msgs::decode(&t.name(), &m.payload)?;
+        } else if let Some(k) = m.read(topics::TRACKER_KEYFRAME)?.or(m.read(topics::EXTERNAL_KEYFRAME)?) {
             if let Some(pose) = &k.pose {
                 let transform = fgm::frame_transform(m.stamp_ns, &keyframe_frame(k.keyframe_id), pose);
                 out.push(self.next(topics::VIEW_KEYFRAMES, m.stamp_ns, newton_msgs::encode(&transform)));
@@ -119,23 +116,21 @@ impl ViewerMessages {
                     self.keep_truth(k.keyframe_id, colour);
                 }
             }
-        } else if t.is(topics::ALLOCATOR_ASSIGNMENT) {
-            let a: pb::Assignment = newton_msgs::decode(&t.name(), &m.payload)?;
+        } else if let Some(a) = m.read(topics::ALLOCATOR_ASSIGNMENT)? {
             if a.role != pb::ViewRole::Test as i32 {
                 if let Some(c) = self.truth.remove(&a.keyframe_id) {
                     self.truth_bytes -= c.rgb.len();
                 }
             }
-        } else if t.is(topics::TRACKER_POSES) || t.is(topics::EXTERNAL_POSES) {
-            let snapshot: pb::PoseSnapshot = newton_msgs::decode(&t.name(), &m.payload)?;
+        } else if let Some(snapshot) = m.read(topics::TRACKER_POSES)?.or(m.read(topics::EXTERNAL_POSES)?) {
             for kp in &snapshot.poses {
                 let Some(pose) = &kp.pose else { continue };
                 let transform = fgm::frame_transform(m.stamp_ns, &keyframe_frame(kp.keyframe_id), pose);
                 out.push(self.next(topics::VIEW_KEYFRAMES, m.stamp_ns, newton_msgs::encode(&transform)));
             }
-        } else if t.is(topics::TRACKER_CAMERA) {
+        } else if m.topic.is(topics::TRACKER_CAMERA) {
             let p = <newton_msgs::foxglove::PoseInFrame as prost::Message>::decode(&m.payload[..])
-                .with_context(|| format!("{} seq {}: not a foxglove.PoseInFrame", t.name(), m.seq))?;
+                .with_context(|| format!("{} seq {}: not a foxglove.PoseInFrame", m.topic.name(), m.seq))?;
             if let Some(pose) = p.pose {
                 let (position, rotation) = (pose.position.unwrap_or_default(), pose.orientation.unwrap_or_default());
                 let pose = pb::Pose {
@@ -153,15 +148,13 @@ impl ViewerMessages {
                 let transform = fgm::frame_transform(m.stamp_ns, child, &pose);
                 out.push(self.next(topics::VIEW_CAMERA, m.stamp_ns, newton_msgs::encode(&transform)));
             }
-        } else if t.is(topics::ALLOCATOR_MODELS) {
-            let created: pb::ModelCreated = newton_msgs::decode(&t.name(), &m.payload)?;
+        } else if let Some(created) = m.read(topics::ALLOCATOR_MODELS)? {
             self.models.push(model_entity(&created, m.stamp_ns, self.model_radius_m));
             let update = SceneUpdate { deletions: Vec::new(), entities: self.models.clone() };
             out.push(self.next(topics::VIEW_SCENE, m.stamp_ns, prost::Message::encode_to_vec(&update)));
-        } else if t.is(topics::INGEST_GT_POSE) {
+        } else if m.topic.is(topics::INGEST_GT_POSE) {
             self.ground_truth = true;
-        } else if t.is(topics::RENDERER_VIEW) {
-            let v: pb::RenderedView = newton_msgs::decode(&t.name(), &m.payload)?;
+        } else if let Some(v) = m.read(topics::RENDERER_VIEW)? {
             let camera = v.camera.unwrap_or_default();
             let colour = fgm::color_image(m.stamp_ns, &camera, &v.rgb);
             let depth = fgm::depth_image(m.stamp_ns, &camera, &v.depth);
