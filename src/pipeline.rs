@@ -261,7 +261,7 @@ impl Pipeline {
 
 /// One stage kind: whether the pipeline has its section, the checks of its
 /// values, what a participant of it consumes and publishes (from the
-/// configuration alone), and how it is built. [`stage_kinds!`] makes them.
+/// configuration alone), and how it is built. `stage_kinds!` makes them.
 pub struct StageKind {
     pub name: &'static str,
     present: fn(&StagesConfig) -> bool,

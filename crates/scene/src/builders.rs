@@ -13,7 +13,7 @@
 //!   corridor corner or a door).
 //!
 //! Obstacles along walls are at most 0.45 m (corridor) or 0.8 m (room) deep,
-//! leaving the camera paths of [`crate::trajectory`] at least 0.5 m of
+//! leaving the camera paths of `trajectory.rs` at least 0.5 m of
 //! clearance.
 
 use glam::DVec3;

@@ -6,9 +6,9 @@
 //! the ground truth (RGB and depth) of every test view (within a memory
 //! budget, the rest in a temporary file: [`newton_viewstore`]), compares each
 //! rendered test view against it and publishes `metrics/view` per rendered
-//! view and one `metrics/summary` at the end; and [`image_metrics`]: PSNR,
+//! view and one `metrics/summary` at the end; and `image_metrics.rs`: PSNR,
 //! SSIM as scikit-image computes them, and L1 depth over valid ground truth;
-//! and [`series`]: the evaluation rounds of a recorded run, over time.
+//! and `series.rs`: the evaluation rounds of a recorded run, over time.
 //! It sees the bus only through the [`Stage`] trait and the messages of
 //! `newton-msgs`, and knows nothing about the neural field or how views are
 //! rendered: it only compares images. LPIPS (AlexNet) is never computed

@@ -4,7 +4,7 @@
 //! each step that brought snapshots (the trainer sends them every
 //! `snapshot_every_keyframes` keyframes and at the end) or a loop closure
 //! renders every test view seen so far: the three models nearest to the
-//! view's nearest training keyframe, blended per pixel ([`blend`]). A
+//! view's nearest training keyframe, blended per pixel (`blend.rs`). A
 //! closure's round renders the fields it holds at the anchors' corrected
 //! poses, so it shows what the closure alone did to the map.
 //! Each model renders in its anchor's frame at the anchor's current pose,

@@ -2,8 +2,8 @@
 //! section 5). It keeps one local field per model the allocator created,
 //! the RGB-D data and current poses of every training keyframe, and after
 //! each step of virtual time runs a fixed number of iterations on the
-//! paper's schedule ([`schedule`]). Models are trained in their anchors'
-//! frames ([`model`]), so `tracker/poses` only moves anchors and views.
+//! paper's schedule (`schedule.rs`). Models are trained in their anchors'
+//! frames (`model.rs`), so `tracker/poses` only moves anchors and views.
 //!
 //! Outputs: `trainer/progress` (per step, one message per model trained,
 //! with its iteration count and mean loss: replay reproduces a run from

@@ -55,7 +55,7 @@ pub struct RgbdConfig {
     pub pose_graph_min_inliers: f64,
     /// Back where the map is already consistent (keyframes up to the last
     /// closed loop, and just after it), track against the old keyframe
-    /// there instead of adding a new one ([`RgbdTracker::revisit`]).
+    /// there instead of adding a new one (`RgbdTracker::revisit`).
     pub reuse_keyframes: bool,
 }
 
