@@ -12,14 +12,15 @@ pub mod foxglove_msgs;
 pub mod geometry;
 pub mod topics;
 
-/// Generated protobuf types of package `newton`.
-#[allow(clippy::all)]
+/// Generated protobuf types of package `newton`. Their docs are the
+/// `.proto` comments, which name keys like `newton/<run>/...` as plain text.
+#[allow(clippy::all, rustdoc::invalid_html_tags)]
 pub mod pb {
     include!(concat!(env!("OUT_DIR"), "/newton.rs"));
 }
 
 /// Generated protobuf types of Foxglove's well-known schemas.
-#[allow(clippy::all)]
+#[allow(clippy::all, rustdoc::invalid_html_tags)]
 pub mod foxglove {
     include!(concat!(env!("OUT_DIR"), "/foxglove.rs"));
 }

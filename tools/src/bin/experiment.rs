@@ -289,7 +289,7 @@ impl Runner {
     }
 }
 
-/// The folder of a run: OUT/<sequence>/seed<S>/<tracker>/<method>.
+/// The folder of a run: `OUT/<sequence>/seed<S>/<tracker>/<method>`.
 fn run_dir(a: &Args, seq: Sequence, seed: u64, tracker: Tracker, method: &str) -> PathBuf {
     a.out.join(seq.name()).join(format!("seed{seed}")).join(tracker.name()).join(method)
 }
