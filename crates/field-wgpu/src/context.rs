@@ -334,7 +334,12 @@ fn params_bytes<P: KernelParams>(params: &P, name: &str) -> Result<([u8; MAX_PAR
     Ok((out, len))
 }
 
-/// One compute pipeline: a WGSL file (after the prelude) and an entry point.
+/// A user's handle on one compute pipeline (a WGSL file after the prelude,
+/// and an entry point). The pipeline and its bind-group layout are the
+/// device's: compiled once and shared, immutable, by every model on it
+/// ([`Gpu::stats`]). What a handle adds is its user's dispatch state, the
+/// parameter slots and the bind groups over that user's buffers, which no
+/// two models can share (a bind group names its buffers).
 pub struct Kernel {
     pub name: &'static str,
     pipeline: wgpu::ComputePipeline,
