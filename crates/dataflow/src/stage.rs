@@ -97,19 +97,25 @@ pub enum StageRole<'a> {
 impl dyn Stage + '_ {
     /// Its [`Consumer`] role, or an error saying it is a source.
     pub fn consumer(&mut self) -> Result<&mut dyn Consumer> {
-        let name = self.name().to_string();
+        // Asked first so that the error can name the stage: the borrow of
+        // `role`'s answer lasts as long as the role it returns.
+        if self.is_source() {
+            return Err(DataflowError::stage(self.name(), "is a source: it consumes no messages"));
+        }
         match self.role() {
             StageRole::Consumer(c) => Ok(c),
-            StageRole::Source(_) => Err(DataflowError::stage(&name, "is a source: it consumes no messages")),
+            StageRole::Source(_) => Err(DataflowError::stage("a stage", "changed its role")),
         }
     }
 
     /// Its [`Source`] role, or an error saying it consumes its inputs.
     pub fn source(&mut self) -> Result<&mut dyn Source> {
-        let name = self.name().to_string();
+        if !self.is_source() {
+            return Err(DataflowError::stage(self.name(), "consumes its inputs: it is not a source"));
+        }
         match self.role() {
             StageRole::Source(s) => Ok(s),
-            StageRole::Consumer(_) => Err(DataflowError::stage(&name, "consumes its inputs: it is not a source")),
+            StageRole::Consumer(_) => Err(DataflowError::stage("a stage", "changed its role")),
         }
     }
 
@@ -428,6 +434,48 @@ mod tests {
 
     fn watermark(e: &Envelope) -> pb::Watermark {
         newton_msgs::decode(&e.topic.name(), &e.payload).unwrap()
+    }
+
+    /// A consumer that keeps no state and answers no queries.
+    struct Counter(usize);
+
+    impl Stage for Counter {
+        fn name(&self) -> &str {
+            "metrics"
+        }
+        fn inputs(&self) -> Vec<Topic> {
+            vec![RENDERER_VIEW.topic()]
+        }
+        fn outputs(&self) -> Vec<Topic> {
+            vec![]
+        }
+        fn role(&mut self) -> StageRole<'_> {
+            StageRole::Consumer(self)
+        }
+    }
+
+    impl Consumer for Counter {
+        fn on_message(&mut self, msg: &Envelope, _out: &mut Outbox) -> Result<()> {
+            if msg.topic != RENDERER_VIEW {
+                return Err(msg.not_an_input("metrics"));
+            }
+            self.0 += 1;
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_stage_is_reached_by_its_role_and_refuses_the_other() {
+        let mut counter = Counter(0);
+        let stage: &mut dyn Stage = &mut counter;
+        assert!(!stage.is_source());
+        let e = stage.source().err().expect("a consumer is not a source").to_string();
+        assert_eq!(e, "stage metrics: consumes its inputs: it is not a source");
+        assert!(stage.state().is_none() && stage.queries().is_none(), "the defaults: no state, no queries");
+        let mut out = Outbox::new("metrics", vec![]);
+        let view = Envelope { topic: RENDERER_VIEW.topic(), seq: 0, stamp_ns: 1, payload: Vec::new().into() };
+        stage.consumer().unwrap().on_message(&view, &mut out).unwrap();
+        assert_eq!(counter.0, 1);
     }
 
     #[test]
